@@ -1,0 +1,54 @@
+"""dqskin: dual-quaternion skinning for Blender, with motors of 3D projective geometric algebra.
+
+Layers (a folder tells whether a line may touch Blender):
+
+- ``dqskin.core``    numpy only: motors, skinning, interpolation, metrics. No bpy, no mathutils.
+- ``dqskin.blender`` the thin bridge between Blender data and arrays (imports bpy).
+- ``dqskin.ui``      operators, panels, properties (imports bpy), calling the bridge.
+
+This file imports bpy only inside ``register()``/``unregister()`` and the lazy API
+functions, so ``import dqskin.core.motor`` works in a plain Python with numpy alone.
+"""
+
+bl_info = {
+    "name": "DQ Skin",
+    "author": "dqskin developers",
+    "version": (0, 1, 0),
+    "blender": (3, 4, 0),
+    "location": "3D View > Sidebar > DQ Skin",
+    "description": "Dual-quaternion skinning: see, measure and fix the candy-wrapper artefact",
+    "category": "Rigging",
+    "doc_url": "",
+}
+
+__version__ = "0.1.0"
+
+
+def skin(mesh_object, method="dqs", depsgraph=None):
+    """Vertex positions (N, 3) float32 of ``mesh_object`` skinned by its armature's pose.
+
+    ``method`` is ``"dqs"``, ``"lbs"`` or ``"blend"``. Positions are in the mesh
+    object's local space, as Blender's Armature modifier writes them.
+    """
+    from .blender.skinning import skin as _skin
+
+    return _skin(mesh_object, method=method, depsgraph=depsgraph)
+
+
+def skin_normals(mesh_object, method="dqs", depsgraph=None):
+    """Vertex normals (N, 3) float32 matching :func:`skin`."""
+    from .blender.skinning import skin_normals as _skin_normals
+
+    return _skin_normals(mesh_object, method=method, depsgraph=depsgraph)
+
+
+def register():
+    from . import ui
+
+    ui.register()
+
+
+def unregister():
+    from . import ui
+
+    ui.unregister()

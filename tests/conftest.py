@@ -1,0 +1,20 @@
+"""Shared test fixtures.
+
+Tests that need Blender import the real bpy (Blender 5.0 as a module) through the
+``bpy`` fixture; nothing is mocked. Each such test starts from an empty scene.
+"""
+import os
+import pathlib
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED_RIGS = REPO.parent / "shared" / "rigs"
+
+
+@pytest.fixture
+def bpy():
+    """The real bpy module, with an empty factory scene."""
+    bpy = pytest.importorskip("bpy")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy
