@@ -25,6 +25,7 @@ import bpy
 # (``VIEW3D_PT_dqskin``) before sub-panels that name it in ``bl_parent_id``.
 MODULE_NAMES = (
     "preferences",
+    "properties",
 )
 
 # What is registered now, in registration order: ("class", cls) for each class,
