@@ -1,0 +1,415 @@
+"""Build the sample rigs: a text definition (TOML) becomes a Blender scene.
+
+A definition (``sample_rigs/<name>.toml``, format in ``sample_rigs/README.md``) gives the bones,
+the mesh (a procedural cylinder from :mod:`dqskin.core.meshes`, or a glTF file), the weight rule
+and the keyed poses. :func:`build` runs these passes:
+
+1. ``find_definition``   the name or path -> a ``.toml`` file;
+2. ``load_definition``   TOML -> a checked ``dict`` (no Blender involved);
+3. ``_build_armature``   armature object and bones in edit mode;
+4. ``_build_mesh``       mesh object, vertex groups from the weight rule, Armature modifier;
+5. ``_key_poses``        one keyframe per pose and channel, an action on the armature;
+6. ``_set_frame_range``  the scene's frame range from the definition.
+
+A glTF rig replaces 3-5 by Blender's bundled glTF importer. Works in Blender 3.4 to 5.0: bones
+are keyed with ``keyframe_insert`` (which makes a slotted action in 4.4+), then every key of the
+armature's F-curves gets the definition's interpolation.
+"""
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python < 3.11 (no supported Blender ships one)
+    tomllib = None
+
+import bpy
+import numpy as np
+
+from ..core import meshes
+
+__all__ = ["available", "find_definition", "load_definition", "build", "definition_dirs"]
+
+#: Where definitions live: inside the package (the add-on zip) first, then the source checkout.
+_PACKAGE_DIR = pathlib.Path(__file__).resolve().parents[1] / "sample_rigs"
+_CHECKOUT_DIR = pathlib.Path(__file__).resolve().parents[3] / "sample_rigs"
+
+_MESH_TYPES = ("cylinder", "gltf")
+_WEIGHT_RULES = ("band", "nearest", "gltf")
+_INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")
+_ROTATION_MODES = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+
+
+class SampleRigError(ValueError):
+    """A definition that cannot be found or read; the message names the file and the problem."""
+
+
+def definition_dirs() -> list[pathlib.Path]:
+    """The folders searched for definitions, in order: ``<package>/sample_rigs``, ``<checkout>/sample_rigs``."""
+    return [d for d in (_PACKAGE_DIR, _CHECKOUT_DIR) if d.is_dir()]
+
+
+def available() -> list[str]:
+    """Names of the sample rigs that can be built, sorted (first folder wins on a clash)."""
+    names = set()
+    for folder in definition_dirs():
+        names.update(p.stem for p in folder.glob("*.toml"))
+    return sorted(names)
+
+
+def find_definition(name_or_path) -> pathlib.Path:
+    """The definition file for a rig name (``"candy_wrapper"``) or a path to a ``.toml`` file."""
+    text = os.fspath(name_or_path)
+    candidate = pathlib.Path(text)
+    if candidate.suffix == ".toml" or os.sep in text or "/" in text:
+        if not candidate.is_file():
+            raise SampleRigError(f"{text}: no such definition file")
+        return candidate.resolve()
+    for folder in definition_dirs():
+        path = folder / f"{text}.toml"
+        if path.is_file():
+            return path
+    raise SampleRigError(f"{text}: no sample rig of that name; available: {', '.join(available()) or 'none'}")
+
+
+# --- pass 2: reading and checking a definition (no bpy) -------------------------------------------
+
+def _vector(value, length, where):
+    if not (isinstance(value, list) and len(value) == length):
+        raise SampleRigError(f"{where}: expected a list of {length} numbers, got {value!r}")
+    out = [float(x) for x in value]
+    if not all(math.isfinite(x) for x in out):
+        raise SampleRigError(f"{where}: numbers must be finite, got {value!r}")
+    return out
+
+
+def load_definition(path) -> dict:
+    """Read and check a definition file; returns a plain ``dict`` with defaults filled in.
+
+    Keys: ``name``, ``description``, ``path``, ``frame_start``, ``frame_end``, ``measure_frames``,
+    ``interpolation``, ``bones`` (list of dicts: name, head, tail, parent, roll in degrees),
+    ``mesh`` (dict with ``type``), ``weights`` (dict with ``rule``), ``poses`` (list of dicts:
+    frame, bones -> {location, rotation_quaternion, rotation_euler (degrees), rotation_mode, scale}).
+    Raises :class:`SampleRigError` naming the file and the field on anything malformed.
+    """
+    path = pathlib.Path(path)
+    if tomllib is None:
+        raise SampleRigError(f"{path}: reading definitions needs Python 3.11 (tomllib)")
+    try:
+        with open(path, "rb") as handle:
+            data = tomllib.load(handle)
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise SampleRigError(f"{path}: cannot read the definition: {error}") from error
+    where = path.name
+    d = {
+        "name": str(data.get("name", path.stem)),
+        "description": str(data.get("description", "")),
+        "path": path,
+        "credit": data.get("credit"),
+        "licence": data.get("licence"),
+        "interpolation": str(data.get("interpolation", "LINEAR")).upper(),
+    }
+    if d["interpolation"] not in _INTERPOLATIONS:
+        raise SampleRigError(f"{where}: interpolation must be one of {_INTERPOLATIONS}")
+    try:
+        d["frame_start"] = int(data["frame_start"])
+        d["frame_end"] = int(data["frame_end"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise SampleRigError(f"{where}: frame_start and frame_end (integers) are required") from error
+    if d["frame_end"] < d["frame_start"]:
+        raise SampleRigError(f"{where}: frame_end {d['frame_end']} is before frame_start {d['frame_start']}")
+    d["measure_frames"] = [int(f) for f in data.get("measure_frames", [d["frame_start"], d["frame_end"]])]
+    for frame in d["measure_frames"]:
+        if not d["frame_start"] <= frame <= d["frame_end"]:
+            raise SampleRigError(f"{where}: measure frame {frame} is outside {d['frame_start']}-{d['frame_end']}")
+
+    mesh = dict(data.get("mesh", {}))
+    if mesh.get("type") not in _MESH_TYPES:
+        raise SampleRigError(f"{where}: [mesh] type must be one of {_MESH_TYPES}, got {mesh.get('type')!r}")
+    weights = dict(data.get("weights", {}))
+    rule = weights.get("rule")
+    if rule not in _WEIGHT_RULES:
+        raise SampleRigError(f"{where}: [weights] rule must be one of {_WEIGHT_RULES}, got {rule!r}")
+    if (mesh["type"] == "gltf") != (rule == "gltf"):
+        raise SampleRigError(f"{where}: a glTF mesh goes with the 'gltf' weight rule and only with it")
+    if mesh["type"] == "gltf":
+        if "file" not in mesh:
+            raise SampleRigError(f"{where}: [mesh] of type 'gltf' needs a 'file'")
+    else:
+        mesh.setdefault("radius", 0.5)
+        mesh["start"] = _vector(mesh.get("start", [0.0, 0.0, 0.0]), 3, f"{where}: [mesh] start")
+        mesh["end"] = _vector(mesh.get("end", [2.0, 0.0, 0.0]), 3, f"{where}: [mesh] end")
+        mesh.setdefault("rings", 21)
+        mesh.setdefault("segments", 32)
+        mesh.setdefault("stripes", 0)
+    if rule == "band" and not float(weights.get("width", 0.0)) > 0.0:
+        raise SampleRigError(f"{where}: the 'band' weight rule needs a positive 'width'")
+    d["mesh"], d["weights"] = mesh, weights
+
+    bones = []
+    names = set()
+    for i, bone in enumerate(data.get("bones", [])):
+        name = bone.get("name")
+        if not name or name in names:
+            raise SampleRigError(f"{where}: bone {i} needs a unique name, got {name!r}")
+        parent = bone.get("parent")
+        if parent is not None and parent not in names:
+            raise SampleRigError(f"{where}: bone {name!r}: parent {parent!r} must be defined before it")
+        head = _vector(bone.get("head"), 3, f"{where}: bone {name!r} head")
+        tail = _vector(bone.get("tail"), 3, f"{where}: bone {name!r} tail")
+        if head == tail:
+            raise SampleRigError(f"{where}: bone {name!r} has zero length")
+        bones.append({"name": name, "head": head, "tail": tail, "parent": parent,
+                      "roll": float(bone.get("roll", 0.0))})
+        names.add(name)
+    if mesh["type"] != "gltf" and not bones:
+        raise SampleRigError(f"{where}: a procedural rig needs at least one [[bones]] entry")
+    d["bones"] = bones
+
+    poses = []
+    for pose in data.get("poses", []):
+        try:
+            frame = int(pose["frame"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise SampleRigError(f"{where}: every [[poses]] entry needs an integer frame") from error
+        channels = {}
+        for bone_name, values in dict(pose.get("bones", {})).items():
+            if bone_name not in names:
+                raise SampleRigError(f"{where}: pose at frame {frame} names unknown bone {bone_name!r}")
+            unknown = set(values) - {"location", "rotation_quaternion", "rotation_euler", "rotation_mode", "scale"}
+            if unknown:
+                raise SampleRigError(f"{where}: pose at frame {frame}, bone {bone_name!r}: unknown keys {sorted(unknown)}")
+            if "rotation_quaternion" in values and "rotation_euler" in values:
+                raise SampleRigError(f"{where}: pose at frame {frame}, bone {bone_name!r}: give one rotation, not both")
+            entry = {}
+            if "location" in values:
+                entry["location"] = _vector(values["location"], 3, f"{where}: {bone_name} location")
+            if "scale" in values:
+                entry["scale"] = _vector(values["scale"], 3, f"{where}: {bone_name} scale")
+            if "rotation_quaternion" in values:
+                q = _vector(values["rotation_quaternion"], 4, f"{where}: {bone_name} rotation_quaternion")
+                if math.sqrt(sum(x * x for x in q)) < 1e-9:
+                    raise SampleRigError(f"{where}: {bone_name} rotation_quaternion is zero")
+                entry["rotation_quaternion"] = q
+            if "rotation_euler" in values:
+                entry["rotation_euler"] = _vector(values["rotation_euler"], 3, f"{where}: {bone_name} rotation_euler")
+                mode = str(values.get("rotation_mode", "XYZ")).upper()
+                if mode not in _ROTATION_MODES:
+                    raise SampleRigError(f"{where}: {bone_name} rotation_mode must be one of {_ROTATION_MODES}")
+                entry["rotation_mode"] = mode
+            channels[bone_name] = entry
+        poses.append({"frame": frame, "bones": channels})
+    d["poses"] = sorted(poses, key=lambda p: p["frame"])
+    _check_rotation_modes(d, where)
+    return d
+
+
+def _check_rotation_modes(d, where):
+    """Each bone keeps one rotation mode over the action (Blender has one per pose bone)."""
+    modes = {}
+    for pose in d["poses"]:
+        for bone_name, entry in pose["bones"].items():
+            mode = "QUATERNION" if "rotation_quaternion" in entry else entry.get("rotation_mode")
+            if mode is None:
+                continue
+            if modes.setdefault(bone_name, mode) != mode:
+                raise SampleRigError(f"{where}: bone {bone_name!r} is keyed both as {modes[bone_name]} and {mode}")
+    d["rotation_modes"] = modes
+
+
+# --- passes 3-6: building in Blender ---------------------------------------------------------------
+
+def _context(scene, obj=None):
+    """Keyword arguments for ``bpy.context.temp_override`` that make ``obj`` active in ``scene``."""
+    view_layer = scene.view_layers[0]
+    if bpy.context.scene == scene and bpy.context.view_layer is not None:
+        view_layer = bpy.context.view_layer
+    override = {"scene": scene, "view_layer": view_layer, "collection": scene.collection}
+    if obj is not None:
+        override.update(active_object=obj, object=obj, selected_objects=[obj], selected_editable_objects=[obj])
+    return override
+
+
+def _build_armature(d, scene, name):
+    """Pass 3: an armature object at the origin with the definition's bones (edit mode, then back)."""
+    data = bpy.data.armatures.new(f"{name}_armature")
+    armature = bpy.data.objects.new(f"{name}_armature", data)
+    scene.collection.objects.link(armature)
+    view_layer = _context(scene)["view_layer"]
+    view_layer.objects.active = armature
+    with bpy.context.temp_override(**_context(scene, armature)):
+        bpy.ops.object.mode_set(mode="EDIT")
+        try:
+            for bone in d["bones"]:
+                edit_bone = data.edit_bones.new(bone["name"])
+                edit_bone.head = bone["head"]
+                edit_bone.tail = bone["tail"]
+                edit_bone.roll = math.radians(bone["roll"])
+                if bone["parent"] is not None:
+                    parent = data.edit_bones[bone["parent"]]
+                    edit_bone.parent = parent
+                    edit_bone.use_connect = (parent.tail - edit_bone.head).length < 1e-9
+        finally:
+            bpy.ops.object.mode_set(mode="OBJECT")
+    return armature
+
+
+def _weights(d, vertices):
+    """(N, B) weights of the definition's rule, columns in bone order."""
+    heads = np.array([b["head"] for b in d["bones"]])
+    tails = np.array([b["tail"] for b in d["bones"]])
+    rule = d["weights"]["rule"]
+    if rule == "nearest":
+        return meshes.nearest_bone_weights(vertices, heads, tails)
+    # "band": the bones must form one straight chain in definition order
+    s, joints = meshes.chain_coordinate(vertices, heads, tails)
+    return meshes.band_weights(s, joints, float(d["weights"]["width"]))
+
+
+def _stripes(cylinder, count):
+    """(N, 4) RGBA: ``count`` light/dark stripes along the cylinder, so that a twist shows."""
+    colours = np.tile([0.80, 0.80, 0.80, 1.0], (len(cylinder.vertices), 1))
+    if count > 0:
+        segment = np.arange(len(cylinder.vertices)) % cylinder.segments
+        dark = (segment * 2 * count // cylinder.segments) % 2 == 1
+        dark[-2:] = False                                                  # cap centres
+        colours[dark] = [0.90, 0.45, 0.10, 1.0]
+    return colours
+
+
+def _build_mesh(d, scene, name, armature):
+    """Pass 4: the cylinder as a mesh object parented to the armature, with groups and modifier."""
+    spec = d["mesh"]
+    cyl = meshes.cylinder(spec["radius"], spec["start"], spec["end"], spec["rings"], spec["segments"])
+    data = bpy.data.meshes.new(f"{name}_mesh")
+    data.from_pydata(cyl.vertices.tolist(), [], cyl.polygons)
+    data.validate()
+    smooth = np.ones(len(data.polygons), dtype=bool)
+    smooth[len(cyl.quads):] = False                                        # flat caps, smooth sides
+    data.polygons.foreach_set("use_smooth", smooth)
+    colours = data.color_attributes.new("stripes", "FLOAT_COLOR", "POINT")
+    colours.data.foreach_set("color", _stripes(cyl, int(spec.get("stripes", 0))).astype(np.float32).ravel())
+    data.update()
+
+    mesh = bpy.data.objects.new(f"{name}_mesh", data)
+    scene.collection.objects.link(mesh)
+    mesh.parent = armature
+    weights = _weights(d, cyl.vertices)
+    for column, bone in enumerate(d["bones"]):
+        group = mesh.vertex_groups.new(name=bone["name"])
+        values = weights[:, column]
+        for value in np.unique(values[values > 0.0]):                      # one call per distinct weight
+            group.add(np.flatnonzero(values == value).tolist(), float(value), "REPLACE")
+    modifier = mesh.modifiers.new("Armature", "ARMATURE")
+    modifier.object = armature
+    modifier.use_vertex_groups = True
+    modifier.use_bone_envelopes = False
+    modifier.use_deform_preserve_volume = False
+    return mesh, cyl
+
+
+def _action_fcurves(obj):
+    """The F-curves animating ``obj``: the slot's channel bag in 4.4+ (slotted actions), else ``action.fcurves``."""
+    anim = obj.animation_data
+    if anim is None or anim.action is None:
+        return []
+    action = anim.action
+    slot = getattr(anim, "action_slot", None)
+    if slot is not None and hasattr(action, "layers"):
+        for layer in action.layers:
+            for strip in layer.strips:
+                bag = strip.channelbag(slot)
+                if bag is not None:
+                    return list(bag.fcurves)
+        return []
+    return list(action.fcurves)
+
+
+def _key_poses(d, armature, name):
+    """Pass 5: one key per pose, bone and given channel; the definition's interpolation on every key."""
+    if not d["poses"]:
+        return None
+    pose_bones = armature.pose.bones
+    for bone_name, mode in d["rotation_modes"].items():
+        pose_bones[bone_name].rotation_mode = mode
+    for pose in d["poses"]:
+        for bone_name, entry in pose["bones"].items():
+            pose_bone = pose_bones[bone_name]
+            for channel in ("location", "rotation_quaternion", "rotation_euler", "scale"):
+                if channel not in entry:
+                    continue
+                value = entry[channel]
+                if channel == "rotation_euler":
+                    value = [math.radians(x) for x in value]
+                setattr(pose_bone, channel, value)
+                pose_bone.keyframe_insert(channel, frame=pose["frame"], group=bone_name)
+    for fcurve in _action_fcurves(armature):
+        for key in fcurve.keyframe_points:
+            key.interpolation = d["interpolation"]
+        fcurve.update()
+    action = armature.animation_data.action
+    action.name = f"{name}_action"
+    return action
+
+
+def _set_frame_range(d, scene):
+    """Pass 6: the scene plays the definition's frames, starting at the first."""
+    scene.frame_start = d["frame_start"]
+    scene.frame_end = d["frame_end"]
+    scene.frame_set(d["frame_start"])
+
+
+def _import_gltf(d, scene):
+    """Passes 3-5 for a glTF rig: Blender's importer makes armature, mesh, groups, modifier, action."""
+    path = pathlib.Path(d["mesh"]["file"])
+    if not path.is_absolute():
+        candidates = [d["path"].parent / path] + [folder / path for folder in definition_dirs()]
+        path = next((c for c in candidates if c.is_file()), candidates[0])
+    if not path.is_file():
+        raise SampleRigError(f"{d['path'].name}: glTF file {path} not found")
+    before = set(bpy.data.objects)
+    with bpy.context.temp_override(**_context(scene)):
+        bpy.ops.import_scene.gltf(filepath=str(path))
+    objects = [o for o in bpy.data.objects if o not in before]
+    armatures = [o for o in objects if o.type == "ARMATURE"]
+    skinned = [o for o in objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
+    if len(armatures) != 1 or len(skinned) != 1:
+        raise SampleRigError(f"{path.name}: expected one armature and one skinned mesh, "
+                             f"got {len(armatures)} and {len(skinned)}")
+    armature, mesh = armatures[0], skinned[0]
+    action = armature.animation_data.action if armature.animation_data else None
+    return armature, mesh, action, objects
+
+
+def build(name_or_path="candy_wrapper", scene=None) -> dict:
+    """Build a sample rig into ``scene`` (default: the context scene).
+
+    ``name_or_path`` is a name from :func:`available` or a path to a definition file.
+    Returns a dict: ``armature`` and ``mesh`` (objects; the mesh has one vertex group per bone and
+    an Armature modifier, Preserve Volume off), ``action`` (the armature's action), ``objects``
+    (every object made), ``definition`` (the checked dict of :func:`load_definition`),
+    ``frame_start``, ``frame_end``, ``measure_frames``, and for cylinder rigs ``cylinder``
+    (the :class:`dqskin.core.meshes.CylinderMesh`, same vertex order as the mesh).
+    The scene's frame range is set to the action's and the current frame to its start.
+    """
+    path = find_definition(name_or_path)
+    d = load_definition(path)
+    scene = scene if scene is not None else bpy.context.scene
+    name = d["name"]
+    result = {"definition": d, "cylinder": None}
+    if d["mesh"]["type"] == "gltf":
+        armature, mesh, action, objects = _import_gltf(d, scene)
+    else:
+        armature = _build_armature(d, scene, name)
+        mesh, result["cylinder"] = _build_mesh(d, scene, name, armature)
+        action = _key_poses(d, armature, name)
+        objects = [armature, mesh]
+    for obj in (armature, mesh):
+        obj["dqskin_sample_rig"] = name
+    _set_frame_range(d, scene)
+    result.update(armature=armature, mesh=mesh, action=action, objects=objects,
+                  frame_start=d["frame_start"], frame_end=d["frame_end"], measure_frames=list(d["measure_frames"]))
+    return result
