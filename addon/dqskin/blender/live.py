@@ -1,0 +1,357 @@
+"""Live preview: a dqskin-skinned copy of a mesh that follows the pose.
+
+Turning the preview on for a mesh (``enable``):
+
+1. build the bridge's :class:`~dqskin.blender.skinning.Skinner` (cached bind and layout),
+2. remember what is about to change on the mesh object (``Object.dqskin.saved_state``, JSON),
+3. create the bridge's preview object (its own mesh copy, the user's mesh is never written),
+4. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice),
+5. skin once.
+
+From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
+``depsgraph_update_post`` (moving bones, changing the armature). Per update the cost is one
+``Skinner.evaluate`` (the kernel) and one ``write_positions``; :func:`frame_times` returns the
+measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
+the preview mesh: it is ignored, and a module flag guards against re-entry.
+
+Turning it off (``disable``) removes the preview object and puts back exactly what step 2 saved.
+
+Sessions hold names, never Blender pointers, and are rebuilt from the saved file state after
+load, undo and redo (``@persistent`` handlers) and when the add-on is enabled. Without the
+add-on a saved file opens as it was saved: the preview object is an ordinary static mesh.
+"""
+import collections
+import json
+import time
+
+import bpy
+from bpy.app.handlers import persistent
+
+# Object.dqskin.method -> the bridge's method argument.
+_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
+
+
+class _Session:
+    """One live preview: source mesh and preview object (by name) and the bridge's Skinner."""
+
+    __slots__ = ("source_name", "preview_name", "armature_names", "skinner", "times")
+
+    def __init__(self, source_name, preview_name, armature_names, skinner):
+        self.source_name = source_name
+        self.preview_name = preview_name
+        self.armature_names = armature_names
+        self.skinner = skinner
+        self.times = collections.deque(maxlen=240)
+
+
+_sessions = {}   # source object name -> _Session
+_busy = False    # True while the handlers write previews (re-entry guard)
+
+
+# --------------------------------------------------------------------------------------------
+# Public API (called by Object.dqskin.preview's update callback and the operators)
+
+
+def is_active(mesh_object):
+    """True when a live preview session runs for ``mesh_object``."""
+    return mesh_object.name_full in _sessions
+
+
+def enable(mesh_object):
+    """Turn the live preview on. Returns None, or the error message (also in ``preview_error``).
+
+    On error nothing is left changed and ``Object.dqskin.preview`` goes back to False.
+    """
+    settings = mesh_object.dqskin
+    settings.preview_error = ""
+    try:
+        _start(mesh_object)
+    except (ValueError, RuntimeError, ImportError) as exc:  # SkinningError is a ValueError
+        message = str(exc)
+        if isinstance(exc, ImportError):
+            message = f"{mesh_object.name}: the skinning bridge is missing ({exc}); reinstall dqskin"
+        _stop(mesh_object)
+        settings.preview_error = message
+        if settings.preview:
+            settings.preview = False  # its update callback finds nothing left to undo
+        return message
+    if not settings.preview:
+        settings.preview = True  # when called directly: keep the checkbox truthful
+    return None
+
+
+def disable(mesh_object):
+    """Turn the live preview off and restore the mesh object exactly as it was."""
+    _stop(mesh_object)
+    settings = mesh_object.dqskin
+    settings.preview_error = ""
+    if settings.preview:
+        settings.preview = False
+
+
+def refresh_session(mesh_object):
+    """Rebuild the Skinner after a change of method or blend group, then re-skin."""
+    session = _sessions.get(mesh_object.name_full)
+    if session is None:
+        return None
+    settings = mesh_object.dqskin
+    try:
+        session.skinner = _make_skinner(mesh_object)
+    except ValueError as exc:
+        settings.preview_error = str(exc)
+        return str(exc)
+    settings.preview_error = ""
+    _update_session(session, bpy.context.evaluated_depsgraph_get())
+    return None
+
+
+def update_all(depsgraph=None):
+    """Re-skin every live preview now (what the frame-change handler does)."""
+    if depsgraph is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    _update_sessions(list(_sessions.values()), depsgraph)
+
+
+def frame_times(mesh_object):
+    """Seconds spent by each of the last (up to 240) preview updates of ``mesh_object``."""
+    session = _sessions.get(mesh_object.name_full)
+    return list(session.times) if session else []
+
+
+def reattach_all():
+    """Rebuild the sessions from the file state (after load, undo, redo, add-on enable)."""
+    _sessions.clear()
+    for obj in bpy.data.objects:
+        settings = getattr(obj, "dqskin", None)
+        if settings is None or not settings.preview or obj.type != 'MESH':
+            continue
+        preview_object = settings.preview_object
+        if preview_object is None or preview_object.name_full not in bpy.data.objects:
+            # The user deleted the preview object: give the original back.
+            _restore_state(obj)
+            settings.preview = False
+            continue
+        try:
+            session = _Session(
+                obj.name_full, preview_object.name_full, _armature_names(obj), _make_skinner(obj)
+            )
+        except (ValueError, ImportError) as exc:
+            settings.preview_error = str(exc)
+            continue
+        _sessions[obj.name_full] = session
+    if _sessions:
+        update_all()
+
+
+# --------------------------------------------------------------------------------------------
+# Start and stop
+
+
+def _make_skinner(mesh_object):
+    from .skinning import Skinner
+
+    settings = mesh_object.dqskin
+    method = _BRIDGE_METHOD[settings.method]
+    blend_group = settings.blend_group or None
+    return Skinner(mesh_object, method, blend_group=blend_group)
+
+
+def _armature_names(mesh_object):
+    names = {
+        m.object.name_full
+        for m in mesh_object.modifiers
+        if m.type == 'ARMATURE' and m.object is not None
+    }
+    if mesh_object.parent is not None and mesh_object.parent.type == 'ARMATURE':
+        names.add(mesh_object.parent.name_full)
+    return names
+
+
+def _start(mesh_object):
+    from . import preview as bridge_preview
+
+    settings = mesh_object.dqskin
+    if settings.preview_source is not None:
+        raise ValueError(
+            f"{mesh_object.name}: is a dqskin preview; turn the preview on for "
+            f"'{settings.preview_source.name}' instead"
+        )
+    if is_active(mesh_object):
+        return
+    skinner = _make_skinner(mesh_object)  # raises SkinningError for bad data, before any change
+
+    view_layer = bpy.context.view_layer
+    active = view_layer.objects.active
+    state = {
+        "hide_viewport": mesh_object.hide_viewport,
+        "hidden": _safe(mesh_object.hide_get, False),
+        "selected": _safe(mesh_object.select_get, False),
+        "active": active is not None and active.name_full == mesh_object.name_full,
+        "modifiers": [
+            [m.name, m.show_viewport] for m in mesh_object.modifiers if m.type == 'ARMATURE'
+        ],
+    }
+    settings.saved_state = json.dumps(state)
+
+    preview_object = bridge_preview.create_preview(mesh_object, _BRIDGE_METHOD[settings.method])
+    preview_object.dqskin.preview_source = mesh_object
+    settings.preview_object = preview_object
+
+    for m in mesh_object.modifiers:
+        if m.type == 'ARMATURE':
+            m.show_viewport = False
+    _safe(lambda: mesh_object.hide_set(True))
+
+    session = _Session(
+        mesh_object.name_full, preview_object.name_full, _armature_names(mesh_object), skinner
+    )
+    _sessions[mesh_object.name_full] = session
+    _update_session(session, bpy.context.evaluated_depsgraph_get())
+
+
+def _stop(mesh_object):
+    """Remove the preview object and restore the saved state (safe to call when off)."""
+    _sessions.pop(mesh_object.name_full, None)
+    settings = mesh_object.dqskin
+    preview_object = settings.preview_object
+    if preview_object is not None:
+        settings.preview_object = None
+        try:
+            from . import preview as bridge_preview
+
+            bridge_preview.remove_preview(preview_object)
+        except ImportError:
+            mesh = preview_object.data
+            bpy.data.objects.remove(preview_object)
+            if mesh is not None and mesh.users == 0:
+                bpy.data.meshes.remove(mesh)
+    _restore_state(mesh_object)
+
+
+def _restore_state(mesh_object):
+    settings = mesh_object.dqskin
+    if not settings.saved_state:
+        return
+    state = json.loads(settings.saved_state)
+    settings.saved_state = ""
+    shown = dict(state.get("modifiers", ()))
+    for m in mesh_object.modifiers:
+        if m.name in shown:
+            m.show_viewport = shown[m.name]
+    mesh_object.hide_viewport = state.get("hide_viewport", False)
+    _safe(lambda: mesh_object.hide_set(state.get("hidden", False)))
+    _safe(lambda: mesh_object.select_set(state.get("selected", False)))
+    view_layer = bpy.context.view_layer
+    if state.get("active") and view_layer.objects.active is None:
+        _safe(lambda: setattr(view_layer.objects, "active", mesh_object))
+
+
+def _safe(call, default=None):
+    """Run a view-layer call that raises RuntimeError when the object is not in the view layer."""
+    try:
+        return call()
+    except RuntimeError:
+        return default
+
+
+# --------------------------------------------------------------------------------------------
+# Per-frame work
+
+
+def _update_session(session, depsgraph):
+    global _busy
+    from .skinning import write_positions
+
+    preview_object = bpy.data.objects.get(session.preview_name)
+    if preview_object is None:
+        _sessions.pop(session.source_name, None)
+        return
+    start = time.perf_counter()
+    _busy = True
+    try:
+        positions = session.skinner.evaluate(depsgraph)
+        write_positions(preview_object.data, positions)
+    finally:
+        _busy = False
+    session.times.append(time.perf_counter() - start)
+
+
+def _update_sessions(sessions, depsgraph):
+    for session in sessions:
+        try:
+            _update_session(session, depsgraph)
+        except (ValueError, ReferenceError) as exc:
+            # The mesh or its armature changed under the preview: stop updating, say why.
+            _sessions.pop(session.source_name, None)
+            source = bpy.data.objects.get(session.source_name)
+            if source is not None:
+                source.dqskin.preview_error = str(exc)
+            print(f"dqskin: live preview of {session.source_name} paused: {exc}")
+
+
+@persistent
+def _on_frame_change(scene, depsgraph=None):
+    if _busy or not _sessions:
+        return
+    _update_sessions(list(_sessions.values()), depsgraph or bpy.context.evaluated_depsgraph_get())
+
+
+@persistent
+def _on_depsgraph_update(scene, depsgraph):
+    if _busy or not _sessions:
+        return
+    changed = set()
+    for update in depsgraph.updates:
+        datablock = update.id
+        if isinstance(datablock, bpy.types.Object):
+            if datablock.type == 'ARMATURE':
+                changed.add(datablock.original.name_full)
+        elif isinstance(datablock, (bpy.types.Armature, bpy.types.Action)):
+            changed.add("*")
+    if not changed:
+        return
+    todo = [s for s in _sessions.values() if "*" in changed or s.armature_names & changed]
+    if todo:
+        _update_sessions(todo, depsgraph)
+
+
+@persistent
+def _on_file_state_change(*_args):
+    """load_post, undo_post, redo_post: Blender pointers changed, rebuild the sessions."""
+    reattach_all()
+
+
+_HANDLERS = (
+    ("frame_change_post", _on_frame_change),
+    ("depsgraph_update_post", _on_depsgraph_update),
+    ("load_post", _on_file_state_change),
+    ("undo_post", _on_file_state_change),
+    ("redo_post", _on_file_state_change),
+)
+
+
+def _reattach_later():
+    reattach_all()
+    return None  # one-shot timer
+
+
+def register():
+    for name, handler in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        if handler not in handlers:
+            handlers.append(handler)
+    try:
+        reattach_all()
+    except AttributeError:
+        # bpy.data is restricted while Blender enables add-ons at start-up: retry from a timer.
+        bpy.app.timers.register(_reattach_later, first_interval=0.0)
+
+
+def unregister():
+    for name, handler in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        while handler in handlers:
+            handlers.remove(handler)
+    if bpy.app.timers.is_registered(_reattach_later):
+        bpy.app.timers.unregister(_reattach_later)
+    _sessions.clear()

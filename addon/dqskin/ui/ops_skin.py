@@ -1,0 +1,124 @@
+"""Operators: bind a mesh to its armature, turn the live preview on and off.
+
+The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
+(``dqskin.blender.bind``, ``dqskin.blender.live``) and turn its errors into reports.
+"""
+import time
+
+import bpy
+from bpy.types import Operator
+
+from . import properties
+from .preferences import get_preferences
+
+
+def _skinning_error():
+    try:
+        from ..blender.skinning import SkinningError
+    except ImportError:
+        return ValueError
+    return SkinningError
+
+
+def bind_summary(mesh_object, bind):
+    """Write the summary of a bridge ``Bind`` to ``mesh_object.dqskin`` (for the panel)."""
+    settings = mesh_object.dqskin
+    weights = bind.weights
+    settings.is_bound = True
+    settings.bind_armature = bind.armature_object.name if bind.armature_object else ""
+    settings.bind_vertex_count = int(weights.shape[0])
+    settings.bind_bone_count = len(bind.bone_names)
+    settings.bind_max_influences = int((weights > 0).sum(axis=1).max()) if weights.size else 0
+
+
+class DQSKIN_OT_bind(Operator):
+    """Read this mesh's vertex weights for its armature and cache them for dqskin"""
+
+    bl_idname = "dqskin.bind"
+    bl_label = "Bind to Armature"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == 'OBJECT'
+
+    def execute(self, context):
+        from ..blender import bind as bridge_bind
+        from ..blender import live
+
+        mesh_object = properties.require_mesh(self, context)
+        if mesh_object is None:
+            return {'CANCELLED'}
+        settings = mesh_object.dqskin
+        first_bind = not settings.is_bound
+
+        wm = context.window_manager
+        start = time.perf_counter()
+        wm.progress_begin(0, 3)
+        try:
+            wm.progress_update(1)
+            bind = bridge_bind.read_bind(mesh_object)
+            wm.progress_update(2)
+            bind_summary(mesh_object, bind)
+            if first_bind:
+                settings.method = get_preferences(context).method
+            if live.is_active(mesh_object):
+                live.refresh_session(mesh_object)
+            wm.progress_update(3)
+        except _skinning_error() as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        finally:
+            wm.progress_end()
+        settings.bind_seconds = time.perf_counter() - start
+        self.report(
+            {'INFO'},
+            f"{mesh_object.name}: bound {settings.bind_vertex_count} vertices to "
+            f"{settings.bind_bone_count} bones of {settings.bind_armature}",
+        )
+        return {'FINISHED'}
+
+
+class DQSKIN_OT_preview_toggle(Operator):
+    """Show this mesh skinned by dqskin, following the pose live; run again to restore the mesh"""
+
+    bl_idname = "dqskin.preview_toggle"
+    bl_label = "Toggle Live Preview"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode in {'OBJECT', 'POSE'}
+
+    def execute(self, context):
+        from ..blender import live
+
+        mesh_object = properties.require_mesh(self, context)
+        if mesh_object is None:
+            return {'CANCELLED'}
+        if live.is_active(mesh_object) or mesh_object.dqskin.saved_state:
+            live.disable(mesh_object)
+            return {'FINISHED'}
+        error = live.enable(mesh_object)
+        if error:
+            self.report({'ERROR'}, error)
+            return {'CANCELLED'}
+        return {'FINISHED'}
+
+
+classes = (
+    DQSKIN_OT_bind,
+    DQSKIN_OT_preview_toggle,
+)
+
+
+def register():
+    from ..blender import live
+
+    live.register()
+
+
+def unregister():
+    from ..blender import live
+
+    live.unregister()

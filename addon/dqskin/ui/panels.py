@@ -1,0 +1,270 @@
+"""The "DQ Skin" sidebar tab of the 3D View, and the menu entries.
+
+``VIEW3D_PT_dqskin`` is the main panel (other ui modules hang sub-panels under it with
+``bl_parent_id = "VIEW3D_PT_dqskin"``). Its sub-panels follow the user's path: Bind, Method,
+Live Preview, Compare (with Metrics), Bake. Menus: Object ▸ DQ Skin and Add ▸ Armature ▸
+DQ Skin Sample Rig; both make the operators findable with F3.
+
+Panels only draw: every change goes through an operator or a property.
+"""
+import bpy
+from bpy.types import Menu, Panel
+
+from . import properties
+
+MAIN_PANEL = "VIEW3D_PT_dqskin"
+
+
+def _length(context, value):
+    """A length as the scene's unit settings show it."""
+    units = context.scene.unit_settings
+    if units.system == 'NONE':
+        return f"{value:.4g}"
+    return bpy.utils.units.to_string(units.system, 'LENGTH', value * units.scale_length, precision=4)
+
+
+class _DQSkinPanel:
+    bl_space_type = 'VIEW_3D'
+    bl_region_type = 'UI'
+    bl_category = "DQ Skin"
+
+
+class _DQSkinSubPanel(_DQSkinPanel):
+    bl_parent_id = MAIN_PANEL
+
+    @classmethod
+    def poll(cls, context):
+        return properties.skinned_mesh(context) is not None
+
+
+class VIEW3D_PT_dqskin(_DQSkinPanel, Panel):
+    bl_label = "DQ Skin"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+
+        mesh_object = properties.skinned_mesh(context)
+        if mesh_object is None:
+            col = layout.column(align=True)
+            col.label(text="Select a mesh deformed by an armature", icon='INFO')
+            col.separator()
+            col.operator("dqskin.add_sample_rig", text="Add Sample Rig", icon='OUTLINER_OB_ARMATURE')
+            return
+        row = layout.row()
+        row.label(text=mesh_object.name, icon='OUTLINER_OB_MESH')
+        if context.object is not mesh_object:
+            row.label(text=f"via {context.object.name}", icon='LINKED')
+
+
+class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
+    bl_label = "Bind"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        settings = properties.skinned_mesh(context).dqskin
+
+        if settings.is_bound:
+            col = layout.column(align=True)
+            _value_row(col, "Armature", settings.bind_armature, icon='ARMATURE_DATA')
+            _value_row(col, "Vertices", f"{settings.bind_vertex_count:,}")
+            _value_row(col, "Bones", str(settings.bind_bone_count))
+            _value_row(col, "Influences", f"up to {settings.bind_max_influences}")
+            layout.operator("dqskin.bind", text="Rebind", icon='FILE_REFRESH')
+        else:
+            layout.label(text="Weights not read yet", icon='INFO')
+            layout.operator("dqskin.bind", icon='MOD_ARMATURE')
+
+
+class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
+    bl_label = "Method"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        mesh_object = properties.skinned_mesh(context)
+        settings = mesh_object.dqskin
+
+        layout.prop(settings, "method")
+        col = layout.column()
+        col.active = settings.method == 'BLEND'
+        col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Blend Group")
+        if settings.method == 'BLEND' and not settings.blend_group:
+            col.label(text="Pick the group holding the DQS factor", icon='ERROR')
+
+
+class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
+    bl_label = "Live Preview"
+
+    def draw_header(self, context):
+        settings = properties.skinned_mesh(context).dqskin
+        self.layout.prop(settings, "preview", text="")
+
+    def draw(self, context):
+        from ..blender import live
+
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        mesh_object = properties.skinned_mesh(context)
+        settings = mesh_object.dqskin
+
+        if settings.preview_error:
+            box = layout.box()
+            box.label(text=settings.preview_error, icon='ERROR')
+        if not settings.preview:
+            layout.label(text="Follows the pose while scrubbing and posing")
+            layout.operator("dqskin.preview_toggle", text="Start Preview", icon='PLAY')
+            return
+        col = layout.column(align=True)
+        if settings.preview_object is not None:
+            _value_row(col, "Object", settings.preview_object.name, icon='OUTLINER_OB_MESH')
+        times = live.frame_times(mesh_object)
+        if times:
+            recent = sorted(times[-30:])
+            _value_row(col, "Update", f"{recent[len(recent) // 2] * 1000.0:.1f} ms")
+        elif not live.is_active(mesh_object):
+            col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
+        layout.operator("dqskin.preview_toggle", text="Stop and Restore", icon='LOOP_BACK')
+
+
+class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
+    bl_label = "Compare LBS vs DQS"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        comparison = properties.skinned_mesh(context).dqskin.comparison
+
+        row = layout.row(align=True)
+        row.operator("dqskin.compare", text="Compare" if not comparison.active else "Update",
+                     icon='MOD_MESHDEFORM')
+        sub = row.row(align=True)
+        sub.enabled = comparison.active
+        sub.operator("dqskin.compare_clear", text="", icon='X')
+        if not comparison.active:
+            return
+        col = layout.column(align=True)
+        _value_row(col, "Heat Map", comparison.heat_attribute or "-", icon='COLOR')
+        _value_row(col, "Blue", _length(context, comparison.heat_min))
+        _value_row(col, "Red", _length(context, comparison.heat_max))
+
+
+class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
+    bl_label = "Metrics"
+    bl_parent_id = "VIEW3D_PT_dqskin_compare"
+
+    @classmethod
+    def poll(cls, context):
+        mesh_object = properties.skinned_mesh(context)
+        return mesh_object is not None and mesh_object.dqskin.comparison.active
+
+    def draw(self, context):
+        layout = self.layout
+        comparison = properties.skinned_mesh(context).dqskin.comparison
+
+        grid = layout.grid_flow(row_major=True, columns=3, even_columns=False, align=True)
+        for text in (f"Frame {comparison.frame}", "LBS", "DQS"):
+            grid.label(text=text)
+        rows = (
+            ("Volume ratio", f"{comparison.lbs_volume_ratio:.3f}", f"{comparison.dqs_volume_ratio:.3f}"),
+            ("Min radius", _length(context, comparison.lbs_min_radius),
+             _length(context, comparison.dqs_min_radius)),
+            ("Max displacement", _length(context, comparison.lbs_max_displacement),
+             _length(context, comparison.dqs_max_displacement)),
+        )
+        for name, lbs, dqs in rows:
+            grid.label(text=name)
+            grid.label(text=lbs)
+            grid.label(text=dqs)
+        col = layout.column(align=True)
+        col.label(text=f"Rest radius {_length(context, comparison.rest_min_radius)}")
+        col.label(text=f"LBS to DQS, at most {_length(context, comparison.max_difference)}")
+
+
+class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
+    bl_label = "Bake"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        scene = context.scene
+
+        col = layout.column(align=True)
+        col.prop(scene, "frame_start", text="Frames")
+        col.prop(scene, "frame_end", text="End")
+        col = layout.column(align=True)
+        op = col.operator("dqskin.bake", text="Bake Point Cache (.pc2)", icon='FILE_CACHE')
+        op.target = 'PC2'
+        op = col.operator("dqskin.bake", text="Bake Shape Keys", icon='SHAPEKEY_DATA')
+        op.target = 'SHAPE_KEYS'
+
+
+def _value_row(layout, label, value, icon='NONE'):
+    """A read-only "label: value" row aligned like a property-split row."""
+    split = layout.split(factor=0.4, align=True)
+    left = split.row()
+    left.alignment = 'RIGHT'
+    left.label(text=label)
+    split.label(text=value, icon=icon)
+
+
+class VIEW3D_MT_dqskin(Menu):
+    bl_label = "DQ Skin"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("dqskin.bind", icon='MOD_ARMATURE')
+        layout.operator("dqskin.preview_toggle", icon='PLAY')
+        layout.separator()
+        layout.operator("dqskin.compare", icon='MOD_MESHDEFORM')
+        layout.operator("dqskin.compare_clear", icon='X')
+        layout.separator()
+        layout.operator("dqskin.bake", text="Bake Point Cache", icon='FILE_CACHE').target = 'PC2'
+        layout.operator("dqskin.bake", text="Bake Shape Keys", icon='SHAPEKEY_DATA').target = 'SHAPE_KEYS'
+        layout.separator()
+        layout.operator("dqskin.add_sample_rig", icon='OUTLINER_OB_ARMATURE')
+
+
+def _draw_object_menu(self, context):
+    self.layout.separator()
+    self.layout.menu(VIEW3D_MT_dqskin.__name__, icon='MOD_ARMATURE')
+
+
+def _draw_armature_add_menu(self, context):
+    self.layout.operator("dqskin.add_sample_rig", text="DQ Skin Sample Rig", icon='MOD_ARMATURE')
+
+
+classes = (
+    VIEW3D_PT_dqskin,
+    VIEW3D_PT_dqskin_bind,
+    VIEW3D_PT_dqskin_method,
+    VIEW3D_PT_dqskin_preview,
+    VIEW3D_PT_dqskin_compare,
+    VIEW3D_PT_dqskin_metrics,
+    VIEW3D_PT_dqskin_bake,
+    VIEW3D_MT_dqskin,
+)
+
+_MENUS = (
+    ("VIEW3D_MT_object", _draw_object_menu),
+    ("VIEW3D_MT_armature_add", _draw_armature_add_menu),
+)
+
+
+def register():
+    for menu_name, draw in _MENUS:
+        getattr(bpy.types, menu_name).append(draw)
+
+
+def unregister():
+    for menu_name, draw in reversed(_MENUS):
+        getattr(bpy.types, menu_name).remove(draw)

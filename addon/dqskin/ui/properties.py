@@ -1,0 +1,238 @@
+"""Per-object settings: ``bpy.types.Object.dqskin``.
+
+Every object gets a :class:`DQSkinObjectSettings` group. On a skinned mesh it holds what the
+user chooses (``method``, ``blend_group``, ``preview``) and what the add-on measured and must
+remember across save and reopen (the bind summary, the live preview's saved state, the
+comparison's metrics). Values the user must not edit are drawn as labels by the panels.
+
+Property names are a contract with the bridge (``dqskin.blender.skinning`` reads
+``method`` and ``blend_group``): keep them.
+"""
+import bpy
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+from .preferences import METHOD_ITEMS
+
+# Object.dqskin.method -> the bridge's method argument.
+BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
+
+
+def _live():
+    # Imported lazily: the property module must import without the bridge present.
+    from ..blender import live
+
+    return live
+
+
+def _update_preview(self, context):
+    """Toggle the live preview when the checkbox changes (errors go to ``preview_error``)."""
+    obj = self.id_data
+    live = _live()
+    if self.preview:
+        if not live.is_active(obj):
+            live.enable(obj)
+    elif live.is_active(obj) or self.saved_state:
+        live.disable(obj)
+
+
+def _update_method(self, context):
+    """Re-skin the live preview with the new method or blend group."""
+    obj = self.id_data
+    live = _live()
+    if live.is_active(obj):
+        live.refresh_session(obj)
+
+
+# Which object the tools act on. The user may have the mesh itself active, its live-preview
+# object, one of its comparison copies, or the armature driving it (while posing); all of
+# these resolve to the skinned mesh whose settings are shown and used.
+
+
+def _drives(armature_object, mesh_object):
+    return any(
+        m.type == 'ARMATURE' and m.object == armature_object for m in mesh_object.modifiers
+    )
+
+
+def skinned_mesh(context):
+    """The mesh object the DQ Skin tools act on, or None."""
+    obj = context.object
+    if obj is None:
+        return None
+    if obj.type == 'MESH':
+        settings = getattr(obj, "dqskin", None)
+        if settings is not None and settings.preview_source is not None:
+            return settings.preview_source
+        source = obj.get("dqskin_source")  # comparison copies name their source
+        if isinstance(source, str) and source in context.scene.objects:
+            return context.scene.objects[source]
+        return obj
+    if obj.type == 'ARMATURE':
+        driven = [o for o in context.scene.objects if o.type == 'MESH' and _drives(obj, o)]
+        driven = [o for o in driven if o.dqskin.preview_source is None]
+        # Prefer a mesh with a live preview, then a bound one, then any.
+        driven.sort(key=lambda o: (not o.dqskin.preview, not o.dqskin.is_bound, o.name))
+        return driven[0] if driven else None
+    return None
+
+
+def require_mesh(operator, context):
+    """:func:`skinned_mesh`, or None after reporting what the user should select."""
+    mesh_object = skinned_mesh(context)
+    if mesh_object is not None:
+        return mesh_object
+    active = context.object
+    if active is None:
+        operator.report({'ERROR'}, "No active object: select a mesh that has an Armature modifier")
+    elif active.type == 'ARMATURE':
+        operator.report(
+            {'ERROR'},
+            f"{active.name}: no mesh in the scene is deformed by this armature; "
+            "give a mesh an Armature modifier using it",
+        )
+    else:
+        operator.report(
+            {'ERROR'},
+            f"{active.name}: is a {active.type.lower()} object, not a mesh; "
+            "select a mesh that has an Armature modifier",
+        )
+    return None
+
+
+def _poll_mesh_object(self, obj):
+    return obj.type == 'MESH'
+
+
+class DQSkinComparison(bpy.types.PropertyGroup):
+    """The last LBS vs DQS comparison of this mesh (display data, written by ``dqskin.compare``)."""
+
+    active: BoolProperty(name="Comparison Active", default=False)
+    frame: IntProperty(name="Frame", description="Scene frame the metrics were measured at")
+    lbs_object: PointerProperty(name="LBS Copy", type=bpy.types.Object, poll=_poll_mesh_object)
+    dqs_object: PointerProperty(name="DQS Copy", type=bpy.types.Object, poll=_poll_mesh_object)
+    lbs_volume_ratio: FloatProperty(
+        name="LBS Volume Ratio", description="Volume of the LBS result divided by the rest volume"
+    )
+    dqs_volume_ratio: FloatProperty(
+        name="DQS Volume Ratio", description="Volume of the DQS result divided by the rest volume"
+    )
+    lbs_min_radius: FloatProperty(
+        name="LBS Minimum Radius",
+        description="Smallest joint radius (or thickness) of the LBS result",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    dqs_min_radius: FloatProperty(
+        name="DQS Minimum Radius",
+        description="Smallest joint radius (or thickness) of the DQS result",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    rest_min_radius: FloatProperty(
+        name="Rest Minimum Radius",
+        description="Smallest joint radius (or thickness) in the rest pose",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    lbs_max_displacement: FloatProperty(
+        name="LBS Maximum Displacement",
+        description="Largest distance of an LBS vertex from its rest position",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    dqs_max_displacement: FloatProperty(
+        name="DQS Maximum Displacement",
+        description="Largest distance of a DQS vertex from its rest position",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    max_difference: FloatProperty(
+        name="Maximum LBS-DQS Distance",
+        description="Largest distance between a vertex skinned by LBS and by DQS",
+        subtype='DISTANCE',
+        unit='LENGTH',
+    )
+    heat_min: FloatProperty(name="Heat Map Minimum", subtype='DISTANCE', unit='LENGTH')
+    heat_max: FloatProperty(name="Heat Map Maximum", subtype='DISTANCE', unit='LENGTH')
+    heat_attribute: StringProperty(name="Heat Map Attribute")
+
+
+class DQSkinObjectSettings(bpy.types.PropertyGroup):
+    """dqskin settings of one object (``Object.dqskin``)."""
+
+    method: EnumProperty(
+        name="Method",
+        description="How this mesh follows its armature in the preview, the comparison and the bake",
+        items=METHOD_ITEMS,
+        default='DQS',
+        update=_update_method,
+    )
+    blend_group: StringProperty(
+        name="Blend Group",
+        description=(
+            "Vertex group giving each vertex's share of dual quaternion skinning "
+            "(0 = linear, 1 = dual quaternion)"
+        ),
+        default="",
+        update=_update_method,
+    )
+    preview: BoolProperty(
+        name="Live Preview",
+        description=(
+            "Show this mesh skinned by dqskin, following the pose while scrubbing, "
+            "playing back or moving bones. Turning it off restores the mesh as it was"
+        ),
+        default=False,
+        update=_update_preview,
+    )
+
+    # Bind summary (written by dqskin.bind).
+    is_bound: BoolProperty(name="Bound", default=False)
+    bind_armature: StringProperty(name="Armature", description="Armature the weights were read for")
+    bind_vertex_count: IntProperty(name="Vertices")
+    bind_bone_count: IntProperty(name="Deforming Bones")
+    bind_max_influences: IntProperty(name="Influences", description="Most bones acting on one vertex")
+    bind_seconds: FloatProperty(name="Bind Time", description="Seconds reading and caching the weights")
+
+    # Live preview state (written by dqskin.blender.live; survives save and reopen).
+    preview_object: PointerProperty(
+        name="Preview Object",
+        description="The object showing the live preview of this mesh",
+        type=bpy.types.Object,
+        poll=_poll_mesh_object,
+    )
+    preview_source: PointerProperty(
+        name="Preview Source",
+        description="On a preview object: the mesh it previews",
+        type=bpy.types.Object,
+        poll=_poll_mesh_object,
+    )
+    saved_state: StringProperty(
+        name="Saved State",
+        description="What the live preview changed on this object, restored when it is turned off (JSON)",
+        default="",
+    )
+    preview_error: StringProperty(name="Preview Error", default="")
+
+    comparison: PointerProperty(type=DQSkinComparison)
+
+
+classes = (
+    DQSkinComparison,
+    DQSkinObjectSettings,
+)
+
+
+def register():
+    bpy.types.Object.dqskin = PointerProperty(type=DQSkinObjectSettings)
+
+
+def unregister():
+    del bpy.types.Object.dqskin
