@@ -1,0 +1,543 @@
+"""Headless rendering: scene set-up, camera framing, engine settings, one frame to a file.
+
+Shared by ``scripts/render.py`` (batch renders) and ``scripts/regress.py`` (regression renders).
+It imports bpy and holds no skinning math: positions come from Blender's Armature modifier
+(``skinner="modifier"``) or from dqskin's engine through preview objects (``skinner="dqskin"``,
+``dqskin.blender.preview``). Works with Blender 5.0 (bpy module) and Debian's Blender 3.4.
+
+The per-frame path is:
+
+    stage = prepare(scene, meshes, method, skinner)     # once: previews or modifier flags
+    frame_camera(scene, stage.objects, frames)           # once: same camera for every shard
+    for frame in frames:
+        stage.set_frame(frame)                           # pose, skin, labels
+        render_to(scene, scratch_png)                     # Blender writes a PNG
+        write_atomic(final_png, read_bytes(scratch_png))  # temp name + os.replace
+"""
+import errno
+import math
+import os
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
+METHODS = ("lbs", "dqs", "blend", "compare")
+SKINNERS = ("dqskin", "modifier")
+
+# Screen-space layout of the comparison: LBS left, DQS right, label under each.
+_COMPARE_GAP = 0.35          # gap between the two copies, as a fraction of the mesh width
+_LABEL_SIZE = 0.2            # label height, as a fraction of the mesh height
+
+
+class RenderSetupError(ValueError):
+    """The scene cannot be rendered as asked; the message says why and what to do."""
+
+
+class DiskFullError(OSError):
+    """Writing an output file failed because its filesystem is full (the partial file is removed)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Scene inspection
+
+def armature_modifiers(obj):
+    """The enabled Armature modifiers of ``obj`` that name an armature object."""
+    return [m for m in obj.modifiers
+            if m.type == 'ARMATURE' and m.object is not None and m.object.type == 'ARMATURE'
+            and m.show_render]
+
+
+def skinned_meshes(scene, names=None):
+    """Mesh objects of ``scene`` deformed by an Armature modifier, sorted by name.
+
+    ``names`` (iterable of str) limits the result to those objects; an unknown name, or a named
+    object that is not armature-skinned, raises RenderSetupError.
+    """
+    found = sorted((o for o in scene.objects if o.type == 'MESH' and armature_modifiers(o)),
+                   key=lambda o: o.name)
+    if names is None:
+        return found
+    by_name = {o.name: o for o in found}
+    chosen = []
+    for name in names:
+        if name not in by_name:
+            if name in scene.objects:
+                raise RenderSetupError(f"{name}: not a mesh with an Armature modifier; "
+                                       f"skinned meshes here: {', '.join(by_name) or 'none'}")
+            raise RenderSetupError(f"{name}: no such object in scene '{scene.name}'")
+        chosen.append(by_name[name])
+    return chosen
+
+
+# --------------------------------------------------------------------------------------------
+# Engine and output settings
+
+def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed=0):
+    """Set the render engine, resolution, PNG output and neutral colour management.
+
+    Workbench uses studio lighting and is deterministic. Cycles runs on the CPU with a fixed
+    ``seed`` and ``samples`` and no denoiser, so that a re-render gives the same pixels.
+    """
+    if engine not in ENGINES:
+        raise RenderSetupError(f"unknown engine '{engine}'; choose one of {', '.join(ENGINES)}")
+    r = scene.render
+    r.engine = ENGINES[engine]
+    r.resolution_x, r.resolution_y = int(resolution[0]), int(resolution[1])
+    r.resolution_percentage = 100
+    r.pixel_aspect_x = r.pixel_aspect_y = 1.0
+    r.film_transparent = False
+    r.use_stamp = False
+    r.use_file_extension = True
+    settings = r.image_settings
+    if hasattr(settings, "media_type"):          # Blender >= 5.0
+        settings.media_type = 'IMAGE'
+    settings.file_format = 'PNG'
+    settings.color_mode = 'RGB'
+    settings.color_depth = '8'
+    settings.compression = 15
+    view = scene.view_settings
+    view.view_transform = 'Standard'
+    view.look = 'None'
+    view.exposure = 0.0
+    view.gamma = 1.0
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("dqskin_render_world")
+    scene.world.color = (0.18, 0.18, 0.2)
+    if engine == "workbench":
+        shading = scene.display.shading
+        shading.light = 'STUDIO'
+        shading.color_type = 'MATERIAL'
+        shading.show_shadows = False
+        shading.show_cavity = False
+        scene.display.render_aa = '8'
+    else:
+        cycles = scene.cycles
+        cycles.device = 'CPU'
+        cycles.samples = int(samples)
+        cycles.seed = int(seed)
+        cycles.use_animated_seed = False
+        cycles.use_denoising = False
+        if hasattr(cycles, "use_adaptive_sampling"):
+            cycles.use_adaptive_sampling = False
+        _ensure_light(scene)
+
+
+def _ensure_light(scene):
+    """Cycles needs light: a sun when the scene has no light, and a dim grey world."""
+    world = scene.world
+    world.use_nodes = True
+    background = next((n for n in world.node_tree.nodes if n.type == 'BACKGROUND'), None)
+    if background is not None:
+        background.inputs[0].default_value = (0.18, 0.18, 0.2, 1.0)
+        background.inputs[1].default_value = 1.0
+    if any(o.type == 'LIGHT' for o in scene.objects):
+        return
+    sun = bpy.data.lights.new("dqskin_render_sun", 'SUN')
+    sun.energy = 3.0
+    obj = bpy.data.objects.new("dqskin_render_sun", sun)
+    obj.rotation_euler = (math.radians(50), 0.0, math.radians(30))
+    scene.collection.objects.link(obj)
+
+
+# --------------------------------------------------------------------------------------------
+# Camera
+
+def world_bounds(scene, objects, frames):
+    """World-space bounding box ``(lo (3,), hi (3,))`` of the evaluated ``objects`` over ``frames``."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    keep = scene.frame_current
+    for frame in frames:
+        scene.frame_set(frame)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        for obj in objects:
+            evaluated = obj.evaluated_get(depsgraph)
+            corners = np.array([evaluated.matrix_world @ Vector(c) for c in evaluated.bound_box])
+            lo = np.minimum(lo, corners.min(axis=0))
+            hi = np.maximum(hi, corners.max(axis=0))
+    scene.frame_set(keep)
+    if not np.all(np.isfinite(lo)):
+        raise RenderSetupError("nothing to frame: the objects to render have no geometry")
+    return lo, hi
+
+
+def frame_camera(scene, objects, frames, direction=(0.45, -1.0, 0.35), margin=1.12,
+                 name="dqskin_render_camera"):
+    """Add an orthographic camera that sees ``objects`` at every frame of ``frames``; make it active.
+
+    ``direction`` points from the objects towards the camera. The framing depends only on the
+    objects and on ``frames`` (pass the scene's whole range), never on which frames one shard
+    renders, so every shard of a job uses the same camera.
+    """
+    lo, hi = world_bounds(scene, objects, frames)
+    center = (lo + hi) / 2.0
+    back = np.asarray(direction, float)
+    back /= np.linalg.norm(back)
+    right = np.cross((0.0, 0.0, 1.0), back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])]) - center
+    width = np.ptp(corners @ right)
+    height = np.ptp(corners @ up)
+    aspect = scene.render.resolution_x / scene.render.resolution_y
+    extent = max(width, height * aspect, 1e-3) * margin
+    depth = float(np.linalg.norm(hi - lo)) + 1.0
+
+    data = bpy.data.cameras.new(name)
+    data.type = 'ORTHO'
+    data.ortho_scale = extent
+    data.sensor_fit = 'HORIZONTAL'
+    data.clip_start = 0.01
+    data.clip_end = 4.0 * depth
+    camera = bpy.data.objects.new(name, data)
+    camera.location = Vector(center + back * 2.0 * depth)
+    camera.rotation_euler = Vector(back).to_track_quat('Z', 'Y').to_euler()
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    return camera
+
+
+# --------------------------------------------------------------------------------------------
+# What is rendered: Blender's modifier, or dqskin's engine through previews
+
+class Stage:
+    """The objects shown for one method, and how to bring them to a frame.
+
+    ``objects`` are what the camera frames; ``measured`` maps a label ("lbs", "dqs", ...) to the
+    objects whose deformed positions a geometry check reads; ``labels`` maps a label to a text
+    object whose body shows the method and volume ratio each frame (compare only).
+    """
+
+    def __init__(self, scene, objects, measured, labels=None, update=None, rest_volumes=None):
+        self.scene = scene
+        self.objects = list(objects)
+        self.measured = measured
+        self.labels = labels or {}
+        self._update = update
+        self._rest_volumes = rest_volumes or {}
+        self.volumes = {}
+
+    def set_frame(self, frame):
+        """Pose the scene at ``frame``, re-skin previews, refresh the labels."""
+        self.scene.frame_set(frame)
+        if self._update is not None:
+            self._update(bpy.context.evaluated_depsgraph_get())
+            bpy.context.view_layer.update()
+        self.volumes = {}
+        if self.labels:
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            for key, text in self.labels.items():
+                ratio = mesh_volume(self.measured[key][0], depsgraph) / self._rest_volumes[key]
+                self.volumes[key] = ratio
+                text.data.body = f"{key.upper()}  volume {ratio:.3f}"
+
+    def positions(self):
+        """``{label: [(object name, (N, 3) float32 local positions)]}`` at the current frame."""
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        return {key: [(o.name, evaluated_positions(o, depsgraph)) for o in objs]
+                for key, objs in self.measured.items()}
+
+
+def prepare(scene, meshes, method="dqs", skinner="dqskin"):
+    """Set ``scene`` up to render ``meshes`` with ``method``; returns a :class:`Stage`.
+
+    ``skinner="dqskin"`` shows dqskin's engine: a preview object per mesh (own mesh copy, the
+    user's mesh is hidden from the render, never changed). ``skinner="modifier"`` shows Blender's
+    Armature modifier with Preserve Volume off (lbs) or on (dqs); it has no per-vertex blend.
+    """
+    if method not in METHODS:
+        raise RenderSetupError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
+    if skinner not in SKINNERS:
+        raise RenderSetupError(f"unknown skinner '{skinner}'; choose one of {', '.join(SKINNERS)}")
+    if not meshes:
+        raise RenderSetupError("no mesh with an Armature modifier to render")
+    if skinner == "modifier":
+        return _prepare_modifier(scene, meshes, method)
+    return _prepare_dqskin(scene, meshes, method)
+
+
+def _set_preserve_volume(obj, on):
+    for modifier in armature_modifiers(obj):
+        modifier.use_deform_preserve_volume = on
+
+
+def _prepare_modifier(scene, meshes, method):
+    if method == "blend":
+        raise RenderSetupError("method 'blend' needs dqskin's engine (--skinner dqskin); "
+                               "Blender's Armature modifier has no per-vertex LBS/DQS blend")
+    if method in ("lbs", "dqs"):
+        for obj in meshes:
+            _set_preserve_volume(obj, method == "dqs")
+        return Stage(scene, meshes, {method: list(meshes)})
+    # compare: the original shows LBS; a copy of mesh and armature, shifted right, shows DQS.
+    shift = _compare_shift(scene, meshes)
+    copies = []
+    for obj in meshes:
+        _set_preserve_volume(obj, False)
+        copy = obj.copy()
+        copy.name = obj.name + ".dqs"
+        scene.collection.objects.link(copy)
+        for modifier in armature_modifiers(copy):
+            armature = modifier.object
+            moved = armature.copy()
+            moved.name = armature.name + ".dqs"
+            moved.location = armature.location + shift
+            scene.collection.objects.link(moved)
+            modifier.object = moved
+            modifier.use_deform_preserve_volume = True
+        if copy.parent is not None:
+            copy.matrix_world = obj.matrix_world.copy()
+        copy.location = obj.location + shift
+        copies.append(copy)
+    return _with_labels(scene, {"lbs": list(meshes), "dqs": copies}, update=None)
+
+
+def _prepare_dqskin(scene, meshes, method):
+    try:
+        from . import preview
+    except ImportError as error:
+        raise RenderSetupError(f"dqskin's skinning bridge is not available ({error}); "
+                               f"use --skinner modifier to render Blender's own Armature modifier")
+    shown = {}
+    if method == "compare":
+        shift = _compare_shift(scene, meshes)
+        plan = (("lbs", Vector()), ("dqs", shift))
+    else:
+        plan = ((method, Vector()),)
+    for key, offset in plan:
+        shown[key] = [preview.create_preview(obj, key, location_offset=tuple(offset))
+                      for obj in meshes]
+    for obj in meshes:
+        obj.hide_render = True
+
+    def update(depsgraph):
+        for previews in shown.values():
+            for obj in previews:
+                preview.update_preview(obj, depsgraph)
+
+    if method == "compare":
+        return _with_labels(scene, shown, update)
+    return Stage(scene, [o for objs in shown.values() for o in objs], shown, update=update)
+
+
+def _compare_shift(scene, meshes):
+    """World offset of the DQS copy: the meshes' width along X plus a gap (rest pose, frame 1)."""
+    lo, hi = world_bounds(scene, meshes, [scene.frame_start, scene.frame_end])
+    width = float(hi[0] - lo[0])
+    return Vector((width * (1.0 + _COMPARE_GAP) + 1e-3, 0.0, 0.0))
+
+
+def _with_labels(scene, shown, update):
+    """Add a text label under each side of a comparison; volumes are filled in per frame."""
+    rest = {key: rest_volume(objs[0]) for key, objs in shown.items()}
+    lo, hi = world_bounds(scene, [o for objs in shown.values() for o in objs],
+                          [scene.frame_current])
+    size = max(float(hi[2] - lo[2]), float(hi[0] - lo[0]) / 4.0) * _LABEL_SIZE
+    material = bpy.data.materials.new("dqskin_label")
+    material.diffuse_color = (1.0, 1.0, 0.85, 1.0)
+    labels = {}
+    for key, objs in shown.items():
+        olo, ohi = world_bounds(scene, objs, [scene.frame_current])
+        curve = bpy.data.curves.new(f"dqskin_label_{key}", 'FONT')
+        curve.body = key.upper()
+        curve.size = size
+        curve.align_x = 'CENTER'
+        curve.materials.append(material)
+        text = bpy.data.objects.new(f"dqskin_label_{key}", curve)
+        # Face the default camera direction: text lies in the XZ plane, below the mesh.
+        text.rotation_euler = (math.radians(90), 0.0, 0.0)
+        text.location = ((olo[0] + ohi[0]) / 2.0, float(lo[1]), float(lo[2]) - 1.6 * size)
+        scene.collection.objects.link(text)
+        labels[key] = text
+    objects = [o for objs in shown.values() for o in objs] + list(labels.values())
+    return Stage(scene, objects, shown, labels=labels, update=update, rest_volumes=rest)
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry read-back
+
+def evaluated_positions(obj, depsgraph):
+    """Deformed vertex positions (N, 3) float32 of ``obj`` in its local space."""
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        evaluated.to_mesh_clear()
+    return co.reshape(-1, 3)
+
+
+def _triangles(mesh):
+    mesh.calc_loop_triangles()
+    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    return tris.reshape(-1, 3)
+
+
+def _volume(points, triangles):
+    try:
+        from ..core import metrics
+        return float(metrics.volume(points, triangles))
+    except (ImportError, AttributeError):
+        # Until dqskin.core.metrics lands: the divergence theorem over the closed surface.
+        p = points.astype(np.float64)[triangles]
+        return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+
+def mesh_volume(obj, depsgraph):
+    """Enclosed volume of the evaluated (deformed) mesh of ``obj``, in its local units."""
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        return _volume(co.reshape(-1, 3), _triangles(mesh))
+    finally:
+        evaluated.to_mesh_clear()
+
+
+def rest_volume(obj):
+    """Enclosed volume of ``obj``'s undeformed mesh data."""
+    mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    volume = _volume(co.reshape(-1, 3), _triangles(mesh))
+    if not abs(volume) > 1e-12:
+        raise RenderSetupError(f"{obj.name}: the mesh encloses no volume; volume ratios need a "
+                               f"closed mesh")
+    return volume
+
+
+# --------------------------------------------------------------------------------------------
+# Files
+
+def render_to(scene, path):
+    """Render the current frame of ``scene`` to the PNG ``path`` (Blender writes it)."""
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    if not os.path.isfile(path):
+        raise OSError(errno.EIO, f"Blender did not write {path}")
+
+
+def write_atomic(path, data):
+    """Write ``data`` (bytes) to ``path`` through a temporary name in the same folder.
+
+    Readers never see a partial file under the final name. On a full disk the partial file is
+    removed and :class:`DiskFullError` is raised.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    partial = os.path.join(folder, "." + os.path.basename(path) + ".partial")
+    try:
+        with open(partial, "wb") as stream:
+            stream.write(data)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(partial, path)
+    except OSError as error:
+        try:
+            os.remove(partial)
+        except FileNotFoundError:
+            pass
+        if error.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(error.errno, f"no space left on the device while writing {path}")
+        raise
+
+
+def read_rgb(path):
+    """Decoded pixels of an image file as (H, W, 3) uint8, top row first.
+
+    Uses PIL when the running Python has it, else Blender's image loader; both decode the pixel
+    data only (PNG metadata such as dates is ignored).
+    """
+    try:
+        from PIL import Image
+    except ImportError:
+        Image = None
+    if Image is not None:
+        with Image.open(path) as image:
+            return np.asarray(image.convert("RGB")).copy()
+    image = bpy.data.images.load(path, check_existing=False)
+    try:
+        width, height = image.size
+        px = np.empty(width * height * image.channels, dtype=np.float32)
+        image.pixels.foreach_get(px)
+        px = px.reshape(height, width, image.channels)[::-1, :, :3]
+        return np.round(px * 255.0).astype(np.uint8)
+    finally:
+        bpy.data.images.remove(image)
+
+
+def png_bytes(rgb, scratch_dir):
+    """Encode (H, W, 3) uint8 as PNG bytes (PIL when present, else Blender's image writer)."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    try:
+        from PIL import Image
+    except ImportError:
+        Image = None
+    if Image is not None:
+        import io
+        buffer = io.BytesIO()
+        Image.fromarray(rgb, "RGB").save(buffer, format="PNG")
+        return buffer.getvalue()
+    height, width = rgb.shape[:2]
+    image = bpy.data.images.new("dqskin_encode", width, height, alpha=False)
+    try:
+        rgba = np.ones((height, width, 4), dtype=np.float32)
+        rgba[:, :, :3] = rgb[::-1] / 255.0
+        image.pixels.foreach_set(rgba.ravel())
+        path = os.path.join(scratch_dir, "encode.png")
+        image.filepath_raw = path
+        image.file_format = 'PNG'
+        image.save()
+        with open(path, "rb") as stream:
+            return stream.read()
+    finally:
+        bpy.data.images.remove(image)
+
+
+def encode_movie(frame_paths, fps, scratch_dir):
+    """Encode PNG frames as an H.264 MP4 with Blender's sequencer and FFMPEG output.
+
+    For a Python without PIL (a Blender binary on the system Python). Returns the path of the
+    movie in ``scratch_dir``, or None when this Blender has no FFMPEG output.
+    """
+    if not frame_paths:
+        return None
+    scene = bpy.data.scenes.new("dqskin_movie")
+    try:
+        first = bpy.data.images.load(frame_paths[0], check_existing=False)
+        width, height = first.size
+        bpy.data.images.remove(first)
+        editor = scene.sequence_editor_create()
+        strips = editor.strips if hasattr(editor, "strips") else editor.sequences
+        folder = os.path.dirname(frame_paths[0])
+        strip = strips.new_image("frames", frame_paths[0], 1, 1)
+        for path in frame_paths[1:]:
+            strip.elements.append(os.path.relpath(path, folder))
+        scene.frame_start, scene.frame_end = 1, len(frame_paths)
+        r = scene.render
+        r.resolution_x, r.resolution_y = width - width % 2, height - height % 2
+        r.resolution_percentage = 100
+        r.fps = max(1, int(round(fps)))
+        r.fps_base = r.fps / float(fps)
+        settings = r.image_settings
+        try:
+            if hasattr(settings, "media_type"):      # Blender >= 5.0
+                settings.media_type = 'VIDEO'
+            settings.file_format = 'FFMPEG'
+        except TypeError:
+            return None
+        r.ffmpeg.format = 'MPEG4'
+        r.ffmpeg.codec = 'H264'
+        r.ffmpeg.constant_rate_factor = 'HIGH'
+        r.filepath = os.path.join(scratch_dir, "movie_")
+        r.use_file_extension = True
+        bpy.ops.render.render(animation=True, scene=scene.name)
+        movies = sorted(n for n in os.listdir(scratch_dir) if n.startswith("movie_"))
+        return os.path.join(scratch_dir, movies[0]) if movies else None
+    finally:
+        bpy.data.scenes.remove(scene)
