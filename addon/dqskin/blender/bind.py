@@ -1,0 +1,237 @@
+"""The bind: a mesh's vertex-group weights as dense per-vertex influence arrays.
+
+Blender stores each vertex's weights as a short list of ``(group index, weight)`` entries, in
+an order of their own (``MDeformVert.dw``). The Armature modifier walks that list in order
+and DQS's hemisphere sign flip depends on it, so the bind keeps it: slot ``j`` of vertex
+``i`` is the ``j``-th entry of that vertex that names a deforming bone and has a non-zero
+weight (the modifier skips zero weights and groups that name no deforming bone).
+
+Reading: ``bmesh``'s deform layer gives each vertex's entries as a C-built list in one call,
+which is the fastest honest path from Python (about 4x faster than walking
+``mesh.vertices[i].groups``; see ``scripts/bench_bind.py``). Everything after that is numpy.
+
+Staleness: :func:`signature` is (vertex count, group names, armature, its deforming bones,
+CRC of the raw entries). :func:`cheap_signature` leaves the weights out and costs
+microseconds; the full one costs a read of the weights (about as much as a bind).
+"""
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ("Bind", "read_raw_weights", "read_bind", "signature", "cheap_signature", "is_stale")
+
+
+def _error(message):
+    from .skinning import SkinningError
+
+    return SkinningError(message)
+
+
+@dataclass(frozen=True)
+class RawWeights:
+    """A mesh's vertex-group entries, in each vertex's own order (CSR layout).
+
+    counts : (N,) int32   entries per vertex
+    groups : (M,) int32   vertex-group index of each entry
+    weights : (M,) float32
+    """
+
+    counts: np.ndarray
+    groups: np.ndarray
+    weights: np.ndarray
+
+    def crc(self):
+        crc = zlib.crc32(self.counts.tobytes())
+        crc = zlib.crc32(self.groups.tobytes(), crc)
+        return zlib.crc32(self.weights.tobytes(), crc)
+
+    def group_weight(self, group_index, vertex_count):
+        """Dense (N,) float32 weight of one vertex group; 0 where a vertex is not in it."""
+        out = np.zeros(vertex_count, dtype=np.float32)
+        hit = self.groups == group_index
+        vertex = np.repeat(np.arange(vertex_count, dtype=np.int32), self.counts)
+        out[vertex[hit]] = self.weights[hit]
+        return out
+
+
+@dataclass(frozen=True)
+class Bind:
+    """Dense weights of a mesh bound to an armature.
+
+    armature_object : the armature whose bones ``bone_names`` name
+    bone_names : tuple of B str, the deforming bones that some vertex group names,
+        in vertex-group order; ``indices`` index into it
+    indices : (N, k) int32, bone index per slot (0 in unused slots)
+    weights : (N, k) float32, weight per slot (0 in unused slots), not normalised
+    has_bone_group : (N,) bool, the vertex has an entry naming a deforming bone (even of
+        weight 0); the modifier uses envelopes only for vertices without one
+    group_names : tuple of str, all of the mesh's vertex groups, in order
+    signature : tuple, see :func:`signature`
+    raw : RawWeights, all entries (for mask and blend-factor groups)
+    """
+
+    armature_object: object
+    bone_names: tuple
+    indices: np.ndarray
+    weights: np.ndarray
+    has_bone_group: np.ndarray
+    group_names: tuple
+    signature: tuple
+    raw: RawWeights = field(repr=False)
+
+    @property
+    def vertex_count(self):
+        return self.indices.shape[0]
+
+    def group_weight(self, name):
+        """Dense (N,) float32 weight of the vertex group ``name``, or None when there is none."""
+        try:
+            index = self.group_names.index(name)
+        except ValueError:
+            return None
+        return self.raw.group_weight(index, self.vertex_count)
+
+
+def _check_mode(mesh_object):
+    if mesh_object.mode == "EDIT":
+        raise _error(
+            f"{mesh_object.name}: the mesh is in Edit Mode, where its stored vertices and "
+            "weights are out of date; leave Edit Mode first"
+        )
+
+
+def read_raw_weights(mesh_object):
+    """All vertex-group entries of ``mesh_object``'s mesh as :class:`RawWeights`."""
+    import bmesh
+
+    _check_mode(mesh_object)
+    mesh = mesh_object.data
+    n = len(mesh.vertices)
+    if n == 0 or not mesh_object.vertex_groups:
+        empty_i = np.zeros(0, dtype=np.int32)
+        return RawWeights(np.zeros(n, dtype=np.int32), empty_i, np.zeros(0, dtype=np.float32))
+    bm = bmesh.new()
+    try:
+        bm.from_mesh(mesh)
+        layer = bm.verts.layers.deform.active
+        if layer is None:
+            empty_i = np.zeros(0, dtype=np.int32)
+            return RawWeights(np.zeros(n, dtype=np.int32), empty_i, np.zeros(0, dtype=np.float32))
+        # One C call per vertex builds its entry list, in MDeformVert order.
+        entries = [v[layer].items() for v in bm.verts]
+    finally:
+        bm.free()
+    counts = np.fromiter(map(len, entries), dtype=np.int32, count=n)
+    m = int(counts.sum())
+    flat = np.fromiter(
+        (x for item in entries for pair in item for x in pair), dtype=np.float64, count=2 * m
+    ).reshape(m, 2)
+    return RawWeights(counts, flat[:, 0].astype(np.int32), flat[:, 1].astype(np.float32))
+
+
+def cheap_signature(mesh_object, armature_object):
+    """(vertex count, group names, armature name, its deforming bones): no weight read."""
+    from .armature import deforming_bone_names
+
+    return (
+        len(mesh_object.data.vertices),
+        tuple(g.name for g in mesh_object.vertex_groups),
+        armature_object.name if armature_object is not None else None,
+        deforming_bone_names(armature_object) if armature_object is not None else (),
+    )
+
+
+def signature(mesh_object, armature_object, raw=None):
+    """:func:`cheap_signature` plus a CRC-32 of all vertex-group entries."""
+    if raw is None:
+        raw = read_raw_weights(mesh_object)
+    return cheap_signature(mesh_object, armature_object) + (raw.crc(),)
+
+
+def _dense(raw, group_to_bone):
+    """Keep entries that name a bone and weigh > 0, in order; pack them into (N, k) slots."""
+    n = raw.counts.shape[0]
+    vertex = np.repeat(np.arange(n, dtype=np.int32), raw.counts)
+    valid = (raw.groups >= 0) & (raw.groups < group_to_bone.shape[0])
+    bone = np.full(raw.groups.shape, -1, dtype=np.int32)
+    bone[valid] = group_to_bone[raw.groups[valid]]
+    names_bone = bone >= 0
+    has_bone_group = np.zeros(n, dtype=bool)
+    has_bone_group[vertex[names_bone]] = True
+    keep = names_bone & (raw.weights != 0)
+    kv, kb, kw = vertex[keep], bone[keep], raw.weights[keep]
+    per_vertex = np.bincount(kv, minlength=n).astype(np.int32)
+    k = int(per_vertex.max()) if n else 0
+    starts = np.zeros(n, dtype=np.int64)
+    np.cumsum(per_vertex[:-1], out=starts[1:])
+    slot = np.arange(kv.shape[0], dtype=np.int64) - starts[kv]
+    indices = np.zeros((n, k), dtype=np.int32)
+    weights = np.zeros((n, k), dtype=np.float32)
+    indices[kv, slot] = kb
+    weights[kv, slot] = kw
+    return indices, weights, has_bone_group
+
+
+def read_bind(mesh_object, armature_object=None, raw=None):
+    """Read ``mesh_object``'s weights for its armature into a :class:`Bind`.
+
+    ``armature_object`` defaults to the object of the mesh's Armature modifier. Vertex groups
+    that name no deforming bone (masks, pin groups, the blend-factor group) are ignored, as
+    the modifier ignores them. ``k`` is the largest number of influences of any vertex.
+
+    ``raw`` reuses weights just read by :func:`read_raw_weights`.
+
+    Raises SkinningError when there is no armature, no vertex group, or no vertex group
+    naming a deforming bone.
+    """
+    from .armature import deforming_bone_names
+
+    if armature_object is None:
+        from .skinning import modifier_settings
+
+        armature_object = modifier_settings(mesh_object).armature_object
+    if not mesh_object.vertex_groups:
+        raise _error(
+            f"{mesh_object.name}: the mesh has no vertex groups; weight it to "
+            f"'{armature_object.name}' (e.g. Parent > With Automatic Weights)"
+        )
+    deforming = set(deforming_bone_names(armature_object))
+    group_names = tuple(g.name for g in mesh_object.vertex_groups)
+    bone_names = tuple(name for name in group_names if name in deforming)
+    if not bone_names:
+        raise _error(
+            f"{mesh_object.name}: none of its {len(group_names)} vertex groups names a "
+            f"deforming bone of '{armature_object.name}'; rename the groups after the bones "
+            "or turn on the bones' Deform option"
+        )
+    bone_of = {name: i for i, name in enumerate(bone_names)}
+    group_to_bone = np.array([bone_of.get(name, -1) for name in group_names], dtype=np.int32)
+    if raw is None:
+        raw = read_raw_weights(mesh_object)
+    indices, weights, has_bone_group = _dense(raw, group_to_bone)
+    return Bind(
+        armature_object=armature_object,
+        bone_names=bone_names,
+        indices=indices,
+        weights=weights,
+        has_bone_group=has_bone_group,
+        group_names=group_names,
+        signature=signature(mesh_object, armature_object, raw),
+        raw=raw,
+    )
+
+
+def is_stale(mesh_object, bind, weights=True):
+    """True when ``mesh_object`` changed since ``bind`` was read.
+
+    Compares vertex count, vertex-group names, the armature and its deforming bones, and
+    (``weights=True``) a CRC of every weight; ``weights=False`` skips the weight read.
+    """
+    armature_object = bind.armature_object
+    cheap = cheap_signature(mesh_object, armature_object)
+    if cheap != bind.signature[: len(cheap)]:
+        return True
+    if not weights:
+        return False
+    return signature(mesh_object, armature_object) != bind.signature

@@ -1,0 +1,481 @@
+"""Skin a Blender mesh with dqskin's LBS, DQS or blended kernels, as its Armature modifier would.
+
+One frame is a short list of passes (:meth:`Skinner.evaluate`):
+
+1. ``modifier_settings``  the Armature modifier's object, mask group and flags; refuse what
+                          it would compute differently (envelopes, multi-modifier, ...);
+2. ``refresh bind``       rebind when the mesh changed since the bind (logged);
+3. ``rest_positions``     the modifier's input: the mesh after its shape keys;
+4. ``deform_matrices``    the bones' matrices, in mesh space when the object-space change is
+                          rigid, else in armature space with the points taken there and back
+                          (exactly what the modifier does);
+5. the core kernel        ``dqskin.core.skinning.lbs`` / ``dqs`` / ``blend``;
+6. the modifier's mask    ``co += w_mask · (deformed − co)``.
+
+Results are (N, 3) float32 in the mesh object's local space, like the modifier's output.
+Nothing here writes into the user's mesh; :func:`write_positions` writes positions into a
+mesh you pass (a preview's own copy, see ``dqskin.blender.preview``).
+
+What the modifier receives but we refuse, with a :class:`SkinningError` saying what to do:
+enabled modifiers above the Armature modifier, absolute or pinned shape keys, more than one
+Armature modifier, "Multi Modifier", B-Bones, envelopes (accepted when every vertex has a
+group naming a deforming bone: then the modifier uses no envelope, see ``armature_deform.cc``).
+"""
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import armature as _armature
+from . import bind as _bind
+
+__all__ = (
+    "SkinningError",
+    "ModifierSettings",
+    "modifier_settings",
+    "rest_positions",
+    "Skinner",
+    "skin",
+    "skin_normals",
+    "write_positions",
+    "METHODS",
+)
+
+log = logging.getLogger(__name__)
+
+METHODS = ("lbs", "dqs", "blend")
+
+# Meshes up to this many vertices get their weights re-read (CRC) on every evaluate; above
+# it only when the object's mode changed (e.g. after Weight Paint) or on request.
+FULL_CHECK_VERTICES = 20000
+
+
+class SkinningError(ValueError):
+    """Bad input for skinning; the message names the object and what to do."""
+
+
+@dataclass(frozen=True)
+class ModifierSettings:
+    """What the mesh's Armature modifier tells us.
+
+    modifier_name : str
+    armature_object : bpy.types.Object (an armature)
+    mask_group : str, vertex group limiting the modifier ("" for none)
+    invert_mask : bool
+    use_envelopes : bool
+    preserve_volume : bool (Blender's own method choice; informative only)
+    """
+
+    modifier_name: str
+    armature_object: object
+    mask_group: str
+    invert_mask: bool
+    use_envelopes: bool
+    preserve_volume: bool
+
+
+def modifier_settings(mesh_object):
+    """Read and check ``mesh_object``'s Armature modifier; SkinningError when unusable."""
+    if mesh_object is None or getattr(mesh_object, "type", None) != "MESH":
+        name = getattr(mesh_object, "name", repr(mesh_object))
+        raise SkinningError(f"{name}: not a mesh object; select the skinned mesh")
+    modifiers = list(mesh_object.modifiers)
+    armature_mods = [m for m in modifiers if m.type == "ARMATURE"]
+    if not armature_mods:
+        parent = mesh_object.parent
+        if parent is not None and parent.type == "ARMATURE" and mesh_object.parent_type == "ARMATURE":
+            raise SkinningError(
+                f"{mesh_object.name}: deformed through the legacy 'Armature' parent type; "
+                f"add an Armature modifier with object '{parent.name}' instead"
+            )
+        raise SkinningError(
+            f"{mesh_object.name}: no armature: the mesh has no Armature modifier; add one "
+            "(or Parent > With Automatic Weights)"
+        )
+    if len(armature_mods) > 1:
+        names = ", ".join(f"'{m.name}'" for m in armature_mods)
+        raise SkinningError(
+            f"{mesh_object.name}: has {len(armature_mods)} Armature modifiers ({names}); "
+            "dqskin reproduces exactly one: apply or remove the others"
+        )
+    mod = armature_mods[0]
+    arm = mod.object
+    if arm is None or arm.type != "ARMATURE":
+        raise SkinningError(
+            f"{mesh_object.name}: no armature: its Armature modifier '{mod.name}' has no "
+            "armature object; set its Object"
+        )
+    if mod.use_multi_modifier:
+        raise SkinningError(
+            f"{mesh_object.name}: Armature modifier '{mod.name}' uses 'Multi Modifier', "
+            "which is not supported; turn it off"
+        )
+    if not mod.use_vertex_groups:
+        raise SkinningError(
+            f"{mesh_object.name}: Armature modifier '{mod.name}' does not use vertex groups; "
+            "turn on its 'Vertex Groups' option"
+        )
+    before = [m for m in modifiers[: modifiers.index(mod)] if m.show_viewport]
+    if before:
+        names = ", ".join(f"'{m.name}'" for m in before)
+        raise SkinningError(
+            f"{mesh_object.name}: modifiers above the Armature modifier ({names}) change its "
+            "input, which dqskin does not reproduce; move them below it or apply them"
+        )
+    if arm.data.pose_position == "REST":
+        # The modifier shows the rest pose then; so do we (the pose matrices say so too).
+        pass
+    return ModifierSettings(
+        modifier_name=mod.name,
+        armature_object=arm,
+        mask_group=mod.vertex_group,
+        invert_mask=mod.invert_vertex_group,
+        use_envelopes=mod.use_bone_envelopes,
+        preserve_volume=mod.use_deform_preserve_volume,
+    )
+
+
+def _read_co(collection, n):
+    co = np.empty(n * 3, dtype=np.float32)
+    collection.foreach_get("co", co)
+    return co.reshape(n, 3)
+
+
+def rest_positions(mesh_object, bind=None):
+    """The Armature modifier's input (N, 3) float32: the mesh after its relative shape keys.
+
+    Relative keys mix as ``ref + Σ value · w_group · (key − relative_key)`` over unmuted keys
+    other than the reference key, ``w_group`` being the key's vertex group (1 without one).
+    ``bind`` supplies the group weights (else they are read).
+    """
+    mesh = mesh_object.data
+    n = len(mesh.vertices)
+    key = mesh.shape_keys
+    if key is None or not key.key_blocks:
+        return _read_co(mesh.vertices, n)
+    if not key.use_relative:
+        raise SkinningError(
+            f"{mesh_object.name}: absolute shape keys are not supported; turn on 'Relative'"
+        )
+    if mesh_object.show_only_shape_key:
+        raise SkinningError(
+            f"{mesh_object.name}: 'Shape Key Lock' (pin) is on; turn it off to skin the mix"
+        )
+    reference = key.reference_key
+    cache = {}
+
+    def co(block):
+        if block.name not in cache:
+            cache[block.name] = _read_co(block.data, n).astype(np.float64)
+        return cache[block.name]
+
+    out = co(reference).copy()
+    raw = None
+    for block in key.key_blocks:
+        if block == reference or block.mute or block.value == 0.0:
+            continue
+        relative = block.relative_key if block.relative_key is not None else reference
+        factor = block.value
+        offset = co(block) - co(relative)
+        if block.vertex_group and block.vertex_group in mesh_object.vertex_groups:
+            if bind is not None:
+                w = bind.group_weight(block.vertex_group)
+            else:
+                raw = raw or _bind.read_raw_weights(mesh_object)
+                w = raw.group_weight(mesh_object.vertex_groups[block.vertex_group].index, n)
+            out += (factor * w.astype(np.float64))[:, None] * offset
+        else:
+            out += factor * offset
+    return out.astype(np.float32)
+
+
+def _check_method(method):
+    method = str(method).lower()
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    return method
+
+
+def _blend_group_name(mesh_object, blend_group):
+    if blend_group:
+        return blend_group
+    settings = getattr(mesh_object, "dqskin", None)
+    name = getattr(settings, "blend_group", "") if settings is not None else ""
+    if not name:
+        raise SkinningError(
+            f"{mesh_object.name}: method 'blend' needs a vertex group with the per-vertex "
+            "factor (0 = LBS, 1 = DQS); choose the Blend Group"
+        )
+    return name
+
+
+def _apply_affine(matrix, points):
+    """(4, 4) affine matrix applied to (N, 3) float32 points, in float32."""
+    m = np.asarray(matrix, dtype=np.float32)
+    return points @ m[:3, :3].T + m[:3, 3]
+
+
+def _unit(vectors):
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, length, out=np.array(vectors, dtype=np.float32), where=length > 0)
+
+
+def _apply_normal_matrix(matrix, normals):
+    """Normals (N, 3) under the affine ``matrix``: its inverse transpose, renormalised."""
+    m = np.linalg.inv(np.asarray(matrix, dtype=np.float64)[:3, :3]).T.astype(np.float32)
+    return _unit(normals @ m.T)
+
+
+def _rest_normals(mesh_object, positions):
+    """Vertex normals (N, 3) float32 of the rest shape ``positions``."""
+    mesh = mesh_object.data
+    n = len(mesh.vertices)
+    stored = _read_co(mesh.vertices, n)
+    if np.array_equal(stored, positions):
+        normals = np.empty(n * 3, dtype=np.float32)
+        if hasattr(mesh, "vertex_normals"):
+            mesh.vertex_normals.foreach_get("vector", normals)
+        else:  # Blender < 3.5
+            mesh.vertices.foreach_get("normal", normals)
+        return normals.reshape(n, 3)
+    # Shape keys moved the vertices: let Blender compute the normals of a throw-away copy.
+    import bpy
+
+    temp = mesh.copy()
+    try:
+        if temp.shape_keys is not None:
+            # A copied mesh's key is its own; drop it so the positions below are what shows.
+            holder = bpy.data.objects.new("dqskin_normals_tmp", temp)
+            holder.shape_key_clear()
+            bpy.data.objects.remove(holder)
+        temp.vertices.foreach_set("co", positions.ravel())
+        temp.update()
+        normals = np.empty(n * 3, dtype=np.float32)
+        if hasattr(temp, "vertex_normals"):
+            temp.vertex_normals.foreach_get("vector", normals)
+        else:
+            temp.vertices.foreach_get("normal", normals)
+        return normals.reshape(n, 3)
+    finally:
+        bpy.data.meshes.remove(temp)
+
+
+def _object_mode(obj):
+    return getattr(obj, "mode", "OBJECT")
+
+
+class Skinner:
+    """A mesh bound once and skinned per frame.
+
+    ``Skinner(mesh_object, method="dqs", blend_group=None, weight_check="auto")``.
+    ``evaluate(depsgraph=None)`` -> (N, 3) float32 positions in the mesh's local space;
+    ``evaluate_normals(depsgraph=None)`` -> (positions, normals).
+
+    Staleness: every evaluate compares the vertex count, the vertex-group names and the
+    armature's deforming bones with the bind. The weights themselves (a CRC over all of
+    them, which costs about as much as a bind) are compared on every evaluate when
+    ``weight_check="always"``, never with ``"never"``, and with ``"auto"`` when the mesh has at
+    most ``FULL_CHECK_VERTICES`` vertices, when the object is in Weight Paint mode, or when
+    its mode changed since the last evaluate. A stale bind is re-read (logged at INFO level),
+    never used. :meth:`rebind` forces a re-read (call it after scripts edit weights of a
+    large mesh with ``"auto"``).
+    """
+
+    def __init__(self, mesh_object, method="dqs", blend_group=None, weight_check="auto"):
+        if weight_check not in ("auto", "always", "never"):
+            raise ValueError(f"weight_check must be 'auto', 'always' or 'never', not {weight_check!r}")
+        self.mesh_object = mesh_object
+        self.method = _check_method(method)
+        self.blend_group = blend_group
+        self.weight_check = weight_check
+        self.bind = None
+        self.layout = None
+        self.rebind_count = 0
+        self._last_mode = None
+        self._group_cache = {}
+
+    # -- bind --------------------------------------------------------------------------------
+    def rebind(self, armature_object=None, raw=None, reason="first bind"):
+        """Read the weights again and rebuild the gather layout."""
+        from ..core.skinning import SkinLayout
+
+        mesh = self.mesh_object
+        if armature_object is None:
+            armature_object = modifier_settings(mesh).armature_object
+        bind = _bind.read_bind(mesh, armature_object, raw=raw)
+        try:
+            layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+        except ValueError as exc:
+            raise SkinningError(f"{mesh.name}: its weights are unusable: {exc}") from exc
+        if self.bind is not None:
+            log.info("dqskin: %s: rebinding (%s)", mesh.name, reason)
+        self.bind, self.layout = bind, layout
+        self._group_cache = {}
+        self.rebind_count += 1
+        return bind
+
+    def _full_check_due(self):
+        if self.weight_check == "always":
+            return True
+        if self.weight_check == "never":
+            return False
+        mode = _object_mode(self.mesh_object)
+        due = (
+            len(self.mesh_object.data.vertices) <= FULL_CHECK_VERTICES
+            or mode == "WEIGHT_PAINT"
+            or mode != self._last_mode
+        )
+        self._last_mode = mode
+        return due
+
+    def _refresh_bind(self, settings):
+        mesh = self.mesh_object
+        arm = settings.armature_object
+        if self.bind is None:
+            self._last_mode = _object_mode(mesh)
+            return self.rebind(arm)
+        if self.bind.armature_object != arm:
+            return self.rebind(arm, reason=f"the Armature modifier now uses '{arm.name}'")
+        cheap = _bind.cheap_signature(mesh, arm)
+        if cheap != self.bind.signature[: len(cheap)]:
+            return self.rebind(arm, reason="vertex count, vertex groups or deforming bones changed")
+        if self._full_check_due():
+            raw = _bind.read_raw_weights(mesh)
+            if cheap + (raw.crc(),) != self.bind.signature:
+                return self.rebind(arm, raw=raw, reason="weights changed")
+        return self.bind
+
+    def _group(self, name):
+        if name not in self._group_cache:
+            self._group_cache[name] = self.bind.group_weight(name)
+        return self._group_cache[name]
+
+    # -- per frame ---------------------------------------------------------------------------
+    def evaluate(self, depsgraph=None):
+        """Skinned positions (N, 3) float32 in the mesh's local space."""
+        return self._evaluate(depsgraph, want_normals=False)[0]
+
+    def evaluate_normals(self, depsgraph=None):
+        """(positions (N, 3) float32, normals (N, 3) float32)."""
+        return self._evaluate(depsgraph, want_normals=True)
+
+    def _evaluate(self, depsgraph, want_normals):
+        mesh = self.mesh_object
+        if _object_mode(mesh) == "EDIT":
+            raise SkinningError(f"{mesh.name}: the mesh is in Edit Mode; leave Edit Mode first")
+        settings = modifier_settings(mesh)
+        bind = self._refresh_bind(settings)
+        if settings.use_envelopes and not bind.has_bone_group.all():
+            missing = int((~bind.has_bone_group).sum())
+            raise SkinningError(
+                f"{mesh.name}: Armature modifier '{settings.modifier_name}' uses bone envelopes "
+                f"for {missing} vertices without a bone's vertex group; envelopes are not "
+                "supported: turn off 'Bone Envelopes' or weight those vertices"
+            )
+        arm = settings.armature_object
+        if arm.mode == "EDIT":
+            raise SkinningError(f"{arm.name}: the armature is in Edit Mode; leave Edit Mode first")
+
+        rest = rest_positions(mesh, bind)
+        rest_normals = _rest_normals(mesh, rest) if want_normals else None
+        if bind.weights.shape[1] == 0:
+            # Groups name bones but hold no weight: the modifier leaves every vertex at rest.
+            return rest, rest_normals
+
+        premat = _armature.target_to_armature(arm, mesh, depsgraph)
+        in_mesh_space = _armature.is_rigid(premat)
+        space = "mesh" if in_mesh_space else "armature"
+        deform, rest_mats = _armature.deform_matrices(arm, mesh, bind.bone_names, depsgraph, space)
+        points, normals = rest, rest_normals
+        if not in_mesh_space:
+            points = _apply_affine(premat, rest)
+            if normals is not None:
+                normals = _apply_normal_matrix(premat, normals)
+
+        out, out_normals = self._kernel(points, deform, rest_mats, normals)
+
+        if not in_mesh_space:
+            postmat = np.linalg.inv(premat)
+            out = _apply_affine(postmat, out)
+            if out_normals is not None:
+                out_normals = _apply_normal_matrix(postmat, out_normals)
+
+        if settings.mask_group:
+            mask = self._group(settings.mask_group)
+            if mask is not None:  # a mask naming no group masks nothing, as in Blender
+                if settings.invert_mask:
+                    mask = 1.0 - mask
+                out = rest + mask[:, None] * (out - rest)
+                if out_normals is not None:
+                    out_normals = _unit(rest_normals + mask[:, None] * (out_normals - rest_normals))
+        out = np.ascontiguousarray(out, dtype=np.float32)
+        if out_normals is not None:
+            out_normals = np.ascontiguousarray(out_normals, dtype=np.float32)
+        return out, out_normals
+
+    def _kernel(self, points, deform, rest_mats, normals):
+        from ..core import skinning as core
+
+        mesh = self.mesh_object
+        try:
+            if self.method == "lbs":
+                return core.lbs(self.layout, points, deform, normals=normals)
+            if self.method == "dqs":
+                return core.dqs(self.layout, points, deform, rest_mats, normals=normals)
+            name = _blend_group_name(mesh, self.blend_group)
+            factor = self._group(name)
+            if factor is None:
+                raise SkinningError(
+                    f"{mesh.name}: blend group '{name}' is not one of its vertex groups; "
+                    "choose an existing group"
+                )
+            return core.blend(self.layout, points, deform, rest_mats, factor, normals=normals)
+        except SkinningError:
+            raise
+        except ValueError as exc:
+            raise SkinningError(f"{mesh.name}: cannot skin: {exc}") from exc
+
+
+_SKINNERS = {}
+
+
+def _cached_skinner(mesh_object, method, blend_group):
+    key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method), blend_group)
+    skinner = _SKINNERS.get(key)
+    if skinner is None or skinner.mesh_object != mesh_object:
+        if len(_SKINNERS) > 32:
+            _SKINNERS.clear()
+        skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group, weight_check="always")
+    return skinner
+
+
+def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+    """Positions (N, 3) float32 of ``mesh_object`` skinned by its armature's current pose.
+
+    ``method``: ``"lbs"``, ``"dqs"`` or ``"blend"`` (per-vertex factor from ``blend_group``, or
+    the add-on's ``mesh_object.dqskin.blend_group``). Positions are in the mesh object's
+    local space, as the Armature modifier outputs them. The bind is cached between calls and
+    re-read whenever anything in it (including any weight) changed.
+    """
+    return _cached_skinner(mesh_object, method, blend_group).evaluate(depsgraph)
+
+
+def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+    """Vertex normals (N, 3) float32 of :func:`skin`'s result: the rest normals rotated by the
+    blended rotation (DQS) or the blended matrix's inverse transpose (LBS)."""
+    return _cached_skinner(mesh_object, method, blend_group).evaluate_normals(depsgraph)[1]
+
+
+def write_positions(mesh_data, positions):
+    """Write (N, 3) ``positions`` into ``mesh_data``'s vertices (one foreach_set) and update it.
+
+    Pass a mesh you own (a preview's copy); this writes whatever mesh it is given.
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.float32)
+    n = len(mesh_data.vertices)
+    if positions.shape != (n, 3):
+        raise ValueError(f"{mesh_data.name}: expected positions of shape ({n}, 3), got {positions.shape}")
+    if not np.isfinite(positions).all():
+        raise ValueError(f"{mesh_data.name}: positions contain NaN or Inf")
+    mesh_data.vertices.foreach_set("co", positions.ravel())
+    mesh_data.update()

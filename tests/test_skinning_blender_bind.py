@@ -1,0 +1,180 @@
+"""The bridge's reading of Blender data: bone matrices and binds, checked against Blender.
+
+These tests need no skinning kernel: a four-line LBS (the formula of Blender's modifier)
+applied to the bridge's matrices and bind must reproduce Blender's modifier with Preserve
+Volume off, which checks the spaces and the weight mapping on their own.
+"""
+import time
+
+import numpy as np
+import pytest
+
+from test_skinning_blender_rigs import (
+    TOLERANCE,
+    add_armature_modifier,
+    assign_weights,
+    axis_angle,
+    blender_result,
+    make_armature,
+    make_mesh,
+    max_error,
+    rest_diagonal,
+    set_pose,
+    two_bone_cylinder,
+    cylinder,
+)
+
+
+def tiny_lbs(points, indices, weights, deform):
+    """Blender's LBS: p + Σ w (M p − p) / Σ w, vertices with Σ w <= 1e-4 unchanged."""
+    hom = np.c_[points.astype(np.float64), np.ones(len(points))]
+    moved = np.einsum("nkij,nj->nki", deform[indices], hom)[..., :3] - points[:, None, :]
+    total = weights.sum(axis=1)
+    delta = (weights[..., None] * moved).sum(axis=1) / np.where(total > 1e-4, total, 1.0)[:, None]
+    return np.where((total > 1e-4)[:, None], points + delta, points)
+
+
+def rest_co(mesh_obj):
+    co = np.empty(len(mesh_obj.data.vertices) * 3, dtype=np.float32)
+    mesh_obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def _matrix(bpy, loc, rot_deg, scale):
+    from mathutils import Euler, Matrix
+
+    rot = Euler([np.radians(a) for a in rot_deg]).to_matrix().to_4x4()
+    return Matrix.Translation(loc) @ rot @ Matrix.Diagonal((*scale, 1.0))
+
+
+@pytest.mark.parametrize(
+    "mesh_tf, arm_tf",
+    [
+        (None, None),
+        (((1, 2, 3), (20, 30, 40), (1, 1, 1)), ((-2, 0.5, 1), (-35, 10, 80), (1, 1, 1))),
+        (((1, 2, 3), (20, 30, 40), (1.5, 0.5, 2.0)), ((-2, 0.5, 1), (-35, 10, 80), (0.7, 1.3, 1.1))),
+    ],
+    ids=["identity", "rigid-transforms", "scaled-transforms"],
+)
+@pytest.mark.parametrize("space", ["mesh", "armature"])
+def test_deform_matrices_reproduce_blender_lbs(bpy, mesh_tf, arm_tf, space):
+    from dqskin.blender import armature, bind
+
+    mesh_m = _matrix(bpy, *mesh_tf) if mesh_tf else None
+    arm_m = _matrix(bpy, *arm_tf) if arm_tf else None
+    arm, mesh = two_bone_cylinder(bpy, mesh_matrix=mesh_m, arm_matrix=arm_m)
+    set_pose(arm, "b0", quaternion=axis_angle((1, 0, 0.3), 25), location=(0.1, 0, 0.2))
+    set_pose(arm, "b1", quaternion=axis_angle((0.2, 1, 0), 70), scale=(1.2, 0.8, 1.1))
+    bpy.context.view_layer.update()
+
+    b = bind.read_bind(mesh)
+    deform, rest = armature.deform_matrices(arm, mesh, b.bone_names, space=space)
+    assert deform.shape == rest.shape == (2, 4, 4)
+    points = rest_co(mesh)
+    if space == "armature":
+        premat = armature.target_to_armature(arm, mesh)
+        arm_pts = points @ premat[:3, :3].T + premat[:3, 3]
+        moved = tiny_lbs(arm_pts, b.indices, b.weights, deform)
+        post = np.linalg.inv(premat)
+        ours = moved @ post[:3, :3].T + post[:3, 3]
+    else:
+        ours = tiny_lbs(points, b.indices, b.weights, deform)
+    err = max_error(ours.astype(np.float32), blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh))
+    assert err <= TOLERANCE, err
+
+
+def test_rest_matrices_are_bone_matrix_local(bpy):
+    from dqskin.blender import armature
+
+    arm, mesh = two_bone_cylinder(bpy)
+    _, rest = armature.deform_matrices(arm, mesh, ["b1", "b0"], space="armature")
+    for i, name in enumerate(["b1", "b0"]):
+        np.testing.assert_allclose(rest[i], np.array(arm.data.bones[name].matrix_local), atol=1e-6)
+
+
+def test_non_deforming_bones_are_ignored(bpy):
+    from dqskin.blender import armature, bind
+
+    arm, mesh = two_bone_cylinder(bpy)
+    arm.data.bones["b1"].use_deform = False
+    assert armature.deforming_bone_names(arm) == ("b0",)
+    b = bind.read_bind(mesh)
+    assert b.bone_names == ("b0",)
+    # Vertices weighted only to b1 now have no influence at all.
+    top = rest_co(mesh)[:, 1] >= 1.5
+    assert (b.weights[top] == 0).all()
+
+
+def test_bind_keeps_each_vertex_group_order(bpy):
+    """Slot j of a vertex is its j-th non-zero bone entry, whatever the group order."""
+    from dqskin.blender import bind
+
+    arm = make_armature(
+        bpy, [(f"b{i}", (i, 0, 0), (i, 1, 0), 0.0, None) for i in range(4)]
+    )
+    verts, faces = cylinder(segments=4, rings=3)
+    mesh = make_mesh(bpy, verts, faces)
+    mesh.vertex_groups.new(name="mask")  # names no bone: ignored
+    rng = np.random.default_rng(3)
+    n = len(verts)
+    order = np.argsort(rng.random((n, 4)), axis=1)
+    w = rng.uniform(0.1, 0.9, (n, 4)).astype(np.float32)
+    w[::3, 2] = 0.0  # zero weights leave no slot
+    assign_weights(mesh, [f"b{i}" for i in range(4)], order, w)
+    mesh.vertex_groups["mask"].add(list(range(n)), 0.5, "REPLACE")
+    add_armature_modifier(mesh, arm)
+    b = bind.read_bind(mesh)
+    assert b.indices.dtype == np.int32 and b.weights.dtype == np.float32
+    assert b.bone_names == ("b0", "b1", "b2", "b3")
+    assert b.indices.shape == (n, 4)
+    for v in range(n):
+        keep = w[v] > 0
+        expect_i, expect_w = order[v][keep], w[v][keep]
+        assert list(b.indices[v, : len(expect_i)]) == list(expect_i)
+        np.testing.assert_allclose(b.weights[v, : len(expect_w)], expect_w, rtol=1e-6)
+        assert (b.weights[v, len(expect_w):] == 0).all()
+    np.testing.assert_allclose(b.group_weight("mask"), 0.5)
+    assert b.group_weight("no such group") is None
+
+
+def test_is_stale_sees_each_kind_of_change(bpy):
+    from dqskin.blender import bind
+
+    arm, mesh = two_bone_cylinder(bpy)
+    b = bind.read_bind(mesh)
+    assert not bind.is_stale(mesh, b)
+    mesh.vertex_groups["b0"].add([0], 0.25, "REPLACE")  # one weight
+    assert bind.is_stale(mesh, b)
+    assert not bind.is_stale(mesh, b, weights=False)  # the cheap check cannot see it
+    b = bind.read_bind(mesh)
+    mesh.vertex_groups.new(name="extra")  # a group
+    assert bind.is_stale(mesh, b, weights=False)
+    b = bind.read_bind(mesh)
+    arm.data.bones["b1"].use_deform = False  # the armature's deforming bones
+    assert bind.is_stale(mesh, b, weights=False)
+    b = bind.read_bind(mesh)
+    mesh.data.vertices.add(1)  # the vertex count
+    assert bind.is_stale(mesh, b, weights=False)
+
+
+def test_bind_200k_vertices_takes_seconds(bpy):
+    """Reading 200k vertices x 4 influences must take seconds, not minutes."""
+    from dqskin.blender import bind
+
+    arm = make_armature(bpy, [(f"b{i}", (i, 0, 0), (i, 1, 0), 0.0, None) for i in range(8)])
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=447, y_subdivisions=447, size=2)
+    mesh = bpy.context.object
+    n = len(mesh.data.vertices)
+    assert n >= 200000
+    for i in range(8):
+        g = mesh.vertex_groups.new(name=f"b{i}")
+        for slot in range(4):
+            g.add(list(range((i + slot) % 8, n, 8)), 0.25, "REPLACE")
+    add_armature_modifier(mesh, arm)
+    start = time.perf_counter()
+    b = bind.read_bind(mesh)
+    elapsed = time.perf_counter() - start
+    assert b.indices.shape == (n, 4)
+    np.testing.assert_allclose(b.weights.sum(axis=1), 1.0)
+    print(f"\nbind of {n} vertices x 4 influences: {elapsed:.2f} s")
+    assert elapsed < 10.0
