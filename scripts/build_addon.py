@@ -8,8 +8,9 @@
   Preferences > Add-ons > Install (Blender 3.4 to 4.1, or "Install from Disk" as a legacy
   add-on later). The legacy installer refuses a zip with ``__init__.py`` at the top.
 
-Both are made from a staged copy of ``addon/dqskin`` plus ``sample_rigs/*.toml`` (copied
-to ``<package>/sample_rigs/``, where ``dqskin.blender.sample_rigs`` looks first). Staged
+Both are made from a staged copy of ``addon/dqskin`` plus the sample rigs (``sample_rigs/*.toml``,
+the files they name, such as the glTF character, and the README crediting them), copied to
+``<package>/sample_rigs/``, where ``dqskin.blender.sample_rigs`` looks first. Staged
 files get a fixed timestamp and mode, so building twice gives byte-identical zips.
 
 Usage::
@@ -85,6 +86,32 @@ def check_version(package_dir):
     return manifest_version
 
 
+def sample_rig_files(sample_rigs_dir):
+    """The sample rig files the add-on needs: every ``*.toml`` definition, the files they
+    name in ``[mesh] file`` (the glTF character), and the README that credits their authors.
+    """
+    if not sample_rigs_dir.is_dir():
+        return []
+    definitions = sorted(sample_rigs_dir.glob("*.toml"))
+    files = set(definitions)
+    for definition in definitions:
+        try:
+            data = tomllib.loads(definition.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as ex:
+            raise BuildError("{}: not valid TOML: {}".format(definition, ex))
+        referenced = data.get("mesh", {}).get("file")
+        if referenced:
+            path = (sample_rigs_dir / referenced).resolve()
+            if path.parent != sample_rigs_dir.resolve() or not path.is_file():
+                raise BuildError("{}: [mesh] file {!r} must be a file next to it in {}".format(
+                    definition, referenced, sample_rigs_dir))
+            files.add(path)
+    readme = sample_rigs_dir / "README.md"
+    if definitions and readme.is_file():
+        files.add(readme)
+    return sorted(files, key=lambda p: p.name)
+
+
 def stage(package_dir, sample_rigs_dir, stage_root):
     """Copy the package and the sample rig definitions to ``stage_root/dqskin``.
 
@@ -93,7 +120,7 @@ def stage(package_dir, sample_rigs_dir, stage_root):
     """
     staged = stage_root / "dqskin"
     shutil.copytree(package_dir, staged, ignore=STAGE_IGNORE)
-    rig_files = sorted(sample_rigs_dir.glob("*.toml")) if sample_rigs_dir.is_dir() else []
+    rig_files = sample_rig_files(sample_rigs_dir)
     if rig_files:
         rigs_dest = staged / "sample_rigs"
         rigs_dest.mkdir(exist_ok=True)
@@ -164,16 +191,22 @@ def build_legacy(extension_zip, output_path, folder="dqskin"):
     return len(entries)
 
 
-def build(dist_dir, keep_stage=False):
-    """Build both zips into ``dist_dir``; returns (extension zip, legacy zip, validator output)."""
-    version = check_version(PACKAGE_DIR)
+def build(dist_dir, keep_stage=False, package_dir=None, sample_rigs_dir=None):
+    """Build both zips into ``dist_dir``; returns (extension zip, legacy zip, validator output).
+
+    ``package_dir`` and ``sample_rigs_dir`` default to the checkout's ``addon/dqskin`` and
+    ``sample_rigs``.
+    """
+    package_dir = PACKAGE_DIR if package_dir is None else pathlib.Path(package_dir)
+    sample_rigs_dir = SAMPLE_RIGS_DIR if sample_rigs_dir is None else pathlib.Path(sample_rigs_dir)
+    version = check_version(package_dir)
     dist_dir.mkdir(parents=True, exist_ok=True)
     extension_zip = dist_dir / "dqskin-{}.zip".format(version)
     legacy_zip = dist_dir / "dqskin-{}-legacy.zip".format(version)
 
     stage_root = pathlib.Path(tempfile.mkdtemp(prefix="dqskin-stage-"))
     try:
-        staged = stage(PACKAGE_DIR, SAMPLE_RIGS_DIR, stage_root)
+        staged = stage(package_dir, sample_rigs_dir, stage_root)
         if extension_zip.exists():
             extension_zip.unlink()
         validation = build_extension(staged, extension_zip)

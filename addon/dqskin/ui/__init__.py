@@ -24,8 +24,13 @@ import bpy
 # Order matters: properties before the panels that draw them, the main panel
 # (``VIEW3D_PT_dqskin``) before sub-panels that name it in ``bl_parent_id``.
 MODULE_NAMES = (
-    "preferences",
-    "properties",
+    "preferences",   # AddonPreferences; METHOD_ITEMS used by properties
+    "properties",    # Object.dqskin settings (PropertyGroups + PointerProperty)
+    "ops_skin",      # bind, live preview
+    "ops_compare",   # LBS vs DQS side by side
+    "ops_bake",      # bake to .pc2 / shape keys
+    "ops_sample",    # add sample rig
+    "panels",        # VIEW3D_PT_dqskin and its sub-panels, menus
 )
 
 # What is registered now, in registration order: ("class", cls) for each class,
