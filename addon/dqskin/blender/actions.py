@@ -1,0 +1,556 @@
+"""Read keyed bone poses from actions, and write screw-interpolated (baked) actions.
+
+The passes of a bake (:func:`bake_action`)::
+
+    read_bone_keys      F-curves -> per-bone key frames, local motors (K, 8), scales (K, 3)
+    interpolate_bones   dqskin.core.interpolation, grouped by shared key frames -> (F, 8), (F, 3)
+    write_baked_action  a copy of the action with the bones' transform F-curves replaced
+
+Space. Everything happens in each pose bone's *basis* space (the ``location``, rotation and
+``scale`` channels; ``matrix_basis = T(location) · R(rotation) · S(scale)``), which is relative
+to the bone's rest pose inside its parent. Interpolating there keeps hierarchies intact: a
+child follows its parent however the parent is interpolated. The rigid part ``T · R`` is a
+motor (rotate, then translate); scale is interpolated separately (see
+:mod:`dqskin.core.interpolation`).
+
+Keys. A bone's keys are the union of the key frames of its location, scale and the rotation
+channels of its current rotation mode (the channels of other rotation modes do not move the
+bone and are ignored). At each key frame every channel is evaluated with Blender's own
+F-curve evaluation (``FCurve.evaluate``, so F-curve modifiers count); a channel without an
+F-curve holds the pose bone's current value. A bone that keys location at frames 1 and 11 but
+rotation also at 6 therefore gets a key at 6 whose location is Blender's value there.
+
+Actions. Blender 4.4 and newer store F-curves in channelbags of slotted, layered actions
+(``Action.fcurves`` is gone in 5.0); 4.2 and 4.3 have ``Action.fcurves``. Both are read and
+written, branching on what exists. The action's own F-curves are used, not the NLA stack, and
+constraints are not baked: the result contains the interpolated *channels*, and constraints
+keep acting on top of them exactly as they did on the original keys.
+
+The original action is never modified: a bake copies it (``Action.copy()``, keeping slots,
+layers, other bones' and other channels' animation) and replaces only the transform F-curves
+of the baked bones in the copy.
+"""
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import bpy
+import mathutils
+
+from ..core import interpolation, motor
+
+__all__ = [
+    "ActionError",
+    "BoneKeys",
+    "action_slot",
+    "action_fcurves",
+    "bone_channels",
+    "keyed_bone_names",
+    "read_bone_keys",
+    "interpolate_bones",
+    "pose_at_factor",
+    "set_pose_channels",
+    "write_baked_action",
+    "bake_action",
+    "assign_action",
+    "fcurve_points",
+]
+
+TRANSFORM_PROPERTIES = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale")
+EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+_CHANNEL_COUNT = {"location": 3, "rotation_quaternion": 4, "rotation_euler": 3, "rotation_axis_angle": 4, "scale": 3}
+_BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
+_UNESCAPE = re.compile(r"\\(.)")
+
+
+class ActionError(ValueError):
+    """A problem with the input, with a message naming the object and what to do."""
+
+
+def rotation_property(rotation_mode):
+    """The pose-bone property that holds the rotation in ``rotation_mode``."""
+    if rotation_mode == "QUATERNION":
+        return "rotation_quaternion"
+    if rotation_mode == "AXIS_ANGLE":
+        return "rotation_axis_angle"
+    return "rotation_euler"
+
+
+def _bone_path(bone_name, prop):
+    return 'pose.bones["{:s}"].{:s}'.format(bpy.utils.escape_identifier(bone_name), prop)
+
+
+# --------------------------------------------------------------------------------------------
+# finding the F-curves (slotted actions of 4.4+ and the older Action.fcurves)
+# --------------------------------------------------------------------------------------------
+def action_slot(armature_object, action):
+    """The slot of ``action`` that animates ``armature_object``; None for pre-4.4 actions.
+
+    Prefers the slot assigned to the object, then the slot with the object's identifier
+    (``"OB" + name``, or the object's last used identifier), then the first object slot.
+    """
+    slots = getattr(action, "slots", None)
+    if slots is None:
+        return None
+    adt = armature_object.animation_data
+    if adt is not None and adt.action == action and getattr(adt, "action_slot", None) is not None:
+        return adt.action_slot
+    wanted = {"OB" + armature_object.name}
+    if adt is not None and getattr(adt, "last_slot_identifier", ""):
+        wanted.add(adt.last_slot_identifier)
+    for slot in slots:
+        if slot.identifier in wanted:
+            return slot
+    for slot in slots:
+        if slot.target_id_type in {"OBJECT", "UNSPECIFIED"}:
+            return slot
+    return None
+
+
+def _channelbag(action, slot, ensure=False):
+    """The channelbag of ``slot`` in ``action`` (first layer and strip that have one)."""
+    for layer in action.layers:
+        for strip in layer.strips:
+            bag = strip.channelbag(slot)
+            if bag is not None:
+                return bag
+    if not ensure:
+        return None
+    layer = action.layers[0] if len(action.layers) else action.layers.new("Layer")
+    strip = layer.strips[0] if len(layer.strips) else layer.strips.new(type="KEYFRAME")
+    return strip.channelbag(slot, ensure=True)
+
+
+def action_fcurves(action, slot=None):
+    """The F-curve collection of ``action`` for ``slot`` (empty tuple when there is none).
+
+    Layered actions (Blender 4.4+): the channelbag of ``slot``. Older actions: ``action.fcurves``.
+    """
+    if getattr(action, "layers", None) is not None and slot is not None:
+        bag = _channelbag(action, slot)
+        if bag is not None:
+            return bag.fcurves
+        if not hasattr(action, "fcurves"):
+            return ()
+    return getattr(action, "fcurves", ())
+
+
+def bone_channels(fcurves):
+    """``{bone name: {property: {array index: FCurve}}}`` for the transform F-curves of pose bones."""
+    out = {}
+    for fcurve in fcurves:
+        match = _BONE_PATH.match(fcurve.data_path)
+        if match is None or match.group(2) not in _CHANNEL_COUNT:
+            continue
+        name = _UNESCAPE.sub(r"\1", match.group(1))
+        out.setdefault(name, {}).setdefault(match.group(2), {})[fcurve.array_index] = fcurve
+    return out
+
+
+def _keyed_properties(pose_bone):
+    return ("location", rotation_property(pose_bone.rotation_mode), "scale")
+
+
+def _key_frames(channels, pose_bone):
+    frames = set()
+    for prop in _keyed_properties(pose_bone):
+        for fcurve in channels.get(prop, {}).values():
+            frames.update(point.co[0] for point in fcurve.keyframe_points)
+    return np.array(sorted(frames), dtype=np.float64)
+
+
+def keyed_bone_names(armature_object, action, bone_names=None, slot=None):
+    """Names (of ``bone_names``, default all pose bones) that have keyed transform channels."""
+    slot = action_slot(armature_object, action) if slot is None else slot
+    channels = bone_channels(action_fcurves(action, slot))
+    names = [pb.name for pb in armature_object.pose.bones] if bone_names is None else list(bone_names)
+    pose = armature_object.pose.bones
+    return [n for n in names if n in pose and len(_key_frames(channels.get(n, {}), pose[n]))]
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+# --------------------------------------------------------------------------------------------
+@dataclass
+class BoneKeys:
+    """The keyed basis poses of one pose bone.
+
+    ``frames`` (K,) increasing; ``motors`` (K, 8) the rigid part of ``matrix_basis`` (rotate,
+    then translate by ``location``); ``scales`` (K, 3); ``rotations`` (K, 3 or 4) the raw
+    rotation channel values of ``rotation_mode`` at the keys (Euler angles, (w, x, y, z) or
+    (angle, x, y, z)), used to continue the user's Euler and axis-angle ranges when writing.
+    """
+
+    name: str
+    rotation_mode: str
+    frames: np.ndarray
+    motors: np.ndarray
+    scales: np.ndarray
+    rotations: np.ndarray = field(repr=False)
+
+
+def _quaternion(rotation_mode, values):
+    """mathutils.Quaternion of raw rotation channel values, as Blender turns them into a matrix."""
+    if rotation_mode == "QUATERNION":
+        q = mathutils.Quaternion(values)
+        return q.normalized() if q.magnitude > 1e-12 else mathutils.Quaternion()
+    if rotation_mode == "AXIS_ANGLE":
+        axis = mathutils.Vector(values[1:])
+        if axis.length < 1e-12:
+            return mathutils.Quaternion()
+        return mathutils.Quaternion(axis.normalized(), values[0])
+    return mathutils.Euler(values, rotation_mode).to_quaternion()
+
+
+def _evaluate(channels, pose_bone, prop, frames):
+    """Channel values (K, n) of ``prop`` at ``frames``: F-curves where keyed, else the current value."""
+    current = np.array(getattr(pose_bone, prop), dtype=np.float64)
+    out = np.tile(current, (len(frames), 1))
+    for index, fcurve in channels.get(prop, {}).items():
+        if index < out.shape[1]:
+            out[:, index] = [fcurve.evaluate(f) for f in frames]
+    return out
+
+
+def read_bone_keys(armature_object, action, bone_names=None, slot=None):
+    """``{name: BoneKeys}`` for the bones of ``bone_names`` (default all) with keyed transform channels.
+
+    Bones without keyed location/rotation/scale channels are left out (compare the names to
+    find them). Raises ActionError when ``armature_object`` is not an armature.
+    """
+    if armature_object is None or armature_object.type != "ARMATURE":
+        name = "<none>" if armature_object is None else armature_object.name
+        raise ActionError(f"{name}: not an armature; select an armature object")
+    slot = action_slot(armature_object, action) if slot is None else slot
+    channels = bone_channels(action_fcurves(action, slot))
+    pose = armature_object.pose.bones
+    names = [pb.name for pb in pose] if bone_names is None else list(bone_names)
+    out = {}
+    for name in names:
+        pose_bone = pose.get(name)
+        if pose_bone is None:
+            raise ActionError(f"{armature_object.name}: has no bone named {name!r}")
+        bone_channels_ = channels.get(name, {})
+        frames = _key_frames(bone_channels_, pose_bone)
+        if not len(frames):
+            continue
+        mode = pose_bone.rotation_mode
+        location = _evaluate(bone_channels_, pose_bone, "location", frames)
+        rotations = _evaluate(bone_channels_, pose_bone, rotation_property(mode), frames)
+        scales = _evaluate(bone_channels_, pose_bone, "scale", frames)
+        quats = np.array([tuple(_quaternion(mode, r)) for r in rotations])
+        out[name] = BoneKeys(name, mode, frames, motor.from_quat_translation(quats, location), scales, rotations)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# interpolation
+# --------------------------------------------------------------------------------------------
+def interpolate_bones(bone_keys, frames, mode="linear"):
+    """``{name: (motors (F, 8), scales (F, 3))}`` at ``frames`` (F,) for ``{name: BoneKeys}``.
+
+    Bones that share their key frames are interpolated together (one vectorised call).
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    groups = {}
+    for keys in bone_keys.values():
+        groups.setdefault(tuple(keys.frames), []).append(keys)
+    out = {}
+    for key_frames, members in groups.items():
+        motors = interpolation.interpolate_motors(
+            np.stack([k.motors for k in members]), np.array(key_frames), frames, mode=mode
+        )
+        scales = interpolation.interpolate_scales(
+            np.stack([k.scales for k in members]), np.array(key_frames), frames, mode=mode
+        )
+        for i, keys in enumerate(members):
+            out[keys.name] = (motors[i], scales[i])
+    return out
+
+
+def pose_at_factor(keys, frame, factor):
+    """Motor (8,) and scale (3,) at ``factor`` in [0, 1] between the two keys of ``keys`` around ``frame``.
+
+    The segment is the one that starts at the last key ≤ ``frame`` (at the last key: the one
+    ending there). Returns ``(motor, scale, (frame_a, frame_b))``; raises ActionError when the
+    bone has fewer than two keys or ``frame`` is outside its keys.
+    """
+    frames = keys.frames
+    if len(frames) < 2:
+        raise ActionError(
+            f"{keys.name}: has only one key (frame {frames[0]:g}); key a second pose to interpolate between"
+        )
+    if frame < frames[0] or frame > frames[-1]:
+        raise ActionError(
+            f"{keys.name}: frame {frame:g} is outside its keys ({frames[0]:g} to {frames[-1]:g}); "
+            "move to a frame between two keys"
+        )
+    k = min(int(np.searchsorted(frames, frame, side="right")) - 1, len(frames) - 2)
+    pair = frames[k : k + 2]
+    time = pair[0] + float(factor) * (pair[1] - pair[0])
+    m = interpolation.interpolate_motors(keys.motors[None, k : k + 2], pair, [time])[0, 0]
+    s = interpolation.interpolate_scales(keys.scales[None, k : k + 2], pair, [time])[0, 0]
+    return m, s, (float(pair[0]), float(pair[1]))
+
+
+# --------------------------------------------------------------------------------------------
+# converting motors back to channels
+# --------------------------------------------------------------------------------------------
+def _continuous_quaternions(quats, first_sign_reference):
+    """Quaternions (F, 4) with signs flipped to be continuous, starting on the side of the reference."""
+    quats = np.array(quats, dtype=np.float64)
+    dots = np.einsum("fi,fi->f", quats[1:], quats[:-1])
+    sign = np.concatenate([[1.0], np.cumprod(np.where(dots < 0.0, -1.0, 1.0))])
+    if np.dot(quats[0], first_sign_reference) < 0.0:
+        sign = -sign
+    return quats * sign[:, None]
+
+
+def rotation_channels(rotation_mode, quats, seed):
+    """Channel values (F, 3 or 4) of ``rotation_mode`` for continuous-sign quaternions (F, 4).
+
+    ``seed`` is the raw rotation value the first frame should stay close to (Euler: passed as
+    ``compat`` to ``to_euler``; axis-angle: the axis kept through the identity).
+    Axis-angle is written with a unit axis and an angle in [0, 2π].
+    """
+    if rotation_mode == "QUATERNION":
+        return np.array(quats)
+    if rotation_mode == "AXIS_ANGLE":
+        vec = quats[:, 1:]
+        length = np.linalg.norm(vec, axis=1)
+        angle = 2.0 * np.arctan2(length, quats[:, 0])
+        out = np.empty((len(quats), 4))
+        axis = np.array(seed[1:], dtype=np.float64)
+        axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-12 else np.array([0.0, 1.0, 0.0])
+        for f in range(len(quats)):
+            if length[f] > 1e-9:
+                axis = vec[f] / length[f]
+            out[f, 0] = angle[f]
+            out[f, 1:] = axis
+        return out
+    out = np.empty((len(quats), 3))
+    previous = mathutils.Euler(seed, rotation_mode)
+    for f, q in enumerate(quats):
+        previous = mathutils.Quaternion(q).to_euler(rotation_mode, previous)
+        out[f] = previous
+    return out
+
+
+def _channels_from_motors(keys, motors, scales):
+    """``{property: (F, n) values}`` for one bone in its rotation mode."""
+    quats, location = motor.to_quat_translation(motors)
+    first_key = np.array(tuple(_quaternion(keys.rotation_mode, keys.rotations[0])))
+    quats = _continuous_quaternions(quats, first_key)
+    rotation = rotation_channels(keys.rotation_mode, quats, keys.rotations[0])
+    return {"location": location, rotation_property(keys.rotation_mode): rotation, "scale": scales}
+
+
+def set_pose_channels(pose_bone, m, scale):
+    """Pose ``pose_bone`` (its basis channels, in its own rotation mode) to motor (8,) and scale (3,).
+
+    The rotation stays continuous with the bone's current value (Euler compat, quaternion sign).
+    """
+    q, t = motor.to_quat_translation(np.asarray(m, dtype=np.float64))
+    mode = pose_bone.rotation_mode
+    current = np.array(getattr(pose_bone, rotation_property(mode)), dtype=np.float64)
+    reference = np.array(tuple(_quaternion(mode, current)))
+    q = _continuous_quaternions(q[None], reference)
+    rotation = rotation_channels(mode, q, current)[0]
+    pose_bone.location = t
+    setattr(pose_bone, rotation_property(mode), rotation)
+    pose_bone.scale = scale
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+# --------------------------------------------------------------------------------------------
+class _Progress:
+    """Progress in [0, 1]: a callback if given, else the window manager's cursor progress."""
+
+    def __init__(self, callback=None):
+        self.callback = callback
+        self.wm = None
+        if callback is None:
+            wm = getattr(bpy.context, "window_manager", None)
+            if wm is not None and len(wm.windows) and not bpy.app.background:
+                self.wm = wm
+
+    def __enter__(self):
+        if self.wm is not None:
+            self.wm.progress_begin(0, 1000)
+        return self
+
+    def __call__(self, fraction):
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        if self.callback is not None:
+            self.callback(fraction)
+        elif self.wm is not None:
+            self.wm.progress_update(int(1000 * fraction))
+
+    def __exit__(self, *exc):
+        if self.wm is not None:
+            self.wm.progress_end()
+        return False
+
+
+def _new_fcurve(fcurves, data_path, index, group):
+    try:
+        return fcurves.new(data_path, index=index, group_name=group)  # channelbag (4.4+)
+    except TypeError:
+        return fcurves.new(data_path, index=index, action_group=group)  # Action.fcurves (4.2, 4.3)
+
+
+def _write_fcurve(fcurves, data_path, index, group, frames, values):
+    fcurve = _new_fcurve(fcurves, data_path, index, group)
+    points = fcurve.keyframe_points
+    points.add(len(frames))
+    points.foreach_set("co", np.column_stack([frames, values]).astype(np.float32).ravel())
+    linear = points[0].bl_rna.properties["interpolation"].enum_items["LINEAR"].value
+    points.foreach_set("interpolation", [linear] * len(frames))
+    fcurve.update()
+    return fcurve
+
+
+def _target_fcurves(new_action, armature_object, source_slot):
+    """The F-curve collection of ``new_action`` for the armature, and the slot (None before 4.4)."""
+    if getattr(new_action, "layers", None) is None:
+        return new_action.fcurves, None
+    slot = None
+    if source_slot is not None:
+        slot = next((s for s in new_action.slots if s.identifier == source_slot.identifier), None)
+    if slot is None:
+        slot = new_action.slots.new(id_type="OBJECT", name=armature_object.name)
+    return _channelbag(new_action, slot, ensure=True).fcurves, slot
+
+
+def write_baked_action(armature_object, source_action, bone_keys, frames, baked, name=None, slot=None,
+                       progress=None):
+    """A copy of ``source_action`` whose baked bones' transform F-curves hold ``baked``.
+
+    ``baked`` is ``{name: (motors (F, 8), scales (F, 3))}`` at ``frames`` (F,) for the bones of
+    ``bone_keys``. Each bone gets location, scale and the rotation channels of its own
+    rotation mode, keyed at every frame with linear interpolation; its old location, scale
+    and current-mode rotation F-curves are removed from the copy. Other F-curves are kept.
+    ``progress(fraction)`` is called per bone.
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    source_slot = action_slot(armature_object, source_action) if slot is None else slot
+    new_action = source_action.copy()
+    new_action.name = name or (source_action.name + "_sclerp")
+    fcurves, _ = _target_fcurves(new_action, armature_object, source_slot)
+    for n, (bone_name, (motors, scales)) in enumerate(baked.items()):
+        keys = bone_keys[bone_name]
+        channels = _channels_from_motors(keys, motors, scales)
+        props = set(channels)
+        old = [fc for fc in fcurves if fc.data_path in {_bone_path(bone_name, p) for p in props}]
+        group = None
+        for fcurve in old:
+            if fcurve.group is not None:
+                group = fcurve.group.name
+            fcurves.remove(fcurve)
+        group = group or bone_name
+        for prop, values in channels.items():
+            for index in range(values.shape[1]):
+                _write_fcurve(fcurves, _bone_path(bone_name, prop), index, group, frames, values[:, index])
+        if progress is not None:
+            progress((n + 1) / max(len(baked), 1))
+    return new_action
+
+
+def assign_action(armature_object, action):
+    """Make ``action`` the armature's active action (with its slot for the object in 4.4+)."""
+    adt = armature_object.animation_data or armature_object.animation_data_create()
+    previous_slot = getattr(adt, "action_slot", None)
+    identifier = previous_slot.identifier if previous_slot is not None else "OB" + armature_object.name
+    adt.action = action
+    if getattr(action, "slots", None) is not None:
+        slot = next((s for s in action.slots if s.identifier == identifier), None)
+        if slot is None:
+            slot = action_slot(armature_object, action)
+        if slot is not None:
+            adt.action_slot = slot
+
+
+def bake_frames(frame_start, frame_end, frame_step=1):
+    """Frames from start to end by step, always including the end frame."""
+    if frame_step <= 0:
+        raise ActionError(f"frame step must be positive, got {frame_step}")
+    if frame_end < frame_start:
+        raise ActionError(f"frame range {frame_start:g} to {frame_end:g} is empty; the end must not be before the start")
+    frames = np.arange(frame_start, frame_end + 1e-9, frame_step, dtype=np.float64)
+    if frames[-1] < frame_end - 1e-9:
+        frames = np.append(frames, frame_end)
+    return frames
+
+
+def bake_action(armature_object, action, frames, mode="linear", bone_names=None, name=None, assign=False,
+                progress=None):
+    """Bake the screw interpolation of ``action``'s keys into a new action; the original is untouched.
+
+    ``frames`` (F,) the frames to key; ``mode`` ``"linear"`` or ``"smooth"``; ``bone_names``
+    the bones to bake (default all bones with keyed transform channels); ``assign`` makes the
+    new action the armature's active one; ``progress(fraction)`` is called as the bake goes on
+    (default: the window manager's progress cursor when Blender has a window).
+    Raises ActionError for no keyed bones, a named bone without keys, or a bone with one key.
+    """
+    if action is None:
+        raise ActionError(f"{armature_object.name}: has no action; key the bones' poses first")
+    if mode not in interpolation.MODES:
+        raise ActionError(f"mode must be one of {interpolation.MODES}, got {mode!r}")
+    frames = np.asarray(frames, dtype=np.float64).ravel()
+    if frames.size == 0:
+        raise ActionError(f"{armature_object.name}: no frames to bake")
+    slot = action_slot(armature_object, action)
+    bone_keys = read_bone_keys(armature_object, action, bone_names, slot=slot)
+    if bone_names is not None:
+        missing = [n for n in bone_names if n not in bone_keys]
+        if missing:
+            raise ActionError(
+                f"{armature_object.name}: bone(s) {', '.join(missing)} have no keyed location, rotation or scale "
+                f"in action {action.name!r}; key them or leave them out"
+            )
+    if not bone_keys:
+        raise ActionError(f"{armature_object.name}: action {action.name!r} has no keyed bone transforms")
+    single = [k.name for k in bone_keys.values() if len(k.frames) < 2]
+    if single:
+        raise ActionError(
+            f"{armature_object.name}: bone(s) {', '.join(single)} have only one key; "
+            "key a second pose to interpolate between"
+        )
+    with _Progress(progress) as report:
+        report(0.0)
+        baked = interpolate_bones(bone_keys, frames, mode=mode)
+        report(0.1)
+        new_action = write_baked_action(
+            armature_object, action, bone_keys, frames, baked, name=name, slot=slot,
+            progress=lambda f: report(0.1 + 0.9 * f),
+        )
+    if assign:
+        assign_action(armature_object, new_action)
+    return new_action
+
+
+def fcurve_points(action, slot=None):
+    """``{(slot identifier, data_path, index): (co (P, 2), handle_left (P, 2), handle_right (P, 2), interpolation)}``.
+
+    A snapshot of every F-curve point of ``action`` (for ``slot``; all slots when None), used
+    to prove that an action was not modified.
+    """
+    if getattr(action, "layers", None) is not None:
+        bags = [bag for layer in action.layers for strip in layer.strips for bag in strip.channelbags
+                if slot is None or bag.slot == slot]
+        collections = [(bag.slot.identifier, bag.fcurves) for bag in bags]
+    else:
+        collections = [("", action.fcurves)]
+    out = {}
+    for identifier, fcurves in collections:
+        for fc in fcurves:
+            n = len(fc.keyframe_points)
+            arrays = []
+            for attr in ("co", "handle_left", "handle_right"):
+                buf = np.empty(2 * n, dtype=np.float32)
+                fc.keyframe_points.foreach_get(attr, buf)
+                arrays.append(buf.reshape(n, 2))
+            out[(identifier, fc.data_path, fc.array_index)] = (*arrays, tuple(p.interpolation for p in fc.keyframe_points))
+    return out
