@@ -1,12 +1,25 @@
-"""Operator: bake the DQS result over a frame range to a .pc2 point cache or to shape keys."""
-from bpy.props import EnumProperty
+"""Operator: bake the skinned mesh over a frame range to a .pc2 point cache or to shape keys.
+
+From the UI it runs modally: a timer bakes a few frames per tick (about 50 ms of work), the
+window's progress bar follows, and Esc (or right-click) cancels, leaving nothing behind.
+From a script, or headless, ``execute`` bakes everything at once. The work is done by
+``dqskin.blender.bake.Baker``; this operator checks the input and reports.
+"""
+import time
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy.types import Operator
 
 from . import properties
+from .preferences import get_preferences
+
+_TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
 
 
 class DQSKIN_OT_bake(Operator):
-    """Bake this mesh skinned by dual quaternions over a frame range, so that it plays without dqskin"""
+    """Bake this mesh skinned by dqskin (dual quaternion by default) over a frame range to a
+    .pc2 point cache or to shape keys, so that it plays in any engine without the add-on"""
 
     bl_idname = "dqskin.bake"
     bl_label = "Bake DQ Skinning"
@@ -14,23 +27,138 @@ class DQSKIN_OT_bake(Operator):
 
     target: EnumProperty(
         name="Target",
+        description="Where the baked vertex positions go",
         items=(
-            ('PC2', "Point Cache", "A .pc2 file read back by a Mesh Cache modifier"),
-            ('SHAPE_KEYS', "Shape Keys", "One shape key a frame on a copy of the mesh"),
+            ('PC2', "Point Cache", "A .pc2 file, played by Blender's Mesh Cache modifier"),
+            ('SHAPE_KEYS', "Shape Keys", "A copy of the mesh with one keyed shape key a frame"),
         ),
         default='PC2',
+    )
+    frame_start: IntProperty(name="Start", description="First frame to bake (-1: the scene's start)",
+                             default=-1)
+    frame_end: IntProperty(name="End", description="Last frame to bake (-1: the scene's end)",
+                           default=-1)
+    filepath: StringProperty(
+        name="File Path",
+        description="The .pc2 file to write (empty: the cache folder of the add-on preferences)",
+        subtype='FILE_PATH',
+        default="",
+    )
+    add_copy: BoolProperty(
+        name="Add Cached Copy",
+        description="Also add a copy of the mesh whose Mesh Cache modifier plays the .pc2 file",
+        default=True,
     )
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT'
+        return context.mode == 'OBJECT' and context.scene is not None
 
-    def execute(self, context):
+    # -- shared set-up -------------------------------------------------------------------------
+    def _make_baker(self, context):
+        from ..blender.bake import Baker, default_cache_path
+
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
+            return None, None
+        scene = context.scene
+        start = scene.frame_start if self.frame_start < 0 else self.frame_start
+        end = scene.frame_end if self.frame_end < 0 else self.frame_end
+        filepath = self.filepath
+        if self.target == 'PC2' and not filepath:
+            filepath, temporary = default_cache_path(mesh_object, get_preferences(context).cache_folder)
+            if temporary:
+                self.report({'WARNING'}, f"{mesh_object.name}: the .blend is not saved, so the cache "
+                                         f"goes to a temporary folder: {filepath}")
+        try:
+            baker = Baker(scene, mesh_object, start, end, target=self.target, filepath=filepath,
+                          add_copy=self.add_copy)
+        except ValueError as exc:  # SkinningError
+            self.report({'ERROR'}, str(exc))
+            return mesh_object, None
+        return mesh_object, baker
+
+    def _finished(self, context, mesh_object, baker):
+        copy = baker.finish()
+        where = baker.filepath if self.target == 'PC2' else "shape keys"
+        made = f", played by '{copy.name}'" if copy is not None else ""
+        self.report({'INFO'}, f"{mesh_object.name}: baked frames {baker.frame_start}-{baker.frame_end} "
+                              f"to {where}{made}")
+        return {'FINISHED'}
+
+    # -- scripts and headless ---------------------------------------------------------------
+    def execute(self, context):
+        mesh_object, baker = self._make_baker(context)
+        if baker is None:
             return {'CANCELLED'}
-        self.report({'ERROR'}, f"{mesh_object.name}: bake not wired yet")
-        return {'CANCELLED'}
+        wm = context.window_manager
+        wm.progress_begin(0, baker.total)
+        try:
+            while baker.step():
+                wm.progress_update(baker.done)
+            return self._finished(context, mesh_object, baker)
+        except ValueError as exc:
+            baker.cancel()
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        finally:
+            wm.progress_end()
+
+    # -- interactive ---------------------------------------------------------------------------
+    def invoke(self, context, event):
+        if context.window is None:
+            return self.execute(context)
+        self._mesh_object_name = None
+        mesh_object, baker = self._make_baker(context)
+        if baker is None:
+            return {'CANCELLED'}
+        self._baker = baker
+        self._mesh_object_name = mesh_object.name_full
+        wm = context.window_manager
+        wm.progress_begin(0, baker.total)
+        self._timer = wm.event_timer_add(0.001, window=context.window)
+        wm.modal_handler_add(self)
+        context.workspace.status_text_set("Baking DQ Skinning: Esc to cancel")
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
+            self._baker.cancel()
+            self._end(context)
+            self.report({'WARNING'}, f"{self._baker.mesh_name}: bake cancelled, nothing was kept")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'RUNNING_MODAL'}
+        baker = self._baker
+        deadline = time.perf_counter() + _TICK_SECONDS
+        try:
+            more = True
+            while more and time.perf_counter() < deadline:
+                more = baker.step()
+        except ValueError as exc:
+            baker.cancel()
+            self._end(context)
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        context.window_manager.progress_update(baker.done)
+        if more:
+            return {'RUNNING_MODAL'}
+        self._end(context)
+        return self._finished(context, bpy.data.objects[self._mesh_object_name], baker)
+
+    def cancel(self, context):
+        # Blender ends the operator (window closed, file loaded): leave nothing half-made.
+        self._baker.cancel()
+        self._end(context)
+
+    def _end(self, context):
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
 
 
 classes = (

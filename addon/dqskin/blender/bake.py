@@ -1,0 +1,264 @@
+"""Bake dqskin's skinning over a frame range, so any engine and machine plays it without dqskin.
+
+Two targets:
+
+- ``'PC2'``: a ``.pc2`` point cache (:mod:`dqskin.core.pc2`) that Blender's own Mesh Cache
+  modifier reads back. Optionally a copy of the mesh is added, its Armature modifier replaced
+  by a Mesh Cache modifier on that file.
+- ``'SHAPE_KEYS'``: a copy of the mesh with one shape key a frame, each keyed to 1 on its
+  frame and 0 on the neighbouring frames.
+
+A :class:`Baker` does one frame per :meth:`Baker.step`, so the modal operator can show
+progress and cancel between frames; :meth:`Baker.cancel` removes everything it made (the
+partial file, the copy) and puts the scene's frame back. :func:`bake` runs it to the end.
+"""
+import os
+
+import bpy
+
+from ..core import pc2
+
+TARGETS = ("PC2", "SHAPE_KEYS")
+_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
+
+
+def _error(message):
+    from .skinning import SkinningError
+
+    return SkinningError(message)
+
+
+def _method_of(mesh_object):
+    settings = getattr(mesh_object, "dqskin", None)
+    return _BRIDGE_METHOD[settings.method] if settings is not None else "dqs"
+
+
+def _blend_group_of(mesh_object):
+    settings = getattr(mesh_object, "dqskin", None)
+    return (settings.blend_group or None) if settings is not None else None
+
+
+def default_cache_path(mesh_object, folder):
+    """``<folder>/<blend file stem>_<object name>.pc2`` (absolute); folder may start with //.
+
+    An unsaved file has no folder for ``//``: the cache then goes to Blender's temporary
+    folder, and the second return value says so.
+    """
+    stem = bpy.path.display_name_from_filepath(bpy.data.filepath) or "untitled"
+    name = bpy.path.clean_name(f"{stem}_{mesh_object.name}") + ".pc2"
+    folder = folder or "//"
+    temporary = folder.startswith("//") and not bpy.data.filepath
+    if temporary:
+        folder = os.path.join(bpy.app.tempdir or os.path.realpath("/tmp"), "dqskin_cache")
+    return os.path.join(bpy.path.abspath(folder), name), temporary
+
+
+def _copy_object(mesh_object, suffix):
+    """A linked-in-place copy of ``mesh_object`` with its own mesh and no Armature modifier.
+
+    Returns (copy, index the first Armature modifier had).
+    """
+    copy = mesh_object.copy()
+    copy.data = mesh_object.data.copy()
+    copy.name = f"{mesh_object.name} {suffix}"
+    copy.data.name = copy.name
+    if getattr(copy, "dqskin", None) is not None:
+        copy.dqskin.preview = False
+        copy.dqskin.saved_state = ""
+        copy.dqskin.preview_object = None
+        copy.dqskin.comparison.active = False
+    for key in ("dqskin_source",):
+        if key in copy:
+            del copy[key]
+    index = None
+    for i, m in enumerate(list(copy.modifiers)):
+        if m.type == 'ARMATURE':
+            if index is None:
+                index = i
+            copy.modifiers.remove(m)
+    collections = mesh_object.users_collection or (bpy.context.scene.collection,)
+    for collection in collections:
+        collection.objects.link(copy)
+    copy.hide_viewport = False
+    copy.hide_render = mesh_object.hide_render
+    return copy, index or 0
+
+
+def _move_modifier(obj, modifier, index):
+    current = list(obj.modifiers).index(modifier)
+    if current == index:
+        return
+    if hasattr(obj.modifiers, "move"):  # Blender 4.0+
+        obj.modifiers.move(current, index)
+        return
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        bpy.ops.object.modifier_move_to_index(modifier=modifier.name, index=index)
+
+
+class Baker:
+    """Bake ``mesh_object`` over frames ``frame_start``..``frame_end`` (inclusive).
+
+    target : ``'PC2'`` or ``'SHAPE_KEYS'``
+    filepath : the .pc2 file (PC2 only; absolute, or relative to the .blend with //)
+    add_copy : PC2 only: also add a copy of the mesh that plays the cache (Mesh Cache modifier)
+    method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"`` or ``"blend"``
+
+    Raises SkinningError (a ValueError) for a bad frame range, path or mesh, before anything
+    is written. After the last :meth:`step`, :meth:`finish` returns the copy (or None).
+    """
+
+    def __init__(self, scene, mesh_object, frame_start, frame_end, target="PC2", filepath="",
+                 add_copy=True, method=None):
+        from .skinning import Skinner
+
+        if target not in TARGETS:
+            raise ValueError(f"bake target must be one of {TARGETS}, not {target!r}")
+        name = mesh_object.name
+        if mesh_object.type != 'MESH':
+            raise _error(f"{name}: not a mesh object; select the skinned mesh")
+        if frame_end < frame_start:
+            raise _error(
+                f"{name}: bad frame range {frame_start}-{frame_end}: the end frame is before "
+                "the start frame; set End to at least Start"
+            )
+        if len(mesh_object.data.vertices) == 0:
+            raise _error(f"{name}: the mesh has no vertices to bake")
+        self.scene = scene
+        self.mesh_name = mesh_object.name_full
+        self.frame_start, self.frame_end = int(frame_start), int(frame_end)
+        self.target = target
+        self.add_copy = add_copy
+        self.method = method or _method_of(mesh_object)
+        self.skinner = Skinner(mesh_object, self.method, blend_group=_blend_group_of(mesh_object))
+        self.frame = self.frame_start
+        self._saved_frame = (scene.frame_current, scene.frame_subframe)
+        self.copy = None
+        self.writer = None
+        self.filepath = ""
+        self._modifier_index = 0
+
+        # Skin the first frame now: bad data fails here, before any file or object exists.
+        scene.frame_set(self.frame_start)
+        try:
+            self._first = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
+        except ValueError:
+            self._restore_frame()
+            raise
+
+        if target == "PC2":
+            if not filepath:
+                raise _error(f"{name}: no file path for the point cache; give one")
+            self.filepath = bpy.path.abspath(filepath)
+            if not self.filepath.lower().endswith(".pc2"):
+                self.filepath += ".pc2"
+            folder = os.path.dirname(self.filepath)
+            try:
+                os.makedirs(folder, exist_ok=True)
+                self.writer = pc2.Writer(self.filepath, len(self._first), start=self.frame_start)
+            except OSError as exc:
+                self._restore_frame()
+                raise _error(f"{name}: cannot write the point cache '{self.filepath}': {exc.strerror}; "
+                             "choose another folder") from exc
+        else:
+            self.copy, _ = _copy_object(mesh_object, "DQS shape keys")
+            self.copy.shape_key_add(name="Basis", from_mix=False)
+
+    @property
+    def total(self):
+        return self.frame_end - self.frame_start + 1
+
+    @property
+    def done(self):
+        return self.frame - self.frame_start
+
+    def step(self):
+        """Bake the next frame. Returns True while frames remain."""
+        if self.frame > self.frame_end:
+            return False
+        if self._first is not None:
+            positions, self._first = self._first, None
+        else:
+            self.scene.frame_set(self.frame)
+            positions = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
+        if self.writer is not None:
+            self.writer.add(positions)
+        else:
+            self._add_shape_key(self.frame, positions)
+        self.frame += 1
+        return self.frame <= self.frame_end
+
+    def _add_shape_key(self, frame, positions):
+        key_block = self.copy.shape_key_add(name=f"frame {frame:04d}", from_mix=False)
+        key_block.data.foreach_set("co", positions.ravel())
+        edit = bpy.context.preferences.edit
+        interpolation = edit.keyframe_new_interpolation_type
+        edit.keyframe_new_interpolation_type = 'LINEAR'  # exact frames, linear in between
+        try:
+            for f, value in ((frame - 1, 0.0), (frame, 1.0), (frame + 1, 0.0)):
+                key_block.value = value
+                key_block.keyframe_insert("value", frame=f)
+        finally:
+            edit.keyframe_new_interpolation_type = interpolation
+
+    def finish(self):
+        """Close the file, add the playing copy; returns the copy (or None)."""
+        while self.step():
+            pass
+        self._restore_frame()
+        mesh_object = bpy.data.objects[self.mesh_name]
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+            if self.add_copy:
+                self.copy, index = _copy_object(mesh_object, "DQS cache")
+                modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
+                modifier.cache_format = 'PC2'
+                modifier.filepath = bpy.path.relpath(self.filepath) if bpy.data.filepath else self.filepath
+                modifier.frame_start = self.frame_start
+                modifier.frame_scale = 1.0
+                modifier.play_mode = 'SCENE'
+                modifier.time_mode = 'FRAME'
+                modifier.deform_mode = 'OVERWRITE'
+                modifier.interpolation = 'LINEAR'
+                modifier.forward_axis = 'POS_Y'
+                modifier.up_axis = 'POS_Z'
+                modifier.flip_axis = (False, False, False)
+                _move_modifier(self.copy, modifier, index)
+        elif self.copy is not None:
+            self.copy.data.shape_keys.use_relative = True
+        copy, self.copy = self.copy, None
+        return copy
+
+    def cancel(self):
+        """Stop: delete the partial file and the copy, restore the scene's frame."""
+        if self.writer is not None:
+            self.writer.discard()
+            self.writer = None
+        if self.copy is not None:
+            mesh = self.copy.data
+            key = mesh.shape_keys
+            action = key.animation_data.action if key and key.animation_data else None
+            bpy.data.objects.remove(self.copy)
+            if mesh.users == 0:
+                bpy.data.meshes.remove(mesh)
+            if action is not None and action.users == 0:
+                bpy.data.actions.remove(action)
+            self.copy = None
+        self._restore_frame()
+
+    def _restore_frame(self):
+        frame, subframe = self._saved_frame
+        if (self.scene.frame_current, self.scene.frame_subframe) != (frame, subframe):
+            self.scene.frame_set(frame, subframe=subframe)
+
+
+def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", add_copy=True,
+         method=None):
+    """Run a :class:`Baker` to the end; returns (copy or None, filepath or "")."""
+    baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method)
+    try:
+        copy = baker.finish()
+    except BaseException:
+        baker.cancel()
+        raise
+    return copy, baker.filepath

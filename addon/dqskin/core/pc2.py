@@ -1,0 +1,128 @@
+"""The ``.pc2`` point-cache format (numpy only): what Blender's Mesh Cache modifier reads.
+
+Layout, little-endian, no padding::
+
+    char[12]  signature   b"POINTCACHE2\\0"
+    int32     version     1
+    int32     points      N, vertices per sample
+    float32   start       first frame of the cache
+    float32   sampling    frames between two samples
+    int32     samples     S
+    float32   data[S][N][3]
+
+A :class:`Writer` appends one sample (frame) at a time, so a bake never holds the whole
+animation in memory, and fixes the sample count in the header when it is closed.
+"""
+import os
+
+import numpy as np
+
+SIGNATURE = b"POINTCACHE2\0"
+VERSION = 1
+HEADER = np.dtype(
+    [
+        ("signature", "S12"),
+        ("version", "<i4"),
+        ("points", "<i4"),
+        ("start", "<f4"),
+        ("sampling", "<f4"),
+        ("samples", "<i4"),
+    ]
+)
+assert HEADER.itemsize == 32
+
+
+def _check_points(points, count):
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"pc2: a sample must be (N, 3) points, got shape {points.shape}")
+    if count is not None and points.shape[0] != count:
+        raise ValueError(f"pc2: a sample has {points.shape[0]} points, the cache has {count}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("pc2: a sample holds NaN or infinite coordinates")
+    return np.ascontiguousarray(points, dtype="<f4")
+
+
+class Writer:
+    """Write a ``.pc2`` file one sample at a time.
+
+    ``Writer(path, point_count, start=1.0, sampling=1.0)``; ``add(points (N, 3))`` per frame;
+    ``close()`` writes the final sample count. Use it as a context manager. ``discard()``
+    closes and deletes the file (a cancelled bake leaves nothing behind).
+    """
+
+    def __init__(self, path, point_count, start=1.0, sampling=1.0):
+        if int(point_count) <= 0:
+            raise ValueError(f"pc2: point count must be positive, got {point_count}")
+        if not (np.isfinite(start) and np.isfinite(sampling) and sampling > 0):
+            raise ValueError(f"pc2: bad start {start} or sampling {sampling}")
+        self.path = os.fspath(path)
+        self.point_count = int(point_count)
+        self.start = float(start)
+        self.sampling = float(sampling)
+        self.samples = 0
+        self._file = open(self.path, "wb")
+        self._file.write(self._header().tobytes())
+
+    def _header(self):
+        return np.array(
+            [(SIGNATURE, VERSION, self.point_count, self.start, self.sampling, self.samples)],
+            dtype=HEADER,
+        )
+
+    def add(self, points):
+        """Append one sample: (N, 3) positions in the mesh object's local space."""
+        self._file.write(_check_points(points, self.point_count).tobytes())
+        self.samples += 1
+
+    def close(self):
+        if self._file is None:
+            return
+        self._file.seek(0)
+        self._file.write(self._header().tobytes())
+        self._file.close()
+        self._file = None
+
+    def discard(self):
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if os.path.exists(self.path):
+            os.remove(self.path)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
+        return False
+
+
+def write(path, samples, start=1.0, sampling=1.0):
+    """Write ``samples`` (S, N, 3) to ``path`` in one go."""
+    samples = np.asarray(samples)
+    if samples.ndim != 3 or samples.shape[0] == 0:
+        raise ValueError(f"pc2: samples must be (S, N, 3) with S >= 1, got shape {samples.shape}")
+    with Writer(path, samples.shape[1], start=start, sampling=sampling) as writer:
+        for points in samples:
+            writer.add(points)
+
+
+def read(path):
+    """Read a ``.pc2`` file: ``(samples (S, N, 3) float32, start, sampling)``."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    if len(raw) < HEADER.itemsize:
+        raise ValueError(f"{path}: too short for a .pc2 header")
+    header = np.frombuffer(raw, dtype=HEADER, count=1)[0]
+    if header["signature"] != SIGNATURE.rstrip(b"\0") or header["version"] != VERSION:
+        raise ValueError(f"{path}: not a version-1 .pc2 point cache")
+    points, samples = int(header["points"]), int(header["samples"])
+    expected = HEADER.itemsize + samples * points * 12
+    if len(raw) != expected:
+        raise ValueError(f"{path}: {len(raw)} bytes, the header promises {expected}")
+    data = np.frombuffer(raw, dtype="<f4", offset=HEADER.itemsize).reshape(samples, points, 3)
+    return data.astype(np.float32), float(header["start"]), float(header["sampling"])

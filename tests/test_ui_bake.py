@@ -1,0 +1,113 @@
+"""dqskin.bake: .pc2 point cache read back by Blender's Mesh Cache modifier, shape keys, errors, cancel."""
+import numpy as np
+import pytest
+
+from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+
+
+def _evaluated_positions(bpy, obj):
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        evaluated.to_mesh_clear()
+    return co.reshape(-1, 3)
+
+
+@pytest.fixture
+def rig(addon):
+    bpy = addon
+    result = candy_wrapper(bpy)
+    activate(bpy, result["mesh"])
+    result["mesh"].dqskin.method = 'DQS'
+    return result
+
+
+def test_bake_pc2_is_played_by_mesh_cache_modifier_like_dqs(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+    from dqskin.core import pc2
+
+    mesh = rig["mesh"]
+    path = tmp_path / "candy.pc2"
+    result = bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37, filepath=str(path))
+    assert result == {'FINISHED'}
+    samples, start, sampling = pc2.read(path)
+    assert samples.shape == (37, len(mesh.data.vertices), 3) and (start, sampling) == (1.0, 1.0)
+    copy = bpy.data.objects[f"{mesh.name} DQS cache"]
+    assert [m.type for m in copy.modifiers] == ['MESH_CACHE']
+    assert not any(m.type == 'ARMATURE' for m in copy.modifiers)
+    for frame in (1, 19, 28, 37):
+        bpy.context.scene.frame_set(frame)
+        expected = skin(mesh, "dqs")
+        np.testing.assert_allclose(samples[frame - 1], expected, atol=1e-6)
+        np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)
+    # Not trivially equal: the twist moved the far end.
+    assert np.abs(samples[-1] - samples[0]).max() > 0.5
+    assert bpy.context.scene.frame_current == 37
+
+
+def test_bake_restores_the_current_frame(addon, rig, tmp_path):
+    bpy = addon
+    bpy.context.scene.frame_set(7)
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=4, filepath=str(tmp_path / "a.pc2"))
+    assert bpy.context.scene.frame_current == 7
+
+
+def test_bake_shape_keys_play_dqs(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    assert bpy.ops.dqskin.bake(target='SHAPE_KEYS', frame_start=17, frame_end=21) == {'FINISHED'}
+    copy = bpy.data.objects[f"{mesh.name} DQS shape keys"]
+    keys = copy.data.shape_keys.key_blocks
+    assert [k.name for k in keys] == ["Basis"] + [f"frame {f:04d}" for f in range(17, 22)]
+    for frame in (17, 19, 21):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_evaluated_positions(bpy, copy), skin(mesh, "dqs"), atol=1e-5)
+
+
+def test_bake_bad_frame_range_is_reported(addon, rig, tmp_path):
+    bpy = addon
+    path = tmp_path / "bad.pc2"
+    with pytest.raises(RuntimeError, match=r"candy_wrapper.*bad frame range 10-5.*set End"):
+        bpy.ops.dqskin.bake(target='PC2', frame_start=10, frame_end=5, filepath=str(path))
+    assert not path.exists()
+
+
+def test_bake_without_armature_is_reported(addon, tmp_path):
+    bpy = addon
+    bpy.ops.mesh.primitive_cube_add()
+    with pytest.raises(RuntimeError, match=r"Cube: no armature.*add one"):
+        bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2, filepath=str(tmp_path / "c.pc2"))
+    assert list(tmp_path.iterdir()) == []
+    assert [o.name for o in bpy.data.objects] == ["Cube"]
+
+
+def test_bake_without_active_object_is_reported(addon):
+    bpy = addon
+    with pytest.raises(RuntimeError, match="No active object: select a mesh"):
+        bpy.ops.dqskin.bake(target='SHAPE_KEYS')
+
+
+@pytest.mark.parametrize("target", ["PC2", "SHAPE_KEYS"])
+def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target):
+    bpy = addon
+    from dqskin.blender.bake import Baker
+
+    scene = bpy.context.scene
+    scene.frame_set(5)
+    objects, meshes, actions = len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)
+    path = tmp_path / "partial.pc2"
+    baker = Baker(scene, rig["mesh"], 1, 37, target=target, filepath=str(path))
+    for _ in range(3):
+        assert baker.step()
+    assert baker.done == 3
+    baker.cancel()
+    assert not path.exists()
+    assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)) == (objects, meshes, actions)
+    assert scene.frame_current == 5
