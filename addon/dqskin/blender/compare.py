@@ -1,0 +1,386 @@
+"""LBS and DQS side by side: two result copies, labels, a displacement heat map and metrics.
+
+:func:`create_comparison` makes, for one skinned mesh, an LBS copy and a DQS copy (preview
+objects of :mod:`dqskin.blender.preview`, skinned by dqskin's engine; the user's mesh is never
+touched), a text label under each, and a colour attribute on both copies that maps the per-vertex
+distance between the two results from blue (0) to red (the legend's top). It measures both
+results with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and re-measures for
+the current frame; :func:`remove_comparison` removes exactly what was made.
+
+Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:`measure`):
+
+- volume ratio to rest (signed volume of the triangulated mesh, ``metrics.volume_ratio``);
+- minimum joint radius: over the joints of bone and parent, the smallest distance of the
+  evenly shared vertices (``metrics.joint_vertices``) from the posed joint's axis
+  (``metrics.joint_radius``), also as a ratio to the same measure at rest;
+- max displacement between the two methods.
+
+Everything is in the mesh object's local space, where the Armature modifier writes its result.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+from ..core import metrics
+
+__all__ = [
+    "LABELS",
+    "HEAT_ATTRIBUTE",
+    "JointSet",
+    "mesh_arrays",
+    "joint_sets",
+    "measure",
+    "heat_colours",
+    "create_comparison",
+    "update_comparison",
+    "remove_comparison",
+    "find_comparison",
+]
+
+LABELS = {"lbs": "Linear (LBS)", "dqs": "Dual quaternion (DQS)"}
+HEAT_ATTRIBUTE = "dqskin_displacement"
+_ROLE = "dqskin_compare_role"          # custom property on every object a comparison makes
+_SOURCE = "dqskin_compare_source"      # ... naming the compared mesh object
+_METHODS = ("lbs", "dqs")
+
+
+# --- measuring --------------------------------------------------------------------------------------
+
+def _co(mesh_data) -> np.ndarray:
+    out = np.empty(len(mesh_data.vertices) * 3, dtype=np.float32)
+    mesh_data.vertices.foreach_get("co", out)
+    return out.reshape(-1, 3).astype(np.float64)
+
+
+def mesh_arrays(mesh_object):
+    """``(rest (N, 3) float64, triangles (T, 3) int64)`` of the mesh's own (undeformed) data."""
+    data = mesh_object.data
+    data.calc_loop_triangles()
+    triangles = np.empty(len(data.loop_triangles) * 3, dtype=np.int32)
+    data.loop_triangles.foreach_get("vertices", triangles)
+    return _co(data), triangles.reshape(-1, 3).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class JointSet:
+    """One joint of bone ``child`` and its parent, and the vertices that share them evenly.
+
+    vertices : (M,) int64; rest_radius : the joint radius of those vertices at rest.
+    """
+
+    parent: str
+    child: str
+    vertices: np.ndarray = field(repr=False)
+    rest_radius: float
+
+
+def _armature_of(mesh_object):
+    for modifier in mesh_object.modifiers:
+        if modifier.type == "ARMATURE" and modifier.object is not None:
+            return modifier.object
+    raise ValueError(f"{mesh_object.name}: no Armature modifier with an armature object; add one")
+
+
+def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
+    """{bone name: (head (3,), tail (3,))} in the mesh's local space, posed or at rest."""
+    if posed and depsgraph is not None:
+        armature_object = armature_object.evaluated_get(depsgraph)
+        mesh_world = mesh_object.evaluated_get(depsgraph).matrix_world
+    else:
+        mesh_world = mesh_object.matrix_world
+    to_mesh = np.array(mesh_world.inverted() @ armature_object.matrix_world)
+    out = {}
+    if posed:
+        items = ((b.name, b.head, b.tail) for b in armature_object.pose.bones)
+    else:
+        items = ((b.name, b.head_local, b.tail_local) for b in armature_object.data.bones)
+    for name, head, tail in items:
+        ends = np.array([head[:], tail[:]], dtype=np.float64)
+        ends = ends @ to_mesh[:3, :3].T + to_mesh[:3, 3]
+        out[name] = (ends[0], ends[1])
+    return out
+
+
+def _joint_radius(points, frames, parent, child):
+    p_head, p_tail = frames[parent]
+    c_head, c_tail = frames[child]
+    return metrics.joint_radius(points, c_head, p_tail - p_head, c_tail - c_head)
+
+
+def joint_sets(mesh_object, balance=0.4) -> list:
+    """The mesh's joints as :class:`JointSet` (bone pairs sharing vertices evenly), rest radii measured.
+
+    Reads the weights with :func:`dqskin.blender.bind.read_bind` (deforming bones only).
+    """
+    from .bind import read_bind
+
+    bind = read_bind(mesh_object)
+    armature_object = bind.armature_object
+    names = list(bind.bone_names)
+    dense = np.zeros((bind.vertex_count, len(names)))
+    rows = np.repeat(np.arange(bind.vertex_count), bind.indices.shape[1])
+    np.add.at(dense, (rows, bind.indices.ravel()), bind.weights.ravel())
+    bones = armature_object.data.bones
+    parents = []
+    for name in names:
+        parent = bones[name].parent
+        while parent is not None and parent.name not in names:        # skip non-deforming links
+            parent = parent.parent
+        parents.append(names.index(parent.name) if parent is not None else -1)
+    rest = _co(mesh_object.data)
+    frames = _bone_frames(mesh_object, armature_object, posed=False)
+    out = []
+    for child, ids in metrics.joint_vertices(dense, parents, balance=balance).items():
+        parent = names[parents[child]]
+        radius = _joint_radius(rest[ids], frames, parent, names[child])
+        if radius > 1e-9:
+            out.append(JointSet(parent, names[child], ids, radius))
+    return out
+
+
+def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, triangles=None) -> dict:
+    """Metrics of one skinned result of ``mesh_object`` at the current frame.
+
+    positions : (N, 3) in the mesh's local space (e.g. ``dqskin.blender.skinning.skin(...)``, or
+    the Armature modifier's evaluated mesh). ``joints`` (from :func:`joint_sets`), ``rest`` and
+    ``triangles`` (from :func:`mesh_arrays`) may be passed to skip re-reading them.
+    Returns ``{"volume_ratio", "min_joint_radius", "min_joint_radius_ratio", "min_joint"}``;
+    the joint entries are None when the mesh has no evenly shared joint vertices.
+    """
+    if rest is None or triangles is None:
+        rest, triangles = mesh_arrays(mesh_object)
+    if joints is None:
+        joints = joint_sets(mesh_object)
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.shape != rest.shape:
+        raise ValueError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh {rest.shape}")
+    result = {"volume_ratio": metrics.volume_ratio(positions, rest, triangles),
+              "min_joint_radius": None, "min_joint_radius_ratio": None, "min_joint": None}
+    if joints:
+        depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
+        frames = _bone_frames(mesh_object, _armature_of(mesh_object), posed=True, depsgraph=depsgraph)
+        radii = [_joint_radius(positions[j.vertices], frames, j.parent, j.child) for j in joints]
+        ratios = [r / j.rest_radius for r, j in zip(radii, joints)]
+        result["min_joint_radius"] = float(min(radii))
+        result["min_joint_radius_ratio"] = float(min(ratios))
+        result["min_joint"] = joints[int(np.argmin(ratios))].child
+    return result
+
+
+# --- the heat map ------------------------------------------------------------------------------------
+
+#: Blue (no difference) -> pale grey -> red (the legend's top), linear RGB.
+_HEAT_STOPS = np.array([[0.05, 0.15, 0.80], [0.80, 0.80, 0.80], [0.85, 0.05, 0.05]])
+
+
+def heat_colours(values, top) -> np.ndarray:
+    """(N, 4) float32 RGBA for ``values`` (N,) on the scale 0 -> ``top`` (clamped); ``top <= 0``: all blue."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    t = np.clip(values / top, 0.0, 1.0) if top > 0.0 else np.zeros_like(values)
+    x = t * (len(_HEAT_STOPS) - 1)
+    i = np.minimum(x.astype(np.int64), len(_HEAT_STOPS) - 2)
+    f = (x - i)[:, None]
+    rgb = _HEAT_STOPS[i] * (1.0 - f) + _HEAT_STOPS[i + 1] * f
+    return np.concatenate([rgb, np.ones((len(rgb), 1))], axis=1).astype(np.float32)
+
+
+def _set_heat(obj, colours):
+    attributes = obj.data.color_attributes
+    attribute = attributes.get(HEAT_ATTRIBUTE)
+    if attribute is None or attribute.domain != "POINT" or attribute.data_type != "FLOAT_COLOR":
+        if attribute is not None:
+            attributes.remove(attribute)
+        attribute = attributes.new(HEAT_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+    attribute.data.foreach_set("color", colours.ravel())
+    attributes.active_color = attribute
+    if hasattr(attributes, "render_color_index"):
+        attributes.render_color_index = attributes.active_color_index
+    obj.data.update()
+
+
+# --- the comparison ----------------------------------------------------------------------------------
+
+def _default_offset(mesh_object):
+    """Side by side along world X: one bounding-box width and a third apart."""
+    corners = np.array([(mesh_object.matrix_world @ Vector(c))[:] for c in mesh_object.bound_box])
+    width = float(np.ptp(corners[:, 0])) if len(corners) else 1.0
+    size = float(np.ptp(corners, axis=0).max()) if len(corners) else 1.0
+    return (max(width, 0.25 * size, 1e-3) * 1.35, 0.0, 0.0)
+
+
+def _new_label(name, text, parent, size, scene):
+    curve = bpy.data.curves.new(name, type="FONT")
+    curve.body = text
+    curve.align_x = "CENTER"
+    curve.align_y = "TOP"
+    curve.size = size
+    label = bpy.data.objects.new(name, curve)
+    scene.collection.objects.link(label)
+    label.parent = parent
+    label.rotation_euler = (math.radians(90.0), 0.0, 0.0)        # readable from the front (-Y)
+    return label
+
+
+def _place_label(label, obj):
+    """Centre the label under the object's bounding box (object space; the label is its child)."""
+    corners = np.array([c[:] for c in obj.bound_box])
+    if len(corners) == 0:
+        return
+    centre = corners.mean(axis=0)
+    label.location = (centre[0], corners[:, 1].min(), corners[:, 2].min() - 0.6 * label.data.size)
+
+
+def _label_text(method, m):
+    text = LABELS[method]
+    numbers = [f"volume {m['volume_ratio']:.3f}"]
+    if m.get("min_joint_radius") is not None:
+        numbers.append(f"min radius {m['min_joint_radius']:.3f}")
+    return text + "\n" + ", ".join(numbers)
+
+
+def _positions(obj) -> np.ndarray:
+    return _co(obj.data)
+
+
+def find_comparison(mesh_object) -> dict | None:
+    """The comparison made for ``mesh_object`` in this file, as :func:`create_comparison` returns it; or None."""
+    made = [o for o in bpy.data.objects if o.get(_SOURCE) == mesh_object and o.get(_ROLE)]
+    if not made:
+        return None
+    roles = {o[_ROLE]: o for o in made}
+    comparison = {
+        "source": mesh_object,
+        "objects": {m: roles.get(m) for m in _METHODS},
+        "labels": {m: roles.get(f"label_{m}") for m in _METHODS},
+        "metrics": {},
+        "heat_range": None,
+    }
+    lbs = comparison["objects"]["lbs"]
+    if lbs is not None and "dqskin_heat_range" in lbs:
+        comparison["heat_range"] = tuple(lbs["dqskin_heat_range"])
+    for m in _METHODS:
+        obj = comparison["objects"][m]
+        if obj is not None and "dqskin_metrics" in obj:
+            comparison["metrics"][m] = {k: obj["dqskin_metrics"][k] for k in obj["dqskin_metrics"].keys()}
+    return comparison
+
+
+def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None) -> dict:
+    """Make the side-by-side comparison of ``mesh_object`` (an Armature-skinned mesh) and measure it.
+
+    offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the LBS copy and from the LBS copy to the DQS
+        copy; default one bounding-box width and a third along +X.
+    heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
+        displacement (and 0 when both methods agree).
+    Returns ``{"source", "objects": {"lbs", "dqs"}, "labels": {"lbs", "dqs"}, "metrics": {"lbs": {...},
+    "dqs": {...}, "max_displacement": float}, "heat_range": (0.0, top)}``; metrics as in
+    :func:`measure`. Metrics and legend are also stored on the copies (``obj["dqskin_metrics"]``,
+    ``obj["dqskin_heat_range"]``). An existing comparison of the same mesh is replaced.
+    """
+    from . import preview
+
+    if find_comparison(mesh_object) is not None:
+        remove_comparison(mesh_object)
+    offset = tuple(float(x) for x in (offset if offset is not None else _default_offset(mesh_object)))
+    scene = bpy.context.scene
+    made = []
+    try:
+        objects, labels = {}, {}
+        size = 0.09 * max(max(mesh_object.dimensions), 1e-3)
+        for step, method in enumerate(_METHODS, start=1):
+            obj = preview.create_preview(
+                mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
+                location_offset=tuple(step * x for x in offset))
+            made.append(obj)
+            obj[_SOURCE], obj[_ROLE] = mesh_object, method
+            objects[method] = obj
+            label = _new_label(f"{obj.name}_label", LABELS[method], obj, size, scene)
+            made.append(label)
+            label[_SOURCE], label[_ROLE] = mesh_object, f"label_{method}"
+            labels[method] = label
+        for obj in objects.values():
+            obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
+    except Exception:
+        for obj in made:
+            _remove_object(obj)
+        raise
+    comparison = {"source": mesh_object, "objects": objects, "labels": labels, "metrics": {}, "heat_range": None}
+    return update_comparison(comparison, depsgraph=depsgraph)
+
+
+def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
+    """Re-skin both copies for the current frame, recolour the heat map, re-measure, relabel.
+
+    Takes what :func:`create_comparison` returned, or the compared mesh object. Returns the
+    comparison dict with fresh ``metrics`` and ``heat_range``.
+    """
+    from . import preview
+
+    comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
+    if comparison is None:
+        raise ValueError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
+    mesh_object = comparison["source"]
+    objects = comparison["objects"]
+    depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
+    for obj in objects.values():
+        preview.update_preview(obj, depsgraph=depsgraph)
+    rest, triangles = mesh_arrays(mesh_object)
+    joints = joint_sets(mesh_object)
+    results = {m: _positions(objects[m]) for m in _METHODS}
+    measured = {m: measure(mesh_object, results[m], depsgraph, joints, rest, triangles) for m in _METHODS}
+    distance = metrics.displacement(results["lbs"], results["dqs"])
+    measured["max_displacement"] = float(distance.max()) if len(distance) else 0.0
+    fixed = float(objects["lbs"].get("dqskin_fixed_heat_range", -1.0))
+    top = fixed if fixed > 0.0 else measured["max_displacement"]
+    colours = heat_colours(distance, top)
+    for method, obj in objects.items():
+        _set_heat(obj, colours)
+        stored = {k: (v if v is not None else float("nan")) for k, v in measured[method].items() if k != "min_joint"}
+        stored["max_displacement"] = measured["max_displacement"]
+        obj["dqskin_metrics"] = stored
+        obj["dqskin_heat_range"] = (0.0, top)
+        label = comparison["labels"].get(method)
+        if label is not None:
+            label.data.body = _label_text(method, measured[method])
+            _place_label(label, obj)
+    comparison["metrics"] = measured
+    comparison["heat_range"] = (0.0, top)
+    return comparison
+
+
+def _alive(obj):
+    """True while ``obj`` still exists (a removed object's Python wrapper raises ReferenceError)."""
+    try:
+        return obj is not None and obj.name in bpy.data.objects and bpy.data.objects[obj.name] == obj
+    except ReferenceError:
+        return False
+
+
+def _remove_object(obj):
+    data = obj.data
+    bpy.data.objects.remove(obj, do_unlink=True)
+    if data is not None and data.users == 0:
+        if isinstance(data, bpy.types.Curve):
+            bpy.data.curves.remove(data)
+        elif isinstance(data, bpy.types.Mesh):
+            bpy.data.meshes.remove(data)
+
+
+def remove_comparison(comparison_or_mesh) -> None:
+    """Remove the copies, labels and heat maps a comparison made; nothing else. No comparison: no-op."""
+    from . import preview
+
+    comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
+    if comparison is None:
+        return
+    for label in comparison["labels"].values():
+        if _alive(label):
+            _remove_object(label)
+    for obj in comparison["objects"].values():
+        if _alive(obj):
+            preview.remove_preview(obj)

@@ -1,0 +1,147 @@
+"""Measures of a skinned result (numpy only): volume, joint radius, displacement.
+
+These are the numbers that tell the candy-wrapper artefact apart from a good deformation:
+
+- :func:`signed_volume` of a closed triangle mesh (divergence theorem), and the ratio to rest;
+- :func:`ring_radius`: the smallest distance of a set of vertices (a ring around a joint)
+  from an axis line; :func:`joint_radius` takes the axis through a posed joint along the
+  bisector of its two bones, which is the ring's own axis under DQS and under LBS;
+- :func:`joint_vertices`: the vertices shared evenly by a bone and its parent, the ones that
+  pinch (for meshes without rings, such as a glTF character);
+- :func:`displacement`: the per-vertex distance between two results (LBS against DQS).
+
+Shapes: points ``(N, 3)``, triangles ``(T, 3)`` int, weights ``(N, B)``, directions ``(3,)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "signed_volume",
+    "volume_ratio",
+    "distance_to_line",
+    "ring_radius",
+    "joint_axis",
+    "joint_radius",
+    "joint_vertices",
+    "displacement",
+]
+
+
+def _points(points, name="points") -> np.ndarray:
+    array = np.asarray(points, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contain NaN or Inf")
+    return array
+
+
+def signed_volume(vertices, triangles) -> float:
+    """Volume enclosed by a closed triangle mesh; positive when the triangles wind outward.
+
+    vertices : (N, 3) float; triangles : (T, 3) int. Sums the signed tetrahedra
+    ``v0 . (v1 x v2) / 6``, so the result does not depend on the origin when the surface is
+    closed (split vertices are fine: only the triangles' corners matter). Computed relative to
+    the centroid of the vertices, which keeps float32 input precise far from the origin.
+    """
+    vertices = _points(vertices, "vertices")
+    triangles = np.asarray(triangles)
+    if triangles.ndim != 2 or triangles.shape[1] != 3 or not np.issubdtype(triangles.dtype, np.integer):
+        raise ValueError(f"triangles must be an (T, 3) integer array, got {triangles.shape} {triangles.dtype}")
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= len(vertices)):
+        raise ValueError("triangles index outside the vertices")
+    v = vertices - vertices.mean(axis=0)
+    a, b, c = v[triangles[:, 0]], v[triangles[:, 1]], v[triangles[:, 2]]
+    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+
+
+def volume_ratio(vertices, rest_vertices, triangles) -> float:
+    """``signed_volume(vertices) / signed_volume(rest_vertices)`` for one triangle list.
+
+    Raises ValueError when the rest volume is (numerically) zero: an open or flat mesh.
+    """
+    rest = signed_volume(rest_vertices, triangles)
+    scale = float(np.ptp(np.asarray(rest_vertices, dtype=np.float64), axis=0).max()) ** 3
+    if abs(rest) <= 1e-12 * max(scale, 1e-30):
+        raise ValueError("the rest mesh encloses no volume: is it closed?")
+    return signed_volume(vertices, triangles) / rest
+
+
+def _unit(direction, name) -> np.ndarray:
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    length = np.linalg.norm(d)
+    if not (np.isfinite(length) and length > 0.0):
+        raise ValueError(f"{name} must be a finite non-zero vector")
+    return d / length
+
+
+def distance_to_line(points, origin, direction) -> np.ndarray:
+    """(N,) distances of points from the line through ``origin`` along ``direction``."""
+    rel = _points(points) - np.asarray(origin, dtype=np.float64).reshape(3)
+    d = _unit(direction, "direction")
+    return np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
+
+
+def ring_radius(points, origin, direction) -> float:
+    """Smallest distance of ``points`` (one ring's vertices) from the axis line: the pinched radius."""
+    return float(distance_to_line(points, origin, direction).min())
+
+
+def joint_axis(parent_direction, child_direction) -> np.ndarray:
+    """(3,) unit bisector of the two bone directions: the joint ring's axis for a blend of 0.5 / 0.5.
+
+    For a twist the two directions agree; for a bend of angle a the blended ring turns by a / 2,
+    under LBS as under DQS. Opposite directions (a fold of 180 degrees) fall back to the parent's.
+    """
+    p = _unit(parent_direction, "parent_direction")
+    c = _unit(child_direction, "child_direction")
+    s = p + c
+    n = np.linalg.norm(s)
+    return p if n < 1e-9 else s / n
+
+
+def joint_radius(points, joint_point, parent_direction, child_direction) -> float:
+    """Smallest distance of ``points`` from the line through ``joint_point`` along :func:`joint_axis`.
+
+    For the candy wrapper's joint ring (radius r, weights 0.5 / 0.5, twist a): r cos(a / 2) under
+    LBS, r under DQS. For the elbow (bend a): r cos(a / 2) under LBS, r under DQS.
+    """
+    return ring_radius(points, joint_point, joint_axis(parent_direction, child_direction))
+
+
+def joint_vertices(weights, parents, balance=0.4, share=0.5) -> dict:
+    """Vertices shared evenly by each bone and its parent: ``{child index: (M,) int64 indices}``.
+
+    weights : (N, B) float, columns in bone order; parents : (B,) int, -1 for a root.
+    A vertex belongs to the joint of child c and parent p when the two carry at least ``share``
+    of its total weight and each has at least ``balance`` of their sum (0.4: between 40/60 and
+    60/40). Joints with no such vertex are left out. These are the vertices LBS pinches most.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    parents = np.asarray(parents, dtype=np.int64).reshape(-1)
+    if w.ndim != 2 or w.shape[1] != len(parents):
+        raise ValueError(f"weights {w.shape} must have one column per bone ({len(parents)})")
+    if np.any(parents >= len(parents)):
+        raise ValueError("parents index outside the bones")
+    total = w.sum(axis=1)
+    out = {}
+    for child, parent in enumerate(parents):
+        if parent < 0:
+            continue
+        pair = w[:, child] + w[:, parent]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            even = np.minimum(w[:, child], w[:, parent]) >= balance * pair
+            enough = pair >= share * total
+        ids = np.flatnonzero(even & enough & (pair > 0.0))
+        if len(ids):
+            out[child] = ids
+    return out
+
+
+def displacement(a, b) -> np.ndarray:
+    """(N,) per-vertex distance between two results of the same mesh, e.g. LBS and DQS."""
+    a, b = _points(a, "a"), _points(b, "b")
+    if a.shape != b.shape:
+        raise ValueError(f"results differ in shape: {a.shape} and {b.shape}")
+    return np.linalg.norm(a - b, axis=1)
