@@ -406,7 +406,7 @@ def run(args, log=print):
     keep_camera = args.camera == "scene" or (args.camera is None and scene.camera is not None)
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
-    br.configure(scene, args.engine, resolution, args.samples, args.seed)
+    br.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
     stage = br.prepare(scene, meshes, args.method, args.skinner)
     if not keep_camera:
         br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1))

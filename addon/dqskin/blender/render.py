@@ -20,7 +20,7 @@ import os
 
 import bpy
 import numpy as np
-from mathutils import Vector
+from mathutils import Matrix, Vector
 
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
 METHODS = ("lbs", "dqs", "blend", "compare")
@@ -74,10 +74,11 @@ def skinned_meshes(scene, names=None):
 # --------------------------------------------------------------------------------------------
 # Engine and output settings
 
-def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed=0):
+def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed=0, meshes=()):
     """Set the render engine, resolution, PNG output and neutral colour management.
 
-    Workbench uses studio lighting and is deterministic. Cycles runs on the CPU with a fixed
+    Workbench uses studio lighting and is deterministic; it shows the colour attribute of
+    ``meshes`` when one of them has one, else material colours. Cycles runs on the CPU with a fixed
     ``seed`` and ``samples`` and no denoiser, so that a re-render gives the same pixels.
     """
     if engine not in ENGINES:
@@ -108,7 +109,9 @@ def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed
     if engine == "workbench":
         shading = scene.display.shading
         shading.light = 'STUDIO'
-        shading.color_type = 'MATERIAL'
+        # Show a mesh's colour attribute (the sample rigs' stripes make a twist visible).
+        colours = any(getattr(m.data, "color_attributes", None) for m in meshes)
+        shading.color_type = 'VERTEX' if colours else 'MATERIAL'
         shading.show_shadows = False
         shading.show_cavity = False
         scene.display.render_aa = '8'
@@ -273,7 +276,9 @@ def _prepare_modifier(scene, meshes, method):
             _set_preserve_volume(obj, method == "dqs")
         return Stage(scene, meshes, {method: list(meshes)})
     # compare: the original shows LBS; a copy of mesh and armature, shifted right, shows DQS.
-    shift = _compare_shift(scene, meshes)
+    # (An armature whose object transform is animated would lose the shift: use dqskin's engine.)
+    shift = Matrix.Translation(_compare_shift(scene, meshes))
+    moved = {}
     copies = []
     for obj in meshes:
         _set_preserve_volume(obj, False)
@@ -282,15 +287,18 @@ def _prepare_modifier(scene, meshes, method):
         scene.collection.objects.link(copy)
         for modifier in armature_modifiers(copy):
             armature = modifier.object
-            moved = armature.copy()
-            moved.name = armature.name + ".dqs"
-            moved.location = armature.location + shift
-            scene.collection.objects.link(moved)
-            modifier.object = moved
+            if armature not in moved:
+                twin = armature.copy()
+                twin.name = armature.name + ".dqs"
+                scene.collection.objects.link(twin)
+                twin.matrix_world = shift @ armature.matrix_world
+                moved[armature] = twin
+            modifier.object = moved[armature]
             modifier.use_deform_preserve_volume = True
-        if copy.parent is not None:
-            copy.matrix_world = obj.matrix_world.copy()
-        copy.location = obj.location + shift
+        if copy.parent in moved:
+            copy.parent = moved[copy.parent]
+        else:
+            copy.matrix_world = shift @ obj.matrix_world
         copies.append(copy)
     return _with_labels(scene, {"lbs": list(meshes), "dqs": copies}, update=None)
 
@@ -379,13 +387,9 @@ def _triangles(mesh):
 
 
 def _volume(points, triangles):
-    try:
-        from ..core import metrics
-        return float(metrics.volume(points, triangles))
-    except (ImportError, AttributeError):
-        # Until dqskin.core.metrics lands: the divergence theorem over the closed surface.
-        p = points.astype(np.float64)[triangles]
-        return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+    from ..core import metrics
+
+    return metrics.signed_volume(points, triangles)
 
 
 def mesh_volume(obj, depsgraph):

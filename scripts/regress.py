@@ -1,0 +1,523 @@
+#!/usr/bin/env python3
+"""Regression renders: render rigs, compare with references in the repo, write an HTML report.
+
+    python scripts/regress.py                       # the sample rigs, a few frames each
+    python scripts/regress.py --config my.toml      # your own .blend files (see regress_config.example.toml)
+    python scripts/regress.py --update              # bless failing or new checks (or DQSKIN_TEST_UPDATE=1)
+
+One check is one rig (or configured .blend), method and frame. It has two parts:
+
+- image: the render is compared with ``<references>/<name>_<frame>.png`` on decoded pixels
+  (PNG metadata differs between runs). A pixel fails when any channel differs by more than
+  ``--fail-threshold`` (default 0.016, on a 0..1 scale); the image fails when more than
+  ``--fail-percent`` (default 1) per cent of its pixels fail. These are the numbers of Blender's
+  own render tests (``tests/python/modules/render_report.py``, which calls ``idiff -fail 0.016
+  -failpercent 1``).
+- geometry: the deformed vertex positions of each rendered mesh, in its local space, are
+  compared with ``<references>/<name>_<frame>.npz`` (compressed numpy); the check fails when a
+  coordinate differs by more than ``--geometry-tolerance`` (default 1e-4 scene units). This
+  catches skinning changes that pixels hide.
+
+The report (``<output>/report.html``, default ``out/regress/``) shows per check the new image,
+the reference and their difference amplified 16 times, failures first. ``--update`` rewrites
+only the parts that fail or have no reference; passing references are left untouched.
+
+The default references of the sample rigs live in ``tests/references/<rig>/<method>_<frame>.png``
+and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
+1 when one fails, 2 for bad arguments or configuration. The last line reads "N passed, M failed".
+"""
+import argparse
+import html
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _use_checkout_package():
+    """Import dqskin from this checkout's ``addon/`` (see scripts/render.py)."""
+    addon = os.path.join(_REPO, "addon")
+    if os.path.isdir(os.path.join(addon, "dqskin")) and addon not in sys.path:
+        sys.path.insert(0, addon)
+
+
+_use_checkout_package()
+
+import numpy as np  # noqa: E402
+
+PROG = "regress.py"
+REFERENCES = os.path.join(_REPO, "tests", "references")
+DEFAULT_METHODS = ("lbs", "dqs")
+DEFAULT_FRAMES_PER_RIG = 3
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class ConfigError(Exception):
+    """Bad arguments or configuration (exit status 2)."""
+
+
+# --------------------------------------------------------------------------------------------
+# What to check
+
+class Check:
+    """One source (sample rig or .blend), one method, some frames; references under ``name``."""
+
+    def __init__(self, name, method, frames=None, rig=None, file=None, objects=None,
+                 skinner="dqskin"):
+        self.name, self.method, self.frames = name, method, frames
+        self.rig, self.file, self.objects, self.skinner = rig, file, objects, skinner
+
+    def describe(self):
+        source = self.rig or os.path.basename(self.file)
+        return f"{self.name} ({source}, {self.method}, {self.skinner})"
+
+
+def default_checks(methods=DEFAULT_METHODS, rigs=None, frames_per_rig=DEFAULT_FRAMES_PER_RIG,
+                   skinner="dqskin"):
+    """Every sample rig of ``sample_rigs.available()`` (or ``rigs``) with each method."""
+    from dqskin.blender import sample_rigs
+
+    names = list(sample_rigs.available())
+    if rigs:
+        unknown = [r for r in rigs if r not in names]
+        if unknown:
+            raise ConfigError(f"--rigs: unknown rig {', '.join(unknown)}; rigs: {', '.join(names)}")
+        names = list(rigs)
+    return [Check(f"{rig}/{method}", method, frames=frames_per_rig, rig=rig, skinner=skinner)
+            for rig in names for method in methods]
+
+
+def load_config(path):
+    """Read a TOML config: ``{"checks": [Check], "settings": {...}}`` (paths relative to it)."""
+    try:
+        import tomllib
+    except ImportError:
+        raise ConfigError("reading a config needs Python 3.11 (tomllib)")
+    try:
+        with open(path, "rb") as stream:
+            data = tomllib.load(stream)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file")
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})")
+    base = os.path.dirname(os.path.abspath(path))
+    settings = {}
+    for key in ("references", "output"):
+        if key in data:
+            settings[key] = os.path.join(base, str(data[key]))
+    for key in ("fail_threshold", "fail_percent", "geometry_tolerance"):
+        if key in data:
+            settings[key] = float(data[key])
+    if "resolution" in data:
+        settings["resolution"] = tuple(int(v) for v in data["resolution"])
+    entries = data.get("check", [])
+    if not entries:
+        raise ConfigError(f"{path}: no [[check]] tables")
+    checks, seen = [], set()
+    for i, entry in enumerate(entries, 1):
+        where = f"{path}: check {i}"
+        unknown = set(entry) - {"name", "file", "rig", "objects", "frames", "method", "skinner"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {', '.join(sorted(unknown))}")
+        name = entry.get("name")
+        if not name or name in seen:
+            raise ConfigError(f"{where}: needs a unique 'name' (it names the reference files)")
+        seen.add(name)
+        if ("file" in entry) == ("rig" in entry):
+            raise ConfigError(f"{where} ({name}): give exactly one of 'file' or 'rig'")
+        method = entry.get("method", "dqs")
+        if method not in ("lbs", "dqs", "blend", "compare"):
+            raise ConfigError(f"{where} ({name}): method '{method}' is not lbs, dqs, blend or compare")
+        skinner = entry.get("skinner", "dqskin")
+        if skinner not in ("dqskin", "modifier"):
+            raise ConfigError(f"{where} ({name}): skinner '{skinner}' is not dqskin or modifier")
+        frames = entry.get("frames", DEFAULT_FRAMES_PER_RIG)
+        if isinstance(frames, str):
+            frames = _parse_frames(frames, where)
+        elif isinstance(frames, list):
+            frames = [int(f) for f in frames]
+        file = os.path.join(base, entry["file"]) if "file" in entry else None
+        checks.append(Check(name, method, frames=frames, rig=entry.get("rig"), file=file,
+                            objects=entry.get("objects"), skinner=skinner))
+    return {"checks": checks, "settings": settings}
+
+
+def _parse_frames(spec, where):
+    frames = []
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if "-" in part[1:]:
+                cut = part.index("-", 1)
+                frames.extend(range(int(part[:cut]), int(part[cut + 1:]) + 1))
+            elif part:
+                frames.append(int(part))
+        except ValueError:
+            raise ConfigError(f"{where}: frames '{spec}' is not like '1-10,20'")
+    return frames
+
+
+def pick_frames(scene, wanted, measure_frames=None):
+    """The frames of a check: a list as given, or ``wanted`` frames spread over the range."""
+    first, last = scene.frame_start, scene.frame_end
+    if isinstance(wanted, list):
+        outside = [f for f in wanted if not first <= f <= last]
+        if outside:
+            raise ConfigError(f"frames {outside} outside the scene's range {first}-{last}")
+        return wanted
+    pool = list(measure_frames) if measure_frames else list(range(first, last + 1))
+    if len(pool) <= wanted:
+        return pool
+    picks = np.linspace(0, len(pool) - 1, wanted).round().astype(int)
+    return sorted({pool[i] for i in picks})
+
+
+# --------------------------------------------------------------------------------------------
+# Comparisons
+
+def compare_images(new, ref, fail_threshold=0.016, fail_percent=1.0):
+    """Pixel test of two (H, W, 3) uint8 images; returns ``(ok, failed_percent, diff (H, W, 3) uint8)``.
+
+    A pixel fails when one channel differs by more than ``fail_threshold`` (0..1 scale); the
+    image fails when the failed pixels are more than ``fail_percent`` per cent. ``diff`` is the
+    absolute difference amplified 16 times (as ``idiff -abs -scale 16``).
+    """
+    if new.shape != ref.shape:
+        return False, 100.0, None
+    delta = np.abs(new.astype(np.int16) - ref.astype(np.int16))
+    failed = (delta.max(axis=2) / 255.0) > fail_threshold
+    percent = 100.0 * float(failed.mean())
+    diff = np.clip(delta * 16, 0, 255).astype(np.uint8)
+    return percent <= fail_percent, percent, diff
+
+
+def compare_geometry(new, ref, tolerance=1e-4):
+    """Compare ``{key: (N, 3)}`` position sets; returns ``(ok, worst deviation, message)``."""
+    if set(new) != set(ref):
+        return False, float("inf"), (f"meshes differ: now {', '.join(sorted(new))}, "
+                                     f"reference {', '.join(sorted(ref))}")
+    worst, where = 0.0, ""
+    for key in sorted(new):
+        a, b = new[key], ref[key]
+        if a.shape != b.shape:
+            return False, float("inf"), f"{key}: {a.shape[0]} vertices, reference {b.shape[0]}"
+        if a.size:
+            deviation = np.abs(a.astype(np.float64) - b.astype(np.float64)).max(axis=1)
+            index = int(deviation.argmax())
+            if deviation[index] > worst:
+                worst, where = float(deviation[index]), f"{key} vertex {index}"
+    if worst > tolerance:
+        return False, worst, f"vertex moved by {worst:.3g} (> {tolerance:g}) at {where}"
+    return True, worst, ""
+
+
+def read_geometry(path):
+    with np.load(path) as data:
+        return {key: data[key] for key in data.files}
+
+
+def geometry_bytes(positions):
+    import io
+
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **{k: np.asarray(v, np.float32) for k, v in positions.items()})
+    return buffer.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+class Result:
+    def __init__(self, check, frame):
+        self.check, self.frame = check, frame
+        self.key = f"{check.name}_{frame:04d}"
+        self.image_ok = self.geometry_ok = False
+        self.image_note = self.geometry_note = ""
+        self.updated = []
+        self.new_png = self.ref_png = self.diff_png = None
+
+    @property
+    def ok(self):
+        return self.image_ok and self.geometry_ok
+
+
+def run_check(check, options, log=print):
+    """Render one check's frames, compare each with its references; returns a list of Result."""
+    import bpy
+    from dqskin.blender import render as br
+
+    measure = None
+    if check.rig:
+        from dqskin.blender import sample_rigs
+
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        rig = sample_rigs.build(check.rig)
+        scene, meshes = bpy.context.scene, [rig["mesh"]]
+        measure = rig.get("measure_frames")
+    else:
+        if not os.path.isfile(check.file):
+            raise ConfigError(f"{check.name}: {check.file}: no such file")
+        try:
+            bpy.ops.wm.open_mainfile(filepath=check.file, load_ui=False)
+        except RuntimeError as error:
+            raise ConfigError(f"{check.name}: {check.file}: cannot be opened ({error})")
+        scene = bpy.context.scene
+        meshes = br.skinned_meshes(scene, check.objects)
+        if not meshes:
+            raise ConfigError(f"{check.name}: {check.file} has no mesh with an Armature modifier")
+    frames = pick_frames(scene, check.frames, measure)
+    br.configure(scene, "workbench", options.resolution, meshes=meshes)
+    stage = br.prepare(scene, meshes, check.method, check.skinner)
+    br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1))
+
+    results = []
+    scratch = tempfile.mkdtemp(prefix="dqskin_regress_")
+    try:
+        for frame in frames:
+            stage.set_frame(frame)
+            png = os.path.join(scratch, "new.png")
+            with _quiet():
+                br.render_to(scene, png)
+            positions = {f"{label}:{name}": co for label, items in stage.positions().items()
+                         for name, co in items}
+            results.append(judge(check, frame, png, positions, options, scratch))
+            log(_status_line(results[-1]))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return results
+
+
+def judge(check, frame, png, positions, options, scratch):
+    """Compare one frame with its references, write report images, bless when updating."""
+    from dqskin.blender import render as br
+
+    result = Result(check, frame)
+    ref_png = os.path.join(options.references, result.key + ".png")
+    ref_npz = os.path.join(options.references, result.key + ".npz")
+    out_base = os.path.join(options.output, result.key)
+    os.makedirs(os.path.dirname(out_base), exist_ok=True)
+    new = br.read_rgb(png)
+    result.new_png = out_base + ".new.png"
+    shutil.copyfile(png, result.new_png)
+
+    if os.path.isfile(ref_png):
+        ref = br.read_rgb(ref_png)
+        result.ref_png = out_base + ".ref.png"
+        shutil.copyfile(ref_png, result.ref_png)
+        ok, percent, diff = compare_images(new, ref, options.fail_threshold, options.fail_percent)
+        result.image_ok = ok
+        if diff is None:
+            result.image_note = f"size {new.shape[1]}x{new.shape[0]}, reference {ref.shape[1]}x{ref.shape[0]}"
+        else:
+            result.diff_png = out_base + ".diff.png"
+            with open(result.diff_png, "wb") as stream:
+                stream.write(br.png_bytes(diff, scratch))
+            result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
+    else:
+        result.image_note = "no reference image"
+    if os.path.isfile(ref_npz):
+        ok, worst, message = compare_geometry(positions, read_geometry(ref_npz),
+                                              options.geometry_tolerance)
+        result.geometry_ok = ok
+        result.geometry_note = message or f"max deviation {worst:.2g}"
+    else:
+        result.geometry_note = "no reference geometry"
+
+    if options.update:
+        os.makedirs(os.path.dirname(ref_png), exist_ok=True)
+        if not result.image_ok:
+            with open(png, "rb") as stream:
+                br.write_atomic(ref_png, stream.read())
+            result.updated.append(os.path.relpath(ref_png, options.references))
+        if not result.geometry_ok:
+            br.write_atomic(ref_npz, geometry_bytes(positions))
+            result.updated.append(os.path.relpath(ref_npz, options.references))
+    return result
+
+
+def _status_line(result):
+    state = "OK    " if result.ok else ("UPDATED" if result.updated else "FAILED")
+    line = f"[{state:^8}] {result.key}: image {result.image_note}; geometry {result.geometry_note}"
+    if result.updated:
+        line += f"; wrote {', '.join(result.updated)}"
+    return line
+
+
+class _quiet:
+    """Silence Blender's render chatter on file descriptor 1 inside the block."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self.saved = os.dup(1)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
+        os.close(devnull)
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        os.dup2(self.saved, 1)
+        os.close(self.saved)
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+
+_CSS = """
+body { font-family: sans-serif; margin: 1.5em; background: #fafafa; color: #222; }
+table { border-collapse: collapse; }
+td, th { border-bottom: 1px solid #ccc; padding: 6px 10px; text-align: left; vertical-align: top; }
+th { background: #333; color: #fff; }
+tr.failed { background: #fbe3e3; }
+tr.updated { background: #fff4d6; }
+img { width: 320px; image-rendering: pixelated; background: #000; }
+.note { font-size: 90%; color: #555; }
+.banner { padding: 0.7em 1em; margin-bottom: 1em; border-radius: 4px; }
+.bad { background: #f5c6cb; } .good { background: #c3e6cb; }
+"""
+
+
+def write_report(results, options, elapsed):
+    """``<output>/report.html``: per check new / reference / amplified diff, failures first."""
+    path = os.path.join(options.output, "report.html")
+    ordered = sorted(results, key=lambda r: (r.ok or bool(r.updated), r.key))
+    failed = sum(not r.ok and not r.updated for r in results)
+    rows = []
+    for r in ordered:
+        state = "failed" if not r.ok and not r.updated else ("updated" if r.updated else "passed")
+
+        def cell(p):
+            if not p:
+                return "<td class='note'>none</td>"
+            rel = os.path.relpath(p, options.output).replace(os.sep, "/")
+            return f"<td><img src='{html.escape(rel)}' alt='{html.escape(rel)}'></td>"
+
+        notes = (f"image: {html.escape(r.image_note)}<br>geometry: {html.escape(r.geometry_note)}")
+        if r.updated:
+            notes += "<br>updated: " + html.escape(", ".join(r.updated))
+        rows.append(f"<tr class='{state}'><td><b>{html.escape(r.key)}</b><br>{state}<br>"
+                    f"<span class='note'>{html.escape(r.check.describe())}<br>{notes}</span></td>"
+                    f"{cell(r.new_png)}{cell(r.ref_png)}{cell(r.diff_png)}</tr>")
+    if failed:
+        banner = (f"<div class='banner bad'>{failed} of {len(results)} checks failed. If the change "
+                  f"is intended, bless it: <code>python scripts/regress.py --update</code> (or "
+                  f"<code>DQSKIN_TEST_UPDATE=1</code>) rewrites only failing or new references.</div>")
+    else:
+        banner = f"<div class='banner good'>All {len(results)} checks passed.</div>"
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>dqskin regression report"
+            f"</title><style>{_CSS}</style></head><body><h1>dqskin regression report</h1>{banner}"
+            f"<p class='note'>pixel fails above {options.fail_threshold:g} per channel; image fails "
+            f"above {options.fail_percent:g}% failed pixels; geometry tolerance "
+            f"{options.geometry_tolerance:g}; diff amplified 16x; {elapsed:.1f} s</p>"
+            f"<table><tr><th>Check</th><th>New</th><th>Reference</th><th>Diff</th></tr>"
+            f"{''.join(rows)}</table></body></html>")
+    with open(path, "w", encoding="utf-8") as stream:
+        stream.write(page)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Regression renders of the sample rigs (or your .blend files): images and "
+                    "deformed geometry against references, with an HTML report.")
+    parser.add_argument("--config", help="TOML file of checks on your own .blend files "
+                                         "(see scripts/regress_config.example.toml)")
+    parser.add_argument("--references", help=f"reference folder (default {os.path.relpath(REFERENCES, _REPO)}, "
+                                             "or the config's 'references')")
+    parser.add_argument("--output", help="report folder (default out/regress)")
+    parser.add_argument("--rigs", help="sample rigs to check, comma separated (default: all)")
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                        help="methods checked per sample rig (default lbs,dqs)")
+    parser.add_argument("--skinner", default="dqskin", choices=("dqskin", "modifier"),
+                        help="skinning of the sample-rig checks: dqskin's engine (default) or "
+                             "Blender's Armature modifier")
+    parser.add_argument("--frames-per-rig", type=int, default=DEFAULT_FRAMES_PER_RIG,
+                        help="frames per sample rig, spread over its measure frames (default 3)")
+    parser.add_argument("--resolution", default=None, metavar="WxH", help="default 320x240")
+    parser.add_argument("--fail-threshold", type=float, default=None,
+                        help="per-channel difference (0..1) above which a pixel fails (default 0.016)")
+    parser.add_argument("--fail-percent", type=float, default=None,
+                        help="per cent of failed pixels above which an image fails (default 1)")
+    parser.add_argument("--geometry-tolerance", type=float, default=None,
+                        help="largest allowed vertex coordinate change (default 1e-4)")
+    parser.add_argument("--update", action="store_true",
+                        help="write references for failing or new checks (also DQSKIN_TEST_UPDATE=1)")
+    return parser
+
+
+def options_from(args):
+    settings = {}
+    checks = None
+    if args.config:
+        config = load_config(args.config)
+        checks, settings = config["checks"], config["settings"]
+    else:
+        methods = [m for m in args.methods.split(",") if m]
+        bad = [m for m in methods if m not in ("lbs", "dqs", "blend", "compare")]
+        if bad:
+            raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, blend or compare")
+        rigs = [r for r in args.rigs.split(",") if r] if args.rigs else None
+        checks = default_checks(methods, rigs, args.frames_per_rig, args.skinner)
+    resolution = settings.get("resolution", (320, 240))
+    if args.resolution:
+        try:
+            resolution = tuple(int(v) for v in args.resolution.lower().split("x"))
+        except ValueError:
+            raise ConfigError(f"--resolution: '{args.resolution}' is not WxH")
+    options = argparse.Namespace(
+        references=os.path.abspath(args.references or settings.get("references", REFERENCES)),
+        output=os.path.abspath(args.output or settings.get("output", os.path.join("out", "regress"))),
+        resolution=resolution,
+        fail_threshold=_pick(args.fail_threshold, settings, "fail_threshold", 0.016),
+        fail_percent=_pick(args.fail_percent, settings, "fail_percent", 1.0),
+        geometry_tolerance=_pick(args.geometry_tolerance, settings, "geometry_tolerance", 1e-4),
+        update=args.update or os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0"),
+    )
+    return checks, options
+
+
+def _pick(value, settings, key, default):
+    return value if value is not None else settings.get(key, default)
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" in argv:
+        argv = argv[argv.index("--") + 1:]
+    args = build_parser().parse_args(argv)
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        print(f"{PROG}: error: no bpy here; run with the venv's Python", file=sys.stderr)
+        return EXIT_USAGE
+    from dqskin.blender.render import RenderSetupError
+
+    started = time.monotonic()
+    results = []
+    try:
+        checks, options = options_from(args)
+        os.makedirs(options.output, exist_ok=True)
+        for check in checks:
+            print(f"{check.describe()}", flush=True)
+            results.extend(run_check(check, options))
+    except (ConfigError, RenderSetupError) as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    elapsed = time.monotonic() - started
+    report = write_report(results, options, elapsed)
+    passed = sum(r.ok for r in results)
+    updated = sum(bool(r.updated) for r in results)
+    failed = len(results) - passed - updated
+    print(f"report: {report}")
+    tail = f", {updated} updated" if updated else ""
+    print(f"{passed} passed, {failed} failed{tail} in {elapsed:.1f} s")
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
