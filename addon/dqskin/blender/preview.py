@@ -1,0 +1,144 @@
+"""Preview objects: a skinned result shown beside (or over) the user's mesh, never in it.
+
+A preview is an ordinary mesh object with its own copy of the source mesh (no shape keys,
+no modifiers), the source's parent and transform, and custom properties that say what it
+shows. The properties are saved with the file, so :func:`find_previews` finds the previews
+of a mesh again after a save and reload:
+
+- ``dqskin_preview_source``  the source mesh object (an ID pointer: survives renames);
+- ``dqskin_preview_method``  "lbs", "dqs" or "blend";
+- ``dqskin_preview_blend_group``  the factor's vertex group for "blend" ("" = the add-on's).
+- ``dqskin_preview_offset``  the location offset given at creation.
+
+Positions are written with :func:`dqskin.blender.skinning.write_positions` into the
+preview's own mesh only. :func:`update_preview` re-copies the mesh when the source's vertex
+count changed.
+"""
+import numpy as np
+
+from . import skinning as _skinning
+
+__all__ = ("create_preview", "update_preview", "remove_preview", "find_previews", "is_preview")
+
+SOURCE = "dqskin_preview_source"
+METHOD = "dqskin_preview_method"
+BLEND_GROUP = "dqskin_preview_blend_group"
+OFFSET = "dqskin_preview_offset"
+
+# One Skinner per preview object (keyed by the preview's session id) keeps its bind.
+_SKINNERS = {}
+
+
+def is_preview(obj):
+    """True when ``obj`` is a dqskin preview."""
+    return obj is not None and obj.get(SOURCE) is not None and obj.get(METHOD) is not None
+
+
+def _own_mesh_copy(source, name):
+    """A copy of ``source``'s mesh without shape keys (they would override the written
+    positions), for the preview's exclusive use."""
+    import bpy
+
+    mesh = source.data.copy()
+    mesh.name = name
+    if mesh.shape_keys is not None:
+        holder = bpy.data.objects.new(name + "_keys", mesh)
+        try:
+            holder.shape_key_clear()
+        finally:
+            bpy.data.objects.remove(holder)
+    return mesh
+
+
+def _place(preview, source, offset):
+    """Same parent and transform as ``source``, moved by ``offset`` in the parent's axes."""
+    preview.parent = source.parent
+    preview.parent_type = source.parent_type
+    if source.parent_type == "BONE":
+        preview.parent_bone = source.parent_bone
+    preview.matrix_parent_inverse = source.matrix_parent_inverse.copy()
+    preview.matrix_basis = source.matrix_basis.copy()
+    preview.location = tuple(np.asarray(source.location) + np.asarray(offset, dtype=float))
+
+
+def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.0), blend_group=None):
+    """A new preview object showing ``mesh_object`` skinned by ``method``; returns it.
+
+    The preview is linked to the source's collections, has the source's materials (its
+    mesh is a copy) and no modifiers. ``location_offset`` (3 floats) shifts it in the
+    parent's axes (world axes without a parent) so it can stand beside the original.
+    Raises SkinningError (naming the source) when the source cannot be skinned.
+    """
+    import bpy
+
+    method = _skinning._check_method(method)
+    positions = _skinning.skin(mesh_object, method, blend_group=blend_group)  # fails early
+    name = name or f"{mesh_object.name}.{method.upper()}"
+    preview = bpy.data.objects.new(name, _own_mesh_copy(mesh_object, name))
+    collections = list(mesh_object.users_collection) or [bpy.context.scene.collection]
+    for collection in collections:
+        collection.objects.link(preview)
+    _place(preview, mesh_object, location_offset)
+    preview[SOURCE] = mesh_object
+    preview[METHOD] = method
+    preview[BLEND_GROUP] = blend_group or ""
+    preview[OFFSET] = [float(x) for x in location_offset]
+    _skinning.write_positions(preview.data, positions)
+    return preview
+
+
+def _skinner(preview, source, method, blend_group):
+    key = getattr(preview, "session_uid", id(preview))
+    skinner = _SKINNERS.get(key)
+    if (
+        skinner is None
+        or skinner.mesh_object != source
+        or skinner.method != method
+        or skinner.blend_group != blend_group
+    ):
+        skinner = _SKINNERS[key] = _skinning.Skinner(source, method, blend_group)
+    return skinner
+
+
+def update_preview(preview_object, depsgraph=None):
+    """Skin the preview's source for the current pose and write it into the preview's mesh."""
+    if not is_preview(preview_object):
+        raise _skinning.SkinningError(
+            f"{preview_object.name}: not a dqskin preview; create one with create_preview"
+        )
+    source = preview_object[SOURCE]
+    method = preview_object[METHOD]
+    blend_group = preview_object.get(BLEND_GROUP) or None
+    positions = _skinner(preview_object, source, method, blend_group).evaluate(depsgraph)
+    if len(preview_object.data.vertices) != len(positions):
+        old = preview_object.data
+        preview_object.data = _own_mesh_copy(source, old.name)
+        if old.users == 0:
+            import bpy
+
+            bpy.data.meshes.remove(old)
+    _place(preview_object, source, preview_object.get(OFFSET, (0.0, 0.0, 0.0)))
+    _skinning.write_positions(preview_object.data, positions)
+    return preview_object
+
+
+def remove_preview(preview_object):
+    """Delete the preview object and its mesh copy (never the source or its mesh)."""
+    import bpy
+
+    if not is_preview(preview_object):
+        raise _skinning.SkinningError(
+            f"{preview_object.name}: not a dqskin preview; refusing to delete it"
+        )
+    _SKINNERS.pop(getattr(preview_object, "session_uid", id(preview_object)), None)
+    mesh = preview_object.data
+    bpy.data.objects.remove(preview_object)
+    if mesh is not None and mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+
+
+def find_previews(mesh_object):
+    """The preview objects of ``mesh_object`` (list, in ``bpy.data.objects`` order)."""
+    import bpy
+
+    return [obj for obj in bpy.data.objects if is_preview(obj) and obj[SOURCE] == mesh_object]

@@ -1,0 +1,340 @@
+"""dqskin's skin() against Blender's own Armature modifier, vertex for vertex.
+
+For every rig the same bpy process evaluates the modifier through the depsgraph with
+Preserve Volume off (the "lbs" reference) and on (the "dqs" reference). Our result must
+agree to 1e-5 of the rest mesh's bounding-box diagonal. Each test also checks that the
+reference really moved, so an identity result cannot pass. Run with ``-s`` to see the
+measured errors (lines starting with ``max error``).
+"""
+import numpy as np
+import pytest
+
+from conftest import SHARED_RIGS
+from test_skinning_blender_rigs import (
+    TOLERANCE,
+    add_armature_modifier,
+    armature_modifier,
+    assign_weights,
+    axis_angle,
+    blender_result,
+    chain,
+    cylinder,
+    make_armature,
+    make_mesh,
+    max_error,
+    rest_diagonal,
+    set_pose,
+    two_bone_cylinder,
+)
+
+
+def rest_co(mesh_obj):
+    co = np.empty(len(mesh_obj.data.vertices) * 3, dtype=np.float32)
+    mesh_obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def check_against_blender(bpy, mesh, label, methods=("lbs", "dqs"), min_motion=0.02):
+    """Assert skin(mesh, m) matches the modifier for each method; return the errors."""
+    from dqskin.blender import skinning
+
+    bpy.context.view_layer.update()
+    diag = rest_diagonal(mesh)
+    rest = rest_co(mesh)
+    errors = {}
+    for method in methods:
+        reference = blender_result(bpy, mesh, method)
+        motion = float(np.linalg.norm(reference - rest, axis=1).max() / diag)
+        assert motion >= min_motion, f"{label}: the reference pose does not move ({motion})"
+        ours = skinning.skin(mesh, method)
+        errors[method] = max_error(ours, reference, diag)
+    print(f"\nmax error / diagonal, {label}: " + ", ".join(f"{m} {e:.2e}" for m, e in errors.items()))
+    assert all(e <= TOLERANCE for e in errors.values()), (label, errors)
+    return errors
+
+
+# --- rigs -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("degrees", [90, 170, 179])
+def test_candy_wrapper_twist(bpy, degrees):
+    arm, mesh = two_bone_cylinder(bpy, segments=16, rings=11)
+    set_pose(arm, "b1", quaternion=axis_angle((0, 1, 0), degrees))
+    check_against_blender(bpy, mesh, f"candy wrapper {degrees} deg")
+    # The two methods really differ here: LBS pinches the middle ring, DQS keeps it.
+    from dqskin.blender import skinning
+
+    middle = np.isclose(rest_co(mesh)[:, 1], 1.0)
+    radius = {m: np.hypot(*skinning.skin(mesh, m)[middle][:, [0, 2]].T).mean() for m in ("lbs", "dqs")}
+    assert radius["dqs"] == pytest.approx(0.5, abs=1e-4)
+    assert radius["lbs"] < 0.5 * np.cos(np.radians(degrees / 2)) + 1e-3
+
+
+def test_elbow_bend_90(bpy):
+    arm, mesh = two_bone_cylinder(bpy, segments=16, rings=11)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 90))
+    check_against_blender(bpy, mesh, "elbow 90 deg")
+
+
+def test_four_random_influences_not_summing_to_one(bpy):
+    """4 influences, random weights (sums 0.3 to 3.2) in random per-vertex order, large
+    random rotations so DQS's hemisphere sign flip happens."""
+    rng = np.random.default_rng(7)
+    bones = [("r0", (0, 0, 0), (0, 0.5, 0), 0.0, None)]
+    for i in range(1, 6):
+        bones.append((f"r{i}", (0, 0.5 * i, 0), (0, 0.5 * (i + 1), 0), 0.3 * i, f"r{i - 1}", True))
+    arm = make_armature(bpy, bones)
+    verts, faces = cylinder(radius=0.4, length=3.0, segments=10, rings=13)
+    mesh = make_mesh(bpy, verts, faces)
+    n = len(verts)
+    idx = np.argsort(rng.random((n, 6)), axis=1)[:, :4]
+    w = rng.uniform(0.05, 0.8, (n, 4))
+    assign_weights(mesh, [b[0] for b in bones], idx, w)
+    add_armature_modifier(mesh, arm)
+    for i in range(6):
+        axis = rng.normal(size=3)
+        set_pose(arm, f"r{i}", quaternion=axis_angle(axis, rng.uniform(60, 160)),
+                 location=rng.normal(scale=0.1, size=3))
+    check_against_blender(bpy, mesh, "4 random influences")
+
+
+def test_automatic_weights_on_a_24_bone_chain(bpy):
+    from dqskin.blender import bind
+
+    arm, mesh = chain(bpy, bone_count=24, segments=8, rings_per_bone=2, auto_weights=True)
+    assert mesh.parent == arm
+    b = bind.read_bind(mesh)
+    assert b.indices.shape[1] > 4, "automatic weights should give many small influences"
+    for i in range(24):
+        set_pose(arm, f"c{i}", quaternion=axis_angle((1, 0, 0.5 * (i % 3 - 1)), 12 + i))
+    check_against_blender(bpy, mesh, f"automatic weights, 24 bones, k={b.indices.shape[1]}")
+
+
+def test_chain_of_24_bones_curled(bpy):
+    arm, mesh = chain(bpy, bone_count=24, segments=8, rings_per_bone=2)
+    for i in range(24):
+        set_pose(arm, f"c{i}", quaternion=axis_angle((1, 0.2, 0), 15))
+    set_pose(arm, "c12", quaternion=axis_angle((0, 1, 0), 150))  # a twist in the middle
+    check_against_blender(bpy, mesh, "24-bone chain, curled")
+
+
+@pytest.mark.parametrize("which", ["parent", "child"])
+def test_non_uniform_bone_scale_with_rotation(bpy, which):
+    """Scaled bones take DQS's scale branch; a scaled parent shears its rotated child."""
+    arm, mesh = two_bone_cylinder(bpy, segments=12, rings=11)
+    if which == "parent":
+        set_pose(arm, "b0", quaternion=axis_angle((0, 0, 1), 20), scale=(1.6, 0.7, 1.2))
+        set_pose(arm, "b1", quaternion=axis_angle((1, 0.3, 0), 75))
+    else:
+        set_pose(arm, "b1", quaternion=axis_angle((0.3, 1, 0.2), 120), scale=(0.5, 1.4, 2.0))
+    check_against_blender(bpy, mesh, f"non-uniform scale on {which} + rotation")
+
+
+def _matrix(loc, rot_deg, scale):
+    from mathutils import Euler, Matrix
+
+    rot = Euler([np.radians(a) for a in rot_deg]).to_matrix().to_4x4()
+    return Matrix.Translation(loc) @ rot @ Matrix.Diagonal((*scale, 1.0))
+
+
+@pytest.mark.parametrize("scaled", [False, True], ids=["rigid", "scaled"])
+@pytest.mark.parametrize("parented", [False, True], ids=["unparented", "parented"])
+def test_armature_and_mesh_with_their_own_transforms(bpy, scaled, parented):
+    s_mesh = (1.5, 0.6, 1.1) if scaled else (1, 1, 1)
+    s_arm = (0.8, 1.3, 1.0) if scaled else (1, 1, 1)
+    arm, mesh = two_bone_cylinder(
+        bpy,
+        mesh_matrix=_matrix((1, -2, 0.5), (30, -20, 65), s_mesh),
+        arm_matrix=_matrix((-1, 0.5, 2), (-40, 15, 10), s_arm),
+    )
+    if parented:
+        world = mesh.matrix_world.copy()
+        mesh.parent = arm
+        mesh.matrix_world = world
+    set_pose(arm, "b0", quaternion=axis_angle((0, 0, 1), 30))
+    set_pose(arm, "b1", quaternion=axis_angle((1, 1, 0), 110), scale=(1.0, 1.2, 0.9))
+    check_against_blender(bpy, mesh, f"object transforms ({'scaled' if scaled else 'rigid'}, "
+                                     f"{'parented' if parented else 'unparented'})")
+
+
+@pytest.mark.parametrize(
+    "filename, frames",
+    [("RiggedSimple.gltf", (1, 15, 28, 40)), ("RiggedFigure.gltf", (1, 8, 16, 24))],
+)
+def test_real_gltf_characters(bpy, filename, frames):
+    path = SHARED_RIGS / filename
+    if not path.exists():
+        pytest.skip(f"{path} is absent (the shared rigs folder is not next to the repo)")
+    result = bpy.ops.import_scene.gltf(filepath=str(path))
+    assert result == {"FINISHED"}
+    skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
+    assert skinned, f"{filename}: no skinned mesh imported"
+    scene = bpy.context.scene
+    moved_somewhere = False
+    for frame in frames:
+        scene.frame_set(frame)
+        for mesh in skinned:
+            errors = check_against_blender(bpy, mesh, f"{filename} {mesh.name} frame {frame}", min_motion=0.0)
+            moved = np.linalg.norm(blender_result(bpy, mesh, "lbs") - rest_co(mesh), axis=1).max()
+            moved_somewhere |= moved > 1e-2 * rest_diagonal(mesh)
+            assert errors
+    assert moved_somewhere, f"{filename}: the animation never moved the mesh"
+
+
+def test_zero_scale_bone_collapses_like_blender(bpy):
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 30), scale=(0.0, 0.0, 0.0))
+    errors = check_against_blender(bpy, mesh, "zero-scale bone")
+    assert errors
+
+
+def test_unweighted_vertices_stay_at_rest(bpy):
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    top = np.nonzero(rest_co(mesh)[:, 1] > 1.7)[0].tolist()
+    for name in ("b0", "b1"):
+        mesh.vertex_groups[name].remove(top)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    check_against_blender(bpy, mesh, "unweighted vertices")
+    for method in ("lbs", "dqs"):
+        np.testing.assert_array_equal(skinning.skin(mesh, method)[top], rest_co(mesh)[top])
+
+
+def test_blend_factor_zero_is_lbs_and_one_is_dqs(bpy):
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((0, 1, 0), 150))
+    group = mesh.vertex_groups.new(name="factor")
+    n = len(mesh.data.vertices)
+    group.add(list(range(n)), 0.0, "REPLACE")
+    lbs = skinning.skin(mesh, "lbs")
+    dqs = skinning.skin(mesh, "dqs")
+    np.testing.assert_allclose(skinning.skin(mesh, "blend", blend_group="factor"), lbs, atol=1e-6)
+    group.add(list(range(n)), 1.0, "REPLACE")
+    np.testing.assert_allclose(skinning.skin(mesh, "blend", blend_group="factor"), dqs, atol=1e-6)
+    with pytest.raises(skinning.SkinningError, match="Mesh.*blend"):
+        skinning.skin(mesh, "blend")  # no group given, no add-on settings with one
+
+
+# --- the modifier's input and settings ------------------------------------------------------
+def _add_shape_keys(mesh):
+    rest = rest_co(mesh)
+    mesh.shape_key_add(name="Basis")
+    bulge = mesh.shape_key_add(name="bulge", from_mix=False)
+    co = rest.copy()
+    co[:, [0, 2]] *= (1.0 + 0.4 * np.sin(np.pi * rest[:, 1] / 2.0))[:, None]
+    bulge.data.foreach_set("co", co.ravel())
+    bulge.value = 0.8
+    shift = mesh.shape_key_add(name="shift", from_mix=False)
+    shift.relative_key = bulge
+    co2 = co + np.array([0.2, 0.0, 0.1], dtype=np.float32)
+    shift.data.foreach_set("co", co2.ravel())
+    shift.value = 0.6
+    half = mesh.vertex_groups.new(name="half")
+    half.add(np.nonzero(rest[:, 1] > 1.0)[0].tolist(), 0.7, "REPLACE")
+    shift.vertex_group = "half"
+    muted = mesh.shape_key_add(name="muted", from_mix=False)
+    muted.data.foreach_set("co", (rest * 3).ravel())
+    muted.value = 1.0
+    muted.mute = True
+    return rest
+
+
+def test_rest_positions_are_the_shape_key_mix(bpy):
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    rest = _add_shape_keys(mesh)
+    mod = armature_modifier(mesh)
+    mod.show_viewport = False  # Blender's mesh before the modifier
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
+    expected = np.empty(len(rest) * 3, dtype=np.float32)
+    evaluated.vertices.foreach_get("co", expected)
+    mesh.evaluated_get(depsgraph).to_mesh_clear()
+    ours = skinning.rest_positions(mesh)
+    assert np.abs(ours - rest).max() > 0.1  # the keys do move it
+    np.testing.assert_allclose(ours, expected.reshape(-1, 3), atol=1e-6)
+
+
+def test_shape_keys_are_skinned_like_blender(bpy):
+    arm, mesh = two_bone_cylinder(bpy)
+    _add_shape_keys(mesh)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0.4), 80))
+    check_against_blender(bpy, mesh, "shape keys")
+
+
+@pytest.mark.parametrize("invert", [False, True])
+def test_modifier_vertex_group_mask(bpy, invert):
+    arm, mesh = two_bone_cylinder(bpy)
+    rest = rest_co(mesh)
+    mask = mesh.vertex_groups.new(name="mask")
+    for v, y in enumerate(rest[:, 1]):
+        if y > 0.3:
+            mask.add([v], float(min(1.0, y / 2.0)), "REPLACE")
+    mod = armature_modifier(mesh)
+    mod.vertex_group = "mask"
+    mod.invert_vertex_group = invert
+    set_pose(arm, "b0", quaternion=axis_angle((0, 0, 1), 25))
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 70))
+    check_against_blender(bpy, mesh, f"vertex-group mask (invert={invert})")
+
+
+def test_envelopes_accepted_only_when_every_vertex_has_a_bone_group(bpy):
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    armature_modifier(mesh).use_bone_envelopes = True
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 45))
+    check_against_blender(bpy, mesh, "envelopes on, every vertex weighted")
+    top = np.nonzero(rest_co(mesh)[:, 1] > 1.7)[0].tolist()
+    for name in ("b0", "b1"):
+        mesh.vertex_groups[name].remove(top)
+    with pytest.raises(skinning.SkinningError, match="Mesh.*envelope"):
+        skinning.skin(mesh, "dqs")
+
+
+def test_normals_follow_a_rigidly_moved_mesh(bpy):
+    """All vertices on one bone: the mesh moves rigidly and its normals rotate with it."""
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    n = len(mesh.data.vertices)
+    mesh.vertex_groups["b0"].add(list(range(n)), 1.0, "REPLACE")
+    mesh.vertex_groups["b1"].remove(list(range(n)))
+    q = axis_angle((1, 2, 3), 70)
+    set_pose(arm, "b0", quaternion=q)
+    bpy.context.view_layer.update()
+    from mathutils import Quaternion
+
+    rot = np.array(Quaternion(q).to_matrix())
+    normals = np.empty(n * 3, dtype=np.float32)
+    mesh.data.vertex_normals.foreach_get("vector", normals)
+    expected = normals.reshape(-1, 3) @ rot.T
+    for method in ("lbs", "dqs"):
+        ours = skinning.skin_normals(mesh, method)
+        assert ours.shape == (n, 3) and ours.dtype == np.float32
+        np.testing.assert_allclose(ours, expected, atol=1e-5)
+
+
+def test_skinner_rebinds_when_weights_change_and_logs_it(bpy, caplog):
+    import logging
+
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    bpy.context.view_layer.update()
+    skinner = skinning.Skinner(mesh, "dqs")
+    before = skinner.evaluate()
+    assert skinner.rebind_count == 1
+    skinner.evaluate()
+    assert skinner.rebind_count == 1  # nothing changed: no rebind
+    bottom = np.nonzero(rest_co(mesh)[:, 1] < 0.6)[0].tolist()
+    mesh.vertex_groups["b1"].add(bottom, 1.0, "REPLACE")  # weights only, same groups
+    with caplog.at_level(logging.INFO, logger="dqskin.blender.skinning"):
+        after = skinner.evaluate()
+    assert skinner.rebind_count == 2
+    assert "rebinding" in caplog.text and "Mesh" in caplog.text
+    assert np.abs(after - before).max() > 0.05
+    np.testing.assert_allclose(after, blender_result(bpy, mesh, "dqs"), atol=1e-5 * rest_diagonal(mesh))
