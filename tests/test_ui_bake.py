@@ -74,7 +74,7 @@ def test_bake_shape_keys_play_dqs(addon, rig):
 def test_bake_bad_frame_range_is_reported(addon, rig, tmp_path):
     bpy = addon
     path = tmp_path / "bad.pc2"
-    with pytest.raises(RuntimeError, match=r"candy_wrapper.*bad frame range 10-5.*set End"):
+    with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: bad frame range 10-5.*set End"):
         bpy.ops.dqskin.bake(target='PC2', frame_start=10, frame_end=5, filepath=str(path))
     assert not path.exists()
 

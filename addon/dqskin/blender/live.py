@@ -2,19 +2,19 @@
 
 Turning the preview on for a mesh (``enable``):
 
-1. build the bridge's :class:`~dqskin.blender.skinning.Skinner` (cached bind and layout),
-2. remember what is about to change on the mesh object (``Object.dqskin.saved_state``, JSON),
-3. create the bridge's preview object (its own mesh copy, the user's mesh is never written),
-4. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice),
-5. skin once.
+1. remember what is about to change on the mesh object (``Object.dqskin.saved_state``, JSON),
+2. create the bridge's preview object (``dqskin.blender.preview``: its own mesh copy, skinned
+   once by a cached :class:`~dqskin.blender.skinning.Skinner`; bad data fails here, before
+   anything changed; the user's mesh is never written),
+3. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice).
 
 From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
 ``depsgraph_update_post`` (moving bones, changing the armature). Per update the cost is one
-``Skinner.evaluate`` (the kernel) and one ``write_positions``; :func:`frame_times` returns the
-measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
+``preview.update_preview``: the Skinner's evaluate (the kernel) and one ``write_positions``;
+:func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
 the preview mesh: it is ignored, and a module flag guards against re-entry.
 
-Turning it off (``disable``) removes the preview object and puts back exactly what step 2 saved.
+Turning it off (``disable``) removes the preview object and puts back exactly what step 1 saved.
 
 Sessions hold names, never Blender pointers, and are rebuilt from the saved file state after
 load, undo and redo (``@persistent`` handlers) and when the add-on is enabled. Without the
@@ -32,15 +32,14 @@ _BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
 
 
 class _Session:
-    """One live preview: source mesh and preview object (by name) and the bridge's Skinner."""
+    """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
 
-    __slots__ = ("source_name", "preview_name", "armature_names", "skinner", "times")
+    __slots__ = ("source_name", "preview_name", "armature_names", "times")
 
-    def __init__(self, source_name, preview_name, armature_names, skinner):
+    def __init__(self, source_name, preview_name, armature_names):
         self.source_name = source_name
         self.preview_name = preview_name
         self.armature_names = armature_names
-        self.skinner = skinner
         self.times = collections.deque(maxlen=240)
 
 
@@ -66,10 +65,8 @@ def enable(mesh_object):
     settings.preview_error = ""
     try:
         _start(mesh_object)
-    except (ValueError, RuntimeError, ImportError) as exc:  # SkinningError is a ValueError
+    except (ValueError, RuntimeError) as exc:  # SkinningError is a ValueError
         message = str(exc)
-        if isinstance(exc, ImportError):
-            message = f"{mesh_object.name}: the skinning bridge is missing ({exc}); reinstall dqskin"
         _stop(mesh_object)
         settings.preview_error = message
         if settings.preview:
@@ -90,18 +87,25 @@ def disable(mesh_object):
 
 
 def refresh_session(mesh_object):
-    """Rebuild the Skinner after a change of method or blend group, then re-skin."""
+    """Re-skin with the current method and blend group (after either changed)."""
+    from . import preview as bridge_preview
+
     session = _sessions.get(mesh_object.name_full)
     if session is None:
         return None
+    preview_object = bpy.data.objects.get(session.preview_name)
+    if preview_object is None:
+        return None
+    method, blend_group = _bridge_method(mesh_object)
+    preview_object[bridge_preview.METHOD] = method
+    preview_object[bridge_preview.BLEND_GROUP] = blend_group or ""
     settings = mesh_object.dqskin
     try:
-        session.skinner = _make_skinner(mesh_object)
+        _update_session(session, bpy.context.evaluated_depsgraph_get())
     except ValueError as exc:
         settings.preview_error = str(exc)
         return str(exc)
     settings.preview_error = ""
-    _update_session(session, bpy.context.evaluated_depsgraph_get())
     return None
 
 
@@ -131,29 +135,18 @@ def reattach_all():
             _restore_state(obj)
             settings.preview = False
             continue
-        try:
-            session = _Session(
-                obj.name_full, preview_object.name_full, _armature_names(obj), _make_skinner(obj)
-            )
-        except (ValueError, ImportError) as exc:
-            settings.preview_error = str(exc)
-            continue
-        _sessions[obj.name_full] = session
+        _sessions[obj.name_full] = _Session(obj.name_full, preview_object.name_full, _armature_names(obj))
     if _sessions:
-        update_all()
+        update_all()  # a session whose mesh cannot be skinned any more pauses, saying why
 
 
 # --------------------------------------------------------------------------------------------
 # Start and stop
 
 
-def _make_skinner(mesh_object):
-    from .skinning import Skinner
-
+def _bridge_method(mesh_object):
     settings = mesh_object.dqskin
-    method = _BRIDGE_METHOD[settings.method]
-    blend_group = settings.blend_group or None
-    return Skinner(mesh_object, method, blend_group=blend_group)
+    return _BRIDGE_METHOD[settings.method], (settings.blend_group or None)
 
 
 def _armature_names(mesh_object):
@@ -171,14 +164,14 @@ def _start(mesh_object):
     from . import preview as bridge_preview
 
     settings = mesh_object.dqskin
-    if settings.preview_source is not None:
+    if bridge_preview.is_preview(mesh_object):
+        source = mesh_object[bridge_preview.SOURCE]
         raise ValueError(
             f"{mesh_object.name}: is a dqskin preview; turn the preview on for "
-            f"'{settings.preview_source.name}' instead"
+            f"'{getattr(source, 'name', '?')}' instead"
         )
     if is_active(mesh_object):
         return
-    skinner = _make_skinner(mesh_object)  # raises SkinningError for bad data, before any change
 
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
@@ -191,10 +184,12 @@ def _start(mesh_object):
             [m.name, m.show_viewport] for m in mesh_object.modifiers if m.type == 'ARMATURE'
         ],
     }
+    method, blend_group = _bridge_method(mesh_object)
+    # Skins once and raises SkinningError for bad data before anything is changed.
+    preview_object = bridge_preview.create_preview(
+        mesh_object, method, name=f"{mesh_object.name} (live preview)", blend_group=blend_group
+    )
     settings.saved_state = json.dumps(state)
-
-    preview_object = bridge_preview.create_preview(mesh_object, _BRIDGE_METHOD[settings.method])
-    preview_object.dqskin.preview_source = mesh_object
     settings.preview_object = preview_object
 
     for m in mesh_object.modifiers:
@@ -202,9 +197,7 @@ def _start(mesh_object):
             m.show_viewport = False
     _safe(lambda: mesh_object.hide_set(True))
 
-    session = _Session(
-        mesh_object.name_full, preview_object.name_full, _armature_names(mesh_object), skinner
-    )
+    session = _Session(mesh_object.name_full, preview_object.name_full, _armature_names(mesh_object))
     _sessions[mesh_object.name_full] = session
     _update_session(session, bpy.context.evaluated_depsgraph_get())
 
@@ -215,16 +208,11 @@ def _stop(mesh_object):
     settings = mesh_object.dqskin
     preview_object = settings.preview_object
     if preview_object is not None:
-        settings.preview_object = None
-        try:
-            from . import preview as bridge_preview
+        from . import preview as bridge_preview
 
+        settings.preview_object = None
+        if bridge_preview.is_preview(preview_object):
             bridge_preview.remove_preview(preview_object)
-        except ImportError:
-            mesh = preview_object.data
-            bpy.data.objects.remove(preview_object)
-            if mesh is not None and mesh.users == 0:
-                bpy.data.meshes.remove(mesh)
     _restore_state(mesh_object)
 
 
@@ -259,8 +247,9 @@ def _safe(call, default=None):
 
 
 def _update_session(session, depsgraph):
+    """Skin the source for the current pose into the preview object (the bridge's update)."""
     global _busy
-    from .skinning import write_positions
+    from . import preview as bridge_preview
 
     preview_object = bpy.data.objects.get(session.preview_name)
     if preview_object is None:
@@ -269,8 +258,7 @@ def _update_session(session, depsgraph):
     start = time.perf_counter()
     _busy = True
     try:
-        positions = session.skinner.evaluate(depsgraph)
-        write_positions(preview_object.data, positions)
+        bridge_preview.update_preview(preview_object, depsgraph)
     finally:
         _busy = False
     session.times.append(time.perf_counter() - start)

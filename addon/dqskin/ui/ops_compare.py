@@ -1,7 +1,52 @@
-"""Operators: compare LBS and DQS side by side, and remove the comparison again."""
+"""Operators: compare LBS and DQS side by side, and remove the comparison again.
+
+The comparison itself (copies, labels, heat map, metrics) is made by
+``dqskin.blender.compare``; these operators pick the mesh and the heat-map range from the
+add-on preferences, and copy the metrics into ``Object.dqskin.comparison`` for the panel.
+"""
+import math
+
+import bpy
 from bpy.types import Operator
 
 from . import properties
+from .preferences import get_preferences
+
+
+def _number(value):
+    """A metric for a FloatProperty: None (no joint found) becomes NaN, drawn as '-'."""
+    return float("nan") if value is None else float(value)
+
+
+def store_metrics(mesh_object, comparison, frame):
+    """Copy what ``compare.create/update_comparison`` returned into ``mesh_object.dqskin.comparison``."""
+    from ..blender import compare
+    from ..core import metrics
+
+    stored = mesh_object.dqskin.comparison
+    measured = comparison["metrics"]
+    rest, _ = compare.mesh_arrays(mesh_object)
+    for method in ("lbs", "dqs"):
+        copy = comparison["objects"][method]
+        skinned, _ = compare.mesh_arrays(copy)  # the copy's own mesh holds the skinned result
+        setattr(stored, f"{method}_volume_ratio", _number(measured[method]["volume_ratio"]))
+        setattr(stored, f"{method}_min_radius", _number(measured[method]["min_joint_radius"]))
+        setattr(stored, f"{method}_max_displacement", float(metrics.displacement(skinned, rest).max()))
+        setattr(stored, f"{method}_object", copy)
+    joints = compare.joint_sets(mesh_object)
+    stored.rest_min_radius = min((j.rest_radius for j in joints), default=float("nan"))
+    stored.max_difference = float(measured["max_displacement"])
+    stored.heat_min, stored.heat_max = (float(x) for x in comparison["heat_range"])
+    stored.heat_attribute = compare.HEAT_ATTRIBUTE
+    stored.frame = frame
+    stored.active = True
+
+
+def clear_metrics(mesh_object):
+    stored = mesh_object.dqskin.comparison
+    stored.active = False
+    stored.lbs_object = None
+    stored.dqs_object = None
 
 
 class DQSKIN_OT_compare(Operator):
@@ -17,11 +62,33 @@ class DQSKIN_OT_compare(Operator):
         return context.mode == 'OBJECT'
 
     def execute(self, context):
+        from ..blender import compare
+
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
             return {'CANCELLED'}
-        self.report({'ERROR'}, f"{mesh_object.name}: comparison not wired yet")
-        return {'CANCELLED'}
+        prefs = get_preferences(context)
+        heat_range = prefs.heatmap_max if prefs.heatmap_range == 'FIXED' else None
+        try:
+            comparison = compare.create_comparison(mesh_object, heat_range=heat_range)
+            store_metrics(mesh_object, comparison, context.scene.frame_current)
+        except ValueError as exc:  # SkinningError and the metrics' ValueError name the problem
+            compare.remove_comparison(mesh_object)
+            clear_metrics(mesh_object)
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        stored = mesh_object.dqskin.comparison
+        self.report(
+            {'INFO'},
+            f"{mesh_object.name}: frame {stored.frame}: volume LBS {stored.lbs_volume_ratio:.3f}, "
+            f"DQS {stored.dqs_volume_ratio:.3f}; min radius LBS {_fmt(stored.lbs_min_radius)}, "
+            f"DQS {_fmt(stored.dqs_min_radius)}",
+        )
+        return {'FINISHED'}
+
+
+def _fmt(value):
+    return "-" if math.isnan(value) else f"{value:.3f}"
 
 
 class DQSKIN_OT_compare_clear(Operator):
@@ -36,11 +103,22 @@ class DQSKIN_OT_compare_clear(Operator):
         return context.mode == 'OBJECT'
 
     def execute(self, context):
+        from ..blender import compare
+
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
             return {'CANCELLED'}
-        self.report({'ERROR'}, f"{mesh_object.name}: comparison not wired yet")
-        return {'CANCELLED'}
+        if compare.find_comparison(mesh_object) is None and not mesh_object.dqskin.comparison.active:
+            self.report({'ERROR'}, f"{mesh_object.name}: has no comparison to remove; run Compare first")
+            return {'CANCELLED'}
+        active = context.view_layer.objects.active
+        active_name = active.name_full if active is not None else None
+        compare.remove_comparison(mesh_object)
+        clear_metrics(mesh_object)
+        if active_name is not None and active_name not in bpy.data.objects:
+            context.view_layer.objects.active = mesh_object  # a removed copy was active
+        self.report({'INFO'}, f"{mesh_object.name}: comparison removed")
+        return {'FINISHED'}
 
 
 classes = (

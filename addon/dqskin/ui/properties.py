@@ -61,22 +61,30 @@ def _drives(armature_object, mesh_object):
     )
 
 
+def _source_of(obj):
+    """The mesh a dqskin preview, comparison copy or label was made from, else None."""
+    from ..blender import preview
+
+    for key in (preview.SOURCE, "dqskin_compare_source"):  # the bridge's and compare's tags
+        source = obj.get(key)
+        if isinstance(source, bpy.types.Object) and source.type == 'MESH':
+            return source
+    return None
+
+
 def skinned_mesh(context):
     """The mesh object the DQ Skin tools act on, or None."""
     obj = context.object
     if obj is None:
         return None
+    source = _source_of(obj)
+    if source is not None:
+        return source
     if obj.type == 'MESH':
-        settings = getattr(obj, "dqskin", None)
-        if settings is not None and settings.preview_source is not None:
-            return settings.preview_source
-        source = obj.get("dqskin_source")  # comparison copies name their source
-        if isinstance(source, str) and source in context.scene.objects:
-            return context.scene.objects[source]
         return obj
     if obj.type == 'ARMATURE':
         driven = [o for o in context.scene.objects if o.type == 'MESH' and _drives(obj, o)]
-        driven = [o for o in driven if o.dqskin.preview_source is None]
+        driven = [o for o in driven if _source_of(o) is None]
         # Prefer a mesh with a live preview, then a bound one, then any.
         driven.sort(key=lambda o: (not o.dqskin.preview, not o.dqskin.is_bound, o.name))
         return driven[0] if driven else None
@@ -205,12 +213,6 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
     preview_object: PointerProperty(
         name="Preview Object",
         description="The object showing the live preview of this mesh",
-        type=bpy.types.Object,
-        poll=_poll_mesh_object,
-    )
-    preview_source: PointerProperty(
-        name="Preview Source",
-        description="On a preview object: the mesh it previews",
         type=bpy.types.Object,
         poll=_poll_mesh_object,
     )

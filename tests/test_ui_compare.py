@@ -1,0 +1,79 @@
+"""dqskin.compare / dqskin.compare_clear on the candy-wrapper rig: LBS pinches, DQS keeps the radius."""
+import math
+
+import pytest
+
+from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+
+
+def _names(bpy):
+    return sorted(o.name for o in bpy.data.objects), sorted(m.name for m in bpy.data.meshes), \
+        sorted(c.name for c in bpy.data.curves)
+
+
+def test_compare_shows_candy_wrapper_numbers_and_clear_removes_all(addon):
+    bpy = addon
+    rig = candy_wrapper(bpy)
+    mesh = rig["mesh"]
+    activate(bpy, mesh)
+    before = _names(bpy)
+    bpy.context.scene.frame_set(37)  # 180 degrees of twist
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    c = mesh.dqskin.comparison
+    assert c.active and c.frame == 37
+    assert c.lbs_object.name == mesh.name + "_LBS" and c.dqs_object.name == mesh.name + "_DQS"
+    assert c.rest_min_radius == pytest.approx(0.5, abs=1e-3)
+    assert c.dqs_min_radius == pytest.approx(0.5, abs=1e-3)         # DQS keeps the radius
+    assert c.lbs_min_radius < 0.01                                   # LBS collapses the joint
+    assert c.dqs_volume_ratio == pytest.approx(1.0, abs=0.02)
+    assert c.lbs_volume_ratio < 0.9
+    assert c.max_difference == pytest.approx(0.5, abs=0.01)
+    assert (c.heat_min, c.heat_max) == (0.0, pytest.approx(c.max_difference))
+    assert c.heat_attribute in c.lbs_object.data.color_attributes
+    assert c.lbs_max_displacement > 0.5 and c.dqs_max_displacement > 0.5
+    labels = [o for o in bpy.data.objects if o.type == 'FONT']
+    assert sorted(o.data.body.splitlines()[0] for o in labels) == ["Dual quaternion (DQS)", "Linear (LBS)"]
+
+    # 90 degrees: LBS ring radius 0.5 cos 45 = 0.3536 (formulas.md)
+    bpy.context.scene.frame_set(19)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    assert c.lbs_min_radius == pytest.approx(0.3536, abs=2e-3)
+    assert c.dqs_min_radius == pytest.approx(0.5, abs=1e-3)
+    assert len([o for o in bpy.data.objects if o.type == 'FONT']) == 2   # replaced, not added
+
+    assert bpy.ops.dqskin.compare_clear() == {'FINISHED'}
+    assert _names(bpy) == before
+    assert not c.active
+    assert bpy.context.view_layer.objects.active == mesh
+
+
+def test_compare_clear_without_comparison_is_reported(addon):
+    bpy = addon
+    activate(bpy, candy_wrapper(bpy)["mesh"])
+    with pytest.raises(RuntimeError, match="candy_wrapper_mesh: has no comparison to remove; run Compare first"):
+        bpy.ops.dqskin.compare_clear()
+
+
+def test_compare_errors_are_reported(addon):
+    bpy = addon
+    with pytest.raises(RuntimeError, match="No active object: select a mesh"):
+        bpy.ops.dqskin.compare()
+    bpy.ops.object.camera_add()
+    with pytest.raises(RuntimeError, match="Camera: is a camera object, not a mesh"):
+        bpy.ops.dqskin.compare()
+    bpy.ops.mesh.primitive_cube_add()
+    before = _names(bpy)
+    with pytest.raises(RuntimeError, match="Cube: no armature"):
+        bpy.ops.dqskin.compare()
+    assert _names(bpy) == before
+
+
+def test_compare_from_a_copy_acts_on_its_source(addon):
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    bpy.ops.dqskin.compare()
+    activate(bpy, mesh.dqskin.comparison.dqs_object)
+    assert bpy.ops.dqskin.compare_clear() == {'FINISHED'}
+    assert mesh.name + "_DQS" not in bpy.data.objects
+    assert not math.isnan(mesh.dqskin.comparison.lbs_volume_ratio)
