@@ -62,8 +62,13 @@ def target_to_armature(armature_object, mesh_object, depsgraph=None):
     """``premat`` (4, 4) float64: mesh-local coordinates to armature-object coordinates."""
     arm_world = _world_matrix(armature_object, depsgraph)
     mesh_world = _world_matrix(mesh_object, depsgraph)
-    postmat = np.linalg.inv(mesh_world) @ arm_world
-    return np.linalg.inv(postmat)
+    for obj, world in ((mesh_object, mesh_world), (armature_object, arm_world)):
+        if not np.isfinite(world).all() or abs(np.linalg.det(world[:3, :3])) < 1e-12:
+            raise _error(
+                f"{obj.name}: its object transform is singular (zero scale) or not finite; "
+                "give it a non-zero scale"
+            )
+    return np.linalg.inv(arm_world) @ mesh_world
 
 
 def is_rigid(matrix, tolerance=1e-6):

@@ -375,6 +375,11 @@ class Skinner:
         arm = settings.armature_object
         if arm.mode == "EDIT":
             raise SkinningError(f"{arm.name}: the armature is in Edit Mode; leave Edit Mode first")
+        if depsgraph is None:
+            import bpy
+
+            # Evaluates the scene if needed, so pose matrices are current.
+            depsgraph = bpy.context.evaluated_depsgraph_get()
 
         rest = rest_positions(mesh, bind)
         rest_normals = _rest_normals(mesh, rest) if want_normals else None

@@ -1,0 +1,211 @@
+"""Bad input to the bridge: each gives a SkinningError naming the object and what to do."""
+import math
+
+import numpy as np
+import pytest
+
+from test_skinning_blender_rigs import (
+    TOLERANCE,
+    add_armature_modifier,
+    armature_modifier,
+    axis_angle,
+    blender_result,
+    cylinder,
+    make_mesh,
+    max_error,
+    rest_diagonal,
+    set_pose,
+    two_bone_cylinder,
+)
+
+
+@pytest.fixture
+def skinning(bpy):
+    from dqskin.blender import skinning
+
+    return skinning
+
+
+def test_error_type_is_a_value_error(skinning):
+    assert issubclass(skinning.SkinningError, ValueError)
+
+
+def test_mesh_without_armature(bpy, skinning):
+    verts, faces = cylinder()
+    mesh = make_mesh(bpy, verts, faces, name="Lonely")
+    with pytest.raises(skinning.SkinningError, match="Lonely: no armature.*Armature modifier"):
+        skinning.skin(mesh)
+    mod = mesh.modifiers.new("Armature", "ARMATURE")  # a modifier without its object
+    with pytest.raises(skinning.SkinningError, match="Lonely: no armature.*set its Object"):
+        skinning.skin(mesh)
+    assert mod
+
+
+def test_not_a_mesh(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    with pytest.raises(skinning.SkinningError, match="Armature: not a mesh"):
+        skinning.skin(arm)
+
+
+def test_mesh_without_vertex_groups(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.vertex_groups.clear()
+    with pytest.raises(skinning.SkinningError, match="Mesh: the mesh has no vertex groups"):
+        skinning.skin(mesh)
+
+
+def test_no_group_names_a_deforming_bone(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.vertex_groups["b0"].name = "left"
+    mesh.vertex_groups["b1"].name = "right"
+    with pytest.raises(skinning.SkinningError, match="Mesh: none of its 2 vertex groups names a deforming bone of 'Armature'"):
+        skinning.skin(mesh)
+    mesh.vertex_groups["left"].name = "b0"  # names a bone, but one that does not deform
+    arm.data.bones["b0"].use_deform = False
+    with pytest.raises(skinning.SkinningError, match="deforming bone"):
+        skinning.skin(mesh)
+
+
+def test_groups_naming_no_bone_are_ignored(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    pin = mesh.vertex_groups.new(name="pin")
+    pin.add(list(range(len(mesh.data.vertices))), 1.0, "REPLACE")
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 50))
+    bpy.context.view_layer.update()
+    for method in ("lbs", "dqs"):
+        err = max_error(skinning.skin(mesh, method), blender_result(bpy, mesh, method), rest_diagonal(mesh))
+        assert err <= TOLERANCE
+
+
+def test_nan_in_a_bone_matrix(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", scale=(math.nan, 1.0, 1.0))  # (Blender itself drops a NaN location)
+    bpy.context.view_layer.update()
+    with pytest.raises(skinning.SkinningError, match="Armature: bone 'b1' has a non-finite pose matrix"):
+        skinning.skin(mesh)
+
+
+def test_nan_weight(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.vertex_groups["b0"].add([0], math.nan, "REPLACE")
+    stored = mesh.data.vertices[0].groups[0].weight
+    if not math.isnan(stored):
+        pytest.skip(f"Blender stored {stored} for a NaN weight: it cannot reach the bridge")
+    with pytest.raises(skinning.SkinningError, match="Mesh: its weights are unusable"):
+        skinning.skin(mesh)
+
+
+def test_zero_object_scale(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.scale = (0.0, 1.0, 1.0)
+    bpy.context.view_layer.update()
+    with pytest.raises(skinning.SkinningError, match="Mesh: .*zero scale"):
+        skinning.skin(mesh)
+
+
+def test_changed_mesh_is_rebound_never_deformed_stale(bpy, skinning):
+    """A new vertex (and its weight) after the bind: the Skinner rebinds by itself."""
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    skinner = skinning.Skinner(mesh, "lbs", weight_check="never")
+    first = skinner.evaluate()
+    mesh.data.vertices.add(1)
+    mesh.data.vertices[-1].co = (0.0, 1.8, 0.0)
+    mesh.vertex_groups["b1"].add([len(mesh.data.vertices) - 1], 1.0, "REPLACE")
+    mesh.data.update()
+    second = skinner.evaluate()
+    assert skinner.rebind_count == 2
+    assert second.shape[0] == first.shape[0] + 1
+    err = max_error(second, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh))
+    assert err <= TOLERANCE
+
+
+def test_several_armature_modifiers(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    add_armature_modifier(mesh, arm)
+    with pytest.raises(skinning.SkinningError, match="Mesh: has 2 Armature modifiers"):
+        skinning.skin(mesh)
+
+
+@pytest.mark.parametrize(
+    "setting, value, message",
+    [
+        ("use_multi_modifier", True, "Multi Modifier"),
+        ("use_vertex_groups", False, "does not use vertex groups"),
+    ],
+)
+def test_unsupported_modifier_settings(bpy, skinning, setting, value, message):
+    arm, mesh = two_bone_cylinder(bpy)
+    setattr(armature_modifier(mesh), setting, value)
+    with pytest.raises(skinning.SkinningError, match=f"Mesh: .*{message}"):
+        skinning.skin(mesh)
+
+
+def test_modifier_above_the_armature_modifier(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.modifiers.new("Wave", "WAVE")
+    bpy.ops.object.select_all(action="DESELECT")
+    bpy.context.view_layer.objects.active = mesh
+    with bpy.context.temp_override(object=mesh):
+        bpy.ops.object.modifier_move_to_index(modifier="Wave", index=0)
+    assert mesh.modifiers[0].type == "WAVE"
+    with pytest.raises(skinning.SkinningError, match="Mesh: modifiers above the Armature modifier \\('Wave'\\)"):
+        skinning.skin(mesh)
+    mesh.modifiers["Wave"].show_viewport = False  # a disabled one changes nothing
+    assert skinning.skin(mesh).shape == (len(mesh.data.vertices), 3)
+
+
+def test_bendy_bones_and_envelope_multiply(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    arm.data.bones["b1"].bbone_segments = 4
+    with pytest.raises(skinning.SkinningError, match="Armature: bone 'b1' is a B-Bone"):
+        skinning.skin(mesh)
+    arm.data.bones["b1"].bbone_segments = 1
+    arm.data.bones["b0"].use_envelope_multiply = True
+    with pytest.raises(skinning.SkinningError, match="Armature: bone 'b0' multiplies"):
+        skinning.skin(mesh)
+
+
+def test_absolute_and_pinned_shape_keys(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.shape_key_add(name="Basis")
+    mesh.shape_key_add(name="Key 1")
+    mesh.show_only_shape_key = True
+    with pytest.raises(skinning.SkinningError, match="Mesh: 'Shape Key Lock'"):
+        skinning.skin(mesh)
+    mesh.show_only_shape_key = False
+    mesh.data.shape_keys.use_relative = False
+    with pytest.raises(skinning.SkinningError, match="Mesh: absolute shape keys"):
+        skinning.skin(mesh)
+
+
+def test_edit_mode(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    bpy.context.view_layer.objects.active = mesh
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        with pytest.raises(skinning.SkinningError, match="Mesh: .*Edit Mode"):
+            skinning.skin(mesh)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_unknown_method(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    with pytest.raises(ValueError, match="method"):
+        skinning.skin(mesh, "slerp")
+
+
+@pytest.mark.parametrize("degrees", [180.0])
+def test_half_turn_matches_blender(bpy, skinning, degrees):
+    """At exactly 180° of relative rotation Blender's DQS sits on its discontinuity (the
+    hemisphere of q = (0, n) is decided by rounding). We compute the same canonical
+    quaternion (w >= 0, as mat4_to_dquat) and the same sign rule, so we land on the same
+    side as Blender; this test records that it does."""
+    arm, mesh = two_bone_cylinder(bpy, segments=16, rings=11)
+    set_pose(arm, "b1", quaternion=axis_angle((0, 1, 0), degrees))
+    bpy.context.view_layer.update()
+    diag = rest_diagonal(mesh)
+    for method in ("lbs", "dqs"):
+        err = max_error(skinning.skin(mesh, method), blender_result(bpy, mesh, method), diag)
+        assert err <= TOLERANCE, (method, err)
