@@ -280,10 +280,20 @@ def _stripes(cylinder, count):
     return colours
 
 
-def _build_mesh(d, scene, name, armature):
+def _procedural_mesh(d):
+    """The cylinder and its (N, B) weights, computed before any Blender data is made (so that a bad
+    definition leaves nothing behind)."""
+    spec = d["mesh"]
+    try:
+        cyl = meshes.cylinder(spec["radius"], spec["start"], spec["end"], spec["rings"], spec["segments"])
+        return cyl, _weights(d, cyl.vertices)
+    except ValueError as error:
+        raise SampleRigError(f"{d['path'].name}: {error}") from error
+
+
+def _build_mesh(d, scene, name, armature, cyl, weights):
     """Pass 4: the cylinder as a mesh object parented to the armature, with groups and modifier."""
     spec = d["mesh"]
-    cyl = meshes.cylinder(spec["radius"], spec["start"], spec["end"], spec["rings"], spec["segments"])
     data = bpy.data.meshes.new(f"{name}_mesh")
     data.from_pydata(cyl.vertices.tolist(), [], cyl.polygons)
     data.validate()
@@ -297,7 +307,6 @@ def _build_mesh(d, scene, name, armature):
     mesh = bpy.data.objects.new(f"{name}_mesh", data)
     scene.collection.objects.link(mesh)
     mesh.parent = armature
-    weights = _weights(d, cyl.vertices)
     for column, bone in enumerate(d["bones"]):
         group = mesh.vertex_groups.new(name=bone["name"])
         values = weights[:, column]
@@ -308,7 +317,7 @@ def _build_mesh(d, scene, name, armature):
     modifier.use_vertex_groups = True
     modifier.use_bone_envelopes = False
     modifier.use_deform_preserve_volume = False
-    return mesh, cyl
+    return mesh
 
 
 def _action_fcurves(obj):
@@ -403,8 +412,10 @@ def build(name_or_path="candy_wrapper", scene=None) -> dict:
     if d["mesh"]["type"] == "gltf":
         armature, mesh, action, objects = _import_gltf(d, scene)
     else:
+        cyl, weights = _procedural_mesh(d)
         armature = _build_armature(d, scene, name)
-        mesh, result["cylinder"] = _build_mesh(d, scene, name, armature)
+        mesh = _build_mesh(d, scene, name, armature, cyl, weights)
+        result["cylinder"] = cyl
         action = _key_poses(d, armature, name)
         objects = [armature, mesh]
     for obj in (armature, mesh):

@@ -131,7 +131,7 @@ def joint_vertices(weights, parents, balance=0.4, share=0.5) -> dict:
             continue
         pair = w[:, child] + w[:, parent]
         with np.errstate(invalid="ignore", divide="ignore"):
-            even = np.minimum(w[:, child], w[:, parent]) >= balance * pair
+            even = np.minimum(w[:, child], w[:, parent]) >= balance * pair - 1e-9
             enough = pair >= share * total
         ids = np.flatnonzero(even & enough & (pair > 0.0))
         if len(ids):

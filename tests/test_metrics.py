@@ -1,0 +1,179 @@
+"""dqskin.core.metrics and dqskin.core.meshes: numpy only, cross-checked against trimesh."""
+import numpy as np
+import pytest
+import trimesh
+
+from dqskin.core import meshes, metrics
+
+
+def twisted(cylinder, angle_at_end):
+    """The cylinder with each vertex turned about the x axis by angle_at_end * x / length (rigid rings)."""
+    v = cylinder.vertices.copy()
+    a = angle_at_end * v[:, 0] / cylinder.end[0]
+    y, z = v[:, 1].copy(), v[:, 2].copy()
+    v[:, 1] = np.cos(a) * y - np.sin(a) * z
+    v[:, 2] = np.sin(a) * y + np.cos(a) * z
+    return v
+
+
+# --- meshes -----------------------------------------------------------------------------------------
+
+def test_cylinder_is_closed_outward_and_ring_ordered():
+    c = meshes.cylinder(radius=0.5, start=(0, 0, 0), end=(2, 0, 0), rings=21, segments=32)
+    mesh = trimesh.Trimesh(c.vertices, c.triangles, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    polygon_area = 0.5 * 32 * 0.25 * np.sin(2 * np.pi / 32)
+    assert mesh.volume == pytest.approx(polygon_area * 2.0, rel=1e-12)      # positive: outward
+    assert len(c.vertices) == 21 * 32 + 2 and c.rings == 21 and c.segments == 32
+    ring = c.vertices[c.ring(10)]
+    assert np.allclose(ring[:, 0], 1.0) and np.allclose(np.linalg.norm(ring[:, 1:], axis=1), 0.5)
+    assert np.allclose(c.vertices[-2], (0, 0, 0)) and np.allclose(c.vertices[-1], (2, 0, 0))
+
+
+def test_cylinder_along_any_axis_is_outward():
+    c = meshes.cylinder(radius=0.25, start=(1, 2, 3), end=(1, 2, 1), rings=4, segments=8)
+    assert metrics.signed_volume(c.vertices, c.triangles) > 0.0
+    assert trimesh.Trimesh(c.vertices, c.triangles, process=False).is_watertight
+
+
+@pytest.mark.parametrize("kwargs", [dict(radius=0.0), dict(radius=float("nan")), dict(rings=1),
+                                    dict(segments=2), dict(start=(2, 0, 0))])
+def test_cylinder_rejects_bad_input(kwargs):
+    with pytest.raises(ValueError):
+        meshes.cylinder(**kwargs)
+
+
+def test_band_weights_blend_linearly_around_the_joint():
+    s = np.array([-0.1, 0.0, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.1])
+    w = meshes.band_weights(s, [0.0, 1.0, 2.0], width=1.0)
+    assert np.allclose(w.sum(axis=1), 1.0)
+    assert np.allclose(w[:, 1], [0, 0, 0, 0.25, 0.5, 0.75, 1, 1, 1])
+
+
+def test_band_weights_many_bones_and_bad_width():
+    joints = np.linspace(0.0, 4.0, 21)
+    s = np.linspace(0.0, 4.0, 81)
+    w = meshes.band_weights(s, joints, width=0.2)
+    assert np.allclose(w.sum(axis=1), 1.0)
+    assert np.count_nonzero(w > 0, axis=1).max() == 2
+    assert np.allclose(w[4, :2], 0.5) and np.allclose(w[4, 2:], 0.0)      # s = 0.2: joint of bones 0, 1
+    at_joint = np.isclose(s[:, None], joints[None, 1:-1]).any(axis=1)
+    assert np.allclose(np.sort(w[at_joint], axis=1)[:, -2:], 0.5)
+    with pytest.raises(ValueError):
+        meshes.band_weights(s, joints, width=0.3)       # bands would overlap
+    with pytest.raises(ValueError):
+        meshes.band_weights(s, [0.0, 0.0, 1.0], width=0.1)
+
+
+def test_chain_coordinate_needs_a_straight_chain():
+    points = np.array([[0.5, 0.3, 0.0], [1.5, -0.2, 0.1]])
+    s, joints = meshes.chain_coordinate(points, [[0, 0, 0], [1, 0, 0]], [[1, 0, 0], [2, 0, 0]])
+    assert np.allclose(s, [0.5, 1.5]) and np.allclose(joints, [0, 1, 2])
+    with pytest.raises(ValueError, match="straight line"):
+        meshes.chain_coordinate(points, [[0, 0, 0], [1, 0, 0]], [[1, 0, 0], [1, 1, 0]])
+
+
+def test_nearest_bone_weights():
+    w = meshes.nearest_bone_weights([[0.2, 0.1, 0], [1.9, 0, 0], [5, 0, 0]],
+                                    [[0, 0, 0], [1, 0, 0]], [[1, 0, 0], [2, 0, 0]])
+    assert np.array_equal(w, [[1, 0], [0, 1], [0, 1]])
+
+
+# --- volume against trimesh -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", ["cylinder", "twisted", "icosphere", "box", "far_float32"])
+def test_signed_volume_matches_trimesh(shape):
+    c = meshes.cylinder(rings=11, segments=16)
+    if shape == "cylinder":
+        v, f = c.vertices, c.triangles
+    elif shape == "twisted":
+        v, f = twisted(c, np.pi), c.triangles
+    elif shape == "icosphere":
+        m = trimesh.creation.icosphere(subdivisions=2, radius=0.7)
+        v, f = m.vertices, m.faces
+    elif shape == "box":
+        m = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+        v, f = m.vertices, m.faces
+    else:
+        v, f = (c.vertices + 1000.0).astype(np.float32), c.triangles
+    expected = trimesh.Trimesh(np.asarray(v, dtype=np.float64), f, process=False).volume
+    assert metrics.signed_volume(v, f) == pytest.approx(expected, rel=1e-6 if shape == "far_float32" else 1e-12)
+    assert metrics.signed_volume(v, f[:, ::-1]) == pytest.approx(-expected, rel=1e-6)
+
+
+def test_volume_ratio_and_its_errors():
+    c = meshes.cylinder(rings=11, segments=16)
+    assert metrics.volume_ratio(c.vertices * 2.0, c.vertices, c.triangles) == pytest.approx(8.0)
+    flat = c.vertices.copy()
+    flat[:, 2] = 0.0
+    with pytest.raises(ValueError, match="no volume"):
+        metrics.volume_ratio(c.vertices, flat, c.triangles)
+    with pytest.raises(ValueError):
+        metrics.signed_volume(c.vertices, c.triangles + len(c.vertices))
+    bad = c.vertices.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        metrics.signed_volume(bad, c.triangles)
+
+
+# --- radii ------------------------------------------------------------------------------------------
+
+def lbs_ring(cylinder, ring, rotation, pivot):
+    """The ring's vertices blended 0.5 / 0.5 between rest and ``rotation`` about ``pivot``: LBS."""
+    p = cylinder.vertices[cylinder.ring(ring)]
+    moved = (p - pivot) @ rotation.T + pivot
+    return 0.5 * (p + moved)
+
+
+def rotation_about(axis, angle):
+    return trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
+
+
+@pytest.mark.parametrize("degrees", [0.0, 90.0, 135.0, 180.0])
+def test_joint_radius_of_a_twist(degrees):
+    c = meshes.cylinder(rings=21, segments=32)
+    pinched = lbs_ring(c, 10, rotation_about([1, 0, 0], np.radians(degrees)), np.array([1.0, 0, 0]))
+    r = metrics.joint_radius(pinched, [1, 0, 0], [1, 0, 0], [1, 0, 0])
+    assert r == pytest.approx(0.5 * np.cos(np.radians(degrees) / 2), abs=1e-12)
+
+
+def test_joint_radius_of_a_bend_uses_the_bisector():
+    c = meshes.cylinder(rings=21, segments=64)
+    bend = np.radians(135.0)
+    R = rotation_about([0, 0, 1], bend)
+    pinched = lbs_ring(c, 10, R, np.array([1.0, 0, 0]))
+    child_direction = R @ [1.0, 0, 0]
+    r = metrics.joint_radius(pinched, [1, 0, 0], [1, 0, 0], child_direction)
+    assert r == pytest.approx(0.5 * np.cos(bend / 2), abs=1e-9)
+    half = rotation_about([0, 0, 1], bend / 2)                      # DQS: the ring turned by half
+    rigid = (c.vertices[c.ring(10)] - [1, 0, 0]) @ half.T + [1, 0, 0]
+    assert metrics.joint_radius(rigid, [1, 0, 0], [1, 0, 0], child_direction) == pytest.approx(0.5)
+    # against the wrong axis (the parent's), the same ring is not round: the bisector matters
+    assert metrics.ring_radius(rigid, [1, 0, 0], [1, 0, 0]) < 0.45
+
+
+def test_joint_vertices_are_the_evenly_shared_ones():
+    c = meshes.cylinder(rings=21, segments=8)
+    s, joints = meshes.chain_coordinate(c.vertices, [[0, 0, 0], [1, 0, 0]], [[1, 0, 0], [2, 0, 0]])
+    w = meshes.band_weights(s, joints, 1.0)
+    found = metrics.joint_vertices(w, [-1, 0])
+    assert list(found) == [1]
+    assert set(np.round(s[found[1]], 6)) == {0.9, 1.0, 1.1}             # splits 60/40 to 40/60
+    only_middle = metrics.joint_vertices(w, [-1, 0], balance=0.5)
+    assert np.array_equal(only_middle[1], c.ring(10))
+    assert metrics.joint_vertices(w[:, :1], [-1]) == {}
+    with pytest.raises(ValueError):
+        metrics.joint_vertices(w, [-1])
+
+
+def test_displacement():
+    a = np.zeros((3, 3))
+    b = np.array([[0, 0, 1.0], [3, 4, 0], [0, 0, 0]])
+    assert np.allclose(metrics.displacement(a, b), [1, 5, 0])
+    with pytest.raises(ValueError):
+        metrics.displacement(a, b[:2])
+
+
+def test_distance_to_line_rejects_zero_direction():
+    with pytest.raises(ValueError):
+        metrics.distance_to_line(np.zeros((1, 3)), [0, 0, 0], [0, 0, 0])

@@ -1,0 +1,220 @@
+"""Sample rigs: every definition builds, keys what it says, and measures as the theory says.
+
+Two skinners are measured at every measure frame of every rig: Blender's own Armature modifier
+(Preserve Volume off = LBS, on = DQS; the reference) and dqskin's engine
+(``dqskin.blender.skinning.skin``; the product). trimesh gives the reference volumes.
+"""
+import math
+import pathlib
+
+import numpy as np
+import pytest
+import trimesh
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+RIGS = ("candy_wrapper", "elbow", "seed_orbit", "chain", "rigged_figure")
+
+
+def modifier_positions(bpy, mesh_object, preserve_volume):
+    """(N, 3) the Armature modifier's result in the mesh's local space, LBS or DQS."""
+    for modifier in mesh_object.modifiers:
+        if modifier.type == "ARMATURE":
+            modifier.use_deform_preserve_volume = preserve_volume
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    depsgraph.update()
+    evaluated = mesh_object.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        evaluated.to_mesh_clear()
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def test_available_lists_the_rigs():
+    pytest.importorskip("bpy")
+    from dqskin.blender import sample_rigs
+
+    assert set(RIGS) <= set(sample_rigs.available())
+    assert (REPO / "sample_rigs" / "RiggedFigure.gltf").is_file()
+    assert "Cesium" in (REPO / "sample_rigs" / "README.md").read_text()
+
+
+@pytest.mark.parametrize("name", RIGS)
+def test_every_rig_builds(bpy, name):
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build(name)
+    scene = bpy.context.scene
+    armature, mesh, action = rig["armature"], rig["mesh"], rig["action"]
+    assert armature.type == "ARMATURE" and mesh.type == "MESH"
+    assert armature.name in scene.objects and mesh.name in scene.objects
+    modifiers = [m for m in mesh.modifiers if m.type == "ARMATURE"]
+    assert len(modifiers) == 1 and modifiers[0].object == armature
+    assert not modifiers[0].use_deform_preserve_volume
+    bones = {b.name for b in armature.data.bones if b.use_deform}
+    groups = {g.name for g in mesh.vertex_groups}
+    assert bones <= groups
+    definition = rig["definition"]
+    if definition["bones"]:
+        assert [b["name"] for b in definition["bones"]] == [b.name for b in armature.data.bones]
+    unweighted = [v.index for v in mesh.data.vertices if sum(g.weight for g in v.groups) <= 1e-4]
+    assert unweighted == []
+    assert action is not None and armature.animation_data.action == action
+    assert tuple(action.frame_range) == (rig["frame_start"], rig["frame_end"])
+    assert (scene.frame_start, scene.frame_end) == (rig["frame_start"], rig["frame_end"])
+    assert scene.frame_current == rig["frame_start"]
+    assert set(rig["objects"]) >= {armature, mesh}
+
+
+def test_build_into_another_scene(bpy):
+    from dqskin.blender import sample_rigs
+
+    other = bpy.data.scenes.new("other")
+    rig = sample_rigs.build("candy_wrapper", scene=other)
+    assert rig["mesh"].name in other.objects and rig["armature"].name in other.objects
+    assert rig["mesh"].name not in bpy.context.scene.objects
+    assert (other.frame_start, other.frame_end) == (1, 37)
+
+
+def test_keys_are_linear_and_exact(bpy):
+    """Frames 19, 28, 37 of the candy wrapper are 90, 135, 180 degrees; the elbow bends 135 at 28."""
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build("candy_wrapper")
+    lower = rig["armature"].pose.bones["lower"]
+    for frame, degrees in ((1, 0.0), (10, 45.0), (19, 90.0), (28, 135.0), (37, 180.0)):
+        bpy.context.scene.frame_set(frame)
+        assert math.degrees(lower.rotation_euler.y) == pytest.approx(degrees, abs=1e-4)
+        assert lower.rotation_euler.x == 0.0 and lower.rotation_euler.z == 0.0
+    rig = sample_rigs.build("elbow")
+    bpy.context.scene.frame_set(28)
+    assert math.degrees(rig["armature"].pose.bones["lower"].rotation_euler.z) == pytest.approx(135.0, abs=1e-4)
+
+
+def test_seed_orbit_keys_the_seed_motors(bpy):
+    """Start: translate (2, 0, 0); end: then turn 180 about z. The origin vertex follows."""
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build("seed_orbit")
+    mesh = rig["mesh"]
+    origin = rig["cylinder"].vertices.shape[0] - 2            # the start-cap centre
+    assert np.allclose(rig["cylinder"].vertices[origin], 0.0)
+    for frame, expected, direction in ((1, (2, 0, 0), (0, 1, 0)), (25, (-2, 0, 0), (0, -1, 0))):
+        bpy.context.scene.frame_set(frame)
+        pos = modifier_positions(bpy, mesh, False)
+        assert np.allclose(pos[origin], expected, atol=1e-6)
+        tip = pos[-1] - pos[origin]                              # end-cap centre: the bone's axis
+        assert np.allclose(tip, direction, atol=1e-6)
+
+
+def test_chain_tip_turns_a_full_turn(bpy):
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build("chain")
+    bpy.context.scene.frame_set(25)
+    tip = rig["armature"].pose.bones["bone.19"].matrix.to_3x3()
+    assert np.allclose(np.array(tip), np.array(rig["armature"].data.bones["bone.19"].matrix_local.to_3x3()),
+                       atol=1e-5)                                # 360 degrees: back to rest
+    bpy.context.scene.frame_set(13)
+    ring = rig["cylinder"].ring(-1)
+    pos = modifier_positions(bpy, rig["mesh"], True)
+    rest = rig["cylinder"].vertices[ring]
+    cos = np.sum(pos[ring, 1:] * rest[:, 1:], axis=1) / 0.25    # half-way: the tip ring turned ~180
+    assert np.all(cos < -0.99)
+
+
+@pytest.mark.parametrize("frame, lbs_radius", [(19, 0.5 * math.cos(math.radians(45.0))), (37, 0.0)])
+def test_candy_wrapper_classic_numbers(bpy, frame, lbs_radius):
+    """The joint ring (weights 0.5 / 0.5): LBS 0.3536 at 90 degrees and ~0 at 180; DQS 0.5."""
+    from dqskin.blender import compare, sample_rigs, skinning
+
+    rig = sample_rigs.build("candy_wrapper")
+    mesh, ring = rig["mesh"], rig["cylinder"].ring(10)
+    assert np.allclose(rig["cylinder"].vertices[ring, 0], 1.0)
+    bpy.context.scene.frame_set(frame)
+    for method, preserve, expected in (("lbs", False, lbs_radius), ("dqs", True, 0.5)):
+        reference = modifier_positions(bpy, mesh, preserve)
+        engine = skinning.skin(mesh, method).astype(np.float64)
+        for positions in (reference, engine):
+            radius = np.linalg.norm(positions[ring, 1:], axis=1).min()
+            assert radius == pytest.approx(expected, abs=1e-5)
+            assert compare.measure(mesh, positions)["min_joint_radius"] == pytest.approx(expected, abs=1e-5)
+    mesh.modifiers["Armature"].use_deform_preserve_volume = False
+
+
+# Expectations per rig, over its measure frames (volume ratio and min joint radius ratio).
+EXPECT = {
+    #                LBS volume      DQS volume     LBS radius ratio   DQS radius ratio
+    "candy_wrapper": ((0.66, 1.0001), (0.99, 1.0001), (0.0, 1.0001), (0.9999, 1.0001)),
+    "elbow":         ((0.85, 1.0001), (0.99, 1.0001), (0.38, 1.0001), (0.9999, 1.0001)),
+    "chain":         ((0.97, 1.0001), (0.99, 1.0001), (0.98, 1.0001), (0.9999, 1.0001)),
+    "seed_orbit":    ((0.9999, 1.0001), (0.9999, 1.0001), None, None),
+    "rigged_figure": ((0.95, 1.0001), (0.95, 1.0001), (0.6, 1.0001), (0.6, 1.0001)),
+}
+
+
+@pytest.mark.parametrize("name", RIGS)
+def test_measure_every_rig_at_every_frame(bpy, name):
+    """Volume ratio (ours against trimesh), joint radius and LBS-DQS displacement, both skinners."""
+    from dqskin.blender import compare, sample_rigs, skinning
+
+    rig = sample_rigs.build(name)
+    mesh = rig["mesh"]
+    rest, triangles = compare.mesh_arrays(mesh)
+    joints = compare.joint_sets(mesh)
+    rest_volume = trimesh.Trimesh(rest, triangles, process=False).volume
+    lbs_volume, dqs_volume, lbs_radius, dqs_radius = EXPECT[name]
+    last = {}
+    for frame in rig["measure_frames"]:
+        bpy.context.scene.frame_set(frame)
+        results = {}
+        for method, preserve in (("lbs", False), ("dqs", True)):
+            reference = modifier_positions(bpy, mesh, preserve)
+            engine = skinning.skin(mesh, method).astype(np.float64)
+            assert np.abs(engine - reference).max() < 2e-5          # dqskin agrees with Blender
+            m = compare.measure(mesh, engine, joints=joints, rest=rest, triangles=triangles)
+            trimesh_ratio = trimesh.Trimesh(engine, triangles, process=False).volume / rest_volume
+            assert m["volume_ratio"] == pytest.approx(trimesh_ratio, rel=1e-9)
+            low, high = lbs_volume if method == "lbs" else dqs_volume
+            assert low <= m["volume_ratio"] <= high, (name, frame, method, m)
+            bounds = lbs_radius if method == "lbs" else dqs_radius
+            if bounds is None:
+                assert m["min_joint_radius"] is None
+            else:
+                assert bounds[0] <= m["min_joint_radius_ratio"] <= bounds[1], (name, frame, method, m)
+            results[method] = (engine, m)
+        moved = np.linalg.norm(results["lbs"][0] - results["dqs"][0], axis=1)
+        last = {"frame": frame, "displacement": moved.max(), **{k: v[1] for k, v in results.items()}}
+        if rig["cylinder"] is not None and frame == rig["frame_start"]:
+            assert moved.max() < 1e-5                      # procedural rigs start at rest: methods agree
+    # the last measure frame is the strongest pose of the procedural rigs
+    if name == "candy_wrapper":
+        assert last["displacement"] == pytest.approx(0.5, abs=1e-4)    # the pinched ring vs the round one
+        assert last["lbs"]["min_joint_radius"] < 1e-5 and last["dqs"]["volume_ratio"] > 0.99
+    elif name == "seed_orbit":
+        assert last["displacement"] < 1e-5                             # one bone: LBS = DQS
+    elif name in ("elbow", "chain"):
+        assert last["lbs"]["volume_ratio"] < last["dqs"]["volume_ratio"]
+        assert last["displacement"] > 1e-3
+
+
+def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):
+    from dqskin.blender import sample_rigs
+
+    with pytest.raises(sample_rigs.SampleRigError, match="no sample rig of that name"):
+        sample_rigs.build("no_such_rig")
+    source = (REPO / "sample_rigs" / "candy_wrapper.toml").read_text()
+    broken = tmp_path / "broken.toml"
+    broken.write_text(source.replace('bones.lower = { rotation_euler = [0.0, 180.0, 0.0] }',
+                                     'bones.wrist = { rotation_euler = [0.0, 180.0, 0.0] }'))
+    with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml.*unknown bone 'wrist'"):
+        sample_rigs.build(str(broken))
+    broken.write_text(source.replace('rule = "band"', 'rule = "envelope"'))
+    with pytest.raises(sample_rigs.SampleRigError, match="rule must be one of"):
+        sample_rigs.build(str(broken))
+    broken.write_text(source.replace("width = 1.0 ", "width = 1.5 "))
+    with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml: band width 1\.5"):
+        sample_rigs.build(str(broken))
+    assert len(bpy.data.objects) == 0 and len(bpy.data.armatures) == 0     # nothing half-built
