@@ -50,8 +50,29 @@ def _own_mesh_copy(source, name):
     return mesh
 
 
+def _placed(preview, source, offset):
+    """True when ``preview`` already has ``source``'s parent and transform plus ``offset``."""
+    if (
+        preview.parent != source.parent
+        or preview.parent_type != source.parent_type
+        or (source.parent_type == "BONE" and preview.parent_bone != source.parent_bone)
+    ):
+        return False
+    basis = np.array(source.matrix_basis)
+    basis[:3, 3] += np.asarray(offset, dtype=float)
+    return bool(
+        np.allclose(np.array(preview.matrix_basis), basis, rtol=0, atol=1e-7)
+        and np.allclose(np.array(preview.matrix_parent_inverse), np.array(source.matrix_parent_inverse), rtol=0, atol=1e-7)
+    )
+
+
 def _place(preview, source, offset):
-    """Same parent and transform as ``source``, moved by ``offset`` in the parent's axes."""
+    """Same parent and transform as ``source``, moved by ``offset`` in the parent's axes.
+
+    Writes only when something differs, so a per-frame update does not re-tag the object.
+    """
+    if _placed(preview, source, offset):
+        return
     preview.parent = source.parent
     preview.parent_type = source.parent_type
     if source.parent_type == "BONE":
