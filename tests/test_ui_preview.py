@@ -1,0 +1,203 @@
+"""Live preview: follows frames and bone moves, restores exactly, survives save/reload and undo."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+
+
+def _co(mesh_data):
+    co = np.empty(len(mesh_data.vertices) * 3, dtype=np.float32)
+    mesh_data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def _state(bpy):
+    """Everything the preview could touch, per object and data-block."""
+    view_layer = bpy.context.view_layer
+    objects = {}
+    for o in bpy.data.objects:
+        objects[o.name] = dict(
+            hide_viewport=o.hide_viewport,
+            hidden=o.hide_get(),
+            selected=o.select_get(),
+            hide_render=o.hide_render,
+            modifiers=[(m.name, m.type, m.show_viewport, m.show_render) for m in o.modifiers],
+            matrix=[tuple(r) for r in o.matrix_world],
+            props=sorted(o.keys()),
+        )
+    return dict(
+        objects=objects,
+        active=view_layer.objects.active.name if view_layer.objects.active else None,
+        meshes=sorted(m.name for m in bpy.data.meshes),
+        co={m.name: _co(m).tobytes() for m in bpy.data.meshes},
+    )
+
+
+@pytest.fixture
+def rig(addon):
+    bpy = addon
+    result = candy_wrapper(bpy)
+    activate(bpy, result["mesh"])
+    return result
+
+
+def _preview(mesh):
+    return mesh.dqskin.preview_object
+
+
+def test_preview_toggle_restores_everything(addon, rig):
+    bpy = addon
+    mesh = rig["mesh"]
+    bpy.context.scene.frame_set(19)
+    before = _state(bpy)
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    preview = _preview(mesh)
+    assert mesh.dqskin.preview and preview is not None
+    assert mesh.hide_get() and not mesh.modifiers[0].show_viewport
+    assert _state(bpy) != before
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert not mesh.dqskin.preview and mesh.dqskin.saved_state == ""
+    assert _state(bpy) == before
+
+
+def test_preview_property_restores_a_hidden_unselected_mesh(addon, rig):
+    bpy = addon
+    mesh = rig["mesh"]
+    mesh.select_set(False)
+    mesh.modifiers[0].show_viewport = True
+    mesh.hide_viewport = True  # odd but legal: restored as it was
+    before = _state(bpy)
+    mesh.dqskin.preview = True
+    assert _preview(mesh) is not None and mesh.hide_get()
+    mesh.dqskin.preview = False
+    assert _state(bpy) == before
+
+
+def test_preview_follows_frames_and_method(addon, rig):
+    bpy = addon
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.dqskin.method = 'DQS'
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    for frame in (37, 19, 28):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)
+    lbs = skin(mesh, "lbs")
+    assert np.abs(lbs - skin(mesh, "dqs")).max() > 0.05
+    mesh.dqskin.method = 'LBS'
+    np.testing.assert_allclose(_co(preview.data), lbs, atol=1e-6)
+    assert len(live.frame_times(mesh)) >= 4
+
+
+def test_preview_follows_a_bone_moved_by_hand(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh, armature = rig["mesh"], rig["armature"]
+    armature.animation_data.action = None  # so the frame does not override the pose
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    rest = _co(preview.data).copy()
+    bone = armature.pose.bones["lower"]
+    bone.rotation_mode = 'XYZ'
+    bone.rotation_euler = (0.0, 2.0, 0.0)
+    bpy.context.view_layer.update()  # what the UI does after a bone moves: depsgraph_update_post
+    moved = _co(preview.data)
+    assert np.abs(moved - rest).max() > 0.1
+    np.testing.assert_allclose(moved, skin(mesh, "dqs"), atol=1e-6)
+
+
+def test_preview_on_a_mesh_without_armature_is_reported(addon):
+    bpy = addon
+    bpy.ops.mesh.primitive_cube_add()
+    before = _state(bpy)
+    with pytest.raises(RuntimeError, match=r"Cube: no armature: the mesh has no Armature modifier; add one"):
+        bpy.ops.dqskin.preview_toggle()
+    cube = bpy.data.objects["Cube"]
+    assert not cube.dqskin.preview and "no armature" in cube.dqskin.preview_error
+    assert _state(bpy) == before
+
+
+def test_preview_toggle_is_undone_and_redone(addon, rig):
+    bpy = addon
+    from dqskin.blender import live
+
+    mesh_name = rig["mesh"].name
+    before = _state(bpy)
+    bpy.ops.ed.undo_push(message="before preview")
+    # undo=True: push an undo step as a click in the UI does (a plain script call does not).
+    assert bpy.ops.dqskin.preview_toggle('EXEC_DEFAULT', True) == {'FINISHED'}
+    assert bpy.data.objects[mesh_name].dqskin.preview
+    bpy.ops.ed.undo()
+    mesh = bpy.data.objects[mesh_name]
+    assert not mesh.dqskin.preview and not live.is_active(mesh)
+    assert _state(bpy) == before
+    bpy.ops.ed.redo()
+    mesh = bpy.data.objects[mesh_name]
+    assert mesh.dqskin.preview and live.is_active(mesh)  # re-attached by undo/redo_post
+    bpy.context.scene.frame_set(37)
+    from dqskin.blender.skinning import skin
+
+    np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)
+
+
+def test_preview_survives_save_and_reload(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    name = mesh.name
+    mesh.dqskin.preview = True
+    path = str(tmp_path / "preview.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert not live._sessions
+    bpy.ops.wm.open_mainfile(filepath=path)  # load_post re-attaches
+    mesh = bpy.data.objects[name]
+    assert live.is_active(mesh)
+    bpy.context.scene.frame_set(37)
+    np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)
+    mesh.dqskin.preview = False
+    assert not mesh.hide_get() and mesh.modifiers[0].show_viewport
+    assert not any(o.name.endswith("(live preview)") for o in bpy.data.objects)
+
+
+def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
+    bpy = addon
+    mesh = rig["mesh"]
+    bpy.context.scene.frame_set(37)
+    mesh.dqskin.preview = True
+    path = str(tmp_path / "preview.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    script = textwrap.dedent(f"""
+        import json, bpy
+        bpy.ops.wm.open_mainfile(filepath={path!r})
+        mesh = bpy.data.objects[{mesh.name!r}]
+        preview = bpy.data.objects[{mesh.name + " (live preview)"!r}]
+        bpy.context.scene.frame_set(1)  # nothing follows: the preview is static
+        co = [tuple(v.co) for v in preview.data.vertices]
+        print("RESULT", json.dumps(dict(
+            registered=hasattr(bpy.types.Object, "dqskin"),
+            hidden=mesh.hide_get(), preview_visible=not preview.hide_get(),
+            handlers=[h.__name__ for h in bpy.app.handlers.frame_change_post],
+            max_y=max(abs(c[1]) for c in co), count=len(co))))
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": ""})
+    assert run.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr + run.stdout
+    line = [x for x in run.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    result = json.loads(line[len("RESULT "):])
+    assert result["registered"] is False and result["handlers"] == []
+    assert result["hidden"] and result["preview_visible"]
+    assert result["count"] == len(mesh.data.vertices)
