@@ -362,13 +362,21 @@ def _alive(obj):
 
 
 def _remove_object(obj):
+    """Remove ``obj``, its data when nothing else uses it, and a text's built-in font likewise
+    (Blender loads "Bfont" for the first text object; it would stay behind with no users)."""
     data = obj.data
+    fonts = []
+    if isinstance(data, bpy.types.TextCurve):
+        fonts = [f for f in (data.font, data.font_bold, data.font_italic, data.font_bold_italic) if f is not None]
     bpy.data.objects.remove(obj, do_unlink=True)
     if data is not None and data.users == 0:
         if isinstance(data, bpy.types.Curve):
             bpy.data.curves.remove(data)
         elif isinstance(data, bpy.types.Mesh):
             bpy.data.meshes.remove(data)
+    for font in set(fonts):
+        if font.users == 0 and font.filepath == "<builtin>":
+            bpy.data.fonts.remove(font)
 
 
 def remove_comparison(comparison_or_mesh) -> None:

@@ -1,0 +1,150 @@
+"""dqskin.blender.compare: side-by-side LBS/DQS copies, labels, heat map, metrics; clean removal."""
+import math
+
+import numpy as np
+import pytest
+
+
+def snapshot(bpy):
+    """Everything a comparison could add or change, by name, plus the source mesh's data."""
+    ids = {kind: sorted(x.name for x in getattr(bpy.data, kind))
+           for kind in ("objects", "meshes", "curves", "materials", "fonts", "collections")}
+    return ids
+
+
+def source_state(mesh_object):
+    co = np.empty(len(mesh_object.data.vertices) * 3, dtype=np.float32)
+    mesh_object.data.vertices.foreach_get("co", co)
+    return co, sorted(a.name for a in mesh_object.data.attributes), mesh_object.data.color_attributes.active_color_name
+
+
+@pytest.fixture
+def candy(bpy):
+    from dqskin.blender import sample_rigs
+
+    return sample_rigs.build("candy_wrapper")
+
+
+def test_create_makes_two_labelled_copies_side_by_side(bpy, candy):
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    before = set(bpy.data.objects)
+    c = compare.create_comparison(mesh)
+    made = set(bpy.data.objects) - before
+    assert made == {c["objects"]["lbs"], c["objects"]["dqs"], c["labels"]["lbs"], c["labels"]["dqs"]}
+    lbs, dqs = c["objects"]["lbs"], c["objects"]["dqs"]
+    assert lbs.data != mesh.data and dqs.data != mesh.data
+    assert not lbs.modifiers and not dqs.modifiers
+    assert c["labels"]["lbs"].data.body.startswith("Linear (LBS)")
+    assert c["labels"]["dqs"].data.body.startswith("Dual quaternion (DQS)")
+    step = np.array(dqs.matrix_world.translation) - np.array(lbs.matrix_world.translation)
+    first = np.array(lbs.matrix_world.translation) - np.array(mesh.matrix_world.translation)
+    assert np.allclose(step, first) and step[0] > mesh.dimensions.x          # no overlap along x
+    for obj in (lbs, dqs):
+        assert obj.data.color_attributes.active_color_name == compare.HEAT_ATTRIBUTE
+        assert tuple(obj["dqskin_heat_range"]) == c["heat_range"]
+    assert c["metrics"]["lbs"]["volume_ratio"] == pytest.approx(1.0)         # frame 1: rest
+    assert c["metrics"]["max_displacement"] < 1e-6
+
+
+@pytest.mark.parametrize("frame, degrees", [(19, 90.0), (37, 180.0)])
+def test_update_measures_the_current_frame(bpy, candy, frame, degrees):
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    compare.create_comparison(mesh)
+    bpy.context.scene.frame_set(frame)
+    c = compare.update_comparison(mesh)
+    half = math.radians(degrees) / 2
+    assert c["metrics"]["lbs"]["min_joint_radius"] == pytest.approx(0.5 * math.cos(half), abs=1e-5)
+    assert c["metrics"]["dqs"]["min_joint_radius"] == pytest.approx(0.5, abs=1e-5)
+    # the joint ring: LBS's 0.5 (v + R v) lies on DQS's half-turned v, shorter by r (1 - cos(angle / 2))
+    assert c["metrics"]["max_displacement"] == pytest.approx(0.5 * (1.0 - math.cos(half)), abs=1e-5)
+    assert c["metrics"]["lbs"]["volume_ratio"] < 0.84 and c["metrics"]["dqs"]["volume_ratio"] > 0.99
+    assert c["heat_range"] == (0.0, pytest.approx(c["metrics"]["max_displacement"]))
+    lbs = c["objects"]["lbs"]
+    stored = lbs["dqskin_metrics"]
+    assert stored["min_joint_radius"] == pytest.approx(c["metrics"]["lbs"]["min_joint_radius"])
+    assert stored["max_displacement"] == pytest.approx(c["metrics"]["max_displacement"])
+    heat = np.empty(len(lbs.data.vertices) * 4, dtype=np.float32)
+    lbs.data.color_attributes[compare.HEAT_ATTRIBUTE].data.foreach_get("color", heat)
+    heat = heat.reshape(-1, 4)
+    ring = candy["cylinder"].ring(10)
+    ends = np.concatenate([candy["cylinder"].ring(0), candy["cylinder"].ring(-1)])
+    assert np.allclose(heat[ring], compare.heat_colours([1.0], 1.0), atol=1e-4)    # joint ring: red, the top
+    assert np.allclose(heat[ends], compare.heat_colours([0.0], 1.0), atol=1e-4)    # rigid ends: blue
+    # the copies show dqskin's result: LBS copy's joint ring pinched, DQS copy's round
+    co = np.empty(len(lbs.data.vertices) * 3, dtype=np.float32)
+    lbs.data.vertices.foreach_get("co", co)
+    assert np.linalg.norm(co.reshape(-1, 3)[ring, 1:], axis=1).min() == pytest.approx(0.5 * math.cos(half), abs=1e-5)
+    assert f"min radius {0.5 * math.cos(half):.3f}" in c["labels"]["lbs"].data.body
+
+
+def test_fixed_heat_range_and_find(bpy, candy):
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    compare.create_comparison(mesh, heat_range=1.0)
+    bpy.context.scene.frame_set(19)
+    found = compare.find_comparison(mesh)
+    assert found is not None and set(found["objects"]) == {"lbs", "dqs"}
+    c = compare.update_comparison(found)
+    assert c["heat_range"] == (0.0, 1.0)
+
+
+def test_remove_leaves_the_scene_as_before(bpy, candy):
+    from dqskin.blender import compare, preview
+
+    mesh = candy["mesh"]
+    own_preview = preview.create_preview(mesh, "dqs", name="users_own_preview")   # not ours to remove
+    before, state = snapshot(bpy), source_state(mesh)
+    compare.create_comparison(mesh)
+    compare.create_comparison(mesh)                                     # replaces, never stacks
+    assert len(bpy.data.objects) == len(before["objects"]) + 4
+    bpy.context.scene.frame_set(28)
+    compare.update_comparison(mesh)
+    compare.remove_comparison(mesh)
+    bpy.context.scene.frame_set(1)
+    assert snapshot(bpy) == before
+    co, attributes, active = source_state(mesh)
+    assert np.array_equal(co, state[0]) and attributes == state[1] and active == state[2]
+    assert own_preview.name in bpy.data.objects
+    compare.remove_comparison(mesh)                                     # nothing left: no-op
+    assert snapshot(bpy) == before
+
+
+def test_unskinned_mesh_is_refused_and_leaves_nothing(bpy):
+    from dqskin.blender import compare
+
+    mesh = bpy.data.objects.new("plain", bpy.data.meshes.new("plain"))
+    bpy.context.scene.collection.objects.link(mesh)
+    before = snapshot(bpy)
+    with pytest.raises(ValueError, match="plain"):
+        compare.create_comparison(mesh)
+    assert snapshot(bpy) == before
+
+
+def test_rigged_figure_comparison_has_joints(bpy):
+    from dqskin.blender import compare, sample_rigs
+
+    rig = sample_rigs.build("rigged_figure")
+    bpy.context.scene.frame_set(10)
+    c = compare.create_comparison(rig["mesh"])
+    for method in ("lbs", "dqs"):
+        m = c["metrics"][method]
+        assert 0.9 < m["volume_ratio"] < 1.05
+        assert 0.5 < m["min_joint_radius_ratio"] < 1.0
+    assert 0.0 < c["metrics"]["max_displacement"] < 0.05
+    compare.remove_comparison(rig["mesh"])
+    assert not any(o.get("dqskin_compare_role") for o in bpy.data.objects)
+
+
+def test_heat_colours_run_blue_to_red():
+    from dqskin.blender import compare
+
+    colours = compare.heat_colours([0.0, 0.5, 1.0, 2.0], 1.0)
+    assert colours.shape == (4, 4) and colours.dtype == np.float32
+    assert colours[0, 2] > colours[0, 0] and colours[2, 0] > colours[2, 2]     # blue, then red
+    assert np.allclose(colours[2], colours[3])                                 # clamped at the top
+    assert np.allclose(compare.heat_colours([0.3], 0.0), colours[0])           # no range: all blue
