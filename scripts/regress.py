@@ -107,7 +107,7 @@ def load_config(path):
     settings = {}
     for key in ("references", "output"):
         if key in data:
-            settings[key] = os.path.join(base, str(data[key]))
+            settings[key] = os.path.normpath(os.path.join(base, str(data[key])))
     for key in ("fail_threshold", "fail_percent", "geometry_tolerance"):
         if key in data:
             settings[key] = float(data[key])
@@ -139,7 +139,7 @@ def load_config(path):
             frames = _parse_frames(frames, where)
         elif isinstance(frames, list):
             frames = [int(f) for f in frames]
-        file = os.path.join(base, entry["file"]) if "file" in entry else None
+        file = os.path.normpath(os.path.join(base, entry["file"])) if "file" in entry else None
         checks.append(Check(name, method, frames=frames, rig=entry.get("rig"), file=file,
                             objects=entry.get("objects"), skinner=skinner))
     return {"checks": checks, "settings": settings}
@@ -329,8 +329,7 @@ def judge(check, frame, png, positions, options, scratch):
     if options.update:
         os.makedirs(os.path.dirname(ref_png), exist_ok=True)
         if not result.image_ok:
-            with open(png, "rb") as stream:
-                br.write_atomic(ref_png, stream.read())
+            br.write_atomic(ref_png, br.png_bytes(new, scratch))
             result.updated.append(os.path.relpath(ref_png, options.references))
         if not result.geometry_ok:
             br.write_atomic(ref_npz, geometry_bytes(positions))

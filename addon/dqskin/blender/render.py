@@ -485,7 +485,7 @@ def png_bytes(rgb, scratch_dir):
     if Image is not None:
         import io
         buffer = io.BytesIO()
-        Image.fromarray(rgb, "RGB").save(buffer, format="PNG")
+        Image.fromarray(rgb, "RGB").save(buffer, format="PNG", optimize=True)
         return buffer.getvalue()
     height, width = rgb.shape[:2]
     image = bpy.data.images.new("dqskin_encode", width, height, alpha=False)

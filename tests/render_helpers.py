@@ -1,0 +1,80 @@
+"""Helpers of tests/test_render.py and tests/test_regress.py: a tiny rig saved as .blend, script runs.
+
+The rig is built in a subprocess (real bpy, nothing mocked) so that the test process's own bpy
+state is left alone: two bones along +X, a 9-ring cylinder weighted across the joint, an Armature
+modifier (Preserve Volume off) and an action twisting the second bone 0 -> 162 degrees over
+frames 1-12.
+"""
+import os
+import pathlib
+import subprocess
+import sys
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+RENDER = REPO / "scripts" / "render.py"
+REGRESS = REPO / "scripts" / "regress.py"
+
+_BUILD = r'''
+import math, sys
+import bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+scene = bpy.context.scene
+scene.frame_start, scene.frame_end = 1, 12
+kind, path, moved = sys.argv[-3], sys.argv[-2], float(sys.argv[-1])
+if kind == "cube":                          # a .blend without any armature-skinned mesh
+    me = bpy.data.meshes.new("Cube")
+    me.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    scene.collection.objects.link(bpy.data.objects.new("Cube", me))
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    raise SystemExit(0)
+arm_data = bpy.data.armatures.new("TinyArm")
+arm = bpy.data.objects.new("TinyArm", arm_data)
+scene.collection.objects.link(arm)
+bpy.context.view_layer.objects.active = arm
+bpy.ops.object.mode_set(mode="EDIT")
+b1 = arm_data.edit_bones.new("b1"); b1.head = (0, 0, 0); b1.tail = (1, 0, 0)
+b2 = arm_data.edit_bones.new("b2"); b2.head = (1, 0, 0); b2.tail = (2, 0, 0); b2.parent = b1
+bpy.ops.object.mode_set(mode="OBJECT")
+rings, seg = 9, 12
+verts = [(2.0 * i / (rings - 1), 0.3 * math.cos(2 * math.pi * j / seg), 0.3 * math.sin(2 * math.pi * j / seg))
+         for i in range(rings) for j in range(seg)]
+faces = [(i * seg + j, i * seg + (j + 1) % seg, (i + 1) * seg + (j + 1) % seg, (i + 1) * seg + j)
+         for i in range(rings - 1) for j in range(seg)]
+faces += [tuple(reversed(range(seg))), tuple((rings - 1) * seg + j for j in range(seg))]
+me = bpy.data.meshes.new("TinyMesh"); me.from_pydata(verts, [], faces); me.update()
+me.vertices[5 * seg].co.z += moved           # "move a vertex" for the geometry regression
+obj = bpy.data.objects.new("TinyMesh", me); scene.collection.objects.link(obj)
+g1 = obj.vertex_groups.new(name="b1"); g2 = obj.vertex_groups.new(name="b2")
+for v in me.vertices:
+    w = min(max(v.co.x - 0.5, 0.0), 1.0)
+    g1.add([v.index], 1.0 - w, "REPLACE"); g2.add([v.index], w, "REPLACE")
+mod = obj.modifiers.new("Armature", "ARMATURE"); mod.object = arm
+pb = arm.pose.bones["b2"]; pb.rotation_mode = "XYZ"
+pb.rotation_euler = (0, 0, 0); pb.keyframe_insert("rotation_euler", frame=1)
+pb.rotation_euler = (0, math.pi * 0.9, 0); pb.keyframe_insert("rotation_euler", frame=12)
+bpy.ops.wm.save_as_mainfile(filepath=path)
+'''
+
+
+def build_blend(path, kind="tiny", moved=0.0):
+    """Save the tiny rig (``kind="tiny"``) or a skin-less scene (``"cube"``) to ``path``."""
+    subprocess.run([PYTHON, "-c", _BUILD, kind, str(path), repr(float(moved))], check=True,
+                   capture_output=True, timeout=120)
+    return pathlib.Path(path)
+
+
+def run_script(script, *args, env=None, timeout=300):
+    """Run a script with the test's Python; returns the CompletedProcess (text output)."""
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([PYTHON, str(script), *map(str, args)], capture_output=True, text=True,
+                          env=full_env, timeout=timeout, cwd=REPO)
+
+
+def bridge_available():
+    """True when dqskin's preview bridge (skinner "dqskin") can be imported."""
+    try:
+        import dqskin.blender.preview  # noqa: F401
+    except ImportError:
+        return False
+    return True

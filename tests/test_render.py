@@ -1,0 +1,264 @@
+"""scripts/render.py: frames, shards, outputs and errors, run as a real script in subprocesses.
+
+Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (render_helpers);
+the sample rigs and dqskin's engine are covered where they are available.
+"""
+import errno
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from render_helpers import PYTHON, RENDER, REPO, bridge_available, build_blend, run_script
+
+TINY = ("--resolution", "32x24")
+
+
+def _load_render_script():
+    spec = importlib.util.spec_from_file_location("render_script", RENDER)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def blends(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("blends")
+    return {"tiny": build_blend(folder / "tiny.blend"),
+            "cube": build_blend(folder / "cube.blend", kind="cube")}
+
+
+def _rendered_frames(stdout):
+    return [int(m) for m in re.findall(r"\(scene frame (\d+)\)", stdout)]
+
+
+def _pixels(path):
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def _assert_clean_error(result, *needles):
+    assert result.returncode != 0, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    assert "render.py: error:" in result.stderr, result.stderr
+    for needle in needles:
+        assert needle in result.stderr, result.stderr
+
+
+# --- arguments ------------------------------------------------------------------------------
+
+def test_help_works_under_the_bpy_module():
+    result = run_script(RENDER, "--help")
+    assert result.returncode == 0, result.stderr
+    for option in ("--method", "--frames", "--shard", "--engine", "--resolution", "--assemble"):
+        assert option in result.stdout
+
+
+def test_shard_frames_partition_any_frame_list():
+    script = _load_render_script()
+    for frames in (list(range(1, 13)), list(range(5, 6)), [1, 4, 9, 10, 30]):
+        for count in (1, 2, 3, 4, 7):
+            parts = [script.shard_frames(frames, i, count) for i in range(1, count + 1)]
+            flat = [f for part in parts for f in part]
+            assert sorted(flat) == frames and len(flat) == len(set(flat))
+    assert script.parse_frames("1-3,7,5-6,3") == [1, 2, 3, 5, 6, 7]
+    assert script.parse_shard("2/3") == (2, 3)
+
+
+def test_script_arguments_come_after_double_dash(monkeypatch):
+    script = _load_render_script()
+    monkeypatch.setattr(sys, "argv", ["blender", "-b", "x.blend", "--python", "render.py", "--",
+                                      "--method", "lbs"])
+    assert script.script_argv() == ["--method", "lbs"]
+    monkeypatch.setattr(sys, "argv", ["blender", "-b", "--python", "render.py"])
+    assert script.script_argv() == []
+
+
+# --- shards ---------------------------------------------------------------------------------
+
+def test_shards_render_every_frame_exactly_once(blends, tmp_path):
+    out = tmp_path / "job"
+    seen = []
+    for index in (1, 2, 3):
+        result = run_script(RENDER, blends["tiny"], "--skinner", "modifier", "--method", "lbs",
+                            "--frames", "1-10", "--shard", f"{index}/3", "-o", out, *TINY)
+        assert result.returncode == 0, result.stderr
+        frames = _rendered_frames(result.stdout)
+        assert frames == list(range(1, 11))[index - 1::3]
+        seen.extend(frames)
+    assert sorted(seen) == list(range(1, 11)) and len(seen) == len(set(seen))
+    assert sorted(p.name for p in out.glob("frame_*.png")) == [f"frame_{f:04d}.png" for f in range(1, 11)]
+    assert not list(out.glob(".*partial"))
+
+    # The camera does not depend on the shard: a single-frame job gives the same pixels.
+    alone = tmp_path / "alone"
+    result = run_script(RENDER, blends["tiny"], "--skinner", "modifier", "--method", "lbs",
+                        "--frames", "5", "-o", alone, *TINY)
+    assert result.returncode == 0, result.stderr
+    assert np.array_equal(_pixels(alone / "frame_0005.png"), _pixels(out / "frame_0005.png"))
+
+    # After all shards: --assemble makes the sheet and the GIF from the frames on disk.
+    result = run_script(RENDER, blends["tiny"], "--frames", "1-10", "--assemble", "-o", out, *TINY)
+    assert result.returncode == 0, result.stderr
+    assert (out / "contact_sheet.png").is_file() and (out / "animation.gif").is_file()
+
+
+def test_compare_renders_both_sides_with_volumes(blends, tmp_path):
+    result = run_script(RENDER, blends["tiny"], "--skinner", "modifier", "--method", "compare",
+                        "--frames", "1,12", "-o", tmp_path, "--resolution", "64x48")
+    assert result.returncode == 0, result.stderr
+    last = result.stdout.strip().splitlines()
+    volumes = re.findall(r"scene frame 12\).*lbs vol ([\d.]+)\s+dqs vol ([\d.]+)", result.stdout)
+    lbs, dqs = map(float, volumes[0])
+    assert lbs < 0.8 < dqs, last                     # the candy wrapper pinches under LBS only
+    for name in ("frame_0001.png", "frame_0012.png", "contact_sheet.png", "animation.gif"):
+        assert (tmp_path / name).is_file()
+    assert _pixels(tmp_path / "frame_0012.png").shape == (48, 64, 3)
+
+
+def test_cycles_renders_repeatably_with_a_fixed_seed(blends, tmp_path):
+    images = []
+    for run in ("a", "b"):
+        result = run_script(RENDER, blends["tiny"], "--skinner", "modifier", "--method", "dqs",
+                            "--engine", "cycles", "--samples", "2", "--frames", "6", "-o",
+                            tmp_path / run, "--no-animation", "--no-sheet", *TINY)
+        assert result.returncode == 0, result.stderr
+        images.append(_pixels(tmp_path / run / "frame_0006.png"))
+    assert np.array_equal(images[0], images[1])
+    assert images[0].std() > 1.0                       # not a blank frame
+
+
+# --- errors ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["missing", "not_blend", "outside", "no_skin", "shard", "frames"])
+def test_errors_are_one_clear_line(blends, tmp_path, case):
+    args, needle = {
+        "missing": ((tmp_path / "nope.blend",), "no such file"),
+        "not_blend": ((REPO / "pyproject.toml",), "cannot be opened as a .blend"),
+        "outside": ((blends["tiny"], "--frames", "10-14"), "outside the scene's frame range 1-12"),
+        "no_skin": ((blends["cube"],), "no mesh with an Armature modifier"),
+        "shard": ((blends["tiny"], "--shard", "0/3"), "--shard"),
+        "frames": ((blends["tiny"], "--frames", "3-x"), "--frames"),
+    }[case]
+    result = run_script(RENDER, *args, "--skinner", "modifier", "-o", tmp_path / "out", *TINY)
+    _assert_clean_error(result, needle)
+    assert result.returncode == 2
+    assert not list((tmp_path / "out").glob("frame_*")) if (tmp_path / "out").exists() else True
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 48 KiB tmpfs: room for about one 320x240 frame. Needs root and mount rights."""
+    mount = tmp_path / "full"
+    mount.mkdir()
+    if shutil.which("mount") is None or os.geteuid() != 0:
+        pytest.skip("a tiny tmpfs needs root")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(mount)],
+                          capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)
+
+
+def _assert_only_whole_frames(folder):
+    assert not [p for p in os.listdir(folder) if p.endswith(".partial")]
+    for name in sorted(os.listdir(folder)):
+        if name.startswith("frame_"):
+            assert _pixels(os.path.join(folder, name)).shape == (240, 320, 3)   # decodes whole
+
+
+def test_full_disk_on_a_real_tiny_filesystem(blends, full_disk):
+    result = run_script(RENDER, blends["tiny"], "--skinner", "modifier", "--method", "lbs",
+                        "--frames", "1-12", "-o", full_disk)
+    _assert_clean_error(result, "no space left")
+    assert result.returncode == 1
+    _assert_only_whole_frames(full_disk)
+    assert len(os.listdir(full_disk)) < 12
+
+
+_SIMULATED_ENOSPC = r'''
+import errno, importlib.util, os, sys
+spec = importlib.util.spec_from_file_location("render_script", sys.argv[1])
+script = importlib.util.module_from_spec(spec); spec.loader.exec_module(script)
+real_fsync, calls = os.fsync, []
+def fsync(fd):                      # the second frame's bytes are written, then the disk is "full"
+    calls.append(fd)
+    if len(calls) == 2:
+        raise OSError(errno.ENOSPC, "No space left on device")
+    real_fsync(fd)
+os.fsync = fsync
+sys.exit(script.main(sys.argv[2:]))
+'''
+
+
+def test_full_disk_simulated_keeps_no_partial_frame(blends, tmp_path):
+    out = tmp_path / "out"
+    result = subprocess.run([PYTHON, "-c", _SIMULATED_ENOSPC, str(RENDER), str(blends["tiny"]),
+                             "--skinner", "modifier", "--method", "lbs", "--frames", "1-4",
+                             "-o", str(out), "--resolution", "320x240"],
+                            capture_output=True, text=True, timeout=300, cwd=REPO)
+    _assert_clean_error(result, "no space left")
+    assert result.returncode == 1
+    assert sorted(os.listdir(out)) == ["frame_0001.png"]
+    _assert_only_whole_frames(out)
+
+
+# --- sample rigs and dqskin's engine --------------------------------------------------------
+
+@pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
+@pytest.mark.parametrize("method", ["lbs", "dqs", "compare"])
+def test_sample_rig_with_dqskin_engine(tmp_path, method):
+    result = run_script(RENDER, "candy_wrapper", "--method", method, "--frames", "1,37",
+                        "-o", tmp_path, "--resolution", "64x48")
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "frame_0037.png").is_file() and (tmp_path / "animation.gif").is_file()
+
+
+# --- Debian's Blender 3.4 binary ------------------------------------------------------------
+
+_BLENDER = shutil.which("blender")
+needs_binary = pytest.mark.skipif(_BLENDER is None, reason="no 'blender' binary on PATH "
+                                  "(apt-get install -y blender python3-numpy)")
+
+
+def _blender(*args, timeout=300):
+    return subprocess.run([_BLENDER, "-b", "--factory-startup", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+@needs_binary
+def test_help_works_under_a_blender_binary():
+    result = _blender("--python", RENDER, "--", "--help")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "--shard" in result.stdout
+
+
+@needs_binary
+def test_tiny_render_under_a_blender_binary(blends, tmp_path):
+    # The .blend is saved by Blender 5.0; an older binary reads its own test file instead.
+    made = tmp_path / "tiny34.blend"
+    result = _blender("--python-expr", _build_expr(made))
+    assert made.is_file(), result.stdout + result.stderr
+    result = _blender(made, "--python", RENDER, "--", "--skinner", "modifier", "--method",
+                      "compare", "--frames", "1,12", "-o", tmp_path / "out", *TINY)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (tmp_path / "out" / "frame_0012.png").is_file()
+    assert (tmp_path / "out" / "contact_sheet.png").is_file()
+
+
+def _build_expr(path):
+    import render_helpers
+
+    body = render_helpers._BUILD.replace("sys.argv[-3], sys.argv[-2], float(sys.argv[-1])",
+                                         f"'tiny', {str(path)!r}, 0.0")
+    return body
