@@ -52,7 +52,7 @@ class DQSKIN_OT_bake(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT' and context.scene is not None
+        return properties.poll_mode(cls, context)
 
     # -- shared set-up -------------------------------------------------------------------------
     def _make_baker(self, context):

@@ -59,7 +59,7 @@ class DQSKIN_OT_compare(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT'
+        return properties.poll_mode(cls, context)
 
     def execute(self, context):
         from ..blender import compare
@@ -100,7 +100,7 @@ class DQSKIN_OT_compare_clear(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT'
+        return properties.poll_mode(cls, context)
 
     def execute(self, context):
         from ..blender import compare

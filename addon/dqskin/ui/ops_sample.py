@@ -7,6 +7,7 @@ import bpy
 from bpy.props import EnumProperty
 from bpy.types import Operator
 
+from . import properties
 from .preferences import get_preferences
 
 _DEFAULT_RIG = "candy_wrapper"
@@ -42,7 +43,7 @@ class DQSKIN_OT_add_sample_rig(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT' and context.scene is not None
+        return properties.poll_mode(cls, context)
 
     def execute(self, context):
         from ..blender import sample_rigs

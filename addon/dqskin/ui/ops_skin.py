@@ -20,8 +20,32 @@ def _skinning_error():
     return SkinningError
 
 
+# The last bind read per mesh (object name -> bridge Bind), for the panel's staleness check.
+# The bridge's Skinner keeps its own copy of the bind for skinning.
+_BINDS = {}
+
+
+def cached_bind(mesh_object):
+    """The Bind last read by ``dqskin.bind`` for ``mesh_object`` in this session, or None."""
+    return _BINDS.get(mesh_object.name_full)
+
+
+def bind_is_stale(mesh_object):
+    """True when the mesh's vertices, groups or armature changed since ``dqskin.bind`` (cheap)."""
+    from ..blender import bind as bridge_bind
+
+    bind = cached_bind(mesh_object)
+    if bind is None:
+        return False
+    try:
+        return bridge_bind.is_stale(mesh_object, bind, weights=False)
+    except ReferenceError:  # the armature was deleted
+        return True
+
+
 def bind_summary(mesh_object, bind):
     """Write the summary of a bridge ``Bind`` to ``mesh_object.dqskin`` (for the panel)."""
+    _BINDS[mesh_object.name_full] = bind
     settings = mesh_object.dqskin
     weights = bind.weights
     settings.is_bound = True
@@ -40,7 +64,7 @@ class DQSKIN_OT_bind(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode == 'OBJECT'
+        return properties.poll_mode(cls, context)
 
     def execute(self, context):
         from ..blender import bind as bridge_bind
@@ -88,7 +112,7 @@ class DQSKIN_OT_preview_toggle(Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.mode in {'OBJECT', 'POSE'}
+        return properties.poll_mode(cls, context, ('OBJECT', 'POSE'))
 
     def execute(self, context):
         from ..blender import live
@@ -122,3 +146,4 @@ def unregister():
     from ..blender import live
 
     live.unregister()
+    _BINDS.clear()

@@ -65,8 +65,13 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        settings = properties.skinned_mesh(context).dqskin
+        from .ops_skin import bind_is_stale
 
+        mesh_object = properties.skinned_mesh(context)
+        settings = mesh_object.dqskin
+
+        if settings.is_bound and bind_is_stale(mesh_object):
+            layout.label(text="The mesh changed since the bind", icon='ERROR')
         if settings.is_bound:
             col = layout.column(align=True)
             _value_row(col, "Armature", settings.bind_armature, icon='ARMATURE_DATA')

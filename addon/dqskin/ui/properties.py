@@ -114,6 +114,16 @@ def require_mesh(operator, context):
     return None
 
 
+def poll_mode(operator_class, context, modes=('OBJECT',)):
+    """An operator's poll: True in ``modes``; otherwise says why (Blender 3.0+ shows it)."""
+    if context.mode in modes:
+        return True
+    if hasattr(operator_class, "poll_message_set"):
+        names = " or ".join(m.replace("_", " ").title() for m in modes)
+        operator_class.poll_message_set(f"Switch to {names} Mode first")
+    return False
+
+
 def _poll_mesh_object(self, obj):
     return obj.type == 'MESH'
 

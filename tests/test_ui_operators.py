@@ -1,0 +1,178 @@
+"""dqskin.bind and dqskin.add_sample_rig; the error paths and undo of every operator."""
+import pytest
+
+from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+
+
+def _objects(bpy):
+    return sorted(o.name for o in bpy.data.objects)
+
+
+# --- bind -------------------------------------------------------------------------------------
+
+def test_bind_reads_the_weights(addon):
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    mesh.dqskin.method = 'LBS'
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    s = mesh.dqskin
+    assert s.is_bound and s.bind_armature == mesh.modifiers[0].object.name
+    assert (s.bind_vertex_count, s.bind_bone_count, s.bind_max_influences) == (len(mesh.data.vertices), 2, 2)
+    assert s.method == 'DQS'  # the preferences' default, given on the first bind
+    s.method = 'LBS'
+    bpy.ops.dqskin.bind()
+    assert s.method == 'LBS'  # a rebind keeps the user's choice
+
+
+def test_bind_from_the_armature_binds_its_mesh(addon):
+    bpy = addon
+    rig = candy_wrapper(bpy)
+    activate(bpy, rig["armature"])
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    assert rig["mesh"].dqskin.is_bound
+
+
+def test_bind_notices_a_changed_mesh(addon):
+    bpy = addon
+    from dqskin.ui.ops_skin import bind_is_stale
+
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    bpy.ops.dqskin.bind()
+    assert not bind_is_stale(mesh)
+    mesh.vertex_groups.new(name="extra")
+    assert bind_is_stale(mesh)
+
+
+@pytest.mark.parametrize(
+    "setup, message",
+    [
+        ("nothing", r"^Error: No active object: select a mesh that has an Armature modifier"),
+        ("camera", r"Camera: is a camera object, not a mesh; select a mesh"),
+        ("cube", r"Cube: no armature: the mesh has no Armature modifier; add one"),
+        ("cube_empty_modifier", r"Cube: no armature: its Armature modifier 'Armature' has no armature object"),
+        ("no_weights", r"Cube: the mesh has no vertex groups; weight it to 'Armature'"),
+        ("lonely_armature", r"Armature: no mesh in the scene is deformed by this armature"),
+    ],
+)
+def test_bind_errors_are_reported(addon, setup, message):
+    bpy = addon
+    if setup == "camera":
+        bpy.ops.object.camera_add()
+    elif setup != "nothing":
+        if setup != "lonely_armature":
+            bpy.ops.mesh.primitive_cube_add()
+            cube = bpy.context.object
+        if setup in ("no_weights", "lonely_armature"):
+            bpy.ops.object.armature_add()
+            arm = bpy.context.object
+        if setup in ("cube_empty_modifier", "no_weights"):
+            modifier = cube.modifiers.new("Armature", 'ARMATURE')
+            if setup == "no_weights":
+                modifier.object = arm
+            activate(bpy, cube)
+    before = _objects(bpy)
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.dqskin.bind()
+    assert _objects(bpy) == before
+    if bpy.context.object is not None and bpy.context.object.type == 'MESH':
+        assert not bpy.context.object.dqskin.is_bound
+
+
+@pytest.mark.parametrize("op", ["bind", "compare", "compare_clear", "bake", "add_sample_rig"])
+def test_operators_refuse_edit_mode_with_a_reason(addon, op):
+    bpy = addon
+    bpy.ops.mesh.primitive_cube_add()
+    bpy.ops.object.mode_set(mode='EDIT')
+    with pytest.raises(RuntimeError, match="Switch to Object Mode first"):
+        getattr(bpy.ops.dqskin, op)()
+    bpy.ops.object.mode_set(mode='OBJECT')
+
+
+def test_preview_toggle_refuses_edit_mode_with_a_reason(addon):
+    bpy = addon
+    bpy.ops.mesh.primitive_cube_add()
+    bpy.ops.object.mode_set(mode='EDIT')
+    with pytest.raises(RuntimeError, match="Switch to Object or Pose Mode first"):
+        bpy.ops.dqskin.preview_toggle()
+    bpy.ops.object.mode_set(mode='OBJECT')
+
+
+# --- sample rig -------------------------------------------------------------------------------
+
+def test_add_sample_rig_adds_the_bound_candy_wrapper(addon):
+    bpy = addon
+    items = bpy.ops.dqskin.add_sample_rig.get_rna_type().properties["rig"].enum_items
+    # Dynamic enum items are only listed through an instance; the default is the candy wrapper.
+    assert bpy.ops.dqskin.add_sample_rig() == {'FINISHED'}
+    mesh = bpy.context.object
+    assert mesh.type == 'MESH' and mesh.get("dqskin_sample_rig") == "candy_wrapper"
+    assert mesh.dqskin.is_bound and mesh.dqskin.method == 'DQS'
+    assert mesh.select_get() and len(bpy.context.selected_objects) == 1
+    assert bpy.context.scene.frame_end == 37
+    del items
+
+
+def test_add_sample_rig_offers_the_other_rigs(addon):
+    bpy = addon
+    from dqskin.blender import sample_rigs
+    from dqskin.ui.ops_sample import _rig_enum_items
+
+    names = [item[0] for item in _rig_enum_items(None, bpy.context)]
+    assert names[0] == "candy_wrapper" and set(names) == set(sample_rigs.available())
+    assert bpy.ops.dqskin.add_sample_rig(rig="elbow") == {'FINISHED'}
+    assert bpy.context.object.get("dqskin_sample_rig") == "elbow"
+
+
+# --- undo ---------------------------------------------------------------------------------------
+# A click in the UI pushes an undo step after the operator; a script call does so only with
+# the undo argument: bpy.ops.dqskin.x('EXEC_DEFAULT', True). ed.undo works headless.
+
+def _undo_call(bpy, op, **kw):
+    bpy.ops.ed.undo_push(message="before")
+    assert getattr(bpy.ops.dqskin, op)('EXEC_DEFAULT', True, **kw) == {'FINISHED'}
+    bpy.ops.ed.undo()
+
+
+def test_undo_add_sample_rig(addon):
+    bpy = addon
+    before = _objects(bpy)
+    _undo_call(bpy, "add_sample_rig")
+    assert _objects(bpy) == before
+
+
+def test_undo_bind(addon):
+    bpy = addon
+    name = candy_wrapper(bpy)["mesh"].name
+    activate(bpy, bpy.data.objects[name])
+    _undo_call(bpy, "bind")
+    assert not bpy.data.objects[name].dqskin.is_bound
+
+
+def test_undo_compare(addon):
+    bpy = addon
+    name = candy_wrapper(bpy)["mesh"].name
+    activate(bpy, bpy.data.objects[name])
+    before = _objects(bpy)
+    _undo_call(bpy, "compare")
+    assert _objects(bpy) == before and not bpy.data.objects[name].dqskin.comparison.active
+
+
+def test_undo_compare_clear(addon):
+    bpy = addon
+    name = candy_wrapper(bpy)["mesh"].name
+    activate(bpy, bpy.data.objects[name])
+    bpy.ops.dqskin.compare()
+    with_comparison = _objects(bpy)
+    _undo_call(bpy, "compare_clear")
+    assert _objects(bpy) == with_comparison and bpy.data.objects[name].dqskin.comparison.active
+
+
+def test_undo_bake_shape_keys(addon):
+    bpy = addon
+    name = candy_wrapper(bpy)["mesh"].name
+    activate(bpy, bpy.data.objects[name])
+    before = _objects(bpy), len(bpy.data.meshes), len(bpy.data.shape_keys)
+    _undo_call(bpy, "bake", target='SHAPE_KEYS', frame_start=1, frame_end=3)
+    assert (_objects(bpy), len(bpy.data.meshes), len(bpy.data.shape_keys)) == before
