@@ -98,7 +98,7 @@ def _check_bones(armature_object, bone_names):
             )
 
 
-def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, space="mesh"):
+def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, space="mesh", premat=None):
     """Deform and rest matrices of ``bone_names``, as the Armature modifier applies them.
 
     Parameters
@@ -116,6 +116,8 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
         ``"armature"``: ``chan`` and ``bone.matrix_local`` as Blender uses them, for points
         already taken to armature space by :func:`target_to_armature`. ``"mesh"``: the same
         expressed in the mesh's local space (exact for a rigid ``premat``, see module docs).
+    premat : (4, 4) array, optional
+        :func:`target_to_armature`'s result when the caller already has it.
 
     Returns
     -------
@@ -156,7 +158,8 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
     deform = pose_mats @ np.linalg.inv(rest_mats)
     rest = rest_mats
     if space == "mesh":
-        premat = target_to_armature(armature_object, mesh_object, depsgraph)
+        if premat is None:
+            premat = target_to_armature(armature_object, mesh_object, depsgraph)
         postmat = np.linalg.inv(premat)
         deform = postmat @ deform @ premat
         rest = postmat @ rest

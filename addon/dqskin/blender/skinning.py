@@ -38,6 +38,7 @@ __all__ = (
     "skin",
     "skin_normals",
     "write_positions",
+    "read_positions",
     "METHODS",
 )
 
@@ -141,6 +142,35 @@ def _read_co(collection, n):
     return co.reshape(n, 3)
 
 
+def _position_attribute(mesh):
+    attributes = getattr(mesh, "attributes", None)
+    position = attributes.get("position") if attributes is not None else None
+    if position is not None and position.data_type == "FLOAT_VECTOR" and position.domain == "POINT":
+        return position
+    return None
+
+
+def read_positions(mesh):
+    """A mesh's stored vertex positions (N, 3) float32.
+
+    Through the ``position`` attribute when there is one (Blender >= 3.5: one memcpy, 40x
+    faster than ``vertices.foreach_get("co")``), else through the vertices.
+    """
+    n = len(mesh.vertices)
+    position = _position_attribute(mesh)
+    if position is None:
+        return _read_co(mesh.vertices, n)
+    co = np.empty(n * 3, dtype=np.float32)
+    position.data.foreach_get("vector", co)
+    return co.reshape(n, 3)
+
+
+def _read_key(block, n):
+    """A shape key's positions (N, 3) float32 (``points`` is the fast path of Blender 4+)."""
+    points = getattr(block, "points", None)
+    return _read_co(points if points is not None else block.data, n)
+
+
 def rest_positions(mesh_object, bind=None):
     """The Armature modifier's input (N, 3) float32: the mesh after its relative shape keys.
 
@@ -152,7 +182,7 @@ def rest_positions(mesh_object, bind=None):
     n = len(mesh.vertices)
     key = mesh.shape_keys
     if key is None or not key.key_blocks:
-        return _read_co(mesh.vertices, n)
+        return read_positions(mesh)
     if not key.use_relative:
         raise SkinningError(
             f"{mesh_object.name}: absolute shape keys are not supported; turn on 'Relative'"
@@ -166,7 +196,7 @@ def rest_positions(mesh_object, bind=None):
 
     def co(block):
         if block.name not in cache:
-            cache[block.name] = _read_co(block.data, n).astype(np.float64)
+            cache[block.name] = _read_key(block, n).astype(np.float64)
         return cache[block.name]
 
     out = co(reference).copy()
@@ -230,7 +260,7 @@ def _rest_normals(mesh_object, positions):
     """Vertex normals (N, 3) float32 of the rest shape ``positions``."""
     mesh = mesh_object.data
     n = len(mesh.vertices)
-    stored = _read_co(mesh.vertices, n)
+    stored = read_positions(mesh)
     if np.array_equal(stored, positions):
         normals = np.empty(n * 3, dtype=np.float32)
         if hasattr(mesh, "vertex_normals"):
@@ -248,8 +278,7 @@ def _rest_normals(mesh_object, positions):
             holder = bpy.data.objects.new("dqskin_normals_tmp", temp)
             holder.shape_key_clear()
             bpy.data.objects.remove(holder)
-        temp.vertices.foreach_set("co", positions.ravel())
-        temp.update()
+        write_positions(temp, positions)
         normals = np.empty(n * 3, dtype=np.float32)
         if hasattr(temp, "vertex_normals"):
             temp.vertex_normals.foreach_get("vector", normals)
@@ -390,7 +419,9 @@ class Skinner:
         premat = _armature.target_to_armature(arm, mesh, depsgraph)
         in_mesh_space = _armature.is_rigid(premat)
         space = "mesh" if in_mesh_space else "armature"
-        deform, rest_mats = _armature.deform_matrices(arm, mesh, bind.bone_names, depsgraph, space)
+        deform, rest_mats = _armature.deform_matrices(
+            arm, mesh, bind.bone_names, depsgraph, space, premat=premat
+        )
         points, normals = rest, rest_normals
         if not in_mesh_space:
             points = _apply_affine(premat, rest)
@@ -482,5 +513,9 @@ def write_positions(mesh_data, positions):
         raise ValueError(f"{mesh_data.name}: expected positions of shape ({n}, 3), got {positions.shape}")
     if not np.isfinite(positions).all():
         raise ValueError(f"{mesh_data.name}: positions contain NaN or Inf")
-    mesh_data.vertices.foreach_set("co", positions.ravel())
+    position = _position_attribute(mesh_data)
+    if position is not None:
+        position.data.foreach_set("vector", positions.ravel())
+    else:
+        mesh_data.vertices.foreach_set("co", positions.ravel())
     mesh_data.update()
