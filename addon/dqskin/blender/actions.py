@@ -279,11 +279,11 @@ def pose_at_factor(keys, frame, factor):
     frames = keys.frames
     if len(frames) < 2:
         raise ActionError(
-            f"{keys.name}: has only one key (frame {frames[0]:g}); key a second pose to interpolate between"
+            f"bone '{keys.name}' has only one key (frame {frames[0]:g}); key a second pose to interpolate between"
         )
     if frame < frames[0] or frame > frames[-1]:
         raise ActionError(
-            f"{keys.name}: frame {frame:g} is outside its keys ({frames[0]:g} to {frames[-1]:g}); "
+            f"bone '{keys.name}': frame {frame:g} is outside its keys ({frames[0]:g} to {frames[-1]:g}); "
             "move to a frame between two keys"
         )
     k = min(int(np.searchsorted(frames, frame, side="right")) - 1, len(frames) - 2)

@@ -1,0 +1,275 @@
+"""Pose operators: Slerp Pose and Bake Screw Interpolation, a sidebar sub-panel and Pose-menu entries.
+
+- ``dqskin.slerp_pose``: poses the selected bones at factor t between the two keys around the
+  current frame, along the screw between them (t is a slider in the redo panel).
+- ``dqskin.bake_screw``: writes a new action with the screw interpolation of the keys baked
+  over a frame range; the original action is never modified.
+
+Both act on the keyed *channels* (location, rotation, scale) of each pose bone, in its local
+space. Constraints are not baked: they keep acting on top of the interpolated channels, as they
+did on the keys, and a bone with constraints gets a warning saying so. The work is done by
+:mod:`dqskin.blender.actions`; these operators check the context and report.
+"""
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
+from bpy.types import Operator, Panel
+
+MAIN_PANEL = "VIEW3D_PT_dqskin"
+
+_MODE_ITEMS = (
+    ('LINEAR', "Linear", "Screw-linear (sclerp) between each pair of keys: constant speed, "
+               "velocity jumps at the keys"),
+    ('SMOOTH', "Smooth", "A smooth screw curve through the keys: no velocity jump at the keys"),
+)
+
+
+def _actions():
+    # The bridge is imported when an operator runs, so that registering stays cheap.
+    from ..blender import actions
+
+    return actions
+
+
+def _is_selected(pose_bone):
+    # Blender 5.0 moved bone selection to the pose bone; older versions keep it on the bone.
+    if "select" in pose_bone.bl_rna.properties:
+        return pose_bone.select
+    return pose_bone.bone.select
+
+
+def _pose_context_error(context, what):
+    """An error message when there is no armature in Pose Mode with an action, else None."""
+    obj = context.object
+    if obj is None or obj.type != 'ARMATURE':
+        name = obj.name if obj is not None else "No active object"
+        return f"{name}: {what} needs an armature in Pose Mode; select an armature and switch to Pose Mode"
+    if obj.mode != 'POSE':
+        return f"{obj.name}: {what} works in Pose Mode; switch to Pose Mode (Ctrl Tab) and select bones"
+    adt = obj.animation_data
+    if adt is None or adt.action is None:
+        return f"{obj.name}: has no action; key at least two poses of the bones first"
+    return None
+
+
+def _bone_lists(obj, names):
+    """Split ``names`` into (keyed BoneKeys dict, unkeyed names, one-key names, constrained names)."""
+    actions = _actions()
+    keys = actions.read_bone_keys(obj, obj.animation_data.action, names)
+    unkeyed = [n for n in names if n not in keys]
+    single = [n for n, k in keys.items() if len(k.frames) < 2]
+    constrained = [n for n in keys if len(obj.pose.bones[n].constraints)]
+    return keys, unkeyed, single, constrained
+
+
+def _names(names, limit=4):
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+class DQSKIN_OT_slerp_pose(Operator):
+    """Pose the selected bones at a factor between the two keys around the current frame, along the
+    screw (rotation and translation together) that joins them instead of channel by channel"""
+
+    bl_idname = "dqskin.slerp_pose"
+    bl_label = "Slerp Pose"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    factor: FloatProperty(
+        name="Factor",
+        description="Where to pose between the key before (0) and the key after (1) the current frame",
+        default=0.5, min=0.0, max=1.0, subtype='FACTOR',
+    )
+
+    @classmethod
+    def poll(cls, context):
+        # Kept lenient so that a wrong context gets a report saying what to do, not a grey button.
+        return context.scene is not None
+
+    def execute(self, context):
+        message = _pose_context_error(context, "Slerp Pose")
+        if message:
+            self.report({'ERROR'}, message)
+            return {'CANCELLED'}
+        obj = context.object
+        names = [pb.name for pb in obj.pose.bones if _is_selected(pb)]
+        if not names:
+            self.report({'ERROR'}, f"{obj.name}: no bones selected; select the bones to pose")
+            return {'CANCELLED'}
+        actions = _actions()
+        keys, unkeyed, single, constrained = _bone_lists(obj, names)
+        if not keys:
+            self.report({'ERROR'}, f"{obj.name}: the selected bones ({_names(names)}) have no keyed location, "
+                                   f"rotation or scale in action '{obj.animation_data.action.name}'; key them first")
+            return {'CANCELLED'}
+        frame = context.scene.frame_current + context.scene.frame_subframe
+        posed = []
+        try:
+            # Everything is computed first, so that an error leaves the pose untouched.
+            for name, bone_keys in keys.items():
+                m, s, pair = actions.pose_at_factor(bone_keys, frame, self.factor)
+                posed.append((obj.pose.bones[name], m, s, pair))
+        except actions.ActionError as ex:
+            self.report({'ERROR'}, f"{obj.name}: {ex}")
+            return {'CANCELLED'}
+        for pose_bone, m, s, _ in posed:
+            actions.set_pose_channels(pose_bone, m, s)
+        if unkeyed:
+            self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} left as they are: no keyed location, "
+                                     "rotation or scale")
+        if constrained:
+            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} have constraints; they still act on top "
+                                     "of the slerped channels")
+        pairs = sorted({p for *_, p in posed})
+        between = "; ".join(f"{a:g}-{b:g}" for a, b in pairs)
+        self.report({'INFO'}, f"{obj.name}: posed {len(posed)} bone(s) at {self.factor:.2f} between keys {between}")
+        return {'FINISHED'}
+
+
+class DQSKIN_OT_bake_screw(Operator):
+    """Bake the screw interpolation of the keyed poses into a new action (the original action is
+    kept as it is), keying each bone's location, scale and rotation in its own rotation mode"""
+
+    bl_idname = "dqskin.bake_screw"
+    bl_label = "Bake Screw Interpolation"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    bones: EnumProperty(
+        name="Bones",
+        description="Which bones to bake",
+        items=(
+            ('SELECTED', "Selected", "The selected bones; the others keep their F-curves"),
+            ('ALL', "All", "Every bone with keyed location, rotation or scale"),
+        ),
+        default='SELECTED',
+    )
+    use_action_range: BoolProperty(
+        name="Action Range",
+        description="Bake over the frame range of the action (off: use Start and End)",
+        default=True,
+    )
+    frame_start: IntProperty(name="Start", description="First frame to bake", default=1)
+    frame_end: IntProperty(name="End", description="Last frame to bake (always keyed)", default=250)
+    frame_step: IntProperty(name="Step", description="Key every this many frames", default=1, min=1, max=1000)
+    mode: EnumProperty(name="Interpolation", description="The screw interpolation between keys",
+                       items=_MODE_ITEMS, default='LINEAR')
+    assign: BoolProperty(
+        name="Use Baked Action",
+        description="Make the baked action the armature's active action (the original stays in the file)",
+        default=True,
+    )
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(self, "bones", expand=True)
+        layout.prop(self, "mode")
+        layout.prop(self, "use_action_range")
+        col = layout.column(align=True)
+        col.enabled = not self.use_action_range
+        col.prop(self, "frame_start")
+        col.prop(self, "frame_end")
+        layout.prop(self, "frame_step")
+        layout.prop(self, "assign")
+
+    def execute(self, context):
+        message = _pose_context_error(context, "Bake Screw Interpolation")
+        if message:
+            self.report({'ERROR'}, message)
+            return {'CANCELLED'}
+        obj = context.object
+        action = obj.animation_data.action
+        actions = _actions()
+        if self.bones == 'SELECTED':
+            names = [pb.name for pb in obj.pose.bones if _is_selected(pb)]
+            if not names:
+                self.report({'ERROR'}, f"{obj.name}: no bones selected; select bones or bake All")
+                return {'CANCELLED'}
+        else:
+            names = [pb.name for pb in obj.pose.bones]
+        keys, unkeyed, single, constrained = _bone_lists(obj, names)
+        if not keys:
+            self.report({'ERROR'}, f"{obj.name}: action '{action.name}' has no keyed location, rotation or scale "
+                                   f"for {'the selected bones' if self.bones == 'SELECTED' else 'any bone'}; "
+                                   "key at least two poses first")
+            return {'CANCELLED'}
+        if single:
+            self.report({'ERROR'}, f"{obj.name}: {_names(single)} have only one key; key a second pose "
+                                   "(or leave those bones out)")
+            return {'CANCELLED'}
+        if self.use_action_range:
+            start, end = action.frame_range
+            start, end = int(round(start)), int(round(end))
+        else:
+            start, end = self.frame_start, self.frame_end
+        try:
+            frames = actions.bake_frames(start, end, self.frame_step)
+        except actions.ActionError as ex:
+            self.report({'ERROR'}, f"{obj.name}: {ex}")
+            return {'CANCELLED'}
+        try:
+            baked = actions.bake_action(obj, action, frames, mode=self.mode.lower(), bone_names=list(keys),
+                                        assign=self.assign)
+        except ValueError as ex:  # ActionError names the armature; the core's ValueErrors say what is wrong
+            self.report({'ERROR'}, str(ex) if isinstance(ex, actions.ActionError) else f"{obj.name}: {ex}")
+            return {'CANCELLED'}
+        if unkeyed and self.bones == 'SELECTED':
+            self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} not baked: no keyed location, rotation "
+                                     "or scale")
+        if constrained:
+            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} have constraints; the bake holds the "
+                                     "interpolated channels only, constraints still act on top of them")
+        self.report({'INFO'}, f"{obj.name}: baked {len(keys)} bone(s) over frames {start}-{end} into "
+                              f"action '{baked.name}'")
+        return {'FINISHED'}
+
+
+class VIEW3D_PT_dqskin_pose(Panel):
+    bl_space_type = 'VIEW_3D'
+    bl_region_type = 'UI'
+    bl_category = "DQ Skin"
+    bl_parent_id = MAIN_PANEL
+    bl_label = "Screw Interpolation"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == 'ARMATURE'
+
+    def draw(self, context):
+        layout = self.layout
+        obj = context.object
+        col = layout.column(align=True)
+        col.enabled = obj.mode == 'POSE'
+        col.operator(DQSKIN_OT_slerp_pose.bl_idname, icon='IPO_EASE_IN_OUT')
+        col.operator(DQSKIN_OT_bake_screw.bl_idname, icon='ACTION')
+        if obj.mode != 'POSE':
+            layout.label(text="Switch to Pose Mode", icon='INFO')
+        elif obj.animation_data is None or obj.animation_data.action is None:
+            layout.label(text="Key two poses first", icon='INFO')
+
+
+def _draw_pose_menu(self, context):
+    layout = self.layout
+    layout.separator()
+    layout.operator(DQSKIN_OT_slerp_pose.bl_idname, icon='IPO_EASE_IN_OUT')
+    layout.operator(DQSKIN_OT_bake_screw.bl_idname, icon='ACTION')
+
+
+classes = (
+    DQSKIN_OT_slerp_pose,
+    DQSKIN_OT_bake_screw,
+    VIEW3D_PT_dqskin_pose,
+)
+
+
+def register():
+    bpy.types.VIEW3D_MT_pose.append(_draw_pose_menu)
+
+
+def unregister():
+    # Safe after a partial register: removing a draw function that is not there is a no-op.
+    bpy.types.VIEW3D_MT_pose.remove(_draw_pose_menu)

@@ -1,0 +1,243 @@
+"""dqskin.slerp_pose and dqskin.bake_screw in real Blender: results, reports, undo, menu and panel.
+
+An operator's ERROR report reaches Python as a RuntimeError carrying the message; warnings and
+infos are printed by Blender (captured here with capfd).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from test_pose_actions import TOL, key_pose, make_armature, pose_matrices, quat
+
+
+@pytest.fixture
+def ui(bpy):
+    """The add-on's ui registered (the main panel is the sub-panel's parent), plus ops_pose."""
+    import dqskin.ui
+    from dqskin.ui import ops_pose
+
+    dqskin.ui.register()
+    own = "ops_pose" not in dqskin.ui.MODULE_NAMES
+    if own:  # until the packaging engineer lists the module
+        for cls in ops_pose.classes:
+            bpy.utils.register_class(cls)
+        ops_pose.register()
+    yield bpy
+    if own:
+        ops_pose.unregister()
+        for cls in reversed(ops_pose.classes):
+            bpy.utils.unregister_class(cls)
+    dqskin.ui.unregister()
+
+
+def seed_in_pose_mode(bpy, select=True):
+    import dqskin.pose
+
+    rig = dqskin.pose.build_seed_rig()
+    bpy.ops.object.mode_set(mode="POSE")
+    rig.pose.bones["Bone"].select = select
+    return rig
+
+
+def head(bpy, rig, name="Bone"):
+    bpy.context.view_layer.update()
+    return np.array(rig.pose.bones[name].head)
+
+
+# --------------------------------------------------------------------------------------------
+# Slerp Pose
+# --------------------------------------------------------------------------------------------
+def test_slerp_pose_puts_the_seed_bone_on_the_arc(ui):
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    bpy.context.scene.frame_set(3)
+    assert bpy.ops.dqskin.slerp_pose(factor=0.5) == {"FINISHED"}
+    np.testing.assert_allclose(head(bpy, rig), (0.0, 2.0, 0.0), atol=TOL)
+    # the redo panel re-runs with another factor: a quarter of the half turn
+    assert bpy.ops.dqskin.slerp_pose(factor=0.25) == {"FINISHED"}
+    np.testing.assert_allclose(head(bpy, rig), (math.sqrt(2.0), math.sqrt(2.0), 0.0), atol=TOL)
+    prop = bpy.ops.dqskin.slerp_pose.get_rna_type().properties["factor"]
+    assert (prop.subtype, prop.hard_min, prop.hard_max, prop.default) == ("FACTOR", 0.0, 1.0, 0.5)
+
+
+def test_slerp_pose_uses_each_bones_own_key_pair(ui):
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (2, 0, 0), (2, 1, 0), 0.0, None)])
+    a, b = rig.pose.bones
+    for frame, degrees in ((1, 0.0), (5, 90.0), (9, 0.0)):
+        key_pose(a, frame, (0, 0, 0), quat((0, 0, 1), degrees))
+    for frame, degrees in ((1, 0.0), (9, 120.0)):
+        key_pose(b, frame, (0, 0, 0), quat((0, 0, 1), degrees))
+    bpy.ops.object.mode_set(mode="POSE")
+    a.select = b.select = True
+    bpy.context.scene.frame_set(6)  # A: between 5 and 9; B: between 1 and 9
+    bpy.ops.dqskin.slerp_pose(factor=0.5)
+    np.testing.assert_allclose(np.array(a.rotation_quaternion), quat((0, 0, 1), 45.0), atol=TOL)
+    np.testing.assert_allclose(np.array(b.rotation_quaternion), quat((0, 0, 1), 60.0), atol=TOL)
+
+
+# --------------------------------------------------------------------------------------------
+# Bake Screw Interpolation
+# --------------------------------------------------------------------------------------------
+def test_bake_screw_makes_a_new_action_with_the_arc(ui, capfd):
+    bpy = ui
+    from dqskin.blender import actions
+
+    rig = seed_in_pose_mode(bpy)
+    original = rig.animation_data.action
+    before = actions.fcurve_points(original)
+    assert bpy.ops.dqskin.bake_screw(bones="SELECTED", frame_step=2, mode="LINEAR") == {"FINISHED"}
+    baked = rig.animation_data.action
+    assert baked != original and baked.name.startswith(original.name)
+    assert "baked 1 bone(s) over frames 1-11" in capfd.readouterr().out
+    points = actions.fcurve_points(baked)
+    np.testing.assert_array_equal(points[("OBDQ Seed", 'pose.bones["Bone"].location', 0)][0][:, 0], range(1, 12, 2))
+    heads = pose_matrices(bpy, rig, (1, 5, 11))["Bone"][:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(heads, axis=1), 2.0, atol=TOL)
+    after = actions.fcurve_points(original)
+    assert all(np.array_equal(before[k][0], after[k][0]) for k in before) and before.keys() == after.keys()
+
+
+def test_bake_screw_smooth_all_bones_over_a_chosen_range(ui):
+    bpy = ui
+    rig = seed_in_pose_mode(bpy, select=False)
+    result = bpy.ops.dqskin.bake_screw(bones="ALL", mode="SMOOTH", use_action_range=False, frame_start=1,
+                                       frame_end=11, assign=True)
+    assert result == {"FINISHED"}
+    bpy.context.scene.frame_set(6)
+    np.testing.assert_allclose(head(bpy, rig), (0.0, 2.0, 0.0), atol=TOL)
+
+
+def test_operators_are_undoable(ui):
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    bpy.ops.ed.undo_push(message="before")
+    bpy.ops.dqskin.bake_screw("EXEC_DEFAULT", True, bones="ALL")  # True: push an undo step as the UI does
+    assert len(bpy.data.actions) == 2
+    bpy.ops.ed.undo()
+    assert [a.name for a in bpy.data.actions] == ["DQ SeedAction"]
+    assert bpy.data.objects["DQ Seed"].animation_data.action.name == "DQ SeedAction"
+
+    rig = bpy.data.objects["DQ Seed"]
+    bpy.context.scene.frame_set(3)
+    location = tuple(rig.pose.bones["Bone"].location)
+    bpy.ops.ed.undo_push(message="before slerp")
+    bpy.ops.dqskin.slerp_pose("EXEC_DEFAULT", True, factor=0.5)
+    assert tuple(bpy.data.objects["DQ Seed"].pose.bones["Bone"].location) != location
+    bpy.ops.ed.undo()
+    np.testing.assert_allclose(bpy.data.objects["DQ Seed"].pose.bones["Bone"].location, location, atol=1e-7)
+
+
+# --------------------------------------------------------------------------------------------
+# reports
+# --------------------------------------------------------------------------------------------
+OPERATORS = ("slerp_pose", "bake_screw")
+
+
+@pytest.mark.parametrize("op", OPERATORS)
+def test_report_without_an_armature(ui, op):
+    bpy = ui
+    mesh = bpy.data.objects.new("Plane", bpy.data.meshes.new("Plane"))
+    bpy.context.scene.collection.objects.link(mesh)
+    bpy.context.view_layer.objects.active = mesh
+    with pytest.raises(RuntimeError, match="Plane: .* needs an armature in Pose Mode"):
+        getattr(bpy.ops.dqskin, op)()
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="No active object: .* needs an armature in Pose Mode"):
+        getattr(bpy.ops.dqskin, op)()
+
+
+@pytest.mark.parametrize("op", OPERATORS)
+def test_report_armature_not_in_pose_mode(ui, op):
+    bpy = ui
+    import dqskin.pose
+
+    dqskin.pose.build_seed_rig()
+    with pytest.raises(RuntimeError, match="DQ Seed: .* works in Pose Mode; switch to Pose Mode"):
+        getattr(bpy.ops.dqskin, op)()
+
+
+@pytest.mark.parametrize("op", OPERATORS)
+def test_report_no_action_and_no_keys(ui, op):
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (0, 1, 0), (0, 2, 0), 0.0, "A")])
+    bpy.ops.object.mode_set(mode="POSE")
+    rig.pose.bones["B"].select = True
+    with pytest.raises(RuntimeError, match="Rig: has no action; key at least two poses"):
+        getattr(bpy.ops.dqskin, op)()
+    key_pose(rig.pose.bones["A"], 1, (0, 0, 0), quat((0, 0, 1), 0.0))
+    key_pose(rig.pose.bones["A"], 5, (0, 0, 0), quat((0, 0, 1), 40.0))
+    # the selected bone B has no keyed channels
+    with pytest.raises(RuntimeError, match="no keyed location, rotation or scale"):
+        getattr(bpy.ops.dqskin, op)()
+    rig.pose.bones["B"].select = False
+    with pytest.raises(RuntimeError, match="Rig: no bones selected"):
+        getattr(bpy.ops.dqskin, op)()
+
+
+@pytest.mark.parametrize("op", OPERATORS)
+def test_report_one_key(ui, op):
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None)])
+    key_pose(rig.pose.bones["A"], 4, (0, 0, 0), quat((0, 0, 1), 10.0))
+    bpy.ops.object.mode_set(mode="POSE")
+    rig.pose.bones["A"].select = True
+    bpy.context.scene.frame_set(4)
+    with pytest.raises(RuntimeError, match="only one key"):
+        getattr(bpy.ops.dqskin, op)()
+
+
+def test_report_frame_outside_the_keys(ui):
+    bpy = ui
+    seed_in_pose_mode(bpy)
+    bpy.context.scene.frame_set(20)
+    with pytest.raises(RuntimeError, match=r"DQ Seed: bone 'Bone': frame 20 is outside its keys \(1 to 11\)"):
+        bpy.ops.dqskin.slerp_pose()
+
+
+def test_report_bad_frame_range(ui):
+    bpy = ui
+    seed_in_pose_mode(bpy)
+    with pytest.raises(RuntimeError, match="DQ Seed: frame range 9 to 2 is empty"):
+        bpy.ops.dqskin.bake_screw(use_action_range=False, frame_start=9, frame_end=2)
+
+
+@pytest.mark.parametrize("op", OPERATORS)
+def test_constraints_give_a_warning_and_the_operator_still_runs(ui, op, capfd):
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    rig.pose.bones["Bone"].constraints.new("LIMIT_ROTATION")
+    bpy.context.scene.frame_set(3)
+    capfd.readouterr()
+    assert getattr(bpy.ops.dqskin, op)() == {"FINISHED"}
+    assert "Bone have constraints" in capfd.readouterr().out
+
+
+def test_unkeyed_selected_bone_is_a_warning_when_others_are_keyed(ui, capfd):
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (0, 1, 0), (0, 2, 0), 0.0, "A")])
+    key_pose(rig.pose.bones["A"], 1, (0, 0, 0), quat((0, 0, 1), 0.0))
+    key_pose(rig.pose.bones["A"], 5, (0, 0, 0), quat((0, 0, 1), 40.0))
+    bpy.ops.object.mode_set(mode="POSE")
+    rig.pose.bones["A"].select = rig.pose.bones["B"].select = True
+    capfd.readouterr()
+    assert bpy.ops.dqskin.bake_screw() == {"FINISHED"}
+    assert "B not baked: no keyed location" in capfd.readouterr().out
+
+
+# --------------------------------------------------------------------------------------------
+# menu and panel
+# --------------------------------------------------------------------------------------------
+def test_pose_menu_entries_and_sub_panel(ui):
+    bpy = ui
+    from dqskin.ui import ops_pose
+
+    assert ops_pose._draw_pose_menu in bpy.types.VIEW3D_MT_pose.draw._draw_funcs
+    panel = bpy.types.VIEW3D_PT_dqskin_pose
+    assert (panel.bl_parent_id, panel.bl_category, panel.bl_space_type) == ("VIEW3D_PT_dqskin", "DQ Skin", "VIEW_3D")
+    for op in OPERATORS:
+        rna = getattr(bpy.ops.dqskin, op).get_rna_type()
+        assert rna.description and len(rna.description) > 40
+    for cls in ops_pose.classes[:2]:
+        assert cls.bl_options == {"REGISTER", "UNDO"}
