@@ -222,7 +222,6 @@ class Baker:
                 modifier.interpolation = 'LINEAR'
                 modifier.forward_axis = 'POS_Y'
                 modifier.up_axis = 'POS_Z'
-                modifier.flip_axis = (False, False, False)
                 _move_modifier(self.copy, modifier, index)
         elif self.copy is not None:
             self.copy.data.shape_keys.use_relative = True
