@@ -179,6 +179,20 @@ def test_real_gltf_characters(bpy, filename, frames):
     assert moved_somewhere, f"{filename}: the animation never moved the mesh"
 
 
+def test_rest_position_switch_is_respected(bpy):
+    """Armature data set to Rest Position: Blender shows the rest shape; so do we."""
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    arm.data.pose_position = "REST"
+    bpy.context.view_layer.update()
+    for method in ("lbs", "dqs"):
+        reference = blender_result(bpy, mesh, method)
+        np.testing.assert_allclose(reference, rest_co(mesh), atol=1e-6)
+        assert max_error(skinning.skin(mesh, method), reference, rest_diagonal(mesh)) <= TOLERANCE
+
+
 def test_zero_scale_bone_collapses_like_blender(bpy):
     arm, mesh = two_bone_cylinder(bpy)
     set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 30), scale=(0.0, 0.0, 0.0))

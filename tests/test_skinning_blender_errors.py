@@ -209,3 +209,23 @@ def test_half_turn_matches_blender(bpy, skinning, degrees):
     for method in ("lbs", "dqs"):
         err = max_error(skinning.skin(mesh, method), blender_result(bpy, mesh, method), diag)
         assert err <= TOLERANCE, (method, err)
+
+
+def test_legacy_armature_parent_type(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.parent = arm
+    mesh.parent_type = "ARMATURE"
+    with pytest.raises(skinning.SkinningError, match="Mesh: deformed through the legacy 'Armature' parent"):
+        skinning.skin(mesh)
+
+
+def test_groups_without_any_weight_leave_the_mesh_at_rest(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    everything = list(range(len(mesh.data.vertices)))
+    for name in ("b0", "b1"):
+        mesh.vertex_groups[name].remove(everything)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    bpy.context.view_layer.update()
+    for method in ("lbs", "dqs"):
+        ours = skinning.skin(mesh, method)
+        np.testing.assert_array_equal(ours, blender_result(bpy, mesh, method))

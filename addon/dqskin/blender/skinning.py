@@ -46,9 +46,10 @@ log = logging.getLogger(__name__)
 
 METHODS = ("lbs", "dqs", "blend")
 
-# Meshes up to this many vertices get their weights re-read (CRC) on every evaluate; above
-# it only when the object's mode changed (e.g. after Weight Paint) or on request.
-FULL_CHECK_VERTICES = 20000
+# Meshes up to this many vertices get their weights re-read (CRC) on every evaluate (about
+# 6 ms at 5000 vertices x 4 influences); above it only in Weight Paint mode, when the
+# object's mode changed since the last evaluate, or on request (Skinner.rebind).
+FULL_CHECK_VERTICES = 5000
 
 
 class SkinningError(ValueError):
@@ -82,13 +83,14 @@ def modifier_settings(mesh_object):
         raise SkinningError(f"{name}: not a mesh object; select the skinned mesh")
     modifiers = list(mesh_object.modifiers)
     armature_mods = [m for m in modifiers if m.type == "ARMATURE"]
+    parent = mesh_object.parent
+    if parent is not None and parent.type == "ARMATURE" and mesh_object.parent_type == "ARMATURE":
+        # Blender adds a hidden ("virtual") Armature modifier for this parent type.
+        raise SkinningError(
+            f"{mesh_object.name}: deformed through the legacy 'Armature' parent type (a hidden "
+            f"modifier); parent it as 'Object' and use an Armature modifier with '{parent.name}'"
+        )
     if not armature_mods:
-        parent = mesh_object.parent
-        if parent is not None and parent.type == "ARMATURE" and mesh_object.parent_type == "ARMATURE":
-            raise SkinningError(
-                f"{mesh_object.name}: deformed through the legacy 'Armature' parent type; "
-                f"add an Armature modifier with object '{parent.name}' instead"
-            )
         raise SkinningError(
             f"{mesh_object.name}: no armature: the mesh has no Armature modifier; add one "
             "(or Parent > With Automatic Weights)"
@@ -332,10 +334,12 @@ class Skinner:
         if armature_object is None:
             armature_object = modifier_settings(mesh).armature_object
         bind = _bind.read_bind(mesh, armature_object, raw=raw)
-        try:
-            layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
-        except ValueError as exc:
-            raise SkinningError(f"{mesh.name}: its weights are unusable: {exc}") from exc
+        layout = None
+        if bind.weights.shape[1]:  # else no vertex has a weight: all stay at rest
+            try:
+                layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+            except ValueError as exc:
+                raise SkinningError(f"{mesh.name}: its weights are unusable: {exc}") from exc
         if self.bind is not None:
             log.info("dqskin: %s: rebinding (%s)", mesh.name, reason)
         self.bind, self.layout = bind, layout
