@@ -11,7 +11,8 @@ line with what it saw, and the tests assert on that. Each probe:
    ID types, menu/panel/header draw functions, add-on keymap items);
 2. installs and enables the zip, checks the module name, where it was loaded from, and the
    add-on preferences under that name;
-3. runs every operator the add-on registered, on an empty scene and on a sample rig: each
+3. runs every operator the add-on registered, on an empty scene and on the sample rig (mesh
+   active, armature active, armature in Pose Mode): each
    must finish, cancel, refuse in ``poll()`` or report an error, and never raise a Python
    traceback (stderr is checked for tracebacks too);
 4. disables it and compares with the snapshot, enables it again and runs the operators
@@ -236,7 +237,7 @@ def run_operators(bpy, ui_module, label, notes, workdir):
         if not alive:
             rig = add_rig(bpy, names, notes)
         arm, mesh = rig
-        for active in (mesh, arm):
+        for active, mode in ((mesh, 'OBJECT'), (arm, 'OBJECT'), (arm, 'POSE')):
             try:
                 if active.name not in bpy.data.objects:
                     continue
@@ -249,6 +250,10 @@ def run_operators(bpy, ui_module, label, notes, workdir):
             active.select_set(True)
             bpy.context.view_layer.objects.active = active
             where = "rig, {} active".format(active.type.lower())
+            if mode == 'POSE':
+                bpy.ops.object.mode_set(mode='POSE')
+                bpy.ops.pose.select_all(action='SELECT')
+                where = "rig, pose mode"
             runs.append((label, where, cls.bl_idname) + call_operator(bpy, cls))
     if bpy.context.object is not None and bpy.context.object.mode != 'OBJECT':
         bpy.ops.object.mode_set(mode='OBJECT')

@@ -31,6 +31,7 @@ MODULE_NAMES = (
     "ops_bake",      # bake to .pc2 / shape keys
     "ops_sample",    # add sample rig
     "panels",        # VIEW3D_PT_dqskin and its sub-panels, menus
+    "ops_pose",      # keyed-pose sclerp operators + sub-panel under VIEW3D_PT_dqskin
 )
 
 # What is registered now, in registration order: ("class", cls) for each class,
