@@ -218,3 +218,53 @@ def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):
     with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml: band width 1\.5"):
         sample_rigs.build(str(broken))
     assert len(bpy.data.objects) == 0 and len(bpy.data.armatures) == 0     # nothing half-built
+
+
+# --- the demo (scripts/demo.py, `make demo`) -------------------------------------------------------
+
+def load_demo():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("dqskin_demo", REPO / "scripts" / "demo.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_demo_table_shows_the_pinch(bpy):
+    demo = load_demo()
+    rows = {r["twist"]: r for r in demo.measure_table([0, 90, 180])}
+    assert rows[0]["lbs_radius"] == pytest.approx(0.5, abs=1e-5) and rows[0]["lbs_volume"] == pytest.approx(1.0)
+    assert rows[90]["lbs_radius"] == pytest.approx(0.35355, abs=1e-4)
+    assert rows[180]["lbs_radius"] < 0.05
+    for r in rows.values():
+        assert r["dqs_radius"] == pytest.approx(0.5, abs=1e-4)
+        assert r["dqs_volume"] > 0.99
+        assert r["gap_to_blender"] < 2e-5                     # dqskin's engine against Blender's modifier
+    assert rows[180]["lbs_volume"] < 0.7
+    text = demo.format_table(list(rows.values()))
+    assert "LBS min radius" in text and len(text.splitlines()) == 5
+
+
+def object_height(image):
+    """Rows covered by the object in the panel's middle column (background is flat light grey)."""
+    column = image[:, image.shape[1] // 2, :]
+    background = image[2, 2, :]
+    return int(np.count_nonzero(np.abs(column - background).max(axis=1) > 0.05))
+
+
+def test_demo_writes_the_picture_and_the_plot_and_lbs_visibly_pinches(bpy, tmp_path):
+    demo = load_demo()
+    result = demo.run(tmp_path, angles=[0.0, 180.0], curve_step=45.0, log=lambda *a: None)
+    import matplotlib.image
+
+    picture = matplotlib.image.imread(str(result["image_path"]))
+    plot = matplotlib.image.imread(str(result["plot_path"]))
+    assert picture.shape[1] >= 2 * 320 and picture.shape[0] >= 3 * 240 and plot.shape[0] > 100
+    images = result["images"]
+    assert images[("lbs", 0.0)].shape[:2] == (240, 320)
+    rest = object_height(images[("lbs", 0.0)])
+    assert rest > 60                                          # the cylinder fills the panel's middle
+    assert abs(object_height(images[("dqs", 180.0)]) - rest) <= 0.1 * rest   # DQS: still round
+    assert object_height(images[("lbs", 180.0)]) < 0.2 * rest               # LBS: pinched to a point
+    assert [r["twist"] for r in result["curve"]] == [0.0, 45.0, 90.0, 135.0, 180.0]
