@@ -173,6 +173,11 @@ def test_real_gltf_characters(bpy, filename, frames):
         scene.frame_set(frame)
         for mesh in skinned:
             errors = check_against_blender(bpy, mesh, f"{filename} {mesh.name} frame {frame}", min_motion=0.0)
+            from dqskin.blender import skinning  # the same with the depsgraph passed in
+
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            ours = skinning.skin(mesh, "dqs", depsgraph=depsgraph)
+            assert max_error(ours, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
             moved = np.linalg.norm(blender_result(bpy, mesh, "lbs") - rest_co(mesh), axis=1).max()
             moved_somewhere |= moved > 1e-2 * rest_diagonal(mesh)
             assert errors

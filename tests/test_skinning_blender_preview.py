@@ -154,3 +154,15 @@ def test_write_positions_checks_its_input(bpy):
         skinning.write_positions(target, bad)
     skinning.write_positions(target, np.ones((n, 3)))
     np.testing.assert_array_equal(co_of(target), 1.0)
+
+
+def test_preview_of_a_deleted_source_says_so_and_can_be_removed(bpy):
+    from dqskin.blender import preview, skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    shown = preview.create_preview(mesh, "dqs", name="Orphan")
+    bpy.data.objects.remove(mesh)
+    with pytest.raises(skinning.SkinningError, match="Orphan: the mesh this preview showed no longer exists"):
+        preview.update_preview(shown)
+    preview.remove_preview(shown)
+    assert bpy.data.objects.get("Orphan") is None

@@ -124,6 +124,11 @@ def _skinner(preview, source, method, blend_group):
 def update_preview(preview_object, depsgraph=None):
     """Skin the preview's source for the current pose and write it into the preview's mesh."""
     if not is_preview(preview_object):
+        if preview_object.get(METHOD) is not None:
+            raise _skinning.SkinningError(
+                f"{preview_object.name}: the mesh this preview showed no longer exists; "
+                "remove the preview"
+            )
         raise _skinning.SkinningError(
             f"{preview_object.name}: not a dqskin preview; create one with create_preview"
         )
@@ -147,7 +152,7 @@ def remove_preview(preview_object):
     """Delete the preview object and its mesh copy (never the source or its mesh)."""
     import bpy
 
-    if not is_preview(preview_object):
+    if not is_preview(preview_object) and preview_object.get(METHOD) is None:
         raise _skinning.SkinningError(
             f"{preview_object.name}: not a dqskin preview; refusing to delete it"
         )

@@ -18,8 +18,17 @@ mesh you pass (a preview's own copy, see ``dqskin.blender.preview``).
 
 What the modifier receives but we refuse, with a :class:`SkinningError` saying what to do:
 enabled modifiers above the Armature modifier, absolute or pinned shape keys, more than one
-Armature modifier, "Multi Modifier", B-Bones, envelopes (accepted when every vertex has a
-group naming a deforming bone: then the modifier uses no envelope, see ``armature_deform.cc``).
+Armature modifier, "Multi Modifier", the legacy "Armature" parent type, B-Bones, "Envelope
+Multiply", Edit Mode, and envelopes (accepted when every vertex has a group naming a
+deforming bone: then the modifier uses no envelope, see ``armature_deform.cc``).
+
+The pose is read from ``depsgraph`` (default: ``bpy.context.evaluated_depsgraph_get()``, which
+evaluates the scene first if needed). Shape-key values are read from the original data,
+which Blender keeps in sync with the active depsgraph's animation and drivers.
+
+A bone turned by exactly 180° relative to another sits on Blender's own DQS discontinuity
+(the blend of q and −q): the core uses Blender's canonical quaternion (w ≥ 0) and its
+running-sum sign rule, so we land on the same side as the modifier (tested at 180°).
 """
 import logging
 from dataclasses import dataclass
@@ -125,9 +134,6 @@ def modifier_settings(mesh_object):
             f"{mesh_object.name}: modifiers above the Armature modifier ({names}) change its "
             "input, which dqskin does not reproduce; move them below it or apply them"
         )
-    if arm.data.pose_position == "REST":
-        # The modifier shows the rest pose then; so do we (the pose matrices say so too).
-        pass
     return ModifierSettings(
         modifier_name=mod.name,
         armature_object=arm,
