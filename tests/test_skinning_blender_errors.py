@@ -229,3 +229,41 @@ def test_groups_without_any_weight_leave_the_mesh_at_rest(bpy, skinning):
     for method in ("lbs", "dqs"):
         ours = skinning.skin(mesh, method)
         np.testing.assert_array_equal(ours, blender_result(bpy, mesh, method))
+
+
+def test_large_mesh_weight_edits_policy(bpy, skinning):
+    """Above FULL_CHECK_VERTICES the weights are re-read in Weight Paint mode, when the mode
+    changed since the last evaluate, and on rebind(); the cheap checks run every time. A
+    script editing weights in Object Mode needs rebind() (or weight_check="always")."""
+    arm, _ = two_bone_cylinder(bpy)
+    verts, faces = cylinder(segments=64, rings=skinning.FULL_CHECK_VERTICES // 64 + 2)
+    verts[:, 1] *= 2.0 / verts[:, 1].max()
+    mesh = make_mesh(bpy, verts, faces, name="Big")
+    for name in ("b0", "b1"):
+        mesh.vertex_groups.new(name=name)
+    top = np.nonzero(verts[:, 1] > 1.0)[0].tolist()
+    mesh.vertex_groups["b0"].add(list(range(len(verts))), 1.0, "REPLACE")
+    add_armature_modifier(mesh, arm)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    skinner = skinning.Skinner(mesh, "lbs")
+    skinner.evaluate()
+    mesh.vertex_groups["b1"].add(top[: len(top) // 2], 1.0, "REPLACE")  # weights only
+    skinner.evaluate()
+    assert skinner.rebind_count == 1  # not re-read in Object Mode: the documented gap
+    skinner.rebind()
+    assert skinner.rebind_count == 2
+    bpy.context.view_layer.objects.active = mesh
+    bpy.ops.object.mode_set(mode="WEIGHT_PAINT")
+    try:
+        mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # as a paint stroke would
+        result = skinner.evaluate()
+        assert skinner.rebind_count == 3
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    err = max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh))
+    assert err <= TOLERANCE
+    always = skinning.Skinner(mesh, "lbs", weight_check="always")
+    always.evaluate()
+    mesh.vertex_groups["b1"].remove(top)
+    always.evaluate()
+    assert always.rebind_count == 2
