@@ -141,6 +141,12 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
 
     pose_index = {name: i for i, name in enumerate(posed.pose.bones.keys())}
     bone_index = {name: i for i, name in enumerate(armature_object.data.bones.keys())}
+    missing = [n for n in bone_names if n not in pose_index]
+    if missing:
+        raise _error(
+            f"{armature_object.name}: bone '{missing[0]}' has no pose channel yet; "
+            "update the scene (leave Edit Mode) and try again"
+        )
     pose_take = np.fromiter((pose_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names))
     rest_take = np.fromiter((bone_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names))
 
