@@ -357,3 +357,34 @@ def test_skinner_rebinds_when_weights_change_and_logs_it(bpy, caplog):
     assert "rebinding" in caplog.text and "Mesh" in caplog.text
     assert np.abs(after - before).max() > 0.05
     np.testing.assert_allclose(after, blender_result(bpy, mesh, "dqs"), atol=1e-5 * rest_diagonal(mesh))
+
+
+@pytest.mark.parametrize("scaled", [False, True], ids=["rigid", "scaled"])
+def test_mesh_space_matrices_with_the_core_kernels(bpy, scaled):
+    """deform_matrices(space="mesh") + the core kernels on mesh-local points: LBS always
+    matches the modifier, DQS when the object-space change is rigid (else it must not, which
+    is why the Skinner works in armature space then)."""
+    from dqskin.blender import armature, bind
+    from dqskin.core import skinning as core
+
+    arm, mesh = two_bone_cylinder(
+        bpy,
+        mesh_matrix=_matrix((1, -2, 0.5), (30, -20, 65), (1.5, 0.6, 1.1) if scaled else (1, 1, 1)),
+        arm_matrix=_matrix((-1, 0.5, 2), (-40, 15, 10), (1, 1, 1)),
+    )
+    set_pose(arm, "b1", quaternion=axis_angle((1, 1, 0), 110))
+    bpy.context.view_layer.update()
+    assert armature.is_rigid(armature.target_to_armature(arm, mesh)) is not scaled
+    b = bind.read_bind(mesh)
+    layout = core.SkinLayout.from_weights(b.indices, b.weights, len(b.bone_names))
+    deform, rest = armature.deform_matrices(arm, mesh, b.bone_names, space="mesh")
+    points = rest_co(mesh)
+    diag = rest_diagonal(mesh)
+    lbs, _ = core.lbs(layout, points, deform)
+    dqs, _ = core.dqs(layout, points, deform, rest)
+    assert max_error(lbs, blender_result(bpy, mesh, "lbs"), diag) <= TOLERANCE
+    dqs_error = max_error(dqs, blender_result(bpy, mesh, "dqs"), diag)
+    if scaled:
+        assert dqs_error > 1e-3
+    else:
+        assert dqs_error <= TOLERANCE

@@ -115,7 +115,9 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
     space : {"mesh", "armature"}
         ``"armature"``: ``chan`` and ``bone.matrix_local`` as Blender uses them, for points
         already taken to armature space by :func:`target_to_armature`. ``"mesh"``: the same
-        expressed in the mesh's local space (exact for a rigid ``premat``, see module docs).
+        expressed in the mesh's local space. Mesh-space matrices reproduce the modifier's LBS
+        always, and its DQS only when ``premat`` is rigid (:func:`is_rigid`); for scaled
+        objects DQS must run in armature space (``dqskin.blender.skinning.Skinner`` does).
     premat : (4, 4) array, optional
         :func:`target_to_armature`'s result when the caller already has it.
 
