@@ -254,7 +254,8 @@ def run_check(check, options, log=print):
         from dqskin.blender import sample_rigs
 
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        rig = sample_rigs.build(check.rig)
+        with _quiet():                                   # the glTF importer's INFO lines
+            rig = sample_rigs.build(check.rig)
         scene, meshes = bpy.context.scene, [rig["mesh"]]
         measure = rig.get("measure_frames")
     else:
@@ -271,7 +272,8 @@ def run_check(check, options, log=print):
     frames = pick_frames(scene, check.frames, measure)
     br.configure(scene, "workbench", options.resolution, meshes=meshes)
     stage = br.prepare(scene, meshes, check.method, check.skinner)
-    br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1))
+    br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
+                        set_frame=stage.set_frame)
 
     results = []
     scratch = tempfile.mkdtemp(prefix="dqskin_regress_")

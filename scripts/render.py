@@ -101,6 +101,9 @@ def build_parser():
     parser.add_argument("--skinner", default="dqskin", choices=("dqskin", "modifier"),
                         help="dqskin's engine through preview objects (default), or Blender's "
                              "Armature modifier with Preserve Volume off/on")
+    parser.add_argument("--blend-group", metavar="GROUP",
+                        help="vertex group of the per-vertex LBS/DQS mix for --method blend "
+                             "(0 = LBS, 1 = DQS; default: the mesh's DQ Skin setting)")
     parser.add_argument("--objects", metavar="NAME[,NAME...]",
                         help="skinned mesh objects to render (default: all armature-skinned meshes)")
     parser.add_argument("--frames", metavar="SPEC",
@@ -212,7 +215,8 @@ def open_source(source):
     if source not in names:
         raise UsageError(f"{source}: not a .blend file nor a sample rig; rigs: {', '.join(names)}")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    rig = sample_rigs.build(source)
+    with _quiet(True):                                   # the glTF importer's INFO lines
+        rig = sample_rigs.build(source)
     return source, bpy.context.scene, [rig["mesh"]]
 
 
@@ -407,9 +411,10 @@ def run(args, log=print):
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
     br.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
-    stage = br.prepare(scene, meshes, args.method, args.skinner)
+    stage = br.prepare(scene, meshes, args.method, args.skinner, args.blend_group)
     if not keep_camera:
-        br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1))
+        br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
+                        set_frame=stage.set_frame)
     shard = f" (shard {args.shard} of {len(frames)} requested)" if args.shard else ""
     log(f"{label}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
         f"{args.engine} {resolution[0]}x{resolution[1]} -> {out_dir}")

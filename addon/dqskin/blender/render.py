@@ -147,47 +147,98 @@ def _ensure_light(scene):
 # --------------------------------------------------------------------------------------------
 # Camera
 
-def world_bounds(scene, objects, frames):
-    """World-space bounding box ``(lo (3,), hi (3,))`` of the evaluated ``objects`` over ``frames``."""
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
+def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
+    """World positions (F, M, 3) of the evaluated ``objects``' vertices at each of ``frames``.
+
+    ``set_frame(frame)`` poses the scene (default ``scene.frame_set``; pass ``Stage.set_frame``
+    so that preview objects are re-skinned). At most ``per_object`` evenly spaced vertices of
+    each object are kept. Vertices, not ``bound_box``: a preview's box can lag behind
+    positions just written.
+    """
     keep = scene.frame_current
+    set_frame = set_frame or scene.frame_set
+    sweep = []
     for frame in frames:
-        scene.frame_set(frame)
+        set_frame(frame)
         depsgraph = bpy.context.evaluated_depsgraph_get()
+        chunks = []
         for obj in objects:
-            evaluated = obj.evaluated_get(depsgraph)
-            corners = np.array([evaluated.matrix_world @ Vector(c) for c in evaluated.bound_box])
-            lo = np.minimum(lo, corners.min(axis=0))
-            hi = np.maximum(hi, corners.max(axis=0))
-    scene.frame_set(keep)
-    if not np.all(np.isfinite(lo)):
-        raise RenderSetupError("nothing to frame: the objects to render have no geometry")
-    return lo, hi
+            points = evaluated_positions(obj, depsgraph)
+            points = points[::max(1, len(points) // per_object)].astype(np.float64)
+            matrix = np.array(obj.evaluated_get(depsgraph).matrix_world)
+            chunks.append(points @ matrix[:3, :3].T + matrix[:3, 3])
+        sweep.append(np.concatenate(chunks) if chunks else np.zeros((0, 3)))
+    set_frame(keep)
+    if not sweep or not len(sweep[0]) or len({len(p) for p in sweep}) != 1:
+        raise RenderSetupError("nothing to frame: the objects to render have no geometry "
+                               "(or it changes vertex count between frames)")
+    return np.stack(sweep)
 
 
-def frame_camera(scene, objects, frames, direction=(0.45, -1.0, 0.35), margin=1.12,
-                 name="dqskin_render_camera"):
+def world_bounds(scene, objects, frames, set_frame=None):
+    """World-space bounding box ``(lo (3,), hi (3,))`` of ``objects`` over ``frames``."""
+    points = swept_points(scene, objects, frames, set_frame).reshape(-1, 3)
+    return points.min(axis=0), points.max(axis=0)
+
+
+DEFAULT_VIEW = (0.45, -1.0, 0.35)
+
+
+def _principal(vectors):
+    """Principal axes (3, 3) as columns and spreads (3,), smallest first."""
+    centred = vectors - vectors.mean(axis=0)
+    values, axes = np.linalg.eigh(centred.T @ centred / max(len(vectors), 1))
+    return axes, np.sqrt(np.maximum(values, 0.0))
+
+
+def view_direction(sweep, default=DEFAULT_VIEW, flatness=0.35, tilt=0.35):
+    """Direction (3,) from the objects to the camera, across the plane of their motion.
+
+    ``sweep`` is (F, M, 3) as :func:`swept_points` gives. The motion is each vertex's
+    displacement from the first frame. When it lies in a plane (smallest spread below
+    ``flatness`` times the next) whose normal is not the shape's long axis, the camera looks
+    along that normal, tilted towards ``default`` by ``tilt``: an elbow bending in XY is seen
+    from above, a figure raising its arms from the front. A twist about the long axis (the
+    candy wrapper) and shapeless motion keep ``default``.
+    """
+    default = np.asarray(default, float) / np.linalg.norm(default)
+    motion = (sweep - sweep[:1]).reshape(-1, 3)
+    if not np.any(motion):
+        return default
+    axes, spread = _principal(motion)
+    normal = axes[:, 0]
+    shape_axes, _ = _principal(sweep.reshape(-1, 3))
+    if not spread[0] < flatness * spread[1] or abs(normal @ shape_axes[:, 2]) > 0.7:
+        return default
+    if normal @ default < 0.0:
+        normal = -normal
+    direction = normal + tilt * default
+    return direction / np.linalg.norm(direction)
+
+
+def frame_camera(scene, objects, frames, direction=None, margin=1.12,
+                 name="dqskin_render_camera", set_frame=None):
     """Add an orthographic camera that sees ``objects`` at every frame of ``frames``; make it active.
 
-    ``direction`` points from the objects towards the camera. The framing depends only on the
-    objects and on ``frames`` (pass the scene's whole range), never on which frames one shard
-    renders, so every shard of a job uses the same camera.
+    ``direction`` points from the objects towards the camera (default :func:`view_direction`
+    of the swept vertices). The framing depends only on the objects and on ``frames`` (pass the
+    scene's whole range), never on which frames one shard renders, so all shards agree.
     """
-    lo, hi = world_bounds(scene, objects, frames)
-    center = (lo + hi) / 2.0
-    back = np.asarray(direction, float)
-    back /= np.linalg.norm(back)
-    right = np.cross((0.0, 0.0, 1.0), back)
+    sweep = swept_points(scene, objects, frames, set_frame)
+    points = sweep.reshape(-1, 3)
+    back = view_direction(sweep) if direction is None else np.asarray(direction, float)
+    back = back / np.linalg.norm(back)
+    world_up = np.array((0.0, 0.0, 1.0)) if abs(back[2]) < 0.99 else np.array((0.0, 1.0, 0.0))
+    right = np.cross(world_up, back)
     right /= np.linalg.norm(right)
     up = np.cross(back, right)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])]) - center
-    width = np.ptp(corners @ right)
-    height = np.ptp(corners @ up)
+    across, along = points @ right, points @ up
+    width, height = float(np.ptp(across)), float(np.ptp(along))
+    center = (right * (across.max() + across.min()) / 2.0 + up * (along.max() + along.min()) / 2.0
+              + back * float((points @ back).mean()))
     aspect = scene.render.resolution_x / scene.render.resolution_y
     extent = max(width, height * aspect, 1e-3) * margin
-    depth = float(np.linalg.norm(hi - lo)) + 1.0
+    depth = float(np.ptp(points @ back)) + extent + 1.0
 
     data = bpy.data.cameras.new(name)
     data.type = 'ORTHO'
@@ -196,8 +247,8 @@ def frame_camera(scene, objects, frames, direction=(0.45, -1.0, 0.35), margin=1.
     data.clip_start = 0.01
     data.clip_end = 4.0 * depth
     camera = bpy.data.objects.new(name, data)
-    camera.location = Vector(center + back * 2.0 * depth)
-    camera.rotation_euler = Vector(back).to_track_quat('Z', 'Y').to_euler()
+    rotation = Matrix((right, up, back)).transposed()       # camera X, Y, Z = right, up, back
+    camera.matrix_world = Matrix.Translation(Vector(center + back * 2.0 * depth)) @ rotation.to_4x4()
     scene.collection.objects.link(camera)
     scene.camera = camera
     return camera
@@ -226,10 +277,10 @@ class Stage:
     def set_frame(self, frame):
         """Pose the scene at ``frame``, re-skin previews, refresh the labels."""
         self.scene.frame_set(frame)
-        if self._update is not None:
-            self._update(bpy.context.evaluated_depsgraph_get())
-            bpy.context.view_layer.update()
         self.volumes = {}
+        if self._update is not None:
+            self.volumes = self._update(bpy.context.evaluated_depsgraph_get()) or {}
+            bpy.context.view_layer.update()
         if self.labels:
             depsgraph = bpy.context.evaluated_depsgraph_get()
             for key, text in self.labels.items():
@@ -244,12 +295,15 @@ class Stage:
                 for key, objs in self.measured.items()}
 
 
-def prepare(scene, meshes, method="dqs", skinner="dqskin"):
+def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
     """Set ``scene`` up to render ``meshes`` with ``method``; returns a :class:`Stage`.
 
     ``skinner="dqskin"`` shows dqskin's engine: a preview object per mesh (own mesh copy, the
     user's mesh is hidden from the render, never changed). ``skinner="modifier"`` shows Blender's
     Armature modifier with Preserve Volume off (lbs) or on (dqs); it has no per-vertex blend.
+    ``compare`` with dqskin's engine is ``dqskin.blender.compare`` (copies, labels with volume
+    ratio and minimum joint radius, displacement heat map). ``blend_group`` names the vertex
+    group of the LBS/DQS mix (default: the mesh's ``dqskin.blend_group`` setting).
     """
     if method not in METHODS:
         raise RenderSetupError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
@@ -259,7 +313,7 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin"):
         raise RenderSetupError("no mesh with an Armature modifier to render")
     if skinner == "modifier":
         return _prepare_modifier(scene, meshes, method)
-    return _prepare_dqskin(scene, meshes, method)
+    return _prepare_dqskin(scene, meshes, method, blend_group)
 
 
 def _set_preserve_volume(obj, on):
@@ -303,32 +357,50 @@ def _prepare_modifier(scene, meshes, method):
     return _with_labels(scene, {"lbs": list(meshes), "dqs": copies}, update=None)
 
 
-def _prepare_dqskin(scene, meshes, method):
+def _prepare_dqskin(scene, meshes, method, blend_group=None):
     try:
         from . import preview
+        from .skinning import SkinningError
     except ImportError as error:
         raise RenderSetupError(f"dqskin's skinning bridge is not available ({error}); "
                                f"use --skinner modifier to render Blender's own Armature modifier")
-    shown = {}
-    if method == "compare":
-        shift = _compare_shift(scene, meshes)
-        plan = (("lbs", Vector()), ("dqs", shift))
-    else:
-        plan = ((method, Vector()),)
-    for key, offset in plan:
-        shown[key] = [preview.create_preview(obj, key, location_offset=tuple(offset))
-                      for obj in meshes]
+    try:
+        if method == "compare":
+            return _prepare_comparison(scene, meshes)
+        shown = {method: [preview.create_preview(obj, method, blend_group=blend_group)
+                          for obj in meshes]}
+    except SkinningError as error:
+        raise RenderSetupError(str(error))
     for obj in meshes:
         obj.hide_render = True
 
     def update(depsgraph):
-        for previews in shown.values():
-            for obj in previews:
-                preview.update_preview(obj, depsgraph)
+        for obj in shown[method]:
+            preview.update_preview(obj, depsgraph)
 
-    if method == "compare":
-        return _with_labels(scene, shown, update)
-    return Stage(scene, [o for objs in shown.values() for o in objs], shown, update=update)
+    return Stage(scene, shown[method], shown, update=update)
+
+
+def _prepare_comparison(scene, meshes):
+    """dqskin's comparison (``dqskin.blender.compare``): LBS and DQS copies, labels, heat map."""
+    from . import compare
+
+    comparisons = [compare.create_comparison(obj) for obj in meshes]
+    for obj in meshes:
+        obj.hide_render = True
+    shown = {m: [c["objects"][m] for c in comparisons] for m in ("lbs", "dqs")}
+    labels = [c["labels"][m] for c in comparisons for m in ("lbs", "dqs")]
+
+    def update(depsgraph):
+        volumes = {}
+        for comparison in comparisons:
+            measured = compare.update_comparison(comparison, depsgraph)["metrics"]
+            for m in ("lbs", "dqs"):
+                volumes.setdefault(m, measured[m]["volume_ratio"])
+        return volumes
+
+    objects = [o for objs in shown.values() for o in objs] + labels
+    return Stage(scene, objects, shown, update=update)
 
 
 def _compare_shift(scene, meshes):
