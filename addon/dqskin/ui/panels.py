@@ -7,6 +7,8 @@ DQ Skin Sample Rig; both make the operators findable with F3.
 
 Panels only draw: every change goes through an operator or a property.
 """
+import math
+
 import bpy
 from bpy.types import Menu, Panel
 
@@ -16,11 +18,13 @@ MAIN_PANEL = "VIEW3D_PT_dqskin"
 
 
 def _length(context, value):
-    """A length as the scene's unit settings show it."""
+    """A length as the scene's unit settings show it ("-" when not measured)."""
+    if math.isnan(value):
+        return "-"
     units = context.scene.unit_settings
     if units.system == 'NONE':
-        return f"{value:.4g}"
-    return bpy.utils.units.to_string(units.system, 'LENGTH', value * units.scale_length, precision=4)
+        return f"{value:.3g}"
+    return bpy.utils.units.to_string(units.system, 'LENGTH', value * units.scale_length, precision=3)
 
 
 class _DQSkinPanel:
@@ -97,9 +101,9 @@ class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
         layout.prop(settings, "method")
         col = layout.column()
         col.active = settings.method == 'BLEND'
-        col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Blend Group")
+        col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Group")
         if settings.method == 'BLEND' and not settings.blend_group:
-            col.label(text="Pick the group holding the DQS factor", icon='ERROR')
+            col.label(text="Pick the DQS factor group", icon='ERROR')
 
 
 class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
@@ -122,7 +126,6 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
             box = layout.box()
             box.label(text=settings.preview_error, icon='ERROR')
         if not settings.preview:
-            layout.label(text="Follows the pose while scrubbing and posing")
             layout.operator("dqskin.preview_toggle", text="Start Preview", icon='PLAY')
             return
         col = layout.column(align=True)
@@ -139,7 +142,6 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
 
 class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
     bl_label = "Compare LBS vs DQS"
-    bl_options = {'DEFAULT_CLOSED'}
 
     def draw(self, context):
         layout = self.layout
@@ -155,10 +157,16 @@ class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
         sub.operator("dqskin.compare_clear", text="", icon='X')
         if not comparison.active:
             return
+        # The legend of the heat map: distance between the LBS and the DQS vertex.
         col = layout.column(align=True)
-        _value_row(col, "Heat Map", comparison.heat_attribute or "-", icon='COLOR')
-        _value_row(col, "Blue", _length(context, comparison.heat_min))
-        _value_row(col, "Red", _length(context, comparison.heat_max))
+        _value_row(col, "Same", _length(context, comparison.heat_min), icon='COLORSET_04_VEC')
+        _value_row(col, "Apart", _length(context, comparison.heat_max), icon='COLORSET_01_VEC')
+        shading = getattr(context.space_data, "shading", None)
+        if shading is not None and shading.type == 'SOLID':
+            # Solid shading by colour attribute ('VERTEX' is the identifier of "Attribute").
+            row = layout.row()
+            row.use_property_split = False
+            row.prop_enum(shading, "color_type", 'VERTEX', text="Show Heat Map", icon='COLOR')
 
 
 class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
@@ -172,25 +180,26 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
 
     def draw(self, context):
         layout = self.layout
-        comparison = properties.skinned_mesh(context).dqskin.comparison
+        c = properties.skinned_mesh(context).dqskin.comparison
 
-        grid = layout.grid_flow(row_major=True, columns=3, even_columns=False, align=True)
-        for text in (f"Frame {comparison.frame}", "LBS", "DQS"):
-            grid.label(text=text)
-        rows = (
-            ("Volume ratio", f"{comparison.lbs_volume_ratio:.3f}", f"{comparison.dqs_volume_ratio:.3f}"),
-            ("Min radius", _length(context, comparison.lbs_min_radius),
-             _length(context, comparison.dqs_min_radius)),
-            ("Max displacement", _length(context, comparison.lbs_max_displacement),
-             _length(context, comparison.dqs_max_displacement)),
-        )
-        for name, lbs, dqs in rows:
-            grid.label(text=name)
-            grid.label(text=lbs)
-            grid.label(text=dqs)
         col = layout.column(align=True)
-        col.label(text=f"Rest radius {_length(context, comparison.rest_min_radius)}")
-        col.label(text=f"LBS to DQS, at most {_length(context, comparison.max_difference)}")
+        _metric_row(col, f"Frame {c.frame}", "LBS", "DQS")
+        _metric_row(col, "Volume", f"{c.lbs_volume_ratio:.3f}", f"{c.dqs_volume_ratio:.3f}")
+        _metric_row(col, "Radius", _length(context, c.lbs_min_radius), _length(context, c.dqs_min_radius))
+        _metric_row(col, "Moved", _length(context, c.lbs_max_displacement),
+                    _length(context, c.dqs_max_displacement))
+        col = layout.column(align=True)
+        col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
+        col.label(text=f"LBS to DQS {_length(context, c.max_difference)}")
+
+
+def _metric_row(layout, name, lbs, dqs):
+    """One row of the metrics table: name, LBS value, DQS value."""
+    split = layout.split(factor=0.34, align=True)
+    split.label(text=name)
+    values = split.split(factor=0.5, align=True)
+    values.label(text=lbs)
+    values.label(text=dqs)
 
 
 class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
