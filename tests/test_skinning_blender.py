@@ -388,3 +388,50 @@ def test_mesh_space_matrices_with_the_core_kernels(bpy, scaled):
         assert dqs_error > 1e-3
     else:
         assert dqs_error <= TOLERANCE
+
+
+def test_candy_wrapper_numbers_at_180_degrees(bpy):
+    """Twist 180°: the LBS middle ring collapses (radius ~0), the DQS one keeps r = 0.5 to
+    1e-4, and the closed DQS tube keeps its volume to 1% (measured with trimesh)."""
+    trimesh = pytest.importorskip("trimesh")
+    from dqskin.blender import skinning
+
+    segments, rings = 32, 41
+    verts, quads = cylinder(segments=segments, rings=rings)
+    # Close both ends with a centre vertex, so the tube has a volume.
+    bottom, top = len(verts), len(verts) + 1
+    verts = np.vstack([verts, [(0.0, 0.0, 0.0), (0.0, 2.0, 0.0)]])
+    triangles = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+    last = (rings - 1) * segments
+    for s in range(segments):
+        triangles.append((bottom, (s + 1) % segments, s))
+        triangles.append((top, last + s, last + (s + 1) % segments))
+    triangles = [(a, c, b) for a, b, c in triangles]  # outward normals
+    arm = make_armature(
+        bpy,
+        [("b0", (0, 0, 0), (0, 1, 0), 0.0, None), ("b1", (0, 1, 0), (0, 2, 0), 0.0, "b0", True)],
+    )
+    mesh = make_mesh(bpy, verts, triangles)
+    t = np.clip(verts[:, 1] - 0.5, 0.0, 1.0)
+    assign_weights(mesh, ["b0", "b1"], np.tile([[0, 1]], (len(verts), 1)), np.stack([1 - t, t], 1))
+    add_armature_modifier(mesh, arm)
+    set_pose(arm, "b1", quaternion=axis_angle((0, 1, 0), 180))
+    bpy.context.view_layer.update()
+
+    middle = np.isclose(verts[:, 1], 1.0) & (np.arange(len(verts)) < bottom)
+    rest_volume = trimesh.Trimesh(verts, triangles, process=False).volume
+    assert rest_volume > 1.0
+    lbs = skinning.skin(mesh, "lbs")
+    dqs = skinning.skin(mesh, "dqs")
+    lbs_radius = np.hypot(lbs[middle, 0], lbs[middle, 2]).max()
+    dqs_radius = np.hypot(dqs[middle, 0], dqs[middle, 2])
+    dqs_volume = trimesh.Trimesh(dqs, triangles, process=False).volume
+    lbs_volume = trimesh.Trimesh(lbs, triangles, process=False).volume
+    print(f"\ncandy wrapper 180 deg: LBS middle radius {lbs_radius:.2e}, DQS {dqs_radius.min():.6f}"
+          f"..{dqs_radius.max():.6f}; volume ratio LBS {lbs_volume / rest_volume:.4f}, "
+          f"DQS {dqs_volume / rest_volume:.4f}")
+    assert lbs_radius < 1e-4
+    np.testing.assert_allclose(dqs_radius, 0.5, atol=1e-4)
+    assert abs(dqs_volume / rest_volume - 1.0) < 0.01
+    assert lbs_volume / rest_volume < 0.9
+    check_against_blender(bpy, mesh, "candy wrapper 180 deg, closed tube")
