@@ -14,7 +14,8 @@ a DQS copy skinned by dqskin's engine, see ``dqskin.blender.compare``), and at e
 3. plots volume ratio and minimum radius against the twist angle, every 5 degrees,
    ``<out>/volume_vs_twist.png``.
 
-Runs with the bpy module in a few seconds; nothing is downloaded.
+Runs with the bpy module in a few seconds (``blender -b --python scripts/demo.py -- --out DIR``
+works too where that Blender's Python has matplotlib); nothing is downloaded.
 """
 import argparse
 import math
@@ -369,15 +370,32 @@ def run(out, angles=(0.0, 90.0, 135.0, 180.0), curve_step=5.0, log=print):
     return {"rows": rows, "curve": curve, "images": images, "image_path": image_path, "plot_path": plot_path}
 
 
+def _script_args():
+    """The script's own arguments: after ``--`` under a Blender binary (``blender -b --python
+    scripts/demo.py -- --out DIR``), else everything after the script name."""
+    if "--" in sys.argv:
+        return sys.argv[sys.argv.index("--") + 1:]
+    if pathlib.Path(sys.argv[0]).name.startswith("blender"):
+        return []
+    return sys.argv[1:]
+
+
 def main(argv=None):
+    argv = _script_args() if argv is None else argv
     parser = argparse.ArgumentParser(
+        prog="demo.py",
         description="Candy-wrapper demo: LBS vs DQS side by side at a few twist angles, a table and a plot.")
     parser.add_argument("--out", default=str(REPO / "out" / "demo"), help="output folder (default out/demo)")
     parser.add_argument("--angles", type=float, nargs="+", default=[0.0, 90.0, 135.0, 180.0],
                         help="twist angles in degrees, 0-180, for the image and the table (default 0 90 135 180)")
     args = parser.parse_args(argv)
-    if any(not 0.0 <= a <= 180.0 for a in args.angles):
+    if not args.angles or any(not 0.0 <= a <= 180.0 for a in args.angles):
         parser.error("--angles must lie between 0 and 180 degrees")
+    try:
+        import matplotlib  # noqa: F401
+    except ModuleNotFoundError:
+        parser.error("matplotlib composes the picture and draws the plot, and this Python has none: "
+                     "run `make demo` (it uses the project's .venv)")
     try:
         pathlib.Path(args.out).mkdir(parents=True, exist_ok=True)
     except OSError as error:

@@ -214,12 +214,14 @@ def _default_offset(mesh_object):
 
 
 def _new_label(name, text, parent, size, scene):
+    fonts_before = set(bpy.data.fonts)
     curve = bpy.data.curves.new(name, type="FONT")
     curve.body = text
     curve.align_x = "CENTER"
     curve.align_y = "TOP"
     curve.size = size
     label = bpy.data.objects.new(name, curve)
+    label["dqskin_loaded_font"] = curve.font is not None and curve.font not in fonts_before
     scene.collection.objects.link(label)
     label.parent = parent
     label.rotation_euler = (math.radians(90.0), 0.0, 0.0)        # readable from the front (-Y)
@@ -306,8 +308,10 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
         for obj in objects.values():
             obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
     except Exception:
+        fonts = []
         for obj in made:
-            _remove_object(obj)
+            fonts += _remove_object(obj) if not preview.is_preview(obj) else (preview.remove_preview(obj) or [])
+        _remove_unused_fonts(fonts)
         raise
     comparison = {"source": mesh_object, "objects": objects, "labels": labels, "metrics": {}, "heat_range": None}
     return update_comparison(comparison, depsgraph=depsgraph)
@@ -361,12 +365,18 @@ def _alive(obj):
         return False
 
 
+def _font_in_use(font):
+    """True when some data-block still uses ``font``, by ``bpy.data.user_map`` (``font.users`` is not
+    reliable for the built-in font: Blender 3.4 keeps a stale user on it after its last text goes)."""
+    return bool(bpy.data.user_map(subset=[font]).get(font))
+
+
 def _remove_object(obj):
-    """Remove ``obj``, its data when nothing else uses it, and a text's built-in font likewise
-    (Blender loads "Bfont" for the first text object; it would stay behind with no users)."""
+    """Remove ``obj`` and its data when nothing else uses it; returns the built-in fonts it loaded
+    (the first text in a file loads one), for :func:`_remove_unused_fonts` once all labels are gone."""
     data = obj.data
     fonts = []
-    if isinstance(data, bpy.types.TextCurve):
+    if isinstance(data, bpy.types.TextCurve) and obj.get("dqskin_loaded_font"):
         fonts = [f for f in (data.font, data.font_bold, data.font_italic, data.font_bold_italic) if f is not None]
     bpy.data.objects.remove(obj, do_unlink=True)
     if data is not None and data.users == 0:
@@ -374,8 +384,13 @@ def _remove_object(obj):
             bpy.data.curves.remove(data)
         elif isinstance(data, bpy.types.Mesh):
             bpy.data.meshes.remove(data)
+    return [f for f in fonts if f.filepath == "<builtin>"]
+
+
+def _remove_unused_fonts(fonts):
     for font in set(fonts):
-        if font.users == 0 and font.filepath == "<builtin>":
+        if not _font_in_use(font):
+            font.user_clear()                      # only the stale count is left; see _font_in_use
             bpy.data.fonts.remove(font)
 
 
@@ -386,9 +401,11 @@ def remove_comparison(comparison_or_mesh) -> None:
     comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
     if comparison is None:
         return
+    fonts = []
     for label in comparison["labels"].values():
         if _alive(label):
-            _remove_object(label)
+            fonts += _remove_object(label)
+    _remove_unused_fonts(fonts)
     for obj in comparison["objects"].values():
         if _alive(obj):
             preview.remove_preview(obj)

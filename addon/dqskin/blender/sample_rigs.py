@@ -380,8 +380,22 @@ def _import_gltf(d, scene):
     if not path.is_file():
         raise SampleRigError(f"{d['path'].name}: glTF file {path} not found")
     before = set(bpy.data.objects)
-    with bpy.context.temp_override(**_context(scene)):
-        bpy.ops.import_scene.gltf(filepath=str(path))
+    # Blender 3.4's bundled importer uses ``np.bool``, gone since numpy 1.24 (which Debian ships
+    # with it): lend it the builtin alias for the duration of the import only.
+    lend_bool = bpy.app.version < (3, 6, 0) and "bool" not in np.__dict__
+    if lend_bool:
+        np.bool = bool
+    try:
+        with bpy.context.temp_override(**_context(scene)):
+            bpy.ops.import_scene.gltf(filepath=str(path))
+    except RuntimeError as error:
+        for obj in set(bpy.data.objects) - before:
+            bpy.data.objects.remove(obj)
+        reason = str(error).strip().splitlines()[-1] if str(error).strip() else "unknown error"
+        raise SampleRigError(f"{path.name}: Blender's glTF importer failed: {reason}") from error
+    finally:
+        if lend_bool:
+            del np.bool
     objects = [o for o in bpy.data.objects if o not in before]
     armatures = [o for o in objects if o.type == "ARMATURE"]
     skinned = [o for o in objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
