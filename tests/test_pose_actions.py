@@ -84,16 +84,19 @@ def screw_steps(motors):
 # --------------------------------------------------------------------------------------------
 # the seed example
 # --------------------------------------------------------------------------------------------
-def test_seed_rig_screw_path_versus_blender_channel_path(bpy):
+@pytest.mark.parametrize("rotation_mode", ["QUATERNION", "XYZ", "AXIS_ANGLE"])
+def test_seed_rig_screw_path_versus_blender_channel_path(bpy, rotation_mode):
     import dqskin.pose
 
-    rig = dqskin.pose.build_seed_rig()
+    rig = dqskin.pose.build_seed_rig(rotation_mode=rotation_mode)
     original = rig.animation_data.action
     bone = rig.pose.bones["Bone"]
 
     # Blender's own channel-wise evaluation: the head passes through the pivot halfway
     bpy.context.scene.frame_set(6)
     np.testing.assert_allclose(bone.head, (0.0, 0.0, 0.0), atol=TOL)
+    blender_direction = np.array(bone.tail) - np.array(bone.head)
+    np.testing.assert_allclose(blender_direction, (-1.0, 0.0, 0.0), atol=TOL)  # +90° about z
 
     baked = dqskin.pose.sclerp_action(rig, original, range(1, 12), assign=True)
     assert baked != original and rig.animation_data.action == baked
@@ -106,6 +109,9 @@ def test_seed_rig_screw_path_versus_blender_channel_path(bpy):
     # ... and turns 18° a frame about z
     angles = np.degrees(np.unwrap(np.arctan2(heads[:, 1], heads[:, 0])))
     np.testing.assert_allclose(angles, np.arange(11) * 18.0, atol=1e-3)
+    # the half turn goes the way it was keyed (as Blender's own interpolation turns): +90° at frame 6
+    bpy.context.scene.frame_set(6)
+    np.testing.assert_allclose(np.array(bone.tail) - np.array(bone.head), blender_direction, atol=TOL)
 
     # back on the original action, Blender still cuts through the pivot
     rig.animation_data.action = original

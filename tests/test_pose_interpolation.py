@@ -55,9 +55,9 @@ def screw_steps(motors):
 def test_seed_motor_at_half_and_origin_on_the_arc():
     out = interpolate_motors(seed_keys(), [1.0, 11.0], [1.0, 6.0, 11.0])
     # 0.7071 (1 − e01 − e12 − e02) in (1, e23, e31, e12, e01, e02, e03, e0123)
-    np.testing.assert_allclose(out[0, 1], [C, 0, 0, -C, -C, -C, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(out[0, 1], [C, 0, 0, -C, -C, -C, 0, 0], atol=1e-11)
     heads = motor.apply_points(out[0], np.zeros((3, 3)))
-    np.testing.assert_allclose(heads, [[2, 0, 0], [0, 2, 0], [-2, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(heads, [[2, 0, 0], [0, 2, 0], [-2, 0, 0]], atol=1e-11)
 
 
 def test_seed_origin_stays_on_circle_of_radius_2():
@@ -99,7 +99,7 @@ def test_clamps_outside_the_keys():
     keys = seed_keys()
     out = interpolate_motors(keys, [1.0, 11.0], [-5.0, 1.0, 11.0, 30.0])
     assert same_motion(out[0, 0], keys[0, 0]) < 1e-15 and same_motion(out[0, 1], keys[0, 0]) < 1e-15
-    assert same_motion(out[0, 2], keys[0, 1]) < 1e-12 and same_motion(out[0, 3], keys[0, 1]) < 1e-12
+    assert same_motion(out[0, 2], keys[0, 1]) < 1e-11 and same_motion(out[0, 3], keys[0, 1]) < 1e-11
 
 
 def test_one_key_is_constant():
@@ -111,9 +111,9 @@ def test_per_bone_key_times():
     keys = np.concatenate([seed_keys(), seed_keys()])
     out = interpolate_motors(keys, [[1.0, 11.0], [0.0, 2.0]], [1.0, 6.0])
     heads = motor.apply_points(out, np.zeros((2, 3)))
-    np.testing.assert_allclose(heads[0], [[2, 0, 0], [0, 2, 0]], atol=1e-12)
-    np.testing.assert_allclose(heads[1, 0], [0, 2, 0], atol=1e-12)   # halfway at t = 1
-    np.testing.assert_allclose(heads[1, 1], [-2, 0, 0], atol=1e-12)  # clamped
+    np.testing.assert_allclose(heads[0], [[2, 0, 0], [0, 2, 0]], atol=1e-11)
+    np.testing.assert_allclose(heads[1, 0], [0, 2, 0], atol=1e-11)   # halfway at t = 1
+    np.testing.assert_allclose(heads[1, 1], [-2, 0, 0], atol=1e-11)  # clamped
 
 
 # --------------------------------------------------------------------------------------------
@@ -142,6 +142,29 @@ def test_350_degree_turn_keyed_in_10_degree_steps_follows_the_steps(mode):
     short = interpolate_motors(keys[:, [0, 35]], [0.0, 1.0], [0.5])
     x_half = motor.apply_directions(short[0], np.array([[1.0, 0.0, 0.0]]))
     assert np.degrees(np.arctan2(x_half[0, 1], x_half[0, 0])) == pytest.approx(-5.0)
+
+
+@pytest.mark.parametrize("mode", ["linear", "smooth"])
+@pytest.mark.parametrize("z_sign", [1.0, -1.0])
+def test_a_half_turn_turns_the_way_it_is_keyed(mode, z_sign):
+    # float32 keys: an Euler z of pi is stored as 3.1415927, whose quaternion has w = -4.37e-8.
+    # The shortest path would flip on that rounding; the keyed direction (about +-z) is kept.
+    w = np.float32(np.cos(np.float32(np.pi) / 2))
+    assert -1e-7 < w < 0.0
+    start = motor.translator([0.5, 0.0, 0.0])
+    end = motor.from_quat_translation([w, 0.0, 0.0, z_sign], [0.5, 0.0, 0.0])
+    for first in (start, motor.mul(motor.rotor([1, 2, 3], 0.7), start)):   # also from a turned key
+        keys = np.stack([first, motor.mul(end, motor.mul(motor.reverse(start), first))])[None]
+        out = interpolate_motors(keys, [0.0, 1.0], [0.25, 0.5], mode=mode)
+        rel = motor.mul(out[0], motor.reverse(first))
+        x_axis = motor.apply_directions(rel, np.tile([1.0, 0.0, 0.0], (2, 1)))
+        np.testing.assert_allclose(x_axis[1], [0.0, z_sign, 0.0], atol=1e-6)         # 90° the keyed way
+        np.testing.assert_allclose(x_axis[0], [C, z_sign * C, 0.0], atol=1e-6)       # 45°
+    # an honest 179° turn the other way is not a half turn: it keeps the shortest path
+    near = motor.rotor([0.0, 0.0, -z_sign], np.radians(179.0))
+    out = interpolate_motors(np.stack([motor.identity(), near])[None], [0.0, 1.0], [0.5], mode=mode)
+    x_half = motor.apply_directions(out[0], np.array([[1.0, 0.0, 0.0]]))[0]
+    assert np.sign(x_half[1]) == -z_sign
 
 
 def test_align_signs_keeps_the_motions():

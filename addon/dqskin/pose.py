@@ -88,6 +88,8 @@ def build_seed_rig(name="DQ Seed", scene=None, rotation_mode="QUATERNION"):
     import bpy
     import mathutils
 
+    from .core import motor
+
     scene = scene or bpy.context.scene
     armature = bpy.data.armatures.new(name)
     rig = bpy.data.objects.new(name, armature)
@@ -103,8 +105,12 @@ def build_seed_rig(name="DQ Seed", scene=None, rotation_mode="QUATERNION"):
 
     pose_bone = rig.pose.bones["Bone"]
     pose_bone.rotation_mode = rotation_mode
-    half_turn = mathutils.Quaternion((0.0, 0.0, 1.0), math.pi)
-    poses = ((1, (2.0, 0.0, 0.0), mathutils.Quaternion()), (11, (-2.0, 0.0, 0.0), half_turn))
+    start = motor.translator([2.0, 0.0, 0.0])                       # 1 − e01
+    end = motor.mul(motor.rotor([0.0, 0.0, 1.0], math.pi), start)   # R·T = −e12 − e02
+    poses = []
+    for frame, m in ((1, start), (11, end)):
+        q, t = motor.to_quat_translation(m)   # End: q = (0, 0, 0, 1), t = (−2, 0, 0)
+        poses.append((frame, tuple(t), mathutils.Quaternion(q)))
     for frame, location, rotation in poses:
         pose_bone.location = location
         if rotation_mode == "QUATERNION":

@@ -30,6 +30,7 @@ The original action is never modified: a bake copies it (``Action.copy()``, keep
 layers, other bones' and other channels' animation) and replaces only the transform F-curves
 of the baked bones in the copy.
 """
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -196,10 +197,13 @@ def _quaternion(rotation_mode, values):
         q = mathutils.Quaternion(values)
         return q.normalized() if q.magnitude > 1e-12 else mathutils.Quaternion()
     if rotation_mode == "AXIS_ANGLE":
-        axis = mathutils.Vector(values[1:])
-        if axis.length < 1e-12:
+        # (cos θ/2, sin θ/2 n) in float64. Not mathutils.Quaternion(axis, angle): it wraps θ into
+        # [−π, π], which turns a keyed +180° into −180° and would reverse a half turn.
+        angle, axis = float(values[0]), np.asarray(values[1:], dtype=np.float64)
+        length = np.linalg.norm(axis)
+        if length < 1e-12:
             return mathutils.Quaternion()
-        return mathutils.Quaternion(axis.normalized(), values[0])
+        return mathutils.Quaternion((math.cos(0.5 * angle), *(math.sin(0.5 * angle) * axis / length)))
     return mathutils.Euler(values, rotation_mode).to_quaternion()
 
 

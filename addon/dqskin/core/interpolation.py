@@ -43,9 +43,17 @@ M and −M are the same rigid motion. Before interpolating, the keys of each bon
 sign-consistent along the chain (:func:`align_signs`): key k is negated when its rotation
 quaternion points away from the (already aligned) key k−1. Each segment then takes the shorter
 of the two screws between its keys, so keys q then −q give no spin, and a 350° turn keyed in
-steps of 10° follows the steps instead of turning back by 10°. A segment of exactly 180° is
-ambiguous; either direction may be taken. The results are continuous in sign as well, so they
-can be written to quaternion F-curves directly.
+steps of 10° follows the steps instead of turning back by 10°. The results are continuous in
+sign as well, so they can be written to quaternion F-curves directly.
+
+A half turn (180° between two keys) has two shortest screws. Keys stored in float32 make the
+choice a matter of rounding (an Euler angle of π stored as 3.1415927 is 180.000005°), so a
+segment whose quaternion dot product is within ``HALF_TURN_TOLERANCE`` (1e-6, about 0.0001°)
+of zero is a half turn, and it turns the way the keys are written: about the axis of
+``q[k+1] q[k]*`` of the keyed values, which is also the way Blender's channel-wise
+interpolation turns. To make that choice survive later normalisations, key k+1 is moved by
+about 1e-12 so that the segment turns 180° − 2e-12 rad that way (far below float32 resolution,
+far above float64 rounding).
 
 Scale
 -----
@@ -60,9 +68,13 @@ import numpy as np
 
 from . import motor
 
-__all__ = ["MODES", "align_signs", "interpolate_motors", "interpolate_scales"]
+__all__ = ["MODES", "HALF_TURN_TOLERANCE", "align_signs", "interpolate_motors", "interpolate_scales"]
 
 MODES = ("linear", "smooth")
+# |quaternion dot| of two keys below which their segment is a half turn (see the module docstring).
+HALF_TURN_TOLERANCE = 1e-6
+# The scalar part given to a half turn's relative motor, so that it keeps its keyed direction.
+_HALF_TURN_BIAS = 1e-12
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,16 +123,34 @@ def align_signs(motors):
     """Negate keys so that consecutive keys lie in the same half of the double cover.
 
     ``motors`` ``(..., K, 8)``. Key 0 keeps its sign; key k is negated when the 4D dot product
-    of its rotation part (s, e23, e31, e12) with the aligned key k−1 is negative. The rigid
-    motions are unchanged.
+    of its rotation part (s, e23, e31, e12) with key k−1 is below −HALF_TURN_TOLERANCE (keys a
+    half turn apart keep their signs as written). The rigid motions are unchanged.
     """
     motors = np.asarray(motors, dtype=np.float64)
     if motors.shape[-2] < 2:
         return motors.copy()
     dots = np.einsum("...ki,...ki->...k", motors[..., 1:, :4], motors[..., :-1, :4])
-    step = np.where(dots < 0.0, -1.0, 1.0)
+    step = np.where(dots < -HALF_TURN_TOLERANCE, -1.0, 1.0)
     sign = np.concatenate([np.ones(step.shape[:-1] + (1,)), np.cumprod(step, axis=-1)], axis=-1)
     return motors * sign[..., None]
+
+
+def _settle_half_turns(keys):
+    """Keys (B, K, 8), aligned, with each half-turn segment biased towards its keyed direction.
+
+    Where the relative motor ``M[k+1] ~M[k]`` has |scalar| < HALF_TURN_TOLERANCE, its scalar is
+    set to +_HALF_TURN_BIAS (Study-normalised again) and key k+1 is rebuilt from it, so the
+    shortest path is the keyed direction whatever rounding later steps do.
+    """
+    out = keys.copy()
+    for k in range(1, keys.shape[1]):
+        delta = motor.mul(keys[:, k], motor.reverse(out[:, k - 1]))
+        half = np.abs(delta[:, 0]) < HALF_TURN_TOLERANCE
+        if half.any():
+            delta[half, 0] = _HALF_TURN_BIAS
+            out[half, k] = motor.mul(motor.normalize(delta[half]), out[half, k - 1])
+        # keys after a moved key are compared with the moved one
+    return out
 
 
 def _segments(key_times, times):
@@ -171,7 +201,7 @@ def interpolate_motors(key_motors, key_times, times, mode="linear"):
     _check_mode(mode)
     key_motors, key_times = _check_keys(key_motors, 8, key_times, "key motors")
     times = _check_times(times)
-    keys = align_signs(motor.normalize(key_motors))
+    keys = _settle_half_turns(align_signs(motor.normalize(key_motors)))
     bones, count = keys.shape[:2]
     if count == 1:
         return np.broadcast_to(keys, (bones, times.shape[0], 8)).copy()
