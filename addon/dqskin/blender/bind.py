@@ -6,10 +6,11 @@ and DQS's hemisphere sign flip depends on it, so the bind keeps it: slot ``j`` o
 ``i`` is the ``j``-th entry of that vertex that names a deforming bone and has a non-zero
 weight (the modifier skips zero weights and groups that name no deforming bone).
 
-Reading: ``bmesh``'s deform layer gives each vertex's entries as a C-built list in one call,
-which is the fastest honest path from Python we found (0.3 s for 200k vertices x 4
-influences, against 0.45 s walking ``mesh.vertices[i].groups`` and 0.55 s with per-vertex
-``foreach_get``). Everything after that is numpy.
+Reading: each ``bmesh`` deform-layer entry (``BMDeformVert``) returns its group indices and
+weights, in ``MDeformVert`` order, from one C call each (``keys()``, ``values()``), chained
+straight into numpy. That is the fastest honest path from Python we measured: 0.25 s for
+200k vertices x 4 influences (0.1 s of it ``from_mesh``), against 0.45 s walking
+``mesh.vertices[i].groups`` and 0.55 s with a ``foreach_get`` per vertex.
 
 Staleness: :func:`signature` is (vertex count, group names, armature, its deforming bones,
 CRC of the raw entries). :func:`cheap_signature` leaves the weights out and costs
