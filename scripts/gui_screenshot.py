@@ -8,7 +8,8 @@ What it does, as a user would:
    only turn the splash screen off;
 3. starts ``Xvfb`` and ``blender`` in it, which then (this same file, run inside Blender):
    installs the zip with Preferences > Add-ons > Install (``preferences.addon_install``),
-   enables ``dqskin``, adds the sample rig (``dqskin.add_sample_rig``), binds it, opens the
+   enables ``dqskin``, adds the sample rig (``dqskin.add_sample_rig``), binds it, compares
+   LBS with DQS (``dqskin.compare``) at the middle frame of the twist, opens the
    3D View sidebar on the "DQ Skin" tab (simulated clicks on the tab strip: 3.4 has no API
    for it), and saves a screenshot of the whole window
    (``screen.screenshot``);
@@ -108,8 +109,30 @@ def driver_main(settings):
                         emit("bind_failed", message=str(ex).strip())
             scene = context.scene
             scene.frame_set((scene.frame_start + scene.frame_end) // 2)
+            if hasattr(bpy.ops.dqskin, "compare"):
+                # Side by side LBS and DQS with the heat map: what the panel's numbers describe.
+                with override():
+                    try:
+                        emit("compare", result=sorted(bpy.ops.dqskin.compare()))
+                    except RuntimeError as ex:
+                        emit("compare_failed", message=str(ex).strip())
+                # Show colour attributes in Solid mode, as a user would to see the heat map
+                # ('VERTEX' is called "Attribute" in the 3.x UI, 'ATTRIBUTE' from 4.x).
+                shading = window_parts()[1].spaces.active.shading
+                for color_type in ('ATTRIBUTE', 'VERTEX'):
+                    try:
+                        shading.color_type = color_type
+                        break
+                    except TypeError:
+                        pass
+            # Frame what the add-on made (not the default camera and light), keep the mesh active.
+            for obj in context.view_layer.objects:
+                obj.select_set(obj not in before or obj == mesh)
             with override():
                 bpy.ops.view3d.view_selected()
+            for obj in context.view_layer.objects:
+                obj.select_set(obj == mesh)
+            context.view_layer.objects.active = mesh
         return 0.2
 
     def open_sidebar():
