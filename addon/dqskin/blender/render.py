@@ -148,36 +148,37 @@ def _ensure_light(scene):
 # Camera
 
 def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
-    """World positions (F, M, 3) of the evaluated ``objects``' vertices at each of ``frames``.
+    """World positions of the evaluated ``objects``' vertices at each of ``frames``.
 
-    ``set_frame(frame)`` poses the scene (default ``scene.frame_set``; pass ``Stage.set_frame``
-    so that preview objects are re-skinned). At most ``per_object`` evenly spaced vertices of
-    each object are kept. Vertices, not ``bound_box``: a preview's box can lag behind
-    positions just written.
+    Returns a list with one (F, M_i, 3) array per object that keeps its vertex count over the
+    frames (meshes), then one (K, 3) array of every other object's points (text labels, whose
+    count follows their text). ``set_frame(frame)`` poses the scene (default
+    ``scene.frame_set``; pass ``Stage.set_frame`` so that preview objects are re-skinned).
+    At most ``per_object`` evenly spaced vertices of each object are kept. Vertices, not
+    ``bound_box``: a preview's box can lag behind positions just written.
     """
     keep = scene.frame_current
     set_frame = set_frame or scene.frame_set
-    sweep = []
+    tracks = [[] for _ in objects]
     for frame in frames:
         set_frame(frame)
         depsgraph = bpy.context.evaluated_depsgraph_get()
-        chunks = []
-        for obj in objects:
+        for track, obj in zip(tracks, objects):
             points = evaluated_positions(obj, depsgraph)
             points = points[::max(1, len(points) // per_object)].astype(np.float64)
             matrix = np.array(obj.evaluated_get(depsgraph).matrix_world)
-            chunks.append(points @ matrix[:3, :3].T + matrix[:3, 3])
-        sweep.append(np.concatenate(chunks) if chunks else np.zeros((0, 3)))
+            track.append(points @ matrix[:3, :3].T + matrix[:3, 3])
     set_frame(keep)
-    if not sweep or not len(sweep[0]) or len({len(p) for p in sweep}) != 1:
-        raise RenderSetupError("nothing to frame: the objects to render have no geometry "
-                               "(or it changes vertex count between frames)")
-    return np.stack(sweep)
+    steady = [np.stack(t) for t in tracks if t and len({len(p) for p in t}) == 1 and len(t[0])]
+    others = [p for t in tracks if t and len({len(p) for p in t}) != 1 for p in t]
+    if not steady:
+        raise RenderSetupError("nothing to frame: the objects to render have no geometry")
+    return steady + ([np.concatenate(others)] if others else [])
 
 
 def world_bounds(scene, objects, frames, set_frame=None):
     """World-space bounding box ``(lo (3,), hi (3,))`` of ``objects`` over ``frames``."""
-    points = swept_points(scene, objects, frames, set_frame).reshape(-1, 3)
+    points = np.concatenate([p.reshape(-1, 3) for p in swept_points(scene, objects, frames, set_frame)])
     return points.min(axis=0), points.max(axis=0)
 
 
@@ -194,7 +195,7 @@ def _principal(vectors):
 def view_direction(sweep, default=DEFAULT_VIEW, flatness=0.35, tilt=0.35):
     """Direction (3,) from the objects to the camera, across the plane of their motion.
 
-    ``sweep`` is (F, M, 3) as :func:`swept_points` gives. The motion is each vertex's
+    ``sweep`` is (F, M, 3): vertices over frames (the meshes of :func:`swept_points`). The motion is each vertex's
     displacement from the first frame. When it lies in a plane (smallest spread below
     ``flatness`` times the next) whose normal is not the shape's long axis, the camera looks
     along that normal, tilted towards ``default`` by ``tilt``: an elbow bending in XY is seen
@@ -224,9 +225,10 @@ def frame_camera(scene, objects, frames, direction=None, margin=1.12,
     of the swept vertices). The framing depends only on the objects and on ``frames`` (pass the
     scene's whole range), never on which frames one shard renders, so all shards agree.
     """
-    sweep = swept_points(scene, objects, frames, set_frame)
-    points = sweep.reshape(-1, 3)
-    back = view_direction(sweep) if direction is None else np.asarray(direction, float)
+    sweeps = swept_points(scene, objects, frames, set_frame)
+    points = np.concatenate([p.reshape(-1, 3) for p in sweeps])
+    meshes = np.concatenate([p for p in sweeps if p.ndim == 3], axis=1)
+    back = view_direction(meshes) if direction is None else np.asarray(direction, float)
     back = back / np.linalg.norm(back)
     world_up = np.array((0.0, 0.0, 1.0)) if abs(back[2]) < 0.99 else np.array((0.0, 1.0, 0.0))
     right = np.cross(world_up, back)
