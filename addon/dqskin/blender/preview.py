@@ -113,7 +113,7 @@ def _skinner(preview, source, method, blend_group):
     skinner = _SKINNERS.get(key)
     if (
         skinner is None
-        or skinner.mesh_object != source
+        or not _skinning._same_object(skinner.mesh_object, source)
         or skinner.method != method
         or skinner.blend_group != blend_group
     ):

@@ -485,10 +485,20 @@ class Skinner:
 _SKINNERS = {}
 
 
+def _same_object(held, obj):
+    """``held == obj``, False when ``held`` was deleted (or its file unloaded) meanwhile."""
+    try:
+        return held == obj and held.name == obj.name
+    except ReferenceError:
+        return False
+
+
 def _cached_skinner(mesh_object, method, blend_group):
     key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method), blend_group)
     skinner = _SKINNERS.get(key)
-    if skinner is None or skinner.mesh_object != mesh_object:
+    if skinner is not None and not _same_object(skinner.mesh_object, mesh_object):
+        skinner = None
+    if skinner is None:
         if len(_SKINNERS) > 32:
             _SKINNERS.clear()
         skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group, weight_check="always")
