@@ -188,13 +188,14 @@ def test_rotation_modes_bake_to_the_same_world_pose(bpy):
     motion = MOTION + ((25, (0.5, 1.0, -1.0), ((0, 0, 1), 250.0)),)  # an Euler beyond 180°
     frames = np.arange(1.0, 25.01, 0.5)
     results = {}
-    for mode in ("QUATERNION", "XYZ", "ZXY", "AXIS_ANGLE"):
+    modes = ("QUATERNION", "XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX", "AXIS_ANGLE")
+    for mode in modes:
         rig = one_bone_rig(bpy, mode, name="Rig" + mode, motion=motion)
         rig.location = (3.0, -1.0, 0.5)  # a world offset, the same for all
         dqskin.pose.sclerp_action(rig, None, frames, assign=True)
         mats = pose_matrices(bpy, rig, frames)["Bone"]
         results[mode] = np.array([np.array(rig.matrix_world) @ m for m in mats])
-    for mode in ("XYZ", "ZXY", "AXIS_ANGLE"):
+    for mode in modes[1:]:
         np.testing.assert_allclose(results[mode], results["QUATERNION"], atol=TOL, err_msg=mode)
     # and they are the core's screw interpolation of the keys (not the same wrong thing four times)
     keys = np.stack([motor.mul(motor.translator(loc), motor.rotor(axis, math.radians(deg))) for _, loc, (axis, deg)
