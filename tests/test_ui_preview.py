@@ -201,3 +201,64 @@ def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
     assert result["registered"] is False and result["handlers"] == []
     assert result["hidden"] and result["preview_visible"]
     assert result["count"] == len(mesh.data.vertices)
+
+
+def test_preview_pauses_with_a_reason_and_resumes(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh, armature = rig["mesh"], rig["armature"]
+    mesh.dqskin.preview = True
+    mesh.modifiers[0].object = None
+    bpy.context.scene.frame_set(37)
+    assert "no armature" in mesh.dqskin.preview_error and mesh.dqskin.preview
+    mesh.modifiers[0].object = armature
+    bpy.context.scene.frame_set(28)
+    assert mesh.dqskin.preview_error == ""
+    np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)
+
+
+def test_deleting_the_preview_object_gives_the_mesh_back(addon, rig):
+    bpy = addon
+    mesh = rig["mesh"]
+    before = _state(bpy)
+    mesh.dqskin.preview = True
+    bpy.data.objects.remove(_preview(mesh))
+    bpy.context.scene.frame_set(3)
+    assert not mesh.dqskin.preview
+    assert _state(bpy) == before
+
+
+def test_blend_preview_uses_the_blend_group(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.dqskin.method = 'BLEND'
+    mesh.dqskin.preview = True  # no group chosen yet: refused with the bridge's reason
+    assert not mesh.dqskin.preview and "blend" in mesh.dqskin.preview_error.lower()
+    group = mesh.vertex_groups.new(name="dqs_factor")
+    group.add(range(len(mesh.data.vertices)), 0.25, 'REPLACE')
+    mesh.dqskin.blend_group = "dqs_factor"
+    mesh.dqskin.preview = True
+    bpy.context.scene.frame_set(37)
+    blended = _co(_preview(mesh).data)
+    np.testing.assert_allclose(blended, skin(mesh, "blend", blend_group="dqs_factor"), atol=1e-6)
+    assert np.abs(blended - skin(mesh, "dqs")).max() > 0.01
+    assert np.abs(blended - skin(mesh, "lbs")).max() > 0.01
+
+
+def test_enabling_the_addon_reattaches_a_running_preview(addon, rig):
+    bpy = addon
+    import dqskin
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.dqskin.preview = True
+    dqskin.unregister()   # disabled: nothing follows, the preview stays as it is
+    assert not live._sessions and live._on_frame_change not in bpy.app.handlers.frame_change_post
+    dqskin.register()     # enabled again: picks the preview up from the file state
+    assert live.is_active(mesh)
+    bpy.context.scene.frame_set(37)
+    np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)

@@ -34,11 +34,12 @@ _BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
 class _Session:
     """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
 
-    __slots__ = ("source_name", "preview_name", "armature_names", "times")
+    __slots__ = ("source_name", "preview_name", "mesh_name", "armature_names", "times")
 
-    def __init__(self, source_name, preview_name, armature_names):
+    def __init__(self, source_name, preview_object, armature_names):
         self.source_name = source_name
-        self.preview_name = preview_name
+        self.preview_name = preview_object.name_full
+        self.mesh_name = preview_object.data.name_full
         self.armature_names = armature_names
         self.times = collections.deque(maxlen=240)
 
@@ -135,7 +136,7 @@ def reattach_all():
             _restore_state(obj)
             settings.preview = False
             continue
-        _sessions[obj.name_full] = _Session(obj.name_full, preview_object.name_full, _armature_names(obj))
+        _sessions[obj.name_full] = _Session(obj.name_full, preview_object, _armature_names(obj))
     if _sessions:
         update_all()  # a session whose mesh cannot be skinned any more pauses, saying why
 
@@ -197,7 +198,7 @@ def _start(mesh_object):
             m.show_viewport = False
     _safe(lambda: mesh_object.hide_set(True))
 
-    session = _Session(mesh_object.name_full, preview_object.name_full, _armature_names(mesh_object))
+    session = _Session(mesh_object.name_full, preview_object, _armature_names(mesh_object))
     _sessions[mesh_object.name_full] = session
     _update_session(session, bpy.context.evaluated_depsgraph_get())
 
@@ -251,30 +252,46 @@ def _update_session(session, depsgraph):
     global _busy
     from . import preview as bridge_preview
 
-    preview_object = bpy.data.objects.get(session.preview_name)
-    if preview_object is None:
-        _sessions.pop(session.source_name, None)
-        return
+    preview_object = bpy.data.objects[session.preview_name]
     start = time.perf_counter()
     _busy = True
     try:
         bridge_preview.update_preview(preview_object, depsgraph)
     finally:
         _busy = False
+    session.mesh_name = preview_object.data.name_full  # the bridge re-copies it on a topology change
     session.times.append(time.perf_counter() - start)
 
 
 def _update_sessions(sessions, depsgraph):
+    """Update each session; a failing one keeps its session and shows why until it works again."""
     for session in sessions:
+        source = bpy.data.objects.get(session.source_name)
+        if source is None:
+            # The mesh was deleted: its preview stays as a static mesh.
+            _sessions.pop(session.source_name, None)
+            continue
+        settings = source.dqskin
+        if session.preview_name not in bpy.data.objects:
+            # The user deleted the preview object: give the mesh back as it was.
+            _sessions.pop(session.source_name, None)
+            mesh = bpy.data.meshes.get(session.mesh_name)
+            if mesh is not None and mesh.users == 0:
+                bpy.data.meshes.remove(mesh)  # the preview's own copy, now an orphan
+            _restore_state(source)
+            settings.preview = False
+            continue
         try:
             _update_session(session, depsgraph)
         except (ValueError, ReferenceError) as exc:
-            # The mesh or its armature changed under the preview: stop updating, say why.
-            _sessions.pop(session.source_name, None)
-            source = bpy.data.objects.get(session.source_name)
-            if source is not None:
-                source.dqskin.preview_error = str(exc)
-            print(f"dqskin: live preview of {session.source_name} paused: {exc}")
+            # E.g. the mesh is in Edit Mode, or its armature was removed: say so, retry next time.
+            message = str(exc)
+            if settings.preview_error != message:
+                settings.preview_error = message
+                print(f"dqskin: live preview of {session.source_name} paused: {message}")
+            continue
+        if settings.preview_error:
+            settings.preview_error = ""
 
 
 @persistent
