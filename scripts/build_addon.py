@@ -27,6 +27,7 @@ import pathlib
 import shutil
 import sys
 import tempfile
+import time
 import tomllib
 import zipfile
 
@@ -158,9 +159,24 @@ def run_extension_cli(args):
 
 
 def build_extension(staged, output_path):
-    """Build the extension zip with Blender's builder, then validate it. Returns validator output."""
-    code, text = run_extension_cli(
-        ["build", "--source-dir", str(staged), "--output-filepath", str(output_path)])
+    """Build the extension zip with Blender's builder, then validate it. Returns validator output.
+
+    The builder stamps entries with the files' local modification time, so it runs with
+    ``TZ=UTC``: the fixed staged timestamps then give the same bytes on every machine.
+    (Entry order is the file system's directory order, stable for a given file system.)
+    """
+    tz = os.environ.get("TZ")
+    os.environ["TZ"] = "UTC"
+    time.tzset()
+    try:
+        code, text = run_extension_cli(
+            ["build", "--source-dir", str(staged), "--output-filepath", str(output_path)])
+    finally:
+        if tz is None:
+            del os.environ["TZ"]
+        else:
+            os.environ["TZ"] = tz
+        time.tzset()
     if code != 0 or not output_path.is_file():
         raise BuildError("Blender's extension build failed (exit {}):\n{}".format(code, text))
     code, text = run_extension_cli(["validate", str(output_path)])

@@ -107,6 +107,28 @@ def snapshot_diff(before, after):
     return problems
 
 
+def addon_functions(module_name):
+    """(name, function) for every function and method defined in the add-on's modules.
+
+    ``bpy.app.timers`` cannot be listed, only asked about a function: these are the
+    candidates a leftover timer would be.
+    """
+    import inspect
+
+    found = []
+    for name, module in sorted(sys.modules.items()):
+        if module is None or not (name == module_name or name.startswith(module_name + ".")):
+            continue
+        for attr, value in vars(module).items():
+            if inspect.isfunction(value) and value.__module__ == name:
+                found.append(("{}.{}".format(name, attr), value))
+            elif inspect.isclass(value) and value.__module__ == name:
+                for method_name, method in vars(value).items():
+                    if inspect.isfunction(method):
+                        found.append(("{}.{}.{}".format(name, attr, method_name), method))
+    return found
+
+
 def build_fallback_rig(bpy):
     """A two-bone armature with a weighted cylinder, when the add-on has no sample rig yet."""
     import bmesh
@@ -340,10 +362,14 @@ def probe(mode, zip_path, workdir):
     report["runs"] += run_operators(bpy, ui_module, "first enable", report["notes"], workdir)
 
     # Disable: nothing may stay behind.
+    functions = addon_functions(module_name)
     bpy.ops.preferences.addon_disable(module=module_name)
     still = [cls.__name__ for cls in classes if getattr(cls, "is_registered", False)]
     if still:
         problems.append("still registered after disable: {}".format(still))
+    timers = [name for name, fn in functions if bpy.app.timers.is_registered(fn)]
+    if timers:
+        problems.append("timers still registered after disable: {}".format(timers))
     problems += ["after disable: " + p for p in snapshot_diff(baseline, snapshot(bpy))]
 
     # Enable again: the same things come back, and the operators still work.
@@ -559,6 +585,30 @@ if __name__ != "__main__":
                 parent = getattr(cls, "bl_parent_id", "")
                 if parent:
                     assert parent in position and position[parent] <= index, (cls.__name__, parent)
+
+    def test_snapshot_sees_leftover_handlers_properties_and_menu_entries(bpy):
+        """The leak check itself: each kind of leftover shows up in snapshot_diff."""
+        before = snapshot(bpy)
+
+        def dqskin_leftover_handler(scene, depsgraph=None):
+            pass
+
+        def dqskin_leftover_menu_entry(self, context):
+            pass
+
+        bpy.app.handlers.frame_change_post.append(dqskin_leftover_handler)
+        bpy.types.Object.dqskin_leftover = bpy.props.FloatProperty()
+        bpy.types.VIEW3D_MT_object.append(dqskin_leftover_menu_entry)
+        try:
+            diff = "\n".join(snapshot_diff(before, snapshot(bpy)))
+        finally:
+            bpy.app.handlers.frame_change_post.remove(dqskin_leftover_handler)
+            del bpy.types.Object.dqskin_leftover
+            bpy.types.VIEW3D_MT_object.remove(dqskin_leftover_menu_entry)
+        assert "dqskin_leftover_handler" in diff
+        assert "rna" in diff and "dqskin_leftover" in diff
+        assert "VIEW3D_MT_object" in diff and "dqskin_leftover_menu_entry" in diff
+        assert snapshot_diff(before, snapshot(bpy)) == []
 
     def test_register_failure_rolls_back_and_names_the_module(bpy, monkeypatch):
         import types
