@@ -166,6 +166,15 @@ def test_joint_vertices_are_the_evenly_shared_ones():
         metrics.joint_vertices(w, [-1])
 
 
+def test_distance_to_segments():
+    heads = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    tails = np.array([[1.0, 0, 0], [1.0, 1, 0]])                 # an L: along x, then up y
+    points = np.array([[0.5, 0.3, 0], [-1.0, 0, 0], [1.5, 0.5, 0], [2.0, 2.0, 0.0]])
+    assert np.allclose(metrics.distance_to_segments(points, heads, tails), [0.3, 1.0, 0.5, np.sqrt(2.0)])
+    with pytest.raises(ValueError):
+        metrics.distance_to_segments(points, heads, tails[:1])
+
+
 def test_displacement():
     a = np.zeros((3, 3))
     b = np.array([[0, 0, 1.0], [3, 4, 0], [0, 0, 0]])

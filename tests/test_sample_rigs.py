@@ -109,6 +109,23 @@ def test_seed_orbit_keys_the_seed_motors(bpy):
         assert np.allclose(tip, direction, atol=1e-6)
 
 
+def test_seed_orbit_sclerp_takes_the_origin_through_0_2_0(bpy):
+    """Blender's channel-wise keys cut through (0, 0, 0) at t = 1/2; dqskin's sclerp stays on the arc."""
+    import dqskin.pose
+    from dqskin.blender import sample_rigs, skinning
+
+    rig = sample_rigs.build("seed_orbit")
+    armature, mesh = rig["armature"], rig["mesh"]
+    origin = len(rig["cylinder"].vertices) - 2
+    bpy.context.scene.frame_set(13)
+    assert np.allclose(modifier_positions(bpy, mesh, False)[origin], (0, 0, 0), atol=1e-6)
+    dqskin.pose.sclerp_action(armature, armature.animation_data.action, range(1, 26), assign=True)
+    for frame, angle in ((7, 45.0), (13, 90.0), (19, 135.0)):
+        bpy.context.scene.frame_set(frame)
+        expected = 2.0 * np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle)), 0.0])
+        assert np.allclose(skinning.skin(mesh, "dqs")[origin], expected, atol=1e-5)
+
+
 def test_chain_tip_turns_a_full_turn(bpy):
     from dqskin.blender import sample_rigs
 
@@ -198,6 +215,10 @@ def test_measure_every_rig_at_every_frame(bpy, name):
     elif name in ("elbow", "chain"):
         assert last["lbs"]["volume_ratio"] < last["dqs"]["volume_ratio"]
         assert last["displacement"] > 1e-3
+    if name == "elbow":                                                # DQS's bulge at 135 degrees
+        assert last["dqs"]["bulge_ratio"] > 1.15 and last["lbs"]["bulge_ratio"] < 1.01
+    elif name in ("candy_wrapper", "chain", "seed_orbit"):            # twists and rigid moves: none
+        assert last["dqs"]["bulge_ratio"] == pytest.approx(1.0, abs=1e-5)
 
 
 def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):

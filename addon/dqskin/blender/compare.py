@@ -149,8 +149,10 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     positions : (N, 3) in the mesh's local space (e.g. ``dqskin.blender.skinning.skin(...)``, or
     the Armature modifier's evaluated mesh). ``joints`` (from :func:`joint_sets`), ``rest`` and
     ``triangles`` (from :func:`mesh_arrays`) may be passed to skip re-reading them.
-    Returns ``{"volume_ratio", "min_joint_radius", "min_joint_radius_ratio", "min_joint"}``;
-    the joint entries are None when the mesh has no evenly shared joint vertices.
+    Returns ``{"volume_ratio", "min_joint_radius", "min_joint_radius_ratio", "min_joint",
+    "bulge_ratio"}``; the joint entries are None when the mesh has no evenly shared joint
+    vertices. ``bulge_ratio``: the largest distance of a vertex from the posed deforming bones
+    (as segments) over the same at rest; above 1 where the surface swells (DQS at a bend).
     """
     if rest is None or triangles is None:
         rest, triangles = mesh_arrays(mesh_object)
@@ -161,9 +163,20 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
         raise ValueError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh {rest.shape}")
     result = {"volume_ratio": metrics.volume_ratio(positions, rest, triangles),
               "min_joint_radius": None, "min_joint_radius_ratio": None, "min_joint": None}
+    depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
+    armature_object = _armature_of(mesh_object)
+    frames = _bone_frames(mesh_object, armature_object, posed=True, depsgraph=depsgraph)
+    deforming = [b.name for b in armature_object.data.bones if b.use_deform and b.name in mesh_object.vertex_groups]
+    if deforming:
+        rest_frames = _bone_frames(mesh_object, armature_object, posed=False)
+        posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in deforming],
+                                                 [frames[n][1] for n in deforming]).max()
+        rest_far = metrics.distance_to_segments(rest, [rest_frames[n][0] for n in deforming],
+                                                [rest_frames[n][1] for n in deforming]).max()
+        result["bulge_ratio"] = float(posed_far / rest_far) if rest_far > 0.0 else None
+    else:
+        result["bulge_ratio"] = None
     if joints:
-        depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-        frames = _bone_frames(mesh_object, _armature_of(mesh_object), posed=True, depsgraph=depsgraph)
         radii = [_joint_radius(positions[j.vertices], frames, j.parent, j.child) for j in joints]
         ratios = [r / j.rest_radius for r, j in zip(radii, joints)]
         result["min_joint_radius"] = float(min(radii))

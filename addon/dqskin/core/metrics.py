@@ -8,6 +8,8 @@ These are the numbers that tell the candy-wrapper artefact apart from a good def
   bisector of its two bones, which is the ring's own axis under DQS and under LBS;
 - :func:`joint_vertices`: the vertices shared evenly by a bone and its parent, the ones that
   pinch (for meshes without rings, such as a glTF character);
+- :func:`distance_to_segments`: each vertex's distance from the skeleton (the bones as line
+  segments); its largest value against rest is the bulge (DQS swells on the outside of a bend);
 - :func:`displacement`: the per-vertex distance between two results (LBS against DQS).
 
 Shapes: points ``(N, 3)``, triangles ``(T, 3)`` int, weights ``(N, B)``, directions ``(3,)``.
@@ -24,6 +26,7 @@ __all__ = [
     "joint_axis",
     "joint_radius",
     "joint_vertices",
+    "distance_to_segments",
     "displacement",
 ]
 
@@ -137,6 +140,25 @@ def joint_vertices(weights, parents, balance=0.4, share=0.5) -> dict:
         if len(ids):
             out[child] = ids
     return out
+
+
+def distance_to_segments(points, heads, tails) -> np.ndarray:
+    """(N,) distance of each point from the nearest of the segments ``heads[i] -> tails[i]`` ((B, 3) each).
+
+    With the posed bones, the largest value over the mesh, divided by the same at rest, measures
+    the bulge: 1 for a rigid limb, above 1 where the surface swells away from the skeleton.
+    """
+    points = _points(points)
+    heads, tails = _points(heads, "heads"), _points(tails, "tails")
+    if heads.shape != tails.shape or len(heads) == 0:
+        raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
+    best = np.full(len(points), np.inf)
+    for head, tail in zip(heads, tails):                      # B is small; N is the long axis
+        segment = tail - head
+        length2 = float(segment @ segment)
+        t = np.zeros(len(points)) if length2 == 0.0 else np.clip((points - head) @ segment / length2, 0.0, 1.0)
+        np.minimum(best, np.linalg.norm(points - (head + t[:, None] * segment), axis=1), out=best)
+    return best
 
 
 def displacement(a, b) -> np.ndarray:
