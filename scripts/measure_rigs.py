@@ -1,0 +1,98 @@
+"""Measure every sample rig at its measure frames, LBS and DQS: a table (``--markdown`` for docs).
+
+    python scripts/measure_rigs.py [rig ...] [--markdown]
+
+Per rig and frame, for dqskin's LBS and DQS: volume ratio to rest (dqskin.core.metrics, checked
+against trimesh's volume), the smallest joint radius as a ratio to rest, the bulge (largest
+distance from the posed skeleton over rest), and the largest LBS-DQS displacement.
+"""
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def measure_rig(name):
+    """Rows (dicts) for one rig: frame, then lbs_/dqs_ volume, radius_ratio, bulge; displacement."""
+    import bpy
+    import trimesh
+
+    try:
+        import dqskin  # noqa: F401
+    except ModuleNotFoundError:
+        sys.path.insert(0, str(REPO / "addon"))
+    from dqskin.blender import compare, sample_rigs, skinning
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    rig = sample_rigs.build(name)
+    mesh = rig["mesh"]
+    rest, triangles = compare.mesh_arrays(mesh)
+    joints = compare.joint_sets(mesh)
+    rest_volume = trimesh.Trimesh(rest, triangles, process=False).volume
+    rows = []
+    for frame in rig["measure_frames"]:
+        bpy.context.scene.frame_set(frame)
+        row = {"rig": name, "frame": frame}
+        results = {}
+        for method in ("lbs", "dqs"):
+            positions = skinning.skin(mesh, method).astype(np.float64)
+            m = compare.measure(mesh, positions, joints=joints, rest=rest, triangles=triangles)
+            check = trimesh.Trimesh(positions, triangles, process=False).volume / rest_volume
+            if abs(check - m["volume_ratio"]) > 1e-9 * max(1.0, abs(check)):
+                raise RuntimeError(f"{name} frame {frame}: volume {m['volume_ratio']} disagrees with trimesh {check}")
+            row[f"{method}_volume"] = m["volume_ratio"]
+            row[f"{method}_radius_ratio"] = m["min_joint_radius_ratio"]
+            row[f"{method}_bulge"] = m["bulge_ratio"]
+            results[method] = positions
+        row["displacement"] = float(np.linalg.norm(results["lbs"] - results["dqs"], axis=1).max())
+        rows.append(row)
+    return rows
+
+
+COLUMNS = (("rig", "rig", "{}"), ("frame", "frame", "{}"),
+           ("lbs_volume", "LBS volume", "{:.4f}"), ("dqs_volume", "DQS volume", "{:.4f}"),
+           ("lbs_radius_ratio", "LBS joint radius", "{:.4f}"), ("dqs_radius_ratio", "DQS joint radius", "{:.4f}"),
+           ("lbs_bulge", "LBS bulge", "{:.4f}"), ("dqs_bulge", "DQS bulge", "{:.4f}"),
+           ("displacement", "max LBS-DQS distance", "{:.4f}"))
+
+
+def format_rows(rows, markdown=False):
+    cells = [[("-" if r[k] is None else f.format(r[k])) for k, _, f in COLUMNS] for r in rows]
+    heads = [h for _, h, _ in COLUMNS]
+    if markdown:
+        lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines += ["| " + " | ".join(c) + " |" for c in cells]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(heads, widths))]
+    lines += ["  ".join(x.rjust(w) for x, w in zip(c, widths)) for c in cells]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("rigs", nargs="*", help="rig names (default: all sample rigs)")
+    parser.add_argument("--markdown", action="store_true", help="print a Markdown table")
+    args = parser.parse_args(argv)
+    import bpy  # noqa: F401
+
+    try:
+        import dqskin  # noqa: F401
+    except ModuleNotFoundError:
+        sys.path.insert(0, str(REPO / "addon"))
+    from dqskin.blender import sample_rigs
+
+    names = args.rigs or sample_rigs.available()
+    unknown = sorted(set(names) - set(sample_rigs.available()))
+    if unknown:
+        parser.error(f"unknown rig(s) {', '.join(unknown)}; available: {', '.join(sample_rigs.available())}")
+    rows = [row for name in names for row in measure_rig(name)]
+    print(format_rows(rows, markdown=args.markdown))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
