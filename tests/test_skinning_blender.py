@@ -94,6 +94,15 @@ def test_four_random_influences_not_summing_to_one(bpy):
         set_pose(arm, f"r{i}", quaternion=axis_angle(axis, rng.uniform(60, 160)),
                  location=rng.normal(scale=0.1, size=3))
     check_against_blender(bpy, mesh, "4 random influences")
+    # The per-vertex order matters here (DQS's sign flip): reversed slots give another result.
+    from dqskin.blender import armature, bind
+    from dqskin.core import skinning as core
+
+    b = bind.read_bind(mesh)
+    layout = core.SkinLayout.from_weights(b.indices[:, ::-1], b.weights[:, ::-1], len(b.bone_names))
+    deform, rest = armature.deform_matrices(arm, mesh, b.bone_names)
+    reordered, _ = core.dqs(layout, rest_co(mesh), deform, rest)
+    assert max_error(reordered, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) > 1e-3
 
 
 def test_automatic_weights_on_a_24_bone_chain(bpy):
