@@ -208,6 +208,23 @@ def test_smooth_has_continuous_velocity_at_keys_and_linear_does_not():
         assert np.abs(lin_left - lin_right).max() > 1e-2, t  # the check can see a jump
 
 
+def test_smooth_with_very_uneven_key_spacing_stays_c1_and_through_keys():
+    # a short segment with a big turn next to a long one: the tangent is shortened (both sides alike)
+    keys = np.stack([
+        motor.identity(),
+        motor.rotor([0.0, 0.0, 1.0], np.radians(150.0)),
+        motor.mul(motor.translator([1.0, 0.0, 0.0]), motor.rotor([0.0, 0.0, 1.0], np.radians(200.0))),
+        motor.mul(motor.translator([2.0, 1.0, 0.0]), motor.rotor([1.0, 0.0, 1.0], np.radians(120.0))),
+    ])[None]
+    key_times = np.array([0.0, 0.2, 10.0, 10.5])
+    out = interpolate_motors(keys, key_times, np.linspace(0.0, 10.5, 211), mode="smooth")
+    assert np.isfinite(out).all()
+    assert same_motion(interpolate_motors(keys, key_times, key_times, mode="smooth"), keys) < 1e-11
+    for t in key_times[1:-1]:
+        left, right = one_sided_derivatives(keys, key_times, t, 1e-5, "smooth")
+        assert np.abs(left - right).max() < 1e-5 * max(np.abs(right).max(), 1.0), t
+
+
 def test_smooth_with_two_keys_is_the_linear_screw():
     times = np.linspace(1.0, 11.0, 21)
     smooth = interpolate_motors(seed_keys(), [1.0, 11.0], times, mode="smooth")

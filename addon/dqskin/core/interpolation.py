@@ -33,9 +33,14 @@ Modes
     every key: the curve passes through the keys with continuous velocity (C1), also for
     non-uniform key times (where squad is not C1). The Catmull-Rom tangent is the slope of the
     parabola through three neighbouring keys (in the log space of the velocities). With two
-    keys the smooth curve is the linear one. Each inner control lies within a third of its
-    segment's motion, so for segments of less than about 270° of turn ``log`` inverts ``exp``
-    as the construction needs.
+    keys the smooth curve is the linear one.
+
+    The end-velocity identity needs ``log`` to invert ``exp`` on the first and last legs, so a
+    tangent is shortened, at its key and for both sides alike (C1 is kept), where a leg
+    ``ω Δt / 3`` would turn more than 90°; that only happens next to a much longer or much
+    shorter segment with a large turn. A segment that itself turns close to 180° can have a
+    middle leg (A to B) beyond 180°, which sclerp then takes the short way: the curve still
+    passes through the keys with continuous velocity, but key such turns more finely.
 
 Shortest path and the double cover
 ----------------------------------
@@ -221,10 +226,23 @@ def _bezier_controls(keys, key_times):
     dt = np.diff(key_times, axis=-1)                                 # (B, K-1)
     velocities = motor.log(motor.mul(keys[:, 1:], motor.reverse(keys[:, :-1]))) / dt[..., None]
     tangents = _catmull_rom_tangents(velocities, dt)                 # (B, K, 6)
+    tangents = tangents * _leg_limit(tangents, dt)[..., None]
     third = dt[..., None] / 3.0
     first = motor.mul(motor.exp(tangents[:, :-1] * third), keys[:, :-1])
     second = motor.mul(motor.exp(-tangents[:, 1:] * third), keys[:, 1:])
     return _align_to(first, keys[:, :-1]), _align_to(second, keys[:, 1:])
+
+
+def _leg_limit(tangents, dt):
+    """Factors (B, K) in (0, 1] that keep every Bézier leg ``ω Δt / 3`` within 90° of turn.
+
+    A leg's half angle is |ω_rotation| Δt / 3 (the log is a half-angle bivector); each key's
+    tangent serves the segments on both sides, so the longer of the two counts.
+    """
+    half_rate = np.linalg.norm(tangents[..., :3], axis=-1)           # (B, K)
+    longest = np.concatenate([dt[:, :1], np.maximum(dt[:, :-1], dt[:, 1:]), dt[:, -1:]], axis=1)
+    leg = half_rate * longest / 3.0
+    return np.minimum(1.0, (0.25 * np.pi) / np.maximum(leg, 1e-300))
 
 
 def _align_to(motors, reference):
