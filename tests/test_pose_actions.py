@@ -361,3 +361,20 @@ def test_errors_name_the_object_and_the_fix(bpy):
     empty = bpy.data.actions.new("Empty")
     with pytest.raises(ActionError, match="no keyed bone transforms"):
         dqskin.pose.sclerp_action(rig, empty, range(1, 5))
+
+
+def test_bone_names_with_quotes_and_backslashes(bpy):
+    import dqskin.pose
+    from dqskin.blender import actions
+
+    name = 'Arm "L" \\ 1'
+    rig = make_armature(bpy, [(name, (0, 0, 0), (0, 1, 0), 0.0, None)])
+    pb = rig.pose.bones[name]
+    key_pose(pb, 1, (2, 0, 0), quat((0, 0, 1), 0.0))
+    key_pose(pb, 11, (0, 2, 0), quat((0, 0, 1), 90.0))
+    baked = dqskin.pose.sclerp_action(rig, None, range(1, 12), assign=True)
+    assert list(actions.read_bone_keys(rig, baked)) == [name]
+    assert len(actions.read_bone_keys(rig, baked)[name].frames) == 11
+    bpy.context.scene.frame_set(6)
+    # (2, 0, 0) unturned -> (0, 2, 0) turned 90°: a quarter turn about the origin, halfway at 45°
+    np.testing.assert_allclose(pb.head, (math.sqrt(2.0), math.sqrt(2.0), 0.0), atol=TOL)

@@ -398,15 +398,24 @@ class _Progress:
         return False
 
 
-def _new_fcurve(fcurves, data_path, index, group):
+def _new_fcurve(fcurves, channelbag, data_path, index, group):
+    """A new F-curve in group ``group``, in a channelbag (4.4+) or in ``Action.fcurves`` (4.2, 4.3)."""
+    if channelbag is None:
+        return fcurves.new(data_path, index=index, action_group=group)
     try:
-        return fcurves.new(data_path, index=index, group_name=group)  # channelbag (4.4+)
+        return fcurves.new(data_path, index=index, group_name=group)  # 5.0
     except TypeError:
-        return fcurves.new(data_path, index=index, action_group=group)  # Action.fcurves (4.2, 4.3)
+        pass
+    fcurve = fcurves.new(data_path, index=index)  # 4.4 and 4.5 have no group_name here
+    try:
+        fcurve.group = channelbag.groups.get(group) or channelbag.groups.new(group)
+    except (AttributeError, TypeError, RuntimeError):
+        pass  # grouping only sorts the channel list; the animation is the same without it
+    return fcurve
 
 
-def _write_fcurve(fcurves, data_path, index, group, frames, values):
-    fcurve = _new_fcurve(fcurves, data_path, index, group)
+def _write_fcurve(fcurves, channelbag, data_path, index, group, frames, values):
+    fcurve = _new_fcurve(fcurves, channelbag, data_path, index, group)
     points = fcurve.keyframe_points
     points.add(len(frames))
     points.foreach_set("co", np.column_stack([frames, values]).astype(np.float32).ravel())
@@ -417,15 +426,15 @@ def _write_fcurve(fcurves, data_path, index, group, frames, values):
 
 
 def _target_fcurves(new_action, armature_object, source_slot):
-    """The F-curve collection of ``new_action`` for the armature, and the slot (None before 4.4)."""
+    """The channelbag of ``new_action`` for the armature (4.4+) or the action itself, and the slot."""
     if getattr(new_action, "layers", None) is None:
-        return new_action.fcurves, None
+        return new_action, None
     slot = None
     if source_slot is not None:
         slot = next((s for s in new_action.slots if s.identifier == source_slot.identifier), None)
     if slot is None:
         slot = new_action.slots.new(id_type="OBJECT", name=armature_object.name)
-    return _channelbag(new_action, slot, ensure=True).fcurves, slot
+    return _channelbag(new_action, slot, ensure=True), slot
 
 
 def write_baked_action(armature_object, source_action, bone_keys, frames, baked, name=None, slot=None,
@@ -442,7 +451,9 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
     source_slot = action_slot(armature_object, source_action) if slot is None else slot
     new_action = source_action.copy()
     new_action.name = name or (source_action.name + "_sclerp")
-    fcurves, _ = _target_fcurves(new_action, armature_object, source_slot)
+    container, new_slot = _target_fcurves(new_action, armature_object, source_slot)
+    channelbag = container if new_slot is not None else None
+    fcurves = container.fcurves
     for n, (bone_name, (motors, scales)) in enumerate(baked.items()):
         keys = bone_keys[bone_name]
         channels = _channels_from_motors(keys, motors, scales)
@@ -456,7 +467,8 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
         group = group or bone_name
         for prop, values in channels.items():
             for index in range(values.shape[1]):
-                _write_fcurve(fcurves, _bone_path(bone_name, prop), index, group, frames, values[:, index])
+                _write_fcurve(fcurves, channelbag, _bone_path(bone_name, prop), index, group, frames,
+                              values[:, index])
         if progress is not None:
             progress((n + 1) / max(len(baked), 1))
     return new_action
