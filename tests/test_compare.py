@@ -114,6 +114,21 @@ def test_remove_leaves_the_scene_as_before(bpy, candy):
     assert snapshot(bpy) == before
 
 
+def test_a_deleted_copy_is_reported_and_the_rest_removed(bpy, candy):
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    before = snapshot(bpy)
+    c = compare.create_comparison(mesh)
+    copy_mesh = c["objects"]["dqs"].data
+    bpy.data.objects.remove(c["objects"]["dqs"])                        # the user deletes one copy
+    bpy.data.meshes.remove(copy_mesh)
+    with pytest.raises(ValueError, match="candy_wrapper_mesh: .*Dual quaternion \\(DQS\\) copy is gone"):
+        compare.update_comparison(mesh)
+    compare.remove_comparison(mesh)
+    assert snapshot(bpy) == before
+
+
 def test_unskinned_mesh_is_refused_and_leaves_nothing(bpy):
     from dqskin.blender import compare
 

@@ -226,7 +226,8 @@ def _default_offset(mesh_object):
     return (max(width, 0.25 * size, 1e-3) * 1.35, 0.0, 0.0)
 
 
-def _new_label(name, text, parent, size, scene):
+def _new_label(name, text, size, scene):
+    """A text object reading ``text``, upright and facing the front view (-Y), in world space."""
     fonts_before = set(bpy.data.fonts)
     curve = bpy.data.curves.new(name, type="FONT")
     curve.body = text
@@ -236,18 +237,25 @@ def _new_label(name, text, parent, size, scene):
     label = bpy.data.objects.new(name, curve)
     label["dqskin_loaded_font"] = curve.font is not None and curve.font not in fonts_before
     scene.collection.objects.link(label)
-    label.parent = parent
-    label.rotation_euler = (math.radians(90.0), 0.0, 0.0)        # readable from the front (-Y)
+    label.rotation_euler = (math.radians(90.0), 0.0, 0.0)
     return label
 
 
+def _world_matrix(obj):
+    """``obj``'s world matrix from its own channels (``matrix_world`` waits for a depsgraph update)."""
+    basis = obj.matrix_basis
+    if obj.parent is None:
+        return basis
+    return obj.parent.matrix_world @ obj.matrix_parent_inverse @ basis
+
+
 def _place_label(label, obj):
-    """Centre the label under the object's bounding box (object space; the label is its child)."""
-    corners = np.array([c[:] for c in obj.bound_box])
+    """Centre the label under the object's world bounding box, at its front."""
+    world = _world_matrix(obj)
+    corners = np.array([(world @ Vector(c))[:] for c in obj.bound_box])
     if len(corners) == 0:
         return
-    centre = corners.mean(axis=0)
-    label.location = (centre[0], corners[:, 1].min(), corners[:, 2].min() - 0.6 * label.data.size)
+    label.location = (corners[:, 0].mean(), corners[:, 1].min(), corners[:, 2].min() - 0.4 * label.data.size)
 
 
 def _label_text(method, m):
@@ -306,7 +314,8 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
     made = []
     try:
         objects, labels = {}, {}
-        size = 0.09 * max(max(mesh_object.dimensions), 1e-3)
+        # text height: small beside the mesh, and narrow enough that two labels never overlap
+        size = min(0.09 * max(max(mesh_object.dimensions), 1e-3), 0.05 * max(math.hypot(*offset), 1e-3))
         for step, method in enumerate(_METHODS, start=1):
             obj = preview.create_preview(
                 mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
@@ -314,7 +323,7 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
             made.append(obj)
             obj[_SOURCE], obj[_ROLE] = mesh_object, method
             objects[method] = obj
-            label = _new_label(f"{obj.name}_label", LABELS[method], obj, size, scene)
+            label = _new_label(f"{obj.name}_label", LABELS[method], size, scene)
             made.append(label)
             label[_SOURCE], label[_ROLE] = mesh_object, f"label_{method}"
             labels[method] = label
@@ -343,6 +352,10 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
         raise ValueError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
     mesh_object = comparison["source"]
     objects = comparison["objects"]
+    for method in _METHODS:
+        if not _alive(objects.get(method)):
+            raise ValueError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
+                             "remove the comparison and compare again")
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     for obj in objects.values():
         preview.update_preview(obj, depsgraph=depsgraph)
@@ -416,7 +429,7 @@ def remove_comparison(comparison_or_mesh) -> None:
         return
     fonts = []
     for label in comparison["labels"].values():
-        if _alive(label):
+        if label is not None and _alive(label):
             fonts += _remove_object(label)
     _remove_unused_fonts(fonts)
     for obj in comparison["objects"].values():
