@@ -13,7 +13,9 @@ What it does, as a user would:
    3D View sidebar on the "DQ Skin" tab (simulated clicks on the tab strip: 3.4 has no API
    for it), and saves a screenshot of the whole window
    (``screen.screenshot``);
-4. crops the sidebar into a second PNG, stops Blender and Xvfb.
+4. opens Preferences > Add-ons on DQ Skin and saves a screenshot of that window too
+   (``<output>_preferences.png``: the add-on preferences as Blender 3.4 draws them);
+5. crops the sidebar into ``<output>_sidebar.png``, stops Blender and Xvfb.
 
 Blender prints one ``DQSKIN_GUI {json}`` line per step; the last lines of this script say
 what was written. Needs ``apt-get install -y blender xvfb python3-numpy``.
@@ -190,6 +192,29 @@ def driver_main(settings):
         emit("screenshot", path=settings["output"], tab_active=state["drawn"],
              window=[window.width, window.height],
              sidebar=[sidebar.x, sidebar.y, sidebar.width, sidebar.height])
+        return 0.2
+
+    def open_preferences():
+        """Preferences > Add-ons, filtered to DQ Skin and expanded: draws the add-on preferences."""
+        prefs = bpy.context.preferences
+        prefs.active_section = 'ADDONS'
+        bpy.context.window_manager.addon_search = "DQ Skin"
+        with override():
+            bpy.ops.preferences.addon_expand(module="dqskin")
+            bpy.ops.screen.userpref_show()
+        return 1.5
+
+    def preferences_screenshot():
+        windows = bpy.context.window_manager.windows
+        if len(windows) < 2:
+            emit("preferences_failed", message="the Preferences window did not open")
+            return finish(ok=state["drawn"])
+        window = windows[-1]
+        area = window.screen.areas[0]
+        with bpy.context.temp_override(window=window, screen=window.screen, area=area):
+            bpy.ops.screen.screenshot(filepath=settings["preferences_output"])
+        emit("preferences_screenshot", path=settings["preferences_output"],
+             window=[window.width, window.height])
         return finish(ok=state["drawn"])
 
     def finish(ok):
@@ -197,7 +222,8 @@ def driver_main(settings):
         bpy.app.timers.register(lambda: bpy.ops.wm.quit_blender() and None, first_interval=0.2)
         return None
 
-    steps = (install, scene, open_sidebar, switch_tab, screenshot)
+    steps = (install, scene, open_sidebar, switch_tab, screenshot, open_preferences,
+             preferences_screenshot)
 
     def run_next():
         index = state["step"]
@@ -310,7 +336,8 @@ def host_main(argv):
                        env=env, capture_output=True, text=True, timeout=120, check=True)
 
         xvfb, display = start_xvfb(width, height)
-        settings = {"zip": str(legacy_zip), "output": str(output)}
+        settings = {"zip": str(legacy_zip), "output": str(output),
+                    "preferences_output": str(output.with_name(output.stem + "_preferences.png"))}
         command = [blender, "--window-geometry", "0", "0", str(width), str(height),
                    "--enable-event-simulate", "--python", str(pathlib.Path(__file__).resolve()),
                    "--", "--driver", json.dumps(settings)]
@@ -340,6 +367,9 @@ def host_main(argv):
     print("wrote {}".format(output))
     if crop:
         print("wrote {}".format(crop))
+    prefs_shot = next((e for e in events if e["event"] == "preferences_screenshot"), None)
+    if prefs_shot and os.path.isfile(prefs_shot["path"]):
+        print("wrote {}".format(prefs_shot["path"]))
     print("wrote {}".format(log))
     if not registered or not shot["tab_active"]:
         print("gui_screenshot: error: add-on registered: {}, DQ Skin tab shown: {}".format(

@@ -65,3 +65,8 @@ def test_gui_screenshot_shows_the_dq_skin_tab(tmp_path):
     assert sidebar.is_file()
     colours, spread = _not_blank(sidebar)
     assert colours > 20 and spread > 100, (colours, spread)
+    # The add-on preferences, drawn by Blender 3.4 in its Preferences window.
+    assert events["preferences_screenshot"]
+    preferences = output.with_name("dqskin_gui_preferences.png")
+    colours, spread = _not_blank(preferences)
+    assert colours > 20 and spread > 100, (colours, spread)

@@ -69,8 +69,7 @@ class DQSKIN_AP_preferences(bpy.types.AddonPreferences):
         layout.use_property_split = True
         layout.use_property_decorate = False
 
-        col = layout.column(heading="Defaults")
-        col.prop(self, "method")
+        layout.prop(self, "method")
 
         col = layout.column()
         col.prop(self, "heatmap_range")
