@@ -289,3 +289,16 @@ def test_demo_writes_the_picture_and_the_plot_and_lbs_visibly_pinches(bpy, tmp_p
     assert abs(object_height(images[("dqs", 180.0)]) - rest) <= 0.1 * rest   # DQS: still round
     assert object_height(images[("lbs", 180.0)]) < 0.2 * rest               # LBS: pinched to a point
     assert [r["twist"] for r in result["curve"]] == [0.0, 45.0, 90.0, 135.0, 180.0]
+
+
+def test_build_refuses_edit_mode(bpy):
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build("candy_wrapper")
+    bpy.context.view_layer.objects.active = rig["mesh"]
+    bpy.ops.object.mode_set(mode="EDIT")
+    count = len(bpy.data.objects)
+    with pytest.raises(sample_rigs.SampleRigError, match="Object Mode"):
+        sample_rigs.build("elbow")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert len(bpy.data.objects) == count

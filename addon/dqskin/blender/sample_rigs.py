@@ -420,6 +420,9 @@ def build(name_or_path="candy_wrapper", scene=None) -> dict:
     """
     path = find_definition(name_or_path)
     d = load_definition(path)
+    if bpy.context.mode != "OBJECT":
+        raise SampleRigError(f"{d['name']}: sample rigs are built in Object Mode; leave "
+                             f"{bpy.context.mode.replace('_', ' ').title()} first")
     scene = scene if scene is not None else bpy.context.scene
     name = d["name"]
     result = {"definition": d, "cylinder": None}
