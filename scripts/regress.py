@@ -283,9 +283,7 @@ def run_check(check, options, log=print):
             png = os.path.join(scratch, "new.png")
             with _quiet():
                 br.render_to(scene, png)
-            positions = {f"{label}:{name}": co for label, items in stage.positions().items()
-                         for name, co in items}
-            results.append(judge(check, frame, png, positions, options, scratch))
+            results.append(judge(check, frame, png, stage.positions(), options, scratch))
             log(_status_line(results[-1]))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -491,6 +489,16 @@ def main(argv=None):
     if "--" in argv:
         argv = argv[argv.index("--") + 1:]
     args = build_parser().parse_args(argv)
+    started = time.monotonic()
+    results = []
+    try:
+        checks, options = options_from(args)          # a bad config fails before bpy loads
+    except ConfigError as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except ImportError as error:
+        print(f"{PROG}: error: {error}; run with the venv's Python (bpy module)", file=sys.stderr)
+        return EXIT_USAGE
     try:
         import bpy  # noqa: F401
     except ImportError:
@@ -498,10 +506,7 @@ def main(argv=None):
         return EXIT_USAGE
     from dqskin.blender.render import RenderSetupError
 
-    started = time.monotonic()
-    results = []
     try:
-        checks, options = options_from(args)
         os.makedirs(options.output, exist_ok=True)
         for check in checks:
             print(f"{check.describe()}", flush=True)

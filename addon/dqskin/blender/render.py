@@ -271,6 +271,7 @@ class Stage:
         self.scene = scene
         self.objects = list(objects)
         self.measured = measured
+        self.sources = []                # the user's meshes, in the order of measured's lists
         self.labels = labels or {}
         self._update = update
         self._rest_volumes = rest_volumes or {}
@@ -291,10 +292,18 @@ class Stage:
                 text.data.body = f"{key.upper()}  volume {ratio:.3f}"
 
     def positions(self):
-        """``{label: [(object name, (N, 3) float32 local positions)]}`` at the current frame."""
+        """``{key: (N, 3) float32 local positions}`` of the shown meshes at the current frame.
+
+        The key is the source mesh's name (``"lbs:<name>"`` and ``"dqs:<name>"`` for compare),
+        so it does not change with the method: a check whose method changes still compares
+        vertex by vertex.
+        """
         depsgraph = bpy.context.evaluated_depsgraph_get()
-        return {key: [(o.name, evaluated_positions(o, depsgraph)) for o in objs]
-                for key, objs in self.measured.items()}
+        single = len(self.measured) == 1
+        return {(source.name if single else f"{label}:{source.name}"):
+                evaluated_positions(shown, depsgraph)
+                for label, objs in self.measured.items()
+                for source, shown in zip(self.sources, objs)}
 
 
 def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
@@ -314,8 +323,11 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
     if not meshes:
         raise RenderSetupError("no mesh with an Armature modifier to render")
     if skinner == "modifier":
-        return _prepare_modifier(scene, meshes, method)
-    return _prepare_dqskin(scene, meshes, method, blend_group)
+        stage = _prepare_modifier(scene, meshes, method)
+    else:
+        stage = _prepare_dqskin(scene, meshes, method, blend_group)
+    stage.sources = list(meshes)
+    return stage
 
 
 def _set_preserve_volume(obj, on):

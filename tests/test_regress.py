@@ -1,0 +1,200 @@
+"""scripts/regress.py: passes on the committed references, and provably fails on a change.
+
+The sample-rig run uses the references in tests/references at their size (320x240). The
+failure proofs use the two-bone rig of render_helpers through a config file at 64x48: change
+the skinning method of a check, or move one vertex of the mesh, and the check must fail.
+"""
+import importlib.util
+import os
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from render_helpers import REGRESS, REPO, bridge_available, build_blend, run_script
+
+REFERENCES = REPO / "tests" / "references"
+SKINNER = "dqskin" if bridge_available() else "modifier"
+NO_UPDATE = {"DQSKIN_TEST_UPDATE": ""}
+
+
+def _load_regress_script():
+    spec = importlib.util.spec_from_file_location("regress_script", REGRESS)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def blends(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("regress_blends")
+    return {"tiny": build_blend(folder / "tiny.blend"),
+            "moved": build_blend(folder / "moved.blend", moved=0.01)}
+
+
+def _config(path, checks, references):
+    lines = [f'references = "{references}"', "resolution = [64, 48]", ""]
+    for check in checks:
+        lines.append("[[check]]")
+        lines.extend(f"{key} = {value!r}".replace("'", '"') for key, value in check.items())
+        lines.append("")
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _summary(stdout):
+    match = re.search(r"(\d+) passed, (\d+) failed", stdout)
+    assert match, stdout
+    return int(match[1]), int(match[2])
+
+
+def _check(name, blend, method="dqs", frames=(12,)):
+    return {"name": name, "file": str(blend), "method": method, "skinner": SKINNER,
+            "frames": list(frames)}
+
+
+# --- comparisons (no Blender) ---------------------------------------------------------------
+
+def test_image_comparison_uses_both_thresholds():
+    regress = _load_regress_script()
+    ref = np.full((100, 100, 3), 128, np.uint8)
+    ok, percent, diff = regress.compare_images(ref.copy(), ref)
+    assert ok and percent == 0.0 and not diff.any()
+    new = ref.copy()
+    new[:2, :, 0] += 4                         # 4/255 = 0.0157: below the 0.016 pixel threshold
+    assert regress.compare_images(new, ref)[0]
+    new[:2, :, 0] += 1                         # 5/255 = 0.0196 on 2% of the pixels
+    ok, percent, diff = regress.compare_images(new, ref)
+    assert not ok and percent == pytest.approx(2.0)
+    assert diff[0, 0, 0] == 5 * 16             # amplified 16 times
+    assert regress.compare_images(new, ref, fail_percent=2.5)[0]
+    assert regress.compare_images(new, ref, fail_threshold=0.02)[0]
+    assert not regress.compare_images(new[:50], ref)[0]            # size change fails
+
+
+def test_geometry_comparison_reports_the_worst_vertex():
+    regress = _load_regress_script()
+    ref = {"Mesh": np.zeros((10, 3), np.float32)}
+    assert regress.compare_geometry({"Mesh": ref["Mesh"].copy()}, ref)[0]
+    moved = ref["Mesh"].copy()
+    moved[7, 2] = 2e-4
+    ok, worst, message = regress.compare_geometry({"Mesh": moved}, ref, tolerance=1e-4)
+    assert not ok and worst == pytest.approx(2e-4) and "vertex 7" in message
+    assert regress.compare_geometry({"Mesh": moved}, ref, tolerance=1e-3)[0]
+    assert not regress.compare_geometry({"Other": moved}, ref)[0]
+    assert not regress.compare_geometry({"Mesh": moved[:5]}, ref)[0]
+
+
+# --- the sample rigs against the committed references ---------------------------------------
+
+@pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
+def test_regress_passes_on_the_committed_references(tmp_path):
+    assert list(REFERENCES.glob("*/*.png")), "no committed references in tests/references"
+    result = run_script(REGRESS, "--output", tmp_path)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    passed, failed = _summary(result.stdout)
+    assert failed == 0 and passed == len(list(REFERENCES.glob("*/*.png")))
+    assert (tmp_path / "report.html").is_file()
+
+
+@pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
+def test_regress_fails_on_a_sample_rig_rendered_with_the_other_method(tmp_path):
+    # The committed DQS references of the candy wrapper, rendered with LBS: both parts fail.
+    references = tmp_path / "references"
+    shutil.copytree(REFERENCES / "candy_wrapper", references / "candy_wrapper")
+    config = tmp_path / "swap.toml"
+    config.write_text(f'references = "{references}"\n[[check]]\nname = "candy_wrapper/dqs"\n'
+                      f'rig = "candy_wrapper"\nmethod = "lbs"\nframes = [37]\n')
+    result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert _summary(result.stdout) == (0, 1)
+    line = next(l for l in result.stdout.splitlines() if "candy_wrapper/dqs_0037" in l)
+    assert "FAILED" in line and "vertex moved" in line
+
+
+# --- failure proofs on a config of the user's own .blend files ------------------------------
+
+def test_regress_fails_when_the_skinning_method_changes(blends, tmp_path):
+    refs = tmp_path / "refs"
+    first = _config(tmp_path / "a.toml", [_check("tiny/steady", blends["tiny"]),
+                                          _check("tiny/switched", blends["tiny"], "dqs")], refs)
+    blessed = run_script(REGRESS, "--config", first, "--output", tmp_path / "out", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    again = run_script(REGRESS, "--config", first, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert again.returncode == 0 and _summary(again.stdout) == (2, 0), again.stdout
+
+    switched = _config(tmp_path / "b.toml", [_check("tiny/steady", blends["tiny"]),
+                                             _check("tiny/switched", blends["tiny"], "lbs")], refs)
+    result = run_script(REGRESS, "--config", switched, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert _summary(result.stdout) == (1, 1)
+    line = next(l for l in result.stdout.splitlines() if "tiny/switched_0012" in l)
+    assert "FAILED" in line and "vertex moved" in line
+    percent = float(re.search(r"image ([\d.]+)% pixels differ", line)[1])
+    assert percent > 1.0                                   # the image fails too
+    report = (tmp_path / "out" / "report.html").read_text()
+    assert report.index("tiny/switched_0012") < report.index("tiny/steady_0012")   # failures first
+    assert (tmp_path / "out" / "tiny" / "switched_0012.diff.png").is_file()
+
+
+def test_regress_fails_when_a_vertex_moves(blends, tmp_path):
+    refs = tmp_path / "refs"
+    original = _config(tmp_path / "a.toml", [_check("tiny/mesh", blends["tiny"])], refs)
+    blessed = run_script(REGRESS, "--config", original, "--output", tmp_path / "out", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    moved = _config(tmp_path / "b.toml", [_check("tiny/mesh", blends["moved"])], refs)
+    result = run_script(REGRESS, "--config", moved, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 1, result.stdout + result.stderr
+    line = next(l for l in result.stdout.splitlines() if "tiny/mesh_0012" in l)
+    # A 0.01 move hides in the pixels (under 1% of them change) but not in the geometry.
+    assert "FAILED" in line and "vertex moved" in line, line
+
+
+def test_update_rewrites_only_failing_or_new_references(blends, tmp_path):
+    refs = tmp_path / "refs"
+    first = _config(tmp_path / "a.toml", [_check("tiny/keep", blends["tiny"]),
+                                          _check("tiny/change", blends["tiny"], "dqs")], refs)
+    assert run_script(REGRESS, "--config", first, "--output", tmp_path / "out",
+                      "--update").returncode == 0
+    names = ("keep_0012.png", "keep_0012.npz", "change_0012.png", "change_0012.npz")
+    before = {n: ((refs / "tiny" / n).stat().st_mtime_ns, (refs / "tiny" / n).read_bytes())
+              for n in names}
+
+    second = _config(tmp_path / "b.toml", [_check("tiny/keep", blends["tiny"]),
+                                           _check("tiny/change", blends["tiny"], "lbs"),
+                                           _check("tiny/new", blends["tiny"])], refs)
+    result = run_script(REGRESS, "--config", second, "--output", tmp_path / "out",
+                        env={"DQSKIN_TEST_UPDATE": "1"})
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert re.search(r"1 passed, 0 failed, 2 updated", result.stdout), result.stdout
+    for name in ("keep_0012.png", "keep_0012.npz"):
+        assert (refs / "tiny" / name).stat().st_mtime_ns == before[name][0], name
+    for name in ("change_0012.png", "change_0012.npz"):
+        assert (refs / "tiny" / name).read_bytes() != before[name][1], name
+    assert (refs / "tiny" / "new_0012.png").is_file() and (refs / "tiny" / "new_0012.npz").is_file()
+    final = run_script(REGRESS, "--config", second, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert final.returncode == 0 and _summary(final.stdout) == (3, 0), final.stdout
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('[[check]]\nfile = "x.blend"\n', "unique 'name'"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\ncolour = 1\n', "unknown key colour"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "slerp"\n', "method 'slerp'"),
+    ('[[check]]\nname = "a"\nfile = "missing.blend"\n', "no such file"),
+    ('name = [\n', "not valid TOML"),
+])
+def test_config_errors_are_one_clear_line(tmp_path, text, needle):
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
+
+
+def test_example_config_parses():
+    regress = _load_regress_script()
+    config = regress.load_config(os.fspath(REPO / "scripts" / "regress_config.example.toml"))
+    assert [c.name for c in config["checks"]] == ["hero/arm_dqs", "hero/arm_lbs_blender",
+                                                  "rigs/elbow_compare"]
+    assert config["settings"]["fail_threshold"] == 0.016
