@@ -351,10 +351,10 @@ def test_errors_name_the_object_and_the_fix(bpy):
         dqskin.pose.sclerp_action(rig)
     pb = rig.pose.bones["A"]
     key_pose(pb, 1, (0, 0, 0), quat((0, 0, 1), 0.0))
-    with pytest.raises(ActionError, match="A have only one key"):
+    with pytest.raises(ActionError, match="Rig: bone 'A' has only one key; key a second pose"):
         dqskin.pose.sclerp_action(rig, None, range(1, 5))
     key_pose(pb, 5, (1, 0, 0), quat((0, 0, 1), 30.0))
-    with pytest.raises(ActionError, match="B have no keyed location, rotation or scale"):
+    with pytest.raises(ActionError, match="Rig: bone 'B' has no keyed location, rotation or scale"):
         dqskin.pose.sclerp_action(rig, None, range(1, 5), bone_names=["A", "B"])
     with pytest.raises(ActionError, match="mode must be one of"):
         dqskin.pose.sclerp_action(rig, None, range(1, 5), mode="cubic")

@@ -211,7 +211,7 @@ def test_constraints_give_a_warning_and_the_operator_still_runs(ui, op, capfd):
     bpy.context.scene.frame_set(3)
     capfd.readouterr()
     assert getattr(bpy.ops.dqskin, op)() == {"FINISHED"}
-    assert "Bone have constraints" in capfd.readouterr().out
+    assert "Bone has constraints" in capfd.readouterr().out
 
 
 def test_unkeyed_selected_bone_is_a_warning_when_others_are_keyed(ui, capfd):

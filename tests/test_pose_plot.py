@@ -2,7 +2,6 @@
 import importlib.util
 import pathlib
 
-import numpy as np
 
 SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "plot_paths.py"
 

@@ -47,19 +47,21 @@ __all__ = [
     "action_slot",
     "action_fcurves",
     "bone_channels",
+    "rotation_property",
     "keyed_bone_names",
     "read_bone_keys",
     "interpolate_bones",
     "pose_at_factor",
+    "rotation_channels",
     "set_pose_channels",
     "write_baked_action",
+    "bake_frames",
     "bake_action",
     "assign_action",
     "fcurve_points",
 ]
 
-TRANSFORM_PROPERTIES = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale")
-EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+# The transform properties of a pose bone and their channel counts.
 _CHANNEL_COUNT = {"location": 3, "rotation_quaternion": 4, "rotation_euler": 3, "rotation_axis_angle": 4, "scale": 3}
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
 _UNESCAPE = re.compile(r"\\(.)")
@@ -493,11 +495,20 @@ def bake_frames(frame_start, frame_end, frame_step=1):
     if frame_step <= 0:
         raise ActionError(f"frame step must be positive, got {frame_step}")
     if frame_end < frame_start:
-        raise ActionError(f"frame range {frame_start:g} to {frame_end:g} is empty; the end must not be before the start")
+        raise ActionError(
+            f"frame range {frame_start:g} to {frame_end:g} is empty; the end must not be before the start"
+        )
     frames = np.arange(frame_start, frame_end + 1e-9, frame_step, dtype=np.float64)
     if frames[-1] < frame_end - 1e-9:
         frames = np.append(frames, frame_end)
     return frames
+
+
+def _bones(names):
+    """'bone A has' / 'bones A, B have' for messages."""
+    if len(names) == 1:
+        return f"bone '{names[0]}' has"
+    return "bones " + ", ".join(f"'{n}'" for n in names) + " have"
 
 
 def bake_action(armature_object, action, frames, mode="linear", bone_names=None, name=None, assign=False,
@@ -515,15 +526,16 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
     if mode not in interpolation.MODES:
         raise ActionError(f"mode must be one of {interpolation.MODES}, got {mode!r}")
     frames = np.asarray(frames, dtype=np.float64).ravel()
-    if frames.size == 0:
-        raise ActionError(f"{armature_object.name}: no frames to bake")
+    if frames.size == 0 or not np.isfinite(frames).all():
+        raise ActionError(f"{armature_object.name}: no frames to bake (or a frame is NaN/Inf)")
+    frames = np.unique(frames)  # keys must be sorted and distinct
     slot = action_slot(armature_object, action)
     bone_keys = read_bone_keys(armature_object, action, bone_names, slot=slot)
     if bone_names is not None:
         missing = [n for n in bone_names if n not in bone_keys]
         if missing:
             raise ActionError(
-                f"{armature_object.name}: bone(s) {', '.join(missing)} have no keyed location, rotation or scale "
+                f"{armature_object.name}: {_bones(missing)} no keyed location, rotation or scale "
                 f"in action {action.name!r}; key them or leave them out"
             )
     if not bone_keys:
@@ -531,7 +543,7 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
     single = [k.name for k in bone_keys.values() if len(k.frames) < 2]
     if single:
         raise ActionError(
-            f"{armature_object.name}: bone(s) {', '.join(single)} have only one key; "
+            f"{armature_object.name}: {_bones(single)} only one key; "
             "key a second pose to interpolate between"
         )
     with _Progress(progress) as report:
@@ -568,5 +580,6 @@ def fcurve_points(action, slot=None):
                 buf = np.empty(2 * n, dtype=np.float32)
                 fc.keyframe_points.foreach_get(attr, buf)
                 arrays.append(buf.reshape(n, 2))
-            out[(identifier, fc.data_path, fc.array_index)] = (*arrays, tuple(p.interpolation for p in fc.keyframe_points))
+            interpolations = tuple(p.interpolation for p in fc.keyframe_points)
+            out[(identifier, fc.data_path, fc.array_index)] = (*arrays, interpolations)
     return out

@@ -62,8 +62,13 @@ def _bone_lists(obj, names):
 
 
 def _names(names, limit=4):
+    """'A', 'A, B and 3 more': bone names for a report."""
     shown = ", ".join(names[:limit])
     return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def _has(names):
+    return "has" if len(names) == 1 else "have"
 
 
 class DQSKIN_OT_slerp_pose(Operator):
@@ -117,8 +122,8 @@ class DQSKIN_OT_slerp_pose(Operator):
             self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} left as they are: no keyed location, "
                                      "rotation or scale")
         if constrained:
-            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} have constraints; they still act on top "
-                                     "of the slerped channels")
+            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} {_has(constrained)} constraints; "
+                                     "they still act on top of the slerped channels")
         pairs = sorted({p for *_, p in posed})
         between = "; ".join(f"{a:g}-{b:g}" for a, b in pairs)
         self.report({'INFO'}, f"{obj.name}: posed {len(posed)} bone(s) at {self.factor:.2f} between keys {between}")
@@ -197,7 +202,7 @@ class DQSKIN_OT_bake_screw(Operator):
                                    "key at least two poses first")
             return {'CANCELLED'}
         if single:
-            self.report({'ERROR'}, f"{obj.name}: {_names(single)} have only one key; key a second pose "
+            self.report({'ERROR'}, f"{obj.name}: {_names(single)} {_has(single)} only one key; key a second pose "
                                    "(or leave those bones out)")
             return {'CANCELLED'}
         if self.use_action_range:
@@ -220,8 +225,9 @@ class DQSKIN_OT_bake_screw(Operator):
             self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} not baked: no keyed location, rotation "
                                      "or scale")
         if constrained:
-            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} have constraints; the bake holds the "
-                                     "interpolated channels only, constraints still act on top of them")
+            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} {_has(constrained)} constraints; "
+                                     "the bake holds the interpolated channels only, constraints still act "
+                                     "on top of them")
         self.report({'INFO'}, f"{obj.name}: baked {len(keys)} bone(s) over frames {start}-{end} into "
                               f"action '{baked.name}'")
         return {'FINISHED'}
