@@ -1,4 +1,6 @@
 """dqskin.bake: .pc2 point cache read back by Blender's Mesh Cache modifier, shape keys, errors, cancel."""
+import os
+
 import numpy as np
 import pytest
 
@@ -111,3 +113,55 @@ def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target):
     assert not path.exists()
     assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)) == (objects, meshes, actions)
     assert scene.frame_current == 5
+
+
+def test_bake_default_path_is_the_cache_folder_next_to_the_blend(addon, rig, tmp_path):
+    bpy = addon
+    mesh = rig["mesh"]
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=3) == {'FINISHED'}
+    expected = tmp_path / "dqskin_cache" / f"shot_{mesh.name}.pc2"
+    assert expected.is_file()
+    modifier = bpy.data.objects[f"{mesh.name} DQS cache"].modifiers[0]
+    assert modifier.filepath == f"//dqskin_cache/shot_{mesh.name}.pc2"   # moves with the .blend
+
+
+def test_bake_of_an_unsaved_file_warns_and_uses_a_temporary_folder(addon, rig, capsys):
+    bpy = addon
+    from dqskin.blender.bake import default_cache_path
+
+    path, temporary = default_cache_path(rig["mesh"], "//dqskin_cache/")
+    assert temporary and path.startswith(bpy.app.tempdir)
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2) == {'FINISHED'}
+    assert "the .blend is not saved, so the cache goes to a temporary folder" in capsys.readouterr().out
+    assert os.path.isfile(path)
+
+
+def test_bake_follows_the_mesh_method(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+    from dqskin.core import pc2
+
+    mesh = rig["mesh"]
+    mesh.dqskin.method = 'LBS'
+    bpy.ops.dqskin.bake(target='PC2', frame_start=37, frame_end=37, filepath=str(tmp_path / "lbs.pc2"))
+    assert f"{mesh.name} LBS cache" in bpy.data.objects
+    bpy.context.scene.frame_set(37)
+    np.testing.assert_allclose(pc2.read(tmp_path / "lbs.pc2")[0][0], skin(mesh, "lbs"), atol=1e-6)
+
+
+def test_pc2_round_trip_and_checks(tmp_path):
+    from dqskin.core import pc2
+
+    samples = np.random.default_rng(1).normal(size=(4, 10, 3)).astype(np.float32)
+    pc2.write(tmp_path / "a.pc2", samples, start=3.0, sampling=0.5)
+    data, start, sampling = pc2.read(tmp_path / "a.pc2")
+    np.testing.assert_array_equal(data, samples)
+    assert (start, sampling) == (3.0, 0.5)
+    assert (tmp_path / "a.pc2").stat().st_size == 32 + 4 * 10 * 12
+    with pytest.raises(ValueError, match="NaN"):
+        pc2.write(tmp_path / "b.pc2", np.full((1, 2, 3), np.nan))
+    assert not (tmp_path / "b.pc2").exists()
+    (tmp_path / "c.pc2").write_bytes(b"POINTCACHE2\0" + b"\0" * 8)
+    with pytest.raises(ValueError, match="too short"):
+        pc2.read(tmp_path / "c.pc2")

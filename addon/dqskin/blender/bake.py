@@ -160,7 +160,7 @@ class Baker:
                 raise _error(f"{name}: cannot write the point cache '{self.filepath}': {exc.strerror}; "
                              "choose another folder") from exc
         else:
-            self.copy, _ = _copy_object(mesh_object, "DQS shape keys")
+            self.copy, _ = _copy_object(mesh_object, f"{self.method.upper()} shape keys")
             self.copy.shape_key_add(name="Basis", from_mix=False)
 
     @property
@@ -210,7 +210,7 @@ class Baker:
             self.writer.close()
             self.writer = None
             if self.add_copy:
-                self.copy, index = _copy_object(mesh_object, "DQS cache")
+                self.copy, index = _copy_object(mesh_object, f"{self.method.upper()} cache")
                 modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
                 modifier.cache_format = 'PC2'
                 modifier.filepath = bpy.path.relpath(self.filepath) if bpy.data.filepath else self.filepath

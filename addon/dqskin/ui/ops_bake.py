@@ -82,7 +82,8 @@ class DQSKIN_OT_bake(Operator):
         copy = baker.finish()
         where = baker.filepath if self.target == 'PC2' else "shape keys"
         made = f", played by '{copy.name}'" if copy is not None else ""
-        self.report({'INFO'}, f"{mesh_object.name}: baked frames {baker.frame_start}-{baker.frame_end} "
+        self.report({'INFO'}, f"{mesh_object.name}: baked {baker.method.upper()} frames "
+                              f"{baker.frame_start}-{baker.frame_end} "
                               f"to {where}{made}")
         return {'FINISHED'}
 
