@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from dqskin.core import motor
 from test_pose_actions import TOL, key_pose, make_armature, pose_matrices, quat
 
 
@@ -59,6 +60,21 @@ def test_slerp_pose_puts_the_seed_bone_on_the_arc(ui):
     np.testing.assert_allclose(head(bpy, rig), (math.sqrt(2.0), math.sqrt(2.0), 0.0), atol=TOL)
     prop = bpy.ops.dqskin.slerp_pose.get_rna_type().properties["factor"]
     assert (prop.subtype, prop.hard_min, prop.hard_max, prop.default) == ("FACTOR", 0.0, 1.0, 0.5)
+
+
+def test_slerp_pose_keys_the_pose_with_auto_keying(ui):
+    bpy = ui
+    from dqskin.blender import actions
+
+    rig = seed_in_pose_mode(bpy)
+    bpy.context.scene.frame_set(4)
+    bpy.ops.dqskin.slerp_pose(factor=0.5)
+    assert list(actions.read_bone_keys(rig, rig.animation_data.action)["Bone"].frames) == [1.0, 11.0]
+    bpy.context.scene.tool_settings.use_keyframe_insert_auto = True
+    bpy.ops.dqskin.slerp_pose(factor=0.5)
+    keys = actions.read_bone_keys(rig, rig.animation_data.action)["Bone"]
+    assert list(keys.frames) == [1.0, 4.0, 11.0]
+    np.testing.assert_allclose(motor.apply_points(keys.motors[1], np.zeros((1, 3)))[0], (0.0, 2.0, 0.0), atol=TOL)
 
 
 def test_slerp_pose_uses_each_bones_own_key_pair(ui):

@@ -73,7 +73,8 @@ def _has(names):
 
 class DQSKIN_OT_slerp_pose(Operator):
     """Pose the selected bones at a factor between the two keys around the current frame, along the
-    screw (rotation and translation together) that joins them instead of channel by channel"""
+    screw (rotation and translation together) that joins them instead of channel by channel.
+    With Auto Keying on, the pose is keyed at the current frame"""
 
     bl_idname = "dqskin.slerp_pose"
     bl_label = "Slerp Pose"
@@ -116,8 +117,12 @@ class DQSKIN_OT_slerp_pose(Operator):
         except actions.ActionError as ex:
             self.report({'ERROR'}, f"{obj.name}: {ex}")
             return {'CANCELLED'}
+        autokey = context.scene.tool_settings.use_keyframe_insert_auto
         for pose_bone, m, s, _ in posed:
             actions.set_pose_channels(pose_bone, m, s)
+            if autokey:  # as Blender's own pose tools do (breakdowner, push, relax)
+                for prop in ("location", actions.rotation_property(pose_bone.rotation_mode), "scale"):
+                    pose_bone.keyframe_insert(prop, frame=frame, group=pose_bone.name)
         if unkeyed:
             self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} left as they are: no keyed location, "
                                      "rotation or scale")
