@@ -174,8 +174,10 @@ class _Workspace:
 
     def __init__(self, n):
         f = np.float32
+        self.n = n
         self.acc = np.empty((33, n), f)  # accumulated bone rows
         self.gat = np.empty((33, n), f)  # one slot's gathered bone rows
+        self._rows = {}  # (n, rows) row-gather targets, by row count
         self.dot = np.empty(n, f)
         self.wgt = np.empty(n, f)
         self.len = np.empty(n, f)
@@ -188,10 +190,18 @@ class _Workspace:
         self.v5 = np.empty((5, n), f)
         self.e5 = np.empty((5, n), f)
         self.c5 = np.empty((3, 5, n), f)  # three matrix columns, each as x, y, z, x, y
-        self.res = np.empty((3, n), f)  # results (outputs only, never scratch)
+        self.res = np.empty((3, n), f)  # result before its final operation
         self.nrm = np.empty((3, n), f)
-        self.res2 = np.empty((3, n), f)
-        self.nrm2 = np.empty((3, n), f)
+        self.lbs = np.empty((3, n), f)  # blend: the two complete skins
+        self.dqs = np.empty((3, n), f)
+        self.lbs_n = np.empty((3, n), f)
+        self.dqs_n = np.empty((3, n), f)
+
+    def rows(self, count):
+        buf = self._rows.get(count)
+        if buf is None:
+            buf = self._rows[count] = np.empty((self.n, count), np.float32)
+        return buf
 
 
 class SkinLayout:
@@ -251,6 +261,7 @@ class SkinLayout:
         self._threads = max(1, int(threads))
         self._workspaces = {}
         self._lock = threading.Lock()
+        self._shared_bone_pairs(counts)
 
     @classmethod
     def from_weights(cls, indices, weights, bone_count):
@@ -323,25 +334,59 @@ class SkinLayout:
         return ws
 
     def _run(self, kernel):
-        """Call ``kernel(ws, start, stop, slots)`` on every chunk, spread over the threads."""
+        """Call ``kernel(ws, chunk, start, stop, slots)`` on every chunk, spread over threads."""
         chunks = self._chunks
-        tail = chunks[-1] if chunks and chunks[-1][1] - chunks[-1][0] < self._chunk else None
-
         threads = min(self._threads, len(chunks))
 
         def work(worker):
-            for chunk in chunks[worker::threads]:
-                s, e, k = chunk
-                key = ("tail", e - s) if chunk is tail else worker
-                kernel(self._workspace(key, e - s), s, e, k)
+            for c in range(worker, len(chunks), threads):
+                s, e, k = chunks[c]
+                key = worker if e - s == self._chunk else ("tail", e - s)
+                kernel(self._workspace(key, e - s), c, s, e, k)
 
         if threads <= 1:
-            for worker in range(len(chunks) and 1):
-                work(worker)
+            if chunks:
+                work(0)
             return
         futures = [_executor(threads).submit(work, t) for t in range(threads)]
         for future in futures:
             future.result()
+
+    def _shared_bone_pairs(self, counts):
+        """Per chunk, the bone pairs (min·B + max) that share a vertex, flat with offsets."""
+        b = self.bone_count
+        idx = self._slot_indices
+        found = []
+        for s, e, k in self._chunks:
+            parts = []
+            for i in range(k):
+                for j in range(i + 1, k):
+                    both = counts[s:e] > j
+                    bi, bj = idx[i, s:e][both], idx[j, s:e][both]
+                    parts.append(np.minimum(bi, bj) * b + np.maximum(bi, bj))
+            flat = np.concatenate(parts) if parts else np.empty(0, np.intp)
+            if b <= 512:
+                found.append(np.flatnonzero(np.bincount(flat, minlength=b * b)))
+            else:
+                found.append(np.unique(flat))
+        lengths = np.array([len(f) for f in found], dtype=np.intp)
+        self._pairs = np.concatenate(found) if found else np.empty(0, np.intp)
+        self._pair_offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.intp)
+        self._pair_lengths = lengths
+
+    def _flip_chunks(self, quat):
+        """(chunks,) bool: chunks where two bones of one vertex may have opposite hemispheres.
+
+        Elsewhere every pairwise quaternion dot product is positive, so the running sum never
+        turns against a bone and DQS needs no sign test (a pure speed-up: the result is the same).
+        """
+        flags = np.zeros(len(self._chunks), dtype=bool)
+        nonempty = self._pair_lengths > 0
+        if nonempty.any():
+            near_or_opposite = ((quat @ quat.T) < 1e-6).ravel()
+            flags[nonempty] = np.logical_or.reduceat(near_or_opposite[self._pairs], self._pair_offsets[nonempty])
+        return flags
+
 
 
 _POOL = None
@@ -381,14 +426,14 @@ def _orthogonalize_keep_y(m):
     first = np.einsum("bi,bi->b", y, x) < 1
     second = ~first & (np.einsum("bi,bi->b", x, z) < 1)
     # Generic case: Z from X × Y, then X from Y × Z.
-    z1 = _normalize_rows(np.cross(x, y))
-    x1 = np.cross(y, z1)
+    z1 = _normalize_rows(_cross(x, y))
+    x1 = _cross(y, z1)
     # X (nearly) along Y: X from Y × Z, then Z from X × Y.
-    x2 = _normalize_rows(np.cross(y, z))
-    z2 = np.cross(x2, y)
+    x2 = _normalize_rows(_cross(y, z))
+    z2 = _cross(x2, y)
     # Both degenerate: a vector made by permuting Y's components.
-    x3 = _normalize_rows(np.cross(y, y[:, [1, 2, 0]]))
-    z3 = np.cross(x3, y)
+    x3 = _normalize_rows(_cross(y, y[:, [1, 2, 0]]))
+    z3 = _cross(x3, y)
     xo = np.where(first[:, None], x1, np.where(second[:, None], x2, x3))
     zo = np.where(first[:, None], z1, np.where(second[:, None], z2, z3))
     return np.stack([xo, y, zo], axis=2) * size[:, None, :]
@@ -398,45 +443,59 @@ def _quat_from_matrix(m):
     """Blender's ``mat4_to_quat`` on 3×3 parts ``m`` (B, 3, 3): unit (w, x, y, z) with w ≥ 0.
 
     Columns are normalised first; a negative determinant negates the matrix, a non-finite one
-    gives the identity; the branch structure (Mike Day's method, as in
-    ``mat3_normalized_to_quat_fast``) is Blender's, so degenerate (zero-scale) matrices map to
-    the same quaternion as in Blender (the identity for a zero matrix).
+    gives the identity; then ``mat3_normalized_to_quat_fast`` (Mike Day's method): the branch
+    (w, x, y or z largest) is chosen by Blender's tests on the diagonal, so degenerate
+    (zero-scale) matrices map to the same quaternion as in Blender (the identity for zero).
     """
-    m = np.stack([_normalize_rows(m[:, :, c]) for c in range(3)], axis=2)
+    n2 = np.einsum("bij,bij->bj", m, m)
+    inv = np.zeros_like(n2)
+    ok = n2 > _NORMALIZE_MIN2
+    inv[ok] = 1.0 / np.sqrt(n2[ok])
+    m = m * inv[:, None, :]
     det = np.linalg.det(m)
-    m = np.where(~np.isfinite(det)[:, None, None], np.eye(3), m)
-    m = np.where((det < 0)[:, None, None], -m, m)
-    m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-    m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
-    m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
-
-    def branch(trace, sign_flip, others, axis):
-        s = 2.0 * np.sqrt(np.maximum(trace, 0.0))
-        s = np.where(sign_flip, -s, s)
-        inv = np.where(s != 0, 1.0 / np.where(s != 0, s, 1.0), 0.0)
-        q = np.empty((len(trace), 4))
-        q[:, axis] = 0.25 * s
-        rest = [i for i in range(4) if i != axis]
-        for i, value in zip(rest, others):
-            q[:, i] = value * inv
-        degenerate = (trace == 1.0) & np.all(q[:, rest] == 0.0, axis=1)
-        q[degenerate, axis] = 1.0
-        return q
-
-    # mat[i][j] in Blender is column i, row j: m[j, i] here.
-    qx = branch(1 + m00 - m11 - m22, m21 < m12, (m21 - m12, m10 + m01, m02 + m20), 1)
-    qy = branch(1 - m00 + m11 - m22, m02 < m20, (m02 - m20, m10 + m01, m21 + m12), 2)
-    qz = branch(1 - m00 - m11 + m22, m10 < m01, (m10 - m01, m02 + m20, m21 + m12), 3)
-    qw = branch(1 + m00 + m11 + m22, np.zeros(len(m), bool), (m21 - m12, m02 - m20, m10 - m01), 0)
-    q = np.where(
-        (m22 < 0)[:, None],
-        np.where((m00 > m11)[:, None], qx, qy),
-        np.where((m00 < -m11)[:, None], qz, qw),
-    )
+    if not np.isfinite(det).all():
+        m[~np.isfinite(det)] = np.eye(3)
+    if (det < 0).any():
+        m[det < 0] *= -1.0
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    a, b, c = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    d, e, f = m[:, 1, 0] + m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 2, 1] + m[:, 1, 2]
+    # Row i: s_i · q in the branch where component i is the largest (s_i = 2 √trace_i); the
+    # matrix is symmetric, its diagonal holds the four traces.
+    numerators = np.empty((len(m), 4, 4))
+    numerators[:, 0, 0] = 1 + m00 + m11 + m22
+    numerators[:, 1, 1] = 1 + m00 - m11 - m22
+    numerators[:, 2, 2] = 1 - m00 + m11 - m22
+    numerators[:, 3, 3] = 1 - m00 - m11 + m22
+    for (i, j), value in zip(((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)), (a, b, c, d, e, f)):
+        numerators[:, i, j] = numerators[:, j, i] = value
+    branch = np.where(m22 < 0, np.where(m00 > m11, 1, 2), np.where(m00 < -m11, 3, 0))
+    rows = np.arange(len(m))
+    num = numerators[rows, branch]
+    trace = num[rows, branch]
+    s = 2.0 * np.sqrt(np.maximum(trace, 0.0))
+    s = np.where(num[:, 0] < 0, -s, s)  # Blender's sign choice: w ≥ 0
+    q = num / np.where(s != 0, s, 1.0)[:, None]
+    q[s == 0] = 0.0
+    unit_trace = trace == 1.0
+    if unit_trace.any():  # degenerate: only the branch's own component is non-zero
+        others_zero = np.count_nonzero(q, axis=1) - (q[rows, branch] != 0) == 0
+        fix = unit_trace & others_zero
+        q[rows[fix], branch[fix]] = 1.0
     n2 = np.einsum("bi,bi->b", q, q)
     renorm = np.abs(n2 - 1.0) >= 0.0006
-    q[renorm] /= np.sqrt(n2[renorm])[:, None]
+    if renorm.any():
+        q[renorm] /= np.sqrt(n2[renorm])[:, None]
     return q
+
+
+def _cross(u, v):
+    """Cross products of (B, 3) arrays (np.cross is slow on small arrays)."""
+    out = np.empty(np.broadcast(u, v).shape)
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
 
 
 def _quat_to_matrix(q):
@@ -524,7 +583,8 @@ def bone_motors(deform, rest):
     scaled = ~orthonormal | (np.linalg.det(mat) < 0) | (np.sum((size - 1.0) ** 2, axis=1) > _SCALE_TOL2)
 
     rigid = mat.copy()
-    scale = np.broadcast_to(np.eye(4), (b, 4, 4)).copy()
+    scale = np.zeros((b, 4, 4))
+    scale[:, [0, 1, 2, 3], [0, 1, 2, 3]] = 1.0
     if scaled.any():
         rs = base_rs[scaled]
         base_quat = _quat_from_matrix(_orthogonalize_keep_y(rs[:, :3, :3]))
@@ -537,13 +597,15 @@ def bone_motors(deform, rest):
         scale[scaled] = base[scaled] @ s @ base_inv
     quat = _quat_from_matrix(rigid[:, :3, :3])
     # Dual part ½ (0, t) ⊗ q = ½ (−t·v, w t + t × v).
+    dual = np.empty((b, 4))
     t, w, v = rigid[:, :3, 3], quat[:, :1], quat[:, 1:]
-    dual = 0.5 * np.concatenate([-np.einsum("bi,bi->b", t, v)[:, None], w * t + np.cross(t, v)], axis=1)
+    dual[:, 0] = -0.5 * np.einsum("bi,bi->b", t, v)
+    dual[:, 1:] = 0.5 * (w * t + _cross(t, v))
     return BoneMotors(quat, dual, rigid, scaled, scale)
 
 
 def _dqs_table(bones):
-    """float32 (rows, B) per-frame table of the DQS kernel, rows as in ``_Q``, ``_D``, ``_K``, ``_S``."""
+    """float32 (B, rows) per-frame table of the DQS kernel, columns as ``_Q``, ``_D``, ``_K``, ``_S``."""
     b = len(bones)
     table = np.zeros((33, b), dtype=np.float64)
     table[_Q] = bones.quat.T
@@ -569,12 +631,14 @@ def _dqs_table(bones):
         k = 0.5 * lq @ affine  # (b', 4 dual components, 4 inputs)
         table[_K, sc] = k.transpose(2, 1, 0).reshape(16, -1)
     table[_S] = bones.scale[:, :3, :3].transpose(2, 1, 0).reshape(9, b)
-    return table.astype(np.float32), bool(sc.any())
+    rows = 33 if sc.any() else 8
+    # Stored bone-major (B, rows): a vertex gathers whole rows of its bones.
+    return np.ascontiguousarray(table[:rows].T, dtype=np.float32), bool(sc.any())
 
 
 def _lbs_table(deform):
-    """float32 (12, B): the 3×4 deform matrices, column-major (3 rows per column)."""
-    return np.ascontiguousarray(deform[:, :3, :4].transpose(2, 1, 0).reshape(12, -1), dtype=np.float32)
+    """float32 (B, 12): the 3×4 deform matrices, column-major (3 entries per column)."""
+    return np.ascontiguousarray(deform[:, :3, :4].transpose(0, 2, 1).reshape(-1, 12), dtype=np.float32)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -582,10 +646,17 @@ def _lbs_table(deform):
 # ------------------------------------------------------------------------------------------------
 
 
-def _load(ws, src, dst5, s, e):
+def _load(src, dst5, s, e):
     """Rows x, y, z, x, y of ``src[s:e]`` (AoS (n, 3)) into ``dst5`` (5, n)."""
     np.copyto(dst5[0:3], src[s:e].T)
     np.copyto(dst5[3:5], dst5[0:2])
+
+
+def _gather(ws, table, idx, out):
+    """``out (rows, n) = table[idx].T``: whole rows gathered (fast), then one transpose."""
+    rows = ws.rows(table.shape[1])
+    np.take(table, idx, axis=0, out=rows, mode="clip")
+    np.copyto(out, rows.T)
 
 
 def _cross5(a5, b5, out, tmp):
@@ -595,81 +666,80 @@ def _cross5(a5, b5, out, tmp):
     np.subtract(out, tmp, out=out)
 
 
-def _unit(v, fallback5, ws):
-    """Normalise the (3, n) rows ``v`` in place; zero vectors take ``fallback5[0:3]``."""
-    sq = ws.t3
+def _unit(v, fallback5, ws, dst):
+    """``dst = v / |v|`` per column of (3, n) ``v``; zero vectors take ``fallback5[0:3]``."""
+    sq, ln = ws.t3, ws.len
     np.multiply(v, v, out=sq)
-    ln = ws.len
     np.sum(sq, axis=0, out=ln)
     zero = ln == 0
     np.sqrt(ln, out=ln)
-    ln[zero] = 1.0
-    np.divide(v, ln, out=v)
     if zero.any():
-        v[:, zero] = fallback5[0:3, zero]
+        ln[zero] = 1.0
+        np.divide(v, ln, out=dst)
+        dst[:, zero] = fallback5[0:3, zero]
+    else:
+        np.divide(v, ln, out=dst)
 
 
-def _lbs_accumulate(ws, table, idx, wgt, s, e, k):
-    rows = table.shape[0]
-    acc, gat = ws.acc[:rows], ws.gat[:rows]
-    np.take(table, idx[0, s:e], axis=1, out=acc, mode="clip")
+def _lbs_chunk(ws, table, idx, wgt, s, e, k, want_normals, dst, ndst):
+    """LBS of vertices s..e (inputs in ws.p5, ws.n5) into dst (3, n) and ndst (3, n)."""
+    acc, gat = ws.acc[:12], ws.gat[:12]
+    _gather(ws, table, idx[0, s:e], acc)
     np.multiply(acc, wgt[0, s:e], out=acc)
     for j in range(1, k):
-        np.take(table, idx[j, s:e], axis=1, out=gat, mode="clip")
+        _gather(ws, table, idx[j, s:e], gat)
         np.multiply(gat, wgt[j, s:e], out=gat)
         np.add(acc, gat, out=acc)
-    return acc
-
-
-def _lbs_chunk(ws, table, idx, wgt, s, e, k, want_normals, res, nrm):
-    """LBS of vertices s..e into res (3, n) and, if asked, nrm (3, n); p5/n5 hold the inputs."""
-    acc = _lbs_accumulate(ws, table, idx, wgt, s, e, k)
-    p5, t3 = ws.p5, ws.t3
+    p5, t3, res = ws.p5, ws.t3, ws.res
     # p' = A p: columns 0..2 times x, y, z plus column 3.
     np.multiply(acc[0:3], p5[0], out=res)
     for c in (1, 2):
         np.multiply(acc[3 * c : 3 * c + 3], p5[c], out=t3)
         np.add(res, t3, out=res)
-    np.add(res, acc[9:12], out=res)
+    np.add(res, acc[9:12], out=dst)
     if want_normals:
         # n' = cof(A) n = (a1 × a2) nx + (a2 × a0) ny + (a0 × a1) nz.
-        c5 = ws.c5
+        c5, n5, nrm, t3b = ws.c5, ws.n5, ws.nrm, ws.t3b
         for c in range(3):
             np.copyto(c5[c, 0:3], acc[3 * c : 3 * c + 3])
             np.copyto(c5[c, 3:5], c5[c, 0:2])
-        n5 = ws.n5
         _cross5(c5[1], c5[2], nrm, t3)
         np.multiply(nrm, n5[0], out=nrm)
-        e5 = ws.e5
         for a, b, comp in ((2, 0, 1), (0, 1, 2)):
-            _cross5(c5[a], c5[b], e5[0:3], t3)
-            np.multiply(e5[0:3], n5[comp], out=e5[0:3])
-            np.add(nrm, e5[0:3], out=nrm)
-        _unit(nrm, n5, ws)
+            _cross5(c5[a], c5[b], t3b, t3)
+            np.multiply(t3b, n5[comp], out=t3b)
+            np.add(nrm, t3b, out=nrm)
+        _unit(nrm, n5, ws, ndst)
 
 
-def _dqs_chunk(ws, table, scaled, idx, wgt, s, e, k, want_normals, res, nrm):
-    """DQS of vertices s..e into res (3, n) and, if asked, nrm (3, n); p5/n5 hold the inputs."""
-    rows = 33 if scaled else 8
-    flipped = _FLIPPED_ROWS if scaled else 8
+def _dqs_chunk(ws, table, scaled, flip, idx, wgt, s, e, k, want_normals, dst, ndst):
+    """DQS of vertices s..e (inputs in ws.p5, ws.n5) into dst (3, n) and ndst (3, n).
+
+    ``flip``: do the hemisphere test (else every slot is known to enter positive).
+    """
+    rows = table.shape[1]
+    flipped = _FLIPPED_ROWS if scaled else rows
     acc, gat = ws.acc[:rows], ws.gat[:rows]
     dot, w, t4, t3 = ws.dot, ws.wgt, ws.t4, ws.t3
     # Slot 0 enters with its weight as is (the running sum is zero).
-    np.take(table[:rows], idx[0, s:e], axis=1, out=acc, mode="clip")
+    _gather(ws, table, idx[0, s:e], acc)
     np.multiply(acc, wgt[0, s:e], out=acc)
     for j in range(1, k):
-        np.take(table[:rows], idx[j, s:e], axis=1, out=gat, mode="clip")
-        # Flip the weight where dot(q_bone, q_sum) < 0 (−0.0 counts as 0: Blender does not flip).
-        np.multiply(gat[_Q], acc[_Q], out=t4)
-        np.sum(t4, axis=0, out=dot)
-        np.add(dot, 0.0, out=dot)
-        np.copysign(wgt[j, s:e], dot, out=w)
-        np.multiply(gat[:flipped], w, out=gat[:flipped])
-        if scaled:
-            np.multiply(gat[flipped:], wgt[j, s:e], out=gat[flipped:])
+        _gather(ws, table, idx[j, s:e], gat)
+        if flip:
+            # Flip where dot(q_bone, q_sum) < 0 (−0.0 counts as 0: Blender does not flip).
+            np.multiply(gat[_Q], acc[_Q], out=t4)
+            np.sum(t4, axis=0, out=dot)
+            np.add(dot, 0.0, out=dot)
+            np.copysign(wgt[j, s:e], dot, out=w)
+            np.multiply(gat[:flipped], w, out=gat[:flipped])
+            if scaled:
+                np.multiply(gat[flipped:], wgt[j, s:e], out=gat[flipped:])
+        else:
+            np.multiply(gat, wgt[j, s:e], out=gat)
         np.add(acc, gat, out=acc)
 
-    p5, v5, e5 = ws.p5, ws.v5, ws.e5
+    p5, v5, e5, res = ws.p5, ws.v5, ws.e5, ws.res
     q, d0, dv = acc[_Q], acc[4], acc[5:8]
     if scaled:
         # Scale pivot at the vertex: dual += K (p, 1).
@@ -694,20 +764,19 @@ def _dqs_chunk(ws, table, scaled, idx, wgt, s, e, k, want_normals, res, nrm):
     np.sum(t4, axis=0, out=ln)
     np.divide(2.0, ln, out=dot)
     np.multiply(res, dot, out=res)
-    np.add(res, p5[0:3], out=res)
+    np.add(res, p5[0:3], out=dst)
 
     if want_normals:
-        n5 = ws.n5
+        n5, nrm = ws.n5, ws.nrm
         src5 = n5
         if scaled:
             # cof(S) n with S the unflipped blend of the scale matrices, columns in rows 24..32.
-            c5 = ws.c5
+            c5, t3c = ws.c5, ws.t3c
             for c in range(3):
                 np.copyto(c5[c, 0:3], acc[24 + 3 * c : 27 + 3 * c])
                 np.copyto(c5[c, 3:5], c5[c, 0:2])
             _cross5(c5[1], c5[2], e5[0:3], t3)
             np.multiply(e5[0:3], n5[0], out=e5[0:3])
-            t3c = ws.t3c
             for a, b, comp in ((2, 0, 1), (0, 1, 2)):
                 _cross5(c5[a], c5[b], t3c, t3)
                 np.multiply(t3c, n5[comp], out=t3c)
@@ -724,13 +793,7 @@ def _dqs_chunk(ws, table, scaled, idx, wgt, s, e, k, want_normals, res, nrm):
         np.multiply(nrm, 2.0, out=nrm)
         np.multiply(src5[0:3], ln, out=t3)
         np.add(nrm, t3, out=nrm)
-        _unit(nrm, n5, ws)
-
-
-def _store(ws, res, nrm, s, e, out, normals_out, normals):
-    np.copyto(out[s:e].T, res)
-    if normals_out is not None:
-        np.copyto(normals_out[s:e].T, nrm)
+        _unit(nrm, n5, ws, ndst)
 
 
 def _restore_rest(layout, points, normals, out, normals_out):
@@ -754,6 +817,11 @@ def _prepare(layout, points, normals, out, normals_out):
     else:
         normals_out = None
     return points, normals, out, normals_out
+
+
+def _targets(out, normals_out, s, e):
+    """Transposed (3, n) views of the output rows s..e: the last operation writes there."""
+    return out[s:e].T, (normals_out[s:e].T if normals_out is not None else None)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -790,12 +858,12 @@ def lbs(layout, points, deform, normals=None, *, out=None, normals_out=None):
     want = normals is not None
     idx, wgt = layout._slot_indices, layout._slot_weights
 
-    def kernel(ws, s, e, k):
-        _load(ws, points, ws.p5, s, e)
+    def kernel(ws, c, s, e, k):
+        _load(points, ws.p5, s, e)
         if want:
-            _load(ws, normals, ws.n5, s, e)
-        _lbs_chunk(ws, table, idx, wgt, s, e, k, want, ws.res, ws.nrm)
-        _store(ws, ws.res, ws.nrm, s, e, out, normals_out, normals)
+            _load(normals, ws.n5, s, e)
+        dst, ndst = _targets(out, normals_out, s, e)
+        _lbs_chunk(ws, table, idx, wgt, s, e, k, want, dst, ndst)
 
     layout._run(kernel)
     _restore_rest(layout, points, normals, out, normals_out)
@@ -832,15 +900,16 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     deform = _matrices(deform, "deform", layout.bone_count)
     bones = bone_motors(deform, rest)
     table, scaled = _dqs_table(bones)
+    flips = layout._flip_chunks(bones.quat)
     want = normals is not None
     idx, wgt = layout._slot_indices, layout._slot_weights
 
-    def kernel(ws, s, e, k):
-        _load(ws, points, ws.p5, s, e)
+    def kernel(ws, c, s, e, k):
+        _load(points, ws.p5, s, e)
         if want:
-            _load(ws, normals, ws.n5, s, e)
-        _dqs_chunk(ws, table, scaled, idx, wgt, s, e, k, want, ws.res, ws.nrm)
-        _store(ws, ws.res, ws.nrm, s, e, out, normals_out, normals)
+            _load(normals, ws.n5, s, e)
+        dst, ndst = _targets(out, normals_out, s, e)
+        _dqs_chunk(ws, table, scaled, flips[c], idx, wgt, s, e, k, want, dst, ndst)
 
     layout._run(kernel)
     _restore_rest(layout, points, normals, out, normals_out)
@@ -874,34 +943,33 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
     deform = _matrices(deform, "deform", layout.bone_count)
     bones = bone_motors(deform, rest)
     dtable, scaled = _dqs_table(bones)
+    flips = layout._flip_chunks(bones.quat)
     ltable = _lbs_table(deform)
     want = normals is not None
     idx, wgt = layout._slot_indices, layout._slot_weights
 
-    def kernel(ws, s, e, k):
-        _load(ws, points, ws.p5, s, e)
+    def kernel(ws, c, s, e, k):
+        _load(points, ws.p5, s, e)
         if want:
-            _load(ws, normals, ws.n5, s, e)
+            _load(normals, ws.n5, s, e)
+        dst, ndst = _targets(out, normals_out, s, e)
         f = factor[s:e]
-        lo, hi = f.min(), f.max()
-        if hi == 0.0:
-            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, ws.res, ws.nrm)
-        elif lo == 1.0:
-            _dqs_chunk(ws, dtable, scaled, idx, wgt, s, e, k, want, ws.res, ws.nrm)
+        if f.max() == 0.0:
+            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, dst, ndst)
+        elif f.min() == 1.0:
+            _dqs_chunk(ws, dtable, scaled, flips[c], idx, wgt, s, e, k, want, dst, ndst)
         else:
-            _dqs_chunk(ws, dtable, scaled, idx, wgt, s, e, k, want, ws.res2, ws.nrm2)
-            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, ws.res, ws.nrm)
-            # res = lbs + f (dqs − lbs)
-            d = ws.res2
-            np.subtract(d, ws.res, out=d)
-            np.multiply(d, f, out=d)
-            np.add(ws.res, d, out=ws.res)
+            _dqs_chunk(ws, dtable, scaled, flips[c], idx, wgt, s, e, k, want, ws.dqs, ws.dqs_n)
+            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, ws.lbs, ws.lbs_n)
+            # lbs + f (dqs − lbs)
+            np.subtract(ws.dqs, ws.lbs, out=ws.dqs)
+            np.multiply(ws.dqs, f, out=ws.dqs)
+            np.add(ws.lbs, ws.dqs, out=dst)
             if want:
-                np.subtract(ws.nrm2, ws.nrm, out=ws.nrm2)
-                np.multiply(ws.nrm2, f, out=ws.nrm2)
-                np.add(ws.nrm, ws.nrm2, out=ws.nrm)
-                _unit(ws.nrm, ws.n5, ws)
-        _store(ws, ws.res, ws.nrm, s, e, out, normals_out, normals)
+                np.subtract(ws.dqs_n, ws.lbs_n, out=ws.dqs_n)
+                np.multiply(ws.dqs_n, f, out=ws.dqs_n)
+                np.add(ws.lbs_n, ws.dqs_n, out=ws.nrm)
+                _unit(ws.nrm, ws.n5, ws, ndst)
 
     layout._run(kernel)
     _restore_rest(layout, points, normals, out, normals_out)

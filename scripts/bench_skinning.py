@@ -1,0 +1,234 @@
+"""Per-frame cost of dqskin's skinning against Blender's own Armature modifier, in one process.
+
+For tubes of 10k, 100k and 1M vertices, 4 influences each, on a 16-bone chain:
+
+- ours, kernel:      ``dqskin.core.skinning`` alone (pose already read, result in numpy);
+- ours, end to end:  from reading the pose to the positions written into Blender: a
+                     ``dqskin.blender.skinning.Skinner`` reads the pose and runs the kernel,
+                     ``write_positions`` writes the preview mesh, ``depsgraph.update()`` makes
+                     Blender take it (what a live preview costs per frame);
+- Blender:           the mesh's Armature modifier (Preserve Volume off for LBS, on for DQS
+                     and for our blend) evaluated through the depsgraph after the same pose
+                     change (``depsgraph.update()`` then ``obj.evaluated_get(depsgraph)``).
+
+Each frame alternates between two poses so that every timed frame really re-evaluates. The
+pose change and the armature's own evaluation are in both columns. Times are medians in ms;
+ratio = ours end to end / Blender. The machine's cores may be shared, so compare ratios from
+one run, not numbers across runs.
+
+    .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--repeat N]
+"""
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+BONES = 16
+INFLUENCES = 4
+SEGMENTS = 100  # vertices around the tube
+LENGTH = 8.0
+
+
+def build_scene(bpy, n_vertices):
+    """A tube of about ``n_vertices`` vertices skinned to a 16-bone chain (4 weights each)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    rings = max(2, n_vertices // SEGMENTS)
+    n = rings * SEGMENTS
+
+    # Armature: a chain along +Y.
+    arm_data = bpy.data.armatures.new("BenchRig")
+    arm = bpy.data.objects.new("BenchRig", arm_data)
+    scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    step = LENGTH / BONES
+    parent = None
+    for b in range(BONES):
+        bone = arm_data.edit_bones.new(f"B{b:02d}")
+        bone.head = (0.0, b * step, 0.0)
+        bone.tail = (0.0, (b + 1) * step, 0.0)
+        if parent is not None:
+            bone.parent = parent
+            bone.use_connect = True
+        parent = bone
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+    # Mesh: rings of SEGMENTS vertices, quads between rings.
+    angles = np.linspace(0.0, 2.0 * np.pi, SEGMENTS, endpoint=False)
+    ys = np.linspace(0.0, LENGTH, rings)
+    co = np.empty((rings, SEGMENTS, 3), np.float32)
+    co[:, :, 0] = 0.3 * np.cos(angles)[None, :]
+    co[:, :, 1] = ys[:, None]
+    co[:, :, 2] = 0.3 * np.sin(angles)[None, :]
+    r, s = np.meshgrid(np.arange(rings - 1), np.arange(SEGMENTS), indexing="ij")
+    a = (r * SEGMENTS + s).ravel()
+    b_ = (r * SEGMENTS + (s + 1) % SEGMENTS).ravel()
+    quads = np.stack([a, b_, b_ + SEGMENTS, a + SEGMENTS], axis=1).astype(np.int32)
+    mesh = bpy.data.meshes.new("BenchTube")
+    mesh.vertices.add(n)
+    mesh.vertices.foreach_set("co", co.ravel())
+    mesh.loops.add(quads.size)
+    mesh.loops.foreach_set("vertex_index", quads.ravel())
+    mesh.polygons.add(len(quads))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, quads.size, 4, dtype=np.int32))
+    mesh.update()
+    obj = bpy.data.objects.new("BenchTube", mesh)
+    scene.collection.objects.link(obj)
+
+    # Weights: 4 consecutive bones around each ring, smooth falloff, not summing to 1.
+    y = co[:, 0, 1]
+    centre = y / step - 0.5
+    first = np.clip(np.floor(centre).astype(int) - 1, 0, BONES - INFLUENCES)
+    ring_bones = first[:, None] + np.arange(INFLUENCES)[None, :]
+    ring_weights = np.exp(-((ring_bones - centre[:, None]) ** 2) / 0.8)
+    levels = 256  # vertex_groups.add takes one weight per call: quantise
+    q = np.clip(np.round(ring_weights * (levels - 1)), 1, levels - 1).astype(int)
+    vertex_ids = np.arange(n).reshape(rings, SEGMENTS)
+    groups = [obj.vertex_groups.new(name=f"B{b:02d}") for b in range(BONES)]
+    for slot in range(INFLUENCES):
+        for b in range(BONES):
+            ring_mask = ring_bones[:, slot] == b
+            if not ring_mask.any():
+                continue
+            for level in np.unique(q[ring_mask, slot]):
+                rows = np.flatnonzero(ring_mask & (q[:, slot] == level))
+                groups[b].add(vertex_ids[rows].ravel().tolist(), float(level) / (levels - 1), "REPLACE")
+    blend_group = obj.vertex_groups.new(name="blend_factor")  # names no bone: ignored by the bind
+    for level in range(11):
+        rows = np.flatnonzero(np.round(10 * y / LENGTH) == level)
+        if len(rows):
+            blend_group.add(vertex_ids[rows].ravel().tolist(), level / 10.0, "REPLACE")
+
+    mod = obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    for pb in arm.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+    return scene, arm, obj, mod
+
+
+def set_pose(arm, phase):
+    """A calm pose (bend and twist per bone), slightly different for phase 0 and 1."""
+    for i, pb in enumerate(arm.pose.bones):
+        bend = math.radians(12.0 + 3.0 * phase) * math.sin(0.7 * i + 0.3)
+        twist = math.radians(20.0 + 5.0 * phase)
+        # q = bend about X, then twist about the bone's Y axis.
+        qb = (math.cos(bend / 2), math.sin(bend / 2), 0.0, 0.0)
+        qt = (math.cos(twist / 2), 0.0, math.sin(twist / 2), 0.0)
+        w1, x1, y1, z1 = qb
+        w2, x2, y2, z2 = qt
+        pb.rotation_quaternion = (
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        )
+
+
+def median_ms(samples):
+    return 1e3 * statistics.median(samples)
+
+
+def time_frames(arm, depsgraph, frame, repeat):
+    """Median seconds of ``frame()`` after a pose change and depsgraph update, ``repeat`` times."""
+    samples = []
+    for i in range(repeat + 2):
+        set_pose(arm, i % 2)
+        t0 = time.perf_counter()
+        depsgraph.update()
+        frame()
+        t1 = time.perf_counter()
+        if i >= 2:  # warm-up frames (first bind, first evaluation) are not counted
+            samples.append(t1 - t0)
+    return samples
+
+
+def bench_size(bpy, n_vertices, repeat):
+    from dqskin.blender import armature as bridge_armature
+    from dqskin.blender import skinning as bridge
+    from dqskin.core import skinning as core
+
+    scene, arm, obj, mod = build_scene(bpy, n_vertices)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    n = len(obj.data.vertices)
+    rows = []
+
+    # Blender's modifier.
+    blender_ms = {}
+    for preserve in (False, True):
+        mod.show_viewport = True
+        mod.use_deform_preserve_volume = preserve
+
+        def blender_frame():
+            obj.evaluated_get(depsgraph)
+
+        blender_ms[preserve] = median_ms(time_frames(arm, depsgraph, blender_frame, repeat))
+    mod.show_viewport = False  # from here Blender no longer deforms the source mesh
+
+    # Ours: a preview mesh (no modifiers) written each frame.
+    preview = bpy.data.objects.new("BenchPreview", obj.data.copy())
+    scene.collection.objects.link(preview)
+    for method in ("lbs", "dqs", "blend"):
+        skinner = bridge.Skinner(obj, method, blend_group="blend_factor" if method == "blend" else None)
+        skinner.evaluate(depsgraph)  # bind (not timed: once per mesh)
+
+        def ours_frame():
+            positions = skinner.evaluate(depsgraph)
+            bridge.write_positions(preview.data, positions)
+            depsgraph.update()  # Blender takes the written positions
+            preview.evaluated_get(depsgraph)
+
+        end_to_end = median_ms(time_frames(arm, depsgraph, ours_frame, repeat))
+
+        # Kernel alone, same pose, same layout.
+        layout = skinner.layout
+        points = bridge.rest_positions(obj, skinner.bind)
+        deform, rest = bridge_armature.deform_matrices(arm, obj, skinner.bind.bone_names, depsgraph)
+        factor = skinner.bind.group_weight("blend_factor") if method == "blend" else None
+        out = np.empty((n, 3), np.float32)
+        kernel = {
+            "lbs": lambda: core.lbs(layout, points, deform, out=out),
+            "dqs": lambda: core.dqs(layout, points, deform, rest, out=out),
+            "blend": lambda: core.blend(layout, points, deform, rest, factor, out=out),
+        }[method]
+        kernel()
+        samples = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            kernel()
+            samples.append(time.perf_counter() - t0)
+        kernel_ms = median_ms(samples)
+        reference = blender_ms[method != "lbs"]
+        rows.append((n, method, kernel_ms, end_to_end, reference, end_to_end / reference))
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--repeat", type=int, default=0, help="timed frames per case (default: by size)")
+    args = parser.parse_args(argv)
+
+    import bpy
+
+    print(f"dqskin skinning benchmark: {INFLUENCES} influences, {BONES} bones, bpy {bpy.app.version_string}, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    header = f"{'vertices':>9} {'method':>6} {'kernel ms':>10} {'ours ms':>9} {'Blender ms':>11} {'ours/Blender':>13}"
+    print(header)
+    print("-" * len(header))
+    for size in args.sizes:
+        repeat = args.repeat or (30 if size <= 20_000 else 15 if size <= 200_000 else 7)
+        for n, method, kernel_ms, ours, blender, ratio in bench_size(bpy, size, repeat):
+            label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
+            print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f}")
+            sys.stdout.flush()
+    print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
+          "ours = pose read + kernel + write + depsgraph update.")
+
+
+if __name__ == "__main__":
+    main()
