@@ -262,3 +262,15 @@ def test_enabling_the_addon_reattaches_a_running_preview(addon, rig):
     assert live.is_active(mesh)
     bpy.context.scene.frame_set(37)
     np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)
+
+
+def test_a_duplicate_of_a_previewed_mesh_does_not_take_its_preview(addon, rig):
+    bpy = addon
+    mesh = rig["mesh"]
+    mesh.dqskin.preview = True
+    twin = mesh.copy()  # what Shift+D / the outliner's duplicate copies: the settings too
+    bpy.context.scene.collection.objects.link(twin)
+    twin.dqskin.preview = False
+    assert mesh.dqskin.preview_object is not None and mesh.dqskin.preview_object.name in bpy.data.objects
+    mesh.dqskin.preview = False
+    assert not any(o.name.endswith("(live preview)") for o in bpy.data.objects)

@@ -212,7 +212,8 @@ def _stop(mesh_object):
         from . import preview as bridge_preview
 
         settings.preview_object = None
-        if bridge_preview.is_preview(preview_object):
+        # Only this mesh's own preview: a duplicate of the mesh shares the pointer, not the preview.
+        if bridge_preview.is_preview(preview_object) and preview_object[bridge_preview.SOURCE] == mesh_object:
             bridge_preview.remove_preview(preview_object)
     _restore_state(mesh_object)
 
