@@ -358,6 +358,21 @@ def probe(mode, zip_path, workdir):
         if not {'REGISTER', 'UNDO'} <= set(getattr(cls, "bl_options", set())):
             problems.append("{}: bl_options lacks REGISTER and UNDO".format(cls.bl_idname))
 
+    # The preferences reach the operators under this module name: a new sample rig takes
+    # the preferred method (a hard-coded "dqskin" would miss them as an extension).
+    if addon.preferences is not None and hasattr(bpy.ops.dqskin, "add_sample_rig"):
+        addon.preferences.method = 'LBS'
+        before = set(bpy.data.objects)
+        bpy.ops.dqskin.add_sample_rig()
+        methods = sorted({obj.dqskin.method for obj in set(bpy.data.objects) - before
+                          if obj.type == 'MESH' and obj.modifiers})
+        report["sample_rig_method_with_lbs_preference"] = methods
+        if methods != ['LBS']:
+            problems.append("preference method LBS not used by add_sample_rig: {}".format(methods))
+        addon.preferences.method = 'DQS'
+        for obj in set(bpy.data.objects) - before:
+            bpy.data.objects.remove(obj)
+
     enabled_snapshot = snapshot(bpy)
     report["runs"] += run_operators(bpy, ui_module, "first enable", report["notes"], workdir)
 
@@ -417,6 +432,8 @@ def probe(mode, zip_path, workdir):
 # --------------------------------------------------------------------------------------
 
 if __name__ != "__main__":
+    import shutil
+
     import pytest
 
     sys.path.insert(0, str(REPO / "scripts"))
@@ -469,6 +486,30 @@ if __name__ != "__main__":
         report, proc = run_probe("legacy", legacy_zip, tmp_path)
         assert report["install"] == ["FINISHED"] and report["enable"] == ["FINISHED"]
         assert report["bl_info_version"] == [0, 1, 0]
+        check_probe(report, proc, "dqskin")
+
+    SYSTEM_BLENDER = shutil.which("blender")
+
+    @pytest.mark.skipif(not SYSTEM_BLENDER, reason="needs a Blender executable on PATH, such as "
+                        "Debian's 3.4 (apt-get install -y blender python3-numpy)")
+    def test_install_as_legacy_addon_in_system_blender(built, tmp_path):
+        """The same probe in the system Blender (Debian: 3.4), the oldest the add-on supports."""
+        _, legacy_zip, _ = built
+        user_dir = tmp_path / "blender_user"
+        user_dir.mkdir()
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+        env["BLENDER_USER_RESOURCES"] = str(user_dir)
+        proc = subprocess.run(
+            [SYSTEM_BLENDER, "-b", "--python", __file__, "--",
+             "--probe", "legacy", str(legacy_zip), str(tmp_path)],
+            env=env, capture_output=True, text=True, timeout=PROBE_TIMEOUT, cwd=str(tmp_path))
+        lines = [line for line in proc.stdout.splitlines() if line.startswith(PROBE_MARKER)]
+        assert lines, "probe failed (exit {}):\nstdout:\n{}\nstderr:\n{}".format(
+            proc.returncode, proc.stdout[-4000:], proc.stderr[-4000:])
+        report = json.loads(lines[-1][len(PROBE_MARKER):])
+        version = next((line for line in proc.stdout.splitlines() if line.startswith("Blender ")), "?")
+        print("system Blender: {}".format(version))
+        assert report["install"] == ["FINISHED"] and report["enable"] == ["FINISHED"]
         check_probe(report, proc, "dqskin")
 
     def test_extension_zip_passes_blender_validator(built):
@@ -641,7 +682,10 @@ if __name__ != "__main__":
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 5 and sys.argv[1] == "--probe":
-        probe(sys.argv[2], sys.argv[3], sys.argv[4])
+    # Run by Python (``test_addon_install.py --probe ...``) or by Blender
+    # (``blender -b --python test_addon_install.py -- --probe ...``).
+    args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    if len(args) == 4 and args[0] == "--probe":
+        probe(args[1], args[2], args[3])
     else:
         sys.exit("usage: {} --probe extension|legacy ZIP WORKDIR".format(sys.argv[0]))
