@@ -371,7 +371,8 @@ def write_animation(out_dir, images, paths, fps, scratch, log=print):
         target = os.path.join(out_dir, "animation.gif")
         br.write_atomic(target, buffer.getvalue())
         return target
-    movie = br.encode_movie(paths, fps, scratch)
+    with _quiet(True):                                   # Blender's "Append frame" lines
+        movie = br.encode_movie(paths, fps, scratch)
     if movie is None:
         log("note: animation skipped: this Python has no PIL for a GIF and Blender has no "
             "FFMPEG output for an MP4; the frames and the contact sheet are written")

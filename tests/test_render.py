@@ -244,6 +244,13 @@ def test_help_works_under_a_blender_binary():
 
 
 @needs_binary
+def test_errors_exit_non_zero_under_a_blender_binary(tmp_path):
+    result = _blender("--python", RENDER, "--", tmp_path / "nope.blend")
+    _assert_clean_error(result, "no such file")
+    assert result.returncode == 2
+
+
+@needs_binary
 def test_tiny_render_under_a_blender_binary(blends, tmp_path):
     # The .blend is saved by Blender 5.0; an older binary reads its own test file instead.
     made = tmp_path / "tiny34.blend"
@@ -254,6 +261,20 @@ def test_tiny_render_under_a_blender_binary(blends, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     assert (tmp_path / "out" / "frame_0012.png").is_file()
     assert (tmp_path / "out" / "contact_sheet.png").is_file()
+
+
+@needs_binary
+def test_sample_rig_with_dqskin_engine_under_a_blender_binary(tmp_path):
+    # The binary runs the system Python (3.11, numpy 1.24), usually without PIL: then the
+    # animation is an MP4 made by Blender's FFMPEG output instead of a GIF.
+    result = _blender("--python", RENDER, "--", "candy_wrapper", "--method", "compare",
+                      "--frames", "1,37", "-o", tmp_path, "--resolution", "64x48")
+    assert result.returncode == 0, result.stdout + result.stderr
+    volumes = re.findall(r"lbs vol ([\d.]+)\s+dqs vol ([\d.]+)", result.stdout)
+    lbs, dqs = map(float, volumes[-1])
+    assert lbs < 0.8 < dqs
+    assert (tmp_path / "frame_0037.png").is_file() and (tmp_path / "contact_sheet.png").is_file()
+    assert (tmp_path / "animation.mp4").is_file() or (tmp_path / "animation.gif").is_file()
 
 
 def _build_expr(path):
