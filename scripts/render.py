@@ -120,7 +120,8 @@ def build_parser():
                         help="image size in pixels (default 320x240)")
     parser.add_argument("--camera", choices=("auto", "scene"),
                         help="auto: an orthographic camera framing the rig over the whole range; "
-                             "scene: the scene's camera (default: scene if the file has one)")
+                             "scene: the scene's camera (default: scene if the file has one, "
+                             "auto for compare)")
     parser.add_argument("--output", "-o", metavar="DIR",
                         help="output folder (default out/render/<source>_<method>)")
     parser.add_argument("--fps", type=float, default=12.0, help="animation frame rate (default 12)")
@@ -408,7 +409,9 @@ def run(args, log=print):
     if not meshes:
         raise UsageError(f"{label}: no mesh with an Armature modifier in scene '{scene.name}'; "
                          f"nothing to skin")
-    keep_camera = args.camera == "scene" or (args.camera is None and scene.camera is not None)
+    # The file's own camera by default, except for compare: its DQS copy stands beside the mesh.
+    keep_camera = args.camera == "scene" or (args.camera is None and scene.camera is not None
+                                             and args.method != "compare")
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
     br.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)

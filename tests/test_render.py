@@ -224,6 +224,17 @@ def test_sample_rig_with_dqskin_engine(tmp_path, method):
     assert (tmp_path / "frame_0037.png").is_file() and (tmp_path / "animation.gif").is_file()
 
 
+@pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
+def test_blend_method_needs_and_uses_a_blend_group(blends, tmp_path):
+    result = run_script(RENDER, blends["tiny"], "--method", "blend", "--frames", "12", "-o", tmp_path,
+                        *TINY)
+    _assert_clean_error(result, "TinyMesh", "vertex group")
+    result = run_script(RENDER, blends["tiny"], "--method", "blend", "--blend-group", "b2",
+                        "--frames", "12", "-o", tmp_path, *TINY)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "frame_0012.png").is_file()
+
+
 # --- Debian's Blender 3.4 binary ------------------------------------------------------------
 
 _BLENDER = shutil.which("blender")
