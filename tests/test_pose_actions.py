@@ -228,7 +228,8 @@ def test_350_degree_euler_turn_in_10_degree_steps_follows_the_steps(bpy):
         pb.rotation_euler = (0.0, 0.0, math.radians(10.0 * k))
         pb.keyframe_insert("rotation_euler", frame=1 + k)
     frames = np.arange(1.0, 36.01, 0.5)
-    baked = dqskin.pose.sclerp_action(rig, None, frames, assign=True)
+    original = rig.animation_data.action
+    baked = dqskin.pose.sclerp_action(rig, original, frames, assign=True)
     mats = pose_matrices(bpy, rig, frames, "matrix_basis")["Bone"]
     angle = np.degrees(np.unwrap(np.arctan2(mats[:, 1, 0], mats[:, 0, 0])))
     np.testing.assert_allclose(angle, 10.0 * (frames - 1.0), atol=1e-3)
@@ -236,6 +237,11 @@ def test_350_degree_euler_turn_in_10_degree_steps_follows_the_steps(bpy):
     channel = actions.bone_channels(actions.action_fcurves(baked, actions.action_slot(rig, baked)))["Bone"]
     z = np.degrees([channel["rotation_euler"][2].evaluate(f) for f in frames])
     np.testing.assert_allclose(z, 10.0 * (frames - 1.0), atol=1e-3)
+    # a bake of the last frames only still continues the user's range: 290° .. 350°, not -70° .. -10°
+    tail = dqskin.pose.sclerp_action(rig, original, np.arange(30.0, 36.01))
+    channel = actions.bone_channels(actions.action_fcurves(tail, actions.action_slot(rig, tail)))["Bone"]
+    z = np.degrees([channel["rotation_euler"][2].evaluate(f) for f in np.arange(30.0, 36.01)])
+    np.testing.assert_allclose(z, 10.0 * (np.arange(30.0, 36.01) - 1.0), atol=1e-3)
 
 
 # --------------------------------------------------------------------------------------------

@@ -343,12 +343,25 @@ def rotation_channels(rotation_mode, quats, seed):
     return out
 
 
-def _channels_from_motors(keys, motors, scales):
-    """``{property: (F, n) values}`` for one bone in its rotation mode."""
+def _raw_rotation_at(keys, frame):
+    """The raw rotation channels at ``frame``, linear between the keys (the user's value range).
+
+    Used as the Euler ``compat`` seed and the quaternion sign reference of the first baked
+    frame, so that a bake that starts in the middle of the keys continues the user's angles.
+    """
+    values = np.array([np.interp(frame, keys.frames, keys.rotations[:, i]) for i in range(keys.rotations.shape[1])])
+    if keys.rotation_mode == "QUATERNION" and np.linalg.norm(values) < 0.5:
+        # between keys q and (nearly) −q the straight line passes the origin: take the nearer key
+        values = keys.rotations[int(np.argmin(np.abs(keys.frames - frame)))]
+    return values
+
+
+def _channels_from_motors(keys, frames, motors, scales):
+    """``{property: (F, n) values}`` for one bone in its rotation mode, at ``frames`` (F,)."""
     quats, location = motor.to_quat_translation(motors)
-    first_key = np.array(tuple(_quaternion(keys.rotation_mode, keys.rotations[0])))
-    quats = _continuous_quaternions(quats, first_key)
-    rotation = rotation_channels(keys.rotation_mode, quats, keys.rotations[0])
+    seed = _raw_rotation_at(keys, frames[0])
+    quats = _continuous_quaternions(quats, np.array(tuple(_quaternion(keys.rotation_mode, seed))))
+    rotation = rotation_channels(keys.rotation_mode, quats, seed)
     return {"location": location, rotation_property(keys.rotation_mode): rotation, "scale": scales}
 
 
@@ -458,7 +471,7 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
     fcurves = container.fcurves
     for n, (bone_name, (motors, scales)) in enumerate(baked.items()):
         keys = bone_keys[bone_name]
-        channels = _channels_from_motors(keys, motors, scales)
+        channels = _channels_from_motors(keys, frames, motors, scales)
         props = set(channels)
         old = [fc for fc in fcurves if fc.data_path in {_bone_path(bone_name, p) for p in props}]
         group = None
