@@ -52,13 +52,13 @@ class VIEW3D_PT_dqskin(_DQSkinPanel, Panel):
         mesh_object = properties.skinned_mesh(context)
         if mesh_object is None:
             col = layout.column(align=True)
-            col.label(text="Select a mesh deformed by an armature", icon='INFO')
+            col.label(text="Select a skinned mesh", icon='INFO')
             col.separator()
             col.operator("dqskin.add_sample_rig", text="Add Sample Rig", icon='OUTLINER_OB_ARMATURE')
             return
         row = layout.row()
         row.label(text=mesh_object.name, icon='OUTLINER_OB_MESH')
-        if context.object is not mesh_object:
+        if context.object != mesh_object:
             row.label(text=f"via {context.object.name}", icon='LINKED')
 
 
