@@ -10,6 +10,10 @@ head passes through the pivot (0, 0, 0) halfway. Screw-linear interpolation (scl
     rig = dqskin.pose.build_seed_rig()
     baked = dqskin.pose.sclerp_action(rig, rig.animation_data.action, range(1, 12), assign=True)
 
+Each pair of neighbouring keys is joined by the shorter screw: keys more than 180° apart turn
+the short way (key a long turn in steps; a 350° turn keyed every 10° follows the steps), and a
+key q followed by −q does not spin. Keys exactly a half turn apart turn the way they are keyed.
+
 This module imports bpy only inside its functions, so ``import dqskin.pose`` works without
 Blender. The math is :mod:`dqskin.core.interpolation`; the Blender side is
 :mod:`dqskin.blender.actions`. Constraints are not baked (the result holds the interpolated
