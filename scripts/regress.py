@@ -22,6 +22,10 @@ The report (``<output>/report.html``, default ``out/regress/``) shows per check 
 the reference and their difference amplified 16 times, failures first. ``--update`` rewrites
 only the parts that fail or have no reference; passing references are left untouched.
 
+Image references depend on the Blender version that drew them (the committed ones: Blender 5.0,
+the venv's bpy); geometry does not (Debian's Blender 3.4 matches it to 2e-7). With another
+Blender, run ``blender -b --python scripts/regress.py -- --geometry-only``.
+
 The default references of the sample rigs live in ``tests/references/<rig>/<method>_<frame>.png``
 and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
 1 when one fails, 2 for bad arguments or configuration. The last line reads "N passed, M failed".
@@ -303,7 +307,9 @@ def judge(check, frame, png, positions, options, scratch):
     result.new_png = out_base + ".new.png"
     shutil.copyfile(png, result.new_png)
 
-    if os.path.isfile(ref_png):
+    if options.geometry_only:
+        result.image_ok, result.image_note = True, "not compared (--geometry-only)"
+    elif os.path.isfile(ref_png):
         ref = br.read_rgb(ref_png)
         result.ref_png = out_base + ".ref.png"
         shutil.copyfile(ref_png, result.ref_png)
@@ -378,6 +384,12 @@ img { width: 320px; image-rendering: pixelated; background: #000; }
 """
 
 
+def _blender_version():
+    import bpy
+
+    return bpy.app.version_string
+
+
 def write_report(results, options, elapsed):
     """``<output>/report.html``: per check new / reference / amplified diff, failures first."""
     path = os.path.join(options.output, "report.html")
@@ -409,7 +421,8 @@ def write_report(results, options, elapsed):
             f"</title><style>{_CSS}</style></head><body><h1>dqskin regression report</h1>{banner}"
             f"<p class='note'>pixel fails above {options.fail_threshold:g} per channel; image fails "
             f"above {options.fail_percent:g}% failed pixels; geometry tolerance "
-            f"{options.geometry_tolerance:g}; diff amplified 16x; {elapsed:.1f} s</p>"
+            f"{options.geometry_tolerance:g}; diff amplified 16x; {elapsed:.1f} s; "
+            f"Blender {html.escape(_blender_version())}</p>"
             f"<table><tr><th>Check</th><th>New</th><th>Reference</th><th>Diff</th></tr>"
             f"{''.join(rows)}</table></body></html>")
     with open(path, "w", encoding="utf-8") as stream:
@@ -444,6 +457,9 @@ def build_parser():
                         help="per cent of failed pixels above which an image fails (default 1)")
     parser.add_argument("--geometry-tolerance", type=float, default=None,
                         help="largest allowed vertex coordinate change (default 1e-4)")
+    parser.add_argument("--geometry-only", action="store_true",
+                        help="compare vertex positions only: for another Blender version, whose "
+                             "Workbench draws slightly different pixels (references: Blender 5.0)")
     parser.add_argument("--update", action="store_true",
                         help="write references for failing or new checks (also DQSKIN_TEST_UPDATE=1)")
     return parser
@@ -476,6 +492,7 @@ def options_from(args):
         fail_percent=_pick(args.fail_percent, settings, "fail_percent", 1.0),
         geometry_tolerance=_pick(args.geometry_tolerance, settings, "geometry_tolerance", 1e-4),
         update=args.update or os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0"),
+        geometry_only=args.geometry_only,
     )
     return checks, options
 

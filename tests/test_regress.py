@@ -8,6 +8,7 @@ import importlib.util
 import os
 import re
 import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -198,3 +199,14 @@ def test_example_config_parses():
     assert [c.name for c in config["checks"]] == ["hero/arm_dqs", "hero/arm_lbs_blender",
                                                   "rigs/elbow_compare"]
     assert config["settings"]["fail_threshold"] == 0.016
+
+
+@pytest.mark.skipif(shutil.which("blender") is None, reason="no 'blender' binary on PATH")
+def test_geometry_matches_the_references_under_a_blender_binary(tmp_path):
+    # Another Blender draws other pixels, but dqskin's engine must deform identically.
+    result = subprocess.run([shutil.which("blender"), "-b", "--factory-startup", "--python",
+                             str(REGRESS), "--", "--geometry-only", "--rigs", "candy_wrapper,elbow",
+                             "--output", str(tmp_path)], capture_output=True, text=True,
+                            timeout=300, cwd=REPO, env=dict(os.environ, **NO_UPDATE))
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    assert _summary(result.stdout) == (12, 0)
