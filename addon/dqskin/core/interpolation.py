@@ -46,7 +46,8 @@ Shortest path and the double cover
 ----------------------------------
 M and −M are the same rigid motion. Before interpolating, the keys of each bone are made
 sign-consistent along the chain (:func:`align_signs`): key k is negated when its rotation
-quaternion points away from the (already aligned) key k−1. Each segment then takes the shorter
+quaternion points away from the (already aligned) key k−1 (dot product below
+−HALF_TURN_TOLERANCE). Each segment then takes the shorter
 of the two screws between its keys, so keys q then −q give no spin, and a 350° turn keyed in
 steps of 10° follows the steps instead of turning back by 10°. The results are continuous in
 sign as well, so they can be written to quaternion F-curves directly.
