@@ -165,3 +165,13 @@ def test_pc2_round_trip_and_checks(tmp_path):
     (tmp_path / "c.pc2").write_bytes(b"POINTCACHE2\0" + b"\0" * 8)
     with pytest.raises(ValueError, match="too short"):
         pc2.read(tmp_path / "c.pc2")
+
+
+def test_bake_cache_takes_the_armature_modifier_place(addon, rig, tmp_path):
+    bpy = addon
+    mesh = rig["mesh"]
+    mesh.modifiers.new("Subdivision", 'SUBSURF')
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2, filepath=str(tmp_path / "s.pc2"))
+    copy = bpy.data.objects[f"{mesh.name} DQS cache"]
+    assert [m.type for m in copy.modifiers] == ['MESH_CACHE', 'SUBSURF']
+    assert [m.type for m in mesh.modifiers] == ['ARMATURE', 'SUBSURF']  # the original is untouched

@@ -212,6 +212,7 @@ class Baker:
             if self.add_copy:
                 self.copy, index = _copy_object(mesh_object, f"{self.method.upper()} cache")
                 modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
+                _move_modifier(self.copy, modifier, index)  # before it has a file to read
                 modifier.cache_format = 'PC2'
                 modifier.filepath = bpy.path.relpath(self.filepath) if bpy.data.filepath else self.filepath
                 modifier.frame_start = self.frame_start
@@ -222,7 +223,6 @@ class Baker:
                 modifier.interpolation = 'LINEAR'
                 modifier.forward_axis = 'POS_Y'
                 modifier.up_axis = 'POS_Z'
-                _move_modifier(self.copy, modifier, index)
         elif self.copy is not None:
             self.copy.data.shape_keys.use_relative = True
         copy, self.copy = self.copy, None

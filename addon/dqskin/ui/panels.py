@@ -82,6 +82,8 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
             _value_row(col, "Vertices", f"{settings.bind_vertex_count:,}")
             _value_row(col, "Bones", str(settings.bind_bone_count))
             _value_row(col, "Influences", f"up to {settings.bind_max_influences}")
+            if settings.bind_seconds > 0.0:
+                _value_row(col, "Read In", f"{settings.bind_seconds:.2f} s")
             layout.operator("dqskin.bind", text="Rebind", icon='FILE_REFRESH')
         else:
             layout.label(text="Weights not read yet", icon='INFO')
