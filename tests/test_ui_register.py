@@ -1,7 +1,7 @@
 """Registration of the ui: properties, operators, panels, menus, handlers come and go."""
 from test_ui_support import addon  # noqa: F401  (fixture)
 
-OPERATORS = ("bind", "preview_toggle", "add_sample_rig")
+OPERATORS = ("bind", "preview_toggle", "compare", "compare_clear", "bake", "add_sample_rig")
 PANELS = (
     "VIEW3D_PT_dqskin",
     "VIEW3D_PT_dqskin_bind",
