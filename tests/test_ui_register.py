@@ -22,6 +22,8 @@ def test_register_adds_settings_operators_and_panels(addon):
         op = getattr(bpy.ops.dqskin, name)
         rna = op.get_rna_type()
         assert rna.description, f"dqskin.{name} has no tooltip"
+        cls = getattr(bpy.types, op.idname())
+        assert {'REGISTER', 'UNDO'} <= set(cls.bl_options), f"dqskin.{name} is not undoable"
     for name in PANELS:
         panel = getattr(bpy.types, name)
         assert panel.bl_category == "DQ Skin"
