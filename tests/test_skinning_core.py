@@ -302,6 +302,45 @@ def test_many_chunks_and_threads_agree_with_one():
         np.testing.assert_allclose(n1, n2, atol=1e-6)
 
 
+def test_processing_order_and_shortcuts_do_not_change_results():
+    """Sorting by influence count, the relative weights and skipping the hemisphere test in
+    chunks that cannot flip are speed-ups only."""
+    rng = np.random.default_rng(15)
+    indices, weights, points, normals, deform, rest = random_rig(rng, n=700, k=7, scaled=(2,))
+    weights[10, 0] = 1e-9  # a first weight far below the others: divided by the total instead
+    weights[10, 1] = 0.8
+    base = sk.SkinLayout.from_weights(indices, weights, len(deform))
+    assert base._order is not None  # counts vary: sorted
+    plain = sk.SkinLayout(base.indices, base.weights, base.bone_count, chunk=128, sort=False)
+    sorted_ = sk.SkinLayout(base.indices, base.weights, base.bone_count, chunk=128, sort=True)
+    assert not all(plain._first_is_one)
+    factor = rng.uniform(size=len(points))
+    results = []
+    for layout in (plain, sorted_):
+        results.append(
+            sk.lbs(layout, points, deform, normals)
+            + sk.dqs(layout, points, deform, rest, normals)
+            + sk.blend(layout, points, deform, rest, factor, normals)
+        )
+    for a, b in zip(*results):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    _, ref_d, _, _ = ref_skin(indices, weights, points, deform, rest)
+    assert_close_positions(results[1][2], ref_d, points, "DQS sorted")
+
+    # A calm pose: no bone pair can flip, so the hemisphere test is skipped everywhere...
+    def small_turn():
+        q = np.r_[1.0, 0.2 * rng.normal(size=3)]
+        return rigid(rot_of_quat(q / np.linalg.norm(q)), rng.uniform(-0.2, 0.2, 3))
+
+    calm = np.stack([r @ small_turn() @ np.linalg.inv(r) for r in rest])
+    assert not plain._flip_chunks(sk.bone_motors(calm, rest).quat).any()
+    skipped, _ = sk.dqs(plain, points, calm, rest)
+    # ...and forcing it gives the same skin.
+    plain._flip_chunks = lambda quat: np.ones(len(plain._chunks), dtype=bool)
+    tested, _ = sk.dqs(plain, points, calm, rest)
+    np.testing.assert_allclose(skipped, tested, atol=1e-6)
+
+
 def test_motors_follow_the_motor_module_convention():
     rng = np.random.default_rng(11)
     _, _, points, _, deform, rest = random_rig(rng, bones=5, n=20, k=3, scaled=(2,))

@@ -192,6 +192,10 @@ class _Workspace:
         self.c5 = np.empty((3, 5, n), f)  # three matrix columns, each as x, y, z, x, y
         self.res = np.empty((3, n), f)  # result before its final operation
         self.nrm = np.empty((3, n), f)
+        self.points = np.empty((n, 3), f)  # sorted order: gathered input rows
+        self.store = np.empty((3, n), f)  # sorted order: results before their scatter
+        self.store_n = np.empty((3, n), f)
+        self.factor = np.empty(n, f)
         self.lbs = np.empty((3, n), f)  # blend: the two complete skins
         self.dqs = np.empty((3, n), f)
         self.lbs_n = np.empty((3, n), f)
@@ -219,7 +223,9 @@ class SkinLayout:
     the same time (each call itself runs on several threads).
     """
 
-    def __init__(self, indices, weights, bone_count, chunk=_CHUNK, threads=_THREADS):
+    def __init__(self, indices, weights, bone_count, chunk=_CHUNK, threads=_THREADS, sort=None):
+        # Use from_weights: this constructor trusts its (validated) input. ``sort`` forces
+        # (True) or forbids (False) processing vertices by influence count; None decides.
         self.indices = indices
         self.weights = weights
         self.bone_count = int(bone_count)
@@ -233,24 +239,41 @@ class SkinLayout:
         # weights, so this changes nothing), then store slot-major for contiguous gathers.
         nonzero = weights > 0
         order = np.argsort(~nonzero, axis=1, kind="stable")
-        idx = np.take_along_axis(indices, order, axis=1)
-        wgt = np.take_along_axis(weights, order, axis=1).astype(np.float64)
-        counts = nonzero.sum(axis=1)
         k = max(1, self.influence_count)
         slots_idx = np.zeros((k, n), dtype=np.intp)
-        slots_w = np.zeros((k, n), dtype=np.float32)
+        rel = np.zeros((k, n))
         if self.influence_count:
-            total = np.where(active, wgt.sum(axis=1), 1.0)
-            slots_idx[:] = np.where(nonzero[np.arange(n)[:, None], order], idx, 0).T
-            slots_w[:] = (wgt / total[:, None]).T
+            used = np.take_along_axis(nonzero, order, axis=1)
+            slots_idx[:] = np.where(used, np.take_along_axis(indices, order, axis=1), 0).T
+            rel[:] = np.take_along_axis(weights, order, axis=1).T
+        counts = nonzero.sum(axis=1)
+        # Relative weights, divided by the first one, so slot 0 needs no multiplication. Both
+        # kernels ignore a per-vertex scale of the weights (DQS divides by |q|², LBS divides
+        # by the total at the end, normals are unit). A first weight below 1e-6 of the total
+        # would give huge ratios: those vertices divide by their total instead.
+        total = rel.sum(axis=0)
+        by_first = (rel[0] > 0) & (rel[0] >= 1e-6 * total)
+        rel /= np.where(by_first, rel[0], np.where(total > 0, total, 1.0))
         # Unweighted vertices: one full-weight slot on bone 0 keeps the arithmetic finite; their
         # results are replaced by the rest values afterwards.
         slots_idx[:, ~active] = 0
-        slots_w[:, ~active] = 0.0
-        slots_w[0, ~active] = 1.0
+        rel[:, ~active] = 0.0
+        rel[0, ~active] = 1.0
         counts = np.where(active, counts, 1)
-        self._slot_indices = slots_idx
-        self._slot_weights = slots_w
+        inv_total = 1.0 / rel.sum(axis=0)
+
+        # Processing order: by decreasing influence count when counts vary enough, so that a
+        # chunk runs only the slots its vertices use.
+        kmax = int(counts.max()) if n else 1
+        if sort is None:
+            sort = n > 0 and counts.sum() < 0.8 * n * kmax
+        self._order = np.argsort(-counts, kind="stable") if sort else None
+        if self._order is not None:
+            slots_idx, rel = slots_idx[:, self._order], rel[:, self._order]
+            counts, inv_total = counts[self._order], inv_total[self._order]
+        self._slot_indices = np.ascontiguousarray(slots_idx)
+        self._slot_weights = np.ascontiguousarray(rel, dtype=np.float32)
+        self._inv_total = inv_total.astype(np.float32)
 
         self._chunk = int(chunk)
         starts = np.arange(0, n, self._chunk)
@@ -258,6 +281,8 @@ class SkinLayout:
             (int(s), int(min(s + self._chunk, n)), int(counts[s : s + self._chunk].max()))
             for s in starts
         ]
+        # Chunks whose slot-0 weights are all exactly 1 skip that multiplication.
+        self._first_is_one = [bool((self._slot_weights[0, s:e] == 1.0).all()) for s, e, _ in self._chunks]
         self._threads = max(1, int(threads))
         self._workspaces = {}
         self._lock = threading.Lock()
@@ -646,9 +671,13 @@ def _lbs_table(deform):
 # ------------------------------------------------------------------------------------------------
 
 
-def _load(src, dst5, s, e):
-    """Rows x, y, z, x, y of ``src[s:e]`` (AoS (n, 3)) into ``dst5`` (5, n)."""
-    np.copyto(dst5[0:3], src[s:e].T)
+def _load(ws, src, dst5, order, s, e):
+    """Rows x, y, z, x, y of the chunk's vertices of ``src`` (AoS (N, 3)) into ``dst5`` (5, n)."""
+    if order is None:
+        np.copyto(dst5[0:3], src[s:e].T)
+    else:
+        np.take(src, order[s:e], axis=0, out=ws.points, mode="clip")
+        np.copyto(dst5[0:3], ws.points.T)
     np.copyto(dst5[3:5], dst5[0:2])
 
 
@@ -681,11 +710,13 @@ def _unit(v, fallback5, ws, dst):
         np.divide(v, ln, out=dst)
 
 
-def _lbs_chunk(ws, table, idx, wgt, s, e, k, want_normals, dst, ndst):
-    """LBS of vertices s..e (inputs in ws.p5, ws.n5) into dst (3, n) and ndst (3, n)."""
+def _lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst):
+    """LBS of chunk c (vertices s..e, inputs in ws.p5, ws.n5) into dst and ndst (3, n)."""
+    idx, wgt = layout._slot_indices, layout._slot_weights
     acc, gat = ws.acc[:12], ws.gat[:12]
     _gather(ws, table, idx[0, s:e], acc)
-    np.multiply(acc, wgt[0, s:e], out=acc)
+    if not layout._first_is_one[c]:
+        np.multiply(acc, wgt[0, s:e], out=acc)
     for j in range(1, k):
         _gather(ws, table, idx[j, s:e], gat)
         np.multiply(gat, wgt[j, s:e], out=gat)
@@ -696,7 +727,8 @@ def _lbs_chunk(ws, table, idx, wgt, s, e, k, want_normals, dst, ndst):
     for c in (1, 2):
         np.multiply(acc[3 * c : 3 * c + 3], p5[c], out=t3)
         np.add(res, t3, out=res)
-    np.add(res, acc[9:12], out=dst)
+    np.add(res, acc[9:12], out=res)
+    np.multiply(res, layout._inv_total[s:e], out=dst)  # the weights are relative
     if want_normals:
         # n' = cof(A) n = (a1 × a2) nx + (a2 × a0) ny + (a0 × a1) nz.
         c5, n5, nrm, t3b = ws.c5, ws.n5, ws.nrm, ws.t3b
@@ -712,24 +744,25 @@ def _lbs_chunk(ws, table, idx, wgt, s, e, k, want_normals, dst, ndst):
         _unit(nrm, n5, ws, ndst)
 
 
-def _dqs_chunk(ws, table, scaled, flip, idx, wgt, s, e, k, want_normals, dst, ndst):
-    """DQS of vertices s..e (inputs in ws.p5, ws.n5) into dst (3, n) and ndst (3, n).
+def _dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, ndst):
+    """DQS of chunk c (vertices s..e, inputs in ws.p5, ws.n5) into dst and ndst (3, n).
 
     ``flip``: do the hemisphere test (else every slot is known to enter positive).
     """
+    idx, wgt = layout._slot_indices, layout._slot_weights
     rows = table.shape[1]
     flipped = _FLIPPED_ROWS if scaled else rows
     acc, gat = ws.acc[:rows], ws.gat[:rows]
     dot, w, t4, t3 = ws.dot, ws.wgt, ws.t4, ws.t3
     # Slot 0 enters with its weight as is (the running sum is zero).
     _gather(ws, table, idx[0, s:e], acc)
-    np.multiply(acc, wgt[0, s:e], out=acc)
+    if not layout._first_is_one[c]:
+        np.multiply(acc, wgt[0, s:e], out=acc)
     for j in range(1, k):
         _gather(ws, table, idx[j, s:e], gat)
         if flip:
             # Flip where dot(q_bone, q_sum) < 0 (−0.0 counts as 0: Blender does not flip).
-            np.multiply(gat[_Q], acc[_Q], out=t4)
-            np.sum(t4, axis=0, out=dot)
+            np.einsum("ij,ij->j", gat[_Q], acc[_Q], out=dot)
             np.add(dot, 0.0, out=dot)
             np.copysign(wgt[j, s:e], dot, out=w)
             np.multiply(gat[:flipped], w, out=gat[:flipped])
@@ -819,9 +852,35 @@ def _prepare(layout, points, normals, out, normals_out):
     return points, normals, out, normals_out
 
 
-def _targets(out, normals_out, s, e):
-    """Transposed (3, n) views of the output rows s..e: the last operation writes there."""
-    return out[s:e].T, (normals_out[s:e].T if normals_out is not None else None)
+def _targets(ws, out, normals_out, order, s, e):
+    """Where a chunk's last operation writes: transposed (3, n) views of the output rows, or,
+    in sorted order, buffers that :func:`_scatter` then puts in place."""
+    if order is None:
+        return out[s:e].T, (normals_out[s:e].T if normals_out is not None else None)
+    return ws.store, (ws.store_n if normals_out is not None else None)
+
+
+def _scatter(ws, out, normals_out, order, s, e):
+    if order is not None:
+        out[order[s:e]] = ws.store.T
+        if normals_out is not None:
+            normals_out[order[s:e]] = ws.store_n.T
+
+
+def _chunk_runner(layout, points, normals, out, normals_out, body):
+    """The per-chunk kernel: load the inputs, ``body(ws, c, s, e, k, dst, ndst)``, store."""
+    order = layout._order
+    want = normals is not None
+
+    def kernel(ws, c, s, e, k):
+        _load(ws, points, ws.p5, order, s, e)
+        if want:
+            _load(ws, normals, ws.n5, order, s, e)
+        dst, ndst = _targets(ws, out, normals_out, order, s, e)
+        body(ws, c, s, e, k, dst, ndst)
+        _scatter(ws, out, normals_out, order, s, e)
+
+    return kernel
 
 
 # ------------------------------------------------------------------------------------------------
@@ -856,16 +915,11 @@ def lbs(layout, points, deform, normals=None, *, out=None, normals_out=None):
     deform = _matrices(deform, "deform", layout.bone_count)
     table = _lbs_table(deform)
     want = normals is not None
-    idx, wgt = layout._slot_indices, layout._slot_weights
 
-    def kernel(ws, c, s, e, k):
-        _load(points, ws.p5, s, e)
-        if want:
-            _load(normals, ws.n5, s, e)
-        dst, ndst = _targets(out, normals_out, s, e)
-        _lbs_chunk(ws, table, idx, wgt, s, e, k, want, dst, ndst)
+    def body(ws, c, s, e, k, dst, ndst):
+        _lbs_chunk(ws, layout, c, table, s, e, k, want, dst, ndst)
 
-    layout._run(kernel)
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
@@ -902,16 +956,11 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     table, scaled = _dqs_table(bones)
     flips = layout._flip_chunks(bones.quat)
     want = normals is not None
-    idx, wgt = layout._slot_indices, layout._slot_weights
 
-    def kernel(ws, c, s, e, k):
-        _load(points, ws.p5, s, e)
-        if want:
-            _load(normals, ws.n5, s, e)
-        dst, ndst = _targets(out, normals_out, s, e)
-        _dqs_chunk(ws, table, scaled, flips[c], idx, wgt, s, e, k, want, dst, ndst)
+    def body(ws, c, s, e, k, dst, ndst):
+        _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
 
-    layout._run(kernel)
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
@@ -946,21 +995,20 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
     flips = layout._flip_chunks(bones.quat)
     ltable = _lbs_table(deform)
     want = normals is not None
-    idx, wgt = layout._slot_indices, layout._slot_weights
+    order = layout._order
 
-    def kernel(ws, c, s, e, k):
-        _load(points, ws.p5, s, e)
-        if want:
-            _load(normals, ws.n5, s, e)
-        dst, ndst = _targets(out, normals_out, s, e)
-        f = factor[s:e]
-        if f.max() == 0.0:
-            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, dst, ndst)
-        elif f.min() == 1.0:
-            _dqs_chunk(ws, dtable, scaled, flips[c], idx, wgt, s, e, k, want, dst, ndst)
+    def body(ws, c, s, e, k, dst, ndst):
+        if order is None:
+            f = factor[s:e]
         else:
-            _dqs_chunk(ws, dtable, scaled, flips[c], idx, wgt, s, e, k, want, ws.dqs, ws.dqs_n)
-            _lbs_chunk(ws, ltable, idx, wgt, s, e, k, want, ws.lbs, ws.lbs_n)
+            f = np.take(factor, order[s:e], out=ws.factor, mode="clip")
+        if f.max() == 0.0:
+            _lbs_chunk(ws, layout, c, ltable, s, e, k, want, dst, ndst)
+        elif f.min() == 1.0:
+            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, dst, ndst)
+        else:
+            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, ws.dqs, ws.dqs_n)
+            _lbs_chunk(ws, layout, c, ltable, s, e, k, want, ws.lbs, ws.lbs_n)
             # lbs + f (dqs − lbs)
             np.subtract(ws.dqs, ws.lbs, out=ws.dqs)
             np.multiply(ws.dqs, f, out=ws.dqs)
@@ -971,7 +1019,7 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
                 np.add(ws.lbs_n, ws.dqs_n, out=ws.nrm)
                 _unit(ws.nrm, ws.n5, ws, ndst)
 
-    layout._run(kernel)
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
