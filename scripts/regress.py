@@ -63,6 +63,11 @@ class ConfigError(Exception):
     """Bad arguments or configuration (exit status 2)."""
 
 
+class CheckError(Exception):
+    """One check cannot run (unreadable file, nothing skinned, frames outside the range): the
+    check fails with this message and the others still run."""
+
+
 # --------------------------------------------------------------------------------------------
 # What to check
 
@@ -144,6 +149,8 @@ def load_config(path):
         elif isinstance(frames, list):
             frames = [int(f) for f in frames]
         file = os.path.normpath(os.path.join(base, entry["file"])) if "file" in entry else None
+        if file is not None and not os.path.isfile(file):
+            raise ConfigError(f"{where} ({name}): {file}: no such file")
         checks.append(Check(name, method, frames=frames, rig=entry.get("rig"), file=file,
                             objects=entry.get("objects"), skinner=skinner))
     return {"checks": checks, "settings": settings}
@@ -170,7 +177,7 @@ def pick_frames(scene, wanted, measure_frames=None):
     if isinstance(wanted, list):
         outside = [f for f in wanted if not first <= f <= last]
         if outside:
-            raise ConfigError(f"frames {outside} outside the scene's range {first}-{last}")
+            raise CheckError(f"frames {outside} outside the scene's range {first}-{last}")
         return wanted
     pool = list(measure_frames) if measure_frames else list(range(first, last + 1))
     if len(pool) <= wanted:
@@ -237,7 +244,7 @@ def geometry_bytes(positions):
 class Result:
     def __init__(self, check, frame):
         self.check, self.frame = check, frame
-        self.key = f"{check.name}_{frame:04d}"
+        self.key = check.name if frame is None else f"{check.name}_{frame:04d}"
         self.image_ok = self.geometry_ok = False
         self.image_note = self.geometry_note = ""
         self.updated = []
@@ -264,15 +271,15 @@ def run_check(check, options, log=print):
         measure = rig.get("measure_frames")
     else:
         if not os.path.isfile(check.file):
-            raise ConfigError(f"{check.name}: {check.file}: no such file")
+            raise CheckError(f"{check.file}: no such file")
         try:
             bpy.ops.wm.open_mainfile(filepath=check.file, load_ui=False)
         except RuntimeError as error:
-            raise ConfigError(f"{check.name}: {check.file}: cannot be opened ({error})")
+            raise CheckError(f"{check.file}: cannot be opened as a .blend file ({error})")
         scene = bpy.context.scene
         meshes = br.skinned_meshes(scene, check.objects)
         if not meshes:
-            raise ConfigError(f"{check.name}: {check.file} has no mesh with an Armature modifier")
+            raise CheckError(f"{check.file}: no mesh with an Armature modifier")
     frames = pick_frames(scene, check.frames, measure)
     br.configure(scene, "workbench", options.resolution, meshes=meshes)
     stage = br.prepare(scene, meshes, check.method, check.skinner)
@@ -527,8 +534,14 @@ def main(argv=None):
         os.makedirs(options.output, exist_ok=True)
         for check in checks:
             print(f"{check.describe()}", flush=True)
-            results.extend(run_check(check, options))
-    except (ConfigError, RenderSetupError) as error:
+            try:
+                results.extend(run_check(check, options))
+            except (CheckError, RenderSetupError) as error:
+                failed = Result(check, None)
+                failed.image_note = failed.geometry_note = f"not run: {error}"
+                results.append(failed)
+                print(_status_line(failed), flush=True)
+    except ConfigError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     elapsed = time.monotonic() - started

@@ -296,12 +296,19 @@ class _quiet:
             os.close(self.saved)
 
 
-def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print):
-    """Contact sheet and animation from the frames on disk; skipped with a note when some miss."""
+def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict=False):
+    """Contact sheet and animation from the frames on disk.
+
+    When frames are missing (other shards still running) this is skipped with a note, or with
+    ``strict`` (``--assemble``) refused with an error.
+    """
     from dqskin.blender import render as br
 
     paths = [os.path.join(out_dir, frame_name(f)) for f in frames]
     missing = [f for f, p in zip(frames, paths) if not os.path.isfile(p)]
+    if missing and strict:
+        raise UsageError(f"--assemble: {len(missing)} of {len(frames)} frames are not in {out_dir} "
+                         f"({_compact(missing)}); render them first")
     if missing:
         log(f"note: contact sheet and animation skipped: {len(missing)} of {len(frames)} frames "
             f"not rendered yet ({_compact(missing)}); run with --assemble when all shards are done")
@@ -325,10 +332,16 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print):
     return written
 
 
-def contact_sheet(images, frames, max_columns=6, thumb_width=160):
-    """A grid of thumbnails (H, W, 3) uint8, each labelled with its frame number when PIL exists."""
+def contact_sheet(images, frames, max_columns=6, thumb_width=160, max_thumbs=36):
+    """A grid of thumbnails (H, W, 3) uint8, each labelled with its frame number when PIL exists.
+
+    Long sequences show ``max_thumbs`` evenly spaced frames (always the first and the last).
+    """
     import numpy as np
 
+    if len(images) > max_thumbs:
+        keep = np.linspace(0, len(images) - 1, max_thumbs).round().astype(int)
+        images, frames = [images[i] for i in keep], [frames[i] for i in keep]
     height, width = images[0].shape[:2]
     step = max(1, int(np.ceil(width / thumb_width)))
     thumbs = [im[::step, ::step] for im in images]
@@ -387,7 +400,6 @@ def write_animation(out_dir, images, paths, fps, scratch, log=print):
 # --------------------------------------------------------------------------------------------
 
 def run(args, log=print):
-    import bpy
     from dqskin.blender import render as br
 
     resolution = parse_resolution(args.resolution)
@@ -400,7 +412,8 @@ def run(args, log=print):
     frames, mine = choose_frames(scene, args)
     os.makedirs(out_dir, exist_ok=True)
     if args.assemble:
-        assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
+        assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log,
+                 strict=True)
         return EXIT_OK
 
     names = args.objects.split(",") if args.objects else None
@@ -425,7 +438,6 @@ def run(args, log=print):
     render_frames(scene, stage, mine, out_dir, args.verbose, log)
     if not (args.no_sheet and args.no_animation):
         assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
-    bpy.context.view_layer.update()
     return EXIT_OK
 
 

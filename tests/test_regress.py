@@ -178,6 +178,19 @@ def test_update_rewrites_only_failing_or_new_references(blends, tmp_path):
     assert final.returncode == 0 and _summary(final.stdout) == (3, 0), final.stdout
 
 
+def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path):
+    refs = tmp_path / "refs"
+    good = _check("tiny/good", blends["tiny"])
+    blessed = run_script(REGRESS, "--config", _config(tmp_path / "a.toml", [good], refs),
+                         "--output", tmp_path / "out", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    both = _config(tmp_path / "b.toml", [_check("tiny/late", blends["tiny"], frames=(30,)), good], refs)
+    result = run_script(REGRESS, "--config", both, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 1 and _summary(result.stdout) == (1, 1), result.stdout
+    assert "not run: frames [30] outside the scene's range 1-12" in result.stdout
+    assert "tiny/late" in (tmp_path / "out" / "report.html").read_text()
+
+
 @pytest.mark.parametrize("text, needle", [
     ('[[check]]\nfile = "x.blend"\n', "unique 'name'"),
     ('[[check]]\nname = "a"\nfile = "x.blend"\ncolour = 1\n', "unknown key colour"),
@@ -193,9 +206,14 @@ def test_config_errors_are_one_clear_line(tmp_path, text, needle):
     assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
 
 
-def test_example_config_parses():
+def test_example_config_parses(tmp_path):
     regress = _load_regress_script()
-    config = regress.load_config(os.fspath(REPO / "scripts" / "regress_config.example.toml"))
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "shots").mkdir()
+    (tmp_path / "shots" / "hero.blend").write_bytes(b"")           # the file it names
+    example = tmp_path / "scripts" / "regress_config.example.toml"
+    shutil.copyfile(REPO / "scripts" / "regress_config.example.toml", example)
+    config = regress.load_config(os.fspath(example))
     assert [c.name for c in config["checks"]] == ["hero/arm_dqs", "hero/arm_lbs_blender",
                                                   "rigs/elbow_compare"]
     assert config["settings"]["fail_threshold"] == 0.016

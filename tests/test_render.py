@@ -93,6 +93,10 @@ def test_shards_render_every_frame_exactly_once(blends, tmp_path):
         frames = _rendered_frames(result.stdout)
         assert frames == list(range(1, 11))[index - 1::3]
         seen.extend(frames)
+        if index == 1:                  # before the last shard: no sheet, and --assemble refuses
+            assert "contact sheet and animation skipped" in result.stdout
+            early = run_script(RENDER, blends["tiny"], "--frames", "1-10", "--assemble", "-o", out)
+            _assert_clean_error(early, "--assemble: 6 of 10 frames are not in")
     assert sorted(seen) == list(range(1, 11)) and len(seen) == len(set(seen))
     assert sorted(p.name for p in out.glob("frame_*.png")) == [f"frame_{f:04d}.png" for f in range(1, 11)]
     assert not list(out.glob(".*partial"))
