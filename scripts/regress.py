@@ -509,9 +509,13 @@ def _pick(value, settings, key, default):
 
 
 def main(argv=None):
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--" in argv:
-        argv = argv[argv.index("--") + 1:]
+    if argv is None:                 # under "blender -b --python regress.py -- ...": after "--"
+        argv = sys.argv[1:]
+        if "--" in argv:
+            argv = argv[argv.index("--") + 1:]
+        elif any(a in ("--python", "-P") for a in argv):
+            argv = []
+    argv = list(argv)
     args = build_parser().parse_args(argv)
     started = time.monotonic()
     results = []
