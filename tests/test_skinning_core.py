@@ -302,6 +302,19 @@ def test_many_chunks_and_threads_agree_with_one():
         np.testing.assert_allclose(n1, n2, atol=1e-6)
 
 
+def test_adaptive_threads_try_both_and_agree():
+    rng = np.random.default_rng(16)
+    indices, weights, points, normals, deform, rest = random_rig(rng, n=600, k=4)
+    layout = sk.SkinLayout.from_weights(indices, weights, len(deform))
+    layout = sk.SkinLayout(layout.indices, layout.weights, layout.bone_count, chunk=100, threads=2)
+    first, _ = sk.dqs(layout, points, deform, rest)
+    for _ in range(20):
+        again, _ = sk.dqs(layout, points, deform, rest)
+        np.testing.assert_array_equal(again, first)
+    stats = layout._thread_stats["dqs"]
+    assert stats[1][0] >= 2 and stats[2][0] >= 2  # both options were timed
+
+
 def test_processing_order_and_shortcuts_do_not_change_results():
     """Sorting by influence count, the relative weights and skipping the hemisphere test in
     chunks that cannot flip are speed-ups only."""

@@ -71,16 +71,26 @@ exactly 180° may the side chosen differ from Blender's. LBS has no jump but col
 
 Performance layout
 ------------------
-:class:`SkinLayout` precomputes, once per bind, slot-major ``(k, N)`` index and normalised
-weight arrays, the number of used slots per chunk of vertices and the list of unweighted
-vertices. Per frame, one small float32 table per bone is built (``(rows, B)``), then vertices are
-processed in cache-sized chunks, structure-of-arrays, in preallocated buffers, by a pool of
-threads (numpy releases the GIL in its loops). There is no Python loop over vertices: the
-loops are over chunks and over the k influence slots.
+Once per bind, :class:`SkinLayout` stores slot-major ``(k, N)`` bone indices and weights
+(zero slots compacted away, order kept), the weights relative to each vertex's first one (so
+slot 0 needs no multiplication: both kernels ignore a per-vertex weight scale), the slots each
+chunk of vertices uses (vertices are processed by decreasing influence count when counts
+vary), the bone pairs that share a vertex in each chunk, and the unweighted vertices.
+
+Per frame: one small float32 bone table ``(B, rows)`` (8 rows for DQS, 33 with scaled bones,
+12 for LBS); then, per chunk of 8192 vertices (its working set stays in L2), each slot gathers
+whole table rows, transposes them once to structure-of-arrays and accumulates in preallocated
+float32 buffers; the last operation writes straight into the (N, 3) output. DQS's hemisphere
+test runs only in chunks where two bones sharing a vertex are 90° or more apart as
+quaternions (180° as rotations); elsewhere no flip can happen. Chunks are spread over a pool of
+threads (numpy releases the GIL in its loops). There is no Python loop over vertices: the loops
+are over chunks and over the k influence slots. A layout owns its buffers: do not use one
+layout from two threads at once.
 """
 
 import os
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -284,6 +294,7 @@ class SkinLayout:
         # Chunks whose slot-0 weights are all exactly 1 skip that multiplication.
         self._first_is_one = [bool((self._slot_weights[0, s:e] == 1.0).all()) for s, e, _ in self._chunks]
         self._threads = max(1, int(threads))
+        self._thread_stats = {}
         self._workspaces = {}
         self._lock = threading.Lock()
         self._shared_bone_pairs(counts)
@@ -358,10 +369,40 @@ class SkinLayout:
                 ws = self._workspaces[key] = _Workspace(n)
         return ws
 
-    def _run(self, kernel):
-        """Call ``kernel(ws, chunk, start, stop, slots)`` on every chunk, spread over threads."""
+    def _run(self, kernel, kind):
+        """Call ``kernel(ws, chunk, start, stop, slots)`` on every chunk, spread over threads.
+
+        Threads help only when cores are free: on a busy machine handing the GIL between
+        threads costs more than it gains. So each layout keeps, per kernel ``kind``, a moving
+        average of its call time with 1 thread and with its full thread count, uses the faster
+        and tries the other one again every 16 calls.
+        """
         chunks = self._chunks
         threads = min(self._threads, len(chunks))
+        if threads > 1:
+            stats = self._thread_stats.setdefault(kind, {"calls": 0, 1: [0, 0.0], threads: [0, 0.0]})
+            one, many = stats[1], stats[threads]
+            call = stats["calls"]
+            stats["calls"] += 1
+            if one[0] < 2 or many[0] < 2:  # the first call of each option only warms up
+                choice = threads if many[0] <= one[0] else 1
+            else:
+                faster = 1 if one[1] <= many[1] else threads
+                slower = threads if faster == 1 else 1
+                choice = slower if call % 16 == 0 else faster
+            t0 = time.perf_counter()
+            self._run_with(kernel, chunks, choice)
+            elapsed = time.perf_counter() - t0
+            record = stats[choice]  # [calls, average seconds]; call 0 is a warm-up
+            if record[0] == 1:
+                record[1] = elapsed
+            elif record[0] > 1:
+                record[1] = 0.7 * record[1] + 0.3 * elapsed
+            record[0] += 1
+            return
+        self._run_with(kernel, chunks, threads)
+
+    def _run_with(self, kernel, chunks, threads):
 
         def work(worker):
             for c in range(worker, len(chunks), threads):
@@ -919,7 +960,7 @@ def lbs(layout, points, deform, normals=None, *, out=None, normals_out=None):
     def body(ws, c, s, e, k, dst, ndst):
         _lbs_chunk(ws, layout, c, table, s, e, k, want, dst, ndst)
 
-    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "lbs")
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
@@ -960,7 +1001,7 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     def body(ws, c, s, e, k, dst, ndst):
         _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
 
-    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "dqs")
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
@@ -1019,7 +1060,7 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
                 np.add(ws.lbs_n, ws.dqs_n, out=ws.nrm)
                 _unit(ws.nrm, ws.n5, ws, ndst)
 
-    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body))
+    layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "blend")
     _restore_rest(layout, points, normals, out, normals_out)
     return out, normals_out
 
