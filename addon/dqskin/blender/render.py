@@ -5,14 +5,16 @@ It imports bpy and holds no skinning math: positions come from Blender's Armatur
 (``skinner="modifier"``) or from dqskin's engine through preview objects (``skinner="dqskin"``,
 ``dqskin.blender.preview``). Works with Blender 5.0 (bpy module) and Debian's Blender 3.4.
 
-The per-frame path is:
+The passes, as scripts/render.py runs them:
 
-    stage = prepare(scene, meshes, method, skinner)     # once: previews or modifier flags
-    frame_camera(scene, stage.objects, frames)           # once: same camera for every shard
+    configure(scene, engine, resolution, meshes=meshes)   # engine, PNG, colour management
+    stage = prepare(scene, meshes, method, skinner)       # previews / comparison / modifier flags
+    frame_camera(scene, stage.objects, scene_range,       # one camera for the whole range,
+                 set_frame=stage.set_frame)               # so that all shards agree
     for frame in frames:
-        stage.set_frame(frame)                           # pose, skin, labels
-        render_to(scene, scratch_png)                     # Blender writes a PNG
-        write_atomic(final_png, read_bytes(scratch_png))  # temp name + os.replace
+        stage.set_frame(frame)                            # pose, re-skin, refresh labels
+        render_to(scene, scratch_png)                     # Blender writes a scratch PNG
+        write_atomic(final_png, data)                     # temp name in the folder + os.replace
 """
 import errno
 import math
@@ -425,7 +427,10 @@ def _compare_shift(scene, meshes):
 
 
 def _with_labels(scene, shown, update):
-    """Add a text label under each side of a comparison; volumes are filled in per frame."""
+    """Labels of the modifier comparison: text under each side, the volume ratio set per frame.
+
+    (dqskin's engine uses ``dqskin.blender.compare`` and its labels instead.)
+    """
     rest = {key: rest_volume(objs[0]) for key, objs in shown.items()}
     lo, hi = world_bounds(scene, [o for objs in shown.values() for o in objs],
                           [scene.frame_current])
