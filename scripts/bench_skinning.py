@@ -203,7 +203,10 @@ def bench_size(bpy, n_vertices, repeat):
             samples.append(time.perf_counter() - t0)
         kernel_ms = median_ms(samples)
         reference = blender_ms[method != "lbs"]
-        rows.append((n, method, kernel_ms, end_to_end, reference, end_to_end / reference))
+        stats = layout._thread_stats.get(method, {})
+        timed = {t: rec for t, rec in stats.items() if t != "calls" and rec[0] > 1}
+        threads = min(timed, key=lambda t: timed[t][1]) if timed else 1
+        rows.append((n, method, kernel_ms, end_to_end, reference, end_to_end / reference, threads))
     return rows
 
 
@@ -217,17 +220,19 @@ def main(argv=None):
 
     print(f"dqskin skinning benchmark: {INFLUENCES} influences, {BONES} bones, bpy {bpy.app.version_string}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    header = f"{'vertices':>9} {'method':>6} {'kernel ms':>10} {'ours ms':>9} {'Blender ms':>11} {'ours/Blender':>13}"
+    header = (f"{'vertices':>9} {'method':>6} {'kernel ms':>10} {'ours ms':>9} {'Blender ms':>11} "
+              f"{'ours/Blender':>13} {'threads':>8}")
     print(header)
     print("-" * len(header))
     for size in args.sizes:
         repeat = args.repeat or (30 if size <= 20_000 else 15 if size <= 200_000 else 7)
-        for n, method, kernel_ms, ours, blender, ratio in bench_size(bpy, size, repeat):
+        for n, method, kernel_ms, ours, blender, ratio, threads in bench_size(bpy, size, repeat):
             label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
-            print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f}")
+            print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
             sys.stdout.flush()
     print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
-          "ours = pose read + kernel + write + depsgraph update.")
+          "ours = pose read + kernel + write + depsgraph update. threads: what our layout chose "
+          "(1 when the other core is busy).")
 
 
 if __name__ == "__main__":

@@ -576,6 +576,19 @@ def test_bad_weights(indices, weights, bones, message):
         sk.SkinLayout.from_weights(np.asarray(indices), np.asarray(weights), bones)
 
 
+def test_empty_meshes_and_meshes_without_influences():
+    eye = np.tile(np.eye(4), (2, 1, 1))
+    empty = sk.SkinLayout.from_weights(np.zeros((0, 3), int), np.zeros((0, 3)), 2)
+    none = np.zeros((0, 3), np.float32)
+    assert sk.lbs(empty, none, eye)[0].shape == (0, 3)
+    assert sk.dqs(empty, none, eye, eye)[0].shape == (0, 3)
+    assert sk.blend(empty, none, eye, eye, np.zeros(0))[0].shape == (0, 3)
+    unweighted = sk.SkinLayout.from_weights(np.zeros((5, 0), int), np.zeros((5, 0)), 2)
+    points = np.arange(15, dtype=np.float32).reshape(5, 3)
+    assert np.array_equal(sk.dqs(unweighted, points, 2 * eye, eye)[0], points)
+    assert np.array_equal(sk.lbs(unweighted, points, 2 * eye)[0], points)
+
+
 def test_unused_slots_may_hold_any_index():
     layout = sk.SkinLayout.from_weights([[0, -1, 99]], [[1.0, 0.0, 0.0]], 1)
     p, _ = sk.lbs(layout, np.ones((1, 3), np.float32), 2 * np.eye(4)[None])
