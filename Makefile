@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench addon venv clean
+.PHONY: demo test bench addon render regress venv clean
 
 venv: $(STAMP)
 
@@ -25,6 +25,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench_motor.py
 	$(PY) scripts/bench_skinning.py
+
+render: $(STAMP)
+	$(PY) scripts/render.py candy_wrapper --method compare
+
+regress: $(STAMP)
+	$(PY) scripts/regress.py
 
 addon: $(STAMP)
 	$(PY) scripts/build_addon.py
