@@ -267,3 +267,57 @@ def test_large_mesh_weight_edits_policy(bpy, skinning):
     mesh.vertex_groups["b1"].remove(top)
     always.evaluate()
     assert always.rebind_count == 2
+
+
+def _big_two_bone_mesh(bpy, skinning, arm):
+    verts, faces = cylinder(segments=64, rings=skinning.FULL_CHECK_VERTICES // 64 + 2)
+    verts[:, 1] *= 2.0 / verts[:, 1].max()
+    mesh = make_mesh(bpy, verts, faces, name="Big")
+    for name in ("b0", "b1"):
+        mesh.vertex_groups.new(name=name)
+    mesh.vertex_groups["b0"].add(list(range(len(verts))), 1.0, "REPLACE")
+    add_armature_modifier(mesh, arm)
+    return mesh, np.nonzero(verts[:, 1] > 1.0)[0].tolist()
+
+
+def test_skin_reads_weights_once_per_change_on_large_meshes(bpy, skinning, monkeypatch):
+    """skin() uses the "auto" policy: on a large mesh in Object Mode the weights are read at
+    the first call only; a vertex-count or group change, Weight Paint mode and rebind() re-read."""
+    from dqskin.blender import bind
+
+    arm, _ = two_bone_cylinder(bpy)
+    mesh, top = _big_two_bone_mesh(bpy, skinning, arm)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    reads = []
+    original = bind.read_raw_weights
+    monkeypatch.setattr(bind, "read_raw_weights", lambda obj: reads.append(obj.name) or original(obj))
+    skinning.skin(mesh, "lbs")
+    skinning.skin(mesh, "lbs")
+    skinning.skin(mesh, "lbs")
+    assert len(reads) == 1
+    mesh.vertex_groups.new(name="extra")  # a new group: the cheap signature changes
+    skinning.skin(mesh, "lbs")
+    assert len(reads) == 2
+    mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # weights only, Object Mode
+    skinning.rebind(mesh)
+    result = skinning.skin(mesh, "lbs")
+    assert len(reads) == 3
+    assert max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
+    bpy.context.view_layer.objects.active = mesh
+    bpy.ops.object.mode_set(mode="WEIGHT_PAINT")
+    try:
+        mesh.vertex_groups["b1"].remove(top[: len(top) // 2])  # as a paint stroke would
+        result = skinning.skin(mesh, "lbs")
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
+
+
+def test_skin_sees_weight_edits_on_small_meshes(bpy, skinning):
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    before = skinning.skin(mesh, "dqs")
+    mesh.vertex_groups["b1"].add(list(range(12)), 1.0, "REPLACE")  # the bottom ring, via the API
+    after = skinning.skin(mesh, "dqs")
+    assert np.abs(after - before).max() > 0.05
+    assert max_error(after, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE

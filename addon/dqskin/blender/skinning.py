@@ -46,6 +46,7 @@ __all__ = (
     "Skinner",
     "skin",
     "skin_normals",
+    "rebind",
     "write_positions",
     "read_positions",
     "METHODS",
@@ -333,7 +334,14 @@ class Skinner:
 
     # -- bind --------------------------------------------------------------------------------
     def rebind(self, armature_object=None, raw=None, reason="first bind"):
-        """Read the weights again and rebuild the gather layout."""
+        """Read the weights again and rebuild the gather layout; returns the new :class:`Bind`.
+
+        Evaluate rebinds by itself whenever its checks (see the class docstring) find the
+        mesh changed. Call this after a script edited the weights of a mesh above
+        ``FULL_CHECK_VERTICES`` vertices in Object Mode, which ``weight_check="auto"`` does not
+        re-read. ``armature_object`` defaults to the Armature modifier's object; ``raw`` reuses
+        weights just read by ``bind.read_raw_weights``; ``reason`` is logged (INFO) on a rebind.
+        """
         from ..core.skinning import SkinLayout
 
         mesh = self.mesh_object
@@ -501,8 +509,20 @@ def _cached_skinner(mesh_object, method, blend_group):
     if skinner is None:
         if len(_SKINNERS) > 32:
             _SKINNERS.clear()
-        skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group, weight_check="always")
+        skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group)
     return skinner
+
+
+def rebind(mesh_object):
+    """Make the next :func:`skin` / :func:`skin_normals` of ``mesh_object`` re-read its weights.
+
+    Needed only after a script edits the weights of a mesh above ``FULL_CHECK_VERTICES``
+    vertices without leaving Object Mode (see :class:`Skinner`); smaller meshes and edits in
+    Weight Paint mode are detected by themselves.
+    """
+    uid = getattr(mesh_object, "session_uid", id(mesh_object))
+    for key in [k for k in _SKINNERS if k[0] == uid]:
+        del _SKINNERS[key]
 
 
 def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None):
@@ -510,8 +530,14 @@ def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None):
 
     ``method``: ``"lbs"``, ``"dqs"`` or ``"blend"`` (per-vertex factor from ``blend_group``, or
     the add-on's ``mesh_object.dqskin.blend_group``). Positions are in the mesh object's
-    local space, as the Armature modifier outputs them. The bind is cached between calls and
-    re-read whenever anything in it (including any weight) changed.
+    local space, as the Armature modifier outputs them.
+
+    The bind is cached between calls (one :class:`Skinner` per mesh, method and blend group,
+    ``weight_check="auto"``): every call compares the vertex count, the vertex groups and the
+    deforming bones (microseconds); the weights' checksum is compared on every call for meshes
+    up to ``FULL_CHECK_VERTICES`` vertices, in Weight Paint mode, and on the first call after the
+    object's mode changed. A script that edits the weights of a larger mesh in Object Mode
+    calls :func:`rebind` afterwards.
     """
     return _cached_skinner(mesh_object, method, blend_group).evaluate(depsgraph)
 
