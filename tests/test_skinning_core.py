@@ -534,6 +534,20 @@ def test_outputs_are_written_in_place():
         sk.lbs(layout, points, deform, out=np.empty((50, 3)))
 
 
+@pytest.mark.parametrize("sort", [False, True])
+def test_in_place_skinning(sort):
+    """out=points works: every chunk reads its own rows before writing them."""
+    rng = np.random.default_rng(17)
+    indices, weights, points, normals, deform, rest = random_rig(rng, n=500, k=5)
+    base = sk.SkinLayout.from_weights(indices, weights, len(deform))
+    layout = sk.SkinLayout(base.indices, base.weights, base.bone_count, chunk=64, sort=sort)
+    expected, expected_n = sk.dqs(layout, points, deform, rest, normals)
+    p, n = points.copy(), normals.copy()
+    sk.dqs(layout, p, deform, rest, n, out=p, normals_out=n)
+    np.testing.assert_array_equal(p, expected)
+    np.testing.assert_array_equal(n, expected_n)
+
+
 def test_lbs_normals_inverse_transpose_under_shear():
     """A sheared plane: its normal follows the inverse transpose, not the matrix."""
     shear = np.eye(4)

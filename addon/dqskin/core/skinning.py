@@ -230,7 +230,8 @@ class SkinLayout:
       weight is ≤ 1e-4, which stay at rest).
 
     A layout owns preallocated work buffers, so one layout must not be used by two calls at
-    the same time (each call itself runs on several threads).
+    the same time (a call may itself run on several threads). The kernels may write in place
+    (``out=points``, ``normals_out=normals``).
     """
 
     def __init__(self, indices, weights, bone_count, chunk=_CHUNK, threads=_THREADS, sort=None):
@@ -870,13 +871,19 @@ def _dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, n
         _unit(nrm, n5, ws, ndst)
 
 
-def _restore_rest(layout, points, normals, out, normals_out):
-    """Vertices with total weight ≤ 1e-4 stay at rest."""
+def _rest_rows(layout, points, normals):
+    """Copies of the rest rows of the vertices that stay put (before an in-place run)."""
     rv = layout.rest_vertices
+    return rv, points[rv], (normals[rv] if normals is not None else None)
+
+
+def _restore_rest(saved, out, normals_out):
+    """Vertices with total weight ≤ 1e-4 stay at rest."""
+    rv, rest_points, rest_normals = saved
     if len(rv):
-        out[rv] = points[rv]
+        out[rv] = rest_points
         if normals_out is not None:
-            normals_out[rv] = normals[rv]
+            normals_out[rv] = rest_normals
 
 
 def _prepare(layout, points, normals, out, normals_out):
@@ -960,8 +967,9 @@ def lbs(layout, points, deform, normals=None, *, out=None, normals_out=None):
     def body(ws, c, s, e, k, dst, ndst):
         _lbs_chunk(ws, layout, c, table, s, e, k, want, dst, ndst)
 
+    saved = _rest_rows(layout, points, normals)
     layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "lbs")
-    _restore_rest(layout, points, normals, out, normals_out)
+    _restore_rest(saved, out, normals_out)
     return out, normals_out
 
 
@@ -1001,8 +1009,9 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     def body(ws, c, s, e, k, dst, ndst):
         _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
 
+    saved = _rest_rows(layout, points, normals)
     layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "dqs")
-    _restore_rest(layout, points, normals, out, normals_out)
+    _restore_rest(saved, out, normals_out)
     return out, normals_out
 
 
@@ -1060,8 +1069,9 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
                 np.add(ws.lbs_n, ws.dqs_n, out=ws.nrm)
                 _unit(ws.nrm, ws.n5, ws, ndst)
 
+    saved = _rest_rows(layout, points, normals)
     layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "blend")
-    _restore_rest(layout, points, normals, out, normals_out)
+    _restore_rest(saved, out, normals_out)
     return out, normals_out
 
 
