@@ -166,3 +166,54 @@ def test_preview_of_a_deleted_source_says_so_and_can_be_removed(bpy):
         preview.update_preview(shown)
     preview.remove_preview(shown)
     assert bpy.data.objects.get("Orphan") is None
+
+
+def _count_weight_reads(monkeypatch):
+    from dqskin.blender import bind
+
+    reads = []
+    original = bind.read_raw_weights
+    monkeypatch.setattr(bind, "read_raw_weights", lambda obj: reads.append(obj.name) or original(obj))
+    return reads
+
+
+def test_a_preview_reads_the_weights_once_or_not_at_all(bpy, monkeypatch):
+    """create_preview binds once (its own Skinner, no separate skin()); a Bind passed in or
+    handed over by share_bind (the Bind operator's read) is used without a read."""
+    from dqskin.blender import bind, preview
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    bpy.context.view_layer.update()
+    reads = _count_weight_reads(monkeypatch)
+    first = preview.create_preview(mesh, "dqs")
+    preview.update_preview(first)
+    assert len(reads) == 2  # the bind, then the small-mesh checksum of the update
+    assert max_error(co_of(first.data), blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
+
+    read = bind.read_bind(mesh)
+    reads.clear()
+    second = preview.create_preview(mesh, "lbs", bind=read)
+    assert reads == []
+    assert max_error(co_of(second.data), blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
+
+    preview.share_bind(mesh, read)  # what the Bind operator does with its read
+    assert preview.preview_skinner(first).bind is read
+    preview.update_preview(first)
+    assert reads == []
+    third = preview.create_preview(mesh, "lbs")  # e.g. the live preview turned on later
+    assert preview.preview_skinner(third).bind is read
+    assert preview.preview_skinner(third).rebind_count == 0
+    assert len(reads) == 1  # a small mesh: only its checksum, as on every update
+
+
+def test_a_shared_bind_that_no_longer_fits_is_read_again(bpy):
+    from dqskin.blender import bind, preview
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    preview.share_bind(mesh, bind.read_bind(mesh))
+    mesh.vertex_groups["b1"].add(list(range(12)), 1.0, "REPLACE")  # weights changed since
+    shown = preview.create_preview(mesh, "dqs")
+    assert preview.preview_skinner(shown).rebind_count == 1
+    assert max_error(co_of(shown.data), blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE

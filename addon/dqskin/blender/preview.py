@@ -18,7 +18,16 @@ import numpy as np
 
 from . import skinning as _skinning
 
-__all__ = ("create_preview", "update_preview", "remove_preview", "find_previews", "is_preview")
+__all__ = (
+    "create_preview",
+    "update_preview",
+    "update_preview_positions",
+    "remove_preview",
+    "find_previews",
+    "is_preview",
+    "share_bind",
+    "preview_skinner",
+)
 
 SOURCE = "dqskin_preview_source"
 METHOD = "dqskin_preview_method"
@@ -27,6 +36,39 @@ OFFSET = "dqskin_preview_offset"
 
 # One Skinner per preview object (keyed by the preview's session id) keeps its bind.
 _SKINNERS = {}
+# The bind last handed over by share_bind, per source object (session id), for the next
+# create_preview of that source.
+_SHARED_BINDS = {}
+
+
+def _uid(obj):
+    return getattr(obj, "session_uid", id(obj))
+
+
+def share_bind(mesh_object, bind):
+    """Let the previews of ``mesh_object`` use ``bind`` (just read by ``bind.read_bind``, e.g.
+    by the Bind operator) instead of reading the weights again.
+
+    Existing previews' Skinners take it now (as just read); the next :func:`create_preview`
+    of the mesh without a ``bind`` of its own starts from it, with the usual staleness checks.
+    """
+    _SHARED_BINDS[_uid(mesh_object)] = bind
+    for skinner in _SKINNERS.values():
+        if _skinning._same_object(skinner.mesh_object, mesh_object):
+            skinner.use_bind(bind)
+
+
+def _shared_bind(mesh_object):
+    bind = _SHARED_BINDS.get(_uid(mesh_object))
+    if bind is None:
+        return None
+    try:
+        if bind.vertex_count == len(mesh_object.data.vertices) and bind.armature_object.name:
+            return bind
+    except ReferenceError:  # its armature was deleted
+        pass
+    del _SHARED_BINDS[_uid(mesh_object)]
+    return None
 
 
 def is_preview(obj):
@@ -82,18 +124,31 @@ def _place(preview, source, offset):
     preview.location = tuple(np.asarray(source.location) + np.asarray(offset, dtype=float))
 
 
-def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.0), blend_group=None):
+def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.0), blend_group=None,
+                   bind=None, depsgraph=None):
     """A new preview object showing ``mesh_object`` skinned by ``method``; returns it.
 
     The preview is linked to the source's collections, has the source's materials (its
     mesh is a copy) and no modifiers. ``location_offset`` (3 floats) shifts it in the
     parent's axes (world axes without a parent) so it can stand beside the original.
-    Raises SkinningError (naming the source) when the source cannot be skinned.
+    ``bind`` (a ``dqskin.blender.bind.Bind`` of the mesh, read just now) saves reading the
+    weights; by default the one last given to :func:`share_bind` is used (its weights are
+    checked as usual), else they are read once.
+    Raises SkinningError (naming the source) when the source cannot be skinned; then
+    nothing is created.
     """
     import bpy
 
     method = _skinning._check_method(method)
-    positions = _skinning.skin(mesh_object, method, blend_group=blend_group)  # fails early
+    blend_group = blend_group or None
+    skinner = _skinning.Skinner(mesh_object, method, blend_group)
+    if bind is not None:
+        skinner.use_bind(bind, fresh=True)
+    else:
+        shared = _shared_bind(mesh_object)
+        if shared is not None:  # read a while ago: its weights are checked as usual
+            skinner.use_bind(shared, fresh=False)
+    positions = skinner.evaluate(depsgraph)  # fails early, before anything is made
     name = name or f"{mesh_object.name}.{method.upper()}"
     preview = bpy.data.objects.new(name, _own_mesh_copy(mesh_object, name))
     collections = list(mesh_object.users_collection) or [bpy.context.scene.collection]
@@ -105,11 +160,21 @@ def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.
     preview[BLEND_GROUP] = blend_group or ""
     preview[OFFSET] = [float(x) for x in location_offset]
     _skinning.write_positions(preview.data, positions)
+    _SKINNERS[_uid(preview)] = skinner
     return preview
 
 
+def preview_skinner(preview_object):
+    """The :class:`~dqskin.blender.skinning.Skinner` that updates ``preview_object`` (its bind,
+    ``rebind_count``), made on first use."""
+    if not is_preview(preview_object):
+        raise _skinning.SkinningError(f"{preview_object.name}: not a dqskin preview")
+    return _skinner(preview_object, preview_object[SOURCE], preview_object[METHOD],
+                    preview_object.get(BLEND_GROUP) or None)
+
+
 def _skinner(preview, source, method, blend_group):
-    key = getattr(preview, "session_uid", id(preview))
+    key = _uid(preview)
     skinner = _SKINNERS.get(key)
     if (
         skinner is None
@@ -123,6 +188,13 @@ def _skinner(preview, source, method, blend_group):
 
 def update_preview(preview_object, depsgraph=None):
     """Skin the preview's source for the current pose and write it into the preview's mesh."""
+    update_preview_positions(preview_object, depsgraph)
+    return preview_object
+
+
+def update_preview_positions(preview_object, depsgraph=None):
+    """:func:`update_preview`, returning the positions written ((N, 3) float32, the preview
+    mesh's local space), so callers need not read them back."""
     if not is_preview(preview_object):
         if preview_object.get(METHOD) is not None:
             raise _skinning.SkinningError(
@@ -145,7 +217,7 @@ def update_preview(preview_object, depsgraph=None):
             bpy.data.meshes.remove(old)
     _place(preview_object, source, preview_object.get(OFFSET, (0.0, 0.0, 0.0)))
     _skinning.write_positions(preview_object.data, positions)
-    return preview_object
+    return positions
 
 
 def remove_preview(preview_object):
@@ -156,7 +228,7 @@ def remove_preview(preview_object):
         raise _skinning.SkinningError(
             f"{preview_object.name}: not a dqskin preview; refusing to delete it"
         )
-    _SKINNERS.pop(getattr(preview_object, "session_uid", id(preview_object)), None)
+    _SKINNERS.pop(_uid(preview_object), None)
     mesh = preview_object.data
     bpy.data.objects.remove(preview_object)
     if mesh is not None and mesh.users == 0:

@@ -305,7 +305,9 @@ def _object_mode(obj):
 class Skinner:
     """A mesh bound once and skinned per frame.
 
-    ``Skinner(mesh_object, method="dqs", blend_group=None, weight_check="auto")``.
+    ``Skinner(mesh_object, method="dqs", blend_group=None, weight_check="auto", bind=None)``;
+    ``bind`` (from ``dqskin.blender.bind.read_bind``, read just now) saves the first read, see
+    :meth:`use_bind`.
     ``evaluate(depsgraph=None)`` -> (N, 3) float32 positions in the mesh's local space;
     ``evaluate_normals(depsgraph=None)`` -> (positions, normals).
 
@@ -319,7 +321,7 @@ class Skinner:
     large mesh with ``"auto"``).
     """
 
-    def __init__(self, mesh_object, method="dqs", blend_group=None, weight_check="auto"):
+    def __init__(self, mesh_object, method="dqs", blend_group=None, weight_check="auto", bind=None):
         if weight_check not in ("auto", "always", "never"):
             raise ValueError(f"weight_check must be 'auto', 'always' or 'never', not {weight_check!r}")
         self.mesh_object = mesh_object
@@ -331,6 +333,9 @@ class Skinner:
         self.rebind_count = 0
         self._last_mode = None
         self._group_cache = {}
+        self._skip_full_check = False
+        if bind is not None:
+            self.use_bind(bind)
 
     # -- bind --------------------------------------------------------------------------------
     def rebind(self, armature_object=None, raw=None, reason="first bind"):
@@ -342,24 +347,42 @@ class Skinner:
         re-read. ``armature_object`` defaults to the Armature modifier's object; ``raw`` reuses
         weights just read by ``bind.read_raw_weights``; ``reason`` is logged (INFO) on a rebind.
         """
-        from ..core.skinning import SkinLayout
-
         mesh = self.mesh_object
         if armature_object is None:
             armature_object = modifier_settings(mesh).armature_object
         bind = _bind.read_bind(mesh, armature_object, raw=raw)
-        layout = None
-        if bind.weights.shape[1]:  # else no vertex has a weight: all stay at rest
-            try:
-                layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
-            except ValueError as exc:
-                raise SkinningError(f"{mesh.name}: its weights are unusable: {exc}") from exc
+        layout = self._layout_of(bind)
         if self.bind is not None:
             log.info("dqskin: %s: rebinding (%s)", mesh.name, reason)
-        self.bind, self.layout = bind, layout
-        self._group_cache = {}
+        self._set_bind(bind, layout)
         self.rebind_count += 1
         return bind
+
+    def use_bind(self, bind, fresh=True):
+        """Skin with ``bind`` (a :class:`dqskin.blender.bind.Bind` of this mesh, e.g. the Bind
+        operator's) instead of reading the weights again. Not counted in ``rebind_count``.
+
+        ``fresh=True``: it was read just now, so the next evaluate skips the weights' checksum
+        (the cheap signature is still compared). ``fresh=False``: the usual checks apply
+        (see the class docstring), so a bind whose weights no longer fit is re-read.
+        """
+        self._set_bind(bind, self._layout_of(bind))
+        self._last_mode = _object_mode(self.mesh_object)
+        self._skip_full_check = bool(fresh)
+
+    def _layout_of(self, bind):
+        from ..core.skinning import SkinLayout
+
+        if not bind.weights.shape[1]:  # no vertex has a weight: all stay at rest
+            return None
+        try:
+            return SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+        except ValueError as exc:
+            raise SkinningError(f"{self.mesh_object.name}: its weights are unusable: {exc}") from exc
+
+    def _set_bind(self, bind, layout):
+        self.bind, self.layout = bind, layout
+        self._group_cache = {}
 
     def _full_check_due(self):
         if self.weight_check == "always":
@@ -386,7 +409,8 @@ class Skinner:
         cheap = _bind.cheap_signature(mesh, arm)
         if cheap != self.bind.signature[: len(cheap)]:
             return self.rebind(arm, reason="vertex count, vertex groups or deforming bones changed")
-        if self._full_check_due():
+        skip, self._skip_full_check = self._skip_full_check, False
+        if self._full_check_due() and not skip:
             raw = _bind.read_raw_weights(mesh)
             if cheap + (raw.crc(),) != self.bind.signature:
                 return self.rebind(arm, raw=raw, reason="weights changed")

@@ -21,7 +21,7 @@ def _skinning_error():
 
 
 # The last bind read per mesh (object name -> bridge Bind), for the panel's staleness check.
-# The bridge's Skinner keeps its own copy of the bind for skinning.
+# The same Bind is handed to the preview's Skinner (preview.share_bind), which skins with it.
 _BINDS = {}
 
 
@@ -69,6 +69,7 @@ class DQSKIN_OT_bind(Operator):
     def execute(self, context):
         from ..blender import bind as bridge_bind
         from ..blender import live
+        from ..blender import preview as bridge_preview
 
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
@@ -84,6 +85,8 @@ class DQSKIN_OT_bind(Operator):
             bind = bridge_bind.read_bind(mesh_object)
             wm.progress_update(2)
             bind_summary(mesh_object, bind)
+            # The live preview (now or when turned on later) skins with this read, no second one.
+            bridge_preview.share_bind(mesh_object, bind)
             if first_bind:
                 settings.method = get_preferences(context).method
             if live.is_active(mesh_object):
