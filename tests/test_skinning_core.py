@@ -138,7 +138,8 @@ def ref_skin(indices, weights, points, deform, rest, normals=None):
             a = amat / total
             nl = np.sign(np.linalg.det(a)) * np.linalg.inv(a).T @ normals[i]
             nrm_l[i] = nl / np.linalg.norm(nl)
-            nd = rotate(qn, np.linalg.inv(ss / total).T @ normals[i])
+            s_blend = ss / total
+            nd = rotate(qn, np.sign(np.linalg.det(s_blend)) * np.linalg.inv(s_blend).T @ normals[i])
             nrm_d[i] = nd / np.linalg.norm(nd)
     return out_l, out_d, nrm_l, nrm_d
 
@@ -160,7 +161,7 @@ def rigid(rot, t):
     return m
 
 
-def random_rig(rng, bones=12, n=300, k=11, scaled=(), zero_scaled=(), sheared=()):
+def random_rig(rng, bones=12, n=300, k=11, scaled=(), zero_scaled=(), sheared=(), mirrored=()):
     """Rest matrices rigid (like bone.matrix_local); deform = pose · rest⁻¹ with pose = rigid · local scale."""
     rest = np.stack([rigid(random_rotation(rng), rng.uniform(-1, 1, 3)) for _ in range(bones)])
     deform = np.empty_like(rest)
@@ -174,6 +175,8 @@ def random_rig(rng, bones=12, n=300, k=11, scaled=(), zero_scaled=(), sheared=()
             local[2, 0] = -0.2
         if b in zero_scaled:
             local[:3, :3] = 0.0
+        if b in mirrored:
+            local[0, :3] *= -1.0  # negative scale along X: det < 0 takes the scale branch
         deform[b] = pose @ local @ np.linalg.inv(rest[b])
     points = rng.uniform(-1.5, 1.5, (n, 3)).astype(np.float32)
     normals = rng.normal(size=(n, 3))
@@ -211,6 +214,7 @@ def assert_close_positions(ours, ref, points, label):
         (3, dict(scaled=(1, 2), sheared=(4,))),
         (4, dict(k=4, bones=6, scaled=(5,))),
         (5, dict(k=1, bones=3)),
+        (6, dict(k=5, scaled=(1,), mirrored=(3, 8))),
     ],
 )
 def test_random_rigs_match_reference(seed, options):
