@@ -213,7 +213,7 @@ def assert_close_positions(ours, ref, points, label):
         (2, dict(scaled=(0, 3, 7))),
         (3, dict(scaled=(1, 2), sheared=(4,))),
         (4, dict(k=4, bones=6, scaled=(5,))),
-        (5, dict(k=1, bones=3)),
+        (5, dict(k=1, bones=3, scaled=(1,), sheared=(2,))),
         (6, dict(k=5, scaled=(1,), mirrored=(3, 8))),
     ],
 )

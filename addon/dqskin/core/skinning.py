@@ -82,7 +82,8 @@ Per frame: one small float32 bone table ``(B, rows)`` (8 rows for DQS, 33 with s
 whole table rows, transposes them once to structure-of-arrays and accumulates in preallocated
 float32 buffers; the last operation writes straight into the (N, 3) output. DQS's hemisphere
 test runs only in chunks where two bones sharing a vertex are 90° or more apart as
-quaternions (180° as rotations); elsewhere no flip can happen. Chunks are spread over a pool of
+quaternions (180° as rotations); elsewhere no flip can happen. Chunks whose vertices all have
+one influence take the bone's matrix, which is what DQS gives for a single bone. Chunks are spread over a pool of
 threads (numpy releases the GIL in its loops). There is no Python loop over vertices: the loops
 are over chunks and over the k influence slots. A layout owns its buffers: do not use one
 layout from two threads at once.
@@ -1004,10 +1005,14 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     bones = bone_motors(deform, rest)
     table, scaled = _dqs_table(bones)
     flips = layout._flip_chunks(bones.quat)
+    ltable = _lbs_table(deform)
     want = normals is not None
 
     def body(ws, c, s, e, k, dst, ndst):
-        _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
+        if k == 1:  # one bone per vertex: DQS is that bone's matrix (the pivot fix makes it so)
+            _lbs_chunk(ws, layout, c, ltable, s, e, k, want, dst, ndst)
+        else:
+            _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
 
     saved = _rest_rows(layout, points, normals)
     layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "dqs")
@@ -1052,7 +1057,7 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
             f = factor[s:e]
         else:
             f = np.take(factor, order[s:e], out=ws.factor, mode="clip")
-        if f.max() == 0.0:
+        if k == 1 or f.max() == 0.0:  # one bone per vertex: LBS and DQS agree
             _lbs_chunk(ws, layout, c, ltable, s, e, k, want, dst, ndst)
         elif f.min() == 1.0:
             _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, dst, ndst)
