@@ -221,6 +221,109 @@ def test_measure_every_rig_at_every_frame(bpy, name):
         assert last["dqs"]["bulge_ratio"] == pytest.approx(1.0, abs=1e-5)
 
 
+SMALL_RIG = """
+name = "small"
+frame_start = 1
+frame_end = 11
+measure_frames = [1, 11]
+
+[[bones]]
+name = "upper"
+head = [0.0, 0.0, 0.0]
+tail = [1.0, 0.0, 0.0]
+roll = 0.0
+
+[[bones]]
+name = "lower"
+head = [1.0, 0.0, 0.0]
+tail = [2.0, 0.0, 0.0]
+parent = "upper"
+
+[mesh]
+type = "cylinder"
+rings = 5
+segments = 8
+
+[weights]
+rule = "band"
+width = 1.0
+
+[[poses]]
+frame = 1
+bones.lower = { rotation_euler = [0.0, 0.0, 0.0] }
+
+[[poses]]
+frame = 11
+bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }
+"""
+
+MALFORMED = [
+    # (old text, new text, the message after "bad.toml: ")
+    ("roll = 0.0", 'roll = "x"', "bone 'upper' roll: expected a number, got 'x'"),
+    ("width = 1.0", 'width = "wide"', r"\[weights\] width: expected a number, got 'wide'"),
+    ("width = 1.0", "width = -1", r"\[weights\] width: the 'band' weight rule needs a positive width"),
+    ("bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }", "bones.lower = 3",
+     "pose at frame 11, bone 'lower': expected a table, got 3"),
+    ("bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }", 'bones.lower = { rotation_euler = [0.0, "a", 0.0] }',
+     r"pose at frame 11, bone 'lower' rotation_euler\[1\]: expected a number, got 'a'"),
+    ("bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }",
+     'bones.lower = { rotation_euler = [0.0, 90.0, 0.0], rotation_mode = "QXZ" }',
+     "pose at frame 11, bone 'lower' rotation_mode: must be one of XYZ"),
+    ("measure_frames = [1, 11]", 'measure_frames = [1, "x"]',
+     r"measure_frames\[1\]: expected an integer, got 'x'"),
+    ("measure_frames = [1, 11]", "measure_frames = [1, 5.5]", r"measure_frames\[1\]: expected an integer, got 5.5"),
+    ("measure_frames = [1, 11]", "measure_frames = 5", "measure_frames: expected an array, got 5"),
+    ("measure_frames = [1, 11]", "measure_frames = [1, 12]", r"measure_frames\[1\]: frame 12 is outside 1-11"),
+    ("frame_start = 1", 'frame_start = "one"', "frame_start: expected an integer, got 'one'"),
+    ("frame_start = 1", "", "frame_start: missing"),
+    ('head = [1.0, 0.0, 0.0]', 'head = [1.0, 0.0, true]', r"bone 'lower' head\[2\]: expected a number, got True"),
+    ('head = [1.0, 0.0, 0.0]', 'head = [1.0, 0.0]', "bone 'lower' head: expected a list of 3 numbers"),
+    ('parent = "upper"', 'parent = "wrist"', "bone 'lower' parent: 'wrist' must be a bone defined before it"),
+    ("rings = 5", 'rings = "many"', r"\[mesh\] rings: expected an integer, got 'many'"),
+    ("rings = 5", "rings = 5.5", r"\[mesh\] rings: expected an integer, got 5.5"),
+    ('type = "cylinder"', 'type = "sphere"', r"\[mesh\] type: must be one of cylinder, gltf"),
+    ("frame = 11", 'frame = "last"', r"\[\[poses\]\] 1 frame: expected an integer, got 'last'"),
+    ('name = "small"', "name = 3", "name: expected a string, got 3"),
+    ('name = "upper"', "name = 3", r"\[\[bones\]\] 0 name: needs a unique name"),
+    ('interpolation = "LINEAR"', 'interpolation = "CUBIC"', "interpolation: must be one of CONSTANT"),
+    ('rule = "band"', "rule = 3", r"\[weights\] rule: must be one of band, nearest, gltf, got 3"),
+]
+
+
+@pytest.mark.parametrize("old, new, message", MALFORMED)
+def test_malformed_field_names_file_and_field(bpy, tmp_path, old, new, message):
+    """Each malformed field: SampleRigError "<file>: <field>: <what is wrong>", nothing built."""
+    from dqskin.blender import sample_rigs
+
+    text = SMALL_RIG.replace('frame_end = 11', 'frame_end = 11\ninterpolation = "LINEAR"')
+    assert old in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace(old, new, 1))
+    with pytest.raises(sample_rigs.SampleRigError, match="^bad\\.toml: " + message):
+        sample_rigs.build(str(bad))
+    assert len(bpy.data.objects) == 0 and len(bpy.data.armatures) == 0 and len(bpy.data.meshes) == 0
+    (tmp_path / "good.toml").write_text(text)
+    assert sample_rigs.build(str(tmp_path / "good.toml"))["action"] is not None
+
+
+def test_non_table_bones_entry(bpy, tmp_path):
+    from dqskin.blender import sample_rigs
+
+    start = SMALL_RIG.index("[[bones]]")
+    end = SMALL_RIG.index("[mesh]")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SMALL_RIG[:start].replace("measure_frames = [1, 11]", 'measure_frames = [1, 11]\nbones = ["upper", 2]')
+                   + SMALL_RIG[end:])
+    with pytest.raises(sample_rigs.SampleRigError, match=r"^bad\.toml: \[\[bones\]\] 0: expected a table, got 'upper'"):
+        sample_rigs.load_definition(bad)
+    bad.write_text(SMALL_RIG.replace("bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }", "bones = 4"))
+    with pytest.raises(sample_rigs.SampleRigError, match=r"^bad\.toml: pose at frame 11 bones: expected a table, got 4"):
+        sample_rigs.load_definition(bad)
+    bad.write_bytes(b"name = \"\xff\"\n")
+    with pytest.raises(sample_rigs.SampleRigError, match="bad.toml: cannot read the definition"):
+        sample_rigs.load_definition(bad)
+
+
 def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):
     from dqskin.blender import sample_rigs
 
@@ -233,7 +336,7 @@ def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):
     with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml.*unknown bone 'wrist'"):
         sample_rigs.build(str(broken))
     broken.write_text(source.replace('rule = "band"', 'rule = "envelope"'))
-    with pytest.raises(sample_rigs.SampleRigError, match="rule must be one of"):
+    with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml: \[weights\] rule: must be one of"):
         sample_rigs.build(str(broken))
     broken.write_text(source.replace("width = 1.0 ", "width = 1.5 "))
     with pytest.raises(sample_rigs.SampleRigError, match=r"broken\.toml: band width 1\.5"):

@@ -40,7 +40,7 @@ _CHECKOUT_DIR = pathlib.Path(__file__).resolve().parents[3] / "sample_rigs"
 _MESH_TYPES = ("cylinder", "gltf")
 _WEIGHT_RULES = ("band", "nearest", "gltf")
 _INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")
-_ROTATION_MODES = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+_EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
 
 class SampleRigError(ValueError):
@@ -77,13 +77,58 @@ def find_definition(name_or_path) -> pathlib.Path:
 
 # --- pass 2: reading and checking a definition (no bpy) -------------------------------------------
 
-def _vector(value, length, where):
+def _fail(where, field, what):
+    raise SampleRigError(f"{where}: {field}: {what}")
+
+
+def _number(value, where, field):
+    """A finite float from a TOML number (not a bool, string or table)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(where, field, f"expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        _fail(where, field, f"must be finite, got {value!r}")
+    return value
+
+
+def _integer(value, where, field):
+    """An int from a TOML integer (or a float with an integral value such as 5.0)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+            isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
+        _fail(where, field, f"expected an integer, got {value!r}")
+    return int(value)
+
+
+def _string(value, where, field):
+    if not isinstance(value, str):
+        _fail(where, field, f"expected a string, got {value!r}")
+    return value
+
+
+def _table(value, where, field):
+    """A TOML table (dict); ``[[x]]`` entries and inline tables ``{ ... }`` are tables."""
+    if not isinstance(value, dict):
+        _fail(where, field, f"expected a table, got {value!r}")
+    return dict(value)
+
+
+def _array(value, where, field):
+    if not isinstance(value, list):
+        _fail(where, field, f"expected an array, got {value!r}")
+    return value
+
+
+def _vector(value, length, where, field):
     if not (isinstance(value, list) and len(value) == length):
-        raise SampleRigError(f"{where}: expected a list of {length} numbers, got {value!r}")
-    out = [float(x) for x in value]
-    if not all(math.isfinite(x) for x in out):
-        raise SampleRigError(f"{where}: numbers must be finite, got {value!r}")
-    return out
+        _fail(where, field, f"expected a list of {length} numbers, got {value!r}")
+    return [_number(x, where, f"{field}[{i}]") for i, x in enumerate(value)]
+
+
+def _choice(value, choices, where, field):
+    text = _string(value, where, field).upper()
+    if text not in choices:
+        _fail(where, field, f"must be one of {', '.join(choices)}, got {value!r}")
+    return text
 
 
 def load_definition(path) -> dict:
@@ -92,8 +137,9 @@ def load_definition(path) -> dict:
     Keys: ``name``, ``description``, ``path``, ``frame_start``, ``frame_end``, ``measure_frames``,
     ``interpolation``, ``bones`` (list of dicts: name, head, tail, parent, roll in degrees),
     ``mesh`` (dict with ``type``), ``weights`` (dict with ``rule``), ``poses`` (list of dicts:
-    frame, bones -> {location, rotation_quaternion, rotation_euler (degrees), rotation_mode, scale}).
-    Raises :class:`SampleRigError` naming the file and the field on anything malformed.
+    frame, bones -> {location, rotation_quaternion, rotation_euler (degrees), rotation_mode, scale}),
+    ``rotation_modes`` ({bone: mode it is keyed in}).
+    Every malformed field raises :class:`SampleRigError` ``"<file>: <field>: <what is wrong>"``.
     """
     path = pathlib.Path(path)
     if tomllib is None:
@@ -103,103 +149,110 @@ def load_definition(path) -> dict:
             data = tomllib.load(handle)
     except (OSError, tomllib.TOMLDecodeError) as error:
         raise SampleRigError(f"{path}: cannot read the definition: {error}") from error
+    except UnicodeDecodeError as error:
+        raise SampleRigError(f"{path}: cannot read the definition: not UTF-8 text ({error})") from error
     where = path.name
     d = {
-        "name": str(data.get("name", path.stem)),
-        "description": str(data.get("description", "")),
+        "name": _string(data.get("name", path.stem), where, "name"),
+        "description": _string(data.get("description", ""), where, "description"),
         "path": path,
         "credit": data.get("credit"),
         "licence": data.get("licence"),
-        "interpolation": str(data.get("interpolation", "LINEAR")).upper(),
+        "interpolation": _choice(data.get("interpolation", "LINEAR"), _INTERPOLATIONS, where, "interpolation"),
     }
-    if d["interpolation"] not in _INTERPOLATIONS:
-        raise SampleRigError(f"{where}: interpolation must be one of {_INTERPOLATIONS}")
-    try:
-        d["frame_start"] = int(data["frame_start"])
-        d["frame_end"] = int(data["frame_end"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise SampleRigError(f"{where}: frame_start and frame_end (integers) are required") from error
+    for key in ("frame_start", "frame_end"):
+        if key not in data:
+            _fail(where, key, "missing; frame_start and frame_end (integers) are required")
+        d[key] = _integer(data[key], where, key)
     if d["frame_end"] < d["frame_start"]:
-        raise SampleRigError(f"{where}: frame_end {d['frame_end']} is before frame_start {d['frame_start']}")
-    d["measure_frames"] = [int(f) for f in data.get("measure_frames", [d["frame_start"], d["frame_end"]])]
-    for frame in d["measure_frames"]:
+        _fail(where, "frame_end", f"{d['frame_end']} is before frame_start {d['frame_start']}")
+    measure = _array(data.get("measure_frames", [d["frame_start"], d["frame_end"]]), where, "measure_frames")
+    d["measure_frames"] = [_integer(f, where, f"measure_frames[{i}]") for i, f in enumerate(measure)]
+    for i, frame in enumerate(d["measure_frames"]):
         if not d["frame_start"] <= frame <= d["frame_end"]:
-            raise SampleRigError(f"{where}: measure frame {frame} is outside {d['frame_start']}-{d['frame_end']}")
+            _fail(where, f"measure_frames[{i}]", f"frame {frame} is outside {d['frame_start']}-{d['frame_end']}")
 
-    mesh = dict(data.get("mesh", {}))
+    mesh = _table(data.get("mesh", {}), where, "[mesh]")
     if mesh.get("type") not in _MESH_TYPES:
-        raise SampleRigError(f"{where}: [mesh] type must be one of {_MESH_TYPES}, got {mesh.get('type')!r}")
-    weights = dict(data.get("weights", {}))
+        _fail(where, "[mesh] type", f"must be one of {', '.join(_MESH_TYPES)}, got {mesh.get('type')!r}")
+    weights = _table(data.get("weights", {}), where, "[weights]")
     rule = weights.get("rule")
     if rule not in _WEIGHT_RULES:
-        raise SampleRigError(f"{where}: [weights] rule must be one of {_WEIGHT_RULES}, got {rule!r}")
+        _fail(where, "[weights] rule", f"must be one of {', '.join(_WEIGHT_RULES)}, got {rule!r}")
     if (mesh["type"] == "gltf") != (rule == "gltf"):
-        raise SampleRigError(f"{where}: a glTF mesh goes with the 'gltf' weight rule and only with it")
+        _fail(where, "[weights] rule", "a glTF mesh goes with the 'gltf' weight rule and only with it")
     if mesh["type"] == "gltf":
         if "file" not in mesh:
-            raise SampleRigError(f"{where}: [mesh] of type 'gltf' needs a 'file'")
+            _fail(where, "[mesh] file", "a mesh of type 'gltf' needs a 'file'")
+        mesh["file"] = _string(mesh["file"], where, "[mesh] file")
     else:
-        mesh.setdefault("radius", 0.5)
-        mesh["start"] = _vector(mesh.get("start", [0.0, 0.0, 0.0]), 3, f"{where}: [mesh] start")
-        mesh["end"] = _vector(mesh.get("end", [2.0, 0.0, 0.0]), 3, f"{where}: [mesh] end")
-        mesh.setdefault("rings", 21)
-        mesh.setdefault("segments", 32)
-        mesh.setdefault("stripes", 0)
-    if rule == "band" and not float(weights.get("width", 0.0)) > 0.0:
-        raise SampleRigError(f"{where}: the 'band' weight rule needs a positive 'width'")
+        mesh["radius"] = _number(mesh.get("radius", 0.5), where, "[mesh] radius")
+        mesh["start"] = _vector(mesh.get("start", [0.0, 0.0, 0.0]), 3, where, "[mesh] start")
+        mesh["end"] = _vector(mesh.get("end", [2.0, 0.0, 0.0]), 3, where, "[mesh] end")
+        for key, default in (("rings", 21), ("segments", 32), ("stripes", 0)):
+            mesh[key] = _integer(mesh.get(key, default), where, f"[mesh] {key}")
+    if rule == "band":
+        width = _number(weights.get("width", 0.0), where, "[weights] width")
+        if not width > 0.0:
+            _fail(where, "[weights] width", f"the 'band' weight rule needs a positive width, got {width:g}")
+        weights["width"] = width
     d["mesh"], d["weights"] = mesh, weights
 
     bones = []
     names = set()
-    for i, bone in enumerate(data.get("bones", [])):
+    for i, bone in enumerate(_array(data.get("bones", []), where, "[[bones]]")):
+        field = f"[[bones]] {i}"
+        bone = _table(bone, where, field)
         name = bone.get("name")
-        if not name or name in names:
-            raise SampleRigError(f"{where}: bone {i} needs a unique name, got {name!r}")
+        if not isinstance(name, str) or not name or name in names:
+            _fail(where, f"{field} name", f"needs a unique name (a string), got {name!r}")
+        field = f"bone {name!r}"
         parent = bone.get("parent")
-        if parent is not None and parent not in names:
-            raise SampleRigError(f"{where}: bone {name!r}: parent {parent!r} must be defined before it")
-        head = _vector(bone.get("head"), 3, f"{where}: bone {name!r} head")
-        tail = _vector(bone.get("tail"), 3, f"{where}: bone {name!r} tail")
+        if parent is not None and (not isinstance(parent, str) or parent not in names):
+            _fail(where, f"{field} parent", f"{parent!r} must be a bone defined before it")
+        head = _vector(bone.get("head"), 3, where, f"{field} head")
+        tail = _vector(bone.get("tail"), 3, where, f"{field} tail")
         if head == tail:
-            raise SampleRigError(f"{where}: bone {name!r} has zero length")
+            _fail(where, f"{field} tail", "equals the head: the bone has zero length")
         bones.append({"name": name, "head": head, "tail": tail, "parent": parent,
-                      "roll": float(bone.get("roll", 0.0))})
+                      "roll": _number(bone.get("roll", 0.0), where, f"{field} roll")})
         names.add(name)
     if mesh["type"] != "gltf" and not bones:
-        raise SampleRigError(f"{where}: a procedural rig needs at least one [[bones]] entry")
+        _fail(where, "[[bones]]", "a procedural rig needs at least one [[bones]] entry")
     d["bones"] = bones
 
     poses = []
-    for pose in data.get("poses", []):
-        try:
-            frame = int(pose["frame"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise SampleRigError(f"{where}: every [[poses]] entry needs an integer frame") from error
+    for i, pose in enumerate(_array(data.get("poses", []), where, "[[poses]]")):
+        pose = _table(pose, where, f"[[poses]] {i}")
+        if "frame" not in pose:
+            _fail(where, f"[[poses]] {i} frame", "missing; every pose needs an integer frame")
+        frame = _integer(pose["frame"], where, f"[[poses]] {i} frame")
         channels = {}
-        for bone_name, values in dict(pose.get("bones", {})).items():
+        for bone_name, values in _table(pose.get("bones", {}), where, f"pose at frame {frame} bones").items():
+            field = f"pose at frame {frame}, bone {bone_name!r}"
             if bone_name not in names:
-                raise SampleRigError(f"{where}: pose at frame {frame} names unknown bone {bone_name!r}")
+                _fail(where, field, f"unknown bone {bone_name!r}")
+            values = _table(values, where, field)
             unknown = set(values) - {"location", "rotation_quaternion", "rotation_euler", "rotation_mode", "scale"}
             if unknown:
-                raise SampleRigError(f"{where}: pose at frame {frame}, bone {bone_name!r}: unknown keys {sorted(unknown)}")
+                _fail(where, field, f"unknown keys {sorted(unknown)}")
             if "rotation_quaternion" in values and "rotation_euler" in values:
-                raise SampleRigError(f"{where}: pose at frame {frame}, bone {bone_name!r}: give one rotation, not both")
+                _fail(where, field, "give one rotation, not both")
             entry = {}
-            if "location" in values:
-                entry["location"] = _vector(values["location"], 3, f"{where}: {bone_name} location")
-            if "scale" in values:
-                entry["scale"] = _vector(values["scale"], 3, f"{where}: {bone_name} scale")
+            for key in ("location", "scale"):
+                if key in values:
+                    entry[key] = _vector(values[key], 3, where, f"{field} {key}")
             if "rotation_quaternion" in values:
-                q = _vector(values["rotation_quaternion"], 4, f"{where}: {bone_name} rotation_quaternion")
+                q = _vector(values["rotation_quaternion"], 4, where, f"{field} rotation_quaternion")
                 if math.sqrt(sum(x * x for x in q)) < 1e-9:
-                    raise SampleRigError(f"{where}: {bone_name} rotation_quaternion is zero")
+                    _fail(where, f"{field} rotation_quaternion", "is zero")
                 entry["rotation_quaternion"] = q
             if "rotation_euler" in values:
-                entry["rotation_euler"] = _vector(values["rotation_euler"], 3, f"{where}: {bone_name} rotation_euler")
-                mode = str(values.get("rotation_mode", "XYZ")).upper()
-                if mode not in _ROTATION_MODES:
-                    raise SampleRigError(f"{where}: {bone_name} rotation_mode must be one of {_ROTATION_MODES}")
-                entry["rotation_mode"] = mode
+                entry["rotation_euler"] = _vector(values["rotation_euler"], 3, where, f"{field} rotation_euler")
+                entry["rotation_mode"] = _choice(values.get("rotation_mode", "XYZ"), _EULER_ORDERS, where,
+                                                 f"{field} rotation_mode")
+            elif "rotation_mode" in values:
+                _fail(where, f"{field} rotation_mode", "goes with rotation_euler only")
             channels[bone_name] = entry
         poses.append({"frame": frame, "bones": channels})
     d["poses"] = sorted(poses, key=lambda p: p["frame"])
@@ -216,7 +269,8 @@ def _check_rotation_modes(d, where):
             if mode is None:
                 continue
             if modes.setdefault(bone_name, mode) != mode:
-                raise SampleRigError(f"{where}: bone {bone_name!r} is keyed both as {modes[bone_name]} and {mode}")
+                _fail(where, f"bone {bone_name!r} rotation_mode",
+                      f"keyed both as {modes[bone_name]} and {mode}; one mode per bone")
     d["rotation_modes"] = modes
 
 
