@@ -163,3 +163,46 @@ def test_heat_colours_run_blue_to_red():
     assert colours[0, 2] > colours[0, 0] and colours[2, 0] > colours[2, 2]     # blue, then red
     assert np.allclose(colours[2], colours[3])                                 # clamped at the top
     assert np.allclose(compare.heat_colours([0.3], 0.0), colours[0])           # no range: all blue
+
+
+def test_update_reuses_the_rest_data_until_the_bind_changes(bpy, candy, monkeypatch):
+    """Joints, triangles and the rest volume are computed once per bind, not every frame; a
+    weight edit (a new bind signature) recomputes them."""
+    from dqskin.blender import bind, compare
+
+    mesh = candy["mesh"]
+    binds = []
+    original = bind.read_bind
+    monkeypatch.setattr(bind, "read_bind", lambda *a, **k: binds.append(1) or original(*a, **k))
+    c = compare.create_comparison(mesh)
+    assert len(binds) == 1  # one read for both copies and the joints
+    joints = []
+    original_joints = compare.joint_sets
+    monkeypatch.setattr(compare, "joint_sets", lambda *a, **k: joints.append(1) or original_joints(*a, **k))
+    for frame in (10, 19, 28):
+        bpy.context.scene.frame_set(frame)
+        c = compare.update_comparison(c)
+    assert joints == [] and len(binds) == 1
+    group = mesh.vertex_groups[0]
+    group.add(list(range(len(mesh.data.vertices))), 1.0, "ADD")  # every vertex: weights changed
+    c = compare.update_comparison(c)
+    assert len(joints) == 1
+
+
+def test_rest_is_the_shape_key_mix(bpy, candy):
+    """With shape keys the Armature modifier deforms the key mix: the comparison measures
+    against that rest, so at the rest pose both volume ratios are 1."""
+    from dqskin.blender import compare, skinning
+
+    mesh = candy["mesh"]
+    mesh.shape_key_add(name="Basis")
+    fat = mesh.shape_key_add(name="Fat")
+    co = skinning.read_positions(mesh.data)
+    scaled = co * np.array([1.3, 1.0, 1.3], dtype=np.float32)
+    fat.data.foreach_set("co", scaled.ravel())
+    fat.value = 1.0
+    bpy.context.scene.frame_set(1)
+    c = compare.create_comparison(mesh)
+    np.testing.assert_allclose(c["rest"], scaled, atol=1e-6)
+    for method in ("lbs", "dqs"):
+        assert c["metrics"][method]["volume_ratio"] == pytest.approx(1.0, abs=1e-5)

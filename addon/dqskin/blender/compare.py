@@ -51,19 +51,22 @@ _METHODS = ("lbs", "dqs")
 
 # --- measuring --------------------------------------------------------------------------------------
 
-def _co(mesh_data) -> np.ndarray:
-    out = np.empty(len(mesh_data.vertices) * 3, dtype=np.float32)
-    mesh_data.vertices.foreach_get("co", out)
-    return out.reshape(-1, 3).astype(np.float64)
+def _triangles(mesh_data) -> np.ndarray:
+    mesh_data.calc_loop_triangles()
+    triangles = np.empty(len(mesh_data.loop_triangles) * 3, dtype=np.int32)
+    mesh_data.loop_triangles.foreach_get("vertices", triangles)
+    return triangles.reshape(-1, 3).astype(np.int64)
 
 
-def mesh_arrays(mesh_object):
-    """``(rest (N, 3) float64, triangles (T, 3) int64)`` of the mesh's own (undeformed) data."""
-    data = mesh_object.data
-    data.calc_loop_triangles()
-    triangles = np.empty(len(data.loop_triangles) * 3, dtype=np.int32)
-    data.loop_triangles.foreach_get("vertices", triangles)
-    return _co(data), triangles.reshape(-1, 3).astype(np.int64)
+def mesh_arrays(mesh_object, bind=None):
+    """``(rest (N, 3) float64, triangles (T, 3) int64)`` of the mesh, undeformed.
+
+    ``rest`` is what the Armature modifier deforms: the mesh after its shape keys
+    (``dqskin.blender.skinning.rest_positions``; ``bind`` supplies their group weights).
+    """
+    from .skinning import rest_positions
+
+    return rest_positions(mesh_object, bind).astype(np.float64), _triangles(mesh_object.data)
 
 
 @dataclass(frozen=True)
@@ -80,10 +83,9 @@ class JointSet:
 
 
 def _armature_of(mesh_object):
-    for modifier in mesh_object.modifiers:
-        if modifier.type == "ARMATURE" and modifier.object is not None:
-            return modifier.object
-    raise ValueError(f"{mesh_object.name}: no Armature modifier with an armature object; add one")
+    from .skinning import modifier_settings
+
+    return modifier_settings(mesh_object).armature_object
 
 
 def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
@@ -112,14 +114,17 @@ def _joint_radius(points, frames, parent, child):
     return metrics.joint_radius(points, c_head, p_tail - p_head, c_tail - c_head)
 
 
-def joint_sets(mesh_object, balance=0.4) -> list:
+def joint_sets(mesh_object, balance=0.4, bind=None, rest=None) -> list:
     """The mesh's joints as :class:`JointSet` (bone pairs sharing vertices evenly), rest radii measured.
 
-    Reads the weights with :func:`dqskin.blender.bind.read_bind` (deforming bones only).
+    ``bind``: the mesh's :class:`dqskin.blender.bind.Bind` (deforming bones only), read when not
+    given. ``rest``: (N, 3) rest positions, by default ``skinning.rest_positions`` (after shape keys).
     """
     from .bind import read_bind
+    from .skinning import rest_positions
 
-    bind = read_bind(mesh_object)
+    if bind is None:
+        bind = read_bind(mesh_object)
     armature_object = bind.armature_object
     names = list(bind.bone_names)
     dense = np.zeros((bind.vertex_count, len(names)))
@@ -132,7 +137,9 @@ def joint_sets(mesh_object, balance=0.4) -> list:
         while parent is not None and parent.name not in names:        # skip non-deforming links
             parent = parent.parent
         parents.append(names.index(parent.name) if parent is not None else -1)
-    rest = _co(mesh_object.data)
+    if rest is None:
+        rest = rest_positions(mesh_object, bind)
+    rest = np.asarray(rest, dtype=np.float64)
     frames = _bone_frames(mesh_object, armature_object, posed=False)
     out = []
     for child, ids in metrics.joint_vertices(dense, parents, balance=balance).items():
@@ -143,39 +150,100 @@ def joint_sets(mesh_object, balance=0.4) -> list:
     return out
 
 
-def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, triangles=None) -> dict:
+@dataclass(frozen=True)
+class _RestData:
+    """What :func:`measure` needs of the rest mesh; the same for every frame of one bind."""
+
+    key: tuple = field(repr=False)      # what it was computed from, see :func:`_rest_data`
+    rest: np.ndarray = field(repr=False)
+    triangles: np.ndarray = field(repr=False)
+    rest_volume: float
+    joints: list
+    deforming: tuple
+    rest_far: float | None
+
+
+# Per compared mesh (session id): its _RestData, kept while the bind and the rest shape hold.
+_REST_DATA = {}
+
+
+def _rest_key(mesh_object, bind, rest, rest_frames):
+    data = mesh_object.data
+    frames = np.array([ends for name in bind.bone_names for ends in rest_frames[name]])
+    return (bind.signature, len(data.polygons), len(data.loops), rest.tobytes(), frames.tobytes())
+
+
+def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
+    """:class:`_RestData` of ``mesh_object`` for ``bind`` (from the cache while nothing changed).
+
+    Recomputed when the bind's signature (vertex count, groups, bones, weights), the face count,
+    the rest shape (shape keys) or the bones' rest frames in mesh space changed.
+    """
+    from .skinning import rest_positions
+
+    if rest is None:
+        rest = rest_positions(mesh_object, bind)
+    rest = np.asarray(rest, dtype=np.float64)
+    armature_object = bind.armature_object
+    rest_frames = _bone_frames(mesh_object, armature_object, posed=False)
+    key = _rest_key(mesh_object, bind, rest, rest_frames)
+    uid = getattr(mesh_object, "session_uid", id(mesh_object))
+    own = joints is None and triangles is None  # else the caller's: not cached
+    cached = _REST_DATA.get(uid)
+    if own and cached is not None and cached.key == key:
+        return cached
+    if triangles is None:
+        triangles = _triangles(mesh_object.data)
+    if joints is None:
+        joints = joint_sets(mesh_object, bind=bind, rest=rest)
+    rest_volume = metrics.signed_volume(rest, triangles)
+    scale = float(np.ptp(rest, axis=0).max()) ** 3 if len(rest) else 0.0
+    if abs(rest_volume) <= 1e-12 * max(scale, 1e-30):
+        raise ValueError(f"{mesh_object.name}: the rest mesh encloses no volume: is it closed?")
+    deforming = tuple(bind.bone_names)
+    rest_far = None
+    if deforming:
+        far = metrics.distance_to_segments(rest, [rest_frames[n][0] for n in deforming],
+                                           [rest_frames[n][1] for n in deforming]).max()
+        rest_far = float(far) if far > 0.0 else None
+    data = _RestData(key, rest, triangles, rest_volume, list(joints), deforming, rest_far)
+    if own:
+        if len(_REST_DATA) > 32:
+            _REST_DATA.clear()
+        _REST_DATA[uid] = data
+    return data
+
+
+def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, triangles=None, bind=None) -> dict:
     """Metrics of one skinned result of ``mesh_object`` at the current frame.
 
     positions : (N, 3) in the mesh's local space (e.g. ``dqskin.blender.skinning.skin(...)``, or
     the Armature modifier's evaluated mesh). ``joints`` (from :func:`joint_sets`), ``rest`` and
-    ``triangles`` (from :func:`mesh_arrays`) may be passed to skip re-reading them.
+    ``triangles`` (from :func:`mesh_arrays`) and ``bind`` may be passed to skip re-reading them;
+    what depends only on the rest mesh (volume, joints, bulge at rest) is cached per bind.
     Returns ``{"volume_ratio", "min_joint_radius", "min_joint_radius_ratio", "min_joint",
     "bulge_ratio"}``; the joint entries are None when the mesh has no evenly shared joint
     vertices. ``bulge_ratio``: the largest distance of a vertex from the posed deforming bones
     (as segments) over the same at rest; above 1 where the surface swells (DQS at a bend).
     """
-    if rest is None or triangles is None:
-        rest, triangles = mesh_arrays(mesh_object)
-    if joints is None:
-        joints = joint_sets(mesh_object)
+    from .bind import read_bind
+
+    if bind is None:
+        bind = read_bind(mesh_object)
+    static = _rest_data(mesh_object, bind, rest, joints, triangles)
     positions = np.asarray(positions, dtype=np.float64)
-    if positions.shape != rest.shape:
-        raise ValueError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh {rest.shape}")
-    result = {"volume_ratio": metrics.volume_ratio(positions, rest, triangles),
+    if positions.shape != static.rest.shape:
+        raise ValueError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh {static.rest.shape}")
+    result = {"volume_ratio": metrics.signed_volume(positions, static.triangles) / static.rest_volume,
               "min_joint_radius": None, "min_joint_radius_ratio": None, "min_joint": None}
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    armature_object = _armature_of(mesh_object)
-    frames = _bone_frames(mesh_object, armature_object, posed=True, depsgraph=depsgraph)
-    deforming = [b.name for b in armature_object.data.bones if b.use_deform and b.name in mesh_object.vertex_groups]
-    if deforming:
-        rest_frames = _bone_frames(mesh_object, armature_object, posed=False)
-        posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in deforming],
-                                                 [frames[n][1] for n in deforming]).max()
-        rest_far = metrics.distance_to_segments(rest, [rest_frames[n][0] for n in deforming],
-                                                [rest_frames[n][1] for n in deforming]).max()
-        result["bulge_ratio"] = float(posed_far / rest_far) if rest_far > 0.0 else None
-    else:
-        result["bulge_ratio"] = None
+    frames = _bone_frames(mesh_object, bind.armature_object, posed=True, depsgraph=depsgraph)
+    result["bulge_ratio"] = None
+    if static.deforming and static.rest_far is not None:
+        posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in static.deforming],
+                                                 [frames[n][1] for n in static.deforming]).max()
+        result["bulge_ratio"] = float(posed_far / static.rest_far)
+    joints = static.joints
     if joints:
         radii = [_joint_radius(positions[j.vertices], frames, j.parent, j.child) for j in joints]
         ratios = [r / j.rest_radius for r, j in zip(radii, joints)]
@@ -266,10 +334,6 @@ def _label_text(method, m):
     return text + "\n" + ", ".join(numbers)
 
 
-def _positions(obj) -> np.ndarray:
-    return _co(obj.data)
-
-
 def find_comparison(mesh_object) -> dict | None:
     """The comparison made for ``mesh_object`` in this file, as :func:`create_comparison` returns it; or None."""
     made = [o for o in bpy.data.objects if o.get(_SOURCE) == mesh_object and o.get(_ROLE)]
@@ -301,14 +365,17 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
     heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
         displacement (and 0 when both methods agree).
     Returns ``{"source", "objects": {"lbs", "dqs"}, "labels": {"lbs", "dqs"}, "metrics": {"lbs": {...},
-    "dqs": {...}, "max_displacement": float}, "heat_range": (0.0, top)}``; metrics as in
+    "dqs": {...}, "max_displacement": float}, "heat_range": (0.0, top), "positions": {"lbs", "dqs"}
+    ((N, 3) float32 results), "rest" ((N, 3) float64, after shape keys), "joints"}``; metrics as in
     :func:`measure`. Metrics and legend are also stored on the copies (``obj["dqskin_metrics"]``,
     ``obj["dqskin_heat_range"]``). An existing comparison of the same mesh is replaced.
     """
     from . import preview
+    from .bind import read_bind
 
     if find_comparison(mesh_object) is not None:
         remove_comparison(mesh_object)
+    bind = read_bind(mesh_object)  # once, for both copies and the joints
     offset = tuple(float(x) for x in (offset if offset is not None else _default_offset(mesh_object)))
     scene = bpy.context.scene
     made = []
@@ -319,7 +386,7 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
         for step, method in enumerate(_METHODS, start=1):
             obj = preview.create_preview(
                 mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
-                location_offset=tuple(step * x for x in offset))
+                location_offset=tuple(step * x for x in offset), bind=bind, depsgraph=depsgraph)
             made.append(obj)
             obj[_SOURCE], obj[_ROLE] = mesh_object, method
             objects[method] = obj
@@ -329,6 +396,7 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
             labels[method] = label
         for obj in objects.values():
             obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
+        _rest_data(mesh_object, bind)
     except Exception:
         fonts = []
         for obj in made:
@@ -357,12 +425,10 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
             raise ValueError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
                              "remove the comparison and compare again")
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    for obj in objects.values():
-        preview.update_preview(obj, depsgraph=depsgraph)
-    rest, triangles = mesh_arrays(mesh_object)
-    joints = joint_sets(mesh_object)
-    results = {m: _positions(objects[m]) for m in _METHODS}
-    measured = {m: measure(mesh_object, results[m], depsgraph, joints, rest, triangles) for m in _METHODS}
+    results = {m: preview.update_preview_positions(objects[m], depsgraph=depsgraph) for m in _METHODS}
+    bind = preview.preview_skinner(objects["lbs"]).bind  # current: the update checked it
+    static = _rest_data(mesh_object, bind)
+    measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in _METHODS}
     distance = metrics.displacement(results["lbs"], results["dqs"])
     measured["max_displacement"] = float(distance.max()) if len(distance) else 0.0
     fixed = float(objects["lbs"].get("dqskin_fixed_heat_range", -1.0))
@@ -380,6 +446,9 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
             _place_label(label, obj)
     comparison["metrics"] = measured
     comparison["heat_range"] = (0.0, top)
+    comparison["positions"] = results
+    comparison["rest"] = static.rest
+    comparison["joints"] = static.joints
     return comparison
 
 
