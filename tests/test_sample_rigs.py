@@ -221,6 +221,30 @@ def test_measure_every_rig_at_every_frame(bpy, name):
         assert last["dqs"]["bulge_ratio"] == pytest.approx(1.0, abs=1e-5)
 
 
+def test_build_into_another_scene_leaves_the_context_scene_alone(bpy):
+    """Active object, selection, mode, frame range and objects of the user's scene stay as they were."""
+    from dqskin.blender import sample_rigs
+
+    scene = bpy.context.scene
+    mine = bpy.data.objects.new("Mine", bpy.data.meshes.new("Mine"))
+    scene.collection.objects.link(mine)
+    bpy.context.view_layer.objects.active = mine
+    mine.select_set(True)
+    scene.frame_start, scene.frame_end, scene.frame_current = 3, 99, 42
+    other = bpy.data.scenes.new("other")
+    for name in ("seed_orbit", "rigged_figure"):
+        rig = sample_rigs.build(name, scene=other)
+        for obj in rig["objects"]:
+            assert obj.name in other.objects and obj.name not in scene.objects
+            assert obj.users_scene == (other,)
+    assert list(scene.objects) == [mine] and bpy.context.view_layer.objects.active == mine
+    assert mine.select_get() and bpy.context.mode == "OBJECT" and mine.mode == "OBJECT"
+    assert (scene.frame_start, scene.frame_end, scene.frame_current) == (3, 99, 42)
+    assert (other.frame_start, other.frame_end) == (0, 30)
+    orphans = [i.name for c in (bpy.data.objects, bpy.data.meshes, bpy.data.armatures) for i in c if i.users == 0]
+    assert orphans == []
+
+
 SMALL_RIG = """
 name = "small"
 frame_start = 1
@@ -322,6 +346,51 @@ def test_non_table_bones_entry(bpy, tmp_path):
     bad.write_bytes(b"name = \"\xff\"\n")
     with pytest.raises(sample_rigs.SampleRigError, match="bad.toml: cannot read the definition"):
         sample_rigs.load_definition(bad)
+
+
+def _gltf_definition(tmp_path, gltf_name):
+    path = tmp_path / "figure.toml"
+    path.write_text((REPO / "sample_rigs" / "rigged_figure.toml").read_text()
+                    .replace('file = "RiggedFigure.gltf"', f'file = "{gltf_name}"'))
+    return path
+
+
+def _data_counts(bpy):
+    return {attr: len(getattr(bpy.data, attr)) for attr in
+            ("objects", "meshes", "armatures", "actions", "materials", "images", "textures", "collections")}
+
+
+def test_gltf_with_two_skinned_meshes_leaves_nothing_behind(bpy, tmp_path):
+    """A wrong object count removes every datablock the import made (meshes, actions, materials...)."""
+    import json
+
+    from dqskin.blender import sample_rigs
+
+    gltf = json.loads((REPO / "sample_rigs" / "RiggedFigure.gltf").read_text())
+    gltf["nodes"].append({"name": "Proxy2", "mesh": 0, "skin": 0})
+    gltf["nodes"][0]["children"].append(len(gltf["nodes"]) - 1)
+    (tmp_path / "two.gltf").write_text(json.dumps(gltf))
+    before = _data_counts(bpy)
+    with pytest.raises(sample_rigs.SampleRigError, match="two.gltf: expected one armature and one skinned mesh, "
+                                                         "got 1 and 2"):
+        sample_rigs.build(str(_gltf_definition(tmp_path, "two.gltf")))
+    assert _data_counts(bpy) == before
+
+
+def test_gltf_importer_failure_leaves_nothing_behind(bpy, tmp_path):
+    import json
+
+    from dqskin.blender import sample_rigs
+
+    gltf = json.loads((REPO / "sample_rigs" / "RiggedFigure.gltf").read_text())
+    gltf["animations"][0]["channels"][0]["sampler"] = 999        # the meshes import, then the action fails
+    (tmp_path / "broken.gltf").write_text(json.dumps(gltf))
+    (tmp_path / "garbage.gltf").write_text("{ not json")
+    before = _data_counts(bpy)
+    for name in ("broken.gltf", "garbage.gltf"):
+        with pytest.raises(sample_rigs.SampleRigError, match=f"{name}: Blender's glTF importer failed"):
+            sample_rigs.build(str(_gltf_definition(tmp_path, name)))
+        assert _data_counts(bpy) == before, name
 
 
 def test_bad_definitions_say_which_file_and_what(bpy, tmp_path):

@@ -17,6 +17,7 @@ armature's F-curves gets the definition's interpolation.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pathlib
@@ -425,35 +426,79 @@ def _set_frame_range(d, scene):
     scene.frame_set(d["frame_start"])
 
 
+#: The ``bpy.data`` collections a glTF import can add to; a failed import removes what it added.
+_IMPORTED_DATA = ("objects", "meshes", "armatures", "actions", "materials", "images", "textures",
+                  "node_groups", "cameras", "lights", "collections")
+
+
+def _data_snapshot():
+    """``{collection name: set of its IDs}`` of :data:`_IMPORTED_DATA` (those this Blender has)."""
+    return {attr: set(getattr(bpy.data, attr)) for attr in _IMPORTED_DATA if hasattr(bpy.data, attr)}
+
+
+def _remove_added(before):
+    """Remove every ID added since ``before`` (a :func:`_data_snapshot`), objects first."""
+    for attr, old in before.items():
+        collection = getattr(bpy.data, attr)
+        for item in [i for i in collection if i not in old]:
+            collection.remove(item)
+
+
+@contextlib.contextmanager
+def _scene_shown(scene):
+    """The window shows ``scene`` for the duration (then the user's scene again).
+
+    The glTF importer reads ``bpy.context.object``, which follows the window's view layer,
+    not a ``temp_override``'s: importing into another scene needs the window on that scene.
+    The user's scene (its objects, selection, active object and modes) is not touched.
+    """
+    window = bpy.context.window
+    if window is None or window.scene == scene:
+        yield
+        return
+    shown = window.scene
+    window.scene = scene
+    try:
+        yield
+    finally:
+        window.scene = shown
+
+
 def _import_gltf(d, scene):
-    """Passes 3-5 for a glTF rig: Blender's importer makes armature, mesh, groups, modifier, action."""
+    """Passes 3-5 for a glTF rig: Blender's importer makes armature, mesh, groups, modifier, action.
+
+    On an importer failure or a file without exactly one armature and one skinned mesh,
+    everything the import added to ``bpy.data`` is removed before :class:`SampleRigError`.
+    """
     path = pathlib.Path(d["mesh"]["file"])
     if not path.is_absolute():
         candidates = [d["path"].parent / path] + [folder / path for folder in definition_dirs()]
         path = next((c for c in candidates if c.is_file()), candidates[0])
     if not path.is_file():
-        raise SampleRigError(f"{d['path'].name}: glTF file {path} not found")
-    before = set(bpy.data.objects)
+        raise SampleRigError(f"{d['path'].name}: [mesh] file: glTF file {path} not found")
+    before = _data_snapshot()
     # Blender 3.4's bundled importer uses ``np.bool``, gone since numpy 1.24 (which Debian ships
     # with it): lend it the builtin alias for the duration of the import only.
     lend_bool = bpy.app.version < (3, 6, 0) and "bool" not in np.__dict__
     if lend_bool:
         np.bool = bool
     try:
-        with bpy.context.temp_override(**_context(scene)):
-            bpy.ops.import_scene.gltf(filepath=str(path))
+        with _scene_shown(scene), bpy.context.temp_override(**_context(scene)):
+            result = bpy.ops.import_scene.gltf(filepath=str(path))
+        if "FINISHED" not in result:
+            raise RuntimeError(f"the import ended with {sorted(result)}")
     except RuntimeError as error:
-        for obj in set(bpy.data.objects) - before:
-            bpy.data.objects.remove(obj)
+        _remove_added(before)
         reason = str(error).strip().splitlines()[-1] if str(error).strip() else "unknown error"
         raise SampleRigError(f"{path.name}: Blender's glTF importer failed: {reason}") from error
     finally:
         if lend_bool:
             del np.bool
-    objects = [o for o in bpy.data.objects if o not in before]
+    objects = [o for o in bpy.data.objects if o not in before["objects"]]
     armatures = [o for o in objects if o.type == "ARMATURE"]
     skinned = [o for o in objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
     if len(armatures) != 1 or len(skinned) != 1:
+        _remove_added(before)
         raise SampleRigError(f"{path.name}: expected one armature and one skinned mesh, "
                              f"got {len(armatures)} and {len(skinned)}")
     armature, mesh = armatures[0], skinned[0]
@@ -470,7 +515,9 @@ def build(name_or_path="candy_wrapper", scene=None) -> dict:
     (every object made), ``definition`` (the checked dict of :func:`load_definition`),
     ``frame_start``, ``frame_end``, ``measure_frames``, and for cylinder rigs ``cylinder``
     (the :class:`dqskin.core.meshes.CylinderMesh`, same vertex order as the mesh).
-    The scene's frame range is set to the action's and the current frame to its start.
+    The scene's frame range is set to the definition's ``frame_start``-``frame_end`` and its
+    current frame to ``frame_start``. Another scene than the context's gets the rig without
+    touching the context scene's objects, selection or mode.
     """
     path = find_definition(name_or_path)
     d = load_definition(path)
