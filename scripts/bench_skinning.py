@@ -11,10 +11,12 @@ For tubes of 10k, 100k and 1M vertices, 4 influences each, on a 16-bone chain:
                      and for our blend) evaluated through the depsgraph after the same pose
                      change (``depsgraph.update()`` then ``obj.evaluated_get(depsgraph)``).
 
-Each frame alternates between two poses so that every timed frame really re-evaluates. The
-pose change and the armature's own evaluation are in both columns. Times are medians in ms;
-ratio = ours end to end / Blender. The machine's cores may be shared, so compare ratios from
-one run, not numbers across runs.
+Each repetition alternates between two poses so that every frame really re-evaluates, and
+times Blender's frame and ours back to back, so that both see the same machine load. The
+pose change and the armature's evaluation fall in Blender's column (a 16-bone pose costs
+little). Times are medians in ms; ratio = the median over repetitions of ours / Blender
+measured back to back. The machine's cores may be shared, so compare ratios from one run, not
+numbers across runs.
 
     .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--repeat N]
 """
@@ -133,21 +135,14 @@ def median_ms(samples):
     return 1e3 * statistics.median(samples)
 
 
-def time_frames(arm, depsgraph, frame, repeat):
-    """Median seconds of ``frame()`` after a pose change and depsgraph update, ``repeat`` times."""
-    samples = []
-    for i in range(repeat + 2):
-        set_pose(arm, i % 2)
-        t0 = time.perf_counter()
-        depsgraph.update()
-        frame()
-        t1 = time.perf_counter()
-        if i >= 2:  # warm-up frames (first bind, first evaluation) are not counted
-            samples.append(t1 - t0)
-    return samples
-
-
 def bench_size(bpy, n_vertices, repeat):
+    """Rows (vertices, method, kernel ms, ours ms, Blender ms, ratio, threads) for one mesh size.
+
+    Each timed repetition changes the pose, then times Blender's frame (depsgraph update:
+    the armature and the mesh's modifier) and right after it our frame (Skinner.evaluate,
+    write_positions into the preview, depsgraph update for the preview), so both see the same
+    machine load.
+    """
     from dqskin.blender import armature as bridge_armature
     from dqskin.blender import skinning as bridge
     from dqskin.core import skinning as core
@@ -155,34 +150,27 @@ def bench_size(bpy, n_vertices, repeat):
     scene, arm, obj, mod = build_scene(bpy, n_vertices)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     n = len(obj.data.vertices)
-    rows = []
-
-    # Blender's modifier.
-    blender_ms = {}
-    for preserve in (False, True):
-        mod.show_viewport = True
-        mod.use_deform_preserve_volume = preserve
-
-        def blender_frame():
-            obj.evaluated_get(depsgraph)
-
-        blender_ms[preserve] = median_ms(time_frames(arm, depsgraph, blender_frame, repeat))
-    mod.show_viewport = False  # from here Blender no longer deforms the source mesh
-
-    # Ours: a preview mesh (no modifiers) written each frame.
-    preview = bpy.data.objects.new("BenchPreview", obj.data.copy())
+    preview = bpy.data.objects.new("BenchPreview", obj.data.copy())  # our result goes here
     scene.collection.objects.link(preview)
+    rows = []
     for method in ("lbs", "dqs", "blend"):
+        mod.use_deform_preserve_volume = method != "lbs"
         skinner = bridge.Skinner(obj, method, blend_group="blend_factor" if method == "blend" else None)
-        skinner.evaluate(depsgraph)  # bind (not timed: once per mesh)
-
-        def ours_frame():
+        ours, blender = [], []
+        for i in range(repeat + 2):
+            set_pose(arm, i % 2)
+            t0 = time.perf_counter()
+            depsgraph.update()
+            obj.evaluated_get(depsgraph)
+            t1 = time.perf_counter()
             positions = skinner.evaluate(depsgraph)
             bridge.write_positions(preview.data, positions)
-            depsgraph.update()  # Blender takes the written positions
+            depsgraph.update()
             preview.evaluated_get(depsgraph)
-
-        end_to_end = median_ms(time_frames(arm, depsgraph, ours_frame, repeat))
+            t2 = time.perf_counter()
+            if i >= 2:  # warm-up frames (first bind, first evaluation) are not counted
+                blender.append(t1 - t0)
+                ours.append(t2 - t1)
 
         # Kernel alone, same pose, same layout.
         layout = skinner.layout
@@ -195,18 +183,16 @@ def bench_size(bpy, n_vertices, repeat):
             "dqs": lambda: core.dqs(layout, points, deform, rest, out=out),
             "blend": lambda: core.blend(layout, points, deform, rest, factor, out=out),
         }[method]
-        kernel()
         samples = []
         for _ in range(repeat):
             t0 = time.perf_counter()
             kernel()
             samples.append(time.perf_counter() - t0)
-        kernel_ms = median_ms(samples)
-        reference = blender_ms[method != "lbs"]
         stats = layout._thread_stats.get(method, {})
         timed = {t: rec for t, rec in stats.items() if t != "calls" and rec[0] > 1}
         threads = min(timed, key=lambda t: timed[t][1]) if timed else 1
-        rows.append((n, method, kernel_ms, end_to_end, reference, end_to_end / reference, threads))
+        pair_ratio = statistics.median(x / y for x, y in zip(ours, blender))
+        rows.append((n, method, median_ms(samples), median_ms(ours), median_ms(blender), pair_ratio, threads))
     return rows
 
 
@@ -225,14 +211,14 @@ def main(argv=None):
     print(header)
     print("-" * len(header))
     for size in args.sizes:
-        repeat = args.repeat or (30 if size <= 20_000 else 15 if size <= 200_000 else 7)
+        repeat = args.repeat or (40 if size <= 20_000 else 25 if size <= 200_000 else 11)
         for n, method, kernel_ms, ours, blender, ratio, threads in bench_size(bpy, size, repeat):
             label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
             print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
             sys.stdout.flush()
     print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
-          "ours = pose read + kernel + write + depsgraph update. threads: what our layout chose "
-          "(1 when the other core is busy).")
+          "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
+          "ours/Blender. threads: what our layout chose (1 when the other core is busy).")
 
 
 if __name__ == "__main__":
