@@ -416,8 +416,7 @@ class SkinLayout:
             if chunks:
                 work(0)
             return
-        futures = [_executor(threads).submit(work, t) for t in range(threads)]
-        for future in futures:
+        for future in _submit(work, threads):
             future.result()
 
     def _shared_bone_pairs(self, counts):
@@ -461,12 +460,15 @@ _POOL = None
 _POOL_LOCK = threading.Lock()
 
 
-def _executor(threads):
+def _submit(work, threads):
+    """Futures of ``work(t)`` for t in range(threads), on the shared pool (grown if needed)."""
     global _POOL
-    with _POOL_LOCK:
+    with _POOL_LOCK:  # submit under the lock: the pool is never replaced mid-submission
         if _POOL is None or _POOL._max_workers < threads:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)  # its idle workers exit; submitted work finishes
             _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="dqskin")
-        return _POOL
+        return [_POOL.submit(work, t) for t in range(threads)]
 
 
 # ------------------------------------------------------------------------------------------------
