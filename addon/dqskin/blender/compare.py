@@ -82,12 +82,6 @@ class JointSet:
     rest_radius: float
 
 
-def _armature_of(mesh_object):
-    from .skinning import modifier_settings
-
-    return modifier_settings(mesh_object).armature_object
-
-
 def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
     """{bone name: (head (3,), tail (3,))} in the mesh's local space, posed or at rest."""
     if posed and depsgraph is not None:
