@@ -77,43 +77,22 @@ def set_twist(rig, degrees):
         raise RuntimeError(f"candy_wrapper: expected a twist of {degrees} at frame {frame}, the pose has {actual}")
 
 
-def _modifier_positions(mesh_object, preserve_volume):
-    """Blender's Armature modifier result (the reference), mesh-local (N, 3)."""
-    import bpy
-
-    modifier = next(m for m in mesh_object.modifiers if m.type == "ARMATURE")
-    saved = modifier.use_deform_preserve_volume
-    modifier.use_deform_preserve_volume = preserve_volume
-    try:
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        depsgraph.update()
-        evaluated = mesh_object.evaluated_get(depsgraph)
-        mesh = evaluated.to_mesh()
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        evaluated.to_mesh_clear()
-    finally:
-        modifier.use_deform_preserve_volume = saved
-    return co.reshape(-1, 3)
-
-
 def measure_row(rig, comparison, degrees):
     """One table row at ``degrees`` of twist: dqskin's numbers, plus the gap to Blender's modifier."""
     _import_dqskin()
-    from dqskin.blender import compare
+    from dqskin.blender import compare, skinning
 
     set_twist(rig, degrees)
     comparison = compare.update_comparison(comparison)
     row = {"twist": float(degrees)}
     gap = 0.0
-    for method, preserve in (("lbs", False), ("dqs", True)):
+    for method in ("lbs", "dqs"):
         m = comparison["metrics"][method]
         row[f"{method}_volume"] = m["volume_ratio"]
         row[f"{method}_radius"] = m["min_joint_radius"]
-        co = np.empty(len(comparison["objects"][method].data.vertices) * 3, dtype=np.float32)
-        comparison["objects"][method].data.vertices.foreach_get("co", co)
-        reference = _modifier_positions(rig["mesh"], preserve)
-        gap = max(gap, float(np.abs(co.reshape(-1, 3) - reference).max()))
+        ours = comparison["positions"][method]
+        reference = skinning.armature_modifier_result(rig["mesh"], method)  # Blender's own
+        gap = max(gap, float(np.abs(ours - reference).max()))
     row["max_displacement"] = comparison["metrics"]["max_displacement"]
     row["gap_to_blender"] = gap
     return row

@@ -275,14 +275,34 @@ def test_rest_positions_are_the_shape_key_mix(bpy):
     rest = _add_shape_keys(mesh)
     mod = armature_modifier(mesh)
     mod.show_viewport = False  # Blender's mesh before the modifier
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    evaluated = mesh.evaluated_get(depsgraph).to_mesh()
-    expected = np.empty(len(rest) * 3, dtype=np.float32)
-    evaluated.vertices.foreach_get("co", expected)
-    mesh.evaluated_get(depsgraph).to_mesh_clear()
+    expected = skinning.evaluated_positions(mesh)
     ours = skinning.rest_positions(mesh)
     assert np.abs(ours - rest).max() > 0.1  # the keys do move it
-    np.testing.assert_allclose(ours, expected.reshape(-1, 3), atol=1e-6)
+    np.testing.assert_allclose(ours, expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("preserve, shown", [(False, True), (True, True), (True, False), (False, False)])
+def test_armature_modifier_result_restores_the_settings(bpy, preserve, shown):
+    """The reference sets Preserve Volume per method and shows the modifier, then puts both
+    back exactly; LBS and DQS differ, and the viewport result is the user's again after."""
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 120))
+    mod = armature_modifier(mesh)
+    mod.use_deform_preserve_volume, mod.show_viewport = preserve, shown
+    lbs = skinning.armature_modifier_result(mesh, "lbs")
+    assert (mod.use_deform_preserve_volume, mod.show_viewport) == (preserve, shown)
+    dqs = skinning.armature_modifier_result(mesh, "DQS")
+    assert (mod.use_deform_preserve_volume, mod.show_viewport) == (preserve, shown)
+    assert np.abs(lbs - dqs).max() > 0.05
+    assert max_error(skinning.skin(mesh, "lbs"), lbs, rest_diagonal(mesh)) <= TOLERANCE
+    assert max_error(skinning.skin(mesh, "dqs"), dqs, rest_diagonal(mesh)) <= TOLERANCE
+    user_view = skinning.evaluated_positions(mesh)
+    expected = rest_co(mesh) if not shown else (dqs if preserve else lbs)
+    np.testing.assert_allclose(user_view, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="blend"):
+        skinning.armature_modifier_result(mesh, "blend")
 
 
 def test_shape_keys_are_skinned_like_blender(bpy):

@@ -108,23 +108,9 @@ def armature_modifier(mesh_obj):
 
 def blender_result(bpy, mesh_obj, method):
     """The Armature modifier's output (N, 3) float32 with Preserve Volume per ``method``."""
-    mod = armature_modifier(mesh_obj)
-    saved = (mod.use_deform_preserve_volume, mod.show_viewport)
-    mod.use_deform_preserve_volume = method == "dqs"
-    mod.show_viewport = True
-    try:
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        depsgraph.update()
-        evaluated = mesh_obj.evaluated_get(depsgraph)
-        mesh = evaluated.to_mesh()
-        try:
-            co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-            mesh.vertices.foreach_get("co", co)
-        finally:
-            evaluated.to_mesh_clear()
-    finally:
-        mod.use_deform_preserve_volume, mod.show_viewport = saved
-    return co.reshape(-1, 3)
+    from dqskin.blender.skinning import armature_modifier_result
+
+    return armature_modifier_result(mesh_obj, method)
 
 
 def rest_diagonal(mesh_obj):

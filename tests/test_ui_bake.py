@@ -8,15 +8,9 @@ from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixtu
 
 
 def _evaluated_positions(bpy, obj):
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    evaluated = obj.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
-    try:
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-    finally:
-        evaluated.to_mesh_clear()
-    return co.reshape(-1, 3)
+    from dqskin.blender.skinning import evaluated_positions
+
+    return evaluated_positions(obj)  # what the copy's Mesh Cache modifier plays
 
 
 @pytest.fixture

@@ -459,15 +459,11 @@ def _with_labels(scene, shown, update):
 # Geometry read-back
 
 def evaluated_positions(obj, depsgraph):
-    """Deformed vertex positions (N, 3) float32 of ``obj`` in its local space."""
-    evaluated = obj.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
-    try:
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-    finally:
-        evaluated.to_mesh_clear()
-    return co.reshape(-1, 3)
+    """Deformed vertex positions (N, 3) float32 of ``obj`` in its local space
+    (``dqskin.blender.skinning.evaluated_positions``)."""
+    from .skinning import evaluated_positions as read
+
+    return read(obj, depsgraph)
 
 
 def _triangles(mesh):
@@ -485,12 +481,12 @@ def _volume(points, triangles):
 
 def mesh_volume(obj, depsgraph):
     """Enclosed volume of the evaluated (deformed) mesh of ``obj``, in its local units."""
+    from .skinning import read_positions
+
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
     try:
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        return _volume(co.reshape(-1, 3), _triangles(mesh))
+        return _volume(read_positions(mesh), _triangles(mesh))
     finally:
         evaluated.to_mesh_clear()
 

@@ -49,6 +49,8 @@ __all__ = (
     "rebind",
     "write_positions",
     "read_positions",
+    "evaluated_positions",
+    "armature_modifier_result",
     "METHODS",
 )
 
@@ -589,3 +591,56 @@ def write_positions(mesh_data, positions):
     else:
         mesh_data.vertices.foreach_set("co", positions.ravel())
     mesh_data.update()
+
+
+def evaluated_positions(obj, depsgraph=None):
+    """Vertex positions (N, 3) float32 of ``obj``'s evaluated mesh (its whole modifier stack,
+    shape keys, Mesh Cache, ...), in its local space. ``depsgraph`` defaults to the context's."""
+    if depsgraph is None:
+        import bpy
+
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        return read_positions(mesh)
+    finally:
+        evaluated.to_mesh_clear()
+
+
+def armature_modifier_result(mesh_object, method="dqs", depsgraph=None):
+    """Blender's own Armature modifier result (N, 3) float32 for ``method``, mesh-local: the
+    reference dqskin's ``"lbs"`` and ``"dqs"`` reproduce.
+
+    Sets the modifier's Preserve Volume (off for ``"lbs"``, on for ``"dqs"``) and shows it in the
+    viewport (a live preview hides it), evaluates ``depsgraph`` (default: the context's), reads
+    the evaluated mesh and puts both settings back as they were, also when reading fails.
+    Settings that already match are not written (writing re-evaluates the object). The result
+    is the whole stack's, as :func:`evaluated_positions`: modifiers below the Armature modifier
+    count too. SkinningError unless the mesh has exactly one Armature modifier.
+    """
+    method = str(method).lower()
+    if method not in ("lbs", "dqs"):
+        raise ValueError(f"method must be 'lbs' or 'dqs' (the modifier has no blend), not {method!r}")
+    modifiers = [m for m in getattr(mesh_object, "modifiers", ()) if m.type == "ARMATURE"]
+    if len(modifiers) != 1:
+        raise SkinningError(
+            f"{mesh_object.name}: has {len(modifiers)} Armature modifiers; the reference needs exactly one"
+        )
+    modifier = modifiers[0]
+    wanted = {"use_deform_preserve_volume": method == "dqs", "show_viewport": True}
+    saved = {name: getattr(modifier, name) for name in wanted}
+    changed = {name: value for name, value in wanted.items() if saved[name] != value}
+    try:
+        for name, value in changed.items():
+            setattr(modifier, name, value)
+        if depsgraph is None:
+            import bpy
+
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+        if changed:
+            depsgraph.update()
+        return evaluated_positions(mesh_object, depsgraph)
+    finally:
+        for name in changed:
+            setattr(modifier, name, saved[name])
