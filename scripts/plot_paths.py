@@ -5,7 +5,7 @@ Blender's own evaluation of the action; the screw path is the same action baked 
 ``dqskin.pose.sclerp_action`` and evaluated by Blender again, so the picture shows the add-on's
 real output. The halfway point of every key segment is marked and labelled on both paths.
 
-Default: the seed example (``dqskin.pose.build_seed_rig``): Start = translation (2, 0, 0) at
+Default: the seed example (the sample rig ``seed_orbit``): Start = translation (2, 0, 0) at
 frame 1, End = Start then 180° about z at frame 11. Halfway, Blender puts the bone's head on the
 pivot (0, 0, 0); the screw puts it on the arc at (0, 2, 0).
 
@@ -25,7 +25,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--blend", help="a .blend file to open (default: build the seed rig)")
+    parser.add_argument("--blend", help="a .blend file to open (default: build the seed rig, seed_orbit)")
+    parser.add_argument("--rotation-mode", default=None,
+                        help="key the seed rig's rotations in this mode (QUATERNION, XYZ, ..., AXIS_ANGLE)")
     parser.add_argument("--object", help="the armature object (default: the seed rig / the active object)")
     parser.add_argument("--bone", default=None, help="the pose bone (default: the first keyed bone)")
     parser.add_argument("--point", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
@@ -37,7 +39,7 @@ def parse_args(argv):
 
 
 def load_rig(bpy, args):
-    import dqskin.pose
+    from dqskin.blender import sample_rigs
 
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=args.blend)
@@ -46,7 +48,7 @@ def load_rig(bpy, args):
             sys.exit(f"plot_paths: {args.object or 'the active object'} is not an armature")
         return rig
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    return dqskin.pose.build_seed_rig()
+    return sample_rigs.build("seed_orbit", rotation_mode=args.rotation_mode)["armature"]
 
 
 def world_path(bpy, rig, bone_name, point, frames):

@@ -33,6 +33,19 @@ def make_armature(bpy, bones, name="Rig"):
     return rig
 
 
+def seed_rig(bpy, rotation_mode="QUATERNION"):
+    """The seed example's rig (sample rig ``seed_orbit``: keys at 1 and 11), armature active."""
+    from dqskin.blender import sample_rigs
+
+    rig = sample_rigs.build("seed_orbit", rotation_mode=rotation_mode)["armature"]
+    bpy.context.view_layer.objects.active = rig
+    return rig
+
+
+SEED = "seed_orbit_armature"   # the seed rig's armature object
+SEED_BONE = "root"              # and its one bone
+
+
 def key_pose(pose_bone, frame, location, quaternion, scale=None):
     """Key location, rotation (given as a quaternion, keyed in the bone's mode) and optionally scale."""
     import mathutils
@@ -84,13 +97,13 @@ def screw_steps(motors):
 # --------------------------------------------------------------------------------------------
 # the seed example
 # --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("rotation_mode", ["QUATERNION", "XYZ", "AXIS_ANGLE"])
+@pytest.mark.parametrize("rotation_mode", ["QUATERNION", "XYZ", "ZYX", "AXIS_ANGLE"])
 def test_seed_rig_screw_path_versus_blender_channel_path(bpy, rotation_mode):
     import dqskin.pose
 
-    rig = dqskin.pose.build_seed_rig(rotation_mode=rotation_mode)
+    rig = seed_rig(bpy, rotation_mode)
     original = rig.animation_data.action
-    bone = rig.pose.bones["Bone"]
+    bone = rig.pose.bones[SEED_BONE]
 
     # Blender's own channel-wise evaluation: the head passes through the pivot halfway
     bpy.context.scene.frame_set(6)
@@ -100,7 +113,7 @@ def test_seed_rig_screw_path_versus_blender_channel_path(bpy, rotation_mode):
 
     baked = dqskin.pose.sclerp_action(rig, original, range(1, 12), assign=True)
     assert baked != original and rig.animation_data.action == baked
-    heads = pose_matrices(bpy, rig, range(1, 12))["Bone"][:, :3, 3]
+    heads = pose_matrices(bpy, rig, range(1, 12))[SEED_BONE][:, :3, 3]
     np.testing.assert_allclose(heads[0], (2.0, 0.0, 0.0), atol=TOL)
     np.testing.assert_allclose(heads[5], (0.0, 2.0, 0.0), atol=TOL)    # frame 6: on the arc
     np.testing.assert_allclose(heads[10], (-2.0, 0.0, 0.0), atol=TOL)
@@ -120,15 +133,14 @@ def test_seed_rig_screw_path_versus_blender_channel_path(bpy, rotation_mode):
 
 
 def test_seed_rig_fcurves_evaluate_to_the_pivot_at_frame_6(bpy):
-    import dqskin.pose
     from dqskin.blender import actions
 
-    rig = dqskin.pose.build_seed_rig()
+    rig = seed_rig(bpy)
     action = rig.animation_data.action
-    channels = actions.bone_channels(actions.action_fcurves(action, actions.action_slot(rig, action)))["Bone"]
+    channels = actions.bone_channels(actions.action_fcurves(action, actions.action_slot(rig, action)))[SEED_BONE]
     location = [channels["location"][i].evaluate(6.0) for i in range(3)]
     np.testing.assert_allclose(location, (0.0, 0.0, 0.0), atol=TOL)
-    keys = actions.read_bone_keys(rig, action)["Bone"]
+    keys = actions.read_bone_keys(rig, action)[SEED_BONE]
     np.testing.assert_array_equal(keys.frames, [1.0, 11.0])
     np.testing.assert_allclose(motor.apply_points(keys.motors, np.zeros((2, 3))), [[2, 0, 0], [-2, 0, 0]], atol=TOL)
 

@@ -21,25 +21,30 @@ if hasattr(bpy.types.Action, "slots"):
     print("RESULT skip: this Blender has slotted actions")
     raise SystemExit(0)
 import dqskin, dqskin.pose as P
-from dqskin.blender import actions as A
+from dqskin.blender import actions as A, sample_rigs
+def seed(mode="QUATERNION"):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    rig = sample_rigs.build("seed_orbit", rotation_mode=mode)["armature"]
+    bpy.context.view_layer.objects.active = rig
+    return rig
 for mode in ("QUATERNION", "XYZ", "AXIS_ANGLE"):
-    rig = P.build_seed_rig(name="Seed" + mode, rotation_mode=mode)
+    rig = seed(mode)
     act = rig.animation_data.action
     before = A.fcurve_points(act)
     bpy.context.scene.frame_set(6)
-    blender6 = np.array(rig.pose.bones["Bone"].head)
+    blender6 = np.array(rig.pose.bones["root"].head)
     new = P.sclerp_action(rig, act, range(1, 12), assign=True)
     heads = []
     for f in range(1, 12):
         bpy.context.scene.frame_set(f)
-        heads.append(np.array(rig.pose.bones["Bone"].head))
+        heads.append(np.array(rig.pose.bones["root"].head))
     after = A.fcurve_points(act)
     same = before.keys() == after.keys() and all(
         np.array_equal(a, b) for k in before for a, b in zip(before[k][:3], after[k][:3]))
     print("RESULT", mode, np.abs(blender6).max() < 1e-5, np.abs(heads[5] - (0, 2, 0)).max() < 1e-5,
           np.abs(np.linalg.norm(heads, axis=1) - 2).max() < 1e-5, same, len(new.fcurves) > 0)
+rig = seed()
 dqskin.register()
-rig = P.build_seed_rig(name="OpsRig")
 bpy.ops.object.mode_set(mode="POSE")
 rig.pose.bones[0].bone.select = True
 bpy.context.scene.frame_set(3)
@@ -51,7 +56,7 @@ try:
     bpy.ops.dqskin.bake_screw(use_action_range=False, frame_start=5, frame_end=1)
     print("RESULT report False")
 except RuntimeError as ex:
-    print("RESULT report", "OpsRig: frame range 5 to 1 is empty" in str(ex))
+    print("RESULT report", "seed_orbit_armature: frame range 5 to 1 is empty" in str(ex))
 dqskin.unregister()
 """
 

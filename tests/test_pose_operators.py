@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dqskin.core import motor
-from test_pose_actions import TOL, key_pose, make_armature, pose_matrices, quat
+from test_pose_actions import SEED, SEED_BONE, TOL, key_pose, make_armature, pose_matrices, quat, seed_rig
 
 
 @pytest.fixture
@@ -33,15 +33,13 @@ def ui(bpy):
 
 
 def seed_in_pose_mode(bpy, select=True):
-    import dqskin.pose
-
-    rig = dqskin.pose.build_seed_rig()
+    rig = seed_rig(bpy)
     bpy.ops.object.mode_set(mode="POSE")
-    rig.pose.bones["Bone"].select = select
+    rig.pose.bones[SEED_BONE].select = select
     return rig
 
 
-def head(bpy, rig, name="Bone"):
+def head(bpy, rig, name=SEED_BONE):
     bpy.context.view_layer.update()
     return np.array(rig.pose.bones[name].head)
 
@@ -69,10 +67,10 @@ def test_slerp_pose_keys_the_pose_with_auto_keying(ui):
     rig = seed_in_pose_mode(bpy)
     bpy.context.scene.frame_set(4)
     bpy.ops.dqskin.slerp_pose(factor=0.5)
-    assert list(actions.read_bone_keys(rig, rig.animation_data.action)["Bone"].frames) == [1.0, 11.0]
+    assert list(actions.read_bone_keys(rig, rig.animation_data.action)[SEED_BONE].frames) == [1.0, 11.0]
     bpy.context.scene.tool_settings.use_keyframe_insert_auto = True
     bpy.ops.dqskin.slerp_pose(factor=0.5)
-    keys = actions.read_bone_keys(rig, rig.animation_data.action)["Bone"]
+    keys = actions.read_bone_keys(rig, rig.animation_data.action)[SEED_BONE]
     assert list(keys.frames) == [1.0, 4.0, 11.0]
     np.testing.assert_allclose(motor.apply_points(keys.motors[1], np.zeros((1, 3)))[0], (0.0, 2.0, 0.0), atol=TOL)
 
@@ -108,8 +106,8 @@ def test_bake_screw_makes_a_new_action_with_the_arc(ui, capfd):
     assert baked != original and baked.name.startswith(original.name)
     assert "baked 1 bone(s) over frames 1-11" in capfd.readouterr().out
     points = actions.fcurve_points(baked)
-    np.testing.assert_array_equal(points[("OBDQ Seed", 'pose.bones["Bone"].location', 0)][0][:, 0], range(1, 12, 2))
-    heads = pose_matrices(bpy, rig, (1, 5, 11))["Bone"][:, :3, 3]
+    np.testing.assert_array_equal(points[("OB" + SEED, f'pose.bones["{SEED_BONE}"].location', 0)][0][:, 0], range(1, 12, 2))
+    heads = pose_matrices(bpy, rig, (1, 5, 11))[SEED_BONE][:, :3, 3]
     np.testing.assert_allclose(np.linalg.norm(heads, axis=1), 2.0, atol=TOL)
     after = actions.fcurve_points(original)
     assert all(np.array_equal(before[k][0], after[k][0]) for k in before) and before.keys() == after.keys()
@@ -132,17 +130,17 @@ def test_operators_are_undoable(ui):
     bpy.ops.dqskin.bake_screw("EXEC_DEFAULT", True, bones="ALL")  # True: push an undo step as the UI does
     assert len(bpy.data.actions) == 2
     bpy.ops.ed.undo()
-    assert [a.name for a in bpy.data.actions] == ["DQ SeedAction"]
-    assert bpy.data.objects["DQ Seed"].animation_data.action.name == "DQ SeedAction"
+    assert [a.name for a in bpy.data.actions] == ["seed_orbit_action"]
+    assert bpy.data.objects[SEED].animation_data.action.name == "seed_orbit_action"
 
-    rig = bpy.data.objects["DQ Seed"]
+    rig = bpy.data.objects[SEED]
     bpy.context.scene.frame_set(3)
-    location = tuple(rig.pose.bones["Bone"].location)
+    location = tuple(rig.pose.bones[SEED_BONE].location)
     bpy.ops.ed.undo_push(message="before slerp")
     bpy.ops.dqskin.slerp_pose("EXEC_DEFAULT", True, factor=0.5)
-    assert tuple(bpy.data.objects["DQ Seed"].pose.bones["Bone"].location) != location
+    assert tuple(bpy.data.objects[SEED].pose.bones[SEED_BONE].location) != location
     bpy.ops.ed.undo()
-    np.testing.assert_allclose(bpy.data.objects["DQ Seed"].pose.bones["Bone"].location, location, atol=1e-7)
+    np.testing.assert_allclose(bpy.data.objects[SEED].pose.bones[SEED_BONE].location, location, atol=1e-7)
 
 
 # --------------------------------------------------------------------------------------------
@@ -167,10 +165,8 @@ def test_report_without_an_armature(ui, op):
 @pytest.mark.parametrize("op", OPERATORS)
 def test_report_armature_not_in_pose_mode(ui, op):
     bpy = ui
-    import dqskin.pose
-
-    dqskin.pose.build_seed_rig()
-    with pytest.raises(RuntimeError, match="DQ Seed: .* works in Pose Mode; switch to Pose Mode"):
+    seed_rig(bpy)
+    with pytest.raises(RuntimeError, match=f"{SEED}: .* works in Pose Mode; switch to Pose Mode"):
         getattr(bpy.ops.dqskin, op)()
 
 
@@ -208,14 +204,14 @@ def test_report_frame_outside_the_keys(ui):
     bpy = ui
     seed_in_pose_mode(bpy)
     bpy.context.scene.frame_set(20)
-    with pytest.raises(RuntimeError, match=r"DQ Seed: bone 'Bone': frame 20 is outside its keys \(1 to 11\)"):
+    with pytest.raises(RuntimeError, match=rf"{SEED}: bone '{SEED_BONE}': frame 20 is outside its keys \(1 to 11\)"):
         bpy.ops.dqskin.slerp_pose()
 
 
 def test_report_bad_frame_range(ui):
     bpy = ui
     seed_in_pose_mode(bpy)
-    with pytest.raises(RuntimeError, match="DQ Seed: frame range 9 to 2 is empty"):
+    with pytest.raises(RuntimeError, match=f"{SEED}: frame range 9 to 2 is empty"):
         bpy.ops.dqskin.bake_screw(use_action_range=False, frame_start=9, frame_end=2)
 
 
@@ -223,11 +219,11 @@ def test_report_bad_frame_range(ui):
 def test_constraints_give_a_warning_and_the_operator_still_runs(ui, op, capfd):
     bpy = ui
     rig = seed_in_pose_mode(bpy)
-    rig.pose.bones["Bone"].constraints.new("LIMIT_ROTATION")
+    rig.pose.bones[SEED_BONE].constraints.new("LIMIT_ROTATION")
     bpy.context.scene.frame_set(3)
     capfd.readouterr()
     assert getattr(bpy.ops.dqskin, op)() == {"FINISHED"}
-    assert "Bone has constraints" in capfd.readouterr().out
+    assert f"{SEED_BONE} has constraints" in capfd.readouterr().out
 
 
 def test_unkeyed_selected_bone_is_a_warning_when_others_are_keyed(ui, capfd):

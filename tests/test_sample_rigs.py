@@ -101,7 +101,7 @@ def test_seed_orbit_keys_the_seed_motors(bpy):
     mesh = rig["mesh"]
     origin = rig["cylinder"].vertices.shape[0] - 2            # the start-cap centre
     assert np.allclose(rig["cylinder"].vertices[origin], 0.0)
-    for frame, expected, direction in ((1, (2, 0, 0), (0, 1, 0)), (25, (-2, 0, 0), (0, -1, 0))):
+    for frame, expected, direction in ((1, (2, 0, 0), (0, 1, 0)), (11, (-2, 0, 0), (0, -1, 0))):
         bpy.context.scene.frame_set(frame)
         pos = modifier_positions(bpy, mesh, False)
         assert np.allclose(pos[origin], expected, atol=1e-6)
@@ -117,11 +117,11 @@ def test_seed_orbit_sclerp_takes_the_origin_through_0_2_0(bpy):
     rig = sample_rigs.build("seed_orbit")
     armature, mesh = rig["armature"], rig["mesh"]
     origin = len(rig["cylinder"].vertices) - 2
-    bpy.context.scene.frame_set(13)
+    bpy.context.scene.frame_set(6)
     assert np.allclose(modifier_positions(bpy, mesh, False)[origin], (0, 0, 0), atol=1e-6)
-    dqskin.pose.sclerp_action(armature, armature.animation_data.action, range(1, 26), assign=True)
-    for frame, angle in ((7, 45.0), (13, 90.0), (19, 135.0)):
-        bpy.context.scene.frame_set(frame)
+    dqskin.pose.sclerp_action(armature, armature.animation_data.action, [1, 3.5, 6, 8.5, 11], assign=True)
+    for frame, angle in ((3.5, 45.0), (6, 90.0), (8.5, 135.0)):
+        bpy.context.scene.frame_set(int(frame), subframe=frame % 1)
         expected = 2.0 * np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle)), 0.0])
         assert np.allclose(skinning.skin(mesh, "dqs")[origin], expected, atol=1e-5)
 
@@ -219,6 +219,35 @@ def test_measure_every_rig_at_every_frame(bpy, name):
         assert last["dqs"]["bulge_ratio"] > 1.15 and last["lbs"]["bulge_ratio"] < 1.01
     elif name in ("candy_wrapper", "chain", "seed_orbit"):            # twists and rigid moves: none
         assert last["dqs"]["bulge_ratio"] == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["QUATERNION", "XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX", "AXIS_ANGLE"])
+def test_seed_orbit_keyed_in_every_rotation_mode(bpy, mode):
+    """The same two keys in each mode; Blender's own channels pass the pivot turned +90 deg at frame 6."""
+    from dqskin.blender import actions, sample_rigs
+
+    rig = sample_rigs.build("seed_orbit", rotation_mode=mode)
+    armature = rig["armature"]
+    bone = armature.pose.bones["root"]
+    assert bone.rotation_mode == mode
+    paths = {fc.data_path.rsplit(".", 1)[1] for fc in actions.action_fcurves(
+        rig["action"], actions.action_slot(armature, rig["action"]))}
+    assert paths == {"location", actions.rotation_property(mode)}
+    for frame, head, direction in (((1, (2, 0, 0), (0, 1, 0))), (6, (0, 0, 0), (-1, 0, 0)),
+                                   (11, (-2, 0, 0), (0, -1, 0))):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(bone.head, head, atol=1e-5)
+        np.testing.assert_allclose(np.array(bone.tail) - np.array(bone.head), direction, atol=1e-5)
+
+
+def test_rotation_mode_is_checked(bpy):
+    from dqskin.blender import sample_rigs
+
+    with pytest.raises(sample_rigs.SampleRigError, match="seed_orbit: rotation_mode must be one of"):
+        sample_rigs.build("seed_orbit", rotation_mode="EULER")
+    with pytest.raises(sample_rigs.SampleRigError, match="rigged_figure: rotation_mode is for procedural rigs"):
+        sample_rigs.build("rigged_figure", rotation_mode="XYZ")
+    assert len(bpy.data.objects) == 0
 
 
 def test_build_into_another_scene_leaves_the_context_scene_alone(bpy):

@@ -7,7 +7,8 @@ head passes through the pivot (0, 0, 0) halfway. Screw-linear interpolation (scl
 ``exp(t log(End ~Start)) Start``) keeps it on the arc, at (0, 2, 0)::
 
     import dqskin.pose
-    rig = dqskin.pose.build_seed_rig()
+    from dqskin.blender import sample_rigs
+    rig = sample_rigs.build("seed_orbit")["armature"]         # keys at frames 1 and 11
     baked = dqskin.pose.sclerp_action(rig, rig.animation_data.action, range(1, 12), assign=True)
 
 Each pair of neighbouring keys is joined by the shorter screw: keys more than 180° apart turn
@@ -20,7 +21,7 @@ Blender. The math is :mod:`dqskin.core.interpolation`; the Blender side is
 channels; constraints keep acting on top of them).
 """
 
-__all__ = ["sclerp_action", "build_seed_rig"]
+__all__ = ["sclerp_action"]
 
 
 def sclerp_action(armature_object, action=None, frames=None, mode="linear", *, bone_names=None, name=None,
@@ -76,59 +77,3 @@ def sclerp_action(armature_object, action=None, frames=None, mode="linear", *, b
         bone_names=None if bone_names is None else list(bone_names),
         name=name, assign=assign, progress=progress,
     )
-
-
-def build_seed_rig(name="DQ Seed", scene=None, rotation_mode="QUATERNION"):
-    """The seed example as a rig: a one-bone armature keyed at Start (frame 1) and End (frame 11).
-
-    The bone rests at the origin along +Y with no roll, so its local space is the armature's.
-    Start is the translation (2, 0, 0); End is Start followed by 180° about z (End = R·T), i.e.
-    location (−2, 0, 0) and a half turn about z, keyed in ``rotation_mode`` (any of Blender's).
-    Keys use Blender's default interpolation. Returns the armature object (in object mode,
-    active, linked to ``scene``'s collection; default the context scene).
-    """
-    import math
-
-    import bpy
-    import mathutils
-
-    from .core import motor
-
-    scene = scene or bpy.context.scene
-    armature = bpy.data.armatures.new(name)
-    rig = bpy.data.objects.new(name, armature)
-    scene.collection.objects.link(rig)
-    view_layer = bpy.context.view_layer
-    if bpy.context.object is not None and bpy.context.object.mode != "OBJECT":
-        bpy.ops.object.mode_set(mode="OBJECT")
-    view_layer.objects.active = rig
-    bpy.ops.object.mode_set(mode="EDIT")
-    bone = armature.edit_bones.new("Bone")
-    bone.head, bone.tail, bone.roll = (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 0.0
-    bpy.ops.object.mode_set(mode="OBJECT")
-
-    pose_bone = rig.pose.bones["Bone"]
-    pose_bone.rotation_mode = rotation_mode
-    start = motor.translator([2.0, 0.0, 0.0])                       # 1 − e01
-    end = motor.mul(motor.rotor([0.0, 0.0, 1.0], math.pi), start)   # R·T = −e12 − e02
-    poses = []
-    for frame, m in ((1, start), (11, end)):
-        q, t = motor.to_quat_translation(m)   # End: q = (0, 0, 0, 1), t = (−2, 0, 0)
-        poses.append((frame, tuple(t), mathutils.Quaternion(q)))
-    for frame, location, rotation in poses:
-        pose_bone.location = location
-        if rotation_mode == "QUATERNION":
-            pose_bone.rotation_quaternion = rotation
-            path = "rotation_quaternion"
-        elif rotation_mode == "AXIS_ANGLE":
-            axis, angle = rotation.to_axis_angle()
-            pose_bone.rotation_axis_angle = (angle, *axis) if angle else (0.0, 0.0, 0.0, 1.0)
-            path = "rotation_axis_angle"
-        else:
-            pose_bone.rotation_euler = rotation.to_euler(rotation_mode)
-            path = "rotation_euler"
-        pose_bone.keyframe_insert("location", frame=frame, group="Bone")
-        pose_bone.keyframe_insert(path, frame=frame, group="Bone")
-    scene.frame_start, scene.frame_end = 1, 11
-    scene.frame_set(1)
-    return rig

@@ -28,11 +28,14 @@ except ModuleNotFoundError:  # pragma: no cover - Python < 3.11 (no supported Bl
     tomllib = None
 
 import bpy
+import mathutils
 import numpy as np
 
 from ..core import meshes
+from . import actions
 
-__all__ = ["available", "find_definition", "load_definition", "build", "definition_dirs"]
+__all__ = ["available", "find_definition", "load_definition", "build", "definition_dirs", "SampleRigError",
+           "ROTATION_MODES"]
 
 #: Where definitions live: inside the package (the add-on zip) first, then the source checkout.
 _PACKAGE_DIR = pathlib.Path(__file__).resolve().parents[1] / "sample_rigs"
@@ -42,6 +45,8 @@ _MESH_TYPES = ("cylinder", "gltf")
 _WEIGHT_RULES = ("band", "nearest", "gltf")
 _INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")
 _EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+#: Rotation modes :func:`build` can key the poses in (Blender's pose-bone rotation modes).
+ROTATION_MODES = ("QUATERNION", *_EULER_ORDERS, "AXIS_ANGLE")
 
 
 class SampleRigError(ValueError):
@@ -375,46 +380,111 @@ def _build_mesh(d, scene, name, armature, cyl, weights):
     return mesh
 
 
-def _action_fcurves(obj):
-    """The F-curves animating ``obj``: the slot's channel bag in 4.4+ (slotted actions), else ``action.fcurves``."""
-    anim = obj.animation_data
-    if anim is None or anim.action is None:
-        return []
-    action = anim.action
-    slot = getattr(anim, "action_slot", None)
-    if slot is not None and hasattr(action, "layers"):
-        for layer in action.layers:
-            for strip in layer.strips:
-                bag = strip.channelbag(slot)
-                if bag is not None:
-                    return list(bag.fcurves)
-        return []
-    return list(action.fcurves)
+def _entry_rotation(entry):
+    """``(own mode, raw values, mathutils.Quaternion)`` of a pose entry's rotation, or None."""
+    if "rotation_quaternion" in entry:
+        value = entry["rotation_quaternion"]
+        return "QUATERNION", value, mathutils.Quaternion(value).normalized()
+    if "rotation_euler" in entry:
+        own, value = entry["rotation_mode"], [math.radians(x) for x in entry["rotation_euler"]]
+        return own, value, mathutils.Euler(value, own).to_quaternion()
+    return None
 
 
-def _key_poses(d, armature, name):
-    """Pass 5: one key per pose, bone and given channel; the definition's interpolation on every key."""
+def _euler_towards(q_prev, e_prev, q, mode):
+    """Euler angles of ``q`` (a Quaternion) in ``mode`` for a key after ``(q_prev, e_prev)``.
+
+    Blender interpolates the angles linearly, so of the Euler triples of ``q`` near ``e_prev``
+    the one is taken whose halfway rotation is nearest the quaternions' halfway ``q_prev + q``
+    (the rotation turns the way the quaternions are keyed, also through a half turn), then the
+    one nearest ``e_prev``.
+    """
+    base = q.to_euler(mode, e_prev)
+    candidates = [base, q.to_euler(mode)]
+    for axis in range(3):
+        for turn in (-2.0 * math.pi, 2.0 * math.pi):
+            c = base.copy()
+            c[axis] += turn
+            candidates.append(c)
+    middle = mathutils.Quaternion(tuple(a + b for a, b in zip(q_prev, q)))
+    middle = middle.normalized() if middle.magnitude > 1e-9 else q
+
+    def score(c):
+        half = mathutils.Euler([(a + b) / 2 for a, b in zip(e_prev, c)], mode).to_quaternion()
+        return round(half.rotation_difference(middle).angle, 6), sum(abs(a - b) for a, b in zip(e_prev, c))
+
+    return min(candidates, key=score)
+
+
+def _rotation_values(entries, mode, current):
+    """The values of ``mode``'s rotation channel for the pose entries (in frame order) of one bone.
+
+    The definition's own mode keys the values as written. Another mode gets the same rotations
+    converted: quaternions as they are, Euler angles chosen by :func:`_euler_towards`, axis-angle
+    with the identity taking the axis of its nearest keyed neighbour (so it does not swing).
+    """
+    rotations = [_entry_rotation(e) for e in entries]
+    out = [None] * len(entries)
+    q_prev, e_prev = mathutils.Quaternion(), mathutils.Euler(current, mode) if len(current) == 3 else None
+    for i, rotation in enumerate(rotations):
+        if rotation is None:
+            continue
+        own, value, q = rotation
+        if own == mode:
+            out[i] = list(value)
+        elif mode == "QUATERNION":
+            out[i] = list(q)
+        elif mode == "AXIS_ANGLE":
+            axis, angle = q.to_axis_angle()
+            out[i] = [angle, *axis] if abs(angle) > 1e-9 else [0.0, None]
+        else:
+            e_prev = _euler_towards(q_prev, e_prev, q, mode)
+            out[i] = list(e_prev)
+        q_prev = q
+    if mode == "AXIS_ANGLE":
+        turning = [i for i, v in enumerate(out) if v is not None and v[1] is not None]
+        for i, v in enumerate(out):
+            if v is not None and v[1] is None:
+                near = min(turning, key=lambda j: abs(j - i), default=None)
+                out[i] = [0.0, *(out[near][1:] if near is not None else current[1:])]
+    return out
+
+
+def _key_poses(d, armature, name, rotation_mode=None):
+    """Pass 5: one key per pose, bone and given channel; the definition's interpolation on every key.
+
+    ``rotation_mode`` (one of :data:`ROTATION_MODES`) keys every rotation in that mode instead of
+    the definition's own (quaternion or Euler), converted by :func:`_rotation_values`.
+    """
     if not d["poses"]:
         return None
     pose_bones = armature.pose.bones
-    for bone_name, mode in d["rotation_modes"].items():
+    modes = {bone: rotation_mode or mode for bone, mode in d["rotation_modes"].items()}
+    for bone_name, mode in modes.items():
         pose_bones[bone_name].rotation_mode = mode
+    rotations = {}
+    for bone_name, mode in modes.items():
+        keyed = [p for p in d["poses"] if bone_name in p["bones"]]
+        current = tuple(getattr(pose_bones[bone_name], actions.rotation_property(mode)))
+        values = _rotation_values([p["bones"][bone_name] for p in keyed], mode, current)
+        rotations[bone_name] = {p["frame"]: v for p, v in zip(keyed, values)}
     for pose in d["poses"]:
         for bone_name, entry in pose["bones"].items():
             pose_bone = pose_bones[bone_name]
-            for channel in ("location", "rotation_quaternion", "rotation_euler", "scale"):
-                if channel not in entry:
-                    continue
-                value = entry[channel]
-                if channel == "rotation_euler":
-                    value = [math.radians(x) for x in value]
-                setattr(pose_bone, channel, value)
-                pose_bone.keyframe_insert(channel, frame=pose["frame"], group=bone_name)
-    for fcurve in _action_fcurves(armature):
+            for channel in ("location", "scale"):
+                if channel in entry:
+                    setattr(pose_bone, channel, entry[channel])
+                    pose_bone.keyframe_insert(channel, frame=pose["frame"], group=bone_name)
+            value = rotations.get(bone_name, {}).get(pose["frame"])
+            if value is not None:
+                prop = actions.rotation_property(modes[bone_name])
+                setattr(pose_bone, prop, value)
+                pose_bone.keyframe_insert(prop, frame=pose["frame"], group=bone_name)
+    action = armature.animation_data.action
+    for fcurve in actions.action_fcurves(action, actions.action_slot(armature, action)):
         for key in fcurve.keyframe_points:
             key.interpolation = d["interpolation"]
         fcurve.update()
-    action = armature.animation_data.action
     action.name = f"{name}_action"
     return action
 
@@ -506,10 +576,13 @@ def _import_gltf(d, scene):
     return armature, mesh, action, objects
 
 
-def build(name_or_path="candy_wrapper", scene=None) -> dict:
+def build(name_or_path="candy_wrapper", scene=None, rotation_mode=None) -> dict:
     """Build a sample rig into ``scene`` (default: the context scene).
 
     ``name_or_path`` is a name from :func:`available` or a path to a definition file.
+    ``rotation_mode`` (one of :data:`ROTATION_MODES`: ``"QUATERNION"``, an Euler order such as
+    ``"XYZ"``, or ``"AXIS_ANGLE"``) keys every keyed bone's rotations in that mode, converted
+    from the definition's; default: as the definition writes them. Not for glTF rigs.
     Returns a dict: ``armature`` and ``mesh`` (objects; the mesh has one vertex group per bone and
     an Armature modifier, Preserve Volume off), ``action`` (the armature's action), ``objects``
     (every object made), ``definition`` (the checked dict of :func:`load_definition`),
@@ -521,6 +594,11 @@ def build(name_or_path="candy_wrapper", scene=None) -> dict:
     """
     path = find_definition(name_or_path)
     d = load_definition(path)
+    if rotation_mode is not None and rotation_mode not in ROTATION_MODES:
+        raise SampleRigError(f"{d['name']}: rotation_mode must be one of {', '.join(ROTATION_MODES)}, "
+                             f"got {rotation_mode!r}")
+    if rotation_mode is not None and d["mesh"]["type"] == "gltf":
+        raise SampleRigError(f"{d['name']}: rotation_mode is for procedural rigs; a glTF rig keeps the file's")
     if bpy.context.mode != "OBJECT":
         raise SampleRigError(f"{d['name']}: sample rigs are built in Object Mode; leave "
                              f"{bpy.context.mode.replace('_', ' ').title()} first")
@@ -534,7 +612,7 @@ def build(name_or_path="candy_wrapper", scene=None) -> dict:
         armature = _build_armature(d, scene, name)
         mesh = _build_mesh(d, scene, name, armature, cyl, weights)
         result["cylinder"] = cyl
-        action = _key_poses(d, armature, name)
+        action = _key_poses(d, armature, name, rotation_mode)
         objects = [armature, mesh]
     for obj in (armature, mesh):
         obj["dqskin_sample_rig"] = name
