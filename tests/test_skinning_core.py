@@ -216,6 +216,7 @@ def assert_close_positions(ours, ref, points, label):
         (5, dict(k=1, bones=3, scaled=(1,), sheared=(2,))),
         (6, dict(k=5, scaled=(1,), mirrored=(3, 8))),
     ],
+    ids=["rigid-k11", "scaled-k11", "scaled-sheared-k11", "scaled-k4", "one-influence-scaled", "mirrored-k5"],
 )
 def test_random_rigs_match_reference(seed, options):
     rng = np.random.default_rng(seed)
@@ -588,6 +589,8 @@ def small_rig():
         ([[0, 1]], [[0.5, 0.5]], 0, "bone_count"),
         ([[0, 1]], [["a", "b"]], 2, "numbers"),
     ],
+    ids=["nan", "inf", "negative", "index-too-big", "index-negative", "1-d", "shape-mismatch",
+         "float-indices", "no-bones", "text-weights"],
 )
 def test_bad_weights(indices, weights, bones, message):
     with pytest.raises(ValueError, match=message):
