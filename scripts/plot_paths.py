@@ -35,7 +35,10 @@ def parse_args(argv):
     parser.add_argument("--mode", choices=("linear", "smooth"), default="linear", help="screw interpolation mode")
     parser.add_argument("--samples", type=int, default=8, help="samples per frame (default 8)")
     parser.add_argument("--output", default=str(REPO / "out" / "plot_paths_seed.png"), help="the PNG to write")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.samples < 1:
+        parser.error(f"--samples must be at least 1, got {args.samples}")
+    return args
 
 
 def load_rig(bpy, args):
@@ -43,9 +46,11 @@ def load_rig(bpy, args):
 
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=args.blend)
+        if args.object and args.object not in bpy.data.objects:
+            raise ValueError(f"{args.blend}: no object named {args.object!r}; name the armature with --object")
         rig = bpy.data.objects[args.object] if args.object else bpy.context.object
         if rig is None or rig.type != "ARMATURE":
-            sys.exit(f"plot_paths: {args.object or 'the active object'} is not an armature")
+            raise ValueError(f"{args.object or 'the active object'} is not an armature; name one with --object")
         return rig
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return sample_rigs.build("seed_orbit", rotation_mode=args.rotation_mode)["armature"]
@@ -66,7 +71,19 @@ def world_path(bpy, rig, bone_name, point, frames):
 
 
 def main(argv=None):
+    """Run the script; bad input exits with ``plot_paths: <what is wrong>`` (status 1), no traceback."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    from dqskin.blender import actions
+
+    try:
+        return plot(args)
+    except (actions.ActionError, KeyError, ValueError, RuntimeError) as error:
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        raise SystemExit(f"plot_paths: {message}") from None
+
+
+def plot(args):
+    """Write the PNG for parsed ``args``; returns its path."""
     import bpy
 
     import dqskin.pose
@@ -80,12 +97,16 @@ def main(argv=None):
     rig = load_rig(bpy, args)
     original = rig.animation_data.action if rig.animation_data else None
     if original is None:
-        sys.exit(f"plot_paths: {rig.name} has no action")
+        raise ValueError(f"{rig.name}: has no action; key two poses of a bone first")
     keys = actions.read_bone_keys(rig, original, None if args.bone is None else [args.bone])
     if not keys:
-        sys.exit(f"plot_paths: {args.bone or 'no bone'} of {rig.name} has keyed transforms")
+        what = f"bone {args.bone!r}" if args.bone else "no bone"
+        raise ValueError(f"{rig.name}: {what} has no keyed location, rotation or scale in action {original.name!r}")
     bone_name = args.bone or next(iter(keys))
     key_frames = keys[bone_name].frames
+    if len(key_frames) < 2:
+        raise ValueError(f"{rig.name}: bone {bone_name!r} has only one key (frame {key_frames[0]:g}); "
+                         "a path needs two")
     frames = np.linspace(key_frames[0], key_frames[-1], int((key_frames[-1] - key_frames[0]) * args.samples) + 1)
     halfway = 0.5 * (key_frames[1:] + key_frames[:-1])
     point = np.array(args.point, dtype=np.float64)
