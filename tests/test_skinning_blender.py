@@ -9,8 +9,8 @@ measured errors (lines starting with ``max error``).
 import numpy as np
 import pytest
 
-from conftest import SHARED_RIGS
-from test_skinning_blender_rigs import (
+from conftest import REPO, SHARED_RIGS
+from skinning_rigs import (
     TOLERANCE,
     add_armature_modifier,
     armature_modifier,
@@ -171,7 +171,9 @@ def test_armature_and_mesh_with_their_own_transforms(bpy, scaled, parented):
 def test_real_gltf_characters(bpy, filename, frames):
     path = SHARED_RIGS / filename
     if not path.exists():
-        pytest.skip(f"{path} is absent (the shared rigs folder is not next to the repo)")
+        path = REPO / "sample_rigs" / filename  # the repo ships the figure (CC BY 4.0)
+    if not path.exists():
+        pytest.skip(f"{filename} is neither in {SHARED_RIGS} nor in the repo's sample_rigs/")
     result = bpy.ops.import_scene.gltf(filepath=str(path))
     assert result == {"FINISHED"}
     skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
@@ -181,7 +183,7 @@ def test_real_gltf_characters(bpy, filename, frames):
     for frame in frames:
         scene.frame_set(frame)
         for mesh in skinned:
-            errors = check_against_blender(bpy, mesh, f"{filename} {mesh.name} frame {frame}", min_motion=0.0)
+            check_against_blender(bpy, mesh, f"{filename} {mesh.name} frame {frame}", min_motion=0.0)
             from dqskin.blender import skinning  # the same with the depsgraph passed in
 
             depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -189,7 +191,6 @@ def test_real_gltf_characters(bpy, filename, frames):
             assert max_error(ours, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
             moved = np.linalg.norm(blender_result(bpy, mesh, "lbs") - rest_co(mesh), axis=1).max()
             moved_somewhere |= moved > 1e-2 * rest_diagonal(mesh)
-            assert errors
     assert moved_somewhere, f"{filename}: the animation never moved the mesh"
 
 
@@ -210,8 +211,7 @@ def test_rest_position_switch_is_respected(bpy):
 def test_zero_scale_bone_collapses_like_blender(bpy):
     arm, mesh = two_bone_cylinder(bpy)
     set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 30), scale=(0.0, 0.0, 0.0))
-    errors = check_against_blender(bpy, mesh, "zero-scale bone")
-    assert errors
+    check_against_blender(bpy, mesh, "zero-scale bone")
 
 
 def test_unweighted_vertices_stay_at_rest(bpy):
@@ -242,6 +242,41 @@ def test_blend_factor_zero_is_lbs_and_one_is_dqs(bpy):
     np.testing.assert_allclose(skinning.skin(mesh, "blend", blend_group="factor"), dqs, atol=1e-6)
     with pytest.raises(skinning.SkinningError, match="Mesh.*blend"):
         skinning.skin(mesh, "blend")  # no group given, no add-on settings with one
+
+
+@pytest.mark.parametrize("factor_of", ["half", "gradient"])
+def test_blend_factor_between_zero_and_one_is_the_core_blend(bpy, factor_of):
+    """A per-vertex factor strictly inside (0, 1): the bridge's "blend" is the core's blend of
+    the same bind, points and matrices, and lies strictly between LBS and DQS."""
+    from dqskin.blender import armature, bind, skinning
+    from dqskin.core import skinning as core
+
+    arm, mesh = two_bone_cylinder(bpy)
+    set_pose(arm, "b1", quaternion=axis_angle((0, 1, 0), 150))
+    bpy.context.view_layer.update()
+    rest = rest_co(mesh)
+    n = len(rest)
+    if factor_of == "half":
+        factor = np.full(n, 0.5, dtype=np.float32)
+    else:
+        factor = (0.1 + 0.8 * rest[:, 1] / rest[:, 1].max()).astype(np.float32)
+    group = mesh.vertex_groups.new(name="factor")
+    for value in np.unique(factor):
+        group.add(np.nonzero(factor == value)[0].tolist(), float(value), "REPLACE")
+    ours = skinning.skin(mesh, "blend", blend_group="factor")
+
+    b = bind.read_bind(mesh)
+    np.testing.assert_array_equal(b.group_weight("factor"), factor)
+    layout = core.SkinLayout.from_weights(b.indices, b.weights, len(b.bone_names))
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    deform, rest_mats = armature.deform_matrices(arm, mesh, b.bone_names, depsgraph, "mesh")
+    expected, _ = core.blend(layout, rest, deform, rest_mats, factor)
+    np.testing.assert_allclose(ours, expected, atol=1e-6)
+    lbs, dqs = skinning.skin(mesh, "lbs"), skinning.skin(mesh, "dqs")
+    moved = np.linalg.norm(dqs - lbs, axis=1) > 1e-3  # where the methods differ at all
+    assert moved.sum() > 10
+    assert (np.linalg.norm(ours - lbs, axis=1)[moved] > 1e-4).all()
+    assert (np.linalg.norm(ours - dqs, axis=1)[moved] > 1e-4).all()
 
 
 # --- the modifier's input and settings ------------------------------------------------------

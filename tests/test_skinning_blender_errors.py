@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from test_skinning_blender_rigs import (
+from skinning_rigs import (
     TOLERANCE,
     add_armature_modifier,
     armature_modifier,

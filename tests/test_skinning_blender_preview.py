@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from test_skinning_blender_rigs import (
+from skinning_rigs import (
     TOLERANCE,
     axis_angle,
     blender_result,

@@ -1,8 +1,9 @@
-"""Helpers (no tests): small rigs, and Blender's own Armature modifier as the reference.
+"""Test helpers (not collected: the name has no test_ prefix): small rigs, and Blender's own
+Armature modifier as the reference.
 
 Every rig is built with real bpy: an armature object, a mesh object with vertex groups and
-an Armature modifier. :func:`blender_result` evaluates the modifier through the depsgraph
-with Preserve Volume off ("lbs") or on ("dqs"); :func:`max_error` compares a result with it
+an Armature modifier. :func:`blender_result` (``skinning.armature_modifier_result``) evaluates the modifier
+through the depsgraph with Preserve Volume off ("lbs") or on ("dqs"); :func:`max_error` compares a result with it
 relative to the rest mesh's bounding-box diagonal.
 """
 import math
