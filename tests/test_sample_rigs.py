@@ -16,20 +16,11 @@ RIGS = ("candy_wrapper", "elbow", "seed_orbit", "chain", "rigged_figure")
 
 
 def modifier_positions(bpy, mesh_object, preserve_volume):
-    """(N, 3) the Armature modifier's result in the mesh's local space, LBS or DQS."""
-    for modifier in mesh_object.modifiers:
-        if modifier.type == "ARMATURE":
-            modifier.use_deform_preserve_volume = preserve_volume
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    depsgraph.update()
-    evaluated = mesh_object.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
-    try:
-        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-    finally:
-        evaluated.to_mesh_clear()
-    return co.reshape(-1, 3).astype(np.float64)
+    """(N, 3) the Armature modifier's result in the mesh's local space, LBS or DQS
+    (its Preserve Volume setting is put back afterwards)."""
+    from dqskin.blender.skinning import armature_modifier_result
+
+    return armature_modifier_result(mesh_object, "dqs" if preserve_volume else "lbs").astype(np.float64)
 
 
 def test_available_lists_the_rigs():
