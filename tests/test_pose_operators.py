@@ -253,3 +253,45 @@ def test_pose_menu_entries_and_sub_panel(ui):
         assert rna.description and len(rna.description) > 40
     for cls in ops_pose.classes[:2]:
         assert cls.bl_options == {"REGISTER", "UNDO"}
+
+
+# --------------------------------------------------------------------------------------------
+# the logic behind the operators (dqskin.blender.actions), without an operator
+# --------------------------------------------------------------------------------------------
+def test_sort_bones_and_slerp_pose_without_an_operator(bpy):
+    from dqskin.blender import actions
+
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (0, 1, 0), (0, 2, 0), 0.0, "A"),
+                              ("C", (0, 2, 0), (0, 3, 0), 0.0, "B")])
+    for frame, degrees in ((1, 0.0), (9, 80.0)):
+        key_pose(rig.pose.bones["A"], frame, (0, 0, 0), quat((0, 0, 1), degrees))
+    key_pose(rig.pose.bones["C"], 4, (0, 0, 0), quat((0, 0, 1), 10.0))
+    rig.pose.bones["A"].constraints.new("LIMIT_ROTATION")
+    selection = actions.sort_bones(rig, rig.animation_data.action, ["A", "B", "C"])
+    assert list(selection.keys) == ["A", "C"]
+    assert (selection.unkeyed, selection.single, selection.constrained) == (["B"], ["C"], ["A"])
+
+    before = tuple(rig.pose.bones["A"].rotation_quaternion)
+    with pytest.raises(actions.ActionError, match="Rig: bone 'C' has only one key"):
+        actions.slerp_pose(rig, ["A", "C"], 5, 0.5)
+    assert tuple(rig.pose.bones["A"].rotation_quaternion) == before         # an error poses nothing
+    with pytest.raises(actions.ActionError, match="Rig: the bones B have no keyed location"):
+        actions.slerp_pose(rig, ["B"], 5, 0.5)
+    report = actions.slerp_pose(rig, ["A", "B"], 5, 0.25, autokey=True)
+    assert report.posed == ["A"] and report.pairs == [(1.0, 9.0)]
+    assert report.warnings == ["Rig: B left as they are: no keyed location, rotation or scale",
+                               "Rig: A has constraints; they still act on top of the slerped channels"]
+    np.testing.assert_allclose(rig.pose.bones["A"].rotation_quaternion, quat((0, 0, 1), 20.0), atol=TOL)
+    assert list(actions.read_bone_keys(rig, rig.animation_data.action, ["A"])["A"].frames) == [1.0, 5.0, 9.0]
+
+
+def test_bake_screw_reads_the_keys_once(ui, monkeypatch):
+    bpy = ui
+    from dqskin.blender import actions
+
+    calls = []
+    read = actions.read_bone_keys
+    monkeypatch.setattr(actions, "read_bone_keys", lambda *a, **k: calls.append(a[2:]) or read(*a, **k))
+    seed_in_pose_mode(bpy)
+    assert bpy.ops.dqskin.bake_screw(bones="ALL") == {"FINISHED"}
+    assert len(calls) == 1

@@ -52,6 +52,11 @@ __all__ = [
     "read_bone_keys",
     "interpolate_bones",
     "pose_at_factor",
+    "BoneSelection",
+    "sort_bones",
+    "PoseReport",
+    "slerp_pose",
+    "bone_list_text",
     "rotation_channels",
     "set_pose_channels",
     "write_baked_action",
@@ -248,6 +253,98 @@ def read_bone_keys(armature_object, action, bone_names=None, slot=None):
         quats = np.array([tuple(_quaternion(mode, r)) for r in rotations])
         out[name] = BoneKeys(name, mode, frames, motor.from_quat_translation(quats, location), scales, rotations)
     return out
+
+
+@dataclass
+class BoneSelection:
+    """Bones of a selection sorted by what the pose tools can do with them (:func:`sort_bones`).
+
+    ``keys`` ``{name: BoneKeys}`` of the bones with keyed transform channels (selection order);
+    ``unkeyed`` the names without; ``single`` the keyed names with one key only; ``constrained``
+    the keyed names whose pose bone has constraints (which act on top of interpolated channels).
+    """
+
+    keys: dict
+    unkeyed: list
+    single: list
+    constrained: list
+
+
+def sort_bones(armature_object, action, names):
+    """Read the keys of the bones ``names`` once and sort them into a :class:`BoneSelection`."""
+    names = list(names)
+    keys = read_bone_keys(armature_object, action, names)
+    pose = armature_object.pose.bones
+    return BoneSelection(
+        keys=keys,
+        unkeyed=[n for n in names if n not in keys],
+        single=[n for n, k in keys.items() if len(k.frames) < 2],
+        constrained=[n for n in keys if len(pose[n].constraints)],
+    )
+
+
+def bone_list_text(names, limit=4):
+    """'A', 'A, B and 3 more': bone names for a message."""
+    names = list(names)
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def _has(names):
+    return "has" if len(names) == 1 else "have"
+
+
+@dataclass
+class PoseReport:
+    """What :func:`slerp_pose` did: the bones posed, the key pairs used, and warnings to show."""
+
+    posed: list
+    pairs: list
+    warnings: list
+
+
+def slerp_pose(armature_object, names, frame, factor, autokey=False):
+    """Pose the bones ``names`` at ``factor`` in [0, 1] between their keys around ``frame``, along the screw.
+
+    Each bone uses its own key pair (:func:`pose_at_factor`) and keeps its rotation mode and
+    continuity (:func:`set_pose_channels`). With ``autokey`` (Blender's Auto Keying, as its own
+    pose tools do) location, rotation and scale are keyed at ``frame``. Everything is computed
+    before any bone is posed, so an error leaves the pose as it was.
+
+    Returns a :class:`PoseReport`; its warnings name the bones left alone (no keyed channels)
+    and the bones with constraints. Raises :class:`ActionError` (message starting with the
+    object's name) when the armature has no action, no bone of ``names`` has keys, or a bone
+    has one key or ``frame`` is outside its keys.
+    """
+    obj = armature_object
+    adt = obj.animation_data
+    action = adt.action if adt is not None else None
+    if action is None:
+        raise ActionError(f"{obj.name}: has no action; key at least two poses of the bones first")
+    selection = sort_bones(obj, action, names)
+    if not selection.keys:
+        raise ActionError(f"{obj.name}: the bones {bone_list_text(names)} have no keyed location, "
+                          f"rotation or scale in action '{action.name}'; key them first")
+    posed = []
+    try:
+        for name, keys in selection.keys.items():
+            m, s, pair = pose_at_factor(keys, frame, factor)
+            posed.append((obj.pose.bones[name], m, s, pair))
+    except ActionError as error:
+        raise ActionError(f"{obj.name}: {error}") from None
+    for pose_bone, m, s, _ in posed:
+        set_pose_channels(pose_bone, m, s)
+        if autokey:
+            for prop in _keyed_properties(pose_bone):
+                pose_bone.keyframe_insert(prop, frame=frame, group=pose_bone.name)
+    warnings = []
+    if selection.unkeyed:
+        warnings.append(f"{obj.name}: {bone_list_text(selection.unkeyed)} left as they are: no keyed location, "
+                        "rotation or scale")
+    if selection.constrained:
+        warnings.append(f"{obj.name}: {bone_list_text(selection.constrained)} {_has(selection.constrained)} "
+                        "constraints; they still act on top of the slerped channels")
+    return PoseReport([pb.name for pb, *_ in posed], sorted({p for *_, p in posed}), warnings)
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,8 +569,8 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
     for n, (bone_name, (motors, scales)) in enumerate(baked.items()):
         keys = bone_keys[bone_name]
         channels = _channels_from_motors(keys, frames, motors, scales)
-        props = set(channels)
-        old = [fc for fc in fcurves if fc.data_path in {_bone_path(bone_name, p) for p in props}]
+        paths = {_bone_path(bone_name, p) for p in channels}
+        old = [fc for fc in fcurves if fc.data_path in paths]
         group = None
         for fcurve in old:
             if fcurve.group is not None:
@@ -525,13 +622,15 @@ def _bones(names):
 
 
 def bake_action(armature_object, action, frames, mode="linear", bone_names=None, name=None, assign=False,
-                progress=None):
+                progress=None, bone_keys=None):
     """Bake the screw interpolation of ``action``'s keys into a new action; the original is untouched.
 
     ``frames`` (F,) the frames to key; ``mode`` ``"linear"`` or ``"smooth"``; ``bone_names``
     the bones to bake (default all bones with keyed transform channels); ``assign`` makes the
     new action the armature's active one; ``progress(fraction)`` is called as the bake goes on
-    (default: the window manager's progress cursor when Blender has a window).
+    (default: the window manager's progress cursor when Blender has a window). ``bone_keys``
+    ``{name: BoneKeys}`` already read from ``action`` (:func:`read_bone_keys`, :func:`sort_bones`)
+    are used instead of reading the action again (``bone_names`` then defaults to their names).
     Raises ActionError for no keyed bones, a named bone without keys, or a bone with one key.
     """
     if action is None:
@@ -543,7 +642,10 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
         raise ActionError(f"{armature_object.name}: no frames to bake (or a frame is NaN/Inf)")
     frames = np.unique(frames)  # keys must be sorted and distinct
     slot = action_slot(armature_object, action)
-    bone_keys = read_bone_keys(armature_object, action, bone_names, slot=slot)
+    if bone_keys is None:
+        bone_keys = read_bone_keys(armature_object, action, bone_names, slot=slot)
+    elif bone_names is not None:
+        bone_keys = {n: bone_keys[n] for n in bone_names if n in bone_keys}
     if bone_names is not None:
         missing = [n for n in bone_names if n not in bone_keys]
         if missing:

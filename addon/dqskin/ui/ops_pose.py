@@ -51,20 +51,8 @@ def _pose_context_error(context, what):
     return None
 
 
-def _bone_lists(obj, names):
-    """Split ``names`` into (keyed BoneKeys dict, unkeyed names, one-key names, constrained names)."""
-    actions = _actions()
-    keys = actions.read_bone_keys(obj, obj.animation_data.action, names)
-    unkeyed = [n for n in names if n not in keys]
-    single = [n for n, k in keys.items() if len(k.frames) < 2]
-    constrained = [n for n in keys if len(obj.pose.bones[n].constraints)]
-    return keys, unkeyed, single, constrained
-
-
 def _names(names, limit=4):
-    """'A', 'A, B and 3 more': bone names for a report."""
-    shown = ", ".join(names[:limit])
-    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+    return _actions().bone_list_text(names, limit)
 
 
 def _has(names):
@@ -102,36 +90,19 @@ class DQSKIN_OT_slerp_pose(Operator):
             self.report({'ERROR'}, f"{obj.name}: no bones selected; select the bones to pose")
             return {'CANCELLED'}
         actions = _actions()
-        keys, unkeyed, single, constrained = _bone_lists(obj, names)
-        if not keys:
-            self.report({'ERROR'}, f"{obj.name}: the selected bones ({_names(names)}) have no keyed location, "
-                                   f"rotation or scale in action '{obj.animation_data.action.name}'; key them first")
-            return {'CANCELLED'}
-        frame = context.scene.frame_current + context.scene.frame_subframe
-        posed = []
+        scene = context.scene
         try:
-            # Everything is computed first, so that an error leaves the pose untouched.
-            for name, bone_keys in keys.items():
-                m, s, pair = actions.pose_at_factor(bone_keys, frame, self.factor)
-                posed.append((obj.pose.bones[name], m, s, pair))
+            # with Auto Keying on, key the pose as Blender's own pose tools do (breakdowner, push, relax)
+            done = actions.slerp_pose(obj, names, scene.frame_current + scene.frame_subframe, self.factor,
+                                      autokey=scene.tool_settings.use_keyframe_insert_auto)
         except actions.ActionError as ex:
-            self.report({'ERROR'}, f"{obj.name}: {ex}")
+            self.report({'ERROR'}, str(ex))
             return {'CANCELLED'}
-        autokey = context.scene.tool_settings.use_keyframe_insert_auto
-        for pose_bone, m, s, _ in posed:
-            actions.set_pose_channels(pose_bone, m, s)
-            if autokey:  # as Blender's own pose tools do (breakdowner, push, relax)
-                for prop in ("location", actions.rotation_property(pose_bone.rotation_mode), "scale"):
-                    pose_bone.keyframe_insert(prop, frame=frame, group=pose_bone.name)
-        if unkeyed:
-            self.report({'WARNING'}, f"{obj.name}: {_names(unkeyed)} left as they are: no keyed location, "
-                                     "rotation or scale")
-        if constrained:
-            self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} {_has(constrained)} constraints; "
-                                     "they still act on top of the slerped channels")
-        pairs = sorted({p for *_, p in posed})
-        between = "; ".join(f"{a:g}-{b:g}" for a, b in pairs)
-        self.report({'INFO'}, f"{obj.name}: posed {len(posed)} bone(s) at {self.factor:.2f} between keys {between}")
+        for warning in done.warnings:
+            self.report({'WARNING'}, warning)
+        between = "; ".join(f"{a:g}-{b:g}" for a, b in done.pairs)
+        self.report({'INFO'}, f"{obj.name}: posed {len(done.posed)} bone(s) at {self.factor:.2f} "
+                              f"between keys {between}")
         return {'FINISHED'}
 
 
@@ -200,7 +171,9 @@ class DQSKIN_OT_bake_screw(Operator):
                 return {'CANCELLED'}
         else:
             names = [pb.name for pb in obj.pose.bones]
-        keys, unkeyed, single, constrained = _bone_lists(obj, names)
+        selection = actions.sort_bones(obj, action, names)
+        keys, unkeyed, single, constrained = (selection.keys, selection.unkeyed, selection.single,
+                                              selection.constrained)
         if not keys:
             self.report({'ERROR'}, f"{obj.name}: action '{action.name}' has no keyed location, rotation or scale "
                                    f"for {'the selected bones' if self.bones == 'SELECTED' else 'any bone'}; "
@@ -221,7 +194,7 @@ class DQSKIN_OT_bake_screw(Operator):
             self.report({'ERROR'}, f"{obj.name}: {ex}")
             return {'CANCELLED'}
         try:
-            baked = actions.bake_action(obj, action, frames, mode=self.mode.lower(), bone_names=list(keys),
+            baked = actions.bake_action(obj, action, frames, mode=self.mode.lower(), bone_keys=keys,
                                         assign=self.assign)
         except ValueError as ex:  # ActionError names the armature; the core's ValueErrors say what is wrong
             self.report({'ERROR'}, str(ex) if isinstance(ex, actions.ActionError) else f"{obj.name}: {ex}")
