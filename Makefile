@@ -1,5 +1,5 @@
 # Everything a new user needs: `make demo` and `make test` set up .venv on first use.
-# The stamp depends on requirements.txt and pyproject.toml, so a second run installs nothing,
+# The stamp depends on requirements.txt, constraints.txt and pyproject.toml, so a second run installs nothing,
 # and a change of pins reinstalls exactly once.
 PYTHON ?= python3.11
 VENV   := .venv
@@ -10,9 +10,9 @@ STAMP  := $(VENV)/.installed
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt pyproject.toml
+$(STAMP): requirements.txt constraints.txt pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt -c constraints.txt
 	$(PY) -m pip install --disable-pip-version-check -q --no-deps -e .
 	@touch $(STAMP)
 
