@@ -295,3 +295,26 @@ def test_bake_screw_reads_the_keys_once(ui, monkeypatch):
     seed_in_pose_mode(bpy)
     assert bpy.ops.dqskin.bake_screw(bones="ALL") == {"FINISHED"}
     assert len(calls) == 1
+
+
+def test_bake_screw_from_the_ui_starts_with_the_scenes_range(ui):
+    """Start and End are the scene's range, not 1-250, unless given (headless Blender runs execute for
+    INVOKE_DEFAULT, so this checks execute; invoke does the same first)."""
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 3, 9
+    assert bpy.ops.dqskin.bake_screw("INVOKE_DEFAULT", use_action_range=False) == {"FINISHED"}
+    keys = actions_keys(rig)
+    assert (keys[0], keys[-1]) == (3.0, 9.0)
+    # given values win over the scene's
+    assert bpy.ops.dqskin.bake_screw("INVOKE_DEFAULT", use_action_range=False, frame_start=2, frame_end=4,
+                                     bones="ALL") == {"FINISHED"}
+    keys = actions_keys(rig)
+    assert (keys[0], keys[-1]) == (2.0, 4.0)
+
+
+def actions_keys(rig):
+    from dqskin.blender import actions
+
+    return list(actions.read_bone_keys(rig, rig.animation_data.action)[SEED_BONE].frames)

@@ -107,6 +107,12 @@ class DQSKIN_OT_bake(Operator):
 
     # -- interactive ---------------------------------------------------------------------------
     def invoke(self, context, event):
+        # The redo panel shows the scene's range, not the -1 placeholders.
+        scene = context.scene
+        if self.frame_start < 0:
+            self.frame_start = scene.frame_start
+        if self.frame_end < 0:
+            self.frame_end = scene.frame_end
         if context.window is None:
             return self.execute(context)
         self._mesh_object_name = None

@@ -128,8 +128,10 @@ class DQSKIN_OT_bake_screw(Operator):
         description="Bake over the frame range of the action (off: use Start and End)",
         default=True,
     )
-    frame_start: IntProperty(name="Start", description="First frame to bake", default=1)
-    frame_end: IntProperty(name="End", description="Last frame to bake (always keyed)", default=250)
+    frame_start: IntProperty(name="Start", description="First frame to bake (from the UI: the scene's start)",
+                             default=1)
+    frame_end: IntProperty(name="End", description="Last frame to bake, always keyed (from the UI: the scene's end)",
+                           default=250)
     frame_step: IntProperty(name="Step", description="Key every this many frames", default=1, min=1, max=1000)
     mode: EnumProperty(name="Interpolation", description="The screw interpolation between keys",
                        items=_MODE_ITEMS, default='LINEAR')
@@ -156,7 +158,21 @@ class DQSKIN_OT_bake_screw(Operator):
         layout.prop(self, "frame_step")
         layout.prop(self, "assign")
 
+    def _scene_range(self, context):
+        # Start and End (used with Action Range off) begin at the scene's range, not at 1-250,
+        # unless the caller gave them.
+        scene = context.scene
+        if not self.properties.is_property_set("frame_start"):
+            self.frame_start = scene.frame_start
+        if not self.properties.is_property_set("frame_end"):
+            self.frame_end = scene.frame_end
+
+    def invoke(self, context, event):
+        self._scene_range(context)
+        return self.execute(context)
+
     def execute(self, context):
+        self._scene_range(context)  # also for scripts (and Blender runs execute, not invoke, headless)
         message = _pose_context_error(context, "Bake Screw Interpolation")
         if message:
             self.report({'ERROR'}, message)
