@@ -1,6 +1,10 @@
-"""Measure every sample rig at its measure frames, LBS and DQS: a table (``--markdown`` for docs).
+"""Measure every sample rig at every frame of its action, LBS and DQS: a table (``--markdown`` for docs).
 
-    python scripts/measure_rigs.py [rig ...] [--markdown]
+    python scripts/measure_rigs.py [rig ...] [--no-every-frame] [--markdown]
+
+``--every-frame`` (the default) measures each frame from the definition's ``frame_start`` to
+``frame_end`` (the action's range); ``--no-every-frame`` only the definition's ``measure_frames``
+(the short table in ``sample_rigs/README.md``).
 
 Per rig and frame, for dqskin's LBS and DQS: volume ratio to rest (dqskin.core.metrics, checked
 against trimesh's volume), the smallest joint radius as a ratio to rest, the bulge (largest
@@ -15,8 +19,11 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def measure_rig(name):
-    """Rows (dicts) for one rig: frame, then lbs_/dqs_ volume, radius_ratio, bulge; displacement."""
+def measure_rig(name, every_frame=True):
+    """Rows (dicts) for one rig: frame, then lbs_/dqs_ volume, radius_ratio, bulge; displacement.
+
+    Every frame of the rig's range with ``every_frame``, else its ``measure_frames``.
+    """
     import bpy
     import trimesh
 
@@ -33,7 +40,8 @@ def measure_rig(name):
     joints = compare.joint_sets(mesh)
     rest_volume = trimesh.Trimesh(rest, triangles, process=False).volume
     rows = []
-    for frame in rig["measure_frames"]:
+    frames = range(rig["frame_start"], rig["frame_end"] + 1) if every_frame else rig["measure_frames"]
+    for frame in frames:
         bpy.context.scene.frame_set(frame)
         row = {"rig": name, "frame": frame}
         results = {}
@@ -75,6 +83,9 @@ def format_rows(rows, markdown=False):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("rigs", nargs="*", help="rig names (default: all sample rigs)")
+    parser.add_argument("--every-frame", action=argparse.BooleanOptionalAction, default=True,
+                        help="measure every frame of each rig's action (default); --no-every-frame: only "
+                             "the definition's measure_frames")
     parser.add_argument("--markdown", action="store_true", help="print a Markdown table")
     args = parser.parse_args(argv)
     import bpy  # noqa: F401
@@ -89,7 +100,7 @@ def main(argv=None):
     unknown = sorted(set(names) - set(sample_rigs.available()))
     if unknown:
         parser.error(f"unknown rig(s) {', '.join(unknown)}; available: {', '.join(sample_rigs.available())}")
-    rows = [row for name in names for row in measure_rig(name)]
+    rows = [row for name in names for row in measure_rig(name, every_frame=args.every_frame)]
     print(format_rows(rows, markdown=args.markdown))
     return 0
 
