@@ -400,6 +400,74 @@ def test_normals_follow_a_rigidly_moved_mesh(bpy):
         np.testing.assert_allclose(ours, expected, atol=1e-5)
 
 
+def _evaluated_normals(bpy, obj):
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        normals = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertex_normals.foreach_get("vector", normals)
+    finally:
+        evaluated.to_mesh_clear()
+    return normals.reshape(-1, 3)
+
+
+def test_rest_normals_of_the_shape_key_mix_are_blenders(bpy):
+    """Keys move the vertices: the rest normals are Blender's for the key mix, computed in one
+    reused scratch mesh (not a mesh made and deleted per frame)."""
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    _add_shape_keys(mesh)
+    skinner = skinning.Skinner(mesh, "lbs")
+    _, normals = skinner.evaluate_normals()  # rest pose: the rest normals themselves
+    meshes = set(bpy.data.meshes)
+    assert skinning.NORMALS_SCRATCH_NAME in bpy.data.meshes
+    mesh.data.shape_keys.key_blocks["bulge"].value = 0.3
+    _, moved = skinner.evaluate_normals()
+    assert set(bpy.data.meshes) == meshes  # the same scratch mesh, reused
+    armature_modifier(mesh).show_viewport = False  # Blender's mesh before the modifier
+    np.testing.assert_allclose(moved, _evaluated_normals(bpy, mesh), atol=1e-6)
+    assert np.abs(moved - normals).max() > 1e-3
+    skinning.release_normals_scratch()
+    assert skinning.NORMALS_SCRATCH_NAME not in bpy.data.meshes
+
+
+def test_shape_key_positions_are_kept_between_frames(bpy, monkeypatch):
+    """Key values are read every frame; the key blocks' positions only when they may have
+    changed (small mesh: every evaluate, as the weights; large mesh: after a mode change)."""
+    from dqskin.blender import skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    _add_shape_keys(mesh)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0.4), 80))
+    reads = []
+    original = skinning._read_key
+    monkeypatch.setattr(skinning, "_read_key", lambda block, n: reads.append(block.name) or original(block, n))
+    monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 10)  # treat this mesh as large
+    skinner = skinning.Skinner(mesh, "dqs")
+    skinner.evaluate()
+    first = len(reads)
+    assert first >= 3
+    key = mesh.data.shape_keys
+    key.key_blocks["bulge"].value = 0.3  # a value: read every frame, no block re-read
+    result = skinner.evaluate()
+    assert len(reads) == first
+    assert max_error(result, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
+    bpy.context.view_layer.objects.active = mesh
+    bpy.ops.object.mode_set(mode="EDIT")  # where key positions get edited
+    with pytest.raises(skinning.SkinningError, match="Edit Mode"):
+        skinner.evaluate()  # the live preview tries (and pauses) while in Edit Mode
+    bpy.ops.object.mode_set(mode="OBJECT")
+    block = key.key_blocks["bulge"]
+    co = np.empty(len(block.data) * 3, dtype=np.float32)
+    block.data.foreach_get("co", co)
+    block.data.foreach_set("co", (co * 1.1).ravel())
+    result = skinner.evaluate()  # the mode changed since the last evaluate: keys re-read
+    assert len(reads) > first
+    assert max_error(result, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
+
+
 def test_skinner_rebinds_when_weights_change_and_logs_it(bpy, caplog):
     import logging
 

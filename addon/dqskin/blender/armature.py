@@ -18,6 +18,8 @@ caller choose (``dqskin.blender.skinning`` does).
 
 Nothing here skins: it only converts Blender data to ``(B, 4, 4)`` float64 arrays.
 """
+from itertools import compress
+
 import numpy as np
 
 __all__ = (
@@ -49,7 +51,7 @@ def deforming_bone_names(armature_object):
     bones = armature_object.data.bones
     flags = np.zeros(len(bones), dtype=bool)
     bones.foreach_get("use_deform", flags)
-    return tuple(b.name for b, deform in zip(bones, flags) if deform)
+    return tuple(compress(bones.keys(), flags))  # names in one C call
 
 
 def _world_matrix(obj, depsgraph):
@@ -77,15 +79,21 @@ def is_rigid(matrix, tolerance=1e-6):
     return bool(np.abs(m.T @ m - np.eye(3)).max() <= tolerance and np.linalg.det(m) > 0)
 
 
-def _check_bones(armature_object, bone_names):
-    """Refuse bone setups whose deformation the Armature modifier computes differently."""
+def _check_bones(armature_object, bone_names, rest_take):
+    """Refuse bone setups whose deformation the Armature modifier computes differently.
+
+    ``rest_take``: the bones' indices in ``armature_object.data.bones``. Two ``foreach_get``
+    calls check every bone; the loop below runs only for a bone that fails.
+    """
     bones = armature_object.data.bones
+    segments = np.zeros(len(bones), dtype=np.int32)
+    multiply = np.zeros(len(bones), dtype=bool)
+    bones.foreach_get("bbone_segments", segments)
+    bones.foreach_get("use_envelope_multiply", multiply)
+    if not ((segments[rest_take] > 1) | multiply[rest_take]).any():
+        return
     for name in bone_names:
-        bone = bones.get(name)
-        if bone is None:
-            raise _error(
-                f"{armature_object.name}: bone '{name}' no longer exists; rebind the mesh"
-            )
+        bone = bones[name]
         if bone.bbone_segments > 1:
             raise _error(
                 f"{armature_object.name}: bone '{name}' is a B-Bone ({bone.bbone_segments} "
@@ -98,7 +106,39 @@ def _check_bones(armature_object, bone_names):
             )
 
 
-def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, space="mesh", premat=None):
+def _bone_indices(armature_object, posed, bone_names, cache):
+    """(pose_take, rest_take): the bones' indices among the pose channels and the bones.
+
+    ``cache`` (a dict, or None) keeps them while the names of all channels and bones are
+    the same (compared through two ``keys()`` calls, no dict rebuilt per frame).
+    """
+    pose_names = tuple(posed.pose.bones.keys())
+    bone_list = tuple(armature_object.data.bones.keys())
+    key = (bone_names, pose_names, bone_list)
+    if cache is not None and cache.get("key") == key:
+        return cache["takes"]
+    bone_index = {name: i for i, name in enumerate(bone_list)}
+    gone = [n for n in bone_names if n not in bone_index]
+    if gone:
+        raise _error(f"{armature_object.name}: bone '{gone[0]}' no longer exists; rebind the mesh")
+    pose_index = {name: i for i, name in enumerate(pose_names)}
+    missing = [n for n in bone_names if n not in pose_index]
+    if missing:
+        raise _error(
+            f"{armature_object.name}: bone '{missing[0]}' has no pose channel yet; "
+            "update the scene (leave Edit Mode) and try again"
+        )
+    takes = (
+        np.fromiter((pose_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names)),
+        np.fromiter((bone_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names)),
+    )
+    if cache is not None:
+        cache["key"], cache["takes"] = key, takes
+    return takes
+
+
+def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, space="mesh", premat=None,
+                    cache=None):
     """Deform and rest matrices of ``bone_names``, as the Armature modifier applies them.
 
     Parameters
@@ -120,6 +160,8 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
         objects DQS must run in armature space (``dqskin.blender.skinning.Skinner`` does).
     premat : (4, 4) array, optional
         :func:`target_to_armature`'s result when the caller already has it.
+    cache : dict, optional
+        Keeps the bones' indices between calls (one dict per bind; see ``_bone_indices``).
 
     Returns
     -------
@@ -136,21 +178,11 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
     if space not in ("mesh", "armature"):
         raise ValueError(f"space must be 'mesh' or 'armature', not {space!r}")
     bone_names = tuple(bone_names)
-    _check_bones(armature_object, bone_names)
     posed = armature_object.evaluated_get(depsgraph) if depsgraph is not None else armature_object
     if posed.pose is None:
         raise _error(f"{armature_object.name}: the armature has no pose; leave Edit Mode")
-
-    pose_index = {name: i for i, name in enumerate(posed.pose.bones.keys())}
-    bone_index = {name: i for i, name in enumerate(armature_object.data.bones.keys())}
-    missing = [n for n in bone_names if n not in pose_index]
-    if missing:
-        raise _error(
-            f"{armature_object.name}: bone '{missing[0]}' has no pose channel yet; "
-            "update the scene (leave Edit Mode) and try again"
-        )
-    pose_take = np.fromiter((pose_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names))
-    rest_take = np.fromiter((bone_index[n] for n in bone_names), dtype=np.intp, count=len(bone_names))
+    pose_take, rest_take = _bone_indices(armature_object, posed, bone_names, cache)
+    _check_bones(armature_object, bone_names, rest_take)
 
     pose_mats = _matrices(posed.pose.bones, "matrix")[pose_take]
     rest_mats = _matrices(armature_object.data.bones, "matrix_local")[rest_take]

@@ -141,7 +141,7 @@ def cheap_signature(mesh_object, armature_object):
 
     return (
         len(mesh_object.data.vertices),
-        tuple(g.name for g in mesh_object.vertex_groups),
+        tuple(mesh_object.vertex_groups.keys()),  # one C call, not a Python object per group
         armature_object.name if armature_object is not None else None,
         deforming_bone_names(armature_object) if armature_object is not None else (),
     )

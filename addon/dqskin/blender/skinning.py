@@ -51,6 +51,7 @@ __all__ = (
     "read_positions",
     "evaluated_positions",
     "armature_modifier_result",
+    "release_normals_scratch",
     "METHODS",
 )
 
@@ -77,7 +78,6 @@ class ModifierSettings:
     mask_group : str, vertex group limiting the modifier ("" for none)
     invert_mask : bool
     use_envelopes : bool
-    preserve_volume : bool (Blender's own method choice; informative only)
     """
 
     modifier_name: str
@@ -85,7 +85,6 @@ class ModifierSettings:
     mask_group: str
     invert_mask: bool
     use_envelopes: bool
-    preserve_volume: bool
 
 
 def modifier_settings(mesh_object):
@@ -143,7 +142,6 @@ def modifier_settings(mesh_object):
         mask_group=mod.vertex_group,
         invert_mask=mod.invert_vertex_group,
         use_envelopes=mod.use_bone_envelopes,
-        preserve_volume=mod.use_deform_preserve_volume,
     )
 
 
@@ -182,12 +180,46 @@ def _read_key(block, n):
     return _read_co(points if points is not None else block.data, n)
 
 
-def rest_positions(mesh_object, bind=None):
+class ShapeKeyCache:
+    """Shape-key positions kept between frames (for :func:`rest_positions`).
+
+    Holds each key block's positions as read (float64), for one layout of the mesh's keys
+    (block names, relative keys, vertex groups, vertex count); a different layout drops
+    them by itself. Edits of a key's positions are not seen: :meth:`clear` after them (the
+    :class:`Skinner` does, on the same occasions as it re-checks the weights).
+    """
+
+    def __init__(self):
+        self.layout = None
+        self.positions = {}
+
+    def clear(self):
+        self.layout = None
+        self.positions = {}
+
+    def get(self, layout, block, n):
+        if layout != self.layout:
+            self.layout, self.positions = layout, {}
+        co = self.positions.get(block.name)
+        if co is None:
+            co = self.positions[block.name] = _read_key(block, n).astype(np.float64)
+        return co
+
+
+def _key_layout(key, n):
+    return (n, key.reference_key.name, tuple(
+        (b.name, b.relative_key.name if b.relative_key is not None else None, b.vertex_group)
+        for b in key.key_blocks
+    ))
+
+
+def rest_positions(mesh_object, bind=None, cache=None):
     """The Armature modifier's input (N, 3) float32: the mesh after its relative shape keys.
 
     Relative keys mix as ``ref + Σ value · w_group · (key − relative_key)`` over unmuted keys
     other than the reference key, ``w_group`` being the key's vertex group (1 without one).
-    ``bind`` supplies the group weights (else they are read).
+    ``bind`` supplies the group weights (else they are read); ``cache`` (a
+    :class:`ShapeKeyCache`) keeps the key blocks' positions between calls (else they are read).
     """
     mesh = mesh_object.data
     n = len(mesh.vertices)
@@ -203,12 +235,12 @@ def rest_positions(mesh_object, bind=None):
             f"{mesh_object.name}: 'Shape Key Lock' (pin) is on; turn it off to skin the mix"
         )
     reference = key.reference_key
-    cache = {}
+    if cache is None:
+        cache = ShapeKeyCache()
+    layout = _key_layout(key, n)
 
     def co(block):
-        if block.name not in cache:
-            cache[block.name] = _read_key(block, n).astype(np.float64)
-        return cache[block.name]
+        return cache.get(layout, block, n)
 
     out = co(reference).copy()
     raw = None
@@ -257,8 +289,12 @@ def _apply_affine(matrix, points):
 
 
 def _unit(vectors):
+    """Rows of ``vectors`` scaled to length 1 (zero rows stay zero), in their own precision."""
+    vectors = np.asarray(vectors)
+    if vectors.dtype != np.float64:
+        vectors = vectors.astype(np.float32)
     length = np.linalg.norm(vectors, axis=1, keepdims=True)
-    return np.divide(vectors, length, out=np.array(vectors, dtype=np.float32), where=length > 0)
+    return np.divide(vectors, length, out=np.array(vectors), where=length > 0)
 
 
 def _apply_normal_matrix(matrix, normals):
@@ -267,37 +303,81 @@ def _apply_normal_matrix(matrix, normals):
     return _unit(normals @ m.T)
 
 
-def _rest_normals(mesh_object, positions):
-    """Vertex normals (N, 3) float32 of the rest shape ``positions``."""
-    mesh = mesh_object.data
+def _stored_normals(mesh):
     n = len(mesh.vertices)
-    stored = read_positions(mesh)
-    if np.array_equal(stored, positions):
-        normals = np.empty(n * 3, dtype=np.float32)
-        if hasattr(mesh, "vertex_normals"):
-            mesh.vertex_normals.foreach_get("vector", normals)
-        else:  # Blender < 3.5
-            mesh.vertices.foreach_get("normal", normals)
-        return normals.reshape(n, 3)
-    # Shape keys moved the vertices: let Blender compute the normals of a throw-away copy.
+    normals = np.empty(n * 3, dtype=np.float32)
+    if hasattr(mesh, "vertex_normals"):
+        mesh.vertex_normals.foreach_get("vector", normals)
+    else:  # Blender < 3.5
+        mesh.vertices.foreach_get("normal", normals)
+    return normals.reshape(n, 3)
+
+
+# One mesh data-block, reused, in which Blender computes the normals of shape-keyed rest
+# shapes (a copy of the last such mesh's topology, without keys; no users, so never saved).
+_NORMALS_SCRATCH = {"mesh": None, "source": None, "topology": None}
+NORMALS_SCRATCH_NAME = "dqskin normals scratch"
+
+
+def _topology(mesh):
+    return (mesh.session_uid if hasattr(mesh, "session_uid") else id(mesh),
+            len(mesh.vertices), len(mesh.edges), len(mesh.polygons), len(mesh.loops))
+
+
+def _scratch_for(mesh):
+    """The scratch mesh, holding ``mesh``'s faces (copied again when they may differ)."""
     import bpy
 
-    temp = mesh.copy()
+    scratch = _NORMALS_SCRATCH["mesh"]
     try:
-        if temp.shape_keys is not None:
-            # A copied mesh's key is its own; drop it so the positions below are what shows.
-            holder = bpy.data.objects.new("dqskin_normals_tmp", temp)
+        alive = scratch is not None and scratch.name in bpy.data.meshes
+    except ReferenceError:  # a file was loaded meanwhile
+        alive = False
+    topology = _topology(mesh)
+    if alive and _NORMALS_SCRATCH["topology"] == topology:
+        return scratch
+    if alive:
+        bpy.data.meshes.remove(scratch)
+    scratch = mesh.copy()
+    scratch.name = NORMALS_SCRATCH_NAME
+    if scratch.shape_keys is not None:
+        # A copied mesh's key is its own; drop it so the positions written are what counts.
+        holder = bpy.data.objects.new(NORMALS_SCRATCH_NAME, scratch)
+        try:
             holder.shape_key_clear()
+        finally:
             bpy.data.objects.remove(holder)
-        write_positions(temp, positions)
-        normals = np.empty(n * 3, dtype=np.float32)
-        if hasattr(temp, "vertex_normals"):
-            temp.vertex_normals.foreach_get("vector", normals)
-        else:
-            temp.vertices.foreach_get("normal", normals)
-        return normals.reshape(n, 3)
-    finally:
-        bpy.data.meshes.remove(temp)
+    _NORMALS_SCRATCH.update(mesh=scratch, topology=topology)
+    return scratch
+
+
+def release_normals_scratch():
+    """Remove the scratch mesh :func:`skin_normals` keeps for shape-keyed meshes (if any)."""
+    import bpy
+
+    scratch, _NORMALS_SCRATCH["mesh"], _NORMALS_SCRATCH["topology"] = _NORMALS_SCRATCH["mesh"], None, None
+    try:
+        if scratch is not None and scratch.name in bpy.data.meshes:
+            bpy.data.meshes.remove(scratch)
+    except ReferenceError:
+        pass
+
+
+def _rest_normals(mesh_object, positions, fresh_topology=False):
+    """Vertex normals (N, 3) float32 of the rest shape ``positions``.
+
+    Blender's stored normals when the shape keys leave the mesh as stored; else Blender's
+    normals of ``positions``, computed in one reused scratch mesh (written, updated, read:
+    no mesh created per frame). ``fresh_topology``: copy the faces again (after a rebind).
+    """
+    mesh = mesh_object.data
+    if mesh.shape_keys is None or np.array_equal(read_positions(mesh), positions):
+        return _stored_normals(mesh)
+    if fresh_topology:
+        _NORMALS_SCRATCH["topology"] = None
+    scratch = _scratch_for(mesh)
+    write_positions(scratch, positions)
+    return _stored_normals(scratch)
 
 
 def _object_mode(obj):
@@ -318,9 +398,14 @@ class Skinner:
     them, which costs about as much as a bind) are compared on every evaluate when
     ``weight_check="always"``, never with ``"never"``, and with ``"auto"`` when the mesh has at
     most ``FULL_CHECK_VERTICES`` vertices, when the object is in Weight Paint mode, or when
-    its mode changed since the last evaluate. A stale bind is re-read (logged at INFO level),
-    never used. :meth:`rebind` forces a re-read (call it after scripts edit weights of a
-    large mesh with ``"auto"``).
+    its mode changed since the last evaluate (attempts that failed, e.g. in Edit Mode, count:
+    the live preview tries on every update). A stale bind is re-read (logged at INFO level),
+    never used. :meth:`rebind` forces a re-read: call it after a script edits the weights or
+    shape keys of a large mesh in Object Mode, or switches modes and back between evaluates.
+
+    Shape keys: their values, mute flags and vertex groups are read on every evaluate; the
+    key blocks' positions are kept (:class:`ShapeKeyCache`) and read again whenever the
+    weights are checked (above), in Sculpt mode, and when the keys' names or relations change.
     """
 
     def __init__(self, mesh_object, method="dqs", blend_group=None, weight_check="auto", bind=None):
@@ -334,8 +419,12 @@ class Skinner:
         self.layout = None
         self.rebind_count = 0
         self._last_mode = None
+        self._mode_changed = False
         self._group_cache = {}
         self._skip_full_check = False
+        self._keys = ShapeKeyCache()
+        self._topology = None
+        self._bone_cache = {}
         if bind is not None:
             self.use_bind(bind)
 
@@ -369,7 +458,7 @@ class Skinner:
         (see the class docstring), so a bind whose weights no longer fit is re-read.
         """
         self._set_bind(bind, self._layout_of(bind))
-        self._last_mode = _object_mode(self.mesh_object)
+        self._last_mode, self._mode_changed = _object_mode(self.mesh_object), False
         self._skip_full_check = bool(fresh)
 
     def _layout_of(self, bind):
@@ -385,26 +474,38 @@ class Skinner:
     def _set_bind(self, bind, layout):
         self.bind, self.layout = bind, layout
         self._group_cache = {}
+        self._keys.clear()
+        self._topology = None
+        self._bone_cache = {}
 
     def _full_check_due(self):
         if self.weight_check == "always":
             return True
         if self.weight_check == "never":
             return False
-        mode = _object_mode(self.mesh_object)
+        mode = self._note_mode()
         due = (
             len(self.mesh_object.data.vertices) <= FULL_CHECK_VERTICES
             or mode == "WEIGHT_PAINT"
-            or mode != self._last_mode
+            or self._mode_changed
         )
-        self._last_mode = mode
+        self._mode_changed = False
         return due
+
+    def _note_mode(self):
+        """The object's mode; remembers that it changed since the last full check (also when
+        the evaluate in between failed, e.g. in Edit Mode)."""
+        mode = _object_mode(self.mesh_object)
+        if mode != self._last_mode:
+            self._mode_changed = self._last_mode is not None or self._mode_changed
+            self._last_mode = mode
+        return mode
 
     def _refresh_bind(self, settings):
         mesh = self.mesh_object
         arm = settings.armature_object
         if self.bind is None:
-            self._last_mode = _object_mode(mesh)
+            self._last_mode, self._mode_changed = _object_mode(mesh), False
             return self.rebind(arm)
         if self.bind.armature_object != arm:
             return self.rebind(arm, reason=f"the Armature modifier now uses '{arm.name}'")
@@ -413,6 +514,8 @@ class Skinner:
             return self.rebind(arm, reason="vertex count, vertex groups or deforming bones changed")
         skip, self._skip_full_check = self._skip_full_check, False
         if self._full_check_due() and not skip:
+            # The occasions weights may have changed are those shape keys may have, too.
+            self._keys.clear()
             raw = _bind.read_raw_weights(mesh)
             if cheap + (raw.crc(),) != self.bind.signature:
                 return self.rebind(arm, raw=raw, reason="weights changed")
@@ -434,9 +537,13 @@ class Skinner:
 
     def _evaluate(self, depsgraph, want_normals):
         mesh = self.mesh_object
+        if self.bind is not None:
+            self._note_mode()
         if _object_mode(mesh) == "EDIT":
             raise SkinningError(f"{mesh.name}: the mesh is in Edit Mode; leave Edit Mode first")
         settings = modifier_settings(mesh)
+        if _object_mode(mesh) == "SCULPT":  # sculpting edits shape-key positions
+            self._keys.clear()
         bind = self._refresh_bind(settings)
         if settings.use_envelopes and not bind.has_bone_group.all():
             missing = int((~bind.has_bone_group).sum())
@@ -454,8 +561,11 @@ class Skinner:
             # Evaluates the scene if needed, so pose matrices are current.
             depsgraph = bpy.context.evaluated_depsgraph_get()
 
-        rest = rest_positions(mesh, bind)
-        rest_normals = _rest_normals(mesh, rest) if want_normals else None
+        rest = rest_positions(mesh, bind, self._keys)
+        rest_normals = None
+        if want_normals:
+            rest_normals = _rest_normals(mesh, rest, fresh_topology=self._topology is not bind)
+            self._topology = bind
         if bind.weights.shape[1] == 0:
             # Groups name bones but hold no weight: the modifier leaves every vertex at rest.
             return rest, rest_normals
@@ -464,7 +574,7 @@ class Skinner:
         in_mesh_space = _armature.is_rigid(premat)
         space = "mesh" if in_mesh_space else "armature"
         deform, rest_mats = _armature.deform_matrices(
-            arm, mesh, bind.bone_names, depsgraph, space, premat=premat
+            arm, mesh, bind.bone_names, depsgraph, space, premat=premat, cache=self._bone_cache
         )
         points, normals = rest, rest_normals
         if not in_mesh_space:
