@@ -206,3 +206,33 @@ def test_rest_is_the_shape_key_mix(bpy, candy):
     np.testing.assert_allclose(c["rest"], scaled, atol=1e-6)
     for method in ("lbs", "dqs"):
         assert c["metrics"][method]["volume_ratio"] == pytest.approx(1.0, abs=1e-5)
+
+
+@pytest.mark.parametrize("view", ["front", "from +X above"])
+def test_labels_face_the_view_and_stay_apart(bpy, candy, view):
+    """Labels face the viewer (the front view by default, else the 3D view the comparison was
+    made in), the copies stand side by side across that view, each label under its copy,
+    large enough to read (text height a tenth of the copy's width or more) and not overlapping."""
+    from mathutils import Euler, Vector
+
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    rotation = None if view == "front" else Euler((math.radians(60), 0.0, math.radians(100))).to_quaternion()
+    c = compare.create_comparison(mesh, view_rotation=rotation)
+    bpy.context.view_layer.update()
+    axes = np.array(rotation.to_matrix()) if rotation is not None else np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    right, up = axes[:, 0], axes[:, 1]
+    boxes = {}
+    for method in ("lbs", "dqs"):
+        label, copy = c["labels"][method], c["objects"][method]
+        np.testing.assert_allclose(np.array(label.matrix_world.to_3x3()), axes, atol=1e-6)
+        corners = np.array([(label.matrix_world @ Vector(x))[:] for x in label.bound_box])
+        copy_corners = np.array([(copy.matrix_world @ Vector(x))[:] for x in copy.bound_box])
+        assert label.data.size >= 0.1 * np.ptp(copy_corners @ right)   # a tenth of the copy's width
+        assert (corners @ up).max() < (copy_corners @ up).min()          # under its copy
+        assert abs((corners @ right).mean() - (copy_corners @ right).mean()) < 0.02 * max(mesh.dimensions)  # centred (glyph boxes are not symmetric)
+        boxes[method] = corners @ right
+    assert boxes["lbs"].max() < boxes["dqs"].min()                       # side by side, apart
+    step = np.array(c["objects"]["dqs"].matrix_world.translation - c["objects"]["lbs"].matrix_world.translation)
+    np.testing.assert_allclose(step / np.linalg.norm(step), right, atol=1e-6)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from mathutils import Vector
+from mathutils import Matrix, Vector
 
 from ..core import metrics
 
@@ -280,16 +280,47 @@ def _set_heat(obj, colours):
 
 # --- the comparison ----------------------------------------------------------------------------------
 
-def _default_offset(mesh_object):
-    """Side by side along world X: one bounding-box width and a third apart."""
+def _view_matrix(view_rotation):
+    """(3, 3) rotation: the labels' axes (reading direction, up, towards the viewer) in world space.
+
+    ``view_rotation``: a 3D view's ``region_data.view_rotation`` (quaternion or 3x3), or None for
+    the front view (looking along +Y, Z up), which is what a batch render's camera shows.
+    """
+    if view_rotation is None:
+        return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    if hasattr(view_rotation, "to_matrix"):
+        view_rotation = view_rotation.to_matrix()
+    return np.array(view_rotation, dtype=np.float64).reshape(3, 3)
+
+
+def _default_offset(mesh_object, axes):
+    """Side by side along the view's right (world X in the front view): one bounding-box
+    width along it and a third apart."""
+    right = axes[:, 0]
     corners = np.array([(mesh_object.matrix_world @ Vector(c))[:] for c in mesh_object.bound_box])
-    width = float(np.ptp(corners[:, 0])) if len(corners) else 1.0
-    size = float(np.ptp(corners, axis=0).max()) if len(corners) else 1.0
-    return (max(width, 0.25 * size, 1e-3) * 1.35, 0.0, 0.0)
+    if not len(corners):
+        return tuple(1.35 * right)
+    width = float(np.ptp(corners @ right))
+    size = float(np.ptp(corners, axis=0).max())
+    return tuple(max(width, 0.25 * size, 1e-3) * 1.35 * right)
 
 
-def _new_label(name, text, size, scene):
-    """A text object reading ``text``, upright and facing the front view (-Y), in world space."""
+#: Label lines, longest first line included (see :func:`_label_text`): what the size must fit.
+_LABEL_CHARACTERS = max(len(t) for t in LABELS.values())
+#: Width of a character of Blender's built-in font, as a fraction of the text size (measured ~0.5).
+_CHARACTER_WIDTH = 0.55
+
+
+def _label_size(mesh_object, offset):
+    """Text height: a fifth of the mesh's largest dimension, but narrow enough that the longest
+    line stays inside one step between the copies (so neighbouring labels never overlap)."""
+    step = max(math.hypot(*offset), 1e-3)
+    largest = max(max(mesh_object.dimensions), 1e-3)
+    return min(0.2 * largest, 0.9 * step / (_CHARACTER_WIDTH * _LABEL_CHARACTERS))
+
+
+def _new_label(name, text, size, scene, axes):
+    """A text object reading ``text``, facing the viewer of ``axes`` (see :func:`_view_matrix`)."""
     fonts_before = set(bpy.data.fonts)
     curve = bpy.data.curves.new(name, type="FONT")
     curve.body = text
@@ -299,7 +330,8 @@ def _new_label(name, text, size, scene):
     label = bpy.data.objects.new(name, curve)
     label["dqskin_loaded_font"] = curve.font is not None and curve.font not in fonts_before
     scene.collection.objects.link(label)
-    label.rotation_euler = (math.radians(90.0), 0.0, 0.0)
+    label.rotation_mode = "QUATERNION"
+    label.rotation_quaternion = Matrix(axes.tolist()).to_quaternion()
     return label
 
 
@@ -312,20 +344,23 @@ def _world_matrix(obj):
 
 
 def _place_label(label, obj):
-    """Centre the label under the object's world bounding box, at its front."""
+    """Centre the label under the object as the label's viewer sees it, on the viewer's side."""
     world = _world_matrix(obj)
     corners = np.array([(world @ Vector(c))[:] for c in obj.bound_box])
     if len(corners) == 0:
         return
-    label.location = (corners[:, 0].mean(), corners[:, 1].min(), corners[:, 2].min() - 0.4 * label.data.size)
+    axes = np.array(label.rotation_quaternion.to_matrix())
+    along = corners @ axes                      # columns: right, up, towards the viewer
+    centre = 0.5 * (along.min(axis=0) + along.max(axis=0))
+    local = np.array([centre[0], along[:, 1].min() - 0.4 * label.data.size, along[:, 2].max()])
+    label.location = tuple(axes @ local)
 
 
 def _label_text(method, m):
-    text = LABELS[method]
-    numbers = [f"volume {m['volume_ratio']:.3f}"]
+    lines = [LABELS[method], f"volume {m['volume_ratio']:.3f}"]
     if m.get("min_joint_radius") is not None:
-        numbers.append(f"min radius {m['min_joint_radius']:.3f}")
-    return text + "\n" + ", ".join(numbers)
+        lines.append(f"min radius {m['min_joint_radius']:.3f}")
+    return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
 def find_comparison(mesh_object) -> dict | None:
@@ -351,13 +386,15 @@ def find_comparison(mesh_object) -> dict | None:
     return comparison
 
 
-def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None) -> dict:
+def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None, view_rotation=None) -> dict:
     """Make the side-by-side comparison of ``mesh_object`` (an Armature-skinned mesh) and measure it.
 
     offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the LBS copy and from the LBS copy to the DQS
         copy; default one bounding-box width and a third along +X.
     heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
         displacement (and 0 when both methods agree).
+    view_rotation : the 3D view's ``region_data.view_rotation`` when made from the UI: the labels
+        face that view and the default offset runs along its right; None: the front view (-Y).
     Returns ``{"source", "objects": {"lbs", "dqs"}, "labels": {"lbs", "dqs"}, "metrics": {"lbs": {...},
     "dqs": {...}, "max_displacement": float}, "heat_range": (0.0, top), "positions": {"lbs", "dqs"}
     ((N, 3) float32 results), "rest" ((N, 3) float64, after shape keys), "joints"}``; metrics as in
@@ -370,13 +407,13 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
     if find_comparison(mesh_object) is not None:
         remove_comparison(mesh_object)
     bind = read_bind(mesh_object)  # once, for both copies and the joints
-    offset = tuple(float(x) for x in (offset if offset is not None else _default_offset(mesh_object)))
+    axes = _view_matrix(view_rotation)
+    offset = tuple(float(x) for x in (offset if offset is not None else _default_offset(mesh_object, axes)))
     scene = bpy.context.scene
     made = []
     try:
         objects, labels = {}, {}
-        # text height: small beside the mesh, and narrow enough that two labels never overlap
-        size = min(0.09 * max(max(mesh_object.dimensions), 1e-3), 0.05 * max(math.hypot(*offset), 1e-3))
+        size = _label_size(mesh_object, offset)
         for step, method in enumerate(_METHODS, start=1):
             obj = preview.create_preview(
                 mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
@@ -384,7 +421,7 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None)
             made.append(obj)
             obj[_SOURCE], obj[_ROLE] = mesh_object, method
             objects[method] = obj
-            label = _new_label(f"{obj.name}_label", LABELS[method], size, scene)
+            label = _new_label(f"{obj.name}_label", LABELS[method], size, scene, axes)
             made.append(label)
             label[_SOURCE], label[_ROLE] = mesh_object, f"label_{method}"
             labels[method] = label

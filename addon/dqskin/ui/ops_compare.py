@@ -78,7 +78,11 @@ class DQSKIN_OT_compare(Operator):
         prefs = get_preferences(context)
         heat_range = prefs.heatmap_max if prefs.heatmap_range == 'FIXED' else None
         try:
-            comparison = compare.create_comparison(mesh_object, heat_range=heat_range)
+            # Labels face the 3D view the user compares in, copies side by side across it.
+            region_data = getattr(context, "region_data", None)
+            view_rotation = getattr(region_data, "view_rotation", None)
+            comparison = compare.create_comparison(mesh_object, heat_range=heat_range,
+                                                   view_rotation=view_rotation)
             store_metrics(mesh_object, comparison, context.scene.frame_current)
         except ValueError as exc:  # SkinningError and the metrics' ValueError name the problem
             compare.remove_comparison(mesh_object)
