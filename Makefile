@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench addon render regress venv clean
+.PHONY: demo test bench addon render regress gui venv clean
 
 venv: $(STAMP)
 
@@ -31,6 +31,9 @@ render: $(STAMP)
 
 regress: $(STAMP)
 	$(PY) scripts/regress.py
+
+gui: $(STAMP)
+	$(PY) scripts/gui_screenshot.py
 
 addon: $(STAMP)
 	$(PY) scripts/build_addon.py
