@@ -359,6 +359,44 @@ def test_processing_order_and_shortcuts_do_not_change_results():
     np.testing.assert_allclose(skipped, tested, atol=1e-6)
 
 
+def test_dense_weight_products_agree_with_the_gathers():
+    """Chunks using few bones sum their bone rows as one matrix product over a dense weight
+    matrix (a speed-up only): the same skins as the per-slot gathers, for LBS, DQS with scaled
+    bones (no flips in a calm pose) and blend, with normals; a bone named in two slots of one
+    vertex adds both weights; chunks using many bones keep the gathers."""
+    rng = np.random.default_rng(21)
+    indices, weights, points, normals, deform, rest = random_rig(rng, bones=10, n=900, k=4, scaled=(3,))
+    indices[20, 1] = indices[20, 0]  # one bone in two slots
+    weights[20, :2] = [0.3, 0.4]
+
+    def small_turn():
+        q = np.r_[1.0, 0.2 * rng.normal(size=3)]
+        return rigid(rot_of_quat(q / np.linalg.norm(q)), rng.uniform(-0.2, 0.2, 3))
+
+    calm = np.stack([r @ small_turn() @ np.linalg.inv(r) for r in rest])
+    calm[3] = calm[3] @ rest[3] @ np.diag([1.3, 0.8, 1.1, 1.0]) @ np.linalg.inv(rest[3])
+    dense = sk.SkinLayout.from_weights(indices, weights, len(deform))
+    gathers = sk.SkinLayout.from_weights(indices, weights, len(deform))
+    gathers._dense = [None] * len(gathers._chunks)
+    assert all(d is not None for d in dense._dense)
+    assert not dense._flip_chunks(sk.bone_motors(calm, rest).quat).any()
+    factor = rng.uniform(size=len(points))
+    results = [
+        sk.lbs(layout, points, calm, normals)
+        + sk.dqs(layout, points, calm, rest, normals)
+        + sk.blend(layout, points, calm, rest, factor, normals)
+        for layout in (dense, gathers)
+    ]
+    for a, b in zip(*results):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    ref_l, ref_d, _, _ = ref_skin(indices, weights, points, calm, rest)
+    assert_close_positions(results[0][0], ref_l, points, "LBS dense")
+    assert_close_positions(results[0][2], ref_d, points, "DQS dense")
+
+    many = random_rig(np.random.default_rng(22), bones=40, n=400, k=4)
+    assert all(d is None for d in sk.SkinLayout.from_weights(many[0], many[1], 40)._dense)
+
+
 def test_motors_follow_the_motor_module_convention():
     rng = np.random.default_rng(11)
     _, _, points, _, deform, rest = random_rig(rng, bones=5, n=20, k=3, scaled=(2,))
