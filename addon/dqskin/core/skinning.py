@@ -195,6 +195,7 @@ class _Workspace:
         f = np.float32
         self.n = n
         self.acc = np.empty((33, n), f)  # accumulated bone rows
+        self.both = np.empty((45, n), f)  # blend: LBS's 12 and DQS's rows, summed together
         self.gat = np.empty((33, n), f)  # one slot's gathered bone rows
         self._rows = {}  # (n, rows) row-gather targets, by row count
         self.dot = np.empty(n, f)
@@ -785,12 +786,14 @@ def _unit(v, fallback5, ws, dst):
         np.divide(v, ln, out=dst)
 
 
-def _lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst):
+def _lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst, summed=None):
     """LBS of chunk c (vertices s..e, inputs in ws.p5, ws.n5) into dst and ndst (3, n)."""
     idx, wgt = layout._slot_indices, layout._slot_weights
     acc, gat = ws.acc[:12], ws.gat[:12]
     dense = layout._dense[c]
-    if dense is not None:
+    if summed is not None:  # the weighted sum, already made (blend: with DQS's rows)
+        acc = summed
+    elif dense is not None:
         np.matmul(table[dense[0]].T, dense[1], out=acc)
     else:
         _gather(ws, table, idx[0, s:e], acc)
@@ -823,10 +826,11 @@ def _lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst):
         _unit(nrm, n5, ws, ndst)
 
 
-def _dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, ndst):
+def _dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, ndst, summed=None):
     """DQS of chunk c (vertices s..e, inputs in ws.p5, ws.n5) into dst and ndst (3, n).
 
     ``flip``: do the hemisphere test (else every slot is known to enter positive).
+    ``summed``: the (rows, n) weighted sum of the bone rows, already made (only without flips).
     """
     idx, wgt = layout._slot_indices, layout._slot_weights
     rows = table.shape[1]
@@ -834,7 +838,9 @@ def _dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, n
     acc, gat = ws.acc[:rows], ws.gat[:rows]
     dot, w, t4, t3 = ws.dot, ws.wgt, ws.t4, ws.t3
     dense = None if flip else layout._dense[c]
-    if dense is not None:  # no flips: the plain weighted sum, one matrix product
+    if summed is not None:
+        acc = summed
+    elif dense is not None:  # no flips: the plain weighted sum, one matrix product
         np.matmul(table[dense[0]].T, dense[1], out=acc)
     else:
         # Slot 0 enters with its weight as is (the running sum is zero).
@@ -1089,6 +1095,7 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
     dtable, scaled = _dqs_table(bones)
     flips = layout._flip_chunks(bones.quat)
     ltable = _lbs_table(deform)
+    both = np.concatenate([ltable, dtable], axis=1)  # one product sums the rows of both skins
     want = normals is not None
     order = layout._order
 
@@ -1102,8 +1109,14 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
         elif f.min() == 1.0:
             _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, dst, ndst)
         else:
-            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, ws.dqs, ws.dqs_n)
-            _lbs_chunk(ws, layout, c, ltable, s, e, k, want, ws.lbs, ws.lbs_n)
+            dense = None if flips[c] else layout._dense[c]
+            lsum = dsum = None
+            if dense is not None:
+                summed = ws.both[: both.shape[1]]
+                np.matmul(both[dense[0]].T, dense[1], out=summed)
+                lsum, dsum = summed[:12], summed[12:]
+            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, ws.dqs, ws.dqs_n, dsum)
+            _lbs_chunk(ws, layout, c, ltable, s, e, k, want, ws.lbs, ws.lbs_n, lsum)
             # lbs + f (dqs − lbs)
             np.subtract(ws.dqs, ws.lbs, out=ws.dqs)
             np.multiply(ws.dqs, f, out=ws.dqs)
