@@ -274,3 +274,26 @@ def test_a_duplicate_of_a_previewed_mesh_does_not_take_its_preview(addon, rig):
     assert mesh.dqskin.preview_object is not None and mesh.dqskin.preview_object.name in bpy.data.objects
     mesh.dqskin.preview = False
     assert not any(o.name.endswith("(live preview)") for o in bpy.data.objects)
+
+
+@pytest.mark.parametrize("renamed", ["source", "preview", "both"])
+def test_preview_follows_a_renamed_mesh_or_preview(addon, rig, renamed):
+    bpy = addon
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    if renamed in ("source", "both"):
+        mesh.name = "renamed_mesh"
+    if renamed in ("preview", "both"):
+        preview.name = "renamed_preview"
+    for frame in (37, 19):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)
+    assert live.is_active(mesh) and mesh.dqskin.preview and mesh.dqskin.preview_error == ""
+    assert len(live.frame_times(mesh)) >= 3
+    mesh.dqskin.preview = False
+    assert not mesh.hide_get() and mesh.modifiers[0].show_viewport
+    assert "renamed_preview" not in bpy.data.objects and not live._sessions

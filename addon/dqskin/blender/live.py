@@ -54,7 +54,7 @@ _busy = False    # True while the handlers write previews (re-entry guard)
 
 def is_active(mesh_object):
     """True when a live preview session runs for ``mesh_object``."""
-    return mesh_object.name_full in _sessions
+    return _session_of(mesh_object) is not None
 
 
 def enable(mesh_object):
@@ -91,12 +91,10 @@ def refresh_session(mesh_object):
     """Re-skin with the current method and blend group (after either changed)."""
     from . import preview as bridge_preview
 
-    session = _sessions.get(mesh_object.name_full)
+    session = _session_of(mesh_object)
     if session is None:
         return None
     preview_object = bpy.data.objects.get(session.preview_name)
-    if preview_object is None:
-        return None
     method, blend_group = _bridge_method(mesh_object)
     preview_object[bridge_preview.METHOD] = method
     preview_object[bridge_preview.BLEND_GROUP] = blend_group or ""
@@ -119,7 +117,7 @@ def update_all(depsgraph=None):
 
 def frame_times(mesh_object):
     """Seconds spent by each of the last (up to 240) preview updates of ``mesh_object``."""
-    session = _sessions.get(mesh_object.name_full)
+    session = _session_of(mesh_object)
     return list(session.times) if session else []
 
 
@@ -139,6 +137,57 @@ def reattach_all():
         _sessions[obj.name_full] = _Session(obj.name_full, preview_object, _armature_names(obj))
     if _sessions:
         update_all()  # a session whose mesh cannot be skinned any more pauses, saying why
+
+
+# --------------------------------------------------------------------------------------------
+# Sessions by name, followed through renames
+
+
+def _session_of(mesh_object):
+    """The session of ``mesh_object``, also when it or its preview was renamed since."""
+    session = _sessions.get(mesh_object.name_full)
+    if session is None and _sessions:
+        _follow_renames()
+        session = _sessions.get(mesh_object.name_full)
+    return session
+
+
+def _follow_renames():
+    """Bring every session's names up to date after a rename of a source or a preview.
+
+    The names are found again through the ID pointers Blender keeps across renames: the
+    preview's ``dqskin_preview_source`` (to its source) and ``Object.dqskin.preview_object``
+    (to its preview). A session whose source and preview are both gone by any name is left
+    as it is: :func:`_update_sessions` treats it as deleted.
+    """
+    from . import preview as bridge_preview
+
+    objects = bpy.data.objects
+    for key, session in list(_sessions.items()):
+        source = objects.get(session.source_name)
+        preview_object = objects.get(session.preview_name)
+        if source is not None and preview_object is not None:
+            continue
+        if preview_object is None and source is not None:
+            preview_object = source.dqskin.preview_object
+        elif source is None and preview_object is not None:
+            candidate = preview_object.get(bridge_preview.SOURCE)
+            source = candidate if isinstance(candidate, bpy.types.Object) else None
+        elif source is None and preview_object is None:
+            # Both renamed: the preview still owns its mesh copy, found by the mesh's name.
+            mesh = bpy.data.meshes.get(session.mesh_name)
+            owners = [o for o in objects if o.data == mesh and bridge_preview.is_preview(o)] if mesh else []
+            if owners:
+                preview_object = owners[0]
+                candidate = preview_object[bridge_preview.SOURCE]
+                source = candidate if isinstance(candidate, bpy.types.Object) else None
+        if source is None or preview_object is None or source.dqskin.preview_object != preview_object:
+            continue  # deleted (not renamed): handled by _update_sessions
+        session.source_name = source.name_full
+        session.preview_name = preview_object.name_full
+        if key != source.name_full:
+            del _sessions[key]
+            _sessions[source.name_full] = session
 
 
 # --------------------------------------------------------------------------------------------
@@ -205,7 +254,9 @@ def _start(mesh_object):
 
 def _stop(mesh_object):
     """Remove the preview object and restore the saved state (safe to call when off)."""
-    _sessions.pop(mesh_object.name_full, None)
+    session = _session_of(mesh_object)
+    if session is not None:
+        _sessions.pop(session.source_name, None)
     settings = mesh_object.dqskin
     preview_object = settings.preview_object
     if preview_object is not None:
@@ -266,6 +317,9 @@ def _update_session(session, depsgraph):
 
 def _update_sessions(sessions, depsgraph):
     """Update each session; a failing one keeps its session and shows why until it works again."""
+    objects = bpy.data.objects
+    if any(s.source_name not in objects or s.preview_name not in objects for s in sessions):
+        _follow_renames()
     for session in sessions:
         source = bpy.data.objects.get(session.source_name)
         if source is None:
