@@ -116,6 +116,51 @@ def test_volume_ratio_and_its_errors():
         metrics.signed_volume(bad, c.triangles)
 
 
+def test_signed_volume_in_blocks_matches_the_plain_sum():
+    """More triangles than one block (and not a multiple of it): the blocked sum equals the
+    one-line triple-product sum to 1e-12; an index out of range in a later block, an Inf
+    vertex, and finite values whose float64 sum overflows are told apart."""
+    c = meshes.cylinder(rings=300, segments=50)
+    rng = np.random.default_rng(3)
+    v = (c.vertices + rng.normal(scale=0.01, size=c.vertices.shape)).astype(np.float32)
+    f = c.triangles
+    assert len(f) > 1.5 * metrics._BLOCK and len(f) % metrics._BLOCK
+    w = np.asarray(v, dtype=np.float64) - np.asarray(v, dtype=np.float64).mean(axis=0)
+    plain = np.einsum("ij,ij->", w[f[:, 0]], np.cross(w[f[:, 1]], w[f[:, 2]])) / 6.0
+    assert metrics.signed_volume(v, f) == pytest.approx(plain, rel=1e-12)
+    assert metrics.signed_volume(v, f.astype(np.int32)) == pytest.approx(plain, rel=1e-12)
+    late = f.copy()
+    late[-1, 2] = len(v)
+    with pytest.raises(ValueError, match="outside"):
+        metrics.signed_volume(v, late)
+    bad = v.copy()
+    bad[-1, 1] = np.inf
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        metrics.signed_volume(bad, f)
+    huge = np.array([[1e308, 0, 0], [1e308, 0, 0], [0, 0, 0]])  # finite, the column sum is not
+    with np.errstate(over="ignore"):
+        assert np.array_equal(np.stack(metrics._columns(huge), axis=1), huge)
+
+
+def test_distance_to_segments_matches_brute_force():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-2, 2, (3000, 3)).astype(np.float32)
+    heads = rng.uniform(-1, 1, (5, 3))
+    tails = heads + rng.uniform(-1, 1, (5, 3))
+    tails[3] = heads[3]  # a zero-length bone: the distance to its head
+    p = points.astype(np.float64)
+    best = np.full(len(p), np.inf)
+    for h, t in zip(heads, tails):
+        s = t - h
+        u = np.zeros(len(p)) if s @ s == 0 else np.clip((p - h) @ s / (s @ s), 0, 1)
+        best = np.minimum(best, np.linalg.norm(p - h - u[:, None] * s, axis=1))
+    np.testing.assert_allclose(metrics.distance_to_segments(points, heads, tails), best, rtol=1e-12)
+    bad = points.copy()
+    bad[7, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        metrics.distance_to_segments(bad, heads, tails)
+
+
 # --- radii ------------------------------------------------------------------------------------------
 
 def lbs_ring(cylinder, ring, rotation, pivot):

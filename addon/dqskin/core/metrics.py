@@ -40,6 +40,26 @@ def _points(points, name="points") -> np.ndarray:
     return array
 
 
+# Triangles per block in signed_volume: its few float64 temporaries stay in cache.
+_BLOCK = 16384
+
+
+def _columns(points, name="points"):
+    """The x, y and z columns of ``points`` (N, 3) as three contiguous float64 arrays.
+
+    Checks like :func:`_points`, with one pass less: the column sums are finite exactly when
+    no coordinate is NaN or Inf, unless they overflow, and only then is every value checked.
+    """
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
+    columns = [np.array(array[:, i], dtype=np.float64) for i in range(3)]
+    if not np.isfinite(sum(float(c.sum()) for c in columns)):
+        if not all(np.isfinite(c).all() for c in columns):
+            raise ValueError(f"{name} contain NaN or Inf")
+    return columns
+
+
 def signed_volume(vertices, triangles) -> float:
     """Volume enclosed by a closed triangle mesh; positive when the triangles wind outward.
 
@@ -48,15 +68,41 @@ def signed_volume(vertices, triangles) -> float:
     closed (split vertices are fine: only the triangles' corners matter). Computed relative to
     the centroid of the vertices, which keeps float32 input precise far from the origin.
     """
-    vertices = _points(vertices, "vertices")
+    x, y, z = _columns(vertices, "vertices")
     triangles = np.asarray(triangles)
     if triangles.ndim != 2 or triangles.shape[1] != 3 or not np.issubdtype(triangles.dtype, np.integer):
         raise ValueError(f"triangles must be an (T, 3) integer array, got {triangles.shape} {triangles.dtype}")
-    if triangles.size and (triangles.min() < 0 or triangles.max() >= len(vertices)):
-        raise ValueError("triangles index outside the vertices")
-    v = vertices - vertices.mean(axis=0)
-    a, b, c = v[triangles[:, 0]], v[triangles[:, 1]], v[triangles[:, 2]]
-    return float(np.einsum("ij,ij->", a, np.cross(b, c)) / 6.0)
+    # Structure of arrays relative to the centroid (float64). The triangles go in blocks whose
+    # temporaries stay in cache: per block, each corner's coordinates are gathered with take
+    # (1-D gathers are fast) and the triple products summed, one component at a time.
+    n = len(x)
+    for column in (x, y, z):
+        column -= column.mean() if n else 0.0
+    block = min(_BLOCK, len(triangles))
+    g = np.empty((9, block))
+    total = 0.0
+    for start in range(0, len(triangles), _BLOCK):
+        tri = triangles[start : start + _BLOCK]
+        m = len(tri)
+        x1, y1, z1, x2, y2, z2, a0, cross, tmp = g[:, :m]
+        # Contiguous indices, checked here (in cache); mode="clip" then lets take write into
+        # out directly (mode="raise" buffers it).
+        indices = np.array(tri.T, dtype=np.intp)
+        if indices.min() < 0 or indices.max() >= n:
+            raise ValueError("triangles index outside the vertices")
+        i0, i1, i2 = indices
+        for src, d1, d2 in ((x, x1, x2), (y, y1, y2), (z, z1, z2)):
+            np.take(src, i1, out=d1, mode="clip")
+            np.take(src, i2, out=d2, mode="clip")
+        # v0 . (v1 x v2), one component of the cross product at a time.
+        for src, p1, q2, q1, p2 in ((x, y1, z2, z1, y2), (y, z1, x2, x1, z2), (z, x1, y2, y1, x2)):
+            np.multiply(p1, q2, out=cross)
+            cross -= np.multiply(q1, p2, out=tmp)
+            # (not np.dot: BLAS may hand a dot of this size to threads, whose wake-up costs
+            # more than the sum; numpy's sum is pairwise, so no less precise)
+            cross *= np.take(src, i0, out=a0, mode="clip")
+            total += float(cross.sum())
+    return total / 6.0
 
 
 def volume_ratio(vertices, rest_vertices, triangles) -> float:
@@ -148,17 +194,36 @@ def distance_to_segments(points, heads, tails) -> np.ndarray:
     With the posed bones, the largest value over the mesh, divided by the same at rest, measures
     the bulge: 1 for a rigid limb, above 1 where the surface swells away from the skeleton.
     """
-    points = _points(points)
+    x, y, z = _columns(points)
     heads, tails = _points(heads, "heads"), _points(tails, "tails")
     if heads.shape != tails.shape or len(heads) == 0:
         raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
-    best = np.full(len(points), np.inf)
+    # Squared distances in structure of arrays (one pass per bone and component, no (N, 3)
+    # temporaries), the square root once at the end (it keeps the order: the same minimum).
+    n = len(x)
+    best = np.full(n, np.inf)
+    dx, dy, dz, t, tmp = (np.empty(n) for _ in range(5))
     for head, tail in zip(heads, tails):                      # B is small; N is the long axis
-        segment = tail - head
-        length2 = float(segment @ segment)
-        t = np.zeros(len(points)) if length2 == 0.0 else np.clip((points - head) @ segment / length2, 0.0, 1.0)
-        np.minimum(best, np.linalg.norm(points - (head + t[:, None] * segment), axis=1), out=best)
-    return best
+        sx, sy, sz = tail - head
+        length2 = sx * sx + sy * sy + sz * sz
+        np.subtract(x, head[0], out=dx)
+        np.subtract(y, head[1], out=dy)
+        np.subtract(z, head[2], out=dz)
+        if length2 > 0.0:
+            # t = clip((p - head) . segment / |segment|², 0, 1); p - head -= t segment.
+            np.multiply(dx, sx, out=t)
+            t += np.multiply(dy, sy, out=tmp)
+            t += np.multiply(dz, sz, out=tmp)
+            t /= length2
+            np.clip(t, 0.0, 1.0, out=t)
+            dx -= np.multiply(t, sx, out=tmp)
+            dy -= np.multiply(t, sy, out=tmp)
+            dz -= np.multiply(t, sz, out=tmp)
+        np.multiply(dx, dx, out=t)
+        t += np.multiply(dy, dy, out=tmp)
+        t += np.multiply(dz, dz, out=tmp)
+        np.minimum(best, t, out=best)
+    return np.sqrt(best, out=best)
 
 
 def displacement(a, b) -> np.ndarray:
