@@ -103,10 +103,51 @@ def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target):
     for _ in range(3):
         assert baker.step()
     assert baker.done == 3
+    assert path.with_name(path.name + ".partial").exists() == (target == "PC2")
     baker.cancel()
-    assert not path.exists()
+    assert not path.exists() and list(tmp_path.iterdir()) == []
     assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)) == (objects, meshes, actions)
     assert scene.frame_current == 5
+
+
+def test_cancelled_rebake_keeps_the_earlier_cache_and_its_copy_playing(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender.bake import Baker
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    scene = bpy.context.scene
+    path = tmp_path / "shot.pc2"
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37, filepath=str(path)) == {'FINISHED'}
+    first = path.read_bytes()
+    copy = bpy.data.objects[f"{mesh.name} DQS cache"]
+    mesh.dqskin.method = 'LBS'  # the re-bake would write different positions
+    baker = Baker(scene, mesh, 1, 37, target="PC2", filepath=str(path))
+    for _ in range(5):
+        assert baker.step()
+    assert path.read_bytes() == first  # the new bake goes to shot.pc2.partial until it is done
+    baker.cancel()
+    assert path.read_bytes() == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.pc2"]
+    mesh.dqskin.method = 'DQS'
+    for frame in (1, 28, 37):
+        scene.frame_set(frame)
+        np.testing.assert_allclose(_evaluated_positions(bpy, copy), skin(mesh, "dqs"), atol=1e-5)
+
+
+def test_rebake_replaces_the_cache_when_it_finishes(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+    from dqskin.core import pc2
+
+    mesh = rig["mesh"]
+    path = tmp_path / "shot.pc2"
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37, filepath=str(path))
+    mesh.dqskin.method = 'LBS'
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37, filepath=str(path), add_copy=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.pc2"]
+    bpy.context.scene.frame_set(37)
+    np.testing.assert_allclose(pc2.read(path)[0][-1], skin(mesh, "lbs"), atol=1e-6)
 
 
 def test_bake_default_path_is_the_cache_folder_next_to_the_blend(addon, rig, tmp_path):
@@ -155,7 +196,12 @@ def test_pc2_round_trip_and_checks(tmp_path):
     assert (tmp_path / "a.pc2").stat().st_size == 32 + 4 * 10 * 12
     with pytest.raises(ValueError, match="NaN"):
         pc2.write(tmp_path / "b.pc2", np.full((1, 2, 3), np.nan))
-    assert not (tmp_path / "b.pc2").exists()
+    assert not (tmp_path / "b.pc2").exists() and not (tmp_path / "b.pc2.partial").exists()
+    # A failed write over an existing cache leaves that cache as it was.
+    with pytest.raises(ValueError, match="NaN"):
+        pc2.write(tmp_path / "a.pc2", np.full((1, 10, 3), np.nan))
+    np.testing.assert_array_equal(pc2.read(tmp_path / "a.pc2")[0], samples)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pc2"]
     (tmp_path / "c.pc2").write_bytes(b"POINTCACHE2\0" + b"\0" * 8)
     with pytest.raises(ValueError, match="too short"):
         pc2.read(tmp_path / "c.pc2")

@@ -3,7 +3,8 @@
 Headless bpy has no event loop, so ``dqskin.bake('INVOKE_DEFAULT')`` cannot run modally
 there. This test starts a real Blender GUI with ``--enable-event-simulate``, invokes the bake
 from a timer (the window's event loop then drives its own timer), presses Esc with
-``Window.event_simulate`` half-way, and checks that nothing is left. Skipped, with the reason,
+``Window.event_simulate`` half-way, and checks that nothing is left (and that Esc on a
+re-bake over a finished cache keeps that cache as it was). Skipped, with the reason,
 when ``blender`` or ``xvfb-run`` is not on the PATH.
 """
 import json
@@ -77,20 +78,33 @@ DRIVER = textwrap.dedent('''
                  filepath=os.path.join(OUT, "cancel.pc2")))
             return 0.3
         if step == 3:
-            emit("running", file=os.path.exists(os.path.join(OUT, "cancel.pc2")))
+            emit("running", file=os.path.exists(os.path.join(OUT, "cancel.pc2.partial")))
             esc()
             return 0.5
         if step == 4:
-            emit("cancelled", copies=copies(), file=os.path.exists(os.path.join(OUT, "cancel.pc2")),
-                 frame=scene.frame_current)
+            emit("cancelled", copies=copies(), files=sorted(os.listdir(OUT)), frame=scene.frame_current)
             emit("invoked", target="PC2", result=invoke(target='PC2', frame_start=1, frame_end=37,
                  filepath=os.path.join(OUT, "done.pc2")))
             return 0.2
-        if step < 60 and not copies():
-            return 0.2
-        samples = pc2.read(os.path.join(OUT, "done.pc2"))[0].shape if copies() else None
-        emit("finished", copies=copies(), samples=list(samples) if samples else None,
-             frame=scene.frame_current)
+        if "finished" not in state["seen"]:
+            if step < 60 and not copies():
+                return 0.2
+            samples = pc2.read(os.path.join(OUT, "done.pc2"))[0].shape if copies() else None
+            emit("finished", copies=copies(), samples=list(samples) if samples else None,
+                 frame=scene.frame_current)
+            state["seen"]["finished"] = step
+            # Re-bake over the finished cache and press Esc: the first cache must survive.
+            with open(os.path.join(OUT, "done.pc2"), "rb") as f:
+                state["done"] = f.read()
+            emit("invoked", target="PC2", result=invoke(target='PC2', frame_start=1, frame_end=20000,
+                 filepath=os.path.join(OUT, "done.pc2")))
+            return 0.3
+        if step == state["seen"]["finished"] + 1:
+            esc()
+            return 0.5
+        with open(os.path.join(OUT, "done.pc2"), "rb") as f:
+            same = f.read() == state["done"]
+        emit("cancelled", copies=copies(), same=same, files=sorted(os.listdir(OUT)))
         bpy.ops.wm.quit_blender()
         return None
 
@@ -113,12 +127,16 @@ def test_modal_bake_shows_progress_and_esc_cancels(tmp_path):
     assert "Traceback" not in log, log
     assert [e["event"] for e in events] == [
         "invoked", "running", "cancelled", "invoked", "running", "cancelled", "invoked", "finished",
+        "invoked", "cancelled",
     ], log
-    inv1, run1, can1, inv2, run2, can2, inv3, fin = events
-    assert inv1["result"] == inv2["result"] == inv3["result"] == ["RUNNING_MODAL"]
+    inv1, run1, can1, inv2, run2, can2, inv3, fin, inv4, can4 = events
+    assert inv1["result"] == inv2["result"] == inv3["result"] == inv4["result"] == ["RUNNING_MODAL"]
     assert 1 < run1["keys"] < 3001            # part-way: some shape keys made, not all
     assert can1 == dict(event="cancelled", copies=[], frame=5, meshes=inv1["meshes"], actions=inv1["actions"])
     assert run2["file"] is True               # the cache file is being written ...
-    assert can2["file"] is False and can2["copies"] == [] and can2["frame"] == 5   # ... and removed
+    assert can2["files"] == ["driver.py"] and can2["copies"] == [] and can2["frame"] == 5   # ... and removed
     assert fin["copies"] == ["candy_wrapper_mesh DQS cache"] and fin["samples"] == [37, 674, 3]
     assert fin["frame"] == 5
+    # Esc on a re-bake over done.pc2: the finished cache is byte-identical and its copy is kept.
+    assert can4 == dict(event="cancelled", copies=["candy_wrapper_mesh DQS cache"], same=True,
+                        files=["done.pc2", "driver.py"])

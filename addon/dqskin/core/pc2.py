@@ -11,7 +11,11 @@ Layout, little-endian, no padding::
     float32   data[S][N][3]
 
 A :class:`Writer` appends one sample (frame) at a time, so a bake never holds the whole
-animation in memory, and fixes the sample count in the header when it is closed.
+animation in memory, and fixes the sample count in the header when it is closed. It writes
+to ``<path>.partial`` in the same folder and renames that over ``path`` only on
+:meth:`Writer.close`, so an existing cache at ``path`` (which another object's Mesh Cache
+modifier may be playing) stays whole until the new one is complete, and a discarded bake
+leaves it exactly as it was.
 """
 import os
 
@@ -47,9 +51,13 @@ class Writer:
     """Write a ``.pc2`` file one sample at a time.
 
     ``Writer(path, point_count, start=1.0, sampling=1.0)``; ``add(points (N, 3))`` per frame;
-    ``close()`` writes the final sample count. Use it as a context manager. ``discard()``
-    closes and deletes the file (a cancelled bake leaves nothing behind).
+    ``close()`` writes the final sample count and moves the finished file to ``path``
+    (replacing any file there). Use it as a context manager. ``discard()`` closes and deletes
+    only the partial file (``partial_path``): a cancelled bake leaves nothing behind and an
+    earlier file at ``path`` untouched.
     """
+
+    PARTIAL_SUFFIX = ".partial"
 
     def __init__(self, path, point_count, start=1.0, sampling=1.0):
         if int(point_count) <= 0:
@@ -61,8 +69,14 @@ class Writer:
         self.start = float(start)
         self.sampling = float(sampling)
         self.samples = 0
-        self._file = open(self.path, "wb")
-        self._file.write(self._header().tobytes())
+        # Same folder as the final file, so the rename in close() stays on one file system.
+        self.partial_path = self.path + self.PARTIAL_SUFFIX
+        self._file = open(self.partial_path, "wb")
+        try:
+            self._file.write(self._header().tobytes())
+        except BaseException:
+            self.discard()
+            raise
 
     def _header(self):
         return np.array(
@@ -76,19 +90,26 @@ class Writer:
         self.samples += 1
 
     def close(self):
+        """Finish the header and move the file into place (``os.replace``: atomic)."""
         if self._file is None:
             return
-        self._file.seek(0)
-        self._file.write(self._header().tobytes())
-        self._file.close()
-        self._file = None
+        try:
+            self._file.seek(0)
+            self._file.write(self._header().tobytes())
+            self._file.close()
+            self._file = None
+            os.replace(self.partial_path, self.path)
+        except BaseException:
+            self.discard()
+            raise
 
     def discard(self):
+        """Close and delete the partial file; a file already at ``path`` is left alone."""
         if self._file is not None:
             self._file.close()
             self._file = None
-        if os.path.exists(self.path):
-            os.remove(self.path)
+        if os.path.exists(self.partial_path):
+            os.remove(self.partial_path)
 
     def __enter__(self):
         return self
