@@ -297,3 +297,49 @@ def test_preview_follows_a_renamed_mesh_or_preview(addon, rig, renamed):
     mesh.dqskin.preview = False
     assert not mesh.hide_get() and mesh.modifiers[0].show_viewport
     assert "renamed_preview" not in bpy.data.objects and not live._sessions
+
+
+def test_preview_follows_a_shape_key_value(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="Swell")
+    co = _co(mesh.data)
+    co[:, 0] *= 1.6
+    key.data.foreach_set("co", co.ravel())
+    key.value = 0.0
+    bpy.context.scene.frame_set(19)
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    before = _co(preview.data).copy()
+    key.value = 1.0
+    bpy.context.view_layer.update()  # what the UI does after the slider moved
+    after = _co(preview.data)
+    assert np.abs(after - before).max() > 0.1
+    np.testing.assert_allclose(after, skin(mesh, "dqs"), atol=1e-6)
+
+
+@pytest.mark.parametrize("vertex_count", ["small", "large"])
+def test_preview_follows_a_weight_change(addon, rig, vertex_count, monkeypatch):
+    bpy = addon
+    from dqskin.blender import skinning
+    from dqskin.blender.skinning import skin
+
+    if vertex_count == "large":
+        # As on a mesh above the Skinner's own per-evaluate weight check.
+        monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 0)
+    mesh = rig["mesh"]
+    bpy.context.scene.frame_set(37)
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    before = _co(preview.data).copy()
+    everything = range(len(mesh.data.vertices))
+    mesh.vertex_groups["upper"].add(everything, 1.0, 'REPLACE')
+    mesh.vertex_groups["lower"].add(everything, 0.0, 'REPLACE')
+    mesh.data.update()  # a script's edit, then the update the UI would run
+    bpy.context.view_layer.update()
+    after = _co(preview.data)
+    assert np.abs(after - before).max() > 0.1
+    np.testing.assert_allclose(after, skin(mesh, "dqs"), atol=1e-6)

@@ -9,7 +9,8 @@ Turning the preview on for a mesh (``enable``):
 3. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice).
 
 From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
-``depsgraph_update_post`` (moving bones, changing the armature). Per update the cost is one
+``depsgraph_update_post`` (moving bones, changing the armature, editing the source mesh: its
+shape-key values, its weights; a mesh edit re-checks the bind's weights). Per update the cost is one
 ``preview.update_preview``: the Skinner's evaluate (the kernel) and one ``write_positions``;
 :func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
 the preview mesh: it is ignored, and a module flag guards against re-entry.
@@ -360,19 +361,77 @@ def _on_frame_change(scene, depsgraph=None):
 def _on_depsgraph_update(scene, depsgraph):
     if _busy or not _sessions:
         return
-    changed = set()
+    armatures = set()      # names of armature objects that moved or changed
+    edited = set()         # names of meshes and shape keys that were edited
+    everything = False
     for update in depsgraph.updates:
         datablock = update.id
         if isinstance(datablock, bpy.types.Object):
             if datablock.type == 'ARMATURE':
-                changed.add(datablock.original.name_full)
+                armatures.add(datablock.original.name_full)
+        elif isinstance(datablock, (bpy.types.Mesh, bpy.types.Key)):
+            edited.add(datablock.original.name_full)
         elif isinstance(datablock, (bpy.types.Armature, bpy.types.Action)):
-            changed.add("*")
-    if not changed:
+            everything = True
+    if not (armatures or edited or everything):
         return
-    todo = [s for s in _sessions.values() if "*" in changed or s.armature_names & changed]
+    objects = bpy.data.objects
+    if any(s.source_name not in objects or s.preview_name not in objects for s in _sessions.values()):
+        _follow_renames()
+    todo, recheck = [], []
+    for session in _sessions.values():
+        source = objects.get(session.source_name)
+        if source is None or session.preview_name not in objects:
+            todo.append(session)  # _update_sessions cleans it up
+            continue
+        if source.type == 'MESH' and _source_edited(source, session, edited):
+            todo.append(session)
+            recheck.append(session)
+        elif everything or _armature_names(source) & armatures:
+            todo.append(session)
+    for session in recheck:
+        _recheck_bind(session)
     if todo:
         _update_sessions(todo, depsgraph)
+
+
+def _source_edited(source, session, edited):
+    """True when the source's own mesh or its shape keys are among the ``edited`` names.
+
+    The preview's own mesh (written by every update) never counts: that would recurse.
+    """
+    mesh = source.data
+    if mesh is None or mesh.name_full == session.mesh_name:
+        return False
+    if mesh.name_full in edited:
+        return True
+    keys = mesh.shape_keys
+    return keys is not None and keys.name_full in edited
+
+
+def _recheck_bind(session):
+    """After an edit of the source mesh: re-read the bind if its weights changed.
+
+    Shape keys need nothing here (the Skinner reads their values on every evaluate), but a
+    weight edit made through the API in Object Mode is not re-checked by the Skinner on a
+    large mesh (it checks the weights' checksum only on small meshes, in Weight Paint mode
+    and after a mode change), so a mesh update forces that check here.
+    """
+    from . import bind as bridge_bind
+    from . import preview as bridge_preview
+
+    preview_object = bpy.data.objects[session.preview_name]
+    try:
+        skinner = bridge_preview.preview_skinner(preview_object)
+        source = skinner.mesh_object
+        if skinner.bind is None or source.mode in ('EDIT', 'WEIGHT_PAINT'):
+            return  # bound on the next evaluate / the Skinner checks in Weight Paint itself
+        bind = skinner.bind
+        raw = bridge_bind.read_raw_weights(source)  # one read: compared, and reused by a rebind
+        if bridge_bind.signature(source, bind.armature_object, raw) != bind.signature:
+            skinner.rebind(bind.armature_object, raw=raw, reason="the mesh was edited")
+    except (ValueError, ReferenceError):
+        return  # the update that follows reports it
 
 
 @persistent
