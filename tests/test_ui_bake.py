@@ -185,6 +185,14 @@ def test_bake_follows_the_mesh_method(addon, rig, tmp_path):
     np.testing.assert_allclose(pc2.read(tmp_path / "lbs.pc2")[0][0], skin(mesh, "lbs"), atol=1e-6)
 
 
+def test_bake_range_and_path_are_not_remembered_between_clicks(addon):
+    bpy = addon
+    # Remembered values would replace the -1 / "" placeholders from the second click on.
+    properties = bpy.ops.dqskin.bake.get_rna_type().properties
+    for name in ("frame_start", "frame_end", "filepath"):
+        assert properties[name].is_skip_save, name
+
+
 def test_pc2_round_trip_and_checks(tmp_path):
     from dqskin.core import pc2
 

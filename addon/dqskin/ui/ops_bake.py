@@ -34,15 +34,18 @@ class DQSKIN_OT_bake(Operator):
         ),
         default='PC2',
     )
+    # SKIP_SAVE: Blender must not remember these between clicks, or the -1 / empty
+    # placeholders (the current range, the preferences' cache folder) would work only once.
     frame_start: IntProperty(name="Start", description="First frame to bake (-1: the scene's start)",
-                             default=-1)
+                             default=-1, options={'SKIP_SAVE'})
     frame_end: IntProperty(name="End", description="Last frame to bake (-1: the scene's end)",
-                           default=-1)
+                           default=-1, options={'SKIP_SAVE'})
     filepath: StringProperty(
         name="File Path",
         description="The .pc2 file to write (empty: the cache folder of the add-on preferences)",
         subtype='FILE_PATH',
         default="",
+        options={'SKIP_SAVE'},
     )
     add_copy: BoolProperty(
         name="Add Cached Copy",
