@@ -343,3 +343,41 @@ def test_preview_follows_a_weight_change(addon, rig, vertex_count, monkeypatch):
     after = _co(preview.data)
     assert np.abs(after - before).max() > 0.1
     np.testing.assert_allclose(after, skin(mesh, "dqs"), atol=1e-6)
+
+
+def _render_pixels(bpy, path):
+    scene = bpy.context.scene
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True)
+    image = bpy.data.images.load(path)
+    try:
+        return np.array(image.pixels[:])
+    finally:
+        bpy.data.images.remove(image)
+
+
+def test_a_render_shows_the_original_once_and_the_preview_not(addon, rig, tmp_path):
+    bpy = addon
+    mesh = rig["mesh"]
+    scene = bpy.context.scene
+    scene.render.engine = 'BLENDER_WORKBENCH'
+    scene.render.resolution_x, scene.render.resolution_y = 48, 32
+    scene.render.image_settings.file_format = 'PNG'
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(camera)
+    camera.location = (1.6, -9.0, 0.0)
+    camera.rotation_euler = (1.5708, 0.0, 0.0)
+    scene.camera = camera
+    scene.frame_set(19)
+    without = _render_pixels(bpy, str(tmp_path / "without.png"))
+    before = _state(bpy)
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    # Exactly one of the two renders: the original, with its Armature modifier on for render.
+    assert [o.name for o in (mesh, preview) if not o.hide_render] == [mesh.name]
+    assert all(m.show_render for m in mesh.modifiers if m.type == 'ARMATURE')
+    with_preview = _render_pixels(bpy, str(tmp_path / "with.png"))
+    assert without.std() > 0.01  # the mesh is in the picture
+    np.testing.assert_array_equal(with_preview, without)
+    mesh.dqskin.preview = False
+    assert _state(bpy) == before

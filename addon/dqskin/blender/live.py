@@ -8,6 +8,10 @@ Turning the preview on for a mesh (``enable``):
    anything changed; the user's mesh is never written),
 3. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice).
 
+The preview is for the viewport only (``hide_render``): a render shows the original exactly as
+without the preview, deformed by Blender's own Armature modifier (whose Preserve Volume
+decides LBS or DQS). To render dqskin's result, bake it (point cache or shape keys).
+
 From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
 ``depsgraph_update_post`` (moving bones, changing the armature, editing the source mesh: its
 shape-key values, its weights; a mesh edit re-checks the bind's weights). Per update the cost is one
@@ -240,6 +244,9 @@ def _start(mesh_object):
     preview_object = bridge_preview.create_preview(
         mesh_object, method, name=f"{mesh_object.name} (live preview)", blend_group=blend_group
     )
+    # Viewport only: a render (F12) shows the original with its own Armature modifier, as
+    # without the preview; for a render of dqskin's result, bake it.
+    preview_object.hide_render = True
     settings.saved_state = json.dumps(state)
     settings.preview_object = preview_object
 

@@ -205,7 +205,8 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
         name="Live Preview",
         description=(
             "Show this mesh skinned by dqskin, following the pose while scrubbing, "
-            "playing back or moving bones. Turning it off restores the mesh as it was"
+            "playing back or moving bones. Viewport only: renders show Blender's own Armature "
+            "modifier; for renders, bake. Turning it off restores the mesh as it was"
         ),
         default=False,
         update=_update_preview,
