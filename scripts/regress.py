@@ -287,32 +287,32 @@ def run_check(check, options, log=print):
                         set_frame=stage.set_frame)
 
     results = []
-    scratch = tempfile.mkdtemp(prefix="dqskin_regress_")
+    os.makedirs(options.output, exist_ok=True)
+    scratch = tempfile.mkdtemp(prefix=".dqskin_regress_", dir=options.output)  # not TMPDIR: it may be full
     try:
         for frame in frames:
             stage.set_frame(frame)
-            png = os.path.join(scratch, "new.png")
+            result = Result(check, frame)
+            result.new_png = os.path.join(options.output, result.key + ".new.png")
+            os.makedirs(os.path.dirname(result.new_png), exist_ok=True)
             with _quiet():
-                br.render_to(scene, png)
-            results.append(judge(check, frame, png, stage.positions(), options, scratch))
-            log(_status_line(results[-1]))
+                new = br.render_frame(scene, result.new_png)     # decoded before it is named
+            judge(result, new, stage.positions(), options, scratch)
+            results.append(result)
+            log(_status_line(result))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     return results
 
 
-def judge(check, frame, png, positions, options, scratch):
-    """Compare one frame with its references, write report images, bless when updating."""
+def judge(result, new, positions, options, scratch):
+    """Compare one frame (``new``: its decoded pixels (H, W, 3) uint8, already written to
+    ``result.new_png``) with its references, write report images, bless when updating."""
     from dqskin.blender import render as br
 
-    result = Result(check, frame)
     ref_png = os.path.join(options.references, result.key + ".png")
     ref_npz = os.path.join(options.references, result.key + ".npz")
     out_base = os.path.join(options.output, result.key)
-    os.makedirs(os.path.dirname(out_base), exist_ok=True)
-    new = br.read_rgb(png)
-    result.new_png = out_base + ".new.png"
-    shutil.copyfile(png, result.new_png)
 
     if options.geometry_only:
         result.image_ok, result.image_note = True, "not compared (--geometry-only)"
@@ -326,8 +326,7 @@ def judge(check, frame, png, positions, options, scratch):
             result.image_note = f"size {new.shape[1]}x{new.shape[0]}, reference {ref.shape[1]}x{ref.shape[0]}"
         else:
             result.diff_png = out_base + ".diff.png"
-            with open(result.diff_png, "wb") as stream:
-                stream.write(br.png_bytes(diff, scratch))
+            br.write_atomic(result.diff_png, br.png_bytes(diff, scratch))
             result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
     else:
         result.image_note = "no reference image"
@@ -548,6 +547,14 @@ def main(argv=None):
     except ConfigError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as error:            # a full disk, an unwritable folder, Blender cannot write
+        print(f"{PROG}: error: cannot write: "
+              f"{error if error.filename or not error.strerror else error.strerror}", file=sys.stderr)
+        return EXIT_FAILED
+    except RuntimeError as error:       # any other Blender operator failure
+        reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
+        print(f"{PROG}: error: Blender: {reason.removeprefix('Error: ')}", file=sys.stderr)
+        return EXIT_FAILED
     elapsed = time.monotonic() - started
     report = write_report(results, options, elapsed)
     passed = sum(r.ok for r in results)

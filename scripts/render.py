@@ -15,7 +15,7 @@ rendered, or else the sample rig candy_wrapper.
 Outputs go to ``--output`` (default ``out/render/<source>_<method>/``): ``frame_0001.png`` ...,
 ``contact_sheet.png`` and ``animation.gif`` (``animation.mp4`` through Blender's FFMPEG output when
 the running Python has no PIL). Each file is written under a temporary name in the same folder and
-renamed when complete, so a reader never sees a partial frame.
+renamed when complete (a frame only after it decoded), so a reader never sees a partial frame.
 
 Split a job over machines with ``--shard I/N`` (I = 1..N): shard I renders every N-th frame of
 the requested frames, starting at the I-th; the shards' frames are disjoint and together are
@@ -248,30 +248,27 @@ def frame_name(frame):
 
 
 def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
-    """Render ``frames`` to ``out_dir`` with progress lines; returns the written paths."""
+    """Render ``frames`` to ``out_dir`` with progress lines; returns the written paths.
+
+    Each frame is rendered into ``.frame_NNNN.png.partial`` in ``out_dir`` (the output's own
+    filesystem, not the temporary folder), decoded, and only then renamed to its final name
+    (``dqskin.blender.render.render_frame``).
+    """
     from dqskin.blender import render as br
 
-    scratch = tempfile.mkdtemp(prefix="dqskin_render_")
     written = []
     started = time.monotonic()
-    try:
-        for i, frame in enumerate(frames, 1):
-            stage.set_frame(frame)
-            tmp = os.path.join(scratch, "frame.png")
-            with _quiet(not verbose):
-                br.render_to(scene, tmp)
-            with open(tmp, "rb") as stream:
-                data = stream.read()
-            final = os.path.join(out_dir, frame_name(frame))
-            br.write_atomic(final, data)
-            written.append(final)
-            elapsed = time.monotonic() - started
-            eta = elapsed / i * (len(frames) - i)
-            volumes = "".join(f"  {k} vol {v:.3f}" for k, v in stage.volumes.items())
-            log(f"frame {i}/{len(frames)} (scene frame {frame})  elapsed {elapsed:.1f} s  "
-                f"eta {eta:.1f} s{volumes}")
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
+    for i, frame in enumerate(frames, 1):
+        stage.set_frame(frame)
+        final = os.path.join(out_dir, frame_name(frame))
+        with _quiet(not verbose):
+            br.render_frame(scene, final)
+        written.append(final)
+        elapsed = time.monotonic() - started
+        eta = elapsed / i * (len(frames) - i)
+        volumes = "".join(f"  {k} vol {v:.3f}" for k, v in stage.volumes.items())
+        log(f"frame {i}/{len(frames)} (scene frame {frame})  elapsed {elapsed:.1f} s  "
+            f"eta {eta:.1f} s{volumes}")
     return written
 
 
@@ -314,7 +311,7 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
             f"not rendered yet ({_compact(missing)}); run with --assemble when all shards are done")
         return []
     images = [br.read_rgb(p) for p in paths]
-    scratch = tempfile.mkdtemp(prefix="dqskin_assemble_")
+    scratch = tempfile.mkdtemp(prefix=".dqskin_assemble_", dir=out_dir)   # not TMPDIR: it may be full
     written = []
     try:
         if sheet:
@@ -468,7 +465,12 @@ def main(argv=None):
               f"are kept", file=sys.stderr)
         return EXIT_WRITE
     except OSError as error:
-        print(f"{PROG}: error: cannot write output: {error}", file=sys.stderr)
+        print(f"{PROG}: error: cannot write output: "
+              f"{error if error.filename or not error.strerror else error.strerror}", file=sys.stderr)
+        return EXIT_WRITE
+    except RuntimeError as error:       # any other Blender operator failure
+        reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
+        print(f"{PROG}: error: Blender: {reason.removeprefix('Error: ')}", file=sys.stderr)
         return EXIT_WRITE
 
 

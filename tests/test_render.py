@@ -157,21 +157,36 @@ def test_errors_are_one_clear_line(blends, tmp_path, case):
     assert not list((tmp_path / "out").glob("frame_*")) if (tmp_path / "out").exists() else True
 
 
-@pytest.fixture
-def full_disk(tmp_path):
-    """A 48 KiB tmpfs: room for about one 320x240 frame. Needs root and mount rights."""
-    mount = tmp_path / "full"
-    mount.mkdir()
+def _tiny_tmpfs(folder, size):
+    """Mount a tmpfs of ``size`` on ``folder``; returns an unmount callable (skips without root)."""
+    folder.mkdir()
     if shutil.which("mount") is None or os.geteuid() != 0:
         pytest.skip("a tiny tmpfs needs root")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(mount)],
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
                           capture_output=True)
     if made.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    return lambda: subprocess.run(["umount", str(folder)], check=False)
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 48 KiB tmpfs: room for about one 320x240 frame. Needs root and mount rights."""
+    unmount = _tiny_tmpfs(tmp_path / "full", "48k")
     try:
-        yield mount
+        yield tmp_path / "full"
     finally:
-        subprocess.run(["umount", str(mount)], check=False)
+        unmount()
+
+
+@pytest.fixture
+def full_tmpdir(tmp_path):
+    """A 24 KiB tmpfs, to be the scripts' TMPDIR: less than one 320x240 frame (about 60 KB)."""
+    unmount = _tiny_tmpfs(tmp_path / "tmpdir", "24k")
+    try:
+        yield tmp_path / "tmpdir"
+    finally:
+        unmount()
 
 
 def _assert_only_whole_frames(folder):
@@ -188,6 +203,27 @@ def test_full_disk_on_a_real_tiny_filesystem(blends, full_disk):
     assert result.returncode == 1
     _assert_only_whole_frames(full_disk)
     assert len(os.listdir(full_disk)) < 12
+
+
+def test_a_full_temporary_folder_never_publishes_a_cut_off_or_stale_frame(blends, tmp_path,
+                                                                           full_tmpdir):
+    # Blender writes a cut-off PNG on a full filesystem without raising; the script used to
+    # render into TMPDIR and copy whatever it found (even the previous frame) to frame_N.png.
+    args = (blends["tiny"], "--skinner", "modifier", "--method", "lbs", "--frames", "1,6,12",
+            "--resolution", "320x240")
+    plain = run_script(RENDER, *args, "-o", tmp_path / "plain")
+    assert plain.returncode == 0, plain.stderr
+    squeezed = run_script(RENDER, *args, "-o", tmp_path / "out", env={"TMPDIR": str(full_tmpdir)})
+    # Frames are rendered on the output's filesystem, so a full TMPDIR does not matter.
+    assert squeezed.returncode == 0, squeezed.stderr
+    out = tmp_path / "out"
+    names = sorted(p.name for p in out.glob("frame_*.png"))
+    assert names == ["frame_0001.png", "frame_0006.png", "frame_0012.png"], names
+    _assert_only_whole_frames(out)
+    frames = [_pixels(out / name) for name in names]
+    for name, pixels in zip(names, frames):              # each frame is its own, not a stale one
+        assert np.array_equal(pixels, _pixels(tmp_path / "plain" / name)), name
+    assert all(not np.array_equal(a, b) for a, b in zip(frames, frames[1:]))
 
 
 _SIMULATED_ENOSPC = r'''

@@ -13,8 +13,8 @@ The passes, as scripts/render.py runs them:
                  set_frame=stage.set_frame)               # so that all shards agree
     for frame in frames:
         stage.set_frame(frame)                            # pose, re-skin, refresh labels
-        render_to(scene, scratch_png)                     # Blender writes a scratch PNG
-        write_atomic(final_png, data)                     # temp name in the folder + os.replace
+        render_frame(scene, final_png)                    # .partial in the output folder,
+                                                          # decoded, then os.replace
 """
 import errno
 import math
@@ -507,11 +507,84 @@ def rest_volume(obj):
 # Files
 
 def render_to(scene, path):
-    """Render the current frame of ``scene`` to the PNG ``path`` (Blender writes it)."""
-    scene.render.filepath = path
-    bpy.ops.render.render(write_still=True, scene=scene.name)
+    """Render the current frame of ``scene`` to the PNG ``path`` (Blender writes it).
+
+    A file already at ``path`` is removed first, so that a stale image can never pass for this
+    frame. ``path`` is used as given (no extension added). Blender's RuntimeError (it cannot
+    write the file) becomes an OSError. Blender does not report a short write (a full disk
+    leaves a cut-off PNG): use :func:`render_frame`, which decodes the result.
+    """
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+    r = scene.render
+    saved = r.filepath, r.use_file_extension
+    r.filepath, r.use_file_extension = path, False
+    try:
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+    except RuntimeError as error:
+        reason = (str(error).strip().splitlines() or ["unknown reason"])[-1]
+        raise OSError(errno.EIO, f"Blender could not write {path} ({reason.removeprefix('Error: ')})")
+    finally:
+        r.filepath, r.use_file_extension = saved
     if not os.path.isfile(path):
         raise OSError(errno.EIO, f"Blender did not write {path}")
+
+
+def render_frame(scene, path):
+    """Render the current frame of ``scene`` to the PNG ``path``; returns its pixels (H, W, 3) uint8.
+
+    Blender writes ``<folder>/.<name>.partial`` on the output's own filesystem; the file is
+    decoded (every pixel read, the size checked against the scene's resolution) before it is
+    renamed to ``path``, so a cut-off or stale image never appears under the final name. On any
+    failure the partial file is removed; a full filesystem raises :class:`DiskFullError`, any
+    other write or decode failure OSError.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    partial = os.path.join(folder, "." + os.path.basename(path) + ".partial")
+    r = scene.render
+    width = r.resolution_x * r.resolution_percentage // 100
+    height = r.resolution_y * r.resolution_percentage // 100
+    try:
+        render_to(scene, partial)
+        try:
+            pixels = read_rgb(partial)
+        except Exception as error:             # PIL: OSError/SyntaxError; Blender: RuntimeError
+            raise _unreadable(partial, path, width * height, error)
+        if pixels.shape[:2] != (height, width):
+            raise _unreadable(partial, path, width * height,
+                              f"{pixels.shape[1]}x{pixels.shape[0]} pixels, not {width}x{height}")
+        fd = os.open(partial, os.O_RDONLY)
+        try:
+            os.fsync(fd)                        # on disk before it gets the final name
+        finally:
+            os.close(fd)
+        os.replace(partial, path)
+    except BaseException as error:
+        try:
+            os.remove(partial)
+        except FileNotFoundError:
+            pass
+        if isinstance(error, OSError) and not isinstance(error, DiskFullError) \
+                and error.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(error.errno, f"no space left on the device while writing {path}")
+        raise
+    return pixels
+
+
+def _unreadable(partial, path, pixel_count, reason):
+    """The error for a PNG Blender wrote but that does not decode: a full disk, or else EIO."""
+    try:
+        stat = os.statvfs(os.path.dirname(partial))
+        free = stat.f_bavail * stat.f_frsize
+    except OSError:
+        free = None
+    # A PNG of 8-bit RGB is at most about 3 bytes a pixel plus headers: with less room than
+    # that left, the write was cut short by the full filesystem.
+    if free is not None and free < pixel_count * 3 + 65536:
+        return DiskFullError(errno.ENOSPC, f"no space left on the device while writing {path}")
+    return OSError(errno.EIO, f"Blender wrote an unreadable image for {path} ({reason})")
 
 
 def write_atomic(path, data):
