@@ -165,11 +165,13 @@ def test_preview_survives_save_and_reload(addon, rig, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=path)  # load_post re-attaches
     mesh = bpy.data.objects[name]
     assert live.is_active(mesh)
+    assert _preview(mesh).name == f"{name} (DQ Skin live preview)"
+    assert "turn Live Preview off" in _preview(mesh)["dqskin_how_to_restore"]
     bpy.context.scene.frame_set(37)
     np.testing.assert_allclose(_co(_preview(mesh).data), skin(mesh, "dqs"), atol=1e-6)
     mesh.dqskin.preview = False
     assert not mesh.hide_get() and mesh.modifiers[0].show_viewport
-    assert not any(o.name.endswith("(live preview)") for o in bpy.data.objects)
+    assert not any(o.name.endswith("(DQ Skin live preview)") for o in bpy.data.objects)
 
 
 def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
@@ -183,13 +185,14 @@ def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
         import json, bpy
         bpy.ops.wm.open_mainfile(filepath={path!r})
         mesh = bpy.data.objects[{mesh.name!r}]
-        preview = bpy.data.objects[{mesh.name + " (live preview)"!r}]
+        preview = bpy.data.objects[{mesh.name + " (DQ Skin live preview)"!r}]
         bpy.context.scene.frame_set(1)  # nothing follows: the preview is static
         co = [tuple(v.co) for v in preview.data.vertices]
         print("RESULT", json.dumps(dict(
             registered=hasattr(bpy.types.Object, "dqskin"),
             hidden=mesh.hide_get(), preview_visible=not preview.hide_get(),
             handlers=[h.__name__ for h in bpy.app.handlers.frame_change_post],
+            hint=preview.get("dqskin_how_to_restore", ""),
             max_y=max(abs(c[1]) for c in co), count=len(co))))
     """)
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
@@ -201,6 +204,8 @@ def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
     assert result["registered"] is False and result["handlers"] == []
     assert result["hidden"] and result["preview_visible"]
     assert result["count"] == len(mesh.data.vertices)
+    hint = result["hint"]
+    assert "DQ Skin" in hint and f"unhide '{mesh.name}'" in hint and "Armature modifier" in hint
 
 
 def test_preview_pauses_with_a_reason_and_resumes(addon, rig):
@@ -273,7 +278,7 @@ def test_a_duplicate_of_a_previewed_mesh_does_not_take_its_preview(addon, rig):
     twin.dqskin.preview = False
     assert mesh.dqskin.preview_object is not None and mesh.dqskin.preview_object.name in bpy.data.objects
     mesh.dqskin.preview = False
-    assert not any(o.name.endswith("(live preview)") for o in bpy.data.objects)
+    assert not any(o.name.endswith("(DQ Skin live preview)") for o in bpy.data.objects)
 
 
 @pytest.mark.parametrize("renamed", ["source", "preview", "both"])

@@ -23,7 +23,10 @@ Turning it off (``disable``) removes the preview object and puts back exactly wh
 
 Sessions hold names, never Blender pointers, and are rebuilt from the saved file state after
 load, undo and redo (``@persistent`` handlers) and when the add-on is enabled. Without the
-add-on a saved file opens as it was saved: the preview object is an ordinary static mesh.
+add-on a saved file opens as it was saved: the preview object is an ordinary static mesh,
+named "<mesh> (DQ Skin live preview)", whose custom property ``dqskin_how_to_restore`` says how
+to get the original back (enable DQ Skin and turn the preview off, or unhide the original and
+turn its Armature modifier back on).
 """
 import collections
 import json
@@ -215,6 +218,26 @@ def _armature_names(mesh_object):
     return names
 
 
+#: Custom property of the preview object: how to get the original back (read by a user who
+#: opens the file without the add-on and finds the original hidden).
+RESTORE_HINT = "dqskin_how_to_restore"
+
+
+def preview_name(mesh_object):
+    """The preview object's name: says what it is to a user without the add-on."""
+    return f"{mesh_object.name} (DQ Skin live preview)"
+
+
+def restore_hint(mesh_object):
+    """The text stored on the preview object (:data:`RESTORE_HINT`)."""
+    return (
+        f"Live preview of '{mesh_object.name}' made by the DQ Skin add-on; the original is hidden "
+        "and its Armature modifier is off in the viewport. To get it back: enable DQ Skin and turn "
+        f"Live Preview off; or, without the add-on, delete this object, unhide '{mesh_object.name}' "
+        "and turn its Armature modifier back on in the viewport"
+    )
+
+
 def _start(mesh_object):
     from . import preview as bridge_preview
 
@@ -242,8 +265,9 @@ def _start(mesh_object):
     method, blend_group = _bridge_method(mesh_object)
     # Skins once and raises SkinningError for bad data before anything is changed.
     preview_object = bridge_preview.create_preview(
-        mesh_object, method, name=f"{mesh_object.name} (live preview)", blend_group=blend_group
+        mesh_object, method, name=preview_name(mesh_object), blend_group=blend_group
     )
+    preview_object[RESTORE_HINT] = restore_hint(mesh_object)
     # Viewport only: a render (F12) shows the original with its own Armature modifier, as
     # without the preview; for a render of dqskin's result, bake it.
     preview_object.hide_render = True
