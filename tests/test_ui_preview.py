@@ -177,7 +177,13 @@ def test_preview_survives_save_and_reload(addon, rig, tmp_path):
 def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
     bpy = addon
     mesh = rig["mesh"]
+    from dqskin.blender.skinning import skin
+
+    bpy.context.scene.frame_set(1)
+    at_frame_1 = skin(mesh, "dqs")
     bpy.context.scene.frame_set(37)
+    saved = skin(mesh, "dqs")  # what the preview shows when the file is saved
+    assert np.abs(saved - at_frame_1).max() > 0.1
     mesh.dqskin.preview = True
     path = str(tmp_path / "preview.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
@@ -193,7 +199,7 @@ def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
             hidden=mesh.hide_get(), preview_visible=not preview.hide_get(),
             handlers=[h.__name__ for h in bpy.app.handlers.frame_change_post],
             hint=preview.get("dqskin_how_to_restore", ""),
-            max_y=max(abs(c[1]) for c in co), count=len(co))))
+            co=co, count=len(co))))
     """)
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "PYTHONPATH": ""})
@@ -204,6 +210,8 @@ def test_saved_preview_opens_cleanly_without_the_addon(addon, rig, tmp_path):
     assert result["registered"] is False and result["handlers"] == []
     assert result["hidden"] and result["preview_visible"]
     assert result["count"] == len(mesh.data.vertices)
+    # A static mesh as saved: still the DQS result at frame 37 after moving to frame 1.
+    np.testing.assert_allclose(np.array(result["co"]), saved, atol=1e-6)
     hint = result["hint"]
     assert "DQ Skin" in hint and f"unhide '{mesh.name}'" in hint and "Armature modifier" in hint
 
