@@ -320,6 +320,24 @@ def test_adaptive_threads_try_both_and_agree():
     assert stats[1][0] >= 2 and stats[2][0] >= 2  # both options were timed
 
 
+def test_thread_choice_follows_the_machine_load():
+    """The chooser settles on the faster option and, when the machine changes (the other core
+    turns idle), switches within one retry interval instead of several."""
+    chooser = sk._ThreadChooser(2, retry=16)
+    cost = {1: 4.0, 2: 6.0}  # the other core busy: two threads are slower
+    picks = []
+    for call in range(120):
+        if call == 60:
+            cost[2] = 2.0  # the other core became idle
+        choice = chooser.choose()
+        chooser.record(choice, cost[choice])
+        picks.append(choice)
+    assert picks[20:60].count(1) >= 36  # one thread while busy, with rare retries of two
+    switched = picks.index(2, 60) if 2 in picks[60:] else None
+    assert switched is not None and switched <= 60 + 16
+    assert picks[switched + 1 : switched + 15] == [2] * 14  # and it stays there
+
+
 def test_processing_order_and_shortcuts_do_not_change_results():
     """Sorting by influence count, the relative weights and skipping the hemisphere test in
     chunks that cannot flip are speed-ups only."""

@@ -385,32 +385,19 @@ class SkinLayout:
         """Call ``kernel(ws, chunk, start, stop, slots)`` on every chunk, spread over threads.
 
         Threads help only when cores are free: on a busy machine handing the GIL between
-        threads costs more than it gains. So each layout keeps, per kernel ``kind``, a moving
-        average of its call time with 1 thread and with its full thread count, uses the faster
-        and tries the other one again every 16 calls.
+        threads costs more than it gains. So each layout keeps, per kernel ``kind``, a
+        :class:`_ThreadChooser` that times 1 thread against the full thread count.
         """
         chunks = self._chunks
         threads = min(self._threads, len(chunks))
         if threads > 1:
-            stats = self._thread_stats.setdefault(kind, {"calls": 0, 1: [0, 0.0], threads: [0, 0.0]})
-            one, many = stats[1], stats[threads]
-            call = stats["calls"]
-            stats["calls"] += 1
-            if one[0] < 2 or many[0] < 2:  # the first call of each option only warms up
-                choice = threads if many[0] <= one[0] else 1
-            else:
-                faster = 1 if one[1] <= many[1] else threads
-                slower = threads if faster == 1 else 1
-                choice = slower if call % 16 == 0 else faster
+            chooser = self._thread_stats.get(kind)
+            if chooser is None or chooser.threads != threads:
+                chooser = self._thread_stats[kind] = _ThreadChooser(threads)
+            choice = chooser.choose()
             t0 = time.perf_counter()
             self._run_with(kernel, chunks, choice)
-            elapsed = time.perf_counter() - t0
-            record = stats[choice]  # [calls, average seconds]; call 0 is a warm-up
-            if record[0] == 1:
-                record[1] = elapsed
-            elif record[0] > 1:
-                record[1] = 0.7 * record[1] + 0.3 * elapsed
-            record[0] += 1
+            chooser.record(choice, time.perf_counter() - t0)
             return
         self._run_with(kernel, chunks, threads)
 
@@ -485,6 +472,51 @@ class SkinLayout:
             flags[nonempty] = np.logical_or.reduceat(near_or_opposite[self._pairs], self._pair_offsets[nonempty])
         return flags
 
+
+
+class _ThreadChooser:
+    """Picks 1 thread or ``threads`` per call from their measured call times.
+
+    Keeps, per option, ``[calls, average seconds]`` (a moving average, weight 0.3 for the
+    newest call; each option's first call only warms up). It runs the faster option and, every
+    ``retry`` calls, the other one once. That retry's time replaces the other option's average
+    outright instead of entering it with weight 0.3: the old average is at least ``retry`` calls
+    old, so it says little about the machine now (the other core turned busy or idle), and one
+    retry is enough to switch back. ``self[option]`` gives the record (the benchmark reads it).
+    """
+
+    def __init__(self, threads, retry=16):
+        self.threads = threads
+        self.retry = retry
+        self.calls = 0
+        self.records = {1: [0, 0.0], threads: [0, 0.0]}
+        self._retrying = False
+
+    def __getitem__(self, option):
+        return self.records[option]
+
+    def items(self):
+        return self.records.items()
+
+    def choose(self):
+        one, many = self.records[1], self.records[self.threads]
+        call, self.calls = self.calls, self.calls + 1
+        self._retrying = False
+        if one[0] < 2 or many[0] < 2:  # try each option until it has a timed call
+            return self.threads if many[0] <= one[0] else 1
+        faster = 1 if one[1] <= many[1] else self.threads
+        if call % self.retry == 0:
+            self._retrying = True
+            return self.threads if faster == 1 else 1
+        return faster
+
+    def record(self, option, elapsed):
+        rec = self.records[option]
+        if rec[0] == 1 or self._retrying:
+            rec[1] = elapsed
+        elif rec[0] > 1:
+            rec[1] = 0.7 * rec[1] + 0.3 * elapsed
+        rec[0] += 1
 
 
 _POOL = None
