@@ -185,6 +185,34 @@ def test_bake_follows_the_mesh_method(addon, rig, tmp_path):
     np.testing.assert_allclose(pc2.read(tmp_path / "lbs.pc2")[0][0], skin(mesh, "lbs"), atol=1e-6)
 
 
+def test_bake_panel_range_is_its_own_and_never_changes_the_scene_range(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.core import pc2
+
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 37
+    settings = scene.dqskin_bake
+    assert settings.use_scene_range
+    bpy.ops.dqskin.bake(target='PC2', filepath=str(tmp_path / "scene.pc2"), add_copy=False)
+    assert pc2.read(tmp_path / "scene.pc2")[0].shape[0] == 37          # default: the scene's range
+    settings.use_scene_range = False
+    assert (settings.frame_start, settings.frame_end) == (1, 37)         # starts as the scene's
+    settings.frame_start, settings.frame_end = 5, 8
+    settings.frame_start = 12                                            # End follows, like the scene's
+    assert (settings.frame_start, settings.frame_end) == (12, 12)
+    settings.frame_start, settings.frame_end = 5, 8
+    bpy.ops.dqskin.bake(target='PC2', filepath=str(tmp_path / "own.pc2"), add_copy=False)
+    samples, start, _ = pc2.read(tmp_path / "own.pc2")
+    assert samples.shape[0] == 4 and start == 5.0
+    assert bpy.ops.dqskin.bake(target='SHAPE_KEYS') == {'FINISHED'}
+    keys = bpy.data.objects[f"{rig['mesh'].name} DQS shape keys"].data.shape_keys.key_blocks
+    assert [k.name for k in keys][1:] == [f"frame {f:04d}" for f in range(5, 9)]
+    assert (scene.frame_start, scene.frame_end) == (1, 37)              # the timeline is untouched
+    settings.use_scene_range = True
+    settings.use_scene_range = False
+    assert (settings.frame_start, settings.frame_end) == (5, 8)          # the bake's range is kept
+
+
 def test_bake_range_and_path_are_not_remembered_between_clicks(addon):
     bpy = addon
     # Remembered values would replace the -1 / "" placeholders from the second click on.

@@ -1,5 +1,9 @@
 """Operator: bake the skinned mesh over a frame range to a .pc2 point cache or to shape keys.
 
+The frame range is the Bake panel's: the scene's range, or with *Use Scene Range* off the
+bake's own Start and End (``Scene.dqskin_bake``, saved with the file). Choosing a bake range
+never changes the scene's (the timeline's) range.
+
 From the UI it runs modally: a timer bakes a few frames per tick (about 50 ms of work), the
 window's progress bar follows, and Esc (or right-click) cancels, leaving nothing behind.
 From a script, or headless, ``execute`` bakes everything at once. The work is done by
@@ -9,12 +13,58 @@ import time
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
-from bpy.types import Operator
+from bpy.props import PointerProperty
+from bpy.types import Operator, PropertyGroup
 
 from . import properties
 from .preferences import get_preferences
 
 _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
+
+
+def _update_use_scene_range(self, context):
+    # Like the timeline's preview range: the first time the bake gets its own range, it
+    # starts as the scene's.
+    if not self.use_scene_range and not self.range_set:
+        scene = self.id_data
+        self.frame_start, self.frame_end = scene.frame_start, scene.frame_end
+        self.range_set = True
+
+
+def _update_frame_start(self, context):
+    self.range_set = True
+    if self.frame_end < self.frame_start:
+        self.frame_end = self.frame_start
+
+
+def _update_frame_end(self, context):
+    self.range_set = True
+    if self.frame_start > self.frame_end:
+        self.frame_start = self.frame_end
+
+
+class DQSkinBakeSettings(PropertyGroup):
+    """The Bake panel's frame range (``Scene.dqskin_bake``); the scene's own range is never written."""
+
+    use_scene_range: BoolProperty(
+        name="Use Scene Range",
+        description="Bake the scene's frame range; turn off to give the bake its own Start and End",
+        default=True,
+        update=_update_use_scene_range,
+    )
+    frame_start: IntProperty(name="Start", description="First frame to bake", default=1, min=0,
+                             update=_update_frame_start)
+    frame_end: IntProperty(name="End", description="Last frame to bake", default=250, min=0,
+                           update=_update_frame_end)
+    range_set: BoolProperty(name="Range Set", default=False, options={'HIDDEN'})
+
+
+def bake_range(scene):
+    """(start, end) the Bake panel shows: the scene's range or the bake's own."""
+    settings = getattr(scene, "dqskin_bake", None)
+    if settings is None or settings.use_scene_range:
+        return scene.frame_start, scene.frame_end
+    return settings.frame_start, settings.frame_end
 
 
 class DQSKIN_OT_bake(Operator):
@@ -36,9 +86,11 @@ class DQSKIN_OT_bake(Operator):
     )
     # SKIP_SAVE: Blender must not remember these between clicks, or the -1 / empty
     # placeholders (the current range, the preferences' cache folder) would work only once.
-    frame_start: IntProperty(name="Start", description="First frame to bake (-1: the scene's start)",
+    frame_start: IntProperty(name="Start",
+                             description="First frame to bake (-1: the Bake panel's, by default the scene's)",
                              default=-1, options={'SKIP_SAVE'})
-    frame_end: IntProperty(name="End", description="Last frame to bake (-1: the scene's end)",
+    frame_end: IntProperty(name="End",
+                           description="Last frame to bake (-1: the Bake panel's, by default the scene's)",
                            default=-1, options={'SKIP_SAVE'})
     filepath: StringProperty(
         name="File Path",
@@ -65,8 +117,9 @@ class DQSKIN_OT_bake(Operator):
         if mesh_object is None:
             return None, None
         scene = context.scene
-        start = scene.frame_start if self.frame_start < 0 else self.frame_start
-        end = scene.frame_end if self.frame_end < 0 else self.frame_end
+        default_start, default_end = bake_range(scene)
+        start = default_start if self.frame_start < 0 else self.frame_start
+        end = default_end if self.frame_end < 0 else self.frame_end
         filepath = self.filepath
         if self.target == 'PC2' and not filepath:
             filepath, temporary = default_cache_path(mesh_object, get_preferences(context).cache_folder)
@@ -110,12 +163,12 @@ class DQSKIN_OT_bake(Operator):
 
     # -- interactive ---------------------------------------------------------------------------
     def invoke(self, context, event):
-        # The redo panel shows the scene's range, not the -1 placeholders.
-        scene = context.scene
+        # The redo panel shows the range baked, not the -1 placeholders.
+        start, end = bake_range(context.scene)
         if self.frame_start < 0:
-            self.frame_start = scene.frame_start
+            self.frame_start = start
         if self.frame_end < 0:
-            self.frame_end = scene.frame_end
+            self.frame_end = end
         if context.window is None:
             return self.execute(context)
         self._mesh_object_name = None
@@ -172,5 +225,16 @@ class DQSKIN_OT_bake(Operator):
 
 
 classes = (
+    DQSkinBakeSettings,
     DQSKIN_OT_bake,
 )
+
+
+def register():
+    bpy.types.Scene.dqskin_bake = PointerProperty(type=DQSkinBakeSettings)
+
+
+def unregister():
+    # Also called after a register() that failed half-way.
+    if hasattr(bpy.types.Scene, "dqskin_bake"):
+        del bpy.types.Scene.dqskin_bake

@@ -214,9 +214,19 @@ class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
         layout.use_property_decorate = False
         scene = context.scene
 
+        # The bake's own range (Scene.dqskin_bake), or the scene's shown read-only:
+        # choosing what to bake never changes the timeline.
+        settings = getattr(scene, "dqskin_bake", None)
+        if settings is not None:
+            layout.prop(settings, "use_scene_range")
         col = layout.column(align=True)
-        col.prop(scene, "frame_start", text="Frames")
-        col.prop(scene, "frame_end", text="End")
+        if settings is None or settings.use_scene_range:
+            col.enabled = False
+            source = scene
+        else:
+            source = settings
+        col.prop(source, "frame_start", text="Frames")
+        col.prop(source, "frame_end", text="End")
         col = layout.column(align=True)
         op = col.operator("dqskin.bake", text="Bake Point Cache (.pc2)", icon='FILE_CACHE')
         op.target = 'PC2'
