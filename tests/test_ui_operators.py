@@ -45,6 +45,29 @@ def test_bind_notices_a_changed_mesh(addon):
     assert bind_is_stale(mesh)
 
 
+def test_bind_notices_a_weight_only_change_after_reopening(addon, tmp_path):
+    bpy = addon
+    from dqskin.ui.ops_skin import bind_is_stale
+
+    mesh = candy_wrapper(bpy)["mesh"]
+    name = mesh.name
+    activate(bpy, mesh)
+    bpy.ops.dqskin.bind()
+    path = str(tmp_path / "bound.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    mesh = bpy.data.objects[name]
+    assert mesh.dqskin.is_bound and not bind_is_stale(mesh)
+    mesh.vertex_groups["lower"].add([0, 1, 2], 0.5, 'REPLACE')  # same groups, other weights
+    assert bind_is_stale(mesh)
+    assert not bind_is_stale(mesh, weights=False)  # the cheap check cannot see weights
+    bpy.ops.dqskin.bind()
+    assert not bind_is_stale(mesh)
+    mesh.vertex_groups.new(name="extra")
+    assert bind_is_stale(mesh, weights=False)
+
+
 @pytest.mark.parametrize(
     "setup, message",
     [

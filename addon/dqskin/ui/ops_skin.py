@@ -3,6 +3,7 @@
 The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
 (``dqskin.blender.bind``, ``dqskin.blender.live``) and turn its errors into reports.
 """
+import json
 import time
 
 import bpy
@@ -20,32 +21,45 @@ def _skinning_error():
     return SkinningError
 
 
-# The last bind read per mesh (object name -> bridge Bind), for the panel's staleness check.
-# The same Bind is handed to the preview's Skinner (preview.share_bind), which skins with it.
-_BINDS = {}
+def bind_is_stale(mesh_object, weights=None):
+    """True when the mesh's vertices, groups, armature or weights changed since ``dqskin.bind``.
 
-
-def cached_bind(mesh_object):
-    """The Bind last read by ``dqskin.bind`` for ``mesh_object`` in this session, or None."""
-    return _BINDS.get(mesh_object.name_full)
-
-
-def bind_is_stale(mesh_object):
-    """True when the mesh's vertices, groups or armature changed since ``dqskin.bind`` (cheap)."""
+    Compares the bridge's bind signature, stored as JSON in ``Object.dqskin.bind_signature``
+    (so it holds across save and reopen), with the mesh as it is now. ``weights``: also compare
+    the weights' checksum (a read of all weights, about as long as a bind); None (the panel's
+    default) does so on meshes of up to ``FULL_CHECK_VERTICES`` vertices and in Weight Paint mode.
+    """
     from ..blender import bind as bridge_bind
+    from ..blender import skinning
 
-    bind = cached_bind(mesh_object)
-    if bind is None:
+    stored = mesh_object.dqskin.bind_signature
+    if not stored:
+        return False  # never bound (or bound by a version that did not store it)
+    try:
+        armature_object = skinning.modifier_settings(mesh_object).armature_object
+        current = bridge_bind.cheap_signature(mesh_object, armature_object)
+    except (ValueError, ReferenceError):  # no Armature modifier or armature any more
+        return True
+    saved = json.loads(stored)
+    cheap = json.loads(json.dumps(current))
+    if cheap != saved[: len(cheap)]:
+        return True
+    if weights is None:
+        weights = (
+            len(mesh_object.data.vertices) <= skinning.FULL_CHECK_VERTICES
+            or mesh_object.mode == 'WEIGHT_PAINT'
+        )
+    if not weights:
         return False
     try:
-        return bridge_bind.is_stale(mesh_object, bind, weights=False)
-    except ReferenceError:  # the armature was deleted
-        return True
+        raw = bridge_bind.read_raw_weights(mesh_object)
+    except ValueError:  # Edit Mode: the stored weights are out of date until it is left
+        return False
+    return saved[len(cheap):] != [raw.crc()]
 
 
 def bind_summary(mesh_object, bind):
-    """Write the summary of a bridge ``Bind`` to ``mesh_object.dqskin`` (for the panel)."""
-    _BINDS[mesh_object.name_full] = bind
+    """Write the summary and the signature of a bridge ``Bind`` to ``mesh_object.dqskin``."""
     settings = mesh_object.dqskin
     weights = bind.weights
     settings.is_bound = True
@@ -53,6 +67,7 @@ def bind_summary(mesh_object, bind):
     settings.bind_vertex_count = int(weights.shape[0])
     settings.bind_bone_count = len(bind.bone_names)
     settings.bind_max_influences = int((weights > 0).sum(axis=1).max()) if weights.size else 0
+    settings.bind_signature = json.dumps(bind.signature)
 
 
 class DQSKIN_OT_bind(Operator):
@@ -149,4 +164,3 @@ def unregister():
     from ..blender import live
 
     live.unregister()
-    _BINDS.clear()

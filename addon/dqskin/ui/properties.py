@@ -219,6 +219,12 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
     bind_bone_count: IntProperty(name="Deforming Bones")
     bind_max_influences: IntProperty(name="Influences", description="Most bones acting on one vertex")
     bind_seconds: FloatProperty(name="Bind Time", description="Seconds reading and caching the weights")
+    bind_signature: StringProperty(
+        name="Bind Signature",
+        description="The bind's signature (vertex count, groups, armature, bones, weight checksum; JSON), "
+        "compared with the mesh to say when it changed since the bind",
+        default="",
+    )
 
     # Live preview state (written by dqskin.blender.live; survives save and reopen).
     preview_object: PointerProperty(
