@@ -178,3 +178,22 @@ def test_bind_of_a_large_grid_with_four_influences(bpy):
     v = np.arange(n)
     expected = {frozenset(((v_ - s) % 8) for s in range(4)) for v_ in v[:16]}
     assert {frozenset(row) for row in b.indices[:16].tolist()} == expected
+
+
+def test_read_bind_reports_progress_per_chunk(bpy, monkeypatch):
+    from dqskin.blender import bind as bind_mod
+
+    arm, mesh = two_bone_cylinder(bpy)  # 12 x 9 = 108 vertices
+    monkeypatch.setattr(bind_mod, "CHUNK_VERTICES", 25)  # 5 chunks
+    fractions = []
+    bind = bind_mod.read_bind(mesh, progress=fractions.append)
+    assert len(fractions) >= 1 + 5 + 1  # after from_mesh, per chunk, done
+    assert all(0.0 <= f <= 1.0 for f in fractions)
+    assert all(a < b for a, b in zip(fractions, fractions[1:]))
+    assert fractions[-1] == 1.0
+    # Chunked or not, the same bind.
+    monkeypatch.setattr(bind_mod, "CHUNK_VERTICES", 1 << 16)
+    whole = bind_mod.read_bind(mesh)
+    assert bind.signature == whole.signature
+    np.testing.assert_array_equal(bind.indices, whole.indices)
+    np.testing.assert_array_equal(bind.weights, whole.weights)

@@ -199,3 +199,25 @@ def test_undo_bake_shape_keys(addon):
     before = _objects(bpy), len(bpy.data.meshes), len(bpy.data.shape_keys)
     _undo_call(bpy, "bake", target='SHAPE_KEYS', frame_start=1, frame_end=3)
     assert (_objects(bpy), len(bpy.data.meshes), len(bpy.data.shape_keys)) == before
+
+
+def test_bind_drives_the_progress_bar_from_the_read(addon, monkeypatch):
+    bpy = addon
+    from dqskin.blender import bind as bridge_bind
+
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    monkeypatch.setattr(bridge_bind, "CHUNK_VERTICES", max(1, len(mesh.data.vertices) // 4))
+    calls = []
+    real = bridge_bind.read_bind
+
+    def spy(*args, progress=None, **kwargs):
+        def recorded(fraction):
+            calls.append(fraction)
+            progress(fraction)  # the window manager's progress_update: must accept it
+        return real(*args, progress=recorded, **kwargs)
+
+    monkeypatch.setattr(bridge_bind, "read_bind", spy)
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    assert len(calls) >= 6 and calls[-1] == 1.0
+    assert all(a < b for a, b in zip(calls, calls[1:]))

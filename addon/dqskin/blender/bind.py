@@ -105,34 +105,61 @@ def _check_mode(mesh_object):
         )
 
 
-def read_raw_weights(mesh_object):
-    """All vertex-group entries of ``mesh_object``'s mesh as :class:`RawWeights`."""
+#: Vertices read per step of :func:`read_raw_weights` (one ``progress`` call each).
+CHUNK_VERTICES = 65536
+#: Share of a bind's time spent before the chunks (``bmesh.from_mesh``), for ``progress``.
+_FROM_MESH_SHARE = 0.3
+#: Share of a bind's time after the chunks (packing into slots, the signature), for ``progress``.
+_PACK_SHARE = 0.1
+
+
+def _report(progress, fraction):
+    if progress is not None:
+        progress(min(1.0, max(0.0, float(fraction))))
+
+
+def read_raw_weights(mesh_object, progress=None):
+    """All vertex-group entries of ``mesh_object``'s mesh as :class:`RawWeights`.
+
+    ``progress``: optional callable taking a fraction in [0, 1]: called after ``from_mesh`` and
+    after each chunk of :data:`CHUNK_VERTICES` vertices, with increasing fractions ending at 1.
+    """
     import bmesh
 
     _check_mode(mesh_object)
     mesh = mesh_object.data
     n = len(mesh.vertices)
-    if n == 0 or not mesh_object.vertex_groups:
+
+    def empty():
+        _report(progress, 1.0)
         empty_i = np.zeros(0, dtype=np.int32)
         return RawWeights(np.zeros(n, dtype=np.int32), empty_i, np.zeros(0, dtype=np.float32))
+
+    if n == 0 or not mesh_object.vertex_groups:
+        return empty()
     bm = bmesh.new()
     try:
         bm.from_mesh(mesh)
         layer = bm.verts.layers.deform.active
         if layer is None:
-            empty_i = np.zeros(0, dtype=np.int32)
-            return RawWeights(np.zeros(n, dtype=np.int32), empty_i, np.zeros(0, dtype=np.float32))
+            return empty()
+        _report(progress, _FROM_MESH_SHARE)
         # Each BMDeformVert lists its entries in MDeformVert order; keys() and values() are
         # single C calls, chained straight into numpy without per-entry Python objects kept.
         dverts = list(map(operator.itemgetter(layer), bm.verts))
         kind = type(dverts[0])
         counts = np.fromiter(map(len, dverts), dtype=np.int32, count=n)
-        m = int(counts.sum())
-        groups = np.fromiter(chain.from_iterable(map(kind.keys, dverts)), dtype=np.int32, count=m)
-        weights = np.fromiter(chain.from_iterable(map(kind.values, dverts)), dtype=np.float32, count=m)
+        groups, weights = [], []
+        for start in range(0, n, CHUNK_VERTICES):
+            part = dverts[start:start + CHUNK_VERTICES]
+            m = int(counts[start:start + CHUNK_VERTICES].sum())
+            groups.append(np.fromiter(chain.from_iterable(map(kind.keys, part)), dtype=np.int32, count=m))
+            weights.append(np.fromiter(chain.from_iterable(map(kind.values, part)), dtype=np.float32, count=m))
+            done = min(n, start + CHUNK_VERTICES) / n
+            _report(progress, _FROM_MESH_SHARE + (1.0 - _FROM_MESH_SHARE) * done)
     finally:
         bm.free()
-    return RawWeights(counts, groups, weights)
+    return RawWeights(counts, np.concatenate(groups), np.concatenate(weights))
 
 
 def cheap_signature(mesh_object, armature_object):
@@ -178,7 +205,7 @@ def _dense(raw, group_to_bone):
     return indices, weights, has_bone_group
 
 
-def read_bind(mesh_object, armature_object=None, raw=None):
+def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
     """Read ``mesh_object``'s weights for its armature into a :class:`Bind`.
 
     ``armature_object`` defaults to the object of the mesh's Armature modifier. Vertex groups
@@ -186,6 +213,10 @@ def read_bind(mesh_object, armature_object=None, raw=None):
     the modifier ignores them. ``k`` is the largest number of influences of any vertex.
 
     ``raw`` reuses weights just read by :func:`read_raw_weights`.
+
+    ``progress``: optional callable taking a fraction in [0, 1] (e.g. to drive
+    ``WindowManager.progress_update``): called per chunk of :data:`CHUNK_VERTICES` vertices
+    read, with increasing fractions, and with 1.0 once the bind is complete.
 
     Raises SkinningError when there is no armature, no vertex group, or no vertex group
     naming a deforming bone.
@@ -213,9 +244,13 @@ def read_bind(mesh_object, armature_object=None, raw=None):
     bone_of = {name: i for i, name in enumerate(bone_names)}
     group_to_bone = np.array([bone_of.get(name, -1) for name in group_names], dtype=np.int32)
     if raw is None:
-        raw = read_raw_weights(mesh_object)
+        scaled = None
+        if progress is not None:
+            def scaled(fraction):
+                progress(fraction * (1.0 - _PACK_SHARE))
+        raw = read_raw_weights(mesh_object, progress=scaled)
     indices, weights, has_bone_group = _dense(raw, group_to_bone)
-    return Bind(
+    bind = Bind(
         armature_object=armature_object,
         bone_names=bone_names,
         indices=indices,
@@ -225,6 +260,8 @@ def read_bind(mesh_object, armature_object=None, raw=None):
         signature=signature(mesh_object, armature_object, raw),
         raw=raw,
     )
+    _report(progress, 1.0)
+    return bind
 
 
 def is_stale(mesh_object, bind, weights=True):

@@ -94,11 +94,10 @@ class DQSKIN_OT_bind(Operator):
 
         wm = context.window_manager
         start = time.perf_counter()
-        wm.progress_begin(0, 3)
+        # The bar follows the read chunk by chunk (0..1); it shows on meshes slow enough to watch.
+        wm.progress_begin(0.0, 1.0)
         try:
-            wm.progress_update(1)
-            bind = bridge_bind.read_bind(mesh_object)
-            wm.progress_update(2)
+            bind = bridge_bind.read_bind(mesh_object, progress=wm.progress_update)
             bind_summary(mesh_object, bind)
             # The live preview (now or when turned on later) skins with this read, no second one.
             bridge_preview.share_bind(mesh_object, bind)
@@ -106,7 +105,6 @@ class DQSKIN_OT_bind(Operator):
                 settings.method = get_preferences(context).method
             if live.is_active(mesh_object):
                 live.refresh_session(mesh_object)
-            wm.progress_update(3)
         except _skinning_error() as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
