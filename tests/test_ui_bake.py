@@ -213,6 +213,40 @@ def test_bake_panel_range_is_its_own_and_never_changes_the_scene_range(addon, ri
     assert (settings.frame_start, settings.frame_end) == (5, 8)          # the bake's range is kept
 
 
+@pytest.mark.parametrize("target", ["PC2", "SHAPE_KEYS"])
+def test_bake_of_a_mesh_in_live_preview_leaves_the_preview_alone(addon, rig, tmp_path, target, monkeypatch):
+    bpy = addon
+    from dqskin.blender import live
+
+    mesh = rig["mesh"]
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'} and live.is_active(mesh)
+    disabled = []
+    disable = live.disable
+    monkeypatch.setattr(live, "disable", lambda obj: (disabled.append(obj.name), disable(obj)))
+    preview_object = mesh.dqskin.preview_object
+    preview_name = preview_object.name
+
+    def state():
+        return (mesh.hide_get(), mesh.hide_viewport, mesh.select_get(), mesh.dqskin.preview,
+                mesh.dqskin.saved_state, [(m.name, m.show_viewport) for m in mesh.modifiers])
+
+    before = state()
+    assert before[0] and before[4]  # hidden, with a saved state to restore
+    assert bpy.ops.dqskin.bake(target=target, frame_start=1, frame_end=3,
+                               filepath=str(tmp_path / "p.pc2")) == {'FINISHED'}
+    assert state() == before and live.is_active(mesh) and mesh.dqskin.preview_object == preview_object
+    assert disabled == []  # the copy's preview flag was cleared without running live.disable on it
+    suffix = "cache" if target == "PC2" else "shape keys"
+    copy = bpy.data.objects[f"{mesh.name} DQS {suffix}"]
+    settings = copy.dqskin
+    assert (settings.preview, settings.saved_state, settings.preview_object) == (False, "", None)
+    assert not copy.hide_get() and not copy.hide_viewport
+    # Turning the preview off still restores the original exactly.
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert not mesh.hide_get() and all(m.show_viewport for m in mesh.modifiers)
+    assert preview_name not in bpy.data.objects
+
+
 def test_bake_range_and_path_are_not_remembered_between_clicks(addon):
     bpy = addon
     # Remembered values would replace the -1 / "" placeholders from the second click on.

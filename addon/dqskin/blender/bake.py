@@ -63,9 +63,12 @@ def _copy_object(mesh_object, suffix):
     copy.name = f"{mesh_object.name} {suffix}"
     copy.data.name = copy.name
     if getattr(copy, "dqskin", None) is not None:
-        copy.dqskin.preview = False
+        # The copy carries the original's live-preview state. Clear that state before
+        # ``preview``: its update callback would otherwise run ``live.disable`` on the copy
+        # with the original's saved state and preview object.
         copy.dqskin.saved_state = ""
         copy.dqskin.preview_object = None
+        copy.dqskin.preview = False
         copy.dqskin.comparison.active = False
     for key in ("dqskin_source",):
         if key in copy:
