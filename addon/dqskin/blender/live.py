@@ -35,10 +35,6 @@ import time
 import bpy
 from bpy.app.handlers import persistent
 
-# Object.dqskin.method -> the bridge's method argument.
-_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
-
-
 class _Session:
     """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
 
@@ -203,8 +199,9 @@ def _follow_renames():
 
 
 def _bridge_method(mesh_object):
-    settings = mesh_object.dqskin
-    return _BRIDGE_METHOD[settings.method], (settings.blend_group or None)
+    from ..ui.properties import bridge_method
+
+    return bridge_method(mesh_object.dqskin)
 
 
 def _armature_names(mesh_object):

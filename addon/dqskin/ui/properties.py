@@ -21,7 +21,14 @@ from bpy.props import (
 from .preferences import METHOD_ITEMS
 
 # Object.dqskin.method -> the bridge's method argument.
-BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
+_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
+
+
+def bridge_method(settings):
+    """``(method, blend_group)`` for the bridge (``dqskin.blender.skinning``) from an object's
+    ``Object.dqskin`` settings: method "lbs", "dqs" or "blend"; blend_group the vertex-group
+    name, or None when none is chosen."""
+    return _BRIDGE_METHOD[settings.method], (settings.blend_group or None)
 
 
 def _live():
