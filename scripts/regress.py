@@ -38,17 +38,12 @@ import sys
 import tempfile
 import time
 
-_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if os.path.dirname(os.path.abspath(__file__)) not in sys.path:    # under a Blender binary,
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # sys.path[0] is not here
+import _script_support  # noqa: E402
 
-
-def _use_checkout_package():
-    """Import dqskin from this checkout's ``addon/`` (see scripts/render.py)."""
-    addon = os.path.join(_REPO, "addon")
-    if os.path.isdir(os.path.join(addon, "dqskin")) and addon not in sys.path:
-        sys.path.insert(0, addon)
-
-
-_use_checkout_package()
+_script_support.use_checkout_package()
+_REPO = _script_support.REPO
 
 import numpy as np  # noqa: E402
 
@@ -265,7 +260,7 @@ def run_check(check, options, log=print):
         from dqskin.blender import sample_rigs
 
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        with _quiet():                                   # the glTF importer's INFO lines
+        with _script_support.quiet():                        # the glTF importer's INFO lines
             rig = sample_rigs.build(check.rig)
         scene, meshes = bpy.context.scene, [rig["mesh"]]
         measure = rig.get("measure_frames")
@@ -295,7 +290,7 @@ def run_check(check, options, log=print):
             result = Result(check, frame)
             result.new_png = os.path.join(options.output, result.key + ".new.png")
             os.makedirs(os.path.dirname(result.new_png), exist_ok=True)
-            with _quiet():
+            with _script_support.quiet():
                 new = br.render_frame(scene, result.new_png)     # decoded before it is named
             judge(result, new, stage.positions(), options, scratch)
             results.append(result)
@@ -355,22 +350,6 @@ def _status_line(result):
     if result.updated:
         line += f"; wrote {', '.join(result.updated)}"
     return line
-
-
-class _quiet:
-    """Silence Blender's render chatter on file descriptor 1 inside the block."""
-
-    def __enter__(self):
-        sys.stdout.flush()
-        self.saved = os.dup(1)
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, 1)
-        os.close(devnull)
-
-    def __exit__(self, *exc):
-        sys.stdout.flush()
-        os.dup2(self.saved, 1)
-        os.close(self.saved)
 
 
 # --------------------------------------------------------------------------------------------
@@ -508,14 +487,7 @@ def _pick(value, settings, key, default):
 
 
 def main(argv=None):
-    if argv is None:                 # under "blender -b --python regress.py -- ...": after "--"
-        argv = sys.argv[1:]
-        if "--" in argv:
-            argv = argv[argv.index("--") + 1:]
-        elif any(a in ("--python", "-P") for a in argv):
-            argv = []
-    argv = list(argv)
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_script_support.script_argv(argv))   # after "--" in Blender
     started = time.monotonic()
     results = []
     try:

@@ -33,21 +33,11 @@ import sys
 import tempfile
 import time
 
-_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if os.path.dirname(os.path.abspath(__file__)) not in sys.path:    # under a Blender binary,
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # sys.path[0] is not here
+import _script_support  # noqa: E402
 
-
-def _use_checkout_package():
-    """Import dqskin from this checkout's ``addon/`` (the one place the path is set).
-
-    The venv has the package installed in editable mode from the same folder; a Blender binary
-    runs its own Python, which does not know the venv, so the folder is put first on sys.path.
-    """
-    addon = os.path.join(_REPO, "addon")
-    if os.path.isdir(os.path.join(addon, "dqskin")) and addon not in sys.path:
-        sys.path.insert(0, addon)
-
-
-_use_checkout_package()
+_script_support.use_checkout_package()
 
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
@@ -60,22 +50,6 @@ class UsageError(Exception):
 
 # --------------------------------------------------------------------------------------------
 # Arguments
-
-def script_argv(argv=None):
-    """The script's own arguments: after ``--`` under a Blender binary, else ``sys.argv[1:]``."""
-    if argv is not None:
-        return list(argv)
-    if "--" in sys.argv:
-        return sys.argv[sys.argv.index("--") + 1:]
-    if _running_in_blender_binary():
-        return []
-    return sys.argv[1:]
-
-
-def _running_in_blender_binary():
-    """True under ``blender ... --python render.py``: sys.argv then holds Blender's own options."""
-    return any(a in ("--python", "-P") for a in sys.argv[1:])
-
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
@@ -216,7 +190,7 @@ def open_source(source):
     if source not in names:
         raise UsageError(f"{source}: not a .blend file nor a sample rig; rigs: {', '.join(names)}")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    with _quiet(True):                                   # the glTF importer's INFO lines
+    with _script_support.quiet(True):                    # the glTF importer's INFO lines
         rig = sample_rigs.build(source)
     return source, bpy.context.scene, [rig["mesh"]]
 
@@ -261,7 +235,7 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     for i, frame in enumerate(frames, 1):
         stage.set_frame(frame)
         final = os.path.join(out_dir, frame_name(frame))
-        with _quiet(not verbose):
+        with _script_support.quiet(not verbose):
             br.render_frame(scene, final)
         written.append(final)
         elapsed = time.monotonic() - started
@@ -270,27 +244,6 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
         log(f"frame {i}/{len(frames)} (scene frame {frame})  elapsed {elapsed:.1f} s  "
             f"eta {eta:.1f} s{volumes}")
     return written
-
-
-class _quiet:
-    """Silence Blender's own render chatter on stdout (file descriptor 1) inside the block."""
-
-    def __init__(self, active):
-        self.active = active
-
-    def __enter__(self):
-        if self.active:
-            sys.stdout.flush()
-            self.saved = os.dup(1)
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, 1)
-            os.close(devnull)
-
-    def __exit__(self, *exc):
-        if self.active:
-            sys.stdout.flush()
-            os.dup2(self.saved, 1)
-            os.close(self.saved)
 
 
 def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict=False):
@@ -382,7 +335,7 @@ def write_animation(out_dir, images, paths, fps, scratch, log=print):
         target = os.path.join(out_dir, "animation.gif")
         br.write_atomic(target, buffer.getvalue())
         return target
-    with _quiet(True):                                   # Blender's "Append frame" lines
+    with _script_support.quiet(True):                    # Blender's "Append frame" lines
         movie = br.encode_movie(paths, fps, scratch)
     if movie is None:
         log("note: animation skipped: this Python has no PIL for a GIF and Blender has no "
@@ -441,7 +394,7 @@ def run(args, log=print):
 def main(argv=None):
     """Run the script with ``argv`` (default: the command line); returns the exit status."""
     try:
-        args = build_parser().parse_args(script_argv(argv))
+        args = build_parser().parse_args(_script_support.script_argv(argv))
     except UsageError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -73,7 +73,9 @@ def test_shard_frames_partition_any_frame_list():
 
 
 def test_script_arguments_come_after_double_dash(monkeypatch):
-    script = _load_render_script()
+    _load_render_script()                       # puts scripts/ on sys.path
+    import _script_support as script
+
     monkeypatch.setattr(sys, "argv", ["blender", "-b", "x.blend", "--python", "render.py", "--",
                                       "--method", "lbs"])
     assert script.script_argv() == ["--method", "lbs"]
@@ -292,6 +294,25 @@ def test_help_works_under_a_blender_binary():
     result = _blender("--python", RENDER, "--", "--help")
     assert result.returncode == 0, result.stdout + result.stderr
     assert "--shard" in result.stdout
+
+
+@pytest.mark.parametrize("route", ["bpy_module", "blender_binary"])
+@pytest.mark.parametrize("script", ["render.py", "regress.py"])
+def test_scripts_find_their_shared_helpers_from_any_folder(tmp_path, route, script):
+    # scripts/_script_support.py is found through the script's own path, not the working
+    # folder or sys.path[0] (a Blender binary puts its own folders there).
+    path = REPO / "scripts" / script
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if route == "blender_binary":
+        if _BLENDER is None:
+            pytest.skip("no 'blender' binary on PATH")
+        command = [_BLENDER, "-b", "--factory-startup", "--python", str(path), "--", "--help"]
+    else:
+        command = [PYTHON, str(path), "--help"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                            env=env)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "--output" in result.stdout and "Traceback" not in result.stderr
 
 
 @needs_binary

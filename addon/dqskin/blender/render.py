@@ -24,6 +24,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from .skinning import evaluated_positions
+
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
 METHODS = ("lbs", "dqs", "blend", "compare")
 SKINNERS = ("dqskin", "modifier")
@@ -457,14 +459,6 @@ def _with_labels(scene, shown, update):
 
 # --------------------------------------------------------------------------------------------
 # Geometry read-back
-
-def evaluated_positions(obj, depsgraph):
-    """Deformed vertex positions (N, 3) float32 of ``obj`` in its local space
-    (``dqskin.blender.skinning.evaluated_positions``)."""
-    from .skinning import evaluated_positions as read
-
-    return read(obj, depsgraph)
-
 
 def _triangles(mesh):
     mesh.calc_loop_triangles()
