@@ -67,6 +67,37 @@ def test_bake_shape_keys_play_dqs(addon, rig):
         np.testing.assert_allclose(_evaluated_positions(bpy, copy), skin(mesh, "dqs"), atol=1e-5)
 
 
+@pytest.mark.parametrize("target", ["PC2", "SHAPE_KEYS"])
+def test_bake_of_a_mesh_with_shape_keys_applies_them_once(addon, rig, tmp_path, target):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.shape_key_add(name="Basis", from_mix=False)
+    bulge = mesh.shape_key_add(name="Bulge", from_mix=False)
+    co = np.empty(len(mesh.data.vertices) * 3, dtype=np.float32)
+    bulge.data.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    co[:, :2] *= 1.4  # fatter around the bone axis (z)
+    bulge.data.foreach_set("co", co.ravel())
+    bulge.value = 1.0
+    mesh.active_shape_key_index = 1
+    assert bpy.ops.dqskin.bake(target=target, frame_start=1, frame_end=37,
+                               filepath=str(tmp_path / "keys.pc2")) == {'FINISHED'}
+    suffix = "cache" if target == "PC2" else "shape keys"
+    copy = bpy.data.objects[f"{mesh.name} DQS {suffix}"]
+    names = [k.name for k in copy.data.shape_keys.key_blocks] if copy.data.shape_keys else []
+    assert names == ([] if target == "PC2" else ["Basis"] + [f"frame {f:04d}" for f in range(1, 38)])
+    assert [k.name for k in mesh.data.shape_keys.key_blocks] == ["Basis", "Bulge"]  # the original's stay
+    for frame in (1, 19, 37):
+        bpy.context.scene.frame_set(frame)
+        expected = skin(mesh, "dqs")
+        np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)
+    rest = np.empty_like(co)
+    mesh.data.vertices.foreach_get("co", rest.ravel())
+    assert np.abs(co - rest).max() > 0.3  # the key matters: applied twice, the copy would be off
+
+
 def test_bake_bad_frame_range_is_reported(addon, rig, tmp_path):
     bpy = addon
     path = tmp_path / "bad.pc2"

@@ -54,14 +54,20 @@ def default_cache_path(mesh_object, folder):
 
 
 def _copy_object(mesh_object, suffix):
-    """A linked-in-place copy of ``mesh_object`` with its own mesh and no Armature modifier.
+    """A linked-in-place copy of ``mesh_object`` with its own mesh, no Armature modifier and
+    no shape keys.
 
-    Returns (copy, index the first Armature modifier had).
+    The baked positions already include the mesh's own shape keys (the skinning starts from
+    their mix), so the copy must not have them again. Returns (copy, index the first
+    Armature modifier had).
     """
     copy = mesh_object.copy()
     copy.data = mesh_object.data.copy()
     copy.name = f"{mesh_object.name} {suffix}"
     copy.data.name = copy.name
+    if copy.data.shape_keys is not None:
+        copy.shape_key_clear()  # the copy's own Key; the original's keys are untouched
+    copy.show_only_shape_key = False  # a pinned key on the original would hide the baked mix
     if getattr(copy, "dqskin", None) is not None:
         # The copy carries the original's live-preview state. Clear that state before
         # ``preview``: its update callback would otherwise run ``live.disable`` on the copy
