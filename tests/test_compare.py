@@ -67,6 +67,18 @@ def test_update_measures_the_current_frame(bpy, candy, frame, degrees):
     stored = lbs["dqskin_metrics"]
     assert stored["min_joint_radius"] == pytest.approx(c["metrics"]["lbs"]["min_joint_radius"])
     assert stored["max_displacement"] == pytest.approx(c["metrics"]["max_displacement"])
+    # Displacement from rest and the rest radius come from compare, not the UI.
+    from dqskin.core import metrics
+    from dqskin.blender.skinning import skin
+
+    for method in ("lbs", "dqs"):
+        moved = metrics.displacement(skin(mesh, method), c["rest"]).max()
+        assert c["metrics"][method]["max_displacement_from_rest"] == pytest.approx(moved, abs=1e-6)
+        assert moved > 0.5
+    assert c["metrics"]["rest_min_joint_radius"] == pytest.approx(0.5, abs=1e-3)
+    assert stored["rest_min_joint_radius"] == pytest.approx(c["metrics"]["rest_min_joint_radius"])
+    assert compare.source_of(lbs) == mesh and compare.source_of(c["labels"]["dqs"]) == mesh
+    assert compare.source_of(mesh) is None
     heat = np.empty(len(lbs.data.vertices) * 4, dtype=np.float32)
     lbs.data.color_attributes[compare.HEAT_ATTRIBUTE].data.foreach_get("color", heat)
     heat = heat.reshape(-1, 4)

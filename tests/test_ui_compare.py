@@ -77,3 +77,18 @@ def test_compare_from_a_copy_acts_on_its_source(addon):
     assert bpy.ops.dqskin.compare_clear() == {'FINISHED'}
     assert mesh.name + "_DQS" not in bpy.data.objects
     assert not math.isnan(mesh.dqskin.comparison.lbs_volume_ratio)
+
+
+def test_the_tools_act_on_the_mesh_when_a_copy_label_or_preview_is_active(addon):
+    bpy = addon
+    from dqskin.ui.properties import skinned_mesh
+
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    mesh.dqskin.preview = True
+    c = mesh.dqskin.comparison
+    labels = [o for o in bpy.data.objects if o.type == 'FONT']
+    for obj in [c.lbs_object, c.dqs_object, mesh.dqskin.preview_object] + labels:
+        activate(bpy, obj)
+        assert skinned_mesh(bpy.context) == mesh, obj.name

@@ -13,7 +13,8 @@ Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:
 - minimum joint radius: over the joints of bone and parent, the smallest distance of the
   evenly shared vertices (``metrics.joint_vertices``) from the posed joint's axis
   (``metrics.joint_radius``), also as a ratio to the same measure at rest;
-- max displacement between the two methods.
+- max displacement between the two methods, and of each method's vertices from their rest
+  positions; the smallest joint radius at rest.
 
 Everything is in the mesh object's local space, where the Armature modifier writes its result.
 """
@@ -40,6 +41,7 @@ __all__ = [
     "update_comparison",
     "remove_comparison",
     "find_comparison",
+    "source_of",
 ]
 
 LABELS = {"lbs": "Linear (LBS)", "dqs": "Dual quaternion (DQS)"}
@@ -363,6 +365,12 @@ def _label_text(method, m):
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
+def source_of(obj):
+    """The mesh object that ``obj`` (a comparison copy or label) was made for, else None."""
+    source = obj.get(_SOURCE) if obj is not None else None
+    return source if isinstance(source, bpy.types.Object) else None
+
+
 def find_comparison(mesh_object) -> dict | None:
     """The comparison made for ``mesh_object`` in this file, as :func:`create_comparison` returns it; or None."""
     made = [o for o in bpy.data.objects if o.get(_SOURCE) == mesh_object and o.get(_ROLE)]
@@ -396,9 +404,12 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
     view_rotation : the 3D view's ``region_data.view_rotation`` when made from the UI: the labels
         face that view and the default offset runs along its right; None: the front view (-Y).
     Returns ``{"source", "objects": {"lbs", "dqs"}, "labels": {"lbs", "dqs"}, "metrics": {"lbs": {...},
-    "dqs": {...}, "max_displacement": float}, "heat_range": (0.0, top), "positions": {"lbs", "dqs"}
+    "dqs": {...}, "max_displacement": float, "rest_min_joint_radius": float or None},
+    "heat_range": (0.0, top), "positions": {"lbs", "dqs"}
     ((N, 3) float32 results), "rest" ((N, 3) float64, after shape keys), "joints"}``; metrics as in
-    :func:`measure`. Metrics and legend are also stored on the copies (``obj["dqskin_metrics"]``,
+    :func:`measure` plus ``"max_displacement_from_rest"`` (largest distance of a vertex from its
+    rest position, after shape keys); ``"max_displacement"`` is the largest LBS-DQS distance and
+    ``"rest_min_joint_radius"`` the smallest joint radius at rest (None without joints). Metrics and legend are also stored on the copies (``obj["dqskin_metrics"]``,
     ``obj["dqskin_heat_range"]``). An existing comparison of the same mesh is replaced.
     """
     from . import preview
@@ -460,8 +471,12 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
     bind = preview.preview_skinner(objects["lbs"]).bind  # current: the update checked it
     static = _rest_data(mesh_object, bind)
     measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in _METHODS}
+    for m in _METHODS:
+        moved = metrics.displacement(results[m], static.rest)
+        measured[m]["max_displacement_from_rest"] = float(moved.max()) if len(moved) else 0.0
     distance = metrics.displacement(results["lbs"], results["dqs"])
     measured["max_displacement"] = float(distance.max()) if len(distance) else 0.0
+    measured["rest_min_joint_radius"] = min((j.rest_radius for j in static.joints), default=None)
     fixed = float(objects["lbs"].get("dqskin_fixed_heat_range", -1.0))
     top = fixed if fixed > 0.0 else measured["max_displacement"]
     colours = heat_colours(distance, top)
@@ -469,6 +484,8 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
         _set_heat(obj, colours)
         stored = {k: (v if v is not None else float("nan")) for k, v in measured[method].items() if k != "min_joint"}
         stored["max_displacement"] = measured["max_displacement"]
+        rest_radius = measured["rest_min_joint_radius"]
+        stored["rest_min_joint_radius"] = float("nan") if rest_radius is None else float(rest_radius)
         obj["dqskin_metrics"] = stored
         obj["dqskin_heat_range"] = (0.0, top)
         label = comparison["labels"].get(method)

@@ -21,28 +21,15 @@ def _number(value):
 def store_metrics(mesh_object, comparison, frame):
     """Copy what ``compare.create/update_comparison`` returned into ``mesh_object.dqskin.comparison``."""
     from ..blender import compare
-    from ..core import metrics
 
     stored = mesh_object.dqskin.comparison
     measured = comparison["metrics"]
-    # create/update_comparison hand back the rest shape, both results and the joints they used.
-    rest = comparison.get("rest")
-    if rest is None:
-        rest, _ = compare.mesh_arrays(mesh_object)
-    positions = comparison.get("positions") or {}
     for method in ("lbs", "dqs"):
-        copy = comparison["objects"][method]
-        skinned = positions.get(method)
-        if skinned is None:
-            skinned, _ = compare.mesh_arrays(copy)  # the copy's own mesh holds the skinned result
         setattr(stored, f"{method}_volume_ratio", _number(measured[method]["volume_ratio"]))
         setattr(stored, f"{method}_min_radius", _number(measured[method]["min_joint_radius"]))
-        setattr(stored, f"{method}_max_displacement", float(metrics.displacement(skinned, rest).max()))
-        setattr(stored, f"{method}_object", copy)
-    joints = comparison.get("joints")
-    if joints is None:
-        joints = compare.joint_sets(mesh_object)
-    stored.rest_min_radius = min((j.rest_radius for j in joints), default=float("nan"))
+        setattr(stored, f"{method}_max_displacement", _number(measured[method]["max_displacement_from_rest"]))
+        setattr(stored, f"{method}_object", comparison["objects"][method])
+    stored.rest_min_radius = _number(measured["rest_min_joint_radius"])
     stored.max_difference = float(measured["max_displacement"])
     stored.heat_min, stored.heat_max = (float(x) for x in comparison["heat_range"])
     stored.heat_attribute = compare.HEAT_ATTRIBUTE

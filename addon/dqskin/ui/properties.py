@@ -70,13 +70,12 @@ def _drives(armature_object, mesh_object):
 
 def _source_of(obj):
     """The mesh a dqskin preview, comparison copy or label was made from, else None."""
-    from ..blender import preview
+    from ..blender import compare, preview
 
-    for key in (preview.SOURCE, "dqskin_compare_source"):  # the bridge's and compare's tags
-        source = obj.get(key)
-        if isinstance(source, bpy.types.Object) and source.type == 'MESH':
-            return source
-    return None
+    source = obj.get(preview.SOURCE)
+    if not isinstance(source, bpy.types.Object):
+        source = compare.source_of(obj)
+    return source if source is not None and source.type == 'MESH' else None
 
 
 def skinned_mesh(context):
