@@ -132,6 +132,12 @@ def test_add_sample_rig_adds_the_bound_candy_wrapper(addon):
     mesh = bpy.context.object
     assert mesh.type == 'MESH' and mesh.get("dqskin_sample_rig") == "candy_wrapper"
     assert mesh.dqskin.is_bound and mesh.dqskin.method == 'DQS'
+    from dqskin.ui.ops_skin import bind_is_stale
+
+    assert mesh.dqskin.bind_signature and not bind_is_stale(mesh)  # recorded like dqskin.bind
+    mesh.vertex_groups.new(name="extra")
+    assert bind_is_stale(mesh)
+    mesh.vertex_groups.remove(mesh.vertex_groups["extra"])
     assert mesh.select_get() and len(bpy.context.selected_objects) == 1
     assert bpy.context.scene.frame_end == 37
     del items

@@ -61,12 +61,11 @@ class DQSKIN_OT_add_sample_rig(Operator):
         mesh_object.select_set(True)
         context.view_layer.objects.active = mesh_object
         # Bind right away, so the preview and comparison are one click away.
-        try:
-            from ..blender import bind as bridge_bind
-            from .ops_skin import bind_summary
+        from ..blender import bind as bridge_bind
 
-            bind_summary(mesh_object, bridge_bind.read_bind(mesh_object))
-        except (ImportError, ValueError) as exc:
+        try:
+            properties.record_bind(mesh_object, bridge_bind.read_bind(mesh_object))
+        except ValueError as exc:  # SkinningError
             self.report({'WARNING'}, f"{mesh_object.name}: added but not bound ({exc})")
         self.report(
             {'INFO'},

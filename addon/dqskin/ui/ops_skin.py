@@ -13,14 +13,6 @@ from . import properties
 from .preferences import get_preferences
 
 
-def _skinning_error():
-    try:
-        from ..blender.skinning import SkinningError
-    except ImportError:
-        return ValueError
-    return SkinningError
-
-
 def bind_is_stale(mesh_object, weights=None):
     """True when the mesh's vertices, groups, armature or weights changed since ``dqskin.bind``.
 
@@ -58,18 +50,6 @@ def bind_is_stale(mesh_object, weights=None):
     return saved[len(cheap):] != [raw.crc()]
 
 
-def bind_summary(mesh_object, bind):
-    """Write the summary and the signature of a bridge ``Bind`` to ``mesh_object.dqskin``."""
-    settings = mesh_object.dqskin
-    weights = bind.weights
-    settings.is_bound = True
-    settings.bind_armature = bind.armature_object.name if bind.armature_object else ""
-    settings.bind_vertex_count = int(weights.shape[0])
-    settings.bind_bone_count = len(bind.bone_names)
-    settings.bind_max_influences = int((weights > 0).sum(axis=1).max()) if weights.size else 0
-    settings.bind_signature = json.dumps(bind.signature)
-
-
 class DQSKIN_OT_bind(Operator):
     """Read this mesh's vertex weights for its armature and cache them for dqskin"""
 
@@ -84,7 +64,7 @@ class DQSKIN_OT_bind(Operator):
     def execute(self, context):
         from ..blender import bind as bridge_bind
         from ..blender import live
-        from ..blender import preview as bridge_preview
+        from ..blender.skinning import SkinningError
 
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
@@ -98,14 +78,12 @@ class DQSKIN_OT_bind(Operator):
         wm.progress_begin(0.0, 1.0)
         try:
             bind = bridge_bind.read_bind(mesh_object, progress=wm.progress_update)
-            bind_summary(mesh_object, bind)
-            # The live preview (now or when turned on later) skins with this read, no second one.
-            bridge_preview.share_bind(mesh_object, bind)
+            properties.record_bind(mesh_object, bind)
             if first_bind:
                 settings.method = get_preferences(context).method
             if live.is_active(mesh_object):
                 live.refresh_session(mesh_object)
-        except _skinning_error() as exc:
+        except SkinningError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         finally:

@@ -8,6 +8,8 @@ comparison's metrics). Values the user must not edit are drawn as labels by the 
 Property names are a contract with the bridge (``dqskin.blender.skinning`` reads
 ``method`` and ``blend_group``): keep them.
 """
+import json
+
 import bpy
 from bpy.props import (
     BoolProperty,
@@ -29,6 +31,26 @@ def bridge_method(settings):
     ``Object.dqskin`` settings: method "lbs", "dqs" or "blend"; blend_group the vertex-group
     name, or None when none is chosen."""
     return _BRIDGE_METHOD[settings.method], (settings.blend_group or None)
+
+
+def record_bind(mesh_object, bind):
+    """Record a bind just read by ``dqskin.blender.bind.read_bind`` for ``mesh_object``.
+
+    Writes its summary and signature to ``mesh_object.dqskin`` (the panel's numbers and its
+    stale-bind check, saved with the file) and hands it to the live preview
+    (``preview.share_bind``), which then skins with it instead of reading the weights again.
+    """
+    from ..blender import preview
+
+    settings = mesh_object.dqskin
+    weights = bind.weights
+    settings.is_bound = True
+    settings.bind_armature = bind.armature_object.name if bind.armature_object else ""
+    settings.bind_vertex_count = int(weights.shape[0])
+    settings.bind_bone_count = len(bind.bone_names)
+    settings.bind_max_influences = int((weights > 0).sum(axis=1).max()) if weights.size else 0
+    settings.bind_signature = json.dumps(bind.signature)
+    preview.share_bind(mesh_object, bind)
 
 
 def _live():
@@ -218,7 +240,7 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
         update=_update_preview,
     )
 
-    # Bind summary (written by dqskin.bind).
+    # Bind summary (written by record_bind, for dqskin.bind and dqskin.add_sample_rig).
     is_bound: BoolProperty(name="Bound", default=False)
     bind_armature: StringProperty(name="Armature", description="Armature the weights were read for")
     bind_vertex_count: IntProperty(name="Vertices")
