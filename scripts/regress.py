@@ -47,6 +47,8 @@ _REPO = _script_support.REPO
 
 import numpy as np  # noqa: E402
 
+import render as render_script  # noqa: E402      scripts/render.py: its frame parser
+
 PROG = "regress.py"
 REFERENCES = os.path.join(_REPO, "tests", "references")
 DEFAULT_METHODS = ("lbs", "dqs")
@@ -138,11 +140,7 @@ def load_config(path):
         skinner = entry.get("skinner", "dqskin")
         if skinner not in ("dqskin", "modifier"):
             raise ConfigError(f"{where} ({name}): skinner '{skinner}' is not dqskin or modifier")
-        frames = entry.get("frames", DEFAULT_FRAMES_PER_RIG)
-        if isinstance(frames, str):
-            frames = _parse_frames(frames, where)
-        elif isinstance(frames, list):
-            frames = [int(f) for f in frames]
+        frames = _config_frames(entry.get("frames", DEFAULT_FRAMES_PER_RIG), f"{where} ({name})")
         file = os.path.normpath(os.path.join(base, entry["file"])) if "file" in entry else None
         if file is not None and not os.path.isfile(file):
             raise ConfigError(f"{where} ({name}): {file}: no such file")
@@ -151,19 +149,28 @@ def load_config(path):
     return {"checks": checks, "settings": settings}
 
 
-def _parse_frames(spec, where):
-    frames = []
-    for part in spec.split(","):
-        part = part.strip()
+def _config_frames(frames, where):
+    """A check's ``frames``: a list of frame numbers, a string like ``"1-10,20"`` (parsed by
+    scripts/render.py's ``parse_frames``) or a count >= 1 of frames spread over the range.
+    Anything that selects no frame is a ConfigError."""
+    if isinstance(frames, bool):
+        pass
+    elif isinstance(frames, int):
+        if frames < 1:
+            raise ConfigError(f"{where}: frames = {frames}: a frame count must be at least 1")
+        return frames
+    elif isinstance(frames, str):
         try:
-            if "-" in part[1:]:
-                cut = part.index("-", 1)
-                frames.extend(range(int(part[:cut]), int(part[cut + 1:]) + 1))
-            elif part:
-                frames.append(int(part))
-        except ValueError:
-            raise ConfigError(f"{where}: frames '{spec}' is not like '1-10,20'")
-    return frames
+            return render_script.parse_frames(frames, option="frames")
+        except render_script.UsageError as error:
+            raise ConfigError(f"{where}: {error}")
+    elif isinstance(frames, list):
+        if not frames:
+            raise ConfigError(f"{where}: frames = []: names no frame")
+        if all(isinstance(f, int) and not isinstance(f, bool) for f in frames):
+            return sorted(set(frames))
+    raise ConfigError(f"{where}: frames = {frames!r} is not a list of frame numbers, a string "
+                      f"like '1-10,20' or a count")
 
 
 def pick_frames(scene, wanted, measure_frames=None):
@@ -276,6 +283,8 @@ def run_check(check, options, log=print):
         if not meshes:
             raise CheckError(f"{check.file}: no mesh with an Armature modifier")
     frames = pick_frames(scene, check.frames, measure)
+    if not frames:
+        raise CheckError("the check selects no frame")
     br.configure(scene, "workbench", options.resolution, meshes=meshes)
     stage = br.prepare(scene, meshes, check.method, check.skinner)
     br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
@@ -458,10 +467,14 @@ def options_from(args):
         checks, settings = config["checks"], config["settings"]
     else:
         methods = [m for m in args.methods.split(",") if m]
+        if not methods:
+            raise ConfigError("--methods: no method given; e.g. --methods lbs,dqs")
         bad = [m for m in methods if m not in ("lbs", "dqs", "blend", "compare")]
         if bad:
             raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, blend or compare")
         rigs = [r for r in args.rigs.split(",") if r] if args.rigs else None
+        if args.frames_per_rig < 1:
+            raise ConfigError(f"--frames-per-rig: {args.frames_per_rig}; it must be at least 1")
         checks = default_checks(methods, rigs, args.frames_per_rig, args.skinner)
     resolution = settings.get("resolution", (320, 240))
     if args.resolution:

@@ -108,8 +108,13 @@ def build_parser():
     return parser
 
 
-def parse_frames(spec):
-    """``"1-5,8,10-11"`` -> ``[1, 2, 3, 4, 5, 8, 10, 11]`` (sorted, duplicates removed)."""
+def parse_frames(spec, option="--frames"):
+    """``"1-5,8,10-11"`` -> ``[1, 2, 3, 4, 5, 8, 10, 11]`` (sorted, duplicates removed).
+
+    The one frame parser of the scripts (regress.py's configs use it too). A range that ends
+    before it starts, a part that is not a number, or a spec naming no frame raises UsageError
+    whose message begins with ``option``.
+    """
     frames = set()
     for part in spec.split(","):
         part = part.strip()
@@ -120,14 +125,14 @@ def parse_frames(spec):
                 cut = part.index("-", 1)
                 start, end = int(part[:cut]), int(part[cut + 1:])
                 if end < start:
-                    raise UsageError(f"--frames: range '{part}' ends before it starts")
+                    raise UsageError(f"{option}: range '{part}' ends before it starts")
                 frames.update(range(start, end + 1))
             else:
                 frames.add(int(part))
         except ValueError:
-            raise UsageError(f"--frames: '{part}' is not a frame number or a range A-B")
+            raise UsageError(f"{option}: '{part}' is not a frame number or a range A-B")
     if not frames:
-        raise UsageError(f"--frames: '{spec}' names no frame")
+        raise UsageError(f"{option}: '{spec}' names no frame")
     return sorted(frames)
 
 

@@ -197,6 +197,14 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "slerp"\n', "method 'slerp'"),
     ('[[check]]\nname = "a"\nfile = "missing.blend"\n', "no such file"),
     ('name = [\n', "not valid TOML"),
+    # A check that selects no frame must not pass as "0 passed, 0 failed".
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = "10-5"\n', "range '10-5' ends before it starts"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = 0\n', "frame count must be at least 1"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = -2\n', "frame count must be at least 1"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = []\n', "names no frame"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = ","\n', "names no frame"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = "1-x"\n', "'1-x' is not a frame number"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = [1.5]\n', "not a list of frame numbers"),
 ])
 def test_config_errors_are_one_clear_line(tmp_path, text, needle):
     config = tmp_path / "bad.toml"
@@ -204,6 +212,25 @@ def test_config_errors_are_one_clear_line(tmp_path, text, needle):
     result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
+    assert "passed" not in result.stdout
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--frames-per-rig", "0"), "--frames-per-rig: 0"),
+    (("--methods", ","), "--methods: no method"),
+])
+def test_sample_rig_runs_that_select_nothing_are_refused(tmp_path, args, needle):
+    result = run_script(REGRESS, *args, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
+
+
+def test_config_frames_use_the_render_script_parser():
+    regress = _load_regress_script()
+    assert regress._config_frames("1-3,7,5-6,3", "c") == [1, 2, 3, 5, 6, 7]
+    assert regress._config_frames([12, 1, 12], "c") == [1, 12]
+    assert regress._config_frames(3, "c") == 3
+    assert not hasattr(regress, "_parse_frames")              # one frame parser, render.py's
 
 
 def test_example_config_parses(tmp_path):
