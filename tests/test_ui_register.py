@@ -36,18 +36,9 @@ def test_unregister_leaves_nothing(bpy):
 
     handler_counts = {n: len(getattr(bpy.app.handlers, n)) for n in ("frame_change_post", "depsgraph_update_post", "load_post")}
     menu_draws = len(bpy.types.VIEW3D_MT_object._dyn_ui_initialize())
-    from test_ui_support import UI_MODULES, _register_module, _unregister_module
-    import importlib
-    import dqskin.ui
-
     dqskin.register()
-    extra = [importlib.import_module("dqskin.ui." + n) for n in UI_MODULES if n not in dqskin.ui.MODULE_NAMES]
-    for module in extra:
-        _register_module(module)
     assert live._on_frame_change in bpy.app.handlers.frame_change_post
     assert len(bpy.types.VIEW3D_MT_object._dyn_ui_initialize()) == menu_draws + 1
-    for module in reversed(extra):
-        _unregister_module(module)
     dqskin.unregister()
     assert "dqskin" not in bpy.types.Object.bl_rna.properties
     assert not hasattr(bpy.types, "VIEW3D_PT_dqskin")
