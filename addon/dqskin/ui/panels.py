@@ -139,6 +139,8 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
             _value_row(col, "Update", f"{recent[len(recent) // 2] * 1000.0:.1f} ms")
         elif not live.is_active(mesh_object):
             col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
+        # The preview does not render (hide_render): renders show Blender's own modifier.
+        layout.label(text="Viewport only: bake to render", icon='INFO')
         layout.operator("dqskin.preview_toggle", text="Stop and Restore", icon='LOOP_BACK')
 
 
