@@ -72,13 +72,15 @@ class Check:
     """One source (sample rig or .blend), one method, some frames; references under ``name``."""
 
     def __init__(self, name, method, frames=None, rig=None, file=None, objects=None,
-                 skinner="dqskin"):
+                 skinner="dqskin", blend_group=None):
         self.name, self.method, self.frames = name, method, frames
         self.rig, self.file, self.objects, self.skinner = rig, file, objects, skinner
+        self.blend_group = blend_group      # vertex group of method "blend" (None: the mesh's setting)
 
     def describe(self):
         source = self.rig or os.path.basename(self.file)
-        return f"{self.name} ({source}, {self.method}, {self.skinner})"
+        method = self.method + (f" of group {self.blend_group}" if self.blend_group else "")
+        return f"{self.name} ({source}, {method}, {self.skinner})"
 
 
 def default_checks(methods=DEFAULT_METHODS, rigs=None, frames_per_rig=DEFAULT_FRAMES_PER_RIG,
@@ -125,7 +127,8 @@ def load_config(path):
     checks, seen = [], set()
     for i, entry in enumerate(entries, 1):
         where = f"{path}: check {i}"
-        unknown = set(entry) - {"name", "file", "rig", "objects", "frames", "method", "skinner"}
+        unknown = set(entry) - {"name", "file", "rig", "objects", "frames", "method", "skinner",
+                                "blend_group"}
         if unknown:
             raise ConfigError(f"{where}: unknown key {', '.join(sorted(unknown))}")
         name = entry.get("name")
@@ -140,12 +143,18 @@ def load_config(path):
         skinner = entry.get("skinner", "dqskin")
         if skinner not in ("dqskin", "modifier"):
             raise ConfigError(f"{where} ({name}): skinner '{skinner}' is not dqskin or modifier")
+        blend_group = entry.get("blend_group")
+        if blend_group is not None and (method != "blend" or not isinstance(blend_group, str)
+                                        or not blend_group):
+            raise ConfigError(f"{where} ({name}): blend_group (a vertex group name) is for "
+                              f"method 'blend' only")
         frames = _config_frames(entry.get("frames", DEFAULT_FRAMES_PER_RIG), f"{where} ({name})")
         file = os.path.normpath(os.path.join(base, entry["file"])) if "file" in entry else None
         if file is not None and not os.path.isfile(file):
             raise ConfigError(f"{where} ({name}): {file}: no such file")
         checks.append(Check(name, method, frames=frames, rig=entry.get("rig"), file=file,
-                            objects=entry.get("objects"), skinner=skinner))
+                            objects=entry.get("objects"), skinner=skinner,
+                            blend_group=blend_group))
     return {"checks": checks, "settings": settings}
 
 
@@ -286,7 +295,7 @@ def run_check(check, options, log=print):
     if not frames:
         raise CheckError("the check selects no frame")
     br.configure(scene, "workbench", options.resolution, meshes=meshes)
-    stage = br.prepare(scene, meshes, check.method, check.skinner)
+    stage = br.prepare(scene, meshes, check.method, check.skinner, check.blend_group)
     br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.set_frame)
 

@@ -178,6 +178,32 @@ def test_update_rewrites_only_failing_or_new_references(blends, tmp_path):
     assert final.returncode == 0 and _summary(final.stdout) == (3, 0), final.stdout
 
 
+@pytest.mark.skipif(not bridge_available(), reason="method blend needs dqskin's engine")
+def test_a_blend_check_uses_its_blend_group(blends, tmp_path):
+    refs = tmp_path / "refs"
+    blend = dict(_check("tiny/blend", blends["tiny"], "blend"), blend_group="b2")
+    blessed = run_script(REGRESS, "--config", _config(tmp_path / "a.toml", [blend], refs),
+                         "--output", tmp_path / "out", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    assert "blend of group b2" in blessed.stdout
+    # Re-rendered: passes. Without a group (the tiny mesh has no DQ Skin setting): not run.
+    no_group = _check("tiny/no_group", blends["tiny"], "blend")
+    again = run_script(REGRESS, "--config", _config(tmp_path / "b.toml", [blend, no_group], refs),
+                       "--output", tmp_path / "out", env=NO_UPDATE)
+    assert again.returncode == 1 and _summary(again.stdout) == (1, 1), again.stdout
+    line = next(l for l in again.stdout.splitlines() if "tiny/no_group" in l and "FAILED" in l)
+    assert "not run" in line and "vertex group" in line, line
+    # The blend's references are not DQS's or LBS's: the same check with either method fails.
+    for method in ("dqs", "lbs"):
+        other = dict(blend, method=method)
+        del other["blend_group"]
+        result = run_script(REGRESS, "--config", _config(tmp_path / f"{method}.toml", [other], refs),
+                            "--output", tmp_path / "out", env=NO_UPDATE)
+        assert result.returncode == 1, result.stdout + result.stderr
+        line = next(l for l in result.stdout.splitlines() if "tiny/blend_0012" in l)
+        assert "FAILED" in line and "vertex moved" in line, line
+
+
 def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path):
     refs = tmp_path / "refs"
     good = _check("tiny/good", blends["tiny"])
@@ -197,6 +223,8 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "slerp"\n', "method 'slerp'"),
     ('[[check]]\nname = "a"\nfile = "missing.blend"\n', "no such file"),
     ('name = [\n', "not valid TOML"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "dqs"\nblend_group = "g"\n',
+     "blend_group (a vertex group name) is for method 'blend' only"),
     # A check that selects no frame must not pass as "0 passed, 0 failed".
     ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = "10-5"\n', "range '10-5' ends before it starts"),
     ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = 0\n', "frame count must be at least 1"),
@@ -241,8 +269,9 @@ def test_example_config_parses(tmp_path):
     example = tmp_path / "scripts" / "regress_config.example.toml"
     shutil.copyfile(REPO / "scripts" / "regress_config.example.toml", example)
     config = regress.load_config(os.fspath(example))
-    assert [c.name for c in config["checks"]] == ["hero/arm_dqs", "hero/arm_lbs_blender",
-                                                  "rigs/elbow_compare"]
+    assert [c.name for c in config["checks"]] == ["hero/arm_dqs", "hero/arm_blend",
+                                                  "hero/arm_lbs_blender", "rigs/elbow_compare"]
+    assert [c.blend_group for c in config["checks"]] == [None, "dq_mix", None, None]
     assert config["settings"]["fail_threshold"] == 0.016
 
 
