@@ -394,3 +394,26 @@ def test_a_render_shows_the_original_once_and_the_preview_not(addon, rig, tmp_pa
     np.testing.assert_array_equal(with_preview, without)
     mesh.dqskin.preview = False
     assert _state(bpy) == before
+
+
+def test_dragging_a_shape_key_reads_no_weights_on_a_large_mesh(addon, rig, monkeypatch):
+    bpy = addon
+    from dqskin.blender import bind as bridge_bind
+    from dqskin.blender import skinning
+    from dqskin.blender.skinning import skin
+
+    monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 0)  # as above 5000 vertices
+    mesh = rig["mesh"]
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="Swell")
+    key.value = 0.0
+    mesh.dqskin.preview = True
+    preview = _preview(mesh)
+    reads = []
+    real = bridge_bind.read_raw_weights
+    monkeypatch.setattr(bridge_bind, "read_raw_weights", lambda *a, **k: reads.append(1) or real(*a, **k))
+    for value in (0.2, 0.4, 0.6):  # the steps of a slider drag
+        key.value = value
+        bpy.context.view_layer.update()
+    assert reads == []
+    np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)

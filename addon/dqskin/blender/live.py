@@ -33,19 +33,34 @@ import json
 import time
 
 import bpy
+import numpy as np
 from bpy.app.handlers import persistent
 
 class _Session:
     """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
 
-    __slots__ = ("source_name", "preview_name", "mesh_name", "armature_names", "times")
+    __slots__ = ("source_name", "preview_name", "mesh_name", "armature_names", "times", "key_state")
 
-    def __init__(self, source_name, preview_object, armature_names):
-        self.source_name = source_name
+    def __init__(self, source, preview_object, armature_names):
+        self.source_name = source.name_full
         self.preview_name = preview_object.name_full
         self.mesh_name = preview_object.data.name_full
         self.armature_names = armature_names
         self.times = collections.deque(maxlen=240)
+        self.key_state = _key_state(source)
+
+
+def _key_state(mesh_object):
+    """The source's shape-key values and mute flags (bytes; b"" without keys): two foreach_get."""
+    keys = mesh_object.data.shape_keys if mesh_object.data is not None else None
+    if keys is None:
+        return b""
+    blocks = keys.key_blocks
+    values = np.empty(len(blocks), dtype=np.float32)
+    mutes = np.empty(len(blocks), dtype=bool)
+    blocks.foreach_get("value", values)
+    blocks.foreach_get("mute", mutes)
+    return values.tobytes() + mutes.tobytes()
 
 
 _sessions = {}   # source object name -> _Session
@@ -138,7 +153,7 @@ def reattach_all():
             _restore_state(obj)
             settings.preview = False
             continue
-        _sessions[obj.name_full] = _Session(obj.name_full, preview_object, _armature_names(obj))
+        _sessions[obj.name_full] = _Session(obj, preview_object, _armature_names(obj))
     if _sessions:
         update_all()  # a session whose mesh cannot be skinned any more pauses, saying why
 
@@ -276,7 +291,7 @@ def _start(mesh_object):
             m.show_viewport = False
     _safe(lambda: mesh_object.hide_set(True))
 
-    session = _Session(mesh_object.name_full, preview_object, _armature_names(mesh_object))
+    session = _Session(mesh_object, preview_object, _armature_names(mesh_object))
     _sessions[mesh_object.name_full] = session
     _update_session(session, bpy.context.evaluated_depsgraph_get())
 
@@ -418,6 +433,13 @@ def _on_depsgraph_update(scene, depsgraph):
         elif everything or _armature_names(source) & armatures:
             todo.append(session)
     for session in recheck:
+        source = objects[session.source_name]
+        key_state = _key_state(source)
+        if key_state != session.key_state:
+            # A shape-key value or mute flag moved (e.g. a slider drag): the Skinner reads
+            # those on every evaluate; no weight read per step of the drag.
+            session.key_state = key_state
+            continue
         _recheck_bind(session)
     if todo:
         _update_sessions(todo, depsgraph)
@@ -442,18 +464,28 @@ def _recheck_bind(session):
 
     Shape keys need nothing here (the Skinner reads their values on every evaluate), but a
     weight edit made through the API in Object Mode is not re-checked by the Skinner on a
-    large mesh (it checks the weights' checksum only on small meshes, in Weight Paint mode
-    and after a mode change), so a mesh update forces that check here.
+    large mesh (it checks the weights' checksum only on meshes of up to
+    ``FULL_CHECK_VERTICES`` vertices, in Weight Paint mode and after a mode change), so a
+    mesh update that changed no shape-key value forces that check here (one read of the
+    weights, about a bind's time). An update that changed both a key value and the weights
+    at once is not re-checked (the Bind operator re-reads).
     """
     from . import bind as bridge_bind
     from . import preview as bridge_preview
+    from . import skinning
 
     preview_object = bpy.data.objects[session.preview_name]
     try:
         skinner = bridge_preview.preview_skinner(preview_object)
         source = skinner.mesh_object
-        if skinner.bind is None or source.mode in ('EDIT', 'WEIGHT_PAINT'):
-            return  # bound on the next evaluate / the Skinner checks in Weight Paint itself
+        if (
+            skinner.bind is None
+            or source.mode in ('EDIT', 'WEIGHT_PAINT', 'SCULPT')
+            or len(source.data.vertices) <= skinning.FULL_CHECK_VERTICES
+        ):
+            # Bound on the next evaluate; Edit Mode cannot be read; the Skinner checks
+            # itself in Weight Paint and on small meshes; Sculpt Mode edits no weights.
+            return
         bind = skinner.bind
         raw = bridge_bind.read_raw_weights(source)  # one read: compared, and reused by a rebind
         if bridge_bind.signature(source, bind.armature_object, raw) != bind.signature:
