@@ -320,6 +320,56 @@ def test_adaptive_threads_try_both_and_agree():
     assert stats[1][0] >= 2 and stats[2][0] >= 2  # both options were timed
 
 
+def test_hemisphere_signs_replace_the_running_sum_test_where_they_can():
+    """Bones turned by nearly the same rotation on either side of the w >= 0 boundary (a twist
+    chain past 180°) have canonical quaternions with a negative product, so the running-sum
+    test would flip them; signing the bones (+, -, ...) puts them in one hemisphere and such
+    chunks then need no test. Same skin as the tested path and as the reference, also with a
+    scaled bone; a chunk whose bones cannot all be signed consistently keeps the test."""
+    rng = np.random.default_rng(23)
+    bones, n = 6, 800
+    axis = np.array([0.0, 1.0, 0.0])
+    angles = np.radians([150.0, 170.0, 190.0, 210.0, 230.0, 60.0])  # 190°+ wrap: w < 0 before canonicalising
+    rest = np.stack([rigid(np.eye(3), (0.0, float(b), 0.0)) for b in range(bones)])
+    deform = np.stack([
+        rest[b] @ rigid(rot_of_quat(np.r_[np.cos(a / 2), np.sin(a / 2) * axis]), rng.uniform(-0.1, 0.1, 3))
+        @ np.linalg.inv(rest[b])
+        for b, a in enumerate(angles)
+    ])
+    deform[2] = deform[2] @ rest[2] @ np.diag([1.2, 0.9, 1.1, 1.0]) @ np.linalg.inv(rest[2])
+    points = rng.uniform(-1, 5, (n, 3)).astype(np.float32)
+    normals = rng.normal(size=(n, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    first = np.clip((points[:, 1] + 1).astype(int) // 1, 0, 3)
+    indices = np.stack([first, first + 1], axis=1).astype(np.int32)
+    indices[n // 2 :] = indices[n // 2 :, ::-1]  # either bone may come first
+    weights = rng.uniform(0.1, 1.0, (n, 2)).astype(np.float32)
+    weights[-40:, 1] = 0.0
+    indices[-40:, 0] = 5  # bone 5 alone (60°) shares no vertex with the others
+    layout = sk.SkinLayout.from_weights(indices, weights, bones)
+    quat = sk.bone_motors(deform, rest).quat
+    assert (np.einsum("i,i", quat[1], quat[2])) < 0  # the canonical quaternions do lie apart
+    assert not layout._flip_chunks(quat).any()
+    assert set(layout._hemispheres(quat)[:5]) == {1.0, -1.0}
+    factor = rng.uniform(size=n)
+    signed = sk.dqs(layout, points, deform, rest, normals) + sk.blend(layout, points, deform, rest, factor, normals)
+    layout._flip_chunks = lambda q: np.ones(len(layout._chunks), dtype=bool)
+    tested = sk.dqs(layout, points, deform, rest, normals) + sk.blend(layout, points, deform, rest, factor, normals)
+    for a, b in zip(signed, tested):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    _, ref_d, _, ref_nd = ref_skin(indices, weights, points, deform, rest, normals)
+    assert_close_positions(signed[0], ref_d, points, "DQS signed")
+    assert np.abs(signed[1] - ref_nd).max() < 1e-4
+
+    # Three bones at 0°, 120° and 240° about one axis pairwise sharing vertices: no signs put
+    # all three pairs in one hemisphere, so the test stays on.
+    tri = np.stack([rigid(rot_of_quat(np.r_[np.cos(a / 2), np.sin(a / 2) * axis]), (0, 0, 0))
+                    for a in np.radians([0.0, 120.0, 240.0])])
+    idx3 = np.array([[0, 1], [1, 2], [0, 2]] * 10, dtype=np.int32)
+    lay3 = sk.SkinLayout.from_weights(idx3, np.ones((30, 2), np.float32), 3)
+    assert lay3._flip_chunks(sk.bone_motors(tri, np.tile(np.eye(4), (3, 1, 1))).quat).all()
+
+
 def test_thread_choice_follows_the_machine_load():
     """The chooser settles on the faster option and, when the machine changes (the other core
     turns idle), switches within one retry interval instead of several."""

@@ -458,17 +458,62 @@ class SkinLayout:
         self._pairs = np.concatenate(found) if found else np.empty(0, np.intp)
         self._pair_offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.intp)
         self._pair_lengths = lengths
+        # A spanning forest of the bones that share vertices, in breadth-first order:
+        # (bone, its tree parent) pairs, along which the hemisphere signs are propagated.
+        codes = np.unique(self._pairs)
+        first, second = codes // b, codes % b
+        neighbours = [[] for _ in range(b)]
+        for u, v in zip(first.tolist(), second.tolist()):
+            if u != v:
+                neighbours[u].append(v)
+                neighbours[v].append(u)
+        seen = [False] * b
+        tree = []
+        for root in range(b):
+            if seen[root]:
+                continue
+            seen[root] = True
+            queue = [root]
+            for u in queue:
+                for v in neighbours[u]:
+                    if not seen[v]:
+                        seen[v] = True
+                        tree.append((v, u))
+                        queue.append(v)
+        self._sign_tree = tree
+
+    def _hemispheres(self, quat):
+        """(B,) ±1 per bone: signs that put the quaternions of bones sharing vertices in one
+        hemisphere where that is possible (one sign per tree edge of ``_sign_tree``).
+
+        Blender's running-sum test flips a bone exactly when its sign here differs from the
+        first bone's, in every chunk where all pairs sharing a vertex have a positive product
+        of signed quaternions (induction over the slots: the running sum is then the first
+        bone's sign times a positive blend of the signed quaternions). A dual quaternion and
+        its negative move points alike, so such chunks blend the signed quaternions without
+        any test: :func:`_flip_chunks` checks exactly that condition.
+        """
+        sign = np.ones(len(quat))
+        if self._sign_tree:
+            dots = quat @ quat.T
+            for bone, parent in self._sign_tree:
+                sign[bone] = sign[parent] if dots[bone, parent] >= 0 else -sign[parent]
+        return sign
 
     def _flip_chunks(self, quat):
-        """(chunks,) bool: chunks where two bones of one vertex may have opposite hemispheres.
+        """(chunks,) bool: chunks where two bones of one vertex may have opposite hemispheres,
+        even with the signs of :meth:`_hemispheres`.
 
-        Elsewhere every pairwise quaternion dot product is positive, so the running sum never
-        turns against a bone and DQS needs no sign test (a pure speed-up: the result is the same).
+        Elsewhere every pairwise product of signed quaternions is positive, so Blender's
+        running sum flips exactly the bones signed −1 (relative to the first) and DQS needs no
+        sign test: it blends the signed quaternions (a pure speed-up: the result is the same).
         """
         flags = np.zeros(len(self._chunks), dtype=bool)
         nonempty = self._pair_lengths > 0
         if nonempty.any():
-            near_or_opposite = ((quat @ quat.T) < 1e-6).ravel()
+            sign = self._hemispheres(quat)
+            signed = quat * sign[:, None]
+            near_or_opposite = ((signed @ signed.T) < 1e-6).ravel()
             flags[nonempty] = np.logical_or.reduceat(near_or_opposite[self._pairs], self._pair_offsets[nonempty])
         return flags
 
@@ -767,6 +812,16 @@ def _dqs_table(bones):
     rows = 33 if sc.any() else 8
     # Stored bone-major (B, rows): a vertex gathers whole rows of its bones.
     return np.ascontiguousarray(table[:rows].T, dtype=np.float32), bool(sc.any())
+
+
+def _signed_table(table, sign, scaled):
+    """``table`` with each bone's sign-flipped rows (all but the scale matrix) times its sign."""
+    if (sign > 0).all():
+        return table
+    signed = table.copy()
+    rows = _FLIPPED_ROWS if scaled else table.shape[1]
+    signed[:, :rows] *= sign[:, None].astype(np.float32)
+    return signed
 
 
 def _lbs_table(deform):
@@ -1083,6 +1138,7 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
     bones = bone_motors(deform, rest)
     table, scaled = _dqs_table(bones)
     flips = layout._flip_chunks(bones.quat)
+    signed = _signed_table(table, layout._hemispheres(bones.quat), scaled)  # chunks without flips
     ltable = _lbs_table(deform)
     want = normals is not None
 
@@ -1090,7 +1146,7 @@ def dqs(layout, points, deform, rest, normals=None, *, out=None, normals_out=Non
         if k == 1:  # one bone per vertex: DQS is that bone's matrix (the pivot fix makes it so)
             _lbs_chunk(ws, layout, c, ltable, s, e, k, want, dst, ndst)
         else:
-            _dqs_chunk(ws, layout, c, table, scaled, flips[c], s, e, k, want, dst, ndst)
+            _dqs_chunk(ws, layout, c, table if flips[c] else signed, scaled, flips[c], s, e, k, want, dst, ndst)
 
     saved = _rest_rows(layout, points, normals)
     layout._run(_chunk_runner(layout, points, normals, out, normals_out, body), "dqs")
@@ -1126,8 +1182,9 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
     bones = bone_motors(deform, rest)
     dtable, scaled = _dqs_table(bones)
     flips = layout._flip_chunks(bones.quat)
+    signed = _signed_table(dtable, layout._hemispheres(bones.quat), scaled)  # chunks without flips
     ltable = _lbs_table(deform)
-    both = np.concatenate([ltable, dtable], axis=1)  # one product sums the rows of both skins
+    both = np.concatenate([ltable, signed], axis=1)  # one product sums the rows of both skins
     want = normals is not None
     order = layout._order
 
@@ -1139,7 +1196,7 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
         if k == 1 or f.max() == 0.0:  # one bone per vertex: LBS and DQS agree
             _lbs_chunk(ws, layout, c, ltable, s, e, k, want, dst, ndst)
         elif f.min() == 1.0:
-            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, dst, ndst)
+            _dqs_chunk(ws, layout, c, dtable if flips[c] else signed, scaled, flips[c], s, e, k, want, dst, ndst)
         else:
             dense = None if flips[c] else layout._dense[c]
             lsum = dsum = None
@@ -1147,7 +1204,9 @@ def blend(layout, points, deform, rest, factor, normals=None, *, out=None, norma
                 summed = ws.both[: both.shape[1]]
                 np.matmul(both[dense[0]].T, dense[1], out=summed)
                 lsum, dsum = summed[:12], summed[12:]
-            _dqs_chunk(ws, layout, c, dtable, scaled, flips[c], s, e, k, want, ws.dqs, ws.dqs_n, dsum)
+            _dqs_chunk(
+                ws, layout, c, dtable if flips[c] else signed, scaled, flips[c], s, e, k, want, ws.dqs, ws.dqs_n, dsum
+            )
             _lbs_chunk(ws, layout, c, ltable, s, e, k, want, ws.lbs, ws.lbs_n, lsum)
             # lbs + f (dqs − lbs)
             np.subtract(ws.dqs, ws.lbs, out=ws.dqs)
