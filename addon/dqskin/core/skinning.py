@@ -86,8 +86,11 @@ float32 buffers; the last operation writes straight into the (N, 3) output. Wher
 has a dense weight matrix and cannot flip (LBS always; DQS in the chunks below), the weighted
 sum of its bones' rows is one matrix product ``table[bones].T @ W`` instead of k gathers
 (100k vertices, 4 influences, 16 bones: DQS kernel 4.7 -> 2.1 ms, LBS 4.9 -> 1.0 ms). DQS's hemisphere
-test runs only in chunks where two bones sharing a vertex are 90° or more apart as
-quaternions (180° as rotations); elsewhere no flip can happen. Chunks whose vertices all have
+test runs only in chunks where two bones sharing a vertex stay 90° or more apart as
+quaternions (180° as rotations) even after each bone's quaternion is given the sign that
+puts it in its neighbours' hemisphere (``SkinLayout._hemispheres``); elsewhere the test would
+flip exactly the bones signed opposite to the first, so those chunks blend the signed
+quaternions with no test (a twist chain past 180° thus keeps the fast path). Chunks whose vertices all have
 one influence take the bone's matrix, which is what DQS gives for a single bone. Chunks are spread over a pool of
 threads (numpy releases the GIL in its loops). There is no Python loop over vertices: the loops
 are over chunks and over the k influence slots. A layout owns its buffers: do not use one
