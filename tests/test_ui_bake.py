@@ -65,6 +65,24 @@ def test_bake_shape_keys_play_dqs(addon, rig):
     for frame in (17, 19, 21):
         bpy.context.scene.frame_set(frame)
         np.testing.assert_allclose(_evaluated_positions(bpy, copy), skin(mesh, "dqs"), atol=1e-5)
+    # One F-curve a key, 0 -> 1 -> 0 linear around its frame: between frames a linear blend.
+    key = copy.data.shape_keys
+    from dqskin.blender import actions
+    fcurves = actions.action_fcurves(key.animation_data.action, getattr(key.animation_data, "action_slot", None))
+    assert sorted(fc.data_path for fc in fcurves) == [f'key_blocks["frame {f:04d}"].value' for f in range(17, 22)]
+    for fc in fcurves:
+        frame = int(fc.data_path[len('key_blocks["frame '):][:4])
+        assert [tuple(p.co) for p in fc.keyframe_points] == [(frame - 1, 0), (frame, 1), (frame + 1, 0)]
+        assert {p.interpolation for p in fc.keyframe_points} == {'LINEAR'}
+        assert fc.evaluate(frame + 0.25) == pytest.approx(0.75)
+    assert not copy.hide_viewport
+    assert bpy.context.preferences.edit.keyframe_new_interpolation_type == 'BEZIER'  # never touched
+    bpy.context.scene.frame_set(19)
+    at_19 = _evaluated_positions(bpy, copy)
+    bpy.context.scene.frame_set(20)
+    at_20 = _evaluated_positions(bpy, copy)
+    bpy.context.scene.frame_set(19, subframe=0.25)
+    np.testing.assert_allclose(_evaluated_positions(bpy, copy), 0.75 * at_19 + 0.25 * at_20, atol=1e-5)
 
 
 @pytest.mark.parametrize("target", ["PC2", "SHAPE_KEYS"])

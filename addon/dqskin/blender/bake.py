@@ -93,6 +93,28 @@ def _copy_object(mesh_object, suffix):
     return copy, index or 0
 
 
+# Keyframe.interpolation 'LINEAR' as foreach_set wants it (the enum's integer value).
+_LINEAR = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value
+
+
+def _new_key_fcurves(key, name):
+    """Give shape-key datablock ``key`` a new action; returns the F-curve collection to fill.
+
+    Blender 4.4+: slotted actions, F-curves in the channelbag of a 'KEY' slot. Older: the
+    action's own ``fcurves``.
+    """
+    action = bpy.data.actions.new(name)
+    animation_data = key.animation_data or key.animation_data_create()
+    if getattr(action, "slots", None) is None or getattr(action, "layers", None) is None:
+        animation_data.action = action
+        return action.fcurves
+    slot = action.slots.new(id_type='KEY', name=key.name)
+    animation_data.action = action
+    animation_data.action_slot = slot
+    strip = action.layers.new("Layer").strips.new(type='KEYFRAME')
+    return strip.channelbag(slot, ensure=True).fcurves
+
+
 def _move_modifier(obj, modifier, index):
     current = list(obj.modifiers).index(modifier)
     if current == index:
@@ -143,6 +165,7 @@ class Baker:
         self._saved_frame = (scene.frame_current, scene.frame_subframe)
         self.copy = None
         self.writer = None
+        self._key_frames = []  # (shape key name, frame) of the keys baked so far
         self.filepath = ""
         self._modifier_index = 0
 
@@ -171,6 +194,9 @@ class Baker:
         else:
             self.copy, _ = _copy_object(mesh_object, f"{self.method.upper()} shape keys")
             self.copy.shape_key_add(name="Basis", from_mix=False)
+            # Out of the depsgraph until finish(): each frame change would re-evaluate the
+            # copy over all the keys baked so far (quadratic in the frame count).
+            self.copy.hide_viewport = True
 
     @property
     def total(self):
@@ -199,15 +225,26 @@ class Baker:
     def _add_shape_key(self, frame, positions):
         key_block = self.copy.shape_key_add(name=f"frame {frame:04d}", from_mix=False)
         key_block.data.foreach_set("co", positions.ravel())
-        edit = bpy.context.preferences.edit
-        interpolation = edit.keyframe_new_interpolation_type
-        edit.keyframe_new_interpolation_type = 'LINEAR'  # exact frames, linear in between
-        try:
-            for f, value in ((frame - 1, 0.0), (frame, 1.0), (frame + 1, 0.0)):
-                key_block.value = value
-                key_block.keyframe_insert("value", frame=f)
-        finally:
-            edit.keyframe_new_interpolation_type = interpolation
+        self._key_frames.append((key_block.name, frame))
+
+    def _key_shape_keys(self):
+        """Key each baked shape key 0 -> 1 -> 0 around its frame, linear (exact on frames, a
+        linear blend in between): one F-curve each, its points set in one go.
+
+        Done once at the end, not per frame: while the copy has an action, every frame change
+        evaluates all its F-curves and keys, so keying as it went made each baked frame
+        slower than the one before (quadratic in the frame count).
+        """
+        key = self.copy.data.shape_keys
+        fcurves = _new_key_fcurves(key, f"{self.copy.name} Action")
+        interpolation = (_LINEAR,) * 3
+        for name, frame in self._key_frames:
+            fcurve = fcurves.new(key.key_blocks[name].path_from_id("value"), index=0)
+            points = fcurve.keyframe_points
+            points.add(3)
+            points.foreach_set("co", (frame - 1.0, 0.0, float(frame), 1.0, frame + 1.0, 0.0))
+            points.foreach_set("interpolation", interpolation)
+            fcurve.update()
 
     def finish(self):
         """Close the file, add the playing copy; returns the copy (or None)."""
@@ -234,6 +271,8 @@ class Baker:
                 modifier.up_axis = 'POS_Z'
         elif self.copy is not None:
             self.copy.data.shape_keys.use_relative = True
+            self._key_shape_keys()
+            self.copy.hide_viewport = False
         copy, self.copy = self.copy, None
         return copy
 
