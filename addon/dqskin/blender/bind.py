@@ -243,11 +243,12 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
         )
     bone_of = {name: i for i, name in enumerate(bone_names)}
     group_to_bone = np.array([bone_of.get(name, -1) for name in group_names], dtype=np.int32)
-    if raw is None:
-        scaled = None
-        if progress is not None:
-            def scaled(fraction):
-                progress(fraction * (1.0 - _PACK_SHARE))
+    if raw is None and progress is None:
+        raw = read_raw_weights(mesh_object)
+    elif raw is None:
+        def scaled(fraction):
+            progress(fraction * (1.0 - _PACK_SHARE))
+
         raw = read_raw_weights(mesh_object, progress=scaled)
     indices, weights, has_bone_group = _dense(raw, group_to_bone)
     bind = Bind(
