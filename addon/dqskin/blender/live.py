@@ -21,7 +21,9 @@ the preview mesh: it is ignored, and a module flag guards against re-entry.
 
 Turning it off (``disable``) removes the preview object and puts back exactly what step 1 saved.
 
-Sessions hold names, never Blender pointers, and are rebuilt from the saved file state after
+Sessions hold names, never Blender pointers; a renamed source or preview is found again
+through the ID pointers Blender keeps across renames (the preview's ``dqskin_preview_source``,
+``Object.dqskin.preview_object``). They are rebuilt from the saved file state after
 load, undo and redo (``@persistent`` handlers) and when the add-on is enabled. Without the
 add-on a saved file opens as it was saved: the preview object is an ordinary static mesh,
 named "<mesh> (DQ Skin live preview)", whose custom property ``dqskin_how_to_restore`` says how
@@ -35,6 +37,7 @@ import time
 import bpy
 import numpy as np
 from bpy.app.handlers import persistent
+
 
 class _Session:
     """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
