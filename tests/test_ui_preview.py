@@ -307,6 +307,7 @@ def test_preview_follows_a_renamed_mesh_or_preview(addon, rig, renamed):
         np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)
     assert live.is_active(mesh) and mesh.dqskin.preview and mesh.dqskin.preview_error == ""
     assert len(live.frame_times(mesh)) >= 3
+    assert f"unhide '{mesh.name}'" in preview["dqskin_how_to_restore"]
     mesh.dqskin.preview = False
     assert not mesh.hide_get() and mesh.modifiers[0].show_viewport
     assert "renamed_preview" not in bpy.data.objects and not live._sessions

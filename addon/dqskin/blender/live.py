@@ -207,6 +207,8 @@ def _follow_renames():
             continue  # deleted (not renamed): handled by _update_sessions
         session.source_name = source.name_full
         session.preview_name = preview_object.name_full
+        if preview_object.get(RESTORE_HINT) != restore_hint(source):
+            preview_object[RESTORE_HINT] = restore_hint(source)  # names the source's new name
         if key != source.name_full:
             del _sessions[key]
             _sessions[source.name_full] = session
