@@ -210,15 +210,33 @@ def test_bake_default_path_is_the_cache_folder_next_to_the_blend(addon, rig, tmp
     assert modifier.filepath == f"//dqskin_cache/shot_{mesh.name}.pc2"   # moves with the .blend
 
 
-def test_bake_of_an_unsaved_file_warns_and_uses_a_temporary_folder(addon, rig, capsys):
+def test_pc2_bake_of_an_unsaved_file_needs_a_saved_file_or_a_path(addon, rig, tmp_path):
     bpy = addon
     from dqskin.blender.bake import default_cache_path
+    from dqskin.blender.skinning import SkinningError
 
-    path, temporary = default_cache_path(rig["mesh"], "//dqskin_cache/")
-    assert temporary and path.startswith(bpy.app.tempdir)
-    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2) == {'FINISHED'}
-    assert "the .blend is not saved, so the cache goes to a temporary folder" in capsys.readouterr().out
-    assert os.path.isfile(path)
+    mesh = rig["mesh"]
+    scene = bpy.context.scene
+    scene.frame_set(5)
+    before = sorted(o.name for o in bpy.data.objects)
+    tempdir = sorted(os.listdir(bpy.app.tempdir)) if bpy.app.tempdir else []
+    message = r"candy_wrapper_mesh: save the \.blend first, or give a File Path"
+    with pytest.raises(SkinningError, match=message):
+        default_cache_path(mesh, "//dqskin_cache/")
+    # Not Blender's temporary folder, which it deletes on quit while the copy keeps the path.
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2)
+    with pytest.raises(RuntimeError, match=message):
+        bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2, filepath="//mine.pc2")
+    assert sorted(o.name for o in bpy.data.objects) == before and scene.frame_current == 5
+    assert (sorted(os.listdir(bpy.app.tempdir)) if bpy.app.tempdir else []) == tempdir
+    # An absolute path (given, or as the cache folder) works; shape keys need no file at all.
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2,
+                               filepath=str(tmp_path / "given.pc2")) == {'FINISHED'}
+    assert (tmp_path / "given.pc2").is_file()
+    assert default_cache_path(mesh, str(tmp_path)) == str(tmp_path / "untitled_candy_wrapper_mesh.pc2")
+    assert bpy.ops.dqskin.bake(target='SHAPE_KEYS', frame_start=1, frame_end=2) == {'FINISHED'}
+    assert scene.frame_current == 5
 
 
 def test_bake_follows_the_mesh_method(addon, rig, tmp_path):

@@ -38,19 +38,23 @@ def _blend_group_of(mesh_object):
     return (settings.blend_group or None) if settings is not None else None
 
 
+def _unsaved_error(mesh_object):
+    # Not Blender's temporary folder: Blender deletes it on quit, and the Mesh Cache
+    # modifier would keep pointing there.
+    return _error(f"{mesh_object.name}: save the .blend first, or give a File Path")
+
+
 def default_cache_path(mesh_object, folder):
     """``<folder>/<blend file stem>_<object name>.pc2`` (absolute); folder may start with //.
 
-    An unsaved file has no folder for ``//``: the cache then goes to Blender's temporary
-    folder, and the second return value says so.
+    An unsaved file has no folder for ``//``: SkinningError (save the file or give a path).
     """
     stem = bpy.path.display_name_from_filepath(bpy.data.filepath) or "untitled"
     name = bpy.path.clean_name(f"{stem}_{mesh_object.name}") + ".pc2"
     folder = folder or "//"
-    temporary = folder.startswith("//") and not bpy.data.filepath
-    if temporary:
-        folder = os.path.join(bpy.app.tempdir or os.path.realpath("/tmp"), "dqskin_cache")
-    return os.path.join(bpy.path.abspath(folder), name), temporary
+    if folder.startswith("//") and not bpy.data.filepath:
+        raise _unsaved_error(mesh_object)
+    return os.path.join(bpy.path.abspath(folder), name)
 
 
 def _copy_object(mesh_object, suffix):
@@ -130,7 +134,8 @@ class Baker:
     """Bake ``mesh_object`` over frames ``frame_start``..``frame_end`` (inclusive).
 
     target : ``'PC2'`` or ``'SHAPE_KEYS'``
-    filepath : the .pc2 file (PC2 only; absolute, or relative to the .blend with //)
+    filepath : the .pc2 file (PC2 only; absolute, or relative to the .blend with //, which
+        needs a saved .blend)
     add_copy : PC2 only: also add a copy of the mesh that plays the cache (Mesh Cache modifier)
     method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"`` or ``"blend"``
 
@@ -154,6 +159,11 @@ class Baker:
             )
         if len(mesh_object.data.vertices) == 0:
             raise _error(f"{name}: the mesh has no vertices to bake")
+        if target == "PC2":
+            if not filepath:
+                raise _error(f"{name}: no file path for the point cache; give one")
+            if filepath.startswith("//") and not bpy.data.filepath:
+                raise _unsaved_error(mesh_object)
         self.scene = scene
         self.mesh_name = mesh_object.name_full
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
@@ -178,8 +188,6 @@ class Baker:
             raise
 
         if target == "PC2":
-            if not filepath:
-                raise _error(f"{name}: no file path for the point cache; give one")
             self.filepath = bpy.path.abspath(filepath)
             if not self.filepath.lower().endswith(".pc2"):
                 self.filepath += ".pc2"

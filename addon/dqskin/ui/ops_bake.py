@@ -21,6 +21,11 @@ from .preferences import get_preferences
 
 _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
 
+# Blender 4.5+ warns about a "//" path in a property that does not declare it supports one.
+_PATH_OPTIONS = {'SKIP_SAVE'}
+if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
+    _PATH_OPTIONS.add('PATH_SUPPORTS_BLEND_RELATIVE')
+
 
 def _update_use_scene_range(self, context):
     # Like the timeline's preview range: the first time the bake gets its own range, it
@@ -94,10 +99,13 @@ class DQSKIN_OT_bake(Operator):
                            default=-1, options={'SKIP_SAVE'})
     filepath: StringProperty(
         name="File Path",
-        description="The .pc2 file to write (empty: the cache folder of the add-on preferences)",
+        description=(
+            "The .pc2 file to write (empty: the cache folder of the add-on preferences; "
+            "a path starting with // needs a saved .blend)"
+        ),
         subtype='FILE_PATH',
         default="",
-        options={'SKIP_SAVE'},
+        options=_PATH_OPTIONS,
     )
     add_copy: BoolProperty(
         name="Add Cached Copy",
@@ -121,12 +129,10 @@ class DQSKIN_OT_bake(Operator):
         start = default_start if self.frame_start < 0 else self.frame_start
         end = default_end if self.frame_end < 0 else self.frame_end
         filepath = self.filepath
-        if self.target == 'PC2' and not filepath:
-            filepath, temporary = default_cache_path(mesh_object, get_preferences(context).cache_folder)
-            if temporary:
-                self.report({'WARNING'}, f"{mesh_object.name}: the .blend is not saved, so the cache "
-                                         f"goes to a temporary folder: {filepath}")
         try:
+            if self.target == 'PC2' and not filepath:
+                # An unsaved file with the default "//" folder is refused (SkinningError).
+                filepath = default_cache_path(mesh_object, get_preferences(context).cache_folder)
             baker = Baker(scene, mesh_object, start, end, target=self.target, filepath=filepath,
                           add_copy=self.add_copy)
         except ValueError as exc:  # SkinningError
