@@ -76,7 +76,7 @@ Once per bind, :class:`SkinLayout` stores slot-major ``(k, N)`` bone indices and
 slot 0 needs no multiplication: both kernels ignore a per-vertex weight scale), the slots each
 chunk of vertices uses (vertices are processed by decreasing influence count when counts
 vary), the bone pairs that share a vertex in each chunk, the unweighted vertices, and, for each
-chunk whose vertices use few bones (at most max(8, 3k), and 32), its weights as a dense
+chunk whose vertices use few bones (at most max(16, 3k), and 32), its weights as a dense
 bone-by-vertex float32 matrix.
 
 Per frame: one small float32 bone table ``(B, rows)`` (8 rows for DQS, 33 with scaled bones,
@@ -125,7 +125,7 @@ _NORMALIZE_MIN2 = 1e-35
 
 # Vertices per chunk: the per-chunk working set (a few (8, n) float32 arrays) stays in L2.
 _CHUNK = 8192
-# A chunk whose vertices use at most this many bones (and at most max(8, 3k)) keeps a dense
+# A chunk whose vertices use at most this many bones (and at most max(16, 3k)) keeps a dense
 # bone-by-vertex weight matrix: its weighted sums become one matrix product.
 _DENSE_MAX_BONES = 32
 # Worker threads for the per-frame kernels.
@@ -430,7 +430,7 @@ class SkinLayout:
         idx, rel = self._slot_indices[:k, s:e], self._slot_weights[:k, s:e]
         used = rel > 0
         bones = np.unique(idx[used])
-        if len(bones) > min(_DENSE_MAX_BONES, max(8, 3 * k)):
+        if len(bones) > min(_DENSE_MAX_BONES, max(16, 3 * k)):
             return None
         local = np.searchsorted(bones, idx)
         w = np.zeros((len(bones), e - s), dtype=np.float32)
