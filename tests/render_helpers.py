@@ -65,8 +65,12 @@ def build_blend(path, kind="tiny", moved=0.0):
 
 
 def run_script(script, *args, env=None, timeout=300):
-    """Run a script with the test's Python; returns the CompletedProcess (text output)."""
-    full_env = dict(os.environ, **(env or {}))
+    """Run a script with the test's Python; returns the CompletedProcess (text output).
+
+    ``DQSKIN_TEST_UPDATE`` is cleared unless ``env`` sets it: a test decides itself whether
+    its run blesses references, whatever the outer environment says.
+    """
+    full_env = {**os.environ, "DQSKIN_TEST_UPDATE": "", **(env or {})}
     return subprocess.run([PYTHON, str(script), *map(str, args)], capture_output=True, text=True,
                           env=full_env, timeout=timeout, cwd=REPO)
 

@@ -18,6 +18,9 @@ from render_helpers import REGRESS, REPO, bridge_available, build_blend, run_scr
 REFERENCES = REPO / "tests" / "references"
 SKINNER = "dqskin" if bridge_available() else "modifier"
 NO_UPDATE = {"DQSKIN_TEST_UPDATE": ""}
+# `DQSKIN_TEST_UPDATE=1 make test` blesses intended changes of the committed references (README);
+# every other run here sets or clears the variable itself (render_helpers.run_script).
+UPDATING = os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0")
 
 
 def _load_regress_script():
@@ -44,10 +47,12 @@ def _config(path, checks, references):
     return path
 
 
-def _summary(stdout):
-    match = re.search(r"(\d+) passed, (\d+) failed", stdout)
+def _summary(stdout, updated=False):
+    """``(passed, failed)`` of the last line, ``(passed, failed, updated)`` with ``updated``."""
+    match = re.search(r"(\d+) passed, (\d+) failed(?:, (\d+) updated)?", stdout)
     assert match, stdout
-    return int(match[1]), int(match[2])
+    counts = int(match[1]), int(match[2])
+    return counts + (int(match[3] or 0),) if updated else counts
 
 
 def _check(name, blend, method="dqs", frames=(12,)):
@@ -91,12 +96,55 @@ def test_geometry_comparison_reports_the_worst_vertex():
 
 @pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
 def test_regress_passes_on_the_committed_references(tmp_path):
-    assert list(REFERENCES.glob("*/*.png")), "no committed references in tests/references"
-    result = run_script(REGRESS, "--output", tmp_path)
+    checks = len(list(REFERENCES.glob("*/*.png")))
+    assert checks, "no committed references in tests/references"
+    # Under DQSKIN_TEST_UPDATE=1 failing references are blessed (rewritten) instead of failing.
+    result = run_script(REGRESS, "--output", tmp_path,
+                        env={"DQSKIN_TEST_UPDATE": "1" if UPDATING else ""})
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
-    passed, failed = _summary(result.stdout)
-    assert failed == 0 and passed == len(list(REFERENCES.glob("*/*.png")))
+    passed, failed, updated = _summary(result.stdout, updated=True)
+    assert failed == 0 and passed + updated == checks, result.stdout[-3000:]
+    assert updated == 0 or UPDATING, result.stdout[-3000:]
     assert (tmp_path / "report.html").is_file()
+
+
+@pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
+def test_update_mode_on_the_sample_rigs_rewrites_only_what_fails(tmp_path):
+    # The README's route, DQSKIN_TEST_UPDATE=1, on a copy of the elbow's references with one
+    # image changed and one geometry file missing: those two are written, nothing else is.
+    references = tmp_path / "references"
+    shutil.copytree(REFERENCES / "elbow", references / "elbow")
+    changed, missing = references / "elbow" / "dqs_0001.png", references / "elbow" / "lbs_0001.npz"
+    shutil.copyfile(REFERENCES / "candy_wrapper" / "dqs_0001.png", changed)
+    missing.unlink()
+    before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in references.rglob("*.*")}
+    result = run_script(REGRESS, "--rigs", "elbow", "--references", references,
+                        "--output", tmp_path / "out", env={"DQSKIN_TEST_UPDATE": "1"})
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert _summary(result.stdout, updated=True) == (4, 0, 2), result.stdout
+    for path, (mtime, data) in before.items():
+        if path != changed:
+            assert path.stat().st_mtime_ns == mtime and path.read_bytes() == data, path
+    assert changed.read_bytes() != before[changed][1] and missing.is_file()
+    for name in ("dqs_0001.png", "lbs_0001.npz"):            # blessed as the committed ones
+        ref = REFERENCES / "elbow" / name
+        if name.endswith(".png"):
+            assert np.array_equal(_rgb(references / "elbow" / name), _rgb(ref))
+        else:
+            with np.load(references / "elbow" / name) as new, np.load(ref) as old:
+                assert new.files == old.files
+                for key in new.files:                      # within the check's tolerance
+                    np.testing.assert_allclose(new[key], old[key], rtol=0, atol=1e-4)
+    again = run_script(REGRESS, "--rigs", "elbow", "--references", references,
+                       "--output", tmp_path / "out")
+    assert again.returncode == 0 and _summary(again.stdout) == (6, 0), again.stdout
+
+
+def _rgb(path):
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"))
 
 
 @pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
