@@ -139,24 +139,54 @@ def test_bake_without_active_object_is_reported(addon):
         bpy.ops.dqskin.bake(target='SHAPE_KEYS')
 
 
+def _data_counts(bpy):
+    data = bpy.data
+    return dict(objects=len(data.objects), meshes=len(data.meshes), shape_keys=len(data.shape_keys),
+                actions=len(data.actions))
+
+
+@pytest.mark.parametrize("own_keys", [False, True], ids=["plain", "with_shape_keys"])
 @pytest.mark.parametrize("target", ["PC2", "SHAPE_KEYS"])
-def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target):
+def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target, own_keys):
     bpy = addon
     from dqskin.blender.bake import Baker
 
     scene = bpy.context.scene
+    if own_keys:
+        rig["mesh"].shape_key_add(name="Basis")
+        rig["mesh"].shape_key_add(name="Bulge").value = 1.0
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
     scene.frame_set(5)
-    objects, meshes, actions = len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)
-    path = tmp_path / "partial.pc2"
+    before = _data_counts(bpy)
+    path = tmp_path / "new" / "folders" / "partial.pc2"
     baker = Baker(scene, rig["mesh"], 1, 37, target=target, filepath=str(path))
     for _ in range(3):
         assert baker.step()
     assert baker.done == 3
     assert path.with_name(path.name + ".partial").exists() == (target == "PC2")
     baker.cancel()
-    assert not path.exists() and list(tmp_path.iterdir()) == []
-    assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.actions)) == (objects, meshes, actions)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.blend"]  # no file, no folder made for it
+    assert _data_counts(bpy) == before
     assert scene.frame_current == 5
+    # Nothing half-removed either: the file saves without complaint (a leaked shape-key
+    # datablock of the copy made Blender report an invalid 'from' pointer here).
+    assert bpy.ops.wm.save_mainfile() == {'FINISHED'}
+
+
+def test_finished_bakes_add_only_the_copy(addon, rig, tmp_path):
+    bpy = addon
+    mesh = rig["mesh"]
+    mesh.shape_key_add(name="Basis")
+    mesh.shape_key_add(name="Bulge").value = 1.0
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    before = _data_counts(bpy)
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=3)
+    after_pc2 = dict(before, objects=before["objects"] + 1, meshes=before["meshes"] + 1)
+    assert _data_counts(bpy) == after_pc2
+    bpy.ops.dqskin.bake(target='SHAPE_KEYS', frame_start=1, frame_end=3)
+    assert _data_counts(bpy) == dict(after_pc2, objects=after_pc2["objects"] + 1, meshes=after_pc2["meshes"] + 1,
+                                     shape_keys=before["shape_keys"] + 1, actions=before["actions"] + 1)
+    assert bpy.ops.wm.save_mainfile() == {'FINISHED'}
 
 
 def test_cancelled_rebake_keeps_the_earlier_cache_and_its_copy_playing(addon, rig, tmp_path):

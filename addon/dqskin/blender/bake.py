@@ -10,7 +10,8 @@ Two targets:
 
 A :class:`Baker` does one frame per :meth:`Baker.step`, so the modal operator can show
 progress and cancel between frames; :meth:`Baker.cancel` removes everything it made (the
-partial file, the copy) and puts the scene's frame back. :func:`bake` runs it to the end.
+partial file and the folders made for it, the copy) and puts the scene's frame back; a
+cache already at the path is only replaced when a bake finishes. :func:`bake` runs it to the end.
 """
 import os
 
@@ -69,8 +70,17 @@ def _copy_object(mesh_object, suffix):
     copy.data = mesh_object.data.copy()
     copy.name = f"{mesh_object.name} {suffix}"
     copy.data.name = copy.name
-    if copy.data.shape_keys is not None:
+    key = copy.data.shape_keys
+    if key is not None:
         copy.shape_key_clear()  # the copy's own Key; the original's keys are untouched
+        # ID.copy() gives the copied Key two users (Blender 3.4 to 5.0), so clearing leaves it
+        # in bpy.data with a 'from' pointer that dangles once the copy goes (saving then
+        # reports an error): remove it outright.
+        try:
+            if any(k == key for k in bpy.data.shape_keys):
+                bpy.data.batch_remove([key])
+        except ReferenceError:
+            pass  # already freed
     copy.show_only_shape_key = False  # a pinned key on the original would hide the baked mix
     if getattr(copy, "dqskin", None) is not None:
         # The copy carries the original's live-preview state. Clear that state before
@@ -117,6 +127,19 @@ def _new_key_fcurves(key, name):
     animation_data.action_slot = slot
     strip = action.layers.new("Layer").strips.new(type='KEYFRAME')
     return strip.channelbag(slot, ensure=True).fcurves
+
+
+def _missing_folders(folder):
+    """The folders ``os.makedirs(folder)`` would create, deepest first."""
+    missing = []
+    folder = os.path.abspath(folder)
+    while folder and not os.path.isdir(folder):
+        missing.append(folder)
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            break
+        folder = parent
+    return missing
 
 
 def _move_modifier(obj, modifier, index):
@@ -175,6 +198,7 @@ class Baker:
         self._saved_frame = (scene.frame_current, scene.frame_subframe)
         self.copy = None
         self.writer = None
+        self._new_folders = []  # folders made for the cache, deepest first (removed on cancel)
         self._key_frames = []  # (shape key name, frame) of the keys baked so far
         self.filepath = ""
         self._modifier_index = 0
@@ -193,6 +217,7 @@ class Baker:
                 self.filepath += ".pc2"
             folder = os.path.dirname(self.filepath)
             try:
+                self._new_folders = _missing_folders(folder)
                 os.makedirs(folder, exist_ok=True)
                 self.writer = pc2.Writer(self.filepath, len(self._first), start=self.frame_start)
             except OSError as exc:
@@ -289,6 +314,12 @@ class Baker:
         if self.writer is not None:
             self.writer.discard()
             self.writer = None
+        for folder in self._new_folders:  # the ones this bake made, if still empty
+            try:
+                os.rmdir(folder)
+            except OSError:
+                break
+        self._new_folders = []
         if self.copy is not None:
             mesh = self.copy.data
             key = mesh.shape_keys
