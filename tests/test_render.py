@@ -83,6 +83,65 @@ def test_script_arguments_come_after_double_dash(monkeypatch):
     assert script.script_argv() == []
 
 
+# --- camera and volumes (in process) --------------------------------------------------------
+
+def _box(bpy, name, half=1.0):
+    import bmesh
+
+    mesh = bpy.data.meshes.new(name)
+    built = bmesh.new()
+    bmesh.ops.create_cube(built, size=2.0 * half)
+    built.to_mesh(mesh)
+    built.free()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def test_camera_framing_poses_at_most_32_evenly_spaced_frames(bpy):
+    from dqskin.blender import render as br
+
+    assert br.sample_frames(range(1, 11)) == list(range(1, 11))
+    picked = br.sample_frames(range(1, 501))
+    assert len(picked) == 32 and picked[0] == 1 and picked[-1] == 500
+    assert np.ptp(np.diff(picked)) <= 1                          # evenly spaced
+    assert br.sample_frames(range(1, 501)) == picked                  # the same in every shard
+
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 500
+    scene.render.resolution_x, scene.render.resolution_y = 64, 48
+    box = _box(bpy, "Box")
+    posed = []
+
+    def set_frame(frame):
+        posed.append(frame)
+        box.location.x = frame / 100.0                            # moves 5 units over the range
+        scene.frame_set(frame)
+
+    camera = br.frame_camera(scene, [box], range(1, 501), set_frame=set_frame)
+    assert len(posed) <= 33 and set(posed[:-1]) <= set(picked)     # + putting the frame back
+    assert camera.data.ortho_scale > 5.0 + 2.0                    # sees the first and last pose
+
+
+def test_rest_volume_counts_shape_keys_and_triangles_are_cached(bpy):
+    from dqskin.blender import render as br
+
+    box = _box(bpy, "Keyed", half=0.5)                            # volume 1
+    box.shape_key_add(name="Basis")
+    grown = box.shape_key_add(name="Grown")
+    for point in grown.data:
+        point.co = point.co * 2.0                                 # volume 8 at value 1
+    grown.value = 1.0
+    volume, triangles = br.rest_volume_triangles(box)
+    assert volume == pytest.approx(8.0, rel=1e-5) and triangles.shape == (12, 3)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    assert br.mesh_volume(box, depsgraph, triangles) == pytest.approx(8.0, rel=1e-5)
+    flat = bpy.data.objects.new("Flat", bpy.data.meshes.new("Flat"))
+    flat.data.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    with pytest.raises(br.RenderSetupError, match="Flat: the mesh encloses no volume"):
+        br.rest_volume_triangles(flat)
+
+
 # --- shards ---------------------------------------------------------------------------------
 
 def test_shards_render_every_frame_exactly_once(blends, tmp_path):

@@ -221,15 +221,33 @@ def view_direction(sweep, default=DEFAULT_VIEW, flatness=0.35, tilt=0.35):
     return direction / np.linalg.norm(direction)
 
 
-def frame_camera(scene, objects, frames, direction=None, margin=1.12,
-                 name="dqskin_render_camera", set_frame=None):
-    """Add an orthographic camera that sees ``objects`` at every frame of ``frames``; make it active.
+CAMERA_SAMPLES = 32
 
-    ``direction`` points from the objects towards the camera (default :func:`view_direction`
-    of the swept vertices). The framing depends only on the objects and on ``frames`` (pass the
-    scene's whole range), never on which frames one shard renders, so all shards agree.
+
+def sample_frames(frames, count=CAMERA_SAMPLES):
+    """At most ``count`` evenly spaced frames of ``frames`` (sorted), always the first and last.
+
+    Depends only on ``frames`` and ``count``, so every shard of a job picks the same ones.
     """
-    sweeps = swept_points(scene, objects, frames, set_frame)
+    frames = sorted(set(int(f) for f in frames))
+    if len(frames) <= count:
+        return frames
+    picks = np.linspace(0, len(frames) - 1, max(2, int(count))).round().astype(int)
+    return [frames[i] for i in sorted(set(picks.tolist()))]
+
+
+def frame_camera(scene, objects, frames, direction=None, margin=1.12,
+                 name="dqskin_render_camera", set_frame=None, samples=CAMERA_SAMPLES):
+    """Add an orthographic camera that sees ``objects`` over ``frames``; make it active.
+
+    The objects are posed at ``samples`` evenly spaced frames of ``frames`` (all of them when
+    there are fewer; :func:`sample_frames`), not at every one: posing re-skins the whole scene.
+    ``margin`` leaves room for what moves between the samples. ``direction`` points from the
+    objects towards the camera (default :func:`view_direction` of the swept vertices). The
+    framing depends only on the objects and on ``frames`` (pass the scene's whole range), never
+    on which frames one shard renders, so all shards agree.
+    """
+    sweeps = swept_points(scene, objects, sample_frames(frames, samples), set_frame)
     points = np.concatenate([p.reshape(-1, 3) for p in sweeps])
     meshes = np.concatenate([p for p in sweeps if p.ndim == 3], axis=1)
     back = view_direction(meshes) if direction is None else np.asarray(direction, float)
@@ -271,14 +289,14 @@ class Stage:
     object whose body shows the method and volume ratio each frame (compare only).
     """
 
-    def __init__(self, scene, objects, measured, labels=None, update=None, rest_volumes=None):
+    def __init__(self, scene, objects, measured, labels=None, update=None, rest=None):
         self.scene = scene
         self.objects = list(objects)
         self.measured = measured
         self.sources = []                # the user's meshes, in the order of measured's lists
         self.labels = labels or {}
         self._update = update
-        self._rest_volumes = rest_volumes or {}
+        self._rest = rest or {}          # label key -> (rest volume, triangles), once per stage
         self.volumes = {}
 
     def set_frame(self, frame):
@@ -291,7 +309,8 @@ class Stage:
         if self.labels:
             depsgraph = bpy.context.evaluated_depsgraph_get()
             for key, text in self.labels.items():
-                ratio = mesh_volume(self.measured[key][0], depsgraph) / self._rest_volumes[key]
+                rest, triangles = self._rest[key]
+                ratio = mesh_volume(self.measured[key][0], depsgraph, triangles) / rest
                 self.volumes[key] = ratio
                 text.data.body = f"{key.upper()}  volume {ratio:.3f}"
 
@@ -433,7 +452,7 @@ def _with_labels(scene, shown, update):
 
     (dqskin's engine uses ``dqskin.blender.compare`` and its labels instead.)
     """
-    rest = {key: rest_volume(objs[0]) for key, objs in shown.items()}
+    rest = {key: rest_volume_triangles(objs[0]) for key, objs in shown.items()}
     lo, hi = world_bounds(scene, [o for objs in shown.values() for o in objs],
                           [scene.frame_current])
     size = max(float(hi[2] - lo[2]), float(hi[0] - lo[0]) / 4.0) * _LABEL_SIZE
@@ -454,47 +473,43 @@ def _with_labels(scene, shown, update):
         scene.collection.objects.link(text)
         labels[key] = text
     objects = [o for objs in shown.values() for o in objs] + list(labels.values())
-    return Stage(scene, objects, shown, labels=labels, update=update, rest_volumes=rest)
+    return Stage(scene, objects, shown, labels=labels, update=update, rest=rest)
 
 
 # --------------------------------------------------------------------------------------------
 # Geometry read-back
 
-def _triangles(mesh):
-    mesh.calc_loop_triangles()
-    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-    mesh.loop_triangles.foreach_get("vertices", tris)
-    return tris.reshape(-1, 3)
+def rest_volume_triangles(obj):
+    """``(rest volume, triangles (T, 3) int64)`` of ``obj``'s undeformed mesh.
 
-
-def _volume(points, triangles):
+    The rest is what the Armature modifier deforms, the mesh after its shape keys
+    (``dqskin.blender.compare.mesh_arrays``). A mesh that encloses no volume raises
+    RenderSetupError.
+    """
     from ..core import metrics
+    from .compare import mesh_arrays
 
-    return metrics.signed_volume(points, triangles)
-
-
-def mesh_volume(obj, depsgraph):
-    """Enclosed volume of the evaluated (deformed) mesh of ``obj``, in its local units."""
-    from .skinning import read_positions
-
-    evaluated = obj.evaluated_get(depsgraph)
-    mesh = evaluated.to_mesh()
-    try:
-        return _volume(read_positions(mesh), _triangles(mesh))
-    finally:
-        evaluated.to_mesh_clear()
-
-
-def rest_volume(obj):
-    """Enclosed volume of ``obj``'s undeformed mesh data."""
-    mesh = obj.data
-    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    volume = _volume(co.reshape(-1, 3), _triangles(mesh))
+    rest, triangles = mesh_arrays(obj)
+    volume = metrics.signed_volume(rest, triangles)
     if not abs(volume) > 1e-12:
         raise RenderSetupError(f"{obj.name}: the mesh encloses no volume; volume ratios need a "
                                f"closed mesh")
-    return volume
+    return volume, triangles
+
+
+def mesh_volume(obj, depsgraph, triangles):
+    """Enclosed volume of the evaluated (deformed) mesh of ``obj``, in its local units.
+
+    ``triangles`` (T, 3) are the undeformed mesh's (:func:`rest_volume_triangles`, computed once);
+    they hold while the evaluated mesh keeps the vertex count (an Armature modifier does).
+    """
+    from ..core import metrics
+
+    points = evaluated_positions(obj, depsgraph)
+    if len(points) != len(obj.data.vertices):
+        raise RenderSetupError(f"{obj.name}: a modifier changes the vertex count; volume ratios "
+                               f"need the Armature modifier to act alone (or use dqskin's engine)")
+    return metrics.signed_volume(points, triangles)
 
 
 # --------------------------------------------------------------------------------------------
