@@ -1,5 +1,9 @@
 """dqskin.bake: .pc2 point cache read back by Blender's Mesh Cache modifier, shape keys, errors, cancel."""
+import json
 import os
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -267,6 +271,59 @@ def test_pc2_bake_of_an_unsaved_file_needs_a_saved_file_or_a_path(addon, rig, tm
     assert default_cache_path(mesh, str(tmp_path)) == str(tmp_path / "untitled_candy_wrapper_mesh.pc2")
     assert bpy.ops.dqskin.bake(target='SHAPE_KEYS', frame_start=1, frame_end=2) == {'FINISHED'}
     assert scene.frame_current == 5
+
+
+MOVED_PLAYER = """
+import json, sys
+import bpy
+import numpy as np
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+scene = bpy.context.scene
+out = {"addons": sorted(a.module for a in bpy.context.preferences.addons)}
+for name in sys.argv[2:]:
+    positions = []
+    for frame in (1, 19, 37):
+        scene.frame_set(frame)
+        evaluated = bpy.data.objects[name].evaluated_get(bpy.context.evaluated_depsgraph_get())
+        mesh = evaluated.to_mesh()
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        positions.append(co.reshape(-1, 3).tolist())
+        evaluated.to_mesh_clear()
+    out[name] = positions
+print("PLAYED " + json.dumps(out))
+"""
+
+
+def test_baked_file_moved_elsewhere_plays_without_the_add_on(addon, rig, tmp_path):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    shot = tmp_path / "shot"
+    shot.mkdir()
+    bpy.ops.wm.save_as_mainfile(filepath=str(shot / "shot.blend"))
+    bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37)
+    bpy.ops.dqskin.bake(target='SHAPE_KEYS', frame_start=1, frame_end=37)
+    expected = []
+    for frame in (1, 19, 37):
+        bpy.context.scene.frame_set(frame)
+        expected.append(skin(mesh, "dqs"))
+    bpy.ops.wm.save_mainfile()
+    # "Another machine": the folder moved, the original gone, a fresh Blender without dqskin.
+    moved = tmp_path / "elsewhere" / "shot"
+    shutil.copytree(shot, moved)
+    shutil.rmtree(shot)
+    names = [f"{mesh.name} DQS cache", f"{mesh.name} DQS shape keys"]
+    run = subprocess.run([sys.executable, "-c", MOVED_PLAYER, str(moved / "shot.blend")] + names,
+                         capture_output=True, text=True, timeout=120)
+    line = next((ln for ln in run.stdout.splitlines() if ln.startswith("PLAYED ")), None)
+    assert line is not None, run.stdout[-2000:] + run.stderr[-2000:]
+    played = json.loads(line[len("PLAYED "):])
+    assert not any("dqskin" in module for module in played["addons"])
+    for name in names:
+        np.testing.assert_allclose(np.array(played[name], dtype=np.float32), np.array(expected), atol=1e-5,
+                                   err_msg=name)
 
 
 def test_bake_follows_the_mesh_method(addon, rig, tmp_path):
