@@ -220,7 +220,7 @@ class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
         # choosing what to bake never changes the timeline.
         settings = getattr(scene, "dqskin_bake", None)
         if settings is not None:
-            layout.prop(settings, "use_scene_range")
+            layout.prop(settings, "use_scene_range", text="Scene Range")
         col = layout.column(align=True)
         if settings is None or settings.use_scene_range:
             col.enabled = False
