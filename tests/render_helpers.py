@@ -7,6 +7,7 @@ frames 1-12.
 """
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -82,3 +83,18 @@ def bridge_available():
     except ImportError:
         return False
     return True
+
+
+def tiny_tmpfs(folder, size):
+    """Mount a tmpfs of ``size`` (e.g. ``"24k"``) on the new ``folder``; returns a callable that
+    unmounts it. Skips the test without root or mount rights."""
+    import pytest
+
+    folder.mkdir()
+    if shutil.which("mount") is None or os.geteuid() != 0:
+        pytest.skip("a tiny tmpfs needs root")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                          capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    return lambda: subprocess.run(["umount", str(folder)], check=False)

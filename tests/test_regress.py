@@ -13,7 +13,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from render_helpers import REGRESS, REPO, bridge_available, build_blend, run_script
+from render_helpers import REGRESS, REPO, bridge_available, build_blend, run_script, tiny_tmpfs
 
 REFERENCES = REPO / "tests" / "references"
 SKINNER = "dqskin" if bridge_available() else "modifier"
@@ -250,6 +250,27 @@ def test_a_blend_check_uses_its_blend_group(blends, tmp_path):
         assert result.returncode == 1, result.stdout + result.stderr
         line = next(l for l in result.stdout.splitlines() if "tiny/blend_0012" in l)
         assert "FAILED" in line and "vertex moved" in line, line
+
+
+def test_a_full_temporary_folder_does_not_change_the_verdicts(blends, tmp_path):
+    # Frames used to be rendered into one reused TMPDIR file: on a full TMPDIR a cut-off or the
+    # previous frame's PNG was judged. Now they are rendered next to the report and decoded.
+    refs = tmp_path / "refs"
+    checks = [_check("tiny/dqs", blends["tiny"], frames=(1, 12)),
+              _check("tiny/lbs", blends["tiny"], "lbs", frames=(1, 12))]
+    config = _config(tmp_path / "a.toml", checks, refs)
+    size = ("--resolution", "320x240")                  # a frame (~60 KB) does not fit in 24 KiB
+    blessed = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", "--update", *size)
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    unmount = tiny_tmpfs(tmp_path / "tmpdir", "24k")
+    try:
+        result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out2", *size,
+                            env={"TMPDIR": str(tmp_path / "tmpdir")})
+    finally:
+        unmount()
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert _summary(result.stdout) == (4, 0), result.stdout
+    assert not list((tmp_path / "out2").rglob("*.partial"))
 
 
 def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path):

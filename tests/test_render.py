@@ -14,7 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from render_helpers import PYTHON, RENDER, REPO, bridge_available, build_blend, run_script
+from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, run_script,
+                            tiny_tmpfs)
 
 TINY = ("--resolution", "32x24")
 
@@ -218,22 +219,10 @@ def test_errors_are_one_clear_line(blends, tmp_path, case):
     assert not list((tmp_path / "out").glob("frame_*")) if (tmp_path / "out").exists() else True
 
 
-def _tiny_tmpfs(folder, size):
-    """Mount a tmpfs of ``size`` on ``folder``; returns an unmount callable (skips without root)."""
-    folder.mkdir()
-    if shutil.which("mount") is None or os.geteuid() != 0:
-        pytest.skip("a tiny tmpfs needs root")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
-                          capture_output=True)
-    if made.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
-    return lambda: subprocess.run(["umount", str(folder)], check=False)
-
-
 @pytest.fixture
 def full_disk(tmp_path):
     """A 48 KiB tmpfs: room for about one 320x240 frame. Needs root and mount rights."""
-    unmount = _tiny_tmpfs(tmp_path / "full", "48k")
+    unmount = tiny_tmpfs(tmp_path / "full", "48k")
     try:
         yield tmp_path / "full"
     finally:
@@ -243,7 +232,7 @@ def full_disk(tmp_path):
 @pytest.fixture
 def full_tmpdir(tmp_path):
     """A 24 KiB tmpfs, to be the scripts' TMPDIR: less than one 320x240 frame (about 60 KB)."""
-    unmount = _tiny_tmpfs(tmp_path / "tmpdir", "24k")
+    unmount = tiny_tmpfs(tmp_path / "tmpdir", "24k")
     try:
         yield tmp_path / "tmpdir"
     finally:
@@ -312,6 +301,41 @@ def test_full_disk_simulated_keeps_no_partial_frame(blends, tmp_path):
     assert result.returncode == 1
     assert sorted(os.listdir(out)) == ["frame_0001.png"]
     _assert_only_whole_frames(out)
+
+
+_BLENDER_CANNOT_WRITE = r'''
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("render_script", sys.argv[1])
+script = importlib.util.module_from_spec(spec); spec.loader.exec_module(script)
+import bpy
+from dqskin.blender import render as br
+
+class Render:                       # bpy.ops.render.render as it fails when it cannot write
+    def render(self, **kwargs):
+        raise RuntimeError("Error: Cannot write image: simulated\n")
+
+class Ops:
+    render = Render()
+
+class Bpy:
+    ops = Ops()
+    def __getattr__(self, name):
+        return getattr(bpy, name)
+
+br.bpy = Bpy()
+sys.exit(script.main(sys.argv[2:]))
+'''
+
+
+def test_blender_failing_to_write_is_one_line_and_leaves_no_file(blends, tmp_path):
+    out = tmp_path / "out"
+    result = subprocess.run([PYTHON, "-c", _BLENDER_CANNOT_WRITE, str(RENDER), str(blends["tiny"]),
+                             "--skinner", "modifier", "--method", "lbs", "--frames", "1-2",
+                             "-o", str(out), *TINY],
+                            capture_output=True, text=True, timeout=300, cwd=REPO)
+    _assert_clean_error(result, "Blender could not write", "Cannot write image: simulated")
+    assert result.returncode == 1
+    assert [p for p in os.listdir(out) if "frame" in p] == []
 
 
 # --- sample rigs and dqskin's engine --------------------------------------------------------
