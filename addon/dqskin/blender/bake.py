@@ -70,15 +70,15 @@ def _copy_object(mesh_object, suffix):
     copy.data = mesh_object.data.copy()
     copy.name = f"{mesh_object.name} {suffix}"
     copy.data.name = copy.name
-    key = copy.data.shape_keys
-    if key is not None:
+    copied_key = copy.data.shape_keys
+    if copied_key is not None:
         copy.shape_key_clear()  # the copy's own Key; the original's keys are untouched
         # ID.copy() gives the copied Key two users (Blender 3.4 to 5.0), so clearing leaves it
         # in bpy.data with a 'from' pointer that dangles once the copy goes (saving then
         # reports an error): remove it outright.
         try:
-            if any(k == key for k in bpy.data.shape_keys):
-                bpy.data.batch_remove([key])
+            if any(k == copied_key for k in bpy.data.shape_keys):
+                bpy.data.batch_remove([copied_key])
         except ReferenceError:
             pass  # already freed
     copy.show_only_shape_key = False  # a pinned key on the original would hide the baked mix
