@@ -20,23 +20,12 @@ import bpy
 from ..core import pc2
 
 TARGETS = ("PC2", "SHAPE_KEYS")
-_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
 
 
 def _error(message):
     from .skinning import SkinningError
 
     return SkinningError(message)
-
-
-def _method_of(mesh_object):
-    settings = getattr(mesh_object, "dqskin", None)
-    return _BRIDGE_METHOD[settings.method] if settings is not None else "dqs"
-
-
-def _blend_group_of(mesh_object):
-    settings = getattr(mesh_object, "dqskin", None)
-    return (settings.blend_group or None) if settings is not None else None
 
 
 def _unsaved_error(mesh_object):
@@ -168,7 +157,7 @@ class Baker:
 
     def __init__(self, scene, mesh_object, frame_start, frame_end, target="PC2", filepath="",
                  add_copy=True, method=None):
-        from .skinning import Skinner
+        from .skinning import Skinner, method_from_settings
 
         if target not in TARGETS:
             raise ValueError(f"bake target must be one of {TARGETS}, not {target!r}")
@@ -192,8 +181,9 @@ class Baker:
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
         self.target = target
         self.add_copy = add_copy
-        self.method = method or _method_of(mesh_object)
-        self.skinner = Skinner(mesh_object, self.method, blend_group=_blend_group_of(mesh_object))
+        chosen, blend_group = method_from_settings(mesh_object)
+        self.method = method or chosen
+        self.skinner = Skinner(mesh_object, self.method, blend_group=blend_group)
         self.frame = self.frame_start
         self._saved_frame = (scene.frame_current, scene.frame_subframe)
         self.copy = None

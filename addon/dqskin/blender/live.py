@@ -219,9 +219,9 @@ def _follow_renames():
 
 
 def _bridge_method(mesh_object):
-    from ..ui.properties import bridge_method
+    from .skinning import method_from_settings
 
-    return bridge_method(mesh_object.dqskin)
+    return method_from_settings(mesh_object)
 
 
 def _armature_names(mesh_object):

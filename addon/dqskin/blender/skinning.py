@@ -51,6 +51,7 @@ __all__ = (
     "read_positions",
     "evaluated_positions",
     "armature_modifier_result",
+    "method_from_settings",
     "release_normals_scratch",
     "METHODS",
 )
@@ -267,6 +268,18 @@ def _check_method(method):
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     return method
+
+
+def method_from_settings(mesh_object, default="dqs"):
+    """``(method, blend_group)`` from the add-on's per-object settings ``Object.dqskin``.
+
+    The method in this module's spelling ("lbs", "dqs", "blend") and the blend group's name, or
+    None when none is chosen. Without the settings (the add-on not registered): ``(default, None)``.
+    """
+    settings = getattr(mesh_object, "dqskin", None)
+    if settings is None:
+        return _check_method(default), None
+    return _check_method(settings.method), (settings.blend_group or None)
 
 
 def _blend_group_name(mesh_object, blend_group):

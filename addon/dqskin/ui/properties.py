@@ -23,16 +23,6 @@ from bpy.props import (
 from .preferences import METHOD_ITEMS
 
 # Object.dqskin.method -> the bridge's method argument.
-_BRIDGE_METHOD = {'LBS': "lbs", 'DQS': "dqs", 'BLEND': "blend"}
-
-
-def bridge_method(settings):
-    """``(method, blend_group)`` for the bridge (``dqskin.blender.skinning``) from an object's
-    ``Object.dqskin`` settings: method "lbs", "dqs" or "blend"; blend_group the vertex-group
-    name, or None when none is chosen."""
-    return _BRIDGE_METHOD[settings.method], (settings.blend_group or None)
-
-
 def record_bind(mesh_object, bind):
     """Record a bind just read by ``dqskin.blender.bind.read_bind`` for ``mesh_object``.
 
