@@ -19,7 +19,8 @@ renamed when complete (a frame only after it decoded), so a reader never sees a 
 
 Split a job over machines with ``--shard I/N`` (I = 1..N): shard I renders every N-th frame of
 the requested frames, starting at the I-th; the shards' frames are disjoint and together are
-the whole range. The camera is framed on the scene's whole frame range, so all shards agree.
+the whole range. The camera is framed on the scene's whole frame range (at most 32 evenly
+spaced frames of it), so all shards agree.
 When the last shard has finished, ``--assemble`` builds the contact sheet and animation from
 the frames on disk without rendering.
 

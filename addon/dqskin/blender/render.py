@@ -645,7 +645,12 @@ def read_rgb(path):
 
 
 def png_bytes(rgb, scratch_dir):
-    """Encode (H, W, 3) uint8 as PNG bytes (PIL when present, else Blender's image writer)."""
+    """Encode (H, W, 3) uint8 as PNG bytes (PIL when present, else Blender's image writer).
+
+    Blender's writer goes through a file in ``scratch_dir``, which is removed before and decoded
+    after (it does not report a short write); an unreadable result raises OSError
+    (DiskFullError when the filesystem is full).
+    """
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
     try:
         from PIL import Image
@@ -663,9 +668,18 @@ def png_bytes(rgb, scratch_dir):
         rgba[:, :, :3] = rgb[::-1] / 255.0
         image.pixels.foreach_set(rgba.ravel())
         path = os.path.join(scratch_dir, "encode.png")
+        try:
+            os.remove(path)
+        except FileNotFoundError:
+            pass
         image.filepath_raw = path
         image.file_format = 'PNG'
-        image.save()
+        try:
+            image.save()
+        except RuntimeError as error:
+            raise OSError(errno.EIO, f"Blender could not write {path} ({error})")
+        if read_rgb(path).shape[:2] != (height, width):
+            raise _unreadable(path, path, width * height, "does not decode")
         with open(path, "rb") as stream:
             return stream.read()
     finally:
