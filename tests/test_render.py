@@ -3,7 +3,6 @@
 Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (render_helpers);
 the sample rigs and dqskin's engine are covered where they are available.
 """
-import errno
 import importlib.util
 import os
 import re
