@@ -14,7 +14,12 @@ SHARED_RIGS = REPO.parent / "shared" / "rigs"
 
 @pytest.fixture
 def bpy():
-    """The real bpy module, with an empty factory scene."""
-    bpy = pytest.importorskip("bpy")
+    """The real bpy module, with an empty factory scene.
+
+    A plain import, not importorskip: bpy is a pinned requirement, and a bpy that fails to
+    import must fail the suite rather than let it pass with everything skipped.
+    """
+    import bpy
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return bpy

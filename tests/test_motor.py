@@ -285,7 +285,7 @@ class TestNumerics:
 # against Blender's mathutils (the real bpy wheel)
 # --------------------------------------------------------------------------------------------
 def test_agrees_with_mathutils():
-    pytest.importorskip("bpy")
+    import bpy  # noqa: F401  (a pinned requirement: mathutils comes with it)
     import mathutils
 
     rng = np.random.default_rng(12)

@@ -23,8 +23,7 @@ def modifier_positions(bpy, mesh_object, preserve_volume):
     return armature_modifier_result(mesh_object, "dqs" if preserve_volume else "lbs").astype(np.float64)
 
 
-def test_available_lists_the_rigs():
-    pytest.importorskip("bpy")
+def test_available_lists_the_rigs(bpy):
     from dqskin.blender import sample_rigs
 
     assert set(RIGS) <= set(sample_rigs.available())

@@ -280,9 +280,23 @@ def _big_two_bone_mesh(bpy, skinning, arm):
     return mesh, np.nonzero(verts[:, 1] > 1.0)[0].tolist()
 
 
+def test_skin_never_uses_stale_weights_by_default(bpy, skinning):
+    """On a mesh above FULL_CHECK_VERTICES, weights edited by a script in Object Mode are seen by
+    the next skin() call without a rebind() (the default weight_check="always")."""
+    arm, _ = two_bone_cylinder(bpy)
+    mesh, top = _big_two_bone_mesh(bpy, skinning, arm)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
+    before = skinning.skin(mesh, "dqs")
+    mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # weights only, Object Mode
+    mesh.vertex_groups["b0"].remove(top)
+    after = skinning.skin(mesh, "dqs")
+    assert np.abs(after - before).max() > 0.05
+    assert max_error(after, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
+
+
 def test_skin_reads_weights_once_per_change_on_large_meshes(bpy, skinning, monkeypatch):
-    """skin() uses the "auto" policy: on a large mesh in Object Mode the weights are read at
-    the first call only; a vertex-count or group change, Weight Paint mode and rebind() re-read."""
+    """skin(weight_check="auto"): on a large mesh in Object Mode the weights are read at the
+    first call only; a vertex-count or group change, Weight Paint mode and rebind() re-read."""
     from dqskin.blender import bind
 
     arm, _ = two_bone_cylinder(bpy)
@@ -291,16 +305,19 @@ def test_skin_reads_weights_once_per_change_on_large_meshes(bpy, skinning, monke
     reads = []
     original = bind.read_raw_weights
     monkeypatch.setattr(bind, "read_raw_weights", lambda obj: reads.append(obj.name) or original(obj))
-    skinning.skin(mesh, "lbs")
-    skinning.skin(mesh, "lbs")
-    skinning.skin(mesh, "lbs")
+    auto = dict(weight_check="auto")
+    skinning.skin(mesh, "lbs", **auto)
+    skinning.skin(mesh, "lbs", **auto)
+    skinning.skin(mesh, "lbs", **auto)
     assert len(reads) == 1
     mesh.vertex_groups.new(name="extra")  # a new group: the cheap signature changes
-    skinning.skin(mesh, "lbs")
+    skinning.skin(mesh, "lbs", **auto)
     assert len(reads) == 2
     mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # weights only, Object Mode
+    skinning.skin(mesh, "lbs", **auto)
+    assert len(reads) == 2  # not seen under "auto": the documented trade
     skinning.rebind(mesh)
-    result = skinning.skin(mesh, "lbs")
+    result = skinning.skin(mesh, "lbs", **auto)
     assert len(reads) == 3
     assert max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
     bpy.context.view_layer.objects.active = mesh

@@ -24,25 +24,29 @@ bl_info = {
 __version__ = "0.1.0"
 
 
-def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
     """Vertex positions (N, 3) float32 of ``mesh_object`` skinned by its armature's pose.
 
     ``method`` is ``"dqs"``, ``"lbs"`` or ``"blend"``. For ``"blend"``, ``blend_group`` names
     the vertex group holding the per-vertex DQS factor (default: the object's DQ Skin setting).
     Positions are in the mesh object's local space, as Blender's Armature modifier writes them.
+    The weights are checked against the bind on every call; a loop over frames that does not
+    edit weights may pass ``weight_check="auto"`` to skip that (see ``dqskin.blender.skinning``).
     Raises ``dqskin.blender.skinning.SkinningError`` (a ValueError) with a message naming the
     object and what to do when the mesh cannot be skinned.
     """
     from .blender.skinning import skin as _skin
 
-    return _skin(mesh_object, method=method, depsgraph=depsgraph, blend_group=blend_group)
+    return _skin(mesh_object, method=method, depsgraph=depsgraph, blend_group=blend_group,
+                 weight_check=weight_check)
 
 
-def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
     """Unit vertex normals (N, 3) float32 matching :func:`skin`."""
     from .blender.skinning import skin_normals as _skin_normals
 
-    return _skin_normals(mesh_object, method=method, depsgraph=depsgraph, blend_group=blend_group)
+    return _skin_normals(mesh_object, method=method, depsgraph=depsgraph, blend_group=blend_group,
+                         weight_check=weight_check)
 
 
 def register():

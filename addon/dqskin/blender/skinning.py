@@ -650,7 +650,7 @@ def _same_object(held, obj):
         return False
 
 
-def _cached_skinner(mesh_object, method, blend_group):
+def _cached_skinner(mesh_object, method, blend_group, weight_check):
     key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method), blend_group)
     skinner = _SKINNERS.get(key)
     if skinner is not None and not _same_object(skinner.mesh_object, mesh_object):
@@ -658,7 +658,10 @@ def _cached_skinner(mesh_object, method, blend_group):
     if skinner is None:
         if len(_SKINNERS) > 32:
             _SKINNERS.clear()
-        skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group)
+        skinner = _SKINNERS[key] = Skinner(mesh_object, method, blend_group, weight_check=weight_check)
+    elif weight_check not in ("auto", "always", "never"):
+        raise ValueError(f"weight_check must be 'auto', 'always' or 'never', not {weight_check!r}")
+    skinner.weight_check = weight_check
     return skinner
 
 
@@ -674,27 +677,29 @@ def rebind(mesh_object):
         del _SKINNERS[key]
 
 
-def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
     """Positions (N, 3) float32 of ``mesh_object`` skinned by its armature's current pose.
 
     ``method``: ``"lbs"``, ``"dqs"`` or ``"blend"`` (per-vertex factor from ``blend_group``, or
     the add-on's ``mesh_object.dqskin.blend_group``). Positions are in the mesh object's
     local space, as the Armature modifier outputs them.
 
-    The bind is cached between calls (one :class:`Skinner` per mesh, method and blend group,
-    ``weight_check="auto"``): every call compares the vertex count, the vertex groups and the
-    deforming bones (microseconds); the weights' checksum is compared on every call for meshes
-    up to ``FULL_CHECK_VERTICES`` vertices, in Weight Paint mode, and on the first call after the
-    object's mode changed. A script that edits the weights of a larger mesh in Object Mode
-    calls :func:`rebind` afterwards.
+    The bind is cached between calls (one :class:`Skinner` per mesh, method and blend group).
+    Every call compares the vertex count, the vertex groups and the deforming bones
+    (microseconds). With the default ``weight_check="always"`` it also compares a checksum of
+    every weight, so a result never comes from stale weights (about 0.2 s at 200k vertices, and
+    the weights are re-read only when they changed). A loop over frames that does not edit
+    weights passes ``weight_check="auto"``: then the checksum is compared only for meshes up
+    to ``FULL_CHECK_VERTICES`` vertices, in Weight Paint mode and after a mode change, and a
+    script that edits the weights of a larger mesh in Object Mode calls :func:`rebind`.
     """
-    return _cached_skinner(mesh_object, method, blend_group).evaluate(depsgraph)
+    return _cached_skinner(mesh_object, method, blend_group, weight_check).evaluate(depsgraph)
 
 
-def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None):
+def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
     """Vertex normals (N, 3) float32 of :func:`skin`'s result: the rest normals rotated by the
     blended rotation (DQS) or the blended matrix's inverse transpose (LBS)."""
-    return _cached_skinner(mesh_object, method, blend_group).evaluate_normals(depsgraph)[1]
+    return _cached_skinner(mesh_object, method, blend_group, weight_check).evaluate_normals(depsgraph)[1]
 
 
 def write_positions(mesh_data, positions):
