@@ -169,11 +169,11 @@ def test_armature_and_mesh_with_their_own_transforms(bpy, scaled, parented):
     [("RiggedSimple.gltf", (1, 15, 28, 40)), ("RiggedFigure.gltf", (1, 8, 16, 24))],
 )
 def test_real_gltf_characters(bpy, filename, frames):
-    path = SHARED_RIGS / filename
-    if not path.exists():
-        path = REPO / "sample_rigs" / filename  # the repo ships the figure (CC BY 4.0)
-    if not path.exists():
-        pytest.skip(f"{filename} is neither in {SHARED_RIGS} nor in the repo's sample_rigs/")
+    # The repo ships both characters (CC BY 4.0, Cesium): the figure as a sample rig, the
+    # simple one as test data; the shared folder is preferred when it is there.
+    candidates = [SHARED_RIGS / filename, REPO / "sample_rigs" / filename, REPO / "tests" / "data" / filename]
+    path = next((p for p in candidates if p.exists()), None)
+    assert path is not None, f"{filename} is missing from {[str(p) for p in candidates]}"
     result = bpy.ops.import_scene.gltf(filepath=str(path))
     assert result == {"FINISHED"}
     skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
