@@ -147,9 +147,21 @@ def bench_size(bpy, n_vertices, repeat):
     from dqskin.blender import skinning as bridge
     from dqskin.core import skinning as core
 
+    from dqskin.blender import bind as bridge_bind
+
     scene, arm, obj, mod = build_scene(bpy, n_vertices)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     n = len(obj.data.vertices)
+    # The bind, once per mesh: reading the weights, then the kernels' layout (best of 3).
+    read_s, layout_s = [], []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        bound = bridge_bind.read_bind(obj)
+        t1 = time.perf_counter()
+        core.SkinLayout.from_weights(bound.indices, bound.weights, len(bound.bone_names))
+        layout_s.append(time.perf_counter() - t1)
+        read_s.append(t1 - t0)
+    bind_row = (n, 1e3 * min(read_s), 1e3 * min(layout_s))
     preview = bpy.data.objects.new("BenchPreview", obj.data.copy())  # our result goes here
     scene.collection.objects.link(preview)
     rows = []
@@ -193,13 +205,15 @@ def bench_size(bpy, n_vertices, repeat):
         threads = min(timed, key=lambda t: timed[t][1]) if timed else 1
         pair_ratio = statistics.median(x / y for x, y in zip(ours, blender))
         rows.append((n, method, median_ms(samples), median_ms(ours), median_ms(blender), pair_ratio, threads))
-    return rows
+    return rows, bind_row
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
-    parser.add_argument("--repeat", type=int, default=0, help="timed frames per case (default: by size)")
+    parser.add_argument("--repeat", type=int, default=0,
+                        help="timed frames per case (default: by size; at least 10, so that the thread "
+                             "chooser's trial frames do not dominate)")
     args = parser.parse_args(argv)
 
     import bpy
@@ -210,15 +224,22 @@ def main(argv=None):
               f"{'ours/Blender':>13} {'threads':>8}")
     print(header)
     print("-" * len(header))
+    binds = []
     for size in args.sizes:
-        repeat = args.repeat or (40 if size <= 20_000 else 25 if size <= 200_000 else 11)
-        for n, method, kernel_ms, ours, blender, ratio, threads in bench_size(bpy, size, repeat):
+        repeat = max(10, args.repeat or (40 if size <= 20_000 else 25 if size <= 200_000 else 11))
+        rows, bind_row = bench_size(bpy, size, repeat)
+        binds.append(bind_row)
+        for n, method, kernel_ms, ours, blender, ratio, threads in rows:
             label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
             print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
             sys.stdout.flush()
     print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
           "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
           "ours/Blender. threads: what our layout chose (1 when the other core is busy).")
+    print()
+    print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
+    for n, read_ms, layout_ms in binds:
+        print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
 
 
 if __name__ == "__main__":
