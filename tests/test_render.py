@@ -153,6 +153,9 @@ def test_shards_render_every_frame_exactly_once(blends, tmp_path):
         assert result.returncode == 0, result.stderr
         frames = _rendered_frames(result.stdout)
         assert frames == list(range(1, 11))[index - 1::3]
+        # progress: frame i/n of this shard, with elapsed time and the time left
+        progress = re.findall(r"frame (\d+)/(\d+) \(scene frame \d+\)\s+elapsed [\d.]+ s\s+eta [\d.]+ s", result.stdout)
+        assert [(int(i), int(n)) for i, n in progress] == [(i, len(frames)) for i in range(1, len(frames) + 1)]
         seen.extend(frames)
         if index == 1:                  # before the last shard: no sheet, and --assemble refuses
             assert "contact sheet and animation skipped" in result.stdout
