@@ -44,6 +44,17 @@ def script_argv(argv=None):
     return sys.argv[1:]
 
 
+def os_error_text(error):
+    """One line for an OSError: the full text when it names a file, else just the reason."""
+    return str(error) if error.filename or not error.strerror else error.strerror
+
+
+def blender_error_text(error):
+    """One line for a RuntimeError raised by a Blender operator: the last line, without 'Error: '."""
+    reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
+    return reason.removeprefix("Error: ")
+
+
 class quiet:
     """Silence Blender's own output on stdout (file descriptor 1) inside the block.
 

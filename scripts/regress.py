@@ -542,12 +542,10 @@ def main(argv=None):
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as error:            # a full disk, an unwritable folder, Blender cannot write
-        print(f"{PROG}: error: cannot write: "
-              f"{error if error.filename or not error.strerror else error.strerror}", file=sys.stderr)
+        print(f"{PROG}: error: cannot write: {_script_support.os_error_text(error)}", file=sys.stderr)
         return EXIT_FAILED
     except RuntimeError as error:       # any other Blender operator failure
-        reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
-        print(f"{PROG}: error: Blender: {reason.removeprefix('Error: ')}", file=sys.stderr)
+        print(f"{PROG}: error: Blender: {_script_support.blender_error_text(error)}", file=sys.stderr)
         return EXIT_FAILED
     elapsed = time.monotonic() - started
     report = write_report(results, options, elapsed)

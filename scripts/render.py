@@ -424,12 +424,11 @@ def main(argv=None):
               f"are kept", file=sys.stderr)
         return EXIT_WRITE
     except OSError as error:
-        print(f"{PROG}: error: cannot write output: "
-              f"{error if error.filename or not error.strerror else error.strerror}", file=sys.stderr)
+        print(f"{PROG}: error: cannot write output: {_script_support.os_error_text(error)}",
+              file=sys.stderr)
         return EXIT_WRITE
     except RuntimeError as error:       # any other Blender operator failure
-        reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
-        print(f"{PROG}: error: Blender: {reason.removeprefix('Error: ')}", file=sys.stderr)
+        print(f"{PROG}: error: Blender: {_script_support.blender_error_text(error)}", file=sys.stderr)
         return EXIT_WRITE
 
 

@@ -58,6 +58,16 @@ bpy.ops.wm.save_as_mainfile(filepath=path)
 '''
 
 
+def load_script(path):
+    """Import a script of scripts/ as a module (its functions, without running main)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(pathlib.Path(path).stem + "_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def build_blend(path, kind="tiny", moved=0.0):
     """Save the tiny rig (``kind="tiny"``) or a skin-less scene (``"cube"``) to ``path``."""
     subprocess.run([PYTHON, "-c", _BUILD, kind, str(path), repr(float(moved))], check=True,

@@ -4,7 +4,6 @@ The sample-rig run uses the references in tests/references at their size (320x24
 failure proofs use the two-bone rig of render_helpers through a config file at 64x48: change
 the skinning method of a check, or move one vertex of the mesh, and the check must fail.
 """
-import importlib.util
 import os
 import re
 import shutil
@@ -13,7 +12,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from render_helpers import REGRESS, REPO, bridge_available, build_blend, run_script, tiny_tmpfs
+from render_helpers import REGRESS, REPO, bridge_available, build_blend, load_script, run_script, tiny_tmpfs
 
 REFERENCES = REPO / "tests" / "references"
 SKINNER = "dqskin" if bridge_available() else "modifier"
@@ -24,10 +23,7 @@ UPDATING = os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0")
 
 
 def _load_regress_script():
-    spec = importlib.util.spec_from_file_location("regress_script", REGRESS)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(REGRESS)
 
 
 @pytest.fixture(scope="module")

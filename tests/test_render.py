@@ -3,7 +3,6 @@
 Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (render_helpers);
 the sample rigs and dqskin's engine are covered where they are available.
 """
-import importlib.util
 import os
 import re
 import shutil
@@ -13,17 +12,14 @@ import sys
 import numpy as np
 import pytest
 
-from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, run_script,
+from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, load_script, run_script,
                             tiny_tmpfs)
 
 TINY = ("--resolution", "32x24")
 
 
 def _load_render_script():
-    spec = importlib.util.spec_from_file_location("render_script", RENDER)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(RENDER)
 
 
 @pytest.fixture(scope="module")
