@@ -40,6 +40,7 @@ import bpy
 import mathutils
 
 from ..core import interpolation, motor
+from ..errors import ActionError
 
 __all__ = [
     "ActionError",
@@ -70,10 +71,6 @@ __all__ = [
 _CHANNEL_COUNT = {"location": 3, "rotation_quaternion": 4, "rotation_euler": 3, "rotation_axis_angle": 4, "scale": 3}
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
 _UNESCAPE = re.compile(r"\\(.)")
-
-
-class ActionError(ValueError):
-    """A problem with the input, with a message naming the object and what to do."""
 
 
 def rotation_property(rotation_mode):

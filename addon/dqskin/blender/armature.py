@@ -22,6 +22,8 @@ from itertools import compress
 
 import numpy as np
 
+from ..errors import SkinningError
+
 __all__ = (
     "deforming_bone_names",
     "target_to_armature",
@@ -30,11 +32,7 @@ __all__ = (
 )
 
 
-def _error(message):
-    # Imported lazily: skinning imports this module.
-    from .skinning import SkinningError
-
-    return SkinningError(message)
+_error = SkinningError
 
 
 def _matrices(collection, prop):

@@ -23,13 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import SkinningError
+
 __all__ = ("Bind", "read_raw_weights", "read_bind", "signature", "cheap_signature", "is_stale")
 
 
-def _error(message):
-    from .skinning import SkinningError
-
-    return SkinningError(message)
+_error = SkinningError
 
 
 @dataclass(frozen=True)
@@ -224,7 +223,7 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
     from .armature import deforming_bone_names
 
     if armature_object is None:
-        from .skinning import modifier_settings
+        from .modifier import modifier_settings
 
         armature_object = modifier_settings(mesh_object).armature_object
     if not mesh_object.vertex_groups:

@@ -25,6 +25,7 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from .skinning import evaluated_positions
+from ..errors import RenderSetupError
 
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
 METHODS = ("lbs", "dqs", "blend", "compare")
@@ -33,10 +34,6 @@ SKINNERS = ("dqskin", "modifier")
 # Screen-space layout of the comparison: LBS left, DQS right, label under each.
 _COMPARE_GAP = 0.35          # gap between the two copies, as a fraction of the mesh width
 _LABEL_SIZE = 0.2            # label height, as a fraction of the mesh height
-
-
-class RenderSetupError(ValueError):
-    """The scene cannot be rendered as asked; the message says why and what to do."""
 
 
 class DiskFullError(OSError):

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..core import meshes
 from . import actions
+from ..errors import SampleRigError
 
 __all__ = ["available", "find_definition", "load_definition", "build", "definition_dirs", "SampleRigError",
            "ROTATION_MODES"]
@@ -47,10 +48,6 @@ _INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")
 _EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 #: Rotation modes :func:`build` can key the poses in (Blender's pose-bone rotation modes).
 ROTATION_MODES = ("QUATERNION", *_EULER_ORDERS, "AXIS_ANGLE")
-
-
-class SampleRigError(ValueError):
-    """A definition that cannot be found or read; the message names the file and the problem."""
 
 
 def definition_dirs() -> list[pathlib.Path]:
