@@ -11,6 +11,8 @@ import trimesh
 
 from dqskin.core import motor
 from dqskin.core import skinning as sk
+from dqskin.core.dquat import bone_dual_quats
+from dqskin.core.threads import ThreadChooser
 
 TOL = 1e-5  # × bounding-box diagonal
 
@@ -242,7 +244,7 @@ def test_random_rigs_match_reference(seed, options):
 def test_scale_branch_is_taken_and_not_dropped():
     rng = np.random.default_rng(7)
     indices, weights, points, normals, deform, rest = random_rig(rng, bones=4, k=3, scaled=(0, 1, 2, 3))
-    bones = sk.bone_motors(deform, rest)
+    bones = bone_dual_quats(deform, rest)
     assert bones.scaled.all()
     layout = sk.SkinLayout.from_weights(indices, weights, 4)
     pd, _ = sk.dqs(layout, points, deform, rest)
@@ -347,7 +349,7 @@ def test_hemisphere_signs_replace_the_running_sum_test_where_they_can():
     weights[-40:, 1] = 0.0
     indices[-40:, 0] = 5  # bone 5 alone (60°) shares no vertex with the others
     layout = sk.SkinLayout.from_weights(indices, weights, bones)
-    quat = sk.bone_motors(deform, rest).quat
+    quat = bone_dual_quats(deform, rest).quat
     assert (np.einsum("i,i", quat[1], quat[2])) < 0  # the canonical quaternions do lie apart
     assert not layout._flip_chunks(quat).any()
     assert set(layout._hemispheres(quat)[:5]) == {1.0, -1.0}
@@ -367,13 +369,13 @@ def test_hemisphere_signs_replace_the_running_sum_test_where_they_can():
                     for a in np.radians([0.0, 120.0, 240.0])])
     idx3 = np.array([[0, 1], [1, 2], [0, 2]] * 10, dtype=np.int32)
     lay3 = sk.SkinLayout.from_weights(idx3, np.ones((30, 2), np.float32), 3)
-    assert lay3._flip_chunks(sk.bone_motors(tri, np.tile(np.eye(4), (3, 1, 1))).quat).all()
+    assert lay3._flip_chunks(bone_dual_quats(tri, np.tile(np.eye(4), (3, 1, 1))).quat).all()
 
 
 def test_thread_choice_follows_the_machine_load():
     """The chooser settles on the faster option and, when the machine changes (the other core
     turns idle), switches within one retry interval instead of several."""
-    chooser = sk._ThreadChooser(2, retry=16)
+    chooser = ThreadChooser(2, retry=16)
     cost = {1: 4.0, 2: 6.0}  # the other core busy: two threads are slower
     picks = []
     for call in range(120):
@@ -419,7 +421,7 @@ def test_processing_order_and_shortcuts_do_not_change_results():
         return rigid(rot_of_quat(q / np.linalg.norm(q)), rng.uniform(-0.2, 0.2, 3))
 
     calm = np.stack([r @ small_turn() @ np.linalg.inv(r) for r in rest])
-    assert not plain._flip_chunks(sk.bone_motors(calm, rest).quat).any()
+    assert not plain._flip_chunks(bone_dual_quats(calm, rest).quat).any()
     skipped, _ = sk.dqs(plain, points, calm, rest)
     # ...and forcing it gives the same skin.
     plain._flip_chunks = lambda quat: np.ones(len(plain._chunks), dtype=bool)
@@ -447,7 +449,7 @@ def test_dense_weight_products_agree_with_the_gathers():
     gathers = sk.SkinLayout.from_weights(indices, weights, len(deform))
     gathers._dense = [None] * len(gathers._chunks)
     assert all(d is not None for d in dense._dense)
-    assert not dense._flip_chunks(sk.bone_motors(calm, rest).quat).any()
+    assert not dense._flip_chunks(bone_dual_quats(calm, rest).quat).any()
     factor = rng.uniform(size=len(points))
     results = [
         sk.lbs(layout, points, calm, normals)
@@ -465,10 +467,59 @@ def test_dense_weight_products_agree_with_the_gathers():
     assert all(d is None for d in sk.SkinLayout.from_weights(many[0], many[1], 40)._dense)
 
 
+def ref_rotations(indices, weights, deform, rest):
+    """formulas.md, 'DQS, per vertex', rotation part only: normalize(Σ ± w q), identity at rest."""
+    quats = [ref_bone(deform[b], rest[b])[0] for b in range(len(deform))]
+    out = np.tile([1.0, 0.0, 0.0, 0.0], (len(indices), 1))
+    for i in range(len(indices)):
+        if float(np.sum(weights[i].astype(float))) <= 1e-4:
+            continue
+        sq = np.zeros(4)
+        for b, w in zip(indices[i], weights[i].astype(float)):
+            if w:
+                sq += (-1.0 if quats[b] @ sq < 0 else 1.0) * w * quats[b]
+        out[i] = sq / np.linalg.norm(sq)
+    return out
+
+
+@pytest.mark.parametrize("calm", [False, True], ids=["flipping", "calm"])
+@pytest.mark.parametrize("sort", [False, True])
+def test_rotations_are_dqs_blended_quaternions(calm, sort):
+    """rotations(): each vertex's normalize(Σ ± w q) with Blender's slot-order sign test, for a
+    pose that flips (sign test) and a calm one (hemisphere-signed table, dense products), sorted
+    or not; rest vertices get the identity. It is the rotation DQS applies: R(q) n = DQS's normal
+    where no bone is scaled."""
+    rng = np.random.default_rng(31 + calm)
+    indices, weights, points, normals, deform, rest = random_rig(rng, bones=10, n=600, k=4, scaled=(3,))
+    if calm:
+
+        def small_turn():
+            q = np.r_[1.0, 0.2 * rng.normal(size=3)]
+            return rigid(rot_of_quat(q / np.linalg.norm(q)), rng.uniform(-0.2, 0.2, 3))
+
+        deform = np.stack([r @ small_turn() @ np.linalg.inv(r) for r in rest])
+    base = sk.SkinLayout.from_weights(indices, weights, 10)
+    layout = sk.SkinLayout(base.indices, base.weights, 10, chunk=128, sort=sort)
+    if calm:
+        assert not layout._flip_chunks(bone_dual_quats(deform, rest).quat).any()
+    else:
+        assert layout._flip_chunks(bone_dual_quats(deform, rest).quat).any()
+    q = sk.rotations(layout, deform, rest)
+    assert q.shape == (600, 4) and q.dtype == np.float32
+    expected = ref_rotations(indices, weights, deform, rest)
+    np.testing.assert_allclose(np.abs(np.sum(q * expected, axis=1)), 1.0, atol=1e-5)  # q = ±expected
+    np.testing.assert_array_equal(q[:6], np.tile([1, 0, 0, 0], (6, 1)))
+    out = np.empty((600, 4), np.float32)
+    assert sk.rotations(layout, deform, rest, out=out) is out
+    np.testing.assert_array_equal(out, q)
+    with pytest.raises(ValueError, match=r"shape \(600, 4\)"):
+        sk.rotations(layout, deform, rest, out=np.empty((600, 3), np.float32))
+
+
 def test_motors_follow_the_motor_module_convention():
     rng = np.random.default_rng(11)
     _, _, points, _, deform, rest = random_rig(rng, bones=5, n=20, k=3, scaled=(2,))
-    bones = sk.bone_motors(deform, rest)
+    bones = bone_dual_quats(deform, rest)
     assert bones.motors.shape == (5, 8)
     for b in range(5):
         moved = motor.apply_points(bones.motors[b], points.astype(float))
@@ -497,7 +548,7 @@ def test_sign_flip_uses_running_sum_in_slot_order():
     # so c is flipped when it comes after a and b, but not when compared with a alone.
     deform = np.stack([np.eye(4), z_rotation_matrix(np.radians(170)), z_rotation_matrix(np.radians(-157))])
     rest = np.broadcast_to(np.eye(4), deform.shape).copy()
-    q = sk.bone_motors(deform, rest).quat
+    q = bone_dual_quats(deform, rest).quat
     assert q[2] @ q[0] > 0 and q[2] @ (q[0] + q[1]) < 0
     points = np.array([[1.0, 0.0, 0.0]] * 3, dtype=np.float32)
     orders = np.array([[0, 1, 2], [2, 0, 1], [1, 2, 0]])
@@ -744,7 +795,7 @@ def test_bad_matrices(small_rig):
     with pytest.raises(ValueError, match="singular"):
         sk.dqs(layout, points, deform, np.zeros_like(rest))
     with pytest.raises(ValueError, match="rest has 3 matrices"):
-        sk.bone_motors(deform, rest[:3])
+        bone_dual_quats(deform, rest[:3])
 
 
 def test_bad_points_normals_factor(small_rig):

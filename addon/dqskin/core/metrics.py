@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import checks
+
 __all__ = [
     "signed_volume",
     "volume_ratio",
@@ -32,12 +34,7 @@ __all__ = [
 
 
 def _points(points, name="points") -> np.ndarray:
-    array = np.asarray(points, dtype=np.float64)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} contain NaN or Inf")
-    return array
+    return checks.vectors(points, name)
 
 
 # Triangles per block in signed_volume: its few float64 temporaries stay in cache.
@@ -50,13 +47,11 @@ def _columns(points, name="points"):
     Checks like :func:`_points`, with one pass less: the column sums are finite exactly when
     no coordinate is NaN or Inf, unless they overflow, and only then is every value checked.
     """
-    array = np.asarray(points)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
+    array = checks.vectors(points, name, dtype=None, check_finite=False)
     columns = [np.array(array[:, i], dtype=np.float64) for i in range(3)]
     if not np.isfinite(sum(float(c.sum()) for c in columns)):
-        if not all(np.isfinite(c).all() for c in columns):
-            raise ValueError(f"{name} contain NaN or Inf")
+        for c in columns:
+            checks.finite(c, name)
     return columns
 
 

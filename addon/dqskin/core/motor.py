@@ -34,6 +34,8 @@ Results are float64.
 
 import numpy as np
 
+from . import checks
+
 __all__ = [
     "identity",
     "mul",
@@ -63,30 +65,10 @@ _BLOCK = 4096
 
 
 # --------------------------------------------------------------------------------------------
-# boundary checks and the blocked executor
+# the blocked executor (input checks: dqskin.core.checks)
 # --------------------------------------------------------------------------------------------
-def _all_finite(arr):
-    # A sum is finite exactly when no entry is NaN or Inf, unless it overflows; only then is the
-    # exact (slower, allocating) check needed.
-    return bool(np.isfinite(np.add.reduce(arr, axis=None))) or bool(np.isfinite(arr).all())
-
-
-def _as_array(x, width, name, what):
-    """``x`` as a float array whose last axis has ``width`` entries, finite; else ValueError."""
-    arr = np.asarray(x)
-    if arr.dtype.kind not in "fiub":
-        raise ValueError(f"{name}: expected a numeric array of shape (..., {width}) {what}, got dtype {arr.dtype}")
-    if arr.ndim == 0 or arr.shape[-1] != width:
-        raise ValueError(f"{name}: expected shape (..., {width}) {what}, got {arr.shape}")
-    if arr.dtype != np.float64:
-        arr = arr.astype(np.float64)
-    if not _all_finite(arr):
-        raise ValueError(f"{name}: input contains NaN or Inf")
-    return arr
-
-
 def _motor(m, name="motor"):
-    return _as_array(m, 8, name, "(motor: 1, e23, e31, e12, e01, e02, e03, e0123)")
+    return checks.last_axis(m, 8, name, "(motor: 1, e23, e31, e12, e01, e02, e03, e0123)")
 
 
 def _run(kernel, width, *arrays):
@@ -107,7 +89,9 @@ def _run(kernel, width, *arrays):
 
 def _check_rotation_norm2(n2, name):
     if np.any(n2 < _ZERO_NORM2):
-        raise ValueError(f"{name}: a motor has a zero rotation part (s = e23 = e31 = e12 = 0); it describes no rigid motion")
+        raise ValueError(
+            f"{name}: a motor has a zero rotation part (s = e23 = e31 = e12 = 0); it describes no rigid motion"
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,7 +323,7 @@ def exp(bivector):
     Closed form, with Taylor series below a rotation half-angle of 1e-2 so that tiny angles
     keep full precision. A pure e0i bivector b gives the translator ``1 + b``.
     """
-    bv = _as_array(bivector, 6, "exp(bivector)", "(bivector: e23, e31, e12, e01, e02, e03)")
+    bv = checks.last_axis(bivector, 6, "exp(bivector)", "(bivector: e23, e31, e12, e01, e02, e03)")
     return _run(_k_exp, 8, bv)
 
 
@@ -364,9 +348,7 @@ def sclerp(start, end, t):
     """
     start = _motor(start, "sclerp: start")
     end = _motor(end, "sclerp: end")
-    t = np.asarray(t, dtype=np.float64)
-    if not np.isfinite(t).all():
-        raise ValueError("sclerp: t contains NaN or Inf")
+    t = checks.finite(np.asarray(t, dtype=np.float64), "sclerp: t")
     return _run(_k_sclerp, 8, start, end, t[..., None])
 
 
@@ -375,7 +357,7 @@ def sclerp(start, end, t):
 # --------------------------------------------------------------------------------------------
 def translator(v):
     """Translators ``1 − ½ (dx e01 + dy e02 + dz e03)`` for displacements ``v`` of shape ``(..., 3)``."""
-    v = _as_array(v, 3, "translator(v)", "(displacement x, y, z)")
+    v = checks.last_axis(v, 3, "translator(v)", "(displacement x, y, z)")
     out = np.zeros(v.shape[:-1] + (8,))
     out[..., 0] = 1.0
     out[..., 4:7] = -0.5 * v
@@ -388,10 +370,8 @@ def rotor(axis, angle):
     ``axis`` is ``(..., 3)`` (normalised here; a zero axis raises ValueError), ``angle`` in
     radians broadcasts against the leading axes. Right-handed: +90° about z takes x to y.
     """
-    axis = _as_array(axis, 3, "rotor(axis, angle)", "(axis x, y, z)")
-    angle = np.asarray(angle, dtype=np.float64)
-    if not np.isfinite(angle).all():
-        raise ValueError("rotor(axis, angle): angle contains NaN or Inf")
+    axis = checks.last_axis(axis, 3, "rotor(axis, angle)", "(axis x, y, z)")
+    angle = checks.finite(np.asarray(angle, dtype=np.float64), "rotor(axis, angle): angle")
     length = np.linalg.norm(axis, axis=-1)
     if np.any(length == 0.0):
         raise ValueError("rotor(axis, angle): the axis has zero length")
@@ -409,8 +389,8 @@ def from_quat_translation(q, t):
 
     The motor rotates by q, then translates by t. ``q`` is normalised; a zero quaternion raises.
     """
-    q = _as_array(q, 4, "from_quat_translation: q", "(quaternion w, x, y, z)")
-    t = _as_array(t, 3, "from_quat_translation: t", "(translation x, y, z)")
+    q = checks.last_axis(q, 4, "from_quat_translation: q", "(quaternion w, x, y, z)")
+    t = checks.last_axis(t, 3, "from_quat_translation: t", "(translation x, y, z)")
     return _run(_k_from_quat_translation, 8, q, t)
 
 
@@ -435,7 +415,7 @@ def from_matrix(matrix):
     mat = np.asarray(matrix)
     if mat.ndim < 2 or mat.shape[-2:] != (4, 4):
         raise ValueError(f"from_matrix: expected shape (..., 4, 4), got {mat.shape}")
-    flat = _as_array(mat.reshape(mat.shape[:-2] + (16,)), 16, "from_matrix", "(4x4 matrix)")
+    flat = checks.last_axis(mat.reshape(mat.shape[:-2] + (16,)), 16, "from_matrix", "(4x4 matrix)")
     return _run(_k_from_matrix, 8, flat)
 
 
@@ -450,7 +430,7 @@ def apply_points(m, points):
     Study normalisation.
     """
     m = _motor(m, "apply_points(m, points)")
-    pts = _as_array(points, 3, "apply_points(m, points): points", "(points x, y, z)")
+    pts = checks.last_axis(points, 3, "apply_points(m, points): points", "(points x, y, z)")
     if m.ndim == 1:
         # One motor: a 3×3 matrix product through BLAS is the fastest route.
         mat = to_matrix(m)
@@ -464,7 +444,7 @@ def apply_directions(m, directions):
     Translation does not act on directions. Shapes broadcast as in :func:`apply_points`.
     """
     m = _motor(m, "apply_directions(m, directions)")
-    d = _as_array(directions, 3, "apply_directions(m, directions): directions", "(directions x, y, z)")
+    d = checks.last_axis(directions, 3, "apply_directions(m, directions): directions", "(directions x, y, z)")
     if m.ndim == 1:
         return d @ to_matrix(m)[:3, :3].T
     return _run(_k_apply_directions, 3, m, d)

@@ -21,6 +21,8 @@ import os
 
 import numpy as np
 
+from . import checks
+
 SIGNATURE = b"POINTCACHE2\0"
 VERSION = 1
 HEADER = np.dtype(
@@ -37,14 +39,8 @@ assert HEADER.itemsize == 32
 
 
 def _check_points(points, count):
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"pc2: a sample must be (N, 3) points, got shape {points.shape}")
-    if count is not None and points.shape[0] != count:
-        raise ValueError(f"pc2: a sample has {points.shape[0]} points, the cache has {count}")
-    if not np.all(np.isfinite(points)):
-        raise ValueError("pc2: a sample holds NaN or infinite coordinates")
-    return np.ascontiguousarray(points, dtype="<f4")
+    """A sample (count, 3) as little-endian float32; ``count`` is the cache's point count."""
+    return checks.vectors(points, "pc2: a sample", count, "<f4")
 
 
 class Writer:
