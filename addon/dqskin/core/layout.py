@@ -187,7 +187,7 @@ class SkinLayout:
             f"bones={self.bone_count})"
         )
 
-    # -- chunked execution ----------------------------------------------------------------------
+    # -- per-chunk precomputation: dense weights, shared bone pairs, hemisphere signs ---------------
     def _dense_weights(self, s, e, k):
         """(bones (u,) intp, W (u, n) float32) of chunk s..e, or None when it uses too many bones.
 
