@@ -1,0 +1,135 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""B-Bone data read from Blender for ``dqskin.core.bbone``: rest data once per bind, joints per frame.
+
+- :func:`read_rig` (once per bind): each bone's ``bbone_segments``, ``bbone_mapping_mode``,
+  ``matrix_local``, ``length`` and, for a B-Bone, its ``S + 1`` rest joints
+  (``PoseBone.bbone_segment_matrix(i, rest=True)``, bone-local) as a ``core.bbone.BBoneRig``.
+- :func:`pose_joints` (per frame): the posed joints (``rest=False``) of every virtual bone,
+  ``(V, 4, 4)``; one Python call per joint (Rigify's human: 52 B-Bones, about 400 calls),
+  never per vertex.
+- :func:`deform_matrices` (per frame): the virtual bones' ``(deform, rest)`` ``(V, 4, 4)``, in
+  armature space or in the mesh's space, with the same conventions as
+  ``dqskin.blender.armature.deform_matrices`` (which it does not call: that one still refuses
+  B-Bones).
+
+The joints are read from the evaluated armature (``depsgraph`` given) or from the original,
+which Blender keeps in sync with the active depsgraph; both need an evaluated scene, else
+Blender reports "out of date B-Bone segment data", raised here as a ``SkinningError``.
+"""
+import numpy as np
+
+from ..core import bbone as _core
+from ..errors import SkinningError
+from . import armature as _armature
+
+__all__ = ("read_rig", "pose_joints", "deform_matrices")
+
+
+def _posed(armature_object, depsgraph):
+    posed = armature_object.evaluated_get(depsgraph) if depsgraph is not None else armature_object
+    if posed.pose is None:
+        raise SkinningError(f"{armature_object.name}: the armature has no pose; leave Edit Mode")
+    return posed
+
+
+def _all_matrices(collection, prop):
+    flat = np.empty(len(collection) * 16, dtype=np.float32)
+    collection.foreach_get(prop, flat)
+    return flat.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)
+
+
+def _joint(armature_object, pose_bone, index, rest):
+    try:
+        return np.array(pose_bone.bbone_segment_matrix(index, rest=rest), dtype=np.float64)
+    except (RuntimeError, ValueError) as exc:
+        raise SkinningError(
+            f"{armature_object.name}: cannot read B-Bone '{pose_bone.name}' joint {index} ({exc}); "
+            "update the scene (leave Edit Mode) and try again"
+        ) from None
+
+
+def _take(names, wanted, armature_object, what):
+    index = {name: i for i, name in enumerate(names)}
+    missing = [n for n in wanted if n not in index]
+    if missing:
+        raise SkinningError(f"{armature_object.name}: bone '{missing[0]}' has no {what}; rebind the mesh")
+    return np.fromiter((index[n] for n in wanted), dtype=np.intp, count=len(wanted))
+
+
+def read_rig(armature_object, bone_names, depsgraph=None):
+    """``core.bbone.BBoneRig`` of ``bone_names`` (the bind's bone order)."""
+    bone_names = tuple(bone_names)
+    bones = armature_object.data.bones
+    take = _take(tuple(bones.keys()), bone_names, armature_object, "bone")
+    segments = np.zeros(len(bones), dtype=np.int32)
+    lengths = np.zeros(len(bones), dtype=np.float32)
+    bones.foreach_get("bbone_segments", segments)
+    bones.foreach_get("length", lengths)
+    segments, lengths = segments[take], lengths[take]
+    matrix_local = _all_matrices(bones, "matrix_local")[take]
+    posed = _posed(armature_object, depsgraph)
+    rest_joints, mapping = [], []
+    for name, s in zip(bone_names, segments):
+        if s <= 1:
+            rest_joints.append(None)
+            mapping.append(_core.STRAIGHT)
+            continue
+        pb = posed.pose.bones.get(name)
+        if pb is None:
+            raise SkinningError(f"{armature_object.name}: bone '{name}' has no pose channel yet; update the scene")
+        rest_joints.append([_joint(armature_object, pb, i, True) for i in range(int(s) + 1)])
+        mapping.append(getattr(bones[name], "bbone_mapping_mode", _core.STRAIGHT))
+    try:
+        return _core.make_rig(segments, matrix_local, lengths, rest_joints, mapping)
+    except ValueError as exc:
+        raise SkinningError(f"{armature_object.name}: cannot use its B-Bones: {exc}") from None
+
+
+def pose_joints(armature_object, rig, bone_names, depsgraph=None):
+    """(V, 4, 4) float64: each virtual bone's posed bone-local joint (identity for a plain bone)."""
+    posed = _posed(armature_object, depsgraph)
+    out = np.tile(np.eye(4), (rig.virtual_count, 1, 1))
+    pose_bones = posed.pose.bones
+    for b in rig.bbones:
+        pb = pose_bones.get(bone_names[b])
+        if pb is None:
+            raise SkinningError(f"{armature_object.name}: bone '{bone_names[b]}' no longer exists; rebind the mesh")
+        s = int(rig.segments[b])
+        if pb.bone.bbone_segments != s:
+            raise SkinningError(
+                f"{armature_object.name}: bone '{pb.name}' now has {pb.bone.bbone_segments} B-Bone segments "
+                f"(bound with {s}); rebind the mesh"
+            )
+        first = int(rig.first[b])
+        for i in range(s + 1):
+            out[first + i] = _joint(armature_object, pb, i, False)
+    return out
+
+
+def deform_matrices(armature_object, mesh_object, bone_names, rig, depsgraph=None, space="mesh", premat=None):
+    """The virtual bones' ``(deform, rest)`` (V, 4, 4) float64 for the current pose.
+
+    ``space`` and ``premat`` as in ``dqskin.blender.armature.deform_matrices``: ``"armature"`` is
+    what Blender uses; ``"mesh"`` is ``deform' = premat⁻¹ · deform · premat``, ``rest' = premat⁻¹ ·
+    rest`` (equal results when ``premat`` is rigid).
+    """
+    if space not in ("mesh", "armature"):
+        raise ValueError(f"space must be 'mesh' or 'armature', not {space!r}")
+    bone_names = tuple(bone_names)
+    posed = _posed(armature_object, depsgraph)
+    take = _take(tuple(posed.pose.bones.keys()), bone_names, armature_object, "pose channel")
+    pose_mats = _all_matrices(posed.pose.bones, "matrix")[take]
+    if not np.isfinite(pose_mats).all():
+        raise SkinningError(f"{armature_object.name}: a bone has a non-finite pose matrix; fix its transform")
+    chan = pose_mats @ np.linalg.inv(rig.matrix_local)
+    joints = pose_joints(armature_object, rig, bone_names, depsgraph)
+    if not np.isfinite(joints).all():
+        raise SkinningError(f"{armature_object.name}: a B-Bone joint matrix is not finite; check its B-Bone values")
+    deform, rest = _core.virtual_matrices(rig, chan, joints)
+    if space == "mesh":
+        if premat is None:
+            premat = _armature.target_to_armature(armature_object, mesh_object, depsgraph)
+        postmat = np.linalg.inv(premat)
+        deform = postmat @ deform @ premat
+        rest = postmat @ rest
+    return deform, rest

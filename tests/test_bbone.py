@@ -1,0 +1,336 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""B-Bones: our virtual-bone expansion plus the unchanged kernels against Blender's own modifier.
+
+Each Blender test builds a real rig (bpy), poses it, and compares ``dqskin.core.skinning.lbs`` /
+``dqs`` over the virtual bones of ``dqskin.core.bbone`` (matrices from ``dqskin.blender.bbone``)
+with the Armature modifier, Preserve Volume off and on: at most 1e-5 of the rest mesh's
+bounding-box diagonal. Each also checks that the B-Bone part matters (the same bind with the
+B-Bones treated as plain bones is far off), and that our joint choice equals Blender's own
+``PoseBone.bbone_segment_index``. Run with ``-s`` for the measured errors.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from skinning_rigs import (
+    TOLERANCE,
+    add_armature_modifier,
+    assign_weights,
+    axis_angle,
+    blender_result,
+    cylinder,
+    make_armature,
+    make_mesh,
+    max_error,
+    rest_diagonal,
+)
+
+
+# --- Blender-free checks of the core ------------------------------------------------------------
+def _straight_rig(segments=4, length=2.0, mapping="STRAIGHT"):
+    from dqskin.core import bbone
+
+    joints = np.tile(np.eye(4), (segments + 1, 1, 1))
+    joints[:, 1, 3] = np.linspace(0.0, length, segments + 1)
+    local = np.eye(4)
+    return bbone.make_rig([1, segments, 1], np.stack([local] * 3), [1.0, length, 1.0],
+                          [None, joints, None], ["STRAIGHT", mapping, "STRAIGHT"])
+
+
+def test_clamp_segment_index_matches_blenders_rule():
+    from dqskin.core.bbone import clamp_segment_index
+
+    index, blend = clamp_segment_index([-0.5, 0.0, 0.3, 0.5, 0.99, 1.0, 2.0], 4)
+    assert index.tolist() == [0, 0, 1, 2, 3, 3, 3]
+    np.testing.assert_allclose(blend, [0, 0, 0.2, 0, 0.96, 1, 1], atol=1e-6)
+
+
+def test_curved_equals_straight_on_a_straight_rest_bone():
+    from dqskin.core import bbone
+
+    straight = _straight_rig(8)
+    curved = _straight_rig(8, mapping="CURVED")
+    rng = np.random.default_rng(3)
+    points = rng.uniform([-1, -0.5, -1], [1, 2.5, 1], size=(500, 3))
+    a = bbone.segment_index(straight, 1, points)
+    b = bbone.segment_index(curved, 1, points)
+    assert (a[0] == b[0]).all()
+    np.testing.assert_allclose(a[1], b[1], atol=1e-5)
+
+
+def test_expand_bind_splits_in_order_and_keeps_the_total():
+    from dqskin.core import bbone
+
+    rig = _straight_rig(4)
+    assert rig.virtual_count == 1 + 5 + 1
+    indices = np.array([[2, 1, 0], [1, 0, 0], [0, 0, 0]])
+    weights = np.array([[0.2, 0.5, 0.3], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], np.float32)
+    points = np.array([[0, 0.75, 0], [0, 1.0, 0], [0, 0, 0]], float)  # h = 0.375 -> joint 1, blend .5
+    vi, vw = bbone.expand_bind(rig, indices, weights, points)
+    # vertex 0: bone 2 (virtual 6), then bone 1's joints 1 and 2 (virtual 2, 3), then bone 0
+    assert vi[0].tolist() == [6, 2, 3, 0]
+    np.testing.assert_allclose(vw[0], [0.2, 0.25, 0.25, 0.3], atol=1e-7)
+    # vertex 1 sits on joint 2 exactly: one slot (blend 0 drops the second)
+    assert vi[1, 0] == 3 and vw[1].tolist()[1:] == [0.0] * 3
+    np.testing.assert_allclose(vw.sum(axis=1), weights.sum(axis=1), atol=1e-6)
+
+
+def test_virtual_matrices_of_a_rest_pose_are_identity():
+    from dqskin.core import bbone
+
+    rig = _straight_rig(4)
+    deform, rest = bbone.virtual_matrices(rig, np.tile(np.eye(4), (3, 1, 1)), rig.rest_joints)
+    np.testing.assert_allclose(deform, np.tile(np.eye(4), (rig.virtual_count, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(rest[1:6, 1, 3], [0.0, 0.5, 1.0, 1.5, 2.0])
+
+
+# --- against Blender ----------------------------------------------------------------------------
+def _rest_co(mesh):
+    co = np.empty(len(mesh.data.vertices) * 3, dtype=np.float32)
+    mesh.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def _affine(m, p):
+    return (p.astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+
+
+def ours(bpy, mesh, arm, method, flatten=False):
+    """Our skin of ``mesh`` (mesh-local, float32), in armature space as Blender computes it.
+
+    ``flatten``: treat every B-Bone as a plain bone (the control: must be far off).
+    """
+    from dqskin.blender import armature as _armature
+    from dqskin.blender import bbone as bb
+    from dqskin.blender.bind import read_bind
+    from dqskin.core import bbone as core_bbone
+    from dqskin.core import skinning as core
+
+    bpy.context.view_layer.update()
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    bind = read_bind(mesh, arm)
+    rig = bb.read_rig(arm, bind.bone_names, depsgraph)
+    if flatten:
+        rig = core_bbone.make_rig(np.ones(rig.bone_count), rig.matrix_local, rig.lengths, [None] * rig.bone_count)
+    premat = _armature.target_to_armature(arm, mesh, depsgraph)
+    points = _affine(premat, _rest_co(mesh))
+    vi, vw = core_bbone.expand_bind(rig, bind.indices, bind.weights, points)
+    layout = core.SkinLayout.from_weights(vi, vw, rig.virtual_count)
+    deform, rest = bb.deform_matrices(arm, mesh, bind.bone_names, rig, depsgraph, space="armature")
+    if method == "lbs":
+        out = core.lbs(layout, points, deform)[0]
+    else:
+        out = core.dqs(layout, points, deform, rest)[0]
+    return _affine(np.linalg.inv(premat), out), rig, points
+
+
+def check(bpy, mesh, arm, label, min_motion=0.05):
+    diagonal = rest_diagonal(mesh)
+    rest = _rest_co(mesh)
+    errors = {}
+    for method in ("lbs", "dqs"):
+        reference = blender_result(bpy, mesh, method)
+        motion = float(np.linalg.norm(reference - rest, axis=1).max()) / diagonal
+        assert motion > min_motion, f"{label} {method}: the pose barely moves the mesh ({motion:.3g})"
+        result, rig, points = ours(bpy, mesh, arm, method)
+        errors[method] = max_error(result, reference, diagonal)
+        print(f"max error {label} {method}: {errors[method]:.2e} (motion {motion:.2f})")
+        assert errors[method] <= TOLERANCE, (label, method, errors[method])
+        flat = max_error(ours(bpy, mesh, arm, method, flatten=True)[0], reference, diagonal)
+        assert flat > 100 * TOLERANCE, f"{label} {method}: the B-Bones make no difference ({flat:.2e})"
+    check_segment_index(bpy, arm, rig, points, label)
+    return errors
+
+
+def check_segment_index(bpy, arm, rig, points, label, step=1):
+    """Our (index, blend) for every vertex and B-Bone equals PoseBone.bbone_segment_index."""
+    from dqskin.core import bbone as core_bbone
+    from dqskin.blender.bind import read_bind  # noqa: F401  (same bone order as the bind)
+
+    names = [b.name for b in arm.data.bones]
+    local = np.array([np.array(b.matrix_local) for b in arm.data.bones])
+    checked = 0
+    for b in rig.bbones:
+        name = None
+        for candidate in names:  # the rig's bone b: match by rest matrix
+            if np.allclose(local[names.index(candidate)], rig.matrix_local[b]):
+                name = candidate
+                break
+        pb = arm.pose.bones[name]
+        index, blend = core_bbone.segment_index(rig, b, points[::step])
+        for p, i, f in zip(points[::step], index, blend):
+            bi, bf = pb.bbone_segment_index(tuple(map(float, p)))
+            # On a joint Blender may pick (i, 1) where we pick (i + 1, 0): the same deformation.
+            same = (bi == i and abs(bf - f) < 2e-4) or (bi + bf - i - f) ** 2 < 4e-8
+            assert same, (label, name, tuple(p), (bi, bf), (int(i), float(f)))
+            checked += 1
+    assert checked > 0
+
+
+def _weights_along(verts_u, bone_count, width=0.35):
+    """Hat weights over bones 0..n-1 from a vertex's bone coordinate ``u`` (bone i spans [i, i+1])."""
+    centres = np.arange(bone_count) + 0.5
+    w = np.clip(1.0 - np.abs(verts_u[:, None] - centres[None, :]) / (0.5 + width), 0.0, None)
+    w[:, 0] = np.where(verts_u < 0.5, 1.0, w[:, 0])
+    w[:, -1] = np.where(verts_u > bone_count - 0.5, 1.0, w[:, -1])
+    return w
+
+
+def _assign_dense(mesh, names, w, shuffle_seed=None):
+    order = np.argsort(-w, axis=1, kind="stable")  # heaviest first: DQS's first bone
+    if shuffle_seed is not None:
+        rng = np.random.default_rng(shuffle_seed)
+        order = np.array([rng.permutation(row) for row in order])
+    indices = order
+    weights = np.take_along_axis(w, order, axis=1)
+    assign_weights(mesh, names, indices, weights)
+
+
+def single_bbone(bpy, segments):
+    """Plain root, a B-Bone in the middle (automatic handles: root and tip), plain tip bone."""
+    arm = make_armature(bpy, [
+        ("root", (0, -1, 0), (0, 0, 0), 0.0, None),
+        ("bb", (0, 0, 0), (0, 2, 0), 0.0, "root", True),
+        ("tip", (0, 2, 0), (0, 3, 0), 0.0, "bb", True),
+    ])
+    bone = arm.data.bones["bb"]
+    bone.bbone_segments = segments
+    bone.bbone_easein, bone.bbone_easeout = 1.3, 0.6  # rest ease: a non-uniform rest curve
+    bone.bbone_handle_use_scale_start = (True, False, True)
+    verts, faces = cylinder(radius=0.3, length=4.0, segments=10, rings=4 * segments + 9, axis_offset=(0, -1, 0))
+    mesh = make_mesh(bpy, verts, faces)
+    _assign_dense(mesh, ["root", "bb", "tip"], _weights_along(verts[:, 1] + 1.0, 3), shuffle_seed=5)
+    add_armature_modifier(mesh, arm)
+    return arm, mesh
+
+
+def _pose_bbone(arm, *, bend=True, ease=True, roll=True, curve=True, scale=True):
+    pb = arm.pose.bones
+    if bend:
+        pb["root"].rotation_quaternion = axis_angle((0, 0, 1), 25)
+        pb["tip"].rotation_quaternion = axis_angle((1, 0, 0.3), 70)
+        pb["bb"].rotation_quaternion = axis_angle((0, 1, 0), 30)
+    b = pb["bb"]
+    if ease:
+        b.bbone_easein, b.bbone_easeout = 0.8, -0.4
+    if roll:
+        b.bbone_rollin, b.bbone_rollout = math.radians(40), math.radians(-75)
+    if curve:
+        b.bbone_curveinx, b.bbone_curveinz, b.bbone_curveoutx, b.bbone_curveoutz = 0.4, -0.2, -0.3, 0.5
+    if scale:
+        b.bbone_scalein, b.bbone_scaleout = (1.6, 1.3, 0.7), (0.6, 0.8, 1.4)
+        pb["root"].scale = (1.2, 1.0, 0.9)
+
+
+@pytest.mark.parametrize("segments", [4, 8])
+@pytest.mark.parametrize("pose", ["bend", "ease", "roll", "curve", "scale", "all"])
+def test_single_bbone(bpy, segments, pose):
+    arm, mesh = single_bbone(bpy, segments)
+    flags = dict(bend=False, ease=False, roll=False, curve=False, scale=False)
+    if pose == "all":
+        flags = {}
+    else:
+        flags[pose] = True
+        flags["bend"] = flags["bend"] or pose in ("ease", "roll")  # ease/roll act on a curved bone
+    _pose_bbone(arm, **flags)
+    check(bpy, mesh, arm, f"single S={segments} {pose}", min_motion=0.01)
+
+
+def arc_chain(bpy, mapping, bones=3, segments=6, radius=2.0):
+    """A connected B-Bone chain on a quarter circle (rest curve from the automatic handles)."""
+    angles = np.linspace(0.0, math.pi / 2, bones + 1)
+    pts = [(radius * (1 - math.cos(a)), radius * math.sin(a), 0.0) for a in angles]
+    spec = []
+    for i in range(bones):
+        spec.append((f"a{i}", pts[i], pts[i + 1], 0.0, f"a{i - 1}" if i else None, bool(i)))
+    arm = make_armature(bpy, spec, name="Arc")
+    for i in range(bones):
+        bone = arm.data.bones[f"a{i}"]
+        bone.bbone_segments = segments
+        bone.bbone_mapping_mode = mapping
+    bone = arm.data.bones["a0"]
+    bone.bbone_curveinx = 0.3  # rest curvature at the free head too
+    # A tube around the arc, wider than the bone spacing so Curved and Straight differ.
+    rings, around, tube = 12 * bones + 1, 10, 0.45
+    verts = []
+    us = []
+    for r in range(rings):
+        a = (math.pi / 2) * r / (rings - 1)
+        centre = np.array([radius * (1 - math.cos(a)), radius * math.sin(a), 0.0])
+        outward = np.array([-math.cos(a), math.sin(a), 0.0])  # away from the arc's centre (radius, 0)
+        outward = -outward
+        for k in range(around):
+            t = 2 * math.pi * k / around
+            verts.append(centre + tube * (math.cos(t) * outward + math.sin(t) * np.array([0, 0, 1.0])))
+            us.append(bones * r / (rings - 1))
+    verts = np.array(verts)
+    faces = []
+    for r in range(rings - 1):
+        for k in range(around):
+            a, b = r * around + k, r * around + (k + 1) % around
+            faces.append((a, b, b + around, a + around))
+    mesh = make_mesh(bpy, verts, faces, name="ArcMesh")
+    _assign_dense(mesh, [f"a{i}" for i in range(bones)], _weights_along(np.array(us), bones, width=0.2))
+    add_armature_modifier(mesh, arm)
+    return arm, mesh
+
+
+@pytest.mark.parametrize("mapping", ["STRAIGHT", "CURVED"])
+def test_bbone_chain(bpy, mapping):
+    arm, mesh = arc_chain(bpy, mapping)
+    pb = arm.pose.bones
+    pb["a0"].rotation_quaternion = axis_angle((0, 0, 1), -20)
+    pb["a1"].rotation_quaternion = axis_angle((1, 0, 1), 35)
+    pb["a2"].rotation_quaternion = axis_angle((0, 1, 1), -50)
+    pb["a1"].bbone_easein, pb["a1"].bbone_curveoutz = 0.5, 0.3
+    pb["a2"].bbone_scaleout = (1.3, 1.2, 0.8)
+    check(bpy, mesh, arm, f"arc chain {mapping}")
+
+
+def test_curved_mapping_differs_from_straight(bpy):
+    """The control for the chain test: on a curved rest chain the two modes pick other joints."""
+    from dqskin.core import bbone as core_bbone
+
+    results = {}
+    for mapping in ("STRAIGHT", "CURVED"):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        arm, mesh = arc_chain(bpy, mapping)
+        _, rig, points = ours(bpy, mesh, arm, "lbs")
+        results[mapping] = core_bbone.segment_index(rig, 1, points)
+    index_s, blend_s = results["STRAIGHT"]
+    index_c, blend_c = results["CURVED"]
+    assert np.abs((index_s + blend_s) - (index_c + blend_c)).max() > 0.1
+
+
+@pytest.mark.parametrize("handle_type", ["ABSOLUTE", "RELATIVE", "TANGENT"])
+def test_bbone_custom_handles(bpy, handle_type):
+    arm = make_armature(bpy, [
+        ("bb", (0, 0, 0), (0, 2, 0), 0.0, None),
+        ("start", (0.3, -0.6, 0), (0.1, 0.1, 0.2), 0.0, None),
+        ("end", (-0.2, 1.8, 0.1), (0.3, 2.7, -0.2), 0.0, None),
+    ])
+    data = arm.data
+    for name in ("start", "end"):
+        data.bones[name].use_deform = False
+    bone = data.bones["bb"]
+    bone.bbone_segments = 8
+    bone.bbone_handle_type_start = bone.bbone_handle_type_end = handle_type
+    bone.bbone_custom_handle_start = data.bones["start"]
+    bone.bbone_custom_handle_end = data.bones["end"]
+    bone.bbone_handle_use_scale_start = (True, True, False)
+    bone.bbone_handle_use_scale_end = (False, True, True)
+    bone.bbone_handle_use_ease_start = bone.bbone_handle_use_ease_end = True
+    verts, faces = cylinder(radius=0.3, length=2.6, segments=10, rings=41, axis_offset=(0, -0.3, 0))
+    mesh = make_mesh(bpy, verts, faces)
+    assign_weights(mesh, ["bb"], np.zeros((len(verts), 1), int), np.ones((len(verts), 1)))
+    add_armature_modifier(mesh, arm)
+    pb = arm.pose.bones
+    pb["start"].location = (0.3, 0.0, 0.4)
+    pb["start"].rotation_quaternion = axis_angle((1, 0, 0), 40)
+    pb["start"].scale = (1.5, 1.3, 1.0)
+    pb["end"].location = (-0.5, 0.2, 0.0)
+    pb["end"].rotation_quaternion = axis_angle((0, 0, 1), -60)
+    pb["end"].scale = (1.0, 0.7, 1.4)
+    pb["bb"].bbone_easeout = 0.5
+    check(bpy, mesh, arm, f"handles {handle_type}", min_motion=0.02)
