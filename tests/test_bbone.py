@@ -9,6 +9,7 @@ B-Bones treated as plain bones is far off), and that our joint choice equals Ble
 ``PoseBone.bbone_segment_index``. Run with ``-s`` for the measured errors.
 """
 import math
+import os
 
 import numpy as np
 import pytest
@@ -122,7 +123,7 @@ def ours(bpy, mesh, arm, method, flatten=False):
         out = core.lbs(layout, points, deform)[0]
     else:
         out = core.dqs(layout, points, deform, rest)[0]
-    return _affine(np.linalg.inv(premat), out), rig, points
+    return _affine(np.linalg.inv(premat), out), rig, points, bind.bone_names
 
 
 def check(bpy, mesh, arm, label, min_motion=0.05):
@@ -133,37 +134,29 @@ def check(bpy, mesh, arm, label, min_motion=0.05):
         reference = blender_result(bpy, mesh, method)
         motion = float(np.linalg.norm(reference - rest, axis=1).max()) / diagonal
         assert motion > min_motion, f"{label} {method}: the pose barely moves the mesh ({motion:.3g})"
-        result, rig, points = ours(bpy, mesh, arm, method)
+        result, rig, points, names = ours(bpy, mesh, arm, method)
         errors[method] = max_error(result, reference, diagonal)
         print(f"max error {label} {method}: {errors[method]:.2e} (motion {motion:.2f})")
         assert errors[method] <= TOLERANCE, (label, method, errors[method])
         flat = max_error(ours(bpy, mesh, arm, method, flatten=True)[0], reference, diagonal)
         assert flat > 100 * TOLERANCE, f"{label} {method}: the B-Bones make no difference ({flat:.2e})"
-    check_segment_index(bpy, arm, rig, points, label)
+    check_segment_index(arm, rig, names, points, label)
     return errors
 
 
-def check_segment_index(bpy, arm, rig, points, label, step=1):
+def check_segment_index(arm, rig, names, points, label):
     """Our (index, blend) for every vertex and B-Bone equals PoseBone.bbone_segment_index."""
     from dqskin.core import bbone as core_bbone
-    from dqskin.blender.bind import read_bind  # noqa: F401  (same bone order as the bind)
 
-    names = [b.name for b in arm.data.bones]
-    local = np.array([np.array(b.matrix_local) for b in arm.data.bones])
     checked = 0
     for b in rig.bbones:
-        name = None
-        for candidate in names:  # the rig's bone b: match by rest matrix
-            if np.allclose(local[names.index(candidate)], rig.matrix_local[b]):
-                name = candidate
-                break
-        pb = arm.pose.bones[name]
-        index, blend = core_bbone.segment_index(rig, b, points[::step])
-        for p, i, f in zip(points[::step], index, blend):
+        pb = arm.pose.bones[names[b]]
+        index, blend = core_bbone.segment_index(rig, b, points)
+        for p, i, f in zip(points, index, blend):
             bi, bf = pb.bbone_segment_index(tuple(map(float, p)))
             # On a joint Blender may pick (i, 1) where we pick (i + 1, 0): the same deformation.
-            same = (bi == i and abs(bf - f) < 2e-4) or (bi + bf - i - f) ** 2 < 4e-8
-            assert same, (label, name, tuple(p), (bi, bf), (int(i), float(f)))
+            same = (bi == i and abs(bf - f) < 2e-4) or abs((bi + bf) - (i + f)) < 2e-4
+            assert same, (label, names[b], tuple(p), (bi, bf), (int(i), float(f)))
             checked += 1
     assert checked > 0
 
@@ -296,7 +289,7 @@ def test_curved_mapping_differs_from_straight(bpy):
     for mapping in ("STRAIGHT", "CURVED"):
         bpy.ops.wm.read_factory_settings(use_empty=True)
         arm, mesh = arc_chain(bpy, mapping)
-        _, rig, points = ours(bpy, mesh, arm, "lbs")
+        _, rig, points, _ = ours(bpy, mesh, arm, "lbs")
         results[mapping] = core_bbone.segment_index(rig, 1, points)
     index_s, blend_s = results["STRAIGHT"]
     index_c, blend_c = results["CURVED"]
@@ -334,3 +327,69 @@ def test_bbone_custom_handles(bpy, handle_type):
     pb["end"].scale = (1.0, 0.7, 1.4)
     pb["bb"].bbone_easeout = 0.5
     check(bpy, mesh, arm, f"handles {handle_type}", min_motion=0.02)
+
+
+# --- Rigify's human (slow: generating the rig takes 13 s on a quiet machine, 45 s on a busy one) --
+RIGIFY = os.environ.get("DQSKIN_SLOW") == "1"
+
+
+def rigify_human(bpy):
+    """Rigify's generated human and a body of capped tubes around its deforming bones, with
+    Blender's automatic weights."""
+    import addon_utils
+    import bmesh
+    from mathutils import Matrix
+
+    addon_utils.enable("rigify", default_set=True)  # default_set: registers the rig types' parameters
+    bpy.ops.object.armature_human_metarig_add()
+    assert bpy.ops.pose.rigify_generate() == {"FINISHED"}
+    rig = bpy.context.object
+    bm = bmesh.new()
+    for bone in rig.data.bones:
+        if not bone.use_deform or bone.length < 0.03:
+            continue
+        r = max(0.02, min(0.08, bone.length * 0.3))
+        place = bone.matrix_local @ Matrix.Translation((0, bone.length / 2, 0)) @ Matrix.Rotation(-math.pi / 2, 4, "X")
+        bmesh.ops.create_cone(bm, cap_ends=True, segments=6, radius1=r, radius2=r, depth=bone.length * 1.1,
+                              matrix=rig.matrix_world @ place)
+    data = bpy.data.meshes.new("Body")
+    bm.to_mesh(data)
+    bm.free()
+    body = bpy.data.objects.new("Body", data)
+    bpy.context.scene.collection.objects.link(body)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.object.select_all(action="DESELECT")
+    body.select_set(True)
+    rig.select_set(True)
+    bpy.context.view_layer.objects.active = rig
+    assert bpy.ops.object.parent_set(type="ARMATURE_AUTO") == {"FINISHED"}
+    return rig, body
+
+
+def _pose_rigify(rig, seed, amount):
+    rng = np.random.default_rng(seed)
+    pbs = rig.pose.bones
+    for pb in pbs:
+        if pb.name.startswith("tweak_") or pb.name.endswith("_fk") or "_fk." in pb.name:
+            pb.rotation_mode = "QUATERNION"
+            axis = rng.normal(size=3)
+            pb.rotation_quaternion = axis_angle(axis, amount * rng.uniform(0.3, 1.0))
+            if pb.name.startswith("tweak_"):
+                pb.location = rng.normal(scale=0.01 * amount / 30, size=3)
+                pb.scale = rng.uniform(0.8, 1.25, size=3)
+    for pb in pbs:  # B-Bone values on the deforming B-Bones themselves
+        if pb.name.startswith("DEF-") and pb.bone.bbone_segments > 1:
+            pb.bbone_easein, pb.bbone_easeout = rng.uniform(-0.5, 1.0, size=2)
+            pb.bbone_curveinx, pb.bbone_curveoutz = rng.uniform(-0.05, 0.05, size=2)
+            pb.bbone_rollin = rng.uniform(-0.5, 0.5)
+            pb.bbone_scaleout = rng.uniform(0.8, 1.2, size=3)
+
+
+@pytest.mark.skipif(not RIGIFY, reason="slow (Rigify generation, 15-50 s): set DQSKIN_SLOW=1")
+def test_rigify_human(bpy):
+    rig, body = rigify_human(bpy)
+    bbones = [b for b in rig.data.bones if b.use_deform and b.bbone_segments > 1]
+    assert len(bbones) >= 40
+    for seed, amount in ((1, 20.0), (2, 45.0)):
+        _pose_rigify(rig, seed, amount)
+        check(bpy, body, rig, f"rigify seed {seed}", min_motion=0.01)
