@@ -97,10 +97,13 @@ def _affine(m, p):
     return (p.astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
 
 
-def ours(bpy, mesh, arm, method, flatten=False):
-    """Our skin of ``mesh`` (mesh-local, float32), in armature space as Blender computes it.
+def ours(bpy, mesh, arm, method, flatten=False, space="armature"):
+    """Our skin of ``mesh`` (mesh-local, float32).
 
-    ``flatten``: treat every B-Bone as a plain bone (the control: must be far off).
+    ``space="armature"`` computes as Blender does (points taken to armature space);
+    ``"mesh"`` skins in the mesh's own space (valid when the object change is rigid). The joints
+    are always chosen from armature-space points. ``flatten``: treat every B-Bone as a plain
+    bone (the control: must be far off). Returns (result, rig, armature-space points, bone names).
     """
     from dqskin.blender import armature as _armature
     from dqskin.blender import bbone as bb
@@ -115,18 +118,22 @@ def ours(bpy, mesh, arm, method, flatten=False):
     if flatten:
         rig = core_bbone.make_rig(np.ones(rig.bone_count), rig.matrix_local, rig.lengths, [None] * rig.bone_count)
     premat = _armature.target_to_armature(arm, mesh, depsgraph)
-    points = _affine(premat, _rest_co(mesh))
+    local = _rest_co(mesh)
+    points = _affine(premat, local)
     vi, vw = core_bbone.expand_bind(rig, bind.indices, bind.weights, points)
     layout = core.SkinLayout.from_weights(vi, vw, rig.virtual_count)
-    deform, rest = bb.deform_matrices(arm, mesh, bind.bone_names, rig, depsgraph, space="armature")
+    deform, rest = bb.deform_matrices(arm, mesh, bind.bone_names, rig, depsgraph, space=space, premat=premat)
+    source = points if space == "armature" else local
     if method == "lbs":
-        out = core.lbs(layout, points, deform)[0]
+        out = core.lbs(layout, source, deform)[0]
     else:
-        out = core.dqs(layout, points, deform, rest)[0]
-    return _affine(np.linalg.inv(premat), out), rig, points, bind.bone_names
+        out = core.dqs(layout, source, deform, rest)[0]
+    if space == "armature":
+        out = _affine(np.linalg.inv(premat), out)
+    return out, rig, points, bind.bone_names
 
 
-def check(bpy, mesh, arm, label, min_motion=0.05):
+def check(bpy, mesh, arm, label, min_motion=0.05, space="armature"):
     diagonal = rest_diagonal(mesh)
     rest = _rest_co(mesh)
     errors = {}
@@ -134,7 +141,7 @@ def check(bpy, mesh, arm, label, min_motion=0.05):
         reference = blender_result(bpy, mesh, method)
         motion = float(np.linalg.norm(reference - rest, axis=1).max()) / diagonal
         assert motion > min_motion, f"{label} {method}: the pose barely moves the mesh ({motion:.3g})"
-        result, rig, points, names = ours(bpy, mesh, arm, method)
+        result, rig, points, names = ours(bpy, mesh, arm, method, space=space)
         errors[method] = max_error(result, reference, diagonal)
         print(f"max error {label} {method}: {errors[method]:.2e} (motion {motion:.2f})")
         assert errors[method] <= TOLERANCE, (label, method, errors[method])
@@ -393,3 +400,53 @@ def test_rigify_human(bpy):
     for seed, amount in ((1, 20.0), (2, 45.0)):
         _pose_rigify(rig, seed, amount)
         check(bpy, body, rig, f"rigify seed {seed}", min_motion=0.01)
+
+
+def test_joint_order_decides_dqs_sign_flips(bpy):
+    """Blender adds joint ``index`` before ``index + 1``; with the running-sum sign rule the
+    order matters once a B-Bone's adjacent joints are more than 180 degrees apart (roll in/out
+    150 / -150 over 2 segments, after the root's twist). Ours matches; swapping each joint pair
+    does not."""
+    from dqskin.blender import bbone as bb
+    from dqskin.blender.bind import read_bind
+    from dqskin.core import bbone as core_bbone
+    from dqskin.core import skinning as core
+
+    arm, mesh = single_bbone(bpy, 2)
+    pb = arm.pose.bones
+    pb["root"].rotation_quaternion = axis_angle((0, 1, 0), 100)
+    pb["bb"].rotation_quaternion = axis_angle((0, 1, 0), -100)
+    pb["bb"].bbone_rollin, pb["bb"].bbone_rollout = math.radians(150), math.radians(-150)
+    errors = check(bpy, mesh, arm, "joint order", min_motion=0.01)
+    assert errors["dqs"] <= TOLERANCE
+
+    reference = blender_result(bpy, mesh, "dqs")
+    _, rig, points, names = ours(bpy, mesh, arm, "dqs")
+    bind = read_bind(mesh, arm)
+    vi, vw = core_bbone.expand_bind(rig, bind.indices, bind.weights, points)
+    pair = (vi[:, 1:] == vi[:, :-1] + 1) & (rig.owner[vi[:, 1:]] == rig.owner[vi[:, :-1]]) & (vw[:, 1:] > 0)
+    pair &= rig.segments[rig.owner[vi[:, :-1]]] > 1
+    rows, slots = np.nonzero(pair)
+    vi[rows, slots], vi[rows, slots + 1] = vi[rows, slots + 1], vi[rows, slots].copy()
+    vw[rows, slots], vw[rows, slots + 1] = vw[rows, slots + 1], vw[rows, slots].copy()
+    layout = core.SkinLayout.from_weights(vi, vw, rig.virtual_count)
+    deform, rest = bb.deform_matrices(arm, mesh, names, rig, space="armature")
+    swapped = core.dqs(layout, points, deform, rest)[0]  # mesh and armature share one space here
+    assert max_error(swapped, reference, rest_diagonal(mesh)) > 1000 * TOLERANCE
+
+
+@pytest.mark.parametrize("case", ["rigid objects, mesh space", "scaled armature, armature space"])
+def test_object_transforms(bpy, case):
+    """Joints are chosen in armature space; the skin runs in the mesh's space when that is rigid."""
+    from mathutils import Euler, Matrix
+
+    arm, mesh = single_bbone(bpy, 6)
+    if case.startswith("rigid"):
+        arm.matrix_world = Matrix.Translation((0.5, -1, 2)) @ Euler((0.3, -0.2, 0.9)).to_matrix().to_4x4()
+        mesh.matrix_world = Matrix.Translation((-1, 0.2, 0.1)) @ Euler((-0.5, 0.4, 0.1)).to_matrix().to_4x4()
+        space = "mesh"
+    else:
+        arm.matrix_world = Matrix.Diagonal((1.5, 0.8, 1.2, 1.0)) @ Euler((0.2, 0.1, -0.4)).to_matrix().to_4x4()
+        space = "armature"
+    _pose_bbone(arm)
+    check(bpy, mesh, arm, case, space=space)
