@@ -77,6 +77,42 @@ def test_expand_bind_splits_in_order_and_keeps_the_total():
     np.testing.assert_allclose(vw.sum(axis=1), weights.sum(axis=1), atol=1e-6)
 
 
+def test_expand_bind_equals_a_slot_by_slot_reference():
+    """Random binds over plain, Straight and Curved bones against a plain per-slot loop."""
+    from dqskin.core import bbone
+
+    rng = np.random.default_rng(7)
+    segments = [1, 4, 8, 1, 3]
+    local = np.tile(np.eye(4), (5, 1, 1))
+    local[:, :3, 3] = rng.normal(size=(5, 3))
+    joints = []
+    for s in segments:
+        j = np.tile(np.eye(4), (s + 1, 1, 1))
+        j[:, 1, 3] = np.linspace(0.0, 1.0, s + 1)
+        j[:, 0, 3] = 0.2 * np.linspace(0.0, 1.0, s + 1) ** 2  # a curved rest
+        joints.append(j if s > 1 else None)
+    rig = bbone.make_rig(segments, local, np.ones(5), joints, ["STRAIGHT", "CURVED", "STRAIGHT", "STRAIGHT", "CURVED"])
+    n, k = 300, 3
+    indices = rng.integers(0, 5, size=(n, k))
+    weights = rng.uniform(0, 1, size=(n, k)).astype(np.float32) * (rng.uniform(size=(n, k)) > 0.2)
+    points = rng.normal(scale=0.8, size=(n, 3)) + local[indices[:, 0], :3, 3]
+    vi, vw = bbone.expand_bind(rig, indices, weights, points)
+    for v in range(n):
+        want = []
+        for b, w in zip(indices[v], weights[v]):
+            if w == 0:
+                continue
+            if segments[b] == 1:
+                want.append((rig.first[b], w))
+                continue
+            i, f = (x[0] for x in bbone.segment_index(rig, b, points[v:v + 1]))
+            want += [(rig.first[b] + i, w * (np.float32(1) - f)), (rig.first[b] + i + 1, w * f)]
+        want = [(i, w) for i, w in want if w != 0]
+        got = [(i, w) for i, w in zip(vi[v], vw[v]) if w != 0]
+        assert [i for i, _ in got] == [i for i, _ in want], v
+        np.testing.assert_allclose([w for _, w in got], [w for _, w in want], rtol=1e-6)
+
+
 def test_virtual_matrices_of_a_rest_pose_are_identity():
     from dqskin.core import bbone
 

@@ -115,13 +115,15 @@ def clamp_segment_index(head_tail, segments):
     return index, blend
 
 
-def segment_index_straight(points, matrix_local, length, segments):
+def segment_index_straight(points, matrix_local, length, segments, inverse=None):
     """Straight mapping: (index, blend) of armature-space ``points`` (n, 3) for one B-Bone.
 
-    ``h = (matrix_local⁻¹ · p).y / length``.
+    ``h = (matrix_local⁻¹ · p).y / length``; ``inverse``: ``matrix_local⁻¹`` when known.
     """
     points = np.asarray(points, dtype=np.float64)
-    inv_row = np.linalg.inv(np.asarray(matrix_local, dtype=np.float64))[1]
+    if inverse is None:
+        inverse = np.linalg.inv(np.asarray(matrix_local, dtype=np.float64))
+    inv_row = np.asarray(inverse, dtype=np.float64)[1]
     y = points @ inv_row[:3] + inv_row[3]
     return clamp_segment_index(y / float(length), segments)
 
@@ -232,6 +234,10 @@ class BBoneRig:
     rest_joints : (V, 4, 4) float64, bone-local rest joint of each virtual bone (identity for a
         plain bone)
     boundaries : tuple of B (:class:`Boundaries` or None), for the Curved B-Bones
+    inverse_local : (B, 4, 4) float64, ``matrix_local⁻¹``
+    joint_inverse : (V, 4, 4) float64, ``(L · R)⁻¹`` per virtual bone (``L⁻¹`` for a plain bone)
+    joint_rest : (V, 4, 4) float64, DQS's ``basemat`` per virtual bone: ``normalize_axes(L · R)``
+        for a joint, ``L`` for a plain bone
     """
 
     segments: np.ndarray
@@ -243,6 +249,9 @@ class BBoneRig:
     mapping: tuple
     rest_joints: np.ndarray
     boundaries: tuple
+    inverse_local: np.ndarray
+    joint_inverse: np.ndarray
+    joint_rest: np.ndarray
 
     @property
     def bone_count(self):
@@ -256,6 +265,13 @@ class BBoneRig:
     def bbones(self):
         """Indices (int array) of the real bones that are B-Bones."""
         return np.flatnonzero(self.segments > 1)
+
+
+def _normalize_axes(m):
+    out = m.copy()
+    norms = np.linalg.norm(out[:, :3, :3], axis=1, keepdims=True)
+    out[:, :3, :3] = np.divide(out[:, :3, :3], norms, out=np.zeros_like(out[:, :3, :3]), where=norms > 0)
+    return out
 
 
 def make_rig(segments, matrix_local, lengths, rest_joints, mapping=None):
@@ -300,7 +316,15 @@ def make_rig(segments, matrix_local, lengths, rest_joints, mapping=None):
         if mapping[i] not in (STRAIGHT, CURVED):
             raise ValueError(f"bone {i}: mapping must be {STRAIGHT!r} or {CURVED!r}, not {mapping[i]!r}")
         boundaries.append(segment_boundaries(matrix_local[i], rj) if mapping[i] == CURVED else None)
-    return BBoneRig(segments, first, owner, joint, matrix_local, lengths, mapping, joints, tuple(boundaries))
+    joint_frames = matrix_local[owner] @ joints  # armature-space rest joints (L for a plain bone)
+    try:
+        inverse_local = np.linalg.inv(matrix_local)
+        joint_inverse = np.linalg.inv(joint_frames)
+    except np.linalg.LinAlgError:
+        raise ValueError("a bone's rest matrix or a B-Bone's rest joint is singular (zero scale)") from None
+    joint_rest = np.where((segments[owner] > 1)[:, None, None], _normalize_axes(joint_frames), joint_frames)
+    return BBoneRig(segments, first, owner, joint, matrix_local, lengths, mapping, joints, tuple(boundaries),
+                    inverse_local, joint_inverse, joint_rest)
 
 
 def segment_index(rig, bone, points):
@@ -308,7 +332,7 @@ def segment_index(rig, bone, points):
     s = int(rig.segments[bone])
     if rig.boundaries[bone] is not None:
         return segment_index_curved(points, rig.boundaries[bone])
-    return segment_index_straight(points, rig.matrix_local[bone], rig.lengths[bone], s)
+    return segment_index_straight(points, rig.matrix_local[bone], rig.lengths[bone], s, rig.inverse_local[bone])
 
 
 def expand_bind(rig, indices, weights, points):
@@ -346,31 +370,31 @@ def expand_bind(rig, indices, weights, points):
     idx[:, 0::2] = rig.first[indices]
     idx[:, 1::2] = idx[:, 0::2]
     w[:, 0::2] = weights
-    for bone in rig.bbones:
-        rows, slots = np.nonzero((indices == bone) & (weights != 0))
-        if not len(rows):
-            continue
+    # The weighted slots of every B-Bone, grouped by bone (one sort, not a scan per bone).
+    flat = np.flatnonzero((rig.segments[indices] > 1).ravel() & (weights.ravel() != 0))
+    flat = flat[np.argsort(indices.ravel()[flat], kind="stable")]
+    owners = indices.ravel()[flat]
+    cuts = np.flatnonzero(np.diff(owners)) + 1
+    for group in np.split(flat, cuts) if len(flat) else ():
+        bone = int(indices.ravel()[group[0]])
+        rows, slots = np.divmod(group, k)
         seg, blend = segment_index(rig, bone, points[rows])
         ws = weights[rows, slots]
         idx[rows, 2 * slots] = rig.first[bone] + seg
         idx[rows, 2 * slots + 1] = rig.first[bone] + seg + 1
         w[rows, 2 * slots] = ws * (np.float32(1.0) - blend)
         w[rows, 2 * slots + 1] = ws * blend
-    # Drop the zero slots, keeping order (a stable sort of "is zero").
-    order = np.argsort(w == 0, axis=1, kind="stable")
-    idx = np.take_along_axis(idx, order, axis=1)
-    w = np.take_along_axis(w, order, axis=1)
-    width = int((w != 0).sum(axis=1).max()) if n else 0
-    idx, w = idx[:, :width], w[:, :width]
-    idx[w == 0] = 0
-    return np.ascontiguousarray(idx), np.ascontiguousarray(w)
-
-
-def _normalize_axes(m):
-    out = m.copy()
-    norms = np.linalg.norm(out[:, :3, :3], axis=1, keepdims=True)
-    out[:, :3, :3] = np.divide(out[:, :3, :3], norms, out=np.zeros_like(out[:, :3, :3]), where=norms > 0)
-    return out
+    # Drop the zero slots, keeping order: each kept slot moves to its rank among the kept ones.
+    keep = w != 0
+    rank = np.cumsum(keep, axis=1) - 1
+    width = int(rank[:, -1].max()) + 1 if n and k else 0
+    out_idx = np.zeros((n, width), dtype=np.int32)
+    out_w = np.zeros((n, width), dtype=np.float32)
+    src = np.flatnonzero(keep)
+    dst = (src // (2 * k)) * width + rank.ravel()[src]
+    out_idx.ravel()[dst] = idx.ravel()[src]
+    out_w.ravel()[dst] = w.ravel()[src]
+    return out_idx, out_w
 
 
 def virtual_matrices(rig, deform, pose_joints):
@@ -393,13 +417,8 @@ def virtual_matrices(rig, deform, pose_joints):
     v = rig.virtual_count
     if deform.shape != (rig.bone_count, 4, 4) or pose_joints.shape != (v, 4, 4):
         raise ValueError(f"deform must be ({rig.bone_count}, 4, 4) and pose_joints ({v}, 4, 4)")
-    bb = rig.segments[rig.owner] > 1
-    local = rig.matrix_local[rig.owner]
-    chan = deform[rig.owner]
-    out = chan.copy()
-    rest = local.copy()
-    if bb.any():
-        lb, rj = local[bb], rig.rest_joints[bb]
-        out[bb] = chan[bb] @ lb @ pose_joints[bb] @ np.linalg.inv(lb @ rj)
-        rest[bb] = _normalize_axes(lb @ rj)
-    return out, rest
+    # chan · L · P · (L · R)⁻¹; for a plain bone P = identity and (L · R)⁻¹ = L⁻¹, giving chan.
+    out = deform[rig.owner] @ rig.matrix_local[rig.owner] @ pose_joints @ rig.joint_inverse
+    plain = rig.segments[rig.owner] == 1
+    out[plain] = deform[rig.owner[plain]]  # exactly chan, as Blender uses it
+    return out, rig.joint_rest.copy()
