@@ -58,13 +58,15 @@ from ``bone.bbone_mapping_mode``:
 Versions
 --------
 The joint layout (S + 1 joints, S + 2 deform matrices), both mapping modes (``bbone_mapping_mode``
-with ``STRAIGHT`` and ``CURVED``), ``PoseBone.bbone_segment_matrix`` and
-``PoseBone.bbone_segment_index`` exist with the same signatures in 4.2, 4.5 and 5.0 (the curved
-mode appeared in 4.0; before 2.81 the matrices were per segment). No version branch is needed
-here; the tests run unchanged under the three bpy venvs. Blender's current main (after 5.0) adds
-the bones per vertex group over all vertices (``vertex_groups_to_masks``), so the accumulation
-order becomes the vertex-group index order rather than each vertex's own entry order; that only
-changes DQS's sign rule, and only in the kernels' slot order, not here.
+with ``STRAIGHT`` and ``CURVED``; Curved came with PR #110758, before 4.2),
+``PoseBone.bbone_segment_matrix`` and ``PoseBone.bbone_segment_index`` are the same in 4.2.23,
+4.5.18 and 5.0.1 (checked in the three bpy venvs; ``tests/test_bbone.py`` passes unchanged in
+each, Rigify's human included). No version branch is needed. (Old Blender, 2.7x, kept one
+matrix per segment and no blend; not supported.) A public copy of Blender's newer source
+(after 5.0) adds the bones group by group over all vertices (``vertex_groups_to_masks``), so
+its accumulation order would be the vertex-group index order rather than each vertex's own
+entry order: that would change only DQS's sign rule, in the bind's slot order (``bind.py``), not
+here. Re-check when a newer bpy is pinned.
 
 Virtual bones
 -------------
