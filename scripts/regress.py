@@ -47,7 +47,8 @@ _REPO = _script_support.REPO
 
 import numpy as np  # noqa: E402
 
-import render as render_script  # noqa: E402      scripts/render.py: its frame parser
+from batch.frames import parse_frames  # noqa: E402      the scripts' one frame parser
+from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
 PROG = "regress.py"
 REFERENCES = os.path.join(_REPO, "tests", "references")
@@ -160,7 +161,7 @@ def load_config(path):
 
 def _config_frames(frames, where):
     """A check's ``frames``: a list of frame numbers, a string like ``"1-10,20"`` (parsed by
-    scripts/render.py's ``parse_frames``) or a count >= 1 of frames spread over the range.
+    ``batch.frames.parse_frames``, as render.py's --frames) or a count >= 1 of frames spread over the range.
     Anything that selects no frame is a ConfigError."""
     if isinstance(frames, bool):
         pass
@@ -170,8 +171,8 @@ def _config_frames(frames, where):
         return frames
     elif isinstance(frames, str):
         try:
-            return render_script.parse_frames(frames, option="frames")
-        except render_script.UsageError as error:
+            return parse_frames(frames, option="frames")
+        except RenderSetupError as error:
             raise ConfigError(f"{where}: {error}")
     elif isinstance(frames, list):
         if not frames:
@@ -269,7 +270,8 @@ class Result:
 def run_check(check, options, log=print):
     """Render one check's frames, compare each with its references; returns a list of Result."""
     import bpy
-    from dqskin.blender import render as br
+    from batch import camera, scene as setup
+    from batch import frames as bf
 
     measure = None
     if check.rig:
@@ -288,15 +290,15 @@ def run_check(check, options, log=print):
         except RuntimeError as error:
             raise CheckError(f"{check.file}: cannot be opened as a .blend file ({error})")
         scene = bpy.context.scene
-        meshes = br.skinned_meshes(scene, check.objects)
+        meshes = setup.skinned_meshes(scene, check.objects)
         if not meshes:
             raise CheckError(f"{check.file}: no mesh with an Armature modifier")
     frames = pick_frames(scene, check.frames, measure)
     if not frames:
         raise CheckError("the check selects no frame")
-    br.configure(scene, "workbench", options.resolution, meshes=meshes)
-    stage = br.prepare(scene, meshes, check.method, check.skinner, check.blend_group)
-    br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
+    setup.configure(scene, "workbench", options.resolution, meshes=meshes)
+    stage = setup.prepare(scene, meshes, check.method, check.skinner, check.blend_group)
+    camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.set_frame)
 
     results = []
@@ -309,7 +311,7 @@ def run_check(check, options, log=print):
             result.new_png = os.path.join(options.output, result.key + ".new.png")
             os.makedirs(os.path.dirname(result.new_png), exist_ok=True)
             with _script_support.quiet():
-                new = br.render_frame(scene, result.new_png)     # decoded before it is named
+                new = bf.render_frame(scene, result.new_png)     # decoded before it is named
             judge(result, new, stage.positions(), options, scratch)
             results.append(result)
             log(_status_line(result))
@@ -321,7 +323,7 @@ def run_check(check, options, log=print):
 def judge(result, new, positions, options, scratch):
     """Compare one frame (``new``: its decoded pixels (H, W, 3) uint8, already written to
     ``result.new_png``) with its references, write report images, bless when updating."""
-    from dqskin.blender import render as br
+    from batch import frames as bf
 
     ref_png = os.path.join(options.references, result.key + ".png")
     ref_npz = os.path.join(options.references, result.key + ".npz")
@@ -330,7 +332,7 @@ def judge(result, new, positions, options, scratch):
     if options.geometry_only:
         result.image_ok, result.image_note = True, "not compared (--geometry-only)"
     elif os.path.isfile(ref_png):
-        ref = br.read_rgb(ref_png)
+        ref = bf.read_rgb(ref_png)
         result.ref_png = out_base + ".ref.png"
         shutil.copyfile(ref_png, result.ref_png)
         ok, percent, diff = compare_images(new, ref, options.fail_threshold, options.fail_percent)
@@ -339,7 +341,7 @@ def judge(result, new, positions, options, scratch):
             result.image_note = f"size {new.shape[1]}x{new.shape[0]}, reference {ref.shape[1]}x{ref.shape[0]}"
         else:
             result.diff_png = out_base + ".diff.png"
-            br.write_atomic(result.diff_png, br.png_bytes(diff, scratch))
+            bf.write_atomic(result.diff_png, bf.png_bytes(diff, scratch))
             result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
     else:
         result.image_note = "no reference image"
@@ -354,10 +356,10 @@ def judge(result, new, positions, options, scratch):
     if options.update:
         os.makedirs(os.path.dirname(ref_png), exist_ok=True)
         if not result.image_ok:
-            br.write_atomic(ref_png, br.png_bytes(new, scratch))
+            bf.write_atomic(ref_png, bf.png_bytes(new, scratch))
             result.updated.append(os.path.relpath(ref_png, options.references))
         if not result.geometry_ok:
-            br.write_atomic(ref_npz, geometry_bytes(positions))
+            bf.write_atomic(ref_npz, geometry_bytes(positions))
             result.updated.append(os.path.relpath(ref_npz, options.references))
     return result
 
@@ -525,15 +527,13 @@ def main(argv=None):
     except ImportError:
         print(f"{PROG}: error: no bpy here; run with the venv's Python", file=sys.stderr)
         return EXIT_USAGE
-    from dqskin.blender.render import RenderSetupError
-
     try:
         os.makedirs(options.output, exist_ok=True)
         for check in checks:
             print(f"{check.describe()}", flush=True)
             try:
                 results.extend(run_check(check, options))
-            except (CheckError, RenderSetupError) as error:
+            except (CheckError, DqskinError) as error:     # RenderSetupError, SkinningError, ...
                 failed = Result(check, None)
                 failed.image_note = failed.geometry_note = f"not run: {error}"
                 results.append(failed)

@@ -40,6 +40,8 @@ import _script_support  # noqa: E402
 
 _script_support.use_checkout_package()
 
+from batch.frames import frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
+
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
 EXIT_OK, EXIT_WRITE, EXIT_USAGE = 0, 1, 2
@@ -107,50 +109,6 @@ def build_parser():
                              "frames already in the output folder (after all shards finished)")
     parser.add_argument("--verbose", action="store_true", help="show Blender's own render output")
     return parser
-
-
-def parse_frames(spec, option="--frames"):
-    """``"1-5,8,10-11"`` -> ``[1, 2, 3, 4, 5, 8, 10, 11]`` (sorted, duplicates removed).
-
-    The one frame parser of the scripts (regress.py's configs use it too). A range that ends
-    before it starts, a part that is not a number, or a spec naming no frame raises UsageError
-    whose message begins with ``option``.
-    """
-    frames = set()
-    for part in spec.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part[1:]:
-                cut = part.index("-", 1)
-                start, end = int(part[:cut]), int(part[cut + 1:])
-                if end < start:
-                    raise UsageError(f"{option}: range '{part}' ends before it starts")
-                frames.update(range(start, end + 1))
-            else:
-                frames.add(int(part))
-        except ValueError:
-            raise UsageError(f"{option}: '{part}' is not a frame number or a range A-B")
-    if not frames:
-        raise UsageError(f"{option}: '{spec}' names no frame")
-    return sorted(frames)
-
-
-def parse_shard(spec):
-    """``"2/4"`` -> ``(2, 4)``; shard I of N with 1 <= I <= N."""
-    try:
-        index, count = (int(v) for v in spec.split("/"))
-    except ValueError:
-        raise UsageError(f"--shard: '{spec}' is not of the form I/N, e.g. 1/4")
-    if count < 1 or not 1 <= index <= count:
-        raise UsageError(f"--shard: '{spec}' needs 1 <= I <= N")
-    return index, count
-
-
-def shard_frames(frames, index, count):
-    """The frames of shard ``index`` (1-based) of ``count``: ``frames[index - 1::count]``."""
-    return list(frames)[index - 1::count]
 
 
 def parse_resolution(spec):
@@ -223,18 +181,14 @@ def _compact(frames):
     return f"{frames[0]}..{frames[-1]} ({len(frames)} frames)"
 
 
-def frame_name(frame):
-    return f"frame_{frame:04d}.png"
-
-
 def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     """Render ``frames`` to ``out_dir`` with progress lines; returns the written paths.
 
     Each frame is rendered into ``.frame_NNNN.png.partial`` in ``out_dir`` (the output's own
     filesystem, not the temporary folder), decoded, and only then renamed to its final name
-    (``dqskin.blender.render.render_frame``).
+    (``batch.frames.render_frame``).
     """
-    from dqskin.blender import render as br
+    from batch import frames as bf
 
     written = []
     started = time.monotonic()
@@ -242,7 +196,7 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
         stage.set_frame(frame)
         final = os.path.join(out_dir, frame_name(frame))
         with _script_support.quiet(not verbose):
-            br.render_frame(scene, final)
+            bf.render_frame(scene, final)
         written.append(final)
         elapsed = time.monotonic() - started
         eta = elapsed / i * (len(frames) - i)
@@ -258,7 +212,8 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
     When frames are missing (other shards still running) this is skipped with a note, or with
     ``strict`` (``--assemble``) refused with an error.
     """
-    from dqskin.blender import render as br
+    from batch import encoders
+    from batch import frames as bf
 
     paths = [os.path.join(out_dir, frame_name(f)) for f in frames]
     missing = [f for f, p in zip(frames, paths) if not os.path.isfile(p)]
@@ -269,18 +224,22 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
         log(f"note: contact sheet and animation skipped: {len(missing)} of {len(frames)} frames "
             f"not rendered yet ({_compact(missing)}); run with --assemble when all shards are done")
         return []
-    images = [br.read_rgb(p) for p in paths]
+    images = [bf.read_rgb(p) for p in paths]
     scratch = tempfile.mkdtemp(prefix=".dqskin_assemble_", dir=out_dir)   # not TMPDIR: it may be full
     written = []
     try:
         if sheet:
             target = os.path.join(out_dir, "contact_sheet.png")
-            br.write_atomic(target, br.png_bytes(contact_sheet(images, frames), scratch))
+            bf.write_atomic(target, bf.png_bytes(encoders.contact_sheet(images, frames), scratch))
             written.append(target)
         if animation:
-            target = write_animation(out_dir, images, paths, fps, scratch, log)
+            target = encoders.write_animation(out_dir, images, paths, fps, scratch,
+                                              quiet=_script_support.quiet(True))  # "Append frame"
             if target:
                 written.append(target)
+            else:
+                log("note: animation skipped: this Python has no PIL for a GIF and Blender has no "
+                    "FFMPEG output for an MP4; the frames and the contact sheet are written")
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     for path in written:
@@ -288,75 +247,10 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
     return written
 
 
-def contact_sheet(images, frames, max_columns=6, thumb_width=160, max_thumbs=36):
-    """A grid of thumbnails (H, W, 3) uint8, each labelled with its frame number when PIL exists.
-
-    Long sequences show ``max_thumbs`` evenly spaced frames (always the first and the last).
-    """
-    import numpy as np
-
-    if len(images) > max_thumbs:
-        keep = np.linspace(0, len(images) - 1, max_thumbs).round().astype(int)
-        images, frames = [images[i] for i in keep], [frames[i] for i in keep]
-    height, width = images[0].shape[:2]
-    step = max(1, int(np.ceil(width / thumb_width)))
-    thumbs = [im[::step, ::step] for im in images]
-    th, tw = thumbs[0].shape[:2]
-    columns = min(max_columns, len(thumbs))
-    rows = -(-len(thumbs) // columns)
-    pad = 4
-    sheet = np.full((rows * (th + pad) + pad, columns * (tw + pad) + pad, 3), 24, np.uint8)
-    for k, thumb in enumerate(thumbs):
-        r, c = divmod(k, columns)
-        y, x = pad + r * (th + pad), pad + c * (tw + pad)
-        sheet[y:y + th, x:x + tw] = thumb
-    try:
-        from PIL import Image, ImageDraw
-    except ImportError:
-        return sheet
-    picture = Image.fromarray(sheet)
-    draw = ImageDraw.Draw(picture)
-    for k, frame in enumerate(frames):
-        r, c = divmod(k, columns)
-        draw.text((pad + c * (tw + pad) + 3, pad + r * (th + pad) + 2), str(frame),
-                  fill=(255, 255, 255))
-    return np.asarray(picture)
-
-
-def write_animation(out_dir, images, paths, fps, scratch, log=print):
-    """``animation.gif`` with PIL; else ``animation.mp4`` through Blender's FFMPEG output."""
-    from dqskin.blender import render as br
-
-    try:
-        from PIL import Image
-    except ImportError:
-        Image = None
-    if Image is not None:
-        import io
-        pictures = [Image.fromarray(im).convert("P", palette=Image.ADAPTIVE, colors=255)
-                    for im in images]
-        buffer = io.BytesIO()
-        pictures[0].save(buffer, format="GIF", save_all=True, append_images=pictures[1:],
-                         duration=max(1, int(round(1000.0 / fps))), loop=0)
-        target = os.path.join(out_dir, "animation.gif")
-        br.write_atomic(target, buffer.getvalue())
-        return target
-    with _script_support.quiet(True):                    # Blender's "Append frame" lines
-        movie = br.encode_movie(paths, fps, scratch)
-    if movie is None:
-        log("note: animation skipped: this Python has no PIL for a GIF and Blender has no "
-            "FFMPEG output for an MP4; the frames and the contact sheet are written")
-        return None
-    target = os.path.join(out_dir, "animation.mp4")
-    with open(movie, "rb") as stream:
-        br.write_atomic(target, stream.read())
-    return target
-
-
 # --------------------------------------------------------------------------------------------
 
 def run(args, log=print):
-    from dqskin.blender import render as br
+    from batch import camera, scene as setup
 
     resolution = parse_resolution(args.resolution)
     if args.shard:
@@ -374,7 +268,7 @@ def run(args, log=print):
 
     names = args.objects.split(",") if args.objects else None
     if meshes is None or names:
-        meshes = br.skinned_meshes(scene, names)
+        meshes = setup.skinned_meshes(scene, names)
     if not meshes:
         raise UsageError(f"{label}: no mesh with an Armature modifier in scene '{scene.name}'; "
                          f"nothing to skin")
@@ -383,10 +277,10 @@ def run(args, log=print):
                                              and args.method != "compare")
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
-    br.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
-    stage = br.prepare(scene, meshes, args.method, args.skinner, args.blend_group)
+    setup.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
+    stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group)
     if not keep_camera:
-        br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
+        camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.set_frame)
     shard = f" (shard {args.shard} of {len(frames)} requested)" if args.shard else ""
     log(f"{label}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
@@ -399,9 +293,11 @@ def run(args, log=print):
 
 def main(argv=None):
     """Run the script with ``argv`` (default: the command line); returns the exit status."""
+    from dqskin.errors import RenderSetupError
+
     try:
         args = build_parser().parse_args(_script_support.script_argv(argv))
-    except UsageError as error:
+    except (UsageError, RenderSetupError) as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except SystemExit as done:          # --help
@@ -412,11 +308,12 @@ def main(argv=None):
         print(f"{PROG}: error: no bpy here; run with the venv's Python (bpy module) or "
               f"'blender -b --python {PROG} -- ...'", file=sys.stderr)
         return EXIT_USAGE
-    from dqskin.blender.render import DiskFullError, RenderSetupError
+    from batch.frames import DiskFullError
+    from dqskin.errors import DqskinError
 
     try:
         return run(args)
-    except (UsageError, RenderSetupError) as error:
+    except (UsageError, DqskinError) as error:        # RenderSetupError, SkinningError, ...
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except DiskFullError as error:

@@ -95,13 +95,16 @@ def _box(bpy, name, half=1.0):
 
 
 def test_camera_framing_poses_at_most_32_evenly_spaced_frames(bpy):
-    from dqskin.blender import render as br
+    from dqskin.core.framing import sample_frames
 
-    assert br.sample_frames(range(1, 11)) == list(range(1, 11))
-    picked = br.sample_frames(range(1, 501))
+    _load_render_script()                       # puts scripts/ (the batch package) on sys.path
+    from batch import camera
+
+    assert sample_frames(range(1, 11)) == list(range(1, 11))
+    picked = sample_frames(range(1, 501))
     assert len(picked) == 32 and picked[0] == 1 and picked[-1] == 500
     assert np.ptp(np.diff(picked)) <= 1                          # evenly spaced
-    assert br.sample_frames(range(1, 501)) == picked                  # the same in every shard
+    assert sample_frames(range(1, 501)) == picked                  # the same in every shard
 
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 1, 500
@@ -114,28 +117,66 @@ def test_camera_framing_poses_at_most_32_evenly_spaced_frames(bpy):
         box.location.x = frame / 100.0                            # moves 5 units over the range
         scene.frame_set(frame)
 
-    camera = br.frame_camera(scene, [box], range(1, 501), set_frame=set_frame)
+    made = camera.frame_camera(scene, [box], range(1, 501), set_frame=set_frame)
     assert len(posed) <= 33 and set(posed[:-1]) <= set(picked)     # + putting the frame back
-    assert camera.data.ortho_scale > 5.0 + 2.0                    # sees the first and last pose
+    assert made.data.ortho_scale > 5.0 + 2.0                      # sees the first and last pose
 
 
-def test_rest_volume_counts_shape_keys_and_triangles_are_cached(bpy):
-    from dqskin.blender import render as br
+def _skinned_box(bpy, name, half=0.5):
+    """A closed box skinned to one bone by an Armature modifier (rest pose: it does not move)."""
+    box = _box(bpy, name, half)
+    data = bpy.data.armatures.new(name + "Arm")
+    armature = bpy.data.objects.new(name + "Arm", data)
+    bpy.context.scene.collection.objects.link(armature)
+    bpy.context.view_layer.objects.active = armature
+    bpy.ops.object.mode_set(mode="EDIT")
+    bone = data.edit_bones.new("bone")
+    bone.head, bone.tail = (0.0, 0.0, -half), (0.0, 0.0, half)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    box.vertex_groups.new(name="bone").add(list(range(len(box.data.vertices))), 1.0, "REPLACE")
+    box.modifiers.new("Armature", "ARMATURE").object = armature
+    return box
 
-    box = _box(bpy, "Keyed", half=0.5)                            # volume 1
+
+def test_modifier_comparison_measures_against_the_shape_key_rest(bpy):
+    """The modifier comparison's volumes are compare.measure's: the rest is the mesh after its
+    shape keys (a grown key: ratio 1, not 8 as against the basis); a mesh enclosing no volume
+    is refused with one line naming it."""
+    _load_render_script()
+    from batch import scene as setup
+
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 2
+    box = _skinned_box(bpy, "Keyed")                              # volume 1
     box.shape_key_add(name="Basis")
     grown = box.shape_key_add(name="Grown")
     for point in grown.data:
         point.co = point.co * 2.0                                 # volume 8 at value 1
     grown.value = 1.0
-    volume, triangles = br.rest_volume_triangles(box)
-    assert volume == pytest.approx(8.0, rel=1e-5) and triangles.shape == (12, 3)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert br.mesh_volume(box, depsgraph, triangles) == pytest.approx(8.0, rel=1e-5)
-    flat = bpy.data.objects.new("Flat", bpy.data.meshes.new("Flat"))
-    flat.data.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
-    with pytest.raises(br.RenderSetupError, match="Flat: the mesh encloses no volume"):
-        br.rest_volume_triangles(flat)
+    assert setup.skinned_meshes(scene) == [box]
+    stage = setup.prepare(scene, [box], "compare", "modifier")
+    stage.set_frame(1)
+    assert stage.volumes["lbs"] == pytest.approx(1.0, rel=1e-5)
+    assert stage.volumes["dqs"] == pytest.approx(1.0, rel=1e-5)
+    labels = [o for o in stage.objects if o.type == 'FONT']
+    assert sorted(o.data.body.splitlines()[1] for o in labels) == ["volume 1.000", "volume 1.000"]
+
+    flat = _skinned_box(bpy, "Flat")
+    for vertex in flat.data.vertices:
+        vertex.co.z = 0.0
+    with pytest.raises(setup.RenderSetupError, match="Flat: the rest mesh encloses no volume"):
+        setup.prepare(scene, [flat], "compare", "modifier")
+
+
+def test_a_mesh_dqskin_cannot_read_is_refused_by_name(bpy):
+    """The toolkit's Armature-modifier lookup is the bridge's (dqskin.blender.modifier)."""
+    _load_render_script()
+    from batch import scene as setup
+
+    box = _skinned_box(bpy, "Twice")
+    box.modifiers.new("Armature.001", "ARMATURE").object = box.modifiers[0].object
+    with pytest.raises(setup.RenderSetupError, match="Twice: has 2 Armature modifiers"):
+        setup.skinned_meshes(bpy.context.scene)
 
 
 # --- shards ---------------------------------------------------------------------------------
@@ -306,7 +347,7 @@ import importlib.util, sys
 spec = importlib.util.spec_from_file_location("render_script", sys.argv[1])
 script = importlib.util.module_from_spec(spec); spec.loader.exec_module(script)
 import bpy
-from dqskin.blender import render as br
+from batch import frames as bf
 
 class Render:                       # bpy.ops.render.render as it fails when it cannot write
     def render(self, **kwargs):
@@ -320,7 +361,7 @@ class Bpy:
     def __getattr__(self, name):
         return getattr(bpy, name)
 
-br.bpy = Bpy()
+bf.bpy = Bpy()
 sys.exit(script.main(sys.argv[2:]))
 '''
 

@@ -28,6 +28,7 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from ..core import metrics
+from ..errors import SkinningError
 
 __all__ = [
     "LABELS",
@@ -37,6 +38,8 @@ __all__ = [
     "joint_sets",
     "measure",
     "heat_colours",
+    "add_label",
+    "show_metrics",
     "create_comparison",
     "update_comparison",
     "remove_comparison",
@@ -195,7 +198,7 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     rest_volume = metrics.signed_volume(rest, triangles)
     scale = float(np.ptp(rest, axis=0).max()) ** 3 if len(rest) else 0.0
     if abs(rest_volume) <= 1e-12 * max(scale, 1e-30):
-        raise ValueError(f"{mesh_object.name}: the rest mesh encloses no volume: is it closed?")
+        raise SkinningError(f"{mesh_object.name}: the rest mesh encloses no volume; volume ratios need a closed mesh")
     deforming = tuple(bind.bone_names)
     rest_far = None
     if deforming:
@@ -229,7 +232,8 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     static = _rest_data(mesh_object, bind, rest, joints, triangles)
     positions = np.asarray(positions, dtype=np.float64)
     if positions.shape != static.rest.shape:
-        raise ValueError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh {static.rest.shape}")
+        raise SkinningError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh "
+                            f"{static.rest.shape}; a modifier changing the vertex count cannot be measured")
     result = {"volume_ratio": metrics.signed_volume(positions, static.triangles) / static.rest_volume,
               "min_joint_radius": None, "min_joint_radius_ratio": None, "min_joint": None}
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
@@ -365,6 +369,27 @@ def _label_text(method, m):
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
+def add_label(shown, method, offset, scene=None):
+    """A label like a comparison's own, for ``shown`` (an object showing ``method``'s result):
+    the method's name under it, facing the front view, sized for copies ``offset`` apart.
+
+    For results dqskin does not make itself (a batch render of Blender's Armature modifier);
+    it is not part of any comparison (:func:`find_comparison` does not see it). Set its numbers
+    with :func:`show_metrics`.
+    """
+    axes = _view_matrix(None)
+    size = _label_size(shown, offset)
+    label = _new_label(f"{shown.name}_label", LABELS[method], size, scene or bpy.context.scene, axes)
+    _place_label(label, shown)
+    return label
+
+
+def show_metrics(label, method, measured, shown):
+    """Write ``measured`` (from :func:`measure`) into ``label`` and keep it under ``shown``."""
+    label.data.body = _label_text(method, measured)
+    _place_label(label, shown)
+
+
 def source_of(obj):
     """The mesh object that ``obj`` (a comparison copy or label) was made for, else None."""
     source = obj.get(_SOURCE) if obj is not None else None
@@ -459,12 +484,12 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
 
     comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
     if comparison is None:
-        raise ValueError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
+        raise SkinningError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
     mesh_object = comparison["source"]
     objects = comparison["objects"]
     for method in _METHODS:
         if not _alive(objects.get(method)):
-            raise ValueError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
+            raise SkinningError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
                              "remove the comparison and compare again")
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     results = {m: preview.update_preview_positions(objects[m], depsgraph=depsgraph) for m in _METHODS}
