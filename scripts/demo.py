@@ -87,13 +87,13 @@ def measure_row(rig, comparison, degrees):
     row = {"twist": float(degrees)}
     gap = 0.0
     for method in ("lbs", "dqs"):
-        m = comparison["metrics"][method]
-        row[f"{method}_volume"] = m["volume_ratio"]
-        row[f"{method}_radius"] = m["min_joint_radius"]
-        ours = comparison["positions"][method]
+        m = comparison.metrics[method]
+        row[f"{method}_volume"] = m.volume_ratio
+        row[f"{method}_radius"] = m.min_joint_radius
+        ours = comparison.positions[method]
         reference = skinning.armature_modifier_result(rig["mesh"], method)  # Blender's own
         gap = max(gap, float(np.abs(ours - reference).max()))
-    row["max_displacement"] = comparison["metrics"]["max_displacement"]
+    row["max_displacement"] = comparison.max_displacement
     row["gap_to_blender"] = gap
     return row
 
@@ -204,8 +204,8 @@ def render_panels(rig, comparison, angles, folder):
     scene = bpy.context.scene
     setup_render(scene)
     camera = add_camera(scene)
-    objects = comparison["objects"]
-    for obj in (rig["mesh"], rig["armature"], *comparison["labels"].values()):
+    objects = comparison.objects
+    for obj in (rig["mesh"], rig["armature"], *comparison.labels.values()):
         obj.hide_render = True                     # the original and the 3D labels: numbers go in the figure
     for obj in objects.values():
         obj.data.color_attributes.active_color_name = "stripes"
@@ -252,7 +252,7 @@ def compose(images, rows, out_path):
     from matplotlib.colors import ListedColormap, Normalize
 
     _import_dqskin()
-    from dqskin.blender import compare
+    from dqskin.core.heatmap import heat_colours
 
     w, h = PANEL[0] / 100.0, PANEL[1] / 100.0
     margin_left, margin_top, margin_bottom, gap = 1.35, 0.75, 0.95, 0.42
@@ -281,7 +281,7 @@ def compose(images, rows, out_path):
                      ha="center", va="center", fontsize=9.5, family="monospace")
     # the heat map's legend, in the colours Workbench shows (linear attribute, sRGB display)
     steps = np.linspace(0.0, 1.0, 256)
-    cmap = ListedColormap(_srgb(compare.heat_colours(steps, 1.0)[:, :3].astype(np.float64)))
+    cmap = ListedColormap(_srgb(heat_colours(steps, 1.0)[:, :3].astype(np.float64)))
     bar = fig.add_axes([(margin_left + 0.25 * w) / fig_w, 0.6 / fig_h, (len(rows) - 0.5) * w / fig_w, 0.11 / fig_h])
     scale = plt.cm.ScalarMappable(norm=Normalize(0.0, HEAT_TOP), cmap=cmap)
     colorbar = fig.colorbar(scale, cax=bar, orientation="horizontal")

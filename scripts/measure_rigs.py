@@ -49,11 +49,11 @@ def measure_rig(name, every_frame=True):
             positions = skinning.skin(mesh, method).astype(np.float64)
             m = compare.measure(mesh, positions, joints=joints, rest=rest, triangles=triangles)
             check = trimesh.Trimesh(positions, triangles, process=False).volume / rest_volume
-            if abs(check - m["volume_ratio"]) > 1e-9 * max(1.0, abs(check)):
-                raise RuntimeError(f"{name} frame {frame}: volume {m['volume_ratio']} disagrees with trimesh {check}")
-            row[f"{method}_volume"] = m["volume_ratio"]
-            row[f"{method}_radius_ratio"] = m["min_joint_radius_ratio"]
-            row[f"{method}_bulge"] = m["bulge_ratio"]
+            if abs(check - m.volume_ratio) > 1e-9 * max(1.0, abs(check)):
+                raise RuntimeError(f"{name} frame {frame}: volume {m.volume_ratio} disagrees with trimesh {check}")
+            row[f"{method}_volume"] = m.volume_ratio
+            row[f"{method}_radius_ratio"] = m.min_joint_radius_ratio
+            row[f"{method}_bulge"] = m.bulge_ratio
             results[method] = positions
         row["displacement"] = float(np.linalg.norm(results["lbs"] - results["dqs"], axis=1).max())
         rows.append(row)

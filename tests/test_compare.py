@@ -4,6 +4,8 @@ import math
 import numpy as np
 import pytest
 
+from dqskin.core.heatmap import heat_colours
+
 
 def snapshot(bpy):
     """Everything a comparison could add or change, by name, plus the source mesh's data."""
@@ -32,20 +34,20 @@ def test_create_makes_two_labelled_copies_side_by_side(bpy, candy):
     before = set(bpy.data.objects)
     c = compare.create_comparison(mesh)
     made = set(bpy.data.objects) - before
-    assert made == {c["objects"]["lbs"], c["objects"]["dqs"], c["labels"]["lbs"], c["labels"]["dqs"]}
-    lbs, dqs = c["objects"]["lbs"], c["objects"]["dqs"]
+    assert made == {c.objects["lbs"], c.objects["dqs"], c.labels["lbs"], c.labels["dqs"]}
+    lbs, dqs = c.objects["lbs"], c.objects["dqs"]
     assert lbs.data != mesh.data and dqs.data != mesh.data
     assert not lbs.modifiers and not dqs.modifiers
-    assert c["labels"]["lbs"].data.body.startswith("Linear (LBS)")
-    assert c["labels"]["dqs"].data.body.startswith("Dual quaternion (DQS)")
+    assert c.labels["lbs"].data.body.startswith("Linear (LBS)")
+    assert c.labels["dqs"].data.body.startswith("Dual quaternion (DQS)")
     step = np.array(dqs.matrix_world.translation) - np.array(lbs.matrix_world.translation)
     first = np.array(lbs.matrix_world.translation) - np.array(mesh.matrix_world.translation)
     assert np.allclose(step, first) and step[0] > mesh.dimensions.x          # no overlap along x
     for obj in (lbs, dqs):
         assert obj.data.color_attributes.active_color_name == compare.HEAT_ATTRIBUTE
-        assert tuple(obj["dqskin_heat_range"]) == c["heat_range"]
-    assert c["metrics"]["lbs"]["volume_ratio"] == pytest.approx(1.0)         # frame 1: rest
-    assert c["metrics"]["max_displacement"] < 1e-6
+        assert tuple(obj["dqskin_heat_range"]) == c.heat_range
+    assert c.metrics["lbs"].volume_ratio == pytest.approx(1.0)         # frame 1: rest
+    assert c.max_displacement < 1e-6
 
 
 @pytest.mark.parametrize("frame, degrees", [(19, 90.0), (37, 180.0)])
@@ -57,40 +59,40 @@ def test_update_measures_the_current_frame(bpy, candy, frame, degrees):
     bpy.context.scene.frame_set(frame)
     c = compare.update_comparison(mesh)
     half = math.radians(degrees) / 2
-    assert c["metrics"]["lbs"]["min_joint_radius"] == pytest.approx(0.5 * math.cos(half), abs=1e-5)
-    assert c["metrics"]["dqs"]["min_joint_radius"] == pytest.approx(0.5, abs=1e-5)
+    assert c.metrics["lbs"].min_joint_radius == pytest.approx(0.5 * math.cos(half), abs=1e-5)
+    assert c.metrics["dqs"].min_joint_radius == pytest.approx(0.5, abs=1e-5)
     # the joint ring: LBS's 0.5 (v + R v) lies on DQS's half-turned v, shorter by r (1 - cos(angle / 2))
-    assert c["metrics"]["max_displacement"] == pytest.approx(0.5 * (1.0 - math.cos(half)), abs=1e-5)
-    assert c["metrics"]["lbs"]["volume_ratio"] < 0.84 and c["metrics"]["dqs"]["volume_ratio"] > 0.99
-    assert c["heat_range"] == (0.0, pytest.approx(c["metrics"]["max_displacement"]))
-    lbs = c["objects"]["lbs"]
+    assert c.max_displacement == pytest.approx(0.5 * (1.0 - math.cos(half)), abs=1e-5)
+    assert c.metrics["lbs"].volume_ratio < 0.84 and c.metrics["dqs"].volume_ratio > 0.99
+    assert c.heat_range == (0.0, pytest.approx(c.max_displacement))
+    lbs = c.objects["lbs"]
     stored = lbs["dqskin_metrics"]
-    assert stored["min_joint_radius"] == pytest.approx(c["metrics"]["lbs"]["min_joint_radius"])
-    assert stored["max_displacement"] == pytest.approx(c["metrics"]["max_displacement"])
+    assert stored["min_joint_radius"] == pytest.approx(c.metrics["lbs"].min_joint_radius)
+    assert stored["max_displacement"] == pytest.approx(c.max_displacement)
     # Displacement from rest and the rest radius come from compare, not the UI.
     from dqskin.core import metrics
     from dqskin.blender.skinning import skin
 
     for method in ("lbs", "dqs"):
-        moved = metrics.displacement(skin(mesh, method), c["rest"]).max()
-        assert c["metrics"][method]["max_displacement_from_rest"] == pytest.approx(moved, abs=1e-6)
+        moved = metrics.displacement(skin(mesh, method), c.rest).max()
+        assert c.metrics[method].max_displacement_from_rest == pytest.approx(moved, abs=1e-6)
         assert moved > 0.5
-    assert c["metrics"]["rest_min_joint_radius"] == pytest.approx(0.5, abs=1e-3)
-    assert stored["rest_min_joint_radius"] == pytest.approx(c["metrics"]["rest_min_joint_radius"])
-    assert compare.source_of(lbs) == mesh and compare.source_of(c["labels"]["dqs"]) == mesh
+    assert c.rest_min_joint_radius == pytest.approx(0.5, abs=1e-3)
+    assert stored["rest_min_joint_radius"] == pytest.approx(c.rest_min_joint_radius)
+    assert compare.source_of(lbs) == mesh and compare.source_of(c.labels["dqs"]) == mesh
     assert compare.source_of(mesh) is None
     heat = np.empty(len(lbs.data.vertices) * 4, dtype=np.float32)
     lbs.data.color_attributes[compare.HEAT_ATTRIBUTE].data.foreach_get("color", heat)
     heat = heat.reshape(-1, 4)
     ring = candy["cylinder"].ring(10)
     ends = np.concatenate([candy["cylinder"].ring(0), candy["cylinder"].ring(-1)])
-    assert np.allclose(heat[ring], compare.heat_colours([1.0], 1.0), atol=1e-4)    # joint ring: red, the top
-    assert np.allclose(heat[ends], compare.heat_colours([0.0], 1.0), atol=1e-4)    # rigid ends: blue
+    assert np.allclose(heat[ring], heat_colours([1.0], 1.0), atol=1e-4)    # joint ring: red, the top
+    assert np.allclose(heat[ends], heat_colours([0.0], 1.0), atol=1e-4)    # rigid ends: blue
     # the copies show dqskin's result: LBS copy's joint ring pinched, DQS copy's round
     co = np.empty(len(lbs.data.vertices) * 3, dtype=np.float32)
     lbs.data.vertices.foreach_get("co", co)
     assert np.linalg.norm(co.reshape(-1, 3)[ring, 1:], axis=1).min() == pytest.approx(0.5 * math.cos(half), abs=1e-5)
-    assert f"min radius {0.5 * math.cos(half):.3f}" in c["labels"]["lbs"].data.body
+    assert f"min radius {0.5 * math.cos(half):.3f}" in c.labels["lbs"].data.body
 
 
 def test_fixed_heat_range_and_find(bpy, candy):
@@ -100,9 +102,9 @@ def test_fixed_heat_range_and_find(bpy, candy):
     compare.create_comparison(mesh, heat_range=1.0)
     bpy.context.scene.frame_set(19)
     found = compare.find_comparison(mesh)
-    assert found is not None and set(found["objects"]) == {"lbs", "dqs"}
+    assert found is not None and set(found.objects) == {"lbs", "dqs"}
     c = compare.update_comparison(found)
-    assert c["heat_range"] == (0.0, 1.0)
+    assert c.heat_range == (0.0, 1.0)
 
 
 def test_remove_leaves_the_scene_as_before(bpy, candy):
@@ -132,8 +134,8 @@ def test_a_deleted_copy_is_reported_and_the_rest_removed(bpy, candy):
     mesh = candy["mesh"]
     before = snapshot(bpy)
     c = compare.create_comparison(mesh)
-    copy_mesh = c["objects"]["dqs"].data
-    bpy.data.objects.remove(c["objects"]["dqs"])                        # the user deletes one copy
+    copy_mesh = c.objects["dqs"].data
+    bpy.data.objects.remove(c.objects["dqs"])                        # the user deletes one copy
     bpy.data.meshes.remove(copy_mesh)
     with pytest.raises(ValueError, match="candy_wrapper_mesh: .*Dual quaternion \\(DQS\\) copy is gone"):
         compare.update_comparison(mesh)
@@ -159,22 +161,20 @@ def test_rigged_figure_comparison_has_joints(bpy):
     bpy.context.scene.frame_set(10)
     c = compare.create_comparison(rig["mesh"])
     for method in ("lbs", "dqs"):
-        m = c["metrics"][method]
-        assert 0.9 < m["volume_ratio"] < 1.05
-        assert 0.5 < m["min_joint_radius_ratio"] < 1.0
-    assert 0.0 < c["metrics"]["max_displacement"] < 0.05
+        m = c.metrics[method]
+        assert 0.9 < m.volume_ratio < 1.05
+        assert 0.5 < m.min_joint_radius_ratio < 1.0
+    assert 0.0 < c.max_displacement < 0.05
     compare.remove_comparison(rig["mesh"])
     assert not any(o.get("dqskin_compare_role") for o in bpy.data.objects)
 
 
 def test_heat_colours_run_blue_to_red():
-    from dqskin.blender import compare
-
-    colours = compare.heat_colours([0.0, 0.5, 1.0, 2.0], 1.0)
+    colours = heat_colours([0.0, 0.5, 1.0, 2.0], 1.0)
     assert colours.shape == (4, 4) and colours.dtype == np.float32
     assert colours[0, 2] > colours[0, 0] and colours[2, 0] > colours[2, 2]     # blue, then red
     assert np.allclose(colours[2], colours[3])                                 # clamped at the top
-    assert np.allclose(compare.heat_colours([0.3], 0.0), colours[0])           # no range: all blue
+    assert np.allclose(heat_colours([0.3], 0.0), colours[0])           # no range: all blue
 
 
 def test_update_reuses_the_rest_data_until_the_bind_changes(bpy, candy, monkeypatch):
@@ -215,9 +215,9 @@ def test_rest_is_the_shape_key_mix(bpy, candy):
     fat.value = 1.0
     bpy.context.scene.frame_set(1)
     c = compare.create_comparison(mesh)
-    np.testing.assert_allclose(c["rest"], scaled, atol=1e-6)
+    np.testing.assert_allclose(c.rest, scaled, atol=1e-6)
     for method in ("lbs", "dqs"):
-        assert c["metrics"][method]["volume_ratio"] == pytest.approx(1.0, abs=1e-5)
+        assert c.metrics[method].volume_ratio == pytest.approx(1.0, abs=1e-5)
 
 
 @pytest.mark.parametrize("view", ["front", "from +X above"])
@@ -237,14 +237,53 @@ def test_labels_face_the_view_and_stay_apart(bpy, candy, view):
     right, up = axes[:, 0], axes[:, 1]
     boxes = {}
     for method in ("lbs", "dqs"):
-        label, copy = c["labels"][method], c["objects"][method]
+        label, copy = c.labels[method], c.objects[method]
         np.testing.assert_allclose(np.array(label.matrix_world.to_3x3()), axes, atol=1e-6)
         corners = np.array([(label.matrix_world @ Vector(x))[:] for x in label.bound_box])
         copy_corners = np.array([(copy.matrix_world @ Vector(x))[:] for x in copy.bound_box])
         assert label.data.size >= 0.1 * np.ptp(copy_corners @ right)   # a tenth of the copy's width
         assert (corners @ up).max() < (copy_corners @ up).min()          # under its copy
-        assert abs((corners @ right).mean() - (copy_corners @ right).mean()) < 0.02 * max(mesh.dimensions)  # centred (glyph boxes are not symmetric)
+        # centred (glyph boxes are not symmetric)
+        assert abs((corners @ right).mean() - (copy_corners @ right).mean()) < 0.02 * max(mesh.dimensions)
         boxes[method] = corners @ right
     assert boxes["lbs"].max() < boxes["dqs"].min()                       # side by side, apart
-    step = np.array(c["objects"]["dqs"].matrix_world.translation - c["objects"]["lbs"].matrix_world.translation)
+    step = np.array(c.objects["dqs"].matrix_world.translation - c.objects["lbs"].matrix_world.translation)
     np.testing.assert_allclose(step / np.linalg.norm(step), right, atol=1e-6)
+
+
+def test_comparison_and_metrics_are_dataclasses_rebuilt_by_find(bpy, candy):
+    """create/update return a Comparison, measure returns Metrics; find_comparison rebuilds the
+    same numbers from the copies (None where the stored value was NaN); the rest-data cache is
+    emptied by the bridge's one clear_caches()."""
+    from dataclasses import fields
+
+    from dqskin.blender import caches, compare
+
+    mesh = candy["mesh"]
+    bpy.context.scene.frame_set(19)
+    c = compare.create_comparison(mesh)
+    assert isinstance(c, compare.Comparison) and isinstance(c.metrics["lbs"], compare.Metrics)
+    found = compare.find_comparison(mesh)
+    for method in ("lbs", "dqs"):
+        for f in fields(compare.Metrics):
+            ours, rebuilt = getattr(c.metrics[method], f.name), getattr(found.metrics[method], f.name)
+            if f.name == "min_joint":
+                assert rebuilt is None and ours is not None        # not stored on the copies
+            else:
+                assert rebuilt == pytest.approx(ours), f.name
+    assert found.max_displacement == pytest.approx(c.max_displacement)
+    assert found.rest_min_joint_radius == pytest.approx(c.rest_min_joint_radius)
+    assert found.positions is None and found.rest is None
+    alone = compare.measure(mesh, c.positions["dqs"])
+    assert alone.volume_ratio == pytest.approx(c.metrics["dqs"].volume_ratio)
+    assert alone["volume_ratio"] == alone.volume_ratio                 # the old dict access still reads
+    assert alone.max_displacement_from_rest is None                    # only update_comparison sets it
+    assert compare._REST_DATA
+    caches.clear_caches()
+    assert not compare._REST_DATA
+
+
+def test_heat_colours_never_carry_nan():
+    colours = heat_colours([np.nan, 0.0, np.inf], 1.0)
+    assert np.isfinite(colours).all()
+    assert np.allclose(colours[0], colours[1]) and np.allclose(colours[2], heat_colours([1.0], 1.0)[0])

@@ -292,7 +292,7 @@ def _prepare_modifier_comparison(scene, meshes):
             for source, bind, obj, label in zip(meshes, binds, objs, labels[key]):
                 measured = compare.measure(source, evaluated_positions(obj, depsgraph), depsgraph, bind=bind)
                 compare.show_metrics(label, key, measured, obj)
-                volumes.setdefault(key, measured["volume_ratio"])
+                volumes.setdefault(key, measured.volume_ratio)
         return volumes
 
     update(bpy.context.evaluated_depsgraph_get())      # refuses an unmeasurable mesh here, once
@@ -326,15 +326,15 @@ def _prepare_comparison(scene, meshes):
     comparisons = [compare.create_comparison(obj) for obj in meshes]
     for obj in meshes:
         obj.hide_render = True
-    shown = {m: [c["objects"][m] for c in comparisons] for m in ("lbs", "dqs")}
-    labels = [c["labels"][m] for c in comparisons for m in ("lbs", "dqs")]
+    shown = {m: [c.objects[m] for c in comparisons] for m in ("lbs", "dqs")}
+    labels = [c.labels[m] for c in comparisons for m in ("lbs", "dqs")]
 
     def update(depsgraph):
         volumes = {}
         for comparison in comparisons:
-            measured = compare.update_comparison(comparison, depsgraph)["metrics"]
+            measured = compare.update_comparison(comparison, depsgraph).metrics
             for m in ("lbs", "dqs"):
-                volumes.setdefault(m, measured[m]["volume_ratio"])
+                volumes.setdefault(m, measured[m].volume_ratio)
         return volumes
 
     objects = [o for objs in shown.values() for o in objs] + labels

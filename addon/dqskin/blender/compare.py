@@ -5,7 +5,8 @@ objects of :mod:`dqskin.blender.preview`, skinned by dqskin's engine; the user's
 touched), a text label under each, and a colour attribute on both copies that maps the per-vertex
 distance between the two results from blue (0) to red (the legend's top). It measures both
 results with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and re-measures for
-the current frame; :func:`remove_comparison` removes exactly what was made.
+the current frame; :func:`remove_comparison` removes exactly what was made. Both return a
+:class:`Comparison`; :func:`measure` returns :class:`Metrics`.
 
 Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:`measure`):
 
@@ -21,23 +22,26 @@ Everything is in the mesh object's local space, where the Armature modifier writ
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
 from ..core import metrics
+from ..core.heatmap import heat_colours
 from ..errors import SkinningError
+from . import caches
 
 __all__ = [
     "LABELS",
     "HEAT_ATTRIBUTE",
     "JointSet",
+    "Metrics",
+    "Comparison",
     "mesh_arrays",
     "joint_sets",
     "measure",
-    "heat_colours",
     "add_label",
     "show_metrics",
     "create_comparison",
@@ -164,6 +168,7 @@ class _RestData:
 
 # Per compared mesh (session id): its _RestData, kept while the bind and the rest shape hold.
 _REST_DATA = {}
+caches.register(_REST_DATA.clear)
 
 
 def _rest_key(mesh_object, bind, rest, rest_frames):
@@ -213,17 +218,46 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     return data
 
 
-def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, triangles=None, bind=None) -> dict:
-    """Metrics of one skinned result of ``mesh_object`` at the current frame.
+@dataclass
+class Metrics:
+    """The measures of one skinned result (:func:`measure`); lengths in the mesh's local units.
+
+    volume_ratio : enclosed volume over the rest volume (after shape keys)
+    min_joint_radius : the smallest joint radius (distance of a joint's evenly shared vertices
+        from the posed joint's axis); None when no vertex is shared evenly by a bone and its parent
+    min_joint_radius_ratio : the smallest joint radius over the same joint's at rest (None: no joint)
+    min_joint : the child bone of that joint (None: no joint)
+    bulge_ratio : the largest distance of a vertex from the posed deforming bones (as segments)
+        over the same at rest; above 1 where the surface swells (DQS at a bend); None without bones
+    max_displacement_from_rest : the largest distance of a vertex from its rest position; set by
+        :func:`update_comparison` (None from :func:`measure` alone)
+    """
+
+    volume_ratio: float
+    min_joint_radius: float | None = None
+    min_joint_radius_ratio: float | None = None
+    min_joint: str | None = None
+    bulge_ratio: float | None = None
+    max_displacement_from_rest: float | None = None
+
+    def __getitem__(self, key):
+        """``m["volume_ratio"]``: the dict access of the first releases, for code written against it."""
+        if key not in _METRIC_FIELDS:
+            raise KeyError(key)
+        return getattr(self, key)
+
+
+_METRIC_FIELDS = tuple(f.name for f in fields(Metrics))
+
+
+def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, triangles=None,
+            bind=None) -> Metrics:
+    """:class:`Metrics` of one skinned result of ``mesh_object`` at the current frame.
 
     positions : (N, 3) in the mesh's local space (e.g. ``dqskin.blender.skinning.skin(...)``, or
     the Armature modifier's evaluated mesh). ``joints`` (from :func:`joint_sets`), ``rest`` and
     ``triangles`` (from :func:`mesh_arrays`) and ``bind`` may be passed to skip re-reading them;
     what depends only on the rest mesh (volume, joints, bulge at rest) is cached per bind.
-    Returns ``{"volume_ratio", "min_joint_radius", "min_joint_radius_ratio", "min_joint",
-    "bulge_ratio"}``; the joint entries are None when the mesh has no evenly shared joint
-    vertices. ``bulge_ratio``: the largest distance of a vertex from the posed deforming bones
-    (as segments) over the same at rest; above 1 where the surface swells (DQS at a bend).
     """
     from .bind import read_bind
 
@@ -234,41 +268,51 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     if positions.shape != static.rest.shape:
         raise SkinningError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh "
                             f"{static.rest.shape}; a modifier changing the vertex count cannot be measured")
-    result = {"volume_ratio": metrics.signed_volume(positions, static.triangles) / static.rest_volume,
-              "min_joint_radius": None, "min_joint_radius_ratio": None, "min_joint": None}
+    result = Metrics(volume_ratio=float(metrics.signed_volume(positions, static.triangles) / static.rest_volume))
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     frames = _bone_frames(mesh_object, bind.armature_object, posed=True, depsgraph=depsgraph)
-    result["bulge_ratio"] = None
     if static.deforming and static.rest_far is not None:
         posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in static.deforming],
                                                  [frames[n][1] for n in static.deforming]).max()
-        result["bulge_ratio"] = float(posed_far / static.rest_far)
+        result.bulge_ratio = float(posed_far / static.rest_far)
     joints = static.joints
     if joints:
         radii = [_joint_radius(positions[j.vertices], frames, j.parent, j.child) for j in joints]
         ratios = [r / j.rest_radius for r, j in zip(radii, joints)]
-        result["min_joint_radius"] = float(min(radii))
-        result["min_joint_radius_ratio"] = float(min(ratios))
-        result["min_joint"] = joints[int(np.argmin(ratios))].child
+        result.min_joint_radius = float(min(radii))
+        result.min_joint_radius_ratio = float(min(ratios))
+        result.min_joint = joints[int(np.argmin(ratios))].child
     return result
 
 
+@dataclass
+class Comparison:
+    """One mesh's side-by-side comparison, as :func:`create_comparison` and :func:`update_comparison`
+    leave it (the objects live in the file; :func:`find_comparison` rebuilds this from them).
+
+    source : the compared mesh object
+    objects, labels : ``{"lbs": object, "dqs": object}``, the result copies and their text labels
+    metrics : ``{"lbs": Metrics, "dqs": Metrics}`` at the last update
+    max_displacement : the largest LBS-DQS distance of a vertex
+    rest_min_joint_radius : the smallest joint radius at rest (None without joints)
+    heat_range : ``(0.0, top)`` of the heat map's scale
+    positions : ``{"lbs", "dqs"}`` (N, 3) float32 results; rest : (N, 3) float64, after shape keys;
+    joints : the :class:`JointSet` list (these three: None when rebuilt by :func:`find_comparison`)
+    """
+
+    source: object
+    objects: dict
+    labels: dict
+    metrics: dict = field(default_factory=dict)
+    max_displacement: float | None = None
+    rest_min_joint_radius: float | None = None
+    heat_range: tuple | None = None
+    positions: dict | None = field(default=None, repr=False)
+    rest: np.ndarray | None = field(default=None, repr=False)
+    joints: list | None = field(default=None, repr=False)
+
+
 # --- the heat map ------------------------------------------------------------------------------------
-
-#: Blue (no difference) -> pale grey -> red (the legend's top), linear RGB.
-_HEAT_STOPS = np.array([[0.05, 0.15, 0.80], [0.80, 0.80, 0.80], [0.85, 0.05, 0.05]])
-
-
-def heat_colours(values, top) -> np.ndarray:
-    """(N, 4) float32 RGBA for ``values`` (N,) on the scale 0 -> ``top`` (clamped); ``top <= 0``: all blue."""
-    values = np.asarray(values, dtype=np.float64).reshape(-1)
-    t = np.clip(values / top, 0.0, 1.0) if top > 0.0 else np.zeros_like(values)
-    x = t * (len(_HEAT_STOPS) - 1)
-    i = np.minimum(x.astype(np.int64), len(_HEAT_STOPS) - 2)
-    f = (x - i)[:, None]
-    rgb = _HEAT_STOPS[i] * (1.0 - f) + _HEAT_STOPS[i + 1] * f
-    return np.concatenate([rgb, np.ones((len(rgb), 1))], axis=1).astype(np.float32)
-
 
 def _set_heat(obj, colours):
     attributes = obj.data.color_attributes
@@ -287,7 +331,7 @@ def _set_heat(obj, colours):
 # --- the comparison ----------------------------------------------------------------------------------
 
 def _view_matrix(view_rotation):
-    """(3, 3) rotation: the labels' axes (reading direction, up, towards the viewer) in world space.
+    """(3, 3) rotation: the labels' axes (reading direction, up, towards the viewer), world space.
 
     ``view_rotation``: a 3D view's ``region_data.view_rotation`` (quaternion or 3x3), or None for
     the front view (looking along +Y, Z up), which is what a batch render's camera shows.
@@ -363,9 +407,9 @@ def _place_label(label, obj):
 
 
 def _label_text(method, m):
-    lines = [LABELS[method], f"volume {m['volume_ratio']:.3f}"]
-    if m.get("min_joint_radius") is not None:
-        lines.append(f"min radius {m['min_joint_radius']:.3f}")
+    lines = [LABELS[method], f"volume {m.volume_ratio:.3f}"]
+    if m.min_joint_radius is not None:
+        lines.append(f"min radius {m.min_joint_radius:.3f}")
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
@@ -396,46 +440,52 @@ def source_of(obj):
     return source if isinstance(source, bpy.types.Object) else None
 
 
-def find_comparison(mesh_object) -> dict | None:
-    """The comparison made for ``mesh_object`` in this file, as :func:`create_comparison` returns it; or None."""
+def _number_or_none(value):
+    """A stored metric back: NaN (how a custom property holds None) is None."""
+    return None if value is None or (isinstance(value, float) and math.isnan(value)) else value
+
+
+def find_comparison(mesh_object) -> Comparison | None:
+    """The :class:`Comparison` made for ``mesh_object`` in this file, rebuilt from its objects; or None.
+
+    Its metrics and heat range are those stored on the copies at their last update (no
+    ``min_joint``, ``positions``, ``rest`` or ``joints``: :func:`update_comparison` makes them).
+    """
     made = [o for o in bpy.data.objects if o.get(_SOURCE) == mesh_object and o.get(_ROLE)]
     if not made:
         return None
     roles = {o[_ROLE]: o for o in made}
-    comparison = {
-        "source": mesh_object,
-        "objects": {m: roles.get(m) for m in _METHODS},
-        "labels": {m: roles.get(f"label_{m}") for m in _METHODS},
-        "metrics": {},
-        "heat_range": None,
-    }
-    lbs = comparison["objects"]["lbs"]
+    comparison = Comparison(source=mesh_object, objects={m: roles.get(m) for m in _METHODS},
+                            labels={m: roles.get(f"label_{m}") for m in _METHODS})
+    lbs = comparison.objects["lbs"]
     if lbs is not None and "dqskin_heat_range" in lbs:
-        comparison["heat_range"] = tuple(lbs["dqskin_heat_range"])
+        comparison.heat_range = tuple(lbs["dqskin_heat_range"])
     for m in _METHODS:
-        obj = comparison["objects"][m]
-        if obj is not None and "dqskin_metrics" in obj:
-            comparison["metrics"][m] = {k: obj["dqskin_metrics"][k] for k in obj["dqskin_metrics"].keys()}
+        obj = comparison.objects[m]
+        if obj is None or "dqskin_metrics" not in obj:
+            continue
+        stored = {k: _number_or_none(obj["dqskin_metrics"][k]) for k in obj["dqskin_metrics"].keys()}
+        if stored.get("volume_ratio") is not None:
+            comparison.metrics[m] = Metrics(**{k: v for k, v in stored.items() if k in _METRIC_FIELDS})
+        comparison.max_displacement = stored.get("max_displacement")
+        comparison.rest_min_joint_radius = stored.get("rest_min_joint_radius")
     return comparison
 
 
-def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None, view_rotation=None) -> dict:
+def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
+                      view_rotation=None) -> Comparison:
     """Make the side-by-side comparison of ``mesh_object`` (an Armature-skinned mesh) and measure it.
 
-    offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the LBS copy and from the LBS copy to the DQS
-        copy; default one bounding-box width and a third along +X.
+    offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the
+        LBS copy and from the LBS copy to the DQS copy; default one bounding-box width and a
+        third along +X.
     heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
         displacement (and 0 when both methods agree).
     view_rotation : the 3D view's ``region_data.view_rotation`` when made from the UI: the labels
         face that view and the default offset runs along its right; None: the front view (-Y).
-    Returns ``{"source", "objects": {"lbs", "dqs"}, "labels": {"lbs", "dqs"}, "metrics": {"lbs": {...},
-    "dqs": {...}, "max_displacement": float, "rest_min_joint_radius": float or None},
-    "heat_range": (0.0, top), "positions": {"lbs", "dqs"}
-    ((N, 3) float32 results), "rest" ((N, 3) float64, after shape keys), "joints"}``; metrics as in
-    :func:`measure` plus ``"max_displacement_from_rest"`` (largest distance of a vertex from its
-    rest position, after shape keys); ``"max_displacement"`` is the largest LBS-DQS distance and
-    ``"rest_min_joint_radius"`` the smallest joint radius at rest (None without joints). Metrics and legend are also stored on the copies (``obj["dqskin_metrics"]``,
-    ``obj["dqskin_heat_range"]``). An existing comparison of the same mesh is replaced.
+    Returns the :class:`Comparison`, measured at the current frame. Metrics and legend are also
+    stored on the copies (``obj["dqskin_metrics"]``, ``obj["dqskin_heat_range"]``). An existing
+    comparison of the same mesh is replaced.
     """
     from . import preview
     from .bind import read_bind
@@ -444,7 +494,9 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
         remove_comparison(mesh_object)
     bind = read_bind(mesh_object)  # once, for both copies and the joints
     axes = _view_matrix(view_rotation)
-    offset = tuple(float(x) for x in (offset if offset is not None else _default_offset(mesh_object, axes)))
+    if offset is None:
+        offset = _default_offset(mesh_object, axes)
+    offset = tuple(float(x) for x in offset)
     scene = bpy.context.scene
     made = []
     try:
@@ -467,61 +519,73 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
     except Exception:
         fonts = []
         for obj in made:
-            fonts += _remove_object(obj) if not preview.is_preview(obj) else (preview.remove_preview(obj) or [])
+            if preview.is_preview(obj):
+                fonts += preview.remove_preview(obj) or []
+            else:
+                fonts += _remove_object(obj)
         _remove_unused_fonts(fonts)
         raise
-    comparison = {"source": mesh_object, "objects": objects, "labels": labels, "metrics": {}, "heat_range": None}
+    comparison = Comparison(source=mesh_object, objects=objects, labels=labels)
     return update_comparison(comparison, depsgraph=depsgraph)
 
 
-def update_comparison(comparison_or_mesh, depsgraph=None) -> dict:
+def _comparison_of(comparison_or_mesh):
+    if isinstance(comparison_or_mesh, Comparison):
+        return comparison_or_mesh
+    return find_comparison(comparison_or_mesh)
+
+
+def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
     """Re-skin both copies for the current frame, recolour the heat map, re-measure, relabel.
 
-    Takes what :func:`create_comparison` returned, or the compared mesh object. Returns the
-    comparison dict with fresh ``metrics`` and ``heat_range``.
+    Takes the :class:`Comparison` :func:`create_comparison` returned, or the compared mesh
+    object. Returns the comparison with every field fresh.
     """
     from . import preview
 
-    comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
+    comparison = _comparison_of(comparison_or_mesh)
     if comparison is None:
         raise SkinningError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
-    mesh_object = comparison["source"]
-    objects = comparison["objects"]
+    mesh_object = comparison.source
+    objects = comparison.objects
     for method in _METHODS:
         if not _alive(objects.get(method)):
             raise SkinningError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
                              "remove the comparison and compare again")
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    results = {m: preview.update_preview_positions(objects[m], depsgraph=depsgraph) for m in _METHODS}
+    results = {m: preview.update_preview_positions(objects[m], depsgraph=depsgraph)
+               for m in _METHODS}
     bind = preview.preview_skinner(objects["lbs"]).bind  # current: the update checked it
     static = _rest_data(mesh_object, bind)
     measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in _METHODS}
     for m in _METHODS:
         moved = metrics.displacement(results[m], static.rest)
-        measured[m]["max_displacement_from_rest"] = float(moved.max()) if len(moved) else 0.0
+        measured[m].max_displacement_from_rest = float(moved.max()) if len(moved) else 0.0
     distance = metrics.displacement(results["lbs"], results["dqs"])
-    measured["max_displacement"] = float(distance.max()) if len(distance) else 0.0
-    measured["rest_min_joint_radius"] = min((j.rest_radius for j in static.joints), default=None)
+    max_displacement = float(distance.max()) if len(distance) else 0.0
+    rest_radius = min((j.rest_radius for j in static.joints), default=None)
     fixed = float(objects["lbs"].get("dqskin_fixed_heat_range", -1.0))
-    top = fixed if fixed > 0.0 else measured["max_displacement"]
+    top = fixed if fixed > 0.0 else max_displacement
     colours = heat_colours(distance, top)
     for method, obj in objects.items():
         _set_heat(obj, colours)
-        stored = {k: (v if v is not None else float("nan")) for k, v in measured[method].items() if k != "min_joint"}
-        stored["max_displacement"] = measured["max_displacement"]
-        rest_radius = measured["rest_min_joint_radius"]
+        stored = {k: (float("nan") if v is None else v) for k, v in asdict(measured[method]).items()
+                  if k != "min_joint"}
+        stored["max_displacement"] = max_displacement
         stored["rest_min_joint_radius"] = float("nan") if rest_radius is None else float(rest_radius)
         obj["dqskin_metrics"] = stored
         obj["dqskin_heat_range"] = (0.0, top)
-        label = comparison["labels"].get(method)
+        label = comparison.labels.get(method)
         if label is not None:
             label.data.body = _label_text(method, measured[method])
             _place_label(label, obj)
-    comparison["metrics"] = measured
-    comparison["heat_range"] = (0.0, top)
-    comparison["positions"] = results
-    comparison["rest"] = static.rest
-    comparison["joints"] = static.joints
+    comparison.metrics = measured
+    comparison.max_displacement = max_displacement
+    comparison.rest_min_joint_radius = rest_radius
+    comparison.heat_range = (0.0, top)
+    comparison.positions = results
+    comparison.rest = static.rest
+    comparison.joints = static.joints
     return comparison
 
 
@@ -545,7 +609,8 @@ def _remove_object(obj):
     data = obj.data
     fonts = []
     if isinstance(data, bpy.types.TextCurve) and obj.get("dqskin_loaded_font"):
-        fonts = [f for f in (data.font, data.font_bold, data.font_italic, data.font_bold_italic) if f is not None]
+        fonts = [f for f in (data.font, data.font_bold, data.font_italic, data.font_bold_italic)
+                 if f is not None]
     bpy.data.objects.remove(obj, do_unlink=True)
     if data is not None and data.users == 0:
         if isinstance(data, bpy.types.Curve):
@@ -566,14 +631,14 @@ def remove_comparison(comparison_or_mesh) -> None:
     """Remove the copies, labels and heat maps a comparison made; nothing else. No comparison: no-op."""
     from . import preview
 
-    comparison = comparison_or_mesh if isinstance(comparison_or_mesh, dict) else find_comparison(comparison_or_mesh)
+    comparison = _comparison_of(comparison_or_mesh)
     if comparison is None:
         return
     fonts = []
-    for label in comparison["labels"].values():
+    for label in comparison.labels.values():
         if label is not None and _alive(label):
             fonts += _remove_object(label)
     _remove_unused_fonts(fonts)
-    for obj in comparison["objects"].values():
+    for obj in comparison.objects.values():
         if _alive(obj):
             preview.remove_preview(obj)

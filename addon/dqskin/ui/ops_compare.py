@@ -19,19 +19,19 @@ def _number(value):
 
 
 def store_metrics(mesh_object, comparison, frame):
-    """Copy what ``compare.create/update_comparison`` returned into ``mesh_object.dqskin.comparison``."""
+    """Copy a ``compare.Comparison`` (from create/update_comparison) into ``mesh_object.dqskin.comparison``."""
     from ..blender import compare
 
     stored = mesh_object.dqskin.comparison
-    measured = comparison["metrics"]
     for method in ("lbs", "dqs"):
-        setattr(stored, f"{method}_volume_ratio", _number(measured[method]["volume_ratio"]))
-        setattr(stored, f"{method}_min_radius", _number(measured[method]["min_joint_radius"]))
-        setattr(stored, f"{method}_max_displacement", _number(measured[method]["max_displacement_from_rest"]))
-        setattr(stored, f"{method}_object", comparison["objects"][method])
-    stored.rest_min_radius = _number(measured["rest_min_joint_radius"])
-    stored.max_difference = float(measured["max_displacement"])
-    stored.heat_min, stored.heat_max = (float(x) for x in comparison["heat_range"])
+        measured = comparison.metrics[method]
+        setattr(stored, f"{method}_volume_ratio", _number(measured.volume_ratio))
+        setattr(stored, f"{method}_min_radius", _number(measured.min_joint_radius))
+        setattr(stored, f"{method}_max_displacement", _number(measured.max_displacement_from_rest))
+        setattr(stored, f"{method}_object", comparison.objects[method])
+    stored.rest_min_radius = _number(comparison.rest_min_joint_radius)
+    stored.max_difference = float(comparison.max_displacement)
+    stored.heat_min, stored.heat_max = (float(x) for x in comparison.heat_range)
     stored.heat_attribute = compare.HEAT_ATTRIBUTE
     stored.frame = frame
     stored.active = True
