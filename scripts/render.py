@@ -24,8 +24,16 @@ spaced frames of it), so all shards agree.
 When the last shard has finished, ``--assemble`` builds the contact sheet and animation from
 the frames on disk without rendering.
 
+Safe to retry and to cancel (a render farm does both): a frame is rendered to ``.frame_NNNN.png.partial``
+and renamed only once it decodes, so a retry rewrites frames atomically; ``--skip-existing`` keeps the
+frames already complete (they exist under their final name and decode at the requested size) and
+renders only the missing ones. On SIGTERM the script stops within a few seconds (the frame being
+rendered gets 2 s to finish, then the process ends), removes the partial file, prints one line and
+exits with status 143.
+
 Exit status: 0 on success, 2 for bad arguments or a scene that cannot be rendered as asked,
-1 when writing fails (for example a full disk). Errors print one line, never a traceback.
+1 when writing fails (for example a full disk), 143 when cancelled by SIGTERM. Errors print one
+line, never a traceback.
 """
 import argparse
 import os
@@ -42,9 +50,13 @@ _script_support.use_checkout_package()
 
 from batch.frames import frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
+from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
+
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
 EXIT_OK, EXIT_WRITE, EXIT_USAGE = 0, 1, 2
+CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM
+_DONE = {"rendered": 0}     # frames written by this run, for the cancellation line
 
 
 class UsageError(Exception):
@@ -104,6 +116,10 @@ def build_parser():
     parser.add_argument("--fps", type=float, default=12.0, help="animation frame rate (default 12)")
     parser.add_argument("--no-sheet", action="store_true", help="do not write the contact sheet")
     parser.add_argument("--no-animation", action="store_true", help="do not write the GIF/MP4")
+    parser.add_argument("--skip-existing", action="store_true",
+                        help="keep frames already complete in the output folder (under their final "
+                             "name, decoding at the requested resolution) and render only the "
+                             "missing ones: for a retried farm task")
     parser.add_argument("--assemble", action="store_true",
                         help="render nothing; build the contact sheet and animation from the "
                              "frames already in the output folder (after all shards finished)")
@@ -198,6 +214,7 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
         with _script_support.quiet(not verbose):
             bf.render_frame(scene, final)
         written.append(final)
+        _DONE["rendered"] += 1
         elapsed = time.monotonic() - started
         eta = elapsed / i * (len(frames) - i)
         volumes = "".join(f"  {k} vol {v:.3f}" for k, v in stage.volumes.items())
@@ -249,6 +266,21 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
 
 # --------------------------------------------------------------------------------------------
 
+def missing_frames(out_dir, frames, resolution, log=print):
+    """The ``frames`` not yet complete in ``out_dir`` (``--skip-existing``); says how many are kept.
+
+    Complete: ``frame_NNNN.png`` exists and decodes as a ``resolution`` image
+    (``batch.frames.complete_frame``); a cut-off or foreign file is rendered again.
+    """
+    from batch import frames as bf
+
+    width, height = resolution
+    missing = [f for f in frames if not bf.complete_frame(os.path.join(out_dir, frame_name(f)), width, height)]
+    log(f"--skip-existing: {len(frames) - len(missing)} of {len(frames)} frames already complete, kept; "
+        f"{len(missing)} to render")
+    return missing
+
+
 def run(args, log=print):
     from batch import camera, scene as setup
 
@@ -266,6 +298,12 @@ def run(args, log=print):
                  strict=True)
         return EXIT_OK
 
+    if args.skip_existing:
+        mine = missing_frames(out_dir, mine, resolution, log)
+    if not mine:
+        if not (args.no_sheet and args.no_animation):
+            assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
+        return EXIT_OK
     names = args.objects.split(",") if args.objects else None
     if meshes is None or names:
         meshes = setup.skinned_meshes(scene, names)
@@ -308,11 +346,17 @@ def main(argv=None):
         print(f"{PROG}: error: no bpy here; run with the venv's Python (bpy module) or "
               f"'blender -b --python {PROG} -- ...'", file=sys.stderr)
         return EXIT_USAGE
-    from batch.frames import DiskFullError
+    from batch import cancel
+    from batch.frames import DiskFullError, remove_partials
     from dqskin.errors import DqskinError
 
+    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=remove_partials, line=_cancelled_line)
     try:
-        return run(args)
+        with guard:
+            return run(args)
+    except cancel.Cancelled:
+        guard.report(_cancelled_line())
+        return EXIT_CANCELLED
     except (UsageError, DqskinError) as error:        # RenderSetupError, SkinningError, ...
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -327,6 +371,11 @@ def main(argv=None):
     except RuntimeError as error:       # any other Blender operator failure
         print(f"{PROG}: error: Blender: {_script_support.blender_error_text(error)}", file=sys.stderr)
         return EXIT_WRITE
+
+
+def _cancelled_line():
+    return (f"{PROG}: cancelled (SIGTERM): {_DONE['rendered']} frames finished in this run are kept, "
+            f"the frame in progress was removed; rerun with --skip-existing to render the rest")
 
 
 if __name__ == "__main__":

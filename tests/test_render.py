@@ -4,6 +4,7 @@ Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (r
 the sample rigs and dqskin's engine are covered where they are available.
 """
 import os
+import pathlib
 import re
 import shutil
 import subprocess
@@ -53,7 +54,8 @@ def _assert_clean_error(result, *needles):
 def test_help_works_under_the_bpy_module():
     result = run_script(RENDER, "--help")
     assert result.returncode == 0, result.stderr
-    for option in ("--method", "--frames", "--shard", "--engine", "--resolution", "--assemble"):
+    for option in ("--method", "--frames", "--shard", "--engine", "--resolution", "--assemble", "--skip-existing",
+                   "--output"):
         assert option in result.stdout
 
 
@@ -375,6 +377,104 @@ def test_blender_failing_to_write_is_one_line_and_leaves_no_file(blends, tmp_pat
     _assert_clean_error(result, "Blender could not write", "Cannot write image: simulated")
     assert result.returncode == 1
     assert [p for p in os.listdir(out) if "frame" in p] == []
+
+
+# --- retry and cancel (a render farm does both) --------------------------------------------
+
+def _start(*args):
+    """Start render.py as its own process (unbuffered, so progress lines arrive as they are printed)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DQSKIN_TEST_UPDATE": ""}
+    return subprocess.Popen([PYTHON, str(RENDER), *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+
+
+def _terminate_after(process, pattern, delay=0.0):
+    """Send SIGTERM once a stdout line matches ``pattern`` (plus ``delay`` s); returns
+    ``(stdout, stderr, seconds from SIGTERM to exit)``."""
+    import signal
+    import time
+
+    lines = []
+    for line in process.stdout:
+        lines.append(line)
+        if re.search(pattern, line):
+            break
+    else:
+        raise AssertionError("".join(lines) + process.stderr.read())
+    time.sleep(delay)
+    sent = time.monotonic()
+    process.send_signal(signal.SIGTERM)
+    rest, stderr = process.communicate(timeout=60)
+    return "".join(lines) + rest, stderr, time.monotonic() - sent
+
+
+def test_sigterm_between_frames_then_skip_existing_renders_only_the_missing(blends, tmp_path):
+    out = tmp_path / "job"
+    args = (blends["tiny"], "--skinner", "modifier", "--method", "lbs", "--frames", "1-12", "-o", out,
+            "--resolution", "160x120")
+    process = _start(*args)
+    stdout, stderr, seconds = _terminate_after(process, r"frame 3/12 ")
+    assert process.returncode == 143 and seconds < 10.0, (process.returncode, seconds, stderr)
+    lines = _own_lines(stderr)                  # Blender's EGL warnings aside
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGTERM)"), stderr
+    assert "Traceback" not in stderr
+    kept = sorted(p.name for p in out.glob("frame_*.png"))
+    assert 3 <= len(kept) < 12, (kept, stdout)
+    assert kept == [f"frame_{f:04d}.png" for f in range(1, len(kept) + 1)]
+    _assert_no_partial(out, (120, 160, 3))
+    assert not (out / "contact_sheet.png").exists()
+
+    # A retry: complete frames are kept (same file, same mtime), a cut-off one is rendered again.
+    cut = out / kept[-1]
+    cut.write_bytes(cut.read_bytes()[:200])
+    before = {name: (out / name).stat().st_mtime_ns for name in kept[:-1]}
+    result = run_script(RENDER, *args, "--skip-existing")
+    assert result.returncode == 0, result.stderr
+    missing = list(range(len(kept), 13))
+    assert _rendered_frames(result.stdout) == missing, result.stdout
+    assert f"{len(kept) - 1} of 12 frames already complete, kept; {len(missing)} to render" in result.stdout
+    assert {name: (out / name).stat().st_mtime_ns for name in kept[:-1]} == before
+    _assert_no_partial(out, (120, 160, 3))
+    assert len(list(out.glob("frame_*.png"))) == 12
+    assert (out / "contact_sheet.png").is_file() and (out / "animation.gif").is_file()
+    # Frames are the same pixels as a run that was never interrupted.
+    alone = tmp_path / "alone"
+    result = run_script(RENDER, *args[:-4], "-o", alone, "--resolution", "160x120", "--no-sheet", "--no-animation")
+    assert result.returncode == 0, result.stderr
+    for frame in (1, len(kept), 12):
+        name = f"frame_{frame:04d}.png"
+        assert np.array_equal(_pixels(out / name), _pixels(alone / name)), name
+    # Everything there: nothing rendered, the scene is not even set up.
+    again = run_script(RENDER, *args, "--skip-existing", "--no-animation")
+    assert again.returncode == 0 and _rendered_frames(again.stdout) == [], again.stdout
+    assert "12 of 12 frames already complete" in again.stdout
+
+
+def test_sigterm_during_a_long_frame_stops_within_seconds(blends, tmp_path):
+    # One Cycles frame of many samples takes far longer than the grace: the process must not
+    # wait for it. Killed 1 s into the frame, it is gone about 2 s later, leaving nothing.
+    out = tmp_path / "job"
+    process = _start(blends["tiny"], "--skinner", "modifier", "--method", "dqs", "--engine", "cycles",
+                     "--samples", "100000", "--frames", "6", "-o", out, "--resolution", "320x240",
+                     "--no-sheet", "--no-animation")
+    stdout, stderr, seconds = _terminate_after(process, r"1 frames, method dqs", delay=1.0)
+    assert process.returncode == 143, stdout + stderr
+    assert seconds < 6.0, seconds
+    lines = _own_lines(stderr)
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGTERM): 0 frames finished"), stderr
+    assert "Traceback" not in stderr
+    assert list(out.iterdir()) == [], list(out.iterdir())        # no frame, no .partial
+
+
+def _own_lines(stderr):
+    """The script's own lines on stderr (a headless Blender adds EGL warnings of its own)."""
+    return [line for line in stderr.splitlines() if line.startswith("render.py")]
+
+
+def _assert_no_partial(folder, shape):
+    assert not [p for p in os.listdir(folder) if p.endswith(".partial") or p.startswith(".")]
+    for path in pathlib.Path(folder).glob("frame_*.png"):
+        assert _pixels(path).shape == shape, path               # every kept frame decodes whole
 
 
 # --- sample rigs and dqskin's engine --------------------------------------------------------

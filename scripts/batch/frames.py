@@ -21,7 +21,11 @@ import numpy as np
 from dqskin.errors import RenderSetupError
 
 __all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "frame_name", "partial_path",
-           "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame")
+           "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame",
+           "remove_partials")
+
+# The partial files being written now: what a cancellation removes (batch.cancel's cleanup).
+_IN_PROGRESS = set()
 
 
 class DiskFullError(OSError):
@@ -104,6 +108,13 @@ def complete_frame(path, width, height):
 # --------------------------------------------------------------------------------------------
 # Rendering one frame
 
+def remove_partials():
+    """Remove the partial files being written now (a forced stop: the process ends next)."""
+    for path in list(_IN_PROGRESS):
+        _remove(path)
+        _IN_PROGRESS.discard(path)
+
+
 def render_to(scene, path):
     """Render the current frame of ``scene`` to the PNG ``path`` (Blender writes it).
 
@@ -144,6 +155,7 @@ def render_frame(scene, path):
     r = scene.render
     width = r.resolution_x * r.resolution_percentage // 100
     height = r.resolution_y * r.resolution_percentage // 100
+    _IN_PROGRESS.add(partial)
     try:
         render_to(scene, partial)
         try:
@@ -165,6 +177,8 @@ def render_frame(scene, path):
                 and error.errno in (errno.ENOSPC, errno.EDQUOT):
             raise DiskFullError(error.errno, f"no space left on the device while writing {path}")
         raise
+    finally:
+        _IN_PROGRESS.discard(partial)
     return pixels
 
 
@@ -199,6 +213,7 @@ def write_atomic(path, data):
     the partial file is removed; a full disk raises :class:`DiskFullError`.
     """
     partial = partial_path(path)
+    _IN_PROGRESS.add(partial)
     try:
         with open(partial, "wb") as stream:
             stream.write(data)
@@ -210,6 +225,8 @@ def write_atomic(path, data):
         if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
             raise DiskFullError(error.errno, f"no space left on the device while writing {path}")
         raise
+    finally:
+        _IN_PROGRESS.discard(partial)
 
 
 def read_rgb(path):

@@ -1,0 +1,100 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Clean cancellation on SIGTERM (how a render farm, OpenJD among them, cancels a task).
+
+    guard = cancel.OnSigterm(grace=2.0, cleanup=frames.remove_partials, line=lambda: "...")
+    try:
+        with guard:
+            ...                            # SIGTERM raises Cancelled here, in the main thread
+    except cancel.Cancelled:
+        guard.report("...")                # the one line
+        status = cancel.EXIT_CANCELLED
+
+Python runs a signal handler in the main thread between bytecodes only, so while Blender renders
+a frame (one long C call, which releases the GIL) the handler waits for the frame. A watchdog
+thread, woken at once through ``signal.set_wakeup_fd``, gives the main thread ``grace`` seconds;
+if it is still inside Blender then, the watchdog runs ``cleanup`` (removes the partial files in
+progress), prints the line and ends the process with ``os._exit(EXIT_CANCELLED)``. Either way the
+task stops within about ``grace`` seconds plus one handler run, leaves no partial file (files get
+their final names only by ``os.replace``), prints one line and exits with ``EXIT_CANCELLED``.
+"""
+import os
+import signal
+import sys
+import threading
+
+__all__ = ("EXIT_CANCELLED", "Cancelled", "OnSigterm")
+
+#: 143 = 128 + SIGTERM, the status a shell reports for a process ended by SIGTERM.
+EXIT_CANCELLED = 128 + int(signal.SIGTERM)
+
+
+class Cancelled(BaseException):
+    """SIGTERM arrived. A BaseException, so that no ``except Exception`` on the way swallows it."""
+
+
+class OnSigterm:
+    """Context manager: SIGTERM raises :class:`Cancelled` in the main thread; a watchdog ends the
+    process after ``grace`` seconds if the main thread is stuck in a C call. Outside the main
+    thread it does nothing (Python accepts signal handlers in the main thread only)."""
+
+    def __init__(self, grace=2.0, cleanup=None, line=None):
+        self.grace = float(grace)
+        self.cleanup = cleanup             # callable: remove what is half-written
+        self.line = line                   # callable -> str: the watchdog's line
+        self.cancelled = False
+        self._finished = threading.Event()
+        self._reported = threading.Lock()
+        self._active = False
+
+    def __enter__(self):
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        self._previous = signal.signal(signal.SIGTERM, self._raise)
+        self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        threading.Thread(target=self._watch, daemon=True, name="dqskin-sigterm").start()
+        self._active = True
+        return self
+
+    def __exit__(self, *exc):
+        if self._active:
+            self._active = False
+            self._finished.set()
+            signal.set_wakeup_fd(self._previous_fd)
+            signal.signal(signal.SIGTERM, self._previous)
+            os.close(self._write)          # the watchdog reads end-of-file and returns
+        return False
+
+    def report(self, line):
+        """Print ``line`` to stderr unless the watchdog (or an earlier call) printed one; True if printed."""
+        if not self._reported.acquire(blocking=False):
+            return False
+        print(line, file=sys.stderr, flush=True)
+        return True
+
+    def _raise(self, signum, frame):
+        self.cancelled = True
+        raise Cancelled()
+
+    def _watch(self):
+        try:
+            while True:
+                data = os.read(self._read, 64)
+                if not data:               # __exit__ closed the pipe: finished normally
+                    os.close(self._read)
+                    return
+                if int(signal.SIGTERM) in data:
+                    break
+        except OSError:
+            return
+        if self._finished.wait(self.grace):
+            return
+        # The main thread is still inside Blender: end the process from here.
+        if self.cleanup is not None:
+            try:
+                self.cleanup()
+            except Exception:
+                pass
+        self.report(self.line() if self.line is not None else "cancelled (SIGTERM)")
+        os._exit(EXIT_CANCELLED)
