@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """LBS and DQS side by side: two result copies, labels, a displacement heat map and metrics.
 
 :func:`create_comparison` makes, for one skinned mesh, an LBS copy and a DQS copy (preview
@@ -18,6 +19,12 @@ Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:
   positions; the smallest joint radius at rest.
 
 Everything is in the mesh object's local space, where the Armature modifier writes its result.
+The colour ramp is ``dqskin.core.heatmap``; the rest-data cache empties with
+``dqskin.blender.caches.clear_caches``.
+
+Why one module of about 650 lines (about 400 of code, the rest docstrings and blank lines):
+measuring and showing share the rest data (triangles, joints, rest volume, cached per bind), and
+the labels print the metrics.
 """
 from __future__ import annotations
 

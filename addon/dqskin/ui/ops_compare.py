@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operators: compare LBS and DQS side by side, and remove the comparison again.
 
 The comparison itself (copies, labels, heat map, metrics) is made by
