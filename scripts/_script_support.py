@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """What scripts/render.py and scripts/regress.py share: the checkout's package, their own
 arguments under a Blender binary, and silencing Blender's chatter on stdout.
 

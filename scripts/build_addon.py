@@ -1,4 +1,5 @@
 #!/usr/bin/env python3
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Build the two installable zips of the add-on into ``dist/``.
 
 - ``dist/dqskin-<version>.zip``: a Blender extension (Blender 4.2+), made by Blender's own

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The candy-wrapper demo: LBS pinches a twisted joint, DQS does not. In pictures and numbers.
 
     python scripts/demo.py [--out out/demo] [--angles 0 90 135 180]      (``make demo``)

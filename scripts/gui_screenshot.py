@@ -1,4 +1,5 @@
 #!/usr/bin/env python3
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Screenshot the add-on in a real Blender window: Debian's Blender 3.4 under Xvfb.
 
 What it does, as a user would:

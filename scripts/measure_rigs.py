@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Measure every sample rig at every frame of its action, LBS and DQS: a table (``--markdown`` for docs).
 
     python scripts/measure_rigs.py [rig ...] [--no-every-frame] [--markdown]

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Plot the path of a point on a bone: Blender's channel-wise interpolation vs screw interpolation.
 
 Seen from above (the armature's x-y plane, world space), as a PNG. The channel-wise path is

@@ -1,4 +1,5 @@
 #!/usr/bin/env python3
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Regression renders: render rigs, compare with references in the repo, write an HTML report.
 
     python scripts/regress.py                       # the sample rigs, a few frames each

@@ -1,4 +1,5 @@
 #!/usr/bin/env python3
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Render a skinned rig headless: the frames as PNG, a contact sheet and an animated GIF.
 
 With the bpy module (Blender 5.0 in the venv):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Helpers of tests/test_render.py and tests/test_regress.py: a tiny rig saved as .blend, script runs.
 
 The rig is built in a subprocess (real bpy, nothing mocked) so that the test process's own bpy

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The add-on in a real Blender window: ``scripts/gui_screenshot.py`` under Xvfb.
 
 Runs only where Debian's ``blender`` and ``Xvfb`` are on the PATH

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.blender.compare: side-by-side LBS/DQS copies, labels, heat map, metrics; clean removal."""
 import math
 

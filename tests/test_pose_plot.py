@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """scripts/plot_paths.py runs on the seed rig and reports Blender's and the screw's halfway points;
 bad input ends with ``plot_paths: <what is wrong>`` and a non-zero status, never a traceback."""
 import importlib.util

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """scripts/regress.py: passes on the committed references, and provably fails on a change.
 
 The sample-rig run uses the references in tests/references at their size (320x240). The

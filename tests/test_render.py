@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """scripts/render.py: frames, shards, outputs and errors, run as a real script in subprocesses.
 
 Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (render_helpers);

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.compare / dqskin.compare_clear on the candy-wrapper rig: LBS pinches, DQS keeps the radius."""
 import math
 
