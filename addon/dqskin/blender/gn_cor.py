@@ -1,0 +1,230 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
+
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place. It needs
+nothing of dqskin at render time: a stock Blender (4.2 or later: Matrix sockets, Object Info's
+Transform, Separate Transform, Rotation to Quaternion) evaluates it from the saved .blend.
+
+Per frame, for every vertex i (float32, as Geometry Nodes computes):
+
+* bone j's deform matrix in mesh space, from its helper object ``H_j`` (an Empty that copies the
+  bone's world transform) and the armature object ``A``, both read with Object Info in
+  Relative space (``S^-1 X`` for the modified object ``S``)::
+
+      M_j = (S^-1 H_j) · R_j^-1 · (S^-1 A)^-1      (R_j = bone.matrix_local, a constant)
+
+  which is the Armature modifier's ``S^-1 A · P_j R_j^-1 · A^-1 S``;
+* ``q_j``: the rotation of ``M_j`` (Separate Transform, i.e. scale divided out of the columns),
+  with w >= 0 (Blender's canonical sign);
+* the weights ``w_ij`` are the vertex groups read as named attributes;
+* ``q_i = normalize(sum_j s_ij w_ij q_j)`` with ``s_ij = -1`` when ``q_j`` points away from the
+  running sum (dot < 0), bones visited in the rig's bone order (see the hemisphere note below);
+* ``v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, p*_i the rest centre read from the
+  point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
+  character's mesh is linked and cannot hold attributes);
+* vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
+
+Design choices, stated:
+
+* **Influences:** every deforming bone of the rig is one unrolled step of the tree, so any number
+  of influences per vertex is handled exactly (no top-4 truncation). The cost is
+  O(vertices x bones) per frame rather than O(vertices x influences).
+* **Hemisphere sign:** the running sum visits bones in the rig's bone order, the numpy reference
+  (and Blender's DQS) in each vertex's vertex-group slot order. With one or two influences the
+  order cannot change the result; with three or more it differs only when the influencing bones'
+  quaternions do not share a hemisphere (relative turns near or beyond 180 degrees).
+* **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
+  the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
+  gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
+"""
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_group", "MIN_VERSION", "group_inputs")
+
+CENTER_ATTRIBUTE = "dqskin_cor_center"
+MIN_VERSION = (4, 2, 0)
+WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its position (armature_deform.cc)
+
+
+class _Builder:
+    """Small helpers around node creation; every link made by socket, never by position guesses."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        self.x = 0
+
+    def node(self, kind, **props):
+        node = self.tree.nodes.new(kind)
+        for key, value in props.items():
+            setattr(node, key, value)
+        node.location = (self.x, 0)
+        self.x += 10
+        return node
+
+    def link(self, out_socket, in_socket):
+        self.tree.links.new(out_socket, in_socket)
+
+    def math(self, operation, a, b=None):
+        node = self.node("ShaderNodeMath", operation=operation)
+        self._feed(node.inputs[0], a)
+        if b is not None:
+            self._feed(node.inputs[1], b)
+        return node.outputs[0]
+
+    def vmath(self, operation, a, b=None, scale=None):
+        node = self.node("ShaderNodeVectorMath", operation=operation)
+        self._feed(node.inputs[0], a)
+        if b is not None:
+            self._feed(node.inputs[1], b)
+        if scale is not None:
+            self._feed(node.inputs["Scale"], scale)
+        return node.outputs["Value" if operation in ("DOT_PRODUCT", "LENGTH") else "Vector"]
+
+    def _feed(self, socket, value):
+        if hasattr(value, "links") and hasattr(value, "node"):  # an output socket
+            self.link(value, socket)
+        else:
+            socket.default_value = value
+
+    def matmul(self, a, b):
+        node = self.node("FunctionNodeMatrixMultiply")
+        self.link(a, node.inputs[0])
+        self.link(b, node.inputs[1])
+        return node.outputs[0]
+
+    def constant_matrix(self, matrix):
+        """A Combine Matrix node holding ``matrix`` (4x4 nested rows)."""
+        node = self.node("FunctionNodeCombineMatrix")
+        for col in range(4):
+            for row in range(4):
+                node.inputs[col * 4 + row].default_value = float(matrix[row][col])
+        return node.outputs[0]
+
+    def object_transform(self, obj):
+        node = self.node("GeometryNodeObjectInfo", transform_space="RELATIVE")
+        node.inputs["Object"].default_value = obj
+        return node.outputs["Transform"]
+
+
+def _new_socket(tree, name, in_out, socket_type):
+    return tree.interface.new_socket(name=name, in_out=in_out, socket_type=socket_type)
+
+
+def group_inputs(tree):
+    """{name: identifier} of the group's inputs (for setting a modifier's inputs)."""
+    return {item.name: item.identifier for item in tree.interface.items_tree
+            if getattr(item, "in_out", None) == "INPUT"}
+
+
+def build_cor_group(name, armature_object, bones, helpers):
+    """A new GeometryNodeTree ``name`` deforming by CoR over ``bones``.
+
+    ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows, armature space);
+    ``helpers``: the helper object of each bone (world transform = the pose bone's), same order.
+    Inputs: Geometry, "Centers From Object" (bool), "Centers" (object holding the centres as its
+    ``dqskin_cor_center`` point attribute, used when the bool is on).
+    """
+    import bpy
+
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    try:
+        _fill(tree, armature_object, bones, helpers)
+    except Exception:
+        bpy.data.node_groups.remove(tree)
+        raise
+    return tree
+
+
+def _fill(tree, armature_object, bones, helpers):
+    _new_socket(tree, "Geometry", "INPUT", "NodeSocketGeometry")
+    _new_socket(tree, "Centers From Object", "INPUT", "NodeSocketBool")
+    _new_socket(tree, "Centers", "INPUT", "NodeSocketObject")
+    _new_socket(tree, "Geometry", "OUTPUT", "NodeSocketGeometry")
+    b = _Builder(tree)
+    group_in = b.node("NodeGroupInput")
+    group_out = b.node("NodeGroupOutput")
+
+    # Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index).
+    own = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
+    own.inputs["Name"].default_value = CENTER_ATTRIBUTE
+    info = b.node("GeometryNodeObjectInfo", transform_space="ORIGINAL")
+    b.link(group_in.outputs["Centers"], info.inputs["Object"])
+    other = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
+    other.inputs["Name"].default_value = CENTER_ATTRIBUTE
+    sample = b.node("GeometryNodeSampleIndex", data_type="FLOAT_VECTOR", domain="POINT")
+    b.link(info.outputs["Geometry"], sample.inputs["Geometry"])
+    b.link(other.outputs["Attribute"], sample.inputs["Value"])
+    b.link(b.node("GeometryNodeInputIndex").outputs[0], sample.inputs["Index"])
+    pick = b.node("GeometryNodeSwitch", input_type="VECTOR")
+    b.link(group_in.outputs["Centers From Object"], pick.inputs["Switch"])
+    b.link(own.outputs["Attribute"], pick.inputs["False"])
+    b.link(sample.outputs["Value"], pick.inputs["True"])
+    center = pick.outputs["Output"]
+
+    inverse_arm = b.node("FunctionNodeInvertMatrix")
+    b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
+    arm_back = inverse_arm.outputs["Matrix"]
+
+    sum_v = sum_w = trans = total = None
+    for (group, rest), helper in zip(bones, helpers):
+        rest_inv = _inverse_rigid(rest)
+        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(rest_inv)), arm_back)
+        sep = b.node("FunctionNodeSeparateTransform")
+        b.link(m, sep.inputs[0])
+        quat = b.node("FunctionNodeRotationToQuaternion")
+        b.link(sep.outputs["Rotation"], quat.inputs[0])
+        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
+        xyz = b.node("ShaderNodeCombineXYZ")
+        for axis in "XYZ":
+            b.link(quat.outputs[axis], xyz.inputs[axis])
+        qv = b.vmath("SCALE", xyz.outputs[0], scale=sign)
+        qw = b.math("MULTIPLY", quat.outputs["W"], sign)
+
+        weight_node = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT")
+        weight_node.inputs["Name"].default_value = group
+        w = weight_node.outputs["Attribute"]
+        moved = b.node("FunctionNodeTransformPoint")
+        b.link(center, moved.inputs["Vector"])
+        b.link(m, moved.inputs["Transform"])
+        term = b.vmath("SCALE", moved.outputs[0], scale=w)
+        if sum_v is None:
+            sum_v, sum_w = b.vmath("SCALE", qv, scale=w), b.math("MULTIPLY", qw, w)
+            trans, total = term, w
+            continue
+        dot = b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, qv), b.math("MULTIPLY", sum_w, qw))
+        f = b.math("MULTIPLY", w, b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0)))
+        sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=f))
+        sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, f))
+        trans = b.vmath("ADD", trans, term)
+        total = b.math("ADD", total, w)
+
+    if sum_v is None:  # no deforming bone: pass the geometry through
+        b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
+        return
+    length = b.math("SQRT", b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, sum_v), b.math("MULTIPLY", sum_w, sum_w)))
+    inv_len = b.math("DIVIDE", 1.0, b.math("MAXIMUM", length, 1e-30))
+    unit_v = b.vmath("SCALE", sum_v, scale=inv_len)
+    to_rot = b.node("FunctionNodeQuaternionToRotation")
+    b.link(b.math("MULTIPLY", sum_w, inv_len), to_rot.inputs["W"])
+    sep_v = b.node("ShaderNodeSeparateXYZ")
+    b.link(unit_v, sep_v.inputs[0])
+    for axis in "XYZ":
+        b.link(sep_v.outputs[axis], to_rot.inputs[axis])
+    position = b.node("GeometryNodeInputPosition").outputs[0]
+    rotate = b.node("FunctionNodeRotateVector")
+    b.link(b.vmath("SUBTRACT", position, center), rotate.inputs["Vector"])
+    b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
+    lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
+    new_position = b.vmath("ADD", rotate.outputs[0], lbs_center)
+    set_pos = b.node("GeometryNodeSetPosition")
+    b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
+    b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
+    b.link(new_position, set_pos.inputs["Position"])
+    b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
+
+
+def _inverse_rigid(matrix):
+    """Inverse of a rigid 4x4 (nested rows) as nested rows: bone rest matrices are rigid."""
+    r = [[float(matrix[i][j]) for j in range(3)] for i in range(3)]
+    t = [float(matrix[i][3]) for i in range(3)]
+    rt = [[r[j][i] for j in range(3)] for i in range(3)]
+    ti = [-sum(rt[i][k] * t[k] for k in range(3)) for i in range(3)]
+    return [rt[0] + [ti[0]], rt[1] + [ti[1]], rt[2] + [ti[2]], [0.0, 0.0, 0.0, 1.0]]

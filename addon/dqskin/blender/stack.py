@@ -1,0 +1,292 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""dqskin's result in the real modifier stack: what the viewport shows is what renders and exports.
+
+``apply_to_stack(mesh_object, method, blend_group=None, centers=None)`` and
+``remove_from_stack(mesh_object)`` are what the operators call.
+
+* ``"lbs"`` / ``"dqs"``: the mesh's own Armature modifier, Preserve Volume off / on.
+* ``"blend"``: the Armature modifier (Preserve Volume off) followed by a second Armature modifier
+  with Preserve Volume and Multi Modifier over the blend group. Blender's Multi Modifier mixes
+  ``co = (1 - g) * previous + g * own`` with ``g`` the modifier's vertex-group weight, both
+  computed from the same input: exactly ``dqskin.core.skinning.blend`` with factor ``g``.
+* ``"cor"``: a Geometry Nodes modifier running the group of :mod:`dqskin.blender.gn_cor`, placed
+  right below the Armature modifier, which is kept but disabled (viewport and render) for
+  restore. The bones reach the tree through helper Empties (Copy Transforms of each deforming
+  bone) in a collection of dqskin's own, linked into the scene; the rest centres are the point
+  attribute ``dqskin_cor_center`` of the mesh, or, when the mesh data is linked from a library
+  (a linked or overridden character, whose mesh cannot keep attributes), of a helper mesh in
+  that collection. Everything lives in the current file.
+
+What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
+Armature modifier's every setting, the modifier order, the active modifier, what was added), so
+:func:`remove_from_stack` restores the stack exactly, also after save and reload.
+"""
+import json
+
+import numpy as np
+
+from ..errors import SkinningError
+from . import gn_cor
+from .modifier import modifier_settings
+
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "STACK_METHODS", "PROPERTY")
+
+STACK_METHODS = ("lbs", "dqs", "blend", "cor")
+PROPERTY = "dqskin_stack"
+BLEND_MODIFIER = "dqskin DQS blend"
+COR_MODIFIER = "dqskin CoR"
+_SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
+
+
+def _scalar_settings(modifier):
+    """Every writable scalar setting of ``modifier`` (booleans, numbers, strings, enums)."""
+    out = {}
+    for prop in modifier.bl_rna.properties:
+        if prop.identifier in _SKIP or prop.is_readonly or prop.type in ("POINTER", "COLLECTION"):
+            continue
+        if getattr(prop, "is_array", False) or getattr(prop, "array_length", 0):
+            continue
+        out[prop.identifier] = getattr(modifier, prop.identifier)
+    return out
+
+
+def stack_state(mesh_object):
+    """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack."""
+    raw = mesh_object.get(PROPERTY)
+    return json.loads(raw) if raw else None
+
+
+def _armature_modifier(mesh_object, name):
+    mod = mesh_object.modifiers.get(name)
+    if mod is None or mod.type != "ARMATURE":
+        raise SkinningError(f"{mesh_object.name}: its Armature modifier '{name}' is gone; re-add it, then remove again")
+    return mod
+
+
+def _check_centers(mesh_object, centers):
+    n = len(mesh_object.data.vertices)
+    centers = np.asarray(centers, dtype=np.float32)
+    if centers.shape != (n, 3):
+        raise SkinningError(f"{mesh_object.name}: centres must be ({n}, 3), got {centers.shape}; rebind")
+    if not np.isfinite(centers).all():
+        raise SkinningError(f"{mesh_object.name}: the rotation centres contain NaN or Inf; rebind")
+    return centers
+
+
+def _compute_centers(mesh_object, armature_object):
+    try:
+        from ..core.cor import rotation_centers
+    except ImportError as exc:
+        raise SkinningError(f"{mesh_object.name}: pass the rotation centres (dqskin.core.cor missing)") from exc
+    from . import bind as _bind
+
+    bind = _bind.read_bind(mesh_object, armature_object)
+    mesh = mesh_object.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    mesh.calc_loop_triangles()
+    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    return rotation_centers(co.reshape(-1, 3), tris.reshape(-1, 3), bind.indices, bind.weights)
+
+
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None):
+    """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
+
+    ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
+    (N, 3) rest centres for "cor" (default: ``dqskin.core.cor.rotation_centers`` of the bind).
+    A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
+    dqskin does not reproduce (see ``modifier_settings``) or a bad option.
+    """
+    method = str(method).lower()
+    if method not in STACK_METHODS:
+        raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
+    if stack_state(mesh_object) is not None:
+        remove_from_stack(mesh_object)
+    settings = modifier_settings(mesh_object)
+    mod = mesh_object.modifiers[settings.modifier_name]
+    if method == "blend":
+        if not blend_group or blend_group not in mesh_object.vertex_groups:
+            raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
+                                "pick an existing group")
+    if method == "cor":
+        if settings.mask_group or settings.use_envelopes:
+            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
+                                "envelopes, which the CoR deformer does not reproduce; turn them off")
+        arm = settings.armature_object
+        if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
+            raise SkinningError(f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
+                                "reproduce yet; set their segments to 1")
+        centers = _check_centers(mesh_object, _compute_centers(mesh_object, arm) if centers is None else centers)
+    modifiers = mesh_object.modifiers
+    record = {
+        "version": 1,
+        "method": method,
+        "armature_modifier": mod.name,
+        "armature_settings": _scalar_settings(mod),
+        "order": [m.name for m in modifiers],
+        "active": modifiers.active.name if modifiers.active is not None else "",
+        "added": [],
+    }
+    index = list(modifiers).index(mod)
+    try:
+        if method in ("lbs", "dqs"):
+            mod.use_deform_preserve_volume = method == "dqs"
+        elif method == "blend":
+            mod.use_deform_preserve_volume = False
+            second = modifiers.new(BLEND_MODIFIER, "ARMATURE")
+            record["added"].append(second.name)
+            second.object = mod.object
+            second.use_vertex_groups = mod.use_vertex_groups
+            second.use_bone_envelopes = mod.use_bone_envelopes
+            second.use_deform_preserve_volume = True
+            second.use_multi_modifier = True
+            second.vertex_group = blend_group
+            modifiers.move(len(modifiers) - 1, index + 1)
+        else:
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
+        mesh_object[PROPERTY] = json.dumps(record)
+        if record["active"]:
+            modifiers.active = modifiers[record["active"]]
+    except Exception:
+        _restore(mesh_object, record)
+        raise
+    mesh_object.update_tag()
+    return record
+
+
+def _rig_names(arm):
+    return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
+
+
+def _install_cor(mesh_object, mod, index, centers, record):
+    import bpy
+
+    arm = mod.object
+    info = {"group": "", "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
+    collection_name, group_name = _rig_names(arm)
+    collection = bpy.data.collections.get(collection_name)
+    if collection is None or collection.library is not None:
+        collection = bpy.data.collections.new(collection_name)
+        collection["dqskin_rig"] = arm.name
+        bpy.context.scene.collection.children.link(collection)
+    info["collection"] = collection.name
+    record["cor"] = info
+    bones = [b for b in arm.data.bones if b.use_deform]
+    helpers = []
+    for bone in bones:
+        name = f"dqskin {arm.name} {bone.name}"
+        helper = bpy.data.objects.get(name)
+        if helper is None or helper.library is not None:
+            helper = bpy.data.objects.new(name, None)
+            helper.empty_display_size = 0.05
+            helper.hide_select = True
+            collection.objects.link(helper)
+            con = helper.constraints.new("COPY_TRANSFORMS")
+            con.target = arm
+            con.subtarget = bone.name
+        helpers.append(helper)
+        info["helpers"].append(helper.name)
+    group = bpy.data.node_groups.get(group_name)
+    if group is not None and group.library is None:
+        bpy.data.node_groups.remove(group)  # rebuilt: the rest pose or the bones may have changed
+    rest = [(b.name, [list(r) for r in b.matrix_local]) for b in bones]
+    group = gn_cor.build_cor_group(group_name, arm, rest, helpers)
+    info["group"] = group.name
+    mesh = mesh_object.data
+    linked = mesh.library is not None or mesh.override_library is not None
+    if not linked:
+        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh.attributes.remove(attr)
+        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centers.ravel())
+        info["attribute"] = True
+    else:
+        holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
+        holder_mesh.vertices.add(len(centers))
+        holder_mesh.vertices.foreach_set("co", centers.ravel())
+        attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centers.ravel())
+        holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
+        holder.hide_render = True
+        holder.hide_viewport = True
+        holder.hide_select = True
+        collection.objects.link(holder)
+        info["centers_object"] = holder.name
+    gn = mesh_object.modifiers.new(COR_MODIFIER, "NODES")
+    record["added"].append(gn.name)
+    gn.node_group = group
+    ids = gn_cor.group_inputs(group)
+    if info["centers_object"]:
+        gn[ids["Centers From Object"]] = True
+        gn[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
+    mesh_object.modifiers.move(len(mesh_object.modifiers) - 1, index + 1)
+    mod.show_viewport = False
+    mod.show_render = False
+    return info
+
+
+def _object_uses(obj, group_name, skip):
+    return obj is not skip and any(m.type == "NODES" and m.node_group is not None and m.node_group.name == group_name
+                                   for m in obj.modifiers)
+
+
+def _restore(mesh_object, record):
+    import bpy
+
+    modifiers = mesh_object.modifiers
+    for name in record.get("added", ()):
+        added = modifiers.get(name)
+        if added is not None:
+            modifiers.remove(added)
+    mod = modifiers.get(record["armature_modifier"])
+    if mod is not None:
+        for key, value in record["armature_settings"].items():
+            if getattr(mod, key) != value:
+                setattr(mod, key, value)
+    for target, name in enumerate(n for n in record["order"] if n in modifiers):
+        current = list(modifiers).index(modifiers[name])
+        if current != target:
+            modifiers.move(current, target)
+    if record.get("active") and record["active"] in modifiers:
+        modifiers.active = modifiers[record["active"]]
+    cor = record.get("cor")
+    if not cor:
+        return
+    if cor.get("attribute"):
+        attr = mesh_object.data.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh_object.data.attributes.remove(attr)
+    holder = bpy.data.objects.get(cor.get("centers_object") or "")
+    if holder is not None:
+        holder_mesh = holder.data
+        bpy.data.objects.remove(holder)
+        if holder_mesh.users == 0:
+            bpy.data.meshes.remove(holder_mesh)
+    group = bpy.data.node_groups.get(cor.get("group") or "")
+    if group is not None and any(_object_uses(o, group.name, mesh_object) for o in bpy.data.objects):
+        return  # another mesh of the rig still uses the deformer and its helpers
+    if group is not None:
+        bpy.data.node_groups.remove(group)
+    for name in cor.get("helpers", ()):
+        helper = bpy.data.objects.get(name)
+        if helper is not None and helper.library is None:
+            bpy.data.objects.remove(helper)
+    collection = bpy.data.collections.get(cor.get("collection") or "")
+    if collection is not None and collection.library is None and not collection.all_objects:
+        bpy.data.collections.remove(collection)
+
+
+def remove_from_stack(mesh_object):
+    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: modifier order,
+    every setting of the Armature modifier, the active modifier; remove what dqskin added (modifiers,
+    helpers, node group, collection, centre attribute). Returns False when there was nothing to remove."""
+    record = stack_state(mesh_object)
+    if record is None:
+        return False
+    _armature_modifier(mesh_object, record["armature_modifier"])
+    _restore(mesh_object, record)
+    del mesh_object[PROPERTY]
+    mesh_object.update_tag()
+    return True

@@ -1,0 +1,309 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""dqskin in the real modifier stack (dqskin.blender.stack, dqskin.blender.gn_cor), with real bpy.
+
+References: dqskin's numpy engine (lbs, dqs, blend) and, for CoR, a small numpy evaluation of the
+per-frame formula below (the core's ``cor`` is written elsewhere; the formula is the issue's):
+q_i = normalize(sum_j w_ij q_j), each q_j (w >= 0) brought into the running sum's hemisphere in slot
+order; v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij.
+
+``bench_gn()`` prints the Geometry Nodes deformer's per-frame cost against Blender's DQS.
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+import bpy  # noqa: F401  (real Blender, never mocked)
+
+import skinning_rigs as rigs
+from dqskin.blender import stack
+from dqskin.blender.armature import deform_matrices
+from dqskin.blender.bind import read_bind
+from dqskin.blender.skinning import evaluated_positions, skin
+
+TOL = 1e-5
+
+
+@pytest.fixture(autouse=True)
+def empty_file():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    yield
+
+
+def _unit_quat(m3):
+    import mathutils
+
+    q = mathutils.Matrix([list(r) for r in m3]).to_quaternion()
+    q = np.array([q.w, q.x, q.y, q.z])
+    return -q if q[0] < 0 else q
+
+
+def _quat_matrix(q):
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def cor_reference(indices, weights, points, centers, deform):
+    """The per-frame CoR formula in numpy (float64), slot-order hemisphere; a loop is fine in a test."""
+    quats = np.array([_unit_quat(m[:3, :3]) for m in deform])
+    out = np.array(points, dtype=np.float64)
+    for i in range(len(points)):
+        total = weights[i].sum()
+        if total <= 1e-4:
+            continue
+        s = np.zeros(4)
+        t = np.zeros(3)
+        for j, w in zip(indices[i], weights[i]):
+            if w <= 0:
+                continue
+            q = quats[j]
+            s += w * (-q if s @ q < 0 else q)
+            t += w * (deform[j][:3, :3] @ centers[i] + deform[j][:3, 3])
+        q = s / np.linalg.norm(s)
+        out[i] = _quat_matrix(q) @ (points[i] - centers[i]) + t / total
+    return out
+
+
+def stand_in_centers(mesh_obj, bind):
+    """A stand-in for the optimised centres: per vertex, the weighted mean of its bones' rest heads
+    pulled a little towards the vertex (any finite centres will do for the formula)."""
+    arm = bind.armature_object
+    heads = np.array([arm.data.bones[n].head_local for n in bind.bone_names])
+    w = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
+    co = _rest(mesh_obj)
+    return (0.7 * np.einsum("nk,nkc->nc", w, heads[bind.indices]) + 0.3 * co).astype(np.float32)
+
+
+def _rest(mesh_obj):
+    co = np.empty(len(mesh_obj.data.vertices) * 3, dtype=np.float32)
+    mesh_obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def three_bone_rig():
+    """Cylinder over a 3-bone chain, up to 3 influences per vertex, posed with a bend and a twist."""
+    arm = rigs.make_armature(bpy, [
+        ("b0", (0, 0, 0), (0, 1, 0), 0.0, None),
+        ("b1", (0, 1, 0), (0, 2, 0), 0.0, "b0", True),
+        ("b2", (0, 2, 0), (0, 3, 0), 0.0, "b1", True),
+    ])
+    verts, faces = rigs.cylinder(segments=12, rings=13, length=3.0)
+    mesh = rigs.make_mesh(bpy, verts, faces)
+    y = verts[:, 1]
+    w = np.stack([np.exp(-((y - c) ** 2) / 0.6) for c in (0.5, 1.5, 2.5)], axis=1)
+    rigs.assign_weights(mesh, ["b0", "b1", "b2"], np.tile([[0, 1, 2]], (len(verts), 1)), w)
+    blend = mesh.vertex_groups.new(name="blend")
+    for v in range(len(verts)):
+        blend.add([v], float(np.clip(y[v] / 3.0, 0, 1)), "REPLACE")
+    rigs.add_armature_modifier(mesh, arm)
+    pose(arm, 1.0)
+    return arm, mesh
+
+
+def pose(arm, phase):
+    rigs.set_pose(arm, "b0", quaternion=rigs.axis_angle((0, 0, 1), 20 * phase), location=(0.1 * phase, 0, 0))
+    rigs.set_pose(arm, "b1", quaternion=rigs.axis_angle((1, 0, 0.3), 70 * phase))
+    rigs.set_pose(arm, "b2", quaternion=rigs.axis_angle((0, 1, 0), 120 * phase), scale=(1, 1 + 0.2 * phase, 1))
+    bpy.context.view_layer.update()
+
+
+def modifier_dump(obj):
+    return [(m.name, m.type, stack._scalar_settings(m), getattr(m, "object", None) and m.object.name)
+            for m in obj.modifiers], (obj.modifiers.active.name if obj.modifiers.active else None)
+
+
+def diag(mesh):
+    return rigs.rest_diagonal(mesh)
+
+
+# --- 1. LBS, DQS and the blend on Blender's own modifiers -----------------------------------
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend"])
+def test_armature_methods_equal_engine(method):
+    arm, mesh = three_bone_rig()
+    mesh.modifiers["Armature"].use_deform_preserve_volume = method == "lbs"  # the opposite of what's applied
+    ours = skin(mesh, method, blend_group="blend" if method == "blend" else None)
+    stack.apply_to_stack(mesh, method, blend_group="blend")
+    got = evaluated_positions(mesh)
+    err = rigs.max_error(got, ours.astype(np.float64), diag(mesh))
+    assert err <= 1.3e-6, err
+    moved = np.linalg.norm(got - _rest(mesh), axis=1).max()
+    assert moved > 0.1  # it really is posed
+
+
+def test_blend_group_is_the_dqs_factor():
+    """Factor 1 everywhere equals DQS, factor 0 equals LBS (the direction of Blender's mix)."""
+    arm, mesh = three_bone_rig()
+    group = mesh.vertex_groups.new(name="all")
+    group.add(list(range(len(mesh.data.vertices))), 1.0, "REPLACE")
+    dqs = skin(mesh, "dqs")
+    lbs = skin(mesh, "lbs")
+    assert np.abs(dqs - lbs).max() > 1e-3
+    stack.apply_to_stack(mesh, "blend", blend_group="all")
+    assert rigs.max_error(evaluated_positions(mesh), dqs.astype(np.float64), diag(mesh)) <= 1.3e-6
+
+
+# --- 2. CoR as Geometry Nodes ------------------------------------------------------------------
+def _cor_setup(rig=three_bone_rig):
+    arm, mesh = rig()
+    bind = read_bind(mesh, arm)
+    centers = stand_in_centers(mesh, bind)
+    return arm, mesh, bind, centers
+
+
+def _cor_expected(arm, mesh, bind, centers):
+    deform, _ = deform_matrices(arm, mesh, bind.bone_names)
+    return cor_reference(bind.indices, bind.weights, _rest(mesh).astype(np.float64),
+                         centers.astype(np.float64), deform)
+
+
+@pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
+def test_cor_matches_formula(phase):
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    pose(arm, phase)
+    got = evaluated_positions(mesh)
+    expected = _cor_expected(arm, mesh, bind, centers)
+    err = rigs.max_error(got, expected, diag(mesh))
+    assert err <= TOL, err
+    if phase:
+        assert np.linalg.norm(got - _rest(mesh), axis=1).max() > 0.1
+
+
+def test_cor_differs_from_dqs_and_uses_centres():
+    arm, mesh, bind, centers = _cor_setup()
+    dqs = skin(mesh, "dqs")
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    got = evaluated_positions(mesh)
+    assert np.abs(got - dqs).max() > 1e-3
+    # centres at the vertices themselves give LBS (v' = sum w M v)
+    stack.apply_to_stack(mesh, "cor", centers=_rest(mesh))
+    stack.remove_from_stack(mesh)
+    lbs = skin(mesh, "lbs")
+    stack.apply_to_stack(mesh, "cor", centers=_rest(mesh))
+    assert rigs.max_error(evaluated_positions(mesh), lbs.astype(np.float64), diag(mesh)) <= TOL
+
+
+def test_cor_moved_objects_and_five_influences():
+    """Mesh and armature with their own transforms; a chain with up to 5 influences per vertex."""
+    import mathutils
+
+    arm = rigs.make_armature(bpy, [(f"c{i}", (0, i * 0.5, 0), (0, (i + 1) * 0.5, 0), 0.0,
+                                    f"c{i - 1}" if i else None, bool(i)) for i in range(6)],
+                             matrix_world=mathutils.Matrix.Translation((0.3, -0.2, 0.1)))
+    verts, faces = rigs.cylinder(radius=0.2, length=3.0, segments=10, rings=25)
+    mesh = rigs.make_mesh(bpy, verts, faces, matrix_world=mathutils.Matrix.Rotation(0.4, 4, "Z"))
+    mesh.matrix_world = mathutils.Matrix.Rotation(0.4, 4, "Z") @ mathutils.Matrix.Translation((0.05, 0, 0))
+    pos = verts[:, 1] / 0.5 - 0.5
+    idx = np.clip(np.rint(pos).astype(int)[:, None] + np.arange(-2, 3)[None, :], 0, 5)
+    w = np.exp(-((idx - pos[:, None]) ** 2) / 1.5)
+    w[np.diff(np.sort(idx, 1), axis=1, prepend=-1)[:, :] == 0] = 0  # no duplicate bone per vertex
+    rigs.assign_weights(mesh, [f"c{i}" for i in range(6)], idx, w)
+    rigs.add_armature_modifier(mesh, arm)
+    for i in range(6):
+        rigs.set_pose(arm, f"c{i}", quaternion=rigs.axis_angle((1, 0, 0.2 * i), 25))
+    bpy.context.view_layer.update()
+    bind = read_bind(mesh, arm)
+    assert bind.weights.shape[1] >= 5 and ((bind.weights > 0).sum(1) >= 5).any()
+    centers = stand_in_centers(mesh, bind)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
+    assert err <= TOL, err
+
+
+def test_cor_zero_scale_bone_is_finite():
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    rigs.set_pose(arm, "b2", scale=(0, 0, 0))
+    bpy.context.view_layer.update()
+    got = evaluated_positions(mesh)
+    assert np.isfinite(got).all()
+    expected = _cor_expected(arm, mesh, bind, centers)
+    print("zero-scale error", rigs.max_error(got, expected, diag(mesh)))
+    assert rigs.max_error(got, expected, diag(mesh)) <= TOL
+
+
+# --- stack bookkeeping ----------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor"])
+def test_removal_restores_exactly_after_reload(method, tmp_path):
+    arm, mesh, bind, centers = _cor_setup()
+    mesh.modifiers.new("Smooth", "CORRECTIVE_SMOOTH")
+    mesh.modifiers.new("Subdivision", "SUBSURF")
+    mesh.modifiers["Armature"].show_in_editmode = True
+    mesh.modifiers["Armature"].use_deform_preserve_volume = method != "dqs"  # so applying changes it
+    mesh.modifiers.active = mesh.modifiers["Smooth"]
+    before = modifier_dump(mesh)
+    attrs = sorted(a.name for a in mesh.data.attributes)
+    counts = (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections), len(bpy.data.meshes))
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
+    assert modifier_dump(mesh) != before
+    path = str(tmp_path / "stack.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    mesh = bpy.data.objects["Mesh"]
+    assert stack.stack_state(mesh)["method"] == method
+    assert stack.remove_from_stack(mesh)
+    assert modifier_dump(mesh) == before
+    assert sorted(a.name for a in mesh.data.attributes) == attrs
+    assert (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections),
+            len(bpy.data.meshes)) == counts
+    assert stack.PROPERTY not in mesh
+    assert not stack.remove_from_stack(mesh)
+
+
+def test_cor_sits_in_place_and_modifier_below_applies():
+    arm, mesh, bind, centers = _cor_setup()
+    mesh.modifiers.new("Subdivision", "SUBSURF").levels = 1
+    n = len(mesh.data.vertices)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    names = [m.name for m in mesh.modifiers]
+    assert names == ["Armature", stack.COR_MODIFIER, "Subdivision"]
+    assert not mesh.modifiers["Armature"].show_viewport and not mesh.modifiers["Armature"].show_render
+    got = evaluated_positions(mesh)
+    assert len(got) > n  # subdivided
+    mesh.modifiers["Subdivision"].show_viewport = False
+    bpy.context.view_layer.update()
+    expected = _cor_expected(arm, mesh, bind, centers)
+    assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
+
+
+def test_weight_paint_mode_on_the_original():
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    bpy.context.view_layer.objects.active = mesh
+    mesh.select_set(True)
+    with bpy.context.temp_override(active_object=mesh, object=mesh):
+        assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
+    assert mesh.mode == "WEIGHT_PAINT"
+    # a weight change shows in the deformer at once (weights are read from the groups)
+    before = evaluated_positions(mesh)
+    mesh.vertex_groups["b2"].add(list(range(len(mesh.data.vertices))), 1.0, "ADD")
+    mesh.data.update()
+    bpy.context.view_layer.update()
+    assert np.abs(evaluated_positions(mesh) - before).max() > 1e-3
+    with bpy.context.temp_override(active_object=mesh, object=mesh):
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_refusals_leave_the_stack_alone():
+    arm, mesh, bind, centers = _cor_setup()
+    before = modifier_dump(mesh)
+    with pytest.raises(stack.SkinningError, match="Mesh"):
+        stack.apply_to_stack(mesh, "blend", blend_group="nope")
+    with pytest.raises(stack.SkinningError, match="centres"):
+        stack.apply_to_stack(mesh, "cor", centers=np.full((3, 3), np.nan))
+    with pytest.raises(stack.SkinningError, match="NaN"):
+        stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))
+    with pytest.raises(stack.SkinningError, match="method"):
+        stack.apply_to_stack(mesh, "pose")
+    assert modifier_dump(mesh) == before
+    assert stack.stack_state(mesh) is None
