@@ -307,3 +307,136 @@ def test_refusals_leave_the_stack_alone():
         stack.apply_to_stack(mesh, "pose")
     assert modifier_dump(mesh) == before
     assert stack.stack_state(mesh) is None
+
+
+# --- renders in a fresh process without dqskin --------------------------------------------------
+FRESH_RENDER = textwrap.dedent("""
+    import sys
+    sys.modules["dqskin"] = None  # importing dqskin would fail: this process runs stock Blender only
+    import bpy
+    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+    import addon_utils
+    assert not any(m.startswith("dqskin") for m in bpy.context.preferences.addons.keys())
+    scene = bpy.context.scene
+    for frame in (1, 2, 3):
+        scene.frame_set(frame)
+        scene.render.filepath = f"{sys.argv[2]}/fresh_{frame}.png"
+        bpy.ops.render.render(write_still=True)
+    print("FRESH_OK", [m for m in sys.modules if m.startswith("dqskin")])
+    sys.stdout.flush()
+    import os
+    os._exit(0)
+""")
+
+
+def _render_scene(mesh):
+    import mathutils
+
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.render.resolution_x, scene.render.resolution_y = 96, 72
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.use_stamp = False
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.location = (6.0, 1.5, 1.0)
+    cam.rotation_euler = mathutils.Vector((-6.0, 0.0, -1.0)).to_track_quat("-Z", "Y").to_euler()
+    scene.camera = cam
+
+
+def _keyframe_pose(arm):
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 3
+    for frame, phase in ((1, 0.0), (2, 0.7), (3, 1.4)):
+        scene.frame_set(frame)
+        pose(arm, phase)
+        for pb in arm.pose.bones:
+            pb.keyframe_insert("rotation_quaternion", frame=frame)
+            pb.keyframe_insert("location", frame=frame)
+            pb.keyframe_insert("scale", frame=frame)
+
+
+def _pixels(path):
+    image = bpy.data.images.load(path)
+    try:
+        px = np.empty(image.size[0] * image.size[1] * image.channels, dtype=np.float32)
+        image.pixels.foreach_get(px)
+        return px
+    finally:
+        bpy.data.images.remove(image)
+
+
+@pytest.mark.parametrize("method", ["blend", "cor"])
+def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
+    arm, mesh, bind, centers = _cor_setup()
+    _render_scene(mesh)
+    _keyframe_pose(arm)
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
+    scene = bpy.context.scene
+    for frame in (1, 2, 3):
+        scene.frame_set(frame)
+        scene.render.filepath = str(tmp_path / f"ours_{frame}.png")
+        bpy.ops.render.render(write_still=True)
+    path = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
+    done = subprocess.run([sys.executable, "-c", FRESH_RENDER, path, str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert "FRESH_OK []" in done.stdout, done.stdout + done.stderr
+    ours = [_pixels(str(tmp_path / f"ours_{f}.png")) for f in (1, 2, 3)]
+    fresh = [_pixels(str(tmp_path / f"fresh_{f}.png")) for f in (1, 2, 3)]
+    assert np.abs(ours[0] - ours[2]).max() > 0.1  # the animation shows
+    for a, b in zip(ours, fresh):
+        assert np.array_equal(a, b)
+
+
+# --- a linked, overridden character ----------------------------------------------------------------
+def test_linked_overridden_character(tmp_path):
+    arm, mesh = three_bone_rig()
+    character = bpy.data.collections.new("Character")
+    bpy.context.scene.collection.children.link(character)
+    for obj in (arm, mesh):
+        bpy.context.scene.collection.objects.unlink(obj)
+        character.objects.link(obj)
+    lib = str(tmp_path / "character.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=lib)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(lib, link=True) as (src, dst):
+        dst.collections = ["Character"]
+    scene = bpy.context.scene
+    override = dst.collections[0].override_hierarchy_create(scene, bpy.context.view_layer, do_fully_editable=True)
+    if override.name not in scene.collection.children:
+        scene.collection.children.link(override)
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
+    assert mesh.data.library is not None or mesh.data.override_library is not None
+    pose(arm, 1.0)
+    bind = read_bind(mesh, arm)
+    centers = stand_in_centers(mesh, bind)
+    record = stack.apply_to_stack(mesh, "cor", centers=centers)
+    assert record["cor"]["centers_object"] and not record["cor"]["attribute"]
+    err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
+    assert err <= TOL, err
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    bpy.ops.wm.open_mainfile(filepath=shot)
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None
+                and stack.stack_state(o) is not None)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
+    state = stack.stack_state(mesh)
+    group = bpy.data.node_groups[state["cor"]["group"]]
+    assert group.library is None and mesh.modifiers[stack.COR_MODIFIER].node_group == group
+    assert all(bpy.data.objects[h].library is None for h in state["cor"]["helpers"])
+    assert bpy.data.collections[state["cor"]["collection"]].library is None
+    pose(arm, 0.6)
+    err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
+    assert err <= TOL, err
+    assert np.linalg.norm(evaluated_positions(mesh) - _rest(mesh), axis=1).max() > 0.1
+    stack.remove_from_stack(mesh)
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+    assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
+    assert not [c for c in bpy.data.collections if c.name.startswith("dqskin")]
+    assert not [m for m in bpy.data.meshes if m.name.startswith("dqskin")]
+    assert stack.PROPERTY not in bpy.context.scene and stack.stack_state(mesh) is None
+    assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]

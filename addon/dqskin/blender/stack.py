@@ -19,7 +19,9 @@
 
 What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
 Armature modifier's every setting, the modifier order, the active modifier, what was added), so
-:func:`remove_from_stack` restores the stack exactly, also after save and reload.
+:func:`remove_from_stack` restores the stack exactly, also after save and reload. A library
+override does not keep a custom property added to it across a reload, so for an overridden object
+the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
 """
 import json
 
@@ -50,10 +52,50 @@ def _scalar_settings(modifier):
     return out
 
 
+def _is_local(obj):
+    return obj.library is None and obj.override_library is None
+
+
+def _scene_records(create=False):
+    """Records of library-override objects, on the current scene (an override does not keep a
+    custom property added to it on reload; the shot file's scene does). Keyed by object name."""
+    import bpy
+
+    scene = bpy.context.scene
+    raw = scene.get(PROPERTY)
+    if raw is None and not create:
+        return scene, None
+    return scene, json.loads(raw) if raw else {}
+
+
 def stack_state(mesh_object):
     """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack."""
-    raw = mesh_object.get(PROPERTY)
-    return json.loads(raw) if raw else None
+    if _is_local(mesh_object):
+        raw = mesh_object.get(PROPERTY)
+        return json.loads(raw) if raw else None
+    _scene, records = _scene_records()
+    return (records or {}).get(mesh_object.name)
+
+
+def _save_record(mesh_object, record):
+    if _is_local(mesh_object):
+        _save_record(mesh_object, record)
+        return
+    scene, records = _scene_records(create=True)
+    records[mesh_object.name] = record
+    scene[PROPERTY] = json.dumps(records)
+
+
+def _drop_record(mesh_object):
+    if _is_local(mesh_object):
+        _drop_record(mesh_object)
+        return
+    scene, records = _scene_records()
+    records.pop(mesh_object.name, None)
+    if records:
+        scene[PROPERTY] = json.dumps(records)
+    else:
+        del scene[PROPERTY]
 
 
 def _armature_modifier(mesh_object, name):
@@ -145,7 +187,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None):
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
             record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
-        mesh_object[PROPERTY] = json.dumps(record)
+        _save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
     except Exception:
@@ -287,6 +329,6 @@ def remove_from_stack(mesh_object):
         return False
     _armature_modifier(mesh_object, record["armature_modifier"])
     _restore(mesh_object, record)
-    del mesh_object[PROPERTY]
+    _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
