@@ -322,7 +322,7 @@ FRESH_RENDER = textwrap.dedent("""
         scene.frame_set(frame)
         scene.render.filepath = f"{sys.argv[2]}/fresh_{frame}.png"
         bpy.ops.render.render(write_still=True)
-    print("FRESH_OK", [m for m in sys.modules if m.startswith("dqskin")])
+    print("FRESH_OK", [m for m, v in sys.modules.items() if m.startswith("dqskin") and v is not None])
     sys.stdout.flush()
     import os
     os._exit(0)

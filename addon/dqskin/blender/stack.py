@@ -79,7 +79,7 @@ def stack_state(mesh_object):
 
 def _save_record(mesh_object, record):
     if _is_local(mesh_object):
-        _save_record(mesh_object, record)
+        mesh_object[PROPERTY] = json.dumps(record)
         return
     scene, records = _scene_records(create=True)
     records[mesh_object.name] = record
@@ -88,7 +88,7 @@ def _save_record(mesh_object, record):
 
 def _drop_record(mesh_object):
     if _is_local(mesh_object):
-        _drop_record(mesh_object)
+        del mesh_object[PROPERTY]
         return
     scene, records = _scene_records()
     records.pop(mesh_object.name, None)
