@@ -166,10 +166,11 @@ def _cor_expected(arm, mesh, bind, centers):
                          centers.astype(np.float64), deform)
 
 
+@pytest.mark.parametrize("split", [True, False])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
-def test_cor_matches_formula(phase):
+def test_cor_matches_formula(phase, split):
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers)
+    stack.apply_to_stack(mesh, "cor", centers=centers, split=split)
     pose(arm, phase)
     got = evaluated_positions(mesh)
     expected = _cor_expected(arm, mesh, bind, centers)
@@ -266,7 +267,7 @@ def test_cor_sits_in_place_and_modifier_below_applies():
     n = len(mesh.data.vertices)
     stack.apply_to_stack(mesh, "cor", centers=centers)
     names = [m.name for m in mesh.modifiers]
-    assert names == ["Armature", stack.COR_MODIFIER, "Subdivision"]
+    assert names == ["Armature", stack.COR_CENTRE_MODIFIER, stack.COR_LBS_MODIFIER, stack.COR_MODIFIER, "Subdivision"]
     assert not mesh.modifiers["Armature"].show_viewport and not mesh.modifiers["Armature"].show_render
     got = evaluated_positions(mesh)
     assert len(got) > n  # subdivided
@@ -440,3 +441,91 @@ def test_linked_overridden_character(tmp_path):
     assert not [m for m in bpy.data.meshes if m.name.startswith("dqskin")]
     assert stack.PROPERTY not in bpy.context.scene and stack.stack_state(mesh) is None
     assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]
+
+
+# --- speed (a script-style table, not a timed test) ------------------------------------------------
+def _bench_script():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "bench_skinning.py")
+    spec = importlib.util.spec_from_file_location("_bench_skinning_for_gn", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _frame_ms(arm, set_pose_fn, depsgraph, obj, repeat, start):
+    samples = []
+    for i in range(repeat + 2):
+        set_pose_fn(arm, (start + i) % 2)
+        t0 = time.perf_counter()
+        depsgraph.update()
+        obj.evaluated_get(depsgraph)
+        if i >= 2:
+            samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
+    """Print the CoR Geometry Nodes deformer's cost per frame against Blender's own DQS (Armature
+    modifier, Preserve Volume) and, when ``dqskin.core.cor`` exists, the numpy CoR kernel, on the
+    tube of ``scripts/bench_skinning.py`` (16 bones, 4 influences). "GN CoR" is the default split
+    deformer (centres' LBS by a plain Armature modifier), "one-tree" the single Geometry Nodes tree.
+    Returns rows (vertices, DQS ms, GN CoR ms, one-tree ms, numpy ms).
+
+    Blender's DQS is timed in two blocks around the deformer's block (median of both), so a load
+    change on the shared machine shows in both columns."""
+    import statistics
+
+    bench = _bench_script()
+    try:
+        from dqskin.core import cor as core_cor
+    except ImportError:
+        core_cor = None
+    out(f"CoR Geometry Nodes deformer vs Blender DQS, bpy {bpy.app.version_string}, {bench.BONES} bones, "
+        f"{bench.INFLUENCES} influences, median of {repeat} frames")
+    out(f"{'vertices':>9} {'Blender DQS ms':>15} {'GN CoR ms':>10} {'ratio':>6} {'one-tree ms':>12} {'ratio':>6} "
+        f"{'numpy CoR ms':>13}")
+    rows = []
+    for size in sizes:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        scene, arm, obj, mod = bench.build_scene(bpy, size)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        mod.use_deform_preserve_volume = True
+        dqs = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
+        bind = read_bind(obj, arm)
+        centers = stand_in_centers(obj, bind)
+        stack.apply_to_stack(obj, "cor", centers=centers)
+        gn = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
+        stack.remove_from_stack(obj)
+        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
+        stack.apply_to_stack(obj, "cor", centers=centers, split=False)
+        one_tree = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
+        stack.remove_from_stack(obj)
+        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
+        numpy_ms = float("nan")
+        if core_cor is not None and hasattr(core_cor, "cor"):
+            from dqskin.core.skinning import SkinLayout
+
+            layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+            deform, rest = deform_matrices(arm, obj, bind.bone_names)
+            points = _rest(obj)
+            samples = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                core_cor.cor(layout, points, centers, deform, rest)
+                samples.append(time.perf_counter() - t0)
+            numpy_ms = 1e3 * statistics.median(samples)
+        row = (len(obj.data.vertices), 1e3 * statistics.median(dqs), 1e3 * statistics.median(gn),
+               1e3 * statistics.median(one_tree), numpy_ms)
+        rows.append(row)
+        out(f"{row[0]:>9} {row[1]:>15.2f} {row[2]:>10.2f} {row[2] / row[1]:>6.2f} {row[3]:>12.2f} "
+            f"{row[3] / row[1]:>6.2f} {row[4]:>13.2f}")
+    return rows
+
+
+if __name__ == "__main__":
+    sizes = tuple(int(s) for s in sys.argv[1:]) or (10_000, 100_000)
+    bench_gn(sizes)
+    sys.stdout.flush()
+    os._exit(0)

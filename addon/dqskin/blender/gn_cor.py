@@ -37,9 +37,11 @@ Design choices, stated:
   the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
   gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_group", "MIN_VERSION", "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "REST_ATTRIBUTE", "build_cor_group", "build_centre_group", "MIN_VERSION",
+           "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
+REST_ATTRIBUTE = "dqskin_cor_rest"  # on the evaluated geometry only, between the split steps
 MIN_VERSION = (4, 2, 0)
 WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its position (armature_deform.cc)
 
@@ -62,18 +64,22 @@ class _Builder:
     def link(self, out_socket, in_socket):
         self.tree.links.new(out_socket, in_socket)
 
-    def math(self, operation, a, b=None):
+    def math(self, operation, a, b=None, c=None):
         node = self.node("ShaderNodeMath", operation=operation)
         self._feed(node.inputs[0], a)
         if b is not None:
             self._feed(node.inputs[1], b)
+        if c is not None:
+            self._feed(node.inputs[2], c)
         return node.outputs[0]
 
-    def vmath(self, operation, a, b=None, scale=None):
+    def vmath(self, operation, a, b=None, c=None, scale=None):
         node = self.node("ShaderNodeVectorMath", operation=operation)
         self._feed(node.inputs[0], a)
         if b is not None:
             self._feed(node.inputs[1], b)
+        if c is not None:
+            self._feed(node.inputs[2], c)
         if scale is not None:
             self._feed(node.inputs["Scale"], scale)
         return node.outputs["Value" if operation in ("DOT_PRODUCT", "LENGTH") else "Vector"]
@@ -114,10 +120,11 @@ def group_inputs(tree):
             if getattr(item, "in_out", None) == "INPUT"}
 
 
-def build_cor_group(name, armature_object, bones, helpers):
+def build_cor_group(name, armature_object, bones, helpers, split=True):
     """A new GeometryNodeTree ``name`` deforming by CoR over ``bones``.
 
-    ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows, armature space);
+    ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows in armature space,
+    name of the nearest deforming ancestor or None), parents before children (the armature's order);
     ``helpers``: the helper object of each bone (world transform = the pose bone's), same order.
     Inputs: Geometry, "Centers From Object" (bool), "Centers" (object holding the centres as its
     ``dqskin_cor_center`` point attribute, used when the bool is on).
@@ -126,22 +133,46 @@ def build_cor_group(name, armature_object, bones, helpers):
 
     tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     try:
-        _fill(tree, armature_object, bones, helpers)
+        _fill(tree, armature_object, bones, helpers, split)
     except Exception:
         bpy.data.node_groups.remove(tree)
         raise
     return tree
 
 
-def _fill(tree, armature_object, bones, helpers):
+def _interface(tree):
     _new_socket(tree, "Geometry", "INPUT", "NodeSocketGeometry")
     _new_socket(tree, "Centers From Object", "INPUT", "NodeSocketBool")
     _new_socket(tree, "Centers", "INPUT", "NodeSocketObject")
     _new_socket(tree, "Geometry", "OUTPUT", "NodeSocketGeometry")
     b = _Builder(tree)
-    group_in = b.node("NodeGroupInput")
-    group_out = b.node("NodeGroupOutput")
+    return b, b.node("NodeGroupInput"), b.node("NodeGroupOutput")
 
+
+def build_centre_group(name):
+    """The split deformer's first step: keep the rest position as the point attribute
+    ``dqskin_cor_rest`` and move every vertex to its centre p*, for the plain Armature modifier
+    (LBS) that follows to compute ``sum_j w_ij M_j p*_i`` natively."""
+    import bpy
+
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    try:
+        b, group_in, group_out = _interface(tree)
+        store = b.node("GeometryNodeStoreNamedAttribute", data_type="FLOAT_VECTOR", domain="POINT")
+        store.inputs["Name"].default_value = REST_ATTRIBUTE
+        b.link(group_in.outputs["Geometry"], store.inputs["Geometry"])
+        b.link(b.node("GeometryNodeInputPosition").outputs[0], store.inputs["Value"])
+        set_pos = b.node("GeometryNodeSetPosition")
+        b.link(store.outputs[0], set_pos.inputs["Geometry"])
+        b.link(_center_field(b, group_in), set_pos.inputs["Position"])
+        b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
+    except Exception:
+        bpy.data.node_groups.remove(tree)
+        raise
+    return tree
+
+
+def _center_field(b, group_in):
     # Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index).
     own = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
     own.inputs["Name"].default_value = CENTER_ATTRIBUTE
@@ -157,43 +188,65 @@ def _fill(tree, armature_object, bones, helpers):
     b.link(group_in.outputs["Centers From Object"], pick.inputs["Switch"])
     b.link(own.outputs["Attribute"], pick.inputs["False"])
     b.link(sample.outputs["Value"], pick.inputs["True"])
-    center = pick.outputs["Output"]
+    return pick.outputs["Output"]
+
+
+def _fill(tree, armature_object, bones, helpers, split):
+    b, group_in, group_out = _interface(tree)
+    center = _center_field(b, group_in)
+    if split:  # the Armature modifier before us moved p* to its LBS position; v is kept aside
+        rest_node = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
+        rest_node.inputs["Name"].default_value = REST_ATTRIBUTE
+        rest_position = rest_node.outputs["Attribute"]
+    else:
+        rest_position = b.node("GeometryNodeInputPosition").outputs[0]
 
     inverse_arm = b.node("FunctionNodeInvertMatrix")
     b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
     arm_back = inverse_arm.outputs["Matrix"]
 
+    signed = {}  # bone name -> (qv, qw) single values with the per-frame chain sign
     sum_v = sum_w = trans = total = None
-    for (group, rest), helper in zip(bones, helpers):
+    for (group, rest, parent), helper in zip(bones, helpers):
         rest_inv = _inverse_rigid(rest)
         m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(rest_inv)), arm_back)
         sep = b.node("FunctionNodeSeparateTransform")
         b.link(m, sep.inputs[0])
         quat = b.node("FunctionNodeRotationToQuaternion")
         b.link(sep.outputs["Rotation"], quat.inputs[0])
-        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
         xyz = b.node("ShaderNodeCombineXYZ")
         for axis in "XYZ":
             b.link(quat.outputs[axis], xyz.inputs[axis])
+        # Per-frame sign (single values, no per-vertex cost): canonical w >= 0 for a root,
+        # else the hemisphere of the nearest deforming ancestor's signed quaternion.
+        if parent in signed:
+            pv, pw = signed[parent]
+            dot = b.math("ADD", b.vmath("DOT_PRODUCT", xyz.outputs[0], pv), b.math("MULTIPLY", quat.outputs["W"], pw))
+        else:
+            dot = quat.outputs["W"]
+        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0))
         qv = b.vmath("SCALE", xyz.outputs[0], scale=sign)
         qw = b.math("MULTIPLY", quat.outputs["W"], sign)
+        signed[group] = (qv, qw)
 
         weight_node = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT")
         weight_node.inputs["Name"].default_value = group
         w = weight_node.outputs["Attribute"]
-        moved = b.node("FunctionNodeTransformPoint")
-        b.link(center, moved.inputs["Vector"])
-        b.link(m, moved.inputs["Transform"])
-        term = b.vmath("SCALE", moved.outputs[0], scale=w)
+        if not split:
+            moved = b.node("FunctionNodeTransformPoint")
+            b.link(center, moved.inputs["Vector"])
+            b.link(m, moved.inputs["Transform"])
         if sum_v is None:
             sum_v, sum_w = b.vmath("SCALE", qv, scale=w), b.math("MULTIPLY", qw, w)
-            trans, total = term, w
+            trans = None if split else b.vmath("SCALE", moved.outputs[0], scale=w)
+            total = w
             continue
-        dot = b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, qv), b.math("MULTIPLY", sum_w, qw))
-        f = b.math("MULTIPLY", w, b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0)))
-        sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=f))
-        sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, f))
-        trans = b.vmath("ADD", trans, term)
+        # SCALE + ADD: measured faster than the three-input MULTIPLY_ADD nodes (which take
+        # Blender's slower materialising path) and than four float channels.
+        sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=w))
+        sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, w))
+        if not split:
+            trans = b.vmath("ADD", trans, b.vmath("SCALE", moved.outputs[0], scale=w))
         total = b.math("ADD", total, w)
 
     if sum_v is None:  # no deforming bone: pass the geometry through
@@ -208,17 +261,31 @@ def _fill(tree, armature_object, bones, helpers):
     b.link(unit_v, sep_v.inputs[0])
     for axis in "XYZ":
         b.link(sep_v.outputs[axis], to_rot.inputs[axis])
-    position = b.node("GeometryNodeInputPosition").outputs[0]
     rotate = b.node("FunctionNodeRotateVector")
-    b.link(b.vmath("SUBTRACT", position, center), rotate.inputs["Vector"])
+    b.link(b.vmath("SUBTRACT", rest_position, center), rotate.inputs["Vector"])
     b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
-    lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
+    if split:
+        lbs_center = b.node("GeometryNodeInputPosition").outputs[0]
+    else:
+        lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
     new_position = b.vmath("ADD", rotate.outputs[0], lbs_center)
+    weighted = b.math("GREATER_THAN", total, WEIGHT_EPSILON)
     set_pos = b.node("GeometryNodeSetPosition")
     b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
-    b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
-    b.link(new_position, set_pos.inputs["Position"])
-    b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
+    if split:  # every vertex is written: unweighted ones go back to their rest position
+        pick = b.node("GeometryNodeSwitch", input_type="VECTOR")
+        b.link(weighted, pick.inputs["Switch"])
+        b.link(rest_position, pick.inputs["False"])
+        b.link(new_position, pick.inputs["True"])
+        b.link(pick.outputs["Output"], set_pos.inputs["Position"])
+        drop = b.node("GeometryNodeRemoveAttribute")
+        drop.inputs["Name"].default_value = REST_ATTRIBUTE
+        b.link(set_pos.outputs[0], drop.inputs["Geometry"])
+        b.link(drop.outputs[0], group_out.inputs["Geometry"])
+    else:
+        b.link(weighted, set_pos.inputs["Selection"])
+        b.link(new_position, set_pos.inputs["Position"])
+        b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
 def _inverse_rigid(matrix):

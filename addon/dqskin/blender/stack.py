@@ -37,6 +37,8 @@ STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
+COR_CENTRE_MODIFIER = "dqskin CoR centres"
+COR_LBS_MODIFIER = "dqskin CoR LBS of centres"
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -132,11 +134,13 @@ def _compute_centers(mesh_object, armature_object):
     return rotation_centers(co.reshape(-1, 3), tris.reshape(-1, 3), bind.indices, bind.weights)
 
 
-def apply_to_stack(mesh_object, method, blend_group=None, centers=None):
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True):
     """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
     (N, 3) rest centres for "cor" (default: ``dqskin.core.cor.rotation_centers`` of the bind).
+    ``split`` (CoR): the centres' LBS term by a plain Armature modifier between two Geometry Nodes
+    steps (the fast default), else all in one tree (Transform Point per bone).
     A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
@@ -186,7 +190,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None):
             second.vertex_group = blend_group
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
-            record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split)
         _save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
@@ -201,11 +205,18 @@ def _rig_names(arm):
     return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
 
 
-def _install_cor(mesh_object, mod, index, centers, record):
+def _deforming_ancestor(bone):
+    parent = bone.parent
+    while parent is not None and not parent.use_deform:
+        parent = parent.parent
+    return parent.name if parent is not None else None
+
+
+def _install_cor(mesh_object, mod, index, centers, record, split):
     import bpy
 
     arm = mod.object
-    info = {"group": "", "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
+    info = {"group": "", "groups": [], "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
     collection_name, group_name = _rig_names(arm)
     collection = bpy.data.collections.get(collection_name)
     if collection is None or collection.library is not None:
@@ -215,6 +226,8 @@ def _install_cor(mesh_object, mod, index, centers, record):
     info["collection"] = collection.name
     record["cor"] = info
     bones = [b for b in arm.data.bones if b.use_deform]
+    if not bones:
+        raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
     for bone in bones:
         name = f"dqskin {arm.name} {bone.name}"
@@ -229,12 +242,18 @@ def _install_cor(mesh_object, mod, index, centers, record):
             con.subtarget = bone.name
         helpers.append(helper)
         info["helpers"].append(helper.name)
-    group = bpy.data.node_groups.get(group_name)
-    if group is not None and group.library is None:
-        bpy.data.node_groups.remove(group)  # rebuilt: the rest pose or the bones may have changed
-    rest = [(b.name, [list(r) for r in b.matrix_local]) for b in bones]
-    group = gn_cor.build_cor_group(group_name, arm, rest, helpers)
+    centre_name = f"dqskin CoR centres {arm.name}"
+    for name in (group_name, centre_name):
+        group = bpy.data.node_groups.get(name)
+        if group is not None and group.library is None:
+            bpy.data.node_groups.remove(group)  # rebuilt: the rest pose or the bones may have changed
+    rest = [(b.name, [list(r) for r in b.matrix_local], _deforming_ancestor(b)) for b in bones]
+    group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
     info["group"] = group.name
+    info["groups"].append(group.name)
+    if split:
+        centre_group = gn_cor.build_centre_group(centre_name)
+        info["groups"].append(centre_group.name)
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
@@ -256,14 +275,27 @@ def _install_cor(mesh_object, mod, index, centers, record):
         holder.hide_select = True
         collection.objects.link(holder)
         info["centers_object"] = holder.name
-    gn = mesh_object.modifiers.new(COR_MODIFIER, "NODES")
-    record["added"].append(gn.name)
-    gn.node_group = group
-    ids = gn_cor.group_inputs(group)
-    if info["centers_object"]:
-        gn[ids["Centers From Object"]] = True
-        gn[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
-    mesh_object.modifiers.move(len(mesh_object.modifiers) - 1, index + 1)
+    modifiers = mesh_object.modifiers
+    steps = [(COR_MODIFIER, group)]
+    if split:
+        steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, None), (COR_MODIFIER, group)]
+    for position, (name, tree) in enumerate(steps, start=index + 1):
+        if tree is None:
+            step = modifiers.new(name, "ARMATURE")
+            record["added"].append(step.name)
+            step.object = arm
+            step.use_vertex_groups = True
+            step.use_bone_envelopes = False
+            step.use_deform_preserve_volume = False
+        else:
+            step = modifiers.new(name, "NODES")
+            record["added"].append(step.name)
+            step.node_group = tree
+            ids = gn_cor.group_inputs(tree)
+            if info["centers_object"]:
+                step[ids["Centers From Object"]] = True
+                step[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
+        modifiers.move(len(modifiers) - 1, position)
     mod.show_viewport = False
     mod.show_render = False
     return info
@@ -309,8 +341,10 @@ def _restore(mesh_object, record):
     group = bpy.data.node_groups.get(cor.get("group") or "")
     if group is not None and any(_object_uses(o, group.name, mesh_object) for o in bpy.data.objects):
         return  # another mesh of the rig still uses the deformer and its helpers
-    if group is not None:
-        bpy.data.node_groups.remove(group)
+    for name in cor.get("groups") or [cor.get("group") or ""]:
+        group = bpy.data.node_groups.get(name)
+        if group is not None and group.library is None:
+            bpy.data.node_groups.remove(group)
     for name in cor.get("helpers", ()):
         helper = bpy.data.objects.get(name)
         if helper is not None and helper.library is None:
