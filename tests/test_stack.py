@@ -166,18 +166,33 @@ def _cor_expected(arm, mesh, bind, centers):
                          centers.astype(np.float64), deform)
 
 
-@pytest.mark.parametrize("split", [True, False])
+@pytest.mark.parametrize("engine", ["split", "one-tree", "modifiers"])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
-def test_cor_matches_formula(phase, split):
+def test_cor_matches_formula(phase, engine):
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, split=split)
+    stack.apply_to_stack(mesh, "cor", centers=centers, split=engine != "one-tree",
+                         engine="modifiers" if engine == "modifiers" else "nodes")
     pose(arm, phase)
+    if engine == "modifiers":  # exact for unscaled bones only (see test_cor_modifiers_engine_with_scale)
+        rigs.set_pose(arm, "b2", scale=(1, 1, 1))
+        bpy.context.view_layer.update()
     got = evaluated_positions(mesh)
     expected = _cor_expected(arm, mesh, bind, centers)
     err = rigs.max_error(got, expected, diag(mesh))
     assert err <= TOL, err
     if phase:
         assert np.linalg.norm(got - _rest(mesh), axis=1).max() > 0.1
+
+
+def test_cor_modifiers_engine_with_scale():
+    """engine="modifiers" is dqs(v) - dqs(p*) + lbs(p*): with a scaled bone the offset v - p* also
+    takes DQS's blended scale, so it leaves the rotation-only formula (documented, not hidden)."""
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine="modifiers")
+    got = evaluated_positions(mesh)
+    expected = _cor_expected(arm, mesh, bind, centers)
+    assert rigs.max_error(got, expected, diag(mesh)) > 1e-3
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]  # no helpers needed
 
 
 def test_cor_differs_from_dqs_and_uses_centres():
@@ -234,8 +249,9 @@ def test_cor_zero_scale_bone_is_finite():
 
 
 # --- stack bookkeeping ----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor"])
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-modifiers"])
 def test_removal_restores_exactly_after_reload(method, tmp_path):
+    method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
     mesh.modifiers.new("Smooth", "CORRECTIVE_SMOOTH")
     mesh.modifiers.new("Subdivision", "SUBSURF")
@@ -245,7 +261,7 @@ def test_removal_restores_exactly_after_reload(method, tmp_path):
     before = modifier_dump(mesh)
     attrs = sorted(a.name for a in mesh.data.attributes)
     counts = (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections), len(bpy.data.meshes))
-    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers, engine=engine or "nodes")
     assert modifier_dump(mesh) != before
     path = str(tmp_path / "stack.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
@@ -277,9 +293,10 @@ def test_cor_sits_in_place_and_modifier_below_applies():
     assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
 
 
-def test_weight_paint_mode_on_the_original():
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+def test_weight_paint_mode_on_the_original(engine):
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers)
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     bpy.context.view_layer.objects.active = mesh
     mesh.select_set(True)
     with bpy.context.temp_override(active_object=mesh, object=mesh):
@@ -368,12 +385,13 @@ def _pixels(path):
         bpy.data.images.remove(image)
 
 
-@pytest.mark.parametrize("method", ["blend", "cor"])
+@pytest.mark.parametrize("method", ["blend", "cor", "cor-modifiers"])
 def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
+    method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
     _render_scene(mesh)
     _keyframe_pose(arm)
-    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers, engine=engine or "nodes")
     scene = bpy.context.scene
     for frame in (1, 2, 3):
         scene.frame_set(frame)
@@ -393,7 +411,8 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-def test_linked_overridden_character(tmp_path):
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+def test_linked_overridden_character(tmp_path, engine):
     arm, mesh = three_bone_rig()
     character = bpy.data.collections.new("Character")
     bpy.context.scene.collection.children.link(character)
@@ -413,9 +432,10 @@ def test_linked_overridden_character(tmp_path):
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
     assert mesh.data.library is not None or mesh.data.override_library is not None
     pose(arm, 1.0)
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
     bind = read_bind(mesh, arm)
     centers = stand_in_centers(mesh, bind)
-    record = stack.apply_to_stack(mesh, "cor", centers=centers)
+    record = stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     assert record["cor"]["centers_object"] and not record["cor"]["attribute"]
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
     assert err <= TOL, err
@@ -431,6 +451,8 @@ def test_linked_overridden_character(tmp_path):
     assert all(bpy.data.objects[h].library is None for h in state["cor"]["helpers"])
     assert bpy.data.collections[state["cor"]["collection"]].library is None
     pose(arm, 0.6)
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))
+    bpy.context.view_layer.update()
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
     assert err <= TOL, err
     assert np.linalg.norm(evaluated_positions(mesh) - _rest(mesh), axis=1).max() > 0.1
@@ -470,8 +492,9 @@ def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
     """Print the CoR Geometry Nodes deformer's cost per frame against Blender's own DQS (Armature
     modifier, Preserve Volume) and, when ``dqskin.core.cor`` exists, the numpy CoR kernel, on the
     tube of ``scripts/bench_skinning.py`` (16 bones, 4 influences). "GN CoR" is the default split
-    deformer (centres' LBS by a plain Armature modifier), "one-tree" the single Geometry Nodes tree.
-    Returns rows (vertices, DQS ms, GN CoR ms, one-tree ms, numpy ms).
+    deformer (centres' LBS by a plain Armature modifier), "one-tree" the single Geometry Nodes tree,
+    "modifiers" ``engine="modifiers"`` (dqs(v) - dqs(p*) + lbs(p*) by three Armature modifiers).
+    Returns rows (vertices, DQS ms, GN CoR ms, one-tree ms, modifiers ms, numpy ms).
 
     Blender's DQS is timed in two blocks around the deformer's block (median of both), so a load
     change on the shared machine shows in both columns."""
@@ -485,7 +508,7 @@ def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
     out(f"CoR Geometry Nodes deformer vs Blender DQS, bpy {bpy.app.version_string}, {bench.BONES} bones, "
         f"{bench.INFLUENCES} influences, median of {repeat} frames")
     out(f"{'vertices':>9} {'Blender DQS ms':>15} {'GN CoR ms':>10} {'ratio':>6} {'one-tree ms':>12} {'ratio':>6} "
-        f"{'numpy CoR ms':>13}")
+        f"{'modifiers ms':>13} {'ratio':>6} {'numpy CoR ms':>13}")
     rows = []
     for size in sizes:
         bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -503,6 +526,10 @@ def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
         one_tree = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
         stack.remove_from_stack(obj)
         dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
+        stack.apply_to_stack(obj, "cor", centers=centers, engine="modifiers")
+        by_modifiers = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
+        stack.remove_from_stack(obj)
+        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
         numpy_ms = float("nan")
         if core_cor is not None and hasattr(core_cor, "cor"):
             from dqskin.core.skinning import SkinLayout
@@ -517,10 +544,10 @@ def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
                 samples.append(time.perf_counter() - t0)
             numpy_ms = 1e3 * statistics.median(samples)
         row = (len(obj.data.vertices), 1e3 * statistics.median(dqs), 1e3 * statistics.median(gn),
-               1e3 * statistics.median(one_tree), numpy_ms)
+               1e3 * statistics.median(one_tree), 1e3 * statistics.median(by_modifiers), numpy_ms)
         rows.append(row)
         out(f"{row[0]:>9} {row[1]:>15.2f} {row[2]:>10.2f} {row[2] / row[1]:>6.2f} {row[3]:>12.2f} "
-            f"{row[3] / row[1]:>6.2f} {row[4]:>13.2f}")
+            f"{row[3] / row[1]:>6.2f} {row[4]:>13.2f} {row[4] / row[1]:>6.2f} {row[5]:>13.2f}")
     return rows
 
 

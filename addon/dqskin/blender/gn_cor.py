@@ -1,7 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
 
-The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place. It needs
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (by default
+split: ``build_centre_group`` moves the vertices to their centres, a plain Armature modifier
+computes the centres' LBS, then this group adds the rotation term; ``split=False`` computes the
+LBS term here too, with a Transform Point per bone). ``build_glue_group`` makes the small steps of
+the all-modifier engine (``engine="modifiers"`` in the stack). It needs
 nothing of dqskin at render time: a stock Blender (4.2 or later: Matrix sockets, Object Info's
 Transform, Separate Transform, Rotation to Quaternion) evaluates it from the saved .blend.
 
@@ -29,10 +33,14 @@ Design choices, stated:
 * **Influences:** every deforming bone of the rig is one unrolled step of the tree, so any number
   of influences per vertex is handled exactly (no top-4 truncation). The cost is
   O(vertices x bones) per frame rather than O(vertices x influences).
-* **Hemisphere sign:** the running sum visits bones in the rig's bone order, the numpy reference
-  (and Blender's DQS) in each vertex's vertex-group slot order. With one or two influences the
-  order cannot change the result; with three or more it differs only when the influencing bones'
-  quaternions do not share a hemisphere (relative turns near or beyond 180 degrees).
+* **Hemisphere sign:** one sign per bone per frame, not per vertex: a root bone's quaternion has
+  w >= 0 (Blender's canonical form), every other bone's is flipped into the hemisphere of its
+  nearest deforming ancestor's signed quaternion (single values: no per-vertex cost). The numpy
+  reference and Blender's DQS bring each q_j into the hemisphere of the vertex's running sum in
+  vertex-group slot order. The two agree whenever the signed quaternions of a vertex's bones
+  pairwise share a hemisphere, which parent/child pairs always do here; they can differ for a
+  vertex weighted to bones that are not parent and child (siblings, grandparent and grandchild)
+  whose relative turn, through the chain, exceeds 180 degrees.
 * **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
   the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
   gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
@@ -295,3 +303,52 @@ def _inverse_rigid(matrix):
     rt = [[r[j][i] for j in range(3)] for i in range(3)]
     ti = [-sum(rt[i][k] * t[k] for k in range(3)) for i in range(3)]
     return [rt[0] + [ti[0]], rt[1] + [ti[1]], rt[2] + [ti[2]], [0.0, 0.0, 0.0, 1.0]]
+
+
+DQS_VERTEX_ATTRIBUTE = "dqskin_cor_dqs_vertex"
+DQS_CENTER_ATTRIBUTE = "dqskin_cor_dqs_center"
+
+
+def build_glue_group(name, store=None, to_centre=False, combine=False):
+    """A step of the all-modifier CoR stack (``dqskin.blender.stack``, ``engine="modifiers"``).
+
+    ``store``: keep the incoming position as this point attribute (evaluated geometry only);
+    ``to_centre``: then move every vertex to its rest centre p*; ``combine``: output
+    ``dqs(v) - dqs(p*) + position`` (position = LBS(p*)) and drop the kept attributes.
+    """
+    import bpy
+
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    try:
+        b, group_in, group_out = _interface(tree)
+        geometry = group_in.outputs["Geometry"]
+        if store:
+            node = b.node("GeometryNodeStoreNamedAttribute", data_type="FLOAT_VECTOR", domain="POINT")
+            node.inputs["Name"].default_value = store
+            b.link(geometry, node.inputs["Geometry"])
+            b.link(b.node("GeometryNodeInputPosition").outputs[0], node.inputs["Value"])
+            geometry = node.outputs[0]
+        if to_centre or combine:
+            set_pos = b.node("GeometryNodeSetPosition")
+            b.link(geometry, set_pos.inputs["Geometry"])
+            if to_centre:
+                b.link(_center_field(b, group_in), set_pos.inputs["Position"])
+            else:
+                kept = []
+                for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
+                    read = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
+                    read.inputs["Name"].default_value = attribute
+                    kept.append(read.outputs["Attribute"])
+                b.link(b.vmath("SUBTRACT", kept[0], kept[1]), set_pos.inputs["Offset"])
+            geometry = set_pos.outputs[0]
+        if combine:
+            for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
+                drop = b.node("GeometryNodeRemoveAttribute")
+                drop.inputs["Name"].default_value = attribute
+                b.link(geometry, drop.inputs["Geometry"])
+                geometry = drop.outputs[0]
+        b.link(geometry, group_out.inputs["Geometry"])
+    except Exception:
+        bpy.data.node_groups.remove(tree)
+        raise
+    return tree

@@ -9,13 +9,24 @@
   with Preserve Volume and Multi Modifier over the blend group. Blender's Multi Modifier mixes
   ``co = (1 - g) * previous + g * own`` with ``g`` the modifier's vertex-group weight, both
   computed from the same input: exactly ``dqskin.core.skinning.blend`` with factor ``g``.
-* ``"cor"``: a Geometry Nodes modifier running the group of :mod:`dqskin.blender.gn_cor`, placed
-  right below the Armature modifier, which is kept but disabled (viewport and render) for
-  restore. The bones reach the tree through helper Empties (Copy Transforms of each deforming
-  bone) in a collection of dqskin's own, linked into the scene; the rest centres are the point
-  attribute ``dqskin_cor_center`` of the mesh, or, when the mesh data is linked from a library
-  (a linked or overridden character, whose mesh cannot keep attributes), of a helper mesh in
-  that collection. Everything lives in the current file.
+* ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
+  render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
+  or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
+  cannot keep attributes), of a helper mesh in dqskin's collection. Two engines:
+
+  - ``engine="nodes"`` (default): ``dqskin CoR centres`` (Geometry Nodes: keep v, move to p*),
+    ``dqskin CoR LBS of centres`` (a plain Armature modifier: sum_j w_ij M_j p*_i natively) and
+    ``dqskin CoR`` (the group of :mod:`dqskin.blender.gn_cor`: blended rotation from helper
+    Empties that Copy Transforms each deforming bone, in the collection ``dqskin <rig>`` linked
+    into the scene). ``split=False`` does it all in one tree (slower: Transform Point per bone).
+  - ``engine="modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``. Blender's DQS of a vertex is one
+    affine map x -> R_i S_i x + T_i, so dqs(v) - dqs(p*) = R_i S_i (v - p*): with unscaled bones
+    exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
+    influences. Three Armature modifiers (DQS, DQS, LBS) joined by three small node groups; no
+    helpers. With scaled bones the offset also takes DQS's blended scale S_i (the formula takes
+    the rotation alone). Faster (see ``tests/test_stack.py::bench_gn``).
+
+  Everything lives in the current file.
 
 What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
 Armature modifier's every setting, the modifier order, the active modifier, what was added), so
@@ -134,17 +145,22 @@ def _compute_centers(mesh_object, armature_object):
     return rotation_centers(co.reshape(-1, 3), tris.reshape(-1, 3), bind.indices, bind.weights)
 
 
-def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True):
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True, engine="nodes"):
     """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
     (N, 3) rest centres for "cor" (default: ``dqskin.core.cor.rotation_centers`` of the bind).
     ``split`` (CoR): the centres' LBS term by a plain Armature modifier between two Geometry Nodes
     steps (the fast default), else all in one tree (Transform Point per bone).
+    ``engine`` (CoR): ``"nodes"`` (the rotation blended in Geometry Nodes from helper Empties) or
+    ``"modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``, three Armature modifiers joined by three
+    small node groups, no helpers (exact for rigid bones, see the module docstring).
     A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
     method = str(method).lower()
+    if engine not in ("nodes", "modifiers"):
+        raise SkinningError(f"{mesh_object.name}: engine must be 'nodes' or 'modifiers', not {engine!r}")
     if method not in STACK_METHODS:
         raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
     if stack_state(mesh_object) is not None:
@@ -190,7 +206,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
             second.vertex_group = blend_group
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
-            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split)
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split, engine)
         _save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
@@ -212,7 +228,7 @@ def _deforming_ancestor(bone):
     return parent.name if parent is not None else None
 
 
-def _install_cor(mesh_object, mod, index, centers, record, split):
+def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"):
     import bpy
 
     arm = mod.object
@@ -229,7 +245,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split):
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    for bone in bones:
+    for bone in (bones if engine == "nodes" else ()):
         name = f"dqskin {arm.name} {bone.name}"
         helper = bpy.data.objects.get(name)
         if helper is None or helper.library is not None:
@@ -243,15 +259,26 @@ def _install_cor(mesh_object, mod, index, centers, record, split):
         helpers.append(helper)
         info["helpers"].append(helper.name)
     centre_name = f"dqskin CoR centres {arm.name}"
-    for name in (group_name, centre_name):
+    glue_names = [f"dqskin CoR {k} {arm.name}" for k in ("keep vertex", "keep centre", "combine")]
+    for name in (group_name, centre_name, *glue_names):
         group = bpy.data.node_groups.get(name)
         if group is not None and group.library is None:
             bpy.data.node_groups.remove(group)  # rebuilt: the rest pose or the bones may have changed
     rest = [(b.name, [list(r) for r in b.matrix_local], _deforming_ancestor(b)) for b in bones]
-    group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
-    info["group"] = group.name
-    info["groups"].append(group.name)
-    if split:
+    if engine == "modifiers":
+        glue = [gn_cor.build_glue_group(f"dqskin CoR keep vertex {arm.name}", store=gn_cor.DQS_VERTEX_ATTRIBUTE,
+                                        to_centre=True),
+                gn_cor.build_glue_group(f"dqskin CoR keep centre {arm.name}", store=gn_cor.DQS_CENTER_ATTRIBUTE,
+                                        to_centre=True),
+                gn_cor.build_glue_group(f"dqskin CoR combine {arm.name}", combine=True)]
+        group = glue[-1]
+        info["group"] = group.name
+        info["groups"] = [g.name for g in glue]
+    else:
+        group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
+        info["group"] = group.name
+        info["groups"].append(group.name)
+    if split and engine == "nodes":
         centre_group = gn_cor.build_centre_group(centre_name)
         info["groups"].append(centre_group.name)
     mesh = mesh_object.data
@@ -277,16 +304,20 @@ def _install_cor(mesh_object, mod, index, centers, record, split):
         info["centers_object"] = holder.name
     modifiers = mesh_object.modifiers
     steps = [(COR_MODIFIER, group)]
-    if split:
-        steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, None), (COR_MODIFIER, group)]
+    if engine == "modifiers":
+        steps = [("dqskin CoR DQS of vertices", "dqs"), ("dqskin CoR keep vertex", glue[0]),
+                 ("dqskin CoR DQS of centres", "dqs"), ("dqskin CoR keep centre", glue[1]),
+                 (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, glue[2])]
+    elif split:
+        steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, group)]
     for position, (name, tree) in enumerate(steps, start=index + 1):
-        if tree is None:
+        if isinstance(tree, str):
             step = modifiers.new(name, "ARMATURE")
             record["added"].append(step.name)
             step.object = arm
             step.use_vertex_groups = True
             step.use_bone_envelopes = False
-            step.use_deform_preserve_volume = False
+            step.use_deform_preserve_volume = tree == "dqs"
         else:
             step = modifiers.new(name, "NODES")
             record["added"].append(step.name)
