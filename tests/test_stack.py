@@ -556,3 +556,24 @@ if __name__ == "__main__":
     bench_gn(sizes)
     sys.stdout.flush()
     os._exit(0)
+
+
+def test_two_meshes_of_one_rig_share_helpers():
+    arm, mesh, bind, centers = _cor_setup()
+    other = mesh.copy()
+    other.data = mesh.data.copy()
+    other.name = "Other"
+    bpy.context.scene.collection.objects.link(other)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    stack.apply_to_stack(other, "cor", centers=centers)
+    helpers = stack.stack_state(mesh)["cor"]["helpers"]
+    assert helpers == stack.stack_state(other)["cor"]["helpers"]
+    assert len([o for o in bpy.data.objects if o.name.startswith("dqskin")]) == len(helpers) == 3
+    stack.remove_from_stack(mesh)
+    assert all(h in bpy.data.objects for h in helpers)  # still used by Other
+    err = rigs.max_error(evaluated_positions(other), _cor_expected(arm, other, bind, centers), diag(other))
+    assert err <= TOL, err
+    stack.remove_from_stack(other)
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+    assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
+    assert not [c for c in bpy.data.collections if c.name.startswith("dqskin")]

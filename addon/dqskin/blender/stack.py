@@ -83,6 +83,8 @@ def _scene_records(create=False):
 
 def stack_state(mesh_object):
     """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack."""
+    if mesh_object.library is not None:  # linked, not overridden: dqskin never changed it here
+        return None
     if _is_local(mesh_object):
         raw = mesh_object.get(PROPERTY)
         return json.loads(raw) if raw else None
@@ -161,8 +163,17 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
     method = str(method).lower()
     if engine not in ("nodes", "modifiers"):
         raise SkinningError(f"{mesh_object.name}: engine must be 'nodes' or 'modifiers', not {engine!r}")
+    if method == "cor":
+        import bpy
+
+        if tuple(bpy.app.version) < gn_cor.MIN_VERSION:
+            need = ".".join(map(str, gn_cor.MIN_VERSION[:2]))
+            raise SkinningError(f"{mesh_object.name}: the CoR deformer needs Blender {need} or later (Matrix sockets)")
     if method not in STACK_METHODS:
         raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
+    if getattr(mesh_object, "library", None) is not None:
+        raise SkinningError(f"{mesh_object.name}: linked from '{mesh_object.library.filepath}' and not editable; "
+                            "make a library override first (Object > Library Override > Make)")
     if stack_state(mesh_object) is not None:
         remove_from_stack(mesh_object)
     settings = modifier_settings(mesh_object)
@@ -258,22 +269,20 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
             con.subtarget = bone.name
         helpers.append(helper)
         info["helpers"].append(helper.name)
-    centre_name = f"dqskin CoR centres {arm.name}"
-    glue_names = [f"dqskin CoR {k} {arm.name}" for k in ("keep vertex", "keep centre", "combine")]
-    for name in (group_name, centre_name, *glue_names):
-        group = bpy.data.node_groups.get(name)
-        if group is not None and group.library is None:
-            bpy.data.node_groups.remove(group)  # rebuilt: the rest pose or the bones may have changed
+    # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
+    # never touches another's); the helpers are per rig, shared by its meshes.
+    group_name = f"{group_name} {mesh_object.name}"
+    centre_name = f"dqskin CoR centres {mesh_object.name}"
     rest = [(b.name, [list(r) for r in b.matrix_local], _deforming_ancestor(b)) for b in bones]
     if engine == "modifiers":
-        glue = [gn_cor.build_glue_group(f"dqskin CoR keep vertex {arm.name}", store=gn_cor.DQS_VERTEX_ATTRIBUTE,
-                                        to_centre=True),
-                gn_cor.build_glue_group(f"dqskin CoR keep centre {arm.name}", store=gn_cor.DQS_CENTER_ATTRIBUTE,
-                                        to_centre=True),
-                gn_cor.build_glue_group(f"dqskin CoR combine {arm.name}", combine=True)]
+        glue = []
+        for kind, kwargs in (("keep vertex", {"store": gn_cor.DQS_VERTEX_ATTRIBUTE, "to_centre": True}),
+                             ("keep centre", {"store": gn_cor.DQS_CENTER_ATTRIBUTE, "to_centre": True}),
+                             ("combine", {"combine": True})):
+            glue.append(gn_cor.build_glue_group(f"dqskin CoR {kind} {mesh_object.name}", **kwargs))
+            info["groups"].append(glue[-1].name)
         group = glue[-1]
         info["group"] = group.name
-        info["groups"] = [g.name for g in glue]
     else:
         group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
         info["group"] = group.name
@@ -332,11 +341,6 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     return info
 
 
-def _object_uses(obj, group_name, skip):
-    return obj is not skip and any(m.type == "NODES" and m.node_group is not None and m.node_group.name == group_name
-                                   for m in obj.modifiers)
-
-
 def _restore(mesh_object, record):
     import bpy
 
@@ -369,13 +373,13 @@ def _restore(mesh_object, record):
         bpy.data.objects.remove(holder)
         if holder_mesh.users == 0:
             bpy.data.meshes.remove(holder_mesh)
-    group = bpy.data.node_groups.get(cor.get("group") or "")
-    if group is not None and any(_object_uses(o, group.name, mesh_object) for o in bpy.data.objects):
-        return  # another mesh of the rig still uses the deformer and its helpers
-    for name in cor.get("groups") or [cor.get("group") or ""]:
+    for name in cor.get("groups") or ():
         group = bpy.data.node_groups.get(name)
         if group is not None and group.library is None:
             bpy.data.node_groups.remove(group)
+    if any(o is not mesh_object and ((stack_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
+           for o in bpy.data.objects if o.type == "MESH"):
+        return  # another mesh of the rig still uses the helpers
     for name in cor.get("helpers", ()):
         helper = bpy.data.objects.get(name)
         if helper is not None and helper.library is None:
