@@ -236,13 +236,16 @@ def test_cor_moved_objects_and_five_influences():
     assert err <= TOL, err
 
 
-def test_cor_zero_scale_bone_is_finite():
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+def test_cor_zero_scale_bone_is_finite(engine):
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers)
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     rigs.set_pose(arm, "b2", scale=(0, 0, 0))
     bpy.context.view_layer.update()
     got = evaluated_positions(mesh)
     assert np.isfinite(got).all()
+    if engine == "modifiers":  # follows DQS's blended scale (see test_cor_modifiers_engine_with_scale)
+        return
     expected = _cor_expected(arm, mesh, bind, centers)
     print("zero-scale error", rigs.max_error(got, expected, diag(mesh)))
     assert rigs.max_error(got, expected, diag(mesh)) <= TOL
@@ -564,6 +567,7 @@ def test_two_meshes_of_one_rig_share_helpers():
     other.data = mesh.data.copy()
     other.name = "Other"
     bpy.context.scene.collection.objects.link(other)
+    assert {o.name for o in stack.meshes_of_rig(arm)} == {"Mesh", "Other"}
     stack.apply_to_stack(mesh, "cor", centers=centers)
     stack.apply_to_stack(other, "cor", centers=centers)
     helpers = stack.stack_state(mesh)["cor"]["helpers"]

@@ -42,7 +42,7 @@ from ..errors import SkinningError
 from . import gn_cor
 from .modifier import modifier_settings
 
-__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "STACK_METHODS", "PROPERTY")
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -387,6 +387,16 @@ def _restore(mesh_object, record):
     collection = bpy.data.collections.get(cor.get("collection") or "")
     if collection is not None and collection.library is None and not collection.all_objects:
         bpy.data.collections.remove(collection)
+
+
+def meshes_of_rig(armature_object, objects=None):
+    """The mesh objects (of ``objects``, default every object of the file) whose Armature modifier
+    deforms by ``armature_object``: what "every mesh of the selected rig" means for the operators."""
+    import bpy
+
+    objects = bpy.data.objects if objects is None else objects
+    return [o for o in objects if o.type == "MESH" and o.library is None
+            and any(m.type == "ARMATURE" and m.object == armature_object for m in o.modifiers)]
 
 
 def remove_from_stack(mesh_object):
