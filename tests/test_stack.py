@@ -326,6 +326,12 @@ def test_refusals_leave_the_stack_alone():
         stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))
     with pytest.raises(stack.SkinningError, match="method"):
         stack.apply_to_stack(mesh, "pose")
+    mesh.modifiers["Armature"].vertex_group = "blend"
+    before = modifier_dump(mesh)
+    with pytest.raises(stack.SkinningError, match="mask group"):
+        stack.apply_to_stack(mesh, "blend", blend_group="blend")
+    with pytest.raises(stack.SkinningError, match="mask group"):
+        stack.apply_to_stack(mesh, "cor", centers=centers)
     assert modifier_dump(mesh) == before
     assert stack.stack_state(mesh) is None
 

@@ -182,6 +182,9 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
         if not blend_group or blend_group not in mesh_object.vertex_groups:
             raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
                                 "pick an existing group")
+        if settings.mask_group:  # the second modifier's vertex group is the blend factor, not the mask
+            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
+                                "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
     if method == "cor":
         if settings.mask_group or settings.use_envelopes:
             raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
