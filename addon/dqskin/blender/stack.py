@@ -1,0 +1,416 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""dqskin's result in the real modifier stack: what the viewport shows is what renders and exports.
+
+``apply_to_stack(mesh_object, method, blend_group=None, centers=None)`` and
+``remove_from_stack(mesh_object)`` are what the operators call.
+
+* ``"lbs"`` / ``"dqs"``: the mesh's own Armature modifier, Preserve Volume off / on.
+* ``"blend"``: the Armature modifier (Preserve Volume off) followed by a second Armature modifier
+  with Preserve Volume and Multi Modifier over the blend group. Blender's Multi Modifier mixes
+  ``co = (1 - g) * previous + g * own`` with ``g`` the modifier's vertex-group weight, both
+  computed from the same input: exactly ``dqskin.core.skinning.blend`` with factor ``g``.
+* ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
+  render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
+  or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
+  cannot keep attributes), of a helper mesh in dqskin's collection. Two engines:
+
+  - ``engine="nodes"`` (default): ``dqskin CoR centres`` (Geometry Nodes: keep v, move to p*),
+    ``dqskin CoR LBS of centres`` (a plain Armature modifier: sum_j w_ij M_j p*_i natively) and
+    ``dqskin CoR`` (the group of :mod:`dqskin.blender.gn_cor`: blended rotation from helper
+    Empties that Copy Transforms each deforming bone, in the collection ``dqskin <rig>`` linked
+    into the scene). ``split=False`` does it all in one tree (slower: Transform Point per bone).
+  - ``engine="modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``. Blender's DQS of a vertex is one
+    affine map x -> R_i S_i x + T_i, so dqs(v) - dqs(p*) = R_i S_i (v - p*): with unscaled bones
+    exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
+    influences. Three Armature modifiers (DQS, DQS, LBS) joined by three small node groups; no
+    helpers. With scaled bones the offset also takes DQS's blended scale S_i (the formula takes
+    the rotation alone). Faster (see ``tests/test_stack.py::bench_gn``).
+
+  Everything lives in the current file.
+
+What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
+Armature modifier's every setting, the modifier order, the active modifier, what was added), so
+:func:`remove_from_stack` restores the stack exactly, also after save and reload. A library
+override does not keep a custom property added to it across a reload, so for an overridden object
+the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
+"""
+import json
+
+import numpy as np
+
+from ..errors import SkinningError
+from . import gn_cor
+from .modifier import modifier_settings
+
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "STACK_METHODS", "PROPERTY")
+
+STACK_METHODS = ("lbs", "dqs", "blend", "cor")
+PROPERTY = "dqskin_stack"
+BLEND_MODIFIER = "dqskin DQS blend"
+COR_MODIFIER = "dqskin CoR"
+COR_CENTRE_MODIFIER = "dqskin CoR centres"
+COR_LBS_MODIFIER = "dqskin CoR LBS of centres"
+_SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
+
+
+def _scalar_settings(modifier):
+    """Every writable scalar setting of ``modifier`` (booleans, numbers, strings, enums)."""
+    out = {}
+    for prop in modifier.bl_rna.properties:
+        if prop.identifier in _SKIP or prop.is_readonly or prop.type in ("POINTER", "COLLECTION"):
+            continue
+        if getattr(prop, "is_array", False) or getattr(prop, "array_length", 0):
+            continue
+        out[prop.identifier] = getattr(modifier, prop.identifier)
+    return out
+
+
+def _is_local(obj):
+    return obj.library is None and obj.override_library is None
+
+
+def _scene_records(create=False):
+    """Records of library-override objects, on the current scene (an override does not keep a
+    custom property added to it on reload; the shot file's scene does). Keyed by object name."""
+    import bpy
+
+    scene = bpy.context.scene
+    raw = scene.get(PROPERTY)
+    if raw is None and not create:
+        return scene, None
+    return scene, json.loads(raw) if raw else {}
+
+
+def stack_state(mesh_object):
+    """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack."""
+    if mesh_object.library is not None:  # linked, not overridden: dqskin never changed it here
+        return None
+    if _is_local(mesh_object):
+        raw = mesh_object.get(PROPERTY)
+        return json.loads(raw) if raw else None
+    _scene, records = _scene_records()
+    return (records or {}).get(mesh_object.name)
+
+
+def _save_record(mesh_object, record):
+    if _is_local(mesh_object):
+        mesh_object[PROPERTY] = json.dumps(record)
+        return
+    scene, records = _scene_records(create=True)
+    records[mesh_object.name] = record
+    scene[PROPERTY] = json.dumps(records)
+
+
+def _drop_record(mesh_object):
+    if _is_local(mesh_object):
+        del mesh_object[PROPERTY]
+        return
+    scene, records = _scene_records()
+    records.pop(mesh_object.name, None)
+    if records:
+        scene[PROPERTY] = json.dumps(records)
+    else:
+        del scene[PROPERTY]
+
+
+def _armature_modifier(mesh_object, name):
+    mod = mesh_object.modifiers.get(name)
+    if mod is None or mod.type != "ARMATURE":
+        raise SkinningError(f"{mesh_object.name}: its Armature modifier '{name}' is gone; re-add it, then remove again")
+    return mod
+
+
+def _check_centers(mesh_object, centers):
+    n = len(mesh_object.data.vertices)
+    centers = np.asarray(centers, dtype=np.float32)
+    if centers.shape != (n, 3):
+        raise SkinningError(f"{mesh_object.name}: centres must be ({n}, 3), got {centers.shape}; rebind")
+    if not np.isfinite(centers).all():
+        raise SkinningError(f"{mesh_object.name}: the rotation centres contain NaN or Inf; rebind")
+    return centers
+
+
+def _compute_centers(mesh_object, armature_object):
+    try:
+        from ..core.cor import rotation_centers
+    except ImportError as exc:
+        raise SkinningError(f"{mesh_object.name}: pass the rotation centres (dqskin.core.cor missing)") from exc
+    from . import bind as _bind
+
+    bind = _bind.read_bind(mesh_object, armature_object)
+    mesh = mesh_object.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    mesh.calc_loop_triangles()
+    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    return rotation_centers(co.reshape(-1, 3), tris.reshape(-1, 3), bind.indices, bind.weights)
+
+
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True, engine="nodes"):
+    """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
+
+    ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
+    (N, 3) rest centres for "cor" (default: ``dqskin.core.cor.rotation_centers`` of the bind).
+    ``split`` (CoR): the centres' LBS term by a plain Armature modifier between two Geometry Nodes
+    steps (the fast default), else all in one tree (Transform Point per bone).
+    ``engine`` (CoR): ``"nodes"`` (the rotation blended in Geometry Nodes from helper Empties) or
+    ``"modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``, three Armature modifiers joined by three
+    small node groups, no helpers (exact for rigid bones, see the module docstring).
+    A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
+    dqskin does not reproduce (see ``modifier_settings``) or a bad option.
+    """
+    method = str(method).lower()
+    if engine not in ("nodes", "modifiers"):
+        raise SkinningError(f"{mesh_object.name}: engine must be 'nodes' or 'modifiers', not {engine!r}")
+    if method == "cor":
+        import bpy
+
+        if tuple(bpy.app.version) < gn_cor.MIN_VERSION:
+            need = ".".join(map(str, gn_cor.MIN_VERSION[:2]))
+            raise SkinningError(f"{mesh_object.name}: the CoR deformer needs Blender {need} or later (Matrix sockets)")
+    if method not in STACK_METHODS:
+        raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
+    if getattr(mesh_object, "library", None) is not None:
+        raise SkinningError(f"{mesh_object.name}: linked from '{mesh_object.library.filepath}' and not editable; "
+                            "make a library override first (Object > Library Override > Make)")
+    if stack_state(mesh_object) is not None:
+        remove_from_stack(mesh_object)
+    settings = modifier_settings(mesh_object)
+    mod = mesh_object.modifiers[settings.modifier_name]
+    if method == "blend":
+        if not blend_group or blend_group not in mesh_object.vertex_groups:
+            raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
+                                "pick an existing group")
+        if settings.mask_group:  # the second modifier's vertex group is the blend factor, not the mask
+            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
+                                "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
+    if method == "cor":
+        if settings.mask_group or settings.use_envelopes:
+            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
+                                "envelopes, which the CoR deformer does not reproduce; turn them off")
+        arm = settings.armature_object
+        if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
+            raise SkinningError(f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
+                                "reproduce yet; set their segments to 1")
+        centers = _check_centers(mesh_object, _compute_centers(mesh_object, arm) if centers is None else centers)
+    modifiers = mesh_object.modifiers
+    record = {
+        "version": 1,
+        "method": method,
+        "armature_modifier": mod.name,
+        "armature_settings": _scalar_settings(mod),
+        "order": [m.name for m in modifiers],
+        "active": modifiers.active.name if modifiers.active is not None else "",
+        "added": [],
+    }
+    index = list(modifiers).index(mod)
+    try:
+        if method in ("lbs", "dqs"):
+            mod.use_deform_preserve_volume = method == "dqs"
+        elif method == "blend":
+            mod.use_deform_preserve_volume = False
+            second = modifiers.new(BLEND_MODIFIER, "ARMATURE")
+            record["added"].append(second.name)
+            second.object = mod.object
+            second.use_vertex_groups = mod.use_vertex_groups
+            second.use_bone_envelopes = mod.use_bone_envelopes
+            second.use_deform_preserve_volume = True
+            second.use_multi_modifier = True
+            second.vertex_group = blend_group
+            modifiers.move(len(modifiers) - 1, index + 1)
+        else:
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split, engine)
+        _save_record(mesh_object, record)
+        if record["active"]:
+            modifiers.active = modifiers[record["active"]]
+    except Exception:
+        _restore(mesh_object, record)
+        raise
+    mesh_object.update_tag()
+    return record
+
+
+def _rig_names(arm):
+    return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
+
+
+def _deforming_ancestor(bone):
+    parent = bone.parent
+    while parent is not None and not parent.use_deform:
+        parent = parent.parent
+    return parent.name if parent is not None else None
+
+
+def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"):
+    import bpy
+
+    arm = mod.object
+    info = {"group": "", "groups": [], "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
+    collection_name, group_name = _rig_names(arm)
+    collection = bpy.data.collections.get(collection_name)
+    if collection is None or collection.library is not None:
+        collection = bpy.data.collections.new(collection_name)
+        collection["dqskin_rig"] = arm.name
+        bpy.context.scene.collection.children.link(collection)
+    info["collection"] = collection.name
+    record["cor"] = info
+    bones = [b for b in arm.data.bones if b.use_deform]
+    if not bones:
+        raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
+    helpers = []
+    for bone in (bones if engine == "nodes" else ()):
+        name = f"dqskin {arm.name} {bone.name}"
+        helper = bpy.data.objects.get(name)
+        if helper is None or helper.library is not None:
+            helper = bpy.data.objects.new(name, None)
+            helper.empty_display_size = 0.05
+            helper.hide_select = True
+            collection.objects.link(helper)
+            con = helper.constraints.new("COPY_TRANSFORMS")
+            con.target = arm
+            con.subtarget = bone.name
+        helpers.append(helper)
+        info["helpers"].append(helper.name)
+    # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
+    # never touches another's); the helpers are per rig, shared by its meshes.
+    group_name = f"{group_name} {mesh_object.name}"
+    centre_name = f"dqskin CoR centres {mesh_object.name}"
+    rest = [(b.name, [list(r) for r in b.matrix_local], _deforming_ancestor(b)) for b in bones]
+    if engine == "modifiers":
+        glue = []
+        for kind, kwargs in (("keep vertex", {"store": gn_cor.DQS_VERTEX_ATTRIBUTE, "to_centre": True}),
+                             ("keep centre", {"store": gn_cor.DQS_CENTER_ATTRIBUTE, "to_centre": True}),
+                             ("combine", {"combine": True})):
+            glue.append(gn_cor.build_glue_group(f"dqskin CoR {kind} {mesh_object.name}", **kwargs))
+            info["groups"].append(glue[-1].name)
+        group = glue[-1]
+        info["group"] = group.name
+    else:
+        group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
+        info["group"] = group.name
+        info["groups"].append(group.name)
+    if split and engine == "nodes":
+        centre_group = gn_cor.build_centre_group(centre_name)
+        info["groups"].append(centre_group.name)
+    mesh = mesh_object.data
+    linked = mesh.library is not None or mesh.override_library is not None
+    if not linked:
+        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh.attributes.remove(attr)
+        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centers.ravel())
+        info["attribute"] = True
+    else:
+        holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
+        holder_mesh.vertices.add(len(centers))
+        holder_mesh.vertices.foreach_set("co", centers.ravel())
+        attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centers.ravel())
+        holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
+        holder.hide_render = True
+        holder.hide_viewport = True
+        holder.hide_select = True
+        collection.objects.link(holder)
+        info["centers_object"] = holder.name
+    modifiers = mesh_object.modifiers
+    steps = [(COR_MODIFIER, group)]
+    if engine == "modifiers":
+        steps = [("dqskin CoR DQS of vertices", "dqs"), ("dqskin CoR keep vertex", glue[0]),
+                 ("dqskin CoR DQS of centres", "dqs"), ("dqskin CoR keep centre", glue[1]),
+                 (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, glue[2])]
+    elif split:
+        steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, group)]
+    for position, (name, tree) in enumerate(steps, start=index + 1):
+        if isinstance(tree, str):
+            step = modifiers.new(name, "ARMATURE")
+            record["added"].append(step.name)
+            step.object = arm
+            step.use_vertex_groups = True
+            step.use_bone_envelopes = False
+            step.use_deform_preserve_volume = tree == "dqs"
+        else:
+            step = modifiers.new(name, "NODES")
+            record["added"].append(step.name)
+            step.node_group = tree
+            ids = gn_cor.group_inputs(tree)
+            if info["centers_object"]:
+                step[ids["Centers From Object"]] = True
+                step[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
+        modifiers.move(len(modifiers) - 1, position)
+    mod.show_viewport = False
+    mod.show_render = False
+    return info
+
+
+def _restore(mesh_object, record):
+    import bpy
+
+    modifiers = mesh_object.modifiers
+    for name in record.get("added", ()):
+        added = modifiers.get(name)
+        if added is not None:
+            modifiers.remove(added)
+    mod = modifiers.get(record["armature_modifier"])
+    if mod is not None:
+        for key, value in record["armature_settings"].items():
+            if getattr(mod, key) != value:
+                setattr(mod, key, value)
+    for target, name in enumerate(n for n in record["order"] if n in modifiers):
+        current = list(modifiers).index(modifiers[name])
+        if current != target:
+            modifiers.move(current, target)
+    if record.get("active") and record["active"] in modifiers:
+        modifiers.active = modifiers[record["active"]]
+    cor = record.get("cor")
+    if not cor:
+        return
+    if cor.get("attribute"):
+        attr = mesh_object.data.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh_object.data.attributes.remove(attr)
+    holder = bpy.data.objects.get(cor.get("centers_object") or "")
+    if holder is not None:
+        holder_mesh = holder.data
+        bpy.data.objects.remove(holder)
+        if holder_mesh.users == 0:
+            bpy.data.meshes.remove(holder_mesh)
+    for name in cor.get("groups") or ():
+        group = bpy.data.node_groups.get(name)
+        if group is not None and group.library is None:
+            bpy.data.node_groups.remove(group)
+    if any(o is not mesh_object and ((stack_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
+           for o in bpy.data.objects if o.type == "MESH"):
+        return  # another mesh of the rig still uses the helpers
+    for name in cor.get("helpers", ()):
+        helper = bpy.data.objects.get(name)
+        if helper is not None and helper.library is None:
+            bpy.data.objects.remove(helper)
+    collection = bpy.data.collections.get(cor.get("collection") or "")
+    if collection is not None and collection.library is None and not collection.all_objects:
+        bpy.data.collections.remove(collection)
+
+
+def meshes_of_rig(armature_object, objects=None):
+    """The mesh objects (of ``objects``, default every object of the file) whose Armature modifier
+    deforms by ``armature_object``: what "every mesh of the selected rig" means for the operators."""
+    import bpy
+
+    objects = bpy.data.objects if objects is None else objects
+    return [o for o in objects if o.type == "MESH" and o.library is None
+            and any(m.type == "ARMATURE" and m.object == armature_object for m in o.modifiers)]
+
+
+def remove_from_stack(mesh_object):
+    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: modifier order,
+    every setting of the Armature modifier, the active modifier; remove what dqskin added (modifiers,
+    helpers, node group, collection, centre attribute). Returns False when there was nothing to remove."""
+    record = stack_state(mesh_object)
+    if record is None:
+        return False
+    _armature_modifier(mesh_object, record["armature_modifier"])
+    _restore(mesh_object, record)
+    _drop_record(mesh_object)
+    mesh_object.update_tag()
+    return True
