@@ -1,0 +1,695 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Centers of Rotation skinning (Le & Hodgins, SIGGRAPH 2016): the bind and the per-frame kernel.
+
+Numpy and the standard library only. Shapes as in :mod:`dqskin.core.skinning`::
+
+    points    (N, 3) float   rest positions
+    triangles (T, 3) int     corner indices into points (quads/n-gons: see :func:`triangulate`)
+    indices   (N, k) int     bone of each influence slot; weights (N, k) float >= 0, 0 = unused
+    centers   (N, 3) float64 the rest-pose centre of rotation of each vertex
+
+The bind (:func:`rotation_centers`)
+-----------------------------------
+Weights are normalised per vertex (a bone named in two slots gets the sum). Similarity of two
+weight vectors, over ordered bone pairs (unordered pairs give half of it; the 2 cancels)::
+
+    s(wp, wv) = sum_{j != k} wp_j wp_k wv_j wv_k exp(-(wp_j wv_k - wp_k wv_j)^2 / sigma^2)
+
+and the centre of vertex i is ``sum_t s(w_i, w_t) A_t c_t / sum_t s(w_i, w_t) A_t`` over the
+triangles t (area A_t, centroid c_t, weight w_t = mean of its corners' weights) of the mesh
+after subdivision. A zero denominator (e.g. a vertex with one bone) gives the vertex itself.
+
+Subdivision rule (``max_weight_distance`` = d, None = none). Each triangle is treated on its
+own (the formula reads only each triangle's area, centroid and mean weight, so the result need
+not be a conforming mesh): while the largest Euclidean weight distance |w_a - w_b| of its three
+edges, taken in the order (c0, c1), (c1, c2), (c2, c0), exceeds d, the edge with the largest
+distance (the first of them on a tie) is split at its midpoint m (position and weights linear:
+the averages of its ends) and the triangle (a, b, o), o opposite, is replaced by (a, m, o) and
+(m, b, o). This is longest-edge bisection in weight space: it terminates, and every final edge
+has weight distance <= d. Deterministic: the same input gives the same triangles.
+
+How it is fast (all exact, see the tests for the brute force it equals):
+
+- a pair (j, k) contributes only where vertex and triangle both weight j and k: the work is per
+  bone pair, on just those vertices and triangles;
+- identical vertex weight rows have identical centres (computed once); triangles whose corners
+  have the same weight rows are merged before subdivision (their A and A c summed), and inside
+  a pair, vertices with equal (w_j, w_k) and triangles with equal (w_tj, w_tk) are merged too;
+- pruning: with (w_j, w_k) = s_a (1 - u, u) and (w_tj, w_tk) = s_b (1 - t, t), the exponent's
+  argument is x = s_a s_b (t - u). Triangles are grouped by s_b (levels 0.25, 0.5, 0.75, 0.9)
+  and sorted by t in each group; for a block of vertices (u in [u0, u1], s_a >= sa) and a group
+  (s_b >= sb) only t in [u0 - X / (sa sb), u1 + X / (sa sb)] is visited, the only place where
+  |x| <= X can hold, X = sigma sqrt(ln(1/PRUNE_EPS)), so every
+  skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18. The skipped weight of vertex i is at
+  most PRUNE_EPS S_i, S_i = sum over its pairs of w_j w_k sum_t w_tj w_tk A_t; and since the
+  centre is a convex combination of centroids, skipping weight delta moves it by at most
+  delta / D_i times the bounding-box diagonal (D_i the kept denominator). Every vertex with
+  PRUNE_EPS S_i > 1e-10 D_i is recomputed without pruning, so the pruned centres are within
+  1e-10 of the bounding-box diagonal of the unpruned ones (tested).
+
+Per frame (:func:`cor`)
+-----------------------
+q_i = normalize(sum_j w_ij q_j), each bone's quaternion entering with the sign that puts it
+in the hemisphere of the running sum, in the vertex's slot order (exactly the rule of
+:func:`dqskin.core.skinning.dqs`); the bones' quaternions are those of Blender's
+``mat4_to_dquat`` (:func:`dqskin.core.skinning.bone_motors`: for a scaled bone, the rotation of
+its rigid part). Then::
+
+    v' = R(q_i) S_i (v - p*_i) + LBS(p*_i)      n' = unit(R(q_i) cof(S_i) n)
+
+LBS(p*) is :func:`dqskin.core.skinning.lbs` of the centre (it carries translation, scale and
+shear of the bones); S_i = sum_j w_ij S_j / sum_j w_ij blends the bones' 3x3 scale matrices of
+``bone_motors`` (identity for bones without scale), so a uniformly scaled rig scales the
+offset from the centre too, and a bone scaled to zero collapses the vertices it owns alone, as
+LBS does, with no NaN (where the normal vanishes the rest normal is kept). A vertex with one
+bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <= 1e-4 stay.
+"""
+
+import math
+
+import numpy as np
+
+from . import skinning
+
+__all__ = ["PRUNE_EPS", "rotation_centers", "triangulate", "cor"]
+
+#: Terms whose Gaussian factor is below this are skipped by the bind's pruning (see above).
+PRUNE_EPS = 1e-18
+# A vertex keeps its pruned centre only if PRUNE_EPS * S_i <= _PRUNE_TOL * D_i.
+_PRUNE_TOL = 1e-10
+# Elements of one vertex-by-triangle block of the pair kernel.
+_BLOCK = 1 << 19
+# Triangles handled at once while building their local weights and subdividing.
+_TRI_CHUNK = 1 << 17
+
+_RNG_WORDS = np.random.default_rng(20161).integers(1, 2**63 - 1, size=64, dtype=np.int64).astype(np.uint64) | 1
+
+
+# ------------------------------------------------------------------------------------------------
+# Input checks
+# ------------------------------------------------------------------------------------------------
+
+
+def _float_array(a, name, shape_text, ndim, cols=None):
+    try:
+        a = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be an array of numbers {shape_text}: {exc}") from None
+    if a.ndim != ndim or (cols is not None and a.shape[1] != cols):
+        raise ValueError(f"{name} must have shape {shape_text}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or Inf")
+    return a
+
+
+def _int_array(a, name, shape_text, cols=None):
+    a = np.asarray(a)
+    if a.size == 0 and a.ndim == 2 and (cols is None or a.shape[1] == cols):
+        return a.astype(np.int64)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name} must be integers {shape_text}, got dtype {a.dtype}")
+    if a.ndim != 2 or (cols is not None and a.shape[1] != cols):
+        raise ValueError(f"{name} must have shape {shape_text}, got {a.shape}")
+    return a.astype(np.int64)
+
+
+def _check_bind(points, triangles, indices, weights, sigma, max_weight_distance, progress):
+    points = _float_array(points, "points", "(N, 3)", 2, 3)
+    n = len(points)
+    triangles = _int_array(triangles, "triangles", "(T, 3)", 3)
+    if len(triangles) and (triangles.min() < 0 or triangles.max() >= n):
+        raise ValueError(f"triangles: corner indices must lie in [0, {n}) for {n} points")
+    indices = _int_array(indices, "indices", "(N, k)")
+    weights = _float_array(weights, "weights", "(N, k)", 2)
+    if indices.shape != weights.shape or len(indices) != n:
+        raise ValueError(f"indices and weights must both have shape ({n}, k); got {indices.shape} and {weights.shape}")
+    if (weights < 0).any():
+        raise ValueError("weights must not be negative")
+    used = weights > 0
+    if (used & (indices < 0)).any():
+        raise ValueError("indices: a weighted slot names a negative bone index")
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.integer, np.floating)):
+        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
+    if max_weight_distance is not None:
+        ok = isinstance(max_weight_distance, (int, float, np.integer, np.floating)) and not isinstance(
+            max_weight_distance, bool
+        )
+        if not ok or not (math.isfinite(max_weight_distance) and max_weight_distance > 0):
+            raise ValueError(f"max_weight_distance must be a positive number or None, got {max_weight_distance!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError("progress must be callable (fraction) or None")
+    return points, triangles, indices, weights
+
+
+# ------------------------------------------------------------------------------------------------
+# Rows of weights: sparse, sorted by bone, padded with the sentinel bone B
+# ------------------------------------------------------------------------------------------------
+
+
+def _unique_rows(a):
+    """(first, inverse) of the distinct rows of a 2-D int64/float64 array (exact comparison)."""
+    if len(a) == 0:
+        return np.empty(0, np.intp), np.empty(0, np.intp)
+    a = np.ascontiguousarray(a)
+    words = a.view(np.uint64).reshape(len(a), -1)
+    mult = _RNG_WORDS[np.arange(words.shape[1]) % len(_RNG_WORDS)]
+    h = np.zeros(len(a), np.uint64)
+    for c in range(words.shape[1]):  # a multiplicative hash, wrapping mod 2^64
+        h ^= words[:, c] * mult[c]
+        h = (h << np.uint64(7)) | (h >> np.uint64(57))
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    if not (a[first[inverse]] == a).all():  # a hash collision: compare exactly instead
+        _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
+
+
+def _sparse_rows(indices, weights, sentinel):
+    """Per-vertex rows: bones (N, k) sorted ascending (sentinel after the used ones), weights
+    normalised to sum 1, a bone in two slots merged into one."""
+    n, k = indices.shape
+    bones = np.where(weights > 0, indices, sentinel)
+    w = np.where(weights > 0, weights, 0.0)
+    order = np.argsort(bones, axis=1, kind="stable")
+    bones = np.take_along_axis(bones, order, axis=1)
+    w = np.take_along_axis(w, order, axis=1)
+    for j in range(1, k):  # merge runs of equal bones into their last slot
+        dup = (bones[:, j] == bones[:, j - 1]) & (bones[:, j] < sentinel)
+        if dup.any():
+            w[dup, j] += w[dup, j - 1]
+            w[dup, j - 1] = 0.0
+            bones[dup, j - 1] = sentinel
+    if k > 1:
+        order = np.argsort(bones, axis=1, kind="stable")
+        bones = np.take_along_axis(bones, order, axis=1)
+        w = np.take_along_axis(w, order, axis=1)
+    total = w.sum(axis=1, keepdims=True)
+    w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+    return bones, w
+
+
+def _local_weights(rows, ubones, uweights, sentinel):
+    """For triangles given as (T, 3) row ids: their bones (T, m) (the union of the corners'
+    bones, sorted, sentinel-padded) and the corner weights over them (T, 3, m)."""
+    t = len(rows)
+    kb = ubones[rows]  # (T, 3, k)
+    kw = uweights[rows]
+    flat = np.sort(kb.reshape(t, -1), axis=1)
+    if flat.shape[1] > 1:
+        dup = flat[:, 1:] == flat[:, :-1]
+        flat[:, 1:][dup] = sentinel
+        flat = np.sort(flat, axis=1)
+    m = max(1, int((flat < sentinel).sum(axis=1).max())) if t else 1
+    bones = np.ascontiguousarray(flat[:, :m])
+    cw = np.zeros((t, 3, m))
+    stride = sentinel + 1
+    keys = (np.arange(t)[:, None] * stride + bones).ravel()
+    valid = kb < sentinel
+    tt = np.broadcast_to(np.arange(t)[:, None, None], kb.shape)[valid]
+    cc = np.broadcast_to(np.arange(3)[None, :, None], kb.shape)[valid]
+    pos = np.searchsorted(keys, tt * stride + kb[valid]) - tt * m
+    cw[tt, cc, pos] = kw[valid]
+    return bones, cw
+
+
+_EDGES = ((0, 1), (1, 2), (2, 0))
+
+
+def _subdivide(pos, cw, limit):
+    """Longest-weight-edge bisection (module docstring) of triangles pos (T, 3, 3) with corner
+    weights cw (T, 3, m). Returns (owner (T',) index into the input, pos', cw')."""
+    owner = np.arange(len(pos))
+    done_owner, done_pos, done_cw = [], [], []
+    for _ in range(200):
+        if not len(pos):
+            break
+        d = np.stack([np.linalg.norm(cw[:, a] - cw[:, b], axis=1) for a, b in _EDGES], axis=1)
+        split = d.max(axis=1) > limit
+        keep = ~split
+        done_owner.append(owner[keep])
+        done_pos.append(pos[keep])
+        done_cw.append(cw[keep])
+        if not split.any():
+            pos = pos[:0]
+            break
+        pos, cw, owner, d = pos[split], cw[split], owner[split], d[split]
+        e = np.argmax(d, axis=1)  # the first of equal maxima
+        ia = e
+        ib = (e + 1) % 3
+        io = (e + 2) % 3
+        r = np.arange(len(pos))
+        pa, pb, po = pos[r, ia], pos[r, ib], pos[r, io]
+        wa, wb, wo = cw[r, ia], cw[r, ib], cw[r, io]
+        pm, wm = 0.5 * (pa + pb), 0.5 * (wa + wb)
+        pos = np.concatenate([np.stack([pa, pm, po], axis=1), np.stack([pm, pb, po], axis=1)])
+        cw = np.concatenate([np.stack([wa, wm, wo], axis=1), np.stack([wm, wb, wo], axis=1)])
+        owner = np.concatenate([owner, owner])
+    else:
+        raise RuntimeError("subdivision did not converge")  # cannot happen: bisection halves
+    return np.concatenate(done_owner), np.concatenate(done_pos), np.concatenate(done_cw)
+
+
+def _area_centroid(pos):
+    """Areas (T,) and centroids (T, 3) of triangles pos (T, 3, 3)."""
+    cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    return 0.5 * np.linalg.norm(cross, axis=1), pos.sum(axis=1) / 3.0
+
+
+# ------------------------------------------------------------------------------------------------
+# The pair kernel
+# ------------------------------------------------------------------------------------------------
+
+
+def _pair_entries(bones, weights, sentinel, bone_count):
+    """All (code j*B+k, row, w_j, w_k) with j < k both used in the row, for padded sorted rows."""
+    count = (bones < sentinel).sum(axis=1)
+    codes, rows, wj, wk = [], [], [], []
+    m = bones.shape[1]
+    for q in range(1, m):
+        has = np.flatnonzero(count > q)
+        if not len(has):
+            break
+        bq, wq = bones[has, q], weights[has, q]
+        for p in range(q):
+            codes.append(bones[has, p] * bone_count + bq)
+            rows.append(has)
+            wj.append(weights[has, p])
+            wk.append(wq)
+    if not codes:
+        e = np.empty(0)
+        return e.astype(np.int64), e.astype(np.intp), e, e
+    return np.concatenate(codes), np.concatenate(rows), np.concatenate(wj), np.concatenate(wk)
+
+
+def _group(codes):
+    """(order, starts, ends, unique codes) of entries grouped by code (stable)."""
+    order = np.argsort(codes, kind="stable")
+    sc = codes[order]
+    cut = np.flatnonzero(np.diff(sc)) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [len(sc)]])
+    return order, starts, ends, sc[starts] if len(sc) else sc
+
+
+# Pruning groups by s = w_j + w_k: the bound |x| >= s_a,min s_b,min |t - u| holds per group.
+_S_LEVELS = np.array([0.25, 0.5, 0.75, 0.9])
+
+
+class _Pair:
+    """One bone pair's deduplicated vertices (a: (n, 2), inverse) and triangles (b: (t, 2), F),
+    the triangles sorted by (s-group, t)."""
+
+    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g")
+
+    def __init__(self, a_rows, a, b, F):
+        """a (n, 2) the vertices' (w_j, w_k); b (t, 2) the triangles'; F (t, 4) their (A c, A)."""
+        F = F * (b[:, 0] * b[:, 1])[:, None]
+        first, inv = _unique_rows(a)
+        self.rows, self.a, self.a_inv = a_rows, a[first], inv
+        first, inv = _unique_rows(b)
+        Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
+        b = b[first]
+        s = b.sum(axis=1)
+        t = b[:, 1] / s
+        group = np.searchsorted(_S_LEVELS, s, side="right")
+        order = np.lexsort((t, group))
+        self.b, self.F, self.t = b[order], Fm[order], t[order]
+        s, group = s[order], group[order]
+        cut = np.flatnonzero(np.diff(group)) + 1
+        starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(group)]])
+        self.groups = [(int(lo), int(hi), float(s[lo:hi].min())) for lo, hi in zip(starts, ends) if hi > lo]
+        self.g = self.F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
+
+    def work(self):
+        return len(self.a) * len(self.b)
+
+
+def _pair_sums(pair, inv_sigma2, window, progress_step, visited):
+    """(n, 4): for each distinct (w_j, w_k), sum_t exp(-x^2/sigma^2) F_t over the visited t
+    (``visited[0]`` counts the terms evaluated). With a ``window`` X, a block of vertices (u in
+    [u0, u1], s_a >= sa) skips, in a triangle group with s_b >= sb, the t outside
+    [u0 - X / (sa sb), u1 + X / (sa sb)]: there |x| = s_a s_b |t - u| > X."""
+    a, b, F = pair.a, pair.b, pair.F
+    n, nt = len(a), len(b)
+    out = np.zeros((n, 4))
+    if not nt or not n:
+        return out
+    s_a = a.sum(axis=1)
+    u = a[:, 1] / s_a
+    order = np.lexsort((u, np.searchsorted(_S_LEVELS, s_a, side="right")))
+    # blocks of vertices adjacent in (s-group, u): narrow t-windows (at most ~32 blocks, or _BLOCK terms)
+    step = max(1, min(_BLOCK // nt, max(8, -(-n // 32))))
+    for s in range(0, n, step):
+        idx = order[s : s + step]
+        if window is None:
+            spans = [(0, nt)]
+        else:
+            ub, u0, u1 = s_a[idx].min(), u[idx].min(), u[idx].max()
+            spans = []
+            for glo, ghi, sb in pair.groups:
+                reach = window / (ub * sb)
+                lo = glo + int(np.searchsorted(pair.t[glo:ghi], u0 - reach, side="left"))
+                hi = glo + int(np.searchsorted(pair.t[glo:ghi], u1 + reach, side="right"))
+                if hi > lo:
+                    if spans and spans[-1][1] == lo:
+                        spans[-1] = (spans[-1][0], hi)
+                    else:
+                        spans.append((lo, hi))
+        aj, ak = a[idx, 0], a[idx, 1]
+        total = np.zeros((len(idx), 4))
+        for lo, hi in spans:
+            x = np.multiply.outer(aj, b[lo:hi, 1])
+            x -= np.multiply.outer(ak, b[lo:hi, 0])
+            np.multiply(x, x, out=x)
+            np.multiply(x, -inv_sigma2, out=x)
+            np.exp(x, out=x)
+            total += x @ F[lo:hi]
+            visited[0] += len(idx) * (hi - lo)
+        out[idx] = total
+        progress_step(len(idx) * nt)
+    return out
+
+
+def _accumulate(pairs, n_rows, inv_sigma2, window, progress_step, visited, only=None):
+    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs."""
+    acc = np.zeros((n_rows, 4))
+    bound = np.zeros(n_rows)
+    for pair in pairs:
+        if only is not None:
+            sel = only[pair.rows]
+            if not sel.any():
+                continue
+            sub = _Pair.__new__(_Pair)
+            keep = np.unique(pair.a_inv[sel])
+            remap = np.full(len(pair.a), -1)
+            remap[keep] = np.arange(len(keep))
+            sub.a, sub.b, sub.F, sub.t, sub.groups = pair.a[keep], pair.b, pair.F, pair.t, pair.groups
+            sums = _pair_sums(sub, inv_sigma2, window, progress_step, visited)
+            rows, inv = pair.rows[sel], remap[pair.a_inv[sel]]
+        else:
+            sums = _pair_sums(pair, inv_sigma2, window, progress_step, visited)
+            rows, inv = pair.rows, pair.a_inv
+        prod = pair.a[:, 0] * pair.a[:, 1]
+        # rows are distinct within a pair: plain fancy-index adds are exact
+        acc[rows] += (sums * prod[:, None])[inv]
+        bound[rows] += (prod * pair.g)[inv]
+    return acc, bound
+
+
+# ------------------------------------------------------------------------------------------------
+# Public: the bind
+# ------------------------------------------------------------------------------------------------
+
+
+def triangulate(loop_starts, loop_totals, loop_vertices):
+    """Fan triangulation of polygons given as Blender's loop arrays.
+
+    Polygon p has corners ``loop_vertices[loop_starts[p] : loop_starts[p] + loop_totals[p]]``;
+    it becomes the triangles (v0, v_i, v_i+1), i = 1 .. n-2, in polygon order. Exact for
+    convex polygons (every quad of a typical mesh); a concave n-gon's fan may overlap itself.
+
+    Returns (T, 3) int64. Raises ValueError for polygons with fewer than 3 corners or loops
+    outside ``loop_vertices``.
+    """
+    starts = np.asarray(loop_starts).astype(np.int64).ravel()
+    totals = np.asarray(loop_totals).astype(np.int64).ravel()
+    verts = np.asarray(loop_vertices).astype(np.int64).ravel()
+    if starts.shape != totals.shape:
+        raise ValueError(f"loop_starts and loop_totals must have the same length, got {starts.shape} and {totals.shape}")
+    if len(totals) and totals.min() < 3:
+        raise ValueError("loop_totals: every polygon needs at least 3 corners")
+    if len(starts) and (starts.min() < 0 or (starts + totals).max() > len(verts)):
+        raise ValueError(f"loop_starts/loop_totals reach outside loop_vertices ({len(verts)} loops)")
+    count = totals - 2
+    poly = np.repeat(np.arange(len(starts)), count)
+    first = np.cumsum(count) - count
+    i = np.arange(int(count.sum())) - np.repeat(first, count) + 1
+    base = starts[poly]
+    return np.stack([verts[base], verts[base + i], verts[base + i + 1]], axis=1)
+
+
+def rotation_centers(points, triangles, indices, weights, sigma=0.1, max_weight_distance=0.1, progress=None):
+    """Rest-pose centres of rotation of every vertex (Le & Hodgins 2016), exactly the formula
+    of the module docstring.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    triangles : (T, 3) int
+        Corner indices (use :func:`triangulate` for quads and n-gons).
+    indices, weights : (N, k) int and (N, k) float >= 0
+        Influences; 0-weight slots are ignored (their index may be anything); normalised per
+        vertex.
+    sigma : float > 0
+        Width of the similarity's Gaussian (the paper's 0.1).
+    max_weight_distance : float > 0 or None
+        Subdivide until every edge's weight distance is at most this; None: no subdivision.
+    progress : callable(fraction) or None
+        Called with increasing fractions in (0, 1], the last call with 1.0. An exception it
+        raises (e.g. a cancel) stops the work and propagates.
+
+    Returns
+    -------
+    (N, 3) float64 centres; a vertex with zero denominator (one bone, or no weight) keeps its
+    own position.
+    """
+    points, triangles, indices, weights = _check_bind(
+        points, triangles, indices, weights, sigma, max_weight_distance, progress
+    )
+    return _bind(points, triangles, indices, weights, sigma, max_weight_distance, progress)[0]
+
+
+def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progress):
+    """rotation_centers on checked input; also returns counts of the work (``stats``)."""
+    reporter = _Progress(progress)
+    n = len(points)
+    centers = points.copy()
+    stats = dict(rows=0, triangle_rows=0, subdivided=0, pairs=0, terms=0, visited=0, redone=0)
+    if n == 0 or len(triangles) == 0 or indices.shape[1] < 2:
+        reporter.finish()
+        return centers, stats
+    bone_count = int(indices[weights > 0].max()) + 1 if (weights > 0).any() else 1
+    sentinel = bone_count
+
+    # 1. Distinct weight rows: identical rows have identical centres.
+    vb, vw = _sparse_rows(indices, weights, sentinel)
+    first, rid = _unique_rows(np.concatenate([vb.astype(np.float64), vw], axis=1))
+    ub, uw = vb[first], vw[first]
+    reporter.step(0.02)
+
+    # 2. Triangles: merge those whose corners have the same rows (sorted), subdivide the rest.
+    tri_rows = rid[triangles]
+    tri_sorted = np.sort(tri_rows, axis=1)
+    qfirst, qinv = _unique_rows(tri_sorted)
+    q_rows = tri_sorted[qfirst]
+    area, centroid = _area_centroid(points[triangles])
+    row_bones, row_weights, row_f = [], [], []
+    n_q = len(q_rows)
+    split_q = np.zeros(n_q, bool)
+    for s in range(0, n_q, _TRI_CHUNK):
+        qb, qcw = _local_weights(q_rows[s : s + _TRI_CHUNK], ub, uw, sentinel)
+        if max_weight_distance is not None:
+            d = np.stack([np.linalg.norm(qcw[:, a] - qcw[:, b], axis=1) for a, b in _EDGES], axis=1)
+            split_q[s : s + len(qb)] = d.max(axis=1) > max_weight_distance
+        keep = ~split_q[s : s + len(qb)]
+        row_bones.append(qb[keep])
+        row_weights.append(qcw[keep].sum(axis=1) / 3.0)
+        row_f.append(np.flatnonzero(keep) + s)  # placeholder: the triple ids, filled below
+        reporter.step(0.02 + 0.06 * min(1.0, (s + _TRI_CHUNK) / n_q))
+    whole = ~split_q[qinv]
+    f_q = np.zeros((n_q, 4))
+    for c in range(3):
+        f_q[:, c] = np.bincount(qinv[whole], weights=(area * centroid[:, c])[whole], minlength=n_q)
+    f_q[:, 3] = np.bincount(qinv[whole], weights=area[whole], minlength=n_q)
+    row_f = [f_q[ids] for ids in row_f]
+    split_t = np.flatnonzero(~whole)
+    for s in range(0, len(split_t), _TRI_CHUNK):
+        ts = split_t[s : s + _TRI_CHUNK]
+        bones_t, cw_t = _local_weights(tri_rows[ts], ub, uw, sentinel)
+        owner, pos, cw = _subdivide(points[triangles[ts]], cw_t, max_weight_distance)
+        a_c, c_c = _area_centroid(pos)
+        row_bones.append(bones_t[owner])
+        row_weights.append(cw.sum(axis=1) / 3.0)
+        row_f.append(np.concatenate([a_c[:, None] * c_c, a_c[:, None]], axis=1))
+        reporter.step(0.08 + 0.04 * min(1.0, (s + _TRI_CHUNK) / len(split_t)))
+    m = max(x.shape[1] for x in row_bones)
+    tb = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1])), constant_values=sentinel) for x in row_bones])
+    tw = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1]))) for x in row_weights])
+    tf = np.concatenate(row_f)
+    reporter.step(0.12)
+
+    # 3. Per bone pair: the vertices and the triangles that hold both bones.
+    vcodes, vrow, vj, vk = _pair_entries(ub, uw, sentinel, bone_count)
+    tcodes, trow, bj, bk = _pair_entries(tb, tw, sentinel, bone_count)
+    vorder, vs, ve, vcode = _group(vcodes)
+    torder, ts_, te, tcode = _group(tcodes)
+    where = np.searchsorted(tcode, vcode)
+    pairs = []
+    for g in range(len(vcode)):
+        h = where[g]
+        if h >= len(tcode) or tcode[h] != vcode[g]:
+            continue  # no triangle holds this pair: zero similarity
+        vi = vorder[vs[g] : ve[g]]
+        ti = torder[ts_[h] : te[h]]
+        pairs.append(_Pair(vrow[vi], np.stack([vj[vi], vk[vi]], axis=1), np.stack([bj[ti], bk[ti]], axis=1), tf[trow[ti]]))
+    reporter.step(0.15)
+
+    inv_sigma2 = 1.0 / (float(sigma) ** 2)
+    window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
+    reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
+    visited = [0]
+    acc, bound = _accumulate(pairs, len(ub), inv_sigma2, window, reporter.work, visited)
+
+    # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
+    redo = PRUNE_EPS * bound > _PRUNE_TOL * acc[:, 3]
+    if redo.any():
+        reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
+        again, _ = _accumulate(pairs, len(ub), inv_sigma2, None, reporter.work, visited, only=redo)
+        acc[redo] = again[redo]
+
+    den = acc[:, 3]
+    ok = den > 0
+    row_centers = np.zeros((len(ub), 3))
+    row_centers[ok] = acc[ok, :3] / den[ok, None]
+    has = ok[rid]
+    centers[has] = row_centers[rid[has]]
+    stats.update(
+        rows=len(ub), triangle_rows=len(tb), subdivided=int(len(split_t)), pairs=len(pairs),
+        terms=int(sum(p.work() for p in pairs)), visited=int(visited[0]), redone=int(redo.sum()),
+    )
+    reporter.finish()
+    return centers, stats
+
+
+class _Progress:
+    """Calls ``progress`` with increasing fractions (at most about 200 calls), then 1.0."""
+
+    def __init__(self, callback):
+        self.callback = callback
+        self.last = 0.0
+        self.lo = self.hi = 0.0
+        self.total = 1
+        self.done = 0
+
+    def step(self, fraction):
+        fraction = min(float(fraction), 0.999)
+        if self.callback is not None and fraction >= self.last + 0.005:
+            self.last = fraction
+            self.callback(fraction)
+
+    def plan(self, lo, hi, total):
+        self.lo, self.hi, self.total, self.done = lo, hi, max(1, total), 0
+
+    def work(self, amount):
+        self.done += amount
+        self.step(self.lo + (self.hi - self.lo) * min(1.0, self.done / self.total))
+
+    def finish(self):
+        if self.callback is not None:
+            self.callback(1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Public: the per-frame kernel
+# ------------------------------------------------------------------------------------------------
+
+
+def _blended_rotations(layout, quat):
+    """(N, 4) float32 blend of the bones' quaternions, Blender's running-sum hemisphere rule,
+    in each vertex's slot order (zero-weight slots add nothing)."""
+    q = quat.astype(np.float32)
+    idx, w = layout.indices, layout.weights
+    acc = q[idx[:, 0]] * w[:, :1]
+    for j in range(1, layout.influence_count):
+        qj = q[idx[:, j]]
+        dot = np.einsum("ij,ij->i", qj, acc) + np.float32(0.0)
+        acc += qj * np.copysign(w[:, j], dot)[:, None]
+    return acc
+
+
+def _rotation_matrices(q):
+    """(N, 3, 3) rotation matrices of (N, 4) quaternions, normalised (zero: identity)."""
+    n2 = np.einsum("ij,ij->i", q, q)
+    zero = ~(n2 > 1e-30)
+    q = q.copy()
+    q[zero] = (1.0, 0.0, 0.0, 0.0)
+    n2[zero] = 1.0
+    w, x, y, z = q.T
+    s = 2.0 / n2
+    r = np.empty((len(q), 3, 3), q.dtype)
+    r[:, 0, 0] = 1 - s * (y * y + z * z)
+    r[:, 0, 1] = s * (x * y - w * z)
+    r[:, 0, 2] = s * (x * z + w * y)
+    r[:, 1, 0] = s * (x * y + w * z)
+    r[:, 1, 1] = 1 - s * (x * x + z * z)
+    r[:, 1, 2] = s * (y * z - w * x)
+    r[:, 2, 0] = s * (x * z - w * y)
+    r[:, 2, 1] = s * (y * z + w * x)
+    r[:, 2, 2] = 1 - s * (x * x + y * y)
+    return r
+
+
+def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
+    """Centers-of-Rotation skinning of one frame (the module docstring gives the formula).
+
+    Parameters
+    ----------
+    layout : dqskin.core.skinning.SkinLayout
+    points : (N, 3) float32 rest positions, in the space of ``deform`` and ``rest``
+    centers : (N, 3) float, from :func:`rotation_centers` (same space)
+    deform, rest : (B, 4, 4) float, as for :func:`dqskin.core.skinning.dqs`
+    normals : (N, 3) float32, optional rest normals
+    out, normals_out : (N, 3) float32 C-contiguous arrays, optional
+
+    Returns
+    -------
+    points (N, 3) float32 and normals (N, 3) float32 unit (or None), like ``dqs``.
+    """
+    if not isinstance(layout, skinning.SkinLayout):
+        raise ValueError(f"layout must be a SkinLayout (see SkinLayout.from_weights), got {type(layout).__name__}")
+    n = layout.vertex_count
+    points = skinning._vectors(points, "points", n)
+    centers = np.asarray(centers)
+    if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
+        raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
+    centers32 = np.ascontiguousarray(centers, dtype=np.float32)
+    if not np.isfinite(centers32).all():
+        raise ValueError("centers contain NaN or Inf (or values beyond float32)")
+    if normals is not None:
+        normals = skinning._vectors(normals, "normals", n)
+    out = skinning._output(out, "out", n)
+    if normals is not None:
+        normals_out = skinning._output(normals_out, "normals_out", n)
+    deform = skinning._matrices(deform, "deform", layout.bone_count)
+    bones = skinning.bone_motors(deform, rest)
+
+    rot = _rotation_matrices(_blended_rotations(layout, bones.quat))
+    moved, _ = skinning.lbs(layout, centers32, deform)
+    offset = points - centers32
+    scaled = bones.scaled.any()
+    if scaled:
+        s3 = bones.scale[:, :3, :3].astype(np.float32)
+        idx, w = layout.indices, layout.weights
+        sb = np.einsum("nk,nkij->nij", w, s3[idx]) / np.maximum(layout.total_weight, 1e-30)[:, None, None]
+        offset = np.einsum("nij,nj->ni", sb, offset)
+    result = np.einsum("nij,nj->ni", rot, offset)
+    np.add(result, moved, out=out)
+    if normals is not None:
+        src = normals
+        if scaled:
+            c0, c1, c2 = sb[:, :, 0], sb[:, :, 1], sb[:, :, 2]  # cof(S) n = n0 c1xc2 + n1 c2xc0 + n2 c0xc1
+            src = (
+                np.cross(c1, c2) * normals[:, :1] + np.cross(c2, c0) * normals[:, 1:2] + np.cross(c0, c1) * normals[:, 2:]
+            )
+        nr = np.einsum("nij,nj->ni", rot, src)
+        length = np.sqrt(np.einsum("ij,ij->i", nr, nr))
+        good = length > 1e-20
+        normals_out[good] = nr[good] / length[good, None]
+        normals_out[~good] = normals[~good]
+    rv = layout.rest_vertices
+    if len(rv):
+        out[rv] = points[rv]
+        if normals is not None:
+            normals_out[rv] = normals[rv]
+    return out, normals_out
