@@ -238,9 +238,9 @@ def test_pruning_changes_centres_by_less_than_the_bound(monkeypatch):
     calls = []
     original = cm._pair_sums
 
-    def counting(pair, inv_sigma2, window, step, visited):
+    def counting(pair, inv_sigma2, window, step, visited, sigma=None):
         calls.append(window)
-        return original(pair, inv_sigma2, window, step, visited)
+        return original(pair, inv_sigma2, window, step, visited, sigma)
 
     monkeypatch.setattr(cm, "_pair_sums", counting)
     monkeypatch.setattr(cm, "PRUNE_EPS", 1e-300)  # a window so wide that nothing is skipped

@@ -66,6 +66,7 @@ bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <
 """
 
 import math
+import weakref
 
 import numpy as np
 
@@ -325,16 +326,110 @@ class _Pair:
         return len(self.a) * len(self.b)
 
 
-def _pair_sums(pair, inv_sigma2, window, progress_step, visited):
-    """(n, 4): for each distinct (w_j, w_k), sum_t exp(-x^2/sigma^2) F_t over the visited t
-    (``visited[0]`` counts the terms evaluated). With a ``window`` X, a block of vertices (u in
-    [u0, u1], s_a >= sa) skips, in a triangle group with s_b >= sb, the t outside
-    [u0 - X / (sa sb), u1 + X / (sa sb)]: there |x| = s_a s_b |t - u| > X."""
+#: Interpolation error (of a Gaussian, max 1) that the Chebyshev node rule below stays under, per
+#: dimension (checked in the tests on a dense sample of centres and widths).
+CHEB_EPS = 1e-14
+_CHEB_MAX_RATIO = 14.0
+
+
+def _cheb_count(ratio):
+    """Chebyshev nodes for a Gaussian exp(-(x/w)^2) on an interval of ``ratio`` widths."""
+    return 1 if ratio <= 0 else int(math.ceil(5.5 * ratio + 16))
+
+
+def _cheb_nodes(lo, hi, n):
+    if n == 1:
+        return np.array([0.5 * (lo + hi)])
+    return 0.5 * (lo + hi) - 0.5 * (hi - lo) * np.cos((2 * np.arange(n) + 1) * np.pi / (2 * n))
+
+
+def _lagrange(nodes, x):
+    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``."""
+    n = len(nodes)
+    if n == 1:
+        return np.ones((len(x), 1))
+    w = (-1.0) ** np.arange(n) * np.sin((2 * np.arange(n) + 1) * np.pi / (2 * n))
+    d = x[:, None] - nodes[None, :]
+    hit = d == 0
+    d[hit] = 1.0
+    basis = w / d
+    basis /= basis.sum(axis=1, keepdims=True)
+    rows = hit.any(axis=1)
+    if rows.any():
+        basis[rows] = hit[rows]
+    return basis
+
+
+def _lebesgue(n):
+    return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
+
+
+def _chebyshev_plan(pair, sigma):
+    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper."""
+    a, b = pair.a, pair.b
+    ra, rb = np.ptp(a, axis=0), np.ptp(b, axis=0)
+    amax, bmax = a.max(axis=0), b.max(axis=0)
+    ratios = (ra[0] * bmax[1] / sigma, ra[1] * bmax[0] / sigma, rb[0] * amax[1] / sigma, rb[1] * amax[0] / sigma)
+    if max(ratios) > _CHEB_MAX_RATIO:
+        return None
+    n1, n2, n3, n4 = (_cheb_count(r) for r in ratios)
+    na, nb = n1 * n2, n3 * n4
+    # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
+    cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
+    return (n1, n2, n3, n4) if cost < 0.5 * len(a) * len(b) else None
+
+
+def _chebyshev_sums(pair, inv_sigma2, plan):
+    """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
+    grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
+    interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
+    a, b, F = pair.a, pair.b, pair.F
+    n1, n2, n3, n4 = plan
+    g1 = _cheb_nodes(a[:, 0].min(), a[:, 0].max(), n1)
+    g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
+    h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
+    h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
+    l3, l4 = _lagrange(h3, b[:, 0]), _lagrange(h4, b[:, 1])
+    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c]
+    wgrid = (l3.T @ (l4[:, :, None] * F[:, None, :]).reshape(len(b), n4 * 4)).reshape(n3 * n4, 4)
+    aj = np.repeat(g1, n2)
+    ak = np.tile(g2, n1)
+    bj = np.repeat(h3, n4)
+    bk = np.tile(h4, n3)
+    x = np.multiply.outer(aj, bk)
+    x -= np.multiply.outer(ak, bj)
+    np.multiply(x, x, out=x)
+    np.multiply(x, -inv_sigma2, out=x)
+    np.exp(x, out=x)
+    grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
+    l1, l2 = _lagrange(g1, a[:, 0]), _lagrange(g2, a[:, 1])
+    sums = ((l1 @ grid.reshape(n1, n2 * 4)).reshape(len(a), n2, 4) * l2[:, :, None]).sum(axis=1)
+    lam = [_lebesgue(k) for k in plan]
+    factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
+    return sums, factor
+
+
+def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
+    """(n, 4): for each distinct (w_j, w_k), sum_t exp(-x^2/sigma^2) F_t, and the bound factor
+    e (the result is within e * sum_t F_t of the exact sum, per component, for |c| <= 1).
+
+    ``window`` None: every term, exactly (e = 0). Otherwise the cheaper of: Chebyshev
+    interpolation (:func:`_chebyshev_sums`), or the direct sum pruned to the window X: a block
+    of vertices (u in [u0, u1], s_a >= sa) skips, in a triangle group with s_b >= sb, the t
+    outside [u0 - X / (sa sb), u1 + X / (sa sb)], where |x| = s_a s_b |t - u| > X
+    (e = PRUNE_EPS). ``visited[0]`` counts the kernel evaluations."""
     a, b, F = pair.a, pair.b, pair.F
     n, nt = len(a), len(b)
     out = np.zeros((n, 4))
     if not nt or not n:
-        return out
+        return out, 0.0
+    if window is not None:
+        plan = _chebyshev_plan(pair, sigma)
+        if plan is not None:
+            sums, factor = _chebyshev_sums(pair, inv_sigma2, plan)
+            visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
+            progress_step(n * nt)
+            return sums, factor
     s_a = a.sum(axis=1)
     u = a[:, 1] / s_a
     order = np.lexsort((u, np.searchsorted(_S_LEVELS, s_a, side="right")))
@@ -368,11 +463,12 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited):
             visited[0] += len(idx) * (hi - lo)
         out[idx] = total
         progress_step(len(idx) * nt)
-    return out
+    return out, (0.0 if window is None else PRUNE_EPS)
 
 
-def _accumulate(pairs, n_rows, inv_sigma2, window, progress_step, visited, only=None):
+def _accumulate(pairs, n_rows, sigma, window, progress_step, visited, only=None):
     """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs."""
+    inv_sigma2 = 1.0 / (sigma * sigma)
     acc = np.zeros((n_rows, 4))
     bound = np.zeros(n_rows)
     for pair in pairs:
@@ -385,15 +481,15 @@ def _accumulate(pairs, n_rows, inv_sigma2, window, progress_step, visited, only=
             remap = np.full(len(pair.a), -1)
             remap[keep] = np.arange(len(keep))
             sub.a, sub.b, sub.F, sub.t, sub.groups = pair.a[keep], pair.b, pair.F, pair.t, pair.groups
-            sums = _pair_sums(sub, inv_sigma2, window, progress_step, visited)
+            sums, factor = _pair_sums(sub, inv_sigma2, window, progress_step, visited, sigma)
             rows, inv = pair.rows[sel], remap[pair.a_inv[sel]]
         else:
-            sums = _pair_sums(pair, inv_sigma2, window, progress_step, visited)
+            sums, factor = _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma)
             rows, inv = pair.rows, pair.a_inv
         prod = pair.a[:, 0] * pair.a[:, 1]
         # rows are distinct within a pair: plain fancy-index adds are exact
         acc[rows] += (sums * prod[:, None])[inv]
-        bound[rows] += (prod * pair.g)[inv]
+        bound[rows] += (factor * prod * pair.g)[inv]
     return acc, bound
 
 
@@ -483,7 +579,8 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     tri_sorted = np.sort(tri_rows, axis=1)
     qfirst, qinv = _unique_rows(tri_sorted)
     q_rows = tri_sorted[qfirst]
-    area, centroid = _area_centroid(points[triangles])
+    origin = 0.5 * (points.min(axis=0) + points.max(axis=0))  # centroids relative to the bbox centre
+    area, centroid = _area_centroid(points[triangles] - origin)
     row_bones, row_weights, row_f = [], [], []
     n_q = len(q_rows)
     split_q = np.zeros(n_q, bool)
@@ -507,7 +604,7 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     for s in range(0, len(split_t), _TRI_CHUNK):
         ts = split_t[s : s + _TRI_CHUNK]
         bones_t, cw_t = _local_weights(tri_rows[ts], ub, uw, sentinel)
-        owner, pos, cw = _subdivide(points[triangles[ts]], cw_t, max_weight_distance)
+        owner, pos, cw = _subdivide(points[triangles[ts]] - origin, cw_t, max_weight_distance)
         a_c, c_c = _area_centroid(pos)
         row_bones.append(bones_t[owner])
         row_weights.append(cw.sum(axis=1) / 3.0)
@@ -535,23 +632,22 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
         pairs.append(_Pair(vrow[vi], np.stack([vj[vi], vk[vi]], axis=1), np.stack([bj[ti], bk[ti]], axis=1), tf[trow[ti]]))
     reporter.step(0.15)
 
-    inv_sigma2 = 1.0 / (float(sigma) ** 2)
     window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
     reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
     visited = [0]
-    acc, bound = _accumulate(pairs, len(ub), inv_sigma2, window, reporter.work, visited)
+    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter.work, visited)
 
     # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
-    redo = PRUNE_EPS * bound > _PRUNE_TOL * acc[:, 3]
+    redo = bound > _PRUNE_TOL * acc[:, 3]
     if redo.any():
         reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
-        again, _ = _accumulate(pairs, len(ub), inv_sigma2, None, reporter.work, visited, only=redo)
+        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter.work, visited, only=redo)
         acc[redo] = again[redo]
 
     den = acc[:, 3]
     ok = den > 0
     row_centers = np.zeros((len(ub), 3))
-    row_centers[ok] = acc[ok, :3] / den[ok, None]
+    row_centers[ok] = acc[ok, :3] / den[ok, None] + origin
     has = ok[rid]
     centers[has] = row_centers[rid[has]]
     stats.update(
@@ -595,39 +691,74 @@ class _Progress:
 # ------------------------------------------------------------------------------------------------
 
 
-def _blended_rotations(layout, quat):
-    """(N, 4) float32 blend of the bones' quaternions, Blender's running-sum hemisphere rule,
-    in each vertex's slot order (zero-weight slots add nothing)."""
-    q = quat.astype(np.float32)
-    idx, w = layout.indices, layout.weights
-    acc = q[idx[:, 0]] * w[:, :1]
-    for j in range(1, layout.influence_count):
-        qj = q[idx[:, j]]
-        dot = np.einsum("ij,ij->i", qj, acc) + np.float32(0.0)
-        acc += qj * np.copysign(w[:, j], dot)[:, None]
+class _FrameLayout:
+    """What the per-frame kernel needs of a SkinLayout, slot-major (computed once per layout).
+
+    ``idx``/``w`` (k, N): each vertex's non-zero slots compacted to the front in their order
+    (Blender skips zero weights, so this changes nothing), ``inv_total`` (N,) 1 / sum of
+    weights (0 where the vertex stays at rest)."""
+
+    def __init__(self, layout):
+        idx, w = layout.indices, layout.weights
+        nonzero = w > 0
+        order = np.argsort(~nonzero, axis=1, kind="stable")
+        self.idx = np.ascontiguousarray(np.take_along_axis(idx, order, axis=1).T, dtype=np.intp)
+        self.w = np.ascontiguousarray(np.take_along_axis(w, order, axis=1).T, dtype=np.float32)
+        counts = nonzero.sum(axis=1)
+        self.k = int(counts.max()) if len(counts) else 0
+        total = layout.total_weight
+        self.inv_total = np.where(total > skinning.WEIGHT_EPSILON, 1.0 / np.maximum(total, 1e-30), 0.0).astype(
+            np.float32
+        )
+
+
+_FRAME_LAYOUTS = weakref.WeakKeyDictionary()
+
+
+def _frame_layout(layout):
+    fl = _FRAME_LAYOUTS.get(layout)
+    if fl is None:
+        fl = _FRAME_LAYOUTS[layout] = _FrameLayout(layout)
+    return fl
+
+
+def _blended_rotations(fl, quat):
+    """(4, N) float32 blend of the bones' quaternions (w, x, y, z rows), Blender's running-sum
+    hemisphere rule in each vertex's slot order: a bone whose quaternion has a negative dot
+    product with the sum so far enters with a negated weight."""
+    table = np.ascontiguousarray(quat.T, dtype=np.float32)  # (4, B)
+    acc = table[:, fl.idx[0]] * fl.w[0]
+    for j in range(1, fl.k):
+        g = table[:, fl.idx[j]]
+        dot = (g * acc).sum(axis=0)
+        dot += np.float32(0.0)  # -0.0 counts as 0: no flip
+        g *= np.copysign(fl.w[j], dot)
+        acc += g
     return acc
 
 
-def _rotation_matrices(q):
-    """(N, 3, 3) rotation matrices of (N, 4) quaternions, normalised (zero: identity)."""
-    n2 = np.einsum("ij,ij->i", q, q)
-    zero = ~(n2 > 1e-30)
-    q = q.copy()
-    q[zero] = (1.0, 0.0, 0.0, 0.0)
-    n2[zero] = 1.0
-    w, x, y, z = q.T
-    s = 2.0 / n2
-    r = np.empty((len(q), 3, 3), q.dtype)
-    r[:, 0, 0] = 1 - s * (y * y + z * z)
-    r[:, 0, 1] = s * (x * y - w * z)
-    r[:, 0, 2] = s * (x * z + w * y)
-    r[:, 1, 0] = s * (x * y + w * z)
-    r[:, 1, 1] = 1 - s * (x * x + z * z)
-    r[:, 1, 2] = s * (y * z - w * x)
-    r[:, 2, 0] = s * (x * z - w * y)
-    r[:, 2, 1] = s * (y * z + w * x)
-    r[:, 2, 2] = 1 - s * (x * x + y * y)
-    return r
+def _cross3(a, b):
+    """Cross products of (3, N) arrays."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _rotate(q, v):
+    """Rotate (3, N) vectors by the normalised (4, N) quaternions q (zero q: unchanged):
+    v + 2 (w (u x v) + u x (u x v)) / |q|^2, u = q's vector part."""
+    n2 = (q * q).sum(axis=0)
+    inv = np.divide(2.0, n2, out=np.zeros_like(n2), where=n2 > 1e-30)
+    u = q[1:]
+    t = _cross3(u, v)
+    return v + (q[0] * t + _cross3(u, t)) * inv
+
+
+def _blended_scale(fl, scale3):
+    """(3, 3, N) weight-blended 3x3 scale matrices (unflipped weights, divided by the total)."""
+    table = np.ascontiguousarray(scale3.reshape(len(scale3), 9).T, dtype=np.float32)  # (9, B)
+    acc = table[:, fl.idx[0]] * fl.w[0]
+    for j in range(1, fl.k):
+        acc += table[:, fl.idx[j]] * fl.w[j]
+    return (acc * fl.inv_total).reshape(3, 3, -1)
 
 
 def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
@@ -663,33 +794,29 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
         normals_out = skinning._output(normals_out, "normals_out", n)
     deform = skinning._matrices(deform, "deform", layout.bone_count)
     bones = skinning.bone_motors(deform, rest)
-
-    rot = _rotation_matrices(_blended_rotations(layout, bones.quat))
-    moved, _ = skinning.lbs(layout, centers32, deform)
-    offset = points - centers32
-    scaled = bones.scaled.any()
-    if scaled:
-        s3 = bones.scale[:, :3, :3].astype(np.float32)
-        idx, w = layout.indices, layout.weights
-        sb = np.einsum("nk,nkij->nij", w, s3[idx]) / np.maximum(layout.total_weight, 1e-30)[:, None, None]
-        offset = np.einsum("nij,nj->ni", sb, offset)
-    result = np.einsum("nij,nj->ni", rot, offset)
-    np.add(result, moved, out=out)
-    if normals is not None:
-        src = normals
-        if scaled:
-            c0, c1, c2 = sb[:, :, 0], sb[:, :, 1], sb[:, :, 2]  # cof(S) n = n0 c1xc2 + n1 c2xc0 + n2 c0xc1
-            src = (
-                np.cross(c1, c2) * normals[:, :1] + np.cross(c2, c0) * normals[:, 1:2] + np.cross(c0, c1) * normals[:, 2:]
-            )
-        nr = np.einsum("nij,nj->ni", rot, src)
-        length = np.sqrt(np.einsum("ij,ij->i", nr, nr))
-        good = length > 1e-20
-        normals_out[good] = nr[good] / length[good, None]
-        normals_out[~good] = normals[~good]
+    fl = _frame_layout(layout)
     rv = layout.rest_vertices
-    if len(rv):
-        out[rv] = points[rv]
+    saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
+
+    q = _blended_rotations(fl, bones.quat)
+    moved, _ = skinning.lbs(layout, centers32, deform)  # LBS of the centre: translation, scale, shear
+    offset = (points - centers32).T
+    sb = _blended_scale(fl, bones.scale[:, :3, :3]) if bones.scaled.any() else None
+    if sb is not None:
+        offset = np.einsum("ijn,jn->in", sb, offset)
+    np.add(_rotate(q, offset).T, moved, out=out)
+    if normals is not None:
+        src = normals.T
+        if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
+            c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
+            src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
+        nr = _rotate(q, src)
+        length = np.sqrt((nr * nr).sum(axis=0))
+        good = length > 1e-20
+        np.divide(nr, np.where(good, length, 1.0), out=nr)
+        normals_out[:] = np.where(good[:, None], nr.T, normals)
+    if saved is not None:
+        out[rv] = saved[0]
         if normals is not None:
-            normals_out[rv] = normals[rv]
+            normals_out[rv] = saved[1]
     return out, normals_out

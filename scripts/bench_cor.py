@@ -1,0 +1,137 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Benchmark of the CoR bind (dqskin.core.cor.rotation_centers) and of the per-frame kernel.
+
+A tube along x on a chain of bones, with smooth weights that look like Blender's automatic
+weights: each bone's influence falls off with the distance from its segment (a Gaussian), those
+below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too), at most
+--influences per vertex, normalised. Two weight sets:
+
+- ``axial``: the weights depend on the distance to the bones only, so every ring of the tube has
+  one weight row (as automatic weights on a round tube nearly do): deduplication bites;
+- ``varied``: the same times a smooth factor that varies around the ring (1 + 0.3 cos(angle +
+  phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
+
+Prints bind seconds and peak memory (tracemalloc: numpy's allocations) per size, the bind's work
+counters, and per-frame milliseconds of cor vs dqs. Run:
+``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
+The machine is shared: compare the ratios within one run.
+"""
+
+import argparse
+import math
+import os
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "addon"))
+
+from dqskin.core import cor as cm  # noqa: E402
+from dqskin.core import meshes  # noqa: E402
+from dqskin.core import skinning as sk  # noqa: E402
+
+
+def tube_rig(vertices, bones=16, influences=8, mode="axial", falloff=0.35):
+    """(points, triangles, indices, weights, rest, heads) of a tube of about ``vertices``."""
+    segments = 64 if vertices >= 50000 else 32
+    rings = max(4, vertices // segments)
+    length = float(bones)
+    m = meshes.cylinder(0.5, (0.0, 0.0, 0.0), (length, 0.0, 0.0), rings=rings, segments=segments)
+    p = m.vertices
+    heads = np.arange(bones, dtype=float)
+    t = np.clip(p[:, 0][:, None] - heads[None, :], 0.0, 1.0)
+    d = np.hypot(p[:, 0][:, None] - (heads[None, :] + t), np.hypot(p[:, 1], p[:, 2])[:, None])
+    dense = np.exp(-((d - 0.5) ** 2) / (2 * falloff**2))
+    if mode == "varied":
+        angle = np.arctan2(p[:, 2], p[:, 1])
+        dense *= 1.0 + 0.3 * np.cos(angle[:, None] + 0.7 * np.arange(bones)[None, :])
+    dense /= dense.sum(axis=1, keepdims=True)
+    order = np.argsort(-dense, axis=1, kind="stable")[:, :influences]
+    w = np.take_along_axis(dense, order, axis=1)
+    w[w < 0.025] = 0.0
+    w /= w.sum(axis=1, keepdims=True)
+    rest = np.zeros((bones, 4, 4))
+    rest[:, :3, :3] = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]  # Y along +x
+    rest[:, :3, 3] = np.stack([heads, np.zeros(bones), np.zeros(bones)], axis=1)
+    rest[:, 3, 3] = 1.0
+    return p, m.triangles, order.astype(np.int32), w.astype(np.float32), rest, heads
+
+
+def pose(heads, angle=0.5):
+    """A chain bent by ``angle`` at every joint about z, with a twist."""
+    b = len(heads)
+    deform = np.zeros((b, 4, 4))
+    world = np.eye(4)
+    for i in range(b):
+        local = np.eye(4)
+        c, s = math.cos(angle), math.sin(angle)
+        local[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        j = np.array([heads[i], 0, 0])
+        step = np.eye(4)
+        step[:3, :3] = local[:3, :3]
+        step[:3, 3] = j - local[:3, :3] @ j
+        world = world @ step
+        deform[i] = world
+    return deform
+
+
+def timed(fn, *args, **kw):
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    out = fn(*args, **kw)
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return out, dt, peak
+
+
+def frame_ms(fn, repeat):
+    fn()  # warm up (thread chooser, workspaces)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="10000,100000,1000000")
+    ap.add_argument("--modes", default="axial,varied")
+    ap.add_argument("--varied-max", type=int, default=100000, help="largest size for the varied weights")
+    ap.add_argument("--influences", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=10)
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    print(f"cpus {os.cpu_count()}, load {os.getloadavg()[0]:.1f}; sigma 0.1, max_weight_distance 0.1")
+    print(
+        f"{'mode':7} {'verts':>8} {'infl':>5} {'bind s':>7} {'peak MB':>8} {'rows':>8} {'tri rows':>9} "
+        f"{'split':>6} {'pairs':>5} {'terms':>11} {'visited':>11} {'cor ms':>7} {'dqs ms':>7} {'cor/dqs':>7}"
+    )
+    for mode in args.modes.split(","):
+        for n in sizes:
+            if mode == "varied" and n > args.varied_max:
+                continue
+            p, tri, idx, w, rest, heads = tube_rig(n, influences=args.influences, mode=mode)
+            (centers, stats), dt, peak = timed(cm._bind, p, tri, idx, w, 0.1, 0.1, None)
+            layout = sk.SkinLayout.from_weights(idx, w, len(heads))
+            pts = p.astype(np.float32)
+            deform = pose(heads)
+            out = np.empty_like(pts)
+            frames = args.frames if n <= 100000 else max(3, args.frames // 3)
+            t_cor = frame_ms(lambda: cm.cor(layout, pts, centers, deform, rest, out=out), frames)
+            t_dqs = frame_ms(lambda: sk.dqs(layout, pts, deform, rest, out=out), frames)
+            infl = int((w > 0).sum(axis=1).max())
+            print(
+                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {peak / 2**20:>8.0f} {stats['rows']:>8} "
+                f"{stats['triangle_rows']:>9} {stats['subdivided']:>6} {stats['pairs']:>5} {stats['terms']:>11} "
+                f"{stats['visited']:>11} {t_cor:>7.1f} {t_dqs:>7.1f} {t_cor / t_dqs:>7.2f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
