@@ -2,7 +2,7 @@
 """Benchmark of the CoR bind (dqskin.core.cor.rotation_centers) and of the per-frame kernel.
 
 A tube along x on a chain of bones, with smooth weights that look like Blender's automatic
-weights: each bone's influence falls off with the distance from its segment (a Gaussian), those
+weights: each bone's influence falls off exponentially with the distance from its segment (length 0.3), those
 below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too), at most
 --influences per vertex, normalised. Two weight sets:
 
@@ -11,7 +11,8 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
 - ``varied``: the same times a smooth factor that varies around the ring (1 + 0.3 cos(angle +
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
-Prints bind seconds and peak memory (tracemalloc: numpy's allocations) per size, the bind's work
+Prints bind seconds and peak memory (the bind runs in a forked child: its peak resident set
+above what it started with) per size, the bind's work
 counters, and per-frame milliseconds of cor vs dqs. Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
 The machine is shared: compare the ratios within one run.
@@ -22,7 +23,8 @@ import math
 import os
 import sys
 import time
-import tracemalloc
+import multiprocessing
+import resource
 
 import numpy as np
 
@@ -33,17 +35,18 @@ from dqskin.core import meshes  # noqa: E402
 from dqskin.core import skinning as sk  # noqa: E402
 
 
-def tube_rig(vertices, bones=16, influences=8, mode="axial", falloff=0.35):
-    """(points, triangles, indices, weights, rest, heads) of a tube of about ``vertices``."""
+def tube_rig(vertices, bones=16, influences=8, mode="axial", falloff=0.3, bone_length=0.4):
+    """(points, triangles, indices, weights, rest, heads) of a tube of radius 0.5, about
+    ``vertices`` vertices, on a chain of ``bones`` bones of ``bone_length``."""
     segments = 64 if vertices >= 50000 else 32
     rings = max(4, vertices // segments)
-    length = float(bones)
+    length = float(bones) * bone_length
     m = meshes.cylinder(0.5, (0.0, 0.0, 0.0), (length, 0.0, 0.0), rings=rings, segments=segments)
     p = m.vertices
-    heads = np.arange(bones, dtype=float)
-    t = np.clip(p[:, 0][:, None] - heads[None, :], 0.0, 1.0)
+    heads = np.arange(bones, dtype=float) * bone_length
+    t = np.clip(p[:, 0][:, None] - heads[None, :], 0.0, bone_length)
     d = np.hypot(p[:, 0][:, None] - (heads[None, :] + t), np.hypot(p[:, 1], p[:, 2])[:, None])
-    dense = np.exp(-((d - 0.5) ** 2) / (2 * falloff**2))
+    dense = np.exp(-(d - 0.5) / falloff)
     if mode == "varied":
         angle = np.arctan2(p[:, 2], p[:, 1])
         dense *= 1.0 + 0.3 * np.cos(angle[:, None] + 0.7 * np.arange(bones)[None, :])
@@ -77,14 +80,26 @@ def pose(heads, angle=0.5):
     return deform
 
 
-def timed(fn, *args, **kw):
-    tracemalloc.start()
+def _bind_child(conn, p, tri, idx, w):
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    out = fn(*args, **kw)
+    centers, stats = cm._bind(p, tri, idx, w, 0.1, 0.1, None)
     dt = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return out, dt, peak
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base  # KiB above the inputs
+    conn.send((centers, stats, dt, peak * 1024))
+    conn.close()
+
+
+def timed_bind(p, tri, idx, w):
+    """(centers, stats, seconds, peak bytes): the bind in a forked child, so that its peak
+    resident memory (above what the child starts with) is its own."""
+    ctx = multiprocessing.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_bind_child, args=(child, p, tri, idx, w))
+    proc.start()
+    result = parent.recv()
+    proc.join()
+    return result
 
 
 def frame_ms(fn, repeat):
@@ -116,7 +131,7 @@ def main(argv=None):
             if mode == "varied" and n > args.varied_max:
                 continue
             p, tri, idx, w, rest, heads = tube_rig(n, influences=args.influences, mode=mode)
-            (centers, stats), dt, peak = timed(cm._bind, p, tri, idx, w, 0.1, 0.1, None)
+            centers, stats, dt, peak = timed_bind(p, tri, idx, w)
             layout = sk.SkinLayout.from_weights(idx, w, len(heads))
             pts = p.astype(np.float32)
             deform = pose(heads)

@@ -264,7 +264,49 @@ def test_pruning_skips_work_on_a_sharp_joint():
     assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0))
 
 
-def test_fallback_recomputes_vertices_whose_partners_are_all_pruned():
+def test_chebyshev_node_rule_keeps_the_claimed_error():
+    """The node count rule interpolates exp(-(x - c)^2 / w^2) on an interval of ``ratio``
+    widths within CHEB_EPS (max 1), for every centre c, in and outside the interval."""
+    x = np.linspace(0.0, 1.0, 1501)
+    for ratio in (0.05, 0.5, 1.0, 2.5, 5.0, 8.0, 11.0, cm._CHEB_MAX_RATIO):
+        n = cm._cheb_count(ratio)
+        nodes = cm._cheb_nodes(0.0, 1.0, n)
+        basis = cm._lagrange(nodes, x)
+        worst = 0.0
+        for c in np.linspace(-1.0, 2.0, 121):
+            f = lambda y: np.exp(-(((y - c) * ratio) ** 2))  # noqa: E731
+            worst = max(worst, np.abs(basis @ f(nodes) - f(x)).max())
+        assert worst <= cm.CHEB_EPS, (ratio, n, worst)
+    assert cm._lagrange(nodes, nodes[3:4])[0, 3] == 1.0  # exact at a node
+
+
+@pytest.fixture
+def force_chebyshev(monkeypatch):
+    used = []
+    original = cm._chebyshev_plan
+
+    def forced(pair, sigma, force=False):
+        plan = original(pair, sigma, force=True)
+        used.append(plan is not None)
+        return plan
+
+    monkeypatch.setattr(cm, "_chebyshev_plan", forced)
+    return used
+
+
+@pytest.mark.parametrize("limit", [None, 0.25])
+def test_chebyshev_path_equals_brute_force(force_chebyshev, limit):
+    m = tube(rings=15, segments=12)
+    idx, w = noisy_weights(m.vertices, bones=4, influences=3, seed=8, noise=0.3)
+    got, stats = cm._bind(m.vertices, m.triangles, idx, w, 0.1, limit, None)
+    want, _ = brute_centers(m.vertices, m.triangles, idx, w, 0.1, limit)
+    assert any(force_chebyshev)
+    assert stats["redone"] < 0.1 * stats["rows"], stats  # the interpolated sums are kept, not recomputed
+    assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0)), stats
+
+
+@pytest.mark.parametrize("chebyshev", [False, True])
+def test_fallback_recomputes_vertices_whose_partners_are_all_pruned(request, chebyshev):
     """A vertex far (in weight space) from every triangle: every term is pruned, the bound
     sends it to the unpruned pass, and it equals the brute force (not the vertex itself)."""
     m = tube(rings=5, segments=6)
@@ -274,7 +316,10 @@ def test_fallback_recomputes_vertices_whose_partners_are_all_pruned():
     pts = np.concatenate([m.vertices, [[9.0, 9.0, 9.0]]])
     idx = np.concatenate([idx, [[0, 1]]])
     w = np.concatenate([w, [[0.98, 0.02]]])  # in no triangle: |x| = 0.96 for all terms
-    got = cm.rotation_centers(pts, m.triangles, idx, w, max_weight_distance=None)
+    if chebyshev:
+        request.getfixturevalue("force_chebyshev")
+    got, stats = cm._bind(pts, m.triangles, idx, w, 0.1, None, None)
+    assert stats["redone"] >= 1
     want, _ = brute_centers(pts, m.triangles, idx, w, 0.1, None)
     assert not np.allclose(got[-1], pts[-1])
     assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(pts, axis=0))

@@ -311,7 +311,7 @@ class _Pair:
         first, inv = _unique_rows(b)
         Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
         b = b[first]
-        s = b.sum(axis=1)
+        s = b[:, 0] + b[:, 1]
         t = b[:, 1] / s
         group = np.searchsorted(_S_LEVELS, s, side="right")
         order = np.lexsort((t, group))
@@ -334,7 +334,7 @@ _CHEB_MAX_RATIO = 14.0
 
 def _cheb_count(ratio):
     """Chebyshev nodes for a Gaussian exp(-(x/w)^2) on an interval of ``ratio`` widths."""
-    return 1 if ratio <= 0 else int(math.ceil(5.5 * ratio + 16))
+    return 1 if ratio <= 0 else int(math.ceil(5.0 * ratio + 16))
 
 
 def _cheb_nodes(lo, hi, n):
@@ -349,14 +349,14 @@ def _lagrange(nodes, x):
     if n == 1:
         return np.ones((len(x), 1))
     w = (-1.0) ** np.arange(n) * np.sin((2 * np.arange(n) + 1) * np.pi / (2 * n))
-    d = x[:, None] - nodes[None, :]
-    hit = d == 0
-    d[hit] = 1.0
-    basis = w / d
-    basis /= basis.sum(axis=1, keepdims=True)
-    rows = hit.any(axis=1)
-    if rows.any():
-        basis[rows] = hit[rows]
+    basis = np.subtract.outer(x, nodes)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(w, basis, out=basis)
+        total = basis.sum(axis=1)
+        np.divide(basis, total[:, None], out=basis)
+    bad = ~np.isfinite(total)  # x on a node: that node's basis function is 1, the others 0
+    if bad.any():
+        basis[bad] = np.subtract.outer(x[bad], nodes) == 0
     return basis
 
 
@@ -364,8 +364,9 @@ def _lebesgue(n):
     return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
 
 
-def _chebyshev_plan(pair, sigma):
-    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper."""
+def _chebyshev_plan(pair, sigma, force=False):
+    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper
+    (``force``: whenever the node rule allows it, for the tests)."""
     a, b = pair.a, pair.b
     ra, rb = np.ptp(a, axis=0), np.ptp(b, axis=0)
     amax, bmax = a.max(axis=0), b.max(axis=0)
@@ -376,7 +377,7 @@ def _chebyshev_plan(pair, sigma):
     na, nb = n1 * n2, n3 * n4
     # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
     cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
-    return (n1, n2, n3, n4) if cost < 0.5 * len(a) * len(b) else None
+    return (n1, n2, n3, n4) if force or cost < 0.5 * len(a) * len(b) else None
 
 
 def _chebyshev_sums(pair, inv_sigma2, plan):
@@ -402,8 +403,9 @@ def _chebyshev_sums(pair, inv_sigma2, plan):
     np.multiply(x, -inv_sigma2, out=x)
     np.exp(x, out=x)
     grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
+    grid = np.ascontiguousarray(grid.transpose(0, 2, 1)).reshape(n1, 4 * n2)
     l1, l2 = _lagrange(g1, a[:, 0]), _lagrange(g2, a[:, 1])
-    sums = ((l1 @ grid.reshape(n1, n2 * 4)).reshape(len(a), n2, 4) * l2[:, :, None]).sum(axis=1)
+    sums = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a), 4, n2), l2)
     lam = [_lebesgue(k) for k in plan]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
@@ -430,7 +432,7 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
             visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
             progress_step(n * nt)
             return sums, factor
-    s_a = a.sum(axis=1)
+    s_a = a[:, 0] + a[:, 1]
     u = a[:, 1] / s_a
     order = np.lexsort((u, np.searchsorted(_S_LEVELS, s_a, side="right")))
     # blocks of vertices adjacent in (s-group, u): narrow t-windows (at most ~32 blocks, or _BLOCK terms)
@@ -725,14 +727,22 @@ def _frame_layout(layout):
 def _blended_rotations(fl, quat):
     """(4, N) float32 blend of the bones' quaternions (w, x, y, z rows), Blender's running-sum
     hemisphere rule in each vertex's slot order: a bone whose quaternion has a negative dot
-    product with the sum so far enters with a negated weight."""
-    table = np.ascontiguousarray(quat.T, dtype=np.float32)  # (4, B)
-    acc = table[:, fl.idx[0]] * fl.w[0]
+    product with the sum so far enters with a negated weight. One 1-D gather per component
+    and slot (numpy gathers 1-D tables much faster than rows of a 2-D one)."""
+    table = [np.ascontiguousarray(quat[:, c], dtype=np.float32) for c in range(4)]
+    first = fl.idx[0]
+    acc = np.stack([np.take(table[c], first) * fl.w[0] for c in range(4)])
+    g = np.empty_like(acc)
+    dot = np.empty(acc.shape[1], np.float32)
     for j in range(1, fl.k):
-        g = table[:, fl.idx[j]]
-        dot = (g * acc).sum(axis=0)
+        for c in range(4):
+            np.take(table[c], fl.idx[j], out=g[c])
+        np.multiply(g[0], acc[0], out=dot)
+        for c in range(1, 4):
+            dot += g[c] * acc[c]
         dot += np.float32(0.0)  # -0.0 counts as 0: no flip
-        g *= np.copysign(fl.w[j], dot)
+        np.copysign(fl.w[j], dot, out=dot)
+        g *= dot
         acc += g
     return acc
 
@@ -754,10 +764,11 @@ def _rotate(q, v):
 
 def _blended_scale(fl, scale3):
     """(3, 3, N) weight-blended 3x3 scale matrices (unflipped weights, divided by the total)."""
-    table = np.ascontiguousarray(scale3.reshape(len(scale3), 9).T, dtype=np.float32)  # (9, B)
-    acc = table[:, fl.idx[0]] * fl.w[0]
+    table = [np.ascontiguousarray(scale3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
+    acc = np.stack([np.take(t, fl.idx[0]) * fl.w[0] for t in table])
     for j in range(1, fl.k):
-        acc += table[:, fl.idx[j]] * fl.w[j]
+        for r, t in enumerate(table):
+            acc[r] += np.take(t, fl.idx[j]) * fl.w[j]
     return (acc * fl.inv_total).reshape(3, 3, -1)
 
 
