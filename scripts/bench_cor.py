@@ -121,7 +121,14 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=10)
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
-    print(f"cpus {os.cpu_count()}, load {os.getloadavg()[0]:.1f}; sigma 0.1, max_weight_distance 0.1")
+    x = np.random.default_rng(0).random(1 << 24)
+    t0 = time.perf_counter()
+    np.exp(x, out=x)
+    calib = 1000 * (time.perf_counter() - t0)
+    print(
+        f"cpus {os.cpu_count()}, load {os.getloadavg()[0]:.1f}; calibration: exp of 16M float64 {calib:.0f} ms "
+        "(scale times from one run by it); sigma 0.1, max_weight_distance 0.1"
+    )
     print(
         f"{'mode':7} {'verts':>8} {'infl':>5} {'bind s':>7} {'peak MB':>8} {'rows':>8} {'tri rows':>9} "
         f"{'split':>6} {'pairs':>5} {'terms':>11} {'visited':>11} {'cor ms':>7} {'dqs ms':>7} {'cor/dqs':>7}"

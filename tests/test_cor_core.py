@@ -443,6 +443,29 @@ def test_per_frame_matches_reference_with_more_than_four_influences():
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
 
 
+def test_rotation_is_dqs_rotation_including_hemisphere_flips():
+    """Normals rotate by the blended rotation only, so for unscaled bones cor's normals are
+    dqs's: the same quaternion blend, slot order and sign flips (poses far past 180 degrees)."""
+    m = tube(rings=13, segments=8)
+    idx, w = noisy_weights(m.vertices, bones=4, influences=3, seed=11, noise=0.4)
+    centers = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    rest = np.stack([bone_rest([x, 0, 0], [x + 1, 0, 0]) for x in range(4)])
+    layout = sk.SkinLayout.from_weights(idx, w, 4)
+    pts = m.vertices.astype(np.float32)
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=pts.shape)
+    normals = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+    flipped = 0
+    for _ in range(6):
+        deform = np.stack([about(rng.normal(size=3), rng.uniform(-3.1, 3.1), rng.normal(size=3)) for _ in range(4)])
+        quat = sk.bone_motors(deform, rest).quat
+        flipped += int(((quat @ quat.T) < 0).any())
+        _, n_cor = cm.cor(layout, pts, centers, deform, rest, normals)
+        _, n_dqs = sk.dqs(layout, pts, deform, rest, normals)
+        np.testing.assert_allclose(n_cor, n_dqs, atol=2e-5)
+    assert flipped  # some poses really needed the hemisphere rule
+
+
 def test_single_bone_vertices_equal_lbs_exactly():
     m = tube(rings=21, segments=8)
     s, joints = meshes.chain_coordinate(m.vertices, [[0, 0, 0], [2, 0, 0]], [[2, 0, 0], [4, 0, 0]])
@@ -542,7 +565,12 @@ def elbow_figures(bend):
 
     outer = (m.vertices[:, 1] < -1e-9) & (np.arange(len(pts)) < 60 * 32)  # the convex side, no caps
     result = []
-    for skin in (sk.lbs(layout, pts, deform)[0], sk.dqs(layout, pts, deform, rest)[0], cm.cor(layout, pts, centers, deform, rest)[0]):
+    skins = (
+        sk.lbs(layout, pts, deform)[0],
+        sk.dqs(layout, pts, deform, rest)[0],
+        cm.cor(layout, pts, centers, deform, rest)[0],
+    )
+    for skin in skins:
         result.append(distance(skin.astype(np.float64))[outer] / 0.5)
     return result[0].min(), result[1].max(), result[2].max(), result[2].min()
 

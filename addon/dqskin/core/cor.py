@@ -28,24 +28,35 @@ the averages of its ends) and the triangle (a, b, o), o opposite, is replaced by
 (m, b, o). This is longest-edge bisection in weight space: it terminates, and every final edge
 has weight distance <= d. Deterministic: the same input gives the same triangles.
 
-How it is fast (all exact, see the tests for the brute force it equals):
+How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-box diagonal):
 
 - a pair (j, k) contributes only where vertex and triangle both weight j and k: the work is per
   bone pair, on just those vertices and triangles;
 - identical vertex weight rows have identical centres (computed once); triangles whose corners
   have the same weight rows are merged before subdivision (their A and A c summed), and inside
   a pair, vertices with equal (w_j, w_k) and triangles with equal (w_tj, w_tk) are merged too;
-- pruning: with (w_j, w_k) = s_a (1 - u, u) and (w_tj, w_tk) = s_b (1 - t, t), the exponent's
-  argument is x = s_a s_b (t - u). Triangles are grouped by s_b (levels 0.25, 0.5, 0.75, 0.9)
-  and sorted by t in each group; for a block of vertices (u in [u0, u1], s_a >= sa) and a group
-  (s_b >= sb) only t in [u0 - X / (sa sb), u1 + X / (sa sb)] is visited, the only place where
-  |x| <= X can hold, X = sigma sqrt(ln(1/PRUNE_EPS)), so every
-  skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18. The skipped weight of vertex i is at
-  most PRUNE_EPS S_i, S_i = sum over its pairs of w_j w_k sum_t w_tj w_tk A_t; and since the
-  centre is a convex combination of centroids, skipping weight delta moves it by at most
-  delta / D_i times the bounding-box diagonal (D_i the kept denominator). Every vertex with
-  PRUNE_EPS S_i > 1e-10 D_i is recomputed without pruning, so the pruned centres are within
-  1e-10 of the bounding-box diagonal of the unpruned ones (tested).
+- per pair, the cheaper of two evaluations of P(a) = sum_t F_t exp(-x^2/sigma^2), F_t =
+  w_tj w_tk A_t (c_t, 1) (centroids taken relative to the bounding-box centre, |c_t| <= diag/2):
+
+  * direct, pruned: with (w_j, w_k) = s_a (1 - u, u) and (w_tj, w_tk) = s_b (1 - t, t), the
+    exponent's argument is x = s_a s_b (t - u). Triangles are grouped by s_b (levels 0.25, 0.5,
+    0.75, 0.9) and sorted by t in each group; for a block of vertices (u in [u0, u1],
+    s_a >= sa) and a group (s_b >= sb) only t in [u0 - X / (sa sb), u1 + X / (sa sb)] is
+    visited, the only place where |x| <= X can hold, X = sigma sqrt(ln(1/PRUNE_EPS)): every
+    skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18, error factor e = PRUNE_EPS;
+  * two-sided Chebyshev interpolation (when the pair is large): the kernel is interpolated on
+    tensor grids of first-kind Chebyshev nodes over the pair's boxes of (w_j, w_k) and of
+    (w_tj, w_tk), with 5 r + 16 nodes along a side spanning r kernel widths (sigma over the
+    coefficient of that coordinate in x). That rule interpolates a unit Gaussian within
+    CHEB_EPS = 1e-14 per side (checked in the tests), so with Lebesgue constants L1..L3 the
+    pair sum is within e sum_t F_t, e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)).
+
+  The bound: with S_i = sum over the pairs of w_j w_k e_pair sum_t w_tj w_tk A_t, the
+  denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
+  whose exact value lies in the bounding box) moves by at most about S_i diag / D_i, D_i the
+  computed denominator. Every vertex row with S_i > 1e-10 D_i (this includes D_i = 0 with
+  anything skipped) is recomputed directly with every term, so all centres are within about
+  1e-10 of the bounding-box diagonal of the exact formula.
 
 Per frame (:func:`cor`)
 -----------------------
@@ -72,7 +83,7 @@ import numpy as np
 
 from . import skinning
 
-__all__ = ["PRUNE_EPS", "rotation_centers", "triangulate", "cor"]
+__all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
 
 #: Terms whose Gaussian factor is below this are skipped by the bind's pruning (see above).
 PRUNE_EPS = 1e-18
@@ -330,6 +341,8 @@ class _Pair:
 #: dimension (checked in the tests on a dense sample of centres and widths).
 CHEB_EPS = 1e-14
 _CHEB_MAX_RATIO = 14.0
+# Points interpolated at once (the temporaries are this times 4 x nodes per side).
+_CHEB_CHUNK = 16384
 
 
 def _cheb_count(ratio):
@@ -390,9 +403,13 @@ def _chebyshev_sums(pair, inv_sigma2, plan):
     g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
     h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
     h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
-    l3, l4 = _lagrange(h3, b[:, 0]), _lagrange(h4, b[:, 1])
-    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c]
-    wgrid = (l3.T @ (l4[:, :, None] * F[:, None, :]).reshape(len(b), n4 * 4)).reshape(n3 * n4, 4)
+    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory)
+    wgrid = np.zeros((n3, n4 * 4))
+    for s in range(0, len(b), _CHEB_CHUNK):
+        bs = b[s : s + _CHEB_CHUNK]
+        l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
+        wgrid += l3.T @ (l4[:, :, None] * F[s : s + _CHEB_CHUNK, None, :]).reshape(len(bs), n4 * 4)
+    wgrid = wgrid.reshape(n3 * n4, 4)
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
@@ -404,8 +421,11 @@ def _chebyshev_sums(pair, inv_sigma2, plan):
     np.exp(x, out=x)
     grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
     grid = np.ascontiguousarray(grid.transpose(0, 2, 1)).reshape(n1, 4 * n2)
-    l1, l2 = _lagrange(g1, a[:, 0]), _lagrange(g2, a[:, 1])
-    sums = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a), 4, n2), l2)
+    sums = np.empty((len(a), 4))
+    for s in range(0, len(a), _CHEB_CHUNK):
+        a_s = a[s : s + _CHEB_CHUNK]
+        l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
+        sums[s : s + len(a_s)] = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a_s), 4, n2), l2)
     lam = [_lebesgue(k) for k in plan]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
@@ -514,7 +534,9 @@ def triangulate(loop_starts, loop_totals, loop_vertices):
     totals = np.asarray(loop_totals).astype(np.int64).ravel()
     verts = np.asarray(loop_vertices).astype(np.int64).ravel()
     if starts.shape != totals.shape:
-        raise ValueError(f"loop_starts and loop_totals must have the same length, got {starts.shape} and {totals.shape}")
+        raise ValueError(
+            f"loop_starts and loop_totals must have the same length, got {starts.shape} and {totals.shape}"
+        )
     if len(totals) and totals.min() < 3:
         raise ValueError("loop_totals: every polygon needs at least 3 corners")
     if len(starts) and (starts.min() < 0 or (starts + totals).max() > len(verts)):
@@ -631,7 +653,9 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
             continue  # no triangle holds this pair: zero similarity
         vi = vorder[vs[g] : ve[g]]
         ti = torder[ts_[h] : te[h]]
-        pairs.append(_Pair(vrow[vi], np.stack([vj[vi], vk[vi]], axis=1), np.stack([bj[ti], bk[ti]], axis=1), tf[trow[ti]]))
+        a = np.stack([vj[vi], vk[vi]], axis=1)
+        b = np.stack([bj[ti], bk[ti]], axis=1)
+        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]]))
     reporter.step(0.15)
 
     window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
