@@ -265,18 +265,20 @@ def test_pruning_skips_work_on_a_sharp_joint():
 
 
 def test_chebyshev_node_rule_keeps_the_claimed_error():
-    """The node count rule interpolates exp(-(x - c)^2 / w^2) on an interval of ``ratio``
-    widths within CHEB_EPS (max 1), for every centre c, in and outside the interval."""
-    x = np.linspace(0.0, 1.0, 1501)
-    for ratio in (0.05, 0.5, 1.0, 2.5, 5.0, 8.0, 11.0, cm._CHEB_MAX_RATIO):
+    """The node count rule for ``ratio`` interpolates exp(-((x - c) r)^2) on [0, 1] within
+    CHEB_EPS (max 1) for every r <= ratio (a pair's coordinate coefficient varies) and every
+    centre c, in and far outside the interval."""
+    x = np.linspace(0.0, 1.0, 601)
+    centres = np.concatenate([np.linspace(-1.0, 2.0, 151), np.linspace(-60.0, 60.0, 241)])
+    for ratio in np.concatenate([[0.01, 0.2], np.linspace(0.5, cm._CHEB_MAX_RATIO, 13)]):
         n = cm._cheb_count(ratio)
         nodes = cm._cheb_nodes(0.0, 1.0, n)
         basis = cm._lagrange(nodes, x)
-        worst = 0.0
-        for c in np.linspace(-1.0, 2.0, 121):
-            f = lambda y: np.exp(-(((y - c) * ratio) ** 2))  # noqa: E731
-            worst = max(worst, np.abs(basis @ f(nodes) - f(x)).max())
-        assert worst <= cm.CHEB_EPS, (ratio, n, worst)
+        for r in (ratio, 0.5 * ratio, 0.1 * ratio):
+            at_nodes = np.exp(-(((nodes[None, :] - centres[:, None]) * r) ** 2))
+            exact = np.exp(-(((x[None, :] - centres[:, None]) * r) ** 2))
+            worst = np.abs(at_nodes @ basis.T - exact).max()
+            assert worst <= cm.CHEB_EPS, (ratio, r, n, worst)
     assert cm._lagrange(nodes, nodes[3:4])[0, 3] == 1.0  # exact at a node
 
 

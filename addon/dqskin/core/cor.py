@@ -46,7 +46,7 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
     skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18, error factor e = PRUNE_EPS;
   * two-sided Chebyshev interpolation (when the pair is large): the kernel is interpolated on
     tensor grids of first-kind Chebyshev nodes over the pair's boxes of (w_j, w_k) and of
-    (w_tj, w_tk), with 5 r + 16 nodes along a side spanning r kernel widths (sigma over the
+    (w_tj, w_tk), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
     coefficient of that coordinate in x). That rule interpolates a unit Gaussian within
     CHEB_EPS = 1e-14 per side (checked in the tests), so with Lebesgue constants L1..L3 the
     pair sum is within e sum_t F_t, e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)).
@@ -347,7 +347,7 @@ _CHEB_CHUNK = 16384
 
 def _cheb_count(ratio):
     """Chebyshev nodes for a Gaussian exp(-(x/w)^2) on an interval of ``ratio`` widths."""
-    return 1 if ratio <= 0 else int(math.ceil(5.0 * ratio + 16))
+    return 1 if ratio <= 0 else int(math.ceil(5.1 * ratio + 14))
 
 
 def _cheb_nodes(lo, hi, n):
