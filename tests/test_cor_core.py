@@ -332,9 +332,12 @@ def test_fallback_recomputes_vertices_whose_partners_are_all_pruned(request, che
 # ------------------------------------------------------------------------------------------------
 
 
-def test_progress_increases_to_one_and_a_raising_callback_cancels():
+@pytest.mark.parametrize("chebyshev", [False, True])
+def test_progress_increases_to_one_and_a_raising_callback_cancels(request, chebyshev):
     m = tube(rings=41, segments=16)
     idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=4, noise=0.2)
+    if chebyshev:
+        request.getfixturevalue("force_chebyshev")
     seen = []
     cm.rotation_centers(m.vertices, m.triangles, idx, w, max_weight_distance=None, progress=seen.append)
     assert len(seen) >= 5

@@ -393,7 +393,7 @@ def _chebyshev_plan(pair, sigma, force=False):
     return (n1, n2, n3, n4) if force or cost < 0.5 * len(a) * len(b) else None
 
 
-def _chebyshev_sums(pair, inv_sigma2, plan):
+def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
     grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
     interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
@@ -409,6 +409,7 @@ def _chebyshev_sums(pair, inv_sigma2, plan):
         bs = b[s : s + _CHEB_CHUNK]
         l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
         wgrid += l3.T @ (l4[:, :, None] * F[s : s + _CHEB_CHUNK, None, :]).reshape(len(bs), n4 * 4)
+        progress_step(len(a) * len(bs) // 2)  # half of the pair's work units for the triangle side
     wgrid = wgrid.reshape(n3 * n4, 4)
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
@@ -426,6 +427,7 @@ def _chebyshev_sums(pair, inv_sigma2, plan):
         a_s = a[s : s + _CHEB_CHUNK]
         l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
         sums[s : s + len(a_s)] = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a_s), 4, n2), l2)
+        progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
     lam = [_lebesgue(k) for k in plan]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
@@ -448,9 +450,8 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     if window is not None:
         plan = _chebyshev_plan(pair, sigma)
         if plan is not None:
-            sums, factor = _chebyshev_sums(pair, inv_sigma2, plan)
+            sums, factor = _chebyshev_sums(pair, inv_sigma2, plan, progress_step)
             visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
-            progress_step(n * nt)
             return sums, factor
     s_a = a[:, 0] + a[:, 1]
     u = a[:, 1] / s_a
@@ -648,6 +649,7 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     where = np.searchsorted(tcode, vcode)
     pairs = []
     for g in range(len(vcode)):
+        reporter.step(0.12 + 0.03 * g / len(vcode))
         h = where[g]
         if h >= len(tcode) or tcode[h] != vcode[g]:
             continue  # no triangle holds this pair: zero similarity
