@@ -384,6 +384,7 @@ def _good():
         (dict(sigma=float("nan")), "sigma"),
         (dict(sigma="0.1"), "sigma"),
         (dict(max_weight_distance=-1.0), "max_weight_distance"),
+        (dict(max_weight_distance=1e-5), "max_weight_distance"),  # would make ~1e10 triangles
         (dict(progress=3), "progress"),
     ],
 )

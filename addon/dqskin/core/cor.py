@@ -91,6 +91,8 @@ PRUNE_EPS = 1e-18
 _PRUNE_TOL = 1e-10
 # Elements of one vertex-by-triangle block of the pair kernel.
 _BLOCK = 1 << 19
+# Refuse subdivisions expected to make more triangles than this (memory).
+_MAX_SUBDIVIDED = 5e7
 # Triangles handled at once while building their local weights and subdividing.
 _TRI_CHUNK = 1 << 17
 
@@ -609,11 +611,13 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     row_bones, row_weights, row_f = [], [], []
     n_q = len(q_rows)
     split_q = np.zeros(n_q, bool)
+    q_spread = np.zeros(n_q)
     for s in range(0, n_q, _TRI_CHUNK):
         qb, qcw = _local_weights(q_rows[s : s + _TRI_CHUNK], ub, uw, sentinel)
         if max_weight_distance is not None:
             d = np.stack([np.linalg.norm(qcw[:, a] - qcw[:, b], axis=1) for a, b in _EDGES], axis=1)
             split_q[s : s + len(qb)] = d.max(axis=1) > max_weight_distance
+            q_spread[s : s + len(qb)] = d.max(axis=1)
         keep = ~split_q[s : s + len(qb)]
         row_bones.append(qb[keep])
         row_weights.append(qcw[keep].sum(axis=1) / 3.0)
@@ -626,6 +630,14 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     f_q[:, 3] = np.bincount(qinv[whole], weights=area[whole], minlength=n_q)
     row_f = [f_q[ids] for ids in row_f]
     split_t = np.flatnonzero(~whole)
+    if len(split_t):
+        # bisection at most doubles the count per halving of the weight spread (about)
+        expected = float(np.sum(2.0 * (q_spread[qinv[split_t]] / max_weight_distance) ** 2))
+        if expected > _MAX_SUBDIVIDED:
+            raise ValueError(
+                f"max_weight_distance={max_weight_distance} would subdivide the mesh into about "
+                f"{expected:.3g} triangles; use a larger value (the paper's 0.1) or None"
+            )
     for s in range(0, len(split_t), _TRI_CHUNK):
         ts = split_t[s : s + _TRI_CHUNK]
         bones_t, cw_t = _local_weights(tri_rows[ts], ub, uw, sentinel)
