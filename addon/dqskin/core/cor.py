@@ -740,12 +740,14 @@ class _FrameLayout:
 
     def __init__(self, layout):
         idx, w = layout.indices, layout.weights
+        if idx.shape[1] == 0:  # no influences at all: one empty slot
+            idx, w = np.zeros((len(idx), 1), np.int32), np.zeros((len(idx), 1), np.float32)
         nonzero = w > 0
         order = np.argsort(~nonzero, axis=1, kind="stable")
         self.idx = np.ascontiguousarray(np.take_along_axis(idx, order, axis=1).T, dtype=np.intp)
         self.w = np.ascontiguousarray(np.take_along_axis(w, order, axis=1).T, dtype=np.float32)
         counts = nonzero.sum(axis=1)
-        self.k = int(counts.max()) if len(counts) else 0
+        self.k = max(1, int(counts.max()) if len(counts) else 0)
         total = layout.total_weight
         self.inv_total = np.where(total > skinning.WEIGHT_EPSILON, 1.0 / np.maximum(total, 1e-30), 0.0).astype(
             np.float32
@@ -753,6 +755,8 @@ class _FrameLayout:
 
 
 _FRAME_LAYOUTS = weakref.WeakKeyDictionary()
+# Vertices per chunk of the per-frame kernel.
+_FRAME_CHUNK = 16384
 
 
 def _frame_layout(layout):
@@ -762,24 +766,23 @@ def _frame_layout(layout):
     return fl
 
 
-def _blended_rotations(fl, quat):
-    """(4, N) float32 blend of the bones' quaternions (w, x, y, z rows), Blender's running-sum
-    hemisphere rule in each vertex's slot order: a bone whose quaternion has a negative dot
-    product with the sum so far enters with a negated weight. One 1-D gather per component
-    and slot (numpy gathers 1-D tables much faster than rows of a 2-D one)."""
-    table = [np.ascontiguousarray(quat[:, c], dtype=np.float32) for c in range(4)]
-    first = fl.idx[0]
-    acc = np.stack([np.take(table[c], first) * fl.w[0] for c in range(4)])
+def _blended_rotations(idx, w, table):
+    """(4, n) float32 blend of the bones' quaternions (w, x, y, z rows) for slot-major ``idx``,
+    ``w`` (k, n), ``table`` four (B,) float32 component tables: Blender's running-sum
+    hemisphere rule in each vertex's slot order (a bone whose quaternion has a negative dot
+    product with the sum so far enters with a negated weight). 1-D gathers: numpy gathers 1-D
+    tables much faster than rows of a 2-D one."""
+    acc = np.stack([np.take(table[c], idx[0], mode="clip") * w[0] for c in range(4)])
     g = np.empty_like(acc)
     dot = np.empty(acc.shape[1], np.float32)
-    for j in range(1, fl.k):
+    for j in range(1, len(idx)):
         for c in range(4):
-            np.take(table[c], fl.idx[j], out=g[c])
+            np.take(table[c], idx[j], out=g[c], mode="clip")
         np.multiply(g[0], acc[0], out=dot)
         for c in range(1, 4):
             dot += g[c] * acc[c]
         dot += np.float32(0.0)  # -0.0 counts as 0: no flip
-        np.copysign(fl.w[j], dot, out=dot)
+        np.copysign(w[j], dot, out=dot)
         g *= dot
         acc += g
     return acc
@@ -800,14 +803,14 @@ def _rotate(q, v):
     return v + (q[0] * t + _cross3(u, t)) * inv
 
 
-def _blended_scale(fl, scale3):
-    """(3, 3, N) weight-blended 3x3 scale matrices (unflipped weights, divided by the total)."""
-    table = [np.ascontiguousarray(scale3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
-    acc = np.stack([np.take(t, fl.idx[0]) * fl.w[0] for t in table])
-    for j in range(1, fl.k):
+def _blended_scale(idx, w, inv_total, table):
+    """(3, 3, n) weight-blended 3x3 scale matrices (unflipped weights, divided by the total);
+    ``table`` nine (B,) float32 component tables, row-major."""
+    acc = np.stack([np.take(t, idx[0], mode="clip") * w[0] for t in table])
+    for j in range(1, len(idx)):
         for r, t in enumerate(table):
-            acc[r] += np.take(t, fl.idx[j]) * fl.w[j]
-    return (acc * fl.inv_total).reshape(3, 3, -1)
+            acc[r] += np.take(t, idx[j], mode="clip") * w[j]
+    return (acc * inv_total).reshape(3, 3, -1)
 
 
 def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
@@ -847,23 +850,32 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     rv = layout.rest_vertices
     saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
 
-    q = _blended_rotations(fl, bones.quat)
     moved, _ = skinning.lbs(layout, centers32, deform)  # LBS of the centre: translation, scale, shear
-    offset = (points - centers32).T
-    sb = _blended_scale(fl, bones.scale[:, :3, :3]) if bones.scaled.any() else None
-    if sb is not None:
-        offset = np.einsum("ijn,jn->in", sb, offset)
-    np.add(_rotate(q, offset).T, moved, out=out)
-    if normals is not None:
-        src = normals.T
-        if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
-            c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
-            src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
-        nr = _rotate(q, src)
-        length = np.sqrt((nr * nr).sum(axis=0))
-        good = length > 1e-20
-        np.divide(nr, np.where(good, length, 1.0), out=nr)
-        normals_out[:] = np.where(good[:, None], nr.T, normals)
+    qtable = [np.ascontiguousarray(bones.quat[:, c], dtype=np.float32) for c in range(4)]
+    stable = None
+    if bones.scaled.any():
+        s3 = bones.scale[:, :3, :3]
+        stable = [np.ascontiguousarray(s3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
+    for s in range(0, n, _FRAME_CHUNK):  # chunks: the temporaries stay in cache
+        e = min(n, s + _FRAME_CHUNK)
+        idx, w = fl.idx[: fl.k, s:e], fl.w[: fl.k, s:e]
+        q = _blended_rotations(idx, w, qtable)
+        offset = (points[s:e] - centers32[s:e]).T
+        sb = None
+        if stable is not None:
+            sb = _blended_scale(idx, w, fl.inv_total[s:e], stable)
+            offset = np.einsum("ijn,jn->in", sb, offset)
+        np.add(_rotate(q, offset).T, moved[s:e], out=out[s:e])
+        if normals is not None:
+            src = normals[s:e].T
+            if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
+                c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
+                src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
+            nr = _rotate(q, src)
+            length = np.sqrt((nr * nr).sum(axis=0))
+            good = length > 1e-20
+            np.divide(nr, np.where(good, length, 1.0), out=nr)
+            normals_out[s:e] = np.where(good[:, None], nr.T, normals[s:e])
     if saved is not None:
         out[rv] = saved[0]
         if normals is not None:
