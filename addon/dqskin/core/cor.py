@@ -576,6 +576,13 @@ def rotation_centers(points, triangles, indices, weights, sigma=0.1, max_weight_
     -------
     (N, 3) float64 centres; a vertex with zero denominator (one bone, or no weight) keeps its
     own position.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument: wrong shapes or dtypes, NaN/Inf, negative weights, corner or bone
+        indices out of range, sigma not > 0, a max_weight_distance not > 0 (or one so small
+        that the subdivision would exceed 5e7 triangles), progress not callable.
     """
     points, triangles, indices, weights = _check_bind(
         points, triangles, indices, weights, sigma, max_weight_distance, progress
