@@ -1,0 +1,890 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Centers of Rotation skinning (Le & Hodgins, SIGGRAPH 2016): the bind and the per-frame kernel.
+
+Numpy and the standard library only. Shapes as in :mod:`dqskin.core.skinning`::
+
+    points    (N, 3) float   rest positions
+    triangles (T, 3) int     corner indices into points (quads/n-gons: see :func:`triangulate`)
+    indices   (N, k) int     bone of each influence slot; weights (N, k) float >= 0, 0 = unused
+    centers   (N, 3) float64 the rest-pose centre of rotation of each vertex
+
+The bind (:func:`rotation_centers`)
+-----------------------------------
+Weights are normalised per vertex (a bone named in two slots gets the sum). Similarity of two
+weight vectors, over ordered bone pairs (unordered pairs give half of it; the 2 cancels)::
+
+    s(wp, wv) = sum_{j != k} wp_j wp_k wv_j wv_k exp(-(wp_j wv_k - wp_k wv_j)^2 / sigma^2)
+
+and the centre of vertex i is ``sum_t s(w_i, w_t) A_t c_t / sum_t s(w_i, w_t) A_t`` over the
+triangles t (area A_t, centroid c_t, weight w_t = mean of its corners' weights) of the mesh
+after subdivision. A zero denominator (e.g. a vertex with one bone) gives the vertex itself.
+
+Subdivision rule (``max_weight_distance`` = d, None = none). Each triangle is treated on its
+own (the formula reads only each triangle's area, centroid and mean weight, so the result need
+not be a conforming mesh): while the largest Euclidean weight distance |w_a - w_b| of its three
+edges, taken in the order (c0, c1), (c1, c2), (c2, c0), exceeds d, the edge with the largest
+distance (the first of them on a tie) is split at its midpoint m (position and weights linear:
+the averages of its ends) and the triangle (a, b, o), o opposite, is replaced by (a, m, o) and
+(m, b, o). This is longest-edge bisection in weight space: it terminates, and every final edge
+has weight distance <= d. Deterministic: the same input gives the same triangles.
+
+How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-box diagonal):
+
+- a pair (j, k) contributes only where vertex and triangle both weight j and k: the work is per
+  bone pair, on just those vertices and triangles;
+- identical vertex weight rows have identical centres (computed once); triangles whose corners
+  have the same weight rows are merged before subdivision (their A and A c summed), and inside
+  a pair, vertices with equal (w_j, w_k) and triangles with equal (w_tj, w_tk) are merged too;
+- per pair, the cheaper of two evaluations of P(a) = sum_t F_t exp(-x^2/sigma^2), F_t =
+  w_tj w_tk A_t (c_t, 1) (centroids taken relative to the bounding-box centre, |c_t| <= diag/2):
+
+  * direct, pruned: with (w_j, w_k) = s_a (1 - u, u) and (w_tj, w_tk) = s_b (1 - t, t), the
+    exponent's argument is x = s_a s_b (t - u). Triangles are grouped by s_b (levels 0.25, 0.5,
+    0.75, 0.9) and sorted by t in each group; for a block of vertices (u in [u0, u1],
+    s_a >= sa) and a group (s_b >= sb) only t in [u0 - X / (sa sb), u1 + X / (sa sb)] is
+    visited, the only place where |x| <= X can hold, X = sigma sqrt(ln(1/PRUNE_EPS)): every
+    skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18, error factor e = PRUNE_EPS;
+  * two-sided Chebyshev interpolation (when the pair is large): the kernel is interpolated on
+    tensor grids of first-kind Chebyshev nodes over the pair's boxes of (w_j, w_k) and of
+    (w_tj, w_tk), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
+    coefficient of that coordinate in x). That rule interpolates a unit Gaussian within
+    CHEB_EPS = 1e-14 per side (checked in the tests), so with Lebesgue constants L1..L3 the
+    pair sum is within e sum_t F_t, e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)).
+
+  The bound: with S_i = sum over the pairs of w_j w_k e_pair sum_t w_tj w_tk A_t, the
+  denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
+  whose exact value lies in the bounding box) moves by at most about S_i diag / D_i, D_i the
+  computed denominator. Every vertex row with S_i > 1e-10 D_i (this includes D_i = 0 with
+  anything skipped) is recomputed directly with every term, so all centres are within about
+  1e-10 of the bounding-box diagonal of the exact formula.
+
+Per frame (:func:`cor`)
+-----------------------
+q_i = normalize(sum_j w_ij q_j), each bone's quaternion entering with the sign that puts it
+in the hemisphere of the running sum, in the vertex's slot order (exactly the rule of
+:func:`dqskin.core.skinning.dqs`); the bones' quaternions are those of Blender's
+``mat4_to_dquat`` (:func:`dqskin.core.skinning.bone_motors`: for a scaled bone, the rotation of
+its rigid part). Then::
+
+    v' = R(q_i) S_i (v - p*_i) + LBS(p*_i)      n' = unit(R(q_i) cof(S_i) n)
+
+LBS(p*) is :func:`dqskin.core.skinning.lbs` of the centre (it carries translation, scale and
+shear of the bones); S_i = sum_j w_ij S_j / sum_j w_ij blends the bones' 3x3 scale matrices of
+``bone_motors`` (identity for bones without scale), so a uniformly scaled rig scales the
+offset from the centre too, and a bone scaled to zero collapses the vertices it owns alone, as
+LBS does, with no NaN (where the normal vanishes the rest normal is kept). A vertex with one
+bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <= 1e-4 stay.
+"""
+
+import math
+import weakref
+
+import numpy as np
+
+from . import skinning
+
+__all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
+
+#: Terms whose Gaussian factor is below this are skipped by the bind's pruning (see above).
+PRUNE_EPS = 1e-18
+# A vertex keeps its pruned centre only if PRUNE_EPS * S_i <= _PRUNE_TOL * D_i.
+_PRUNE_TOL = 1e-10
+# Elements of one vertex-by-triangle block of the pair kernel.
+_BLOCK = 1 << 19
+# Refuse subdivisions expected to make more triangles than this (memory).
+_MAX_SUBDIVIDED = 5e7
+# Triangles handled at once while building their local weights and subdividing.
+_TRI_CHUNK = 1 << 17
+
+_RNG_WORDS = np.random.default_rng(20161).integers(1, 2**63 - 1, size=64, dtype=np.int64).astype(np.uint64) | 1
+
+
+# ------------------------------------------------------------------------------------------------
+# Input checks
+# ------------------------------------------------------------------------------------------------
+
+
+def _float_array(a, name, shape_text, ndim, cols=None):
+    try:
+        a = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be an array of numbers {shape_text}: {exc}") from None
+    if a.ndim != ndim or (cols is not None and a.shape[1] != cols):
+        raise ValueError(f"{name} must have shape {shape_text}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or Inf")
+    return a
+
+
+def _int_array(a, name, shape_text, cols=None):
+    a = np.asarray(a)
+    if a.size == 0 and a.ndim == 2 and (cols is None or a.shape[1] == cols):
+        return a.astype(np.int64)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name} must be integers {shape_text}, got dtype {a.dtype}")
+    if a.ndim != 2 or (cols is not None and a.shape[1] != cols):
+        raise ValueError(f"{name} must have shape {shape_text}, got {a.shape}")
+    return a.astype(np.int64)
+
+
+def _check_bind(points, triangles, indices, weights, sigma, max_weight_distance, progress):
+    points = _float_array(points, "points", "(N, 3)", 2, 3)
+    n = len(points)
+    triangles = _int_array(triangles, "triangles", "(T, 3)", 3)
+    if len(triangles) and (triangles.min() < 0 or triangles.max() >= n):
+        raise ValueError(f"triangles: corner indices must lie in [0, {n}) for {n} points")
+    indices = _int_array(indices, "indices", "(N, k)")
+    weights = _float_array(weights, "weights", "(N, k)", 2)
+    if indices.shape != weights.shape or len(indices) != n:
+        raise ValueError(f"indices and weights must both have shape ({n}, k); got {indices.shape} and {weights.shape}")
+    if (weights < 0).any():
+        raise ValueError("weights must not be negative")
+    used = weights > 0
+    if (used & (indices < 0)).any():
+        raise ValueError("indices: a weighted slot names a negative bone index")
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float, np.integer, np.floating)):
+        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
+    if max_weight_distance is not None:
+        ok = isinstance(max_weight_distance, (int, float, np.integer, np.floating)) and not isinstance(
+            max_weight_distance, bool
+        )
+        if not ok or not (math.isfinite(max_weight_distance) and max_weight_distance > 0):
+            raise ValueError(f"max_weight_distance must be a positive number or None, got {max_weight_distance!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError("progress must be callable (fraction) or None")
+    return points, triangles, indices, weights
+
+
+# ------------------------------------------------------------------------------------------------
+# Rows of weights: sparse, sorted by bone, padded with the sentinel bone B
+# ------------------------------------------------------------------------------------------------
+
+
+def _unique_rows(a):
+    """(first, inverse) of the distinct rows of a 2-D int64/float64 array (exact comparison)."""
+    if len(a) == 0:
+        return np.empty(0, np.intp), np.empty(0, np.intp)
+    a = np.ascontiguousarray(a)
+    words = a.view(np.uint64).reshape(len(a), -1)
+    mult = _RNG_WORDS[np.arange(words.shape[1]) % len(_RNG_WORDS)]
+    h = np.zeros(len(a), np.uint64)
+    for c in range(words.shape[1]):  # a multiplicative hash, wrapping mod 2^64
+        h ^= words[:, c] * mult[c]
+        h = (h << np.uint64(7)) | (h >> np.uint64(57))
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    if not (a[first[inverse]] == a).all():  # a hash collision: compare exactly instead
+        _, first, inverse = np.unique(a, axis=0, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
+
+
+def _sparse_rows(indices, weights, sentinel):
+    """Per-vertex rows: bones (N, k) sorted ascending (sentinel after the used ones), weights
+    normalised to sum 1, a bone in two slots merged into one."""
+    n, k = indices.shape
+    bones = np.where(weights > 0, indices, sentinel)
+    w = np.where(weights > 0, weights, 0.0)
+    order = np.argsort(bones, axis=1, kind="stable")
+    bones = np.take_along_axis(bones, order, axis=1)
+    w = np.take_along_axis(w, order, axis=1)
+    for j in range(1, k):  # merge runs of equal bones into their last slot
+        dup = (bones[:, j] == bones[:, j - 1]) & (bones[:, j] < sentinel)
+        if dup.any():
+            w[dup, j] += w[dup, j - 1]
+            w[dup, j - 1] = 0.0
+            bones[dup, j - 1] = sentinel
+    if k > 1:
+        order = np.argsort(bones, axis=1, kind="stable")
+        bones = np.take_along_axis(bones, order, axis=1)
+        w = np.take_along_axis(w, order, axis=1)
+    total = w.sum(axis=1, keepdims=True)
+    w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+    return bones, w
+
+
+def _local_weights(rows, ubones, uweights, sentinel):
+    """For triangles given as (T, 3) row ids: their bones (T, m) (the union of the corners'
+    bones, sorted, sentinel-padded) and the corner weights over them (T, 3, m)."""
+    t = len(rows)
+    kb = ubones[rows]  # (T, 3, k)
+    kw = uweights[rows]
+    flat = np.sort(kb.reshape(t, -1), axis=1)
+    if flat.shape[1] > 1:
+        dup = flat[:, 1:] == flat[:, :-1]
+        flat[:, 1:][dup] = sentinel
+        flat = np.sort(flat, axis=1)
+    m = max(1, int((flat < sentinel).sum(axis=1).max())) if t else 1
+    bones = np.ascontiguousarray(flat[:, :m])
+    cw = np.zeros((t, 3, m))
+    stride = sentinel + 1
+    keys = (np.arange(t)[:, None] * stride + bones).ravel()
+    valid = kb < sentinel
+    tt = np.broadcast_to(np.arange(t)[:, None, None], kb.shape)[valid]
+    cc = np.broadcast_to(np.arange(3)[None, :, None], kb.shape)[valid]
+    pos = np.searchsorted(keys, tt * stride + kb[valid]) - tt * m
+    cw[tt, cc, pos] = kw[valid]
+    return bones, cw
+
+
+_EDGES = ((0, 1), (1, 2), (2, 0))
+
+
+def _subdivide(pos, cw, limit):
+    """Longest-weight-edge bisection (module docstring) of triangles pos (T, 3, 3) with corner
+    weights cw (T, 3, m). Returns (owner (T',) index into the input, pos', cw')."""
+    owner = np.arange(len(pos))
+    done_owner, done_pos, done_cw = [], [], []
+    for _ in range(200):
+        if not len(pos):
+            break
+        d = np.stack([np.linalg.norm(cw[:, a] - cw[:, b], axis=1) for a, b in _EDGES], axis=1)
+        split = d.max(axis=1) > limit
+        keep = ~split
+        done_owner.append(owner[keep])
+        done_pos.append(pos[keep])
+        done_cw.append(cw[keep])
+        if not split.any():
+            pos = pos[:0]
+            break
+        pos, cw, owner, d = pos[split], cw[split], owner[split], d[split]
+        e = np.argmax(d, axis=1)  # the first of equal maxima
+        ia = e
+        ib = (e + 1) % 3
+        io = (e + 2) % 3
+        r = np.arange(len(pos))
+        pa, pb, po = pos[r, ia], pos[r, ib], pos[r, io]
+        wa, wb, wo = cw[r, ia], cw[r, ib], cw[r, io]
+        pm, wm = 0.5 * (pa + pb), 0.5 * (wa + wb)
+        pos = np.concatenate([np.stack([pa, pm, po], axis=1), np.stack([pm, pb, po], axis=1)])
+        cw = np.concatenate([np.stack([wa, wm, wo], axis=1), np.stack([wm, wb, wo], axis=1)])
+        owner = np.concatenate([owner, owner])
+    else:
+        raise RuntimeError("subdivision did not converge")  # cannot happen: bisection halves
+    return np.concatenate(done_owner), np.concatenate(done_pos), np.concatenate(done_cw)
+
+
+def _area_centroid(pos):
+    """Areas (T,) and centroids (T, 3) of triangles pos (T, 3, 3)."""
+    cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    return 0.5 * np.linalg.norm(cross, axis=1), pos.sum(axis=1) / 3.0
+
+
+# ------------------------------------------------------------------------------------------------
+# The pair kernel
+# ------------------------------------------------------------------------------------------------
+
+
+def _pair_entries(bones, weights, sentinel, bone_count):
+    """All (code j*B+k, row, w_j, w_k) with j < k both used in the row, for padded sorted rows."""
+    count = (bones < sentinel).sum(axis=1)
+    codes, rows, wj, wk = [], [], [], []
+    m = bones.shape[1]
+    for q in range(1, m):
+        has = np.flatnonzero(count > q)
+        if not len(has):
+            break
+        bq, wq = bones[has, q], weights[has, q]
+        for p in range(q):
+            codes.append(bones[has, p] * bone_count + bq)
+            rows.append(has)
+            wj.append(weights[has, p])
+            wk.append(wq)
+    if not codes:
+        e = np.empty(0)
+        return e.astype(np.int64), e.astype(np.intp), e, e
+    return np.concatenate(codes), np.concatenate(rows), np.concatenate(wj), np.concatenate(wk)
+
+
+def _group(codes):
+    """(order, starts, ends, unique codes) of entries grouped by code (stable)."""
+    order = np.argsort(codes, kind="stable")
+    sc = codes[order]
+    cut = np.flatnonzero(np.diff(sc)) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [len(sc)]])
+    return order, starts, ends, sc[starts] if len(sc) else sc
+
+
+# Pruning groups by s = w_j + w_k: the bound |x| >= s_a,min s_b,min |t - u| holds per group.
+_S_LEVELS = np.array([0.25, 0.5, 0.75, 0.9])
+
+
+class _Pair:
+    """One bone pair's deduplicated vertices (a: (n, 2), inverse) and triangles (b: (t, 2), F),
+    the triangles sorted by (s-group, t)."""
+
+    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g")
+
+    def __init__(self, a_rows, a, b, F):
+        """a (n, 2) the vertices' (w_j, w_k); b (t, 2) the triangles'; F (t, 4) their (A c, A)."""
+        F = F * (b[:, 0] * b[:, 1])[:, None]
+        first, inv = _unique_rows(a)
+        self.rows, self.a, self.a_inv = a_rows, a[first], inv
+        first, inv = _unique_rows(b)
+        Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
+        b = b[first]
+        s = b[:, 0] + b[:, 1]
+        t = b[:, 1] / s
+        group = np.searchsorted(_S_LEVELS, s, side="right")
+        order = np.lexsort((t, group))
+        self.b, self.F, self.t = b[order], Fm[order], t[order]
+        s, group = s[order], group[order]
+        cut = np.flatnonzero(np.diff(group)) + 1
+        starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(group)]])
+        self.groups = [(int(lo), int(hi), float(s[lo:hi].min())) for lo, hi in zip(starts, ends) if hi > lo]
+        self.g = self.F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
+
+    def work(self):
+        return len(self.a) * len(self.b)
+
+
+#: Interpolation error (of a Gaussian, max 1) that the Chebyshev node rule below stays under, per
+#: dimension (checked in the tests on a dense sample of centres and widths).
+CHEB_EPS = 1e-14
+_CHEB_MAX_RATIO = 14.0
+# Points interpolated at once (the temporaries are this times 4 x nodes per side).
+_CHEB_CHUNK = 16384
+
+
+def _cheb_count(ratio):
+    """Chebyshev nodes for a Gaussian exp(-(x/w)^2) on an interval of ``ratio`` widths."""
+    return 1 if ratio <= 0 else int(math.ceil(5.1 * ratio + 14))
+
+
+def _cheb_nodes(lo, hi, n):
+    if n == 1:
+        return np.array([0.5 * (lo + hi)])
+    return 0.5 * (lo + hi) - 0.5 * (hi - lo) * np.cos((2 * np.arange(n) + 1) * np.pi / (2 * n))
+
+
+def _lagrange(nodes, x):
+    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``."""
+    n = len(nodes)
+    if n == 1:
+        return np.ones((len(x), 1))
+    w = (-1.0) ** np.arange(n) * np.sin((2 * np.arange(n) + 1) * np.pi / (2 * n))
+    basis = np.subtract.outer(x, nodes)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(w, basis, out=basis)
+        total = basis.sum(axis=1)
+        np.divide(basis, total[:, None], out=basis)
+    bad = ~np.isfinite(total)  # x on a node: that node's basis function is 1, the others 0
+    if bad.any():
+        basis[bad] = np.subtract.outer(x[bad], nodes) == 0
+    return basis
+
+
+def _lebesgue(n):
+    return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
+
+
+def _chebyshev_plan(pair, sigma, force=False):
+    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper
+    (``force``: whenever the node rule allows it, for the tests)."""
+    a, b = pair.a, pair.b
+    ra, rb = np.ptp(a, axis=0), np.ptp(b, axis=0)
+    amax, bmax = a.max(axis=0), b.max(axis=0)
+    ratios = (ra[0] * bmax[1] / sigma, ra[1] * bmax[0] / sigma, rb[0] * amax[1] / sigma, rb[1] * amax[0] / sigma)
+    if max(ratios) > _CHEB_MAX_RATIO:
+        return None
+    n1, n2, n3, n4 = (_cheb_count(r) for r in ratios)
+    na, nb = n1 * n2, n3 * n4
+    # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
+    cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
+    return (n1, n2, n3, n4) if force or cost < 0.5 * len(a) * len(b) else None
+
+
+def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
+    """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
+    grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
+    interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
+    a, b, F = pair.a, pair.b, pair.F
+    n1, n2, n3, n4 = plan
+    g1 = _cheb_nodes(a[:, 0].min(), a[:, 0].max(), n1)
+    g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
+    h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
+    h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
+    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory)
+    wgrid = np.zeros((n3, n4 * 4))
+    for s in range(0, len(b), _CHEB_CHUNK):
+        bs = b[s : s + _CHEB_CHUNK]
+        l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
+        wgrid += l3.T @ (l4[:, :, None] * F[s : s + _CHEB_CHUNK, None, :]).reshape(len(bs), n4 * 4)
+        progress_step(len(a) * len(bs) // 2)  # half of the pair's work units for the triangle side
+    wgrid = wgrid.reshape(n3 * n4, 4)
+    aj = np.repeat(g1, n2)
+    ak = np.tile(g2, n1)
+    bj = np.repeat(h3, n4)
+    bk = np.tile(h4, n3)
+    x = np.multiply.outer(aj, bk)
+    x -= np.multiply.outer(ak, bj)
+    np.multiply(x, x, out=x)
+    np.multiply(x, -inv_sigma2, out=x)
+    np.exp(x, out=x)
+    grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
+    grid = np.ascontiguousarray(grid.transpose(0, 2, 1)).reshape(n1, 4 * n2)
+    sums = np.empty((len(a), 4))
+    for s in range(0, len(a), _CHEB_CHUNK):
+        a_s = a[s : s + _CHEB_CHUNK]
+        l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
+        sums[s : s + len(a_s)] = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a_s), 4, n2), l2)
+        progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
+    lam = [_lebesgue(k) for k in plan]
+    factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
+    return sums, factor
+
+
+def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
+    """(n, 4): for each distinct (w_j, w_k), sum_t exp(-x^2/sigma^2) F_t, and the bound factor
+    e (the result is within e * sum_t F_t of the exact sum, per component, for |c| <= 1).
+
+    ``window`` None: every term, exactly (e = 0). Otherwise the cheaper of: Chebyshev
+    interpolation (:func:`_chebyshev_sums`), or the direct sum pruned to the window X: a block
+    of vertices (u in [u0, u1], s_a >= sa) skips, in a triangle group with s_b >= sb, the t
+    outside [u0 - X / (sa sb), u1 + X / (sa sb)], where |x| = s_a s_b |t - u| > X
+    (e = PRUNE_EPS). ``visited[0]`` counts the kernel evaluations."""
+    a, b, F = pair.a, pair.b, pair.F
+    n, nt = len(a), len(b)
+    out = np.zeros((n, 4))
+    if not nt or not n:
+        return out, 0.0
+    if window is not None:
+        plan = _chebyshev_plan(pair, sigma)
+        if plan is not None:
+            sums, factor = _chebyshev_sums(pair, inv_sigma2, plan, progress_step)
+            visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
+            return sums, factor
+    s_a = a[:, 0] + a[:, 1]
+    u = a[:, 1] / s_a
+    order = np.lexsort((u, np.searchsorted(_S_LEVELS, s_a, side="right")))
+    # blocks of vertices adjacent in (s-group, u): narrow t-windows (at most ~32 blocks, or _BLOCK terms)
+    step = max(1, min(_BLOCK // nt, max(8, -(-n // 32))))
+    for s in range(0, n, step):
+        idx = order[s : s + step]
+        if window is None:
+            spans = [(0, nt)]
+        else:
+            ub, u0, u1 = s_a[idx].min(), u[idx].min(), u[idx].max()
+            spans = []
+            for glo, ghi, sb in pair.groups:
+                reach = window / (ub * sb)
+                lo = glo + int(np.searchsorted(pair.t[glo:ghi], u0 - reach, side="left"))
+                hi = glo + int(np.searchsorted(pair.t[glo:ghi], u1 + reach, side="right"))
+                if hi > lo:
+                    if spans and spans[-1][1] == lo:
+                        spans[-1] = (spans[-1][0], hi)
+                    else:
+                        spans.append((lo, hi))
+        aj, ak = a[idx, 0], a[idx, 1]
+        total = np.zeros((len(idx), 4))
+        for lo, hi in spans:
+            x = np.multiply.outer(aj, b[lo:hi, 1])
+            x -= np.multiply.outer(ak, b[lo:hi, 0])
+            np.multiply(x, x, out=x)
+            np.multiply(x, -inv_sigma2, out=x)
+            np.exp(x, out=x)
+            total += x @ F[lo:hi]
+            visited[0] += len(idx) * (hi - lo)
+        out[idx] = total
+        progress_step(len(idx) * nt)
+    return out, (0.0 if window is None else PRUNE_EPS)
+
+
+def _accumulate(pairs, n_rows, sigma, window, progress_step, visited, only=None):
+    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs."""
+    inv_sigma2 = 1.0 / (sigma * sigma)
+    acc = np.zeros((n_rows, 4))
+    bound = np.zeros(n_rows)
+    for pair in pairs:
+        if only is not None:
+            sel = only[pair.rows]
+            if not sel.any():
+                continue
+            sub = _Pair.__new__(_Pair)
+            keep = np.unique(pair.a_inv[sel])
+            remap = np.full(len(pair.a), -1)
+            remap[keep] = np.arange(len(keep))
+            sub.a, sub.b, sub.F, sub.t, sub.groups = pair.a[keep], pair.b, pair.F, pair.t, pair.groups
+            sums, factor = _pair_sums(sub, inv_sigma2, window, progress_step, visited, sigma)
+            rows, inv = pair.rows[sel], remap[pair.a_inv[sel]]
+        else:
+            sums, factor = _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma)
+            rows, inv = pair.rows, pair.a_inv
+        prod = pair.a[:, 0] * pair.a[:, 1]
+        # rows are distinct within a pair: plain fancy-index adds are exact
+        acc[rows] += (sums * prod[:, None])[inv]
+        bound[rows] += (factor * prod * pair.g)[inv]
+    return acc, bound
+
+
+# ------------------------------------------------------------------------------------------------
+# Public: the bind
+# ------------------------------------------------------------------------------------------------
+
+
+def triangulate(loop_starts, loop_totals, loop_vertices):
+    """Fan triangulation of polygons given as Blender's loop arrays.
+
+    Polygon p has corners ``loop_vertices[loop_starts[p] : loop_starts[p] + loop_totals[p]]``;
+    it becomes the triangles (v0, v_i, v_i+1), i = 1 .. n-2, in polygon order. Exact for
+    convex polygons (every quad of a typical mesh); a concave n-gon's fan may overlap itself.
+
+    Returns (T, 3) int64. Raises ValueError for polygons with fewer than 3 corners or loops
+    outside ``loop_vertices``.
+    """
+    starts = np.asarray(loop_starts).astype(np.int64).ravel()
+    totals = np.asarray(loop_totals).astype(np.int64).ravel()
+    verts = np.asarray(loop_vertices).astype(np.int64).ravel()
+    if starts.shape != totals.shape:
+        raise ValueError(
+            f"loop_starts and loop_totals must have the same length, got {starts.shape} and {totals.shape}"
+        )
+    if len(totals) and totals.min() < 3:
+        raise ValueError("loop_totals: every polygon needs at least 3 corners")
+    if len(starts) and (starts.min() < 0 or (starts + totals).max() > len(verts)):
+        raise ValueError(f"loop_starts/loop_totals reach outside loop_vertices ({len(verts)} loops)")
+    count = totals - 2
+    poly = np.repeat(np.arange(len(starts)), count)
+    first = np.cumsum(count) - count
+    i = np.arange(int(count.sum())) - np.repeat(first, count) + 1
+    base = starts[poly]
+    return np.stack([verts[base], verts[base + i], verts[base + i + 1]], axis=1)
+
+
+def rotation_centers(points, triangles, indices, weights, sigma=0.1, max_weight_distance=0.1, progress=None):
+    """Rest-pose centres of rotation of every vertex (Le & Hodgins 2016), exactly the formula
+    of the module docstring.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    triangles : (T, 3) int
+        Corner indices (use :func:`triangulate` for quads and n-gons).
+    indices, weights : (N, k) int and (N, k) float >= 0
+        Influences; 0-weight slots are ignored (their index may be anything); normalised per
+        vertex.
+    sigma : float > 0
+        Width of the similarity's Gaussian (the paper's 0.1).
+    max_weight_distance : float > 0 or None
+        Subdivide until every edge's weight distance is at most this; None: no subdivision.
+    progress : callable(fraction) or None
+        Called with increasing fractions in (0, 1], the last call with 1.0. An exception it
+        raises (e.g. a cancel) stops the work and propagates.
+
+    Returns
+    -------
+    (N, 3) float64 centres; a vertex with zero denominator (one bone, or no weight) keeps its
+    own position.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument: wrong shapes or dtypes, NaN/Inf, negative weights, corner or bone
+        indices out of range, sigma not > 0, a max_weight_distance not > 0 (or one so small
+        that the subdivision would exceed 5e7 triangles), progress not callable.
+    """
+    points, triangles, indices, weights = _check_bind(
+        points, triangles, indices, weights, sigma, max_weight_distance, progress
+    )
+    return _bind(points, triangles, indices, weights, sigma, max_weight_distance, progress)[0]
+
+
+def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progress):
+    """rotation_centers on checked input; also returns counts of the work (``stats``)."""
+    reporter = _Progress(progress)
+    n = len(points)
+    centers = points.copy()
+    stats = dict(rows=0, triangle_rows=0, subdivided=0, pairs=0, terms=0, visited=0, redone=0)
+    if n == 0 or len(triangles) == 0 or indices.shape[1] < 2:
+        reporter.finish()
+        return centers, stats
+    bone_count = int(indices[weights > 0].max()) + 1 if (weights > 0).any() else 1
+    sentinel = bone_count
+
+    # 1. Distinct weight rows: identical rows have identical centres.
+    vb, vw = _sparse_rows(indices, weights, sentinel)
+    first, rid = _unique_rows(np.concatenate([vb.astype(np.float64), vw], axis=1))
+    ub, uw = vb[first], vw[first]
+    reporter.step(0.02)
+
+    # 2. Triangles: merge those whose corners have the same rows (sorted), subdivide the rest.
+    tri_rows = rid[triangles]
+    tri_sorted = np.sort(tri_rows, axis=1)
+    qfirst, qinv = _unique_rows(tri_sorted)
+    q_rows = tri_sorted[qfirst]
+    origin = 0.5 * (points.min(axis=0) + points.max(axis=0))  # centroids relative to the bbox centre
+    area, centroid = _area_centroid(points[triangles] - origin)
+    row_bones, row_weights, row_f = [], [], []
+    n_q = len(q_rows)
+    split_q = np.zeros(n_q, bool)
+    q_spread = np.zeros(n_q)
+    for s in range(0, n_q, _TRI_CHUNK):
+        qb, qcw = _local_weights(q_rows[s : s + _TRI_CHUNK], ub, uw, sentinel)
+        if max_weight_distance is not None:
+            d = np.stack([np.linalg.norm(qcw[:, a] - qcw[:, b], axis=1) for a, b in _EDGES], axis=1)
+            split_q[s : s + len(qb)] = d.max(axis=1) > max_weight_distance
+            q_spread[s : s + len(qb)] = d.max(axis=1)
+        keep = ~split_q[s : s + len(qb)]
+        row_bones.append(qb[keep])
+        row_weights.append(qcw[keep].sum(axis=1) / 3.0)
+        row_f.append(np.flatnonzero(keep) + s)  # placeholder: the triple ids, filled below
+        reporter.step(0.02 + 0.06 * min(1.0, (s + _TRI_CHUNK) / n_q))
+    whole = ~split_q[qinv]
+    f_q = np.zeros((n_q, 4))
+    for c in range(3):
+        f_q[:, c] = np.bincount(qinv[whole], weights=(area * centroid[:, c])[whole], minlength=n_q)
+    f_q[:, 3] = np.bincount(qinv[whole], weights=area[whole], minlength=n_q)
+    row_f = [f_q[ids] for ids in row_f]
+    split_t = np.flatnonzero(~whole)
+    if len(split_t):
+        # bisection at most doubles the count per halving of the weight spread (about)
+        expected = float(np.sum(2.0 * (q_spread[qinv[split_t]] / max_weight_distance) ** 2))
+        if expected > _MAX_SUBDIVIDED:
+            raise ValueError(
+                f"max_weight_distance={max_weight_distance} would subdivide the mesh into about "
+                f"{expected:.3g} triangles; use a larger value (the paper's 0.1) or None"
+            )
+    for s in range(0, len(split_t), _TRI_CHUNK):
+        ts = split_t[s : s + _TRI_CHUNK]
+        bones_t, cw_t = _local_weights(tri_rows[ts], ub, uw, sentinel)
+        owner, pos, cw = _subdivide(points[triangles[ts]] - origin, cw_t, max_weight_distance)
+        a_c, c_c = _area_centroid(pos)
+        row_bones.append(bones_t[owner])
+        row_weights.append(cw.sum(axis=1) / 3.0)
+        row_f.append(np.concatenate([a_c[:, None] * c_c, a_c[:, None]], axis=1))
+        reporter.step(0.08 + 0.04 * min(1.0, (s + _TRI_CHUNK) / len(split_t)))
+    m = max(x.shape[1] for x in row_bones)
+    tb = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1])), constant_values=sentinel) for x in row_bones])
+    tw = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1]))) for x in row_weights])
+    tf = np.concatenate(row_f)
+    reporter.step(0.12)
+
+    # 3. Per bone pair: the vertices and the triangles that hold both bones.
+    vcodes, vrow, vj, vk = _pair_entries(ub, uw, sentinel, bone_count)
+    tcodes, trow, bj, bk = _pair_entries(tb, tw, sentinel, bone_count)
+    vorder, vs, ve, vcode = _group(vcodes)
+    torder, ts_, te, tcode = _group(tcodes)
+    where = np.searchsorted(tcode, vcode)
+    pairs = []
+    for g in range(len(vcode)):
+        reporter.step(0.12 + 0.03 * g / len(vcode))
+        h = where[g]
+        if h >= len(tcode) or tcode[h] != vcode[g]:
+            continue  # no triangle holds this pair: zero similarity
+        vi = vorder[vs[g] : ve[g]]
+        ti = torder[ts_[h] : te[h]]
+        a = np.stack([vj[vi], vk[vi]], axis=1)
+        b = np.stack([bj[ti], bk[ti]], axis=1)
+        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]]))
+    reporter.step(0.15)
+
+    window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
+    reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
+    visited = [0]
+    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter.work, visited)
+
+    # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
+    redo = bound > _PRUNE_TOL * acc[:, 3]
+    if redo.any():
+        reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
+        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter.work, visited, only=redo)
+        acc[redo] = again[redo]
+
+    den = acc[:, 3]
+    ok = den > 0
+    row_centers = np.zeros((len(ub), 3))
+    row_centers[ok] = acc[ok, :3] / den[ok, None] + origin
+    has = ok[rid]
+    centers[has] = row_centers[rid[has]]
+    stats.update(
+        rows=len(ub), triangle_rows=len(tb), subdivided=int(len(split_t)), pairs=len(pairs),
+        terms=int(sum(p.work() for p in pairs)), visited=int(visited[0]), redone=int(redo.sum()),
+    )
+    reporter.finish()
+    return centers, stats
+
+
+class _Progress:
+    """Calls ``progress`` with increasing fractions (at most about 200 calls), then 1.0."""
+
+    def __init__(self, callback):
+        self.callback = callback
+        self.last = 0.0
+        self.lo = self.hi = 0.0
+        self.total = 1
+        self.done = 0
+
+    def step(self, fraction):
+        fraction = min(float(fraction), 0.999)
+        if self.callback is not None and fraction >= self.last + 0.005:
+            self.last = fraction
+            self.callback(fraction)
+
+    def plan(self, lo, hi, total):
+        self.lo, self.hi, self.total, self.done = lo, hi, max(1, total), 0
+
+    def work(self, amount):
+        self.done += amount
+        self.step(self.lo + (self.hi - self.lo) * min(1.0, self.done / self.total))
+
+    def finish(self):
+        if self.callback is not None:
+            self.callback(1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Public: the per-frame kernel
+# ------------------------------------------------------------------------------------------------
+
+
+class _FrameLayout:
+    """What the per-frame kernel needs of a SkinLayout, slot-major (computed once per layout).
+
+    ``idx``/``w`` (k, N): each vertex's non-zero slots compacted to the front in their order
+    (Blender skips zero weights, so this changes nothing), ``inv_total`` (N,) 1 / sum of
+    weights (0 where the vertex stays at rest)."""
+
+    def __init__(self, layout):
+        idx, w = layout.indices, layout.weights
+        if idx.shape[1] == 0:  # no influences at all: one empty slot
+            idx, w = np.zeros((len(idx), 1), np.int32), np.zeros((len(idx), 1), np.float32)
+        nonzero = w > 0
+        order = np.argsort(~nonzero, axis=1, kind="stable")
+        self.idx = np.ascontiguousarray(np.take_along_axis(idx, order, axis=1).T, dtype=np.intp)
+        self.w = np.ascontiguousarray(np.take_along_axis(w, order, axis=1).T, dtype=np.float32)
+        counts = nonzero.sum(axis=1)
+        self.k = max(1, int(counts.max()) if len(counts) else 0)
+        total = layout.total_weight
+        self.inv_total = np.where(total > skinning.WEIGHT_EPSILON, 1.0 / np.maximum(total, 1e-30), 0.0).astype(
+            np.float32
+        )
+
+
+_FRAME_LAYOUTS = weakref.WeakKeyDictionary()
+# Vertices per chunk of the per-frame kernel.
+_FRAME_CHUNK = 16384
+
+
+def _frame_layout(layout):
+    fl = _FRAME_LAYOUTS.get(layout)
+    if fl is None:
+        fl = _FRAME_LAYOUTS[layout] = _FrameLayout(layout)
+    return fl
+
+
+def _blended_rotations(idx, w, table):
+    """(4, n) float32 blend of the bones' quaternions (w, x, y, z rows) for slot-major ``idx``,
+    ``w`` (k, n), ``table`` four (B,) float32 component tables: Blender's running-sum
+    hemisphere rule in each vertex's slot order (a bone whose quaternion has a negative dot
+    product with the sum so far enters with a negated weight). 1-D gathers: numpy gathers 1-D
+    tables much faster than rows of a 2-D one."""
+    acc = np.stack([np.take(table[c], idx[0], mode="clip") * w[0] for c in range(4)])
+    g = np.empty_like(acc)
+    dot = np.empty(acc.shape[1], np.float32)
+    for j in range(1, len(idx)):
+        for c in range(4):
+            np.take(table[c], idx[j], out=g[c], mode="clip")
+        np.multiply(g[0], acc[0], out=dot)
+        for c in range(1, 4):
+            dot += g[c] * acc[c]
+        dot += np.float32(0.0)  # -0.0 counts as 0: no flip
+        np.copysign(w[j], dot, out=dot)
+        g *= dot
+        acc += g
+    return acc
+
+
+def _cross3(a, b):
+    """Cross products of (3, N) arrays."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _rotate(q, v):
+    """Rotate (3, N) vectors by the normalised (4, N) quaternions q (zero q: unchanged):
+    v + 2 (w (u x v) + u x (u x v)) / |q|^2, u = q's vector part."""
+    n2 = (q * q).sum(axis=0)
+    inv = np.divide(2.0, n2, out=np.zeros_like(n2), where=n2 > 1e-30)
+    u = q[1:]
+    t = _cross3(u, v)
+    return v + (q[0] * t + _cross3(u, t)) * inv
+
+
+def _blended_scale(idx, w, inv_total, table):
+    """(3, 3, n) weight-blended 3x3 scale matrices (unflipped weights, divided by the total);
+    ``table`` nine (B,) float32 component tables, row-major."""
+    acc = np.stack([np.take(t, idx[0], mode="clip") * w[0] for t in table])
+    for j in range(1, len(idx)):
+        for r, t in enumerate(table):
+            acc[r] += np.take(t, idx[j], mode="clip") * w[j]
+    return (acc * inv_total).reshape(3, 3, -1)
+
+
+def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
+    """Centers-of-Rotation skinning of one frame (the module docstring gives the formula).
+
+    Parameters
+    ----------
+    layout : dqskin.core.skinning.SkinLayout
+    points : (N, 3) float32 rest positions, in the space of ``deform`` and ``rest``
+    centers : (N, 3) float, from :func:`rotation_centers` (same space)
+    deform, rest : (B, 4, 4) float, as for :func:`dqskin.core.skinning.dqs`
+    normals : (N, 3) float32, optional rest normals
+    out, normals_out : (N, 3) float32 C-contiguous arrays, optional
+
+    Returns
+    -------
+    points (N, 3) float32 and normals (N, 3) float32 unit (or None), like ``dqs``.
+    """
+    if not isinstance(layout, skinning.SkinLayout):
+        raise ValueError(f"layout must be a SkinLayout (see SkinLayout.from_weights), got {type(layout).__name__}")
+    n = layout.vertex_count
+    points = skinning._vectors(points, "points", n)
+    centers = np.asarray(centers)
+    if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
+        raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
+    centers32 = np.ascontiguousarray(centers, dtype=np.float32)
+    if not np.isfinite(centers32).all():
+        raise ValueError("centers contain NaN or Inf (or values beyond float32)")
+    if normals is not None:
+        normals = skinning._vectors(normals, "normals", n)
+    out = skinning._output(out, "out", n)
+    if normals is not None:
+        normals_out = skinning._output(normals_out, "normals_out", n)
+    deform = skinning._matrices(deform, "deform", layout.bone_count)
+    bones = skinning.bone_motors(deform, rest)
+    fl = _frame_layout(layout)
+    rv = layout.rest_vertices
+    saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
+
+    moved, _ = skinning.lbs(layout, centers32, deform)  # LBS of the centre: translation, scale, shear
+    qtable = [np.ascontiguousarray(bones.quat[:, c], dtype=np.float32) for c in range(4)]
+    stable = None
+    if bones.scaled.any():
+        s3 = bones.scale[:, :3, :3]
+        stable = [np.ascontiguousarray(s3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
+    for s in range(0, n, _FRAME_CHUNK):  # chunks: the temporaries stay in cache
+        e = min(n, s + _FRAME_CHUNK)
+        idx, w = fl.idx[: fl.k, s:e], fl.w[: fl.k, s:e]
+        q = _blended_rotations(idx, w, qtable)
+        offset = (points[s:e] - centers32[s:e]).T
+        sb = None
+        if stable is not None:
+            sb = _blended_scale(idx, w, fl.inv_total[s:e], stable)
+            offset = np.einsum("ijn,jn->in", sb, offset)
+        np.add(_rotate(q, offset).T, moved[s:e], out=out[s:e])
+        if normals is not None:
+            src = normals[s:e].T
+            if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
+                c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
+                src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
+            nr = _rotate(q, src)
+            length = np.sqrt((nr * nr).sum(axis=0))
+            good = length > 1e-20
+            np.divide(nr, np.where(good, length, 1.0), out=nr)
+            normals_out[s:e] = np.where(good[:, None], nr.T, normals[s:e])
+    if saved is not None:
+        out[rv] = saved[0]
+        if normals is not None:
+            normals_out[rv] = saved[1]
+    return out, normals_out
