@@ -13,6 +13,7 @@ import pytest
 from dqskin.core import cor as cm
 from dqskin.core import meshes
 from dqskin.core import skinning as sk
+from dqskin.core.dquat import bone_dual_quats
 
 EXACT = 1e-9  # × bounding-box diagonal
 
@@ -403,7 +404,7 @@ def test_bad_input_names_the_argument(change, name):
 def reference_cor(points, centers, indices, weights, deform, rest):
     """One vertex at a time, float64: q-blend with the running-sum hemisphere test, R (v - p*) S
     + LBS(p*), S the blended scale matrices (identity here unless bones are scaled)."""
-    bones = sk.bone_motors(deform, rest)
+    bones = bone_dual_quats(deform, rest)
     out = np.empty_like(points, dtype=np.float64)
     for v in range(len(points)):
         q = np.zeros(4)
@@ -464,7 +465,7 @@ def test_rotation_is_dqs_rotation_including_hemisphere_flips():
     flipped = 0
     for _ in range(6):
         deform = np.stack([about(rng.normal(size=3), rng.uniform(-3.1, 3.1), rng.normal(size=3)) for _ in range(4)])
-        quat = sk.bone_motors(deform, rest).quat
+        quat = bone_dual_quats(deform, rest).quat
         flipped += int(((quat @ quat.T) < 0).any())
         _, n_cor = cm.cor(layout, pts, centers, deform, rest, normals)
         _, n_dqs = sk.dqs(layout, pts, deform, rest, normals)

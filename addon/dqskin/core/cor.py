@@ -63,14 +63,14 @@ Per frame (:func:`cor`)
 q_i = normalize(sum_j w_ij q_j), each bone's quaternion entering with the sign that puts it
 in the hemisphere of the running sum, in the vertex's slot order (exactly the rule of
 :func:`dqskin.core.skinning.dqs`); the bones' quaternions are those of Blender's
-``mat4_to_dquat`` (:func:`dqskin.core.skinning.bone_motors`: for a scaled bone, the rotation of
+``mat4_to_dquat`` (:func:`dqskin.core.dquat.bone_dual_quats`: for a scaled bone, the rotation of
 its rigid part). Then::
 
     v' = R(q_i) S_i (v - p*_i) + LBS(p*_i)      n' = unit(R(q_i) cof(S_i) n)
 
 LBS(p*) is :func:`dqskin.core.skinning.lbs` of the centre (it carries translation, scale and
 shear of the bones); S_i = sum_j w_ij S_j / sum_j w_ij blends the bones' 3x3 scale matrices of
-``bone_motors`` (identity for bones without scale), so a uniformly scaled rig scales the
+``bone_dual_quats`` (identity for bones without scale), so a uniformly scaled rig scales the
 offset from the centre too, and a bone scaled to zero collapses the vertices it owns alone, as
 LBS does, with no NaN (where the normal vanishes the rest normal is kept). A vertex with one
 bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <= 1e-4 stay.
@@ -81,7 +81,8 @@ import weakref
 
 import numpy as np
 
-from . import skinning
+from . import checks, skinning
+from .dquat import bone_dual_quats
 
 __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
 
@@ -839,7 +840,7 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     if not isinstance(layout, skinning.SkinLayout):
         raise ValueError(f"layout must be a SkinLayout (see SkinLayout.from_weights), got {type(layout).__name__}")
     n = layout.vertex_count
-    points = skinning._vectors(points, "points", n)
+    points = checks.vectors(points, "points", n, np.float32, check_finite=False)
     centers = np.asarray(centers)
     if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
         raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
@@ -847,12 +848,12 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     if not np.isfinite(centers32).all():
         raise ValueError("centers contain NaN or Inf (or values beyond float32)")
     if normals is not None:
-        normals = skinning._vectors(normals, "normals", n)
+        normals = checks.vectors(normals, "normals", n, np.float32, check_finite=False)
     out = skinning._output(out, "out", n)
     if normals is not None:
         normals_out = skinning._output(normals_out, "normals_out", n)
-    deform = skinning._matrices(deform, "deform", layout.bone_count)
-    bones = skinning.bone_motors(deform, rest)
+    deform = checks.matrices(deform, "deform", layout.bone_count)
+    bones = bone_dual_quats(deform, rest)
     fl = _frame_layout(layout)
     rv = layout.rest_vertices
     saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
