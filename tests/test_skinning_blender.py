@@ -435,24 +435,27 @@ def test_rest_normals_of_the_shape_key_mix_are_blenders(bpy):
 
 def test_shape_key_positions_are_kept_between_frames(bpy, monkeypatch):
     """Key values are read every frame; the key blocks' positions only when they may have
-    changed (small mesh: every evaluate, as the weights; large mesh: after a mode change)."""
-    from dqskin.blender import skinning
+    changed: after the Mesh was updated (a key value, a key's positions, Edit Mode), never for a
+    pose change alone."""
+    from dqskin.blender import mesh_io, skinning
 
     arm, mesh = two_bone_cylinder(bpy)
     _add_shape_keys(mesh)
     set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0.4), 80))
     reads = []
-    original = skinning._read_key
-    monkeypatch.setattr(skinning, "_read_key", lambda block, n: reads.append(block.name) or original(block, n))
-    monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 10)  # treat this mesh as large
+    original = mesh_io._read_key
+    monkeypatch.setattr(mesh_io, "_read_key", lambda block, n: reads.append(block.name) or original(block, n))
     skinner = skinning.Skinner(mesh, "dqs")
     skinner.evaluate()
     first = len(reads)
     assert first >= 3
     key = mesh.data.shape_keys
-    key.key_blocks["bulge"].value = 0.3  # a value: read every frame, no block re-read
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0.4), 70))  # a pose change: no block re-read
     result = skinner.evaluate()
     assert len(reads) == first
+    assert max_error(result, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
+    key.key_blocks["bulge"].value = 0.3  # a value: read every frame
+    result = skinner.evaluate()
     assert max_error(result, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
     bpy.context.view_layer.objects.active = mesh
     bpy.ops.object.mode_set(mode="EDIT")  # where key positions get edited
@@ -463,8 +466,9 @@ def test_shape_key_positions_are_kept_between_frames(bpy, monkeypatch):
     co = np.empty(len(block.data) * 3, dtype=np.float32)
     block.data.foreach_get("co", co)
     block.data.foreach_set("co", (co * 1.1).ravel())
-    result = skinner.evaluate()  # the mode changed since the last evaluate: keys re-read
-    assert len(reads) > first
+    seen = len(reads)
+    result = skinner.evaluate()  # the Mesh was updated: keys re-read
+    assert len(reads) > seen
     assert max_error(result, blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
 
 

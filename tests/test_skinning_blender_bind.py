@@ -136,24 +136,29 @@ def test_bind_keeps_each_vertex_group_order(bpy):
     assert b.group_weight("no such group") is None
 
 
-def test_is_stale_sees_each_kind_of_change(bpy):
+def test_signature_sees_each_kind_of_change(bpy):
+    """The bind's signature: the cheap part sees bone groups, deforming bones and the vertex
+    count; the CRC sees a weight; a group naming no bone changes neither."""
     from dqskin.blender import bind
 
     arm, mesh = two_bone_cylinder(bpy)
     b = bind.read_bind(mesh)
-    assert not bind.is_stale(mesh, b)
+    assert bind.signature(mesh, arm) == b.signature
     mesh.vertex_groups["b0"].add([0], 0.25, "REPLACE")  # one weight
-    assert bind.is_stale(mesh, b)
-    assert not bind.is_stale(mesh, b, weights=False)  # the cheap check cannot see it
+    assert bind.signature(mesh, arm) != b.signature
+    assert bind.cheap_signature(mesh, arm) == b.signature[:-1]  # the cheap check cannot see it
     b = bind.read_bind(mesh)
-    mesh.vertex_groups.new(name="extra")  # a group
-    assert bind.is_stale(mesh, b, weights=False)
-    b = bind.read_bind(mesh)
+    extra = mesh.vertex_groups.new(name="extra")  # names no bone
+    extra.add([0, 1], 1.0, "REPLACE")
+    assert bind.signature(mesh, arm) == b.signature
+    mesh.vertex_groups["b0"].name = "b0 renamed"  # a bone's group
+    assert bind.cheap_signature(mesh, arm) != b.signature[:-1]
+    mesh.vertex_groups["b0 renamed"].name = "b0"
     arm.data.bones["b1"].use_deform = False  # the armature's deforming bones
-    assert bind.is_stale(mesh, b, weights=False)
-    b = bind.read_bind(mesh)
+    assert bind.cheap_signature(mesh, arm) != b.signature[:-1]
+    arm.data.bones["b1"].use_deform = True
     mesh.data.vertices.add(1)  # the vertex count
-    assert bind.is_stale(mesh, b, weights=False)
+    assert bind.cheap_signature(mesh, arm) != b.signature[:-1]
 
 
 def test_bind_of_a_large_grid_with_four_influences(bpy):

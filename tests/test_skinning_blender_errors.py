@@ -231,12 +231,16 @@ def test_groups_without_any_weight_leave_the_mesh_at_rest(bpy, skinning):
         np.testing.assert_array_equal(ours, blender_result(bpy, mesh, method))
 
 
+# The old per-evaluate weight check stopped at this many vertices; the meshes below are larger.
+OLD_FULL_CHECK_VERTICES = 5000
+
+
 def test_large_mesh_weight_edits_policy(bpy, skinning):
-    """Above FULL_CHECK_VERTICES the weights are re-read in Weight Paint mode, when the mode
-    changed since the last evaluate, and on rebind(); the cheap checks run every time. A
-    script editing weights in Object Mode needs rebind() (or weight_check="always")."""
+    """Above the old 5000-vertex limit, a script's weight edit in Object Mode is seen by the next
+    evaluate (the Mesh was updated), in Weight Paint mode too; a pose change alone reads nothing;
+    rebind() still forces a read; weight_check="always" reads on every evaluate."""
     arm, _ = two_bone_cylinder(bpy)
-    verts, faces = cylinder(segments=64, rings=skinning.FULL_CHECK_VERTICES // 64 + 2)
+    verts, faces = cylinder(segments=64, rings=OLD_FULL_CHECK_VERTICES // 64 + 2)
     verts[:, 1] *= 2.0 / verts[:, 1].max()
     mesh = make_mesh(bpy, verts, faces, name="Big")
     for name in ("b0", "b1"):
@@ -247,17 +251,21 @@ def test_large_mesh_weight_edits_policy(bpy, skinning):
     set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
     skinner = skinning.Skinner(mesh, "lbs")
     skinner.evaluate()
-    mesh.vertex_groups["b1"].add(top[: len(top) // 2], 1.0, "REPLACE")  # weights only
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 50))
     skinner.evaluate()
-    assert skinner.rebind_count == 1  # not re-read in Object Mode: the documented gap
+    assert skinner.rebind_count == 1  # a pose change is not a weight edit
+    mesh.vertex_groups["b1"].add(top[: len(top) // 2], 1.0, "REPLACE")  # weights only
+    result = skinner.evaluate()
+    assert skinner.rebind_count == 2  # seen, in Object Mode, without rebind()
+    assert max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
     skinner.rebind()
-    assert skinner.rebind_count == 2
+    assert skinner.rebind_count == 3
     bpy.context.view_layer.objects.active = mesh
     bpy.ops.object.mode_set(mode="WEIGHT_PAINT")
     try:
         mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # as a paint stroke would
         result = skinner.evaluate()
-        assert skinner.rebind_count == 3
+        assert skinner.rebind_count == 4
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
     err = max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh))
@@ -270,7 +278,7 @@ def test_large_mesh_weight_edits_policy(bpy, skinning):
 
 
 def _big_two_bone_mesh(bpy, skinning, arm):
-    verts, faces = cylinder(segments=64, rings=skinning.FULL_CHECK_VERTICES // 64 + 2)
+    verts, faces = cylinder(segments=64, rings=OLD_FULL_CHECK_VERTICES // 64 + 2)
     verts[:, 1] *= 2.0 / verts[:, 1].max()
     mesh = make_mesh(bpy, verts, faces, name="Big")
     for name in ("b0", "b1"):
@@ -281,8 +289,8 @@ def _big_two_bone_mesh(bpy, skinning, arm):
 
 
 def test_skin_never_uses_stale_weights_by_default(bpy, skinning):
-    """On a mesh above FULL_CHECK_VERTICES, weights edited by a script in Object Mode are seen by
-    the next skin() call without a rebind() (the default weight_check="always")."""
+    """On a mesh above the old 5000-vertex limit, weights edited by a script in Object Mode are
+    seen by the next skin() call without a rebind() (the default weight_check="auto")."""
     arm, _ = two_bone_cylinder(bpy)
     mesh, top = _big_two_bone_mesh(bpy, skinning, arm)
     set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 60))
@@ -295,8 +303,9 @@ def test_skin_never_uses_stale_weights_by_default(bpy, skinning):
 
 
 def test_skin_reads_weights_once_per_change_on_large_meshes(bpy, skinning, monkeypatch):
-    """skin(weight_check="auto"): on a large mesh in Object Mode the weights are read at the
-    first call only; a vertex-count or group change, Weight Paint mode and rebind() re-read."""
+    """skin(): on a large mesh the weights are read at the first call only, and again after an
+    edit of the weights (Object Mode script, Weight Paint) or a bone group's change; a group
+    that names no bone (the Blend method's factor group) reads nothing; rebind() re-reads."""
     from dqskin.blender import bind
 
     arm, _ = two_bone_cylinder(bpy)
@@ -308,14 +317,16 @@ def test_skin_reads_weights_once_per_change_on_large_meshes(bpy, skinning, monke
     auto = dict(weight_check="auto")
     skinning.skin(mesh, "lbs", **auto)
     skinning.skin(mesh, "lbs", **auto)
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 40))
     skinning.skin(mesh, "lbs", **auto)
     assert len(reads) == 1
-    mesh.vertex_groups.new(name="extra")  # a new group: the cheap signature changes
+    mesh.vertex_groups.new(name="extra")  # names no bone: cannot change the deformation
     skinning.skin(mesh, "lbs", **auto)
-    assert len(reads) == 2
+    assert len(reads) == 1
     mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE")  # weights only, Object Mode
-    skinning.skin(mesh, "lbs", **auto)
-    assert len(reads) == 2  # not seen under "auto": the documented trade
+    result = skinning.skin(mesh, "lbs", **auto)
+    assert len(reads) == 2  # seen: the Mesh was updated
+    assert max_error(result, blender_result(bpy, mesh, "lbs"), rest_diagonal(mesh)) <= TOLERANCE
     skinning.rebind(mesh)
     result = skinning.skin(mesh, "lbs", **auto)
     assert len(reads) == 3

@@ -188,7 +188,7 @@ def test_a_preview_reads_the_weights_once_or_not_at_all(bpy, monkeypatch):
     reads = _count_weight_reads(monkeypatch)
     first = preview.create_preview(mesh, "dqs")
     preview.update_preview(first)
-    assert len(reads) == 2  # the bind, then the small-mesh checksum of the update
+    assert len(reads) == 1  # the bind; the update reads nothing (no edit since)
     assert max_error(co_of(first.data), blender_result(bpy, mesh, "dqs"), rest_diagonal(mesh)) <= TOLERANCE
 
     read = bind.read_bind(mesh)
@@ -204,7 +204,7 @@ def test_a_preview_reads_the_weights_once_or_not_at_all(bpy, monkeypatch):
     third = preview.create_preview(mesh, "lbs")  # e.g. the live preview turned on later
     assert preview.preview_skinner(third).bind is read
     assert preview.preview_skinner(third).rebind_count == 0
-    assert len(reads) == 1  # a small mesh: only its checksum, as on every update
+    assert len(reads) == 1  # a bind read a while ago: its weights checked once
 
 
 def test_a_shared_bind_that_no_longer_fits_is_read_again(bpy):

@@ -35,19 +35,21 @@ def test_bind_from_the_armature_binds_its_mesh(addon):
 
 def test_bind_notices_a_changed_mesh(addon):
     bpy = addon
-    from dqskin.ui.ops_skin import bind_is_stale
+    from dqskin.blender.freshness import bind_is_stale
 
     mesh = candy_wrapper(bpy)["mesh"]
     activate(bpy, mesh)
     bpy.ops.dqskin.bind()
     assert not bind_is_stale(mesh)
-    mesh.vertex_groups.new(name="extra")
+    mesh.vertex_groups.new(name="extra")  # names no bone (e.g. the Blend method's factor group)
+    assert not bind_is_stale(mesh)
+    mesh.vertex_groups["lower"].name = "lower renamed"  # a bone's group
     assert bind_is_stale(mesh)
 
 
 def test_bind_notices_a_weight_only_change_after_reopening(addon, tmp_path):
     bpy = addon
-    from dqskin.ui.ops_skin import bind_is_stale
+    from dqskin.blender.freshness import bind_is_stale
 
     mesh = candy_wrapper(bpy)["mesh"]
     name = mesh.name
@@ -60,12 +62,13 @@ def test_bind_notices_a_weight_only_change_after_reopening(addon, tmp_path):
     mesh = bpy.data.objects[name]
     assert mesh.dqskin.is_bound and not bind_is_stale(mesh)
     mesh.vertex_groups["lower"].add([0, 1, 2], 0.5, 'REPLACE')  # same groups, other weights
+    bpy.context.view_layer.update()  # the panel draws after the depsgraph update
     assert bind_is_stale(mesh)
-    assert not bind_is_stale(mesh, weights=False)  # the cheap check cannot see weights
+    assert bind_is_stale(mesh)  # the verdict holds without another read
     bpy.ops.dqskin.bind()
     assert not bind_is_stale(mesh)
     mesh.vertex_groups.new(name="extra")
-    assert bind_is_stale(mesh, weights=False)
+    assert not bind_is_stale(mesh)
 
 
 @pytest.mark.parametrize(
@@ -132,12 +135,13 @@ def test_add_sample_rig_adds_the_bound_candy_wrapper(addon):
     mesh = bpy.context.object
     assert mesh.type == 'MESH' and mesh.get("dqskin_sample_rig") == "candy_wrapper"
     assert mesh.dqskin.is_bound and mesh.dqskin.method == 'DQS'
-    from dqskin.ui.ops_skin import bind_is_stale
+    from dqskin.blender.freshness import bind_is_stale
 
     assert mesh.dqskin.bind_signature and not bind_is_stale(mesh)  # recorded like dqskin.bind
-    mesh.vertex_groups.new(name="extra")
+    mesh.vertex_groups["lower"].add([0], 0.5, 'REPLACE')
+    bpy.context.view_layer.update()
     assert bind_is_stale(mesh)
-    mesh.vertex_groups.remove(mesh.vertex_groups["extra"])
+    mesh.vertex_groups["lower"].add([0], 1.0, 'REPLACE')
     assert mesh.select_get() and len(bpy.context.selected_objects) == 1
     assert bpy.context.scene.frame_end == 37
     del items

@@ -338,13 +338,15 @@ def test_preview_follows_a_shape_key_value(addon, rig):
 @pytest.mark.parametrize("vertex_count", ["small", "large"])
 def test_preview_follows_a_weight_change(addon, rig, vertex_count, monkeypatch):
     bpy = addon
-    from dqskin.blender import skinning
     from dqskin.blender.skinning import skin
 
-    if vertex_count == "large":
-        # As on a mesh above the Skinner's own per-evaluate weight check.
-        monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 0)
     mesh = rig["mesh"]
+    if vertex_count == "large":  # above the old 5000-vertex limit of the per-evaluate check
+        mesh.modifiers.new("Subdivide", 'SUBSURF').levels = 2
+        bpy.ops.object.select_all(action='DESELECT')
+        bpy.context.view_layer.objects.active = mesh
+        bpy.ops.object.modifier_apply(modifier="Subdivide")
+        assert len(mesh.data.vertices) > 5000
     bpy.context.scene.frame_set(37)
     mesh.dqskin.preview = True
     preview = _preview(mesh)
@@ -352,8 +354,7 @@ def test_preview_follows_a_weight_change(addon, rig, vertex_count, monkeypatch):
     everything = range(len(mesh.data.vertices))
     mesh.vertex_groups["upper"].add(everything, 1.0, 'REPLACE')
     mesh.vertex_groups["lower"].add(everything, 0.0, 'REPLACE')
-    mesh.data.update()  # a script's edit, then the update the UI would run
-    bpy.context.view_layer.update()
+    bpy.context.view_layer.update()  # a script's edit (no mesh.update()), then the next frame's update
     after = _co(preview.data)
     assert np.abs(after - before).max() > 0.1
     np.testing.assert_allclose(after, skin(mesh, "dqs"), atol=1e-6)
@@ -397,13 +398,13 @@ def test_a_render_shows_the_original_once_and_the_preview_not(addon, rig, tmp_pa
     assert _state(bpy) == before
 
 
-def test_dragging_a_shape_key_reads_no_weights_on_a_large_mesh(addon, rig, monkeypatch):
+def test_dragging_a_shape_key_is_exact_and_reads_weights_once_per_step(addon, rig, monkeypatch):
+    """A key value tags the Mesh like a weight edit would (Blender cannot tell them apart), so
+    each step of a drag re-checks the weights once: exact, at a read per step; the pose alone none."""
     bpy = addon
     from dqskin.blender import bind as bridge_bind
-    from dqskin.blender import skinning
     from dqskin.blender.skinning import skin
 
-    monkeypatch.setattr(skinning, "FULL_CHECK_VERTICES", 0)  # as above 5000 vertices
     mesh = rig["mesh"]
     mesh.shape_key_add(name="Basis")
     key = mesh.shape_key_add(name="Swell")
@@ -413,8 +414,11 @@ def test_dragging_a_shape_key_reads_no_weights_on_a_large_mesh(addon, rig, monke
     reads = []
     real = bridge_bind.read_raw_weights
     monkeypatch.setattr(bridge_bind, "read_raw_weights", lambda *a, **k: reads.append(1) or real(*a, **k))
+    for frame in (10, 20):
+        bpy.context.scene.frame_set(frame)  # pose changes only
+    assert reads == []
     for value in (0.2, 0.4, 0.6):  # the steps of a slider drag
         key.value = value
         bpy.context.view_layer.update()
-    assert reads == []
+    assert len(reads) == 3
     np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin: dual-quaternion skinning for Blender, with motors of 3D projective geometric algebra.
 
 Layers (a folder tells whether a line may touch Blender):
@@ -24,16 +25,17 @@ bl_info = {
 __version__ = "0.1.0"
 
 
-def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
+def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="auto"):
     """Vertex positions (N, 3) float32 of ``mesh_object`` skinned by its armature's pose.
 
     ``method`` is ``"dqs"``, ``"lbs"`` or ``"blend"``. For ``"blend"``, ``blend_group`` names
     the vertex group holding the per-vertex DQS factor (default: the object's DQ Skin setting).
     Positions are in the mesh object's local space, as Blender's Armature modifier writes them.
-    The weights are checked against the bind on every call; a loop over frames that does not
-    edit weights may pass ``weight_check="auto"`` to skip that (see ``dqskin.blender.skinning``).
-    Raises ``dqskin.blender.skinning.SkinningError`` (a ValueError) with a message naming the
-    object and what to do when the mesh cannot be skinned.
+    Every weight edit the depsgraph reports (any edit in Object, Edit or Weight Paint mode, by a
+    script or an operator) is seen by the next call, at no cost per frame otherwise; see
+    ``dqskin.blender.freshness`` for ``weight_check`` ("auto", "always", "never").
+    Raises ``dqskin.errors.SkinningError`` (a ``DqskinError``, a ValueError) with a message naming
+    the object and what to do when the mesh cannot be skinned.
     """
     from .blender.skinning import skin as _skin
 
@@ -41,7 +43,7 @@ def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_che
                  weight_check=weight_check)
 
 
-def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="always"):
+def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="auto"):
     """Unit vertex normals (N, 3) float32 matching :func:`skin`."""
     from .blender.skinning import skin_normals as _skin_normals
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The bind: a mesh's vertex-group weights as dense per-vertex influence arrays.
 
 Blender stores each vertex's weights as a short list of ``(group index, weight)`` entries, in
@@ -12,9 +13,16 @@ straight into numpy. That is the fastest honest path from Python we measured: 0.
 200k vertices x 4 influences (0.1 s of it ``from_mesh``), against 0.45 s walking
 ``mesh.vertices[i].groups`` and 0.55 s with a ``foreach_get`` per vertex.
 
-Staleness: :func:`signature` is (vertex count, group names, armature, its deforming bones,
-CRC of the raw entries). :func:`cheap_signature` leaves the weights out and costs
-microseconds; the full one costs a read of the weights (about as much as a bind).
+Signature (what the deformation depends on, see :func:`signature`): the vertex count, the
+armature, its deforming bones, the names of the vertex groups that name a deforming bone (in
+order) and a CRC-32 of the packed slots (``indices``, ``weights``, ``has_bone_group``). Groups
+that name no bone (a mask, the Blend method's factor group, a cloth pin group) are not in it:
+creating, filling or deleting one leaves the bind fresh. :func:`cheap_signature` is all but the
+CRC and costs microseconds. When to compare which is ``dqskin.blender.freshness``'s business.
+
+The Geometry Nodes route (a *Named Attribute* -> *Store Named Attribute* pair per group, then
+``foreach_get``) reads dense per-group weights faster, but it loses each vertex's entry order,
+which Blender's DQS sign rule depends on; binds and weight checks therefore read through bmesh.
 """
 import operator
 import zlib
@@ -25,7 +33,8 @@ import numpy as np
 
 from ..errors import SkinningError
 
-__all__ = ("Bind", "read_raw_weights", "read_bind", "signature", "cheap_signature", "is_stale")
+__all__ = ("Bind", "RawWeights", "read_raw_weights", "read_bind", "signature", "cheap_signature",
+           "bone_groups", "slots_crc", "dense_slots")
 
 
 _error = SkinningError
@@ -71,7 +80,8 @@ class Bind:
         weight 0); the modifier uses envelopes only for vertices without one
     group_names : tuple of str, all of the mesh's vertex groups, in order
     signature : tuple, see :func:`signature`
-    raw : RawWeights, all entries (for mask and blend-factor groups)
+    raw : RawWeights, all entries (for mask, blend-factor and shape-key groups); a weight
+        check may replace it (``dataclasses.replace``) when only groups naming no bone changed
     """
 
     armature_object: object
@@ -161,23 +171,55 @@ def read_raw_weights(mesh_object, progress=None):
     return RawWeights(counts, np.concatenate(groups), np.concatenate(weights))
 
 
-def cheap_signature(mesh_object, armature_object):
-    """(vertex count, group names, armature name, its deforming bones): no weight read."""
+def bone_groups(group_names, deforming):
+    """The names among ``group_names`` that name a bone in ``deforming`` (a set), in order."""
+    return tuple(name for name in group_names if name in deforming)
+
+
+def cheap_signature(mesh_object, armature_object, group_names=None):
+    """(vertex count, armature name, its deforming bones, the groups naming them): no weight read.
+
+    ``group_names``: the mesh's vertex-group names when the caller has them already.
+    """
     from .armature import deforming_bone_names
 
+    if group_names is None:
+        group_names = tuple(mesh_object.vertex_groups.keys())  # one C call, not an object per group
+    if armature_object is None:
+        return (len(mesh_object.data.vertices), None, (), ())
+    deforming = deforming_bone_names(armature_object)
     return (
         len(mesh_object.data.vertices),
-        tuple(mesh_object.vertex_groups.keys()),  # one C call, not a Python object per group
-        armature_object.name if armature_object is not None else None,
-        deforming_bone_names(armature_object) if armature_object is not None else (),
+        armature_object.name,
+        deforming,
+        bone_groups(group_names, set(deforming)),
     )
 
 
+def slots_crc(indices, weights, has_bone_group):
+    """CRC-32 of a bind's packed slots (what the kernels and the envelope check read)."""
+    crc = zlib.crc32(np.ascontiguousarray(indices, dtype=np.int32).tobytes())
+    crc = zlib.crc32(np.ascontiguousarray(weights, dtype=np.float32).tobytes(), crc)
+    return zlib.crc32(np.ascontiguousarray(has_bone_group, dtype=bool).tobytes(), crc)
+
+
+def _group_to_bone(group_names, bone_names):
+    bone_of = {name: i for i, name in enumerate(bone_names)}
+    return np.array([bone_of.get(name, -1) for name in group_names], dtype=np.int32)
+
+
+def dense_slots(raw, group_names, bone_names):
+    """(indices, weights, has_bone_group) of ``raw`` for ``bone_names``, as :func:`read_bind` packs them."""
+    return _dense(raw, _group_to_bone(group_names, bone_names))
+
+
 def signature(mesh_object, armature_object, raw=None):
-    """:func:`cheap_signature` plus a CRC-32 of all vertex-group entries."""
+    """:func:`cheap_signature` plus :func:`slots_crc` of the slots packed from ``raw`` (read if None)."""
     if raw is None:
         raw = read_raw_weights(mesh_object)
-    return cheap_signature(mesh_object, armature_object) + (raw.crc(),)
+    group_names = tuple(mesh_object.vertex_groups.keys())
+    cheap = cheap_signature(mesh_object, armature_object, group_names)
+    return cheap + (slots_crc(*dense_slots(raw, group_names, cheap[3])),)
 
 
 def _dense(raw, group_to_bone):
@@ -232,16 +274,15 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
             f"'{armature_object.name}' (e.g. Parent > With Automatic Weights)"
         )
     deforming = set(deforming_bone_names(armature_object))
-    group_names = tuple(g.name for g in mesh_object.vertex_groups)
-    bone_names = tuple(name for name in group_names if name in deforming)
+    group_names = tuple(mesh_object.vertex_groups.keys())
+    bone_names = bone_groups(group_names, deforming)
     if not bone_names:
         raise _error(
             f"{mesh_object.name}: none of its {len(group_names)} vertex groups names a "
             f"deforming bone of '{armature_object.name}'; rename the groups after the bones "
             "or turn on the bones' Deform option"
         )
-    bone_of = {name: i for i, name in enumerate(bone_names)}
-    group_to_bone = np.array([bone_of.get(name, -1) for name in group_names], dtype=np.int32)
+    group_to_bone = _group_to_bone(group_names, bone_names)
     if raw is None and progress is None:
         raw = read_raw_weights(mesh_object)
     elif raw is None:
@@ -250,6 +291,7 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
 
         raw = read_raw_weights(mesh_object, progress=scaled)
     indices, weights, has_bone_group = _dense(raw, group_to_bone)
+    cheap = cheap_signature(mesh_object, armature_object, group_names)
     bind = Bind(
         armature_object=armature_object,
         bone_names=bone_names,
@@ -257,23 +299,8 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
         weights=weights,
         has_bone_group=has_bone_group,
         group_names=group_names,
-        signature=signature(mesh_object, armature_object, raw),
+        signature=cheap + (slots_crc(indices, weights, has_bone_group),),
         raw=raw,
     )
     _report(progress, 1.0)
     return bind
-
-
-def is_stale(mesh_object, bind, weights=True):
-    """True when ``mesh_object`` changed since ``bind`` was read.
-
-    Compares vertex count, vertex-group names, the armature and its deforming bones, and
-    (``weights=True``) a CRC of every weight; ``weights=False`` skips the weight read.
-    """
-    armature_object = bind.armature_object
-    cheap = cheap_signature(mesh_object, armature_object)
-    if cheap != bind.signature[: len(cheap)]:
-        return True
-    if not weights:
-        return False
-    return signature(mesh_object, armature_object) != bind.signature

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Live preview: a dqskin-skinned copy of a mesh that follows the pose.
 
 Turning the preview on for a mesh (``enable``):
@@ -14,7 +15,9 @@ decides LBS or DQS). To render dqskin's result, bake it (point cache or shape ke
 
 From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
 ``depsgraph_update_post`` (moving bones, changing the armature, editing the source mesh: its
-shape-key values, its weights; a mesh edit re-checks the bind's weights). Per update the cost is one
+shape-key values, its weights). Whether the weights must be read again is the Skinner's
+question, answered by ``dqskin.blender.freshness`` (whose handler runs before this one, so an
+edit is seen on the update it causes). Per update the cost is one
 ``preview.update_preview``: the Skinner's evaluate (the kernel) and one ``write_positions``;
 :func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
 the preview mesh: it is ignored, and a module flag guards against re-entry.
@@ -35,14 +38,15 @@ import json
 import time
 
 import bpy
-import numpy as np
 from bpy.app.handlers import persistent
+
+from . import caches, freshness
 
 
 class _Session:
     """One live preview: source mesh and preview object, by name (Blender pointers go stale)."""
 
-    __slots__ = ("source_name", "preview_name", "mesh_name", "armature_names", "times", "key_state")
+    __slots__ = ("source_name", "preview_name", "mesh_name", "armature_names", "times")
 
     def __init__(self, source, preview_object, armature_names):
         self.source_name = source.name_full
@@ -50,24 +54,13 @@ class _Session:
         self.mesh_name = preview_object.data.name_full
         self.armature_names = armature_names
         self.times = collections.deque(maxlen=240)
-        self.key_state = _key_state(source)
 
 
-def _key_state(mesh_object):
-    """The source's shape-key values and mute flags (bytes; b"" without keys): two foreach_get."""
-    keys = mesh_object.data.shape_keys if mesh_object.data is not None else None
-    if keys is None:
-        return b""
-    blocks = keys.key_blocks
-    values = np.empty(len(blocks), dtype=np.float32)
-    mutes = np.empty(len(blocks), dtype=bool)
-    blocks.foreach_get("value", values)
-    blocks.foreach_get("mute", mutes)
-    return values.tobytes() + mutes.tobytes()
-
-
-_sessions = {}   # source object name -> _Session
+# Source object name -> _Session. File state, not a cache: rebuilt by reattach_all on load_post,
+# undo and redo; emptied by caches.clear_caches (before a file loads) and on unregister.
+_sessions = {}
 _busy = False    # True while the handlers write previews (re-entry guard)
+caches.register(_sessions.clear)
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,11 +218,11 @@ def _bridge_method(mesh_object):
 
 
 def _armature_names(mesh_object):
-    names = {
-        m.object.name_full
-        for m in mesh_object.modifiers
-        if m.type == 'ARMATURE' and m.object is not None
-    }
+    """The names of the armatures the source follows (``modifier.driving_armatures``), and its
+    armature parent (moving it moves the mesh)."""
+    from .modifier import driving_armatures
+
+    names = {arm.name_full for arm in driving_armatures(mesh_object)}
     if mesh_object.parent is not None and mesh_object.parent.type == 'ARMATURE':
         names.add(mesh_object.parent.name_full)
     return names
@@ -426,26 +419,16 @@ def _on_depsgraph_update(scene, depsgraph):
     objects = bpy.data.objects
     if any(s.source_name not in objects or s.preview_name not in objects for s in _sessions.values()):
         _follow_renames()
-    todo, recheck = [], []
+    todo = []
     for session in _sessions.values():
         source = objects.get(session.source_name)
         if source is None or session.preview_name not in objects:
             todo.append(session)  # _update_sessions cleans it up
             continue
         if source.type == 'MESH' and _source_edited(source, session, edited):
-            todo.append(session)
-            recheck.append(session)
+            todo.append(session)  # the Skinner re-reads the weights if the Mesh was updated
         elif everything or _armature_names(source) & armatures:
             todo.append(session)
-    for session in recheck:
-        source = objects[session.source_name]
-        key_state = _key_state(source)
-        if key_state != session.key_state:
-            # A shape-key value or mute flag moved (e.g. a slider drag): the Skinner reads
-            # those on every evaluate; no weight read per step of the drag.
-            session.key_state = key_state
-            continue
-        _recheck_bind(session)
     if todo:
         _update_sessions(todo, depsgraph)
 
@@ -462,41 +445,6 @@ def _source_edited(source, session, edited):
         return True
     keys = mesh.shape_keys
     return keys is not None and keys.name_full in edited
-
-
-def _recheck_bind(session):
-    """After an edit of the source mesh: re-read the bind if its weights changed.
-
-    Shape keys need nothing here (the Skinner reads their values on every evaluate), but a
-    weight edit made through the API in Object Mode is not re-checked by the Skinner on a
-    large mesh (it checks the weights' checksum only on meshes of up to
-    ``FULL_CHECK_VERTICES`` vertices, in Weight Paint mode and after a mode change), so a
-    mesh update that changed no shape-key value forces that check here (one read of the
-    weights, about a bind's time). An update that changed both a key value and the weights
-    at once is not re-checked (the Bind operator re-reads).
-    """
-    from . import bind as bridge_bind
-    from . import preview as bridge_preview
-    from . import skinning
-
-    preview_object = bpy.data.objects[session.preview_name]
-    try:
-        skinner = bridge_preview.preview_skinner(preview_object)
-        source = skinner.mesh_object
-        if (
-            skinner.bind is None
-            or source.mode in ('EDIT', 'WEIGHT_PAINT', 'SCULPT')
-            or len(source.data.vertices) <= skinning.FULL_CHECK_VERTICES
-        ):
-            # Bound on the next evaluate; Edit Mode cannot be read; the Skinner checks
-            # itself in Weight Paint and on small meshes; Sculpt Mode edits no weights.
-            return
-        bind = skinner.bind
-        raw = bridge_bind.read_raw_weights(source)  # one read: compared, and reused by a rebind
-        if bridge_bind.signature(source, bind.armature_object, raw) != bind.signature:
-            skinner.rebind(bind.armature_object, raw=raw, reason="the mesh was edited")
-    except (ValueError, ReferenceError):
-        return  # the update that follows reports it
 
 
 @persistent
@@ -520,6 +468,7 @@ def _reattach_later():
 
 
 def register():
+    freshness.watch()  # its handler first, so each update's weight edits are seen by this one's
     for name, handler in _HANDLERS:
         handlers = getattr(bpy.app.handlers, name)
         if handler not in handlers:

@@ -8,7 +8,22 @@ from dataclasses import dataclass
 
 from ..errors import SkinningError
 
-__all__ = ("ModifierSettings", "modifier_settings")
+__all__ = ("ModifierSettings", "modifier_settings", "armature_modifiers", "driving_armatures")
+
+
+def armature_modifiers(mesh_object):
+    """The mesh object's Armature modifiers, in stack order (no checks; a list)."""
+    return [m for m in getattr(mesh_object, "modifiers", ()) if m.type == "ARMATURE"]
+
+
+def driving_armatures(mesh_object):
+    """The armature objects the mesh's Armature modifiers name (no checks; a list, may be empty).
+
+    For "which meshes follow this armature" questions (the panel's active-armature lookup, the
+    live preview's "did its armature move"), where a set-up :func:`modifier_settings` refuses must
+    still be found, so that skinning it reports why.
+    """
+    return [m.object for m in armature_modifiers(mesh_object) if m.object is not None]
 
 
 @dataclass(frozen=True)
@@ -35,7 +50,7 @@ def modifier_settings(mesh_object):
         name = getattr(mesh_object, "name", repr(mesh_object))
         raise SkinningError(f"{name}: not a mesh object; select the skinned mesh")
     modifiers = list(mesh_object.modifiers)
-    armature_mods = [m for m in modifiers if m.type == "ARMATURE"]
+    armature_mods = armature_modifiers(mesh_object)
     parent = mesh_object.parent
     if parent is not None and parent.type == "ARMATURE" and mesh_object.parent_type == "ARMATURE":
         # Blender adds a hidden ("virtual") Armature modifier for this parent type.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Preview objects: a skinned result shown beside (or over) the user's mesh, never in it.
 
 A preview is an ordinary mesh object with its own copy of the source mesh (no shape keys,
@@ -10,13 +11,16 @@ of a mesh again after a save and reload:
 - ``dqskin_preview_blend_group``  the factor's vertex group for "blend" ("" = the add-on's).
 - ``dqskin_preview_offset``  the location offset given at creation.
 
-Positions are written with :func:`dqskin.blender.skinning.write_positions` into the
+Positions are written with :func:`dqskin.blender.mesh_io.write_positions` into the
 preview's own mesh only. :func:`update_preview` re-copies the mesh when the source's vertex
 count changed.
 """
 import numpy as np
 
+from ..errors import SkinningError
+from . import caches
 from . import skinning as _skinning
+from .mesh_io import write_positions
 
 __all__ = (
     "create_preview",
@@ -39,6 +43,8 @@ _SKINNERS = {}
 # The bind last handed over by share_bind, per source object (session id), for the next
 # create_preview of that source.
 _SHARED_BINDS = {}
+caches.register(_SKINNERS.clear)
+caches.register(_SHARED_BINDS.clear)
 
 
 def _uid(obj):
@@ -159,7 +165,7 @@ def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.
     preview[METHOD] = method
     preview[BLEND_GROUP] = blend_group or ""
     preview[OFFSET] = [float(x) for x in location_offset]
-    _skinning.write_positions(preview.data, positions)
+    write_positions(preview.data, positions)
     _SKINNERS[_uid(preview)] = skinner
     return preview
 
@@ -168,7 +174,7 @@ def preview_skinner(preview_object):
     """The :class:`~dqskin.blender.skinning.Skinner` that updates ``preview_object`` (its bind,
     ``rebind_count``), made on first use."""
     if not is_preview(preview_object):
-        raise _skinning.SkinningError(f"{preview_object.name}: not a dqskin preview")
+        raise SkinningError(f"{preview_object.name}: not a dqskin preview")
     return _skinner(preview_object, preview_object[SOURCE], preview_object[METHOD],
                     preview_object.get(BLEND_GROUP) or None)
 
@@ -197,11 +203,11 @@ def update_preview_positions(preview_object, depsgraph=None):
     mesh's local space), so callers need not read them back."""
     if not is_preview(preview_object):
         if preview_object.get(METHOD) is not None:
-            raise _skinning.SkinningError(
+            raise SkinningError(
                 f"{preview_object.name}: the mesh this preview showed no longer exists; "
                 "remove the preview"
             )
-        raise _skinning.SkinningError(
+        raise SkinningError(
             f"{preview_object.name}: not a dqskin preview; create one with create_preview"
         )
     source = preview_object[SOURCE]
@@ -216,7 +222,7 @@ def update_preview_positions(preview_object, depsgraph=None):
 
             bpy.data.meshes.remove(old)
     _place(preview_object, source, preview_object.get(OFFSET, (0.0, 0.0, 0.0)))
-    _skinning.write_positions(preview_object.data, positions)
+    write_positions(preview_object.data, positions)
     return positions
 
 
@@ -225,7 +231,7 @@ def remove_preview(preview_object):
     import bpy
 
     if not is_preview(preview_object) and preview_object.get(METHOD) is None:
-        raise _skinning.SkinningError(
+        raise SkinningError(
             f"{preview_object.name}: not a dqskin preview; refusing to delete it"
         )
     _SKINNERS.pop(_uid(preview_object), None)

@@ -73,7 +73,11 @@ def register():
 
 
 def unregister():
+    from ..blender import caches, freshness
+
     errors = _unregister_all()
+    freshness.unwatch()
+    caches.clear_caches()
     if errors:
         raise RuntimeError("DQ Skin: unregister left errors: " + "; ".join(errors))
 

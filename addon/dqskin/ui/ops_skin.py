@@ -1,9 +1,9 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operators: bind a mesh to its armature, turn the live preview on and off.
 
 The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
 (``dqskin.blender.bind``, ``dqskin.blender.live``) and turn its errors into reports.
 """
-import json
 import time
 
 import bpy
@@ -11,43 +11,6 @@ from bpy.types import Operator
 
 from . import properties
 from .preferences import get_preferences
-
-
-def bind_is_stale(mesh_object, weights=None):
-    """True when the mesh's vertices, groups, armature or weights changed since ``dqskin.bind``.
-
-    Compares the bridge's bind signature, stored as JSON in ``Object.dqskin.bind_signature``
-    (so it holds across save and reopen), with the mesh as it is now. ``weights``: also compare
-    the weights' checksum (a read of all weights, about as long as a bind); None (the panel's
-    default) does so on meshes of up to ``FULL_CHECK_VERTICES`` vertices and in Weight Paint mode.
-    """
-    from ..blender import bind as bridge_bind
-    from ..blender import skinning
-
-    stored = mesh_object.dqskin.bind_signature
-    if not stored:
-        return False  # never bound (or bound by a version that did not store it)
-    try:
-        armature_object = skinning.modifier_settings(mesh_object).armature_object
-        current = bridge_bind.cheap_signature(mesh_object, armature_object)
-    except (ValueError, ReferenceError):  # no Armature modifier or armature any more
-        return True
-    saved = json.loads(stored)
-    cheap = json.loads(json.dumps(current))
-    if cheap != saved[: len(cheap)]:
-        return True
-    if weights is None:
-        weights = (
-            len(mesh_object.data.vertices) <= skinning.FULL_CHECK_VERTICES
-            or mesh_object.mode == 'WEIGHT_PAINT'
-        )
-    if not weights:
-        return False
-    try:
-        raw = bridge_bind.read_raw_weights(mesh_object)
-    except ValueError:  # Edit Mode: the stored weights are out of date until it is left
-        return False
-    return saved[len(cheap):] != [raw.crc()]
 
 
 class DQSKIN_OT_bind(Operator):
@@ -64,7 +27,7 @@ class DQSKIN_OT_bind(Operator):
     def execute(self, context):
         from ..blender import bind as bridge_bind
         from ..blender import live
-        from ..blender.skinning import SkinningError
+        from ..errors import SkinningError
 
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:

@@ -69,7 +69,7 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        from .ops_skin import bind_is_stale
+        from ..blender.freshness import bind_is_stale
 
         mesh_object = properties.skinned_mesh(context)
         settings = mesh_object.dqskin

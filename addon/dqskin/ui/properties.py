@@ -75,9 +75,11 @@ def _update_method(self, context):
 
 
 def _drives(armature_object, mesh_object):
-    return any(
-        m.type == 'ARMATURE' and m.object == armature_object for m in mesh_object.modifiers
-    )
+    """True when one of ``mesh_object``'s Armature modifiers uses it (``blender.modifier``'s lookup;
+    also for a set-up the bridge refuses, so that the tools report why)."""
+    from ..blender.modifier import driving_armatures
+
+    return armature_object in driving_armatures(mesh_object)
 
 
 def _source_of(obj):
