@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Per-frame cost of dqskin's skinning against Blender's own Armature modifier, in one process.
 
 For tubes of 10k, 100k and 1M vertices, 4 influences each, on a 16-bone chain:
@@ -11,6 +12,12 @@ For tubes of 10k, 100k and 1M vertices, 4 influences each, on a 16-bone chain:
                      and for our blend) evaluated through the depsgraph after the same pose
                      change (``depsgraph.update()`` then ``obj.evaluated_get(depsgraph)``).
 
+Then, at 200k vertices (``--skin-sizes``), the public call a script makes per frame:
+``dqskin.skin(obj)`` with its default weight check (exact: weights re-read only after the depsgraph
+reported an edit of the mesh, ``dqskin.blender.freshness``) plus writing the result into a mesh,
+against Blender's modifier after the same pose change; and ``weight_check="always"`` (a re-read
+per call) for comparison. The issue's goal: default ``skin()`` <= 1.5x Blender at 200k x 4.
+
 Each repetition alternates between two poses so that every frame really re-evaluates, and
 times Blender's frame and ours back to back, so that both see the same machine load. The
 pose change and the armature's evaluation fall in Blender's column (a 16-bone pose costs
@@ -18,7 +25,8 @@ little). Times are medians in ms; ratio = the median over repetitions of ours / 
 measured back to back. The machine's cores may be shared, so compare ratios from one run, not
 numbers across runs.
 
-    .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--repeat N]
+    .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--skin-sizes 200000]
+        [--repeat N]
 """
 import argparse
 import math
@@ -208,9 +216,57 @@ def bench_size(bpy, n_vertices, repeat):
     return rows, bind_row
 
 
+def bench_skin_call(bpy, n_vertices, repeat):
+    """Rows (vertices, check, ours ms, Blender ms, ratio, reads) for the public ``dqskin.skin()``.
+
+    Per repetition: a pose change; Blender's frame (depsgraph update, the modifier's result);
+    then ``dqskin.skin(obj)`` and ``write_positions`` into a copy of the mesh, timed back to
+    back. ``reads``: weight reads during the timed frames (0 is the point of the default).
+    """
+    import dqskin
+    from dqskin.blender import bind as bridge_bind
+    from dqskin.blender import mesh_io
+
+    scene, arm, obj, mod = build_scene(bpy, n_vertices)
+    mod.use_deform_preserve_volume = True
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    target = bpy.data.meshes.new("BenchTarget")
+    target.vertices.add(len(obj.data.vertices))
+    rows = []
+    original = bridge_bind.read_raw_weights
+    for check in ("auto", "always"):
+        reads = []
+
+        def counting(*args, **kwargs):
+            reads.append(1)
+            return original(*args, **kwargs)
+
+        ours, blender = [], []
+        for i in range(repeat + 2):
+            if i == 2:
+                bridge_bind.read_raw_weights = counting  # count in the timed frames only
+            set_pose(arm, i % 2)
+            t0 = time.perf_counter()
+            depsgraph.update()
+            obj.evaluated_get(depsgraph)
+            t1 = time.perf_counter()
+            positions = dqskin.skin(obj, weight_check=check)
+            mesh_io.write_positions(target, positions)
+            t2 = time.perf_counter()
+            if i >= 2:
+                blender.append(t1 - t0)
+                ours.append(t2 - t1)
+        bridge_bind.read_raw_weights = original
+        ratio = statistics.median(x / y for x, y in zip(ours, blender))
+        rows.append((len(obj.data.vertices), check, median_ms(ours), median_ms(blender), ratio, len(reads)))
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--skin-sizes", type=int, nargs="*", default=[200_000],
+                        help="sizes for the public dqskin.skin() against Blender (default 200000)")
     parser.add_argument("--repeat", type=int, default=0,
                         help="timed frames per case (default: by size; at least 10, so that the thread "
                              "chooser's trial frames do not dominate)")
@@ -240,6 +296,21 @@ def main(argv=None):
     print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
     for n, read_ms, layout_ms in binds:
         print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
+    if not args.skin_sizes:
+        return
+    print()
+    header = (f"{'vertices':>9} {'dqskin.skin()':>22} {'ours ms':>9} {'Blender ms':>11} {'ours/Blender':>13} "
+              f"{'weight reads':>13}")
+    print(header)
+    print("-" * len(header))
+    for size in args.skin_sizes:
+        repeat = max(9, args.repeat or 15)
+        for n, check, ours, blender, ratio, reads in bench_skin_call(bpy, size, repeat):
+            label = "default" if check == "auto" else f'weight_check="{check}"'
+            print(f"{n:>9} {label:>22} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {reads:>13}")
+            sys.stdout.flush()
+    print("DQS (Preserve Volume on); ours = dqskin.skin(obj) + write_positions into a mesh, after the same "
+          "pose change; medians, ratio = median of back-to-back ours/Blender; the goal is <= 1.5 for the default.")
 
 
 if __name__ == "__main__":

@@ -411,6 +411,7 @@ def test_dragging_a_shape_key_is_exact_and_reads_weights_once_per_step(addon, ri
     key.value = 0.0
     mesh.dqskin.preview = True
     preview = _preview(mesh)
+    bpy.context.scene.frame_set(5)  # the preview's start switched the modifier off: that tags the Mesh
     reads = []
     real = bridge_bind.read_raw_weights
     monkeypatch.setattr(bridge_bind, "read_raw_weights", lambda *a, **k: reads.append(1) or real(*a, **k))

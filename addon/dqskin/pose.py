@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Screw interpolation of keyed poses, for pipelines: ``dqskin.pose.sclerp_action``.
 
 Blender interpolates a pose one F-curve channel at a time (location x, y, z; quaternion w, x,

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Read keyed bone poses from actions, and write screw-interpolated (baked) actions.
 
 The passes of a bake (:func:`bake_action`)::
@@ -398,13 +399,16 @@ def pose_at_factor(keys, frame, factor):
 # converting motors back to channels
 # --------------------------------------------------------------------------------------------
 def _continuous_quaternions(quats, first_sign_reference):
-    """Quaternions (F, 4) with signs flipped to be continuous, starting on the side of the reference."""
-    quats = np.array(quats, dtype=np.float64)
-    dots = np.einsum("fi,fi->f", quats[1:], quats[:-1])
-    sign = np.concatenate([[1.0], np.cumprod(np.where(dots < 0.0, -1.0, 1.0))])
-    if np.dot(quats[0], first_sign_reference) < 0.0:
-        sign = -sign
-    return quats * sign[:, None]
+    """Quaternions (F, 4) with signs flipped to be continuous, starting on the side of the reference.
+
+    The sign rule is the core's (``interpolation.align_signs``, on the rotation part of a motor,
+    whose 4D dot product is the quaternions'): the reference goes first and is dropped after.
+    """
+    quats = np.asarray(quats, dtype=np.float64)
+    chain = np.zeros((len(quats) + 1, 8))
+    chain[0, :4] = first_sign_reference
+    chain[1:, :4] = quats
+    return interpolation.align_signs(chain)[1:, :4]
 
 
 def rotation_channels(rotation_mode, quats, seed):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Bone deform matrices read from an armature, as Blender's Armature modifier uses them.
 
 The modifier works in the armature object's space (``armature_deform.cc``):
@@ -25,6 +26,7 @@ import numpy as np
 from ..errors import SkinningError
 
 __all__ = (
+    "affine_inverse",
     "deforming_bone_names",
     "target_to_armature",
     "is_rigid",
@@ -33,6 +35,27 @@ __all__ = (
 
 
 _error = SkinningError
+
+
+def affine_inverse(matrix):
+    """Inverse of affine (..., 4, 4) float64 matrices (last row 0 0 0 1), without LAPACK.
+
+    The 3x3 part through its adjugate (rows ``c1 x c2``, ``c2 x c0``, ``c0 x c1`` over the
+    determinant, ``c`` its columns). ``np.linalg.inv`` costs 1-20 ms per call for a stack of
+    16 matrices when the BLAS threads compete for busy cores; this costs microseconds. The
+    callers check that the matrices are invertible (``target_to_armature``; bone rest matrices are).
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    a = m[..., :3, :3]
+    c0, c1, c2 = a[..., :, 0], a[..., :, 1], a[..., :, 2]
+    rows = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=-2)
+    det = np.einsum("...i,...i->...", c0, rows[..., 0, :])
+    inv_a = rows / det[..., None, None]
+    out = np.zeros(m.shape, dtype=np.float64)
+    out[..., :3, :3] = inv_a
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", inv_a, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def _matrices(collection, prop):
@@ -68,7 +91,7 @@ def target_to_armature(armature_object, mesh_object, depsgraph=None):
                 f"{obj.name}: its object transform is singular (zero scale) or not finite; "
                 "give it a non-zero scale"
             )
-    return np.linalg.inv(arm_world) @ mesh_world
+    return affine_inverse(arm_world) @ mesh_world
 
 
 def is_rigid(matrix, tolerance=1e-6):
@@ -193,12 +216,12 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
         )
     # chan = pose · rest⁻¹. A zero-scale pose matrix is fine here (no inverse of it is taken);
     # the rest matrix is invertible for any bone Blender can create.
-    deform = pose_mats @ np.linalg.inv(rest_mats)
+    deform = pose_mats @ affine_inverse(rest_mats)
     rest = rest_mats
     if space == "mesh":
         if premat is None:
             premat = target_to_armature(armature_object, mesh_object, depsgraph)
-        postmat = np.linalg.inv(premat)
+        postmat = affine_inverse(premat)
         deform = postmat @ deform @ premat
         rest = postmat @ rest
     if not np.isfinite(deform).all():

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Bake dqskin's skinning over a frame range, so any engine and machine plays it without dqskin.
 
 Two targets:
@@ -23,7 +24,7 @@ TARGETS = ("PC2", "SHAPE_KEYS")
 
 
 def _error(message):
-    from .skinning import SkinningError
+    from ..errors import SkinningError
 
     return SkinningError(message)
 

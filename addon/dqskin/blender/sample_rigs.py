@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Build the sample rigs: a text definition (TOML) becomes a Blender scene.
 
 A definition (``sample_rigs/<name>.toml``, format in ``sample_rigs/README.md``) gives the bones,

@@ -127,7 +127,7 @@ def _unit(vectors):
 
 def _apply_normal_matrix(matrix, normals):
     """Normals (N, 3) under the affine ``matrix``: its inverse transpose, renormalised."""
-    m = np.linalg.inv(np.asarray(matrix, dtype=np.float64)[:3, :3]).T.astype(np.float32)
+    m = _armature.affine_inverse(matrix)[:3, :3].T.astype(np.float32)
     return _unit(normals @ m.T)
 
 
@@ -208,6 +208,10 @@ class Skinner:
         """
         self._set_bind(bind, self._layout_of(bind))
         if fresh:
+            import bpy
+
+            # Updates still pending were made before that read: flush them before the token.
+            bpy.context.evaluated_depsgraph_get()
             self._watch.verified(self.mesh_object)
         else:
             self._watch.forget()
@@ -320,7 +324,7 @@ class Skinner:
         out, out_normals = self._kernel(points, deform, rest_mats, normals)
 
         if not in_mesh_space:
-            postmat = np.linalg.inv(premat)
+            postmat = _armature.affine_inverse(premat)
             out = _apply_affine(postmat, out)
             if out_normals is not None:
                 out_normals = _apply_normal_matrix(postmat, out_normals)

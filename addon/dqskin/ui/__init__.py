@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operators, panels and properties of the add-on, registered as one ordered list of modules.
 
 Each module named in :data:`MODULE_NAMES` exposes

@@ -1,7 +1,8 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operator: bake the skinned mesh over a frame range to a .pc2 point cache or to shape keys.
 
 The frame range is the Bake panel's: the scene's range, or with *Use Scene Range* off the
-bake's own Start and End (``Scene.dqskin_bake``, saved with the file). Choosing a bake range
+bake's own Start and End (``Scene.dqskin_bake``, defined in ``properties.py``, saved with the file). Choosing a bake range
 never changes the scene's (the timeline's) range.
 
 From the UI it runs modally: a timer bakes a few frames per tick (about 50 ms of work), the
@@ -13,10 +14,10 @@ import time
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
-from bpy.props import PointerProperty
-from bpy.types import Operator, PropertyGroup
+from bpy.types import Operator
 
 from . import properties
+from .properties import bake_range
 from .preferences import get_preferences
 
 _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
@@ -25,51 +26,6 @@ _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
 _PATH_OPTIONS = {'SKIP_SAVE'}
 if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
     _PATH_OPTIONS.add('PATH_SUPPORTS_BLEND_RELATIVE')
-
-
-def _update_use_scene_range(self, context):
-    # Like the timeline's preview range: the first time the bake gets its own range, it
-    # starts as the scene's.
-    if not self.use_scene_range and not self.range_set:
-        scene = self.id_data
-        self.frame_start, self.frame_end = scene.frame_start, scene.frame_end
-        self.range_set = True
-
-
-def _update_frame_start(self, context):
-    self.range_set = True
-    if self.frame_end < self.frame_start:
-        self.frame_end = self.frame_start
-
-
-def _update_frame_end(self, context):
-    self.range_set = True
-    if self.frame_start > self.frame_end:
-        self.frame_start = self.frame_end
-
-
-class DQSkinBakeSettings(PropertyGroup):
-    """The Bake panel's frame range (``Scene.dqskin_bake``); the scene's own range is never written."""
-
-    use_scene_range: BoolProperty(
-        name="Use Scene Range",
-        description="Bake the scene's frame range; turn off to give the bake its own Start and End",
-        default=True,
-        update=_update_use_scene_range,
-    )
-    frame_start: IntProperty(name="Start", description="First frame to bake", default=1, min=0,
-                             update=_update_frame_start)
-    frame_end: IntProperty(name="End", description="Last frame to bake", default=250, min=0,
-                           update=_update_frame_end)
-    range_set: BoolProperty(name="Range Set", default=False, options={'HIDDEN'})
-
-
-def bake_range(scene):
-    """(start, end) the Bake panel shows: the scene's range or the bake's own."""
-    settings = getattr(scene, "dqskin_bake", None)
-    if settings is None or settings.use_scene_range:
-        return scene.frame_start, scene.frame_end
-    return settings.frame_start, settings.frame_end
 
 
 class DQSKIN_OT_bake(Operator):
@@ -231,16 +187,5 @@ class DQSKIN_OT_bake(Operator):
 
 
 classes = (
-    DQSkinBakeSettings,
     DQSKIN_OT_bake,
 )
-
-
-def register():
-    bpy.types.Scene.dqskin_bake = PointerProperty(type=DQSkinBakeSettings)
-
-
-def unregister():
-    # Also called after a register() that failed half-way.
-    if hasattr(bpy.types.Scene, "dqskin_bake"):
-        del bpy.types.Scene.dqskin_bake

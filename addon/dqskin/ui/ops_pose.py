@@ -1,4 +1,5 @@
-"""Pose operators: Slerp Pose and Bake Screw Interpolation, a sidebar sub-panel and Pose-menu entries.
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Pose operators: Slerp Pose and Bake Screw Interpolation, and their Pose-menu entries.
 
 - ``dqskin.slerp_pose``: poses the selected bones at factor t between the two keys around the
   current frame, along the screw between them (t is a slider in the redo panel).
@@ -7,14 +8,13 @@
 
 Both act on the keyed *channels* (location, rotation, scale) of each pose bone, in its local
 space. Constraints are not baked: they keep acting on top of the interpolated channels, as they
-did on the keys, and a bone with constraints gets a warning saying so. The work is done by
+did on the keys, and a bone with constraints gets a warning saying so. Their sidebar sub-panel
+(``VIEW3D_PT_dqskin_pose``) is in ``panels.py``. The work is done by
 :mod:`dqskin.blender.actions`; these operators check the context and report.
 """
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
-from bpy.types import Operator, Panel
-
-MAIN_PANEL = "VIEW3D_PT_dqskin"
+from bpy.types import Operator
 
 _MODE_ITEMS = (
     ('LINEAR', "Linear", "Screw-linear (sclerp) between each pair of keys: constant speed, "
@@ -227,31 +227,6 @@ class DQSKIN_OT_bake_screw(Operator):
         return {'FINISHED'}
 
 
-class VIEW3D_PT_dqskin_pose(Panel):
-    bl_space_type = 'VIEW_3D'
-    bl_region_type = 'UI'
-    bl_category = "DQ Skin"
-    bl_parent_id = MAIN_PANEL
-    bl_label = "Screw Interpolation"
-    bl_options = {'DEFAULT_CLOSED'}
-
-    @classmethod
-    def poll(cls, context):
-        return context.object is not None and context.object.type == 'ARMATURE'
-
-    def draw(self, context):
-        layout = self.layout
-        obj = context.object
-        col = layout.column(align=True)
-        col.enabled = obj.mode == 'POSE'
-        col.operator(DQSKIN_OT_slerp_pose.bl_idname, icon='IPO_EASE_IN_OUT')
-        col.operator(DQSKIN_OT_bake_screw.bl_idname, icon='ACTION')
-        if obj.mode != 'POSE':
-            layout.label(text="Switch to Pose Mode", icon='INFO')
-        elif obj.animation_data is None or obj.animation_data.action is None:
-            layout.label(text="Key two poses first", icon='INFO')
-
-
 def _draw_pose_menu(self, context):
     layout = self.layout
     layout.separator()
@@ -262,7 +237,6 @@ def _draw_pose_menu(self, context):
 classes = (
     DQSKIN_OT_slerp_pose,
     DQSKIN_OT_bake_screw,
-    VIEW3D_PT_dqskin_pose,
 )
 
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operator: add one of the built-in sample rigs (default: the candy wrapper) to the scene.
 
 The rig is built by ``dqskin.blender.sample_rigs.build``; this operator only picks the rig,

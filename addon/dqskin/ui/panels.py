@@ -1,11 +1,13 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The "DQ Skin" sidebar tab of the 3D View, and the menu entries.
 
 ``VIEW3D_PT_dqskin`` is the main panel (other ui modules hang sub-panels under it with
 ``bl_parent_id = "VIEW3D_PT_dqskin"``). Its sub-panels follow the user's path: Bind, Method,
-Live Preview, Compare (with Metrics), Bake. Menus: Object ▸ DQ Skin and Add ▸ Armature ▸
+Live Preview, Compare (with Metrics), Bake, and Screw Interpolation (for an armature). Menus: Object ▸ DQ Skin and Add ▸ Armature ▸
 DQ Skin Sample Rig; both make the operators findable with F3.
 
-Panels only draw: every change goes through an operator or a property.
+Panels only draw: every change goes through an operator or a property. Buttons name their
+operator by its class's ``bl_idname`` (never a string), so a renamed operator fails at import.
 """
 import math
 
@@ -13,6 +15,11 @@ import bpy
 from bpy.types import Menu, Panel
 
 from . import properties
+from .ops_bake import DQSKIN_OT_bake
+from .ops_compare import DQSKIN_OT_compare, DQSKIN_OT_compare_clear
+from .ops_pose import DQSKIN_OT_bake_screw, DQSKIN_OT_slerp_pose
+from .ops_sample import DQSKIN_OT_add_sample_rig
+from .ops_skin import DQSKIN_OT_bind, DQSKIN_OT_preview_toggle
 
 MAIN_PANEL = "VIEW3D_PT_dqskin"
 
@@ -54,7 +61,7 @@ class VIEW3D_PT_dqskin(_DQSkinPanel, Panel):
             col = layout.column(align=True)
             col.label(text="Select a skinned mesh", icon='INFO')
             col.separator()
-            col.operator("dqskin.add_sample_rig", text="Add Sample Rig", icon='OUTLINER_OB_ARMATURE')
+            col.operator(DQSKIN_OT_add_sample_rig.bl_idname, text="Add Sample Rig", icon='OUTLINER_OB_ARMATURE')
             return
         row = layout.row()
         row.label(text=mesh_object.name, icon='OUTLINER_OB_MESH')
@@ -84,10 +91,10 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
             _value_row(col, "Influences", f"up to {settings.bind_max_influences}")
             if settings.bind_seconds > 0.0:
                 _value_row(col, "Read In", f"{settings.bind_seconds:.2f} s")
-            layout.operator("dqskin.bind", text="Rebind", icon='FILE_REFRESH')
+            layout.operator(DQSKIN_OT_bind.bl_idname, text="Rebind", icon='FILE_REFRESH')
         else:
             layout.label(text="Weights not read yet", icon='INFO')
-            layout.operator("dqskin.bind", icon='MOD_ARMATURE')
+            layout.operator(DQSKIN_OT_bind.bl_idname, icon='MOD_ARMATURE')
 
 
 class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
@@ -128,7 +135,7 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
             box = layout.box()
             box.label(text=settings.preview_error, icon='ERROR')
         if not settings.preview:
-            layout.operator("dqskin.preview_toggle", text="Start Preview", icon='PLAY')
+            layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Start Preview", icon='PLAY')
             return
         col = layout.column(align=True)
         if settings.preview_object is not None:
@@ -141,7 +148,7 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
             col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
         # The preview does not render (hide_render): renders show Blender's own modifier.
         layout.label(text="Viewport only: bake to render", icon='INFO')
-        layout.operator("dqskin.preview_toggle", text="Stop and Restore", icon='LOOP_BACK')
+        layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Stop and Restore", icon='LOOP_BACK')
 
 
 class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
@@ -154,11 +161,11 @@ class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
         comparison = properties.skinned_mesh(context).dqskin.comparison
 
         row = layout.row(align=True)
-        row.operator("dqskin.compare", text="Compare" if not comparison.active else "Update",
+        row.operator(DQSKIN_OT_compare.bl_idname, text="Compare" if not comparison.active else "Update",
                      icon='MOD_MESHDEFORM')
         sub = row.row(align=True)
         sub.enabled = comparison.active
-        sub.operator("dqskin.compare_clear", text="", icon='X')
+        sub.operator(DQSKIN_OT_compare_clear.bl_idname, text="", icon='X')
         if not comparison.active:
             return
         # The legend of the heat map: distance between the LBS and the DQS vertex.
@@ -230,10 +237,32 @@ class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
         col.prop(source, "frame_start", text="Frames")
         col.prop(source, "frame_end", text="End")
         col = layout.column(align=True)
-        op = col.operator("dqskin.bake", text="Bake Point Cache (.pc2)", icon='FILE_CACHE')
+        op = col.operator(DQSKIN_OT_bake.bl_idname, text="Bake Point Cache (.pc2)", icon='FILE_CACHE')
         op.target = 'PC2'
-        op = col.operator("dqskin.bake", text="Bake Shape Keys", icon='SHAPEKEY_DATA')
+        op = col.operator(DQSKIN_OT_bake.bl_idname, text="Bake Shape Keys", icon='SHAPEKEY_DATA')
         op.target = 'SHAPE_KEYS'
+
+
+class VIEW3D_PT_dqskin_pose(_DQSkinPanel, Panel):
+    bl_parent_id = MAIN_PANEL
+    bl_label = "Screw Interpolation"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == 'ARMATURE'
+
+    def draw(self, context):
+        layout = self.layout
+        obj = context.object
+        col = layout.column(align=True)
+        col.enabled = obj.mode == 'POSE'
+        col.operator(DQSKIN_OT_slerp_pose.bl_idname, icon='IPO_EASE_IN_OUT')
+        col.operator(DQSKIN_OT_bake_screw.bl_idname, icon='ACTION')
+        if obj.mode != 'POSE':
+            layout.label(text="Switch to Pose Mode", icon='INFO')
+        elif obj.animation_data is None or obj.animation_data.action is None:
+            layout.label(text="Key two poses first", icon='INFO')
 
 
 def _value_row(layout, label, value, icon='NONE'):
@@ -250,16 +279,16 @@ class VIEW3D_MT_dqskin(Menu):
 
     def draw(self, context):
         layout = self.layout
-        layout.operator("dqskin.bind", icon='MOD_ARMATURE')
-        layout.operator("dqskin.preview_toggle", icon='PLAY')
+        layout.operator(DQSKIN_OT_bind.bl_idname, icon='MOD_ARMATURE')
+        layout.operator(DQSKIN_OT_preview_toggle.bl_idname, icon='PLAY')
         layout.separator()
-        layout.operator("dqskin.compare", icon='MOD_MESHDEFORM')
-        layout.operator("dqskin.compare_clear", icon='X')
+        layout.operator(DQSKIN_OT_compare.bl_idname, icon='MOD_MESHDEFORM')
+        layout.operator(DQSKIN_OT_compare_clear.bl_idname, icon='X')
         layout.separator()
-        layout.operator("dqskin.bake", text="Bake Point Cache", icon='FILE_CACHE').target = 'PC2'
-        layout.operator("dqskin.bake", text="Bake Shape Keys", icon='SHAPEKEY_DATA').target = 'SHAPE_KEYS'
+        layout.operator(DQSKIN_OT_bake.bl_idname, text="Bake Point Cache", icon='FILE_CACHE').target = 'PC2'
+        layout.operator(DQSKIN_OT_bake.bl_idname, text="Bake Shape Keys", icon='SHAPEKEY_DATA').target = 'SHAPE_KEYS'
         layout.separator()
-        layout.operator("dqskin.add_sample_rig", icon='OUTLINER_OB_ARMATURE')
+        layout.operator(DQSKIN_OT_add_sample_rig.bl_idname, icon='OUTLINER_OB_ARMATURE')
 
 
 def _draw_object_menu(self, context):
@@ -268,7 +297,7 @@ def _draw_object_menu(self, context):
 
 
 def _draw_armature_add_menu(self, context):
-    self.layout.operator("dqskin.add_sample_rig", text="DQ Skin Sample Rig", icon='MOD_ARMATURE')
+    self.layout.operator(DQSKIN_OT_add_sample_rig.bl_idname, text="DQ Skin Sample Rig", icon='MOD_ARMATURE')
 
 
 classes = (
@@ -279,6 +308,7 @@ classes = (
     VIEW3D_PT_dqskin_compare,
     VIEW3D_PT_dqskin_metrics,
     VIEW3D_PT_dqskin_bake,
+    VIEW3D_PT_dqskin_pose,
     VIEW3D_MT_dqskin,
 )
 

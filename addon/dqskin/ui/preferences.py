@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Add-on preferences: the defaults a new mesh and a new bake start from.
 
 The preferences are registered under the add-on's own module name, which depends on how the

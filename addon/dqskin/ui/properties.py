@@ -1,12 +1,19 @@
-"""Per-object settings: ``bpy.types.Object.dqskin``.
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The add-on's settings: ``bpy.types.Object.dqskin`` and ``bpy.types.Scene.dqskin_bake``.
 
 Every object gets a :class:`DQSkinObjectSettings` group. On a skinned mesh it holds what the
 user chooses (``method``, ``blend_group``, ``preview``) and what the add-on measured and must
 remember across save and reopen (the bind summary, the live preview's saved state, the
 comparison's metrics). Values the user must not edit are drawn as labels by the panels.
 
-Property names are a contract with the bridge (``dqskin.blender.skinning`` reads
-``method`` and ``blend_group``): keep them.
+``Scene.dqskin_bake`` (:class:`DQSkinBakeSettings`) is the Bake panel's frame range.
+
+Property names are a contract with the bridge, which reads ``Object.dqskin`` where it exists and
+works without it (a plain script without ``dqskin.register()``): ``skinning.method_from_settings``
+and the Blend method read ``method`` and ``blend_group``; ``freshness.bind_is_stale`` reads
+``bind_signature``; ``live`` reads and writes ``preview``, ``preview_object``, ``saved_state`` and
+``preview_error``. Keep those names. (The definition stays here, with the other PropertyGroups,
+because Blender's registration of them is ui business; the bridge only reads.)
 """
 import json
 
@@ -263,15 +270,66 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
     comparison: PointerProperty(type=DQSkinComparison)
 
 
+def _update_use_scene_range(self, context):
+    # Like the timeline's preview range: the first time the bake gets its own range, it
+    # starts as the scene's.
+    if not self.use_scene_range and not self.range_set:
+        scene = self.id_data
+        self.frame_start, self.frame_end = scene.frame_start, scene.frame_end
+        self.range_set = True
+
+
+def _update_frame_start(self, context):
+    self.range_set = True
+    if self.frame_end < self.frame_start:
+        self.frame_end = self.frame_start
+
+
+def _update_frame_end(self, context):
+    self.range_set = True
+    if self.frame_start > self.frame_end:
+        self.frame_start = self.frame_end
+
+
+class DQSkinBakeSettings(bpy.types.PropertyGroup):
+    """The Bake panel's frame range (``Scene.dqskin_bake``); the scene's own range is never written."""
+
+    use_scene_range: BoolProperty(
+        name="Use Scene Range",
+        description="Bake the scene's frame range; turn off to give the bake its own Start and End",
+        default=True,
+        update=_update_use_scene_range,
+    )
+    frame_start: IntProperty(name="Start", description="First frame to bake", default=1, min=0,
+                             update=_update_frame_start)
+    frame_end: IntProperty(name="End", description="Last frame to bake", default=250, min=0,
+                           update=_update_frame_end)
+    range_set: BoolProperty(name="Range Set", default=False, options={'HIDDEN'})
+
+
+def bake_range(scene):
+    """(start, end) the Bake panel shows: the scene's range or the bake's own."""
+    settings = getattr(scene, "dqskin_bake", None)
+    if settings is None or settings.use_scene_range:
+        return scene.frame_start, scene.frame_end
+    return settings.frame_start, settings.frame_end
+
+
 classes = (
     DQSkinComparison,
     DQSkinObjectSettings,
+    DQSkinBakeSettings,
 )
 
 
 def register():
     bpy.types.Object.dqskin = PointerProperty(type=DQSkinObjectSettings)
+    bpy.types.Scene.dqskin_bake = PointerProperty(type=DQSkinBakeSettings)
 
 
 def unregister():
-    del bpy.types.Object.dqskin
+    # Also called after a register() that failed half-way.
+    if hasattr(bpy.types.Scene, "dqskin_bake"):
+        del bpy.types.Scene.dqskin_bake
+    if hasattr(bpy.types.Object, "dqskin"):
+        del bpy.types.Object.dqskin
