@@ -23,7 +23,8 @@ rotation also at 6 therefore gets a key at 6 whose location is Blender's value t
 
 Actions. Blender 4.4 and newer store F-curves in channelbags of slotted, layered actions
 (``Action.fcurves`` is gone in 5.0); 4.2 and 4.3 have ``Action.fcurves``. Both are read and
-written, branching on what exists. The action's own F-curves are used, not the NLA stack, and
+written, branching on what exists (``dqskin.blender.action_data``, re-exported here). The
+action's own F-curves are used, not the NLA stack, and
 constraints are not baked: the result contains the interpolated *channels*, and constraints
 keep acting on top of them exactly as they did on the original keys.
 
@@ -32,7 +33,6 @@ layers, other bones' and other channels' animation) and replaces only the transf
 of the baked bones in the copy.
 """
 import math
-import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +42,17 @@ import mathutils
 
 from ..core import interpolation, motor
 from ..errors import ActionError
+from .action_data import (
+    action_fcurves,
+    action_slot,
+    assign_action,
+    bone_channels,
+    bone_path,
+    fcurve_points,
+    rotation_property,
+    target_fcurves,
+    write_fcurve,
+)
 
 __all__ = [
     "ActionError",
@@ -67,92 +78,6 @@ __all__ = [
     "assign_action",
     "fcurve_points",
 ]
-
-# The transform properties of a pose bone and their channel counts.
-_CHANNEL_COUNT = {"location": 3, "rotation_quaternion": 4, "rotation_euler": 3, "rotation_axis_angle": 4, "scale": 3}
-_BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
-_UNESCAPE = re.compile(r"\\(.)")
-
-
-def rotation_property(rotation_mode):
-    """The pose-bone property that holds the rotation in ``rotation_mode``."""
-    if rotation_mode == "QUATERNION":
-        return "rotation_quaternion"
-    if rotation_mode == "AXIS_ANGLE":
-        return "rotation_axis_angle"
-    return "rotation_euler"
-
-
-def _bone_path(bone_name, prop):
-    return 'pose.bones["{:s}"].{:s}'.format(bpy.utils.escape_identifier(bone_name), prop)
-
-
-# --------------------------------------------------------------------------------------------
-# finding the F-curves (slotted actions of 4.4+ and the older Action.fcurves)
-# --------------------------------------------------------------------------------------------
-def action_slot(armature_object, action):
-    """The slot of ``action`` that animates ``armature_object``; None for pre-4.4 actions.
-
-    Prefers the slot assigned to the object, then the slot with the object's identifier
-    (``"OB" + name``, or the object's last used identifier), then the first object slot.
-    """
-    slots = getattr(action, "slots", None)
-    if slots is None:
-        return None
-    adt = armature_object.animation_data
-    if adt is not None and adt.action == action and getattr(adt, "action_slot", None) is not None:
-        return adt.action_slot
-    wanted = {"OB" + armature_object.name}
-    if adt is not None and getattr(adt, "last_slot_identifier", ""):
-        wanted.add(adt.last_slot_identifier)
-    for slot in slots:
-        if slot.identifier in wanted:
-            return slot
-    for slot in slots:
-        if slot.target_id_type in {"OBJECT", "UNSPECIFIED"}:
-            return slot
-    return None
-
-
-def _channelbag(action, slot, ensure=False):
-    """The channelbag of ``slot`` in ``action`` (first layer and strip that have one)."""
-    for layer in action.layers:
-        for strip in layer.strips:
-            bag = strip.channelbag(slot)
-            if bag is not None:
-                return bag
-    if not ensure:
-        return None
-    layer = action.layers[0] if len(action.layers) else action.layers.new("Layer")
-    strip = layer.strips[0] if len(layer.strips) else layer.strips.new(type="KEYFRAME")
-    return strip.channelbag(slot, ensure=True)
-
-
-def action_fcurves(action, slot=None):
-    """The F-curve collection of ``action`` for ``slot`` (empty tuple when there is none).
-
-    Layered actions (Blender 4.4+): the channelbag of ``slot``. Older actions: ``action.fcurves``.
-    """
-    if getattr(action, "layers", None) is not None and slot is not None:
-        bag = _channelbag(action, slot)
-        if bag is not None:
-            return bag.fcurves
-        if not hasattr(action, "fcurves"):
-            return ()
-    return getattr(action, "fcurves", ())
-
-
-def bone_channels(fcurves):
-    """``{bone name: {property: {array index: FCurve}}}`` for the transform F-curves of pose bones."""
-    out = {}
-    for fcurve in fcurves:
-        match = _BONE_PATH.match(fcurve.data_path)
-        if match is None or match.group(2) not in _CHANNEL_COUNT:
-            continue
-        name = _UNESCAPE.sub(r"\1", match.group(1))
-        out.setdefault(name, {}).setdefault(match.group(2), {})[fcurve.array_index] = fcurve
-    return out
-
 
 def _keyed_properties(pose_bone):
     return ("location", rotation_property(pose_bone.rotation_mode), "scale")
@@ -511,45 +436,6 @@ class _Progress:
         return False
 
 
-def _new_fcurve(fcurves, channelbag, data_path, index, group):
-    """A new F-curve in group ``group``, in a channelbag (4.4+) or in ``Action.fcurves`` (4.2, 4.3)."""
-    if channelbag is None:
-        return fcurves.new(data_path, index=index, action_group=group)
-    try:
-        return fcurves.new(data_path, index=index, group_name=group)  # 5.0
-    except TypeError:
-        pass
-    fcurve = fcurves.new(data_path, index=index)  # 4.4 and 4.5 have no group_name here
-    try:
-        fcurve.group = channelbag.groups.get(group) or channelbag.groups.new(group)
-    except (AttributeError, TypeError, RuntimeError):
-        pass  # grouping only sorts the channel list; the animation is the same without it
-    return fcurve
-
-
-def _write_fcurve(fcurves, channelbag, data_path, index, group, frames, values):
-    fcurve = _new_fcurve(fcurves, channelbag, data_path, index, group)
-    points = fcurve.keyframe_points
-    points.add(len(frames))
-    points.foreach_set("co", np.column_stack([frames, values]).astype(np.float32).ravel())
-    linear = points[0].bl_rna.properties["interpolation"].enum_items["LINEAR"].value
-    points.foreach_set("interpolation", [linear] * len(frames))
-    fcurve.update()
-    return fcurve
-
-
-def _target_fcurves(new_action, armature_object, source_slot):
-    """The channelbag of ``new_action`` for the armature (4.4+) or the action itself, and the slot."""
-    if getattr(new_action, "layers", None) is None:
-        return new_action, None
-    slot = None
-    if source_slot is not None:
-        slot = next((s for s in new_action.slots if s.identifier == source_slot.identifier), None)
-    if slot is None:
-        slot = new_action.slots.new(id_type="OBJECT", name=armature_object.name)
-    return _channelbag(new_action, slot, ensure=True), slot
-
-
 def write_baked_action(armature_object, source_action, bone_keys, frames, baked, name=None, slot=None,
                        progress=None):
     """A copy of ``source_action`` whose baked bones' transform F-curves hold ``baked``.
@@ -564,13 +450,13 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
     source_slot = action_slot(armature_object, source_action) if slot is None else slot
     new_action = source_action.copy()
     new_action.name = name or (source_action.name + "_sclerp")
-    container, new_slot = _target_fcurves(new_action, armature_object, source_slot)
+    container, new_slot = target_fcurves(new_action, armature_object, source_slot)
     channelbag = container if new_slot is not None else None
     fcurves = container.fcurves
     for n, (bone_name, (motors, scales)) in enumerate(baked.items()):
         keys = bone_keys[bone_name]
         channels = _channels_from_motors(keys, frames, motors, scales)
-        paths = {_bone_path(bone_name, p) for p in channels}
+        paths = {bone_path(bone_name, p) for p in channels}
         old = [fc for fc in fcurves if fc.data_path in paths]
         group = None
         for fcurve in old:
@@ -580,25 +466,11 @@ def write_baked_action(armature_object, source_action, bone_keys, frames, baked,
         group = group or bone_name
         for prop, values in channels.items():
             for index in range(values.shape[1]):
-                _write_fcurve(fcurves, channelbag, _bone_path(bone_name, prop), index, group, frames,
+                write_fcurve(fcurves, channelbag, bone_path(bone_name, prop), index, group, frames,
                               values[:, index])
         if progress is not None:
             progress((n + 1) / max(len(baked), 1))
     return new_action
-
-
-def assign_action(armature_object, action):
-    """Make ``action`` the armature's active action (with its slot for the object in 4.4+)."""
-    adt = armature_object.animation_data or armature_object.animation_data_create()
-    previous_slot = getattr(adt, "action_slot", None)
-    identifier = previous_slot.identifier if previous_slot is not None else "OB" + armature_object.name
-    adt.action = action
-    if getattr(action, "slots", None) is not None:
-        slot = next((s for s in action.slots if s.identifier == identifier), None)
-        if slot is None:
-            slot = action_slot(armature_object, action)
-        if slot is not None:
-            adt.action_slot = slot
 
 
 def bake_frames(frame_start, frame_end, frame_step=1):
@@ -673,29 +545,3 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
     if assign:
         assign_action(armature_object, new_action)
     return new_action
-
-
-def fcurve_points(action, slot=None):
-    """``{(slot identifier, data_path, index): (co (P, 2), handle_left (P, 2), handle_right (P, 2), interpolation)}``.
-
-    A snapshot of every F-curve point of ``action`` (for ``slot``; all slots when None), used
-    to prove that an action was not modified.
-    """
-    if getattr(action, "layers", None) is not None:
-        bags = [bag for layer in action.layers for strip in layer.strips for bag in strip.channelbags
-                if slot is None or bag.slot == slot]
-        collections = [(bag.slot.identifier, bag.fcurves) for bag in bags]
-    else:
-        collections = [("", action.fcurves)]
-    out = {}
-    for identifier, fcurves in collections:
-        for fc in fcurves:
-            n = len(fc.keyframe_points)
-            arrays = []
-            for attr in ("co", "handle_left", "handle_right"):
-                buf = np.empty(2 * n, dtype=np.float32)
-                fc.keyframe_points.foreach_get(attr, buf)
-                arrays.append(buf.reshape(n, 2))
-            interpolations = tuple(p.interpolation for p in fc.keyframe_points)
-            out[(identifier, fc.data_path, fc.array_index)] = (*arrays, interpolations)
-    return out
