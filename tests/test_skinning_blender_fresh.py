@@ -101,11 +101,14 @@ ROUTES = {
     "Data Transfer applied": _data_transfer_applied,
     "vertex_group_normalize_all": lambda bpy, mesh, top: (
         mesh.vertex_groups["b1"].add(top, 1.0, "REPLACE"), bpy.ops.object.vertex_group_normalize_all()),
-    "vertex_group_clean": lambda bpy, mesh, top: (
-        mesh.vertex_groups.active.__class__, setattr(mesh.vertex_groups, "active_index", 0),
-        bpy.ops.object.vertex_group_clean(group_select_mode="ALL", limit=1.5)),
+    "vertex_group_clean": lambda bpy, mesh, top: bpy.ops.object.vertex_group_clean(
+        group_select_mode="ALL", limit=0.75),
     "vertex_group_levels": lambda bpy, mesh, top: bpy.ops.object.vertex_group_levels(
         group_select_mode="ALL", offset=-0.4),
+    "vertex_group_limit_total": lambda bpy, mesh, top: bpy.ops.object.vertex_group_limit_total(limit=1),
+    "vertex_group_invert": lambda bpy, mesh, top: (
+        setattr(mesh.vertex_groups, "active_index", mesh.vertex_groups["b1"].index),
+        bpy.ops.object.vertex_group_invert()),
     "bone group renamed": lambda bpy, mesh, top: setattr(mesh.vertex_groups["b0"], "name", "b1x"),
     "bone group removed": lambda bpy, mesh, top: mesh.vertex_groups.remove(mesh.vertex_groups["b0"]),
 }

@@ -19,7 +19,8 @@ shape-key values, its weights). Whether the weights must be read again is the Sk
 question, answered by ``dqskin.blender.freshness`` (whose handler runs before this one, so an
 edit is seen on the update it causes). Per update the cost is one
 ``preview.update_preview``: the Skinner's evaluate (the kernel) and one ``write_positions``;
-:func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another depsgraph update, which names only
+:func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another
+depsgraph update, which names only
 the preview mesh: it is ignored, and a module flag guards against re-entry.
 
 Turning it off (``disable``) removes the preview object and puts back exactly what step 1 saved.

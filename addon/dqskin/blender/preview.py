@@ -110,7 +110,8 @@ def _placed(preview, source, offset):
     basis[:3, 3] += np.asarray(offset, dtype=float)
     return bool(
         np.allclose(np.array(preview.matrix_basis), basis, rtol=0, atol=1e-7)
-        and np.allclose(np.array(preview.matrix_parent_inverse), np.array(source.matrix_parent_inverse), rtol=0, atol=1e-7)
+        and np.allclose(np.array(preview.matrix_parent_inverse), np.array(source.matrix_parent_inverse),
+                        rtol=0, atol=1e-7)
     )
 
 

@@ -2,7 +2,8 @@
 """Operator: bake the skinned mesh over a frame range to a .pc2 point cache or to shape keys.
 
 The frame range is the Bake panel's: the scene's range, or with *Use Scene Range* off the
-bake's own Start and End (``Scene.dqskin_bake``, defined in ``properties.py``, saved with the file). Choosing a bake range
+bake's own Start and End (``Scene.dqskin_bake``, defined in ``properties.py``, saved with the
+file). Choosing a bake range
 never changes the scene's (the timeline's) range.
 
 From the UI it runs modally: a timer bakes a few frames per tick (about 50 ms of work), the

@@ -1,10 +1,10 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The "DQ Skin" sidebar tab of the 3D View, and the menu entries.
 
-``VIEW3D_PT_dqskin`` is the main panel (other ui modules hang sub-panels under it with
-``bl_parent_id = "VIEW3D_PT_dqskin"``). Its sub-panels follow the user's path: Bind, Method,
-Live Preview, Compare (with Metrics), Bake, and Screw Interpolation (for an armature). Menus: Object ▸ DQ Skin and Add ▸ Armature ▸
-DQ Skin Sample Rig; both make the operators findable with F3.
+Every Panel and Menu of the add-on is here. ``VIEW3D_PT_dqskin`` is the main panel; its
+sub-panels (``bl_parent_id = "VIEW3D_PT_dqskin"``) follow the user's path: Bind, Method, Live
+Preview, Compare (with Metrics), Bake, and Screw Interpolation (for an armature). Menus: Object ▸
+DQ Skin and Add ▸ Armature ▸ DQ Skin Sample Rig; both make the operators findable with F3.
 
 Panels only draw: every change goes through an operator or a property. Buttons name their
 operator by its class's ``bl_idname`` (never a string), so a renamed operator fails at import.
