@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Operators, panels and properties of the add-on, registered as one ordered list of modules.
 
 Each module named in :data:`MODULE_NAMES` exposes
@@ -73,7 +74,11 @@ def register():
 
 
 def unregister():
+    from ..blender import caches, freshness
+
     errors = _unregister_all()
+    freshness.unwatch()
+    caches.clear_caches()
     if errors:
         raise RuntimeError("DQ Skin: unregister left errors: " + "; ".join(errors))
 
