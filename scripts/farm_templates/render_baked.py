@@ -1,0 +1,113 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Render frames of a baked .blend with Blender alone: no dqskin, no checkout, only bpy and the stdlib.
+
+farm.py embeds this file into the Render step of a ``bundle --bake`` job, so a worker needs
+nothing but Blender and the baked .blend with its .pc2 beside it (played by Blender's own Mesh
+Cache modifier). It runs under the bpy module or a Blender binary:
+
+    python render_baked.py --blend baked.blend --frames 1-4 --output DIR [--skip-existing]
+    blender -b --python render_baked.py -- --blend baked.blend --frames 1-4 --output DIR
+
+Each frame is rendered to ``.frame_NNNN.png.partial`` in DIR, loaded back by Blender (its size
+checked) and only then renamed to ``frame_NNNN.png``. ``--skip-existing`` keeps frames already
+there that decode, so a retried task renders only what is missing. On SIGTERM (a farm's
+cancel) it stops after the frame being rendered, removes that frame's partial file and exits
+143. Exit status 0 on success, 2 for bad arguments, 1 when a frame cannot be written.
+"""
+import argparse
+import os
+import signal
+import sys
+
+PROG = "render_baked.py"
+
+
+class Cancelled(Exception):
+    pass
+
+
+def _on_sigterm(signum, frame):
+    raise Cancelled()
+
+
+def parse_range(spec):
+    try:
+        first, _, last = spec.partition("-")
+        first, last = int(first), int(last or first)
+    except ValueError:
+        raise SystemExit(f"{PROG}: error: --frames: '{spec}' is not A-B or A")
+    if last < first:
+        raise SystemExit(f"{PROG}: error: --frames: '{spec}' ends before it starts")
+    return list(range(first, last + 1))
+
+
+def decodes(bpy, path, width, height):
+    """True when Blender reads ``path`` as an image of ``width`` x ``height`` pixels."""
+    try:
+        image = bpy.data.images.load(path, check_existing=False)
+    except RuntimeError:
+        return False
+    try:
+        if tuple(image.size) != (width, height):
+            return False
+        return len(image.pixels) == width * height * image.channels   # reads every pixel
+    finally:
+        bpy.data.images.remove(image)
+
+
+def main(argv):
+    parser = argparse.ArgumentParser(prog=PROG)
+    parser.add_argument("--blend", required=True)
+    parser.add_argument("--frames", required=True, help="A-B")
+    parser.add_argument("--output", required=True)
+    parser.add_argument("--skip-existing", action="store_true")
+    args = parser.parse_args(argv)
+    frames = parse_range(args.frames)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    import bpy
+
+    if not os.path.isfile(args.blend):
+        print(f"{PROG}: error: {args.blend}: no such file", file=sys.stderr)
+        return 2
+    if os.path.abspath(bpy.data.filepath or "") != os.path.abspath(args.blend):
+        bpy.ops.wm.open_mainfile(filepath=args.blend, load_ui=False)
+    scene = bpy.context.scene
+    r = scene.render
+    width = r.resolution_x * r.resolution_percentage // 100
+    height = r.resolution_y * r.resolution_percentage // 100
+    os.makedirs(args.output, exist_ok=True)
+    partial = None
+    try:
+        for i, frame in enumerate(frames, 1):
+            final = os.path.join(args.output, f"frame_{frame:04d}.png")
+            if args.skip_existing and os.path.isfile(final) and decodes(bpy, final, width, height):
+                print(f"frame {i}/{len(frames)} (scene frame {frame}) kept", flush=True)
+                continue
+            partial = os.path.join(args.output, f".frame_{frame:04d}.png.partial")
+            scene.frame_set(frame)
+            r.filepath, r.use_file_extension = partial, False
+            bpy.ops.render.render(write_still=True)
+            if not decodes(bpy, partial, width, height):
+                print(f"{PROG}: error: Blender wrote an unreadable image for {final}", file=sys.stderr)
+                return 1
+            os.replace(partial, final)
+            partial = None
+            print(f"frame {i}/{len(frames)} (scene frame {frame}) rendered", flush=True)
+    except Cancelled:
+        print(f"{PROG}: cancelled (SIGTERM); finished frames are kept", file=sys.stderr, flush=True)
+        return 143
+    except (OSError, RuntimeError) as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        return 1
+    finally:
+        if partial and os.path.exists(partial):
+            os.remove(partial)
+    return 0
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    status = main(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)        # Blender's own exit path is not needed (and some versions crash there)
