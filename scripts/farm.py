@@ -448,7 +448,9 @@ def command_bake_task(args):
         if mesh is not None and mesh.users == 0:
             bpy.data.meshes.remove(mesh)
     target = os.path.join(os.path.abspath(args.output), "baked")
+    os.makedirs(os.path.dirname(target), exist_ok=True)
     staging = tempfile.mkdtemp(prefix=".baked.partial-", dir=os.path.dirname(target))
+    os.chmod(staging, 0o777 & ~_umask())
     try:
         blend = os.path.join(staging, "baked.blend")
         with _script_support.quiet(True):

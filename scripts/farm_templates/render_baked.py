@@ -63,21 +63,21 @@ def main(argv):
     parser.add_argument("--skip-existing", action="store_true")
     args = parser.parse_args(argv)
     frames = parse_range(args.frames)
-    signal.signal(signal.SIGTERM, _on_sigterm)
-    import bpy
-
     if not os.path.isfile(args.blend):
         print(f"{PROG}: error: {args.blend}: no such file", file=sys.stderr)
         return 2
-    if os.path.abspath(bpy.data.filepath or "") != os.path.abspath(args.blend):
-        bpy.ops.wm.open_mainfile(filepath=args.blend, load_ui=False)
-    scene = bpy.context.scene
-    r = scene.render
-    width = r.resolution_x * r.resolution_percentage // 100
-    height = r.resolution_y * r.resolution_percentage // 100
-    os.makedirs(args.output, exist_ok=True)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     partial = None
     try:
+        import bpy
+
+        if os.path.abspath(bpy.data.filepath or "") != os.path.abspath(args.blend):
+            bpy.ops.wm.open_mainfile(filepath=args.blend, load_ui=False)
+        scene = bpy.context.scene
+        r = scene.render
+        width = r.resolution_x * r.resolution_percentage // 100
+        height = r.resolution_y * r.resolution_percentage // 100
+        os.makedirs(args.output, exist_ok=True)
         for i, frame in enumerate(frames, 1):
             final = os.path.join(args.output, f"frame_{frame:04d}.png")
             if args.skip_existing and os.path.isfile(final) and decodes(bpy, final, width, height):
