@@ -317,7 +317,7 @@ def write_bundle(bundle, template, values, assets):
         openjd = _openjd()
         if openjd:
             checked = subprocess.run([openjd, "check", os.path.join(staging, "template.yaml")],
-                                     capture_output=True, text=True)
+                                     check=False, capture_output=True, text=True)
             if checked.returncode != 0:
                 lines = (checked.stdout + checked.stderr).strip().splitlines() or ["no output"]
                 raise FarmError(f"internal error: openjd check refused the template: {lines[-1]}")
@@ -421,8 +421,13 @@ def command_bake_task(args):
     their baked copies, played by Blender's Mesh Cache modifier, shown instead. Written in a
     hidden sibling folder, renamed when complete.
     """
+    import signal
+
     import bpy
 
+    def cancelled(signum, frame):           # a farm's cancel: clean up below, exit non-zero
+        raise SystemExit(143)
+    signal.signal(signal.SIGTERM, cancelled)
     render_script = _load_script("render")
     from dqskin.blender import bake as bake_module
     from dqskin.blender import render as br

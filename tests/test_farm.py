@@ -14,7 +14,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from render_helpers import PYTHON, RENDER, REPO, build_blend, load_script, run_script
 
 FARM = REPO / "scripts" / "farm.py"
@@ -49,7 +48,7 @@ def _yaml(path):
 
 
 def _check(template):
-    return subprocess.run([OPENJD, "check", str(template)], capture_output=True, text=True, timeout=120)
+    return subprocess.run([OPENJD, "check", str(template)], check=False, capture_output=True, text=True, timeout=120)
 
 
 def _bundle(*args, env=None):
@@ -378,7 +377,7 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
     kept = sorted(p.name for p in target.iterdir())
     assert not [p for p in kept if "partial" in p], kept
     assert 1 <= len(kept) < 12, output
-    rerun = subprocess.run(command, capture_output=True, text=True, env={**os.environ, **env})
+    rerun = subprocess.run(command, check=False, capture_output=True, text=True, env={**os.environ, **env})
     assert rerun.returncode == 0, rerun.stderr
     kept_again = [int(f) for f in re.findall(r"\(scene frame (\d+)\) kept", rerun.stdout)]
     rendered = [int(f) for f in re.findall(r"\(scene frame (\d+)\) rendered", rerun.stdout)]
@@ -402,7 +401,7 @@ def test_a_cancelled_render_task_leaves_no_partial_frame_and_a_retry_renders_onl
     done = sorted(p.name for p in out.iterdir())
     assert not [p for p in done if "partial" in p], done
     assert 2 <= len(done) < 12, output
-    rerun = subprocess.run(command, capture_output=True, text=True, cwd=REPO)
+    rerun = subprocess.run(command, check=False, capture_output=True, text=True, cwd=REPO)
     assert rerun.returncode == 0, rerun.stderr
     rendered = [int(f) for f in re.findall(r"\(scene frame (\d+)\)", rerun.stdout)]
     assert sorted(rendered) == [f for f in FRAMES if f"frame_{f:04d}.png" not in done]
@@ -425,7 +424,7 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
         if altered:                                   # paint over one reference: both must fail
             from PIL import Image
 
-            ref = sorted((references / "candy_wrapper").glob("dqs_*.png"))[0]
+            ref = min((references / "candy_wrapper").glob("dqs_*.png"))
             image = Image.open(ref).convert("RGB")
             image.paste((255, 0, 255), (0, 0, image.width // 2, image.height // 2))
             image.save(ref)
@@ -445,9 +444,8 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
 def test_farm_script_has_no_import_of_dqskin_at_module_level():
     """bundle and run work on a submitting machine without Blender: dqskin and bpy are imported
     only inside the steps that need them."""
-    result = subprocess.run([sys.executable, "-c", f"import runpy, sys; sys.argv = ['farm.py', '--help'];"
-                             f"runpy.run_path({str(FARM)!r}, run_name='not_main');"
-                             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('bpy', 'dqskin')))"],
-                            capture_output=True, text=True, cwd=REPO)
+    code = (f"import runpy, sys; runpy.run_path({str(FARM)!r}, run_name='not_main');"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('bpy', 'dqskin')))")
+    result = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith("[]"), result.stdout
