@@ -419,7 +419,7 @@ def _verdict(stdout):
 def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
     references = tmp_path / "references"
     shutil.copytree(REPO / "tests" / "references", references)
-    args = ("--rigs", "candy_wrapper", "--methods", "lbs,dqs", "--references", references, "--frames-per-rig", "2")
+    args = ("--rigs", "candy_wrapper", "--methods", "lbs,dqs", "--references", references)
     for altered in (False, True):
         if altered:                                   # paint over one reference: both must fail
             from PIL import Image
@@ -449,3 +449,37 @@ def test_farm_script_has_no_import_of_dqskin_at_module_level():
     result = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=REPO)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith("[]"), result.stdout
+
+
+@pytest.mark.slow
+@needs_openjd
+def test_openjd_cancel_sends_sigterm_and_the_baked_task_stops_cleanly(baked_run, tmp_path):
+    """OpenJD's own cancel (Ctrl-C of ``openjd run``: NOTIFY_THEN_TERMINATE) reaches the task as
+    SIGTERM; it stops well inside the 10 s notify period, keeps its finished frames, no partial."""
+    import time
+
+    out, bundle, marker, _ = baked_run
+    target = tmp_path / "out"
+    shutil.copytree(out / "baked", target / "baked")
+    values = {p["name"]: p["value"] for p in _yaml(bundle / "parameter_values.yaml")["parameterValues"]}
+    values["OutputDir"] = str(target)
+    command = [OPENJD, "run", str(bundle / "template.yaml"), "--step", "Render", "--no-run-dependencies"]
+    for key, value in values.items():
+        command += ["-p", f"{key}={value}"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               env={**os.environ, "PYTHONPATH": str(marker.parent)})
+    output, cancelled = [], None
+    for line in process.stdout:
+        output.append(line)
+        if cancelled is None and re.search(r"frame 1/4 \(scene frame 1\) rendered", line):
+            cancelled = time.monotonic()
+            process.send_signal(signal.SIGINT)
+    process.wait(timeout=60)
+    text = "".join(output)
+    assert cancelled is not None, text
+    assert process.returncode != 0, text
+    assert "notify then terminate" in text and "exited with code: 143" in text, text
+    assert time.monotonic() - cancelled < 10, text                  # before openjd would kill it
+    names = sorted(os.listdir(target))
+    assert "frame_0001.png" in names and not [n for n in names if "partial" in n], names
+    assert len([n for n in names if n.startswith("frame_")]) < 12
