@@ -367,7 +367,8 @@ def command_bundle(args):
               "ScriptsDir": SCRIPTS, "Python": args.python}
     if args.bake and args.worker == "blender":
         values["Blender"] = args.blender
-    assets = {"inputs": {"filenames": [definition], "directories": [SCRIPTS, os.path.join(REPO, "addon")]},
+    inputs = [SCRIPTS, os.path.join(REPO, "addon")] + ([os.path.dirname(definition)] if kind == "rig" else [])
+    assets = {"inputs": {"filenames": [definition], "directories": inputs},   # a rig's .toml may name a glTF
               "outputs": {"directories": [output]}}
     write_bundle(bundle, template, values, assets)
     print(f"wrote {bundle}: {len(template['steps'])} steps "
