@@ -306,9 +306,13 @@ def test_path_mapping_finds_the_blend_where_it_is_on_this_machine(tmp_path, tiny
     assert made.returncode == 0, made.stderr
     here = tmp_path / "mnt" / "shots"
     shutil.move(str(submitted), str(here))                       # this worker mounts it elsewhere
+    values = bundle / "parameter_values.yaml"                    # and was written in another checkout
+    values.write_text(values.read_text().replace(str(REPO / "scripts"), "/elsewhere/dqskin/scripts"))
     result = _bundle("run", bundle, "--map", f"{submitted}={here}")
     assert result.returncode == 0, result.stdout + result.stderr
-    assert f"{here}/shot.blend" in (bundle / "logs" / "Render.log").read_text()
+    log = (bundle / "logs" / "Render.log").read_text()
+    assert f'Read blend: "{here}/shot.blend"' in log           # Blender opened the mapped path
+    assert "-p ScriptsDir=/elsewhere/dqskin/scripts" in log     # given unmapped, yet render.py ran
     assert sorted(p.name for p in out.glob("frame_*.png")) == [f"frame_{f:04d}.png" for f in FRAMES]
     assert (out / "contact_sheet.png").is_file()
 
