@@ -1,9 +1,11 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """scripts/render.py: frames, shards, outputs and errors, run as a real script in subprocesses.
 
 Most renders are tiny (32x24 or 64x48, Workbench) on a two-bone rig made here (render_helpers);
 the sample rigs and dqskin's engine are covered where they are available.
 """
 import os
+import pathlib
 import re
 import shutil
 import subprocess
@@ -53,7 +55,8 @@ def _assert_clean_error(result, *needles):
 def test_help_works_under_the_bpy_module():
     result = run_script(RENDER, "--help")
     assert result.returncode == 0, result.stderr
-    for option in ("--method", "--frames", "--shard", "--engine", "--resolution", "--assemble"):
+    for option in ("--method", "--frames", "--shard", "--engine", "--resolution", "--assemble", "--skip-existing",
+                   "--output"):
         assert option in result.stdout
 
 
@@ -95,13 +98,16 @@ def _box(bpy, name, half=1.0):
 
 
 def test_camera_framing_poses_at_most_32_evenly_spaced_frames(bpy):
-    from dqskin.blender import render as br
+    from dqskin.core.framing import sample_frames
 
-    assert br.sample_frames(range(1, 11)) == list(range(1, 11))
-    picked = br.sample_frames(range(1, 501))
+    _load_render_script()                       # puts scripts/ (the batch package) on sys.path
+    from batch import camera
+
+    assert sample_frames(range(1, 11)) == list(range(1, 11))
+    picked = sample_frames(range(1, 501))
     assert len(picked) == 32 and picked[0] == 1 and picked[-1] == 500
     assert np.ptp(np.diff(picked)) <= 1                          # evenly spaced
-    assert br.sample_frames(range(1, 501)) == picked                  # the same in every shard
+    assert sample_frames(range(1, 501)) == picked                  # the same in every shard
 
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 1, 500
@@ -114,28 +120,66 @@ def test_camera_framing_poses_at_most_32_evenly_spaced_frames(bpy):
         box.location.x = frame / 100.0                            # moves 5 units over the range
         scene.frame_set(frame)
 
-    camera = br.frame_camera(scene, [box], range(1, 501), set_frame=set_frame)
+    made = camera.frame_camera(scene, [box], range(1, 501), set_frame=set_frame)
     assert len(posed) <= 33 and set(posed[:-1]) <= set(picked)     # + putting the frame back
-    assert camera.data.ortho_scale > 5.0 + 2.0                    # sees the first and last pose
+    assert made.data.ortho_scale > 5.0 + 2.0                      # sees the first and last pose
 
 
-def test_rest_volume_counts_shape_keys_and_triangles_are_cached(bpy):
-    from dqskin.blender import render as br
+def _skinned_box(bpy, name, half=0.5):
+    """A closed box skinned to one bone by an Armature modifier (rest pose: it does not move)."""
+    box = _box(bpy, name, half)
+    data = bpy.data.armatures.new(name + "Arm")
+    armature = bpy.data.objects.new(name + "Arm", data)
+    bpy.context.scene.collection.objects.link(armature)
+    bpy.context.view_layer.objects.active = armature
+    bpy.ops.object.mode_set(mode="EDIT")
+    bone = data.edit_bones.new("bone")
+    bone.head, bone.tail = (0.0, 0.0, -half), (0.0, 0.0, half)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    box.vertex_groups.new(name="bone").add(list(range(len(box.data.vertices))), 1.0, "REPLACE")
+    box.modifiers.new("Armature", "ARMATURE").object = armature
+    return box
 
-    box = _box(bpy, "Keyed", half=0.5)                            # volume 1
+
+def test_modifier_comparison_measures_against_the_shape_key_rest(bpy):
+    """The modifier comparison's volumes are compare.measure's: the rest is the mesh after its
+    shape keys (a grown key: ratio 1, not 8 as against the basis); a mesh enclosing no volume
+    is refused with one line naming it."""
+    _load_render_script()
+    from batch import scene as setup
+
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 2
+    box = _skinned_box(bpy, "Keyed")                              # volume 1
     box.shape_key_add(name="Basis")
     grown = box.shape_key_add(name="Grown")
     for point in grown.data:
         point.co = point.co * 2.0                                 # volume 8 at value 1
     grown.value = 1.0
-    volume, triangles = br.rest_volume_triangles(box)
-    assert volume == pytest.approx(8.0, rel=1e-5) and triangles.shape == (12, 3)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert br.mesh_volume(box, depsgraph, triangles) == pytest.approx(8.0, rel=1e-5)
-    flat = bpy.data.objects.new("Flat", bpy.data.meshes.new("Flat"))
-    flat.data.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
-    with pytest.raises(br.RenderSetupError, match="Flat: the mesh encloses no volume"):
-        br.rest_volume_triangles(flat)
+    assert setup.skinned_meshes(scene) == [box]
+    stage = setup.prepare(scene, [box], "compare", "modifier")
+    stage.set_frame(1)
+    assert stage.volumes["lbs"] == pytest.approx(1.0, rel=1e-5)
+    assert stage.volumes["dqs"] == pytest.approx(1.0, rel=1e-5)
+    labels = [o for o in stage.objects if o.type == 'FONT']
+    assert sorted(o.data.body.splitlines()[1] for o in labels) == ["volume 1.000", "volume 1.000"]
+
+    flat = _skinned_box(bpy, "Flat")
+    for vertex in flat.data.vertices:
+        vertex.co.z = 0.0
+    with pytest.raises(setup.RenderSetupError, match="Flat: the rest mesh encloses no volume"):
+        setup.prepare(scene, [flat], "compare", "modifier")
+
+
+def test_a_mesh_dqskin_cannot_read_is_refused_by_name(bpy):
+    """The toolkit's Armature-modifier lookup is the bridge's (dqskin.blender.modifier)."""
+    _load_render_script()
+    from batch import scene as setup
+
+    box = _skinned_box(bpy, "Twice")
+    box.modifiers.new("Armature.001", "ARMATURE").object = box.modifiers[0].object
+    with pytest.raises(setup.RenderSetupError, match="Twice: has 2 Armature modifiers"):
+        setup.skinned_meshes(bpy.context.scene)
 
 
 # --- shards ---------------------------------------------------------------------------------
@@ -306,7 +350,7 @@ import importlib.util, sys
 spec = importlib.util.spec_from_file_location("render_script", sys.argv[1])
 script = importlib.util.module_from_spec(spec); spec.loader.exec_module(script)
 import bpy
-from dqskin.blender import render as br
+from batch import frames as bf
 
 class Render:                       # bpy.ops.render.render as it fails when it cannot write
     def render(self, **kwargs):
@@ -320,7 +364,7 @@ class Bpy:
     def __getattr__(self, name):
         return getattr(bpy, name)
 
-br.bpy = Bpy()
+bf.bpy = Bpy()
 sys.exit(script.main(sys.argv[2:]))
 '''
 
@@ -334,6 +378,104 @@ def test_blender_failing_to_write_is_one_line_and_leaves_no_file(blends, tmp_pat
     _assert_clean_error(result, "Blender could not write", "Cannot write image: simulated")
     assert result.returncode == 1
     assert [p for p in os.listdir(out) if "frame" in p] == []
+
+
+# --- retry and cancel (a render farm does both) --------------------------------------------
+
+def _start(*args):
+    """Start render.py as its own process (unbuffered, so progress lines arrive as they are printed)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DQSKIN_TEST_UPDATE": ""}
+    return subprocess.Popen([PYTHON, str(RENDER), *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+
+
+def _terminate_after(process, pattern, delay=0.0):
+    """Send SIGTERM once a stdout line matches ``pattern`` (plus ``delay`` s); returns
+    ``(stdout, stderr, seconds from SIGTERM to exit)``."""
+    import signal
+    import time
+
+    lines = []
+    for line in process.stdout:
+        lines.append(line)
+        if re.search(pattern, line):
+            break
+    else:
+        raise AssertionError("".join(lines) + process.stderr.read())
+    time.sleep(delay)
+    sent = time.monotonic()
+    process.send_signal(signal.SIGTERM)
+    rest, stderr = process.communicate(timeout=60)
+    return "".join(lines) + rest, stderr, time.monotonic() - sent
+
+
+def test_sigterm_between_frames_then_skip_existing_renders_only_the_missing(blends, tmp_path):
+    out = tmp_path / "job"
+    args = (blends["tiny"], "--skinner", "modifier", "--method", "lbs", "--frames", "1-12", "-o", out,
+            "--resolution", "160x120")
+    process = _start(*args)
+    stdout, stderr, seconds = _terminate_after(process, r"frame 3/12 ")
+    assert process.returncode == 143 and seconds < 10.0, (process.returncode, seconds, stderr)
+    lines = _own_lines(stderr)                  # Blender's EGL warnings aside
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGTERM)"), stderr
+    assert "Traceback" not in stderr
+    kept = sorted(p.name for p in out.glob("frame_*.png"))
+    assert 3 <= len(kept) < 12, (kept, stdout)
+    assert kept == [f"frame_{f:04d}.png" for f in range(1, len(kept) + 1)]
+    _assert_no_partial(out, (120, 160, 3))
+    assert not (out / "contact_sheet.png").exists()
+
+    # A retry: complete frames are kept (same file, same mtime), a cut-off one is rendered again.
+    cut = out / kept[-1]
+    cut.write_bytes(cut.read_bytes()[:200])
+    before = {name: (out / name).stat().st_mtime_ns for name in kept[:-1]}
+    result = run_script(RENDER, *args, "--skip-existing")
+    assert result.returncode == 0, result.stderr
+    missing = list(range(len(kept), 13))
+    assert _rendered_frames(result.stdout) == missing, result.stdout
+    assert f"{len(kept) - 1} of 12 frames already complete, kept; {len(missing)} to render" in result.stdout
+    assert {name: (out / name).stat().st_mtime_ns for name in kept[:-1]} == before
+    _assert_no_partial(out, (120, 160, 3))
+    assert len(list(out.glob("frame_*.png"))) == 12
+    assert (out / "contact_sheet.png").is_file() and (out / "animation.gif").is_file()
+    # Frames are the same pixels as a run that was never interrupted.
+    alone = tmp_path / "alone"
+    result = run_script(RENDER, *args[:-4], "-o", alone, "--resolution", "160x120", "--no-sheet", "--no-animation")
+    assert result.returncode == 0, result.stderr
+    for frame in (1, len(kept), 12):
+        name = f"frame_{frame:04d}.png"
+        assert np.array_equal(_pixels(out / name), _pixels(alone / name)), name
+    # Everything there: nothing rendered, the scene is not even set up.
+    again = run_script(RENDER, *args, "--skip-existing", "--no-animation")
+    assert again.returncode == 0 and _rendered_frames(again.stdout) == [], again.stdout
+    assert "12 of 12 frames already complete" in again.stdout
+
+
+def test_sigterm_during_a_long_frame_stops_within_seconds(blends, tmp_path):
+    # One Cycles frame of many samples takes far longer than the grace: the process must not
+    # wait for it. Killed 1 s into the frame, it is gone about 2 s later, leaving nothing.
+    out = tmp_path / "job"
+    process = _start(blends["tiny"], "--skinner", "modifier", "--method", "dqs", "--engine", "cycles",
+                     "--samples", "100000", "--frames", "6", "-o", out, "--resolution", "320x240",
+                     "--no-sheet", "--no-animation")
+    stdout, stderr, seconds = _terminate_after(process, r"1 frames, method dqs", delay=1.0)
+    assert process.returncode == 143, stdout + stderr
+    assert seconds < 6.0, seconds
+    lines = _own_lines(stderr)
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGTERM): 0 frames finished"), stderr
+    assert "Traceback" not in stderr
+    assert list(out.iterdir()) == [], list(out.iterdir())        # no frame, no .partial
+
+
+def _own_lines(stderr):
+    """The script's own lines on stderr (a headless Blender adds EGL warnings of its own)."""
+    return [line for line in stderr.splitlines() if line.startswith("render.py")]
+
+
+def _assert_no_partial(folder, shape):
+    assert not [p for p in os.listdir(folder) if p.endswith(".partial") or p.startswith(".")]
+    for path in pathlib.Path(folder).glob("frame_*.png"):
+        assert _pixels(path).shape == shape, path               # every kept frame decodes whole
 
 
 # --- sample rigs and dqskin's engine --------------------------------------------------------
