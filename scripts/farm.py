@@ -44,6 +44,7 @@ BAKE_METHODS = ("lbs", "dqs", "blend")
 WORKER = os.path.join(SCRIPTS, "farm_templates", "render_baked.py")
 BUNDLE_FILES = ("template.yaml", "parameter_values.yaml", "asset_references.yaml")
 CANCEL = {"mode": "NOTIFY_THEN_TERMINATE", "notifyPeriodInSeconds": 10}
+CANCEL_GRACE = 2.0      # seconds a Blender call in progress gets after SIGTERM (as render.py)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
@@ -73,11 +74,6 @@ def _load_script(name):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
-
-
-def script_options(name):
-    """The option strings scripts/<name>.py accepts (to use --skip-existing etc. once they exist)."""
-    return set(_load_script(name).build_parser()._option_string_actions)
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,10 +139,10 @@ def blend_frame_range(path):
     except RuntimeError as error:
         raise FarmError(f"{path}: cannot be opened as a .blend file "
                         f"({_script_support.blender_error_text(error)})")
-    from dqskin.blender import render as br
+    from batch import scene as setup
 
     scene = bpy.context.scene
-    if not br.skinned_meshes(scene):
+    if not setup.skinned_meshes(scene):
         raise FarmError(f"{path}: no mesh with an Armature modifier in scene '{scene.name}'; nothing to skin")
     return scene.frame_start, scene.frame_end
 
@@ -198,6 +194,8 @@ def _common_parameters():
 
 
 def _action(command, args):
+    if command == "{{Param.Python}}":       # unbuffered: each progress line reaches the farm's log at once
+        args = ["-u", *args]
     return {"command": command, "args": args, "cancelation": dict(CANCEL)}
 
 
@@ -277,7 +275,8 @@ def regress_template(rigs, methods):
             "--verdicts", verdicts + "/verdicts.json"])}}}
     merge = {"name": "Merge", "dependencies": [{"dependsOn": "Check"}],
              "script": {"actions": {"onRun": _action("{{Param.Python}}", [
-                 regress_py, "--merge", "{{Param.OutputDir}}/tasks", "--output", "{{Param.OutputDir}}"])}}}
+                 regress_py, "--merge", "{{Param.OutputDir}}/tasks", "--expect", str(len(rigs) * len(methods)),
+                 "--output", "{{Param.OutputDir}}"])}}}
     return {"specificationVersion": SPEC, "name": "dqskin regression renders",
             "description": "regress.py split by rig and method; Merge writes the one report and verdict "
                            "(written by scripts/farm.py).",
@@ -373,8 +372,6 @@ def command_bundle(args):
     write_bundle(bundle, template, values, assets)
     print(f"wrote {bundle}: {len(template['steps'])} steps "
           f"({', '.join(s['name'] for s in template['steps'])}), {tasks} render tasks of {args.chunk} frames")
-    if "--skip-existing" not in options and not args.bake:
-        print("note: render.py has no --skip-existing yet: a retried task renders all its frames again")
     return EXIT_OK
 
 
@@ -405,9 +402,6 @@ def command_bundle_regress(args):
     write_bundle(bundle, template, values, assets)
     print(f"wrote {bundle}: {len(rigs) * len(methods)} check tasks ({len(rigs)} rigs x {len(methods)} methods), "
           f"then Merge")
-    missing = {"--verdicts", "--merge"} - script_options("regress")
-    if missing:
-        print(f"note: regress.py has no {' / '.join(sorted(missing))} yet: this bundle's tasks fail until it does")
     return EXIT_OK
 
 
@@ -420,31 +414,48 @@ def command_bake_task(args):
     The scene is set up as render.py sets it up (engine, resolution, the camera framed on the
     method's own result over the whole scene range); the meshes are hidden from the render and
     their baked copies, played by Blender's Mesh Cache modifier, shown instead. Written in a
-    hidden sibling folder, renamed when complete.
+    hidden sibling folder, renamed when complete. On SIGTERM (a farm's cancel) it stops within
+    a few seconds (``batch.cancel``, as render.py), removes the hidden folder and exits 143.
     """
-    import signal
+    from batch import cancel
 
+    staging = []                            # the hidden folder, once made: the watchdog removes it
+
+    def cleanup():
+        for folder in staging:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    def line():
+        return f"{PROG}: bake-task cancelled (SIGTERM): nothing was written under {args.output}/baked"
+    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=cleanup, line=line)
+    try:
+        with guard:
+            return _bake(args, staging)
+    except cancel.Cancelled:
+        cleanup()
+        guard.report(line())
+        return cancel.EXIT_CANCELLED
+
+
+def _bake(args, staging_folders):
     import bpy
-
-    def cancelled(signum, frame):           # a farm's cancel: clean up below, exit non-zero
-        raise SystemExit(143)
-    signal.signal(signal.SIGTERM, cancelled)
-    render_script = _load_script("render")
+    from batch import camera
+    from batch import scene as setup
     from dqskin.blender import bake as bake_module
-    from dqskin.blender import render as br
 
+    render_script = _load_script("render")
     first, last = parse_frame_range(args.frames)
     label, scene, meshes = render_script.open_source(args.source)
-    meshes = meshes or br.skinned_meshes(scene)
+    meshes = meshes or setup.skinned_meshes(scene)
     if not meshes:
         raise FarmError(f"{label}: no mesh with an Armature modifier; nothing to bake")
     resolution = render_script.parse_resolution(args.resolution)
     keep_camera = scene.camera is not None
-    br.configure(scene, args.engine, resolution, meshes=meshes)
-    stage = br.prepare(scene, meshes, args.method, "dqskin")
+    setup.configure(scene, args.engine, resolution, meshes=meshes)     # as render.py, through batch.scene
+    stage = setup.prepare(scene, meshes, args.method, "dqskin")
     if not keep_camera:                    # as render.py: framed on what is shown, whole range
-        br.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
-                        set_frame=stage.set_frame)
+        camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
+                            set_frame=stage.set_frame)
     shown = [o.name for o in stage.objects]
     scene.frame_set(scene.frame_start)
     for name in shown:
@@ -456,6 +467,7 @@ def command_bake_task(args):
     target = os.path.join(os.path.abspath(args.output), "baked")
     os.makedirs(os.path.dirname(target), exist_ok=True)
     staging = tempfile.mkdtemp(prefix=".baked.partial-", dir=os.path.dirname(target))
+    staging_folders.append(staging)
     os.chmod(staging, 0o777 & ~_umask())
     try:
         blend = os.path.join(staging, "baked.blend")
