@@ -27,12 +27,22 @@ Image references depend on the Blender version that drew them (the committed one
 the venv's bpy); geometry does not (Debian's Blender 3.4 matches it to 2e-7). With another
 Blender, run ``blender -b --python scripts/regress.py -- --geometry-only``.
 
+On a farm (``scripts/farm.py bundle-regress``) the checks are split into tasks: each task runs
+with ``--verdicts FILE`` (its results as JSON: per check key the state passed/failed/updated,
+the notes and the image paths; exit 0 whenever its checks ran, failed or not, so the job goes
+on), and a last task runs ``--merge DIR [--expect N]``: it reads every verdicts file under DIR
+(``*.json``), writes the one ``report.html`` into ``--output`` and prints and exits as a single
+run does. ``--expect N`` makes a missing task's file an error. On SIGTERM (a farm's cancel) the
+script stops within a few seconds, removes the file in progress, prints one line and exits 143.
+
 The default references of the sample rigs live in ``tests/references/<rig>/<method>_<frame>.png``
 and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
-1 when one fails, 2 for bad arguments or configuration. The last line reads "N passed, M failed".
+1 when one fails, 2 for bad arguments or configuration (and, with ``--merge``, for a missing or
+unreadable verdicts file), 143 when cancelled. The last line reads "N passed, M failed".
 """
 import argparse
 import html
+import json
 import os
 import shutil
 import sys
@@ -48,6 +58,7 @@ _REPO = _script_support.REPO
 
 import numpy as np  # noqa: E402
 
+from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 from batch.frames import parse_frames  # noqa: E402      the scripts' one frame parser
 from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
@@ -56,6 +67,10 @@ REFERENCES = os.path.join(_REPO, "tests", "references")
 DEFAULT_METHODS = ("lbs", "dqs")
 DEFAULT_FRAMES_PER_RIG = 3
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+VERDICTS_FORMAT = "dqskin-regress-verdicts-1"
+CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM
+_SCRATCH = set()            # scratch folders in use: removed on a forced stop too
+_DONE = {"checks": 0}       # frames checked by this run, for the cancellation line
 
 
 class ConfigError(Exception):
@@ -305,6 +320,7 @@ def run_check(check, options, log=print):
     results = []
     os.makedirs(options.output, exist_ok=True)
     scratch = tempfile.mkdtemp(prefix=".dqskin_regress_", dir=options.output)  # not TMPDIR: it may be full
+    _SCRATCH.add(scratch)
     try:
         for frame in frames:
             stage.set_frame(frame)
@@ -315,9 +331,11 @@ def run_check(check, options, log=print):
                 new = bf.render_frame(scene, result.new_png)     # decoded before it is named
             judge(result, new, stage.positions(), options, scratch)
             results.append(result)
+            _DONE["checks"] += 1
             log(_status_line(result))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+        _SCRATCH.discard(scratch)
     return results
 
 
@@ -396,14 +414,31 @@ def _blender_version():
     return bpy.app.version_string
 
 
-def write_report(results, options, elapsed):
+def record(result):
+    """One check's result as a plain dict (what the report and a verdicts file hold); image paths absolute."""
+    state = "passed" if result.ok else ("updated" if result.updated else "failed")
+    return {"key": result.key, "state": state, "describe": result.check.describe(),
+            "image_note": result.image_note, "geometry_note": result.geometry_note,
+            "updated": list(result.updated),
+            "images": {"new": result.new_png, "ref": result.ref_png, "diff": result.diff_png}}
+
+
+def counts(records):
+    """``(passed, failed, updated)`` of records."""
+    states = [r["state"] for r in records]
+    return states.count("passed"), states.count("failed"), states.count("updated")
+
+
+def write_report(records, options, elapsed, blender=None):
     """``<output>/report.html``: per check new / reference / amplified diff, failures first."""
+    from batch import frames as bf
+
     path = os.path.join(options.output, "report.html")
-    ordered = sorted(results, key=lambda r: (r.ok or bool(r.updated), r.key))
-    failed = sum(not r.ok and not r.updated for r in results)
+    ordered = sorted(records, key=lambda r: (r["state"] != "failed", r["key"]))
+    failed = counts(records)[1]
     rows = []
     for r in ordered:
-        state = "failed" if not r.ok and not r.updated else ("updated" if r.updated else "passed")
+        state = r["state"]
 
         def cell(p):
             if not p:
@@ -411,29 +446,109 @@ def write_report(results, options, elapsed):
             rel = os.path.relpath(p, options.output).replace(os.sep, "/")
             return f"<td><img src='{html.escape(rel)}' alt='{html.escape(rel)}'></td>"
 
-        notes = (f"image: {html.escape(r.image_note)}<br>geometry: {html.escape(r.geometry_note)}")
-        if r.updated:
-            notes += "<br>updated: " + html.escape(", ".join(r.updated))
-        rows.append(f"<tr class='{state}'><td><b>{html.escape(r.key)}</b><br>{state}<br>"
-                    f"<span class='note'>{html.escape(r.check.describe())}<br>{notes}</span></td>"
-                    f"{cell(r.new_png)}{cell(r.ref_png)}{cell(r.diff_png)}</tr>")
+        notes = (f"image: {html.escape(r['image_note'])}<br>geometry: {html.escape(r['geometry_note'])}")
+        if r["updated"]:
+            notes += "<br>updated: " + html.escape(", ".join(r["updated"]))
+        images = r["images"]
+        rows.append(f"<tr class='{state}'><td><b>{html.escape(r['key'])}</b><br>{state}<br>"
+                    f"<span class='note'>{html.escape(r['describe'])}<br>{notes}</span></td>"
+                    f"{cell(images['new'])}{cell(images['ref'])}{cell(images['diff'])}</tr>")
     if failed:
-        banner = (f"<div class='banner bad'>{failed} of {len(results)} checks failed. If the change "
+        banner = (f"<div class='banner bad'>{failed} of {len(records)} checks failed. If the change "
                   f"is intended, bless it: <code>python scripts/regress.py --update</code> (or "
                   f"<code>DQSKIN_TEST_UPDATE=1</code>) rewrites only failing or new references.</div>")
     else:
-        banner = f"<div class='banner good'>All {len(results)} checks passed.</div>"
+        banner = f"<div class='banner good'>All {len(records)} checks passed.</div>"
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>dqskin regression report"
             f"</title><style>{_CSS}</style></head><body><h1>dqskin regression report</h1>{banner}"
             f"<p class='note'>pixel fails above {options.fail_threshold:g} per channel; image fails "
             f"above {options.fail_percent:g}% failed pixels; geometry tolerance "
             f"{options.geometry_tolerance:g}; diff amplified 16x; {elapsed:.1f} s; "
-            f"Blender {html.escape(_blender_version())}</p>"
+            f"Blender {html.escape(blender or _blender_version())}</p>"
             f"<table><tr><th>Check</th><th>New</th><th>Reference</th><th>Diff</th></tr>"
             f"{''.join(rows)}</table></body></html>")
-    with open(path, "w", encoding="utf-8") as stream:
-        stream.write(page)
+    os.makedirs(options.output, exist_ok=True)
+    bf.write_atomic(path, page.encode("utf-8"))
     return path
+
+
+# --------------------------------------------------------------------------------------------
+# Farm tasks: verdicts files and their merge
+
+def write_verdicts(path, records, options, elapsed):
+    """The task's results as JSON at ``path`` (written atomically); image paths relative to its folder,
+    so the file stays right when the folder is mapped to another path on the merging machine."""
+    from batch import frames as bf
+
+    folder = os.path.dirname(path)
+
+    def rel(p):
+        return None if not p else os.path.relpath(p, folder).replace(os.sep, "/")
+    checks = {r["key"]: {**{k: v for k, v in r.items() if k not in ("key", "images")},
+                         "images": {k: rel(v) for k, v in r["images"].items()}} for r in records}
+    document = {"format": VERDICTS_FORMAT, "blender": _blender_version(), "elapsed": elapsed,
+                "settings": {"fail_threshold": options.fail_threshold, "fail_percent": options.fail_percent,
+                             "geometry_tolerance": options.geometry_tolerance},
+                "checks": checks}
+    os.makedirs(folder, exist_ok=True)
+    bf.write_atomic(path, json.dumps(document, indent=1).encode("utf-8"))
+    return path
+
+
+def read_verdicts(folder, expect=None):
+    """Every verdicts file under ``folder`` -> ``(records, documents)``; ConfigError when one is
+    unreadable, a check appears twice, or (``expect``) the number of files is not ``expect``."""
+    if not os.path.isdir(folder):
+        raise ConfigError(f"--merge: {folder}: no such folder")
+    paths = sorted(os.path.join(root, name) for root, _, names in os.walk(folder)
+                   for name in names if name.endswith(".json"))
+    if expect is not None and len(paths) != expect:
+        raise ConfigError(f"--merge: {len(paths)} verdicts files in {folder}, --expect {expect}: "
+                          f"a task did not finish; rerun it")
+    if not paths:
+        raise ConfigError(f"--merge: no verdicts file (*.json) in {folder}; run the checks with --verdicts first")
+    records, documents, seen = [], [], {}
+    for path in paths:
+        try:
+            with open(path, encoding="utf-8") as stream:
+                document = json.load(stream)
+            if document.get("format") != VERDICTS_FORMAT:
+                raise ValueError(f"format is not {VERDICTS_FORMAT}")
+            base = os.path.dirname(path)
+            for key, check in document["checks"].items():
+                if key in seen:
+                    raise ValueError(f"check {key} is also in {seen[key]}")
+                seen[key] = path
+                if check["state"] not in ("passed", "failed", "updated"):
+                    raise ValueError(f"check {key}: state {check['state']!r}")
+                images = {k: (os.path.normpath(os.path.join(base, v)) if v else None)
+                          for k, v in check["images"].items()}
+                records.append({**check, "key": key, "images": images})
+            documents.append(document)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+            raise ConfigError(f"--merge: {path}: unreadable verdicts file ({error}); rerun its task")
+    return records, documents
+
+
+def merge(args):
+    """``--merge DIR``: one report and the exit status of a single run, from the tasks' verdicts."""
+    records, documents = read_verdicts(os.path.abspath(args.merge), args.expect)
+    settings = documents[0]["settings"]
+    options = argparse.Namespace(output=os.path.abspath(args.output or os.path.join("out", "regress")),
+                                 **settings)
+    elapsed = sum(float(d.get("elapsed", 0.0)) for d in documents)
+    blenders = sorted({str(d.get("blender", "?")) for d in documents})
+    report = write_report(records, options, elapsed, ", ".join(blenders))
+    print(f"merged {len(documents)} verdicts files of {os.path.abspath(args.merge)} ({len(records)} checks)")
+    return _finish(records, report, elapsed)
+
+
+def _finish(records, report, elapsed):
+    passed, failed, updated = counts(records)
+    print(f"report: {report}")
+    tail = f", {updated} updated" if updated else ""
+    print(f"{passed} passed, {failed} failed{tail} in {elapsed:.1f} s")
+    return EXIT_FAILED if failed else EXIT_OK
 
 
 # --------------------------------------------------------------------------------------------
@@ -468,6 +583,14 @@ def build_parser():
                              "Workbench draws slightly different pixels (references: Blender 5.0)")
     parser.add_argument("--update", action="store_true",
                         help="write references for failing or new checks (also DQSKIN_TEST_UPDATE=1)")
+    parser.add_argument("--verdicts", metavar="FILE",
+                        help="also write the results as JSON to FILE and exit 0 whenever the checks ran, "
+                             "failed or not (a farm task; --merge gives the verdict)")
+    parser.add_argument("--merge", metavar="DIR",
+                        help="render nothing: read every verdicts file (*.json) under DIR, write the one "
+                             "report into --output, print and exit as a single run")
+    parser.add_argument("--expect", type=int, metavar="N",
+                        help="with --merge: the number of verdicts files there must be (one per task)")
     return parser
 
 
@@ -512,9 +635,51 @@ def _pick(value, settings, key, default):
 
 
 def main(argv=None):
-    args = build_parser().parse_args(_script_support.script_argv(argv))   # after "--" in Blender
+    try:
+        args = build_parser().parse_args(_script_support.script_argv(argv))   # after "--" in Blender
+    except SystemExit as done:          # --help, or argparse's own usage error (status 2)
+        return int(done.code or 0)
+    from batch import cancel
+    from batch.frames import remove_partials
+
+    def cleanup():
+        remove_partials()
+        for folder in list(_SCRATCH):
+            shutil.rmtree(folder, ignore_errors=True)
+
+    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=cleanup, line=_cancelled_line)
+    try:
+        with guard:
+            return _main(args)
+    except cancel.Cancelled:
+        cleanup()
+        guard.report(_cancelled_line())
+        return EXIT_CANCELLED
+
+
+def _cancelled_line():
+    return (f"{PROG}: cancelled (SIGTERM) after {_DONE['checks']} checked frames; the frame in progress "
+            f"was removed, no report or verdicts written; run it again")
+
+
+def _main(args):
     started = time.monotonic()
     results = []
+    if args.merge:
+        if args.verdicts or args.update or args.config:
+            print(f"{PROG}: error: --merge renders nothing: it takes --output and --expect only", file=sys.stderr)
+            return EXIT_USAGE
+        try:
+            return merge(args)
+        except ConfigError as error:
+            print(f"{PROG}: error: {error}", file=sys.stderr)
+            return EXIT_USAGE
+        except OSError as error:
+            print(f"{PROG}: error: cannot write: {_script_support.os_error_text(error)}", file=sys.stderr)
+            return EXIT_FAILED
+    if args.expect is not None:
+        print(f"{PROG}: error: --expect is for --merge", file=sys.stderr)
+        return EXIT_USAGE
     try:
         checks, options = options_from(args)          # a bad config fails before bpy loads
     except ConfigError as error:
@@ -539,6 +704,11 @@ def main(argv=None):
                 failed.image_note = failed.geometry_note = f"not run: {error}"
                 results.append(failed)
                 print(_status_line(failed), flush=True)
+        elapsed = time.monotonic() - started
+        records = [record(r) for r in results]
+        report = write_report(records, options, elapsed)
+        if args.verdicts:
+            write_verdicts(os.path.abspath(args.verdicts), records, options, elapsed)
     except ConfigError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -548,15 +718,10 @@ def main(argv=None):
     except RuntimeError as error:       # any other Blender operator failure
         print(f"{PROG}: error: Blender: {_script_support.blender_error_text(error)}", file=sys.stderr)
         return EXIT_FAILED
-    elapsed = time.monotonic() - started
-    report = write_report(results, options, elapsed)
-    passed = sum(r.ok for r in results)
-    updated = sum(bool(r.updated) for r in results)
-    failed = len(results) - passed - updated
-    print(f"report: {report}")
-    tail = f", {updated} updated" if updated else ""
-    print(f"{passed} passed, {failed} failed{tail} in {elapsed:.1f} s")
-    return EXIT_FAILED if failed else EXIT_OK
+    if args.verdicts:
+        print(f"verdicts: {os.path.abspath(args.verdicts)} (exit 0: the checks ran; --merge gives the verdict)")
+    status = _finish(records, report, elapsed)
+    return EXIT_OK if args.verdicts else status
 
 
 if __name__ == "__main__":
