@@ -350,3 +350,147 @@ def test_geometry_matches_the_references_under_a_blender_binary(tmp_path):
                             timeout=300, cwd=REPO, env=dict(os.environ, **NO_UPDATE))
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert _summary(result.stdout) == (12, 0)
+
+
+# --- farm tasks: --verdicts, --merge, --expect, SIGTERM --------------------------------------
+
+def _paint(path):
+    """Paint over a quarter of the image at ``path``: its check must fail."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        image = image.convert("RGB")
+    image.paste((255, 0, 255), (0, 0, image.width // 2, image.height // 2))
+    image.save(path)
+
+
+def _rows(report):
+    """``[(state, key)]`` of a report, in its order."""
+    return re.findall(r"<tr class='(\w+)'><td><b>([^<]+)</b>", report.read_text())
+
+
+@pytest.fixture(scope="module")
+def split_run(blends, tmp_path_factory):
+    """Two checks of the tiny rig, blessed, then one reference altered: run alone, and as two
+    farm tasks (one check each, ``--verdicts``)."""
+    root = tmp_path_factory.mktemp("split")
+    refs = root / "refs"
+    checks = [_check("tiny/good", blends["tiny"]), _check("tiny/bad", blends["tiny"], method="lbs")]
+    both = _config(root / "both.toml", checks, refs)
+    blessed = run_script(REGRESS, "--config", both, "--output", root / "bless", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    _paint(refs / "tiny" / "bad_0012.png")
+    alone = run_script(REGRESS, "--config", both, "--output", root / "alone", env=NO_UPDATE)
+    tasks = {}
+    for check in checks:
+        name = check["name"].split("/")[1]
+        folder = root / "tasks" / name
+        tasks[name] = run_script(REGRESS, "--config", _config(root / f"{name}.toml", [check], refs),
+                                 "--output", folder, "--verdicts", folder / "verdicts.json", env=NO_UPDATE)
+    return root, alone, tasks
+
+
+def test_a_task_with_verdicts_writes_its_results_and_exits_0_even_when_a_check_fails(split_run):
+    import json
+
+    root, _, tasks = split_run
+    for name, state in (("good", "passed"), ("bad", "failed")):
+        result = tasks[name]
+        assert result.returncode == 0, result.stdout + result.stderr          # so the job goes on to Merge
+        assert _summary(result.stdout) == ((1, 0) if state == "passed" else (0, 1)), result.stdout
+        path = root / "tasks" / name / "verdicts.json"
+        document = json.loads(path.read_text())
+        assert list(document["checks"]) == [f"tiny/{name}_0012"]
+        check = document["checks"][f"tiny/{name}_0012"]
+        assert check["state"] == state and check["updated"] == []
+        assert "pixels differ" in check["image_note"] and "deviation" in check["geometry_note"]
+        for kind in ("new", "ref", "diff"):                   # relative to the verdicts file's folder
+            assert not os.path.isabs(check["images"][kind]) and (path.parent / check["images"][kind]).is_file()
+        assert document["settings"]["fail_percent"] == 1.0
+    assert not list(root.rglob("*.partial"))
+
+
+def test_merge_gives_the_verdict_report_and_status_of_a_single_run(split_run):
+    root, alone, _ = split_run
+    assert alone.returncode == 1 and _summary(alone.stdout) == (1, 1), alone.stdout
+    merged = run_script(REGRESS, "--merge", root / "tasks", "--expect", "2", "--output", root / "merged")
+    assert merged.returncode == alone.returncode == 1, merged.stdout + merged.stderr
+    assert _summary(merged.stdout) == _summary(alone.stdout)
+    assert re.fullmatch(r"1 passed, 1 failed in \d+\.\d s", merged.stdout.splitlines()[-1]), merged.stdout
+    report = root / "merged" / "report.html"
+    assert _rows(report) == _rows(root / "alone" / "report.html") == [("failed", "tiny/bad_0012"),
+                                                                       ("passed", "tiny/good_0012")]
+    sources = re.findall(r"<img src='([^']+)'", report.read_text())
+    assert len(sources) == 6 and all((report.parent / s).is_file() for s in sources), sources
+    # only the passing task: the merged verdict passes too
+    good = run_script(REGRESS, "--merge", root / "tasks" / "good", "--output", root / "merged_good")
+    assert good.returncode == 0 and _summary(good.stdout) == (1, 0), good.stdout + good.stderr
+
+
+@pytest.mark.parametrize("case", ["missing_task", "unreadable", "not_verdicts", "twice", "empty", "no_folder"])
+def test_merge_refuses_a_missing_or_unreadable_verdicts_file(split_run, tmp_path, case):
+    root, _, _ = split_run
+    tasks = tmp_path / "tasks"
+    shutil.copytree(root / "tasks", tasks)
+    expect, needle = "2", None
+    if case == "missing_task":
+        expect, needle = "3", "2 verdicts files in"
+    elif case == "unreadable":
+        (tasks / "bad" / "verdicts.json").write_text('{"format": ')       # a task cut off while writing
+        needle = "unreadable verdicts file"
+    elif case == "not_verdicts":
+        (tasks / "bad" / "verdicts.json").write_text('{"checks": {}}')
+        needle = "unreadable verdicts file (format is not"
+    elif case == "twice":
+        (tasks / "again").mkdir()
+        shutil.copy(tasks / "good" / "verdicts.json", tasks / "again" / "verdicts.json")
+        expect, needle = "3", "check tiny/good_0012 is also in"
+    elif case == "empty":
+        shutil.rmtree(tasks)
+        tasks.mkdir()
+        expect, needle = "0", "no verdicts file"
+    else:
+        shutil.rmtree(tasks)
+        needle = "no such folder"
+    result = run_script(REGRESS, "--merge", tasks, "--expect", expect, "--output", tmp_path / "out")
+    assert result.returncode == 2, result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("regress.py: error:")]
+    assert len(errors) == 1 and needle in errors[0] and "Traceback" not in result.stderr, result.stderr
+    assert "passed" not in result.stdout and not (tmp_path / "out" / "report.html").exists()
+
+
+def test_sigterm_stops_a_run_cleanly(tmp_path):
+    import signal
+    import time
+
+    from render_helpers import PYTHON
+
+    config = tmp_path / "long.toml"
+    config.write_text(f'references = "{tmp_path / "refs"}"\nresolution = [320, 240]\n\n[[check]]\n'
+                      f'name = "cw/dqs"\nrig = "candy_wrapper"\nmethod = "dqs"\nskinner = "{SKINNER}"\n'
+                      f'frames = "1-37"\n')
+    out = tmp_path / "out"
+    process = subprocess.Popen([PYTHON, "-u", str(REGRESS), "--config", str(config), "--output", str(out),
+                                "--verdicts", str(out / "verdicts.json")], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, **NO_UPDATE})
+    lines = []
+    for line in process.stdout:
+        lines.append(line)
+        if "] cw/dqs_" in line:                       # the first frame is checked: cancel mid-run
+            sent = time.monotonic()
+            process.send_signal(signal.SIGTERM)
+            break
+    try:
+        rest, stderr = process.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError("regress.py did not stop within 20 s of SIGTERM")
+    assert time.monotonic() - sent < 10
+    assert process.returncode == 143, "".join(lines) + rest + stderr
+    ours = [line for line in stderr.splitlines() if line.startswith("regress.py:")]
+    assert len(ours) == 1 and "cancelled (SIGTERM)" in ours[0] and "Traceback" not in stderr, stderr
+    assert "passed" not in rest                                   # no verdict from a cut-off run
+    names = [p.name for p in out.rglob("*")]
+    assert not [n for n in names if "partial" in n or n.startswith(".dqskin_regress_")], names
+    assert "report.html" not in names and "verdicts.json" not in names
+    assert 1 <= len([n for n in names if n.endswith(".new.png")]) < 37
