@@ -29,10 +29,6 @@ def _render_options():
     return set(load_script(RENDER).build_parser()._option_string_actions)
 
 
-def _regress_options():
-    return set(load_script(REPO / "scripts" / "regress.py").build_parser()._option_string_actions)
-
-
 def _pixels(path):
     from PIL import Image
 
@@ -393,22 +389,52 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
         assert np.array_equal(_pixels(target / name), _pixels(single_render / name)), name
 
 
+def _values(bundle):
+    return {p["name"]: p["value"] for p in _yaml(bundle / "parameter_values.yaml")["parameterValues"]}
+
+
 @pytest.mark.slow
-@pytest.mark.xfail("--skip-existing" not in _render_options(), strict=False,
-                   reason="needs render.py/regress.py options (render.py --skip-existing and clean SIGTERM)")
-def test_a_cancelled_render_task_leaves_no_partial_frame_and_a_retry_renders_only_the_rest(tmp_path):
-    out = tmp_path / "out"
-    command = [PYTHON, str(RENDER), "candy_wrapper", "--method", "dqs", "--frames", "1-12", "--output", str(out),
-               "--no-sheet", "--no-animation", "--skip-existing", *SMALL]
-    status, output = _start_and_kill(command, 2)
-    assert status != 0, output
+@needs_openjd
+def test_a_cancelled_render_task_leaves_no_partial_frame_and_a_retry_renders_only_the_rest(tmp_path,
+                                                                                           single_render):
+    """The bundle's own Render task (render.py), cancelled by OpenJD (Ctrl-C of ``openjd run``:
+    NOTIFY_THEN_TERMINATE sends SIGTERM), then the job run again: only the missing frames are rendered."""
+    out, bundle = tmp_path / "out", tmp_path / "bundle"
+    made = _bundle("bundle", "candy_wrapper", "--method", "dqs", "--frames", "1-12", "--chunk", "12",
+                   "--output", out, "--bundle", bundle, *SMALL)
+    assert made.returncode == 0, made.stderr
+    render_args = _yaml(bundle / "template.yaml")["steps"][0]["script"]["actions"]["onRun"]["args"]
+    assert "--skip-existing" in render_args and "{{Param.ScriptsDir}}/render.py" in render_args
+    command = [OPENJD, "run", str(bundle / "template.yaml"), "--step", "Render", "--no-run-dependencies"]
+    for key, value in _values(bundle).items():
+        command += ["-p", f"{key}={value}"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output, seen = [], 0
+    for line in process.stdout:
+        output.append(line)
+        if re.search(r"\(scene frame \d+\)", line):
+            seen += 1
+            if seen == 2:
+                process.send_signal(signal.SIGINT)
+    process.wait(timeout=60)
+    text = "".join(output)
+    assert seen >= 2 and process.returncode != 0, text
+    assert "exited with code: 143" in text and "render.py: cancelled (SIGTERM)" in text, text
     done = sorted(p.name for p in out.iterdir())
     assert not [p for p in done if "partial" in p], done
-    assert 2 <= len(done) < 12, output
-    rerun = subprocess.run(command, check=False, capture_output=True, text=True, cwd=REPO)
-    assert rerun.returncode == 0, rerun.stderr
-    rendered = [int(f) for f in re.findall(r"\(scene frame (\d+)\)", rerun.stdout)]
-    assert sorted(rendered) == [f for f in FRAMES if f"frame_{f:04d}.png" not in done]
+    assert 2 <= len(done) < 12, text
+
+    rerun = _bundle("run", bundle)                                 # the job again: Render, Assemble
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    log = (bundle / "logs" / "Render.log").read_text()
+    kept = re.search(r"--skip-existing: (\d+) of 12 frames already complete, kept; (\d+) to render", log)
+    assert kept and (int(kept[1]), int(kept[2])) == (len(done), 12 - len(done)), log
+    rendered = [int(f) for f in re.findall(r"\(scene frame (\d+)\)", log)]
+    assert sorted(rendered) == [f for f in FRAMES if f"frame_{f:04d}.png" not in done], log
+    for frame in FRAMES:
+        name = f"frame_{frame:04d}.png"
+        assert np.array_equal(_pixels(out / name), _pixels(single_render / name)), name
+    assert (out / "contact_sheet.png").is_file()
 
 
 def _verdict(stdout):
@@ -418,8 +444,6 @@ def _verdict(stdout):
 
 @pytest.mark.slow
 @needs_openjd
-@pytest.mark.xfail(not {"--verdicts", "--merge"} <= _regress_options(), strict=False,
-                   reason="needs render.py/regress.py options (regress.py --verdicts FILE and --merge DIR)")
 def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
     references = tmp_path / "references"
     shutil.copytree(REPO / "tests" / "references", references)
@@ -439,10 +463,19 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
         farmed = _bundle("run", bundle, "--verbose")
         assert (alone.returncode != 0) == altered, alone.stdout
         assert (farmed.returncode != 0) == altered, farmed.stdout + farmed.stderr
+        assert _verdict(alone.stdout) == ((5, 1) if altered else (6, 0)), alone.stdout
         assert _verdict(farmed.stdout) == _verdict(alone.stdout), farmed.stdout
-        assert (tmp_path / f"farm{altered}" / "report.html").is_file()
+        assert len(re.findall(r"\[Check\] task \d/2 done", farmed.stdout)) == 2     # failed checks, yet exit 0
+        report = (tmp_path / f"farm{altered}" / "report.html").read_text()
         if altered:
             assert "step Merge failed" in farmed.stderr
+            key = f"candy_wrapper/{ref.stem}"
+            assert f"<tr class='failed'><td><b>{key}</b>" in report
+            assert f"<tr class='failed'><td><b>{key}</b>" in (tmp_path / "aloneTrue" / "report.html").read_text()
+        else:
+            assert "class='failed'" not in report
+        for src in re.findall(r"<img src='([^']+)'", report):          # the images the merged report shows
+            assert (tmp_path / f"farm{altered}" / src).is_file(), src
 
 
 def test_farm_script_has_no_import_of_dqskin_at_module_level():
