@@ -23,3 +23,7 @@ def bpy():
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return bpy
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: a long real run (OpenJD jobs, many frames); deselect with -m 'not slow'")
