@@ -382,4 +382,5 @@ if __name__ == "__main__":
     if "--driver" in sys.argv:
         driver_main(json.loads(sys.argv[sys.argv.index("--driver") + 1]))
     else:
-        sys.exit(host_main(sys.argv[1:]))
+        import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+        _exit.run(host_main, sys.argv[1:])

@@ -1,0 +1,81 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Exit a script with its own status under every supported Blender version.
+
+Each script's ``if __name__ == "__main__":`` block ends with::
+
+    import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+    _exit.run(main)
+
+bpy 4.2 (measured: 4.2.23) crashes with SIGSEGV (status 139) in the interpreter's teardown once a
+property with an ``update=`` callback has been registered, even after it was unregistered, so a
+script that enabled the add-on is reported as failed although all its work succeeded. Where the
+teardown crashes, :func:`exit` runs the ``atexit`` handlers (bpy's own among them; they do not
+crash), flushes stdout and stderr, and leaves with ``os._exit``, skipping only the teardown.
+bpy 4.5.18 and 5.0.1 exit cleanly and get a plain ``sys.exit``.
+"""
+import atexit
+import os
+import sys
+import traceback
+
+# Blender versions whose Python teardown crashes after a property with update= was registered.
+# 4.2 is measured; 4.3 and 4.4 are not and are treated like 4.2 (skipping the teardown is harmless).
+CRASHING_TEARDOWN = ((4, 2), (4, 5))  # [first, end)
+
+
+def teardown_crashes(version=None):
+    """True under a Blender (``version``, default the imported bpy's) whose teardown crashes."""
+    if version is None:
+        bpy = sys.modules.get("bpy")
+        app = getattr(bpy, "app", None)
+        if app is None:
+            return False
+        version = tuple(app.version)
+    first, end = CRASHING_TEARDOWN
+    return first <= tuple(version[:2]) < end
+
+
+def status_code(status):
+    """The process status for ``status`` as ``sys.exit`` understands it (a message means 1)."""
+    if status is None:
+        return 0
+    if isinstance(status, int):
+        return status
+    print(status, file=sys.stderr)
+    return 1
+
+
+def exit(status=0):  # noqa: A001 (the module's one job)
+    """Leave the process with ``status``; under bpy 4.2 without the teardown that crashes."""
+    code = status_code(status)
+    if not teardown_crashes():
+        sys.exit(code)
+    # bpy 4.2: the work is done; run the atexit handlers and flush, then skip the crashing teardown.
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    os._exit(code & 0xFF if code >= 0 else 1)
+
+
+def run(main, *args):
+    """Call ``main(*args)`` and exit with its status: its return value, its ``SystemExit``, or 1
+    (after the traceback) for an uncaught exception, 130 for Ctrl-C, as Python itself would."""
+    try:
+        status = main(*args)
+    except SystemExit as stop:
+        status = stop.code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        status = 130
+    except Exception:  # noqa: BLE001 (the traceback is printed, as Python prints it)
+        traceback.print_exc()
+        status = 1
+    exit(status)
