@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from blender_compat import select_bone
 from dqskin.core import motor
 from test_pose_actions import SEED, SEED_BONE, TOL, key_pose, make_armature, pose_matrices, quat, seed_rig
 
@@ -35,7 +36,7 @@ def ui(bpy):
 def seed_in_pose_mode(bpy, select=True):
     rig = seed_rig(bpy)
     bpy.ops.object.mode_set(mode="POSE")
-    rig.pose.bones[SEED_BONE].select = select
+    select_bone(rig.pose.bones[SEED_BONE], select)
     return rig
 
 
@@ -84,7 +85,7 @@ def test_slerp_pose_uses_each_bones_own_key_pair(ui):
     for frame, degrees in ((1, 0.0), (9, 120.0)):
         key_pose(b, frame, (0, 0, 0), quat((0, 0, 1), degrees))
     bpy.ops.object.mode_set(mode="POSE")
-    a.select = b.select = True
+    select_bone(a), select_bone(b)
     bpy.context.scene.frame_set(6)  # A: between 5 and 9; B: between 1 and 9
     bpy.ops.dqskin.slerp_pose(factor=0.5)
     np.testing.assert_allclose(np.array(a.rotation_quaternion), quat((0, 0, 1), 45.0), atol=TOL)
@@ -175,7 +176,7 @@ def test_report_no_action_and_no_keys(ui, op):
     bpy = ui
     rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (0, 1, 0), (0, 2, 0), 0.0, "A")])
     bpy.ops.object.mode_set(mode="POSE")
-    rig.pose.bones["B"].select = True
+    select_bone(rig.pose.bones["B"])
     with pytest.raises(RuntimeError, match="Rig: has no action; key at least two poses"):
         getattr(bpy.ops.dqskin, op)()
     key_pose(rig.pose.bones["A"], 1, (0, 0, 0), quat((0, 0, 1), 0.0))
@@ -183,7 +184,7 @@ def test_report_no_action_and_no_keys(ui, op):
     # the selected bone B has no keyed channels
     with pytest.raises(RuntimeError, match="no keyed location, rotation or scale"):
         getattr(bpy.ops.dqskin, op)()
-    rig.pose.bones["B"].select = False
+    select_bone(rig.pose.bones["B"], False)
     with pytest.raises(RuntimeError, match="Rig: no bones selected"):
         getattr(bpy.ops.dqskin, op)()
 
@@ -194,7 +195,7 @@ def test_report_one_key(ui, op):
     rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None)])
     key_pose(rig.pose.bones["A"], 4, (0, 0, 0), quat((0, 0, 1), 10.0))
     bpy.ops.object.mode_set(mode="POSE")
-    rig.pose.bones["A"].select = True
+    select_bone(rig.pose.bones["A"])
     bpy.context.scene.frame_set(4)
     with pytest.raises(RuntimeError, match="only one key"):
         getattr(bpy.ops.dqskin, op)()
@@ -232,7 +233,7 @@ def test_unkeyed_selected_bone_is_a_warning_when_others_are_keyed(ui, capfd):
     key_pose(rig.pose.bones["A"], 1, (0, 0, 0), quat((0, 0, 1), 0.0))
     key_pose(rig.pose.bones["A"], 5, (0, 0, 0), quat((0, 0, 1), 40.0))
     bpy.ops.object.mode_set(mode="POSE")
-    rig.pose.bones["A"].select = rig.pose.bones["B"].select = True
+    select_bone(rig.pose.bones["A"]), select_bone(rig.pose.bones["B"])
     capfd.readouterr()
     assert bpy.ops.dqskin.bake_screw() == {"FINISHED"}
     assert "B not baked: no keyed location" in capfd.readouterr().out
