@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench addon render regress gui venv clean
+.PHONY: demo test test-compat compat-venvs bench addon render regress gui venv clean
 
 venv: $(STAMP)
 
@@ -21,6 +21,27 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# The suite under the older LTS versions too: one venv per version (.venv-4.2, .venv-4.5), pinned by
+# requirements-X.txt and constraints-X.txt, cached by a stamp like .venv's. Every version runs even when
+# one fails; the status is non-zero if any failed. DQSKIN_COMPAT_SUITE=1: each suite checks its own
+# version's scripts only (tests/test_versions.py), so nothing runs twice.
+COMPAT := 4.2 4.5
+
+compat-venvs: $(foreach v,$(COMPAT),.venv-$(v)/.installed)
+
+.venv-%/.installed: requirements-%.txt constraints-%.txt pyproject.toml
+	@test -x .venv-$*/bin/python || $(PYTHON) -m venv .venv-$*
+	.venv-$*/bin/python -m pip install --disable-pip-version-check -q -r requirements-$*.txt -c constraints-$*.txt
+	.venv-$*/bin/python -m pip install --disable-pip-version-check -q --no-deps -e .
+	@touch $@
+
+test-compat: compat-venvs
+	@failed=""; for v in $(COMPAT); do \
+	  echo "== the test suite under bpy $$v (.venv-$$v)"; \
+	  DQSKIN_COMPAT_SUITE=1 .venv-$$v/bin/python -m pytest || failed="$$failed $$v"; \
+	done; \
+	if [ -n "$$failed" ]; then echo "test-compat: failed under bpy$$failed"; exit 1; fi
 
 bench: $(STAMP)
 	$(PY) scripts/bench_motor.py
@@ -39,4 +60,4 @@ addon: $(STAMP)
 	$(PY) scripts/build_addon.py
 
 clean:
-	rm -rf $(VENV) dist out .pytest_cache
+	rm -rf $(VENV) $(foreach v,$(COMPAT),.venv-$(v)) dist out .pytest_cache

@@ -106,8 +106,8 @@ def test_bake_screw_makes_a_new_action_with_the_arc(ui, capfd):
     baked = rig.animation_data.action
     assert baked != original and baked.name.startswith(original.name)
     assert "baked 1 bone(s) over frames 1-11" in capfd.readouterr().out
-    points = actions.fcurve_points(baked)
-    np.testing.assert_array_equal(points[("OB" + SEED, f'pose.bones["{SEED_BONE}"].location', 0)][0][:, 0], range(1, 12, 2))
+    points = {key[1:]: value for key, value in actions.fcurve_points(baked).items()}  # no slot before 4.4
+    np.testing.assert_array_equal(points[(f'pose.bones["{SEED_BONE}"].location', 0)][0][:, 0], range(1, 12, 2))
     heads = pose_matrices(bpy, rig, (1, 5, 11))[SEED_BONE][:, :3, 3]
     np.testing.assert_allclose(np.linalg.norm(heads, axis=1), 2.0, atol=TOL)
     after = actions.fcurve_points(original)
