@@ -686,6 +686,9 @@ if __name__ == "__main__":
     # (``blender -b --python test_addon_install.py -- --probe ...``).
     args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     if len(args) == 4 and args[0] == "--probe":
-        probe(args[1], args[2], args[3])
+        sys.path.insert(0, str(REPO / "scripts"))
+        import _exit  # scripts/_exit.py: the probe's own status; bpy 4.2's teardown segfaults after enabling
+
+        _exit.run(probe, args[1], args[2], args[3])
     else:
         sys.exit("usage: {} --probe extension|legacy ZIP WORKDIR".format(sys.argv[0]))

@@ -353,8 +353,8 @@ def test_default_frames_are_the_action_range(bpy):
 
     rig = chain_rig(bpy)
     baked = dqskin.pose.sclerp_action(rig, None)
-    points = actions.fcurve_points(baked)
-    np.testing.assert_array_equal(points[("OBChain", 'pose.bones["Tip"].location', 0)][0][:, 0], np.arange(1, 16))
+    points = {key[1:]: value for key, value in actions.fcurve_points(baked).items()}  # no slot before 4.4
+    np.testing.assert_array_equal(points[('pose.bones["Tip"].location', 0)][0][:, 0], np.arange(1, 16))
 
 
 # --------------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ def _state(bpy):
             hide_render=o.hide_render,
             modifiers=[(m.name, m.type, m.show_viewport, m.show_render) for m in o.modifiers],
             matrix=[tuple(r) for r in o.matrix_world],
-            props=sorted(o.keys()),
+            props=sorted(k for k in o.keys() if k != "dqskin"),  # 4.x lists the add-on's RNA group here
         )
     return dict(
         objects=objects,
