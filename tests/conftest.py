@@ -52,7 +52,9 @@ def pytest_collection_modifyitems(config, items):
         low, high = mark.kwargs.get("min"), mark.kwargs.get("max")
         if (low is None or version >= tuple(low)) and (high is None or version <= tuple(high)):
             continue
-        span = " to ".join(".".join(map(str, b)) if b else "any" for b in (low, high))
+        low_text, high_text = (".".join(map(str, bound)) if bound else None for bound in (low, high))
+        span = (f"{low_text} to {high_text}" if low and high else f"{low_text} or newer" if low
+                else f"{high_text} or older")
         why = mark.kwargs.get("reason", "")
         item.add_marker(pytest.mark.skip(
             reason=f"needs Blender {span}, this is {version[0]}.{version[1]}" + (f": {why}" if why else "")))

@@ -105,6 +105,7 @@ def test_regress_passes_on_the_committed_references(tmp_path):
 
 
 @pytest.mark.skipif(not bridge_available(), reason="the references are of dqskin's engine")
+@pytest.mark.blender(min=(4, 5), reason="compares pixels exactly with the references; 4.2 draws them 1/255 off")
 def test_update_mode_on_the_sample_rigs_rewrites_only_what_fails(tmp_path):
     # The README's route, DQSKIN_TEST_UPDATE=1, on a copy of the elbow's references with one
     # image changed and one geometry file missing: those two are written, nothing else is.
