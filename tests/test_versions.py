@@ -1,0 +1,142 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Every script exits with its own status, 0 and non-zero, under each supported bpy version.
+
+A batch job that enabled the add-on is the hard case: bpy 4.2 crashes (SIGSEGV, status 139) in the
+interpreter's teardown once a property with ``update=`` was registered, so each script here runs
+after ``dqskin.register()`` in the same process, as a user's job would (scripts/_exit.py avoids it).
+
+Versions: the suite's own bpy always; the others through their venvs (``.venv`` 5.0, ``.venv-4.2``,
+``.venv-4.5``, made by ``make test-compat``), skipped with the reason when a venv is absent. Under
+``make test-compat`` (``DQSKIN_COMPAT_SUITE=1``) each version's suite checks only its own version,
+so no script runs twice.
+"""
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SCRIPTS = REPO / "scripts"
+VENVS = {(5, 0): REPO / ".venv", (4, 2): REPO / ".venv-4.2", (4, 5): REPO / ".venv-4.5"}
+
+# Registers the add-on (as an enabled add-on would be), then runs the script as __main__.
+LAUNCHER = r"""
+import runpy, sys
+sys.path[:0] = [{addon!r}, {scripts!r}]
+import dqskin
+dqskin.register()
+sys.argv = [{script!r}] + sys.argv[1:]
+runpy.run_path({script!r}, run_name="__main__")
+"""
+
+# (script, arguments, expected status); "{tmp}" is the test's folder.
+CASES = [
+    ("render.py", ["candy_wrapper", "--method", "lbs", "--frames", "1-1", "--resolution", "32x24",
+                   "--no-sheet", "--no-animation", "--output", "{tmp}/render"], 0),
+    ("render.py", ["{tmp}/missing.blend"], 2),
+    ("regress.py", ["--geometry-only", "--rigs", "candy_wrapper", "--methods", "dqs", "--frames-per-rig", "1",
+                    "--output", "{tmp}/regress"], 0),
+    ("regress.py", ["--geometry-only", "--rigs", "no_such_rig", "--output", "{tmp}/regress"], 2),
+    ("demo.py", ["--angles", "90", "--out", "{tmp}/demo"], 0),
+    ("demo.py", ["--angles", "270", "--out", "{tmp}/demo"], 2),
+    ("build_addon.py", ["--dist", "{tmp}/dist"], 0),
+    ("build_addon.py", ["--no-such-option"], 2),
+    ("gui_screenshot.py", ["--output", "{tmp}/gui.png"], 0),
+    ("gui_screenshot.py", ["--blender", "{tmp}/no-blender", "--output", "{tmp}/gui.png"], 1),
+]
+
+
+def _running_version():
+    import bpy
+
+    return tuple(bpy.app.version[:2])
+
+
+def _python_for(version):
+    """The interpreter for ``version``, or pytest.skip with the reason."""
+    running = _running_version()
+    if version == running:
+        return sys.executable
+    if os.environ.get("DQSKIN_COMPAT_SUITE"):
+        pytest.skip(f"make test-compat: bpy {version[0]}.{version[1]} is checked by its own suite")
+    python = VENVS[version] / "bin" / "python"
+    if not python.exists():
+        pytest.skip(f"no {VENVS[version].name} here (make test-compat creates it)")
+    return str(python)
+
+
+def _run(python, args, cwd, timeout=600):
+    env = dict(os.environ, PYTHONPATH=str(REPO / "addon"))
+    return subprocess.run([python, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+VERSION_IDS = [f"{major}.{minor}" for major, minor in VENVS]
+
+
+@pytest.mark.parametrize("version", list(VENVS), ids=VERSION_IDS)
+@pytest.mark.parametrize("script, args, status", CASES,
+                         ids=[f"{case[0]}-{'ok' if case[2] == 0 else 'error'}" for case in CASES])
+def test_script_exits_with_its_own_status_after_registering(version, script, args, status, tmp_path):
+    if script == "gui_screenshot.py" and status == 0 and not (shutil.which("blender") and shutil.which("Xvfb")):
+        pytest.skip("needs Blender and Xvfb on PATH (apt-get install -y blender xvfb python3-numpy)")
+    python = _python_for(version)
+    launcher = tmp_path / "launch.py"
+    launcher.write_text(LAUNCHER.format(addon=str(REPO / "addon"), scripts=str(SCRIPTS), script=str(SCRIPTS / script)))
+    result = _run(python, [str(launcher), *(a.format(tmp=tmp_path) for a in args)], tmp_path)
+    assert result.returncode == status, f"{script} {args}: status {result.returncode}\n{result.stdout}\n{result.stderr}"
+    assert "Traceback" not in result.stderr, result.stderr
+    if status == 0 and script == "render.py":
+        assert (tmp_path / "render" / "frame_0001.png").stat().st_size > 0
+    if status == 0 and script == "regress.py":
+        assert result.stdout.strip().splitlines()[-1].startswith("1 passed, 0 failed"), result.stdout
+    if status == 0 and script == "build_addon.py":
+        assert len(list((tmp_path / "dist").glob("dqskin-*.zip"))) == 2
+
+
+@pytest.mark.parametrize("version", list(VENVS), ids=VERSION_IDS)
+def test_the_teardown_crash_is_real_where_the_helper_avoids_it(version, tmp_path):
+    """Without scripts/_exit.py: register + unregister + a plain exit. 4.2's teardown crashes (so the
+    tests above would see 139 without the helper); 4.5 and 5.0 exit 0, and the helper leaves them alone."""
+    python = _python_for(version)
+    plain = "import dqskin; dqskin.register(); dqskin.unregister(); print('done', flush=True)"
+    result = _run(python, ["-c", plain], tmp_path, timeout=300)
+    sys.path.insert(0, str(SCRIPTS))
+    try:
+        import _exit
+    finally:
+        sys.path.remove(str(SCRIPTS))
+    assert result.stdout.strip() == "done", result.stderr
+    if _exit.teardown_crashes(version):
+        assert result.returncode == -11, f"bpy {version}: the teardown no longer crashes: drop the workaround?"
+    else:
+        assert result.returncode == 0, result.stderr
+
+
+BINARY_LAUNCHER = r"""
+import runpy, sys
+sys.path[:0] = [{addon!r}, {scripts!r}]
+import dqskin
+dqskin.register()
+runpy.run_path({script!r}, run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("script, args, status", [case for case in CASES if case[0] in ("render.py", "regress.py")],
+                         ids=[f"{case[0]}-{'ok' if case[2] == 0 else 'error'}" for case in CASES[:4]])
+def test_scripts_exit_with_their_own_status_in_a_blender_binary(script, args, status, tmp_path):
+    """render.py and regress.py also run as ``blender -b --python script -- ARGS`` (Debian: 3.4)."""
+    blender = shutil.which("blender")
+    if blender is None:
+        pytest.skip("no 'blender' binary on PATH (apt-get install -y blender python3-numpy)")
+    launcher = tmp_path / "launch.py"
+    launcher.write_text(BINARY_LAUNCHER.format(addon=str(REPO / "addon"), scripts=str(SCRIPTS),
+                                               script=str(SCRIPTS / script)))
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    result = subprocess.run([blender, "-b", "--factory-startup", "--python", str(launcher), "--",
+                             *(a.format(tmp=tmp_path) for a in args)],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == status, f"{script} {args}: status {result.returncode}\n{result.stdout}\n{result.stderr}"
+    assert "Traceback" not in result.stderr, result.stderr
