@@ -709,7 +709,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    status = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(status)        # bpy 4.2 can segfault at interpreter exit
+    import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+    _exit.run(main)

@@ -40,6 +40,7 @@ def pytest_configure(config):
         "markers",
         "blender(min=None, max=None, reason=''): the test needs a Blender version in [min, max] "
         "((major, minor) tuples, both inclusive); skipped with the reason under other versions")
+    config.addinivalue_line("markers", "slow: a long real run (OpenJD jobs, many frames); deselect with -m 'not slow'")
 
 
 def pytest_collection_modifyitems(config, items):

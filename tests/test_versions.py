@@ -44,6 +44,10 @@ CASES = [
     ("demo.py", ["--angles", "270", "--out", "{tmp}/demo"], 2),
     ("build_addon.py", ["--dist", "{tmp}/dist"], 0),
     ("build_addon.py", ["--no-such-option"], 2),
+    ("farm.py", ["bundle", "candy_wrapper", "--method", "lbs", "--frames", "1-4", "--chunk", "2",
+                 "--output", "{tmp}/farm_out", "--bundle", "{tmp}/bundle"], 0),
+    ("farm.py", ["bundle", "candy_wrapper", "--method", "lbs", "--frames", "1-4", "--chunk", "0",
+                 "--output", "{tmp}/farm_out", "--bundle", "{tmp}/bundle"], 2),
     ("gui_screenshot.py", ["--output", "{tmp}/gui.png"], 0),
     ("gui_screenshot.py", ["--blender", "{tmp}/no-blender", "--output", "{tmp}/gui.png"], 1),
 ]
