@@ -28,8 +28,12 @@ __version__ = "0.1.0"
 def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="auto"):
     """Vertex positions (N, 3) float32 of ``mesh_object`` skinned by its armature's pose.
 
-    ``method`` is ``"dqs"``, ``"lbs"`` or ``"blend"``. For ``"blend"``, ``blend_group`` names
-    the vertex group holding the per-vertex DQS factor (default: the object's DQ Skin setting).
+    ``method`` is ``"dqs"``, ``"lbs"``, ``"blend"`` or ``"cor"``. For ``"blend"``, ``blend_group``
+    names the vertex group holding the per-vertex DQS factor (default: the object's DQ Skin
+    setting). ``"cor"`` is Centers of Rotation (Le & Hodgins 2016): no DQS bulge, no LBS collapse;
+    its per-vertex rest centres are computed on the first call (seconds on a character) and kept
+    with the .blend as the mesh's point attribute ``dqskin_cor_center``, then reused until the
+    weights or the rest mesh change (``dqskin.blender.cor``).
     Positions are in the mesh object's local space, as Blender's Armature modifier writes them.
     Every weight edit the depsgraph reports (any edit in Object, Edit or Weight Paint mode, by a
     script or an operator) is seen by the next call, at no cost per frame otherwise; see

@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Skin a Blender mesh with dqskin's LBS, DQS or blended kernels, as its Armature modifier would.
+"""Skin a Blender mesh with dqskin's LBS, DQS, blended or Centers-of-Rotation kernels, as its Armature
+modifier would (CoR: as the modifier's LBS where a vertex has one bone).
 
 One frame is a short list of passes (:meth:`Skinner.evaluate`):
 
@@ -11,11 +12,14 @@ One frame is a short list of passes (:meth:`Skinner.evaluate`):
 4. ``deform_matrices``    the bones' matrices, in mesh space when the object-space change is
                           rigid, else in armature space with the points taken there and back
                           (exactly what the modifier does);
-5. the core kernel        ``dqskin.core.skinning.lbs`` / ``dqs`` / ``blend``;
+5. the core kernel        ``dqskin.core.skinning.lbs`` / ``dqs`` / ``blend``, or ``dqskin.core.cor.cor``
+                          with the bind's rest centres (``dqskin.blender.cor``: kept with the
+                          .blend, computed only when the bind or the rest mesh changed);
 6. the modifier's mask    ``co += w_mask · (deformed − co)``.
 
 Results are (N, 3) float32 in the mesh object's local space, like the modifier's output.
-Nothing here writes into the user's mesh; ``mesh_io.write_positions`` writes positions into a
+Nothing here writes into the user's mesh, except that method "cor" keeps its centres there (one
+point attribute and its record, ``dqskin.blender.cor``); ``mesh_io.write_positions`` writes positions into a
 mesh you pass (a preview's own copy, see ``dqskin.blender.preview``). The mesh I/O names
 (``read_positions``, ``write_positions``, ``rest_positions``, ``evaluated_positions``, ...) are
 re-exported here for existing callers; they live in ``dqskin.blender.mesh_io``.
@@ -43,6 +47,7 @@ from ..errors import SkinningError
 from . import armature as _armature
 from . import bind as _bind
 from . import caches, freshness, mesh_io
+from . import cor as _cor
 from .mesh_io import (
     NORMALS_SCRATCH_NAME,
     ShapeKeyCache,
@@ -76,7 +81,7 @@ __all__ = (
 
 log = logging.getLogger(__name__)
 
-METHODS = ("lbs", "dqs", "blend")
+METHODS = ("lbs", "dqs", "blend", "cor")
 
 def _check_method(method):
     method = str(method).lower()
@@ -88,7 +93,7 @@ def _check_method(method):
 def method_from_settings(mesh_object, default="dqs"):
     """``(method, blend_group)`` from the add-on's per-object settings ``Object.dqskin``.
 
-    The method in this module's spelling ("lbs", "dqs", "blend") and the blend group's name, or
+    The method in this module's spelling ("lbs", "dqs", "blend", "cor") and the blend group's name, or
     None when none is chosen. Without the settings (the add-on not registered): ``(default, None)``.
     """
     settings = getattr(mesh_object, "dqskin", None)
@@ -172,6 +177,7 @@ class Skinner:
         self._keys = ShapeKeyCache()
         self._topology = None
         self._bone_cache = {}
+        self._centers = _cor.Centers()  # method "cor": the bind's rest centres
         if bind is not None:
             self.use_bind(bind)
 
@@ -316,12 +322,15 @@ class Skinner:
             arm, mesh, bind.bone_names, depsgraph, space, premat=premat, cache=self._bone_cache
         )
         points, normals = rest, rest_normals
+        centers = self._centers.get(mesh, bind) if self.method == "cor" else None
         if not in_mesh_space:
             points = _apply_affine(premat, rest)
             if normals is not None:
                 normals = _apply_normal_matrix(premat, normals)
+            if centers is not None:
+                centers = _apply_affine(premat, centers)
 
-        out, out_normals = self._kernel(points, deform, rest_mats, normals)
+        out, out_normals = self._kernel(points, deform, rest_mats, normals, centers)
 
         if not in_mesh_space:
             postmat = _armature.affine_inverse(premat)
@@ -342,11 +351,15 @@ class Skinner:
             out_normals = np.ascontiguousarray(out_normals, dtype=np.float32)
         return out, out_normals
 
-    def _kernel(self, points, deform, rest_mats, normals):
+    def _kernel(self, points, deform, rest_mats, normals, centers=None):
         from ..core import skinning as core
 
         mesh = self.mesh_object
         try:
+            if self.method == "cor":
+                from ..core import cor as core_cor
+
+                return core_cor.cor(self.layout, points, centers, deform, rest_mats, normals=normals)
             if self.method == "lbs":
                 return core.lbs(self.layout, points, deform, normals=normals)
             if self.method == "dqs":
@@ -410,8 +423,11 @@ def rebind(mesh_object):
 def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="auto"):
     """Positions (N, 3) float32 of ``mesh_object`` skinned by its armature's current pose.
 
-    ``method``: ``"lbs"``, ``"dqs"`` or ``"blend"`` (per-vertex factor from ``blend_group``, or
-    the add-on's ``mesh_object.dqskin.blend_group``). Positions are in the mesh object's
+    ``method``: ``"lbs"``, ``"dqs"``, ``"blend"`` (per-vertex factor from ``blend_group``, or
+    the add-on's ``mesh_object.dqskin.blend_group``) or ``"cor"`` (Centers of Rotation: the rest
+    centres are read from the mesh's ``dqskin_cor_center`` attribute when they match the bind,
+    else computed once and kept there, see ``dqskin.blender.cor``; sigma and subdivision from
+    ``mesh_object.dqskin`` where the add-on is registered). Positions are in the mesh object's
     local space, as the Armature modifier outputs them.
 
     The bind is cached between calls (one :class:`Skinner` per mesh, method and blend group).
@@ -428,7 +444,7 @@ def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_che
 
 def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_check="auto"):
     """Vertex normals (N, 3) float32 of :func:`skin`'s result: the rest normals rotated by the
-    blended rotation (DQS) or the blended matrix's inverse transpose (LBS)."""
+    blended rotation (DQS, CoR) or the blended matrix's inverse transpose (LBS)."""
     return _cached_skinner(mesh_object, method, blend_group, weight_check).evaluate_normals(depsgraph)[1]
 
 
