@@ -17,7 +17,7 @@ def test_register_adds_settings_operators_and_panels(addon):
     bpy = addon
     assert "dqskin" in bpy.types.Object.bl_rna.properties
     settings = bpy.types.Object.bl_rna.properties["dqskin"].fixed_type
-    assert [i.identifier for i in settings.properties["method"].enum_items] == ["LBS", "DQS", "BLEND"]
+    assert [i.identifier for i in settings.properties["method"].enum_items] == ["LBS", "DQS", "BLEND", "COR"]
     for name in OPERATORS:
         op = getattr(bpy.ops.dqskin, name)
         rna = op.get_rna_type()

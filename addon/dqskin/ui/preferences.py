@@ -16,11 +16,15 @@ from bpy.props import EnumProperty, FloatProperty, StringProperty
 # "dqskin.ui" -> "dqskin";  "bl_ext.user_default.dqskin.ui" -> "bl_ext.user_default.dqskin".
 ADDON_PACKAGE = __package__.rpartition(".")[0]
 
-# Identifiers shared with the per-object ``Object.dqskin.method`` enum.
+# Identifiers shared with the per-object ``Object.dqskin.method`` enum. Names short enough for the
+# default sidebar width (Blender 3.4 cut "Dual Quater..."); the full name is in the tooltip.
 METHOD_ITEMS = (
     ('LBS', "Linear", "Linear blend skinning, what the Armature modifier does by default"),
-    ('DQS', "Dual Quaternion", "Dual-quaternion skinning: keeps volume at twisting joints"),
+    ('DQS', "Dual Quat", "Dual quaternion skinning (the modifier's Preserve Volume): keeps volume at "
+     "twisting joints, bulges at bent ones"),
     ('BLEND', "Blend", "Per-vertex mix of linear and dual quaternion, weighted by a vertex group"),
+    ('COR', "CoR", "Centers of Rotation (Le & Hodgins 2016): no candy wrapper, no linear collapse, no "
+     "dual quaternion bulge; the bind computes a rest centre per vertex, kept with the file"),
 )
 
 HEATMAP_RANGE_ITEMS = (
