@@ -246,6 +246,25 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
     bind_bone_count: IntProperty(name="Deforming Bones")
     bind_max_influences: IntProperty(name="Influences", description="Most bones acting on one vertex")
     bind_seconds: FloatProperty(name="Bind Time", description="Seconds reading and caching the weights")
+    # Centers of Rotation (method 'COR'): read by dqskin.blender.cor.settings_of. No update callback:
+    # a slider drag must not recompute the centres (seconds) per step; the next bind or frame does.
+    cor_sigma: FloatProperty(
+        name="Sigma",
+        description="Width of the weight similarity of Centers of Rotation (the paper's 0.1); smaller keeps "
+        "each centre closer to vertices weighted alike. Changing it recomputes the centres",
+        default=0.1, min=0.005, soft_max=0.5, precision=3,
+    )
+    cor_subdivide: BoolProperty(
+        name="Subdivide",
+        description="Subdivide the mesh (for the computation only) where the weights change quickly across "
+        "an edge, so coarse meshes get smooth centres",
+        default=True,
+    )
+    cor_max_weight_distance: FloatProperty(
+        name="Max Weight Step",
+        description="Subdivide until no edge's weights differ by more than this (the paper's 0.1)",
+        default=0.1, min=0.02, soft_max=0.5, precision=3,
+    )
     bind_signature: StringProperty(
         name="Bind Signature",
         description="The bind's signature (vertex count, groups, armature, bones, weight checksum; JSON), "
