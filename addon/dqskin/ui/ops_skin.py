@@ -2,8 +2,12 @@
 """Operators: bind a mesh to its armature, turn the live preview on and off.
 
 The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
-(``dqskin.blender.bind``, ``dqskin.blender.live``) and turn its errors into reports.
+(``dqskin.blender.bind``, ``dqskin.blender.cor``, ``dqskin.blender.live``) and turn its errors into
+reports. The Bind with method CoR computes the centres of rotation: from the UI (``invoke``) in a
+worker thread with a progress bar, Esc cancelling (nothing is kept: the bind is recorded and the
+centres stored only once they are complete); from a script or headless (``execute``) synchronously.
 """
+import threading
 import time
 
 import bpy
@@ -13,8 +17,58 @@ from . import properties
 from .preferences import get_preferences
 
 
+class _Cancelled(Exception):
+    """Raised by the worker's progress callback once Esc was pressed."""
+
+
+class CenterWorker:
+    """``dqskin.blender.cor.Job.run`` in a thread (numpy releases the GIL, so Blender stays live).
+
+    ``fraction`` follows the job's progress; :meth:`cancel` makes the next progress call raise, so
+    the job stops within one chunk and nothing is kept. ``done`` once the thread ended; then
+    ``error`` is None (finished), a :class:`_Cancelled`, or the exception the job raised.
+    """
+
+    def __init__(self, job):
+        self.job = job
+        self.fraction = 0.0
+        self.error = None
+        self._cancel = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dqskin CoR bind", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def _progress(self, fraction):
+        if self._cancel.is_set():
+            raise _Cancelled()
+        self.fraction = fraction
+
+    def _run(self):
+        try:
+            self.job.run(progress=self._progress)
+        except BaseException as exc:  # handed to the main thread, which reports it
+            self.error = exc
+
+    def cancel(self):
+        self._cancel.set()
+
+    @property
+    def cancelled(self):
+        return isinstance(self.error, _Cancelled)
+
+    @property
+    def done(self):
+        return not self._thread.is_alive()
+
+    def join(self, timeout=None):
+        self._thread.join(timeout)
+
+
 class DQSKIN_OT_bind(Operator):
-    """Read this mesh's vertex weights for its armature and cache them for dqskin"""
+    """Read this mesh's vertex weights for its armature and cache them for dqskin; with Centers of
+    Rotation, also compute the rest centres (a progress bar; Esc cancels and changes nothing)"""
 
     bl_idname = "dqskin.bind"
     bl_label = "Bind to Armature"
@@ -24,40 +78,139 @@ class DQSKIN_OT_bind(Operator):
     def poll(cls, context):
         return properties.poll_mode(cls, context)
 
-    def execute(self, context):
+    def _begin(self, context, progress):
+        """Read the weights; the CoR job when the centres must be computed. None after a report."""
         from ..blender import bind as bridge_bind
-        from ..blender import live
-        from ..errors import SkinningError
+        from ..blender import cor as bridge_cor
 
         mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
-            return {'CANCELLED'}
+            return None
         settings = mesh_object.dqskin
         first_bind = not settings.is_bound
+        method = get_preferences(context).method if first_bind else settings.method
+        self._state = dict(mesh=mesh_object, name=mesh_object.name, first=first_bind, method=method,
+                           start=time.perf_counter())
+        bind = bridge_bind.read_bind(mesh_object, progress=progress)
+        job = None
+        if method == 'COR':
+            job = bridge_cor.prepare(mesh_object, bind)
+            if bridge_cor.stored_centers(mesh_object, job.signature) is not None:
+                job = None  # kept with the file and still this bind's: nothing to compute
+        self._state.update(bind=bind, job=job)
+        return self._state
+
+    def _finish(self, context):
+        """Keep what was computed (main thread) and record the bind."""
+        from ..blender import live
+
+        state = self._state
+        mesh_object, job = state["mesh"], state["job"]
+        settings = mesh_object.dqskin
+        where = job.store(mesh_object) if job is not None else None
+        properties.record_bind(mesh_object, state["bind"])
+        if state["first"]:
+            settings.method = state["method"]
+        if live.is_active(mesh_object):
+            live.refresh_session(mesh_object)
+        settings.bind_seconds = time.perf_counter() - state["start"]
+        text = (f"{mesh_object.name}: bound {settings.bind_vertex_count} vertices to "
+                f"{settings.bind_bone_count} bones of {settings.bind_armature}")
+        if job is not None:
+            text += f"; centres of rotation in {job.seconds:.2f} s"
+            if where == "memory":
+                text += " (kept in memory: the mesh is linked; they are computed again after reopening)"
+        self.report({'INFO'}, text)
+        return {'FINISHED'}
+
+    def execute(self, context):
+        """Synchronous (scripts, headless ``bpy.ops``): the bar follows the read and the centres."""
+        from ..errors import SkinningError
 
         wm = context.window_manager
-        start = time.perf_counter()
-        # The bar follows the read chunk by chunk (0..1); it shows on meshes slow enough to watch.
         wm.progress_begin(0.0, 1.0)
         try:
-            bind = bridge_bind.read_bind(mesh_object, progress=wm.progress_update)
-            properties.record_bind(mesh_object, bind)
-            if first_bind:
-                settings.method = get_preferences(context).method
-            if live.is_active(mesh_object):
-                live.refresh_session(mesh_object)
+            state = self._begin(context, progress=lambda f: wm.progress_update(0.1 * f))
+            if state is None:
+                return {'CANCELLED'}
+            if state["job"] is not None:
+                state["job"].run(progress=lambda f: wm.progress_update(0.1 + 0.9 * f))
+            return self._finish(context)
         except SkinningError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         finally:
             wm.progress_end()
-        settings.bind_seconds = time.perf_counter() - start
-        self.report(
-            {'INFO'},
-            f"{mesh_object.name}: bound {settings.bind_vertex_count} vertices to "
-            f"{settings.bind_bone_count} bones of {settings.bind_armature}",
-        )
-        return {'FINISHED'}
+
+    def invoke(self, context, event):
+        """From the UI: the centres are computed in a worker thread, Esc cancels."""
+        from ..errors import SkinningError
+
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        try:
+            state = self._begin(context, progress=None)
+        except SkinningError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        if state is None:
+            return {'CANCELLED'}
+        if state["job"] is None:
+            return self._finish(context)
+        wm = context.window_manager
+        self._worker = CenterWorker(state["job"]).start()
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0.0, 1.0)
+        _status(context, f"DQ Skin: computing the centres of rotation of {state['name']} (Esc cancels)")
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        from ..errors import SkinningError
+
+        worker = self._worker
+        if event.type == 'ESC' and event.value == 'PRESS':
+            worker.cancel()  # seen by the job's next progress call; the timer then ends it
+            return {'RUNNING_MODAL'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        context.window_manager.progress_update(worker.fraction)
+        if not worker.done:
+            return {'RUNNING_MODAL'}
+        self._end(context)
+        if worker.cancelled:
+            self.report({'WARNING'}, f"{self._state['name']}: bind cancelled; nothing was changed")
+            return {'CANCELLED'}
+        if worker.error is not None:
+            message = str(worker.error) if isinstance(worker.error, SkinningError) else (
+                f"{self._state['name']}: the centres of rotation failed: {worker.error!r}")
+            self.report({'ERROR'}, message)
+            return {'CANCELLED'}
+        try:
+            return self._finish(context)
+        except (SkinningError, ReferenceError) as exc:  # the mesh changed or went meanwhile
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+
+    def cancel(self, context):
+        """Blender ends the operator (file closed, window gone): stop the worker, keep nothing."""
+        self._worker.cancel()
+        self._worker.join()
+        self._end(context)
+
+    def _end(self, context):
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        _status(context, None)
+
+
+def _status(context, text):
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None and hasattr(workspace, "status_text_set"):
+        workspace.status_text_set(text)
 
 
 class DQSKIN_OT_preview_toggle(Operator):
