@@ -91,10 +91,32 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
             _value_row(col, "Influences", f"up to {settings.bind_max_influences}")
             if settings.bind_seconds > 0.0:
                 _value_row(col, "Read In", f"{settings.bind_seconds:.2f} s")
+            if settings.method == 'COR':
+                _draw_centers(layout, mesh_object, settings)
             layout.operator(DQSKIN_OT_bind.bl_idname, text="Rebind", icon='FILE_REFRESH')
         else:
             layout.label(text="Weights not read yet", icon='INFO')
             layout.operator(DQSKIN_OT_bind.bl_idname, icon='MOD_ARMATURE')
+
+
+def _draw_centers(layout, mesh_object, settings):
+    """When and how fast the CoR centres were computed, and where they are kept."""
+    import time
+
+    from ..blender import cor as bridge_cor
+
+    col = layout.column(align=True)
+    status = bridge_cor.status(mesh_object, settings.bind_signature)
+    if status is None:
+        col.label(text="Centers not computed: rebind", icon='INFO')
+        return
+    when = time.strftime("%Y-%m-%d %H:%M", time.localtime(status["computed_at"]))
+    _value_row(col, "Centers", when, icon='PIVOT_INDIVIDUAL')
+    _value_row(col, "Took", f"{status['seconds']:.2f} s")
+    if status["where"] == "memory":
+        col.label(text="In memory only: linked mesh", icon='LIBRARY_DATA_DIRECT')
+    if not status["current"]:
+        col.label(text="Centers out of date: rebind", icon='ERROR')
 
 
 class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
@@ -113,6 +135,13 @@ class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
         col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Group")
         if settings.method == 'BLEND' and not settings.blend_group:
             col.label(text="Pick the DQS factor group", icon='ERROR')
+        if settings.method == 'COR':
+            col = layout.column(align=True)
+            col.prop(settings, "cor_sigma")
+            col.prop(settings, "cor_subdivide")
+            sub = col.column(align=True)
+            sub.active = settings.cor_subdivide
+            sub.prop(settings, "cor_max_weight_distance", text="Weight Step")
 
 
 class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
