@@ -249,8 +249,9 @@ def status(mesh_object, bind_signature=None):
     record = _record(mesh_object.data)
     if record is None:
         return None
-    current = True
-    if bind_signature:
+    sigma, distance = settings_of(mesh_object)
+    current = record.get("sigma") == sigma and record.get("max_weight_distance") == distance
+    if current and bind_signature:
         try:
             current = json.loads(record["signature"])[1] == json.loads(bind_signature)
         except (KeyError, TypeError, ValueError, IndexError):
