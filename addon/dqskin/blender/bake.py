@@ -150,7 +150,7 @@ class Baker:
     filepath : the .pc2 file (PC2 only; absolute, or relative to the .blend with //, which
         needs a saved .blend)
     add_copy : PC2 only: also add a copy of the mesh that plays the cache (Mesh Cache modifier)
-    method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"`` or ``"blend"``
+    method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"``, ``"blend"`` or ``"cor"``
 
     Raises SkinningError (a ValueError) for a bad frame range, path or mesh, before anything
     is written. After the last :meth:`step`, :meth:`finish` returns the copy (or None).
