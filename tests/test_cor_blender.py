@@ -464,3 +464,34 @@ def test_live_preview_and_bake_with_cor_match_skin(addon, tmp_path):
         np.testing.assert_allclose(samples[frame - 1], expected, atol=1e-6)
         assert np.abs(expected - skinning.skin(mesh, "dqs")).max() > 1e-3 or frame == 1
     assert cor.STATS["computed"] == count  # the bake reads the centres the preview kept
+
+
+def test_a_linked_mesh_keeps_its_centres_in_memory(bpy, tmp_path):
+    from dqskin.blender import cor, skinning
+
+    arm, mesh = two_bone_cylinder(bpy)
+    names = [arm.name, mesh.name]
+    library = str(tmp_path / "character.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=library)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(library, link=True) as (data_from, data_to):
+        data_to.objects = names
+    for obj in data_to.objects:
+        bpy.context.scene.collection.objects.link(obj)
+    arm, mesh = data_to.objects
+    assert mesh.data.library is not None
+    set_pose(arm, "b1", quaternion=axis_angle((1, 0, 0), 70))  # a linked armature's pose is editable
+    bpy.context.view_layer.update()
+    count = cor.STATS["computed"]
+    ours = skinning.skin(mesh, "cor")
+    assert cor.STATS["computed"] == count + 1
+    assert cor.CENTER_ATTRIBUTE not in mesh.data.attributes and cor.RECORD not in mesh.data
+    assert cor.status(mesh)["where"] == "memory"
+    reference, _, _ = _core_reference(bpy, mesh)
+    assert np.abs(ours - reference).max() <= 1e-6
+    skinning.skin(mesh, "cor")
+    skinning.skin(mesh, "dqs")
+    from dqskin.blender.skinning import Skinner
+
+    Skinner(mesh, "cor").evaluate()  # another Skinner finds them in memory
+    assert cor.STATS["computed"] == count + 1
