@@ -413,6 +413,7 @@ def test_bind_operator_with_cor_runs_headless(addon, tmp_path):
     status = cor.status(mesh, mesh.dqskin.bind_signature)
     assert status["current"] and status["where"] == "file" and status["seconds"] > 0
     assert bpy.ops.dqskin.bind() == {'FINISHED'}  # a rebind of an unchanged mesh reuses them
+    assert bpy.ops.dqskin.bind('INVOKE_DEFAULT') == {'FINISHED'}  # no window: synchronous, not modal
     assert cor.STATS["computed"] == count + 1
     bpy.context.scene.frame_set(28)
     skinning.skin(mesh, "cor")
