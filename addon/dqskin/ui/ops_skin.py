@@ -22,11 +22,17 @@ class _Cancelled(Exception):
 
 
 class CenterWorker:
-    """``dqskin.blender.cor.Job.run`` in a thread (numpy releases the GIL, so Blender stays live).
+    """``dqskin.blender.cor.Job.run`` in a thread, so Blender's UI stays live.
 
     ``fraction`` follows the job's progress; :meth:`cancel` makes the next progress call raise, so
     the job stops within one chunk and nothing is kept. ``done`` once the thread ended; then
     ``error`` is None (finished), a :class:`_Cancelled`, or the exception the job raised.
+
+    Measured (bpy 5.0, 125k vertices, the chain rig subdivided twice, 1.5 s): the main thread
+    waited at most 29 ms for the GIL, and the longest gap between progress calls, so the longest
+    wait for Esc to take effect, was 0.7 s. A child process instead (tried) frees the GIL entirely
+    and can be killed at once, but costs 1.2 s more per bind (start-up, numpy import, arrays through
+    files) and needs an interpreter with numpy, which Debian's Blender 3.4 does not have.
     """
 
     def __init__(self, job):
