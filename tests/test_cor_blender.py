@@ -378,22 +378,39 @@ def test_cancel_through_the_progress_callback_keeps_nothing(bpy):
 
 
 def test_the_bind_operators_worker_cancels_and_keeps_nothing(bpy):
+    import time
+
     from dqskin.blender import bind as _bind
     from dqskin.blender import cor
     from dqskin.ui.ops_skin import CenterWorker
 
     arm, mesh = two_bone_cylinder(bpy, segments=48, rings=49)
     job = cor.prepare(mesh, _bind.read_bind(mesh))
+    count = cor.STATS["computed"]
     worker = CenterWorker(job)
     worker.cancel()  # Esc before the first progress call
     worker.start().join(60)
     assert worker.done and worker.cancelled and job.centers is None
-    assert cor.status(mesh) is None and _attribute(mesh) is None
+    assert cor.status(mesh) is None and _attribute(mesh) is None and cor.STATS["computed"] == count
 
     worker = CenterWorker(job).start()
     worker.join(60)
     assert worker.done and worker.error is None and worker.fraction == 1.0
     assert job.centers is not None and _attribute(mesh) is None  # stored by the operator, on the main thread
+    np.testing.assert_array_equal(job.centers, cor.prepare(mesh, _bind.read_bind(mesh)).run())  # as in-thread
+
+    # A cancel during the computation: seen at the core's next progress call, nothing kept.
+    _, big_mesh = two_bone_cylinder(bpy, segments=256, rings=400)
+    big = cor.prepare(big_mesh, _bind.read_bind(big_mesh))
+    worker = CenterWorker(big).start()
+    while worker.fraction == 0.0 and not worker.done:
+        time.sleep(0.01)
+    start = time.perf_counter()
+    worker.cancel()
+    worker.join(60)
+    assert worker.done and worker.cancelled and big.centers is None
+    assert worker.fraction < 1.0  # stopped part-way, not after the end
+    print(f"cancel took {time.perf_counter() - start:.3f} s")
 
 
 # --- operator, panel, preview, bake ---------------------------------------------------------------
