@@ -163,6 +163,11 @@ class DQSKIN_OT_bind(Operator):
             return {'CANCELLED'}
         if state["job"] is None:
             return self._finish(context)
+        if state["name"] in _COMPUTING:
+            self.report({'ERROR'}, f"{state['name']}: its centres of rotation are being computed already; "
+                        "wait for that bind or press Esc")
+            return {'CANCELLED'}
+        _COMPUTING.add(state["name"])
         wm = context.window_manager
         self._worker = CenterWorker(state["job"]).start()
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -205,12 +210,17 @@ class DQSKIN_OT_bind(Operator):
         self._end(context)
 
     def _end(self, context):
+        _COMPUTING.discard(self._state["name"])
         wm = context.window_manager
         if getattr(self, "_timer", None) is not None:
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
         _status(context, None)
+
+
+# Meshes (by name) whose centres a modal Bind is computing now: one computation per mesh at a time.
+_COMPUTING = set()
 
 
 def _status(context, text):
