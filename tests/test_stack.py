@@ -6,15 +6,12 @@ per-frame formula below (the core's ``cor`` is written elsewhere; the formula is
 q_i = normalize(sum_j w_ij q_j), each q_j (w >= 0) brought into the running sum's hemisphere in slot
 order; v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij.
 
-``bench_gn()`` prints the Geometry Nodes deformer's per-frame cost against Blender's DQS.
+The per-frame cost table is ``dqskin.blender.stack.bench_gn`` (called by ``scripts/bench_skinning.py``).
 """
-import json
-import math
 import os
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 import pytest
@@ -474,99 +471,6 @@ def test_linked_overridden_character(tmp_path, engine):
     assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]
 
 
-# --- speed (a script-style table, not a timed test) ------------------------------------------------
-def _bench_script():
-    import importlib.util
-
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "bench_skinning.py")
-    spec = importlib.util.spec_from_file_location("_bench_skinning_for_gn", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def _frame_ms(arm, set_pose_fn, depsgraph, obj, repeat, start):
-    samples = []
-    for i in range(repeat + 2):
-        set_pose_fn(arm, (start + i) % 2)
-        t0 = time.perf_counter()
-        depsgraph.update()
-        obj.evaluated_get(depsgraph)
-        if i >= 2:
-            samples.append(time.perf_counter() - t0)
-    return samples
-
-
-def bench_gn(sizes=(10_000, 100_000), repeat=10, out=print):
-    """Print the CoR Geometry Nodes deformer's cost per frame against Blender's own DQS (Armature
-    modifier, Preserve Volume) and, when ``dqskin.core.cor`` exists, the numpy CoR kernel, on the
-    tube of ``scripts/bench_skinning.py`` (16 bones, 4 influences). "GN CoR" is the default split
-    deformer (centres' LBS by a plain Armature modifier), "one-tree" the single Geometry Nodes tree,
-    "modifiers" ``engine="modifiers"`` (dqs(v) - dqs(p*) + lbs(p*) by three Armature modifiers).
-    Returns rows (vertices, DQS ms, GN CoR ms, one-tree ms, modifiers ms, numpy ms).
-
-    Blender's DQS is timed in two blocks around the deformer's block (median of both), so a load
-    change on the shared machine shows in both columns."""
-    import statistics
-
-    bench = _bench_script()
-    try:
-        from dqskin.core import cor as core_cor
-    except ImportError:
-        core_cor = None
-    out(f"CoR Geometry Nodes deformer vs Blender DQS, bpy {bpy.app.version_string}, {bench.BONES} bones, "
-        f"{bench.INFLUENCES} influences, median of {repeat} frames")
-    out(f"{'vertices':>9} {'Blender DQS ms':>15} {'GN CoR ms':>10} {'ratio':>6} {'one-tree ms':>12} {'ratio':>6} "
-        f"{'modifiers ms':>13} {'ratio':>6} {'numpy CoR ms':>13}")
-    rows = []
-    for size in sizes:
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        scene, arm, obj, mod = bench.build_scene(bpy, size)
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        mod.use_deform_preserve_volume = True
-        dqs = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
-        bind = read_bind(obj, arm)
-        centers = stand_in_centers(obj, bind)
-        stack.apply_to_stack(obj, "cor", centers=centers)
-        gn = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
-        stack.remove_from_stack(obj)
-        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
-        stack.apply_to_stack(obj, "cor", centers=centers, split=False)
-        one_tree = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
-        stack.remove_from_stack(obj)
-        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
-        stack.apply_to_stack(obj, "cor", centers=centers, engine="modifiers")
-        by_modifiers = _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 1)
-        stack.remove_from_stack(obj)
-        dqs += _frame_ms(arm, bench.set_pose, depsgraph, obj, repeat, 0)
-        numpy_ms = float("nan")
-        if core_cor is not None and hasattr(core_cor, "cor"):
-            from dqskin.core.skinning import SkinLayout
-
-            layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
-            deform, rest = deform_matrices(arm, obj, bind.bone_names)
-            points = _rest(obj)
-            samples = []
-            for _ in range(repeat):
-                t0 = time.perf_counter()
-                core_cor.cor(layout, points, centers, deform, rest)
-                samples.append(time.perf_counter() - t0)
-            numpy_ms = 1e3 * statistics.median(samples)
-        row = (len(obj.data.vertices), 1e3 * statistics.median(dqs), 1e3 * statistics.median(gn),
-               1e3 * statistics.median(one_tree), 1e3 * statistics.median(by_modifiers), numpy_ms)
-        rows.append(row)
-        out(f"{row[0]:>9} {row[1]:>15.2f} {row[2]:>10.2f} {row[2] / row[1]:>6.2f} {row[3]:>12.2f} "
-            f"{row[3] / row[1]:>6.2f} {row[4]:>13.2f} {row[4] / row[1]:>6.2f} {row[5]:>13.2f}")
-    return rows
-
-
-if __name__ == "__main__":
-    sizes = tuple(int(s) for s in sys.argv[1:]) or (10_000, 100_000)
-    bench_gn(sizes)
-    sys.stdout.flush()
-    os._exit(0)
-
-
 def test_two_meshes_of_one_rig_share_helpers():
     arm, mesh, bind, centers = _cor_setup()
     other = mesh.copy()
@@ -587,3 +491,231 @@ def test_two_meshes_of_one_rig_share_helpers():
     assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
     assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
     assert not [c for c in bpy.data.collections if c.name.startswith("dqskin")]
+
+
+# --- default centres and their freshness -----------------------------------------------------------
+def _centre_attribute(mesh):
+    attr = mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE]
+    values = np.empty(len(attr.data) * 3, dtype=np.float32)
+    attr.data.foreach_get("vector", values)
+    return values.reshape(-1, 3)
+
+
+def _rotation_centers_of_bind(mesh, arm):
+    from dqskin.core.cor import rotation_centers
+
+    bind = read_bind(mesh, arm)
+    mesh.data.calc_loop_triangles()
+    tris = np.empty(len(mesh.data.loop_triangles) * 3, dtype=np.int64)
+    mesh.data.loop_triangles.foreach_get("vertices", tris)
+    return rotation_centers(_rest(mesh).astype(np.float64), tris.reshape(-1, 3), bind.indices, bind.weights), bind
+
+
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+def test_default_centres_are_rotation_centers_of_the_bind(engine):
+    arm, mesh = three_bone_rig()
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
+    bpy.context.view_layer.update()
+    expected, bind = _rotation_centers_of_bind(mesh, arm)
+    assert np.abs(expected - _rest(mesh)).max() > 0.05  # not the vertices themselves
+    stack.apply_to_stack(mesh, "cor", engine=engine)
+    got = _centre_attribute(mesh)
+    np.testing.assert_array_equal(got, expected.astype(np.float32))
+    err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, got), diag(mesh))
+    assert err <= TOL, err
+
+
+def test_centres_go_stale_when_weights_or_rest_mesh_change():
+    arm, mesh = three_bone_rig()
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    assert not stack.centers_are_stale(mesh)  # the verdict holds across redraws
+    mesh.vertex_groups["b1"].add([0, 1, 2], 0.9, "REPLACE")  # a weight-only change
+    bpy.context.view_layer.update()
+    assert stack.centers_are_stale(mesh)
+    stack.apply_to_stack(mesh, "cor")  # Apply again: centres of the new weights
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    mesh.data.vertices[5].co.x += 0.05  # the rest mesh
+    mesh.data.update()
+    bpy.context.view_layer.update()
+    assert stack.centers_are_stale(mesh)
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    mesh.vertex_groups["b2"].name = "b2 renamed"  # a bone's group: the cheap signature sees it
+    assert stack.centers_are_stale(mesh)
+    stack.remove_from_stack(mesh)
+    assert not stack.centers_are_stale(mesh)  # no CoR in the stack
+
+
+def test_a_pose_change_keeps_centres_fresh_without_reading_the_mesh(monkeypatch):
+    arm, mesh = three_bone_rig()
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    reads = []
+    real = stack._rest_crc
+    monkeypatch.setattr(stack, "_rest_crc", lambda obj: reads.append(obj.name) or real(obj))
+    for phase in (2.0, 0.3):
+        pose(arm, phase)
+        assert not stack.centers_are_stale(mesh)
+    assert reads == []  # a pose change never tags the Mesh: the held verdict is used
+    mesh.data.vertices[3].co.z += 0.01
+    mesh.data.update()
+    bpy.context.view_layer.update()
+    assert stack.centers_are_stale(mesh) and reads == ["Mesh"]
+
+
+@pytest.mark.parametrize("same", [True, False])
+def test_earlier_centre_attribute_survives_removal(same):
+    """Centres kept with the .blend (the same attribute) are not lost by Apply/Remove."""
+    arm, mesh, bind, centers = _cor_setup()
+    earlier = centers if same else centers + np.float32(0.01)
+    attr = mesh.data.attributes.new(stack.gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", earlier.ravel())
+    names = sorted(a.name for a in mesh.data.attributes)
+    record = stack.apply_to_stack(mesh, "cor", centers=centers)
+    assert record["cor"]["attribute"] == ("kept" if same else "replaced")
+    np.testing.assert_array_equal(_centre_attribute(mesh), centers)
+    assert rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh)) <= TOL
+    stack.remove_from_stack(mesh)
+    assert sorted(a.name for a in mesh.data.attributes) == names
+    np.testing.assert_array_equal(_centre_attribute(mesh), earlier)
+
+
+# --- the operators (headless, with the add-on registered) --------------------------------------------
+@pytest.fixture
+def addon():
+    import dqskin
+
+    dqskin.register()
+    try:
+        yield
+    finally:
+        dqskin.unregister()
+
+
+def _activate(obj):
+    for other in bpy.context.view_layer.objects:
+        other.select_set(False)
+    obj.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+
+
+def _reports(capsys):
+    return capsys.readouterr()
+
+
+def test_operator_applies_the_mesh_method_and_removes(addon):
+    arm, mesh = three_bone_rig()
+    before = modifier_dump(mesh)
+    mesh.dqskin.method = 'BLEND'
+    mesh.dqskin.blend_group = "blend"
+    _activate(mesh)
+    ours = skin(mesh, "blend", blend_group="blend")
+    assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
+    assert stack.stack_state(mesh)["method"] == "blend"
+    assert [m.name for m in mesh.modifiers] == ["Armature", stack.BLEND_MODIFIER]
+    assert rigs.max_error(evaluated_positions(mesh), ours.astype(np.float64), diag(mesh)) <= 1.3e-6
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}  # replaces what is there
+    assert stack.stack_state(mesh)["method"] == "cor"
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert modifier_dump(mesh) == before and stack.stack_state(mesh) is None
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+    assert bpy.ops.dqskin.remove_from_stack() == {'CANCELLED'}  # nothing left to remove
+
+
+def test_operator_on_the_rig_does_every_mesh(addon):
+    arm, mesh = three_bone_rig()
+    other = mesh.copy()
+    other.data = mesh.data.copy()
+    other.name = "Other"
+    bpy.context.scene.collection.objects.link(other)
+    loose = rigs.make_mesh(bpy, *rigs.cylinder(segments=6, rings=3, length=1.0))  # deformed by nothing
+    mesh.dqskin.method = 'LBS'
+    other.dqskin.method = 'DQS'
+    _activate(arm)
+    assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
+    assert stack.stack_state(mesh)["method"] == "lbs" and stack.stack_state(other)["method"] == "dqs"
+    assert stack.stack_state(loose) is None
+    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
+    assert {stack.stack_state(o)["cor"]["engine"] for o in (mesh, other)} == {"modifiers"}
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert stack.stack_state(mesh) is None and stack.stack_state(other) is None
+    assert [m.name for m in other.modifiers] == ["Armature"]
+
+
+def test_operator_reports_and_changes_nothing_on_bad_input(addon):
+    arm, mesh = three_bone_rig()
+    before = modifier_dump(mesh)
+    mesh.dqskin.method = 'BLEND'
+    mesh.dqskin.blend_group = ""
+    _activate(mesh)
+    with pytest.raises(RuntimeError, match="blend needs its vertex group"):  # bpy.ops turns ERROR reports into this
+        bpy.ops.dqskin.apply_to_stack()
+    assert modifier_dump(mesh) == before and stack.stack_state(mesh) is None
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="No active object"):
+        bpy.ops.dqskin.apply_to_stack()
+    _activate(mesh)
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert not bpy.ops.dqskin.apply_to_stack.poll()
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_operator_refuses_while_the_live_preview_is_on(addon):
+    arm, mesh = three_bone_rig()
+    _activate(mesh)
+    bpy.ops.dqskin.bind()
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert mesh.dqskin.preview
+    with pytest.raises(RuntimeError, match="Live Preview is on"):
+        bpy.ops.dqskin.apply_to_stack()
+    assert stack.stack_state(mesh) is None
+    bpy.ops.dqskin.preview_toggle()
+
+
+def test_operator_reapplies_stale_centres(addon):
+    arm, mesh = three_bone_rig()
+    _activate(mesh)
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    first = _centre_attribute(mesh)
+    mesh.vertex_groups["b1"].add(list(range(40)), 1.0, "REPLACE")
+    bpy.context.view_layer.update()
+    assert stack.centers_are_stale(mesh)
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    expected, _bind = _rotation_centers_of_bind(mesh, arm)
+    np.testing.assert_array_equal(_centre_attribute(mesh), expected.astype(np.float32))
+    assert np.abs(_centre_attribute(mesh) - first).max() > 1e-4
+
+
+@pytest.mark.parametrize("method", ["DQS", "COR"])
+def test_operators_are_undoable(addon, method):
+    """ed.undo works headless with bpy 5.0 (a script call pushes its step with the undo argument)."""
+    arm, mesh = three_bone_rig()
+    name = mesh.name
+    _activate(mesh)
+    mesh.dqskin.method = 'LBS'
+    mesh.modifiers["Armature"].use_deform_preserve_volume = False
+    before = modifier_dump(mesh)
+    counts = (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections))
+    bpy.ops.ed.undo_push(message="before")
+    assert bpy.ops.dqskin.apply_to_stack('EXEC_DEFAULT', True, method=method) == {'FINISHED'}
+    assert stack.stack_state(bpy.data.objects[name]) is not None
+    bpy.ops.ed.undo()
+    mesh = bpy.data.objects[name]
+    assert stack.stack_state(mesh) is None and modifier_dump(mesh) == before
+    assert (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections)) == counts
+    # and Remove is undone back to the stack
+    _activate(mesh)
+    assert bpy.ops.dqskin.apply_to_stack(method=method) == {'FINISHED'}
+    applied = modifier_dump(mesh)
+    bpy.ops.ed.undo_push(message="applied")
+    assert bpy.ops.dqskin.remove_from_stack('EXEC_DEFAULT', True) == {'FINISHED'}
+    bpy.ops.ed.undo()
+    mesh = bpy.data.objects[name]
+    assert stack.stack_state(mesh)["method"] == method.lower() and modifier_dump(mesh) == applied

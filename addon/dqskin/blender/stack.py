@@ -24,7 +24,26 @@
     exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
     influences. Three Armature modifiers (DQS, DQS, LBS) joined by three small node groups; no
     helpers. With scaled bones the offset also takes DQS's blended scale S_i (the formula takes
-    the rotation alone). Faster (see ``tests/test_stack.py::bench_gn``).
+    the rotation alone). Faster (:func:`bench_gn`).
+
+  The default engine is ``"nodes"``: it is the deformer the issue asks for (bone transforms read
+  through helper objects, weights as named attributes), it follows the CoR formula exactly also
+  with scaled bones, and it is the one whose hemisphere rule and influence handling are stated in
+  :mod:`dqskin.blender.gn_cor`. ``"modifiers"`` is about 1.4x faster per frame (3.1x Blender's DQS
+  against 4.3x at 100k vertices, README "In the modifier stack") but leaves the formula as soon
+  as a bone is scaled (stretchy limbs, squash), which a rig cannot promise never to do; pick it
+  for rigid rigs when the frame time matters.
+
+  Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
+  keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
+  :func:`centers_are_stale` says when weights, bone groups, deforming bones or the rest mesh
+  changed since (the panel's "Centres out of date: Apply again"; the operator recomputes). An
+  earlier ``dqskin_cor_center`` attribute (centres kept with the .blend at bind) is kept when equal,
+  else saved as ``dqskin_cor_center_before`` and put back by :func:`remove_from_stack`.
+
+  Refused (SkinningError, nothing changed): B-Bones with segments > 1 (the deformer has one
+  rotation per bone; dqskin's B-Bones as virtual bones are not wired into it yet), a mask group or
+  envelopes on the Armature modifier, a linked (not overridden) object, Blender before 4.2.
 
   Everything lives in the current file.
 
@@ -35,21 +54,26 @@ override does not keep a custom property added to it across a reload, so for an 
 the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
 """
 import json
+import time
+import zlib
 
 import numpy as np
 
 from ..errors import SkinningError
-from . import gn_cor
+from . import caches, freshness, gn_cor
 from .modifier import modifier_settings
 
-__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "STACK_METHODS", "PROPERTY")
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers",
+           "centers_signature", "centers_are_stale", "bench_gn", "STACK_METHODS", "ENGINES", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
+ENGINES = ("nodes", "modifiers")  # CoR engines; the first is the default (see the module docstring)
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
 COR_CENTRE_MODIFIER = "dqskin CoR centres"
 COR_LBS_MODIFIER = "dqskin CoR LBS of centres"
+SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -130,28 +154,97 @@ def _check_centers(mesh_object, centers):
     return centers
 
 
-def _compute_centers(mesh_object, armature_object):
-    try:
-        from ..core.cor import rotation_centers
-    except ImportError as exc:
-        raise SkinningError(f"{mesh_object.name}: pass the rotation centres (dqskin.core.cor missing)") from exc
+def default_centers(mesh_object, armature_object, progress=None):
+    """The rest centres of ``mesh_object``'s bind: what "cor" uses when no centres are given.
+
+    ``dqskin.core.cor.rotation_centers`` of the mesh's stored positions, its loop triangles and the
+    bind's (indices, weights), (N, 3) float64. (Once ``dqskin.blender.cor`` keeps the centres with the
+    .blend, this is the one line that calls it instead.)
+    """
+    from ..core.cor import rotation_centers
     from . import bind as _bind
+    from .mesh_io import read_positions
 
     bind = _bind.read_bind(mesh_object, armature_object)
     mesh = mesh_object.data
-    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
-    mesh.vertices.foreach_get("co", co)
     mesh.calc_loop_triangles()
-    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
     mesh.loop_triangles.foreach_get("vertices", tris)
-    return rotation_centers(co.reshape(-1, 3), tris.reshape(-1, 3), bind.indices, bind.weights)
+    try:
+        return rotation_centers(read_positions(mesh).astype(np.float64), tris.reshape(-1, 3), bind.indices,
+                                bind.weights, progress=progress)
+    except ValueError as exc:
+        if isinstance(exc, SkinningError):
+            raise
+        raise SkinningError(f"{mesh_object.name}: the rotation centres cannot be computed: {exc}") from exc
 
 
-def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True, engine="nodes"):
+def _rest_crc(mesh_object):
+    """CRC of what the centres depend on besides the weights: stored positions and face corners."""
+    from .mesh_io import read_positions
+
+    mesh = mesh_object.data
+    corners = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", corners)
+    return zlib.crc32(corners.tobytes(), zlib.crc32(read_positions(mesh).tobytes()))
+
+
+def centers_signature(mesh_object, armature_object):
+    """What the centres were computed from: the bind's signature (weights, groups, bones) and the
+    rest mesh's CRC. Stored in the stack record; :func:`centers_are_stale` compares against it."""
+    from . import bind as _bind
+
+    return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object)}
+
+
+# Panel verdicts: mesh object session_uid -> [signature JSON, freshness.Watch, stale].
+_CENTRES = {}
+
+
+@caches.register
+def _clear_centres():
+    _CENTRES.clear()
+
+
+def centers_are_stale(mesh_object):
+    """True when the weights, bones or rest mesh changed since the CoR centres in the stack were
+    computed (Apply to Stack again). Cheap enough for a panel redraw: the weights and positions are
+    read only after Blender reported a geometry update of the Mesh (``dqskin.blender.freshness``);
+    in Edit Mode the last verdict stands. False when the stack holds no CoR."""
+    record = stack_state(mesh_object)
+    signature = ((record or {}).get("cor") or {}).get("signature")
+    if not signature:
+        return False
+    mod = mesh_object.modifiers.get(record["armature_modifier"])
+    if mod is None or mod.type != "ARMATURE" or mod.object is None:
+        return True
+    key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
+    text = json.dumps(signature)
+    held = _CENTRES.get(key)
+    if held is None or held[0] != text:
+        held = _CENTRES[key] = [text, freshness.Watch(), False]
+    watch = held[1]
+    try:
+        reason, _raw = freshness.check(mesh_object, mod.object, signature["bind"], watch, weight_check="never")
+        if reason is not None:
+            watch.forget()
+            held[2] = True
+        elif watch.may_have_changed(mesh_object):
+            token = watch.token(mesh_object)
+            reason, _raw = freshness.check(mesh_object, mod.object, signature["bind"], freshness.Watch(),
+                                           weight_check="always")
+            held[2] = reason is not None or _rest_crc(mesh_object) != signature["rest"]
+            watch.verified(mesh_object, token)
+    except ValueError:  # Edit Mode: the stored weights and positions lag until it is left
+        pass
+    return held[2]
+
+
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True, engine="nodes", progress=None):
     """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
-    (N, 3) rest centres for "cor" (default: ``dqskin.core.cor.rotation_centers`` of the bind).
+    (N, 3) rest centres for "cor" (default: :func:`default_centers`, with ``progress(fraction)``).
     ``split`` (CoR): the centres' LBS term by a plain Armature modifier between two Geometry Nodes
     steps (the fast default), else all in one tree (Transform Point per bone).
     ``engine`` (CoR): ``"nodes"`` (the rotation blended in Geometry Nodes from helper Empties) or
@@ -161,7 +254,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
     method = str(method).lower()
-    if engine not in ("nodes", "modifiers"):
+    if engine not in ENGINES:
         raise SkinningError(f"{mesh_object.name}: engine must be 'nodes' or 'modifiers', not {engine!r}")
     if method == "cor":
         import bpy
@@ -193,7 +286,10 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
         if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
             raise SkinningError(f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
                                 "reproduce yet; set their segments to 1")
-        centers = _check_centers(mesh_object, _compute_centers(mesh_object, arm) if centers is None else centers)
+        if centers is None:
+            centers = default_centers(mesh_object, arm, progress)
+        centers = _check_centers(mesh_object, centers)
+        signature = centers_signature(mesh_object, arm)
     modifiers = mesh_object.modifiers
     record = {
         "version": 1,
@@ -221,6 +317,8 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
             record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split, engine)
+            record["cor"]["signature"] = signature
+            record["cor"]["engine"] = engine
         _save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
@@ -296,12 +394,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
-        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-        if attr is not None:
-            mesh.attributes.remove(attr)
-        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", centers.ravel())
-        info["attribute"] = True
+        info["attribute"] = _write_centers(mesh, centers)
     else:
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
@@ -344,6 +437,45 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     return info
 
 
+def _read_vectors(attr):
+    values = np.empty(len(attr.data) * 3, dtype=np.float32)
+    attr.data.foreach_get("vector", values)
+    return values
+
+
+def _write_centers(mesh, centers):
+    """Write ``centers`` as the point attribute ``dqskin_cor_center``; returns what removal undoes:
+    "added", "kept" (an equal attribute was there: the centres dqskin keeps with the .blend) or
+    "replaced" (a different one was there: kept as ``dqskin_cor_center_before`` until removal)."""
+    flat = np.ascontiguousarray(centers, dtype=np.float32).ravel()
+    attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+    outcome = "added"
+    if attr is not None:
+        if attr.domain == "POINT" and attr.data_type == "FLOAT_VECTOR":
+            old = _read_vectors(attr)
+            if np.array_equal(old, flat):
+                return "kept"
+            saved = mesh.attributes.new(SAVED_CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+            saved.data.foreach_set("vector", old)
+            outcome = "replaced"
+        mesh.attributes.remove(mesh.attributes[gn_cor.CENTER_ATTRIBUTE])
+    attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", flat)
+    return outcome
+
+
+def _restore_centers(mesh, outcome):
+    if outcome in (True, "added", "replaced"):
+        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh.attributes.remove(attr)
+    saved = mesh.attributes.get(SAVED_CENTER_ATTRIBUTE)
+    if outcome == "replaced" and saved is not None:
+        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", _read_vectors(mesh.attributes[SAVED_CENTER_ATTRIBUTE]))
+        mesh.attributes.remove(mesh.attributes[SAVED_CENTER_ATTRIBUTE])
+
+
 def _restore(mesh_object, record):
     import bpy
 
@@ -366,10 +498,7 @@ def _restore(mesh_object, record):
     cor = record.get("cor")
     if not cor:
         return
-    if cor.get("attribute"):
-        attr = mesh_object.data.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-        if attr is not None:
-            mesh_object.data.attributes.remove(attr)
+    _restore_centers(mesh_object.data, cor.get("attribute"))
     holder = bpy.data.objects.get(cor.get("centers_object") or "")
     if holder is not None:
         holder_mesh = holder.data
@@ -414,3 +543,74 @@ def remove_from_stack(mesh_object):
     _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
+
+
+def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
+    """Per-frame evaluation times of ``obj`` (two warm-up frames dropped), alternating poses."""
+    samples = []
+    for i in range(repeat + 2):
+        set_pose(arm, (start + i) % 2)
+        t0 = time.perf_counter()
+        depsgraph.update()
+        obj.evaluated_get(depsgraph)
+        if i >= 2:
+            samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
+    """Print the CoR deformer's cost per frame in the stack against Blender's own DQS (Armature modifier,
+    Preserve Volume) and dqskin's numpy CoR (``dqskin.core.cor.cor``); returns the rows.
+
+    ``build_scene(bpy, n_vertices) -> (scene, armature, mesh object, Armature modifier)`` and
+    ``set_pose(armature, phase)`` are the benchmark's (``scripts/bench_skinning.py``), so every table
+    measures the same tube. Columns: vertices, Blender DQS ms, "nodes" ms, "modifiers" ms, numpy CoR ms
+    (medians of ``repeat`` frames). Blender's DQS is timed before, between and after the engines
+    (median of all), so a load change on a shared machine shows in both columns. The centres are a
+    cheap stand-in (the cost does not depend on their values): the weighted mean of each vertex's
+    bones' heads, pulled towards the vertex.
+    """
+    import statistics
+
+    import bpy
+
+    from ..core.cor import cor as numpy_cor
+    from ..core.layout import SkinLayout
+    from . import bind as _bind
+    from .armature import deform_matrices
+    from .mesh_io import read_positions
+
+    out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, median of {repeat} frames "
+        "(ms per frame; ratio = engine / Blender DQS)")
+    out(f"{'vertices':>9} {'Blender DQS':>12} {'nodes':>8} {'ratio':>6} {'modifiers':>10} {'ratio':>6} "
+        f"{'numpy CoR':>10}")
+    rows = []
+    for size in sizes:
+        _scene, arm, obj, mod = build_scene(bpy, size)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        mod.use_deform_preserve_volume = True
+        bind = _bind.read_bind(obj, arm)
+        points = read_positions(obj.data)
+        heads = np.array([arm.data.bones[n].head_local for n in bind.bone_names], dtype=np.float64)
+        share = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
+        centers = (0.7 * np.einsum("nk,nkc->nc", share, heads[bind.indices]) + 0.3 * points).astype(np.float32)
+        dqs = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        engines = {}
+        for engine in ENGINES:
+            apply_to_stack(obj, "cor", centers=centers, engine=engine)
+            engines[engine] = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
+            remove_from_stack(obj)
+            dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+        deform, rest = deform_matrices(arm, obj, bind.bone_names)
+        samples = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            numpy_cor(layout, points, centers, deform, rest)
+            samples.append(time.perf_counter() - t0)
+        row = (len(points), 1e3 * statistics.median(dqs), 1e3 * statistics.median(engines["nodes"]),
+               1e3 * statistics.median(engines["modifiers"]), 1e3 * statistics.median(samples))
+        rows.append(row)
+        out(f"{row[0]:>9} {row[1]:>12.2f} {row[2]:>8.2f} {row[2] / row[1]:>6.2f} {row[3]:>10.2f} "
+            f"{row[3] / row[1]:>6.2f} {row[4]:>10.2f}")
+    return rows

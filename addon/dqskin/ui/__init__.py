@@ -31,6 +31,7 @@ MODULE_NAMES = (
     "ops_compare",   # LBS vs DQS side by side
     "ops_bake",      # bake to .pc2 / shape keys
     "ops_sample",    # add sample rig
+    "ops_stack",     # apply to / remove from the modifier stack
     "panels",        # VIEW3D_PT_dqskin and its sub-panels, menus
     "ops_pose",      # keyed-pose sclerp operators + sub-panel under VIEW3D_PT_dqskin
 )

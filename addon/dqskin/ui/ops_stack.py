@@ -1,0 +1,140 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Operators: put a mesh's skinning method into its real modifier stack, and take it out again.
+
+Thin: they find the meshes (the active skinned mesh, or every mesh deformed by the active
+armature), call ``dqskin.blender.stack`` and turn its errors into reports. What each method
+becomes in the stack, and what is refused, is in that module's docstring and the README.
+"""
+from bpy.props import EnumProperty
+from bpy.types import Operator
+
+from . import properties
+
+METHOD_ITEMS = (
+    ('SETTINGS', "Mesh's Method", "Each mesh's own DQ Skin method (and blend group)"),
+    ('LBS', "Linear", "Blender's Armature modifier, Preserve Volume off"),
+    ('DQS', "Dual Quaternion", "Blender's Armature modifier, Preserve Volume on"),
+    ('BLEND', "Blend", "A plain Armature modifier followed by a Preserve Volume one mixing by the blend group"),
+    ('COR', "Centers of Rotation", "A Geometry Nodes deformer generated for the rig (Blender 4.2 or later)"),
+)
+ENGINE_ITEMS = (
+    ('NODES', "Geometry Nodes", "CoR blended in Geometry Nodes from helper Empties that follow the bones "
+     "(exact with scaled bones)"),
+    ('MODIFIERS', "Armature Modifiers", "CoR as DQS(v) - DQS(centre) + LBS(centre) by three Armature "
+     "modifiers: faster, no helpers, exact for unscaled bones only"),
+)
+
+
+def _targets(operator, context):
+    """The meshes to act on: every mesh the active armature deforms, else the active skinned mesh."""
+    from ..blender import stack
+
+    active = context.object
+    if active is not None and active.type == 'ARMATURE':
+        meshes = [o for o in stack.meshes_of_rig(active, context.scene.objects) if properties._source_of(o) is None]
+        if not meshes:
+            operator.report({'ERROR'}, f"{active.name}: no mesh in the scene is deformed by this armature; "
+                                       "give a mesh an Armature modifier using it")
+        return meshes
+    mesh_object = properties.require_mesh(operator, context)
+    return [] if mesh_object is None else [mesh_object]
+
+
+def _method_of(operator, mesh_object):
+    settings = getattr(mesh_object, "dqskin", None)
+    if operator.method != 'SETTINGS':
+        method = operator.method
+    else:
+        method = settings.method if settings is not None else 'DQS'
+    blend_group = (settings.blend_group or None) if settings is not None else None
+    return method.lower(), blend_group
+
+
+class DQSKIN_OT_apply_to_stack(Operator):
+    """Put the DQ Skin method into the mesh's modifier stack (every mesh of an active armature), so renders,
+    exports and farms get it without the add-on"""
+
+    bl_idname = "dqskin.apply_to_stack"
+    bl_label = "Apply to Stack"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default='SETTINGS')
+    engine: EnumProperty(name="CoR Engine", items=ENGINE_ITEMS, default='NODES')
+
+    @classmethod
+    def poll(cls, context):
+        return properties.poll_mode(cls, context, ('OBJECT', 'POSE'))
+
+    def execute(self, context):
+        from ..blender import stack
+        from ..errors import DqskinError
+
+        meshes = _targets(self, context)
+        if not meshes:
+            return {'CANCELLED'}
+        done, failed, changed = [], [], False
+        wm = context.window_manager
+        for mesh_object in meshes:
+            settings = getattr(mesh_object, "dqskin", None)
+            if settings is not None and (settings.preview or settings.saved_state):
+                failed.append(f"{mesh_object.name}: its Live Preview is on; turn it off first")
+                continue
+            method, blend_group = _method_of(self, mesh_object)
+            had_stack = stack.stack_state(mesh_object) is not None
+            wm.progress_begin(0.0, 1.0)
+            try:
+                stack.apply_to_stack(mesh_object, method, blend_group=blend_group, engine=self.engine.lower(),
+                                     progress=wm.progress_update)
+                done.append(f"{mesh_object.name} ({method})")
+                changed = True
+            except DqskinError as exc:
+                failed.append(str(exc))
+                changed = changed or had_stack  # a re-apply first took the old stack out
+            finally:
+                wm.progress_end()
+        for message in failed:
+            self.report({'ERROR'}, message)
+        if done:
+            self.report({'INFO'}, "In the modifier stack: " + ", ".join(done))
+        # FINISHED whenever something changed, so that the change is one undo step.
+        return {'FINISHED'} if changed else {'CANCELLED'}
+
+
+class DQSKIN_OT_remove_from_stack(Operator):
+    """Take DQ Skin out of the mesh's modifier stack (every mesh of an active armature): the stack is
+    restored exactly, and every helper, node group and attribute DQ Skin added is removed"""
+
+    bl_idname = "dqskin.remove_from_stack"
+    bl_label = "Remove from Stack"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return properties.poll_mode(cls, context, ('OBJECT', 'POSE'))
+
+    def execute(self, context):
+        from ..blender import stack
+        from ..errors import DqskinError
+
+        meshes = _targets(self, context)
+        if not meshes:
+            return {'CANCELLED'}
+        removed, changed = [], False
+        for mesh_object in meshes:
+            try:
+                if stack.remove_from_stack(mesh_object):
+                    removed.append(mesh_object.name)
+                    changed = True
+            except DqskinError as exc:
+                self.report({'ERROR'}, str(exc))
+        if removed:
+            self.report({'INFO'}, "Restored the modifier stack of " + ", ".join(removed))
+        elif not changed:
+            self.report({'INFO'}, "Nothing of DQ Skin is in the stack of " + ", ".join(o.name for o in meshes))
+        return {'FINISHED'} if changed else {'CANCELLED'}
+
+
+classes = (
+    DQSKIN_OT_apply_to_stack,
+    DQSKIN_OT_remove_from_stack,
+)
