@@ -3,7 +3,7 @@
 
 Every Panel and Menu of the add-on is here. ``VIEW3D_PT_dqskin`` is the main panel; its
 sub-panels (``bl_parent_id = "VIEW3D_PT_dqskin"``) follow the user's path: Bind, Method, Live
-Preview, Compare (with Metrics), Bake, and Screw Interpolation (for an armature). Menus: Object ▸
+Preview, Modifier Stack, Compare (with Metrics), Bake, and Screw Interpolation (for an armature). Menus: Object ▸
 DQ Skin and Add ▸ Armature ▸ DQ Skin Sample Rig; both make the operators findable with F3.
 
 Panels only draw: every change goes through an operator or a property. Buttons name their
@@ -20,6 +20,7 @@ from .ops_compare import DQSKIN_OT_compare, DQSKIN_OT_compare_clear
 from .ops_pose import DQSKIN_OT_bake_screw, DQSKIN_OT_slerp_pose
 from .ops_sample import DQSKIN_OT_add_sample_rig
 from .ops_skin import DQSKIN_OT_bind, DQSKIN_OT_preview_toggle
+from .ops_stack import DQSKIN_OT_apply_to_stack, DQSKIN_OT_remove_from_stack
 
 MAIN_PANEL = "VIEW3D_PT_dqskin"
 
@@ -149,6 +150,34 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
         # The preview does not render (hide_render): renders show Blender's own modifier.
         layout.label(text="Viewport only: bake to render", icon='INFO')
         layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Stop and Restore", icon='LOOP_BACK')
+
+
+class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
+    bl_label = "Modifier Stack"
+
+    def draw(self, context):
+        from ..blender import stack
+
+        layout = self.layout
+        mesh_object = properties.skinned_mesh(context)
+        state = stack.stack_state(mesh_object)
+        col = layout.column(align=True)
+        if state is None:
+            col.label(text="Not in the stack: renders use the Armature modifier", icon='INFO')
+        else:
+            engine = (state.get("cor") or {}).get("engine")
+            text = state["method"].upper() + (f" ({engine})" if engine else "")
+            col.label(text=f"In the stack: {text}", icon='MODIFIER')
+            if stack.centers_are_stale(mesh_object):
+                col.label(text="Centres out of date: Apply again", icon='ERROR')
+        if context.object is not None and context.object.type == 'ARMATURE':
+            col.label(text=f"Acts on every mesh of {context.object.name}", icon='ARMATURE_DATA')
+        row = layout.row(align=True)
+        row.operator(DQSKIN_OT_apply_to_stack.bl_idname, text="Apply to Stack" if state is None else "Apply Again",
+                     icon='MODIFIER')
+        sub = row.row(align=True)
+        sub.enabled = state is not None
+        sub.operator(DQSKIN_OT_remove_from_stack.bl_idname, text="Remove", icon='X')
 
 
 class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
@@ -282,6 +311,9 @@ class VIEW3D_MT_dqskin(Menu):
         layout.operator(DQSKIN_OT_bind.bl_idname, icon='MOD_ARMATURE')
         layout.operator(DQSKIN_OT_preview_toggle.bl_idname, icon='PLAY')
         layout.separator()
+        layout.operator(DQSKIN_OT_apply_to_stack.bl_idname, icon='MODIFIER')
+        layout.operator(DQSKIN_OT_remove_from_stack.bl_idname, icon='X')
+        layout.separator()
         layout.operator(DQSKIN_OT_compare.bl_idname, icon='MOD_MESHDEFORM')
         layout.operator(DQSKIN_OT_compare_clear.bl_idname, icon='X')
         layout.separator()
@@ -305,6 +337,7 @@ classes = (
     VIEW3D_PT_dqskin_bind,
     VIEW3D_PT_dqskin_method,
     VIEW3D_PT_dqskin_preview,
+    VIEW3D_PT_dqskin_stack,
     VIEW3D_PT_dqskin_compare,
     VIEW3D_PT_dqskin_metrics,
     VIEW3D_PT_dqskin_bake,
