@@ -163,12 +163,12 @@ def _cor_expected(arm, mesh, bind, centers):
                          centers.astype(np.float64), deform)
 
 
-@pytest.mark.parametrize("engine", ["split", "one-tree", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "groups", "groups-one-tree", "modifiers"])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
 def test_cor_matches_formula(phase, engine):
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, split=engine != "one-tree",
-                         engine="modifiers" if engine == "modifiers" else "nodes")
+    engine, _, one_tree = engine.partition("-")
+    stack.apply_to_stack(mesh, "cor", centers=centers, split=not one_tree, engine=engine)
     pose(arm, phase)
     if engine == "modifiers":  # exact for unscaled bones only (see test_cor_modifiers_engine_with_scale)
         rigs.set_pose(arm, "b2", scale=(1, 1, 1))
@@ -233,7 +233,7 @@ def test_cor_moved_objects_and_five_influences():
     assert err <= TOL, err
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
 def test_cor_zero_scale_bone_is_finite(engine):
     arm, mesh, bind, centers = _cor_setup()
     stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
@@ -249,7 +249,7 @@ def test_cor_zero_scale_bone_is_finite(engine):
 
 
 # --- stack bookkeeping ----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-groups", "cor-modifiers"])
 def test_removal_restores_exactly_after_reload(method, tmp_path):
     method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
@@ -277,13 +277,15 @@ def test_removal_restores_exactly_after_reload(method, tmp_path):
     assert not stack.remove_from_stack(mesh)
 
 
-def test_cor_sits_in_place_and_modifier_below_applies():
+@pytest.mark.parametrize("engine", ["nodes", "groups"])
+def test_cor_sits_in_place_and_modifier_below_applies(engine):
     arm, mesh, bind, centers = _cor_setup()
     mesh.modifiers.new("Subdivision", "SUBSURF").levels = 1
     n = len(mesh.data.vertices)
-    stack.apply_to_stack(mesh, "cor", centers=centers)
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     names = [m.name for m in mesh.modifiers]
-    assert names == ["Armature", stack.COR_CENTRE_MODIFIER, stack.COR_LBS_MODIFIER, stack.COR_MODIFIER, "Subdivision"]
+    steps = [stack.COR_CENTRE_MODIFIER, stack.COR_LBS_MODIFIER] if engine == "groups" else []
+    assert names == ["Armature", *steps, stack.COR_MODIFIER, "Subdivision"]
     assert not mesh.modifiers["Armature"].show_viewport and not mesh.modifiers["Armature"].show_render
     got = evaluated_positions(mesh)
     assert len(got) > n  # subdivided
@@ -293,7 +295,7 @@ def test_cor_sits_in_place_and_modifier_below_applies():
     assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
 def test_weight_paint_mode_on_the_original(engine):
     arm, mesh, bind, centers = _cor_setup()
     stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
@@ -302,11 +304,18 @@ def test_weight_paint_mode_on_the_original(engine):
     with bpy.context.temp_override(active_object=mesh, object=mesh):
         assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
     assert mesh.mode == "WEIGHT_PAINT"
-    # a weight change shows in the deformer at once (weights are read from the groups)
+    # "groups" and "modifiers" read the vertex groups: a weight change shows at once; "nodes" reads
+    # the weights the stack copied per slot: the change shows as stale centres, and after Apply again
     before = evaluated_positions(mesh)
     mesh.vertex_groups["b2"].add(list(range(len(mesh.data.vertices))), 1.0, "ADD")
     mesh.data.update()
     bpy.context.view_layer.update()
+    assert stack.centers_are_stale(mesh)
+    if engine == "nodes":
+        assert np.abs(evaluated_positions(mesh) - before).max() == 0.0
+        stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+        bpy.context.view_layer.update()
+        assert not stack.centers_are_stale(mesh)
     assert np.abs(evaluated_positions(mesh) - before).max() > 1e-3
     with bpy.context.temp_override(active_object=mesh, object=mesh):
         bpy.ops.object.mode_set(mode="OBJECT")
@@ -391,7 +400,7 @@ def _pixels(path):
         bpy.data.images.remove(image)
 
 
-@pytest.mark.parametrize("method", ["blend", "cor", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["blend", "cor", "cor-groups", "cor-modifiers"])
 def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
     method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
@@ -417,7 +426,7 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
 def test_linked_overridden_character(tmp_path, engine):
     arm, mesh = three_bone_rig()
     character = bpy.data.collections.new("Character")
@@ -511,7 +520,7 @@ def _rotation_centers_of_bind(mesh, arm):
     return rotation_centers(_rest(mesh).astype(np.float64), tris.reshape(-1, 3), bind.indices, bind.weights), bind
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
 def test_default_centres_are_rotation_centers_of_the_bind(engine):
     arm, mesh = three_bone_rig()
     rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
@@ -640,8 +649,9 @@ def test_operator_on_the_rig_does_every_mesh(addon):
     assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
     assert stack.stack_state(mesh)["method"] == "lbs" and stack.stack_state(other)["method"] == "dqs"
     assert stack.stack_state(loose) is None
-    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
-    assert {stack.stack_state(o)["cor"]["engine"] for o in (mesh, other)} == {"modifiers"}
+    for engine in ('MODIFIERS', 'GROUPS', 'NODES'):
+        assert bpy.ops.dqskin.apply_to_stack(method='COR', engine=engine) == {'FINISHED'}
+        assert {stack.stack_state(o)["cor"]["engine"] for o in (mesh, other)} == {engine.lower()}
     assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
     assert stack.stack_state(mesh) is None and stack.stack_state(other) is None
     assert [m.name for m in other.modifiers] == ["Armature"]

@@ -1,13 +1,14 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
 
-The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (by default
-split: ``build_centre_group`` moves the vertices to their centres, a plain Armature modifier
-computes the centres' LBS, then this group adds the rotation term; ``split=False`` computes the
-LBS term here too, with a Transform Point per bone). ``build_glue_group`` makes the small steps of
-the all-modifier engine (``engine="modifiers"`` in the stack). It needs
-nothing of dqskin at render time: a stock Blender (4.2 or later: Matrix sockets, Object Info's
-Transform, Separate Transform, Rotation to Quaternion) evaluates it from the saved .blend.
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place: the slot
+tree (engine "nodes", one modifier) or the per-bone tree (engine "groups", by default split:
+``build_centre_group`` moves the vertices to their centres, a plain Armature modifier computes the
+centres' LBS, then this group adds the rotation term; ``split=False`` computes the LBS term here
+too, with a Transform Point per bone). ``build_glue_group`` makes the small steps of the
+all-modifier engine (``engine="modifiers"``). It needs nothing of dqskin at render time: a stock
+Blender (4.2 or later: Matrix sockets, Object Info's Transform, Separate Transform, Rotation to
+Quaternion, Index Switch) evaluates it from the saved .blend.
 
 Per frame, for every vertex i (float32, as Geometry Nodes computes):
 
@@ -28,7 +29,18 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
   character's mesh is linked and cannot hold attributes);
 * vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
 
-Design choices, stated:
+Two trees compute this. :func:`build_cor_slot_group` (the stack's default engine "nodes") reads
+the bind's k influence slots as point attributes ``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and
+picks each slot's bone quaternion and matrix with an Index Switch over the per-bone single values:
+
+* **Influences:** k slots, k = the bind's largest number of influences per vertex (any number, no
+  top-4 truncation); O(vertices x k) per frame. The centres' LBS is in the tree (Transform Point per
+  slot), so it is one modifier.
+* **Hemisphere sign:** Blender's and dqskin's numpy rule exactly: per vertex, in slot order, a bone
+  quaternion (w >= 0) whose dot with the running sum is negative is negated.
+* **Weights:** a copy made at Apply (the stack flags a later weight edit as stale).
+
+:func:`build_cor_group` (engine "groups") reads the vertex groups live:
 
 * **Influences:** every deforming bone of the rig is one unrolled step of the tree, so any number
   of influences per vertex is handled exactly (no top-4 truncation). The cost is
@@ -45,11 +57,13 @@ Design choices, stated:
   the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
   gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
 """
-__all__ = ("CENTER_ATTRIBUTE", "REST_ATTRIBUTE", "build_cor_group", "build_centre_group", "MIN_VERSION",
-           "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "REST_ATTRIBUTE", "build_cor_group", "build_cor_slot_group", "build_centre_group",
+           "build_glue_group", "slot_attributes", "MIN_VERSION", "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
 REST_ATTRIBUTE = "dqskin_cor_rest"  # on the evaluated geometry only, between the split steps
+SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the "nodes" engine's per-slot bone index (int)
+SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
 WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its position (armature_deform.cc)
 
@@ -181,22 +195,133 @@ def build_centre_group(name):
 
 
 def _center_field(b, group_in):
-    # Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index).
-    own = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
-    own.inputs["Name"].default_value = CENTER_ATTRIBUTE
+    """Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index)."""
+    return _point_field(b, group_in, CENTER_ATTRIBUTE, "FLOAT_VECTOR")
+
+
+def _point_field(b, group_in, name, data_type):
+    """The point attribute ``name`` of the mesh, or of the "Centers" object when "Centers From Object"
+    is on (a linked mesh cannot hold attributes; its helper mesh holds them, read by index)."""
+    own = b.node("GeometryNodeInputNamedAttribute", data_type=data_type)
+    own.inputs["Name"].default_value = name
     info = b.node("GeometryNodeObjectInfo", transform_space="ORIGINAL")
     b.link(group_in.outputs["Centers"], info.inputs["Object"])
-    other = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
-    other.inputs["Name"].default_value = CENTER_ATTRIBUTE
-    sample = b.node("GeometryNodeSampleIndex", data_type="FLOAT_VECTOR", domain="POINT")
+    other = b.node("GeometryNodeInputNamedAttribute", data_type=data_type)
+    other.inputs["Name"].default_value = name
+    sample = b.node("GeometryNodeSampleIndex", data_type=data_type, domain="POINT")
     b.link(info.outputs["Geometry"], sample.inputs["Geometry"])
     b.link(other.outputs["Attribute"], sample.inputs["Value"])
     b.link(b.node("GeometryNodeInputIndex").outputs[0], sample.inputs["Index"])
-    pick = b.node("GeometryNodeSwitch", input_type="VECTOR")
+    pick = b.node("GeometryNodeSwitch", input_type={"FLOAT_VECTOR": "VECTOR", "INT": "INT"}.get(data_type, data_type))
     b.link(group_in.outputs["Centers From Object"], pick.inputs["Switch"])
     b.link(own.outputs["Attribute"], pick.inputs["False"])
     b.link(sample.outputs["Value"], pick.inputs["True"])
     return pick.outputs["Output"]
+
+
+def _bone_terms(b, armature_object, bones, helpers):
+    """Per deforming bone, single values: its mesh-space deform matrix M_j and its rotation quaternion
+    (vector part, w) with Blender's canonical sign w >= 0."""
+    inverse_arm = b.node("FunctionNodeInvertMatrix")
+    b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
+    arm_back = inverse_arm.outputs["Matrix"]
+    terms = []
+    for (_group, rest, _parent), helper in zip(bones, helpers):
+        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse_rigid(rest))), arm_back)
+        sep = b.node("FunctionNodeSeparateTransform")
+        b.link(m, sep.inputs[0])
+        quat = b.node("FunctionNodeRotationToQuaternion")
+        b.link(sep.outputs["Rotation"], quat.inputs[0])
+        xyz = b.node("ShaderNodeCombineXYZ")
+        for axis in "XYZ":
+            b.link(quat.outputs[axis], xyz.inputs[axis])
+        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
+        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign)))
+    return terms
+
+
+def _index_switch(b, data_type, index, values):
+    node = b.node("GeometryNodeIndexSwitch", data_type=data_type)
+    while len(node.index_switch_items) < len(values):
+        node.index_switch_items.new()
+    b.link(index, node.inputs["Index"])
+    for i, value in enumerate(values):
+        b.link(value, node.inputs[i + 1])
+    return node.outputs[0]
+
+
+def slot_attributes(k):
+    """Names of the per-slot point attributes of the "nodes" engine: (bone index, weight) per slot."""
+    return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
+
+
+def build_cor_slot_group(name, armature_object, bones, helpers, k):
+    """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree (the default engine).
+
+    Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
+    in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrix come from an Index Switch
+    over the per-bone single values, so the cost per frame is O(vertices x k), not O(vertices x bones).
+    Hemisphere: Blender's rule, per vertex in slot order (a quaternion pointing away from the running
+    sum is negated). ``bones`` and ``helpers`` as for :func:`build_cor_group`; same inputs.
+    """
+    import bpy
+
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    try:
+        _fill_slots(tree, armature_object, bones, helpers, k)
+    except Exception:
+        bpy.data.node_groups.remove(tree)
+        raise
+    return tree
+
+
+def _fill_slots(tree, armature_object, bones, helpers, k):
+    b, group_in, group_out = _interface(tree)
+    terms = _bone_terms(b, armature_object, bones, helpers)
+    if not terms or k < 1:
+        b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
+        return
+    if len(terms) == 1:  # an Index Switch needs two items: repeat the only bone
+        terms = terms * 2
+    matrices, vectors, scalars = zip(*terms)
+    center = _center_field(b, group_in)
+    sum_v = sum_w = trans = total = None
+    for bone_name, weight_name in slot_attributes(k):
+        index = _point_field(b, group_in, bone_name, "INT")
+        w = _point_field(b, group_in, weight_name, "FLOAT")
+        qv = _index_switch(b, "VECTOR", index, vectors)
+        qw = _index_switch(b, "FLOAT", index, scalars)
+        moved = b.node("FunctionNodeTransformPoint")
+        b.link(center, moved.inputs["Vector"])
+        b.link(_index_switch(b, "MATRIX", index, matrices), moved.inputs["Transform"])
+        weighted_centre = b.vmath("SCALE", moved.outputs[0], scale=w)
+        if sum_v is None:
+            sum_v, sum_w, trans, total = b.vmath("SCALE", qv, scale=w), b.math("MULTIPLY", qw, w), weighted_centre, w
+            continue
+        trans = b.vmath("ADD", trans, weighted_centre)
+        total = b.math("ADD", total, w)
+        dot = b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, qv), b.math("MULTIPLY", sum_w, qw))
+        signed = b.math("MULTIPLY", w, b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0)))
+        sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=signed))
+        sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, signed))
+    position = b.node("GeometryNodeInputPosition").outputs[0]
+    length = b.math("SQRT", b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, sum_v), b.math("MULTIPLY", sum_w, sum_w)))
+    inv_len = b.math("DIVIDE", 1.0, b.math("MAXIMUM", length, 1e-30))
+    to_rot = b.node("FunctionNodeQuaternionToRotation")
+    b.link(b.math("MULTIPLY", sum_w, inv_len), to_rot.inputs["W"])
+    sep_v = b.node("ShaderNodeSeparateXYZ")
+    b.link(b.vmath("SCALE", sum_v, scale=inv_len), sep_v.inputs[0])
+    for axis in "XYZ":
+        b.link(sep_v.outputs[axis], to_rot.inputs[axis])
+    rotate = b.node("FunctionNodeRotateVector")
+    b.link(b.vmath("SUBTRACT", position, center), rotate.inputs["Vector"])
+    b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
+    lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
+    set_pos = b.node("GeometryNodeSetPosition")
+    b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
+    b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
+    b.link(b.vmath("ADD", rotate.outputs[0], lbs_center), set_pos.inputs["Position"])
+    b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
 def _fill(tree, armature_object, bones, helpers, split):

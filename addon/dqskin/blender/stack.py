@@ -12,27 +12,35 @@
 * ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
   render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
   or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
-  cannot keep attributes), of a helper mesh in dqskin's collection. Two engines:
+  cannot keep attributes), of a helper mesh in dqskin's collection. Three engines (:data:`ENGINES`):
 
-  - ``engine="nodes"`` (default): ``dqskin CoR centres`` (Geometry Nodes: keep v, move to p*),
-    ``dqskin CoR LBS of centres`` (a plain Armature modifier: sum_j w_ij M_j p*_i natively) and
-    ``dqskin CoR`` (the group of :mod:`dqskin.blender.gn_cor`: blended rotation from helper
-    Empties that Copy Transforms each deforming bone, in the collection ``dqskin <rig>`` linked
-    into the scene). ``split=False`` does it all in one tree (slower: Transform Point per bone).
+  - ``engine="nodes"`` (default): one Geometry Nodes modifier ``dqskin CoR``
+    (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper Empties
+    that Copy Transforms each deforming bone (collection ``dqskin <rig>``, linked into the scene);
+    the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
+    ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number), and an
+    Index Switch picks each slot's bone quaternion and matrix, so a frame costs O(vertices x k).
+    The hemisphere is Blender's: per vertex, in slot order, a quaternion pointing away from the running
+    sum is negated. The weights are copied at Apply: a weight edit afterwards shows as stale
+    centres (below) until Apply again.
+  - ``engine="groups"``: the first-round tree (:func:`dqskin.blender.gn_cor.build_cor_group`): the
+    weights read live from the vertex groups (a weight-paint stroke shows at once), one unrolled step
+    per deforming bone (O(vertices x bones)) and one hemisphere sign per bone per frame (the chain
+    rule of ``gn_cor``). ``split`` (default) puts the centres' LBS on a plain Armature modifier
+    between ``dqskin CoR centres`` and ``dqskin CoR``; ``split=False`` does it in the tree.
   - ``engine="modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``. Blender's DQS of a vertex is one
     affine map x -> R_i S_i x + T_i, so dqs(v) - dqs(p*) = R_i S_i (v - p*): with unscaled bones
     exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
     influences. Three Armature modifiers (DQS, DQS, LBS) joined by three small node groups; no
-    helpers. With scaled bones the offset also takes DQS's blended scale S_i (the formula takes
-    the rotation alone). Faster (:func:`bench_gn`).
+    helpers; weights live. With scaled bones the offset also takes DQS's blended scale S_i (the
+    formula takes the rotation alone).
 
-  The default engine is ``"nodes"``: it is the deformer the issue asks for (bone transforms read
-  through helper objects, weights as named attributes), it follows the CoR formula exactly also
-  with scaled bones, and it is the one whose hemisphere rule and influence handling are stated in
-  :mod:`dqskin.blender.gn_cor`. ``"modifiers"`` is about 1.4x faster per frame (3.1x Blender's DQS
-  against 4.3x at 100k vertices, README "In the modifier stack") but leaves the formula as soon
-  as a bone is scaled (stretchy limbs, squash), which a rig cannot promise never to do; pick it
-  for rigid rigs when the frame time matters.
+  Why "nodes" is the default: it is the deformer the issue asks for (a generated Geometry Nodes tree
+  reading the bones through helper objects and the weights as named attributes); it follows the CoR
+  formula exactly, with scaled bones too and with the same per-vertex hemisphere rule as dqskin's
+  numpy CoR and Blender's DQS; and it is the fastest of the three (O(vertices x influences), one
+  modifier; :func:`bench_gn`, table in the README "In the modifier stack"). Its cost is that weights
+  are a copy: "groups" keeps weight painting live, "modifiers" too (for rigid rigs).
 
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
   keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
@@ -67,7 +75,7 @@ __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig"
            "centers_signature", "centers_are_stale", "bench_gn", "STACK_METHODS", "ENGINES", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
-ENGINES = ("nodes", "modifiers")  # CoR engines; the first is the default (see the module docstring)
+ENGINES = ("nodes", "groups", "modifiers")  # CoR engines; the first is the default (see the module docstring)
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
@@ -245,17 +253,17 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
     (N, 3) rest centres for "cor" (default: :func:`default_centers`, with ``progress(fraction)``).
-    ``split`` (CoR): the centres' LBS term by a plain Armature modifier between two Geometry Nodes
-    steps (the fast default), else all in one tree (Transform Point per bone).
-    ``engine`` (CoR): ``"nodes"`` (the rotation blended in Geometry Nodes from helper Empties) or
-    ``"modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``, three Armature modifiers joined by three
-    small node groups, no helpers (exact for rigid bones, see the module docstring).
+    ``engine`` (CoR): ``"nodes"`` (default: one Geometry Nodes tree over the bind's influence slots,
+    bones from helper Empties), ``"groups"`` (the per-bone tree reading the vertex groups live) or
+    ``"modifiers"`` (``dqs(v) - dqs(p*) + lbs(p*)`` by three Armature modifiers, exact for unscaled
+    bones); see the module docstring. ``split`` ("groups" only): the centres' LBS term by a plain
+    Armature modifier between two Geometry Nodes steps (default), else in the tree.
     A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
     method = str(method).lower()
     if engine not in ENGINES:
-        raise SkinningError(f"{mesh_object.name}: engine must be 'nodes' or 'modifiers', not {engine!r}")
+        raise SkinningError(f"{mesh_object.name}: engine must be one of {', '.join(ENGINES)}, not {engine!r}")
     if method == "cor":
         import bpy
 
@@ -357,7 +365,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    for bone in (bones if engine == "nodes" else ()):
+    for bone in (bones if engine in ("nodes", "groups") else ()):
         name = f"dqskin {arm.name} {bone.name}"
         helper = bpy.data.objects.get(name)
         if helper is None or helper.library is not None:
@@ -384,23 +392,32 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
             info["groups"].append(glue[-1].name)
         group = glue[-1]
         info["group"] = group.name
+    elif engine == "nodes":
+        slots = _slots(mesh_object, arm, bones)
+        group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1])
+        info["group"] = group.name
+        info["groups"].append(group.name)
     else:
         group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
         info["group"] = group.name
         info["groups"].append(group.name)
-    if split and engine == "nodes":
+    if split and engine == "groups":
         centre_group = gn_cor.build_centre_group(centre_name)
         info["groups"].append(centre_group.name)
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
         info["attribute"] = _write_centers(mesh, centers)
+        if engine == "nodes":
+            info["slot_attributes"] = _write_slots(mesh, *slots)
     else:
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
         holder_mesh.vertices.foreach_set("co", centers.ravel())
         attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
         attr.data.foreach_set("vector", centers.ravel())
+        if engine == "nodes":
+            _write_slots(holder_mesh, *slots)
         holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
         holder.hide_render = True
         holder.hide_viewport = True
@@ -413,7 +430,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
         steps = [("dqskin CoR DQS of vertices", "dqs"), ("dqskin CoR keep vertex", glue[0]),
                  ("dqskin CoR DQS of centres", "dqs"), ("dqskin CoR keep centre", glue[1]),
                  (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, glue[2])]
-    elif split:
+    elif split and engine == "groups":
         steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, group)]
     for position, (name, tree) in enumerate(steps, start=index + 1):
         if isinstance(tree, str):
@@ -435,6 +452,36 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     mod.show_viewport = False
     mod.show_render = False
     return info
+
+
+def _slots(mesh_object, arm, bones):
+    """The bind's (bone positions in ``bones``, weights), (N, k) int32 / float32, for the "nodes" engine."""
+    from . import bind as _bind
+
+    bind = _bind.read_bind(mesh_object, arm)
+    order = {bone.name: i for i, bone in enumerate(bones)}
+    missing = [name for name in bind.bone_names if name not in order]
+    if missing:
+        raise SkinningError(f"{mesh_object.name}: weights name bones that do not deform ({', '.join(missing[:3])}); "
+                            "turn their Deform option on or remove those groups")
+    remap = np.array([order[name] for name in bind.bone_names] or [0], dtype=np.int32)
+    indices = remap[bind.indices] if bind.indices.size else np.zeros((len(bind.weights), 0), np.int32)
+    return np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(bind.weights, dtype=np.float32)
+
+
+def _write_slots(mesh, indices, weights):
+    """Per slot s the point attributes ``dqskin_cor_bone_s`` (int) and ``dqskin_cor_weight_s``; their names."""
+    names = []
+    for s, (bone_name, weight_name) in enumerate(gn_cor.slot_attributes(indices.shape[1])):
+        for name, kind, key, values in ((bone_name, "INT", "value", indices[:, s]),
+                                        (weight_name, "FLOAT", "value", weights[:, s])):
+            old = mesh.attributes.get(name)
+            if old is not None:
+                mesh.attributes.remove(old)
+            attr = mesh.attributes.new(name, kind, "POINT")
+            attr.data.foreach_set(key, np.ascontiguousarray(values))
+            names.append(name)
+    return names
 
 
 def _read_vectors(attr):
@@ -499,6 +546,10 @@ def _restore(mesh_object, record):
     if not cor:
         return
     _restore_centers(mesh_object.data, cor.get("attribute"))
+    for name in cor.get("slot_attributes") or ():
+        attr = mesh_object.data.attributes.get(name)
+        if attr is not None:
+            mesh_object.data.attributes.remove(attr)
     holder = bpy.data.objects.get(cor.get("centers_object") or "")
     if holder is not None:
         holder_mesh = holder.data
@@ -564,11 +615,11 @@ def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
 
     ``build_scene(bpy, n_vertices) -> (scene, armature, mesh object, Armature modifier)`` and
     ``set_pose(armature, phase)`` are the benchmark's (``scripts/bench_skinning.py``), so every table
-    measures the same tube. Columns: vertices, Blender DQS ms, "nodes" ms, "modifiers" ms, numpy CoR ms
-    (medians of ``repeat`` frames). Blender's DQS is timed before, between and after the engines
-    (median of all), so a load change on a shared machine shows in both columns. The centres are a
-    cheap stand-in (the cost does not depend on their values): the weighted mean of each vertex's
-    bones' heads, pulled towards the vertex.
+    measures the same tube. Columns: vertices, Blender DQS ms, then ms and ratio to it for each engine of
+    :data:`ENGINES` ("nodes", "groups", "modifiers"), numpy CoR ms (medians of ``repeat`` frames).
+    Blender's DQS is timed before, between and after the engines (median of all), so a load change on a
+    shared machine shows in both columns. The centres are a cheap stand-in (the cost does not depend on
+    their values): the weighted mean of each vertex's bones' heads, pulled towards the vertex.
     """
     import statistics
 
@@ -582,8 +633,8 @@ def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
 
     out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, median of {repeat} frames "
         "(ms per frame; ratio = engine / Blender DQS)")
-    out(f"{'vertices':>9} {'Blender DQS':>12} {'nodes':>8} {'ratio':>6} {'modifiers':>10} {'ratio':>6} "
-        f"{'numpy CoR':>10}")
+    out(f"{'vertices':>9} {'Blender DQS':>12}" + "".join(f" {e:>10} {'ratio':>6}" for e in ENGINES)
+        + f" {'numpy CoR':>10}")
     rows = []
     for size in sizes:
         _scene, arm, obj, mod = build_scene(bpy, size)
@@ -608,9 +659,10 @@ def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
             t0 = time.perf_counter()
             numpy_cor(layout, points, centers, deform, rest)
             samples.append(time.perf_counter() - t0)
-        row = (len(points), 1e3 * statistics.median(dqs), 1e3 * statistics.median(engines["nodes"]),
-               1e3 * statistics.median(engines["modifiers"]), 1e3 * statistics.median(samples))
+        dqs_ms = 1e3 * statistics.median(dqs)
+        engine_ms = [1e3 * statistics.median(engines[e]) for e in ENGINES]
+        row = (len(points), dqs_ms, *engine_ms, 1e3 * statistics.median(samples))
         rows.append(row)
-        out(f"{row[0]:>9} {row[1]:>12.2f} {row[2]:>8.2f} {row[2] / row[1]:>6.2f} {row[3]:>10.2f} "
-            f"{row[3] / row[1]:>6.2f} {row[4]:>10.2f}")
+        out(f"{row[0]:>9} {dqs_ms:>12.2f}" + "".join(f" {ms:>10.2f} {ms / dqs_ms:>6.2f}" for ms in engine_ms)
+            + f" {row[-1]:>10.2f}")
     return rows

@@ -18,10 +18,12 @@ METHOD_ITEMS = (
     ('COR', "Centers of Rotation", "A Geometry Nodes deformer generated for the rig (Blender 4.2 or later)"),
 )
 ENGINE_ITEMS = (
-    ('NODES', "Geometry Nodes", "CoR blended in Geometry Nodes from helper Empties that follow the bones "
-     "(exact with scaled bones)"),
+    ('NODES', "Geometry Nodes", "CoR in one Geometry Nodes tree over the bind's influences, bones read from helper "
+     "Empties (the fastest; weights copied: Apply again after painting)"),
+    ('GROUPS', "Geometry Nodes, Live Weights", "CoR in Geometry Nodes reading the vertex groups live, one step "
+     "per bone (slower)"),
     ('MODIFIERS', "Armature Modifiers", "CoR as DQS(v) - DQS(centre) + LBS(centre) by three Armature "
-     "modifiers: faster, no helpers, exact for unscaled bones only"),
+     "modifiers: no helpers, weights live, exact for unscaled bones only"),
 )
 
 
