@@ -729,3 +729,31 @@ def test_operators_are_undoable(addon, method):
     bpy.ops.ed.undo()
     mesh = bpy.data.objects[name]
     assert stack.stack_state(mesh)["method"] == method.lower() and modifier_dump(mesh) == applied
+
+
+def test_nodes_engine_uses_the_per_vertex_hemisphere():
+    """Two sibling bones turned 100 degrees each way about their axis (200 degrees apart): a vertex
+    weighted to both needs the per-vertex, slot-order sign (Blender's and dqskin's rule). "nodes" has it;
+    "groups" signs each bone against its parent only and blends to a different rotation there."""
+    arm = rigs.make_armature(bpy, [
+        ("root", (0, 0, 0), (0, 1, 0), 0.0, None),
+        ("left", (0, 1, 0), (0, 2, 0), 0.0, "root", True),
+        ("right", (0, 1, 0), (0, 2, 0), 0.0, "root", True),
+    ])
+    verts, faces = rigs.cylinder(radius=0.3, segments=8, rings=5, length=2.0)
+    mesh = rigs.make_mesh(bpy, verts, faces)
+    w = np.tile([[0.6, 0.4]], (len(verts), 1))
+    rigs.assign_weights(mesh, ["root", "left", "right"], np.tile([[1, 2]], (len(verts), 1)), w)
+    rigs.add_armature_modifier(mesh, arm)
+    rigs.set_pose(arm, "left", quaternion=rigs.axis_angle((0, 1, 0), 100))
+    rigs.set_pose(arm, "right", quaternion=rigs.axis_angle((0, 1, 0), -100))
+    bpy.context.view_layer.update()
+    bind = read_bind(mesh, arm)
+    centers = stand_in_centers(mesh, bind)
+    expected = _cor_expected(arm, mesh, bind, centers)
+    errors = {}
+    for engine in ("nodes", "groups"):
+        stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+        errors[engine] = rigs.max_error(evaluated_positions(mesh), expected, diag(mesh))
+    assert errors["nodes"] <= TOL, errors
+    assert errors["groups"] > 1e-2, errors  # the documented limit of the per-bone sign
