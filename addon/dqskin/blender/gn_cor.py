@@ -255,7 +255,7 @@ def slot_attributes(k):
     return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
 
 
-def build_cor_slot_group(name, armature_object, bones, helpers, k):
+def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False):
     """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree (the default engine).
 
     Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
@@ -263,19 +263,21 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k):
     over the per-bone single values, so the cost per frame is O(vertices x k), not O(vertices x bones).
     Hemisphere: Blender's rule, per vertex in slot order (a quaternion pointing away from the running
     sum is negated). ``bones`` and ``helpers`` as for :func:`build_cor_group`; same inputs.
+    ``from_object``: the attributes are read from the "Centers" object only (a linked mesh), else
+    from the mesh only (fewer nodes per evaluation than a switch between both).
     """
     import bpy
 
     tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     try:
-        _fill_slots(tree, armature_object, bones, helpers, k)
+        _fill_slots(tree, armature_object, bones, helpers, k, from_object)
     except Exception:
         bpy.data.node_groups.remove(tree)
         raise
     return tree
 
 
-def _fill_slots(tree, armature_object, bones, helpers, k):
+def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b, group_in, group_out = _interface(tree)
     terms = _bone_terms(b, armature_object, bones, helpers)
     if not terms or k < 1:
@@ -284,11 +286,19 @@ def _fill_slots(tree, armature_object, bones, helpers, k):
     if len(terms) == 1:  # an Index Switch needs two items: repeat the only bone
         terms = terms * 2
     matrices, vectors, scalars = zip(*terms)
-    center = _center_field(b, group_in)
+
+    def field(name, data_type):
+        if from_object:
+            return _point_field(b, group_in, name, data_type)
+        node = b.node("GeometryNodeInputNamedAttribute", data_type=data_type)
+        node.inputs["Name"].default_value = name
+        return node.outputs["Attribute"]
+
+    center = field(CENTER_ATTRIBUTE, "FLOAT_VECTOR")
     sum_v = sum_w = trans = total = None
     for bone_name, weight_name in slot_attributes(k):
-        index = _point_field(b, group_in, bone_name, "INT")
-        w = _point_field(b, group_in, weight_name, "FLOAT")
+        index = field(bone_name, "INT")
+        w = field(weight_name, "FLOAT")
         qv = _index_switch(b, "VECTOR", index, vectors)
         qw = _index_switch(b, "FLOAT", index, scalars)
         moved = b.node("FunctionNodeTransformPoint")

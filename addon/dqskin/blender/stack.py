@@ -394,7 +394,8 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
         info["group"] = group.name
     elif engine == "nodes":
         slots = _slots(mesh_object, arm, bones)
-        group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1])
+        linked = mesh_object.data.library is not None or mesh_object.data.override_library is not None
+        group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1], from_object=linked)
         info["group"] = group.name
         info["groups"].append(group.name)
     else:
