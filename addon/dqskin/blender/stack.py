@@ -610,17 +610,18 @@ def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
     return samples
 
 
-def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
+def bench_gn(sizes, repeat, build_scene, set_pose, out=print, rounds=3):
     """Print the CoR deformer's cost per frame in the stack against Blender's own DQS (Armature modifier,
     Preserve Volume) and dqskin's numpy CoR (``dqskin.core.cor.cor``); returns the rows.
 
     ``build_scene(bpy, n_vertices) -> (scene, armature, mesh object, Armature modifier)`` and
     ``set_pose(armature, phase)`` are the benchmark's (``scripts/bench_skinning.py``), so every table
     measures the same tube. Columns: vertices, Blender DQS ms, then ms and ratio to it for each engine of
-    :data:`ENGINES` ("nodes", "groups", "modifiers"), numpy CoR ms (medians of ``repeat`` frames).
-    Blender's DQS is timed before, between and after the engines (median of all), so a load change on a
-    shared machine shows in both columns. The centres are a cheap stand-in (the cost does not depend on
-    their values): the weighted mean of each vertex's bones' heads, pulled towards the vertex.
+    :data:`ENGINES` ("nodes", "groups", "modifiers"), numpy CoR ms (medians of ``rounds`` x ``repeat``
+    frames). The engines take turns, ``rounds`` times, and Blender's DQS is timed before and between them
+    (median of all), so a load change on a shared machine shows in every column. The centres are a cheap
+    stand-in (the cost does not depend on their values): the weighted mean of each vertex's bones' heads,
+    pulled towards the vertex.
     """
     import statistics
 
@@ -632,8 +633,8 @@ def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
     from .armature import deform_matrices
     from .mesh_io import read_positions
 
-    out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, median of {repeat} frames "
-        "(ms per frame; ratio = engine / Blender DQS)")
+    out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, "
+        f"median of {rounds} x {repeat} frames (ms per frame; ratio = engine / Blender DQS)")
     out(f"{'vertices':>9} {'Blender DQS':>12}" + "".join(f" {e:>10} {'ratio':>6}" for e in ENGINES)
         + f" {'numpy CoR':>10}")
     rows = []
@@ -647,12 +648,13 @@ def bench_gn(sizes, repeat, build_scene, set_pose, out=print):
         share = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
         centers = (0.7 * np.einsum("nk,nkc->nc", share, heads[bind.indices]) + 0.3 * points).astype(np.float32)
         dqs = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
-        engines = {}
-        for engine in ENGINES:
-            apply_to_stack(obj, "cor", centers=centers, engine=engine)
-            engines[engine] = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
-            remove_from_stack(obj)
-            dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        engines = {engine: [] for engine in ENGINES}
+        for _round in range(rounds):  # engines in turn, so a load spike does not hit one column only
+            for engine in ENGINES:
+                apply_to_stack(obj, "cor", centers=centers, engine=engine)
+                engines[engine] += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
+                remove_from_stack(obj)
+                dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
         layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
         deform, rest = deform_matrices(arm, obj, bind.bone_names)
         samples = []
