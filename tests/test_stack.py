@@ -757,3 +757,21 @@ def test_nodes_engine_uses_the_per_vertex_hemisphere():
         errors[engine] = rigs.max_error(evaluated_positions(mesh), expected, diag(mesh))
     assert errors["nodes"] <= TOL, errors
     assert errors["groups"] > 1e-2, errors  # the documented limit of the per-bone sign
+
+
+def test_a_refused_reapply_keeps_the_stack_there():
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    applied = modifier_dump(mesh), stack.stack_state(mesh)
+    with pytest.raises(stack.SkinningError, match="blend needs its vertex group"):
+        stack.apply_to_stack(mesh, "blend", blend_group="nope")
+    with pytest.raises(stack.SkinningError, match="NaN"):
+        stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))
+    arm.data.bones["b1"].bbone_segments = 3
+    with pytest.raises(stack.SkinningError, match="B-Bones"):
+        stack.apply_to_stack(mesh, "cor", centers=centers)
+    assert (modifier_dump(mesh), stack.stack_state(mesh)) == applied
+    arm.data.bones["b1"].bbone_segments = 1
+    stack.apply_to_stack(mesh, "blend", blend_group="blend")  # an accepted re-apply replaces it
+    assert stack.stack_state(mesh)["method"] == "blend"
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]

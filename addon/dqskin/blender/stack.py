@@ -275,22 +275,29 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
     if getattr(mesh_object, "library", None) is not None:
         raise SkinningError(f"{mesh_object.name}: linked from '{mesh_object.library.filepath}' and not editable; "
                             "make a library override first (Object > Library Override > Make)")
-    if stack_state(mesh_object) is not None:
-        remove_from_stack(mesh_object)
-    settings = modifier_settings(mesh_object)
-    mod = mesh_object.modifiers[settings.modifier_name]
+    # Every refusal and the centres come before an earlier dqskin stack is taken out, so that a refused
+    # re-apply leaves that stack as it was.
+    state = stack_state(mesh_object)
+    if state is not None:
+        mod = _armature_modifier(mesh_object, state["armature_modifier"])
+        arm, mask_group, use_envelopes = mod.object, mod.vertex_group, mod.use_bone_envelopes
+        if arm is None:
+            raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
+    else:
+        settings = modifier_settings(mesh_object)
+        mod = mesh_object.modifiers[settings.modifier_name]
+        arm, mask_group, use_envelopes = settings.armature_object, settings.mask_group, settings.use_envelopes
     if method == "blend":
         if not blend_group or blend_group not in mesh_object.vertex_groups:
             raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
                                 "pick an existing group")
-        if settings.mask_group:  # the second modifier's vertex group is the blend factor, not the mask
+        if mask_group:  # the second modifier's vertex group is the blend factor, not the mask
             raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
                                 "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
     if method == "cor":
-        if settings.mask_group or settings.use_envelopes:
+        if mask_group or use_envelopes:
             raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                                 "envelopes, which the CoR deformer does not reproduce; turn them off")
-        arm = settings.armature_object
         if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
             raise SkinningError(f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
                                 "reproduce yet; set their segments to 1")
@@ -298,6 +305,9 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
             centers = default_centers(mesh_object, arm, progress)
         centers = _check_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
+    if state is not None:
+        remove_from_stack(mesh_object)
+        mod = mesh_object.modifiers[modifier_settings(mesh_object).modifier_name]
     modifiers = mesh_object.modifiers
     record = {
         "version": 1,
