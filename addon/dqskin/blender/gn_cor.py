@@ -39,6 +39,11 @@ picks each slot's bone quaternion and matrix with an Index Switch over the per-b
 * **Hemisphere sign:** Blender's and dqskin's numpy rule exactly: per vertex, in slot order, a bone
   quaternion (w >= 0) whose dot with the running sum is negative is negated.
 * **Weights:** a copy made at Apply (the stack flags a later weight edit as stale).
+* **B-Bone segments:** not handled: ``dqskin.blender.stack`` refuses CoR on a rig with B-Bones of
+  more than one segment. The way in is ``dqskin.core.bbone``'s virtual bones (one per segment,
+  the weight split between two neighbouring segments): the slots would name virtual bones, each
+  with a helper whose transform is its segment's (not yet checked: whether Copy Transforms with
+  "Follow B-Bone" at the segment's head/tail position gives exactly the segment matrix).
 
 :func:`build_cor_group` (engine "groups") reads the vertex groups live:
 

@@ -38,8 +38,9 @@
   Why "nodes" is the default: it is the deformer the issue asks for (a generated Geometry Nodes tree
   reading the bones through helper objects and the weights as named attributes); it follows the CoR
   formula exactly, with scaled bones too and with the same per-vertex hemisphere rule as dqskin's
-  numpy CoR and Blender's DQS; and it is the fastest of the three (O(vertices x influences), one
-  modifier; :func:`bench_gn`, table in the README "In the modifier stack"). Its cost is that weights
+  numpy CoR and Blender's DQS; and from 100k vertices on it is the fastest of the three (O(vertices x
+  influences), one modifier; 2.0x Blender's DQS at 100k, about 1x at 1M; at 10k a tree's fixed cost makes
+  "modifiers" faster; :func:`bench_gn`, table in the README "In the modifier stack"). Its cost is that weights
   are a copy: "groups" keeps weight painting live, "modifiers" too (for rigid rigs).
 
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
