@@ -511,13 +511,18 @@ def _centre_attribute(mesh):
 
 
 def _rotation_centers_of_bind(mesh, arm):
-    from dqskin.core.cor import rotation_centers
+    from dqskin.core.cor import rotation_centers, triangulate
 
     bind = read_bind(mesh, arm)
-    mesh.data.calc_loop_triangles()
-    tris = np.empty(len(mesh.data.loop_triangles) * 3, dtype=np.int64)
-    mesh.data.loop_triangles.foreach_get("vertices", tris)
-    return rotation_centers(_rest(mesh).astype(np.float64), tris.reshape(-1, 3), bind.indices, bind.weights), bind
+    polygons = mesh.data.polygons
+    starts = np.empty(len(polygons), dtype=np.int32)
+    totals = np.empty(len(polygons), dtype=np.int32)
+    polygons.foreach_get("loop_start", starts)
+    polygons.foreach_get("loop_total", totals)
+    loops = np.empty(len(mesh.data.loops), dtype=np.int32)
+    mesh.data.loops.foreach_get("vertex_index", loops)
+    tris = triangulate(starts, totals, loops)  # the polygons' fans, as dqskin.blender.cor triangulates
+    return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights), bind
 
 
 @pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
@@ -699,7 +704,7 @@ def test_operator_reapplies_stale_centres(addon):
     bpy.context.view_layer.update()
     assert not stack.centers_are_stale(mesh)
     expected, _bind = _rotation_centers_of_bind(mesh, arm)
-    np.testing.assert_array_equal(_centre_attribute(mesh), expected.astype(np.float32))
+    np.testing.assert_allclose(_centre_attribute(mesh), expected.astype(np.float32), rtol=0, atol=1e-7)
     assert np.abs(_centre_attribute(mesh) - first).max() > 1e-4
 
 

@@ -166,26 +166,23 @@ def _check_centers(mesh_object, centers):
 def default_centers(mesh_object, armature_object, progress=None):
     """The rest centres of ``mesh_object``'s bind: what "cor" uses when no centres are given.
 
-    ``dqskin.core.cor.rotation_centers`` of the mesh's stored positions, its loop triangles and the
-    bind's (indices, weights), (N, 3) float64. (Once ``dqskin.blender.cor`` keeps the centres with the
-    .blend, this is the one line that calls it instead.)
+    The centres ``dqskin.blender.cor`` keeps with the .blend (the point attribute
+    ``dqskin_cor_center`` and its record), computed now when none are kept for this bind:
+    ``rotation_centers`` of the mesh's stored positions, its polygons and the bind's (indices,
+    weights), with the mesh's CoR settings. (N, 3) float64. One computation serves the
+    Skinner, the live preview, the bake and the stack.
     """
-    from ..core.cor import rotation_centers
     from . import bind as _bind
-    from .mesh_io import read_positions
+    from . import cor as _cor
 
     bind = _bind.read_bind(mesh_object, armature_object)
-    mesh = mesh_object.data
-    mesh.calc_loop_triangles()
-    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tris)
-    try:
-        return rotation_centers(read_positions(mesh).astype(np.float64), tris.reshape(-1, 3), bind.indices,
-                                bind.weights, progress=progress)
-    except ValueError as exc:
-        if isinstance(exc, SkinningError):
-            raise
-        raise SkinningError(f"{mesh_object.name}: the rotation centres cannot be computed: {exc}") from exc
+    job = _cor.prepare(mesh_object, bind)
+    held = _cor.stored_centers(mesh_object, job.signature)
+    if held is not None:
+        return held.astype(np.float64)
+    job.run(progress)
+    job.store(mesh_object)
+    return job.centers.astype(np.float64)
 
 
 def _rest_crc(mesh_object):
