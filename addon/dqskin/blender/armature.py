@@ -103,24 +103,17 @@ def is_rigid(matrix, tolerance=1e-6):
 def _check_bones(armature_object, bone_names, rest_take):
     """Refuse bone setups whose deformation the Armature modifier computes differently.
 
-    ``rest_take``: the bones' indices in ``armature_object.data.bones``. Two ``foreach_get``
-    calls check every bone; the loop below runs only for a bone that fails.
+    ``rest_take``: the bones' indices in ``armature_object.data.bones``. One ``foreach_get``
+    checks every bone; the loop below runs only for a bone that fails. B-Bones are accepted:
+    ``dqskin.blender.bbone`` turns them into virtual bones over this module's ``chan``.
     """
     bones = armature_object.data.bones
-    segments = np.zeros(len(bones), dtype=np.int32)
     multiply = np.zeros(len(bones), dtype=bool)
-    bones.foreach_get("bbone_segments", segments)
     bones.foreach_get("use_envelope_multiply", multiply)
-    if not ((segments[rest_take] > 1) | multiply[rest_take]).any():
+    if not multiply[rest_take].any():
         return
     for name in bone_names:
-        bone = bones[name]
-        if bone.bbone_segments > 1:
-            raise _error(
-                f"{armature_object.name}: bone '{name}' is a B-Bone ({bone.bbone_segments} "
-                "segments); B-Bone deformation is not supported, set Segments to 1"
-            )
-        if bone.use_envelope_multiply:
+        if bones[name].use_envelope_multiply:
             raise _error(
                 f"{armature_object.name}: bone '{name}' multiplies its vertex group by its "
                 "envelope ('Envelope Multiply'); envelopes are not supported, turn it off"
@@ -194,7 +187,8 @@ def deform_matrices(armature_object, mesh_object, bone_names, depsgraph=None, sp
     Raises
     ------
     SkinningError
-        A bone is missing, is a B-Bone, uses envelope multiply, or its matrix is not finite.
+        A bone is missing, uses envelope multiply, or its matrix is not finite. B-Bones are
+        read as plain bones here (their ``chan``); ``dqskin.blender.bbone`` adds the segments.
     """
     if space not in ("mesh", "armature"):
         raise ValueError(f"space must be 'mesh' or 'armature', not {space!r}")

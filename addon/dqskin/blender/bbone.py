@@ -9,20 +9,23 @@
   never per vertex.
 - :func:`deform_matrices` (per frame): the virtual bones' ``(deform, rest)`` ``(V, 4, 4)``, in
   armature space or in the mesh's space, with the same conventions as
-  ``dqskin.blender.armature.deform_matrices`` (which it does not call: that one still refuses
-  B-Bones).
+  ``dqskin.blender.armature.deform_matrices`` (which gives it the real bones' ``chan``).
+- :class:`VirtualBones` (one per Skinner bind): the rig, re-read when its rest changes, and the
+  bind's expansion over virtual bones, recomputed only when the modifier's input changes.
 
 The joints are read from the evaluated armature (``depsgraph`` given) or from the original,
 which Blender keeps in sync with the active depsgraph; both need an evaluated scene, else
 Blender reports "out of date B-Bone segment data", raised here as a ``SkinningError``.
 """
+import zlib
+
 import numpy as np
 
 from ..core import bbone as _core
 from ..errors import SkinningError
 from . import armature as _armature
 
-__all__ = ("read_rig", "pose_joints", "deform_matrices")
+__all__ = ("read_rig", "rest_joints", "pose_joints", "has_bbones", "deform_matrices", "VirtualBones")
 
 
 def _posed(armature_object, depsgraph):
@@ -85,8 +88,21 @@ def read_rig(armature_object, bone_names, depsgraph=None):
         raise SkinningError(f"{armature_object.name}: cannot use its B-Bones: {exc}") from None
 
 
+def rest_joints(armature_object, rig, bone_names, depsgraph=None):
+    """(V, 4, 4) float64: each virtual bone's rest joint as Blender has it now (as ``rig.rest_joints``).
+
+    Per frame, to see a rest change (Edit Mode B-Bone values, a handle's rest) without a rebind:
+    one call per joint, like :func:`pose_joints`.
+    """
+    return _joints(armature_object, rig, bone_names, depsgraph, rest=True)
+
+
 def pose_joints(armature_object, rig, bone_names, depsgraph=None):
     """(V, 4, 4) float64: each virtual bone's posed bone-local joint (identity for a plain bone)."""
+    return _joints(armature_object, rig, bone_names, depsgraph, rest=False)
+
+
+def _joints(armature_object, rig, bone_names, depsgraph, rest):
     posed = _posed(armature_object, depsgraph)
     out = np.tile(np.eye(4), (rig.virtual_count, 1, 1))
     pose_bones = posed.pose.bones
@@ -104,30 +120,37 @@ def pose_joints(armature_object, rig, bone_names, depsgraph=None):
         joint = pb.bbone_segment_matrix
         try:
             # One numpy conversion of the bone's list of Matrices (about 1.5 us a joint).
-            out[first:first + s + 1] = np.array([joint(i, rest=False) for i in range(s + 1)])
+            out[first:first + s + 1] = np.array([joint(i, rest=rest) for i in range(s + 1)])
         except (RuntimeError, ValueError):
             for i in range(s + 1):
-                _joint(armature_object, pb, i, False)  # raises the SkinningError naming the bone
+                _joint(armature_object, pb, i, rest)  # raises the SkinningError naming the bone
             raise
     return out
 
 
-def deform_matrices(armature_object, mesh_object, bone_names, rig, depsgraph=None, space="mesh", premat=None):
+def has_bbones(armature_object, bone_names):
+    """True when one of ``bone_names`` is a B-Bone (``bbone_segments > 1``): two ``foreach_get`` calls."""
+    bones = armature_object.data.bones
+    segments = np.zeros(len(bones), dtype=np.int32)
+    bones.foreach_get("bbone_segments", segments)
+    take = _take(tuple(bones.keys()), tuple(bone_names), armature_object, "bone")
+    return bool((segments[take] > 1).any())
+
+
+def deform_matrices(armature_object, mesh_object, bone_names, rig, depsgraph=None, space="mesh", premat=None,
+                    cache=None):
     """The virtual bones' ``(deform, rest)`` (V, 4, 4) float64 for the current pose.
 
-    ``space`` and ``premat`` as in ``dqskin.blender.armature.deform_matrices``: ``"armature"`` is
-    what Blender uses; ``"mesh"`` is ``deform' = premat⁻¹ · deform · premat``, ``rest' = premat⁻¹ ·
-    rest`` (equal results when ``premat`` is rigid).
+    ``space``, ``premat`` and ``cache`` as in ``dqskin.blender.armature.deform_matrices``, which
+    gives the real bones' ``chan`` (and its checks: missing bones, Envelope Multiply, non-finite
+    matrices). ``"armature"`` is what Blender uses; ``"mesh"`` is ``deform' = premat⁻¹ · deform ·
+    premat``, ``rest' = premat⁻¹ · rest`` (equal results when ``premat`` is rigid).
     """
     if space not in ("mesh", "armature"):
         raise ValueError(f"space must be 'mesh' or 'armature', not {space!r}")
     bone_names = tuple(bone_names)
-    posed = _posed(armature_object, depsgraph)
-    take = _take(tuple(posed.pose.bones.keys()), bone_names, armature_object, "pose channel")
-    pose_mats = _all_matrices(posed.pose.bones, "matrix")[take]
-    if not np.isfinite(pose_mats).all():
-        raise SkinningError(f"{armature_object.name}: a bone has a non-finite pose matrix; fix its transform")
-    chan = pose_mats @ np.linalg.inv(rig.matrix_local)
+    chan, _ = _armature.deform_matrices(armature_object, mesh_object, bone_names, depsgraph, "armature",
+                                        cache=cache)
     joints = pose_joints(armature_object, rig, bone_names, depsgraph)
     if not np.isfinite(joints).all():
         raise SkinningError(f"{armature_object.name}: a B-Bone joint matrix is not finite; check its B-Bone values")
@@ -135,7 +158,60 @@ def deform_matrices(armature_object, mesh_object, bone_names, rig, depsgraph=Non
     if space == "mesh":
         if premat is None:
             premat = _armature.target_to_armature(armature_object, mesh_object, depsgraph)
-        postmat = np.linalg.inv(premat)
+        postmat = _armature.affine_inverse(premat)
         deform = postmat @ deform @ premat
         rest = postmat @ rest
     return deform, rest
+
+
+class VirtualBones:
+    """A bind's bones as virtual bones, kept as Blender has them (one per :class:`Skinner` bind).
+
+    ``rig`` (``core.bbone.BBoneRig``) is read at the bind and again when a bone's rest or a rest
+    joint changed (compared per frame: :func:`rest_joints`, about 1 ms for Rigify's 52 B-Bones).
+    :meth:`expand` gives the bind over virtual bones for armature-space rest points; it is
+    recomputed only when its key changes (the rig, ``premat`` and a CRC-32 of the mesh-local
+    rest positions, which carry the shape keys): Blender picks each vertex's joints from the
+    modifier's current input, so a moved object or a shape-key change moves vertices between
+    segments. A re-expansion costs about 0.3 s at 48k vertices x 4 with 52 B-Bones.
+    """
+
+    def __init__(self, armature_object, bone_names, depsgraph=None):
+        self.bone_names = tuple(bone_names)
+        self.rig = read_rig(armature_object, self.bone_names, depsgraph)
+        self._key = None
+        self._expanded = None
+
+    def refresh_rig(self, armature_object, depsgraph=None):
+        """Re-read the rig when its rest changed; True when it did."""
+        rig = self.rig
+        bones = armature_object.data.bones
+        take = _take(tuple(bones.keys()), self.bone_names, armature_object, "bone")
+        local = _all_matrices(bones, "matrix_local")[take]
+        # foreach_get reads float32: compare at that precision.
+        same = np.array_equal(local.astype(np.float32), rig.matrix_local.astype(np.float32))
+        if same:
+            joints = rest_joints(armature_object, rig, self.bone_names, depsgraph)
+            same = np.array_equal(joints, rig.rest_joints)
+        if same:
+            return False
+        self.rig = read_rig(armature_object, self.bone_names, depsgraph)
+        self._key = None
+        return True
+
+    def expand(self, indices, weights, rest, premat):
+        """``(indices, weights, changed)`` over virtual bones for mesh-local ``rest`` (N, 3)
+        float32 under ``premat`` (4, 4); ``changed`` is False when the cached expansion still holds."""
+        rest = np.ascontiguousarray(rest, dtype=np.float32)
+        key = (id(self.rig), np.asarray(premat, dtype=np.float64).tobytes(), zlib.crc32(rest.tobytes()),
+               id(indices), id(weights))
+        if key == self._key:
+            return self._expanded + (False,)
+        m = np.asarray(premat, dtype=np.float64)
+        points = rest.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        try:
+            self._expanded = _core.expand_bind(self.rig, indices, weights, points)
+        except ValueError as exc:
+            raise SkinningError(f"cannot split the weights over B-Bone segments: {exc}") from None
+        self._key = key
+        return self._expanded + (True,)

@@ -15,7 +15,7 @@ straight into numpy. That is the fastest honest path from Python we measured: 0.
 
 Signature (what the deformation depends on, see :func:`signature`): the vertex count, the
 armature, its deforming bones, the names of the vertex groups that name a deforming bone (in
-order) and a CRC-32 of the packed slots (``indices``, ``weights``, ``has_bone_group``). Groups
+order), the deforming B-Bones' segment counts and mapping modes, and a CRC-32 of the packed slots (``indices``, ``weights``, ``has_bone_group``). Groups
 that name no bone (a mask, the Blend method's factor group, a cloth pin group) are not in it:
 creating, filling or deleting one leaves the bind fresh. :func:`cheap_signature` is all but the
 CRC and costs microseconds. When to compare which is ``dqskin.blender.freshness``'s business.
@@ -177,8 +177,11 @@ def bone_groups(group_names, deforming):
 
 
 def cheap_signature(mesh_object, armature_object, group_names=None):
-    """(vertex count, armature name, its deforming bones, the groups naming them): no weight read.
+    """(vertex count, armature name, its deforming bones, the groups naming them, its deforming
+    B-Bones as (name, segments, mapping mode)): no weight read.
 
+    The B-Bones are in it because their segment count and mapping mode decide how the bind's
+    weights split over segments: changing either makes the bind stale (a rebind, not a wrong skin).
     ``group_names``: the mesh's vertex-group names when the caller has them already.
     """
     from .armature import deforming_bone_names
@@ -186,14 +189,31 @@ def cheap_signature(mesh_object, armature_object, group_names=None):
     if group_names is None:
         group_names = tuple(mesh_object.vertex_groups.keys())  # one C call, not an object per group
     if armature_object is None:
-        return (len(mesh_object.data.vertices), None, (), ())
+        return (len(mesh_object.data.vertices), None, (), (), ())
     deforming = deforming_bone_names(armature_object)
     return (
         len(mesh_object.data.vertices),
         armature_object.name,
         deforming,
         bone_groups(group_names, set(deforming)),
+        _bbones(armature_object),
     )
+
+
+def _bbones(armature_object):
+    """((name, segments, mapping mode), ...) of the deforming B-Bones: two ``foreach_get`` calls,
+    then one attribute per B-Bone."""
+    bones = armature_object.data.bones
+    n = len(bones)
+    segments = np.zeros(n, dtype=np.int32)
+    deform = np.zeros(n, dtype=bool)
+    bones.foreach_get("bbone_segments", segments)
+    bones.foreach_get("use_deform", deform)
+    hits = np.flatnonzero((segments > 1) & deform)
+    if not len(hits):
+        return ()
+    names = bones.keys()
+    return tuple((names[i], int(segments[i]), getattr(bones[i], "bbone_mapping_mode", "STRAIGHT")) for i in hits)
 
 
 def slots_crc(indices, weights, has_bone_group):
