@@ -123,14 +123,14 @@ def test_changed_mesh_is_rebound_never_deformed_stale(bpy, skinning):
 def test_several_armature_modifiers(bpy, skinning):
     arm, mesh = two_bone_cylinder(bpy)
     add_armature_modifier(mesh, arm)
-    with pytest.raises(skinning.SkinningError, match="Mesh: has 2 Armature modifiers"):
+    # Two plain modifiers: the second deforms the first one's result again (stacks: test_production).
+    with pytest.raises(skinning.SkinningError, match="Mesh: Armature modifier 'Armature.001' deforms the result"):
         skinning.skin(mesh)
 
 
 @pytest.mark.parametrize(
     "setting, value, message",
     [
-        ("use_multi_modifier", True, "Multi Modifier"),
         ("use_vertex_groups", False, "does not use vertex groups"),
     ],
 )
@@ -155,12 +155,10 @@ def test_modifier_above_the_armature_modifier(bpy, skinning):
     assert skinning.skin(mesh).shape == (len(mesh.data.vertices), 3)
 
 
-def test_bendy_bones_and_envelope_multiply(bpy, skinning):
+def test_envelope_multiply_refused_bbones_skinned(bpy, skinning):
     arm, mesh = two_bone_cylinder(bpy)
-    arm.data.bones["b1"].bbone_segments = 4
-    with pytest.raises(skinning.SkinningError, match="Armature: bone 'b1' is a B-Bone"):
-        skinning.skin(mesh)
-    arm.data.bones["b1"].bbone_segments = 1
+    arm.data.bones["b1"].bbone_segments = 4  # skinned as Blender does (tests/test_production.py)
+    assert np.isfinite(skinning.skin(mesh)).all()
     arm.data.bones["b0"].use_envelope_multiply = True
     with pytest.raises(skinning.SkinningError, match="Armature: bone 'b0' multiplies"):
         skinning.skin(mesh)

@@ -3,16 +3,26 @@
 
 One frame is a short list of passes (:meth:`Skinner.evaluate`):
 
-1. ``modifier_settings``  the Armature modifier's object, mask group and flags; refuse what
-                          it would compute differently (envelopes, multi-modifier, ...);
+1. ``modifier_settings``  the Armature modifiers' object, masks and flags (one or a stack,
+                          ``dqskin.blender.modifier``); refuse what they would compute
+                          differently (envelopes, modifiers above, ...);
 2. ``refresh bind``       rebind when the mesh changed since the bind (logged; the policy is
                           ``dqskin.blender.freshness``);
 3. ``rest_positions``     the modifier's input: the mesh after its shape keys (``mesh_io``);
 4. ``deform_matrices``    the bones' matrices, in mesh space when the object-space change is
                           rigid, else in armature space with the points taken there and back
-                          (exactly what the modifier does);
-5. the core kernel        ``dqskin.core.skinning.lbs`` / ``dqs`` / ``blend``;
-6. the modifier's mask    ``co += w_mask · (deformed − co)``.
+                          (exactly what the modifier does); with B-Bones, each segment's joint
+                          is a virtual bone (``dqskin.blender.bbone``) and the layout over
+                          them is re-made when the modifier's input moves vertices between
+                          segments (a moved object, shape keys);
+5. the core kernel        ``dqskin.core.skinning.lbs`` / ``dqs`` / ``blend``, once per kernel the
+                          stack needs;
+6. the modifiers' masks   ``co += w_mask · (deformed − co)`` for the first modifier, and for each
+                          Multi Modifier one ``lerp(its skin, co, 1 − w_mask)``.
+
+Methods: ``"lbs"``, ``"dqs"``, ``"blend"`` put that skin in place of every Armature modifier of
+the stack (the masks' combination is kept; see ``dqskin.blender.modifier``); ``"modifier"``
+follows each modifier's own Preserve Volume, so it reproduces the stack as set.
 
 Results are (N, 3) float32 in the mesh object's local space, like the modifier's output.
 Nothing here writes into the user's mesh; ``mesh_io.write_positions`` writes positions into a
@@ -21,9 +31,10 @@ mesh you pass (a preview's own copy, see ``dqskin.blender.preview``). The mesh I
 re-exported here for existing callers; they live in ``dqskin.blender.mesh_io``.
 
 What the modifier receives but we refuse, with a :class:`SkinningError` saying what to do:
-enabled modifiers above the Armature modifier, absolute or pinned shape keys, more than one
-Armature modifier, "Multi Modifier", the legacy "Armature" parent type, B-Bones, "Envelope
-Multiply", Edit Mode, and envelopes (accepted when every vertex has a group naming a
+enabled modifiers above the Armature modifier, absolute or pinned shape keys, a stack of
+Armature modifiers other than one plain modifier followed by Multi Modifiers of one armature
+(``dqskin.blender.modifier``), the legacy "Armature" parent type, "Envelope Multiply", Edit
+Mode, and envelopes (accepted when every vertex has a group naming a
 deforming bone: then the modifier uses no envelope, see ``armature_deform.cc``).
 
 The pose is read from ``depsgraph`` (default: ``bpy.context.evaluated_depsgraph_get()``, which
@@ -41,6 +52,7 @@ import numpy as np
 
 from ..errors import SkinningError
 from . import armature as _armature
+from . import bbone as _bbone
 from . import bind as _bind
 from . import caches, freshness, mesh_io
 from .mesh_io import (
@@ -76,7 +88,7 @@ __all__ = (
 
 log = logging.getLogger(__name__)
 
-METHODS = ("lbs", "dqs", "blend")
+METHODS = ("lbs", "dqs", "blend", "modifier")
 
 def _check_method(method):
     method = str(method).lower()
@@ -142,6 +154,9 @@ class Skinner:
     ``bind`` (from ``dqskin.blender.bind.read_bind``, read just now) saves the first read, see
     :meth:`use_bind`.
     ``evaluate(depsgraph=None)`` -> (N, 3) float32 positions in the mesh's local space;
+    ``layout`` is the one ``SkinLayout`` every method skins with: over the bind's bones, or with
+    B-Bones over their virtual bones (then re-made when the modifier's input changes;
+    ``layout_changes`` counts that, for anything computed on the layout's weights);
     ``evaluate_normals(depsgraph=None)`` -> (positions, normals).
 
     Freshness (``dqskin.blender.freshness``): every evaluate compares the vertex count, the
@@ -166,6 +181,8 @@ class Skinner:
         self.weight_check = weight_check
         self.bind = None
         self.layout = None
+        self.layout_changes = 0
+        self._virtual = None  # bbone.VirtualBones when the bind has B-Bones
         self.rebind_count = 0
         self._watch = freshness.Watch()
         self._group_cache = {}
@@ -216,15 +233,46 @@ class Skinner:
         else:
             self._watch.forget()
 
-    def _layout_of(self, bind):
+    def _layout_of(self, bind, depsgraph=None):
+        """The bind's SkinLayout; with B-Bones over virtual bones for the current input (sets
+        ``self._virtual``, which the layout belongs to)."""
         from ..core.skinning import SkinLayout
 
-        if not bind.weights.shape[1]:  # no vertex has a weight: all stay at rest
+        virtual = None
+        indices, weights, count = bind.indices, bind.weights, len(bind.bone_names)
+        arm = bind.armature_object
+        if weights.shape[1] and _bbone.has_bbones(arm, bind.bone_names):
+            if depsgraph is None:
+                import bpy
+
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+            virtual = _bbone.VirtualBones(arm, bind.bone_names, depsgraph)
+            premat = _armature.target_to_armature(arm, self.mesh_object, depsgraph)
+            rest = rest_positions(self.mesh_object, bind, self._keys)
+            indices, weights, _ = virtual.expand(bind.indices, bind.weights, rest, premat)
+            count = virtual.rig.virtual_count
+        self._virtual = virtual
+        if not weights.shape[1]:  # no vertex has a weight: all stay at rest
             return None
         try:
-            return SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+            return SkinLayout.from_weights(indices, weights, count)
         except ValueError as exc:
             raise SkinningError(f"{self.mesh_object.name}: its weights are unusable: {exc}") from exc
+
+    def _virtual_layout(self, bind, rest, premat, depsgraph):
+        """Keep the B-Bone layout current: a new rig when a rest changed, a new expansion when the
+        modifier's input (``premat``, the rest positions) did."""
+        from ..core.skinning import SkinLayout
+
+        virtual = self._virtual
+        virtual.refresh_rig(bind.armature_object, depsgraph)
+        indices, weights, changed = virtual.expand(bind.indices, bind.weights, rest, premat)
+        if changed:
+            try:
+                self.layout = SkinLayout.from_weights(indices, weights, virtual.rig.virtual_count)
+            except ValueError as exc:
+                raise SkinningError(f"{self.mesh_object.name}: its weights are unusable: {exc}") from exc
+            self.layout_changes += 1
 
     def _set_bind(self, bind, layout):
         self.bind, self.layout = bind, layout
@@ -289,13 +337,15 @@ class Skinner:
             # freshness handler for edits made since the last update (before the check).
             depsgraph = bpy.context.evaluated_depsgraph_get()
         bind = self._refresh_bind(settings)
-        if settings.use_envelopes and not bind.has_bone_group.all():
-            missing = int((~bind.has_bone_group).sum())
-            raise SkinningError(
-                f"{mesh.name}: Armature modifier '{settings.modifier_name}' uses bone envelopes "
-                f"for {missing} vertices without a bone's vertex group; envelopes are not "
-                "supported: turn off 'Bone Envelopes' or weight those vertices"
-            )
+        stack = settings.stack or (settings,)
+        for modifier in stack:
+            if modifier.use_envelopes and not bind.has_bone_group.all():
+                missing = int((~bind.has_bone_group).sum())
+                raise SkinningError(
+                    f"{mesh.name}: Armature modifier '{modifier.modifier_name}' uses bone envelopes "
+                    f"for {missing} vertices without a bone's vertex group; envelopes are not "
+                    "supported: turn off 'Bone Envelopes' or weight those vertices"
+                )
         arm = settings.armature_object
         if arm.mode == "EDIT":
             raise SkinningError(f"{arm.name}: the armature is in Edit Mode; leave Edit Mode first")
@@ -312,44 +362,71 @@ class Skinner:
         premat = _armature.target_to_armature(arm, mesh, depsgraph)
         in_mesh_space = _armature.is_rigid(premat)
         space = "mesh" if in_mesh_space else "armature"
-        deform, rest_mats = _armature.deform_matrices(
-            arm, mesh, bind.bone_names, depsgraph, space, premat=premat, cache=self._bone_cache
-        )
+        if self._virtual is not None:
+            self._virtual_layout(bind, rest, premat, depsgraph)
+            deform, rest_mats = _bbone.deform_matrices(
+                arm, mesh, bind.bone_names, self._virtual.rig, depsgraph, space, premat=premat,
+                cache=self._bone_cache,
+            )
+        else:
+            deform, rest_mats = _armature.deform_matrices(
+                arm, mesh, bind.bone_names, depsgraph, space, premat=premat, cache=self._bone_cache
+            )
         points, normals = rest, rest_normals
         if not in_mesh_space:
             points = _apply_affine(premat, rest)
             if normals is not None:
                 normals = _apply_normal_matrix(premat, normals)
 
-        out, out_normals = self._kernel(points, deform, rest_mats, normals)
-
-        if not in_mesh_space:
-            postmat = _armature.affine_inverse(premat)
-            out = _apply_affine(postmat, out)
-            if out_normals is not None:
-                out_normals = _apply_normal_matrix(postmat, out_normals)
-
-        if settings.mask_group:
-            mask = self._group(settings.mask_group)
-            if mask is not None:  # a mask naming no group masks nothing, as in Blender
-                if settings.invert_mask:
-                    mask = 1.0 - mask
-                out = rest + mask[:, None] * (out - rest)
+        skins = {}  # one skin per kernel the stack needs (the blend stack: LBS and DQS)
+        for method in dict.fromkeys(self._modifier_method(m) for m in stack):
+            out, out_normals = self._kernel(points, deform, rest_mats, normals, method)
+            if not in_mesh_space:
+                postmat = _armature.affine_inverse(premat)
+                out = _apply_affine(postmat, out)
                 if out_normals is not None:
-                    out_normals = _unit(rest_normals + mask[:, None] * (out_normals - rest_normals))
+                    out_normals = _apply_normal_matrix(postmat, out_normals)
+            skins[method] = (out, out_normals)
+        out, out_normals = self._combine(stack, skins, rest, rest_normals)
         out = np.ascontiguousarray(out, dtype=np.float32)
         if out_normals is not None:
             out_normals = np.ascontiguousarray(out_normals, dtype=np.float32)
         return out, out_normals
 
-    def _kernel(self, points, deform, rest_mats, normals):
+    def _modifier_method(self, modifier):
+        """The kernel that stands in for ``modifier`` (a ModifierSettings): the Skinner's method,
+        or for ``"modifier"`` the modifier's own Preserve Volume."""
+        if self.method != "modifier":
+            return self.method
+        return "dqs" if modifier.preserve_volume else "lbs"
+
+    def _combine(self, stack, skins, rest, rest_normals):
+        """The stack's result from its modifiers' skins, as ``armature_deform.cc`` mixes them:
+        the first modifier's mask scales its displacement, each Multi Modifier's result replaces
+        what it receives where its mask is 1 (``lerp(own, received, 1 − mask)``)."""
+        out, normals = rest, rest_normals
+        for modifier in stack:
+            own, own_normals = skins[self._modifier_method(modifier)]
+            mask = self._group(modifier.mask_group) if modifier.mask_group else None
+            if mask is None:  # no mask, or one naming no group: masks nothing, as in Blender
+                out, normals = own, own_normals
+                continue
+            keep = mask if modifier.invert_mask else 1.0 - mask  # the share of what it receives
+            take = (1.0 - keep)[:, None]
+            out = out + take * (own - out)
+            if normals is not None:
+                normals = _unit(normals + take * (own_normals - normals))
+        return out, normals
+
+    def _kernel(self, points, deform, rest_mats, normals, method=None):
         from ..core import skinning as core
 
         mesh = self.mesh_object
+        method = self.method if method is None else method
         try:
-            if self.method == "lbs":
+            if method == "lbs":
                 return core.lbs(self.layout, points, deform, normals=normals)
-            if self.method == "dqs":
+            if method == "dqs":
                 return core.dqs(self.layout, points, deform, rest_mats, normals=normals)
             name = _blend_group_name(mesh, self.blend_group)
             factor = self._group(name)
@@ -411,7 +488,10 @@ def skin(mesh_object, method="dqs", depsgraph=None, blend_group=None, weight_che
     """Positions (N, 3) float32 of ``mesh_object`` skinned by its armature's current pose.
 
     ``method``: ``"lbs"``, ``"dqs"`` or ``"blend"`` (per-vertex factor from ``blend_group``, or
-    the add-on's ``mesh_object.dqskin.blend_group``). Positions are in the mesh object's
+    the add-on's ``mesh_object.dqskin.blend_group``), each in place of every Armature modifier of
+    the mesh's stack (masks kept), or ``"modifier"``: the stack as set (each modifier's Preserve
+    Volume, Multi Modifier and masks; ``dqskin.blender.modifier``). B-Bones deform as in Blender
+    (``dqskin.blender.bbone``). Positions are in the mesh object's
     local space, as the Armature modifier outputs them.
 
     The bind is cached between calls (one :class:`Skinner` per mesh, method and blend group).
@@ -434,30 +514,32 @@ def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, we
 
 def armature_modifier_result(mesh_object, method="dqs", depsgraph=None):
     """Blender's own Armature modifier result (N, 3) float32 for ``method``, mesh-local: the
-    reference dqskin's ``"lbs"`` and ``"dqs"`` reproduce.
+    reference dqskin's ``"lbs"``, ``"dqs"`` and ``"modifier"`` reproduce.
 
-    Sets the modifier's Preserve Volume (off for ``"lbs"``, on for ``"dqs"``) and shows it in the
-    viewport (a live preview hides it), evaluates ``depsgraph`` (default: the context's), reads
-    the evaluated mesh and puts both settings back as they were, also when reading fails.
-    Settings that already match are not written (writing re-evaluates the object). The result
-    is the whole stack's, as :func:`evaluated_positions`: modifiers below the Armature modifier
-    count too. SkinningError unless the mesh has exactly one Armature modifier.
+    ``"lbs"`` / ``"dqs"``: sets Preserve Volume off / on on every Armature modifier of the stack;
+    ``"modifier"``: leaves it as set. Shows the stack's modifiers in the viewport (a live preview
+    hides them), evaluates ``depsgraph`` (default: the context's), reads the evaluated mesh and
+    puts every setting back as it was, also when reading fails. Settings that already match are
+    not written (writing re-evaluates the object). The result is the whole stack's, as
+    :func:`evaluated_positions`: modifiers below the Armature modifiers count too. SkinningError
+    for a stack dqskin does not reproduce (``dqskin.blender.modifier``).
     """
     method = str(method).lower()
-    if method not in ("lbs", "dqs"):
-        raise ValueError(f"method must be 'lbs' or 'dqs' (the modifier has no blend), not {method!r}")
-    modifiers = [m for m in getattr(mesh_object, "modifiers", ()) if m.type == "ARMATURE"]
-    if len(modifiers) != 1:
-        raise SkinningError(
-            f"{mesh_object.name}: has {len(modifiers)} Armature modifiers; the reference needs exactly one"
-        )
-    modifier = modifiers[0]
-    wanted = {"use_deform_preserve_volume": method == "dqs", "show_viewport": True}
-    saved = {name: getattr(modifier, name) for name in wanted}
-    changed = {name: value for name, value in wanted.items() if saved[name] != value}
+    if method not in ("lbs", "dqs", "modifier"):
+        raise ValueError(f"method must be 'lbs', 'dqs' or 'modifier' (the modifier has no blend), not {method!r}")
+    stack = modifier_settings(mesh_object).stack
+    changed = []  # (modifier, attribute, saved value)
+    wanted = {"show_viewport": True}
+    if method != "modifier":
+        wanted["use_deform_preserve_volume"] = method == "dqs"
     try:
-        for name, value in changed.items():
-            setattr(modifier, name, value)
+        for settings in stack:
+            modifier = mesh_object.modifiers[settings.modifier_name]
+            for name, value in wanted.items():
+                saved = getattr(modifier, name)
+                if saved != value:
+                    changed.append((modifier, name, saved))
+                    setattr(modifier, name, value)
         if depsgraph is None:
             import bpy
 
@@ -466,5 +548,5 @@ def armature_modifier_result(mesh_object, method="dqs", depsgraph=None):
             depsgraph.update()
         return evaluated_positions(mesh_object, depsgraph)
     finally:
-        for name in changed:
-            setattr(modifier, name, saved[name])
+        for modifier, name, saved in reversed(changed):
+            setattr(modifier, name, saved)
