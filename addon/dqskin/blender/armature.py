@@ -31,6 +31,7 @@ __all__ = (
     "target_to_armature",
     "is_rigid",
     "deform_matrices",
+    "check_bones",
 )
 
 
@@ -118,6 +119,14 @@ def _check_bones(armature_object, bone_names, rest_take):
                 f"{armature_object.name}: bone '{name}' multiplies its vertex group by its "
                 "envelope ('Envelope Multiply'); envelopes are not supported, turn it off"
             )
+
+
+def check_bones(armature_object, bone_names):
+    """SkinningError when one of ``bone_names`` has a setting dqskin does not reproduce (Envelope
+    Multiply); for the panel's refusal line, without reading a pose."""
+    index = {name: i for i, name in enumerate(armature_object.data.bones.keys())}
+    take = np.fromiter((index[n] for n in bone_names if n in index), dtype=np.intp)
+    _check_bones(armature_object, [n for n in bone_names if n in index], take)
 
 
 def _bone_indices(armature_object, posed, bone_names, cache):

@@ -79,6 +79,7 @@ __all__ = (
     "read_positions",
     "evaluated_positions",
     "armature_modifier_result",
+    "refusal",
     "method_from_settings",
     "release_normals_scratch",
     "NORMALS_SCRATCH_NAME",
@@ -141,6 +142,14 @@ def _apply_normal_matrix(matrix, normals):
     """Normals (N, 3) under the affine ``matrix``: its inverse transpose, renormalised."""
     m = _armature.affine_inverse(matrix)[:3, :3].T.astype(np.float32)
     return _unit(normals @ m.T)
+
+
+def _envelope_error(mesh_object, modifier_name, missing):
+    return (
+        f"{mesh_object.name}: Armature modifier '{modifier_name}' uses bone envelopes for {missing} "
+        "vertices without a bone's vertex group; envelopes are not supported: turn off 'Bone "
+        "Envelopes' or weight those vertices"
+    )
 
 
 def _object_mode(obj):
@@ -341,11 +350,7 @@ class Skinner:
         for modifier in stack:
             if modifier.use_envelopes and not bind.has_bone_group.all():
                 missing = int((~bind.has_bone_group).sum())
-                raise SkinningError(
-                    f"{mesh.name}: Armature modifier '{modifier.modifier_name}' uses bone envelopes "
-                    f"for {missing} vertices without a bone's vertex group; envelopes are not "
-                    "supported: turn off 'Bone Envelopes' or weight those vertices"
-                )
+                raise SkinningError(_envelope_error(mesh, modifier.modifier_name, missing))
         arm = settings.armature_object
         if arm.mode == "EDIT":
             raise SkinningError(f"{arm.name}: the armature is in Edit Mode; leave Edit Mode first")
@@ -510,6 +515,64 @@ def skin_normals(mesh_object, method="dqs", depsgraph=None, blend_group=None, we
     """Vertex normals (N, 3) float32 of :func:`skin`'s result: the rest normals rotated by the
     blended rotation (DQS) or the blended matrix's inverse transpose (LBS)."""
     return _cached_skinner(mesh_object, method, blend_group, weight_check).evaluate_normals(depsgraph)[1]
+
+
+# The panel's envelope verdicts: mesh object session_uid -> (Watch, cheap signature, message).
+_REFUSALS = {}
+caches.register(_REFUSALS.clear)
+
+
+def refusal(mesh_object):
+    """What dqskin refuses in ``mesh_object``'s set-up, as the SkinningError's one line, or None.
+
+    Never raises; cheap enough for a panel's redraw. Checks, in the order skinning meets them:
+    the modifier stack (``dqskin.blender.modifier.refusal``: modifiers above or between, a second
+    plain Armature modifier, other armatures, Vertex Groups off, the legacy Armature parent),
+    absolute or pinned shape keys, bones with Envelope Multiply, and Bone Envelopes for vertices
+    without a bone's group (the weights are read only after the mesh changed, as
+    ``dqskin.blender.freshness`` decides). Edit Mode and bad weights are not set-ups: not here.
+    """
+    from . import modifier as _modifier
+
+    message = _modifier.refusal(mesh_object)
+    if message is not None:
+        return message
+    try:
+        return _refusal(mesh_object)
+    except SkinningError as exc:
+        return str(exc)
+    except (ReferenceError, AttributeError, TypeError, ValueError) as exc:
+        return f"{getattr(mesh_object, 'name', '?')}: cannot read its set-up ({exc})"
+
+
+def _refusal(mesh_object):
+    settings = modifier_settings(mesh_object)
+    key = mesh_object.data.shape_keys
+    if key is not None and key.key_blocks and (not key.use_relative or mesh_object.show_only_shape_key):
+        rest_positions(mesh_object)  # raises its SkinningError before reading anything
+    arm = settings.armature_object
+    names = tuple(mesh_object.vertex_groups.keys())
+    cheap = _bind.cheap_signature(mesh_object, arm, names)
+    _armature.check_bones(arm, cheap[3])  # Envelope Multiply
+    enveloped = [m.modifier_name for m in settings.stack if m.use_envelopes]
+    if not enveloped or not cheap[3] or mesh_object.mode == "EDIT":
+        return None
+    uid = getattr(mesh_object, "session_uid", id(mesh_object))
+    held = _REFUSALS.get(uid)
+    if held is not None and held[1] == cheap and not held[0].may_have_changed(mesh_object):
+        return held[2]
+    watch = freshness.Watch()
+    token = watch.token(mesh_object)
+    raw = _bind.read_raw_weights(mesh_object)
+    has_bone_group = _bind.dense_slots(raw, names, cheap[3])[2]
+    message = None
+    if not has_bone_group.all():
+        message = _envelope_error(mesh_object, enveloped[0], int((~has_bone_group).sum()))
+    watch.verified(mesh_object, token)
+    if len(_REFUSALS) > 64:
+        _REFUSALS.clear()
+    _REFUSALS[uid] = (watch, cheap, message)
+    return message
 
 
 def armature_modifier_result(mesh_object, method="dqs", depsgraph=None):
