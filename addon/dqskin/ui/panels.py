@@ -81,6 +81,11 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
         mesh_object = properties.skinned_mesh(context)
         settings = mesh_object.dqskin
 
+        from ..blender.skinning import refusal
+
+        refused = refusal(mesh_object)  # what dqskin refuses in this set-up, or None (never raises)
+        if refused:
+            layout.label(text=refused, icon='CANCEL')
         if settings.is_bound and bind_is_stale(mesh_object):
             layout.label(text="The mesh changed since the bind", icon='ERROR')
         if settings.is_bound:
