@@ -123,6 +123,28 @@ def test_layout_follows_segments_mapping_and_object_moves(bpy):
     assert skinner.layout_changes == layouts + 1
 
 
+def test_shape_key_moves_vertices_between_segments(bpy):
+    """Blender picks joints from the modifier's input, after shape keys: a key that slides the
+    vertices along the B-Bone re-expands the bind (no rebind) and still matches."""
+    arm, mesh = single_bbone(bpy, 8)
+    _pose_bbone(arm)
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="Slide")
+    co = _rest(mesh)
+    co[:, 1] += 0.2
+    key.data.foreach_set("co", co.ravel())
+    key.value = 0.0  # a new key's value is 1 in Blender 5.0
+    bpy.context.view_layer.update()
+    _match(mesh, ("dqs",), label="key at 0")
+    skinner = _skinner(mesh)
+    binds, layouts = skinner.rebind_count, skinner.layout_changes
+    key.value = 1.0
+    bpy.context.view_layer.update()
+    _match(mesh, ("lbs", "dqs"), label="key at 1")
+    assert skinner.rebind_count == binds, "a shape key is no rebind"
+    assert skinner.layout_changes == layouts + 1
+
+
 def test_bbone_rest_change_without_rebind(bpy):
     """An Edit Mode B-Bone value changes the rest joints: the rig is re-read, the bind kept."""
     arm, mesh = single_bbone(bpy, 6)
