@@ -26,7 +26,15 @@ measured back to back. The machine's cores may be shared, so compare ratios from
 numbers across runs.
 
     .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--skin-sizes 200000]
-        [--repeat N]
+        [--repeat N] [--rigify [VERTICES]]
+
+``--rigify`` (a section of its own; ``--sizes`` and ``--skin-sizes`` may be left empty): Rigify's
+human rig generated here (706 bones, 160 deforming, 52 B-Bones; 15-50 s) and a body of tubes
+around its deforming bones (about VERTICES vertices, default 50000) with envelope weights: per
+frame, ``dqskin.skin(body, method)`` for LBS, DQS and the two-modifier blend stack ("modifier")
+against Blender's modifier after the same pose change (tweak bones, which are B-Bone handles,
+and B-Bone ease/curve values), plus what the B-Bones add to ours: the joints read per frame and
+one re-expansion of the bind (only when the modifier's input changed, e.g. a shape key).
 """
 import argparse
 import math
@@ -262,14 +270,139 @@ def bench_skin_call(bpy, n_vertices, repeat):
     return rows
 
 
+def build_rigify(bpy, n_vertices):
+    """Rigify's human and a body of tubes around its deforming bones with envelope weights (fast
+    for a large body; the tests use automatic weights on a small one). Returns (rig, body)."""
+    import addon_utils
+    import bmesh
+    from mathutils import Matrix
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable("rigify", default_set=True)
+    bpy.ops.object.armature_human_metarig_add()
+    if bpy.ops.pose.rigify_generate() != {"FINISHED"}:
+        raise SystemExit("bench_skinning.py: Rigify could not generate its rig")
+    rig = bpy.context.object
+    bones = [b for b in rig.data.bones if b.use_deform and b.length >= 0.03]
+    around = 24
+    total = sum(b.length for b in bones)
+    bm = bmesh.new()
+    for bone in bones:
+        rings = max(2, round(n_vertices / around * bone.length / total))
+        r = max(0.02, min(0.08, bone.length * 0.3))
+        for k in range(rings):  # one ring of vertices per step along the bone
+            y = bone.length * (k / (rings - 1))
+            ring = Matrix.Translation((0, y, 0)) @ Matrix.Rotation(-math.pi / 2, 4, "X")
+            bmesh.ops.create_circle(bm, segments=around, radius=r, matrix=rig.matrix_world @ bone.matrix_local @ ring)
+    data = bpy.data.meshes.new("BenchBody")
+    bm.to_mesh(data)
+    bm.free()
+    body = bpy.data.objects.new("BenchBody", data)
+    bpy.context.scene.collection.objects.link(body)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.object.select_all(action="DESELECT")
+    body.select_set(True)
+    rig.select_set(True)
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.parent_set(type="ARMATURE_ENVELOPE")
+    return rig, body
+
+
+def pose_rigify(rig, seed):
+    rng = np.random.default_rng(seed)
+    for pb in rig.pose.bones:
+        if pb.name.startswith("tweak_") or pb.name.endswith("_fk") or "_fk." in pb.name:
+            pb.rotation_mode = "QUATERNION"
+            axis = rng.normal(size=3)
+            angle = math.radians(30) * rng.uniform(0.3, 1.0)
+            pb.rotation_quaternion = (math.cos(angle / 2), *(math.sin(angle / 2) * axis / np.linalg.norm(axis)))
+        if pb.name.startswith("DEF-") and pb.bone.bbone_segments > 1:
+            pb.bbone_easein, pb.bbone_easeout = rng.uniform(-0.5, 1.0, size=2)
+            pb.bbone_curveinx = rng.uniform(-0.05, 0.05)
+
+
+def bench_rigify(bpy, n_vertices, repeat):
+    """Rows (vertices, method, ours ms, Blender ms, ratio) and (joints ms, expansion ms, virtual bones)."""
+    import dqskin
+    from dqskin.blender import armature as bridge_armature
+    from dqskin.blender import bbone as bridge_bbone
+    from dqskin.blender import mesh_io
+    from dqskin.blender import skinning as bridge
+
+    rig, body = build_rigify(bpy, n_vertices)
+    first = next(m for m in body.modifiers if m.type == "ARMATURE")
+    group = body.vertex_groups.new(name="blend")
+    z = bridge.read_positions(body.data)[:, 2]
+    group.add(np.flatnonzero(z > np.median(z)).tolist(), 1.0, "REPLACE")
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    target = bpy.data.meshes.new("BenchTarget")
+    target.vertices.add(len(body.data.vertices))
+    rows = []
+    for method in ("lbs", "dqs", "modifier"):
+        if method == "modifier":  # the blend stack: plain LBS + Preserve Volume, Multi Modifier over 'blend'
+            first.use_deform_preserve_volume = False
+            stack = body.modifiers.new("DQS", "ARMATURE")
+            stack.object, stack.use_deform_preserve_volume = rig, True
+            stack.use_multi_modifier, stack.vertex_group = True, "blend"
+        else:
+            first.use_deform_preserve_volume = method == "dqs"
+        ours, blender = [], []
+        for i in range(repeat + 2):
+            pose_rigify(rig, i % 2)
+            t0 = time.perf_counter()
+            depsgraph.update()
+            body.evaluated_get(depsgraph)
+            t1 = time.perf_counter()
+            mesh_io.write_positions(target, dqskin.skin(body, method))
+            t2 = time.perf_counter()
+            if i >= 2:
+                blender.append(t1 - t0)
+                ours.append(t2 - t1)
+        ratio = statistics.median(x / y for x, y in zip(ours, blender))
+        rows.append((len(body.data.vertices), method, median_ms(ours), median_ms(blender), ratio))
+    skinner = bridge._cached_skinner(body, "dqs", None, "auto")
+    virtual = skinner._virtual
+    names = skinner.bind.bone_names
+    joints, expand = [], []
+    rest = bridge.rest_positions(body, skinner.bind)
+    premat = bridge_armature.target_to_armature(rig, body, depsgraph)
+    for _ in range(3):
+        t0 = time.perf_counter()
+        bridge_bbone.pose_joints(rig, virtual.rig, names, depsgraph)
+        t1 = time.perf_counter()
+        virtual._key = None  # force the re-expansion a shape-key change would cause
+        virtual.expand(skinner.bind.indices, skinner.bind.weights, rest, premat)
+        expand.append(time.perf_counter() - t1)
+        joints.append(t1 - t0)
+    extra = (1e3 * min(joints), 1e3 * min(expand), virtual.rig.virtual_count, len(virtual.rig.bbones))
+    return rows, extra
+
+
+def print_rigify(bpy, n_vertices, repeat):
+    print()
+    header = f"{'vertices':>9} {'Rigify human':>22} {'ours ms':>9} {'Blender ms':>11} {'ours/Blender':>13}"
+    print(header)
+    print("-" * len(header))
+    rows, (joints_ms, expand_ms, virtual, bbones) = bench_rigify(bpy, n_vertices, repeat)
+    labels = {"lbs": "LBS", "dqs": "DQS", "modifier": "blend stack (modifier)"}
+    for n, method, ours, blender, ratio in rows:
+        print(f"{n:>9} {labels[method]:>22} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f}")
+    print(f"B-Bones: {bbones} B-Bones as {virtual} virtual bones; joints read per frame {joints_ms:.2f} ms; "
+          f"one re-expansion of the bind (a changed input) {expand_ms:.1f} ms (best of 3).")
+    print("ours = dqskin.skin(body, method) + write_positions; Blender = depsgraph update after the same pose "
+          "change (Rigify's 706-bone pose evaluation included); ratio = median of back-to-back ours/Blender.")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--skin-sizes", type=int, nargs="*", default=[200_000],
                         help="sizes for the public dqskin.skin() against Blender (default 200000)")
     parser.add_argument("--repeat", type=int, default=0,
                         help="timed frames per case (default: by size; at least 10, so that the thread "
                              "chooser's trial frames do not dominate)")
+    parser.add_argument("--rigify", type=int, nargs="?", const=50_000, default=None, metavar="VERTICES",
+                        help="also time Rigify's human with a body of about VERTICES vertices (default 50000)")
     args = parser.parse_args(argv)
 
     import bpy
@@ -297,6 +430,8 @@ def main(argv=None):
     for n, read_ms, layout_ms in binds:
         print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
     if not args.skin_sizes:
+        if args.rigify:
+            print_rigify(bpy, args.rigify, max(9, args.repeat or 15))
         return
     print()
     header = (f"{'vertices':>9} {'dqskin.skin()':>22} {'ours ms':>9} {'Blender ms':>11} {'ours/Blender':>13} "
@@ -311,6 +446,8 @@ def main(argv=None):
             sys.stdout.flush()
     print("DQS (Preserve Volume on); ours = dqskin.skin(obj) + write_positions into a mesh, after the same "
           "pose change; medians, ratio = median of back-to-back ours/Blender; the goal is <= 1.5 for the default.")
+    if args.rigify:
+        print_rigify(bpy, args.rigify, max(9, args.repeat or 15))
 
 
 if __name__ == "__main__":

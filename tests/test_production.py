@@ -18,7 +18,6 @@ import math
 
 import numpy as np
 import pytest
-
 from skinning_rigs import (
     TOLERANCE,
     add_armature_modifier,
@@ -97,9 +96,8 @@ def test_bbone_scale_in_out_through_skin(bpy):
 
 def test_layout_follows_segments_mapping_and_object_moves(bpy):
     """A changed segment count or mapping rebinds; a moved object re-picks each vertex's joints."""
-    from mathutils import Matrix
-
     import dqskin
+    from mathutils import Matrix
 
     arm, mesh = arc_chain(bpy, "STRAIGHT")
     arm.pose.bones["a1"].rotation_quaternion = axis_angle((1, 0, 1), 40)
@@ -191,7 +189,7 @@ def blend_stack(bpy, bbones=False, first_mask=False, invert=False):
 def test_blend_stack_matches_blender_and_our_blend(bpy):
     import dqskin
 
-    arm, mesh, factor = blend_stack(bpy)
+    _, mesh, _ = blend_stack(bpy)
     errors = _match(mesh, label="blend stack", min_motion=0.05)
     diagonal = rest_diagonal(mesh)
     ours_stack = dqskin.skin(mesh, "modifier")
@@ -213,7 +211,7 @@ def test_blend_stack_matches_blender_and_our_blend(bpy):
     (False, True, False), (False, False, True), (True, False, False), (True, True, True),
 ])
 def test_stacks_with_masks_invert_and_bbones(bpy, bbones, first_mask, invert):
-    arm, mesh, _ = blend_stack(bpy, bbones=bbones, first_mask=first_mask, invert=invert)
+    _, mesh, _ = blend_stack(bpy, bbones=bbones, first_mask=first_mask, invert=invert)
     _match(mesh, label=f"stack bbones={bbones} mask={first_mask} invert={invert}")
 
 

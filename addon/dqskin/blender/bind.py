@@ -15,7 +15,8 @@ straight into numpy. That is the fastest honest path from Python we measured: 0.
 
 Signature (what the deformation depends on, see :func:`signature`): the vertex count, the
 armature, its deforming bones, the names of the vertex groups that name a deforming bone (in
-order), the deforming B-Bones' segment counts and mapping modes, and a CRC-32 of the packed slots (``indices``, ``weights``, ``has_bone_group``). Groups
+order), the deforming B-Bones' segment counts and mapping modes, and a CRC-32 of the packed
+slots (``indices``, ``weights``, ``has_bone_group``). Groups
 that name no bone (a mask, the Blend method's factor group, a cloth pin group) are not in it:
 creating, filling or deleting one leaves the bind fresh. :func:`cheap_signature` is all but the
 CRC and costs microseconds. When to compare which is ``dqskin.blender.freshness``'s business.
