@@ -30,8 +30,8 @@ numbers across runs.
 
 ``--rigify`` (a section of its own; ``--sizes`` and ``--skin-sizes`` may be left empty): Rigify's
 human rig generated here (706 bones, 160 deforming, 52 B-Bones; 15-50 s) and a body of tubes
-around its deforming bones (about VERTICES vertices, default 50000) with envelope weights: per
-frame, ``dqskin.skin(body, method)`` for LBS, DQS and the two-modifier blend stack ("modifier")
+around its deforming bones (about VERTICES vertices, default 50000) with envelope weights limited
+to 4 per vertex: per frame, ``dqskin.skin(body, method)`` for LBS, DQS and the two-modifier blend stack ("modifier")
 against Blender's modifier after the same pose change (tweak bones, which are B-Bone handles,
 and B-Bone ease/curve values), plus what the B-Bones add to ours: the joints read per frame and
 one re-expansion of the bind (only when the modifier's input changed, e.g. a shape key).
@@ -271,8 +271,8 @@ def bench_skin_call(bpy, n_vertices, repeat):
 
 
 def build_rigify(bpy, n_vertices):
-    """Rigify's human and a body of tubes around its deforming bones with envelope weights (fast
-    for a large body; the tests use automatic weights on a small one). Returns (rig, body)."""
+    """Rigify's human and a body of tubes around its deforming bones with envelope weights, 4 per
+    vertex (fast for a large body; the tests use automatic weights on a small one). Returns (rig, body)."""
     import addon_utils
     import bmesh
     from mathutils import Matrix
@@ -305,6 +305,13 @@ def build_rigify(bpy, n_vertices):
     rig.select_set(True)
     bpy.context.view_layer.objects.active = rig
     bpy.ops.object.parent_set(type="ARMATURE_ENVELOPE")
+    # Envelope weights reach up to ~100 bones per vertex; keep the 4 largest, as a production
+    # export would (the per-frame cost scales with the influences, here as in Blender).
+    bpy.context.view_layer.objects.active = body
+    bpy.ops.object.select_all(action="DESELECT")
+    body.select_set(True)
+    bpy.ops.object.vertex_group_limit_total(group_select_mode="ALL", limit=INFLUENCES)
+    bpy.ops.object.vertex_group_normalize_all(lock_active=False)
     return rig, body
 
 
