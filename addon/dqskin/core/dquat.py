@@ -172,6 +172,20 @@ class BoneDualQuats:
         return f"BoneDualQuats(bones={len(self)}, scaled={int(self.scaled.sum())})"
 
 
+def _affine_inverse(m):
+    """Inverse of affine (n, 4, 4) matrices through the 3x3 adjugate: microseconds, where
+    ``np.linalg.inv`` costs tens of ms for hundreds of matrices (B-Bone joints) on busy cores."""
+    a = m[:, :3, :3]
+    c0, c1, c2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+    rows = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)
+    inv_a = rows / np.einsum("bi,bi->b", c0, rows[:, 0])[:, None, None]
+    out = np.zeros_like(m)
+    out[:, :3, :3] = inv_a
+    out[:, :3, 3] = -np.einsum("bij,bj->bi", inv_a, m[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def bone_dual_quats(deform, rest):
     """Blender's ``mat4_to_dquat(basemat=rest, mat=deform)`` for every bone.
 
@@ -215,9 +229,9 @@ def bone_dual_quats(deform, rest):
         base_r = np.zeros_like(rs)
         base_r[:, :3, :3] = _quat_to_matrix(base_quat)
         base_r[:, :, 3] = rs[:, :, 3]
-        base_inv = np.linalg.inv(base[scaled])
+        base_inv = _affine_inverse(base[scaled])
         rigid[scaled] = base_r @ base_inv
-        s = np.linalg.inv(base_r) @ rs
+        s = _affine_inverse(base_r) @ rs
         scale[scaled] = base[scaled] @ s @ base_inv
     quat = _quat_from_matrix(rigid[:, :3, :3])
     # Dual part ½ (0, t) ⊗ q = ½ (−t·v, w t + t × v).
