@@ -416,26 +416,27 @@ def main(argv=None):
 
     print(f"dqskin skinning benchmark: {INFLUENCES} influences, {BONES} bones, bpy {bpy.app.version_string}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    header = (f"{'vertices':>9} {'method':>6} {'kernel ms':>10} {'ours ms':>9} {'Blender ms':>11} "
-              f"{'ours/Blender':>13} {'threads':>8}")
-    print(header)
-    print("-" * len(header))
-    binds = []
-    for size in args.sizes:
-        repeat = max(10, args.repeat or (40 if size <= 20_000 else 25 if size <= 200_000 else 11))
-        rows, bind_row = bench_size(bpy, size, repeat)
-        binds.append(bind_row)
-        for n, method, kernel_ms, ours, blender, ratio, threads in rows:
-            label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
-            print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
-            sys.stdout.flush()
-    print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
-          "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
-          "ours/Blender. threads: what our layout chose (1 when the other core is busy).")
-    print()
-    print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
-    for n, read_ms, layout_ms in binds:
-        print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
+    if args.sizes:  # empty with a bare --sizes, e.g. for --rigify alone
+        header = (f"{'vertices':>9} {'method':>6} {'kernel ms':>10} {'ours ms':>9} {'Blender ms':>11} "
+                  f"{'ours/Blender':>13} {'threads':>8}")
+        print(header)
+        print("-" * len(header))
+        binds = []
+        for size in args.sizes:
+            repeat = max(10, args.repeat or (40 if size <= 20_000 else 25 if size <= 200_000 else 11))
+            rows, bind_row = bench_size(bpy, size, repeat)
+            binds.append(bind_row)
+            for n, method, kernel_ms, ours, blender, ratio, threads in rows:
+                label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
+                print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
+                sys.stdout.flush()
+        print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
+              "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
+              "ours/Blender. threads: what our layout chose (1 when the other core is busy).")
+        print()
+        print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
+        for n, read_ms, layout_ms in binds:
+            print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
     if not args.skin_sizes:
         if args.rigify:
             print_rigify(bpy, args.rigify, max(9, args.repeat or 15))
