@@ -311,9 +311,16 @@ def test_refusal_of_envelopes_shape_keys_and_plain_meshes(bpy):
 def rigify():
     import bpy
 
+    import addon_utils
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
     rig, body = rigify_human(bpy)
-    return bpy, rig, body
+    yield bpy, rig, body
+    # Leave the session as the other modules expect it: Rigify off, an empty scene. (Under bpy 4.5 the
+    # interpreter still hangs at exit after Rigify generated a rig: Blender's delayed-close thread;
+    # the tests have passed by then.)
+    addon_utils.disable("rigify", default_set=True)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
 def test_rigify_lbs_dqs_match_blender(rigify):
