@@ -21,6 +21,10 @@ import traceback
 # Blender versions whose Python teardown crashes after a property with update= was registered.
 # 4.2 is measured; 4.3 and 4.4 are not and are treated like 4.2 (skipping the teardown is harmless).
 CRASHING_TEARDOWN = ((4, 2), (4, 5))  # [first, end)
+# bpy 4.5 (measured: 4.5.18) exits cleanly after the add-on, but deadlocks in Blender's own exit code
+# once Rigify has generated a rig (seen with gdb; disabling Rigify does not help): a test run that
+# generated Rigify's human would never end. Its teardown is skipped too.
+HANGING_TEARDOWN = ((4, 5), (5, 0))  # [first, end)
 
 
 def teardown_crashes(version=None):
@@ -35,6 +39,19 @@ def teardown_crashes(version=None):
     return first <= tuple(version[:2]) < end
 
 
+def skips_teardown(version=None):
+    """True where :func:`exit` skips the interpreter's teardown: it crashes or hangs there."""
+    if teardown_crashes(version):
+        return True
+    if version is None:
+        app = getattr(sys.modules.get("bpy"), "app", None)
+        if app is None:
+            return False
+        version = tuple(app.version)
+    first, end = HANGING_TEARDOWN
+    return first <= tuple(version[:2]) < end
+
+
 def status_code(status):
     """The process status for ``status`` as ``sys.exit`` understands it (a message means 1)."""
     if status is None:
@@ -46,17 +63,19 @@ def status_code(status):
 
 
 def exit(status=0):  # noqa: A001 (the module's one job)
-    """Leave the process with ``status``; under bpy 4.2 without the teardown that crashes."""
+    """Leave the process with ``status``; under bpy 4.2 and 4.5 without the teardown that crashes
+    (4.2) or hangs (4.5)."""
     code = status_code(status)
-    if not teardown_crashes():
+    if not skips_teardown():
         sys.exit(code)
-    # bpy 4.2: the work is done; run the atexit handlers and flush, then skip the crashing teardown.
+    # bpy 4.2/4.5: the work is done; flush (4.2: run the atexit handlers), then skip the teardown.
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (AttributeError, OSError, ValueError):
             pass
-    atexit._run_exitfuncs()
+    if teardown_crashes():  # 4.2: bpy's atexit handlers do not crash; 4.5's exit code may be what hangs
+        atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):
         try:
             stream.flush()

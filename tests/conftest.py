@@ -73,13 +73,14 @@ def _load_exit_helper():
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """bpy 4.2 crashes (SIGSEGV, status 139) in the interpreter's teardown once the add-on was
-    registered, after every test has passed. Under 4.2 only, leave with pytest's own status once
-    the report is written and flushed, skipping that teardown (see scripts/_exit.py)."""
+    registered, and bpy 4.5 hangs there once Rigify generated a rig, after every test has passed.
+    Under those versions only, leave with pytest's own status once the report is written and
+    flushed, skipping that teardown (see scripts/_exit.py)."""
     session = getattr(config, "_dqskin_session", None)
     if session is None:
         return
     helper = _load_exit_helper()
-    if helper.teardown_crashes():
+    if helper.skips_teardown():
         helper.exit(int(session.exitstatus))
 
 
