@@ -77,11 +77,12 @@ bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <
 """
 
 import math
+import os
 import weakref
 
 import numpy as np
 
-from . import checks, skinning
+from . import checks, skinning, threads
 from .dquat import bone_dual_quats
 
 __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
@@ -90,6 +91,8 @@ __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
 PRUNE_EPS = 1e-18
 # A vertex keeps its pruned centre only if PRUNE_EPS * S_i <= _PRUNE_TOL * D_i.
 _PRUNE_TOL = 1e-10
+# Threads of the bind's pair sums.
+_THREADS = max(1, min(4, os.cpu_count() or 1))
 # Elements of one vertex-by-triangle block of the pair kernel.
 _BLOCK = 1 << 19
 # Refuse subdivisions expected to make more triangles than this (memory).
@@ -312,16 +315,27 @@ _S_LEVELS = np.array([0.25, 0.5, 0.75, 0.9])
 
 
 class _Pair:
-    """One bone pair's deduplicated vertices (a: (n, 2), inverse) and triangles (b: (t, 2), F),
-    the triangles sorted by (s-group, t)."""
+    """One bone pair's vertices (a: (n, 2) their (w_j, w_k), ``a_inv`` the entry of each of
+    ``rows``, None: one each) and triangles (b: (t, 2), F (t, 4) = w_tj w_tk (A c, A)).
 
-    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g")
+    ``plan`` is the Chebyshev plan (:func:`_chebyshev_plan`, made here once) or None; only for
+    the direct sum are equal rows merged and the triangles sorted by (s-group, t) (``t``,
+    ``groups``): interpolation costs the same per point whether points repeat or not, and the
+    rows of both sides are already distinct over the whole mesh."""
 
-    def __init__(self, a_rows, a, b, F):
+    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g", "plan")
+
+    def __init__(self, a_rows, a, b, F, sigma):
         """a (n, 2) the vertices' (w_j, w_k); b (t, 2) the triangles'; F (t, 4) their (A c, A)."""
-        F = F * (b[:, 0] * b[:, 1])[:, None]
+        F *= (b[:, 0] * b[:, 1])[:, None]
+        self.rows, self.a, self.a_inv, self.b, self.F = a_rows, a, None, b, F
+        self.t = self.groups = None
+        self.g = F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
+        self.plan = _chebyshev_plan(self, sigma)
+        if self.plan is not None:
+            return
         first, inv = _unique_rows(a)
-        self.rows, self.a, self.a_inv = a_rows, a[first], inv
+        self.a, self.a_inv = a[first], inv
         first, inv = _unique_rows(b)
         Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
         b = b[first]
@@ -334,7 +348,6 @@ class _Pair:
         cut = np.flatnonzero(np.diff(group)) + 1
         starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(group)]])
         self.groups = [(int(lo), int(hi), float(s[lo:hi].min())) for lo, hi in zip(starts, ends) if hi > lo]
-        self.g = self.F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
 
     def work(self):
         return len(self.a) * len(self.b)
@@ -451,7 +464,7 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     if not nt or not n:
         return out, 0.0
     if window is not None:
-        plan = _chebyshev_plan(pair, sigma)
+        plan = pair.plan
         if plan is not None:
             sums, factor = _chebyshev_sums(pair, inv_sigma2, plan, progress_step)
             visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
@@ -492,30 +505,86 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     return out, (0.0 if window is None else PRUNE_EPS)
 
 
-def _accumulate(pairs, n_rows, sigma, window, progress_step, visited, only=None):
-    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs."""
+class _Stopped(Exception):
+    """Raised inside a helper thread of :func:`_accumulate` when the main thread has stopped."""
+
+
+def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
+    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs.
+
+    The pairs are shared out over up to ``_THREADS`` threads (largest first, each to the least
+    loaded thread: the same split for the same input, so the result is deterministic); each
+    thread sums into its own arrays, added in thread order at the end. Numpy releases the GIL in
+    the large array operations that make up a pair. Only the calling thread reports progress
+    (so a callback that raises, e.g. a cancel, raises here); the other threads then stop at
+    their next step."""
     inv_sigma2 = 1.0 / (sigma * sigma)
-    acc = np.zeros((n_rows, 4))
-    bound = np.zeros(n_rows)
+    jobs = []
     for pair in pairs:
-        if only is not None:
-            sel = only[pair.rows]
-            if not sel.any():
-                continue
-            sub = _Pair.__new__(_Pair)
-            keep = np.unique(pair.a_inv[sel])
-            remap = np.full(len(pair.a), -1)
-            remap[keep] = np.arange(len(keep))
-            sub.a, sub.b, sub.F, sub.t, sub.groups = pair.a[keep], pair.b, pair.F, pair.t, pair.groups
-            sums, factor = _pair_sums(sub, inv_sigma2, window, progress_step, visited, sigma)
-            rows, inv = pair.rows[sel], remap[pair.a_inv[sel]]
-        else:
-            sums, factor = _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma)
-            rows, inv = pair.rows, pair.a_inv
-        prod = pair.a[:, 0] * pair.a[:, 1]
-        # rows are distinct within a pair: plain fancy-index adds are exact
-        acc[rows] += (sums * prod[:, None])[inv]
-        bound[rows] += (factor * prod * pair.g)[inv]
+        if only is None:
+            jobs.append((pair, pair.rows, pair.a_inv))
+            continue
+        sel = only[pair.rows]
+        if not sel.any():
+            continue
+        inv_all = np.arange(len(pair.a)) if pair.a_inv is None else pair.a_inv
+        keep = np.unique(inv_all[sel])
+        remap = np.full(len(pair.a), -1)
+        remap[keep] = np.arange(len(keep))
+        sub = _Pair.__new__(_Pair)
+        sub.a, sub.a_inv, sub.rows = pair.a[keep], None, None
+        sub.b, sub.F, sub.t, sub.groups, sub.g, sub.plan = pair.b, pair.F, pair.t, pair.groups, pair.g, None
+        jobs.append((sub, pair.rows[sel], remap[inv_all[sel]]))
+    workers = max(1, min(_THREADS, len(jobs)))
+    share = [[] for _ in range(workers)]
+    load = [0] * workers
+    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i][0].work()):
+        w = load.index(min(load))
+        share[w].append(i)
+        load[w] += jobs[i][0].work()
+    stop = []
+
+    def helper_step(amount):
+        if stop:
+            raise _Stopped
+        reporter.add(amount)
+
+    def work(w, step):
+        acc = np.zeros((n_rows, 4))
+        bound = np.zeros(n_rows)
+        count = [0]
+        for i in sorted(share[w]):
+            pair, rows, inv = jobs[i]
+            sums, factor = _pair_sums(pair, inv_sigma2, window, step, count, sigma)
+            prod = pair.a[:, 0] * pair.a[:, 1]
+            sums *= prod[:, None]
+            weight = factor * prod * pair.g
+            # rows are distinct within a pair: plain fancy-index adds are exact
+            if inv is None:
+                acc[rows] += sums
+                bound[rows] += weight
+            else:
+                acc[rows] += sums[inv]
+                bound[rows] += weight[inv]
+        return acc, bound, count[0]
+
+    futures = threads.submit(lambda t: work(t + 1, helper_step), workers - 1) if workers > 1 else []
+    try:
+        results = [work(0, reporter.work)]
+    except BaseException:
+        stop.append(True)
+        for f in futures:
+            try:
+                f.result()
+            except _Stopped:
+                pass
+        raise
+    results += [f.result() for f in futures]
+    acc, bound = results[0][0], results[0][1]
+    for r in results[1:]:
+        acc += r[0]
+        bound += r[1]
+    visited[0] += sum(r[2] for r in results)
     return acc, bound
 
 
@@ -677,19 +746,19 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
         ti = torder[ts_[h] : te[h]]
         a = np.stack([vj[vi], vk[vi]], axis=1)
         b = np.stack([bj[ti], bk[ti]], axis=1)
-        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]]))
+        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]], float(sigma)))
     reporter.step(0.15)
 
     window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
     reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
     visited = [0]
-    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter.work, visited)
+    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter, visited)
 
     # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
     redo = bound > _PRUNE_TOL * acc[:, 3]
     if redo.any():
         reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
-        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter.work, visited, only=redo)
+        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter, visited, only=redo)
         acc[redo] = again[redo]
 
     den = acc[:, 3]
@@ -724,6 +793,10 @@ class _Progress:
 
     def plan(self, lo, hi, total):
         self.lo, self.hi, self.total, self.done = lo, hi, max(1, total), 0
+
+    def add(self, amount):
+        """Count work done (any thread); only :meth:`work` calls the callback."""
+        self.done += amount
 
     def work(self, amount):
         self.done += amount
