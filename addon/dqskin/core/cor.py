@@ -382,7 +382,7 @@ def _lagrange(nodes, x):
     with np.errstate(divide="ignore", invalid="ignore"):
         np.divide(w, basis, out=basis)
         total = basis.sum(axis=1)
-        np.divide(basis, total[:, None], out=basis)
+        np.multiply(basis, (1.0 / total)[:, None], out=basis)  # one division per point, not per node
     bad = ~np.isfinite(total)  # x on a node: that node's basis function is 1, the others 0
     if bad.any():
         basis[bad] = np.subtract.outer(x[bad], nodes) == 0
@@ -419,14 +419,19 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
     h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
     h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
-    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory)
-    wgrid = np.zeros((n3, n4 * 4))
+    # W[c, p, q] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory); per
+    # component one (n3, chunk) @ (chunk, n4) product: no (chunk, n4, 4) temporary
+    wgrid = np.zeros((4, n3, n4))
+    buf = np.empty((min(_CHEB_CHUNK, len(b)), n3))
     for s in range(0, len(b), _CHEB_CHUNK):
-        bs = b[s : s + _CHEB_CHUNK]
+        bs, Fs = b[s : s + _CHEB_CHUNK], F[s : s + _CHEB_CHUNK]
         l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
-        wgrid += l3.T @ (l4[:, :, None] * F[s : s + _CHEB_CHUNK, None, :]).reshape(len(bs), n4 * 4)
+        tmp = buf[: len(bs)]
+        for c in range(4):
+            np.multiply(l3, Fs[:, c : c + 1], out=tmp)
+            wgrid[c] += tmp.T @ l4
         progress_step(len(a) * len(bs) // 2)  # half of the pair's work units for the triangle side
-    wgrid = wgrid.reshape(n3 * n4, 4)
+    wgrid = wgrid.reshape(4, n3 * n4).T
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
@@ -436,13 +441,16 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     np.multiply(x, x, out=x)
     np.multiply(x, -inv_sigma2, out=x)
     np.exp(x, out=x)
-    grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
-    grid = np.ascontiguousarray(grid.transpose(0, 2, 1)).reshape(n1, 4 * n2)
+    grid = np.ascontiguousarray((x @ wgrid).T).reshape(4, n1, n2)  # the pair sums at the vertex-side nodes
     sums = np.empty((len(a), 4))
+    buf = np.empty((min(_CHEB_CHUNK, len(a)), n2))
     for s in range(0, len(a), _CHEB_CHUNK):
         a_s = a[s : s + _CHEB_CHUNK]
         l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
-        sums[s : s + len(a_s)] = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a_s), 4, n2), l2)
+        tmp = buf[: len(a_s)]
+        for c in range(4):
+            np.matmul(l1, grid[c], out=tmp)
+            np.einsum("nq,nq->n", tmp, l2, out=sums[s : s + len(a_s), c])
         progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
     lam = [_lebesgue(k) for k in plan]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
