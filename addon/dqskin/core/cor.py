@@ -78,11 +78,10 @@ bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <
 
 import math
 import os
-import weakref
 
 import numpy as np
 
-from . import checks, skinning, threads
+from . import checks, kernels, skinning, threads
 from .dquat import bone_dual_quats
 
 __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
@@ -820,88 +819,6 @@ class _Progress:
 # ------------------------------------------------------------------------------------------------
 
 
-class _FrameLayout:
-    """What the per-frame kernel needs of a SkinLayout, slot-major (computed once per layout).
-
-    ``idx``/``w`` (k, N): each vertex's non-zero slots compacted to the front in their order
-    (Blender skips zero weights, so this changes nothing), ``inv_total`` (N,) 1 / sum of
-    weights (0 where the vertex stays at rest)."""
-
-    def __init__(self, layout):
-        idx, w = layout.indices, layout.weights
-        if idx.shape[1] == 0:  # no influences at all: one empty slot
-            idx, w = np.zeros((len(idx), 1), np.int32), np.zeros((len(idx), 1), np.float32)
-        nonzero = w > 0
-        order = np.argsort(~nonzero, axis=1, kind="stable")
-        self.idx = np.ascontiguousarray(np.take_along_axis(idx, order, axis=1).T, dtype=np.intp)
-        self.w = np.ascontiguousarray(np.take_along_axis(w, order, axis=1).T, dtype=np.float32)
-        counts = nonzero.sum(axis=1)
-        self.k = max(1, int(counts.max()) if len(counts) else 0)
-        total = layout.total_weight
-        self.inv_total = np.where(total > skinning.WEIGHT_EPSILON, 1.0 / np.maximum(total, 1e-30), 0.0).astype(
-            np.float32
-        )
-
-
-_FRAME_LAYOUTS = weakref.WeakKeyDictionary()
-# Vertices per chunk of the per-frame kernel.
-_FRAME_CHUNK = 16384
-
-
-def _frame_layout(layout):
-    fl = _FRAME_LAYOUTS.get(layout)
-    if fl is None:
-        fl = _FRAME_LAYOUTS[layout] = _FrameLayout(layout)
-    return fl
-
-
-def _blended_rotations(idx, w, table):
-    """(4, n) float32 blend of the bones' quaternions (w, x, y, z rows) for slot-major ``idx``,
-    ``w`` (k, n), ``table`` four (B,) float32 component tables: Blender's running-sum
-    hemisphere rule in each vertex's slot order (a bone whose quaternion has a negative dot
-    product with the sum so far enters with a negated weight). 1-D gathers: numpy gathers 1-D
-    tables much faster than rows of a 2-D one."""
-    acc = np.stack([np.take(table[c], idx[0], mode="clip") * w[0] for c in range(4)])
-    g = np.empty_like(acc)
-    dot = np.empty(acc.shape[1], np.float32)
-    for j in range(1, len(idx)):
-        for c in range(4):
-            np.take(table[c], idx[j], out=g[c], mode="clip")
-        np.multiply(g[0], acc[0], out=dot)
-        for c in range(1, 4):
-            dot += g[c] * acc[c]
-        dot += np.float32(0.0)  # -0.0 counts as 0: no flip
-        np.copysign(w[j], dot, out=dot)
-        g *= dot
-        acc += g
-    return acc
-
-
-def _cross3(a, b):
-    """Cross products of (3, N) arrays."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _rotate(q, v):
-    """Rotate (3, N) vectors by the normalised (4, N) quaternions q (zero q: unchanged):
-    v + 2 (w (u x v) + u x (u x v)) / |q|^2, u = q's vector part."""
-    n2 = (q * q).sum(axis=0)
-    inv = np.divide(2.0, n2, out=np.zeros_like(n2), where=n2 > 1e-30)
-    u = q[1:]
-    t = _cross3(u, v)
-    return v + (q[0] * t + _cross3(u, t)) * inv
-
-
-def _blended_scale(idx, w, inv_total, table):
-    """(3, 3, n) weight-blended 3x3 scale matrices (unflipped weights, divided by the total);
-    ``table`` nine (B,) float32 component tables, row-major."""
-    acc = np.stack([np.take(t, idx[0], mode="clip") * w[0] for t in table])
-    for j in range(1, len(idx)):
-        for r, t in enumerate(table):
-            acc[r] += np.take(t, idx[j], mode="clip") * w[j]
-    return (acc * inv_total).reshape(3, 3, -1)
-
-
 def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
     """Centers-of-Rotation skinning of one frame (the module docstring gives the formula).
 
@@ -918,55 +835,25 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     -------
     points (N, 3) float32 and normals (N, 3) float32 unit (or None), like ``dqs``.
     """
-    if not isinstance(layout, skinning.SkinLayout):
-        raise ValueError(f"layout must be a SkinLayout (see SkinLayout.from_weights), got {type(layout).__name__}")
+    prepared = skinning._prepare(layout, points, normals, out, normals_out)
     n = layout.vertex_count
-    points = checks.vectors(points, "points", n, np.float32, check_finite=False)
     centers = np.asarray(centers)
     if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
         raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
     centers32 = np.ascontiguousarray(centers, dtype=np.float32)
     if not np.isfinite(centers32).all():
         raise ValueError("centers contain NaN or Inf (or values beyond float32)")
-    if normals is not None:
-        normals = checks.vectors(normals, "normals", n, np.float32, check_finite=False)
-    out = skinning._output(out, "out", n)
-    if normals is not None:
-        normals_out = skinning._output(normals_out, "normals_out", n)
     deform = checks.matrices(deform, "deform", layout.bone_count)
-    bones = bone_dual_quats(deform, rest)
-    fl = _frame_layout(layout)
-    rv = layout.rest_vertices
-    saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
+    frame = kernels.DqsFrame(layout, deform, bone_dual_quats(deform, rest))
+    blender, signed, quat = kernels.cor_tables(frame)
+    want = normals is not None
 
-    moved, _ = skinning.lbs(layout, centers32, deform)  # LBS of the centre: translation, scale, shear
-    qtable = [np.ascontiguousarray(bones.quat[:, c], dtype=np.float32) for c in range(4)]
-    stable = None
-    if bones.scaled.any():
-        s3 = bones.scale[:, :3, :3]
-        stable = [np.ascontiguousarray(s3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
-    for s in range(0, n, _FRAME_CHUNK):  # chunks: the temporaries stay in cache
-        e = min(n, s + _FRAME_CHUNK)
-        idx, w = fl.idx[: fl.k, s:e], fl.w[: fl.k, s:e]
-        q = _blended_rotations(idx, w, qtable)
-        offset = (points[s:e] - centers32[s:e]).T
-        sb = None
-        if stable is not None:
-            sb = _blended_scale(idx, w, fl.inv_total[s:e], stable)
-            offset = np.einsum("ijn,jn->in", sb, offset)
-        np.add(_rotate(q, offset).T, moved[s:e], out=out[s:e])
-        if normals is not None:
-            src = normals[s:e].T
-            if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
-                c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
-                src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
-            nr = _rotate(q, src)
-            length = np.sqrt((nr * nr).sum(axis=0))
-            good = length > 1e-20
-            np.divide(nr, np.where(good, length, 1.0), out=nr)
-            normals_out[s:e] = np.where(good[:, None], nr.T, normals[s:e])
-    if saved is not None:
-        out[rv] = saved[0]
-        if normals is not None:
-            normals_out[rv] = saved[1]
-    return out, normals_out
+    def body(ws, c, s, e, k, dst, ndst):
+        if k == 1:  # one bone per vertex: p* = p, so v' is LBS
+            kernels.lbs_chunk(ws, layout, c, frame.lbs, s, e, k, want, dst, ndst)
+        else:
+            flip = frame.flips[c]
+            table = blender if flip else signed
+            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers32)
+
+    return skinning._execute(layout, prepared, body, "cor")

@@ -31,6 +31,8 @@ __all__ = [
     "dqs_chunk",
     "blend_chunk",
     "rotation_chunk",
+    "cor_tables",
+    "cor_chunk",
     "chunk_runner",
 ]
 
@@ -391,6 +393,130 @@ def rotation_chunk(ws, layout, c, frame, s, e, k, dst):
     np.sqrt(ln, out=ln)
     np.maximum(ln, 1e-30, out=ln)  # never 0: each bone enters in the running sum's hemisphere
     np.divide(acc, ln, out=dst)
+
+
+# Rows of the per-frame CoR bone table (:func:`cor_tables`): the LBS table's 3x4 deform matrix
+# (column-major), with scaled bones the 3x3 scale matrix (column-major), then the quaternion.
+_CL = slice(0, 12)
+_CS = slice(12, 21)
+
+
+def cor_tables(frame):
+    """(blender, signed, quat) float32 tables of :func:`cor_chunk` for a :class:`DqsFrame`:
+    (B, 16 or 25) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
+    quaternion with Blender's signs (``blender``) or hemisphere-signed for chunks without flips
+    (``signed``); ``quat`` (B, 4) Blender's quaternions alone."""
+    quat, signed = frame.quat_tables()
+    extra = [frame.table[:, _S]] if frame.scaled else []
+    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in (quat, signed))
+    return tables + (quat,)
+
+
+def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, centers):
+    """Centers of Rotation of chunk c: ``R(q) S (p − p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
+
+    ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
+    signed one). The LBS and scale rows are plain weighted sums: where the chunk has dense
+    weights, one matrix product (with the quaternions too when the chunk cannot flip); the
+    quaternions of a chunk that can flip are summed slot by slot with :func:`_dqs_sum`'s sign
+    test (4 rows a slot). ``centers`` (N, 3) float32 are the p*; inputs in ws.p5, ws.n5.
+    """
+    idx, wgt = layout._slot_indices, layout._slot_weights
+    rows = table.shape[1]
+    nq = rows - 4
+    scaled = rows > 16
+    acc, gat, dot, w = ws.acc[:rows], ws.gat[:rows], ws.dot, ws.wgt
+    cq = slice(nq, rows)
+    dense = layout._dense[c]
+    if dense is not None and not flip:
+        np.matmul(table[dense[0]].T, dense[1], out=acc)
+    elif dense is not None:
+        np.matmul(table[dense[0], :nq].T, dense[1], out=acc[:nq])
+        qa, qg = acc[cq], gat[cq]
+        np.take(quat, idx[0, s:e], axis=0, out=ws.rows(4), mode="clip")
+        np.copyto(qa, ws.rows(4).T)
+        if not layout._first_is_one[c]:
+            np.multiply(qa, wgt[0, s:e], out=qa)
+        for j in range(1, k):
+            np.take(quat, idx[j, s:e], axis=0, out=ws.rows(4), mode="clip")
+            np.copyto(qg, ws.rows(4).T)
+            np.einsum("ij,ij->j", qg, qa, out=dot)
+            np.add(dot, 0.0, out=dot)  # −0.0 counts as 0: no flip
+            np.copysign(wgt[j, s:e], dot, out=w)
+            np.multiply(qg, w, out=qg)
+            np.add(qa, qg, out=qa)
+    else:
+        _gather(ws, table, idx[0, s:e], acc)
+        if not layout._first_is_one[c]:
+            np.multiply(acc, wgt[0, s:e], out=acc)
+        for j in range(1, k):
+            _gather(ws, table, idx[j, s:e], gat)
+            if flip:  # Blender's test on the quaternion rows; the others take the plain weight
+                np.einsum("ij,ij->j", gat[cq], acc[cq], out=dot)
+                np.add(dot, 0.0, out=dot)
+                np.copysign(wgt[j, s:e], dot, out=w)
+                np.multiply(gat[cq], w, out=gat[cq])
+                np.multiply(gat[:nq], wgt[j, s:e], out=gat[:nq])
+            else:
+                np.multiply(gat, wgt[j, s:e], out=gat)
+            np.add(acc, gat, out=acc)
+    p5, v5, e5, res, t3, t4 = ws.p5, ws.v5, ws.e5, ws.res, ws.t3, ws.t4
+    inv_total = layout._inv_total[s:e]
+    _load(ws, centers, e5, layout._order, s, e)
+    # LBS(p*), exactly as lbs_chunk computes a point's
+    np.multiply(acc[0:3], e5[0], out=res)
+    for i in (1, 2):
+        np.multiply(acc[3 * i : 3 * i + 3], e5[i], out=t3)
+        np.add(res, t3, out=res)
+    np.add(res, acc[9:12], out=res)
+    np.multiply(res, inv_total, out=res)
+    d = e5[0:3]
+    np.subtract(p5[0:3], d, out=d)  # p − p*: exactly 0 for a one-bone vertex (p* = p)
+    if scaled:  # S d, S = the weight-blended scale matrices
+        sd = ws.t3b
+        np.multiply(acc[12:15], d[0], out=sd)
+        for i in (1, 2):
+            np.multiply(acc[12 + 3 * i : 15 + 3 * i], d[i], out=t3)
+            np.add(sd, t3, out=sd)
+        np.multiply(sd, inv_total, out=d)
+    np.copyto(e5[3:5], e5[0:2])
+    q = acc[cq]
+    np.copyto(v5[0:3], q[1:4])
+    np.copyto(v5[3:5], q[1:3])
+    ln = ws.len
+    np.multiply(q, q, out=t4)
+    np.sum(t4, axis=0, out=ln)
+    np.maximum(ln, 1e-30, out=ln)  # never 0 in practice: each bone enters in the sum's hemisphere
+    # R(q) d = d + 2 (w u + v × u) / |q|², u = v × d
+    u5 = ws.c5[0]
+    _cross5(v5, e5, u5[0:3], t3)
+    np.copyto(u5[3:5], u5[0:2])
+    rot = ws.nrm
+    np.multiply(u5[0:3], q[0], out=rot)
+    _cross5(v5, u5, t3, ws.t3b)
+    np.add(rot, t3, out=rot)
+    np.divide(2.0, ln, out=dot)
+    np.multiply(rot, dot, out=rot)
+    np.add(rot, d, out=rot)
+    np.add(res, rot, out=dst)
+
+    if want_normals:
+        n5, nrm = ws.n5, ws.nrm
+        src5 = n5
+        if scaled:
+            _cofactor_times(ws, acc[_CS], n5, e5[0:3], ws.t3c)
+            np.copyto(e5[3:5], e5[0:2])
+            src5 = e5
+        # |q|² n + 2 (w u + v × u), u = v × n: the rotation up to a positive factor
+        _cross5(v5, src5, u5[0:3], t3)
+        np.copyto(u5[3:5], u5[0:2])
+        np.multiply(u5[0:3], q[0], out=nrm)
+        _cross5(v5, u5, t3, ws.t3b)
+        np.add(nrm, t3, out=nrm)
+        np.multiply(nrm, 2.0, out=nrm)
+        np.multiply(src5[0:3], ln, out=t3)
+        np.add(nrm, t3, out=nrm)
+        _unit(nrm, n5, ws, ndst)
 
 
 def _targets(ws, out, normals_out, order, s, e):
