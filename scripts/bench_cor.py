@@ -11,7 +11,7 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
 - ``varied``: the same times a smooth factor that varies around the ring (1 + 0.3 cos(angle +
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
-Prints bind seconds and peak memory (the bind runs in a forked child: its peak resident set
+Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in a forked child: its peak resident set
 above what it started with) per size, the bind's work
 counters, and per-frame milliseconds of cor vs dqs. Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
@@ -82,10 +82,11 @@ def pose(heads, angle=0.5):
 
 def _bind_child(conn, p, tri, idx, w):
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     centers, stats = cm._bind(p, tri, idx, w, 0.1, 0.1, None)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base  # KiB above the inputs
+    stats["cpu"] = cpu  # CPU seconds of all the bind's threads: less sensitive to a busy machine
     conn.send((centers, stats, dt, peak * 1024))
     conn.close()
 
@@ -116,7 +117,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,100000,1000000")
     ap.add_argument("--modes", default="axial,varied")
-    ap.add_argument("--varied-max", type=int, default=100000, help="largest size for the varied weights")
+    ap.add_argument("--varied-max", type=int, default=1000000, help="largest size for the varied weights")
     ap.add_argument("--influences", type=int, default=8)
     ap.add_argument("--frames", type=int, default=10)
     args = ap.parse_args(argv)
@@ -130,7 +131,7 @@ def main(argv=None):
         "(scale times from one run by it); sigma 0.1, max_weight_distance 0.1"
     )
     print(
-        f"{'mode':7} {'verts':>8} {'infl':>5} {'bind s':>7} {'peak MB':>8} {'rows':>8} {'tri rows':>9} "
+        f"{'mode':7} {'verts':>8} {'infl':>5} {'bind s':>7} {'cpu s':>6} {'peak MB':>8} {'rows':>8} {'tri rows':>9} "
         f"{'split':>6} {'pairs':>5} {'terms':>11} {'visited':>11} {'cor ms':>7} {'dqs ms':>7} {'cor/dqs':>7}"
     )
     for mode in args.modes.split(","):
@@ -141,6 +142,7 @@ def main(argv=None):
             centers, stats, dt, peak = timed_bind(p, tri, idx, w)
             layout = sk.SkinLayout.from_weights(idx, w, len(heads))
             pts = p.astype(np.float32)
+            centers = centers.astype(np.float32)  # as Blender stores them (point attribute)
             deform = pose(heads)
             out = np.empty_like(pts)
             frames = args.frames if n <= 100000 else max(3, args.frames // 3)
@@ -148,7 +150,7 @@ def main(argv=None):
             t_dqs = frame_ms(lambda: sk.dqs(layout, pts, deform, rest, out=out), frames)
             infl = int((w > 0).sum(axis=1).max())
             print(
-                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {peak / 2**20:>8.0f} {stats['rows']:>8} "
+                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {stats.get('cpu', float('nan')):>6.2f} {peak / 2**20:>8.0f} {stats['rows']:>8} "
                 f"{stats['triangle_rows']:>9} {stats['subdivided']:>6} {stats['pairs']:>5} {stats['terms']:>11} "
                 f"{stats['visited']:>11} {t_cor:>7.1f} {t_dqs:>7.1f} {t_cor / t_dqs:>7.2f}",
                 flush=True,

@@ -841,7 +841,7 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
         raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
     centers32 = np.ascontiguousarray(centers, dtype=np.float32)
-    if not np.isfinite(centers32).all():
+    if len(centers32) and not math.isfinite(float(centers32.sum(dtype=np.float64))):  # one pass, no temporary
         raise ValueError("centers contain NaN or Inf (or values beyond float32)")
     deform = checks.matrices(deform, "deform", layout.bone_count)
     frame = kernels.DqsFrame(layout, deform, bone_dual_quats(deform, rest))
