@@ -8,6 +8,8 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
 
 - ``axial``: the weights depend on the distance to the bones only, so every ring of the tube has
   one weight row (as automatic weights on a round tube nearly do): deduplication bites;
+- ``auto``: the ``axial`` tube with Blender's automatic (heat) weights on the same chain, made once
+  with bpy and cached as /tmp/dqskin_cor_auto_N.npz (:func:`auto_rig`);
 - ``varied``: the same times a smooth factor that varies around the ring (1 + 0.3 cos(angle +
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
@@ -60,6 +62,50 @@ def tube_rig(vertices, bones=16, influences=8, mode="axial", falloff=0.3, bone_l
     rest[:, :3, 3] = np.stack([heads, np.zeros(bones), np.zeros(bones)], axis=1)
     rest[:, 3, 3] = 1.0
     return p, m.triangles, order.astype(np.int32), w.astype(np.float32), rest, heads
+
+
+AUTO_CACHE = "/tmp/dqskin_cor_auto_{}.npz"
+
+
+def auto_rig(vertices, bones=16):
+    """The ``axial`` tube with Blender's own automatic weights (``parent_set(type='ARMATURE_AUTO')``,
+    heat weighting, on a connected chain of ``bones`` bones), cached in /tmp as .npz (made once
+    with bpy: run this script with a Python that has bpy, e.g. the project's .venv)."""
+    path = AUTO_CACHE.format(vertices)
+    if not os.path.exists(path):
+        p, tri, _, _, rest, heads = tube_rig(vertices, bones=bones)
+        import bpy  # only to make the cache
+
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        me = bpy.data.meshes.new("tube")
+        me.from_pydata(p.tolist(), [], tri.tolist())
+        ob = bpy.data.objects.new("tube", me)
+        arm = bpy.data.armatures.new("rig")
+        ao = bpy.data.objects.new("rig", arm)
+        for o in (ob, ao):
+            bpy.context.scene.collection.objects.link(o)
+        bpy.context.view_layer.objects.active = ao
+        bpy.ops.object.mode_set(mode="EDIT")
+        prev = None
+        for i, h in enumerate(heads):
+            eb = arm.edit_bones.new(f"b{i}")
+            eb.head, eb.tail = (h, 0, 0), (h + heads[1] - heads[0], 0, 0)
+            eb.parent, eb.use_connect = prev, prev is not None
+            prev = eb
+        bpy.ops.object.mode_set(mode="OBJECT")
+        ob.select_set(True)
+        ao.select_set(True)
+        bpy.ops.object.parent_set(type="ARMATURE_AUTO")
+        bone_of = {g.index: int(g.name[1:]) for g in ob.vertex_groups}
+        rows = [[(bone_of[g.group], g.weight) for g in v.groups if g.weight > 0] for v in me.vertices]
+        k = max(1, max(len(r) for r in rows))
+        idx, w = np.zeros((len(rows), k), np.int32), np.zeros((len(rows), k), np.float32)
+        for i, r in enumerate(rows):
+            for j, (b, x) in enumerate(r):
+                idx[i, j], w[i, j] = b, x
+        np.savez(path, points=p, triangles=tri, indices=idx, weights=w, rest=rest, heads=heads)
+    d = np.load(path)
+    return d["points"], d["triangles"], d["indices"], d["weights"], d["rest"], d["heads"]
 
 
 def pose(heads, angle=0.5):
@@ -116,8 +162,9 @@ def frame_ms(fn, repeat):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,100000,1000000")
-    ap.add_argument("--modes", default="axial,varied")
+    ap.add_argument("--modes", default="axial,varied,auto")
     ap.add_argument("--varied-max", type=int, default=1000000, help="largest size for the varied weights")
+    ap.add_argument("--auto-max", type=int, default=100000, help="largest size for Blender's automatic weights")
     ap.add_argument("--influences", type=int, default=8)
     ap.add_argument("--frames", type=int, default=10)
     args = ap.parse_args(argv)
@@ -136,9 +183,12 @@ def main(argv=None):
     )
     for mode in args.modes.split(","):
         for n in sizes:
-            if mode == "varied" and n > args.varied_max:
+            if (mode == "varied" and n > args.varied_max) or (mode == "auto" and n > args.auto_max):
                 continue
-            p, tri, idx, w, rest, heads = tube_rig(n, influences=args.influences, mode=mode)
+            if mode == "auto":
+                p, tri, idx, w, rest, heads = auto_rig(n)
+            else:
+                p, tri, idx, w, rest, heads = tube_rig(n, influences=args.influences, mode=mode)
             centers, stats, dt, peak = timed_bind(p, tri, idx, w)
             layout = sk.SkinLayout.from_weights(idx, w, len(heads))
             pts = p.astype(np.float32)

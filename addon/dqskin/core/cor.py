@@ -78,10 +78,11 @@ bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <
 
 import math
 import os
+import threading
 
 import numpy as np
 
-from . import checks, kernels, skinning, threads
+from . import checks, kernels, skinning
 from .dquat import bone_dual_quats
 
 __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
@@ -575,18 +576,32 @@ def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
                 bound[rows] += weight[inv]
         return acc, bound, count[0]
 
-    futures = threads.submit(lambda t: work(t + 1, helper_step), workers - 1) if workers > 1 else []
+    # Threads of their own (once per bind), not the shared pool: a pool inherited by a forked
+    # process has no threads behind it.
+    helpers = []
+    for w in range(1, workers):
+        box = []
+
+        def target(w=w, box=box):
+            try:
+                box.append(work(w, helper_step))
+            except BaseException as exc:  # re-raised in the calling thread
+                box.append(exc)
+
+        helpers.append((threading.Thread(target=target, name=f"dqskin-cor-{w}", daemon=True), box))
+        helpers[-1][0].start()
     try:
         results = [work(0, reporter.work)]
     except BaseException:
         stop.append(True)
-        for f in futures:
-            try:
-                f.result()
-            except _Stopped:
-                pass
+        for thread, _ in helpers:
+            thread.join()
         raise
-    results += [f.result() for f in futures]
+    for thread, box in helpers:
+        thread.join()
+        if isinstance(box[0], BaseException):
+            raise box[0]
+        results.append(box[0])
     acc, bound = results[0][0], results[0][1]
     for r in results[1:]:
         acc += r[0]
