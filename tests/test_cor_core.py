@@ -308,6 +308,31 @@ def test_chebyshev_path_equals_brute_force(force_chebyshev, limit):
     assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0)), stats
 
 
+@pytest.mark.parametrize("polar", [False, True])
+def test_chebyshev_each_coordinate_system_equals_brute_force(monkeypatch, polar):
+    """Both interpolation coordinates, (w_j, w_k) and (w_j + w_k, w_k / (w_j + w_k)), forced on
+    every pair, on weights that run across whole joints (0..1) and on noisy ones."""
+    original = cm._chebyshev_plan
+    used = []
+
+    def forced(pair, sigma, force=False):
+        plan = original(pair, sigma, force=True, systems=(polar,))
+        used.append(plan)
+        return plan
+
+    monkeypatch.setattr(cm, "_chebyshev_plan", forced)
+    m = tube(rings=15, segments=12)
+    s, joints = meshes.chain_coordinate(m.vertices, [[0, 0, 0], [2, 0, 0]], [[2, 0, 0], [4, 0, 0]])
+    band = meshes.band_weights(s, joints, 1.5)
+    noisy_idx, noisy_w = noisy_weights(m.vertices, bones=4, influences=3, seed=8, noise=0.3)
+    for idx, w in ((np.tile(np.arange(2), (len(s), 1)), band), (noisy_idx, noisy_w)):
+        used.clear()
+        got, _ = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+        want, _ = brute_centers(m.vertices, m.triangles, idx, w, 0.1, 0.25)
+        assert any(p is not None and p[4] == polar for p in used)
+        assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0))
+
+
 @pytest.mark.parametrize("chebyshev", [False, True])
 def test_fallback_recomputes_vertices_whose_partners_are_all_pruned(request, chebyshev):
     """A vertex far (in weight space) from every triangle: every term is pruned, the bound

@@ -357,6 +357,9 @@ class _Pair:
 #: dimension (checked in the tests on a dense sample of centres and widths).
 CHEB_EPS = 1e-14
 _CHEB_MAX_RATIO = 14.0
+# Below this ratio a box side takes one node: the kernel varies across it by at most 0.86 x the
+# ratio (the largest slope of exp(-z^2)), which is then within CHEB_EPS.
+_FLAT = CHEB_EPS / 0.86
 # Points interpolated at once (the temporaries are this times 4 x nodes per side).
 _CHEB_CHUNK = 16384
 
@@ -393,28 +396,72 @@ def _lebesgue(n):
     return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
 
 
-def _chebyshev_plan(pair, sigma, force=False):
-    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper
-    (``force``: whenever the node rule allows it, for the tests)."""
+def _coords(w, polar):
+    """(n, 2) interpolation coordinates of (w_j, w_k) rows: themselves, or (polar) (s, w_k / s),
+    s = w_j + w_k > 0 (both weights of a pair entry are positive)."""
+    if not polar:
+        return w
+    s = w[:, 0] + w[:, 1]
+    return np.stack([s, w[:, 1] / s], axis=1)
+
+
+def _chebyshev_plan(pair, sigma, force=False, systems=(False, True)):
+    """(n1, n2, n3, n4, polar) of the two-sided interpolation, or None when direct is cheaper
+    (``force``: whenever the node rule allows it, for the tests; ``systems``: the polar flags tried).
+
+    Two coordinate systems, the cheaper is taken: the weights (w_j, w_k) themselves, where
+    x = a_j b_k - a_k b_j is linear in each coordinate with coefficient the other side's
+    opposite weight; or (s, u) = (w_j + w_k, w_k / s) and (s_b, t), where x = s_a s_b (t - u)
+    has coefficient s_a s_b along u and t and s_b (t - u) (s_a (t - u)) along s_a (s_b). A joint
+    whose weights run from (1, 0) to (0, 1) is a long box in the first and a thin one in the
+    second. Along each coordinate, with the others fixed, the kernel is a Gaussian whose rate
+    over the box is at most ``ratio`` = box length x the largest coefficient / sigma, which is
+    what the node rule of :func:`_cheb_count` is for."""
     a, b = pair.a, pair.b
-    ra, rb = np.ptp(a, axis=0), np.ptp(b, axis=0)
-    amax, bmax = a.max(axis=0), b.max(axis=0)
-    ratios = (ra[0] * bmax[1] / sigma, ra[1] * bmax[0] / sigma, rb[0] * amax[1] / sigma, rb[1] * amax[0] / sigma)
-    if max(ratios) > _CHEB_MAX_RATIO:
+    best = None
+    for polar in systems:
+        ca, cb = _coords(a, polar), _coords(b, polar)
+        lo_a, hi_a, lo_b, hi_b = ca.min(axis=0), ca.max(axis=0), cb.min(axis=0), cb.max(axis=0)
+        ra, rb = hi_a - lo_a, hi_b - lo_b
+        if polar:
+            reach = max(abs(hi_b[1] - lo_a[1]), abs(hi_a[1] - lo_b[1]))  # the largest |t - u|
+            ss = hi_a[0] * hi_b[0]
+            ratios = (ra[0] * hi_b[0] * reach, ra[1] * ss, rb[0] * hi_a[0] * reach, rb[1] * ss)
+        else:
+            ratios = (ra[0] * hi_b[1], ra[1] * hi_b[0], rb[0] * hi_a[1], rb[1] * hi_a[0])
+        ratios = [r / sigma for r in ratios]
+        if max(ratios) > _CHEB_MAX_RATIO:
+            continue
+        lengths = (ra[0], ra[1], rb[0], rb[1])
+        scales = (max(abs(lo_a[0]), abs(hi_a[0])), max(abs(lo_a[1]), abs(hi_a[1])),
+                  max(abs(lo_b[0]), abs(hi_b[0])), max(abs(lo_b[1]), abs(hi_b[1])))
+        counts = []
+        for r, length, scale in zip(ratios, lengths, scales):
+            if r <= _FLAT:  # one node: a Gaussian's slope is at most 0.86 per width
+                counts.append(1)
+            elif length < 1e-6 * scale:  # nodes this close would be a few float steps apart
+                break
+            else:
+                counts.append(_cheb_count(r))
+        if len(counts) < 4:
+            continue
+        n1, n2, n3, n4 = counts
+        na, nb = n1 * n2, n3 * n4
+        # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
+        cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
+        if best is None or cost < best[0]:
+            best = (cost, (n1, n2, n3, n4, polar))
+    if best is None:
         return None
-    n1, n2, n3, n4 = (_cheb_count(r) for r in ratios)
-    na, nb = n1 * n2, n3 * n4
-    # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
-    cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
-    return (n1, n2, n3, n4) if force or cost < 0.5 * len(a) * len(b) else None
+    return best[1] if force or best[0] < 0.5 * len(a) * len(b) else None
 
 
 def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
     grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
     interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
-    a, b, F = pair.a, pair.b, pair.F
-    n1, n2, n3, n4 = plan
+    n1, n2, n3, n4, polar = plan
+    a, b, F = _coords(pair.a, polar), _coords(pair.b, polar), pair.F
     g1 = _cheb_nodes(a[:, 0].min(), a[:, 0].max(), n1)
     g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
     h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
@@ -436,8 +483,12 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
     bk = np.tile(h4, n3)
-    x = np.multiply.outer(aj, bk)
-    x -= np.multiply.outer(ak, bj)
+    if polar:  # x = s_a s_b (t - u)
+        x = np.subtract.outer(-ak, -bk)
+        x *= np.multiply.outer(aj, bj)
+    else:  # x = a_j b_k - a_k b_j
+        x = np.multiply.outer(aj, bk)
+        x -= np.multiply.outer(ak, bj)
     np.multiply(x, x, out=x)
     np.multiply(x, -inv_sigma2, out=x)
     np.exp(x, out=x)
@@ -452,7 +503,7 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
             np.matmul(l1, grid[c], out=tmp)
             np.einsum("nq,nq->n", tmp, l2, out=sums[s : s + len(a_s), c])
         progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
-    lam = [_lebesgue(k) for k in plan]
+    lam = [_lebesgue(k) for k in plan[:4]]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
 
