@@ -403,13 +403,15 @@ _CS = slice(12, 21)
 
 def cor_tables(frame):
     """(blender, signed, quat) float32 tables of :func:`cor_chunk` for a :class:`DqsFrame`:
-    (B, 16 or 25) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
-    quaternion with Blender's signs (``blender``) or hemisphere-signed for chunks without flips
-    (``signed``); ``quat`` (B, 4) Blender's quaternions alone."""
+    (B, 18 or 27) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
+    quaternion as (w, x, y, z, x, y) (the sum's last 5 rows are then the vector part as the cross
+    products take it) with Blender's signs (``blender``) or hemisphere-signed for chunks without
+    flips (``signed``); ``quat`` (B, 6) Blender's quaternions alone."""
     quat, signed = frame.quat_tables()
     extra = [frame.table[:, _S]] if frame.scaled else []
-    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in (quat, signed))
-    return tables + (quat,)
+    q6 = [np.concatenate([q, q[:, 1:3]], axis=1) for q in (quat, signed)]
+    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in q6)
+    return tables + (np.ascontiguousarray(q6[0]),)
 
 
 def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, centers):
@@ -423,24 +425,22 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     """
     idx, wgt = layout._slot_indices, layout._slot_weights
     rows = table.shape[1]
-    nq = rows - 4
-    scaled = rows > 16
+    nq = rows - 6
+    scaled = rows > 18
     acc, gat, dot, w = ws.acc[:rows], ws.gat[:rows], ws.dot, ws.wgt
-    cq = slice(nq, rows)
+    cq, c4 = slice(nq, rows), slice(nq, nq + 4)  # the 6 quaternion rows, the 4 distinct ones
     dense = layout._dense[c]
     if dense is not None and not flip:
         np.matmul(table[dense[0]].T, dense[1], out=acc)
     elif dense is not None:
         np.matmul(table[dense[0], :nq].T, dense[1], out=acc[:nq])
         qa, qg = acc[cq], gat[cq]
-        np.take(quat, idx[0, s:e], axis=0, out=ws.rows(4), mode="clip")
-        np.copyto(qa, ws.rows(4).T)
+        _gather(ws, quat, idx[0, s:e], qa)
         if not layout._first_is_one[c]:
             np.multiply(qa, wgt[0, s:e], out=qa)
         for j in range(1, k):
-            np.take(quat, idx[j, s:e], axis=0, out=ws.rows(4), mode="clip")
-            np.copyto(qg, ws.rows(4).T)
-            np.einsum("ij,ij->j", qg, qa, out=dot)
+            _gather(ws, quat, idx[j, s:e], qg)
+            np.einsum("ij,ij->j", qg[:4], qa[:4], out=dot)
             np.add(dot, 0.0, out=dot)  # −0.0 counts as 0: no flip
             np.copysign(wgt[j, s:e], dot, out=w)
             np.multiply(qg, w, out=qg)
@@ -452,7 +452,7 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
         for j in range(1, k):
             _gather(ws, table, idx[j, s:e], gat)
             if flip:  # Blender's test on the quaternion rows; the others take the plain weight
-                np.einsum("ij,ij->j", gat[cq], acc[cq], out=dot)
+                np.einsum("ij,ij->j", gat[c4], acc[c4], out=dot)
                 np.add(dot, 0.0, out=dot)
                 np.copysign(wgt[j, s:e], dot, out=w)
                 np.multiply(gat[cq], w, out=gat[cq])
@@ -460,7 +460,7 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
             else:
                 np.multiply(gat, wgt[j, s:e], out=gat)
             np.add(acc, gat, out=acc)
-    p5, v5, e5, res, t3, t4 = ws.p5, ws.v5, ws.e5, ws.res, ws.t3, ws.t4
+    p5, e5, res, t3, t4 = ws.p5, ws.e5, ws.res, ws.t3, ws.t4
     inv_total = layout._inv_total[s:e]
     _load(ws, centers, e5, layout._order, s, e)
     # LBS(p*), exactly as lbs_chunk computes a point's
@@ -471,7 +471,7 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     np.add(res, acc[9:12], out=res)
     np.multiply(res, inv_total, out=res)
     d = e5[0:3]
-    np.subtract(p5[0:3], d, out=d)  # p − p*: exactly 0 for a one-bone vertex (p* = p)
+    np.subtract(p5, e5, out=e5)  # p − p* (rows x, y, z, x, y): exactly 0 for a one-bone vertex (p* = p)
     if scaled:  # S d, S = the weight-blended scale matrices
         sd = ws.t3b
         np.multiply(acc[12:15], d[0], out=sd)
@@ -479,10 +479,9 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
             np.multiply(acc[12 + 3 * i : 15 + 3 * i], d[i], out=t3)
             np.add(sd, t3, out=sd)
         np.multiply(sd, inv_total, out=d)
-    np.copyto(e5[3:5], e5[0:2])
-    q = acc[cq]
-    np.copyto(v5[0:3], q[1:4])
-    np.copyto(v5[3:5], q[1:3])
+        np.copyto(e5[3:5], e5[0:2])
+    q = acc[c4]
+    v5 = acc[nq + 1 : rows]  # x, y, z, x, y
     ln = ws.len
     np.multiply(q, q, out=t4)
     np.sum(t4, axis=0, out=ln)
