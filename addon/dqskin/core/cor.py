@@ -46,10 +46,16 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
     skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18, error factor e = PRUNE_EPS;
   * two-sided Chebyshev interpolation (when the pair is large): the kernel is interpolated on
     tensor grids of first-kind Chebyshev nodes over the pair's boxes of (w_j, w_k) and of
-    (w_tj, w_tk), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
-    coefficient of that coordinate in x). That rule interpolates a unit Gaussian within
-    CHEB_EPS = 1e-14 per side (checked in the tests), so with Lebesgue constants L1..L3 the
-    pair sum is within e sum_t F_t, e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)).
+    (w_tj, w_tk), or, where that is cheaper, of (s, u) = (w_j + w_k, w_k / s) and (s_b, t)
+    (x = s_a s_b (t - u): a joint whose weights run from (1, 0) to (0, 1) is a thin box
+    there), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
+    largest coefficient of that coordinate in x; one node when r <= CHEB_EPS / 0.86). That rule
+    interpolates a unit Gaussian within CHEB_EPS = 1e-14 per side (checked in the tests), so
+    with Lebesgue constants L1..L3 the pair sum is within e sum_t F_t,
+    e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)). Interpolation reads every entry of the pair once
+    (no deduplication or sorting is needed for it);
+  * the pairs are shared out over up to 4 threads (numpy releases the GIL in the array work);
+    progress and cancel are reported from the calling thread.
 
   The bound: with S_i = sum over the pairs of w_j w_k e_pair sum_t w_tj w_tk A_t, the
   denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
@@ -74,6 +80,14 @@ shear of the bones); S_i = sum_j w_ij S_j / sum_j w_ij blends the bones' 3x3 sca
 offset from the centre too, and a bone scaled to zero collapses the vertices it owns alone, as
 LBS does, with no NaN (where the normal vanishes the rest normal is kept). A vertex with one
 bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <= 1e-4 stay.
+
+It runs on the chunks and threads of :mod:`dqskin.core.skinning` (its ``_prepare``/``_execute``)
+with one kernel, :func:`dqskin.core.kernels.cor_chunk`: a single pass over the influence slots
+sums each vertex's LBS matrix, quaternion and scale matrix (one matrix product where the chunk
+has dense weights; DQS's sign test on the quaternion rows only where the chunk can flip), then
+LBS(p*) and the rotation of p - p* are applied in float32, structure of arrays, as DQS is.
+Chunks whose vertices have one bone each run the LBS kernel itself. Pass the centres as
+float32 (as Blender stores them) to save a conversion per frame.
 """
 
 import math
