@@ -6,6 +6,7 @@ dense (N, B) weights, one triangle at a time, a recursive per-triangle subdivisi
 rule the module documents, and every ordered bone pair j != k.
 """
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -306,6 +307,23 @@ def test_chebyshev_path_equals_brute_force(force_chebyshev, limit):
     assert any(force_chebyshev)
     assert stats["redone"] < 0.1 * stats["rows"], stats  # the interpolated sums are kept, not recomputed
     assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0)), stats
+
+
+def test_pairs_over_threads_equal_one_thread_and_cancel(monkeypatch):
+    m = tube(rings=41, segments=16)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=4, noise=0.2)
+    one = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    monkeypatch.setattr(cm, "_THREADS", 3)
+    many = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    assert np.abs(many - one).max() <= 1e-12 * np.linalg.norm(np.ptp(m.vertices, axis=0))
+
+    def cancel(fraction):
+        if fraction > 0.3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cm.rotation_centers(m.vertices, m.triangles, idx, w, progress=cancel)
+    assert not [t for t in threading.enumerate() if t.name.startswith("dqskin-cor-")]  # helpers stopped
 
 
 @pytest.mark.parametrize("polar", [False, True])

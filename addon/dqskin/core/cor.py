@@ -54,8 +54,8 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
     with Lebesgue constants L1..L3 the pair sum is within e sum_t F_t,
     e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)). Interpolation reads every entry of the pair once
     (no deduplication or sorting is needed for it);
-  * the pairs are shared out over up to 4 threads (numpy releases the GIL in the array work);
-    progress and cancel are reported from the calling thread.
+  * the pairs can be shared out over threads (``_THREADS``; 1 by default: the interpolation's
+    matrix products already use every core); progress and cancel stay on the calling thread.
 
   The bound: with S_i = sum over the pairs of w_j w_k e_pair sum_t w_tj w_tk A_t, the
   denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
@@ -91,7 +91,6 @@ float32 (as Blender stores them) to save a conversion per frame.
 """
 
 import math
-import os
 import threading
 
 import numpy as np
@@ -105,8 +104,9 @@ __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
 PRUNE_EPS = 1e-18
 # A vertex keeps its pruned centre only if PRUNE_EPS * S_i <= _PRUNE_TOL * D_i.
 _PRUNE_TOL = 1e-10
-# Threads of the bind's pair sums.
-_THREADS = max(1, min(4, os.cpu_count() or 1))
+# Threads of the bind's pair sums. 1: the large matrix products of the interpolation already run
+# on every core (OpenBLAS), and threads over pairs on top were measured slower here (2 cores, busy).
+_THREADS = 1
 # Elements of one vertex-by-triangle block of the pair kernel.
 _BLOCK = 1 << 19
 # Refuse subdivisions expected to make more triangles than this (memory).
