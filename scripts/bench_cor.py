@@ -13,9 +13,9 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
 - ``varied``: the same times a smooth factor that varies around the ring (1 + 0.3 cos(angle +
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
-Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in a forked child: its peak resident set
-above what it started with) per size, the bind's work
-counters, and per-frame milliseconds of cor vs dqs. Run:
+Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in
+a forked child: its peak resident set above what it started with) per size, the bind's work
+counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
 The machine is shared: compare the ratios within one run.
 """
@@ -149,14 +149,20 @@ def timed_bind(p, tri, idx, w):
     return result
 
 
-def frame_ms(fn, repeat):
-    fn()  # warm up (thread chooser, workspaces)
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def frame_ms(fns, repeat):
+    """Milliseconds per call of each of ``fns``, called in turn (interleaved, so that the load of
+    a shared machine falls on all alike) ``repeat`` times after a warm-up; the fastest call of
+    each (the least disturbed)."""
+    for fn in fns:
+        fn()  # warm up (thread chooser, workspaces)
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times))
+    times = [[] for _ in fns]
+    for _ in range(repeat):
+        for fn, t in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            t.append(time.perf_counter() - t0)
+    return [1000 * min(t) for t in times]
 
 
 def main(argv=None):
@@ -166,7 +172,7 @@ def main(argv=None):
     ap.add_argument("--varied-max", type=int, default=1000000, help="largest size for the varied weights")
     ap.add_argument("--auto-max", type=int, default=100000, help="largest size for Blender's automatic weights")
     ap.add_argument("--influences", type=int, default=8)
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=20)
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     x = np.random.default_rng(0).random(1 << 24)
@@ -196,11 +202,17 @@ def main(argv=None):
             deform = pose(heads)
             out = np.empty_like(pts)
             frames = args.frames if n <= 100000 else max(3, args.frames // 3)
-            t_cor = frame_ms(lambda: cm.cor(layout, pts, centers, deform, rest, out=out), frames)
-            t_dqs = frame_ms(lambda: sk.dqs(layout, pts, deform, rest, out=out), frames)
+            t_cor, t_dqs = frame_ms(
+                [
+                    lambda: cm.cor(layout, pts, centers, deform, rest, out=out),
+                    lambda: sk.dqs(layout, pts, deform, rest, out=out),
+                ],
+                frames,
+            )
             infl = int((w > 0).sum(axis=1).max())
             print(
-                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {stats.get('cpu', float('nan')):>6.2f} {peak / 2**20:>8.0f} {stats['rows']:>8} "
+                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {stats.get('cpu', float('nan')):>6.2f} {peak / 2**20:>8.0f} "
+                f"{stats['rows']:>8} "
                 f"{stats['triangle_rows']:>9} {stats['subdivided']:>6} {stats['pairs']:>5} {stats['terms']:>11} "
                 f"{stats['visited']:>11} {t_cor:>7.1f} {t_dqs:>7.1f} {t_cor / t_dqs:>7.2f}",
                 flush=True,
