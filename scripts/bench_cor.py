@@ -210,9 +210,9 @@ def main(argv=None):
                 frames,
             )
             infl = int((w > 0).sum(axis=1).max())
+            cpu = stats.get("cpu", float("nan"))
             print(
-                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {stats.get('cpu', float('nan')):>6.2f} {peak / 2**20:>8.0f} "
-                f"{stats['rows']:>8} "
+                f"{mode:7} {len(p):>8} {infl:>5} {dt:>7.2f} {cpu:>6.2f} {peak / 2**20:>8.0f} {stats['rows']:>8} "
                 f"{stats['triangle_rows']:>9} {stats['subdivided']:>6} {stats['pairs']:>5} {stats['terms']:>11} "
                 f"{stats['visited']:>11} {t_cor:>7.1f} {t_dqs:>7.1f} {t_cor / t_dqs:>7.2f}",
                 flush=True,
