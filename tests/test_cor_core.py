@@ -6,6 +6,7 @@ dense (N, B) weights, one triangle at a time, a recursive per-triangle subdivisi
 rule the module documents, and every ordered bone pair j != k.
 """
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -306,6 +307,48 @@ def test_chebyshev_path_equals_brute_force(force_chebyshev, limit):
     assert any(force_chebyshev)
     assert stats["redone"] < 0.1 * stats["rows"], stats  # the interpolated sums are kept, not recomputed
     assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0)), stats
+
+
+def test_pairs_over_threads_equal_one_thread_and_cancel(monkeypatch):
+    m = tube(rings=41, segments=16)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=4, noise=0.2)
+    one = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    monkeypatch.setattr(cm, "_THREADS", 3)
+    many = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    assert np.abs(many - one).max() <= 1e-12 * np.linalg.norm(np.ptp(m.vertices, axis=0))
+
+    def cancel(fraction):
+        if fraction > 0.3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cm.rotation_centers(m.vertices, m.triangles, idx, w, progress=cancel)
+    assert not [t for t in threading.enumerate() if t.name.startswith("dqskin-cor-")]  # helpers stopped
+
+
+@pytest.mark.parametrize("polar", [False, True])
+def test_chebyshev_each_coordinate_system_equals_brute_force(monkeypatch, polar):
+    """Both interpolation coordinates, (w_j, w_k) and (w_j + w_k, w_k / (w_j + w_k)), forced on
+    every pair, on weights that run across whole joints (0..1) and on noisy ones."""
+    original = cm._chebyshev_plan
+    used = []
+
+    def forced(pair, sigma, force=False):
+        plan = original(pair, sigma, force=True, systems=(polar,))
+        used.append(plan)
+        return plan
+
+    monkeypatch.setattr(cm, "_chebyshev_plan", forced)
+    m = tube(rings=15, segments=12)
+    s, joints = meshes.chain_coordinate(m.vertices, [[0, 0, 0], [2, 0, 0]], [[2, 0, 0], [4, 0, 0]])
+    band = meshes.band_weights(s, joints, 1.5)
+    noisy_idx, noisy_w = noisy_weights(m.vertices, bones=4, influences=3, seed=8, noise=0.3)
+    for idx, w in ((np.tile(np.arange(2), (len(s), 1)), band), (noisy_idx, noisy_w)):
+        used.clear()
+        got, _ = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+        want, _ = brute_centers(m.vertices, m.triangles, idx, w, 0.1, 0.25)
+        assert any(p is not None and p[4] == polar for p in used)
+        assert np.abs(got - want).max() <= EXACT * np.linalg.norm(np.ptp(m.vertices, axis=0))
 
 
 @pytest.mark.parametrize("chebyshev", [False, True])

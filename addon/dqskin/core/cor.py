@@ -46,10 +46,16 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
     skipped term has exp(-x^2/sigma^2) < PRUNE_EPS = 1e-18, error factor e = PRUNE_EPS;
   * two-sided Chebyshev interpolation (when the pair is large): the kernel is interpolated on
     tensor grids of first-kind Chebyshev nodes over the pair's boxes of (w_j, w_k) and of
-    (w_tj, w_tk), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
-    coefficient of that coordinate in x). That rule interpolates a unit Gaussian within
-    CHEB_EPS = 1e-14 per side (checked in the tests), so with Lebesgue constants L1..L3 the
-    pair sum is within e sum_t F_t, e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)).
+    (w_tj, w_tk), or, where that is cheaper, of (s, u) = (w_j + w_k, w_k / s) and (s_b, t)
+    (x = s_a s_b (t - u): a joint whose weights run from (1, 0) to (0, 1) is a thin box
+    there), with 5.1 r + 14 nodes along a side spanning r kernel widths (sigma over the
+    largest coefficient of that coordinate in x; one node when r <= CHEB_EPS / 0.86). That rule
+    interpolates a unit Gaussian within CHEB_EPS = 1e-14 per side (checked in the tests), so
+    with Lebesgue constants L1..L3 the pair sum is within e sum_t F_t,
+    e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)). Interpolation reads every entry of the pair once
+    (no deduplication or sorting is needed for it);
+  * the pairs can be shared out over threads (``_THREADS``; 1 by default: the interpolation's
+    matrix products already use every core); progress and cancel stay on the calling thread.
 
   The bound: with S_i = sum over the pairs of w_j w_k e_pair sum_t w_tj w_tk A_t, the
   denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
@@ -74,14 +80,22 @@ shear of the bones); S_i = sum_j w_ij S_j / sum_j w_ij blends the bones' 3x3 sca
 offset from the centre too, and a bone scaled to zero collapses the vertices it owns alone, as
 LBS does, with no NaN (where the normal vanishes the rest normal is kept). A vertex with one
 bone has p* = v, so v' is exactly its LBS position. Vertices with total weight <= 1e-4 stay.
+
+It runs on the chunks and threads of :mod:`dqskin.core.skinning` (its ``_prepare``/``_execute``)
+with one kernel, :func:`dqskin.core.kernels.cor_chunk`: a single pass over the influence slots
+sums each vertex's LBS matrix, quaternion and scale matrix (one matrix product where the chunk
+has dense weights; DQS's sign test on the quaternion rows only where the chunk can flip), then
+LBS(p*) and the rotation of p - p* are applied in float32, structure of arrays, as DQS is.
+Chunks whose vertices have one bone each run the LBS kernel itself. Pass the centres as
+float32 (as Blender stores them) to save a conversion per frame.
 """
 
 import math
-import weakref
+import threading
 
 import numpy as np
 
-from . import checks, skinning
+from . import checks, kernels, skinning
 from .dquat import bone_dual_quats
 
 __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
@@ -90,6 +104,9 @@ __all__ = ["PRUNE_EPS", "CHEB_EPS", "rotation_centers", "triangulate", "cor"]
 PRUNE_EPS = 1e-18
 # A vertex keeps its pruned centre only if PRUNE_EPS * S_i <= _PRUNE_TOL * D_i.
 _PRUNE_TOL = 1e-10
+# Threads of the bind's pair sums. 1: the large matrix products of the interpolation already run
+# on every core (OpenBLAS), and threads over pairs on top were measured slower here (2 cores, busy).
+_THREADS = 1
 # Elements of one vertex-by-triangle block of the pair kernel.
 _BLOCK = 1 << 19
 # Refuse subdivisions expected to make more triangles than this (memory).
@@ -312,16 +329,27 @@ _S_LEVELS = np.array([0.25, 0.5, 0.75, 0.9])
 
 
 class _Pair:
-    """One bone pair's deduplicated vertices (a: (n, 2), inverse) and triangles (b: (t, 2), F),
-    the triangles sorted by (s-group, t)."""
+    """One bone pair's vertices (a: (n, 2) their (w_j, w_k), ``a_inv`` the entry of each of
+    ``rows``, None: one each) and triangles (b: (t, 2), F (t, 4) = w_tj w_tk (A c, A)).
 
-    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g")
+    ``plan`` is the Chebyshev plan (:func:`_chebyshev_plan`, made here once) or None; only for
+    the direct sum are equal rows merged and the triangles sorted by (s-group, t) (``t``,
+    ``groups``): interpolation costs the same per point whether points repeat or not, and the
+    rows of both sides are already distinct over the whole mesh."""
 
-    def __init__(self, a_rows, a, b, F):
+    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g", "plan")
+
+    def __init__(self, a_rows, a, b, F, sigma):
         """a (n, 2) the vertices' (w_j, w_k); b (t, 2) the triangles'; F (t, 4) their (A c, A)."""
-        F = F * (b[:, 0] * b[:, 1])[:, None]
+        F *= (b[:, 0] * b[:, 1])[:, None]
+        self.rows, self.a, self.a_inv, self.b, self.F = a_rows, a, None, b, F
+        self.t = self.groups = None
+        self.g = F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
+        self.plan = _chebyshev_plan(self, sigma)
+        if self.plan is not None:
+            return
         first, inv = _unique_rows(a)
-        self.rows, self.a, self.a_inv = a_rows, a[first], inv
+        self.a, self.a_inv = a[first], inv
         first, inv = _unique_rows(b)
         Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
         b = b[first]
@@ -334,7 +362,6 @@ class _Pair:
         cut = np.flatnonzero(np.diff(group)) + 1
         starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(group)]])
         self.groups = [(int(lo), int(hi), float(s[lo:hi].min())) for lo, hi in zip(starts, ends) if hi > lo]
-        self.g = self.F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
 
     def work(self):
         return len(self.a) * len(self.b)
@@ -344,6 +371,9 @@ class _Pair:
 #: dimension (checked in the tests on a dense sample of centres and widths).
 CHEB_EPS = 1e-14
 _CHEB_MAX_RATIO = 14.0
+# Below this ratio a box side takes one node: the kernel varies across it by at most 0.86 x the
+# ratio (the largest slope of exp(-z^2)), which is then within CHEB_EPS.
+_FLAT = CHEB_EPS / 0.86
 # Points interpolated at once (the temporaries are this times 4 x nodes per side).
 _CHEB_CHUNK = 16384
 
@@ -369,7 +399,7 @@ def _lagrange(nodes, x):
     with np.errstate(divide="ignore", invalid="ignore"):
         np.divide(w, basis, out=basis)
         total = basis.sum(axis=1)
-        np.divide(basis, total[:, None], out=basis)
+        np.multiply(basis, (1.0 / total)[:, None], out=basis)  # one division per point, not per node
     bad = ~np.isfinite(total)  # x on a node: that node's basis function is 1, the others 0
     if bad.any():
         basis[bad] = np.subtract.outer(x[bad], nodes) == 0
@@ -380,58 +410,114 @@ def _lebesgue(n):
     return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
 
 
-def _chebyshev_plan(pair, sigma, force=False):
-    """Node counts (n1..n4) of the two-sided interpolation, or None when direct is cheaper
-    (``force``: whenever the node rule allows it, for the tests)."""
+def _coords(w, polar):
+    """(n, 2) interpolation coordinates of (w_j, w_k) rows: themselves, or (polar) (s, w_k / s),
+    s = w_j + w_k > 0 (both weights of a pair entry are positive)."""
+    if not polar:
+        return w
+    s = w[:, 0] + w[:, 1]
+    return np.stack([s, w[:, 1] / s], axis=1)
+
+
+def _chebyshev_plan(pair, sigma, force=False, systems=(False, True)):
+    """(n1, n2, n3, n4, polar) of the two-sided interpolation, or None when direct is cheaper
+    (``force``: whenever the node rule allows it, for the tests; ``systems``: the polar flags tried).
+
+    Two coordinate systems, the cheaper is taken: the weights (w_j, w_k) themselves, where
+    x = a_j b_k - a_k b_j is linear in each coordinate with coefficient the other side's
+    opposite weight; or (s, u) = (w_j + w_k, w_k / s) and (s_b, t), where x = s_a s_b (t - u)
+    has coefficient s_a s_b along u and t and s_b (t - u) (s_a (t - u)) along s_a (s_b). A joint
+    whose weights run from (1, 0) to (0, 1) is a long box in the first and a thin one in the
+    second. Along each coordinate, with the others fixed, the kernel is a Gaussian whose rate
+    over the box is at most ``ratio`` = box length x the largest coefficient / sigma, which is
+    what the node rule of :func:`_cheb_count` is for."""
     a, b = pair.a, pair.b
-    ra, rb = np.ptp(a, axis=0), np.ptp(b, axis=0)
-    amax, bmax = a.max(axis=0), b.max(axis=0)
-    ratios = (ra[0] * bmax[1] / sigma, ra[1] * bmax[0] / sigma, rb[0] * amax[1] / sigma, rb[1] * amax[0] / sigma)
-    if max(ratios) > _CHEB_MAX_RATIO:
+    best = None
+    for polar in systems:
+        ca, cb = _coords(a, polar), _coords(b, polar)
+        lo_a, hi_a, lo_b, hi_b = ca.min(axis=0), ca.max(axis=0), cb.min(axis=0), cb.max(axis=0)
+        ra, rb = hi_a - lo_a, hi_b - lo_b
+        if polar:
+            reach = max(abs(hi_b[1] - lo_a[1]), abs(hi_a[1] - lo_b[1]))  # the largest |t - u|
+            ss = hi_a[0] * hi_b[0]
+            ratios = (ra[0] * hi_b[0] * reach, ra[1] * ss, rb[0] * hi_a[0] * reach, rb[1] * ss)
+        else:
+            ratios = (ra[0] * hi_b[1], ra[1] * hi_b[0], rb[0] * hi_a[1], rb[1] * hi_a[0])
+        ratios = [r / sigma for r in ratios]
+        if max(ratios) > _CHEB_MAX_RATIO:
+            continue
+        lengths = (ra[0], ra[1], rb[0], rb[1])
+        scales = (max(abs(lo_a[0]), abs(hi_a[0])), max(abs(lo_a[1]), abs(hi_a[1])),
+                  max(abs(lo_b[0]), abs(hi_b[0])), max(abs(lo_b[1]), abs(hi_b[1])))
+        counts = []
+        for r, length, scale in zip(ratios, lengths, scales):
+            if r <= _FLAT:  # one node: a Gaussian's slope is at most 0.86 per width
+                counts.append(1)
+            elif length < 1e-6 * scale:  # nodes this close would be a few float steps apart
+                break
+            else:
+                counts.append(_cheb_count(r))
+        if len(counts) < 4:
+            continue
+        n1, n2, n3, n4 = counts
+        na, nb = n1 * n2, n3 * n4
+        # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
+        cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
+        if best is None or cost < best[0]:
+            best = (cost, (n1, n2, n3, n4, polar))
+    if best is None:
         return None
-    n1, n2, n3, n4 = (_cheb_count(r) for r in ratios)
-    na, nb = n1 * n2, n3 * n4
-    # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
-    cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
-    return (n1, n2, n3, n4) if force or cost < 0.5 * len(a) * len(b) else None
+    return best[1] if force or best[0] < 0.5 * len(a) * len(b) else None
 
 
 def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
     grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
     interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
-    a, b, F = pair.a, pair.b, pair.F
-    n1, n2, n3, n4 = plan
+    n1, n2, n3, n4, polar = plan
+    a, b, F = _coords(pair.a, polar), _coords(pair.b, polar), pair.F
     g1 = _cheb_nodes(a[:, 0].min(), a[:, 0].max(), n1)
     g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
     h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
     h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
-    # W[p, q, c] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory)
-    wgrid = np.zeros((n3, n4 * 4))
+    # W[c, p, q] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory); per
+    # component one (n3, chunk) @ (chunk, n4) product: no (chunk, n4, 4) temporary
+    wgrid = np.zeros((4, n3, n4))
+    buf = np.empty((min(_CHEB_CHUNK, len(b)), n3))
     for s in range(0, len(b), _CHEB_CHUNK):
-        bs = b[s : s + _CHEB_CHUNK]
+        bs, Fs = b[s : s + _CHEB_CHUNK], F[s : s + _CHEB_CHUNK]
         l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
-        wgrid += l3.T @ (l4[:, :, None] * F[s : s + _CHEB_CHUNK, None, :]).reshape(len(bs), n4 * 4)
+        tmp = buf[: len(bs)]
+        for c in range(4):
+            np.multiply(l3, Fs[:, c : c + 1], out=tmp)
+            wgrid[c] += tmp.T @ l4
         progress_step(len(a) * len(bs) // 2)  # half of the pair's work units for the triangle side
-    wgrid = wgrid.reshape(n3 * n4, 4)
+    wgrid = wgrid.reshape(4, n3 * n4).T
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
     bk = np.tile(h4, n3)
-    x = np.multiply.outer(aj, bk)
-    x -= np.multiply.outer(ak, bj)
+    if polar:  # x = s_a s_b (t - u)
+        x = np.subtract.outer(-ak, -bk)
+        x *= np.multiply.outer(aj, bj)
+    else:  # x = a_j b_k - a_k b_j
+        x = np.multiply.outer(aj, bk)
+        x -= np.multiply.outer(ak, bj)
     np.multiply(x, x, out=x)
     np.multiply(x, -inv_sigma2, out=x)
     np.exp(x, out=x)
-    grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
-    grid = np.ascontiguousarray(grid.transpose(0, 2, 1)).reshape(n1, 4 * n2)
+    grid = np.ascontiguousarray((x @ wgrid).T).reshape(4, n1, n2)  # the pair sums at the vertex-side nodes
     sums = np.empty((len(a), 4))
+    buf = np.empty((min(_CHEB_CHUNK, len(a)), n2))
     for s in range(0, len(a), _CHEB_CHUNK):
         a_s = a[s : s + _CHEB_CHUNK]
         l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
-        sums[s : s + len(a_s)] = np.einsum("ncq,nq->nc", (l1 @ grid).reshape(len(a_s), 4, n2), l2)
+        tmp = buf[: len(a_s)]
+        for c in range(4):
+            np.matmul(l1, grid[c], out=tmp)
+            np.einsum("nq,nq->n", tmp, l2, out=sums[s : s + len(a_s), c])
         progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
-    lam = [_lebesgue(k) for k in plan]
+    lam = [_lebesgue(k) for k in plan[:4]]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
 
@@ -451,7 +537,7 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     if not nt or not n:
         return out, 0.0
     if window is not None:
-        plan = _chebyshev_plan(pair, sigma)
+        plan = pair.plan
         if plan is not None:
             sums, factor = _chebyshev_sums(pair, inv_sigma2, plan, progress_step)
             visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
@@ -492,30 +578,100 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     return out, (0.0 if window is None else PRUNE_EPS)
 
 
-def _accumulate(pairs, n_rows, sigma, window, progress_step, visited, only=None):
-    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs."""
+class _Stopped(Exception):
+    """Raised inside a helper thread of :func:`_accumulate` when the main thread has stopped."""
+
+
+def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
+    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs.
+
+    The pairs are shared out over up to ``_THREADS`` threads (largest first, each to the least
+    loaded thread: the same split for the same input, so the result is deterministic); each
+    thread sums into its own arrays, added in thread order at the end. Numpy releases the GIL in
+    the large array operations that make up a pair. Only the calling thread reports progress
+    (so a callback that raises, e.g. a cancel, raises here); the other threads then stop at
+    their next step."""
     inv_sigma2 = 1.0 / (sigma * sigma)
-    acc = np.zeros((n_rows, 4))
-    bound = np.zeros(n_rows)
+    jobs = []
     for pair in pairs:
-        if only is not None:
-            sel = only[pair.rows]
-            if not sel.any():
-                continue
-            sub = _Pair.__new__(_Pair)
-            keep = np.unique(pair.a_inv[sel])
-            remap = np.full(len(pair.a), -1)
-            remap[keep] = np.arange(len(keep))
-            sub.a, sub.b, sub.F, sub.t, sub.groups = pair.a[keep], pair.b, pair.F, pair.t, pair.groups
-            sums, factor = _pair_sums(sub, inv_sigma2, window, progress_step, visited, sigma)
-            rows, inv = pair.rows[sel], remap[pair.a_inv[sel]]
-        else:
-            sums, factor = _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma)
-            rows, inv = pair.rows, pair.a_inv
-        prod = pair.a[:, 0] * pair.a[:, 1]
-        # rows are distinct within a pair: plain fancy-index adds are exact
-        acc[rows] += (sums * prod[:, None])[inv]
-        bound[rows] += (factor * prod * pair.g)[inv]
+        if only is None:
+            jobs.append((pair, pair.rows, pair.a_inv))
+            continue
+        sel = only[pair.rows]
+        if not sel.any():
+            continue
+        inv_all = np.arange(len(pair.a)) if pair.a_inv is None else pair.a_inv
+        keep = np.unique(inv_all[sel])
+        remap = np.full(len(pair.a), -1)
+        remap[keep] = np.arange(len(keep))
+        sub = _Pair.__new__(_Pair)
+        sub.a, sub.a_inv, sub.rows = pair.a[keep], None, None
+        sub.b, sub.F, sub.t, sub.groups, sub.g, sub.plan = pair.b, pair.F, pair.t, pair.groups, pair.g, None
+        jobs.append((sub, pair.rows[sel], remap[inv_all[sel]]))
+    workers = max(1, min(_THREADS, len(jobs)))
+    share = [[] for _ in range(workers)]
+    load = [0] * workers
+    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i][0].work()):
+        w = load.index(min(load))
+        share[w].append(i)
+        load[w] += jobs[i][0].work()
+    stop = []
+
+    def helper_step(amount):
+        if stop:
+            raise _Stopped
+        reporter.add(amount)
+
+    def work(w, step):
+        acc = np.zeros((n_rows, 4))
+        bound = np.zeros(n_rows)
+        count = [0]
+        for i in sorted(share[w]):
+            pair, rows, inv = jobs[i]
+            sums, factor = _pair_sums(pair, inv_sigma2, window, step, count, sigma)
+            prod = pair.a[:, 0] * pair.a[:, 1]
+            sums *= prod[:, None]
+            weight = factor * prod * pair.g
+            # rows are distinct within a pair: plain fancy-index adds are exact
+            if inv is None:
+                acc[rows] += sums
+                bound[rows] += weight
+            else:
+                acc[rows] += sums[inv]
+                bound[rows] += weight[inv]
+        return acc, bound, count[0]
+
+    # Threads of their own (once per bind), not the shared pool: a pool inherited by a forked
+    # process has no threads behind it.
+    helpers = []
+    for w in range(1, workers):
+        box = []
+
+        def target(w=w, box=box):
+            try:
+                box.append(work(w, helper_step))
+            except BaseException as exc:  # re-raised in the calling thread
+                box.append(exc)
+
+        helpers.append((threading.Thread(target=target, name=f"dqskin-cor-{w}", daemon=True), box))
+        helpers[-1][0].start()
+    try:
+        results = [work(0, reporter.work)]
+    except BaseException:
+        stop.append(True)
+        for thread, _ in helpers:
+            thread.join()
+        raise
+    for thread, box in helpers:
+        thread.join()
+        if isinstance(box[0], BaseException):
+            raise box[0]
+        results.append(box[0])
+    acc, bound = results[0][0], results[0][1]
+    for r in results[1:]:
+        acc += r[0]
+        bound += r[1]
+    visited[0] += sum(r[2] for r in results)
     return acc, bound
 
 
@@ -677,19 +833,19 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
         ti = torder[ts_[h] : te[h]]
         a = np.stack([vj[vi], vk[vi]], axis=1)
         b = np.stack([bj[ti], bk[ti]], axis=1)
-        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]]))
+        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]], float(sigma)))
     reporter.step(0.15)
 
     window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
     reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
     visited = [0]
-    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter.work, visited)
+    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter, visited)
 
     # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
     redo = bound > _PRUNE_TOL * acc[:, 3]
     if redo.any():
         reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
-        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter.work, visited, only=redo)
+        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter, visited, only=redo)
         acc[redo] = again[redo]
 
     den = acc[:, 3]
@@ -725,6 +881,10 @@ class _Progress:
     def plan(self, lo, hi, total):
         self.lo, self.hi, self.total, self.done = lo, hi, max(1, total), 0
 
+    def add(self, amount):
+        """Count work done (any thread); only :meth:`work` calls the callback."""
+        self.done += amount
+
     def work(self, amount):
         self.done += amount
         self.step(self.lo + (self.hi - self.lo) * min(1.0, self.done / self.total))
@@ -737,88 +897,6 @@ class _Progress:
 # ------------------------------------------------------------------------------------------------
 # Public: the per-frame kernel
 # ------------------------------------------------------------------------------------------------
-
-
-class _FrameLayout:
-    """What the per-frame kernel needs of a SkinLayout, slot-major (computed once per layout).
-
-    ``idx``/``w`` (k, N): each vertex's non-zero slots compacted to the front in their order
-    (Blender skips zero weights, so this changes nothing), ``inv_total`` (N,) 1 / sum of
-    weights (0 where the vertex stays at rest)."""
-
-    def __init__(self, layout):
-        idx, w = layout.indices, layout.weights
-        if idx.shape[1] == 0:  # no influences at all: one empty slot
-            idx, w = np.zeros((len(idx), 1), np.int32), np.zeros((len(idx), 1), np.float32)
-        nonzero = w > 0
-        order = np.argsort(~nonzero, axis=1, kind="stable")
-        self.idx = np.ascontiguousarray(np.take_along_axis(idx, order, axis=1).T, dtype=np.intp)
-        self.w = np.ascontiguousarray(np.take_along_axis(w, order, axis=1).T, dtype=np.float32)
-        counts = nonzero.sum(axis=1)
-        self.k = max(1, int(counts.max()) if len(counts) else 0)
-        total = layout.total_weight
-        self.inv_total = np.where(total > skinning.WEIGHT_EPSILON, 1.0 / np.maximum(total, 1e-30), 0.0).astype(
-            np.float32
-        )
-
-
-_FRAME_LAYOUTS = weakref.WeakKeyDictionary()
-# Vertices per chunk of the per-frame kernel.
-_FRAME_CHUNK = 16384
-
-
-def _frame_layout(layout):
-    fl = _FRAME_LAYOUTS.get(layout)
-    if fl is None:
-        fl = _FRAME_LAYOUTS[layout] = _FrameLayout(layout)
-    return fl
-
-
-def _blended_rotations(idx, w, table):
-    """(4, n) float32 blend of the bones' quaternions (w, x, y, z rows) for slot-major ``idx``,
-    ``w`` (k, n), ``table`` four (B,) float32 component tables: Blender's running-sum
-    hemisphere rule in each vertex's slot order (a bone whose quaternion has a negative dot
-    product with the sum so far enters with a negated weight). 1-D gathers: numpy gathers 1-D
-    tables much faster than rows of a 2-D one."""
-    acc = np.stack([np.take(table[c], idx[0], mode="clip") * w[0] for c in range(4)])
-    g = np.empty_like(acc)
-    dot = np.empty(acc.shape[1], np.float32)
-    for j in range(1, len(idx)):
-        for c in range(4):
-            np.take(table[c], idx[j], out=g[c], mode="clip")
-        np.multiply(g[0], acc[0], out=dot)
-        for c in range(1, 4):
-            dot += g[c] * acc[c]
-        dot += np.float32(0.0)  # -0.0 counts as 0: no flip
-        np.copysign(w[j], dot, out=dot)
-        g *= dot
-        acc += g
-    return acc
-
-
-def _cross3(a, b):
-    """Cross products of (3, N) arrays."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _rotate(q, v):
-    """Rotate (3, N) vectors by the normalised (4, N) quaternions q (zero q: unchanged):
-    v + 2 (w (u x v) + u x (u x v)) / |q|^2, u = q's vector part."""
-    n2 = (q * q).sum(axis=0)
-    inv = np.divide(2.0, n2, out=np.zeros_like(n2), where=n2 > 1e-30)
-    u = q[1:]
-    t = _cross3(u, v)
-    return v + (q[0] * t + _cross3(u, t)) * inv
-
-
-def _blended_scale(idx, w, inv_total, table):
-    """(3, 3, n) weight-blended 3x3 scale matrices (unflipped weights, divided by the total);
-    ``table`` nine (B,) float32 component tables, row-major."""
-    acc = np.stack([np.take(t, idx[0], mode="clip") * w[0] for t in table])
-    for j in range(1, len(idx)):
-        for r, t in enumerate(table):
-            acc[r] += np.take(t, idx[j], mode="clip") * w[j]
-    return (acc * inv_total).reshape(3, 3, -1)
 
 
 def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normals_out=None):
@@ -837,55 +915,25 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     -------
     points (N, 3) float32 and normals (N, 3) float32 unit (or None), like ``dqs``.
     """
-    if not isinstance(layout, skinning.SkinLayout):
-        raise ValueError(f"layout must be a SkinLayout (see SkinLayout.from_weights), got {type(layout).__name__}")
+    prepared = skinning._prepare(layout, points, normals, out, normals_out)
     n = layout.vertex_count
-    points = checks.vectors(points, "points", n, np.float32, check_finite=False)
     centers = np.asarray(centers)
     if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
         raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
     centers32 = np.ascontiguousarray(centers, dtype=np.float32)
-    if not np.isfinite(centers32).all():
+    if len(centers32) and not math.isfinite(float(centers32.sum(dtype=np.float64))):  # one pass, no temporary
         raise ValueError("centers contain NaN or Inf (or values beyond float32)")
-    if normals is not None:
-        normals = checks.vectors(normals, "normals", n, np.float32, check_finite=False)
-    out = skinning._output(out, "out", n)
-    if normals is not None:
-        normals_out = skinning._output(normals_out, "normals_out", n)
     deform = checks.matrices(deform, "deform", layout.bone_count)
-    bones = bone_dual_quats(deform, rest)
-    fl = _frame_layout(layout)
-    rv = layout.rest_vertices
-    saved = (points[rv].copy(), normals[rv].copy() if normals is not None else None) if len(rv) else None
+    frame = kernels.DqsFrame(layout, deform, bone_dual_quats(deform, rest))
+    blender, signed, quat = kernels.cor_tables(frame)
+    want = normals is not None
 
-    moved, _ = skinning.lbs(layout, centers32, deform)  # LBS of the centre: translation, scale, shear
-    qtable = [np.ascontiguousarray(bones.quat[:, c], dtype=np.float32) for c in range(4)]
-    stable = None
-    if bones.scaled.any():
-        s3 = bones.scale[:, :3, :3]
-        stable = [np.ascontiguousarray(s3[:, i, j], dtype=np.float32) for i in range(3) for j in range(3)]
-    for s in range(0, n, _FRAME_CHUNK):  # chunks: the temporaries stay in cache
-        e = min(n, s + _FRAME_CHUNK)
-        idx, w = fl.idx[: fl.k, s:e], fl.w[: fl.k, s:e]
-        q = _blended_rotations(idx, w, qtable)
-        offset = (points[s:e] - centers32[s:e]).T
-        sb = None
-        if stable is not None:
-            sb = _blended_scale(idx, w, fl.inv_total[s:e], stable)
-            offset = np.einsum("ijn,jn->in", sb, offset)
-        np.add(_rotate(q, offset).T, moved[s:e], out=out[s:e])
-        if normals is not None:
-            src = normals[s:e].T
-            if sb is not None:  # cof(S) n = n0 (c1 x c2) + n1 (c2 x c0) + n2 (c0 x c1), c = columns
-                c0, c1, c2 = sb[:, 0], sb[:, 1], sb[:, 2]
-                src = _cross3(c1, c2) * src[0] + _cross3(c2, c0) * src[1] + _cross3(c0, c1) * src[2]
-            nr = _rotate(q, src)
-            length = np.sqrt((nr * nr).sum(axis=0))
-            good = length > 1e-20
-            np.divide(nr, np.where(good, length, 1.0), out=nr)
-            normals_out[s:e] = np.where(good[:, None], nr.T, normals[s:e])
-    if saved is not None:
-        out[rv] = saved[0]
-        if normals is not None:
-            normals_out[rv] = saved[1]
-    return out, normals_out
+    def body(ws, c, s, e, k, dst, ndst):
+        if k == 1:  # one bone per vertex: p* = p, so v' is LBS
+            kernels.lbs_chunk(ws, layout, c, frame.lbs, s, e, k, want, dst, ndst)
+        else:
+            flip = frame.flips[c]
+            table = blender if flip else signed
+            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers32)
+
+    return skinning._execute(layout, prepared, body, "cor")
