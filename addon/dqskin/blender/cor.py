@@ -231,13 +231,14 @@ def stored_centers(mesh_object, signature):
     return out if np.isfinite(out).all() else None
 
 
-def centers(mesh_object, bind, sigma=None, max_weight_distance=None):
-    """The centres (N, 3) float32 of ``bind``: the kept ones when still valid, else computed and kept."""
+def centers(mesh_object, bind, sigma=None, max_weight_distance=None, progress=None):
+    """The centres (N, 3) float32 of ``bind``: the kept ones when still valid, else computed (with
+    ``progress(fraction)``, see :meth:`Job.run`) and kept."""
     job = prepare(mesh_object, bind, sigma, max_weight_distance)
     held = stored_centers(mesh_object, job.signature)
     if held is not None:
         return held
-    job.run()
+    job.run(progress)
     job.store(mesh_object)
     return job.centers
 

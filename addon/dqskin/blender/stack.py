@@ -176,13 +176,7 @@ def default_centers(mesh_object, armature_object, progress=None):
     from . import cor as _cor
 
     bind = _bind.read_bind(mesh_object, armature_object)
-    job = _cor.prepare(mesh_object, bind)
-    held = _cor.stored_centers(mesh_object, job.signature)
-    if held is not None:
-        return held.astype(np.float64)
-    job.run(progress)
-    job.store(mesh_object)
-    return job.centers.astype(np.float64)
+    return _cor.centers(mesh_object, bind, progress=progress).astype(np.float64)
 
 
 def _rest_crc(mesh_object):
