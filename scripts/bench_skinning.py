@@ -160,7 +160,9 @@ def bench_size(bpy, n_vertices, repeat):
     machine load.
     """
     from dqskin.blender import armature as bridge_armature
+    from dqskin.blender import cor as bridge_cor
     from dqskin.blender import skinning as bridge
+    from dqskin.core import cor as core_cor
     from dqskin.core import skinning as core
 
     from dqskin.blender import bind as bridge_bind
@@ -181,8 +183,8 @@ def bench_size(bpy, n_vertices, repeat):
     preview = bpy.data.objects.new("BenchPreview", obj.data.copy())  # our result goes here
     scene.collection.objects.link(preview)
     rows = []
-    for method in ("lbs", "dqs", "blend"):
-        mod.use_deform_preserve_volume = method != "lbs"
+    for method in ("lbs", "dqs", "blend", "cor"):
+        mod.use_deform_preserve_volume = method != "lbs"  # CoR is timed against Blender's DQS
         skinner = bridge.Skinner(obj, method, blend_group="blend_factor" if method == "blend" else None)
         ours, blender = [], []
         for i in range(repeat + 2):
@@ -205,11 +207,14 @@ def bench_size(bpy, n_vertices, repeat):
         points = bridge.rest_positions(obj, skinner.bind)
         deform, rest = bridge_armature.deform_matrices(arm, obj, skinner.bind.bone_names, depsgraph)
         factor = skinner.bind.group_weight("blend_factor") if method == "blend" else None
+        # The centres the Skinner bound (kept in the mesh's dqskin_cor_center: no recomputation here).
+        centers = bridge_cor.centers(obj, skinner.bind) if method == "cor" else None
         out = np.empty((n, 3), np.float32)
         kernel = {
             "lbs": lambda: core.lbs(layout, points, deform, out=out),
             "dqs": lambda: core.dqs(layout, points, deform, rest, out=out),
             "blend": lambda: core.blend(layout, points, deform, rest, factor, out=out),
+            "cor": lambda: core_cor.cor(layout, points, centers, deform, rest, out=out),
         }[method]
         samples = []
         for _ in range(repeat):
@@ -400,6 +405,75 @@ def print_rigify(bpy, n_vertices, repeat):
           "change (Rigify's 706-bone pose evaluation included); ratio = median of back-to-back ours/Blender.")
 
 
+def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
+    """Per-frame evaluation times of ``obj`` (two warm-up frames dropped), alternating poses."""
+    samples = []
+    for i in range(repeat + 2):
+        set_pose(arm, (start + i) % 2)
+        t0 = time.perf_counter()
+        depsgraph.update()
+        obj.evaluated_get(depsgraph)
+        if i >= 2:
+            samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def bench_stack(bpy, sizes, repeat, out=print, rounds=3):
+    """Print the CoR deformer's cost per frame in the stack against Blender's own DQS (Armature modifier,
+    Preserve Volume) and dqskin's numpy CoR (``dqskin.core.cor.cor``); returns the rows.
+
+    The tube is this benchmark's (``build_scene``, ``set_pose``), as in every table. Columns: vertices, Blender
+    DQS ms, then ms and ratio to it for each engine of ``dqskin.blender.stack.ENGINES`` ("nodes", "groups",
+    "modifiers"), numpy CoR ms (medians of ``rounds`` x ``repeat`` frames). The engines take turns, ``rounds``
+    times, and Blender's DQS is timed before and between them (median of all), so a load change on a shared
+    machine shows in every column. The centres are a cheap stand-in (the cost does not depend on their values):
+    the weighted mean of each vertex's bones' heads, pulled towards the vertex.
+    """
+    from dqskin.blender import bind as _bind
+    from dqskin.blender.armature import deform_matrices
+    from dqskin.blender.mesh_io import read_positions
+    from dqskin.blender.stack import ENGINES, apply_to_stack, remove_from_stack
+    from dqskin.core.cor import cor as numpy_cor
+    from dqskin.core.layout import SkinLayout
+
+    out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, "
+        f"median of {rounds} x {repeat} frames (ms per frame; ratio = engine / Blender DQS)")
+    out(f"{'vertices':>9} {'Blender DQS':>12}" + "".join(f" {e:>10} {'ratio':>6}" for e in ENGINES)
+        + f" {'numpy CoR':>10}")
+    rows = []
+    for size in sizes:
+        _scene, arm, obj, mod = build_scene(bpy, size)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        mod.use_deform_preserve_volume = True
+        bind = _bind.read_bind(obj, arm)
+        points = read_positions(obj.data)
+        heads = np.array([arm.data.bones[n].head_local for n in bind.bone_names], dtype=np.float64)
+        share = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
+        centers = (0.7 * np.einsum("nk,nkc->nc", share, heads[bind.indices]) + 0.3 * points).astype(np.float32)
+        dqs = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        engines = {engine: [] for engine in ENGINES}
+        for _round in range(rounds):  # engines in turn, so a load spike does not hit one column only
+            for engine in ENGINES:
+                apply_to_stack(obj, "cor", centers=centers, engine=engine)
+                engines[engine] += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
+                remove_from_stack(obj)
+                dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+        deform, rest = deform_matrices(arm, obj, bind.bone_names)
+        samples = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            numpy_cor(layout, points, centers, deform, rest)
+            samples.append(time.perf_counter() - t0)
+        dqs_ms = 1e3 * statistics.median(dqs)
+        engine_ms = [1e3 * statistics.median(engines[e]) for e in ENGINES]
+        row = (len(points), dqs_ms, *engine_ms, 1e3 * statistics.median(samples))
+        rows.append(row)
+        out(f"{row[0]:>9} {dqs_ms:>12.2f}" + "".join(f" {ms:>10.2f} {ms / dqs_ms:>6.2f}" for ms in engine_ms)
+            + f" {row[-1]:>10.2f}")
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000, 1_000_000])
@@ -410,6 +484,9 @@ def main(argv=None):
                              "chooser's trial frames do not dominate)")
     parser.add_argument("--rigify", type=int, nargs="?", const=50_000, default=None, metavar="VERTICES",
                         help="also time Rigify's human with a body of about VERTICES vertices (default 50000)")
+    parser.add_argument("--stack", type=int, nargs="*", default=None, metavar="VERTICES",
+                        help="also time Centers of Rotation in the modifier stack (each engine of "
+                             "dqskin.blender.stack) against Blender's DQS, e.g. --stack 10000 100000")
     args = parser.parse_args(argv)
 
     import bpy
@@ -427,16 +504,20 @@ def main(argv=None):
             rows, bind_row = bench_size(bpy, size, repeat)
             binds.append(bind_row)
             for n, method, kernel_ms, ours, blender, ratio, threads in rows:
-                label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend"}[method]
+                label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend", "cor": "CoR"}[method]
                 print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
                 sys.stdout.flush()
-        print("Blender column: Preserve Volume off for LBS, on for DQS and blend. "
+        print("Blender column: Preserve Volume off for LBS, on for DQS, blend and CoR (CoR's first frame binds "
+              "its centres and is not timed). "
               "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
               "ours/Blender. threads: what our layout chose (1 when the other core is busy).")
         print()
         print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
         for n, read_ms, layout_ms in binds:
             print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
+    if args.stack:
+        print()
+        bench_stack(bpy, args.stack, max(5, args.repeat or 9))
     if not args.skin_sizes:
         if args.rigify:
             print_rigify(bpy, args.rigify, max(9, args.repeat or 15))

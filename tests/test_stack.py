@@ -6,7 +6,7 @@ per-frame formula below (the core's ``cor`` is written elsewhere; the formula is
 q_i = normalize(sum_j w_ij q_j), each q_j (w >= 0) brought into the running sum's hemisphere in slot
 order; v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij.
 
-The per-frame cost table is ``dqskin.blender.stack.bench_gn`` (called by ``scripts/bench_skinning.py``).
+The per-frame cost table is ``scripts/bench_skinning.py --stack``.
 """
 import os
 import subprocess

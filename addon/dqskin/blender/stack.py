@@ -40,8 +40,8 @@
   formula exactly, with scaled bones too and with the same per-vertex hemisphere rule as dqskin's
   numpy CoR and Blender's DQS; and from 100k vertices on it is the fastest of the three (O(vertices x
   influences), one modifier; 2.0x Blender's DQS at 100k, about 1x at 1M; at 10k a tree's fixed cost makes
-  "modifiers" faster; :func:`bench_gn`, table in the README "In the modifier stack"). Its cost is that weights
-  are a copy: "groups" keeps weight painting live, "modifiers" too (for rigid rigs).
+  "modifiers" faster; ``scripts/bench_skinning.py --stack``, table in the README "In the modifier
+  stack"). Its cost is that weights are a copy: "groups" keeps weight painting live, "modifiers" too (for rigid rigs).
 
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
   keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
@@ -63,7 +63,6 @@ override does not keep a custom property added to it across a reload, so for an 
 the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
 """
 import json
-import time
 import zlib
 
 import numpy as np
@@ -73,7 +72,7 @@ from . import caches, freshness, gn_cor
 from .modifier import modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers",
-           "centers_signature", "centers_are_stale", "bench_gn", "STACK_METHODS", "ENGINES", "PROPERTY")
+           "centers_signature", "centers_are_stale", "STACK_METHODS", "ENGINES", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 ENGINES = ("nodes", "groups", "modifiers")  # CoR engines; the first is the default (see the module docstring)
@@ -597,77 +596,3 @@ def remove_from_stack(mesh_object):
     _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
-
-
-def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
-    """Per-frame evaluation times of ``obj`` (two warm-up frames dropped), alternating poses."""
-    samples = []
-    for i in range(repeat + 2):
-        set_pose(arm, (start + i) % 2)
-        t0 = time.perf_counter()
-        depsgraph.update()
-        obj.evaluated_get(depsgraph)
-        if i >= 2:
-            samples.append(time.perf_counter() - t0)
-    return samples
-
-
-def bench_gn(sizes, repeat, build_scene, set_pose, out=print, rounds=3):
-    """Print the CoR deformer's cost per frame in the stack against Blender's own DQS (Armature modifier,
-    Preserve Volume) and dqskin's numpy CoR (``dqskin.core.cor.cor``); returns the rows.
-
-    ``build_scene(bpy, n_vertices) -> (scene, armature, mesh object, Armature modifier)`` and
-    ``set_pose(armature, phase)`` are the benchmark's (``scripts/bench_skinning.py``), so every table
-    measures the same tube. Columns: vertices, Blender DQS ms, then ms and ratio to it for each engine of
-    :data:`ENGINES` ("nodes", "groups", "modifiers"), numpy CoR ms (medians of ``rounds`` x ``repeat``
-    frames). The engines take turns, ``rounds`` times, and Blender's DQS is timed before and between them
-    (median of all), so a load change on a shared machine shows in every column. The centres are a cheap
-    stand-in (the cost does not depend on their values): the weighted mean of each vertex's bones' heads,
-    pulled towards the vertex.
-    """
-    import statistics
-
-    import bpy
-
-    from ..core.cor import cor as numpy_cor
-    from ..core.layout import SkinLayout
-    from . import bind as _bind
-    from .armature import deform_matrices
-    from .mesh_io import read_positions
-
-    out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, "
-        f"median of {rounds} x {repeat} frames (ms per frame; ratio = engine / Blender DQS)")
-    out(f"{'vertices':>9} {'Blender DQS':>12}" + "".join(f" {e:>10} {'ratio':>6}" for e in ENGINES)
-        + f" {'numpy CoR':>10}")
-    rows = []
-    for size in sizes:
-        _scene, arm, obj, mod = build_scene(bpy, size)
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        mod.use_deform_preserve_volume = True
-        bind = _bind.read_bind(obj, arm)
-        points = read_positions(obj.data)
-        heads = np.array([arm.data.bones[n].head_local for n in bind.bone_names], dtype=np.float64)
-        share = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
-        centers = (0.7 * np.einsum("nk,nkc->nc", share, heads[bind.indices]) + 0.3 * points).astype(np.float32)
-        dqs = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
-        engines = {engine: [] for engine in ENGINES}
-        for _round in range(rounds):  # engines in turn, so a load spike does not hit one column only
-            for engine in ENGINES:
-                apply_to_stack(obj, "cor", centers=centers, engine=engine)
-                engines[engine] += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
-                remove_from_stack(obj)
-                dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
-        layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
-        deform, rest = deform_matrices(arm, obj, bind.bone_names)
-        samples = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            numpy_cor(layout, points, centers, deform, rest)
-            samples.append(time.perf_counter() - t0)
-        dqs_ms = 1e3 * statistics.median(dqs)
-        engine_ms = [1e3 * statistics.median(engines[e]) for e in ENGINES]
-        row = (len(points), dqs_ms, *engine_ms, 1e3 * statistics.median(samples))
-        rows.append(row)
-        out(f"{row[0]:>9} {dqs_ms:>12.2f}" + "".join(f" {ms:>10.2f} {ms / dqs_ms:>6.2f}" for ms in engine_ms)
-            + f" {row[-1]:>10.2f}")
-    return rows
