@@ -231,3 +231,99 @@ def test_displacement():
 def test_distance_to_line_rejects_zero_direction():
     with pytest.raises(ValueError):
         metrics.distance_to_line(np.zeros((1, 3)), [0, 0, 0], [0, 0, 0])
+
+
+# --- joint ring from the weights, open meshes, the bulge ----------------------------------------------
+
+def test_joint_vertices_fall_back_to_the_most_even_ring_when_none_is_between_40_and_60():
+    # Like Blender's automatic weights on a ring mesh: the rings' shares jump 0.9/0.1 -> 0.7/0.3 ->
+    # 0.3/0.7, never between 40/60 and 60/40. The ring is the two rings closest to even.
+    w = np.array([[1.0, 0.0], [0.9, 0.1], [0.7, 0.3], [0.3, 0.7], [0.1, 0.9], [0.0, 1.0]])
+    assert sorted(metrics.joint_vertices(w, [-1, 0], ring_width=0.0)[1]) == [2, 3]
+    assert sorted(metrics.joint_vertices(w, [-1, 0], ring_width=0.25)[1]) == [1, 2, 3, 4]
+    assert metrics.joint_vertices(w[[0, 5]], [-1, 0]) == {}                # a hard seam: no joint
+    even = np.vstack([w, [[0.5, 0.5]]])
+    assert sorted(metrics.joint_vertices(even, [-1, 0])[1]) == [6]         # an even vertex wins
+
+
+def test_open_boundary_finds_each_hole_and_capping_restores_the_closed_volume():
+    c = meshes.cylinder(radius=0.5, start=(0, 0, 0), end=(2, 0, 0), rings=9, segments=16)
+    caps = np.any(c.triangles >= len(c.vertices) - 2, axis=1)              # the two end fans
+    sleeve = c.triangles[~caps]
+    edges, hole = metrics.open_boundary(sleeve)
+    assert len(edges) == 32 and sorted(np.bincount(hole)) == [16, 16]
+    assert metrics.open_boundary(c.triangles)[0].shape == (0, 2)
+    points, triangles = metrics.capped(c.vertices, sleeve, (edges, hole))
+    assert trimesh.Trimesh(points, triangles, process=False).is_watertight
+    assert metrics.signed_volume(points, triangles) == pytest.approx(metrics.signed_volume(c.vertices, c.triangles),
+                                                                   rel=1e-12)
+    # capped, the volume does not depend on where the sleeve is (the sleeve alone would)
+    moved = metrics.capped(c.vertices + (5.0, 3.0, 0.0), sleeve, (edges, hole))
+    assert metrics.signed_volume(*moved) == pytest.approx(metrics.signed_volume(points, triangles), rel=1e-9)
+
+
+def elbow(bend_degrees, rings=41, segments=32):
+    """The elbow of the sample rig in the core: a tube on (0,0,0)-(1,0,0)-(2,0,0), band weights of width 1,
+    the lower bone bent about +Z at the joint. Returns (cylinder, indices, weights, deform, rest, heads, tails)."""
+    from dqskin.core import skinning
+
+    c = meshes.cylinder(radius=0.5, start=(0, 0, 0), end=(2, 0, 0), rings=rings, segments=segments)
+    w = meshes.band_weights(c.vertices[:, 0], [0.0, 1.0, 2.0], width=1.0)
+    a = np.radians(bend_degrees)
+    r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    lower = np.eye(4)
+    lower[:3, :3], lower[:3, 3] = r, np.array([1.0, 0, 0]) - r @ [1.0, 0, 0]
+    rest = np.stack([np.eye(4), np.eye(4)])
+    rest[1, :3, 3] = (1.0, 0, 0)
+    deform = np.stack([np.eye(4), lower])
+    heads = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    tails = np.array([[1.0, 0, 0], [1.0 + np.cos(a), np.sin(a), 0]])
+    layout = skinning.SkinLayout.from_weights(np.tile([0, 1], (len(w), 1)), w, 2)
+    return c, layout, w, deform, rest, heads, tails
+
+
+def _skinned(method, degrees):
+    from dqskin.core import cor, skinning
+
+    c, layout, w, deform, rest, heads, tails = elbow(degrees)
+    if method == "lbs":
+        out = skinning.lbs(layout, c.vertices, deform)[0]
+    elif method == "dqs":
+        out = skinning.dqs(layout, c.vertices, deform, rest)[0]
+    else:
+        centers = cor.rotation_centers(c.vertices, c.triangles, np.tile([0, 1], (len(w), 1)), w)
+        out = cor.cor(layout, c.vertices, centers, deform, rest)[0]
+    rest_heads, rest_tails = np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.array([[1.0, 0, 0], [2.0, 0, 0]])
+    bend = metrics.bend_direction(deform[0], (1, 0, 0), tails[1] - heads[1])
+    assert bend == pytest.approx([0.0, np.sin(np.radians(degrees)), 0.0])
+    return metrics.joint_bulge(out, c.vertices, heads, tails, rest_heads, rest_tails, bend)
+
+
+@pytest.mark.parametrize("bend", [90.0, 120.0])
+def test_bulge_of_the_elbow_orders_the_methods(bend):
+    lbs, dqs, cor = (_skinned(m, bend) for m in ("lbs", "dqs", "cor"))
+    assert dqs[0] > 0.05                                   # DQS swells outward
+    assert 0.0 <= cor[0] < dqs[0]                          # CoR swells less
+    assert lbs[1] < -0.2                                   # LBS collapses ...
+    assert cor[1] > -0.05 and dqs[1] > -0.05               # ... the others do not
+    assert lbs[0] < 0.5 * dqs[0]                           # LBS hardly swells
+
+
+def test_bulge_is_zero_when_nothing_bends_and_counts_only_the_outer_side():
+    c, layout, w, deform, rest, heads, tails = elbow(0.0)
+    rh, rt = heads.copy(), tails.copy()
+    assert metrics.joint_bulge(c.vertices, c.vertices, heads, tails, rh, rt, (0, 0, 0)) == \
+        pytest.approx((0.0, 0.0), abs=1e-12)
+    # push the inner side (+Y, towards the bend to +Y) out: an outer-side bulge must not see it
+    pushed = c.vertices.copy()
+    inner = (pushed[:, 1] > 0.1) & (np.abs(pushed[:, 0] - 1.0) < 0.3)
+    pushed[inner, 1] *= 1.5
+    bent = metrics.bend_direction(np.eye(4), (1, 0, 0), (0, 1, 0))         # bends towards +Y
+    # posed bones: the lower one turned to +Y; measure the straight mesh against them at the joint band only
+    band = np.flatnonzero(np.abs(pushed[:, 0] - 1.0) < 0.3)
+    straight = metrics.joint_bulge(pushed, c.vertices, rh, rt, rh, rt, bent, vertices=band)
+    assert straight[0] == pytest.approx(0.0, abs=1e-9)
+    pushed[inner, 1] /= 1.5
+    pushed[(pushed[:, 1] < -0.1) & (np.abs(pushed[:, 0] - 1.0) < 0.3), 1] *= 1.5      # the outer side
+    assert metrics.joint_bulge(pushed, c.vertices, rh, rt, rh, rt, bent, vertices=band)[0] == \
+        pytest.approx(0.5, rel=1e-9)

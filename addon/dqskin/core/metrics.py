@@ -7,7 +7,13 @@ These are the numbers that tell the candy-wrapper artefact apart from a good def
   from an axis line; :func:`joint_radius` takes the axis through a posed joint along the
   bisector of its two bones, which is the ring's own axis under DQS and under LBS;
 - :func:`joint_vertices`: the vertices shared evenly by a bone and its parent, the ones that
-  pinch (for meshes without rings, such as a glTF character);
+  pinch (for meshes without rings, such as a glTF character); where no vertex is shared evenly
+  (Blender's automatic weights), the most evenly shared ones, found from the weights;
+- :func:`open_boundary` and :func:`capped`: an open mesh (an uncapped sleeve) has no volume of
+  its own; each hole is closed by a fan to its boundary's centroid, so its volume is that of
+  the capped mesh (an approximation of what the sleeve encloses, and said so by the callers);
+- :func:`joint_bulge`: on the outer (convex) side of a bent joint, the largest and smallest
+  ``d' / d - 1``, d the rest distance of a vertex from the bones and d' the posed one;
 - :func:`distance_to_segments`: each vertex's distance from the skeleton (the bones as line
   segments); its largest value against rest is the bulge (DQS swells on the outside of a bend);
 - :func:`displacement`: the per-vertex distance between two results (LBS against DQS).
@@ -15,6 +21,8 @@ These are the numbers that tell the candy-wrapper artefact apart from a good def
 Shapes: points ``(N, 3)``, triangles ``(T, 3)`` int, weights ``(N, B)``, directions ``(3,)``.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -29,6 +37,12 @@ __all__ = [
     "joint_radius",
     "joint_vertices",
     "distance_to_segments",
+    "closest_on_segments",
+    "open_boundary",
+    "capped",
+    "bend_direction",
+    "outer_side",
+    "joint_bulge",
     "displacement",
 ]
 
@@ -154,13 +168,19 @@ def joint_radius(points, joint_point, parent_direction, child_direction) -> floa
     return ring_radius(points, joint_point, joint_axis(parent_direction, child_direction))
 
 
-def joint_vertices(weights, parents, balance=0.4, share=0.5) -> dict:
+def joint_vertices(weights, parents, balance=0.4, share=0.5, ring_width=0.1, least_balance=0.1) -> dict:
     """Vertices shared evenly by each bone and its parent: ``{child index: (M,) int64 indices}``.
 
     weights : (N, B) float, columns in bone order; parents : (B,) int, -1 for a root.
     A vertex belongs to the joint of child c and parent p when the two carry at least ``share``
     of its total weight and each has at least ``balance`` of their sum (0.4: between 40/60 and
-    60/40). Joints with no such vertex are left out. These are the vertices LBS pinches most.
+    60/40). These are the vertices LBS pinches most.
+
+    Where no vertex of a joint is that even (Blender's automatic weights: no vertex between
+    40/60 and 60/40), the joint ring is found from the weights themselves: the vertices whose
+    two bones are closest to even, that is whose smaller share ``min(w_c, w_p) / (w_c + w_p)`` is
+    within ``ring_width`` of the joint's largest smaller share, provided that one is at least
+    ``least_balance`` (10/90). Joints with no such vertex are left out.
     """
     w = np.asarray(weights, dtype=np.float64)
     parents = np.asarray(parents, dtype=np.int64).reshape(-1)
@@ -175,9 +195,14 @@ def joint_vertices(weights, parents, balance=0.4, share=0.5) -> dict:
             continue
         pair = w[:, child] + w[:, parent]
         with np.errstate(invalid="ignore", divide="ignore"):
-            even = np.minimum(w[:, child], w[:, parent]) >= balance * pair - 1e-9
-            enough = pair >= share * total
-        ids = np.flatnonzero(even & enough & (pair > 0.0))
+            smaller = np.where(pair > 0.0, np.minimum(w[:, child], w[:, parent]) / pair, 0.0)
+            enough = (pair >= share * total) & (pair > 0.0)
+        smaller = np.where(enough, smaller, -1.0)
+        ids = np.flatnonzero(smaller >= balance - 1e-9)
+        if not len(ids) and len(smaller):
+            best = float(smaller.max())
+            if best >= least_balance:
+                ids = np.flatnonzero(smaller >= best - ring_width - 1e-12)
         if len(ids):
             out[child] = ids
     return out
@@ -219,6 +244,141 @@ def distance_to_segments(points, heads, tails) -> np.ndarray:
         t += np.multiply(dz, dz, out=tmp)
         np.minimum(best, t, out=best)
     return np.sqrt(best, out=best)
+
+
+def closest_on_segments(points, heads, tails) -> tuple:
+    """``(distance (N,), closest (N, 3))``: each point's distance from the nearest segment
+    ``heads[i] -> tails[i]`` ((B, 3) each) and the nearest point on it (float64)."""
+    p = _points(points)
+    heads, tails = _points(heads, "heads"), _points(tails, "tails")
+    if heads.shape != tails.shape or len(heads) == 0:
+        raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
+    best = np.full(len(p), np.inf)
+    closest = np.zeros_like(p)
+    for head, tail in zip(heads, tails):                      # B is small; N is the long axis
+        seg = tail - head
+        length2 = float(seg @ seg)
+        t = np.clip((p - head) @ seg / length2, 0.0, 1.0) if length2 > 0.0 else np.zeros(len(p))
+        on = head + t[:, None] * seg
+        d = np.linalg.norm(p - on, axis=1)
+        nearer = d < best
+        best[nearer] = d[nearer]
+        closest[nearer] = on[nearer]
+    return best, closest
+
+
+def open_boundary(triangles) -> tuple:
+    """The holes of a triangle mesh: ``(edges (E, 2) int64, hole (E,) int64)``.
+
+    ``edges`` are the directed edges (a, b) that no triangle walks as (b, a): the boundary,
+    in the winding of the triangles that own them; ``hole`` numbers the connected boundary
+    loops 0, 1, ... (by shared vertices). A closed mesh gives two empty arrays.
+    """
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    directed = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    if not len(directed):
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    n = int(directed.max()) + 1
+    forward = directed[:, 0] * n + directed[:, 1]
+    backward = directed[:, 1] * n + directed[:, 0]
+    edges = directed[~np.isin(forward, backward)]
+    if not len(edges):
+        return edges, np.zeros(0, np.int64)
+    # Connected loops by label propagation over the boundary's vertices (few, rest data only).
+    vertices, local = np.unique(edges, return_inverse=True)
+    local = local.reshape(-1, 2)
+    label = np.arange(len(vertices))
+    while True:
+        low = np.minimum(label[local[:, 0]], label[local[:, 1]])
+        new = label.copy()
+        np.minimum.at(new, local[:, 0], low)
+        np.minimum.at(new, local[:, 1], low)
+        new = new[new]                                           # pointer jumping: log steps
+        if np.array_equal(new, label):
+            break
+        label = new
+    _, hole = np.unique(label[local[:, 0]], return_inverse=True)
+    return edges, hole.reshape(-1).astype(np.int64)
+
+
+def capped(points, triangles, boundary) -> tuple:
+    """``(points (N + H, 3), triangles (T + E, 3))``: the mesh with each hole closed by a fan.
+
+    boundary : :func:`open_boundary`'s ``(edges, hole)``. Each hole gets one new point, the mean
+    of its boundary vertices (per boundary edge, so weighted by edge count), and a triangle
+    (b, a, centre) per boundary edge (a, b), wound like the mesh. The capped mesh is closed, so
+    :func:`signed_volume` of it does not depend on the origin; for an open sleeve it is the
+    volume of the sleeve with flat-ish lids: an approximation of what the sleeve encloses.
+    """
+    p = _points(points)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    edges, hole = boundary
+    if not len(edges):
+        return p, t
+    holes = int(hole.max()) + 1
+    centres = np.zeros((holes, 3))
+    np.add.at(centres, hole, p[edges[:, 0]])
+    centres /= np.bincount(hole, minlength=holes)[:, None]
+    lids = np.stack([edges[:, 1], edges[:, 0], len(p) + hole], axis=1)
+    return np.concatenate([p, centres]), np.concatenate([t, lids])
+
+
+def bend_direction(parent_deform, parent_rest_direction, child_direction) -> np.ndarray:
+    """(3,) where a joint bends to, in rest space: the posed child direction taken back through
+    the parent's deform matrix ``parent_deform`` (4, 4), without its part along the parent's rest
+    direction. Its length is the sine of the bend (0 for a straight or twisted joint)."""
+    p = _unit(parent_rest_direction, "parent_rest_direction")
+    c = _unit(child_direction, "child_direction")
+    linear = np.asarray(parent_deform, dtype=np.float64).reshape(4, 4)[:3, :3]
+    b = np.linalg.solve(linear, c) if abs(np.linalg.det(linear)) > 1e-12 else c
+    n = np.linalg.norm(b)
+    b = b / n if n > 0.0 else b
+    return b - (b @ p) * p
+
+
+def outer_side(rest_points, rest_closest, bend, min_bend_degrees=1.0) -> np.ndarray:
+    """(N,) bool: the vertices on the outer (convex) side of a joint bending towards ``bend``
+    (:func:`bend_direction`, rest space).
+
+    Decided at rest, where it is unambiguous: a vertex is outside when its offset from the
+    nearest point of the rest skeleton (``rest_closest``, from :func:`closest_on_segments`) points
+    away from the bend, ``(p - closest) . bend < 0``. (Decided on the posed mesh, a deep fold's
+    inner vertices that cross a bone would count as outer.) A joint bent by less than
+    ``min_bend_degrees`` has no outer side: every vertex counts.
+    """
+    b = np.asarray(bend, dtype=np.float64).reshape(3)
+    rel = _points(rest_points, "rest_points") - _points(rest_closest, "rest_closest")
+    if np.linalg.norm(b) < math.sin(math.radians(min_bend_degrees)):
+        return np.ones(len(rel), dtype=bool)
+    return rel @ b < 0.0
+
+
+def joint_bulge(points, rest_points, heads, tails, rest_heads, rest_tails, bend, vertices=None,
+                floor=1e-6) -> tuple:
+    """``(bulge, shrink)`` of a joint: the largest and the smallest ``d' / d - 1`` on its outer side.
+
+    d : each vertex's rest distance from the bones (``rest_heads`` -> ``rest_tails``, (B, 3));
+    d' : its posed distance from the posed bones (``heads`` -> ``tails``). ``vertices`` (M,) int
+    limits the measure to the joint's vertices (by default all); the outer side is
+    :func:`outer_side` of ``bend`` (:func:`bend_direction`). Vertices with ``d <= floor`` times
+    the largest d (on a bone) are left out. A positive bulge is the DQS swelling on the outside
+    of a bend; a negative shrink is the LBS collapse. ``(None, None)`` when no vertex qualifies.
+    """
+    posed = _points(points)
+    rest = _points(rest_points, "rest_points")
+    if posed.shape != rest.shape:
+        raise ValueError(f"points {posed.shape} and rest_points {rest.shape} differ in shape")
+    if vertices is not None:
+        vertices = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        posed, rest = posed[vertices], rest[vertices]
+    d_rest, closest = closest_on_segments(rest, rest_heads, rest_tails)
+    d_posed = distance_to_segments(posed, heads, tails)
+    keep = d_rest > floor * (float(d_rest.max()) if len(d_rest) else 0.0)
+    keep &= outer_side(rest, closest, bend)
+    if not keep.any():
+        return None, None
+    ratio = d_posed[keep] / d_rest[keep]
+    return float(ratio.max() - 1.0), float(ratio.min() - 1.0)
 
 
 def displacement(a, b) -> np.ndarray:
