@@ -33,7 +33,7 @@ def test_create_makes_two_labelled_copies_side_by_side(bpy, candy):
 
     mesh = candy["mesh"]
     before = set(bpy.data.objects)
-    c = compare.create_comparison(mesh)
+    c = compare.create_comparison(mesh, methods=("lbs", "dqs"))
     made = set(bpy.data.objects) - before
     assert made == {c.objects["lbs"], c.objects["dqs"], c.labels["lbs"], c.labels["dqs"]}
     lbs, dqs = c.objects["lbs"], c.objects["dqs"]
@@ -49,6 +49,11 @@ def test_create_makes_two_labelled_copies_side_by_side(bpy, candy):
         assert tuple(obj["dqskin_heat_range"]) == c.heat_range
     assert c.metrics["lbs"].volume_ratio == pytest.approx(1.0)         # frame 1: rest
     assert c.max_displacement < 1e-6
+    # float noise (LBS and DQS agree to ~1e-7 here) is "the same": no scale stretched over it
+    assert c.heat_range == (0.0, 0.0) and 0.0 < c.max_displacement < c.tolerance
+    heat = np.empty(len(lbs.data.vertices) * 4, dtype=np.float32)
+    lbs.data.color_attributes[compare.HEAT_ATTRIBUTE].data.foreach_get("color", heat)
+    assert np.allclose(heat.reshape(-1, 4), heat_colours([0.0], 1.0), atol=1e-6)   # all blue
 
 
 @pytest.mark.parametrize("frame, degrees", [(19, 90.0), (37, 180.0)])
@@ -56,7 +61,7 @@ def test_update_measures_the_current_frame(bpy, candy, frame, degrees):
     from dqskin.blender import compare
 
     mesh = candy["mesh"]
-    compare.create_comparison(mesh)
+    compare.create_comparison(mesh, methods="lbs,dqs")
     bpy.context.scene.frame_set(frame)
     c = compare.update_comparison(mesh)
     half = math.radians(degrees) / 2
@@ -103,7 +108,7 @@ def test_fixed_heat_range_and_find(bpy, candy):
     compare.create_comparison(mesh, heat_range=1.0)
     bpy.context.scene.frame_set(19)
     found = compare.find_comparison(mesh)
-    assert found is not None and set(found.objects) == {"lbs", "dqs"}
+    assert found is not None and set(found.objects) == {"lbs", "dqs", "cor"} and found.reference == "dqs"
     c = compare.update_comparison(found)
     assert c.heat_range == (0.0, 1.0)
 
@@ -116,7 +121,7 @@ def test_remove_leaves_the_scene_as_before(bpy, candy):
     before, state = snapshot(bpy), source_state(mesh)
     compare.create_comparison(mesh)
     compare.create_comparison(mesh)                                     # replaces, never stacks
-    assert len(bpy.data.objects) == len(before["objects"]) + 4
+    assert len(bpy.data.objects) == len(before["objects"]) + 6              # three copies, three labels
     bpy.context.scene.frame_set(28)
     compare.update_comparison(mesh)
     compare.remove_comparison(mesh)
@@ -188,7 +193,7 @@ def test_update_reuses_the_rest_data_until_the_bind_changes(bpy, candy, monkeypa
     original = bind.read_bind
     monkeypatch.setattr(bind, "read_bind", lambda *a, **k: binds.append(1) or original(*a, **k))
     c = compare.create_comparison(mesh)
-    assert len(binds) == 1  # one read for both copies and the joints
+    assert len(binds) == 1  # one read for every copy (CoR's too) and the joints
     joints = []
     original_joints = compare.joint_sets
     monkeypatch.setattr(compare, "joint_sets", lambda *a, **k: joints.append(1) or original_joints(*a, **k))
@@ -268,7 +273,7 @@ def test_comparison_and_metrics_are_dataclasses_rebuilt_by_find(bpy, candy):
     for method in ("lbs", "dqs"):
         for f in fields(compare.Metrics):
             ours, rebuilt = getattr(c.metrics[method], f.name), getattr(found.metrics[method], f.name)
-            if f.name == "min_joint":
+            if f.name in ("min_joint", "bulge_joint"):
                 assert rebuilt is None and ours is not None        # not stored on the copies
             else:
                 assert rebuilt == pytest.approx(ours), f.name
@@ -288,3 +293,87 @@ def test_heat_colours_never_carry_nan():
     colours = heat_colours([np.nan, 0.0, np.inf], 1.0)
     assert np.isfinite(colours).all()
     assert np.allclose(colours[0], colours[1]) and np.allclose(colours[2], heat_colours([1.0], 1.0)[0])
+
+
+# --- three methods, the reference, CoR, the bulge, open meshes ------------------------------------------
+
+@pytest.fixture
+def elbow(bpy):
+    from dqskin.blender import sample_rigs
+
+    return sample_rigs.build("elbow")
+
+
+def test_three_methods_side_by_side_with_cor_and_the_bulge_orders_them(bpy, elbow):
+    """LBS, DQS and CoR copies in that order; at 120 degrees (frame 25) DQS bulges, CoR less, LBS collapses.
+    The CoR copy holds skin_positions(mesh, "cor") (the bridge's CoR once it has it, the stand-in before)."""
+    from dqskin.blender import compare
+
+    mesh = elbow["mesh"]
+    bpy.context.scene.frame_set(25)
+    c = compare.create_comparison(mesh)
+    assert list(c.objects) == ["lbs", "dqs", "cor"] and c.reference == "dqs"
+    xs = [c.objects[m].matrix_world.translation.x for m in ("lbs", "dqs", "cor")]
+    assert xs == sorted(xs)
+    assert c.labels["cor"].data.body.startswith("Centers of rot. (CoR)")
+    m = c.metrics
+    assert m["dqs"].bulge > 0.1 and 0.0 <= m["cor"].bulge < 0.6 * m["dqs"].bulge
+    assert m["lbs"].shrink < -0.4 and m["cor"].shrink > -0.05 and m["dqs"].shrink > -0.05
+    assert m["cor"].bulge_joint == "lower"
+    assert "bulge +" in c.labels["dqs"].data.body
+    np.testing.assert_allclose(c.positions["cor"], compare.skin_positions(mesh, "cor"), atol=1e-6)
+    co = np.empty(len(mesh.data.vertices) * 3, dtype=np.float32)
+    c.objects["cor"].data.vertices.foreach_get("co", co)
+    np.testing.assert_array_equal(co.reshape(-1, 3), c.positions["cor"])
+    assert np.isfinite(c.positions["cor"]).all()
+    # each copy's heat is its distance from DQS; the DQS copy shows the largest of the others'
+    assert c.differences["dqs"] == 0.0 and c.differences["lbs"] > c.differences["cor"] > 0.0
+    assert c.max_displacement == pytest.approx(c.differences["lbs"])
+
+
+def test_the_reference_is_chosen_and_any_two_can_be_compared(bpy, elbow):
+    from dqskin.blender import compare
+    from dqskin.core import metrics
+
+    mesh = elbow["mesh"]
+    bpy.context.scene.frame_set(19)
+    c = compare.create_comparison(mesh, methods=("dqs", "cor"), reference="cor")
+    assert set(c.objects) == {"dqs", "cor"} and c.reference == "cor"
+    gap = metrics.displacement(c.positions["dqs"], c.positions["cor"]).max()
+    assert c.differences["dqs"] == pytest.approx(gap) and c.heat_range == (0.0, pytest.approx(gap))
+    for bad, reference in ((("lbs",), None), (("lbs", "xyz"), None), (("lbs", "dqs"), "cor")):
+        with pytest.raises(ValueError, match="compare needs|reference"):
+            compare.create_comparison(mesh, methods=bad, reference=reference)
+    assert set(compare.find_comparison(mesh).objects) == {"dqs", "cor"}     # a refusal changes nothing
+
+
+def test_labels_fit_the_sidebar():
+    from dqskin.blender import compare
+
+    assert set(compare.SHORT_LABELS) == set(compare.METHODS) == set(compare.NAMES)
+    assert max(len(t) for t in compare.SHORT_LABELS.values()) <= 3
+
+
+def test_an_open_mesh_has_its_volume_capped_and_says_so(bpy, candy):
+    """Remove the candy wrapper's end caps (a sleeve): the volume is the capped one, 1 at rest, and marked."""
+    import bmesh
+
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    bm = bmesh.new()
+    bm.from_mesh(mesh.data)
+    caps = [f for f in bm.faces if len(f.verts) > 4 or all(abs(v.co.x - f.verts[0].co.x) < 1e-6 for v in f.verts)]
+    assert caps
+    bmesh.ops.delete(bm, geom=caps, context="FACES_ONLY")
+    bm.to_mesh(mesh.data)
+    bm.free()
+    bpy.context.scene.frame_set(1)
+    c = compare.create_comparison(mesh, methods="lbs,dqs")
+    for method in ("lbs", "dqs"):
+        assert c.metrics[method].volume_closed is False
+        assert c.metrics[method].volume_ratio == pytest.approx(1.0, abs=1e-5)
+        assert "(capped)" in c.labels[method].data.body
+    bpy.context.scene.frame_set(37)
+    c = compare.update_comparison(c)
+    assert c.metrics["lbs"].volume_ratio < 0.9 and c.metrics["dqs"].volume_ratio > 0.98

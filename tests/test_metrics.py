@@ -253,6 +253,16 @@ def test_open_boundary_finds_each_hole_and_capping_restores_the_closed_volume():
     edges, hole = metrics.open_boundary(sleeve)
     assert len(edges) == 32 and sorted(np.bincount(hole)) == [16, 16]
     assert metrics.open_boundary(c.triangles)[0].shape == (0, 2)
+    # a seam: split the vertices of one column in the closed mesh; welded by position it is no hole
+    seam = np.flatnonzero(np.isclose(c.vertices[:, 1], 0.0) & (c.vertices[:, 2] > 0.4))
+    split = np.concatenate([c.vertices, c.vertices[seam]])
+    remap = np.arange(len(c.vertices))
+    remap[seam] = len(c.vertices) + np.arange(len(seam))
+    t = c.triangles.copy()
+    one_side = c.vertices[t].mean(axis=1)[:, 1] > 0.0
+    t[one_side] = remap[t[one_side]]
+    assert len(metrics.open_boundary(t)[0]) > 0                          # without points: a slit
+    assert metrics.open_boundary(t, split)[0].shape == (0, 2)             # welded: closed
     points, triangles = metrics.capped(c.vertices, sleeve, (edges, hole))
     assert trimesh.Trimesh(points, triangles, process=False).is_watertight
     assert metrics.signed_volume(points, triangles) == pytest.approx(metrics.signed_volume(c.vertices, c.triangles),

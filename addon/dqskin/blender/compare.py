@@ -1,11 +1,15 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""LBS and DQS side by side: two result copies, labels, a displacement heat map and metrics.
+"""LBS, DQS and CoR side by side: result copies, labels, a displacement heat map and metrics.
 
-:func:`create_comparison` makes, for one skinned mesh, an LBS copy and a DQS copy (preview
-objects of :mod:`dqskin.blender.preview`, skinned by dqskin's engine; the user's mesh is never
-touched), a text label under each, and a colour attribute on both copies that maps the per-vertex
-distance between the two results from blue (0) to red (the legend's top). It measures both
-results with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and re-measures for
+:func:`create_comparison` makes, for one skinned mesh, a copy per method (any two or all of
+"lbs", "dqs", "cor"; preview objects of :mod:`dqskin.blender.preview`, skinned by dqskin's
+engine; the user's mesh is never touched), a text label under each, and a colour attribute on
+each copy that maps the per-vertex distance of its result from the reference method's (chosen,
+DQS by default) from blue (0) to red (the legend's top); the reference copy shows the largest
+distance of any other copy from it, so with two methods both show the same map. Distances below
+``dqskin.core.heatmap.same_tolerance`` (1e-5 of the rest bounding-box diagonal) are "the same":
+when no vertex differs by more, every copy is blue and the legend says "same". It measures every
+result with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and re-measures for
 the current frame; :func:`remove_comparison` removes exactly what was made. Both return a
 :class:`Comparison`; :func:`measure` returns :class:`Metrics`.
 
@@ -15,8 +19,20 @@ Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:
 - minimum joint radius: over the joints of bone and parent, the smallest distance of the
   evenly shared vertices (``metrics.joint_vertices``) from the posed joint's axis
   (``metrics.joint_radius``), also as a ratio to the same measure at rest;
-- max displacement between the two methods, and of each method's vertices from their rest
-  positions; the smallest joint radius at rest.
+- max displacement between the methods (from the reference), and of each method's vertices
+  from their rest positions; the smallest joint radius at rest;
+- the joint bulge: on the outer side of each bent joint, the largest ``d' / d - 1`` of its
+  vertices (d, d': distance from the bones at rest and posed, ``metrics.joint_bulge``); the
+  largest over the joints. Volume hides the DQS bulge (the inner side loses what the outer
+  gains); this does not.
+
+An open mesh (an uncapped sleeve) encloses no volume of its own: its volume is measured with each
+hole closed by a fan to its boundary's centroid (``metrics.capped``), and ``Metrics.volume_closed``
+is False: the labels and the panel mark that volume "(capped)", an approximation.
+
+Centers of Rotation ("cor") comes from ``dqskin.blender.skinning`` once that module lists it in
+``METHODS``; until then :class:`_CorStandIn` computes it here from the same bind with
+``dqskin.core.cor`` (see :func:`skin_positions`, the one place that decides).
 
 Everything is in the mesh object's local space, where the Armature modifier writes its result.
 The colour ramp is ``dqskin.core.heatmap``; the rest-data cache empties with
@@ -36,13 +52,19 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from ..core import metrics
-from ..core.heatmap import heat_colours
+from ..core.heatmap import heat_colours, heat_top
 from ..errors import SkinningError
 from . import caches
 
 __all__ = [
     "LABELS",
+    "SHORT_LABELS",
+    "NAMES",
+    "METHODS",
+    "DEFAULT_METHODS",
     "HEAT_ATTRIBUTE",
+    "native",
+    "skin_positions",
     "JointSet",
     "Metrics",
     "Comparison",
@@ -58,11 +80,98 @@ __all__ = [
     "source_of",
 ]
 
-LABELS = {"lbs": "Linear (LBS)", "dqs": "Dual quaternion (DQS)"}
+#: What the 3D labels under the copies say.
+LABELS = {"lbs": "Linear (LBS)", "dqs": "Dual quaternion (DQS)", "cor": "Centers of rot. (CoR)"}
+#: Column heads of the sidebar (its default width fits about 3 x 5 characters beside a name).
+SHORT_LABELS = {"lbs": "LBS", "dqs": "DQS", "cor": "CoR"}
+#: The full names, for tooltips.
+NAMES = {"lbs": "Linear blend skinning", "dqs": "Dual quaternion skinning (Preserve Volume)",
+         "cor": "Centers of Rotation skinning (Le & Hodgins 2016)"}
+METHODS = ("lbs", "dqs", "cor")
+DEFAULT_METHODS = METHODS
 HEAT_ATTRIBUTE = "dqskin_displacement"
 _ROLE = "dqskin_compare_role"          # custom property on every object a comparison makes
 _SOURCE = "dqskin_compare_source"      # ... naming the compared mesh object
-_METHODS = ("lbs", "dqs")
+_REFERENCE = "dqskin_compare_reference"  # on every copy: the method the heat map measures from
+
+
+def _check_methods(methods, reference):
+    """``(methods tuple in METHODS order, reference)``, checked; ``reference`` defaults to DQS
+    (else the first)."""
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    unknown = set(methods) - set(METHODS)
+    methods = tuple(m for m in METHODS if m in set(methods))
+    if unknown or len(methods) < 2:
+        raise SkinningError(f"compare needs two or three of {', '.join(METHODS)}; got {', '.join(methods) or 'none'}")
+    if reference is None:
+        reference = "dqs" if "dqs" in methods else methods[0]
+    if reference not in methods:
+        raise SkinningError(f"the heat map's reference '{reference}' is not one of the compared methods "
+                            f"({', '.join(methods)})")
+    return methods, reference
+
+
+# --- skinning one method ----------------------------------------------------------------------------
+
+def native(method) -> bool:
+    """True when ``dqskin.blender.skinning`` (the Skinner, previews, ``dqskin.skin``) has ``method``."""
+    from . import skinning
+
+    return method in skinning.METHODS
+
+
+def _stand_in_class():
+    from . import skinning
+
+    class _CorStandIn(skinning.Skinner):
+        """CoR through ``dqskin.core.cor`` on a DQS Skinner's bind, frames and spaces, until
+        "cor" is one of ``skinning.METHODS``. The centres are kept per bind and rest shape."""
+
+        def __init__(self, mesh_object):
+            super().__init__(mesh_object, "dqs")
+            self._centres = None
+
+        def _kernel(self, points, deform, rest_mats, normals):
+            from ..core import cor
+
+            held = self._centres
+            if held is None or held[0] is not self.bind or not np.array_equal(held[1], points):
+                triangles = _triangles(self.mesh_object.data)
+                centres = cor.rotation_centers(points, triangles, self.bind.indices, self.bind.weights)
+                held = self._centres = (self.bind, np.array(points), centres)
+            try:
+                return cor.cor(self.layout, points, held[2], deform, rest_mats, normals=normals)
+            except ValueError as exc:
+                raise SkinningError(f"{self.mesh_object.name}: cannot skin: {exc}") from exc
+
+    return _CorStandIn
+
+
+_STAND_INS = {}
+caches.register(_STAND_INS.clear)
+
+
+def _stand_in(mesh_object):
+    uid = getattr(mesh_object, "session_uid", id(mesh_object))
+    skinner = _STAND_INS.get(uid)
+    if skinner is None or skinner.mesh_object != mesh_object:
+        if len(_STAND_INS) > 32:
+            _STAND_INS.clear()
+        skinner = _STAND_INS[uid] = _stand_in_class()(mesh_object)
+    return skinner
+
+
+def skin_positions(mesh_object, method, depsgraph=None) -> np.ndarray:
+    """(N, 3) float32: ``mesh_object`` skinned by ``method`` ("lbs", "dqs", "cor", "blend"), mesh-local.
+
+    ``dqskin.skin(mesh_object, method=method)``, except for "cor" while the bridge lacks it.
+    """
+    from . import skinning
+
+    if method == "cor" and not native("cor"):
+        return _stand_in(mesh_object).evaluate(depsgraph)
+    return skinning.skin(mesh_object, method=method, depsgraph=depsgraph)
 
 
 # --- measuring --------------------------------------------------------------------------------------
@@ -89,13 +198,16 @@ def mesh_arrays(mesh_object, bind=None):
 class JointSet:
     """One joint of bone ``child`` and its parent, and the vertices that share them evenly.
 
-    vertices : (M,) int64; rest_radius : the joint radius of those vertices at rest.
+    vertices : (M,) int64, the joint ring (``metrics.joint_vertices``); rest_radius : the joint
+    radius of those vertices at rest; region : (R,) int64, every vertex weighted by both bones
+    (which carry at least half of its weight): where :func:`measure` looks for the bulge.
     """
 
     parent: str
     child: str
     vertices: np.ndarray = field(repr=False)
     rest_radius: float
+    region: np.ndarray | None = field(default=None, repr=False)
 
 
 def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
@@ -152,11 +264,14 @@ def joint_sets(mesh_object, balance=0.4, bind=None, rest=None) -> list:
     rest = np.asarray(rest, dtype=np.float64)
     frames = _bone_frames(mesh_object, armature_object, posed=False)
     out = []
+    total = dense.sum(axis=1)
     for child, ids in metrics.joint_vertices(dense, parents, balance=balance).items():
         parent = names[parents[child]]
         radius = _joint_radius(rest[ids], frames, parent, names[child])
+        pair = dense[:, child] + dense[:, parents[child]]
+        both = (dense[:, child] > 0.0) & (dense[:, parents[child]] > 0.0) & (pair >= 0.5 * total)
         if radius > 1e-9:
-            out.append(JointSet(parent, names[child], ids, radius))
+            out.append(JointSet(parent, names[child], ids, radius, np.flatnonzero(both)))
     return out
 
 
@@ -171,6 +286,19 @@ class _RestData:
     joints: list
     deforming: tuple
     rest_far: float | None
+    boundary: tuple = field(repr=False, default=(np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
+    rest_frames: dict = field(repr=False, default_factory=dict)
+    tolerance: float = 0.0
+
+    @property
+    def closed(self) -> bool:
+        return not len(self.boundary[0])
+
+    def volume(self, points) -> float:
+        """Signed volume of ``points`` on the rest triangles, holes capped (see the module docstring)."""
+        if self.closed:
+            return metrics.signed_volume(points, self.triangles)
+        return metrics.signed_volume(*metrics.capped(points, self.triangles, self.boundary))
 
 
 # Per compared mesh (session id): its _RestData, kept while the bind and the rest shape hold.
@@ -207,17 +335,22 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
         triangles = _triangles(mesh_object.data)
     if joints is None:
         joints = joint_sets(mesh_object, bind=bind, rest=rest)
-    rest_volume = metrics.signed_volume(rest, triangles)
+    boundary = metrics.open_boundary(triangles, rest)   # seams (split vertices) are no holes
+    rest_volume = _RestData(key, rest, triangles, 0.0, [], (), None, boundary).volume(rest)
     scale = float(np.ptp(rest, axis=0).max()) ** 3 if len(rest) else 0.0
     if abs(rest_volume) <= 1e-12 * max(scale, 1e-30):
-        raise SkinningError(f"{mesh_object.name}: the rest mesh encloses no volume; volume ratios need a closed mesh")
+        raise SkinningError(f"{mesh_object.name}: the rest mesh encloses no volume, even with its holes capped; "
+                            "volume ratios need a mesh with some thickness")
     deforming = tuple(bind.bone_names)
     rest_far = None
     if deforming:
         far = metrics.distance_to_segments(rest, [rest_frames[n][0] for n in deforming],
                                            [rest_frames[n][1] for n in deforming]).max()
         rest_far = float(far) if far > 0.0 else None
-    data = _RestData(key, rest, triangles, rest_volume, list(joints), deforming, rest_far)
+    from ..core.heatmap import same_tolerance
+
+    data = _RestData(key, rest, triangles, rest_volume, list(joints), deforming, rest_far, boundary,
+                     rest_frames, same_tolerance(rest))
     if own:
         if len(_REST_DATA) > 32:
             _REST_DATA.clear()
@@ -238,6 +371,12 @@ class Metrics:
         over the same at rest; above 1 where the surface swells (DQS at a bend); None without bones
     max_displacement_from_rest : the largest distance of a vertex from its rest position; set by
         :func:`update_comparison` (None from :func:`measure` alone)
+    bulge : the joint bulge, the largest ``d' / d - 1`` on the outer side of a bent joint (0.1: a
+        vertex there stands 10% further from the bones than at rest); None without a joint
+    shrink : the smallest ``d' / d - 1`` there (-0.3: the LBS collapse); bulge_joint : the child
+        bone of the joint with the largest bulge
+    volume_closed : False for an open mesh, whose volume is that of the mesh with its holes capped
+        (an approximation; the labels say "capped")
     """
 
     volume_ratio: float
@@ -246,6 +385,10 @@ class Metrics:
     min_joint: str | None = None
     bulge_ratio: float | None = None
     max_displacement_from_rest: float | None = None
+    bulge: float | None = None
+    shrink: float | None = None
+    bulge_joint: str | None = None
+    volume_closed: bool = True
 
     def __getitem__(self, key):
         """``m["volume_ratio"]``: the dict access of the first releases, for code written against it."""
@@ -275,9 +418,11 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     if positions.shape != static.rest.shape:
         raise SkinningError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh "
                             f"{static.rest.shape}; a modifier changing the vertex count cannot be measured")
-    result = Metrics(volume_ratio=float(metrics.signed_volume(positions, static.triangles) / static.rest_volume))
+    result = Metrics(volume_ratio=float(static.volume(positions) / static.rest_volume),
+                     volume_closed=static.closed)
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     frames = _bone_frames(mesh_object, bind.armature_object, posed=True, depsgraph=depsgraph)
+    _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgraph)
     if static.deforming and static.rest_far is not None:
         posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in static.deforming],
                                                  [frames[n][1] for n in static.deforming]).max()
@@ -292,18 +437,56 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     return result
 
 
+def _bone_deform(mesh_object, armature_object, name, depsgraph):
+    """(4, 4) deform matrix of bone ``name`` in the mesh's local space (posed @ rest inverse)."""
+    arm = armature_object.evaluated_get(depsgraph)
+    mesh_world = mesh_object.evaluated_get(depsgraph).matrix_world
+    to_mesh = mesh_world.inverted() @ arm.matrix_world
+    deform = arm.pose.bones[name].matrix @ arm.data.bones[name].matrix_local.inverted()
+    return np.array(to_mesh @ deform @ to_mesh.inverted())
+
+
+def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgraph):
+    """Fill ``result.bulge`` / ``shrink`` / ``bulge_joint`` from the joints' regions."""
+    if not static.deforming:
+        return
+    rest_heads = [static.rest_frames[n][0] for n in static.deforming]
+    rest_tails = [static.rest_frames[n][1] for n in static.deforming]
+    heads = [frames[n][0] for n in static.deforming]
+    tails = [frames[n][1] for n in static.deforming]
+    for joint in static.joints:
+        if joint.region is None or not len(joint.region):
+            continue
+        rest_head, rest_tail = static.rest_frames[joint.parent]
+        head, tail = frames[joint.child]
+        bend = metrics.bend_direction(_bone_deform(mesh_object, bind.armature_object, joint.parent, depsgraph),
+                                      rest_tail - rest_head, tail - head)
+        bulge, shrink = metrics.joint_bulge(positions, static.rest, heads, tails, rest_heads, rest_tails, bend,
+                                            vertices=joint.region)
+        if bulge is None:
+            continue
+        if result.bulge is None or bulge > result.bulge:
+            result.bulge, result.bulge_joint = bulge, joint.child
+        result.shrink = shrink if result.shrink is None else min(result.shrink, shrink)
+
+
 @dataclass
 class Comparison:
     """One mesh's side-by-side comparison, as :func:`create_comparison` and :func:`update_comparison`
     leave it (the objects live in the file; :func:`find_comparison` rebuilds this from them).
 
     source : the compared mesh object
-    objects, labels : ``{"lbs": object, "dqs": object}``, the result copies and their text labels
-    metrics : ``{"lbs": Metrics, "dqs": Metrics}`` at the last update
-    max_displacement : the largest LBS-DQS distance of a vertex
+    objects, labels : ``{method: object}``, the result copies and their text labels, per compared
+        method ("lbs", "dqs", "cor")
+    metrics : ``{method: Metrics}`` at the last update
+    reference : the method the heat map measures from
+    max_displacement : the largest distance of a vertex from the reference's (over the copies)
+    differences : ``{method: largest distance from the reference}`` (0 for the reference itself)
     rest_min_joint_radius : the smallest joint radius at rest (None without joints)
-    heat_range : ``(0.0, top)`` of the heat map's scale
-    positions : ``{"lbs", "dqs"}`` (N, 3) float32 results; rest : (N, 3) float64, after shape keys;
+    heat_range : ``(0.0, top)`` of the heat map's scale; top 0: every copy agrees with the
+        reference to within ``tolerance`` ("same")
+    tolerance : the "same" tolerance (``heatmap.same_tolerance`` of the rest mesh)
+    positions : ``{method: (N, 3) float32}`` results; rest : (N, 3) float64, after shape keys;
     joints : the :class:`JointSet` list (these three: None when rebuilt by :func:`find_comparison`)
     """
 
@@ -311,6 +494,9 @@ class Comparison:
     objects: dict
     labels: dict
     metrics: dict = field(default_factory=dict)
+    reference: str = "dqs"
+    differences: dict = field(default_factory=dict)
+    tolerance: float = 0.0
     max_displacement: float | None = None
     rest_min_joint_radius: float | None = None
     heat_range: tuple | None = None
@@ -414,9 +600,12 @@ def _place_label(label, obj):
 
 
 def _label_text(method, m):
-    lines = [LABELS[method], f"volume {m.volume_ratio:.3f}"]
+    capped = "" if m.volume_closed else " (capped)"
+    lines = [LABELS[method], f"volume {m.volume_ratio:.3f}{capped}"]
     if m.min_joint_radius is not None:
         lines.append(f"min radius {m.min_joint_radius:.3f}")
+    if m.bulge is not None:
+        lines.append(f"bulge {m.bulge:+.3f}")
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
@@ -462,44 +651,57 @@ def find_comparison(mesh_object) -> Comparison | None:
     if not made:
         return None
     roles = {o[_ROLE]: o for o in made}
-    comparison = Comparison(source=mesh_object, objects={m: roles.get(m) for m in _METHODS},
-                            labels={m: roles.get(f"label_{m}") for m in _METHODS})
-    lbs = comparison.objects["lbs"]
-    if lbs is not None and "dqskin_heat_range" in lbs:
-        comparison.heat_range = tuple(lbs["dqskin_heat_range"])
-    for m in _METHODS:
+    methods = tuple(m for m in METHODS if m in roles or f"label_{m}" in roles)
+    comparison = Comparison(source=mesh_object, objects={m: roles.get(m) for m in methods},
+                            labels={m: roles.get(f"label_{m}") for m in methods})
+    for m in methods:
         obj = comparison.objects[m]
-        if obj is None or "dqskin_metrics" not in obj:
+        if obj is None:
+            continue
+        comparison.reference = obj.get(_REFERENCE, comparison.reference)
+        if "dqskin_heat_range" in obj:
+            comparison.heat_range = tuple(obj["dqskin_heat_range"])
+        if "dqskin_metrics" not in obj:
             continue
         stored = {k: _number_or_none(obj["dqskin_metrics"][k]) for k in obj["dqskin_metrics"].keys()}
         if stored.get("volume_ratio") is not None:
-            comparison.metrics[m] = Metrics(**{k: v for k, v in stored.items() if k in _METRIC_FIELDS})
+            values = {k: v for k, v in stored.items() if k in _METRIC_FIELDS}
+            if "volume_closed" in values:
+                values["volume_closed"] = bool(values["volume_closed"])
+            comparison.metrics[m] = Metrics(**values)
         comparison.max_displacement = stored.get("max_displacement")
         comparison.rest_min_joint_radius = stored.get("rest_min_joint_radius")
+        if stored.get("difference") is not None:
+            comparison.differences[m] = stored["difference"]
+        comparison.tolerance = stored.get("tolerance") or 0.0
     return comparison
 
 
 def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
-                      view_rotation=None) -> Comparison:
+                      view_rotation=None, methods=DEFAULT_METHODS, reference=None) -> Comparison:
     """Make the side-by-side comparison of ``mesh_object`` (an Armature-skinned mesh) and measure it.
 
+    methods : two or three of "lbs", "dqs", "cor" (or one string "lbs,cor"), shown in that order
+        left to right; reference : the method the heat map measures from (default "dqs" when
+        compared, else the first).
     offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the
-        LBS copy and from the LBS copy to the DQS copy; default one bounding-box width and a
-        third along +X.
+        first copy and from each copy to the next; default one bounding-box width and a third
+        along +X.
     heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
-        displacement (and 0 when both methods agree).
+        distance from the reference ("same", all blue, when it is below the tolerance).
     view_rotation : the 3D view's ``region_data.view_rotation`` when made from the UI: the labels
         face that view and the default offset runs along its right; None: the front view (-Y).
     Returns the :class:`Comparison`, measured at the current frame. Metrics and legend are also
     stored on the copies (``obj["dqskin_metrics"]``, ``obj["dqskin_heat_range"]``). An existing
-    comparison of the same mesh is replaced.
+    comparison of the same mesh is replaced. CoR computes its rotation centres here (the bind).
     """
     from . import preview
     from .bind import read_bind
 
+    methods, reference = _check_methods(methods, reference)
     if find_comparison(mesh_object) is not None:
         remove_comparison(mesh_object)
-    bind = read_bind(mesh_object)  # once, for both copies and the joints
+    bind = read_bind(mesh_object)  # once, for every copy and the joints
     axes = _view_matrix(view_rotation)
     if offset is None:
         offset = _default_offset(mesh_object, axes)
@@ -509,12 +711,14 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
     try:
         objects, labels = {}, {}
         size = _label_size(mesh_object, offset)
-        for step, method in enumerate(_METHODS, start=1):
+        for step, method in enumerate(methods, start=1):
+            # A copy skinned by the Skinner of ``method``; "cor" before the bridge has it: a DQS
+            # preview whose positions update_comparison overwrites with the stand-in's.
             obj = preview.create_preview(
-                mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
+                mesh_object, method if native(method) else "dqs", name=f"{mesh_object.name}_{method.upper()}",
                 location_offset=tuple(step * x for x in offset), bind=bind, depsgraph=depsgraph)
             made.append(obj)
-            obj[_SOURCE], obj[_ROLE] = mesh_object, method
+            obj[_SOURCE], obj[_ROLE], obj[_REFERENCE] = mesh_object, method, reference
             objects[method] = obj
             label = _new_label(f"{obj.name}_label", LABELS[method], size, scene, axes)
             made.append(label)
@@ -522,18 +726,22 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
             labels[method] = label
         for obj in objects.values():
             obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
+        if "cor" in objects and not native("cor"):
+            _stand_in(mesh_object).use_bind(bind, fresh=True)
         _rest_data(mesh_object, bind)
+        comparison = Comparison(source=mesh_object, objects=objects, labels=labels, reference=reference)
+        return update_comparison(comparison, depsgraph=depsgraph)
     except Exception:
         fonts = []
         for obj in made:
+            if not _alive(obj):
+                continue
             if preview.is_preview(obj):
                 fonts += preview.remove_preview(obj) or []
             else:
                 fonts += _remove_object(obj)
         _remove_unused_fonts(fonts)
         raise
-    comparison = Comparison(source=mesh_object, objects=objects, labels=labels)
-    return update_comparison(comparison, depsgraph=depsgraph)
 
 
 def _comparison_of(comparison_or_mesh):
@@ -542,8 +750,20 @@ def _comparison_of(comparison_or_mesh):
     return find_comparison(comparison_or_mesh)
 
 
+def _copy_positions(obj, method, depsgraph):
+    """Re-skin one copy; (N, 3) float32 written into it."""
+    from . import preview
+    from .mesh_io import write_positions
+
+    positions = preview.update_preview_positions(obj, depsgraph=depsgraph)
+    if not native(method):      # "cor" before the bridge has it: the stand-in, on the same bind
+        positions = _stand_in(obj[preview.SOURCE]).evaluate(depsgraph)
+        write_positions(obj.data, positions)
+    return positions
+
+
 def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
-    """Re-skin both copies for the current frame, recolour the heat map, re-measure, relabel.
+    """Re-skin every copy for the current frame, recolour the heat map, re-measure, relabel.
 
     Takes the :class:`Comparison` :func:`create_comparison` returned, or the compared mesh
     object. Returns the comparison with every field fresh.
@@ -555,38 +775,49 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
         raise SkinningError(f"{comparison_or_mesh.name}: no comparison to update; create one first")
     mesh_object = comparison.source
     objects = comparison.objects
-    for method in _METHODS:
+    methods = tuple(m for m in METHODS if m in objects)
+    for method in methods:
         if not _alive(objects.get(method)):
             raise SkinningError(f"{mesh_object.name}: the comparison's {LABELS[method]} copy is gone; "
-                             "remove the comparison and compare again")
+                                "remove the comparison and compare again")
+    reference = comparison.reference if comparison.reference in methods else methods[0]
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    results = {m: preview.update_preview_positions(objects[m], depsgraph=depsgraph)
-               for m in _METHODS}
-    bind = preview.preview_skinner(objects["lbs"]).bind  # current: the update checked it
+    results = {m: _copy_positions(objects[m], m, depsgraph) for m in methods}
+    bind = preview.preview_skinner(objects[methods[0]]).bind  # current: the update checked it
     static = _rest_data(mesh_object, bind)
-    measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in _METHODS}
-    for m in _METHODS:
+    measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in methods}
+    for m in methods:
         moved = metrics.displacement(results[m], static.rest)
         measured[m].max_displacement_from_rest = float(moved.max()) if len(moved) else 0.0
-    distance = metrics.displacement(results["lbs"], results["dqs"])
-    max_displacement = float(distance.max()) if len(distance) else 0.0
+    distance = {m: metrics.displacement(results[m], results[reference]) for m in methods if m != reference}
+    distance[reference] = np.max(np.stack(list(distance.values())), axis=0)
+    differences = {m: (float(d.max()) if len(d) else 0.0) for m, d in distance.items()}
+    differences[reference] = 0.0
+    max_displacement = max(differences.values())
     rest_radius = min((j.rest_radius for j in static.joints), default=None)
-    fixed = float(objects["lbs"].get("dqskin_fixed_heat_range", -1.0))
-    top = fixed if fixed > 0.0 else max_displacement
-    colours = heat_colours(distance, top)
-    for method, obj in objects.items():
-        _set_heat(obj, colours)
+    fixed = float(objects[methods[0]].get("dqskin_fixed_heat_range", -1.0))
+    top = heat_top(max_displacement, static.tolerance, fixed if fixed > 0.0 else None)
+    for method in methods:
+        obj = objects[method]
+        _set_heat(obj, heat_colours(distance[method], top, floor=static.tolerance))
         stored = {k: (float("nan") if v is None else v) for k, v in asdict(measured[method]).items()
-                  if k != "min_joint"}
+                  if k not in ("min_joint", "bulge_joint")}
+        stored["volume_closed"] = float(measured[method].volume_closed)
         stored["max_displacement"] = max_displacement
+        stored["difference"] = differences[method]
+        stored["tolerance"] = static.tolerance
         stored["rest_min_joint_radius"] = float("nan") if rest_radius is None else float(rest_radius)
         obj["dqskin_metrics"] = stored
         obj["dqskin_heat_range"] = (0.0, top)
+        obj[_REFERENCE] = reference
         label = comparison.labels.get(method)
         if label is not None:
             label.data.body = _label_text(method, measured[method])
             _place_label(label, obj)
     comparison.metrics = measured
+    comparison.reference = reference
+    comparison.differences = differences
+    comparison.tolerance = static.tolerance
     comparison.max_displacement = max_displacement
     comparison.rest_min_joint_radius = rest_radius
     comparison.heat_range = (0.0, top)

@@ -267,14 +267,21 @@ def closest_on_segments(points, heads, tails) -> tuple:
     return best, closest
 
 
-def open_boundary(triangles) -> tuple:
+def open_boundary(triangles, points=None) -> tuple:
     """The holes of a triangle mesh: ``(edges (E, 2) int64, hole (E,) int64)``.
 
     ``edges`` are the directed edges (a, b) that no triangle walks as (b, a): the boundary,
     in the winding of the triangles that own them; ``hole`` numbers the connected boundary
     loops 0, 1, ... (by shared vertices). A closed mesh gives two empty arrays.
+    ``points`` (N, 3), when given, welds vertices at identical positions first: a UV or normal
+    seam (split vertices, as a glTF import makes) is then no hole. The edges name one of the
+    welded vertices.
     """
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if points is not None and len(t):
+        p = _points(points)
+        _, first, welded = np.unique(p, axis=0, return_index=True, return_inverse=True)
+        t = first[welded.reshape(-1)][t]
     directed = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
     if not len(directed):
         return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
