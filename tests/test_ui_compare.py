@@ -33,14 +33,38 @@ def test_compare_shows_candy_wrapper_numbers_and_clear_removes_all(addon):
     assert c.heat_attribute in c.lbs_object.data.color_attributes
     assert c.lbs_max_displacement > 0.5 and c.dqs_max_displacement > 0.5
     labels = [o for o in bpy.data.objects if o.type == 'FONT']
-    assert sorted(o.data.body.splitlines()[0] for o in labels) == ["Dual quaternion (DQS)", "Linear (LBS)"]
+    assert sorted(o.data.body.splitlines()[0] for o in labels) == [
+        "Centers of rot. (CoR)", "Dual quaternion (DQS)", "Linear (LBS)"]
+    # CoR keeps the candy wrapper's middle ring within 1% of rest at 180 degrees, as DQS does
+    assert c.shown == "lbs,dqs,cor" and c.shown_reference == "dqs" and c.cor_object.name == mesh.name + "_COR"
+    assert c.cor_min_radius == pytest.approx(0.5, rel=0.01)
+    assert c.cor_volume_ratio == pytest.approx(1.0, abs=0.02)
+    assert c.lbs_difference == pytest.approx(c.max_difference) and c.dqs_difference == 0.0
+    assert not c.heat_same and not c.volume_capped
 
     # 90 degrees: LBS ring radius 0.5 cos 45 = 0.3536 (formulas.md)
     bpy.context.scene.frame_set(19)
     assert bpy.ops.dqskin.compare() == {'FINISHED'}
     assert c.lbs_min_radius == pytest.approx(0.3536, abs=2e-3)
     assert c.dqs_min_radius == pytest.approx(0.5, abs=1e-3)
-    assert len([o for o in bpy.data.objects if o.type == 'FONT']) == 2   # replaced, not added
+    assert len([o for o in bpy.data.objects if o.type == 'FONT']) == 3   # replaced, not added
+
+    # two of them, against LBS: the panel's toggles and reference
+    c.methods = {'LBS', 'COR'}
+    c.reference = 'LBS'
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    assert c.shown == "lbs,cor" and c.shown_reference == "lbs" and c.dqs_object is None
+    assert math.isnan(c.dqs_volume_ratio) and c.cor_difference == pytest.approx(c.max_difference)
+    assert len([o for o in bpy.data.objects if o.type == 'FONT']) == 2
+    c.methods = {'COR'}
+    with pytest.raises(RuntimeError, match="choose two or three methods"):
+        bpy.ops.dqskin.compare()
+    c.methods = {'LBS', 'DQS', 'COR'}
+
+    # frame 1: LBS, DQS and CoR agree to float noise: the legend says "same", not a stretched scale
+    bpy.context.scene.frame_set(1)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    assert c.heat_same and c.heat_max == 0.0 and 0.0 < c.heat_tolerance < 1e-4
 
     assert bpy.ops.dqskin.compare_clear() == {'FINISHED'}
     assert _names(bpy) == before
