@@ -155,6 +155,14 @@ def _poll_mesh_object(self, obj):
     return obj.type == 'MESH'
 
 
+#: Compare's methods (cor-show): short names fit the sidebar, the full names are the tooltips.
+COMPARE_METHOD_ITEMS = (
+    ('LBS', "LBS", "Linear blend skinning"),
+    ('DQS', "DQS", "Dual quaternion skinning (Blender's Preserve Volume)"),
+    ('COR', "CoR", "Centers of Rotation skinning (Le & Hodgins 2016)"),
+)
+
+
 class DQSkinComparison(bpy.types.PropertyGroup):
     """The last LBS vs DQS comparison of this mesh (display data, written by ``dqskin.compare``)."""
 
@@ -207,6 +215,50 @@ class DQSkinComparison(bpy.types.PropertyGroup):
     heat_min: FloatProperty(name="Heat Map Minimum", subtype='DISTANCE', unit='LENGTH')
     heat_max: FloatProperty(name="Heat Map Maximum", subtype='DISTANCE', unit='LENGTH')
     heat_attribute: StringProperty(name="Heat Map Attribute")
+
+    # --- three methods (cor-show): what to compare, against what; CoR's numbers; the bulge ---
+    methods: EnumProperty(
+        name="Methods",
+        description="The methods Compare shows side by side (two or three)",
+        items=COMPARE_METHOD_ITEMS,
+        options={'ENUM_FLAG'},
+        default={'LBS', 'DQS', 'COR'},
+    )
+    reference: EnumProperty(
+        name="Reference",
+        description="The heat map shows each copy's distance from this method's result",
+        items=COMPARE_METHOD_ITEMS,
+        default='DQS',
+    )
+    shown: StringProperty(name="Compared", description="The methods of the last comparison (lbs,dqs,cor)")
+    shown_reference: StringProperty(name="Compared Reference", description="The reference of the last comparison")
+    heat_same: BoolProperty(name="Same", description="Every copy agrees with the reference to the tolerance")
+    heat_tolerance: FloatProperty(
+        name="Same Within", description="Distances below this (1e-5 of the mesh's diagonal) count as the same",
+        subtype='DISTANCE', unit='LENGTH')
+    volume_capped: BoolProperty(
+        name="Volume Capped", description="The mesh is open: its volume is measured with the holes capped")
+    cor_object: PointerProperty(name="CoR Copy", type=bpy.types.Object, poll=_poll_mesh_object)
+    cor_volume_ratio: FloatProperty(
+        name="CoR Volume Ratio", description="Volume of the CoR result divided by the rest volume")
+    cor_min_radius: FloatProperty(
+        name="CoR Minimum Radius", description="Smallest joint radius of the CoR result",
+        subtype='DISTANCE', unit='LENGTH')
+    cor_max_displacement: FloatProperty(
+        name="CoR Maximum Displacement", description="Largest distance of a CoR vertex from its rest position",
+        subtype='DISTANCE', unit='LENGTH')
+    lbs_bulge: FloatProperty(name="LBS Bulge", description="Joint bulge of the LBS result (d'/d - 1)")
+    dqs_bulge: FloatProperty(name="DQS Bulge", description="Joint bulge of the DQS result (d'/d - 1)")
+    cor_bulge: FloatProperty(name="CoR Bulge", description="Joint bulge of the CoR result (d'/d - 1)")
+    lbs_difference: FloatProperty(
+        name="LBS Difference", description="Largest distance of an LBS vertex from the reference's",
+        subtype='DISTANCE', unit='LENGTH')
+    dqs_difference: FloatProperty(
+        name="DQS Difference", description="Largest distance of a DQS vertex from the reference's",
+        subtype='DISTANCE', unit='LENGTH')
+    cor_difference: FloatProperty(
+        name="CoR Difference", description="Largest distance of a CoR vertex from the reference's",
+        subtype='DISTANCE', unit='LENGTH')
 
 
 class DQSkinObjectSettings(bpy.types.PropertyGroup):
