@@ -152,7 +152,7 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
 
 
 class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
-    bl_label = "Compare LBS vs DQS"
+    bl_label = "Compare"
 
     def draw(self, context):
         layout = self.layout
@@ -160,6 +160,11 @@ class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
         layout.use_property_decorate = False
         comparison = properties.skinned_mesh(context).dqskin.comparison
 
+        # Which methods (toggles "LBS" "DQS" "CoR", full names as tooltips) and the heat map's reference.
+        row = layout.row(align=True)
+        row.use_property_split = False
+        row.prop(comparison, "methods", expand=True)
+        layout.prop(comparison, "reference", text="Against")
         row = layout.row(align=True)
         row.operator(DQSKIN_OT_compare.bl_idname, text="Compare" if not comparison.active else "Update",
                      icon='MOD_MESHDEFORM')
@@ -168,16 +173,26 @@ class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
         sub.operator(DQSKIN_OT_compare_clear.bl_idname, text="", icon='X')
         if not comparison.active:
             return
-        # The legend of the heat map: distance between the LBS and the DQS vertex.
+        # The legend of the heat map: each copy's distance from the reference's vertex.
         col = layout.column(align=True)
-        _value_row(col, "Same", _length(context, comparison.heat_min), icon='COLORSET_04_VEC')
-        _value_row(col, "Apart", _length(context, comparison.heat_max), icon='COLORSET_01_VEC')
+        if comparison.heat_same:
+            _value_row(col, "Same", f"< {_length(context, comparison.heat_tolerance)}", icon='COLORSET_04_VEC')
+        else:
+            _value_row(col, "Same", _length(context, comparison.heat_min), icon='COLORSET_04_VEC')
+            _value_row(col, "Apart", _length(context, comparison.heat_max), icon='COLORSET_01_VEC')
         shading = getattr(context.space_data, "shading", None)
         if shading is not None and shading.type == 'SOLID':
             # Solid shading by colour attribute ('VERTEX' is the identifier of "Attribute").
             row = layout.row()
             row.use_property_split = False
             row.prop_enum(shading, "color_type", 'VERTEX', text="Show Heat Map", icon='COLOR')
+
+
+_SHORT = {"lbs": "LBS", "dqs": "DQS", "cor": "CoR"}
+
+
+def _percent(value):
+    return "-" if math.isnan(value) else f"{100.0 * value:+.1f}%"
 
 
 class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
@@ -192,25 +207,36 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
     def draw(self, context):
         layout = self.layout
         c = properties.skinned_mesh(context).dqskin.comparison
+        shown = [m for m in c.shown.split(",") if m in _SHORT] or ["lbs", "dqs"]
+
+        def values(name, text):
+            return [text(getattr(c, f"{m}_{name}")) for m in shown]
 
         col = layout.column(align=True)
-        _metric_row(col, f"Frame {c.frame}", "LBS", "DQS")
-        _metric_row(col, "Volume", f"{c.lbs_volume_ratio:.3f}", f"{c.dqs_volume_ratio:.3f}")
-        _metric_row(col, "Radius", _length(context, c.lbs_min_radius), _length(context, c.dqs_min_radius))
-        _metric_row(col, "Moved", _length(context, c.lbs_max_displacement),
-                    _length(context, c.dqs_max_displacement))
+        _metric_row(col, f"Frame {c.frame}", [_SHORT[m] for m in shown])
+        _metric_row(col, "Volume*" if c.volume_capped else "Volume", values("volume_ratio", _ratio))
+        _metric_row(col, "Radius", values("min_radius", lambda v: _length(context, v)))
+        _metric_row(col, "Bulge", values("bulge", _percent))
+        _metric_row(col, "Moved", values("max_displacement", lambda v: _length(context, v)))
+        _metric_row(col, f"To {_SHORT.get(c.shown_reference, '-')}",
+                    values("difference", lambda v: _length(context, v)))
         col = layout.column(align=True)
         col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
-        col.label(text=f"LBS to DQS {_length(context, c.max_difference)}")
+        if c.volume_capped:
+            col.label(text="*open mesh: holes capped", icon='INFO')
 
 
-def _metric_row(layout, name, lbs, dqs):
-    """One row of the metrics table: name, LBS value, DQS value."""
-    split = layout.split(factor=0.34, align=True)
+def _ratio(value):
+    return "-" if math.isnan(value) else f"{value:.3f}"
+
+
+def _metric_row(layout, name, cells):
+    """One row of the metrics table: name, then one value per compared method (two or three)."""
+    split = layout.split(factor=0.3 if len(cells) > 2 else 0.34, align=True)
     split.label(text=name)
-    values = split.split(factor=0.5, align=True)
-    values.label(text=lbs)
-    values.label(text=dqs)
+    row = split.row(align=True)
+    for cell in cells:
+        row.label(text=cell)
 
 
 class VIEW3D_PT_dqskin_bake(_DQSkinSubPanel, Panel):
