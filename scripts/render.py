@@ -13,6 +13,9 @@ With a Blender binary (for example Debian's Blender 3.4); the arguments after ``
 SOURCE is a .blend file or the name of a sample rig. Without it the file open in Blender is
 rendered, or else the sample rig candy_wrapper.
 
+``--method`` is lbs, dqs, cor (Centers of Rotation, dqskin's engine only), blend, or compare:
+``--methods lbs,dqs,cor`` (the default; any two of them also) side by side, labelled.
+
 Outputs go to ``--output`` (default ``out/render/<source>_<method>/``): ``frame_0001.png`` ...,
 ``contact_sheet.png`` and ``animation.gif`` (``animation.mp4`` through Blender's FFMPEG output when
 the running Python has no PIL). Each file is written under a temporary name in the same folder and
@@ -85,9 +88,13 @@ def build_parser():
     parser.add_argument("source", nargs="?",
                         help="a .blend file or a sample rig name (default: the file open in "
                              f"Blender, else {DEFAULT_RIG})")
-    parser.add_argument("--method", default="compare", choices=("lbs", "dqs", "blend", "compare"),
-                        help="skinning shown: lbs, dqs, blend (per-vertex mix), or compare (LBS "
-                             "and DQS side by side, labelled with volume ratios); default compare")
+    parser.add_argument("--method", default="compare", choices=("lbs", "dqs", "cor", "blend", "compare"),
+                        help="skinning shown: lbs, dqs, cor (Centers of Rotation), blend (per-vertex "
+                             "LBS/DQS mix), or compare (the --methods side by side, labelled with "
+                             "volume ratios); default compare")
+    parser.add_argument("--methods", metavar="M,M[,M]",
+                        help="for --method compare: two or three of lbs,dqs,cor (default lbs,dqs,cor; "
+                             "lbs,dqs with --skinner modifier, which has no CoR)")
     parser.add_argument("--skinner", default="dqskin", choices=("dqskin", "modifier"),
                         help="dqskin's engine through preview objects (default), or Blender's "
                              "Armature modifier with Preserve Volume off/on")
@@ -290,6 +297,8 @@ def run(args, log=print):
         parse_shard(args.shard)
     if args.frames:
         parse_frames(args.frames)
+    if args.methods and args.method != "compare":
+        raise UsageError(f"--methods {args.methods}: only for --method compare (got --method {args.method})")
     label, scene, meshes = open_source(args.source)
     out_dir = os.path.abspath(args.output or os.path.join("out", "render", f"{label}_{args.method}"))
     frames, mine = choose_frames(scene, args)
@@ -317,7 +326,7 @@ def run(args, log=print):
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
     setup.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
-    stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group)
+    stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group, methods=args.methods)
     if not keep_camera:
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.set_frame)

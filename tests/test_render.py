@@ -481,12 +481,43 @@ def _assert_no_partial(folder, shape):
 # --- sample rigs and dqskin's engine --------------------------------------------------------
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
-@pytest.mark.parametrize("method", ["lbs", "dqs", "compare"])
+@pytest.mark.parametrize("method", ["lbs", "dqs", "cor", "compare"])
 def test_sample_rig_with_dqskin_engine(tmp_path, method):
     result = run_script(RENDER, "candy_wrapper", "--method", method, "--frames", "1,37",
                         "-o", tmp_path, "--resolution", "64x48")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "frame_0037.png").is_file() and (tmp_path / "animation.gif").is_file()
+    if method == "compare":                                  # all three by default, with their volumes
+        assert re.search(r"scene frame 37\).*lbs vol [\d.]+\s+dqs vol [\d.]+\s+cor vol [\d.]+", result.stdout)
+
+
+@pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
+def test_compare_takes_the_methods_and_cor_differs_from_dqs_on_the_elbow(tmp_path):
+    """--methods lbs,cor shows those two; the elbow at 120 degrees: CoR's frame differs from DQS's
+    (it bulges less), CoR alone renders, and CoR keeps more volume than LBS."""
+    out = {}
+    for method, extra in (("compare", ("--methods", "lbs,cor")), ("cor", ()), ("dqs", ())):
+        folder = tmp_path / method
+        result = run_script(RENDER, "elbow", "--method", method, *extra, "--frames", "25", "-o", folder,
+                            "--resolution", "64x48", "--camera", "auto")
+        assert result.returncode == 0, result.stderr
+        out[method] = (result.stdout, _pixels(folder / "frame_0025.png"))
+    line = next(x for x in out["compare"][0].splitlines() if "(scene frame 25)" in x)
+    volumes = dict(re.findall(r"(\w+) vol ([\d.]+)", line))
+    assert set(volumes) == {"lbs", "cor"} and float(volumes["lbs"]) < float(volumes["cor"]) - 0.05
+    assert np.abs(out["cor"][1].astype(float) - out["dqs"][1].astype(float)).max() > 0.1
+
+
+@pytest.mark.parametrize("args, needles", [
+    (("--method", "compare", "--methods", "lbs,xyz"), ("--methods", "lbs,dqs,cor")),
+    (("--method", "compare", "--methods", "lbs"), ("--methods", "two or three")),
+    (("--method", "dqs", "--methods", "lbs,dqs"), ("--methods", "only for --method compare")),
+    (("--method", "cor", "--skinner", "modifier"), ("cor", "--skinner dqskin")),
+    (("--method", "compare", "--methods", "lbs,cor", "--skinner", "modifier"), ("cor", "--skinner dqskin")),
+])
+def test_cor_and_methods_errors_are_one_line(blends, tmp_path, args, needles):
+    result = run_script(RENDER, blends["tiny"], *args, "--frames", "1", "-o", tmp_path, *TINY)
+    _assert_clean_error(result, *needles)
 
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
@@ -578,3 +609,35 @@ def _build_expr(path):
     body = render_helpers._BUILD.replace("sys.argv[-3], sys.argv[-2], float(sys.argv[-1])",
                                          f"'tiny', {str(path)!r}, 0.0")
     return body
+
+
+# --- the demo's elbow (scripts/demo.py, `make demo`) ----------------------------------------------
+
+def test_demo_elbow_table_lbs_collapses_dqs_bulges_cor_does_neither(bpy):
+    demo = load_script(REPO / "scripts" / "demo.py")
+    rows = {r["bend"]: r for r in demo.measure_elbow([0.0, 90.0, 120.0])}
+    assert rows[0.0]["dqs_bulge"] == pytest.approx(0.0, abs=1e-5) and rows[0.0]["lbs_volume"] == pytest.approx(1.0)
+    for bend in (90.0, 120.0):
+        r = rows[bend]
+        assert r["dqs_bulge"] > 0.1 and 0.0 < r["cor_bulge"] < 0.7 * r["dqs_bulge"]      # DQS bulges, CoR less
+        assert r["lbs_shrink"] < -0.25 and r["cor_shrink"] > -0.05                       # LBS collapses
+        assert r["lbs_volume"] < r["cor_volume"] < r["dqs_volume"] + 1e-3
+    assert rows[90.0]["lbs_shrink"] == pytest.approx(-(1 - np.cos(np.radians(45))), abs=0.01)   # r cos(a/2)
+    text = demo.format_elbow_table(list(rows.values()))
+    assert "CoR bulge" in text and len(text.splitlines()) == 5
+
+
+def test_demo_elbow_figure_has_a_row_per_method_and_the_numbers(tmp_path):
+    demo = load_script(REPO / "scripts" / "demo.py")
+    rows = [{"bend": b, **{f"{m}_{k}": 0.01 * i for i, k in enumerate(("bulge", "shrink", "volume"))
+                           for m in demo.METHODS}} for b in (0.0, 90.0)]
+    images = {(m, r["bend"]): np.full((240, 320, 3), 0.5) for m in demo.METHODS for r in rows}
+    path = tmp_path / "elbow.png"
+    demo.compose(images, rows, path, panel_rows=demo.ELBOW_ROWS, key="bend", title="t", text=demo._elbow_text,
+                 legend=False)
+    demo.plot_bend(rows, tmp_path / "plot.png")
+    import matplotlib.image
+
+    picture = matplotlib.image.imread(str(path))
+    assert picture.shape[0] >= 3 * 240 and picture.shape[1] >= 2 * 320
+    assert (tmp_path / "plot.png").stat().st_size > 10000

@@ -32,7 +32,9 @@ from . import camera
 __all__ = ("ENGINES", "METHODS", "SKINNERS", "skinned_meshes", "configure", "Stage", "prepare")
 
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
-METHODS = ("lbs", "dqs", "blend", "compare")
+METHODS = ("lbs", "dqs", "cor", "blend", "compare")
+#: What ``compare`` shows by default: all three with dqskin's engine; Blender's modifier has no CoR.
+COMPARE_METHODS = {"dqskin": ("lbs", "dqs", "cor"), "modifier": ("lbs", "dqs")}
 SKINNERS = ("dqskin", "modifier")
 
 # The modifier comparison: the DQS copy stands right of the mesh, with this gap between them.
@@ -202,7 +204,7 @@ class Stage:
                 for source, shown in zip(self.sources, objs)}
 
 
-def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
+def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None, methods=None):
     """Set ``scene`` up to render ``meshes`` with ``method``; returns a :class:`Stage`.
 
     ``skinner="dqskin"`` shows dqskin's engine: a preview object per mesh (own mesh copy, the
@@ -211,7 +213,8 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
     ``compare`` is ``dqskin.blender.compare``'s (copies, labels with volume ratio and minimum
     joint radius; with dqskin's engine also the displacement heat map). ``blend_group`` names
     the vertex group of the LBS/DQS mix (default: the mesh's ``dqskin.blend_group`` setting).
-    Input the bridge refuses raises RenderSetupError with its line.
+    ``methods`` (compare only): two or three of lbs, dqs, cor, side by side in that order (default
+    :data:`COMPARE_METHODS` of the skinner). Input the bridge refuses raises RenderSetupError with its line.
     """
     if method not in METHODS:
         raise RenderSetupError(f"unknown method '{method}'; choose one of {', '.join(METHODS)}")
@@ -219,11 +222,12 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
         raise RenderSetupError(f"unknown skinner '{skinner}'; choose one of {', '.join(SKINNERS)}")
     if not meshes:
         raise RenderSetupError("no mesh with an Armature modifier to render")
+    methods = _compare_methods(methods, skinner)
     try:
         if skinner == "modifier":
-            stage = _prepare_modifier(scene, meshes, method)
+            stage = _prepare_modifier(scene, meshes, method, methods)
         else:
-            stage = _prepare_dqskin(scene, meshes, method, blend_group)
+            stage = _prepare_dqskin(scene, meshes, method, blend_group, methods)
     except RenderSetupError:
         raise
     except DqskinError as error:
@@ -232,22 +236,40 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None):
     return stage
 
 
+def _compare_methods(methods, skinner):
+    """The compared methods, checked: a tuple in lbs, dqs, cor order."""
+    if methods is None:
+        return COMPARE_METHODS[skinner]
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ("lbs", "dqs", "cor")]
+    if bad or len(set(methods)) < 2:
+        raise RenderSetupError(f"--methods {','.join(methods)}: give two or three of lbs,dqs,cor")
+    if skinner == "modifier" and "cor" in methods:
+        raise RenderSetupError("--methods with cor needs dqskin's engine (--skinner dqskin); "
+                               "Blender's Armature modifier has no Centers of Rotation")
+    return tuple(m for m in ("lbs", "dqs", "cor") if m in methods)
+
+
 def _set_preserve_volume(obj, on):
     _armature_modifier(obj).use_deform_preserve_volume = on
 
 
-def _prepare_modifier(scene, meshes, method):
+def _prepare_modifier(scene, meshes, method, methods=("lbs", "dqs")):
     if method == "blend":
         raise RenderSetupError("method 'blend' needs dqskin's engine (--skinner dqskin); "
                                "Blender's Armature modifier has no per-vertex LBS/DQS blend")
+    if method == "cor":
+        raise RenderSetupError("method 'cor' needs dqskin's engine (--skinner dqskin); "
+                               "Blender's Armature modifier has no Centers of Rotation")
     if method in ("lbs", "dqs"):
         for obj in meshes:
             _set_preserve_volume(obj, method == "dqs")
         return Stage(scene, meshes, {method: list(meshes)})
-    return _prepare_modifier_comparison(scene, meshes)
+    return _prepare_modifier_comparison(scene, meshes, methods)
 
 
-def _prepare_modifier_comparison(scene, meshes):
+def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
     """Blender's modifier, compared: the original shows LBS; a copy of mesh and armature, shifted
     right, shows DQS (Preserve Volume on). Labels and volumes are ``dqskin.blender.compare``'s.
 
@@ -282,7 +304,7 @@ def _prepare_modifier_comparison(scene, meshes):
             copy.matrix_world = shift @ obj.matrix_world
         copies.append(copy)
     bpy.context.view_layer.update()
-    shown = {"lbs": list(meshes), "dqs": copies}
+    shown = {"lbs": list(meshes), "dqs": copies}      # methods is ("lbs", "dqs"): see _compare_methods
     binds = [read_bind(obj) for obj in meshes]
     labels = {key: [compare.add_label(o, key, tuple(offset), scene) for o in objs] for key, objs in shown.items()}
 
@@ -300,40 +322,43 @@ def _prepare_modifier_comparison(scene, meshes):
     return Stage(scene, objects, shown, update=update)
 
 
-def _prepare_dqskin(scene, meshes, method, blend_group=None):
+def _prepare_dqskin(scene, meshes, method, blend_group=None, methods=("lbs", "dqs", "cor")):
     try:
         from dqskin.blender import preview
     except ImportError as error:
         raise RenderSetupError(f"dqskin's skinning bridge is not available ({error}); "
                                f"use --skinner modifier to render Blender's own Armature modifier")
     if method == "compare":
-        return _prepare_comparison(scene, meshes)
-    shown = {method: [preview.create_preview(obj, method, blend_group=blend_group) for obj in meshes]}
+        return _prepare_comparison(scene, meshes, methods)
+    from dqskin.blender import compare
+
+    # compare's preview helpers: the same as preview's, and CoR also before the bridge lists it
+    shown = {method: [compare.create_method_preview(obj, method, blend_group=blend_group) for obj in meshes]}
     for obj in meshes:
         obj.hide_render = True
 
     def update(depsgraph):
         for obj in shown[method]:
-            preview.update_preview(obj, depsgraph)
+            compare.update_method_preview(obj, method, depsgraph)
 
     return Stage(scene, shown[method], shown, update=update)
 
 
-def _prepare_comparison(scene, meshes):
-    """dqskin's comparison (``dqskin.blender.compare``): LBS and DQS copies, labels, heat map."""
+def _prepare_comparison(scene, meshes, methods=("lbs", "dqs", "cor")):
+    """dqskin's comparison (``dqskin.blender.compare``): a copy per method, labels, heat map."""
     from dqskin.blender import compare
 
-    comparisons = [compare.create_comparison(obj) for obj in meshes]
+    comparisons = [compare.create_comparison(obj, methods=methods) for obj in meshes]
     for obj in meshes:
         obj.hide_render = True
-    shown = {m: [c.objects[m] for c in comparisons] for m in ("lbs", "dqs")}
-    labels = [c.labels[m] for c in comparisons for m in ("lbs", "dqs")]
+    shown = {m: [c.objects[m] for c in comparisons] for m in methods}
+    labels = [c.labels[m] for c in comparisons for m in methods]
 
     def update(depsgraph):
         volumes = {}
         for comparison in comparisons:
             measured = compare.update_comparison(comparison, depsgraph).metrics
-            for m in ("lbs", "dqs"):
+            for m in methods:
                 volumes.setdefault(m, measured[m].volume_ratio)
         return volumes
 

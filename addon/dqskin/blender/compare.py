@@ -65,6 +65,8 @@ __all__ = [
     "HEAT_ATTRIBUTE",
     "native",
     "skin_positions",
+    "create_method_preview",
+    "update_method_preview",
     "JointSet",
     "Metrics",
     "Comparison",
@@ -172,6 +174,44 @@ def skin_positions(mesh_object, method, depsgraph=None) -> np.ndarray:
     if method == "cor" and not native("cor"):
         return _stand_in(mesh_object).evaluate(depsgraph)
     return skinning.skin(mesh_object, method=method, depsgraph=depsgraph)
+
+
+def create_method_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.0), bind=None,
+                          depsgraph=None, blend_group=None):
+    """``dqskin.blender.preview.create_preview`` for any method, "cor" included (see :func:`skin_positions`).
+
+    Keep it up to date with :func:`update_method_preview` (for "cor" before the bridge has it, the
+    preview's own update would show DQS).
+    """
+    from . import preview
+    from .mesh_io import write_positions
+
+    if native(method):
+        return preview.create_preview(mesh_object, method, name=name, location_offset=location_offset,
+                                      blend_group=blend_group, bind=bind, depsgraph=depsgraph)
+    obj = preview.create_preview(mesh_object, "dqs", name=name or f"{mesh_object.name}.{method.upper()}",
+                                 location_offset=location_offset, bind=bind, depsgraph=depsgraph)
+    try:
+        stand_in = _stand_in(mesh_object)
+        if bind is not None:
+            stand_in.use_bind(bind, fresh=True)
+        write_positions(obj.data, stand_in.evaluate(depsgraph))
+    except Exception:
+        preview.remove_preview(obj)
+        raise
+    return obj
+
+
+def update_method_preview(obj, method, depsgraph=None) -> np.ndarray:
+    """Re-skin a preview made by :func:`create_method_preview`; (N, 3) float32 written into it."""
+    from . import preview
+    from .mesh_io import write_positions
+
+    positions = preview.update_preview_positions(obj, depsgraph=depsgraph)
+    if not native(method):      # "cor" before the bridge has it: the stand-in, on the same bind
+        positions = _stand_in(obj[preview.SOURCE]).evaluate(depsgraph)
+        write_positions(obj.data, positions)
+    return positions
 
 
 # --- measuring --------------------------------------------------------------------------------------
@@ -712,10 +752,8 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
         objects, labels = {}, {}
         size = _label_size(mesh_object, offset)
         for step, method in enumerate(methods, start=1):
-            # A copy skinned by the Skinner of ``method``; "cor" before the bridge has it: a DQS
-            # preview whose positions update_comparison overwrites with the stand-in's.
-            obj = preview.create_preview(
-                mesh_object, method if native(method) else "dqs", name=f"{mesh_object.name}_{method.upper()}",
+            obj = create_method_preview(
+                mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
                 location_offset=tuple(step * x for x in offset), bind=bind, depsgraph=depsgraph)
             made.append(obj)
             obj[_SOURCE], obj[_ROLE], obj[_REFERENCE] = mesh_object, method, reference
@@ -726,8 +764,6 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
             labels[method] = label
         for obj in objects.values():
             obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
-        if "cor" in objects and not native("cor"):
-            _stand_in(mesh_object).use_bind(bind, fresh=True)
         _rest_data(mesh_object, bind)
         comparison = Comparison(source=mesh_object, objects=objects, labels=labels, reference=reference)
         return update_comparison(comparison, depsgraph=depsgraph)
@@ -750,18 +786,6 @@ def _comparison_of(comparison_or_mesh):
     return find_comparison(comparison_or_mesh)
 
 
-def _copy_positions(obj, method, depsgraph):
-    """Re-skin one copy; (N, 3) float32 written into it."""
-    from . import preview
-    from .mesh_io import write_positions
-
-    positions = preview.update_preview_positions(obj, depsgraph=depsgraph)
-    if not native(method):      # "cor" before the bridge has it: the stand-in, on the same bind
-        positions = _stand_in(obj[preview.SOURCE]).evaluate(depsgraph)
-        write_positions(obj.data, positions)
-    return positions
-
-
 def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
     """Re-skin every copy for the current frame, recolour the heat map, re-measure, relabel.
 
@@ -782,7 +806,7 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
                                 "remove the comparison and compare again")
     reference = comparison.reference if comparison.reference in methods else methods[0]
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    results = {m: _copy_positions(objects[m], m, depsgraph) for m in methods}
+    results = {m: update_method_preview(objects[m], m, depsgraph) for m in methods}
     bind = preview.preview_skinner(objects[methods[0]]).bind  # current: the update checked it
     static = _rest_data(mesh_object, bind)
     measured = {m: measure(mesh_object, results[m], depsgraph, bind=bind) for m in methods}
