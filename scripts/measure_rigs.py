@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Measure every sample rig at every frame of its action, LBS and DQS: a table (``--markdown`` for docs).
+"""Measure every sample rig at every frame of its action, LBS, DQS and CoR: a table (``--markdown`` for docs).
 
     python scripts/measure_rigs.py [rig ...] [--no-every-frame] [--markdown]
 
@@ -7,9 +7,10 @@
 ``frame_end`` (the action's range); ``--no-every-frame`` only the definition's ``measure_frames``
 (the short table in ``sample_rigs/README.md``).
 
-Per rig and frame, for dqskin's LBS and DQS: volume ratio to rest (dqskin.core.metrics, checked
-against trimesh's volume), the smallest joint radius as a ratio to rest, the bulge (largest
-distance from the posed skeleton over rest), and the largest LBS-DQS displacement.
+Per rig and frame, for dqskin's LBS, DQS and CoR: volume ratio to rest (dqskin.core.metrics,
+checked against trimesh's volume; an open mesh's holes capped, marked "*"), the smallest joint
+radius as a ratio to rest, the joint bulge (largest d'/d - 1 on the outer side of a bent joint),
+and the largest LBS-DQS displacement.
 """
 import argparse
 import pathlib
@@ -32,39 +33,49 @@ def measure_rig(name, every_frame=True):
         import dqskin  # noqa: F401
     except ModuleNotFoundError:
         sys.path.insert(0, str(REPO / "addon"))
-    from dqskin.blender import compare, sample_rigs, skinning
+    from dqskin.blender import compare, sample_rigs
+    from dqskin.core import metrics
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     rig = sample_rigs.build(name)
     mesh = rig["mesh"]
     rest, triangles = compare.mesh_arrays(mesh)
     joints = compare.joint_sets(mesh)
-    rest_volume = trimesh.Trimesh(rest, triangles, process=False).volume
+    boundary = metrics.open_boundary(triangles, rest)
+
+    def trimesh_volume(points):
+        return trimesh.Trimesh(*metrics.capped(points, triangles, boundary), process=False).volume
+
+    rest_volume = trimesh_volume(rest)
     rows = []
     frames = range(rig["frame_start"], rig["frame_end"] + 1) if every_frame else rig["measure_frames"]
     for frame in frames:
         bpy.context.scene.frame_set(frame)
         row = {"rig": name, "frame": frame}
         results = {}
-        for method in ("lbs", "dqs"):
-            positions = skinning.skin(mesh, method).astype(np.float64)
+        for method in ("lbs", "dqs", "cor"):
+            positions = compare.skin_positions(mesh, method).astype(np.float64)
             m = compare.measure(mesh, positions, joints=joints, rest=rest, triangles=triangles)
-            check = trimesh.Trimesh(positions, triangles, process=False).volume / rest_volume
+            check = trimesh_volume(positions) / rest_volume
             if abs(check - m.volume_ratio) > 1e-9 * max(1.0, abs(check)):
                 raise RuntimeError(f"{name} frame {frame}: volume {m.volume_ratio} disagrees with trimesh {check}")
             row[f"{method}_volume"] = m.volume_ratio
             row[f"{method}_radius_ratio"] = m.min_joint_radius_ratio
-            row[f"{method}_bulge"] = m.bulge_ratio
+            row[f"{method}_bulge"] = m.bulge
+            row["capped"] = "" if m.volume_closed else "*"
             results[method] = positions
         row["displacement"] = float(np.linalg.norm(results["lbs"] - results["dqs"], axis=1).max())
         rows.append(row)
     return rows
 
 
-COLUMNS = (("rig", "rig", "{}"), ("frame", "frame", "{}"),
+COLUMNS = (("rig", "rig", "{}"), ("frame", "frame", "{}"), ("capped", "open", "{}"),
            ("lbs_volume", "LBS volume", "{:.4f}"), ("dqs_volume", "DQS volume", "{:.4f}"),
+           ("cor_volume", "CoR volume", "{:.4f}"),
            ("lbs_radius_ratio", "LBS joint radius", "{:.4f}"), ("dqs_radius_ratio", "DQS joint radius", "{:.4f}"),
-           ("lbs_bulge", "LBS bulge", "{:.4f}"), ("dqs_bulge", "DQS bulge", "{:.4f}"),
+           ("cor_radius_ratio", "CoR joint radius", "{:.4f}"),
+           ("lbs_bulge", "LBS bulge", "{:+.4f}"), ("dqs_bulge", "DQS bulge", "{:+.4f}"),
+           ("cor_bulge", "CoR bulge", "{:+.4f}"),
            ("displacement", "max LBS-DQS distance", "{:.4f}"))
 
 
