@@ -377,3 +377,40 @@ def test_an_open_mesh_has_its_volume_capped_and_says_so(bpy, candy):
     bpy.context.scene.frame_set(37)
     c = compare.update_comparison(c)
     assert c.metrics["lbs"].volume_ratio < 0.9 and c.metrics["dqs"].volume_ratio > 0.98
+
+
+def test_blender_automatic_weights_get_a_joint_ring_and_a_bulge(bpy, elbow):
+    """Blender's own automatic weights (Parent > With Automatic Weights) on the elbow with its rings moved
+    off the joint: no vertex is between 40/60 and 60/40 (the old rule found no joint: radius "-"); the
+    ring is found from the weights, and the radius and bulge are measured."""
+    from dqskin.blender import compare
+    from dqskin.core import metrics
+
+    mesh, arm = elbow["mesh"], elbow["armature"]
+    for group in list(mesh.vertex_groups):
+        mesh.vertex_groups.remove(group)
+    mesh.modifiers.clear()
+    co = np.empty(len(mesh.data.vertices) * 3, np.float32)
+    mesh.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    inside = (co[:, 0] > 0.01) & (co[:, 0] < 1.99)
+    co[inside, 0] = np.interp(co[inside, 0], [0.0, 1.0, 2.0], [0.0, 1.05, 2.0])     # no ring at the joint
+    mesh.data.vertices.foreach_set("co", co.ravel())
+    mesh.data.update()
+    bpy.ops.object.select_all(action="DESELECT")
+    mesh.select_set(True)
+    arm.select_set(True)
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.object.parent_set(type="ARMATURE_AUTO") == {'FINISHED'}
+    from dqskin.blender.bind import read_bind
+
+    b = read_bind(mesh)
+    dense = np.zeros((b.vertex_count, len(b.bone_names)))
+    np.add.at(dense, (np.repeat(np.arange(b.vertex_count), b.indices.shape[1]), b.indices.ravel()), b.weights.ravel())
+    assert metrics.joint_vertices(dense, [-1, 0], least_balance=2.0) == {}          # none 40/60: the old rule
+    joints = compare.joint_sets(mesh)
+    assert len(joints) == 1 and len(joints[0].vertices) >= 32
+    bpy.context.scene.frame_set(19)                                                   # 90 degrees
+    c = compare.create_comparison(mesh)
+    assert c.metrics["lbs"].min_joint_radius < 0.8 * c.metrics["dqs"].min_joint_radius
+    assert c.metrics["dqs"].bulge > c.metrics["cor"].bulge > 0.0
