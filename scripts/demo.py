@@ -468,7 +468,8 @@ def run(out, angles=(0.0, 90.0, 135.0, 180.0), curve_step=5.0, log=print, bends=
     candy_text = format_table(rows)
     log("Candy wrapper (cylinder r = 0.5 on two bones, twisted), dqskin's engine:")
     log(candy_text)
-    gap = f"largest difference from Blender's Armature modifier (LBS, DQS): {max(r['gap_to_blender'] for r in rows):.2e}"
+    worst = max(r["gap_to_blender"] for r in rows)
+    gap = f"largest difference from Blender's Armature modifier (LBS, DQS): {worst:.2e}"
     log(gap)
     with tempfile.TemporaryDirectory(prefix="dqskin_demo_") as scratch:
         images = render_panels(rig, comparison, angles, pathlib.Path(scratch))

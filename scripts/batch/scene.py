@@ -324,14 +324,12 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
 
 def _prepare_dqskin(scene, meshes, method, blend_group=None, methods=("lbs", "dqs", "cor")):
     try:
-        from dqskin.blender import preview
+        from dqskin.blender import compare
     except ImportError as error:
         raise RenderSetupError(f"dqskin's skinning bridge is not available ({error}); "
                                f"use --skinner modifier to render Blender's own Armature modifier")
     if method == "compare":
         return _prepare_comparison(scene, meshes, methods)
-    from dqskin.blender import compare
-
     # compare's preview helpers: the same as preview's, and CoR also before the bridge lists it
     shown = {method: [compare.create_method_preview(obj, method, blend_group=blend_group) for obj in meshes]}
     for obj in meshes:
