@@ -53,7 +53,7 @@ from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
 PROG = "regress.py"
 REFERENCES = os.path.join(_REPO, "tests", "references")
-DEFAULT_METHODS = ("lbs", "dqs")
+DEFAULT_METHODS = ("lbs", "dqs", "cor")
 DEFAULT_FRAMES_PER_RIG = 3
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -140,8 +140,8 @@ def load_config(path):
         if ("file" in entry) == ("rig" in entry):
             raise ConfigError(f"{where} ({name}): give exactly one of 'file' or 'rig'")
         method = entry.get("method", "dqs")
-        if method not in ("lbs", "dqs", "blend", "compare"):
-            raise ConfigError(f"{where} ({name}): method '{method}' is not lbs, dqs, blend or compare")
+        if method not in ("lbs", "dqs", "cor", "blend", "compare"):
+            raise ConfigError(f"{where} ({name}): method '{method}' is not lbs, dqs, cor, blend or compare")
         skinner = entry.get("skinner", "dqskin")
         if skinner not in ("dqskin", "modifier"):
             raise ConfigError(f"{where} ({name}): skinner '{skinner}' is not dqskin or modifier")
@@ -450,7 +450,7 @@ def build_parser():
     parser.add_argument("--output", help="report folder (default out/regress)")
     parser.add_argument("--rigs", help="sample rigs to check, comma separated (default: all)")
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                        help="methods checked per sample rig (default lbs,dqs)")
+                        help="methods checked per sample rig (default lbs,dqs,cor)")
     parser.add_argument("--skinner", default="dqskin", choices=("dqskin", "modifier"),
                         help="skinning of the sample-rig checks: dqskin's engine (default) or "
                              "Blender's Armature modifier")
@@ -481,9 +481,9 @@ def options_from(args):
         methods = [m for m in args.methods.split(",") if m]
         if not methods:
             raise ConfigError("--methods: no method given; e.g. --methods lbs,dqs")
-        bad = [m for m in methods if m not in ("lbs", "dqs", "blend", "compare")]
+        bad = [m for m in methods if m not in ("lbs", "dqs", "cor", "blend", "compare")]
         if bad:
-            raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, blend or compare")
+            raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, cor, blend or compare")
         rigs = [r for r in args.rigs.split(",") if r] if args.rigs else None
         if args.frames_per_rig < 1:
             raise ConfigError(f"--frames-per-rig: {args.frames_per_rig}; it must be at least 1")
