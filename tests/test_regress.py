@@ -118,7 +118,7 @@ def test_update_mode_on_the_sample_rigs_rewrites_only_what_fails(tmp_path):
     result = run_script(REGRESS, "--rigs", "elbow", "--references", references,
                         "--output", tmp_path / "out", env={"DQSKIN_TEST_UPDATE": "1"})
     assert result.returncode == 0, result.stdout + result.stderr
-    assert _summary(result.stdout, updated=True) == (4, 0, 2), result.stdout
+    assert _summary(result.stdout, updated=True) == (7, 0, 2), result.stdout        # lbs, dqs, cor
     for path, (mtime, data) in before.items():
         if path != changed:
             assert path.stat().st_mtime_ns == mtime and path.read_bytes() == data, path
@@ -134,7 +134,7 @@ def test_update_mode_on_the_sample_rigs_rewrites_only_what_fails(tmp_path):
                     np.testing.assert_allclose(new[key], old[key], rtol=0, atol=1e-4)
     again = run_script(REGRESS, "--rigs", "elbow", "--references", references,
                        "--output", tmp_path / "out")
-    assert again.returncode == 0 and _summary(again.stdout) == (6, 0), again.stdout
+    assert again.returncode == 0 and _summary(again.stdout) == (9, 0), again.stdout
 
 
 def _rgb(path):
@@ -349,4 +349,4 @@ def test_geometry_matches_the_references_under_a_blender_binary(tmp_path):
                              "--output", str(tmp_path)], capture_output=True, text=True,
                             timeout=300, cwd=REPO, env=dict(os.environ, **NO_UPDATE))
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
-    assert _summary(result.stdout) == (12, 0)
+    assert _summary(result.stdout) == (18, 0)                  # 2 rigs x lbs, dqs, cor x 3 frames
