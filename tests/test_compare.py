@@ -128,6 +128,10 @@ def test_remove_leaves_the_scene_as_before(bpy, candy):
     bpy.context.scene.frame_set(1)
     assert snapshot(bpy) == before
     co, attributes, active = source_state(mesh)
+    # CoR keeps its rest centres with the .blend (dqskin.blender.cor): that one attribute is the only
+    # addition to the user's mesh, by design; nothing else of it changed.
+    assert "dqskin_cor_center" in attributes
+    attributes = [name for name in attributes if name != "dqskin_cor_center"]
     assert np.array_equal(co, state[0]) and attributes == state[1] and active == state[2]
     assert own_preview.name in bpy.data.objects
     compare.remove_comparison(mesh)                                     # nothing left: no-op

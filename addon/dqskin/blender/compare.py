@@ -63,7 +63,6 @@ __all__ = [
     "METHODS",
     "DEFAULT_METHODS",
     "HEAT_ATTRIBUTE",
-    "native",
     "skin_positions",
     "create_method_preview",
     "update_method_preview",
@@ -116,102 +115,29 @@ def _check_methods(methods, reference):
 
 # --- skinning one method ----------------------------------------------------------------------------
 
-def native(method) -> bool:
-    """True when ``dqskin.blender.skinning`` (the Skinner, previews, ``dqskin.skin``) has ``method``."""
-    from . import skinning
-
-    return method in skinning.METHODS
-
-
-def _stand_in_class():
-    from . import skinning
-
-    class _CorStandIn(skinning.Skinner):
-        """CoR through ``dqskin.core.cor`` on a DQS Skinner's bind, frames and spaces, until
-        "cor" is one of ``skinning.METHODS``. The centres are kept per bind and rest shape."""
-
-        def __init__(self, mesh_object):
-            super().__init__(mesh_object, "dqs")
-            self._centres = None
-
-        def _kernel(self, points, deform, rest_mats, normals):
-            from ..core import cor
-
-            held = self._centres
-            if held is None or held[0] is not self.bind or not np.array_equal(held[1], points):
-                triangles = _triangles(self.mesh_object.data)
-                centres = cor.rotation_centers(points, triangles, self.bind.indices, self.bind.weights)
-                held = self._centres = (self.bind, np.array(points), centres)
-            try:
-                return cor.cor(self.layout, points, held[2], deform, rest_mats, normals=normals)
-            except ValueError as exc:
-                raise SkinningError(f"{self.mesh_object.name}: cannot skin: {exc}") from exc
-
-    return _CorStandIn
-
-
-_STAND_INS = {}
-caches.register(_STAND_INS.clear)
-
-
-def _stand_in(mesh_object):
-    uid = getattr(mesh_object, "session_uid", id(mesh_object))
-    skinner = _STAND_INS.get(uid)
-    if skinner is None or skinner.mesh_object != mesh_object:
-        if len(_STAND_INS) > 32:
-            _STAND_INS.clear()
-        skinner = _STAND_INS[uid] = _stand_in_class()(mesh_object)
-    return skinner
-
-
 def skin_positions(mesh_object, method, depsgraph=None) -> np.ndarray:
-    """(N, 3) float32: ``mesh_object`` skinned by ``method`` ("lbs", "dqs", "cor", "blend"), mesh-local.
-
-    ``dqskin.skin(mesh_object, method=method)``, except for "cor" while the bridge lacks it.
-    """
+    """(N, 3) float32: ``mesh_object`` skinned by ``method`` ("lbs", "dqs", "cor", "blend"), mesh-local:
+    ``dqskin.skin(mesh_object, method=method)``."""
     from . import skinning
 
-    if method == "cor" and not native("cor"):
-        return _stand_in(mesh_object).evaluate(depsgraph)
     return skinning.skin(mesh_object, method=method, depsgraph=depsgraph)
 
 
 def create_method_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.0), bind=None,
                           depsgraph=None, blend_group=None):
-    """``dqskin.blender.preview.create_preview`` for any method, "cor" included (see :func:`skin_positions`).
-
-    Keep it up to date with :func:`update_method_preview` (for "cor" before the bridge has it, the
-    preview's own update would show DQS).
-    """
+    """``dqskin.blender.preview.create_preview`` of ``method``; keep it up to date with
+    :func:`update_method_preview`."""
     from . import preview
-    from .mesh_io import write_positions
 
-    if native(method):
-        return preview.create_preview(mesh_object, method, name=name, location_offset=location_offset,
-                                      blend_group=blend_group, bind=bind, depsgraph=depsgraph)
-    obj = preview.create_preview(mesh_object, "dqs", name=name or f"{mesh_object.name}.{method.upper()}",
-                                 location_offset=location_offset, bind=bind, depsgraph=depsgraph)
-    try:
-        stand_in = _stand_in(mesh_object)
-        if bind is not None:
-            stand_in.use_bind(bind, fresh=True)
-        write_positions(obj.data, stand_in.evaluate(depsgraph))
-    except Exception:
-        preview.remove_preview(obj)
-        raise
-    return obj
+    return preview.create_preview(mesh_object, method, name=name, location_offset=location_offset,
+                                  blend_group=blend_group, bind=bind, depsgraph=depsgraph)
 
 
 def update_method_preview(obj, method, depsgraph=None) -> np.ndarray:
     """Re-skin a preview made by :func:`create_method_preview`; (N, 3) float32 written into it."""
     from . import preview
-    from .mesh_io import write_positions
 
-    positions = preview.update_preview_positions(obj, depsgraph=depsgraph)
-    if not native(method):      # "cor" before the bridge has it: the stand-in, on the same bind
-        positions = _stand_in(obj[preview.SOURCE]).evaluate(depsgraph)
-        write_positions(obj.data, positions)
-    return positions
+    return preview.update_preview_positions(obj, depsgraph=depsgraph)
 
 
 # --- measuring --------------------------------------------------------------------------------------
