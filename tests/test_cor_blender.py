@@ -382,7 +382,7 @@ def test_the_bind_operators_worker_cancels_and_keeps_nothing(bpy):
 
     from dqskin.blender import bind as _bind
     from dqskin.blender import cor
-    from dqskin.ui.ops_skin import CenterWorker
+    from dqskin.blender.cor import CenterWorker
 
     arm, mesh = two_bone_cylinder(bpy, segments=48, rings=49)
     job = cor.prepare(mesh, _bind.read_bind(mesh))

@@ -34,6 +34,7 @@ reads Blender data (main thread), :meth:`Job.run` is numpy only (any thread; ``p
 to cancel, and then nothing was written), :meth:`Job.store` writes (main thread).
 """
 import json
+import threading
 import time
 import zlib
 
@@ -297,3 +298,65 @@ class Centers:
         self._key = key
         self._watch.verified(mesh_object, token)
         return self._centers
+
+
+def job_if_needed(mesh_object, bind, sigma=None, max_weight_distance=None):
+    """The :class:`Job` that computes ``bind``'s centres, or None when the kept ones are still this
+    bind's (nothing to compute)."""
+    job = prepare(mesh_object, bind, sigma, max_weight_distance)
+    return None if stored_centers(mesh_object, job.signature) is not None else job
+
+
+class _Cancelled(Exception):
+    """Raised by the worker's progress callback once Esc was pressed."""
+
+
+class CenterWorker:
+    """``dqskin.blender.cor.Job.run`` in a thread, so Blender's UI stays live.
+
+    ``fraction`` follows the job's progress; :meth:`cancel` makes the next progress call raise, so
+    the job stops within one chunk and nothing is kept. ``done`` once the thread ended; then
+    ``error`` is None (finished), a :class:`_Cancelled`, or the exception the job raised.
+
+    Measured (bpy 5.0, 125k vertices, the chain rig subdivided twice, 1.5 s): the main thread
+    waited at most 29 ms for the GIL, and the longest gap between progress calls, so the longest
+    wait for Esc to take effect, was 0.7 s. A child process instead (tried) frees the GIL entirely
+    and can be killed at once, but costs 1.2 s more per bind (start-up, numpy import, arrays through
+    files) and needs an interpreter with numpy, which Debian's Blender 3.4 does not have.
+    """
+
+    def __init__(self, job):
+        self.job = job
+        self.fraction = 0.0
+        self.error = None
+        self._cancel = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dqskin CoR bind", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def _progress(self, fraction):
+        if self._cancel.is_set():
+            raise _Cancelled()
+        self.fraction = fraction
+
+    def _run(self):
+        try:
+            self.job.run(progress=self._progress)
+        except BaseException as exc:  # handed to the main thread, which reports it
+            self.error = exc
+
+    def cancel(self):
+        self._cancel.set()
+
+    @property
+    def cancelled(self):
+        return isinstance(self.error, _Cancelled)
+
+    @property
+    def done(self):
+        return not self._thread.is_alive()
+
+    def join(self, timeout=None):
+        self._thread.join(timeout)

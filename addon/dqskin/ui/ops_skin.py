@@ -3,11 +3,10 @@
 
 The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
 (``dqskin.blender.bind``, ``dqskin.blender.cor``, ``dqskin.blender.live``) and turn its errors into
-reports. The Bind with method CoR computes the centres of rotation: from the UI (``invoke``) in a
-worker thread with a progress bar, Esc cancelling (nothing is kept: the bind is recorded and the
+reports. The Bind with method CoR computes the centres of rotation: from the UI (``invoke``) in the
+bridge's worker thread (``cor.CenterWorker``) with a progress bar, Esc cancelling (nothing is kept: the bind is recorded and the
 centres stored only once they are complete); from a script or headless (``execute``) synchronously.
 """
-import threading
 import time
 
 import bpy
@@ -15,61 +14,6 @@ from bpy.types import Operator
 
 from . import properties
 from .preferences import get_preferences
-
-
-class _Cancelled(Exception):
-    """Raised by the worker's progress callback once Esc was pressed."""
-
-
-class CenterWorker:
-    """``dqskin.blender.cor.Job.run`` in a thread, so Blender's UI stays live.
-
-    ``fraction`` follows the job's progress; :meth:`cancel` makes the next progress call raise, so
-    the job stops within one chunk and nothing is kept. ``done`` once the thread ended; then
-    ``error`` is None (finished), a :class:`_Cancelled`, or the exception the job raised.
-
-    Measured (bpy 5.0, 125k vertices, the chain rig subdivided twice, 1.5 s): the main thread
-    waited at most 29 ms for the GIL, and the longest gap between progress calls, so the longest
-    wait for Esc to take effect, was 0.7 s. A child process instead (tried) frees the GIL entirely
-    and can be killed at once, but costs 1.2 s more per bind (start-up, numpy import, arrays through
-    files) and needs an interpreter with numpy, which Debian's Blender 3.4 does not have.
-    """
-
-    def __init__(self, job):
-        self.job = job
-        self.fraction = 0.0
-        self.error = None
-        self._cancel = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="dqskin CoR bind", daemon=True)
-
-    def start(self):
-        self._thread.start()
-        return self
-
-    def _progress(self, fraction):
-        if self._cancel.is_set():
-            raise _Cancelled()
-        self.fraction = fraction
-
-    def _run(self):
-        try:
-            self.job.run(progress=self._progress)
-        except BaseException as exc:  # handed to the main thread, which reports it
-            self.error = exc
-
-    def cancel(self):
-        self._cancel.set()
-
-    @property
-    def cancelled(self):
-        return isinstance(self.error, _Cancelled)
-
-    @property
-    def done(self):
-        return not self._thread.is_alive()
-
-    def join(self, timeout=None):
-        self._thread.join(timeout)
 
 
 class DQSKIN_OT_bind(Operator):
@@ -98,11 +42,7 @@ class DQSKIN_OT_bind(Operator):
         self._state = dict(mesh=mesh_object, name=mesh_object.name, first=first_bind, method=method,
                            start=time.perf_counter())
         bind = bridge_bind.read_bind(mesh_object, progress=progress)
-        job = None
-        if method == 'COR':
-            job = bridge_cor.prepare(mesh_object, bind)
-            if bridge_cor.stored_centers(mesh_object, job.signature) is not None:
-                job = None  # kept with the file and still this bind's: nothing to compute
+        job = bridge_cor.job_if_needed(mesh_object, bind) if method == 'COR' else None
         self._state.update(bind=bind, job=job)
         return self._state
 
@@ -168,8 +108,10 @@ class DQSKIN_OT_bind(Operator):
                         "wait for that bind or press Esc")
             return {'CANCELLED'}
         _COMPUTING.add(state["name"])
+        from ..blender import cor as bridge_cor
+
         wm = context.window_manager
-        self._worker = CenterWorker(state["job"]).start()
+        self._worker = bridge_cor.CenterWorker(state["job"]).start()
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0.0, 1.0)
         _status(context, f"DQ Skin: computing the centres of rotation of {state['name']} (Esc cancels)")
