@@ -9,7 +9,6 @@ B-Bones treated as plain bones is far off), and that our joint choice equals Ble
 ``PoseBone.bbone_segment_index``. Run with ``-s`` for the measured errors.
 """
 import math
-import os
 
 import numpy as np
 import pytest
@@ -372,8 +371,8 @@ def test_bbone_custom_handles(bpy, handle_type):
     check(bpy, mesh, arm, f"handles {handle_type}", min_motion=0.02)
 
 
-# --- Rigify's human (slow: generating the rig takes 13 s on a quiet machine, 45 s on a busy one) --
-RIGIFY = os.environ.get("DQSKIN_SLOW") == "1"
+# --- Rigify's human: the rig and its poses for tests/test_production.py, which matches it through
+# dqskin.skin() against Blender's modifier in every run (generating the rig takes 13-50 s) -----------
 
 
 def rigify_human(bpy):
@@ -426,16 +425,6 @@ def _pose_rigify(rig, seed, amount):
             pb.bbone_curveinx, pb.bbone_curveoutz = rng.uniform(-0.05, 0.05, size=2)
             pb.bbone_rollin = rng.uniform(-0.5, 0.5)
             pb.bbone_scaleout = rng.uniform(0.8, 1.2, size=3)
-
-
-@pytest.mark.skipif(not RIGIFY, reason="slow (Rigify generation, 15-50 s): set DQSKIN_SLOW=1")
-def test_rigify_human(bpy):
-    rig, body = rigify_human(bpy)
-    bbones = [b for b in rig.data.bones if b.use_deform and b.bbone_segments > 1]
-    assert len(bbones) >= 40
-    for seed, amount in ((1, 20.0), (2, 45.0)):
-        _pose_rigify(rig, seed, amount)
-        check(bpy, body, rig, f"rigify seed {seed}", min_motion=0.01)
 
 
 def test_joint_order_decides_dqs_sign_flips(bpy):
