@@ -29,7 +29,6 @@ from skinning_rigs import (
 from test_ui_support import activate, addon  # noqa: F401  (fixture)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-SHARED_RIGS = pathlib.Path("/work/shared/rigs")
 
 
 def _core_reference(bpy, mesh, centers=None):
@@ -223,7 +222,7 @@ def test_real_characters_bind_and_skin_finite(bpy, filename):
 
     from dqskin.blender import cor, skinning
 
-    candidates = [SHARED_RIGS / filename, REPO / "sample_rigs" / filename, REPO / "tests" / "data" / filename]
+    candidates = [REPO / "sample_rigs" / filename, REPO / "tests" / "data" / filename]  # both tracked in git
     path = next(p for p in candidates if p.exists())
     assert bpy.ops.import_scene.gltf(filepath=str(path)) == {"FINISHED"}
     skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
