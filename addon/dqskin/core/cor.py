@@ -1,7 +1,13 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Centers of Rotation skinning (Le & Hodgins, SIGGRAPH 2016): the bind and the per-frame kernel.
 
-Numpy and the standard library only. Shapes as in :mod:`dqskin.core.skinning`::
+Numpy and the standard library only. Why one module of about 900 lines: the bind's sums per bone
+pair (direct with a pruning window, or Chebyshev interpolation in one of two coordinate systems) and
+the recompute pass for flagged vertices share the pair set-up and one error bound; split over files,
+the bound could no longer be read in one place. The per-frame step is small and runs on
+``core.kernels.cor_chunk``.
+
+Shapes as in :mod:`dqskin.core.skinning`::
 
     points    (N, 3) float   rest positions
     triangles (T, 3) int     corner indices into points (quads/n-gons: see :func:`triangulate`)
