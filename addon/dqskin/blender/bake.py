@@ -89,9 +89,9 @@ def _copy_object(mesh_object, suffix):
             if index is None:
                 index = i
             copy.modifiers.remove(m)
-    collections = mesh_object.users_collection or (bpy.context.scene.collection,)
-    for collection in collections:
-        collection.objects.link(copy)
+    from . import owned
+
+    owned.link(copy)  # dqskin's own collection: the source's may be linked or overridden
     copy.hide_viewport = False
     copy.hide_render = mesh_object.hide_render
     return copy, index or 0

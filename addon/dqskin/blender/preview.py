@@ -18,7 +18,7 @@ count changed.
 import numpy as np
 
 from ..errors import SkinningError
-from . import caches
+from . import caches, owned
 from . import skinning as _skinning
 from .mesh_io import write_positions
 
@@ -135,7 +135,7 @@ def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.
                    bind=None, depsgraph=None):
     """A new preview object showing ``mesh_object`` skinned by ``method``; returns it.
 
-    The preview is linked to the source's collections, has the source's materials (its
+    The preview is linked to dqskin's own collection (``owned.collection``), has the source's materials (its
     mesh is a copy) and no modifiers. ``location_offset`` (3 floats) shifts it in the
     parent's axes (world axes without a parent) so it can stand beside the original.
     ``bind`` (a ``dqskin.blender.bind.Bind`` of the mesh, read just now) saves reading the
@@ -158,9 +158,7 @@ def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.
     positions = skinner.evaluate(depsgraph)  # fails early, before anything is made
     name = name or f"{mesh_object.name}.{method.upper()}"
     preview = bpy.data.objects.new(name, _own_mesh_copy(mesh_object, name))
-    collections = list(mesh_object.users_collection) or [bpy.context.scene.collection]
-    for collection in collections:
-        collection.objects.link(preview)
+    owned.link(preview)  # dqskin's own collection: the source's may be linked or overridden
     _place(preview, mesh_object, location_offset)
     preview[SOURCE] = mesh_object
     preview[METHOD] = method

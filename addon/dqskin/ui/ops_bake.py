@@ -20,6 +20,7 @@ from bpy.types import Operator
 from . import properties
 from .properties import bake_range
 from .preferences import get_preferences
+from ..blender import transaction
 
 _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
 
@@ -29,6 +30,7 @@ if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
     _PATH_OPTIONS.add('PATH_SUPPORTS_BLEND_RELATIVE')
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_bake(Operator):
     """Bake this mesh skinned by dqskin (dual quaternion by default) over a frame range to a
     .pc2 point cache or to shape keys, so that it plays in any engine without the add-on"""

@@ -12,6 +12,7 @@ from bpy.types import Operator
 
 from . import properties
 from .preferences import get_preferences
+from ..blender import transaction
 
 
 def _number(value):
@@ -45,6 +46,7 @@ def clear_metrics(mesh_object):
     stored.dqs_object = None
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_compare(Operator):
     """Place an LBS and a DQS copy of this mesh side by side, coloured by how far they differ,
     and measure both (volume ratio, smallest joint radius, largest displacement)"""
@@ -91,6 +93,7 @@ def _fmt(value):
     return "-" if math.isnan(value) else f"{value:.3f}"
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_compare_clear(Operator):
     """Remove the LBS and DQS comparison copies, their labels and heat map"""
 

@@ -15,6 +15,7 @@ did on the keys, and a bone with constraints gets a warning saying so. Their sid
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 from bpy.types import Operator
+from ..blender import transaction
 
 _MODE_ITEMS = (
     ('LINEAR', "Linear", "Screw-linear (sclerp) between each pair of keys: constant speed, "
@@ -59,6 +60,7 @@ def _has(names):
     return "has" if len(names) == 1 else "have"
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_slerp_pose(Operator):
     """Pose the selected bones at a factor between the two keys around the current frame, along the
     screw (rotation and translation together) that joins them instead of channel by channel.
@@ -106,6 +108,7 @@ class DQSKIN_OT_slerp_pose(Operator):
         return {'FINISHED'}
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_bake_screw(Operator):
     """Bake the screw interpolation of the keyed poses into a new action (the original action is
     kept as it is), keying each bone's location, scale and rotation in its own rotation mode"""

@@ -10,6 +10,7 @@ from bpy.types import Operator
 
 from . import properties
 from .preferences import get_preferences
+from ..blender import transaction
 
 _DEFAULT_RIG = "candy_wrapper"
 _rig_items = []  # Blender keeps pointers into dynamic enum items: hold them here.
@@ -28,6 +29,7 @@ def _rig_enum_items(self, context):
     return _rig_items
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_add_sample_rig(Operator):
     """Add a sample rig: by default a cylinder on two bones with a keyed 0 to 180 degree twist,
     where linear skinning pinches and dual quaternion skinning keeps the volume"""

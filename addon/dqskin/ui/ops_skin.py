@@ -11,8 +11,10 @@ from bpy.types import Operator
 
 from . import properties
 from .preferences import get_preferences
+from ..blender import transaction
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_bind(Operator):
     """Read this mesh's vertex weights for its armature and cache them for dqskin"""
 
@@ -60,6 +62,7 @@ class DQSKIN_OT_bind(Operator):
         return {'FINISHED'}
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_preview_toggle(Operator):
     """Show this mesh skinned by dqskin, following the pose live; run again to restore the mesh"""
 

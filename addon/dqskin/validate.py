@@ -1,0 +1,188 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""One validation layer for every number or path a user types: CLI options, TOML fields and
+operator properties. Standard library + numpy only (no bpy): the add-on, the bridge and the
+scripts share it, so two scripts never disagree on one option.
+
+Every check returns the clean value or raises :class:`dqskin.errors.DqskinError` (a ValueError)
+with one line ``"<where>: <value> ...; allowed: <range>"``, where ``where`` names the file and
+field (``"rig.toml: frame_start"``) or the option (``"--fps"``).
+
+The named bounds (:data:`BOUNDS`) are the one place the allowed range of a shared option lives:
+``check("fps", value, "--fps")`` refuses what ``render.py`` and ``regress.py`` both must refuse.
+"""
+import math
+import os
+
+import numpy as np
+
+from .errors import DqskinError
+
+__all__ = ("BOUNDS", "number", "integer", "vector", "check", "resolution", "output_file", "finite_array")
+
+#: name -> (kind, low, high): the allowed range of a shared option, both ends included.
+#: Upper bounds are sane, not physical: a frame number Blender accepts (its MAXFRAME is 1 048 574),
+#: a mesh a sample rig can build in memory, an image a render farm writes.
+BOUNDS = {
+    "frame": ("int", 0, 1_048_574),
+    "fps": ("float", 0.1, 1000.0),
+    "samples": ("int", 1, 65_536),
+    "seed": ("int", 0, 2**31 - 1),
+    "resolution": ("int", 8, 8192),           # pixels, each of width and height
+    "threshold": ("float", 0.0, 1.0),          # a fraction (image difference, tolerance ratios)
+    "tolerance": ("float", 0.0, 1e6),
+    "rings": ("int", 2, 4096),                 # sample-rig cylinder rings
+    "segments": ("int", 3, 4096),              # sample-rig cylinder segments
+    "stripes": ("int", 0, 4096),
+    "coordinate": ("float", -1e6, 1e6),        # metres: a rig's heads, tails, locations, radii
+    "radius": ("float", 1e-6, 1e6),
+    "scale": ("float", -1e6, 1e6),
+    "angle": ("float", -1e6, 1e6),             # degrees
+    "vertices": ("int", 1, 20_000_000),        # the most vertices a generated mesh may have
+}
+
+
+def _fail(where, text):
+    raise DqskinError(f"{where}: {text}")
+
+
+def _range_text(low, high):
+    return f"{low:g}..{high:g}" if isinstance(low, float) or isinstance(high, float) else f"{low}..{high}"
+
+
+def number(value, where, low=None, high=None):
+    """A finite float in ``low..high`` (either may be None) from an int/float/numeric string."""
+    if isinstance(value, bool):
+        _fail(where, f"expected a number, got {value!r}")
+    if isinstance(value, str):
+        try:
+            value = float(value.strip())
+        except ValueError:
+            _fail(where, f"expected a number, got {value!r}")
+    elif not isinstance(value, (int, float, np.integer, np.floating)):
+        _fail(where, f"expected a number, got {value!r}")
+    try:
+        value = float(value)
+    except OverflowError:
+        _fail(where, f"{value} is too large; allowed: {_range_text(low, high)}")
+    if not math.isfinite(value):
+        _fail(where, f"must be a finite number, got {value!r}")
+    if (low is not None and value < low) or (high is not None and value > high):
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        _fail(where, f"{value:g} is out of range; allowed: {lo}..{hi}")
+    return value
+
+
+def integer(value, where, low=None, high=None):
+    """An int in ``low..high`` from an int, an integral float (5.0) or a numeric string."""
+    if isinstance(value, bool):
+        _fail(where, f"expected an integer, got {value!r}")
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            value = int(text)
+        except ValueError:
+            try:
+                value = float(text)
+            except ValueError:
+                _fail(where, f"expected an integer, got {value!r}")
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(value):
+            _fail(where, f"must be a finite integer, got {value!r}")
+        if not float(value).is_integer():
+            _fail(where, f"expected an integer, got {value!r}")
+        if abs(value) > 2**62:
+            _fail(where, f"{value:g} is out of range; allowed: {_range_text(low, high)}")
+        value = int(value)
+    elif isinstance(value, (int, np.integer)):
+        value = int(value)
+    else:
+        _fail(where, f"expected an integer, got {value!r}")
+    if (low is not None and value < low) or (high is not None and value > high):
+        lo = "-inf" if low is None else str(low)
+        hi = "inf" if high is None else str(high)
+        _fail(where, f"{value} is out of range; allowed: {lo}..{hi}")
+    return value
+
+
+def check(name, value, where):
+    """``value`` checked against the named bound of :data:`BOUNDS` (``"fps"``, ``"frame"``, ...)."""
+    kind, low, high = BOUNDS[name]
+    return (integer if kind == "int" else number)(value, where, low, high)
+
+
+def vector(value, length, where, bound="coordinate"):
+    """A list of ``length`` finite floats within the named bound."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != length:
+        _fail(where, f"expected a list of {length} numbers, got {value!r}")
+    return [check(bound, x, f"{where}[{i}]") for i, x in enumerate(value)]
+
+
+def resolution(spec, where="--resolution"):
+    """``"WxH"`` (or a 2-sequence) -> (width, height), each in the ``resolution`` bound."""
+    if isinstance(spec, str):
+        parts = spec.lower().split("x")
+        if len(parts) != 2:
+            _fail(where, f"'{spec}' is not of the form WxH, e.g. 320x240")
+    elif isinstance(spec, (list, tuple)) and len(spec) == 2:
+        parts = list(spec)
+    else:
+        _fail(where, f"{spec!r} is not of the form WxH (a string \"320x240\" or [320, 240])")
+    _, low, high = BOUNDS["resolution"]
+    try:
+        return tuple(integer(p, where, low, high) for p in parts)
+    except DqskinError:
+        _fail(where, f"{spec!r}: width and height must be whole numbers in {low}..{high} pixels")
+
+
+def output_file(path, where, extension=None):
+    """An absolute file path that can be written, checked before any work.
+
+    Refuses an empty path, an existing folder of that name, a missing ``extension`` (given with
+    its dot, e.g. ``".pc2"``: the path must end with it; callers that add it do so first), a
+    parent that is a file, and a parent folder (or its nearest existing ancestor, when the
+    folders would be made) that is not writable. Returns the absolute path.
+    """
+    if not path or not str(path).strip():
+        _fail(where, "no file path given; give one")
+    path = os.path.abspath(os.fspath(path))
+    if extension and not path.lower().endswith(extension.lower()):
+        _fail(where, f"'{path}' does not end with {extension}; give a {extension} file")
+    if os.path.isdir(path):
+        _fail(where, f"'{path}' is a folder; give a file name inside it (e.g. {os.path.join(path, 'cache')}"
+                     f"{extension or ''})")
+    if os.path.basename(path) in ("", extension):
+        _fail(where, f"'{path}' has no file name; give one")
+    folder = os.path.dirname(path)
+    existing = folder
+    while existing and not os.path.exists(existing):
+        parent = os.path.dirname(existing)
+        if parent == existing:
+            break
+        existing = parent
+    if existing and not os.path.isdir(existing):
+        _fail(where, f"'{existing}' is a file, not a folder; choose another folder for '{os.path.basename(path)}'")
+    if existing and not os.access(existing, os.W_OK | os.X_OK):
+        _fail(where, f"cannot write in '{existing}' (permission denied); choose another folder")
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        _fail(where, f"'{path}' exists and is read-only; choose another file or make it writable")
+    return path
+
+
+def finite_array(values, what, item="vertex"):
+    """Raise naming ``what`` and the first non-finite ``item`` (row) of ``values``, else return it.
+
+    ``values`` is an (N, ...) array about to be written into Blender data or a file; the check
+    is on the result itself (finite inputs can overflow).
+    """
+    values = np.asarray(values)
+    finite = np.isfinite(values)
+    if finite.all():
+        return values
+    rows = finite.reshape(len(values), -1).all(axis=1) if values.ndim > 1 else finite
+    first = int(np.flatnonzero(~rows)[0])
+    count = int((~rows).sum())
+    plural = {"vertex": "vertices"}.get(item, item + "s")
+    _fail(what, f"the result is not finite at {item} {first} ({values[first].tolist()}), "
+                f"{count} {item if count == 1 else plural} in all; nothing was written. Check the mesh "
+                "and the pose for NaN, infinite or huge values (e.g. a huge bone scale)")
