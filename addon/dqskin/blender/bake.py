@@ -18,7 +18,9 @@ import os
 
 import bpy
 
+from .. import validate
 from ..core import pc2
+from . import transaction
 
 TARGETS = ("PC2", "SHAPE_KEYS")
 
@@ -165,6 +167,8 @@ class Baker:
         name = mesh_object.name
         if mesh_object.type != 'MESH':
             raise _error(f"{name}: not a mesh object; select the skinned mesh")
+        frame_start = validate.check("frame", frame_start, f"{name}: bake Start frame")
+        frame_end = validate.check("frame", frame_end, f"{name}: bake End frame")
         if frame_end < frame_start:
             raise _error(
                 f"{name}: bad frame range {frame_start}-{frame_end}: the end frame is before "
@@ -177,8 +181,15 @@ class Baker:
                 raise _error(f"{name}: no file path for the point cache; give one")
             if filepath.startswith("//") and not bpy.data.filepath:
                 raise _unsaved_error(mesh_object)
+            filepath = bpy.path.abspath(filepath)
+            if not filepath.lower().endswith(".pc2"):
+                filepath += ".pc2"  # the Mesh Cache modifier's format
+            # A folder of that name, a parent that is a file, a folder that cannot be written:
+            # refused now, before a frame is skinned (the missing folders are made below).
+            validate.output_file(filepath, f"{name}: point cache", ".pc2")
         self.scene = scene
         self.mesh_name = mesh_object.name_full
+        self.mesh_name_short = mesh_object.name
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
         self.target = target
         self.add_copy = add_copy
@@ -197,15 +208,16 @@ class Baker:
         # Skin the first frame now: bad data fails here, before any file or object exists.
         scene.frame_set(self.frame_start)
         try:
-            self._first = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
-        except ValueError:
+            self._first = self._checked(self.skinner.evaluate(bpy.context.evaluated_depsgraph_get()))
+        except BaseException:
             self._restore_frame()
             raise
+        # An error anywhere later in the open transaction (an operator's, a script's) removes
+        # the partial file, the folders made for it and the copy, and restores the frame.
+        transaction.on_rollback(self.cancel)
 
         if target == "PC2":
-            self.filepath = bpy.path.abspath(filepath)
-            if not self.filepath.lower().endswith(".pc2"):
-                self.filepath += ".pc2"
+            self.filepath = filepath
             folder = os.path.dirname(self.filepath)
             try:
                 self._new_folders = _missing_folders(folder)
@@ -238,13 +250,24 @@ class Baker:
             positions, self._first = self._first, None
         else:
             self.scene.frame_set(self.frame)
-            positions = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
+            positions = self._checked(self.skinner.evaluate(bpy.context.evaluated_depsgraph_get()))
         if self.writer is not None:
-            self.writer.add(positions)
+            try:
+                self.writer.add(positions)
+            except OSError as exc:  # a full disk: name the cache, not its .partial
+                raise OSError(exc.errno, exc.strerror, self.filepath) from exc
         else:
             self._add_shape_key(self.frame, positions)
         self.frame += 1
         return self.frame <= self.frame_end
+
+    def _checked(self, positions):
+        """``positions`` when finite; else SkinningError naming the mesh, the frame and the first
+        bad vertex (finite inputs can still overflow: the result itself is checked)."""
+        try:
+            return validate.finite_array(positions, f"{self.mesh_name_short}, frame {self.frame}")
+        except ValueError as exc:
+            raise _error(str(exc)) from None
 
     def _add_shape_key(self, frame, positions):
         key_block = self.copy.shape_key_add(name=f"frame {frame:04d}", from_mix=False)
@@ -331,11 +354,12 @@ class Baker:
 
 def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", add_copy=True,
          method=None):
-    """Run a :class:`Baker` to the end; returns (copy or None, filepath or "")."""
-    baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method)
-    try:
+    """Run a :class:`Baker` to the end; returns (copy or None, filepath or "").
+
+    A transaction (:mod:`dqskin.blender.transaction`): on any error nothing of the bake is left
+    (no partial file, no copy) and the scene's frame, selection and modifiers are as before.
+    """
+    with transaction.Transaction(scene):
+        baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method)
         copy = baker.finish()
-    except BaseException:
-        baker.cancel()
-        raise
     return copy, baker.filepath

@@ -23,6 +23,10 @@ edit is seen on the update it causes). Per update the cost is one
 depsgraph update, which names only
 the preview mesh: it is ignored, and a module flag guards against re-entry.
 
+A mesh linked into two scenes: the preview follows the scene it is shown in, the one it was turned
+on in (its "DQ Skin" collection holds the preview object); that scene's frame and pose move it,
+another scene's frame changes do not (``_shown_in``).
+
 Turning it off (``disable``) removes the preview object and puts back exactly what step 1 saved.
 
 Sessions hold names, never Blender pointers; a renamed source or preview is found again
@@ -78,12 +82,16 @@ def enable(mesh_object):
 
     On error nothing is left changed and ``Object.dqskin.preview`` goes back to False.
     """
+    from . import transaction
+
     settings = mesh_object.dqskin
     settings.preview_error = ""
     try:
-        _start(mesh_object)
-    except (ValueError, RuntimeError) as exc:  # SkinningError is a ValueError
-        message = str(exc)
+        with transaction.Transaction():  # on failure: no preview object left, the mesh as it was
+            _start(mesh_object)
+    except (ValueError, RuntimeError, OSError, MemoryError) as exc:  # SkinningError is a ValueError
+        message = transaction.error_line(exc, mesh_object.name)
+        _sessions.pop(mesh_object.name_full, None)
         _stop(mesh_object)
         settings.preview_error = message
         if settings.preview:
@@ -392,11 +400,28 @@ def _update_sessions(sessions, depsgraph):
             settings.preview_error = ""
 
 
+def _shown_in(session, scene):
+    """True when the session's preview object is in ``scene`` (the scene it follows).
+
+    A mesh linked into two scenes has its preview in one of them: the scene it was turned on in
+    (dqskin's "DQ Skin" collection of that scene holds it). The preview follows that scene's
+    frame and pose; a frame change or an edit in the other scene leaves it as it is.
+    """
+    if scene is None:
+        return True
+    try:
+        return scene.objects.get(session.preview_name) is not None
+    except (ReferenceError, AttributeError):
+        return True
+
+
 @persistent
 def _on_frame_change(scene, depsgraph=None):
     if _busy or not _sessions:
         return
-    _update_sessions(list(_sessions.values()), depsgraph or bpy.context.evaluated_depsgraph_get())
+    sessions = [s for s in _sessions.values() if _shown_in(s, scene)]
+    if sessions:
+        _update_sessions(sessions, depsgraph or bpy.context.evaluated_depsgraph_get())
 
 
 @persistent
@@ -421,7 +446,11 @@ def _on_depsgraph_update(scene, depsgraph):
     if any(s.source_name not in objects or s.preview_name not in objects for s in _sessions.values()):
         _follow_renames()
     todo = []
+    shown = getattr(depsgraph, "scene", None)
+    shown = getattr(shown, "original", shown)
     for session in _sessions.values():
+        if not _shown_in(session, shown):
+            continue  # another scene's preview: it follows its own scene (see _shown_in)
         source = objects.get(session.source_name)
         if source is None or session.preview_name not in objects:
             todo.append(session)  # _update_sessions cleans it up

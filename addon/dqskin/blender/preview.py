@@ -17,8 +17,9 @@ count changed.
 """
 import numpy as np
 
+from .. import validate
 from ..errors import SkinningError
-from . import caches, owned
+from . import caches, owned, transaction
 from . import skinning as _skinning
 from .mesh_io import write_positions
 
@@ -155,18 +156,29 @@ def create_preview(mesh_object, method, name=None, location_offset=(0.0, 0.0, 0.
         shared = _shared_bind(mesh_object)
         if shared is not None:  # read a while ago: its weights are checked as usual
             skinner.use_bind(shared, fresh=False)
-    positions = skinner.evaluate(depsgraph)  # fails early, before anything is made
+    offset = validate.vector(location_offset, 3, f"{mesh_object.name}: preview location offset")
+    # Fails early, before anything is made: bad data, or a result that is not finite.
+    positions = _finite(skinner.evaluate(depsgraph), mesh_object)
     name = name or f"{mesh_object.name}.{method.upper()}"
-    preview = bpy.data.objects.new(name, _own_mesh_copy(mesh_object, name))
-    owned.link(preview)  # dqskin's own collection: the source's may be linked or overridden
-    _place(preview, mesh_object, location_offset)
-    preview[SOURCE] = mesh_object
-    preview[METHOD] = method
-    preview[BLEND_GROUP] = blend_group or ""
-    preview[OFFSET] = [float(x) for x in location_offset]
-    write_positions(preview.data, positions)
+    with transaction.Transaction():  # a failure below leaves no object or mesh behind
+        preview = bpy.data.objects.new(name, _own_mesh_copy(mesh_object, name))
+        owned.link(preview)  # dqskin's own collection: the source's may be linked or overridden
+        _place(preview, mesh_object, offset)
+        preview[SOURCE] = mesh_object
+        preview[METHOD] = method
+        preview[BLEND_GROUP] = blend_group or ""
+        preview[OFFSET] = offset
+        write_positions(preview.data, positions)
     _SKINNERS[_uid(preview)] = skinner
     return preview
+
+
+def _finite(positions, source):
+    """``positions`` when finite, else SkinningError naming ``source`` and its first bad vertex."""
+    try:
+        return validate.finite_array(positions, source.name)
+    except ValueError as exc:
+        raise SkinningError(str(exc)) from None
 
 
 def preview_skinner(preview_object):
@@ -212,7 +224,7 @@ def update_preview_positions(preview_object, depsgraph=None):
     source = preview_object[SOURCE]
     method = preview_object[METHOD]
     blend_group = preview_object.get(BLEND_GROUP) or None
-    positions = _skinner(preview_object, source, method, blend_group).evaluate(depsgraph)
+    positions = _finite(_skinner(preview_object, source, method, blend_group).evaluate(depsgraph), source)
     if len(preview_object.data.vertices) != len(positions):
         old = preview_object.data
         preview_object.data = _own_mesh_copy(source, old.name)

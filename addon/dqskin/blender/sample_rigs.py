@@ -32,8 +32,9 @@ import bpy
 import mathutils
 import numpy as np
 
+from .. import validate
 from ..core import meshes
-from . import actions
+from . import actions, transaction
 from ..errors import SampleRigError
 
 __all__ = ["available", "find_definition", "load_definition", "build", "definition_dirs", "SampleRigError",
@@ -85,22 +86,27 @@ def _fail(where, field, what):
     raise SampleRigError(f"{where}: {field}: {what}")
 
 
-def _number(value, where, field):
-    """A finite float from a TOML number (not a bool, string or table)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        _fail(where, field, f"expected a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        _fail(where, field, f"must be finite, got {value!r}")
-    return value
+def _checked(kind, bound, value, where, field):
+    """``validate.check`` (the add-on's one validation layer) with a SampleRigError naming the file."""
+    if isinstance(value, str):  # TOML: "5" is a string, not a number
+        _fail(where, field, f"expected {'an integer' if kind == 'int' else 'a number'}, got {value!r}")
+    try:
+        value = validate.check(bound, value, f"{where}: {field}")
+    except SampleRigError:
+        raise
+    except ValueError as error:
+        raise SampleRigError(str(error)) from None
+    return float(value) if kind == "float" else value
 
 
-def _integer(value, where, field):
-    """An int from a TOML integer (or a float with an integral value such as 5.0)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or (
-            isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
-        _fail(where, field, f"expected an integer, got {value!r}")
-    return int(value)
+def _number(value, where, field, bound="coordinate"):
+    """A finite float from a TOML number within the named bound of ``validate.BOUNDS``."""
+    return _checked("float", bound, value, where, field)
+
+
+def _integer(value, where, field, bound="frame"):
+    """An int from a TOML integer (or a float with an integral value such as 5.0) within the bound."""
+    return _checked("int", bound, value, where, field)
 
 
 def _string(value, where, field):
@@ -122,10 +128,10 @@ def _array(value, where, field):
     return value
 
 
-def _vector(value, length, where, field):
+def _vector(value, length, where, field, bound="coordinate"):
     if not (isinstance(value, list) and len(value) == length):
         _fail(where, field, f"expected a list of {length} numbers, got {value!r}")
-    return [_number(x, where, f"{field}[{i}]") for i, x in enumerate(value)]
+    return [_number(x, where, f"{field}[{i}]", bound) for i, x in enumerate(value)]
 
 
 def _choice(value, choices, where, field):
@@ -190,11 +196,16 @@ def load_definition(path) -> dict:
             _fail(where, "[mesh] file", "a mesh of type 'gltf' needs a 'file'")
         mesh["file"] = _string(mesh["file"], where, "[mesh] file")
     else:
-        mesh["radius"] = _number(mesh.get("radius", 0.5), where, "[mesh] radius")
+        mesh["radius"] = _number(mesh.get("radius", 0.5), where, "[mesh] radius", "radius")
         mesh["start"] = _vector(mesh.get("start", [0.0, 0.0, 0.0]), 3, where, "[mesh] start")
         mesh["end"] = _vector(mesh.get("end", [2.0, 0.0, 0.0]), 3, where, "[mesh] end")
         for key, default in (("rings", 21), ("segments", 32), ("stripes", 0)):
-            mesh[key] = _integer(mesh.get(key, default), where, f"[mesh] {key}")
+            mesh[key] = _integer(mesh.get(key, default), where, f"[mesh] {key}", key)
+        vertices = mesh["rings"] * mesh["segments"]
+        most = validate.BOUNDS["vertices"][2]
+        if vertices > most:
+            _fail(where, "[mesh] rings", f"{mesh['rings']} rings x {mesh['segments']} segments = {vertices} "
+                                         f"vertices, more than the {most} a sample rig may have")
     if rule == "band":
         width = _number(weights.get("width", 0.0), where, "[weights] width")
         if not width > 0.0:
@@ -219,7 +230,7 @@ def load_definition(path) -> dict:
         if head == tail:
             _fail(where, f"{field} tail", "equals the head: the bone has zero length")
         bones.append({"name": name, "head": head, "tail": tail, "parent": parent,
-                      "roll": _number(bone.get("roll", 0.0), where, f"{field} roll")})
+                      "roll": _number(bone.get("roll", 0.0), where, f"{field} roll", "angle")})
         names.add(name)
     if mesh["type"] != "gltf" and not bones:
         _fail(where, "[[bones]]", "a procedural rig needs at least one [[bones]] entry")
@@ -231,6 +242,9 @@ def load_definition(path) -> dict:
         if "frame" not in pose:
             _fail(where, f"[[poses]] {i} frame", "missing; every pose needs an integer frame")
         frame = _integer(pose["frame"], where, f"[[poses]] {i} frame")
+        if not d["frame_start"] <= frame <= d["frame_end"]:
+            _fail(where, f"[[poses]] {i} frame", f"{frame} is outside the rig's frames "
+                                                 f"{d['frame_start']}-{d['frame_end']}; key it inside them")
         channels = {}
         for bone_name, values in _table(pose.get("bones", {}), where, f"pose at frame {frame} bones").items():
             field = f"pose at frame {frame}, bone {bone_name!r}"
@@ -245,14 +259,15 @@ def load_definition(path) -> dict:
             entry = {}
             for key in ("location", "scale"):
                 if key in values:
-                    entry[key] = _vector(values[key], 3, where, f"{field} {key}")
+                    entry[key] = _vector(values[key], 3, where, f"{field} {key}", key.replace("location", "coordinate"))
             if "rotation_quaternion" in values:
                 q = _vector(values["rotation_quaternion"], 4, where, f"{field} rotation_quaternion")
                 if math.sqrt(sum(x * x for x in q)) < 1e-9:
                     _fail(where, f"{field} rotation_quaternion", "is zero")
                 entry["rotation_quaternion"] = q
             if "rotation_euler" in values:
-                entry["rotation_euler"] = _vector(values["rotation_euler"], 3, where, f"{field} rotation_euler")
+                entry["rotation_euler"] = _vector(values["rotation_euler"], 3, where, f"{field} rotation_euler",
+                                                  "angle")
                 entry["rotation_mode"] = _choice(values.get("rotation_mode", "XYZ"), _EULER_ORDERS, where,
                                                  f"{field} rotation_mode")
             elif "rotation_mode" in values:
@@ -592,6 +607,13 @@ def build(name_or_path="candy_wrapper", scene=None, rotation_mode=None) -> dict:
     """
     path = find_definition(name_or_path)
     d = load_definition(path)
+    # A transaction: any failure below (a Blender error, out of memory) removes the armature,
+    # mesh and action made so far and puts the scene's frame and selection back.
+    with transaction.Transaction(scene if scene is not None else bpy.context.scene):
+        return _build(d, scene, rotation_mode)
+
+
+def _build(d, scene, rotation_mode):
     if rotation_mode is not None and rotation_mode not in ROTATION_MODES:
         raise SampleRigError(f"{d['name']}: rotation_mode must be one of {', '.join(ROTATION_MODES)}, "
                              f"got {rotation_mode!r}")

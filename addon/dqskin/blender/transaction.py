@@ -28,7 +28,7 @@ import traceback
 
 import bpy
 
-__all__ = ("COLLECTIONS", "Transaction", "error_line", "operator", "HANDLED")
+__all__ = ("COLLECTIONS", "Transaction", "error_line", "operator", "HANDLED", "on_rollback", "active")
 
 #: The ``bpy.data`` collections a dqskin operation may add to (those this Blender has).
 COLLECTIONS = ("objects", "meshes", "collections", "actions", "node_groups", "materials", "curves",
@@ -36,6 +36,22 @@ COLLECTIONS = ("objects", "meshes", "collections", "actions", "node_groups", "ma
 
 #: The exceptions that are the user's input or environment (reported as one line, no traceback).
 HANDLED = (ValueError, OSError, MemoryError, RuntimeError, ReferenceError, OverflowError)
+
+
+#: The open transactions, innermost last (``on_rollback`` registers with the innermost).
+_OPEN = []
+
+
+def active():
+    """The innermost open :class:`Transaction`, or None."""
+    return _OPEN[-1] if _OPEN else None
+
+
+def on_rollback(undo):
+    """Run ``undo()`` if the innermost open transaction rolls back (files, caches: what
+    ``bpy.data`` does not show). Without an open transaction this does nothing."""
+    if _OPEN:
+        _OPEN[-1].undo.append(undo)
 
 
 def _pointer(datablock):
@@ -58,6 +74,7 @@ class Transaction:
         self.view_layer = view_layer if view_layer is not None else getattr(context, "view_layer", None)
         self._ids = {}
         self._state = None
+        self.undo = []  # callables run (last first) on rollback
 
     # -- recording --------------------------------------------------------------------------
     def __enter__(self):
@@ -65,7 +82,13 @@ class Transaction:
         self._ids = {name: {_pointer(i) for i in getattr(data, name)} for name in COLLECTIONS
                      if hasattr(data, name)}
         self._state = self._record_state()
+        _OPEN.append(self)
         return self
+
+    def close(self):
+        """Leave the open-transaction stack (``__exit__`` does it; the operator wrapper too)."""
+        if self in _OPEN:
+            _OPEN.remove(self)
 
     def _record_state(self):
         scene, layer = self.scene, self.view_layer
@@ -75,12 +98,15 @@ class Transaction:
         state["frame"] = (scene.frame_current, scene.frame_subframe)
         if layer is not None:
             try:
-                state["selected"] = {o.name_full for o in layer.objects if o.select_get(view_layer=layer)}
+                state["selected"] = {o.name_full for o in layer.objects
+                                     if o is not None and o.select_get(view_layer=layer)}
                 active = layer.objects.active
                 state["active"] = active.name_full if active is not None else ""
             except (RuntimeError, ReferenceError):
                 pass
         for obj in scene.objects:
+            if obj is None:  # a base of a removed object, until the view layer resyncs
+                continue
             state["objects"][obj.name_full] = (
                 obj.hide_viewport, obj.hide_render, _hidden(obj, layer),
                 [(m.name, m.show_viewport, m.show_render) for m in obj.modifiers],
@@ -96,12 +122,19 @@ class Transaction:
 
     # -- rolling back -----------------------------------------------------------------------
     def __exit__(self, exc_type, exc, tb):
+        self.close()
         if exc_type is not None and issubclass(exc_type, Exception):
             self.rollback()
         return False
 
     def rollback(self):
         """Remove what was created and restore the recorded state (also usable without an error)."""
+        undo, self.undo = self.undo, []
+        for call in reversed(undo):
+            try:
+                call()
+            except Exception:  # noqa: BLE001 (a clean-up must not hide the error being rolled back)
+                traceback.print_exc(file=sys.stderr)
         made = [i for i in self.created() if getattr(i, "library", None) is None]
         if made:
             try:
@@ -136,6 +169,8 @@ class Transaction:
                 _quiet(lambda o=obj: o.hide_set(hidden, view_layer=layer))
         if layer is not None and state["selected"] is not None:
             for obj in layer.objects:
+                if obj is None:  # a base of an object just removed, until the view layer resyncs
+                    continue
                 want = obj.name_full in state["selected"]
                 if _quiet(lambda o=obj: o.select_get(view_layer=layer)) != want:
                     _quiet(lambda o=obj: o.select_set(want, view_layer=layer))
@@ -237,9 +272,12 @@ def _run(self, context, method, args):
         txn = Transaction(scene=getattr(context, "scene", None),
                           view_layer=getattr(context, "view_layer", None))
         txn.__enter__()
+    elif txn not in _OPEN:
+        _OPEN.append(txn)  # a modal step: its clean-ups register with the run's transaction
     try:
         result = method(self, context, *args)
     except Exception as exc:  # noqa: BLE001 (everything is rolled back, then reported)
+        txn.close()
         txn.rollback()
         _forget(self)
         if not isinstance(exc, HANDLED):
@@ -249,6 +287,7 @@ def _run(self, context, method, args):
             line = error_line(exc, _subject(context))
         self.report({'ERROR'}, line)
         return {'CANCELLED'}
+    txn.close()
     if 'RUNNING_MODAL' in result or 'PASS_THROUGH' in result:
         if fresh:
             try:

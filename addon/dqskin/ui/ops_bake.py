@@ -85,8 +85,10 @@ class DQSKIN_OT_bake(Operator):
             return None, None
         scene = context.scene
         default_start, default_end = bake_range(scene)
-        start = default_start if self.frame_start < 0 else self.frame_start
-        end = default_end if self.frame_end < 0 else self.frame_end
+        # -1 is the placeholder for the panel's range; any other negative frame is refused (by
+        # the Baker's frame check, naming the allowed range), never silently replaced.
+        start = default_start if self.frame_start == -1 else self.frame_start
+        end = default_end if self.frame_end == -1 else self.frame_end
         filepath = self.filepath
         try:
             if self.target == 'PC2' and not filepath:
@@ -94,7 +96,7 @@ class DQSKIN_OT_bake(Operator):
                 filepath = default_cache_path(mesh_object, get_preferences(context).cache_folder)
             baker = Baker(scene, mesh_object, start, end, target=self.target, filepath=filepath,
                           add_copy=self.add_copy)
-        except ValueError as exc:  # SkinningError
+        except ValueError as exc:  # SkinningError, a bad option (validate)
             self.report({'ERROR'}, str(exc))
             return mesh_object, None
         return mesh_object, baker
@@ -119,10 +121,9 @@ class DQSKIN_OT_bake(Operator):
             while baker.step():
                 wm.progress_update(baker.done)
             return self._finished(context, mesh_object, baker)
-        except ValueError as exc:
+        except BaseException:  # any error (a full disk: OSError): nothing kept, then reported
             baker.cancel()
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+            raise
         finally:
             wm.progress_end()
 
@@ -130,9 +131,9 @@ class DQSKIN_OT_bake(Operator):
     def invoke(self, context, event):
         # The redo panel shows the range baked, not the -1 placeholders.
         start, end = bake_range(context.scene)
-        if self.frame_start < 0:
+        if self.frame_start == -1:
             self.frame_start = start
-        if self.frame_end < 0:
+        if self.frame_end == -1:
             self.frame_end = end
         if context.window is None:
             return self.execute(context)
@@ -163,11 +164,10 @@ class DQSKIN_OT_bake(Operator):
             more = True
             while more and time.perf_counter() < deadline:
                 more = baker.step()
-        except ValueError as exc:
+        except BaseException:  # any error (a full disk: OSError): nothing kept, then reported
             baker.cancel()
             self._end(context)
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+            raise
         context.window_manager.progress_update(baker.done)
         if more:
             return {'RUNNING_MODAL'}

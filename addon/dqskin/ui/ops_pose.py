@@ -48,6 +48,15 @@ def _pose_context_error(context, what):
         return f"{obj.name}: {what} works in Pose Mode; switch to Pose Mode (Ctrl Tab) and select bones"
     adt = obj.animation_data
     if adt is None or adt.action is None:
+        strips = [(track.name, strip.name, strip.action.name) for track in (adt.nla_tracks if adt else ())
+                  for strip in track.strips if strip.action is not None]
+        if strips:
+            # Keys only in NLA strips (after Push Down, or an imported rig): say where they are.
+            track, strip, action = strips[0]
+            more = f" (and {len(strips) - 1} more strip(s))" if len(strips) > 1 else ""
+            return (f"{obj.name}: has no active action; its keys are in the NLA strip '{strip}' of track "
+                    f"'{track}' (action '{action}'){more}. In the NLA editor select the strip and enter "
+                    "tweak mode (Tab), or make its action the active one, then run again")
         return f"{obj.name}: has no action; key at least two poses of the bones first"
     return None
 
