@@ -82,7 +82,7 @@ def _copy_object(mesh_object, suffix):
         copy.dqskin.preview_object = None
         copy.dqskin.preview = False
         copy.dqskin.comparison.active = False
-    for key in ("dqskin_source",):
+    for key in ("dqskin_source", "dqskin_hidden_by_bake"):
         if key in copy:
             del copy[key]
     index = None
@@ -95,7 +95,8 @@ def _copy_object(mesh_object, suffix):
 
     owned.link(copy)  # dqskin's own collection: the source's may be linked or overridden
     copy.hide_viewport = False
-    copy.hide_render = mesh_object.hide_render
+    # An original hidden from renders by an earlier bake renders as its copy: the copy shows.
+    copy.hide_render = mesh_object.hide_render and not mesh_object.get("dqskin_hidden_by_bake")
     return copy, index or 0
 
 
@@ -145,6 +146,68 @@ def _move_modifier(obj, modifier, index):
         bpy.ops.object.modifier_move_to_index(modifier=modifier.name, index=index)
 
 
+#: Custom properties of a baked copy: its source mesh, its target, its version; HIDES: it hides
+#: the source from renders; HIDDEN_BY_BAKE on the source: hidden by a bake, shown again with
+#: :func:`restore_originals` when its last hiding copy is gone.
+SOURCE = "dqskin_bake_source"
+TARGET = "dqskin_bake_target"
+VERSION = "dqskin_bake_version"
+HIDES = "dqskin_bake_hides_original"
+HIDDEN_BY_BAKE = "dqskin_hidden_by_bake"
+
+
+def baked_copies(mesh_object, target=None):
+    """The baked copies of ``mesh_object`` (of ``target`` when given), oldest version first."""
+    found = [o for o in bpy.data.objects
+             if o.get(SOURCE) == mesh_object and (target is None or o.get(TARGET) == target)]
+    return sorted(found, key=lambda o: (_version_of(o), o.name))
+
+
+def _version_of(copy):
+    value = copy.get(VERSION, 1)
+    return value if isinstance(value, int) else 1
+
+
+def _versioned_path(path, version):
+    stem, ext = os.path.splitext(path)
+    candidate = f"{stem}_v{version}{ext}"
+    while os.path.exists(candidate):
+        version += 1
+        candidate = f"{stem}_v{version}{ext}"
+    return candidate
+
+
+def _remove_copy(copy):
+    mesh = copy.data
+    key = getattr(mesh, "shape_keys", None)
+    action = key.animation_data.action if key is not None and key.animation_data else None
+    bpy.data.objects.remove(copy)
+    if mesh is not None and mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+    if action is not None and action.users == 0:
+        bpy.data.actions.remove(action)
+
+
+def restore_originals():
+    """Show again in renders every original a bake hid whose hiding copies are all gone.
+
+    Returns the names shown again. Run by a ``depsgraph_update_post`` handler (``ops_bake``)
+    when objects were removed.
+    """
+    shown = []
+    hidden = [o for o in bpy.data.objects if o.get(HIDDEN_BY_BAKE)]
+    if not hidden:
+        return shown
+    sources = [o.get(SOURCE) for o in bpy.data.objects if o.get(HIDES)]
+    for obj in hidden:
+        if any(src == obj for src in sources):
+            continue
+        obj.hide_render = False
+        del obj[HIDDEN_BY_BAKE]
+        shown.append(obj.name)
+    return shown
+
+
 class Baker:
     """Bake ``mesh_object`` over frames ``frame_start``..``frame_end`` (inclusive).
 
@@ -153,13 +216,19 @@ class Baker:
         needs a saved .blend)
     add_copy : PC2 only: also add a copy of the mesh that plays the cache (Mesh Cache modifier)
     method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"`` or ``"blend"``
+    new_version : False (default): re-bake in place: the mesh's earlier baked copy of this target
+        (found by its ``dqskin_bake_source`` property) is replaced by the new one, which takes its
+        name, and the cache file at the path is replaced. True: keep the earlier copies and files;
+        the new copy is "... v2" (v3, ...) and an existing cache file gets a ``_v2`` sibling.
+    hide_original : hide the original mesh from renders while a baked copy of it exists (the
+        copy renders instead; :func:`restore_originals` shows it again once its copies are gone)
 
     Raises SkinningError (a ValueError) for a bad frame range, path or mesh, before anything
     is written. After the last :meth:`step`, :meth:`finish` returns the copy (or None).
     """
 
     def __init__(self, scene, mesh_object, frame_start, frame_end, target="PC2", filepath="",
-                 add_copy=True, method=None):
+                 add_copy=True, method=None, new_version=False, hide_original=False):
         from .skinning import Skinner, method_from_settings
 
         if target not in TARGETS:
@@ -193,6 +262,14 @@ class Baker:
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
         self.target = target
         self.add_copy = add_copy
+        self.new_version = bool(new_version)
+        self.hide_original = bool(hide_original)
+        self._version = 1
+        if self.new_version:
+            self._version = 1 + max((_version_of(c) for c in baked_copies(mesh_object, target)), default=0)
+            if target == "PC2" and os.path.exists(filepath):
+                filepath = _versioned_path(filepath, max(self._version, 2))
+        self._file_existed = target == "PC2" and os.path.exists(filepath)
         chosen, blend_group = method_from_settings(mesh_object)
         self.method = method or chosen
         self.skinner = Skinner(mesh_object, self.method, blend_group=blend_group)
@@ -228,7 +305,7 @@ class Baker:
                 raise _error(f"{name}: cannot write the point cache '{self.filepath}': {exc.strerror}; "
                              "choose another folder") from exc
         else:
-            self.copy, _ = _copy_object(mesh_object, f"{self.method.upper()} shape keys")
+            self.copy, _ = _copy_object(mesh_object, self._suffix("shape keys"))
             self.copy.shape_key_add(name="Basis", from_mix=False)
             # Out of the depsgraph until finish(): each frame change would re-evaluate the
             # copy over all the keys baked so far (quadratic in the frame count).
@@ -303,7 +380,7 @@ class Baker:
             self.writer.close()
             self.writer = None
             if self.add_copy:
-                self.copy, index = _copy_object(mesh_object, f"{self.method.upper()} cache")
+                self.copy, index = _copy_object(mesh_object, self._suffix("cache"))
                 modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
                 _move_modifier(self.copy, modifier, index)  # before it has a file to read
                 modifier.cache_format = 'PC2'
@@ -321,10 +398,47 @@ class Baker:
             self._key_shape_keys()
             self.copy.hide_viewport = False
         copy, self.copy = self.copy, None
+        if copy is not None:
+            self._settle(mesh_object, copy)
+        self._finished = True
         return copy
 
+    def _suffix(self, what):
+        version = f" v{self._version}" if self._version > 1 else ""
+        return f"{self.method.upper()} {what}{version}"
+
+    def _settle(self, mesh_object, copy):
+        """Tag the new copy; re-bake in place: it replaces the earlier copy (and takes its name)."""
+        earlier = [] if self.new_version else baked_copies(mesh_object, self.target)
+        name = copy.name
+        wanted = earlier[0].name if earlier else name
+        for old in earlier:
+            _remove_copy(old)
+        if copy.name != wanted:
+            copy.name = wanted
+            if copy.data is not None and copy.data.users == 1:
+                copy.data.name = wanted
+        copy[SOURCE] = mesh_object
+        copy[TARGET] = self.target
+        copy[VERSION] = self._version
+        if self.hide_original:
+            copy[HIDES] = True
+            copy.hide_render = False
+            if not mesh_object.hide_render and mesh_object.library is None:
+                mesh_object.hide_render = True
+                mesh_object[HIDDEN_BY_BAKE] = True
+
     def cancel(self):
-        """Stop: delete the partial file and the copy, restore the scene's frame."""
+        """Stop: delete the partial file and the copy, restore the scene's frame.
+
+        Also after :meth:`finish` (an enclosing transaction rolled back): a cache file that this
+        bake created is deleted (one it replaced stays, with the new frames).
+        """
+        if getattr(self, "_finished", False) and self.filepath and not self._file_existed:
+            try:
+                os.remove(self.filepath)
+            except OSError:
+                pass
         if self.writer is not None:
             self.writer.discard()
             self.writer = None
@@ -353,13 +467,14 @@ class Baker:
 
 
 def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", add_copy=True,
-         method=None):
+         method=None, new_version=False, hide_original=False):
     """Run a :class:`Baker` to the end; returns (copy or None, filepath or "").
 
     A transaction (:mod:`dqskin.blender.transaction`): on any error nothing of the bake is left
     (no partial file, no copy) and the scene's frame, selection and modifiers are as before.
     """
     with transaction.Transaction(scene):
-        baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method)
+        baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method,
+                      new_version=new_version, hide_original=hide_original)
         copy = baker.finish()
     return copy, baker.filepath

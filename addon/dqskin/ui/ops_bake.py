@@ -11,6 +11,7 @@ window's progress bar follows, and Esc (or right-click) cancels, leaving nothing
 From a script, or headless, ``execute`` bakes everything at once. The work is done by
 ``dqskin.blender.bake.Baker``; this operator checks the input and reports.
 """
+import os
 import time
 
 import bpy
@@ -71,58 +72,85 @@ class DQSKIN_OT_bake(Operator):
         description="Also add a copy of the mesh whose Mesh Cache modifier plays the .pc2 file",
         default=True,
     )
+    new_version: BoolProperty(
+        name="New Version",
+        description=("Keep the earlier baked copy and cache file and add a new version beside them "
+                     "(off: a second bake of the same mesh replaces its copy and cache file in place)"),
+        default=False,
+    )
+    hide_original: BoolProperty(
+        name="Hide Original in Renders",
+        description="Hide the original mesh from renders while a baked copy of it exists (the copy renders)",
+        default=False,
+    )
 
     @classmethod
     def poll(cls, context):
         return properties.poll_mode(cls, context)
 
     # -- shared set-up -------------------------------------------------------------------------
-    def _make_baker(self, context):
+    def _make_bakers(self, context):
+        """One Baker per target mesh (``properties.target_meshes``: the selected meshes and those a
+        selected armature deforms); [] after reporting. Any error refuses them all: the operator's
+        transaction removes what the ones made before had made."""
         from ..blender.bake import Baker, default_cache_path
 
-        mesh_object = properties.require_mesh(self, context)
-        if mesh_object is None:
-            return None, None
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
+            return []
         scene = context.scene
         default_start, default_end = bake_range(scene)
         # -1 is the placeholder for the panel's range; any other negative frame is refused (by
         # the Baker's frame check, naming the allowed range), never silently replaced.
         start = default_start if self.frame_start == -1 else self.frame_start
         end = default_end if self.frame_end == -1 else self.frame_end
-        filepath = self.filepath
+        bakers = []
         try:
-            if self.target == 'PC2' and not filepath:
-                # An unsaved file with the default "//" folder is refused (SkinningError).
-                filepath = default_cache_path(mesh_object, get_preferences(context).cache_folder)
-            baker = Baker(scene, mesh_object, start, end, target=self.target, filepath=filepath,
-                          add_copy=self.add_copy)
-        except ValueError as exc:  # SkinningError, a bad option (validate)
-            self.report({'ERROR'}, str(exc))
-            return mesh_object, None
-        return mesh_object, baker
+            for mesh_object in meshes:
+                filepath = self.filepath
+                if self.target == 'PC2' and not filepath:
+                    # An unsaved file with the default "//" folder is refused (SkinningError).
+                    filepath = default_cache_path(mesh_object, get_preferences(context).cache_folder)
+                elif self.target == 'PC2' and len(meshes) > 1:
+                    # One file per mesh: <stem>_<mesh>.pc2 beside the given path.
+                    stem, ext = os.path.splitext(bpy.path.abspath(filepath))
+                    filepath = f"{stem}_{bpy.path.clean_name(mesh_object.name)}{ext or '.pc2'}"
+                bakers.append(Baker(scene, mesh_object, start, end, target=self.target, filepath=filepath,
+                                    add_copy=self.add_copy, new_version=self.new_version,
+                                    hide_original=self.hide_original))
+        except BaseException:
+            for baker in bakers:
+                baker.cancel()
+            raise
+        return bakers
 
-    def _finished(self, context, mesh_object, baker):
+    def _finished(self, context, baker):
+        mesh_name = bpy.data.objects[baker.mesh_name].name
         copy = baker.finish()
         where = baker.filepath if self.target == 'PC2' else "shape keys"
         made = f", played by '{copy.name}'" if copy is not None else ""
-        self.report({'INFO'}, f"{mesh_object.name}: baked {baker.method.upper()} frames "
+        self.report({'INFO'}, f"{mesh_name}: baked {baker.method.upper()} frames "
                               f"{baker.frame_start}-{baker.frame_end} "
                               f"to {where}{made}")
-        return {'FINISHED'}
 
     # -- scripts and headless ---------------------------------------------------------------
     def execute(self, context):
-        mesh_object, baker = self._make_baker(context)
-        if baker is None:
+        bakers = self._make_bakers(context)
+        if not bakers:
             return {'CANCELLED'}
         wm = context.window_manager
-        wm.progress_begin(0, baker.total)
+        wm.progress_begin(0, sum(b.total for b in bakers))
         try:
-            while baker.step():
-                wm.progress_update(baker.done)
-            return self._finished(context, mesh_object, baker)
+            done = 0
+            for baker in bakers:
+                while baker.step():
+                    wm.progress_update(done + baker.done)
+                done += baker.total
+                self._finished(context, baker)
+            return {'FINISHED'}
         except BaseException:  # any error (a full disk: OSError): nothing kept, then reported
-            baker.cancel()
+            for baker in bakers:
+                baker.cancel()
             raise
         finally:
             wm.progress_end()
@@ -137,14 +165,14 @@ class DQSKIN_OT_bake(Operator):
             self.frame_end = end
         if context.window is None:
             return self.execute(context)
-        self._mesh_object_name = None
-        mesh_object, baker = self._make_baker(context)
-        if baker is None:
+        bakers = self._make_bakers(context)
+        if not bakers:
             return {'CANCELLED'}
-        self._baker = baker
-        self._mesh_object_name = mesh_object.name_full
+        self._bakers = bakers
+        self._baker = bakers[0]
+        self._done = 0
         wm = context.window_manager
-        wm.progress_begin(0, baker.total)
+        wm.progress_begin(0, sum(b.total for b in bakers))
         self._timer = wm.event_timer_add(0.001, window=context.window)
         wm.modal_handler_add(self)
         context.workspace.status_text_set("Baking DQ Skinning: Esc to cancel")
@@ -152,31 +180,43 @@ class DQSKIN_OT_bake(Operator):
 
     def modal(self, context, event):
         if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
-            self._baker.cancel()
+            self._cancel_all()
             self._end(context)
-            self.report({'WARNING'}, f"{self._baker.mesh_name}: bake cancelled, nothing was kept")
+            names = ", ".join(bpy.data.objects[b.mesh_name].name for b in self._bakers
+                              if b.mesh_name in bpy.data.objects)
+            self.report({'WARNING'}, f"{names}: bake cancelled, nothing was kept")
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'RUNNING_MODAL'}
-        baker = self._baker
         deadline = time.perf_counter() + _TICK_SECONDS
         try:
             more = True
             while more and time.perf_counter() < deadline:
+                baker = self._baker
                 more = baker.step()
+                if not more:
+                    self._done += baker.total
+                    self._finished(context, baker)
+                    index = self._bakers.index(baker) + 1
+                    if index < len(self._bakers):
+                        self._baker, more = self._bakers[index], True
         except BaseException:  # any error (a full disk: OSError): nothing kept, then reported
-            baker.cancel()
+            self._cancel_all()
             self._end(context)
             raise
-        context.window_manager.progress_update(baker.done)
+        context.window_manager.progress_update(self._done + (self._baker.done if more else 0))
         if more:
             return {'RUNNING_MODAL'}
         self._end(context)
-        return self._finished(context, bpy.data.objects[self._mesh_object_name], baker)
+        return {'FINISHED'}
+
+    def _cancel_all(self):
+        for baker in getattr(self, "_bakers", ()):
+            baker.cancel()
 
     def cancel(self, context):
         # Blender ends the operator (window closed, file loaded): leave nothing half-made.
-        self._baker.cancel()
+        self._cancel_all()
         self._end(context)
 
     def _end(self, context):
@@ -192,3 +232,30 @@ class DQSKIN_OT_bake(Operator):
 classes = (
     DQSKIN_OT_bake,
 )
+
+
+@bpy.app.handlers.persistent
+def _show_originals(scene, depsgraph=None):
+    """Objects were removed: show again in renders an original whose hiding copies are gone."""
+    global _object_count
+    count = len(bpy.data.objects)
+    if count < _object_count:
+        from ..blender.bake import restore_originals
+
+        restore_originals()
+    _object_count = count
+
+
+_object_count = 0
+
+
+def register():
+    handlers = bpy.app.handlers.depsgraph_update_post
+    if _show_originals not in handlers:
+        handlers.append(_show_originals)
+
+
+def unregister():
+    handlers = bpy.app.handlers.depsgraph_update_post
+    while _show_originals in handlers:
+        handlers.remove(_show_originals)
