@@ -118,6 +118,51 @@ def skinned_mesh(context):
     return None
 
 
+def target_meshes(context):
+    """Every mesh the DQ Skin tools act on, in a stable order, each once.
+
+    The selected meshes (a preview, comparison copy or label stands for its source), and every
+    mesh that a selected armature deforms (``blender.modifier.driving_armatures``); the active
+    object counts as selected, and comes first. Empty when none applies. Bind, Method, Preview, Compare and Bake
+    act on all of them and report each by name.
+    """
+    objects = list(getattr(context, "selected_objects", None) or ())
+    active = context.object
+    if active is not None and active not in objects:
+        objects.insert(0, active)
+    elif active is not None:
+        objects.remove(active)
+        objects.insert(0, active)
+    found = []
+    for obj in objects:
+        source = _source_of(obj)
+        if source is not None:
+            candidates = [source]
+        elif obj.type == 'MESH':
+            candidates = [obj]
+        elif obj.type == 'ARMATURE':
+            candidates = sorted((o for o in context.scene.objects
+                                 if o.type == 'MESH' and _drives(obj, o) and _source_of(o) is None),
+                                key=lambda o: o.name)
+        else:
+            candidates = []
+        found.extend(c for c in candidates if c not in found)
+    # A selected mesh that nothing deforms (a baked copy, a prop) is left out when others are
+    # skinned; alone, the first is returned so that the tool says why it cannot skin it.
+    from ..blender.modifier import driving_armatures
+
+    skinned = [m for m in found if driving_armatures(m)]
+    return skinned or found[:1]
+
+
+def require_meshes(operator, context):
+    """:func:`target_meshes`, or [] after reporting what the user should select."""
+    meshes = target_meshes(context)
+    if not meshes:
+        require_mesh(operator, context)  # reports why
+    return meshes
+
+
 def require_mesh(operator, context):
     """:func:`skinned_mesh`, or None after reporting what the user should select."""
     mesh_object = skinned_mesh(context)
