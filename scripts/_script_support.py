@@ -1,6 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """What scripts/render.py and scripts/regress.py share: the checkout's package, their own
-arguments under a Blender binary, and silencing Blender's chatter on stdout.
+arguments under a Blender binary, silencing Blender's chatter on stdout, and the two rules every
+script follows: ``run`` (the work is a transaction: on failure nothing made is left, one line on
+stderr, exit status 1) and ``option`` (shared options checked by ``dqskin.validate``).
 
 A script imports it after putting its own folder on ``sys.path``: under
 ``blender -b --python scripts/x.py`` ``sys.path[0]`` is not the script's folder. The lines are
@@ -82,3 +84,53 @@ class quiet:
             os.dup2(self.saved, 1)
             os.close(self.saved)
             self.saved = None
+
+
+# --- every script runs as a transaction, and validates its options in the add-on's one layer ------
+
+def option(name, value, flag):
+    """``flag``'s value checked against the shared bound ``name`` of ``dqskin.validate.BOUNDS``
+    (e.g. ``option("fps", args.fps, "--fps")``); raises ``DqskinError`` naming the option, the value
+    and the allowed range. Every script checks a shared option here, so two scripts never disagree."""
+    use_checkout_package()
+    from dqskin import validate
+
+    return validate.check(name, value, flag)
+
+
+def run(prog, work, *args, **kwargs):
+    """Run ``work(*args, **kwargs)`` as a transaction; returns its result (an exit status, or 0).
+
+    On any exception (bad input, OSError, MemoryError, Blender's RuntimeError) everything it
+    created in ``bpy.data`` (and any clean-up registered with ``transaction.on_rollback``, e.g. a
+    bake's partial file) is removed, the scene's frame, selection and modifier flags are restored,
+    one line ``"<prog>: error: ..."`` goes to stderr, and 1 is returned: never a traceback for bad
+    input. Outside Blender (no bpy) it runs plainly with the same one-line errors.
+    """
+    use_checkout_package()
+    try:
+        from dqskin.blender import transaction
+    except ImportError:
+        transaction = None
+    from dqskin.errors import DqskinError
+
+    def line(error):
+        if transaction is not None:
+            return transaction.error_line(error)
+        if isinstance(error, OSError):
+            return os_error_text(error)
+        if isinstance(error, RuntimeError):
+            return blender_error_text(error)
+        return str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+
+    try:
+        if transaction is None:
+            result = work(*args, **kwargs)
+        else:
+            with transaction.Transaction():
+                result = work(*args, **kwargs)
+    except (DqskinError, ValueError, OSError, MemoryError, RuntimeError, OverflowError) as error:
+        sys.stdout.flush()
+        print(f"{prog}: error: {line(error)}", file=sys.stderr)
+        return 1
+    return 0 if result is None else result
