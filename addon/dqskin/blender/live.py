@@ -269,6 +269,11 @@ def _start(mesh_object):
         )
     if is_active(mesh_object):
         return
+    from . import owned
+
+    # The preview hides the original and switches its Armature modifier off: linked data
+    # cannot take that (an override can), so refuse before anything is made.
+    owned.require_writable(mesh_object, "hide it and switch its Armature modifier off for the preview")
 
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active

@@ -214,6 +214,9 @@ def error_line(exc, subject=""):
         where = f"'{exc.filename}'" if exc.filename else (subject or "the file")
         if exc.errno == errno.ENOSPC:
             line = f"cannot write {where}: the disk is full; free some space or choose another folder"
+        elif exc.errno in (errno.EFBIG, getattr(errno, "EDQUOT", -1)):
+            line = (f"cannot write {where}: {exc.strerror} (a size limit or quota was reached); "
+                    "free some space or choose another folder")
         elif isinstance(exc, IsADirectoryError):
             line = f"cannot write {where}: it is a folder; give a file name"
         elif isinstance(exc, PermissionError):
