@@ -119,6 +119,12 @@ def refresh_session(mesh_object):
     if session is None:
         return None
     preview_object = bpy.data.objects.get(session.preview_name)
+    if preview_object is None:
+        _follow_renames()
+        preview_object = bpy.data.objects.get(session.preview_name)
+    if preview_object is None:  # the preview was deleted (or rolled back): give the mesh back
+        _update_sessions([session], bpy.context.evaluated_depsgraph_get())
+        return None
     method, blend_group = _bridge_method(mesh_object)
     preview_object[bridge_preview.METHOD] = method
     preview_object[bridge_preview.BLEND_GROUP] = blend_group or ""
@@ -412,8 +418,8 @@ def _shown_in(session, scene):
     (dqskin's "DQ Skin" collection of that scene holds it). The preview follows that scene's
     frame and pose; a frame change or an edit in the other scene leaves it as it is.
     """
-    if scene is None:
-        return True
+    if scene is None or session.preview_name not in bpy.data.objects:
+        return True  # deleted or renamed: _update_sessions follows or cleans up
     try:
         return scene.objects.get(session.preview_name) is not None
     except (ReferenceError, AttributeError):

@@ -14,7 +14,8 @@ same-named collection the user made, or one from a library, is never used.
 """
 import bpy
 
-__all__ = ("NAME", "TAG", "collection", "link", "is_linked", "is_override", "require_writable", "owned_collections")
+__all__ = ("NAME", "TAG", "collection", "link", "is_linked", "is_override", "require_writable", "owned_collections",
+           "tidy")
 
 NAME = "DQ Skin"
 TAG = "dqskin_owned"
@@ -63,6 +64,14 @@ def link(obj, scene=None):
         if other != owned and not is_linked(other):
             other.objects.unlink(obj)
     return owned
+
+
+def tidy():
+    """Remove the owned collections that hold nothing any more (after the last preview, copy or
+    label went), so that removing what dqskin made leaves the file as it was."""
+    for owned in owned_collections():
+        if len(owned.objects) == 0 and len(owned.children) == 0:
+            bpy.data.collections.remove(owned)
 
 
 def require_writable(datablock, what="write to it"):

@@ -250,6 +250,7 @@ def remove_preview(preview_object):
     bpy.data.objects.remove(preview_object)
     if mesh is not None and mesh.users == 0:
         bpy.data.meshes.remove(mesh)
+    owned.tidy()
 
 
 def find_previews(mesh_object):
