@@ -29,6 +29,7 @@ BOUNDS = {
     "seed": ("int", 0, 2**31 - 1),
     "resolution": ("int", 8, 8192),           # pixels, each of width and height
     "threshold": ("float", 0.0, 1.0),          # a fraction (image difference, tolerance ratios)
+    "percent": ("float", 0.0, 100.0),
     "tolerance": ("float", 0.0, 1e6),
     "rings": ("int", 2, 4096),                 # sample-rig cylinder rings
     "segments": ("int", 3, 4096),              # sample-rig cylinder segments
