@@ -166,14 +166,14 @@ class Transaction:
             if obj.hide_render != hide_render:
                 obj.hide_render = hide_render
             if hidden is not None and _hidden(obj, layer) != hidden:
-                _quiet(lambda o=obj: o.hide_set(hidden, view_layer=layer))
+                _quiet(lambda o=obj, h=hidden: o.hide_set(h, view_layer=layer))
         if layer is not None and state["selected"] is not None:
             for obj in layer.objects:
                 if obj is None:  # a base of an object just removed, until the view layer resyncs
                     continue
                 want = obj.name_full in state["selected"]
                 if _quiet(lambda o=obj: o.select_get(view_layer=layer)) != want:
-                    _quiet(lambda o=obj: o.select_set(want, view_layer=layer))
+                    _quiet(lambda o=obj, w=want: o.select_set(w, view_layer=layer))
             active = layer.objects.get(state["active"]) if state["active"] else None
             if layer.objects.active != active:
                 _quiet(lambda: setattr(layer.objects, "active", active))

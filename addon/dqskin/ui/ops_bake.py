@@ -18,10 +18,10 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy.types import Operator
 
-from . import properties
-from .properties import bake_range
-from .preferences import get_preferences
 from ..blender import transaction
+from . import properties
+from .preferences import get_preferences
+from .properties import bake_range
 
 _TICK_SECONDS = 0.05  # work per timer tick, so the UI stays responsive
 

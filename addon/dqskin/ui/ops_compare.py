@@ -10,9 +10,9 @@ import math
 import bpy
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 from .preferences import get_preferences
-from ..blender import transaction
 
 
 def _number(value):

@@ -15,6 +15,7 @@ did on the keys, and a bone with constraints gets a warning saying so. Their sid
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 from bpy.types import Operator
+
 from ..blender import transaction
 
 _MODE_ITEMS = (

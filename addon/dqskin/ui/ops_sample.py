@@ -8,9 +8,9 @@ import bpy
 from bpy.props import EnumProperty
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 from .preferences import get_preferences
-from ..blender import transaction
 
 _DEFAULT_RIG = "candy_wrapper"
 _rig_items = []  # Blender keeps pointers into dynamic enum items: hold them here.

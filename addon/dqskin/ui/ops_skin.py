@@ -9,9 +9,9 @@ import time
 import bpy
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 from .preferences import get_preferences
-from ..blender import transaction
 
 
 @transaction.operator  # rolls back and reports one line on any failure
