@@ -49,6 +49,7 @@ _REPO = _script_support.REPO
 import numpy as np  # noqa: E402
 
 from batch.frames import parse_frames  # noqa: E402      the scripts' one frame parser
+from dqskin import validate  # noqa: E402
 from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
 PROG = "regress.py"
@@ -100,6 +101,14 @@ def default_checks(methods=DEFAULT_METHODS, rigs=None, frames_per_rig=DEFAULT_FR
             for rig in names for method in methods]
 
 
+def _validated(check, *args):
+    """``dqskin.validate`` with its error as a ConfigError (one line: file or option, value, range)."""
+    try:
+        return check(*args)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
 def load_config(path):
     """Read a TOML config: ``{"checks": [Check], "settings": {...}}`` (paths relative to it)."""
     try:
@@ -118,11 +127,13 @@ def load_config(path):
     for key in ("references", "output"):
         if key in data:
             settings[key] = os.path.normpath(os.path.join(base, str(data[key])))
-    for key in ("fail_threshold", "fail_percent", "geometry_tolerance"):
+    # The add-on's one validation layer (dqskin.validate): render.py checks the same bounds.
+    for key, bound in (("fail_threshold", "threshold"), ("fail_percent", "percent"),
+                       ("geometry_tolerance", "tolerance")):
         if key in data:
-            settings[key] = float(data[key])
+            settings[key] = _validated(validate.check, bound, data[key], f"{path}: {key}")
     if "resolution" in data:
-        settings["resolution"] = tuple(int(v) for v in data["resolution"])
+        settings["resolution"] = _validated(validate.resolution, data["resolution"], f"{path}: resolution")
     entries = data.get("check", [])
     if not entries:
         raise ConfigError(f"{path}: no [[check]] tables")
@@ -490,10 +501,12 @@ def options_from(args):
         checks = default_checks(methods, rigs, args.frames_per_rig, args.skinner)
     resolution = settings.get("resolution", (320, 240))
     if args.resolution:
-        try:
-            resolution = tuple(int(v) for v in args.resolution.lower().split("x"))
-        except ValueError:
-            raise ConfigError(f"--resolution: '{args.resolution}' is not WxH")
+        resolution = _validated(validate.resolution, args.resolution, "--resolution")
+    for flag, value, bound in (("--fail-threshold", args.fail_threshold, "threshold"),
+                               ("--fail-percent", args.fail_percent, "percent"),
+                               ("--geometry-tolerance", args.geometry_tolerance, "tolerance")):
+        if value is not None:
+            _validated(validate.check, bound, value, flag)
     options = argparse.Namespace(
         references=os.path.abspath(args.references or settings.get("references", REFERENCES)),
         output=os.path.abspath(args.output or settings.get("output", os.path.join("out", "regress"))),
