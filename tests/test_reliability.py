@@ -579,3 +579,22 @@ def test_hide_original_in_renders_while_a_baked_copy_exists(addon, rig, tmp_path
     bpy.context.view_layer.update()
     bpy.context.evaluated_depsgraph_get().update()
     assert not mesh.hide_render
+
+
+@pytest.mark.parametrize("config, args, message", [
+    (None, ["--resolution", "0x0"], "--resolution: '0x0': width and height must be whole numbers in 8..8192 pixels"),
+    (None, ["--fail-threshold", "nan"], "--fail-threshold: must be a finite number, got nan"),
+    ('resolution = "abc"', [], "cfg.toml: resolution: 'abc' is not of the form WxH"),
+    ("resolution = 320", [], "cfg.toml: resolution: 320 is not of the form WxH"),
+    ('fail_threshold = "x"', [], "cfg.toml: fail_threshold: expected a number, got 'x'"),
+])
+def test_example_regress_options_and_config_are_validated_in_one_line(tmp_path, config, args, message):
+    scripts = os.path.join(os.path.dirname(ADDON), "scripts")
+    if config is not None:
+        (tmp_path / "cfg.toml").write_text(f'{config}\n[[check]]\nname = "a"\nrig = "candy_wrapper"\n')
+        args = args + ["--config", "cfg.toml"]
+    run = subprocess.run([sys.executable, os.path.join(scripts, "regress.py"), "--geometry-only", *args],
+                         capture_output=True, text=True, timeout=300, cwd=str(tmp_path),
+                         env=dict(os.environ, PYTHONPATH=ADDON))
+    assert run.returncode != 0 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines()[-1].startswith("regress.py: error: " + message), run.stderr
