@@ -332,6 +332,19 @@ def run_check(check, options, log=print):
     return results
 
 
+def _read_reference(result, kind, read, path):
+    """``read(path)``, or None after marking that one check failed, naming the file (a corrupt or
+    truncated reference fails its check; the run goes on, and ``--update`` rewrites it)."""
+    try:
+        return read(path)
+    except Exception as error:  # noqa: BLE001 (PIL and numpy raise OSError, ValueError, EOFError, BadZipFile ...)
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        note = f"cannot read the reference {path}: {reason}; check it or rewrite it with --update"
+        setattr(result, f"{kind}_ok", False)
+        setattr(result, f"{kind}_note", note)
+        return None
+
+
 def judge(result, new, positions, options, scratch):
     """Compare one frame (``new``: its decoded pixels (H, W, 3) uint8, already written to
     ``result.new_png``) with its references, write report images, bless when updating."""
@@ -343,8 +356,7 @@ def judge(result, new, positions, options, scratch):
 
     if options.geometry_only:
         result.image_ok, result.image_note = True, "not compared (--geometry-only)"
-    elif os.path.isfile(ref_png):
-        ref = bf.read_rgb(ref_png)
+    elif os.path.isfile(ref_png) and (ref := _read_reference(result, "image", bf.read_rgb, ref_png)) is not None:
         result.ref_png = out_base + ".ref.png"
         shutil.copyfile(ref_png, result.ref_png)
         ok, percent, diff = compare_images(new, ref, options.fail_threshold, options.fail_percent)
@@ -355,14 +367,14 @@ def judge(result, new, positions, options, scratch):
             result.diff_png = out_base + ".diff.png"
             bf.write_atomic(result.diff_png, bf.png_bytes(diff, scratch))
             result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
-    else:
+    elif not os.path.isfile(ref_png):
         result.image_note = "no reference image"
-    if os.path.isfile(ref_npz):
-        ok, worst, message = compare_geometry(positions, read_geometry(ref_npz),
-                                              options.geometry_tolerance)
+    geometry = _read_reference(result, "geometry", read_geometry, ref_npz) if os.path.isfile(ref_npz) else None
+    if geometry is not None:
+        ok, worst, message = compare_geometry(positions, geometry, options.geometry_tolerance)
         result.geometry_ok = ok
         result.geometry_note = message or f"max deviation {worst:.2g}"
-    else:
+    elif not os.path.isfile(ref_npz):
         result.geometry_note = "no reference geometry"
 
     if options.update:

@@ -598,3 +598,24 @@ def test_example_regress_options_and_config_are_validated_in_one_line(tmp_path, 
                          env=dict(os.environ, PYTHONPATH=ADDON))
     assert run.returncode != 0 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines()[-1].startswith("regress.py: error: " + message), run.stderr
+
+
+def test_example_corrupt_reference_fails_its_check_names_the_file_and_update_repairs_it(tmp_path):
+    regress = os.path.join(os.path.dirname(ADDON), "scripts", "regress.py")
+
+    def run(*extra):
+        return subprocess.run([sys.executable, regress, "--rigs", "candy_wrapper", "--methods", "dqs",
+                               "--frames-per-rig", "1", "--references", "ref", "--output", "out", *extra],
+                              capture_output=True, text=True, timeout=300, cwd=str(tmp_path),
+                              env=dict(os.environ, PYTHONPATH=ADDON))
+
+    assert run("--update").returncode == 0
+    png = tmp_path / "ref" / "candy_wrapper" / "dqs_0001.png"
+    png.write_bytes(os.urandom(3000))                      # random bytes: not a PNG
+    (tmp_path / "out" / "report.html").unlink()
+    bad = run()
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr
+    assert f"cannot read the reference {png}" in bad.stdout and "cannot write" not in bad.stdout + bad.stderr
+    assert "0 passed, 1 failed" in bad.stdout and (tmp_path / "out" / "report.html").is_file()
+    assert run("--update").returncode == 0                 # --update rewrites it
+    assert run().returncode == 0
