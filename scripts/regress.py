@@ -60,6 +60,7 @@ import numpy as np  # noqa: E402
 
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 from batch.frames import parse_frames  # noqa: E402      the scripts' one frame parser
+from dqskin import validate  # noqa: E402
 from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
 PROG = "regress.py"
@@ -115,6 +116,14 @@ def default_checks(methods=DEFAULT_METHODS, rigs=None, frames_per_rig=DEFAULT_FR
             for rig in names for method in methods]
 
 
+def _validated(check, *args):
+    """``dqskin.validate`` with its error as a ConfigError (one line: file or option, value, range)."""
+    try:
+        return check(*args)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+
+
 def load_config(path):
     """Read a TOML config: ``{"checks": [Check], "settings": {...}}`` (paths relative to it)."""
     try:
@@ -133,11 +142,13 @@ def load_config(path):
     for key in ("references", "output"):
         if key in data:
             settings[key] = os.path.normpath(os.path.join(base, str(data[key])))
-    for key in ("fail_threshold", "fail_percent", "geometry_tolerance"):
+    # The add-on's one validation layer (dqskin.validate): render.py checks the same bounds.
+    for key, bound in (("fail_threshold", "threshold"), ("fail_percent", "percent"),
+                       ("geometry_tolerance", "tolerance")):
         if key in data:
-            settings[key] = float(data[key])
+            settings[key] = _validated(validate.check, bound, data[key], f"{path}: {key}")
     if "resolution" in data:
-        settings["resolution"] = tuple(int(v) for v in data["resolution"])
+        settings["resolution"] = _validated(validate.resolution, data["resolution"], f"{path}: resolution")
     entries = data.get("check", [])
     if not entries:
         raise ConfigError(f"{path}: no [[check]] tables")
@@ -339,6 +350,19 @@ def run_check(check, options, log=print):
     return results
 
 
+def _read_reference(result, kind, read, path):
+    """``read(path)``, or None after marking that one check failed, naming the file (a corrupt or
+    truncated reference fails its check; the run goes on, and ``--update`` rewrites it)."""
+    try:
+        return read(path)
+    except Exception as error:  # noqa: BLE001 (PIL and numpy raise OSError, ValueError, EOFError, BadZipFile ...)
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        note = f"cannot read the reference {path}: {reason}; check it or rewrite it with --update"
+        setattr(result, f"{kind}_ok", False)
+        setattr(result, f"{kind}_note", note)
+        return None
+
+
 def judge(result, new, positions, options, scratch):
     """Compare one frame (``new``: its decoded pixels (H, W, 3) uint8, already written to
     ``result.new_png``) with its references, write report images, bless when updating."""
@@ -350,8 +374,7 @@ def judge(result, new, positions, options, scratch):
 
     if options.geometry_only:
         result.image_ok, result.image_note = True, "not compared (--geometry-only)"
-    elif os.path.isfile(ref_png):
-        ref = bf.read_rgb(ref_png)
+    elif os.path.isfile(ref_png) and (ref := _read_reference(result, "image", bf.read_rgb, ref_png)) is not None:
         result.ref_png = out_base + ".ref.png"
         shutil.copyfile(ref_png, result.ref_png)
         ok, percent, diff = compare_images(new, ref, options.fail_threshold, options.fail_percent)
@@ -362,14 +385,14 @@ def judge(result, new, positions, options, scratch):
             result.diff_png = out_base + ".diff.png"
             bf.write_atomic(result.diff_png, bf.png_bytes(diff, scratch))
             result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
-    else:
+    elif not os.path.isfile(ref_png):
         result.image_note = "no reference image"
-    if os.path.isfile(ref_npz):
-        ok, worst, message = compare_geometry(positions, read_geometry(ref_npz),
-                                              options.geometry_tolerance)
+    geometry = _read_reference(result, "geometry", read_geometry, ref_npz) if os.path.isfile(ref_npz) else None
+    if geometry is not None:
+        ok, worst, message = compare_geometry(positions, geometry, options.geometry_tolerance)
         result.geometry_ok = ok
         result.geometry_note = message or f"max deviation {worst:.2g}"
-    else:
+    elif not os.path.isfile(ref_npz):
         result.geometry_note = "no reference geometry"
 
     if options.update:
@@ -613,10 +636,12 @@ def options_from(args):
         checks = default_checks(methods, rigs, args.frames_per_rig, args.skinner)
     resolution = settings.get("resolution", (320, 240))
     if args.resolution:
-        try:
-            resolution = tuple(int(v) for v in args.resolution.lower().split("x"))
-        except ValueError:
-            raise ConfigError(f"--resolution: '{args.resolution}' is not WxH")
+        resolution = _validated(validate.resolution, args.resolution, "--resolution")
+    for flag, value, bound in (("--fail-threshold", args.fail_threshold, "threshold"),
+                               ("--fail-percent", args.fail_percent, "percent"),
+                               ("--geometry-tolerance", args.geometry_tolerance, "tolerance")):
+        if value is not None:
+            _validated(validate.check, bound, value, flag)
     options = argparse.Namespace(
         references=os.path.abspath(args.references or settings.get("references", REFERENCES)),
         output=os.path.abspath(args.output or settings.get("output", os.path.join("out", "regress"))),

@@ -18,7 +18,9 @@ import os
 
 import bpy
 
+from .. import validate
 from ..core import pc2
+from . import transaction
 
 TARGETS = ("PC2", "SHAPE_KEYS")
 
@@ -80,7 +82,7 @@ def _copy_object(mesh_object, suffix):
         copy.dqskin.preview_object = None
         copy.dqskin.preview = False
         copy.dqskin.comparison.active = False
-    for key in ("dqskin_source",):
+    for key in ("dqskin_source", "dqskin_hidden_by_bake"):
         if key in copy:
             del copy[key]
     index = None
@@ -89,11 +91,12 @@ def _copy_object(mesh_object, suffix):
             if index is None:
                 index = i
             copy.modifiers.remove(m)
-    collections = mesh_object.users_collection or (bpy.context.scene.collection,)
-    for collection in collections:
-        collection.objects.link(copy)
+    from . import owned
+
+    owned.link(copy)  # dqskin's own collection: the source's may be linked or overridden
     copy.hide_viewport = False
-    copy.hide_render = mesh_object.hide_render
+    # An original hidden from renders by an earlier bake renders as its copy: the copy shows.
+    copy.hide_render = mesh_object.hide_render and not mesh_object.get("dqskin_hidden_by_bake")
     return copy, index or 0
 
 
@@ -143,6 +146,68 @@ def _move_modifier(obj, modifier, index):
         bpy.ops.object.modifier_move_to_index(modifier=modifier.name, index=index)
 
 
+#: Custom properties of a baked copy: its source mesh, its target, its version; HIDES: it hides
+#: the source from renders; HIDDEN_BY_BAKE on the source: hidden by a bake, shown again with
+#: :func:`restore_originals` when its last hiding copy is gone.
+SOURCE = "dqskin_bake_source"
+TARGET = "dqskin_bake_target"
+VERSION = "dqskin_bake_version"
+HIDES = "dqskin_bake_hides_original"
+HIDDEN_BY_BAKE = "dqskin_hidden_by_bake"
+
+
+def baked_copies(mesh_object, target=None):
+    """The baked copies of ``mesh_object`` (of ``target`` when given), oldest version first."""
+    found = [o for o in bpy.data.objects
+             if o.get(SOURCE) == mesh_object and (target is None or o.get(TARGET) == target)]
+    return sorted(found, key=lambda o: (_version_of(o), o.name))
+
+
+def _version_of(copy):
+    value = copy.get(VERSION, 1)
+    return value if isinstance(value, int) else 1
+
+
+def _versioned_path(path, version):
+    stem, ext = os.path.splitext(path)
+    candidate = f"{stem}_v{version}{ext}"
+    while os.path.exists(candidate):
+        version += 1
+        candidate = f"{stem}_v{version}{ext}"
+    return candidate
+
+
+def _remove_copy(copy):
+    mesh = copy.data
+    key = getattr(mesh, "shape_keys", None)
+    action = key.animation_data.action if key is not None and key.animation_data else None
+    bpy.data.objects.remove(copy)
+    if mesh is not None and mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+    if action is not None and action.users == 0:
+        bpy.data.actions.remove(action)
+
+
+def restore_originals():
+    """Show again in renders every original a bake hid whose hiding copies are all gone.
+
+    Returns the names shown again. Run by a ``depsgraph_update_post`` handler (``ops_bake``)
+    when objects were removed.
+    """
+    shown = []
+    hidden = [o for o in bpy.data.objects if o.get(HIDDEN_BY_BAKE)]
+    if not hidden:
+        return shown
+    sources = [o.get(SOURCE) for o in bpy.data.objects if o.get(HIDES)]
+    for obj in hidden:
+        if any(src == obj for src in sources):
+            continue
+        obj.hide_render = False
+        del obj[HIDDEN_BY_BAKE]
+        shown.append(obj.name)
+    return shown
+
+
 class Baker:
     """Bake ``mesh_object`` over frames ``frame_start``..``frame_end`` (inclusive).
 
@@ -151,13 +216,19 @@ class Baker:
         needs a saved .blend)
     add_copy : PC2 only: also add a copy of the mesh that plays the cache (Mesh Cache modifier)
     method : ``"dqs"`` (default: the object's ``dqskin.method``), ``"lbs"``, ``"blend"`` or ``"cor"``
+    new_version : False (default): re-bake in place: the mesh's earlier baked copy of this target
+        (found by its ``dqskin_bake_source`` property) is replaced by the new one, which takes its
+        name, and the cache file at the path is replaced. True: keep the earlier copies and files;
+        the new copy is "... v2" (v3, ...) and an existing cache file gets a ``_v2`` sibling.
+    hide_original : hide the original mesh from renders while a baked copy of it exists (the
+        copy renders instead; :func:`restore_originals` shows it again once its copies are gone)
 
     Raises SkinningError (a ValueError) for a bad frame range, path or mesh, before anything
     is written. After the last :meth:`step`, :meth:`finish` returns the copy (or None).
     """
 
     def __init__(self, scene, mesh_object, frame_start, frame_end, target="PC2", filepath="",
-                 add_copy=True, method=None):
+                 add_copy=True, method=None, new_version=False, hide_original=False):
         from .skinning import Skinner, method_from_settings
 
         if target not in TARGETS:
@@ -165,6 +236,8 @@ class Baker:
         name = mesh_object.name
         if mesh_object.type != 'MESH':
             raise _error(f"{name}: not a mesh object; select the skinned mesh")
+        frame_start = validate.check("frame", frame_start, f"{name}: bake Start frame")
+        frame_end = validate.check("frame", frame_end, f"{name}: bake End frame")
         if frame_end < frame_start:
             raise _error(
                 f"{name}: bad frame range {frame_start}-{frame_end}: the end frame is before "
@@ -177,11 +250,26 @@ class Baker:
                 raise _error(f"{name}: no file path for the point cache; give one")
             if filepath.startswith("//") and not bpy.data.filepath:
                 raise _unsaved_error(mesh_object)
+            filepath = bpy.path.abspath(filepath)
+            if not filepath.lower().endswith(".pc2"):
+                filepath += ".pc2"  # the Mesh Cache modifier's format
+            # A folder of that name, a parent that is a file, a folder that cannot be written:
+            # refused now, before a frame is skinned (the missing folders are made below).
+            validate.output_file(filepath, f"{name}: point cache", ".pc2")
         self.scene = scene
         self.mesh_name = mesh_object.name_full
+        self.mesh_name_short = mesh_object.name
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
         self.target = target
         self.add_copy = add_copy
+        self.new_version = bool(new_version)
+        self.hide_original = bool(hide_original)
+        self._version = 1
+        if self.new_version:
+            self._version = 1 + max((_version_of(c) for c in baked_copies(mesh_object, target)), default=0)
+            if target == "PC2" and os.path.exists(filepath):
+                filepath = _versioned_path(filepath, max(self._version, 2))
+        self._file_existed = target == "PC2" and os.path.exists(filepath)
         chosen, blend_group = method_from_settings(mesh_object)
         self.method = method or chosen
         self.skinner = Skinner(mesh_object, self.method, blend_group=blend_group)
@@ -197,15 +285,16 @@ class Baker:
         # Skin the first frame now: bad data fails here, before any file or object exists.
         scene.frame_set(self.frame_start)
         try:
-            self._first = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
-        except ValueError:
+            self._first = self._checked(self.skinner.evaluate(bpy.context.evaluated_depsgraph_get()))
+        except BaseException:
             self._restore_frame()
             raise
+        # An error anywhere later in the open transaction (an operator's, a script's) removes
+        # the partial file, the folders made for it and the copy, and restores the frame.
+        transaction.on_rollback(self.cancel)
 
         if target == "PC2":
-            self.filepath = bpy.path.abspath(filepath)
-            if not self.filepath.lower().endswith(".pc2"):
-                self.filepath += ".pc2"
+            self.filepath = filepath
             folder = os.path.dirname(self.filepath)
             try:
                 self._new_folders = _missing_folders(folder)
@@ -216,7 +305,7 @@ class Baker:
                 raise _error(f"{name}: cannot write the point cache '{self.filepath}': {exc.strerror}; "
                              "choose another folder") from exc
         else:
-            self.copy, _ = _copy_object(mesh_object, f"{self.method.upper()} shape keys")
+            self.copy, _ = _copy_object(mesh_object, self._suffix("shape keys"))
             self.copy.shape_key_add(name="Basis", from_mix=False)
             # Out of the depsgraph until finish(): each frame change would re-evaluate the
             # copy over all the keys baked so far (quadratic in the frame count).
@@ -238,13 +327,24 @@ class Baker:
             positions, self._first = self._first, None
         else:
             self.scene.frame_set(self.frame)
-            positions = self.skinner.evaluate(bpy.context.evaluated_depsgraph_get())
+            positions = self._checked(self.skinner.evaluate(bpy.context.evaluated_depsgraph_get()))
         if self.writer is not None:
-            self.writer.add(positions)
+            try:
+                self.writer.add(positions)
+            except OSError as exc:  # a full disk: name the cache, not its .partial
+                raise OSError(exc.errno, exc.strerror, self.filepath) from exc
         else:
             self._add_shape_key(self.frame, positions)
         self.frame += 1
         return self.frame <= self.frame_end
+
+    def _checked(self, positions):
+        """``positions`` when finite; else SkinningError naming the mesh, the frame and the first
+        bad vertex (finite inputs can still overflow: the result itself is checked)."""
+        try:
+            return validate.finite_array(positions, f"{self.mesh_name_short}, frame {self.frame}")
+        except ValueError as exc:
+            raise _error(str(exc)) from None
 
     def _add_shape_key(self, frame, positions):
         key_block = self.copy.shape_key_add(name=f"frame {frame:04d}", from_mix=False)
@@ -280,7 +380,7 @@ class Baker:
             self.writer.close()
             self.writer = None
             if self.add_copy:
-                self.copy, index = _copy_object(mesh_object, f"{self.method.upper()} cache")
+                self.copy, index = _copy_object(mesh_object, self._suffix("cache"))
                 modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
                 _move_modifier(self.copy, modifier, index)  # before it has a file to read
                 modifier.cache_format = 'PC2'
@@ -298,10 +398,47 @@ class Baker:
             self._key_shape_keys()
             self.copy.hide_viewport = False
         copy, self.copy = self.copy, None
+        if copy is not None:
+            self._settle(mesh_object, copy)
+        self._finished = True
         return copy
 
+    def _suffix(self, what):
+        version = f" v{self._version}" if self._version > 1 else ""
+        return f"{self.method.upper()} {what}{version}"
+
+    def _settle(self, mesh_object, copy):
+        """Tag the new copy; re-bake in place: it replaces the earlier copy (and takes its name)."""
+        earlier = [] if self.new_version else baked_copies(mesh_object, self.target)
+        name = copy.name
+        wanted = earlier[0].name if earlier else name
+        for old in earlier:
+            _remove_copy(old)
+        if copy.name != wanted:
+            copy.name = wanted
+            if copy.data is not None and copy.data.users == 1:
+                copy.data.name = wanted
+        copy[SOURCE] = mesh_object
+        copy[TARGET] = self.target
+        copy[VERSION] = self._version
+        if self.hide_original:
+            copy[HIDES] = True
+            copy.hide_render = False
+            if not mesh_object.hide_render and mesh_object.library is None:
+                mesh_object.hide_render = True
+                mesh_object[HIDDEN_BY_BAKE] = True
+
     def cancel(self):
-        """Stop: delete the partial file and the copy, restore the scene's frame."""
+        """Stop: delete the partial file and the copy, restore the scene's frame.
+
+        Also after :meth:`finish` (an enclosing transaction rolled back): a cache file that this
+        bake created is deleted (one it replaced stays, with the new frames).
+        """
+        if getattr(self, "_finished", False) and self.filepath and not self._file_existed:
+            try:
+                os.remove(self.filepath)
+            except OSError:
+                pass
         if self.writer is not None:
             self.writer.discard()
             self.writer = None
@@ -330,12 +467,14 @@ class Baker:
 
 
 def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", add_copy=True,
-         method=None):
-    """Run a :class:`Baker` to the end; returns (copy or None, filepath or "")."""
-    baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method)
-    try:
+         method=None, new_version=False, hide_original=False):
+    """Run a :class:`Baker` to the end; returns (copy or None, filepath or "").
+
+    A transaction (:mod:`dqskin.blender.transaction`): on any error nothing of the bake is left
+    (no partial file, no copy) and the scene's frame, selection and modifiers are as before.
+    """
+    with transaction.Transaction(scene):
+        baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method,
+                      new_version=new_version, hide_original=hide_original)
         copy = baker.finish()
-    except BaseException:
-        baker.cancel()
-        raise
     return copy, baker.filepath

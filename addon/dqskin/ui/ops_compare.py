@@ -12,6 +12,7 @@ import bpy
 from bpy.props import EnumProperty
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 from .preferences import get_preferences
 
@@ -55,6 +56,7 @@ def clear_metrics(mesh_object):
     stored.cor_object = None
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_compare(Operator):
     """Place an LBS, a DQS and a CoR copy of this mesh (or the two chosen) side by side, each coloured
     by how far it is from the reference method, and measure all (volume ratio, smallest joint radius,
@@ -121,6 +123,7 @@ def _fmt(value):
     return "-" if math.isnan(value) else f"{value:.3f}"
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_compare_clear(Operator):
     """Remove the comparison's copies, their labels and heat map"""
 

@@ -16,6 +16,8 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 from bpy.types import Operator
 
+from ..blender import transaction
+
 _MODE_ITEMS = (
     ('LINEAR', "Linear", "Screw-linear (sclerp) between each pair of keys: constant speed, "
                "velocity jumps at the keys"),
@@ -47,6 +49,15 @@ def _pose_context_error(context, what):
         return f"{obj.name}: {what} works in Pose Mode; switch to Pose Mode (Ctrl Tab) and select bones"
     adt = obj.animation_data
     if adt is None or adt.action is None:
+        strips = [(track.name, strip.name, strip.action.name) for track in (adt.nla_tracks if adt else ())
+                  for strip in track.strips if strip.action is not None]
+        if strips:
+            # Keys only in NLA strips (after Push Down, or an imported rig): say where they are.
+            track, strip, action = strips[0]
+            more = f" (and {len(strips) - 1} more strip(s))" if len(strips) > 1 else ""
+            return (f"{obj.name}: has no active action; its keys are in the NLA strip '{strip}' of track "
+                    f"'{track}' (action '{action}'){more}. In the NLA editor select the strip and enter "
+                    "tweak mode (Tab), or make its action the active one, then run again")
         return f"{obj.name}: has no action; key at least two poses of the bones first"
     return None
 
@@ -59,6 +70,7 @@ def _has(names):
     return "has" if len(names) == 1 else "have"
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_slerp_pose(Operator):
     """Pose the selected bones at a factor between the two keys around the current frame, along the
     screw (rotation and translation together) that joins them instead of channel by channel.
@@ -106,6 +118,7 @@ class DQSKIN_OT_slerp_pose(Operator):
         return {'FINISHED'}
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_bake_screw(Operator):
     """Bake the screw interpolation of the keyed poses into a new action (the original action is
     kept as it is), keying each bone's location, scale and rotation in its own rotation mode"""

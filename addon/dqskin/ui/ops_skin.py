@@ -12,10 +12,12 @@ import time
 import bpy
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 from .preferences import get_preferences
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_bind(Operator):
     """Read this mesh's vertex weights for its armature and cache them for dqskin; with Centers of
     Rotation, also compute the rest centres (a progress bar; Esc cancels and changes nothing)"""
@@ -171,6 +173,7 @@ def _status(context, text):
         workspace.status_text_set(text)
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_preview_toggle(Operator):
     """Show this mesh skinned by dqskin, following the pose live; run again to restore the mesh"""
 
