@@ -54,7 +54,7 @@ from mathutils import Matrix, Vector
 from ..core import metrics
 from ..core.heatmap import heat_colours, heat_top
 from ..errors import SkinningError
-from . import caches
+from . import caches, owned
 
 __all__ = [
     "LABELS",
@@ -538,7 +538,7 @@ def _new_label(name, text, size, scene, axes):
     curve.size = size
     label = bpy.data.objects.new(name, curve)
     label["dqskin_loaded_font"] = curve.font is not None and curve.font not in fonts_before
-    scene.collection.objects.link(label)
+    owned.link(label, scene)  # dqskin's own collection, never an overridden or linked one
     label.rotation_mode = "QUATERNION"
     label.rotation_quaternion = Matrix(axes.tolist()).to_quaternion()
     return label
@@ -830,3 +830,4 @@ def remove_comparison(comparison_or_mesh) -> None:
     for obj in comparison.objects.values():
         if _alive(obj):
             preview.remove_preview(obj)
+    owned.tidy()
