@@ -537,6 +537,31 @@ def test_a_rig_deforming_three_meshes_bakes_all_three(addon, rig, tmp_path):
             f"shot_{source.name}.pc2")
 
 
+def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig):
+    """Bind and Live Preview with the armature active act on every mesh it deforms, one report each;
+    toggling again turns every preview off and gives each mesh its own state back."""
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    bpy = addon
+    body = rig["mesh"]
+    meshes = [body, _duplicate_skinned(bpy, body, "bracelet"), _duplicate_skinned(bpy, body, "eyes")]
+    for mesh in meshes:
+        mesh.dqskin.method = 'DQS'
+    activate(bpy, rig["armature"])
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    assert all(mesh.dqskin.is_bound for mesh in meshes)
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert all(live.is_active(mesh) for mesh in meshes)
+    bpy.context.scene.frame_set(19)
+    for mesh in meshes:
+        preview = mesh.dqskin.preview_object
+        np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-5)
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert not any(live.is_active(mesh) for mesh in meshes)
+    assert all(not mesh.hide_get() and mesh.modifiers["Armature"].show_viewport for mesh in meshes)
+
+
 def test_target_meshes_resolves_an_armature_to_every_mesh_it_deforms(addon, rig):
     from dqskin.ui import properties
 

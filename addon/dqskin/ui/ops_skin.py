@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Operators: bind a mesh to its armature, turn the live preview on and off.
 
-The operators are thin: they find the mesh (``properties.require_mesh``), call the bridge
-(``dqskin.blender.bind``, ``dqskin.blender.cor``, ``dqskin.blender.live``) and turn its errors into
-reports. The Bind with method CoR computes the centres of rotation: from the UI (``invoke``) in the
-bridge's worker thread (``cor.CenterWorker``) with a progress bar, Esc cancelling (nothing is kept: the bind is recorded and the
-centres stored only once they are complete); from a script or headless (``execute``) synchronously.
+The operators are thin: they find the meshes (``properties.require_meshes``: the selected ones and every
+mesh a selected armature deforms, one report each), call the bridge (``dqskin.blender.bind``,
+``dqskin.blender.cor``, ``dqskin.blender.live``) and turn its errors into reports. The Bind with method
+CoR computes the centres of rotation: for one mesh from the UI (``invoke``) in the bridge's worker
+thread (``cor.CenterWorker``) with a progress bar, Esc cancelling (nothing is kept: the bind is recorded
+and the centres stored only once they are complete); from a script, headless or for several meshes
+(``execute``) synchronously, one mesh after the other.
 """
 import time
 
@@ -30,12 +32,14 @@ class DQSKIN_OT_bind(Operator):
     def poll(cls, context):
         return properties.poll_mode(cls, context)
 
-    def _begin(self, context, progress):
-        """Read the weights; the CoR job when the centres must be computed. None after a report."""
+    def _begin(self, context, progress, mesh_object=None):
+        """Read the weights of ``mesh_object`` (default: the one mesh the context names); the CoR job
+        when the centres must be computed. None after a report."""
         from ..blender import bind as bridge_bind
         from ..blender import cor as bridge_cor
 
-        mesh_object = properties.require_mesh(self, context)
+        if mesh_object is None:
+            mesh_object = properties.require_mesh(self, context)
         if mesh_object is None:
             return None
         settings = mesh_object.dqskin
@@ -72,19 +76,30 @@ class DQSKIN_OT_bind(Operator):
         return {'FINISHED'}
 
     def execute(self, context):
-        """Synchronous (scripts, headless ``bpy.ops``): the bar follows the read and the centres."""
+        """Synchronous (scripts, headless ``bpy.ops``, several meshes): every mesh the tools act on
+        (``properties.require_meshes``: the selected meshes and those a selected armature deforms),
+        one report each; the bar follows the reads and the centres."""
         from ..errors import SkinningError
 
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
+            return {'CANCELLED'}
         wm = context.window_manager
         wm.progress_begin(0.0, 1.0)
+        count = len(meshes)
         try:
-            state = self._begin(context, progress=lambda f: wm.progress_update(0.1 * f))
-            if state is None:
-                return {'CANCELLED'}
-            if state["job"] is not None:
-                state["job"].run(progress=lambda f: wm.progress_update(0.1 + 0.9 * f))
-            return self._finish(context)
-        except SkinningError as exc:
+            for i, mesh_object in enumerate(meshes):
+                def bar(f, start=i / count):
+                    wm.progress_update(start + f / count)
+
+                state = self._begin(context, progress=lambda f: bar(0.1 * f), mesh_object=mesh_object)
+                if state is None:
+                    return {'CANCELLED'}
+                if state["job"] is not None:
+                    state["job"].run(progress=lambda f: bar(0.1 + 0.9 * f))
+                self._finish(context)
+            return {'FINISHED'}
+        except SkinningError as exc:  # the meshes before it keep their (complete) binds
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         finally:
@@ -94,8 +109,8 @@ class DQSKIN_OT_bind(Operator):
         """From the UI: the centres are computed in a worker thread, Esc cancels."""
         from ..errors import SkinningError
 
-        if context.window is None or bpy.app.background:
-            return self.execute(context)
+        if context.window is None or bpy.app.background or len(properties.target_meshes(context)) > 1:
+            return self.execute(context)  # several meshes: one after the other, synchronously
         try:
             state = self._begin(context, progress=None)
         except SkinningError as exc:
@@ -186,18 +201,31 @@ class DQSKIN_OT_preview_toggle(Operator):
         return properties.poll_mode(cls, context, ('OBJECT', 'POSE'))
 
     def execute(self, context):
+        """Every mesh the tools act on (``properties.require_meshes``): when any of them shows its
+        preview, all previews go; else each gets one. One report per mesh."""
         from ..blender import live
 
-        mesh_object = properties.require_mesh(self, context)
-        if mesh_object is None:
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
             return {'CANCELLED'}
-        if live.is_active(mesh_object) or mesh_object.dqskin.saved_state:
-            live.disable(mesh_object)
+        showing = [m for m in meshes if live.is_active(m) or m.dqskin.saved_state]
+        if showing:
+            for mesh_object in showing:
+                live.disable(mesh_object)
+                if len(meshes) > 1:
+                    self.report({'INFO'}, f"{mesh_object.name}: live preview off")
             return {'FINISHED'}
-        error = live.enable(mesh_object)
-        if error:
-            self.report({'ERROR'}, error)
-            return {'CANCELLED'}
+        enabled = []
+        for mesh_object in meshes:
+            error = live.enable(mesh_object)
+            if error:  # all or nothing: the meshes before it get their own state back
+                for done in reversed(enabled):
+                    live.disable(done)
+                self.report({'ERROR'}, error)
+                return {'CANCELLED'}
+            enabled.append(mesh_object)
+            if len(meshes) > 1:
+                self.report({'INFO'}, f"{mesh_object.name}: live preview on")
         return {'FINISHED'}
 
 
