@@ -20,6 +20,7 @@ demo: $(STAMP)
 	$(PY) scripts/demo.py
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest
 
 # The suite under the older LTS versions too: one venv per version (.venv-4.2, .venv-4.5), pinned by

@@ -169,7 +169,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,100000,1000000")
     ap.add_argument("--modes", default="axial,varied,auto")
-    ap.add_argument("--varied-max", type=int, default=100000, help="largest size for the varied weights (1M: ~4 GB, minutes)")
+    ap.add_argument("--varied-max", type=int, default=100000,
+                    help="largest size for the varied weights (1M: ~4 GB, minutes)")
     ap.add_argument("--auto-max", type=int, default=100000, help="largest size for Blender's automatic weights")
     ap.add_argument("--influences", type=int, default=8)
     ap.add_argument("--frames", type=int, default=20)

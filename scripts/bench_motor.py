@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Throughput of dqskin.core.motor on one million float64 motors, as a table.
 
 A benchmark, not a test: numbers depend on the machine and its load. Run with

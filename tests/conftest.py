@@ -1,9 +1,9 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Shared test fixtures.
 
 Tests that need Blender import the real bpy (Blender 5.0 as a module) through the
 ``bpy`` fixture; nothing is mocked. Each such test starts from an empty scene.
 """
-import os
 import pathlib
 
 import pytest

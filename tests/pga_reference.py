@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """A slow, literal reference of the geometric algebra R(3,0,1), for tests only.
 
 It multiplies full 16-component multivectors blade by blade from the definitions

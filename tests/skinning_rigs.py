@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Test helpers (not collected: the name has no test_ prefix): small rigs, and Blender's own
 Armature modifier as the reference.
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Build the add-on zips and install them the way a Blender user does, both ways.
 
 - as an extension (``bl_ext.user_default.dqskin``) from ``dist/dqskin-<version>.zip``,
@@ -572,7 +573,8 @@ if __name__ != "__main__":
 
         import bpy
 
-        tags_file = pathlib.Path(bpy.utils.system_resource('SCRIPTS')) / "modules" / "_bpy_internal" / "extensions" / "tags.py"
+        scripts = pathlib.Path(bpy.utils.system_resource('SCRIPTS'))
+        tags_file = scripts / "modules" / "_bpy_internal" / "extensions" / "tags.py"
         namespace = {}
         exec(tags_file.read_text(), namespace)
         manifest = tomllib.loads((PACKAGE_DIR / "blender_manifest.toml").read_text())

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The layering rule: dqskin.core works in a plain Python with numpy alone.
 
 Each core module is imported in a fresh interpreter in which bpy, mathutils, bmesh and trimesh

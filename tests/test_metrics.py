@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.core.metrics and dqskin.core.meshes: numpy only, cross-checked against trimesh."""
 import numpy as np
 import pytest

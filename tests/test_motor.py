@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.core.motor: the seed's worked example, the algebra's definitions, and numerics.
 
 Pure numpy (bpy only for the mathutils cross-check), so this file runs in well under a second.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.blender.actions and dqskin.pose.sclerp_action in real Blender (bpy 5.0.1).
 
 The seed example end to end: Blender's channel-wise interpolation sends the bone's head

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.core.interpolation: keyed-pose sclerp and the smooth (C1) variant. numpy only, no bpy."""
 import subprocess
 import sys

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The pose bridge on the pre-4.4 action API (``Action.fcurves``), in a real older Blender.
 
 bpy 5.0 has only slotted, layered actions, so the legacy branch of dqskin.blender.actions is

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.slerp_pose and dqskin.bake_screw in real Blender: results, reports, undo, menu and panel.
 
 An operator's ERROR report reaches Python as a RuntimeError carrying the message; warnings and

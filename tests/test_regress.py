@@ -156,7 +156,7 @@ def test_regress_fails_on_a_sample_rig_rendered_with_the_other_method(tmp_path):
     result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1, result.stdout + result.stderr
     assert _summary(result.stdout) == (0, 1)
-    line = next(l for l in result.stdout.splitlines() if "candy_wrapper/dqs_0037" in l)
+    line = next(row for row in result.stdout.splitlines() if "candy_wrapper/dqs_0037" in row)
     assert "FAILED" in line and "vertex moved" in line
 
 
@@ -176,7 +176,7 @@ def test_regress_fails_when_the_skinning_method_changes(blends, tmp_path):
     result = run_script(REGRESS, "--config", switched, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1, result.stdout + result.stderr
     assert _summary(result.stdout) == (1, 1)
-    line = next(l for l in result.stdout.splitlines() if "tiny/switched_0012" in l)
+    line = next(row for row in result.stdout.splitlines() if "tiny/switched_0012" in row)
     assert "FAILED" in line and "vertex moved" in line
     percent = float(re.search(r"image ([\d.]+)% pixels differ", line)[1])
     assert percent > 1.0                                   # the image fails too
@@ -193,7 +193,7 @@ def test_regress_fails_when_a_vertex_moves(blends, tmp_path):
     moved = _config(tmp_path / "b.toml", [_check("tiny/mesh", blends["moved"])], refs)
     result = run_script(REGRESS, "--config", moved, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1, result.stdout + result.stderr
-    line = next(l for l in result.stdout.splitlines() if "tiny/mesh_0012" in l)
+    line = next(row for row in result.stdout.splitlines() if "tiny/mesh_0012" in row)
     # A 0.01 move hides in the pixels (under 1% of them change) but not in the geometry.
     assert "FAILED" in line and "vertex moved" in line, line
 
@@ -237,7 +237,7 @@ def test_a_blend_check_uses_its_blend_group(blends, tmp_path):
     again = run_script(REGRESS, "--config", _config(tmp_path / "b.toml", [blend, no_group], refs),
                        "--output", tmp_path / "out", env=NO_UPDATE)
     assert again.returncode == 1 and _summary(again.stdout) == (1, 1), again.stdout
-    line = next(l for l in again.stdout.splitlines() if "tiny/no_group" in l and "FAILED" in l)
+    line = next(row for row in again.stdout.splitlines() if "tiny/no_group" in row and "FAILED" in row)
     assert "not run" in line and "vertex group" in line, line
     # The blend's references are not DQS's or LBS's: the same check with either method fails.
     for method in ("dqs", "lbs"):
@@ -246,7 +246,7 @@ def test_a_blend_check_uses_its_blend_group(blends, tmp_path):
         result = run_script(REGRESS, "--config", _config(tmp_path / f"{method}.toml", [other], refs),
                             "--output", tmp_path / "out", env=NO_UPDATE)
         assert result.returncode == 1, result.stdout + result.stderr
-        line = next(l for l in result.stdout.splitlines() if "tiny/blend_0012" in l)
+        line = next(row for row in result.stdout.splitlines() if "tiny/blend_0012" in row)
         assert "FAILED" in line and "vertex moved" in line, line
 
 

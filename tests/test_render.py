@@ -178,7 +178,8 @@ def test_a_mesh_dqskin_cannot_read_is_refused_by_name(bpy):
 
     box = _skinned_box(bpy, "Twice")
     box.modifiers.new("Armature.001", "ARMATURE").object = box.modifiers[0].object
-    with pytest.raises(setup.RenderSetupError, match="Twice: Armature modifier 'Armature.001' deforms the result of 'Armature' a second time"):
+    with pytest.raises(setup.RenderSetupError,
+                       match="Twice: Armature modifier 'Armature.001' deforms the result of 'Armature' a second time"):
         setup.skinned_meshes(bpy.context.scene)
 
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Sample rigs: every definition builds, keys what it says, and measures as the theory says.
 
 Two skinners are measured at every measure frame of every rig: Blender's own Armature modifier
@@ -359,12 +360,13 @@ def test_non_table_bones_entry(bpy, tmp_path):
     start = SMALL_RIG.index("[[bones]]")
     end = SMALL_RIG.index("[mesh]")
     bad = tmp_path / "bad.toml"
-    bad.write_text(SMALL_RIG[:start].replace("measure_frames = [1, 11]", 'measure_frames = [1, 11]\nbones = ["upper", 2]')
-                   + SMALL_RIG[end:])
+    header = SMALL_RIG[:start].replace("measure_frames = [1, 11]", 'measure_frames = [1, 11]\nbones = ["upper", 2]')
+    bad.write_text(header + SMALL_RIG[end:])
     with pytest.raises(sample_rigs.SampleRigError, match=r"^bad\.toml: \[\[bones\]\] 0: expected a table, got 'upper'"):
         sample_rigs.load_definition(bad)
     bad.write_text(SMALL_RIG.replace("bones.lower = { rotation_euler = [0.0, 90.0, 0.0] }", "bones = 4"))
-    with pytest.raises(sample_rigs.SampleRigError, match=r"^bad\.toml: pose at frame 11 bones: expected a table, got 4"):
+    with pytest.raises(sample_rigs.SampleRigError,
+                       match=r"^bad\.toml: pose at frame 11 bones: expected a table, got 4"):
         sample_rigs.load_definition(bad)
     bad.write_bytes(b"name = \"\xff\"\n")
     with pytest.raises(sample_rigs.SampleRigError, match="bad.toml: cannot read the definition"):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin's skin() against Blender's own Armature modifier, vertex for vertex.
 
 For every rig the same bpy process evaluates the modifier through the depsgraph with

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The bridge's reading of Blender data: bone matrices and binds, checked against Blender.
 
 These tests need no skinning kernel: a four-line LBS (the formula of Blender's modifier)

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Bad input to the bridge: each gives a SkinningError naming the object and what to do."""
 import math
 
@@ -58,7 +59,8 @@ def test_no_group_names_a_deforming_bone(bpy, skinning):
     arm, mesh = two_bone_cylinder(bpy)
     mesh.vertex_groups["b0"].name = "left"
     mesh.vertex_groups["b1"].name = "right"
-    with pytest.raises(skinning.SkinningError, match="Mesh: none of its 2 vertex groups names a deforming bone of 'Armature'"):
+    with pytest.raises(skinning.SkinningError,
+                       match="Mesh: none of its 2 vertex groups names a deforming bone of 'Armature'"):
         skinning.skin(mesh)
     mesh.vertex_groups["left"].name = "b0"  # names a bone, but one that does not deform
     arm.data.bones["b0"].use_deform = False

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Preview objects: own mesh copies showing a method's result; the source is never touched."""
 import numpy as np
 import pytest

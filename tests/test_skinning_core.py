@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Tests of dqskin.core.skinning: pure numpy, no bpy.
 
 The reference below is written independently of the kernels, straight from the formulas in

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.blender.skinning.write_positions / read_positions: the per-frame write and read path."""
 import numpy as np
 import pytest

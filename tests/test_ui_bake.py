@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.bake: .pc2 point cache read back by Blender's Mesh Cache modifier, shape keys, errors, cancel."""
 import json
 import os

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The modal bake in a real Blender window (Debian's Blender 3.4 under Xvfb): progress, Esc cancels.
 
 Headless bpy has no event loop, so ``dqskin.bake('INVOKE_DEFAULT')`` cannot run modally

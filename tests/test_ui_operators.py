@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin.bind and dqskin.add_sample_rig; the error paths and undo of every operator."""
 import pytest
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Live preview: follows frames and bone moves, restores exactly, survives save/reload and undo."""
 import json
 import os

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Registration of the ui: properties, operators, panels, menus, handlers come and go."""
 from test_ui_support import addon  # noqa: F401  (fixture)
 
@@ -34,7 +35,8 @@ def test_unregister_leaves_nothing(bpy):
     import dqskin
     from dqskin.blender import live
 
-    handler_counts = {n: len(getattr(bpy.app.handlers, n)) for n in ("frame_change_post", "depsgraph_update_post", "load_post")}
+    handler_counts = {n: len(getattr(bpy.app.handlers, n))
+                      for n in ("frame_change_post", "depsgraph_update_post", "load_post")}
     menu_draws = len(bpy.types.VIEW3D_MT_object._dyn_ui_initialize())
     dqskin.register()
     assert live._on_frame_change in bpy.app.handlers.frame_change_post

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Shared fixtures of the ui tests (imported by tests/test_ui_*.py; holds no tests itself).
 
 ``addon`` registers the add-on from source in-process (``dqskin.register()``) on an empty

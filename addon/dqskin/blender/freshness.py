@@ -17,16 +17,16 @@ Two signals, both exact:
    (``bind.slots_crc``: a read of all weights, about as long as a bind).
 
 Measured with bpy 4.2.23, 4.5.18 and 5.0.1 (most routes are tests in
-``tests/test_skinning_blender_fresh.py``): each of these tags the Mesh: a script's ``VertexGroup.add`` / ``remove`` in Object Mode, a direct
-``vertex.groups[i].weight = x``, renaming a group, an Edit Mode round trip (also a bmesh deform
-layer edit), Weight Paint (``paint.weight_set``; strokes take the same update path), the
-``object.vertex_group_*`` operators (normalize all, clean, limit total, sort, levels, invert,
-add, remove), an applied Data Transfer modifier, shape-key edits. ``VertexGroup.new`` and
-``vertex_groups.remove`` do not tag the Mesh: the cheap signature sees them when they concern a
-bone's group, and a group naming no bone cannot change the bones' deformation (the Skinner still
-re-reads, without rebinding, when a removed group may have been its mask or blend group).
-Anything that tags the mesh *Object*'s geometry (a modifier setting, a shape-key value) reports
-the Mesh too: a read, never a rebind.
+``tests/test_skinning_blender_fresh.py``): each of these tags the Mesh: a script's
+``VertexGroup.add`` / ``remove`` in Object Mode, a direct ``vertex.groups[i].weight = x``, renaming
+a group, an Edit Mode round trip (also a bmesh deform layer edit), Weight Paint
+(``paint.weight_set``; strokes take the same update path), the ``object.vertex_group_*`` operators
+(normalize all, clean, limit total, sort, levels, invert, add, remove), an applied Data Transfer
+modifier, shape-key edits. ``VertexGroup.new`` and ``vertex_groups.remove`` do not tag the Mesh: the
+cheap signature sees them when they concern a bone's group, and a group naming no bone cannot change
+the bones' deformation (the Skinner still re-reads, without rebinding, when a removed group may have
+been its mask or blend group). Anything that tags the mesh *Object*'s geometry (a modifier setting,
+a shape-key value) reports the Mesh too: a read, never a rebind.
 
 The handler runs on ``depsgraph_update_post`` and on ``frame_change_post`` (``frame_set``
 evaluates pending edits without running ``depsgraph_update_post``). A call that evaluates the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Blender-free core of dqskin: numpy only (no bpy, no mathutils).
 
 Modules: ``motor`` (PGA motors), ``skinning`` (LBS/DQS/blend, the public skins) with its

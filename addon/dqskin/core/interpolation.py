@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Interpolation of keyed bone poses by screws: piecewise sclerp and a smooth (C1) variant.
 
 numpy only. Shapes:

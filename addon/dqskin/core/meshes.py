@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Procedural meshes and weight rules for the sample rigs (numpy only).
 
 A sample rig's mesh is either read from a file (glTF, by Blender's importer) or made here:

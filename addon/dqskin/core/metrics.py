@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Measures of a skinned result (numpy only): volume, joint radius, displacement.
 
 These are the numbers that tell the candy-wrapper artefact apart from a good deformation:

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """Dual quaternions as motors of 3D projective geometric algebra, vectorised with numpy.
 
 The algebra is R(3,0,1) with basis vectors e0 (e0² = 0) and e1, e2, e3 (ei² = 1). A motor

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
 """The ``.pc2`` point-cache format (numpy only): what Blender's Mesh Cache modifier reads.
 
 Layout, little-endian, no padding::

@@ -4,7 +4,6 @@
 The rig is built by ``dqskin.blender.sample_rigs.build``; this operator only picks the rig,
 binds the new mesh, selects it and reports.
 """
-import bpy
 from bpy.props import EnumProperty
 from bpy.types import Operator
 
