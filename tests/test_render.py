@@ -329,7 +329,8 @@ def fsync(fd):                      # the second frame's bytes are written, then
         raise OSError(errno.ENOSPC, "No space left on device")
     real_fsync(fd)
 os.fsync = fsync
-sys.exit(script.main(sys.argv[2:]))
+import _exit                        # scripts/_exit.py (on sys.path now): bpy 4.5.18 deadlocks in its
+_exit.exit(script.main(sys.argv[2:]))  # exit code after render.py's work, a plain sys.exit never ends
 '''
 
 
@@ -365,7 +366,8 @@ class Bpy:
         return getattr(bpy, name)
 
 bf.bpy = Bpy()
-sys.exit(script.main(sys.argv[2:]))
+import _exit                        # scripts/_exit.py (on sys.path now): bpy 4.5.18 deadlocks in its
+_exit.exit(script.main(sys.argv[2:]))  # exit code after render.py's work, a plain sys.exit never ends
 '''
 
 
