@@ -11,7 +11,8 @@ property with an ``update=`` callback has been registered, even after it was unr
 script that enabled the add-on is reported as failed although all its work succeeded. Where the
 teardown crashes, :func:`exit` runs the ``atexit`` handlers (bpy's own among them; they do not
 crash), flushes stdout and stderr, and leaves with ``os._exit``, skipping only the teardown.
-bpy 4.5.18 and 5.0.1 exit cleanly and get a plain ``sys.exit``.
+bpy 4.5.18 does not crash but can deadlock in Blender's exit code; it skips the teardown too (without
+the ``atexit`` handlers). bpy 5.0.1 exits cleanly and gets a plain ``sys.exit``.
 """
 import atexit
 import os
@@ -23,7 +24,9 @@ import traceback
 CRASHING_TEARDOWN = ((4, 2), (4, 5))  # [first, end)
 # bpy 4.5 (measured: 4.5.18) exits cleanly after the add-on, but deadlocks in Blender's own exit code
 # once Rigify has generated a rig (seen with gdb; disabling Rigify does not help): a test run that
-# generated Rigify's human would never end. Its teardown is skipped too.
+# generated Rigify's human would never end. Its teardown is skipped too. Seen also after render.py failed
+# on a (simulated) full disk: exit() waits in bpy's GlobalState destructor (pthread_cond_destroy) on a
+# condition variable that bpy's delayed_close thread still waits on, for ever.
 HANGING_TEARDOWN = ((4, 5), (5, 0))  # [first, end)
 
 
