@@ -26,8 +26,13 @@ def use_checkout_package():
     runs its own Python, which does not know the venv, so the folder is put first on sys.path.
     """
     addon = os.path.join(REPO, "addon")
-    if os.path.isdir(os.path.join(addon, "dqskin")) and addon not in sys.path:
-        sys.path.insert(0, addon)
+    if not os.path.isdir(os.path.join(addon, "dqskin")):
+        return
+    # First, not merely present: the venv's editable install appends the same folder after
+    # PYTHONPATH's entries, and an earlier dqskin there (another checkout's) must not win.
+    while addon in sys.path:
+        sys.path.remove(addon)
+    sys.path.insert(0, addon)
 
 
 def running_in_blender_binary():
