@@ -202,6 +202,29 @@ def _unit(v, fallback5, ws, dst):
         np.divide(v, ln, out=dst)
 
 
+def _rotated_normals(ws, q, v5, ln, scale_rows, e5, u5, t3, ndst):
+    """Unit normals of one chunk into ``ndst``: the rest normals ``ws.n5``, first through the
+    cofactor of the blended scale matrix when ``scale_rows`` (its 9 rows) is given, then rotated by
+    the unnormalised quaternion (w = ``q[0]``, v = ``v5``, |q|² = ``ln``): |q|² n + 2 (w u + v × u),
+    u = v × n, the rotation up to a positive factor (the normalisation takes it out). ``e5``,
+    ``u5``, ``t3`` are scratch rows of the workspace."""
+    n5, nrm = ws.n5, ws.nrm
+    src5 = n5
+    if scale_rows is not None:
+        _cofactor_times(ws, scale_rows, n5, e5[0:3], ws.t3c)
+        np.copyto(e5[3:5], e5[0:2])
+        src5 = e5
+    _cross5(v5, src5, u5[0:3], t3)
+    np.copyto(u5[3:5], u5[0:2])
+    np.multiply(u5[0:3], q[0], out=nrm)
+    _cross5(v5, u5, t3, ws.t3b)
+    np.add(nrm, t3, out=nrm)
+    np.multiply(nrm, 2.0, out=nrm)
+    np.multiply(src5[0:3], ln, out=t3)
+    np.add(nrm, t3, out=nrm)
+    _unit(nrm, n5, ws, ndst)
+
+
 def _cofactor_times(ws, columns, n5, out, tmp):
     """``out (3, n) = cof(A) n = (a1 × a2) nx + (a2 × a0) ny + (a0 × a1) nz``.
 
@@ -323,24 +346,8 @@ def dqs_chunk(ws, layout, c, table, scaled, flip, s, e, k, want_normals, dst, nd
     np.add(res, p5[0:3], out=dst)
 
     if want_normals:
-        n5, nrm = ws.n5, ws.nrm
-        src5 = n5
-        if scaled:
-            # cof(S) n with S the unflipped blend of the scale matrices, columns in rows 24..32.
-            _cofactor_times(ws, acc[_S], n5, e5[0:3], ws.t3c)
-            np.copyto(e5[3:5], e5[0:2])
-            src5 = e5
-        # Rotate: |q|² n + 2 (w u + v × u), u = v × n; the scale goes in the normalisation.
-        u5 = ws.c5[0]
-        _cross5(v5, src5, u5[0:3], t3)
-        np.copyto(u5[3:5], u5[0:2])
-        np.multiply(u5[0:3], q[0], out=nrm)
-        _cross5(v5, u5, t3, ws.t3b)
-        np.add(nrm, t3, out=nrm)
-        np.multiply(nrm, 2.0, out=nrm)
-        np.multiply(src5[0:3], ln, out=t3)
-        np.add(nrm, t3, out=nrm)
-        _unit(nrm, n5, ws, ndst)
+        # cof(S) n with S the unflipped blend of the scale matrices, columns in rows 24..32.
+        _rotated_normals(ws, q, v5, ln, acc[_S] if scaled else None, e5, ws.c5[0], t3, ndst)
 
 
 
@@ -500,22 +507,7 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     np.add(res, rot, out=dst)
 
     if want_normals:
-        n5, nrm = ws.n5, ws.nrm
-        src5 = n5
-        if scaled:
-            _cofactor_times(ws, acc[_CS], n5, e5[0:3], ws.t3c)
-            np.copyto(e5[3:5], e5[0:2])
-            src5 = e5
-        # |q|² n + 2 (w u + v × u), u = v × n: the rotation up to a positive factor
-        _cross5(v5, src5, u5[0:3], t3)
-        np.copyto(u5[3:5], u5[0:2])
-        np.multiply(u5[0:3], q[0], out=nrm)
-        _cross5(v5, u5, t3, ws.t3b)
-        np.add(nrm, t3, out=nrm)
-        np.multiply(nrm, 2.0, out=nrm)
-        np.multiply(src5[0:3], ln, out=t3)
-        np.add(nrm, t3, out=nrm)
-        _unit(nrm, n5, ws, ndst)
+        _rotated_normals(ws, q, v5, ln, acc[_CS] if scaled else None, e5, u5, t3, ndst)
 
 
 def _targets(ws, out, normals_out, order, s, e):
