@@ -136,13 +136,19 @@ def build_parser():
 
 
 def parse_resolution(spec):
-    try:
-        width, height = (int(v) for v in spec.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--resolution: '{spec}' is not of the form WxH, e.g. 320x240")
-    if not (8 <= width <= 8192 and 8 <= height <= 8192):
-        raise UsageError(f"--resolution: {width}x{height} is outside 8..8192 pixels")
-    return width, height
+    """``--resolution WxH`` through the add-on's one validation layer (``dqskin.validate``), so
+    render.py and regress.py accept exactly the same sizes."""
+    _script_support.use_checkout_package()
+    from dqskin import validate
+
+    return validate.resolution(spec)
+
+
+def check_numbers(args):
+    """The numeric options, checked where regress.py checks its own (``dqskin.validate.BOUNDS``):
+    type, finiteness and range, one line naming the option, the value and the allowed range."""
+    for name, flag in (("fps", "--fps"), ("samples", "--samples"), ("seed", "--seed")):
+        setattr(args, name, _script_support.option(name, getattr(args, name), flag))
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,6 +299,7 @@ def run(args, log=print):
     from batch import camera, scene as setup
 
     resolution = parse_resolution(args.resolution)
+    check_numbers(args)
     if args.shard:
         parse_shard(args.shard)
     if args.frames:

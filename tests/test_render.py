@@ -262,6 +262,21 @@ def test_errors_are_one_clear_line(blends, tmp_path, case):
     assert not list((tmp_path / "out").glob("frame_*")) if (tmp_path / "out").exists() else True
 
 
+@pytest.mark.parametrize("option, value, needle", [
+    ("--fps", "0", "--fps: 0 is out of range; allowed: 0.1..1000"),          # was a ZeroDivisionError
+    ("--fps", "nan", "--fps: must be a finite number, got nan"),             # was a ValueError
+    ("--fps", "-3", "--fps: -3 is out of range"),                            # was accepted
+    ("--samples", "-5", "--samples: -5 is out of range; allowed: 1..65536"),  # was accepted
+    ("--seed", "-1", "--seed: -1 is out of range"),
+    ("--resolution", "0x0", "--resolution: '0x0'"),                          # regress.py's bounds too
+])
+def test_numeric_options_are_validated_in_one_line(blends, tmp_path, option, value, needle):
+    result = run_script(RENDER, blends["tiny"], "--frames", "1", "-o", tmp_path / "out", *TINY, option, value)
+    _assert_clean_error(result, needle)
+    assert result.returncode == 2
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("frame_*"))
+
+
 @pytest.fixture
 def full_disk(tmp_path):
     """A 48 KiB tmpfs: room for about one 320x240 frame. Needs root and mount rights."""
