@@ -474,7 +474,7 @@ def test_sigterm_during_a_long_frame_stops_within_seconds(blends, tmp_path):
     # wait for it. Killed 1 s into the frame, it is gone about 2 s later, leaving nothing.
     out = tmp_path / "job"
     process = _start(blends["tiny"], "--skinner", "modifier", "--method", "dqs", "--engine", "cycles",
-                     "--samples", "100000", "--frames", "6", "-o", out, "--resolution", "320x240",
+                     "--samples", "65536", "--frames", "6", "-o", out, "--resolution", "320x240",
                      "--no-sheet", "--no-animation")
     stdout, stderr, seconds = _terminate_after(process, r"1 frames, method dqs", delay=1.0)
     assert process.returncode == 143, stdout + stderr

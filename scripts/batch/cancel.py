@@ -9,6 +9,10 @@
         guard.report("...")                # the one line
         status = cancel.EXIT_CANCELLED
 
+A SIGTERM that arrives while one of Blender's handlers runs (``bpy.app.handlers``, e.g. dqskin's
+freshness handler during ``frame_set``) is not raised there: Blender would catch it, print a
+traceback and go on. The watchdog sends it again every 0.1 s until it lands outside a handler.
+
 Python runs a signal handler in the main thread between bytecodes only, so while Blender renders
 a frame (one long C call, which releases the GIL) the handler waits for the frame. A watchdog
 thread, woken at once through ``signal.set_wakeup_fd``, gives the main thread ``grace`` seconds;
@@ -28,6 +32,30 @@ __all__ = ("EXIT_CANCELLED", "Cancelled", "OnSigterm")
 EXIT_CANCELLED = 128 + int(signal.SIGTERM)
 
 
+#: Seconds between the watchdog's repeated SIGTERMs while the first one could not be raised.
+_RESIGNAL = 0.1
+
+
+def _inside_blender_handler(frame):
+    """True when ``frame`` runs (somewhere below) a function of ``bpy.app.handlers``: an exception
+    raised there is caught by Blender, printed as a traceback and the work goes on."""
+    bpy = sys.modules.get("bpy")
+    handlers = getattr(getattr(bpy, "app", None), "handlers", None)
+    if handlers is None:
+        return False
+    codes = set()
+    for name in dir(handlers):
+        registered = getattr(handlers, name, None)
+        if isinstance(registered, list):
+            codes.update(getattr(f, "__code__", None) for f in registered)
+    codes.discard(None)
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False
+
+
 class Cancelled(BaseException):
     """SIGTERM arrived. A BaseException, so that no ``except Exception`` on the way swallows it."""
 
@@ -42,6 +70,7 @@ class OnSigterm:
         self.cleanup = cleanup             # callable: remove what is half-written
         self.line = line                   # callable -> str: the watchdog's line
         self.cancelled = False
+        self._raised = False
         self._finished = threading.Event()
         self._reported = threading.Lock()
         self._active = False
@@ -75,6 +104,13 @@ class OnSigterm:
 
     def _raise(self, signum, frame):
         self.cancelled = True
+        if self._raised:
+            return                         # already on its way out
+        if _inside_blender_handler(frame):
+            # Blender would print the traceback and carry on with the frame: raise later, at the
+            # watchdog's next SIGTERM, once the handler has returned.
+            return
+        self._raised = True
         raise Cancelled()
 
     def _watch(self):
@@ -88,8 +124,15 @@ class OnSigterm:
                     break
         except OSError:
             return
-        if self._finished.wait(self.grace):
-            return
+        steps = max(1, int(self.grace / _RESIGNAL))
+        for _ in range(steps):
+            if self._finished.wait(_RESIGNAL):
+                return
+            if not self._raised:           # the first signal came inside a Blender handler: again
+                try:
+                    signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+                except (OSError, ValueError):
+                    pass
         # The main thread is still inside Blender: end the process from here.
         if self.cleanup is not None:
             try:
