@@ -338,3 +338,44 @@ def test_bulge_is_zero_when_nothing_bends_and_counts_only_the_outer_side():
     pushed[(pushed[:, 1] < -0.1) & (np.abs(pushed[:, 0] - 1.0) < 0.3), 1] *= 1.5      # the outer side
     assert metrics.joint_bulge(pushed, c.vertices, rh, rt, rh, rt, bent, vertices=band)[0] == \
         pytest.approx(0.5, rel=1e-9)
+
+
+# --- issue 10 §2: a measure the input does not define is Undefined (with why), not a crash ------------
+
+def test_a_spike_vertex_far_out_still_encloses_its_volume():
+    """One vertex of a closed cylinder moved 1e30 away (finite: a slip of the grab tool) makes a long
+    cone: a real, huge volume. The old bounding-box test (|V| <= 1e-12 ptp^3) called it "no volume"."""
+    c = meshes.cylinder(rings=11, segments=16)
+    spike = c.vertices.copy()
+    spike[3] = (0.0, 1e30, 0.0)
+    expected = trimesh.Trimesh(spike, c.triangles, process=False).volume
+    assert metrics.enclosed_volume(spike, c.triangles) == pytest.approx(expected, rel=1e-6)
+    assert metrics.volume_ratio(spike, spike, c.triangles) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("case", ["flat", "no faces", "a plane"])
+def test_no_volume_is_undefined_and_says_why(case):
+    c = meshes.cylinder(rings=11, segments=16)
+    v, t = c.vertices.copy(), c.triangles
+    if case == "flat":
+        v[:, 2] = 0.0
+    elif case == "no faces":
+        t = np.zeros((0, 3), np.int64)
+    else:  # a card: two triangles, both sides
+        v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+        t = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]])
+    with pytest.raises(metrics.Undefined, match="no faces" if case == "no faces" else "no volume"):
+        metrics.enclosed_volume(v, t)
+    with pytest.raises(metrics.Undefined, match="rest mesh"):
+        metrics.volume_ratio(v, v, t)
+    assert issubclass(metrics.Undefined, ValueError)
+
+
+def test_a_bone_scaled_to_zero_makes_the_joint_axis_undefined_but_nan_stays_bad_input():
+    with pytest.raises(metrics.Undefined, match="child_direction is a zero vector.*scaled to zero"):
+        metrics.joint_axis((1.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    with pytest.raises(metrics.Undefined):
+        metrics.bend_direction(np.eye(4), (1.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="finite") as caught:
+        metrics.joint_axis((1.0, 0.0, 0.0), (np.nan, 0.0, 0.0))
+    assert not isinstance(caught.value, metrics.Undefined)

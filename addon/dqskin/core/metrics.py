@@ -20,6 +20,11 @@ These are the numbers that tell the candy-wrapper artefact apart from a good def
 - :func:`displacement`: the per-vertex distance between two results (LBS against DQS).
 
 Shapes: points ``(N, 3)``, triangles ``(T, 3)`` int, weights ``(N, B)``, directions ``(3,)``.
+
+A measure that the input does not define (the volume of a flat mesh or of one without faces, a
+joint axis along a bone scaled to zero) raises :class:`Undefined`, a ``ValueError`` whose message
+says why, so that a caller can mark that one measure undefined and keep the others. Bad input
+(NaN, a wrong shape) stays a plain ``ValueError``.
 """
 from __future__ import annotations
 
@@ -30,7 +35,9 @@ import numpy as np
 from . import checks
 
 __all__ = [
+    "Undefined",
     "signed_volume",
+    "enclosed_volume",
     "volume_ratio",
     "distance_to_line",
     "ring_radius",
@@ -46,6 +53,10 @@ __all__ = [
     "joint_bulge",
     "displacement",
 ]
+
+
+class Undefined(ValueError):
+    """This measure is not defined for this input (the message says why); the others may be."""
 
 
 def _points(points, name="points") -> np.ndarray:
@@ -78,6 +89,27 @@ def signed_volume(vertices, triangles) -> float:
     closed (split vertices are fine: only the triangles' corners matter). Computed relative to
     the centroid of the vertices, which keeps float32 input precise far from the origin.
     """
+    return _volume(vertices, triangles)[0]
+
+
+def enclosed_volume(vertices, triangles, relative=1e-9) -> float:
+    """:func:`signed_volume`, or :class:`Undefined` when the mesh encloses none.
+
+    "None" is judged against the size of the terms summed (each triangle's tetrahedron), not the
+    bounding box: a flat or face-less mesh sums to float noise of them, while a closed mesh with
+    one far-out vertex (a spike) encloses a real, if large, volume. Raises :class:`Undefined` when
+    ``|volume| <= relative * sum |terms|`` (and for no triangles at all).
+    """
+    volume, magnitude = _volume(vertices, triangles, magnitude=True)
+    if not len(np.asarray(triangles).reshape(-1, 3)):
+        raise Undefined("the mesh has no faces, so it encloses no volume")
+    if not abs(volume) > relative * magnitude:
+        raise Undefined("the mesh encloses no volume (it is flat, or its faces cancel out)")
+    return volume
+
+
+def _volume(vertices, triangles, magnitude=False):
+    """``(signed volume, sum of |terms| or 0.0)``; see :func:`signed_volume`."""
     x, y, z = _columns(vertices, "vertices")
     triangles = np.asarray(triangles)
     if triangles.ndim != 2 or triangles.shape[1] != 3 or not np.issubdtype(triangles.dtype, np.integer):
@@ -90,7 +122,7 @@ def signed_volume(vertices, triangles) -> float:
         column -= column.mean() if n else 0.0
     block = min(_BLOCK, len(triangles))
     g = np.empty((9, block))
-    total = 0.0
+    total = size = 0.0
     for start in range(0, len(triangles), _BLOCK):
         tri = triangles[start : start + _BLOCK]
         m = len(tri)
@@ -112,26 +144,31 @@ def signed_volume(vertices, triangles) -> float:
             # more than the sum; numpy's sum is pairwise, so no less precise)
             cross *= np.take(src, i0, out=a0, mode="clip")
             total += float(cross.sum())
-    return total / 6.0
+            if magnitude:
+                size += float(np.abs(cross, out=cross).sum())
+    return total / 6.0, size / 6.0
 
 
 def volume_ratio(vertices, rest_vertices, triangles) -> float:
     """``signed_volume(vertices) / signed_volume(rest_vertices)`` for one triangle list.
 
-    Raises ValueError when the rest volume is (numerically) zero: an open or flat mesh.
+    Raises :class:`Undefined` when the rest mesh encloses no volume (:func:`enclosed_volume`:
+    flat, or no faces); an open mesh needs its holes closed first (:func:`capped`).
     """
-    rest = signed_volume(rest_vertices, triangles)
-    scale = float(np.ptp(np.asarray(rest_vertices, dtype=np.float64), axis=0).max()) ** 3
-    if abs(rest) <= 1e-12 * max(scale, 1e-30):
-        raise ValueError("the rest mesh encloses no volume: is it closed?")
+    try:
+        rest = enclosed_volume(rest_vertices, triangles)
+    except Undefined as exc:
+        raise Undefined(f"the rest mesh: {exc}") from None
     return signed_volume(vertices, triangles) / rest
 
 
 def _unit(direction, name) -> np.ndarray:
     d = np.asarray(direction, dtype=np.float64).reshape(3)
     length = np.linalg.norm(d)
-    if not (np.isfinite(length) and length > 0.0):
-        raise ValueError(f"{name} must be a finite non-zero vector")
+    if not np.isfinite(length):
+        raise ValueError(f"{name} must be a finite vector")
+    if not length > 0.0:
+        raise Undefined(f"{name} is a zero vector (a bone scaled to zero has no direction)")
     return d / length
 
 
