@@ -13,6 +13,19 @@ result with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and r
 the current frame; :func:`remove_comparison` removes exactly what was made. Both return a
 :class:`Comparison`; :func:`measure` returns :class:`Metrics`.
 
+Several meshes of one character (body, bracelet, eyes): :func:`create_comparisons` compares them
+together. Each method's copies of all of them move by one shared offset, so each method's copy of
+the whole character stands together, beside the other methods'; one label per method lists a line
+per mesh; heat maps and metrics stay per mesh (a :class:`Comparison` each, sharing ``group`` and
+the labels). :func:`update_comparisons` re-measures them all; :func:`remove_comparison` of any of
+them removes the whole comparison; :func:`find_comparisons` rebuilds it.
+
+A measure the mesh or pose does not define is "undefined", with the reason, and the others are
+still measured (``Metrics.undefined``): the volume ratio of a mesh enclosing no volume at rest (a
+flat card, no faces), the joint radius and bulge at a bone scaled to zero (riggers hide geometry
+so). A vertex that is NaN, infinite or at Blender's stand-in for infinity (FLT_MAX) is refused,
+naming the mesh and the first such vertex, before anything is made.
+
 Measuring (also usable alone, e.g. on the Armature modifier's output, see :func:`measure`):
 
 - volume ratio to rest (signed volume of the triangulated mesh, ``metrics.volume_ratio``);
@@ -45,6 +58,7 @@ the labels print the metrics.
 from __future__ import annotations
 
 import math
+import uuid
 from dataclasses import asdict, dataclass, field, fields
 
 import bpy
@@ -75,9 +89,12 @@ __all__ = [
     "add_label",
     "show_metrics",
     "create_comparison",
+    "create_comparisons",
     "update_comparison",
+    "update_comparisons",
     "remove_comparison",
     "find_comparison",
+    "find_comparisons",
     "source_of",
 ]
 
@@ -94,6 +111,8 @@ HEAT_ATTRIBUTE = "dqskin_displacement"
 _ROLE = "dqskin_compare_role"          # custom property on every object a comparison makes
 _SOURCE = "dqskin_compare_source"      # ... naming the compared mesh object
 _REFERENCE = "dqskin_compare_reference"  # on every copy: the method the heat map measures from
+_GROUP = "dqskin_compare_group"        # on every copy and label: the comparison's id (one for meshes compared together)
+_ORDER = "dqskin_compare_order"        # on every copy: its mesh's place in that comparison (the labels' line order)
 
 
 def _check_methods(methods, reference):
@@ -248,13 +267,14 @@ class _RestData:
     key: tuple = field(repr=False)      # what it was computed from, see :func:`_rest_data`
     rest: np.ndarray = field(repr=False)
     triangles: np.ndarray = field(repr=False)
-    rest_volume: float
+    rest_volume: float | None          # None: the rest mesh encloses no volume (see ``volume_undefined``)
     joints: list
     deforming: tuple
     rest_far: float | None
     boundary: tuple = field(repr=False, default=(np.zeros((0, 2), np.int64), np.zeros(0, np.int64)))
     rest_frames: dict = field(repr=False, default_factory=dict)
     tolerance: float = 0.0
+    volume_undefined: str | None = None  # why the volume ratio cannot be measured
 
     @property
     def closed(self) -> bool:
@@ -278,6 +298,24 @@ def _rest_key(mesh_object, bind, rest, rest_frames):
     return (bind.signature, len(data.polygons), len(data.loops), rest.tobytes(), frames.tobytes())
 
 
+#: Blender keeps an infinite float32 coordinate as this (FLT_MAX); no real vertex is there.
+_FLT_MAX = float(np.finfo(np.float32).max)
+
+
+def _finite_rest(mesh_object, rest):
+    """``rest``; SkinningError naming the mesh and its first vertex that is NaN, infinite or at
+    Blender's stand-in for infinity (FLT_MAX): nothing can be measured on such a mesh."""
+    bad = ~(np.abs(rest) < _FLT_MAX)                     # NaN compares False: bad too
+    if not bad.any():
+        return rest
+    rows = np.flatnonzero(bad.any(axis=1))
+    x, y, z = rest[rows[0]]
+    raise SkinningError(
+        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}), not a finite position "
+        f"(Blender keeps an infinite coordinate as 3.4e+38; {len(rows)} in all); move or delete "
+        "such vertices (Edit Mode) and compare again")
+
+
 def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     """:class:`_RestData` of ``mesh_object`` for ``bind`` (from the cache while nothing changed).
 
@@ -288,7 +326,7 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
 
     if rest is None:
         rest = rest_positions(mesh_object, bind)
-    rest = np.asarray(rest, dtype=np.float64)
+    rest = _finite_rest(mesh_object, np.asarray(rest, dtype=np.float64))
     armature_object = bind.armature_object
     rest_frames = _bone_frames(mesh_object, armature_object, posed=False)
     key = _rest_key(mesh_object, bind, rest, rest_frames)
@@ -302,11 +340,14 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     if joints is None:
         joints = joint_sets(mesh_object, bind=bind, rest=rest)
     boundary = metrics.open_boundary(triangles, rest)   # seams (split vertices) are no holes
-    rest_volume = _RestData(key, rest, triangles, 0.0, [], (), None, boundary).volume(rest)
-    scale = float(np.ptp(rest, axis=0).max()) ** 3 if len(rest) else 0.0
-    if abs(rest_volume) <= 1e-12 * max(scale, 1e-30):
-        raise SkinningError(f"{mesh_object.name}: the rest mesh encloses no volume, even with its holes capped; "
-                            "volume ratios need a mesh with some thickness")
+    closed = not len(boundary[0])
+    volume_undefined = None
+    try:  # a flat mesh (a card, a plane) or one without faces: no volume ratio, the rest is measured
+        rest_volume = metrics.enclosed_volume(*((rest, triangles) if closed else
+                                                metrics.capped(rest, triangles, boundary)))
+    except metrics.Undefined as exc:
+        rest_volume = None
+        volume_undefined = f"{exc}{'' if closed else ', even with its holes capped'}"
     deforming = tuple(bind.bone_names)
     rest_far = None
     if deforming:
@@ -316,7 +357,7 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     from ..core.heatmap import same_tolerance
 
     data = _RestData(key, rest, triangles, rest_volume, list(joints), deforming, rest_far, boundary,
-                     rest_frames, same_tolerance(rest))
+                     rest_frames, same_tolerance(rest), volume_undefined)
     if own:
         if len(_REST_DATA) > 32:
             _REST_DATA.clear()
@@ -343,9 +384,13 @@ class Metrics:
         bone of the joint with the largest bulge
     volume_closed : False for an open mesh, whose volume is that of the mesh with its holes capped
         (an approximation; the labels say "capped")
+    undefined : ``{field: why}`` for each measure this result does not define: the volume ratio
+        of a mesh that encloses no volume at rest (flat, no faces; then ``volume_ratio`` is None),
+        a joint whose bone is scaled to zero (no axis: left out of ``min_joint_radius`` and
+        ``bulge``, None when it was the only joint). The labels say "undefined", the report why.
     """
 
-    volume_ratio: float
+    volume_ratio: float | None
     min_joint_radius: float | None = None
     min_joint_radius_ratio: float | None = None
     min_joint: str | None = None
@@ -355,6 +400,7 @@ class Metrics:
     shrink: float | None = None
     bulge_joint: str | None = None
     volume_closed: bool = True
+    undefined: dict = field(default_factory=dict)
 
     def __getitem__(self, key):
         """``m["volume_ratio"]``: the dict access of the first releases, for code written against it."""
@@ -384,8 +430,11 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     if positions.shape != static.rest.shape:
         raise SkinningError(f"{mesh_object.name}: positions {positions.shape} do not match the mesh "
                             f"{static.rest.shape}; a modifier changing the vertex count cannot be measured")
-    result = Metrics(volume_ratio=float(static.volume(positions) / static.rest_volume),
-                     volume_closed=static.closed)
+    result = Metrics(volume_ratio=None, volume_closed=static.closed)
+    if static.rest_volume is None:
+        result.undefined["volume_ratio"] = static.volume_undefined
+    else:
+        result.volume_ratio = float(static.volume(positions) / static.rest_volume)
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     frames = _bone_frames(mesh_object, bind.armature_object, posed=True, depsgraph=depsgraph)
     _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgraph)
@@ -393,14 +442,36 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
         posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in static.deforming],
                                                  [frames[n][1] for n in static.deforming]).max()
         result.bulge_ratio = float(posed_far / static.rest_far)
-    joints = static.joints
+    radii, ratios, joints, left_out = [], [], [], []
+    for joint in static.joints:
+        try:
+            radii.append(_joint_radius(positions[joint.vertices], frames, joint.parent, joint.child))
+        except metrics.Undefined:
+            left_out.append(_zero_bones(frames, joint))
+            continue
+        ratios.append(radii[-1] / joint.rest_radius)
+        joints.append(joint)
+    if left_out:
+        result.undefined["min_joint_radius"] = _left_out_text(left_out, bool(joints))
     if joints:
-        radii = [_joint_radius(positions[j.vertices], frames, j.parent, j.child) for j in joints]
-        ratios = [r / j.rest_radius for r, j in zip(radii, joints)]
         result.min_joint_radius = float(min(radii))
         result.min_joint_radius_ratio = float(min(ratios))
         result.min_joint = joints[int(np.argmin(ratios))].child
     return result
+
+
+def _zero_bones(frames, joint):
+    """The bone(s) of ``joint`` posed without length (scaled to zero), for a message."""
+    zero = [n for n in (joint.parent, joint.child) if not np.linalg.norm(frames[n][1] - frames[n][0]) > 0.0]
+    return zero or [joint.child]
+
+
+def _left_out_text(bones, others):
+    names = sorted({name for group in bones for name in group})
+    listed = ", ".join(f"'{n}'" for n in names)
+    rest = "measured over the other joints" if others else "no other joint to measure"
+    return (f"bone{'s' if len(names) > 1 else ''} {listed} scaled to zero at this frame: "
+            f"{'their joints have' if len(bones) > 1 else 'its joint has'} no axis ({rest})")
 
 
 def _bone_deform(mesh_object, armature_object, name, depsgraph):
@@ -420,13 +491,18 @@ def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgra
     rest_tails = [static.rest_frames[n][1] for n in static.deforming]
     heads = [frames[n][0] for n in static.deforming]
     tails = [frames[n][1] for n in static.deforming]
+    left_out = []
     for joint in static.joints:
         if joint.region is None or not len(joint.region):
             continue
         rest_head, rest_tail = static.rest_frames[joint.parent]
         head, tail = frames[joint.child]
-        bend = metrics.bend_direction(_bone_deform(mesh_object, bind.armature_object, joint.parent, depsgraph),
-                                      rest_tail - rest_head, tail - head)
+        try:
+            bend = metrics.bend_direction(_bone_deform(mesh_object, bind.armature_object, joint.parent, depsgraph),
+                                          rest_tail - rest_head, tail - head)
+        except metrics.Undefined:
+            left_out.append(_zero_bones(frames, joint))
+            continue
         bulge, shrink = metrics.joint_bulge(positions, static.rest, heads, tails, rest_heads, rest_tails, bend,
                                             vertices=joint.region)
         if bulge is None:
@@ -434,6 +510,8 @@ def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgra
         if result.bulge is None or bulge > result.bulge:
             result.bulge, result.bulge_joint = bulge, joint.child
         result.shrink = shrink if result.shrink is None else min(result.shrink, shrink)
+    if left_out:
+        result.undefined["bulge"] = _left_out_text(left_out, result.bulge is not None)
 
 
 @dataclass
@@ -454,6 +532,8 @@ class Comparison:
     tolerance : the "same" tolerance (``heatmap.same_tolerance`` of the rest mesh)
     positions : ``{method: (N, 3) float32}`` results; rest : (N, 3) float64, after shape keys;
     joints : the :class:`JointSet` list (these three: None when rebuilt by :func:`find_comparison`)
+    group : the id shared by the meshes compared together (:func:`create_comparisons`); their
+        labels are shared: one per method, a line per mesh
     """
 
     source: object
@@ -469,6 +549,7 @@ class Comparison:
     positions: dict | None = field(default=None, repr=False)
     rest: np.ndarray | None = field(default=None, repr=False)
     joints: list | None = field(default=None, repr=False)
+    group: str = ""
 
 
 # --- the heat map ------------------------------------------------------------------------------------
@@ -502,11 +583,19 @@ def _view_matrix(view_rotation):
     return np.array(view_rotation, dtype=np.float64).reshape(3, 3)
 
 
-def _default_offset(mesh_object, axes):
+def _corners(objects):
+    """(8 K, 3) world corners of the bounding boxes of ``objects`` (one object or several)."""
+    objects = [objects] if isinstance(objects, bpy.types.Object) else list(objects)
+    corners = [(_world_matrix(o) @ Vector(c))[:] for o in objects for c in o.bound_box]
+    return np.array(corners, dtype=np.float64).reshape(-1, 3)
+
+
+def _default_offset(mesh_objects, axes):
     """Side by side along the view's right (world X in the front view): one bounding-box
-    width along it and a third apart."""
+    width (of all ``mesh_objects`` together: a character's body, bracelet and eyes move as one)
+    along it and a third apart."""
     right = axes[:, 0]
-    corners = np.array([(mesh_object.matrix_world @ Vector(c))[:] for c in mesh_object.bound_box])
+    corners = _corners(mesh_objects)
     if not len(corners):
         return tuple(1.35 * right)
     width = float(np.ptp(corners @ right))
@@ -520,12 +609,24 @@ _LABEL_CHARACTERS = max(len(t) for t in LABELS.values())
 _CHARACTER_WIDTH = 0.55
 
 
-def _label_size(mesh_object, offset):
-    """Text height: a fifth of the mesh's largest dimension, but narrow enough that the longest
-    line stays inside one step between the copies (so neighbouring labels never overlap)."""
+def _label_size(mesh_objects, offset, characters=_LABEL_CHARACTERS):
+    """Text height: a fifth of the meshes' largest dimension (world), but narrow enough that the
+    longest line (``characters``) stays inside one step between the copies (so neighbouring
+    labels never overlap)."""
     step = max(math.hypot(*offset), 1e-3)
-    largest = max(max(mesh_object.dimensions), 1e-3)
-    return min(0.2 * largest, 0.9 * step / (_CHARACTER_WIDTH * _LABEL_CHARACTERS))
+    corners = _corners(mesh_objects)
+    largest = max(float(np.ptp(corners, axis=0).max()) if len(corners) else 0.0, 1e-3)
+    return min(0.2 * largest, 0.9 * step / (_CHARACTER_WIDTH * characters))
+
+
+def _local_offset(mesh_object, offset):
+    """The world step ``offset`` in the axes ``mesh_object.location`` moves in (its parent's,
+    parent inverse and bone included): a mesh parented to an armature scaled 0.01 (an FBX import)
+    still moves its copies one world step. World axes without a parent, or when that frame is singular."""
+    frame = np.array(mesh_object.matrix_world @ mesh_object.matrix_basis.inverted_safe())[:3, :3]
+    if not np.isfinite(frame).all() or abs(np.linalg.det(frame)) < 1e-12:
+        return tuple(offset)
+    return tuple(float(x) for x in np.linalg.solve(frame, np.asarray(offset, dtype=np.float64)))
 
 
 def _new_label(name, text, size, scene, axes):
@@ -553,9 +654,9 @@ def _world_matrix(obj):
 
 
 def _place_label(label, obj):
-    """Centre the label under the object as the label's viewer sees it, on the viewer's side."""
-    world = _world_matrix(obj)
-    corners = np.array([(world @ Vector(c))[:] for c in obj.bound_box])
+    """Centre the label under the object (or the objects, together) as the label's viewer sees it,
+    on the viewer's side."""
+    corners = _corners(obj)
     if len(corners) == 0:
         return
     axes = np.array(label.rotation_quaternion.to_matrix())
@@ -565,14 +666,47 @@ def _place_label(label, obj):
     label.location = tuple(axes @ local)
 
 
+def _number_text(value, sign=""):
+    """A metric for a label: 3 decimals, or 4 significant digits when that would be unreadable."""
+    value = 0.0 if abs(value) < 5e-4 else value          # no "-0.000"
+    return f"{value:{sign}.3f}" if abs(value) < 1e4 else f"{value:{sign}.4g}"
+
+
 def _label_text(method, m):
     capped = "" if m.volume_closed else " (capped)"
-    lines = [LABELS[method], f"volume {m.volume_ratio:.3f}{capped}"]
-    if m.min_joint_radius is not None:
-        lines.append(f"min radius {m.min_joint_radius:.3f}")
-    if m.bulge is not None:
-        lines.append(f"bulge {m.bulge:+.3f}")
+    volume = "undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped
+    lines = [LABELS[method], f"volume {volume}"]
+    for name, value, text in (("min_joint_radius", m.min_joint_radius, "min radius"), ("bulge", m.bulge, "bulge")):
+        if value is not None:
+            lines.append(f"{text} {_number_text(value, '+' if name == 'bulge' else '')}"
+                         + ("*" if name in m.undefined else ""))
+        elif name in m.undefined:
+            lines.append(f"{text} undefined")
     return "\n".join(lines)  # short lines: the text can be large without overlapping
+
+
+#: One mesh's line of a shared label, longest case, without the name (see :func:`_group_label_text`).
+_ROW_CHARACTERS = len(": volume 0.000 (capped), radius 0.000*, bulge +0.000*")
+
+
+def _group_label_text(method, rows):
+    """A shared label (several meshes compared together): the method, then a line per mesh
+    ``(name, Metrics or None)``: its volume ratio, smallest joint radius and joint bulge (those it has)."""
+    lines = [LABELS[method]]
+    for name, m in rows:
+        if m is None:
+            lines.append(f"{name}: -")
+            continue
+        capped = "" if m.volume_closed else " (capped)"
+        parts = ["volume " + ("undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped)]
+        for key, value, text in (("min_joint_radius", m.min_joint_radius, "radius"), ("bulge", m.bulge, "bulge")):
+            if value is not None:
+                parts.append(f"{text} {_number_text(value, '+' if key == 'bulge' else '')}"
+                             + ("*" if key in m.undefined else ""))
+            elif key in m.undefined:
+                parts.append(f"{text} undefined")
+        lines.append(f"{name}: {', '.join(parts)}")
+    return "\n".join(lines)
 
 
 def add_label(shown, method, offset, scene=None):
@@ -607,19 +741,53 @@ def _number_or_none(value):
     return None if value is None or (isinstance(value, float) and math.isnan(value)) else value
 
 
+def _stored_metrics(obj):
+    """``(Metrics, {stored key: value})`` from a copy's ``obj["dqskin_metrics"]``; ``(None, {})`` before
+    its first update."""
+    if obj is None or "dqskin_metrics" not in obj:
+        return None, {}
+    stored = {k: _number_or_none(obj["dqskin_metrics"][k]) for k in obj["dqskin_metrics"].keys()}
+    values = {k: v for k, v in stored.items() if k in _METRIC_FIELDS}
+    if "volume_closed" in values:
+        values["volume_closed"] = bool(values["volume_closed"])
+    undefined = values.get("undefined")
+    values["undefined"] = {str(k): str(v) for k, v in undefined.items()} if undefined is not None else {}
+    values.setdefault("volume_ratio", None)
+    return Metrics(**values), stored
+
+
+def _made_for(group):
+    """Every object of the comparison ``group``: ``(copies by (order, source name), labels by method)``."""
+    copies, labels = [], {}
+    for obj in bpy.data.objects:
+        if obj.get(_GROUP) != group or not obj.get(_ROLE):
+            continue
+        role = obj[_ROLE]
+        if role.startswith("label_"):
+            labels[role[len("label_"):]] = obj
+        else:
+            copies.append(obj)
+    return copies, labels
+
+
 def find_comparison(mesh_object) -> Comparison | None:
     """The :class:`Comparison` made for ``mesh_object`` in this file, rebuilt from its objects; or None.
 
     Its metrics and heat range are those stored on the copies at their last update (no
     ``min_joint``, ``positions``, ``rest`` or ``joints``: :func:`update_comparison` makes them).
+    When the mesh was compared together with others (:func:`create_comparisons`), its labels are
+    the shared ones; :func:`find_comparisons` gives all of them.
     """
     made = [o for o in bpy.data.objects if o.get(_SOURCE) == mesh_object and o.get(_ROLE)]
     if not made:
         return None
+    group = next((o[_GROUP] for o in made if o.get(_GROUP) and not o[_ROLE].startswith("label_")), "")
     roles = {o[_ROLE]: o for o in made}
+    if group:
+        roles.update({f"label_{m}": label for m, label in _made_for(group)[1].items()})
     methods = tuple(m for m in METHODS if m in roles or f"label_{m}" in roles)
     comparison = Comparison(source=mesh_object, objects={m: roles.get(m) for m in methods},
-                            labels={m: roles.get(f"label_{m}") for m in methods})
+                            labels={m: roles.get(f"label_{m}") for m in methods}, group=group)
     for m in methods:
         obj = comparison.objects[m]
         if obj is None:
@@ -627,20 +795,37 @@ def find_comparison(mesh_object) -> Comparison | None:
         comparison.reference = obj.get(_REFERENCE, comparison.reference)
         if "dqskin_heat_range" in obj:
             comparison.heat_range = tuple(obj["dqskin_heat_range"])
-        if "dqskin_metrics" not in obj:
+        measured, stored = _stored_metrics(obj)
+        if measured is None:
             continue
-        stored = {k: _number_or_none(obj["dqskin_metrics"][k]) for k in obj["dqskin_metrics"].keys()}
-        if stored.get("volume_ratio") is not None:
-            values = {k: v for k, v in stored.items() if k in _METRIC_FIELDS}
-            if "volume_closed" in values:
-                values["volume_closed"] = bool(values["volume_closed"])
-            comparison.metrics[m] = Metrics(**values)
+        comparison.metrics[m] = measured
         comparison.max_displacement = stored.get("max_displacement")
         comparison.rest_min_joint_radius = stored.get("rest_min_joint_radius")
         if stored.get("difference") is not None:
             comparison.differences[m] = stored["difference"]
         comparison.tolerance = stored.get("tolerance") or 0.0
     return comparison
+
+
+def _members(group):
+    """The meshes compared together in ``group``, in their order."""
+    order = {}
+    for obj in _made_for(group)[0]:
+        source = source_of(obj)
+        if source is not None:
+            order.setdefault(source, obj.get(_ORDER, 0))
+    return sorted(order, key=lambda m: (order[m], m.name))
+
+
+def find_comparisons(mesh_object) -> list:
+    """Every :class:`Comparison` of the meshes compared together with ``mesh_object`` (itself
+    included, in their order); [] when it has none."""
+    comparison = find_comparison(mesh_object)
+    if comparison is None:
+        return []
+    if not comparison.group:
+        return [comparison]
+    return [c for c in (find_comparison(m) for m in _members(comparison.group)) if c is not None]
 
 
 def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
@@ -650,49 +835,82 @@ def create_comparison(mesh_object, offset=None, heat_range=None, depsgraph=None,
     methods : two or three of "lbs", "dqs", "cor" (or one string "lbs,cor"), shown in that order
         left to right; reference : the method the heat map measures from (default "dqs" when
         compared, else the first).
-    offset : (3,) step (in the parent's axes, world axes without a parent) from the mesh to the
-        first copy and from each copy to the next; default one bounding-box width and a third
-        along +X.
+    offset : (3,) world step from the mesh to the first copy and from each copy to the next
+        (taken into the mesh's parent's axes, so a scaled or turned parent does not shrink or
+        turn it); default one bounding-box width and a third along the view's right.
     heat_range : fixed top of the heat map's scale (scene units); None uses each frame's largest
         distance from the reference ("same", all blue, when it is below the tolerance).
     view_rotation : the 3D view's ``region_data.view_rotation`` when made from the UI: the labels
         face that view and the default offset runs along its right; None: the front view (-Y).
     Returns the :class:`Comparison`, measured at the current frame. Metrics and legend are also
     stored on the copies (``obj["dqskin_metrics"]``, ``obj["dqskin_heat_range"]``). An existing
-    comparison of the same mesh is replaced. CoR computes its rotation centres here (the bind).
+    comparison of the same mesh is replaced (with the meshes compared together with it). CoR
+    computes its rotation centres here (the bind). :func:`create_comparisons` does several meshes.
+    """
+    return create_comparisons([mesh_object], offset=offset, heat_range=heat_range, depsgraph=depsgraph,
+                              view_rotation=view_rotation, methods=methods, reference=reference)[0]
+
+
+def create_comparisons(mesh_objects, offset=None, heat_range=None, depsgraph=None,
+                       view_rotation=None, methods=DEFAULT_METHODS, reference=None) -> list:
+    """Compare several meshes of one character together (body, bracelet, eyes); a :class:`Comparison`
+    per mesh, in their order.
+
+    Each method's copies of all the meshes share one offset (the default: from the bounding box of
+    all of them), so each method's copy of the whole character stands together, beside the others.
+    One label per method under its copies, with a line per mesh (its volume ratio, smallest joint
+    radius and bulge); heat maps per mesh against the reference; metrics per mesh. The arguments
+    are :func:`create_comparison`'s. Every mesh is checked (weights, rest data) before an existing
+    comparison of any of them is replaced or anything is made; on a failure nothing is left.
     """
     from . import preview
     from .bind import read_bind
 
+    meshes = list(dict.fromkeys(mesh_objects))                # each once, in the given order
+    if not meshes:
+        raise SkinningError("compare: no mesh given; select a skinned mesh or its armature")
     methods, reference = _check_methods(methods, reference)
-    if find_comparison(mesh_object) is not None:
-        remove_comparison(mesh_object)
-    bind = read_bind(mesh_object)  # once, for every copy and the joints
+    binds = [read_bind(mesh_object) for mesh_object in meshes]  # once, for every copy and the joints
+    for mesh_object, bind in zip(meshes, binds):
+        _rest_data(mesh_object, bind)                            # refuses bad meshes before anything changes
+    for mesh_object in meshes:
+        if find_comparison(mesh_object) is not None:
+            remove_comparison(mesh_object)
     axes = _view_matrix(view_rotation)
     if offset is None:
-        offset = _default_offset(mesh_object, axes)
+        offset = _default_offset(meshes, axes)
     offset = tuple(float(x) for x in offset)
     scene = bpy.context.scene
+    group = uuid.uuid4().hex
     made = []
     try:
-        objects, labels = {}, {}
-        size = _label_size(mesh_object, offset)
-        for step, method in enumerate(methods, start=1):
-            obj = create_method_preview(
-                mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
-                location_offset=tuple(step * x for x in offset), bind=bind, depsgraph=depsgraph)
-            made.append(obj)
-            obj[_SOURCE], obj[_ROLE], obj[_REFERENCE] = mesh_object, method, reference
-            objects[method] = obj
-            label = _new_label(f"{obj.name}_label", LABELS[method], size, scene, axes)
+        comparisons = []
+        for order, (mesh_object, bind) in enumerate(zip(meshes, binds)):
+            local = _local_offset(mesh_object, offset)
+            objects = {}
+            for step, method in enumerate(methods, start=1):
+                obj = create_method_preview(
+                    mesh_object, method, name=f"{mesh_object.name}_{method.upper()}",
+                    location_offset=tuple(step * x for x in local), bind=bind, depsgraph=depsgraph)
+                made.append(obj)
+                obj[_SOURCE], obj[_ROLE], obj[_REFERENCE] = mesh_object, method, reference
+                obj[_GROUP], obj[_ORDER] = group, order
+                obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
+                objects[method] = obj
+            comparisons.append(Comparison(source=mesh_object, objects=objects, labels={}, reference=reference,
+                                          group=group))
+        several = len(meshes) > 1
+        characters = max([_LABEL_CHARACTERS] + [len(m.name) + _ROW_CHARACTERS for m in meshes if several])
+        size = _label_size(meshes, offset, characters)
+        labels = {}
+        for method in methods:
+            label = _new_label(f"{meshes[0].name}_{method.upper()}_label", LABELS[method], size, scene, axes)
             made.append(label)
-            label[_SOURCE], label[_ROLE] = mesh_object, f"label_{method}"
+            label[_SOURCE], label[_ROLE], label[_GROUP] = meshes[0], f"label_{method}", group
             labels[method] = label
-        for obj in objects.values():
-            obj["dqskin_fixed_heat_range"] = -1.0 if heat_range is None else float(heat_range)
-        _rest_data(mesh_object, bind)
-        comparison = Comparison(source=mesh_object, objects=objects, labels=labels, reference=reference)
-        return update_comparison(comparison, depsgraph=depsgraph)
+        for comparison in comparisons:
+            comparison.labels = labels
+        return update_comparisons(comparisons, depsgraph=depsgraph)
     except Exception:
         fonts = []
         for obj in made:
@@ -712,11 +930,50 @@ def _comparison_of(comparison_or_mesh):
     return find_comparison(comparison_or_mesh)
 
 
-def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
+def update_comparisons(comparisons, depsgraph=None) -> list:
+    """:func:`update_comparison` of each (Comparisons or meshes), the shared labels written once."""
+    depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
+    updated = [update_comparison(c, depsgraph=depsgraph, relabel=False) for c in comparisons]
+    for comparison in updated:
+        if comparison.group not in {c.group for c in updated[:updated.index(comparison)]}:
+            _relabel(comparison)
+    return updated
+
+
+def _relabel(comparison):
+    """Write the labels of ``comparison``: its own numbers, or with meshes compared together, a
+    line per mesh from each one's last stored metrics; each label under its method's copies."""
+    if comparison.group:
+        copies, labels = _made_for(comparison.group)
+        labels = {m: labels.get(m) or comparison.labels.get(m) for m in set(labels) | set(comparison.labels)}
+    else:
+        copies, labels = list(comparison.objects.values()), dict(comparison.labels)
+    members = _members(comparison.group) if comparison.group else [comparison.source]
+    for method, label in labels.items():
+        if label is None or not _alive(label):
+            continue
+        shown = [o for o in copies if o.get(_ROLE) == method and _alive(o)]
+        if len(members) == 1:
+            measured = comparison.metrics.get(method) if members[0] == comparison.source else None
+            measured = measured or _stored_metrics(shown[0] if shown else None)[0]
+            if measured is None:
+                continue
+            label.data.body = _label_text(method, measured)
+        else:
+            by_source = {source_of(o): o for o in shown}
+            rows = [(m.name, _stored_metrics(by_source.get(m))[0]) for m in members]
+            label.data.body = _group_label_text(method, rows)
+        if shown:
+            _place_label(label, shown)
+
+
+def update_comparison(comparison_or_mesh, depsgraph=None, relabel=True) -> Comparison:
     """Re-skin every copy for the current frame, recolour the heat map, re-measure, relabel.
 
     Takes the :class:`Comparison` :func:`create_comparison` returned, or the compared mesh
-    object. Returns the comparison with every field fresh.
+    object. Returns the comparison with every field fresh. With meshes compared together, only
+    this mesh's copies are re-skinned; the shared labels show each mesh's last numbers
+    (:func:`update_comparisons` updates them all). ``relabel=False`` leaves the labels alone.
     """
     from . import preview
 
@@ -760,10 +1017,6 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
         obj["dqskin_metrics"] = stored
         obj["dqskin_heat_range"] = (0.0, top)
         obj[_REFERENCE] = reference
-        label = comparison.labels.get(method)
-        if label is not None:
-            label.data.body = _label_text(method, measured[method])
-            _place_label(label, obj)
     comparison.metrics = measured
     comparison.reference = reference
     comparison.differences = differences
@@ -774,6 +1027,8 @@ def update_comparison(comparison_or_mesh, depsgraph=None) -> Comparison:
     comparison.positions = results
     comparison.rest = static.rest
     comparison.joints = static.joints
+    if relabel:
+        _relabel(comparison)
     return comparison
 
 
@@ -815,19 +1070,31 @@ def _remove_unused_fonts(fonts):
             bpy.data.fonts.remove(font)
 
 
-def remove_comparison(comparison_or_mesh) -> None:
-    """Remove the copies, labels and heat maps a comparison made; nothing else. No comparison: no-op."""
+def remove_comparison(comparison_or_mesh) -> list:
+    """Remove the copies, labels and heat maps a comparison made; nothing else. No comparison: no-op.
+
+    With meshes compared together (:func:`create_comparisons`), the whole comparison goes: every
+    mesh's copies and the shared labels. Returns the compared meshes whose copies were removed.
+    """
     from . import preview
 
     comparison = _comparison_of(comparison_or_mesh)
     if comparison is None:
-        return
+        return []
+    copies = list(comparison.objects.values())
+    labels = list(comparison.labels.values())
+    if comparison.group:
+        group_copies, group_labels = _made_for(comparison.group)
+        copies += group_copies
+        labels += list(group_labels.values())
+    sources = list(dict.fromkeys(s for s in (source_of(o) for o in copies if _alive(o)) if s is not None))
     fonts = []
-    for label in comparison.labels.values():
-        if label is not None and _alive(label):
+    for label in dict.fromkeys(o for o in labels if o is not None):
+        if _alive(label):
             fonts += _remove_object(label)
     _remove_unused_fonts(fonts)
-    for obj in comparison.objects.values():
+    for obj in dict.fromkeys(o for o in copies if o is not None):
         if _alive(obj):
             preview.remove_preview(obj)
     owned.tidy()
+    return sources or [comparison.source]

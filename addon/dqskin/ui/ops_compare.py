@@ -2,9 +2,12 @@
 """Operators: compare LBS, DQS and CoR (any two) side by side, and remove the comparison again.
 
 The comparison itself (copies, labels, heat map, metrics) is made by
-``dqskin.blender.compare``; these operators pick the mesh, the methods and the reference (from
+``dqskin.blender.compare``; these operators pick the meshes (``properties.require_meshes``: the
+selected meshes and every mesh a selected armature deforms, compared together: one offset per
+method for all of them), the methods and the reference (from the active mesh's
 ``Object.dqskin.comparison``, the Compare panel's toggles), the heat-map range from the add-on
-preferences, and copy the metrics into ``Object.dqskin.comparison`` for the panel.
+preferences, and copy each mesh's metrics into its ``Object.dqskin.comparison`` for the panel.
+One report per mesh, naming it; a measure that is undefined says why.
 """
 import math
 
@@ -81,9 +84,10 @@ class DQSKIN_OT_compare(Operator):
     def execute(self, context):
         from ..blender import compare
 
-        mesh_object = properties.require_mesh(self, context)
-        if mesh_object is None:
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
             return {'CANCELLED'}
+        mesh_object = meshes[0]
         prefs = get_preferences(context)
         heat_range = prefs.heatmap_max if prefs.heatmap_range == 'FIXED' else None
         settings = mesh_object.dqskin.comparison
@@ -98,25 +102,46 @@ class DQSKIN_OT_compare(Operator):
             # Labels face the 3D view the user compares in, copies side by side across it.
             region_data = getattr(context, "region_data", None)
             view_rotation = getattr(region_data, "view_rotation", None)
-            comparison = compare.create_comparison(mesh_object, heat_range=heat_range,
-                                                   view_rotation=view_rotation, methods=methods,
-                                                   reference=reference)
-            store_metrics(mesh_object, comparison, context.scene.frame_current)
+            comparisons = compare.create_comparisons(meshes, heat_range=heat_range,
+                                                     view_rotation=view_rotation, methods=methods,
+                                                     reference=reference)
+            for meshed, comparison in zip(meshes, comparisons):
+                store_metrics(meshed, comparison, context.scene.frame_current)
         except ValueError as exc:  # SkinningError and the metrics' ValueError name the problem
-            compare.remove_comparison(mesh_object)
-            clear_metrics(mesh_object)
+            for meshed in meshes:
+                compare.remove_comparison(meshed)
+                clear_metrics(meshed)
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        stored = mesh_object.dqskin.comparison
-        shown = stored.shown.split(",")
-        short = compare.SHORT_LABELS
-        volumes = ", ".join(f"{short[m]} {getattr(stored, m + '_volume_ratio'):.3f}" for m in shown)
-        radii = ", ".join(f"{short[m]} {_fmt(getattr(stored, m + '_min_radius'))}" for m in shown)
-        bulges = ", ".join(f"{short[m]} {_fmt(getattr(stored, m + '_bulge'))}" for m in shown)
-        capped = " (capped)" if stored.volume_capped else ""
-        self.report({'INFO'}, f"{mesh_object.name}: frame {stored.frame}: volume{capped} {volumes}; "
-                              f"min radius {radii}; bulge {bulges}")
+        for comparison in comparisons:
+            self.report({'INFO'}, report_line(comparison, context.scene.frame_current))
         return {'FINISHED'}
+
+
+def report_line(comparison, frame):
+    """One line of a mesh's numbers: ``body: frame 19: volume LBS 0.830, ...; min radius ...; bulge ...``,
+    then each undefined measure and why."""
+    from ..blender import compare
+
+    shown = [m for m in compare.METHODS if m in comparison.metrics]
+    short = compare.SHORT_LABELS
+    measured = comparison.metrics
+
+    def column(field):
+        return ", ".join(f"{short[m]} {_fmt(_number(getattr(measured[m], field)))}" for m in shown)
+
+    capped = " (capped)" if any(not measured[m].volume_closed for m in shown) else ""
+    line = (f"{comparison.source.name}: frame {frame}: volume{capped} {column('volume_ratio')}; "
+            f"min radius {column('min_joint_radius')}; bulge {column('bulge')}")
+    why = {}
+    for m in shown:
+        for field, reason in measured[m].undefined.items():
+            why.setdefault((field, reason), []).append(short[m])
+    names = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
+    for (field, reason), where in why.items():
+        everywhere = "" if len(where) == len(shown) else f" ({', '.join(where)})"
+        line += f"; {names.get(field, field)} undefined{everywhere}: {reason}"
+    return line
 
 
 def _fmt(value):
@@ -138,19 +163,28 @@ class DQSKIN_OT_compare_clear(Operator):
     def execute(self, context):
         from ..blender import compare
 
-        mesh_object = properties.require_mesh(self, context)
-        if mesh_object is None:
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
             return {'CANCELLED'}
-        if compare.find_comparison(mesh_object) is None and not mesh_object.dqskin.comparison.active:
-            self.report({'ERROR'}, f"{mesh_object.name}: has no comparison to remove; run Compare first")
+        compared = [m for m in meshes if compare.find_comparison(m) is not None or m.dqskin.comparison.active]
+        if not compared:
+            names = ", ".join(m.name for m in meshes)
+            self.report({'ERROR'}, f"{names}: {'has' if len(meshes) == 1 else 'have'} no comparison to remove; "
+                                   "run Compare first")
             return {'CANCELLED'}
         active = context.view_layer.objects.active
         active_name = active.name_full if active is not None else None
-        compare.remove_comparison(mesh_object)
-        clear_metrics(mesh_object)
+        removed = []
+        for mesh_object in compared:
+            # the meshes compared together with it go too (their copies and shared labels)
+            for source in compare.remove_comparison(mesh_object) + [mesh_object]:
+                if source not in removed:
+                    clear_metrics(source)
+                    removed.append(source)
         if active_name is not None and active_name not in bpy.data.objects:
-            context.view_layer.objects.active = mesh_object  # a removed copy was active
-        self.report({'INFO'}, f"{mesh_object.name}: comparison removed")
+            context.view_layer.objects.active = meshes[0]  # a removed copy was active
+        for source in removed:
+            self.report({'INFO'}, f"{source.name}: comparison removed")
         return {'FINISHED'}
 
 
