@@ -418,3 +418,117 @@ def test_blender_automatic_weights_get_a_joint_ring_and_a_bulge(bpy, elbow):
     c = compare.create_comparison(mesh)
     assert c.metrics["lbs"].min_joint_radius < 0.8 * c.metrics["dqs"].min_joint_radius
     assert c.metrics["dqs"].bulge > c.metrics["cor"].bulge > 0.0
+
+
+# --- issue 10 §2: what cannot be measured is "undefined" (with why); non-finite input is refused -------
+
+@pytest.mark.parametrize("scale", [(0.0, 0.0, 0.0), (1.0, 0.0, 1.0)], ids=["zero scale", "zero along the bone"])
+def test_a_bone_scaled_to_zero_leaves_its_joint_undefined_and_measures_the_rest(bpy, candy, scale):
+    """Riggers hide geometry by scaling a bone to zero (or only its length, Y): the joint has no axis. The
+    old comparison died with "child_direction must be a finite non-zero vector", naming nothing."""
+    from dqskin.blender import compare
+    from dqskin.ui.ops_compare import report_line
+
+    mesh = candy["mesh"]
+    candy["armature"].pose.bones["lower"].scale = scale
+    before = snapshot(bpy)
+    c = compare.create_comparison(mesh)
+    for method in ("lbs", "dqs", "cor"):
+        m = c.metrics[method]
+        assert 0.3 < m.volume_ratio < 0.6                       # half the candy wrapper flattened away
+        assert m.min_joint_radius is None and m.bulge is None
+        assert "bone 'lower' scaled to zero" in m.undefined["min_joint_radius"]
+        assert "bone 'lower' scaled to zero" in m.undefined["bulge"]
+        assert "min radius undefined" in c.labels[method].data.body
+    line = report_line(c, 1)
+    assert line.startswith("candy_wrapper_mesh: frame 1: volume LBS 0.")
+    assert "min radius undefined: bone 'lower' scaled to zero at this frame" in line
+    found = compare.find_comparison(mesh)                        # kept on the copies
+    assert found.metrics["dqs"].undefined == c.metrics["dqs"].undefined
+    candy["armature"].pose.bones["lower"].scale = (1.0, 1.0, 1.0)
+    c = compare.update_comparison(c)                             # back to a measurable pose
+    assert c.metrics["lbs"].undefined == {} and c.metrics["lbs"].min_joint_radius == pytest.approx(0.5, abs=1e-3)
+    compare.remove_comparison(mesh)
+    assert snapshot(bpy) == before
+
+
+def test_the_root_bone_scaled_to_zero_collapses_the_mesh_volume_zero_joint_undefined(bpy, candy):
+    from dqskin.blender import compare
+
+    candy["armature"].pose.bones["upper"].scale = (0.0, 0.0, 0.0)
+    c = compare.create_comparison(candy["mesh"])
+    assert c.metrics["dqs"].volume_ratio == pytest.approx(0.0, abs=1e-9)
+    assert c.metrics["dqs"].undefined["min_joint_radius"].startswith(
+        "bones 'lower', 'upper' scaled to zero at this frame")         # the child inherits the zero scale
+    assert "volume 0.000" in c.labels["dqs"].data.body                 # not "-0.000"
+
+
+@pytest.mark.parametrize("value", [float("inf"), -float("inf"), float(np.finfo(np.float32).max)])
+def test_a_vertex_at_inf_is_refused_naming_the_mesh_and_vertex_and_nothing_is_left(bpy, candy, value):
+    """Blender keeps inf as FLT_MAX: the old message was "the rest mesh encloses no volume" for a closed mesh."""
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    mesh.data.vertices[5].co = (value, 0.0, 0.0)
+    before = snapshot(bpy)
+    with pytest.raises(ValueError, match=r"candy_wrapper_mesh: vertex 5 is at \(-?3\.40282e\+38, 0, 0\), not a finite "
+                                         r"position .*move or delete"):
+        compare.create_comparison(mesh)
+    assert snapshot(bpy) == before
+
+
+def test_a_mesh_without_faces_has_an_undefined_volume_and_its_joint_measured(bpy, candy):
+    """A skinned mesh of vertices and edges only (a guide curve, a point cloud): the old comparison refused
+    it whole ("encloses no volume"); its joint ring still has a radius."""
+    import bmesh
+
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    bm = bmesh.new()
+    bm.from_mesh(mesh.data)
+    bmesh.ops.delete(bm, geom=list(bm.faces), context="FACES_ONLY")
+    bm.to_mesh(mesh.data)
+    bm.free()
+    bpy.context.scene.frame_set(19)
+    c = compare.create_comparison(mesh)
+    assert c.metrics["lbs"].volume_ratio is None
+    assert c.metrics["lbs"].undefined["volume_ratio"] == "the mesh has no faces, so it encloses no volume"
+    assert c.metrics["lbs"].min_joint_radius == pytest.approx(0.5 * math.cos(math.radians(45)), abs=2e-3)
+    assert c.labels["lbs"].data.body.splitlines()[1] == "volume undefined"
+
+
+def test_one_far_out_but_finite_vertex_is_measured(bpy, candy):
+    """A vertex grabbed 1e30 away (finite) makes a closed spike: its volume is real; the old bounding-box
+    test called it "encloses no volume"."""
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    mesh.data.vertices[5].co = (1e30, 0.0, 0.0)
+    c = compare.create_comparison(mesh)
+    assert c.metrics["dqs"].volume_ratio == pytest.approx(1.0, abs=1e-6)     # frame 1: rest
+    assert c.metrics["dqs"].undefined == {}
+
+
+def test_copies_of_a_mesh_parented_to_an_armature_scaled_001_stand_apart(bpy, candy):
+    """An FBX character: the mesh parented to an armature object scaled 0.01. The offset used to go into the
+    parent's axes unscaled, so the copies stood 1/100 of a step apart, on top of each other."""
+    from mathutils import Matrix, Vector
+
+    from dqskin.blender import compare
+
+    mesh, armature = candy["mesh"], candy["armature"]
+    mesh.parent = armature
+    mesh.matrix_parent_inverse = Matrix.Identity(4)
+    armature.scale = (0.01, 0.01, 0.01)
+    bpy.context.view_layer.update()
+    c = compare.create_comparison(mesh, methods="lbs,dqs")
+    bpy.context.view_layer.update()
+    boxes = []
+    for obj in (mesh, c.objects["lbs"], c.objects["dqs"]):
+        xs = [(obj.matrix_world @ Vector(corner)).x for corner in obj.bound_box]
+        boxes.append((min(xs), max(xs)))
+    width = boxes[0][1] - boxes[0][0]
+    assert width == pytest.approx(0.02, rel=0.01)
+    for (_, left_hi), (right_lo, _) in zip(boxes, boxes[1:]):
+        assert right_lo - left_hi == pytest.approx(0.35 * width, rel=0.01)      # a third of a width apart

@@ -117,3 +117,30 @@ def test_the_tools_act_on_the_mesh_when_a_copy_label_or_preview_is_active(addon)
     for obj in [c.lbs_object, c.dqs_object, mesh.dqskin.preview_object] + labels:
         activate(bpy, obj)
         assert skinned_mesh(bpy.context) == mesh, obj.name
+
+
+def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(addon):
+    """Issue 10 §2's example through the operator: it used to end in "child_direction must be a finite
+    non-zero vector"; now it finishes, the volume measured, the radius shown '-' (NaN) and the labels say why."""
+    bpy = addon
+    rig = candy_wrapper(bpy)
+    mesh = rig["mesh"]
+    rig["armature"].pose.bones["lower"].scale = (0.0, 0.0, 0.0)
+    activate(bpy, mesh)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    c = mesh.dqskin.comparison
+    assert c.active and 0.3 < c.lbs_volume_ratio < 0.6
+    assert math.isnan(c.lbs_min_radius) and math.isnan(c.dqs_bulge)
+    labels = [o for o in bpy.data.objects if o.type == 'FONT']
+    assert len(labels) == 3 and all("min radius undefined" in o.data.body for o in labels)
+
+
+def test_compare_with_a_vertex_at_inf_names_the_vertex_and_leaves_nothing(addon):
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    mesh.data.vertices[3].co = (0.0, 0.0, float("inf"))
+    activate(bpy, mesh)
+    before = _names(bpy)
+    with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: vertex 3 is at \(0, 0, 3\.40282e\+38\)"):
+        bpy.ops.dqskin.compare()
+    assert _names(bpy) == before and not mesh.dqskin.comparison.active
