@@ -19,14 +19,14 @@ def _snapshot(bpy):
 
 def _skinned_copy(bpy, mesh, name, location, scale=(1.0, 1.0, 1.0)):
     """Another mesh of the same rig (its own data, the same groups and Armature modifier), at
-    ``location``, its vertices scaled about the middle of the candy wrapper (x = 2)."""
+    ``location``, its vertices scaled about the middle of the candy wrapper (x = 1)."""
     copy = mesh.copy()
     copy.data = mesh.data.copy()
     copy.name = copy.data.name = name
     co = np.empty(len(copy.data.vertices) * 3, np.float32)
     copy.data.vertices.foreach_get("co", co)
     co = co.reshape(-1, 3)
-    co = (co - (2.0, 0.0, 0.0)) * np.asarray(scale, np.float32) + (2.0, 0.0, 0.0)
+    co = (co - (1.0, 0.0, 0.0)) * np.asarray(scale, np.float32) + (1.0, 0.0, 0.0)
     copy.data.vertices.foreach_set("co", co.astype(np.float32).ravel())
     copy.data.update()
     copy.location = location
@@ -36,11 +36,15 @@ def _skinned_copy(bpy, mesh, name, location, scale=(1.0, 1.0, 1.0)):
 
 
 def _character(bpy):
-    """The candy wrapper as a character's body, a bracelet round its middle and 'eyes' above it."""
+    """The candy wrapper as a character's body, a bracelet round its middle (its twisting joint) and
+    'eyes' above its upper end, weighted to the upper bone alone (rigid, no joint), at their own location."""
     rig = candy_wrapper(bpy)
     body = rig["mesh"]
-    bracelet = _skinned_copy(bpy, body, "bracelet", (0.0, 0.0, 0.0), scale=(0.1, 1.2, 1.2))
-    eyes = _skinned_copy(bpy, body, "eyes", (0.0, 0.0, 1.5), scale=(0.2, 0.2, 0.2))
+    bracelet = _skinned_copy(bpy, body, "bracelet", (0.0, 0.0, 0.0), scale=(0.1, 1.15, 1.15))
+    eyes = _skinned_copy(bpy, body, "eyes", (-0.7, 0.0, 0.7), scale=(0.1, 0.15, 0.15))
+    everything = list(range(len(eyes.data.vertices)))
+    eyes.vertex_groups["lower"].remove(everything)
+    eyes.vertex_groups["upper"].add(everything, 1.0, "REPLACE")
     bpy.context.view_layer.update()
     return rig, [body, bracelet, eyes]
 
@@ -81,25 +85,29 @@ def test_each_methods_copies_of_the_whole_character_share_one_offset(addon):
     for method, (group_lo, group_hi) in zip(("lbs", "dqs", "cor"), groups):
         lines = comparisons[0].labels[method].data.body.splitlines()
         assert lines[0] == compare.LABELS[method]
-        assert [line.split(":")[0] for line in lines[1:]] == ["candy_wrapper_mesh", "bracelet", "eyes"]
+        names = [line.split(":")[0] for line in lines if ": volume" in line]
+        assert names == ["candy_wrapper_mesh", "bracelet", "eyes"]         # "name: volume ...", then the rest
         label_lo, label_hi = _world_box(bpy, [comparisons[0].labels[method]])
         assert label_hi[2] < group_lo[2] and group_lo[0] - 1e-6 < 0.5 * (label_lo[0] + label_hi[0]) < group_hi[0]
     # metrics and heat maps per mesh: the body's joint ring pinches under LBS (0.5 cos 45), not under DQS
     body = comparisons[0]
     assert body.metrics["lbs"].min_joint_radius == pytest.approx(0.5 * math.cos(math.radians(45)), abs=2e-3)
     assert body.metrics["dqs"].min_joint_radius == pytest.approx(0.5, abs=1e-3)
-    assert f"radius {0.5 * math.cos(math.radians(45)):.3f}" in body.labels["lbs"].data.body.splitlines()[1]
+    assert f"radius {0.5 * math.cos(math.radians(45)):.3f}" in body.labels["lbs"].data.body.splitlines()[2]
     for c in comparisons:
         assert set(c.metrics) == {"lbs", "dqs", "cor"} and c.differences["dqs"] == 0.0
-        assert c.differences["lbs"] > 0.0
         for obj in c.objects.values():
             assert obj.data.color_attributes.active_color_name == compare.HEAT_ATTRIBUTE
+    assert comparisons[0].differences["lbs"] > 0.1 and comparisons[1].differences["lbs"] > 0.1   # twisted
+    eyes = comparisons[2]                                           # rigid on the upper bone: no joint
+    assert eyes.differences["lbs"] < 1e-5 and eyes.metrics["lbs"].min_joint_radius is None
+    assert eyes.metrics["lbs"].undefined == {} and eyes.labels["lbs"].data.body.endswith("\neyes: volume 1.000")
     # a rebuilt comparison knows its companions; an update relabels every line
     assert [c.source for c in compare.find_comparisons(meshes[1])] == meshes
     bpy.context.scene.frame_set(37)                                 # 180 degrees
     comparisons = compare.update_comparisons(comparisons)
     assert comparisons[0].metrics["lbs"].min_joint_radius < 0.01
-    assert "radius 0.000" in comparisons[0].labels["lbs"].data.body.splitlines()[1]
+    assert "radius 0.000" in comparisons[0].labels["lbs"].data.body.splitlines()[2]
     # removing through any of its meshes removes all of it
     assert sorted(m.name for m in compare.remove_comparison(meshes[2])) == sorted(m.name for m in meshes)
     assert _snapshot(bpy) == before
@@ -171,7 +179,7 @@ def test_report_names_each_mesh_and_says_what_is_undefined(addon):
     assert "undefined" not in lines[0] and "volume LBS 0." in lines[0]
     assert "volume LBS -, DQS -, CoR -" in lines[3] and "volume undefined: the mesh encloses no volume" in lines[3]
     assert comparisons[3].metrics["lbs"].volume_ratio is None
-    assert "card: volume undefined, radius" in comparisons[3].labels["lbs"].data.body
+    assert "card: volume undefined\nradius" in comparisons[3].labels["lbs"].data.body
     activate(bpy, rig["armature"])
     assert bpy.ops.dqskin.compare() == {'FINISHED'}          # the card no longer stops the character's
     assert math.isnan(card.dqskin.comparison.lbs_volume_ratio) and card.dqskin.comparison.active

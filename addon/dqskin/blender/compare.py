@@ -685,27 +685,33 @@ def _label_text(method, m):
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
-#: One mesh's line of a shared label, longest case, without the name (see :func:`_group_label_text`).
-_ROW_CHARACTERS = len(": volume 0.000 (capped), radius 0.000*, bulge +0.000*")
+#: The longest usual lines of a shared label (see :func:`_group_label_text`), with a little room:
+#: after the mesh's name, and the second line.
+_NAME_LINE_CHARACTERS = len(": volume 0.000") + 1
+_ROW_CHARACTERS = len("radius 0.000, bulge +0.000") + 2
 
 
 def _group_label_text(method, rows):
-    """A shared label (several meshes compared together): the method, then a line per mesh
-    ``(name, Metrics or None)``: its volume ratio, smallest joint radius and joint bulge (those it has)."""
+    """A shared label (several meshes compared together): the method, then per mesh ``(name, Metrics
+    or None)`` a line "name: volume ratio" and one of its smallest joint radius and joint bulge
+    (those it has; "undefined" where they cannot be measured). Short lines keep the text large."""
     lines = [LABELS[method]]
     for name, m in rows:
         if m is None:
             lines.append(f"{name}: -")
             continue
         capped = "" if m.volume_closed else " (capped)"
-        parts = ["volume " + ("undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped)]
+        lines.append(f"{name}: volume "
+                     + ("undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped))
+        parts = []
         for key, value, text in (("min_joint_radius", m.min_joint_radius, "radius"), ("bulge", m.bulge, "bulge")):
             if value is not None:
                 parts.append(f"{text} {_number_text(value, '+' if key == 'bulge' else '')}"
                              + ("*" if key in m.undefined else ""))
             elif key in m.undefined:
                 parts.append(f"{text} undefined")
-        lines.append(f"{name}: {', '.join(parts)}")
+        if parts:
+            lines.append(", ".join(parts))
     return "\n".join(lines)
 
 
@@ -900,7 +906,8 @@ def create_comparisons(mesh_objects, offset=None, heat_range=None, depsgraph=Non
             comparisons.append(Comparison(source=mesh_object, objects=objects, labels={}, reference=reference,
                                           group=group))
         several = len(meshes) > 1
-        characters = max([_LABEL_CHARACTERS] + [len(m.name) + _ROW_CHARACTERS for m in meshes if several])
+        characters = max([_LABEL_CHARACTERS, _ROW_CHARACTERS if several else 0]
+                         + [len(m.name) + _NAME_LINE_CHARACTERS for m in meshes if several])
         size = _label_size(meshes, offset, characters)
         labels = {}
         for method in methods:
