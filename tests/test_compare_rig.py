@@ -157,6 +157,15 @@ def test_operator_with_the_armature_active_compares_every_mesh_it_deforms_and_cl
     offsets = {tuple(np.round(np.array(m.dqskin.comparison.dqs_object.location - m.location), 6)) for m in meshes}
     assert len(offsets) == 1
     assert len([o for o in bpy.data.objects if o.type == 'FONT']) == 3
+    # Update from a label (it stands for the first mesh) or one mesh re-compares the whole character
+    label = next(o for o in bpy.data.objects if o.type == 'FONT')
+    for active in (label, meshes[2]):
+        activate(bpy, active)
+        bpy.context.scene.frame_set(37)
+        assert bpy.ops.dqskin.compare() == {'FINISHED'}
+        assert all(m.dqskin.comparison.frame == 37 for m in meshes)
+        assert len({o.get("dqskin_compare_group") for o in bpy.data.objects if o.get("dqskin_compare_role")}) == 1
+        bpy.context.scene.frame_set(19)
     activate(bpy, rig["armature"])
     assert bpy.ops.dqskin.compare_clear() == {'FINISHED'}
     assert _snapshot(bpy) == before

@@ -87,6 +87,11 @@ class DQSKIN_OT_compare(Operator):
         meshes = properties.require_meshes(self, context)
         if not meshes:
             return {'CANCELLED'}
+        # Update (a copy or label active, or one mesh of a character compared together) keeps the
+        # meshes compared with it together
+        for compared in [c.source for m in meshes for c in compare.find_comparisons(m)]:
+            if compared not in meshes:
+                meshes.append(compared)
         mesh_object = meshes[0]
         prefs = get_preferences(context)
         heat_range = prefs.heatmap_max if prefs.heatmap_range == 'FIXED' else None
