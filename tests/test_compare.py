@@ -472,7 +472,7 @@ def test_a_vertex_at_inf_is_refused_naming_the_mesh_and_vertex_and_nothing_is_le
     mesh.data.vertices[5].co = (value, 0.0, 0.0)
     before = snapshot(bpy)
     with pytest.raises(ValueError, match=r"candy_wrapper_mesh: vertex 5 is at \(-?3\.40282e\+38, 0, 0\), not a finite "
-                                         r"position .*move or delete"):
+                                         r"position .*fix that vertex \(Edit Mode\)"):
         compare.create_comparison(mesh)
     assert snapshot(bpy) == before
 
@@ -505,7 +505,9 @@ def test_one_far_out_but_finite_vertex_is_measured(bpy, candy):
 
     mesh = candy["mesh"]
     mesh.data.vertices[5].co = (1e30, 0.0, 0.0)
-    c = compare.create_comparison(mesh)
+    with pytest.raises(ValueError, match="its last copy would stand 4.05e\\+30 from it.*or give a smaller offset"):
+        compare.create_comparison(mesh)                       # 1e30 wide: no room beside it by default
+    c = compare.create_comparison(mesh, offset=(3.0, 0.0, 0.0))
     assert c.metrics["dqs"].volume_ratio == pytest.approx(1.0, abs=1e-6)     # frame 1: rest
     assert c.metrics["dqs"].undefined == {}
 
@@ -532,3 +534,47 @@ def test_copies_of_a_mesh_parented_to_an_armature_scaled_001_stand_apart(bpy, ca
     assert width == pytest.approx(0.02, rel=0.01)
     for (_, left_hi), (right_lo, _) in zip(boxes, boxes[1:]):
         assert right_lo - left_hi == pytest.approx(0.35 * width, rel=0.01)      # a third of a width apart
+
+
+def test_an_armature_scaled_to_zero_on_one_axis_is_refused_naming_the_mesh_and_leaves_nothing(bpy, candy):
+    """The mesh is parented to the armature: its world transform has no inverse. It was mathutils' bare
+    "Matrix.invert(ed): matrix does not have an inverse"."""
+    from dqskin.blender import compare
+    from dqskin.errors import SkinningError
+
+    candy["armature"].scale = (1.0, 1.0, 0.0)
+    bpy.context.view_layer.update()
+    before = snapshot(bpy)
+    with pytest.raises(SkinningError, match="candy_wrapper_mesh: its world transform is singular .*non-zero scale"):
+        compare.create_comparison(candy["mesh"])
+    assert snapshot(bpy) == before
+
+
+def test_a_nan_from_a_shape_key_is_refused_naming_the_vertex_and_the_shape_keys(bpy, candy):
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="Broken")
+    key.data[4].co = (float("nan"), 0.0, 0.0)
+    key.value = 1.0
+    with pytest.raises(ValueError, match=r"candy_wrapper_mesh: vertex 4 is at \(nan, 0, 0\) after its shape keys, "
+                                         r"not a finite position; 1 such in all; fix its shape keys"):
+        compare.create_comparison(mesh)
+
+
+def test_a_mesh_too_large_to_place_copies_beside_is_refused_before_anything_changes(bpy, candy):
+    """A mesh 1e37 wide (finite): its copies would stand beyond the 1e6 a preview may be moved. It was the
+    preview's "preview location offset[0]: ... is out of range", about an offset the user never gave."""
+    from dqskin.blender import compare
+
+    mesh = candy["mesh"]
+    compare.create_comparison(mesh, methods="lbs,dqs")
+    before = snapshot(bpy)
+    co = np.empty(len(mesh.data.vertices) * 3, np.float32)
+    mesh.data.vertices.foreach_get("co", co)
+    mesh.data.vertices.foreach_set("co", co * np.float32(1e37))
+    mesh.data.update()
+    with pytest.raises(ValueError, match=r"candy_wrapper_mesh: its last copy would stand .*e\+37 from it.*scale it"):
+        compare.create_comparison(mesh)
+    assert snapshot(bpy) == before and compare.find_comparison(mesh) is not None   # the old one is kept

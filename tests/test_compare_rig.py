@@ -194,6 +194,26 @@ def test_report_names_each_mesh_and_says_what_is_undefined(addon):
     assert math.isnan(card.dqskin.comparison.lbs_volume_ratio) and card.dqskin.comparison.active
 
 
+def test_an_empty_mesh_of_the_rig_is_compared_with_nothing_to_measure(addon):
+    """A placeholder mesh without vertices under the same Armature modifier: it stopped the comparison
+    with numpy's "zero-size array to reduction operation maximum which has no identity"."""
+    import bmesh
+
+    from dqskin.blender import compare
+
+    bpy = addon
+    _rig, meshes = _character(bpy)
+    empty = _skinned_copy(bpy, meshes[0], "placeholder", (0.0, 0.0, 0.0))
+    bm = bmesh.new()
+    bm.to_mesh(empty.data)
+    bm.free()
+    bpy.context.scene.frame_set(19)
+    comparisons = compare.create_comparisons(meshes + [empty])
+    assert comparisons[3].metrics["dqs"].volume_ratio is None and comparisons[3].differences["lbs"] == 0.0
+    assert "placeholder: volume undefined" in comparisons[0].labels["dqs"].data.body
+    assert comparisons[0].metrics["lbs"].min_joint_radius == pytest.approx(0.5 * math.cos(math.radians(45)), abs=2e-3)
+
+
 def _write_character_library(bpy, path):
     """A library .blend whose collection 'Character' holds the armature and three meshes."""
     scene = bpy.context.scene

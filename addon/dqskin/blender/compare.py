@@ -195,6 +195,16 @@ class JointSet:
     region: np.ndarray | None = field(default=None, repr=False)
 
 
+def _inverted(mesh_object, world):
+    """``world.inverted()``; SkinningError naming ``mesh_object`` when it is singular (a zero scale of
+    the mesh or of a parent on some axis): its local space, where everything is measured, has no inverse."""
+    if not abs(world.to_3x3().determinant()) > 1e-30 or not all(math.isfinite(x) for row in world for x in row):
+        parent = f" or of its parent '{mesh_object.parent.name}'" if mesh_object.parent is not None else ""
+        raise SkinningError(f"{mesh_object.name}: its world transform is singular (a scale of zero on some axis, "
+                            f"its own{parent}) or not finite; give it a non-zero scale to compare it")
+    return world.inverted()
+
+
 def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
     """{bone name: (head (3,), tail (3,))} in the mesh's local space, posed or at rest."""
     if posed and depsgraph is not None:
@@ -202,7 +212,7 @@ def _bone_frames(mesh_object, armature_object, posed, depsgraph=None):
         mesh_world = mesh_object.evaluated_get(depsgraph).matrix_world
     else:
         mesh_world = mesh_object.matrix_world
-    to_mesh = np.array(mesh_world.inverted() @ armature_object.matrix_world)
+    to_mesh = np.array(_inverted(mesh_object, mesh_world) @ armature_object.matrix_world)
     out = {}
     if posed:
         items = ((b.name, b.head, b.tail) for b in armature_object.pose.bones)
@@ -310,10 +320,13 @@ def _finite_rest(mesh_object, rest):
         return rest
     rows = np.flatnonzero(bad.any(axis=1))
     x, y, z = rest[rows[0]]
+    keys = mesh_object.data.shape_keys
+    after = " after its shape keys" if keys is not None and len(keys.key_blocks) > 1 else ""
+    where = "its shape keys or " if after else ""
+    inf = "" if np.isnan(rest[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
     raise SkinningError(
-        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}), not a finite position "
-        f"(Blender keeps an infinite coordinate as 3.4e+38; {len(rows)} in all); move or delete "
-        "such vertices (Edit Mode) and compare again")
+        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}){after}, not a finite "
+        f"position{inf}; {len(rows)} such in all; fix {where}that vertex (Edit Mode) and compare again")
 
 
 def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
@@ -350,7 +363,7 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
         volume_undefined = f"{exc}{'' if closed else ', even with its holes capped'}"
     deforming = tuple(bind.bone_names)
     rest_far = None
-    if deforming:
+    if deforming and len(rest):
         far = metrics.distance_to_segments(rest, [rest_frames[n][0] for n in deforming],
                                            [rest_frames[n][1] for n in deforming]).max()
         rest_far = float(far) if far > 0.0 else None
@@ -438,7 +451,7 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     frames = _bone_frames(mesh_object, bind.armature_object, posed=True, depsgraph=depsgraph)
     _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgraph)
-    if static.deforming and static.rest_far is not None:
+    if static.deforming and static.rest_far is not None and len(positions):
         posed_far = metrics.distance_to_segments(positions, [frames[n][0] for n in static.deforming],
                                                  [frames[n][1] for n in static.deforming]).max()
         result.bulge_ratio = float(posed_far / static.rest_far)
@@ -478,9 +491,9 @@ def _bone_deform(mesh_object, armature_object, name, depsgraph):
     """(4, 4) deform matrix of bone ``name`` in the mesh's local space (posed @ rest inverse)."""
     arm = armature_object.evaluated_get(depsgraph)
     mesh_world = mesh_object.evaluated_get(depsgraph).matrix_world
-    to_mesh = mesh_world.inverted() @ arm.matrix_world
+    to_mesh = _inverted(mesh_object, mesh_world) @ arm.matrix_world
     deform = arm.pose.bones[name].matrix @ arm.data.bones[name].matrix_local.inverted()
-    return np.array(to_mesh @ deform @ to_mesh.inverted())
+    return np.array(to_mesh @ deform @ to_mesh.inverted_safe())
 
 
 def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgraph):
@@ -617,6 +630,10 @@ def _label_size(mesh_objects, offset, characters=_LABEL_CHARACTERS):
     corners = _corners(mesh_objects)
     largest = max(float(np.ptp(corners, axis=0).max()) if len(corners) else 0.0, 1e-3)
     return min(0.2 * largest, 0.9 * step / (_CHARACTER_WIDTH * characters))
+
+
+#: How far a copy may be moved (``dqskin.validate``'s coordinate bound, which the preview checks).
+_MAX_OFFSET = 1e6
 
 
 def _local_offset(mesh_object, offset):
@@ -879,20 +896,27 @@ def create_comparisons(mesh_objects, offset=None, heat_range=None, depsgraph=Non
     binds = [read_bind(mesh_object) for mesh_object in meshes]  # once, for every copy and the joints
     for mesh_object, bind in zip(meshes, binds):
         _rest_data(mesh_object, bind)                            # refuses bad meshes before anything changes
+    axes = _view_matrix(view_rotation)
+    if offset is None:
+        bpy.context.evaluated_depsgraph_get()                     # bounding boxes after the latest edits
+        offset = _default_offset(meshes, axes)
+    offset = tuple(float(x) for x in offset)
+    steps = [_local_offset(mesh_object, offset) for mesh_object in meshes]
+    for mesh_object, local in zip(meshes, steps):
+        far = len(methods) * max(abs(x) for x in local)
+        if not far <= _MAX_OFFSET:
+            raise SkinningError(f"{mesh_object.name}: its last copy would stand {far:.3g} from it (in its "
+                                f"parent's units), beyond the {_MAX_OFFSET:.0e} a copy may be moved; the mesh is "
+                                "that large: scale it down to compare it, or give a smaller offset")
     for mesh_object in meshes:
         if find_comparison(mesh_object) is not None:
             remove_comparison(mesh_object)
-    axes = _view_matrix(view_rotation)
-    if offset is None:
-        offset = _default_offset(meshes, axes)
-    offset = tuple(float(x) for x in offset)
     scene = bpy.context.scene
     group = uuid.uuid4().hex
     made = []
     try:
         comparisons = []
-        for order, (mesh_object, bind) in enumerate(zip(meshes, binds)):
-            local = _local_offset(mesh_object, offset)
+        for order, (mesh_object, bind, local) in enumerate(zip(meshes, binds, steps)):
             objects = {}
             for step, method in enumerate(methods, start=1):
                 obj = create_method_preview(
