@@ -442,7 +442,8 @@ def test_a_bone_scaled_to_zero_leaves_its_joint_undefined_and_measures_the_rest(
         assert "min radius undefined" in c.labels[method].data.body
     line = report_line(c, 1)
     assert line.startswith("candy_wrapper_mesh: frame 1: volume LBS 0.")
-    assert "min radius undefined: bone 'lower' scaled to zero at this frame" in line
+    assert line.endswith("; min radius and bulge undefined: bone 'lower' scaled to zero at this frame: "
+                         "its joint has no axis")
     found = compare.find_comparison(mesh)                        # kept on the copies
     assert found.metrics["dqs"].undefined == c.metrics["dqs"].undefined
     candy["armature"].pose.bones["lower"].scale = (1.0, 1.0, 1.0)
@@ -578,3 +579,23 @@ def test_a_mesh_too_large_to_place_copies_beside_is_refused_before_anything_chan
     with pytest.raises(ValueError, match=r"candy_wrapper_mesh: its last copy would stand .*e\+37 from it.*scale it"):
         compare.create_comparison(mesh)
     assert snapshot(bpy) == before and compare.find_comparison(mesh) is not None   # the old one is kept
+
+
+def test_one_zero_scale_bone_of_many_leaves_its_joint_out_and_measures_the_others(bpy):
+    """The rigged figure (18 joints): a foot scaled to zero; the smallest radius and the bulge are those of
+    the other joints, marked * on the label, and the report says which joint they leave out."""
+    from dqskin.blender import compare, sample_rigs
+    from dqskin.ui.ops_compare import report_line
+
+    rig = sample_rigs.build("rigged_figure")
+    bpy.context.scene.frame_set(10)
+    whole = compare.create_comparison(rig["mesh"])
+    rig["armature"].pose.bones["leg_joint_R_5"].scale = (0.0, 0.0, 0.0)
+    c = compare.update_comparison(whole)
+    m = c.metrics["dqs"]
+    assert m.min_joint_radius is not None and m.bulge is not None
+    assert m.min_joint != "leg_joint_R_5" and m.bulge_joint != "leg_joint_R_5"
+    assert set(m.undefined) == {"min_joint_radius", "bulge"}
+    assert "min radius 0." in c.labels["dqs"].data.body and "*" in c.labels["dqs"].data.body
+    assert report_line(c, 10).endswith("; min radius and bulge measured over the other joints: bone "
+                                       "'leg_joint_R_5' scaled to zero at this frame: its joint has no axis")

@@ -400,7 +400,8 @@ class Metrics:
     undefined : ``{field: why}`` for each measure this result does not define: the volume ratio
         of a mesh that encloses no volume at rest (flat, no faces; then ``volume_ratio`` is None),
         a joint whose bone is scaled to zero (no axis: left out of ``min_joint_radius`` and
-        ``bulge``, None when it was the only joint). The labels say "undefined", the report why.
+        ``bulge``, None when it was the only joint). The labels say "undefined" (a value over the
+        other joints is marked "*"), the report why.
     """
 
     volume_ratio: float | None
@@ -465,7 +466,7 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
         ratios.append(radii[-1] / joint.rest_radius)
         joints.append(joint)
     if left_out:
-        result.undefined["min_joint_radius"] = _left_out_text(left_out, bool(joints))
+        result.undefined["min_joint_radius"] = _left_out_text(left_out)
     if joints:
         result.min_joint_radius = float(min(radii))
         result.min_joint_radius_ratio = float(min(ratios))
@@ -479,12 +480,11 @@ def _zero_bones(frames, joint):
     return zero or [joint.child]
 
 
-def _left_out_text(bones, others):
+def _left_out_text(bones):
     names = sorted({name for group in bones for name in group})
     listed = ", ".join(f"'{n}'" for n in names)
-    rest = "measured over the other joints" if others else "no other joint to measure"
     return (f"bone{'s' if len(names) > 1 else ''} {listed} scaled to zero at this frame: "
-            f"{'their joints have' if len(bones) > 1 else 'its joint has'} no axis ({rest})")
+            f"{'their joints have' if len(bones) > 1 else 'its joint has'} no axis")
 
 
 def _bone_deform(mesh_object, armature_object, name, depsgraph):
@@ -524,7 +524,7 @@ def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgra
             result.bulge, result.bulge_joint = bulge, joint.child
         result.shrink = shrink if result.shrink is None else min(result.shrink, shrink)
     if left_out:
-        result.undefined["bulge"] = _left_out_text(left_out, result.bulge is not None)
+        result.undefined["bulge"] = _left_out_text(left_out)
 
 
 @dataclass
@@ -965,8 +965,10 @@ def update_comparisons(comparisons, depsgraph=None) -> list:
     """:func:`update_comparison` of each (Comparisons or meshes), the shared labels written once."""
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
     updated = [update_comparison(c, depsgraph=depsgraph, relabel=False) for c in comparisons]
+    relabelled = set()
     for comparison in updated:
-        if comparison.group not in {c.group for c in updated[:updated.index(comparison)]}:
+        if not comparison.group or comparison.group not in relabelled:
+            relabelled.add(comparison.group)
             _relabel(comparison)
     return updated
 

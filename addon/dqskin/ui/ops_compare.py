@@ -138,14 +138,18 @@ def report_line(comparison, frame):
     capped = " (capped)" if any(not measured[m].volume_closed for m in shown) else ""
     line = (f"{comparison.source.name}: frame {frame}: volume{capped} {column('volume_ratio')}; "
             f"min radius {column('min_joint_radius')}; bulge {column('bulge')}")
-    why = {}
-    for m in shown:
-        for field, reason in measured[m].undefined.items():
-            why.setdefault((field, reason), []).append(short[m])
     names = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
-    for (field, reason), where in why.items():
-        everywhere = "" if len(where) == len(shown) else f" ({', '.join(where)})"
-        line += f"; {names.get(field, field)} undefined{everywhere}: {reason}"
+    why = {}    # (reason, measured at all, methods) -> the measures it concerns, in the line's order
+    for field in names:
+        where = tuple(m for m in shown if field in measured[m].undefined)
+        for reason in dict.fromkeys(measured[m].undefined[field] for m in where):
+            methods = tuple(m for m in where if measured[m].undefined[field] == reason)
+            some = any(getattr(measured[m], field) is not None for m in methods)
+            why.setdefault((reason, some, methods), []).append(names[field])
+    for (reason, some, methods), fields in why.items():
+        everywhere = "" if len(methods) == len(shown) else f" ({', '.join(short[m] for m in methods)})"
+        verb = "measured over the other joints" if some else "undefined"
+        line += f"; {' and '.join(fields)} {verb}{everywhere}: {reason}"
     return line
 
 
