@@ -23,10 +23,10 @@ from itertools import compress
 
 import numpy as np
 
+from ..core.dquat import affine_inverse
 from ..errors import SkinningError
 
 __all__ = (
-    "affine_inverse",
     "deforming_bone_names",
     "target_to_armature",
     "is_rigid",
@@ -36,27 +36,6 @@ __all__ = (
 
 
 _error = SkinningError
-
-
-def affine_inverse(matrix):
-    """Inverse of affine (..., 4, 4) float64 matrices (last row 0 0 0 1), without LAPACK.
-
-    The 3x3 part through its adjugate (rows ``c1 x c2``, ``c2 x c0``, ``c0 x c1`` over the
-    determinant, ``c`` its columns). ``np.linalg.inv`` costs 1-20 ms per call for a stack of
-    16 matrices when the BLAS threads compete for busy cores; this costs microseconds. The
-    callers check that the matrices are invertible (``target_to_armature``; bone rest matrices are).
-    """
-    m = np.asarray(matrix, dtype=np.float64)
-    a = m[..., :3, :3]
-    c0, c1, c2 = a[..., :, 0], a[..., :, 1], a[..., :, 2]
-    rows = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=-2)
-    det = np.einsum("...i,...i->...", c0, rows[..., 0, :])
-    inv_a = rows / det[..., None, None]
-    out = np.zeros(m.shape, dtype=np.float64)
-    out[..., :3, :3] = inv_a
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", inv_a, m[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def _matrices(collection, prop):

@@ -22,6 +22,7 @@ import zlib
 import numpy as np
 
 from ..core import bbone as _core
+from ..core.dquat import affine_inverse
 from ..errors import SkinningError
 from . import armature as _armature
 
@@ -158,7 +159,7 @@ def deform_matrices(armature_object, mesh_object, bone_names, rig, depsgraph=Non
     if space == "mesh":
         if premat is None:
             premat = _armature.target_to_armature(armature_object, mesh_object, depsgraph)
-        postmat = _armature.affine_inverse(premat)
+        postmat = affine_inverse(premat)
         deform = postmat @ deform @ premat
         rest = postmat @ rest
     return deform, rest

@@ -54,6 +54,7 @@ import logging
 
 import numpy as np
 
+from ..core.dquat import affine_inverse
 from ..errors import SkinningError
 from . import armature as _armature
 from . import bbone as _bbone
@@ -145,7 +146,7 @@ def _unit(vectors):
 
 def _apply_normal_matrix(matrix, normals):
     """Normals (N, 3) under the affine ``matrix``: its inverse transpose, renormalised."""
-    m = _armature.affine_inverse(matrix)[:3, :3].T.astype(np.float32)
+    m = affine_inverse(matrix)[:3, :3].T.astype(np.float32)
     return _unit(normals @ m.T)
 
 
@@ -396,7 +397,7 @@ class Skinner:
         for method in dict.fromkeys(self._modifier_method(m) for m in stack):
             out, out_normals = self._kernel(points, deform, rest_mats, normals, method, centers)
             if not in_mesh_space:
-                postmat = _armature.affine_inverse(premat)
+                postmat = affine_inverse(premat)
                 out = _apply_affine(postmat, out)
                 if out_normals is not None:
                     out_normals = _apply_normal_matrix(postmat, out_normals)

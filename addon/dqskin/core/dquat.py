@@ -22,7 +22,7 @@ import numpy as np
 
 from . import checks
 
-__all__ = ["BoneDualQuats", "bone_dual_quats"]
+__all__ = ["BoneDualQuats", "affine_inverse", "bone_dual_quats"]
 
 # Blender's tolerances in mat4_to_dquat / is_orthonormal_m3 / normalize_v3.
 _ORTHONORMAL_TOL = 1e-5
@@ -172,17 +172,24 @@ class BoneDualQuats:
         return f"BoneDualQuats(bones={len(self)}, scaled={int(self.scaled.sum())})"
 
 
-def _affine_inverse(m):
-    """Inverse of affine (n, 4, 4) matrices through the 3x3 adjugate: microseconds, where
-    ``np.linalg.inv`` costs tens of ms for hundreds of matrices (B-Bone joints) on busy cores."""
-    a = m[:, :3, :3]
-    c0, c1, c2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
-    rows = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=1)
-    inv_a = rows / np.einsum("bi,bi->b", c0, rows[:, 0])[:, None, None]
-    out = np.zeros_like(m)
-    out[:, :3, :3] = inv_a
-    out[:, :3, 3] = -np.einsum("bij,bj->bi", inv_a, m[:, :3, 3])
-    out[:, 3, 3] = 1.0
+def affine_inverse(matrix):
+    """Inverse of affine (..., 4, 4) float64 matrices (last row 0 0 0 1), without LAPACK.
+
+    The 3x3 part through its adjugate (rows ``c1 x c2``, ``c2 x c0``, ``c0 x c1`` over the
+    determinant, ``c`` its columns). ``np.linalg.inv`` costs 1-20 ms per call for a stack of a few
+    matrices when the BLAS threads compete for busy cores (and tens of ms for hundreds of B-Bone
+    joints); this costs microseconds. The callers check that the matrices are invertible.
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    a = m[..., :3, :3]
+    c0, c1, c2 = a[..., :, 0], a[..., :, 1], a[..., :, 2]
+    rows = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=-2)
+    det = np.einsum("...i,...i->...", c0, rows[..., 0, :])
+    inv_a = rows / det[..., None, None]
+    out = np.zeros(m.shape, dtype=np.float64)
+    out[..., :3, :3] = inv_a
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", inv_a, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
     return out
 
 
@@ -229,9 +236,9 @@ def bone_dual_quats(deform, rest):
         base_r = np.zeros_like(rs)
         base_r[:, :3, :3] = _quat_to_matrix(base_quat)
         base_r[:, :, 3] = rs[:, :, 3]
-        base_inv = _affine_inverse(base[scaled])
+        base_inv = affine_inverse(base[scaled])
         rigid[scaled] = base_r @ base_inv
-        s = _affine_inverse(base_r) @ rs
+        s = affine_inverse(base_r) @ rs
         scale[scaled] = base[scaled] @ s @ base_inv
     quat = _quat_from_matrix(rigid[:, :3, :3])
     # Dual part ½ (0, t) ⊗ q = ½ (−t·v, w t + t × v).
