@@ -163,12 +163,11 @@ def _cor_expected(arm, mesh, bind, centers):
                          centers.astype(np.float64), deform)
 
 
-@pytest.mark.parametrize("engine", ["nodes", "groups", "groups-one-tree", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
 def test_cor_matches_formula(phase, engine):
     arm, mesh, bind, centers = _cor_setup()
-    engine, _, one_tree = engine.partition("-")
-    stack.apply_to_stack(mesh, "cor", centers=centers, split=not one_tree, engine=engine)
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     pose(arm, phase)
     if engine == "modifiers":  # exact for unscaled bones only (see test_cor_modifiers_engine_with_scale)
         rigs.set_pose(arm, "b2", scale=(1, 1, 1))
@@ -233,7 +232,7 @@ def test_cor_moved_objects_and_five_influences():
     assert err <= TOL, err
 
 
-@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 def test_cor_zero_scale_bone_is_finite(engine):
     arm, mesh, bind, centers = _cor_setup()
     stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
@@ -249,7 +248,7 @@ def test_cor_zero_scale_bone_is_finite(engine):
 
 
 # --- stack bookkeeping ----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-groups", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-modifiers"])
 def test_removal_restores_exactly_after_reload(method, tmp_path):
     method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
@@ -277,15 +276,13 @@ def test_removal_restores_exactly_after_reload(method, tmp_path):
     assert not stack.remove_from_stack(mesh)
 
 
-@pytest.mark.parametrize("engine", ["nodes", "groups"])
-def test_cor_sits_in_place_and_modifier_below_applies(engine):
+def test_cor_sits_in_place_and_modifier_below_applies(engine="nodes"):
     arm, mesh, bind, centers = _cor_setup()
     mesh.modifiers.new("Subdivision", "SUBSURF").levels = 1
     n = len(mesh.data.vertices)
     stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
     names = [m.name for m in mesh.modifiers]
-    steps = [stack.COR_CENTRE_MODIFIER, stack.COR_LBS_MODIFIER] if engine == "groups" else []
-    assert names == ["Armature", *steps, stack.COR_MODIFIER, "Subdivision"]
+    assert names == ["Armature", stack.COR_MODIFIER, "Subdivision"]
     assert not mesh.modifiers["Armature"].show_viewport and not mesh.modifiers["Armature"].show_render
     got = evaluated_positions(mesh)
     assert len(got) > n  # subdivided
@@ -295,7 +292,7 @@ def test_cor_sits_in_place_and_modifier_below_applies(engine):
     assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
 
 
-@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 def test_weight_paint_mode_on_the_original(engine):
     arm, mesh, bind, centers = _cor_setup()
     stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
@@ -304,8 +301,9 @@ def test_weight_paint_mode_on_the_original(engine):
     with bpy.context.temp_override(active_object=mesh, object=mesh):
         assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
     assert mesh.mode == "WEIGHT_PAINT"
-    # "groups" and "modifiers" read the vertex groups: a weight change shows at once; "nodes" reads
-    # the weights the stack copied per slot: the change shows as stale centres, and after Apply again
+    # "modifiers" reads the vertex groups: a weight change shows at once; "nodes" reads the weights the
+    # stack copied per slot: without the add-on's refresh (not registered here: a script using the bridge;
+    # test_nodes_engine_keeps_weights_current has it) the change shows as stale centres, and after Apply again
     before = evaluated_positions(mesh)
     mesh.vertex_groups["b2"].add(list(range(len(mesh.data.vertices))), 1.0, "ADD")
     mesh.data.update()
@@ -400,7 +398,7 @@ def _pixels(path):
         bpy.data.images.remove(image)
 
 
-@pytest.mark.parametrize("method", ["blend", "cor", "cor-groups", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["blend", "cor", "cor-modifiers"])
 def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
     method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
@@ -426,7 +424,7 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 def test_linked_overridden_character(tmp_path, engine):
     arm, mesh = three_bone_rig()
     character = bpy.data.collections.new("Character")
@@ -525,7 +523,7 @@ def _rotation_centers_of_bind(mesh, arm):
     return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights), bind
 
 
-@pytest.mark.parametrize("engine", ["nodes", "groups", "modifiers"])
+@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 def test_default_centres_are_rotation_centers_of_the_bind(engine):
     arm, mesh = three_bone_rig()
     rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
@@ -540,6 +538,7 @@ def test_default_centres_are_rotation_centers_of_the_bind(engine):
 
 
 def test_centres_go_stale_when_weights_or_rest_mesh_change():
+    """The bridge without the add-on registered (no weight refresh): edits show as stale centres."""
     arm, mesh = three_bone_rig()
     stack.apply_to_stack(mesh, "cor")
     bpy.context.view_layer.update()
@@ -654,7 +653,7 @@ def test_operator_on_the_rig_does_every_mesh(addon):
     assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
     assert stack.stack_state(mesh)["method"] == "lbs" and stack.stack_state(other)["method"] == "dqs"
     assert stack.stack_state(loose) is None
-    for engine in ('MODIFIERS', 'GROUPS', 'NODES'):
+    for engine in ('MODIFIERS', 'NODES'):
         assert bpy.ops.dqskin.apply_to_stack(method='COR', engine=engine) == {'FINISHED'}
         assert {stack.stack_state(o)["cor"]["engine"] for o in (mesh, other)} == {engine.lower()}
     assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
@@ -680,27 +679,54 @@ def test_operator_reports_and_changes_nothing_on_bad_input(addon):
     bpy.ops.object.mode_set(mode="OBJECT")
 
 
-def test_operator_refuses_while_the_live_preview_is_on(addon):
+def test_operator_refuses_while_the_live_preview_copy_is_on(addon):
     arm, mesh = three_bone_rig()
     _activate(mesh)
     bpy.ops.dqskin.bind()
+    mesh.dqskin.preview_copy = True  # the copy hides the original and turns its Armature modifier off
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
-    assert mesh.dqskin.preview
-    with pytest.raises(RuntimeError, match="Live Preview is on"):
+    assert mesh.dqskin.preview and mesh.dqskin.preview_object is not None
+    with pytest.raises(RuntimeError, match="Live Preview copy is on"):
         bpy.ops.dqskin.apply_to_stack()
     assert stack.stack_state(mesh) is None
     bpy.ops.dqskin.preview_toggle()
 
 
-def test_operator_reapplies_stale_centres(addon):
+def test_operator_keeps_a_live_preview_in_the_stack(addon):
+    """The Live Preview's stack (no copy) becomes the user's own on Apply to Stack; Remove takes it out
+    and turns the preview off."""
     arm, mesh = three_bone_rig()
     _activate(mesh)
-    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    mesh.dqskin.method = 'BLEND'
+    mesh.dqskin.blend_group = "blend"
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert stack.stack_state(mesh)["preview"] and stack.stack_state(mesh)["method"] == "blend"
+    assert bpy.ops.dqskin.apply_to_stack(method='DQS') == {'FINISHED'}
+    assert not mesh.dqskin.preview
+    assert stack.stack_state(mesh)["method"] == "dqs" and not stack.stack_state(mesh)["preview"]
+    assert [m.name for m in mesh.modifiers] == ["Armature"]
+    mesh.dqskin.method = 'COR'
+    mesh.dqskin.preview = False
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert stack.stack_state(mesh) is None
+    mesh.dqskin.preview = True
+    assert stack.stack_state(mesh)["preview"] and stack.stack_state(mesh)["method"] == "cor"
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert not mesh.dqskin.preview and stack.stack_state(mesh) is None
+    assert [m.name for m in mesh.modifiers] == ["Armature"]
+
+
+def test_operator_reapplies_stale_centres(addon):
+    """The "modifiers" engine reads the weights live but its centres are Apply's ("nodes" refreshes both:
+    test_nodes_engine_keeps_weights_current)."""
+    arm, mesh = three_bone_rig()
+    _activate(mesh)
+    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
     first = _centre_attribute(mesh)
     mesh.vertex_groups["b1"].add(list(range(40)), 1.0, "REPLACE")
     bpy.context.view_layer.update()
     assert stack.centers_are_stale(mesh)
-    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
     bpy.context.view_layer.update()
     assert not stack.centers_are_stale(mesh)
     expected, _bind = _rotation_centers_of_bind(mesh, arm)
@@ -738,8 +764,8 @@ def test_operators_are_undoable(addon, method):
 
 def test_nodes_engine_uses_the_per_vertex_hemisphere():
     """Two sibling bones turned 100 degrees each way about their axis (200 degrees apart): a vertex
-    weighted to both needs the per-vertex, slot-order sign (Blender's and dqskin's rule). "nodes" has it;
-    "groups" signs each bone against its parent only and blends to a different rotation there."""
+    weighted to both needs the per-vertex, slot-order sign (Blender's and dqskin's rule). "nodes" has it
+    (the removed "groups" engine signed each bone against its parent only and was off by > 1e-2 here)."""
     arm = rigs.make_armature(bpy, [
         ("root", (0, 0, 0), (0, 1, 0), 0.0, None),
         ("left", (0, 1, 0), (0, 2, 0), 0.0, "root", True),
@@ -756,12 +782,9 @@ def test_nodes_engine_uses_the_per_vertex_hemisphere():
     bind = read_bind(mesh, arm)
     centers = stand_in_centers(mesh, bind)
     expected = _cor_expected(arm, mesh, bind, centers)
-    errors = {}
-    for engine in ("nodes", "groups"):
-        stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
-        errors[engine] = rigs.max_error(evaluated_positions(mesh), expected, diag(mesh))
-    assert errors["nodes"] <= TOL, errors
-    assert errors["groups"] > 1e-2, errors  # the documented limit of the per-bone sign
+    stack.apply_to_stack(mesh, "cor", centers=centers, engine="nodes")
+    err = rigs.max_error(evaluated_positions(mesh), expected, diag(mesh))
+    assert err <= TOL, err
 
 
 def test_a_refused_reapply_keeps_the_stack_there():
@@ -780,3 +803,62 @@ def test_a_refused_reapply_keeps_the_stack_there():
     stack.apply_to_stack(mesh, "blend", blend_group="blend")  # an accepted re-apply replaces it
     assert stack.stack_state(mesh)["method"] == "blend"
     assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+
+
+def _two_slot_rig():
+    """The three-bone rig with at most two influences per vertex (b0+b1 below y=1.5, b1+b2 above)."""
+    arm, mesh = three_bone_rig()
+    low = [v.index for v in mesh.data.vertices if v.co.y < 1.5]
+    high = [v.index for v in mesh.data.vertices if v.co.y >= 1.5]
+    mesh.vertex_groups["b2"].remove(low)
+    mesh.vertex_groups["b0"].remove(high)
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: the stack and dqskin's Skinner agree to TOL
+    bpy.context.view_layer.update()
+    return arm, mesh, low
+
+
+def test_nodes_engine_keeps_weights_current(addon):
+    """While dqskin is installed a weight edit (VertexGroup.add) reaches the "nodes" engine's copied weights
+    and its centres: the stack equals dqskin's own CoR with the new weights, also when a vertex gained more
+    influences than the tree had slots (rebuilt in place)."""
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    record = stack.stack_state(mesh)
+    assert record["cor"]["slots"] == 2
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    before = evaluated_positions(mesh)
+    mesh.vertex_groups["b1"].add(low[::3], 0.05, "REPLACE")  # weight-only edit
+    bpy.context.view_layer.update()  # the edit's update: the refresh writes the copy (and the centres)
+    got = evaluated_positions(mesh)
+    assert np.abs(got - before).max() > 1e-3
+    assert rigs.max_error(got, skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert not stack.centers_are_stale(mesh)
+    mesh.vertex_groups["b2"].add(low[:6], 0.5, "REPLACE")  # three influences now: one slot more
+    bpy.context.view_layer.update()
+    assert stack.stack_state(mesh)["cor"]["slots"] == 3
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert [m.name for m in mesh.modifiers] == ["Armature", stack.COR_MODIFIER]
+    assert stack.remove_from_stack(mesh)
+    assert not [a.name for a in mesh.data.attributes if a.name.startswith("dqskin_cor_bone")]
+
+
+def test_nodes_engine_weights_in_weight_paint_mode(addon):
+    """In Weight Paint mode the copied weights follow at once, the centres once the mode is left."""
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.objects.active = mesh
+    mesh.select_set(True)
+    with bpy.context.temp_override(active_object=mesh, object=mesh):
+        assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
+    old_centres = _centre_attribute(mesh).copy()
+    mesh.vertex_groups["b1"].add(low[::2], 0.1, "REPLACE")
+    bpy.context.view_layer.update()
+    bind = read_bind(mesh, arm)
+    expected = _cor_expected(arm, mesh, bind, old_centres)  # the new weights, the centres of the old ones
+    assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
+    assert stack.centers_are_stale(mesh)
+    with bpy.context.temp_override(active_object=mesh, object=mesh):
+        bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL

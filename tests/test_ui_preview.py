@@ -1,5 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Live preview: follows frames and bone moves, restores exactly, survives save/reload and undo."""
+"""Live preview: follows frames and bone moves, restores exactly, survives save/reload and undo.
+
+Two places (``dqskin.blender.live``): the modifier stack wherever it can host the method (the tests at the
+end, ``stack_rig``), and the preview copy where it cannot (CoR with B-Bones, below) or when the mesh's
+"Preview Copy" option asks for dqskin's own engine. Most tests here check the copy's machinery (hide,
+restore, renames, reload, undo): their ``rig`` turns "Preview Copy" on, the copy being what they test.
+"""
 import json
 import os
 import subprocess
@@ -41,11 +47,18 @@ def _state(bpy):
 
 
 @pytest.fixture
-def rig(addon):
+def stack_rig(addon):
     bpy = addon
     result = candy_wrapper(bpy)
     activate(bpy, result["mesh"])
     return result
+
+
+@pytest.fixture
+def rig(stack_rig):
+    """The rig with "Preview Copy" on: the preview is dqskin's skinned copy (the machinery under test)."""
+    stack_rig["mesh"].dqskin.preview_copy = True
+    return stack_rig
 
 
 def _preview(mesh):
@@ -89,14 +102,16 @@ def test_preview_follows_frames_and_method(addon, rig):
     mesh.dqskin.method = 'DQS'
     mesh.dqskin.preview = True
     preview = _preview(mesh)
+    objects = len(bpy.data.objects)
     for frame in (37, 19, 28):
         bpy.context.scene.frame_set(frame)
         np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)
     lbs = skin(mesh, "lbs")
     assert np.abs(lbs - skin(mesh, "dqs")).max() > 0.05
-    mesh.dqskin.method = 'LBS'
-    np.testing.assert_allclose(_co(preview.data), lbs, atol=1e-6)
     assert len(live.frame_times(mesh)) >= 4
+    mesh.dqskin.method = 'LBS'  # started again: a new copy, skinned by the new method
+    assert live.is_active(mesh) and mesh.hide_get() and len(bpy.data.objects) == objects
+    np.testing.assert_allclose(_co(_preview(mesh).data), lbs, atol=1e-6)
 
 
 def test_preview_follows_a_bone_moved_by_hand(addon, rig):
@@ -424,3 +439,113 @@ def test_dragging_a_shape_key_is_exact_and_reads_weights_once_per_step(addon, ri
         bpy.context.view_layer.update()
     assert len(reads) == 3
     np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# In the modifier stack (no "Preview Copy"): Blender evaluates dqskin's method in the mesh's own stack
+
+
+def _evaluated(bpy, mesh):
+    dg = bpy.context.evaluated_depsgraph_get()
+    return _co(mesh.evaluated_get(dg).data)
+
+
+def test_preview_goes_into_the_stack_and_restores_everything(addon, stack_rig):
+    bpy = addon
+    from dqskin.blender import live, stack
+    from dqskin.blender.skinning import skin
+
+    mesh = stack_rig["mesh"]
+    mesh.dqskin.method = 'DQS'
+    mesh.modifiers[0].use_deform_preserve_volume = False  # so that the stack's DQS is a change
+    bpy.context.scene.frame_set(19)
+    before = _state(bpy)
+    assert live.where(mesh) == ("stack", None)
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert mesh.dqskin.preview and live.in_stack(mesh) and live.is_active(mesh)
+    assert mesh.dqskin.preview_object is None and not mesh.hide_get()  # no copy, nothing hidden
+    assert stack.stack_state(mesh)["preview"] and mesh.modifiers[0].use_deform_preserve_volume
+    for frame in (37, 28):
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(_evaluated(bpy, mesh), skin(mesh, "dqs"), atol=1e-5)
+    mesh.dqskin.method = 'LBS'  # applied again
+    assert stack.stack_state(mesh)["method"] == "lbs"
+    np.testing.assert_allclose(_evaluated(bpy, mesh), skin(mesh, "lbs"), atol=1e-5)
+    bpy.context.scene.frame_set(19)
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert not mesh.dqskin.preview and stack.stack_state(mesh) is None
+    assert _state(bpy) == before
+
+
+def test_preview_in_the_stack_lets_weight_paint_mode_in(addon, stack_rig):
+    bpy = addon
+    mesh = stack_rig["mesh"]
+    mesh.dqskin.preview = True
+    assert bpy.ops.object.mode_set(mode='WEIGHT_PAINT') == {'FINISHED'}
+    assert mesh.mode == 'WEIGHT_PAINT'
+    bpy.ops.object.mode_set(mode='OBJECT')
+
+
+def test_cor_preview_in_the_stack_and_as_a_copy_with_b_bones(addon, stack_rig):
+    """CoR goes into the stack (Blender >= 4.2); with B-Bones the CoR deformer refuses, so the same toggle
+    shows a preview copy, saying why, and both show dqskin's CoR."""
+    bpy = addon
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh, armature = stack_rig["mesh"], stack_rig["armature"]
+    mesh.dqskin.method = 'COR'
+    bpy.context.scene.frame_set(37)
+    mesh.dqskin.preview = True
+    assert live.in_stack(mesh) and mesh.dqskin.preview_error == ""
+    diagonal = float(np.linalg.norm(np.ptp(_co(mesh.data), axis=0)))
+    assert np.abs(_evaluated(bpy, mesh) - skin(mesh, "cor")).max() <= 1e-5 * diagonal
+    armature.data.bones[-1].bbone_segments = 4
+    place, why = live.where(mesh)
+    assert place == "copy" and "B-Bones" in why
+    mesh.dqskin.method = 'COR'  # a settings change moves it out of the stack into a copy
+    assert not live.in_stack(mesh) and mesh.dqskin.preview_object is not None and mesh.hide_get()
+    assert [m.name for m in mesh.modifiers] == ["Armature"]
+    mesh.dqskin.preview = False
+    mesh.dqskin.preview = True
+    assert not live.in_stack(mesh) and mesh.dqskin.preview_object is not None and mesh.hide_get()
+    np.testing.assert_allclose(_co(mesh.dqskin.preview_object.data), skin(mesh, "cor"), atol=1e-5)
+    armature.data.bones[-1].bbone_segments = 1
+    mesh.dqskin.method = 'COR'  # a settings change moves it back into the stack
+    assert live.in_stack(mesh) and mesh.dqskin.preview_object is None and not mesh.hide_get()
+    mesh.dqskin.preview = False
+    assert not live.is_active(mesh)
+
+
+def test_apply_to_stack_keeps_the_preview_for_good(addon, stack_rig):
+    bpy = addon
+    from dqskin.blender import live, stack
+
+    mesh = stack_rig["mesh"]
+    mesh.dqskin.preview = True
+    assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
+    assert not mesh.dqskin.preview and not live.is_active(mesh)
+    state = stack.stack_state(mesh)
+    assert state is not None and not state["preview"]
+    mesh.dqskin.preview = True  # the user's own stack is not taken over by the preview
+    assert not mesh.dqskin.preview and "Remove from Stack" in mesh.dqskin.preview_error
+    assert stack.stack_state(mesh) == state
+
+
+def test_preview_in_the_stack_survives_save_and_reload(addon, stack_rig, tmp_path):
+    bpy = addon
+    from dqskin.blender import live
+    from dqskin.blender.skinning import skin
+
+    mesh = stack_rig["mesh"]
+    name = mesh.name
+    mesh.dqskin.preview = True
+    path = str(tmp_path / "stack_preview.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    mesh = bpy.data.objects[name]
+    assert mesh.dqskin.preview and live.in_stack(mesh)
+    bpy.context.scene.frame_set(37)
+    np.testing.assert_allclose(_evaluated(bpy, mesh), skin(mesh, "dqs"), atol=1e-5)
+    mesh.dqskin.preview = False
+    assert not live.is_active(mesh) and mesh.modifiers[0].show_viewport and len(mesh.modifiers) == 1

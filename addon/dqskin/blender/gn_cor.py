@@ -1,11 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
 
-The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place: the slot
-tree (engine "nodes", one modifier) or the per-bone tree (engine "groups", by default split:
-``build_centre_group`` moves the vertices to their centres, a plain Armature modifier computes the
-centres' LBS, then this group adds the rotation term; ``split=False`` computes the LBS term here
-too, with a Transform Point per bone). ``build_glue_group`` makes the small steps of the
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (engine
+"nodes", one modifier: :func:`build_cor_slot_group`). ``build_glue_group`` makes the small steps of the
 all-modifier engine (``engine="modifiers"``). It needs nothing of dqskin at render time: a stock
 Blender (4.2 or later: Matrix sockets, Object Info's Transform, Separate Transform, Rotation to
 Quaternion, Index Switch) evaluates it from the saved .blend.
@@ -21,52 +18,39 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
   which is the Armature modifier's ``S^-1 A · P_j R_j^-1 · A^-1 S``;
 * ``q_j``: the rotation of ``M_j`` (Separate Transform, i.e. scale divided out of the columns),
   with w >= 0 (Blender's canonical sign);
-* the weights ``w_ij`` are the vertex groups read as named attributes;
+* the weights ``w_ij``: the bind's influence slots, copied into point attributes (below);
 * ``q_i = normalize(sum_j s_ij w_ij q_j)`` with ``s_ij = -1`` when ``q_j`` points away from the
-  running sum (dot < 0), bones visited in the rig's bone order (see the hemisphere note below);
+  running sum (dot < 0), in slot order (see the hemisphere note below);
 * ``v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, p*_i the rest centre read from the
   point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
   character's mesh is linked and cannot hold attributes);
 * vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
 
-Two trees compute this. :func:`build_cor_slot_group` (the stack's default engine "nodes") reads
-the bind's k influence slots as point attributes ``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and
-picks each slot's bone quaternion and matrix with an Index Switch over the per-bone single values:
+:func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
+``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and picks each slot's bone quaternion and matrix with an
+Index Switch over the per-bone single values:
 
 * **Influences:** k slots, k = the bind's largest number of influences per vertex (any number, no
   top-4 truncation); O(vertices x k) per frame. The centres' LBS is in the tree (Transform Point per
   slot), so it is one modifier.
 * **Hemisphere sign:** Blender's and dqskin's numpy rule exactly: per vertex, in slot order, a bone
   quaternion (w >= 0) whose dot with the running sum is negative is negated.
-* **Weights:** a copy made at Apply (the stack flags a later weight edit as stale).
+* **Weights:** a copy made at Apply; while dqskin is installed, ``dqskin.blender.stack`` rewrites it
+  after every weight edit (:func:`dqskin.blender.stack.refresh_weights`). Without the add-on the copy
+  saved with the .blend is used: it renders what was last painted with dqskin installed.
+* **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
+  the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
+  gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
 * **B-Bone segments:** not handled: ``dqskin.blender.stack`` refuses CoR on a rig with B-Bones of
   more than one segment. The way in is ``dqskin.core.bbone``'s virtual bones (one per segment,
   the weight split between two neighbouring segments): the slots would name virtual bones, each
   with a helper whose transform is its segment's (not yet checked: whether Copy Transforms with
   "Follow B-Bone" at the segment's head/tail position gives exactly the segment matrix).
-
-:func:`build_cor_group` (engine "groups") reads the vertex groups live:
-
-* **Influences:** every deforming bone of the rig is one unrolled step of the tree, so any number
-  of influences per vertex is handled exactly (no top-4 truncation). The cost is
-  O(vertices x bones) per frame rather than O(vertices x influences).
-* **Hemisphere sign:** one sign per bone per frame, not per vertex: a root bone's quaternion has
-  w >= 0 (Blender's canonical form), every other bone's is flipped into the hemisphere of its
-  nearest deforming ancestor's signed quaternion (single values: no per-vertex cost). The numpy
-  reference and Blender's DQS bring each q_j into the hemisphere of the vertex's running sum in
-  vertex-group slot order. The two agree whenever the signed quaternions of a vertex's bones
-  pairwise share a hemisphere, which parent/child pairs always do here; they can differ for a
-  vertex weighted to bones that are not parent and child (siblings, grandparent and grandchild)
-  whose relative turn, through the chain, exceeds 180 degrees.
-* **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
-  the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
-  gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
 """
-__all__ = ("CENTER_ATTRIBUTE", "REST_ATTRIBUTE", "build_cor_group", "build_cor_slot_group", "build_centre_group",
-           "build_glue_group", "slot_attributes", "MIN_VERSION", "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "build_glue_group", "slot_attributes",
+           "MIN_VERSION", "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
-REST_ATTRIBUTE = "dqskin_cor_rest"  # on the evaluated geometry only, between the split steps
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the "nodes" engine's per-slot bone index (int)
 SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
@@ -147,26 +131,6 @@ def group_inputs(tree):
             if getattr(item, "in_out", None) == "INPUT"}
 
 
-def build_cor_group(name, armature_object, bones, helpers, split=True):
-    """A new GeometryNodeTree ``name`` deforming by CoR over ``bones``.
-
-    ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows in armature space,
-    name of the nearest deforming ancestor or None), parents before children (the armature's order);
-    ``helpers``: the helper object of each bone (world transform = the pose bone's), same order.
-    Inputs: Geometry, "Centers From Object" (bool), "Centers" (object holding the centres as its
-    ``dqskin_cor_center`` point attribute, used when the bool is on).
-    """
-    import bpy
-
-    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
-    try:
-        _fill(tree, armature_object, bones, helpers, split)
-    except Exception:
-        bpy.data.node_groups.remove(tree)
-        raise
-    return tree
-
-
 def _interface(tree):
     _new_socket(tree, "Geometry", "INPUT", "NodeSocketGeometry")
     _new_socket(tree, "Centers From Object", "INPUT", "NodeSocketBool")
@@ -174,29 +138,6 @@ def _interface(tree):
     _new_socket(tree, "Geometry", "OUTPUT", "NodeSocketGeometry")
     b = _Builder(tree)
     return b, b.node("NodeGroupInput"), b.node("NodeGroupOutput")
-
-
-def build_centre_group(name):
-    """The split deformer's first step: keep the rest position as the point attribute
-    ``dqskin_cor_rest`` and move every vertex to its centre p*, for the plain Armature modifier
-    (LBS) that follows to compute ``sum_j w_ij M_j p*_i`` natively."""
-    import bpy
-
-    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
-    try:
-        b, group_in, group_out = _interface(tree)
-        store = b.node("GeometryNodeStoreNamedAttribute", data_type="FLOAT_VECTOR", domain="POINT")
-        store.inputs["Name"].default_value = REST_ATTRIBUTE
-        b.link(group_in.outputs["Geometry"], store.inputs["Geometry"])
-        b.link(b.node("GeometryNodeInputPosition").outputs[0], store.inputs["Value"])
-        set_pos = b.node("GeometryNodeSetPosition")
-        b.link(store.outputs[0], set_pos.inputs["Geometry"])
-        b.link(_center_field(b, group_in), set_pos.inputs["Position"])
-        b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
-    except Exception:
-        bpy.data.node_groups.remove(tree)
-        raise
-    return tree
 
 
 def _center_field(b, group_in):
@@ -231,7 +172,7 @@ def _bone_terms(b, armature_object, bones, helpers):
     b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
     arm_back = inverse_arm.outputs["Matrix"]
     terms = []
-    for (_group, rest, _parent), helper in zip(bones, helpers):
+    for (_group, rest), helper in zip(bones, helpers):
         m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse_rigid(rest))), arm_back)
         sep = b.node("FunctionNodeSeparateTransform")
         b.link(m, sep.inputs[0])
@@ -267,7 +208,10 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
     in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrix come from an Index Switch
     over the per-bone single values, so the cost per frame is O(vertices x k), not O(vertices x bones).
     Hemisphere: Blender's rule, per vertex in slot order (a quaternion pointing away from the running
-    sum is negated). ``bones`` and ``helpers`` as for :func:`build_cor_group`; same inputs.
+    sum is negated). ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows in armature space,
+    name of the nearest deforming ancestor or None), in the armature's order; ``helpers``: the helper
+    object of each bone (world transform = the pose bone's), same order. Inputs: Geometry, "Centers
+    From Object" (bool), "Centers" (object holding the attributes, used when the bool is on).
     ``from_object``: the attributes are read from the "Centers" object only (a linked mesh), else
     from the mesh only (fewer nodes per evaluation than a switch between both).
     """
@@ -280,6 +224,14 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
         bpy.data.node_groups.remove(tree)
         raise
     return tree
+
+
+def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False):
+    """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
+    using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
+    tree.nodes.clear()
+    tree.interface.clear()
+    _fill_slots(tree, armature_object, bones, helpers, k, from_object)
 
 
 def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
@@ -337,103 +289,6 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
     b.link(b.vmath("ADD", rotate.outputs[0], lbs_center), set_pos.inputs["Position"])
     b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
-
-
-def _fill(tree, armature_object, bones, helpers, split):
-    b, group_in, group_out = _interface(tree)
-    center = _center_field(b, group_in)
-    if split:  # the Armature modifier before us moved p* to its LBS position; v is kept aside
-        rest_node = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
-        rest_node.inputs["Name"].default_value = REST_ATTRIBUTE
-        rest_position = rest_node.outputs["Attribute"]
-    else:
-        rest_position = b.node("GeometryNodeInputPosition").outputs[0]
-
-    inverse_arm = b.node("FunctionNodeInvertMatrix")
-    b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
-    arm_back = inverse_arm.outputs["Matrix"]
-
-    signed = {}  # bone name -> (qv, qw) single values with the per-frame chain sign
-    sum_v = sum_w = trans = total = None
-    for (group, rest, parent), helper in zip(bones, helpers):
-        rest_inv = _inverse_rigid(rest)
-        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(rest_inv)), arm_back)
-        sep = b.node("FunctionNodeSeparateTransform")
-        b.link(m, sep.inputs[0])
-        quat = b.node("FunctionNodeRotationToQuaternion")
-        b.link(sep.outputs["Rotation"], quat.inputs[0])
-        xyz = b.node("ShaderNodeCombineXYZ")
-        for axis in "XYZ":
-            b.link(quat.outputs[axis], xyz.inputs[axis])
-        # Per-frame sign (single values, no per-vertex cost): canonical w >= 0 for a root,
-        # else the hemisphere of the nearest deforming ancestor's signed quaternion.
-        if parent in signed:
-            pv, pw = signed[parent]
-            dot = b.math("ADD", b.vmath("DOT_PRODUCT", xyz.outputs[0], pv), b.math("MULTIPLY", quat.outputs["W"], pw))
-        else:
-            dot = quat.outputs["W"]
-        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0))
-        qv = b.vmath("SCALE", xyz.outputs[0], scale=sign)
-        qw = b.math("MULTIPLY", quat.outputs["W"], sign)
-        signed[group] = (qv, qw)
-
-        weight_node = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT")
-        weight_node.inputs["Name"].default_value = group
-        w = weight_node.outputs["Attribute"]
-        if not split:
-            moved = b.node("FunctionNodeTransformPoint")
-            b.link(center, moved.inputs["Vector"])
-            b.link(m, moved.inputs["Transform"])
-        if sum_v is None:
-            sum_v, sum_w = b.vmath("SCALE", qv, scale=w), b.math("MULTIPLY", qw, w)
-            trans = None if split else b.vmath("SCALE", moved.outputs[0], scale=w)
-            total = w
-            continue
-        # SCALE + ADD: measured faster than the three-input MULTIPLY_ADD nodes (which take
-        # Blender's slower materialising path) and than four float channels.
-        sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=w))
-        sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, w))
-        if not split:
-            trans = b.vmath("ADD", trans, b.vmath("SCALE", moved.outputs[0], scale=w))
-        total = b.math("ADD", total, w)
-
-    if sum_v is None:  # no deforming bone: pass the geometry through
-        b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
-        return
-    length = b.math("SQRT", b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, sum_v), b.math("MULTIPLY", sum_w, sum_w)))
-    inv_len = b.math("DIVIDE", 1.0, b.math("MAXIMUM", length, 1e-30))
-    unit_v = b.vmath("SCALE", sum_v, scale=inv_len)
-    to_rot = b.node("FunctionNodeQuaternionToRotation")
-    b.link(b.math("MULTIPLY", sum_w, inv_len), to_rot.inputs["W"])
-    sep_v = b.node("ShaderNodeSeparateXYZ")
-    b.link(unit_v, sep_v.inputs[0])
-    for axis in "XYZ":
-        b.link(sep_v.outputs[axis], to_rot.inputs[axis])
-    rotate = b.node("FunctionNodeRotateVector")
-    b.link(b.vmath("SUBTRACT", rest_position, center), rotate.inputs["Vector"])
-    b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
-    if split:
-        lbs_center = b.node("GeometryNodeInputPosition").outputs[0]
-    else:
-        lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
-    new_position = b.vmath("ADD", rotate.outputs[0], lbs_center)
-    weighted = b.math("GREATER_THAN", total, WEIGHT_EPSILON)
-    set_pos = b.node("GeometryNodeSetPosition")
-    b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
-    if split:  # every vertex is written: unweighted ones go back to their rest position
-        pick = b.node("GeometryNodeSwitch", input_type="VECTOR")
-        b.link(weighted, pick.inputs["Switch"])
-        b.link(rest_position, pick.inputs["False"])
-        b.link(new_position, pick.inputs["True"])
-        b.link(pick.outputs["Output"], set_pos.inputs["Position"])
-        drop = b.node("GeometryNodeRemoveAttribute")
-        drop.inputs["Name"].default_value = REST_ATTRIBUTE
-        b.link(set_pos.outputs[0], drop.inputs["Geometry"])
-        b.link(drop.outputs[0], group_out.inputs["Geometry"])
-    else:
-        b.link(weighted, set_pos.inputs["Selection"])
-        b.link(new_position, set_pos.inputs["Position"])
-        b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
 def _inverse_rigid(matrix):

@@ -1,7 +1,18 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Live preview: a dqskin-skinned copy of a mesh that follows the pose.
+"""Live preview: the mesh following the pose by the chosen method, in one of two places.
 
-Turning the preview on for a mesh (``enable``):
+**In the modifier stack** (:func:`where` says ``"stack"``) wherever ``dqskin.blender.stack`` can host the
+method: LBS, DQS, the blend, and CoR from Blender 4.2 on (its Geometry Nodes deformer). Turning the
+preview on is :func:`dqskin.blender.stack.apply_to_stack` with the mesh's method, recorded as the
+preview's (``"preview"`` in the stack record); turning it off is ``remove_from_stack``; a method change
+applies again. Blender evaluates it: no handler, no copy, nothing hidden. What the viewport shows is
+what renders and exports get, modifiers below keep working and weight painting works on the original.
+Apply to Stack while it is on keeps it there for good (the record is no longer the preview's).
+
+**A preview copy** (``"copy"``) only where the stack cannot host the method (``stack.refusal``): CoR
+before Blender 4.2 (3.4 through the legacy add-on route), CoR with B-Bones, a mask group or envelopes,
+the blend with a mask group; and when the mesh's "Preview Copy" option asks for dqskin's own numpy
+engine (to check it against the stack). Then:
 
 1. remember what is about to change on the mesh object (``Object.dqskin.saved_state``, JSON),
 2. create the bridge's preview object (``dqskin.blender.preview``: its own mesh copy, skinned
@@ -9,21 +20,18 @@ Turning the preview on for a mesh (``enable``):
    anything changed; the user's mesh is never written),
 3. hide the original and switch off its Armature modifiers in the viewport (nothing evaluates twice).
 
-The preview is for the viewport only (``hide_render``): a render shows the original exactly as
-without the preview, deformed by Blender's own Armature modifier (whose Preserve Volume
-decides LBS or DQS). To render dqskin's result, bake it (point cache or shape keys).
+The copy is for the viewport only (``hide_render``): a render shows the original exactly as
+without the preview, deformed by Blender's own Armature modifier. From then on two handlers keep
+it current: ``frame_change_post`` (scrubbing, playback) and ``depsgraph_update_post`` (moving bones,
+changing the armature, editing the source mesh: its shape-key values, its weights). Whether the
+weights must be read again is the Skinner's question, answered by ``dqskin.blender.freshness``
+(whose handler runs before this one, so an edit is seen on the update it causes). Per update the
+cost is one ``preview.update_preview``: the Skinner's evaluate (the kernel) and one
+``write_positions``; :func:`frame_times` returns the measured seconds. Writing the preview mesh
+triggers another depsgraph update, which names only the preview mesh: it is ignored, and a module
+flag guards against re-entry.
 
-From then on two handlers keep it current: ``frame_change_post`` (scrubbing, playback) and
-``depsgraph_update_post`` (moving bones, changing the armature, editing the source mesh: its
-shape-key values, its weights). Whether the weights must be read again is the Skinner's
-question, answered by ``dqskin.blender.freshness`` (whose handler runs before this one, so an
-edit is seen on the update it causes). Per update the cost is one
-``preview.update_preview``: the Skinner's evaluate (the kernel) and one ``write_positions``;
-:func:`frame_times` returns the measured seconds. Writing the preview mesh triggers another
-depsgraph update, which names only
-the preview mesh: it is ignored, and a module flag guards against re-entry.
-
-A mesh linked into two scenes: the preview follows the scene it is shown in, the one it was turned
+A mesh linked into two scenes: the copy follows the scene it is shown in, the one it was turned
 on in (its "DQ Skin" collection holds the preview object); that scene's frame and pose move it,
 another scene's frame changes do not (``_shown_in``).
 
@@ -73,8 +81,34 @@ caches.register(_sessions.clear)
 
 
 def is_active(mesh_object):
-    """True when a live preview session runs for ``mesh_object``."""
-    return _session_of(mesh_object) is not None
+    """True when the live preview of ``mesh_object`` is on: in its stack, or a copy's session runs."""
+    return in_stack(mesh_object) or _session_of(mesh_object) is not None
+
+
+def in_stack(mesh_object):
+    """True when the live preview of ``mesh_object`` is in its modifier stack (put there by :func:`enable`)."""
+    from . import stack
+
+    return bool((stack.stack_state(mesh_object) or {}).get("preview"))
+
+
+#: Why a copy when the mesh's "Preview Copy" option is on.
+FORCED_COPY = "Preview Copy is on: dqskin's own engine, to check it against the stack"
+
+
+def where(mesh_object):
+    """``("stack", None)`` when the preview goes into the modifier stack, else ``("copy", why)`` (one line)."""
+    from . import stack
+
+    settings = getattr(mesh_object, "dqskin", None)
+    if settings is not None and getattr(settings, "preview_copy", False):
+        return "copy", FORCED_COPY
+    try:
+        method, blend_group = _bridge_method(mesh_object)
+    except ValueError:
+        return "stack", None  # apply_to_stack reports it
+    why = stack.refusal(mesh_object, method, blend_group)
+    return ("copy", why) if why else ("stack", None)
 
 
 def enable(mesh_object):
@@ -88,7 +122,10 @@ def enable(mesh_object):
     settings.preview_error = ""
     try:
         with transaction.Transaction():  # on failure: no preview object left, the mesh as it was
-            _start(mesh_object)
+            if where(mesh_object)[0] == "stack":
+                _start_in_stack(mesh_object)
+            else:
+                _start(mesh_object)
     except (ValueError, RuntimeError, OSError, MemoryError) as exc:  # SkinningError is a ValueError
         message = transaction.error_line(exc, mesh_object.name)
         _sessions.pop(mesh_object.name_full, None)
@@ -104,6 +141,10 @@ def enable(mesh_object):
 
 def disable(mesh_object):
     """Turn the live preview off and restore the mesh object exactly as it was."""
+    if in_stack(mesh_object):
+        from . import stack
+
+        stack.remove_from_stack(mesh_object)
     _stop(mesh_object)
     settings = mesh_object.dqskin
     settings.preview_error = ""
@@ -112,30 +153,17 @@ def disable(mesh_object):
 
 
 def refresh_session(mesh_object):
-    """Re-skin with the current method and blend group (after either changed)."""
-    from . import preview as bridge_preview
+    """Show the current method and blend group (after either changed, or a rebind): the preview is
+    stopped and started again, so it lands where :func:`where` now says (the stack applied again, or a
+    new copy), by the one path every start takes. Returns None, or the error (the preview is then off)."""
+    if not is_active(mesh_object):
+        return None
+    if in_stack(mesh_object) and where(mesh_object)[0] != "stack":
+        from . import stack
 
-    session = _session_of(mesh_object)
-    if session is None:
-        return None
-    preview_object = bpy.data.objects.get(session.preview_name)
-    if preview_object is None:
-        _follow_renames()
-        preview_object = bpy.data.objects.get(session.preview_name)
-    if preview_object is None:  # the preview was deleted (or rolled back): give the mesh back
-        _update_sessions([session], bpy.context.evaluated_depsgraph_get())
-        return None
-    method, blend_group = _bridge_method(mesh_object)
-    preview_object[bridge_preview.METHOD] = method
-    preview_object[bridge_preview.BLEND_GROUP] = blend_group or ""
-    settings = mesh_object.dqskin
-    try:
-        _update_session(session, bpy.context.evaluated_depsgraph_get())
-    except ValueError as exc:
-        settings.preview_error = str(exc)
-        return str(exc)
-    settings.preview_error = ""
-    return None
+        stack.remove_from_stack(mesh_object)  # (else apply_to_stack replaces the preview's stack itself)
+    _stop(mesh_object)  # the copy and its session
+    return enable(mesh_object)
 
 
 def update_all(depsgraph=None):
@@ -156,8 +184,8 @@ def reattach_all():
     _sessions.clear()
     for obj in bpy.data.objects:
         settings = getattr(obj, "dqskin", None)
-        if settings is None or not settings.preview or obj.type != 'MESH':
-            continue
+        if settings is None or not settings.preview or obj.type != 'MESH' or in_stack(obj):
+            continue  # (in the stack: Blender evaluates it, there is no session)
         preview_object = settings.preview_object
         if preview_object is None or preview_object.name_full not in bpy.data.objects:
             # The user deleted the preview object: give the original back.
@@ -261,6 +289,40 @@ def restore_hint(mesh_object):
         f"Live Preview off; or, without the add-on, delete this object, unhide '{mesh_object.name}' "
         "and turn its Armature modifier back on in the viewport"
     )
+
+
+def _start_in_stack(mesh_object):
+    from ..errors import SkinningError
+    from . import stack
+
+    state = stack.stack_state(mesh_object)
+    if state is not None and not state.get("preview"):
+        raise SkinningError(f"{mesh_object.name}: its {state['method'].upper()} is in the modifier stack already "
+                            "(Apply to Stack), so the viewport shows it; Remove from Stack to preview another method")
+    method, blend_group = _bridge_method(mesh_object)
+    stack.apply_to_stack(mesh_object, method, blend_group=blend_group, preview=True)
+    try:
+        _check_finite(mesh_object)
+    except SkinningError:
+        stack.remove_from_stack(mesh_object)
+        raise
+
+
+def _check_finite(mesh_object):
+    """SkinningError naming the first vertex when what the stack shows is not finite (a NaN in the mesh,
+    a pose that overflows), as the copy refuses to write it; the evaluated stack when it keeps the vertex
+    count, else the mesh's own positions."""
+    from .. import validate
+    from ..errors import SkinningError
+    from .mesh_io import evaluated_positions, read_positions
+
+    shown = evaluated_positions(mesh_object)
+    if len(shown) != len(mesh_object.data.vertices):  # a modifier below changes the topology
+        shown = read_positions(mesh_object.data)
+    try:
+        validate.finite_array(shown, mesh_object.name)
+    except ValueError as exc:
+        raise SkinningError(str(exc)) from None
 
 
 def _start(mesh_object):

@@ -12,7 +12,7 @@
 * ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
   render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
   or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
-  cannot keep attributes), of a helper mesh in dqskin's collection. Three engines (:data:`ENGINES`):
+  cannot keep attributes), of a helper mesh in dqskin's collection. Two engines (:data:`ENGINES`):
 
   - ``engine="nodes"`` (default): one Geometry Nodes modifier ``dqskin CoR``
     (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper Empties
@@ -21,13 +21,8 @@
     ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number), and an
     Index Switch picks each slot's bone quaternion and matrix, so a frame costs O(vertices x k).
     The hemisphere is Blender's: per vertex, in slot order, a quaternion pointing away from the running
-    sum is negated. The weights are copied at Apply: a weight edit afterwards shows as stale
-    centres (below) until Apply again.
-  - ``engine="groups"``: the first-round tree (:func:`dqskin.blender.gn_cor.build_cor_group`): the
-    weights read live from the vertex groups (a weight-paint stroke shows at once), one unrolled step
-    per deforming bone (O(vertices x bones)) and one hemisphere sign per bone per frame (the chain
-    rule of ``gn_cor``). ``split`` (default) puts the centres' LBS on a plain Armature modifier
-    between ``dqskin CoR centres`` and ``dqskin CoR``; ``split=False`` does it in the tree.
+    sum is negated. The weights are copied at Apply, and kept current while dqskin is installed
+    (:func:`refresh_weights`, below); the copy is saved, so the file renders without the add-on.
   - ``engine="modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``. Blender's DQS of a vertex is one
     affine map x -> R_i S_i x + T_i, so dqs(v) - dqs(p*) = R_i S_i (v - p*): with unscaled bones
     exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
@@ -38,10 +33,22 @@
   Why "nodes" is the default: it is the deformer the issue asks for (a generated Geometry Nodes tree
   reading the bones through helper objects and the weights as named attributes); it follows the CoR
   formula exactly, with scaled bones too and with the same per-vertex hemisphere rule as dqskin's
-  numpy CoR and Blender's DQS; and from 100k vertices on it is the fastest of the three (O(vertices x
+  numpy CoR and Blender's DQS; and from 100k vertices on it is the faster of the two (O(vertices x
   influences), one modifier; 2.0x Blender's DQS at 100k, about 1x at 1M; at 10k a tree's fixed cost makes
   "modifiers" faster; ``scripts/bench_skinning.py --stack``, table in the README "In the modifier
-  stack"). Its cost is that weights are a copy: "groups" keeps weight painting live, "modifiers" too (for rigid rigs).
+  stack"). (A third engine, "groups", reading the vertex groups live with one tree step per bone, was
+  removed once "nodes" kept its copy current: 4x Blender's DQS at 100k and a per-bone hemisphere sign that
+  differs from Blender's for siblings turned more than 180 degrees apart.)
+
+  **Weights kept current** (:func:`refresh_weights`, on ``depsgraph_update_post`` and
+  ``frame_change_post`` while dqskin is installed): after Blender reported a geometry update of the
+  Mesh (``dqskin.blender.freshness``, the policy the Skinner uses), the weights are compared with
+  the copy's signature; when they changed, the slot attributes are written again (the tree is rebuilt
+  in place when a vertex gained more influences than it has slots), and, outside Weight Paint mode,
+  the centres are computed again for the new weights, as dqskin's own engine does. In Weight Paint
+  mode the centres wait for the first update after it (each stroke would cost a bind); till then the
+  panel says "Centres out of date". The next evaluation shows the new weights. A change of the bone
+  groups or deforming bones (the cheap signature) is not followed: Apply again.
 
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
   keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
@@ -71,15 +78,15 @@ from ..errors import SkinningError
 from . import caches, freshness, gn_cor
 from .modifier import modifier_settings
 
-__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers",
-           "centers_signature", "centers_are_stale", "STACK_METHODS", "ENGINES", "PROPERTY")
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers", "refusal",
+           "centers_signature", "centers_are_stale", "refresh_weights", "register", "unregister",
+           "STACK_METHODS", "ENGINES", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
-ENGINES = ("nodes", "groups", "modifiers")  # CoR engines; the first is the default (see the module docstring)
+ENGINES = ("nodes", "modifiers")  # CoR engines; the first is the default (see the module docstring)
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
-COR_CENTRE_MODIFIER = "dqskin CoR centres"
 COR_LBS_MODIFIER = "dqskin CoR LBS of centres"
 SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
@@ -239,28 +246,74 @@ def centers_are_stale(mesh_object):
     return held[2]
 
 
-def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=True, engine="nodes", progress=None):
+def _armature_of(mesh_object, state):
+    """(Armature modifier, armature, mask group, envelopes) of ``mesh_object``: the one dqskin's stack
+    ``state`` names, else ``modifier_settings``' (SkinningError for a set-up dqskin does not reproduce)."""
+    if state is not None:
+        mod = _armature_modifier(mesh_object, state["armature_modifier"])
+        if mod.object is None:
+            raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
+        return mod, mod.object, mod.vertex_group, mod.use_bone_envelopes
+    settings = modifier_settings(mesh_object)
+    mod = mesh_object.modifiers[settings.modifier_name]
+    return mod, settings.armature_object, settings.mask_group, settings.use_envelopes
+
+
+def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes):
+    """Why the stack cannot host ``method`` on this set-up (one line), or None."""
+    import bpy
+
+    if method == "blend" and mask_group:  # the second modifier's vertex group is the blend factor, not the mask
+        return (f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
+                "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
+    if method != "cor":
+        return None
+    if tuple(bpy.app.version) < gn_cor.MIN_VERSION:
+        need = ".".join(map(str, gn_cor.MIN_VERSION[:2]))
+        return f"{mesh_object.name}: the CoR deformer needs Blender {need} or later (Matrix sockets)"
+    if mask_group or use_envelopes:
+        return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
+                "envelopes, which the CoR deformer does not reproduce; turn them off")
+    if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
+        return (f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
+                "reproduce yet; set their segments to 1")
+    return None
+
+
+def refusal(mesh_object, method, blend_group=None):
+    """Why the modifier stack cannot host ``method`` for ``mesh_object`` (one line), or None when it can.
+
+    Only the stack's own limits (Blender before 4.2 for CoR, B-Bones or a mask group or envelopes with
+    CoR, a mask group with the blend): there dqskin's own engine still can skin the mesh (the live
+    preview's copy). A set-up no route reproduces, a missing blend group, a linked object: None here;
+    :func:`apply_to_stack` reports those. Never raises for a set-up.
+    """
+    method = str(method).lower()
+    if method not in STACK_METHODS or getattr(mesh_object, "library", None) is not None:
+        return None
+    try:
+        mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, stack_state(mesh_object))
+    except (ValueError, ReferenceError):
+        return None
+    return _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
+
+
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, engine="nodes", progress=None, preview=False):
     """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
     (N, 3) rest centres for "cor" (default: :func:`default_centers`, with ``progress(fraction)``).
     ``engine`` (CoR): ``"nodes"`` (default: one Geometry Nodes tree over the bind's influence slots,
-    bones from helper Empties), ``"groups"`` (the per-bone tree reading the vertex groups live) or
-    ``"modifiers"`` (``dqs(v) - dqs(p*) + lbs(p*)`` by three Armature modifiers, exact for unscaled
-    bones); see the module docstring. ``split`` ("groups" only): the centres' LBS term by a plain
-    Armature modifier between two Geometry Nodes steps (default), else in the tree.
+    bones from helper Empties) or ``"modifiers"`` (``dqs(v) - dqs(p*) + lbs(p*)`` by three Armature
+    modifiers, exact for unscaled bones); see the module docstring. ``preview``: recorded (``"preview"``
+    in the record) when the Live Preview put it there (``dqskin.blender.live``), so that turning the
+    preview off takes out only what the preview put in.
     A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
     method = str(method).lower()
     if engine not in ENGINES:
         raise SkinningError(f"{mesh_object.name}: engine must be one of {', '.join(ENGINES)}, not {engine!r}")
-    if method == "cor":
-        import bpy
-
-        if tuple(bpy.app.version) < gn_cor.MIN_VERSION:
-            need = ".".join(map(str, gn_cor.MIN_VERSION[:2]))
-            raise SkinningError(f"{mesh_object.name}: the CoR deformer needs Blender {need} or later (Matrix sockets)")
     if method not in STACK_METHODS:
         raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
     if getattr(mesh_object, "library", None) is not None:
@@ -269,29 +322,14 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
     # Every refusal and the centres come before an earlier dqskin stack is taken out, so that a refused
     # re-apply leaves that stack as it was.
     state = stack_state(mesh_object)
-    if state is not None:
-        mod = _armature_modifier(mesh_object, state["armature_modifier"])
-        arm, mask_group, use_envelopes = mod.object, mod.vertex_group, mod.use_bone_envelopes
-        if arm is None:
-            raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
-    else:
-        settings = modifier_settings(mesh_object)
-        mod = mesh_object.modifiers[settings.modifier_name]
-        arm, mask_group, use_envelopes = settings.armature_object, settings.mask_group, settings.use_envelopes
-    if method == "blend":
-        if not blend_group or blend_group not in mesh_object.vertex_groups:
-            raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
-                                "pick an existing group")
-        if mask_group:  # the second modifier's vertex group is the blend factor, not the mask
-            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
-                                "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
+    mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, state)
+    if method == "blend" and (not blend_group or blend_group not in mesh_object.vertex_groups):
+        raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
+                            "pick an existing group")
+    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
+    if refused:
+        raise SkinningError(refused)
     if method == "cor":
-        if mask_group or use_envelopes:
-            raise SkinningError(f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
-                                "envelopes, which the CoR deformer does not reproduce; turn them off")
-        if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
-            raise SkinningError(f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
-                                "reproduce yet; set their segments to 1")
         if centers is None:
             centers = default_centers(mesh_object, arm, progress)
         centers = _check_centers(mesh_object, centers)
@@ -308,6 +346,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
         "order": [m.name for m in modifiers],
         "active": modifiers.active.name if modifiers.active is not None else "",
         "added": [],
+        "preview": bool(preview),
     }
     index = list(modifiers).index(mod)
     try:
@@ -325,7 +364,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, split=Tr
             second.vertex_group = blend_group
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
-            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, split, engine)
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, engine)
             record["cor"]["signature"] = signature
             record["cor"]["engine"] = engine
         _save_record(mesh_object, record)
@@ -342,14 +381,7 @@ def _rig_names(arm):
     return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
 
 
-def _deforming_ancestor(bone):
-    parent = bone.parent
-    while parent is not None and not parent.use_deform:
-        parent = parent.parent
-    return parent.name if parent is not None else None
-
-
-def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"):
+def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
     import bpy
 
     arm = mod.object
@@ -366,7 +398,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    for bone in (bones if engine in ("nodes", "groups") else ()):
+    for bone in (bones if engine == "nodes" else ()):
         name = f"dqskin {arm.name} {bone.name}"
         helper = bpy.data.objects.get(name)
         if helper is None or helper.library is not None:
@@ -382,8 +414,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
     # never touches another's); the helpers are per rig, shared by its meshes.
     group_name = f"{group_name} {mesh_object.name}"
-    centre_name = f"dqskin CoR centres {mesh_object.name}"
-    rest = [(b.name, [list(r) for r in b.matrix_local], _deforming_ancestor(b)) for b in bones]
+    rest = _rest(bones)
     if engine == "modifiers":
         glue = []
         for kind, kwargs in (("keep vertex", {"store": gn_cor.DQS_VERTEX_ATTRIBUTE, "to_centre": True}),
@@ -393,25 +424,20 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
             info["groups"].append(glue[-1].name)
         group = glue[-1]
         info["group"] = group.name
-    elif engine == "nodes":
+    else:
         slots = _slots(mesh_object, arm, bones)
         linked = mesh_object.data.library is not None or mesh_object.data.override_library is not None
         group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1], from_object=linked)
         info["group"] = group.name
         info["groups"].append(group.name)
-    else:
-        group = gn_cor.build_cor_group(group_name, arm, rest, helpers, split=split)
-        info["group"] = group.name
-        info["groups"].append(group.name)
-    if split and engine == "groups":
-        centre_group = gn_cor.build_centre_group(centre_name)
-        info["groups"].append(centre_group.name)
+        info["slots"] = int(slots[0].shape[1])
+        info["weights"] = list(slots[2])
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
         info["attribute"] = _write_centers(mesh, centers)
         if engine == "nodes":
-            info["slot_attributes"] = _write_slots(mesh, *slots)
+            info["slot_attributes"] = _write_slots(mesh, *slots[:2])
     else:
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
@@ -419,7 +445,7 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
         attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
         attr.data.foreach_set("vector", centers.ravel())
         if engine == "nodes":
-            _write_slots(holder_mesh, *slots)
+            _write_slots(holder_mesh, *slots[:2])
         holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
         holder.hide_render = True
         holder.hide_viewport = True
@@ -432,8 +458,6 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
         steps = [("dqskin CoR DQS of vertices", "dqs"), ("dqskin CoR keep vertex", glue[0]),
                  ("dqskin CoR DQS of centres", "dqs"), ("dqskin CoR keep centre", glue[1]),
                  (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, glue[2])]
-    elif split and engine == "groups":
-        steps = [(COR_CENTRE_MODIFIER, centre_group), (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, group)]
     for position, (name, tree) in enumerate(steps, start=index + 1):
         if isinstance(tree, str):
             step = modifiers.new(name, "ARMATURE")
@@ -456,6 +480,11 @@ def _install_cor(mesh_object, mod, index, centers, record, split, engine="nodes"
     return info
 
 
+def _rest(bones):
+    """(vertex group name, rest matrix as nested rows) per deforming bone: what the slot tree is built from."""
+    return [(b.name, [list(r) for r in b.matrix_local]) for b in bones]
+
+
 def _slots(mesh_object, arm, bones):
     """The bind's (bone positions in ``bones``, weights), (N, k) int32 / float32, for the "nodes" engine."""
     from . import bind as _bind
@@ -468,7 +497,8 @@ def _slots(mesh_object, arm, bones):
                             "turn their Deform option on or remove those groups")
     remap = np.array([order[name] for name in bind.bone_names] or [0], dtype=np.int32)
     indices = remap[bind.indices] if bind.indices.size else np.zeros((len(bind.weights), 0), np.int32)
-    return np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(bind.weights, dtype=np.float32)
+    return (np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(bind.weights, dtype=np.float32),
+            bind.signature)
 
 
 def _write_slots(mesh, indices, weights):
@@ -596,3 +626,130 @@ def remove_from_stack(mesh_object):
     _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
+
+
+# --------------------------------------------------------------------------------------------
+# The "nodes" engine's copy of the weights, kept current while the add-on is installed
+
+_WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
+_busy = [False]  # re-entry guard: writing the attributes causes the next update
+caches.register(_WATCHES.clear)
+
+
+def refresh_weights(mesh_object):
+    """Bring the "nodes" CoR engine's copied weights (and, outside Weight Paint mode, the centres) of
+    ``mesh_object`` up to its vertex groups. Returns "weights", "weights+centres", or None when nothing
+    was written (no such stack, nothing changed, linked mesh data, Edit Mode, bones or groups changed:
+    Apply again). Cheap when nothing changed: the weights are read only after a geometry update of the
+    Mesh (``dqskin.blender.freshness``)."""
+    record = stack_state(mesh_object)
+    cor = (record or {}).get("cor") or {}
+    if cor.get("engine") != "nodes" or cor.get("centers_object") or not cor.get("weights"):
+        return None
+    mesh = mesh_object.data
+    if mesh.library is not None or mesh.override_library is not None:
+        return None
+    mod = mesh_object.modifiers.get(record["armature_modifier"])
+    arm = getattr(mod, "object", None)
+    import bpy
+
+    group = bpy.data.node_groups.get(cor.get("group") or "")
+    if arm is None or group is None:
+        return None
+    key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
+    watch = _WATCHES.setdefault(key, freshness.Watch())
+    pending = cor.get("centres_pending", False)
+    try:
+        reason, _raw = freshness.check(mesh_object, arm, cor["weights"], watch)
+    except ValueError:  # Edit Mode: the stored weights lag until it is left
+        return None
+    in_paint = getattr(mesh_object, "mode", "OBJECT") == "WEIGHT_PAINT"
+    if reason is None and not (pending and not in_paint):
+        return None
+    if reason is not None and _raw is None:
+        watch.forget()  # bones or bone groups changed: the tree's bones are not these; Apply again
+        return None
+    bones = [b for b in arm.data.bones if b.use_deform]
+    try:
+        indices, weights, signature = _slots(mesh_object, arm, bones)
+    except SkinningError:
+        return None
+    done = None
+    if reason is not None:
+        k = indices.shape[1]
+        if k != cor.get("slots"):
+            helpers = [bpy.data.objects[name] for name in cor["helpers"]]
+            gn_cor.refill_cor_slot_group(group, arm, _rest(bones), helpers, k)
+            for name in cor.get("slot_attributes") or ():
+                if mesh.attributes.get(name) is not None:
+                    mesh.attributes.remove(mesh.attributes[name])
+            cor["slots"] = k
+        cor["slot_attributes"] = _write_slots(mesh, indices, weights)
+        cor["weights"] = list(signature)
+        done = "weights"
+    if in_paint:
+        cor["centres_pending"] = True
+    else:
+        centres = _check_centers(mesh_object, default_centers(mesh_object, arm))
+        mesh.attributes[gn_cor.CENTER_ATTRIBUTE].data.foreach_set("vector", centres.ravel())
+        cor["signature"] = centers_signature(mesh_object, arm)
+        cor["centres_pending"] = False
+        done = "weights+centres" if done else "centres"
+    _save_record(mesh_object, record)
+    mesh.update_tag()
+    return done
+
+
+def _on_update(scene, depsgraph=None):
+    """depsgraph_update_post / frame_change_post: refresh the copied weights of each updated Mesh's
+    CoR stacks (freshness's handler, first in line, has counted the update already)."""
+    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
+        return
+    import bpy
+
+    meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
+    if not meshes:
+        return
+    _busy[0] = True
+    try:
+        for obj in bpy.data.objects:
+            if obj.type == "MESH" and obj.data in meshes and PROPERTY in obj.keys():
+                try:
+                    refresh_weights(obj)
+                except (ValueError, RuntimeError, ReferenceError) as exc:  # never a traceback from a handler
+                    print(f"dqskin: could not refresh the CoR weights of {obj.name}: {exc}")
+    finally:
+        _busy[0] = False
+
+
+_HANDLERS = None
+
+
+def _handlers():
+    global _HANDLERS
+    if _HANDLERS is None:
+        from bpy.app.handlers import persistent
+
+        handler = persistent(_on_update)
+        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler))
+    return _HANDLERS
+
+
+def register():
+    """Install the weight refresh (the add-on's register); after freshness's handler."""
+    import bpy
+
+    freshness.watch()
+    for name, handler in _handlers():
+        handlers = getattr(bpy.app.handlers, name)
+        if handler not in handlers:
+            handlers.append(handler)
+
+
+def unregister():
+    import bpy
+
+    for name, handler in _handlers():
+        handlers = getattr(bpy.app.handlers, name)
+        while handler in handlers:
+            handlers.remove(handler)

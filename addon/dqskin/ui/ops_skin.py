@@ -79,31 +79,28 @@ class DQSKIN_OT_bind(Operator):
         """Synchronous (scripts, headless ``bpy.ops``, several meshes): every mesh the tools act on
         (``properties.require_meshes``: the selected meshes and those a selected armature deforms),
         one report each; the bar follows the reads and the centres."""
-        from ..errors import SkinningError
-
         meshes = properties.require_meshes(self, context)
         if not meshes:
             return {'CANCELLED'}
         wm = context.window_manager
         wm.progress_begin(0.0, 1.0)
         count = len(meshes)
-        try:
-            for i, mesh_object in enumerate(meshes):
-                def bar(f, start=i / count):
-                    wm.progress_update(start + f / count)
 
-                state = self._begin(context, progress=lambda f: bar(0.1 * f), mesh_object=mesh_object)
-                if state is None:
-                    return {'CANCELLED'}
-                if state["job"] is not None:
-                    state["job"].run(progress=lambda f: bar(0.1 + 0.9 * f))
-                self._finish(context)
-            return {'FINISHED'}
-        except SkinningError as exc:  # the meshes before it keep their (complete) binds
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        def bind(mesh_object, i):
+            def bar(f, start=i / count):
+                wm.progress_update(start + f / count)
+
+            state = self._begin(context, progress=lambda f: bar(0.1 * f), mesh_object=mesh_object)
+            if state["job"] is not None:
+                state["job"].run(progress=lambda f: bar(0.1 + 0.9 * f))
+            self._finish(context)  # reports the bind itself
+            return None
+
+        try:  # an error stops it; the meshes before keep their (complete) binds
+            _done, failed = properties.for_each_target(self, meshes, bind, stop_on_error=True)
         finally:
             wm.progress_end()
+        return {'CANCELLED'} if failed else {'FINISHED'}
 
     def invoke(self, context, event):
         """From the UI: the centres are computed in a worker thread, Esc cancels."""
@@ -190,7 +187,8 @@ def _status(context, text):
 
 @transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_preview_toggle(Operator):
-    """Show this mesh skinned by dqskin, following the pose live; run again to restore the mesh"""
+    """Show this mesh skinned by its DQ Skin method, following the pose: in the modifier stack where Blender
+    can host the method, else as a preview copy; run again to restore the mesh"""
 
     bl_idname = "dqskin.preview_toggle"
     bl_label = "Toggle Live Preview"
@@ -204,28 +202,29 @@ class DQSKIN_OT_preview_toggle(Operator):
         """Every mesh the tools act on (``properties.require_meshes``): when any of them shows its
         preview, all previews go; else each gets one. One report per mesh."""
         from ..blender import live
+        from ..errors import SkinningError
 
         meshes = properties.require_meshes(self, context)
         if not meshes:
             return {'CANCELLED'}
         showing = [m for m in meshes if live.is_active(m) or m.dqskin.saved_state]
         if showing:
-            for mesh_object in showing:
-                live.disable(mesh_object)
-                if len(meshes) > 1:
-                    self.report({'INFO'}, f"{mesh_object.name}: live preview off")
+            properties.for_each_target(self, showing, lambda m, _i: live.disable(m) or "live preview off")
             return {'FINISHED'}
-        enabled = []
-        for mesh_object in meshes:
+
+        def enable(mesh_object, _index):
             error = live.enable(mesh_object)
-            if error:  # all or nothing: the meshes before it get their own state back
-                for done in reversed(enabled):
-                    live.disable(done)
-                self.report({'ERROR'}, error)
-                return {'CANCELLED'}
-            enabled.append(mesh_object)
-            if len(meshes) > 1:
-                self.report({'INFO'}, f"{mesh_object.name}: live preview on")
+            if error:
+                raise SkinningError(error)
+            if live.in_stack(mesh_object):
+                return "live preview on, in the modifier stack"
+            return f"live preview on, as a preview copy ({live.where(mesh_object)[1]})"
+
+        enabled, failed = properties.for_each_target(self, meshes, enable, stop_on_error=True, report_each=True)
+        if failed:  # all or nothing: the meshes before it get their own state back
+            for done in reversed(enabled):
+                live.disable(done)
+            return {'CANCELLED'}
         return {'FINISHED'}
 
 

@@ -19,9 +19,7 @@ METHOD_ITEMS = (
 )
 ENGINE_ITEMS = (
     ('NODES', "Geometry Nodes", "CoR in one Geometry Nodes tree over the bind's influences, bones read from helper "
-     "Empties (the fastest; weights copied: Apply again after painting)"),
-    ('GROUPS', "Geometry Nodes, Live Weights", "CoR in Geometry Nodes reading the vertex groups live, one step "
-     "per bone (slower)"),
+     "Empties (the fastest; weights copied, and kept current while DQ Skin is installed)"),
     ('MODIFIERS', "Armature Modifiers", "CoR as DQS(v) - DQS(centre) + LBS(centre) by three Armature "
      "modifiers: no helpers, weights live, exact for unscaled bones only"),
 )
@@ -68,36 +66,37 @@ class DQSKIN_OT_apply_to_stack(Operator):
         return properties.poll_mode(cls, context, ('OBJECT', 'POSE'))
 
     def execute(self, context):
-        from ..blender import stack
-        from ..errors import DqskinError
+        from ..blender import live, stack
+        from ..errors import DqskinError, SkinningError
 
         meshes = _targets(self, context)
         if not meshes:
             return {'CANCELLED'}
-        done, failed, changed = [], [], False
+        changed = []
         wm = context.window_manager
-        for mesh_object in meshes:
+
+        def apply(mesh_object, _index):
             settings = getattr(mesh_object, "dqskin", None)
-            if settings is not None and (settings.preview or settings.saved_state):
-                failed.append(f"{mesh_object.name}: its Live Preview is on; turn it off first")
-                continue
+            if settings is not None and (settings.saved_state or (settings.preview and not live.in_stack(mesh_object))):
+                raise SkinningError(f"{mesh_object.name}: its Live Preview copy is on; turn it off first")
             method, blend_group = _method_of(self, mesh_object)
             had_stack = stack.stack_state(mesh_object) is not None
             wm.progress_begin(0.0, 1.0)
             try:
                 stack.apply_to_stack(mesh_object, method, blend_group=blend_group, engine=self.engine.lower(),
                                      progress=wm.progress_update)
-                done.append(f"{mesh_object.name} ({method})")
-                changed = True
-            except DqskinError as exc:
-                failed.append(str(exc))
-                changed = changed or had_stack  # a re-apply first took the old stack out
+            except DqskinError:
+                if had_stack:
+                    changed.append(mesh_object)  # a re-apply first took the old stack out
+                raise
             finally:
                 wm.progress_end()
-        for message in failed:
-            self.report({'ERROR'}, message)
-        if done:
-            self.report({'INFO'}, "In the modifier stack: " + ", ".join(done))
+            changed.append(mesh_object)
+            if settings is not None and settings.preview:
+                settings.preview = False  # the Live Preview's stack is now kept for good
+            return f"in the modifier stack ({method})"
+
+        properties.for_each_target(self, meshes, apply, report_each=True)
         # FINISHED whenever something changed, so that the change is one undo step.
         return {'FINISHED'} if changed else {'CANCELLED'}
 
@@ -116,27 +115,38 @@ class DQSKIN_OT_remove_from_stack(Operator):
 
     def execute(self, context):
         from ..blender import stack
-        from ..errors import DqskinError
 
         meshes = _targets(self, context)
         if not meshes:
             return {'CANCELLED'}
-        removed, changed = [], False
-        for mesh_object in meshes:
-            try:
-                if stack.remove_from_stack(mesh_object):
-                    removed.append(mesh_object.name)
-                    changed = True
-            except DqskinError as exc:
-                self.report({'ERROR'}, str(exc))
-        if removed:
-            self.report({'INFO'}, "Restored the modifier stack of " + ", ".join(removed))
-        elif not changed:
+
+        def remove(mesh_object, _index):
+            if not stack.remove_from_stack(mesh_object):
+                return None
+            settings = getattr(mesh_object, "dqskin", None)
+            if settings is not None and settings.preview:
+                settings.preview = False  # it was the Live Preview's stack
+            return "modifier stack restored"
+
+        done, failed = properties.for_each_target(self, meshes, remove, report_each=True)
+        if not done and not failed:
             self.report({'INFO'}, "Nothing of DQ Skin is in the stack of " + ", ".join(o.name for o in meshes))
-        return {'FINISHED'} if changed else {'CANCELLED'}
+        return {'FINISHED'} if done else {'CANCELLED'}
 
 
 classes = (
     DQSKIN_OT_apply_to_stack,
     DQSKIN_OT_remove_from_stack,
 )
+
+
+def register():
+    from ..blender import stack
+
+    stack.register()  # keeps the "nodes" engine's copied weights current
+
+
+def unregister():
+    from ..blender import stack
+
+    stack.unregister()

@@ -169,20 +169,31 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
         if settings.preview_error:
             box = layout.box()
             box.label(text=settings.preview_error, icon='ERROR')
+        col = layout.column(align=True)
+        if settings.preview and live.in_stack(mesh_object):
+            col.label(text="In the stack: renders and exports get it", icon='MODIFIER')
+        elif settings.preview:
+            col.label(text="Preview copy: " + (live.where(mesh_object)[1] or "dqskin's engine"), icon='DUPLICATE')
+        else:  # says what Start will do, and why
+            place, why = live.where(mesh_object)
+            col.label(text="Goes into the modifier stack" if place == "stack" else f"Preview copy: {why}",
+                      icon='MODIFIER' if place == "stack" else 'DUPLICATE')
+        layout.prop(settings, "preview_copy")
         if not settings.preview:
             layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Start Preview", icon='PLAY')
             return
-        col = layout.column(align=True)
-        if settings.preview_object is not None:
-            _value_row(col, "Object", settings.preview_object.name, icon='OUTLINER_OB_MESH')
-        times = live.frame_times(mesh_object)
-        if times:
-            recent = sorted(times[-30:])
-            _value_row(col, "Update", f"{recent[len(recent) // 2] * 1000.0:.1f} ms")
-        elif not live.is_active(mesh_object):
-            col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
-        # The preview does not render (hide_render): renders show Blender's own modifier.
-        layout.label(text="Viewport only: bake to render", icon='INFO')
+        if not live.in_stack(mesh_object):
+            col = layout.column(align=True)
+            if settings.preview_object is not None:
+                _value_row(col, "Object", settings.preview_object.name, icon='OUTLINER_OB_MESH')
+            times = live.frame_times(mesh_object)
+            if times:
+                recent = sorted(times[-30:])
+                _value_row(col, "Update", f"{recent[len(recent) // 2] * 1000.0:.1f} ms")
+            elif not live.is_active(mesh_object):
+                col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
+            # The copy does not render (hide_render): renders show Blender's own modifier.
+            layout.label(text="Viewport only: bake to render", icon='INFO')
         layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Stop and Restore", icon='LOOP_BACK')
 
 
@@ -201,7 +212,8 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
         else:
             engine = (state.get("cor") or {}).get("engine")
             text = state["method"].upper() + (f" ({engine})" if engine else "")
-            col.label(text=f"In the stack: {text}", icon='MODIFIER')
+            col.label(text=f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
+                      icon='MODIFIER')
             if stack.centers_are_stale(mesh_object):
                 col.label(text="Centres out of date: Apply again", icon='ERROR')
         if context.object is not None and context.object.type == 'ARMATURE':

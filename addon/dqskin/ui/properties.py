@@ -11,7 +11,7 @@ comparison's metrics). Values the user must not edit are drawn as labels by the 
 Property names are a contract with the bridge, which reads ``Object.dqskin`` where it exists and
 works without it (a plain script without ``dqskin.register()``): ``skinning.method_from_settings``
 and the Blend method read ``method`` and ``blend_group``; ``freshness.bind_is_stale`` reads
-``bind_signature``; ``live`` reads and writes ``preview``, ``preview_object``, ``saved_state`` and
+``bind_signature``; ``live`` reads and writes ``preview``, ``preview_copy``, ``preview_object``, ``saved_state`` and
 ``preview_error``. Keep those names. (The definition stays here, with the other PropertyGroups,
 because Blender's registration of them is ui business; the bridge only reads.)
 """
@@ -153,6 +153,34 @@ def target_meshes(context):
 
     skinned = [m for m in found if driving_armatures(m)]
     return skinned or found[:1]
+
+
+def for_each_target(operator, meshes, act, stop_on_error=False, report_each=False):
+    """Run ``act(mesh_object, index)`` for each mesh of ``meshes``, the loop every multi-mesh operator shares.
+
+    ``act`` returns a short text of what it did (or None: nothing done). A ``DqskinError`` it raises is
+    reported as one ERROR line (naming the mesh, as the bridge's messages do); with ``stop_on_error`` the
+    meshes after it are left alone. Each text is reported as INFO (naming the mesh) when there are several
+    meshes, or always with ``report_each``.
+    Returns ``(done, failed)``: the meshes ``act`` did something for, and the messages of the failures.
+    """
+    from ..errors import DqskinError
+
+    done, failed = [], []
+    for index, mesh_object in enumerate(meshes):
+        try:
+            text = act(mesh_object, index)
+        except DqskinError as exc:
+            failed.append(str(exc))
+            operator.report({'ERROR'}, str(exc))
+            if stop_on_error:
+                break
+            continue
+        if text:
+            done.append(mesh_object)
+            if report_each or len(meshes) > 1:
+                operator.report({'INFO'}, f"{mesh_object.name}: {text}")
+    return done, failed
 
 
 def require_meshes(operator, context):
@@ -328,12 +356,22 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
     preview: BoolProperty(
         name="Live Preview",
         description=(
-            "Show this mesh skinned by dqskin, following the pose while scrubbing, "
-            "playing back or moving bones. Viewport only: renders show Blender's own Armature "
-            "modifier; for renders, bake. Turning it off restores the mesh as it was"
+            "Show this mesh skinned by its DQ Skin method, following the pose. In the modifier stack "
+            "wherever Blender can host the method (renders and exports get it, weight painting works); "
+            "else (CoR before Blender 4.2, with B-Bones or a mask group) a preview copy for the viewport "
+            "only. Turning it off restores the mesh as it was"
         ),
         default=False,
         update=_update_preview,
+    )
+    preview_copy: BoolProperty(
+        name="Preview Copy",
+        description=(
+            "Show the live preview as a copy skinned by DQ Skin's own engine, even where the modifier "
+            "stack could host the method (to check one against the other); viewport only"
+        ),
+        default=False,
+        update=_update_method,
     )
 
     # Bind summary (written by record_bind, for dqskin.bind and dqskin.add_sample_rig).
