@@ -796,8 +796,8 @@ def test_a_refused_reapply_keeps_the_stack_there():
     with pytest.raises(stack.SkinningError, match="NaN"):
         stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))
     arm.data.bones["b1"].bbone_segments = 3
-    with pytest.raises(stack.SkinningError, match="B-Bones"):
-        stack.apply_to_stack(mesh, "cor", centers=centers)
+    with pytest.raises(stack.SkinningError, match="B-Bones"):  # "nodes" takes them; "modifiers" does not
+        stack.apply_to_stack(mesh, "cor", centers=centers, engine="modifiers")
     assert (modifier_dump(mesh), stack.stack_state(mesh)) == applied
     arm.data.bones["b1"].bbone_segments = 1
     stack.apply_to_stack(mesh, "blend", blend_group="blend")  # an accepted re-apply replaces it
@@ -862,3 +862,34 @@ def test_nodes_engine_weights_in_weight_paint_mode(addon):
     bpy.context.view_layer.update()
     assert not stack.centers_are_stale(mesh)
     assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+
+
+@pytest.mark.parametrize("mapping", ["STRAIGHT", "CURVED"])
+def test_cor_with_b_bones_equals_the_engine(mapping):
+    """B-Bones in the "nodes" deformer: a virtual bone per segment joint (a helper following the joint, the
+    weight split between the two joints around the vertex), equal to dqskin's CoR Skinner with B-Bones."""
+    arm, mesh = three_bone_rig()
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: the stack and the Skinner agree to TOL
+    bone = arm.data.bones["b1"]
+    bone.bbone_segments = 3  # joints at thirds: the rings (every 0.25) fall between them
+    if hasattr(bone, "bbone_mapping_mode"):
+        bone.bbone_mapping_mode = mapping
+    pb = arm.pose.bones["b1"]
+    pb.bbone_curveinx, pb.bbone_curveoutz, pb.bbone_rollin = 0.3, -0.2, 0.4
+    pb.bbone_easein, pb.bbone_easeout = 0.5, 1.5
+    bpy.context.view_layer.update()
+    record = stack.apply_to_stack(mesh, "cor")
+    assert len(record["cor"]["helpers"]) == 2 + 4  # b0, b2 and b1's four joints
+    assert record["cor"]["slots"] > 3  # a B-Bone weight is split over two joints
+    for phase in (0.4, 1.0):
+        pose(arm, phase)
+        rigs.set_pose(arm, "b2", scale=(1, 1, 1))
+        bpy.context.view_layer.update()
+        got = evaluated_positions(mesh)
+        err = rigs.max_error(got, skin(mesh, "cor"), diag(mesh))
+        assert err <= TOL, err
+    # The same weights as plain bones move differently: the segments do matter.
+    assert rigs.max_error(got, _cor_expected(arm, mesh, read_bind(mesh, arm), _centre_attribute(mesh)),
+                          diag(mesh)) > 1e-3
+    assert stack.remove_from_stack(mesh)
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]

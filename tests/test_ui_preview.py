@@ -486,32 +486,33 @@ def test_preview_in_the_stack_lets_weight_paint_mode_in(addon, stack_rig):
     bpy.ops.object.mode_set(mode='OBJECT')
 
 
-def test_cor_preview_in_the_stack_and_as_a_copy_with_b_bones(addon, stack_rig):
-    """CoR goes into the stack (Blender >= 4.2); with B-Bones the CoR deformer refuses, so the same toggle
-    shows a preview copy, saying why, and both show dqskin's CoR."""
+def test_cor_preview_in_the_stack_and_as_a_copy_with_a_mask_group(addon, stack_rig):
+    """CoR goes into the stack (Blender >= 4.2, B-Bones included); with a mask group on the Armature modifier
+    the CoR deformer refuses, so the same toggle shows a preview copy, saying why; both show dqskin's CoR."""
     bpy = addon
     from dqskin.blender import live
     from dqskin.blender.skinning import skin
 
     mesh, armature = stack_rig["mesh"], stack_rig["armature"]
+    armature.data.bones[-1].bbone_segments = 3
     mesh.dqskin.method = 'COR'
     bpy.context.scene.frame_set(37)
     mesh.dqskin.preview = True
     assert live.in_stack(mesh) and mesh.dqskin.preview_error == ""
     diagonal = float(np.linalg.norm(np.ptp(_co(mesh.data), axis=0)))
     assert np.abs(_evaluated(bpy, mesh) - skin(mesh, "cor")).max() <= 1e-5 * diagonal
-    armature.data.bones[-1].bbone_segments = 4
-    place, why = live.where(mesh)
-    assert place == "copy" and "B-Bones" in why
-    mesh.dqskin.method = 'COR'  # a settings change moves it out of the stack into a copy
-    assert not live.in_stack(mesh) and mesh.dqskin.preview_object is not None and mesh.hide_get()
-    assert [m.name for m in mesh.modifiers] == ["Armature"]
     mesh.dqskin.preview = False
+    mask = mesh.vertex_groups.new(name="mask")
+    mask.add(range(len(mesh.data.vertices)), 1.0, 'REPLACE')
+    mesh.modifiers[0].vertex_group = "mask"
+    place, why = live.where(mesh)
+    assert place == "copy" and "mask group" in why
     mesh.dqskin.preview = True
     assert not live.in_stack(mesh) and mesh.dqskin.preview_object is not None and mesh.hide_get()
+    assert [m.name for m in mesh.modifiers] == ["Armature"] and mesh.modifiers[0].vertex_group == "mask"
     np.testing.assert_allclose(_co(mesh.dqskin.preview_object.data), skin(mesh, "cor"), atol=1e-5)
-    armature.data.bones[-1].bbone_segments = 1
-    mesh.dqskin.method = 'COR'  # a settings change moves it back into the stack
+    mesh.modifiers[0].vertex_group = ""  # the mask goes: a settings change moves it into the stack
+    mesh.dqskin.method = 'COR'
     assert live.in_stack(mesh) and mesh.dqskin.preview_object is None and not mesh.hide_get()
     mesh.dqskin.preview = False
     assert not live.is_active(mesh)

@@ -41,11 +41,11 @@ Index Switch over the per-bone single values:
 * **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
   the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
   gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
-* **B-Bone segments:** not handled: ``dqskin.blender.stack`` refuses CoR on a rig with B-Bones of
-  more than one segment. The way in is ``dqskin.core.bbone``'s virtual bones (one per segment,
-  the weight split between two neighbouring segments): the slots would name virtual bones, each
-  with a helper whose transform is its segment's (not yet checked: whether Copy Transforms with
-  "Follow B-Bone" at the segment's head/tail position gives exactly the segment matrix).
+* **B-Bone segments:** virtual bones (``dqskin.blender.stack``): one "bone" per B-Bone segment joint,
+  read from a helper that follows the joint (Copy Transforms with Follow B-Bone at head/tail = joint / S
+  gives exactly ``PoseBone.bbone_segment_matrix``), with ``R_j = matrix_local @ rest joint`` (inverted
+  as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
+  vertex is made at Apply, so the tree does not change shape.
 """
 __all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "build_glue_group", "slot_attributes",
            "MIN_VERSION", "group_inputs")
@@ -173,7 +173,7 @@ def _bone_terms(b, armature_object, bones, helpers):
     arm_back = inverse_arm.outputs["Matrix"]
     terms = []
     for (_group, rest), helper in zip(bones, helpers):
-        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse_rigid(rest))), arm_back)
+        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse(rest))), arm_back)
         sep = b.node("FunctionNodeSeparateTransform")
         b.link(m, sep.inputs[0])
         quat = b.node("FunctionNodeRotationToQuaternion")
@@ -291,13 +291,12 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
-def _inverse_rigid(matrix):
-    """Inverse of a rigid 4x4 (nested rows) as nested rows: bone rest matrices are rigid."""
-    r = [[float(matrix[i][j]) for j in range(3)] for i in range(3)]
-    t = [float(matrix[i][3]) for i in range(3)]
-    rt = [[r[j][i] for j in range(3)] for i in range(3)]
-    ti = [-sum(rt[i][k] * t[k] for k in range(3)) for i in range(3)]
-    return [rt[0] + [ti[0]], rt[1] + [ti[1]], rt[2] + [ti[2]], [0.0, 0.0, 0.0, 1.0]]
+def _inverse(matrix):
+    """Inverse of a 4x4 affine (nested rows) as nested rows: a bone's rest matrix, or a B-Bone joint's
+    (``matrix_local @ rest joint``, which may carry the rest B-Bone's scale)."""
+    import numpy as np
+
+    return np.linalg.inv(np.asarray(matrix, dtype=np.float64)).tolist()
 
 
 DQS_VERTEX_ATTRIBUTE = "dqskin_cor_dqs_vertex"

@@ -10,7 +10,7 @@ what renders and exports get, modifiers below keep working and weight painting w
 Apply to Stack while it is on keeps it there for good (the record is no longer the preview's).
 
 **A preview copy** (``"copy"``) only where the stack cannot host the method (``stack.refusal``): CoR
-before Blender 4.2 (3.4 through the legacy add-on route), CoR with B-Bones, a mask group or envelopes,
+before Blender 4.2 (3.4 through the legacy add-on route), CoR with a mask group or envelopes,
 the blend with a mask group; and when the mesh's "Preview Copy" option asks for dqskin's own numpy
 engine (to check it against the stack). Then:
 

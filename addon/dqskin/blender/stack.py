@@ -57,9 +57,15 @@
   earlier ``dqskin_cor_center`` attribute (centres kept with the .blend at bind) is kept when equal,
   else saved as ``dqskin_cor_center_before`` and put back by :func:`remove_from_stack`.
 
-  Refused (SkinningError, nothing changed): B-Bones with segments > 1 (the deformer has one
-  rotation per bone; dqskin's B-Bones as virtual bones are not wired into it yet), a mask group or
-  envelopes on the Armature modifier, a linked (not overridden) object, Blender before 4.2.
+  **B-Bones** ("nodes"): virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
+  segments is S + 1 joints, each with its own helper (Copy Transforms with Follow B-Bone at head/tail =
+  joint / S, which gives exactly Blender's joint matrix) and rest matrix ``matrix_local @ rest joint``; each
+  vertex's B-Bone weight is split between the two joints around its rest position at Apply (and at each
+  weight refresh), so the slots may be up to twice the bind's influences. A moved mesh object (relative
+  to its armature) or a changed rest B-Bone moves vertices between segments: Apply again.
+
+  Refused (SkinningError, nothing changed): a mask group or envelopes on the Armature modifier, B-Bones
+  with the "modifiers" engine, a linked (not overridden) object, Blender before 4.2.
 
   Everything lives in the current file.
 
@@ -259,7 +265,7 @@ def _armature_of(mesh_object, state):
     return mod, settings.armature_object, settings.mask_group, settings.use_envelopes
 
 
-def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes):
+def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, engine="nodes"):
     """Why the stack cannot host ``method`` on this set-up (one line), or None."""
     import bpy
 
@@ -274,17 +280,17 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes):
     if mask_group or use_envelopes:
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                 "envelopes, which the CoR deformer does not reproduce; turn them off")
-    if any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
-        return (f"{arm.name}: has B-Bones (segments > 1), which the CoR deformer does not "
-                "reproduce yet; set their segments to 1")
+    if engine != "nodes" and any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
+        return (f"{arm.name}: has B-Bones (segments > 1), which the '{engine}' CoR engine does not "
+                "reproduce; use the 'nodes' engine or set their segments to 1")
     return None
 
 
 def refusal(mesh_object, method, blend_group=None):
     """Why the modifier stack cannot host ``method`` for ``mesh_object`` (one line), or None when it can.
 
-    Only the stack's own limits (Blender before 4.2 for CoR, B-Bones or a mask group or envelopes with
-    CoR, a mask group with the blend): there dqskin's own engine still can skin the mesh (the live
+    Only the stack's own limits (Blender before 4.2 for CoR, a mask group or envelopes with CoR, a mask
+    group with the blend): there dqskin's own engine still can skin the mesh (the live
     preview's copy). A set-up no route reproduces, a missing blend group, a linked object: None here;
     :func:`apply_to_stack` reports those. Never raises for a set-up.
     """
@@ -326,7 +332,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, engine="
     if method == "blend" and (not blend_group or blend_group not in mesh_object.vertex_groups):
         raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
                             "pick an existing group")
-    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
+    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, engine)
     if refused:
         raise SkinningError(refused)
     if method == "cor":
@@ -398,8 +404,12 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    for bone in (bones if engine == "nodes" else ()):
-        name = f"dqskin {arm.name} {bone.name}"
+    virtual = _virtual_bones(arm, bones) if engine == "nodes" else []
+    for bone_name, joint, segments, _rest_matrix in virtual:
+        # A plain bone's helper copies the bone; a B-Bone has one helper per segment joint, copying the
+        # B-Bone's shape at that joint (Follow B-Bone at head/tail = joint / segments: exactly Blender's
+        # joint matrix, PoseBone.bbone_segment_matrix, checked to 5e-7 with ease, curve, roll and scale).
+        name = f"dqskin {arm.name} {bone_name}" + (f" {joint}" if segments > 1 else "")
         helper = bpy.data.objects.get(name)
         if helper is None or helper.library is not None:
             helper = bpy.data.objects.new(name, None)
@@ -408,13 +418,17 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
             collection.objects.link(helper)
             con = helper.constraints.new("COPY_TRANSFORMS")
             con.target = arm
-            con.subtarget = bone.name
+            con.subtarget = bone_name
+        con = helper.constraints[0]  # (a helper kept from an earlier Apply: its bone may have new segments)
+        if segments > 1 and (not con.use_bbone_shape or con.head_tail != joint / segments):
+            con.use_bbone_shape = True
+            con.head_tail = joint / segments
         helpers.append(helper)
         info["helpers"].append(helper.name)
     # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
     # never touches another's); the helpers are per rig, shared by its meshes.
     group_name = f"{group_name} {mesh_object.name}"
-    rest = _rest(bones)
+    rest = [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in virtual]
     if engine == "modifiers":
         glue = []
         for kind, kwargs in (("keep vertex", {"store": gn_cor.DQS_VERTEX_ATTRIBUTE, "to_centre": True}),
@@ -480,14 +494,37 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
     return info
 
 
-def _rest(bones):
-    """(vertex group name, rest matrix as nested rows) per deforming bone: what the slot tree is built from."""
-    return [(b.name, [list(r) for r in b.matrix_local]) for b in bones]
+def _rig(arm, bones):
+    """``core.bbone.BBoneRig`` of ``bones`` (virtual bones: a plain bone is one, a B-Bone its S + 1 joints)."""
+    from . import bbone as _bbone
+
+    return _bbone.read_rig(arm, [b.name for b in bones])
+
+
+def _virtual_bones(arm, bones):
+    """Per virtual bone of ``bones``, in ``_rig``'s order: (bone name, joint, segments, rest matrix R in
+    armature space: ``matrix_local`` for a plain bone, ``matrix_local @ rest joint`` for a B-Bone joint)."""
+    rig = _rig(arm, bones)
+    out = []
+    for v in range(rig.virtual_count):
+        b = int(rig.owner[v])
+        out.append((bones[b].name, int(rig.joint[v]), int(rig.segments[b]), rig.matrix_local[b] @ rig.rest_joints[v]))
+    return out
+
+
+def _rest(arm, bones):
+    """(name, rest matrix as nested rows) per virtual bone: what the slot tree is built from."""
+    return [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in _virtual_bones(arm, bones)]
 
 
 def _slots(mesh_object, arm, bones):
-    """The bind's (bone positions in ``bones``, weights), (N, k) int32 / float32, for the "nodes" engine."""
+    """The bind's (virtual bone positions, weights), (N, k) int32 / float32, and its signature, for the "nodes"
+    engine. A B-Bone's weight is split between the two joints around the vertex's rest position
+    (``core.bbone.expand_bind``, as Blender and dqskin's Skinner do), so k may be up to twice the bind's."""
+    from ..core import bbone as _core_bbone
+    from . import armature as _armature
     from . import bind as _bind
+    from .mesh_io import read_positions
 
     bind = _bind.read_bind(mesh_object, arm)
     order = {bone.name: i for i, bone in enumerate(bones)}
@@ -497,7 +534,16 @@ def _slots(mesh_object, arm, bones):
                             "turn their Deform option on or remove those groups")
     remap = np.array([order[name] for name in bind.bone_names] or [0], dtype=np.int32)
     indices = remap[bind.indices] if bind.indices.size else np.zeros((len(bind.weights), 0), np.int32)
-    return (np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(bind.weights, dtype=np.float32),
+    weights = bind.weights
+    rig = _rig(arm, bones)
+    if len(rig.bbones) and indices.size:
+        m = _armature.target_to_armature(arm, mesh_object)
+        points = read_positions(mesh_object.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        try:
+            indices, weights = _core_bbone.expand_bind(rig, indices, weights, points)
+        except ValueError as exc:
+            raise SkinningError(f"{mesh_object.name}: cannot split the weights over B-Bone segments: {exc}") from None
+    return (np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(weights, dtype=np.float32),
             bind.signature)
 
 
@@ -679,7 +725,7 @@ def refresh_weights(mesh_object):
         k = indices.shape[1]
         if k != cor.get("slots"):
             helpers = [bpy.data.objects[name] for name in cor["helpers"]]
-            gn_cor.refill_cor_slot_group(group, arm, _rest(bones), helpers, k)
+            gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k)
             for name in cor.get("slot_attributes") or ():
                 if mesh.attributes.get(name) is not None:
                     mesh.attributes.remove(mesh.attributes[name])

@@ -358,7 +358,7 @@ class DQSkinObjectSettings(bpy.types.PropertyGroup):
         description=(
             "Show this mesh skinned by its DQ Skin method, following the pose. In the modifier stack "
             "wherever Blender can host the method (renders and exports get it, weight painting works); "
-            "else (CoR before Blender 4.2, with B-Bones or a mask group) a preview copy for the viewport "
+            "else (CoR before Blender 4.2 or with a mask group) a preview copy for the viewport "
             "only. Turning it off restores the mesh as it was"
         ),
         default=False,
