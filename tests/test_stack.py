@@ -893,3 +893,22 @@ def test_cor_with_b_bones_equals_the_engine(mapping):
                           diag(mesh)) > 1e-3
     assert stack.remove_from_stack(mesh)
     assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+
+
+def test_removing_a_duplicates_stack_keeps_the_originals():
+    """A duplicate (Shift+D, a bake's copy) carries the record and the modifiers; removing its stack restores
+    the duplicate and leaves the original's node group and helpers working."""
+    arm, mesh = three_bone_rig()
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))
+    bpy.context.view_layer.update()
+    stack.apply_to_stack(mesh, "cor")
+    expected = evaluated_positions(mesh)
+    twin = mesh.copy()
+    twin.data = mesh.data.copy()
+    bpy.context.scene.collection.objects.link(twin)
+    assert stack.remove_from_stack(twin)
+    assert [m.name for m in twin.modifiers] == ["Armature"] and twin.modifiers[0].show_viewport
+    np.testing.assert_allclose(evaluated_positions(mesh), expected, atol=1e-6)
+    assert stack.remove_from_stack(mesh)
+    assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
+    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]

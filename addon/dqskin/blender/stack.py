@@ -636,7 +636,9 @@ def _restore(mesh_object, record):
             bpy.data.meshes.remove(holder_mesh)
     for name in cor.get("groups") or ():
         group = bpy.data.node_groups.get(name)
-        if group is not None and group.library is None:
+        # Not while another object's modifier uses it: a duplicate of the mesh (Shift+D, a bake's copy)
+        # carries the record and the modifiers, and removing its stack must not break the original's.
+        if group is not None and group.library is None and group.users == 0:
             bpy.data.node_groups.remove(group)
     if any(o is not mesh_object and ((stack_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
            for o in bpy.data.objects if o.type == "MESH"):
