@@ -293,7 +293,9 @@ def restore_hint(mesh_object):
 
 def _start_in_stack(mesh_object):
     from ..errors import SkinningError
-    from . import stack
+    from . import owned, stack
+
+    owned.require_writable(mesh_object, "put its method into its modifier stack")
 
     state = stack.stack_state(mesh_object)
     if state is not None and not state.get("preview"):
