@@ -550,3 +550,45 @@ def test_preview_in_the_stack_survives_save_and_reload(addon, stack_rig, tmp_pat
     np.testing.assert_allclose(_evaluated(bpy, mesh), skin(mesh, "dqs"), atol=1e-5)
     mesh.dqskin.preview = False
     assert not live.is_active(mesh) and mesh.modifiers[0].show_viewport and len(mesh.modifiers) == 1
+
+
+class _Layout:
+    """Records what a panel draws (label texts); every other layout call returns another recorder."""
+
+    def __init__(self, labels):
+        self.labels = labels
+
+    def label(self, text="", icon='NONE'):
+        self.labels.append(text)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: _Layout(self.labels)
+
+
+def _panel_labels(bpy):
+    from types import SimpleNamespace
+
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_preview
+
+    labels = []
+    VIEW3D_PT_dqskin_preview.draw(SimpleNamespace(layout=_Layout(labels)), bpy.context)
+    return labels
+
+
+def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
+    bpy = addon
+    mesh = stack_rig["mesh"]
+    assert "Goes into the modifier stack" in _panel_labels(bpy)
+    mesh.dqskin.preview = True
+    assert "In the stack: renders and exports get it" in _panel_labels(bpy)
+    mesh.dqskin.preview = False
+    mask = mesh.vertex_groups.new(name="mask")
+    mask.add(range(len(mesh.data.vertices)), 1.0, 'REPLACE')
+    mesh.modifiers[0].vertex_group = "mask"
+    mesh.dqskin.method = 'COR'
+    (before,) = [t for t in _panel_labels(bpy) if t.startswith("Preview copy: ")]
+    assert "mask group" in before
+    mesh.dqskin.preview = True
+    labels = _panel_labels(bpy)
+    assert before in labels and "Viewport only: bake to render" in labels
+    mesh.dqskin.preview = False
