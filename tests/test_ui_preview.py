@@ -592,3 +592,23 @@ def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
     labels = _panel_labels(bpy)
     assert before in labels and "Viewport only: bake to render" in labels
     mesh.dqskin.preview = False
+
+
+def test_preview_in_the_stack_is_undone_and_redone(addon, stack_rig):
+    bpy = addon
+    from dqskin.blender import live, stack
+
+    mesh_name = stack_rig["mesh"].name
+    before = _state(bpy)
+    bpy.ops.ed.undo_push(message="before preview")
+    assert bpy.ops.dqskin.preview_toggle('EXEC_DEFAULT', True) == {'FINISHED'}
+    assert live.in_stack(bpy.data.objects[mesh_name])
+    bpy.ops.ed.undo()
+    mesh = bpy.data.objects[mesh_name]
+    assert not mesh.dqskin.preview and not live.is_active(mesh) and stack.stack_state(mesh) is None
+    assert _state(bpy) == before
+    bpy.ops.ed.redo()
+    mesh = bpy.data.objects[mesh_name]
+    assert mesh.dqskin.preview and live.in_stack(mesh) and stack.stack_state(mesh)["preview"]
+    mesh.dqskin.preview = False
+    assert _state(bpy) == before
