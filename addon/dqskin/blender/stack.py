@@ -739,7 +739,10 @@ def refresh_weights(mesh_object):
         cor["centres_pending"] = True
     else:
         centres = _check_centers(mesh_object, default_centers(mesh_object, arm))
-        mesh.attributes[gn_cor.CENTER_ATTRIBUTE].data.foreach_set("vector", centres.ravel())
+        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is None:  # deleted by hand: the deformer reads it, so it comes back
+            attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centres.ravel())
         cor["signature"] = centers_signature(mesh_object, arm)
         cor["centres_pending"] = False
         done = "weights+centres" if done else "centres"
@@ -764,7 +767,7 @@ def _on_update(scene, depsgraph=None):
             if obj.type == "MESH" and obj.data in meshes and PROPERTY in obj.keys():
                 try:
                     refresh_weights(obj)
-                except (ValueError, RuntimeError, ReferenceError) as exc:  # never a traceback from a handler
+                except (ValueError, RuntimeError, ReferenceError, KeyError, TypeError) as exc:  # never a traceback
                     print(f"dqskin: could not refresh the CoR weights of {obj.name}: {exc}")
     finally:
         _busy[0] = False
