@@ -463,6 +463,7 @@ def test_live_preview_and_bake_with_cor_match_skin(addon, tmp_path):
     mesh = rig["mesh"]
     activate(bpy, mesh)
     mesh.dqskin.method = 'COR'
+    mesh.dqskin.preview_copy = True        # the copy is what this test checks
     assert live.enable(mesh) is None
     preview = mesh.dqskin.preview_object
     count = cor.STATS["computed"]

@@ -374,6 +374,7 @@ def test_bake_of_a_mesh_in_live_preview_leaves_the_preview_alone(addon, rig, tmp
     from dqskin.blender import live
 
     mesh = rig["mesh"]
+    mesh.dqskin.preview_copy = True        # the copy is what this test checks
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'} and live.is_active(mesh)
     disabled = []
     disable = live.disable

@@ -111,6 +111,7 @@ def test_the_tools_act_on_the_mesh_when_a_copy_label_or_preview_is_active(addon)
     mesh = candy_wrapper(bpy)["mesh"]
     activate(bpy, mesh)
     assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    mesh.dqskin.preview_copy = True        # the copy is what this test checks
     mesh.dqskin.preview = True
     c = mesh.dqskin.comparison
     labels = [o for o in bpy.data.objects if o.type == 'FONT']
