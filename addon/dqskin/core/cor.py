@@ -912,7 +912,10 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     ----------
     layout : dqskin.core.skinning.SkinLayout
     points : (N, 3) float32 rest positions, in the space of ``deform`` and ``rest``
-    centers : (N, 3) float, from :func:`rotation_centers` (same space)
+    centers : (N, 3) float, from :func:`rotation_centers` (same space), or, faster, what
+        :func:`prepare_centers` made of them for this layout once per bind. An array is
+        prepared on its first use and kept with the layout while its values stay the same
+        (compared each call: a changed array is never skinned with the old centres).
     deform, rest : (B, 4, 4) float, as for :func:`dqskin.core.skinning.dqs`
     normals : (N, 3) float32, optional rest normals
     out, normals_out : (N, 3) float32 C-contiguous arrays, optional
@@ -922,13 +925,7 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     points (N, 3) float32 and normals (N, 3) float32 unit (or None), like ``dqs``.
     """
     prepared = skinning._prepare(layout, points, normals, out, normals_out)
-    n = layout.vertex_count
-    centers = np.asarray(centers)
-    if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
-        raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
-    centers32 = np.ascontiguousarray(centers, dtype=np.float32)
-    if len(centers32) and not math.isfinite(float(centers32.sum(dtype=np.float64))):  # one pass, no temporary
-        raise ValueError("centers contain NaN or Inf (or values beyond float32)")
+    centers = _prepared_centers(layout, centers)
     deform = checks.matrices(deform, "deform", layout.bone_count)
     frame = kernels.DqsFrame(layout, deform, bone_dual_quats(deform, rest))
     blender, signed, quat = kernels.cor_tables(frame)
@@ -940,6 +937,50 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
         else:
             flip = frame.flips[c]
             table = blender if flip else signed
-            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers32)
+            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers)
 
     return skinning._execute(layout, prepared, body, "cor")
+
+
+def prepare_centers(layout, centers):
+    """The per-bind form of ``centers`` (N, 3) that :func:`cor` reads for ``layout`` (a
+    :class:`dqskin.core.kernels.CorCenters`): the centres as float32 rows in the layout's
+    processing order and the dense weights divided by each vertex's total weight. Make it once,
+    when the centres are computed or loaded, and pass it to :func:`cor` in their place: a frame
+    then neither converts nor compares them. It belongs to this layout only.
+
+    Raises ValueError for a wrong shape, a non-numeric array, NaN or Inf (or values beyond float32).
+    """
+    skinning._check_layout(layout)
+    return kernels.CorCenters(layout, _checked_centers(layout, centers))
+
+
+def _checked_centers(layout, centers):
+    n = layout.vertex_count
+    centers = np.asarray(centers)
+    if centers.shape != (n, 3) or not np.issubdtype(centers.dtype, np.number):
+        raise ValueError(f"centers must be a numeric array of shape ({n}, 3), got {centers.shape}")
+    centers32 = np.ascontiguousarray(centers, dtype=np.float32)
+    if len(centers32) and not math.isfinite(float(centers32.sum(dtype=np.float64))):  # one pass, no temporary
+        raise ValueError("centers contain NaN or Inf (or values beyond float32)")
+    return centers32
+
+
+def _prepared_centers(layout, centers):
+    """``centers`` as a :class:`~dqskin.core.kernels.CorCenters` of ``layout``."""
+    if isinstance(centers, kernels.CorCenters):
+        if centers.layout() is not layout:
+            raise ValueError("centers were prepared for another layout; call prepare_centers(layout, centers)")
+        return centers
+    n = layout.vertex_count
+    arr = np.asarray(centers)
+    kept = kernels.CorCenters.kept.get(layout)
+    if kept is not None and arr.shape == (n, 3):
+        copy, made = kept
+        same = arr is copy or np.array_equal(arr if arr.dtype == np.float32 else arr.astype(np.float32), copy)
+        if same:
+            return made
+    centers32 = _checked_centers(layout, arr)
+    made = kernels.CorCenters(layout, centers32)
+    kernels.CorCenters.kept[layout] = (centers32.copy(), made)
+    return made

@@ -19,6 +19,8 @@ one matrix product ``table[bones].T @ W`` instead. :class:`DqsFrame` bundles a p
 Nothing here checks input: :mod:`dqskin.core.skinning` has done that.
 """
 
+import weakref
+
 import numpy as np
 
 __all__ = [
@@ -31,6 +33,7 @@ __all__ = [
     "dqs_chunk",
     "blend_chunk",
     "rotation_chunk",
+    "CorCenters",
     "cor_tables",
     "cor_chunk",
     "chunk_runner",
@@ -408,38 +411,61 @@ _CL = slice(0, 12)
 _CS = slice(12, 21)
 
 
+class CorCenters:
+    """What :func:`cor_chunk` reads of one bind's centres of rotation, made once per (layout, centres).
+
+    ``c5`` (5, N) float32: the centres in the layout's processing order, as rows x, y, z, x, y (so
+    that ``p - p*`` comes out in the form the cross products take, with no gather or transpose per
+    frame); ``dense`` per chunk: the layout's dense weights times each vertex's ``1 / sum w``
+    ((bones, W') or None), so that LBS's division by the total weight happens inside the chunk's
+    one matrix product (the quaternion's scale does not matter: it is normalised). A single-bone
+    vertex has the relative weight 1 and total 1, so its row of W' is exactly its row of W.
+    Memory: 20 bytes a vertex plus 4 bytes per (vertex, bone of its chunk).
+
+    ``kept`` (class attribute, weak in the layout): layout -> (a copy of the float32 centres, their
+    CorCenters), the last centres array :func:`dqskin.core.cor.cor` was given for that layout.
+    """
+
+    kept = weakref.WeakKeyDictionary()
+
+    def __init__(self, layout, centers32):
+        order = layout._order
+        c = centers32 if order is None else centers32[order]
+        self.layout = weakref.ref(layout)
+        self.c5 = np.empty((5, len(c)), np.float32)
+        self.c5[0:3] = c.T
+        self.c5[3:5] = self.c5[0:2]
+        inv = layout._inv_total
+        self.dense = [
+            None if d is None else (d[0], d[1] * inv[s:e]) for d, (s, e, _) in zip(layout._dense, layout._chunks)
+        ]
+
+
 def cor_tables(frame):
     """(blender, signed, quat) float32 tables of :func:`cor_chunk` for a :class:`DqsFrame`:
-    (B, 18 or 27) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
-    quaternion as (w, x, y, z, x, y) (the sum's last 5 rows are then the vector part as the cross
-    products take it) with Blender's signs (``blender``) or hemisphere-signed for chunks without
-    flips (``signed``); ``quat`` (B, 6) Blender's quaternions alone."""
+    (B, 16 or 25) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
+    quaternion (w, x, y, z), with Blender's signs (``blender``) or hemisphere-signed for chunks
+    without flips (``signed``); ``quat`` (B, 4) Blender's quaternions alone (16-byte rows: numpy's
+    fast row gather)."""
     quat, signed = frame.quat_tables()
     extra = [frame.table[:, _S]] if frame.scaled else []
-    q6 = [np.concatenate([q, q[:, 1:3]], axis=1) for q in (quat, signed)]
-    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in q6)
-    return tables + (np.ascontiguousarray(q6[0]),)
+    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in (quat, signed))
+    return tables + (quat,)
 
 
-def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, centers):
-    """Centers of Rotation of chunk c: ``R(q) S (p − p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
-
-    ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
-    signed one). The LBS and scale rows are plain weighted sums: where the chunk has dense
-    weights, one matrix product (with the quaternions too when the chunk cannot flip); the
-    quaternions of a chunk that can flip are summed slot by slot with :func:`_dqs_sum`'s sign
-    test (4 rows a slot). ``centers`` (N, 3) float32 are the p*; inputs in ws.p5, ws.n5.
-    """
+def _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense):
+    """(rows, n) weighted sum of chunk c's rows of ``table`` (:func:`cor_tables`), the quaternion
+    rows (the last 4) with DQS's sign rule. ``dense``: the chunk's (bones, W') of
+    :class:`CorCenters` or None; with it the sum is already divided by the total weight."""
     idx, wgt = layout._slot_indices, layout._slot_weights
     rows = table.shape[1]
-    nq = rows - 6
-    scaled = rows > 18
+    nq = rows - 4
     acc, gat, dot, w = ws.acc[:rows], ws.gat[:rows], ws.dot, ws.wgt
-    cq, c4 = slice(nq, rows), slice(nq, nq + 4)  # the 6 quaternion rows, the 4 distinct ones
-    dense = layout._dense[c]
-    if dense is not None and not flip:
+    cq = slice(nq, rows)
+    if dense is not None and not flip:  # everything in one product (4 + 12 rows: DQS's 8 + 8)
         np.matmul(table[dense[0]].T, dense[1], out=acc)
-    elif dense is not None:
+        return acc
+    if dense is not None:  # the plain rows in one product, the quaternions slot by slot
         np.matmul(table[dense[0], :nq].T, dense[1], out=acc[:nq])
         qa, qg = acc[cq], gat[cq]
         _gather(ws, quat, idx[0, s:e], qa)
@@ -447,53 +473,75 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
             np.multiply(qa, wgt[0, s:e], out=qa)
         for j in range(1, k):
             _gather(ws, quat, idx[j, s:e], qg)
-            np.einsum("ij,ij->j", qg[:4], qa[:4], out=dot)
-            np.add(dot, 0.0, out=dot)  # −0.0 counts as 0: no flip
+            np.einsum("ij,ij->j", qg, qa, out=dot)
+            np.add(dot, 0.0, out=dot)  # -0.0 counts as 0: no flip
             np.copysign(wgt[j, s:e], dot, out=w)
             np.multiply(qg, w, out=qg)
             np.add(qa, qg, out=qa)
-    else:
-        _gather(ws, table, idx[0, s:e], acc)
-        if not layout._first_is_one[c]:
-            np.multiply(acc, wgt[0, s:e], out=acc)
-        for j in range(1, k):
-            _gather(ws, table, idx[j, s:e], gat)
-            if flip:  # Blender's test on the quaternion rows; the others take the plain weight
-                np.einsum("ij,ij->j", gat[c4], acc[c4], out=dot)
-                np.add(dot, 0.0, out=dot)
-                np.copysign(wgt[j, s:e], dot, out=w)
-                np.multiply(gat[cq], w, out=gat[cq])
-                np.multiply(gat[:nq], wgt[j, s:e], out=gat[:nq])
-            else:
-                np.multiply(gat, wgt[j, s:e], out=gat)
-            np.add(acc, gat, out=acc)
-    p5, e5, res, t3, t4 = ws.p5, ws.e5, ws.res, ws.t3, ws.t4
-    inv_total = layout._inv_total[s:e]
-    _load(ws, centers, e5, layout._order, s, e)
-    # LBS(p*), exactly as lbs_chunk computes a point's
-    np.multiply(acc[0:3], e5[0], out=res)
-    for i in (1, 2):
-        np.multiply(acc[3 * i : 3 * i + 3], e5[i], out=t3)
-        np.add(res, t3, out=res)
-    np.add(res, acc[9:12], out=res)
-    np.multiply(res, inv_total, out=res)
-    d = e5[0:3]
-    np.subtract(p5, e5, out=e5)  # p − p* (rows x, y, z, x, y): exactly 0 for a one-bone vertex (p* = p)
-    if scaled:  # S d, S = the weight-blended scale matrices
-        sd = ws.t3b
+        return acc
+    _gather(ws, table, idx[0, s:e], acc)
+    if not layout._first_is_one[c]:
+        np.multiply(acc, wgt[0, s:e], out=acc)
+    for j in range(1, k):
+        _gather(ws, table, idx[j, s:e], gat)
+        if flip:  # Blender's test on the quaternion rows; the others take the plain weight
+            np.einsum("ij,ij->j", gat[cq], acc[cq], out=dot)
+            np.add(dot, 0.0, out=dot)
+            np.copysign(wgt[j, s:e], dot, out=w)
+            np.multiply(gat[cq], w, out=gat[cq])
+            np.multiply(gat[:nq], wgt[j, s:e], out=gat[:nq])
+        else:
+            np.multiply(gat, wgt[j, s:e], out=gat)
+        np.add(acc, gat, out=acc)
+    return acc
+
+
+def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, prepared):
+    """Centers of Rotation of chunk c: ``R(q) S (p - p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
+
+    ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
+    signed one); ``prepared`` the :class:`CorCenters` of the layout. The LBS and scale rows are
+    plain weighted sums: where the chunk has dense weights, one matrix product with W' (with the
+    quaternions too when the chunk cannot flip); the quaternions of a chunk that can flip are
+    summed slot by slot with DQS's sign test (4 rows a slot). Inputs in ws.p5, ws.n5.
+    """
+    dense = prepared.dense[c]
+    acc = _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense)
+    rows = acc.shape[0]
+    scaled = rows > 16
+    p5, v5, res, t3, dot = ws.p5, ws.v5, ws.res, ws.t3, ws.dot
+    c5 = prepared.c5[:, s:e]
+    e5 = ws.e5  # p - p*, then S (p - p*), as rows x, y, z, x, y (the cross products take it so)
+    np.subtract(p5, c5, out=e5)  # exactly 0 for a one-bone vertex (p* = p)
+    if scaled:  # S d, S = the weight-blended scale matrices (divided by the total weight in W')
+        d, sd = e5[0:3], ws.t3b
         np.multiply(acc[12:15], d[0], out=sd)
         for i in (1, 2):
             np.multiply(acc[12 + 3 * i : 15 + 3 * i], d[i], out=t3)
             np.add(sd, t3, out=sd)
-        np.multiply(sd, inv_total, out=d)
+        if dense is None:
+            np.multiply(sd, layout._inv_total[s:e], out=d)
+        else:
+            np.copyto(d, sd)
         np.copyto(e5[3:5], e5[0:2])
-    q = acc[c4]
-    v5 = acc[nq + 1 : rows]  # x, y, z, x, y
+    # LBS(p*) + e, in lbs_chunk's order of operations (((A_x x + A_y y) + A_z z) + t), so a one-bone
+    # vertex (p* = p, e = 0) gets its LBS bits
+    np.multiply(acc[0:3], c5[0], out=res)
+    for i in (1, 2):
+        np.multiply(acc[3 * i : 3 * i + 3], c5[i], out=t3)
+        np.add(res, t3, out=res)
+    np.add(res, acc[9:12], out=res)
+    if dense is None:  # the plain sums still carry the total weight
+        np.multiply(res, layout._inv_total[s:e], out=res)
+    np.add(res, e5[0:3], out=res)
+    q = acc[rows - 4 : rows]
+    np.copyto(v5[0:3], q[1:4])
+    np.copyto(v5[3:5], q[1:3])
     ln = ws.len
-    np.multiply(q, q, out=t4)
-    np.sum(t4, axis=0, out=ln)
-    np.maximum(ln, 1e-30, out=ln)  # never 0 in practice: each bone enters in the sum's hemisphere
-    # R(q) d = d + 2 (w u + v × u) / |q|², u = v × d
+    # |q|^2 > 0: every bone enters in the running sum's hemisphere (or all pairs agree), and the
+    # heaviest weight of a vertex is at least 1/k of its total
+    np.einsum("ij,ij->j", q, q, out=ln)
+    # R(q) e = e + 2 (w u + v x u) / |q|^2, u = v x e
     u5 = ws.c5[0]
     _cross5(v5, e5, u5[0:3], t3)
     np.copyto(u5[3:5], u5[0:2])
@@ -503,7 +551,6 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     np.add(rot, t3, out=rot)
     np.divide(2.0, ln, out=dot)
     np.multiply(rot, dot, out=rot)
-    np.add(rot, d, out=rot)
     np.add(res, rot, out=dst)
 
     if want_normals:
