@@ -204,6 +204,7 @@ class Skinner:
         self._topology = None
         self._bone_cache = {}
         self._centers = _cor.Centers()  # method "cor": the bind's rest centres
+        self._cor_prepared = None  # (layout, centres array, their core.cor.prepare_centers)
         if bind is not None:
             self.use_bind(bind)
 
@@ -389,8 +390,10 @@ class Skinner:
             points = _apply_affine(premat, rest)
             if normals is not None:
                 normals = _apply_normal_matrix(premat, normals)
-            if centers is not None:
+            if centers is not None:  # a new array each frame: core.cor keeps it prepared while it stays equal
                 centers = _apply_affine(premat, centers)
+        elif centers is not None:
+            centers = self._prepared_centers(centers)
 
         skins = {}  # one skin per kernel the stack needs (the blend stack: LBS and DQS)
         for method in dict.fromkeys(self._modifier_method(m) for m in stack):
@@ -431,6 +434,17 @@ class Skinner:
             if normals is not None:
                 normals = _unit(normals + take * (own_normals - normals))
         return out, normals
+
+    def _prepared_centers(self, centers):
+        """``centers`` (the array ``Centers.get`` returns, the same object while they stay fresh) in
+        the per-bind form ``core.cor.cor`` reads (``prepare_centers``), made again only when the
+        layout or the centres array is another object."""
+        from ..core import cor as core_cor
+
+        held = self._cor_prepared
+        if held is None or held[0] is not self.layout or held[1] is not centers:
+            held = self._cor_prepared = (self.layout, centers, core_cor.prepare_centers(self.layout, centers))
+        return held[2]
 
     def _kernel(self, points, deform, rest_mats, normals, method=None, centers=None):
         from ..core import skinning as core

@@ -926,6 +926,8 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
     """
     prepared = skinning._prepare(layout, points, normals, out, normals_out)
     centers = _prepared_centers(layout, centers)
+    points = prepared[0]
+    offsets = centers.offsets(points)  # p - p*, kept while the rest positions stay the same
     deform = checks.matrices(deform, "deform", layout.bone_count)
     frame = kernels.DqsFrame(layout, deform, bone_dual_quats(deform, rest))
     blender, signed, quat = kernels.cor_tables(frame)
@@ -933,13 +935,14 @@ def cor(layout, points, centers, deform, rest, normals=None, *, out=None, normal
 
     def body(ws, c, s, e, k, dst, ndst):
         if k == 1:  # one bone per vertex: p* = p, so v' is LBS
+            kernels.load_points(ws, layout, points, s, e)
             kernels.lbs_chunk(ws, layout, c, frame.lbs, s, e, k, want, dst, ndst)
         else:
             flip = frame.flips[c]
             table = blender if flip else signed
-            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers)
+            kernels.cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want, dst, ndst, centers, offsets)
 
-    return skinning._execute(layout, prepared, body, "cor")
+    return skinning._execute(layout, prepared, body, "cor", load_points=False)  # cor_chunk reads p - p*
 
 
 def prepare_centers(layout, centers):
@@ -984,3 +987,4 @@ def _prepared_centers(layout, centers):
     made = kernels.CorCenters(layout, centers32)
     kernels.CorCenters.kept[layout] = (centers32.copy(), made)
     return made
+

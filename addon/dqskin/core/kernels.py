@@ -36,6 +36,7 @@ __all__ = [
     "CorCenters",
     "cor_tables",
     "cor_chunk",
+    "load_points",
     "chunk_runner",
 ]
 
@@ -414,13 +415,13 @@ _CS = slice(12, 21)
 class CorCenters:
     """What :func:`cor_chunk` reads of one bind's centres of rotation, made once per (layout, centres).
 
-    ``c5`` (5, N) float32: the centres in the layout's processing order, as rows x, y, z, x, y (so
-    that ``p - p*`` comes out in the form the cross products take, with no gather or transpose per
-    frame); ``dense`` per chunk: the layout's dense weights times each vertex's ``1 / sum w``
-    ((bones, W') or None), so that LBS's division by the total weight happens inside the chunk's
-    one matrix product (the quaternion's scale does not matter: it is normalised). A single-bone
-    vertex has the relative weight 1 and total 1, so its row of W' is exactly its row of W.
-    Memory: 20 bytes a vertex plus 4 bytes per (vertex, bone of its chunk).
+    ``c4`` (4, N) float32: the centres in the layout's processing order as rows x, y, z, 1 (the
+    (p*, 1) that LBS(p*) takes, with no gather or transpose per frame); ``dense`` per chunk: the
+    layout's dense weights times each vertex's ``1 / sum w`` ((bones, W') or None), so that LBS's
+    division by the total weight happens inside the chunk's one matrix product (the quaternion's
+    scale does not matter: it is normalised). A one-bone vertex has relative weight 1 and total 1,
+    so its column of W' is exactly its column of W. :meth:`offsets` keeps ``p - p*`` for the last
+    rest positions it was given. Memory: 48 bytes a vertex plus 4 per (vertex, bone of its chunk).
 
     ``kept`` (class attribute, weak in the layout): layout -> (a copy of the float32 centres, their
     CorCenters), the last centres array :func:`dqskin.core.cor.cor` was given for that layout.
@@ -432,13 +433,28 @@ class CorCenters:
         order = layout._order
         c = centers32 if order is None else centers32[order]
         self.layout = weakref.ref(layout)
-        self.c5 = np.empty((5, len(c)), np.float32)
-        self.c5[0:3] = c.T
-        self.c5[3:5] = self.c5[0:2]
+        self.c4 = np.ones((4, len(c)), np.float32)
+        self.c4[0:3] = c.T
         inv = layout._inv_total
         self.dense = [
             None if d is None else (d[0], d[1] * inv[s:e]) for d, (s, e, _) in zip(layout._dense, layout._chunks)
         ]
+        self._points = None  # the rest positions of _offsets (a copy)
+        self._offsets = None
+
+    def offsets(self, points):
+        """(5, N) float32 ``p - p*`` in processing order as rows x, y, z, x, y, for ``points`` (N, 3)
+        float32: made when the points differ from the last ones (compared exactly), else kept. A
+        rest mesh rarely changes between frames; one comparison costs less than the gather and
+        transpose of the points and the subtraction it saves."""
+        if self._points is None or not np.array_equal(points, self._points):
+            order = self.layout()._order
+            p = points if order is None else points[order]
+            d5 = np.empty((5, len(p)), np.float32)
+            np.subtract(p.T, self.c4[0:3], out=d5[0:3])
+            d5[3:5] = d5[0:2]
+            self._points, self._offsets = points.copy(), d5
+        return self._offsets
 
 
 def cor_tables(frame):
@@ -496,41 +512,37 @@ def _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense):
     return acc
 
 
-def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, prepared):
+def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, prepared, offsets):
     """Centers of Rotation of chunk c: ``R(q) S (p - p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
 
     ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
-    signed one); ``prepared`` the :class:`CorCenters` of the layout. The LBS and scale rows are
-    plain weighted sums: where the chunk has dense weights, one matrix product with W' (with the
-    quaternions too when the chunk cannot flip); the quaternions of a chunk that can flip are
-    summed slot by slot with DQS's sign test (4 rows a slot). Inputs in ws.p5, ws.n5.
+    signed one); ``prepared`` the :class:`CorCenters` of the layout and ``offsets`` its
+    :meth:`~CorCenters.offsets` (5, N) for this frame's points (which then need not be loaded). The
+    LBS and scale rows are plain weighted sums: where the chunk has dense weights, one matrix
+    product with W' (with the quaternions too when the chunk cannot flip: 16 rows against DQS's 8);
+    the quaternions of a chunk that can flip are summed slot by slot with DQS's sign test (4 rows a
+    slot). Normals in ws.n5.
     """
     dense = prepared.dense[c]
     acc = _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense)
     rows = acc.shape[0]
     scaled = rows > 16
-    p5, v5, res, t3, dot = ws.p5, ws.v5, ws.res, ws.t3, ws.dot
-    c5 = prepared.c5[:, s:e]
-    e5 = ws.e5  # p - p*, then S (p - p*), as rows x, y, z, x, y (the cross products take it so)
-    np.subtract(p5, c5, out=e5)  # exactly 0 for a one-bone vertex (p* = p)
-    if scaled:  # S d, S = the weight-blended scale matrices (divided by the total weight in W')
-        d, sd = e5[0:3], ws.t3b
-        np.multiply(acc[12:15], d[0], out=sd)
+    v5, res, t3, dot = ws.v5, ws.res, ws.t3, ws.dot
+    c4 = prepared.c4[:, s:e]
+    e5 = offsets[:, s:e]  # p - p* as rows x, y, z, x, y: exactly 0 for a one-bone vertex (p* = p)
+    if scaled:  # S (p - p*), S = the weight-blended scale matrices (divided by the total weight in W')
+        sd = ws.e5
+        np.multiply(acc[12:15], e5[0], out=sd[0:3])
         for i in (1, 2):
-            np.multiply(acc[12 + 3 * i : 15 + 3 * i], d[i], out=t3)
-            np.add(sd, t3, out=sd)
+            np.multiply(acc[12 + 3 * i : 15 + 3 * i], e5[i], out=t3)
+            np.add(sd[0:3], t3, out=sd[0:3])
         if dense is None:
-            np.multiply(sd, layout._inv_total[s:e], out=d)
-        else:
-            np.copyto(d, sd)
-        np.copyto(e5[3:5], e5[0:2])
-    # LBS(p*) + e, in lbs_chunk's order of operations (((A_x x + A_y y) + A_z z) + t), so a one-bone
-    # vertex (p* = p, e = 0) gets its LBS bits
-    np.multiply(acc[0:3], c5[0], out=res)
-    for i in (1, 2):
-        np.multiply(acc[3 * i : 3 * i + 3], c5[i], out=t3)
-        np.add(res, t3, out=res)
-    np.add(res, acc[9:12], out=res)
+            np.multiply(sd[0:3], layout._inv_total[s:e], out=sd[0:3])
+        np.copyto(sd[3:5], sd[0:2])
+        e5 = sd
+    # LBS(p*) = ((A_x x + A_y y) + A_z z) + t, summed in lbs_chunk's order, so a one-bone vertex
+    # (p* = p, e = 0) gets its LBS bits; then + e
+    np.einsum("crn,cn->rn", acc[0:12].reshape(4, 3, e - s), c4, out=res)
     if dense is None:  # the plain sums still carry the total weight
         np.multiply(res, layout._inv_total[s:e], out=res)
     np.add(res, e5[0:3], out=res)
@@ -554,7 +566,12 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     np.add(res, rot, out=dst)
 
     if want_normals:
-        _rotated_normals(ws, q, v5, ln, acc[_CS] if scaled else None, e5, u5, t3, ndst)
+        _rotated_normals(ws, q, v5, ln, acc[_CS] if scaled else None, ws.e5, u5, t3, ndst)
+
+
+def load_points(ws, layout, points, s, e):
+    """Chunk s..e of ``points`` (N, 3) into ``ws.p5`` (for a body whose runner did not load them)."""
+    _load(ws, points, ws.p5, layout._order, s, e)
 
 
 def _targets(ws, out, normals_out, order, s, e):

@@ -175,14 +175,16 @@ def _run(layout, kernel, kind):
     run(len(chunks), task, layout._threads, layout._thread_stats, kind)
 
 
-def _execute(layout, prepared, body, kind):
+def _execute(layout, prepared, body, kind, load_points=True):
     """Run ``body(ws, c, s, e, k, dst, ndst)`` on every chunk; vertices with total weight ≤ 1e-4
-    keep their rest rows (saved first: the call may run in place). Returns (out, normals_out)."""
+    keep their rest rows (saved first: the call may run in place). Returns (out, normals_out).
+    ``load_points=False``: the chunks' points are not loaded into ``ws.p5`` (a body that reads
+    what it needs of them elsewhere loads them itself where it must)."""
     points, normals, out, normals_out = prepared
     rv = layout.rest_vertices
     rest_points = points[rv]
     rest_normals = normals[rv] if normals is not None else None
-    run_kernel = kernels.chunk_runner(layout, points, normals, out, normals_out, body)
+    run_kernel = kernels.chunk_runner(layout, points if load_points else None, normals, out, normals_out, body)
     _run(layout, run_kernel, kind)
     if len(rv):
         out[rv] = rest_points
