@@ -28,6 +28,19 @@ numbers across runs.
     .venv/bin/python scripts/bench_skinning.py [--sizes 10000 100000 1000000] [--skin-sizes 200000]
         [--repeat N] [--rigify [VERTICES]]
 
+``--cor SIZES`` (default 100000 1000000; a bare ``--cor`` skips it): the per-frame cost of CoR
+against our DQS, kernels alone (``dqskin.core.cor.cor`` on its prepared centres vs
+``dqskin.core.skinning.dqs``, float32 as Blender stores positions), on this benchmark's tube with
+two weight sets, ``varied`` (8 influences, each bone's falloff modulated around the ring, so no two
+vertices share a weight row) and ``auto`` (up to 5 influences, the falloff only, as Blender's
+automatic weights give a round tube), each in two poses (``calm``: this benchmark's pose; ``bent``:
+0.5 rad at every joint, where bones 4 or more apart turn past 180 degrees relative to each other
+and DQS's hemisphere test runs). Calls alternate (cor, dqs, cor, ...) so both see the same load;
+ms = median wall time, cpu = median CPU seconds of all threads; the issue's goal: CoR/DQS <= 1.2
+at 100k and 1M. The centres are a stand-in (the cost does not depend on their values; one-bone
+vertices get p* = p, as the bind gives them): the weighted mean of the vertex's bones' closest
+axis points, pulled 30% towards the vertex.
+
 ``--rigify`` (a section of its own; ``--sizes`` and ``--skin-sizes`` may be left empty): Rigify's
 human rig generated here (706 bones, 160 deforming, 52 B-Bones; 15-50 s) and a body of tubes
 around its deforming bones (about VERTICES vertices, default 50000) with envelope weights limited
@@ -405,6 +418,123 @@ def print_rigify(bpy, n_vertices, repeat):
           "change (Rigify's 706-bone pose evaluation included); ratio = median of back-to-back ours/Blender.")
 
 
+def cor_weights(points, mode):
+    """(indices, weights) (N, k) of the tube ``points`` on the 16-bone chain along +Y: each bone's
+    influence exp(-(distance to its segment - radius) / f), f = 1.2 and times 1 + 0.3 cos(angle + 0.7 b)
+    around the ring for ``mode="varied"``, f = 0.3 for ``auto``; the 8 (``varied``) or 5 (``auto``) largest kept, those
+    below 0.025 dropped (Blender's heat weighting drops them too), normalised."""
+    step = LENGTH / BONES
+    heads = np.arange(BONES) * step
+    y = points[:, 1].astype(np.float64)
+    radial = np.hypot(points[:, 0], points[:, 2]).astype(np.float64)
+    influences, falloff = (8, 1.2) if mode == "varied" else (5, 0.3)
+    dense = np.empty((len(points), BONES))
+    for b in range(BONES):  # one bone at a time: (N, B) float64 only once
+        along = y - np.clip(y, heads[b], heads[b] + step)
+        dense[:, b] = np.exp(-(np.hypot(along, radial) - radial) / falloff)
+    if mode == "varied":
+        angle = np.arctan2(points[:, 2], points[:, 0]).astype(np.float64)
+        dense *= 1.0 + 0.3 * np.cos(angle[:, None] + 0.7 * np.arange(BONES)[None, :])
+    dense /= dense.sum(axis=1, keepdims=True)
+    order = np.argsort(-dense, axis=1, kind="stable")[:, :influences]
+    w = np.take_along_axis(dense, order, axis=1)
+    w[w < 0.025] = 0.0
+    w /= w.sum(axis=1, keepdims=True)
+    return order.astype(np.int32), w.astype(np.float32)
+
+
+def chain_pose(pose):
+    """(deform, rest) (16, 4, 4) of the chain along +Y: ``calm`` as :func:`set_pose` (phase 0),
+    ``bent`` 0.5 rad about Z at every joint."""
+    step = LENGTH / BONES
+    rest = np.zeros((BONES, 4, 4))
+    rest[:, :3, :3] = np.eye(3)
+    rest[:, 1, 3] = np.arange(BONES) * step
+    rest[:, 3, 3] = 1.0
+    deform = np.empty((BONES, 4, 4))
+    world = np.eye(4)
+    for i in range(BONES):
+        if pose == "calm":
+            bend, twist = math.radians(12.0) * math.sin(0.7 * i + 0.3), math.radians(20.0)
+            cb, sb, ct, st = math.cos(bend), math.sin(bend), math.cos(twist), math.sin(twist)
+            rot = np.array([[1, 0, 0], [0, cb, -sb], [0, sb, cb]]) @ np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])
+        else:
+            c, s_ = math.cos(0.5), math.sin(0.5)
+            rot = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+        joint = rest[i, :3, 3]
+        local = np.eye(4)
+        local[:3, :3] = rot
+        local[:3, 3] = joint - rot @ joint
+        world = world @ local
+        deform[i] = world
+    return deform, rest
+
+
+def bench_cor(sizes, repeat, out=print):
+    """Print CoR against our DQS per frame, kernels alone (see the module docstring); returns the rows
+    (vertices, weights, influences, pose, dqs ms, cor ms, ratio, cpu ratio)."""
+    from dqskin.core import cor as core_cor
+    from dqskin.core import skinning as core
+    from dqskin.core.dquat import bone_dual_quats
+
+    out(f"CoR vs our DQS per frame, kernels alone, float32; calls interleaved; load average {os.getloadavg()[0]:.1f}")
+    header = (f"{'vertices':>9} {'weights':>8} {'infl':>5} {'pose':>5} {'DQS ms':>8} {'CoR ms':>8} {'CoR/DQS':>8} "
+              f"{'cpu DQS s':>10} {'cpu CoR s':>10} {'cpu ratio':>10} {'flip chunks':>12}")
+    out(header)
+    out("-" * len(header))
+    rows = []
+    for size in sizes:
+        rings = max(2, size // SEGMENTS)
+        angles = np.linspace(0.0, 2.0 * np.pi, SEGMENTS, endpoint=False)
+        co = np.empty((rings, SEGMENTS, 3), np.float32)
+        co[:, :, 0] = 0.3 * np.cos(angles)[None, :]
+        co[:, :, 1] = np.linspace(0.0, LENGTH, rings)[:, None]
+        co[:, :, 2] = 0.3 * np.sin(angles)[None, :]
+        points = co.reshape(-1, 3)
+        n = len(points)
+        for mode in ("varied", "auto"):
+            idx, w = cor_weights(points, mode)
+            layout = core.SkinLayout.from_weights(idx, w, BONES)
+            step = LENGTH / BONES
+            axis = np.clip(points[:, 1][:, None], np.arange(BONES) * step, np.arange(BONES) * step + step)
+            mean_y = (np.take_along_axis(axis, idx, axis=1) * w).sum(axis=1)
+            centers = 0.3 * points
+            centers[:, 1] += 0.7 * mean_y
+            single = (w > 0).sum(axis=1) == 1
+            centers[single] = points[single]
+            prepared = core_cor.prepare_centers(layout, centers.astype(np.float32))
+            out_pts = np.empty((n, 3), np.float32)
+            for pose in ("calm", "bent"):
+                deform, rest = chain_pose(pose)
+                calls = {
+                    "dqs": lambda: core.dqs(layout, points, deform, rest, out=out_pts),
+                    "cor": lambda: core_cor.cor(layout, points, prepared, deform, rest, out=out_pts),
+                }
+                for fn in calls.values():  # warm-up: workspaces, the thread chooser's trials
+                    for _ in range(3):
+                        fn()
+                wall = {k: [] for k in calls}
+                cpu = {k: [] for k in calls}
+                for _ in range(repeat):
+                    for key, fn in calls.items():
+                        t0, c0 = time.perf_counter(), time.process_time()
+                        fn()
+                        wall[key].append(time.perf_counter() - t0)
+                        cpu[key].append(time.process_time() - c0)
+                dqs_ms, cor_ms = median_ms(wall["dqs"]), median_ms(wall["cor"])
+                cpu_dqs, cpu_cor = statistics.median(cpu["dqs"]), statistics.median(cpu["cor"])
+                flips = int(layout._flip_chunks(bone_dual_quats(deform, rest).quat).sum())
+                infl = int((w > 0).sum(axis=1).max())
+                row = (n, mode, infl, pose, dqs_ms, cor_ms, cor_ms / dqs_ms, cpu_cor / cpu_dqs)
+                rows.append(row)
+                out(f"{n:>9} {mode:>8} {infl:>5} {pose:>5} {dqs_ms:>8.2f} {cor_ms:>8.2f} {cor_ms / dqs_ms:>8.2f} "
+                    f"{cpu_dqs:>10.4f} {cpu_cor:>10.4f} {cpu_cor / cpu_dqs:>10.2f} {flips:>5}/{len(layout._chunks):<6}")
+                sys.stdout.flush()
+    out("ms: median wall time per frame; cpu: median CPU seconds of all threads per frame (steadier on a shared "
+        "machine); CoR on core.cor.prepare_centers(layout, centres), as the Skinner passes them.")
+    return rows
+
+
 def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
     """Per-frame evaluation times of ``obj`` (two warm-up frames dropped), alternating poses."""
     samples = []
@@ -484,6 +614,8 @@ def main(argv=None):
                              "chooser's trial frames do not dominate)")
     parser.add_argument("--rigify", type=int, nargs="?", const=50_000, default=None, metavar="VERTICES",
                         help="also time Rigify's human with a body of about VERTICES vertices (default 50000)")
+    parser.add_argument("--cor", type=int, nargs="*", default=[100_000, 1_000_000], metavar="VERTICES",
+                        help="sizes for CoR against our DQS, kernels alone (default 100000 1000000; bare: skip)")
     parser.add_argument("--stack", type=int, nargs="*", default=None, metavar="VERTICES",
                         help="also time Centers of Rotation in the modifier stack (each engine of "
                              "dqskin.blender.stack) against Blender's DQS, e.g. --stack 10000 100000")
@@ -507,6 +639,9 @@ def main(argv=None):
                 label = {"lbs": "LBS", "dqs": "DQS", "blend": "blend", "cor": "CoR"}[method]
                 print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
                 sys.stdout.flush()
+            kernel = {method: kernel_ms for _, method, kernel_ms, *_ in rows}
+            print(f"{'':>9} {'CoR/DQS kernel':>17} {kernel['cor'] / kernel['dqs']:.2f}  (medians of separate loops; "
+                  "the --cor table interleaves them)")
         print("Blender column: Preserve Volume off for LBS, on for DQS, blend and CoR (CoR's first frame binds "
               "its centres and is not timed). "
               "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "
@@ -515,6 +650,9 @@ def main(argv=None):
         print(f"{'vertices':>9} {'read weights ms':>16} {'layout ms':>10}   (the bind, once per mesh; best of 3)")
         for n, read_ms, layout_ms in binds:
             print(f"{n:>9} {read_ms:>16.1f} {layout_ms:>10.1f}")
+    if args.cor:
+        print()
+        bench_cor(args.cor, max(9, args.repeat or 15))
     if args.stack:
         print()
         bench_stack(bpy, args.stack, max(5, args.repeat or 9))
