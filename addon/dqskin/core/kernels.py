@@ -162,6 +162,27 @@ def lbs_table(deform):
     return np.ascontiguousarray(deform[:, :3, :4].transpose(0, 2, 1).reshape(-1, 12), dtype=np.float32)
 
 
+# OpenBLAS runs a product on its own threads once m * n * k exceeds 65536 x GEMM_MULTITHREAD_THRESHOLD
+# (4 by default): 262144. A chunk's weighted sum is such a product, and the chunks already run on
+# dqskin's threads (core.threads): waking OpenBLAS's for every chunk cost up to 10x the product on
+# this shared 2-core machine (load 7: a 100k-vertex frame spent 34 of its 41 ms waiting in them),
+# while in column blocks below the threshold the product stays on the calling thread.
+_BLAS_SERIAL = 262144
+
+
+def _weighted_sum(rows, weights, out):
+    """``out (r, n) = rows (r, u) @ weights (u, n)`` in column blocks small enough for OpenBLAS to
+    run each on the calling thread (the same products: the same result, bit for bit)."""
+    r, u = rows.shape
+    n = weights.shape[1]
+    step = max(64, _BLAS_SERIAL // max(1, r * u) // 64 * 64)
+    if step >= n:
+        np.matmul(rows, weights, out=out)
+        return
+    for a in range(0, n, step):
+        np.matmul(rows, weights[:, a : a + step], out=out[:, a : a + step])
+
+
 # ------------------------------------------------------------------------------------------------
 # Per-chunk kernels (structure of arrays, float32, preallocated buffers)
 # ------------------------------------------------------------------------------------------------
@@ -256,7 +277,7 @@ def lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst, summed=Non
     if summed is not None:  # the weighted sum, already made (blend: with DQS's rows)
         acc = summed
     elif dense is not None:
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
     else:
         _gather(ws, table, idx[0, s:e], acc)
         if not layout._first_is_one[c]:
@@ -293,7 +314,7 @@ def _dqs_sum(ws, layout, c, table, scaled, flip, s, e, k, summed):
     if summed is not None:
         acc = summed
     elif dense is not None:  # no flips: the plain weighted sum, one matrix product
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
     else:
         # Slot 0 enters with its weight as is (the running sum is zero).
         _gather(ws, table, idx[0, s:e], acc)
@@ -374,7 +395,7 @@ def blend_chunk(ws, layout, c, frame, both, factor, s, e, k, want_normals, dst, 
     lsum = dsum = None
     if dense is not None:
         summed = ws.both[: both.shape[1]]
-        np.matmul(both[dense[0]].T, dense[1], out=summed)
+        _weighted_sum(both[dense[0]].T, dense[1], summed)
         lsum, dsum = summed[:12], summed[12:]
     dqs_chunk(ws, layout, c, table, frame.scaled, flip, s, e, k, want_normals, ws.dqs, ws.dqs_n, dsum)
     lbs_chunk(ws, layout, c, frame.lbs, s, e, k, want_normals, ws.lbs, ws.lbs_n, lsum)
@@ -415,8 +436,9 @@ _CS = slice(12, 21)
 class CorCenters:
     """What :func:`cor_chunk` reads of one bind's centres of rotation, made once per (layout, centres).
 
-    ``c4`` (4, N) float32: the centres in the layout's processing order as rows x, y, z, 1 (the
-    (p*, 1) that LBS(p*) takes, with no gather or transpose per frame); ``dense`` per chunk: the
+    ``c4`` per chunk (4, n) float32, contiguous: the chunk's centres in the layout's processing
+    order as rows x, y, z, 1 (the (p*, 1) that LBS(p*) takes, with no gather or transpose per frame;
+    einsum takes a slow path on row-strided operands); ``dense`` per chunk: the
     layout's dense weights times each vertex's ``1 / sum w`` ((bones, W') or None), so that LBS's
     division by the total weight happens inside the chunk's one matrix product (the quaternion's
     scale does not matter: it is normalised). A one-bone vertex has relative weight 1 and total 1,
@@ -433,8 +455,12 @@ class CorCenters:
         order = layout._order
         c = centers32 if order is None else centers32[order]
         self.layout = weakref.ref(layout)
-        self.c4 = np.ones((4, len(c)), np.float32)
-        self.c4[0:3] = c.T
+        self._c3 = np.ascontiguousarray(c.T)  # (3, N), for the offsets
+        self.c4 = []
+        for s, e, _ in layout._chunks:
+            c4 = np.ones((4, e - s), np.float32)
+            c4[0:3] = self._c3[:, s:e]
+            self.c4.append(c4)
         inv = layout._inv_total
         self.dense = [
             None if d is None else (d[0], d[1] * inv[s:e]) for d, (s, e, _) in zip(layout._dense, layout._chunks)
@@ -451,7 +477,7 @@ class CorCenters:
             order = self.layout()._order
             p = points if order is None else points[order]
             d5 = np.empty((5, len(p)), np.float32)
-            np.subtract(p.T, self.c4[0:3], out=d5[0:3])
+            np.subtract(p.T, self._c3, out=d5[0:3])
             d5[3:5] = d5[0:2]
             self._points, self._offsets = points.copy(), d5
         return self._offsets
@@ -479,10 +505,10 @@ def _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense):
     acc, gat, dot, w = ws.acc[:rows], ws.gat[:rows], ws.dot, ws.wgt
     cq = slice(nq, rows)
     if dense is not None and not flip:  # everything in one product (4 + 12 rows: DQS's 8 + 8)
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
         return acc
     if dense is not None:  # the plain rows in one product, the quaternions slot by slot
-        np.matmul(table[dense[0], :nq].T, dense[1], out=acc[:nq])
+        _weighted_sum(table[dense[0], :nq].T, dense[1], acc[:nq])
         qa, qg = acc[cq], gat[cq]
         _gather(ws, quat, idx[0, s:e], qa)
         if not layout._first_is_one[c]:
@@ -528,7 +554,7 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     rows = acc.shape[0]
     scaled = rows > 16
     v5, res, t3, dot = ws.v5, ws.res, ws.t3, ws.dot
-    c4 = prepared.c4[:, s:e]
+    c4 = prepared.c4[c]
     e5 = offsets[:, s:e]  # p - p* as rows x, y, z, x, y: exactly 0 for a one-bone vertex (p* = p)
     if scaled:  # S (p - p*), S = the weight-blended scale matrices (divided by the total weight in W')
         sd = ws.e5
