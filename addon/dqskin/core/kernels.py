@@ -15,7 +15,14 @@ float32 table ``(B, rows)`` made once:
 
 Per slot, a kernel gathers whole table rows of its bones and transposes them once; where the
 layout has a dense weight matrix for the chunk and no sign test is needed, the weighted sum is
-one matrix product ``table[bones].T @ W`` instead. :class:`DqsFrame` bundles a pose's tables.
+one matrix product ``table[bones].T @ W`` instead (:func:`_weighted_sum`: in column blocks that
+OpenBLAS runs on the calling thread). :class:`DqsFrame` bundles a pose's tables.
+
+Centers of Rotation (:func:`cor_chunk`) also reads per-bind data, :class:`CorCenters` (the centres
+in processing order, the dense weights divided by the total weight, ``p - p*`` for the last rest
+positions), made once by :func:`dqskin.core.cor.prepare_centers`. Its dense sum is 16 rows a vertex
+(quaternion 4, LBS matrix 12) against DQS's 8; the rest of it does less than DQS's (no point gather,
+no dual part).
 Nothing here checks input: :mod:`dqskin.core.skinning` has done that.
 """
 
