@@ -462,11 +462,10 @@ class CorCenters:
         order = layout._order
         c = centers32 if order is None else centers32[order]
         self.layout = weakref.ref(layout)
-        self._c3 = np.ascontiguousarray(c.T)  # (3, N), for the offsets
         self.c4 = []
         for s, e, _ in layout._chunks:
             c4 = np.ones((4, e - s), np.float32)
-            c4[0:3] = self._c3[:, s:e]
+            c4[0:3] = c[s:e].T
             self.c4.append(c4)
         inv = layout._inv_total
         self.dense = [
@@ -481,10 +480,11 @@ class CorCenters:
         rest mesh rarely changes between frames; one comparison costs less than the gather and
         transpose of the points and the subtraction it saves."""
         if self._points is None or not np.array_equal(points, self._points):
-            order = self.layout()._order
-            p = points if order is None else points[order]
+            layout = self.layout()
+            p = points if layout._order is None else points[layout._order]
             d5 = np.empty((5, len(p)), np.float32)
-            np.subtract(p.T, self._c3, out=d5[0:3])
+            for (s, e, _), c4 in zip(layout._chunks, self.c4):
+                np.subtract(p[s:e].T, c4[0:3], out=d5[0:3, s:e])
             d5[3:5] = d5[0:2]
             self._points, self._offsets = points.copy(), d5
         return self._offsets
