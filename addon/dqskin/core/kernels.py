@@ -15,9 +15,18 @@ float32 table ``(B, rows)`` made once:
 
 Per slot, a kernel gathers whole table rows of its bones and transposes them once; where the
 layout has a dense weight matrix for the chunk and no sign test is needed, the weighted sum is
-one matrix product ``table[bones].T @ W`` instead. :class:`DqsFrame` bundles a pose's tables.
+one matrix product ``table[bones].T @ W`` instead (:func:`_weighted_sum`: in column blocks that
+OpenBLAS runs on the calling thread). :class:`DqsFrame` bundles a pose's tables.
+
+Centers of Rotation (:func:`cor_chunk`) also reads per-bind data, :class:`CorCenters` (the centres
+in processing order, the dense weights divided by the total weight, ``p - p*`` for the last rest
+positions), made once by :func:`dqskin.core.cor.prepare_centers`. Its dense sum is 16 rows a vertex
+(quaternion 4, LBS matrix 12) against DQS's 8; the rest of it does less than DQS's (no point gather,
+no dual part).
 Nothing here checks input: :mod:`dqskin.core.skinning` has done that.
 """
+
+import weakref
 
 import numpy as np
 
@@ -31,8 +40,10 @@ __all__ = [
     "dqs_chunk",
     "blend_chunk",
     "rotation_chunk",
+    "CorCenters",
     "cor_tables",
     "cor_chunk",
+    "load_points",
     "chunk_runner",
 ]
 
@@ -158,6 +169,27 @@ def lbs_table(deform):
     return np.ascontiguousarray(deform[:, :3, :4].transpose(0, 2, 1).reshape(-1, 12), dtype=np.float32)
 
 
+# OpenBLAS runs a product on its own threads once m * n * k exceeds 65536 x GEMM_MULTITHREAD_THRESHOLD
+# (4 by default): 262144. A chunk's weighted sum is such a product, and the chunks already run on
+# dqskin's threads (core.threads): waking OpenBLAS's for every chunk cost up to 10x the product on
+# this shared 2-core machine (load 7: a 100k-vertex frame spent 34 of its 41 ms waiting in them),
+# while in column blocks below the threshold the product stays on the calling thread.
+_BLAS_SERIAL = 262144
+
+
+def _weighted_sum(rows, weights, out):
+    """``out (r, n) = rows (r, u) @ weights (u, n)`` in column blocks small enough for OpenBLAS to
+    run each on the calling thread (the same products: the same result, bit for bit)."""
+    r, u = rows.shape
+    n = weights.shape[1]
+    step = max(64, _BLAS_SERIAL // max(1, r * u) // 64 * 64)
+    if step >= n:
+        np.matmul(rows, weights, out=out)
+        return
+    for a in range(0, n, step):
+        np.matmul(rows, weights[:, a : a + step], out=out[:, a : a + step])
+
+
 # ------------------------------------------------------------------------------------------------
 # Per-chunk kernels (structure of arrays, float32, preallocated buffers)
 # ------------------------------------------------------------------------------------------------
@@ -252,7 +284,7 @@ def lbs_chunk(ws, layout, c, table, s, e, k, want_normals, dst, ndst, summed=Non
     if summed is not None:  # the weighted sum, already made (blend: with DQS's rows)
         acc = summed
     elif dense is not None:
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
     else:
         _gather(ws, table, idx[0, s:e], acc)
         if not layout._first_is_one[c]:
@@ -289,7 +321,7 @@ def _dqs_sum(ws, layout, c, table, scaled, flip, s, e, k, summed):
     if summed is not None:
         acc = summed
     elif dense is not None:  # no flips: the plain weighted sum, one matrix product
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
     else:
         # Slot 0 enters with its weight as is (the running sum is zero).
         _gather(ws, table, idx[0, s:e], acc)
@@ -370,7 +402,7 @@ def blend_chunk(ws, layout, c, frame, both, factor, s, e, k, want_normals, dst, 
     lsum = dsum = None
     if dense is not None:
         summed = ws.both[: both.shape[1]]
-        np.matmul(both[dense[0]].T, dense[1], out=summed)
+        _weighted_sum(both[dense[0]].T, dense[1], summed)
         lsum, dsum = summed[:12], summed[12:]
     dqs_chunk(ws, layout, c, table, frame.scaled, flip, s, e, k, want_normals, ws.dqs, ws.dqs_n, dsum)
     lbs_chunk(ws, layout, c, frame.lbs, s, e, k, want_normals, ws.lbs, ws.lbs_n, lsum)
@@ -408,92 +440,153 @@ _CL = slice(0, 12)
 _CS = slice(12, 21)
 
 
+class CorCenters:
+    """What :func:`cor_chunk` reads of one bind's centres of rotation, made once per (layout, centres).
+
+    ``c4`` per chunk (4, n) float32, contiguous: the chunk's centres in the layout's processing
+    order as rows x, y, z, 1 (the (p*, 1) that LBS(p*) takes, with no gather or transpose per frame;
+    einsum takes a slow path on row-strided operands); ``dense`` per chunk: the
+    layout's dense weights times each vertex's ``1 / sum w`` ((bones, W') or None), so that LBS's
+    division by the total weight happens inside the chunk's one matrix product (the quaternion's
+    scale does not matter: it is normalised). A one-bone vertex has relative weight 1 and total 1,
+    so its column of W' is exactly its column of W. :meth:`offsets` keeps ``p - p*`` for the last
+    rest positions it was given. Memory: 48 bytes a vertex plus 4 per (vertex, bone of its chunk).
+
+    ``kept`` (class attribute, weak in the layout): layout -> (a copy of the float32 centres, their
+    CorCenters), the last centres array :func:`dqskin.core.cor.cor` was given for that layout.
+    """
+
+    kept = weakref.WeakKeyDictionary()
+
+    def __init__(self, layout, centers32):
+        order = layout._order
+        c = centers32 if order is None else centers32[order]
+        self.layout = weakref.ref(layout)
+        self.c4 = []
+        for s, e, _ in layout._chunks:
+            c4 = np.ones((4, e - s), np.float32)
+            c4[0:3] = c[s:e].T
+            self.c4.append(c4)
+        inv = layout._inv_total
+        self.dense = [
+            None if d is None else (d[0], d[1] * inv[s:e]) for d, (s, e, _) in zip(layout._dense, layout._chunks)
+        ]
+        self._points = None  # the rest positions of _offsets (a copy)
+        self._offsets = None
+
+    def offsets(self, points):
+        """(5, N) float32 ``p - p*`` in processing order as rows x, y, z, x, y, for ``points`` (N, 3)
+        float32: made when the points differ from the last ones (compared exactly), else kept. A
+        rest mesh rarely changes between frames; one comparison costs less than the gather and
+        transpose of the points and the subtraction it saves."""
+        if self._points is None or not np.array_equal(points, self._points):
+            layout = self.layout()
+            p = points if layout._order is None else points[layout._order]
+            d5 = np.empty((5, len(p)), np.float32)
+            for (s, e, _), c4 in zip(layout._chunks, self.c4):
+                np.subtract(p[s:e].T, c4[0:3], out=d5[0:3, s:e])
+            d5[3:5] = d5[0:2]
+            self._points, self._offsets = points.copy(), d5
+        return self._offsets
+
+
 def cor_tables(frame):
     """(blender, signed, quat) float32 tables of :func:`cor_chunk` for a :class:`DqsFrame`:
-    (B, 18 or 27) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
-    quaternion as (w, x, y, z, x, y) (the sum's last 5 rows are then the vector part as the cross
-    products take it) with Blender's signs (``blender``) or hemisphere-signed for chunks without
-    flips (``signed``); ``quat`` (B, 6) Blender's quaternions alone."""
+    (B, 16 or 25) rows of the LBS matrix, the scale matrix (only when a bone is scaled) and the
+    quaternion (w, x, y, z), with Blender's signs (``blender``) or hemisphere-signed for chunks
+    without flips (``signed``); ``quat`` (B, 4) Blender's quaternions alone (16-byte rows: numpy's
+    fast row gather)."""
     quat, signed = frame.quat_tables()
     extra = [frame.table[:, _S]] if frame.scaled else []
-    q6 = [np.concatenate([q, q[:, 1:3]], axis=1) for q in (quat, signed)]
-    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in q6)
-    return tables + (np.ascontiguousarray(q6[0]),)
+    tables = tuple(np.ascontiguousarray(np.concatenate([frame.lbs] + extra + [q], axis=1)) for q in (quat, signed))
+    return tables + (quat,)
 
 
-def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, centers):
-    """Centers of Rotation of chunk c: ``R(q) S (p − p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
-
-    ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
-    signed one). The LBS and scale rows are plain weighted sums: where the chunk has dense
-    weights, one matrix product (with the quaternions too when the chunk cannot flip); the
-    quaternions of a chunk that can flip are summed slot by slot with :func:`_dqs_sum`'s sign
-    test (4 rows a slot). ``centers`` (N, 3) float32 are the p*; inputs in ws.p5, ws.n5.
-    """
+def _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense):
+    """(rows, n) weighted sum of chunk c's rows of ``table`` (:func:`cor_tables`), the quaternion
+    rows (the last 4) with DQS's sign rule. ``dense``: the chunk's (bones, W') of
+    :class:`CorCenters` or None; with it the sum is already divided by the total weight."""
     idx, wgt = layout._slot_indices, layout._slot_weights
     rows = table.shape[1]
-    nq = rows - 6
-    scaled = rows > 18
+    nq = rows - 4
     acc, gat, dot, w = ws.acc[:rows], ws.gat[:rows], ws.dot, ws.wgt
-    cq, c4 = slice(nq, rows), slice(nq, nq + 4)  # the 6 quaternion rows, the 4 distinct ones
-    dense = layout._dense[c]
-    if dense is not None and not flip:
-        np.matmul(table[dense[0]].T, dense[1], out=acc)
-    elif dense is not None:
-        np.matmul(table[dense[0], :nq].T, dense[1], out=acc[:nq])
+    cq = slice(nq, rows)
+    if dense is not None and not flip:  # everything in one product (4 + 12 rows: DQS's 8 + 8)
+        _weighted_sum(table[dense[0]].T, dense[1], acc)
+        return acc
+    if dense is not None:  # the plain rows in one product, the quaternions slot by slot
+        _weighted_sum(table[dense[0], :nq].T, dense[1], acc[:nq])
         qa, qg = acc[cq], gat[cq]
         _gather(ws, quat, idx[0, s:e], qa)
         if not layout._first_is_one[c]:
             np.multiply(qa, wgt[0, s:e], out=qa)
         for j in range(1, k):
             _gather(ws, quat, idx[j, s:e], qg)
-            np.einsum("ij,ij->j", qg[:4], qa[:4], out=dot)
-            np.add(dot, 0.0, out=dot)  # −0.0 counts as 0: no flip
+            np.einsum("ij,ij->j", qg, qa, out=dot)
+            np.add(dot, 0.0, out=dot)  # -0.0 counts as 0: no flip
             np.copysign(wgt[j, s:e], dot, out=w)
             np.multiply(qg, w, out=qg)
             np.add(qa, qg, out=qa)
-    else:
-        _gather(ws, table, idx[0, s:e], acc)
-        if not layout._first_is_one[c]:
-            np.multiply(acc, wgt[0, s:e], out=acc)
-        for j in range(1, k):
-            _gather(ws, table, idx[j, s:e], gat)
-            if flip:  # Blender's test on the quaternion rows; the others take the plain weight
-                np.einsum("ij,ij->j", gat[c4], acc[c4], out=dot)
-                np.add(dot, 0.0, out=dot)
-                np.copysign(wgt[j, s:e], dot, out=w)
-                np.multiply(gat[cq], w, out=gat[cq])
-                np.multiply(gat[:nq], wgt[j, s:e], out=gat[:nq])
-            else:
-                np.multiply(gat, wgt[j, s:e], out=gat)
-            np.add(acc, gat, out=acc)
-    p5, e5, res, t3, t4 = ws.p5, ws.e5, ws.res, ws.t3, ws.t4
-    inv_total = layout._inv_total[s:e]
-    _load(ws, centers, e5, layout._order, s, e)
-    # LBS(p*), exactly as lbs_chunk computes a point's
-    np.multiply(acc[0:3], e5[0], out=res)
-    for i in (1, 2):
-        np.multiply(acc[3 * i : 3 * i + 3], e5[i], out=t3)
-        np.add(res, t3, out=res)
-    np.add(res, acc[9:12], out=res)
-    np.multiply(res, inv_total, out=res)
-    d = e5[0:3]
-    np.subtract(p5, e5, out=e5)  # p − p* (rows x, y, z, x, y): exactly 0 for a one-bone vertex (p* = p)
-    if scaled:  # S d, S = the weight-blended scale matrices
-        sd = ws.t3b
-        np.multiply(acc[12:15], d[0], out=sd)
+        return acc
+    _gather(ws, table, idx[0, s:e], acc)
+    if not layout._first_is_one[c]:
+        np.multiply(acc, wgt[0, s:e], out=acc)
+    for j in range(1, k):
+        _gather(ws, table, idx[j, s:e], gat)
+        if flip:  # Blender's test on the quaternion rows; the others take the plain weight
+            np.einsum("ij,ij->j", gat[cq], acc[cq], out=dot)
+            np.add(dot, 0.0, out=dot)
+            np.copysign(wgt[j, s:e], dot, out=w)
+            np.multiply(gat[cq], w, out=gat[cq])
+            np.multiply(gat[:nq], wgt[j, s:e], out=gat[:nq])
+        else:
+            np.multiply(gat, wgt[j, s:e], out=gat)
+        np.add(acc, gat, out=acc)
+    return acc
+
+
+def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst, prepared, offsets):
+    """Centers of Rotation of chunk c: ``R(q) S (p - p*) + LBS(p*)``, normals ``unit(R(q) cof(S) n)``.
+
+    ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
+    signed one); ``prepared`` the :class:`CorCenters` of the layout and ``offsets`` its
+    :meth:`~CorCenters.offsets` (5, N) for this frame's points (which then need not be loaded). The
+    LBS and scale rows are plain weighted sums: where the chunk has dense weights, one matrix
+    product with W' (with the quaternions too when the chunk cannot flip: 16 rows against DQS's 8);
+    the quaternions of a chunk that can flip are summed slot by slot with DQS's sign test (4 rows a
+    slot). Normals in ws.n5.
+    """
+    dense = prepared.dense[c]
+    acc = _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense)
+    rows = acc.shape[0]
+    scaled = rows > 16
+    v5, res, t3, dot = ws.v5, ws.res, ws.t3, ws.dot
+    c4 = prepared.c4[c]
+    e5 = offsets[:, s:e]  # p - p* as rows x, y, z, x, y: exactly 0 for a one-bone vertex (p* = p)
+    if scaled:  # S (p - p*), S = the weight-blended scale matrices (divided by the total weight in W')
+        sd = ws.e5
+        np.multiply(acc[12:15], e5[0], out=sd[0:3])
         for i in (1, 2):
-            np.multiply(acc[12 + 3 * i : 15 + 3 * i], d[i], out=t3)
-            np.add(sd, t3, out=sd)
-        np.multiply(sd, inv_total, out=d)
-        np.copyto(e5[3:5], e5[0:2])
-    q = acc[c4]
-    v5 = acc[nq + 1 : rows]  # x, y, z, x, y
+            np.multiply(acc[12 + 3 * i : 15 + 3 * i], e5[i], out=t3)
+            np.add(sd[0:3], t3, out=sd[0:3])
+        if dense is None:
+            np.multiply(sd[0:3], layout._inv_total[s:e], out=sd[0:3])
+        np.copyto(sd[3:5], sd[0:2])
+        e5 = sd
+    # LBS(p*) = ((A_x x + A_y y) + A_z z) + t, summed in lbs_chunk's order, so a one-bone vertex
+    # (p* = p, e = 0) gets its LBS bits; then + e
+    np.einsum("crn,cn->rn", acc[0:12].reshape(4, 3, e - s), c4, out=res)
+    if dense is None:  # the plain sums still carry the total weight
+        np.multiply(res, layout._inv_total[s:e], out=res)
+    np.add(res, e5[0:3], out=res)
+    q = acc[rows - 4 : rows]
+    np.copyto(v5[0:3], q[1:4])
+    np.copyto(v5[3:5], q[1:3])
     ln = ws.len
-    np.multiply(q, q, out=t4)
-    np.sum(t4, axis=0, out=ln)
-    np.maximum(ln, 1e-30, out=ln)  # never 0 in practice: each bone enters in the sum's hemisphere
-    # R(q) d = d + 2 (w u + v × u) / |q|², u = v × d
+    # |q|^2 > 0: every bone enters in the running sum's hemisphere (or all pairs agree), and the
+    # heaviest weight of a vertex is at least 1/k of its total
+    np.einsum("ij,ij->j", q, q, out=ln)
+    # R(q) e = e + 2 (w u + v x u) / |q|^2, u = v x e
     u5 = ws.c5[0]
     _cross5(v5, e5, u5[0:3], t3)
     np.copyto(u5[3:5], u5[0:2])
@@ -503,11 +596,15 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     np.add(rot, t3, out=rot)
     np.divide(2.0, ln, out=dot)
     np.multiply(rot, dot, out=rot)
-    np.add(rot, d, out=rot)
     np.add(res, rot, out=dst)
 
     if want_normals:
-        _rotated_normals(ws, q, v5, ln, acc[_CS] if scaled else None, e5, u5, t3, ndst)
+        _rotated_normals(ws, q, v5, ln, acc[_CS] if scaled else None, ws.e5, u5, t3, ndst)
+
+
+def load_points(ws, layout, points, s, e):
+    """Chunk s..e of ``points`` (N, 3) into ``ws.p5`` (for a body whose runner did not load them)."""
+    _load(ws, points, ws.p5, layout._order, s, e)
 
 
 def _targets(ws, out, normals_out, order, s, e):
