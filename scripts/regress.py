@@ -94,6 +94,7 @@ class Check:
         self.name, self.method, self.frames = name, method, frames
         self.rig, self.file, self.objects, self.skinner = rig, file, objects, skinner
         self.blend_group = blend_group      # vertex group of method "blend" (None: the mesh's setting)
+        self.where = None                   # "<config>: check <i> (<name>)" for a config's check
 
     def describe(self):
         source = self.rig or os.path.basename(self.file)
@@ -124,24 +125,27 @@ def _validated(check, *args):
         raise ConfigError(str(error)) from None
 
 
+#: The keys a config may have, at its top and in each [[check]] table.
+CONFIG_KEYS = ("references", "output", "resolution", "fail_threshold", "fail_percent", "geometry_tolerance", "check")
+CHECK_KEYS = ("name", "file", "rig", "objects", "frames", "method", "skinner", "blend_group")
+
+
 def load_config(path):
-    """Read a TOML config: ``{"checks": [Check], "settings": {...}}`` (paths relative to it)."""
-    try:
-        import tomllib
-    except ImportError:
-        raise ConfigError("reading a config needs Python 3.11 (tomllib)")
-    try:
-        with open(path, "rb") as stream:
-            data = tomllib.load(stream)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file")
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})")
+    """Read a TOML config: ``{"checks": [Check], "settings": {...}}`` (paths relative to it).
+
+    Every field is checked by the add-on's one validation layer (``dqskin.validate``), so a mistake
+    is one line naming the file, the check, the value and what is allowed; a ConfigError (exit 2)
+    before anything renders. A rig that is not a sample rig is not such a mistake of the file's
+    form: that one check fails when it runs, naming the file, the check and the known rigs.
+    """
+    data = _validated(validate.toml_file, path)
+    _validated(validate.keys, data, CONFIG_KEYS, path)
     base = os.path.dirname(os.path.abspath(path))
     settings = {}
     for key in ("references", "output"):
         if key in data:
-            settings[key] = os.path.normpath(os.path.join(base, str(data[key])))
+            folder = _validated(validate.string, data[key], f"{path}: {key}")
+            settings[key] = os.path.normpath(os.path.join(base, folder))
     # The add-on's one validation layer (dqskin.validate): render.py checks the same bounds.
     for key, bound in (("fail_threshold", "threshold"), ("fail_percent", "percent"),
                        ("geometry_tolerance", "tolerance")):
@@ -149,47 +153,61 @@ def load_config(path):
             settings[key] = _validated(validate.check, bound, data[key], f"{path}: {key}")
     if "resolution" in data:
         settings["resolution"] = _validated(validate.resolution, data["resolution"], f"{path}: resolution")
-    entries = data.get("check", [])
+    if "check" not in data:
+        raise ConfigError(f"{path}: no [[check]] tables; add one, e.g. [[check]] name = \"elbow\" rig = \"elbow\" "
+                          f"(see scripts/regress_config.example.toml)")
+    entries = _validated(validate.tables, data["check"], f"{path}: check", "check")
     if not entries:
         raise ConfigError(f"{path}: no [[check]] tables")
-    checks, seen = [], set()
+    checks, seen = [], {}
     for i, entry in enumerate(entries, 1):
         where = f"{path}: check {i}"
-        unknown = set(entry) - {"name", "file", "rig", "objects", "frames", "method", "skinner",
-                                "blend_group"}
-        if unknown:
-            raise ConfigError(f"{where}: unknown key {', '.join(sorted(unknown))}")
-        name = entry.get("name")
-        if not name or name in seen:
+        _validated(validate.keys, entry, CHECK_KEYS, where)
+        if "name" not in entry:
             raise ConfigError(f"{where}: needs a unique 'name' (it names the reference files)")
-        seen.add(name)
+        name = _validated(validate.string, entry["name"], f"{where}: name")
+        if name in seen:
+            raise ConfigError(f"{where}: name '{name}' is also check {seen[name]}'s; give each check a unique "
+                              f"'name' (it names the reference files)")
+        seen[name] = i
+        where = f"{where} ({name})"
         if ("file" in entry) == ("rig" in entry):
-            raise ConfigError(f"{where} ({name}): give exactly one of 'file' or 'rig'")
-        method = entry.get("method", "dqs")
-        if method not in ("lbs", "dqs", "cor", "blend", "compare"):
-            raise ConfigError(f"{where} ({name}): method '{method}' is not lbs, dqs, cor, blend or compare")
-        skinner = entry.get("skinner", "dqskin")
-        if skinner not in ("dqskin", "modifier"):
-            raise ConfigError(f"{where} ({name}): skinner '{skinner}' is not dqskin or modifier")
+            raise ConfigError(f"{where}: give exactly one of 'file' or 'rig'")
+        method = _validated(validate.choice, entry.get("method", "dqs"), f"{where}: method",
+                            ("lbs", "dqs", "cor", "blend", "compare"))
+        skinner = _validated(validate.choice, entry.get("skinner", "dqskin"), f"{where}: skinner",
+                             ("dqskin", "modifier"))
         blend_group = entry.get("blend_group")
-        if blend_group is not None and (method != "blend" or not isinstance(blend_group, str)
-                                        or not blend_group):
-            raise ConfigError(f"{where} ({name}): blend_group (a vertex group name) is for "
-                              f"method 'blend' only")
-        frames = _config_frames(entry.get("frames", DEFAULT_FRAMES_PER_RIG), f"{where} ({name})")
-        file = os.path.normpath(os.path.join(base, entry["file"])) if "file" in entry else None
-        if file is not None and not os.path.isfile(file):
-            raise ConfigError(f"{where} ({name}): {file}: no such file")
-        checks.append(Check(name, method, frames=frames, rig=entry.get("rig"), file=file,
-                            objects=entry.get("objects"), skinner=skinner,
-                            blend_group=blend_group))
+        if blend_group is not None:
+            blend_group = _validated(validate.string, blend_group, f"{where}: blend_group")
+            if method != "blend":
+                raise ConfigError(f"{where}: blend_group (a vertex group name) is for method 'blend' only")
+        objects = entry.get("objects")
+        if objects is not None:
+            objects = _validated(validate.strings, objects, f"{where}: objects")
+        frames = _config_frames(entry.get("frames", DEFAULT_FRAMES_PER_RIG), where)
+        file = rig = None
+        if "file" in entry:
+            file = os.path.normpath(os.path.join(base, _validated(validate.string, entry["file"], f"{where}: file")))
+            if os.path.isdir(file):
+                raise ConfigError(f"{where}: file: {file} is a folder; give a .blend file")
+            if not os.path.isfile(file):
+                raise ConfigError(f"{where}: {file}: no such file")
+        else:
+            rig = _validated(validate.string, entry["rig"], f"{where}: rig")
+            if rig.endswith(".toml") or "/" in rig or os.sep in rig:
+                rig = os.path.normpath(os.path.join(base, rig))      # a definition file, beside the config
+        check = Check(name, method, frames=frames, rig=rig, file=file, objects=objects, skinner=skinner,
+                      blend_group=blend_group)
+        check.where = where
+        checks.append(check)
     return {"checks": checks, "settings": settings}
 
 
 def _config_frames(frames, where):
     """A check's ``frames``: a list of frame numbers, a string like ``"1-10,20"`` (parsed by
     ``batch.frames.parse_frames``, as render.py's --frames) or a count >= 1 of frames spread over the range.
-    Anything that selects no frame is a ConfigError."""
+    Anything that selects no frame is a ConfigError; every frame number is in ``validate``'s frame bound."""
     if isinstance(frames, bool):
         pass
     elif isinstance(frames, int):
@@ -198,14 +216,14 @@ def _config_frames(frames, where):
         return frames
     elif isinstance(frames, str):
         try:
-            return parse_frames(frames, option="frames")
+            return parse_frames(frames, option=f"{where}: frames")
         except RenderSetupError as error:
-            raise ConfigError(f"{where}: {error}")
+            raise ConfigError(str(error))
     elif isinstance(frames, list):
         if not frames:
             raise ConfigError(f"{where}: frames = []: names no frame")
         if all(isinstance(f, int) and not isinstance(f, bool) for f in frames):
-            return sorted(set(frames))
+            return sorted({_validated(validate.check, "frame", f, f"{where}: frames") for f in frames})
     raise ConfigError(f"{where}: frames = {frames!r} is not a list of frame numbers, a string "
                       f"like '1-10,20' or a count")
 
@@ -304,6 +322,14 @@ def run_check(check, options, log=print):
     if check.rig:
         from dqskin.blender import sample_rigs
 
+        try:
+            sample_rigs.find_definition(check.rig)
+        except DqskinError as error:                      # not a sample rig: this one check fails
+            if os.path.isabs(check.rig):
+                raise CheckError(f"rig '{check.rig}': no such definition file") from None
+            raise CheckError(f"rig '{check.rig}' is not a sample rig; known rigs: "
+                             f"{', '.join(sample_rigs.available()) or 'none'} (or a path to a .toml definition)"
+                             ) from None
         bpy.ops.wm.read_factory_settings(use_empty=True)
         with _script_support.quiet():                        # the glTF importer's INFO lines
             rig = sample_rigs.build(check.rig)
@@ -408,6 +434,8 @@ def judge(result, new, positions, options, scratch):
 
 def _status_line(result):
     state = "OK    " if result.ok else ("UPDATED" if result.updated else "FAILED")
+    if result.image_note == result.geometry_note and result.image_note.startswith("not run: "):
+        return f"[{state:^8}] {result.key}: {result.image_note}"      # one reason, said once
     line = f"[{state:^8}] {result.key}: image {result.image_note}; geometry {result.geometry_note}"
     if result.updated:
         line += f"; wrote {', '.join(result.updated)}"
@@ -726,7 +754,9 @@ def _main(args):
                 results.extend(run_check(check, options))
             except (CheckError, DqskinError) as error:     # RenderSetupError, SkinningError, ...
                 failed = Result(check, None)
-                failed.image_note = failed.geometry_note = f"not run: {error}"
+                where = getattr(check, "where", None)      # a config's check: name its file and number
+                text = f"{where}: {error}" if where and not str(error).startswith(where) else str(error)
+                failed.image_note = failed.geometry_note = f"not run: {text}"
                 results.append(failed)
                 print(_status_line(failed), flush=True)
         elapsed = time.monotonic() - started

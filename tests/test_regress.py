@@ -280,14 +280,14 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     both = _config(tmp_path / "b.toml", [_check("tiny/late", blends["tiny"], frames=(30,)), good], refs)
     result = run_script(REGRESS, "--config", both, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1 and _summary(result.stdout) == (1, 1), result.stdout
-    assert "not run: frames [30] outside the scene's range 1-12" in result.stdout
+    assert "check 1 (tiny/late): frames [30] outside the scene's range 1-12" in result.stdout
     assert "tiny/late" in (tmp_path / "out" / "report.html").read_text()
 
 
 @pytest.mark.parametrize("text, needle", [
     ('[[check]]\nfile = "x.blend"\n', "unique 'name'"),
-    ('[[check]]\nname = "a"\nfile = "x.blend"\ncolour = 1\n', "unknown key colour"),
-    ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "slerp"\n', "method 'slerp'"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\ncolour = 1\n', "unknown key 'colour'"),
+    ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "slerp"\n', "method: 'slerp' is not known; allowed: lbs"),
     ('[[check]]\nname = "a"\nfile = "missing.blend"\n', "no such file"),
     ('name = [\n', "not valid TOML"),
     ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "dqs"\nblend_group = "g"\n',
@@ -308,6 +308,72 @@ def test_config_errors_are_one_clear_line(tmp_path, text, needle):
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
     assert "passed" not in result.stdout
+
+
+# Issue 10 §3: config mistakes a user really makes. Each is one line on stderr naming the file, the
+# check, the value and what is allowed (exit 2, nothing rendered); all but the TOML error gave a
+# traceback, a silent pass or a line that was not what happened before.
+_RIG = '[[check]]\nname = "a"\nrig = "elbow"\n'
+
+
+@pytest.mark.parametrize("text, needle", [
+    # issue 10's examples
+    ('[[check]]\nname = "a"\nrig = ["candy_wrapper"]\n',
+     "bad.toml: check 1 (a): rig: expected a string, got a list (['candy_wrapper'])"),
+    ('check = "x"\n', "bad.toml: check: 'check' must be [[check]] tables, got a string ('x')"),
+    ('resolution = "abc"\n' + _RIG, "bad.toml: resolution: 'abc' is not of the form WxH"),
+    ("resolution = 320\n" + _RIG, "bad.toml: resolution: 320 is not of the form WxH"),
+    ('fail_threshold = "x"\n' + _RIG, "bad.toml: fail_threshold: expected a number, got 'x'"),
+    ("fail_threshold = 2\n" + _RIG, "bad.toml: fail_threshold: 2 is out of range; allowed: 0..1"),
+    # more of our own
+    ("fail_treshold = 0.1\n" + _RIG, "bad.toml: unknown key 'fail_treshold'; did you mean 'fail_threshold'?"),
+    (_RIG + 'mehtod = "lbs"\n', "bad.toml: check 1: unknown key 'mehtod'; did you mean 'method'?"),
+    ('[check]\nname = "a"\nrig = "elbow"\n', "'[check]' is one table; write each entry as '[[check]]'"),
+    (_RIG + "frames = [-5, 1]\n", "bad.toml: check 1 (a): frames: -5 is out of range; allowed: 0..1048574"),
+    (_RIG + 'frames = "1-99999999999"\n', "bad.toml: check 1 (a): frames: 99999999999 is out of range"),
+    (_RIG + _RIG, "bad.toml: check 2: name 'a' is also check 1's; give each check a unique 'name'"),
+    ("", "bad.toml: no [[check]] tables"),
+    ("resolution = [64, 48\n" + _RIG, "bad.toml: not valid TOML (Unclosed array (at line 2, column 1))"),
+    (_RIG + 'method = "DQS"\n', "method: 'DQS' is not known; did you mean 'dqs'?"),
+    (_RIG + 'objects = "Body"\n', "objects: expected a list of names (e.g. [\"Body\"]), got a string ('Body')"),
+    ("references = 5\n" + _RIG, "bad.toml: references: expected a string, got a number (5)"),
+    ('[[check]]\nname = ""\nrig = "elbow"\n', "bad.toml: check 1: name: is empty"),
+    ('[[check]]\nname = "a"\nrig = "elbow"\nskinner = 1\n', "skinner: expected one of dqskin, modifier"),
+])
+def test_config_mistakes_are_one_line_naming_file_check_value_and_allowed(tmp_path, text, needle):
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", env=NO_UPDATE)
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert "Traceback" not in result.stderr and len(lines) == 1 and needle in lines[0], result.stderr
+    assert lines[0].startswith(f"regress.py: error: {config}") and "passed" not in result.stdout
+
+
+def test_config_that_is_not_utf8_or_is_a_folder_is_one_line(tmp_path):
+    regress = _load_regress_script()
+    (tmp_path / "bad.toml").write_bytes(b'name = "\xff"\n')
+    with pytest.raises(regress.ConfigError, match=r"bad.toml: not valid TOML: not UTF-8"):
+        regress.load_config(os.fspath(tmp_path / "bad.toml"))
+    with pytest.raises(regress.ConfigError, match=r": is a folder, not a TOML file"):
+        regress.load_config(os.fspath(tmp_path))
+
+
+def test_an_unknown_rig_fails_its_check_and_the_run_writes_the_full_report(tmp_path):
+    # Issue 10: an unknown rig aborted the whole run. Now that one check fails with one line naming
+    # the config file, the check and the known rigs, and the other check still runs.
+    config = tmp_path / "rigs.toml"
+    config.write_text('resolution = [64, 48]\n[[check]]\nname = "typo"\nrig = "candy_wraper"\nframes = [1]\n'
+                      '[[check]]\nname = "good"\nrig = "elbow"\nmethod = "lbs"\nframes = [1]\n')
+    result = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", "--geometry-only",
+                        "--references", tmp_path / "refs", env=NO_UPDATE)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stdout + result.stderr
+    line = next(ln for ln in result.stdout.splitlines() if "] typo:" in ln)
+    assert (f"not run: {config}: check 1 (typo): rig 'candy_wraper' is not a sample rig; known rigs: "
+            "candy_wrapper, chain, elbow") in line and line.count("candy_wraper") == 1, line
+    assert "good_0001" in result.stdout and _summary(result.stdout) == (0, 2), result.stdout
+    report = (tmp_path / "out" / "report.html").read_text()
+    assert "typo" in report and "good_0001" in report and "known rigs" in report
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -71,6 +71,21 @@ def test_shard_frames_partition_any_frame_list():
     assert script.parse_shard("2/3") == (2, 3)
 
 
+def test_frame_specs_outside_blenders_frame_range_are_refused_before_any_work():
+    # "--frames 1-99999999999" built a set of 1e11 frames (memory exhausted) before the scene
+    # was even opened; every frame number is now checked against dqskin.validate's frame bound.
+    script = _load_render_script()
+    from dqskin.errors import RenderSetupError
+
+    with pytest.raises(RenderSetupError, match=r"^--frames: 99999999999 is out of range; allowed: 0\.\.1048574$"):
+        script.parse_frames("1-99999999999")
+    with pytest.raises(RenderSetupError, match=r"^--frames: 1048575 is out of range"):
+        script.parse_frames("0-1048575")
+    with pytest.raises(RenderSetupError, match=r"^--frames: -3 is out of range"):
+        script.parse_frames("-3")
+    assert script.parse_frames("1048574") == [1048574]
+
+
 def test_script_arguments_come_after_double_dash(monkeypatch):
     _load_render_script()                       # puts scripts/ on sys.path
     import _script_support as script
@@ -246,7 +261,7 @@ def test_cycles_renders_repeatably_with_a_fixed_seed(blends, tmp_path):
 
 # --- errors ---------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["missing", "not_blend", "outside", "no_skin", "shard", "frames"])
+@pytest.mark.parametrize("case", ["missing", "not_blend", "outside", "no_skin", "shard", "frames", "huge"])
 def test_errors_are_one_clear_line(blends, tmp_path, case):
     args, needle = {
         "missing": ((tmp_path / "nope.blend",), "no such file"),
@@ -255,6 +270,7 @@ def test_errors_are_one_clear_line(blends, tmp_path, case):
         "no_skin": ((blends["cube"],), "no mesh with an Armature modifier"),
         "shard": ((blends["tiny"], "--shard", "0/3"), "--shard"),
         "frames": ((blends["tiny"], "--frames", "3-x"), "--frames"),
+        "huge": ((blends["tiny"], "--frames", "1-99999999999"), "--frames: 99999999999 is out of range"),
     }[case]
     result = run_script(RENDER, *args, "--skinner", "modifier", "-o", tmp_path / "out", *TINY)
     _assert_clean_error(result, needle)

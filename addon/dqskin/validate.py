@@ -10,6 +10,7 @@ field (``"rig.toml: frame_start"``) or the option (``"--fps"``).
 The named bounds (:data:`BOUNDS`) are the one place the allowed range of a shared option lives:
 ``check("fps", value, "--fps")`` refuses what ``render.py`` and ``regress.py`` both must refuse.
 """
+import difflib
 import math
 import os
 
@@ -17,7 +18,8 @@ import numpy as np
 
 from .errors import DqskinError
 
-__all__ = ("BOUNDS", "number", "integer", "vector", "check", "resolution", "output_file", "finite_array")
+__all__ = ("BOUNDS", "number", "integer", "vector", "check", "resolution", "output_file", "finite_array",
+           "keys", "string", "choice", "strings", "tables", "toml_file")
 
 #: name -> (kind, low, high): the allowed range of a shared option, both ends included.
 #: Upper bounds are sane, not physical: a frame number Blender accepts (its MAXFRAME is 1 048 574),
@@ -187,3 +189,95 @@ def finite_array(values, what, item="vertex"):
     _fail(what, f"the result is not finite at {item} {first} ({values[first].tolist()}), "
                 f"{count} {item if count == 1 else plural} in all; nothing was written. Check the mesh "
                 "and the pose for NaN, infinite or huge values (e.g. a huge bone scale)")
+
+
+# --- TOML tables: keys, strings, choices, lists of tables -----------------------------------------
+
+def _kind(value):
+    """What a TOML value is, in the user's words (for "expected a string, got a list ...")."""
+    if isinstance(value, bool):
+        return f"a boolean ({str(value).lower()})"
+    if isinstance(value, (int, float)):
+        return f"a number ({value!r})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, (list, tuple)):
+        return f"a list ({list(value)!r})" if len(repr(value)) < 80 else f"a list of {len(value)} items"
+    return type(value).__name__
+
+
+def keys(table, allowed, where):
+    """Refuse a key of ``table`` that is not in ``allowed``, suggesting the nearest (a typo)."""
+    unknown = sorted(set(table) - set(allowed))
+    if not unknown:
+        return table
+    key = unknown[0]
+    near = difflib.get_close_matches(key, sorted(allowed), n=1, cutoff=0.6)
+    hint = f"did you mean '{near[0]}'? " if near else ""
+    more = f" (and {', '.join(unknown[1:])})" if len(unknown) > 1 else ""
+    _fail(where, f"unknown key '{key}'{more}; {hint}allowed: {', '.join(sorted(allowed))}")
+
+
+def string(value, where):
+    """A non-empty string (TOML ``"..."``)."""
+    if not isinstance(value, str):
+        _fail(where, f"expected a string, got {_kind(value)}")
+    if not value.strip():
+        _fail(where, "is empty; give a name")
+    return value
+
+
+def choice(value, where, choices):
+    """One of ``choices`` (strings)."""
+    if not isinstance(value, str):
+        _fail(where, f"expected one of {', '.join(choices)} (a string), got {_kind(value)}")
+    if value not in choices:
+        near = [c for c in choices if c.lower() == value.strip().lower()] or \
+            difflib.get_close_matches(value, list(choices), n=1, cutoff=0.6)
+        hint = f"did you mean '{near[0]}'? " if near else ""
+        _fail(where, f"'{value}' is not known; {hint}allowed: {', '.join(choices)}")
+    return value
+
+
+def strings(value, where):
+    """A non-empty list of non-empty strings (``["Body", "Head"]``)."""
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        _fail(where, f"expected a list of names (e.g. [\"Body\"]), got {_kind(value)}")
+    if not value:
+        _fail(where, "is an empty list; give at least one name or leave the key out")
+    for i, item in enumerate(value):
+        if not isinstance(item, str) or not item.strip():
+            _fail(where, f"item {i + 1} is {_kind(item)}; expected a non-empty string")
+    return list(value)
+
+
+def tables(value, where, key):
+    """A list of tables: TOML ``[[key]]`` entries (not ``key = "x"``, not one ``[key]`` table)."""
+    if isinstance(value, dict):
+        _fail(where, f"'[{key}]' is one table; write each entry as '[[{key}]]' (two brackets)")
+    if not isinstance(value, list) or not all(isinstance(item, dict) for item in value):
+        _fail(where, f"'{key}' must be [[{key}]] tables, got {_kind(value)}; write each entry as "
+                     f"'[[{key}]]' followed by its keys")
+    return value
+
+
+def toml_file(path):
+    """A TOML file as a dict; a missing, unreadable, non-UTF-8 or invalid file is one line naming it
+    (and the line and column of a syntax error, as ``tomllib`` reports them)."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as stream:
+            return tomllib.load(stream)
+    except FileNotFoundError:
+        _fail(path, "no such file")
+    except IsADirectoryError:
+        _fail(path, "is a folder, not a TOML file")
+    except OSError as error:
+        _fail(path, f"cannot be read ({error.strerror or error})")
+    except UnicodeDecodeError as error:
+        _fail(path, f"not valid TOML: not UTF-8 text (byte {error.start})")
+    except tomllib.TOMLDecodeError as error:
+        _fail(path, f"not valid TOML ({error})")

@@ -18,7 +18,8 @@ except ImportError:                      # argument parsing and PIL decoding nee
     bpy = None
 import numpy as np
 
-from dqskin.errors import RenderSetupError
+from dqskin import validate
+from dqskin.errors import DqskinError, RenderSetupError
 
 __all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "frame_name", "partial_path",
            "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame",
@@ -42,6 +43,15 @@ def parse_frames(spec, option="--frames"):
     before it starts, a part that is not a number, or a spec naming no frame raises
     RenderSetupError whose message begins with ``option``.
     """
+    if not isinstance(spec, str):
+        raise RenderSetupError(f"{option}: {spec!r} is not a frame spec like '1-10,20'")
+
+    def frame(text):
+        try:
+            return validate.check("frame", int(text), option)     # Blender's frame range, both ends
+        except DqskinError as error:
+            raise RenderSetupError(str(error)) from None
+
     frames = set()
     for part in spec.split(","):
         part = part.strip()
@@ -50,12 +60,12 @@ def parse_frames(spec, option="--frames"):
         try:
             if "-" in part[1:]:
                 cut = part.index("-", 1)
-                start, end = int(part[:cut]), int(part[cut + 1:])
+                start, end = frame(part[:cut]), frame(part[cut + 1:])
                 if end < start:
                     raise RenderSetupError(f"{option}: range '{part}' ends before it starts")
                 frames.update(range(start, end + 1))
             else:
-                frames.add(int(part))
+                frames.add(frame(part))
         except ValueError as error:
             if isinstance(error, RenderSetupError):
                 raise

@@ -67,6 +67,9 @@ def available() -> list[str]:
 
 def find_definition(name_or_path) -> pathlib.Path:
     """The definition file for a rig name (``"candy_wrapper"``) or a path to a ``.toml`` file."""
+    if not isinstance(name_or_path, (str, os.PathLike)) or not os.fspath(name_or_path).strip():
+        raise SampleRigError(f"{name_or_path!r} is not a rig name or a path to a .toml definition; "
+                             f"available: {', '.join(available()) or 'none'}")
     text = os.fspath(name_or_path)
     candidate = pathlib.Path(text)
     if candidate.suffix == ".toml" or os.sep in text or "/" in text:
