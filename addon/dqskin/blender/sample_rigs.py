@@ -73,6 +73,9 @@ def find_definition(name_or_path) -> pathlib.Path:
     text = os.fspath(name_or_path)
     candidate = pathlib.Path(text)
     if candidate.suffix == ".toml" or os.sep in text or "/" in text:
+        if candidate.is_dir():
+            raise SampleRigError(f"{text}: is a folder; give a .toml definition file (or a rig name: "
+                                 f"{', '.join(available()) or 'none'})")
         if not candidate.is_file():
             raise SampleRigError(f"{text}: no such definition file")
         return candidate.resolve()

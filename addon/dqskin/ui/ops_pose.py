@@ -16,6 +16,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 from bpy.types import Operator
 
+from .. import validate
 from ..blender import transaction
 
 _MODE_ITEMS = (
@@ -101,11 +102,13 @@ class DQSKIN_OT_slerp_pose(Operator):
         if not names:
             self.report({'ERROR'}, f"{obj.name}: no bones selected; select the bones to pose")
             return {'CANCELLED'}
+        # A script can pass factor=nan (Blender clamps 5 to 1, not NaN): refuse it by name, in the one layer.
+        factor = validate.number(self.factor, f"{obj.name}: Slerp Pose Factor", 0.0, 1.0)
         actions = _actions()
         scene = context.scene
         try:
             # with Auto Keying on, key the pose as Blender's own pose tools do (breakdowner, push, relax)
-            done = actions.slerp_pose(obj, names, scene.frame_current + scene.frame_subframe, self.factor,
+            done = actions.slerp_pose(obj, names, scene.frame_current + scene.frame_subframe, factor,
                                       autokey=scene.tool_settings.use_keyframe_insert_auto)
         except actions.ActionError as ex:
             self.report({'ERROR'}, str(ex))
@@ -216,7 +219,10 @@ class DQSKIN_OT_bake_screw(Operator):
             start, end = action.frame_range
             start, end = int(round(start)), int(round(end))
         else:
-            start, end = self.frame_start, self.frame_end
+            # Blender's frame range, as every frame a user types (dqskin.validate): frame_end=1e8 baked
+            # 1e8 frames until memory ran out, a negative Start keyed frames no scene can show.
+            start = validate.check("frame", self.frame_start, f"{obj.name}: Bake Screw Start frame")
+            end = validate.check("frame", self.frame_end, f"{obj.name}: Bake Screw End frame")
         try:
             frames = actions.bake_frames(start, end, self.frame_step)
         except actions.ActionError as ex:
