@@ -103,6 +103,21 @@ def option(name, value, flag):
     return validate.check(name, value, flag)
 
 
+def option_folder(path, flag):
+    """``flag``'s folder checked by ``dqskin.validate.output_folder`` before any work (a file of that
+    name, a folder that cannot be made or written): ``DqskinError`` naming the option and the path."""
+    use_checkout_package()
+    from dqskin import validate
+
+    return validate.output_folder(path, flag)
+
+
+def error_text(error):
+    """One line for an error no check caught (a ValueError deep in the work): its first line."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 def run(prog, work, *args, **kwargs):
     """Run ``work(*args, **kwargs)`` as a transaction; returns its result (an exit status, or 0).
 

@@ -339,9 +339,11 @@ def run_check(check, options, log=print):
         if not os.path.isfile(check.file):
             raise CheckError(f"{check.file}: no such file")
         try:
-            bpy.ops.wm.open_mainfile(filepath=check.file, load_ui=False)
+            with _script_support.quiet():              # Blender's own "Read blend" / "Error: ..." lines
+                bpy.ops.wm.open_mainfile(filepath=check.file, load_ui=False)
         except RuntimeError as error:
-            raise CheckError(f"{check.file}: cannot be opened as a .blend file ({error})")
+            raise CheckError(f"{check.file}: cannot be opened as a .blend file "
+                             f"({_script_support.blender_error_text(error)})")
         scene = bpy.context.scene
         meshes = setup.skinned_meshes(scene, check.objects)
         if not meshes:
@@ -549,8 +551,12 @@ def write_verdicts(path, records, options, elapsed):
 def read_verdicts(folder, expect=None):
     """Every verdicts file under ``folder`` -> ``(records, documents)``; ConfigError when one is
     unreadable, a check appears twice, or (``expect``) the number of files is not ``expect``."""
+    if os.path.isfile(folder):
+        raise ConfigError(f"--merge: {folder}: is a file; give the folder holding the tasks' verdicts files")
     if not os.path.isdir(folder):
         raise ConfigError(f"--merge: {folder}: no such folder")
+    if expect is not None and expect < 1:
+        raise ConfigError(f"--expect {expect}: the number of verdicts files must be at least 1")
     paths = sorted(os.path.join(root, name) for root, _, names in os.walk(folder)
                    for name in names if name.endswith(".json"))
     if expect is not None and len(paths) != expect:
@@ -658,10 +664,21 @@ def options_from(args):
         bad = [m for m in methods if m not in ("lbs", "dqs", "cor", "blend", "compare")]
         if bad:
             raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, cor, blend or compare")
-        rigs = [r for r in args.rigs.split(",") if r] if args.rigs else None
+        rigs = [r.strip() for r in args.rigs.split(",") if r.strip()] if args.rigs is not None else None
+        if rigs is not None and not rigs:
+            raise ConfigError(f"--rigs '{args.rigs}': names no rig; e.g. --rigs elbow,chain, or leave it out for all")
         if args.frames_per_rig < 1:
             raise ConfigError(f"--frames-per-rig: {args.frames_per_rig}; it must be at least 1")
         checks = default_checks(methods, rigs, args.frames_per_rig, args.skinner)
+    # Folders and files a run writes, checked before anything renders (a file named like the output
+    # folder was found only after every check had rendered).
+    output = _validated(validate.output_folder, args.output or settings.get("output", os.path.join("out", "regress")),
+                        "--output" if args.output or not args.config else f"{args.config}: output")
+    references = os.path.abspath(args.references or settings.get("references", REFERENCES))
+    if os.path.exists(references) and not os.path.isdir(references):
+        raise ConfigError(f"--references: '{references}' is a file, not a folder of reference images")
+    if args.verdicts:
+        _validated(validate.output_file, args.verdicts, "--verdicts", ".json")
     resolution = settings.get("resolution", (320, 240))
     if args.resolution:
         resolution = _validated(validate.resolution, args.resolution, "--resolution")
@@ -671,8 +688,8 @@ def options_from(args):
         if value is not None:
             _validated(validate.check, bound, value, flag)
     options = argparse.Namespace(
-        references=os.path.abspath(args.references or settings.get("references", REFERENCES)),
-        output=os.path.abspath(args.output or settings.get("output", os.path.join("out", "regress"))),
+        references=references,
+        output=output,
         resolution=resolution,
         fail_threshold=_pick(args.fail_threshold, settings, "fail_threshold", 0.016),
         fail_percent=_pick(args.fail_percent, settings, "fail_percent", 1.0),
@@ -752,10 +769,18 @@ def _main(args):
             print(f"{check.describe()}", flush=True)
             try:
                 results.extend(run_check(check, options))
-            except (CheckError, DqskinError) as error:     # RenderSetupError, SkinningError, ...
+            except (CheckError, ValueError, OverflowError, MemoryError, RuntimeError) as error:
+                # DqskinError (a ValueError), a ValueError no check caught (e.g. a metric of a zero-scale
+                # bone), Blender refusing an operation, no memory: that one check fails, in one line.
                 failed = Result(check, None)
                 where = getattr(check, "where", None)      # a config's check: name its file and number
-                text = f"{where}: {error}" if where and not str(error).startswith(where) else str(error)
+                if isinstance(error, MemoryError):
+                    error = "out of memory; use fewer frames or a smaller mesh"
+                elif isinstance(error, RuntimeError):
+                    error = f"Blender: {_script_support.blender_error_text(error)}"
+                else:
+                    error = _script_support.error_text(error)
+                text = f"{where}: {error}" if where and not error.startswith(where) else error
                 failed.image_note = failed.geometry_note = f"not run: {text}"
                 results.append(failed)
                 print(_status_line(failed), flush=True)

@@ -167,14 +167,16 @@ def open_source(source):
     source = source or DEFAULT_RIG
     if source.lower().endswith(".blend") or os.sep in source or os.path.exists(source):
         path = os.path.abspath(source)
+        if os.path.isdir(path):
+            raise UsageError(f"{source}: is a folder, not a .blend file")
         if not os.path.isfile(path):
             raise UsageError(f"{source}: no such file")
         try:
-            bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
+            with _script_support.quiet():              # Blender's own "Read blend" / "Error: ..." lines
+                bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
         except RuntimeError as error:
-            reason = (str(error).strip().splitlines() or ["unreadable"])[-1]
-            reason = reason.removeprefix("Error: ")
-            raise UsageError(f"{source}: cannot be opened as a .blend file ({reason})")
+            raise UsageError(f"{source}: cannot be opened as a .blend file "
+                             f"({_script_support.blender_error_text(error)})")
         return _stem(path), bpy.context.scene, None
     try:
         from dqskin.blender import sample_rigs
@@ -196,7 +198,7 @@ def _stem(path):
 def choose_frames(scene, args):
     """Requested frames (validated against the scene's range) and this shard's part of them."""
     first, last = scene.frame_start, scene.frame_end
-    frames = parse_frames(args.frames) if args.frames else list(range(first, last + 1))
+    frames = parse_frames(args.frames) if args.frames is not None else list(range(first, last + 1))
     outside = [f for f in frames if not first <= f <= last]
     if outside:
         raise UsageError(f"--frames: {_compact(outside)} outside the scene's frame range "
@@ -302,8 +304,12 @@ def run(args, log=print):
     check_numbers(args)
     if args.shard:
         parse_shard(args.shard)
-    if args.frames:
+    if args.frames is not None:         # "" (an empty shell variable) names no frame: not "all frames"
         parse_frames(args.frames)
+    if args.objects is not None and not [n for n in args.objects.split(",") if n.strip()]:
+        raise UsageError(f"--objects '{args.objects}': names no object; give names or leave the option out")
+    if args.output is not None:         # a file, or a folder that cannot be made: before any work
+        args.output = _script_support.option_folder(args.output, "--output")
     if args.methods and args.method != "compare":
         raise UsageError(f"--methods {args.methods}: only for --method compare (got --method {args.method})")
     label, scene, meshes = open_source(args.source)
@@ -315,13 +321,15 @@ def run(args, log=print):
                  strict=True)
         return EXIT_OK
 
+    if args.shard and not mine:
+        log(f"--shard {args.shard}: no frame of the {len(frames)} requested falls to this shard; nothing to render")
     if args.skip_existing:
         mine = missing_frames(out_dir, mine, resolution, log)
     if not mine:
         if not (args.no_sheet and args.no_animation):
             assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
         return EXIT_OK
-    names = args.objects.split(",") if args.objects else None
+    names = [n.strip() for n in args.objects.split(",") if n.strip()] if args.objects else None
     if meshes is None or names:
         meshes = setup.skinned_meshes(scene, names)
     if not meshes:
@@ -387,6 +395,12 @@ def main(argv=None):
         return EXIT_WRITE
     except RuntimeError as error:       # any other Blender operator failure
         print(f"{PROG}: error: Blender: {_script_support.blender_error_text(error)}", file=sys.stderr)
+        return EXIT_WRITE
+    except (ValueError, OverflowError, ZeroDivisionError) as error:   # input no check caught: one line
+        print(f"{PROG}: error: {_script_support.error_text(error)}", file=sys.stderr)
+        return EXIT_USAGE
+    except MemoryError:
+        print(f"{PROG}: error: out of memory; render fewer or smaller frames, or a smaller mesh", file=sys.stderr)
         return EXIT_WRITE
 
 

@@ -515,11 +515,12 @@ def test_merge_refuses_a_missing_or_unreadable_verdicts_file(split_run, tmp_path
     elif case == "empty":
         shutil.rmtree(tasks)
         tasks.mkdir()
-        expect, needle = "0", "no verdicts file"
+        expect, needle = None, "no verdicts file"                     # (--expect 0 is refused itself)
     else:
         shutil.rmtree(tasks)
         needle = "no such folder"
-    result = run_script(REGRESS, "--merge", tasks, "--expect", expect, "--output", tmp_path / "out")
+    result = run_script(REGRESS, "--merge", tasks, *(("--expect", expect) if expect else ()), "--output",
+                        tmp_path / "out")
     assert result.returncode == 2, result.stdout + result.stderr
     errors = [line for line in result.stderr.splitlines() if line.startswith("regress.py: error:")]
     assert len(errors) == 1 and needle in errors[0] and "Traceback" not in result.stderr, result.stderr

@@ -19,7 +19,7 @@ import numpy as np
 from .errors import DqskinError
 
 __all__ = ("BOUNDS", "number", "integer", "vector", "check", "resolution", "output_file", "finite_array",
-           "keys", "string", "choice", "strings", "tables", "toml_file")
+           "keys", "string", "choice", "strings", "tables", "toml_file", "output_folder")
 
 #: name -> (kind, low, high): the allowed range of a shared option, both ends included.
 #: Upper bounds are sane, not physical: a frame number Blender accepts (its MAXFRAME is 1 048 574),
@@ -169,6 +169,30 @@ def output_file(path, where, extension=None):
         _fail(where, f"cannot write in '{existing}' (permission denied); choose another folder")
     if os.path.exists(path) and not os.access(path, os.W_OK):
         _fail(where, f"'{path}' exists and is read-only; choose another file or make it writable")
+    return path
+
+
+def output_folder(path, where):
+    """An absolute folder path that exists or can be made, and can be written, checked before any work.
+
+    Refuses an empty path, an existing file of that name, a file among the folders to be made,
+    and a folder (or its nearest existing ancestor) that is not writable. Makes nothing.
+    """
+    if path is None or not str(path).strip():
+        _fail(where, "no folder given; give one")
+    path = os.path.abspath(os.fspath(path))
+    existing = path
+    while not os.path.exists(existing):
+        parent = os.path.dirname(existing)
+        if parent == existing:
+            break
+        existing = parent
+    if not os.path.isdir(existing):
+        if existing == path:
+            _fail(where, f"'{path}' is a file, not a folder; give a folder")
+        _fail(where, f"'{existing}' is a file, so the folder '{path}' cannot be made; choose another folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        _fail(where, f"cannot write in '{existing}' (permission denied); choose another folder")
     return path
 
 
