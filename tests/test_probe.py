@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from render_helpers import PYTHON, REGRESS, RENDER, build_blend, run_script
+from render_helpers import PYTHON, REGRESS, RENDER, build_blend, run_script, tiny_tmpfs
 from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
 
 NO_UPDATE = {"DQSKIN_TEST_UPDATE": ""}
@@ -181,3 +181,30 @@ def test_regress_paths_and_counts_are_checked_before_any_work(tmp_path, args, ne
     result = run_script(REGRESS, "--methods", "lbs", "--frames-per-rig", "1", *args, env=NO_UPDATE)
     _one_line(result, needle.format(**fill))
     assert "passed" not in result.stdout
+
+
+@pytest.fixture
+def read_only_folder(tmp_path):
+    """A read-only tmpfs (a mounted disc, a read-only share): root can not write there either."""
+    unmount = tiny_tmpfs(tmp_path / "ro", "64k")
+    try:
+        if subprocess.run(["mount", "-o", "remount,ro", str(tmp_path / "ro")], capture_output=True).returncode:
+            pytest.skip("cannot remount the tmpfs read-only")
+        yield tmp_path / "ro"
+    finally:
+        unmount()
+
+
+def test_a_read_only_file_system_is_named_so_by_every_path_check(addon, read_only_folder):
+    # It said "(permission denied)", which sends a user to chmod, not to another disk.
+    bpy = addon
+    rig = candy_wrapper(bpy)
+    activate(bpy, rig["mesh"])
+    before = sorted(o.name for o in bpy.data.objects)
+    with pytest.raises(RuntimeError, match=rf"candy_wrapper_mesh: point cache: cannot write in '{read_only_folder}' "
+                                           r"\(a read-only file system\); choose another folder"):
+        bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=2, filepath=str(read_only_folder / "a" / "x.pc2"))
+    assert sorted(o.name for o in bpy.data.objects) == before
+    for script in (RENDER, REGRESS):
+        result = run_script(script, "--output", read_only_folder / "out", "--resolution", "64x48", env=NO_UPDATE)
+        _one_line(result, f"--output: cannot write in '{read_only_folder}' (a read-only file system)")

@@ -138,6 +138,16 @@ def resolution(spec, where="--resolution"):
         _fail(where, f"{spec!r}: width and height must be whole numbers in {low}..{high} pixels")
 
 
+def _why_not_writable(folder):
+    """'a read-only file system' (a mounted disc, a read-only share) or 'permission denied'."""
+    try:
+        if os.statvfs(folder).f_flag & getattr(os, "ST_RDONLY", 1):
+            return "a read-only file system"
+    except (OSError, AttributeError):          # no statvfs (Windows)
+        pass
+    return "permission denied"
+
+
 def output_file(path, where, extension=None):
     """An absolute file path that can be written, checked before any work.
 
@@ -166,7 +176,7 @@ def output_file(path, where, extension=None):
     if existing and not os.path.isdir(existing):
         _fail(where, f"'{existing}' is a file, not a folder; choose another folder for '{os.path.basename(path)}'")
     if existing and not os.access(existing, os.W_OK | os.X_OK):
-        _fail(where, f"cannot write in '{existing}' (permission denied); choose another folder")
+        _fail(where, f"cannot write in '{existing}' ({_why_not_writable(existing)}); choose another folder")
     if os.path.exists(path) and not os.access(path, os.W_OK):
         _fail(where, f"'{path}' exists and is read-only; choose another file or make it writable")
     return path
@@ -192,7 +202,7 @@ def output_folder(path, where):
             _fail(where, f"'{path}' is a file, not a folder; give a folder")
         _fail(where, f"'{existing}' is a file, so the folder '{path}' cannot be made; choose another folder")
     if not os.access(existing, os.W_OK | os.X_OK):
-        _fail(where, f"cannot write in '{existing}' (permission denied); choose another folder")
+        _fail(where, f"cannot write in '{existing}' ({_why_not_writable(existing)}); choose another folder")
     return path
 
 
