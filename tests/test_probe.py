@@ -208,3 +208,32 @@ def test_a_read_only_file_system_is_named_so_by_every_path_check(addon, read_onl
     for script in (RENDER, REGRESS):
         result = run_script(script, "--output", read_only_folder / "out", "--resolution", "64x48", env=NO_UPDATE)
         _one_line(result, f"--output: cannot write in '{read_only_folder}' (a read-only file system)")
+
+
+# --- sample-rig definitions ---------------------------------------------------------------------
+
+_CANDY = os.path.join(os.path.dirname(RENDER.parent), "sample_rigs", "candy_wrapper.toml")
+
+
+@pytest.mark.parametrize("old, new, message", [
+    # a typo was silently ignored: the rig was built with the default 21 rings
+    ("rings = 21", "ringz = 21", r"\[mesh\]: unknown key 'ringz'; did you mean 'rings'\?"),
+    ("frame_start = 1", "frame_strat = 1", r"unknown key 'frame_strat'; did you mean 'frame_start'\?"),
+    ("roll = 0.0 ", "rol = 0.0 ", r"\[\[bones\]\] 0: unknown key 'rol'; did you mean 'roll'\?"),
+    ("width = 1.0", "widht = 1.0", r"\[weights\]: unknown key 'widht'; did you mean 'width'\?"),
+    # two poses at one frame: the second silently replaced the first's keys
+    ("frame = 37", "frame = 1", r"\[\[poses\]\] 1 frame: 1 is also the frame of \[\[poses\]\] 0"),
+])
+def test_sample_rig_definition_mistakes_are_named_not_ignored(addon, tmp_path, old, new, message):
+    from dqskin.blender import sample_rigs
+    from dqskin.errors import SampleRigError
+
+    bpy = addon
+    with open(_CANDY, encoding="utf-8") as stream:
+        text = stream.read()
+    assert old in text
+    path = tmp_path / "mine.toml"
+    path.write_text(text.replace(old, new, 1), encoding="utf-8")
+    with pytest.raises(SampleRigError, match=r"^mine\.toml: " + message):
+        sample_rigs.build(str(path))
+    assert not bpy.data.objects and not bpy.data.actions

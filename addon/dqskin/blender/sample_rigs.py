@@ -115,6 +115,22 @@ def _integer(value, where, field, bound="frame"):
     return _checked("int", bound, value, where, field)
 
 
+#: The keys a definition may have: at its top, in [mesh] per type, in [weights] per rule.
+_TOP_KEYS = ("name", "description", "credit", "licence", "source", "frame_start", "frame_end", "interpolation",
+             "measure_frames", "bones", "mesh", "weights", "poses")
+_MESH_KEYS = {"cylinder": ("type", "radius", "start", "end", "rings", "segments", "stripes"),
+              "gltf": ("type", "file")}
+_WEIGHT_KEYS = {"band": ("rule", "width"), "nearest": ("rule",), "gltf": ("rule",)}
+
+
+def _keys(table, allowed, where, field):
+    """``validate.keys`` (unknown key, with the nearest allowed one) as a SampleRigError naming the file."""
+    try:
+        validate.keys(table, allowed, f"{where}: {field}" if field else where)
+    except ValueError as error:
+        raise SampleRigError(str(error)) from None
+
+
 def _string(value, where, field):
     if not isinstance(value, str):
         _fail(where, field, f"expected a string, got {value!r}")
@@ -168,6 +184,7 @@ def load_definition(path) -> dict:
     except UnicodeDecodeError as error:
         raise SampleRigError(f"{path}: cannot read the definition: not UTF-8 text ({error})") from error
     where = path.name
+    _keys(data, _TOP_KEYS, where, "")          # a typo ("ringz", "frame_strat") is named, not ignored
     d = {
         "name": _string(data.get("name", path.stem), where, "name"),
         "description": _string(data.get("description", ""), where, "description"),
@@ -191,10 +208,12 @@ def load_definition(path) -> dict:
     mesh = _table(data.get("mesh", {}), where, "[mesh]")
     if mesh.get("type") not in _MESH_TYPES:
         _fail(where, "[mesh] type", f"must be one of {', '.join(_MESH_TYPES)}, got {mesh.get('type')!r}")
+    _keys(mesh, _MESH_KEYS[mesh["type"]], where, "[mesh]")
     weights = _table(data.get("weights", {}), where, "[weights]")
     rule = weights.get("rule")
     if rule not in _WEIGHT_RULES:
         _fail(where, "[weights] rule", f"must be one of {', '.join(_WEIGHT_RULES)}, got {rule!r}")
+    _keys(weights, _WEIGHT_KEYS[rule], where, "[weights]")
     if (mesh["type"] == "gltf") != (rule == "gltf"):
         _fail(where, "[weights] rule", "a glTF mesh goes with the 'gltf' weight rule and only with it")
     if mesh["type"] == "gltf":
@@ -224,6 +243,7 @@ def load_definition(path) -> dict:
     for i, bone in enumerate(_array(data.get("bones", []), where, "[[bones]]")):
         field = f"[[bones]] {i}"
         bone = _table(bone, where, field)
+        _keys(bone, ("name", "head", "tail", "parent", "roll"), where, field)
         name = bone.get("name")
         if not isinstance(name, str) or not name or name in names:
             _fail(where, f"{field} name", f"needs a unique name (a string), got {name!r}")
@@ -242,12 +262,17 @@ def load_definition(path) -> dict:
         _fail(where, "[[bones]]", "a procedural rig needs at least one [[bones]] entry")
     d["bones"] = bones
 
-    poses = []
+    poses, keyed = [], {}
     for i, pose in enumerate(_array(data.get("poses", []), where, "[[poses]]")):
         pose = _table(pose, where, f"[[poses]] {i}")
+        _keys(pose, ("frame", "bones"), where, f"[[poses]] {i}")
         if "frame" not in pose:
             _fail(where, f"[[poses]] {i} frame", "missing; every pose needs an integer frame")
         frame = _integer(pose["frame"], where, f"[[poses]] {i} frame")
+        if frame in keyed:                      # the later one silently replaced the earlier keys
+            _fail(where, f"[[poses]] {i} frame", f"{frame} is also the frame of [[poses]] {keyed[frame]}; "
+                                                 "give each pose its own frame (or merge their bones)")
+        keyed[frame] = i
         if not d["frame_start"] <= frame <= d["frame_end"]:
             _fail(where, f"[[poses]] {i} frame", f"{frame} is outside the rig's frames "
                                                  f"{d['frame_start']}-{d['frame_end']}; key it inside them")
