@@ -326,7 +326,7 @@ def run_check(check, options, log=print):
             sample_rigs.find_definition(check.rig)
         except DqskinError as error:                      # not a sample rig: this one check fails
             if os.path.isabs(check.rig):
-                raise CheckError(f"rig '{check.rig}': no such definition file") from None
+                raise CheckError(f"rig: {error}") from None        # "no such definition file", "is a folder"
             raise CheckError(f"rig '{check.rig}' is not a sample rig; known rigs: "
                              f"{', '.join(sample_rigs.available()) or 'none'} (or a path to a .toml definition)"
                              ) from None
