@@ -39,6 +39,13 @@ The default references of the sample rigs live in ``tests/references/<rig>/<meth
 and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
 1 when one fails, 2 for bad arguments or configuration (and, with ``--merge``, for a missing or
 unreadable verdicts file), 143 when cancelled. The last line reads "N passed, M failed".
+
+A config is checked field by field by ``dqskin.validate`` before anything renders: a misspelt key
+(with the nearest allowed one), a value of the wrong type or out of range is one line naming the
+file, the check, the value and what is allowed (exit 2). What only running shows (an unknown rig,
+a .blend that does not open, a mesh that cannot be skinned, any error inside one check) fails that
+check alone, in one line naming the config file and the check; the others run and the report is
+written. Paths the run writes (``--output``, ``--verdicts``) are checked before the first render.
 """
 import argparse
 import html
