@@ -237,3 +237,16 @@ def test_sample_rig_definition_mistakes_are_named_not_ignored(addon, tmp_path, o
     with pytest.raises(SampleRigError, match=r"^mine\.toml: " + message):
         sample_rigs.build(str(path))
     assert not bpy.data.objects and not bpy.data.actions
+
+
+def test_add_sample_rig_says_it_changed_the_scenes_frame_range(addon, capfd):
+    # The rig sets the scene's range to its own (1-37): a user's 1-250 changed without a word.
+    bpy = addon
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 250
+    capfd.readouterr()
+    assert bpy.ops.dqskin.add_sample_rig() == {'FINISHED'}
+    assert (scene.frame_start, scene.frame_end) == (1, 37)
+    assert "sample rig added, frames 1-37; the scene's frame range was 1-250" in capfd.readouterr().out
+    assert bpy.ops.dqskin.add_sample_rig() == {'FINISHED'}      # same range again: nothing to say
+    assert "the scene's frame range was" not in capfd.readouterr().out

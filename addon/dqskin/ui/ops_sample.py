@@ -51,6 +51,7 @@ class DQSKIN_OT_add_sample_rig(Operator):
         from ..blender import sample_rigs
 
         name = self.rig or _DEFAULT_RIG
+        was = (context.scene.frame_start, context.scene.frame_end)
         try:
             rig = sample_rigs.build(name, scene=context.scene)
         except ValueError as exc:  # SampleRigError, and the bridge's SkinningError
@@ -69,9 +70,12 @@ class DQSKIN_OT_add_sample_rig(Operator):
             properties.record_bind(mesh_object, bridge_bind.read_bind(mesh_object))
         except ValueError as exc:  # SkinningError
             self.report({'WARNING'}, f"{mesh_object.name}: added but not bound ({exc})")
+        now = (rig["frame_start"], rig["frame_end"])
+        # The rig sets the scene's frame range to its own: say so when that changed the user's range.
+        changed = f"; the scene's frame range was {was[0]}-{was[1]}" if was != now else ""
         self.report(
             {'INFO'},
-            f"{mesh_object.name}: sample rig added, frames {rig['frame_start']}-{rig['frame_end']}",
+            f"{mesh_object.name}: sample rig added, frames {now[0]}-{now[1]}{changed}",
         )
         return {'FINISHED'}
 
