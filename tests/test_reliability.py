@@ -266,6 +266,7 @@ def test_finite_pose_that_overflows_is_refused_not_written(addon, rig, tmp_path)
 def test_live_preview_pauses_rather_than_writing_nan(addon, rig):
     bpy = addon
     mesh = rig["mesh"]
+    mesh.dqskin.preview_copy = True        # the copy writes positions: it must pause, not write NaN
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
     preview = mesh.dqskin.preview_object
     mesh.data.vertices[9].co = (float("nan"), 0.0, 0.0)
@@ -410,6 +411,7 @@ def test_preview_of_a_mesh_in_two_scenes_follows_the_scene_it_is_shown_in(addon,
     second.collection.objects.link(armature)
     first.frame_set(1)
     second.frame_set(1)
+    mesh.dqskin.preview_copy = True        # the copy follows one scene (the stack: each scene evaluates it)
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
     preview = mesh.dqskin.preview_object
     assert first.objects.get(preview.name) is not None and second.objects.get(preview.name) is None
@@ -475,6 +477,7 @@ def test_overridden_character_every_operator_no_orphans_nothing_written_into_the
         return set(_data(bpy)["objects"]) - start
 
     assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    mesh.dqskin.preview_copy = True        # the copy is what this test counts
     mesh.dqskin.method = 'LBS'
     mesh.dqskin.method = 'DQS'
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
@@ -537,9 +540,11 @@ def test_a_rig_deforming_three_meshes_bakes_all_three(addon, rig, tmp_path):
             f"shot_{source.name}.pc2")
 
 
-def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig):
-    """Bind and Live Preview with the armature active act on every mesh it deforms, one report each;
-    toggling again turns every preview off and gives each mesh its own state back."""
+@pytest.mark.parametrize("route", ["stack", "copy"])
+def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig, route):
+    """Bind and Live Preview with the armature active act on every mesh it deforms, one report each,
+    on both preview routes (the modifier stack, and the copy of 'Preview Copy'); toggling again turns
+    every preview off and gives each mesh its own state back."""
     from dqskin.blender import live
     from dqskin.blender.skinning import skin
 
@@ -548,18 +553,25 @@ def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig):
     meshes = [body, _duplicate_skinned(bpy, body, "bracelet"), _duplicate_skinned(bpy, body, "eyes")]
     for mesh in meshes:
         mesh.dqskin.method = 'DQS'
+        mesh.dqskin.preview_copy = route == "copy"
     activate(bpy, rig["armature"])
     assert bpy.ops.dqskin.bind() == {'FINISHED'}
     assert all(mesh.dqskin.is_bound for mesh in meshes)
+    objects_before = set(bpy.data.objects)
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
     assert all(live.is_active(mesh) for mesh in meshes)
     bpy.context.scene.frame_set(19)
     for mesh in meshes:
-        preview = mesh.dqskin.preview_object
-        np.testing.assert_allclose(_co(preview.data), skin(mesh, "dqs"), atol=1e-5)
+        if route == "copy":
+            shown = mesh.dqskin.preview_object.data
+        else:
+            assert mesh.dqskin.preview_object is None and set(bpy.data.objects) == objects_before
+            shown = mesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+        np.testing.assert_allclose(_co(shown), skin(mesh, "dqs"), atol=1e-5)
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
     assert not any(live.is_active(mesh) for mesh in meshes)
     assert all(not mesh.hide_get() and mesh.modifiers["Armature"].show_viewport for mesh in meshes)
+    assert all(not mesh.modifiers["Armature"].use_deform_preserve_volume for mesh in meshes)
 
 
 def test_target_meshes_resolves_an_armature_to_every_mesh_it_deforms(addon, rig):

@@ -314,7 +314,8 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
             for source, bind, obj, label in zip(meshes, binds, objs, labels[key]):
                 measured = compare.measure(source, evaluated_positions(obj, depsgraph), depsgraph, bind=bind)
                 compare.show_metrics(label, key, measured, obj)
-                volumes.setdefault(key, measured.volume_ratio)
+                if measured.volume_ratio is not None:           # None: a flat mesh, no volume
+                    volumes.setdefault(key, measured.volume_ratio)
         return volumes
 
     update(bpy.context.evaluated_depsgraph_get())      # refuses an unmeasurable mesh here, once
@@ -346,18 +347,18 @@ def _prepare_comparison(scene, meshes, methods=("lbs", "dqs", "cor")):
     """dqskin's comparison (``dqskin.blender.compare``): a copy per method, labels, heat map."""
     from dqskin.blender import compare
 
-    comparisons = [compare.create_comparison(obj, methods=methods) for obj in meshes]
+    comparisons = compare.create_comparisons(meshes, methods=methods)   # one offset per method for all
     for obj in meshes:
         obj.hide_render = True
     shown = {m: [c.objects[m] for c in comparisons] for m in methods}
-    labels = [c.labels[m] for c in comparisons for m in methods]
+    labels = [comparisons[0].labels[m] for m in methods]                # shared by the meshes
 
     def update(depsgraph):
         volumes = {}
-        for comparison in comparisons:
-            measured = compare.update_comparison(comparison, depsgraph).metrics
+        for comparison in compare.update_comparisons(comparisons, depsgraph):
             for m in methods:
-                volumes.setdefault(m, measured[m].volume_ratio)
+                if comparison.metrics[m].volume_ratio is not None:   # None: a flat mesh, no volume
+                    volumes.setdefault(m, comparison.metrics[m].volume_ratio)
         return volumes
 
     objects = [o for objs in shown.values() for o in objs] + labels
