@@ -159,7 +159,7 @@ def _skinned_box(bpy, name, half=0.5):
 def test_modifier_comparison_measures_against_the_shape_key_rest(bpy):
     """The modifier comparison's volumes are compare.measure's: the rest is the mesh after its
     shape keys (a grown key: ratio 1, not 8 as against the basis); a mesh enclosing no volume
-    is refused with one line naming it."""
+    is still compared, its volume marked undefined (issue 10 §2: measure what can be measured)."""
     _load_render_script()
     from batch import scene as setup
 
@@ -182,8 +182,11 @@ def test_modifier_comparison_measures_against_the_shape_key_rest(bpy):
     flat = _skinned_box(bpy, "Flat")
     for vertex in flat.data.vertices:
         vertex.co.z = 0.0
-    with pytest.raises(setup.RenderSetupError, match="Flat: the rest mesh encloses no volume"):
-        setup.prepare(scene, [flat], "compare", "modifier")
+    flat_stage = setup.prepare(scene, [flat], "compare", "modifier")   # measured; its volume is undefined
+    flat_stage.set_frame(1)
+    assert "lbs" not in flat_stage.volumes and "dqs" not in flat_stage.volumes
+    flat_labels = [o.data.body for o in flat_stage.objects if o.type == 'FONT']
+    assert flat_labels and all("volume undefined" in text for text in flat_labels), flat_labels
 
 
 def test_a_mesh_dqskin_cannot_read_is_refused_by_name(bpy):
