@@ -14,8 +14,8 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
 Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in
-a forked child: its peak resident set above what it started with) per size, the bind's work
-counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
+a forked child: its peak resident set above what it started with, the inherited peak reset first) per size,
+the bind's work counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
 The machine is shared: compare the ratios within one run.
 """
@@ -126,12 +126,35 @@ def pose(heads, angle=0.5):
     return deform
 
 
+def _status_kib(field):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def _reset_peak():
+    """Reset this process's peak resident set to its current one (Linux: clear_refs 5). A forked
+    child otherwise inherits the parent's high-water mark, and a bind that stays below the
+    parent's earlier peak (e.g. the previous mode's) would be measured as using nothing. Returns
+    False where this is not available (then ru_maxrss is used, an underestimate)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def _bind_child(conn, p, tri, idx, w):
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    exact = _reset_peak()
+    base = _status_kib("VmRSS") if exact else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0, c0 = time.perf_counter(), time.process_time()
     centers, stats = cm._bind(p, tri, idx, w, 0.1, 0.1, None)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base  # KiB above the inputs
+    top = _status_kib("VmHWM") if exact else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = top - base  # KiB above the inputs
     stats["cpu"] = cpu  # CPU seconds of all the bind's threads: less sensitive to a busy machine
     conn.send((centers, stats, dt, peak * 1024))
     conn.close()
