@@ -276,12 +276,29 @@ def test_chebyshev_node_rule_keeps_the_claimed_error():
         n = cm._cheb_count(ratio)
         nodes = cm._cheb_nodes(0.0, 1.0, n)
         basis = cm._lagrange(nodes, x)
+        b, m = cm._basis(0.0, 1.0, n, x)
+        used = b.T @ m  # the form the bind evaluates (polynomial up to _POLY_MAX nodes)
         for r in (ratio, 0.5 * ratio, 0.1 * ratio):
             at_nodes = np.exp(-(((nodes[None, :] - centres[:, None]) * r) ** 2))
             exact = np.exp(-(((x[None, :] - centres[:, None]) * r) ** 2))
-            worst = np.abs(at_nodes @ basis.T - exact).max()
-            assert worst <= cm.CHEB_EPS, (ratio, r, n, worst)
+            for form in (basis, used):
+                worst = np.abs(at_nodes @ form.T - exact).max()
+                assert worst <= cm.CHEB_EPS, (ratio, r, n, worst)
     assert cm._lagrange(nodes, nodes[3:4])[0, 3] == 1.0  # exact at a node
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 14, 19, 29, 40, 86])
+def test_basis_of_the_bind_is_the_lagrange_basis(n):
+    """The bind evaluates the interpolant as B.T @ M (Chebyshev polynomials, no division per
+    node, up to _POLY_MAX nodes): the same basis as the barycentric form, at and between the nodes
+    (to rounding: the interpolation error itself is checked by the node rule test above)."""
+    lo, hi = 0.3, 0.9
+    nodes = cm._cheb_nodes(lo, hi, n)
+    x = np.concatenate([np.linspace(lo, hi, 301), nodes, [lo, hi]])
+    b, m = cm._basis(lo, hi, n, x)
+    got = b.T @ m
+    assert np.abs(got - cm._lagrange(nodes, x)).max() <= 1e-13
+    np.testing.assert_allclose(got[301 : 301 + n], np.eye(n), atol=1e-13)
 
 
 @pytest.fixture

@@ -96,6 +96,7 @@ Chunks whose vertices have one bone each run the LBS kernel itself. Pass the cen
 float32 (as Blender stores them) to save a conversion per frame.
 """
 
+import functools
 import math
 import threading
 
@@ -299,35 +300,78 @@ def _area_centroid(pos):
 # ------------------------------------------------------------------------------------------------
 
 
-def _pair_entries(bones, weights, sentinel, bone_count):
-    """All (code j*B+k, row, w_j, w_k) with j < k both used in the row, for padded sorted rows."""
+def _pair_index(bones, sentinel, bone_count, table):
+    """The entries (row, slot p, slot q) with p < q both used, of padded sorted rows ``bones``
+    (R, m), grouped by bone pair: ``table`` (:func:`_make_table`, from the vertex side) maps a pair
+    code j * B + k to its pair id. Returns (starts (P + 1,), flat_j, flat_k): the entries of pair g
+    are ``[starts[g], starts[g + 1])``, each as flat indices row * m + slot into the (R, m)
+    arrays (int32 where they fit), in row order within a pair. Entries of pairs without an id are
+    dropped. Pair ids are 16 bits where there are fewer than 65535 pairs, so that the grouping is
+    a radix sort (linear), not a comparison sort."""
+    dense, codes_table, pair_count = table
+    flat_type = np.int32 if bones.size < 2**31 else np.int64
+    if pair_count == 0:
+        return np.zeros(1, np.int64), np.empty(0, flat_type), np.empty(0, flat_type)
     count = (bones < sentinel).sum(axis=1)
-    codes, rows, wj, wk = [], [], [], []
     m = bones.shape[1]
+    flat_type = np.int32 if bones.size < 2**31 else np.int64
+    ids, fj, fk = [], [], []
+    id_type = np.uint16 if pair_count < 65535 else np.int32
     for q in range(1, m):
         has = np.flatnonzero(count > q)
         if not len(has):
             break
-        bq, wq = bones[has, q], weights[has, q]
+        bq = bones[has, q]
+        base = (has * m).astype(flat_type)
         for p in range(q):
-            codes.append(bones[has, p] * bone_count + bq)
-            rows.append(has)
-            wj.append(weights[has, p])
-            wk.append(wq)
-    if not codes:
-        e = np.empty(0)
-        return e.astype(np.int64), e.astype(np.intp), e, e
-    return np.concatenate(codes), np.concatenate(rows), np.concatenate(wj), np.concatenate(wk)
+            code = bones[has, p] * bone_count + bq
+            if dense:
+                pid = codes_table[code]
+            else:  # sorted distinct codes: their positions (pair_count: not among them)
+                pos = np.minimum(np.searchsorted(codes_table, code), len(codes_table) - 1)
+                pid = np.where(codes_table[pos] == code, pos, pair_count)
+            ids.append(pid.astype(id_type))
+            fj.append(base + p)
+            fk.append(base + q)
+    if not ids:
+        return np.zeros(pair_count + 1, np.int64), np.empty(0, flat_type), np.empty(0, flat_type)
+    ids = np.concatenate(ids)
+    order = np.argsort(ids, kind="stable")  # radix sort for 16-bit ids
+    starts = np.zeros(pair_count + 2, np.int64)
+    np.cumsum(np.bincount(ids, minlength=pair_count + 1), out=starts[1:])
+    del ids
+    keep = order[: starts[pair_count]]  # id pair_count (no vertex holds the pair) sorts last
+    fj = np.concatenate(fj)[keep]
+    fk = np.concatenate(fk)[keep]
+    return starts[: pair_count + 1], fj, fk
 
 
-def _group(codes):
-    """(order, starts, ends, unique codes) of entries grouped by code (stable)."""
-    order = np.argsort(codes, kind="stable")
-    sc = codes[order]
-    cut = np.flatnonzero(np.diff(sc)) + 1
-    starts = np.concatenate([[0], cut])
-    ends = np.concatenate([cut, [len(sc)]])
-    return order, starts, ends, sc[starts] if len(sc) else sc
+def _make_table(bones, sentinel, bone_count):
+    """(dense, table, P): the bone pairs (j < k) that some row of ``bones`` holds, numbered
+    0 .. P - 1 in code order (code j * B + k); the table is dense (B^2 ints, P where no row holds
+    the pair) when B^2 <= 2^24, else the sorted distinct codes."""
+    count = (bones < sentinel).sum(axis=1)
+    m = bones.shape[1]
+    dense = bone_count**2 <= 1 << 24
+    seen = np.zeros(bone_count**2 if dense else 0, bool)
+    parts = []
+    for q in range(1, m):
+        has = np.flatnonzero(count > q)
+        if not len(has):
+            break
+        for p in range(q):
+            code = bones[has, p] * bone_count + bones[has, q]
+            if dense:
+                seen[code] = True
+            else:
+                parts.append(np.unique(code))
+    if dense:
+        codes = np.flatnonzero(seen)
+        table = np.full(bone_count**2, len(codes), np.int64)
+        table[codes] = np.arange(len(codes))
+        return True, table, len(codes)
+    codes = np.unique(np.concatenate(parts)) if parts else np.empty(0, np.int64)
+    return False, codes, len(codes)
 
 
 # Pruning groups by s = w_j + w_k: the bound |x| >= s_a,min s_b,min |t - u| holds per group.
@@ -335,42 +379,43 @@ _S_LEVELS = np.array([0.25, 0.5, 0.75, 0.9])
 
 
 class _Pair:
-    """One bone pair's vertices (a: (n, 2) their (w_j, w_k), ``a_inv`` the entry of each of
-    ``rows``, None: one each) and triangles (b: (t, 2), F (t, 4) = w_tj w_tk (A c, A)).
+    """One bone pair's vertices (columns aj, ak: their (w_j, w_k); ``a_inv`` the entry of each of
+    ``rows``, None: one each) and triangles (columns bj, bk, and F (t, 4) = w_tj w_tk (A c, A)).
 
     ``plan`` is the Chebyshev plan (:func:`_chebyshev_plan`, made here once) or None; only for
     the direct sum are equal rows merged and the triangles sorted by (s-group, t) (``t``,
     ``groups``): interpolation costs the same per point whether points repeat or not, and the
-    rows of both sides are already distinct over the whole mesh."""
+    rows of both sides are already distinct over the whole mesh. ``chebyshev=False``: no plan
+    (the recompute pass, which sums every term directly)."""
 
-    __slots__ = ("a", "a_inv", "rows", "b", "F", "t", "groups", "g", "plan")
+    __slots__ = ("aj", "ak", "a_inv", "rows", "bj", "bk", "F", "t", "groups", "g", "plan")
 
-    def __init__(self, a_rows, a, b, F, sigma):
-        """a (n, 2) the vertices' (w_j, w_k); b (t, 2) the triangles'; F (t, 4) their (A c, A)."""
-        F *= (b[:, 0] * b[:, 1])[:, None]
-        self.rows, self.a, self.a_inv, self.b, self.F = a_rows, a, None, b, F
+    def __init__(self, a_rows, aj, ak, bj, bk, F, sigma, chebyshev=True):
+        """aj, ak (n,) the vertices' (w_j, w_k); bj, bk (t,) the triangles'; F (t, 4) their (A c, A)."""
+        F *= (bj * bk)[:, None]
+        self.rows, self.aj, self.ak, self.a_inv, self.bj, self.bk, self.F = a_rows, aj, ak, None, bj, bk, F
         self.t = self.groups = None
         self.g = F[:, 3].sum()  # sum_t w_tj w_tk A_t, for the pruning bound
-        self.plan = _chebyshev_plan(self, sigma)
-        if self.plan is not None:
+        self.plan = _chebyshev_plan(self, sigma) if chebyshev else None
+        if self.plan is not None or not chebyshev:
             return
-        first, inv = _unique_rows(a)
-        self.a, self.a_inv = a[first], inv
-        first, inv = _unique_rows(b)
+        first, inv = _unique_rows(np.stack([aj, ak], axis=1))
+        self.aj, self.ak, self.a_inv = aj[first], ak[first], inv
+        first, inv = _unique_rows(np.stack([bj, bk], axis=1))
         Fm = np.stack([np.bincount(inv, weights=F[:, c], minlength=len(first)) for c in range(4)], axis=1)
-        b = b[first]
-        s = b[:, 0] + b[:, 1]
-        t = b[:, 1] / s
+        bj, bk = bj[first], bk[first]
+        s = bj + bk
+        t = bk / s
         group = np.searchsorted(_S_LEVELS, s, side="right")
         order = np.lexsort((t, group))
-        self.b, self.F, self.t = b[order], Fm[order], t[order]
+        self.bj, self.bk, self.F, self.t = bj[order], bk[order], Fm[order], t[order]
         s, group = s[order], group[order]
         cut = np.flatnonzero(np.diff(group)) + 1
         starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(group)]])
         self.groups = [(int(lo), int(hi), float(s[lo:hi].min())) for lo, hi in zip(starts, ends) if hi > lo]
 
     def work(self):
-        return len(self.a) * len(self.b)
+        return len(self.aj) * len(self.bj)
 
 
 #: Interpolation error (of a Gaussian, max 1) that the Chebyshev node rule below stays under, per
@@ -380,8 +425,9 @@ _CHEB_MAX_RATIO = 14.0
 # Below this ratio a box side takes one node: the kernel varies across it by at most 0.86 x the
 # ratio (the largest slope of exp(-z^2)), which is then within CHEB_EPS.
 _FLAT = CHEB_EPS / 0.86
-# Points interpolated at once (the temporaries are this times 4 x nodes per side).
-_CHEB_CHUNK = 16384
+# Points interpolated at once (the temporaries are this times 4 x nodes per side; 4096 keeps them
+# in the cache: measured 1.2-1.5x faster than 16384 here).
+_CHEB_CHUNK = 4096
 
 
 def _cheb_count(ratio):
@@ -396,7 +442,9 @@ def _cheb_nodes(lo, hi, n):
 
 
 def _lagrange(nodes, x):
-    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``."""
+    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``. (The
+    bind evaluates the same interpolant through :func:`_cheb_polys` and :func:`_cheb_to_nodes`;
+    this form is the tests' reference.)"""
     n = len(nodes)
     if n == 1:
         return np.ones((len(x), 1))
@@ -412,17 +460,60 @@ def _lagrange(nodes, x):
     return basis
 
 
+def _cheb_polys(lo, hi, n, x):
+    """(n, len(x)): the Chebyshev polynomials T_0 .. T_n-1 at ``x`` mapped from [lo, hi] to
+    [-1, 1], by the three-term recurrence (no division; stable on [-1, 1])."""
+    t = np.empty((n, len(x)))
+    t[0] = 1.0
+    if n > 1:
+        np.subtract(x, 0.5 * (lo + hi), out=t[1])
+        t[1] *= 2.0 / (hi - lo)  # n > 1 only for boxes of some length (see _chebyshev_plan)
+        twice = 2.0 * t[1]
+        for k in range(2, n):
+            np.multiply(twice, t[k - 1], out=t[k])
+            t[k] -= t[k - 2]
+    return t
+
+
+@functools.lru_cache(maxsize=128)
+def _cheb_to_nodes(n):
+    """(n, n) M with the Lagrange basis of the n first-kind nodes of :func:`_cheb_nodes` equal to
+    ``_cheb_polys(...).T @ M``: l_p(x) = sum_k (2 - [k = 0]) / n T_k(x_p) T_k(x), the discrete
+    orthogonality of T_k at those nodes (x_p = -cos((2p + 1) pi / 2n), T_k(x_p) =
+    cos(k (pi - (2p + 1) pi / 2n))). Read-only (cached)."""
+    theta = (2 * np.arange(n) + 1) * np.pi / (2 * n)
+    m = np.cos(np.arange(n)[:, None] * (np.pi - theta[None, :])) * (2.0 / n)
+    m[0] *= 0.5
+    m.setflags(write=False)
+    return m
+
+
+# Up to this many nodes a side, the bind evaluates the interpolant in the polynomial form (no
+# division per point and node; its rounding stays under CHEB_EPS there, checked in the tests:
+# 6e-15 at 29 nodes, but 2.4e-14 at 86), beyond it in the barycentric form.
+_POLY_MAX = 29
+
+
+def _basis(lo, hi, n, x):
+    """(B (n, len(x)), M (n, n)) with ``B.T @ M`` the Lagrange basis of the n Chebyshev nodes on
+    [lo, hi] at ``x``: the polynomials T_k and :func:`_cheb_to_nodes` for n <= _POLY_MAX, else the
+    barycentric basis itself (transposed) and the identity."""
+    if n <= _POLY_MAX:
+        return _cheb_polys(lo, hi, n, x), _cheb_to_nodes(n)
+    return _lagrange(_cheb_nodes(lo, hi, n), x).T, np.eye(n)
+
+
 def _lebesgue(n):
     return 1.0 if n == 1 else 2.0 / math.pi * math.log(n + 1) + 1.0
 
 
-def _coords(w, polar):
-    """(n, 2) interpolation coordinates of (w_j, w_k) rows: themselves, or (polar) (s, w_k / s),
-    s = w_j + w_k > 0 (both weights of a pair entry are positive)."""
+def _coords(wj, wk, polar):
+    """Interpolation coordinates (two columns) of (w_j, w_k) entries: themselves, or (polar)
+    (s, w_k / s), s = w_j + w_k > 0 (both weights of a pair entry are positive)."""
     if not polar:
-        return w
-    s = w[:, 0] + w[:, 1]
-    return np.stack([s, w[:, 1] / s], axis=1)
+        return wj, wk
+    s = wj + wk
+    return s, wk / s
 
 
 def _chebyshev_plan(pair, sigma, force=False, systems=(False, True)):
@@ -437,11 +528,16 @@ def _chebyshev_plan(pair, sigma, force=False, systems=(False, True)):
     second. Along each coordinate, with the others fixed, the kernel is a Gaussian whose rate
     over the box is at most ``ratio`` = box length x the largest coefficient / sigma, which is
     what the node rule of :func:`_cheb_count` is for."""
-    a, b = pair.a, pair.b
+    n_a, n_b = len(pair.aj), len(pair.bj)
+    if not n_a or not n_b:
+        return None
     best = None
     for polar in systems:
-        ca, cb = _coords(a, polar), _coords(b, polar)
-        lo_a, hi_a, lo_b, hi_b = ca.min(axis=0), ca.max(axis=0), cb.min(axis=0), cb.max(axis=0)
+        # ranges per column: reductions over contiguous 1-D arrays (an axis-0 reduction of an
+        # (n, 2) array is about 25x slower)
+        ca, cb = _coords(pair.aj, pair.ak, polar), _coords(pair.bj, pair.bk, polar)
+        lo_a, hi_a = np.array([c.min() for c in ca]), np.array([c.max() for c in ca])
+        lo_b, hi_b = np.array([c.min() for c in cb]), np.array([c.max() for c in cb])
         ra, rb = hi_a - lo_a, hi_b - lo_b
         if polar:
             reach = max(abs(hi_b[1] - lo_a[1]), abs(hi_a[1] - lo_b[1]))  # the largest |t - u|
@@ -468,37 +564,43 @@ def _chebyshev_plan(pair, sigma, force=False, systems=(False, True)):
         n1, n2, n3, n4 = counts
         na, nb = n1 * n2, n3 * n4
         # an exp costs about as much as 4 multiply-adds inside a matrix product (measured here)
-        cost = na * nb + 0.25 * (len(a) * na + len(b) * nb)
+        cost = na * nb + 0.25 * (n_a * na + n_b * nb)
         if best is None or cost < best[0]:
             best = (cost, (n1, n2, n3, n4, polar))
     if best is None:
         return None
-    return best[1] if force or best[0] < 0.5 * len(a) * len(b) else None
+    return best[1] if force or best[0] < 0.5 * n_a * n_b else None
 
 
 def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     """Two-sided Chebyshev interpolation of the kernel: the triangles' F is moved to a tensor
     grid in (w_tj, w_tk), the kernel is evaluated between the two grids, and the result is
-    interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t)."""
+    interpolated to the vertices. Returns (sums (n, 4), error factor per unit of sum_t F_t).
+
+    Both sides work in the Chebyshev polynomial basis (T_k at each point, :func:`_cheb_polys`)
+    and go to the node values with the small matrices of :func:`_cheb_to_nodes`: the same
+    interpolant as the Lagrange form, at the cost of matrix products only."""
     n1, n2, n3, n4, polar = plan
-    a, b, F = _coords(pair.a, polar), _coords(pair.b, polar), pair.F
-    g1 = _cheb_nodes(a[:, 0].min(), a[:, 0].max(), n1)
-    g2 = _cheb_nodes(a[:, 1].min(), a[:, 1].max(), n2)
-    h3 = _cheb_nodes(b[:, 0].min(), b[:, 0].max(), n3)
-    h4 = _cheb_nodes(b[:, 1].min(), b[:, 1].max(), n4)
-    # W[c, p, q] = sum_t l3[t, p] l4[t, q] F[t, c], in chunks of triangles (bounded memory); per
-    # component one (n3, chunk) @ (chunk, n4) product: no (chunk, n4, 4) temporary
-    wgrid = np.zeros((4, n3, n4))
-    buf = np.empty((min(_CHEB_CHUNK, len(b)), n3))
-    for s in range(0, len(b), _CHEB_CHUNK):
-        bs, Fs = b[s : s + _CHEB_CHUNK], F[s : s + _CHEB_CHUNK]
-        l3, l4 = _lagrange(h3, bs[:, 0]), _lagrange(h4, bs[:, 1])
-        tmp = buf[: len(bs)]
-        for c in range(4):
-            np.multiply(l3, Fs[:, c : c + 1], out=tmp)
-            wgrid[c] += tmp.T @ l4
-        progress_step(len(a) * len(bs) // 2)  # half of the pair's work units for the triangle side
-    wgrid = wgrid.reshape(4, n3 * n4).T
+    a0, a1 = _coords(pair.aj, pair.ak, polar)
+    b0, b1 = _coords(pair.bj, pair.bk, polar)
+    F = pair.F
+    n_a, n_b = len(a0), len(b0)
+    box = [(c.min(), c.max()) for c in (a0, a1, b0, b1)]
+    g1, g2, h3, h4 = (_cheb_nodes(lo, hi, k) for (lo, hi), k in zip(box, plan[:4]))
+    # W'[k, c, l] = sum_t B3_k(t) B4_l(t) F[t, c] (B: see _basis), in chunks of triangles (bounded
+    # memory): one (n3, chunk) @ (chunk, 4 n4) product a chunk; then W = M3^T W' M4 at the nodes
+    wpoly = np.zeros((n3, 4 * n4))
+    chunk = min(_CHEB_CHUNK, n_b)
+    buf = np.empty((4, n4, chunk))
+    for s in range(0, n_b, chunk):
+        t3, m3 = _basis(*box[2], n3, b0[s : s + chunk])
+        t4, m4 = _basis(*box[3], n4, b1[s : s + chunk])
+        size = t3.shape[1]
+        tmp = buf[:, :, :size]
+        np.multiply(t4[None], F[s : s + size].T[:, None, :], out=tmp)
+        wpoly += t3 @ tmp.reshape(4 * n4, size).T
+        progress_step(n_a * size // 2)  # half of the pair's work units for the triangle side
+    wgrid = np.einsum("kp,kcl,lq->pqc", m3, wpoly.reshape(n3, 4, n4), m4).reshape(n3 * n4, 4)  # row p n4 + q
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
@@ -512,17 +614,24 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     np.multiply(x, x, out=x)
     np.multiply(x, -inv_sigma2, out=x)
     np.exp(x, out=x)
-    grid = np.ascontiguousarray((x @ wgrid).T).reshape(4, n1, n2)  # the pair sums at the vertex-side nodes
-    sums = np.empty((len(a), 4))
-    buf = np.empty((min(_CHEB_CHUNK, len(a)), n2))
-    for s in range(0, len(a), _CHEB_CHUNK):
-        a_s = a[s : s + _CHEB_CHUNK]
-        l1, l2 = _lagrange(g1, a_s[:, 0]), _lagrange(g2, a_s[:, 1])
-        tmp = buf[: len(a_s)]
-        for c in range(4):
-            np.matmul(l1, grid[c], out=tmp)
-            np.einsum("nq,nq->n", tmp, l2, out=sums[s : s + len(a_s), c])
-        progress_step(len(a_s) * len(b) - len(a_s) * len(b) // 2)
+    grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
+    # in the bases of the vertex side, laid out (4 n2, n1): G'[c l, k]
+    m1, m2 = _basis(*box[0], n1, a0[:1])[1], _basis(*box[1], n2, a1[:1])[1]
+    gpoly = np.ascontiguousarray(np.einsum("kp,pqc,lq->clk", m1, grid, m2)).reshape(4 * n2, n1)
+    sums = np.empty((4, n_a))
+    chunk = min(_CHEB_CHUNK, n_a)
+    buf = np.empty((4 * n2, chunk))
+    for s in range(0, n_a, chunk):
+        t1, _ = _basis(*box[0], n1, a0[s : s + chunk])
+        t2, _ = _basis(*box[1], n2, a1[s : s + chunk])
+        size = t1.shape[1]
+        tmp = buf[:, :size]
+        np.matmul(gpoly, t1, out=tmp)  # one product for the 4 components
+        tmp = tmp.reshape(4, n2, size)
+        tmp *= t2[None]
+        np.sum(tmp, axis=1, out=sums[:, s : s + size])
+        progress_step(size * n_b - size * n_b // 2)
+    sums = sums.T
     lam = [_lebesgue(k) for k in plan[:4]]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
@@ -537,8 +646,8 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
     of vertices (u in [u0, u1], s_a >= sa) skips, in a triangle group with s_b >= sb, the t
     outside [u0 - X / (sa sb), u1 + X / (sa sb)], where |x| = s_a s_b |t - u| > X
     (e = PRUNE_EPS). ``visited[0]`` counts the kernel evaluations."""
-    a, b, F = pair.a, pair.b, pair.F
-    n, nt = len(a), len(b)
+    F = pair.F
+    n, nt = len(pair.aj), len(pair.bj)
     out = np.zeros((n, 4))
     if not nt or not n:
         return out, 0.0
@@ -548,8 +657,8 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
             sums, factor = _chebyshev_sums(pair, inv_sigma2, plan, progress_step)
             visited[0] += plan[0] * plan[1] * plan[2] * plan[3]
             return sums, factor
-    s_a = a[:, 0] + a[:, 1]
-    u = a[:, 1] / s_a
+    s_a = pair.aj + pair.ak
+    u = pair.ak / s_a
     order = np.lexsort((u, np.searchsorted(_S_LEVELS, s_a, side="right")))
     # blocks of vertices adjacent in (s-group, u): narrow t-windows (at most ~32 blocks, or _BLOCK terms)
     step = max(1, min(_BLOCK // nt, max(8, -(-n // 32))))
@@ -569,11 +678,11 @@ def _pair_sums(pair, inv_sigma2, window, progress_step, visited, sigma=None):
                         spans[-1] = (spans[-1][0], hi)
                     else:
                         spans.append((lo, hi))
-        aj, ak = a[idx, 0], a[idx, 1]
+        aj, ak = pair.aj[idx], pair.ak[idx]
         total = np.zeros((len(idx), 4))
         for lo, hi in spans:
-            x = np.multiply.outer(aj, b[lo:hi, 1])
-            x -= np.multiply.outer(ak, b[lo:hi, 0])
+            x = np.multiply.outer(aj, pair.bk[lo:hi])
+            x -= np.multiply.outer(ak, pair.bj[lo:hi])
             np.multiply(x, x, out=x)
             np.multiply(x, -inv_sigma2, out=x)
             np.exp(x, out=x)
@@ -588,39 +697,28 @@ class _Stopped(Exception):
     """Raised inside a helper thread of :func:`_accumulate` when the main thread has stopped."""
 
 
-def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
-    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over all pairs.
+def _accumulate(jobs, n_rows, sigma, window, reporter, visited):
+    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over the pairs, and the
+    number of terms (sum over the pairs of distinct vertex entries x triangle entries).
 
-    The pairs are shared out over up to ``_THREADS`` threads (largest first, each to the least
+    ``jobs`` are (work, build): ``build()`` makes one pair's data, (pair, rows, inv) (``inv``:
+    the pair entry of each of ``rows``, None: one each), and ``work`` is its planned share of the
+    progress. The pairs are streamed: each is built, summed into the totals and let go before the
+    next, so the memory is that of the totals plus one pair (per thread), whatever the number of
+    pairs. They are shared out over up to ``_THREADS`` threads (largest first, each to the least
     loaded thread: the same split for the same input, so the result is deterministic); each
     thread sums into its own arrays, added in thread order at the end. Numpy releases the GIL in
     the large array operations that make up a pair. Only the calling thread reports progress
     (so a callback that raises, e.g. a cancel, raises here); the other threads then stop at
     their next step."""
     inv_sigma2 = 1.0 / (sigma * sigma)
-    jobs = []
-    for pair in pairs:
-        if only is None:
-            jobs.append((pair, pair.rows, pair.a_inv))
-            continue
-        sel = only[pair.rows]
-        if not sel.any():
-            continue
-        inv_all = np.arange(len(pair.a)) if pair.a_inv is None else pair.a_inv
-        keep = np.unique(inv_all[sel])
-        remap = np.full(len(pair.a), -1)
-        remap[keep] = np.arange(len(keep))
-        sub = _Pair.__new__(_Pair)
-        sub.a, sub.a_inv, sub.rows = pair.a[keep], None, None
-        sub.b, sub.F, sub.t, sub.groups, sub.g, sub.plan = pair.b, pair.F, pair.t, pair.groups, pair.g, None
-        jobs.append((sub, pair.rows[sel], remap[inv_all[sel]]))
     workers = max(1, min(_THREADS, len(jobs)))
     share = [[] for _ in range(workers)]
     load = [0] * workers
-    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i][0].work()):
+    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i][0]):
         w = load.index(min(load))
         share[w].append(i)
-        load[w] += jobs[i][0].work()
+        load[w] += jobs[i][0]
     stop = []
 
     def helper_step(amount):
@@ -631,11 +729,21 @@ def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
     def work(w, step):
         acc = np.zeros((n_rows, 4))
         bound = np.zeros(n_rows)
-        count = [0]
+        count = [0, 0]  # kernel evaluations, terms
         for i in sorted(share[w]):
-            pair, rows, inv = jobs[i]
-            sums, factor = _pair_sums(pair, inv_sigma2, window, step, count, sigma)
-            prod = pair.a[:, 0] * pair.a[:, 1]
+            planned, build = jobs[i]
+            pair, rows, inv = build()
+            done = [0]
+
+            def pair_step(amount, done=done):
+                done[0] += amount
+                step(amount)
+
+            sums, factor = _pair_sums(pair, inv_sigma2, window, pair_step, count, sigma)
+            if planned > done[0]:
+                step(planned - done[0])  # the plan counted entries before merging equal ones
+            count[1] += pair.work()
+            prod = pair.aj * pair.ak
             sums *= prod[:, None]
             weight = factor * prod * pair.g
             # rows are distinct within a pair: plain fancy-index adds are exact
@@ -645,7 +753,8 @@ def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
             else:
                 acc[rows] += sums[inv]
                 bound[rows] += weight[inv]
-        return acc, bound, count[0]
+            del pair, sums, weight
+        return acc, bound, count
 
     # Threads of their own (once per bind), not the shared pool: a pool inherited by a forked
     # process has no threads behind it.
@@ -677,8 +786,8 @@ def _accumulate(pairs, n_rows, sigma, window, reporter, visited, only=None):
     for r in results[1:]:
         acc += r[0]
         bound += r[1]
-    visited[0] += sum(r[2] for r in results)
-    return acc, bound
+    visited[0] += sum(r[2][0] for r in results)
+    return acc, bound, sum(r[2][1] for r in results)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -823,35 +932,49 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     tf = np.concatenate(row_f)
     reporter.step(0.12)
 
-    # 3. Per bone pair: the vertices and the triangles that hold both bones.
-    vcodes, vrow, vj, vk = _pair_entries(ub, uw, sentinel, bone_count)
-    tcodes, trow, bj, bk = _pair_entries(tb, tw, sentinel, bone_count)
-    vorder, vs, ve, vcode = _group(vcodes)
-    torder, ts_, te, tcode = _group(tcodes)
-    where = np.searchsorted(tcode, vcode)
-    pairs = []
-    for g in range(len(vcode)):
-        reporter.step(0.12 + 0.03 * g / len(vcode))
-        h = where[g]
-        if h >= len(tcode) or tcode[h] != vcode[g]:
-            continue  # no triangle holds this pair: zero similarity
-        vi = vorder[vs[g] : ve[g]]
-        ti = torder[ts_[h] : te[h]]
-        a = np.stack([vj[vi], vk[vi]], axis=1)
-        b = np.stack([bj[ti], bk[ti]], axis=1)
-        pairs.append(_Pair(vrow[vi], a, b, tf[trow[ti]], float(sigma)))
+    # 3. Per bone pair: the vertices and the triangles that hold both bones, as flat indices
+    # into the rows (8 bytes an entry); each pair's data is made from them when it is summed.
+    table = _make_table(ub, sentinel, bone_count)
+    vstart, vfj, vfk = _pair_index(ub, sentinel, bone_count, table)
+    tstart, tfj, tfk = _pair_index(tb, sentinel, bone_count, table)
+    del tb
+    uw_flat, tw_flat = uw.ravel(), tw.ravel()
+    mv, mt = ub.shape[1], tw.shape[1]
+    live = [g for g in range(len(vstart) - 1) if vstart[g + 1] > vstart[g] and tstart[g + 1] > tstart[g]]
+    sig = float(sigma)
+
+    def build(g, only=None):
+        fj, fk = vfj[vstart[g] : vstart[g + 1]], vfk[vstart[g] : vstart[g + 1]]
+        rows = fj // mv
+        if only is not None:
+            sel = only[rows]
+            fj, fk, rows = fj[sel], fk[sel], rows[sel]
+        bj, bk = tfj[tstart[g] : tstart[g + 1]], tfk[tstart[g] : tstart[g + 1]]
+        pair = _Pair(rows, uw_flat[fj], uw_flat[fk], tw_flat[bj], tw_flat[bk], tf[bj // mt], sig, only is None)
+        return pair, rows, pair.a_inv
+
+    def sizes(g):
+        return int(vstart[g + 1] - vstart[g]), int(tstart[g + 1] - tstart[g])
+
+    jobs = [(sizes(g)[0] * sizes(g)[1], lambda g=g: build(g)) for g in live]
     reporter.step(0.15)
 
-    window = float(sigma) * math.sqrt(math.log(1.0 / PRUNE_EPS))
-    reporter.plan(0.15, 0.97, sum(p.work() for p in pairs))
+    window = sig * math.sqrt(math.log(1.0 / PRUNE_EPS))
+    reporter.plan(0.15, 0.97, sum(j[0] for j in jobs))
     visited = [0]
-    acc, bound = _accumulate(pairs, len(ub), float(sigma), window, reporter, visited)
+    acc, bound, terms = _accumulate(jobs, len(ub), sig, window, reporter, visited)
 
-    # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning.
+    # 4. Vertices whose pruned weight could matter at 1e-10: again without pruning, pair by pair
+    # (each pair's data made again, for the flagged vertices only).
     redo = bound > _PRUNE_TOL * acc[:, 3]
     if redo.any():
-        reporter.plan(0.97, 0.99, sum(p.work() for p in pairs))
-        again, _ = _accumulate(pairs, len(ub), float(sigma), None, reporter, visited, only=redo)
+        jobs = []
+        for g in live:
+            count = int(np.count_nonzero(redo[vfj[vstart[g] : vstart[g + 1]] // mv]))
+            if count:
+                jobs.append((count * sizes(g)[1], lambda g=g: build(g, redo)))
+        reporter.plan(0.97, 0.99, sum(j[0] for j in jobs))
+        again, _, _ = _accumulate(jobs, len(ub), sig, None, reporter, visited)
         acc[redo] = again[redo]
 
     den = acc[:, 3]
@@ -861,8 +984,8 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     has = ok[rid]
     centers[has] = row_centers[rid[has]]
     stats.update(
-        rows=len(ub), triangle_rows=len(tb), subdivided=int(len(split_t)), pairs=len(pairs),
-        terms=int(sum(p.work() for p in pairs)), visited=int(visited[0]), redone=int(redo.sum()),
+        rows=len(ub), triangle_rows=len(tw), subdivided=int(len(split_t)), pairs=len(live),
+        terms=int(terms), visited=int(visited[0]), redone=int(redo.sum()),
     )
     reporter.finish()
     return centers, stats
