@@ -241,15 +241,20 @@ def _local_weights(rows, ubones, uweights, sentinel):
         flat = np.sort(flat, axis=1)
     m = max(1, int((flat < sentinel).sum(axis=1).max())) if t else 1
     bones = np.ascontiguousarray(flat[:, :m])
-    cw = np.zeros((t, 3, m))
-    stride = sentinel + 1
-    keys = (np.arange(t)[:, None] * stride + bones).ravel()
-    valid = kb < sentinel
-    tt = np.broadcast_to(np.arange(t)[:, None, None], kb.shape)[valid]
-    cc = np.broadcast_to(np.arange(3)[None, :, None], kb.shape)[valid]
-    pos = np.searchsorted(keys, tt * stride + kb[valid]) - tt * m
-    cw[tt, cc, pos] = kw[valid]
-    return bones, cw
+    # each corner bone's place in its triangle's (sorted) union: the number of union bones below
+    # it, in m compare-and-add passes over small integers (3x faster than a search of the sorted
+    # keys); an unused slot (the sentinel) counts all m and lands in a spare column m, so the
+    # scatter needs no mask
+    small = np.int16 if sentinel < 2**15 - 1 else np.int64
+    kbf = kb.reshape(t, -1).astype(small)
+    bs = bones.astype(small)
+    pos = (kbf >= sentinel).astype(np.int8 if m < 127 else np.int64)
+    for j in range(1, m):
+        pos += bs[:, j : j + 1] <= kbf  # bones[:, 0] <= every used corner bone
+    base = np.arange(t * 3, dtype=np.int64).reshape(t, 3, 1) * (m + 1)
+    cw = np.zeros((t, 3, m + 1))
+    cw.reshape(-1)[(base + pos.reshape(kb.shape)).reshape(-1)] = kw.reshape(-1)
+    return bones, cw[:, :, :m]
 
 
 _EDGES = ((0, 1), (1, 2), (2, 0))
@@ -631,7 +636,7 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
         tmp *= t2[None]
         np.sum(tmp, axis=1, out=sums[:, s : s + size])
         progress_step(size * n_b - size * n_b // 2)
-    sums = sums.T
+    sums = sums.T  # (n, 4), each column contiguous
     lam = [_lebesgue(k) for k in plan[:4]]
     factor = CHEB_EPS * ((1 + lam[0]) + lam[0] * lam[1] * (1 + lam[2]))
     return sums, factor
@@ -698,7 +703,7 @@ class _Stopped(Exception):
 
 
 def _accumulate(jobs, n_rows, sigma, window, reporter, visited):
-    """Numerators (U, 3), denominators (U,) and pruning sums S (U,) over the pairs, and the
+    """(U, 4) numerators (3) and denominators, (U,) pruning sums S over the pairs, and the
     number of terms (sum over the pairs of distinct vertex entries x triangle entries).
 
     ``jobs`` are (work, build): ``build()`` makes one pair's data, (pair, rows, inv) (``inv``:
@@ -727,8 +732,7 @@ def _accumulate(jobs, n_rows, sigma, window, reporter, visited):
         reporter.add(amount)
 
     def work(w, step):
-        acc = np.zeros((n_rows, 4))
-        bound = np.zeros(n_rows)
+        acc = np.zeros((5, n_rows))  # per row: the numerator (3), the denominator, S
         count = [0, 0]  # kernel evaluations, terms
         for i in sorted(share[w]):
             planned, build = jobs[i]
@@ -744,17 +748,13 @@ def _accumulate(jobs, n_rows, sigma, window, reporter, visited):
                 step(planned - done[0])  # the plan counted entries before merging equal ones
             count[1] += pair.work()
             prod = pair.aj * pair.ak
-            sums *= prod[:, None]
-            weight = factor * prod * pair.g
-            # rows are distinct within a pair: plain fancy-index adds are exact
-            if inv is None:
-                acc[rows] += sums
-                bound[rows] += weight
-            else:
-                acc[rows] += sums[inv]
-                bound[rows] += weight[inv]
-            del pair, sums, weight
-        return acc, bound, count
+            # rows are distinct within a pair: plain fancy-index adds are exact; one column at a
+            # time (1-D fancy indexing is several times faster than on (n, 4) rows)
+            for c in range(5):
+                col = sums[:, c] * prod if c < 4 else (factor * pair.g) * prod
+                acc[c][rows] += col if inv is None else col[inv]
+            del pair, sums
+        return acc, count
 
     # Threads of their own (once per bind), not the shared pool: a pool inherited by a forked
     # process has no threads behind it.
@@ -782,12 +782,11 @@ def _accumulate(jobs, n_rows, sigma, window, reporter, visited):
         if isinstance(box[0], BaseException):
             raise box[0]
         results.append(box[0])
-    acc, bound = results[0][0], results[0][1]
+    acc = results[0][0]
     for r in results[1:]:
         acc += r[0]
-        bound += r[1]
-    visited[0] += sum(r[2][0] for r in results)
-    return acc, bound, sum(r[2][1] for r in results)
+    visited[0] += sum(r[1][0] for r in results)
+    return acc[:4].T, acc[4], sum(r[1][1] for r in results)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -945,12 +944,12 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
 
     def build(g, only=None):
         fj, fk = vfj[vstart[g] : vstart[g + 1]], vfk[vstart[g] : vstart[g + 1]]
-        rows = fj // mv
+        rows = (fj // mv).astype(np.intp)
         if only is not None:
             sel = only[rows]
             fj, fk, rows = fj[sel], fk[sel], rows[sel]
         bj, bk = tfj[tstart[g] : tstart[g + 1]], tfk[tstart[g] : tstart[g + 1]]
-        pair = _Pair(rows, uw_flat[fj], uw_flat[fk], tw_flat[bj], tw_flat[bk], tf[bj // mt], sig, only is None)
+        pair = _Pair(rows, uw_flat[fj], uw_flat[fk], tw_flat[bj], tw_flat[bk], np.take(tf, bj // mt, axis=0), sig, only is None)
         return pair, rows, pair.a_inv
 
     def sizes(g):
