@@ -343,6 +343,20 @@ def test_pairs_over_threads_equal_one_thread_and_cancel(monkeypatch):
     assert not [t for t in threading.enumerate() if t.name.startswith("dqskin-cor-")]  # helpers stopped
 
 
+def test_pairs_indexed_in_small_blocks_give_the_same_centres(monkeypatch):
+    """The pair index is built over blocks of rows (bounded memory); many tiny blocks, and
+    triangles handled in tiny chunks, give the same centres (to rounding: the entries of a pair
+    come in another order)."""
+    m = tube(rings=21, segments=12)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=6, noise=0.2)
+    one, stats = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+    monkeypatch.setattr(cm, "_INDEX_ROWS", 7)
+    monkeypatch.setattr(cm, "_TRI_CHUNK", 5)
+    many, stats_many = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+    assert np.abs(many - one).max() <= 1e-13 * np.linalg.norm(np.ptp(m.vertices, axis=0))
+    assert stats_many == stats and stats["pairs"] > 3
+
+
 @pytest.mark.parametrize("polar", [False, True])
 def test_chebyshev_each_coordinate_system_equals_brute_force(monkeypatch, polar):
     """Both interpolation coordinates, (w_j, w_k) and (w_j + w_k, w_k / (w_j + w_k)), forced on

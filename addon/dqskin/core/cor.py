@@ -305,29 +305,24 @@ def _area_centroid(pos):
 # ------------------------------------------------------------------------------------------------
 
 
-def _pair_index(bones, sentinel, bone_count, table):
-    """The entries (row, slot p, slot q) with p < q both used, of padded sorted rows ``bones``
-    (R, m), grouped by bone pair: ``table`` (:func:`_make_table`, from the vertex side) maps a pair
-    code j * B + k to its pair id. Returns (starts (P + 1,), flat_j, flat_k): the entries of pair g
-    are ``[starts[g], starts[g + 1])``, each as flat indices row * m + slot into the (R, m)
-    arrays (int32 where they fit), in row order within a pair. Entries of pairs without an id are
-    dropped. Pair ids are 16 bits where there are fewer than 65535 pairs, so that the grouping is
-    a radix sort (linear), not a comparison sort."""
+# Rows of weights handled at once while indexing the pairs (bounds the temporaries).
+_INDEX_ROWS = 1 << 17
+
+
+def _pair_ids(bones, count, sentinel, bone_count, table, flat_base):
+    """(ids, flat_j, flat_k) of the pair entries of the rows ``bones`` (r, m) (``count`` used
+    slots each), in (slot q, slot p, row) order; flat indices are offset by ``flat_base``."""
     dense, codes_table, pair_count = table
-    flat_type = np.int32 if bones.size < 2**31 else np.int64
-    if pair_count == 0:
-        return np.zeros(1, np.int64), np.empty(0, flat_type), np.empty(0, flat_type)
-    count = (bones < sentinel).sum(axis=1)
     m = bones.shape[1]
-    flat_type = np.int32 if bones.size < 2**31 else np.int64
-    ids, fj, fk = [], [], []
+    flat_type = np.int32 if flat_base + bones.size < 2**31 else np.int64
     id_type = np.uint16 if pair_count < 65535 else np.int32
+    ids, fj, fk = [], [], []
     for q in range(1, m):
         has = np.flatnonzero(count > q)
         if not len(has):
             break
         bq = bones[has, q]
-        base = (has * m).astype(flat_type)
+        base = (has * m + flat_base).astype(flat_type)
         for p in range(q):
             code = bones[has, p] * bone_count + bq
             if dense:
@@ -339,16 +334,52 @@ def _pair_index(bones, sentinel, bone_count, table):
             fj.append(base + p)
             fk.append(base + q)
     if not ids:
-        return np.zeros(pair_count + 1, np.int64), np.empty(0, flat_type), np.empty(0, flat_type)
-    ids = np.concatenate(ids)
-    order = np.argsort(ids, kind="stable")  # radix sort for 16-bit ids
-    starts = np.zeros(pair_count + 2, np.int64)
-    np.cumsum(np.bincount(ids, minlength=pair_count + 1), out=starts[1:])
-    del ids
-    keep = order[: starts[pair_count]]  # id pair_count (no vertex holds the pair) sorts last
-    fj = np.concatenate(fj)[keep]
-    fk = np.concatenate(fk)[keep]
-    return starts[: pair_count + 1], fj, fk
+        return np.empty(0, id_type), np.empty(0, flat_type), np.empty(0, flat_type)
+    return np.concatenate(ids), np.concatenate(fj), np.concatenate(fk)
+
+
+def _pair_index(bones, sentinel, bone_count, table):
+    """The entries (row, slot p, slot q) with p < q both used, of padded sorted rows ``bones``
+    (R, m), grouped by bone pair: ``table`` (:func:`_make_table`, from the vertex side) maps a pair
+    code j * B + k to its pair id. Returns (starts (P + 1,), flat_j, flat_k): the entries of pair g
+    are ``[starts[g], starts[g + 1])``, each as flat indices row * m + slot into the (R, m)
+    arrays (int32 where they fit), a row at most once per pair. Entries of pairs without an id
+    are dropped.
+
+    Two passes over blocks of rows (``_INDEX_ROWS``): the first counts the entries of each pair,
+    the second sorts each block's entries by pair (16-bit ids where there are fewer than 65535
+    pairs: a radix sort, linear) and copies them to their pair's place. Memory: the result
+    (8 bytes an entry) and one block's temporaries."""
+    pair_count = table[2]
+    flat_type = np.int32 if bones.size < 2**31 else np.int64
+    if pair_count == 0:
+        return np.zeros(1, np.int64), np.empty(0, flat_type), np.empty(0, flat_type)
+    count = (bones < sentinel).sum(axis=1)
+    m = bones.shape[1]
+    blocks = range(0, len(bones), _INDEX_ROWS)
+
+    def block(s):
+        return _pair_ids(bones[s : s + _INDEX_ROWS], count[s : s + _INDEX_ROWS], sentinel, bone_count, table, s * m)
+
+    sizes = np.zeros((len(blocks), pair_count + 1), np.int64)
+    for i, s in enumerate(blocks):
+        sizes[i] = np.bincount(block(s)[0], minlength=pair_count + 1)
+    starts = np.zeros(pair_count + 1, np.int64)
+    np.cumsum(sizes[:, :pair_count].sum(axis=0), out=starts[1:])
+    fj = np.empty(int(starts[-1]), flat_type)
+    fk = np.empty(int(starts[-1]), flat_type)
+    at = starts[:-1].copy()  # where each pair's next block goes
+    for i, s in enumerate(blocks):
+        ids, bj, bk = block(s)
+        order = np.argsort(ids, kind="stable")  # radix sort for 16-bit ids
+        cut = np.concatenate([[0], np.cumsum(sizes[i])])
+        bj, bk = bj[order], bk[order]
+        for g in np.flatnonzero(sizes[i, :pair_count]):
+            lo, hi = cut[g], cut[g + 1]
+            fj[at[g] : at[g] + hi - lo] = bj[lo:hi]
+            fk[at[g] : at[g] + hi - lo] = bk[lo:hi]
+            at[g] += hi - lo
+    return starts, fj, fk
 
 
 def _make_table(bones, sentinel, bone_count):
@@ -929,6 +960,7 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
     tb = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1])), constant_values=sentinel) for x in row_bones])
     tw = np.concatenate([np.pad(x, ((0, 0), (0, m - x.shape[1]))) for x in row_weights])
     tf = np.concatenate(row_f)
+    del row_bones, row_weights, row_f
     reporter.step(0.12)
 
     # 3. Per bone pair: the vertices and the triangles that hold both bones, as flat indices
