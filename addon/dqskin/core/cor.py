@@ -232,7 +232,8 @@ def _local_weights(rows, ubones, uweights, sentinel):
     """For triangles given as (T, 3) row ids: their bones (T, m) (the union of the corners'
     bones, sorted, sentinel-padded) and the corner weights over them (T, 3, m)."""
     t = len(rows)
-    kb = ubones[rows]  # (T, 3, k)
+    small = np.int16 if sentinel < 2**15 - 1 else np.int64  # sorts and compares of small ints are faster
+    kb = ubones[rows].astype(small)  # (T, 3, k)
     kw = uweights[rows]
     flat = np.sort(kb.reshape(t, -1), axis=1)
     if flat.shape[1] > 1:
@@ -240,21 +241,19 @@ def _local_weights(rows, ubones, uweights, sentinel):
         flat[:, 1:][dup] = sentinel
         flat = np.sort(flat, axis=1)
     m = max(1, int((flat < sentinel).sum(axis=1).max())) if t else 1
-    bones = np.ascontiguousarray(flat[:, :m])
+    bs = np.ascontiguousarray(flat[:, :m])
     # each corner bone's place in its triangle's (sorted) union: the number of union bones below
     # it, in m compare-and-add passes over small integers (3x faster than a search of the sorted
     # keys); an unused slot (the sentinel) counts all m and lands in a spare column m, so the
     # scatter needs no mask
-    small = np.int16 if sentinel < 2**15 - 1 else np.int64
-    kbf = kb.reshape(t, -1).astype(small)
-    bs = bones.astype(small)
+    kbf = kb.reshape(t, -1)
     pos = (kbf >= sentinel).astype(np.int8 if m < 127 else np.int64)
     for j in range(1, m):
         pos += bs[:, j : j + 1] <= kbf  # bones[:, 0] <= every used corner bone
     base = np.arange(t * 3, dtype=np.int64).reshape(t, 3, 1) * (m + 1)
     cw = np.zeros((t, 3, m + 1))
     cw.reshape(-1)[(base + pos.reshape(kb.shape)).reshape(-1)] = kw.reshape(-1)
-    return bones, cw[:, :, :m]
+    return bs.astype(np.int64), cw[:, :, :m]
 
 
 _EDGES = ((0, 1), (1, 2), (2, 0))
