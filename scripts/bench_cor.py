@@ -14,7 +14,7 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
 Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in
-a forked child: its peak resident set above what it started with, the inherited peak reset first) per size,
+a spawned child: its peak resident set above what it holds with the inputs) per size,
 the bind's work counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
 The machine is shared: compare the ratios within one run.
@@ -135,10 +135,9 @@ def _status_kib(field):
 
 
 def _reset_peak():
-    """Reset this process's peak resident set to its current one (Linux: clear_refs 5). A forked
-    child otherwise inherits the parent's high-water mark, and a bind that stays below the
-    parent's earlier peak (e.g. the previous mode's) would be measured as using nothing. Returns
-    False where this is not available (then ru_maxrss is used, an underestimate)."""
+    """Reset this process's peak resident set to its current one (Linux: clear_refs 5), so that
+    the peak read after the bind is the bind's own. Returns False where this is not available
+    (then ru_maxrss is used)."""
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
@@ -161,9 +160,11 @@ def _bind_child(conn, p, tri, idx, w):
 
 
 def timed_bind(p, tri, idx, w):
-    """(centers, stats, seconds, peak bytes): the bind in a forked child, so that its peak
-    resident memory (above what the child starts with) is its own."""
-    ctx = multiprocessing.get_context("fork")
+    """(centers, stats, seconds, peak bytes): the bind in a fresh (spawned) child, so that its peak
+    resident memory (above what the child holds once it has the inputs) is its own. Not a forked
+    one: a fork inherits the parent's heap, whose freed but resident pages the bind then reuses
+    without raising the resident set (100k "varied" measured 8 MB that way)."""
+    ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_bind_child, args=(child, p, tri, idx, w))
     proc.start()

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Centers of Rotation skinning (Le & Hodgins, SIGGRAPH 2016): the bind and the per-frame kernel.
 
-Numpy and the standard library only. Why one module of about 900 lines: the bind's sums per bone
+Numpy and the standard library only. Why one module of about 1100 lines: the bind's sums per bone
 pair (direct with a pruning window, or Chebyshev interpolation in one of two coordinate systems) and
 the recompute pass for flagged vertices share the pair set-up and one error bound; split over files,
 the bound could no longer be read in one place. The per-frame step is small and runs on
@@ -59,7 +59,16 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
     interpolates a unit Gaussian within CHEB_EPS = 1e-14 per side (checked in the tests), so
     with Lebesgue constants L1..L3 the pair sum is within e sum_t F_t,
     e = CHEB_EPS ((1 + L1) + L1 L2 (1 + L3)). Interpolation reads every entry of the pair once
-    (no deduplication or sorting is needed for it);
+    (no deduplication or sorting is needed for it). Up to 29 nodes a side the interpolant is
+    evaluated in the Chebyshev polynomial basis (T_k by their recurrence, then a small matrix to
+    the node values: matrix products only, no division per point and node); its rounding stays
+    under CHEB_EPS there (checked in the tests with the node rule), beyond it the barycentric form
+    is used;
+  * the pairs are streamed: the set-up keeps, per pair, only flat indices (8 bytes an entry) into
+    the vertex and triangle weight rows; a pair's weights and F are gathered from them when it is
+    summed and freed after, and the recompute pass below gathers again, for the flagged rows
+    only. Memory is linear in the mesh: the rows, the index, the totals and one pair (its
+    temporaries in chunks of 4096 points);
   * the pairs can be shared out over threads (``_THREADS``; 1 by default: the interpolation's
     matrix products already use every core); progress and cancel stay on the calling thread.
 
@@ -67,8 +76,8 @@ How it is fast (equal to the brute force of the tests to 1e-10 of the bounding-b
   denominator is off by at most S_i and the numerator by S_i diag / 2, so the centre (a ratio
   whose exact value lies in the bounding box) moves by at most about S_i diag / D_i, D_i the
   computed denominator. Every vertex row with S_i > 1e-10 D_i (this includes D_i = 0 with
-  anything skipped) is recomputed directly with every term, so all centres are within about
-  1e-10 of the bounding-box diagonal of the exact formula.
+  anything skipped) is recomputed directly with every term (pair by pair, after all pairs), so
+  all centres are within about 1e-10 of the bounding-box diagonal of the exact formula.
 
 Per frame (:func:`cor`)
 -----------------------
@@ -980,7 +989,8 @@ def _bind(points, triangles, indices, weights, sigma, max_weight_distance, progr
             sel = only[rows]
             fj, fk, rows = fj[sel], fk[sel], rows[sel]
         bj, bk = tfj[tstart[g] : tstart[g + 1]], tfk[tstart[g] : tstart[g + 1]]
-        pair = _Pair(rows, uw_flat[fj], uw_flat[fk], tw_flat[bj], tw_flat[bk], np.take(tf, bj // mt, axis=0), sig, only is None)
+        f = np.take(tf, bj // mt, axis=0)
+        pair = _Pair(rows, uw_flat[fj], uw_flat[fk], tw_flat[bj], tw_flat[bk], f, sig, only is None)
         return pair, rows, pair.a_inv
 
     def sizes(g):
