@@ -277,7 +277,7 @@ def test_chebyshev_node_rule_keeps_the_claimed_error():
         nodes = cm._cheb_nodes(0.0, 1.0, n)
         basis = cm._lagrange(nodes, x)
         b, m = cm._basis(0.0, 1.0, n, x)
-        used = b.T @ m  # the form the bind evaluates (polynomial up to _POLY_MAX nodes)
+        used = b.T if m is None else b.T @ m  # the form the bind evaluates (polynomial up to _POLY_MAX nodes)
         for r in (ratio, 0.5 * ratio, 0.1 * ratio):
             at_nodes = np.exp(-(((nodes[None, :] - centres[:, None]) * r) ** 2))
             exact = np.exp(-(((x[None, :] - centres[:, None]) * r) ** 2))
@@ -296,7 +296,8 @@ def test_basis_of_the_bind_is_the_lagrange_basis(n):
     nodes = cm._cheb_nodes(lo, hi, n)
     x = np.concatenate([np.linspace(lo, hi, 301), nodes, [lo, hi]])
     b, m = cm._basis(lo, hi, n, x)
-    got = b.T @ m
+    assert (m is None) == (n > cm._POLY_MAX)
+    got = b.T if m is None else b.T @ m
     assert np.abs(got - cm._lagrange(nodes, x)).max() <= 1e-13
     np.testing.assert_allclose(got[301 : 301 + n], np.eye(n), atol=1e-13)
 

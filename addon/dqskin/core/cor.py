@@ -485,23 +485,28 @@ def _cheb_nodes(lo, hi, n):
     return 0.5 * (lo + hi) - 0.5 * (hi - lo) * np.cos((2 * np.arange(n) + 1) * np.pi / (2 * n))
 
 
-def _lagrange(nodes, x):
-    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``. (The
-    bind evaluates the same interpolant through :func:`_cheb_polys` and :func:`_cheb_to_nodes`;
-    this form is the tests' reference.)"""
+def _lagrange_t(nodes, x):
+    """(n, len(x)) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x``, one row
+    per node (the layout of the bind's products)."""
     n = len(nodes)
     if n == 1:
-        return np.ones((len(x), 1))
+        return np.ones((1, len(x)))
     w = (-1.0) ** np.arange(n) * np.sin((2 * np.arange(n) + 1) * np.pi / (2 * n))
-    basis = np.subtract.outer(x, nodes)
+    basis = np.subtract.outer(nodes, x)
     with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(w, basis, out=basis)
-        total = basis.sum(axis=1)
-        np.multiply(basis, (1.0 / total)[:, None], out=basis)  # one division per point, not per node
+        np.divide(-w[:, None], basis, out=basis)  # w_p / (x - node_p)
+        total = np.ones(n) @ basis
+        basis *= 1.0 / total  # one division per point, not per node
     bad = ~np.isfinite(total)  # x on a node: that node's basis function is 1, the others 0
     if bad.any():
-        basis[bad] = np.subtract.outer(x[bad], nodes) == 0
+        basis[:, bad] = np.subtract.outer(nodes, x[bad]) == 0
     return basis
+
+
+def _lagrange(nodes, x):
+    """(len(x), n) barycentric Lagrange basis of Chebyshev first-kind ``nodes`` at ``x`` (the
+    tests' reference form; the bind evaluates the same interpolant through :func:`_basis`)."""
+    return _lagrange_t(nodes, x).T
 
 
 def _cheb_polys(lo, hi, n, x):
@@ -541,10 +546,10 @@ _POLY_MAX = 29
 def _basis(lo, hi, n, x):
     """(B (n, len(x)), M (n, n)) with ``B.T @ M`` the Lagrange basis of the n Chebyshev nodes on
     [lo, hi] at ``x``: the polynomials T_k and :func:`_cheb_to_nodes` for n <= _POLY_MAX, else the
-    barycentric basis itself (transposed) and the identity."""
+    barycentric basis itself and None (the identity)."""
     if n <= _POLY_MAX:
         return _cheb_polys(lo, hi, n, x), _cheb_to_nodes(n)
-    return _lagrange(_cheb_nodes(lo, hi, n), x).T, np.eye(n)
+    return _lagrange_t(_cheb_nodes(lo, hi, n), x), None
 
 
 def _lebesgue(n):
@@ -644,7 +649,12 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
         np.multiply(t4[None], F[s : s + size].T[:, None, :], out=tmp)
         wpoly += t3 @ tmp.reshape(4 * n4, size).T
         progress_step(n_a * size // 2)  # half of the pair's work units for the triangle side
-    wgrid = np.einsum("kp,kcl,lq->pqc", m3, wpoly.reshape(n3, 4, n4), m4).reshape(n3 * n4, 4)  # row p n4 + q
+    wpoly = wpoly.reshape(n3, 4, n4)
+    if m3 is not None:
+        wpoly = (m3.T @ wpoly.reshape(n3, 4 * n4)).reshape(n3, 4, n4)
+    if m4 is not None:
+        wpoly = wpoly @ m4
+    wgrid = np.ascontiguousarray(wpoly.transpose(0, 2, 1)).reshape(n3 * n4, 4)  # row p n4 + q
     aj = np.repeat(g1, n2)
     ak = np.tile(g2, n1)
     bj = np.repeat(h3, n4)
@@ -661,7 +671,12 @@ def _chebyshev_sums(pair, inv_sigma2, plan, progress_step=lambda amount: None):
     grid = (x @ wgrid).reshape(n1, n2, 4)  # the pair sums at the vertex-side nodes
     # in the bases of the vertex side, laid out (4 n2, n1): G'[c l, k]
     m1, m2 = _basis(*box[0], n1, a0[:1])[1], _basis(*box[1], n2, a1[:1])[1]
-    gpoly = np.ascontiguousarray(np.einsum("kp,pqc,lq->clk", m1, grid, m2)).reshape(4 * n2, n1)
+    if m1 is not None:
+        grid = (m1 @ grid.reshape(n1, n2 * 4)).reshape(n1, n2, 4)
+    grid = grid.transpose(0, 2, 1)  # (k, c, q)
+    if m2 is not None:
+        grid = grid @ m2.T
+    gpoly = np.ascontiguousarray(grid.transpose(1, 2, 0)).reshape(4 * n2, n1)
     sums = np.empty((4, n_a))
     chunk = min(_CHEB_CHUNK, n_a)
     buf = np.empty((4 * n2, chunk))
