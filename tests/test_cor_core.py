@@ -358,6 +358,17 @@ def test_pairs_indexed_in_small_blocks_give_the_same_centres(monkeypatch):
     assert stats_many == stats and stats["pairs"] > 3
 
 
+def test_large_bone_indices_take_the_general_paths_with_the_same_centres():
+    """Bone indices past 4096 (no dense pair table) and past 32766 (no 16-bit bones) give the
+    centres of the same weights on bones 0..5."""
+    m = tube(rings=15, segments=8)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=9, noise=0.2)
+    want = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    for offset in (5000, 40000):
+        got = cm.rotation_centers(m.vertices, m.triangles, idx + offset, w)
+        assert np.abs(got - want).max() <= 1e-13 * np.linalg.norm(np.ptp(m.vertices, axis=0)), offset
+
+
 @pytest.mark.parametrize("polar", [False, True])
 def test_chebyshev_each_coordinate_system_equals_brute_force(monkeypatch, polar):
     """Both interpolation coordinates, (w_j, w_k) and (w_j + w_k, w_k / (w_j + w_k)), forced on
