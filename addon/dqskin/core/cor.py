@@ -128,7 +128,7 @@ _BLOCK = 1 << 19
 # Refuse subdivisions expected to make more triangles than this (memory).
 _MAX_SUBDIVIDED = 5e7
 # Triangles handled at once while building their local weights and subdividing.
-_TRI_CHUNK = 1 << 17
+_TRI_CHUNK = 1 << 15
 
 _RNG_WORDS = np.random.default_rng(20161).integers(1, 2**63 - 1, size=64, dtype=np.int64).astype(np.uint64) | 1
 
@@ -314,7 +314,7 @@ def _area_centroid(pos):
 
 
 # Rows of weights handled at once while indexing the pairs (bounds the temporaries).
-_INDEX_ROWS = 1 << 17
+_INDEX_ROWS = 1 << 15
 
 
 def _pair_ids(bones, count, sentinel, bone_count, table, flat_base):
