@@ -14,8 +14,8 @@ below 0.025 are dropped (Blender's heat weighting drops weights below 0.025 too)
   phase of the bone)), so no two vertices of a ring share a row: the worst case for dedup.
 
 Prints bind seconds (wall, and CPU seconds of all its threads) and peak memory (the bind runs in
-a forked child: its peak resident set above what it started with) per size, the bind's work
-counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
+a spawned child: its peak resident set above what it holds with the inputs) per size,
+the bind's work counters, and per-frame milliseconds of cor vs dqs (interleaved calls, the fastest of each). Run:
 ``PYTHONPATH=addon .venv/bin/python scripts/bench_cor.py [--sizes 10000,100000,1000000]``.
 The machine is shared: compare the ratios within one run.
 """
@@ -126,21 +126,45 @@ def pose(heads, angle=0.5):
     return deform
 
 
+def _status_kib(field):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def _reset_peak():
+    """Reset this process's peak resident set to its current one (Linux: clear_refs 5), so that
+    the peak read after the bind is the bind's own. Returns False where this is not available
+    (then ru_maxrss is used)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def _bind_child(conn, p, tri, idx, w):
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    exact = _reset_peak()
+    base = _status_kib("VmRSS") if exact else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0, c0 = time.perf_counter(), time.process_time()
     centers, stats = cm._bind(p, tri, idx, w, 0.1, 0.1, None)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base  # KiB above the inputs
+    top = _status_kib("VmHWM") if exact else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = top - base  # KiB above the inputs
     stats["cpu"] = cpu  # CPU seconds of all the bind's threads: less sensitive to a busy machine
     conn.send((centers, stats, dt, peak * 1024))
     conn.close()
 
 
 def timed_bind(p, tri, idx, w):
-    """(centers, stats, seconds, peak bytes): the bind in a forked child, so that its peak
-    resident memory (above what the child starts with) is its own."""
-    ctx = multiprocessing.get_context("fork")
+    """(centers, stats, seconds, peak bytes): the bind in a fresh (spawned) child, so that its peak
+    resident memory (above what the child holds once it has the inputs) is its own. Not a forked
+    one: a fork inherits the parent's heap, whose freed but resident pages the bind then reuses
+    without raising the resident set (100k "varied" measured 8 MB that way)."""
+    ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_bind_child, args=(child, p, tri, idx, w))
     proc.start()

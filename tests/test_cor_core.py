@@ -276,12 +276,30 @@ def test_chebyshev_node_rule_keeps_the_claimed_error():
         n = cm._cheb_count(ratio)
         nodes = cm._cheb_nodes(0.0, 1.0, n)
         basis = cm._lagrange(nodes, x)
+        b, m = cm._basis(0.0, 1.0, n, x)
+        used = b.T if m is None else b.T @ m  # the form the bind evaluates (polynomial up to _POLY_MAX nodes)
         for r in (ratio, 0.5 * ratio, 0.1 * ratio):
             at_nodes = np.exp(-(((nodes[None, :] - centres[:, None]) * r) ** 2))
             exact = np.exp(-(((x[None, :] - centres[:, None]) * r) ** 2))
-            worst = np.abs(at_nodes @ basis.T - exact).max()
-            assert worst <= cm.CHEB_EPS, (ratio, r, n, worst)
+            for form in (basis, used):
+                worst = np.abs(at_nodes @ form.T - exact).max()
+                assert worst <= cm.CHEB_EPS, (ratio, r, n, worst)
     assert cm._lagrange(nodes, nodes[3:4])[0, 3] == 1.0  # exact at a node
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 14, 19, 29, 40, 86])
+def test_basis_of_the_bind_is_the_lagrange_basis(n):
+    """The bind evaluates the interpolant as B.T @ M (Chebyshev polynomials, no division per
+    node, up to _POLY_MAX nodes): the same basis as the barycentric form, at and between the nodes
+    (to rounding: the interpolation error itself is checked by the node rule test above)."""
+    lo, hi = 0.3, 0.9
+    nodes = cm._cheb_nodes(lo, hi, n)
+    x = np.concatenate([np.linspace(lo, hi, 301), nodes, [lo, hi]])
+    b, m = cm._basis(lo, hi, n, x)
+    assert (m is None) == (n > cm._POLY_MAX)
+    got = b.T if m is None else b.T @ m
+    assert np.abs(got - cm._lagrange(nodes, x)).max() <= 1e-13
+    np.testing.assert_allclose(got[301 : 301 + n], np.eye(n), atol=1e-13)
 
 
 @pytest.fixture
@@ -324,6 +342,31 @@ def test_pairs_over_threads_equal_one_thread_and_cancel(monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         cm.rotation_centers(m.vertices, m.triangles, idx, w, progress=cancel)
     assert not [t for t in threading.enumerate() if t.name.startswith("dqskin-cor-")]  # helpers stopped
+
+
+def test_pairs_indexed_in_small_blocks_give_the_same_centres(monkeypatch):
+    """The pair index is built over blocks of rows (bounded memory); many tiny blocks, and
+    triangles handled in tiny chunks, give the same centres (to rounding: the entries of a pair
+    come in another order)."""
+    m = tube(rings=21, segments=12)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=6, noise=0.2)
+    one, stats = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+    monkeypatch.setattr(cm, "_INDEX_ROWS", 7)
+    monkeypatch.setattr(cm, "_TRI_CHUNK", 5)
+    many, stats_many = cm._bind(m.vertices, m.triangles, idx, w, 0.1, 0.25, None)
+    assert np.abs(many - one).max() <= 1e-13 * np.linalg.norm(np.ptp(m.vertices, axis=0))
+    assert stats_many == stats and stats["pairs"] > 3
+
+
+def test_large_bone_indices_take_the_general_paths_with_the_same_centres():
+    """Bone indices past 4096 (no dense pair table) and past 32766 (no 16-bit bones) give the
+    centres of the same weights on bones 0..5."""
+    m = tube(rings=15, segments=8)
+    idx, w = noisy_weights(m.vertices, bones=6, influences=4, seed=9, noise=0.2)
+    want = cm.rotation_centers(m.vertices, m.triangles, idx, w)
+    for offset in (5000, 40000):
+        got = cm.rotation_centers(m.vertices, m.triangles, idx + offset, w)
+        assert np.abs(got - want).max() <= 1e-13 * np.linalg.norm(np.ptp(m.vertices, axis=0)), offset
 
 
 @pytest.mark.parametrize("polar", [False, True])
