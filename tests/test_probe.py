@@ -250,3 +250,43 @@ def test_add_sample_rig_says_it_changed_the_scenes_frame_range(addon, capfd):
     assert "sample rig added, frames 1-37; the scene's frame range was 1-250" in capfd.readouterr().out
     assert bpy.ops.dqskin.add_sample_rig() == {'FINISHED'}      # same range again: nothing to say
     assert "the scene's frame range was" not in capfd.readouterr().out
+
+
+# --------------------------------------------------------------------------------------------
+# Found by the probe in files other engineers owned that round; fixed at merge time.
+
+@pytest.fixture
+def rig(addon):
+    result = candy_wrapper(addon)
+    activate(addon, result["mesh"])
+    return result
+
+
+@pytest.mark.parametrize("method", ["slerp", None, 3])
+def test_skin_with_an_unknown_method_names_the_mesh_and_the_methods(rig, method):
+    from dqskin.blender.skinning import skin
+    from dqskin.errors import SkinningError
+
+    with pytest.raises(SkinningError, match=rf"^{rig['mesh'].name}: method .* is not one of lbs, dqs, blend, cor"):
+        skin(rig["mesh"], method=method)
+
+
+@pytest.mark.parametrize("weight_check", ["sometimes", None])
+def test_skin_with_an_unknown_weight_check_names_the_mesh(rig, weight_check):
+    from dqskin.blender.skinning import skin
+    from dqskin.errors import SkinningError
+
+    with pytest.raises(SkinningError, match=rf"^{rig['mesh'].name}: weight_check must be 'auto', 'always' or"):
+        skin(rig["mesh"], weight_check=weight_check)
+
+
+def test_an_armature_without_bones_is_named_as_such(addon, rig):
+    bpy = addon
+    from dqskin.blender.skinning import skin
+    from dqskin.errors import SkinningError
+
+    empty = bpy.data.objects.new("NoBones", bpy.data.armatures.new("NoBones"))
+    bpy.context.scene.collection.objects.link(empty)
+    rig["mesh"].modifiers["Armature"].object = empty
+    with pytest.raises(SkinningError, match="its armature 'NoBones' has no bones; add bones"):
+        skin(rig["mesh"], "dqs")

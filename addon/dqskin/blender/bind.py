@@ -294,7 +294,13 @@ def read_bind(mesh_object, armature_object=None, raw=None, progress=None):
             f"{mesh_object.name}: the mesh has no vertex groups; weight it to "
             f"'{armature_object.name}' (e.g. Parent > With Automatic Weights)"
         )
+    if not armature_object.data.bones:
+        raise _error(f"{mesh_object.name}: its armature '{armature_object.name}' has no bones; "
+                     "add bones, then weight the mesh to them")
     deforming = set(deforming_bone_names(armature_object))
+    if not deforming:
+        raise _error(f"{mesh_object.name}: no bone of '{armature_object.name}' deforms; "
+                     "turn on the Deform option of the bones that should move the mesh")
     group_names = tuple(mesh_object.vertex_groups.keys())
     bone_names = bone_groups(group_names, deforming)
     if not bone_names:

@@ -97,11 +97,12 @@ log = logging.getLogger(__name__)
 
 METHODS = ("lbs", "dqs", "blend", "cor", "modifier")
 
-def _check_method(method):
-    method = str(method).lower()
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    return method
+def _check_method(method, mesh_object=None):
+    """``method`` in this module's spelling (lower case), or SkinningError naming the mesh."""
+    if isinstance(method, str) and method.lower() in METHODS:
+        return method.lower()
+    where = f"{mesh_object.name}: " if getattr(mesh_object, "name", None) else ""
+    raise SkinningError(f"{where}method {method!r} is not one of {', '.join(METHODS)}")
 
 
 def method_from_settings(mesh_object, default="dqs"):
@@ -189,9 +190,9 @@ class Skinner:
     """
 
     def __init__(self, mesh_object, method="dqs", blend_group=None, weight_check="auto", bind=None):
-        _check_weight_check(weight_check)
+        _check_weight_check(weight_check, mesh_object)
         self.mesh_object = mesh_object
-        self.method = _check_method(method)
+        self.method = _check_method(method, mesh_object)
         self.blend_group = blend_group
         self.weight_check = weight_check
         self.bind = None
@@ -479,9 +480,10 @@ _SKINNERS = {}
 caches.register(_SKINNERS.clear)
 
 
-def _check_weight_check(weight_check):
-    if weight_check not in freshness.WEIGHT_CHECKS:
-        raise ValueError(f"weight_check must be 'auto', 'always' or 'never', not {weight_check!r}")
+def _check_weight_check(weight_check, mesh_object=None):
+    if not isinstance(weight_check, str) or weight_check not in freshness.WEIGHT_CHECKS:
+        where = f"{mesh_object.name}: " if getattr(mesh_object, "name", None) else ""
+        raise SkinningError(f"{where}weight_check must be 'auto', 'always' or 'never', not {weight_check!r}")
 
 
 def _same_object(held, obj):
@@ -493,8 +495,8 @@ def _same_object(held, obj):
 
 
 def _cached_skinner(mesh_object, method, blend_group, weight_check):
-    _check_weight_check(weight_check)
-    key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method), blend_group)
+    _check_weight_check(weight_check, mesh_object)
+    key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method, mesh_object), blend_group)
     skinner = _SKINNERS.get(key)
     if skinner is not None and not _same_object(skinner.mesh_object, mesh_object):
         skinner = None
@@ -618,9 +620,10 @@ def armature_modifier_result(mesh_object, method="dqs", depsgraph=None):
     :func:`evaluated_positions`: modifiers below the Armature modifiers count too. SkinningError
     for a stack dqskin does not reproduce (``dqskin.blender.modifier``).
     """
-    method = str(method).lower()
+    method = method.lower() if isinstance(method, str) else method
     if method not in ("lbs", "dqs", "modifier"):
-        raise ValueError(f"method must be 'lbs', 'dqs' or 'modifier' (the modifier has no blend), not {method!r}")
+        raise SkinningError(f"{mesh_object.name}: method {method!r} is not 'lbs', 'dqs' or 'modifier' "
+                            f"(Blender's modifier has no blend of its own)")
     stack = modifier_settings(mesh_object).stack
     changed = []  # (modifier, attribute, saved value)
     wanted = {"show_viewport": True}
