@@ -441,3 +441,29 @@ def test_bake_cache_takes_the_armature_modifier_place(addon, rig, tmp_path):
     copy = bpy.data.objects[f"{mesh.name} DQS cache"]
     assert [m.type for m in copy.modifiers] == ['MESH_CACHE', 'SUBSURF']
     assert [m.type for m in mesh.modifiers] == ['ARMATURE', 'SUBSURF']  # the original is untouched
+
+
+@pytest.mark.parametrize("method", ['COR', 'BLEND'])
+def test_bake_of_a_mesh_with_dqskin_in_its_stack_plays_the_cache_once(addon, rig, tmp_path, method):
+    """The baked copy of a mesh whose method is in the modifier stack keeps none of that stack: a
+    CoR deformer (Geometry Nodes) left below the Mesh Cache would deform the baked positions again."""
+    bpy = addon
+    from dqskin.blender import stack
+    from dqskin.blender.skinning import skin
+
+    mesh = rig["mesh"]
+    mesh.dqskin.method = method
+    if method == 'BLEND':
+        group = mesh.vertex_groups.new(name="dqs_amount")
+        group.add(range(len(mesh.data.vertices)), 0.5, 'REPLACE')
+        mesh.dqskin.blend_group = group.name
+    assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'} and stack.stack_state(mesh) is not None
+    path = tmp_path / "stacked.pc2"
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=19, frame_end=19, filepath=str(path)) == {'FINISHED'}
+    copy = next(o for o in bpy.data.objects if o.name.startswith(f"{mesh.name} ") and o.name.endswith(" cache"))
+    assert [m.type for m in copy.modifiers] == ['MESH_CACHE'], [m.name for m in copy.modifiers]
+    assert stack.stack_state(copy) is None
+    bpy.context.scene.frame_set(19)
+    expected = skin(mesh, method.lower())
+    np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)
+    assert stack.stack_state(mesh) is not None            # the original keeps its stack

@@ -85,9 +85,18 @@ def _copy_object(mesh_object, suffix):
     for key in ("dqskin_source", "dqskin_hidden_by_bake"):
         if key in copy:
             del copy[key]
+    # The cache replaces every deformer of the skinning: the Armature modifiers, and what dqskin put
+    # into the stack (the blend's second Armature modifier, the CoR deformer, named in its record),
+    # which would otherwise deform the baked positions a second time.
+    from . import stack
+
+    record = stack.stack_state(copy) or {}
+    added = set(record.get("added", ())) | {stack.COR_MODIFIER, stack.COR_LBS_MODIFIER}
+    if stack.PROPERTY in copy:
+        del copy[stack.PROPERTY]
     index = None
     for i, m in enumerate(list(copy.modifiers)):
-        if m.type == 'ARMATURE':
+        if m.type == 'ARMATURE' or (m.type == 'NODES' and m.name in added):
             if index is None:
                 index = i
             copy.modifiers.remove(m)
