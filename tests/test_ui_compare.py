@@ -134,6 +134,16 @@ def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(add
     assert math.isnan(c.lbs_min_radius) and math.isnan(c.dqs_bulge)
     labels = [o for o in bpy.data.objects if o.type == 'FONT']
     assert len(labels) == 3 and all("min radius undefined" in o.data.body for o in labels)
+    # The Metrics panel says why its '-' cells are empty, one line a reason.
+    assert "Bulge, Radius: " in c.undefined and "scaled to zero" in c.undefined, c.undefined
+    from types import SimpleNamespace
+
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
+    from test_ui_preview import _Layout
+
+    drawn = []
+    VIEW3D_PT_dqskin_metrics.draw(SimpleNamespace(layout=_Layout(drawn)), bpy.context)
+    assert any(text.startswith("Bulge, Radius: ") and "scaled to zero" in text for text in drawn), drawn
 
 
 def test_compare_with_a_vertex_at_inf_names_the_vertex_and_leaves_nothing(addon):

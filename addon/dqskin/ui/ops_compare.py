@@ -25,6 +25,9 @@ def _number(value):
     return float("nan") if value is None else float(value)
 
 
+_MEASURE_NAMES = {"volume_ratio": "Volume", "min_joint_radius": "Radius", "bulge": "Bulge"}
+
+
 def store_metrics(mesh_object, comparison, frame):
     """Copy a ``compare.Comparison`` (from create/update_comparison) into ``mesh_object.dqskin.comparison``."""
     from ..blender import compare
@@ -41,6 +44,12 @@ def store_metrics(mesh_object, comparison, frame):
     stored.shown = ",".join(m for m in compare.METHODS if m in comparison.objects)
     stored.shown_reference = comparison.reference
     stored.volume_capped = any(not m.volume_closed for m in comparison.metrics.values())
+    reasons = {}  # one line a reason, naming the measures it leaves undefined
+    for m in comparison.metrics.values():
+        for name, why in m.undefined.items():
+            if why:
+                reasons.setdefault(why, set()).add(_MEASURE_NAMES.get(name, name))
+    stored.undefined = "\n".join(f"{', '.join(sorted(names))}: {why}" for why, names in reasons.items())
     stored.heat_same = comparison.heat_range[1] <= 0.0
     stored.heat_tolerance = float(comparison.tolerance)
     stored.rest_min_radius = _number(comparison.rest_min_joint_radius)

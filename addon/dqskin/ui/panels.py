@@ -299,6 +299,8 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
         col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
         if c.volume_capped:
             col.label(text="*open mesh: holes capped", icon='INFO')
+        for line in c.undefined.splitlines():  # why a '-' is there (a bone scaled to zero, no volume)
+            col.label(text=line, icon='INFO')
 
 
 def _ratio(value):
