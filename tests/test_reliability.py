@@ -574,6 +574,38 @@ def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig, r
     assert all(not mesh.modifiers["Armature"].use_deform_preserve_volume for mesh in meshes)
 
 
+def test_method_of_a_rig_sets_every_mesh_it_deforms_and_the_preview_follows(addon, rig):
+    """Method acts on every mesh of a rig, as Bind, Preview, Compare and Bake do (issue 14 §2): with the
+    armature active the panel's menu (dqskin.method_set) sets all three, one report each; a mesh's own
+    property still sets that mesh alone (scripts)."""
+    from types import SimpleNamespace
+
+    from dqskin.blender.skinning import skin
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_method
+    from test_ui_preview import _Layout
+
+    bpy = addon
+    body = rig["mesh"]
+    meshes = [body, _duplicate_skinned(bpy, body, "bracelet"), _duplicate_skinned(bpy, body, "eyes")]
+    for mesh in meshes:
+        mesh.dqskin.method = 'DQS'
+    activate(bpy, rig["armature"])
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert bpy.ops.dqskin.method_set(method='LBS') == {'FINISHED'}
+    assert [m.dqskin.method for m in meshes] == ['LBS'] * 3
+    bpy.context.scene.frame_set(19)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    for mesh in meshes:  # the previews (in the stack) show LBS now
+        np.testing.assert_allclose(_co(mesh.evaluated_get(depsgraph).data), skin(mesh, "lbs"), atol=1e-5)
+    meshes[1].dqskin.method = 'DQS'
+    assert [m.dqskin.method for m in meshes] == ['LBS', 'DQS', 'LBS']
+    VIEW3D_PT_dqskin_method.draw(SimpleNamespace(layout=_Layout([])), bpy.context)  # "Mixed (3 meshes)" draws
+    activate(bpy, meshes[2])
+    assert bpy.ops.dqskin.method_set(method='COR') == {'FINISHED'}
+    assert [m.dqskin.method for m in meshes] == ['LBS', 'DQS', 'COR']
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+
+
 def test_target_meshes_resolves_an_armature_to_every_mesh_it_deforms(addon, rig):
     from dqskin.ui import properties
 

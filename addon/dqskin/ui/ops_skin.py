@@ -16,7 +16,7 @@ from bpy.types import Operator
 
 from ..blender import transaction
 from . import properties
-from .preferences import get_preferences
+from .preferences import METHOD_ITEMS, get_preferences
 
 
 @transaction.operator  # rolls back and reports one line on any failure
@@ -228,9 +228,46 @@ class DQSKIN_OT_preview_toggle(Operator):
         return {'FINISHED'}
 
 
+@transaction.operator  # rolls back and reports one line on any failure
+class DQSKIN_OT_method_set(Operator):
+    """Set the skinning method of every mesh the tools act on (the selected meshes, and every mesh a selected
+    armature deforms); a live preview follows"""
+
+    bl_idname = "dqskin.method_set"
+    bl_label = "Set Method"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default='DQS')
+
+    @classmethod
+    def poll(cls, context):
+        return properties.poll_mode(cls, context, ('OBJECT', 'POSE', 'PAINT_WEIGHT'))
+
+    def execute(self, context):
+        meshes = properties.require_meshes(self, context)
+        if not meshes:
+            return {'CANCELLED'}
+        name = next(n for key, n, _d in METHOD_ITEMS if key == self.method)
+
+        def set_method(mesh_object, _index):
+            if mesh_object.library is not None and mesh_object.override_library is None:
+                from ..errors import SkinningError
+
+                raise SkinningError(f"{mesh_object.name}: linked from '{mesh_object.library.filepath}'; "
+                                    "make a library override to change its settings")
+            if mesh_object.dqskin.method == self.method:
+                return f"already {name}"
+            mesh_object.dqskin.method = self.method  # its update re-skins a live preview
+            return f"method {name}"
+
+        done, failed = properties.for_each_target(self, meshes, set_method)
+        return {'FINISHED'} if done or not failed else {'CANCELLED'}
+
+
 classes = (
     DQSKIN_OT_bind,
     DQSKIN_OT_preview_toggle,
+    DQSKIN_OT_method_set,
 )
 
 

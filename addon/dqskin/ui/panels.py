@@ -19,8 +19,9 @@ from .ops_bake import DQSKIN_OT_bake
 from .ops_compare import DQSKIN_OT_compare, DQSKIN_OT_compare_clear
 from .ops_pose import DQSKIN_OT_bake_screw, DQSKIN_OT_slerp_pose
 from .ops_sample import DQSKIN_OT_add_sample_rig
-from .ops_skin import DQSKIN_OT_bind, DQSKIN_OT_preview_toggle
+from .ops_skin import DQSKIN_OT_bind, DQSKIN_OT_method_set, DQSKIN_OT_preview_toggle
 from .ops_stack import DQSKIN_OT_apply_to_stack, DQSKIN_OT_remove_from_stack
+from .preferences import METHOD_ITEMS
 
 MAIN_PANEL = "VIEW3D_PT_dqskin"
 
@@ -135,7 +136,14 @@ class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
         mesh_object = properties.skinned_mesh(context)
         settings = mesh_object.dqskin
 
-        layout.prop(settings, "method")
+        meshes = properties.target_meshes(context)
+        if len(meshes) > 1:  # a rig's meshes: one menu sets them all (Set Method), each keeps its groups
+            names = {key: name for key, name, _d in METHOD_ITEMS}
+            methods = sorted({m.dqskin.method for m in meshes})
+            text = names[methods[0]] if len(methods) == 1 else "Mixed"
+            layout.operator_menu_enum(DQSKIN_OT_method_set.bl_idname, "method", text=f"{text} ({len(meshes)} meshes)")
+        else:
+            layout.prop(settings, "method")
         col = layout.column()
         col.active = settings.method == 'BLEND'
         col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Group")
