@@ -346,7 +346,10 @@ def run(args, log=print):
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.set_frame)
     shard = f" (shard {args.shard} of {len(frames)} requested)" if args.shard else ""
-    log(f"{label}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
+    import bpy
+
+    opened = f" ({bpy.data.filepath})" if bpy.data.filepath else ""  # the file Blender read (farm path mapping)
+    log(f"{label}{opened}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
         f"{args.engine} {resolution[0]}x{resolution[1]} -> {out_dir}")
     render_frames(scene, stage, mine, out_dir, args.verbose, log)
     if not (args.no_sheet and args.no_animation):

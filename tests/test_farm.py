@@ -307,7 +307,7 @@ def test_path_mapping_finds_the_blend_where_it_is_on_this_machine(tmp_path, tiny
     result = _bundle("run", bundle, "--map", f"{submitted}={here}")
     assert result.returncode == 0, result.stdout + result.stderr
     log = (bundle / "logs" / "Render.log").read_text()
-    assert f'Read blend: "{here}/shot.blend"' in log           # Blender opened the mapped path
+    assert f"shot ({here}/shot.blend): " in log                 # Blender opened the mapped path (render.py says)
     assert "-p ScriptsDir=/elsewhere/dqskin/scripts" in log     # given unmapped, yet render.py ran
     assert sorted(p.name for p in out.glob("frame_*.png")) == [f"frame_{f:04d}.png" for f in FRAMES]
     assert (out / "contact_sheet.png").is_file()
