@@ -1,10 +1,10 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """dqskin in the real modifier stack (dqskin.blender.stack, dqskin.blender.gn_cor), with real bpy.
 
-References: dqskin's numpy engine (lbs, dqs, blend) and, for CoR, a small numpy evaluation of the
-per-frame formula below (the core's ``cor`` is written elsewhere; the formula is the issue's):
-q_i = normalize(sum_j w_ij q_j), each q_j (w >= 0) brought into the running sum's hemisphere in slot
-order; v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij.
+References: dqskin's numpy engine (lbs, dqs, blend) and, for CoR, its numpy per-frame kernel
+``dqskin.core.cor.cor`` with the same centres: q_i = normalize(sum_j w_ij q_j), each q_j (w >= 0, the rigid
+part of Blender's mat4_to_dquat) brought into the running sum's hemisphere in slot order;
+v' = R(q_i) S_i (v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij, S_i the bones' blended scale matrices.
 
 The per-frame cost table is ``scripts/bench_skinning.py --stack``.
 """
@@ -31,44 +31,6 @@ TOL = 1e-5
 def empty_file():
     bpy.ops.wm.read_factory_settings(use_empty=True)
     yield
-
-
-def _unit_quat(m3):
-    import mathutils
-
-    q = mathutils.Matrix([list(r) for r in m3]).to_quaternion()
-    q = np.array([q.w, q.x, q.y, q.z])
-    return -q if q[0] < 0 else q
-
-
-def _quat_matrix(q):
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def cor_reference(indices, weights, points, centers, deform):
-    """The per-frame CoR formula in numpy (float64), slot-order hemisphere; a loop is fine in a test."""
-    quats = np.array([_unit_quat(m[:3, :3]) for m in deform])
-    out = np.array(points, dtype=np.float64)
-    for i in range(len(points)):
-        total = weights[i].sum()
-        if total <= 1e-4:
-            continue
-        s = np.zeros(4)
-        t = np.zeros(3)
-        for j, w in zip(indices[i], weights[i]):
-            if w <= 0:
-                continue
-            q = quats[j]
-            s += w * (-q if s @ q < 0 else q)
-            t += w * (deform[j][:3, :3] @ centers[i] + deform[j][:3, 3])
-        q = s / np.linalg.norm(s)
-        out[i] = _quat_matrix(q) @ (points[i] - centers[i]) + t / total
-    return out
 
 
 def stand_in_centers(mesh_obj, bind):
@@ -158,9 +120,15 @@ def _cor_setup(rig=three_bone_rig):
 
 
 def _cor_expected(arm, mesh, bind, centers):
-    deform, _ = deform_matrices(arm, mesh, bind.bone_names)
-    return cor_reference(bind.indices, bind.weights, _rest(mesh).astype(np.float64),
-                         centers.astype(np.float64), deform)
+    """dqskin's numpy CoR (``dqskin.core.cor.cor``) of the bind with these centres, in mesh space (the
+    tests' objects have rigid transforms, where the core's mesh and armature spaces agree)."""
+    from dqskin.core.cor import cor
+    from dqskin.core.skinning import SkinLayout
+
+    deform, rest = deform_matrices(arm, mesh, bind.bone_names)
+    layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
+    out, _ = cor(layout, _rest(mesh), centers, deform, rest)
+    return out.astype(np.float64)
 
 
 @pytest.mark.parametrize("engine", ["nodes", "modifiers"])
@@ -245,6 +213,25 @@ def test_cor_zero_scale_bone_is_finite(engine):
     expected = _cor_expected(arm, mesh, bind, centers)
     print("zero-scale error", rigs.max_error(got, expected, diag(mesh)))
     assert rigs.max_error(got, expected, diag(mesh)) <= TOL
+
+
+@pytest.mark.parametrize("bone, scale", [("b1", (1.2, 1.2, 1.2)), ("b1", (1, 1.5, 1)), ("b2", (0, 0, 0))],
+                         ids=["uniform", "along-length", "zero"])
+def test_cor_scaled_bone_equals_the_engine(bone, scale):
+    """A bone scaled uniformly, along its length (Rigify-style stretch) or to zero, on a pose with
+    rotations: the tree computes the core's R_i S_i (v - p*_i) + LBS(p*_i) (S_i the blended scale
+    matrices of mat4_to_dquat's scale branch), not R_i (v - p*_i) + LBS(p*_i) (off by ~5e-3 here)."""
+    arm, mesh = three_bone_rig()
+    rigs.set_pose(arm, "b2", scale=(1, 1, 1))
+    rigs.set_pose(arm, bone, scale=scale)
+    bpy.context.view_layer.update()
+    expected = skin(mesh, "cor").astype(np.float64)  # dqskin's own engine, default (bind) centres
+    stack.apply_to_stack(mesh, "cor")
+    got = evaluated_positions(mesh)
+    assert np.isfinite(got).all()
+    err = rigs.max_error(got, expected, diag(mesh))
+    assert err <= TOL, err
+    assert np.linalg.norm(got - _rest(mesh), axis=1).max() > 0.1  # posed
 
 
 # --- stack bookkeeping ----------------------------------------------------------------------------

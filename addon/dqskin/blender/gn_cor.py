@@ -54,6 +54,7 @@ CENTER_ATTRIBUTE = "dqskin_cor_center"
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the "nodes" engine's per-slot bone index (int)
 SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
+SCALE_EPSILON = 2e-6  # a bone whose scale matrix is this near the identity (sum of column errors) is unscaled
 WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its position (armature_deform.cc)
 
 
@@ -115,6 +116,12 @@ class _Builder:
                 node.inputs[col * 4 + row].default_value = float(matrix[row][col])
         return node.outputs[0]
 
+    def transform_direction(self, matrix, direction):
+        node = self.node("FunctionNodeTransformDirection")
+        self._feed(node.inputs["Direction"], direction)
+        self.link(matrix, node.inputs["Transform"])
+        return node.outputs[0]
+
     def object_transform(self, obj):
         node = self.node("GeometryNodeObjectInfo", transform_space="RELATIVE")
         node.inputs["Object"].default_value = obj
@@ -166,24 +173,75 @@ def _point_field(b, group_in, name, data_type):
 
 
 def _bone_terms(b, armature_object, bones, helpers):
-    """Per deforming bone, single values: its mesh-space deform matrix M_j and its rotation quaternion
-    (vector part, w) with Blender's canonical sign w >= 0."""
+    """Per deforming bone, single values, as Blender's ``mat4_to_dquat`` (``dqskin.core.dquat``) makes them:
+
+    * ``m``: the mesh-space deform matrix M_j (for the LBS of the centre);
+    * the rotation quaternion (vector part, w), w >= 0, of the bone's rigid part in armature space:
+      ``baseR · B_j^-1`` with ``baseRS = A^-1 H_j`` (the pose bone's matrix, = D_j B_j) orthonormalised
+      keeping its Y axis (the bone's axis), ``baseR`` the identity where that axis has no direction
+      (a bone scaled to zero);
+    * ``scale``: the bone's scale matrix ``S_j = B_j baseR^-1 baseRS B_j^-1`` (armature space);
+    * ``to_arm``: ``S_j · (S^-1 A)^-1``, which takes a mesh-space offset to the armature's space and
+      scales it there (the 3x3 part is what Transform Direction applies).
+
+    The scale branch is taken for every bone: for an unscaled bone it gives ``baseR = D_j B_j``, so the
+    rigid part is D_j and S_j the identity, to float32 rounding (Blender takes the other branch there).
+    Returns (terms, arm_rel, arm_back): terms per bone (m, qv, qw, scale, to_arm), the armature's
+    Relative transform and its inverse.
+    """
+    arm_rel = b.object_transform(armature_object)
     inverse_arm = b.node("FunctionNodeInvertMatrix")
-    b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
+    b.link(arm_rel, inverse_arm.inputs[0])
     arm_back = inverse_arm.outputs["Matrix"]
+    identity = b.constant_matrix([[1.0 if r == c else 0.0 for c in range(4)] for r in range(4)])
     terms = []
     for (_group, rest), helper in zip(bones, helpers):
-        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse(rest))), arm_back)
+        rest_back = b.constant_matrix(_inverse(rest))
+        h = b.object_transform(helper)
+        m = b.matmul(b.matmul(h, rest_back), arm_back)
+        base_rs = b.matmul(arm_back, h)
+        x = b.transform_direction(base_rs, (1.0, 0.0, 0.0))
+        y = b.vmath("NORMALIZE", b.transform_direction(base_rs, (0.0, 1.0, 0.0)))
+        z = b.vmath("NORMALIZE", b.vmath("CROSS_PRODUCT", x, y))
+        x = b.vmath("CROSS_PRODUCT", y, z)
+        frame = b.node("FunctionNodeCombineMatrix")
+        for col, axis in enumerate((x, y, z)):
+            sep = b.node("ShaderNodeSeparateXYZ")
+            b.link(axis, sep.inputs[0])
+            for row, name in enumerate("XYZ"):
+                b.link(sep.outputs[name], frame.inputs[col * 4 + row])
+        degenerate = b.math("LESS_THAN", b.vmath("LENGTH", z), 0.5)  # z is a unit vector or zero
+        base_r = _index_switch(b, "MATRIX", b.math("SUBTRACT", 1.0, degenerate), [identity, frame.outputs[0]])
         sep = b.node("FunctionNodeSeparateTransform")
-        b.link(m, sep.inputs[0])
+        b.link(b.matmul(base_r, rest_back), sep.inputs[0])
         quat = b.node("FunctionNodeRotationToQuaternion")
         b.link(sep.outputs["Rotation"], quat.inputs[0])
         xyz = b.node("ShaderNodeCombineXYZ")
         for axis in "XYZ":
             b.link(quat.outputs[axis], xyz.inputs[axis])
         sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
-        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign)))
-    return terms
+        base_back = b.node("FunctionNodeInvertMatrix")
+        b.link(base_r, base_back.inputs[0])
+        scale = b.matmul(b.matmul(b.matmul(b.constant_matrix(rest), base_back.outputs["Matrix"]), base_rs), rest_back)
+        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign),
+                      scale, b.matmul(scale, arm_back)))
+    return terms, arm_rel, arm_back
+
+
+def _any_scaled(b, scales):
+    """A single boolean: some bone's scale matrix is not the identity (max over the bones of
+    sum_a |S_j e_a - e_a| > SCALE_EPSILON), from a point per bone and Attribute Statistic."""
+    points = b.node("GeometryNodePoints")
+    points.inputs["Count"].default_value = len(scales)
+    per_point = _index_switch(b, "MATRIX", b.node("GeometryNodeInputIndex").outputs[0], scales)
+    deviation = None
+    for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
+        off = b.vmath("LENGTH", b.vmath("SUBTRACT", b.transform_direction(per_point, axis), axis))
+        deviation = off if deviation is None else b.math("ADD", deviation, off)
+    stat = b.node("GeometryNodeAttributeStatistic", data_type="FLOAT", domain="POINT")
+    b.link(points.outputs[0], stat.inputs["Geometry"])
+    b.link(deviation, stat.inputs["Attribute"])
+    return b.math("GREATER_THAN", stat.outputs["Max"], SCALE_EPSILON)
 
 
 def _index_switch(b, data_type, index, values):
@@ -236,13 +294,13 @@ def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=
 
 def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b, group_in, group_out = _interface(tree)
-    terms = _bone_terms(b, armature_object, bones, helpers)
-    if not terms or k < 1:
+    if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
         return
+    terms, arm_rel, arm_back = _bone_terms(b, armature_object, bones, helpers)
     if len(terms) == 1:  # an Index Switch needs two items: repeat the only bone
         terms = terms * 2
-    matrices, vectors, scalars = zip(*terms)
+    matrices, vectors, scalars, scales, to_arm = zip(*terms)
 
     def field(name, data_type):
         if from_object:
@@ -252,10 +310,13 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
         return node.outputs["Attribute"]
 
     center = field(CENTER_ATTRIBUTE, "FLOAT_VECTOR")
-    sum_v = sum_w = trans = total = None
+    offset = b.vmath("SUBTRACT", b.node("GeometryNodeInputPosition").outputs[0], center)
+    sum_v = sum_w = trans = total = scaled = None
     for bone_name, weight_name in slot_attributes(k):
         index = field(bone_name, "INT")
         w = field(weight_name, "FLOAT")
+        part = b.vmath("SCALE", b.transform_direction(_index_switch(b, "MATRIX", index, to_arm), offset), scale=w)
+        scaled = part if scaled is None else b.vmath("ADD", scaled, part)
         qv = _index_switch(b, "VECTOR", index, vectors)
         qw = _index_switch(b, "FLOAT", index, scalars)
         moved = b.node("FunctionNodeTransformPoint")
@@ -271,7 +332,6 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
         signed = b.math("MULTIPLY", w, b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0)))
         sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=signed))
         sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, signed))
-    position = b.node("GeometryNodeInputPosition").outputs[0]
     length = b.math("SQRT", b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, sum_v), b.math("MULTIPLY", sum_w, sum_w)))
     inv_len = b.math("DIVIDE", 1.0, b.math("MAXIMUM", length, 1e-30))
     to_rot = b.node("FunctionNodeQuaternionToRotation")
@@ -280,14 +340,21 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b.link(b.vmath("SCALE", sum_v, scale=inv_len), sep_v.inputs[0])
     for axis in "XYZ":
         b.link(sep_v.outputs[axis], to_rot.inputs[axis])
+    inv_total = b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON))
+    # S_i (v - p*) in the armature's space: the weighted sum over the slots only when a bone is scaled
+    # this frame (a Switch on a single value evaluates only the branch it picks), else just the offset.
+    lazy = b.node("GeometryNodeSwitch", input_type="VECTOR")
+    b.link(_any_scaled(b, scales), lazy.inputs["Switch"])
+    b.link(b.transform_direction(arm_back, offset), lazy.inputs["False"])
+    b.link(b.vmath("SCALE", scaled, scale=inv_total), lazy.inputs["True"])
     rotate = b.node("FunctionNodeRotateVector")
-    b.link(b.vmath("SUBTRACT", position, center), rotate.inputs["Vector"])
+    b.link(lazy.outputs["Output"], rotate.inputs["Vector"])
     b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
-    lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
+    lbs_center = b.vmath("SCALE", trans, scale=inv_total)
     set_pos = b.node("GeometryNodeSetPosition")
     b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
     b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
-    b.link(b.vmath("ADD", rotate.outputs[0], lbs_center), set_pos.inputs["Position"])
+    b.link(b.vmath("ADD", b.transform_direction(arm_rel, rotate.outputs[0]), lbs_center), set_pos.inputs["Position"])
     b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
