@@ -215,13 +215,17 @@ def test_cor_zero_scale_bone_is_finite(engine):
     assert rigs.max_error(got, expected, diag(mesh)) <= TOL
 
 
-@pytest.mark.parametrize("bone, scale", [("b1", (1.2, 1.2, 1.2)), ("b1", (1, 1.5, 1)), ("b2", (0, 0, 0))],
-                         ids=["uniform", "along-length", "zero"])
-def test_cor_scaled_bone_equals_the_engine(bone, scale):
-    """A bone scaled uniformly, along its length (Rigify-style stretch) or to zero, on a pose with
-    rotations: the tree computes the core's R_i S_i (v - p*_i) + LBS(p*_i) (S_i the blended scale
-    matrices of mat4_to_dquat's scale branch), not R_i (v - p*_i) + LBS(p*_i) (off by ~5e-3 here)."""
+@pytest.mark.parametrize("bone, scale, object_scale", [
+    ("b1", (1.2, 1.2, 1.2), (1, 1, 1)), ("b1", (1, 1.5, 1), (1, 1, 1)), ("b2", (0, 0, 0), (1, 1, 1)),
+    ("b1", (1.5, 1, 1), (1, 1.3, 0.8))], ids=["uniform", "along-length", "zero", "shear-scaled-object"])
+def test_cor_scaled_bone_equals_the_engine(bone, scale, object_scale):
+    """A bone scaled uniformly, along its length (Rigify-style stretch), to zero, or across its length
+    under a twisted child (shear in the child) on a non-uniformly scaled mesh object (the Skinner then
+    works in armature space), on a pose with rotations: the tree computes the core's
+    R_i S_i (v - p*_i) + LBS(p*_i) (S_i the blended scale matrices of mat4_to_dquat's scale branch),
+    not R_i (v - p*_i) + LBS(p*_i) (off by 3e-2 to 1.7e-1 of the diagonal here)."""
     arm, mesh = three_bone_rig()
+    mesh.scale = object_scale
     rigs.set_pose(arm, "b2", scale=(1, 1, 1))
     rigs.set_pose(arm, bone, scale=scale)
     bpy.context.view_layer.update()

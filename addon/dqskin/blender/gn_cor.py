@@ -16,14 +16,22 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
       M_j = (S^-1 H_j) · R_j^-1 · (S^-1 A)^-1      (R_j = bone.matrix_local, a constant)
 
   which is the Armature modifier's ``S^-1 A · P_j R_j^-1 · A^-1 S``;
-* ``q_j``: the rotation of ``M_j`` (Separate Transform, i.e. scale divided out of the columns),
-  with w >= 0 (Blender's canonical sign);
+* per bone (single values), Blender's ``mat4_to_dquat`` as ``dqskin.core.dquat.bone_dual_quats``
+  computes it, in the armature's space: ``baseRS_j = (S^-1 A)^-1 (S^-1 H_j)`` (the pose bone's matrix)
+  orthonormalised keeping its Y axis (``y = unit(Y)``, ``z = unit(X x y)``, ``x = y x z``; the identity
+  where that gives no frame, a bone scaled to zero) is ``baseR_j``; ``q_j`` is the rotation of
+  ``baseR_j B_j^-1`` (B_j = R_j, the rest matrix) with w >= 0 (Blender's canonical sign), and
+  ``S_j = B_j baseR_j^-1 baseRS_j B_j^-1`` its scale matrix (the identity, to float32 rounding, for a
+  bone without scale: the tree takes this branch for every bone, Blender only for scaled ones);
 * the weights ``w_ij``: the bind's influence slots, copied into point attributes (below);
 * ``q_i = normalize(sum_j s_ij w_ij q_j)`` with ``s_ij = -1`` when ``q_j`` points away from the
   running sum (dot < 0), in slot order (see the hemisphere note below);
-* ``v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, p*_i the rest centre read from the
-  point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
-  character's mesh is linked and cannot hold attributes);
+* ``v' = T R(q_i) S_i T^-1 (v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, ``S_i = sum_j w_ij S_j /
+  sum_j w_ij``, T the 3x3 part of ``S^-1 A`` (mesh space from armature space), p*_i the rest centre read
+  from the point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
+  character's mesh is linked and cannot hold attributes): ``dqskin.core.cor.cor``'s formula, which
+  dqskin's Skinner evaluates in the armature's space where the mesh object is not rigid relative to
+  it (and in mesh space otherwise, the same result);
 * vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
 
 :func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
@@ -38,9 +46,16 @@ Index Switch over the per-bone single values:
 * **Weights:** a copy made at Apply; while dqskin is installed, ``dqskin.blender.stack`` rewrites it
   after every weight edit (:func:`dqskin.blender.stack.refresh_weights`). Without the add-on the copy
   saved with the .blend is used: it renders what was last painted with dqskin installed.
-* **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
-  the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
-  gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
+* **Bone scale:** as the numpy core (uniform, non-uniform, shear, zero): per slot the offset
+  ``v - p*`` goes through the bone's ``S_j T^-1`` (an Index Switch of per-bone matrices and a Transform
+  Direction) into the weighted sum ``S_i T^-1 (v - p*)``; a bone scaled to zero has ``S_j = 0`` and the
+  identity ``baseR_j``, so the vertices it owns alone collapse onto its head as in LBS, and nothing is
+  NaN. That sum costs k matrix products per vertex, so it is lazy: a single boolean "some bone's S_j is
+  not the identity this frame" (a point per bone, ``sum_a |S_j e_a - e_a|`` per point, Attribute
+  Statistic's max > ``SCALE_EPSILON``) drives a Switch, which evaluates only the branch it picks;
+  on a frame without scale the offset is just ``T^-1 (v - p*)``. Not reproduced: a bone whose
+  orthonormalisation degenerates while its Y axis survives (its X axis scaled to zero or sheared onto
+  Y): the core takes Blender's quaternion of the degenerate frame there, the tree the identity.
 * **B-Bone segments:** virtual bones (``dqskin.blender.stack``): one "bone" per B-Bone segment joint,
   read from a helper that follows the joint (Copy Transforms with Follow B-Bone at head/tail = joint / S
   gives exactly ``PoseBone.bbone_segment_matrix``), with ``R_j = matrix_local @ rest joint`` (inverted
