@@ -418,28 +418,48 @@ def _frame_seconds(arm, set_pose, depsgraph, obj, repeat, start):
     return samples
 
 
+def _stack_poses():
+    """The two poses of the stack table: ``set_pose`` with every bone at scale 1 ("rotations"), and the
+    same with every fourth bone stretched along its length, 1.1 / 1.15 by phase ("+ scale", as Rigify's
+    stretch does): the CoR deformer's scale term runs only on frames where a bone is scaled."""
+
+    def rotations(arm, phase):
+        set_pose(arm, phase)
+        for pb in arm.pose.bones:
+            pb.scale = (1.0, 1.0, 1.0)
+
+    def stretched(arm, phase):
+        set_pose(arm, phase)
+        for i, pb in enumerate(arm.pose.bones):
+            pb.scale = (1.0, 1.1 + 0.05 * phase, 1.0) if i % 4 == 0 else (1.0, 1.0, 1.0)
+
+    return {"rotations": rotations, "+ scale": stretched}
+
+
 def bench_stack(bpy, sizes, repeat, out=print, rounds=3):
     """Print the CoR deformer's cost per frame in the stack against Blender's own DQS (Armature modifier,
     Preserve Volume) and dqskin's numpy CoR (``dqskin.core.cor.cor``); returns the rows.
 
-    The tube is this benchmark's (``build_scene``, ``set_pose``), as in every table. Columns: vertices, Blender
-    DQS ms, then ms and ratio to it for each engine of ``dqskin.blender.stack.ENGINES`` ("nodes", "groups",
-    "modifiers"), numpy CoR ms (medians of ``rounds`` x ``repeat`` frames). The engines take turns, ``rounds``
-    times, and Blender's DQS is timed before and between them (median of all), so a load change on a shared
-    machine shows in every column. The centres are a cheap stand-in (the cost does not depend on their values):
-    the weighted mean of each vertex's bones' heads, pulled towards the vertex.
+    The tube is this benchmark's (``build_scene``, ``set_pose``), as in every table, in two poses
+    (:func:`_stack_poses`: rotations only, and with every fourth bone stretched). Columns per pose:
+    Blender DQS ms, the CoR deformer's ms and its ratio to that DQS; then numpy CoR ms (rotations pose).
+    Medians of ``rounds`` x ``repeat`` frames; the deformer and Blender's DQS take turns ``rounds`` times,
+    so a load change on a shared machine shows in every column. The centres are a cheap stand-in (the cost
+    does not depend on their values): the weighted mean of each vertex's bones' heads, pulled towards the
+    vertex.
     """
     from dqskin.blender import bind as _bind
     from dqskin.blender.armature import deform_matrices
     from dqskin.blender.mesh_io import read_positions
-    from dqskin.blender.stack import ENGINES, apply_to_stack, remove_from_stack
+    from dqskin.blender.stack import apply_to_stack, remove_from_stack
     from dqskin.core.cor import cor as numpy_cor
     from dqskin.core.layout import SkinLayout
 
+    poses = _stack_poses()
     out(f"CoR in the modifier stack vs Blender DQS, bpy {bpy.app.version_string}, "
-        f"median of {rounds} x {repeat} frames (ms per frame; ratio = engine / Blender DQS)")
-    out(f"{'vertices':>9} {'Blender DQS':>12}" + "".join(f" {e:>10} {'ratio':>6}" for e in ENGINES)
-        + f" {'numpy CoR':>10}")
+        f"median of {rounds} x {repeat} frames (ms per frame; ratio = CoR deformer / Blender DQS)")
+    out(f"{'':>9}" + "".join(f" {name:^30}" for name in poses))
+    out(f"{'vertices':>9}" + f" {'Blender DQS':>12} {'CoR':>9} {'ratio':>7}" * len(poses) + f" {'numpy CoR':>10}")
     rows = []
     for size in sizes:
         _scene, arm, obj, mod = build_scene(bpy, size)
@@ -450,14 +470,16 @@ def bench_stack(bpy, sizes, repeat, out=print, rounds=3):
         heads = np.array([arm.data.bones[n].head_local for n in bind.bone_names], dtype=np.float64)
         share = bind.weights / np.maximum(bind.weights.sum(1, keepdims=True), 1e-12)
         centers = (0.7 * np.einsum("nk,nkc->nc", share, heads[bind.indices]) + 0.3 * points).astype(np.float32)
-        dqs = _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
-        engines = {engine: [] for engine in ENGINES}
-        for _round in range(rounds):  # engines in turn, so a load spike does not hit one column only
-            for engine in ENGINES:
-                apply_to_stack(obj, "cor", centers=centers, engine=engine)
-                engines[engine] += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 1)
+        dqs = {name: [] for name in poses}
+        stack = {name: [] for name in poses}
+        for _round in range(rounds):  # in turn, so a load spike does not hit one column only
+            for name, pose in poses.items():
+                dqs[name] += _frame_seconds(arm, pose, depsgraph, obj, repeat, 0)
+                apply_to_stack(obj, "cor", centers=centers)
+                stack[name] += _frame_seconds(arm, pose, depsgraph, obj, repeat, 1)
                 remove_from_stack(obj)
-                dqs += _frame_seconds(arm, set_pose, depsgraph, obj, repeat, 0)
+        poses["rotations"](arm, 0)
+        depsgraph.update()
         layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
         deform, rest = deform_matrices(arm, obj, bind.bone_names)
         samples = []
@@ -465,12 +487,16 @@ def bench_stack(bpy, sizes, repeat, out=print, rounds=3):
             t0 = time.perf_counter()
             numpy_cor(layout, points, centers, deform, rest)
             samples.append(time.perf_counter() - t0)
-        dqs_ms = 1e3 * statistics.median(dqs)
-        engine_ms = [1e3 * statistics.median(engines[e]) for e in ENGINES]
-        row = (len(points), dqs_ms, *engine_ms, 1e3 * statistics.median(samples))
-        rows.append(row)
-        out(f"{row[0]:>9} {dqs_ms:>12.2f}" + "".join(f" {ms:>10.2f} {ms / dqs_ms:>6.2f}" for ms in engine_ms)
-            + f" {row[-1]:>10.2f}")
+        row = [len(points)]
+        for name in poses:
+            row += [1e3 * statistics.median(dqs[name]), 1e3 * statistics.median(stack[name])]
+        row.append(1e3 * statistics.median(samples))
+        rows.append(tuple(row))
+        line = f"{row[0]:>9}"
+        for i in range(len(poses)):
+            dqs_ms, cor_ms = row[1 + 2 * i], row[2 + 2 * i]
+            line += f" {dqs_ms:>12.2f} {cor_ms:>9.2f} {cor_ms / dqs_ms:>7.2f}"
+        out(line + f" {row[-1]:>10.2f}")
     return rows
 
 
@@ -485,8 +511,9 @@ def main(argv=None):
     parser.add_argument("--rigify", type=int, nargs="?", const=50_000, default=None, metavar="VERTICES",
                         help="also time Rigify's human with a body of about VERTICES vertices (default 50000)")
     parser.add_argument("--stack", type=int, nargs="*", default=None, metavar="VERTICES",
-                        help="also time Centers of Rotation in the modifier stack (each engine of "
-                             "dqskin.blender.stack) against Blender's DQS, e.g. --stack 10000 100000")
+                        help="also time Centers of Rotation in the modifier stack (the Geometry Nodes "
+                             "deformer of dqskin.blender.stack) against Blender's DQS, with and without "
+                             "scaled bones, e.g. --stack 10000 100000")
     args = parser.parse_args(argv)
 
     import bpy

@@ -131,32 +131,18 @@ def _cor_expected(arm, mesh, bind, centers):
     return out.astype(np.float64)
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
 @pytest.mark.parametrize("phase", [0.0, 0.5, 1.0, 2.5])
-def test_cor_matches_formula(phase, engine):
+def test_cor_matches_formula(phase):
+    """b2 is stretched along its length by 1 + 0.2 phase, so the scale term is on for phase > 0."""
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
     pose(arm, phase)
-    if engine == "modifiers":  # exact for unscaled bones only (see test_cor_modifiers_engine_with_scale)
-        rigs.set_pose(arm, "b2", scale=(1, 1, 1))
-        bpy.context.view_layer.update()
     got = evaluated_positions(mesh)
     expected = _cor_expected(arm, mesh, bind, centers)
     err = rigs.max_error(got, expected, diag(mesh))
     assert err <= TOL, err
     if phase:
         assert np.linalg.norm(got - _rest(mesh), axis=1).max() > 0.1
-
-
-def test_cor_modifiers_engine_with_scale():
-    """engine="modifiers" is dqs(v) - dqs(p*) + lbs(p*): with a scaled bone the offset v - p* also
-    takes DQS's blended scale, so it leaves the rotation-only formula (documented, not hidden)."""
-    arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine="modifiers")
-    got = evaluated_positions(mesh)
-    expected = _cor_expected(arm, mesh, bind, centers)
-    assert rigs.max_error(got, expected, diag(mesh)) > 1e-3
-    assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]  # no helpers needed
 
 
 def test_cor_differs_from_dqs_and_uses_centres():
@@ -200,18 +186,14 @@ def test_cor_moved_objects_and_five_influences():
     assert err <= TOL, err
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
-def test_cor_zero_scale_bone_is_finite(engine):
+def test_cor_zero_scale_bone_is_finite():
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
     rigs.set_pose(arm, "b2", scale=(0, 0, 0))
     bpy.context.view_layer.update()
     got = evaluated_positions(mesh)
     assert np.isfinite(got).all()
-    if engine == "modifiers":  # follows DQS's blended scale (see test_cor_modifiers_engine_with_scale)
-        return
     expected = _cor_expected(arm, mesh, bind, centers)
-    print("zero-scale error", rigs.max_error(got, expected, diag(mesh)))
     assert rigs.max_error(got, expected, diag(mesh)) <= TOL
 
 
@@ -239,9 +221,8 @@ def test_cor_scaled_bone_equals_the_engine(bone, scale, object_scale):
 
 
 # --- stack bookkeeping ----------------------------------------------------------------------------
-@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["lbs", "dqs", "blend", "cor"])
 def test_removal_restores_exactly_after_reload(method, tmp_path):
-    method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
     mesh.modifiers.new("Smooth", "CORRECTIVE_SMOOTH")
     mesh.modifiers.new("Subdivision", "SUBSURF")
@@ -251,7 +232,7 @@ def test_removal_restores_exactly_after_reload(method, tmp_path):
     before = modifier_dump(mesh)
     attrs = sorted(a.name for a in mesh.data.attributes)
     counts = (len(bpy.data.objects), len(bpy.data.node_groups), len(bpy.data.collections), len(bpy.data.meshes))
-    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers, engine=engine or "nodes")
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
     assert modifier_dump(mesh) != before
     path = str(tmp_path / "stack.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
@@ -267,11 +248,11 @@ def test_removal_restores_exactly_after_reload(method, tmp_path):
     assert not stack.remove_from_stack(mesh)
 
 
-def test_cor_sits_in_place_and_modifier_below_applies(engine="nodes"):
+def test_cor_sits_in_place_and_modifier_below_applies():
     arm, mesh, bind, centers = _cor_setup()
     mesh.modifiers.new("Subdivision", "SUBSURF").levels = 1
     n = len(mesh.data.vertices)
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
     names = [m.name for m in mesh.modifiers]
     assert names == ["Armature", stack.COR_MODIFIER, "Subdivision"]
     assert not mesh.modifiers["Armature"].show_viewport and not mesh.modifiers["Armature"].show_render
@@ -283,28 +264,26 @@ def test_cor_sits_in_place_and_modifier_below_applies(engine="nodes"):
     assert rigs.max_error(evaluated_positions(mesh), expected, diag(mesh)) <= TOL
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
-def test_weight_paint_mode_on_the_original(engine):
+def test_weight_paint_mode_on_the_original():
     arm, mesh, bind, centers = _cor_setup()
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
     bpy.context.view_layer.objects.active = mesh
     mesh.select_set(True)
     with bpy.context.temp_override(active_object=mesh, object=mesh):
         assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
     assert mesh.mode == "WEIGHT_PAINT"
-    # "modifiers" reads the vertex groups: a weight change shows at once; "nodes" reads the weights the
-    # stack copied per slot: without the add-on's refresh (not registered here: a script using the bridge;
-    # test_nodes_engine_keeps_weights_current has it) the change shows as stale centres, and after Apply again
+    # The deformer reads the weights the stack copied per slot: without the add-on's refresh (not registered
+    # here: a script using the bridge; test_nodes_engine_keeps_weights_current has it) the change shows as
+    # stale centres, and after Apply again
     before = evaluated_positions(mesh)
     mesh.vertex_groups["b2"].add(list(range(len(mesh.data.vertices))), 1.0, "ADD")
     mesh.data.update()
     bpy.context.view_layer.update()
     assert stack.centers_are_stale(mesh)
-    if engine == "nodes":
-        assert np.abs(evaluated_positions(mesh) - before).max() == 0.0
-        stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
-        bpy.context.view_layer.update()
-        assert not stack.centers_are_stale(mesh)
+    assert np.abs(evaluated_positions(mesh) - before).max() == 0.0
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
     assert np.abs(evaluated_positions(mesh) - before).max() > 1e-3
     with bpy.context.temp_override(active_object=mesh, object=mesh):
         bpy.ops.object.mode_set(mode="OBJECT")
@@ -389,13 +368,12 @@ def _pixels(path):
         bpy.data.images.remove(image)
 
 
-@pytest.mark.parametrize("method", ["blend", "cor", "cor-modifiers"])
+@pytest.mark.parametrize("method", ["blend", "cor"])
 def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
-    method, _, engine = method.partition("-")
     arm, mesh, bind, centers = _cor_setup()
     _render_scene(mesh)
     _keyframe_pose(arm)
-    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers, engine=engine or "nodes")
+    stack.apply_to_stack(mesh, method, blend_group="blend", centers=centers)
     scene = bpy.context.scene
     for frame in (1, 2, 3):
         scene.frame_set(frame)
@@ -415,8 +393,7 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
-def test_linked_overridden_character(tmp_path, engine):
+def test_linked_overridden_character(tmp_path):
     arm, mesh = three_bone_rig()
     character = bpy.data.collections.new("Character")
     bpy.context.scene.collection.children.link(character)
@@ -435,11 +412,10 @@ def test_linked_overridden_character(tmp_path, engine):
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None)
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
     assert mesh.data.library is not None or mesh.data.override_library is not None
-    pose(arm, 1.0)
-    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
+    pose(arm, 1.0)  # b2 stretched: the scale term, with the attributes read from the helper mesh
     bind = read_bind(mesh, arm)
     centers = stand_in_centers(mesh, bind)
-    record = stack.apply_to_stack(mesh, "cor", centers=centers, engine=engine)
+    record = stack.apply_to_stack(mesh, "cor", centers=centers)
     assert record["cor"]["centers_object"] and not record["cor"]["attribute"]
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
     assert err <= TOL, err
@@ -455,8 +431,6 @@ def test_linked_overridden_character(tmp_path, engine):
     assert all(bpy.data.objects[h].library is None for h in state["cor"]["helpers"])
     assert bpy.data.collections[state["cor"]["collection"]].library is None
     pose(arm, 0.6)
-    rigs.set_pose(arm, "b2", scale=(1, 1, 1))
-    bpy.context.view_layer.update()
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
     assert err <= TOL, err
     assert np.linalg.norm(evaluated_positions(mesh) - _rest(mesh), axis=1).max() > 0.1
@@ -514,14 +488,11 @@ def _rotation_centers_of_bind(mesh, arm):
     return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights), bind
 
 
-@pytest.mark.parametrize("engine", ["nodes", "modifiers"])
-def test_default_centres_are_rotation_centers_of_the_bind(engine):
+def test_default_centres_are_rotation_centers_of_the_bind():
     arm, mesh = three_bone_rig()
-    rigs.set_pose(arm, "b2", scale=(1, 1, 1))  # unscaled: both engines follow the formula exactly
-    bpy.context.view_layer.update()
     expected, bind = _rotation_centers_of_bind(mesh, arm)
     assert np.abs(expected - _rest(mesh)).max() > 0.05  # not the vertices themselves
-    stack.apply_to_stack(mesh, "cor", engine=engine)
+    stack.apply_to_stack(mesh, "cor")
     got = _centre_attribute(mesh)
     np.testing.assert_array_equal(got, expected.astype(np.float32))
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, got), diag(mesh))
@@ -644,9 +615,8 @@ def test_operator_on_the_rig_does_every_mesh(addon):
     assert bpy.ops.dqskin.apply_to_stack() == {'FINISHED'}
     assert stack.stack_state(mesh)["method"] == "lbs" and stack.stack_state(other)["method"] == "dqs"
     assert stack.stack_state(loose) is None
-    for engine in ('MODIFIERS', 'NODES'):
-        assert bpy.ops.dqskin.apply_to_stack(method='COR', engine=engine) == {'FINISHED'}
-        assert {stack.stack_state(o)["cor"]["engine"] for o in (mesh, other)} == {engine.lower()}
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    assert {stack.stack_state(o)["method"] for o in (mesh, other)} == {"cor"}
     assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
     assert stack.stack_state(mesh) is None and stack.stack_state(other) is None
     assert [m.name for m in other.modifiers] == ["Armature"]
@@ -707,17 +677,18 @@ def test_operator_keeps_a_live_preview_in_the_stack(addon):
     assert [m.name for m in mesh.modifiers] == ["Armature"]
 
 
-def test_operator_reapplies_stale_centres(addon):
-    """The "modifiers" engine reads the weights live but its centres are Apply's ("nodes" refreshes both:
-    test_nodes_engine_keeps_weights_current)."""
+def test_operator_reapplies_stale_centres(addon, monkeypatch):
+    """Where the centres are stale (here: the weight refresh held off, as for a file edited without the
+    add-on; test_nodes_engine_keeps_weights_current has the refresh) the operator computes them again."""
     arm, mesh = three_bone_rig()
     _activate(mesh)
-    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
+    monkeypatch.setattr(stack, "refresh_weights", lambda mesh_object: None)
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
     first = _centre_attribute(mesh)
     mesh.vertex_groups["b1"].add(list(range(40)), 1.0, "REPLACE")
     bpy.context.view_layer.update()
     assert stack.centers_are_stale(mesh)
-    assert bpy.ops.dqskin.apply_to_stack(method='COR', engine='MODIFIERS') == {'FINISHED'}
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
     bpy.context.view_layer.update()
     assert not stack.centers_are_stale(mesh)
     expected, _bind = _rotation_centers_of_bind(mesh, arm)
@@ -773,7 +744,7 @@ def test_nodes_engine_uses_the_per_vertex_hemisphere():
     bind = read_bind(mesh, arm)
     centers = stand_in_centers(mesh, bind)
     expected = _cor_expected(arm, mesh, bind, centers)
-    stack.apply_to_stack(mesh, "cor", centers=centers, engine="nodes")
+    stack.apply_to_stack(mesh, "cor", centers=centers)
     err = rigs.max_error(evaluated_positions(mesh), expected, diag(mesh))
     assert err <= TOL, err
 
@@ -786,11 +757,7 @@ def test_a_refused_reapply_keeps_the_stack_there():
         stack.apply_to_stack(mesh, "blend", blend_group="nope")
     with pytest.raises(stack.SkinningError, match="NaN"):
         stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))
-    arm.data.bones["b1"].bbone_segments = 3
-    with pytest.raises(stack.SkinningError, match="B-Bones"):  # "nodes" takes them; "modifiers" does not
-        stack.apply_to_stack(mesh, "cor", centers=centers, engine="modifiers")
     assert (modifier_dump(mesh), stack.stack_state(mesh)) == applied
-    arm.data.bones["b1"].bbone_segments = 1
     stack.apply_to_stack(mesh, "blend", blend_group="blend")  # an accepted re-apply replaces it
     assert stack.stack_state(mesh)["method"] == "blend"
     assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]

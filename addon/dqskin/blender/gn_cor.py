@@ -1,9 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
 
-The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (engine
-"nodes", one modifier: :func:`build_cor_slot_group`). ``build_glue_group`` makes the small steps of the
-all-modifier engine (``engine="modifiers"``). It needs nothing of dqskin at render time: a stock
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (one modifier:
+:func:`build_cor_slot_group`). It needs nothing of dqskin at render time: a stock
 Blender (4.2 or later: Matrix sockets, Object Info's Transform, Separate Transform, Rotation to
 Quaternion, Index Switch) evaluates it from the saved .blend.
 
@@ -62,11 +61,11 @@ Index Switch over the per-bone single values:
   as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
   vertex is made at Apply, so the tree does not change shape.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "build_glue_group", "slot_attributes",
-           "MIN_VERSION", "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
+           "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
-SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the "nodes" engine's per-slot bone index (int)
+SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
 SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
 SCALE_EPSILON = 2e-6  # a bone whose scale matrix is this near the identity (sum of column errors) is unscaled
@@ -160,11 +159,6 @@ def _interface(tree):
     _new_socket(tree, "Geometry", "OUTPUT", "NodeSocketGeometry")
     b = _Builder(tree)
     return b, b.node("NodeGroupInput"), b.node("NodeGroupOutput")
-
-
-def _center_field(b, group_in):
-    """Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index)."""
-    return _point_field(b, group_in, CENTER_ATTRIBUTE, "FLOAT_VECTOR")
 
 
 def _point_field(b, group_in, name, data_type):
@@ -270,12 +264,12 @@ def _index_switch(b, data_type, index, values):
 
 
 def slot_attributes(k):
-    """Names of the per-slot point attributes of the "nodes" engine: (bone index, weight) per slot."""
+    """Names of the per-slot point attributes: (bone index, weight) per slot."""
     return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
 
 
 def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False):
-    """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree (the default engine).
+    """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree.
 
     Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
     in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrix come from an Index Switch
@@ -379,52 +373,3 @@ def _inverse(matrix):
     import numpy as np
 
     return np.linalg.inv(np.asarray(matrix, dtype=np.float64)).tolist()
-
-
-DQS_VERTEX_ATTRIBUTE = "dqskin_cor_dqs_vertex"
-DQS_CENTER_ATTRIBUTE = "dqskin_cor_dqs_center"
-
-
-def build_glue_group(name, store=None, to_centre=False, combine=False):
-    """A step of the all-modifier CoR stack (``dqskin.blender.stack``, ``engine="modifiers"``).
-
-    ``store``: keep the incoming position as this point attribute (evaluated geometry only);
-    ``to_centre``: then move every vertex to its rest centre p*; ``combine``: output
-    ``dqs(v) - dqs(p*) + position`` (position = LBS(p*)) and drop the kept attributes.
-    """
-    import bpy
-
-    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
-    try:
-        b, group_in, group_out = _interface(tree)
-        geometry = group_in.outputs["Geometry"]
-        if store:
-            node = b.node("GeometryNodeStoreNamedAttribute", data_type="FLOAT_VECTOR", domain="POINT")
-            node.inputs["Name"].default_value = store
-            b.link(geometry, node.inputs["Geometry"])
-            b.link(b.node("GeometryNodeInputPosition").outputs[0], node.inputs["Value"])
-            geometry = node.outputs[0]
-        if to_centre or combine:
-            set_pos = b.node("GeometryNodeSetPosition")
-            b.link(geometry, set_pos.inputs["Geometry"])
-            if to_centre:
-                b.link(_center_field(b, group_in), set_pos.inputs["Position"])
-            else:
-                kept = []
-                for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
-                    read = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
-                    read.inputs["Name"].default_value = attribute
-                    kept.append(read.outputs["Attribute"])
-                b.link(b.vmath("SUBTRACT", kept[0], kept[1]), set_pos.inputs["Offset"])
-            geometry = set_pos.outputs[0]
-        if combine:
-            for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
-                drop = b.node("GeometryNodeRemoveAttribute")
-                drop.inputs["Name"].default_value = attribute
-                b.link(geometry, drop.inputs["Geometry"])
-                geometry = drop.outputs[0]
-        b.link(geometry, group_out.inputs["Geometry"])
-    except Exception:
-        bpy.data.node_groups.remove(tree)
-        raise
-    return tree

@@ -12,33 +12,24 @@
 * ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
   render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
   or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
-  cannot keep attributes), of a helper mesh in dqskin's collection. Two engines (:data:`ENGINES`):
-
-  - ``engine="nodes"`` (default): one Geometry Nodes modifier ``dqskin CoR``
-    (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper Empties
-    that Copy Transforms each deforming bone (collection ``dqskin <rig>``, linked into the scene);
-    the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
-    ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number), and an
-    Index Switch picks each slot's bone quaternion and matrix, so a frame costs O(vertices x k).
-    The hemisphere is Blender's: per vertex, in slot order, a quaternion pointing away from the running
-    sum is negated. The weights are copied at Apply, and kept current while dqskin is installed
-    (:func:`refresh_weights`, below); the copy is saved, so the file renders without the add-on.
-  - ``engine="modifiers"``: ``v' = dqs(v) - dqs(p*) + lbs(p*)``. Blender's DQS of a vertex is one
-    affine map x -> R_i S_i x + T_i, so dqs(v) - dqs(p*) = R_i S_i (v - p*): with unscaled bones
-    exactly the CoR rotation term, with Blender's own slot-order hemisphere and any number of
-    influences. Three Armature modifiers (DQS, DQS, LBS) joined by three small node groups; no
-    helpers; weights live. With scaled bones the offset also takes DQS's blended scale S_i (the
-    formula takes the rotation alone).
-
-  Why "nodes" is the default: it is the deformer the issue asks for (a generated Geometry Nodes tree
-  reading the bones through helper objects and the weights as named attributes); it follows the CoR
-  formula exactly, with scaled bones too and with the same per-vertex hemisphere rule as dqskin's
-  numpy CoR and Blender's DQS; and from 100k vertices on it is the faster of the two (O(vertices x
-  influences), one modifier; 2.0x Blender's DQS at 100k, about 1x at 1M; at 10k a tree's fixed cost makes
-  "modifiers" faster; ``scripts/bench_skinning.py --stack``, table in the README "In the modifier
-  stack"). (A third engine, "groups", reading the vertex groups live with one tree step per bone, was
-  removed once "nodes" kept its copy current: 4x Blender's DQS at 100k and a per-bone hemisphere sign that
-  differs from Blender's for siblings turned more than 180 degrees apart.)
+  cannot keep attributes), of a helper mesh in dqskin's collection. One Geometry Nodes modifier
+  ``dqskin CoR`` (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper
+  Empties that Copy Transforms each deforming bone (collection ``dqskin <rig>``, linked into the scene);
+  the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
+  ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number), and an
+  Index Switch picks each slot's bone quaternion and matrices, so a frame costs O(vertices x k). It
+  computes ``dqskin.core.cor.cor``'s formula, scaled bones included (Blender's ``mat4_to_dquat`` per
+  bone; the blended scale term only on frames where a bone is scaled). The hemisphere is Blender's:
+  per vertex, in slot order, a quaternion pointing away from the running sum is negated. The weights
+  are copied at Apply, and kept current while dqskin is installed (:func:`refresh_weights`, below); the
+  copy is saved, so the file renders without the add-on. (Two other engines were removed: "groups",
+  reading the vertex groups live with one tree step per bone, once this tree kept its copy current:
+  4x Blender's DQS at 100k and a per-bone hemisphere sign that differs from Blender's for siblings
+  turned more than 180 degrees apart; and "modifiers", ``dqs(v) - dqs(p*) + lbs(p*)`` by three
+  Armature modifiers and three small node groups, once this tree followed scaled bones: it was slower
+  (2.9x Blender's DQS at 100k against 1.9x), refused B-Bones, kept its centres stale after weight edits
+  and left the core's formula by 5e-3 to 3e-2 of the diagonal with a scaled bone. A file saved with it
+  still removes cleanly: removal reads the record, not the engine.)
 
   **Weights kept current** (:func:`refresh_weights`, on ``depsgraph_update_post`` and
   ``frame_change_post`` while dqskin is installed): after Blender reported a geometry update of the
@@ -57,15 +48,15 @@
   earlier ``dqskin_cor_center`` attribute (centres kept with the .blend at bind) is kept when equal,
   else saved as ``dqskin_cor_center_before`` and put back by :func:`remove_from_stack`.
 
-  **B-Bones** ("nodes"): virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
+  **B-Bones**: virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
   segments is S + 1 joints, each with its own helper (Copy Transforms with Follow B-Bone at head/tail =
   joint / S, which gives exactly Blender's joint matrix) and rest matrix ``matrix_local @ rest joint``; each
   vertex's B-Bone weight is split between the two joints around its rest position at Apply (and at each
   weight refresh), so the slots may be up to twice the bind's influences. A moved mesh object (relative
   to its armature) or a changed rest B-Bone moves vertices between segments: Apply again.
 
-  Refused (SkinningError, nothing changed): a mask group or envelopes on the Armature modifier, B-Bones
-  with the "modifiers" engine, a linked (not overridden) object, Blender before 4.2.
+  Refused (SkinningError, nothing changed): a mask group or envelopes on the Armature modifier, a
+  linked (not overridden) object, Blender before 4.2.
 
   Everything lives in the current file.
 
@@ -86,14 +77,12 @@ from .modifier import modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers", "refusal",
            "centers_signature", "centers_are_stale", "refresh_weights", "register", "unregister",
-           "STACK_METHODS", "ENGINES", "PROPERTY")
+           "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
-ENGINES = ("nodes", "modifiers")  # CoR engines; the first is the default (see the module docstring)
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
-COR_LBS_MODIFIER = "dqskin CoR LBS of centres"
 SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
@@ -265,7 +254,7 @@ def _armature_of(mesh_object, state):
     return mod, settings.armature_object, settings.mask_group, settings.use_envelopes
 
 
-def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, engine="nodes"):
+def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes):
     """Why the stack cannot host ``method`` on this set-up (one line), or None."""
     import bpy
 
@@ -280,9 +269,6 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, engi
     if mask_group or use_envelopes:
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                 "envelopes, which the CoR deformer does not reproduce; turn them off")
-    if engine != "nodes" and any(b.use_deform and b.bbone_segments > 1 for b in arm.data.bones):
-        return (f"{arm.name}: has B-Bones (segments > 1), which the '{engine}' CoR engine does not "
-                "reproduce; use the 'nodes' engine or set their segments to 1")
     return None
 
 
@@ -304,22 +290,19 @@ def refusal(mesh_object, method, blend_group=None):
     return _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
 
 
-def apply_to_stack(mesh_object, method, blend_group=None, centers=None, engine="nodes", progress=None, preview=False):
+def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress=None, preview=False):
     """Put ``method`` ("lbs", "dqs", "blend" or "cor") into ``mesh_object``'s modifier stack.
 
     ``blend_group``: the vertex group of the blend's DQS factor (method "blend"); ``centers``:
     (N, 3) rest centres for "cor" (default: :func:`default_centers`, with ``progress(fraction)``).
-    ``engine`` (CoR): ``"nodes"`` (default: one Geometry Nodes tree over the bind's influence slots,
-    bones from helper Empties) or ``"modifiers"`` (``dqs(v) - dqs(p*) + lbs(p*)`` by three Armature
-    modifiers, exact for unscaled bones); see the module docstring. ``preview``: recorded (``"preview"``
+    CoR is one Geometry Nodes tree over the bind's influence slots, bones from helper Empties (see the
+    module docstring). ``preview``: recorded (``"preview"``
     in the record) when the Live Preview put it there (``dqskin.blender.live``), so that turning the
     preview off takes out only what the preview put in.
     A stack dqskin already changed is first restored. SkinningError (nothing changed) for a mesh
     dqskin does not reproduce (see ``modifier_settings``) or a bad option.
     """
     method = str(method).lower()
-    if engine not in ENGINES:
-        raise SkinningError(f"{mesh_object.name}: engine must be one of {', '.join(ENGINES)}, not {engine!r}")
     if method not in STACK_METHODS:
         raise SkinningError(f"{mesh_object.name}: method must be one of {', '.join(STACK_METHODS)}, not {method!r}")
     if getattr(mesh_object, "library", None) is not None:
@@ -332,7 +315,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, engine="
     if method == "blend" and (not blend_group or blend_group not in mesh_object.vertex_groups):
         raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
                             "pick an existing group")
-    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, engine)
+    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
     if refused:
         raise SkinningError(refused)
     if method == "cor":
@@ -370,9 +353,9 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, engine="
             second.vertex_group = blend_group
             modifiers.move(len(modifiers) - 1, index + 1)
         else:
-            record["cor"] = _install_cor(mesh_object, mod, index, centers, record, engine)
+            record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
             record["cor"]["signature"] = signature
-            record["cor"]["engine"] = engine
+            record["cor"]["engine"] = "nodes"  # (refresh_weights skips a record of the removed "modifiers")
         _save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
@@ -387,7 +370,7 @@ def _rig_names(arm):
     return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
 
 
-def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
+def _install_cor(mesh_object, mod, index, centers, record):
     import bpy
 
     arm = mod.object
@@ -404,7 +387,7 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    virtual = _virtual_bones(arm, bones) if engine == "nodes" else []
+    virtual = _virtual_bones(arm, bones)
     for bone_name, joint, segments, _rest_matrix in virtual:
         # A plain bone's helper copies the bone; a B-Bone has one helper per segment joint, copying the
         # B-Bone's shape at that joint (Follow B-Bone at head/tail = joint / segments: exactly Blender's
@@ -429,37 +412,25 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
     # never touches another's); the helpers are per rig, shared by its meshes.
     group_name = f"{group_name} {mesh_object.name}"
     rest = [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in virtual]
-    if engine == "modifiers":
-        glue = []
-        for kind, kwargs in (("keep vertex", {"store": gn_cor.DQS_VERTEX_ATTRIBUTE, "to_centre": True}),
-                             ("keep centre", {"store": gn_cor.DQS_CENTER_ATTRIBUTE, "to_centre": True}),
-                             ("combine", {"combine": True})):
-            glue.append(gn_cor.build_glue_group(f"dqskin CoR {kind} {mesh_object.name}", **kwargs))
-            info["groups"].append(glue[-1].name)
-        group = glue[-1]
-        info["group"] = group.name
-    else:
-        slots = _slots(mesh_object, arm, bones)
-        linked = mesh_object.data.library is not None or mesh_object.data.override_library is not None
-        group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1], from_object=linked)
-        info["group"] = group.name
-        info["groups"].append(group.name)
-        info["slots"] = int(slots[0].shape[1])
-        info["weights"] = list(slots[2])
+    slots = _slots(mesh_object, arm, bones)
+    linked = mesh_object.data.library is not None or mesh_object.data.override_library is not None
+    group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1], from_object=linked)
+    info["group"] = group.name
+    info["groups"].append(group.name)
+    info["slots"] = int(slots[0].shape[1])
+    info["weights"] = list(slots[2])
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
         info["attribute"] = _write_centers(mesh, centers)
-        if engine == "nodes":
-            info["slot_attributes"] = _write_slots(mesh, *slots[:2])
+        info["slot_attributes"] = _write_slots(mesh, *slots[:2])
     else:
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
         holder_mesh.vertices.foreach_set("co", centers.ravel())
         attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
         attr.data.foreach_set("vector", centers.ravel())
-        if engine == "nodes":
-            _write_slots(holder_mesh, *slots[:2])
+        _write_slots(holder_mesh, *slots[:2])
         holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
         holder.hide_render = True
         holder.hide_viewport = True
@@ -467,28 +438,14 @@ def _install_cor(mesh_object, mod, index, centers, record, engine="nodes"):
         collection.objects.link(holder)
         info["centers_object"] = holder.name
     modifiers = mesh_object.modifiers
-    steps = [(COR_MODIFIER, group)]
-    if engine == "modifiers":
-        steps = [("dqskin CoR DQS of vertices", "dqs"), ("dqskin CoR keep vertex", glue[0]),
-                 ("dqskin CoR DQS of centres", "dqs"), ("dqskin CoR keep centre", glue[1]),
-                 (COR_LBS_MODIFIER, "lbs"), (COR_MODIFIER, glue[2])]
-    for position, (name, tree) in enumerate(steps, start=index + 1):
-        if isinstance(tree, str):
-            step = modifiers.new(name, "ARMATURE")
-            record["added"].append(step.name)
-            step.object = arm
-            step.use_vertex_groups = True
-            step.use_bone_envelopes = False
-            step.use_deform_preserve_volume = tree == "dqs"
-        else:
-            step = modifiers.new(name, "NODES")
-            record["added"].append(step.name)
-            step.node_group = tree
-            ids = gn_cor.group_inputs(tree)
-            if info["centers_object"]:
-                step[ids["Centers From Object"]] = True
-                step[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
-        modifiers.move(len(modifiers) - 1, position)
+    step = modifiers.new(COR_MODIFIER, "NODES")
+    record["added"].append(step.name)
+    step.node_group = group
+    ids = gn_cor.group_inputs(group)
+    if info["centers_object"]:
+        step[ids["Centers From Object"]] = True
+        step[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
+    modifiers.move(len(modifiers) - 1, index + 1)
     mod.show_viewport = False
     mod.show_render = False
     return info
@@ -677,7 +634,7 @@ def remove_from_stack(mesh_object):
 
 
 # --------------------------------------------------------------------------------------------
-# The "nodes" engine's copy of the weights, kept current while the add-on is installed
+# The CoR deformer's copy of the weights, kept current while the add-on is installed
 
 _WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
 _busy = [False]  # re-entry guard: writing the attributes causes the next update
@@ -685,7 +642,7 @@ caches.register(_WATCHES.clear)
 
 
 def refresh_weights(mesh_object):
-    """Bring the "nodes" CoR engine's copied weights (and, outside Weight Paint mode, the centres) of
+    """Bring the CoR deformer's copied weights (and, outside Weight Paint mode, the centres) of
     ``mesh_object`` up to its vertex groups. Returns "weights", "weights+centres", or None when nothing
     was written (no such stack, nothing changed, linked mesh data, Edit Mode, bones or groups changed:
     Apply again). Cheap when nothing changed: the weights are read only after a geometry update of the

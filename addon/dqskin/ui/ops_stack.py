@@ -17,14 +17,6 @@ METHOD_ITEMS = (
     ('BLEND', "Blend", "A plain Armature modifier followed by a Preserve Volume one mixing by the blend group"),
     ('COR', "Centers of Rotation", "A Geometry Nodes deformer generated for the rig (Blender 4.2 or later)"),
 )
-ENGINE_ITEMS = (
-    ('NODES', "Geometry Nodes", "CoR in one Geometry Nodes tree over the bind's influences, bones read from helper "
-     "Empties (the fastest; weights copied, and kept current while DQ Skin is installed)"),
-    ('MODIFIERS', "Armature Modifiers", "CoR as DQS(v) - DQS(centre) + LBS(centre) by three Armature "
-     "modifiers: no helpers, weights live, exact for unscaled bones only"),
-)
-
-
 def _targets(operator, context):
     """The meshes to act on: every mesh the active armature deforms, else the active skinned mesh."""
     from ..blender import stack
@@ -59,7 +51,6 @@ class DQSKIN_OT_apply_to_stack(Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default='SETTINGS')
-    engine: EnumProperty(name="CoR Engine", items=ENGINE_ITEMS, default='NODES')
 
     @classmethod
     def poll(cls, context):
@@ -83,8 +74,7 @@ class DQSKIN_OT_apply_to_stack(Operator):
             had_stack = stack.stack_state(mesh_object) is not None
             wm.progress_begin(0.0, 1.0)
             try:
-                stack.apply_to_stack(mesh_object, method, blend_group=blend_group, engine=self.engine.lower(),
-                                     progress=wm.progress_update)
+                stack.apply_to_stack(mesh_object, method, blend_group=blend_group, progress=wm.progress_update)
             except DqskinError:
                 if had_stack:
                     changed.append(mesh_object)  # a re-apply first took the old stack out
@@ -143,7 +133,7 @@ classes = (
 def register():
     from ..blender import stack
 
-    stack.register()  # keeps the "nodes" engine's copied weights current
+    stack.register()  # keeps the CoR deformer's copied weights current
 
 
 def unregister():
