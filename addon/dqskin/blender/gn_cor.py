@@ -1,9 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The Centers of Rotation deformer as a Geometry Nodes group, built for one rig.
 
-The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (engine
-"nodes", one modifier: :func:`build_cor_slot_group`). ``build_glue_group`` makes the small steps of the
-all-modifier engine (``engine="modifiers"``). It needs nothing of dqskin at render time: a stock
+The group is what ``dqskin.blender.stack`` installs in the Armature modifier's place (one modifier:
+:func:`build_cor_slot_group`). It needs nothing of dqskin at render time: a stock
 Blender (4.2 or later: Matrix sockets, Object Info's Transform, Separate Transform, Rotation to
 Quaternion, Index Switch) evaluates it from the saved .blend.
 
@@ -16,14 +15,22 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
       M_j = (S^-1 H_j) · R_j^-1 · (S^-1 A)^-1      (R_j = bone.matrix_local, a constant)
 
   which is the Armature modifier's ``S^-1 A · P_j R_j^-1 · A^-1 S``;
-* ``q_j``: the rotation of ``M_j`` (Separate Transform, i.e. scale divided out of the columns),
-  with w >= 0 (Blender's canonical sign);
+* per bone (single values), Blender's ``mat4_to_dquat`` as ``dqskin.core.dquat.bone_dual_quats``
+  computes it, in the armature's space: ``baseRS_j = (S^-1 A)^-1 (S^-1 H_j)`` (the pose bone's matrix)
+  orthonormalised keeping its Y axis (``y = unit(Y)``, ``z = unit(X x y)``, ``x = y x z``; the identity
+  where that gives no frame, a bone scaled to zero) is ``baseR_j``; ``q_j`` is the rotation of
+  ``baseR_j B_j^-1`` (B_j = R_j, the rest matrix) with w >= 0 (Blender's canonical sign), and
+  ``S_j = B_j baseR_j^-1 baseRS_j B_j^-1`` its scale matrix (the identity, to float32 rounding, for a
+  bone without scale: the tree takes this branch for every bone, Blender only for scaled ones);
 * the weights ``w_ij``: the bind's influence slots, copied into point attributes (below);
 * ``q_i = normalize(sum_j s_ij w_ij q_j)`` with ``s_ij = -1`` when ``q_j`` points away from the
   running sum (dot < 0), in slot order (see the hemisphere note below);
-* ``v' = R(q_i)(v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, p*_i the rest centre read from the
-  point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
-  character's mesh is linked and cannot hold attributes);
+* ``v' = T R(q_i) S_i T^-1 (v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, ``S_i = sum_j w_ij S_j /
+  sum_j w_ij``, T the 3x3 part of ``S^-1 A`` (mesh space from armature space), p*_i the rest centre read
+  from the point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
+  character's mesh is linked and cannot hold attributes): ``dqskin.core.cor.cor``'s formula, which
+  dqskin's Skinner evaluates in the armature's space where the mesh object is not rigid relative to
+  it (and in mesh space otherwise, the same result);
 * vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
 
 :func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
@@ -38,22 +45,30 @@ Index Switch over the per-bone single values:
 * **Weights:** a copy made at Apply; while dqskin is installed, ``dqskin.blender.stack`` rewrites it
   after every weight edit (:func:`dqskin.blender.stack.refresh_weights`). Without the add-on the copy
   saved with the .blend is used: it renders what was last painted with dqskin installed.
-* **Bone scale:** rotation from the scale-free part of each M_j, scale enters through the LBS of
-  the centre (``sum_j w_ij M_j p*_i``). A bone scaled to zero has no rotation (Separate Transform
-  gives identity): its vertices collapse onto its head as in LBS, and nothing is NaN.
+* **Bone scale:** as the numpy core (uniform, non-uniform, shear, zero): per slot the offset
+  ``v - p*`` goes through the bone's ``S_j T^-1`` (an Index Switch of per-bone matrices and a Transform
+  Direction) into the weighted sum ``S_i T^-1 (v - p*)``; a bone scaled to zero has ``S_j = 0`` and the
+  identity ``baseR_j``, so the vertices it owns alone collapse onto its head as in LBS, and nothing is
+  NaN. That sum costs k matrix products per vertex, so it is lazy: a single boolean "some bone's S_j is
+  not the identity this frame" (a point per bone, ``sum_a |S_j e_a - e_a|`` per point, Attribute
+  Statistic's max > ``SCALE_EPSILON``) drives a Switch, which evaluates only the branch it picks;
+  on a frame without scale the offset is just ``T^-1 (v - p*)``. Not reproduced: a bone whose
+  orthonormalisation degenerates while its Y axis survives (its X axis scaled to zero or sheared onto
+  Y): the core takes Blender's quaternion of the degenerate frame there, the tree the identity.
 * **B-Bone segments:** virtual bones (``dqskin.blender.stack``): one "bone" per B-Bone segment joint,
   read from a helper that follows the joint (Copy Transforms with Follow B-Bone at head/tail = joint / S
   gives exactly ``PoseBone.bbone_segment_matrix``), with ``R_j = matrix_local @ rest joint`` (inverted
   as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
   vertex is made at Apply, so the tree does not change shape.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "build_glue_group", "slot_attributes",
-           "MIN_VERSION", "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
+           "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
-SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the "nodes" engine's per-slot bone index (int)
+SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
 SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
+SCALE_EPSILON = 2e-6  # a bone whose scale matrix is this near the identity (sum of column errors) is unscaled
 WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its position (armature_deform.cc)
 
 
@@ -115,6 +130,12 @@ class _Builder:
                 node.inputs[col * 4 + row].default_value = float(matrix[row][col])
         return node.outputs[0]
 
+    def transform_direction(self, matrix, direction):
+        node = self.node("FunctionNodeTransformDirection")
+        self._feed(node.inputs["Direction"], direction)
+        self.link(matrix, node.inputs["Transform"])
+        return node.outputs[0]
+
     def object_transform(self, obj):
         node = self.node("GeometryNodeObjectInfo", transform_space="RELATIVE")
         node.inputs["Object"].default_value = obj
@@ -140,11 +161,6 @@ def _interface(tree):
     return b, b.node("NodeGroupInput"), b.node("NodeGroupOutput")
 
 
-def _center_field(b, group_in):
-    """Rest centre p*: the mesh's own attribute, or the helper mesh's (sampled by index)."""
-    return _point_field(b, group_in, CENTER_ATTRIBUTE, "FLOAT_VECTOR")
-
-
 def _point_field(b, group_in, name, data_type):
     """The point attribute ``name`` of the mesh, or of the "Centers" object when "Centers From Object"
     is on (a linked mesh cannot hold attributes; its helper mesh holds them, read by index)."""
@@ -166,24 +182,75 @@ def _point_field(b, group_in, name, data_type):
 
 
 def _bone_terms(b, armature_object, bones, helpers):
-    """Per deforming bone, single values: its mesh-space deform matrix M_j and its rotation quaternion
-    (vector part, w) with Blender's canonical sign w >= 0."""
+    """Per deforming bone, single values, as Blender's ``mat4_to_dquat`` (``dqskin.core.dquat``) makes them:
+
+    * ``m``: the mesh-space deform matrix M_j (for the LBS of the centre);
+    * the rotation quaternion (vector part, w), w >= 0, of the bone's rigid part in armature space:
+      ``baseR · B_j^-1`` with ``baseRS = A^-1 H_j`` (the pose bone's matrix, = D_j B_j) orthonormalised
+      keeping its Y axis (the bone's axis), ``baseR`` the identity where that axis has no direction
+      (a bone scaled to zero);
+    * ``scale``: the bone's scale matrix ``S_j = B_j baseR^-1 baseRS B_j^-1`` (armature space);
+    * ``to_arm``: ``S_j · (S^-1 A)^-1``, which takes a mesh-space offset to the armature's space and
+      scales it there (the 3x3 part is what Transform Direction applies).
+
+    The scale branch is taken for every bone: for an unscaled bone it gives ``baseR = D_j B_j``, so the
+    rigid part is D_j and S_j the identity, to float32 rounding (Blender takes the other branch there).
+    Returns (terms, arm_rel, arm_back): terms per bone (m, qv, qw, scale, to_arm), the armature's
+    Relative transform and its inverse.
+    """
+    arm_rel = b.object_transform(armature_object)
     inverse_arm = b.node("FunctionNodeInvertMatrix")
-    b.link(b.object_transform(armature_object), inverse_arm.inputs[0])
+    b.link(arm_rel, inverse_arm.inputs[0])
     arm_back = inverse_arm.outputs["Matrix"]
+    identity = b.constant_matrix([[1.0 if r == c else 0.0 for c in range(4)] for r in range(4)])
     terms = []
     for (_group, rest), helper in zip(bones, helpers):
-        m = b.matmul(b.matmul(b.object_transform(helper), b.constant_matrix(_inverse(rest))), arm_back)
+        rest_back = b.constant_matrix(_inverse(rest))
+        h = b.object_transform(helper)
+        m = b.matmul(b.matmul(h, rest_back), arm_back)
+        base_rs = b.matmul(arm_back, h)
+        x = b.transform_direction(base_rs, (1.0, 0.0, 0.0))
+        y = b.vmath("NORMALIZE", b.transform_direction(base_rs, (0.0, 1.0, 0.0)))
+        z = b.vmath("NORMALIZE", b.vmath("CROSS_PRODUCT", x, y))
+        x = b.vmath("CROSS_PRODUCT", y, z)
+        frame = b.node("FunctionNodeCombineMatrix")
+        for col, axis in enumerate((x, y, z)):
+            sep = b.node("ShaderNodeSeparateXYZ")
+            b.link(axis, sep.inputs[0])
+            for row, name in enumerate("XYZ"):
+                b.link(sep.outputs[name], frame.inputs[col * 4 + row])
+        degenerate = b.math("LESS_THAN", b.vmath("LENGTH", z), 0.5)  # z is a unit vector or zero
+        base_r = _index_switch(b, "MATRIX", b.math("SUBTRACT", 1.0, degenerate), [identity, frame.outputs[0]])
         sep = b.node("FunctionNodeSeparateTransform")
-        b.link(m, sep.inputs[0])
+        b.link(b.matmul(base_r, rest_back), sep.inputs[0])
         quat = b.node("FunctionNodeRotationToQuaternion")
         b.link(sep.outputs["Rotation"], quat.inputs[0])
         xyz = b.node("ShaderNodeCombineXYZ")
         for axis in "XYZ":
             b.link(quat.outputs[axis], xyz.inputs[axis])
         sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
-        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign)))
-    return terms
+        base_back = b.node("FunctionNodeInvertMatrix")
+        b.link(base_r, base_back.inputs[0])
+        scale = b.matmul(b.matmul(b.matmul(b.constant_matrix(rest), base_back.outputs["Matrix"]), base_rs), rest_back)
+        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign),
+                      scale, b.matmul(scale, arm_back)))
+    return terms, arm_rel, arm_back
+
+
+def _any_scaled(b, scales):
+    """A single boolean: some bone's scale matrix is not the identity (max over the bones of
+    sum_a |S_j e_a - e_a| > SCALE_EPSILON), from a point per bone and Attribute Statistic."""
+    points = b.node("GeometryNodePoints")
+    points.inputs["Count"].default_value = len(scales)
+    per_point = _index_switch(b, "MATRIX", b.node("GeometryNodeInputIndex").outputs[0], scales)
+    deviation = None
+    for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
+        off = b.vmath("LENGTH", b.vmath("SUBTRACT", b.transform_direction(per_point, axis), axis))
+        deviation = off if deviation is None else b.math("ADD", deviation, off)
+    stat = b.node("GeometryNodeAttributeStatistic", data_type="FLOAT", domain="POINT")
+    b.link(points.outputs[0], stat.inputs["Geometry"])
+    b.link(deviation, stat.inputs["Attribute"])
+    return b.math("GREATER_THAN", stat.outputs["Max"], SCALE_EPSILON)
 
 
 def _index_switch(b, data_type, index, values):
@@ -197,12 +264,12 @@ def _index_switch(b, data_type, index, values):
 
 
 def slot_attributes(k):
-    """Names of the per-slot point attributes of the "nodes" engine: (bone index, weight) per slot."""
+    """Names of the per-slot point attributes: (bone index, weight) per slot."""
     return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
 
 
 def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False):
-    """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree (the default engine).
+    """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree.
 
     Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
     in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrix come from an Index Switch
@@ -236,13 +303,13 @@ def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=
 
 def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b, group_in, group_out = _interface(tree)
-    terms = _bone_terms(b, armature_object, bones, helpers)
-    if not terms or k < 1:
+    if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
         return
+    terms, arm_rel, arm_back = _bone_terms(b, armature_object, bones, helpers)
     if len(terms) == 1:  # an Index Switch needs two items: repeat the only bone
         terms = terms * 2
-    matrices, vectors, scalars = zip(*terms)
+    matrices, vectors, scalars, scales, to_arm = zip(*terms)
 
     def field(name, data_type):
         if from_object:
@@ -252,10 +319,13 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
         return node.outputs["Attribute"]
 
     center = field(CENTER_ATTRIBUTE, "FLOAT_VECTOR")
-    sum_v = sum_w = trans = total = None
+    offset = b.vmath("SUBTRACT", b.node("GeometryNodeInputPosition").outputs[0], center)
+    sum_v = sum_w = trans = total = scaled = None
     for bone_name, weight_name in slot_attributes(k):
         index = field(bone_name, "INT")
         w = field(weight_name, "FLOAT")
+        part = b.vmath("SCALE", b.transform_direction(_index_switch(b, "MATRIX", index, to_arm), offset), scale=w)
+        scaled = part if scaled is None else b.vmath("ADD", scaled, part)
         qv = _index_switch(b, "VECTOR", index, vectors)
         qw = _index_switch(b, "FLOAT", index, scalars)
         moved = b.node("FunctionNodeTransformPoint")
@@ -271,7 +341,6 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
         signed = b.math("MULTIPLY", w, b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", dot, 0.0), 2.0)))
         sum_v = b.vmath("ADD", sum_v, b.vmath("SCALE", qv, scale=signed))
         sum_w = b.math("ADD", sum_w, b.math("MULTIPLY", qw, signed))
-    position = b.node("GeometryNodeInputPosition").outputs[0]
     length = b.math("SQRT", b.math("ADD", b.vmath("DOT_PRODUCT", sum_v, sum_v), b.math("MULTIPLY", sum_w, sum_w)))
     inv_len = b.math("DIVIDE", 1.0, b.math("MAXIMUM", length, 1e-30))
     to_rot = b.node("FunctionNodeQuaternionToRotation")
@@ -280,14 +349,21 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b.link(b.vmath("SCALE", sum_v, scale=inv_len), sep_v.inputs[0])
     for axis in "XYZ":
         b.link(sep_v.outputs[axis], to_rot.inputs[axis])
+    inv_total = b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON))
+    # S_i (v - p*) in the armature's space: the weighted sum over the slots only when a bone is scaled
+    # this frame (a Switch on a single value evaluates only the branch it picks), else just the offset.
+    lazy = b.node("GeometryNodeSwitch", input_type="VECTOR")
+    b.link(_any_scaled(b, scales), lazy.inputs["Switch"])
+    b.link(b.transform_direction(arm_back, offset), lazy.inputs["False"])
+    b.link(b.vmath("SCALE", scaled, scale=inv_total), lazy.inputs["True"])
     rotate = b.node("FunctionNodeRotateVector")
-    b.link(b.vmath("SUBTRACT", position, center), rotate.inputs["Vector"])
+    b.link(lazy.outputs["Output"], rotate.inputs["Vector"])
     b.link(to_rot.outputs[0], rotate.inputs["Rotation"])
-    lbs_center = b.vmath("SCALE", trans, scale=b.math("DIVIDE", 1.0, b.math("MAXIMUM", total, WEIGHT_EPSILON)))
+    lbs_center = b.vmath("SCALE", trans, scale=inv_total)
     set_pos = b.node("GeometryNodeSetPosition")
     b.link(group_in.outputs["Geometry"], set_pos.inputs["Geometry"])
     b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
-    b.link(b.vmath("ADD", rotate.outputs[0], lbs_center), set_pos.inputs["Position"])
+    b.link(b.vmath("ADD", b.transform_direction(arm_rel, rotate.outputs[0]), lbs_center), set_pos.inputs["Position"])
     b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
 
 
@@ -297,52 +373,3 @@ def _inverse(matrix):
     import numpy as np
 
     return np.linalg.inv(np.asarray(matrix, dtype=np.float64)).tolist()
-
-
-DQS_VERTEX_ATTRIBUTE = "dqskin_cor_dqs_vertex"
-DQS_CENTER_ATTRIBUTE = "dqskin_cor_dqs_center"
-
-
-def build_glue_group(name, store=None, to_centre=False, combine=False):
-    """A step of the all-modifier CoR stack (``dqskin.blender.stack``, ``engine="modifiers"``).
-
-    ``store``: keep the incoming position as this point attribute (evaluated geometry only);
-    ``to_centre``: then move every vertex to its rest centre p*; ``combine``: output
-    ``dqs(v) - dqs(p*) + position`` (position = LBS(p*)) and drop the kept attributes.
-    """
-    import bpy
-
-    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
-    try:
-        b, group_in, group_out = _interface(tree)
-        geometry = group_in.outputs["Geometry"]
-        if store:
-            node = b.node("GeometryNodeStoreNamedAttribute", data_type="FLOAT_VECTOR", domain="POINT")
-            node.inputs["Name"].default_value = store
-            b.link(geometry, node.inputs["Geometry"])
-            b.link(b.node("GeometryNodeInputPosition").outputs[0], node.inputs["Value"])
-            geometry = node.outputs[0]
-        if to_centre or combine:
-            set_pos = b.node("GeometryNodeSetPosition")
-            b.link(geometry, set_pos.inputs["Geometry"])
-            if to_centre:
-                b.link(_center_field(b, group_in), set_pos.inputs["Position"])
-            else:
-                kept = []
-                for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
-                    read = b.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_VECTOR")
-                    read.inputs["Name"].default_value = attribute
-                    kept.append(read.outputs["Attribute"])
-                b.link(b.vmath("SUBTRACT", kept[0], kept[1]), set_pos.inputs["Offset"])
-            geometry = set_pos.outputs[0]
-        if combine:
-            for attribute in (DQS_VERTEX_ATTRIBUTE, DQS_CENTER_ATTRIBUTE):
-                drop = b.node("GeometryNodeRemoveAttribute")
-                drop.inputs["Name"].default_value = attribute
-                b.link(geometry, drop.inputs["Geometry"])
-                geometry = drop.outputs[0]
-        b.link(geometry, group_out.inputs["Geometry"])
-    except Exception:
-        bpy.data.node_groups.remove(tree)
-        raise
-    return tree
