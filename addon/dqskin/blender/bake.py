@@ -91,7 +91,7 @@ def _copy_object(mesh_object, suffix):
     from . import stack
 
     record = stack.stack_state(copy) or {}
-    added = set(record.get("added", ())) | {stack.COR_MODIFIER, stack.COR_LBS_MODIFIER}
+    added = set(record.get("added", ())) | {stack.COR_MODIFIER}
     if stack.PROPERTY in copy:
         del copy[stack.PROPERTY]
     index = None

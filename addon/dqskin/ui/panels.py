@@ -218,8 +218,8 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
         if state is None:
             col.label(text="Not in the stack: renders use the Armature modifier", icon='INFO')
         else:
-            engine = (state.get("cor") or {}).get("engine")
-            text = state["method"].upper() + (f" ({engine})" if engine else "")
+            text = {"lbs": "Linear", "dqs": "Dual Quat", "blend": "Blend", "cor": "CoR (Geometry Nodes)"}.get(
+                state["method"], state["method"].upper())
             col.label(text=f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
                       icon='MODIFIER')
             if stack.centers_are_stale(mesh_object):
