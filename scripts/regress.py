@@ -683,7 +683,8 @@ def options_from(args):
                         "--output" if args.output or not args.config else f"{args.config}: output")
     references = os.path.abspath(args.references or settings.get("references", REFERENCES))
     if os.path.exists(references) and not os.path.isdir(references):
-        raise ConfigError(f"--references: '{references}' is a file, not a folder of reference images")
+        where = "--references" if args.references or not args.config else f"{args.config}: references"
+        raise ConfigError(f"{where}: '{references}' is a file, not a folder of reference images")
     if args.verdicts:
         _validated(validate.output_file, args.verdicts, "--verdicts", ".json")
     resolution = settings.get("resolution", (320, 240))

@@ -574,15 +574,28 @@ def test_a_rig_deforming_three_meshes_binds_and_previews_all_three(addon, rig, r
     assert all(not mesh.modifiers["Armature"].use_deform_preserve_volume for mesh in meshes)
 
 
+class _MenuLayout:
+    """Records the texts of ``operator_menu_enum`` calls; every other layout call returns another recorder."""
+
+    def __init__(self, texts):
+        self.texts = texts
+
+    def operator_menu_enum(self, _idname, _prop, text=""):
+        self.texts.append(text)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: _MenuLayout(self.texts)
+
+
 def test_method_of_a_rig_sets_every_mesh_it_deforms_and_the_preview_follows(addon, rig):
     """Method acts on every mesh of a rig, as Bind, Preview, Compare and Bake do (issue 14 §2): with the
-    armature active the panel's menu (dqskin.method_set) sets all three, one report each; a mesh's own
-    property still sets that mesh alone (scripts)."""
+    armature active the panel's menu (dqskin.method_set) sets all three, one report each, and the previews
+    follow; a mesh's own property still sets that mesh alone (scripts)."""
     from types import SimpleNamespace
 
+    from dqskin.blender import live
     from dqskin.blender.skinning import skin
     from dqskin.ui.panels import VIEW3D_PT_dqskin_method
-    from test_ui_preview import _Layout
 
     bpy = addon
     body = rig["mesh"]
@@ -590,20 +603,48 @@ def test_method_of_a_rig_sets_every_mesh_it_deforms_and_the_preview_follows(addo
     for mesh in meshes:
         mesh.dqskin.method = 'DQS'
     activate(bpy, rig["armature"])
+
+    def menu_texts():
+        texts = []
+        VIEW3D_PT_dqskin_method.draw(SimpleNamespace(layout=_MenuLayout(texts)), bpy.context)
+        return texts
+
+    assert menu_texts() == ["Dual Quat (3 meshes)"]
     assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
     assert bpy.ops.dqskin.method_set(method='LBS') == {'FINISHED'}
     assert [m.dqskin.method for m in meshes] == ['LBS'] * 3
     bpy.context.scene.frame_set(19)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     for mesh in meshes:  # the previews (in the stack) show LBS now
+        assert live.in_stack(mesh)
         np.testing.assert_allclose(_co(mesh.evaluated_get(depsgraph).data), skin(mesh, "lbs"), atol=1e-5)
     meshes[1].dqskin.method = 'DQS'
     assert [m.dqskin.method for m in meshes] == ['LBS', 'DQS', 'LBS']
-    VIEW3D_PT_dqskin_method.draw(SimpleNamespace(layout=_Layout([])), bpy.context)  # "Mixed (3 meshes)" draws
+    assert menu_texts() == ["Mixed (3 meshes)"]
     activate(bpy, meshes[2])
+    assert menu_texts() == []  # one mesh: its own property
     assert bpy.ops.dqskin.method_set(method='COR') == {'FINISHED'}
-    assert [m.dqskin.method for m in meshes] == ['LBS', 'DQS', 'COR']
-    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'}
+    assert [m.dqskin.method for m in meshes] == ['LBS', 'DQS', 'COR'] and live.in_stack(meshes[2])
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    np.testing.assert_allclose(_co(meshes[2].evaluated_get(depsgraph).data), skin(meshes[2], "cor"), atol=1e-5)
+
+
+def test_a_method_the_preview_cannot_follow_stops_it_and_says_why(addon, rig):
+    """Blend without a blend group while the preview is in the stack: the re-apply fails, so the preview goes
+    off (its stack removed, the mesh as before) and the reason stays in preview_error and the operator's
+    report; it was a silent FINISHED with the preview off and no message."""
+    from dqskin.blender import live, stack
+
+    bpy = addon
+    mesh = rig["mesh"]
+    mesh.dqskin.method = 'DQS'
+    assert bpy.ops.dqskin.preview_toggle() == {'FINISHED'} and live.in_stack(mesh)
+    with pytest.raises(RuntimeError, match="live preview stopped: .*the blend needs its vertex group"):
+        bpy.ops.dqskin.method_set(method='BLEND')
+    assert mesh.dqskin.method == 'BLEND'
+    assert not live.is_active(mesh) and not mesh.dqskin.preview and stack.stack_state(mesh) is None
+    assert "the blend needs its vertex group" in mesh.dqskin.preview_error
+    assert [m.type for m in mesh.modifiers] == ['ARMATURE'] and not mesh.modifiers[0].use_deform_preserve_volume
 
 
 def test_target_meshes_resolves_an_armature_to_every_mesh_it_deforms(addon, rig):

@@ -724,9 +724,9 @@ def test_operators_are_undoable(addon, method):
     assert stack.stack_state(mesh)["method"] == method.lower() and modifier_dump(mesh) == applied
 
 
-def test_nodes_engine_uses_the_per_vertex_hemisphere():
+def test_cor_tree_uses_the_per_vertex_hemisphere():
     """Two sibling bones turned 100 degrees each way about their axis (200 degrees apart): a vertex
-    weighted to both needs the per-vertex, slot-order sign (Blender's and dqskin's rule). "nodes" has it
+    weighted to both needs the per-vertex, slot-order sign (Blender's and dqskin's rule). The tree has it
     (the removed "groups" engine signed each bone against its parent only and was off by > 1e-2 here)."""
     arm = rigs.make_armature(bpy, [
         ("root", (0, 0, 0), (0, 1, 0), 0.0, None),
@@ -775,8 +775,8 @@ def _two_slot_rig():
     return arm, mesh, low
 
 
-def test_nodes_engine_keeps_weights_current(addon):
-    """While dqskin is installed a weight edit (VertexGroup.add) reaches the "nodes" engine's copied weights
+def test_cor_tree_keeps_weights_current(addon):
+    """While dqskin is installed a weight edit (VertexGroup.add) reaches the CoR tree's copied weights
     and its centres: the stack equals dqskin's own CoR with the new weights, also when a vertex gained more
     influences than the tree had slots (rebuilt in place)."""
     arm, mesh, low = _two_slot_rig()
@@ -800,7 +800,7 @@ def test_nodes_engine_keeps_weights_current(addon):
     assert not [a.name for a in mesh.data.attributes if a.name.startswith("dqskin_cor_bone")]
 
 
-def test_nodes_engine_weights_in_weight_paint_mode(addon):
+def test_cor_tree_weights_in_weight_paint_mode(addon):
     """In Weight Paint mode the copied weights follow at once, the centres once the mode is left."""
     arm, mesh, low = _two_slot_rig()
     stack.apply_to_stack(mesh, "cor")

@@ -135,7 +135,7 @@ def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(add
     labels = [o for o in bpy.data.objects if o.type == 'FONT']
     assert len(labels) == 3 and all("min radius undefined" in o.data.body for o in labels)
     # The Metrics panel says why its '-' cells are empty, one line a reason.
-    assert "Bulge, Radius: " in c.undefined and "scaled to zero" in c.undefined, c.undefined
+    assert "Bulge, Min radius: " in c.undefined and "scaled to zero" in c.undefined, c.undefined
     from types import SimpleNamespace
 
     from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
@@ -143,7 +143,7 @@ def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(add
 
     drawn = []
     VIEW3D_PT_dqskin_metrics.draw(SimpleNamespace(layout=_Layout(drawn)), bpy.context)
-    assert any(text.startswith("Bulge, Radius: ") and "scaled to zero" in text for text in drawn), drawn
+    assert any(text.startswith("Bulge, Min radius: ") and "scaled to zero" in text for text in drawn), drawn
 
 
 def test_compare_with_a_vertex_at_inf_names_the_vertex_and_leaves_nothing(addon):

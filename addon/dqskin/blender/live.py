@@ -129,10 +129,14 @@ def enable(mesh_object):
     except (ValueError, RuntimeError, OSError, MemoryError) as exc:  # SkinningError is a ValueError
         message = transaction.error_line(exc, mesh_object.name)
         _sessions.pop(mesh_object.name_full, None)
+        if in_stack(mesh_object):  # a re-apply (method change) failed: the earlier preview's stack goes too
+            from . import stack
+
+            stack.remove_from_stack(mesh_object)
         _stop(mesh_object)
-        settings.preview_error = message
         if settings.preview:
             settings.preview = False  # its update callback finds nothing left to undo
+        settings.preview_error = message  # after the callback, which clears it when it undoes a preview
         return message
     if not settings.preview:
         settings.preview = True  # when called directly: keep the checkbox truthful

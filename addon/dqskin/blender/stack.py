@@ -411,16 +411,15 @@ def _install_cor(mesh_object, mod, index, centers, record):
     # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
     # never touches another's); the helpers are per rig, shared by its meshes.
     group_name = f"{group_name} {mesh_object.name}"
-    rest = [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in virtual]
     slots = _slots(mesh_object, arm, bones)
-    linked = mesh_object.data.library is not None or mesh_object.data.override_library is not None
-    group = gn_cor.build_cor_slot_group(group_name, arm, rest, helpers, slots[0].shape[1], from_object=linked)
+    mesh = mesh_object.data
+    linked = mesh.library is not None or mesh.override_library is not None
+    group = gn_cor.build_cor_slot_group(group_name, arm, _rest_rows(virtual), helpers, slots[0].shape[1],
+                                        from_object=linked)
     info["group"] = group.name
     info["groups"].append(group.name)
     info["slots"] = int(slots[0].shape[1])
     info["weights"] = list(slots[2])
-    mesh = mesh_object.data
-    linked = mesh.library is not None or mesh.override_library is not None
     if not linked:
         info["attribute"] = _write_centers(mesh, centers)
         info["slot_attributes"] = _write_slots(mesh, *slots[:2])
@@ -469,9 +468,13 @@ def _virtual_bones(arm, bones):
     return out
 
 
+def _rest_rows(virtual):
+    """(name, rest matrix as nested rows) per virtual bone of ``_virtual_bones``: what the slot tree is built from."""
+    return [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in virtual]
+
+
 def _rest(arm, bones):
-    """(name, rest matrix as nested rows) per virtual bone: what the slot tree is built from."""
-    return [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in _virtual_bones(arm, bones)]
+    return _rest_rows(_virtual_bones(arm, bones))
 
 
 def _slots(mesh_object, arm, bones):

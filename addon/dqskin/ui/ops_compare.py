@@ -25,7 +25,8 @@ def _number(value):
     return float("nan") if value is None else float(value)
 
 
-_MEASURE_NAMES = {"volume_ratio": "Volume", "min_joint_radius": "Radius", "bulge": "Bulge"}
+# Compare's measures that can be undefined, as the report (and, capitalised, the Metrics panel) names them.
+MEASURE_NAMES = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
 
 
 def store_metrics(mesh_object, comparison, frame):
@@ -48,7 +49,7 @@ def store_metrics(mesh_object, comparison, frame):
     for m in comparison.metrics.values():
         for name, why in m.undefined.items():
             if why:
-                reasons.setdefault(why, set()).add(_MEASURE_NAMES.get(name, name))
+                reasons.setdefault(why, set()).add(MEASURE_NAMES.get(name, name).capitalize())
     stored.undefined = "\n".join(f"{', '.join(sorted(names))}: {why}" for why, names in reasons.items())
     stored.heat_same = comparison.heat_range[1] <= 0.0
     stored.heat_tolerance = float(comparison.tolerance)
@@ -147,7 +148,7 @@ def report_line(comparison, frame):
     capped = " (capped)" if any(not measured[m].volume_closed for m in shown) else ""
     line = (f"{comparison.source.name}: frame {frame}: volume{capped} {column('volume_ratio')}; "
             f"min radius {column('min_joint_radius')}; bulge {column('bulge')}")
-    names = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
+    names = MEASURE_NAMES
     why = {}    # (reason, measured at all, methods) -> the measures it concerns, in the line's order
     for field in names:
         where = tuple(m for m in shown if field in measured[m].undefined)

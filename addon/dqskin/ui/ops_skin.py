@@ -247,6 +247,8 @@ class DQSKIN_OT_method_set(Operator):
         meshes = properties.require_meshes(self, context)
         if not meshes:
             return {'CANCELLED'}
+        from ..blender import live
+
         name = next(n for key, n, _d in METHOD_ITEMS if key == self.method)
 
         def set_method(mesh_object, _index):
@@ -257,7 +259,12 @@ class DQSKIN_OT_method_set(Operator):
                                     "make a library override to change its settings")
             if mesh_object.dqskin.method == self.method:
                 return f"already {name}"
+            showing = live.is_active(mesh_object)
             mesh_object.dqskin.method = self.method  # its update re-skins a live preview
+            if showing and not live.is_active(mesh_object):  # the preview could not follow: it is off, say why
+                from ..errors import SkinningError
+
+                raise SkinningError(f"method {name} set, live preview stopped: {mesh_object.dqskin.preview_error}")
             return f"method {name}"
 
         done, failed = properties.for_each_target(self, meshes, set_method)

@@ -78,6 +78,8 @@ class DQSKIN_OT_apply_to_stack(Operator):
             except DqskinError:
                 if had_stack:
                     changed.append(mesh_object)  # a re-apply first took the old stack out
+                    if settings is not None and settings.preview and not live.in_stack(mesh_object):
+                        settings.preview = False  # it was the Live Preview's stack: the preview is off now
                 raise
             finally:
                 wm.progress_end()

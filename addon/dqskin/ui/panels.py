@@ -218,8 +218,10 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
         if state is None:
             col.label(text="Not in the stack: renders use the Armature modifier", icon='INFO')
         else:
-            text = {"lbs": "Linear", "dqs": "Dual Quat", "blend": "Blend", "cor": "CoR (Geometry Nodes)"}.get(
-                state["method"], state["method"].upper())
+            text = {key.lower(): name for key, name, _d in METHOD_ITEMS}.get(state["method"], state["method"])
+            engine = (state.get("cor") or {}).get("engine", "nodes")
+            if state["method"] == "cor":  # a file saved with a removed engine still removes; Apply renews it
+                text += " (Geometry Nodes)" if engine == "nodes" else f" (old '{engine}' engine: Apply Again)"
             col.label(text=f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
                       icon='MODIFIER')
             if stack.centers_are_stale(mesh_object):
