@@ -689,16 +689,26 @@ def _number_text(value, sign=""):
     return f"{value:{sign}.3f}" if abs(value) < 1e4 else f"{value:{sign}.4g}"
 
 
-def _label_text(method, m):
+def _volume_text(m):
     capped = "" if m.volume_closed else " (capped)"
-    volume = "undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped
-    lines = [LABELS[method], f"volume {volume}"]
-    for name, value, text in (("min_joint_radius", m.min_joint_radius, "min radius"), ("bulge", m.bulge, "bulge")):
+    return "undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped
+
+
+def _joint_texts(m, radius_name):
+    """The smallest joint radius and the joint bulge as label parts (``*``: measured over the other
+    joints; "undefined" where neither could be measured); those it has."""
+    parts = []
+    for key, value, text in (("min_joint_radius", m.min_joint_radius, radius_name), ("bulge", m.bulge, "bulge")):
         if value is not None:
-            lines.append(f"{text} {_number_text(value, '+' if name == 'bulge' else '')}"
-                         + ("*" if name in m.undefined else ""))
-        elif name in m.undefined:
-            lines.append(f"{text} undefined")
+            parts.append(f"{text} {_number_text(value, '+' if key == 'bulge' else '')}"
+                         + ("*" if key in m.undefined else ""))
+        elif key in m.undefined:
+            parts.append(f"{text} undefined")
+    return parts
+
+
+def _label_text(method, m):
+    lines = [LABELS[method], f"volume {_volume_text(m)}"] + _joint_texts(m, "min radius")
     return "\n".join(lines)  # short lines: the text can be large without overlapping
 
 
@@ -717,16 +727,8 @@ def _group_label_text(method, rows):
         if m is None:
             lines.append(f"{name}: -")
             continue
-        capped = "" if m.volume_closed else " (capped)"
-        lines.append(f"{name}: volume "
-                     + ("undefined" if m.volume_ratio is None else _number_text(m.volume_ratio) + capped))
-        parts = []
-        for key, value, text in (("min_joint_radius", m.min_joint_radius, "radius"), ("bulge", m.bulge, "bulge")):
-            if value is not None:
-                parts.append(f"{text} {_number_text(value, '+' if key == 'bulge' else '')}"
-                             + ("*" if key in m.undefined else ""))
-            elif key in m.undefined:
-                parts.append(f"{text} undefined")
+        lines.append(f"{name}: volume {_volume_text(m)}")
+        parts = _joint_texts(m, "radius")
         if parts:
             lines.append(", ".join(parts))
     return "\n".join(lines)
