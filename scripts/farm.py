@@ -179,6 +179,15 @@ def check_bundle_folder(bundle):
 # --------------------------------------------------------------------------------------------
 # Templates
 
+def check_output_and_bundle(args):
+    """``(output, bundle)`` folders of a bundle command: writable, and neither inside the other."""
+    output = check_writable_folder(args.output, "--output")
+    bundle = check_bundle_folder(args.bundle)
+    if os.path.commonpath([output, bundle]) in (output, bundle):
+        raise FarmError(f"--bundle {bundle} and --output {output} must not contain one another")
+    return output, bundle
+
+
 def _param(name, kind, description, **extra):
     return {"name": name, "type": kind, "description": description, **extra}
 
@@ -352,10 +361,7 @@ def command_bundle(args):
     if scene_range and not (scene_range[0] <= first and last <= scene_range[1]):
         raise FarmError(f"--frames: {first}-{last} is outside the scene's frame range "
                         f"{scene_range[0]}-{scene_range[1]} of {args.source}")
-    output = check_writable_folder(args.output, "--output")
-    bundle = check_bundle_folder(args.bundle)
-    if os.path.commonpath([output, bundle]) in (output, bundle):
-        raise FarmError(f"--bundle {bundle} and --output {output} must not contain one another")
+    output, bundle = check_output_and_bundle(args)
     tasks = math.ceil((last - first + 1) / args.chunk)
     if tasks > 150 and not args.many_tasks:
         raise FarmError(f"--chunk {args.chunk}: {tasks} render tasks; AWS Deadline Cloud takes at most 150 "
@@ -389,10 +395,7 @@ def command_bundle_regress(args):
     references = os.path.abspath(args.references or os.path.join(REPO, "tests", "references"))
     if not os.path.isdir(references):
         raise FarmError(f"--references: {references}: no such folder")
-    output = check_writable_folder(args.output, "--output")
-    bundle = check_bundle_folder(args.bundle)
-    if os.path.commonpath([output, bundle]) in (output, bundle):
-        raise FarmError(f"--bundle {bundle} and --output {output} must not contain one another")
+    output, bundle = check_output_and_bundle(args)
     template = regress_template(rigs, methods)
     values = {"References": references, "FramesPerRig": args.frames_per_rig, "Resolution": args.resolution,
               "OutputDir": output, "ScriptsDir": SCRIPTS, "Python": args.python}
