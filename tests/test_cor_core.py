@@ -505,8 +505,10 @@ def reference_cor(points, centers, indices, weights, deform, rest):
             lbs += wt * (deform[b] @ np.append(centers[v], 1.0))[:3]
             s3 += wt * bones.scale[b, :3, :3]
             total += wt
-        q /= np.linalg.norm(q)
-        w_, x, y, z = q
+        if total <= 1e-4:  # unweighted: the vertex stays (as the Armature modifier)
+            out[v] = points[v]
+            continue
+        w_, x, y, z = q / np.linalg.norm(q)
         r = np.array(
             [
                 [1 - 2 * (y * y + z * z), 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)],

@@ -15,35 +15,7 @@ from dqskin.core import cor as cm
 from dqskin.core import kernels
 from dqskin.core import skinning as sk
 from dqskin.core.dquat import bone_dual_quats
-
-
-def reference(points, centers, indices, weights, deform, rest):
-    """float64, one vertex at a time: q with the running-sum hemisphere test, R S (v - p*) + LBS(p*)."""
-    bones = bone_dual_quats(deform, rest)
-    out = np.empty((len(points), 3))
-    for v in range(len(points)):
-        q, lbs, s3, total = np.zeros(4), np.zeros(3), np.zeros((3, 3)), 0.0
-        for b, wt in zip(indices[v], weights[v]):
-            if wt <= 0:
-                continue
-            qb = bones.quat[b]
-            q += (-wt if qb @ q < 0 else wt) * qb
-            lbs += wt * (deform[b] @ np.append(centers[v], 1.0))[:3]
-            s3 += wt * bones.scale[b, :3, :3]
-            total += wt
-        if total <= 1e-4:
-            out[v] = points[v]
-            continue
-        w_, x, y, z = q / np.linalg.norm(q)
-        r = np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)],
-                [2 * (x * y + w_ * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w_ * x)],
-                [2 * (x * z - w_ * y), 2 * (y * z + w_ * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
-        out[v] = r @ (s3 / total) @ (points[v] - centers[v]) + lbs / total
-    return out
+from test_cor_core import reference_cor as reference  # the float64 one-vertex-at-a-time reference
 
 
 def rotation(axis, angle):
