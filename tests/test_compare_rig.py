@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+from test_ui_support import activate, addon, candy_wrapper, save_character_library  # noqa: F401  (fixture)
 
 KINDS = ("objects", "meshes", "curves", "materials", "fonts", "collections")
 
@@ -216,16 +216,8 @@ def test_an_empty_mesh_of_the_rig_is_compared_with_nothing_to_measure(addon):
 
 def _write_character_library(bpy, path):
     """A library .blend whose collection 'Character' holds the armature and three meshes."""
-    scene = bpy.context.scene
-    character = bpy.data.collections.new("Character")
-    scene.collection.children.link(character)
     rig, meshes = _character(bpy)
-    for obj in [rig["armature"]] + meshes:
-        for collection in list(obj.users_collection):
-            collection.objects.unlink(obj)
-        character.objects.link(obj)
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    save_character_library(bpy, path, [rig["armature"]] + meshes)
 
 
 def test_overridden_character_compares_all_three_meshes_into_dqskins_own_collection(addon, tmp_path):

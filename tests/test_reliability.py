@@ -13,7 +13,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+from test_ui_support import activate, addon, candy_wrapper, save_character_library  # noqa: F401  (fixture)
 
 ADDON = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "addon")
 DATA = ("objects", "meshes", "collections", "actions", "shape_keys", "materials", "node_groups")
@@ -439,16 +439,7 @@ def _write_library(bpy, path):
     """A library .blend with a collection 'Character' (armature + mesh), then an empty file."""
     from dqskin.blender import sample_rigs
 
-    scene = bpy.context.scene
-    character = bpy.data.collections.new("Character")
-    scene.collection.children.link(character)
-    result = sample_rigs.build("candy_wrapper", scene=scene)
-    for obj in result["objects"]:
-        for collection in list(obj.users_collection):
-            collection.objects.unlink(obj)
-        character.objects.link(obj)
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    save_character_library(bpy, path, sample_rigs.build("candy_wrapper", scene=bpy.context.scene)["objects"])
 
 
 def test_overridden_character_every_operator_no_orphans_nothing_written_into_the_library(addon, tmp_path):

@@ -34,3 +34,16 @@ def activate(bpy, obj):
     if obj is not None:
         obj.select_set(True)
     bpy.context.view_layer.objects.active = obj
+
+
+def save_character_library(bpy, path, objects):
+    """Save ``objects`` in a collection 'Character' as the library .blend ``path`` (each object moved
+    out of its other collections), then start an empty file."""
+    character = bpy.data.collections.new("Character")
+    bpy.context.scene.collection.children.link(character)
+    for obj in objects:
+        for collection in list(obj.users_collection):
+            collection.objects.unlink(obj)
+        character.objects.link(obj)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
