@@ -4,7 +4,10 @@
 Tests that need Blender import the real bpy (Blender 5.0 as a module) through the
 ``bpy`` fixture; nothing is mocked. Each such test starts from an empty scene.
 """
+import os
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -23,6 +26,55 @@ def bpy():
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     return bpy
+
+
+# --------------------------------------------------------------------------------------------
+# Real glTF characters, imported once a session by Blender's own importer in a child process
+# --------------------------------------------------------------------------------------------
+#: The glTF characters in git (CC BY 4.0, Cesium): the figure is a sample rig, the simple one test data.
+GLTF_CHARACTERS = {"RiggedFigure.gltf": REPO / "sample_rigs", "RiggedSimple.gltf": REPO / "tests" / "data"}
+
+_IMPORT_GLTF = """
+import os, sys
+import bpy
+source, target = sys.argv[-2:]
+bpy.ops.wm.read_factory_settings(use_empty=True)
+ok = bpy.ops.import_scene.gltf(filepath=source) == {"FINISHED"}
+ok = ok and bpy.ops.wm.save_as_mainfile(filepath=target) == {"FINISHED"}
+sys.stdout.flush()
+os._exit(0 if ok else 3)
+"""
+
+
+@pytest.fixture(scope="session")
+def gltf_character(tmp_path_factory):
+    """``gltf_character(filename)``: a .blend of that glTF character as Blender's importer makes it,
+    for the bpy under test; a test opens it with ``bpy.ops.wm.open_mainfile``.
+
+    The import runs once a session, in a child process of the same Python. bpy 4.2.23's importer
+    crashed once (SIGSEGV at ``context.window.scene = ...`` in its ``create_bones``) late in a
+    long test process, and 450 imports in a fresh process did not; a crash there took the whole
+    suite with it. In a child a crash is that child's: it is retried once, and a second failure
+    fails the test with the child's output.
+    """
+    folder = tmp_path_factory.mktemp("gltf_characters")
+    made = {}
+
+    def get(filename):
+        if filename not in made:
+            source, target = GLTF_CHARACTERS[filename] / filename, folder / (filename + ".blend")
+            for _ in range(2):
+                proc = subprocess.run([sys.executable, "-c", _IMPORT_GLTF, str(source), str(target)],
+                                      capture_output=True, text=True, timeout=600, env=os.environ.copy())
+                if proc.returncode == 0 and target.is_file():
+                    break
+            else:
+                pytest.fail(f"Blender's glTF importer failed on {filename} twice (status {proc.returncode}):\n"
+                            + proc.stdout[-2000:] + proc.stderr[-2000:])
+            made[filename] = target
+        return made[filename]
+
+    return get
 
 
 # --------------------------------------------------------------------------------------------

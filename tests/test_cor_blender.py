@@ -217,14 +217,12 @@ def test_more_than_four_influences(bpy):
 
 
 @pytest.mark.parametrize("filename", ["RiggedSimple.gltf", "RiggedFigure.gltf"])
-def test_real_characters_bind_and_skin_finite(bpy, filename):
+def test_real_characters_bind_and_skin_finite(bpy, gltf_character, filename):
     import time
 
     from dqskin.blender import cor, skinning
 
-    candidates = [REPO / "sample_rigs" / filename, REPO / "tests" / "data" / filename]  # both tracked in git
-    path = next(p for p in candidates if p.exists())
-    assert bpy.ops.import_scene.gltf(filepath=str(path)) == {"FINISHED"}
+    assert bpy.ops.wm.open_mainfile(filepath=str(gltf_character(filename))) == {"FINISHED"}
     skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
     assert skinned
     scene = bpy.context.scene

@@ -10,7 +10,6 @@ measured errors (lines starting with ``max error``).
 import numpy as np
 import pytest
 
-from conftest import REPO, SHARED_RIGS
 from skinning_rigs import (
     TOLERANCE,
     add_armature_modifier,
@@ -169,14 +168,8 @@ def test_armature_and_mesh_with_their_own_transforms(bpy, scaled, parented):
     "filename, frames",
     [("RiggedSimple.gltf", (1, 15, 28, 40)), ("RiggedFigure.gltf", (1, 8, 16, 24))],
 )
-def test_real_gltf_characters(bpy, filename, frames):
-    # The repo ships both characters (CC BY 4.0, Cesium): the figure as a sample rig, the
-    # simple one as test data; the shared folder is preferred when it is there.
-    candidates = [SHARED_RIGS / filename, REPO / "sample_rigs" / filename, REPO / "tests" / "data" / filename]
-    path = next((p for p in candidates if p.exists()), None)
-    assert path is not None, f"{filename} is missing from {[str(p) for p in candidates]}"
-    result = bpy.ops.import_scene.gltf(filepath=str(path))
-    assert result == {"FINISHED"}
+def test_real_gltf_characters(bpy, gltf_character, filename, frames):
+    assert bpy.ops.wm.open_mainfile(filepath=str(gltf_character(filename))) == {"FINISHED"}
     skinned = [o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers)]
     assert skinned, f"{filename}: no skinned mesh imported"
     scene = bpy.context.scene

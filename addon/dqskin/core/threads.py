@@ -79,11 +79,6 @@ def submit(work, threads):
         return [_POOL.submit(work, t) for t in range(threads)]
 
 
-# ------------------------------------------------------------------------------------------------
-# Bones: Blender's mat4_to_dquat, vectorised over bones
-# ------------------------------------------------------------------------------------------------
-
-
 def run(count, task, threads, choosers=None, kind=None):
     """Call ``task(worker, i)`` for i in ``range(count)``, item i on worker ``i % n``.
 
