@@ -15,15 +15,29 @@ def test_bind_reads_the_weights(addon):
     bpy = addon
     mesh = candy_wrapper(bpy)["mesh"]
     activate(bpy, mesh)
-    mesh.dqskin.method = 'LBS'
     assert bpy.ops.dqskin.bind() == {'FINISHED'}
     s = mesh.dqskin
     assert s.is_bound and s.bind_armature == mesh.modifiers[0].object.name
     assert (s.bind_vertex_count, s.bind_bone_count, s.bind_max_influences) == (len(mesh.data.vertices), 2, 2)
-    assert s.method == 'DQS'  # the preferences' default, given on the first bind
+    assert s.method == 'DQS'  # never chosen: the preferences' method, given on the first bind
     s.method = 'LBS'
     bpy.ops.dqskin.bind()
     assert s.method == 'LBS'  # a rebind keeps the user's choice
+
+
+@pytest.mark.parametrize("method", ['LBS', 'COR'])
+def test_first_bind_keeps_a_method_chosen_before_it(addon, method):
+    """A method picked before the first bind is the user's choice: Bind keeps it (and, for CoR,
+    computes the centres), rather than giving the preferences' method."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    mesh.dqskin.method = method
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    assert mesh.dqskin.is_bound and mesh.dqskin.method == method
+    from dqskin.blender import cor
+
+    assert (cor.status(mesh) is not None) == (method == 'COR')
 
 
 def test_bind_from_the_armature_binds_its_mesh(addon):

@@ -44,7 +44,9 @@ class DQSKIN_OT_bind(Operator):
             return None
         settings = mesh_object.dqskin
         first_bind = not settings.is_bound
-        method = get_preferences(context).method if first_bind else settings.method
+        # A first bind gives the preferences' method, unless the mesh already has one of the user's choice.
+        chosen = not first_bind or settings.is_property_set("method")
+        method = settings.method if chosen else get_preferences(context).method
         self._state = dict(mesh=mesh_object, name=mesh_object.name, first=first_bind, method=method,
                            start=time.perf_counter())
         bind = bridge_bind.read_bind(mesh_object, progress=progress)

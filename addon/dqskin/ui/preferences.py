@@ -40,7 +40,7 @@ class DQSKIN_AP_preferences(bpy.types.AddonPreferences):
 
     method: EnumProperty(
         name="Method",
-        description="Skinning method given to a mesh when it is first bound",
+        description="Skinning method given to a mesh when it is first bound, unless one was chosen for it before",
         items=METHOD_ITEMS,
         default='DQS',
     )
