@@ -172,7 +172,7 @@ def load_config(path):
         _validated(validate.keys, entry, CHECK_KEYS, where)
         if "name" not in entry:
             raise ConfigError(f"{where}: needs a unique 'name' (it names the reference files)")
-        name = _validated(validate.string, entry["name"], f"{where}: name")
+        name = _validated(validate.relative_name, entry["name"], f"{where}: name")
         if name in seen:
             raise ConfigError(f"{where}: name '{name}' is also check {seen[name]}'s; give each check a unique "
                               f"'name' (it names the reference files)")

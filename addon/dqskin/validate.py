@@ -19,7 +19,7 @@ import numpy as np
 from .errors import DqskinError
 
 __all__ = ("BOUNDS", "number", "integer", "vector", "check", "resolution", "output_file", "finite_array",
-           "keys", "string", "choice", "strings", "tables", "toml_file", "output_folder")
+           "keys", "string", "relative_name", "choice", "strings", "tables", "toml_file", "output_folder")
 
 #: name -> (kind, low, high): the allowed range of a shared option, both ends included.
 #: Upper bounds are sane, not physical: a frame number Blender accepts (its MAXFRAME is 1 048 574),
@@ -260,6 +260,17 @@ def string(value, where):
         _fail(where, f"expected a string, got {_kind(value)}")
     if not value.strip():
         _fail(where, "is empty; give a name")
+    return value
+
+
+def relative_name(value, where):
+    """A non-empty string that names a file below a folder: ``/`` may group names into subfolders,
+    but no part may be empty, ``.`` or ``..``, and no ``\\`` or NUL (it must not reach outside the folder)."""
+    string(value, where)
+    parts = value.split("/")
+    if "\\" in value or "\0" in value or any(part.strip() in ("", ".", "..") for part in parts):
+        _fail(where, f"'{value}' is not a name below the references and output folders: '/' may separate "
+                     "non-empty parts, but no part may be '.' or '..', and no '\\'")
     return value
 
 
