@@ -338,8 +338,8 @@ _RIG = '[[check]]\nname = "a"\nrig = "elbow"\n'
     (_RIG + 'objects = "Body"\n', "objects: expected a list of names (e.g. [\"Body\"]), got a string ('Body')"),
     ("references = 5\n" + _RIG, "bad.toml: references: expected a string, got a number (5)"),
     ('[[check]]\nname = ""\nrig = "elbow"\n', "bad.toml: check 1: name: is empty"),
-    # a name is a path below the references and output folders: it must not leave them
-    ('[[check]]\nname = "../../escape"\nrig = "elbow"\n', "bad.toml: check 1: name: '../../escape' is not a name below"),
+    # a name is a path below the references and output folders
+    ('[[check]]\nname = "../../escape"\nrig = "elbow"\n', "check 1: name: '../../escape' is not a name below"),
     ('[[check]]\nname = "/tmp/x"\nrig = "elbow"\n', "check 1: name: '/tmp/x' is not a name below"),
     ('[[check]]\nname = "a/./b"\nrig = "elbow"\n', "check 1: name: 'a/./b' is not a name below"),
     ('[[check]]\nname = "a"\nrig = "elbow"\nskinner = 1\n', "skinner: expected one of dqskin, modifier"),

@@ -583,6 +583,27 @@ def _reports(capsys):
     return capsys.readouterr()
 
 
+@pytest.mark.parametrize("bound", [False, True])
+def test_centres_computed_by_apply_leave_with_removal_unless_a_bind_keeps_them(addon, bound):
+    """Apply with "cor" on a mesh without kept centres computes them (the bind's, kept with the .blend);
+    Remove takes them away again when no bind holds them: the mesh ends as it began. A bound mesh
+    keeps its centres (the bind's, computed once, reused by the Skinner, preview and bake)."""
+    from dqskin.blender import cor
+
+    arm, mesh = three_bone_rig()
+    _activate(mesh)
+    if bound:
+        mesh.dqskin.method = 'COR'
+        assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    attributes, record = sorted(a.name for a in mesh.data.attributes), sorted(mesh.data.keys())
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    assert cor.status(mesh) is not None
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert sorted(a.name for a in mesh.data.attributes) == attributes
+    assert sorted(mesh.data.keys()) == record
+    assert (cor.status(mesh) is not None) == bound
+
+
 def test_operator_applies_the_mesh_method_and_removes(addon):
     arm, mesh = three_bone_rig()
     before = modifier_dump(mesh)

@@ -318,8 +318,12 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
     if refused:
         raise SkinningError(refused)
+    centres_made = False  # the bind's kept centres were made by this Apply (removal takes them away)
     if method == "cor":
         if centers is None:
+            from . import cor as _cor
+
+            centres_made = _cor.status(mesh_object) is None
             centers = default_centers(mesh_object, arm, progress)
         centers = _check_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
@@ -355,6 +359,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
         else:
             record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
             record["cor"]["signature"] = signature
+            record["cor"]["centres_made"] = centres_made
             record["cor"]["engine"] = "nodes"  # (refresh_weights skips a record of the removed "modifiers")
         _save_record(mesh_object, record)
         if record["active"]:
@@ -584,6 +589,11 @@ def _restore(mesh_object, record):
     if not cor:
         return
     _restore_centers(mesh_object.data, cor.get("attribute"))
+    settings = getattr(mesh_object, "dqskin", None)
+    if cor.get("centres_made") and not getattr(settings, "is_bound", False):
+        from . import cor as _cor
+
+        _cor.remove(mesh_object)  # computed for this Apply alone, and no bind has taken them since
     for name in cor.get("slot_attributes") or ():
         attr = mesh_object.data.attributes.get(name)
         if attr is not None:
