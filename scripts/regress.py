@@ -66,7 +66,7 @@ _REPO = _script_support.REPO
 import numpy as np  # noqa: E402
 
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
-from batch.frames import parse_frames  # noqa: E402      the scripts' one frame parser
+from batch.frames import compact, parse_frames  # noqa: E402      the scripts' one frame parser
 from dqskin import validate  # noqa: E402
 from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
@@ -241,7 +241,7 @@ def pick_frames(scene, wanted, measure_frames=None):
     if isinstance(wanted, list):
         outside = [f for f in wanted if not first <= f <= last]
         if outside:
-            raise CheckError(f"frames {outside} outside the scene's range {first}-{last}")
+            raise CheckError(f"frames {compact(outside)} outside the scene's range {first}-{last}")
         return wanted
     pool = list(measure_frames) if measure_frames else list(range(first, last + 1))
     if len(pool) <= wanted:

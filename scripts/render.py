@@ -52,7 +52,7 @@ import _script_support  # noqa: E402
 
 _script_support.use_checkout_package()
 
-from batch.frames import frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
+from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 
@@ -201,16 +201,12 @@ def choose_frames(scene, args):
     frames = parse_frames(args.frames) if args.frames is not None else list(range(first, last + 1))
     outside = [f for f in frames if not first <= f <= last]
     if outside:
-        raise UsageError(f"--frames: {_compact(outside)} outside the scene's frame range "
+        raise UsageError(f"--frames: {compact(outside)} outside the scene's frame range "
                          f"{first}-{last}")
     mine = shard_frames(frames, *parse_shard(args.shard)) if args.shard else frames
     return frames, mine
 
 
-def _compact(frames):
-    if len(frames) <= 4:
-        return ", ".join(map(str, frames))
-    return f"{frames[0]}..{frames[-1]} ({len(frames)} frames)"
 
 
 def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
@@ -252,10 +248,10 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
     missing = [f for f, p in zip(frames, paths) if not os.path.isfile(p)]
     if missing and strict:
         raise UsageError(f"--assemble: {len(missing)} of {len(frames)} frames are not in {out_dir} "
-                         f"({_compact(missing)}); render them first")
+                         f"({compact(missing)}); render them first")
     if missing:
         log(f"note: contact sheet and animation skipped: {len(missing)} of {len(frames)} frames "
-            f"not rendered yet ({_compact(missing)}); run with --assemble when all shards are done")
+            f"not rendered yet ({compact(missing)}); run with --assemble when all shards are done")
         return []
     images = [bf.read_rgb(p) for p in paths]
     scratch = tempfile.mkdtemp(prefix=".dqskin_assemble_", dir=out_dir)   # not TMPDIR: it may be full

@@ -69,6 +69,9 @@ def test_shard_frames_partition_any_frame_list():
             assert sorted(flat) == frames and len(flat) == len(set(flat))
     assert script.parse_frames("1-3,7,5-6,3") == [1, 2, 3, 5, 6, 7]
     assert script.parse_shard("2/3") == (2, 3)
+    # messages name at most 4 frames one by one (render.py and regress.py say the same)
+    assert script.compact([30]) == "30" and script.compact([1, 5, 9, 12]) == "1, 5, 9, 12"
+    assert script.compact(range(29, 501)) == "29..500 (472 frames)"
 
 
 def test_frame_specs_outside_blenders_frame_range_are_refused_before_any_work():

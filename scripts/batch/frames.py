@@ -21,7 +21,7 @@ import numpy as np
 from dqskin import validate
 from dqskin.errors import DqskinError, RenderSetupError
 
-__all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "frame_name", "partial_path",
+__all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "compact", "frame_name", "partial_path",
            "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame",
            "remove_partials")
 
@@ -89,6 +89,14 @@ def parse_shard(spec):
 def shard_frames(frames, index, count):
     """The frames of shard ``index`` (1-based) of ``count``: ``frames[index - 1::count]``."""
     return list(frames)[index - 1::count]
+
+
+def compact(frames):
+    """Frames for a message: all of them up to 4 (``"1, 5, 9"``), else ``"38..5000 (4963 frames)"``."""
+    frames = list(frames)
+    if len(frames) <= 4:
+        return ", ".join(map(str, frames))
+    return f"{frames[0]}..{frames[-1]} ({len(frames)} frames)"
 
 
 def frame_name(frame):
