@@ -402,6 +402,21 @@ def test_gltf_with_two_skinned_meshes_leaves_nothing_behind(bpy, tmp_path):
     assert _data_counts(bpy) == before
 
 
+def test_gltf_rig_builds_in_the_default_startup_file(bpy):
+    """Blender's startup file has "Collection" active (not the scene collection): the importer added
+    its bone-shape sphere there and then failed to unlink it from the scene collection, so the
+    rigged figure could not be built in a new file. The user's active collection comes back."""
+    from dqskin.blender import sample_rigs
+
+    bpy.ops.wm.read_factory_settings()  # the startup file: Cube, Light, Camera in "Collection"
+    view_layer = bpy.context.view_layer
+    assert view_layer.active_layer_collection.name == "Collection"
+    rig = sample_rigs.build("rigged_figure")
+    assert rig["mesh"].type == "MESH" and rig["armature"].type == "ARMATURE"
+    assert view_layer.active_layer_collection.name == "Collection"
+    assert {"Cube", "Light", "Camera"} <= {o.name for o in bpy.data.objects}
+
+
 def test_gltf_importer_failure_leaves_nothing_behind(bpy, tmp_path):
     import json
 

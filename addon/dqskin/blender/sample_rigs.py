@@ -578,6 +578,23 @@ def _scene_shown(scene):
         window.scene = shown
 
 
+@contextlib.contextmanager
+def _root_collection_active(view_layer):
+    """The scene collection is ``view_layer``'s active collection for the duration (then the user's again).
+
+    The importer adds its bone-shape sphere with an operator, into the active collection, and then
+    unlinks it from ``context.collection`` (the scene collection of the override): with another
+    collection active, as in the default startup file ("Collection"), the unlink failed and so did
+    the import.
+    """
+    active = view_layer.active_layer_collection
+    view_layer.active_layer_collection = view_layer.layer_collection
+    try:
+        yield
+    finally:
+        view_layer.active_layer_collection = active
+
+
 def _import_gltf(d, scene):
     """Passes 3-5 for a glTF rig: Blender's importer makes armature, mesh, groups, modifier, action.
 
@@ -597,13 +614,17 @@ def _import_gltf(d, scene):
     if lend_bool:
         np.bool = bool
     try:
-        with _scene_shown(scene), bpy.context.temp_override(**_context(scene)):
+        override = _context(scene)
+        with _scene_shown(scene), _root_collection_active(override["view_layer"]), \
+                bpy.context.temp_override(**override):
             result = bpy.ops.import_scene.gltf(filepath=str(path))
         if "FINISHED" not in result:
             raise RuntimeError(f"the import ended with {sorted(result)}")
     except RuntimeError as error:
         _remove_added(before)
-        reason = str(error).strip().splitlines()[-1] if str(error).strip() else "unknown error"
+        # The operator's error holds the importer's traceback, then "Location: .../bpy/ops.py:N".
+        lines = [ln.strip() for ln in str(error).splitlines() if ln.strip() and not ln.strip().startswith("Location:")]
+        reason = lines[-1] if lines else "unknown error"
         raise SampleRigError(f"{path.name}: Blender's glTF importer failed: {reason}") from error
     finally:
         if lend_bool:
