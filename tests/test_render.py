@@ -267,7 +267,8 @@ def test_cycles_renders_repeatably_with_a_fixed_seed(blends, tmp_path):
 
 # --- errors ---------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["missing", "not_blend", "outside", "no_skin", "shard", "frames", "huge"])
+@pytest.mark.parametrize("case", ["missing", "not_blend", "outside", "no_skin", "shard", "frames", "huge",
+                                  "objects", "methods", "assemble"])
 def test_errors_are_one_clear_line(blends, tmp_path, case):
     args, needle = {
         "missing": ((tmp_path / "nope.blend",), "no such file"),
@@ -277,11 +278,14 @@ def test_errors_are_one_clear_line(blends, tmp_path, case):
         "shard": ((blends["tiny"], "--shard", "0/3"), "--shard"),
         "frames": ((blends["tiny"], "--frames", "3-x"), "--frames"),
         "huge": ((blends["tiny"], "--frames", "1-99999999999"), "--frames: 99999999999 is out of range"),
+        "objects": ((blends["tiny"], "--objects", "Nope"), "Nope"),
+        "methods": ((blends["tiny"], "--method", "compare", "--methods", "lbs"), "--methods"),
+        "assemble": ((blends["tiny"], "--assemble"), "--assemble: 12 of 12 frames are not in"),
     }[case]
     result = run_script(RENDER, *args, "--skinner", "modifier", "-o", tmp_path / "out", *TINY)
     _assert_clean_error(result, needle)
     assert result.returncode == 2
-    assert not list((tmp_path / "out").glob("frame_*")) if (tmp_path / "out").exists() else True
+    assert not (tmp_path / "out").exists()  # a refused run makes no output folder
 
 
 @pytest.mark.parametrize("option, value, needle", [
@@ -296,7 +300,7 @@ def test_numeric_options_are_validated_in_one_line(blends, tmp_path, option, val
     result = run_script(RENDER, blends["tiny"], "--frames", "1", "-o", tmp_path / "out", *TINY, option, value)
     _assert_clean_error(result, needle)
     assert result.returncode == 2
-    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("frame_*"))
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.fixture
@@ -417,7 +421,7 @@ def test_blender_failing_to_write_is_one_line_and_leaves_no_file(blends, tmp_pat
                             capture_output=True, text=True, timeout=300, cwd=REPO)
     _assert_clean_error(result, "Blender could not write", "Cannot write image: simulated")
     assert result.returncode == 1
-    assert [p for p in os.listdir(out) if "frame" in p] == []
+    assert not out.exists()  # no frame, no partial file, and the folder the run made is gone again
 
 
 # --- retry and cancel (a render farm does both) --------------------------------------------
