@@ -39,8 +39,9 @@ _script_support.use_checkout_package()
 REPO = _script_support.REPO
 PROG = "farm.py"
 SPEC = "jobtemplate-2023-09"
-METHODS = ("lbs", "dqs", "blend", "compare")
-BAKE_METHODS = ("lbs", "dqs", "blend")
+METHODS = ("lbs", "dqs", "cor", "blend", "compare")  # render.py's
+BAKE_METHODS = ("lbs", "dqs", "cor", "blend")
+REGRESS_METHODS = "lbs,dqs,cor"  # regress.py's default checks
 WORKER = os.path.join(SCRIPTS, "farm_templates", "render_baked.py")
 BUNDLE_FILES = ("template.yaml", "parameter_values.yaml", "asset_references.yaml")
 CANCEL = {"mode": "NOTIFY_THEN_TERMINATE", "notifyPeriodInSeconds": 10}
@@ -347,7 +348,9 @@ def command_bundle(args):
         raise FarmError(f"--chunk: {args.chunk}; a chunk holds at least 1 frame")
     first, last = parse_frame_range(args.frames)
     if args.bake and args.method not in BAKE_METHODS:
-        raise FarmError(f"--bake --method {args.method}: a bake plays one method; choose lbs, dqs or blend")
+        raise FarmError(f"--bake --method {args.method}: a bake plays one method; choose {', '.join(BAKE_METHODS)}")
+    if args.worker != "bpy" and not args.bake:
+        raise FarmError(f"--worker {args.worker}: only with --bake (without it every task runs render.py on bpy)")
     render_script = _load_script("render")
     options = set(render_script.build_parser()._option_string_actions)
     engines = render_script.build_parser()._option_string_actions["--engine"].choices
@@ -666,7 +669,7 @@ def build_parser():
     r.add_argument("--output", required=True, help="report folder")
     r.add_argument("--bundle", required=True)
     r.add_argument("--rigs", help="sample rigs, comma separated (default: all)")
-    r.add_argument("--methods", default="lbs,dqs")
+    r.add_argument("--methods", default=REGRESS_METHODS, help=f"methods checked per rig (default {REGRESS_METHODS})")
     r.add_argument("--references", help="reference folder (default tests/references)")
     r.add_argument("--frames-per-rig", type=int, default=3)
     r.add_argument("--resolution", default="320x240")

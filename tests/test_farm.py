@@ -89,7 +89,7 @@ def _poison(folder):
 # --- bundles and openjd check -----------------------------------------------------------------
 
 @needs_openjd
-@pytest.mark.parametrize("variant", ["rig", "blend", "bake", "bake_blender_binary", "regress"])
+@pytest.mark.parametrize("variant", ["rig", "blend", "bake", "bake_blender_binary", "regress", "cor"])
 def test_every_bundle_we_write_passes_openjd_check(tmp_path, tiny_blend, variant):
     out, bundle = tmp_path / "out", tmp_path / "bundle"
     common = ("--output", out, "--bundle", bundle)
@@ -98,7 +98,8 @@ def test_every_bundle_we_write_passes_openjd_check(tmp_path, tiny_blend, variant
     else:
         source = tiny_blend if variant == "blend" else "candy_wrapper"
         extra = {"bake": ("--bake",), "bake_blender_binary": ("--bake", "--worker", "blender")}.get(variant, ())
-        result = _bundle("bundle", source, "--method", "dqs", "--frames", "1-12", "--chunk", "4", *common, *extra)
+        method = "cor" if variant == "cor" else "dqs"  # every method of render.py, Centers of Rotation too
+        result = _bundle("bundle", source, "--method", method, "--frames", "1-12", "--chunk", "4", *common, *extra)
     assert result.returncode == 0, result.stderr
     assert sorted(os.listdir(bundle)) == ["asset_references.yaml", "parameter_values.yaml", "template.yaml"]
     assert not out.exists()                         # the bundle names the output; the job makes it
@@ -174,7 +175,7 @@ def test_a_template_with_a_wrong_field_fails_openjd_check(tmp_path, rig_bundle, 
 
 @pytest.mark.parametrize("case", ["missing_blend", "not_blend", "unknown_rig", "backwards", "not_a_range",
                                   "outside_scene", "chunk_0", "output_under_a_file", "output_unwritable",
-                                  "bake_compare", "bundle_not_empty"])
+                                  "bake_compare", "worker_without_bake", "bundle_not_empty"])
 def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, case):
     source, frames, chunk = "candy_wrapper", "1-12", "4"
     out, bundle, extra = tmp_path / "out", tmp_path / "bundle", ()
@@ -201,6 +202,8 @@ def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, case):
         out, needle = "/proc/dqskin_farm_out", "is not writable"
     elif case == "bake_compare":
         extra, needle = ("--bake", "--method", "compare"), "--bake --method compare"
+    elif case == "worker_without_bake":
+        extra, needle = ("--worker", "blender"), "--worker blender: only with --bake"
     else:
         bundle.mkdir()
         (bundle / "notes.txt").write_text("mine")
@@ -476,6 +479,16 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
             assert "class='failed'" not in report
         for src in re.findall(r"<img src='([^']+)'", report):          # the images the merged report shows
             assert (tmp_path / f"farm{altered}" / src).is_file(), src
+
+
+def test_the_farm_offers_the_methods_of_the_scripts_it_runs():
+    """farm.py's choices are render.py's and regress.py's: a job can farm Centers of Rotation, and a
+    farmed regression checks what regress.py checks by default."""
+    farm, render = load_script(REPO / "scripts" / "farm.py"), load_script(RENDER)
+    regress = load_script(REPO / "scripts" / "regress.py")
+    assert set(farm.METHODS) == set(render.build_parser()._option_string_actions["--method"].choices)
+    assert farm.REGRESS_METHODS.split(",") == list(regress.DEFAULT_METHODS)
+    assert "cor" in farm.BAKE_METHODS
 
 
 def test_farm_script_has_no_import_of_dqskin_at_module_level():
