@@ -93,6 +93,21 @@ def test_compare_errors_are_reported(addon):
     assert _names(bpy) == before
 
 
+def test_a_reference_asked_for_must_be_among_the_methods(addon):
+    """An explicit reference outside the methods compared is refused (it used to be replaced by DQS in
+    silence); the panel's stored reference still falls back when the methods change."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    before = _names(bpy)
+    with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: the reference COR is not among the methods "
+                                           r"compared \(LBS, DQS\); add it or choose one of them"):
+        bpy.ops.dqskin.compare(methods={'LBS', 'DQS'}, reference='COR')
+    assert _names(bpy) == before
+    mesh.dqskin.comparison.reference = 'COR'
+    assert bpy.ops.dqskin.compare(methods={'LBS', 'DQS'}) == {'FINISHED'}
+
+
 def test_compare_from_a_copy_acts_on_its_source(addon):
     bpy = addon
     mesh = candy_wrapper(bpy)["mesh"]

@@ -111,7 +111,12 @@ class DQSKIN_OT_compare(Operator):
         if len(methods) < 2:
             self.report({'ERROR'}, f"{mesh_object.name}: choose two or three methods to compare")
             return {'CANCELLED'}
-        if reference not in methods:
+        if reference not in methods and self.reference != 'DEFAULT':  # asked for by name: not silently another
+            self.report({'ERROR'}, f"{mesh_object.name}: the reference {reference.upper()} is not among the methods "
+                                   f"compared ({', '.join(m.upper() for m in compare.METHODS if m in methods)}); "
+                                   "add it or choose one of them")
+            return {'CANCELLED'}
+        if reference not in methods:  # the panel's reference, from an earlier choice of methods
             reference = "dqs" if "dqs" in methods else methods[0]
         try:
             # Labels face the 3D view the user compares in, copies side by side across it.
