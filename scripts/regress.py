@@ -184,6 +184,10 @@ def load_config(path):
                             ("lbs", "dqs", "cor", "blend", "compare"))
         skinner = _validated(validate.choice, entry.get("skinner", "dqskin"), f"{where}: skinner",
                              ("dqskin", "modifier"))
+        if skinner == "modifier" and method in ("cor", "blend"):  # a mistake of the config, not a failed check
+            what = "Centers of Rotation" if method == "cor" else "per-vertex LBS/DQS blend"
+            raise ConfigError(f"{where}: method '{method}' needs skinner 'dqskin'; Blender's Armature modifier "
+                              f"has no {what}")
         blend_group = entry.get("blend_group")
         if blend_group is not None:
             blend_group = _validated(validate.string, blend_group, f"{where}: blend_group")

@@ -343,6 +343,8 @@ _RIG = '[[check]]\nname = "a"\nrig = "elbow"\n'
     ('[[check]]\nname = "/tmp/x"\nrig = "elbow"\n', "check 1: name: '/tmp/x' is not a name below"),
     ('[[check]]\nname = "a/./b"\nrig = "elbow"\n', "check 1: name: 'a/./b' is not a name below"),
     ('[[check]]\nname = "a"\nrig = "elbow"\nskinner = 1\n', "skinner: expected one of dqskin, modifier"),
+    (_RIG + 'method = "cor"\nskinner = "modifier"\n',
+     "check 1 (a): method 'cor' needs skinner 'dqskin'; Blender's Armature modifier has no Centers of Rotation"),
 ])
 def test_config_mistakes_are_one_line_naming_file_check_value_and_allowed(tmp_path, text, needle):
     config = tmp_path / "bad.toml"

@@ -313,8 +313,9 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     state = stack_state(mesh_object)
     mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, state)
     if method == "blend" and (not blend_group or blend_group not in mesh_object.vertex_groups):
-        raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (got {blend_group!r}); "
-                            "pick an existing group")
+        named = f"'{blend_group}' is not one of its vertex groups" if blend_group else "none is set"
+        raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (the per-vertex LBS/DQS "
+                            f"factor), and {named}; set Blend Group to an existing group")
     refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
     if refused:
         raise SkinningError(refused)
