@@ -190,6 +190,17 @@ def test_zero_scale_bone_gives_no_nan(bpy):
     assert np.abs(ours[only_b1] - lbs[only_b1]).max() <= 1e-5
 
 
+def test_a_vertex_at_nan_is_named_and_no_centres_are_kept(bpy):
+    from dqskin.blender import cor, skinning
+    from dqskin.errors import SkinningError
+
+    arm, mesh = two_bone_cylinder(bpy)
+    mesh.data.vertices[7].co = (float("nan"), 0.0, 0.0)
+    with pytest.raises(SkinningError, match=r"vertex 7 is at \(nan, 0, 0\), not a finite position; 1 such in all"):
+        skinning.skin(mesh, "cor")
+    assert cor.status(mesh) is None
+
+
 def test_more_than_four_influences(bpy):
     from dqskin.blender import skinning
 

@@ -136,6 +136,12 @@ class Job:
         from ..core import cor as core_cor
 
         start = time.perf_counter()
+        bad = ~np.isfinite(self.positions).all(axis=1)
+        if bad.any():  # named here: the core would only say that some point is not finite
+            first = int(np.flatnonzero(bad)[0])
+            x, y, z = (float(v) for v in self.positions[first])
+            raise SkinningError(f"{self.mesh_name}: vertex {first} is at ({x:.6g}, {y:.6g}, {z:.6g}), not a finite "
+                                f"position; {int(bad.sum())} such in all; fix that vertex (Edit Mode) and bind again")
         try:
             triangles = core_cor.triangulate(*self.polygons)
             result = core_cor.rotation_centers(
