@@ -40,6 +40,17 @@ def test_first_bind_keeps_a_method_chosen_before_it(addon, method):
     assert (cor.status(mesh) is not None) == (method == 'COR')
 
 
+def test_choosing_the_default_method_is_a_choice_the_first_bind_keeps(addon):
+    """Set Method to the value a mesh already has by default (DQS) still records it as chosen: with
+    other preferences, the first bind must not replace it."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    assert not mesh.dqskin.is_property_set("method") and mesh.dqskin.method == 'DQS'
+    assert bpy.ops.dqskin.method_set(method='DQS') == {'FINISHED'}
+    assert mesh.dqskin.is_property_set("method")
+
+
 def test_bind_from_the_armature_binds_its_mesh(addon):
     bpy = addon
     rig = candy_wrapper(bpy)

@@ -259,8 +259,8 @@ class DQSKIN_OT_method_set(Operator):
 
                 raise SkinningError(f"{mesh_object.name}: linked from '{mesh_object.library.filepath}'; "
                                     "make a library override to change its settings")
-            if mesh_object.dqskin.method == self.method:
-                return f"already {name}"
+            if mesh_object.dqskin.method == self.method and mesh_object.dqskin.is_property_set("method"):
+                return f"already {name}"  # (a default value is written: it is the user's choice at the first bind)
             showing = live.is_active(mesh_object)
             mesh_object.dqskin.method = self.method  # its update re-skins a live preview
             if showing and not live.is_active(mesh_object):  # the preview could not follow: it is off, say why
