@@ -598,10 +598,18 @@ def test_centres_computed_by_apply_leave_with_removal_unless_a_bind_keeps_them(a
     attributes, record = sorted(a.name for a in mesh.data.attributes), sorted(mesh.data.keys())
     assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
     assert cor.status(mesh) is not None
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}  # a re-apply uses the same centres
+    assert cor.status(mesh) is not None
     assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
     assert sorted(a.name for a in mesh.data.attributes) == attributes
     assert sorted(mesh.data.keys()) == record
     assert (cor.status(mesh) is not None) == bound
+    # CoR replaced by another method: the centres it made go with it
+    assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
+    assert bpy.ops.dqskin.apply_to_stack(method='LBS') == {'FINISHED'}
+    assert (cor.status(mesh) is not None) == bound
+    assert bpy.ops.dqskin.remove_from_stack() == {'FINISHED'}
+    assert sorted(a.name for a in mesh.data.attributes) == attributes and sorted(mesh.data.keys()) == record
 
 
 def test_operator_applies_the_mesh_method_and_removes(addon):
@@ -649,7 +657,8 @@ def test_operator_reports_and_changes_nothing_on_bad_input(addon):
     mesh.dqskin.method = 'BLEND'
     mesh.dqskin.blend_group = ""
     _activate(mesh)
-    with pytest.raises(RuntimeError, match="blend needs its vertex group"):  # bpy.ops turns ERROR reports into this
+    with pytest.raises(RuntimeError, match=r"blend needs its vertex group \(the per-vertex LBS/DQS factor\), "
+                                           r"and none is set; set Blend Group"):  # bpy.ops: ERROR reports
         bpy.ops.dqskin.apply_to_stack()
     assert modifier_dump(mesh) == before and stack.stack_state(mesh) is None
     bpy.context.view_layer.objects.active = None
@@ -774,7 +783,7 @@ def test_a_refused_reapply_keeps_the_stack_there():
     arm, mesh, bind, centers = _cor_setup()
     stack.apply_to_stack(mesh, "cor", centers=centers)
     applied = modifier_dump(mesh), stack.stack_state(mesh)
-    with pytest.raises(stack.SkinningError, match="blend needs its vertex group"):
+    with pytest.raises(stack.SkinningError, match="blend needs its vertex group .*'nope' is not one of its vertex"):
         stack.apply_to_stack(mesh, "blend", blend_group="nope")
     with pytest.raises(stack.SkinningError, match="NaN"):
         stack.apply_to_stack(mesh, "cor", centers=np.full_like(centers, np.nan))

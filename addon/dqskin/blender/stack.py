@@ -324,12 +324,13 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
         if centers is None:
             from . import cor as _cor
 
-            centres_made = _cor.status(mesh_object) is None
+            earlier = ((state or {}).get("cor") or {}).get("centres_made", False)  # a CoR stack re-applied
+            centres_made = earlier or _cor.status(mesh_object) is None
             centers = default_centers(mesh_object, arm, progress)
         centers = _check_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
     if state is not None:
-        remove_from_stack(mesh_object)
+        remove_from_stack(mesh_object, keep_centres=centres_made)  # (this Apply uses them)
         mod = mesh_object.modifiers[modifier_settings(mesh_object).modifier_name]
     modifiers = mesh_object.modifiers
     record = {
@@ -367,6 +368,8 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             modifiers.active = modifiers[record["active"]]
     except Exception:
         _restore(mesh_object, record)
+        if centres_made:
+            _drop_made_centres(mesh_object)
         raise
     mesh_object.update_tag()
     return record
@@ -567,6 +570,15 @@ def _restore_centers(mesh, outcome):
         mesh.attributes.remove(mesh.attributes[SAVED_CENTER_ATTRIBUTE])
 
 
+def _drop_made_centres(mesh_object):
+    """Remove the kept centres an Apply computed, unless a bind has taken them since (they are then
+    the bind's, kept with the .blend)."""
+    if not getattr(getattr(mesh_object, "dqskin", None), "is_bound", False):
+        from . import cor as _cor
+
+        _cor.remove(mesh_object)
+
+
 def _restore(mesh_object, record):
     import bpy
 
@@ -590,11 +602,6 @@ def _restore(mesh_object, record):
     if not cor:
         return
     _restore_centers(mesh_object.data, cor.get("attribute"))
-    settings = getattr(mesh_object, "dqskin", None)
-    if cor.get("centres_made") and not getattr(settings, "is_bound", False):
-        from . import cor as _cor
-
-        _cor.remove(mesh_object)  # computed for this Apply alone, and no bind has taken them since
     for name in cor.get("slot_attributes") or ():
         attr = mesh_object.data.attributes.get(name)
         if attr is not None:
@@ -633,15 +640,19 @@ def meshes_of_rig(armature_object, objects=None):
             and any(m.type == "ARMATURE" and m.object == armature_object for m in o.modifiers)]
 
 
-def remove_from_stack(mesh_object):
+def remove_from_stack(mesh_object, keep_centres=False):
     """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: modifier order,
     every setting of the Armature modifier, the active modifier; remove what dqskin added (modifiers,
-    helpers, node group, collection, centre attribute). Returns False when there was nothing to remove."""
+    helpers, node group, collection, centre attribute, and the centres an Apply computed for a mesh that
+    no bind holds, unless ``keep_centres``: a re-apply uses them). Returns False when there was nothing
+    to remove."""
     record = stack_state(mesh_object)
     if record is None:
         return False
     _armature_modifier(mesh_object, record["armature_modifier"])
     _restore(mesh_object, record)
+    if (record.get("cor") or {}).get("centres_made") and not keep_centres:
+        _drop_made_centres(mesh_object)
     _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
