@@ -207,8 +207,6 @@ def choose_frames(scene, args):
     return frames, mine
 
 
-
-
 def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     """Render ``frames`` to ``out_dir`` with progress lines; returns the written paths.
 
@@ -311,7 +309,7 @@ def run(args, log=print):
     label, scene, meshes = open_source(args.source)
     out_dir = os.path.abspath(args.output or os.path.join("out", "render", f"{label}_{args.method}"))
     frames, mine = choose_frames(scene, args)
-    # The output folder is made just before the first frame is rendered: a refused run leaves none.
+    # The output folder is made just before the first frame is rendered: a refused run makes none.
     if args.assemble:
         assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log,
                  strict=True)
@@ -347,14 +345,8 @@ def run(args, log=print):
     opened = f" ({bpy.data.filepath})" if bpy.data.filepath else ""  # the file Blender read (farm path mapping)
     log(f"{label}{opened}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
         f"{args.engine} {resolution[0]}x{resolution[1]} -> {out_dir}")
-    made = not os.path.isdir(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    try:
-        render_frames(scene, stage, mine, out_dir, args.verbose, log)
-    except BaseException:
-        if made and not os.listdir(out_dir):  # nothing rendered into the folder this run made
-            os.rmdir(out_dir)
-        raise
+    os.makedirs(out_dir, exist_ok=True)  # (not removed on a failed frame: farm tasks share the folder)
+    render_frames(scene, stage, mine, out_dir, args.verbose, log)
     if not (args.no_sheet and args.no_animation):
         assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
     return EXIT_OK
