@@ -245,7 +245,7 @@ def pick_frames(scene, wanted, measure_frames=None):
     if isinstance(wanted, list):
         outside = [f for f in wanted if not first <= f <= last]
         if outside:
-            raise CheckError(f"frames {compact(outside)} outside the scene's range {first}-{last}")
+            raise CheckError(f"frames: {compact(outside)} outside the scene's range {first}-{last}")
         return wanted
     pool = list(measure_frames) if measure_frames else list(range(first, last + 1))
     if len(pool) <= wanted:

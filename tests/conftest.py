@@ -12,7 +12,6 @@ import sys
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-SHARED_RIGS = REPO.parent / "shared" / "rigs"
 
 
 @pytest.fixture

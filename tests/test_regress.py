@@ -280,7 +280,7 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     both = _config(tmp_path / "b.toml", [_check("tiny/late", blends["tiny"], frames=(30,)), good], refs)
     result = run_script(REGRESS, "--config", both, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1 and _summary(result.stdout) == (1, 1), result.stdout
-    assert "check 1 (tiny/late): frames 30 outside the scene's range 1-12" in result.stdout
+    assert "check 1 (tiny/late): frames: 30 outside the scene's range 1-12" in result.stdout
     assert "tiny/late" in (tmp_path / "out" / "report.html").read_text()
 
 
@@ -342,6 +342,7 @@ _RIG = '[[check]]\nname = "a"\nrig = "elbow"\n'
     ('[[check]]\nname = "../../escape"\nrig = "elbow"\n', "check 1: name: '../../escape' is not a name below"),
     ('[[check]]\nname = "/tmp/x"\nrig = "elbow"\n', "check 1: name: '/tmp/x' is not a name below"),
     ('[[check]]\nname = "a/./b"\nrig = "elbow"\n', "check 1: name: 'a/./b' is not a name below"),
+    ('[[check]]\nname = "C:x"\nrig = "elbow"\n', "check 1: name: 'C:x' is not a name below"),
     ('[[check]]\nname = "a"\nrig = "elbow"\nskinner = 1\n', "skinner: expected one of dqskin, modifier"),
     (_RIG + 'method = "cor"\nskinner = "modifier"\n',
      "check 1 (a): method 'cor' needs skinner 'dqskin'; Blender's Armature modifier has no Centers of Rotation"),

@@ -428,8 +428,9 @@ def test_gltf_importer_failure_leaves_nothing_behind(bpy, tmp_path):
     (tmp_path / "garbage.gltf").write_text("{ not json")
     before = _data_counts(bpy)
     for name in ("broken.gltf", "garbage.gltf"):
-        with pytest.raises(sample_rigs.SampleRigError, match=f"{name}: Blender's glTF importer failed"):
+        with pytest.raises(sample_rigs.SampleRigError, match=f"{name}: Blender's glTF importer failed: .") as error:
             sample_rigs.build(str(_gltf_definition(tmp_path, name)))
+        assert "Location:" not in str(error.value), str(error.value)  # the importer's error, not where it was
         assert _data_counts(bpy) == before, name
 
 

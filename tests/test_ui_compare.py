@@ -100,7 +100,7 @@ def test_a_reference_asked_for_must_be_among_the_methods(addon):
     mesh = candy_wrapper(bpy)["mesh"]
     activate(bpy, mesh)
     before = _names(bpy)
-    with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: the reference COR is not among the methods "
+    with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: the reference CoR is not among the methods "
                                            r"compared \(LBS, DQS\); add it or choose one of them"):
         bpy.ops.dqskin.compare(methods={'LBS', 'DQS'}, reference='COR')
     assert _names(bpy) == before

@@ -268,9 +268,9 @@ def relative_name(value, where):
     but no part may be empty, ``.`` or ``..``, and no ``\\`` or NUL (it must not reach outside the folder)."""
     string(value, where)
     parts = value.split("/")
-    if "\\" in value or "\0" in value or any(part.strip() in ("", ".", "..") for part in parts):
-        _fail(where, f"'{value}' is not a name below the references and output folders: '/' may separate "
-                     "non-empty parts, but no part may be '.' or '..', and no '\\'")
+    if any(c in value for c in "\\:\0") or any(part.strip() in ("", ".", "..") for part in parts):
+        _fail(where, f"'{value}' is not a name below a folder: '/' may separate non-empty parts, but no part "
+                     "may be '.' or '..', and no '\\' or ':' (a Windows drive)")
     return value
 
 

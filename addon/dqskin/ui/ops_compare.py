@@ -112,9 +112,10 @@ class DQSKIN_OT_compare(Operator):
             self.report({'ERROR'}, f"{mesh_object.name}: choose two or three methods to compare")
             return {'CANCELLED'}
         if reference not in methods and self.reference != 'DEFAULT':  # asked for by name: not silently another
-            self.report({'ERROR'}, f"{mesh_object.name}: the reference {reference.upper()} is not among the methods "
-                                   f"compared ({', '.join(m.upper() for m in compare.METHODS if m in methods)}); "
-                                   "add it or choose one of them")
+            label = {key.lower(): name for key, name, _ in properties.COMPARE_METHOD_ITEMS}
+            shown = ", ".join(label[m] for m in compare.METHODS if m in methods)
+            self.report({'ERROR'}, f"{mesh_object.name}: the reference {label[reference]} is not among the methods "
+                                   f"compared ({shown}); add it or choose one of them")
             return {'CANCELLED'}
         if reference not in methods:  # the panel's reference, from an earlier choice of methods
             reference = "dqs" if "dqs" in methods else methods[0]
