@@ -214,11 +214,13 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     filesystem, not the temporary folder), decoded, and only then renamed to its final name
     (``batch.frames.render_frame``).
     """
+    from batch import cancel
     from batch import frames as bf
 
     written = []
     started = time.monotonic()
     for i, frame in enumerate(frames, 1):
+        cancel.check()  # a SIGTERM that came while Blender's handlers ran stops here, between frames
         stage.set_frame(frame)
         final = os.path.join(out_dir, frame_name(frame))
         with _script_support.quiet(not verbose):

@@ -453,6 +453,32 @@ def _terminate_after(process, pattern, delay=0.0):
     return "".join(lines) + rest, stderr, time.monotonic() - sent
 
 
+def test_a_sigterm_that_lands_inside_a_blender_handler_is_raised_at_the_next_check(bpy):
+    """A SIGTERM that arrives while one of Blender's handlers runs is not raised there (Blender would
+    swallow it); the loop's next ``cancel.check()`` raises it, not the watchdog's grace (CI saw a
+    farm task render all its frames after a cancel whose re-sent signals kept landing in handlers)."""
+    import signal
+    import time
+
+    _load_render_script()                       # puts scripts/ on sys.path
+    from batch import cancel
+
+    def handler(scene, depsgraph=None):
+        os.kill(os.getpid(), signal.SIGTERM)   # handled at the next bytecode: inside this handler
+        time.sleep(0.01)
+
+    bpy.app.handlers.frame_change_post.append(handler)
+    try:
+        with pytest.raises(cancel.Cancelled):
+            with cancel.OnSigterm(grace=30):
+                bpy.context.scene.frame_set(2)  # returns with the signal deferred (well before a re-send)
+                cancel.check()
+                pytest.fail("cancel.check() did not raise the deferred SIGTERM")
+    finally:
+        bpy.app.handlers.frame_change_post.remove(handler)
+    cancel.check()                              # outside a guard: nothing to raise
+
+
 def test_sigterm_between_frames_then_skip_existing_renders_only_the_missing(blends, tmp_path):
     out = tmp_path / "job"
     args = (blends["tiny"], "--skinner", "modifier", "--method", "lbs", "--frames", "1-12", "-o", out,

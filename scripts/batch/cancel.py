@@ -26,7 +26,7 @@ import signal
 import sys
 import threading
 
-__all__ = ("EXIT_CANCELLED", "Cancelled", "OnSigterm")
+__all__ = ("EXIT_CANCELLED", "Cancelled", "OnSigterm", "check")
 
 #: 143 = 128 + SIGTERM, the status a shell reports for a process ended by SIGTERM.
 EXIT_CANCELLED = 128 + int(signal.SIGTERM)
@@ -60,6 +60,20 @@ class Cancelled(BaseException):
     """SIGTERM arrived. A BaseException, so that no ``except Exception`` on the way swallows it."""
 
 
+_ACTIVE = []  # the OnSigterm of the main thread while its block runs
+
+
+def check():
+    """Raise :class:`Cancelled` if a SIGTERM arrived that was not raised yet. A long loop calls this
+    between its steps (render.py: between frames): a signal that kept landing inside Blender's
+    handlers (where the skinning of a frame runs, most of a small frame's time) would otherwise wait
+    for the watchdog's grace while the loop went on to the end."""
+    guard = _ACTIVE[-1] if _ACTIVE else None
+    if guard is not None and guard.cancelled and not guard._raised:
+        guard._raised = True
+        raise Cancelled()
+
+
 class OnSigterm:
     """Context manager: SIGTERM raises :class:`Cancelled` in the main thread; a watchdog ends the
     process after ``grace`` seconds if the main thread is stuck in a C call. Outside the main
@@ -84,11 +98,14 @@ class OnSigterm:
         self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
         threading.Thread(target=self._watch, daemon=True, name="dqskin-sigterm").start()
         self._active = True
+        _ACTIVE.append(self)
         return self
 
     def __exit__(self, *exc):
         if self._active:
             self._active = False
+            if _ACTIVE and _ACTIVE[-1] is self:
+                _ACTIVE.pop()
             self._finished.set()
             signal.set_wakeup_fd(self._previous_fd)
             signal.signal(signal.SIGTERM, self._previous)
