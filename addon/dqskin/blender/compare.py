@@ -68,7 +68,7 @@ from mathutils import Matrix, Vector
 from ..core import metrics
 from ..core.heatmap import heat_colours, heat_top
 from ..errors import SkinningError
-from . import caches, owned
+from . import caches, mesh_io, owned
 
 __all__ = [
     "LABELS",
@@ -308,27 +308,6 @@ def _rest_key(mesh_object, bind, rest, rest_frames):
     return (bind.signature, len(data.polygons), len(data.loops), rest.tobytes(), frames.tobytes())
 
 
-#: Blender keeps an infinite float32 coordinate as this (FLT_MAX); no real vertex is there.
-_FLT_MAX = float(np.finfo(np.float32).max)
-
-
-def _finite_rest(mesh_object, rest):
-    """``rest``; SkinningError naming the mesh and its first vertex that is NaN, infinite or at
-    Blender's stand-in for infinity (FLT_MAX): nothing can be measured on such a mesh."""
-    bad = ~(np.abs(rest) < _FLT_MAX)                     # NaN compares False: bad too
-    if not bad.any():
-        return rest
-    rows = np.flatnonzero(bad.any(axis=1))
-    x, y, z = rest[rows[0]]
-    keys = mesh_object.data.shape_keys
-    after = " after its shape keys" if keys is not None and len(keys.key_blocks) > 1 else ""
-    where = "its shape keys or " if after else ""
-    inf = "" if np.isnan(rest[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
-    raise SkinningError(
-        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}){after}, not a finite "
-        f"position{inf}; {len(rows)} such in all; fix {where}that vertex (Edit Mode) and compare again")
-
-
 def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
     """:class:`_RestData` of ``mesh_object`` for ``bind`` (from the cache while nothing changed).
 
@@ -339,7 +318,7 @@ def _rest_data(mesh_object, bind, rest=None, joints=None, triangles=None):
 
     if rest is None:
         rest = rest_positions(mesh_object, bind)
-    rest = _finite_rest(mesh_object, np.asarray(rest, dtype=np.float64))
+    rest = mesh_io.finite_positions(mesh_object, np.asarray(rest, dtype=np.float64), "compare again")
     armature_object = bind.armature_object
     rest_frames = _bone_frames(mesh_object, armature_object, posed=False)
     key = _rest_key(mesh_object, bind, rest, rest_frames)

@@ -136,12 +136,6 @@ class Job:
         from ..core import cor as core_cor
 
         start = time.perf_counter()
-        bad = ~np.isfinite(self.positions).all(axis=1)
-        if bad.any():  # named here: the core would only say that some point is not finite
-            first = int(np.flatnonzero(bad)[0])
-            x, y, z = (float(v) for v in self.positions[first])
-            raise SkinningError(f"{self.mesh_name}: vertex {first} is at ({x:.6g}, {y:.6g}, {z:.6g}), not a finite "
-                                f"position; {int(bad.sum())} such in all; fix that vertex (Edit Mode) and bind again")
         try:
             triangles = core_cor.triangulate(*self.polygons)
             result = core_cor.rotation_centers(
@@ -200,7 +194,7 @@ def prepare(mesh_object, bind, sigma=None, max_weight_distance=None):
     sigma = default_sigma if sigma is None else float(sigma)
     distance = default_distance if max_weight_distance is None else max_weight_distance
     mesh = mesh_object.data
-    positions = _rest_positions(mesh)
+    positions = mesh_io.finite_positions(mesh_object, _rest_positions(mesh), "bind again", shape_keys=False)
     polygons = _polygons(mesh)
     signature = _signature(bind, positions, polygons, sigma, distance)
     return Job(mesh_object.name, signature, positions, polygons, bind.indices, bind.weights, sigma, distance)

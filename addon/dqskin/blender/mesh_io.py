@@ -23,6 +23,7 @@ __all__ = (
     "write_positions",
     "rest_positions",
     "rest_normals",
+    "finite_positions",
     "ShapeKeyCache",
     "evaluated_positions",
     "release_normals_scratch",
@@ -145,6 +146,29 @@ def rest_positions(mesh_object, bind=None, cache=None):
         else:
             out += factor * offset
     return out.astype(np.float32)
+
+
+#: Blender keeps an infinite float32 coordinate as this (FLT_MAX); no real vertex is there.
+_FLT_MAX = float(np.finfo(np.float32).max)
+
+
+def finite_positions(mesh_object, positions, again, shape_keys=True):
+    """``positions`` (N, 3) of ``mesh_object``; SkinningError naming the mesh and its first vertex that
+    is NaN, infinite or at Blender's stand-in for infinity (FLT_MAX): nothing can be measured or bound
+    on such a mesh. ``again``: what the user does after the fix ("compare again"); ``shape_keys``: the
+    positions are the mix of the shape keys (the message then says so), else the stored ones."""
+    bad = ~(np.abs(positions) < _FLT_MAX)                # NaN compares False: bad too
+    if not bad.any():
+        return positions
+    rows = np.flatnonzero(bad.any(axis=1))
+    x, y, z = (float(v) for v in positions[rows[0]])
+    keys = mesh_object.data.shape_keys
+    after = " after its shape keys" if shape_keys and keys is not None and len(keys.key_blocks) > 1 else ""
+    where = "its shape keys or " if after else ""
+    inf = "" if np.isnan(positions[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
+    raise SkinningError(
+        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}){after}, not a finite "
+        f"position{inf}; {len(rows)} such in all; fix {where}that vertex (Edit Mode) and {again}")
 
 
 def _stored_normals(mesh):

@@ -112,7 +112,7 @@ class DQSKIN_OT_compare(Operator):
             self.report({'ERROR'}, f"{mesh_object.name}: choose two or three methods to compare")
             return {'CANCELLED'}
         if reference not in methods and self.reference != 'DEFAULT':  # asked for by name: not silently another
-            label = {key.lower(): name for key, name, _ in properties.COMPARE_METHOD_ITEMS}
+            label = compare.SHORT_LABELS
             shown = ", ".join(label[m] for m in compare.METHODS if m in methods)
             self.report({'ERROR'}, f"{mesh_object.name}: the reference {label[reference]} is not among the methods "
                                    f"compared ({shown}); add it or choose one of them")
