@@ -69,12 +69,15 @@ def layout_of(indices, weights, bones, sort):
 
 
 CASES = [
-    # local, bones, k, rotation spread, scaled, sorted
+    # local, bones, k, rotation spread, scaled, sorted; dense chunks of 8 bones take OpenBLAS's
+    # product, of at most kernels._EINSUM_BONES (7) bones einsum
     (True, 8, 3, 0.6, False, False),  # dense, no flips: one product
+    (True, 6, 3, 0.6, False, False),  # ... by einsum
     (True, 8, 5, 3.1, False, True),  # dense, flips, sorted by influence count
     (False, 40, 6, 0.6, False, False),  # too many bones per chunk for dense weights
     (False, 40, 6, 3.1, True, True),  # ... with flips, scale and zero scale
     (True, 8, 5, 3.1, True, False),  # dense, flips, scale
+    (True, 6, 4, 3.1, True, True),  # ... by einsum, sorted
 ]
 
 
@@ -86,6 +89,9 @@ def test_every_path_matches_the_reference_and_one_bone_vertices_are_lbs(local, b
     layout = layout_of(idx, w, bones, sort)
     dense = [d is not None for d in layout._dense]
     assert all(dense) if local else not any(dense)
+    if local:  # the product path the case is for runs (in one chunk at least)
+        einsum = {len(d[0]) <= kernels._EINSUM_BONES for d in layout._dense}
+        assert (bones <= kernels._EINSUM_BONES) in einsum
     assert (layout._order is not None) == sort
     flips = layout._flip_chunks(bone_dual_quats(deform, rest).quat)
     assert flips.any() == (spread > 3)  # the sign-test paths really run

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from dqskin.core import motor
+from dqskin.core import kernels, motor
 from dqskin.core import skinning as sk
 from dqskin.core.dquat import bone_dual_quats
 from dqskin.core.threads import ThreadChooser
@@ -430,13 +430,14 @@ def test_processing_order_and_shortcuts_do_not_change_results():
     np.testing.assert_allclose(skipped, tested, atol=1e-6)
 
 
-def test_dense_weight_products_agree_with_the_gathers():
+@pytest.mark.parametrize("bones", [10, 6])  # OpenBLAS's product; einsum (<= kernels._EINSUM_BONES)
+def test_dense_weight_products_agree_with_the_gathers(bones):
     """Chunks using few bones sum their bone rows as one matrix product over a dense weight
     matrix (a speed-up only): the same skins as the per-slot gathers, for LBS, DQS with scaled
     bones (no flips in a calm pose) and blend, with normals; a bone named in two slots of one
     vertex adds both weights; chunks using many bones keep the gathers."""
     rng = np.random.default_rng(21)
-    indices, weights, points, normals, deform, rest = random_rig(rng, bones=10, n=900, k=4, scaled=(3,))
+    indices, weights, points, normals, deform, rest = random_rig(rng, bones=bones, n=900, k=4, scaled=(3,))
     indices[20, 1] = indices[20, 0]  # one bone in two slots
     weights[20, :2] = [0.3, 0.4]
 
@@ -450,6 +451,7 @@ def test_dense_weight_products_agree_with_the_gathers():
     gathers = sk.SkinLayout.from_weights(indices, weights, len(deform))
     gathers._dense = [None] * len(gathers._chunks)
     assert all(d is not None for d in dense._dense)
+    assert {len(d[0]) <= kernels._EINSUM_BONES for d in dense._dense} == {bones <= kernels._EINSUM_BONES}
     assert not dense._flip_chunks(bone_dual_quats(calm, rest).quat).any()
     factor = rng.uniform(size=len(points))
     results = [

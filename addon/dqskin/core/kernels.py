@@ -15,8 +15,8 @@ float32 table ``(B, rows)`` made once:
 
 Per slot, a kernel gathers whole table rows of its bones and transposes them once; where the
 layout has a dense weight matrix for the chunk and no sign test is needed, the weighted sum is
-one matrix product ``table[bones].T @ W`` instead (:func:`_weighted_sum`: in column blocks that
-OpenBLAS runs on the calling thread). :class:`DqsFrame` bundles a pose's tables.
+one matrix product ``table[bones].T @ W`` instead (:func:`_weighted_sum`: one einsum for up to 7
+bones, else in column blocks that OpenBLAS runs on the calling thread). :class:`DqsFrame` bundles a pose's tables.
 
 Centers of Rotation (:func:`cor_chunk`) also reads per-bind data, :class:`CorCenters` (the centres
 in processing order, the dense weights divided by the total weight, ``p - p*`` for the last rest
@@ -177,15 +177,28 @@ def lbs_table(deform):
 _BLAS_SERIAL = 262144
 
 
+# Up to this many bones a chunk's weighted sum is one einsum, numpy's own loop: it never wakes
+# OpenBLAS's threads, so it needs no column blocks, and it holds no GIL for the whole chunk (the
+# blocked product's 2..4 calls each hand it back). Measured here for 8192-vertex chunks: 16 rows by
+# 4..7 bones in 0.8..1.0 of the blocked product's time, 8 rows about the same; from 8 bones
+# OpenBLAS is faster.
+_EINSUM_BONES = 7
+
+
 def _weighted_sum(rows, weights, out):
-    """``out (r, n) = rows (r, u) @ weights (u, n)`` in column blocks small enough for OpenBLAS to
-    run each on the calling thread (the same products: the same result, bit for bit)."""
+    """``out (r, n) = rows (r, u) @ weights (u, n)``: for u <= ``_EINSUM_BONES`` one einsum, else
+    in equal column blocks small enough for OpenBLAS to run each on the calling thread."""
     r, u = rows.shape
     n = weights.shape[1]
+    if u <= _EINSUM_BONES:
+        np.einsum("rk,kn->rn", rows, weights, out=out)
+        return
     step = max(64, _BLAS_SERIAL // max(1, r * u) // 64 * 64)
     if step >= n:
         np.matmul(rows, weights, out=out)
         return
+    blocks = -(-n // step)  # equal blocks (a multiple of 64 columns each), no thin last one
+    step = -(-(-(-n // blocks)) // 64) * 64
     for a in range(0, n, step):
         np.matmul(rows, weights[:, a : a + step], out=out[:, a : a + step])
 
@@ -475,18 +488,20 @@ class CorCenters:
         self._offsets = None
 
     def offsets(self, points):
-        """(5, N) float32 ``p - p*`` in processing order as rows x, y, z, x, y, for ``points`` (N, 3)
-        float32: made when the points differ from the last ones (compared exactly), else kept. A
-        rest mesh rarely changes between frames; one comparison costs less than the gather and
-        transpose of the points and the subtraction it saves."""
+        """Per chunk, (5, n) float32 ``p - p*`` as rows x, y, z, x, y (contiguous, in processing
+        order), for ``points`` (N, 3) float32: made when the points differ from the last ones
+        (compared exactly), else kept. A rest mesh rarely changes between frames; one comparison
+        costs less than the gather and transpose of the points and the subtraction it saves."""
         if self._points is None or not np.array_equal(points, self._points):
             layout = self.layout()
             p = points if layout._order is None else points[layout._order]
-            d5 = np.empty((5, len(p)), np.float32)
+            offsets = []
             for (s, e, _), c4 in zip(layout._chunks, self.c4):
-                np.subtract(p[s:e].T, c4[0:3], out=d5[0:3, s:e])
-            d5[3:5] = d5[0:2]
-            self._points, self._offsets = points.copy(), d5
+                d5 = np.empty((5, e - s), np.float32)
+                np.subtract(p[s:e].T, c4[0:3], out=d5[0:3])
+                d5[3:5] = d5[0:2]
+                offsets.append(d5)
+            self._points, self._offsets = points.copy(), offsets
         return self._offsets
 
 
@@ -550,8 +565,8 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
 
     ``table`` and ``quat`` are of :func:`cor_tables` (``table`` Blender's where ``flip``, else the
     signed one); ``prepared`` the :class:`CorCenters` of the layout and ``offsets`` its
-    :meth:`~CorCenters.offsets` (5, N) for this frame's points (which then need not be loaded). The
-    LBS and scale rows are plain weighted sums: where the chunk has dense weights, one matrix
+    :meth:`~CorCenters.offsets` (per chunk (5, n)) for this frame's points (which then need not
+    be loaded). The LBS and scale rows are plain weighted sums: where the chunk has dense weights, one matrix
     product with W' (with the quaternions too when the chunk cannot flip: 16 rows against DQS's 8);
     the quaternions of a chunk that can flip are summed slot by slot with DQS's sign test (4 rows a
     slot). Normals in ws.n5.
@@ -560,9 +575,9 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
     acc = _cor_sum(ws, layout, c, table, quat, flip, s, e, k, dense)
     rows = acc.shape[0]
     scaled = rows > 16
-    v5, res, t3, dot = ws.v5, ws.res, ws.t3, ws.dot
+    res, t3, dot = ws.res, ws.t3, ws.dot
     c4 = prepared.c4[c]
-    e5 = offsets[:, s:e]  # p - p* as rows x, y, z, x, y: exactly 0 for a one-bone vertex (p* = p)
+    e5 = offsets[c]  # p - p* as rows x, y, z, x, y: exactly 0 for a one-bone vertex (p* = p)
     if scaled:  # S (p - p*), S = the weight-blended scale matrices (divided by the total weight in W')
         sd = ws.e5
         np.multiply(acc[12:15], e5[0], out=sd[0:3])
@@ -580,8 +595,10 @@ def cor_chunk(ws, layout, c, table, quat, flip, s, e, k, want_normals, dst, ndst
         np.multiply(res, layout._inv_total[s:e], out=res)
     np.add(res, e5[0:3], out=res)
     q = acc[rows - 4 : rows]
-    np.copyto(v5[0:3], q[1:4])
-    np.copyto(v5[3:5], q[1:3])
+    # v as rows x, y, z, x, y in place: the two rows after the quaternion's take x, y
+    full = ws.acc[: rows + 2]
+    np.copyto(full[rows : rows + 2], q[1:3])
+    v5 = full[rows - 3 : rows + 2]
     ln = ws.len
     # |q|^2 > 0: every bone enters in the running sum's hemisphere (or all pairs agree), and the
     # heaviest weight of a vertex is at least 1/k of its total
