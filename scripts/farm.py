@@ -445,7 +445,7 @@ def command_bake_task(args):
 
 def _bake(args, staging_folders):
     import bpy
-    from batch import camera
+    from batch import camera, cancel
     from batch import scene as setup
     from dqskin.blender import bake as bake_module
 
@@ -482,7 +482,8 @@ def _bake(args, staging_folders):
         for mesh in [bpy.data.objects[m.name] for m in meshes]:
             started = time.monotonic()
             copy, path = bake_module.bake(scene, mesh, first, last, "PC2",
-                                          filepath=f"//{bpy.path.clean_name(mesh.name)}.pc2", method=args.method)
+                                          filepath=f"//{bpy.path.clean_name(mesh.name)}.pc2", method=args.method,
+                                          between=cancel.check)  # a SIGTERM deferred in a handler stops here
             copy.hide_render = False
             mesh.hide_render = True
             print(f"baked {mesh.name}: frames {first}-{last}, {args.method} -> {os.path.basename(path)} "

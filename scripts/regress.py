@@ -65,6 +65,7 @@ _REPO = _script_support.REPO
 
 import numpy as np  # noqa: E402
 
+from batch import cancel  # noqa: E402
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 from batch.frames import compact, parse_frames  # noqa: E402      the scripts' one frame parser
 from dqskin import validate  # noqa: E402
@@ -373,6 +374,7 @@ def run_check(check, options, log=print):
     _SCRATCH.add(scratch)
     try:
         for frame in frames:
+            cancel.check()  # a SIGTERM that came while Blender's handlers ran stops here, between frames
             stage.set_frame(frame)
             result = Result(check, frame)
             result.new_png = os.path.join(options.output, result.key + ".new.png")
@@ -721,7 +723,6 @@ def main(argv=None):
         args = build_parser().parse_args(_script_support.script_argv(argv))   # after "--" in Blender
     except SystemExit as done:          # --help, or argparse's own usage error (status 2)
         return int(done.code or 0)
-    from batch import cancel
     from batch.frames import remove_partials
 
     def cleanup():
@@ -778,6 +779,7 @@ def _main(args):
     try:
         os.makedirs(options.output, exist_ok=True)
         for check in checks:
+            cancel.check()
             print(f"{check.describe()}", flush=True)
             try:
                 results.extend(run_check(check, options))

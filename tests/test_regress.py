@@ -534,6 +534,44 @@ def test_merge_refuses_a_missing_or_unreadable_verdicts_file(split_run, tmp_path
     assert "passed" not in result.stdout and not (tmp_path / "out" / "report.html").exists()
 
 
+def test_a_sigterm_deferred_inside_a_blender_handler_stops_the_check_before_its_next_frame(bpy, blends, tmp_path,
+                                                                                           monkeypatch):
+    """A SIGTERM that lands while one of Blender's handlers runs is deferred (Blender would swallow
+    it); the check's frame loop raises it before the next frame (``cancel.check``), not only at the
+    watchdog's re-sent signal. Re-sending is switched off here, so without the check every frame
+    renders and the check returns."""
+    import signal
+    import time
+
+    script = _load_regress_script()                  # puts scripts/ on sys.path
+    from batch import cancel
+
+    monkeypatch.setattr(cancel, "_RESIGNAL", 3600.0)
+    sent = []
+
+    @bpy.app.handlers.persistent                    # survives the check's opening of its .blend
+    def handler(scene, depsgraph=None):
+        if not sent:
+            sent.append(scene.frame_current)
+            os.kill(os.getpid(), signal.SIGTERM)    # handled at the next bytecode: inside this handler
+            time.sleep(0.01)
+
+    config = _config(tmp_path / "c.toml", [_check("tiny/dqs", blends["tiny"], frames=(1, 2, 3))], tmp_path / "refs")
+    (check,), options = script.options_from(script.build_parser().parse_args(
+        ["--config", str(config), "--output", str(tmp_path / "out")]))
+    bpy.app.handlers.frame_change_post.append(handler)
+    try:
+        with pytest.raises(cancel.Cancelled):
+            with cancel.OnSigterm(grace=3600):
+                script.run_check(check, options, log=lambda line: None)
+    finally:
+        bpy.app.handlers.frame_change_post.remove(handler)
+    assert sent
+    rendered = list((tmp_path / "out").rglob("*.new.png"))
+    assert len(rendered) <= 1, rendered                 # stopped before its next frame, not after all 3
+    assert not list((tmp_path / "out").glob(".dqskin_regress_*"))   # its scratch folder went
+
+
 def test_sigterm_stops_a_run_cleanly(tmp_path):
     import signal
     import time

@@ -178,6 +178,35 @@ def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target, own_keys):
     assert bpy.ops.wm.save_mainfile() == {'FINISHED'}
 
 
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, RuntimeError], ids=["base_exception", "exception"])
+def test_bake_stopped_between_frames_leaves_nothing(addon, rig, tmp_path, stop):
+    """``bake(between=...)`` (the farm's bake task passes its cancellation check): whatever it raises,
+    a BaseException such as a cancellation too (the transaction rolls back on an Exception only),
+    leaves no file, no copy and the frame as it was."""
+    bpy = addon
+    from dqskin.blender.bake import bake
+
+    scene = bpy.context.scene
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    scene.frame_set(5)
+    before = _data_counts(bpy)
+    calls = []
+
+    def between():
+        calls.append(scene.frame_current)
+        if len(calls) == 3:
+            raise stop("stop")
+
+    with pytest.raises(stop):
+        bake(scene, rig["mesh"], 1, 37, "PC2", filepath=str(tmp_path / "new" / "stopped.pc2"), between=between)
+    assert len(calls) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.blend"]
+    assert _data_counts(bpy) == before
+    assert scene.frame_current == 5
+    copy, path = bake(scene, rig["mesh"], 1, 4, "PC2", filepath=str(tmp_path / "done.pc2"), between=lambda: None)
+    assert copy is not None and os.path.isfile(path)
+
+
 def test_finished_bakes_add_only_the_copy(addon, rig, tmp_path):
     bpy = addon
     mesh = rig["mesh"]

@@ -476,14 +476,25 @@ class Baker:
 
 
 def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", add_copy=True,
-         method=None, new_version=False, hide_original=False):
+         method=None, new_version=False, hide_original=False, between=None):
     """Run a :class:`Baker` to the end; returns (copy or None, filepath or "").
 
     A transaction (:mod:`dqskin.blender.transaction`): on any error nothing of the bake is left
     (no partial file, no copy) and the scene's frame, selection and modifiers are as before.
+    ``between``: called after each frame but the last, e.g. to raise a cancellation; whatever it
+    raises, a ``KeyboardInterrupt`` or another BaseException too, leaves nothing of the bake.
     """
     with transaction.Transaction(scene):
         baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method,
                       new_version=new_version, hide_original=hide_original)
+        if between is not None:
+            try:
+                while baker.step():
+                    between()
+            except Exception:
+                raise                      # the transaction rolls back (baker.cancel among its steps)
+            except BaseException:
+                baker.cancel()             # the transaction rolls back on an Exception only
+                raise
         copy = baker.finish()
     return copy, baker.filepath
