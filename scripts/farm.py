@@ -107,16 +107,26 @@ def rig_definitions():
     return found
 
 
-def check_source(source):
-    """``(kind, absolute path or rig name, definition file or None, (first, last) or None)``."""
+# The per-vertex factor of method "blend" is a vertex group the user chooses (its Blend Group).
+_BLEND_GROUP_NEEDED = "--method blend needs a Blend Group (a vertex group with the per-vertex factor, 0 = LBS, 1 = DQS)"
+
+
+def check_source(source, method=None):
+    """``(kind, absolute path or rig name, definition file or None, (first, last) or None)``.
+
+    With ``method="blend"`` every skinned mesh of a .blend must have its Blend Group saved (the
+    render and bake tasks blend by it); a sample rig has none."""
     if source.lower().endswith(".blend") or os.sep in source or os.path.exists(source):
         path = os.path.abspath(source)
         if not os.path.isfile(path):
             raise FarmError(f"{source}: no such .blend file")
-        return "blend", path, path, blend_frame_range(path)
+        return "blend", path, path, blend_frame_range(path, method)
     rigs = rig_definitions()
     if source not in rigs:
         raise FarmError(f"{source}: not a .blend file nor a sample rig; rigs: {', '.join(rigs)}")
+    if method == "blend":
+        raise FarmError(f"{source}: {_BLEND_GROUP_NEEDED}; the sample rigs have none: bundle a .blend whose "
+                        f"skinned meshes have one")
     import tomllib
 
     try:
@@ -128,8 +138,9 @@ def check_source(source):
     return "rig", source, rigs[source], scene_range
 
 
-def blend_frame_range(path):
-    """The scene's frame range of the .blend (opened with bpy); None without bpy here."""
+def blend_frame_range(path, method=None):
+    """The scene's frame range of the .blend (opened with bpy); None without bpy here. With
+    ``method="blend"``, FarmError unless each skinned mesh names an existing Blend Group."""
     try:
         import bpy
     except ImportError:
@@ -143,8 +154,20 @@ def blend_frame_range(path):
     from batch import scene as setup
 
     scene = bpy.context.scene
-    if not setup.skinned_meshes(scene):
+    meshes = setup.skinned_meshes(scene)
+    if not meshes:
         raise FarmError(f"{path}: no mesh with an Armature modifier in scene '{scene.name}'; nothing to skin")
+    if method == "blend":
+        from dqskin.blender import settings
+
+        for mesh in meshes:
+            group = settings.value(mesh, "blend_group", "")  # as saved: the add-on is not registered here
+            if not group:
+                raise FarmError(f"{path}: mesh {mesh.name}: {_BLEND_GROUP_NEEDED}; choose it in DQ Skin's "
+                                f"Method panel and save the file")
+            if mesh.vertex_groups.get(group) is None:
+                raise FarmError(f"{path}: mesh {mesh.name}: its Blend Group '{group}' is not one of its vertex "
+                                f"groups")
     return scene.frame_start, scene.frame_end
 
 
@@ -360,7 +383,7 @@ def command_bundle(args):
         render_script.parse_resolution(args.resolution)
     except render_script.UsageError as error:
         raise FarmError(str(error))
-    kind, source, definition, scene_range = check_source(args.source)
+    kind, source, definition, scene_range = check_source(args.source, args.method)
     if scene_range and not (scene_range[0] <= first and last <= scene_range[1]):
         raise FarmError(f"--frames: {first}-{last} is outside the scene's frame range "
                         f"{scene_range[0]}-{scene_range[1]} of {args.source}")

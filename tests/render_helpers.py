@@ -69,6 +69,27 @@ def load_script(path):
     return module
 
 
+_SET_BLEND_GROUP = """
+import os, sys
+import bpy
+import dqskin
+dqskin.register()
+bpy.ops.wm.open_mainfile(filepath=sys.argv[-3])
+bpy.data.objects["TinyMesh"].dqskin.blend_group = sys.argv[-1]
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-2])
+sys.stdout.flush()
+os._exit(0)  # bpy 4.2 crashes at exit after a property with an update callback was registered
+"""
+
+
+def save_with_blend_group(source, path, group="b2"):
+    """The tiny rig of ``source`` saved to ``path`` with the add-on's Blend Group of TinyMesh set (by
+    the registered add-on, as a user saves it)."""
+    subprocess.run([PYTHON, "-c", _SET_BLEND_GROUP, str(source), str(path), group], check=True,
+                   capture_output=True, timeout=120)
+    return pathlib.Path(path)
+
+
 def build_blend(path, kind="tiny", moved=0.0):
     """Save the tiny rig (``kind="tiny"``) or a skin-less scene (``"cube"``) to ``path``."""
     subprocess.run([PYTHON, "-c", _BUILD, kind, str(path), repr(float(moved))], check=True,

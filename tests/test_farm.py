@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 import pytest
-from render_helpers import PYTHON, RENDER, REPO, build_blend, load_script, run_script
+from render_helpers import PYTHON, RENDER, REPO, build_blend, load_script, run_script, save_with_blend_group
 
 FARM = REPO / "scripts" / "farm.py"
 WORKER = REPO / "scripts" / "farm_templates" / "render_baked.py"
@@ -175,8 +175,9 @@ def test_a_template_with_a_wrong_field_fails_openjd_check(tmp_path, rig_bundle, 
 
 @pytest.mark.parametrize("case", ["missing_blend", "not_blend", "unknown_rig", "backwards", "not_a_range",
                                   "outside_scene", "chunk_0", "output_under_a_file", "output_unwritable",
-                                  "bake_compare", "worker_without_bake", "bundle_not_empty"])
-def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, case):
+                                  "bake_compare", "worker_without_bake", "bundle_not_empty", "blend_of_a_rig",
+                                  "blend_without_group", "baked_blend_without_group"])
+def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, tiny_blend, case):
     source, frames, chunk = "candy_wrapper", "1-12", "4"
     out, bundle, extra = tmp_path / "out", tmp_path / "bundle", ()
     needle = None
@@ -204,6 +205,11 @@ def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, case):
         extra, needle = ("--bake", "--method", "compare"), "--bake --method compare"
     elif case == "worker_without_bake":
         extra, needle = ("--worker", "blender"), "--worker blender: only with --bake"
+    elif case == "blend_of_a_rig":  # the tasks would fail: a sample rig has no Blend Group
+        extra, needle = ("--method", "blend"), "the sample rigs have none"
+    elif case in ("blend_without_group", "baked_blend_without_group"):
+        source, needle = str(tiny_blend), "mesh TinyMesh: --method blend needs a Blend Group"
+        extra = ("--method", "blend") + (("--bake",) if case.startswith("baked") else ())
     else:
         bundle.mkdir()
         (bundle / "notes.txt").write_text("mine")
@@ -292,6 +298,22 @@ def test_a_failed_task_fails_the_run_and_is_named(tmp_path, tiny_blend):
     assert result.returncode == 1, result.stdout + result.stderr
     assert "farm.py: error: step Render failed at task 1 (Frame=1-6)" in result.stderr, result.stderr
     assert "[Assemble]" not in result.stdout                    # nothing after the failed step
+
+
+@pytest.mark.slow
+@needs_openjd
+def test_a_blend_bundle_bakes_by_the_blend_group_saved_with_the_file(tmp_path, tiny_blend):
+    """--method blend on a .blend whose mesh has its Blend Group saved: the bundle is accepted and
+    its Bake task (the add-on's bake, without the add-on registered) blends by that group."""
+    shot = save_with_blend_group(tiny_blend, tmp_path / "shot.blend")
+    bundle, out = tmp_path / "bundle", tmp_path / "out"
+    made = _bundle("bundle", shot, "--method", "blend", "--bake", "--frames", "1-4", "--chunk", "4",
+                   "--output", out, "--bundle", bundle, "--resolution", "32x24")
+    assert made.returncode == 0, made.stderr
+    result = _bundle("run", bundle)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "baked TinyMesh: frames 1-4, blend" in (bundle / "logs" / "Bake.log").read_text()
+    assert sorted(p.name for p in out.glob("frame_*.png")) == [f"frame_{f:04d}.png" for f in range(1, 5)]
 
 
 @needs_openjd

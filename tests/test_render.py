@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, load_script, run_script,
-                            tiny_tmpfs)
+                            save_with_blend_group, tiny_tmpfs)
 
 TINY = ("--resolution", "32x24")
 
@@ -599,6 +599,21 @@ def test_blend_method_needs_and_uses_a_blend_group(blends, tmp_path):
                         "--frames", "12", "-o", tmp_path, *TINY)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "frame_0012.png").is_file()
+
+
+@pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
+def test_blend_method_takes_the_blend_group_saved_with_the_file(blends, tmp_path):
+    """The Blend Group a user chose in the add-on and saved is the group render.py blends by (it runs
+    without the add-on registered): the same pixels as naming it with --blend-group. It used to
+    refuse the file with "choose the Blend Group"."""
+    grouped = save_with_blend_group(blends["tiny"], tmp_path / "grouped.blend")
+    saved = run_script(RENDER, grouped, "--method", "blend", "--frames", "12", "-o", tmp_path / "saved", *TINY)
+    assert saved.returncode == 0, saved.stderr
+    named = run_script(RENDER, blends["tiny"], "--method", "blend", "--blend-group", "b2", "--frames", "12",
+                       "-o", tmp_path / "named", *TINY)
+    assert named.returncode == 0, named.stderr
+    np.testing.assert_array_equal(_pixels(tmp_path / "saved" / "frame_0012.png"),
+                                  _pixels(tmp_path / "named" / "frame_0012.png"))
 
 
 # --- Debian's Blender 3.4 binary ------------------------------------------------------------

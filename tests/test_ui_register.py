@@ -18,7 +18,10 @@ def test_register_adds_settings_operators_and_panels(addon):
     bpy = addon
     assert "dqskin" in bpy.types.Object.bl_rna.properties
     settings = bpy.types.Object.bl_rna.properties["dqskin"].fixed_type
-    assert [i.identifier for i in settings.properties["method"].enum_items] == ["LBS", "DQS", "BLEND", "COR"]
+    # the order the bridge reads a saved method in without the add-on (dqskin.blender.settings)
+    from dqskin.blender.settings import METHOD_IDS
+
+    assert tuple(i.identifier for i in settings.properties["method"].enum_items) == METHOD_IDS
     for name in OPERATORS:
         op = getattr(bpy.ops.dqskin, name)
         rna = op.get_rna_type()
@@ -46,3 +49,57 @@ def test_unregister_leaves_nothing(bpy):
     assert not hasattr(bpy.types, "VIEW3D_PT_dqskin")
     assert {n: len(getattr(bpy.app.handlers, n)) for n in handler_counts} == handler_counts
     assert len(bpy.types.VIEW3D_MT_object._dyn_ui_initialize()) == menu_draws
+
+
+_SAVE_SETTINGS = """
+import os, sys
+import bpy
+import dqskin
+bpy.ops.wm.read_factory_settings(use_empty=True)
+dqskin.register()
+bpy.ops.mesh.primitive_cube_add()
+chosen, default = bpy.context.object, bpy.data.objects.new("Untouched", None)
+bpy.context.scene.collection.objects.link(default)
+chosen.vertex_groups.new(name="factor")
+chosen.dqskin.method = "COR"
+chosen.dqskin.blend_group = "factor"
+chosen.dqskin.cor_sigma = 0.25
+chosen.dqskin.cor_subdivide = False
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-1])
+sys.stdout.flush()
+os._exit(0)  # bpy 4.2 crashes at exit after a property with an update callback was registered
+"""
+
+_READ_SETTINGS = """
+import json, os, sys
+import bpy
+from dqskin.blender import cor, settings, skinning
+bpy.ops.wm.open_mainfile(filepath=sys.argv[-1])
+chosen, default = bpy.data.objects["Cube"], bpy.data.objects["Untouched"]
+print(json.dumps({"registered": hasattr(chosen, "dqskin"),
+                  "chosen": [settings.value(chosen, "method", None), settings.value(chosen, "blend_group", ""),
+                             skinning.method_from_settings(chosen), cor.settings_of(chosen)],
+                  "default": [settings.value(default, "method", None), skinning.method_from_settings(default),
+                              cor.settings_of(default)]}))
+sys.stdout.flush()
+os._exit(0)
+"""
+
+
+def test_saved_settings_are_read_without_the_add_on_registered(tmp_path):
+    """A batch script (render.py, the farm's bake task) runs the bridge without dqskin.register():
+    the method, Blend Group and CoR settings saved with the file still count (4.x keeps them among
+    the object's ID properties, 5.0 apart from them); values never set read as the defaults."""
+    import json
+    import subprocess
+    import sys
+
+    path = tmp_path / "settings.blend"
+    subprocess.run([sys.executable, "-c", _SAVE_SETTINGS, str(path)], check=True, capture_output=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", _READ_SETTINGS, str(path)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    read = json.loads(done.stdout.strip().splitlines()[-1])
+    assert read["registered"] is False
+    assert read["chosen"] == ["COR", "factor", ["cor", "factor"], [0.25, None]]
+    assert read["default"] == [None, ["dqs", None], [0.1, 0.1]]

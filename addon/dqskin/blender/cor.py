@@ -42,6 +42,7 @@ import numpy as np
 
 from ..errors import SkinningError
 from . import caches, freshness, mesh_io
+from . import settings as _settings
 from .gn_cor import CENTER_ATTRIBUTE
 
 __all__ = ("CENTER_ATTRIBUTE", "RECORD", "DEFAULT_SIGMA", "DEFAULT_MAX_WEIGHT_DISTANCE", "STATS", "Job",
@@ -62,14 +63,12 @@ caches.register(_MEMORY.clear)
 
 
 def settings_of(mesh_object):
-    """``(sigma, max_weight_distance)`` from the add-on's ``Object.dqskin`` (defaults without it;
-    ``cor_subdivide`` off means no subdivision, None)."""
-    settings = getattr(mesh_object, "dqskin", None)
-    if settings is None:
-        return DEFAULT_SIGMA, DEFAULT_MAX_WEIGHT_DISTANCE
-    sigma = float(getattr(settings, "cor_sigma", DEFAULT_SIGMA))
-    distance = float(getattr(settings, "cor_max_weight_distance", DEFAULT_MAX_WEIGHT_DISTANCE))
-    if not getattr(settings, "cor_subdivide", True):
+    """``(sigma, max_weight_distance)`` from the add-on's ``Object.dqskin``, registered or as saved
+    (:mod:`dqskin.blender.settings`; defaults where none are stored; ``cor_subdivide`` off means no
+    subdivision, None)."""
+    sigma = float(_settings.value(mesh_object, "cor_sigma", DEFAULT_SIGMA))
+    distance = float(_settings.value(mesh_object, "cor_max_weight_distance", DEFAULT_MAX_WEIGHT_DISTANCE))
+    if not _settings.value(mesh_object, "cor_subdivide", True):
         distance = None
     return sigma, distance
 

@@ -61,6 +61,7 @@ from . import bbone as _bbone
 from . import bind as _bind
 from . import caches, freshness, mesh_io
 from . import cor as _cor
+from . import settings as _settings
 from .mesh_io import (
     NORMALS_SCRATCH_NAME,
     ShapeKeyCache,
@@ -109,19 +110,18 @@ def method_from_settings(mesh_object, default="dqs"):
     """``(method, blend_group)`` from the add-on's per-object settings ``Object.dqskin``.
 
     The method in this module's spelling ("lbs", "dqs", "blend", "cor") and the blend group's name, or
-    None when none is chosen. Without the settings (the add-on not registered): ``(default, None)``.
+    None when none is chosen. Without the add-on registered, the values saved with the file
+    (:mod:`dqskin.blender.settings`); ``(default, None)`` where none were saved.
     """
-    settings = getattr(mesh_object, "dqskin", None)
-    if settings is None:
-        return _check_method(default), None
-    return _check_method(settings.method), (settings.blend_group or None)
+    method = _settings.value(mesh_object, "method", None)
+    return _check_method(method if method is not None else default), (
+        _settings.value(mesh_object, "blend_group", "") or None)
 
 
 def _blend_group_name(mesh_object, blend_group):
     if blend_group:
         return blend_group
-    settings = getattr(mesh_object, "dqskin", None)
-    name = getattr(settings, "blend_group", "") if settings is not None else ""
+    name = _settings.value(mesh_object, "blend_group", "")  # also as saved, without the add-on registered
     if not name:
         raise SkinningError(
             f"{mesh_object.name}: method 'blend' needs a vertex group with the per-vertex "
