@@ -9,8 +9,9 @@ comparison's metrics). Values the user must not edit are drawn as labels by the 
 ``Scene.dqskin_bake`` (:class:`DQSkinBakeSettings`) is the Bake panel's frame range.
 
 Property names are a contract with the bridge, which reads ``Object.dqskin`` where it exists and
-works without it (a plain script without ``dqskin.register()``): ``skinning.method_from_settings``
-and the Blend method read ``method`` and ``blend_group``; ``freshness.bind_is_stale`` reads
+works without it (a plain script without ``dqskin.register()``, where ``blender.settings.value``
+reads what was saved): ``skinning.method_from_settings`` and the Blend method read ``method`` and
+``blend_group``, ``blender.cor.settings_of`` the ``cor_*`` values; ``freshness.bind_is_stale`` reads
 ``bind_signature``; ``live`` reads and writes ``preview``, ``preview_copy``, ``preview_object``, ``saved_state`` and
 ``preview_error``. Keep those names. (The definition stays here, with the other PropertyGroups,
 because Blender's registration of them is ui business; the bridge only reads.)
