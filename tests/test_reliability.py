@@ -251,7 +251,7 @@ def test_bake_api_with_nan_vertex_leaves_nothing(addon, rig, tmp_path):
     assert _data(bpy) == before and list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the kernel's float32 overflow
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # the kernels' float32 overflow is refused, not warned of
 def test_finite_pose_that_overflows_is_refused_not_written(addon, rig, tmp_path):
     bpy = addon
     armature = rig["armature"]

@@ -170,7 +170,11 @@ def _run(layout, kernel, kind):
             ws = layout._workspaces.get(key)
             if ws is None:
                 ws = layout._workspaces[key] = kernels.Workspace(e - s)
-        kernel(ws, c, s, e, k)
+        # A finite pose may still overflow float32 (a bone moved 1e30 away): the result then holds
+        # Inf or NaN, which every caller that writes refuses, naming the vertex. numpy's warnings
+        # (per thread) would only add console noise.
+        with np.errstate(over="ignore", invalid="ignore"):
+            kernel(ws, c, s, e, k)
 
     run(len(chunks), task, layout._threads, layout._thread_stats, kind)
 
