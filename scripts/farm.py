@@ -115,7 +115,8 @@ def check_source(source, method=None):
     """``(kind, absolute path or rig name, definition file or None, (first, last) or None)``.
 
     With ``method="blend"`` every skinned mesh of a .blend must have its Blend Group saved (the
-    render and bake tasks blend by it); a sample rig has none."""
+    render and bake tasks blend by it; checked where bpy is here, as the frame range); a sample rig
+    has none."""
     if source.lower().endswith(".blend") or os.sep in source or os.path.exists(source):
         path = os.path.abspath(source)
         if not os.path.isfile(path):

@@ -21,7 +21,9 @@ def test_register_adds_settings_operators_and_panels(addon):
     # the order the bridge reads a saved method in without the add-on (dqskin.blender.settings)
     from dqskin.blender.settings import METHOD_IDS
 
-    assert tuple(i.identifier for i in settings.properties["method"].enum_items) == METHOD_IDS
+    items = settings.properties["method"].enum_items
+    assert tuple(i.identifier for i in items) == METHOD_IDS
+    assert [i.value for i in items] == list(range(len(METHOD_IDS)))  # stored as these numbers
     for name in OPERATORS:
         op = getattr(bpy.ops.dqskin, name)
         rna = op.get_rna_type()
@@ -103,3 +105,40 @@ def test_saved_settings_are_read_without_the_add_on_registered(tmp_path):
     assert read["registered"] is False
     assert read["chosen"] == ["COR", "factor", ["cor", "factor"], [0.25, None]]
     assert read["default"] == [None, ["dqs", None], [0.1, 0.1]]
+
+
+def test_settings_reader_takes_each_stored_kind_and_falls_back_on_anything_else():
+    """dqskin.blender.settings.value on stand-ins for the three ways Blender hands the values over
+    (registered attributes; 4.x ID properties on the object; 5.0's system-property group): enums
+    stored as numbers, bools as 0/1, wrong types and out-of-range numbers read as the default."""
+    from types import SimpleNamespace
+
+    from dqskin.blender.settings import value
+
+    saved = {"method": 3, "blend_group": "factor", "cor_subdivide": 0, "cor_sigma": 1, "preview": True}
+
+    class Legacy(dict):  # 4.x: obj["dqskin"]
+        pass
+
+    class System:  # 5.0: obj.bl_system_properties_get()["dqskin"]
+        def __init__(self, group):
+            self.group = group
+
+        def bl_system_properties_get(self):
+            return self.group
+
+    for obj in (Legacy(dqskin=saved), System({"dqskin": saved})):
+        assert value(obj, "method", None) == "COR"
+        assert value(obj, "blend_group", "") == "factor"
+        assert value(obj, "cor_subdivide", True) is False
+        assert value(obj, "cor_sigma", 0.1) == 1.0 and isinstance(value(obj, "cor_sigma", 0.1), float)
+        assert value(obj, "preview", False) is True
+        assert value(obj, "bind_signature", "") == ""  # never set: not stored
+    wrong = {"method": 9, "blend_group": 5, "cor_sigma": True, "cor_subdivide": "no"}
+    for obj in (Legacy(dqskin=wrong), System({"dqskin": wrong})):
+        assert [value(obj, k, d) for k, d in (("method", None), ("blend_group", ""), ("cor_sigma", 0.1),
+                                              ("cor_subdivide", True))] == [None, "", 0.1, True]
+    for obj in (Legacy(dqskin=3), Legacy(), System(None), System({"dqskin": "x"}), object()):
+        assert value(obj, "blend_group", "g") == "g"
+    registered = SimpleNamespace(dqskin=SimpleNamespace(method="LBS", blend_group=""))
+    assert value(registered, "method", None) == "LBS" and value(registered, "blend_group", "g") == ""

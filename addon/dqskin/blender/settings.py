@@ -27,9 +27,12 @@ def value(obj, key, default):
     if settings is not None:
         return getattr(settings, key, default)
     stored = _stored(obj)
-    if stored is None or key not in stored:
+    try:
+        if stored is None or key not in stored:
+            return default
+        raw = stored[key]
+    except (TypeError, KeyError):
         return default
-    raw = stored[key]
     if key in _ENUMS:
         items = _ENUMS[key]
         return items[raw] if isinstance(raw, int) and 0 <= raw < len(items) else default
@@ -41,12 +44,21 @@ def value(obj, key, default):
 
 
 def _stored(obj):
-    """The stored ``dqskin`` ID property group of ``obj``, or None."""
+    """The stored ``dqskin`` ID property group of ``obj``, or None (also for a custom property of that
+    name that is not a group).
+
+    Blender 5.0 has no public accessor for an unregistered add-on's saved values: its
+    ``bl_system_properties_get`` is documented as for testing and debugging. It is the one way to read
+    them without registering the add-on; checked on 5.0.1. Should a later version change it, the values
+    read as their defaults, which is what a script read before this module (method ``blend`` then
+    asks for ``--blend-group``, and the farm refuses such a bundle with that message).
+    """
     get_system = getattr(obj, "bl_system_properties_get", None)  # Blender 5.0
     try:
         holder = get_system() if get_system is not None else obj
         if holder is None or "dqskin" not in holder:
             return None
-        return holder["dqskin"]
-    except (TypeError, KeyError, AttributeError, ReferenceError):  # an object without ID properties
+        group = holder["dqskin"]
+    except (TypeError, KeyError, AttributeError, ReferenceError, RuntimeError):  # no ID properties
         return None
+    return group if hasattr(group, "keys") else None
