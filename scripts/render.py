@@ -54,6 +54,7 @@ _script_support.use_checkout_package()
 
 from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
+from batch import cancel  # noqa: E402
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 
 PROG = "render.py"
@@ -214,7 +215,6 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     filesystem, not the temporary folder), decoded, and only then renamed to its final name
     (``batch.frames.render_frame``).
     """
-    from batch import cancel
     from batch import frames as bf
 
     written = []
@@ -371,7 +371,6 @@ def main(argv=None):
         print(f"{PROG}: error: no bpy here; run with the venv's Python (bpy module) or "
               f"'blender -b --python {PROG} -- ...'", file=sys.stderr)
         return EXIT_USAGE
-    from batch import cancel
     from batch.frames import DiskFullError, remove_partials
     from dqskin.errors import DqskinError
 

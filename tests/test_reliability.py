@@ -180,7 +180,9 @@ def test_example_sample_rig_frame_start_1e300_names_the_file_and_leaves_nothing(
     assert _data(bpy) == before
 
 
-def test_transaction_removes_what_was_created_and_restores_the_state(addon, rig):
+@pytest.mark.parametrize("stop", [OSError, KeyboardInterrupt], ids=["error", "base_exception"])
+def test_transaction_removes_what_was_created_and_restores_the_state(addon, rig, stop):
+    """On an error, and on a BaseException too (a farm's cancellation, Ctrl-C in a batch run)."""
     from dqskin.blender.transaction import Transaction
 
     bpy = addon
@@ -188,7 +190,7 @@ def test_transaction_removes_what_was_created_and_restores_the_state(addon, rig)
     mesh, armature = rig["mesh"], rig["armature"]
     scene.frame_set(4)
     before, state = _data(bpy), _scene_state(bpy)
-    with pytest.raises(OSError):
+    with pytest.raises(stop):
         with Transaction():
             made = bpy.data.objects.new("made", bpy.data.meshes.new("made"))
             bpy.data.collections.new("made").objects.link(made)
@@ -202,7 +204,7 @@ def test_transaction_removes_what_was_created_and_restores_the_state(addon, rig)
             mesh.select_set(False)
             armature.select_set(True)
             bpy.context.view_layer.objects.active = armature
-            raise OSError(28, "No space left on device")
+            raise OSError(28, "No space left on device") if stop is OSError else stop()
     assert _data(bpy) == before and _scene_state(bpy) == state
 
 

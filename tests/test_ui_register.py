@@ -104,7 +104,9 @@ def test_saved_settings_are_read_without_the_add_on_registered(tmp_path):
     read = json.loads(done.stdout.strip().splitlines()[-1])
     assert read["registered"] is False
     assert read["chosen"] == ["COR", "factor", ["cor", "factor"], [0.25, None]]
-    assert read["default"] == [None, ["dqs", None], [0.1, 0.1]]
+    from dqskin.blender.cor import DEFAULT_MAX_WEIGHT_DISTANCE, DEFAULT_SIGMA
+
+    assert read["default"] == [None, ["dqs", None], [DEFAULT_SIGMA, DEFAULT_MAX_WEIGHT_DISTANCE]]
 
 
 def test_settings_reader_takes_each_stored_kind_and_falls_back_on_anything_else():

@@ -484,17 +484,10 @@ def bake(scene, mesh_object, frame_start, frame_end, target="PC2", filepath="", 
     ``between``: called after each frame but the last, e.g. to raise a cancellation; whatever it
     raises, a ``KeyboardInterrupt`` or another BaseException too, leaves nothing of the bake.
     """
-    with transaction.Transaction(scene) as bake_transaction:
+    with transaction.Transaction(scene):  # its rollback cancels the Baker
         baker = Baker(scene, mesh_object, frame_start, frame_end, target, filepath, add_copy, method,
                       new_version=new_version, hide_original=hide_original)
-        if between is not None:
-            try:
-                while baker.step():
-                    between()
-            except Exception:
-                raise                      # the transaction rolls back (baker.cancel among its steps)
-            except BaseException:
-                bake_transaction.rollback()  # it rolls back by itself on an Exception only
-                raise
+        while between is not None and baker.step():
+            between()
         copy = baker.finish()
     return copy, baker.filepath

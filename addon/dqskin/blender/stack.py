@@ -73,6 +73,7 @@ import numpy as np
 
 from ..errors import SkinningError
 from . import caches, freshness, gn_cor
+from . import settings as _settings
 from .modifier import modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers", "refusal",
@@ -573,7 +574,7 @@ def _restore_centers(mesh, outcome):
 def _drop_made_centres(mesh_object):
     """Remove the kept centres an Apply computed, unless a bind has taken them since (they are then
     the bind's, kept with the .blend)."""
-    if not getattr(getattr(mesh_object, "dqskin", None), "is_bound", False):
+    if not _settings.value(mesh_object, "is_bound", False):
         from . import cor as _cor
 
         _cor.remove(mesh_object)

@@ -10,8 +10,9 @@
 - per object of the scene: its modifiers' ``show_viewport`` / ``show_render`` flags and the
   object's ``hide_viewport`` / ``hide_render`` / ``hide_get()``.
 
-On an exception inside the block it removes every ID created since (one ``batch_remove``), puts
-the recorded state back, and re-raises. :func:`error_line` turns the exception into the one line
+On an exception inside the block, a BaseException too (a cancellation, ``KeyboardInterrupt``), it
+removes every ID created since (one ``batch_remove``), puts the recorded state back, and re-raises.
+:func:`error_line` turns the exception into the one line
 a user sees (it names the object or file and what to do).
 
 :func:`operator` is the one-line class decorator for every dqskin operator: it runs ``execute``,
@@ -123,7 +124,7 @@ class Transaction:
     # -- rolling back -----------------------------------------------------------------------
     def __exit__(self, exc_type, exc, tb):
         self.close()
-        if exc_type is not None and issubclass(exc_type, Exception):
+        if exc_type is not None:
             self.rollback()
         return False
 

@@ -197,8 +197,9 @@ def _weighted_sum(rows, weights, out):
     if step >= n:
         np.matmul(rows, weights, out=out)
         return
-    blocks = -(-n // step)  # as many blocks as before, of about equal width (a multiple of 64, the
-    step = -(-(-(-n // blocks)) // 64) * 64  # last one the rest): no thin last block
+    blocks = -(-n // step)  # as many blocks, of about equal width (a multiple of 64; the last one the
+    width = -(-n // blocks)  # rest): no thin last block
+    step = -(-width // 64) * 64
     for a in range(0, n, step):
         np.matmul(rows, weights[:, a : a + step], out=out[:, a : a + step])
 
