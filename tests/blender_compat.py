@@ -1,6 +1,16 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """What tests need to do differently per Blender version (4.2, 4.5, 5.0), in one place."""
 
+import pytest
+
+#: Blender 4.2.23's glTF importer can crash (SIGSEGV in its ``create_bones``, at
+#: ``context.window.scene = ...`` or the ``mode_set(mode="EDIT")`` after it) when it runs late in a
+#: long test process; 450 imports in a fresh process did not. Tests that run the importer in-process
+#: carry this mark: under 4.2 each runs alone in a fresh pytest process (a user's Blender session),
+#: so the importer's crash cannot take the rest of the suite with it.
+GLTF_IMPORT = pytest.mark.fresh_process(versions=((4, 2),), reason="Blender 4.2's glTF importer crashes late in a "
+                                        "long process")
+
 
 def select_bone(pose_bone, state=True):
     """Select (or deselect) a pose bone: ``PoseBone.select`` from 5.0, ``Bone.select`` before."""

@@ -79,6 +79,36 @@ def gltf_character(tmp_path_factory):
 # --------------------------------------------------------------------------------------------
 # Blender versions: the suite runs under bpy 5.0 (`make test`) and 4.2 / 4.5 (`make test-compat`).
 # --------------------------------------------------------------------------------------------
+# A test marked ``fresh_process`` (blender_compat.GLTF_IMPORT) runs alone in a fresh pytest process under the
+# versions the mark names.
+_FRESH_CHILD = "DQSKIN_FRESH_PROCESS_CHILD"
+
+
+def _fresh_process_wanted(item):
+    mark = item.get_closest_marker("fresh_process")
+    return (mark is not None and not os.environ.get(_FRESH_CHILD)
+            and blender_version() in {tuple(v) for v in mark.kwargs.get("versions", ())})
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A ``fresh_process`` test under a version it names: run that one test in a child pytest of the
+    same Python (with this suite's options), and pass or fail with it. A child killed by a signal
+    (the importer's crash) is retried once; a second failure fails with the child's output."""
+    if not _fresh_process_wanted(pyfuncitem):
+        return None
+    env = dict(os.environ, **{_FRESH_CHILD: "1"})
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", pyfuncitem.nodeid]
+    for _ in range(2):
+        proc = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+        if proc.returncode >= 0 and proc.returncode != 139:  # not killed by a signal (139: SIGSEGV via a shell)
+            break
+    if proc.returncode != 0:
+        pytest.fail(f"in a fresh process (status {proc.returncode}):\n" + proc.stdout[-4000:] + proc.stderr[-2000:],
+                    pytrace=False)
+    return True
+
+
 def blender_version():
     """(major, minor) of the bpy that the suite runs under."""
     import bpy
@@ -92,6 +122,10 @@ def pytest_configure(config):
         "blender(min=None, max=None, reason=''): the test needs a Blender version in [min, max] "
         "((major, minor) tuples, both inclusive); skipped with the reason under other versions")
     config.addinivalue_line("markers", "slow: a long real run (OpenJD jobs, many frames); deselect with -m 'not slow'")
+    config.addinivalue_line(
+        "markers",
+        "fresh_process(versions=(), reason=''): under the Blender versions listed ((major, minor) tuples) the test "
+        "runs alone in a fresh pytest process (see blender_compat.GLTF_IMPORT)")
 
 
 def pytest_collection_modifyitems(config, items):

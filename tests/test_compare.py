@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from blender_compat import GLTF_IMPORT
 
 from dqskin.core.heatmap import heat_colours
 
@@ -164,6 +165,7 @@ def test_unskinned_mesh_is_refused_and_leaves_nothing(bpy):
     assert snapshot(bpy) == before
 
 
+@GLTF_IMPORT
 def test_rigged_figure_comparison_has_joints(bpy):
     from dqskin.blender import compare, sample_rigs
 
@@ -581,6 +583,7 @@ def test_a_mesh_too_large_to_place_copies_beside_is_refused_before_anything_chan
     assert snapshot(bpy) == before and compare.find_comparison(mesh) is not None   # the old one is kept
 
 
+@GLTF_IMPORT
 def test_one_zero_scale_bone_of_many_leaves_its_joint_out_and_measures_the_others(bpy):
     """The rigged figure (18 joints): a foot scaled to zero; the smallest radius and the bulge are those of
     the other joints, marked * on the label, and the report says which joint they leave out."""

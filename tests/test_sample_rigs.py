@@ -11,9 +11,12 @@ import pathlib
 import numpy as np
 import pytest
 import trimesh
+from blender_compat import GLTF_IMPORT
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 RIGS = ("candy_wrapper", "elbow", "seed_orbit", "chain", "rigged_figure")
+#: RIGS as test parameters: the glTF rig's import runs in a fresh process under Blender 4.2
+RIG_PARAMS = [pytest.param(name, marks=GLTF_IMPORT) if name == "rigged_figure" else name for name in RIGS]
 
 
 def modifier_positions(bpy, mesh_object, preserve_volume):
@@ -32,7 +35,7 @@ def test_available_lists_the_rigs(bpy):
     assert "Cesium" in (REPO / "sample_rigs" / "README.md").read_text()
 
 
-@pytest.mark.parametrize("name", RIGS)
+@pytest.mark.parametrize("name", RIG_PARAMS)
 def test_every_rig_builds(bpy, name):
     from dqskin.blender import sample_rigs
 
@@ -163,7 +166,7 @@ EXPECT = {
 }
 
 
-@pytest.mark.parametrize("name", RIGS)
+@pytest.mark.parametrize("name", RIG_PARAMS)
 def test_measure_every_rig_at_every_frame(bpy, name):
     """Volume ratio (ours against trimesh), joint radius and LBS-DQS displacement, both skinners,
     at every frame of the rig's action (11 to 37 frames; the metrics are cheap: ~0.1 s a rig)."""
@@ -245,6 +248,7 @@ def test_rotation_mode_is_checked(bpy):
     assert len(bpy.data.objects) == 0
 
 
+@GLTF_IMPORT
 def test_build_into_another_scene_leaves_the_context_scene_alone(bpy):
     """Active object, selection, mode, frame range and objects of the user's scene stay as they were."""
     from dqskin.blender import sample_rigs
@@ -385,6 +389,7 @@ def _data_counts(bpy):
             ("objects", "meshes", "armatures", "actions", "materials", "images", "textures", "collections")}
 
 
+@GLTF_IMPORT
 def test_gltf_with_two_skinned_meshes_leaves_nothing_behind(bpy, tmp_path):
     """A wrong object count removes every datablock the import made (meshes, actions, materials...)."""
     import json
@@ -402,6 +407,7 @@ def test_gltf_with_two_skinned_meshes_leaves_nothing_behind(bpy, tmp_path):
     assert _data_counts(bpy) == before
 
 
+@GLTF_IMPORT
 def test_gltf_rig_builds_in_the_default_startup_file(bpy):
     """Blender's startup file has "Collection" active (not the scene collection): the importer added
     its bone-shape sphere there and then failed to unlink it from the scene collection, so the
@@ -417,6 +423,7 @@ def test_gltf_rig_builds_in_the_default_startup_file(bpy):
     assert {"Cube", "Light", "Camera"} <= {o.name for o in bpy.data.objects}
 
 
+@GLTF_IMPORT
 def test_gltf_importer_failure_leaves_nothing_behind(bpy, tmp_path):
     import json
 

@@ -144,3 +144,22 @@ def test_scripts_exit_with_their_own_status_in_a_blender_binary(script, args, st
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == status, f"{script} {args}: status {result.returncode}\n{result.stdout}\n{result.stderr}"
     assert "Traceback" not in result.stderr, result.stderr
+
+
+# --- the suite's fresh_process mark (conftest.py, blender_compat.GLTF_IMPORT) ------------------------
+@pytest.mark.fresh_process(versions=tuple(VENVS))
+def test_a_fresh_process_test_runs_in_a_child_of_its_own():
+    """Under every version it names, the marked test runs in a child pytest (the parent only waits)."""
+    assert os.environ.get("DQSKIN_FRESH_PROCESS_CHILD") == "1"
+    if os.environ.get("DQSKIN_FRESH_PROCESS_PROBE_FAILS"):
+        pytest.fail("the probe failed as asked")
+
+
+def test_a_failure_in_the_fresh_process_fails_the_parent_with_the_childs_output():
+    node = "tests/test_versions.py::test_a_fresh_process_test_runs_in_a_child_of_its_own"
+    env = dict(os.environ, DQSKIN_FRESH_PROCESS_PROBE_FAILS="1")
+    env.pop("DQSKIN_FRESH_PROCESS_CHILD", None)
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", node], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "in a fresh process (status 1)" in proc.stdout and "the probe failed as asked" in proc.stdout, proc.stdout
