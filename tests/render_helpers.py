@@ -90,6 +90,28 @@ def save_with_blend_group(source, path, group="b2"):
     return pathlib.Path(path)
 
 
+_APPLY_TO_STACK = """
+import os, sys
+import bpy
+import dqskin
+from dqskin.blender import stack
+dqskin.register()
+bpy.ops.wm.open_mainfile(filepath=sys.argv[-3])
+stack.apply_to_stack(bpy.data.objects["TinyMesh"], sys.argv[-1])
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[-2])
+sys.stdout.flush()
+os._exit(0)  # bpy 4.2 crashes at exit after a property with an update callback was registered
+"""
+
+
+def save_with_stack(source, path, method="cor"):
+    """The tiny rig of ``source`` saved to ``path`` with ``method`` in TinyMesh's modifier stack
+    (``dqskin.blender.stack.apply_to_stack``, as Apply to Stack leaves it)."""
+    subprocess.run([PYTHON, "-c", _APPLY_TO_STACK, str(source), str(path), method], check=True,
+                   capture_output=True, timeout=300)
+    return pathlib.Path(path)
+
+
 def build_blend(path, kind="tiny", moved=0.0):
     """Save the tiny rig (``kind="tiny"``) or a skin-less scene (``"cube"``) to ``path``."""
     subprocess.run([PYTHON, "-c", _BUILD, kind, str(path), repr(float(moved))], check=True,

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, load_script, run_script,
-                            save_with_blend_group, tiny_tmpfs)
+                            save_with_blend_group, save_with_stack, tiny_tmpfs)
 
 TINY = ("--resolution", "32x24")
 
@@ -614,6 +614,27 @@ def test_blend_method_takes_the_blend_group_saved_with_the_file(blends, tmp_path
     assert named.returncode == 0, named.stderr
     np.testing.assert_array_equal(_pixels(tmp_path / "saved" / "frame_0012.png"),
                                   _pixels(tmp_path / "named" / "frame_0012.png"))
+
+
+def test_a_file_with_cor_in_its_modifier_stack_renders_as_the_file_without_it(blends, tmp_path):
+    """Apply to Stack (CoR) turns the Armature modifier off, the deformer standing in for it: render.py
+    (and the farm and regress, which find the meshes the same way) said "no mesh with an Armature
+    modifier; nothing to skin". Now the mesh is rendered by dqskin's engine from the same bind, pixel for
+    pixel as without the stack; Blender's modifier alone (--skinner modifier) is refused with the reason."""
+    stacked = save_with_stack(blends["tiny"], tmp_path / "stacked.blend", "cor")
+    for method in ("cor", "dqs"):
+        runs = {name: run_script(RENDER, path, "--method", method, "--frames", "12",
+                                 "-o", tmp_path / f"{name}_{method}", "--no-sheet", "--no-animation", *TINY)
+                for name, path in (("stacked", stacked), ("plain", blends["tiny"]))}
+        for run in runs.values():
+            assert run.returncode == 0, run.stderr
+        np.testing.assert_array_equal(_pixels(tmp_path / f"stacked_{method}" / "frame_0012.png"),
+                                      _pixels(tmp_path / f"plain_{method}" / "frame_0012.png"))
+    refused = run_script(RENDER, stacked, "--skinner", "modifier", "--method", "lbs", "--frames", "12",
+                         "-o", tmp_path / "modifier", *TINY)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert "TinyMesh: DQ Skin's Centers of Rotation is in the modifier stack" in refused.stderr, refused.stderr
+    assert "Traceback" not in refused.stderr
 
 
 # --- Debian's Blender 3.4 binary ------------------------------------------------------------

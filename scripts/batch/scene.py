@@ -25,6 +25,7 @@ import bpy
 from mathutils import Matrix, Vector
 
 from dqskin.blender.modifier import modifier_settings
+from dqskin.blender.stack import stack_state
 from dqskin.errors import DqskinError, RenderSetupError, SkinningError
 
 from . import camera
@@ -61,8 +62,15 @@ def _armature_modifier(obj):
     return obj.modifiers[settings.modifier_name]
 
 
+def _stacked_cor(obj):
+    """Whether DQ Skin's Centers of Rotation is in ``obj``'s modifier stack (its Geometry Nodes deformer
+    then deforms, and the Armature modifier is off for viewport and render on purpose)."""
+    return bool((stack_state(obj) or {}).get("cor"))
+
+
 def skinned_meshes(scene, names=None):
-    """Mesh objects of ``scene`` deformed by an (enabled for render) Armature modifier, by name.
+    """Mesh objects of ``scene`` deformed by an (enabled for render) Armature modifier, by name; also
+    those whose Armature modifier DQ Skin's CoR in the stack turned off (the deformer stands in for it).
 
     ``names`` (iterable of str) limits the result to those objects; an unknown name, or a named
     object that is not armature-skinned, raises RenderSetupError.
@@ -72,7 +80,7 @@ def skinned_meshes(scene, names=None):
     skinned = {}
     for obj in found:
         modifier = _armature_modifier(obj)
-        if modifier is not None and modifier.show_render:
+        if modifier is not None and (modifier.show_render or _stacked_cor(obj)):
             skinned[obj.name] = obj
     if names is None:
         return list(skinned.values())
@@ -262,6 +270,11 @@ def _prepare_modifier(scene, meshes, method, methods=("lbs", "dqs")):
     if method == "cor":
         raise RenderSetupError("method 'cor' needs dqskin's engine (--skinner dqskin); "
                                "Blender's Armature modifier has no Centers of Rotation")
+    stacked = [obj.name for obj in meshes if _stacked_cor(obj)]
+    if stacked:
+        raise RenderSetupError(f"{', '.join(stacked)}: DQ Skin's Centers of Rotation is in the modifier stack, "
+                               "so Blender's Armature modifier is off there; render with dqskin's engine "
+                               "(--skinner dqskin), or Remove from Stack in the file")
     if method in ("lbs", "dqs"):
         for obj in meshes:
             _set_preserve_volume(obj, method == "dqs")
