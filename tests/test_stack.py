@@ -583,17 +583,19 @@ def _reports(capsys):
     return capsys.readouterr()
 
 
-@pytest.mark.parametrize("bound", [False, True])
-def test_centres_computed_by_apply_leave_with_removal_unless_a_bind_keeps_them(addon, bound):
+@pytest.mark.parametrize("bind_method", [None, 'COR', 'DQS'])
+def test_centres_computed_by_apply_leave_with_removal_unless_a_bind_keeps_them(addon, bind_method):
     """Apply with "cor" on a mesh without kept centres computes them (the bind's, kept with the .blend);
-    Remove takes them away again when no bind holds them: the mesh ends as it began. A bound mesh
-    keeps its centres (the bind's, computed once, reused by the Skinner, preview and bake)."""
+    Remove takes them away again when no CoR bind holds them: the mesh ends as it began. A mesh bound
+    with CoR keeps its centres (the bind's, computed once, reused by the Skinner, preview and bake); a
+    mesh bound with DQS (every sample rig) kept them too, left behind by Remove."""
     from dqskin.blender import cor
 
     arm, mesh = three_bone_rig()
     _activate(mesh)
-    if bound:
-        mesh.dqskin.method = 'COR'
+    bound = bind_method == 'COR'
+    if bind_method:
+        mesh.dqskin.method = bind_method
         assert bpy.ops.dqskin.bind() == {'FINISHED'}
     attributes, record = sorted(a.name for a in mesh.data.attributes), sorted(mesh.data.keys())
     assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
@@ -900,3 +902,120 @@ def test_removing_a_duplicates_stack_keeps_the_originals():
     assert stack.remove_from_stack(mesh)
     assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
     assert not [o for o in bpy.data.objects if o.name.startswith("dqskin")]
+
+
+# --- what dqskin made is found by its tags, never by its name (found by a new-user probe) --------------
+def _named_rig(arm_name, bone_names, mesh_name, x):
+    """Two bones along +Y at x, a cylinder weighted across their joint, posed with a bend."""
+    from mathutils import Matrix
+
+    first, second = bone_names
+    arm = rigs.make_armature(bpy, [(first, (0, 0, 0), (0, 1, 0), 0.0, None),
+                                   (second, (0, 1, 0), (0, 2, 0), 0.0, first, True)],
+                             name=arm_name, matrix_world=Matrix.Translation((x, 0, 0)))
+    verts, faces = rigs.cylinder(segments=12, rings=9, length=2.0)
+    mesh = rigs.make_mesh(bpy, verts, faces, name=mesh_name, matrix_world=Matrix.Translation((x, 0, 0)))
+    w = np.clip(verts[:, 1] - 0.5, 0.0, 1.0)
+    rigs.assign_weights(mesh, [first, second], np.tile([[0, 1]], (len(verts), 1)), np.stack([1 - w, w], axis=1))
+    rigs.add_armature_modifier(mesh, arm)
+    rigs.set_pose(arm, second, quaternion=rigs.axis_angle((1, 0, 0), 80))
+    bpy.context.view_layer.update()
+    return arm, mesh
+
+
+def _stack_error(mesh):
+    bpy.context.view_layer.update()
+    return rigs.max_error(evaluated_positions(mesh), skin(mesh, method="cor").astype(np.float64), diag(mesh))
+
+
+def test_helpers_of_two_rigs_whose_names_run_together_stay_apart():
+    """Armature "Rig" with bone "arm L" and armature "Rig arm" with bone "L" both named their helper
+    "dqskin Rig arm L": the second mesh was deformed by the first rig's bone (2.8 off), and removing the
+    first stack deleted the helper the second still used."""
+    first = _named_rig("Rig", ("root", "arm L"), "Body", 0.0)
+    second = _named_rig("Rig arm", ("root", "L"), "Body2", 3.0)
+    for _arm, mesh in (first, second):
+        stack.apply_to_stack(mesh, "cor")
+    for _arm, mesh in (first, second):
+        assert _stack_error(mesh) <= TOL
+    stack.remove_from_stack(first[1])
+    assert _stack_error(second[1]) <= TOL
+    helpers = stack.stack_state(second[1])["cor"]["helpers"]
+    assert all(bpy.data.objects[h].constraints[0].target == second[0] for h in helpers)
+
+
+def test_an_object_or_collection_of_the_users_with_a_helpers_name_is_neither_used_nor_removed():
+    """A user's Empty, mesh or empty collection named as dqskin names its own: the Empty was adopted as a
+    helper and deleted by Remove, the mesh raised IndexError, the collection was deleted."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    empty = bpy.data.objects.new("dqskin Rig arm", None)
+    bpy.context.scene.collection.objects.link(empty)
+    plain = bpy.data.objects.new("dqskin Rig root", bpy.data.meshes.new("user mesh"))
+    bpy.context.scene.collection.objects.link(plain)
+    users = bpy.data.collections.new("dqskin Rig")
+    bpy.context.scene.collection.children.link(users)
+    stack.apply_to_stack(mesh, "cor")
+    assert _stack_error(mesh) <= TOL
+    assert not empty.constraints and not plain.constraints and not users.objects
+    stack.remove_from_stack(mesh)
+    assert {"dqskin Rig arm", "dqskin Rig root"} <= set(bpy.data.objects.keys())
+    assert "dqskin Rig" in bpy.data.collections
+    assert not [o for o in bpy.data.objects if o.get(stack.HELPER_TAG)]
+
+
+def test_a_users_attribute_with_a_deformer_attributes_name_is_refused_and_kept():
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    mesh.data.attributes.new("dqskin_cor_bone_0", "FLOAT_COLOR", "CORNER")
+    before = modifier_dump(mesh)
+    with pytest.raises(stack.SkinningError, match="its attributes dqskin_cor_bone_0 have the names"):
+        stack.apply_to_stack(mesh, "cor")
+    attr = mesh.data.attributes["dqskin_cor_bone_0"]
+    assert (attr.data_type, attr.domain) == ("FLOAT_COLOR", "CORNER") and modifier_dump(mesh) == before
+
+
+@pytest.mark.parametrize("raw, why", [
+    ("{not json", "not JSON"),
+    ("7", "not the JSON object DQ Skin wrote"),
+    ('{"method": "cor"}', "armature_modifier, armature_settings, order, added missing"),
+    ('{"method": "xyz", "armature_modifier": "Armature", "armature_settings": {}, "order": [], "added": []}',
+     "unknown method 'xyz'"),
+])
+def test_a_stack_record_edited_by_hand_is_refused_with_what_to_do(raw, why):
+    """The record is a custom property a user can edit: JSONDecodeError, TypeError and KeyError reached the
+    user from both operators."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    mesh[stack.PROPERTY] = raw
+    for act in (lambda: stack.apply_to_stack(mesh, "dqs"), lambda: stack.remove_from_stack(mesh)):
+        with pytest.raises(stack.SkinningError, match=f"record of what it changed in the modifier stack .*{why}"):
+            act()
+    assert stack.quiet_state(mesh) is None and stack.centers_are_stale(mesh) is False
+    assert stack.refusal(mesh, "cor") is None
+
+
+def test_dqskins_modifiers_without_their_record_are_refused():
+    """The record deleted by hand: Apply DQS reported success while the CoR deformer still deformed, and
+    Apply CoR stacked a second deformer."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    del mesh[stack.PROPERTY]
+    before = modifier_dump(mesh)
+    for method in ("dqs", "cor"):
+        with pytest.raises(stack.SkinningError, match="its modifiers dqskin CoR are DQ Skin's, but its record"):
+            stack.apply_to_stack(mesh, method)
+    assert modifier_dump(mesh) == before
+
+
+def test_a_second_armature_modifier_is_refused_by_the_stack():
+    """A plain Armature modifier plus a Multi Modifier one: Apply reported success but changed the first
+    only (LBS 0.19 off, CoR 0.55). dqskin's engine skins both; the stack refuses, so the Live Preview
+    shows the engine's copy."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    second = mesh.modifiers.new("Arm2", "ARMATURE")
+    second.object, second.use_multi_modifier, second.use_deform_preserve_volume = arm, True, True
+    before = modifier_dump(mesh)
+    for method in stack.STACK_METHODS:
+        assert "Armature modifier 'Arm2' deforms after 'Armature'" in stack.refusal(mesh, method, "root")
+        with pytest.raises(stack.SkinningError, match="Armature modifier 'Arm2' deforms after 'Armature'"):
+            stack.apply_to_stack(mesh, method, blend_group="root")
+    assert modifier_dump(mesh) == before

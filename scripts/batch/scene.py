@@ -65,7 +65,10 @@ def _armature_modifier(obj):
 def _stacked_cor(obj):
     """Whether DQ Skin's Centers of Rotation is in ``obj``'s modifier stack (its Geometry Nodes deformer
     then deforms, and the Armature modifier is off for viewport and render on purpose)."""
-    return bool((stack_state(obj) or {}).get("cor"))
+    try:
+        return bool((stack_state(obj) or {}).get("cor"))
+    except SkinningError as error:  # a record edited by hand
+        raise RenderSetupError(str(error))
 
 
 def skinned_meshes(scene, names=None):

@@ -89,7 +89,7 @@ def in_stack(mesh_object):
     """True when the live preview of ``mesh_object`` is in its modifier stack (put there by :func:`enable`)."""
     from . import stack
 
-    return bool((stack.stack_state(mesh_object) or {}).get("preview"))
+    return bool((stack.quiet_state(mesh_object) or {}).get("preview"))
 
 
 #: Why a copy when the mesh's "Preview Copy" option is on.

@@ -56,7 +56,11 @@
   to its armature) or a changed rest B-Bone moves vertices between segments: Apply again.
 
   Refused (SkinningError, nothing changed): a mask group or envelopes on the Armature modifier, a
-  linked (not overridden) object, Blender before 4.2.
+  linked (not overridden) object, Blender before 4.2, a user attribute with a slot attribute's name.
+  The rig's collection and helpers are found by their tags (``RIG_TAG``, ``HELPER_TAG``), never by name.
+
+Every method: a second Armature modifier after the first is refused (the stack changes one modifier;
+dqskin's engine skins them all), and so is a record edited by hand or dqskin's modifiers without one.
 
   Everything lives in the current file.
 
@@ -76,8 +80,8 @@ from . import caches, freshness, gn_cor
 from . import settings as _settings
 from .modifier import modifier_settings
 
-__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "meshes_of_rig", "default_centers", "refusal",
-           "centers_signature", "centers_are_stale", "refresh_weights", "register", "unregister",
+__all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
+           "refusal", "centers_signature", "centers_are_stale", "refresh_weights", "register", "unregister",
            "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
@@ -85,6 +89,10 @@ PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
 SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
+# What dqskin made for a rig's CoR deformer carries these custom properties; a collection or Empty that
+# merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
+RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
+HELPER_TAG = "dqskin_helper"  # on a helper Empty: "<bone name>/<joint>", its bone and segment joint
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -104,6 +112,36 @@ def _is_local(obj):
     return obj.library is None and obj.override_library is None
 
 
+# A record's keys and their types: what _restore reads (a custom property a user can edit is checked first).
+_RECORD_TYPES = {"method": str, "armature_modifier": str, "armature_settings": dict, "order": list, "added": list}
+
+
+def _damaged(where, why):
+    return SkinningError(f"{where}: DQ Skin's record of what it changed in the modifier stack (custom property "
+                         f"'{PROPERTY}') is damaged ({why}); take out the modifiers named 'dqskin ...' by hand, "
+                         "turn the Armature modifier back on, and delete that property")
+
+
+def _checked_record(record, where):
+    if not isinstance(record, dict):
+        raise _damaged(where, "not the JSON object DQ Skin wrote")
+    wrong = [key for key, kind in _RECORD_TYPES.items() if not isinstance(record.get(key), kind)]
+    if wrong:
+        raise _damaged(where, f"{', '.join(wrong)} missing or of the wrong type")
+    if record["method"] not in STACK_METHODS:
+        raise _damaged(where, f"unknown method {record['method']!r}")
+    if record["method"] == "cor" and not isinstance(record.get("cor"), dict):
+        raise _damaged(where, "its CoR part is missing")
+    return record
+
+
+def _parsed(raw, where):
+    try:
+        return json.loads(raw) if isinstance(raw, str) else None
+    except ValueError:
+        raise _damaged(where, "not JSON") from None
+
+
 def _scene_records(create=False):
     """Records of library-override objects, on the current scene (an override does not keep a
     custom property added to it on reload; the shot file's scene does). Keyed by object name."""
@@ -113,18 +151,32 @@ def _scene_records(create=False):
     raw = scene.get(PROPERTY)
     if raw is None and not create:
         return scene, None
-    return scene, json.loads(raw) if raw else {}
+    records = _parsed(raw, f"scene '{scene.name}'") if raw is not None else {}
+    if not isinstance(records, dict):
+        raise _damaged(f"scene '{scene.name}'", "not the JSON object DQ Skin wrote")
+    return scene, records
 
 
 def stack_state(mesh_object):
-    """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack."""
+    """The record of what :func:`apply_to_stack` changed, or None when dqskin is not in the stack.
+    SkinningError (saying what to do) for a record that is not one DQ Skin wrote (edited by hand)."""
     if mesh_object.library is not None:  # linked, not overridden: dqskin never changed it here
         return None
     if _is_local(mesh_object):
         raw = mesh_object.get(PROPERTY)
-        return json.loads(raw) if raw else None
+        return None if raw is None else _checked_record(_parsed(raw, mesh_object.name), mesh_object.name)
     _scene, records = _scene_records()
-    return (records or {}).get(mesh_object.name)
+    record = (records or {}).get(mesh_object.name)
+    return None if record is None else _checked_record(record, mesh_object.name)
+
+
+def quiet_state(mesh_object):
+    """:func:`stack_state`, or None for a damaged record: for what only reads it to draw or to keep
+    copies current (the operators and batch scripts report the damage)."""
+    try:
+        return stack_state(mesh_object)
+    except SkinningError:
+        return None
 
 
 def _save_record(mesh_object, record):
@@ -157,7 +209,10 @@ def _armature_modifier(mesh_object, name):
 
 def _check_centers(mesh_object, centers):
     n = len(mesh_object.data.vertices)
-    centers = np.asarray(centers, dtype=np.float32)
+    try:
+        centers = np.asarray(centers, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise SkinningError(f"{mesh_object.name}: centres must be an ({n}, 3) array of numbers") from None
     if centers.shape != (n, 3):
         raise SkinningError(f"{mesh_object.name}: centres must be ({n}, 3), got {centers.shape}; rebind")
     if not np.isfinite(centers).all():
@@ -213,7 +268,7 @@ def centers_are_stale(mesh_object):
     computed (Apply to Stack again). Cheap enough for a panel redraw: the weights and positions are
     read only after Blender reported a geometry update of the Mesh (``dqskin.blender.freshness``);
     in Edit Mode the last verdict stands. False when the stack holds no CoR."""
-    record = stack_state(mesh_object)
+    record = quiet_state(mesh_object)
     signature = ((record or {}).get("cor") or {}).get("signature")
     if not signature:
         return False
@@ -255,10 +310,18 @@ def _armature_of(mesh_object, state):
     return mod, settings.armature_object, settings.mask_group, settings.use_envelopes
 
 
-def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes):
-    """Why the stack cannot host ``method`` on this set-up (one line), or None."""
+def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state=None):
+    """Why the stack cannot host ``method`` on this set-up (one line), or None. ``state``: the mesh's
+    stack record (what dqskin added is not the user's)."""
     import bpy
 
+    added = set((state or {}).get("added", ()))
+    others = [m.name for m in mesh_object.modifiers if m.type == "ARMATURE" and m.name != mod.name
+              and m.name not in added and (m.show_viewport or m.show_render)]
+    if others:  # dqskin's engine skins the whole stack of them; the stack changes one modifier
+        return (f"{mesh_object.name}: Armature modifier '{others[0]}' deforms after '{mod.name}'; the modifier stack "
+                "can hold a method for one Armature modifier only (dqskin's engine, as the Live Preview's copy, "
+                "skins them all)")
     if method == "blend" and mask_group:  # the second modifier's vertex group is the blend factor, not the mask
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' has a mask group, which the "
                 "blend in the stack cannot keep; clear its Vertex Group or use 'lbs'/'dqs'")
@@ -285,10 +348,11 @@ def refusal(mesh_object, method, blend_group=None):
     if method not in STACK_METHODS or getattr(mesh_object, "library", None) is not None:
         return None
     try:
-        mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, stack_state(mesh_object))
+        state = stack_state(mesh_object)
+        mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, state)
     except (ValueError, ReferenceError):
         return None
-    return _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
+    return _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state)
 
 
 def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress=None, preview=False):
@@ -312,14 +376,24 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     # Every refusal and the centres come before an earlier dqskin stack is taken out, so that a refused
     # re-apply leaves that stack as it was.
     state = stack_state(mesh_object)
+    if state is None:
+        unrecorded = [m.name for m in mesh_object.modifiers if _made_by_dqskin(m)]
+        if unrecorded:
+            raise SkinningError(f"{mesh_object.name}: its modifiers {', '.join(unrecorded)} are DQ Skin's, but its "
+                                f"record of them (custom property '{PROPERTY}') is gone; remove them by hand and "
+                                "turn the Armature modifier back on, then apply again")
     mod, arm, mask_group, use_envelopes = _armature_of(mesh_object, state)
     if method == "blend" and (not blend_group or blend_group not in mesh_object.vertex_groups):
         named = f"'{blend_group}' is not one of its vertex groups" if blend_group else "none is set"
         raise SkinningError(f"{mesh_object.name}: the blend needs its vertex group (the per-vertex LBS/DQS "
                             f"factor), and {named}; set Blend Group to an existing group")
-    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes)
+    refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state)
     if refused:
         raise SkinningError(refused)
+    clash = _attribute_clash(mesh_object, state) if method == "cor" else []
+    if clash:
+        raise SkinningError(f"{mesh_object.name}: its attributes {', '.join(clash)} have the names DQ Skin's CoR "
+                            "deformer writes; rename them, then apply again")
     centres_made = False  # the bind's kept centres were made by this Apply (removal takes them away)
     if method == "cor":
         if centers is None:
@@ -376,6 +450,26 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     return record
 
 
+def _made_by_dqskin(modifier):
+    """A modifier that Apply to Stack adds: the CoR deformer (its node group's name) or the blend's second
+    Armature modifier."""
+    if modifier.type == "NODES":
+        group = modifier.node_group
+        return group is not None and group.name.startswith("dqskin CoR ")
+    return modifier.type == "ARMATURE" and modifier.name.startswith(BLEND_MODIFIER)
+
+
+def _attribute_clash(mesh_object, state):
+    """Names of the mesh's attributes that the CoR deformer would write over (its per-slot names), other
+    than those of dqskin's own stack (``state``); none for mesh data dqskin does not write to."""
+    mesh = mesh_object.data
+    if mesh.library is not None or mesh.override_library is not None:
+        return []
+    ours = set(((state or {}).get("cor") or {}).get("slot_attributes") or ())
+    prefixes = (gn_cor.SLOT_BONE_ATTRIBUTE + "_", gn_cor.SLOT_WEIGHT_ATTRIBUTE + "_")
+    return sorted(a.name for a in mesh.attributes if a.name.startswith(prefixes) and a.name not in ours)
+
+
 def _rig_names(arm):
     return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
 
@@ -386,10 +480,10 @@ def _install_cor(mesh_object, mod, index, centers, record):
     arm = mod.object
     info = {"group": "", "groups": [], "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
     collection_name, group_name = _rig_names(arm)
-    collection = bpy.data.collections.get(collection_name)
-    if collection is None or collection.library is not None:
+    collection = next((c for c in bpy.data.collections if _own_collection(c, arm)), None)
+    if collection is None:  # (a collection of another's with the name: Blender gives this one a suffix)
         collection = bpy.data.collections.new(collection_name)
-        collection["dqskin_rig"] = arm.name
+        collection[RIG_TAG] = arm.name
         bpy.context.scene.collection.children.link(collection)
     info["collection"] = collection.name
     record["cor"] = info
@@ -398,14 +492,17 @@ def _install_cor(mesh_object, mod, index, centers, record):
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
     virtual = _virtual_bones(arm, bones)
+    kept = {o[HELPER_TAG]: o for o in collection.objects if _own_helper(o, arm)}  # the rig's, by bone/joint
     for bone_name, joint, segments, _rest_matrix in virtual:
         # A plain bone's helper copies the bone; a B-Bone has one helper per segment joint, copying the
         # B-Bone's shape at that joint (Follow B-Bone at head/tail = joint / segments: exactly Blender's
         # joint matrix, PoseBone.bbone_segment_matrix, checked to 5e-7 with ease, curve, roll and scale).
-        name = f"dqskin {arm.name} {bone_name}" + (f" {joint}" if segments > 1 else "")
-        helper = bpy.data.objects.get(name)
-        if helper is None or helper.library is not None:
-            helper = bpy.data.objects.new(name, None)
+        # Found by its tag, never by name: "Rig" + "arm L" and "Rig arm" + "L" make the same name.
+        helper = kept.get(f"{bone_name}/{joint}")
+        if helper is None:
+            name = f"dqskin {arm.name} {bone_name}" + (f" {joint}" if segments > 1 else "")
+            helper = bpy.data.objects.new(name, None)  # (Blender suffixes a name in use)
+            helper[HELPER_TAG] = f"{bone_name}/{joint}"
             helper.empty_display_size = 0.05
             helper.hide_select = True
             collection.objects.link(helper)
@@ -458,6 +555,22 @@ def _install_cor(mesh_object, mod, index, centers, record):
     mod.show_viewport = False
     mod.show_render = False
     return info
+
+
+def _own_collection(collection, arm):
+    """Whether ``collection`` is the one dqskin made for ``arm``'s helpers (local, tagged with its name)."""
+    return collection.library is None and collection.get(RIG_TAG) == arm.name
+
+
+def _own_helper(obj, arm=None):
+    """Whether ``obj`` is a helper Empty dqskin made (of ``arm``, when given): local, tagged, one Copy
+    Transforms constraint from the rig (a user's object of the same name is none of dqskin's)."""
+    if obj.library is not None or obj.type != "EMPTY" or not isinstance(obj.get(HELPER_TAG), str):
+        return False
+    cons = obj.constraints
+    if len(cons) != 1 or cons[0].type != "COPY_TRANSFORMS":
+        return False
+    return arm is None or (cons[0].target == arm and obj[HELPER_TAG].rpartition("/")[0] == cons[0].subtarget)
 
 
 def _rig(arm, bones):
@@ -572,9 +685,9 @@ def _restore_centers(mesh, outcome):
 
 
 def _drop_made_centres(mesh_object):
-    """Remove the kept centres an Apply computed, unless a bind has taken them since (they are then
-    the bind's, kept with the .blend)."""
-    if not _settings.value(mesh_object, "is_bound", False):
+    """Remove the kept centres an Apply computed, unless a CoR bind holds them since (they are then
+    the bind's, kept with the .blend). A mesh bound with another method holds no centres."""
+    if not (_settings.value(mesh_object, "is_bound", False) and _settings.value(mesh_object, "method", "") == "COR"):
         from . import cor as _cor
 
         _cor.remove(mesh_object)
@@ -619,15 +732,16 @@ def _restore(mesh_object, record):
         # carries the record and the modifiers, and removing its stack must not break the original's.
         if group is not None and group.library is None and group.users == 0:
             bpy.data.node_groups.remove(group)
-    if any(o is not mesh_object and ((stack_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
+    if any(o is not mesh_object and ((quiet_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
            for o in bpy.data.objects if o.type == "MESH"):
         return  # another mesh of the rig still uses the helpers
     for name in cor.get("helpers", ()):
         helper = bpy.data.objects.get(name)
-        if helper is not None and helper.library is None:
+        if helper is not None and _own_helper(helper):  # (only what dqskin made: never a user's object)
             bpy.data.objects.remove(helper)
     collection = bpy.data.collections.get(cor.get("collection") or "")
-    if collection is not None and collection.library is None and not collection.all_objects:
+    if (collection is not None and collection.library is None and RIG_TAG in collection
+            and not collection.all_objects):
         bpy.data.collections.remove(collection)
 
 
@@ -673,7 +787,7 @@ def refresh_weights(mesh_object):
     was written (no such stack, nothing changed, linked mesh data, Edit Mode, bones or groups changed:
     Apply again). Cheap when nothing changed: the weights are read only after a geometry update of the
     Mesh (``dqskin.blender.freshness``)."""
-    record = stack_state(mesh_object)
+    record = quiet_state(mesh_object)
     cor = (record or {}).get("cor") or {}
     if cor.get("engine") != "nodes" or cor.get("centers_object") or not cor.get("weights"):
         return None
@@ -709,7 +823,9 @@ def refresh_weights(mesh_object):
     if reason is not None:
         k = indices.shape[1]
         if k != cor.get("slots"):
-            helpers = [bpy.data.objects[name] for name in cor["helpers"]]
+            helpers = [bpy.data.objects.get(name) for name in cor["helpers"]]
+            if not all(h is not None and _own_helper(h, arm) for h in helpers):
+                return None  # a helper deleted or replaced by hand: Apply again
             gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k)
             for name in cor.get("slot_attributes") or ():
                 if mesh.attributes.get(name) is not None:

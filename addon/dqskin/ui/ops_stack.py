@@ -8,6 +8,7 @@ becomes in the stack, and what is refused, is in that module's docstring and the
 from bpy.props import EnumProperty
 from bpy.types import Operator
 
+from ..blender import transaction
 from . import properties
 
 METHOD_ITEMS = (
@@ -42,6 +43,7 @@ def _method_of(operator, mesh_object):
     return method.lower(), blend_group
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_apply_to_stack(Operator):
     """Put the DQ Skin method into the mesh's modifier stack (every mesh of an active armature), so renders,
     exports and farms get it without the add-on"""
@@ -93,6 +95,7 @@ class DQSKIN_OT_apply_to_stack(Operator):
         return {'FINISHED'} if changed else {'CANCELLED'}
 
 
+@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_remove_from_stack(Operator):
     """Take DQ Skin out of the mesh's modifier stack (every mesh of an active armature): the stack is
     restored exactly, and every helper, node group and attribute DQ Skin added is removed"""

@@ -210,12 +210,19 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
 
     def draw(self, context):
         from ..blender import stack
+        from ..errors import SkinningError
 
         layout = self.layout
         mesh_object = properties.skinned_mesh(context)
-        state = stack.stack_state(mesh_object)
+        damage = None
+        try:
+            state = stack.stack_state(mesh_object)
+        except SkinningError as error:  # its record was edited by hand: the operators refuse, saying so
+            state, damage = None, str(error)
         col = layout.column(align=True)
-        if state is None:
+        if damage:
+            col.label(text="DQ Skin's stack record is damaged (see Apply's message)", icon='ERROR')
+        elif state is None:
             col.label(text="Not in the stack: renders use the Armature modifier", icon='INFO')
         else:
             text = {key.lower(): name for key, name, _d in METHOD_ITEMS}.get(state["method"], state["method"])
