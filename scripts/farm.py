@@ -648,8 +648,11 @@ def command_run(args):
     if openjd is None:
         raise FarmError("openjd-cli is not installed: pip install -r requirements.txt (it pins openjd-cli)")
     rules = mapping_rules(values, args.map)
-    logs = os.path.abspath(args.logs or os.path.join(bundle, "logs"))
-    os.makedirs(logs, exist_ok=True)
+    logs = check_writable_folder(args.logs or os.path.join(bundle, "logs"), "--logs")
+    try:
+        os.makedirs(logs, exist_ok=True)
+    except OSError as error:  # (checked just now; a race or a special file system)
+        raise FarmError(f"--logs: {logs} cannot be made ({error.strerror}); choose another folder")
     steps = {s["name"]: s for s in template["steps"]}
     started = time.monotonic()
     for name in step_order(template):

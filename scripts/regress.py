@@ -197,6 +197,9 @@ def load_config(path):
         objects = entry.get("objects")
         if objects is not None:
             objects = _validated(validate.strings, objects, f"{where}: objects")
+            if "file" not in entry:
+                raise ConfigError(f"{where}: objects (mesh names) is for a check of a 'file'; a sample rig has "
+                                  "one mesh")
         frames = _config_frames(entry.get("frames", DEFAULT_FRAMES_PER_RIG), where)
         file = rig = None
         if "file" in entry:

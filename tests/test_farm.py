@@ -241,6 +241,13 @@ def test_run_refuses_a_folder_that_is_not_a_bundle(tmp_path):
     _assert_one_line_error(_bundle("run", tmp_path / "missing"), "no such bundle folder")
 
 
+def test_run_refuses_a_logs_folder_it_cannot_write_with_one_line(rig_bundle, tmp_path):
+    """It printed "[Errno 2] No such file or directory: '/proc/nope'" and exited 1."""
+    _assert_one_line_error(_bundle("run", rig_bundle, "--logs", "/proc/nope"), "--logs: /proc/nope is not writable")
+    (tmp_path / "file").write_text("")
+    _assert_one_line_error(_bundle("run", rig_bundle, "--logs", tmp_path / "file" / "logs"), "is not a folder")
+
+
 def test_steps_run_after_what_they_depend_on_and_tasks_are_counted():
     farm = load_script(FARM)
     template = farm.render_template("rig", bake=True, worker="bpy", skip_existing=True)

@@ -292,6 +292,9 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     ('name = [\n', "not valid TOML"),
     ('[[check]]\nname = "a"\nfile = "x.blend"\nmethod = "dqs"\nblend_group = "g"\n',
      "blend_group (a vertex group name) is for method 'blend' only"),
+    # It was ignored: the rig's mesh was rendered whatever the names.
+    ('[[check]]\nname = "a"\nrig = "candy_wrapper"\nobjects = ["nope"]\n',
+     "objects (mesh names) is for a check of a 'file'"),
     # A check that selects no frame must not pass as "0 passed, 0 failed".
     ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = "10-5"\n', "range '10-5' ends before it starts"),
     ('[[check]]\nname = "a"\nfile = "x.blend"\nframes = 0\n', "frame count must be at least 1"),
