@@ -75,20 +75,21 @@ WEIGHT_EPSILON = 1e-4  # total weight at or below which a vertex keeps its posit
 class _Builder:
     """Small helpers around node creation; every link made by socket, never by position guesses."""
 
+    # Every change to a node tree through the API (a node, a link, a property, a location) costs time
+    # in proportion to the tree's size, so building costs O(size^2): no cosmetic locations (the tree is
+    # generated, not read), and links without the socket-limit check (each goes to a fresh input).
+
     def __init__(self, tree):
         self.tree = tree
-        self.x = 0
 
     def node(self, kind, **props):
         node = self.tree.nodes.new(kind)
         for key, value in props.items():
             setattr(node, key, value)
-        node.location = (self.x, 0)
-        self.x += 10
         return node
 
     def link(self, out_socket, in_socket):
-        self.tree.links.new(out_socket, in_socket)
+        self.tree.links.new(out_socket, in_socket, verify_limits=False)
 
     def math(self, operation, a, b=None, c=None):
         node = self.node("ShaderNodeMath", operation=operation)
