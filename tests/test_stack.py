@@ -1019,3 +1019,19 @@ def test_a_second_armature_modifier_is_refused_by_the_stack():
         with pytest.raises(stack.SkinningError, match="Armature modifier 'Arm2' deforms after 'Armature'"):
             stack.apply_to_stack(mesh, method, blend_group="root")
     assert modifier_dump(mesh) == before
+
+
+@pytest.mark.parametrize("method", stack.STACK_METHODS)
+def test_a_renamed_armature_modifier_is_followed_by_remove_and_apply(method):
+    """Renamed after Apply ("Armature" -> "Skin"): both operators refused with "its Armature modifier
+    'Armature' is gone" while it was there. The stack is restored under the user's new name."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    before = [(kind, settings) for _name, kind, settings, _obj in modifier_dump(mesh)[0]]
+    stack.apply_to_stack(mesh, method, blend_group="root")
+    mesh.modifiers["Armature"].name = "Skin"
+    stack.apply_to_stack(mesh, method, blend_group="root")          # a re-apply restores, then applies
+    assert stack.remove_from_stack(mesh)
+    after = [(kind, settings) for _name, kind, settings, _obj in modifier_dump(mesh)[0]]
+    assert [m.name for m in mesh.modifiers] == ["Skin"] and mesh.modifiers.active.name == "Skin"
+    assert [(k, {key: v for key, v in s.items() if key != "name"}) for k, s in after] == \
+        [(k, {key: v for key, v in s.items() if key != "name"}) for k, s in before]

@@ -200,10 +200,24 @@ def _drop_record(mesh_object):
         del scene[PROPERTY]
 
 
-def _armature_modifier(mesh_object, name):
+def _armature_modifier(mesh_object, record):
+    """The Armature modifier ``record`` names; renamed since, the one Armature modifier that dqskin did
+    not add (the record then follows the new name, so that removal restores it)."""
+    name = record["armature_modifier"]
     mod = mesh_object.modifiers.get(name)
     if mod is None or mod.type != "ARMATURE":
-        raise SkinningError(f"{mesh_object.name}: its Armature modifier '{name}' is gone; re-add it, then remove again")
+        added = set(record.get("added", ()))
+        others = [m for m in mesh_object.modifiers if m.type == "ARMATURE" and m.name not in added]
+        if mod is not None or len(others) != 1:
+            raise SkinningError(f"{mesh_object.name}: its Armature modifier '{name}' is gone; re-add it, then "
+                                "remove again")
+        mod = others[0]
+        record["armature_modifier"] = mod.name
+        if "name" in record["armature_settings"]:
+            record["armature_settings"]["name"] = mod.name  # (the user's new name stays)
+        record["order"] = [mod.name if n == name else n for n in record["order"]]
+        if record.get("active") == name:
+            record["active"] = mod.name
     return mod
 
 
@@ -301,7 +315,7 @@ def _armature_of(mesh_object, state):
     """(Armature modifier, armature, mask group, envelopes) of ``mesh_object``: the one dqskin's stack
     ``state`` names, else ``modifier_settings``' (SkinningError for a set-up dqskin does not reproduce)."""
     if state is not None:
-        mod = _armature_modifier(mesh_object, state["armature_modifier"])
+        mod = _armature_modifier(mesh_object, state)
         if mod.object is None:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
         return mod, mod.object, mod.vertex_group, mod.use_bone_envelopes
@@ -764,7 +778,7 @@ def remove_from_stack(mesh_object, keep_centres=False):
     record = stack_state(mesh_object)
     if record is None:
         return False
-    _armature_modifier(mesh_object, record["armature_modifier"])
+    _armature_modifier(mesh_object, record)
     _restore(mesh_object, record)
     if (record.get("cor") or {}).get("centres_made") and not keep_centres:
         _drop_made_centres(mesh_object)
