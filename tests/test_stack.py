@@ -1035,3 +1035,16 @@ def test_a_renamed_armature_modifier_is_followed_by_remove_and_apply(method):
     assert [m.name for m in mesh.modifiers] == ["Skin"] and mesh.modifiers.active.name == "Skin"
     assert [(k, {key: v for key, v in s.items() if key != "name"}) for k, s in after] == \
         [(k, {key: v for key, v in s.items() if key != "name"}) for k, s in before]
+
+
+@pytest.mark.parametrize("flag", ["show_viewport", "show_render"])
+def test_an_armature_modifier_turned_off_is_refused(flag):
+    """Off in the viewport or for render: DQS reported success, Blend added an enabled second modifier
+    (mixing the rest pose in), CoR turned the deformation back on."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    setattr(mesh.modifiers["Armature"], flag, False)
+    before = modifier_dump(mesh)
+    for method in stack.STACK_METHODS:
+        with pytest.raises(stack.SkinningError, match="its Armature modifier 'Armature' is off for"):
+            stack.apply_to_stack(mesh, method, blend_group="root")
+    assert modifier_dump(mesh) == before

@@ -404,6 +404,14 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state)
     if refused:
         raise SkinningError(refused)
+    # Turned off by the user (not by dqskin's own stack): the stack would turn the deformation on, or mix
+    # the rest pose in, against the user's switch. (Not a refusal(): the Live Preview's copy turns it off.)
+    flags = state["armature_settings"] if state is not None else _scalar_settings(mod)
+    off = [where for where, key in (("viewport", "show_viewport"), ("render", "show_render"))
+           if not flags.get(key, True)]
+    if off:
+        raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' is off for "
+                            f"{' and '.join(off)}; turn it on, then apply")
     clash = _attribute_clash(mesh_object, state) if method == "cor" else []
     if clash:
         raise SkinningError(f"{mesh_object.name}: its attributes {', '.join(clash)} have the names DQ Skin's CoR "
