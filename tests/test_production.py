@@ -359,3 +359,41 @@ def test_rigify_blend_stack(rigify):
                      dqskin.skin(body, "blend", blend_group="blend").astype(np.float64), rest_diagonal(body))
     print(f"rigify blend stack vs skin(blend): {same:.2e} (vs Blender {errors['modifier']:.2e})")
     assert same <= 2e-6
+
+
+def test_rigify_cor_in_the_stack_equals_the_engine_and_its_tree_grows_by_a_few_nodes_a_bone(rigify):
+    """Rigify's body with CoR in the modifier stack: the deformer equals dqskin's CoR (the same centres),
+    B-Bone joints included. Its tree used to grow by some forty nodes a bone, and since every change to a
+    node tree costs in proportion to its size, Apply took 30 s at 40 bones and grew with the square of
+    the bones (minutes for this rig); the per-bone terms are now fields over a point per bone."""
+    import time
+
+    import dqskin
+    from dqskin.blender import stack
+    from dqskin.blender.skinning import evaluated_positions
+
+    bpy, rig, body = rigify
+    for extra in [m for m in body.modifiers if m.type == "ARMATURE"][1:]:  # the blend stack's, above
+        body.modifiers.remove(extra)
+    _pose_rigify(rig, 5, 40.0)
+    bpy.context.view_layer.update()
+    started = time.perf_counter()
+    stack.apply_to_stack(body, "cor")
+    seconds = time.perf_counter() - started
+    try:
+        record = stack.stack_state(body)["cor"]
+        group = bpy.data.node_groups[record["group"]]
+        joints = len(record["helpers"])
+        print(f"rigify CoR apply: {seconds:.1f} s, {joints} joints, {record['slots']} slots, "
+              f"{len(group.nodes)} nodes, {len(group.links)} links")
+        assert joints > 200 and len(group.nodes) <= 2 * joints + 60 * record["slots"] + 100
+        bpy.context.view_layer.update()
+        got = evaluated_positions(body).astype(np.float64)
+        want = dqskin.skin(body, "cor").astype(np.float64)
+        diagonal = float(np.linalg.norm(np.ptp(_rest(body), axis=0)))
+        moved = float(np.abs(got - _rest(body)).max())
+        error = float(np.abs(got - want).max()) / diagonal
+        print(f"rigify CoR stack vs skin(cor): {error:.2e} of the diagonal (moved {moved / diagonal:.2f})")
+        assert moved > 0.01 * diagonal and error <= 1e-5
+    finally:
+        stack.remove_from_stack(body)

@@ -454,7 +454,8 @@ def test_two_meshes_of_one_rig_share_helpers():
     stack.apply_to_stack(other, "cor", centers=centers)
     helpers = stack.stack_state(mesh)["cor"]["helpers"]
     assert helpers == stack.stack_state(other)["cor"]["helpers"]
-    assert len([o for o in bpy.data.objects if o.name.startswith("dqskin")]) == len(helpers) == 3
+    assert len([o for o in bpy.data.objects if o.get(stack.HELPER_TAG)]) == len(helpers) == 3
+    assert len([o for o in bpy.data.objects if o.get(stack.TABLE_TAG)]) == 2  # a bone table per mesh
     stack.remove_from_stack(mesh)
     assert all(h in bpy.data.objects for h in helpers)  # still used by Other
     err = rigs.max_error(evaluated_positions(other), _cor_expected(arm, other, bind, centers), diag(other))

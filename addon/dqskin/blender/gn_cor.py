@@ -15,7 +15,8 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
       M_j = (S^-1 H_j) · R_j^-1 · (S^-1 A)^-1      (R_j = bone.matrix_local, a constant)
 
   which is the Armature modifier's ``S^-1 A · P_j R_j^-1 · A^-1 S``;
-* per bone (single values), Blender's ``mat4_to_dquat`` as ``dqskin.core.dquat.bone_dual_quats``
+* per bone (fields over the bone table: a hidden mesh with a point per bone holding R_j and R_j^-1,
+  evaluated on its few points once a frame), Blender's ``mat4_to_dquat`` as ``dqskin.core.dquat.bone_dual_quats``
   computes it, in the armature's space: ``baseRS_j = (S^-1 A)^-1 (S^-1 H_j)`` (the pose bone's matrix)
   orthonormalised keeping its Y axis (``y = unit(Y)``, ``z = unit(X x y)``, ``x = y x z``; the identity
   where that gives no frame, a bone scaled to zero) is ``baseR_j``; ``q_j`` is the rotation of
@@ -35,7 +36,10 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
 
 :func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
 ``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and picks each slot's bone quaternion and matrix with an
-Index Switch over the per-bone single values:
+Sample Index from the bone table, whose points carry the per-bone terms of the frame (stored there by the
+tree). Building a tree costs in proportion to its size per change, so the tree grows by three nodes a bone
+(the helper's Object Info feeding one Index Switch), not by the forty of the per-bone computation: Rigify's
+human (668 joints, 10 slots) is 1020 nodes and applies in about 12 s, where this once took minutes:
 
 * **Influences:** k slots, k = the bind's largest number of influences per vertex (any number, no
   top-4 truncation); O(vertices x k) per frame. The centres' LBS is in the tree (Transform Point per
@@ -46,11 +50,11 @@ Index Switch over the per-bone single values:
   after every weight edit (:func:`dqskin.blender.stack.refresh_weights`). Without the add-on the copy
   saved with the .blend is used: it renders what was last painted with dqskin installed.
 * **Bone scale:** as the numpy core (uniform, non-uniform, shear, zero): per slot the offset
-  ``v - p*`` goes through the bone's ``S_j T^-1`` (an Index Switch of per-bone matrices and a Transform
+  ``v - p*`` goes through the bone's ``S_j T^-1`` (sampled from the bone table, and a Transform
   Direction) into the weighted sum ``S_i T^-1 (v - p*)``; a bone scaled to zero has ``S_j = 0`` and the
   identity ``baseR_j``, so the vertices it owns alone collapse onto its head as in LBS, and nothing is
   NaN. That sum costs k matrix products per vertex, so it is lazy: a single boolean "some bone's S_j is
-  not the identity this frame" (a point per bone, ``sum_a |S_j e_a - e_a|`` per point, Attribute
+  not the identity this frame" (over the bone table's points, ``sum_a |S_j e_a - e_a|`` per point, Attribute
   Statistic's max > ``SCALE_EPSILON``) drives a Switch, which evaluates only the branch it picks;
   on a frame without scale the offset is just ``T^-1 (v - p*)``. Not reproduced: a bone whose
   orthonormalisation degenerates while its Y axis survives (its X axis scaled to zero or sheared onto
@@ -61,8 +65,8 @@ Index Switch over the per-bone single values:
   as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
   vertex is made at Apply, so the tree does not change shape.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
-           "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "fill_bone_table", "slot_attributes",
+           "MIN_VERSION", "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
@@ -182,8 +186,39 @@ def _point_field(b, group_in, name, data_type):
     return pick.outputs["Output"]
 
 
-def _bone_terms(b, armature_object, bones, helpers):
-    """Per deforming bone, single values, as Blender's ``mat4_to_dquat`` (``dqskin.core.dquat``) makes them:
+#: Per-bone point attributes of the bone table (a mesh with a point per bone, ``dqskin.blender.stack``):
+#: the rest matrix R_j and its inverse, written at Apply (4x4, column-major as Blender stores them) ...
+REST_ATTRIBUTE = "dqskin_rest"
+REST_BACK_ATTRIBUTE = "dqskin_rest_back"
+#: ... and what the tree stores on its evaluated copy each frame (the per-bone terms, below).
+_TERMS = (("dqskin_m", "FLOAT4X4"), ("dqskin_qv", "FLOAT_VECTOR"), ("dqskin_qw", "FLOAT"),
+          ("dqskin_scale", "FLOAT4X4"), ("dqskin_to_arm", "FLOAT4X4"))
+
+
+def fill_bone_table(mesh, bones):
+    """Make ``mesh`` the bone table of ``bones`` (as for :func:`build_cor_slot_group`): a point per bone
+    with the point attributes R_j (``dqskin_rest``) and R_j^-1 (``dqskin_rest_back``)."""
+    import numpy as np
+
+    rests = np.array([rest for _name, rest in bones], dtype=np.float64).reshape(-1, 4, 4)
+    if len(mesh.vertices) != len(rests):
+        mesh.clear_geometry()
+        mesh.vertices.add(len(rests))
+    for name, values in ((REST_ATTRIBUTE, rests), (REST_BACK_ATTRIBUTE, np.linalg.inv(rests))):
+        attr = mesh.attributes.get(name) or mesh.attributes.new(name, "FLOAT4X4", "POINT")
+        attr.data.foreach_set("value", np.ascontiguousarray(values.transpose(0, 2, 1), dtype=np.float32).ravel())
+    mesh.update()
+
+
+def _named(b, name, data_type):
+    node = b.node("GeometryNodeInputNamedAttribute", data_type=data_type)
+    node.inputs["Name"].default_value = name
+    return node.outputs["Attribute"]
+
+
+def _bone_terms(b, armature_object, helpers, table):
+    """Per deforming bone, as Blender's ``mat4_to_dquat`` (``dqskin.core.dquat``) makes them, as fields over
+    the points of the bone table ``table`` (one a bone; its R_j and R_j^-1 are its attributes):
 
     * ``m``: the mesh-space deform matrix M_j (for the LBS of the centre);
     * the rotation quaternion (vector part, w), w >= 0, of the bone's rigid part in armature space:
@@ -196,60 +231,81 @@ def _bone_terms(b, armature_object, bones, helpers):
 
     The scale branch is taken for every bone: for an unscaled bone it gives ``baseR = D_j B_j``, so the
     rigid part is D_j and S_j the identity, to float32 rounding (Blender takes the other branch there).
-    Returns (terms, arm_rel, arm_back): terms per bone (m, qv, qw, scale, to_arm), the armature's
-    Relative transform and its inverse.
+    Everything per bone is computed once a frame on the table's points and stored there (``_TERMS``);
+    a slot reads its bone's with Sample Index. The tree's size grows by three nodes a bone (the helper's
+    Object Info and its Index Switch entry), not by the forty of the computation.
+    Returns (table geometry with the terms, arm_rel, arm_back): the armature's Relative transform and
+    its inverse.
     """
     arm_rel = b.object_transform(armature_object)
     inverse_arm = b.node("FunctionNodeInvertMatrix")
     b.link(arm_rel, inverse_arm.inputs[0])
     arm_back = inverse_arm.outputs["Matrix"]
     identity = b.constant_matrix([[1.0 if r == c else 0.0 for c in range(4)] for r in range(4)])
-    terms = []
-    for (_group, rest), helper in zip(bones, helpers):
-        rest_back = b.constant_matrix(_inverse(rest))
-        h = b.object_transform(helper)
-        m = b.matmul(b.matmul(h, rest_back), arm_back)
-        base_rs = b.matmul(arm_back, h)
-        x = b.transform_direction(base_rs, (1.0, 0.0, 0.0))
-        y = b.vmath("NORMALIZE", b.transform_direction(base_rs, (0.0, 1.0, 0.0)))
-        z = b.vmath("NORMALIZE", b.vmath("CROSS_PRODUCT", x, y))
-        x = b.vmath("CROSS_PRODUCT", y, z)
-        frame = b.node("FunctionNodeCombineMatrix")
-        for col, axis in enumerate((x, y, z)):
-            sep = b.node("ShaderNodeSeparateXYZ")
-            b.link(axis, sep.inputs[0])
-            for row, name in enumerate("XYZ"):
-                b.link(sep.outputs[name], frame.inputs[col * 4 + row])
-        degenerate = b.math("LESS_THAN", b.vmath("LENGTH", z), 0.5)  # z is a unit vector or zero
-        base_r = _index_switch(b, "MATRIX", b.math("SUBTRACT", 1.0, degenerate), [identity, frame.outputs[0]])
-        sep = b.node("FunctionNodeSeparateTransform")
-        b.link(b.matmul(base_r, rest_back), sep.inputs[0])
-        quat = b.node("FunctionNodeRotationToQuaternion")
-        b.link(sep.outputs["Rotation"], quat.inputs[0])
-        xyz = b.node("ShaderNodeCombineXYZ")
-        for axis in "XYZ":
-            b.link(quat.outputs[axis], xyz.inputs[axis])
-        sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
-        base_back = b.node("FunctionNodeInvertMatrix")
-        b.link(base_r, base_back.inputs[0])
-        scale = b.matmul(b.matmul(b.matmul(b.constant_matrix(rest), base_back.outputs["Matrix"]), base_rs), rest_back)
-        terms.append((m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign),
-                      scale, b.matmul(scale, arm_back)))
-    return terms, arm_rel, arm_back
+    info = b.node("GeometryNodeObjectInfo", transform_space="ORIGINAL")
+    info.inputs["Object"].default_value = table
+    rest, rest_back = _named(b, REST_ATTRIBUTE, "FLOAT4X4"), _named(b, REST_BACK_ATTRIBUTE, "FLOAT4X4")
+    transforms = [b.object_transform(helper) for helper in helpers]
+    if len(transforms) == 1:  # an Index Switch needs two items: repeat the only bone
+        transforms *= 2
+    h = _index_switch(b, "MATRIX", b.node("GeometryNodeInputIndex").outputs[0], transforms)
+    m = b.matmul(b.matmul(h, rest_back), arm_back)
+    base_rs = b.matmul(arm_back, h)
+    x = b.transform_direction(base_rs, (1.0, 0.0, 0.0))
+    y = b.vmath("NORMALIZE", b.transform_direction(base_rs, (0.0, 1.0, 0.0)))
+    z = b.vmath("NORMALIZE", b.vmath("CROSS_PRODUCT", x, y))
+    x = b.vmath("CROSS_PRODUCT", y, z)
+    frame = b.node("FunctionNodeCombineMatrix")
+    for col, axis in enumerate((x, y, z)):
+        sep = b.node("ShaderNodeSeparateXYZ")
+        b.link(axis, sep.inputs[0])
+        for row, name in enumerate("XYZ"):
+            b.link(sep.outputs[name], frame.inputs[col * 4 + row])
+    degenerate = b.math("LESS_THAN", b.vmath("LENGTH", z), 0.5)  # z is a unit vector or zero
+    base_r = _index_switch(b, "MATRIX", b.math("SUBTRACT", 1.0, degenerate), [identity, frame.outputs[0]])
+    sep = b.node("FunctionNodeSeparateTransform")
+    b.link(b.matmul(base_r, rest_back), sep.inputs[0])
+    quat = b.node("FunctionNodeRotationToQuaternion")
+    b.link(sep.outputs["Rotation"], quat.inputs[0])
+    xyz = b.node("ShaderNodeCombineXYZ")
+    for axis in "XYZ":
+        b.link(quat.outputs[axis], xyz.inputs[axis])
+    sign = b.math("SUBTRACT", 1.0, b.math("MULTIPLY", b.math("LESS_THAN", quat.outputs["W"], 0.0), 2.0))
+    base_back = b.node("FunctionNodeInvertMatrix")
+    b.link(base_r, base_back.inputs[0])
+    scale = b.matmul(b.matmul(b.matmul(rest, base_back.outputs["Matrix"]), base_rs), rest_back)
+    values = (m, b.vmath("SCALE", xyz.outputs[0], scale=sign), b.math("MULTIPLY", quat.outputs["W"], sign),
+              scale, b.matmul(scale, arm_back))
+    geometry = info.outputs["Geometry"]
+    for (name, data_type), value in zip(_TERMS, values):
+        store = b.node("GeometryNodeStoreNamedAttribute", data_type=data_type, domain="POINT")
+        b.link(geometry, store.inputs["Geometry"])
+        store.inputs["Name"].default_value = name
+        b.link(value, store.inputs["Value"])
+        geometry = store.outputs["Geometry"]
+    return geometry, arm_rel, arm_back
 
 
-def _any_scaled(b, scales):
+def _term(b, table, name, index):
+    """The bone term ``name`` (of ``_TERMS``) of the bone at ``index`` (a field on the mesh)."""
+    data_type = dict(_TERMS)[name]
+    sample = b.node("GeometryNodeSampleIndex", data_type=data_type, domain="POINT")
+    b.link(table, sample.inputs["Geometry"])
+    b.link(_named(b, name, data_type), sample.inputs["Value"])
+    b.link(index, sample.inputs["Index"])
+    return sample.outputs["Value"]
+
+
+def _any_scaled(b, table):
     """A single boolean: some bone's scale matrix is not the identity (max over the bones of
-    sum_a |S_j e_a - e_a| > SCALE_EPSILON), from a point per bone and Attribute Statistic."""
-    points = b.node("GeometryNodePoints")
-    points.inputs["Count"].default_value = len(scales)
-    per_point = _index_switch(b, "MATRIX", b.node("GeometryNodeInputIndex").outputs[0], scales)
+    sum_a |S_j e_a - e_a| > SCALE_EPSILON), over the bone table's points with Attribute Statistic."""
+    per_point = _named(b, "dqskin_scale", "FLOAT4X4")
     deviation = None
     for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
         off = b.vmath("LENGTH", b.vmath("SUBTRACT", b.transform_direction(per_point, axis), axis))
         deviation = off if deviation is None else b.math("ADD", deviation, off)
     stat = b.node("GeometryNodeAttributeStatistic", data_type="FLOAT", domain="POINT")
-    b.link(points.outputs[0], stat.inputs["Geometry"])
+    b.link(table, stat.inputs["Geometry"])
     b.link(deviation, stat.inputs["Attribute"])
     return b.math("GREATER_THAN", stat.outputs["Max"], SCALE_EPSILON)
 
@@ -269,48 +325,48 @@ def slot_attributes(k):
     return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
 
 
-def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False):
+def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False, table=None):
     """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree.
 
     Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
-    in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrix come from an Index Switch
-    over the per-bone single values, so the cost per frame is O(vertices x k), not O(vertices x bones).
+    in ``bones``) and ``dqskin_cor_weight_s``; the bone's quaternion and matrices are sampled from the bone
+    table by that index, so the cost per frame is O(vertices x k), not O(vertices x bones).
     Hemisphere: Blender's rule, per vertex in slot order (a quaternion pointing away from the running
     sum is negated). ``bones``: sequence of (vertex group name, rest matrix R_j 4x4 nested rows in armature space,
     name of the nearest deforming ancestor or None), in the armature's order; ``helpers``: the helper
     object of each bone (world transform = the pose bone's), same order. Inputs: Geometry, "Centers
     From Object" (bool), "Centers" (object holding the attributes, used when the bool is on).
     ``from_object``: the attributes are read from the "Centers" object only (a linked mesh), else
-    from the mesh only (fewer nodes per evaluation than a switch between both).
+    from the mesh only (fewer nodes per evaluation than a switch between both). ``table``: the bone table,
+    a mesh object that :func:`fill_bone_table` made for ``bones`` (it must stay in the file).
     """
     import bpy
 
     tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     try:
-        _fill_slots(tree, armature_object, bones, helpers, k, from_object)
+        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table)
     except Exception:
         bpy.data.node_groups.remove(tree)
         raise
     return tree
 
 
-def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False):
+def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None):
     """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
     using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
     tree.nodes.clear()
     tree.interface.clear()
-    _fill_slots(tree, armature_object, bones, helpers, k, from_object)
+    _fill_slots(tree, armature_object, bones, helpers, k, from_object, table)
 
 
-def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
+def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table):
     b, group_in, group_out = _interface(tree)
     if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
         return
-    terms, arm_rel, arm_back = _bone_terms(b, armature_object, bones, helpers)
-    if len(terms) == 1:  # an Index Switch needs two items: repeat the only bone
-        terms = terms * 2
-    matrices, vectors, scalars, scales, to_arm = zip(*terms)
+    if table is None:
+        raise ValueError("the CoR tree needs its bone table (gn_cor.fill_bone_table)")
+    terms, arm_rel, arm_back = _bone_terms(b, armature_object, helpers, table)
 
     def field(name, data_type):
         if from_object:
@@ -325,13 +381,13 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     for bone_name, weight_name in slot_attributes(k):
         index = field(bone_name, "INT")
         w = field(weight_name, "FLOAT")
-        part = b.vmath("SCALE", b.transform_direction(_index_switch(b, "MATRIX", index, to_arm), offset), scale=w)
+        part = b.vmath("SCALE", b.transform_direction(_term(b, terms, "dqskin_to_arm", index), offset), scale=w)
         scaled = part if scaled is None else b.vmath("ADD", scaled, part)
-        qv = _index_switch(b, "VECTOR", index, vectors)
-        qw = _index_switch(b, "FLOAT", index, scalars)
+        qv = _term(b, terms, "dqskin_qv", index)
+        qw = _term(b, terms, "dqskin_qw", index)
         moved = b.node("FunctionNodeTransformPoint")
         b.link(center, moved.inputs["Vector"])
-        b.link(_index_switch(b, "MATRIX", index, matrices), moved.inputs["Transform"])
+        b.link(_term(b, terms, "dqskin_m", index), moved.inputs["Transform"])
         weighted_centre = b.vmath("SCALE", moved.outputs[0], scale=w)
         if sum_v is None:
             sum_v, sum_w, trans, total = b.vmath("SCALE", qv, scale=w), b.math("MULTIPLY", qw, w), weighted_centre, w
@@ -354,7 +410,7 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     # S_i (v - p*) in the armature's space: the weighted sum over the slots only when a bone is scaled
     # this frame (a Switch on a single value evaluates only the branch it picks), else just the offset.
     lazy = b.node("GeometryNodeSwitch", input_type="VECTOR")
-    b.link(_any_scaled(b, scales), lazy.inputs["Switch"])
+    b.link(_any_scaled(b, terms), lazy.inputs["Switch"])
     b.link(b.transform_direction(arm_back, offset), lazy.inputs["False"])
     b.link(b.vmath("SCALE", scaled, scale=inv_total), lazy.inputs["True"])
     rotate = b.node("FunctionNodeRotateVector")
@@ -366,11 +422,3 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object):
     b.link(b.math("GREATER_THAN", total, WEIGHT_EPSILON), set_pos.inputs["Selection"])
     b.link(b.vmath("ADD", b.transform_direction(arm_rel, rotate.outputs[0]), lbs_center), set_pos.inputs["Position"])
     b.link(set_pos.outputs[0], group_out.inputs["Geometry"])
-
-
-def _inverse(matrix):
-    """Inverse of a 4x4 affine (nested rows) as nested rows: a bone's rest matrix, or a B-Bone joint's
-    (``matrix_local @ rest joint``, which may carry the rest B-Bone's scale)."""
-    import numpy as np
-
-    return np.linalg.inv(np.asarray(matrix, dtype=np.float64)).tolist()

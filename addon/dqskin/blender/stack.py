@@ -93,6 +93,7 @@ SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_cen
 # merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
 RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
 HELPER_TAG = "dqskin_helper"  # on a helper Empty: "<bone name>/<joint>", its bone and segment joint
+TABLE_TAG = "dqskin_bone_table"  # on a mesh's bone table (gn_cor.fill_bone_table): the mesh object's name
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -543,8 +544,11 @@ def _install_cor(mesh_object, mod, index, centers, record):
     slots = _slots(mesh_object, arm, bones)
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
-    group = gn_cor.build_cor_slot_group(group_name, arm, _rest_rows(virtual), helpers, slots[0].shape[1],
-                                        from_object=linked)
+    rests = _rest_rows(virtual)
+    table = _bone_table(mesh_object, collection, rests)
+    info["table"] = table.name
+    group = gn_cor.build_cor_slot_group(group_name, arm, rests, helpers, slots[0].shape[1],
+                                        from_object=linked, table=table)
     info["group"] = group.name
     info["groups"].append(group.name)
     info["slots"] = int(slots[0].shape[1])
@@ -577,6 +581,24 @@ def _install_cor(mesh_object, mod, index, centers, record):
     mod.show_viewport = False
     mod.show_render = False
     return info
+
+
+def _bone_table(mesh_object, collection, rests):
+    """The mesh's bone table for its CoR tree (a hidden object in the rig's collection: a point per
+    virtual bone with its rest matrices, ``gn_cor.fill_bone_table``), made or refilled."""
+    import bpy
+
+    name = f"dqskin bones {mesh_object.name}"
+    table = next((o for o in collection.objects if o.get(TABLE_TAG) == mesh_object.name and o.type == "MESH"), None)
+    if table is None:
+        table = bpy.data.objects.new(name, bpy.data.meshes.new(name))
+        table[TABLE_TAG] = mesh_object.name
+        table.hide_render = True
+        table.hide_viewport = True
+        table.hide_select = True
+        collection.objects.link(table)
+    gn_cor.fill_bone_table(table.data, rests)
+    return table
 
 
 def _own_collection(collection, arm):
@@ -742,8 +764,14 @@ def _restore(mesh_object, record):
         attr = mesh_object.data.attributes.get(name)
         if attr is not None:
             mesh_object.data.attributes.remove(attr)
-    holder = bpy.data.objects.get(cor.get("centers_object") or "")
-    if holder is not None:
+    for key in ("centers_object", "table"):
+        holder = bpy.data.objects.get(cor.get(key) or "")
+        if holder is None or holder.library is not None or holder.type != "MESH":
+            continue
+        if key == "table" and (holder.get(TABLE_TAG) is None or any(
+                m.type == "NODES" and m.node_group is not None and m.node_group.name in (cor.get("groups") or ())
+                for o in bpy.data.objects if o is not mesh_object for m in o.modifiers)):
+            continue  # not dqskin's, or a duplicate of the mesh still deforms by it
         holder_mesh = holder.data
         bpy.data.objects.remove(holder)
         if holder_mesh.users == 0:
@@ -846,9 +874,13 @@ def refresh_weights(mesh_object):
         k = indices.shape[1]
         if k != cor.get("slots"):
             helpers = [bpy.data.objects.get(name) for name in cor["helpers"]]
-            if not all(h is not None and _own_helper(h, arm) for h in helpers):
-                return None  # a helper deleted or replaced by hand: Apply again
-            gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k)
+            collection = bpy.data.collections.get(cor.get("collection") or "")
+            if collection is None or not all(h is not None and _own_helper(h, arm) for h in helpers):
+                return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
+            rests = _rest(arm, bones)
+            table = _bone_table(mesh_object, collection, rests)  # (made here for a file of an older tree)
+            cor["table"] = table.name
+            gn_cor.refill_cor_slot_group(group, arm, rests, helpers, k, table=table)
             for name in cor.get("slot_attributes") or ():
                 if mesh.attributes.get(name) is not None:
                     mesh.attributes.remove(mesh.attributes[name])
