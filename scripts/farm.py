@@ -403,8 +403,11 @@ def command_bundle(args):
     assets = {"inputs": {"filenames": [definition], "directories": inputs},   # a rig's .toml may name a glTF
               "outputs": {"directories": [output]}}
     write_bundle(bundle, template, values, assets)
-    print(f"wrote {bundle}: {len(template['steps'])} steps "
-          f"({', '.join(s['name'] for s in template['steps'])}), {tasks} render tasks of {args.chunk} frames")
+    count = last - first + 1
+    size = min(args.chunk, count)
+    rest = f" (the last of {count % size})" if count % size else ""
+    print(f"wrote {bundle}: {len(template['steps'])} steps ({', '.join(s['name'] for s in template['steps'])}), "
+          f"{tasks} render task{'s' if tasks != 1 else ''} of {size} frame{'s' if size != 1 else ''}{rest}")
     return EXIT_OK
 
 

@@ -562,3 +562,16 @@ def test_openjd_cancel_sends_sigterm_and_the_baked_task_stops_cleanly(baked_run,
     names = sorted(os.listdir(target))
     assert "frame_0001.png" in names and not [n for n in names if "partial" in n], names
     assert len([n for n in names if n.startswith("frame_")]) < 12
+
+
+@pytest.mark.parametrize("frames, chunk, summary", [
+    ("1-4", "2", "2 render tasks of 2 frames"),
+    ("5-5", "4", "1 render task of 1 frame"),            # said "1 render tasks of 4 frames"
+    ("1-8", "100", "1 render task of 8 frames"),         # said "of 100 frames"
+    ("1-12", "5", "3 render tasks of 5 frames (the last of 2)"),
+])
+def test_the_bundle_summary_counts_what_the_tasks_render(tmp_path, frames, chunk, summary):
+    result = _bundle("bundle", "candy_wrapper", "--method", "lbs", "--frames", frames, "--chunk", chunk,
+                     "--output", tmp_path / "out", "--bundle", tmp_path / "bundle")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().endswith(summary), result.stdout
