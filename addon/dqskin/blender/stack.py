@@ -81,8 +81,8 @@ from . import settings as _settings
 from .modifier import modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "refresh_weights", "register", "unregister",
-           "STACK_METHODS", "PROPERTY")
+           "refusal", "centers_signature", "centers_are_stale", "missing_parts", "refresh_weights", "register",
+           "unregister", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -276,6 +276,21 @@ _CENTRES = {}
 @caches.register
 def _clear_centres():
     _CENTRES.clear()
+
+
+def missing_parts(mesh_object):
+    """Names of what the CoR deformer in ``mesh_object``'s stack reads and is gone from the file (a helper
+    Empty, the bone table or the node group deleted by hand): the deformation is then wrong, and Apply
+    again makes them anew. [] when nothing is missing or the stack holds no CoR."""
+    import bpy
+
+    cor = (quiet_state(mesh_object) or {}).get("cor") or {}
+    if cor.get("engine") != "nodes":
+        return []
+    wanted = [(name, bpy.data.objects) for name in cor.get("helpers", ())]
+    wanted += [(cor["table"], bpy.data.objects)] if cor.get("table") else []
+    wanted += [(cor["group"], bpy.data.node_groups)] if cor.get("group") else []
+    return [name for name, where in wanted if where.get(name) is None]
 
 
 def centers_are_stale(mesh_object):

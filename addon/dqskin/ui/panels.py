@@ -231,7 +231,11 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
                 text += " (Geometry Nodes)" if engine == "nodes" else f" (old '{engine}' engine: Apply Again)"
             col.label(text=f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
                       icon='MODIFIER')
-            if stack.centers_are_stale(mesh_object):
+            missing = stack.missing_parts(mesh_object)
+            if missing:
+                col.label(text=f"{missing[0]} is gone" + (f" (and {len(missing) - 1} more)" if len(missing) > 1
+                                                          else "") + ": Apply again", icon='ERROR')
+            elif stack.centers_are_stale(mesh_object):
                 col.label(text="Centres out of date: Apply again", icon='ERROR')
         if context.object is not None and context.object.type == 'ARMATURE':
             col.label(text=f"Acts on every mesh of {context.object.name}", icon='ARMATURE_DATA')
