@@ -1080,3 +1080,27 @@ def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     assert f"{helper} is gone: Apply again" in labels, labels
     stack.apply_to_stack(mesh, "cor")
     assert stack.missing_parts(mesh) == [] and _stack_error(mesh) <= TOL
+
+
+def test_weights_edited_while_the_add_on_was_off_are_copied_when_the_file_opens(tmp_path):
+    """The tree deformed by the old copy of the weights (0.88 off) until the first update after opening
+    the file with the add-on; now the copy is brought up to the weights as the file opens."""
+    import dqskin
+
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    dqskin.register()
+    try:
+        stack.apply_to_stack(mesh, "cor")
+    finally:
+        dqskin.unregister()
+    group = mesh.vertex_groups["arm"]
+    group.add(list(range(len(mesh.data.vertices) // 2)), 0.9, "REPLACE")  # edited without the add-on
+    path = tmp_path / "edited.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        mesh = bpy.data.objects["Body"]
+        assert _stack_error(mesh) <= TOL
+    finally:
+        dqskin.unregister()

@@ -941,6 +941,23 @@ def _on_update(scene, depsgraph=None):
         _busy[0] = False
 
 
+def _on_load(*_args):
+    """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
+    while the add-on was off (the tree would deform by the old copy until the first update)."""
+    import bpy
+
+    _busy[0] = True
+    try:
+        for obj in bpy.data.objects:
+            if obj.type == "MESH" and PROPERTY in obj.keys():
+                try:
+                    refresh_weights(obj)
+                except (ValueError, RuntimeError, ReferenceError, KeyError, TypeError) as exc:  # never a traceback
+                    print(f"dqskin: could not refresh the CoR weights of {obj.name}: {exc}")
+    finally:
+        _busy[0] = False
+
+
 _HANDLERS = None
 
 
@@ -950,7 +967,8 @@ def _handlers():
         from bpy.app.handlers import persistent
 
         handler = persistent(_on_update)
-        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler))
+        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler),
+                     ("load_post", persistent(_on_load)))
     return _HANDLERS
 
 
