@@ -93,8 +93,10 @@ def _fresh_process_wanted(item):
 @pytest.hookimpl(tryfirst=True)
 def pytest_pyfunc_call(pyfuncitem):
     """A ``fresh_process`` test under a version it names: run that one test in a child pytest of the
-    same Python (with this suite's options), and pass or fail with it. A child killed by a signal
-    (the importer's crash) is retried once; a second failure fails with the child's output."""
+    same Python (the repository's pytest configuration; the parent's own command-line options are not
+    passed on), and pass, skip or fail with it. A child killed by a signal (the importer's crash) is
+    retried once; a second failure fails with the child's output. (The parent has set up the test's
+    fixtures already: keep the mark to tests whose fixtures are cheap.)"""
     if not _fresh_process_wanted(pyfuncitem):
         return None
     env = dict(os.environ, **{_FRESH_CHILD: "1"})
@@ -106,6 +108,9 @@ def pytest_pyfunc_call(pyfuncitem):
     if proc.returncode != 0:
         pytest.fail(f"in a fresh process (status {proc.returncode}):\n" + proc.stdout[-4000:] + proc.stderr[-2000:],
                     pytrace=False)
+    summary = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+    if " skipped" in summary and " passed" not in summary:
+        pytest.skip(f"skipped in a fresh process: {summary}")
     return True
 
 

@@ -1104,3 +1104,89 @@ def test_weights_edited_while_the_add_on_was_off_are_copied_when_the_file_opens(
         assert _stack_error(mesh) <= TOL
     finally:
         dqskin.unregister()
+
+
+# --- found by a review of the above ---------------------------------------------------------------------
+@pytest.mark.parametrize("shared_data", [False, True])
+def test_a_duplicate_keeps_its_bone_table_when_the_original_is_applied_again_and_removed(shared_data):
+    """Shift+D shares the tree and its bone table; Apply again on the original used to take the same table
+    (found by the mesh's name) into its new tree, and Remove then deleted it: the twin collapsed (1.67).
+    Alt+D shares the mesh too: Remove took the slot attributes the twin deforms by (1.40 off)."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    twin = mesh.copy()
+    if shared_data:
+        twin.name = "Twin"
+    else:
+        twin.data = mesh.data.copy()                 # Shift+D; without: Alt+D, the mesh shared
+    bpy.context.scene.collection.objects.link(twin)
+    bpy.context.view_layer.update()
+    expected = evaluated_positions(twin)
+    stack.apply_to_stack(mesh, "cor")          # Apply again, as the panel asks after an edit
+    assert stack.remove_from_stack(mesh)
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(evaluated_positions(twin), expected, atol=1e-6)
+    assert stack.missing_parts(twin) == []
+    assert stack.remove_from_stack(twin)
+    assert not [o for o in bpy.data.objects if o.get(stack.TABLE_TAG) or o.get(stack.HELPER_TAG)]
+    assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
+    assert not [c for c in bpy.data.collections if c.name.startswith("dqskin")]
+
+
+def test_a_renamed_armature_modifier_is_followed_by_the_weight_refresh(addon):
+    """After a rename the panel said "Centres out of date" with nothing changed, and a weight edit was no
+    longer copied (0.63 off)."""
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    mesh.modifiers["Armature"].name = "Skin"
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    mesh.vertex_groups["b1"].add(low[::3], 0.05, "REPLACE")
+    bpy.context.view_layer.update()
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert stack.stack_state(mesh)["armature_modifier"] == "Skin"
+    assert stack.remove_from_stack(mesh) and [m.name for m in mesh.modifiers] == ["Skin"]
+
+
+def test_record_fields_edited_inside_are_refused_or_left_alone():
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    import json
+
+    record = json.loads(mesh[stack.PROPERTY])
+    record["order"] = [1, 2]
+    mesh[stack.PROPERTY] = json.dumps(record)
+    with pytest.raises(stack.SkinningError, match="order not as DQ Skin wrote them"):
+        stack.remove_from_stack(mesh)
+    record["order"] = ["Armature"]
+    record["armature_settings"]["nope"] = True            # a setting this Blender does not have: left alone
+    mesh[stack.PROPERTY] = json.dumps(record)
+    assert stack.remove_from_stack(mesh)
+    assert [m.name for m in mesh.modifiers] == ["Armature"] and mesh.modifiers[0].show_viewport
+
+
+def test_an_internal_error_on_one_mesh_of_a_rig_is_one_line_and_the_others_stay_whole(addon, monkeypatch, capsys):
+    """The operators ran as transactions, whose rollback of new datablocks left a mesh half restored (no
+    deformer, no record); now each mesh is put back by the stack itself and the error is reported."""
+    first = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    arm = first[0]
+    verts, faces = rigs.cylinder(segments=12, rings=9, length=2.0)
+    other = rigs.make_mesh(bpy, verts, faces, name="Body2")
+    rigs.assign_weights(other, ["root", "arm"], np.tile([[0, 1]], (len(verts), 1)),
+                        np.stack([1 - np.clip(verts[:, 1] - 0.5, 0, 1), np.clip(verts[:, 1] - 0.5, 0, 1)], axis=1))
+    rigs.add_armature_modifier(other, arm)
+    real = stack.apply_to_stack
+
+    def failing(mesh_object, *args, **kwargs):
+        if mesh_object.name == "Body2":
+            raise RuntimeError("boom")
+        return real(mesh_object, *args, **kwargs)
+
+    monkeypatch.setattr(stack, "apply_to_stack", failing)
+    _activate(arm)
+    before = modifier_dump(other)
+    with pytest.raises(RuntimeError, match="Body2: .*boom.*an internal error"):
+        bpy.ops.dqskin.apply_to_stack(method="COR")
+    body = bpy.data.objects["Body"]
+    assert stack.stack_state(body)["method"] == "cor" and _stack_error(body) <= TOL
+    assert modifier_dump(other) == before and stack.stack_state(other) is None

@@ -37,8 +37,8 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
 :func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
 ``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and picks each slot's bone quaternion and matrix with an
 Sample Index from the bone table, whose points carry the per-bone terms of the frame (stored there by the
-tree). Building a tree costs in proportion to its size per change, so the tree grows by three nodes a bone
-(the helper's Object Info feeding one Index Switch), not by the forty of the per-bone computation: Rigify's
+tree). Building a tree costs in proportion to its size per change, so the tree grows by one node a bone
+(the helper's Object Info, an entry of one Index Switch), not by the forty of the per-bone computation: Rigify's
 human (668 joints, 10 slots) is 1020 nodes and applies in about 12 s, where this once took minutes:
 
 * **Influences:** k slots, k = the bind's largest number of influences per vertex (any number, no
@@ -232,8 +232,8 @@ def _bone_terms(b, armature_object, helpers, table):
     The scale branch is taken for every bone: for an unscaled bone it gives ``baseR = D_j B_j``, so the
     rigid part is D_j and S_j the identity, to float32 rounding (Blender takes the other branch there).
     Everything per bone is computed once a frame on the table's points and stored there (``_TERMS``);
-    a slot reads its bone's with Sample Index. The tree's size grows by three nodes a bone (the helper's
-    Object Info and its Index Switch entry), not by the forty of the computation.
+    a slot reads its bone's with Sample Index. The tree grows by one node a bone (the helper's Object
+    Info, an entry of one Index Switch), not by the forty of the computation.
     Returns (table geometry with the terms, arm_rel, arm_back): the armature's Relative transform and
     its inverse.
     """

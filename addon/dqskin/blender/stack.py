@@ -16,8 +16,10 @@
   ``dqskin CoR`` (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper
   Empties that Copy Transforms each deforming bone (collection ``dqskin <rig>``, linked into the scene);
   the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
-  ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number), and an
-  Index Switch picks each slot's bone quaternion and matrices, so a frame costs O(vertices x k). It
+  ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number); the bones'
+  rest matrices are the points of a bone table (a hidden mesh per tree in that collection, ``TABLE_TAG``),
+  on which the tree computes the per-bone terms once a frame, and each slot samples its bone's, so a
+  frame costs O(vertices x k). It
   computes ``dqskin.core.cor.cor``'s formula, scaled bones included (Blender's ``mat4_to_dquat`` per
   bone; the blended scale term only on frames where a bone is scaled). The hemisphere is Blender's:
   per vertex, in slot order, a quaternion pointing away from the running sum is negated. The weights
@@ -70,6 +72,7 @@ Armature modifier's every setting, the modifier order, the active modifier, what
 override does not keep a custom property added to it across a reload, so for an overridden object
 the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
 """
+import copy
 import json
 import zlib
 
@@ -133,6 +136,16 @@ def _checked_record(record, where):
         raise _damaged(where, f"unknown method {record['method']!r}")
     if record["method"] == "cor" and not isinstance(record.get("cor"), dict):
         raise _damaged(where, "its CoR part is missing")
+    names = [("order", record["order"]), ("added", record["added"])]
+    cor = record.get("cor") or {}
+    names += [(f"cor {key}", cor.get(key, [])) for key in ("helpers", "groups")]
+    wrong = [key for key, values in names
+             if not isinstance(values, list) or not all(isinstance(v, str) for v in values)]
+    settings = record["armature_settings"]
+    if not all(isinstance(k, str) and isinstance(v, (bool, int, float, str)) for k, v in settings.items()):
+        wrong.append("armature_settings' values")
+    if wrong:
+        raise _damaged(where, f"{', '.join(wrong)} not as DQ Skin wrote them")
     return record
 
 
@@ -302,8 +315,11 @@ def centers_are_stale(mesh_object):
     signature = ((record or {}).get("cor") or {}).get("signature")
     if not signature:
         return False
-    mod = mesh_object.modifiers.get(record["armature_modifier"])
-    if mod is None or mod.type != "ARMATURE" or mod.object is None:
+    try:
+        mod = _armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
+    except SkinningError:
+        return True
+    if mod.object is None:
         return True
     key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
     text = json.dumps(signature)
@@ -420,9 +436,10 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     refused = _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state)
     if refused:
         raise SkinningError(refused)
-    # Turned off by the user (not by dqskin's own stack): the stack would turn the deformation on, or mix
-    # the rest pose in, against the user's switch. (Not a refusal(): the Live Preview's copy turns it off.)
-    flags = state["armature_settings"] if state is not None else _scalar_settings(mod)
+    # Turned off by the user (dqskin's CoR turns it off too, and keeps the user's switches in its record):
+    # the stack would turn the deformation on, or mix the rest pose in, against the user's switch. (Not
+    # a refusal(): the Live Preview's copy turns it off.)
+    flags = state["armature_settings"] if state is not None and state.get("cor") else _scalar_settings(mod)
     off = [where for where, key in (("viewport", "show_viewport"), ("render", "show_render"))
            if not flags.get(key, True)]
     if off:
@@ -598,22 +615,56 @@ def _install_cor(mesh_object, mod, index, centers, record):
     return info
 
 
-def _bone_table(mesh_object, collection, rests):
-    """The mesh's bone table for its CoR tree (a hidden object in the rig's collection: a point per
-    virtual bone with its rest matrices, ``gn_cor.fill_bone_table``), made or refilled."""
+def _own_table(name):
+    """The bone table object ``name`` if it is one dqskin made (local, tagged, a mesh), else None."""
     import bpy
 
-    name = f"dqskin bones {mesh_object.name}"
-    table = next((o for o in collection.objects if o.get(TABLE_TAG) == mesh_object.name and o.type == "MESH"), None)
-    if table is None:
-        table = bpy.data.objects.new(name, bpy.data.meshes.new(name))
+    table = bpy.data.objects.get(name or "")
+    if table is None or table.library is not None or table.type != "MESH" or TABLE_TAG not in table:
+        return None
+    return table
+
+
+def _bone_table(mesh_object, collection, rests, name=None):
+    """The bone table of a CoR tree (a hidden object in the rig's collection: a point per virtual bone
+    with its rest matrices, ``gn_cor.fill_bone_table``): the one named ``name`` (the record's) refilled,
+    or a new one. A table is its tree's alone (each Apply makes a new one): a duplicate of the mesh keeps
+    reading the table its own copy of the tree names."""
+    import bpy
+
+    table = _own_table(name)
+    made = table is None
+    if made:
+        label = f"dqskin bones {mesh_object.name}"
+        table = bpy.data.objects.new(label, bpy.data.meshes.new(label))
         table[TABLE_TAG] = mesh_object.name
         table.hide_render = True
         table.hide_viewport = True
         table.hide_select = True
         collection.objects.link(table)
-    gn_cor.fill_bone_table(table.data, rests)
+    try:
+        gn_cor.fill_bone_table(table.data, rests)
+    except Exception:
+        if made:
+            _remove_table(table)
+        raise
     return table
+
+
+def _remove_table(table):
+    import bpy
+
+    data = table.data
+    bpy.data.objects.remove(table)
+    if data.users == 0:
+        bpy.data.meshes.remove(data)
+
+
+def _table_in_use(table):
+    """Whether a node group (a tree dqskin has not removed: a duplicate's) still reads ``table``."""
+    import bpy
+
+    return any(isinstance(user, bpy.types.NodeTree) for user in bpy.data.user_map(subset=[table])[table])
 
 
 def _own_collection(collection, arm):
@@ -762,9 +813,14 @@ def _restore(mesh_object, record):
             modifiers.remove(added)
     mod = modifiers.get(record["armature_modifier"])
     if mod is not None:
+        writable = {p.identifier for p in mod.bl_rna.properties if not p.is_readonly}
         for key, value in record["armature_settings"].items():
-            if getattr(mod, key) != value:
+            if key not in writable or getattr(mod, key) == value:
+                continue  # (a setting this Blender does not have is left alone)
+            try:
                 setattr(mod, key, value)
+            except (TypeError, ValueError, AttributeError):  # a value edited by hand into a wrong one
+                pass
     for target, name in enumerate(n for n in record["order"] if n in modifiers):
         current = list(modifiers).index(modifiers[name])
         if current != target:
@@ -774,19 +830,14 @@ def _restore(mesh_object, record):
     cor = record.get("cor")
     if not cor:
         return
-    _restore_centers(mesh_object.data, cor.get("attribute"))
-    for name in cor.get("slot_attributes") or ():
-        attr = mesh_object.data.attributes.get(name)
-        if attr is not None:
-            mesh_object.data.attributes.remove(attr)
-    for key in ("centers_object", "table"):
-        holder = bpy.data.objects.get(cor.get(key) or "")
-        if holder is None or holder.library is not None or holder.type != "MESH":
-            continue
-        if key == "table" and (holder.get(TABLE_TAG) is None or any(
-                m.type == "NODES" and m.node_group is not None and m.node_group.name in (cor.get("groups") or ())
-                for o in bpy.data.objects if o is not mesh_object for m in o.modifiers)):
-            continue  # not dqskin's, or a duplicate of the mesh still deforms by it
+    if not _mesh_shared_by_cor(mesh_object):  # (a linked duplicate, Alt+D, deforms by the same mesh's attributes)
+        _restore_centers(mesh_object.data, cor.get("attribute"))
+        for name in cor.get("slot_attributes") or ():
+            attr = mesh_object.data.attributes.get(name)
+            if attr is not None:
+                mesh_object.data.attributes.remove(attr)
+    holder = bpy.data.objects.get(cor.get("centers_object") or "")
+    if holder is not None and holder.library is None and holder.type == "MESH":
         holder_mesh = holder.data
         bpy.data.objects.remove(holder)
         if holder_mesh.users == 0:
@@ -797,6 +848,9 @@ def _restore(mesh_object, record):
         # carries the record and the modifiers, and removing its stack must not break the original's.
         if group is not None and group.library is None and group.users == 0:
             bpy.data.node_groups.remove(group)
+    table = _own_table(cor.get("table"))
+    if table is not None and not _table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
+        _remove_table(table)
     if any(o is not mesh_object and ((quiet_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
            for o in bpy.data.objects if o.type == "MESH"):
         return  # another mesh of the rig still uses the helpers
@@ -808,6 +862,15 @@ def _restore(mesh_object, record):
     if (collection is not None and collection.library is None and RIG_TAG in collection
             and not collection.all_objects):
         bpy.data.collections.remove(collection)
+
+
+def _mesh_shared_by_cor(mesh_object):
+    """Whether another object (a linked duplicate) has the same mesh data and a CoR stack reading its
+    attributes: they must then stay."""
+    import bpy
+
+    return any(o is not mesh_object and o.type == "MESH" and o.data is mesh_object.data
+               and (quiet_state(o) or {}).get("cor") for o in bpy.data.objects)
 
 
 def meshes_of_rig(armature_object, objects=None):
@@ -831,7 +894,7 @@ def remove_from_stack(mesh_object, keep_centres=False):
         return False
     _armature_modifier(mesh_object, record)
     _restore(mesh_object, record)
-    if (record.get("cor") or {}).get("centres_made") and not keep_centres:
+    if (record.get("cor") or {}).get("centres_made") and not keep_centres and not _mesh_shared_by_cor(mesh_object):
         _drop_made_centres(mesh_object)
     _drop_record(mesh_object)
     mesh_object.update_tag()
@@ -859,8 +922,11 @@ def refresh_weights(mesh_object):
     mesh = mesh_object.data
     if mesh.library is not None or mesh.override_library is not None:
         return None
-    mod = mesh_object.modifiers.get(record["armature_modifier"])
-    arm = getattr(mod, "object", None)
+    try:
+        mod = _armature_modifier(mesh_object, record)  # a renamed one followed (saved with the record below)
+    except SkinningError:
+        return None
+    arm = mod.object
     import bpy
 
     group = bpy.data.node_groups.get(cor.get("group") or "")
@@ -893,7 +959,7 @@ def refresh_weights(mesh_object):
             if collection is None or not all(h is not None and _own_helper(h, arm) for h in helpers):
                 return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
             rests = _rest(arm, bones)
-            table = _bone_table(mesh_object, collection, rests)  # (made here for a file of an older tree)
+            table = _bone_table(mesh_object, collection, rests, cor.get("table"))  # (new for an older tree's file)
             cor["table"] = table.name
             gn_cor.refill_cor_slot_group(group, arm, rests, helpers, k, table=table)
             for name in cor.get("slot_attributes") or ():
@@ -931,14 +997,20 @@ def _on_update(scene, depsgraph=None):
         return
     _busy[0] = True
     try:
-        for obj in bpy.data.objects:
+        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
             if obj.type == "MESH" and obj.data in meshes and PROPERTY in obj.keys():
-                try:
-                    refresh_weights(obj)
-                except (ValueError, RuntimeError, ReferenceError, KeyError, TypeError) as exc:  # never a traceback
-                    print(f"dqskin: could not refresh the CoR weights of {obj.name}: {exc}")
+                _refresh_quietly(obj)
     finally:
         _busy[0] = False
+
+
+def _refresh_quietly(obj):
+    """:func:`refresh_weights` from a handler: a failure is one line on the console, never a traceback
+    (the panel then says what is out of date)."""
+    try:
+        refresh_weights(obj)
+    except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+        print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
 
 
 def _on_load(*_args):
@@ -948,12 +1020,9 @@ def _on_load(*_args):
 
     _busy[0] = True
     try:
-        for obj in bpy.data.objects:
+        for obj in list(bpy.data.objects):
             if obj.type == "MESH" and PROPERTY in obj.keys():
-                try:
-                    refresh_weights(obj)
-                except (ValueError, RuntimeError, ReferenceError, KeyError, TypeError) as exc:  # never a traceback
-                    print(f"dqskin: could not refresh the CoR weights of {obj.name}: {exc}")
+                _refresh_quietly(obj)
     finally:
         _busy[0] = False
 

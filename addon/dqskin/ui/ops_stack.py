@@ -11,6 +11,26 @@ from bpy.types import Operator
 from ..blender import transaction
 from . import properties
 
+
+def _guarded(mesh_object, act):
+    """``act()``, an unexpected error turned into one reported line (its traceback on the console).
+
+    Not a transaction: the stack changes each mesh in steps a rollback of new datablocks cannot undo
+    (modifiers added, switches turned, records written); ``dqskin.blender.stack`` puts a mesh back itself
+    when its Apply fails, and the meshes done before it stay done."""
+    import sys
+    import traceback
+
+    from ..errors import DqskinError, SkinningError
+
+    try:
+        return act()
+    except DqskinError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (reported, never a traceback in the UI)
+        traceback.print_exc(file=sys.stderr)
+        raise SkinningError(f"{transaction.error_line(exc, mesh_object.name)} (an internal error: please report it)")
+
 METHOD_ITEMS = (
     ('SETTINGS', "Mesh's Method", "Each mesh's own DQ Skin method (and blend group)"),
     ('LBS', "Linear", "Blender's Armature modifier, Preserve Volume off"),
@@ -43,7 +63,6 @@ def _method_of(operator, mesh_object):
     return method.lower(), blend_group
 
 
-@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_apply_to_stack(Operator):
     """Put the DQ Skin method into the mesh's modifier stack (every mesh of an active armature), so renders,
     exports and farms get it without the add-on"""
@@ -76,7 +95,8 @@ class DQSKIN_OT_apply_to_stack(Operator):
             had_stack = stack.stack_state(mesh_object) is not None
             wm.progress_begin(0.0, 1.0)
             try:
-                stack.apply_to_stack(mesh_object, method, blend_group=blend_group, progress=wm.progress_update)
+                _guarded(mesh_object, lambda: stack.apply_to_stack(mesh_object, method, blend_group=blend_group,
+                                                                   progress=wm.progress_update))
             except DqskinError:
                 if had_stack:
                     changed.append(mesh_object)  # a re-apply first took the old stack out
@@ -95,7 +115,6 @@ class DQSKIN_OT_apply_to_stack(Operator):
         return {'FINISHED'} if changed else {'CANCELLED'}
 
 
-@transaction.operator  # rolls back and reports one line on any failure
 class DQSKIN_OT_remove_from_stack(Operator):
     """Take DQ Skin out of the mesh's modifier stack (every mesh of an active armature): the stack is
     restored exactly, and every helper, node group and attribute DQ Skin added is removed"""
@@ -116,7 +135,7 @@ class DQSKIN_OT_remove_from_stack(Operator):
             return {'CANCELLED'}
 
         def remove(mesh_object, _index):
-            if not stack.remove_from_stack(mesh_object):
+            if not _guarded(mesh_object, lambda: stack.remove_from_stack(mesh_object)):
                 return None
             settings = getattr(mesh_object, "dqskin", None)
             if settings is not None and settings.preview:
