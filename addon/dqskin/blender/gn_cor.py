@@ -364,8 +364,9 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table):
     if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
         return
-    if table is None:
-        raise ValueError("the CoR tree needs its bone table (gn_cor.fill_bone_table)")
+    if table is None or len(table.data.vertices) != len(bones) or len(helpers) != len(bones):
+        raise ValueError("the CoR tree needs a helper and a point of its bone table (gn_cor.fill_bone_table) "
+                         "per bone")
     terms, arm_rel, arm_back = _bone_terms(b, armature_object, helpers, table)
 
     def field(name, data_type):
