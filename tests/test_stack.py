@@ -1054,19 +1054,9 @@ def test_an_armature_modifier_turned_off_is_refused(flag):
 def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     """A helper Empty deleted by hand left the deformation 2.5 off with the panel silent (the centres
     were not stale); the panel now names what is gone, and Apply again makes it anew."""
-    from types import SimpleNamespace
+    from test_ui_support import panel_labels
 
     from dqskin.ui.panels import VIEW3D_PT_dqskin_stack
-
-    class Layout:
-        def __init__(self, labels):
-            self.labels = labels
-
-        def label(self, text="", icon='NONE'):
-            self.labels.append(text)
-
-        def __getattr__(self, name):
-            return lambda *args, **kwargs: Layout(self.labels)
 
     arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
     _activate(mesh)
@@ -1075,8 +1065,7 @@ def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     helper = stack.stack_state(mesh)["cor"]["helpers"][1]
     bpy.data.objects.remove(bpy.data.objects[helper])
     assert stack.missing_parts(mesh) == [helper]
-    labels = []
-    VIEW3D_PT_dqskin_stack.draw(SimpleNamespace(layout=Layout(labels)), bpy.context)
+    labels = panel_labels(VIEW3D_PT_dqskin_stack, bpy.context)
     assert f"{helper} is gone: Apply again" in labels, labels
     stack.apply_to_stack(mesh, "cor")
     assert stack.missing_parts(mesh) == [] and _stack_error(mesh) <= TOL

@@ -181,7 +181,7 @@ def test_cancelled_bake_leaves_nothing(addon, rig, tmp_path, target, own_keys):
 @pytest.mark.parametrize("stop", [KeyboardInterrupt, RuntimeError], ids=["base_exception", "exception"])
 def test_bake_stopped_between_frames_leaves_nothing(addon, rig, tmp_path, stop):
     """``bake(between=...)`` (the farm's bake task passes its cancellation check): whatever it raises,
-    a BaseException such as a cancellation too (the transaction rolls back on an Exception only),
+    a BaseException such as a cancellation too (the transaction rolls back on any of them),
     leaves no file, no copy and the frame as it was."""
     bpy = addon
     from dqskin.blender.bake import bake

@@ -151,13 +151,11 @@ def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(add
     assert len(labels) == 3 and all("min radius undefined" in o.data.body for o in labels)
     # The Metrics panel says why its '-' cells are empty, one line a reason.
     assert "Bulge, Min radius: " in c.undefined and "scaled to zero" in c.undefined, c.undefined
-    from types import SimpleNamespace
+    from test_ui_support import panel_labels
 
     from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
-    from test_ui_preview import _Layout
 
-    drawn = []
-    VIEW3D_PT_dqskin_metrics.draw(SimpleNamespace(layout=_Layout(drawn)), bpy.context)
+    drawn = panel_labels(VIEW3D_PT_dqskin_metrics, bpy.context)
     assert any(text.startswith("Bulge, Min radius: ") and "scaled to zero" in text for text in drawn), drawn
 
 

@@ -15,7 +15,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+from test_ui_support import activate, addon, candy_wrapper, panel_labels  # noqa: F401  (fixture)
 
 
 def _co(mesh_data):
@@ -552,27 +552,10 @@ def test_preview_in_the_stack_survives_save_and_reload(addon, stack_rig, tmp_pat
     assert not live.is_active(mesh) and mesh.modifiers[0].show_viewport and len(mesh.modifiers) == 1
 
 
-class _Layout:
-    """Records what a panel draws (label texts); every other layout call returns another recorder."""
-
-    def __init__(self, labels):
-        self.labels = labels
-
-    def label(self, text="", icon='NONE'):
-        self.labels.append(text)
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: _Layout(self.labels)
-
-
 def _panel_labels(bpy):
-    from types import SimpleNamespace
-
     from dqskin.ui.panels import VIEW3D_PT_dqskin_preview
 
-    labels = []
-    VIEW3D_PT_dqskin_preview.draw(SimpleNamespace(layout=_Layout(labels)), bpy.context)
-    return labels
+    return panel_labels(VIEW3D_PT_dqskin_preview, bpy.context)
 
 
 def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):

@@ -47,3 +47,26 @@ def save_character_library(bpy, path, objects):
         character.objects.link(obj)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+class _Layout:
+    """Records what a panel draws (label texts); every other layout call returns another recorder."""
+
+    def __init__(self, labels):
+        self.labels = labels
+
+    def label(self, text="", icon='NONE'):
+        self.labels.append(text)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: _Layout(self.labels)
+
+
+def panel_labels(panel, context):
+    """The label texts ``panel`` (a Panel class of dqskin.ui.panels) draws in ``context``."""
+    from types import SimpleNamespace
+
+    labels = []
+    panel.draw(SimpleNamespace(layout=_Layout(labels)), context)
+    return labels
+

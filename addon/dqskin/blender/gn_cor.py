@@ -65,8 +65,8 @@ human (668 joints, 10 slots) is 1020 nodes and applies in about 12 s, where this
   as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
   vertex is made at Apply, so the tree does not change shape.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "fill_bone_table", "slot_attributes",
-           "MIN_VERSION", "group_inputs")
+__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
+           "group_inputs")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
@@ -195,9 +195,9 @@ _TERMS = (("dqskin_m", "FLOAT4X4"), ("dqskin_qv", "FLOAT_VECTOR"), ("dqskin_qw",
           ("dqskin_scale", "FLOAT4X4"), ("dqskin_to_arm", "FLOAT4X4"))
 
 
-def fill_bone_table(mesh, bones):
-    """Make ``mesh`` the bone table of ``bones`` (as for :func:`build_cor_slot_group`): a point per bone
-    with the point attributes R_j (``dqskin_rest``) and R_j^-1 (``dqskin_rest_back``)."""
+def _fill_bone_table(mesh, bones):
+    """Make ``mesh`` the bone table of ``bones``: a point per bone with the point attributes R_j
+    (``dqskin_rest``) and R_j^-1 (``dqskin_rest_back``)."""
     import numpy as np
 
     rests = np.array([rest for _name, rest in bones], dtype=np.float64).reshape(-1, 4, 4)
@@ -338,7 +338,7 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
     From Object" (bool), "Centers" (object holding the attributes, used when the bool is on).
     ``from_object``: the attributes are read from the "Centers" object only (a linked mesh), else
     from the mesh only (fewer nodes per evaluation than a switch between both). ``table``: the bone table,
-    a mesh object that :func:`fill_bone_table` made for ``bones`` (it must stay in the file).
+    a mesh object (its mesh is made a point per bone with R_j and R_j^-1 here; it must stay in the file).
     """
     import bpy
 
@@ -364,9 +364,9 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table):
     if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
         return
-    if table is None or len(table.data.vertices) != len(bones) or len(helpers) != len(bones):
-        raise ValueError("the CoR tree needs a helper and a point of its bone table (gn_cor.fill_bone_table) "
-                         "per bone")
+    if table is None or table.type != "MESH" or len(helpers) != len(bones):
+        raise ValueError("the CoR tree needs its bone table (a mesh object) and a helper per bone")
+    _fill_bone_table(table.data, bones)  # (the tree and its table are made together)
     terms, arm_rel, arm_back = _bone_terms(b, armature_object, helpers, table)
 
     def field(name, data_type):

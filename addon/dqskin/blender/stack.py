@@ -81,7 +81,7 @@ import numpy as np
 from ..errors import SkinningError
 from . import caches, freshness, gn_cor
 from . import settings as _settings
-from .modifier import modifier_settings
+from .modifier import armature_modifiers, modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "missing_parts", "refresh_weights", "register",
@@ -96,7 +96,7 @@ SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_cen
 # merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
 RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
 HELPER_TAG = "dqskin_helper"  # on a helper Empty: "<bone name>/<joint>", its bone and segment joint
-TABLE_TAG = "dqskin_bone_table"  # on a mesh's bone table (gn_cor.fill_bone_table): the mesh object's name
+TABLE_TAG = "dqskin_bone_table"  # on a CoR tree's bone table (a point per bone): the mesh object's name
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -221,7 +221,7 @@ def _armature_modifier(mesh_object, record):
     mod = mesh_object.modifiers.get(name)
     if mod is None or mod.type != "ARMATURE":
         added = set(record.get("added", ()))
-        others = [m for m in mesh_object.modifiers if m.type == "ARMATURE" and m.name not in added]
+        others = [m for m in armature_modifiers(mesh_object) if m.name not in added]
         if mod is not None or len(others) != 1:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{name}' is gone; re-add it, then "
                                 "remove again")
@@ -362,8 +362,8 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, stat
     import bpy
 
     added = set((state or {}).get("added", ()))
-    others = [m.name for m in mesh_object.modifiers if m.type == "ARMATURE" and m.name != mod.name
-              and m.name not in added and (m.show_viewport or m.show_render)]
+    others = [m.name for m in armature_modifiers(mesh_object) if m.name != mod.name and m.name not in added
+              and (m.show_viewport or m.show_render)]
     if others:  # dqskin's engine skins the whole stack of them; the stack changes one modifier
         return (f"{mesh_object.name}: Armature modifier '{others[0]}' deforms after '{mod.name}'; the modifier stack "
                 "can hold a method for one Armature modifier only (dqskin's engine, as the Live Preview's copy, "
@@ -576,10 +576,9 @@ def _install_cor(mesh_object, mod, index, centers, record):
     slots = _slots(mesh_object, arm, bones)
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
-    rests = _rest_rows(virtual)
-    table = _bone_table(mesh_object, collection, rests)
-    info["table"] = table.name
-    group = gn_cor.build_cor_slot_group(group_name, arm, rests, helpers, slots[0].shape[1],
+    table = _bone_table(mesh_object, collection)
+    info["table"] = table.name  # (before the tree: a failed build takes it away with the rest)
+    group = gn_cor.build_cor_slot_group(group_name, arm, _rest_rows(virtual), helpers, slots[0].shape[1],
                                         from_object=linked, table=table)
     info["group"] = group.name
     info["groups"].append(group.name)
@@ -625,16 +624,15 @@ def _own_table(name):
     return table
 
 
-def _bone_table(mesh_object, collection, rests, name=None):
-    """The bone table of a CoR tree (a hidden object in the rig's collection: a point per virtual bone
-    with its rest matrices, ``gn_cor.fill_bone_table``): the one named ``name`` (the record's) refilled,
-    or a new one. A table is its tree's alone (each Apply makes a new one): a duplicate of the mesh keeps
-    reading the table its own copy of the tree names."""
+def _bone_table(mesh_object, collection, name=None):
+    """The bone table object of a CoR tree (hidden, in the rig's collection; ``gn_cor`` fills its mesh with
+    a point per virtual bone): the one named ``name`` (the record's), or a new one. A table is its tree's
+    alone (each Apply makes a new one): a duplicate of the mesh keeps reading the one its copy of the
+    tree names."""
     import bpy
 
     table = _own_table(name)
-    made = table is None
-    if made:
+    if table is None:
         label = f"dqskin bones {mesh_object.name}"
         table = bpy.data.objects.new(label, bpy.data.meshes.new(label))
         table[TABLE_TAG] = mesh_object.name
@@ -642,20 +640,15 @@ def _bone_table(mesh_object, collection, rests, name=None):
         table.hide_viewport = True
         table.hide_select = True
         collection.objects.link(table)
-    try:
-        gn_cor.fill_bone_table(table.data, rests)
-    except Exception:
-        if made:
-            _remove_table(table)
-        raise
     return table
 
 
-def _remove_table(table):
+def _remove_mesh_object(obj):
+    """Remove ``obj`` (a table or a centres holder dqskin made) and its mesh when nothing else uses it."""
     import bpy
 
-    data = table.data
-    bpy.data.objects.remove(table)
+    data = obj.data
+    bpy.data.objects.remove(obj)
     if data.users == 0:
         bpy.data.meshes.remove(data)
 
@@ -796,7 +789,10 @@ def _restore_centers(mesh, outcome):
 
 def _drop_made_centres(mesh_object):
     """Remove the kept centres an Apply computed, unless a CoR bind holds them since (they are then
-    the bind's, kept with the .blend). A mesh bound with another method holds no centres."""
+    the bind's, kept with the .blend), or a linked duplicate's stack reads them. A mesh bound with another
+    method holds no centres."""
+    if _mesh_shared_by_cor(mesh_object):  # a linked duplicate's CoR stack reads the same mesh's centres
+        return
     if not (_settings.value(mesh_object, "is_bound", False) and _settings.value(mesh_object, "method", "") == "COR"):
         from . import cor as _cor
 
@@ -838,10 +834,7 @@ def _restore(mesh_object, record):
                 mesh_object.data.attributes.remove(attr)
     holder = bpy.data.objects.get(cor.get("centers_object") or "")
     if holder is not None and holder.library is None and holder.type == "MESH":
-        holder_mesh = holder.data
-        bpy.data.objects.remove(holder)
-        if holder_mesh.users == 0:
-            bpy.data.meshes.remove(holder_mesh)
+        _remove_mesh_object(holder)
     for name in cor.get("groups") or ():
         group = bpy.data.node_groups.get(name)
         # Not while another object's modifier uses it: a duplicate of the mesh (Shift+D, a bake's copy)
@@ -850,7 +843,7 @@ def _restore(mesh_object, record):
             bpy.data.node_groups.remove(group)
     table = _own_table(cor.get("table"))
     if table is not None and not _table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
-        _remove_table(table)
+        _remove_mesh_object(table)
     if any(o is not mesh_object and ((quiet_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
            for o in bpy.data.objects if o.type == "MESH"):
         return  # another mesh of the rig still uses the helpers
@@ -894,7 +887,7 @@ def remove_from_stack(mesh_object, keep_centres=False):
         return False
     _armature_modifier(mesh_object, record)
     _restore(mesh_object, record)
-    if (record.get("cor") or {}).get("centres_made") and not keep_centres and not _mesh_shared_by_cor(mesh_object):
+    if (record.get("cor") or {}).get("centres_made") and not keep_centres:
         _drop_made_centres(mesh_object)
     _drop_record(mesh_object)
     mesh_object.update_tag()
@@ -958,10 +951,9 @@ def refresh_weights(mesh_object):
             collection = bpy.data.collections.get(cor.get("collection") or "")
             if collection is None or not all(h is not None and _own_helper(h, arm) for h in helpers):
                 return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
-            rests = _rest(arm, bones)
-            table = _bone_table(mesh_object, collection, rests, cor.get("table"))  # (new for an older tree's file)
+            table = _bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
             cor["table"] = table.name
-            gn_cor.refill_cor_slot_group(group, arm, rests, helpers, k, table=table)
+            gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k, table=table)
             for name in cor.get("slot_attributes") or ():
                 if mesh.attributes.get(name) is not None:
                     mesh.attributes.remove(mesh.attributes[name])
@@ -995,34 +987,30 @@ def _on_update(scene, depsgraph=None):
     meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
     if not meshes:
         return
-    _busy[0] = True
-    try:
-        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
-            if obj.type == "MESH" and obj.data in meshes and PROPERTY in obj.keys():
-                _refresh_quietly(obj)
-    finally:
-        _busy[0] = False
-
-
-def _refresh_quietly(obj):
-    """:func:`refresh_weights` from a handler: a failure is one line on the console, never a traceback
-    (the panel then says what is out of date)."""
-    try:
-        refresh_weights(obj)
-    except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
-        print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
+    _refresh_stacks(meshes)
 
 
 def _on_load(*_args):
     """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
     while the add-on was off (the tree would deform by the old copy until the first update)."""
+    _refresh_stacks()
+
+
+def _refresh_stacks(meshes=None):
+    """:func:`refresh_weights` of every object with a stack record (whose Mesh is in ``meshes``, when
+    given), from a handler: re-entry guarded (writing the attributes causes the next update), and a
+    failure is one line on the console, never a traceback (the panel then says what is out of date)."""
     import bpy
 
     _busy[0] = True
     try:
-        for obj in list(bpy.data.objects):
-            if obj.type == "MESH" and PROPERTY in obj.keys():
-                _refresh_quietly(obj)
+        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
+            if obj.type != "MESH" or PROPERTY not in obj.keys() or (meshes is not None and obj.data not in meshes):
+                continue
+            try:
+                refresh_weights(obj)
+            except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+                print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
     finally:
         _busy[0] = False
 
