@@ -443,6 +443,53 @@ def test_linked_overridden_character(tmp_path):
     assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]
 
 
+def _gltf_node_names(path):
+    """The node names of a .glb that Blender's own glTF exporter wrote."""
+    import json
+    import struct
+
+    with open(path, "rb") as f:
+        data = f.read()
+    length = struct.unpack("<I", data[12:16])[0]
+    return sorted(n.get("name", "") for n in json.loads(data[20 : 20 + length])["nodes"])
+
+
+def _in_a_scene(collection):
+    return any(collection in s.collection.children_recursive for s in bpy.data.scenes)
+
+
+def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
+    """The helpers, the bone table and their collection are in the file but in no scene: the deformer still
+    follows the pose after a reload, Blender's glTF exporter writes only the user's objects, and a file in
+    which an earlier dqskin linked the collection into the scene has it taken out by the next Apply."""
+    arm, mesh, bind, centers = _cor_setup()
+    mine = {o.name for o in bpy.context.scene.objects}
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    made = [o for o in bpy.data.objects if o.get(stack.HELPER_TAG) or o.get(stack.TABLE_TAG)]
+    assert len(made) == 4  # three helpers and the bone table
+    assert {o.name for o in bpy.context.scene.objects} == mine
+    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    assert not _in_a_scene(collection) and collection.use_fake_user
+    path = str(tmp_path / "out.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    arm, mesh = bpy.data.objects["Armature"], bpy.data.objects["Mesh"]
+    assert not stack.missing_parts(mesh)
+    for phase in (1.0, 2.5):  # two poses: the helpers are evaluated, not frozen at the saved one
+        pose(arm, phase)
+        err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
+        assert err <= TOL, (phase, err)
+    glb = str(tmp_path / "out.glb")
+    bpy.ops.export_scene.gltf(filepath=glb, export_format="GLB")
+    bones = {b.name for b in arm.data.bones}
+    assert set(_gltf_node_names(glb)) - bones == mine
+    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    bpy.context.scene.collection.children.link(collection)  # as dqskin before 2026-12-18 left it
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    assert not _in_a_scene(collection)
+    assert {o.name for o in bpy.context.scene.objects} == mine
+
+
 def test_two_meshes_of_one_rig_share_helpers():
     arm, mesh, bind, centers = _cor_setup()
     other = mesh.copy()

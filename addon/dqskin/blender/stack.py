@@ -14,7 +14,9 @@
   or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
   cannot keep attributes), of a helper mesh in dqskin's collection. One Geometry Nodes modifier
   ``dqskin CoR`` (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper
-  Empties that Copy Transforms each deforming bone (collection ``dqskin <rig>``, linked into the scene);
+  Empties that Copy Transforms each deforming bone (collection ``dqskin <rig>``, kept in the file but in no
+  scene, so that exports and the scene's objects hold only the user's: the tree's Object Info nodes make
+  Blender evaluate what it reads);
   the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
   ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number); the bones'
   rest matrices are the points of a bone table (a hidden mesh per tree in that collection, ``TABLE_TAG``),
@@ -539,7 +541,7 @@ def _install_cor(mesh_object, mod, index, centers, record):
     if collection is None:  # (a collection of another's with the name: Blender gives this one a suffix)
         collection = bpy.data.collections.new(collection_name)
         collection[RIG_TAG] = arm.name
-        bpy.context.scene.collection.children.link(collection)
+    _keep_out_of_scenes(collection)
     info["collection"] = collection.name
     record["cor"] = info
     bones = [b for b in arm.data.bones if b.use_deform]
@@ -658,6 +660,19 @@ def _table_in_use(table):
     import bpy
 
     return any(isinstance(user, bpy.types.NodeTree) for user in bpy.data.user_map(subset=[table])[table])
+
+
+def _keep_out_of_scenes(collection):
+    """Keep the rig's collection in the file but in no scene: its helpers, bone tables and centre holders
+    are evaluated because the CoR tree reads them (Object Info), yet an exporter (glTF, FBX), the scene's
+    object list and the viewport see only the user's objects. The fake user keeps it across a save. A
+    collection linked into a scene by an earlier dqskin is taken out of it."""
+    import bpy
+
+    collection.use_fake_user = True
+    for parent in [s.collection for s in bpy.data.scenes] + list(bpy.data.collections):
+        if parent.library is None and any(child == collection for child in parent.children):
+            parent.children.unlink(collection)
 
 
 def _own_collection(collection, arm):
