@@ -54,8 +54,7 @@ _script_support.use_checkout_package()
 
 from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
-from batch import cancel  # noqa: E402
-from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
+from batch import cancel  # noqa: E402  (cancel.EXIT_CANCELLED: 143)
 
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
@@ -380,7 +379,7 @@ def main(argv=None):
             return run(args)
     except cancel.Cancelled:
         guard.report(_cancelled_line())
-        return EXIT_CANCELLED
+        return cancel.EXIT_CANCELLED
     except (UsageError, DqskinError) as error:        # RenderSetupError, SkinningError, ...
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
