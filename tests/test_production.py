@@ -361,11 +361,15 @@ def test_rigify_blend_stack(rigify):
     assert same <= 2e-6
 
 
-def test_rigify_cor_in_the_stack_equals_the_engine_and_its_tree_grows_by_a_few_nodes_a_bone(rigify):
+def test_rigify_cor_in_the_stack_equals_the_engine_and_no_tree_grows_with_the_bones(rigify):
     """Rigify's body with CoR in the modifier stack: the deformer equals dqskin's CoR (the same centres),
     B-Bone joints included. Its tree used to grow by some forty nodes a bone, and since every change to a
     node tree costs in proportion to its size, Apply took 30 s at 40 bones and grew with the square of
-    the bones (minutes for this rig); the per-bone terms are now fields over a point per bone."""
+    the bones (minutes for this rig); the per-bone terms are now fields over a point per bone, and the
+    helpers' Object Info nodes sit in bone groups of at most 64 (one tree of 669 took 11 s of a 12 s
+    Apply)."""
+    from dqskin.blender import gn_cor
+
     import time
 
     import dqskin
@@ -386,7 +390,10 @@ def test_rigify_cor_in_the_stack_equals_the_engine_and_its_tree_grows_by_a_few_n
         joints = len(record["helpers"])
         print(f"rigify CoR apply: {seconds:.1f} s, {joints} joints, {record['slots']} slots, "
               f"{len(group.nodes)} nodes, {len(group.links)} links")
-        assert joints > 200 and len(group.nodes) <= 2 * joints + 60 * record["slots"] + 100
+        groups = gn_cor.bone_groups(group)
+        assert joints > 200 and len(groups) == -(-joints // gn_cor.BONE_GROUP_SIZE)
+        assert len(group.nodes) <= 60 * record["slots"] + 2 * len(groups) + 100
+        assert max(len(g.nodes) for g in groups) <= gn_cor.BONE_GROUP_SIZE + 4
         bpy.context.view_layer.update()
         got = evaluated_positions(body).astype(np.float64)
         want = dqskin.skin(body, "cor").astype(np.float64)

@@ -880,6 +880,45 @@ def test_cor_tree_keeps_weights_current(addon):
     assert not [a.name for a in mesh.data.attributes if a.name.startswith("dqskin_cor_bone")]
 
 
+def test_cor_tree_over_several_bone_groups_equals_the_engine(addon):
+    """A rig with more bones than a bone group holds (70 in a chain: two groups, 64 + 6): the transform of
+    every bone, at both sides of the groups' border, reaches the tree (the stack equals dqskin's CoR
+    while every bone turns its own way), a rebuild in place for a slot more fills the same two groups again,
+    and removal takes them away."""
+    from dqskin.blender import gn_cor
+
+    count, step = 70, 0.1
+    arm = rigs.make_armature(bpy, [(f"c{i:02d}", (0, i * step, 0), (0, (i + 1) * step, 0), 0.0,
+                                    f"c{i - 1:02d}" if i else None, bool(i)) for i in range(count)])
+    verts, faces = rigs.cylinder(radius=0.05, segments=8, rings=4 * count + 1, length=count * step)
+    mesh = rigs.make_mesh(bpy, verts, faces)
+    centre = verts[:, 1] / step - 0.5
+    first = np.clip(np.floor(centre).astype(int), 0, count - 2)
+    indices = np.stack([first, first + 1], axis=1)
+    weights = np.exp(-((indices - centre[:, None]) ** 2) / 0.5)
+    rigs.assign_weights(mesh, [f"c{i:02d}" for i in range(count)], indices, weights)
+    rigs.add_armature_modifier(mesh, arm)
+    for i, pb in enumerate(arm.pose.bones):
+        pb.rotation_mode = "XYZ"
+        pb.rotation_euler = (0.04 * np.sin(i), 0.3 * np.cos(0.7 * i), 0.05)
+    bpy.context.view_layer.update()
+    stack.apply_to_stack(mesh, "cor")
+    group = bpy.data.node_groups[stack.stack_state(mesh)["cor"]["group"]]
+    groups = gn_cor.bone_groups(group)
+    sizes = [len([n for n in g.nodes if n.bl_idname == "GeometryNodeObjectInfo"]) for g in groups]
+    assert sizes == [gn_cor.BONE_GROUP_SIZE, count - gn_cor.BONE_GROUP_SIZE]
+    read = [n.inputs["Object"].default_value for n in group.nodes if n.bl_idname == "GeometryNodeObjectInfo"]
+    assert not [o for o in read if o is not None and o.get(stack.HELPER_TAG)]  # the helpers are the groups'
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    mesh.vertex_groups["c40"].add([v.index for v in mesh.data.vertices if 4.0 <= v.co.y < 4.2], 0.3, "REPLACE")
+    bpy.context.view_layer.update()  # three influences there now: the tree is rebuilt for a slot more
+    assert stack.stack_state(mesh)["cor"]["slots"] == 3
+    assert gn_cor.bone_groups(group) == groups
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert stack.remove_from_stack(mesh)
+    assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
+
+
 def test_cor_tree_weights_in_weight_paint_mode(addon):
     """In Weight Paint mode the copied weights follow at once, the centres once the mode is left."""
     arm, mesh, low = _two_slot_rig()

@@ -37,9 +37,11 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
 :func:`build_cor_slot_group` reads the bind's k influence slots as point attributes
 ``dqskin_cor_bone_s`` / ``dqskin_cor_weight_s`` and picks each slot's bone quaternion and matrix with an
 Sample Index from the bone table, whose points carry the per-bone terms of the frame (stored there by the
-tree). Building a tree costs in proportion to its size per change, so the tree grows by one node a bone
-(the helper's Object Info, an entry of one Index Switch), not by the forty of the per-bone computation: Rigify's
-human (668 joints, 10 slots) is 1020 nodes and applies in about 12 s, where this once took minutes:
+tree). Building a tree costs in proportion to its size per change, so no tree grows with the bones: the
+per-bone computation is fields over the table (not forty nodes a bone), and the helpers' Object Info nodes
+sit in bone groups of at most :data:`BONE_GROUP_SIZE` (node groups named after the tree, removed with it).
+Rigify's human (668 joints, 10 slots) is a tree of 365 nodes over 11 bone groups and applies in about 2 s
+(12 s with the Object Infos in the tree itself, minutes with the per-bone nodes):
 
 * **Influences:** k slots, k = the bind's largest number of influences per vertex (any number, no
   top-4 truncation); O(vertices x k) per frame. The centres' LBS is in the tree (Transform Point per
@@ -66,7 +68,7 @@ human (668 joints, 10 slots) is 1020 nodes and applies in about 12 s, where this
   vertex is made at Apply, so the tree does not change shape.
 """
 __all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
-           "group_inputs")
+           "group_inputs", "bone_groups", "remove_tree", "BONE_GROUP_SIZE")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
@@ -216,7 +218,7 @@ def _named(b, name, data_type):
     return node.outputs["Attribute"]
 
 
-def _bone_terms(b, armature_object, helpers, table):
+def _bone_terms(b, armature_object, helpers, table, reuse=()):
     """Per deforming bone, as Blender's ``mat4_to_dquat`` (``dqskin.core.dquat``) makes them, as fields over
     the points of the bone table ``table`` (one a bone; its R_j and R_j^-1 are its attributes):
 
@@ -232,8 +234,8 @@ def _bone_terms(b, armature_object, helpers, table):
     The scale branch is taken for every bone: for an unscaled bone it gives ``baseR = D_j B_j``, so the
     rigid part is D_j and S_j the identity, to float32 rounding (Blender takes the other branch there).
     Everything per bone is computed once a frame on the table's points and stored there (``_TERMS``);
-    a slot reads its bone's with Sample Index. The tree grows by one node a bone (the helper's Object
-    Info, an entry of one Index Switch), not by the forty of the computation.
+    a slot reads its bone's with Sample Index. The helpers' transforms come from bone groups
+    (:func:`_helper_transforms`; ``reuse``: a rebuilt tree's, filled again in place).
     Returns (table geometry with the terms, arm_rel, arm_back): the armature's Relative transform and
     its inverse.
     """
@@ -245,10 +247,7 @@ def _bone_terms(b, armature_object, helpers, table):
     info = b.node("GeometryNodeObjectInfo", transform_space="ORIGINAL")
     info.inputs["Object"].default_value = table
     rest, rest_back = _named(b, REST_ATTRIBUTE, "FLOAT4X4"), _named(b, REST_BACK_ATTRIBUTE, "FLOAT4X4")
-    transforms = [b.object_transform(helper) for helper in helpers]
-    if len(transforms) == 1:  # an Index Switch needs two items: repeat the only bone
-        transforms *= 2
-    h = _index_switch(b, "MATRIX", b.node("GeometryNodeInputIndex").outputs[0], transforms)
+    h = _helper_transforms(b, helpers, b.node("GeometryNodeInputIndex").outputs[0], reuse)
     m = b.matmul(b.matmul(h, rest_back), arm_back)
     base_rs = b.matmul(arm_back, h)
     x = b.transform_direction(base_rs, (1.0, 0.0, 0.0))
@@ -284,6 +283,73 @@ def _bone_terms(b, armature_object, helpers, table):
         b.link(value, store.inputs["Value"])
         geometry = store.outputs["Geometry"]
     return geometry, arm_rel, arm_back
+
+
+#: Helpers per bone group: the helpers' Object Info nodes sit in node groups of at most this many, each
+#: picking its helper's transform with its own Index Switch, so no tree grows with the bones (a change to a
+#: tree costs in proportion to its size: 669 Object Info nodes in one tree took 4.5 s to add, in groups of
+#: 64 0.3 s).
+BONE_GROUP_SIZE = 64
+
+
+def bone_groups(tree):
+    """The bone groups (node groups of helper transforms, :func:`_helper_transforms`) that ``tree`` uses,
+    in bone order: they belong to the tree, and go with it."""
+    return [n.node_tree for n in tree.nodes
+            if n.bl_idname == "GeometryNodeGroup" and n.node_tree is not None and n.get(_BONE_GROUP_TAG) is not None]
+
+
+_BONE_GROUP_TAG = "dqskin_bone_group"  # on a tree's group node of a bone group: the first bone's position
+
+
+def _fill_bone_group(group, helpers, base):
+    """Make ``group`` output the Relative transform of ``helpers[Index - base]`` (Index: an int field)."""
+    group.nodes.clear()
+    group.interface.clear()
+    _new_socket(group, "Index", "INPUT", "NodeSocketInt")
+    _new_socket(group, "Transform", "OUTPUT", "NodeSocketMatrix")
+    b = _Builder(group)
+    group_in, group_out = b.node("NodeGroupInput"), b.node("NodeGroupOutput")
+    transforms = [b.object_transform(helper) for helper in helpers]
+    if len(transforms) == 1:  # an Index Switch needs two items: repeat the only bone
+        transforms *= 2
+    local = b.math("SUBTRACT", group_in.outputs["Index"], float(base)) if base else group_in.outputs["Index"]
+    b.link(_index_switch(b, "MATRIX", local, transforms), group_out.inputs["Transform"])
+
+
+def _helper_transforms(b, helpers, index, reuse=()):
+    """The Relative transform of ``helpers[index]`` (``index`` an int field) in the tree of ``b``: one group
+    node per :data:`BONE_GROUP_SIZE` helpers (bone groups, named after the tree), and an Index Switch on
+    ``floor(index / BONE_GROUP_SIZE)`` when there are several. ``reuse``: bone groups to fill again in
+    place (a rebuilt tree's), in order; those left over are removed when nothing uses them."""
+    import bpy
+
+    outputs, reuse = [], list(reuse)
+    for number, base in enumerate(range(0, len(helpers), BONE_GROUP_SIZE)):
+        group = reuse.pop(0) if reuse else bpy.data.node_groups.new(f"{b.tree.name} bones {number}", "GeometryNodeTree")
+        _fill_bone_group(group, helpers[base : base + BONE_GROUP_SIZE], base)
+        node = b.node("GeometryNodeGroup")
+        node.node_tree = group
+        node[_BONE_GROUP_TAG] = base
+        b.link(index, node.inputs["Index"])
+        outputs.append(node.outputs["Transform"])
+    for group in reuse:
+        if group.users == 0 and group.library is None:
+            bpy.data.node_groups.remove(group)
+    if len(outputs) == 1:
+        return outputs[0]
+    return _index_switch(b, "MATRIX", b.math("FLOOR", b.math("DIVIDE", index, float(BONE_GROUP_SIZE))), outputs)
+
+
+def remove_tree(tree):
+    """Remove ``tree`` (a CoR tree nothing uses) and its bone groups that nothing else uses."""
+    import bpy
+
+    groups = bone_groups(tree)
+    bpy.data.node_groups.remove(tree)
+    for group in groups:
+        if group.users == 0 and group.library is None:
+            bpy.data.node_groups.remove(group)
 
 
 def _term(b, table, name, index):
@@ -346,7 +412,7 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
     try:
         _fill_slots(tree, armature_object, bones, helpers, k, from_object, table)
     except Exception:
-        bpy.data.node_groups.remove(tree)
+        remove_tree(tree)
         raise
     return tree
 
@@ -354,12 +420,13 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
 def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None):
     """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
     using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
+    groups = bone_groups(tree)  # (filled again in place: their helpers are the tree's)
     tree.nodes.clear()
     tree.interface.clear()
-    _fill_slots(tree, armature_object, bones, helpers, k, from_object, table)
+    _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=groups)
 
 
-def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table):
+def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=()):
     b, group_in, group_out = _interface(tree)
     if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
@@ -367,7 +434,7 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table):
     if table is None or table.type != "MESH" or len(helpers) != len(bones):
         raise ValueError("the CoR tree needs its bone table (a mesh object) and a helper per bone")
     _fill_bone_table(table.data, bones)  # (the tree and its table are made together)
-    terms, arm_rel, arm_back = _bone_terms(b, armature_object, helpers, table)
+    terms, arm_rel, arm_back = _bone_terms(b, armature_object, helpers, table, reuse)
 
     def field(name, data_type):
         if from_object:

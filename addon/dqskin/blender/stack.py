@@ -855,7 +855,7 @@ def _restore(mesh_object, record):
         # Not while another object's modifier uses it: a duplicate of the mesh (Shift+D, a bake's copy)
         # carries the record and the modifiers, and removing its stack must not break the original's.
         if group is not None and group.library is None and group.users == 0:
-            bpy.data.node_groups.remove(group)
+            gn_cor.remove_tree(group)  # (with its bone groups)
     table = _own_table(cor.get("table"))
     if table is not None and not _table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
         _remove_mesh_object(table)
