@@ -667,8 +667,10 @@ def main(argv=None):
                 print(f"{n:>9} {label:>6} {kernel_ms:>10.2f} {ours:>9.2f} {blender:>11.2f} {ratio:>13.2f} {threads:>8}")
                 sys.stdout.flush()
             kernel = {method: kernel_ms for _, method, kernel_ms, *_ in rows}
-            print(f"{'':>9} {'CoR/DQS kernel':>17} {kernel['cor'] / kernel['dqs']:.2f}  (medians of separate loops; "
-                  "the --cor table interleaves them)")
+            frame = {method: ours for _, method, _k, ours, *_ in rows}
+            print(f"{'':>9} {'CoR/DQS kernel':>17} {kernel['cor'] / kernel['dqs']:.2f}, per frame (ours) "
+                  f"{frame['cor'] / frame['dqs']:.2f}  (medians of separate loops; the --cor table interleaves the "
+                  "kernels)")
         print("Blender column: Preserve Volume off for LBS, on for DQS, blend and CoR (CoR's first frame binds "
               "its centres and is not timed). "
               "ours = pose read + kernel + write + depsgraph update; ratio = median of back-to-back "

@@ -469,7 +469,8 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     assert len(made) == 4  # three helpers and the bone table
     assert {o.name for o in bpy.context.scene.objects} == mine
     collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
-    assert not _in_a_scene(collection) and collection.use_fake_user
+    group = bpy.data.node_groups[stack.stack_state(mesh)["cor"]["group"]]
+    assert not _in_a_scene(collection) and not collection.use_fake_user and group[stack.COLLECTION_KEY] == collection
     path = str(tmp_path / "out.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path)
@@ -485,9 +486,20 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     assert set(_gltf_node_names(glb)) - bones == mine
     collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
     bpy.context.scene.collection.children.link(collection)  # as dqskin before 2026-12-18 left it
+    bpy.context.scene.collection.objects.link(collection.objects[0])  # as an append of the mesh leaves one
     stack.apply_to_stack(mesh, "cor", centers=centers)
     assert not _in_a_scene(collection)
     assert {o.name for o in bpy.context.scene.objects} == mine
+    # The collection lives while a tree points to it: a mesh deleted without Remove leaves nothing after a
+    # purge (a fake user would keep the helpers for ever, out of sight).
+    bpy.data.objects.remove(mesh)
+    bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+    left = [d.name for d in [*bpy.data.objects, *bpy.data.collections, *bpy.data.node_groups, *bpy.data.meshes]
+            if d.name.startswith("dqskin")]
+    assert not left, left
 
 
 def test_two_meshes_of_one_rig_share_helpers():
@@ -915,6 +927,9 @@ def test_cor_tree_over_several_bone_groups_equals_the_engine(addon):
     assert stack.stack_state(mesh)["cor"]["slots"] == 3
     assert gn_cor.bone_groups(group) == groups
     assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert not stack.missing_parts(mesh)
+    bpy.data.node_groups.remove(groups[1])  # deleted by hand: the bones it read are named gone
+    assert stack.missing_parts(mesh) == ["bone group 1"]
     assert stack.remove_from_stack(mesh)
     assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
 

@@ -68,7 +68,7 @@ Rigify's human (668 joints, 10 slots) is a tree of 365 nodes over 11 bone groups
   vertex is made at Apply, so the tree does not change shape.
 """
 __all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
-           "group_inputs", "bone_groups", "remove_tree", "BONE_GROUP_SIZE")
+           "group_inputs", "bone_groups", "missing_bone_groups", "remove_tree", "BONE_GROUP_SIZE")
 
 CENTER_ATTRIBUTE = "dqskin_cor_center"
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
@@ -295,8 +295,21 @@ BONE_GROUP_SIZE = 64
 def bone_groups(tree):
     """The bone groups (node groups of helper transforms, :func:`_helper_transforms`) that ``tree`` uses,
     in bone order: they belong to the tree, and go with it."""
-    return [n.node_tree for n in tree.nodes
-            if n.bl_idname == "GeometryNodeGroup" and n.node_tree is not None and n.get(_BONE_GROUP_TAG) is not None]
+    nodes = sorted((n for n in tree.nodes if n.bl_idname == "GeometryNodeGroup" and n.get(_BONE_GROUP_TAG) is not None),
+                   key=lambda n: n[_BONE_GROUP_TAG])
+    return [n.node_tree for n in nodes if n.node_tree is not None]
+
+
+def missing_bone_groups(tree, helper_count):
+    """What is gone of ``tree``'s bone groups ("bone group N", a node group deleted by hand) for its
+    ``helper_count`` helpers; [] for a tree that reads its helpers itself (made before bone groups)."""
+    bases = {n[_BONE_GROUP_TAG] for n in tree.nodes if n.bl_idname == "GeometryNodeGroup"
+             and n.get(_BONE_GROUP_TAG) is not None and n.node_tree is not None}
+    if not bases and any(n.bl_idname == "GeometryNodeObjectInfo" and n.inputs["Object"].default_value is not None
+                         and n.inputs["Object"].default_value.type == "EMPTY" for n in tree.nodes):
+        return []
+    return [f"bone group {base // BONE_GROUP_SIZE}" for base in range(0, helper_count, BONE_GROUP_SIZE)
+            if base not in bases]
 
 
 _BONE_GROUP_TAG = "dqskin_bone_group"  # on a tree's group node of a bone group: the first bone's position
@@ -420,10 +433,17 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
 def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None):
     """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
     using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
+    import bpy
+
     groups = bone_groups(tree)  # (filled again in place: their helpers are the tree's)
     tree.nodes.clear()
     tree.interface.clear()
-    _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=groups)
+    try:
+        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=groups)
+    finally:  # (a tree without bones, or a failed rebuild, leaves none of them unused)
+        for group in groups:
+            if group.users == 0 and group.library is None:
+                bpy.data.node_groups.remove(group)
 
 
 def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=()):

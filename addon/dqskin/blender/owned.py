@@ -1,8 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Where dqskin puts what it makes: a local collection of the current file that dqskin owns.
 
-Previews, comparison copies, labels, bake copies and stack helpers are linked into the
-collection "DQ Skin" (:func:`collection`), a plain local collection of the current file linked to
+Previews, comparison copies, labels and bake copies are linked into the
+collection "DQ Skin" (:func:`collection`) (the modifier stack's CoR helpers have a collection per rig,
+in no scene: ``dqskin.blender.stack``), a plain local collection of the current file linked to
 the scene's master collection; never into the source's own collections, which may be linked from
 a library or overridden (Blender refuses to link into those: "collection ... is overridden").
 

@@ -99,6 +99,7 @@ SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_cen
 RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
 HELPER_TAG = "dqskin_helper"  # on a helper Empty: "<bone name>/<joint>", its bone and segment joint
 TABLE_TAG = "dqskin_bone_table"  # on a CoR tree's bone table (a point per bone): the mesh object's name
+COLLECTION_KEY = "dqskin_collection"  # on a CoR tree: its rig's collection (an ID pointer, which keeps it)
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -305,7 +306,12 @@ def missing_parts(mesh_object):
     wanted = [(name, bpy.data.objects) for name in cor.get("helpers", ())]
     wanted += [(cor["table"], bpy.data.objects)] if cor.get("table") else []
     wanted += [(cor["group"], bpy.data.node_groups)] if cor.get("group") else []
-    return [name for name, where in wanted if where.get(name) is None]
+    wanted += [(cor["collection"], bpy.data.collections)] if cor.get("collection") else []
+    gone = [name for name, where in wanted if where.get(name) is None]
+    tree = bpy.data.node_groups.get(cor.get("group") or "")
+    if tree is not None:
+        gone += gn_cor.missing_bone_groups(tree, len(cor.get("helpers", ())))
+    return gone
 
 
 def centers_are_stale(mesh_object):
@@ -582,6 +588,7 @@ def _install_cor(mesh_object, mod, index, centers, record):
     info["table"] = table.name  # (before the tree: a failed build takes it away with the rest)
     group = gn_cor.build_cor_slot_group(group_name, arm, _rest_rows(virtual), helpers, slots[0].shape[1],
                                         from_object=linked, table=table)
+    group[COLLECTION_KEY] = collection  # (the collection's only user: see _keep_out_of_scenes)
     info["group"] = group.name
     info["groups"].append(group.name)
     info["slots"] = int(slots[0].shape[1])
@@ -665,14 +672,20 @@ def _table_in_use(table):
 def _keep_out_of_scenes(collection):
     """Keep the rig's collection in the file but in no scene: its helpers, bone tables and centre holders
     are evaluated because the CoR tree reads them (Object Info), yet an exporter (glTF, FBX), the scene's
-    object list and the viewport see only the user's objects. The fake user keeps it across a save. A
-    collection linked into a scene by an earlier dqskin is taken out of it."""
+    object list and the viewport see only the user's objects. What keeps it across a save is each CoR
+    tree's pointer to it (:data:`COLLECTION_KEY`): it lives while a tree does, and goes with the last one
+    (a mesh deleted without Remove leaves nothing of dqskin's after a purge). A collection linked into a
+    scene by an earlier dqskin, or dqskin's objects put in a scene by an append, are taken out of it."""
     import bpy
 
-    collection.use_fake_user = True
+    made = set(collection.objects)
     for parent in [s.collection for s in bpy.data.scenes] + list(bpy.data.collections):
-        if parent.library is None and any(child == collection for child in parent.children):
+        if parent.library is not None or parent == collection:
+            continue
+        if any(child == collection for child in parent.children):
             parent.children.unlink(collection)
+        for obj in [o for o in parent.objects if o in made]:
+            parent.objects.unlink(obj)
 
 
 def _own_collection(collection, arm):
