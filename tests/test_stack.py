@@ -515,6 +515,9 @@ def test_two_meshes_of_one_rig_share_helpers():
     assert helpers == stack.stack_state(other)["cor"]["helpers"]
     assert len([o for o in bpy.data.objects if o.get(stack.HELPER_TAG)]) == len(helpers) == 3
     assert len([o for o in bpy.data.objects if o.get(stack.TABLE_TAG)]) == 2  # a bone table per mesh
+    del bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]][stack.COLLECTION_KEY]  # an older tree's
+    stack.apply_to_stack(mesh, "cor", centers=centers)  # points the rig's other trees to the collection too
+    assert bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]][stack.COLLECTION_KEY].get(stack.RIG_TAG)
     stack.remove_from_stack(mesh)
     assert all(h in bpy.data.objects for h in helpers)  # still used by Other
     err = rigs.max_error(evaluated_positions(other), _cor_expected(arm, other, bind, centers), diag(other))

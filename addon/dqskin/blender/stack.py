@@ -678,6 +678,11 @@ def _keep_out_of_scenes(collection):
     scene by an earlier dqskin, or dqskin's objects put in a scene by an append, are taken out of it."""
     import bpy
 
+    for obj in bpy.data.objects:  # the rig's other CoR trees point to it too (an earlier dqskin's did not)
+        cor = ((quiet_state(obj) or {}).get("cor") or {}) if obj.type == "MESH" else {}
+        tree = bpy.data.node_groups.get(cor.get("group") or "") if cor.get("collection") == collection.name else None
+        if tree is not None and tree.library is None:
+            tree[COLLECTION_KEY] = collection
     made = set(collection.objects)
     for parent in [s.collection for s in bpy.data.scenes] + list(bpy.data.collections):
         if parent.library is not None or parent == collection:
