@@ -277,12 +277,31 @@ _FRESH_PROCESS = textwrap.dedent("""
 """)
 
 
-def test_save_reopen_and_render_elsewhere_without_recomputation(bpy, tmp_path):
+@pytest.mark.parametrize("registered", [False, True], ids=["api", "add-on"])
+def test_save_reopen_and_render_elsewhere_without_recomputation(bpy, tmp_path, registered):
+    """Also when the file was made with the add-on registered (its Sigma is a float32 property, 0.1 read
+    back as 0.10000000149011612) and is rendered where it is not (render.py, a farm worker, which read
+    the default 0.1): the centres' signature is the same."""
+    import dqskin
+
+    if registered:
+        dqskin.register()
+        try:
+            _bind_elbow_and_save(bpy, tmp_path, registered)
+        finally:
+            dqskin.unregister()
+    else:
+        _bind_elbow_and_save(bpy, tmp_path, registered)
+
+
+def _bind_elbow_and_save(bpy, tmp_path, registered):
     from dqskin.blender import cor, sample_rigs, skinning
 
     rig = sample_rigs.build("elbow")
     mesh = rig["mesh"]
     name = mesh.name
+    if registered:
+        mesh.dqskin.cor_sigma = 0.1  # stored, as a user's edit would
     count = cor.STATS["computed"]
     expected = []
     for frame in (1, 10, 19, 28):

@@ -66,8 +66,11 @@ def settings_of(mesh_object):
     """``(sigma, max_weight_distance)`` from the add-on's ``Object.dqskin``, registered or as saved
     (:mod:`dqskin.blender.settings`; defaults where none are stored; ``cor_subdivide`` off means no
     subdivision, None)."""
-    sigma = float(_settings.value(mesh_object, "cor_sigma", DEFAULT_SIGMA))
-    distance = float(_settings.value(mesh_object, "cor_max_weight_distance", DEFAULT_MAX_WEIGHT_DISTANCE))
+    # As float32, the precision the properties are stored in: the registered add-on reads 0.1 as
+    # 0.10000000149011612, a process without it (render.py, a farm worker) the default 0.1, and the
+    # centres' signature must be the same in both, or every such process binds again.
+    sigma = float(np.float32(_settings.value(mesh_object, "cor_sigma", DEFAULT_SIGMA)))
+    distance = float(np.float32(_settings.value(mesh_object, "cor_max_weight_distance", DEFAULT_MAX_WEIGHT_DISTANCE)))
     if not _settings.value(mesh_object, "cor_subdivide", True):
         distance = None
     return sigma, distance
