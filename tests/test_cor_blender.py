@@ -35,6 +35,7 @@ def _core_reference(bpy, mesh, centers=None):
     """core.cor.cor on arrays read independently of the Skinner: (positions, centres used)."""
     from dqskin.blender import armature as _armature
     from dqskin.blender import bind as _bind
+    from dqskin.blender import cor
     from dqskin.core import cor as core_cor
     from dqskin.core.skinning import SkinLayout
 
@@ -48,7 +49,8 @@ def _core_reference(bpy, mesh, centers=None):
         totals = np.array([p.loop_total for p in data.polygons])
         loops = np.array([lp.vertex_index for lp in data.loops])
         tris = core_cor.triangulate(starts, totals, loops)
-        centers = core_cor.rotation_centers(co.astype(np.float64), tris, bind.indices, bind.weights)
+        sigma, step = cor.settings_of(mesh)  # (the defaults as the add-on's float32 properties hold them)
+        centers = core_cor.rotation_centers(co.astype(np.float64), tris, bind.indices, bind.weights, sigma, step)
     centers = np.asarray(centers, dtype=np.float32)
     layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))
     depsgraph = bpy.context.evaluated_depsgraph_get()

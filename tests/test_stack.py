@@ -537,6 +537,7 @@ def _centre_attribute(mesh):
 
 
 def _rotation_centers_of_bind(mesh, arm):
+    from dqskin.blender.cor import settings_of
     from dqskin.core.cor import rotation_centers, triangulate
 
     bind = read_bind(mesh, arm)
@@ -548,7 +549,8 @@ def _rotation_centers_of_bind(mesh, arm):
     loops = np.empty(len(mesh.data.loops), dtype=np.int32)
     mesh.data.loops.foreach_get("vertex_index", loops)
     tris = triangulate(starts, totals, loops)  # the polygons' fans, as dqskin.blender.cor triangulates
-    return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights), bind
+    sigma, step = settings_of(mesh)  # (0.1 as float32, as the add-on's properties hold it)
+    return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights, sigma, step), bind
 
 
 def test_default_centres_are_rotation_centers_of_the_bind():
@@ -586,6 +588,24 @@ def test_centres_go_stale_when_weights_or_rest_mesh_change():
     assert stack.centers_are_stale(mesh)
     stack.remove_from_stack(mesh)
     assert not stack.centers_are_stale(mesh)  # no CoR in the stack
+
+
+def test_centres_go_stale_when_the_cor_settings_change(addon):
+    """Sigma and the weight step decide the centres: changing one makes the stack's centres out of date
+    (the panel's "Apply again"), as it makes dqskin's own engine bind again; Apply again computes them."""
+    arm, mesh = three_bone_rig()
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.update()
+    before = np.array(stack.default_centers(mesh, arm))
+    assert not stack.centers_are_stale(mesh)
+    mesh.dqskin.cor_sigma = 0.3
+    assert stack.centers_are_stale(mesh)
+    stack.apply_to_stack(mesh, "cor")
+    assert not stack.centers_are_stale(mesh)
+    assert np.abs(np.array(stack.default_centers(mesh, arm)) - before).max() > 1e-3
+    mesh.dqskin.cor_subdivide = False
+    assert stack.centers_are_stale(mesh)
+    assert stack.remove_from_stack(mesh)
 
 
 def test_a_pose_change_keeps_centres_fresh_without_reading_the_mesh(monkeypatch):

@@ -104,9 +104,12 @@ def test_saved_settings_are_read_without_the_add_on_registered(tmp_path):
     read = json.loads(done.stdout.strip().splitlines()[-1])
     assert read["registered"] is False
     assert read["chosen"] == ["COR", "factor", ["cor", "factor"], [0.25, None]]
+    import numpy as np
+
     from dqskin.blender.cor import DEFAULT_MAX_WEIGHT_DISTANCE, DEFAULT_SIGMA
 
-    assert read["default"] == [None, ["dqs", None], [DEFAULT_SIGMA, DEFAULT_MAX_WEIGHT_DISTANCE]]
+    as_stored = [float(np.float32(v)) for v in (DEFAULT_SIGMA, DEFAULT_MAX_WEIGHT_DISTANCE)]  # float32 properties
+    assert read["default"] == [None, ["dqs", None], as_stored]
 
 
 def test_settings_reader_takes_each_stored_kind_and_falls_back_on_anything_else():

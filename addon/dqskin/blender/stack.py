@@ -278,11 +278,14 @@ def _rest_crc(mesh_object):
 
 
 def centers_signature(mesh_object, armature_object):
-    """What the centres were computed from: the bind's signature (weights, groups, bones) and the
-    rest mesh's CRC. Stored in the stack record; :func:`centers_are_stale` compares against it."""
+    """What the centres were computed from: the bind's signature (weights, groups, bones), the
+    rest mesh's CRC and the mesh's CoR settings (Sigma, the weight step). Stored in the stack record;
+    :func:`centers_are_stale` compares against it."""
     from . import bind as _bind
+    from . import cor as _cor
 
-    return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object)}
+    return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object),
+            "settings": list(_cor.settings_of(mesh_object))}
 
 
 # Panel verdicts: mesh object session_uid -> [signature JSON, freshness.Watch, stale].
@@ -315,14 +318,18 @@ def missing_parts(mesh_object):
 
 
 def centers_are_stale(mesh_object):
-    """True when the weights, bones or rest mesh changed since the CoR centres in the stack were
+    """True when the weights, bones, rest mesh or CoR settings changed since the CoR centres in the stack were
     computed (Apply to Stack again). Cheap enough for a panel redraw: the weights and positions are
     read only after Blender reported a geometry update of the Mesh (``dqskin.blender.freshness``);
     in Edit Mode the last verdict stands. False when the stack holds no CoR."""
+    from . import cor as _cor
+
     record = quiet_state(mesh_object)
     signature = ((record or {}).get("cor") or {}).get("signature")
     if not signature:
         return False
+    if "settings" in signature and list(_cor.settings_of(mesh_object)) != signature["settings"]:
+        return True  # Sigma or the weight step changed (a record from before them has no "settings")
     try:
         mod = _armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
     except SkinningError:
