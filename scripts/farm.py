@@ -54,9 +54,8 @@ class FarmError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        raise FarmError(message)
+    def error(self, message):  # one line, as every other refusal (no usage block): --help has the options
+        raise FarmError(f"{message} (--help lists the options)")
 
 
 def _yaml():

@@ -637,8 +637,8 @@ def build_parser():
                                              "or the config's 'references')")
     parser.add_argument("--output", help="report folder (default out/regress)")
     parser.add_argument("--rigs", help="sample rigs to check, comma separated (default: all)")
-    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                        help="methods checked per sample rig (default lbs,dqs,cor)")
+    parser.add_argument("--methods", default=None,
+                        help="methods checked per sample rig (default lbs,dqs,cor; lbs,dqs with --skinner modifier)")
     parser.add_argument("--skinner", default="dqskin", choices=("dqskin", "modifier"),
                         help="skinning of the sample-rig checks: dqskin's engine (default) or "
                              "Blender's Armature modifier")
@@ -674,12 +674,21 @@ def options_from(args):
         config = load_config(args.config)
         checks, settings = config["checks"], config["settings"]
     else:
-        methods = [m for m in args.methods.split(",") if m]
+        if args.methods is None:  # the default: what the chosen skinner has
+            args.methods = ",".join(m for m in DEFAULT_METHODS if args.skinner == "dqskin" or m not in ("cor", "blend"))
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         if not methods:
             raise ConfigError("--methods: no method given; e.g. --methods lbs,dqs")
         bad = [m for m in methods if m not in ("lbs", "dqs", "cor", "blend", "compare")]
         if bad:
             raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, cor, blend or compare")
+        twice = sorted({m for m in methods if methods.count(m) > 1})
+        if twice:
+            raise ConfigError(f"--methods {args.methods}: {', '.join(twice)} given twice; name each method once")
+        lacking = [m for m in methods if m in ("cor", "blend")] if args.skinner == "modifier" else []
+        if lacking:  # a mistake of the command, not a failed check (as a config's check says)
+            raise ConfigError(f"--skinner modifier: Blender's Armature modifier has no {', '.join(lacking)}; "
+                              "leave it out of --methods or use --skinner dqskin")
         rigs = [r.strip() for r in args.rigs.split(",") if r.strip()] if args.rigs is not None else None
         if rigs is not None and not rigs:
             raise ConfigError(f"--rigs '{args.rigs}': names no rig; e.g. --rigs elbow,chain, or leave it out for all")

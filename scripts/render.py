@@ -71,9 +71,8 @@ class UsageError(Exception):
 # Arguments
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        raise UsageError(message)
+    def error(self, message):  # one line, as every other refusal (no usage block): --help has the options
+        raise UsageError(f"{message} (--help lists the options)")
 
 
 def build_parser():

@@ -347,9 +347,11 @@ def test_the_reference_is_chosen_and_any_two_can_be_compared(bpy, elbow):
     assert set(c.objects) == {"dqs", "cor"} and c.reference == "cor"
     gap = metrics.displacement(c.positions["dqs"], c.positions["cor"]).max()
     assert c.differences["dqs"] == pytest.approx(gap) and c.heat_range == (0.0, pytest.approx(gap))
-    for bad, reference in ((("lbs",), None), (("lbs", "xyz"), None), (("lbs", "dqs"), "cor")):
+    for bad, reference in ((("lbs",), None), (("lbs", "xyz"), None), (("lbs", "dqs"), "cor"), ("lbs,dqs,lbs", None)):
         with pytest.raises(ValueError, match="compare needs|reference"):
             compare.create_comparison(mesh, methods=bad, reference=reference)
+    with pytest.raises(ValueError, match="got lbs, xyz"):  # the message names what was given
+        compare.create_comparison(mesh, methods="lbs,xyz")
     assert set(compare.find_comparison(mesh).objects) == {"dqs", "cor"}     # a refusal changes nothing
 
 

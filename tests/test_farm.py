@@ -176,7 +176,7 @@ def test_a_template_with_a_wrong_field_fails_openjd_check(tmp_path, rig_bundle, 
 @pytest.mark.parametrize("case", ["missing_blend", "not_blend", "unknown_rig", "backwards", "not_a_range",
                                   "outside_scene", "chunk_0", "output_under_a_file", "output_unwritable",
                                   "bake_compare", "worker_without_bake", "bundle_not_empty", "blend_of_a_rig",
-                                  "blend_without_group", "baked_blend_without_group"])
+                                  "blend_without_group", "baked_blend_without_group", "method_typo"])
 def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, tiny_blend, case):
     source, frames, chunk = "candy_wrapper", "1-12", "4"
     out, bundle, extra = tmp_path / "out", tmp_path / "bundle", ()
@@ -205,6 +205,8 @@ def test_bad_parameters_fail_at_bundle_time_with_one_line(tmp_path, tiny_blend, 
         extra, needle = ("--bake", "--method", "compare"), "--bake --method compare"
     elif case == "worker_without_bake":
         extra, needle = ("--worker", "blender"), "--worker blender: only with --bake"
+    elif case == "method_typo":  # argparse's own refusal: one line too, no usage block
+        extra, needle = ("--method", "corr"), "invalid choice: 'corr'"
     elif case == "blend_of_a_rig":  # the tasks would fail: a sample rig has no Blend Group
         extra, needle = ("--method", "blend"), "the sample rigs have none"
     elif case in ("blend_without_group", "baked_blend_without_group"):

@@ -389,11 +389,27 @@ def test_an_unknown_rig_fails_its_check_and_the_run_writes_the_full_report(tmp_p
 @pytest.mark.parametrize("args, needle", [
     (("--frames-per-rig", "0"), "--frames-per-rig: 0"),
     (("--methods", ","), "--methods: no method"),
+    (("--methods", "cor,cor"), "cor given twice"),
+    (("--rigs", "elbow", "--methods", "cor", "--skinner", "modifier"), "Armature modifier has no cor"),
 ])
 def test_sample_rig_runs_that_select_nothing_are_refused(tmp_path, args, needle):
     result = run_script(REGRESS, *args, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and needle in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_methods_are_read_as_render_py_reads_them():
+    """Spaces around a name are dropped, and the default follows the skinner: Blender's modifier has no
+    cor, so ``--skinner modifier`` alone checks lbs and dqs (it used to add a "not run" check per rig)."""
+    regress = _load_regress_script()
+    parser = regress.build_parser()
+    checks, _ = regress.options_from(parser.parse_args(["--rigs", "elbow", "--methods", " cor , lbs"]))
+    assert [c.method for c in checks] == ["cor", "lbs"]
+    checks, _ = regress.options_from(parser.parse_args(["--rigs", "elbow", "--skinner", "modifier"]))
+    assert [c.method for c in checks] == ["lbs", "dqs"]
+    checks, _ = regress.options_from(parser.parse_args(["--rigs", "elbow"]))
+    assert [c.method for c in checks] == list(regress.DEFAULT_METHODS)
 
 
 def test_config_frames_use_the_render_script_parser():

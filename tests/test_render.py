@@ -584,10 +584,14 @@ def test_compare_takes_the_methods_and_cor_differs_from_dqs_on_the_elbow(tmp_pat
     (("--method", "dqs", "--methods", "lbs,dqs"), ("--methods", "only for --method compare")),
     (("--method", "cor", "--skinner", "modifier"), ("cor", "--skinner dqskin")),
     (("--method", "compare", "--methods", "lbs,cor", "--skinner", "modifier"), ("cor", "--skinner dqskin")),
+    (("--method", "compare", "--methods", "lbs,dqs,cor,lbs"), ("each once",)),
+    (("--method", "corr"), ("invalid choice: 'corr'", "--help")),  # argparse's own: one line, no usage block
 ])
 def test_cor_and_methods_errors_are_one_line(blends, tmp_path, args, needles):
     result = run_script(RENDER, blends["tiny"], *args, "--frames", "1", "-o", tmp_path, *TINY)
     _assert_clean_error(result, *needles)
+    assert [line for line in result.stderr.splitlines() if line.strip()][-1].startswith("render.py: error:")
+    assert "usage:" not in result.stderr, result.stderr
 
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")

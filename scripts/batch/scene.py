@@ -254,8 +254,8 @@ def _compare_methods(methods, skinner):
     if isinstance(methods, str):
         methods = [m.strip() for m in methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in ("lbs", "dqs", "cor")]
-    if bad or len(set(methods)) < 2:
-        raise RenderSetupError(f"--methods {','.join(methods)}: give two or three of lbs,dqs,cor")
+    if bad or len(set(methods)) < 2 or len(set(methods)) < len(methods):
+        raise RenderSetupError(f"--methods {','.join(methods)}: give two or three of lbs,dqs,cor, each once")
     if skinner == "modifier" and "cor" in methods:
         raise RenderSetupError("--methods with cor needs dqskin's engine (--skinner dqskin); "
                                "Blender's Armature modifier has no Centers of Rotation")

@@ -120,10 +120,11 @@ def _check_methods(methods, reference):
     (else the first)."""
     if isinstance(methods, str):
         methods = [m.strip() for m in methods.split(",") if m.strip()]
-    unknown = set(methods) - set(METHODS)
-    methods = tuple(m for m in METHODS if m in set(methods))
-    if unknown or len(methods) < 2:
-        raise SkinningError(f"compare needs two or three of {', '.join(METHODS)}; got {', '.join(methods) or 'none'}")
+    given = [str(m) for m in methods]
+    methods = tuple(m for m in METHODS if m in set(given))
+    if set(given) - set(METHODS) or len(methods) < 2 or len(given) > len(methods):
+        raise SkinningError(f"compare needs two or three of {', '.join(METHODS)}, each once; "
+                            f"got {', '.join(given) or 'none'}")
     if reference is None:
         reference = "dqs" if "dqs" in methods else methods[0]
     if reference not in methods:
