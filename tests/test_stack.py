@@ -1189,7 +1189,7 @@ def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     helper = stack.stack_state(mesh)["cor"]["helpers"][1]
     bpy.data.objects.remove(bpy.data.objects[helper])
     assert stack.missing_parts(mesh) == [helper]
-    labels = panel_labels(VIEW3D_PT_dqskin_stack, bpy.context)
+    labels = " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))  # (a long label is drawn in lines)
     assert f"{helper} is gone: Apply again" in labels, labels
     stack.apply_to_stack(mesh, "cor")
     assert stack.missing_parts(mesh) == [] and _stack_error(mesh) <= TOL

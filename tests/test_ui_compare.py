@@ -155,8 +155,8 @@ def test_compare_with_a_zero_scale_bone_finishes_and_the_radius_is_undefined(add
 
     from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
 
-    drawn = panel_labels(VIEW3D_PT_dqskin_metrics, bpy.context)
-    assert any(text.startswith("Bulge, Min radius: ") and "scaled to zero" in text for text in drawn), drawn
+    drawn = " ".join(panel_labels(VIEW3D_PT_dqskin_metrics, bpy.context))  # (long lines drawn in parts)
+    assert "Bulge, Min radius: " in drawn and "scaled to zero" in drawn, drawn
 
 
 def test_compare_with_a_vertex_at_inf_names_the_vertex_and_leaves_nothing(addon):

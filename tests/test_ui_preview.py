@@ -555,7 +555,7 @@ def test_preview_in_the_stack_survives_save_and_reload(addon, stack_rig, tmp_pat
 def _panel_labels(bpy):
     from dqskin.ui.panels import VIEW3D_PT_dqskin_preview
 
-    return panel_labels(VIEW3D_PT_dqskin_preview, bpy.context)
+    return " / ".join(panel_labels(VIEW3D_PT_dqskin_preview, bpy.context))  # (a long label is drawn in lines)
 
 
 def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
@@ -563,17 +563,18 @@ def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
     mesh = stack_rig["mesh"]
     assert "Goes into the modifier stack" in _panel_labels(bpy)
     mesh.dqskin.preview = True
-    assert "In the stack: renders and exports get it" in _panel_labels(bpy)
+    assert "In the stack: renders and / exports get it" in _panel_labels(bpy)
     mesh.dqskin.preview = False
     mask = mesh.vertex_groups.new(name="mask")
     mask.add(range(len(mesh.data.vertices)), 1.0, 'REPLACE')
     mesh.modifiers[0].vertex_group = "mask"
     mesh.dqskin.method = 'COR'
-    (before,) = [t for t in _panel_labels(bpy) if t.startswith("Preview copy: ")]
-    assert "mask group" in before
+    before = _panel_labels(bpy)
+    assert "Preview copy: " in before and "mask group" in before
+    why = before[before.index("Preview copy: "):before.index("mask group")]
     mesh.dqskin.preview = True
     labels = _panel_labels(bpy)
-    assert before in labels and "Viewport only: bake to render" in labels
+    assert why in labels and "Viewport only: bake to render" in labels
     mesh.dqskin.preview = False
 
 

@@ -26,14 +26,14 @@ from .preferences import METHOD_ITEMS
 MAIN_PANEL = "VIEW3D_PT_dqskin"
 
 
-def _length(context, value):
+def _length(context, value, precision=3):
     """A length as the scene's unit settings show it ("-" when not measured)."""
     if math.isnan(value):
         return "-"
     units = context.scene.unit_settings
     if units.system == 'NONE':
-        return f"{value:.3g}"
-    return bpy.utils.units.to_string(units.system, 'LENGTH', value * units.scale_length, precision=3)
+        return f"{value:.{precision}g}"
+    return bpy.utils.units.to_string(units.system, 'LENGTH', value * units.scale_length, precision=precision)
 
 
 class _DQSkinPanel:
@@ -108,8 +108,6 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
 
 def _draw_centers(layout, mesh_object, settings):
     """When and how fast the CoR centres were computed, and where they are kept."""
-    import time
-
     from ..blender import cor as bridge_cor
 
     col = layout.column(align=True)
@@ -117,8 +115,7 @@ def _draw_centers(layout, mesh_object, settings):
     if status is None:
         col.label(text="Centers not computed: rebind", icon='INFO')
         return
-    when = time.strftime("%Y-%m-%d %H:%M", time.localtime(status["computed_at"]))
-    _value_row(col, "Centers", when, icon='PIVOT_INDIVIDUAL')
+    _value_row(col, "Centers", _when(status["computed_at"]), icon='PIVOT_INDIVIDUAL')
     _value_row(col, "Took", f"{status['seconds']:.2f} s")
     if status["where"] == "memory":
         col.label(text="In memory only: linked mesh", icon='LIBRARY_DATA_DIRECT')
@@ -155,7 +152,7 @@ class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
             col.prop(settings, "cor_subdivide")
             sub = col.column(align=True)
             sub.active = settings.cor_subdivide
-            sub.prop(settings, "cor_max_weight_distance", text="Weight Step")
+            sub.prop(settings, "cor_max_weight_distance", text="Step")  # (its tooltip names it in full)
 
 
 class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
@@ -179,13 +176,13 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
             box.label(text=settings.preview_error, icon='ERROR')
         col = layout.column(align=True)
         if settings.preview and live.in_stack(mesh_object):
-            col.label(text="In the stack: renders and exports get it", icon='MODIFIER')
+            _label_lines(col, "In the stack: renders and exports get it", icon='MODIFIER')
         elif settings.preview:
-            col.label(text="Preview copy: " + (live.where(mesh_object)[1] or "dqskin's engine"), icon='DUPLICATE')
+            _label_lines(col, "Preview copy: " + (live.where(mesh_object)[1] or "dqskin's engine"), icon='DUPLICATE')
         else:  # says what Start will do, and why
             place, why = live.where(mesh_object)
-            col.label(text="Goes into the modifier stack" if place == "stack" else f"Preview copy: {why}",
-                      icon='MODIFIER' if place == "stack" else 'DUPLICATE')
+            _label_lines(col, "Goes into the modifier stack" if place == "stack" else f"Preview copy: {why}",
+                         icon='MODIFIER' if place == "stack" else 'DUPLICATE')
         layout.prop(settings, "preview_copy")
         if not settings.preview:
             layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Start Preview", icon='PLAY')
@@ -221,26 +218,26 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
             state, damage = None, str(error)
         col = layout.column(align=True)
         if damage:
-            col.label(text="DQ Skin's stack record is damaged (see Apply's message)", icon='ERROR')
+            _label_lines(col, "DQ Skin's stack record is damaged (see Apply's message)", icon='ERROR')
         elif state is None:
-            col.label(text="Not in the stack: renders use the Armature modifier", icon='INFO')
+            _label_lines(col, "Not in the stack: renders use the Armature modifier", icon='INFO')
         else:
             text = {key.lower(): name for key, name, _d in METHOD_ITEMS}.get(state["method"], state["method"])
             engine = (state.get("cor") or {}).get("engine", "nodes")
             if state["method"] == "cor":  # a file saved with a removed engine still removes; Apply renews it
                 text += " (Geometry Nodes)" if engine == "nodes" else f" (old '{engine}' engine: Apply Again)"
-            col.label(text=f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
-                      icon='MODIFIER')
+            _label_lines(col, f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
+                         icon='MODIFIER')
             missing = stack.missing_parts(mesh_object)
             if missing:
-                col.label(text=f"{missing[0]} is gone" + (f" (and {len(missing) - 1} more)" if len(missing) > 1
-                                                          else "") + ": Apply again", icon='ERROR')
+                _label_lines(col, f"{missing[0]} is gone" + (f" (and {len(missing) - 1} more)" if len(missing) > 1
+                                                             else "") + ": Apply again", icon='ERROR')
             elif stack.centers_are_stale(mesh_object):
-                col.label(text="Centres out of date: Apply again", icon='ERROR')
+                _label_lines(col, "Centres out of date: Apply again", icon='ERROR')
         if context.object is not None and context.object.type == 'ARMATURE':
-            col.label(text=f"Acts on every mesh of {context.object.name}", icon='ARMATURE_DATA')
+            _label_lines(col, f"Acts on every mesh of {context.object.name}", icon='ARMATURE_DATA')
         row = layout.row(align=True)
-        row.operator(DQSKIN_OT_apply_to_stack.bl_idname, text="Apply to Stack" if state is None else "Apply Again",
+        row.operator(DQSKIN_OT_apply_to_stack.bl_idname, text="Apply" if state is None else "Apply Again",
                      icon='MODIFIER')
         sub = row.row(align=True)
         sub.enabled = state is not None
@@ -308,20 +305,27 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
         def values(name, text):
             return [text(getattr(c, f"{m}_{name}")) for m in shown]
 
+        # Row names of at most 6 characters and cells of at most 5 ("35cm", "+9.4%", "0.993"): what fits
+        # three columns at the sidebar's default width ("Frame 28" and "35.4 cm" were cut there; the
+        # labels beside the copies and the render sheets give three digits).
+        def length(v):
+            return _length(context, v, precision=2).replace(" ", "")
+
+        layout.label(text=f"Frame {c.frame}")
         col = layout.column(align=True)
-        _metric_row(col, f"Frame {c.frame}", [_SHORT[m] for m in shown])
-        _metric_row(col, "Volume*" if c.volume_capped else "Volume", values("volume_ratio", _ratio))
-        _metric_row(col, "Radius", values("min_radius", lambda v: _length(context, v)))
+        _metric_row(col, "", [_SHORT[m] for m in shown])
+        capped = "*" if c.volume_capped else ""
+        _metric_row(col, "Volume", values("volume_ratio", lambda v: _ratio(v) + (capped if not math.isnan(v) else "")))
+        _metric_row(col, "Radius", values("min_radius", length))
         _metric_row(col, "Bulge", values("bulge", _percent))
-        _metric_row(col, "Moved", values("max_displacement", lambda v: _length(context, v)))
-        _metric_row(col, f"To {_SHORT.get(c.shown_reference, '-')}",
-                    values("difference", lambda v: _length(context, v)))
+        _metric_row(col, "Moved", values("max_displacement", length))
+        _metric_row(col, f"To {_SHORT.get(c.shown_reference, '-')}", values("difference", length))
         col = layout.column(align=True)
         col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
         if c.volume_capped:
             col.label(text="*open mesh: holes capped", icon='INFO')
         for line in c.undefined.splitlines():  # why a '-' is there (a bone scaled to zero, no volume)
-            col.label(text=line, icon='INFO')
+            _label_lines(col, line, icon='INFO')
 
 
 def _ratio(value):
@@ -387,6 +391,36 @@ class VIEW3D_PT_dqskin_pose(_DQSkinPanel, Panel):
             layout.label(text="Switch to Pose Mode", icon='INFO')
         elif obj.animation_data is None or obj.animation_data.action is None:
             layout.label(text="Key two poses first", icon='INFO')
+
+
+#: Characters of a label that fit the sidebar at its default width (Blender 3.4's screenshot cut the
+#: 51 of "Not in the stack: renders use the Armature modifier" after 28, with its icon; wider letters
+#: cut a line of 26).
+LINE_WIDTH = 24
+
+
+def _label_lines(layout, text, icon='NONE'):
+    """``text`` as labels of at most :data:`LINE_WIDTH` characters, broken between words; the lines after
+    the first are indented under the icon."""
+    lines, line = [], ""
+    for word in text.split():
+        if line and len(line) + 1 + len(word) > LINE_WIDTH:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}" if line else word
+    lines.append(line)
+    for number, part in enumerate(lines):
+        layout.label(text=part, icon=icon if number == 0 or icon == 'NONE' else 'BLANK1')
+
+
+def _when(seconds):
+    """A time short enough for the sidebar: "14:05" today, else "Dec 17"."""
+    import time
+
+    moment = time.localtime(seconds)
+    same_day = time.strftime("%Y%m%d", moment) == time.strftime("%Y%m%d", time.localtime())
+    return time.strftime("%H:%M" if same_day else "%b %d", moment)
 
 
 def _value_row(layout, label, value, icon='NONE'):
