@@ -555,7 +555,7 @@ def test_preview_in_the_stack_survives_save_and_reload(addon, stack_rig, tmp_pat
 def _panel_labels(bpy):
     from dqskin.ui.panels import VIEW3D_PT_dqskin_preview
 
-    return " / ".join(panel_labels(VIEW3D_PT_dqskin_preview, bpy.context))  # (a long label is drawn in lines)
+    return " ".join(panel_labels(VIEW3D_PT_dqskin_preview, bpy.context))  # (a long label is drawn in lines)
 
 
 def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
@@ -563,7 +563,7 @@ def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
     mesh = stack_rig["mesh"]
     assert "Goes into the modifier stack" in _panel_labels(bpy)
     mesh.dqskin.preview = True
-    assert "In the stack: renders and / exports get it" in _panel_labels(bpy)
+    assert "In the stack: renders and exports get it" in _panel_labels(bpy)
     mesh.dqskin.preview = False
     mask = mesh.vertex_groups.new(name="mask")
     mask.add(range(len(mesh.data.vertices)), 1.0, 'REPLACE')
