@@ -168,3 +168,32 @@ def test_compare_with_a_vertex_at_inf_names_the_vertex_and_leaves_nothing(addon)
     with pytest.raises(RuntimeError, match=r"candy_wrapper_mesh: vertex 3 is at \(0, 0, 3\.40282e\+38\)"):
         bpy.ops.dqskin.compare()
     assert _names(bpy) == before and not mesh.dqskin.comparison.active
+
+
+def test_the_panels_text_fits_the_sidebar_at_its_default_width(addon):
+    """What Blender 3.4's sidebar cut at its default width under Xvfb ("Not in the st…ture modifier",
+    "Centers 2026-12-1…", "Weight St…", "35.4…"): every note is drawn in lines of at most
+    ``LINE_WIDTH`` characters and every cell of the metrics table in at most 6 (names of the user's
+    objects excepted), with CoR bound, compared and in the stack's panel."""
+    from test_ui_support import panel_labels
+
+    from dqskin.ui import panels
+
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    activate(bpy, mesh)
+    mesh.dqskin.method = 'COR'
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    bpy.context.scene.frame_set(28)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    names = {o.name for o in bpy.data.objects}
+    drawn = {}
+    for panel in (panels.VIEW3D_PT_dqskin_bind, panels.VIEW3D_PT_dqskin_method, panels.VIEW3D_PT_dqskin_preview,
+                  panels.VIEW3D_PT_dqskin_stack, panels.VIEW3D_PT_dqskin_compare):
+        drawn[panel.__name__] = [t for t in panel_labels(panel, bpy.context) if t not in names]
+    too_long = {p: [t for t in texts if len(t) > panels.LINE_WIDTH] for p, texts in drawn.items()}
+    assert not any(too_long.values()), too_long
+    cells = panel_labels(panels.VIEW3D_PT_dqskin_metrics, bpy.context)
+    end = next(i for i, text in enumerate(cells) if text.startswith("Rest radius"))
+    table = cells[cells.index("Volume"):end]  # the rows' names and cells
+    assert len(table) == 5 * 4 and all(len(t) <= 6 for t in table), table

@@ -87,9 +87,9 @@ class VIEW3D_PT_dqskin_bind(_DQSkinSubPanel, Panel):
 
         refused = refusal(mesh_object)  # what dqskin refuses in this set-up, or None (never raises)
         if refused:
-            layout.label(text=refused, icon='CANCEL')
+            _label_lines(layout, refused, icon='CANCEL')
         if settings.is_bound and bind_is_stale(mesh_object):
-            layout.label(text="The mesh changed since the bind", icon='ERROR')
+            _label_lines(layout, "The mesh changed since the bind", icon='ERROR')
         if settings.is_bound:
             col = layout.column(align=True)
             _value_row(col, "Armature", settings.bind_armature, icon='ARMATURE_DATA')
@@ -113,14 +113,14 @@ def _draw_centers(layout, mesh_object, settings):
     col = layout.column(align=True)
     status = bridge_cor.status(mesh_object, settings.bind_signature)
     if status is None:
-        col.label(text="Centers not computed: rebind", icon='INFO')
+        _label_lines(col, "Centers not computed: rebind", icon='INFO')
         return
     _value_row(col, "Centers", _when(status["computed_at"]), icon='PIVOT_INDIVIDUAL')
     _value_row(col, "Took", f"{status['seconds']:.2f} s")
     if status["where"] == "memory":
-        col.label(text="In memory only: linked mesh", icon='LIBRARY_DATA_DIRECT')
+        _label_lines(col, "In memory only: linked mesh", icon='LIBRARY_DATA_DIRECT')
     if not status["current"]:
-        col.label(text="Centers out of date: rebind", icon='ERROR')
+        _label_lines(col, "Centers out of date: rebind", icon='ERROR')
 
 
 class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
@@ -145,7 +145,7 @@ class VIEW3D_PT_dqskin_method(_DQSkinSubPanel, Panel):
         col.active = settings.method == 'BLEND'
         col.prop_search(settings, "blend_group", mesh_object, "vertex_groups", text="Group")
         if settings.method == 'BLEND' and not settings.blend_group:
-            col.label(text="Pick the DQS factor group", icon='ERROR')
+            _label_lines(col, "Pick the DQS factor group", icon='ERROR')
         if settings.method == 'COR':
             col = layout.column(align=True)
             col.prop(settings, "cor_sigma")
@@ -173,7 +173,7 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
 
         if settings.preview_error:
             box = layout.box()
-            box.label(text=settings.preview_error, icon='ERROR')
+            _label_lines(box, settings.preview_error, icon='ERROR')
         col = layout.column(align=True)
         if settings.preview and live.in_stack(mesh_object):
             _label_lines(col, "In the stack: renders and exports get it", icon='MODIFIER')
@@ -196,9 +196,9 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
                 recent = sorted(times[-30:])
                 _value_row(col, "Update", f"{recent[len(recent) // 2] * 1000.0:.1f} ms")
             elif not live.is_active(mesh_object):
-                col.label(text="Paused: enable dqskin or rebind", icon='PAUSE')
+                _label_lines(col, "Paused: enable dqskin or rebind", icon='PAUSE')
             # The copy does not render (hide_render): renders show Blender's own modifier.
-            layout.label(text="Viewport only: bake to render", icon='INFO')
+            _label_lines(layout, "Viewport only: bake to render", icon='INFO')
         layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Stop and Restore", icon='LOOP_BACK')
 
 
