@@ -34,13 +34,13 @@ SCRIPTS = os.path.dirname(os.path.abspath(__file__))
 if SCRIPTS not in sys.path:
     sys.path.insert(0, SCRIPTS)
 import _script_support  # noqa: E402
+from batch.methods import METHODS  # noqa: E402  (render.py's)
 
 _script_support.use_checkout_package()
 REPO = _script_support.REPO
 PROG = "farm.py"
 SPEC = "jobtemplate-2023-09"
-METHODS = ("lbs", "dqs", "cor", "blend", "compare")  # render.py's
-BAKE_METHODS = ("lbs", "dqs", "cor", "blend")
+BAKE_METHODS = tuple(m for m in METHODS if m != "compare")
 REGRESS_METHODS = "lbs,dqs,cor"  # regress.py's default checks
 WORKER = os.path.join(SCRIPTS, "farm_templates", "render_baked.py")
 BUNDLE_FILES = ("template.yaml", "parameter_values.yaml", "asset_references.yaml")

@@ -68,6 +68,7 @@ import numpy as np  # noqa: E402
 from batch import cancel  # noqa: E402
 from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 from batch.frames import compact, parse_frames  # noqa: E402      the scripts' one frame parser
+from batch.methods import ENGINE_ONLY, METHODS  # noqa: E402
 from dqskin import validate  # noqa: E402
 from dqskin.errors import DqskinError, RenderSetupError  # noqa: E402
 
@@ -181,14 +182,12 @@ def load_config(path):
         where = f"{where} ({name})"
         if ("file" in entry) == ("rig" in entry):
             raise ConfigError(f"{where}: give exactly one of 'file' or 'rig'")
-        method = _validated(validate.choice, entry.get("method", "dqs"), f"{where}: method",
-                            ("lbs", "dqs", "cor", "blend", "compare"))
+        method = _validated(validate.choice, entry.get("method", "dqs"), f"{where}: method", METHODS)
         skinner = _validated(validate.choice, entry.get("skinner", "dqskin"), f"{where}: skinner",
                              ("dqskin", "modifier"))
-        if skinner == "modifier" and method in ("cor", "blend"):  # a mistake of the config, not a failed check
-            what = "Centers of Rotation" if method == "cor" else "per-vertex LBS/DQS blend"
+        if skinner == "modifier" and method in ENGINE_ONLY:  # a mistake of the config, not a failed check
             raise ConfigError(f"{where}: method '{method}' needs skinner 'dqskin'; Blender's Armature modifier "
-                              f"has no {what}")
+                              f"has no {ENGINE_ONLY[method]}")
         blend_group = entry.get("blend_group")
         if blend_group is not None:
             blend_group = _validated(validate.string, blend_group, f"{where}: blend_group")
@@ -675,17 +674,17 @@ def options_from(args):
         checks, settings = config["checks"], config["settings"]
     else:
         if args.methods is None:  # the default: what the chosen skinner has
-            args.methods = ",".join(m for m in DEFAULT_METHODS if args.skinner == "dqskin" or m not in ("cor", "blend"))
+            args.methods = ",".join(m for m in DEFAULT_METHODS if args.skinner == "dqskin" or m not in ENGINE_ONLY)
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         if not methods:
             raise ConfigError("--methods: no method given; e.g. --methods lbs,dqs")
-        bad = [m for m in methods if m not in ("lbs", "dqs", "cor", "blend", "compare")]
+        bad = [m for m in methods if m not in METHODS]
         if bad:
             raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, cor, blend or compare")
         twice = sorted({m for m in methods if methods.count(m) > 1})
         if twice:
             raise ConfigError(f"--methods {args.methods}: {', '.join(twice)} given twice; name each method once")
-        lacking = [m for m in methods if m in ("cor", "blend")] if args.skinner == "modifier" else []
+        lacking = [m for m in methods if m in ENGINE_ONLY] if args.skinner == "modifier" else []
         if lacking:  # a mistake of the command, not a failed check (as a config's check says)
             raise ConfigError(f"--skinner modifier: Blender's Armature modifier has no {', '.join(lacking)}; "
                               "leave it out of --methods or use --skinner dqskin")

@@ -55,6 +55,7 @@ _script_support.use_checkout_package()
 from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
 from batch import cancel  # noqa: E402  (cancel.EXIT_CANCELLED: 143)
+from batch.methods import METHODS  # noqa: E402
 
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
@@ -87,7 +88,7 @@ def build_parser():
     parser.add_argument("source", nargs="?",
                         help="a .blend file or a sample rig name (default: the file open in "
                              f"Blender, else {DEFAULT_RIG})")
-    parser.add_argument("--method", default="compare", choices=("lbs", "dqs", "cor", "blend", "compare"),
+    parser.add_argument("--method", default="compare", choices=METHODS,
                         help="skinning shown: lbs, dqs, cor (Centers of Rotation), blend (per-vertex "
                              "LBS/DQS mix), or compare (the --methods side by side, labelled with "
                              "volume ratios); default compare")

@@ -29,11 +29,11 @@ from dqskin.blender.stack import stack_state
 from dqskin.errors import DqskinError, RenderSetupError, SkinningError
 
 from . import camera
+from .methods import METHODS
 
 __all__ = ("ENGINES", "METHODS", "SKINNERS", "skinned_meshes", "configure", "Stage", "prepare")
 
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
-METHODS = ("lbs", "dqs", "cor", "blend", "compare")
 #: What ``compare`` shows by default: all three with dqskin's engine; Blender's modifier has no CoR.
 COMPARE_METHODS = {"dqskin": ("lbs", "dqs", "cor"), "modifier": ("lbs", "dqs")}
 SKINNERS = ("dqskin", "modifier")

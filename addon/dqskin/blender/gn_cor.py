@@ -334,7 +334,7 @@ def _helper_transforms(b, helpers, index, reuse=()):
     """The Relative transform of ``helpers[index]`` (``index`` an int field) in the tree of ``b``: one group
     node per :data:`BONE_GROUP_SIZE` helpers (bone groups, named after the tree), and an Index Switch on
     ``floor(index / BONE_GROUP_SIZE)`` when there are several. ``reuse``: bone groups to fill again in
-    place (a rebuilt tree's), in order; those left over are removed when nothing uses them."""
+    place (a rebuilt tree's), in order (:func:`refill_cor_slot_group` removes those left over)."""
     import bpy
 
     outputs, reuse = [], list(reuse)
@@ -346,9 +346,6 @@ def _helper_transforms(b, helpers, index, reuse=()):
         node[_BONE_GROUP_TAG] = base
         b.link(index, node.inputs["Index"])
         outputs.append(node.outputs["Transform"])
-    for group in reuse:
-        if group.users == 0 and group.library is None:
-            bpy.data.node_groups.remove(group)
     if len(outputs) == 1:
         return outputs[0]
     return _index_switch(b, "MATRIX", b.math("FLOOR", b.math("DIVIDE", index, float(BONE_GROUP_SIZE))), outputs)
@@ -360,6 +357,13 @@ def remove_tree(tree):
 
     groups = bone_groups(tree)
     bpy.data.node_groups.remove(tree)
+    _remove_unused(groups)
+
+
+def _remove_unused(groups):
+    """Remove the local node groups of ``groups`` that nothing uses."""
+    import bpy
+
     for group in groups:
         if group.users == 0 and group.library is None:
             bpy.data.node_groups.remove(group)
@@ -433,17 +437,13 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
 def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None):
     """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
     using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
-    import bpy
-
     groups = bone_groups(tree)  # (filled again in place: their helpers are the tree's)
     tree.nodes.clear()
     tree.interface.clear()
     try:
         _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=groups)
-    finally:  # (a tree without bones, or a failed rebuild, leaves none of them unused)
-        for group in groups:
-            if group.users == 0 and group.library is None:
-                bpy.data.node_groups.remove(group)
+    finally:  # (fewer groups, a tree without bones, or a failed rebuild, leaves none of them unused)
+        _remove_unused(groups)
 
 
 def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=()):

@@ -685,8 +685,7 @@ def _keep_out_of_scenes(collection):
     scene by an earlier dqskin, or dqskin's objects put in a scene by an append, are taken out of it."""
     import bpy
 
-    for obj in bpy.data.objects:  # the rig's other CoR trees point to it too (an earlier dqskin's did not)
-        cor = ((quiet_state(obj) or {}).get("cor") or {}) if obj.type == "MESH" else {}
+    for _obj, cor in _cor_records():  # the rig's other CoR trees point to it too (an earlier dqskin's did not)
         tree = bpy.data.node_groups.get(cor.get("group") or "") if cor.get("collection") == collection.name else None
         if tree is not None and tree.library is None:
             tree[COLLECTION_KEY] = collection
@@ -884,8 +883,7 @@ def _restore(mesh_object, record):
     table = _own_table(cor.get("table"))
     if table is not None and not _table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
         _remove_mesh_object(table)
-    if any(o is not mesh_object and ((quiet_state(o) or {}).get("cor") or {}).get("collection") == cor.get("collection")
-           for o in bpy.data.objects if o.type == "MESH"):
+    if any(o is not mesh_object and other.get("collection") == cor.get("collection") for o, other in _cor_records()):
         return  # another mesh of the rig still uses the helpers
     for name in cor.get("helpers", ()):
         helper = bpy.data.objects.get(name)
@@ -897,13 +895,20 @@ def _restore(mesh_object, record):
         bpy.data.collections.remove(collection)
 
 
+def _cor_records():
+    """(mesh object, the CoR part of its stack record) for every mesh of the file with CoR in its stack."""
+    import bpy
+
+    for obj in bpy.data.objects:
+        cor = ((quiet_state(obj) or {}).get("cor") or {}) if obj.type == "MESH" else {}
+        if cor:
+            yield obj, cor
+
+
 def _mesh_shared_by_cor(mesh_object):
     """Whether another object (a linked duplicate) has the same mesh data and a CoR stack reading its
     attributes: they must then stay."""
-    import bpy
-
-    return any(o is not mesh_object and o.type == "MESH" and o.data is mesh_object.data
-               and (quiet_state(o) or {}).get("cor") for o in bpy.data.objects)
+    return any(o is not mesh_object and o.data is mesh_object.data for o, _cor in _cor_records())
 
 
 def meshes_of_rig(armature_object, objects=None):
