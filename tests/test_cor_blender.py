@@ -49,7 +49,8 @@ def _core_reference(bpy, mesh, centers=None):
         totals = np.array([p.loop_total for p in data.polygons])
         loops = np.array([lp.vertex_index for lp in data.loops])
         tris = core_cor.triangulate(starts, totals, loops)
-        sigma, step = cor.settings_of(mesh)  # (the defaults as the add-on's float32 properties hold them)
+        # The defaults as the add-on's float32 properties hold them.
+        sigma, step = (float(np.float32(v)) for v in (cor.DEFAULT_SIGMA, cor.DEFAULT_MAX_WEIGHT_DISTANCE))
         centers = core_cor.rotation_centers(co.astype(np.float64), tris, bind.indices, bind.weights, sigma, step)
     centers = np.asarray(centers, dtype=np.float32)
     layout = SkinLayout.from_weights(bind.indices, bind.weights, len(bind.bone_names))

@@ -409,7 +409,7 @@ def test_methods_are_read_as_render_py_reads_them():
     checks, _ = regress.options_from(parser.parse_args(["--rigs", "elbow", "--skinner", "modifier"]))
     assert [c.method for c in checks] == ["lbs", "dqs"]
     checks, _ = regress.options_from(parser.parse_args(["--rigs", "elbow"]))
-    assert [c.method for c in checks] == list(regress.DEFAULT_METHODS)
+    assert [c.method for c in checks] == ["lbs", "dqs", "cor"]
 
 
 def test_config_frames_use_the_render_script_parser():

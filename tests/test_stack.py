@@ -537,7 +537,7 @@ def _centre_attribute(mesh):
 
 
 def _rotation_centers_of_bind(mesh, arm):
-    from dqskin.blender.cor import settings_of
+    from dqskin.blender.cor import DEFAULT_MAX_WEIGHT_DISTANCE, DEFAULT_SIGMA
     from dqskin.core.cor import rotation_centers, triangulate
 
     bind = read_bind(mesh, arm)
@@ -549,7 +549,7 @@ def _rotation_centers_of_bind(mesh, arm):
     loops = np.empty(len(mesh.data.loops), dtype=np.int32)
     mesh.data.loops.foreach_get("vertex_index", loops)
     tris = triangulate(starts, totals, loops)  # the polygons' fans, as dqskin.blender.cor triangulates
-    sigma, step = settings_of(mesh)  # (0.1 as float32, as the add-on's properties hold it)
+    sigma, step = (float(np.float32(v)) for v in (DEFAULT_SIGMA, DEFAULT_MAX_WEIGHT_DISTANCE))  # (as stored)
     return rotation_centers(_rest(mesh).astype(np.float64), tris, bind.indices, bind.weights, sigma, step), bind
 
 
@@ -1288,14 +1288,15 @@ def test_an_internal_error_on_one_mesh_of_a_rig_is_one_line_and_the_others_stay_
     rigs.assign_weights(other, ["root", "arm"], np.tile([[0, 1]], (len(verts), 1)),
                         np.stack([1 - np.clip(verts[:, 1] - 0.5, 0, 1), np.clip(verts[:, 1] - 0.5, 0, 1)], axis=1))
     rigs.add_armature_modifier(other, arm)
-    real = stack.apply_to_stack
+    real = stack._install_cor
 
     def failing(mesh_object, *args, **kwargs):
+        made = real(mesh_object, *args, **kwargs)  # the deformer is in, the Armature modifier off ...
         if mesh_object.name == "Body2":
-            raise RuntimeError("boom")
-        return real(mesh_object, *args, **kwargs)
+            raise RuntimeError("boom")  # ... when an unexpected error strikes: the stack must put it back
+        return made
 
-    monkeypatch.setattr(stack, "apply_to_stack", failing)
+    monkeypatch.setattr(stack, "_install_cor", failing)
     _activate(arm)
     before = modifier_dump(other)
     with pytest.raises(RuntimeError, match="Body2: .*boom.*an internal error"):

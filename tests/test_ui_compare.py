@@ -187,11 +187,20 @@ def test_the_panels_text_fits_the_sidebar_at_its_default_width(addon):
     bpy.context.scene.frame_set(28)
     assert bpy.ops.dqskin.compare() == {'FINISHED'}
     names = {o.name for o in bpy.data.objects}
-    drawn = {}
+    drawn, buttons = {}, {}
     for panel in (panels.VIEW3D_PT_dqskin_bind, panels.VIEW3D_PT_dqskin_method, panels.VIEW3D_PT_dqskin_preview,
                   panels.VIEW3D_PT_dqskin_stack, panels.VIEW3D_PT_dqskin_compare):
-        drawn[panel.__name__] = [t for t in panel_labels(panel, bpy.context) if t not in names]
-    too_long = {p: [t for t in texts if len(t) > panels.LINE_WIDTH] for p, texts in drawn.items()}
+        pressed = buttons[panel.__name__] = []
+        drawn[panel.__name__] = [t for t in panel_labels(panel, bpy.context, pressed) if t not in names]
+    assert panels.LINE_WIDTH <= 24  # what fit beside an icon in Blender 3.4's screenshot
+    too_long = {p: [t for t in texts if len(t) > 24] for p, texts in drawn.items()}
+    assert not any(too_long.values()), too_long
+    # A property's name sits in the left part of a split row ("Weight St..." was cut there), a button's
+    # text beside Remove or alone ("Apply to ..." was cut beside Remove).
+    assert ("prop", "Step") in buttons["VIEW3D_PT_dqskin_method"]
+    assert ("operator", "Apply") in buttons["VIEW3D_PT_dqskin_stack"]
+    too_long = {p: [(call, t) for call, t in given if len(t) > (16 if call == "operator" else 12)]
+                for p, given in buttons.items()}
     assert not any(too_long.values()), too_long
     cells = panel_labels(panels.VIEW3D_PT_dqskin_metrics, bpy.context)
     end = next(i for i, text in enumerate(cells) if text.startswith("Rest radius"))

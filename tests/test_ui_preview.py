@@ -569,9 +569,10 @@ def test_the_panel_says_where_the_preview_goes_and_why(addon, stack_rig):
     mask.add(range(len(mesh.data.vertices)), 1.0, 'REPLACE')
     mesh.modifiers[0].vertex_group = "mask"
     mesh.dqskin.method = 'COR'
-    before = _panel_labels(bpy)
-    assert "Preview copy: " in before and "mask group" in before
-    why = before[before.index("Preview copy: "):before.index("mask group")]
+    from dqskin.blender import live
+
+    why = "Preview copy: " + live.where(mesh)[1]
+    assert "mask group" in why and why in _panel_labels(bpy)
     mesh.dqskin.preview = True
     labels = _panel_labels(bpy)
     assert why in labels and "Viewport only: bake to render" in labels

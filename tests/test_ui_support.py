@@ -52,21 +52,28 @@ def save_character_library(bpy, path, objects):
 class _Layout:
     """Records what a panel draws (label texts); every other layout call returns another recorder."""
 
-    def __init__(self, labels):
+    def __init__(self, labels, buttons=None):
         self.labels = labels
+        self.buttons = [] if buttons is None else buttons  # (call, text) given to buttons and properties
 
     def label(self, text="", icon='NONE'):
         self.labels.append(text)
 
     def __getattr__(self, name):
-        return lambda *args, **kwargs: _Layout(self.labels)
+        def call(*args, **kwargs):
+            if name in ("operator", "prop", "prop_search", "operator_menu_enum") and kwargs.get("text"):
+                self.buttons.append((name, kwargs["text"]))
+            return _Layout(self.labels, self.buttons)
+
+        return call
 
 
-def panel_labels(panel, context):
-    """The label texts ``panel`` (a Panel class of dqskin.ui.panels) draws in ``context``."""
+def panel_labels(panel, context, buttons=None):
+    """The label texts ``panel`` (a Panel class of dqskin.ui.panels) draws in ``context``; the texts it
+    gives its buttons and properties go into ``buttons`` (a list of (call, text)), when given."""
     from types import SimpleNamespace
 
     labels = []
-    panel.draw(SimpleNamespace(layout=_Layout(labels)), context)
+    panel.draw(SimpleNamespace(layout=_Layout(labels, buttons)), context)
     return labels
 
