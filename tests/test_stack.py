@@ -502,6 +502,35 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     assert not left, left
 
 
+@pytest.mark.skipif(not hasattr(bpy.app.handlers, "blend_import_post"),
+                    reason="Blender 4.2 has no blend_import_post: the next Apply takes them out (test above)")
+def test_an_appended_character_brings_no_cor_helpers_into_the_scene(tmp_path):
+    """Appending the mesh of a CoR stack put its helpers, its bone table and their collection into the
+    scene (Blender instantiates what an append pulls in): the add-on's import handler takes them out,
+    and the appended mesh still deforms with the pose."""
+    import dqskin
+
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    path = str(tmp_path / "character.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dqskin.register()
+    try:
+        bpy.ops.wm.append(directory=path + "/Object/", filename="Mesh")
+    finally:
+        dqskin.unregister()
+    names = sorted(o.name for o in bpy.context.scene.objects)
+    assert names == ["Armature", "Mesh"], names
+    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    assert not _in_a_scene(collection) and len(collection.objects) == 4
+    arm, mesh = bpy.data.objects["Armature"], bpy.data.objects["Mesh"]
+    assert not stack.missing_parts(mesh)
+    pose(arm, 1.0)
+    err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
+    assert err <= TOL, err
+
+
 def test_two_meshes_of_one_rig_share_helpers():
     arm, mesh, bind, centers = _cor_setup()
     other = mesh.copy()

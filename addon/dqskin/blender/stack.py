@@ -1060,17 +1060,33 @@ def _refresh_stacks(meshes=None):
         _busy[0] = False
 
 
+def _on_import(*_args):
+    """blend_import_post (Blender 4.5 and later; 4.2 has no such handler, and Apply does it there): an
+    append of a character instantiates what it pulls in, dqskin's collection and objects too, into the
+    scene; take them out again, as Apply would (a failure is one line on the console)."""
+    import bpy
+
+    try:
+        for collection in [c for c in bpy.data.collections if c.library is None and c.get(RIG_TAG)]:
+            _keep_out_of_scenes(collection)
+    except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+        print(f"dqskin: could not keep the CoR helpers out of the scene: {type(exc).__name__}: {exc}")
+
+
 _HANDLERS = None
 
 
 def _handlers():
     global _HANDLERS
     if _HANDLERS is None:
+        import bpy
         from bpy.app.handlers import persistent
 
         handler = persistent(_on_update)
         _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler),
                      ("load_post", persistent(_on_load)))
+        if hasattr(bpy.app.handlers, "blend_import_post"):
+            _HANDLERS += (("blend_import_post", persistent(_on_import)),)
     return _HANDLERS
 
 
