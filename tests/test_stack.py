@@ -944,6 +944,38 @@ def test_cor_tree_keeps_weights_current(addon):
     assert not [a.name for a in mesh.data.attributes if a.name.startswith("dqskin_cor_bone")]
 
 
+def test_a_slot_more_never_writes_over_a_users_attribute(addon, capsys):
+    """A weight edit that needs a slot more wrote that slot's copy over a user's attribute of its name
+    (``dqskin_cor_bone_2``, made after Apply): now the copy stays as it was, the user's values are kept,
+    one line says why, and Apply again refuses with the same names until they are renamed."""
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    mine = mesh.data.attributes.new("dqskin_cor_bone_2", "INT", "POINT")
+    values = np.arange(len(mesh.data.vertices), dtype=np.int32)
+    mine.data.foreach_set("value", values)
+    before = evaluated_positions(mesh)
+    mesh.vertex_groups["b2"].add(low[:6], 0.5, "REPLACE")  # three influences now: a slot more
+    bpy.context.view_layer.update()
+    mesh.vertex_groups["b2"].add(low[:6], 0.6, "REPLACE")  # and again: said once
+    bpy.context.view_layer.update()
+    assert stack.stack_state(mesh)["cor"]["slots"] == 2
+    kept = np.empty_like(values)
+    mesh.data.attributes["dqskin_cor_bone_2"].data.foreach_get("value", kept)
+    np.testing.assert_array_equal(kept, values)
+    np.testing.assert_array_equal(evaluated_positions(mesh), before)
+    said = [line for line in capsys.readouterr().out.splitlines() if "dqskin_cor_bone_2" in line]
+    assert len(said) == 1 and "rename them" in said[0], said
+    assert stack.centers_are_stale(mesh)
+    with pytest.raises(stack.SkinningError, match="dqskin_cor_bone_2"):
+        stack.apply_to_stack(mesh, "cor")
+    mine.name = "my_bones"
+    stack.apply_to_stack(mesh, "cor")
+    assert stack.stack_state(mesh)["cor"]["slots"] == 3
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    mesh.data.attributes["my_bones"].data.foreach_get("value", kept)
+    np.testing.assert_array_equal(kept, values)
+
+
 def test_cor_tree_over_several_bone_groups_equals_the_engine(addon):
     """A rig with more bones than a bone group holds (70 in a chain: two groups, 64 + 6): the transform of
     every bone, at both sides of the groups' border, reaches the tree (the stack equals dqskin's CoR

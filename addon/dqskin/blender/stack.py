@@ -996,6 +996,14 @@ def refresh_weights(mesh_object):
             collection = bpy.data.collections.get(cor.get("collection") or "")
             if collection is None or not all(h is not None and _own_helper(h, arm) for h in helpers):
                 return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
+            clash = _attribute_clash(mesh_object, record)  # the new slots' names: never over a user's attribute
+            if clash:
+                if _CLASHES.get(key) != clash:  # (said once, not at every update)
+                    _CLASHES[key] = clash
+                    print(f"dqskin: {mesh_object.name}: the edited weights need {k} CoR slots, and its attributes "
+                          f"{', '.join(clash)} have the names their copy would take; rename them, then apply "
+                          "again (the deformer keeps the old copy of the weights until then)")
+                return None
             table = _bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
             cor["table"] = table.name
             gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k, table=table)
@@ -1020,6 +1028,9 @@ def refresh_weights(mesh_object):
     _save_record(mesh_object, record)
     mesh.update_tag()
     return done
+
+
+_CLASHES = {}  # refresh_weights: object key -> the attribute names it last said were in the way
 
 
 def _on_update(scene, depsgraph=None):
