@@ -976,6 +976,22 @@ def test_a_slot_more_never_writes_over_a_users_attribute(addon, capsys):
     np.testing.assert_array_equal(kept, values)
 
 
+def test_a_long_recomputation_after_a_weight_edit_is_said_on_the_console(addon, capsys, monkeypatch):
+    """The handler that recomputes the centres after a weight edit freezes Blender while it runs: a second
+    or more is said in one line (headless there is no progress cursor to show)."""
+    import time
+
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    real = stack.default_centers
+    monkeypatch.setattr(stack, "default_centers", lambda *a, **k: (time.sleep(1.0), real(*a, **k))[1])
+    mesh.vertex_groups["b1"].add(low[::3], 0.05, "REPLACE")
+    bpy.context.view_layer.update()
+    said = [line for line in capsys.readouterr().out.splitlines() if "recomputed" in line]
+    assert len(said) == 1 and said[0].startswith("dqskin: Mesh: CoR centres recomputed"), said
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+
+
 def test_cor_tree_over_several_bone_groups_equals_the_engine(addon):
     """A rig with more bones than a bone group holds (70 in a chain: two groups, 64 + 6): the transform of
     every bone, at both sides of the groups' border, reaches the tree (the stack equals dqskin's CoR

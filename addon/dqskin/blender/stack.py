@@ -772,6 +772,30 @@ def _slots(mesh_object, arm, bones):
             bind.signature)
 
 
+def _centres_with_progress(mesh_object, arm):
+    """:func:`default_centers` from a handler (a weight edit, a file opening): the window's progress
+    cursor while they are computed, in the interface, and a console line when it took a second or more
+    (nothing else says why Blender paused)."""
+    import time
+
+    import bpy
+
+    wm = bpy.context.window_manager
+    shown = wm is not None and len(wm.windows) > 0
+    start = time.perf_counter()
+    if shown:
+        wm.progress_begin(0.0, 1.0)
+    try:
+        centres = default_centers(mesh_object, arm, progress=wm.progress_update if shown else None)
+    finally:
+        if shown:
+            wm.progress_end()
+    took = time.perf_counter() - start
+    if took >= 1.0:
+        print(f"dqskin: {mesh_object.name}: CoR centres recomputed for its edited weights in {took:.1f} s")
+    return centres
+
+
 def _write_slots(mesh, indices, weights):
     """Per slot s the point attributes ``dqskin_cor_bone_s`` (int) and ``dqskin_cor_weight_s``; their names."""
     names = []
@@ -1017,7 +1041,7 @@ def refresh_weights(mesh_object):
     if in_paint:
         cor["centres_pending"] = True
     else:
-        centres = _check_centers(mesh_object, default_centers(mesh_object, arm))
+        centres = _check_centers(mesh_object, _centres_with_progress(mesh_object, arm))
         attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
         if attr is None:  # deleted by hand: the deformer reads it, so it comes back
             attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
