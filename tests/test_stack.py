@@ -19,7 +19,7 @@ import pytest
 import bpy  # noqa: F401  (real Blender, never mocked)
 
 import skinning_rigs as rigs
-from dqskin.blender import stack
+from dqskin.blender import cor_parts, stack, stack_refresh
 from dqskin.blender.armature import deform_matrices
 from dqskin.blender.bind import read_bind
 from dqskin.blender.skinning import evaluated_positions, skin
@@ -465,12 +465,13 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     arm, mesh, bind, centers = _cor_setup()
     mine = {o.name for o in bpy.context.scene.objects}
     stack.apply_to_stack(mesh, "cor", centers=centers)
-    made = [o for o in bpy.data.objects if o.get(stack.HELPER_TAG) or o.get(stack.TABLE_TAG)]
+    made = [o for o in bpy.data.objects if o.get(cor_parts.HELPER_TAG) or o.get(cor_parts.TABLE_TAG)]
     assert len(made) == 4  # three helpers and the bone table
     assert {o.name for o in bpy.context.scene.objects} == mine
-    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    collection = next(c for c in bpy.data.collections if c.get(cor_parts.RIG_TAG))
     group = bpy.data.node_groups[stack.stack_state(mesh)["cor"]["group"]]
-    assert not _in_a_scene(collection) and not collection.use_fake_user and group[stack.COLLECTION_KEY] == collection
+    assert not _in_a_scene(collection) and not collection.use_fake_user
+    assert group[cor_parts.COLLECTION_KEY] == collection
     path = str(tmp_path / "out.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path)
@@ -484,7 +485,7 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     bpy.ops.export_scene.gltf(filepath=glb, export_format="GLB")
     bones = {b.name for b in arm.data.bones}
     assert set(_gltf_node_names(glb)) - bones == mine
-    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    collection = next(c for c in bpy.data.collections if c.get(cor_parts.RIG_TAG))
     bpy.context.scene.collection.children.link(collection)  # as dqskin before 2026-12-18 left it
     bpy.context.scene.collection.objects.link(collection.objects[0])  # as an append of the mesh leaves one
     stack.apply_to_stack(mesh, "cor", centers=centers)
@@ -522,7 +523,7 @@ def test_an_appended_character_brings_no_cor_helpers_into_the_scene(tmp_path):
         dqskin.unregister()
     names = sorted(o.name for o in bpy.context.scene.objects)
     assert names == ["Armature", "Mesh"], names
-    collection = next(c for c in bpy.data.collections if c.get(stack.RIG_TAG))
+    collection = next(c for c in bpy.data.collections if c.get(cor_parts.RIG_TAG))
     assert not _in_a_scene(collection) and len(collection.objects) == 4
     arm, mesh = bpy.data.objects["Armature"], bpy.data.objects["Mesh"]
     assert not stack.missing_parts(mesh)
@@ -542,11 +543,12 @@ def test_two_meshes_of_one_rig_share_helpers():
     stack.apply_to_stack(other, "cor", centers=centers)
     helpers = stack.stack_state(mesh)["cor"]["helpers"]
     assert helpers == stack.stack_state(other)["cor"]["helpers"]
-    assert len([o for o in bpy.data.objects if o.get(stack.HELPER_TAG)]) == len(helpers) == 3
-    assert len([o for o in bpy.data.objects if o.get(stack.TABLE_TAG)]) == 2  # a bone table per mesh
-    del bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]][stack.COLLECTION_KEY]  # an older tree's
+    assert len([o for o in bpy.data.objects if o.get(cor_parts.HELPER_TAG)]) == len(helpers) == 3
+    assert len([o for o in bpy.data.objects if o.get(cor_parts.TABLE_TAG)]) == 2  # a bone table per mesh
+    del bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]][cor_parts.COLLECTION_KEY]  # an older tree's
     stack.apply_to_stack(mesh, "cor", centers=centers)  # points the rig's other trees to the collection too
-    assert bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]][stack.COLLECTION_KEY].get(stack.RIG_TAG)
+    other_tree = bpy.data.node_groups[stack.stack_state(other)["cor"]["group"]]
+    assert other_tree[cor_parts.COLLECTION_KEY].get(cor_parts.RIG_TAG)
     stack.remove_from_stack(mesh)
     assert all(h in bpy.data.objects for h in helpers)  # still used by Other
     err = rigs.max_error(evaluated_positions(other), _cor_expected(arm, other, bind, centers), diag(other))
@@ -826,7 +828,7 @@ def test_operator_reapplies_stale_centres(addon, monkeypatch):
     add-on; test_nodes_engine_keeps_weights_current has the refresh) the operator computes them again."""
     arm, mesh = three_bone_rig()
     _activate(mesh)
-    monkeypatch.setattr(stack, "refresh_weights", lambda mesh_object: None)
+    monkeypatch.setattr(stack_refresh, "refresh_weights", lambda mesh_object: None)
     assert bpy.ops.dqskin.apply_to_stack(method='COR') == {'FINISHED'}
     first = _centre_attribute(mesh)
     mesh.vertex_groups["b1"].add(list(range(40)), 1.0, "REPLACE")
@@ -1020,7 +1022,7 @@ def test_cor_tree_over_several_bone_groups_equals_the_engine(addon):
     sizes = [len([n for n in g.nodes if n.bl_idname == "GeometryNodeObjectInfo"]) for g in groups]
     assert sizes == [gn_cor.BONE_GROUP_SIZE, count - gn_cor.BONE_GROUP_SIZE]
     read = [n.inputs["Object"].default_value for n in group.nodes if n.bl_idname == "GeometryNodeObjectInfo"]
-    assert not [o for o in read if o is not None and o.get(stack.HELPER_TAG)]  # the helpers are the groups'
+    assert not [o for o in read if o is not None and o.get(cor_parts.HELPER_TAG)]  # the helpers are the groups'
     assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
     mesh.vertex_groups["c40"].add([v.index for v in mesh.data.vertices if 4.0 <= v.co.y < 4.2], 0.3, "REPLACE")
     bpy.context.view_layer.update()  # three influences there now: the tree is rebuilt for a slot more
@@ -1162,7 +1164,7 @@ def test_an_object_or_collection_of_the_users_with_a_helpers_name_is_neither_use
     stack.remove_from_stack(mesh)
     assert {"dqskin Rig arm", "dqskin Rig root"} <= set(bpy.data.objects.keys())
     assert "dqskin Rig" in bpy.data.collections
-    assert not [o for o in bpy.data.objects if o.get(stack.HELPER_TAG)]
+    assert not [o for o in bpy.data.objects if o.get(cor_parts.HELPER_TAG)]
 
 
 def test_a_users_attribute_with_a_deformer_attributes_name_is_refused_and_kept():
@@ -1318,7 +1320,7 @@ def test_a_duplicate_keeps_its_bone_table_when_the_original_is_applied_again_and
     np.testing.assert_allclose(evaluated_positions(twin), expected, atol=1e-6)
     assert stack.missing_parts(twin) == []
     assert stack.remove_from_stack(twin)
-    assert not [o for o in bpy.data.objects if o.get(stack.TABLE_TAG) or o.get(stack.HELPER_TAG)]
+    assert not [o for o in bpy.data.objects if o.get(cor_parts.TABLE_TAG) or o.get(cor_parts.HELPER_TAG)]
     assert not [g for g in bpy.data.node_groups if g.name.startswith("dqskin")]
     assert not [c for c in bpy.data.collections if c.name.startswith("dqskin")]
 

@@ -49,7 +49,7 @@ Rigify's human (668 joints, 10 slots) is a tree of 365 nodes over 11 bone groups
 * **Hemisphere sign:** Blender's and dqskin's numpy rule exactly: per vertex, in slot order, a bone
   quaternion (w >= 0) whose dot with the running sum is negative is negated.
 * **Weights:** a copy made at Apply; while dqskin is installed, ``dqskin.blender.stack`` rewrites it
-  after every weight edit (:func:`dqskin.blender.stack.refresh_weights`). Without the add-on the copy
+  after every weight edit (:func:`dqskin.blender.stack_refresh.refresh_weights`). Without the add-on the copy
   saved with the .blend is used: it renders what was last painted with dqskin installed.
 * **Bone scale:** as the numpy core (uniform, non-uniform, shear, zero): per slot the offset
   ``v - p*`` goes through the bone's ``S_j T^-1`` (sampled from the bone table, and a Transform

@@ -19,13 +19,13 @@
   Blender evaluate what it reads);
   the bind's influence slots are point attributes ``dqskin_cor_bone_s`` (the bone, int) and
   ``dqskin_cor_weight_s``, s = 0..k-1, k = the bind's most influences per vertex (any number); the bones'
-  rest matrices are the points of a bone table (a hidden mesh per tree in that collection, ``TABLE_TAG``),
+  rest matrices are the points of a bone table (a hidden mesh per tree in that collection, ``cor_parts.TABLE_TAG``),
   on which the tree computes the per-bone terms once a frame, and each slot samples its bone's, so a
   frame costs O(vertices x k). It
   computes ``dqskin.core.cor.cor``'s formula, scaled bones included (Blender's ``mat4_to_dquat`` per
   bone; the blended scale term only on frames where a bone is scaled). The hemisphere is Blender's:
   per vertex, in slot order, a quaternion pointing away from the running sum is negated. The weights
-  are copied at Apply, and kept current while dqskin is installed (:func:`refresh_weights`, below); the
+  are copied at Apply, and kept current while dqskin is installed (:mod:`dqskin.blender.stack_refresh`); the
   copy is saved, so the file renders without the add-on. (Two other engines were removed: "groups",
   reading the vertex groups live with one tree step per bone, once this tree kept its copy current:
   4x Blender's DQS at 100k and a per-bone hemisphere sign that differs from Blender's for siblings
@@ -35,15 +35,8 @@
   and left the core's formula by 5e-3 to 3e-2 of the diagonal with a scaled bone. A file saved with it
   still removes cleanly: removal reads the record, not the engine.)
 
-  **Weights kept current** (:func:`refresh_weights`, on ``depsgraph_update_post`` and
-  ``frame_change_post`` while dqskin is installed): after Blender reported a geometry update of the
-  Mesh (``dqskin.blender.freshness``, the policy the Skinner uses), the weights are compared with
-  the copy's signature; when they changed, the slot attributes are written again (the tree is rebuilt
-  in place when a vertex gained more influences than it has slots), and, outside Weight Paint mode,
-  the centres are computed again for the new weights, as dqskin's own engine does. In Weight Paint
-  mode the centres wait for the first update after it (each stroke would cost a bind); till then the
-  panel says "Centres out of date". The next evaluation shows the new weights. A change of the bone
-  groups or deforming bones (the cheap signature) is not followed: Apply again.
+  **Weights kept current** while dqskin is installed: :mod:`dqskin.blender.stack_refresh` (the
+  handlers). A change of the bone groups or deforming bones is not followed: Apply again.
 
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
   keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
@@ -61,7 +54,8 @@
 
   Refused (SkinningError, nothing changed): a mask group or envelopes on the Armature modifier, a
   linked (not overridden) object, Blender before 4.2, a user attribute with a slot attribute's name.
-  The rig's collection and helpers are found by their tags (``RIG_TAG``, ``HELPER_TAG``), never by name.
+  The rig's collection and helpers are found by their tags (``RIG_TAG``, ``HELPER_TAG`` of
+  :mod:`dqskin.blender.cor_parts`, which makes and finds the deformer's parts), never by name.
 
 Every method: a second Armature modifier after the first is refused (the stack changes one modifier;
 dqskin's engine skins them all), and so is a record edited by hand or dqskin's modifiers without one.
@@ -81,25 +75,17 @@ import zlib
 import numpy as np
 
 from ..errors import SkinningError
-from . import caches, freshness, gn_cor
+from . import caches, cor_parts, freshness, gn_cor
 from . import settings as _settings
 from .modifier import armature_modifiers, modifier_settings
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "missing_parts", "refresh_weights", "register",
-           "unregister", "STACK_METHODS", "PROPERTY")
+           "refusal", "centers_signature", "centers_are_stale", "missing_parts", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
-SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
-# What dqskin made for a rig's CoR deformer carries these custom properties; a collection or Empty that
-# merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
-RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
-HELPER_TAG = "dqskin_helper"  # on a helper Empty: "<bone name>/<joint>", its bone and segment joint
-TABLE_TAG = "dqskin_bone_table"  # on a CoR tree's bone table (a point per bone): the mesh object's name
-COLLECTION_KEY = "dqskin_collection"  # on a CoR tree: its rig's collection (an ID pointer, which keeps it)
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 
 
@@ -196,7 +182,7 @@ def quiet_state(mesh_object):
         return None
 
 
-def _save_record(mesh_object, record):
+def save_record(mesh_object, record):
     if _is_local(mesh_object):
         mesh_object[PROPERTY] = json.dumps(record)
         return
@@ -217,7 +203,7 @@ def _drop_record(mesh_object):
         del scene[PROPERTY]
 
 
-def _armature_modifier(mesh_object, record):
+def armature_modifier(mesh_object, record):
     """The Armature modifier ``record`` names; renamed since, the one Armature modifier that dqskin did
     not add (the record then follows the new name, so that removal restores it)."""
     name = record["armature_modifier"]
@@ -238,7 +224,7 @@ def _armature_modifier(mesh_object, record):
     return mod
 
 
-def _check_centers(mesh_object, centers):
+def checked_centers(mesh_object, centers):
     n = len(mesh_object.data.vertices)
     try:
         centers = np.asarray(centers, dtype=np.float32)
@@ -331,7 +317,7 @@ def centers_are_stale(mesh_object):
     if "settings" in signature and list(_cor.settings_of(mesh_object)) != signature["settings"]:
         return True  # Sigma or the weight step changed (a record from before them has no "settings")
     try:
-        mod = _armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
+        mod = armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
     except SkinningError:
         return True
     if mod.object is None:
@@ -362,7 +348,7 @@ def _armature_of(mesh_object, state):
     """(Armature modifier, armature, mask group, envelopes) of ``mesh_object``: the one dqskin's stack
     ``state`` names, else ``modifier_settings``' (SkinningError for a set-up dqskin does not reproduce)."""
     if state is not None:
-        mod = _armature_modifier(mesh_object, state)
+        mod = armature_modifier(mesh_object, state)
         if mod.object is None:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
         return mod, mod.object, mod.vertex_group, mod.use_bone_envelopes
@@ -460,7 +446,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     if off:
         raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' is off for "
                             f"{' and '.join(off)}; turn it on, then apply")
-    clash = _attribute_clash(mesh_object, state) if method == "cor" else []
+    clash = attribute_clash(mesh_object, state) if method == "cor" else []
     if clash:
         raise SkinningError(f"{mesh_object.name}: its attributes {', '.join(clash)} have the names DQ Skin's CoR "
                             "deformer writes; rename them, then apply again")
@@ -472,7 +458,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             earlier = ((state or {}).get("cor") or {}).get("centres_made", False)  # a CoR stack re-applied
             centres_made = earlier or _cor.status(mesh_object) is None
             centers = default_centers(mesh_object, arm, progress)
-        centers = _check_centers(mesh_object, centers)
+        centers = checked_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
     if state is not None:
         remove_from_stack(mesh_object, keep_centres=centres_made)  # (this Apply uses them)
@@ -508,7 +494,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             record["cor"]["signature"] = signature
             record["cor"]["centres_made"] = centres_made
             record["cor"]["engine"] = "nodes"  # (refresh_weights skips a record of the removed "modifiers")
-        _save_record(mesh_object, record)
+        save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
     except Exception:
@@ -529,7 +515,7 @@ def _made_by_dqskin(modifier):
     return modifier.type == "ARMATURE" and modifier.name.startswith(BLEND_MODIFIER)
 
 
-def _attribute_clash(mesh_object, state):
+def attribute_clash(mesh_object, state):
     """Names of the mesh's attributes that the CoR deformer would write over (its per-slot names), other
     than those of dqskin's own stack (``state``); none for mesh data dqskin does not write to."""
     mesh = mesh_object.data
@@ -540,8 +526,6 @@ def _attribute_clash(mesh_object, state):
     return sorted(a.name for a in mesh.attributes if a.name.startswith(prefixes) and a.name not in ours)
 
 
-def _rig_names(arm):
-    return f"dqskin {arm.name}", f"dqskin CoR {arm.name}"
 
 
 def _install_cor(mesh_object, mod, index, centers, record):
@@ -549,20 +533,21 @@ def _install_cor(mesh_object, mod, index, centers, record):
 
     arm = mod.object
     info = {"group": "", "groups": [], "collection": "", "helpers": [], "attribute": False, "centers_object": ""}
-    collection_name, group_name = _rig_names(arm)
-    collection = next((c for c in bpy.data.collections if _own_collection(c, arm)), None)
+    collection_name, group_name = cor_parts.rig_names(arm)
+    collection = next((c for c in bpy.data.collections if cor_parts.own_collection(c, arm)), None)
     if collection is None:  # (a collection of another's with the name: Blender gives this one a suffix)
         collection = bpy.data.collections.new(collection_name)
-        collection[RIG_TAG] = arm.name
-    _keep_out_of_scenes(collection)
+        collection[cor_parts.RIG_TAG] = arm.name
+    keep_out_of_scenes(collection)
     info["collection"] = collection.name
     record["cor"] = info
     bones = [b for b in arm.data.bones if b.use_deform]
     if not bones:
         raise SkinningError(f"{arm.name}: has no deforming bone; turn on Deform for the bones that move the mesh")
     helpers = []
-    virtual = _virtual_bones(arm, bones)
-    kept = {o[HELPER_TAG]: o for o in collection.objects if _own_helper(o, arm)}  # the rig's, by bone/joint
+    virtual = cor_parts.virtual_bones(arm, bones)
+    kept = {o[cor_parts.HELPER_TAG]: o for o in collection.objects
+            if cor_parts.own_helper(o, arm)}  # the rig's, by bone/joint
     for bone_name, joint, segments, _rest_matrix in virtual:
         # A plain bone's helper copies the bone; a B-Bone has one helper per segment joint, copying the
         # B-Bone's shape at that joint (Follow B-Bone at head/tail = joint / segments: exactly Blender's
@@ -572,7 +557,7 @@ def _install_cor(mesh_object, mod, index, centers, record):
         if helper is None:
             name = f"dqskin {arm.name} {bone_name}" + (f" {joint}" if segments > 1 else "")
             helper = bpy.data.objects.new(name, None)  # (Blender suffixes a name in use)
-            helper[HELPER_TAG] = f"{bone_name}/{joint}"
+            helper[cor_parts.HELPER_TAG] = f"{bone_name}/{joint}"
             helper.empty_display_size = 0.05
             helper.hide_select = True
             collection.objects.link(helper)
@@ -588,28 +573,28 @@ def _install_cor(mesh_object, mod, index, centers, record):
     # Node groups per mesh (built from the rig's current rest pose; removing one mesh's stack
     # never touches another's); the helpers are per rig, shared by its meshes.
     group_name = f"{group_name} {mesh_object.name}"
-    slots = _slots(mesh_object, arm, bones)
+    slots = cor_parts.bind_slots(mesh_object, arm, bones)
     mesh = mesh_object.data
     linked = mesh.library is not None or mesh.override_library is not None
-    table = _bone_table(mesh_object, collection)
+    table = cor_parts.bone_table(mesh_object, collection)
     info["table"] = table.name  # (before the tree: a failed build takes it away with the rest)
-    group = gn_cor.build_cor_slot_group(group_name, arm, _rest_rows(virtual), helpers, slots[0].shape[1],
+    group = gn_cor.build_cor_slot_group(group_name, arm, cor_parts.rest_rows(virtual), helpers, slots[0].shape[1],
                                         from_object=linked, table=table)
-    group[COLLECTION_KEY] = collection  # (the collection's only user: see _keep_out_of_scenes)
+    group[cor_parts.COLLECTION_KEY] = collection  # (the collection's only user: see keep_out_of_scenes)
     info["group"] = group.name
     info["groups"].append(group.name)
     info["slots"] = int(slots[0].shape[1])
     info["weights"] = list(slots[2])
     if not linked:
-        info["attribute"] = _write_centers(mesh, centers)
-        info["slot_attributes"] = _write_slots(mesh, *slots[:2])
+        info["attribute"] = cor_parts.write_centers(mesh, centers)
+        info["slot_attributes"] = cor_parts.write_slots(mesh, *slots[:2])
     else:
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
         holder_mesh.vertices.foreach_set("co", centers.ravel())
         attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
         attr.data.foreach_set("vector", centers.ravel())
-        _write_slots(holder_mesh, *slots[:2])
+        cor_parts.write_slots(holder_mesh, *slots[:2])
         holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
         holder.hide_render = True
         holder.hide_viewport = True
@@ -630,224 +615,38 @@ def _install_cor(mesh_object, mod, index, centers, record):
     return info
 
 
-def _own_table(name):
-    """The bone table object ``name`` if it is one dqskin made (local, tagged, a mesh), else None."""
-    import bpy
-
-    table = bpy.data.objects.get(name or "")
-    if table is None or table.library is not None or table.type != "MESH" or TABLE_TAG not in table:
-        return None
-    return table
 
 
-def _bone_table(mesh_object, collection, name=None):
-    """The bone table object of a CoR tree (hidden, in the rig's collection; ``gn_cor`` fills its mesh with
-    a point per virtual bone): the one named ``name`` (the record's), or a new one. A table is its tree's
-    alone (each Apply makes a new one): a duplicate of the mesh keeps reading the one its copy of the
-    tree names."""
-    import bpy
-
-    table = _own_table(name)
-    if table is None:
-        label = f"dqskin bones {mesh_object.name}"
-        table = bpy.data.objects.new(label, bpy.data.meshes.new(label))
-        table[TABLE_TAG] = mesh_object.name
-        table.hide_render = True
-        table.hide_viewport = True
-        table.hide_select = True
-        collection.objects.link(table)
-    return table
 
 
-def _remove_mesh_object(obj):
-    """Remove ``obj`` (a table or a centres holder dqskin made) and its mesh when nothing else uses it."""
-    import bpy
-
-    data = obj.data
-    bpy.data.objects.remove(obj)
-    if data.users == 0:
-        bpy.data.meshes.remove(data)
 
 
-def _table_in_use(table):
-    """Whether a node group (a tree dqskin has not removed: a duplicate's) still reads ``table``."""
-    import bpy
-
-    return any(isinstance(user, bpy.types.NodeTree) for user in bpy.data.user_map(subset=[table])[table])
 
 
-def _keep_out_of_scenes(collection):
-    """Keep the rig's collection in the file but in no scene: its helpers, bone tables and centre holders
-    are evaluated because the CoR tree reads them (Object Info), yet an exporter (glTF, FBX), the scene's
-    object list and the viewport see only the user's objects. What keeps it across a save is each CoR
-    tree's pointer to it (:data:`COLLECTION_KEY`): it lives while a tree does, and goes with the last one
-    (a mesh deleted without Remove leaves nothing of dqskin's after a purge). A collection linked into a
-    scene by an earlier dqskin, or dqskin's objects put in a scene by an append, are taken out of it."""
-    import bpy
-
-    for _obj, cor in _cor_records():  # the rig's other CoR trees point to it too (an earlier dqskin's did not)
-        tree = bpy.data.node_groups.get(cor.get("group") or "") if cor.get("collection") == collection.name else None
-        if tree is not None and tree.library is None:
-            tree[COLLECTION_KEY] = collection
-    made = set(collection.objects)
-    for parent in [s.collection for s in bpy.data.scenes] + list(bpy.data.collections):
-        if parent.library is not None or parent == collection:
-            continue
-        if any(child == collection for child in parent.children):
-            parent.children.unlink(collection)
-        for obj in [o for o in parent.objects if o in made]:
-            parent.objects.unlink(obj)
 
 
-def _own_collection(collection, arm):
-    """Whether ``collection`` is the one dqskin made for ``arm``'s helpers (local, tagged with its name)."""
-    return collection.library is None and collection.get(RIG_TAG) == arm.name
 
 
-def _own_helper(obj, arm=None):
-    """Whether ``obj`` is a helper Empty dqskin made (of ``arm``, when given): local, tagged, one Copy
-    Transforms constraint from the rig (a user's object of the same name is none of dqskin's)."""
-    if obj.library is not None or obj.type != "EMPTY" or not isinstance(obj.get(HELPER_TAG), str):
-        return False
-    cons = obj.constraints
-    if len(cons) != 1 or cons[0].type != "COPY_TRANSFORMS":
-        return False
-    return arm is None or (cons[0].target == arm and obj[HELPER_TAG].rpartition("/")[0] == cons[0].subtarget)
 
 
-def _rig(arm, bones):
-    """``core.bbone.BBoneRig`` of ``bones`` (virtual bones: a plain bone is one, a B-Bone its S + 1 joints)."""
-    from . import bbone as _bbone
-
-    return _bbone.read_rig(arm, [b.name for b in bones])
 
 
-def _virtual_bones(arm, bones):
-    """Per virtual bone of ``bones``, in ``_rig``'s order: (bone name, joint, segments, rest matrix R in
-    armature space: ``matrix_local`` for a plain bone, ``matrix_local @ rest joint`` for a B-Bone joint)."""
-    rig = _rig(arm, bones)
-    out = []
-    for v in range(rig.virtual_count):
-        b = int(rig.owner[v])
-        out.append((bones[b].name, int(rig.joint[v]), int(rig.segments[b]), rig.matrix_local[b] @ rig.rest_joints[v]))
-    return out
 
 
-def _rest_rows(virtual):
-    """(name, rest matrix as nested rows) per virtual bone of ``_virtual_bones``: what the slot tree is built from."""
-    return [(name, [list(map(float, r)) for r in matrix]) for name, _joint, _s, matrix in virtual]
 
 
-def _rest(arm, bones):
-    return _rest_rows(_virtual_bones(arm, bones))
 
 
-def _slots(mesh_object, arm, bones):
-    """The bind's (virtual bone positions, weights), (N, k) int32 / float32, and its signature, for the "nodes"
-    engine. A B-Bone's weight is split between the two joints around the vertex's rest position
-    (``core.bbone.expand_bind``, as Blender and dqskin's Skinner do), so k may be up to twice the bind's."""
-    from ..core import bbone as _core_bbone
-    from . import armature as _armature
-    from . import bind as _bind
-    from .mesh_io import read_positions
-
-    bind = _bind.read_bind(mesh_object, arm)
-    order = {bone.name: i for i, bone in enumerate(bones)}
-    missing = [name for name in bind.bone_names if name not in order]
-    if missing:
-        raise SkinningError(f"{mesh_object.name}: weights name bones that do not deform ({', '.join(missing[:3])}); "
-                            "turn their Deform option on or remove those groups")
-    remap = np.array([order[name] for name in bind.bone_names] or [0], dtype=np.int32)
-    indices = remap[bind.indices] if bind.indices.size else np.zeros((len(bind.weights), 0), np.int32)
-    weights = bind.weights
-    rig = _rig(arm, bones)
-    if len(rig.bbones) and indices.size:
-        m = _armature.target_to_armature(arm, mesh_object)
-        points = read_positions(mesh_object.data).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-        try:
-            indices, weights = _core_bbone.expand_bind(rig, indices, weights, points)
-        except ValueError as exc:
-            raise SkinningError(f"{mesh_object.name}: cannot split the weights over B-Bone segments: {exc}") from None
-    return (np.ascontiguousarray(indices, dtype=np.int32), np.ascontiguousarray(weights, dtype=np.float32),
-            bind.signature)
 
 
-def _centres_with_progress(mesh_object, arm):
-    """:func:`default_centers` from a handler (a weight edit, a file opening): the window's progress
-    cursor while they are computed, in the interface, and a console line when it took a second or more
-    (nothing else says why Blender paused)."""
-    import time
-
-    import bpy
-
-    wm = bpy.context.window_manager
-    shown = wm is not None and len(wm.windows) > 0
-    start = time.perf_counter()
-    if shown:
-        wm.progress_begin(0.0, 1.0)
-    try:
-        centres = default_centers(mesh_object, arm, progress=wm.progress_update if shown else None)
-    finally:
-        if shown:
-            wm.progress_end()
-    took = time.perf_counter() - start
-    if took >= 1.0:
-        print(f"dqskin: {mesh_object.name}: CoR centres recomputed for its edited weights in {took:.1f} s")
-    return centres
 
 
-def _write_slots(mesh, indices, weights):
-    """Per slot s the point attributes ``dqskin_cor_bone_s`` (int) and ``dqskin_cor_weight_s``; their names."""
-    names = []
-    for s, (bone_name, weight_name) in enumerate(gn_cor.slot_attributes(indices.shape[1])):
-        for name, kind, key, values in ((bone_name, "INT", "value", indices[:, s]),
-                                        (weight_name, "FLOAT", "value", weights[:, s])):
-            old = mesh.attributes.get(name)
-            if old is not None:
-                mesh.attributes.remove(old)
-            attr = mesh.attributes.new(name, kind, "POINT")
-            attr.data.foreach_set(key, np.ascontiguousarray(values))
-            names.append(name)
-    return names
 
 
-def _read_vectors(attr):
-    values = np.empty(len(attr.data) * 3, dtype=np.float32)
-    attr.data.foreach_get("vector", values)
-    return values
 
 
-def _write_centers(mesh, centers):
-    """Write ``centers`` as the point attribute ``dqskin_cor_center``; returns what removal undoes:
-    "added", "kept" (an equal attribute was there: the centres dqskin keeps with the .blend) or
-    "replaced" (a different one was there: kept as ``dqskin_cor_center_before`` until removal)."""
-    flat = np.ascontiguousarray(centers, dtype=np.float32).ravel()
-    attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-    outcome = "added"
-    if attr is not None:
-        if attr.domain == "POINT" and attr.data_type == "FLOAT_VECTOR":
-            old = _read_vectors(attr)
-            if np.array_equal(old, flat):
-                return "kept"
-            saved = mesh.attributes.new(SAVED_CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-            saved.data.foreach_set("vector", old)
-            outcome = "replaced"
-        mesh.attributes.remove(mesh.attributes[gn_cor.CENTER_ATTRIBUTE])
-    attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-    attr.data.foreach_set("vector", flat)
-    return outcome
 
 
-def _restore_centers(mesh, outcome):
-    if outcome in (True, "added", "replaced"):
-        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-        if attr is not None:
-            mesh.attributes.remove(attr)
-    saved = mesh.attributes.get(SAVED_CENTER_ATTRIBUTE)
-    if outcome == "replaced" and saved is not None:
-        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", _read_vectors(mesh.attributes[SAVED_CENTER_ATTRIBUTE]))
-        mesh.attributes.remove(mesh.attributes[SAVED_CENTER_ATTRIBUTE])
 
 
 def _drop_made_centres(mesh_object):
@@ -890,33 +689,43 @@ def _restore(mesh_object, record):
     if not cor:
         return
     if not _mesh_shared_by_cor(mesh_object):  # (a linked duplicate, Alt+D, deforms by the same mesh's attributes)
-        _restore_centers(mesh_object.data, cor.get("attribute"))
+        cor_parts.restore_centers(mesh_object.data, cor.get("attribute"))
         for name in cor.get("slot_attributes") or ():
             attr = mesh_object.data.attributes.get(name)
             if attr is not None:
                 mesh_object.data.attributes.remove(attr)
     holder = bpy.data.objects.get(cor.get("centers_object") or "")
     if holder is not None and holder.library is None and holder.type == "MESH":
-        _remove_mesh_object(holder)
+        cor_parts.remove_mesh_object(holder)
     for name in cor.get("groups") or ():
         group = bpy.data.node_groups.get(name)
         # Not while another object's modifier uses it: a duplicate of the mesh (Shift+D, a bake's copy)
         # carries the record and the modifiers, and removing its stack must not break the original's.
         if group is not None and group.library is None and group.users == 0:
             gn_cor.remove_tree(group)  # (with its bone groups)
-    table = _own_table(cor.get("table"))
-    if table is not None and not _table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
-        _remove_mesh_object(table)
+    table = cor_parts.own_table(cor.get("table"))
+    if table is not None and not cor_parts.table_in_use(table):  # (after the groups: a duplicate's tree still reads it)
+        cor_parts.remove_mesh_object(table)
     if any(o is not mesh_object and other.get("collection") == cor.get("collection") for o, other in _cor_records()):
         return  # another mesh of the rig still uses the helpers
     for name in cor.get("helpers", ()):
         helper = bpy.data.objects.get(name)
-        if helper is not None and _own_helper(helper):  # (only what dqskin made: never a user's object)
+        if helper is not None and cor_parts.own_helper(helper):  # (only what dqskin made: never a user's object)
             bpy.data.objects.remove(helper)
     collection = bpy.data.collections.get(cor.get("collection") or "")
-    if (collection is not None and collection.library is None and RIG_TAG in collection
+    if (collection is not None and collection.library is None and cor_parts.RIG_TAG in collection
             and not collection.all_objects):
         bpy.data.collections.remove(collection)
+
+
+def keep_out_of_scenes(collection):
+    """:func:`dqskin.blender.cor_parts.keep_out_of_scenes` of the rig's ``collection``, with the CoR trees
+    of every stack record that names it (an earlier dqskin's tree did not point to it)."""
+    import bpy
+
+    trees = [bpy.data.node_groups.get(cor.get("group") or "") for _obj, cor in _cor_records()
+             if cor.get("collection") == collection.name]
+    cor_parts.keep_out_of_scenes(collection, [t for t in trees if t is not None])
 
 
 def _cor_records():
@@ -954,7 +763,7 @@ def remove_from_stack(mesh_object, keep_centres=False):
     record = stack_state(mesh_object)
     if record is None:
         return False
-    _armature_modifier(mesh_object, record)
+    armature_modifier(mesh_object, record)
     _restore(mesh_object, record)
     if (record.get("cor") or {}).get("centres_made") and not keep_centres:
         _drop_made_centres(mesh_object)
@@ -966,180 +775,23 @@ def remove_from_stack(mesh_object, keep_centres=False):
 # --------------------------------------------------------------------------------------------
 # The CoR deformer's copy of the weights, kept current while the add-on is installed
 
-_WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
-_busy = [False]  # re-entry guard: writing the attributes causes the next update
-caches.register(_WATCHES.clear)
 
 
-def refresh_weights(mesh_object):
-    """Bring the CoR deformer's copied weights (and, outside Weight Paint mode, the centres) of
-    ``mesh_object`` up to its vertex groups. Returns "weights", "weights+centres", or None when nothing
-    was written (no such stack, nothing changed, linked mesh data, Edit Mode, bones or groups changed:
-    Apply again). Cheap when nothing changed: the weights are read only after a geometry update of the
-    Mesh (``dqskin.blender.freshness``)."""
-    record = quiet_state(mesh_object)
-    cor = (record or {}).get("cor") or {}
-    if cor.get("engine") != "nodes" or cor.get("centers_object") or not cor.get("weights"):
-        return None
-    mesh = mesh_object.data
-    if mesh.library is not None or mesh.override_library is not None:
-        return None
-    try:
-        mod = _armature_modifier(mesh_object, record)  # a renamed one followed (saved with the record below)
-    except SkinningError:
-        return None
-    arm = mod.object
-    import bpy
-
-    group = bpy.data.node_groups.get(cor.get("group") or "")
-    if arm is None or group is None:
-        return None
-    key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
-    watch = _WATCHES.setdefault(key, freshness.Watch())
-    pending = cor.get("centres_pending", False)
-    try:
-        reason, _raw = freshness.check(mesh_object, arm, cor["weights"], watch)
-    except ValueError:  # Edit Mode: the stored weights lag until it is left
-        return None
-    in_paint = getattr(mesh_object, "mode", "OBJECT") == "WEIGHT_PAINT"
-    if reason is None and not (pending and not in_paint):
-        return None
-    if reason is not None and _raw is None:
-        watch.forget()  # bones or bone groups changed: the tree's bones are not these; Apply again
-        return None
-    bones = [b for b in arm.data.bones if b.use_deform]
-    try:
-        indices, weights, signature = _slots(mesh_object, arm, bones)
-    except SkinningError:
-        return None
-    done = None
-    if reason is not None:
-        k = indices.shape[1]
-        if k != cor.get("slots"):
-            helpers = [bpy.data.objects.get(name) for name in cor["helpers"]]
-            collection = bpy.data.collections.get(cor.get("collection") or "")
-            if collection is None or not all(h is not None and _own_helper(h, arm) for h in helpers):
-                return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
-            clash = _attribute_clash(mesh_object, record)  # the new slots' names: never over a user's attribute
-            if clash:
-                if _CLASHES.get(key) != clash:  # (said once, not at every update)
-                    _CLASHES[key] = clash
-                    print(f"dqskin: {mesh_object.name}: the edited weights need {k} CoR slots, and its attributes "
-                          f"{', '.join(clash)} have the names their copy would take; rename them, then apply "
-                          "again (the deformer keeps the old copy of the weights until then)")
-                return None
-            table = _bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
-            cor["table"] = table.name
-            gn_cor.refill_cor_slot_group(group, arm, _rest(arm, bones), helpers, k, table=table)
-            for name in cor.get("slot_attributes") or ():
-                if mesh.attributes.get(name) is not None:
-                    mesh.attributes.remove(mesh.attributes[name])
-            cor["slots"] = k
-        cor["slot_attributes"] = _write_slots(mesh, indices, weights)
-        cor["weights"] = list(signature)
-        done = "weights"
-    if in_paint:
-        cor["centres_pending"] = True
-    else:
-        centres = _check_centers(mesh_object, _centres_with_progress(mesh_object, arm))
-        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-        if attr is None:  # deleted by hand: the deformer reads it, so it comes back
-            attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", centres.ravel())
-        cor["signature"] = centers_signature(mesh_object, arm)
-        cor["centres_pending"] = False
-        done = "weights+centres" if done else "centres"
-    _save_record(mesh_object, record)
-    mesh.update_tag()
-    return done
 
 
-_CLASHES = {}  # refresh_weights: object key -> the attribute names it last said were in the way
 
 
-def _on_update(scene, depsgraph=None):
-    """depsgraph_update_post / frame_change_post: refresh the copied weights of each updated Mesh's
-    CoR stacks (freshness's handler, first in line, has counted the update already)."""
-    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
-        return
-    import bpy
-
-    meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
-    if not meshes:
-        return
-    _refresh_stacks(meshes)
 
 
-def _on_load(*_args):
-    """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
-    while the add-on was off (the tree would deform by the old copy until the first update)."""
-    _refresh_stacks()
 
 
-def _refresh_stacks(meshes=None):
-    """:func:`refresh_weights` of every object with a stack record (whose Mesh is in ``meshes``, when
-    given), from a handler: re-entry guarded (writing the attributes causes the next update), and a
-    failure is one line on the console, never a traceback (the panel then says what is out of date)."""
-    import bpy
-
-    _busy[0] = True
-    try:
-        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
-            if obj.type != "MESH" or PROPERTY not in obj.keys() or (meshes is not None and obj.data not in meshes):
-                continue
-            try:
-                refresh_weights(obj)
-            except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
-                print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
-    finally:
-        _busy[0] = False
 
 
-def _on_import(*_args):
-    """blend_import_post (Blender 4.5 and later; 4.2 has no such handler, and Apply does it there): an
-    append of a character instantiates what it pulls in, dqskin's collection and objects too, into the
-    scene; take them out again, as Apply would (a failure is one line on the console)."""
-    import bpy
-
-    try:
-        for collection in [c for c in bpy.data.collections if c.library is None and c.get(RIG_TAG)]:
-            _keep_out_of_scenes(collection)
-    except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
-        print(f"dqskin: could not keep the CoR helpers out of the scene: {type(exc).__name__}: {exc}")
 
 
-_HANDLERS = None
 
 
-def _handlers():
-    global _HANDLERS
-    if _HANDLERS is None:
-        import bpy
-        from bpy.app.handlers import persistent
-
-        handler = persistent(_on_update)
-        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler),
-                     ("load_post", persistent(_on_load)))
-        if hasattr(bpy.app.handlers, "blend_import_post"):
-            _HANDLERS += (("blend_import_post", persistent(_on_import)),)
-    return _HANDLERS
 
 
-def register():
-    """Install the weight refresh (the add-on's register); after freshness's handler."""
-    import bpy
-
-    freshness.watch()
-    for name, handler in _handlers():
-        handlers = getattr(bpy.app.handlers, name)
-        if handler not in handlers:
-            handlers.append(handler)
 
 
-def unregister():
-    import bpy
-
-    for name, handler in _handlers():
-        handlers = getattr(bpy.app.handlers, name)
-        while handler in handlers:
-            handlers.remove(handler)

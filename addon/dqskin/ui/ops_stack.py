@@ -155,12 +155,12 @@ classes = (
 
 
 def register():
-    from ..blender import stack
+    from ..blender import stack_refresh
 
-    stack.register()  # keeps the CoR deformer's copied weights current
+    stack_refresh.register()  # keeps the CoR deformer's copied weights current
 
 
 def unregister():
-    from ..blender import stack
+    from ..blender import stack_refresh
 
-    stack.unregister()
+    stack_refresh.unregister()

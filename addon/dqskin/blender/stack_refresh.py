@@ -1,0 +1,220 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The CoR deformer's copied weights kept current while dqskin is installed.
+
+:func:`refresh_weights`, on ``depsgraph_update_post`` and ``frame_change_post``: after Blender reported a
+geometry update of the Mesh (:mod:`dqskin.blender.freshness`, the policy the Skinner uses), the weights
+are compared with the copy's signature; when they changed, the slot attributes are written again (the
+tree is rebuilt in place when a vertex gained more influences than it has slots, never over a user's
+attribute of a slot's name), and, outside Weight Paint mode, the centres are computed again for the new
+weights. ``load_post`` brings every CoR stack of an opened file up to its weights (edited while the add-on
+was off); ``blend_import_post`` (Blender 4.5 and later) takes the helpers an append put in the scene out
+of it. :func:`register` installs these handlers (the add-on's register).
+"""
+from ..errors import SkinningError
+from . import caches, cor_parts, freshness, gn_cor, stack
+
+__all__ = ("refresh_weights", "register", "unregister")
+
+_WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
+_CLASHES = {}  # object key -> the attribute names refresh_weights last said were in the way
+_busy = [False]  # re-entry guard: writing the attributes causes the next update
+caches.register(_WATCHES.clear)
+caches.register(_CLASHES.clear)
+
+
+def refresh_weights(mesh_object):
+    """Bring the CoR deformer's copied weights (and, outside Weight Paint mode, the centres) of
+    ``mesh_object`` up to its vertex groups. Returns "weights", "weights+centres", or None when nothing
+    was written (no such stack, nothing changed, linked mesh data, Edit Mode, bones or groups changed:
+    Apply again). Cheap when nothing changed: the weights are read only after a geometry update of the
+    Mesh (``dqskin.blender.freshness``)."""
+    record = stack.quiet_state(mesh_object)
+    cor = (record or {}).get("cor") or {}
+    if cor.get("engine") != "nodes" or cor.get("centers_object") or not cor.get("weights"):
+        return None
+    mesh = mesh_object.data
+    if mesh.library is not None or mesh.override_library is not None:
+        return None
+    try:
+        mod = stack.armature_modifier(mesh_object, record)  # a renamed one followed (saved with the record below)
+    except SkinningError:
+        return None
+    arm = mod.object
+    import bpy
+
+    group = bpy.data.node_groups.get(cor.get("group") or "")
+    if arm is None or group is None:
+        return None
+    key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
+    watch = _WATCHES.setdefault(key, freshness.Watch())
+    pending = cor.get("centres_pending", False)
+    try:
+        reason, _raw = freshness.check(mesh_object, arm, cor["weights"], watch)
+    except ValueError:  # Edit Mode: the stored weights lag until it is left
+        return None
+    in_paint = getattr(mesh_object, "mode", "OBJECT") == "WEIGHT_PAINT"
+    if reason is None and not (pending and not in_paint):
+        return None
+    if reason is not None and _raw is None:
+        watch.forget()  # bones or bone groups changed: the tree's bones are not these; Apply again
+        return None
+    bones = [b for b in arm.data.bones if b.use_deform]
+    try:
+        indices, weights, signature = cor_parts.bind_slots(mesh_object, arm, bones)
+    except SkinningError:
+        return None
+    done = None
+    if reason is not None:
+        k = indices.shape[1]
+        if k != cor.get("slots"):
+            helpers = [bpy.data.objects.get(name) for name in cor["helpers"]]
+            collection = bpy.data.collections.get(cor.get("collection") or "")
+            if collection is None or not all(h is not None and cor_parts.own_helper(h, arm) for h in helpers):
+                return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
+            clash = stack.attribute_clash(mesh_object, record)  # the new slots' names: never over a user's attribute
+            if clash:
+                if _CLASHES.get(key) != clash:  # (said once, not at every update)
+                    _CLASHES[key] = clash
+                    print(f"dqskin: {mesh_object.name}: the edited weights need {k} CoR slots, and its attributes "
+                          f"{', '.join(clash)} have the names their copy would take; rename them, then apply "
+                          "again (the deformer keeps the old copy of the weights until then)")
+                return None
+            table = cor_parts.bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
+            cor["table"] = table.name
+            gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_of(arm, bones), helpers, k, table=table)
+            for name in cor.get("slot_attributes") or ():
+                if mesh.attributes.get(name) is not None:
+                    mesh.attributes.remove(mesh.attributes[name])
+            cor["slots"] = k
+        cor["slot_attributes"] = cor_parts.write_slots(mesh, indices, weights)
+        cor["weights"] = list(signature)
+        done = "weights"
+    if in_paint:
+        cor["centres_pending"] = True
+    else:
+        centres = stack.checked_centers(mesh_object, _centres_with_progress(mesh_object, arm))
+        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is None:  # deleted by hand: the deformer reads it, so it comes back
+            attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr.data.foreach_set("vector", centres.ravel())
+        cor["signature"] = stack.centers_signature(mesh_object, arm)
+        cor["centres_pending"] = False
+        done = "weights+centres" if done else "centres"
+    stack.save_record(mesh_object, record)
+    mesh.update_tag()
+    return done
+
+
+def _centres_with_progress(mesh_object, arm):
+    """:func:`stack.default_centers` from a handler (a weight edit, a file opening): the window's progress
+    cursor while they are computed, in the interface, and a console line when it took a second or more
+    (nothing else says why Blender paused)."""
+    import time
+
+    import bpy
+
+    wm = bpy.context.window_manager
+    shown = wm is not None and len(wm.windows) > 0
+    start = time.perf_counter()
+    if shown:
+        wm.progress_begin(0.0, 1.0)
+    try:
+        centres = stack.default_centers(mesh_object, arm, progress=wm.progress_update if shown else None)
+    finally:
+        if shown:
+            wm.progress_end()
+    took = time.perf_counter() - start
+    if took >= 1.0:
+        print(f"dqskin: {mesh_object.name}: CoR centres recomputed for its edited weights in {took:.1f} s")
+    return centres
+
+
+def _on_update(scene, depsgraph=None):
+    """depsgraph_update_post / frame_change_post: refresh the copied weights of each updated Mesh's
+    CoR stacks (freshness's handler, first in line, has counted the update already)."""
+    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
+        return
+    import bpy
+
+    meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
+    if not meshes:
+        return
+    _refresh_stacks(meshes)
+
+
+def _on_load(*_args):
+    """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
+    while the add-on was off (the tree would deform by the old copy until the first update)."""
+    _refresh_stacks()
+
+
+def _refresh_stacks(meshes=None):
+    """:func:`refresh_weights` of every object with a stack record (whose Mesh is in ``meshes``, when
+    given), from a handler: re-entry guarded (writing the attributes causes the next update), and a
+    failure is one line on the console, never a traceback (the panel then says what is out of date)."""
+    import bpy
+
+    _busy[0] = True
+    try:
+        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
+            if obj.type != "MESH" or stack.PROPERTY not in obj.keys():
+                continue
+            if meshes is not None and obj.data not in meshes:
+                continue
+            try:
+                refresh_weights(obj)
+            except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+                print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
+    finally:
+        _busy[0] = False
+
+
+def _on_import(*_args):
+    """blend_import_post (Blender 4.5 and later; 4.2 has no such handler, and Apply does it there): an
+    append of a character instantiates what it pulls in, dqskin's collection and objects too, into the
+    scene; take them out again, as Apply would (a failure is one line on the console)."""
+    import bpy
+
+    try:
+        for collection in [c for c in bpy.data.collections if c.library is None and c.get(cor_parts.RIG_TAG)]:
+            stack.keep_out_of_scenes(collection)
+    except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+        print(f"dqskin: could not keep the CoR helpers out of the scene: {type(exc).__name__}: {exc}")
+
+
+_HANDLERS = None
+
+
+def _handlers():
+    global _HANDLERS
+    if _HANDLERS is None:
+        import bpy
+        from bpy.app.handlers import persistent
+
+        handler = persistent(_on_update)
+        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler),
+                     ("load_post", persistent(_on_load)))
+        if hasattr(bpy.app.handlers, "blend_import_post"):
+            _HANDLERS += (("blend_import_post", persistent(_on_import)),)
+    return _HANDLERS
+
+
+def register():
+    """Install the weight refresh (the add-on's register); after freshness's handler."""
+    import bpy
+
+    freshness.watch()
+    for name, handler in _handlers():
+        handlers = getattr(bpy.app.handlers, name)
+        if handler not in handlers:
+            handlers.append(handler)
+
+
+def unregister():
+    import bpy
+
+    for name, handler in _handlers():
+        handlers = getattr(bpy.app.handlers, name)
+        while handler in handlers:
+            handlers.remove(handler)
+
