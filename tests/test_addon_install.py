@@ -283,6 +283,39 @@ def run_operators(bpy, ui_module, label, notes, workdir):
     return runs
 
 
+def stack_round_trips(bpy, notes):
+    """Apply to Stack and Remove from Stack with each method on the sample rig (CoR from 4.2, which its
+    deformer needs): each must finish and leave the modifier stack as it was. The operator sweep above
+    only meets the default method, and a Blender 3.4 without ``ObjectModifiers.move`` failed Blend."""
+    problems = []
+    methods = ["LBS", "DQS", "BLEND"] + (["COR"] if bpy.app.version >= (4, 2, 0) else [])
+    for method in methods:
+        for obj in list(bpy.data.objects):
+            bpy.data.objects.remove(obj)
+        arm, mesh = add_rig(bpy, set(dir(bpy.ops.dqskin)), notes)
+        for obj in bpy.context.view_layer.objects:
+            obj.select_set(False)
+        mesh.select_set(True)
+        bpy.context.view_layer.objects.active = mesh
+        mesh.dqskin.method = method
+        if method == "BLEND":
+            group = mesh.vertex_groups.new(name="mix")
+            group.add(list(range(len(mesh.data.vertices))), 0.5, 'REPLACE')
+            mesh.dqskin.blend_group = "mix"
+        before = [(m.name, m.type, m.show_viewport) for m in mesh.modifiers]
+        for name in ("apply_to_stack", "remove_from_stack"):
+            try:
+                result = getattr(bpy.ops.dqskin, name)()
+            except RuntimeError as ex:
+                result = str(ex).strip()
+            if result != {'FINISHED'}:
+                problems.append("{} with method {}: {}".format(name, method, result))
+        after = [(m.name, m.type, m.show_viewport) for m in mesh.modifiers]
+        if after != before:
+            problems.append("method {}: the stack after Remove is {}, was {}".format(method, after, before))
+    return problems
+
+
 def probe(mode, zip_path, workdir):
     """Install, exercise, disable, re-enable and uninstall the add-on; print a JSON report."""
     # The checkout is on sys.path through the editable install (.venv); a user's Blender has
@@ -376,6 +409,7 @@ def probe(mode, zip_path, workdir):
 
     enabled_snapshot = snapshot(bpy)
     report["runs"] += run_operators(bpy, ui_module, "first enable", report["notes"], workdir)
+    problems += stack_round_trips(bpy, report["notes"])
 
     # Disable: nothing may stay behind.
     functions = addon_functions(module_name)

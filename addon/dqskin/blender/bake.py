@@ -21,6 +21,7 @@ import bpy
 from .. import validate
 from ..core import pc2
 from . import transaction
+from .modifier import move_modifier
 
 TARGETS = ("PC2", "SHAPE_KEYS")
 
@@ -142,17 +143,6 @@ def _missing_folders(folder):
             break
         folder = parent
     return missing
-
-
-def _move_modifier(obj, modifier, index):
-    current = list(obj.modifiers).index(modifier)
-    if current == index:
-        return
-    if hasattr(obj.modifiers, "move"):  # Blender 4.0+
-        obj.modifiers.move(current, index)
-        return
-    with bpy.context.temp_override(object=obj, active_object=obj):
-        bpy.ops.object.modifier_move_to_index(modifier=modifier.name, index=index)
 
 
 #: Custom properties of a baked copy: its source mesh, its target, its version; HIDES: it hides
@@ -391,7 +381,7 @@ class Baker:
             if self.add_copy:
                 self.copy, index = _copy_object(mesh_object, self._suffix("cache"))
                 modifier = self.copy.modifiers.new("DQ Skin Cache", 'MESH_CACHE')
-                _move_modifier(self.copy, modifier, index)  # before it has a file to read
+                move_modifier(self.copy, modifier, index)  # before it has a file to read
                 modifier.cache_format = 'PC2'
                 modifier.filepath = bpy.path.relpath(self.filepath) if bpy.data.filepath else self.filepath
                 modifier.frame_start = self.frame_start

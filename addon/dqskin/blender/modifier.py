@@ -203,3 +203,18 @@ def refusal(mesh_object):
     except (ReferenceError, AttributeError, TypeError, ValueError) as exc:  # a removed object
         return f"{getattr(mesh_object, 'name', '?')}: cannot read its modifiers ({exc})"
     return None
+
+
+def move_modifier(obj, modifier, index):
+    """Put ``modifier`` of ``obj`` at position ``index`` of its stack: ``ObjectModifiers.move`` (Blender 4.0
+    and later), else the operator Blender 3.x has for it."""
+    current = list(obj.modifiers).index(modifier)
+    if current == index:
+        return
+    if hasattr(obj.modifiers, "move"):
+        obj.modifiers.move(current, index)
+        return
+    import bpy
+
+    with bpy.context.temp_override(object=obj, active_object=obj):
+        bpy.ops.object.modifier_move_to_index(modifier=modifier.name, index=index)

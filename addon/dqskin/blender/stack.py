@@ -77,7 +77,7 @@ import numpy as np
 from ..errors import SkinningError
 from . import caches, cor_parts, freshness, gn_cor
 from . import settings as _settings
-from .modifier import armature_modifiers, modifier_settings
+from .modifier import armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "missing_parts", "STACK_METHODS", "PROPERTY")
@@ -488,7 +488,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             second.use_deform_preserve_volume = True
             second.use_multi_modifier = True
             second.vertex_group = blend_group
-            modifiers.move(len(modifiers) - 1, index + 1)
+            move_modifier(mesh_object, second, index + 1)
         else:
             record["cor"] = _install_cor(mesh_object, mod, index, centers, record)
             record["cor"]["signature"] = signature
@@ -609,7 +609,7 @@ def _install_cor(mesh_object, mod, index, centers, record):
     if info["centers_object"]:
         step[ids["Centers From Object"]] = True
         step[ids["Centers"]] = bpy.data.objects[info["centers_object"]]
-    modifiers.move(len(modifiers) - 1, index + 1)
+    move_modifier(mesh_object, step, index + 1)
     mod.show_viewport = False
     mod.show_render = False
     return info
@@ -680,9 +680,7 @@ def _restore(mesh_object, record):
             except (TypeError, ValueError, AttributeError):  # a value edited by hand into a wrong one
                 pass
     for target, name in enumerate(n for n in record["order"] if n in modifiers):
-        current = list(modifiers).index(modifiers[name])
-        if current != target:
-            modifiers.move(current, target)
+        move_modifier(mesh_object, modifiers[name], target)
     if record.get("active") and record["active"] in modifiers:
         modifiers.active = modifiers[record["active"]]
     cor = record.get("cor")
