@@ -487,7 +487,7 @@ def _bake(args, staging_folders):
     stage = setup.prepare(scene, meshes, args.method, "dqskin")
     if not keep_camera:                    # as render.py: framed on what is shown, whole range
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
-                            set_frame=stage.set_frame)
+                            set_frame=stage.pose)
     shown = [o.name for o in stage.objects]
     scene.frame_set(scene.frame_start)
     for name in shown:

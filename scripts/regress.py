@@ -368,7 +368,7 @@ def run_check(check, options, log=print):
     setup.configure(scene, "workbench", options.resolution, meshes=meshes)
     stage = setup.prepare(scene, meshes, check.method, check.skinner, check.blend_group)
     camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
-                        set_frame=stage.set_frame)
+                        set_frame=stage.pose)
 
     results = []
     os.makedirs(options.output, exist_ok=True)

@@ -339,7 +339,7 @@ def run(args, log=print):
     stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group, methods=args.methods)
     if not keep_camera:
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
-                        set_frame=stage.set_frame)
+                        set_frame=stage.pose)
     shard = f" (shard {args.shard} of {len(frames)} requested)" if args.shard else ""
     import bpy
 

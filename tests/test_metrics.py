@@ -143,19 +143,28 @@ def test_signed_volume_in_blocks_matches_the_plain_sum():
         assert np.array_equal(np.stack(metrics._columns(huge), axis=1), huge)
 
 
-def test_distance_to_segments_matches_brute_force():
+@pytest.mark.parametrize("count, bones", [(3000, 5), (1000, 160), (1500, 1)])  # 1000 x 160: two blocks
+def test_distance_to_segments_matches_brute_force(count, bones):
+    """Both ways it is computed (one pass per bone for many points, every bone at once for a joint's
+    few points on a rig of many bones, in blocks) give the brute force's distance and nearest point."""
     rng = np.random.default_rng(4)
-    points = rng.uniform(-2, 2, (3000, 3)).astype(np.float32)
-    heads = rng.uniform(-1, 1, (5, 3))
-    tails = heads + rng.uniform(-1, 1, (5, 3))
-    tails[3] = heads[3]  # a zero-length bone: the distance to its head
+    points = rng.uniform(-2, 2, (count, 3)).astype(np.float32)
+    heads = rng.uniform(-1, 1, (bones, 3))
+    tails = heads + rng.uniform(-1, 1, (bones, 3))
+    tails[bones // 2] = heads[bones // 2]  # a zero-length bone: the distance to its head
     p = points.astype(np.float64)
-    best = np.full(len(p), np.inf)
+    best, near = np.full(len(p), np.inf), np.zeros_like(p)
     for h, t in zip(heads, tails):
         s = t - h
         u = np.zeros(len(p)) if s @ s == 0 else np.clip((p - h) @ s / (s @ s), 0, 1)
-        best = np.minimum(best, np.linalg.norm(p - h - u[:, None] * s, axis=1))
+        on = h + u[:, None] * s
+        d = np.linalg.norm(p - on, axis=1)
+        near[d < best] = on[d < best]
+        best = np.minimum(best, d)
     np.testing.assert_allclose(metrics.distance_to_segments(points, heads, tails), best, rtol=1e-12)
+    distance, closest = metrics.closest_on_segments(points, heads, tails)
+    np.testing.assert_allclose(distance, best, rtol=1e-12)
+    np.testing.assert_allclose(closest, near, atol=1e-12)
     bad = points.copy()
     bad[7, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):

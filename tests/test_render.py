@@ -562,6 +562,33 @@ def test_sample_rig_with_dqskin_engine(tmp_path, method):
 
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
+def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bpy, monkeypatch):
+    """The auto camera poses the scene at up to 32 frames to see where the meshes go; for a comparison
+    each pose measured every copy (a Rigify character's bulge: 46 s of a 48 s one-frame render). Now
+    the sweep only re-skins the copies: no measure, and it still sees the elbow's copies bend."""
+    _load_render_script()
+    from batch import camera
+    from batch import scene as setup
+    from dqskin.blender import compare, sample_rigs
+
+    sample_rigs.build("elbow")
+    scene = bpy.context.scene
+    meshes = setup.skinned_meshes(scene)
+    stage = setup.prepare(scene, meshes, "compare", "dqskin")
+    measured = []
+    real = compare.measure
+    monkeypatch.setattr(compare, "measure", lambda *a, **k: measured.append(1) or real(*a, **k))
+    sweep = camera.swept_points(scene, stage.objects, [1, 28], set_frame=stage.pose)
+    assert measured == []
+    copies = [o for objs in stage.measured.values() for o in objs]
+    assert len(sweep) >= len(copies)
+    for track in sweep[:len(copies)]:                       # each copy bends: its two poses differ
+        assert np.abs(track[1] - track[0]).max() > 0.3
+    stage.set_frame(28)                                      # a rendered frame still measures each method
+    assert len(measured) == 3 and set(stage.volumes) == {"lbs", "dqs", "cor"}
+
+
+@pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
 def test_compare_takes_the_methods_and_cor_differs_from_dqs_on_the_elbow(tmp_path):
     """--methods lbs,cor shows those two; the elbow at 120 degrees: CoR's frame differs from DQS's
     (it bulges less), CoR alone renders, and CoR keeps more volume than LBS."""

@@ -6,7 +6,7 @@ The passes, as ``scripts/render.py`` runs them::
     meshes = skinned_meshes(scene, names)                 # the Armature-skinned meshes
     configure(scene, engine, resolution, meshes=meshes)   # engine, PNG, colour management
     stage = prepare(scene, meshes, method, skinner)       # previews / comparison / modifier flags
-    camera.frame_camera(scene, stage.objects, scene_range, set_frame=stage.set_frame)
+    camera.frame_camera(scene, stage.objects, scene_range, set_frame=stage.pose)
     for frame in frames:
         stage.set_frame(frame)                            # pose, re-skin, refresh labels
         frames.render_frame(scene, final_png)             # .partial, decoded, then renamed
@@ -198,6 +198,15 @@ class Stage:
             self.volumes = self._update(bpy.context.evaluated_depsgraph_get()) or {}
             bpy.context.view_layer.update()
 
+    def pose(self, frame):
+        """Pose the scene at ``frame`` and re-skin previews, without measuring (labels keep their text,
+        volumes are not read): what the camera's sweep over the frames needs (``set_frame=stage.pose``).
+        A comparison of a character measured at each of its 34 sweep frames took 46 s of a 48 s render."""
+        self.scene.frame_set(frame)
+        if self._update is not None:
+            self._update(bpy.context.evaluated_depsgraph_get(), measure=False)
+            bpy.context.view_layer.update()
+
     def positions(self):
         """``{key: (N, 3) float32 local positions}`` of the shown meshes at the current frame.
 
@@ -324,7 +333,9 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
     binds = [read_bind(obj) for obj in meshes]
     labels = {key: [compare.add_label(o, key, tuple(offset), scene) for o in objs] for key, objs in shown.items()}
 
-    def update(depsgraph):
+    def update(depsgraph, measure=True):
+        if not measure:  # Blender's modifiers deform by themselves; only the labels measure
+            return {}
         volumes = {}
         for key, objs in shown.items():
             for source, bind, obj, label in zip(meshes, binds, objs, labels[key]):
@@ -352,7 +363,7 @@ def _prepare_dqskin(scene, meshes, method, blend_group=None, methods=("lbs", "dq
     for obj in meshes:
         obj.hide_render = True
 
-    def update(depsgraph):
+    def update(depsgraph, measure=True):
         for obj in shown[method]:
             compare.update_method_preview(obj, method, depsgraph)
 
@@ -369,9 +380,11 @@ def _prepare_comparison(scene, meshes, methods=("lbs", "dqs", "cor")):
     shown = {m: [c.objects[m] for c in comparisons] for m in methods}
     labels = [comparisons[0].labels[m] for m in methods]                # shared by the meshes
 
-    def update(depsgraph):
+    def update(depsgraph, measure=True):
         volumes = {}
-        for comparison in compare.update_comparisons(comparisons, depsgraph):
+        for comparison in compare.update_comparisons(comparisons, depsgraph, measure=measure):
+            if not measure:
+                continue
             for m in methods:
                 if comparison.metrics[m].volume_ratio is not None:   # None: a flat mesh, no volume
                     volumes.setdefault(m, comparison.metrics[m].volume_ratio)

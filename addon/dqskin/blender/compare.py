@@ -286,6 +286,7 @@ class _RestData:
     rest_frames: dict = field(repr=False, default_factory=dict)
     tolerance: float = 0.0
     volume_undefined: str | None = None  # why the volume ratio cannot be measured
+    bulge_rest: dict = field(repr=False, default_factory=dict)  # joint index -> its region's rest nearest bones
 
     @property
     def closed(self) -> bool:
@@ -485,7 +486,7 @@ def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgra
     heads = [frames[n][0] for n in static.deforming]
     tails = [frames[n][1] for n in static.deforming]
     left_out = []
-    for joint in static.joints:
+    for index, joint in enumerate(static.joints):
         if joint.region is None or not len(joint.region):
             continue
         rest_head, rest_tail = static.rest_frames[joint.parent]
@@ -496,8 +497,12 @@ def _measure_bulge(result, mesh_object, bind, static, positions, frames, depsgra
         except metrics.Undefined:
             left_out.append(_zero_bones(frames, joint))
             continue
+        nearest = static.bulge_rest.get(index)
+        if nearest is None:  # the same at every frame of this bind: once
+            nearest = static.bulge_rest[index] = metrics.closest_on_segments(static.rest[joint.region], rest_heads,
+                                                                             rest_tails)
         bulge, shrink = metrics.joint_bulge(positions, static.rest, heads, tails, rest_heads, rest_tails, bend,
-                                            vertices=joint.region)
+                                            vertices=joint.region, rest_nearest=nearest)
         if bulge is None:
             continue
         if result.bulge is None or bulge > result.bulge:
@@ -943,21 +948,35 @@ def _comparison_of(comparison_or_mesh):
     return find_comparison(comparison_or_mesh)
 
 
-def update_comparisons(comparisons, depsgraph=None) -> list:
-    """:func:`update_comparison` of each (Comparisons or meshes), the shared labels written once."""
+def update_comparisons(comparisons, depsgraph=None, measure=True) -> list:
+    """:func:`update_comparison` of each (Comparisons or meshes), the shared labels written once.
+
+    ``measure=False``: only re-skin the copies and put the labels under them again, with their last
+    text (no metrics, no heat map): what a camera needs to see where the copies go over the frames,
+    at a fraction of the cost (a character's bulge measure is most of an update)."""
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    updated = [update_comparison(c, depsgraph=depsgraph, relabel=False) for c in comparisons]
+    if measure:
+        updated = [update_comparison(c, depsgraph=depsgraph, relabel=False) for c in comparisons]
+    else:
+        updated = [_comparison_of(c) for c in comparisons]
+        for given, comparison in zip(comparisons, updated):
+            if comparison is None or not all(_alive(o) for o in comparison.objects.values()):
+                raise SkinningError(f"{getattr(given, 'name', given)}: its comparison or a copy of it is gone; "
+                                    "remove the comparison and compare again")
+            for method, obj in comparison.objects.items():
+                update_method_preview(obj, method, depsgraph)
     relabelled = set()
     for comparison in updated:
         if not comparison.group or comparison.group not in relabelled:
             relabelled.add(comparison.group)
-            _relabel(comparison)
+            _relabel(comparison, text=measure)
     return updated
 
 
-def _relabel(comparison):
+def _relabel(comparison, text=True):
     """Write the labels of ``comparison``: its own numbers, or with meshes compared together, a
-    line per mesh from each one's last stored metrics; each label under its method's copies."""
+    line per mesh from each one's last stored metrics; each label under its method's copies
+    (``text=False``: only put them there)."""
     if comparison.group:
         copies, labels = _made_for(comparison.group)
         labels = {m: labels.get(m) or comparison.labels.get(m) for m in set(labels) | set(comparison.labels)}
@@ -968,7 +987,9 @@ def _relabel(comparison):
         if label is None or not _alive(label):
             continue
         shown = [o for o in copies if o.get(_ROLE) == method and _alive(o)]
-        if len(members) == 1:
+        if not text:
+            pass
+        elif len(members) == 1:
             measured = comparison.metrics.get(method) if members[0] == comparison.source else None
             measured = measured or _stored_metrics(shown[0] if shown else None)[0]
             if measured is None:

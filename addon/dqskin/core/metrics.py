@@ -246,16 +246,61 @@ def joint_vertices(weights, parents, balance=0.4, share=0.5, ring_width=0.1, lea
     return out
 
 
+# Points per block of :func:`_nearest_segment`, times the bones: (block, B, 3) float64 temporaries of at
+# most a few MB, whatever the rig (Rigify's 160 deforming bones, or a long mesh on two bones).
+_PAIRS_PER_BLOCK = 1 << 17
+# Below this many points :func:`distance_to_segments` takes every bone at once (about 26 ns a point and
+# bone here), from it one pass per bone (about 20 us a bone, plus 10 ns a point): measured on 200 to
+# 100k points and 1 to 160 bones.
+_FEW_POINTS = 1024
+
+
+def _segments(heads, tails):
+    heads, tails = _points(heads, "heads"), _points(tails, "tails")
+    if heads.shape != tails.shape or len(heads) == 0:
+        raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
+    return heads, tails
+
+
+def _nearest_segment(p, heads, tails):
+    """``(squared distance (N,), segment (N,) int, t (N,))`` of each point ``p`` (N, 3) float64 to the
+    nearest segment ``heads[b] -> tails[b]`` and the parameter of its nearest point there (the first
+    segment on a tie): every segment at once, per block of points, in structure of arrays ((n, B) per
+    component: no Python loop over the bones, which Rigify has 160 of)."""
+    seg = tails - heads
+    length2 = np.einsum("bi,bi->b", seg, seg)
+    inv = np.divide(1.0, length2, out=np.zeros_like(length2), where=length2 > 0.0)  # a point bone: t = 0
+    n = len(p)
+    best, which, along = np.empty(n), np.empty(n, np.int64), np.empty(n)
+    step = max(1, _PAIRS_PER_BLOCK // len(heads))
+    for a in range(0, n, step):
+        q = p[a : a + step]
+        d = [np.subtract.outer(q[:, c], heads[:, c]) for c in range(3)]  # (n, B) each: p - head
+        t = d[0] * seg[:, 0]
+        t += d[1] * seg[:, 1]
+        t += d[2] * seg[:, 2]
+        t *= inv
+        np.clip(t, 0.0, 1.0, out=t)
+        d2 = np.zeros_like(t)
+        for c in range(3):
+            d[c] -= t * seg[:, c]
+            d2 += d[c] * d[c]
+        j = np.argmin(d2, axis=1)
+        rows = np.arange(len(j))
+        best[a : a + step], which[a : a + step], along[a : a + step] = d2[rows, j], j, t[rows, j]
+    return best, which, along
+
+
 def distance_to_segments(points, heads, tails) -> np.ndarray:
     """(N,) distance of each point from the nearest of the segments ``heads[i] -> tails[i]`` ((B, 3) each).
 
     With the posed bones, the largest value over the mesh, divided by the same at rest, measures
     the bulge: 1 for a rigid limb, above 1 where the surface swells away from the skeleton.
     """
+    heads, tails = _segments(heads, tails)
+    if len(heads) > 1 and len(points) < _FEW_POINTS:  # a joint's region of a large rig: all bones at once
+        return np.sqrt(_nearest_segment(_points(points), heads, tails)[0])
     x, y, z = _columns(points)
-    heads, tails = _points(heads, "heads"), _points(tails, "tails")
-    if heads.shape != tails.shape or len(heads) == 0:
-        raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
     # Squared distances in structure of arrays (one pass per bone and component, no (N, 3)
     # temporaries), the square root once at the end (it keeps the order: the same minimum).
     n = len(x)
@@ -287,22 +332,9 @@ def distance_to_segments(points, heads, tails) -> np.ndarray:
 def closest_on_segments(points, heads, tails) -> tuple:
     """``(distance (N,), closest (N, 3))``: each point's distance from the nearest segment
     ``heads[i] -> tails[i]`` ((B, 3) each) and the nearest point on it (float64)."""
-    p = _points(points)
-    heads, tails = _points(heads, "heads"), _points(tails, "tails")
-    if heads.shape != tails.shape or len(heads) == 0:
-        raise ValueError("heads and tails must be (B, 3) with the same B >= 1")
-    best = np.full(len(p), np.inf)
-    closest = np.zeros_like(p)
-    for head, tail in zip(heads, tails):                      # B is small; N is the long axis
-        seg = tail - head
-        length2 = float(seg @ seg)
-        t = np.clip((p - head) @ seg / length2, 0.0, 1.0) if length2 > 0.0 else np.zeros(len(p))
-        on = head + t[:, None] * seg
-        d = np.linalg.norm(p - on, axis=1)
-        nearer = d < best
-        best[nearer] = d[nearer]
-        closest[nearer] = on[nearer]
-    return best, closest
+    heads, tails = _segments(heads, tails)
+    d2, which, t = _nearest_segment(_points(points), heads, tails)
+    return np.sqrt(d2), heads[which] + t[:, None] * (tails - heads)[which]
 
 
 def open_boundary(triangles, points=None) -> tuple:
@@ -399,7 +431,7 @@ def outer_side(rest_points, rest_closest, bend, min_bend_degrees=1.0) -> np.ndar
 
 
 def joint_bulge(points, rest_points, heads, tails, rest_heads, rest_tails, bend, vertices=None,
-                floor=1e-6) -> tuple:
+                floor=1e-6, rest_nearest=None) -> tuple:
     """``(bulge, shrink)`` of a joint: the largest and the smallest ``d' / d - 1`` on its outer side.
 
     d : each vertex's rest distance from the bones (``rest_heads`` -> ``rest_tails``, (B, 3));
@@ -408,6 +440,8 @@ def joint_bulge(points, rest_points, heads, tails, rest_heads, rest_tails, bend,
     :func:`outer_side` of ``bend`` (:func:`bend_direction`). Vertices with ``d <= floor`` times
     the largest d (on a bone) are left out. A positive bulge is the DQS swelling on the outside
     of a bend; a negative shrink is the LBS collapse. ``(None, None)`` when no vertex qualifies.
+    ``rest_nearest``: :func:`closest_on_segments` of the measured rest points on the rest bones,
+    when the caller keeps it for every frame (it depends on the rest pose only).
     """
     posed = _points(points)
     rest = _points(rest_points, "rest_points")
@@ -416,7 +450,7 @@ def joint_bulge(points, rest_points, heads, tails, rest_heads, rest_tails, bend,
     if vertices is not None:
         vertices = np.asarray(vertices, dtype=np.int64).reshape(-1)
         posed, rest = posed[vertices], rest[vertices]
-    d_rest, closest = closest_on_segments(rest, rest_heads, rest_tails)
+    d_rest, closest = rest_nearest if rest_nearest is not None else closest_on_segments(rest, rest_heads, rest_tails)
     d_posed = distance_to_segments(posed, heads, tails)
     keep = d_rest > floor * (float(d_rest.max()) if len(d_rest) else 0.0)
     keep &= outer_side(rest, closest, bend)
