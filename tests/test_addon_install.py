@@ -717,6 +717,33 @@ if __name__ != "__main__":
         assert ui._registered == []
 
 
+    def test_a_second_copy_is_refused_while_one_is_enabled(bpy, tmp_path, monkeypatch):
+        """The legacy add-on and the extension both enabled took each other's classes over, and disabling
+        one took ``Object.dqskin`` from the other (its Bind then failed with an internal error). The second
+        copy now refuses to register, naming the first, and registers once the first is off."""
+        import importlib
+
+        import dqskin
+
+        shutil.copytree(PACKAGE_DIR, tmp_path / "dqskin_second", ignore=shutil.ignore_patterns("__pycache__"))
+        monkeypatch.syspath_prepend(str(tmp_path))
+        second = importlib.import_module("dqskin_second")
+        dqskin.register()
+        try:
+            with pytest.raises(RuntimeError, match="already enabled as 'dqskin'.*disable and remove that copy"):
+                second.register()
+            assert bpy.types.DQSKIN_OT_bind.__module__.startswith("dqskin.")  # the first copy's, untouched
+            assert hasattr(bpy.types.Object, "dqskin")
+        finally:
+            dqskin.unregister()
+        second.register()
+        try:
+            assert bpy.types.DQSKIN_OT_bind.__module__.startswith("dqskin_second.")
+        finally:
+            second.unregister()
+        assert not hasattr(bpy.types.Object, "dqskin")
+
+
 if __name__ == "__main__":
     # Run by Python (``test_addon_install.py --probe ...``) or by Blender
     # (``blender -b --python test_addon_install.py -- --probe ...``).

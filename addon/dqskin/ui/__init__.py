@@ -46,12 +46,32 @@ def modules():
     return [importlib.import_module("." + name, __package__) for name in MODULE_NAMES]
 
 
+def _other_copy(classes):
+    """The package of another enabled copy of DQ Skin (the legacy add-on beside the extension, or two
+    extension repositories), from a class of ours that Blender already has from elsewhere; else None."""
+    root = __package__.rpartition(".")[0]
+    for cls in classes:
+        there = getattr(bpy.types, cls.__name__, None)
+        module = getattr(there, "__module__", "") or ""
+        if there is not None and there is not cls and module.rpartition(".ui")[0] not in ("", root):
+            return module.rpartition(".ui")[0]
+    return None
+
+
 def register():
     if _registered:
         # Registered twice without unregister (a script calling register() again):
         # start clean instead of failing on "already registered".
         unregister()
-    for module in modules():
+    loaded = modules()
+    other = _other_copy([cls for module in loaded for cls in module.classes])
+    if other is not None:
+        # Two copies would take each other's operators and properties over, and disabling one would
+        # take Object.dqskin away from the other (its Bind then failed with an internal error).
+        raise RuntimeError(f"DQ Skin is already enabled as '{other}' (the legacy add-on or another "
+                           "extension): disable and remove that copy in Preferences > Add-ons, then "
+                           "enable this one")
+    for module in loaded:
         step = "classes"
         try:
             for cls in module.classes:
