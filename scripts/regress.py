@@ -699,9 +699,12 @@ def options_from(args):
     output = _validated(validate.output_folder, args.output or settings.get("output", os.path.join("out", "regress")),
                         "--output" if args.output or not args.config else f"{args.config}: output")
     references = os.path.abspath(args.references or settings.get("references", REFERENCES))
+    where = "--references" if args.references or not args.config else f"{args.config}: references"
     if os.path.exists(references) and not os.path.isdir(references):
-        where = "--references" if args.references or not args.config else f"{args.config}: references"
         raise ConfigError(f"{where}: '{references}' is a file, not a folder of reference images")
+    update = args.update or os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0")
+    if update:  # it writes there: refused before anything renders, as --output is
+        _validated(validate.output_folder, references, where)
     if args.verdicts:
         _validated(validate.output_file, args.verdicts, "--verdicts", ".json")
     resolution = settings.get("resolution", (320, 240))
@@ -719,7 +722,7 @@ def options_from(args):
         fail_threshold=_pick(args.fail_threshold, settings, "fail_threshold", 0.016),
         fail_percent=_pick(args.fail_percent, settings, "fail_percent", 1.0),
         geometry_tolerance=_pick(args.geometry_tolerance, settings, "geometry_tolerance", 1e-4),
-        update=args.update or os.environ.get("DQSKIN_TEST_UPDATE", "") not in ("", "0"),
+        update=update,
         geometry_only=args.geometry_only,
     )
     return checks, options

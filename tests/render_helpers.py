@@ -139,15 +139,17 @@ def bridge_available():
     return True
 
 
-def tiny_tmpfs(folder, size):
-    """Mount a tmpfs of ``size`` (e.g. ``"24k"``) on the new ``folder``; returns a callable that
-    unmounts it. Skips the test without root or mount rights."""
+def tiny_tmpfs(folder, size, read_only=False):
+    """Mount a tmpfs of ``size`` (e.g. ``"24k"``) on the new ``folder`` (``read_only``: mounted read-only,
+    which root cannot write either, unlike a chmod); returns a callable that unmounts it. Skips the test
+    without root or mount rights."""
     import pytest
 
     folder.mkdir()
     if shutil.which("mount") is None or os.geteuid() != 0:
         pytest.skip("a tiny tmpfs needs root")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+    options = f"size={size}" + (",ro" if read_only else "")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(folder)],
                           capture_output=True)
     if made.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")

@@ -271,6 +271,23 @@ def test_a_full_temporary_folder_does_not_change_the_verdicts(blends, tmp_path):
     assert not list((tmp_path / "out2").rglob("*.partial"))
 
 
+def test_update_into_a_read_only_reference_folder_is_refused_before_rendering(blends, tmp_path):
+    """--update writes the references: a folder that cannot be written was found only after every check
+    had rendered (exit 1, a render left, no report). Now it is one line and exit 2 before any render."""
+    refs = tmp_path / "refs"
+    unmount = tiny_tmpfs(refs, "64k", read_only=True)
+    try:
+        result = run_script(REGRESS, "--config", _config(tmp_path / "a.toml", [_check("tiny/dqs", blends["tiny"])],
+                                                         refs),
+                            "--output", tmp_path / "out", "--update", "--resolution", "32x24")
+    finally:
+        unmount()
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "references" in lines[0] and "cannot write" in lines[0], result.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path):
     refs = tmp_path / "refs"
     good = _check("tiny/good", blends["tiny"])
