@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -366,6 +367,14 @@ def write_bundle(bundle, template, values, assets):
     return bundle
 
 
+def _note_python(python):
+    """A line when the workers' Python (``--python``) is not an executable here: the bundle is still
+    written (a farm's workers may have it where this machine has not), but a local ``run`` fails."""
+    if not (os.path.isfile(python) and os.access(python, os.X_OK)):
+        print(f"note: --python {python} is not an executable on this machine; the workers must have it "
+              "(a local 'farm.py run' of this bundle fails)")
+
+
 def command_bundle(args):
     if args.chunk < 1:
         raise FarmError(f"--chunk: {args.chunk}; a chunk holds at least 1 frame")
@@ -402,6 +411,7 @@ def command_bundle(args):
     assets = {"inputs": {"filenames": [definition], "directories": inputs},   # a rig's .toml may name a glTF
               "outputs": {"directories": [output]}}
     write_bundle(bundle, template, values, assets)
+    _note_python(args.python)
     count = last - first + 1
     size = min(args.chunk, count)
     rest = f" (the last of {count % size})" if count % size else ""
@@ -432,6 +442,7 @@ def command_bundle_regress(args):
                          "directories": [references, SCRIPTS, os.path.join(REPO, "addon")]},
               "outputs": {"directories": [output]}}
     write_bundle(bundle, template, values, assets)
+    _note_python(args.python)
     print(f"wrote {bundle}: {len(rigs) * len(methods)} check tasks ({len(rigs)} rigs x {len(methods)} methods), "
           f"then Merge")
     return EXIT_OK
@@ -599,6 +610,10 @@ def mapping_rules(values, maps):
         {"source_path_format": "POSIX", "source_path": s, "destination_path": d} for s, d in rules]}
 
 
+# A task's reason for failing, as render.py and regress.py print it ("render.py: error: ...").
+_ERROR_LINE = re.compile(r"^\S+\.py: error: ")
+
+
 def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
     """``openjd run --step NAME``; prints a line per task; returns (status, failed task or None)."""
     command = [openjd, "run", os.path.join(bundle, "template.yaml"), "--step", name, "--no-run-dependencies"]
@@ -606,7 +621,7 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
         command += ["-p", f"{key}={value}"]
     if rules["path_mapping_rules"]:
         command += ["--path-mapping-rules", json.dumps(rules)]
-    task, params, started, failed = 0, None, None, None
+    task, params, started, failed, said = 0, None, None, None, None
     with open(log_path, "a", encoding="utf-8") as log:
         log.write("$ " + " ".join(command) + "\n")
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -616,7 +631,9 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                 log.write(raw)
                 line = raw.rstrip("\n").split("\t", 1)[-1]
                 if line.startswith("--------- Running Task"):
-                    task, params = task + 1, []
+                    task, params, said = task + 1, [], None
+                elif said is None and _ERROR_LINE.match(line):
+                    said = line.strip()  # the task's own one-line reason (render.py / regress.py)
                 elif params is not None and "(" in line and ") = " in line:
                     params.append(line.split("(", 1)[0] + "=" + line.split(") = ", 1)[1])
                 elif line.startswith("Command started as pid:"):
@@ -631,7 +648,7 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                     state = "done" if code == "0" else f"FAILED (exit {code})"
                     print(f"[{name}] task {task}/{total or '?'} {state} in {elapsed:.1f} s", flush=True)
                     if code != "0":
-                        failed = f"task {task} ({label})"
+                        failed = f"task {task} ({label})" + (f": {said}" if said else "")
                 elif "ERROR executing action" in line and failed is None:
                     failed = f"task {task}"
                 elif echo and line.strip() and params is None and not line.startswith(("---", "===", "Phase:")):

@@ -306,7 +306,19 @@ def test_a_failed_task_fails_the_run_and_is_named(tmp_path, tiny_blend):
     result = _bundle("run", bundle)
     assert result.returncode == 1, result.stdout + result.stderr
     assert "farm.py: error: step Render failed at task 1 (Frame=1-6)" in result.stderr, result.stderr
+    # the task's own reason, not only the log's path
+    assert f"render.py: error: {blend}: no such file" in result.stderr, result.stderr
     assert "[Assemble]" not in result.stdout                    # nothing after the failed step
+
+
+@needs_openjd
+def test_a_bundle_for_a_python_this_machine_has_not_says_so(tmp_path, tiny_blend):
+    """--python names the workers' Python, which need not exist here: the bundle is written, with a note."""
+    made = _bundle("bundle", tiny_blend, "--frames", "1-2", "--chunk", "2", "--output", tmp_path / "out", "--bundle",
+                   tmp_path / "bundle", "--method", "lbs", "--python", "/opt/farm/bin/python")
+    assert made.returncode == 0, made.stderr
+    assert "note: --python /opt/farm/bin/python is not an executable on this machine" in made.stdout
+    assert (tmp_path / "bundle" / "template.yaml").is_file()
 
 
 @pytest.mark.slow
