@@ -13,6 +13,7 @@ A script imports it after putting its own folder on ``sys.path``: under
 (``__file__`` is set both by ``python scripts/x.py`` and by Blender's ``--python``.)
 """
 import os
+import re
 import sys
 
 SCRIPTS = os.path.dirname(os.path.abspath(__file__))
@@ -61,6 +62,46 @@ def blender_error_text(error):
     """One line for a RuntimeError raised by a Blender operator: the last line, without 'Error: '."""
     reason = (str(error).strip().splitlines() or ["unknown error"])[-1]
     return reason.removeprefix("Error: ")
+
+
+# A .blend's header: "BLENDER-v402" (before 5.0: pointer size, endianness, 3 digits) or
+# "BLENDER17-01v0500" (5.0: header size, format, 4 digits). Zstandard-compressed files (Blender's
+# default compression) hold it in their first block's literals, so it is searched for, not parsed.
+_BLEND_HEADER = re.compile(rb"BLENDER(?:[-_][vV](\d)(\d\d)|\d\d-\d\d[vV](\d\d)(\d\d))")
+
+
+def blend_saved_by(path):
+    """(major, minor) of the Blender that saved the .blend ``path``, read from its header, or None."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+        if head[:2] == b"\x1f\x8b":  # gzip (Blender before 3.0)
+            import gzip
+
+            with gzip.open(path, "rb") as f:
+                head = f.read(64)
+    except OSError:
+        return None
+    found = _BLEND_HEADER.search(head)
+    if found is None:
+        return None
+    major, minor = (found.group(1), found.group(2)) if found.group(1) else (found.group(3), found.group(4))
+    return int(major), int(minor)
+
+
+def open_error_text(path, error):
+    """:func:`blender_error_text` of a failed ``open_mainfile``, and, when the file was saved by a newer
+    Blender than this one (which reads it as "not a blend file"), which one."""
+    text = blender_error_text(error)
+    try:
+        import bpy
+    except ImportError:
+        return text
+    saved = blend_saved_by(path)
+    if saved is not None and saved > tuple(bpy.app.version[:2]):
+        text += (f"; it was saved by Blender {saved[0]}.{saved[1]}, newer than this Blender "
+                 f"{bpy.app.version_string}: open it with {saved[0]}.{saved[1]} or later")
+    return text
 
 
 class quiet:

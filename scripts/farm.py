@@ -151,7 +151,7 @@ def blend_frame_range(path, method=None):
             bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
     except RuntimeError as error:
         raise FarmError(f"{path}: cannot be opened as a .blend file "
-                        f"({_script_support.blender_error_text(error)})")
+                        f"({_script_support.open_error_text(path, error)})")
     from batch import scene as setup
 
     scene = bpy.context.scene

@@ -357,7 +357,7 @@ def run_check(check, options, log=print):
                 bpy.ops.wm.open_mainfile(filepath=check.file, load_ui=False)
         except RuntimeError as error:
             raise CheckError(f"{check.file}: cannot be opened as a .blend file "
-                             f"({_script_support.blender_error_text(error)})")
+                             f"({_script_support.open_error_text(check.file, error)})")
         scene = bpy.context.scene
         meshes = setup.skinned_meshes(scene, check.objects)
         if not meshes:

@@ -176,7 +176,7 @@ def open_source(source):
                 bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
         except RuntimeError as error:
             raise UsageError(f"{source}: cannot be opened as a .blend file "
-                             f"({_script_support.blender_error_text(error)})")
+                             f"({_script_support.open_error_text(path, error)})")
         return _stem(path), bpy.context.scene, None
     try:
         from dqskin.blender import sample_rigs

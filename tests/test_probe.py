@@ -5,6 +5,7 @@ the real scripts; each failed before its fix.
 """
 import os
 import subprocess
+import sys
 
 import pytest
 
@@ -42,9 +43,11 @@ def blends(tmp_path_factory):
     subprocess.run([PYTHON, "-c", _ZERO_SCALE, str(zero)], check=True, capture_output=True, timeout=120,
                    env={**os.environ, "PYTHONPATH": str(RENDER.parents[1] / "addon")})
     (folder / "random.blend").write_bytes(os.urandom(4000))
+    # A file from a Blender to come (9.9): its header, then what no Blender here can read.
+    (folder / "future.blend").write_bytes(b"BLENDER17-01v0909" + bytes(4000))
     (folder / "folder.blend").mkdir()
     return {"tiny": build_blend(folder / "tiny.blend"), "zero": zero, "random": folder / "random.blend",
-            "folder": folder / "folder.blend"}
+            "folder": folder / "folder.blend", "future": folder / "future.blend"}
 
 
 # --- API --------------------------------------------------------------------------------------
@@ -103,8 +106,8 @@ def test_slerp_pose_refuses_a_nan_factor_by_name(addon):
 
 # --- render.py ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["folder", "random", "output_file", "output_under_file", "frames_empty",
-                                  "objects_empty"])
+@pytest.mark.parametrize("case", ["folder", "random", "future", "output_file", "output_under_file",
+                                  "frames_empty", "objects_empty"])
 def test_render_refuses_in_one_line_before_any_work(blends, tmp_path, case):
     out = tmp_path / "out"
     (tmp_path / "afile").write_text("x")
@@ -112,6 +115,8 @@ def test_render_refuses_in_one_line_before_any_work(blends, tmp_path, case):
         "folder": ((blends["folder"], "-o", out), "folder.blend: is a folder, not a .blend file"),  # "no such file"
         # Blender's own "Error: File format ..." line came first, on stdout
         "random": ((blends["random"], "-o", out), "random.blend: cannot be opened as a .blend file (File format"),
+        # 4.2 reads a 5.0 file as "not a blend file": now it says which Blender saved it
+        "future": ((blends["future"], "-o", out), "it was saved by Blender 9.9, newer than this Blender"),
         "output_file": ((blends["tiny"], "-o", tmp_path / "afile"),           # was "[Errno 17] File exists"
                         f"--output: '{tmp_path / 'afile'}' is a file, not a folder; give a folder"),
         "output_under_file": ((blends["tiny"], "-o", tmp_path / "afile" / "x"),
@@ -290,3 +295,15 @@ def test_an_armature_without_bones_is_named_as_such(addon, rig):
     rig["mesh"].modifiers["Armature"].object = empty
     with pytest.raises(SkinningError, match="its armature 'NoBones' has no bones; add bones"):
         skin(rig["mesh"], "dqs")
+
+
+def test_the_blender_that_saved_a_file_is_read_from_its_header(bpy, tmp_path):
+    """Saved here (compressed or not, Zstandard in 4.x and 5.0): this Blender's version; not a .blend: None."""
+    sys.path.insert(0, str(RENDER.parent))
+    import _script_support
+
+    for compress in (False, True):
+        path = tmp_path / f"saved_{compress}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=compress)
+        assert _script_support.blend_saved_by(str(path)) == tuple(bpy.app.version[:2]), compress
+    assert _script_support.blend_saved_by(str(RENDER)) is None
