@@ -370,7 +370,7 @@ def write_bundle(bundle, template, values, assets):
 def _note_python(python):
     """A line when the workers' Python (``--python``) is not an executable here: the bundle is still
     written (a farm's workers may have it where this machine has not), but a local ``run`` fails."""
-    if not (os.path.isfile(python) and os.access(python, os.X_OK)):
+    if shutil.which(python) is None:  # (a bare name, "python3", is looked up on the PATH, as openjd does)
         print(f"note: --python {python} is not an executable on this machine; the workers must have it "
               "(a local 'farm.py run' of this bundle fails)")
 

@@ -562,7 +562,8 @@ def test_sample_rig_with_dqskin_engine(tmp_path, method):
 
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")
-def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bpy, monkeypatch):
+@pytest.mark.parametrize("skinner", ["dqskin", "modifier"])
+def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bpy, monkeypatch, skinner):
     """The auto camera poses the scene at up to 32 frames to see where the meshes go; for a comparison
     each pose measured every copy (a Rigify character's bulge: 46 s of a 48 s one-frame render). Now
     the sweep only re-skins the copies: no measure, and it still sees the elbow's copies bend."""
@@ -574,7 +575,8 @@ def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bp
     sample_rigs.build("elbow")
     scene = bpy.context.scene
     meshes = setup.skinned_meshes(scene)
-    stage = setup.prepare(scene, meshes, "compare", "dqskin")
+    stage = setup.prepare(scene, meshes, "compare", skinner)
+    methods = {"dqskin": {"lbs", "dqs", "cor"}, "modifier": {"lbs", "dqs"}}[skinner]
     measured = []
     real = compare.measure
     monkeypatch.setattr(compare, "measure", lambda *a, **k: measured.append(1) or real(*a, **k))
@@ -584,8 +586,12 @@ def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bp
     assert len(sweep) >= len(copies)
     for track in sweep[:len(copies)]:                       # each copy bends: its two poses differ
         assert np.abs(track[1] - track[0]).max() > 0.3
+    labels = [o for o in stage.objects if o.type == 'FONT']
+    stage.pose(28)
+    placed = [tuple(o.location) for o in labels]
     stage.set_frame(28)                                      # a rendered frame still measures each method
-    assert len(measured) == 3 and set(stage.volumes) == {"lbs", "dqs", "cor"}
+    assert len(measured) == len(methods) and set(stage.volumes) == methods
+    assert [tuple(o.location) for o in labels] == pytest.approx(placed)  # the sweep saw them where they go
 
 
 @pytest.mark.skipif(not bridge_available(), reason="dqskin.blender.preview not available yet")

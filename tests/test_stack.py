@@ -978,6 +978,25 @@ def test_a_slot_more_never_writes_over_a_users_attribute(addon, capsys):
     np.testing.assert_array_equal(kept, values)
 
 
+def test_a_linked_duplicate_follows_a_slot_more_with_its_original(addon, capsys):
+    """Alt+D shares the mesh: the object refreshed first writes the new slot's attributes, which the other
+    must take as dqskin's own, not as a user's (it stayed at the old slots, stale, and Apply refused)."""
+    arm, mesh, low = _two_slot_rig()
+    stack.apply_to_stack(mesh, "cor")
+    twin = mesh.copy()  # Alt+D: the same mesh data, and a copy of the record
+    twin.name = "Twin"
+    bpy.context.scene.collection.objects.link(twin)
+    bpy.context.view_layer.update()
+    mesh.vertex_groups["b2"].add(low[:6], 0.5, "REPLACE")  # a slot more, for both
+    bpy.context.view_layer.update()
+    assert stack.stack_state(mesh)["cor"]["slots"] == stack.stack_state(twin)["cor"]["slots"] == 3
+    assert not stack.centers_are_stale(twin)
+    assert "rename them" not in capsys.readouterr().out
+    stack.apply_to_stack(twin, "cor")  # (refused before, naming the original's slot attributes)
+    for obj in (mesh, twin):
+        assert rigs.max_error(evaluated_positions(obj), skin(obj, "cor"), diag(obj)) <= TOL, obj.name
+
+
 def test_a_long_recomputation_after_a_weight_edit_is_said_on_the_console(addon, capsys, monkeypatch):
     """The handler that recomputes the centres after a weight edit freezes Blender while it runs: a second
     or more is said in one line (headless there is no progress cursor to show)."""

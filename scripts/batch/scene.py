@@ -178,8 +178,9 @@ class Stage:
 
     ``objects`` are what the camera frames; ``measured`` maps a label ("lbs", "dqs", ...) to the
     objects whose deformed positions a geometry check reads, in the order of ``sources`` (the
-    user's meshes). ``update(depsgraph)`` re-skins and measures after the scene is posed; it
-    returns ``{label: volume ratio}`` (compare only), kept in ``volumes`` for the progress line.
+    user's meshes). ``update(depsgraph, measure=True)`` re-skins and measures after the scene is
+    posed; it returns ``{label: volume ratio}`` (compare only), kept in ``volumes`` for the progress
+    line. With ``measure=False`` (:meth:`pose`) it only re-skins and keeps the labels under the copies.
     """
 
     def __init__(self, scene, objects, measured, update=None):
@@ -334,11 +335,12 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
     labels = {key: [compare.add_label(o, key, tuple(offset), scene) for o in objs] for key, objs in shown.items()}
 
     def update(depsgraph, measure=True):
-        if not measure:  # Blender's modifiers deform by themselves; only the labels measure
-            return {}
         volumes = {}
         for key, objs in shown.items():
             for source, bind, obj, label in zip(meshes, binds, objs, labels[key]):
+                if not measure:  # Blender's modifiers deform by themselves: the labels only follow them
+                    compare.show_metrics(label, key, None, obj)
+                    continue
                 measured = compare.measure(source, evaluated_positions(obj, depsgraph), depsgraph, bind=bind)
                 compare.show_metrics(label, key, measured, obj)
                 if measured.volume_ratio is not None:           # None: a flat mesh, no volume

@@ -735,8 +735,10 @@ def add_label(shown, method, offset, scene=None):
 
 
 def show_metrics(label, method, measured, shown):
-    """Write ``measured`` (from :func:`measure`) into ``label`` and keep it under ``shown``."""
-    label.data.body = _label_text(method, measured)
+    """Write ``measured`` (from :func:`measure`) into ``label`` and keep it under ``shown``; with
+    ``measured`` None, only keep it there (its text as it was)."""
+    if measured is not None:
+        label.data.body = _label_text(method, measured)
     _place_label(label, shown)
 
 

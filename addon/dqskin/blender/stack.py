@@ -516,16 +516,18 @@ def _made_by_dqskin(modifier):
 
 
 def attribute_clash(mesh_object, state):
-    """Names of the mesh's attributes that the CoR deformer would write over (its per-slot names), other
-    than those of dqskin's own stack (``state``); none for mesh data dqskin does not write to."""
+    """Names of the mesh's attributes that have the CoR deformer's per-slot names, other than those of
+    dqskin's own stacks on this mesh data (``state``, and a linked duplicate's: Alt+D shares the mesh, and
+    the one refreshed first writes the slots both read); none for mesh data dqskin does not write to."""
     mesh = mesh_object.data
     if mesh.library is not None or mesh.override_library is not None:
         return []
     ours = set(((state or {}).get("cor") or {}).get("slot_attributes") or ())
+    for obj, cor in _cor_records():
+        if obj.data is mesh:
+            ours.update(cor.get("slot_attributes") or ())
     prefixes = (gn_cor.SLOT_BONE_ATTRIBUTE + "_", gn_cor.SLOT_WEIGHT_ATTRIBUTE + "_")
     return sorted(a.name for a in mesh.attributes if a.name.startswith(prefixes) and a.name not in ours)
-
-
 
 
 def _install_cor(mesh_object, mod, index, centers, record):
@@ -613,40 +615,6 @@ def _install_cor(mesh_object, mod, index, centers, record):
     mod.show_viewport = False
     mod.show_render = False
     return info
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def _drop_made_centres(mesh_object):
@@ -768,28 +736,3 @@ def remove_from_stack(mesh_object, keep_centres=False):
     _drop_record(mesh_object)
     mesh_object.update_tag()
     return True
-
-
-# --------------------------------------------------------------------------------------------
-# The CoR deformer's copy of the weights, kept current while the add-on is installed
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-

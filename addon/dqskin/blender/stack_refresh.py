@@ -71,14 +71,15 @@ def refresh_weights(mesh_object):
             collection = bpy.data.collections.get(cor.get("collection") or "")
             if collection is None or not all(h is not None and cor_parts.own_helper(h, arm) for h in helpers):
                 return None  # a helper or the rig's collection deleted or replaced by hand: Apply again
-            clash = stack.attribute_clash(mesh_object, record)  # the new slots' names: never over a user's attribute
+            clash = stack.attribute_clash(mesh_object, record)  # never over a user's attribute (Apply's rule)
             if clash:
                 if _CLASHES.get(key) != clash:  # (said once, not at every update)
                     _CLASHES[key] = clash
                     print(f"dqskin: {mesh_object.name}: the edited weights need {k} CoR slots, and its attributes "
-                          f"{', '.join(clash)} have the names their copy would take; rename them, then apply "
-                          "again (the deformer keeps the old copy of the weights until then)")
+                          f"{', '.join(clash)} have the names of DQ Skin's slot attributes; rename them, then "
+                          "apply again (the deformer keeps the old copy of the weights until then)")
                 return None
+            _CLASHES.pop(key, None)  # (a clash that comes back is said again)
             table = cor_parts.bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
             cor["table"] = table.name
             gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_of(arm, bones), helpers, k, table=table)

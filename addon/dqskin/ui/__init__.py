@@ -53,8 +53,8 @@ def _other_copy(classes):
     for cls in classes:
         there = getattr(bpy.types, cls.__name__, None)
         module = getattr(there, "__module__", "") or ""
-        if there is not None and there is not cls and module.rpartition(".ui")[0] not in ("", root):
-            return module.rpartition(".ui")[0]
+        if there is not None and there is not cls and ".ui." in module and not module.startswith(root + "."):
+            return module.split(".ui.")[0]
     return None
 
 
