@@ -206,3 +206,32 @@ def test_the_panels_text_fits_the_sidebar_at_its_default_width(addon):
     end = next(i for i, text in enumerate(cells) if text.startswith("Rest radius"))
     table = cells[cells.index("Volume"):end]  # the rows' names and cells
     assert len(table) == 5 * 4 and all(len(t) <= 6 for t in table), table
+
+
+def test_the_metrics_panel_names_the_joints_of_a_character(addon):
+    """On a character with many joints the table's radius and bulge say nothing without their joints: the
+    panel names the most collapsed joint (with its method and ratio) and the joint of the largest bulge; the
+    radius is that joint's, not the thinnest joint's (a finger's, the same for every method)."""
+    bpy = addon
+    from test_ui_support import panel_labels
+
+    from dqskin.blender import compare, preview, sample_rigs
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
+
+    rig = sample_rigs.build("rigged_figure")
+    mesh = rig["mesh"]
+    bpy.context.scene.frame_set(0)
+    activate(bpy, mesh)
+    assert bpy.ops.dqskin.compare() == {'FINISHED'}
+    c = compare.update_comparison(mesh)  # (what the operator measured, again, with every field)
+    static = compare._rest_data(mesh, preview.preview_skinner(c.objects["lbs"]).bind)
+    rest = {j.child: j.rest_radius for j in static.joints}
+    for m in c.metrics.values():  # the radius, its ratio and its joint are one joint's
+        assert m.min_joint_radius == pytest.approx(m.min_joint_radius_ratio * rest[m.min_joint], rel=1e-9)
+    assert len({m.min_joint for m in c.metrics.values()}) >= 1 and len(rest) > 5
+    drawn = " ".join(panel_labels(VIEW3D_PT_dqskin_metrics, bpy.context))
+    worst = min(c.metrics, key=lambda k: c.metrics[k].min_joint_radius_ratio)
+    bulgiest = max(c.metrics, key=lambda k: c.metrics[k].bulge)
+    assert f"Radius: {c.metrics[worst].min_joint}," in drawn, drawn
+    assert c.rest_min_joint_radius == pytest.approx(rest[c.metrics[worst].min_joint])  # "Rest radius": its
+    assert f"Bulge: {c.metrics[bulgiest].bulge_joint}," in drawn, drawn

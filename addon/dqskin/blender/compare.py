@@ -364,9 +364,11 @@ class Metrics:
     """The measures of one skinned result (:func:`measure`); lengths in the mesh's local units.
 
     volume_ratio : enclosed volume over the rest volume (after shape keys)
-    min_joint_radius : the smallest joint radius (distance of a joint's evenly shared vertices
-        from the posed joint's axis); None when no vertex is shared evenly by a bone and its parent
-    min_joint_radius_ratio : the smallest joint radius over the same joint's at rest (None: no joint)
+    min_joint_radius : the radius (distance of a joint's evenly shared vertices from the posed joint's
+        axis) of the most collapsed joint, the one of the smallest ratio to its rest radius (on a
+        character, not its thinnest joint: a finger's, the same for every method); None when no vertex
+        is shared evenly by a bone and its parent
+    min_joint_radius_ratio : that joint's radius over its radius at rest (None: no joint)
     min_joint : the child bone of that joint (None: no joint)
     bulge_ratio : the largest distance of a vertex from the posed deforming bones (as segments)
         over the same at rest; above 1 where the surface swells (DQS at a bend); None without bones
@@ -449,9 +451,10 @@ def measure(mesh_object, positions, depsgraph=None, joints=None, rest=None, tria
     if left_out:
         result.undefined["min_joint_radius"] = _left_out_text(left_out)
     if joints:
-        result.min_joint_radius = float(min(radii))
-        result.min_joint_radius_ratio = float(min(ratios))
-        result.min_joint = joints[int(np.argmin(ratios))].child
+        most = int(np.argmin(ratios))  # the most collapsed joint: its radius, ratio and name together
+        result.min_joint_radius = float(radii[most])
+        result.min_joint_radius_ratio = float(ratios[most])
+        result.min_joint = joints[most].child
     return result
 
 
@@ -524,7 +527,8 @@ class Comparison:
     reference : the method the heat map measures from
     max_displacement : the largest distance of a vertex from the reference's (over the copies)
     differences : ``{method: largest distance from the reference}`` (0 for the reference itself)
-    rest_min_joint_radius : the smallest joint radius at rest (None without joints)
+    rest_min_joint_radius : the rest radius of the most collapsed joint (of the method whose radius ratio
+        is smallest: the joint the Metrics panel names), else the smallest at rest (None without joints)
     heat_range : ``(0.0, top)`` of the heat map's scale; top 0: every copy agrees with the
         reference to within ``tolerance`` ("same")
     tolerance : the "same" tolerance (``heatmap.same_tolerance`` of the rest mesh)
@@ -1005,6 +1009,17 @@ def _relabel(comparison, text=True):
             _place_label(label, shown)
 
 
+def _collapsed_rest_radius(static, measured):
+    """The rest radius of the joint whose radius ratio is the smallest over ``measured`` ({method:
+    Metrics}), else the smallest rest radius of ``static``'s joints (None without joints)."""
+    ratios = [(m.min_joint_radius_ratio, m.min_joint) for m in measured.values()
+              if m.min_joint_radius_ratio is not None and m.min_joint]
+    rest = {j.child: j.rest_radius for j in static.joints}
+    if ratios and min(ratios)[1] in rest:
+        return rest[min(ratios)[1]]
+    return min(rest.values(), default=None)
+
+
 def update_comparison(comparison_or_mesh, depsgraph=None, relabel=True) -> Comparison:
     """Re-skin every copy for the current frame, recolour the heat map, re-measure, relabel.
 
@@ -1039,7 +1054,7 @@ def update_comparison(comparison_or_mesh, depsgraph=None, relabel=True) -> Compa
     differences = {m: (float(d.max()) if len(d) else 0.0) for m, d in distance.items()}
     differences[reference] = 0.0
     max_displacement = max(differences.values())
-    rest_radius = min((j.rest_radius for j in static.joints), default=None)
+    rest_radius = _collapsed_rest_radius(static, measured)
     fixed = float(objects[methods[0]].get("dqskin_fixed_heat_range", -1.0))
     top = heat_top(max_displacement, static.tolerance, fixed if fixed > 0.0 else None)
     for method in methods:

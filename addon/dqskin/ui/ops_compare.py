@@ -29,6 +29,26 @@ def _number(value):
 MEASURE_NAMES = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
 
 
+_SHORT = {"lbs": "LBS", "dqs": "DQS", "cor": "CoR"}
+
+
+def joint_lines(measured):
+    """Where the comparison's joint measures were taken, a line each: the most collapsed joint (of the
+    method whose radius ratio is smallest) and the joint of the largest bulge, with their method; on a
+    character, with many joints, the table's numbers say nothing without them."""
+    lines = []
+    radius = [(m.min_joint_radius_ratio, key, m.min_joint) for key, m in measured.items()
+              if m.min_joint_radius_ratio is not None and m.min_joint]
+    if radius:
+        ratio, key, joint = min(radius)
+        lines.append(f"Radius: {joint}, {_SHORT[key]} {ratio:.2f} of rest")
+    bulge = [(m.bulge, key, m.bulge_joint) for key, m in measured.items() if m.bulge is not None and m.bulge_joint]
+    if bulge:
+        value, key, joint = max(bulge)
+        lines.append(f"Bulge: {joint}, {_SHORT[key]} {100.0 * value:+.1f}%")
+    return "\n".join(lines)
+
+
 def store_metrics(mesh_object, comparison, frame):
     """Copy a ``compare.Comparison`` (from create/update_comparison) into ``mesh_object.dqskin.comparison``."""
     from ..blender import compare
@@ -51,6 +71,7 @@ def store_metrics(mesh_object, comparison, frame):
             if why:
                 reasons.setdefault(why, set()).add(MEASURE_NAMES.get(name, name).capitalize())
     stored.undefined = "\n".join(f"{', '.join(sorted(names))}: {why}" for why, names in reasons.items())
+    stored.joints = joint_lines(comparison.metrics)
     stored.heat_same = comparison.heat_range[1] <= 0.0
     stored.heat_tolerance = float(comparison.tolerance)
     stored.rest_min_radius = _number(comparison.rest_min_joint_radius)

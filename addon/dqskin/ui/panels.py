@@ -322,6 +322,8 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
         _metric_row(col, f"To {_SHORT.get(c.shown_reference, '-')}", values("difference", length))
         col = layout.column(align=True)
         col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
+        for line in c.joints.splitlines():  # which joints the radius and the bulge are (a character has many)
+            _label_lines(col, line)
         if c.volume_capped:
             col.label(text="*open mesh: holes capped", icon='INFO')
         for line in c.undefined.splitlines():  # why a '-' is there (a bone scaled to zero, no volume)

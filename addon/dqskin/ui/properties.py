@@ -314,6 +314,8 @@ class DQSkinComparison(bpy.types.PropertyGroup):
         name="Volume Capped", description="The mesh is open: its volume is measured with the holes capped")
     undefined: StringProperty(
         name="Undefined", description="Why a measure shown as '-' is undefined (one reason a line)")
+    joints: StringProperty(
+        name="Joints", description="Where the smallest radius and the largest bulge were measured (one a line)")
     cor_object: PointerProperty(name="CoR Copy", type=bpy.types.Object, poll=_poll_mesh_object)
     cor_volume_ratio: FloatProperty(
         name="CoR Volume Ratio", description="Volume of the CoR result divided by the rest volume")
