@@ -673,9 +673,10 @@ def options_from(args):
         config = load_config(args.config)
         checks, settings = config["checks"], config["settings"]
     else:
-        if args.methods is None:  # the default: what the chosen skinner has
-            args.methods = ",".join(m for m in DEFAULT_METHODS if args.skinner == "dqskin" or m not in ENGINE_ONLY)
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        given = args.methods
+        if given is None:  # the default: what the chosen skinner has
+            given = ",".join(m for m in DEFAULT_METHODS if args.skinner == "dqskin" or m not in ENGINE_ONLY)
+        methods = [m.strip() for m in given.split(",") if m.strip()]
         if not methods:
             raise ConfigError("--methods: no method given; e.g. --methods lbs,dqs")
         bad = [m for m in methods if m not in METHODS]
@@ -683,7 +684,7 @@ def options_from(args):
             raise ConfigError(f"--methods: {', '.join(bad)} is not lbs, dqs, cor, blend or compare")
         twice = sorted({m for m in methods if methods.count(m) > 1})
         if twice:
-            raise ConfigError(f"--methods {args.methods}: {', '.join(twice)} given twice; name each method once")
+            raise ConfigError(f"--methods {given}: {', '.join(twice)} given twice; name each method once")
         lacking = [m for m in methods if m in ENGINE_ONLY] if args.skinner == "modifier" else []
         if lacking:  # a mistake of the command, not a failed check (as a config's check says)
             raise ConfigError(f"--skinner modifier: Blender's Armature modifier has no {', '.join(lacking)}; "

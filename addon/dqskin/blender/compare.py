@@ -73,6 +73,7 @@ from . import caches, mesh_io, owned
 __all__ = [
     "LABELS",
     "SHORT_LABELS",
+    "most_collapsed",
     "NAMES",
     "METHODS",
     "DEFAULT_METHODS",
@@ -993,30 +994,41 @@ def _relabel(comparison, text=True):
         if label is None or not _alive(label):
             continue
         shown = [o for o in copies if o.get(_ROLE) == method and _alive(o)]
-        if not text:
-            pass
-        elif len(members) == 1:
-            measured = comparison.metrics.get(method) if members[0] == comparison.source else None
-            measured = measured or _stored_metrics(shown[0] if shown else None)[0]
-            if measured is None:
+        if text:
+            body = _label_body(comparison, method, members, shown)
+            if body is None:  # (nothing measured yet)
                 continue
-            label.data.body = _label_text(method, measured)
-        else:
-            by_source = {source_of(o): o for o in shown}
-            rows = [(m.name, _stored_metrics(by_source.get(m))[0]) for m in members]
-            label.data.body = _group_label_text(method, rows)
+            label.data.body = body
         if shown:
             _place_label(label, shown)
 
 
+def _label_body(comparison, method, members, shown):
+    """The text of ``method``'s label: this comparison's numbers, or with several ``members`` (meshes
+    compared together) a line per mesh from each one's stored metrics; None when nothing is measured."""
+    if len(members) == 1:
+        measured = comparison.metrics.get(method) if members[0] == comparison.source else None
+        measured = measured or _stored_metrics(shown[0] if shown else None)[0]
+        return None if measured is None else _label_text(method, measured)
+    by_source = {source_of(o): o for o in shown}
+    return _group_label_text(method, [(m.name, _stored_metrics(by_source.get(m))[0]) for m in members])
+
+
+def most_collapsed(measured):
+    """``(ratio, method, joint)`` of the most collapsed joint over ``measured`` ({method: Metrics}): the
+    method whose radius ratio to rest is the smallest, and its joint; None without a measured joint."""
+    found = [(m.min_joint_radius_ratio, key, m.min_joint) for key, m in measured.items()
+             if m.min_joint_radius_ratio is not None and m.min_joint]
+    return min(found) if found else None
+
+
 def _collapsed_rest_radius(static, measured):
-    """The rest radius of the joint whose radius ratio is the smallest over ``measured`` ({method:
-    Metrics}), else the smallest rest radius of ``static``'s joints (None without joints)."""
-    ratios = [(m.min_joint_radius_ratio, m.min_joint) for m in measured.values()
-              if m.min_joint_radius_ratio is not None and m.min_joint]
+    """The rest radius of :func:`most_collapsed`'s joint, else the smallest rest radius of ``static``'s
+    joints (None without joints)."""
     rest = {j.child: j.rest_radius for j in static.joints}
-    if ratios and min(ratios)[1] in rest:
-        return rest[min(ratios)[1]]
+    collapsed = most_collapsed(measured)
+    if collapsed is not None and collapsed[2] in rest:
+        return rest[collapsed[2]]
     return min(rest.values(), default=None)
 
 

@@ -29,23 +29,21 @@ def _number(value):
 MEASURE_NAMES = {"volume_ratio": "volume", "min_joint_radius": "min radius", "bulge": "bulge"}
 
 
-_SHORT = {"lbs": "LBS", "dqs": "DQS", "cor": "CoR"}
-
-
 def joint_lines(measured):
     """Where the comparison's joint measures were taken, a line each: the most collapsed joint (of the
     method whose radius ratio is smallest) and the joint of the largest bulge, with their method; on a
     character, with many joints, the table's numbers say nothing without them."""
+    from ..blender.compare import SHORT_LABELS, most_collapsed
+
     lines = []
-    radius = [(m.min_joint_radius_ratio, key, m.min_joint) for key, m in measured.items()
-              if m.min_joint_radius_ratio is not None and m.min_joint]
-    if radius:
-        ratio, key, joint = min(radius)
-        lines.append(f"Radius: {joint}, {_SHORT[key]} {ratio:.2f} of rest")
+    collapsed = most_collapsed(measured)
+    if collapsed is not None:
+        ratio, key, joint = collapsed
+        lines.append(f"Radius: {joint}, {SHORT_LABELS[key]} {ratio:.2f} of rest")
     bulge = [(m.bulge, key, m.bulge_joint) for key, m in measured.items() if m.bulge is not None and m.bulge_joint]
     if bulge:
         value, key, joint = max(bulge)
-        lines.append(f"Bulge: {joint}, {_SHORT[key]} {100.0 * value:+.1f}%")
+        lines.append(f"Bulge: {joint}, {SHORT_LABELS[key]} {100.0 * value:+.1f}%")
     return "\n".join(lines)
 
 

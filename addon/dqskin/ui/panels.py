@@ -281,9 +281,6 @@ class VIEW3D_PT_dqskin_compare(_DQSkinSubPanel, Panel):
             row.prop_enum(shading, "color_type", 'VERTEX', text="Show Heat Map", icon='COLOR')
 
 
-_SHORT = {"lbs": "LBS", "dqs": "DQS", "cor": "CoR"}
-
-
 def _percent(value):
     return "-" if math.isnan(value) else f"{100.0 * value:+.1f}%"
 
@@ -300,7 +297,9 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
     def draw(self, context):
         layout = self.layout
         c = properties.skinned_mesh(context).dqskin.comparison
-        shown = [m for m in c.shown.split(",") if m in _SHORT] or ["lbs", "dqs"]
+        from ..blender.compare import SHORT_LABELS as short
+
+        shown = [m for m in c.shown.split(",") if m in short] or ["lbs", "dqs"]
 
         def values(name, text):
             return [text(getattr(c, f"{m}_{name}")) for m in shown]
@@ -313,13 +312,13 @@ class VIEW3D_PT_dqskin_metrics(_DQSkinPanel, Panel):
 
         layout.label(text=f"Frame {c.frame}")
         col = layout.column(align=True)
-        _metric_row(col, "", [_SHORT[m] for m in shown])
+        _metric_row(col, "", [short[m] for m in shown])
         capped = "*" if c.volume_capped else ""
         _metric_row(col, "Volume", values("volume_ratio", lambda v: _ratio(v) + (capped if not math.isnan(v) else "")))
         _metric_row(col, "Radius", values("min_radius", length))
         _metric_row(col, "Bulge", values("bulge", _percent))
         _metric_row(col, "Moved", values("max_displacement", length))
-        _metric_row(col, f"To {_SHORT.get(c.shown_reference, '-')}", values("difference", length))
+        _metric_row(col, f"To {short.get(c.shown_reference, '-')}", values("difference", length))
         col = layout.column(align=True)
         col.label(text=f"Rest radius {_length(context, c.rest_min_radius)}")
         for line in c.joints.splitlines():  # which joints the radius and the bulge are (a character has many)
