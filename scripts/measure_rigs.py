@@ -33,14 +33,14 @@ def measure_rig(name, every_frame=True):
         import dqskin  # noqa: F401
     except ModuleNotFoundError:
         sys.path.insert(0, str(REPO / "addon"))
-    from dqskin.blender import compare, sample_rigs
+    from dqskin.blender import compare, measuring, sample_rigs
     from dqskin.core import metrics
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     rig = sample_rigs.build(name)
     mesh = rig["mesh"]
-    rest, triangles = compare.mesh_arrays(mesh)
-    joints = compare.joint_sets(mesh)
+    rest, triangles = measuring.mesh_arrays(mesh)
+    joints = measuring.joint_sets(mesh)
     boundary = metrics.open_boundary(triangles, rest)
 
     def trimesh_volume(points):
@@ -55,7 +55,7 @@ def measure_rig(name, every_frame=True):
         results = {}
         for method in ("lbs", "dqs", "cor"):
             positions = compare.skin_positions(mesh, method).astype(np.float64)
-            m = compare.measure(mesh, positions, joints=joints, rest=rest, triangles=triangles)
+            m = measuring.measure(mesh, positions, joints=joints, rest=rest, triangles=triangles)
             check = trimesh_volume(positions) / rest_volume
             if abs(check - m.volume_ratio) > 1e-9 * max(1.0, abs(check)):
                 raise RuntimeError(f"{name} frame {frame}: volume {m.volume_ratio} disagrees with trimesh {check}")

@@ -192,7 +192,7 @@ def test_heat_colours_run_blue_to_red():
 def test_update_reuses_the_rest_data_until_the_bind_changes(bpy, candy, monkeypatch):
     """Joints, triangles and the rest volume are computed once per bind, not every frame; a
     weight edit (a new bind signature) recomputes them."""
-    from dqskin.blender import bind, compare
+    from dqskin.blender import bind, compare, measuring
 
     mesh = candy["mesh"]
     binds = []
@@ -201,8 +201,8 @@ def test_update_reuses_the_rest_data_until_the_bind_changes(bpy, candy, monkeypa
     c = compare.create_comparison(mesh)
     assert len(binds) == 1  # one read for every copy (CoR's too) and the joints
     joints = []
-    original_joints = compare.joint_sets
-    monkeypatch.setattr(compare, "joint_sets", lambda *a, **k: joints.append(1) or original_joints(*a, **k))
+    original_joints = measuring.joint_sets
+    monkeypatch.setattr(measuring, "joint_sets", lambda *a, **k: joints.append(1) or original_joints(*a, **k))
     for frame in (10, 19, 28):
         bpy.context.scene.frame_set(frame)
         c = compare.update_comparison(c)
@@ -269,15 +269,15 @@ def test_comparison_and_metrics_are_dataclasses_rebuilt_by_find(bpy, candy):
     emptied by the bridge's one clear_caches()."""
     from dataclasses import fields
 
-    from dqskin.blender import caches, compare
+    from dqskin.blender import caches, compare, measuring
 
     mesh = candy["mesh"]
     bpy.context.scene.frame_set(19)
     c = compare.create_comparison(mesh)
-    assert isinstance(c, compare.Comparison) and isinstance(c.metrics["lbs"], compare.Metrics)
+    assert isinstance(c, compare.Comparison) and isinstance(c.metrics["lbs"], measuring.Metrics)
     found = compare.find_comparison(mesh)
     for method in ("lbs", "dqs"):
-        for f in fields(compare.Metrics):
+        for f in fields(measuring.Metrics):
             ours, rebuilt = getattr(c.metrics[method], f.name), getattr(found.metrics[method], f.name)
             if f.name in ("min_joint", "bulge_joint"):
                 assert rebuilt is None and ours is not None        # not stored on the copies
@@ -286,13 +286,13 @@ def test_comparison_and_metrics_are_dataclasses_rebuilt_by_find(bpy, candy):
     assert found.max_displacement == pytest.approx(c.max_displacement)
     assert found.rest_min_joint_radius == pytest.approx(c.rest_min_joint_radius)
     assert found.positions is None and found.rest is None
-    alone = compare.measure(mesh, c.positions["dqs"])
+    alone = measuring.measure(mesh, c.positions["dqs"])
     assert alone.volume_ratio == pytest.approx(c.metrics["dqs"].volume_ratio)
     assert alone["volume_ratio"] == alone.volume_ratio                 # the old dict access still reads
     assert alone.max_displacement_from_rest is None                    # only update_comparison sets it
-    assert compare._REST_DATA
+    assert measuring._REST_DATA
     caches.clear_caches()
-    assert not compare._REST_DATA
+    assert not measuring._REST_DATA
 
 
 def test_heat_colours_never_carry_nan():
@@ -391,7 +391,7 @@ def test_blender_automatic_weights_get_a_joint_ring_and_a_bulge(bpy, elbow):
     """Blender's own automatic weights (Parent > With Automatic Weights) on the elbow with its rings moved
     off the joint: no vertex is between 40/60 and 60/40 (the old rule found no joint: radius "-"); the
     ring is found from the weights, and the radius and bulge are measured."""
-    from dqskin.blender import compare
+    from dqskin.blender import compare, measuring
     from dqskin.core import metrics
 
     mesh, arm = elbow["mesh"], elbow["armature"]
@@ -416,7 +416,7 @@ def test_blender_automatic_weights_get_a_joint_ring_and_a_bulge(bpy, elbow):
     dense = np.zeros((b.vertex_count, len(b.bone_names)))
     np.add.at(dense, (np.repeat(np.arange(b.vertex_count), b.indices.shape[1]), b.indices.ravel()), b.weights.ravel())
     assert metrics.joint_vertices(dense, [-1, 0], least_balance=2.0) == {}          # none 40/60: the old rule
-    joints = compare.joint_sets(mesh)
+    joints = measuring.joint_sets(mesh)
     assert len(joints) == 1 and len(joints[0].vertices) >= 32
     bpy.context.scene.frame_set(19)                                                   # 90 degrees
     c = compare.create_comparison(mesh)

@@ -160,7 +160,7 @@ def _skinned_box(bpy, name, half=0.5):
 
 
 def test_modifier_comparison_measures_against_the_shape_key_rest(bpy):
-    """The modifier comparison's volumes are compare.measure's: the rest is the mesh after its
+    """The modifier comparison's volumes are measuring.measure's: the rest is the mesh after its
     shape keys (a grown key: ratio 1, not 8 as against the basis); a mesh enclosing no volume
     is still compared, its volume marked undefined (issue 10 §2: measure what can be measured)."""
     _load_render_script()
@@ -570,7 +570,7 @@ def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bp
     _load_render_script()
     from batch import camera
     from batch import scene as setup
-    from dqskin.blender import compare, sample_rigs
+    from dqskin.blender import measuring, sample_rigs
 
     sample_rigs.build("elbow")
     scene = bpy.context.scene
@@ -578,8 +578,8 @@ def test_the_cameras_sweep_of_a_comparison_poses_the_copies_without_measuring(bp
     stage = setup.prepare(scene, meshes, "compare", skinner)
     methods = {"dqskin": {"lbs", "dqs", "cor"}, "modifier": {"lbs", "dqs"}}[skinner]
     measured = []
-    real = compare.measure
-    monkeypatch.setattr(compare, "measure", lambda *a, **k: measured.append(1) or real(*a, **k))
+    real = measuring.measure
+    monkeypatch.setattr(measuring, "measure", lambda *a, **k: measured.append(1) or real(*a, **k))
     sweep = camera.swept_points(scene, stage.objects, [1, 28], set_frame=stage.pose)
     assert measured == []
     copies = [o for objs in stage.measured.values() for o in objs]

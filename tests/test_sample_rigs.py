@@ -139,7 +139,7 @@ def test_chain_tip_turns_a_full_turn(bpy):
 @pytest.mark.parametrize("frame, lbs_radius", [(19, 0.5 * math.cos(math.radians(45.0))), (37, 0.0)])
 def test_candy_wrapper_classic_numbers(bpy, frame, lbs_radius):
     """The joint ring (weights 0.5 / 0.5): LBS 0.3536 at 90 degrees and ~0 at 180; DQS 0.5."""
-    from dqskin.blender import compare, sample_rigs, skinning
+    from dqskin.blender import measuring, sample_rigs, skinning
 
     rig = sample_rigs.build("candy_wrapper")
     mesh, ring = rig["mesh"], rig["cylinder"].ring(10)
@@ -151,7 +151,7 @@ def test_candy_wrapper_classic_numbers(bpy, frame, lbs_radius):
         for positions in (reference, engine):
             radius = np.linalg.norm(positions[ring, 1:], axis=1).min()
             assert radius == pytest.approx(expected, abs=1e-5)
-            assert compare.measure(mesh, positions)["min_joint_radius"] == pytest.approx(expected, abs=1e-5)
+            assert measuring.measure(mesh, positions)["min_joint_radius"] == pytest.approx(expected, abs=1e-5)
     mesh.modifiers["Armature"].use_deform_preserve_volume = False
 
 
@@ -170,12 +170,12 @@ EXPECT = {
 def test_measure_every_rig_at_every_frame(bpy, name):
     """Volume ratio (ours against trimesh), joint radius and LBS-DQS displacement, both skinners,
     at every frame of the rig's action (11 to 37 frames; the metrics are cheap: ~0.1 s a rig)."""
-    from dqskin.blender import compare, sample_rigs, skinning
+    from dqskin.blender import measuring, sample_rigs, skinning
 
     rig = sample_rigs.build(name)
     mesh = rig["mesh"]
-    rest, triangles = compare.mesh_arrays(mesh)
-    joints = compare.joint_sets(mesh)
+    rest, triangles = measuring.mesh_arrays(mesh)
+    joints = measuring.joint_sets(mesh)
     rest_volume = trimesh.Trimesh(rest, triangles, process=False).volume
     lbs_volume, dqs_volume, lbs_radius, dqs_radius = EXPECT[name]
     last = {}
@@ -189,7 +189,7 @@ def test_measure_every_rig_at_every_frame(bpy, name):
             reference = modifier_positions(bpy, mesh, preserve)
             engine = skinning.skin(mesh, method).astype(np.float64)
             assert np.abs(engine - reference).max() < 2e-5          # dqskin agrees with Blender
-            m = compare.measure(mesh, engine, joints=joints, rest=rest, triangles=triangles)
+            m = measuring.measure(mesh, engine, joints=joints, rest=rest, triangles=triangles)
             trimesh_ratio = trimesh.Trimesh(engine, triangles, process=False).volume / rest_volume
             assert m["volume_ratio"] == pytest.approx(trimesh_ratio, rel=1e-9)
             low, high = lbs_volume if method == "lbs" else dqs_volume

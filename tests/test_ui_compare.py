@@ -215,7 +215,7 @@ def test_the_metrics_panel_names_the_joints_of_a_character(addon):
     bpy = addon
     from test_ui_support import panel_labels
 
-    from dqskin.blender import compare, preview, sample_rigs
+    from dqskin.blender import compare, measuring, preview, sample_rigs
     from dqskin.ui.panels import VIEW3D_PT_dqskin_metrics
 
     rig = sample_rigs.build("rigged_figure")
@@ -224,7 +224,7 @@ def test_the_metrics_panel_names_the_joints_of_a_character(addon):
     activate(bpy, mesh)
     assert bpy.ops.dqskin.compare() == {'FINISHED'}
     c = compare.update_comparison(mesh)  # (what the operator measured, again, with every field)
-    static = compare._rest_data(mesh, preview.preview_skinner(c.objects["lbs"]).bind)
+    static = measuring.rest_data(mesh, preview.preview_skinner(c.objects["lbs"]).bind)
     rest = {j.child: j.rest_radius for j in static.joints}
     for m in c.metrics.values():  # the radius, its ratio and its joint are one joint's
         assert m.min_joint_radius == pytest.approx(m.min_joint_radius_ratio * rest[m.min_joint], rel=1e-9)

@@ -15,7 +15,7 @@ Positions come from Blender's Armature modifier (``skinner="modifier"``) or from
 engine through preview objects (``skinner="dqskin"``, ``dqskin.blender.preview``). The
 LBS/DQS comparison and its numbers are ``dqskin.blender.compare``'s, for both skinners: with
 the modifier, the DQS side is a copy of mesh and armature with Preserve Volume on, measured
-and labelled by ``compare.measure`` and ``compare.add_label``. The Armature modifier is found
+and labelled by ``measuring.measure`` and ``compare.add_label``. The Armature modifier is found
 by ``dqskin.blender.modifier.modifier_settings``. Works with Blender 5.0 (bpy module) and
 Debian's Blender 3.4.
 """
@@ -301,7 +301,7 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
 
     (An armature whose object transform is animated would lose the shift: use dqskin's engine.)
     """
-    from dqskin.blender import compare
+    from dqskin.blender import compare, measuring
     from dqskin.blender.bind import read_bind
     from dqskin.blender.skinning import evaluated_positions
 
@@ -341,7 +341,7 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
                 if not measure:  # Blender's modifiers deform by themselves: the labels only follow them
                     compare.show_metrics(label, key, None, obj)
                     continue
-                measured = compare.measure(source, evaluated_positions(obj, depsgraph), depsgraph, bind=bind)
+                measured = measuring.measure(source, evaluated_positions(obj, depsgraph), depsgraph, bind=bind)
                 compare.show_metrics(label, key, measured, obj)
                 if measured.volume_ratio is not None:           # None: a flat mesh, no volume
                     volumes.setdefault(key, measured.volume_ratio)

@@ -33,7 +33,8 @@ def joint_lines(measured):
     """Where the comparison's joint measures were taken, a line each: the most collapsed joint (of the
     method whose radius ratio is smallest) and the joint of the largest bulge, with their method; on a
     character, with many joints, the table's numbers say nothing without them."""
-    from ..blender.compare import SHORT_LABELS, most_collapsed
+    from ..blender.compare import SHORT_LABELS
+    from ..blender.measuring import most_collapsed
 
     lines = []
     collapsed = most_collapsed(measured)
