@@ -261,15 +261,17 @@ def _compare_methods(methods, skinner):
     """The compared methods, checked: a tuple in lbs, dqs, cor order."""
     if methods is None:
         return COMPARE_METHODS[skinner]
-    if isinstance(methods, str):
-        methods = [m.strip() for m in methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in ("lbs", "dqs", "cor")]
-    if bad or len(set(methods)) < 2 or len(set(methods)) < len(methods):
-        raise RenderSetupError(f"--methods {','.join(methods)}: give two or three of lbs,dqs,cor, each once")
+    from dqskin.blender.compare import check_methods
+
+    given = methods if isinstance(methods, str) else ",".join(map(str, methods))
+    try:
+        methods, _ = check_methods(methods)
+    except SkinningError:
+        raise RenderSetupError(f"--methods {given}: give two or three of lbs,dqs,cor, each once") from None
     if skinner == "modifier" and "cor" in methods:
         raise RenderSetupError("--methods with cor needs dqskin's engine (--skinner dqskin); "
                                "Blender's Armature modifier has no Centers of Rotation")
-    return tuple(m for m in ("lbs", "dqs", "cor") if m in methods)
+    return methods
 
 
 def _set_preserve_volume(obj, on):

@@ -66,6 +66,7 @@ __all__ = [
     "find_comparison",
     "find_comparisons",
     "source_of",
+    "check_methods",
 ]
 
 #: What the 3D labels under the copies say.
@@ -85,9 +86,10 @@ _GROUP = "dqskin_compare_group"        # on every copy and label: the comparison
 _ORDER = "dqskin_compare_order"        # on every copy: its mesh's place in that comparison (the labels' line order)
 
 
-def _check_methods(methods, reference):
-    """``(methods tuple in METHODS order, reference)``, checked; ``reference`` defaults to DQS
-    (else the first)."""
+def check_methods(methods, reference=None):
+    """``(methods tuple in METHODS order, reference)``, checked (SkinningError): two or three of
+    METHODS, each once, as a sequence or one string "lbs,cor"; ``reference`` defaults to DQS (else
+    the first)."""
     if isinstance(methods, str):
         methods = [m.strip() for m in methods.split(",") if m.strip()]
     given = [str(m) for m in methods]
@@ -501,7 +503,7 @@ def create_comparisons(mesh_objects, offset=None, heat_range=None, depsgraph=Non
     meshes = list(dict.fromkeys(mesh_objects))                # each once, in the given order
     if not meshes:
         raise SkinningError("compare: no mesh given; select a skinned mesh or its armature")
-    methods, reference = _check_methods(methods, reference)
+    methods, reference = check_methods(methods, reference)
     binds = [read_bind(mesh_object) for mesh_object in meshes]  # once, for every copy and the joints
     for mesh_object, bind in zip(meshes, binds):
         measuring.rest_data(mesh_object, bind)                  # refuses bad meshes before anything changes
