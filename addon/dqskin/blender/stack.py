@@ -684,14 +684,17 @@ def _restore(mesh_object, record):
         bpy.data.collections.remove(collection)
 
 
-def keep_out_of_scenes(collection):
-    """:func:`dqskin.blender.cor_parts.keep_out_of_scenes` of the rig's ``collection``, with the CoR trees
-    of every stack record that names it (an earlier dqskin's tree did not point to it)."""
+def keep_out_of_scenes(*collections):
+    """:func:`dqskin.blender.cor_parts.keep_out_of_scenes` of each rig collection, with the CoR trees of
+    every stack record that names it (an earlier dqskin's tree did not point to it); the file's stack
+    records are read once for all of them."""
     import bpy
 
-    trees = [bpy.data.node_groups.get(cor.get("group") or "") for _obj, cor in _cor_records()
-             if cor.get("collection") == collection.name]
-    cor_parts.keep_out_of_scenes(collection, [t for t in trees if t is not None])
+    records = [cor for _obj, cor in _cor_records()] if collections else []
+    for collection in collections:
+        trees = [bpy.data.node_groups.get(cor.get("group") or "") for cor in records
+                 if cor.get("collection") == collection.name]
+        cor_parts.keep_out_of_scenes(collection, [t for t in trees if t is not None])
 
 
 def _cor_records():

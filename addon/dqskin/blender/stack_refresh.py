@@ -177,8 +177,7 @@ def _on_import(*_args):
     import bpy
 
     try:
-        for collection in [c for c in bpy.data.collections if c.library is None and c.get(cor_parts.RIG_TAG)]:
-            stack.keep_out_of_scenes(collection)
+        stack.keep_out_of_scenes(*[c for c in bpy.data.collections if c.library is None and c.get(cor_parts.RIG_TAG)])
     except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
         print(f"dqskin: could not keep the CoR helpers out of the scene: {type(exc).__name__}: {exc}")
 
