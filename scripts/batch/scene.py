@@ -263,7 +263,8 @@ def _compare_methods(methods, skinner):
         return COMPARE_METHODS[skinner]
     from dqskin.blender.compare import check_methods
 
-    given = methods if isinstance(methods, str) else ",".join(map(str, methods))
+    methods = [m.strip() for m in methods.split(",") if m.strip()] if isinstance(methods, str) else list(methods)
+    given = ",".join(map(str, methods))
     try:
         methods, _ = check_methods(methods)
     except SkinningError:
@@ -362,7 +363,7 @@ def _prepare_dqskin(scene, meshes, method, blend_group=None, methods=("lbs", "dq
                                f"use --skinner modifier to render Blender's own Armature modifier")
     if method == "compare":
         return _prepare_comparison(scene, meshes, methods)
-    # compare's preview helpers: the same as preview's, and CoR also before the bridge lists it
+    # a preview copy per mesh (compare's helpers, which are dqskin.blender.preview's)
     shown = {method: [compare.create_method_preview(obj, method, blend_group=blend_group) for obj in meshes]}
     for obj in meshes:
         obj.hide_render = True

@@ -8,10 +8,9 @@ each copy that maps the per-vertex distance of its result from the reference met
 DQS by default) from blue (0) to red (the legend's top); the reference copy shows the largest
 distance of any other copy from it, so with two methods both show the same map. Distances below
 ``dqskin.core.heatmap.same_tolerance`` (1e-5 of the rest bounding-box diagonal) are "the same":
-when no vertex differs by more, every copy is blue and the legend says "same". It measures every
-result with :mod:`dqskin.core.metrics`. :func:`update_comparison` re-skins and re-measures for
-the current frame; :func:`remove_comparison` removes exactly what was made. Both return a
-:class:`Comparison`.
+when no vertex differs by more, every copy is blue and the legend says "same".
+:func:`update_comparison` re-skins and re-measures for the current frame; :func:`remove_comparison`
+removes exactly what was made. Both return a :class:`Comparison`.
 
 Several meshes of one character (body, bracelet, eyes): :func:`create_comparisons` compares them
 together. Each method's copies of all of them move by one shared offset, so each method's copy of
@@ -357,8 +356,8 @@ def add_label(shown, method, offset, scene=None):
 
 
 def show_metrics(label, method, measured, shown):
-    """Write ``measured`` (from :func:`measure`) into ``label`` and keep it under ``shown``; with
-    ``measured`` None, only keep it there (its text as it was)."""
+    """Write ``measured`` (from :func:`dqskin.blender.measuring.measure`) into ``label`` and keep it
+    under ``shown``; with ``measured`` None, only keep it there (its text as it was)."""
     if measured is not None:
         label.data.body = _label_text(method, measured)
     _place_label(label, shown)

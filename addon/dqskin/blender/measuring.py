@@ -258,7 +258,7 @@ class Metrics:
     bulge_ratio : the largest distance of a vertex from the posed deforming bones (as segments)
         over the same at rest; above 1 where the surface swells (DQS at a bend); None without bones
     max_displacement_from_rest : the largest distance of a vertex from its rest position; set by
-        :func:`update_comparison` (None from :func:`measure` alone)
+        :func:`dqskin.blender.compare.update_comparison` (None from :func:`measure` alone)
     bulge : the joint bulge, the largest ``d' / d - 1`` on the outer side of a bent joint (0.1: a
         vertex there stands 10% further from the bones than at rest); None without a joint
     shrink : the smallest ``d' / d - 1`` there (-0.3: the LBS collapse); bulge_joint : the child
