@@ -503,12 +503,11 @@ def test_cor_helpers_stay_out_of_the_scene_and_its_exports(tmp_path):
     assert not left, left
 
 
-@pytest.mark.skipif(not hasattr(bpy.app.handlers, "blend_import_post"),
-                    reason="Blender 4.2 has no blend_import_post: the next Apply takes them out (test above)")
 def test_an_appended_character_brings_no_cor_helpers_into_the_scene(tmp_path):
     """Appending the mesh of a CoR stack put its helpers, its bone table and their collection into the
-    scene (Blender instantiates what an append pulls in): the add-on's import handler takes them out,
-    and the appended mesh still deforms with the pose."""
+    scene (Blender instantiates what an append pulls in): the add-on's import handler takes them out
+    (4.2, which has none: its update handler, at the update a window makes after the operator), and
+    the appended mesh still deforms with the pose."""
     import dqskin
 
     arm, mesh, bind, centers = _cor_setup()
@@ -519,6 +518,7 @@ def test_an_appended_character_brings_no_cor_helpers_into_the_scene(tmp_path):
     dqskin.register()
     try:
         bpy.ops.wm.append(directory=path + "/Object/", filename="Mesh")
+        bpy.context.view_layer.update()  # (what Blender's window does after an operator)
     finally:
         dqskin.unregister()
     names = sorted(o.name for o in bpy.context.scene.objects)

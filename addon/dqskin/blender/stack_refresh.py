@@ -7,8 +7,8 @@ are compared with the copy's signature; when they changed, the slot attributes a
 tree is rebuilt in place when a vertex gained more influences than it has slots, never over a user's
 attribute of a slot's name), and, outside Weight Paint mode, the centres are computed again for the new
 weights. ``load_post`` brings every CoR stack of an opened file up to its weights (edited while the add-on
-was off); ``blend_import_post`` (Blender 4.5 and later) takes the helpers an append put in the scene out
-of it. :func:`register` installs these handlers (the add-on's register).
+was off); ``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an append) takes the
+helpers an append put in the scene out of it. :func:`register` installs these handlers (the add-on's register).
 """
 from ..errors import SkinningError
 from . import caches, cor_parts, freshness, gn_cor, stack
@@ -18,6 +18,7 @@ __all__ = ("refresh_weights", "register", "unregister")
 _WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
 _CLASHES = {}  # object key -> the attribute names refresh_weights last said were in the way
 _busy = [False]  # re-entry guard: writing the attributes causes the next update
+_OBJECT_COUNT = [-1]  # Blender 4.2 (no blend_import_post): the file's object count at the last update
 caches.register(_WATCHES.clear)
 caches.register(_CLASHES.clear)
 
@@ -133,10 +134,15 @@ def _centres_with_progress(mesh_object, arm):
 def _on_update(scene, depsgraph=None):
     """depsgraph_update_post / frame_change_post: refresh the copied weights of each updated Mesh's
     CoR stacks (freshness's handler, first in line, has counted the update already)."""
-    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
-        return
     import bpy
 
+    if not _busy[0] and not hasattr(bpy.app.handlers, "blend_import_post"):
+        count = len(bpy.data.objects)  # 4.2: an append shows as new objects at the next update
+        if count != _OBJECT_COUNT[0]:
+            _OBJECT_COUNT[0] = count
+            _on_import()
+    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
+        return
     meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
     if not meshes:
         return
@@ -171,9 +177,10 @@ def _refresh_stacks(meshes=None):
 
 
 def _on_import(*_args):
-    """blend_import_post (Blender 4.5 and later; 4.2 has no such handler, and Apply does it there): an
-    append of a character instantiates what it pulls in, dqskin's collection and objects too, into the
-    scene; take them out again, as Apply would (a failure is one line on the console)."""
+    """blend_import_post (Blender 4.5 and later; 4.2 has no such handler: there :func:`_on_update` calls
+    this at the first update after the file's object count changed): an append of a character
+    instantiates what it pulls in, dqskin's collection and objects too, into the scene; take them out
+    again, as Apply would (a failure is one line on the console)."""
     import bpy
 
     try:
