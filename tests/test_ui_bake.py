@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from test_ui_support import activate, addon, candy_wrapper  # noqa: F401  (fixture)
+from test_ui_support import activate, addon, candy_wrapper, save_character_library  # noqa: F401  (fixture)
 
 
 def _evaluated_positions(bpy, obj):
@@ -496,3 +496,39 @@ def test_bake_of_a_mesh_with_dqskin_in_its_stack_plays_the_cache_once(addon, rig
     expected = skin(mesh, method.lower())
     np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)
     assert stack.stack_state(mesh) is not None            # the original keeps its stack
+
+
+@pytest.mark.parametrize("method", ['DQS', 'COR'])
+def test_the_baked_copy_of_an_overridden_mesh_plays_the_cache_alone_after_a_reopen(addon, tmp_path, method):
+    """The copy of a library override was an override too: reopened, it had its library's Armature
+    modifier back after the Mesh Cache, and deformed the baked positions a second time (the farm's
+    --bake path renders such a copy). The copy is a plain local object: only the cache, after a reopen."""
+    import dqskin
+
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    rig = candy_wrapper(bpy)
+    save_character_library(bpy, tmp_path / "character.blend", rig["objects"])
+    dqskin.unregister()
+    dqskin.register()
+    with bpy.data.libraries.load(str(tmp_path / "character.blend"), link=True) as (_src, dst):
+        dst.collections = ["Character"]
+    bpy.data.collections["Character"].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
+                                                                do_fully_editable=True)
+    mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.override_library is not None)
+    mesh.dqskin.method = method
+    bpy.context.scene.frame_set(19)
+    expected = skin(mesh, method.lower())
+    shot = tmp_path / "shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(shot))
+    activate(bpy, mesh)
+    assert bpy.ops.dqskin.bake(target='PC2', frame_start=1, frame_end=37) == {'FINISHED'}
+    name = f"{mesh.name} {method} cache"
+    bpy.ops.wm.save_mainfile()
+    bpy.ops.wm.open_mainfile(filepath=str(shot))
+    copy = bpy.data.objects[name]
+    assert copy.override_library is None and copy.library is None
+    assert [m.type for m in copy.modifiers] == ['MESH_CACHE'], [m.name for m in copy.modifiers]
+    bpy.context.scene.frame_set(19)
+    np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)

@@ -51,6 +51,15 @@ def default_cache_path(mesh_object, folder):
     return os.path.join(bpy.path.abspath(folder), name)
 
 
+def _local(copy):
+    """``copy`` as a plain local ID. The copy of a library override is an override of the same linked
+    ID, and a reload gives an override back what its library has: the baked copy of an overridden mesh
+    got its Armature modifier again after a save and reopen, and deformed the cached positions twice."""
+    if copy.override_library is not None:
+        copy = copy.make_local(clear_liboverride=True)
+    return copy
+
+
 def _copy_object(mesh_object, suffix):
     """A linked-in-place copy of ``mesh_object`` with its own mesh, no Armature modifier and
     no shape keys.
@@ -59,8 +68,8 @@ def _copy_object(mesh_object, suffix):
     their mix), so the copy must not have them again. Returns (copy, index the first
     Armature modifier had).
     """
-    copy = mesh_object.copy()
-    copy.data = mesh_object.data.copy()
+    copy = _local(mesh_object.copy())
+    copy.data = _local(mesh_object.data.copy())
     copy.name = f"{mesh_object.name} {suffix}"
     copy.data.name = copy.name
     copied_key = copy.data.shape_keys
