@@ -393,7 +393,8 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-def test_linked_overridden_character(tmp_path):
+def _overridden_mesh(tmp_path):
+    """A three-bone character saved as a library, linked and overridden in an empty file: (arm, mesh)."""
     arm, mesh = three_bone_rig()
     character = bpy.data.collections.new("Character")
     bpy.context.scene.collection.children.link(character)
@@ -403,7 +404,7 @@ def test_linked_overridden_character(tmp_path):
     lib = str(tmp_path / "character.blend")
     bpy.ops.wm.save_as_mainfile(filepath=lib)
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    with bpy.data.libraries.load(lib, link=True) as (src, dst):
+    with bpy.data.libraries.load(lib, link=True) as (_src, dst):
         dst.collections = ["Character"]
     scene = bpy.context.scene
     override = dst.collections[0].override_hierarchy_create(scene, bpy.context.view_layer, do_fully_editable=True)
@@ -411,6 +412,11 @@ def test_linked_overridden_character(tmp_path):
         scene.collection.children.link(override)
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None)
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
+    return arm, mesh
+
+
+def test_linked_overridden_character(tmp_path):
+    arm, mesh = _overridden_mesh(tmp_path)
     assert mesh.data.library is not None or mesh.data.override_library is not None
     pose(arm, 1.0)  # b2 stretched: the scale term, with the attributes read from the helper mesh
     bind = read_bind(mesh, arm)
@@ -441,6 +447,50 @@ def test_linked_overridden_character(tmp_path):
     assert not [m for m in bpy.data.meshes if m.name.startswith("dqskin")]
     assert stack.PROPERTY not in bpy.context.scene and stack.stack_state(mesh) is None
     assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]
+
+
+@pytest.mark.parametrize("method", ["dqs", "cor"])
+def test_an_overridden_mesh_keeps_its_stack_record_when_renamed_or_in_another_scene(tmp_path, method):
+    """The record of an overridden mesh lives on a scene: it was keyed by the object's name on the
+    current scene, so after a rename, or with a second scene current, Remove said nothing was in the
+    stack and Apply refused dqskin's own modifiers. It follows the object (ID pointer) in every scene,
+    across a save and reopen too."""
+    arm, mesh = _overridden_mesh(tmp_path)
+    bind = read_bind(mesh, arm)
+    centers = stand_in_centers(mesh, bind) if method == "cor" else None
+    stack.apply_to_stack(mesh, method, centers=centers)
+    mesh.name = "Body_hero"
+    other = bpy.data.scenes.new("Layout")
+    bpy.context.window.scene = other
+    assert bpy.context.scene == other
+    assert stack.stack_state(mesh)["method"] == method
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    bpy.ops.wm.open_mainfile(filepath=shot)
+    mesh = bpy.data.objects["Body_hero"]
+    assert stack.stack_state(mesh)["method"] == method
+    assert stack.remove_from_stack(mesh)
+    assert stack.stack_state(mesh) is None
+    assert not any(stack.PROPERTY in s or stack.PROPERTY + "_objects" in s for s in bpy.data.scenes)
+    assert [m.name for m in mesh.modifiers] == ["Armature"]
+    assert not mesh.modifiers["Armature"].use_deform_preserve_volume
+
+
+def test_an_overridden_meshs_record_from_an_earlier_dqskin_is_found_by_name(tmp_path):
+    """Files of an earlier dqskin keyed the scene's records by object name alone: still read, and the
+    next save adds the pointer."""
+    import json
+
+    arm, mesh = _overridden_mesh(tmp_path)
+    stack.apply_to_stack(mesh, "dqs")
+    scene = bpy.context.scene
+    del scene[stack.PROPERTY + "_objects"]
+    assert json.loads(scene[stack.PROPERTY]).keys() == {mesh.name}
+    assert stack.stack_state(mesh)["method"] == "dqs"
+    stack.save_record(mesh, stack.stack_state(mesh))
+    mesh.name = "Renamed"
+    assert stack.stack_state(mesh)["method"] == "dqs"
+    assert stack.remove_from_stack(mesh) and stack.PROPERTY not in scene
 
 
 def _gltf_node_names(path):

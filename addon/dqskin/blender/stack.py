@@ -66,7 +66,8 @@ What was changed is recorded on the object as the custom property ``dqskin_stack
 Armature modifier's every setting, the modifier order, the active modifier, what was added), so
 :func:`remove_from_stack` restores the stack exactly, also after save and reload. A library
 override does not keep a custom property added to it across a reload, so for an overridden object
-the record lives on the shot file's current scene (``Scene["dqskin_stack"]``, keyed by object name).
+the record lives on a scene of the shot file (``Scene["dqskin_stack"]``, naming its object by ID pointer,
+so it follows a rename and is found whichever scene is current).
 """
 import copy
 import json
@@ -84,6 +85,7 @@ __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", 
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
+_OBJECTS = PROPERTY + "_objects"  # a scene's override records: {key: the object}
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
@@ -145,19 +147,41 @@ def _parsed(raw, where):
         raise _damaged(where, "not JSON") from None
 
 
-def _scene_records(create=False):
-    """Records of library-override objects, on the current scene (an override does not keep a
-    custom property added to it on reload; the shot file's scene does). Keyed by object name."""
-    import bpy
-
-    scene = bpy.context.scene
+def _scene_records(scene):
+    """``scene``'s records of library-override objects: ``{key: record}`` (None: it holds none)."""
     raw = scene.get(PROPERTY)
-    if raw is None and not create:
-        return scene, None
-    records = _parsed(raw, f"scene '{scene.name}'") if raw is not None else {}
+    if raw is None:
+        return None
+    records = _parsed(raw, f"scene '{scene.name}'")
     if not isinstance(records, dict):
         raise _damaged(f"scene '{scene.name}'", "not the JSON object DQ Skin wrote")
-    return scene, records
+    return records
+
+
+def _override_record(mesh_object):
+    """``(scene, records, key)`` of the record of the override ``mesh_object``, else ``(None, None, None)``.
+
+    An override does not keep a custom property added to it across a reload; the shot file's scenes
+    do. A scene's records (``Scene["dqskin_stack"]``, JSON ``{key: record}``) name their objects by ID
+    pointer (``Scene["dqskin_stack_objects"]``, ``{key: object}``), which follows a renamed object;
+    every local scene is searched (a shot file may have several, any of them current). A record with
+    no pointer (a file of an earlier dqskin) is the one whose key is the object's name."""
+    import bpy
+
+    for scene in bpy.data.scenes:
+        if scene.library is not None:
+            continue
+        records = _scene_records(scene)
+        if not records:
+            continue
+        pointers = scene.get(_OBJECTS)
+        pointers = pointers if hasattr(pointers, "items") else {}
+        for key, obj in pointers.items():
+            if obj == mesh_object and key in records:
+                return scene, records, key
+        if mesh_object.name in records and pointers.get(mesh_object.name) is None:
+            return scene, records, mesh_object.name
+    return None, None, None
 
 
 def stack_state(mesh_object):
@@ -168,9 +192,8 @@ def stack_state(mesh_object):
     if _is_local(mesh_object):
         raw = mesh_object.get(PROPERTY)
         return None if raw is None else _checked_record(_parsed(raw, mesh_object.name), mesh_object.name)
-    _scene, records = _scene_records()
-    record = (records or {}).get(mesh_object.name)
-    return None if record is None else _checked_record(record, mesh_object.name)
+    _scene, records, key = _override_record(mesh_object)
+    return None if key is None else _checked_record(records[key], mesh_object.name)
 
 
 def quiet_state(mesh_object):
@@ -186,21 +209,39 @@ def save_record(mesh_object, record):
     if _is_local(mesh_object):
         mesh_object[PROPERTY] = json.dumps(record)
         return
-    scene, records = _scene_records(create=True)
-    records[mesh_object.name] = record
+    import bpy
+
+    scene, records, key = _override_record(mesh_object)
+    if scene is None:  # a new record: on the current scene, under a key no other record has
+        scene = bpy.context.scene
+        records = _scene_records(scene) or {}
+        key, n = mesh_object.name, 1
+        while key in records:
+            key, n = f"{mesh_object.name}.{n}", n + 1
+    records[key] = record
     scene[PROPERTY] = json.dumps(records)
+    if not hasattr(scene.get(_OBJECTS), "items"):
+        scene[_OBJECTS] = {}
+    scene[_OBJECTS][key] = mesh_object
 
 
 def _drop_record(mesh_object):
     if _is_local(mesh_object):
         del mesh_object[PROPERTY]
         return
-    scene, records = _scene_records()
-    records.pop(mesh_object.name, None)
+    scene, records, key = _override_record(mesh_object)
+    if scene is None:
+        return
+    records.pop(key, None)
+    pointers = scene.get(_OBJECTS)
+    if hasattr(pointers, "items") and key in pointers:
+        del pointers[key]
     if records:
         scene[PROPERTY] = json.dumps(records)
     else:
         del scene[PROPERTY]
+        if _OBJECTS in scene:
+            del scene[_OBJECTS]
 
 
 def armature_modifier(mesh_object, record):
