@@ -1310,6 +1310,27 @@ def test_a_renamed_armature_modifier_is_followed_by_remove_and_apply(method):
         [(k, {key: v for key, v in s.items() if key != "name"}) for k, s in before]
 
 
+@pytest.mark.parametrize("method", ["dqs", "blend", "cor"])
+def test_a_modifier_moved_above_after_apply_is_refused_by_a_reapply_and_kept_by_remove(method):
+    """A Subdivision moved to the top after Apply: Apply again took the stack out, moved the Subdivision
+    back below the Armature modifier (the record's order) and applied, where a fresh mesh with that stack
+    is refused; Remove also moved it back. A re-apply now refuses with the fresh mesh's message and
+    leaves the stack as it was; Remove takes out only what dqskin added."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    mesh.modifiers.new("Subdivision", "SUBSURF")
+    stack.apply_to_stack(mesh, method, blend_group="root")
+    from dqskin.blender.modifier import move_modifier
+
+    move_modifier(mesh, mesh.modifiers["Subdivision"], 0)
+    before = modifier_dump(mesh)
+    with pytest.raises(stack.SkinningError, match=r"modifiers above the Armature modifier \('Subdivision'\)"):
+        stack.apply_to_stack(mesh, method, blend_group="root")
+    assert modifier_dump(mesh) == before and stack.stack_state(mesh)["method"] == method
+    assert stack.refusal(mesh, method, blend_group="root") is None  # (the panel: not the stack's own limit)
+    assert stack.remove_from_stack(mesh)
+    assert [m.name for m in mesh.modifiers] == ["Subdivision", "Armature"]
+
+
 @pytest.mark.parametrize("flag", ["show_viewport", "show_render"])
 def test_an_armature_modifier_turned_off_is_refused(flag):
     """Off in the viewport or for render: DQS reported success, Blend added an enabled second modifier

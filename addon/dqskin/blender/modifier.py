@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 from ..errors import SkinningError
 
-__all__ = ("ModifierSettings", "modifier_settings", "modifier_stack", "refusal", "armature_modifiers",
+__all__ = ("ModifierSettings", "modifier_settings", "modifier_stack", "refusal", "above_refusal", "armature_modifiers",
            "driving_armatures")
 
 
@@ -120,6 +120,18 @@ def _in_one_run(modifiers, before, mod):
     return all(m.type == "ARMATURE" and m.use_multi_modifier for m in modifiers[i + 1:j + 1])
 
 
+def above_refusal(mesh_object, first, ignore=()):
+    """Why the modifiers shown above the Armature modifier ``first`` (other than those named in
+    ``ignore``) cannot stay there (they change its input), or None."""
+    modifiers = list(mesh_object.modifiers)
+    before = [m for m in modifiers[: modifiers.index(first)] if m.show_viewport and m.name not in ignore]
+    if not before:
+        return None
+    names = ", ".join(f"'{m.name}'" for m in before)
+    return (f"{mesh_object.name}: modifiers above the Armature modifier ({names}) change its "
+            "input, which dqskin does not reproduce; move them below it or apply them")
+
+
 def modifier_stack(mesh_object):
     """Read and check ``mesh_object``'s Armature modifiers: a tuple of :class:`ModifierSettings`
     in stack order (see the module docstring); SkinningError naming the modifier when unusable."""
@@ -135,13 +147,9 @@ def modifier_stack(mesh_object):
     for mod in counted:
         _check_one(mesh_object, mod)
     first, last = counted[0], counted[-1]
-    before = [m for m in modifiers[: modifiers.index(first)] if m.show_viewport]
-    if before:
-        names = ", ".join(f"'{m.name}'" for m in before)
-        raise SkinningError(
-            f"{mesh_object.name}: modifiers above the Armature modifier ({names}) change its "
-            "input, which dqskin does not reproduce; move them below it or apply them"
-        )
+    above = above_refusal(mesh_object, first)
+    if above:
+        raise SkinningError(above)
     between = [m for m in modifiers[modifiers.index(first):modifiers.index(last)]
                if m.type != "ARMATURE" and (m.show_viewport or m.show_render)]
     if between:

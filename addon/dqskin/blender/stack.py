@@ -78,7 +78,7 @@ import numpy as np
 from ..errors import SkinningError
 from . import caches, cor_parts, freshness, gn_cor
 from . import settings as _settings
-from .modifier import armature_modifiers, modifier_settings, move_modifier
+from .modifier import above_refusal, armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "missing_parts", "STACK_METHODS", "PROPERTY")
@@ -392,6 +392,9 @@ def _armature_of(mesh_object, state):
         mod = armature_modifier(mesh_object, state)
         if mod.object is None:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
+        above = above_refusal(mesh_object, mod, ignore=state.get("added", ()))  # (moved there since the Apply)
+        if above:
+            raise SkinningError(above)
         return mod, mod.object, mod.vertex_group, mod.use_bone_envelopes
     settings = modifier_settings(mesh_object)
     mod = mesh_object.modifiers[settings.modifier_name]
@@ -688,8 +691,6 @@ def _restore(mesh_object, record):
                 setattr(mod, key, value)
             except (TypeError, ValueError, AttributeError):  # a value edited by hand into a wrong one
                 pass
-    for target, name in enumerate(n for n in record["order"] if n in modifiers):
-        move_modifier(mesh_object, modifiers[name], target)
     if record.get("active") and record["active"] in modifiers:
         modifiers.active = modifiers[record["active"]]
     cor = record.get("cor")
@@ -765,8 +766,9 @@ def meshes_of_rig(armature_object, objects=None):
 
 
 def remove_from_stack(mesh_object, keep_centres=False):
-    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: modifier order,
-    every setting of the Armature modifier, the active modifier; remove what dqskin added (modifiers,
+    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: every setting of
+    the Armature modifier, the active modifier; the order of the user's modifiers is left as it is now
+    (dqskin moved none of them; a reorder since the Apply is the user's); remove what dqskin added (modifiers,
     helpers, node group, collection, centre attribute, and the centres an Apply computed for a mesh that
     no bind holds, unless ``keep_centres``: a re-apply uses them). Returns False when there was nothing
     to remove."""
