@@ -112,16 +112,18 @@ _BLEND_GROUP_NEEDED = "--method blend needs a Blend Group (a vertex group with t
 
 
 def check_source(source, method=None):
-    """``(kind, absolute path or rig name, definition file or None, (first, last) or None)``.
+    """``(kind, absolute path or rig name, definition file or None, (first, last) or None, method)``.
 
-    With ``method="blend"`` every skinned mesh of a .blend must have its Blend Group saved (the
-    render and bake tasks blend by it; checked where bpy is here, as the frame range); a sample rig
-    has none."""
+    ``method`` None: the one the .blend's modifier stacks hold (DQ Skin's Apply to Stack: what the
+    file renders by itself, read where bpy is here), else "dqs". With ``method="blend"`` every
+    skinned mesh of a .blend must have its Blend Group saved (the render and bake tasks blend by it;
+    checked where bpy is here, as the frame range); a sample rig has none."""
     if source.lower().endswith(".blend") or os.sep in source or os.path.exists(source):
         path = os.path.abspath(source)
         if not os.path.isfile(path):
             raise FarmError(f"{source}: no such .blend file")
-        return "blend", path, path, blend_frame_range(path, method)
+        return ("blend", path, path) + blend_frame_range(path, method)
+    method = method or "dqs"
     rigs = rig_definitions()
     if source not in rigs:
         raise FarmError(f"{source}: not a .blend file nor a sample rig; rigs: {', '.join(rigs)}")
@@ -136,16 +138,18 @@ def check_source(source, method=None):
         scene_range = (int(data["frame_start"]), int(data["frame_end"]))
     except (OSError, KeyError, ValueError, tomllib.TOMLDecodeError):
         scene_range = None
-    return "rig", source, rigs[source], scene_range
+    return "rig", source, rigs[source], scene_range, method
 
 
 def blend_frame_range(path, method=None):
-    """The scene's frame range of the .blend (opened with bpy); None without bpy here. With
-    ``method="blend"``, FarmError unless each skinned mesh names an existing Blend Group."""
+    """``(the scene's frame range, method)`` of the .blend (opened with bpy); ``(None, method or "dqs")``
+    without bpy here. ``method`` None: the one its modifier stacks hold, else "dqs" (FarmError when the
+    stacks hold different ones). With ``method="blend"``, FarmError unless each skinned mesh names an
+    existing Blend Group; a method other than the stacks' is said on the console."""
     try:
         import bpy
     except ImportError:
-        return None
+        return None, method or "dqs"
     try:
         with _script_support.quiet(True):
             bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
@@ -158,6 +162,22 @@ def blend_frame_range(path, method=None):
     meshes = setup.skinned_meshes(scene)
     if not meshes:
         raise FarmError(f"{path}: no mesh with an Armature modifier in scene '{scene.name}'; nothing to skin")
+    try:
+        stacked = setup.stack_methods(meshes)
+        note = setup.other_method_note(meshes, method) if method else None
+    except setup.RenderSetupError as error:
+        raise FarmError(f"{path}: {error}")
+    if method is None:
+        held = sorted(set(stacked.values()))
+        if len(held) > 1:
+            listed = ", ".join(f"{name} {m}" for name, m in sorted(stacked.items()))
+            raise FarmError(f"{path}: its modifier stacks hold different methods ({listed}); choose one with --method")
+        method = held[0] if held else "dqs"
+        if held:
+            print(f"{PROG}: method {method}, the one in the file's modifier stacks (Apply to Stack); "
+                  "--method renders another")
+    elif note:
+        print(f"{PROG}: {note}")
     if method == "blend":
         from dqskin.blender import settings
 
@@ -169,7 +189,7 @@ def blend_frame_range(path, method=None):
             if mesh.vertex_groups.get(group) is None:
                 raise FarmError(f"{path}: mesh {mesh.name}: its Blend Group '{group}' is not one of its vertex "
                                 f"groups")
-    return scene.frame_start, scene.frame_end
+    return (scene.frame_start, scene.frame_end), method
 
 
 def check_writable_folder(folder, option):
@@ -379,7 +399,7 @@ def command_bundle(args):
     if args.chunk < 1:
         raise FarmError(f"--chunk: {args.chunk}; a chunk holds at least 1 frame")
     first, last = parse_frame_range(args.frames)
-    if args.bake and args.method not in BAKE_METHODS:
+    if args.bake and args.method is not None and args.method not in BAKE_METHODS:
         raise FarmError(f"--bake --method {args.method}: a bake plays one method; choose {', '.join(BAKE_METHODS)}")
     if args.worker != "bpy" and not args.bake:
         raise FarmError(f"--worker {args.worker}: only with --bake (without it every task runs render.py on bpy)")
@@ -392,7 +412,7 @@ def command_bundle(args):
         render_script.parse_resolution(args.resolution)
     except render_script.UsageError as error:
         raise FarmError(str(error))
-    kind, source, definition, scene_range = check_source(args.source, args.method)
+    kind, source, definition, scene_range, args.method = check_source(args.source, args.method)
     if scene_range and not (scene_range[0] <= first and last <= scene_range[1]):
         raise FarmError(f"--frames: {first}-{last} is outside the scene's frame range "
                         f"{scene_range[0]}-{scene_range[1]} of {args.source}")
@@ -698,7 +718,9 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     b = sub.add_parser("bundle", help="a job bundle of render.py: [Bake], Render in chunks, Assemble")
     b.add_argument("source", help="a .blend file or a sample rig name")
-    b.add_argument("--method", default="dqs", choices=METHODS)
+    b.add_argument("--method", choices=METHODS,
+                   help="default: the method the .blend's modifier stacks hold (DQ Skin's Apply to Stack: what "
+                        "the file renders by itself), else dqs")
     b.add_argument("--frames", required=True, help="frame range A-B")
     b.add_argument("--chunk", type=int, required=True, help="frames per render task (>= 1)")
     b.add_argument("--output", required=True, help="output folder on the workers")

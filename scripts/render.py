@@ -335,6 +335,9 @@ def run(args, log=print):
                                              and args.method != "compare")
     if args.camera == "scene" and scene.camera is None:
         raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
+    note = setup.other_method_note(meshes, args.method)
+    if note:
+        log(note)
     setup.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
     stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group, methods=args.methods)
     if not keep_camera:

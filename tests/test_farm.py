@@ -14,7 +14,8 @@ import sys
 
 import numpy as np
 import pytest
-from render_helpers import PYTHON, RENDER, REPO, build_blend, load_script, run_script, save_with_blend_group
+from render_helpers import (PYTHON, RENDER, REPO, build_blend, load_script, run_script, save_with_blend_group,
+                            save_with_stack)
 
 FARM = REPO / "scripts" / "farm.py"
 WORKER = REPO / "scripts" / "farm_templates" / "render_baked.py"
@@ -589,3 +590,25 @@ def test_the_bundle_summary_counts_what_the_tasks_render(tmp_path, frames, chunk
                      "--output", tmp_path / "out", "--bundle", tmp_path / "bundle")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith(summary), result.stdout
+
+
+def test_a_bundle_of_a_shot_with_a_method_in_its_stack_renders_that_method_by_default(tiny_blend, tmp_path):
+    """A shot whose mesh has CoR in its modifier stack, bundled without --method: the bundle rendered
+    DQS (the option's default), not what the file shows. Now the stack's method, said on the console;
+    a --method other than the stack's is rendered as asked, with a note."""
+    shot = save_with_stack(tiny_blend, tmp_path / "shot.blend", "cor")
+    common = ("--frames", "1-2", "--chunk", "2", "--output", tmp_path / "out")
+    made = _bundle("bundle", shot, *common, "--bundle", tmp_path / "b1")
+    assert made.returncode == 0, made.stdout + made.stderr
+    assert "method cor, the one in the file's modifier stacks" in made.stdout
+    values = {p["name"]: p["value"] for p in _yaml(tmp_path / "b1" / "parameter_values.yaml")["parameterValues"]}
+    assert values["Method"] == "cor"
+    asked = _bundle("bundle", shot, *common, "--bundle", tmp_path / "b2", "--method", "dqs")
+    assert asked.returncode == 0, asked.stdout + asked.stderr
+    assert "hold TinyMesh cor; rendering dqs as asked" in asked.stdout
+    values = {p["name"]: p["value"] for p in _yaml(tmp_path / "b2" / "parameter_values.yaml")["parameterValues"]}
+    assert values["Method"] == "dqs"
+    plain = _bundle("bundle", tiny_blend, *common, "--bundle", tmp_path / "b3")  # no stack: DQS, as before
+    assert plain.returncode == 0, plain.stdout + plain.stderr
+    values = {p["name"]: p["value"] for p in _yaml(tmp_path / "b3" / "parameter_values.yaml")["parameterValues"]}
+    assert values["Method"] == "dqs" and "modifier stacks" not in plain.stdout

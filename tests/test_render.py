@@ -665,6 +665,9 @@ def test_a_file_with_cor_in_its_modifier_stack_renders_as_the_file_without_it(bl
                 for name, path in (("stacked", stacked), ("plain", blends["tiny"]))}
         for run in runs.values():
             assert run.returncode == 0, run.stderr
+        said = "the modifier stacks (Apply to Stack) hold TinyMesh cor; rendering dqs as asked"
+        assert (said in runs["stacked"].stdout + runs["stacked"].stderr) == (method == "dqs")
+        assert "modifier stacks" not in runs["plain"].stdout + runs["plain"].stderr
         np.testing.assert_array_equal(_pixels(tmp_path / f"stacked_{method}" / "frame_0012.png"),
                                       _pixels(tmp_path / f"plain_{method}" / "frame_0012.png"))
     refused = run_script(RENDER, stacked, "--skinner", "modifier", "--method", "lbs", "--frames", "12",

@@ -71,6 +71,32 @@ def _stacked_cor(obj):
         raise RenderSetupError(str(error))
 
 
+def stack_methods(meshes):
+    """``{mesh name: method}`` of the meshes whose modifier stack holds DQ Skin's method (Apply to Stack):
+    what the file renders by itself (RenderSetupError for a record edited by hand)."""
+    found = {}
+    for obj in meshes:
+        try:
+            state = stack_state(obj)
+        except SkinningError as error:
+            raise RenderSetupError(str(error))
+        if state is not None:
+            found[obj.name] = state["method"]
+    return found
+
+
+def other_method_note(meshes, method):
+    """One line when ``method`` is not what the meshes' modifier stacks hold (None when it is, or when
+    no stack holds one): the render shows ``method``, by dqskin's engine or the Armature modifier."""
+    stacked = stack_methods(meshes)
+    other = {name: m for name, m in stacked.items() if m != method}
+    if not other or method == "compare":
+        return None
+    held = ", ".join(f"{name} {m}" for name, m in sorted(other.items()))
+    return (f"note: the modifier stacks (Apply to Stack) hold {held}; rendering {method} as asked "
+            f"(--method {sorted(set(other.values()))[0]} renders what the file shows)")
+
+
 def skinned_meshes(scene, names=None):
     """Mesh objects of ``scene`` deformed by an (enabled for render) Armature modifier, by name; also
     those whose Armature modifier DQ Skin's CoR in the stack turned off (the deformer stands in for it).
