@@ -493,6 +493,47 @@ def test_an_overridden_meshs_record_from_an_earlier_dqskin_is_found_by_name(tmp_
     assert stack.remove_from_stack(mesh) and stack.PROPERTY not in scene
 
 
+@pytest.mark.parametrize("change", ["weights", "vertices"])
+def test_a_library_change_applies_cor_again_to_an_overridden_mesh_at_load(tmp_path, change):
+    """The deformer of an overridden mesh reads its copy of the weights and centres from a holder mesh
+    of dqskin's, while the override takes the mesh from the library at every load: weights edited in the
+    library deformed by the old copy (0.3 off), a changed vertex count tore the mesh apart, with no word.
+    With the add-on, opening the shot applies CoR again (a console line says why)."""
+    import dqskin
+
+    arm, mesh = _overridden_mesh(tmp_path)
+    stack.apply_to_stack(mesh, "cor")
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "character.blend"))
+    body = next(o for o in bpy.data.objects if o.type == "MESH")
+    count = len(body.data.vertices)
+    if change == "weights":
+        body.vertex_groups["b1"].add(list(range(count // 2)), 0.9, "REPLACE")
+    else:
+        import bmesh
+
+        bm = bmesh.new()
+        bm.from_mesh(body.data)
+        bmesh.ops.subdivide_edges(bm, edges=list(bm.edges)[:40], cuts=1)
+        bm.to_mesh(body.data)
+        bm.free()
+        assert len(body.data.vertices) > count
+    bpy.ops.wm.save_mainfile()
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=shot)
+        mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None
+                    and stack.stack_state(o) is not None)
+        arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
+        assert stack_refresh.refresh_override(mesh) is None  # (done at the load: nothing left to do)
+        pose(arm, 0.6)
+        err = rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh))
+        assert err <= TOL, err
+    finally:
+        dqskin.unregister()
+
+
 def _gltf_node_names(path):
     """The node names of a .glb that Blender's own glTF exporter wrote."""
     import json

@@ -7,13 +7,15 @@ are compared with the copy's signature; when they changed, the slot attributes a
 tree is rebuilt in place when a vertex gained more influences than it has slots, never over a user's
 attribute of a slot's name), and, outside Weight Paint mode, the centres are computed again for the new
 weights. ``load_post`` brings every CoR stack of an opened file up to its weights (edited while the add-on
-was off); ``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an append) takes the
-helpers an append put in the scene out of it. :func:`register` installs these handlers (the add-on's register).
+was off), and applies CoR again to an overridden mesh whose library changed its mesh
+(:func:`refresh_override`); ``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an
+append) takes the helpers an append put in the scene out of it. :func:`register` installs these handlers
+(the add-on's register).
 """
 from ..errors import SkinningError
 from . import caches, cor_parts, freshness, gn_cor, stack
 
-__all__ = ("refresh_weights", "register", "unregister")
+__all__ = ("refresh_weights", "refresh_override", "register", "unregister")
 
 _WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
 _CLASHES = {}  # object key -> the attribute names refresh_weights last said were in the way
@@ -151,8 +153,52 @@ def _on_update(scene, depsgraph=None):
 
 def _on_load(*_args):
     """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
-    while the add-on was off (the tree would deform by the old copy until the first update)."""
+    while the add-on was off (the tree would deform by the old copy until the first update), and the
+    stacks of overridden meshes up to their library (:func:`refresh_override`)."""
     _refresh_stacks()
+    import bpy
+
+    _busy[0] = True
+    try:
+        for obj in [o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None]:
+            try:
+                refresh_override(obj)
+            except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
+                print(f"dqskin: {obj.name}: its library changed since Apply to Stack, and Centers of Rotation "
+                      f"could not be applied again ({type(exc).__name__}: {exc}); apply it again by hand")
+    finally:
+        _busy[0] = False
+
+
+def refresh_override(mesh_object):
+    """Apply CoR to the stack of the library-overridden ``mesh_object`` again when its library changed
+    the mesh since (vertex count, groups, bones, weights or rest shape: the override takes them from the
+    library at every load, while the deformer's copy of them, in a holder mesh of dqskin's, stays as
+    it was: a changed vertex count tore the mesh apart, changed weights deformed by the old ones).
+    One console line says so. Returns the reason, or None when nothing changed (or no such stack)."""
+    record = stack.quiet_state(mesh_object)
+    cor = (record or {}).get("cor") or {}
+    if mesh_object.override_library is None or not cor.get("centers_object") or not cor.get("weights"):
+        return None
+    try:
+        mod = stack.armature_modifier(mesh_object, record)
+    except SkinningError:
+        return None
+    if mod.object is None:
+        return None
+    try:
+        reason, _raw = freshness.check(mesh_object, mod.object, cor["weights"], freshness.Watch(),
+                                       weight_check="always")
+    except ValueError:  # (Edit Mode: not at a load)
+        return None
+    if reason is None and stack.centers_are_stale(mesh_object):
+        reason = "rest shape or CoR settings changed"
+    if reason is None:
+        return None
+    stack.apply_to_stack(mesh_object, "cor", preview=bool(record.get("preview")))
+    print(f"dqskin: {mesh_object.name}: its library changed since Apply to Stack ({reason}); "
+          "Centers of Rotation applied again")
+    return reason
 
 
 def _refresh_stacks(meshes=None):
