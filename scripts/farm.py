@@ -149,6 +149,9 @@ def blend_frame_range(path, method=None):
     try:
         import bpy
     except ImportError:
+        if method is None:
+            print(f"{PROG}: note: no bpy here to read the modifier stacks of {path}; its method is dqs "
+                  "(--method for another: the one its stacks hold renders what the file shows)")
         return None, method or "dqs"
     try:
         with _script_support.quiet(True):

@@ -444,6 +444,37 @@ def _write_library(bpy, path):
     save_character_library(bpy, path, sample_rigs.build("candy_wrapper", scene=bpy.context.scene)["objects"])
 
 
+def test_an_overridden_meshs_dq_skin_settings_survive_a_reload(addon, tmp_path):
+    """On a library override, DQ Skin's settings (not marked overridable) read the library's values again
+    after each reload: the method, Sigma and Blend Group chosen in the shot were lost. Blender 5.0 does not
+    keep an add-on's property group on an override (it fails to apply it at the load), so there they are
+    left unmarked and the README says so."""
+    import dqskin
+    from dqskin.ui import properties
+
+    bpy = addon
+    library = tmp_path / "character.blend"
+    _write_library(bpy, library)
+    dqskin.unregister()
+    dqskin.register()
+    with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
+        dst.collections = ["Character"]
+    bpy.data.collections["Character"].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
+                                                                do_fully_editable=True)
+    mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.override_library is not None)
+    group = mesh.vertex_groups[0].name
+    mesh.dqskin.method, mesh.dqskin.cor_sigma, mesh.dqskin.blend_group = 'COR', 0.2, group
+    shot = tmp_path / "shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(shot))
+    bpy.ops.wm.open_mainfile(filepath=str(shot))
+    mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.override_library is not None)
+    kept = (mesh.dqskin.method, round(mesh.dqskin.cor_sigma, 6), mesh.dqskin.blend_group)
+    if properties.OVERRIDABLE:
+        assert kept == ('COR', 0.2, group)
+    else:
+        assert kept != ('COR', 0.2, group)  # (5.0: when this fails, Blender keeps them: mark them there too)
+
+
 def test_overridden_character_every_operator_no_orphans_nothing_written_into_the_library(addon, tmp_path):
     import dqskin
 

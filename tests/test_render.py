@@ -677,6 +677,30 @@ def test_a_file_with_cor_in_its_modifier_stack_renders_as_the_file_without_it(bl
     assert "Traceback" not in refused.stderr
 
 
+def test_the_note_on_a_method_other_than_the_stacks_names_one_only_when_one_fits():
+    """Two meshes whose stacks hold different methods: the note suggested the first other method, which
+    renders the other mesh wrongly; it now says no one --method fits, and names one when one does."""
+    _load_render_script()
+    import bpy
+    from batch import scene as setup
+    from dqskin.blender import sample_rigs, stack
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    body = sample_rigs.build("candy_wrapper")["mesh"]
+    hair = sample_rigs.build("elbow")["mesh"]
+    stack.apply_to_stack(body, "cor")
+    stack.apply_to_stack(hair, "dqs")
+    meshes = [body, hair]
+    note = setup.other_method_note(meshes, "dqs")
+    assert f"hold {body.name} cor, {hair.name} dqs; rendering dqs as asked" in note
+    assert "no one --method renders them all as the file shows" in note
+    assert setup.other_method_note(meshes, "compare") is None
+    stack.remove_from_stack(hair)
+    assert "(--method cor renders what the file shows)" in setup.other_method_note(meshes, "lbs")
+    assert setup.other_method_note(meshes, "cor") is None
+    bpy.ops.wm.read_factory_settings(use_empty=True)  # (the next tests build their own scene)
+
+
 # --- Debian's Blender 3.4 binary ------------------------------------------------------------
 
 _BLENDER = shutil.which("blender")

@@ -534,6 +534,65 @@ def test_a_library_change_applies_cor_again_to_an_overridden_mesh_at_load(tmp_pa
         dqskin.unregister()
 
 
+def test_remove_takes_out_the_record_a_copied_scene_holds_too(tmp_path):
+    """A scene copied with its settings copies the scene's records: Remove dropped only the first, so the
+    mesh still read as stacked (every helper "missing"), and a later library change put CoR back."""
+    arm, mesh = _overridden_mesh(tmp_path)
+    stack.apply_to_stack(mesh, "dqs")
+    copied = bpy.context.scene.copy()
+    assert stack.PROPERTY in copied
+    assert stack.remove_from_stack(mesh)
+    assert stack.stack_state(mesh) is None
+    assert not any(stack.PROPERTY in s or stack.PROPERTY + "_objects" in s for s in bpy.data.scenes)
+
+
+def test_opening_a_shot_whose_library_did_not_change_applies_nothing_again(tmp_path, capfd):
+    """With the add-on, opening a shot runs the override check: an unchanged library, and CoR settings
+    changed in the shot since the Apply (the panel's "stale"), are no reason to apply again."""
+    import dqskin
+
+    arm, mesh = _overridden_mesh(tmp_path)
+    stack.apply_to_stack(mesh, "cor")
+    record = stack.stack_state(mesh)
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    capfd.readouterr()
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=shot)
+        mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None
+                    and stack.stack_state(o) is not None)
+        assert "applied again" not in capfd.readouterr().out
+        assert stack.stack_state(mesh) == record
+        mesh.dqskin.cor_sigma = 0.2
+        bpy.ops.wm.save_mainfile()
+        bpy.ops.wm.open_mainfile(filepath=shot)
+        assert "applied again" not in capfd.readouterr().out
+    finally:
+        dqskin.unregister()
+
+
+def test_a_file_of_an_earlier_dqskin_has_its_helpers_taken_out_of_the_scene_when_opened(tmp_path):
+    """An earlier dqskin linked the rig's collection into the scene (so exports had the helpers): opened
+    with the add-on, the collection goes out of the scene, as Apply would take it (every version)."""
+    import dqskin
+
+    arm, mesh, bind, centers = _cor_setup()
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    collection = next(c for c in bpy.data.collections if c.get(cor_parts.RIG_TAG))
+    bpy.context.scene.collection.children.link(collection)  # as dqskin before 2026-12-18 left it
+    path = str(tmp_path / "old.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=path)
+        collection = next(c for c in bpy.data.collections if c.get(cor_parts.RIG_TAG))
+        assert not _in_a_scene(collection)
+        assert sorted(o.name for o in bpy.context.scene.objects) == ["Armature", "Mesh"]
+    finally:
+        dqskin.unregister()
+
+
 def _gltf_node_names(path):
     """The node names of a .glb that Blender's own glTF exporter wrote."""
     import json

@@ -89,12 +89,13 @@ def other_method_note(meshes, method):
     """One line when ``method`` is not what the meshes' modifier stacks hold (None when it is, or when
     no stack holds one): the render shows ``method``, by dqskin's engine or the Armature modifier."""
     stacked = stack_methods(meshes)
-    other = {name: m for name, m in stacked.items() if m != method}
-    if not other or method == "compare":
+    if method == "compare" or all(m == method for m in stacked.values()):
         return None
-    held = ", ".join(f"{name} {m}" for name, m in sorted(other.items()))
-    return (f"note: the modifier stacks (Apply to Stack) hold {held}; rendering {method} as asked "
-            f"(--method {sorted(set(other.values()))[0]} renders what the file shows)")
+    held = ", ".join(f"{name} {m}" for name, m in sorted(stacked.items()))
+    methods = set(stacked.values())
+    hint = (f"--method {methods.pop()} renders what the file shows" if len(methods) == 1 else
+            "no one --method renders them all as the file shows")
+    return f"note: the modifier stacks (Apply to Stack) hold {held}; rendering {method} as asked ({hint})"
 
 
 def skinned_meshes(scene, names=None):

@@ -81,7 +81,8 @@ from . import settings as _settings
 from .modifier import above_refusal, armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "missing_parts", "STACK_METHODS", "PROPERTY")
+           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "missing_parts", "STACK_METHODS",
+           "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -158,16 +159,18 @@ def _scene_records(scene):
     return records
 
 
-def _override_record(mesh_object):
-    """``(scene, records, key)`` of the record of the override ``mesh_object``, else ``(None, None, None)``.
+def _override_records(mesh_object):
+    """Every ``(scene, records, key)`` holding the record of the override ``mesh_object`` (first: the one
+    read and written; a scene copied with its settings holds a copy of it).
 
     An override does not keep a custom property added to it across a reload; the shot file's scenes
     do. A scene's records (``Scene["dqskin_stack"]``, JSON ``{key: record}``) name their objects by ID
     pointer (``Scene["dqskin_stack_objects"]``, ``{key: object}``), which follows a renamed object;
     every local scene is searched (a shot file may have several, any of them current). A record with
-    no pointer (a file of an earlier dqskin) is the one whose key is the object's name."""
+    no pointer entry at all (a file of an earlier dqskin) is the one whose key is the object's name."""
     import bpy
 
+    found = []
     for scene in bpy.data.scenes:
         if scene.library is not None:
             continue
@@ -176,12 +179,30 @@ def _override_record(mesh_object):
             continue
         pointers = scene.get(_OBJECTS)
         pointers = pointers if hasattr(pointers, "items") else {}
-        for key, obj in pointers.items():
-            if obj == mesh_object and key in records:
-                return scene, records, key
-        if mesh_object.name in records and pointers.get(mesh_object.name) is None:
-            return scene, records, mesh_object.name
-    return None, None, None
+        keys = [key for key, obj in pointers.items() if obj == mesh_object and key in records]
+        if not keys and mesh_object.name in records and mesh_object.name not in pointers:
+            keys = [mesh_object.name]
+        found += [(scene, records, key) for key in keys]
+    return found
+
+
+def _override_record(mesh_object):
+    """The first of :func:`_override_records`, else ``(None, None, None)``."""
+    found = _override_records(mesh_object)
+    return found[0] if found else (None, None, None)
+
+
+def _remove_override_key(scene, records, key):
+    records.pop(key, None)
+    pointers = scene.get(_OBJECTS)
+    if hasattr(pointers, "items") and key in pointers:
+        del pointers[key]
+    if records:
+        scene[PROPERTY] = json.dumps(records)
+        return
+    del scene[PROPERTY]
+    if _OBJECTS in scene:
+        del scene[_OBJECTS]
 
 
 def stack_state(mesh_object):
@@ -211,7 +232,10 @@ def save_record(mesh_object, record):
         return
     import bpy
 
-    scene, records, key = _override_record(mesh_object)
+    found = _override_records(mesh_object)
+    for copied in found[1:]:  # (one record an object: a copied scene's copy goes)
+        _remove_override_key(*copied)
+    scene, records, key = found[0] if found else (None, None, None)
     if scene is None:  # a new record: on the current scene, under a key no other record has
         scene = bpy.context.scene
         records = _scene_records(scene) or {}
@@ -229,19 +253,8 @@ def _drop_record(mesh_object):
     if _is_local(mesh_object):
         del mesh_object[PROPERTY]
         return
-    scene, records, key = _override_record(mesh_object)
-    if scene is None:
-        return
-    records.pop(key, None)
-    pointers = scene.get(_OBJECTS)
-    if hasattr(pointers, "items") and key in pointers:
-        del pointers[key]
-    if records:
-        scene[PROPERTY] = json.dumps(records)
-    else:
-        del scene[PROPERTY]
-        if _OBJECTS in scene:
-            del scene[_OBJECTS]
+    for found in _override_records(mesh_object):  # (a copied scene's copy too)
+        _remove_override_key(*found)
 
 
 def armature_modifier(mesh_object, record):
@@ -313,6 +326,13 @@ def centers_signature(mesh_object, armature_object):
 
     return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object),
             "settings": list(_cor.settings_of(mesh_object))}
+
+
+def rest_changed(mesh_object, record):
+    """Whether the rest mesh (positions after shape keys) differs from the one the CoR centres of
+    ``record`` were computed from (False for a record without them)."""
+    signature = ((record or {}).get("cor") or {}).get("signature") or {}
+    return "rest" in signature and _rest_crc(mesh_object) != signature["rest"]
 
 
 # Panel verdicts: mesh object session_uid -> [signature JSON, freshness.Watch, stale].

@@ -154,8 +154,10 @@ def _on_update(scene, depsgraph=None):
 def _on_load(*_args):
     """load_post: bring every CoR stack of the opened file up to its weights, which may have been edited
     while the add-on was off (the tree would deform by the old copy until the first update), and the
-    stacks of overridden meshes up to their library (:func:`refresh_override`)."""
+    stacks of overridden meshes up to their library (:func:`refresh_override`); the helpers of a file
+    from an earlier dqskin, which had them in a scene, are taken out of it (:func:`_on_import`)."""
     _refresh_stacks()
+    _on_import()
     import bpy
 
     _busy[0] = True
@@ -174,7 +176,8 @@ def refresh_override(mesh_object):
     """Apply CoR to the stack of the library-overridden ``mesh_object`` again when its library changed
     the mesh since (vertex count, groups, bones, weights or rest shape: the override takes them from the
     library at every load, while the deformer's copy of them, in a holder mesh of dqskin's, stays as
-    it was: a changed vertex count tore the mesh apart, changed weights deformed by the old ones).
+    it was: a changed vertex count tore the mesh apart, changed weights deformed by the old ones). CoR
+    settings changed in the shot since are not a library change: the panel says the centres are stale.
     One console line says so. Returns the reason, or None when nothing changed (or no such stack)."""
     record = stack.quiet_state(mesh_object)
     cor = (record or {}).get("cor") or {}
@@ -191,8 +194,8 @@ def refresh_override(mesh_object):
                                        weight_check="always")
     except ValueError:  # (Edit Mode: not at a load)
         return None
-    if reason is None and stack.centers_are_stale(mesh_object):
-        reason = "rest shape or CoR settings changed"
+    if reason is None and stack.rest_changed(mesh_object, record):  # (not the CoR settings: the user's, in the shot)
+        reason = "rest shape changed"
     if reason is None:
         return None
     stack.apply_to_stack(mesh_object, "cor", preview=bool(record.get("preview")))

@@ -237,6 +237,24 @@ COMPARE_METHOD_ITEMS = (
 )
 
 
+# Blender 4.2 and 4.5 keep an add-on's settings on a library override when they are marked overridable;
+# 5.0 records the override on the group's pointer instead, cannot apply it at the next load ("RNA_property_
+# pointer_set: expected ID type") and says so on the console at every load: left unmarked there.
+OVERRIDABLE = tuple(bpy.app.version) < (5, 0, 0)
+_OVERRIDE = {"override": {"LIBRARY_OVERRIDABLE"}} if OVERRIDABLE else {}
+
+
+def _overridable(cls):
+    """Every property of ``cls`` marked library-overridable (where :data:`OVERRIDABLE`): on a library
+    override (a linked character's mesh in a shot) a setting not so marked reads the library's value again
+    after each reload, so the method, Sigma or Blend Group chosen in the shot were lost."""
+    for prop in cls.__annotations__.values():
+        if OVERRIDABLE:
+            prop.keywords["override"] = set(prop.keywords.get("override", ())) | {"LIBRARY_OVERRIDABLE"}
+    return cls
+
+
+@_overridable
 class DQSkinComparison(bpy.types.PropertyGroup):
     """The last LBS vs DQS comparison of this mesh (display data, written by ``dqskin.compare``)."""
 
@@ -339,6 +357,7 @@ class DQSkinComparison(bpy.types.PropertyGroup):
         subtype='DISTANCE', unit='LENGTH')
 
 
+@_overridable
 class DQSkinObjectSettings(bpy.types.PropertyGroup):
     """dqskin settings of one object (``Object.dqskin``)."""
 
@@ -482,7 +501,7 @@ classes = (
 
 
 def register():
-    bpy.types.Object.dqskin = PointerProperty(type=DQSkinObjectSettings)
+    bpy.types.Object.dqskin = PointerProperty(type=DQSkinObjectSettings, **_OVERRIDE)
     bpy.types.Scene.dqskin_bake = PointerProperty(type=DQSkinBakeSettings)
 
 
