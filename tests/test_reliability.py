@@ -438,10 +438,15 @@ def _duplicate_skinned(bpy, mesh, name):
 
 
 def _write_library(bpy, path):
-    """A library .blend with a collection 'Character' (armature + mesh), then an empty file."""
+    """A library .blend with a collection 'Character' (armature + mesh), then an empty file with the add-on
+    registered again (its handlers, as a user's new file has them); returns ``path``."""
+    import dqskin
     from dqskin.blender import sample_rigs
 
     save_character_library(bpy, path, sample_rigs.build("candy_wrapper", scene=bpy.context.scene)["objects"])
+    dqskin.unregister()
+    dqskin.register()
+    return path
 
 
 def test_an_overridden_meshs_dq_skin_settings_survive_a_reload(addon, tmp_path):
@@ -449,14 +454,10 @@ def test_an_overridden_meshs_dq_skin_settings_survive_a_reload(addon, tmp_path):
     after each reload: the method, Sigma and Blend Group chosen in the shot were lost. Blender 5.0 does not
     keep an add-on's property group on an override (it fails to apply it at the load), so there they are
     left unmarked and the README says so."""
-    import dqskin
     from dqskin.ui import properties
 
     bpy = addon
-    library = tmp_path / "character.blend"
-    _write_library(bpy, library)
-    dqskin.unregister()
-    dqskin.register()
+    library = _write_library(bpy, tmp_path / "character.blend")
     with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
         dst.collections = ["Character"]
     bpy.data.collections["Character"].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
@@ -476,13 +477,9 @@ def test_an_overridden_meshs_dq_skin_settings_survive_a_reload(addon, tmp_path):
 
 
 def test_overridden_character_every_operator_no_orphans_nothing_written_into_the_library(addon, tmp_path):
-    import dqskin
 
     bpy = addon
-    library = tmp_path / "character.blend"
-    _write_library(bpy, library)
-    dqskin.unregister()
-    dqskin.register()
+    library = _write_library(bpy, tmp_path / "character.blend")
     library_bytes = library.read_bytes()
     with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
         dst.collections = ["Character"]
@@ -528,13 +525,9 @@ def test_overridden_character_every_operator_no_orphans_nothing_written_into_the
 
 
 def test_linked_character_without_override_is_refused_before_anything_is_made(addon, tmp_path):
-    import dqskin
 
     bpy = addon
-    library = tmp_path / "character.blend"
-    _write_library(bpy, library)
-    dqskin.unregister()
-    dqskin.register()
+    library = _write_library(bpy, tmp_path / "character.blend")
     with bpy.data.libraries.load(str(library), link=True) as (_src, dst):
         dst.objects = ["candy_wrapper_mesh", "candy_wrapper_armature"]
     scene = bpy.context.scene
