@@ -64,7 +64,8 @@ dqskin's engine skins them all), and so is a record edited by hand or dqskin's m
 
 What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
 Armature modifier's every setting, the modifier order, the active modifier, what was added), so
-:func:`remove_from_stack` restores the stack exactly, also after save and reload. A library
+:func:`remove_from_stack` restores what dqskin changed exactly, also after save and reload (the user's
+modifiers keep their current order: dqskin moves none of them). A library
 override does not keep a custom property added to it across a reload, so for an overridden object
 the record lives on a scene of the shot file (``Scene["dqskin_stack"]``, naming its object by ID pointer,
 so it follows a rename and is found whichever scene is current).
