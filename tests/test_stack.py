@@ -1488,6 +1488,22 @@ def test_weights_edited_while_the_add_on_was_off_are_copied_when_the_file_opens(
         dqskin.unregister()
 
 
+def test_a_renamed_armature_is_no_change_of_the_cor_stacks_bind():
+    """The stack's record named the armature as part of the bind: renaming the rig made the panel say the
+    centres were out of date, and weight edits after it never reached the deformer's copy (the refresh
+    read the rename as a changed bind and stopped)."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    assert not stack.centers_are_stale(mesh)
+    arm.name = "Hero_rig"
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    mesh.vertex_groups["arm"].add(list(range(len(mesh.data.vertices) // 2)), 0.9, "REPLACE")
+    bpy.context.view_layer.update()
+    assert stack_refresh.refresh_weights(mesh) == "weights+centres"
+    assert _stack_error(mesh) <= TOL
+
+
 # --- found by a review of the above ---------------------------------------------------------------------
 @pytest.mark.parametrize("shared_data", [False, True])
 def test_a_duplicate_keeps_its_bone_table_when_the_original_is_applied_again_and_removed(shared_data):

@@ -82,8 +82,8 @@ from . import settings as _settings
 from .modifier import above_refusal, armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "missing_parts", "STACK_METHODS",
-           "PROPERTY")
+           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "followed_rename", "missing_parts",
+           "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -329,6 +329,17 @@ def centers_signature(mesh_object, armature_object):
             "settings": list(_cor.settings_of(mesh_object))}
 
 
+def followed_rename(signature, armature_object):
+    """A bind ``signature`` (``bind.signature``, as the stack record keeps it) with the armature's name
+    (its second entry) as ``armature_object``'s now: the record names the armature by its modifier, so a
+    rename is no change of the bind (compared with the old name, a renamed rig read as stale centres, and
+    weight edits stopped reaching the CoR deformer's copy)."""
+    signature = list(signature)
+    if len(signature) > 1 and armature_object is not None:
+        signature[1] = armature_object.name
+    return signature
+
+
 def rest_changed(mesh_object, record):
     """Whether the rest mesh (positions after shape keys) differs from the one the CoR centres of
     ``record`` were computed from (False for a record without them)."""
@@ -391,13 +402,14 @@ def centers_are_stale(mesh_object):
         held = _CENTRES[key] = [text, freshness.Watch(), False]
     watch = held[1]
     try:
-        reason, _raw = freshness.check(mesh_object, mod.object, signature["bind"], watch, weight_check="never")
+        bind_signature = followed_rename(signature["bind"], mod.object)
+        reason, _raw = freshness.check(mesh_object, mod.object, bind_signature, watch, weight_check="never")
         if reason is not None:
             watch.forget()
             held[2] = True
         elif watch.may_have_changed(mesh_object):
             token = watch.token(mesh_object)
-            reason, _raw = freshness.check(mesh_object, mod.object, signature["bind"], freshness.Watch(),
+            reason, _raw = freshness.check(mesh_object, mod.object, bind_signature, freshness.Watch(),
                                            weight_check="always")
             held[2] = reason is not None or _rest_crc(mesh_object) != signature["rest"]
             watch.verified(mesh_object, token)

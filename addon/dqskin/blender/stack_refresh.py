@@ -52,7 +52,7 @@ def refresh_weights(mesh_object):
     watch = _WATCHES.setdefault(key, freshness.Watch())
     pending = cor.get("centres_pending", False)
     try:
-        reason, _raw = freshness.check(mesh_object, arm, cor["weights"], watch)
+        reason, _raw = freshness.check(mesh_object, arm, stack.followed_rename(cor["weights"], arm), watch)
     except ValueError:  # Edit Mode: the stored weights lag until it is left
         return None
     in_paint = getattr(mesh_object, "mode", "OBJECT") == "WEIGHT_PAINT"
@@ -190,8 +190,8 @@ def refresh_override(mesh_object):
     if mod.object is None:
         return None
     try:
-        reason, _raw = freshness.check(mesh_object, mod.object, cor["weights"], freshness.Watch(),
-                                       weight_check="always")
+        weights = stack.followed_rename(cor["weights"], mod.object)
+        reason, _raw = freshness.check(mesh_object, mod.object, weights, freshness.Watch(), weight_check="always")
     except ValueError:  # (Edit Mode: not at a load)
         return None
     if reason is None and stack.rest_changed(mesh_object, record):  # (not the CoR settings: the user's, in the shot)
