@@ -1504,6 +1504,28 @@ def test_a_renamed_armature_is_no_change_of_the_cor_stacks_bind():
     assert _stack_error(mesh) <= TOL
 
 
+def test_a_duplicate_of_the_whole_character_says_its_cor_stack_is_out_of_date_until_applied():
+    """Shift+D of rig and mesh retargets the copy's Armature modifier but not the CoR helpers: the copy
+    followed the original's pose (0.26 off) with the panel silent once a rename no longer counted. The
+    panel says the centres are out of date, and Apply on the copy makes it follow its own rig."""
+    arm, mesh = _named_rig("Rig", ("root", "arm"), "Body", 0.0)
+    stack.apply_to_stack(mesh, "cor")
+    arm2, mesh2 = arm.copy(), mesh.copy()
+    mesh2.data = mesh.data.copy()
+    for obj in (arm2, mesh2):
+        bpy.context.scene.collection.objects.link(obj)
+    mesh2.modifiers["Armature"].object = arm2  # (what Shift+D of both does)
+    mesh2.parent = arm2
+    arm2.pose.bones["arm"].rotation_mode = "XYZ"
+    arm2.pose.bones["arm"].rotation_euler = (0.0, 0.0, 1.0)
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh) and stack.centers_are_stale(mesh2)
+    assert _stack_error(mesh2) > 1e-3  # (it follows the original's rig)
+    stack.apply_to_stack(mesh2, "cor")
+    assert not stack.centers_are_stale(mesh2)
+    assert _stack_error(mesh2) <= TOL and _stack_error(mesh) <= TOL
+
+
 # --- found by a review of the above ---------------------------------------------------------------------
 @pytest.mark.parametrize("shared_data", [False, True])
 def test_a_duplicate_keeps_its_bone_table_when_the_original_is_applied_again_and_removed(shared_data):

@@ -376,6 +376,19 @@ def missing_parts(mesh_object):
     return gone
 
 
+def _helpers_follow_another(record, armature_object):
+    """Whether the CoR deformer's helpers copy another armature than ``armature_object`` (the Armature
+    modifier's): a duplicate of the whole character (Shift+D of rig and mesh) retargets the copy's
+    modifier, not the helpers, so the copy followed the original's pose. One helper is read: they share the rig."""
+    import bpy
+
+    helpers = ((record or {}).get("cor") or {}).get("helpers") or ()
+    first = bpy.data.objects.get(helpers[0]) if helpers else None
+    if first is None or not len(first.constraints):
+        return False
+    return first.constraints[0].target != armature_object
+
+
 def centers_are_stale(mesh_object):
     """True when the weights, bones, rest mesh or CoR settings changed since the CoR centres in the stack were
     computed (Apply to Stack again). Cheap enough for a panel redraw: the weights and positions are
@@ -393,7 +406,7 @@ def centers_are_stale(mesh_object):
         mod = armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
     except SkinningError:
         return True
-    if mod.object is None:
+    if mod.object is None or _helpers_follow_another(record, mod.object):
         return True
     key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
     text = json.dumps(signature)
