@@ -82,8 +82,8 @@ from . import settings as _settings
 from .modifier import above_refusal, armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "followed_rename", "missing_parts",
-           "STACK_METHODS", "PROPERTY")
+           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "followed_rename",
+           "helpers_follow_another", "missing_parts", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -376,7 +376,7 @@ def missing_parts(mesh_object):
     return gone
 
 
-def _helpers_follow_another(record, armature_object):
+def helpers_follow_another(record, armature_object):
     """Whether the CoR deformer's helpers copy another armature than ``armature_object`` (the Armature
     modifier's): a duplicate of the whole character (Shift+D of rig and mesh) retargets the copy's
     modifier, not the helpers, so the copy followed the original's pose. One helper is read: they share the rig."""
@@ -384,9 +384,11 @@ def _helpers_follow_another(record, armature_object):
 
     helpers = ((record or {}).get("cor") or {}).get("helpers") or ()
     first = bpy.data.objects.get(helpers[0]) if helpers else None
-    if first is None or not len(first.constraints):
-        return False
-    return first.constraints[0].target != armature_object
+    if first is None:
+        return False  # (missing_parts names it)
+    if not cor_parts.own_helper(first):
+        return True  # a user's object took the name: Apply again makes the helper anew
+    return getattr(first.constraints[0], "target", None) != armature_object
 
 
 def centers_are_stale(mesh_object):
@@ -406,7 +408,7 @@ def centers_are_stale(mesh_object):
         mod = armature_modifier(mesh_object, copy.deepcopy(record))  # (a renamed one followed; nothing saved)
     except SkinningError:
         return True
-    if mod.object is None or _helpers_follow_another(record, mod.object):
+    if mod.object is None or helpers_follow_another(record, mod.object):
         return True
     key = getattr(mesh_object, "session_uid", None) or mesh_object.as_pointer()
     text = json.dumps(signature)

@@ -194,6 +194,8 @@ def refresh_override(mesh_object):
         reason, _raw = freshness.check(mesh_object, mod.object, weights, freshness.Watch(), weight_check="always")
     except ValueError:  # (Edit Mode: not at a load)
         return None
+    if reason is None and stack.helpers_follow_another(record, mod.object):
+        reason = "armature changed"
     if reason is None and stack.rest_changed(mesh_object, record):  # (not the CoR settings: the user's, in the shot)
         reason = "rest shape changed"
     if reason is None:
