@@ -122,7 +122,7 @@ def check_source(source, method=None):
         path = os.path.abspath(source)
         if not os.path.isfile(path):
             raise FarmError(f"{source}: no such .blend file")
-        return ("blend", path, path) + blend_frame_range(path, method)
+        return ("blend", path, path) + blend_range_and_method(path, method)
     method = method or "dqs"
     rigs = rig_definitions()
     if source not in rigs:
@@ -141,7 +141,7 @@ def check_source(source, method=None):
     return "rig", source, rigs[source], scene_range, method
 
 
-def blend_frame_range(path, method=None):
+def blend_range_and_method(path, method=None):
     """``(the scene's frame range, method)`` of the .blend (opened with bpy); ``(None, method or "dqs")``
     without bpy here. ``method`` None: the one its modifier stacks hold, else "dqs" (FarmError when the
     stacks hold different ones). With ``method="blend"``, FarmError unless each skinned mesh names an

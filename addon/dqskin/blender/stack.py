@@ -82,7 +82,7 @@ from . import settings as _settings
 from .modifier import above_refusal, armature_modifiers, modifier_settings, move_modifier
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
-           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "followed_rename",
+           "refusal", "centers_signature", "centers_are_stale", "rest_changed", "bind_check",
            "helpers_follow_another", "missing_parts", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
@@ -329,15 +329,16 @@ def centers_signature(mesh_object, armature_object):
             "settings": list(_cor.settings_of(mesh_object))}
 
 
-def followed_rename(signature, armature_object):
-    """A bind ``signature`` (``bind.signature``, as the stack record keeps it) with the armature's name
-    (its second entry) as ``armature_object``'s now: the record names the armature by its modifier, so a
-    rename is no change of the bind (compared with the old name, a renamed rig read as stale centres, and
-    weight edits stopped reaching the CoR deformer's copy)."""
+def bind_check(mesh_object, armature_object, signature, watch, weight_check="auto"):
+    """``freshness.check`` of a bind ``signature`` a stack record keeps (``bind.signature``: the
+    deformer's copy of the weights, or what the centres were computed from) against ``armature_object``,
+    the Armature modifier's now, whatever its name: the record names the armature by its modifier, so a
+    rename is no change of the bind (compared by the old name, a renamed rig read as stale centres, and
+    weight edits stopped reaching the CoR deformer's copy). Another rig: :func:`helpers_follow_another`."""
     signature = list(signature)
-    if len(signature) > 1 and armature_object is not None:
+    if len(signature) > 1:
         signature[1] = armature_object.name
-    return signature
+    return freshness.check(mesh_object, armature_object, signature, watch, weight_check=weight_check)
 
 
 def rest_changed(mesh_object, record):
@@ -417,15 +418,14 @@ def centers_are_stale(mesh_object):
         held = _CENTRES[key] = [text, freshness.Watch(), False]
     watch = held[1]
     try:
-        bind_signature = followed_rename(signature["bind"], mod.object)
-        reason, _raw = freshness.check(mesh_object, mod.object, bind_signature, watch, weight_check="never")
+        reason, _raw = bind_check(mesh_object, mod.object, signature["bind"], watch, weight_check="never")
         if reason is not None:
             watch.forget()
             held[2] = True
         elif watch.may_have_changed(mesh_object):
             token = watch.token(mesh_object)
-            reason, _raw = freshness.check(mesh_object, mod.object, bind_signature, freshness.Watch(),
-                                           weight_check="always")
+            reason, _raw = bind_check(mesh_object, mod.object, signature["bind"], freshness.Watch(),
+                                      weight_check="always")
             held[2] = reason is not None or _rest_crc(mesh_object) != signature["rest"]
             watch.verified(mesh_object, token)
     except ValueError:  # Edit Mode: the stored weights and positions lag until it is left

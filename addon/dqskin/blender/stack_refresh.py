@@ -52,7 +52,7 @@ def refresh_weights(mesh_object):
     watch = _WATCHES.setdefault(key, freshness.Watch())
     pending = cor.get("centres_pending", False)
     try:
-        reason, _raw = freshness.check(mesh_object, arm, stack.followed_rename(cor["weights"], arm), watch)
+        reason, _raw = stack.bind_check(mesh_object, arm, cor["weights"], watch)
     except ValueError:  # Edit Mode: the stored weights lag until it is left
         return None
     in_paint = getattr(mesh_object, "mode", "OBJECT") == "WEIGHT_PAINT"
@@ -156,20 +156,14 @@ def _on_load(*_args):
     while the add-on was off (the tree would deform by the old copy until the first update), and the
     stacks of overridden meshes up to their library (:func:`refresh_override`); the helpers of a file
     from an earlier dqskin, which had them in a scene, are taken out of it (:func:`_on_import`)."""
-    _refresh_stacks()
-    _on_import()
     import bpy
 
-    _busy[0] = True
-    try:
-        for obj in [o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None]:
-            try:
-                refresh_override(obj)
-            except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
-                print(f"dqskin: {obj.name}: its library changed since Apply to Stack, and Centers of Rotation "
-                      f"could not be applied again ({type(exc).__name__}: {exc}); apply it again by hand")
-    finally:
-        _busy[0] = False
+    _refresh_stacks()
+    _on_import()
+    _OBJECT_COUNT[0] = len(bpy.data.objects)  # (4.2's update handler need not do it again)
+    _guarded([o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None], refresh_override,
+             "its library changed since Apply to Stack, and Centers of Rotation could not be applied again; "
+             "apply it again by hand")
 
 
 def refresh_override(mesh_object):
@@ -190,8 +184,7 @@ def refresh_override(mesh_object):
     if mod.object is None:
         return None
     try:
-        weights = stack.followed_rename(cor["weights"], mod.object)
-        reason, _raw = freshness.check(mesh_object, mod.object, weights, freshness.Watch(), weight_check="always")
+        reason, _raw = stack.bind_check(mesh_object, mod.object, cor["weights"], freshness.Watch(), "always")
     except ValueError:  # (Edit Mode: not at a load)
         return None
     if reason is None and stack.helpers_follow_another(record, mod.object):
@@ -212,17 +205,21 @@ def _refresh_stacks(meshes=None):
     failure is one line on the console, never a traceback (the panel then says what is out of date)."""
     import bpy
 
+    objects = [o for o in bpy.data.objects  # (a list: a refresh may add a bone table)
+               if o.type == "MESH" and stack.PROPERTY in o.keys() and (meshes is None or o.data in meshes)]
+    _guarded(objects, refresh_weights, "could not refresh its CoR weights")
+
+
+def _guarded(objects, refresh, failure):
+    """``refresh(obj)`` of each of ``objects``, from a handler: re-entry guarded, and a failure is one line
+    on the console (``dqskin: <object>: <failure> (<error>)``), never a traceback."""
     _busy[0] = True
     try:
-        for obj in list(bpy.data.objects):  # (a refresh may add a bone table)
-            if obj.type != "MESH" or stack.PROPERTY not in obj.keys():
-                continue
-            if meshes is not None and obj.data not in meshes:
-                continue
+        for obj in objects:
             try:
-                refresh_weights(obj)
+                refresh(obj)
             except Exception as exc:  # noqa: BLE001 (a handler must not raise into Blender)
-                print(f"dqskin: could not refresh the CoR weights of {obj.name}: {type(exc).__name__}: {exc}")
+                print(f"dqskin: {obj.name}: {failure} ({type(exc).__name__}: {exc})")
     finally:
         _busy[0] = False
 

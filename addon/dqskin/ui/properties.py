@@ -248,9 +248,8 @@ def _overridable(cls):
     """Every property of ``cls`` marked library-overridable (where :data:`OVERRIDABLE`): on a library
     override (a linked character's mesh in a shot) a setting not so marked reads the library's value again
     after each reload, so the method, Sigma or Blend Group chosen in the shot were lost."""
-    for prop in cls.__annotations__.values():
-        if OVERRIDABLE:
-            prop.keywords["override"] = set(prop.keywords.get("override", ())) | {"LIBRARY_OVERRIDABLE"}
+    for prop in cls.__annotations__.values() if OVERRIDABLE else ():
+        prop.keywords["override"] = set(prop.keywords.get("override", ())) | {"LIBRARY_OVERRIDABLE"}
     return cls
 
 
