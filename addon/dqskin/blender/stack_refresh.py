@@ -259,6 +259,7 @@ def register():
     import bpy
 
     freshness.watch()
+    _OBJECT_COUNT[0] = -1  # (4.2: the first update scans; a count kept from before could match by chance)
     for name, handler in _handlers():
         handlers = getattr(bpy.app.handlers, name)
         if handler not in handlers:
