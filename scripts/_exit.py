@@ -10,12 +10,16 @@ bpy 4.2 (measured: 4.2.23) crashes with SIGSEGV (status 139) in the interpreter'
 property with an ``update=`` callback has been registered, even after it was unregistered, so a
 script that enabled the add-on is reported as failed although all its work succeeded. Where the
 teardown crashes, :func:`exit` runs the ``atexit`` handlers (bpy's own among them; they do not
-crash), flushes stdout and stderr, and leaves with ``os._exit``, skipping only the teardown.
+crash), flushes stdout and stderr, removes Blender's session temp directory (the
+``blender_XXXXXX`` folder of ``bpy.app.tempdir``, which Blender's own exit removes: skipped, every
+run would leave one behind in the system's temp folder) and leaves with ``os._exit``, skipping
+only the teardown.
 bpy 4.5.18 does not crash but can deadlock in Blender's exit code; it skips the teardown too (without
 the ``atexit`` handlers). bpy 5.0.1 exits cleanly and gets a plain ``sys.exit``.
 """
 import atexit
 import os
+import shutil
 import sys
 import traceback
 
@@ -55,6 +59,20 @@ def skips_teardown(version=None):
     return first <= tuple(version[:2]) < end
 
 
+def purge_session_tempdir():
+    """Remove the imported bpy's session temp directory (``bpy.app.tempdir``), as Blender's exit
+    does; a process that leaves with ``os._exit`` must call it. Only a folder named
+    ``blender_*`` (Blender's session folder) is removed: where Blender could not make one,
+    ``tempdir`` is the shared temp folder itself, which is left alone."""
+    app = getattr(sys.modules.get("bpy"), "app", None)
+    path = getattr(app, "tempdir", None)
+    if not path:
+        return
+    path = os.path.normpath(path)
+    if os.path.basename(path).startswith("blender_") and os.path.isdir(path):
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def status_code(status):
     """The process status for ``status`` as ``sys.exit`` understands it (a message means 1)."""
     if status is None:
@@ -84,6 +102,7 @@ def exit(status=0):  # noqa: A001 (the module's one job)
             stream.flush()
         except (AttributeError, OSError, ValueError):
             pass
+    purge_session_tempdir()
     os._exit(code & 0xFF if code >= 0 else 1)
 
 

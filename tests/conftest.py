@@ -131,6 +131,30 @@ def pytest_configure(config):
         "markers",
         "fresh_process(versions=(), reason=''): under the Blender versions listed ((major, minor) tuples) the test "
         "runs alone in a fresh pytest process (see blender_compat.GLTF_IMPORT)")
+    _give_children_a_temp_folder(config)
+
+
+def _give_children_a_temp_folder(config):
+    """The suite's child processes (bpy scripts, Blender binaries) get a TMPDIR of the session's own,
+    removed at its end: a child that a test kills (SIGTERM, a timeout) or that leaves with
+    ``os._exit`` cannot leave Blender's session folder (``blender_XXXXXX``) in the system's temp folder.
+    This process keeps its own temp folder (pytest's ``tmp_path`` stays where pytest keeps it)."""
+    import shutil
+    import tempfile
+
+    tempfile.gettempdir()  # fixed for this process before TMPDIR changes
+    folder = tempfile.mkdtemp(prefix="dqskin-tests-")
+    previous = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = folder
+
+    def restore():
+        if previous is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = previous
+        shutil.rmtree(folder, ignore_errors=True)
+
+    config._dqskin_restore_tmpdir = restore
 
 
 def pytest_collection_modifyitems(config, items):
@@ -166,6 +190,9 @@ def pytest_unconfigure(config):
     registered, and bpy 4.5 hangs there once Rigify generated a rig, after every test has passed.
     Under those versions only, leave with pytest's own status once the report is written and
     flushed, skipping that teardown (see scripts/_exit.py)."""
+    restore = getattr(config, "_dqskin_restore_tmpdir", None)
+    if restore is not None:
+        restore()
     session = getattr(config, "_dqskin_session", None)
     if session is None:
         return

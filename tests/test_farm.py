@@ -416,7 +416,9 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
     out, _, marker, _ = baked_run
     blend = out / "baked" / "baked.blend"
     target = tmp_path / "frames"
-    env = {"PYTHONPATH": str(marker.parent)}
+    system_tmp = tmp_path / "system_tmp"  # where Blender makes its session folder (blender_XXXXXX)
+    system_tmp.mkdir()
+    env = {"PYTHONPATH": str(marker.parent), "TMPDIR": str(system_tmp)}
     command = [PYTHON, str(WORKER), "--blend", str(blend), "--frames", "1-12", "--output", str(target),
                "--skip-existing"]
     status, output = _start_and_kill(command, 1, env)
@@ -431,6 +433,7 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
     assert [f"frame_{f:04d}.png" for f in kept_again] == kept                  # what was there stays
     assert sorted(kept_again + rendered) == FRAMES                           # only the rest is rendered
     assert not marker.exists()
+    assert not list(system_tmp.glob("blender_*")), "the worker left Blender's temp folder behind"  # it skips Blender's exit
     for frame in FRAMES:
         name = f"frame_{frame:04d}.png"
         assert np.array_equal(_pixels(target / name), _pixels(single_render / name)), name

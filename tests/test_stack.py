@@ -325,7 +325,8 @@ FRESH_RENDER = textwrap.dedent("""
         bpy.ops.render.render(write_still=True)
     print("FRESH_OK", [m for m, v in sys.modules.items() if m.startswith("dqskin") and v is not None])
     sys.stdout.flush()
-    import os
+    import os, shutil
+    shutil.rmtree(bpy.app.tempdir, ignore_errors=True)  # Blender's exit would (os._exit skips it)
     os._exit(0)
 """)
 

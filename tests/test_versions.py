@@ -72,8 +72,8 @@ def _python_for(version):
     return str(python)
 
 
-def _run(python, args, cwd, timeout=600):
-    env = dict(os.environ, PYTHONPATH=str(REPO / "addon"))
+def _run(python, args, cwd, timeout=600, **extra_env):
+    env = dict(os.environ, PYTHONPATH=str(REPO / "addon"), **extra_env)
     return subprocess.run([python, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -89,9 +89,13 @@ def test_script_exits_with_its_own_status_after_registering(version, script, arg
     python = _python_for(version)
     launcher = tmp_path / "launch.py"
     launcher.write_text(LAUNCHER.format(addon=str(REPO / "addon"), scripts=str(SCRIPTS), script=str(SCRIPTS / script)))
-    result = _run(python, [str(launcher), *(a.format(tmp=tmp_path) for a in args)], tmp_path)
+    system_tmp = tmp_path / "system_tmp"  # where Blender makes its session folder (blender_XXXXXX)
+    system_tmp.mkdir()
+    result = _run(python, [str(launcher), *(a.format(tmp=tmp_path) for a in args)], tmp_path, TMPDIR=str(system_tmp))
     assert result.returncode == status, f"{script} {args}: status {result.returncode}\n{result.stdout}\n{result.stderr}"
     assert "Traceback" not in result.stderr, result.stderr
+    # Blender's exit removes its session folder; where _exit skips that exit (4.2, 4.5) it removes it itself.
+    assert not list(system_tmp.glob("blender_*")), f"{script} left Blender's temp folder behind"
     if status == 0 and script == "render.py":
         assert (tmp_path / "render" / "frame_0001.png").stat().st_size > 0
     if status == 0 and script == "regress.py":

@@ -157,4 +157,7 @@ class OnSigterm:
             except Exception:
                 pass
         self.report(self.line() if self.line is not None else "cancelled (SIGTERM)")
+        import _exit  # scripts/_exit.py: Blender's exit would remove its session temp folder
+
+        _exit.purge_session_tempdir()
         os._exit(EXIT_CANCELLED)

@@ -110,4 +110,11 @@ if __name__ == "__main__":
     status = main(argv)
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(status)        # Blender's own exit path is not needed (and some versions crash there)
+    # Blender's own exit path is not needed (and some versions crash there), but it would remove
+    # Blender's session temp folder (bpy.app.tempdir, blender_XXXXXX): remove it here.
+    tempdir = os.path.normpath(getattr(getattr(sys.modules.get("bpy"), "app", None), "tempdir", "") or ".")
+    if os.path.basename(tempdir).startswith("blender_") and os.path.isdir(tempdir):
+        import shutil
+
+        shutil.rmtree(tempdir, ignore_errors=True)
+    os._exit(status)
