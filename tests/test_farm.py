@@ -433,7 +433,8 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
     assert [f"frame_{f:04d}.png" for f in kept_again] == kept                  # what was there stays
     assert sorted(kept_again + rendered) == FRAMES                           # only the rest is rendered
     assert not marker.exists()
-    assert not list(system_tmp.glob("blender_*")), "the worker left Blender's temp folder behind"  # it skips Blender's exit
+    # The worker skips Blender's exit, which would remove Blender's session folder: it removes it itself.
+    assert not list(system_tmp.glob("blender_*")), "the worker left Blender's temp folder behind"
     for frame in FRAMES:
         name = f"frame_{frame:04d}.png"
         assert np.array_equal(_pixels(target / name), _pixels(single_render / name)), name
