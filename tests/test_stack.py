@@ -423,7 +423,10 @@ def test_linked_overridden_character(tmp_path):
     bind = read_bind(mesh, arm)
     centers = stand_in_centers(mesh, bind)
     record = stack.apply_to_stack(mesh, "cor", centers=centers)
-    assert record["cor"]["centers_object"] and not record["cor"]["attribute"]
+    assert record["cor"]["centers_object"] and stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+    holder = bpy.data.objects[record["cor"]["centers_object"]]  # the centres and slots live in the holder
+    np.testing.assert_array_equal(cor_parts.read_vectors(holder.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE]),
+                                  centers.astype(np.float32).ravel())
     err = rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh))
     assert err <= TOL, err
     shot = str(tmp_path / "shot.blend")
@@ -809,20 +812,98 @@ def test_a_pose_change_keeps_centres_fresh_without_reading_the_mesh(monkeypatch)
 
 
 @pytest.mark.parametrize("same", [True, False])
-def test_earlier_centre_attribute_survives_removal(same):
-    """Centres kept with the .blend (the same attribute) are not lost by Apply/Remove."""
+def test_the_binds_kept_centres_are_left_alone_by_apply_and_removal(same):
+    """The centres dqskin keeps with the bind (``dqskin_cor_center``, equal to the stack's or not) are
+    neither read by the stack's tree nor changed by Apply and Remove: the stack writes a copy of its own."""
+    from dqskin.blender import cor
+
     arm, mesh, bind, centers = _cor_setup()
     earlier = centers if same else centers + np.float32(0.01)
-    attr = mesh.data.attributes.new(stack.gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-    attr.data.foreach_set("vector", earlier.ravel())
+    attr = mesh.data.attributes.new(cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", earlier.astype(np.float32).ravel())
     names = sorted(a.name for a in mesh.data.attributes)
     record = stack.apply_to_stack(mesh, "cor", centers=centers)
-    assert record["cor"]["attribute"] == ("kept" if same else "replaced")
+    assert record["cor"]["attribute"] == cor_parts.STACK_CENTRES
     np.testing.assert_array_equal(_centre_attribute(mesh), centers)
     assert rigs.max_error(evaluated_positions(mesh), _cor_expected(arm, mesh, bind, centers), diag(mesh)) <= TOL
     stack.remove_from_stack(mesh)
     assert sorted(a.name for a in mesh.data.attributes) == names
-    np.testing.assert_array_equal(_centre_attribute(mesh), earlier)
+    np.testing.assert_array_equal(cor_parts.read_vectors(mesh.data.attributes[cor.CENTER_ATTRIBUTE]),
+                                  earlier.astype(np.float32).ravel())
+
+
+def test_the_engine_rewriting_the_binds_centres_leaves_the_stack_as_applied(addon):
+    """Compare, a Bake or the Skinner rewrite the bind's kept centres whenever a setting differs (here
+    Sigma, changed and set back without Apply): what the stack renders stays what was applied, and it is
+    not called out of date once the setting is back (a probe's case: the shared attribute moved the
+    render by 7e-4 of the diagonal while the panel said up to date)."""
+    from dqskin.blender import cor
+
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    stack.apply_to_stack(mesh, "cor")
+    bpy.context.view_layer.update()
+    applied, shown = _centre_attribute(mesh).copy(), evaluated_positions(mesh)
+    mesh.dqskin.cor_sigma = 0.3
+    assert stack.centers_are_stale(mesh)
+    other = cor.centers(mesh, read_bind(mesh, arm))  # what Compare's CoR copy computes and keeps
+    assert np.abs(other - applied).max() > 1e-3
+    mesh.dqskin.cor_sigma = 0.1
+    bpy.context.view_layer.update()
+    assert not stack.centers_are_stale(mesh)
+    np.testing.assert_array_equal(_centre_attribute(mesh), applied)
+    np.testing.assert_array_equal(evaluated_positions(mesh), shown)
+    assert stack.remove_from_stack(mesh)
+
+
+def test_a_users_attribute_with_a_centre_attributes_name_is_never_overwritten(addon):
+    """The stack refuses a user's attribute named like its centres; the engine (Bind) refuses one named like
+    the bind's, and its removal leaves such an attribute alone."""
+    from dqskin.blender import cor
+    from dqskin.errors import SkinningError
+
+    arm, mesh = three_bone_rig()
+    mine = mesh.data.attributes.new(stack.gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+    mine.data.foreach_set("vector", np.ones(3 * len(mesh.data.vertices), np.float32))
+    with pytest.raises(SkinningError, match="dqskin_cor_stack_center"):
+        stack.apply_to_stack(mesh, "cor")
+    assert stack.stack_state(mesh) is None
+    mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
+    mine = mesh.data.attributes.new(cor.CENTER_ATTRIBUTE, "FLOAT", "POINT")
+    mine.data.foreach_set("value", np.arange(len(mesh.data.vertices), dtype=np.float32))
+    with pytest.raises(SkinningError, match="dqskin_cor_center"):
+        cor.centers(mesh, read_bind(mesh, arm))
+    cor.remove(mesh)
+    kept = mesh.data.attributes[cor.CENTER_ATTRIBUTE]
+    values = np.empty(len(mesh.data.vertices), np.float32)
+    kept.data.foreach_get("value", values)
+    assert kept.data_type == "FLOAT" and np.array_equal(values, np.arange(len(values), dtype=np.float32))
+
+
+def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon):
+    """A stack applied before the stack had its own copy read the bind's ``dqskin_cor_center`` (record
+    "attribute": "added"): a weight edit refills its tree and writes its centres there, and Remove takes
+    them away, as it did. (Made here from a new stack: its tree rebuilt to read the old name.)"""
+    arm, mesh, low = _two_slot_rig()
+    record = stack.apply_to_stack(mesh, "cor")
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    attr = mesh.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", _centre_attribute(mesh).ravel())
+    mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
+    cor_info = record["cor"]
+    helpers = [bpy.data.objects[name] for name in cor_info["helpers"]]
+    bones = [b for b in arm.data.bones if b.use_deform]
+    stack.gn_cor.refill_cor_slot_group(bpy.data.node_groups[cor_info["group"]], arm, cor_parts.rest_of(arm, bones),
+                                       helpers, cor_info["slots"], table=cor_parts.own_table(cor_info["table"]),
+                                       center_attribute=legacy)
+    cor_info["attribute"] = "added"
+    stack.save_record(mesh, record)
+    mesh.vertex_groups["b1"].add(low[::2], 0.1, "REPLACE")  # a weight edit: slots and centres refreshed
+    bpy.context.view_layer.update()
+    assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert stack.remove_from_stack(mesh)
+    assert legacy not in mesh.data.attributes
 
 
 # --- the operators (headless, with the add-on registered) --------------------------------------------

@@ -5,12 +5,14 @@ The centres (``dqskin.core.cor.rotation_centers``) depend on the rest mesh and t
 only, and take seconds on a character, so they are computed once per bind and kept:
 
 - **Where:** the point attribute ``dqskin_cor_center`` (FLOAT_VECTOR, float32, mesh-local) of the
-  user's Mesh, the one ``dqskin.blender.stack``'s CoR deformer reads too, plus the ID property
-  ``dqskin_cor`` of that Mesh (JSON: the signature below, when and how long the computation took,
-  sigma and max_weight_distance). Both are saved with the file, so reopening it, or rendering it
-  on another machine, reads them instead of computing (:data:`STATS` counts the computations).
-  That attribute and its record are the only change to the user's mesh: positions, faces and
-  vertex groups are never written.
+  user's Mesh, plus the ID property ``dqskin_cor`` of that Mesh (JSON: the signature below, when and
+  how long the computation took, sigma and max_weight_distance). Both are saved with the file, so
+  reopening it, or rendering it on another machine, reads them instead of computing (:data:`STATS`
+  counts the computations). That attribute and its record are the only change to the user's mesh:
+  positions, faces and vertex groups are never written, and a user's attribute of that name (one
+  without the record) is refused, never overwritten or removed. They are a cache, rewritten whenever
+  the bind or a setting differs: ``dqskin.blender.stack``'s CoR deformer takes them at Apply but reads
+  a copy of its own (``gn_cor.CENTER_ATTRIBUTE``), so Compare or a Bake never changes what it renders.
 - **A linked mesh** (from a library, or an override whose Mesh is the library's) cannot keep an
   attribute: its centres live in memory for the session (:func:`status` says ``"memory"``, the
   panel shows it) and are computed again after the file is reopened.
@@ -43,11 +45,11 @@ import numpy as np
 from ..errors import SkinningError
 from . import caches, freshness, mesh_io
 from . import settings as _settings
-from .gn_cor import CENTER_ATTRIBUTE
 
 __all__ = ("CENTER_ATTRIBUTE", "RECORD", "DEFAULT_SIGMA", "DEFAULT_MAX_WEIGHT_DISTANCE", "STATS", "Job",
            "prepare", "stored_centers", "centers", "status", "remove", "settings_of", "Centers")
 
+CENTER_ATTRIBUTE = "dqskin_cor_center"  # (the CoR stack keeps a copy of its own: gn_cor.CENTER_ATTRIBUTE)
 RECORD = "dqskin_cor"
 DEFAULT_SIGMA = 0.1
 DEFAULT_MAX_WEIGHT_DISTANCE = 0.1
@@ -178,6 +180,9 @@ class Job:
             _MEMORY[_uid(mesh)] = (self.signature, self.centers, self.record("memory"))
             return "memory"
         attribute = mesh.attributes.get(CENTER_ATTRIBUTE)
+        if attribute is not None and RECORD not in mesh:  # a user's attribute of that name: never overwritten
+            raise SkinningError(f"{mesh_object.name}: its attribute '{CENTER_ATTRIBUTE}' has the name DQ Skin "
+                                "keeps the centres of rotation in; rename it, then try again")
         if attribute is not None and (attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT"):
             mesh.attributes.remove(attribute)
             attribute = None
@@ -270,11 +275,12 @@ def remove(mesh_object):
     _MEMORY.pop(_uid(mesh), None)
     if _is_linked(mesh):
         return
+    if RECORD not in mesh:  # (an attribute of that name without the record is a user's)
+        return
     attribute = mesh.attributes.get(CENTER_ATTRIBUTE)
     if attribute is not None:
         mesh.attributes.remove(attribute)
-    if RECORD in mesh:
-        del mesh[RECORD]
+    del mesh[RECORD]
 
 
 class Centers:

@@ -6,9 +6,13 @@
   of the bone or of a B-Bone's segment joint), a bone table per tree (``TABLE_TAG``, a point per virtual
   bone) and, for linked mesh data, a holder of the centres. What dqskin made is found by these tags,
   never by name (:func:`own_collection`, :func:`own_helper`, :func:`own_table`).
-- The mesh's point attributes: the centres ``dqskin_cor_center`` (:func:`write_centers`, an earlier one
-  kept as ``SAVED_CENTER_ATTRIBUTE`` and put back by :func:`restore_centers`) and the bind's influence
-  slots (:func:`bind_slots`, :func:`write_slots`).
+- The mesh's point attributes: the centres ``dqskin_cor_stack_center`` (:func:`write_centers`; removed
+  by :func:`restore_centers`) and the bind's influence slots (:func:`bind_slots`, :func:`write_slots`).
+  The stack keeps its own copy of the centres: those ``dqskin.blender.cor`` keeps with the bind
+  (``dqskin_cor_center``) are rewritten by Compare, Bake or the Skinner whenever a setting or the bind
+  differs, and what renders must stay what was applied. (A stack applied before wrote the bind's
+  attribute, an earlier one kept as ``SAVED_CENTER_ATTRIBUTE``: :func:`center_attribute` and
+  :func:`restore_centers` still read such a record.)
 - The virtual bones of a rig (:func:`virtual_bones`, :func:`rest_rows`): what a tree is built from.
 
 Nothing here reads or writes the stack's record.
@@ -18,7 +22,8 @@ import numpy as np
 from ..errors import SkinningError
 from . import gn_cor
 
-SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # an earlier dqskin_cor_center, kept for removal
+SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # older stacks: an earlier dqskin_cor_center, kept for removal
+STACK_CENTRES = "stack"  # the stack record's "attribute" when the centres are its own copy
 # What dqskin made for a rig's CoR deformer carries these custom properties; a collection or Empty that
 # merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
 RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
@@ -193,35 +198,44 @@ def read_vectors(attr):
     return values
 
 
-def write_centers(mesh, centers):
-    """Write ``centers`` as the point attribute ``dqskin_cor_center``; returns what removal undoes:
-    "added", "kept" (an equal attribute was there: the centres dqskin keeps with the .blend) or
-    "replaced" (a different one was there: kept as ``dqskin_cor_center_before`` until removal)."""
-    flat = np.ascontiguousarray(centers, dtype=np.float32).ravel()
-    attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-    outcome = "added"
-    if attr is not None:
-        if attr.domain == "POINT" and attr.data_type == "FLOAT_VECTOR":
-            old = read_vectors(attr)
-            if np.array_equal(old, flat):
-                return "kept"
-            saved = mesh.attributes.new(SAVED_CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-            saved.data.foreach_set("vector", old)
-            outcome = "replaced"
-        mesh.attributes.remove(mesh.attributes[gn_cor.CENTER_ATTRIBUTE])
-    attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-    attr.data.foreach_set("vector", flat)
+def center_attribute(outcome):
+    """The centre attribute a stack's tree reads, from its record's "attribute" (``STACK_CENTRES``, or
+    what a stack applied before wrote into the bind's attribute: True, "added", "kept", "replaced")."""
+    return gn_cor.CENTER_ATTRIBUTE if outcome == STACK_CENTRES else gn_cor.LEGACY_CENTER_ATTRIBUTE
+
+
+def write_centers(mesh, centers, outcome=STACK_CENTRES):
+    """Write ``centers`` into the point attribute the stack's tree reads (:func:`center_attribute` of
+    ``outcome``, the record's "attribute"); returns the record's "attribute" (``STACK_CENTRES`` for a new
+    stack). The stack's attribute is dqskin's: a user's of that name is refused before
+    (``stack.attribute_clash``)."""
+    name = center_attribute(outcome)
+    attr = mesh.attributes.get(name)
+    if attr is not None and (attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR"):
+        mesh.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", np.ascontiguousarray(centers, dtype=np.float32).ravel())
     return outcome
 
 
 def restore_centers(mesh, outcome):
-    if outcome in (True, "added", "replaced"):
+    """Remove the centres a stack wrote (``outcome``: its record's "attribute"); an older stack's record
+    puts back the bind's attribute it replaced."""
+    if outcome == STACK_CENTRES:
         attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+        if attr is not None:
+            mesh.attributes.remove(attr)
+        return
+    legacy = gn_cor.LEGACY_CENTER_ATTRIBUTE
+    if outcome in (True, "added", "replaced"):
+        attr = mesh.attributes.get(legacy)
         if attr is not None:
             mesh.attributes.remove(attr)
     saved = mesh.attributes.get(SAVED_CENTER_ATTRIBUTE)
     if outcome == "replaced" and saved is not None:
-        attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        attr = mesh.attributes.new(legacy, "FLOAT_VECTOR", "POINT")
         attr.data.foreach_set("vector", read_vectors(mesh.attributes[SAVED_CENTER_ATTRIBUTE]))
         mesh.attributes.remove(mesh.attributes[SAVED_CENTER_ATTRIBUTE])
 

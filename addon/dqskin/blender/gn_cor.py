@@ -28,8 +28,10 @@ Per frame, for every vertex i (float32, as Geometry Nodes computes):
   running sum (dot < 0), in slot order (see the hemisphere note below);
 * ``v' = T R(q_i) S_i T^-1 (v - p*_i) + sum_j w_ij M_j p*_i / sum_j w_ij``, ``S_i = sum_j w_ij S_j /
   sum_j w_ij``, T the 3x3 part of ``S^-1 A`` (mesh space from armature space), p*_i the rest centre read
-  from the point attribute ``dqskin_cor_center`` (of the mesh itself, or of a helper mesh when the
-  character's mesh is linked and cannot hold attributes): ``dqskin.core.cor.cor``'s formula, which
+  from the point attribute ``dqskin_cor_stack_center`` (of the mesh itself, or of a helper mesh when the
+  character's mesh is linked and cannot hold attributes; the stack's own copy, not the centres that
+  ``dqskin.blender.cor`` keeps for the bind, which other tools rewrite; a tree made before read those,
+  ``LEGACY_CENTER_ATTRIBUTE``, and keeps reading them): ``dqskin.core.cor.cor``'s formula, which
   dqskin's Skinner evaluates in the armature's space where the mesh object is not rigid relative to
   it (and in mesh space otherwise, the same result);
 * vertices whose weights sum to <= 1e-4 keep their position (as the Armature modifier).
@@ -67,10 +69,12 @@ Rigify's human (668 joints, 10 slots) is a tree of 365 nodes over 11 bone groups
   as a general affine: a rest B-Bone may carry scale); the weight split between the two joints around a
   vertex is made at Apply, so the tree does not change shape.
 """
-__all__ = ("CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group", "slot_attributes", "MIN_VERSION",
-           "group_inputs", "bone_groups", "missing_bone_groups", "remove_tree", "BONE_GROUP_SIZE")
+__all__ = ("CENTER_ATTRIBUTE", "LEGACY_CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group",
+           "slot_attributes", "MIN_VERSION", "group_inputs", "bone_groups", "missing_bone_groups", "remove_tree",
+           "BONE_GROUP_SIZE")
 
-CENTER_ATTRIBUTE = "dqskin_cor_center"
+CENTER_ATTRIBUTE = "dqskin_cor_stack_center"  # the rest centres the tree reads (the stack's copy)
+LEGACY_CENTER_ATTRIBUTE = "dqskin_cor_center"  # what trees read before: the bind's kept centres (dqskin.blender.cor)
 SLOT_BONE_ATTRIBUTE = "dqskin_cor_bone"  # + "_s": the per-slot bone index (int)
 SLOT_WEIGHT_ATTRIBUTE = "dqskin_cor_weight"  # + "_s": and weight (float), both point attributes
 MIN_VERSION = (4, 2, 0)
@@ -408,7 +412,8 @@ def slot_attributes(k):
     return [(f"{SLOT_BONE_ATTRIBUTE}_{s}", f"{SLOT_WEIGHT_ATTRIBUTE}_{s}") for s in range(k)]
 
 
-def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False, table=None):
+def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=False, table=None,
+                         center_attribute=CENTER_ATTRIBUTE):
     """A new GeometryNodeTree ``name``: CoR over ``k`` influence slots, in one tree.
 
     Per vertex and slot s it reads the point attributes ``dqskin_cor_bone_s`` (int: the bone's position
@@ -422,31 +427,34 @@ def build_cor_slot_group(name, armature_object, bones, helpers, k, from_object=F
     ``from_object``: the attributes are read from the "Centers" object only (a linked mesh), else
     from the mesh only (fewer nodes per evaluation than a switch between both). ``table``: the bone table,
     a mesh object (its mesh is made a point per bone with R_j and R_j^-1 here; it must stay in the file).
+    ``center_attribute``: the point attribute of the rest centres.
     """
     import bpy
 
     tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     try:
-        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table)
+        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, center_attribute)
     except Exception:
         remove_tree(tree)
         raise
     return tree
 
 
-def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None):
+def refill_cor_slot_group(tree, armature_object, bones, helpers, k, from_object=False, table=None,
+                          center_attribute=CENTER_ATTRIBUTE):
     """Rebuild ``tree`` (made by :func:`build_cor_slot_group`) in place for ``k`` slots: the modifiers
-    using it keep it (a weight edit that gave a vertex more influences than the tree has slots)."""
+    using it keep it (a weight edit that gave a vertex more influences than the tree has slots).
+    ``center_attribute``: the one the tree read (an older tree's is ``LEGACY_CENTER_ATTRIBUTE``)."""
     groups = bone_groups(tree)  # (filled again in place: their helpers are the tree's)
     tree.nodes.clear()
     tree.interface.clear()
     try:
-        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=groups)
+        _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, center_attribute, reuse=groups)
     finally:  # (fewer groups, a tree without bones, or a failed rebuild, leaves none of them unused)
         _remove_unused(groups)
 
 
-def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, reuse=()):
+def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, center_attribute, reuse=()):
     b, group_in, group_out = _interface(tree)
     if not bones or k < 1:
         b.link(group_in.outputs["Geometry"], group_out.inputs["Geometry"])
@@ -463,7 +471,7 @@ def _fill_slots(tree, armature_object, bones, helpers, k, from_object, table, re
         node.inputs["Name"].default_value = name
         return node.outputs["Attribute"]
 
-    center = field(CENTER_ATTRIBUTE, "FLOAT_VECTOR")
+    center = field(center_attribute, "FLOAT_VECTOR")
     offset = b.vmath("SUBTRACT", b.node("GeometryNodeInputPosition").outputs[0], center)
     sum_v = sum_w = trans = total = scaled = None
     for bone_name, weight_name in slot_attributes(k):

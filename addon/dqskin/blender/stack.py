@@ -10,9 +10,11 @@
   ``co = (1 - g) * previous + g * own`` with ``g`` the modifier's vertex-group weight, both
   computed from the same input: exactly ``dqskin.core.skinning.blend`` with factor ``g``.
 * ``"cor"``: placed right below the Armature modifier, which is kept but disabled (viewport and
-  render) for restore. The rest centres are the point attribute ``dqskin_cor_center`` of the mesh,
-  or, when the mesh data is linked from a library (a linked or overridden character, whose mesh
-  cannot keep attributes), of a helper mesh in dqskin's collection. One Geometry Nodes modifier
+  render) for restore. The rest centres are the point attribute ``dqskin_cor_stack_center`` of the mesh
+  (the stack's own copy: the bind's kept centres, ``dqskin_cor_center``, are a cache that Compare, a Bake
+  or a changed setting rewrites, and what renders stays what was applied), or, when the mesh data is
+  linked from a library (a linked or overridden character, whose mesh cannot keep attributes), of a
+  helper mesh in dqskin's collection. One Geometry Nodes modifier
   ``dqskin CoR`` (:func:`dqskin.blender.gn_cor.build_cor_slot_group`). Bone transforms come from helper
   Empties that Copy Transforms each deforming bone (collection ``dqskin <rig>``, kept in the file but in no
   scene, so that exports and the scene's objects hold only the user's: the tree's Object Info nodes make
@@ -41,9 +43,9 @@
   Centres: given, or :func:`default_centers` (``rotation_centers`` of the bind). The stack record
   keeps :func:`centers_signature` (the bind's signature and a CRC of the rest mesh), and
   :func:`centers_are_stale` says when weights, bone groups, deforming bones or the rest mesh
-  changed since (the panel's "Centres out of date: Apply again"; the operator recomputes). An
-  earlier ``dqskin_cor_center`` attribute (centres kept with the .blend at bind) is kept when equal,
-  else saved as ``dqskin_cor_center_before`` and put back by :func:`remove_from_stack`.
+  changed since (the panel's "Centres out of date: Apply again"; the operator recomputes). A stack
+  applied by an earlier dqskin wrote the bind's ``dqskin_cor_center`` instead (an earlier one saved as
+  ``dqskin_cor_center_before``): its tree keeps reading it, and :func:`remove_from_stack` still puts it back.
 
   **B-Bones**: virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
   segments is S + 1 joints, each with its own helper (Copy Transforms with Follow B-Bone at head/tail =
@@ -608,18 +610,23 @@ def _made_by_dqskin(modifier):
 
 
 def attribute_clash(mesh_object, state):
-    """Names of the mesh's attributes that have the CoR deformer's per-slot names, other than those of
-    dqskin's own stacks on this mesh data (``state``, and a linked duplicate's: Alt+D shares the mesh, and
-    the one refreshed first writes the slots both read); none for mesh data dqskin does not write to."""
+    """Names of the mesh's attributes that have the CoR deformer's names (its centres', its per-slot ones),
+    other than those of dqskin's own stacks on this mesh data (``state``, and a linked duplicate's: Alt+D
+    shares the mesh, and the one refreshed first writes what both read); none for mesh data dqskin does not
+    write to."""
     mesh = mesh_object.data
     if mesh.library is not None or mesh.override_library is not None:
         return []
-    ours = set(((state or {}).get("cor") or {}).get("slot_attributes") or ())
-    for obj, cor in _cor_records():
-        if obj.data is mesh:
-            ours.update(cor.get("slot_attributes") or ())
+    records = [cor for obj, cor in _cor_records() if obj.data is mesh]
+    records.append(((state or {}).get("cor") or {}))
+    ours = set()
+    for cor in records:
+        ours.update(cor.get("slot_attributes") or ())
+        if cor.get("attribute") == cor_parts.STACK_CENTRES:
+            ours.add(gn_cor.CENTER_ATTRIBUTE)
     prefixes = (gn_cor.SLOT_BONE_ATTRIBUTE + "_", gn_cor.SLOT_WEIGHT_ATTRIBUTE + "_")
-    return sorted(a.name for a in mesh.attributes if a.name.startswith(prefixes) and a.name not in ours)
+    return sorted(a.name for a in mesh.attributes
+                  if (a.name.startswith(prefixes) or a.name == gn_cor.CENTER_ATTRIBUTE) and a.name not in ours)
 
 
 def _install_cor(mesh_object, mod, index, centers, record):
@@ -686,8 +693,7 @@ def _install_cor(mesh_object, mod, index, centers, record):
         holder_mesh = bpy.data.meshes.new(f"dqskin centres {mesh_object.name}")
         holder_mesh.vertices.add(len(centers))
         holder_mesh.vertices.foreach_set("co", centers.ravel())
-        attr = holder_mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", centers.ravel())
+        info["attribute"] = cor_parts.write_centers(holder_mesh, centers)  # (the holder's)
         cor_parts.write_slots(holder_mesh, *slots[:2])
         holder = bpy.data.objects.new(holder_mesh.name, holder_mesh)
         holder.hide_render = True

@@ -85,7 +85,8 @@ def refresh_weights(mesh_object):
             _CLASHES.pop(key, None)  # (a clash that comes back is said again)
             table = cor_parts.bone_table(mesh_object, collection, cor.get("table"))  # (new for an older tree's file)
             cor["table"] = table.name
-            gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_of(arm, bones), helpers, k, table=table)
+            gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_of(arm, bones), helpers, k, table=table,
+                                         center_attribute=cor_parts.center_attribute(cor.get("attribute")))
             for name in cor.get("slot_attributes") or ():
                 if mesh.attributes.get(name) is not None:
                     mesh.attributes.remove(mesh.attributes[name])
@@ -97,10 +98,7 @@ def refresh_weights(mesh_object):
         cor["centres_pending"] = True
     else:
         centres = stack.checked_centers(mesh_object, _centres_with_progress(mesh_object, arm))
-        attr = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-        if attr is None:  # deleted by hand: the deformer reads it, so it comes back
-            attr = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", centres.ravel())
+        cor_parts.write_centers(mesh, centres, cor.get("attribute"))  # (deleted by hand: it comes back)
         cor["signature"] = stack.centers_signature(mesh_object, arm)
         cor["centres_pending"] = False
         done = "weights+centres" if done else "centres"
