@@ -1055,6 +1055,41 @@ def test_operator_keeps_a_live_preview_in_the_stack(addon):
     assert [m.name for m in mesh.modifiers] == ["Armature"]
 
 
+@pytest.mark.parametrize("how", ["deleted", "removed"])
+def test_a_cor_stack_whose_rig_is_gone_says_what_mends_it(addon, how):
+    """The interface's Delete leaves the rig in no scene (the deformer's tree still uses it, so Blender
+    keeps it, and the mesh keeps its pose); a script's removal leaves the Armature modifier without one
+    (the helpers follow nothing). Either way the panel says so, not "Apply again" (which cannot mend it),
+    and Remove gives the mesh back its rest shape (a probe saw "Centres out of date: Apply again", and
+    Apply refused)."""
+    from test_ui_support import panel_labels
+
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_stack
+
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    stack.apply_to_stack(mesh, "cor")
+    _activate(mesh)
+    assert stack.armature_gone(mesh) is None
+    name = arm.name
+    if how == "deleted":
+        with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
+            assert bpy.ops.object.delete() == {"FINISHED"}
+        assert name in bpy.data.objects  # (kept: the tree uses it)
+        expected = f"Its armature '{name}' is in no scene"
+    else:
+        bpy.data.objects.remove(arm)
+        expected = "Its Armature modifier 'Armature' has no armature"
+    bpy.context.view_layer.update()
+    assert stack.armature_gone(mesh) == expected
+    labels = " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))
+    assert f"{expected}: Remove, or put the rig back and Apply Again" in labels, labels
+    assert "Apply again" not in labels
+    assert stack.remove_from_stack(mesh)
+    assert name not in bpy.data.objects and mesh.modifiers["Armature"].object is None  # as Blender's Delete
+    np.testing.assert_allclose(evaluated_positions(mesh), _rest(mesh), rtol=0, atol=1e-6)
+
+
 def test_operator_reapplies_stale_centres(addon, monkeypatch):
     """Where the centres are stale (here: the weight refresh held off, as for a file edited without the
     add-on; test_nodes_engine_keeps_weights_current has the refresh) the operator computes them again."""

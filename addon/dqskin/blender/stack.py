@@ -85,7 +85,7 @@ from .modifier import above_refusal, armature_modifiers, modifier_settings, move
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "rest_changed", "bind_check",
-           "helpers_follow_another", "missing_parts", "STACK_METHODS", "PROPERTY")
+           "helpers_follow_another", "missing_parts", "armature_gone", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -377,6 +377,26 @@ def missing_parts(mesh_object):
     if tree is not None:
         gone += gn_cor.missing_bone_groups(tree, len(cor.get("helpers", ())))
     return gone
+
+
+def armature_gone(mesh_object):
+    """What the panel says when the rig of ``mesh_object``'s CoR stack is gone, else None: its Armature
+    modifier has no armature (the rig was removed from the file: the deformer's helpers follow nothing),
+    or the armature is in no scene (deleted in the interface: the deformer's tree still uses it, so
+    Blender keeps it, and the mesh keeps the pose it had). Apply Again cannot mend either; Remove, or
+    the rig put back (undo, or the Armature modifier's Object), can."""
+    record = quiet_state(mesh_object)
+    if not record or record.get("method") != "cor":
+        return None
+    try:
+        mod = armature_modifier(mesh_object, copy.deepcopy(record))
+    except SkinningError:
+        return None  # (the operators say so)
+    if mod.object is None:
+        return f"Its Armature modifier '{mod.name}' has no armature"
+    if not mod.object.users_scene:
+        return f"Its armature '{mod.object.name}' is in no scene"
+    return None
 
 
 def helpers_follow_another(record, armature_object):
@@ -829,10 +849,18 @@ def remove_from_stack(mesh_object, keep_centres=False):
     record = stack_state(mesh_object)
     if record is None:
         return False
-    armature_modifier(mesh_object, record)
+    mod = armature_modifier(mesh_object, record)
+    deleted = record.get("cor") and mod.object is not None and not mod.object.users_scene
     _restore(mesh_object, record)
     if (record.get("cor") or {}).get("centres_made") and not keep_centres:
         _drop_made_centres(mesh_object)
     _drop_record(mesh_object)
+    if deleted and mod.object.users == 0 and mod.object.library is None:
+        # The rig was deleted in the interface while the CoR deformer used it, which kept it: with the
+        # deformer gone nothing else does, so its delete ends as Blender's own would have (the Armature
+        # modifier left without an object, the mesh at rest), not with a hidden rig still deforming the mesh.
+        import bpy
+
+        bpy.data.objects.remove(mod.object)
     mesh_object.update_tag()
     return True

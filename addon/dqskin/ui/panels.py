@@ -229,7 +229,10 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
             _label_lines(col, f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
                          icon='MODIFIER')
             missing = stack.missing_parts(mesh_object)
-            if missing:
+            gone = stack.armature_gone(mesh_object)
+            if gone:
+                _label_lines(col, f"{gone}: Remove, or put the rig back and Apply Again", icon='ERROR')
+            elif missing:
                 _label_lines(col, f"{missing[0]} is gone" + (f" (and {len(missing) - 1} more)" if len(missing) > 1
                                                              else "") + ": Apply again", icon='ERROR')
             elif stack.centers_are_stale(mesh_object):
