@@ -25,6 +25,26 @@ def test_bind_reads_the_weights(addon):
     assert s.method == 'LBS'  # a rebind keeps the user's choice
 
 
+@pytest.mark.parametrize("unweighted", ["some", "all"])
+def test_bind_says_how_many_vertices_have_no_weight(addon, capfd, unweighted):
+    """Vertices without a weight for a deforming bone stay at rest: the bind says how many, and warns
+    when that is every vertex (a probe's Rigify body, whose automatic weights had failed, bound silently)."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    idle = list(range(10)) if unweighted == "some" else list(range(len(mesh.data.vertices)))
+    for group in mesh.vertex_groups:
+        group.remove(idle)
+    activate(bpy, mesh)
+    mesh.dqskin.method = 'COR'
+    capfd.readouterr()
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    out = capfd.readouterr().out
+    if unweighted == "some":
+        assert "10 of them have no weight for a deforming bone and stay at rest" in out, out
+    else:
+        assert "Warning:" in out and "no vertex has a weight for a deforming bone, so nothing will move" in out, out
+
+
 @pytest.mark.parametrize("method", ['LBS', 'COR'])
 def test_first_bind_keeps_a_method_chosen_before_it(addon, method):
     """A method picked before the first bind is the user's choice: Bind keeps it (and, for CoR,

@@ -98,6 +98,13 @@ class Bind:
     def vertex_count(self):
         return self.indices.shape[0]
 
+    def unweighted_count(self):
+        """How many vertices have no weight for a deforming bone (total <= 1e-4): they stay at rest, as
+        under Blender's Armature modifier."""
+        from ..core.layout import WEIGHT_EPSILON
+
+        return int(np.count_nonzero(self.weights.sum(axis=1, dtype=np.float64) <= WEIGHT_EPSILON))
+
     def group_weight(self, name):
         """Dense (N,) float32 weight of the vertex group ``name``, or None when there is none."""
         try:

@@ -74,6 +74,13 @@ class DQSKIN_OT_bind(Operator):
             text += f"; centres of rotation in {job.seconds:.2f} s"
             if where == "memory":
                 text += " (kept in memory: the mesh is linked; they are computed again after reopening)"
+        idle = state["bind"].unweighted_count()
+        if idle and idle == settings.bind_vertex_count:
+            self.report({'WARNING'}, f"{text}; but no vertex has a weight for a deforming bone, so nothing will "
+                                     "move: paint weights (or parent with Automatic Weights), then bind again")
+            return {'FINISHED'}
+        if idle:
+            text += f"; {idle} of them have no weight for a deforming bone and stay at rest"
         self.report({'INFO'}, text)
         return {'FINISHED'}
 
