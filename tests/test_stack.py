@@ -326,7 +326,8 @@ FRESH_RENDER = textwrap.dedent("""
     print("FRESH_OK", [m for m, v in sys.modules.items() if m.startswith("dqskin") and v is not None])
     sys.stdout.flush()
     import os, shutil
-    shutil.rmtree(bpy.app.tempdir, ignore_errors=True)  # Blender's exit would (os._exit skips it)
+    if os.path.basename(os.path.normpath(bpy.app.tempdir)).startswith("blender_"):
+        shutil.rmtree(bpy.app.tempdir, ignore_errors=True)  # Blender's exit would (os._exit skips it)
     os._exit(0)
 """)
 
@@ -880,14 +881,26 @@ def test_a_users_attribute_with_a_centre_attributes_name_is_never_overwritten(ad
     assert kept.data_type == "FLOAT" and np.array_equal(values, np.arange(len(values), dtype=np.float32))
 
 
-def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon):
-    """A stack applied before the stack had its own copy read the bind's ``dqskin_cor_center`` (record
-    "attribute": "added"): a weight edit refills its tree and writes its centres there, and Remove takes
-    them away, as it did. (Made here from a new stack: its tree rebuilt to read the old name.)"""
+@pytest.mark.parametrize("outcome", ["added", "kept"])
+def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon, outcome):
+    """A stack applied before the stack had its own copy read the bind's ``dqskin_cor_center``: "added"
+    (given centres, with no record of the engine's: a script's ``centers=``) or "kept" (the engine's
+    own). A weight edit refills its tree and writes its centres there, the engine takes that attribute
+    as dqskin's (never "rename it"), and Remove takes them away as it did; no stray attribute is made.
+    (Made here from a new stack: its tree rebuilt to read the old name, the attribute renamed.)"""
+    from dqskin.blender import cor
+
     arm, mesh, low = _two_slot_rig()
-    record = stack.apply_to_stack(mesh, "cor")
+    bind = read_bind(mesh, arm)
+    if outcome == "added":
+        record = stack.apply_to_stack(mesh, "cor", centers=stand_in_centers(mesh, bind))
+    else:
+        record = stack.apply_to_stack(mesh, "cor")
+        mesh.data.attributes.remove(mesh.data.attributes[cor.CENTER_ATTRIBUTE])  # (one attribute, as "kept" was)
     legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    assert legacy not in mesh.data.attributes or outcome == "kept"
     attr = mesh.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT")
+    assert attr.name == legacy
     attr.data.foreach_set("vector", _centre_attribute(mesh).ravel())
     mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
     cor_info = record["cor"]
@@ -896,14 +909,64 @@ def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon):
     stack.gn_cor.refill_cor_slot_group(bpy.data.node_groups[cor_info["group"]], arm, cor_parts.rest_of(arm, bones),
                                        helpers, cor_info["slots"], table=cor_parts.own_table(cor_info["table"]),
                                        center_attribute=legacy)
-    cor_info["attribute"] = "added"
+    cor_info["attribute"] = outcome
     stack.save_record(mesh, record)
+    before = sorted(a.name for a in mesh.data.attributes)
     mesh.vertex_groups["b1"].add(low[::2], 0.1, "REPLACE")  # a weight edit: slots and centres refreshed
     bpy.context.view_layer.update()
-    assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
-    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
+    assert stack_refresh.refresh_weights(mesh) is None  # (done at the update: nothing left to do)
+    assert sorted(a.name for a in mesh.data.attributes) == before  # no stack copy, no "dqskin_cor_center.001"
+    assert not stack.centers_are_stale(mesh)
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL  # the engine reads it
     assert stack.remove_from_stack(mesh)
-    assert legacy not in mesh.data.attributes
+    assert legacy not in mesh.data.attributes or outcome == "kept"
+    assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+
+
+def test_removing_a_stack_on_a_linked_mesh_leaves_the_librarys_attributes(tmp_path):
+    """A local object using a library's mesh keeps its centres in a holder; its Remove must not touch the
+    library mesh's own attributes (there, the library character's CoR stack reads them)."""
+    arm, mesh = three_bone_rig()
+    character = bpy.data.collections.new("Character")
+    bpy.context.scene.collection.children.link(character)
+    for obj in (arm, mesh):
+        bpy.context.scene.collection.objects.unlink(obj)
+        character.objects.link(obj)
+    stack.apply_to_stack(mesh, "cor")
+    mesh_name = mesh.name
+    lib = str(tmp_path / "character.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=lib)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(lib, link=True) as (_src, dst):
+        dst.collections = ["Character"]
+    rig = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    linked_mesh = bpy.data.objects[mesh_name].data
+    names = sorted(a.name for a in linked_mesh.attributes)
+    assert stack.gn_cor.CENTER_ATTRIBUTE in names
+    local = bpy.data.objects.new("Local", linked_mesh)
+    bpy.context.scene.collection.objects.link(local)
+    local.modifiers.new("Armature", "ARMATURE").object = rig
+    record = stack.apply_to_stack(local, "cor")
+    assert record["cor"]["centers_object"]
+    assert stack.remove_from_stack(local)
+    assert sorted(a.name for a in linked_mesh.attributes) == names
+
+
+def test_linked_duplicates_of_an_earlier_and_a_new_stack_leave_nothing_behind():
+    """Alt+D twins sharing a mesh, one stack an earlier dqskin's (it reads the old attribute), the other
+    new: removing both leaves no copy of the centres (the next Apply would refuse it as a user's)."""
+    arm, mesh, bind, centers = _cor_setup()
+    twin = mesh.copy()  # (Alt+D: the same mesh data)
+    bpy.context.scene.collection.objects.link(twin)
+    stack.apply_to_stack(mesh, "cor", centers=centers)
+    old = stack.apply_to_stack(twin, "cor", centers=centers)
+    old["cor"]["attribute"] = "kept"  # the twin's, as an earlier dqskin recorded it
+    stack.save_record(twin, old)
+    assert stack.remove_from_stack(mesh)
+    assert stack.remove_from_stack(twin)
+    assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+    stack.apply_to_stack(mesh, "cor", centers=centers)  # not refused
+    assert stack.remove_from_stack(mesh)
 
 
 # --- the operators (headless, with the add-on registered) --------------------------------------------
@@ -1076,7 +1139,7 @@ def test_a_cor_stack_whose_rig_is_gone_says_what_mends_it(addon, how):
         with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
             assert bpy.ops.object.delete() == {"FINISHED"}
         assert name in bpy.data.objects  # (kept: the tree uses it)
-        expected = f"Its armature '{name}' is in no scene"
+        expected = f"Its armature '{name}' was deleted"
     else:
         bpy.data.objects.remove(arm)
         expected = "Its Armature modifier 'Armature' has no armature"
@@ -1085,9 +1148,33 @@ def test_a_cor_stack_whose_rig_is_gone_says_what_mends_it(addon, how):
     labels = " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))
     assert f"{expected}: Remove, or put the rig back and Apply Again" in labels, labels
     assert "Apply again" not in labels
-    assert stack.remove_from_stack(mesh)
+    with pytest.raises(RuntimeError, match="was deleted|has no armature"):  # Apply Again refuses, changing nothing
+        bpy.ops.dqskin.apply_to_stack()
+    assert stack.stack_state(mesh)["method"] == "cor" and (how == "removed" or name in bpy.data.objects)
+    assert bpy.ops.dqskin.remove_from_stack() == {"FINISHED"}
     assert name not in bpy.data.objects and mesh.modifiers["Armature"].object is None  # as Blender's Delete
     np.testing.assert_allclose(evaluated_positions(mesh), _rest(mesh), rtol=0, atol=1e-6)
+
+
+def test_remove_keeps_a_deleted_rig_that_something_else_uses(addon):
+    """Remove completes the Delete of a rig only when nothing but the mesh refers to it: another mesh's
+    Armature modifier keeps it (and that mesh its deformation), as does a rig in a collection of no scene."""
+    arm, mesh = three_bone_rig()
+    clothes = bpy.data.objects.new("Clothes", mesh.data.copy())
+    bpy.context.scene.collection.objects.link(clothes)
+    clothes.modifiers.new("Armature", "ARMATURE").object = arm
+    stack.apply_to_stack(mesh, "cor")
+    with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
+        assert bpy.ops.object.delete() == {"FINISHED"}
+    assert stack.armature_gone(mesh) == f"Its armature '{arm.name}' was deleted"
+    _activate(mesh)
+    assert bpy.ops.dqskin.remove_from_stack() == {"FINISHED"}
+    assert arm.name in bpy.data.objects and clothes.modifiers["Armature"].object is arm
+    kept = bpy.data.collections.new("Stored")  # a rig in a collection of no scene is not deleted
+    kept.objects.link(arm)
+    stack.apply_to_stack(mesh, "cor")
+    assert stack.armature_gone(mesh) is None
+    assert stack.remove_from_stack(mesh, finish_delete=True) and arm.name in bpy.data.objects
 
 
 def test_operator_reapplies_stale_centres(addon, monkeypatch):

@@ -157,7 +157,10 @@ class OnSigterm:
             except Exception:
                 pass
         self.report(self.line() if self.line is not None else "cancelled (SIGTERM)")
-        import _exit  # scripts/_exit.py: Blender's exit would remove its session temp folder
+        try:  # (Blender's exit would remove its session temp folder; nothing may stop the exit below)
+            import _exit  # scripts/_exit.py
 
-        _exit.purge_session_tempdir()
+            _exit.purge_session_tempdir()
+        except Exception:
+            pass
         os._exit(EXIT_CANCELLED)

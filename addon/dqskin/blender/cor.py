@@ -9,8 +9,8 @@ only, and take seconds on a character, so they are computed once per bind and ke
   how long the computation took, sigma and max_weight_distance). Both are saved with the file, so
   reopening it, or rendering it on another machine, reads them instead of computing (:data:`STATS`
   counts the computations). That attribute and its record are the only change to the user's mesh:
-  positions, faces and vertex groups are never written, and a user's attribute of that name (one
-  without the record) is refused, never overwritten or removed. They are a cache, rewritten whenever
+  positions, faces and vertex groups are never written, and a user's attribute of that name (another
+  type than dqskin's) is refused, never overwritten or removed. They are a cache, rewritten whenever
   the bind or a setting differs: ``dqskin.blender.stack``'s CoR deformer takes them at Apply but reads
   a copy of its own (``gn_cor.CENTER_ATTRIBUTE``), so Compare or a Bake never changes what it renders.
 - **A linked mesh** (from a library, or an override whose Mesh is the library's) cannot keep an
@@ -179,13 +179,8 @@ class Job:
         if _is_linked(mesh):
             _MEMORY[_uid(mesh)] = (self.signature, self.centers, self.record("memory"))
             return "memory"
+        _refuse_a_users_attribute(mesh_object)
         attribute = mesh.attributes.get(CENTER_ATTRIBUTE)
-        if attribute is not None and RECORD not in mesh:  # a user's attribute of that name: never overwritten
-            raise SkinningError(f"{mesh_object.name}: its attribute '{CENTER_ATTRIBUTE}' has the name DQ Skin "
-                                "keeps the centres of rotation in; rename it, then try again")
-        if attribute is not None and (attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT"):
-            mesh.attributes.remove(attribute)
-            attribute = None
         if attribute is None:
             attribute = mesh.attributes.new(CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
         attribute.data.foreach_set("vector", self.centers.ravel())
@@ -193,10 +188,23 @@ class Job:
         return "file"
 
 
+def _refuse_a_users_attribute(mesh_object):
+    """SkinningError when the mesh has an attribute named ``dqskin_cor_center`` that dqskin never wrote
+    (another type or domain than its float vectors on points): it is the user's, never overwritten.
+    (One of dqskin's kind without the record is taken as dqskin's: a CoR stack of an earlier dqskin
+    wrote given centres there.)"""
+    mesh = mesh_object.data
+    attribute = mesh.attributes.get(CENTER_ATTRIBUTE) if not _is_linked(mesh) else None
+    if attribute is not None and (attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT"):
+        raise SkinningError(f"{mesh_object.name}: its attribute '{CENTER_ATTRIBUTE}' has the name DQ Skin keeps "
+                            "the centres of rotation in; rename it, then try again")
+
+
 def prepare(mesh_object, bind, sigma=None, max_weight_distance=None):
     """A :class:`Job` for ``bind`` (a ``dqskin.blender.bind.Bind`` of ``mesh_object``), reading the
     rest positions and polygons now (main thread). ``sigma`` / ``max_weight_distance`` default to
     :func:`settings_of`."""
+    _refuse_a_users_attribute(mesh_object)  # (before seconds of work, not after)
     default_sigma, default_distance = settings_of(mesh_object)
     sigma = default_sigma if sigma is None else float(sigma)
     distance = default_distance if max_weight_distance is None else max_weight_distance
@@ -275,7 +283,7 @@ def remove(mesh_object):
     _MEMORY.pop(_uid(mesh), None)
     if _is_linked(mesh):
         return
-    if RECORD not in mesh:  # (an attribute of that name without the record is a user's)
+    if RECORD not in mesh:  # (an attribute of that name without the record is a user's, or an earlier stack's)
         return
     attribute = mesh.attributes.get(CENTER_ATTRIBUTE)
     if attribute is not None:

@@ -211,9 +211,9 @@ def write_centers(mesh, centers, outcome=STACK_CENTRES):
     (``stack.attribute_clash``)."""
     name = center_attribute(outcome)
     attr = mesh.attributes.get(name)
-    if attr is not None and (attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR"):
-        mesh.attributes.remove(attr)
-        attr = None
+    if attr is not None and (attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR"):  # not dqskin's kind
+        raise SkinningError(f"{mesh.name}: its attribute '{name}' has the name of DQ Skin's CoR centres; rename "
+                            "it, then apply again")
     if attr is None:
         attr = mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
     attr.data.foreach_set("vector", np.ascontiguousarray(centers, dtype=np.float32).ravel())

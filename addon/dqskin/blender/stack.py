@@ -379,12 +379,19 @@ def missing_parts(mesh_object):
     return gone
 
 
+def _deleted_in_the_interface(obj):
+    """Whether ``obj`` was deleted in the interface but is kept by a user of it (a CoR tree): Delete
+    takes an object out of every collection. (An object in a collection of no scene, or instanced from
+    a library, is in a collection; a linked one is the library's.)"""
+    return obj is not None and not obj.users_collection and obj.library is None
+
+
 def armature_gone(mesh_object):
     """What the panel says when the rig of ``mesh_object``'s CoR stack is gone, else None: its Armature
     modifier has no armature (the rig was removed from the file: the deformer's helpers follow nothing),
-    or the armature is in no scene (deleted in the interface: the deformer's tree still uses it, so
-    Blender keeps it, and the mesh keeps the pose it had). Apply Again cannot mend either; Remove, or
-    the rig put back (undo, or the Armature modifier's Object), can."""
+    or the armature is in no collection (deleted in the interface: the deformer's tree still uses it, so
+    Blender keeps it, and the mesh keeps the pose it had). Apply Again cannot mend either (it refuses);
+    Remove, or the rig put back (undo, or the Armature modifier's Object), can."""
     record = quiet_state(mesh_object)
     if not record or record.get("method") != "cor":
         return None
@@ -394,8 +401,8 @@ def armature_gone(mesh_object):
         return None  # (the operators say so)
     if mod.object is None:
         return f"Its Armature modifier '{mod.name}' has no armature"
-    if not mod.object.users_scene:
-        return f"Its armature '{mod.object.name}' is in no scene"
+    if _deleted_in_the_interface(mod.object):
+        return f"Its armature '{mod.object.name}' was deleted"
     return None
 
 
@@ -462,6 +469,9 @@ def _armature_of(mesh_object, state):
         mod = armature_modifier(mesh_object, state)
         if mod.object is None:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
+        if _deleted_in_the_interface(mod.object):  # (kept by dqskin's deformer only)
+            raise SkinningError(f"{mesh_object.name}: its armature '{mod.object.name}' was deleted; put it back "
+                                "(undo) or set the Armature modifier's Object, or Remove")
         above = above_refusal(mesh_object, mod, ignore=state.get("added", ()))  # (moved there since the Apply)
         if above:
             raise SkinningError(above)
@@ -770,12 +780,20 @@ def _restore(mesh_object, record):
     cor = record.get("cor")
     if not cor:
         return
-    if not _mesh_shared_by_cor(mesh_object):  # (a linked duplicate, Alt+D, deforms by the same mesh's attributes)
-        cor_parts.restore_centers(mesh_object.data, cor.get("attribute"))
+    mesh = mesh_object.data
+    if cor.get("centers_object") or mesh.library is not None or mesh.override_library is not None:
+        pass  # (the attributes are the holder's, below: a linked mesh's are its library's, never touched)
+    elif not _mesh_shared_by_cor(mesh_object):  # (a linked duplicate, Alt+D, deforms by the same mesh's attributes)
+        cor_parts.restore_centers(mesh, cor.get("attribute"))
         for name in cor.get("slot_attributes") or ():
-            attr = mesh_object.data.attributes.get(name)
+            attr = mesh.attributes.get(name)
             if attr is not None:
-                mesh_object.data.attributes.remove(attr)
+                mesh.attributes.remove(attr)
+    elif cor.get("attribute") == cor_parts.STACK_CENTRES and not any(
+            other.get("attribute") == cor_parts.STACK_CENTRES for o, other in _cor_records()
+            if o is not mesh_object and o.data is mesh):
+        cor_parts.restore_centers(mesh, cor_parts.STACK_CENTRES)  # (the twin's stack, an earlier dqskin's, reads
+        # the old attribute: nothing else would remove this one)
     holder = bpy.data.objects.get(cor.get("centers_object") or "")
     if holder is not None and holder.library is None and holder.type == "MESH":
         cor_parts.remove_mesh_object(holder)
@@ -839,28 +857,39 @@ def meshes_of_rig(armature_object, objects=None):
             and any(m.type == "ARMATURE" and m.object == armature_object for m in o.modifiers)]
 
 
-def remove_from_stack(mesh_object, keep_centres=False):
+def remove_from_stack(mesh_object, keep_centres=False, finish_delete=False):
     """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: every setting of
     the Armature modifier, the active modifier; the order of the user's modifiers is left as it is now
     (dqskin moved none of them; a reorder since the Apply is the user's); remove what dqskin added (modifiers,
     helpers, node group, collection, centre attribute, and the centres an Apply computed for a mesh that
-    no bind holds, unless ``keep_centres``: a re-apply uses them). Returns False when there was nothing
-    to remove."""
+    no bind holds, unless ``keep_centres``: a re-apply uses them). ``finish_delete`` (the Remove
+    operator): a rig deleted in the interface while the CoR deformer used it (which kept it) and that
+    nothing else refers to is removed, as Blender's Delete would have (the restored Armature modifier
+    then has no object and the mesh is at rest). Returns False when there was nothing to remove."""
     record = stack_state(mesh_object)
     if record is None:
         return False
     mod = armature_modifier(mesh_object, record)
-    deleted = record.get("cor") and mod.object is not None and not mod.object.users_scene
+    deleted = finish_delete and record.get("cor") and _deleted_in_the_interface(mod.object)
     _restore(mesh_object, record)
     if (record.get("cor") or {}).get("centres_made") and not keep_centres:
         _drop_made_centres(mesh_object)
     _drop_record(mesh_object)
-    if deleted and mod.object.users == 0 and mod.object.library is None:
-        # The rig was deleted in the interface while the CoR deformer used it, which kept it: with the
-        # deformer gone nothing else does, so its delete ends as Blender's own would have (the Armature
-        # modifier left without an object, the mesh at rest), not with a hidden rig still deforming the mesh.
-        import bpy
-
-        bpy.data.objects.remove(mod.object)
+    if deleted:
+        _finish_delete(mod.object, mesh_object)
     mesh_object.update_tag()
     return True
+
+
+def _finish_delete(rig, mesh_object):
+    """Remove ``rig`` (deleted in the interface, kept by the CoR deformer just removed) when nothing but
+    ``mesh_object`` refers to it any more (no fake user, collection, other mesh's modifier, constraint,
+    parent or driver: ``bpy.data.user_map`` sees them all); else it stays, as it is."""
+    import bpy
+
+    if rig.use_fake_user or rig.users_collection:
+        return
+    referrers = bpy.data.user_map(subset=[rig]).get(rig, set())
+    if referrers - {mesh_object, rig}:
+        return
+    bpy.data.objects.remove(rig)

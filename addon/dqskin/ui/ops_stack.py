@@ -135,7 +135,7 @@ class DQSKIN_OT_remove_from_stack(Operator):
             return {'CANCELLED'}
 
         def remove(mesh_object, _index):
-            if not _guarded(mesh_object, lambda: stack.remove_from_stack(mesh_object)):
+            if not _guarded(mesh_object, lambda: stack.remove_from_stack(mesh_object, finish_delete=True)):
                 return None
             settings = getattr(mesh_object, "dqskin", None)
             if settings is not None and settings.preview:
