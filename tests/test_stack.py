@@ -1136,10 +1136,16 @@ def test_a_cor_stack_whose_rig_is_gone_says_what_mends_it(addon, how):
     assert stack.armature_gone(mesh) is None
     name = arm.name
     if how == "deleted":
+        mesh.shape_key_add(name="Basis")
+        corrective = mesh.shape_key_add(name="corrective")  # driven by the rig: a driver is no use of it
+        driver = corrective.driver_add("value").driver
+        target = driver.variables.new().targets[0]
+        target.id = arm
+        target.data_path = 'pose.bones["b1"].rotation_quaternion[1]'
         with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
             assert bpy.ops.object.delete() == {"FINISHED"}
         assert name in bpy.data.objects  # (kept: the tree uses it)
-        expected = f"Its armature '{name}' was deleted"
+        expected = f"Its armature '{name}' was deleted (it is in no collection)"
     else:
         bpy.data.objects.remove(arm)
         expected = "Its Armature modifier 'Armature' has no armature"
@@ -1156,6 +1162,26 @@ def test_a_cor_stack_whose_rig_is_gone_says_what_mends_it(addon, how):
     np.testing.assert_allclose(evaluated_positions(mesh), _rest(mesh), rtol=0, atol=1e-6)
 
 
+def test_turning_the_live_preview_off_completes_the_delete_of_its_rig(addon):
+    """The Live Preview's CoR stack also kept a rig deleted in the interface: turning the preview off takes
+    the stack out as Remove does, rig included, and the mesh ends at rest."""
+    from dqskin.blender import live
+
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    mesh.dqskin.method = 'COR'
+    _activate(mesh)
+    assert bpy.ops.dqskin.bind() == {'FINISHED'}
+    mesh.dqskin.preview = True
+    assert live.in_stack(mesh)
+    name = arm.name
+    with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
+        assert bpy.ops.object.delete() == {"FINISHED"}
+    mesh.dqskin.preview = False
+    assert stack.stack_state(mesh) is None and name not in bpy.data.objects
+    np.testing.assert_allclose(evaluated_positions(mesh), _rest(mesh), rtol=0, atol=1e-6)
+
+
 def test_remove_keeps_a_deleted_rig_that_something_else_uses(addon):
     """Remove completes the Delete of a rig only when nothing but the mesh refers to it: another mesh's
     Armature modifier keeps it (and that mesh its deformation), as does a rig in a collection of no scene."""
@@ -1166,7 +1192,10 @@ def test_remove_keeps_a_deleted_rig_that_something_else_uses(addon):
     stack.apply_to_stack(mesh, "cor")
     with bpy.context.temp_override(selected_objects=[arm], active_object=arm, object=arm):
         assert bpy.ops.object.delete() == {"FINISHED"}
-    assert stack.armature_gone(mesh) == f"Its armature '{arm.name}' was deleted"
+    assert stack.armature_gone(mesh) == f"Its armature '{arm.name}' was deleted (it is in no collection)"
+    with pytest.raises(stack.SkinningError, match="was deleted"):  # a first Apply on it too
+        stack.apply_to_stack(clothes, "cor")
+    assert stack.stack_state(clothes) is None
     _activate(mesh)
     assert bpy.ops.dqskin.remove_from_stack() == {"FINISHED"}
     assert arm.name in bpy.data.objects and clothes.modifiers["Armature"].object is arm

@@ -204,16 +204,24 @@ def center_attribute(outcome):
     return gn_cor.CENTER_ATTRIBUTE if outcome == STACK_CENTRES else gn_cor.LEGACY_CENTER_ATTRIBUTE
 
 
+def check_center_attribute(mesh, outcome=STACK_CENTRES):
+    """The stack's centre attribute on ``mesh`` (None when there is none yet); SkinningError when an
+    attribute of its name is of another kind than dqskin writes (float vectors on points): not dqskin's."""
+    name = center_attribute(outcome)
+    attr = mesh.attributes.get(name)
+    if attr is not None and (attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR"):
+        raise SkinningError(f"{mesh.name}: its attribute '{name}' has the name of DQ Skin's CoR centres; rename "
+                            "it, then apply again")
+    return attr
+
+
 def write_centers(mesh, centers, outcome=STACK_CENTRES):
     """Write ``centers`` into the point attribute the stack's tree reads (:func:`center_attribute` of
     ``outcome``, the record's "attribute"); returns the record's "attribute" (``STACK_CENTRES`` for a new
     stack). The stack's attribute is dqskin's: a user's of that name is refused before
     (``stack.attribute_clash``)."""
+    attr = check_center_attribute(mesh, outcome)
     name = center_attribute(outcome)
-    attr = mesh.attributes.get(name)
-    if attr is not None and (attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR"):  # not dqskin's kind
-        raise SkinningError(f"{mesh.name}: its attribute '{name}' has the name of DQ Skin's CoR centres; rename "
-                            "it, then apply again")
     if attr is None:
         attr = mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
     attr.data.foreach_set("vector", np.ascontiguousarray(centers, dtype=np.float32).ravel())

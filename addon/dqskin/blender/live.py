@@ -144,11 +144,12 @@ def enable(mesh_object):
 
 
 def disable(mesh_object):
-    """Turn the live preview off and restore the mesh object exactly as it was."""
+    """Turn the live preview off and restore the mesh object exactly as it was (a rig deleted while the
+    preview's CoR stack kept it goes, as Remove from Stack does it)."""
     if in_stack(mesh_object):
         from . import stack
 
-        stack.remove_from_stack(mesh_object)
+        stack.remove_from_stack(mesh_object, finish_delete=True)
     _stop(mesh_object)
     settings = mesh_object.dqskin
     settings.preview_error = ""

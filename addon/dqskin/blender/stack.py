@@ -402,7 +402,7 @@ def armature_gone(mesh_object):
     if mod.object is None:
         return f"Its Armature modifier '{mod.name}' has no armature"
     if _deleted_in_the_interface(mod.object):
-        return f"Its armature '{mod.object.name}' was deleted"
+        return f"Its armature '{mod.object.name}' was deleted (it is in no collection)"
     return None
 
 
@@ -469,16 +469,21 @@ def _armature_of(mesh_object, state):
         mod = armature_modifier(mesh_object, state)
         if mod.object is None:
             raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' has no armature; set it")
-        if _deleted_in_the_interface(mod.object):  # (kept by dqskin's deformer only)
-            raise SkinningError(f"{mesh_object.name}: its armature '{mod.object.name}' was deleted; put it back "
-                                "(undo) or set the Armature modifier's Object, or Remove")
+        _refuse_a_deleted_rig(mesh_object, mod.object)
         above = above_refusal(mesh_object, mod, ignore=state.get("added", ()))  # (moved there since the Apply)
         if above:
             raise SkinningError(above)
         return mod, mod.object, mod.vertex_group, mod.use_bone_envelopes
     settings = modifier_settings(mesh_object)
     mod = mesh_object.modifiers[settings.modifier_name]
+    _refuse_a_deleted_rig(mesh_object, settings.armature_object)
     return mod, settings.armature_object, settings.mask_group, settings.use_envelopes
+
+
+def _refuse_a_deleted_rig(mesh_object, arm):
+    if _deleted_in_the_interface(arm):  # (kept alive by a CoR deformer only, or never put in a scene)
+        raise SkinningError(f"{mesh_object.name}: its armature '{arm.name}' was deleted (it is in no collection); "
+                            "put it back (undo) or set the Armature modifier's Object, or Remove")
 
 
 def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, state=None):
@@ -890,6 +895,8 @@ def _finish_delete(rig, mesh_object):
     if rig.use_fake_user or rig.users_collection:
         return
     referrers = bpy.data.user_map(subset=[rig]).get(rig, set())
-    if referrers - {mesh_object, rig}:
+    mesh = mesh_object.data
+    own = {mesh_object, mesh, getattr(mesh, "shape_keys", None), rig, rig.data}  # (drivers of theirs: no use)
+    if referrers - own:
         return
     bpy.data.objects.remove(rig)

@@ -97,6 +97,7 @@ def refresh_weights(mesh_object):
     if in_paint:
         cor["centres_pending"] = True
     else:
+        cor_parts.check_center_attribute(mesh, cor.get("attribute"))  # (before seconds of work, not after)
         centres = stack.checked_centers(mesh_object, _centres_with_progress(mesh_object, arm))
         cor_parts.write_centers(mesh, centres, cor.get("attribute"))  # (deleted by hand: it comes back)
         cor["signature"] = stack.centers_signature(mesh_object, arm)
