@@ -395,9 +395,9 @@ def test_saved_stack_renders_identically_without_dqskin(method, tmp_path):
 
 
 # --- a linked, overridden character ----------------------------------------------------------------
-def _overridden_mesh(tmp_path):
-    """A three-bone character saved as a library, linked and overridden in an empty file: (arm, mesh)."""
-    arm, mesh = three_bone_rig()
+def _save_character_library(tmp_path, arm, mesh):
+    """Save ``arm`` and ``mesh`` in a collection "Character" as the library ``character.blend``, then start
+    an empty file; returns the library's path."""
     character = bpy.data.collections.new("Character")
     bpy.context.scene.collection.children.link(character)
     for obj in (arm, mesh):
@@ -406,6 +406,12 @@ def _overridden_mesh(tmp_path):
     lib = str(tmp_path / "character.blend")
     bpy.ops.wm.save_as_mainfile(filepath=lib)
     bpy.ops.wm.read_factory_settings(use_empty=True)
+    return lib
+
+
+def _overridden_mesh(tmp_path):
+    """A three-bone character saved as a library, linked and overridden in an empty file: (arm, mesh)."""
+    lib = _save_character_library(tmp_path, *three_bone_rig())
     with bpy.data.libraries.load(lib, link=True) as (_src, dst):
         dst.collections = ["Character"]
     scene = bpy.context.scene
@@ -927,16 +933,9 @@ def test_removing_a_stack_on_a_linked_mesh_leaves_the_librarys_attributes(tmp_pa
     """A local object using a library's mesh keeps its centres in a holder; its Remove must not touch the
     library mesh's own attributes (there, the library character's CoR stack reads them)."""
     arm, mesh = three_bone_rig()
-    character = bpy.data.collections.new("Character")
-    bpy.context.scene.collection.children.link(character)
-    for obj in (arm, mesh):
-        bpy.context.scene.collection.objects.unlink(obj)
-        character.objects.link(obj)
     stack.apply_to_stack(mesh, "cor")
     mesh_name = mesh.name
-    lib = str(tmp_path / "character.blend")
-    bpy.ops.wm.save_as_mainfile(filepath=lib)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    lib = _save_character_library(tmp_path, arm, mesh)
     with bpy.data.libraries.load(lib, link=True) as (_src, dst):
         dst.collections = ["Character"]
     rig = next(o for o in bpy.data.objects if o.type == "ARMATURE")
