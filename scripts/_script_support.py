@@ -104,6 +104,21 @@ def open_error_text(path, error):
     return text
 
 
+def warn_if_newer(prog, path):
+    """After a successful ``open_mainfile``: one warning line on stderr when the file was saved by a
+    newer Blender than this one (Blender's own warning, "expect loss of data", is among the output that
+    :class:`quiet` hides). Returns the line or None."""
+    import bpy
+
+    saved = tuple(bpy.data.version[:2])
+    if saved <= tuple(bpy.app.version[:2]):
+        return None
+    line = (f"{prog}: warning: {os.path.basename(path)} was saved by Blender {saved[0]}.{saved[1]}, newer than "
+            f"this Blender {bpy.app.version_string}: what it adds may be lost or shown differently")
+    print(line, file=sys.stderr, flush=True)
+    return line
+
+
 class quiet:
     """Silence Blender's own output on stdout (file descriptor 1) inside the block.
 

@@ -26,8 +26,10 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import tempfile
 import time
 
@@ -48,6 +50,7 @@ BUNDLE_FILES = ("template.yaml", "parameter_values.yaml", "asset_references.yaml
 CANCEL = {"mode": "NOTIFY_THEN_TERMINATE", "notifyPeriodInSeconds": 10}
 CANCEL_GRACE = 2.0      # seconds a Blender call in progress gets after SIGTERM (as render.py)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_CANCELLED = 128 + int(signal.SIGTERM)  # 143, as the tasks
 
 
 class FarmError(Exception):
@@ -159,6 +162,7 @@ def blend_range_and_method(path, method=None):
     except RuntimeError as error:
         raise FarmError(f"{path}: cannot be opened as a .blend file "
                         f"({_script_support.open_error_text(path, error)})")
+    _script_support.warn_if_newer(PROG, path)
     from batch import scene as setup
 
     scene = bpy.context.scene
@@ -435,11 +439,12 @@ def command_bundle(args):
               "outputs": {"directories": [output]}}
     write_bundle(bundle, template, values, assets)
     _note_python(args.python)
-    count = last - first + 1
-    size = min(args.chunk, count)
-    rest = f" (the last of {count % size})" if count % size else ""
+    # OpenJD cuts the range into this many contiguous chunks of at most --chunk frames, as even as it can
+    # (openjd-cli: 1-37 by 10 is 1-10, 11-19, 20-28, 29-37).
+    base, extra = divmod(last - first + 1, tasks)
+    sizes = f"{base}-{base + 1}" if extra else f"{base}"
     print(f"wrote {bundle}: {len(template['steps'])} steps ({', '.join(s['name'] for s in template['steps'])}), "
-          f"{tasks} render task{'s' if tasks != 1 else ''} of {size} frame{'s' if size != 1 else ''}{rest}")
+          f"{tasks} render task{'s' if tasks != 1 else ''} of {sizes} frame{'s' if sizes != '1' else ''}")
     return EXIT_OK
 
 
@@ -638,7 +643,9 @@ _ERROR_LINE = re.compile(r"^\S+\.py: error: ")
 
 
 def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
-    """``openjd run --step NAME``; prints a line per task; returns (status, failed task or None)."""
+    """``openjd run --step NAME``; prints a line per task; returns (status, failed task or None,
+    cancelled). A SIGTERM to this process is passed on to openjd, which cancels its task as a farm would
+    (the task's own cancel: one line, exit 143); the log is written to the end."""
     command = [openjd, "run", os.path.join(bundle, "template.yaml"), "--step", name, "--no-run-dependencies"]
     for key, value in values.items():
         command += ["-p", f"{key}={value}"]
@@ -649,6 +656,17 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
         log.write("$ " + " ".join(command) + "\n")
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                    bufsize=1)
+        cancelled = []
+
+        def forward(_signum, _frame):
+            cancelled.append(True)
+            try:
+                process.send_signal(signal.SIGTERM)  # openjd cancels its session on SIGTERM, as on Ctrl-C
+            except OSError:
+                pass
+
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, forward) if main else None
         try:
             for raw in process.stdout:
                 log.write(raw)
@@ -668,7 +686,10 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                 elif line.startswith("Process pid") and "exited with code" in line:
                     code = line.split("exited with code:")[1].split()[0]
                     elapsed = time.monotonic() - (started or time.monotonic())
-                    state = "done" if code == "0" else f"FAILED (exit {code})"
+                    state = ("done" if code == "0" else "cancelled" if code == str(EXIT_CANCELLED)
+                             else f"FAILED (exit {code})")
+                    if code == str(EXIT_CANCELLED):
+                        cancelled.append(True)
                     print(f"[{name}] task {task}/{total or '?'} {state} in {elapsed:.1f} s", flush=True)
                     if code != "0":
                         failed = f"task {task} ({label})" + (f": {said}" if said else "")
@@ -678,7 +699,9 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                     print(f"    {line}", flush=True)
         finally:
             status = process.wait()
-    return status, failed
+            if main:
+                signal.signal(signal.SIGTERM, previous)
+    return status, failed, bool(cancelled)
 
 
 def command_run(args):
@@ -704,7 +727,10 @@ def command_run(args):
             os.remove(log_path)
         print(f"[{name}] {total or '?'} task(s); log {log_path}", flush=True)
         step_started = time.monotonic()
-        status, failed = run_step(openjd, bundle, name, values, rules, total, log_path, args.verbose)
+        status, failed, cancelled = run_step(openjd, bundle, name, values, rules, total, log_path, args.verbose)
+        if cancelled:
+            print(f"{PROG}: cancelled during step {name}; finished frames are kept; see {log_path}", file=sys.stderr)
+            return EXIT_CANCELLED
         if status != 0:
             print(f"{PROG}: error: step {name} failed at {failed or 'its start'}; see {log_path}", file=sys.stderr)
             return EXIT_FAILED

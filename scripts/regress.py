@@ -51,6 +51,7 @@ import argparse
 import html
 import json
 import os
+import shlex
 import shutil
 import sys
 import tempfile
@@ -358,6 +359,7 @@ def run_check(check, options, log=print):
         except RuntimeError as error:
             raise CheckError(f"{check.file}: cannot be opened as a .blend file "
                              f"({_script_support.open_error_text(check.file, error)})")
+        _script_support.warn_if_newer(PROG, check.file)
         scene = bpy.context.scene
         meshes = setup.skinned_meshes(scene, check.objects)
         if not meshes:
@@ -522,8 +524,10 @@ def write_report(records, options, elapsed, blender=None):
                     f"<span class='note'>{html.escape(r['describe'])}<br>{notes}</span></td>"
                     f"{cell(images['new'])}{cell(images['ref'])}{cell(images['diff'])}</tr>")
     if failed:
+        bless = "python scripts/regress.py" + (f" --config {shlex.quote(options.config)}"
+                                               if getattr(options, "config", None) else "") + " --update"
         banner = (f"<div class='banner bad'>{failed} of {len(records)} checks failed. If the change "
-                  f"is intended, bless it: <code>python scripts/regress.py --update</code> (or "
+                  f"is intended, bless it: <code>{html.escape(bless)}</code> (or "
                   f"<code>DQSKIN_TEST_UPDATE=1</code>) rewrites only failing or new references.</div>")
     else:
         banner = f"<div class='banner good'>All {len(records)} checks passed.</div>"
@@ -725,6 +729,7 @@ def options_from(args):
         geometry_tolerance=_pick(args.geometry_tolerance, settings, "geometry_tolerance", 1e-4),
         update=update,
         geometry_only=args.geometry_only,
+        config=args.config,
     )
     return checks, options
 

@@ -82,7 +82,7 @@ def build_parser():
         description="Render a skinned rig headless: frames as PNG, a contact sheet and an "
                     "animated GIF (or MP4).",
         epilog="examples:\n"
-               "  python scripts/render.py candy_wrapper --method compare --frames 1-48\n"
+               "  python scripts/render.py candy_wrapper --method compare --frames 1-37\n"
                "  python scripts/render.py shot.blend --method dqs --shard 2/4\n"
                "  blender -b shot.blend --python scripts/render.py -- --method lbs --engine cycles")
     parser.add_argument("source", nargs="?",
@@ -177,6 +177,7 @@ def open_source(source):
         except RuntimeError as error:
             raise UsageError(f"{source}: cannot be opened as a .blend file "
                              f"({_script_support.open_error_text(path, error)})")
+        _script_support.warn_if_newer(PROG, path)
         return _stem(path), bpy.context.scene, None
     try:
         from dqskin.blender import sample_rigs
@@ -252,7 +253,18 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
         log(f"note: contact sheet and animation skipped: {len(missing)} of {len(frames)} frames "
             f"not rendered yet ({compact(missing)}); run with --assemble when all shards are done")
         return []
-    images = [bf.read_rgb(p) for p in paths]
+    images = []
+    for path in paths:
+        try:
+            images.append(bf.read_rgb(path))
+        except (OSError, RuntimeError, ValueError) as error:  # (PIL: "image file is truncated", ...)
+            raise UsageError(f"{os.path.basename(path)} in {out_dir} cannot be read ({error}); render it again "
+                             "(--skip-existing renders only what is missing or broken)") from error
+    sizes = sorted({image.shape[:2] for image in images})
+    if len(sizes) > 1:
+        odd = next(f for f, image in zip(frames, images) if image.shape[:2] != images[0].shape[:2])
+        raise UsageError(f"the frames in {out_dir} are not all one size ({' and '.join(f'{w}x{h}' for h, w in sizes)}, "
+                         f"frame {odd} differs from frame {frames[0]}); render them again at one --resolution")
     scratch = tempfile.mkdtemp(prefix=".dqskin_assemble_", dir=out_dir)   # not TMPDIR: it may be full
     written = []
     try:

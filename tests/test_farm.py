@@ -587,7 +587,8 @@ def test_openjd_cancel_sends_sigterm_and_the_baked_task_stops_cleanly(baked_run,
     ("1-4", "2", "2 render tasks of 2 frames"),
     ("5-5", "4", "1 render task of 1 frame"),            # said "1 render tasks of 4 frames"
     ("1-8", "100", "1 render task of 8 frames"),         # said "of 100 frames"
-    ("1-12", "5", "3 render tasks of 5 frames (the last of 2)"),
+    ("1-12", "5", "3 render tasks of 4 frames"),          # said "of 5 frames (the last of 2)": OpenJD evens them
+    ("1-37", "10", "4 render tasks of 9-10 frames"),      # 1-10, 11-19, 20-28, 29-37
 ])
 def test_the_bundle_summary_counts_what_the_tasks_render(tmp_path, frames, chunk, summary):
     result = _bundle("bundle", "candy_wrapper", "--method", "lbs", "--frames", frames, "--chunk", chunk,

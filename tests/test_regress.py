@@ -298,7 +298,9 @@ def test_a_check_that_cannot_run_fails_and_the_others_still_run(blends, tmp_path
     result = run_script(REGRESS, "--config", both, "--output", tmp_path / "out", env=NO_UPDATE)
     assert result.returncode == 1 and _summary(result.stdout) == (1, 1), result.stdout
     assert "check 1 (tiny/late): frames: 30 outside the scene's range 1-12" in result.stdout
-    assert "tiny/late" in (tmp_path / "out" / "report.html").read_text()
+    report = (tmp_path / "out" / "report.html").read_text()
+    assert "tiny/late" in report
+    assert f"python scripts/regress.py --config {both} --update" in report  # the bless for this config's checks
 
 
 @pytest.mark.parametrize("text, needle", [

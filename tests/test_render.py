@@ -537,6 +537,64 @@ def test_sigterm_during_a_long_frame_stops_within_seconds(blends, tmp_path):
     assert list(out.iterdir()) == [], list(out.iterdir())        # no frame, no .partial
 
 
+def test_sigterm_between_short_cycles_frames_is_one_line_not_a_traceback(blends, tmp_path):
+    """Cycles renders each frame inside its engine's Python callback, where Blender catches and prints an
+    exception: a SIGTERM raised there printed a traceback, and the run went on (a probe). It is raised at
+    the next check instead: one line, 143, no partial frame, not every frame rendered."""
+    out = tmp_path / "job"
+    process = _start("candy_wrapper", "--method", "compare", "--engine", "cycles", "--samples", "4",
+                     "--frames", "1-37", "-o", out, "--resolution", "320x240", "--no-sheet", "--no-animation")
+    stdout, stderr, _seconds = _terminate_after(process, r"\(scene frame 3\)", delay=0.2)  # (inside Cycles)
+    assert process.returncode == 143, stdout + stderr
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr
+    lines = _own_lines(stderr)
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGTERM)"), stderr
+    frames = sorted(p.name for p in out.iterdir())
+    assert not [p for p in frames if "partial" in p or p.startswith(".")], frames
+    assert 3 <= len(frames) < 37, frames
+
+
+def test_a_file_saved_by_a_newer_blender_renders_with_a_warning(bpy, blends, tmp_path):
+    """Blender's own "File written by newer Blender binary, expect loss of data!" is among the output
+    render.py hides: it says so itself, in one line, and renders (a probe saw nothing, even with --verbose)."""
+    bpy.ops.wm.open_mainfile(filepath=str(blends["tiny"]))
+    plain = tmp_path / "plain.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(plain), compress=False, copy=True)
+    data = plain.read_bytes()
+    found = re.search(rb"v(\d)(\d\d\d?)", data[:24])  # "BLENDER-v405" (4.x) or "BLENDER17-01v0500" (5.0)
+    newer = data[:found.start()] + b"v" + b"9" * (found.end() - found.start() - 1) + data[found.end():]
+    (tmp_path / "newer.blend").write_bytes(newer)
+    result = run_script(RENDER, tmp_path / "newer.blend", "--skinner", "modifier", "--method", "lbs",
+                        "--frames", "1", "--resolution", "32x24", "--no-sheet", "--no-animation", "-o", tmp_path / "o")
+    assert result.returncode == 0, result.stderr
+    lines = _own_lines(result.stderr)
+    assert len(lines) == 1 and "newer.blend was saved by Blender 9" in lines[0] and "warning" in lines[0], lines
+    assert (tmp_path / "o" / "frame_0001.png").is_file()
+
+
+def test_assemble_names_a_broken_frame_and_refuses_frames_of_two_sizes(blends, tmp_path):
+    """--assemble over a cut-off frame said "cannot write output: image file is truncated" (a read, and
+    no file named), and over frames of two resolutions a raw numpy broadcast error (a probe)."""
+    base = ("--skinner", "modifier", "--method", "lbs", "--no-sheet", "--no-animation")
+    out = tmp_path / "a"
+    made = run_script(RENDER, blends["tiny"], *base, "--frames", "1-2", "--resolution", "32x24", "-o", out)
+    assert made.returncode == 0, made.stderr
+    cut = out / "frame_0002.png"
+    cut.write_bytes(cut.read_bytes()[:120])
+    result = run_script(RENDER, blends["tiny"], "--frames", "1-2", "--resolution", "32x24", "--assemble", "-o", out)
+    lines = _own_lines(result.stderr)
+    assert result.returncode == 2 and len(lines) == 1 and "frame_0002.png" in lines[0], result.stderr
+    assert "cannot be read" in lines[0] and "Traceback" not in result.stderr
+    mixed = tmp_path / "m"
+    for frames, size in (("1", "32x24"), ("2", "48x36")):
+        made = run_script(RENDER, blends["tiny"], *base, "--frames", frames, "--resolution", size, "-o", mixed)
+        assert made.returncode == 0, made.stderr
+    result = run_script(RENDER, blends["tiny"], "--frames", "1-2", "--resolution", "48x36", "--assemble", "-o", mixed)
+    lines = _own_lines(result.stderr)
+    assert result.returncode == 2 and len(lines) == 1 and "not all one size (32x24 and 48x36" in lines[0], result.stderr
+    assert not (mixed / "contact_sheet.png").exists()
+
+
 def _own_lines(stderr):
     """The script's own lines on stderr (a headless Blender adds EGL warnings of its own)."""
     return [line for line in stderr.splitlines() if line.startswith("render.py")]

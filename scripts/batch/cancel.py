@@ -37,12 +37,14 @@ _RESIGNAL = 0.1
 
 
 def _inside_blender_handler(frame):
-    """True when ``frame`` runs (somewhere below) a function of ``bpy.app.handlers``: an exception
-    raised there is caught by Blender, printed as a traceback and the work goes on."""
+    """True when ``frame`` runs (somewhere below) a function of ``bpy.app.handlers`` or a render engine's
+    Python callback (Cycles renders a frame inside ``CyclesRender.render``): an exception raised there is
+    caught by Blender, printed as a traceback and the work goes on."""
     bpy = sys.modules.get("bpy")
     handlers = getattr(getattr(bpy, "app", None), "handlers", None)
     if handlers is None:
         return False
+    engine = getattr(getattr(bpy, "types", None), "RenderEngine", None)
     codes = set()
     for name in dir(handlers):
         registered = getattr(handlers, name, None)
@@ -51,6 +53,8 @@ def _inside_blender_handler(frame):
     codes.discard(None)
     while frame is not None:
         if frame.f_code in codes:
+            return True
+        if engine is not None and isinstance(frame.f_locals.get("self"), engine):
             return True
         frame = frame.f_back
     return False
@@ -101,7 +105,7 @@ class OnSigterm:
         _ACTIVE.append(self)
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, *exc):
         if self._active:
             self._active = False
             if _ACTIVE and _ACTIVE[-1] is self:
@@ -110,6 +114,11 @@ class OnSigterm:
             signal.set_wakeup_fd(self._previous_fd)
             signal.signal(signal.SIGTERM, self._previous)
             os.close(self._write)          # the watchdog reads end-of-file and returns
+            if exc_type is None and self.cancelled and not self._raised:
+                # A SIGTERM that kept landing inside Blender until the work ended: still a cancel (143),
+                # not a success that the farm would take for the task's.
+                self._raised = True
+                raise Cancelled()
         return False
 
     def report(self, line):

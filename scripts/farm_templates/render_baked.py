@@ -22,12 +22,32 @@ import sys
 PROG = "render_baked.py"
 
 
-class Cancelled(Exception):
-    pass
+class Cancelled(BaseException):
+    """SIGTERM arrived (a BaseException: no ``except Exception`` on the way swallows it)."""
+
+
+_CANCELLED = [False]
+
+
+def _inside_blender(frame):
+    """True inside a render engine's Python callback (Cycles renders a frame in one) or a handler:
+    Blender catches what is raised there, prints it and renders on."""
+    bpy = sys.modules.get("bpy")
+    engine = getattr(getattr(bpy, "types", None), "RenderEngine", None)
+    handlers = getattr(getattr(bpy, "app", None), "handlers", None)
+    codes = {getattr(f, "__code__", None) for name in dir(handlers or ())
+             for f in (getattr(handlers, name, None) if isinstance(getattr(handlers, name, None), list) else ())}
+    while frame is not None:
+        if frame.f_code in codes or (engine is not None and isinstance(frame.f_locals.get("self"), engine)):
+            return True
+        frame = frame.f_back
+    return False
 
 
 def _on_sigterm(signum, frame):
-    raise Cancelled()
+    _CANCELLED[0] = True
+    if not _inside_blender(frame):
+        raise Cancelled()  # (else the frame loop stops once the frame in progress is done)
 
 
 def parse_range(spec):
@@ -93,6 +113,8 @@ def main(argv):
             os.replace(partial, final)
             partial = None
             print(f"frame {i}/{len(frames)} (scene frame {frame}) rendered", flush=True)
+            if _CANCELLED[0]:  # (it arrived inside Blender's render: the frame is done and kept)
+                raise Cancelled()
     except Cancelled:
         print(f"{PROG}: cancelled (SIGTERM); finished frames are kept", file=sys.stderr, flush=True)
         return 143
