@@ -11,6 +11,12 @@ import pytest
 GLTF_IMPORT = pytest.mark.fresh_process(versions=((4, 2),), reason="Blender 4.2's glTF importer crashes late in a "
                                         "long process")
 
+#: The same crash outside the importer: 4.2.23 segfaulted at a test's own ``context.window.scene = ...``
+#: late in a CI run (test_stack, after 900 tests; it had passed in the runs before). Tests that switch the
+#: window's scene carry this mark.
+SCENE_SWITCH = pytest.mark.fresh_process(versions=((4, 2),), reason="Blender 4.2 can crash switching the window's "
+                                         "scene late in a long process")
+
 
 def select_bone(pose_bone, state=True):
     """Select (or deselect) a pose bone: ``PoseBone.select`` from 5.0, ``Bone.select`` before."""

@@ -18,6 +18,7 @@ import pytest
 
 import bpy  # noqa: F401  (real Blender, never mocked)
 
+import blender_compat
 import skinning_rigs as rigs
 from dqskin.blender import cor_parts, stack, stack_refresh
 from dqskin.blender.armature import deform_matrices
@@ -460,6 +461,7 @@ def test_linked_overridden_character(tmp_path):
     assert mesh.modifiers["Armature"].show_viewport and [m.name for m in mesh.modifiers] == ["Armature"]
 
 
+@blender_compat.SCENE_SWITCH
 @pytest.mark.parametrize("method", ["dqs", "cor"])
 def test_an_overridden_mesh_keeps_its_stack_record_when_renamed_or_in_another_scene(tmp_path, method):
     """The record of an overridden mesh lives on a scene: it was keyed by the object's name on the
