@@ -361,7 +361,8 @@ def _umask():
 
 def write_bundle(bundle, template, values, assets):
     """Write the three files into a hidden sibling folder, ``openjd check`` the template there,
-    then put the folder in place: nothing half-made is ever left under ``bundle``."""
+    then put the folder in place: nothing half-made is ever left under ``bundle``. Returns what the
+    "wrote" line adds: "" for a new folder, a note when an earlier bundle there (its logs too) was replaced."""
     yaml = _yaml()
     parent = os.path.dirname(bundle)
     os.makedirs(parent, exist_ok=True)
@@ -381,7 +382,11 @@ def write_bundle(bundle, template, values, assets):
             if checked.returncode != 0:
                 lines = (checked.stdout + checked.stderr).strip().splitlines() or ["no output"]
                 raise FarmError(f"internal error: openjd check refused the template: {lines[-1]}")
-        if os.path.isdir(bundle):                 # a previous bundle: replaced whole
+        replaced = ""
+        if os.path.isdir(bundle) and os.listdir(bundle):
+            replaced = " (it replaced the bundle that was there" + (
+                ", and its run logs)" if os.path.isdir(os.path.join(bundle, "logs")) else ")")
+        if os.path.isdir(bundle):                 # a previous bundle (check_bundle_folder): replaced whole
             old = bundle + ".old-" + str(os.getpid())
             os.replace(bundle, old)
             os.replace(staging, bundle)
@@ -391,7 +396,7 @@ def write_bundle(bundle, template, values, assets):
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    return bundle
+    return replaced
 
 
 def _note_python(python):
@@ -437,14 +442,14 @@ def command_bundle(args):
     inputs = [SCRIPTS, os.path.join(REPO, "addon")] + ([os.path.dirname(definition)] if kind == "rig" else [])
     assets = {"inputs": {"filenames": [definition], "directories": inputs},   # a rig's .toml may name a glTF
               "outputs": {"directories": [output]}}
-    write_bundle(bundle, template, values, assets)
+    replaced = write_bundle(bundle, template, values, assets)
     _note_python(args.python)
     # OpenJD cuts the range into this many contiguous chunks of at most --chunk frames, as even as it can
     # (openjd-cli: 1-37 by 10 is 1-10, 11-19, 20-28, 29-37).
     base, extra = divmod(last - first + 1, tasks)
     sizes = f"{base}-{base + 1}" if extra else f"{base}"
     print(f"wrote {bundle}: {len(template['steps'])} steps ({', '.join(s['name'] for s in template['steps'])}), "
-          f"{tasks} render task{'s' if tasks != 1 else ''} of {sizes} frame{'s' if sizes != '1' else ''}")
+          f"{tasks} render task{'s' if tasks != 1 else ''} of {sizes} frame{'s' if sizes != '1' else ''}{replaced}")
     return EXIT_OK
 
 
@@ -469,10 +474,10 @@ def command_bundle_regress(args):
     assets = {"inputs": {"filenames": [rig_definitions()[r] for r in rigs],
                          "directories": [references, SCRIPTS, os.path.join(REPO, "addon")]},
               "outputs": {"directories": [output]}}
-    write_bundle(bundle, template, values, assets)
+    replaced = write_bundle(bundle, template, values, assets)
     _note_python(args.python)
     print(f"wrote {bundle}: {len(rigs) * len(methods)} check tasks ({len(rigs)} rigs x {len(methods)} methods), "
-          f"then Merge")
+          f"then Merge{replaced}")
     return EXIT_OK
 
 
@@ -640,6 +645,8 @@ def mapping_rules(values, maps):
 
 # A task's reason for failing, as render.py and regress.py print it ("render.py: error: ...").
 _ERROR_LINE = re.compile(r"^\S+\.py: error: ")
+# regress.py's verdict (its last two lines): a regression bundle's Merge task states the run's outcome
+_VERDICT_LINE = re.compile(r"^(report: \S|\d+ passed, \d+ failed)")
 
 
 def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
@@ -697,6 +704,8 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                     failed = f"task {task}"
                 elif echo and line.strip() and params is None and not line.startswith(("---", "===", "Phase:")):
                     print(f"    {line}", flush=True)
+                elif _VERDICT_LINE.match(line):  # regress.py's outcome, failed or not
+                    print(f"[{name}] {line.strip()}", flush=True)
         finally:
             status = process.wait()
             if main:
@@ -706,6 +715,8 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
 
 def command_run(args):
     bundle = os.path.abspath(args.bundle)
+    if os.path.isfile(bundle):
+        raise FarmError(f"{args.bundle} is a file; give the bundle folder (the one holding template.yaml)")
     if not os.path.isdir(bundle):
         raise FarmError(f"{args.bundle}: no such bundle folder")
     template, values = read_bundle(bundle)

@@ -234,6 +234,7 @@ def test_a_new_bundle_replaces_the_old_one_whole(tmp_path):
         result = _bundle("bundle", "candy_wrapper", "--frames", frames, "--chunk", "4",
                          "--output", tmp_path / "out", "--bundle", bundle)
         assert result.returncode == 0, result.stderr
+        assert ("replaced the bundle that was there" in result.stdout) == (frames == "3-8"), result.stdout
     values = {p["name"]: p["value"] for p in _yaml(bundle / "parameter_values.yaml")["parameterValues"]}
     assert values["Frames"] == "3-8"
     assert sorted(os.listdir(tmp_path)) == ["bundle"]
@@ -242,6 +243,8 @@ def test_a_new_bundle_replaces_the_old_one_whole(tmp_path):
 def test_run_refuses_a_folder_that_is_not_a_bundle(tmp_path):
     _assert_one_line_error(_bundle("run", tmp_path), "not a job bundle")
     _assert_one_line_error(_bundle("run", tmp_path / "missing"), "no such bundle folder")
+    (tmp_path / "template.yaml").write_text("")
+    _assert_one_line_error(_bundle("run", tmp_path / "template.yaml"), "is a file; give the bundle folder")
 
 
 def test_run_refuses_a_logs_folder_it_cannot_write_with_one_line(rig_bundle, tmp_path):
@@ -511,11 +514,13 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
         bundle = tmp_path / f"bundle{altered}"
         made = _bundle("bundle-regress", *args, "--output", tmp_path / f"farm{altered}", "--bundle", bundle)
         assert made.returncode == 0, made.stderr
-        farmed = _bundle("run", bundle, "--verbose")
+        farmed = _bundle("run", bundle)  # not --verbose: the verdict is stated anyway
         assert (alone.returncode != 0) == altered, alone.stdout
         assert (farmed.returncode != 0) == altered, farmed.stdout + farmed.stderr
         assert _verdict(alone.stdout) == ((5, 1) if altered else (6, 0)), alone.stdout
         assert _verdict(farmed.stdout) == _verdict(alone.stdout), farmed.stdout
+        assert re.search(r"^\[Merge\] \d+ passed, \d+ failed", farmed.stdout, re.M), farmed.stdout
+        assert f"[Merge] report: {tmp_path / f'farm{altered}' / 'report.html'}" in farmed.stdout, farmed.stdout
         assert len(re.findall(r"\[Check\] task \d/2 done", farmed.stdout)) == 2     # failed checks, yet exit 0
         report = (tmp_path / f"farm{altered}" / "report.html").read_text()
         if altered:
