@@ -547,6 +547,44 @@ def test_a_library_change_applies_cor_again_to_an_overridden_mesh_at_load(tmp_pa
         dqskin.unregister()
 
 
+def test_an_overridden_mesh_of_an_earlier_dqskin_gets_its_own_centres_in_its_holder(tmp_path):
+    """An overridden mesh's stack reads its centres from a holder mesh of dqskin's; an earlier dqskin wrote
+    them there as the bind's attribute. Opening the shot moves them to the stack's name in the holder (the
+    holder's old attribute was only the stack's: it goes); the render is the same."""
+    import dqskin
+
+    arm, mesh = _overridden_mesh(tmp_path)
+    pose(arm, 0.6)
+    record = stack.apply_to_stack(mesh, "cor", centers=stand_in_centers(mesh, read_bind(mesh, arm)))
+    holder = bpy.data.objects[record["cor"]["centers_object"]]
+    legacy, own = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE, stack.gn_cor.CENTER_ATTRIBUTE
+    values = cor_parts.read_vectors(holder.data.attributes[own])
+    holder.data.attributes.remove(holder.data.attributes[own])
+    holder.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT").data.foreach_set("vector", values)
+    assert stack.gn_cor.retarget_centers(bpy.data.node_groups[record["cor"]["group"]], own, legacy) == 2
+    record["cor"]["attribute"] = "added"
+    stack.save_record(mesh, record)
+    holder.data.update_tag()
+    bpy.context.view_layer.update()
+    before = evaluated_positions(mesh).copy()
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=shot)
+        mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None
+                    and stack.stack_state(o) is not None)
+        record = stack.stack_state(mesh)
+        assert record["cor"]["attribute"] == cor_parts.STACK_CENTRES
+        holder = bpy.data.objects[record["cor"]["centers_object"]]
+        assert legacy not in holder.data.attributes
+        assert np.array_equal(cor_parts.read_vectors(holder.data.attributes[own]), values)
+        bpy.context.view_layer.update()
+        assert np.array_equal(evaluated_positions(mesh), before)
+    finally:
+        dqskin.unregister()
+
+
 def test_remove_takes_out_the_record_a_copied_scene_holds_too(tmp_path):
     """A scene copied with its settings copies the scene's records: Remove dropped only the first, so the
     mesh still read as stacked (every helper "missing"), and a later library change put CoR back."""
@@ -878,6 +916,13 @@ def test_a_users_attribute_with_a_centre_attributes_name_is_never_overwritten(ad
         stack.apply_to_stack(mesh, "cor")
     assert stack.stack_state(mesh) is None
     mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
+    mine = mesh.data.attributes.new(cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")  # of dqskin's kind, not its
+    mine.data.foreach_set("vector", np.ones(3 * len(mesh.data.vertices), np.float32))
+    with pytest.raises(SkinningError, match="dqskin_cor_center.*did not write it"):
+        cor.centers(mesh, read_bind(mesh, arm))
+    assert np.array_equal(cor_parts.read_vectors(mesh.data.attributes[cor.CENTER_ATTRIBUTE]),
+                          np.ones(3 * len(mesh.data.vertices), np.float32))
+    mesh.data.attributes.remove(mesh.data.attributes[cor.CENTER_ATTRIBUTE])
     mine = mesh.data.attributes.new(cor.CENTER_ATTRIBUTE, "FLOAT", "POINT")
     mine.data.foreach_set("value", np.arange(len(mesh.data.vertices), dtype=np.float32))
     with pytest.raises(SkinningError, match="dqskin_cor_center"):
@@ -889,13 +934,12 @@ def test_a_users_attribute_with_a_centre_attributes_name_is_never_overwritten(ad
     assert kept.data_type == "FLOAT" and np.array_equal(values, np.arange(len(values), dtype=np.float32))
 
 
-@pytest.mark.parametrize("outcome", ["added", "kept"])
-def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon, outcome):
-    """A stack applied before the stack had its own copy read the bind's ``dqskin_cor_center``: "added"
-    (given centres, with no record of the engine's: a script's ``centers=``) or "kept" (the engine's
-    own). A weight edit refills its tree and writes its centres there, the engine takes that attribute
-    as dqskin's (never "rename it"), and Remove takes them away as it did; no stray attribute is made.
-    (Made here from a new stack: its tree rebuilt to read the old name, the attribute renamed.)"""
+def _earlier_dqskins_stack(outcome):
+    """A CoR stack as an earlier dqskin left it: its tree reads the bind's ``dqskin_cor_center``, where it
+    wrote the centres, and its record says how: "added" (given centres, no record of the engine's: a
+    script's ``centers=``) or "kept" (the engine's own). Made here from a new stack, with the add-on's
+    handlers off (they would upgrade it): its tree made to read the old name, the attribute renamed.
+    Returns (mesh, low vertices, centres, evaluated positions)."""
     from dqskin.blender import cor
 
     arm, mesh, low = _two_slot_rig()
@@ -905,29 +949,127 @@ def test_a_stack_applied_by_an_earlier_dqskin_keeps_reading_its_centres(addon, o
     else:
         record = stack.apply_to_stack(mesh, "cor")
         mesh.data.attributes.remove(mesh.data.attributes[cor.CENTER_ATTRIBUTE])  # (one attribute, as "kept" was)
+    assert (cor.RECORD in mesh.data) == (outcome == "kept")
+    bpy.context.view_layer.update()
+    before = evaluated_positions(mesh).copy()
     legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
-    assert legacy not in mesh.data.attributes or outcome == "kept"
+    centres = _centre_attribute(mesh).copy()
     attr = mesh.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT")
     assert attr.name == legacy
-    attr.data.foreach_set("vector", _centre_attribute(mesh).ravel())
+    attr.data.foreach_set("vector", centres.ravel())
     mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
-    cor_info = record["cor"]
-    helpers = [bpy.data.objects[name] for name in cor_info["helpers"]]
-    bones = [b for b in arm.data.bones if b.use_deform]
-    stack.gn_cor.refill_cor_slot_group(bpy.data.node_groups[cor_info["group"]], arm, cor_parts.rest_of(arm, bones),
-                                       helpers, cor_info["slots"], table=cor_parts.own_table(cor_info["table"]),
-                                       center_attribute=legacy)
-    cor_info["attribute"] = outcome
+    tree = bpy.data.node_groups[record["cor"]["group"]]
+    assert stack.gn_cor.retarget_centers(tree, stack.gn_cor.CENTER_ATTRIBUTE, legacy) == 1
+    record["cor"]["attribute"] = outcome
     stack.save_record(mesh, record)
-    before = sorted(a.name for a in mesh.data.attributes)
-    mesh.vertex_groups["b1"].add(low[::2], 0.1, "REPLACE")  # a weight edit: slots and centres refreshed
+    mesh.data.update_tag()
     bpy.context.view_layer.update()
-    assert stack_refresh.refresh_weights(mesh) is None  # (done at the update: nothing left to do)
-    assert sorted(a.name for a in mesh.data.attributes) == before  # no stack copy, no "dqskin_cor_center.001"
+    assert np.array_equal(evaluated_positions(mesh), before)  # it reads the old attribute
+    assert stack.stack_state(mesh)["cor"]["attribute"] == outcome  # (not upgraded: no handler)
+    return mesh, low, centres, before
+
+
+def _assert_upgraded(mesh, outcome, centres, before):
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    assert stack.stack_state(mesh)["cor"]["attribute"] == cor_parts.STACK_CENTRES
+    assert np.array_equal(_centre_attribute(mesh), centres)  # (the stack's own copy)
+    tree = bpy.data.node_groups[stack.stack_state(mesh)["cor"]["group"]]
+    assert stack.gn_cor.retarget_centers(tree, legacy, legacy + "?") == 0  # nothing reads the old name
+    assert (legacy in mesh.data.attributes) == (outcome == "kept")  # an added one goes, the bind's stays
+    bpy.context.view_layer.update()
+    assert np.array_equal(evaluated_positions(mesh), before)  # its tree reads its own copy: the same render
+
+
+@pytest.mark.parametrize("outcome", ["added", "kept"])
+def test_a_stack_of_an_earlier_dqskin_gets_its_own_centres_at_load_and_renders_as_before(tmp_path, outcome):
+    """At load, an earlier dqskin's stack (its tree read the bind's attribute, which Compare, a Bake or a
+    Bind rewrite) is given its own copy: same render, the record says "stack", the bind's attribute is as
+    it was before the stack. Then a Bind with another sigma rewrites the bind's centres, and the stack's
+    render stays (before, that Bind rewrote what an "added" stack rendered: a script's own centres)."""
+    import dqskin
+    from dqskin.blender import cor
+
+    mesh, _low, centres, before = _earlier_dqskins_stack(outcome)
+    name, rig = mesh.name, mesh.modifiers["Armature"].object.name
+    path = str(tmp_path / "earlier.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    dqskin.register()
+    try:
+        bpy.ops.wm.open_mainfile(filepath=path)  # (load_post)
+        mesh = bpy.data.objects[name]
+        _assert_upgraded(mesh, outcome, centres, before)
+        mesh.dqskin.cor_sigma = 0.05
+        cor.centers(mesh, read_bind(mesh, bpy.data.objects[rig]))  # (what a Bind, Compare or Bake keep)
+        assert not np.allclose(cor_parts.read_vectors(mesh.data.attributes[cor.CENTER_ATTRIBUTE]), centres.ravel())
+        bpy.context.view_layer.update()
+        assert np.array_equal(evaluated_positions(mesh), before)
+        assert stack.remove_from_stack(mesh)
+        assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+    finally:
+        dqskin.unregister()
+
+
+def test_enabling_the_addon_with_a_file_open_upgrades_an_earlier_dqskins_stack():
+    import dqskin
+
+    mesh, _low, centres, before = _earlier_dqskins_stack("added")
+    dqskin.register()
+    try:
+        _assert_upgraded(mesh, "added", centres, before)
+    finally:
+        dqskin.unregister()
+
+
+@pytest.mark.parametrize("outcome", ["added", "kept"])
+def test_a_weight_refresh_of_a_stack_of_an_earlier_dqskin_upgrades_it_first(outcome):
+    """The first weight refresh gives such a stack its own copy, then writes the new centres there: the
+    engine's attribute is never taken for the stack's, no stray attribute is made, and Remove takes away
+    what the stack made."""
+    mesh, low, centres, _before = _earlier_dqskins_stack(outcome)
+    mesh.vertex_groups["b1"].add(low[::2], 0.1, "REPLACE")  # a weight edit
+    assert stack_refresh.refresh_weights(mesh) == "weights+centres"  # (called as its handler does)
+    assert stack.stack_state(mesh)["cor"]["attribute"] == cor_parts.STACK_CENTRES
+    assert not np.array_equal(_centre_attribute(mesh), centres)  # the new weights' centres, in its own copy
+    from dqskin.blender import cor
+
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE  # the engine's cache of the centres it computed, with its record
+    assert cor.RECORD in mesh.data and np.array_equal(cor_parts.read_vectors(mesh.data.attributes[legacy]),
+                                                      _centre_attribute(mesh).ravel())
+    assert not [a.name for a in mesh.data.attributes if a.name.startswith(legacy + ".")]
     assert not stack.centers_are_stale(mesh)
-    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL  # the engine reads it
+    bpy.context.view_layer.update()
+    assert rigs.max_error(evaluated_positions(mesh), skin(mesh, "cor"), diag(mesh)) <= TOL
     assert stack.remove_from_stack(mesh)
-    assert legacy not in mesh.data.attributes or outcome == "kept"
+    assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
+
+
+def test_linked_duplicates_of_an_earlier_dqskin_are_upgraded_together():
+    """Alt+D twins share the mesh whose attribute both trees read: both move to the stack's own copy at
+    once (one left reading the old attribute would lose it), each renders as before."""
+    arm, mesh, bind, centers = _cor_setup()
+    twin = mesh.copy()  # (Alt+D: the same mesh data)
+    bpy.context.scene.collection.objects.link(twin)
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    records = [stack.apply_to_stack(obj, "cor", centers=centers) for obj in (mesh, twin)]
+    for obj, record, outcome in zip((mesh, twin), records, ("added", "kept")):  # (the twin found the attribute)
+        tree = bpy.data.node_groups[record["cor"]["group"]]
+        stack.gn_cor.retarget_centers(tree, stack.gn_cor.CENTER_ATTRIBUTE, legacy)
+        record["cor"]["attribute"] = outcome
+        stack.save_record(obj, record)
+    values = _centre_attribute(mesh).copy()
+    mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
+    mesh.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT").data.foreach_set("vector", values.ravel())
+    mesh.data.update_tag()
+    bpy.context.view_layer.update()
+    before = [evaluated_positions(o).copy() for o in (mesh, twin)]
+    assert sorted(stack.upgrade_centres([twin])) == sorted([mesh.name, twin.name])
+    assert legacy not in mesh.data.attributes  # (added by the first stack; no bind keeps it)
+    bpy.context.view_layer.update()
+    for obj, shown in zip((mesh, twin), before):
+        assert stack.stack_state(obj)["cor"]["attribute"] == cor_parts.STACK_CENTRES
+        assert np.array_equal(evaluated_positions(obj), shown)
+    assert stack.upgrade_centres() == []  # (nothing left to upgrade)
+    assert stack.remove_from_stack(mesh) and stack.remove_from_stack(twin)
     assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
 
 

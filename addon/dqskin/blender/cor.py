@@ -189,15 +189,16 @@ class Job:
 
 
 def _refuse_a_users_attribute(mesh_object):
-    """SkinningError when the mesh has an attribute named ``dqskin_cor_center`` that dqskin never wrote
-    (another type or domain than its float vectors on points): it is the user's, never overwritten.
-    (One of dqskin's kind without the record is taken as dqskin's: a CoR stack of an earlier dqskin
-    wrote given centres there.)"""
+    """SkinningError when the mesh has an attribute named ``dqskin_cor_center`` that dqskin did not write
+    (no record of the engine's beside it, or another type or domain than its float vectors on points): it
+    is the user's, never overwritten. (A CoR stack of an earlier dqskin wrote given centres there without
+    the record; :func:`dqskin.blender.stack.upgrade_centres` gives such a stack its own copy at load.)"""
     mesh = mesh_object.data
     attribute = mesh.attributes.get(CENTER_ATTRIBUTE) if not _is_linked(mesh) else None
-    if attribute is not None and (attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT"):
+    if attribute is not None and (attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT"
+                                  or RECORD not in mesh):
         raise SkinningError(f"{mesh_object.name}: its attribute '{CENTER_ATTRIBUTE}' has the name DQ Skin keeps "
-                            "the centres of rotation in; rename it, then try again")
+                            "the centres of rotation in, and DQ Skin did not write it; rename it, then try again")
 
 
 def prepare(mesh_object, bind, sigma=None, max_weight_distance=None):

@@ -11,8 +11,9 @@
   The stack keeps its own copy of the centres: those ``dqskin.blender.cor`` keeps with the bind
   (``dqskin_cor_center``) are rewritten by Compare, Bake or the Skinner whenever a setting or the bind
   differs, and what renders must stay what was applied. (A stack applied before wrote the bind's
-  attribute, an earlier one kept as ``SAVED_CENTER_ATTRIBUTE``: :func:`center_attribute` and
-  :func:`restore_centers` still read such a record.)
+  attribute, an earlier one kept as ``SAVED_CENTER_ATTRIBUTE``: :func:`upgrade_centres` gives such a
+  stack its own copy; :func:`center_attribute` and :func:`restore_centers` still read a record it could
+  not upgrade.)
 - The virtual bones of a rig (:func:`virtual_bones`, :func:`rest_rows`): what a tree is built from.
 
 Nothing here reads or writes the stack's record.
@@ -24,6 +25,7 @@ from . import gn_cor
 
 SAVED_CENTER_ATTRIBUTE = "dqskin_cor_center_before"  # older stacks: an earlier dqskin_cor_center, kept for removal
 STACK_CENTRES = "stack"  # the stack record's "attribute" when the centres are its own copy
+LEGACY_OUTCOMES = (True, "added", "kept", "replaced")  # the record's "attribute" of a stack reading the bind's
 # What dqskin made for a rig's CoR deformer carries these custom properties; a collection or Empty that
 # merely has the name (a user's, or another rig's whose names run together) is never used nor removed.
 RIG_TAG = "dqskin_rig"        # on the rig's collection: the armature object's name
@@ -247,3 +249,34 @@ def restore_centers(mesh, outcome):
         attr.data.foreach_set("vector", read_vectors(mesh.attributes[SAVED_CENTER_ATTRIBUTE]))
         mesh.attributes.remove(mesh.attributes[SAVED_CENTER_ATTRIBUTE])
 
+
+
+def upgrade_centres(mesh, trees, outcomes, bind_owns_legacy, holder=False):
+    """Give CoR trees of an earlier dqskin, which read the bind's ``dqskin_cor_center`` of ``mesh`` (the
+    object's mesh, or with ``holder`` its holder's), the stack's own copy: the values copied into
+    ``gn_cor.CENTER_ATTRIBUTE``, each of ``trees`` made to read it, and the bind's attribute put back as it
+    was before those stacks (``outcomes``: their records' "attribute"; where one replaced the bind's, the
+    saved one comes back; where one added it, it goes, unless the bind keeps its own there now,
+    ``bind_owns_legacy``; a holder's is only the stack's). The render is unchanged: the same values are
+    read. Returns False, changing nothing, when the old attribute is missing or not of dqskin's kind, or
+    an attribute of the new name holds other values (the records then stay as they were)."""
+    legacy_name = gn_cor.LEGACY_CENTER_ATTRIBUTE
+    legacy = mesh.attributes.get(legacy_name)
+    if legacy is None or legacy.domain != "POINT" or legacy.data_type != "FLOAT_VECTOR":
+        return False
+    values = read_vectors(legacy)
+    own = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
+    if own is not None and (own.domain != "POINT" or own.data_type != "FLOAT_VECTOR"
+                            or not np.array_equal(read_vectors(own), values)):
+        return False
+    if own is None:
+        own = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+        own.data.foreach_set("vector", values)
+    for tree in trees:
+        gn_cor.retarget_centers(tree, legacy_name, gn_cor.CENTER_ATTRIBUTE)
+    added = any(o is True or o == "added" for o in outcomes)
+    if not holder and "replaced" in outcomes:
+        restore_centers(mesh, "replaced")  # (the bind's attribute from before the stack, saved aside)
+    elif holder or (added and not bind_owns_legacy):
+        mesh.attributes.remove(mesh.attributes[legacy_name])
+    return True

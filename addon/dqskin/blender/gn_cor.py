@@ -70,6 +70,7 @@ Rigify's human (668 joints, 10 slots) is a tree of 365 nodes over 11 bone groups
   vertex is made at Apply, so the tree does not change shape.
 """
 __all__ = ("CENTER_ATTRIBUTE", "LEGACY_CENTER_ATTRIBUTE", "build_cor_slot_group", "refill_cor_slot_group",
+           "retarget_centers",
            "slot_attributes", "MIN_VERSION", "group_inputs", "bone_groups", "missing_bone_groups", "remove_tree",
            "BONE_GROUP_SIZE")
 
@@ -353,6 +354,17 @@ def _helper_transforms(b, helpers, index, reuse=()):
     if len(outputs) == 1:
         return outputs[0]
     return _index_switch(b, "MATRIX", b.math("FLOOR", b.math("DIVIDE", index, float(BONE_GROUP_SIZE))), outputs)
+
+
+def retarget_centers(tree, old, new):
+    """Make ``tree`` (a CoR tree of :func:`build_cor_slot_group`) read its centres from the point attribute
+    ``new`` where it read ``old``; returns how many Named Attribute nodes changed (0: it did not read ``old``)."""
+    changed = 0
+    for node in tree.nodes:
+        if node.bl_idname == "GeometryNodeInputNamedAttribute" and node.inputs["Name"].default_value == old:
+            node.inputs["Name"].default_value = new
+            changed += 1
+    return changed
 
 
 def remove_tree(tree):

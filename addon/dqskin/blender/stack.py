@@ -45,7 +45,9 @@
   :func:`centers_are_stale` says when weights, bone groups, deforming bones or the rest mesh
   changed since (the panel's "Centres out of date: Apply again"; the operator recomputes). A stack
   applied by an earlier dqskin wrote the bind's ``dqskin_cor_center`` instead (an earlier one saved as
-  ``dqskin_cor_center_before``): its tree keeps reading it, and :func:`remove_from_stack` still puts it back.
+  ``dqskin_cor_center_before``): :func:`upgrade_centres` gives it its own copy at load (and before an
+  Apply, a weight refresh or a Bind writes centres); one it cannot upgrade (a library's tree) keeps
+  reading the old attribute, and :func:`remove_from_stack` still puts that back.
 
   **B-Bones**: virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
   segments is S + 1 joints, each with its own helper (Copy Transforms with Follow B-Bone at head/tail =
@@ -589,6 +591,7 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             centers = default_centers(mesh_object, arm, progress)
         centers = checked_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
+    upgrade_centres([mesh_object])  # (a linked duplicate's stack of an earlier dqskin: before this mesh's changes)
     if state is not None:
         remove_from_stack(mesh_object, keep_centres=centres_made)  # (this Apply uses them)
         mod = mesh_object.modifiers[modifier_settings(mesh_object).modifier_name]
@@ -844,6 +847,51 @@ def _cor_records():
         cor = ((quiet_state(obj) or {}).get("cor") or {}) if obj.type == "MESH" else {}
         if cor:
             yield obj, cor
+
+
+def upgrade_centres(mesh_objects=None):
+    """Give the CoR stacks of an earlier dqskin (whose trees read the bind's ``dqskin_cor_center``, which
+    Compare, a Bake or a Bind rewrite) their own copy of the centres (:func:`cor_parts.upgrade_centres`):
+    the render stays the same, the record says "stack", and the bind's attribute is what it was before
+    them. Stacks of ``mesh_objects`` (default: every object of the file), with their linked duplicates
+    (Alt+D: they read the same mesh's attribute, so they move together). Not for mesh data or trees
+    dqskin cannot write (a library's): those keep reading the old attribute. Called at load and before
+    anything that writes the centres; one console line per object upgraded. Returns their names."""
+    import bpy
+
+    from . import cor as _cor
+
+    wanted = None if mesh_objects is None else {o.data for o in mesh_objects if o.type == "MESH"}
+    places = {}  # the mesh whose attribute the trees read -> [(object, its record, holder?)]
+    for obj in bpy.data.objects:
+        record = quiet_state(obj) if obj.type == "MESH" else None
+        cor = (record or {}).get("cor") or {}
+        if cor.get("engine") != "nodes" or cor.get("attribute") not in cor_parts.LEGACY_OUTCOMES:
+            continue
+        if wanted is not None and obj.data not in wanted:
+            continue
+        holder = bpy.data.objects.get(cor.get("centers_object") or "") if cor.get("centers_object") else None
+        if cor.get("centers_object") and (holder is None or holder.type != "MESH"):
+            continue
+        place = holder.data if holder is not None else obj.data
+        places.setdefault(place, []).append((obj, record, holder is not None))
+    upgraded = []
+    for mesh, found in places.items():
+        trees = [bpy.data.node_groups.get(record["cor"].get("group") or "") for _obj, record, _held in found]
+        if mesh.library is not None or mesh.override_library is not None or any(
+                t is None or t.library is not None for t in trees):
+            continue
+        outcomes = [record["cor"].get("attribute") for _obj, record, _held in found]
+        if not cor_parts.upgrade_centres(mesh, trees, outcomes, _cor.RECORD in mesh, holder=found[0][2]):
+            continue
+        for obj, record, _held in found:
+            record["cor"]["attribute"] = cor_parts.STACK_CENTRES
+            save_record(obj, record)
+            print(f"dqskin: {obj.name}: its CoR stack (from an earlier DQ Skin) now keeps its own centres "
+                  f"('{gn_cor.CENTER_ATTRIBUTE}'); it renders as before")
+            upgraded.append(obj.name)
+        mesh.update_tag()
+    return upgraded
 
 
 def _mesh_shared_by_cor(mesh_object):

@@ -6,8 +6,9 @@ geometry update of the Mesh (:mod:`dqskin.blender.freshness`, the policy the Ski
 are compared with the copy's signature; when they changed, the slot attributes are written again (the
 tree is rebuilt in place when a vertex gained more influences than it has slots, never over a user's
 attribute of a slot's name), and, outside Weight Paint mode, the centres are computed again for the new
-weights. ``load_post`` brings every CoR stack of an opened file up to its weights (edited while the add-on
-was off), and applies CoR again to an overridden mesh whose library changed its mesh
+weights. ``load_post`` gives the CoR stacks of an earlier dqskin their own centres (``stack.upgrade_centres``; so
+does the add-on's register, for the open file), brings every CoR stack of an opened file up to its weights
+(edited while the add-on was off), and applies CoR again to an overridden mesh whose library changed its mesh
 (:func:`refresh_override`); ``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an
 append) takes the helpers an append put in the scene out of it. :func:`register` installs these handlers
 (the add-on's register).
@@ -35,6 +36,9 @@ def refresh_weights(mesh_object):
     cor = (record or {}).get("cor") or {}
     if cor.get("engine") != "nodes" or cor.get("centers_object") or not cor.get("weights"):
         return None
+    if cor.get("attribute") in cor_parts.LEGACY_OUTCOMES and stack.upgrade_centres([mesh_object]):
+        record = stack.quiet_state(mesh_object)  # (an earlier dqskin's: the centres written below are its own)
+        cor = record["cor"]
     mesh = mesh_object.data
     if mesh.library is not None or mesh.override_library is not None:
         return None
@@ -157,12 +161,25 @@ def _on_load(*_args):
     from an earlier dqskin, which had them in a scene, are taken out of it (:func:`_on_import`)."""
     import bpy
 
+    _upgrade()
     _refresh_stacks()
     _on_import()
     _OBJECT_COUNT[0] = len(bpy.data.objects)  # (4.2's update handler need not do it again)
     _guarded([o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None], refresh_override,
              "its library changed since Apply to Stack, and Centers of Rotation could not be applied again; "
              "apply it again by hand")
+
+
+def _upgrade():
+    """:func:`stack.upgrade_centres` of the whole file, from a handler or the add-on's register: a failure
+    is one line on the console, never a traceback (such a stack keeps reading the old attribute)."""
+    _busy[0] = True
+    try:
+        stack.upgrade_centres()
+    except Exception as error:  # (a handler must never raise: Blender would print a traceback)
+        print(f"dqskin: the CoR stacks of an earlier DQ Skin could not be given their own centres ({error})")
+    finally:
+        _busy[0] = False
 
 
 def refresh_override(mesh_object):
@@ -258,6 +275,8 @@ def register():
     import bpy
 
     freshness.watch()
+    if hasattr(bpy.data, "objects"):  # (enabled with a file open; at startup, load_post follows)
+        _upgrade()
     _OBJECT_COUNT[0] = -1  # (4.2: the first update scans; a count kept from before could match by chance)
     for name, handler in _handlers():
         handlers = getattr(bpy.app.handlers, name)
