@@ -170,16 +170,12 @@ def blend_range_and_method(path, method=None):
     if not meshes:
         raise FarmError(f"{path}: no mesh with an Armature modifier in scene '{scene.name}'; nothing to skin")
     try:
-        stacked = setup.stack_methods(meshes)
+        held = setup.stacked_method(meshes) if method is None else None
         note = setup.other_method_note(meshes, method) if method else None
     except setup.RenderSetupError as error:
-        raise FarmError(f"{path}: {error}")
+        raise FarmError(f"{path}: {error}" + (" with --method" if method is None else ""))
     if method is None:
-        held = sorted(set(stacked.values()))
-        if len(held) > 1:
-            listed = ", ".join(f"{name} {m}" for name, m in sorted(stacked.items()))
-            raise FarmError(f"{path}: its modifier stacks hold different methods ({listed}); choose one with --method")
-        method = held[0] if held else "dqs"
+        method = held or "dqs"
         if held:
             print(f"{PROG}: method {method}, the one in the file's modifier stacks (Apply to Stack); "
                   "--method renders another")

@@ -40,6 +40,9 @@ and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every chec
 1 when one fails, 2 for bad arguments or configuration (and, with ``--merge``, for a missing or
 unreadable verdicts file), 143 when cancelled. The last line reads "N passed, M failed".
 
+A config's check that names no ``method`` checks the one its file's modifier stacks hold (DQ Skin's Apply
+to Stack: what the file renders by itself; a line says so), else dqs.
+
 A config is checked field by field by ``dqskin.validate`` before anything renders: a misspelt key
 (with the nearest allowed one), a value of the wrong type or out of range is one line naming the
 file, the check, the value and what is allowed (exit 2). What only running shows (an unknown rig,
@@ -108,7 +111,7 @@ class Check:
 
     def describe(self):
         source = self.rig or os.path.basename(self.file)
-        method = self.method + (f" of group {self.blend_group}" if self.blend_group else "")
+        method = (self.method or "the file's method") + (f" of group {self.blend_group}" if self.blend_group else "")
         return f"{self.name} ({source}, {method}, {self.skinner})"
 
 
@@ -183,7 +186,9 @@ def load_config(path):
         where = f"{where} ({name})"
         if ("file" in entry) == ("rig" in entry):
             raise ConfigError(f"{where}: give exactly one of 'file' or 'rig'")
-        method = _validated(validate.choice, entry.get("method", "dqs"), f"{where}: method", METHODS)
+        method = entry.get("method")  # None: the file's (what its modifier stacks hold), else dqs
+        if method is not None or "file" not in entry:
+            method = _validated(validate.choice, method or "dqs", f"{where}: method", METHODS)
         skinner = _validated(validate.choice, entry.get("skinner", "dqskin"), f"{where}: skinner",
                              ("dqskin", "modifier"))
         if skinner == "modifier" and method in ENGINE_ONLY:  # a mistake of the config, not a failed check
@@ -241,6 +246,23 @@ def _config_frames(frames, where):
             return sorted({_validated(validate.check, "frame", f, f"{where}: frames") for f in frames})
     raise ConfigError(f"{where}: frames = {frames!r} is not a list of frame numbers, a string "
                       f"like '1-10,20' or a count")
+
+
+def _file_method(check, meshes):
+    """The method of a check of a .blend that names none: the one its meshes' modifier stacks hold (DQ Skin's
+    Apply to Stack: what the file renders by itself), else dqs; said in one line."""
+    from batch import scene as setup
+
+    try:
+        held = setup.stacked_method(meshes)
+    except setup.RenderSetupError as error:
+        raise CheckError(f"{check.file}: {error} with 'method'") from None
+    if held is not None and check.skinner == "modifier" and held in ENGINE_ONLY:
+        raise CheckError(f"{check.file}: its modifier stacks hold {held}, which Blender's Armature modifier "
+                         f"does not have ({ENGINE_ONLY[held]}); set 'method', or skinner 'dqskin'")
+    print(f"  method {held or 'dqs'}: " + ("the one in the file's modifier stacks (Apply to Stack)" if held
+                                            else "no modifier stack of DQ Skin's in the file"), flush=True)
+    return held or "dqs"
 
 
 def pick_frames(scene, wanted, measure_frames=None):
@@ -364,6 +386,8 @@ def run_check(check, options, log=print):
         meshes = setup.skinned_meshes(scene, check.objects)
         if not meshes:
             raise CheckError(f"{check.file}: no mesh with an Armature modifier")
+        if check.method is None:  # what the file renders by itself (Apply to Stack), else dqs
+            check.method = _file_method(check, meshes)
     frames = pick_frames(scene, check.frames, measure)
     if not frames:
         raise CheckError("the check selects no frame")

@@ -13,7 +13,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from render_helpers import REGRESS, REPO, bridge_available, build_blend, load_script, run_script, tiny_tmpfs
+from render_helpers import (REGRESS, REPO, bridge_available, build_blend, load_script, run_script, save_with_stack,
+                            tiny_tmpfs)
 
 REFERENCES = REPO / "tests" / "references"
 SKINNER = "dqskin" if bridge_available() else "modifier"
@@ -183,6 +184,25 @@ def test_regress_fails_when_the_skinning_method_changes(blends, tmp_path):
     report = (tmp_path / "out" / "report.html").read_text()
     assert report.index("tiny/switched_0012") < report.index("tiny/steady_0012")   # failures first
     assert (tmp_path / "out" / "tiny" / "switched_0012.diff.png").is_file()
+
+
+def test_a_check_of_a_file_without_a_method_checks_what_its_modifier_stack_holds(blends, tmp_path):
+    """A config check naming no method of a shot whose stack holds LBS checked DQS (the old default), not
+    what the file renders. Now the stack's method, said on the console; a file without a stack: dqs."""
+    shot = save_with_stack(blends["tiny"], tmp_path / "shot.blend", "lbs")
+    refs = tmp_path / "refs"
+    checks = [{"name": n, "file": str(f), "frames": [12]} for n, f in (("shot", shot), ("plain", blends["tiny"]))]
+    checks += [{"name": f"as_{m}", "file": str(shot), "method": m, "frames": [12]} for m in ("lbs", "dqs")]
+    config = _config(tmp_path / "a.toml", checks, refs)
+    blessed = run_script(REGRESS, "--config", config, "--output", tmp_path / "out", "--update")
+    assert blessed.returncode == 0, blessed.stdout + blessed.stderr
+    assert "method lbs: the one in the file's modifier stacks" in blessed.stdout
+    assert "method dqs: no modifier stack of DQ Skin's in the file" in blessed.stdout
+    geometry = {name: np.load(refs / f"{name}_0012.npz") for name in ("shot", "plain", "as_lbs", "as_dqs")}
+    for key in geometry["shot"].files:
+        assert np.array_equal(geometry["shot"][key], geometry["as_lbs"][key])  # the stack's method
+        assert np.abs(geometry["shot"][key] - geometry["as_dqs"][key]).max() > 1e-3
+        assert np.array_equal(geometry["plain"][key], geometry["as_dqs"][key])  # (the same rig, no stack)
 
 
 def test_regress_fails_when_a_vertex_moves(blends, tmp_path):

@@ -85,6 +85,17 @@ def stack_methods(meshes):
     return found
 
 
+def stacked_method(meshes):
+    """The one method the meshes' modifier stacks hold (what the file renders by itself), or None when no
+    stack holds one; RenderSetupError naming each mesh's when they hold different ones."""
+    stacked = stack_methods(meshes)
+    held = sorted(set(stacked.values()))
+    if len(held) > 1:
+        listed = ", ".join(f"{name} {m}" for name, m in sorted(stacked.items()))
+        raise RenderSetupError(f"its modifier stacks hold different methods ({listed}); choose one")
+    return held[0] if held else None
+
+
 def other_method_note(meshes, method):
     """One line when ``method`` is not what the meshes' modifier stacks hold (None when it is, or when
     no stack holds one): the render shows ``method``, by dqskin's engine or the Armature modifier."""
