@@ -1840,6 +1840,100 @@ def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     assert stack.missing_parts(mesh) == [] and _stack_error(mesh) <= TOL
 
 
+def _stack_panel(mesh):
+    from test_ui_support import panel_labels
+
+    from dqskin.ui.panels import VIEW3D_PT_dqskin_stack
+
+    _activate(mesh)
+    return " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))  # (a long label is drawn in lines)
+
+
+def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon):
+    """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR
+    tree's bone table kept the old rest (0.2 to 0.5 off, up to 21% of the mesh's diagonal) and the panel
+    said nothing. Now it says so; Apply again follows the new rest."""
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    stack.apply_to_stack(mesh, "cor")
+    assert stack.rest_pose_changed(mesh) is None
+    assert "Apply again" not in _stack_panel(mesh)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    arm.data.edit_bones["b2"].roll = 0.7
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.update()
+    assert _stack_error(mesh) > 1e-3  # (what the panel must not keep quiet about)
+    assert stack.rest_pose_changed(mesh) == arm
+    assert f"The rest pose of {arm.name} changed since Apply: Apply again" in _stack_panel(mesh)
+    stack.apply_to_stack(mesh, "cor")
+    assert stack.rest_pose_changed(mesh) is None and _stack_error(mesh) <= TOL
+    assert "Apply again" not in _stack_panel(mesh)
+
+
+@pytest.mark.parametrize("method", ["cor", "blend"])
+def test_the_user_changing_the_modifiers_around_dqskins_is_said(addon, method):
+    """A probe deleted 'dqskin CoR' by hand (the Armature modifier stayed off: the mesh stood at rest) or
+    dragged a Subdivision modifier between the Armature modifier and dqskin's (the tree deformed the
+    subdivided mesh, 2.8% of the diagonal off; the blend's, 43%), and the panel still said "In the stack".
+    Now it says what happened and what mends it; Apply again does."""
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    if method == "blend":
+        group = mesh.vertex_groups.new(name="mix")
+        group.add(range(len(mesh.data.vertices)), 0.5, "REPLACE")
+    record = stack.apply_to_stack(mesh, method, blend_group="mix" if method == "blend" else None)
+    added = record["added"][0]
+    subsurf = mesh.modifiers.new("Subdivision", "SUBSURF")  # below dqskin's: fine
+    assert stack.modifier_problem(mesh) is None
+    bpy.context.view_layer.objects.active = mesh
+    while list(mesh.modifiers).index(subsurf) > 1:
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            bpy.ops.object.modifier_move_up(modifier=subsurf.name)
+    assert [m.name for m in mesh.modifiers] == ["Armature", "Subdivision", added]
+    expected = f"Modifier 'Subdivision' sits between 'Armature' and '{added}'"
+    assert stack.modifier_problem(mesh).startswith(expected)
+    assert expected in _stack_panel(mesh)
+    stack.apply_to_stack(mesh, method, blend_group="mix" if method == "blend" else None)
+    assert [m.name for m in mesh.modifiers][-1] == "Subdivision" and stack.modifier_problem(mesh) is None
+    mesh.modifiers.remove(mesh.modifiers[added])
+    assert f"Its modifier '{added}' was removed: Apply Again, or Remove" in _stack_panel(mesh)
+    assert stack.remove_from_stack(mesh)
+    assert mesh.modifiers["Armature"].show_viewport and mesh.modifiers["Armature"].show_render
+
+
+@pytest.mark.parametrize("setting", ["pin", "absolute"])
+def test_cor_refuses_shape_keys_it_would_not_deform_as_shown(addon, setting):
+    """A probe applied CoR with the Shape Key Lock on (or absolute keys), which dqskin's engine refuses: the
+    centres came from another shape than the modifiers got (1.4e-3 of the diagonal off). Now Apply refuses,
+    changing nothing, and a stack whose mesh is set so later says it in the panel."""
+    from dqskin.errors import SkinningError
+
+    arm, mesh = three_bone_rig()
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="bulge")
+    key.data[0].co = (key.data[0].co[0] + 0.3, key.data[0].co[1], key.data[0].co[2])
+    key.value = 1.0
+
+    def set_up(on):
+        if setting == "pin":
+            mesh.show_only_shape_key = on
+        else:
+            mesh.data.shape_keys.use_relative = not on
+
+    set_up(True)
+    needle = "Shape Key Lock" if setting == "pin" else "absolute"
+    with pytest.raises(SkinningError, match=needle):
+        stack.apply_to_stack(mesh, "cor")
+    assert stack.stack_state(mesh) is None and [m.name for m in mesh.modifiers] == ["Armature"]
+    assert stack.refusal(mesh, "cor") and not stack.refusal(mesh, "dqs")
+    set_up(False)
+    stack.apply_to_stack(mesh, "cor")
+    set_up(True)
+    assert needle in _stack_panel(mesh)
+    assert stack.remove_from_stack(mesh)
+
+
 def test_weights_edited_while_the_add_on_was_off_are_copied_when_the_file_opens(tmp_path):
     """The tree deformed by the old copy of the weights (0.88 off) until the first update after opening
     the file with the add-on; now the copy is brought up to the weights as the file opens."""

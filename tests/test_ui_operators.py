@@ -45,6 +45,47 @@ def test_bind_says_how_many_vertices_have_no_weight(addon, capfd, unweighted):
         assert "Warning:" in out and "no vertex has a weight for a deforming bone, so nothing will move" in out, out
 
 
+@pytest.mark.parametrize("method", ['DQS', 'LBS'])
+def test_bind_refuses_a_vertex_no_method_can_move(addon, method):
+    """A probe's NaN vertex: Bind (DQS) said "bound 674 vertices", then Compare and Apply refused with "fix
+    that vertex ... and bind again". Now Bind says it first, and binds nothing."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    mesh.data.vertices[7].co = (float("nan"), 0.0, 0.0)
+    activate(bpy, mesh)
+    mesh.dqskin.method = method
+    with pytest.raises(RuntimeError, match=r"vertex 7 is at \(nan, 0, 0\), not a finite position.*bind again"):
+        bpy.ops.dqskin.bind()  # (an operator's ERROR report, called from Python)
+    assert not mesh.dqskin.is_bound
+
+
+@pytest.mark.parametrize("case", ["no_weights", "no_groups"])
+def test_apply_to_stack_warns_when_nothing_will_move(addon, capfd, case):
+    """A probe applied LBS or DQS to a mesh with no vertex group (or none weighted): Blender's modifier takes
+    it, and Apply said "in the modifier stack (lbs)" while nothing moved. Bind, Compare and Bake say so; now
+    Apply warns too (it still applies: the modifier is the user's to fill)."""
+    bpy = addon
+    mesh = candy_wrapper(bpy)["mesh"]
+    if case == "no_groups":
+        mesh.vertex_groups.clear()
+    else:
+        for group in mesh.vertex_groups:
+            group.remove(list(range(len(mesh.data.vertices))))
+    activate(bpy, mesh)
+    capfd.readouterr()
+    assert bpy.ops.dqskin.apply_to_stack(method='LBS') == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert "Warning:" in out and "in the modifier stack (lbs), but" in out and "nothing will move" in out, out
+    from dqskin.blender import stack
+
+    assert stack.stack_state(mesh)["method"] == "lbs"
+    weighted = candy_wrapper(bpy)["mesh"]  # (a fresh rig: a mesh that moves gets no warning)
+    activate(bpy, weighted)
+    capfd.readouterr()
+    assert bpy.ops.dqskin.apply_to_stack(method='LBS') == {'FINISHED'}
+    assert "nothing will move" not in capfd.readouterr().out
+
+
 @pytest.mark.parametrize("method", ['LBS', 'COR'])
 def test_first_bind_keeps_a_method_chosen_before_it(addon, method):
     """A method picked before the first bind is the user's choice: Bind keeps it (and, for CoR,

@@ -87,7 +87,8 @@ from .modifier import above_refusal, armature_modifiers, modifier_settings, move
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "rest_changed", "bind_check",
-           "helpers_follow_another", "missing_parts", "armature_gone", "STACK_METHODS", "PROPERTY")
+           "helpers_follow_another", "missing_parts", "armature_gone", "rest_pose_changed", "modifier_problem",
+           "shape_key_problem", "upgrade_centres", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -330,7 +331,65 @@ def centers_signature(mesh_object, armature_object):
     from . import cor as _cor
 
     return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object),
-            "settings": list(_cor.settings_of(mesh_object))}
+            "settings": list(_cor.settings_of(mesh_object)), "bones": _bones_rest_crc(armature_object)}
+
+
+def _bones_rest_crc(armature_object):
+    """CRC of the deforming bones' rest matrices as the CoR tree has them (its bone table: a B-Bone's
+    segment joints too, ``cor_parts.rest_of``), float32: what an Edit Mode change, a roll or Apply Pose
+    as Rest Pose changes."""
+    bones = [b for b in armature_object.data.bones if b.use_deform]
+    rows = cor_parts.rest_of(armature_object, bones) if bones else []
+    names = "\0".join(name for name, _m in rows).encode()
+    return zlib.crc32(np.array([m for _n, m in rows], dtype=np.float32).tobytes(), zlib.crc32(names))
+
+
+def rest_pose_changed(mesh_object):
+    """The rig of ``mesh_object``'s CoR stack when its bones' rest pose changed since Apply (the tree's bone
+    table still holds the old one, so the deformation is off), else None. A record from before this check
+    has no rest pose of the bones: None. About a millisecond for Rigify's human (52 B-Bones)."""
+    record = quiet_state(mesh_object)
+    signature = ((record or {}).get("cor") or {}).get("signature") or {}
+    if "bones" not in signature:
+        return None
+    try:
+        mod = armature_modifier(mesh_object, copy.deepcopy(record))
+    except SkinningError:
+        return None
+    arm = mod.object
+    if arm is None or helpers_follow_another(record, arm):
+        return None  # (armature_gone, centers_are_stale say so)
+    try:
+        changed = _bones_rest_crc(arm) != signature["bones"]
+    except (SkinningError, ValueError):  # a B-Bone Blender cannot give joints for now
+        return None
+    return arm if changed else None
+
+
+def modifier_problem(mesh_object):
+    """One line when the user's modifier stack no longer holds what dqskin put there as it put it, else
+    None: a modifier dqskin added was removed by hand (CoR: the Armature modifier stays off, so the mesh
+    stood still; the blend: it rendered LBS), or a modifier now sits between the Armature modifier and the
+    one dqskin added after it (the CoR tree or the blend's second Armature modifier then works on another
+    mesh than the Armature modifier's input). Cheap: names and order only."""
+    record = quiet_state(mesh_object)
+    if not record or not record.get("added"):
+        return None
+    modifiers = list(mesh_object.modifiers)
+    names = [m.name for m in modifiers]
+    gone = [name for name in record["added"] if name not in names]
+    if gone:
+        return f"Its modifier '{gone[0]}' was removed: Apply Again, or Remove"
+    try:
+        mod = armature_modifier(mesh_object, copy.deepcopy(record))
+    except SkinningError:
+        return None  # (the operators say so)
+    first = min(names.index(name) for name in record["added"])
+    between = [m.name for m in modifiers[names.index(mod.name) + 1:first] if m.show_viewport or m.show_render]
+    if between:
+        return (f"Modifier '{between[0]}' sits between '{mod.name}' and '{names[first]}', which then deform "
+                f"another mesh: move it below '{names[first]}' (Apply Again does)")
+    return None
 
 
 def bind_check(mesh_object, armature_object, signature, watch, weight_check="auto"):
@@ -511,6 +570,22 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, stat
     if mask_group or use_envelopes:
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                 "envelopes, which the CoR deformer does not reproduce; turn them off")
+    return shape_key_problem(mesh_object)
+
+
+def shape_key_problem(mesh_object):
+    """Why the CoR deformer would not deform the shape the mesh shows (one line), or None: its centres are
+    computed from the relative shape-key mix (as dqskin's engine, which refuses the same), and absolute keys
+    or the Shape Key Lock (pin) hand the modifiers another shape."""
+    key = mesh_object.data.shape_keys
+    if key is None or not key.key_blocks:
+        return None
+    if not key.use_relative:
+        return (f"{mesh_object.name}: its shape keys are absolute; the CoR deformer's centres come from the "
+                "relative mix: turn on 'Relative'")
+    if mesh_object.show_only_shape_key:
+        return (f"{mesh_object.name}: 'Shape Key Lock' (pin) is on; the CoR deformer's centres come from the "
+                "shape-key mix: turn it off")
     return None
 
 

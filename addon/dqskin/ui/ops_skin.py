@@ -49,6 +49,12 @@ class DQSKIN_OT_bind(Operator):
         method = settings.method if chosen else get_preferences(context).method
         self._state = dict(mesh=mesh_object, name=mesh_object.name, first=first_bind, method=method,
                            start=time.perf_counter())
+        from ..blender import mesh_io
+
+        # Every method skins these positions: a vertex no method can move is said now, not by the next
+        # Compare, Apply or Bake ("fix that vertex ... and bind again").
+        mesh_io.finite_positions(mesh_object, mesh_io.read_positions(mesh_object.data), "bind again",
+                                 shape_keys=False)
         bind = bridge_bind.read_bind(mesh_object, progress=progress)
         job = bridge_cor.job_if_needed(mesh_object, bind) if method == 'COR' else None
         self._state.update(bind=bind, job=job)

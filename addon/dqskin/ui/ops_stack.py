@@ -53,6 +53,23 @@ def _targets(operator, context):
     return [] if mesh_object is None else [mesh_object]
 
 
+def _nothing_moves(mesh_object):
+    """Why no vertex of ``mesh_object`` will move (its bind's own words, or that no vertex has a weight for
+    a deforming bone), or None when some will: what Bind says of the same mesh."""
+    from ..blender import bind as bridge_bind
+    from ..errors import DqskinError
+
+    try:
+        bind = bridge_bind.read_bind(mesh_object)
+    except DqskinError as exc:
+        reason = str(exc).split(": ", 1)[-1]
+        return f"{reason}: nothing will move"
+    if len(mesh_object.data.vertices) and bind.unweighted_count() == len(mesh_object.data.vertices):
+        return ("no vertex has a weight for a deforming bone, so nothing will move: paint weights (or parent "
+                "with Automatic Weights)")
+    return None
+
+
 def _method_of(operator, mesh_object):
     settings = getattr(mesh_object, "dqskin", None)
     if operator.method != 'SETTINGS':
@@ -108,6 +125,10 @@ class DQSKIN_OT_apply_to_stack(Operator):
             changed.append(mesh_object)
             if settings is not None and settings.preview:
                 settings.preview = False  # the Live Preview's stack is now kept for good
+            idle = _nothing_moves(mesh_object)
+            if idle:  # (LBS, DQS and the blend are Blender's modifiers: they take such a mesh without a word)
+                self.report({'WARNING'}, f"{mesh_object.name}: in the modifier stack ({method}), but {idle}")
+                return None
             return f"in the modifier stack ({method})"
 
         properties.for_each_target(self, meshes, apply, report_each=True)

@@ -202,6 +202,32 @@ class VIEW3D_PT_dqskin_preview(_DQSkinSubPanel, Panel):
         layout.operator(DQSKIN_OT_preview_toggle.bl_idname, text="Stop and Restore", icon='LOOP_BACK')
 
 
+def _stack_problem(stack, mesh_object, state):
+    """The Modifier Stack panel's one error line for a mesh with dqskin in its stack (``state``), or None:
+    the first of a rig gone, a part of the CoR deformer gone, the user's modifiers changed around dqskin's,
+    for CoR a shape-key set-up it does not deform or a changed rest pose, stale centres."""
+    gone = stack.armature_gone(mesh_object)
+    if gone:
+        return f"{gone}: Remove, or put the rig back and Apply Again"
+    missing = stack.missing_parts(mesh_object)
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        return f"{missing[0]} is gone{more}: Apply again"
+    problem = stack.modifier_problem(mesh_object)
+    if problem:
+        return problem
+    if state["method"] == "cor":
+        keys = stack.shape_key_problem(mesh_object)
+        if keys:
+            return keys.split(": ", 1)[1]
+        rig = stack.rest_pose_changed(mesh_object)
+        if rig is not None:
+            return f"The rest pose of {rig.name} changed since Apply: Apply again"
+    if stack.centers_are_stale(mesh_object):
+        return "Centres out of date: Apply again"
+    return None
+
+
 class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
     bl_label = "Modifier Stack"
 
@@ -228,15 +254,9 @@ class VIEW3D_PT_dqskin_stack(_DQSkinSubPanel, Panel):
                 text += " (Geometry Nodes)" if engine == "nodes" else f" (old '{engine}' engine: Apply Again)"
             _label_lines(col, f"In the stack: {text}" + (" (Live Preview)" if state.get("preview") else ""),
                          icon='MODIFIER')
-            missing = stack.missing_parts(mesh_object)
-            gone = stack.armature_gone(mesh_object)
-            if gone:
-                _label_lines(col, f"{gone}: Remove, or put the rig back and Apply Again", icon='ERROR')
-            elif missing:
-                _label_lines(col, f"{missing[0]} is gone" + (f" (and {len(missing) - 1} more)" if len(missing) > 1
-                                                             else "") + ": Apply again", icon='ERROR')
-            elif stack.centers_are_stale(mesh_object):
-                _label_lines(col, "Centres out of date: Apply again", icon='ERROR')
+            problem = _stack_problem(stack, mesh_object, state)
+            if problem:
+                _label_lines(col, problem, icon='ERROR')
         if context.object is not None and context.object.type == 'ARMATURE':
             _label_lines(col, f"Acts on every mesh of {context.object.name}", icon='ARMATURE_DATA')
         row = layout.row(align=True)
