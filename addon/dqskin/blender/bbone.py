@@ -26,7 +26,7 @@ from ..core.dquat import affine_inverse
 from ..errors import SkinningError
 from . import armature as _armature
 
-__all__ = ("read_rig", "rest_joints", "pose_joints", "has_bbones", "deform_matrices", "VirtualBones")
+__all__ = ("read_rig", "rest_joints", "rest_signature", "pose_joints", "has_bbones", "deform_matrices", "VirtualBones")
 
 
 def _posed(armature_object, depsgraph):
@@ -127,6 +127,40 @@ def _joints(armature_object, rig, bone_names, depsgraph, rest):
                 _joint(armature_object, pb, i, rest)  # raises the SkinningError naming the bone
             raise
     return out
+
+
+def rest_signature(armature_object, bone_names):
+    """CRC-32 of what the virtual bones' rest matrices of ``bone_names`` are made of: their ``matrix_local``,
+    ``length`` and B-Bone segments (``foreach_get``), and each B-Bone's rest joints (one call per joint, as
+    :func:`rest_joints`). It changes with an Edit Mode move or roll, Apply Pose as Rest Pose, an Edit Mode
+    B-Bone value or a handle's rest; equal when nothing of that changed. About 2 ms for Rigify's human
+    (160 deforming bones, 52 B-Bones), against 65 ms for the virtual bones themselves."""
+    bones = armature_object.data.bones
+    take = _take(tuple(bones.keys()), tuple(bone_names), armature_object, "bone")
+    segments = np.zeros(len(bones), dtype=np.int32)
+    lengths = np.zeros(len(bones), dtype=np.float32)
+    local = np.empty(len(bones) * 16, dtype=np.float32)
+    bones.foreach_get("bbone_segments", segments)
+    bones.foreach_get("length", lengths)
+    bones.foreach_get("matrix_local", local)
+    crc = zlib.crc32("\0".join(bone_names).encode())
+    for part in (segments[take], lengths[take], local.reshape(-1, 16)[take]):
+        crc = zlib.crc32(np.ascontiguousarray(part).tobytes(), crc)
+    pose_bones = _posed(armature_object, None).pose.bones
+    for i in take[segments[take] > 1]:
+        pb = pose_bones.get(bones[int(i)].name)
+        if pb is None:
+            raise SkinningError(f"{armature_object.name}: bone '{bones[int(i)].name}' has no pose channel yet; "
+                                "update the scene")
+        joint = pb.bbone_segment_matrix
+        try:
+            joints = np.array([joint(j, rest=True) for j in range(int(segments[i]) + 1)], dtype=np.float32)
+        except (RuntimeError, ValueError):
+            for j in range(int(segments[i]) + 1):
+                _joint(armature_object, pb, j, True)  # raises the SkinningError naming the bone
+            raise
+        crc = zlib.crc32(joints.tobytes(), crc)
+    return crc
 
 
 def has_bbones(armature_object, bone_names):

@@ -335,19 +335,16 @@ def centers_signature(mesh_object, armature_object):
 
 
 def _bones_rest_crc(armature_object):
-    """CRC of the deforming bones' rest matrices as the CoR tree has them (its bone table: a B-Bone's
-    segment joints too, ``cor_parts.rest_of``), float32: what an Edit Mode change, a roll or Apply Pose
-    as Rest Pose changes."""
-    bones = [b for b in armature_object.data.bones if b.use_deform]
-    rows = cor_parts.rest_of(armature_object, bones) if bones else []
-    names = "\0".join(name for name, _m in rows).encode()
-    return zlib.crc32(np.array([m for _n, m in rows], dtype=np.float32).tobytes(), zlib.crc32(names))
+    """``bbone.rest_signature`` of the deforming bones: what the CoR tree's bone table was made from."""
+    from . import bbone as _bbone
+
+    return _bbone.rest_signature(armature_object, [b.name for b in armature_object.data.bones if b.use_deform])
 
 
 def rest_pose_changed(mesh_object):
     """The rig of ``mesh_object``'s CoR stack when its bones' rest pose changed since Apply (the tree's bone
     table still holds the old one, so the deformation is off), else None. A record from before this check
-    has no rest pose of the bones: None. About a millisecond for Rigify's human (52 B-Bones)."""
+    has no rest pose of the bones: None. About 2 ms for Rigify's human (52 B-Bones), each panel redraw."""
     record = quiet_state(mesh_object)
     signature = ((record or {}).get("cor") or {}).get("signature") or {}
     if "bones" not in signature:
