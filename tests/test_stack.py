@@ -1849,18 +1849,26 @@ def _stack_panel(mesh):
     return " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))  # (a long label is drawn in lines)
 
 
-def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon):
+@pytest.mark.parametrize("change", ["roll", "bbone_rest_curve"])
+def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon, change):
     """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR
     tree's bone table kept the old rest (0.2 to 0.5 off, up to 21% of the mesh's diagonal) and the panel
-    said nothing. Now it says so; Apply again follows the new rest."""
+    said nothing. Now it says so; Apply again follows the new rest. A B-Bone's rest curve (an Edit Mode
+    value, which moves its rest joints but no bone's matrix) too."""
     arm, mesh = three_bone_rig()
     pose(arm, 0.6)
+    if change == "bbone_rest_curve":
+        arm.data.bones["b1"].bbone_segments = 3
+        bpy.context.view_layer.update()
     stack.apply_to_stack(mesh, "cor")
     assert stack.rest_pose_changed(mesh) is None
     assert "Apply again" not in _stack_panel(mesh)
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.mode_set(mode="EDIT")
-    arm.data.edit_bones["b2"].roll = 0.7
+    if change == "roll":
+        arm.data.edit_bones["b2"].roll = 0.7
+    else:
+        arm.data.edit_bones["b1"].bbone_curveinx = 0.4
     bpy.ops.object.mode_set(mode="OBJECT")
     bpy.context.view_layer.update()
     assert _stack_error(mesh) > 1e-3  # (what the panel must not keep quiet about)
