@@ -51,6 +51,7 @@ CANCEL = {"mode": "NOTIFY_THEN_TERMINATE", "notifyPeriodInSeconds": 10}
 CANCEL_GRACE = 2.0      # seconds a Blender call in progress gets after SIGTERM (as render.py)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 EXIT_CANCELLED = 128 + int(signal.SIGTERM)  # 143, as the tasks
+MERGE_STEP = "Merge"  # the regression bundle's last step: its task states the run's verdict
 
 
 class FarmError(Exception):
@@ -170,10 +171,10 @@ def blend_range_and_method(path, method=None):
     if not meshes:
         raise FarmError(f"{path}: no mesh with an Armature modifier in scene '{scene.name}'; nothing to skin")
     try:
-        held = setup.stacked_method(meshes) if method is None else None
+        held = setup.stacked_method(meshes, "choose one with --method") if method is None else None
         note = setup.other_method_note(meshes, method) if method else None
     except setup.RenderSetupError as error:
-        raise FarmError(f"{path}: {error}" + (" with --method" if method is None else ""))
+        raise FarmError(f"{path}: {error}")
     if method is None:
         method = held or "dqs"
         if held:
@@ -330,7 +331,7 @@ def regress_template(rigs, methods):
             "--references", "{{Param.References}}", "--frames-per-rig", "{{Param.FramesPerRig}}",
             "--resolution", "{{Param.Resolution}}", "--output", verdicts,
             "--verdicts", verdicts + "/verdicts.json"])}}}
-    merge = {"name": "Merge", "dependencies": [{"dependsOn": "Check"}],
+    merge = {"name": MERGE_STEP, "dependencies": [{"dependsOn": "Check"}],
              "script": {"actions": {"onRun": _action("{{Param.Python}}", [
                  regress_py, "--merge", "{{Param.OutputDir}}/tasks", "--expect", str(len(rigs) * len(methods)),
                  "--output", "{{Param.OutputDir}}"])}}}
@@ -700,7 +701,7 @@ def run_step(openjd, bundle, name, values, rules, total, log_path, echo):
                     failed = f"task {task}"
                 elif echo and line.strip() and params is None and not line.startswith(("---", "===", "Phase:")):
                     print(f"    {line}", flush=True)
-                elif _VERDICT_LINE.match(line):  # regress.py's outcome, failed or not
+                elif name == MERGE_STEP and _VERDICT_LINE.match(line):  # the run's outcome, failed or not
                     print(f"[{name}] {line.strip()}", flush=True)
         finally:
             status = process.wait()

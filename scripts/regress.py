@@ -254,9 +254,9 @@ def _file_method(check, meshes):
     from batch import scene as setup
 
     try:
-        held = setup.stacked_method(meshes)
+        held = setup.stacked_method(meshes, "choose one with 'method'")
     except setup.RenderSetupError as error:
-        raise CheckError(f"{check.file}: {error} with 'method'") from None
+        raise CheckError(f"{check.file}: {error}") from None
     if held is not None and check.skinner == "modifier" and held in ENGINE_ONLY:
         raise CheckError(f"{check.file}: its modifier stacks hold {held}, which Blender's Armature modifier "
                          f"does not have ({ENGINE_ONLY[held]}); set 'method', or skinner 'dqskin'")

@@ -520,6 +520,7 @@ def test_regression_bundle_gives_the_verdicts_of_regress_alone(tmp_path):
         assert _verdict(alone.stdout) == ((5, 1) if altered else (6, 0)), alone.stdout
         assert _verdict(farmed.stdout) == _verdict(alone.stdout), farmed.stdout
         assert re.search(r"^\[Merge\] \d+ passed, \d+ failed", farmed.stdout, re.M), farmed.stdout
+        assert not re.search(r"^\[Check\] (\d+ passed|report:)", farmed.stdout, re.M), farmed.stdout  # tasks' own
         assert f"[Merge] report: {tmp_path / f'farm{altered}' / 'report.html'}" in farmed.stdout, farmed.stdout
         assert len(re.findall(r"\[Check\] task \d/2 done", farmed.stdout)) == 2     # failed checks, yet exit 0
         report = (tmp_path / f"farm{altered}" / "report.html").read_text()

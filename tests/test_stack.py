@@ -1073,6 +1073,69 @@ def test_linked_duplicates_of_an_earlier_dqskin_are_upgraded_together():
     assert stack.gn_cor.CENTER_ATTRIBUTE not in mesh.data.attributes
 
 
+def test_an_earlier_dqskins_stack_in_edit_mode_is_left_for_later():
+    """A review found that enabling the add-on with the mesh in Edit Mode read the old attribute as zeros,
+    wrote them as the stack's copy and removed the original. Edit Mode is left alone; leaving it, the next
+    upgrade moves the real centres."""
+    import dqskin
+
+    mesh, _low, centres, before = _earlier_dqskins_stack("added")
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    bpy.context.view_layer.objects.active = mesh
+    bpy.ops.object.mode_set(mode="EDIT")
+    dqskin.register()
+    try:
+        assert stack.stack_state(mesh)["cor"]["attribute"] == "added"  # not upgraded in Edit Mode
+        assert legacy in mesh.data.attributes
+        bpy.ops.object.mode_set(mode="OBJECT")
+        bpy.context.view_layer.update()  # (the weight refresh after Edit Mode upgrades it, from the real values)
+        _assert_upgraded(mesh, "added", centres, before)
+    finally:
+        dqskin.unregister()
+
+
+def test_a_copy_sharing_an_earlier_dqskins_tree_is_upgraded_with_it():
+    """A Shift+D copy has a mesh of its own and the original's tree: upgrading the original alone pointed the
+    shared tree at an attribute the copy's mesh did not have (its render lost its centres, a review found).
+    Both move together."""
+    mesh, _low, centres, before = _earlier_dqskins_stack("added")
+    copy = mesh.copy()
+    copy.data = mesh.data.copy()  # (Shift+D: a mesh of its own, the same modifiers and record)
+    bpy.context.scene.collection.objects.link(copy)
+    bpy.context.view_layer.update()
+    shown = evaluated_positions(copy).copy()
+    assert sorted(stack.upgrade_centres([mesh])) == sorted([mesh.name, copy.name])
+    _assert_upgraded(mesh, "added", centres, before)
+    _assert_upgraded(copy, "added", centres, shown)
+
+
+def test_an_earlier_dqskins_twin_upgraded_alone_leaves_no_attribute_nobody_owns():
+    """Alt+D twins of an earlier dqskin, "added" and "kept", the "added" one removed: the upgrade kept the old
+    attribute for "kept" although no bind's record was beside it, and then every Bind refused it as the
+    user's ("rename it"). Such an attribute is now removed; a Bind works."""
+    from dqskin.blender import cor
+
+    arm, mesh, bind, centers = _cor_setup()
+    twin = mesh.copy()  # (Alt+D: the same mesh data)
+    bpy.context.scene.collection.objects.link(twin)
+    legacy = stack.gn_cor.LEGACY_CENTER_ATTRIBUTE
+    records = [stack.apply_to_stack(obj, "cor", centers=centers) for obj in (mesh, twin)]
+    for obj, record, outcome in zip((mesh, twin), records, ("added", "kept")):
+        stack.gn_cor.retarget_centers(bpy.data.node_groups[record["cor"]["group"]], stack.gn_cor.CENTER_ATTRIBUTE,
+                                      legacy)
+        record["cor"]["attribute"] = outcome
+        stack.save_record(obj, record)
+    values = _centre_attribute(mesh).copy()
+    mesh.data.attributes.remove(mesh.data.attributes[stack.gn_cor.CENTER_ATTRIBUTE])
+    mesh.data.attributes.new(legacy, "FLOAT_VECTOR", "POINT").data.foreach_set("vector", values.ravel())
+    assert stack.remove_from_stack(mesh)  # (the "added" one: its attribute stays, the twin reads it)
+    assert legacy in twin.data.attributes and cor.RECORD not in twin.data
+    assert stack.upgrade_centres() == [twin.name]
+    assert legacy not in twin.data.attributes
+    cor.centers(twin, read_bind(twin, arm))  # a Bind: not refused
+    assert stack.remove_from_stack(twin)
+
+
 def test_removing_a_stack_on_a_linked_mesh_leaves_the_librarys_attributes(tmp_path):
     """A local object using a library's mesh keeps its centres in a holder; its Remove must not touch the
     library mesh's own attributes (there, the library character's CoR stack reads them)."""
@@ -1840,6 +1903,17 @@ def test_a_helper_deleted_by_hand_is_named_and_apply_again_mends_it(addon):
     assert stack.missing_parts(mesh) == [] and _stack_error(mesh) <= TOL
 
 
+def _add_bone(arm, name):
+    """A deforming bone ``name`` added to ``arm`` in Edit Mode (no vertex group names it); returns its name."""
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    bone = arm.data.edit_bones.new(name)
+    bone.head, bone.tail = (1.0, 0.0, 0.0), (1.0, 1.0, 0.0)
+    bone.use_deform = True
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return name
+
+
 def _stack_panel(mesh):
     from test_ui_support import panel_labels
 
@@ -1877,6 +1951,9 @@ def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(
     stack.apply_to_stack(mesh, "cor")
     assert stack.rest_pose_changed(mesh) is None and _stack_error(mesh) <= TOL
     assert "Apply again" not in _stack_panel(mesh)
+    spare = _add_bone(arm, "spare")  # a bone no vertex names turned to Deform: no rest change (a review's case)
+    bpy.context.view_layer.update()
+    assert arm.data.bones[spare].use_deform and stack.rest_pose_changed(mesh) is None
 
 
 @pytest.mark.parametrize("method", ["cor", "blend"])
@@ -1918,6 +1995,7 @@ def test_cor_refuses_shape_keys_it_would_not_deform_as_shown(addon, setting):
     from dqskin.errors import SkinningError
 
     arm, mesh = three_bone_rig()
+    mesh.name = "Body: LOD0"  # (the panel's line once cut the name at its ": ")
     mesh.shape_key_add(name="Basis")
     key = mesh.shape_key_add(name="bulge")
     key.data[0].co = (key.data[0].co[0] + 0.3, key.data[0].co[1], key.data[0].co[2])
@@ -1938,7 +2016,7 @@ def test_cor_refuses_shape_keys_it_would_not_deform_as_shown(addon, setting):
     set_up(False)
     stack.apply_to_stack(mesh, "cor")
     set_up(True)
-    assert needle in _stack_panel(mesh)
+    assert needle in _stack_panel(mesh) and "LOD0" not in _stack_panel(mesh)
     assert stack.remove_from_stack(mesh)
 
 

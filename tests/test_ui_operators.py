@@ -79,6 +79,13 @@ def test_apply_to_stack_warns_when_nothing_will_move(addon, capfd, case):
     from dqskin.blender import stack
 
     assert stack.stack_state(mesh)["method"] == "lbs"
+    enveloped = candy_wrapper(bpy)["mesh"]  # envelopes move it without groups (a review's case): no warning
+    enveloped.vertex_groups.clear()
+    enveloped.modifiers[0].use_bone_envelopes = True
+    activate(bpy, enveloped)
+    capfd.readouterr()
+    assert bpy.ops.dqskin.apply_to_stack(method='LBS') == {'FINISHED'}
+    assert "nothing will move" not in capfd.readouterr().out
     weighted = candy_wrapper(bpy)["mesh"]  # (a fresh rig: a mesh that moves gets no warning)
     activate(bpy, weighted)
     capfd.readouterr()

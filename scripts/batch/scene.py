@@ -85,14 +85,15 @@ def stack_methods(meshes):
     return found
 
 
-def stacked_method(meshes):
+def stacked_method(meshes, choose="choose one"):
     """The one method the meshes' modifier stacks hold (what the file renders by itself), or None when no
-    stack holds one; RenderSetupError naming each mesh's when they hold different ones."""
+    stack holds one; RenderSetupError naming each mesh's when they hold different ones (ending in ``choose``,
+    how the caller's user picks one)."""
     stacked = stack_methods(meshes)
     held = sorted(set(stacked.values()))
     if len(held) > 1:
         listed = ", ".join(f"{name} {m}" for name, m in sorted(stacked.items()))
-        raise RenderSetupError(f"its modifier stacks hold different methods ({listed}); choose one")
+        raise RenderSetupError(f"its modifier stacks hold different methods ({listed}); {choose}")
     return held[0] if held else None
 
 

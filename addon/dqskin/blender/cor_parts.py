@@ -251,32 +251,37 @@ def restore_centers(mesh, outcome):
 
 
 
-def upgrade_centres(mesh, trees, outcomes, bind_owns_legacy, holder=False):
-    """Give CoR trees of an earlier dqskin, which read the bind's ``dqskin_cor_center`` of ``mesh`` (the
-    object's mesh, or with ``holder`` its holder's), the stack's own copy: the values copied into
-    ``gn_cor.CENTER_ATTRIBUTE``, each of ``trees`` made to read it, and the bind's attribute put back as it
-    was before those stacks (``outcomes``: their records' "attribute"; where one replaced the bind's, the
-    saved one comes back; where one added it, it goes, unless the bind keeps its own there now,
-    ``bind_owns_legacy``; a holder's is only the stack's). The render is unchanged: the same values are
-    read. Returns False, changing nothing, when the old attribute is missing or not of dqskin's kind, or
-    an attribute of the new name holds other values (the records then stay as they were)."""
-    legacy_name = gn_cor.LEGACY_CENTER_ATTRIBUTE
-    legacy = mesh.attributes.get(legacy_name)
-    if legacy is None or legacy.domain != "POINT" or legacy.data_type != "FLOAT_VECTOR":
+def can_upgrade_centres(mesh):
+    """Whether :func:`upgrade_centres` can give ``mesh``'s stacks their own copy: dqskin may write it (local,
+    not in Edit Mode, where attributes read as zeros), its old attribute is there, float vectors on points
+    for every vertex, and an attribute of the new name, if any, holds the same values."""
+    if mesh.library is not None or mesh.override_library is not None or mesh.is_editmode:
         return False
-    values = read_vectors(legacy)
+    legacy = mesh.attributes.get(gn_cor.LEGACY_CENTER_ATTRIBUTE)
+    if (legacy is None or legacy.domain != "POINT" or legacy.data_type != "FLOAT_VECTOR"
+            or len(legacy.data) != len(mesh.vertices)):
+        return False
     own = mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE)
-    if own is not None and (own.domain != "POINT" or own.data_type != "FLOAT_VECTOR"
-                            or not np.array_equal(read_vectors(own), values)):
-        return False
-    if own is None:
-        own = mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        own.data.foreach_set("vector", values)
-    for tree in trees:
-        gn_cor.retarget_centers(tree, legacy_name, gn_cor.CENTER_ATTRIBUTE)
-    added = any(o is True or o == "added" for o in outcomes)
-    if not holder and "replaced" in outcomes:
+    return own is None or (own.domain == "POINT" and own.data_type == "FLOAT_VECTOR"
+                           and np.array_equal(read_vectors(own), read_vectors(legacy)))
+
+
+def upgrade_centres(mesh, outcomes, bind_owns_legacy, holder=False):
+    """Copy the centres that trees of an earlier dqskin read from the bind's ``dqskin_cor_center`` of ``mesh``
+    (the object's mesh, or with ``holder`` its holder's) into ``gn_cor.CENTER_ATTRIBUTE`` (the caller then makes
+    every tree reading it read the copy: ``gn_cor.retarget_centers``), and put the bind's attribute back as it
+    is without those stacks: kept where the bind keeps its own there (``bind_owns_legacy``: its record is on the
+    mesh), the one a stack replaced put back (``outcomes``: the stacks' records' "attribute"), else removed (it
+    was only the stacks'; left, with no record, the engine would take it for the user's). A holder's is only
+    the stack's. Call it only where :func:`can_upgrade_centres` says so."""
+    legacy_name = gn_cor.LEGACY_CENTER_ATTRIBUTE
+    values = read_vectors(mesh.attributes[legacy_name])
+    if mesh.attributes.get(gn_cor.CENTER_ATTRIBUTE) is None:
+        mesh.attributes.new(gn_cor.CENTER_ATTRIBUTE, "FLOAT_VECTOR", "POINT").data.foreach_set("vector", values)
+    if not holder and bind_owns_legacy and "replaced" in outcomes:
         restore_centers(mesh, "replaced")  # (the bind's attribute from before the stack, saved aside)
-    elif holder or (added and not bind_owns_legacy):
+    elif holder or not bind_owns_legacy:
         mesh.attributes.remove(mesh.attributes[legacy_name])
-    return True
+        saved = mesh.attributes.get(SAVED_CENTER_ATTRIBUTE)
+        if saved is not None:
+            mesh.attributes.remove(saved)

@@ -45,9 +45,9 @@
   :func:`centers_are_stale` says when weights, bone groups, deforming bones or the rest mesh
   changed since (the panel's "Centres out of date: Apply again"; the operator recomputes). A stack
   applied by an earlier dqskin wrote the bind's ``dqskin_cor_center`` instead (an earlier one saved as
-  ``dqskin_cor_center_before``): :func:`upgrade_centres` gives it its own copy at load (and before an
-  Apply, a weight refresh or a Bind writes centres); one it cannot upgrade (a library's tree) keeps
-  reading the old attribute, and :func:`remove_from_stack` still puts that back.
+  ``dqskin_cor_center_before``): :func:`upgrade_centres` gives it its own copy at load, at the add-on's
+  register, and before an Apply or a weight refresh; one it cannot upgrade (a library's tree, Edit Mode)
+  keeps reading the old attribute, and :func:`remove_from_stack` still puts that back.
 
   **B-Bones**: virtual bones, as in dqskin's Skinner (``dqskin.core.bbone``): a B-Bone of S
   segments is S + 1 joints, each with its own helper (Copy Transforms with Follow B-Bone at head/tail =
@@ -331,14 +331,18 @@ def centers_signature(mesh_object, armature_object):
     from . import cor as _cor
 
     return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object),
-            "settings": list(_cor.settings_of(mesh_object)), "bones": _bones_rest_crc(armature_object)}
+            "settings": list(_cor.settings_of(mesh_object)), "bones": _bones_rest(armature_object)}
 
 
-def _bones_rest_crc(armature_object):
-    """``bbone.rest_signature`` of the deforming bones: what the CoR tree's bone table was made from."""
+def _bones_rest(armature_object, names=None):
+    """``[bbone.rest_signature, bone names]`` of the bones ``names`` (default: the deforming ones): what the
+    CoR tree's bone table was made from. The check compares the same bones (a changed Deform set is the
+    bind's change: :func:`centers_are_stale`)."""
     from . import bbone as _bbone
 
-    return _bbone.rest_signature(armature_object, [b.name for b in armature_object.data.bones if b.use_deform])
+    if names is None:
+        names = [b.name for b in armature_object.data.bones if b.use_deform]
+    return [_bbone.rest_signature(armature_object, names), list(names)]
 
 
 def rest_pose_changed(mesh_object):
@@ -357,8 +361,9 @@ def rest_pose_changed(mesh_object):
     if arm is None or helpers_follow_another(record, arm):
         return None  # (armature_gone, centers_are_stale say so)
     try:
-        changed = _bones_rest_crc(arm) != signature["bones"]
-    except (SkinningError, ValueError):  # a B-Bone Blender cannot give joints for now
+        crc, names = signature["bones"]
+        changed = _bones_rest(arm, names)[0] != crc
+    except (SkinningError, ValueError, TypeError):  # a bone gone (the bind's change) or no B-Bone joints now
         return None
     return arm if changed else None
 
@@ -567,22 +572,21 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, stat
     if mask_group or use_envelopes:
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                 "envelopes, which the CoR deformer does not reproduce; turn them off")
-    return shape_key_problem(mesh_object)
+    keys = shape_key_problem(mesh_object)
+    return f"{mesh_object.name}: {keys}" if keys else None
 
 
 def shape_key_problem(mesh_object):
-    """Why the CoR deformer would not deform the shape the mesh shows (one line), or None: its centres are
-    computed from the relative shape-key mix (as dqskin's engine, which refuses the same), and absolute keys
-    or the Shape Key Lock (pin) hand the modifiers another shape."""
+    """Why the CoR deformer would not deform the shape ``mesh_object`` shows (a reason, without the mesh's name),
+    or None: its centres are computed from the relative shape-key mix (as dqskin's engine, which refuses the
+    same), and absolute keys or the Shape Key Lock (pin) hand the modifiers another shape."""
     key = mesh_object.data.shape_keys
     if key is None or not key.key_blocks:
         return None
     if not key.use_relative:
-        return (f"{mesh_object.name}: its shape keys are absolute; the CoR deformer's centres come from the "
-                "relative mix: turn on 'Relative'")
+        return "its shape keys are absolute; the CoR deformer's centres come from the relative mix: turn on 'Relative'"
     if mesh_object.show_only_shape_key:
-        return (f"{mesh_object.name}: 'Shape Key Lock' (pin) is on; the CoR deformer's centres come from the "
-                "shape-key mix: turn it off")
+        return "'Shape Key Lock' (pin) is on; the CoR deformer's centres come from the shape-key mix: turn it off"
     return None
 
 
@@ -649,6 +653,8 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
     if off:
         raise SkinningError(f"{mesh_object.name}: its Armature modifier '{mod.name}' is off for "
                             f"{' and '.join(off)}; turn it on, then apply")
+    if upgrade_centres([mesh_object]):  # (an earlier dqskin's stack here or on a twin: before centres are written)
+        state = stack_state(mesh_object)
     clash = attribute_clash(mesh_object, state) if method == "cor" else []
     if clash:
         raise SkinningError(f"{mesh_object.name}: its attributes {', '.join(clash)} have the names DQ Skin's CoR "
@@ -663,7 +669,6 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             centers = default_centers(mesh_object, arm, progress)
         centers = checked_centers(mesh_object, centers)
         signature = centers_signature(mesh_object, arm)
-    upgrade_centres([mesh_object])  # (a linked duplicate's stack of an earlier dqskin: before this mesh's changes)
     if state is not None:
         remove_from_stack(mesh_object, keep_centres=centres_made)  # (this Apply uses them)
         mod = mesh_object.modifiers[modifier_settings(mesh_object).modifier_name]
@@ -923,47 +928,62 @@ def _cor_records():
 
 def upgrade_centres(mesh_objects=None):
     """Give the CoR stacks of an earlier dqskin (whose trees read the bind's ``dqskin_cor_center``, which
-    Compare, a Bake or a Bind rewrite) their own copy of the centres (:func:`cor_parts.upgrade_centres`):
-    the render stays the same, the record says "stack", and the bind's attribute is what it was before
-    them. Stacks of ``mesh_objects`` (default: every object of the file), with their linked duplicates
-    (Alt+D: they read the same mesh's attribute, so they move together). Not for mesh data or trees
-    dqskin cannot write (a library's): those keep reading the old attribute. Called at load and before
-    anything that writes the centres; one console line per object upgraded. Returns their names."""
+    Compare, a Bake or a Bind rewrite) their own copy of the centres (:mod:`cor_parts`'s upgrade): the render
+    stays the same, the record says "stack", and the bind's attribute is what it was before them. Stacks of
+    ``mesh_objects`` (default: every object of the file) and every stack that shares a mesh or a tree with
+    one of them (Alt+D twins read one mesh's attribute, a Shift+D copy's tree is the original's): they move
+    together or not at all. Not where dqskin cannot write (a library's mesh or tree) nor in Edit Mode (the
+    attributes cannot be read there): those keep reading the old attribute until the next load, refresh or
+    Apply. Called at load, at the add-on's register, before an Apply and a weight refresh; one console line per
+    object upgraded. Returns their names."""
     import bpy
 
     from . import cor as _cor
 
-    wanted = None if mesh_objects is None else {o.data for o in mesh_objects if o.type == "MESH"}
-    places = {}  # the mesh whose attribute the trees read -> [(object, its record, holder?)]
+    found = []  # (object, its record, the mesh whose attribute its tree reads, holder?, its tree)
     for obj in bpy.data.objects:
         record = quiet_state(obj) if obj.type == "MESH" else None
         cor = (record or {}).get("cor") or {}
         if cor.get("engine") != "nodes" or cor.get("attribute") not in cor_parts.LEGACY_OUTCOMES:
             continue
-        if wanted is not None and obj.data not in wanted:
-            continue
         holder = bpy.data.objects.get(cor.get("centers_object") or "") if cor.get("centers_object") else None
         if cor.get("centers_object") and (holder is None or holder.type != "MESH"):
             continue
         place = holder.data if holder is not None else obj.data
-        places.setdefault(place, []).append((obj, record, holder is not None))
+        found.append((obj, record, place, holder is not None, bpy.data.node_groups.get(cor.get("group") or "")))
     upgraded = []
-    for mesh, found in places.items():
-        trees = [bpy.data.node_groups.get(record["cor"].get("group") or "") for _obj, record, _held in found]
-        if mesh.library is not None or mesh.override_library is not None or any(
-                t is None or t.library is not None for t in trees):
+    for part in _sharing(found, None if mesh_objects is None else {o.data for o in mesh_objects}):
+        places = {}
+        for obj, record, place, held, _tree in part:
+            places.setdefault(place, [held, [], []])
+            places[place][1].append(record["cor"].get("attribute"))
+        trees = {t for *_rest, t in part}
+        if any(t is None or t.library is not None for t in trees) or not all(
+                cor_parts.can_upgrade_centres(mesh) for mesh in places):
             continue
-        outcomes = [record["cor"].get("attribute") for _obj, record, _held in found]
-        if not cor_parts.upgrade_centres(mesh, trees, outcomes, _cor.RECORD in mesh, holder=found[0][2]):
-            continue
-        for obj, record, _held in found:
+        for mesh, (held, outcomes, _) in places.items():
+            cor_parts.upgrade_centres(mesh, outcomes, _cor.RECORD in mesh, holder=held)
+        for tree in trees:
+            gn_cor.retarget_centers(tree, gn_cor.LEGACY_CENTER_ATTRIBUTE, gn_cor.CENTER_ATTRIBUTE)
+        for obj, record, place, _held, _tree in part:
             record["cor"]["attribute"] = cor_parts.STACK_CENTRES
             save_record(obj, record)
             print(f"dqskin: {obj.name}: its CoR stack (from an earlier DQ Skin) now keeps its own centres "
                   f"('{gn_cor.CENTER_ATTRIBUTE}'); it renders as before")
             upgraded.append(obj.name)
-        mesh.update_tag()
+            place.update_tag()
     return upgraded
+
+
+def _sharing(found, wanted):
+    """``found`` (entries whose [2] is a mesh and [4] a tree) in groups that share a mesh or a tree, those
+    holding a mesh of ``wanted`` (a set of mesh data; None: every group)."""
+    groups = []
+    for entry in found:
+        joined = [g for g in groups if any(e[2] is entry[2] or e[4] is entry[4] for e in g)]
+        merged = [entry] + [e for g in joined for e in g]
+        groups = [g for g in groups if not any(g is j for j in joined)] + [merged]
+    return [g for g in groups if wanted is None or any(e[0].data in wanted for e in g)]
 
 
 def _mesh_shared_by_cor(mesh_object):

@@ -59,6 +59,8 @@ def _nothing_moves(mesh_object):
     from ..blender import bind as bridge_bind
     from ..errors import DqskinError
 
+    if any(m.type == 'ARMATURE' and m.use_bone_envelopes for m in mesh_object.modifiers):
+        return None  # (the bones' envelopes move vertices no group weights)
     try:
         bind = bridge_bind.read_bind(mesh_object)
     except DqskinError as exc:

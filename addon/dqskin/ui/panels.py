@@ -219,7 +219,7 @@ def _stack_problem(stack, mesh_object, state):
     if state["method"] == "cor":
         keys = stack.shape_key_problem(mesh_object)
         if keys:
-            return keys.split(": ", 1)[1]
+            return keys
         rig = stack.rest_pose_changed(mesh_object)
         if rig is not None:
             return f"The rest pose of {rig.name} changed since Apply: Apply again"
