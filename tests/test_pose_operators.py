@@ -115,6 +115,95 @@ def test_bake_screw_makes_a_new_action_with_the_arc(ui, capfd):
     assert all(np.array_equal(before[k][0], after[k][0]) for k in before) and before.keys() == after.keys()
 
 
+def test_the_action_a_bake_replaces_survives_saving(ui, capfd, tmp_path):
+    """A probe baked with Use Baked Action on (the default) and saved: the keyed action, used by nothing any
+    more, was dropped from the file, though the operator says "the original stays in the file". It now gets
+    a fake user (said in the report) and is there after reopening."""
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    original = rig.animation_data.action.name
+    capfd.readouterr()
+    assert bpy.ops.dqskin.bake_screw(bones="ALL") == {"FINISHED"}
+    assert f"the original '{original}', now used by nothing, got a fake user" in capfd.readouterr().out
+    path = str(tmp_path / "baked.blend")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    assert original in bpy.data.actions and len(bpy.data.actions[original].fcurves if hasattr(
+        bpy.data.actions[original], "fcurves") else bpy.data.actions[original].layers) > 0
+
+
+def test_bake_screw_in_nla_tweak_mode_bakes_and_says_why_it_is_not_active(ui, capfd):
+    """The add-on's own message sends a user with keys only in an NLA strip to tweak mode, where the bake then
+    failed with an internal error ("AnimData.action is read-only"). It bakes, leaves the strip's action
+    active and says so."""
+    bpy = ui
+    rig = seed_in_pose_mode(bpy)
+    adt = rig.animation_data
+    action = adt.action
+    track = adt.nla_tracks.new()
+    track.strips.new(action.name, 1, action)
+    adt.action = None
+    track.strips[0].select = True
+    adt.use_tweak_mode = True
+    assert adt.use_tweak_mode and adt.action == action
+    before = set(bpy.data.actions)
+    capfd.readouterr()
+    assert bpy.ops.dqskin.bake_screw(bones="ALL") == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "not made active: the NLA is in tweak mode" in out, out
+    assert adt.action == action and len(set(bpy.data.actions) - before) == 1
+    from dqskin import pose
+
+    with pytest.raises(ValueError, match="tweak mode"):
+        pose.sclerp_action(rig, action, range(1, 12), assign=True)
+
+
+def test_slerp_pose_at_a_key_an_importer_left_a_hair_off_the_frame(ui):
+    """A probe's glTF rig had its last key at 49.9999924 (the Dope Sheet shows 50): at frame 50 Slerp Pose said
+    "frame 50 is outside its keys (0.999999 to 50)". A frame within Blender's key threshold of the last key is
+    at it; a frame really outside is still refused, its keys named with the digits that tell them apart."""
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None)])
+    a = rig.pose.bones[0]
+    for frame, degrees in ((0.9999989, 0.0), (49.9999924, 90.0)):
+        key_pose(a, frame, (0, 0, 0), quat((0, 0, 1), degrees))
+    bpy.ops.object.mode_set(mode="POSE")
+    select_bone(a)
+    bpy.context.scene.frame_set(50)
+    assert bpy.ops.dqskin.slerp_pose(factor=0.5) == {"FINISHED"}  # (the last segment, halfway)
+    np.testing.assert_allclose(np.array(a.rotation_quaternion), quat((0, 0, 1), 45.0), atol=TOL)
+    bpy.context.scene.frame_set(51)
+    with pytest.raises(RuntimeError, match=r"frame 51 is outside its keys \(0.9999989 to 49.99999\)"):
+        bpy.ops.dqskin.slerp_pose(factor=0.5)
+
+
+def test_hidden_bones_are_left_alone_whatever_their_selection(ui):
+    """A probe hid a selected bone (in a hidden bone collection): Blender's own pose tools leave it, Slerp
+    Pose and Bake (Selected) moved it. Now they act on the bones shown."""
+    bpy = ui
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (2, 0, 0), (2, 1, 0), 0.0, None)])
+    a, b = rig.pose.bones
+    for bone in (a, b):
+        for frame, degrees in ((1, 0.0), (9, 90.0)):
+            key_pose(bone, frame, (0, 0, 0), quat((0, 0, 1), degrees))
+    bpy.ops.object.mode_set(mode="POSE")
+    select_bone(a), select_bone(b)
+    hidden = rig.data.collections.new("hidden")
+    hidden.assign(b.bone)
+    hidden.is_visible = False
+    bpy.context.scene.frame_set(5)
+    rest_b = np.array(b.rotation_quaternion)
+    bpy.ops.dqskin.slerp_pose(factor=0.5)
+    np.testing.assert_allclose(np.array(a.rotation_quaternion), quat((0, 0, 1), 45.0), atol=TOL)
+    np.testing.assert_array_equal(np.array(b.rotation_quaternion), rest_b)
+    from dqskin.blender import actions
+
+    assert bpy.ops.dqskin.bake_screw(bones="SELECTED") == {"FINISHED"}
+    keys = actions.read_bone_keys(rig, rig.animation_data.action)
+    assert list(keys["A"].frames) == list(range(1, 10)) and list(keys["B"].frames) == [1.0, 9.0]  # B: its own
+
+
 def test_bake_screw_smooth_all_bones_over_a_chosen_range(ui):
     bpy = ui
     rig = seed_in_pose_mode(bpy, select=False)

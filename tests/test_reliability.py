@@ -132,6 +132,17 @@ def test_example_pc2_bake_onto_a_full_disk_is_one_line_leaves_nothing(tmp_path):
     assert result["same"]               # no copy
 
 
+def test_a_bake_to_a_folder_named_without_pc2_is_refused_not_written_beside_it(addon, rig, tmp_path):
+    """A probe gave an existing folder as the File Path: the cache went to "<folder>.pc2" beside it, and the
+    folder stayed empty. Refused now, as the folder named x.pc2 is."""
+    bpy = addon
+    folder = tmp_path / "caches"
+    folder.mkdir()
+    with pytest.raises(RuntimeError, match=r"caches' is a folder; give a file name inside it"):
+        bpy.ops.dqskin.bake(target="PC2", frame_start=1, frame_end=3, filepath=str(folder))
+    assert list(tmp_path.iterdir()) == [folder] and list(folder.iterdir()) == []
+
+
 def test_example_bake_to_a_folder_named_x_pc2_is_refused_before_any_frame(addon, rig, tmp_path):
     bpy = addon
     folder = tmp_path / "x.pc2"

@@ -150,18 +150,32 @@ def target_fcurves(new_action, armature_object, source_slot):
     return _channelbag(new_action, slot, ensure=True), slot
 
 
+def in_tweak_mode(armature_object):
+    """Whether the armature's NLA is in tweak mode: its active action is then the tweaked strip's, read-only."""
+    adt = armature_object.animation_data
+    return adt is not None and bool(getattr(adt, "use_tweak_mode", False))
+
+
 def assign_action(armature_object, action):
-    """Make ``action`` the armature's active action (with its slot for the object in 4.4+)."""
+    """Make ``action`` the armature's active action (with its slot for the object in 4.4+). The action it
+    replaces, when nothing else uses it, gets a fake user, so that saving the file keeps it (Blender drops
+    an action without users). Returns that action, or None. Not in NLA tweak mode (:func:`in_tweak_mode`)."""
     adt = armature_object.animation_data or armature_object.animation_data_create()
+    previous = adt.action
     previous_slot = getattr(adt, "action_slot", None)
     identifier = previous_slot.identifier if previous_slot is not None else "OB" + armature_object.name
     adt.action = action
+    kept = None
+    if previous is not None and previous is not action and previous.users == 0:
+        previous.use_fake_user = True
+        kept = previous
     if getattr(action, "slots", None) is not None:
         slot = next((s for s in action.slots if s.identifier == identifier), None)
         if slot is None:
             slot = action_slot(armature_object, action)
         if slot is not None:
             adt.action_slot = slot
+    return kept
 
 
 def fcurve_points(action, slot=None):

@@ -49,6 +49,7 @@ from .action_data import (
     bone_channels,
     bone_path,
     fcurve_points,
+    in_tweak_mode,
     rotation_property,
     target_fcurves,
     write_fcurve,
@@ -76,6 +77,7 @@ __all__ = [
     "bake_frames",
     "bake_action",
     "assign_action",
+    "in_tweak_mode",
     "fcurve_points",
 ]
 
@@ -295,6 +297,16 @@ def interpolate_bones(bone_keys, frames, mode="linear"):
     return out
 
 
+# A frame this close to a bone's first or last key is at that key (Blender's own key matching threshold,
+# BEZT_BINARYSEARCH_THRESH): an imported rig's keys land at 0.9999989 or 49.9999924, shown as 1 and 50.
+KEY_FRAME_TOLERANCE = 0.01
+
+
+def _frame_text(frame):
+    """A frame as the user reads it: whole frames plainly, others with the digits that tell them apart."""
+    return f"{frame:g}" if abs(frame - round(frame)) < 1e-9 else f"{frame:.7g}"
+
+
 def pose_at_factor(keys, frame, factor):
     """Motor (8,) and scale (3,) at ``factor`` in [0, 1] between the two keys of ``keys`` around ``frame``.
 
@@ -307,11 +319,12 @@ def pose_at_factor(keys, frame, factor):
         raise ActionError(
             f"bone '{keys.name}' has only one key (frame {frames[0]:g}); key a second pose to interpolate between"
         )
-    if frame < frames[0] or frame > frames[-1]:
+    if frame < frames[0] - KEY_FRAME_TOLERANCE or frame > frames[-1] + KEY_FRAME_TOLERANCE:
         raise ActionError(
-            f"bone '{keys.name}': frame {frame:g} is outside its keys ({frames[0]:g} to {frames[-1]:g}); "
-            "move to a frame between two keys"
+            f"bone '{keys.name}': frame {_frame_text(frame)} is outside its keys ({_frame_text(frames[0])} to "
+            f"{_frame_text(frames[-1])}); move to a frame between two keys"
         )
+    frame = min(max(frame, frames[0]), frames[-1])  # (a key an importer left at 49.99999 is at frame 50)
     k = min(int(np.searchsorted(frames, frame, side="right")) - 1, len(frames) - 2)
     pair = frames[k : k + 2]
     time = pair[0] + float(factor) * (pair[1] - pair[0])
@@ -508,6 +521,9 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
     """
     if action is None:
         raise ActionError(f"{armature_object.name}: has no action; key the bones' poses first")
+    if assign and in_tweak_mode(armature_object):
+        raise ActionError(f"{armature_object.name}: its NLA is in tweak mode, where the active action is the "
+                          "strip's; bake with assign off, or exit tweak mode first")
     if mode not in interpolation.MODES:
         raise ActionError(f"mode must be one of {interpolation.MODES}, got {mode!r}")
     frames = np.asarray(frames, dtype=np.float64).ravel()
@@ -543,5 +559,5 @@ def bake_action(armature_object, action, frames, mode="linear", bone_names=None,
             progress=lambda f: report(0.1 + 0.9 * f),
         )
     if assign:
-        assign_action(armature_object, new_action)
+        assign_action(armature_object, new_action)  # (the original, now unused, gets a fake user: kept on save)
     return new_action

@@ -260,6 +260,8 @@ class Baker:
                 raise _unsaved_error(mesh_object)
             filepath = bpy.path.abspath(filepath)
             if not filepath.lower().endswith(".pc2"):
+                # A folder named without its slash is that folder (it wrote "<folder>.pc2" beside it)
+                validate.output_file(filepath, f"{name}: point cache")
                 filepath += ".pc2"  # the Mesh Cache modifier's format
             # A folder of that name, a parent that is a file, a folder that cannot be written:
             # refused now, before a frame is skinned (the missing folders are made below).

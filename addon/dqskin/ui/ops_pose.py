@@ -34,10 +34,16 @@ def _actions():
 
 
 def _is_selected(pose_bone):
-    # Blender 5.0 moved bone selection to the pose bone; older versions keep it on the bone.
-    if "select" in pose_bone.bl_rna.properties:
-        return pose_bone.select
-    return pose_bone.bone.select
+    """Selected and shown, as Blender's ``selected_pose_bones``: a bone hidden (H) or only in hidden bone
+    collections is left alone, whatever its selection flag."""
+    # Blender 5.0 moved bone selection (and hiding) to the pose bone; older versions keep them on the bone.
+    props = pose_bone.bl_rna.properties
+    selected = pose_bone.select if "select" in props else pose_bone.bone.select
+    hidden = pose_bone.hide if "hide" in props else pose_bone.bone.hide
+    if not selected or hidden:
+        return False
+    collections = getattr(pose_bone.bone, "collections", ())
+    return not len(collections) or any(c.is_visible_effectively for c in collections)
 
 
 def _pose_context_error(context, what):
@@ -228,9 +234,12 @@ class DQSKIN_OT_bake_screw(Operator):
         except actions.ActionError as ex:
             self.report({'ERROR'}, f"{obj.name}: {ex}")
             return {'CANCELLED'}
+        # In NLA tweak mode the active action is the strip's (read-only): bake, and say why it is not made active.
+        tweaking = self.assign and actions.in_tweak_mode(obj)
+        had_fake_user = action.use_fake_user
         try:
             baked = actions.bake_action(obj, action, frames, mode=self.mode.lower(), bone_keys=keys,
-                                        assign=self.assign)
+                                        assign=self.assign and not tweaking)
         except ValueError as ex:  # ActionError names the armature; the core's ValueErrors say what is wrong
             self.report({'ERROR'}, str(ex) if isinstance(ex, actions.ActionError) else f"{obj.name}: {ex}")
             return {'CANCELLED'}
@@ -241,8 +250,14 @@ class DQSKIN_OT_bake_screw(Operator):
             self.report({'WARNING'}, f"{obj.name}: {_names(constrained)} {_has(constrained)} constraints; "
                                      "the bake holds the interpolated channels only, constraints still act "
                                      "on top of them")
+        if tweaking:
+            self.report({'WARNING'}, f"{obj.name}: action '{baked.name}' not made active: the NLA is in tweak "
+                                     "mode, where the active action is the strip's; exit tweak mode and pick it "
+                                     "in the Action editor")
+        kept = (f"; the original '{action.name}', now used by nothing, got a fake user so that saving keeps it"
+                if action.use_fake_user and not had_fake_user else "")
         self.report({'INFO'}, f"{obj.name}: baked {len(keys)} bone(s) over frames {start}-{end} into "
-                              f"action '{baked.name}'")
+                              f"action '{baked.name}'{kept}")
         return {'FINISHED'}
 
 
