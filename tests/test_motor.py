@@ -175,6 +175,23 @@ class TestProperties:
         assert same_motion(M.sclerp(a, b, t), M.sclerp(a, -b, t))
         assert same_motion(M.sclerp(a, b, t), M.sclerp(-a, b, t))
 
+    def test_sclerp_of_a_huge_or_tiny_motor_is_its_motion(self):
+        """A probe's motor times 1e200 overflowed (a warning, then "a zero rotation part"), times 1e-200 read
+        as zero: a motor acts as its normalisation, whatever its scale."""
+        a, b = M.rotor([0, 0, 1], 0.3), M.mul(M.translator([1, 2, 3]), M.rotor([1, 0, 0], 1.1))
+        expected = M.sclerp(a, b, 0.4)
+        for scale in (1e200, 1e-200):
+            big_a, other_b = a * scale, b / scale if scale > 1 else b
+            with np.errstate(all="raise"):  # (no overflow or underflow inside)
+                assert same_motion(M.sclerp(big_a, other_b, 0.4), expected)
+        with pytest.raises(ValueError, match="zero rotation"):
+            M.sclerp(np.zeros(8), b, 0.5)
+
+    def test_sclerp_of_counts_that_do_not_broadcast_says_so(self):
+        rng = np.random.default_rng(3)
+        with pytest.raises(ValueError, match=r"sclerp: the inputs' leading axes do not broadcast"):
+            M.sclerp(random_unit_motors(rng, 3), random_unit_motors(rng, 3), [0.1, 0.2])
+
     def test_sclerp_takes_the_short_way(self):
         a = M.identity()
         b = M.rotor([0, 0, 1], np.radians(350.0))  # the same as −10°

@@ -380,6 +380,14 @@ def test_errors_name_the_object_and_the_fix(bpy):
     empty = bpy.data.actions.new("Empty")
     with pytest.raises(ActionError, match="no keyed bone transforms"):
         dqskin.pose.sclerp_action(rig, empty, range(1, 5))
+    # A probe's frames the operator refuses, a nested list silently flattened, numpy's own words, None:
+    for frames, needle in (([-1e9, 1e9], "leaves Blender's frame range 0 to 1048574"),
+                           ([[1, 2], [3, 4]], r"a flat list of frame numbers, got shape \(2, 2\)"),
+                           ("abc", "must be frame numbers, got 'abc'")):
+        with pytest.raises(ActionError, match=needle):
+            dqskin.pose.sclerp_action(rig, None, frames)
+    with pytest.raises(ActionError, match="armature_object must be an armature object, got None"):
+        dqskin.pose.sclerp_action(None)
 
 
 def test_bone_names_with_quotes_and_backslashes(bpy):

@@ -59,12 +59,30 @@ def sclerp_action(armature_object, action=None, frames=None, mode="linear", *, b
     Raises
     ------
     dqskin.blender.actions.ActionError (a ValueError)
-        No action, no keyed bones, a named bone without keys, a bone with one key.
+        Not an armature object, no action, no keyed bones, a named bone without keys, a bone with one
+        key, frames that are not a flat list of numbers in Blender's frame range (0 to 1048574).
     """
     import numpy as np
 
+    from . import validate
     from .blender import actions
 
+    if getattr(armature_object, "type", None) != "ARMATURE":
+        raise actions.ActionError(f"sclerp_action: armature_object must be an armature object, got "
+                                  f"{armature_object!r}")
+    if frames is not None:
+        where = f"{armature_object.name}: sclerp_action frames"
+        try:
+            frames = np.asarray(frames if isinstance(frames, np.ndarray) else list(frames), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise actions.ActionError(f"{where} must be frame numbers, got {frames!r}") from None
+        if frames.ndim != 1:
+            raise actions.ActionError(f"{where} must be a flat list of frame numbers, got shape {frames.shape}")
+        if frames.size and np.isfinite(frames).all():  # (NaN and an empty list: bake_action's own message)
+            _low, high = validate.BOUNDS["frame"][1:]
+            if frames.min() < 0 or frames.max() > high:
+                raise actions.ActionError(f"{where}: {frames.min():g} to {frames.max():g} leaves Blender's frame "
+                                          f"range 0 to {high}")
     if action is None:
         adt = armature_object.animation_data
         action = adt.action if adt is not None else None

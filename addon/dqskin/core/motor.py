@@ -78,7 +78,12 @@ def _run(kernel, width, *arrays):
     Each array is ``(..., w_i)``; the kernel receives one ``(w_i, block)`` contiguous array per
     input and returns ``width`` component arrays of length ``block``. Result: ``(..., width)``.
     """
-    lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    try:
+        lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    except ValueError:
+        shapes = ", ".join(str(a.shape) for a in arrays)
+        raise ValueError(f"{kernel.__name__.removeprefix('_k_')}: the inputs' leading axes do not broadcast "
+                         f"(shapes {shapes}); give one motor or matching counts") from None
     flat = [np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1]) for a in arrays]
     n = flat[0].shape[0]
     out = np.empty((n, width))
@@ -347,10 +352,17 @@ def sclerp(start, end, t):
     and t = 1 gives end (as rigid motions; both are normalised). The speed is constant:
     equal steps in t give equal angles and equal distances along the screw axis.
     """
-    start = _motor(start, "sclerp: start")
-    end = _motor(end, "sclerp: end")
+    start = _power_of_two_scaled(_motor(start, "sclerp: start"))
+    end = _power_of_two_scaled(_motor(end, "sclerp: end"))
     t = checks.finite(np.asarray(t, dtype=np.float64), "sclerp: t")
     return _run(_k_sclerp, 8, start, end, t[..., None])
+
+
+def _power_of_two_scaled(m):
+    """``m`` (..., 8) times a power of two per motor that brings its largest component into [0.5, 1): exact,
+    the same rigid motion, and no norm that overflows (a motor times 1e200) or underflows (times 1e-200)."""
+    _mantissa, exponent = np.frexp(np.max(np.abs(m), axis=-1, keepdims=True))
+    return np.ldexp(m, -exponent)
 
 
 # --------------------------------------------------------------------------------------------
