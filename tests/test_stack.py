@@ -1923,6 +1923,27 @@ def _stack_panel(mesh):
     return " ".join(panel_labels(VIEW3D_PT_dqskin_stack, bpy.context))  # (a long label is drawn in lines)
 
 
+@pytest.mark.parametrize("method", ["dqs", "cor"])
+def test_remove_puts_back_what_apply_changed_and_keeps_the_users_changes_since(method):
+    """Remove restored every setting of the Armature modifier as it was at Apply, so a mask group or envelopes
+    the user set while the method was in the stack (or the panel folded) were silently undone. Only what
+    Apply changed goes back: Preserve Volume, and for CoR the viewport and render switches."""
+    arm, mesh = three_bone_rig()
+    mod = mesh.modifiers["Armature"]
+    mod.use_deform_preserve_volume = method != "dqs"  # (so that the dqs Apply changes it)
+    stack.apply_to_stack(mesh, method)
+    assert mod.use_deform_preserve_volume == (method == "dqs") or method == "cor"
+    mod.show_expanded = False
+    if method == "dqs":
+        mod.vertex_group, mod.use_bone_envelopes = "blend", True
+    assert stack.remove_from_stack(mesh)
+    assert mod.use_deform_preserve_volume == (method != "dqs")
+    assert mod.show_viewport and mod.show_render
+    assert not mod.show_expanded
+    if method == "dqs":
+        assert (mod.vertex_group, mod.use_bone_envelopes) == ("blend", True)
+
+
 @pytest.mark.parametrize("change", ["roll", "bbone_rest_curve"])
 def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon, change):
     """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR

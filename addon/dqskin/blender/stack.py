@@ -68,7 +68,8 @@ dqskin's engine skins them all), and so is a record edited by hand or dqskin's m
 
 What was changed is recorded on the object as the custom property ``dqskin_stack`` (JSON: the
 Armature modifier's every setting, the modifier order, the active modifier, what was added), so
-:func:`remove_from_stack` restores what dqskin changed exactly, also after save and reload (the user's
+:func:`remove_from_stack` restores what dqskin changed exactly (Preserve Volume, CoR's viewport and render
+switches: ``_CHANGED_SETTINGS``; the user's changes since stay), also after save and reload (the user's
 modifiers keep their current order: dqskin moves none of them). A library
 override does not keep a custom property added to it across a reload, so for an overridden object
 the record lives on a scene of the shot file (``Scene["dqskin_stack"]``, naming its object by ID pointer,
@@ -96,6 +97,10 @@ _OBJECTS = PROPERTY + "_objects"  # a scene's override records: {key: the object
 BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
+# What Apply changes on the Armature modifier (Preserve Volume; CoR turns it off for viewport and render), and
+# so all that Remove puts back: a setting the user changed while the method was in the stack (the mask group,
+# envelopes, the panel folded) stays the user's. The record keeps every setting (the CoR refusal reads them).
+_CHANGED_SETTINGS = frozenset({"use_deform_preserve_volume", "show_viewport", "show_render"})
 
 
 def _scalar_settings(modifier):
@@ -854,8 +859,8 @@ def _restore(mesh_object, record):
     if mod is not None:
         writable = {p.identifier for p in mod.bl_rna.properties if not p.is_readonly}
         for key, value in record["armature_settings"].items():
-            if key not in writable or getattr(mod, key) == value:
-                continue  # (a setting this Blender does not have is left alone)
+            if key not in _CHANGED_SETTINGS or key not in writable or getattr(mod, key) == value:
+                continue  # (the user's since, or a setting this Blender does not have: left alone)
             try:
                 setattr(mod, key, value)
             except (TypeError, ValueError, AttributeError):  # a value edited by hand into a wrong one
@@ -1003,9 +1008,10 @@ def meshes_of_rig(armature_object, objects=None):
 
 
 def remove_from_stack(mesh_object, keep_centres=False, finish_delete=False):
-    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: every setting of
-    the Armature modifier, the active modifier; the order of the user's modifiers is left as it is now
-    (dqskin moved none of them; a reorder since the Apply is the user's); remove what dqskin added (modifiers,
+    """Restore ``mesh_object``'s modifier stack as it was before :func:`apply_to_stack`: the settings of the
+    Armature modifier that Apply changed (a setting the user changed since stays), the active modifier; the
+    order of the user's modifiers is left as it is now (dqskin moved none of them; a reorder since the Apply
+    is the user's); remove what dqskin added (modifiers,
     helpers, node group, collection, centre attribute, and the centres an Apply computed for a mesh that
     no bind holds, unless ``keep_centres``: a re-apply uses them). ``finish_delete`` (the Remove
     operator): a rig deleted in the interface while the CoR deformer used it (which kept it) and that
