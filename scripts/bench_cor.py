@@ -194,7 +194,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="10000,100000,1000000")
     ap.add_argument("--modes", default="axial,varied,auto")
     ap.add_argument("--varied-max", type=int, default=100000,
-                    help="largest size for the varied weights (1M: ~4 GB, minutes)")
+                    help="largest size for the varied weights (1M: about 1.3 GB and 40-50 s here)")
     ap.add_argument("--auto-max", type=int, default=100000, help="largest size for Blender's automatic weights")
     ap.add_argument("--influences", type=int, default=8)
     ap.add_argument("--frames", type=int, default=20)
