@@ -118,15 +118,20 @@ def _joints(armature_object, rig, bone_names, depsgraph, rest):
                 f"(bound with {s}); rebind the mesh"
             )
         first = int(rig.first[b])
-        joint = pb.bbone_segment_matrix
-        try:
-            # One numpy conversion of the bone's list of Matrices (about 1.5 us a joint).
-            out[first:first + s + 1] = np.array([joint(i, rest=rest) for i in range(s + 1)])
-        except (RuntimeError, ValueError):
-            for i in range(s + 1):
-                _joint(armature_object, pb, i, rest)  # raises the SkinningError naming the bone
-            raise
+        out[first:first + s + 1] = _bone_joints(armature_object, pb, s, rest)
     return out
+
+
+def _bone_joints(armature_object, pose_bone, segments, rest):
+    """(segments + 1, 4, 4) float64: ``pose_bone``'s B-Bone joints, one numpy conversion of the bone's list
+    of Matrices (about 1.5 us a joint); a joint Blender cannot give is a SkinningError naming the bone."""
+    joint = pose_bone.bbone_segment_matrix
+    try:
+        return np.array([joint(i, rest=rest) for i in range(segments + 1)], dtype=np.float64)
+    except (RuntimeError, ValueError):
+        for i in range(segments + 1):
+            _joint(armature_object, pose_bone, i, rest)  # raises the SkinningError naming the bone
+        raise
 
 
 def rest_signature(armature_object, bone_names):
@@ -152,13 +157,7 @@ def rest_signature(armature_object, bone_names):
         if pb is None:
             raise SkinningError(f"{armature_object.name}: bone '{bones[int(i)].name}' has no pose channel yet; "
                                 "update the scene")
-        joint = pb.bbone_segment_matrix
-        try:
-            joints = np.array([joint(j, rest=True) for j in range(int(segments[i]) + 1)], dtype=np.float32)
-        except (RuntimeError, ValueError):
-            for j in range(int(segments[i]) + 1):
-                _joint(armature_object, pb, j, True)  # raises the SkinningError naming the bone
-            raise
+        joints = _bone_joints(armature_object, pb, int(segments[i]), rest=True).astype(np.float32)
         crc = zlib.crc32(joints.tobytes(), crc)
     return crc
 

@@ -99,6 +99,19 @@ def _key_layout(key, n):
     ))
 
 
+def shape_key_refusal(mesh_object):
+    """Why dqskin cannot skin the shape-key mix ``mesh_object`` hands its modifiers (a reason, without the
+    mesh's name), or None: absolute keys, or the Shape Key Lock (pin), which shows one key instead of the mix."""
+    key = mesh_object.data.shape_keys
+    if key is None or not key.key_blocks:
+        return None
+    if not key.use_relative:
+        return "absolute shape keys are not supported; turn on 'Relative'"
+    if mesh_object.show_only_shape_key:
+        return "'Shape Key Lock' (pin) is on; turn it off to skin the mix"
+    return None
+
+
 def rest_positions(mesh_object, bind=None, cache=None):
     """The Armature modifier's input (N, 3) float32: the mesh after its relative shape keys.
 
@@ -112,14 +125,9 @@ def rest_positions(mesh_object, bind=None, cache=None):
     key = mesh.shape_keys
     if key is None or not key.key_blocks:
         return read_positions(mesh)
-    if not key.use_relative:
-        raise SkinningError(
-            f"{mesh_object.name}: absolute shape keys are not supported; turn on 'Relative'"
-        )
-    if mesh_object.show_only_shape_key:
-        raise SkinningError(
-            f"{mesh_object.name}: 'Shape Key Lock' (pin) is on; turn it off to skin the mix"
-        )
+    refused = shape_key_refusal(mesh_object)
+    if refused:
+        raise SkinningError(f"{mesh_object.name}: {refused}")
     reference = key.reference_key
     if cache is None:
         cache = ShapeKeyCache()

@@ -580,9 +580,9 @@ def refusal(mesh_object):
 
 def _refusal(mesh_object):
     settings = modifier_settings(mesh_object)
-    key = mesh_object.data.shape_keys
-    if key is not None and key.key_blocks and (not key.use_relative or mesh_object.show_only_shape_key):
-        rest_positions(mesh_object)  # raises its SkinningError before reading anything
+    refused = mesh_io.shape_key_refusal(mesh_object)
+    if refused:
+        raise SkinningError(f"{mesh_object.name}: {refused}")
     arm = settings.armature_object
     names = tuple(mesh_object.vertex_groups.keys())
     cheap = _bind.cheap_signature(mesh_object, arm, names)

@@ -582,17 +582,12 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, stat
 
 
 def shape_key_problem(mesh_object):
-    """Why the CoR deformer would not deform the shape ``mesh_object`` shows (a reason, without the mesh's name),
-    or None: its centres are computed from the relative shape-key mix (as dqskin's engine, which refuses the
-    same), and absolute keys or the Shape Key Lock (pin) hand the modifiers another shape."""
-    key = mesh_object.data.shape_keys
-    if key is None or not key.key_blocks:
-        return None
-    if not key.use_relative:
-        return "its shape keys are absolute; the CoR deformer's centres come from the relative mix: turn on 'Relative'"
-    if mesh_object.show_only_shape_key:
-        return "'Shape Key Lock' (pin) is on; the CoR deformer's centres come from the shape-key mix: turn it off"
-    return None
+    """Why the CoR deformer would not deform the shape ``mesh_object`` shows (a reason, without the mesh's
+    name), or None: its centres come from the relative shape-key mix, so it refuses what dqskin's engine
+    refuses (``mesh_io.shape_key_refusal``: absolute keys, the Shape Key Lock)."""
+    from .mesh_io import shape_key_refusal
+
+    return shape_key_refusal(mesh_object)
 
 
 def refusal(mesh_object, method, blend_group=None):
@@ -958,15 +953,14 @@ def upgrade_centres(mesh_objects=None):
         found.append((obj, record, place, holder is not None, bpy.data.node_groups.get(cor.get("group") or "")))
     upgraded = []
     for part in _sharing(found, None if mesh_objects is None else {o.data for o in mesh_objects}):
-        places = {}
+        places = {}  # mesh -> [holder?, the outcomes of the stacks reading it]
         for obj, record, place, held, _tree in part:
-            places.setdefault(place, [held, [], []])
-            places[place][1].append(record["cor"].get("attribute"))
+            places.setdefault(place, [held, []])[1].append(record["cor"].get("attribute"))
         trees = {t for *_rest, t in part}
         if any(t is None or t.library is not None for t in trees) or not all(
                 cor_parts.can_upgrade_centres(mesh) for mesh in places):
             continue
-        for mesh, (held, outcomes, _) in places.items():
+        for mesh, (held, outcomes) in places.items():
             cor_parts.upgrade_centres(mesh, outcomes, _cor.RECORD in mesh, holder=held)
         for tree in trees:
             gn_cor.retarget_centers(tree, gn_cor.LEGACY_CENTER_ATTRIBUTE, gn_cor.CENTER_ATTRIBUTE)
