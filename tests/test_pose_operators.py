@@ -182,26 +182,30 @@ def test_hidden_bones_are_left_alone_whatever_their_selection(ui):
     """A probe hid a selected bone (in a hidden bone collection): Blender's own pose tools leave it, Slerp
     Pose and Bake (Selected) moved it. Now they act on the bones shown."""
     bpy = ui
-    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (2, 0, 0), (2, 1, 0), 0.0, None)])
-    a, b = rig.pose.bones
-    for bone in (a, b):
+    rig = make_armature(bpy, [("A", (0, 0, 0), (0, 1, 0), 0.0, None), ("B", (2, 0, 0), (2, 1, 0), 0.0, None),
+                              ("C", (4, 0, 0), (4, 1, 0), 0.0, None)])
+    a, b, c = rig.pose.bones
+    for bone in (a, b, c):
         for frame, degrees in ((1, 0.0), (9, 90.0)):
             key_pose(bone, frame, (0, 0, 0), quat((0, 0, 1), degrees))
     bpy.ops.object.mode_set(mode="POSE")
-    select_bone(a), select_bone(b)
+    select_bone(a), select_bone(b), select_bone(c)
     hidden = rig.data.collections.new("hidden")
     hidden.assign(b.bone)
-    hidden.is_visible = False
+    hidden.is_visible = False  # B: only in a hidden bone collection
+    (c if "hide" in c.bl_rna.properties else c.bone).hide = True  # C: hidden itself (H)
     bpy.context.scene.frame_set(5)
-    rest_b = np.array(b.rotation_quaternion)
+    before = {pb.name: np.array(pb.rotation_quaternion) for pb in (b, c)}
     bpy.ops.dqskin.slerp_pose(factor=0.5)
     np.testing.assert_allclose(np.array(a.rotation_quaternion), quat((0, 0, 1), 45.0), atol=TOL)
-    np.testing.assert_array_equal(np.array(b.rotation_quaternion), rest_b)
+    for pb in (b, c):
+        np.testing.assert_array_equal(np.array(pb.rotation_quaternion), before[pb.name])
     from dqskin.blender import actions
 
     assert bpy.ops.dqskin.bake_screw(bones="SELECTED") == {"FINISHED"}
     keys = actions.read_bone_keys(rig, rig.animation_data.action)
-    assert list(keys["A"].frames) == list(range(1, 10)) and list(keys["B"].frames) == [1.0, 9.0]  # B: its own
+    assert list(keys["A"].frames) == list(range(1, 10))
+    assert list(keys["B"].frames) == list(keys["C"].frames) == [1.0, 9.0]  # their own keys, not baked
 
 
 def test_bake_screw_smooth_all_bones_over_a_chosen_range(ui):
