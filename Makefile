@@ -28,7 +28,8 @@ test: $(STAMP)
 # one fails; the status is non-zero if any failed. DQSKIN_COMPAT_SUITE=1: each suite checks its own
 # version's scripts only (tests/test_versions.py), so nothing runs twice.
 # The farm's real OpenJD runs (marked slow: orchestration of the same scripts, minutes each) run once,
-# under 5.0 in `make test`; every other test runs under each version.
+# under 5.0 in `make test`; every other test runs under each version. Each test file runs in a pytest
+# process of its own (tests/run_by_file.py): bpy 4.2.23 segfaults at random late in a long process.
 COMPAT := 4.2 4.5
 
 compat-venvs: $(foreach v,$(COMPAT),.venv-$(v)/.installed)
@@ -42,7 +43,7 @@ compat-venvs: $(foreach v,$(COMPAT),.venv-$(v)/.installed)
 test-compat: compat-venvs
 	@failed=""; for v in $(COMPAT); do \
 	  echo "== the test suite under bpy $$v (.venv-$$v)"; \
-	  DQSKIN_COMPAT_SUITE=1 .venv-$$v/bin/python -m pytest -m 'not slow' || failed="$$failed $$v"; \
+	  DQSKIN_COMPAT_SUITE=1 .venv-$$v/bin/python tests/run_by_file.py -m 'not slow' || failed="$$failed $$v"; \
 	done; \
 	if [ -n "$$failed" ]; then echo "test-compat: failed under bpy$$failed"; exit 1; fi
 

@@ -167,3 +167,47 @@ def test_a_failure_in_the_fresh_process_fails_the_parent_with_the_childs_output(
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "in a fresh process (status 1)" in proc.stdout and "the probe failed as asked" in proc.stdout, proc.stdout
+
+
+# --- tests/run_by_file.py: the compat suites' one process per file --------------------------------
+_PASSES = "def test_one():\n    pass\n\ndef test_two():\n    pass\n"
+_FAILS = "def test_fails():\n    assert False, 'failed as asked'\n"
+# Dies of SIGSEGV the first time (as bpy 4.2 does late in a long process), passes when run again.
+_CRASHES_ONCE = """import os, pathlib, signal
+def test_crashes_once():
+    mark = pathlib.Path(__file__).with_suffix('.crashed')
+    if not mark.exists():
+        mark.write_text('')
+        os.kill(os.getpid(), signal.SIGSEGV)
+"""
+_ALWAYS_CRASHES = "import os, signal\ndef test_crashes():\n    os.kill(os.getpid(), signal.SIGSEGV)\n"
+
+
+def _run_by_file(folder, files):
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    proc = subprocess.run([sys.executable, str(REPO / "tests" / "run_by_file.py"), "-q"], capture_output=True,
+                          text=True, timeout=600, cwd=folder, env=dict(os.environ, DQSKIN_RUN_BY_FILE=str(folder)))
+    return proc.returncode, proc.stdout + proc.stderr
+
+
+def test_run_by_file_runs_each_file_in_its_own_process_and_sums_them_up(tmp_path):
+    status, out = _run_by_file(tmp_path, {"test_a.py": _PASSES, "test_b.py": _PASSES.replace("two", "three")})
+    assert status == 0, out
+    assert "2 files, one process each" in out and "4 passed in the files that passed" in out, out
+
+
+def test_run_by_file_runs_a_crashed_file_again_once_and_says_so(tmp_path):
+    status, out = _run_by_file(tmp_path, {"test_a.py": _PASSES, "test_crash.py": _CRASHES_ONCE})
+    assert status == 0, out
+    assert "test_crash.py's process died of SIGSEGV; running the file again" in out, out
+    assert "run again after a crash: test_crash.py" in out and "3 passed" in out, out
+
+
+def test_run_by_file_fails_on_a_failure_or_a_second_crash_and_still_runs_every_file(tmp_path):
+    status, out = _run_by_file(tmp_path, {"test_a_fails.py": _FAILS, "test_b_crashes.py": _ALWAYS_CRASHES,
+                                          "test_c.py": _PASSES})
+    assert status == 1, out
+    assert out.count("running the file again") == 1, out  # a plain failure is not run again
+    assert "did not pass: test_a_fails.py (" in out and "test_b_crashes.py (its process died of SIGSEGV twice)" in out
+    assert "2 passed in the files that passed" in out, out
