@@ -488,7 +488,7 @@ def command_bake_task(args):
     method's own result over the whole scene range); the meshes are hidden from the render and
     their baked copies, played by Blender's Mesh Cache modifier, shown instead. Written in a
     hidden sibling folder, renamed when complete. On SIGTERM (a farm's cancel) it stops within
-    a few seconds (``batch.cancel``, as render.py), removes the hidden folder and exits 143.
+    a few seconds (``batch.cancel``, as render.py), removes the hidden folder and exits 143 (Ctrl+C: 130).
     """
     from batch import cancel
 
@@ -499,15 +499,15 @@ def command_bake_task(args):
             shutil.rmtree(folder, ignore_errors=True)
 
     def line():
-        return f"{PROG}: bake-task cancelled (SIGTERM): nothing was written under {args.output}/baked"
-    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=cleanup, line=line)
+        return f"{PROG}: bake-task cancelled ({cancel.received()}): nothing was written under {args.output}/baked"
+    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=cleanup, line=line)
     try:
         with guard:
             return _bake(args, staging)
-    except cancel.Cancelled:
+    except cancel.Cancelled as stop:
         cleanup()
         guard.report(line())
-        return cancel.EXIT_CANCELLED
+        return stop.status
 
 
 def _bake(args, staging_folders):
@@ -550,7 +550,7 @@ def _bake(args, staging_folders):
             started = time.monotonic()
             copy, path = bake_module.bake(scene, mesh, first, last, "PC2",
                                           filepath=f"//{bpy.path.clean_name(mesh.name)}.pc2", method=args.method,
-                                          between=cancel.check)  # a SIGTERM deferred in a handler stops here
+                                          between=cancel.check)  # a signal deferred in a handler stops here
             copy.hide_render = False
             mesh.hide_render = True
             print(f"baked {mesh.name}: frames {first}-{last}, {args.method} -> {os.path.basename(path)} "
@@ -796,12 +796,31 @@ def build_parser():
     return parser
 
 
+def _cancellable(command, args):
+    """``command(args)`` stopped by SIGTERM or Ctrl+C with one line and 143 or 130, even while a .blend's
+    handlers run (Python's own KeyboardInterrupt raised in one was swallowed by Blender, and the bundle was
+    written, status 0). A bundle is put in place only when complete (write_bundle), so nothing needs removing."""
+    from batch import cancel
+
+    def line():
+        return f"{PROG}: {args.command} cancelled ({cancel.received()}); a bundle is only ever put in place whole"
+    guard = cancel.OnCancel(CANCEL_GRACE, line=line)
+    try:
+        with guard:
+            return command(args)
+    except cancel.Cancelled as stop:
+        guard.report(line())
+        return stop.status
+
+
 def main(argv=None):
     try:
         args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
         command = {"bundle": command_bundle, "bundle-regress": command_bundle_regress,
                    "bake-task": command_bake_task, "run": command_run}[args.command]
-        return command(args)
+        if args.command.startswith("bundle"):
+            return _cancellable(command, args)
+        return command(args)   # (bake-task guards its bake; run passes the signal on to openjd)
     except SystemExit as done:                  # --help
         return int(done.code or 0)
     except FarmError as error:

@@ -33,7 +33,8 @@ the notes and the image paths; exit 0 whenever its checks ran, failed or not, so
 on), and a last task runs ``--merge DIR [--expect N]``: it reads every verdicts file under DIR
 (``*.json``), writes the one ``report.html`` into ``--output`` and prints and exits as a single
 run does. ``--expect N`` makes a missing task's file an error. On SIGTERM (a farm's cancel) the
-script stops within a few seconds, removes the file in progress, prints one line and exits 143.
+script stops within a few seconds, removes the file in progress, prints one line and exits 143 (Ctrl+C,
+SIGINT: the same, 130).
 
 The default references of the sample rigs live in ``tests/references/<rig>/<method>_<frame>.png``
 and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
@@ -70,7 +71,6 @@ _REPO = _script_support.REPO
 import numpy as np  # noqa: E402
 
 from batch import cancel  # noqa: E402
-from batch.cancel import EXIT_CANCELLED  # noqa: E402  (143)
 from batch.frames import compact, parse_frames  # noqa: E402      the scripts' one frame parser
 from batch.methods import ENGINE_ONLY, METHODS  # noqa: E402
 from dqskin import validate  # noqa: E402
@@ -82,7 +82,7 @@ DEFAULT_METHODS = ("lbs", "dqs", "cor")
 DEFAULT_FRAMES_PER_RIG = 3
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 VERDICTS_FORMAT = "dqskin-regress-verdicts-1"
-CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM
+CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM or Ctrl+C
 _SCRATCH = set()            # scratch folders in use: removed on a forced stop too
 _DONE = {"checks": 0}       # frames checked by this run, for the cancellation line
 
@@ -402,7 +402,7 @@ def run_check(check, options, log=print):
     _SCRATCH.add(scratch)
     try:
         for frame in frames:
-            cancel.check()  # a SIGTERM that came while Blender's handlers ran stops here, between frames
+            cancel.check()  # a signal that came while Blender's handlers ran stops here, between frames
             stage.set_frame(frame)
             result = Result(check, frame)
             result.new_png = os.path.join(options.output, result.key + ".new.png")
@@ -774,18 +774,18 @@ def main(argv=None):
         for folder in list(_SCRATCH):
             shutil.rmtree(folder, ignore_errors=True)
 
-    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=cleanup, line=_cancelled_line)
+    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=cleanup, line=_cancelled_line)
     try:
         with guard:
             return _main(args)
-    except cancel.Cancelled:
+    except cancel.Cancelled as stop:
         cleanup()
         guard.report(_cancelled_line())
-        return EXIT_CANCELLED
+        return stop.status
 
 
 def _cancelled_line():
-    return (f"{PROG}: cancelled (SIGTERM) after {_DONE['checks']} checked frames; the frame in progress "
+    return (f"{PROG}: cancelled ({cancel.received()}) after {_DONE['checks']} checked frames; the frame in progress "
             f"was removed, no report or verdicts written; run it again")
 
 

@@ -31,12 +31,12 @@ the frames on disk without rendering.
 Safe to retry and to cancel (a render farm does both): a frame is rendered to ``.frame_NNNN.png.partial``
 and renamed only once it decodes, so a retry rewrites frames atomically; ``--skip-existing`` keeps the
 frames already complete (they exist under their final name and decode at the requested size) and
-renders only the missing ones. On SIGTERM the script stops within a few seconds (the frame being
-rendered gets 2 s to finish, then the process ends), removes the partial file, prints one line and
-exits with status 143.
+renders only the missing ones. On SIGTERM (or Ctrl+C, SIGINT) the script stops within a few seconds
+(the frame being rendered gets 2 s to finish, then the process ends), removes the partial file, prints
+one line and exits with status 143 (130 for Ctrl+C).
 
 Exit status: 0 on success, 2 for bad arguments or a scene that cannot be rendered as asked,
-1 when writing fails (for example a full disk), 143 when cancelled by SIGTERM. Errors print one
+1 when writing fails (for example a full disk), 143 when cancelled by SIGTERM, 130 by Ctrl+C. Errors print one
 line, never a traceback.
 """
 import argparse
@@ -54,13 +54,13 @@ _script_support.use_checkout_package()
 
 from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
-from batch import cancel  # noqa: E402  (cancel.EXIT_CANCELLED: 143)
+from batch import cancel  # noqa: E402  (Cancelled.status: 143 for SIGTERM, 130 for Ctrl+C)
 from batch.methods import METHODS  # noqa: E402
 
 PROG = "render.py"
 DEFAULT_RIG = "candy_wrapper"
 EXIT_OK, EXIT_WRITE, EXIT_USAGE = 0, 1, 2
-CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM
+CANCEL_GRACE = 2.0          # seconds the frame being rendered gets after SIGTERM or Ctrl+C
 _DONE = {"rendered": 0}     # frames written by this run, for the cancellation line
 
 
@@ -220,7 +220,7 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     written = []
     started = time.monotonic()
     for i, frame in enumerate(frames, 1):
-        cancel.check()  # a SIGTERM that came while Blender's handlers ran stops here, between frames
+        cancel.check()  # a signal that came while Blender's handlers ran stops here, between frames
         stage.set_frame(frame)
         final = os.path.join(out_dir, frame_name(frame))
         with _script_support.quiet(not verbose):
@@ -388,13 +388,13 @@ def main(argv=None):
     from batch.frames import DiskFullError, remove_partials
     from dqskin.errors import DqskinError
 
-    guard = cancel.OnSigterm(CANCEL_GRACE, cleanup=remove_partials, line=_cancelled_line)
+    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=remove_partials, line=_cancelled_line)
     try:
         with guard:
             return run(args)
-    except cancel.Cancelled:
+    except cancel.Cancelled as stop:
         guard.report(_cancelled_line())
-        return cancel.EXIT_CANCELLED
+        return stop.status
     except (UsageError, DqskinError) as error:        # RenderSetupError, SkinningError, ...
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -418,7 +418,7 @@ def main(argv=None):
 
 
 def _cancelled_line():
-    return (f"{PROG}: cancelled (SIGTERM): {_DONE['rendered']} frames finished in this run are kept, "
+    return (f"{PROG}: cancelled ({cancel.received()}): {_DONE['rendered']} frames finished in this run are kept, "
             f"the frame in progress was removed; rerun with --skip-existing to render the rest")
 
 

@@ -623,3 +623,37 @@ def test_a_bundle_of_a_shot_with_a_method_in_its_stack_renders_that_method_by_de
     assert plain.returncode == 0, plain.stdout + plain.stderr
     values = {p["name"]: p["value"] for p in _yaml(tmp_path / "b3" / "parameter_values.yaml")["parameterValues"]}
     assert values["Method"] == "dqs" and "modifier stacks" not in plain.stdout
+
+
+def test_ctrl_c_inside_a_blender_handler_stops_a_bundle_with_one_line_and_130(bpy, capsys):
+    """Ctrl+C while ``bundle`` loaded the .blend sometimes wrote the bundle anyway, status 0 (a probe): the
+    KeyboardInterrupt landed in a handler of the file, where Blender swallowed it. The bundle commands
+    run under the scripts' cancel guard: a SIGINT raised inside a handler is deferred, then stops the
+    command with one line and 130."""
+    import time
+
+    farm = load_script(FARM)
+
+    def handler(scene, depsgraph=None):
+        os.kill(os.getpid(), signal.SIGINT)    # handled at the next bytecode: inside this handler
+        time.sleep(0.01)
+
+    def command(args):
+        bpy.context.scene.frame_set(2)         # returns with the signal deferred
+        time.sleep(2.0)                        # the watchdog's next SIGINT lands here
+        return 0
+
+    class Args:
+        command = "bundle"
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # (a suite in a shell's background ignores it)
+    bpy.app.handlers.frame_change_post.append(handler)
+    try:
+        status = farm._cancellable(command, Args())
+    finally:
+        bpy.app.handlers.frame_change_post.remove(handler)
+        signal.signal(signal.SIGINT, before)
+    assert status == 130
+    err = capsys.readouterr().err
+    assert "farm.py: bundle cancelled (SIGINT); a bundle is only ever put in place whole" in err, err
+    assert "KeyboardInterrupt" not in err

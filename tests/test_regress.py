@@ -620,7 +620,7 @@ def test_a_sigterm_deferred_inside_a_blender_handler_stops_the_check_before_its_
     bpy.app.handlers.frame_change_post.append(handler)
     try:
         with pytest.raises(cancel.Cancelled):
-            with cancel.OnSigterm(grace=3600):
+            with cancel.OnCancel(grace=3600):
                 script.run_check(check, options, log=lambda line: None)
     finally:
         bpy.app.handlers.frame_change_post.remove(handler)

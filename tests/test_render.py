@@ -426,16 +426,23 @@ def test_blender_failing_to_write_is_one_line_and_leaves_no_file(blends, tmp_pat
 
 # --- retry and cancel (a render farm does both) --------------------------------------------
 
+def _default_sigint():
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(*args):
-    """Start render.py as its own process (unbuffered, so progress lines arrive as they are printed)."""
+    """Start render.py as its own process (unbuffered, so progress lines arrive as they are printed), with
+    Ctrl+C's SIGINT not ignored (a suite started in a shell's background, as CI may be, ignores it)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "DQSKIN_TEST_UPDATE": ""}
     return subprocess.Popen([PYTHON, str(RENDER), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=REPO, preexec_fn=_default_sigint)
 
 
-def _terminate_after(process, pattern, delay=0.0):
-    """Send SIGTERM once a stdout line matches ``pattern`` (plus ``delay`` s); returns
-    ``(stdout, stderr, seconds from SIGTERM to exit)``."""
+def _terminate_after(process, pattern, delay=0.0, signum=None):
+    """Send SIGTERM (or ``signum``) once a stdout line matches ``pattern`` (plus ``delay`` s); returns
+    ``(stdout, stderr, seconds from the signal to exit)``."""
     import signal
     import time
 
@@ -448,7 +455,7 @@ def _terminate_after(process, pattern, delay=0.0):
         raise AssertionError("".join(lines) + process.stderr.read())
     time.sleep(delay)
     sent = time.monotonic()
-    process.send_signal(signal.SIGTERM)
+    process.send_signal(signal.SIGTERM if signum is None else signum)
     rest, stderr = process.communicate(timeout=60)
     return "".join(lines) + rest, stderr, time.monotonic() - sent
 
@@ -470,7 +477,7 @@ def test_a_sigterm_that_lands_inside_a_blender_handler_is_raised_at_the_next_che
     bpy.app.handlers.frame_change_post.append(handler)
     try:
         with pytest.raises(cancel.Cancelled):
-            with cancel.OnSigterm(grace=30):
+            with cancel.OnCancel(grace=30):
                 bpy.context.scene.frame_set(2)  # returns with the signal deferred (well before a re-send)
                 cancel.check()
                 pytest.fail("cancel.check() did not raise the deferred SIGTERM")
@@ -552,6 +559,49 @@ def test_sigterm_between_short_cycles_frames_is_one_line_not_a_traceback(blends,
     frames = sorted(p.name for p in out.iterdir())
     assert not [p for p in frames if "partial" in p or p.startswith(".")], frames
     assert 3 <= len(frames) < 37, frames
+
+
+def test_ctrl_c_stops_a_render_as_sigterm_does_with_status_130(blends, tmp_path):
+    """Ctrl+C (SIGINT) stopped nothing: Python's KeyboardInterrupt landed in dqskin's frame handler, where
+    Blender printed its traceback and went on, so every frame was rendered and the status was 0 (a probe).
+    It now stops as SIGTERM does: one line, 130, no partial frame, the finished frames kept."""
+    import signal
+
+    out = tmp_path / "job"
+    process = _start(blends["tiny"], "--method", "dqs", "--frames", "1-12", "-o", out, "--resolution", "160x120",
+                     "--no-animation")
+    stdout, stderr, seconds = _terminate_after(process, r"frame 3/12 ", signum=signal.SIGINT)
+    assert process.returncode == 130 and seconds < 10.0, (process.returncode, seconds, stdout + stderr)
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    lines = _own_lines(stderr)
+    assert len(lines) == 1 and lines[0].startswith("render.py: cancelled (SIGINT)"), stderr
+    kept = sorted(p.name for p in out.glob("frame_*.png"))
+    assert 3 <= len(kept) < 12, (kept, stdout)
+    _assert_no_partial(out, (120, 160, 3))
+    assert not (out / "contact_sheet.png").exists()
+
+
+def test_a_guard_leaves_an_ignored_ctrl_c_ignored(bpy):
+    """A job started with SIGINT ignored (a shell's background job) keeps ignoring it inside the guard, and
+    every handler is as it was after it."""
+    import signal
+
+    _load_render_script()                       # puts scripts/ on sys.path
+    from batch import cancel
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        term = signal.getsignal(signal.SIGTERM)
+        with cancel.OnCancel(grace=30):
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is not term
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is term
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        with cancel.OnCancel(grace=30):
+            assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_a_file_saved_by_a_newer_blender_renders_with_a_warning(bpy, blends, tmp_path):

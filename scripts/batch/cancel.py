@@ -1,17 +1,21 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Clean cancellation on SIGTERM (how a render farm, OpenJD among them, cancels a task).
+"""Clean cancellation on SIGTERM (how a render farm, OpenJD among them, cancels a task) and on Ctrl+C
+(SIGINT, how a user at a terminal does).
 
-    guard = cancel.OnSigterm(grace=2.0, cleanup=frames.remove_partials, line=lambda: "...")
+    guard = cancel.OnCancel(grace=2.0, cleanup=frames.remove_partials, line=lambda: "...")
     try:
         with guard:
-            ...                            # SIGTERM raises Cancelled here, in the main thread
-    except cancel.Cancelled:
-        guard.report("...")                # the one line
-        status = cancel.EXIT_CANCELLED
+            ...                            # SIGTERM or SIGINT raises Cancelled here, in the main thread
+    except cancel.Cancelled as stop:
+        guard.report("...")                # the one line; cancel.received() names the signal
+        status = stop.status               # 143 for SIGTERM, 130 for SIGINT, as a shell reports them
 
-A SIGTERM that arrives while one of Blender's handlers runs (``bpy.app.handlers``, e.g. dqskin's
+A signal that arrives while one of Blender's handlers runs (``bpy.app.handlers``, e.g. dqskin's
 freshness handler during ``frame_set``) is not raised there: Blender would catch it, print a
-traceback and go on. The watchdog sends it again every 0.1 s until it lands outside a handler.
+traceback and go on (Python's own KeyboardInterrupt did exactly that: Ctrl+C in a render was
+swallowed by the handler's traceback, and every frame was rendered, status 0). The watchdog sends
+it again every 0.1 s until it lands outside a handler. A process started with SIGINT ignored (a
+background job of a shell without job control) keeps ignoring it.
 
 Python runs a signal handler in the main thread between bytecodes only, so while Blender renders
 a frame (one long C call, which releases the GIL) the handler waits for the frame. A watchdog
@@ -26,10 +30,12 @@ import signal
 import sys
 import threading
 
-__all__ = ("EXIT_CANCELLED", "Cancelled", "OnSigterm", "check")
+__all__ = ("EXIT_CANCELLED", "Cancelled", "OnCancel", "check", "received")
 
 #: 143 = 128 + SIGTERM, the status a shell reports for a process ended by SIGTERM.
 EXIT_CANCELLED = 128 + int(signal.SIGTERM)
+#: The signals a guard turns into :class:`Cancelled`.
+SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 #: Seconds between the watchdog's repeated SIGTERMs while the first one could not be raised.
@@ -61,10 +67,25 @@ def _inside_blender_handler(frame):
 
 
 class Cancelled(BaseException):
-    """SIGTERM arrived. A BaseException, so that no ``except Exception`` on the way swallows it."""
+    """SIGTERM or SIGINT arrived. A BaseException, so that no ``except Exception`` on the way swallows it."""
+
+    def __init__(self, signum=signal.SIGTERM):
+        self.signum = int(signum)
+        super().__init__(signal.Signals(self.signum).name)
+
+    @property
+    def status(self):
+        """The exit status a shell reports for a process that this signal ended: 128 + its number."""
+        return 128 + self.signum
 
 
-_ACTIVE = []  # the OnSigterm of the main thread while its block runs
+_ACTIVE = []  # the OnCancel of the main thread while its block runs
+_RECEIVED = [signal.SIGTERM]  # the signal a guard last received
+
+
+def received():
+    """The name of the signal a guard last received ("SIGTERM" when none did yet), for a cancel line."""
+    return signal.Signals(_RECEIVED[-1]).name
 
 
 def check():
@@ -75,12 +96,12 @@ def check():
     guard = _ACTIVE[-1] if _ACTIVE else None
     if guard is not None and guard.cancelled and not guard._raised:
         guard._raised = True
-        raise Cancelled()
+        raise Cancelled(guard.signum)
 
 
-class OnSigterm:
-    """Context manager: SIGTERM raises :class:`Cancelled` in the main thread; a watchdog ends the
-    process after ``grace`` seconds if the main thread is stuck in a C call. Outside the main
+class OnCancel:
+    """Context manager: SIGTERM or SIGINT raises :class:`Cancelled` in the main thread; a watchdog ends
+    the process after ``grace`` seconds if the main thread is stuck in a C call. Outside the main
     thread it does nothing (Python accepts signal handlers in the main thread only)."""
 
     def __init__(self, grace=2.0, cleanup=None, line=None):
@@ -88,6 +109,7 @@ class OnSigterm:
         self.cleanup = cleanup             # callable: remove what is half-written
         self.line = line                   # callable -> str: the watchdog's line
         self.cancelled = False
+        self.signum = None                 # the first signal received
         self._raised = False
         self._finished = threading.Event()
         self._reported = threading.Lock()
@@ -98,7 +120,10 @@ class OnSigterm:
             return self
         self._read, self._write = os.pipe()
         os.set_blocking(self._write, False)
-        self._previous = signal.signal(signal.SIGTERM, self._raise)
+        self._previous = {}
+        for signum in SIGNALS:
+            if signal.getsignal(signum) is not signal.SIG_IGN:  # an ignored Ctrl+C stays ignored
+                self._previous[signum] = signal.signal(signum, self._raise)
         self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
         threading.Thread(target=self._watch, daemon=True, name="dqskin-sigterm").start()
         self._active = True
@@ -112,13 +137,14 @@ class OnSigterm:
                 _ACTIVE.pop()
             self._finished.set()
             signal.set_wakeup_fd(self._previous_fd)
-            signal.signal(signal.SIGTERM, self._previous)
+            for signum, previous in self._previous.items():
+                signal.signal(signum, previous)
             os.close(self._write)          # the watchdog reads end-of-file and returns
             if exc_type is None and self.cancelled and not self._raised:
-                # A SIGTERM that kept landing inside Blender until the work ended: still a cancel (143),
-                # not a success that the farm would take for the task's.
+                # A signal that kept landing inside Blender until the work ended: still a cancel (143,
+                # 130), not a success that the farm (or the user's shell) would take for the task's.
                 self._raised = True
-                raise Cancelled()
+                raise Cancelled(self.signum)
         return False
 
     def report(self, line):
@@ -129,6 +155,9 @@ class OnSigterm:
         return True
 
     def _raise(self, signum, frame):
+        if self.signum is None:
+            self.signum = int(signum)
+            _RECEIVED.append(self.signum)
         self.cancelled = True
         if self._raised:
             return                         # already on its way out
@@ -137,7 +166,7 @@ class OnSigterm:
             # watchdog's next SIGTERM, once the handler has returned.
             return
         self._raised = True
-        raise Cancelled()
+        raise Cancelled(self.signum)
 
     def _watch(self):
         try:
@@ -146,30 +175,36 @@ class OnSigterm:
                 if not data:               # __exit__ closed the pipe: finished normally
                     os.close(self._read)
                     return
-                if int(signal.SIGTERM) in data:
+                woke = [signum for signum in self._previous if int(signum) in data]
+                if woke:
                     break
         except OSError:
             return
+        # The main thread's handler sets self.signum (and the line's received()) once it runs, which a
+        # long C call delays: until then, the signal this pipe carried.
+        signum = woke[0]
         steps = max(1, int(self.grace / _RESIGNAL))
         for _ in range(steps):
             if self._finished.wait(_RESIGNAL):
                 return
             if not self._raised:           # the first signal came inside a Blender handler: again
                 try:
-                    signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+                    signal.pthread_kill(threading.main_thread().ident, self.signum or signum)
                 except (OSError, ValueError):
                     pass
         # The main thread is still inside Blender: end the process from here.
+        if self.signum is None:
+            _RECEIVED.append(int(signum))
         if self.cleanup is not None:
             try:
                 self.cleanup()
             except Exception:
                 pass
-        self.report(self.line() if self.line is not None else "cancelled (SIGTERM)")
+        self.report(self.line() if self.line is not None else f"cancelled ({received()})")
         try:  # (Blender's exit would remove its session temp folder; nothing may stop the exit below)
             import _exit  # scripts/_exit.py
 
             _exit.purge_session_tempdir()
         except Exception:
             pass
-        os._exit(EXIT_CANCELLED)
+        os._exit(128 + int(self.signum or signum))
