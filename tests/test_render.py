@@ -604,6 +604,24 @@ def test_a_guard_leaves_an_ignored_ctrl_c_ignored(bpy):
         signal.signal(signal.SIGINT, before)
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_a_non_finite_vertex_is_named_when_blenders_modifier_renders_it(bpy, blends, tmp_path, value):
+    """With Blender's own modifier (``--skinner modifier``) a NaN or infinite vertex reached the camera's
+    framing, and numpy's "Eigenvalues did not converge" was all the user saw (a probe). The framing
+    names the mesh, the vertex and the frame, in one line, status 2, and nothing is written."""
+    bpy.ops.wm.open_mainfile(filepath=str(blends["tiny"]))
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    mesh.data.vertices[3].co = (value, 0.0, 0.0)
+    path = tmp_path / "bad.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    out = tmp_path / "job"
+    result = run_script(RENDER, path, "--skinner", "modifier", "--method", "lbs", "--frames", "1", "-o", out,
+                        "--resolution", "64x48", "--no-sheet", "--no-animation")
+    _assert_clean_error(result, f"{mesh.name}: its vertex 3 is at (", "at frame 1", "not a finite position")
+    assert result.returncode == 2 and "Eigenvalues" not in result.stderr, result.stderr
+    assert not out.exists() or not list(out.iterdir())
+
+
 def test_a_file_saved_by_a_newer_blender_renders_with_a_warning(bpy, blends, tmp_path):
     """Blender's own "File written by newer Blender binary, expect loss of data!" is among the output
     render.py hides: it says so itself, in one line, and renders (a probe saw nothing, even with --verbose)."""

@@ -15,6 +15,9 @@ from dqskin.errors import RenderSetupError
 
 __all__ = ("swept_points", "world_bounds", "frame_camera")
 
+#: Blender keeps an infinite float32 coordinate as this (FLT_MAX); no real vertex is there.
+_FLT_MAX = float(np.finfo(np.float32).max)
+
 
 def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
     """World positions of the evaluated ``objects``' vertices at each of ``frames``.
@@ -34,6 +37,7 @@ def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
         depsgraph = bpy.context.evaluated_depsgraph_get()
         for track, obj in zip(tracks, objects):
             points = evaluated_positions(obj, depsgraph)
+            _refuse_non_finite(obj, points, frame)
             points = points[::max(1, len(points) // per_object)].astype(np.float64)
             matrix = np.array(obj.evaluated_get(depsgraph).matrix_world)
             track.append(points @ matrix[:3, :3].T + matrix[:3, 3])
@@ -43,6 +47,20 @@ def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
     if not steady:
         raise RenderSetupError("nothing to frame: the objects to render have no geometry")
     return steady + ([np.concatenate(others)] if others else [])
+
+
+def _refuse_non_finite(obj, points, frame):
+    """RenderSetupError naming ``obj``'s first vertex that is NaN or infinite at ``frame`` (every vertex is
+    checked, not only the sampled ones): numpy's "Eigenvalues did not converge" named nothing (a probe)."""
+    bad = ~(np.abs(points) < _FLT_MAX).all(axis=1)       # NaN compares False: bad too
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        x, y, z = (float(v) for v in points[rows[0]])
+        inf = "" if np.isnan(points[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
+        raise RenderSetupError(
+            f"{obj.name}: its vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}) at frame {frame} (evaluated: "
+            f"modifiers and pose applied), not a finite position{inf}; {len(rows)} such in all; fix that vertex "
+            "(Edit Mode) or what moves it there, and render again")
 
 
 def world_bounds(scene, objects, frames, set_frame=None):
