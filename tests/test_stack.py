@@ -1944,6 +1944,38 @@ def test_remove_puts_back_what_apply_changed_and_keeps_the_users_changes_since(m
         assert (mod.vertex_group, mod.use_bone_envelopes) == ("blend", True)
 
 
+@pytest.mark.parametrize("method, before", [("cor", False), ("lbs", False), ("dqs", True), ("cor", True),
+                                            ("dqs", False)])
+def test_remove_keeps_a_preserve_volume_the_user_set_after_apply(method, before):
+    """Remove wrote the pre-Apply Preserve Volume back whether or not Apply had changed it, so the user's
+    own switch, made while the method was in the stack, was silently undone (a probe: CoR or LBS applied
+    with it off, the user turns it on, Remove turned it off again). A setting goes back only where Apply
+    changed it and the user did not since; a record of an earlier dqskin (no "armature_applied") restores
+    as before."""
+    arm, mesh = three_bone_rig()
+    mod = mesh.modifiers["Armature"]
+    mod.use_deform_preserve_volume = before
+    stack.apply_to_stack(mesh, method)
+    applied = mod.use_deform_preserve_volume
+    mod.use_deform_preserve_volume = not applied  # the user's switch, while the method is in the stack
+    assert stack.remove_from_stack(mesh)
+    assert mod.use_deform_preserve_volume == (not applied), (method, before)
+    assert mod.show_viewport and mod.show_render  # (CoR's own switches: Apply changed them, the user did not)
+    # Untouched since Apply: Remove puts back what was there before it.
+    stack.apply_to_stack(mesh, method)
+    assert stack.remove_from_stack(mesh)
+    assert mod.use_deform_preserve_volume == (not applied)
+    # A record of an earlier dqskin has no "armature_applied": everything Apply changes goes back.
+    mod.use_deform_preserve_volume = before
+    stack.apply_to_stack(mesh, method)
+    record = stack.stack_state(mesh)
+    record.pop("armature_applied")
+    stack.save_record(mesh, record)
+    mod.use_deform_preserve_volume = not mod.use_deform_preserve_volume
+    assert stack.remove_from_stack(mesh)
+    assert mod.use_deform_preserve_volume == before
+
+
 @pytest.mark.parametrize("change", ["roll", "bbone_rest_curve"])
 def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon, change):
     """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR

@@ -98,8 +98,9 @@ BLEND_MODIFIER = "dqskin DQS blend"
 COR_MODIFIER = "dqskin CoR"
 _SKIP = {"rna_type", "is_override_data", "execution_time", "persistent_uid", "is_active", "type"}
 # What Apply changes on the Armature modifier (Preserve Volume; CoR turns it off for viewport and render), and
-# so all that Remove puts back: a setting the user changed while the method was in the stack (the mask group,
-# envelopes, the panel folded) stays the user's. The record keeps every setting (the CoR refusal reads them).
+# so all that Remove puts back, and only where Apply changed it and the user did not since (the record's
+# "armature_applied"): a setting the user changed while the method was in the stack (Preserve Volume, the mask
+# group, envelopes, the panel folded) stays the user's. The record keeps every setting (the CoR refusal reads them).
 _CHANGED_SETTINGS = frozenset({"use_deform_preserve_volume", "show_viewport", "show_render"})
 
 
@@ -703,6 +704,9 @@ def apply_to_stack(mesh_object, method, blend_group=None, centers=None, progress
             record["cor"]["signature"] = signature
             record["cor"]["centres_made"] = centres_made
             record["cor"]["engine"] = "nodes"  # (refresh_weights skips a record of the removed "modifiers")
+        # What Apply left these settings at: Remove puts back only a setting that Apply changed and the
+        # user has not changed since (an Apply that failed half-way has none: everything goes back).
+        record["armature_applied"] = {key: getattr(mod, key) for key in sorted(_CHANGED_SETTINGS) if hasattr(mod, key)}
         save_record(mesh_object, record)
         if record["active"]:
             modifiers.active = modifiers[record["active"]]
@@ -853,9 +857,14 @@ def _restore(mesh_object, record):
     mod = modifiers.get(record["armature_modifier"])
     if mod is not None:
         writable = {p.identifier for p in mod.bl_rna.properties if not p.is_readonly}
+        applied = record.get("armature_applied")  # (None: an older dqskin's record, or a failed Apply)
+        if not isinstance(applied, dict):
+            applied = None
         for key, value in record["armature_settings"].items():
             if key not in _CHANGED_SETTINGS or key not in writable or getattr(mod, key) == value:
-                continue  # (the user's since, or a setting this Blender does not have: left alone)
+                continue  # (a setting this Blender does not have: left alone)
+            if applied is not None and key in applied and (applied[key] == value or getattr(mod, key) != applied[key]):
+                continue  # Apply did not change it, or the user changed it since: the user's
             try:
                 setattr(mod, key, value)
             except (TypeError, ValueError, AttributeError):  # a value edited by hand into a wrong one
