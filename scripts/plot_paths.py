@@ -81,6 +81,9 @@ def main(argv=None):
     except (actions.ActionError, KeyError, ValueError, RuntimeError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         raise SystemExit(f"plot_paths: {message}") from None
+    except OSError as error:  # an --output it cannot write (a file in its path, a full disk): one line
+        reason = str(error) if error.filename or not error.strerror else error.strerror
+        raise SystemExit(f"plot_paths: cannot write {args.output}: {reason}") from None
 
 
 def plot(args):
@@ -152,7 +155,12 @@ def plot(args):
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=9, frameon=False)
     output = pathlib.Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, bbox_inches="tight")
+    partial = output.with_name("." + output.name + ".partial")  # renamed when whole: no half-written PNG
+    try:
+        fig.savefig(partial, bbox_inches="tight", format=output.suffix[1:].lower() or "png")
+        partial.replace(output)
+    finally:
+        partial.unlink(missing_ok=True)
     print(f"plot_paths: wrote {output}")
     for f, b, s in zip(halfway, blender_half, screw_half):
         print(f"  frame {f:g}: Blender {np.round(b, 4).tolist()}  screw {np.round(s, 4).tolist()}")
@@ -160,4 +168,5 @@ def plot(args):
 
 
 if __name__ == "__main__":
-    main()
+    import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+    _exit.run(main)

@@ -80,3 +80,20 @@ def test_plot_paths_reports_a_script_run_with_status_1(tmp_path):
     assert run.returncode == 1
     assert "plot_paths: seed_orbit_armature: has no bone named 'Nope'" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def test_plot_paths_says_in_one_line_that_it_cannot_write_its_output(bpy, tmp_path):
+    """An --output under a file (or on a full disk) ended in matplotlib's traceback (a probe): one line now,
+    and no half-written PNG is left where the output was to be."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as exit_info:
+        load_script().main(["--output", str(blocker / "x.png"), "--samples", "1"])
+    code = str(exit_info.value.code)
+    assert code.startswith(f"plot_paths: cannot write {blocker / 'x.png'}: ") and "File exists" in code, code
+    # A failure while the PNG is written leaves nothing either (here: a folder where the file must go).
+    (tmp_path / "out.png").mkdir()
+    with pytest.raises(SystemExit):
+        load_script().main(["--output", str(tmp_path / "out.png"), "--samples", "1"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "out.png"]  # (no .out.png.partial)
+    assert not list((tmp_path / "out.png").iterdir())
