@@ -58,4 +58,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+    _exit.run(main)

@@ -647,6 +647,11 @@ def main(argv=None):
                              "deformer of dqskin.blender.stack) against Blender's DQS, with and without "
                              "scaled bones, e.g. --stack 10000 100000")
     args = parser.parse_args(argv)
+    for flag in ("sizes", "skin_sizes", "cor", "stack", "rigify"):
+        values = getattr(args, flag)
+        values = [values] if isinstance(values, int) else values or []
+        if any(v < 1 for v in values):
+            parser.error(f"--{flag.replace('_', '-')}: {' '.join(map(str, values))}; vertex counts are at least 1")
 
     import bpy
 
@@ -707,4 +712,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    import _exit  # scripts/_exit.py: the script's own exit status under every Blender version
+    _exit.run(main)

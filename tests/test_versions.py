@@ -50,6 +50,7 @@ CASES = [
                  "--output", "{tmp}/farm_out", "--bundle", "{tmp}/bundle"], 2),
     ("gui_screenshot.py", ["--output", "{tmp}/gui.png"], 0),
     ("gui_screenshot.py", ["--blender", "{tmp}/no-blender", "--output", "{tmp}/gui.png"], 1),
+    ("bench_skinning.py", ["--sizes", "-5"], 2),  # (it ran the whole heavy benchmark: a probe)
 ]
 
 
