@@ -820,7 +820,8 @@ def main(argv=None):
                    "bake-task": command_bake_task, "run": command_run}[args.command]
         if args.command.startswith("bundle"):
             return _cancellable(command, args)
-        return command(args)   # (bake-task guards its bake; run passes the signal on to openjd)
+        return command(args)   # (bake-task guards its bake; run passes SIGTERM on to openjd, and a terminal's
+        #                        Ctrl+C reaches openjd itself, in the same process group)
     except SystemExit as done:                  # --help
         return int(done.code or 0)
     except FarmError as error:

@@ -39,7 +39,7 @@ SIGINT: the same, 130).
 The default references of the sample rigs live in ``tests/references/<rig>/<method>_<frame>.png``
 and ``.npz``; their names are ``<rig>/<method>``. Exit status: 0 when every check passes,
 1 when one fails, 2 for bad arguments or configuration (and, with ``--merge``, for a missing or
-unreadable verdicts file), 143 when cancelled. The last line reads "N passed, M failed".
+unreadable verdicts file), 143 when cancelled (SIGTERM), 130 for Ctrl+C. The last line reads "N passed, M failed".
 
 A config's check that names no ``method`` checks the one its file's modifier stacks hold (DQ Skin's Apply
 to Stack: what the file renders by itself; a line says so), else dqs.

@@ -622,6 +622,26 @@ def test_a_non_finite_vertex_is_named_when_blenders_modifier_renders_it(bpy, ble
     assert not out.exists() or not list(out.iterdir())
 
 
+def test_a_guard_takes_over_a_handler_python_did_not_install(bpy, monkeypatch):
+    """Under the Blender binary (``blender -b --python``) SIGINT has Blender's own C handler, which Python
+    reports as None: restoring None raised TypeError at the guard's end, so every run ended in a traceback,
+    status 1 (a review). The guard still handles Ctrl+C there, and leaves the default action behind."""
+    import signal
+
+    _load_render_script()                       # puts scripts/ on sys.path
+    from batch import cancel
+
+    real = signal.getsignal
+    monkeypatch.setattr(signal, "getsignal", lambda signum: None if signum == signal.SIGINT else real(signum))
+    before = real(signal.SIGINT)
+    try:
+        with cancel.OnCancel(grace=30):
+            assert real(signal.SIGINT) not in (before, signal.SIG_DFL, None)  # the guard's own
+        assert real(signal.SIGINT) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def test_a_file_saved_by_a_newer_blender_renders_with_a_warning(bpy, blends, tmp_path):
     """Blender's own "File written by newer Blender binary, expect loss of data!" is among the output
     render.py hides: it says so itself, in one line, and renders (a probe saw nothing, even with --verbose)."""

@@ -21,9 +21,14 @@ Python runs a signal handler in the main thread between bytecodes only, so while
 a frame (one long C call, which releases the GIL) the handler waits for the frame. A watchdog
 thread, woken at once through ``signal.set_wakeup_fd``, gives the main thread ``grace`` seconds;
 if it is still inside Blender then, the watchdog runs ``cleanup`` (removes the partial files in
-progress), prints the line and ends the process with ``os._exit(EXIT_CANCELLED)``. Either way the
-task stops within about ``grace`` seconds plus one handler run, leaves no partial file (files get
-their final names only by ``os.replace``), prints one line and exits with ``EXIT_CANCELLED``.
+progress), prints the line and ends the process with ``os._exit`` (128 + the signal's number).
+Either way the task stops within about ``grace`` seconds plus one handler run, leaves no partial
+file (files get their final names only by ``os.replace``), prints one line and exits with 143
+(SIGTERM, ``EXIT_CANCELLED``) or 130 (SIGINT).
+
+The Blender binary (``blender -b --python``) installs its own C handler for SIGINT before Python
+starts: Python reports it as None, and cannot put it back. The guard takes the signal over all the
+same, and leaves the default action (SIG_DFL) in its place when it ends.
 """
 import os
 import signal
@@ -38,7 +43,7 @@ EXIT_CANCELLED = 128 + int(signal.SIGTERM)
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
-#: Seconds between the watchdog's repeated SIGTERMs while the first one could not be raised.
+#: Seconds between the watchdog's repeated signals while the first one could not be raised.
 _RESIGNAL = 0.1
 
 
@@ -89,7 +94,7 @@ def received():
 
 
 def check():
-    """Raise :class:`Cancelled` if a SIGTERM arrived that was not raised yet. A long loop calls this
+    """Raise :class:`Cancelled` if a signal arrived that was not raised yet. A long loop calls this
     between its steps (render.py: between frames): a signal that kept landing inside Blender's
     handlers (where the skinning of a frame runs, most of a small frame's time) would otherwise wait
     for the watchdog's grace while the loop went on to the end."""
@@ -112,6 +117,9 @@ class OnCancel:
         self.signum = None                 # the first signal received
         self._raised = False
         self._finished = threading.Event()
+        # Held by the watchdog while it re-sends or ends the process, and by __exit__ while it marks the
+        # block finished: no signal is re-sent once the handlers are being restored.
+        self._state = threading.Lock()
         self._reported = threading.Lock()
         self._active = False
 
@@ -122,10 +130,12 @@ class OnCancel:
         os.set_blocking(self._write, False)
         self._previous = {}
         for signum in SIGNALS:
-            if signal.getsignal(signum) is not signal.SIG_IGN:  # an ignored Ctrl+C stays ignored
-                self._previous[signum] = signal.signal(signum, self._raise)
+            previous = signal.getsignal(signum)
+            if previous is not signal.SIG_IGN:  # an ignored Ctrl+C stays ignored
+                signal.signal(signum, self._raise)
+                self._previous[signum] = previous
         self._previous_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
-        threading.Thread(target=self._watch, daemon=True, name="dqskin-sigterm").start()
+        threading.Thread(target=self._watch, daemon=True, name="dqskin-cancel").start()
         self._active = True
         _ACTIVE.append(self)
         return self
@@ -135,10 +145,13 @@ class OnCancel:
             self._active = False
             if _ACTIVE and _ACTIVE[-1] is self:
                 _ACTIVE.pop()
-            self._finished.set()
+            with self._state:
+                self._finished.set()
             signal.set_wakeup_fd(self._previous_fd)
             for signum, previous in self._previous.items():
-                signal.signal(signum, previous)
+                # None: a handler installed outside Python (the Blender binary's SIGINT); Python cannot
+                # put it back, so the default action takes its place.
+                signal.signal(signum, signal.SIG_DFL if previous is None else previous)
             os.close(self._write)          # the watchdog reads end-of-file and returns
             if exc_type is None and self.cancelled and not self._raised:
                 # A signal that kept landing inside Blender until the work ended: still a cancel (143,
@@ -163,7 +176,7 @@ class OnCancel:
             return                         # already on its way out
         if _inside_blender_handler(frame):
             # Blender would print the traceback and carry on with the frame: raise later, at the
-            # watchdog's next SIGTERM, once the handler has returned.
+            # watchdog's next signal, once the handler has returned.
             return
         self._raised = True
         raise Cancelled(self.signum)
@@ -187,12 +200,20 @@ class OnCancel:
         for _ in range(steps):
             if self._finished.wait(_RESIGNAL):
                 return
-            if not self._raised:           # the first signal came inside a Blender handler: again
-                try:
-                    signal.pthread_kill(threading.main_thread().ident, self.signum or signum)
-                except (OSError, ValueError):
-                    pass
-        # The main thread is still inside Blender: end the process from here.
+            with self._state:
+                if self._finished.is_set():
+                    return
+                if not self._raised:       # the first signal came inside a Blender handler: again
+                    try:
+                        signal.pthread_kill(threading.main_thread().ident, self.signum or signum)
+                    except (OSError, ValueError):
+                        pass
+        # The main thread is still inside Blender: end the process from here (holding the lock, so that
+        # the block cannot finish in between; __exit__ then waits for the exit).
+        self._state.acquire()
+        if self._finished.is_set():
+            self._state.release()
+            return
         if self.signum is None:
             _RECEIVED.append(int(signum))
         if self.cleanup is not None:
