@@ -611,15 +611,24 @@ def test_a_non_finite_vertex_is_named_when_blenders_modifier_renders_it(bpy, ble
     names the mesh, the vertex and the frame, in one line, status 2, and nothing is written."""
     bpy.ops.wm.open_mainfile(filepath=str(blends["tiny"]))
     mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    name = mesh.name
     mesh.data.vertices[3].co = (value, 0.0, 0.0)
     path = tmp_path / "bad.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     out = tmp_path / "job"
     result = run_script(RENDER, path, "--skinner", "modifier", "--method", "lbs", "--frames", "1", "-o", out,
                         "--resolution", "64x48", "--no-sheet", "--no-animation")
-    _assert_clean_error(result, f"{mesh.name}: its vertex 3 is at (", "at frame 1", "not a finite position")
+    _assert_clean_error(result, f"{name}: its vertex 3 is at (", "at frame 1", "not a finite position")
     assert result.returncode == 2 and "Eigenvalues" not in result.stderr, result.stderr
     assert not out.exists() or not list(out.iterdir())
+    # Under a Mirror the evaluated index may be no Edit Mode vertex: the message says whose index it is.
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    mesh = bpy.data.objects[name]
+    mesh.modifiers.new("Mirror", "MIRROR")
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    result = run_script(RENDER, path, "--skinner", "modifier", "--method", "lbs", "--frames", "1", "-o", out,
+                        "--resolution", "64x48", "--no-sheet", "--no-animation")
+    _assert_clean_error(result, "of what its modifiers make (", f"from its {len(mesh.data.vertices)})")
 
 
 def test_a_guard_takes_over_a_handler_python_did_not_install(bpy, monkeypatch):

@@ -57,10 +57,15 @@ def _refuse_non_finite(obj, points, frame):
         rows = np.flatnonzero(bad)
         x, y, z = (float(v) for v in points[rows[0]])
         inf = "" if np.isnan(points[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
+        stored = len(obj.data.vertices) if obj.type == 'MESH' else None
+        # The index is an Edit Mode vertex only where the modifiers keep the vertices (not a Subdivision's).
+        which = (f"its vertex {rows[0]}" if stored == len(points) else
+                 f"vertex {rows[0]} of what its modifiers make ({len(points)} vertices"
+                 + (f", from its {stored})" if stored is not None else ")"))
         raise RenderSetupError(
-            f"{obj.name}: its vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}) at frame {frame} (evaluated: "
-            f"modifiers and pose applied), not a finite position{inf}; {len(rows)} such in all; fix that vertex "
-            "(Edit Mode) or what moves it there, and render again")
+            f"{obj.name}: {which} is at ({x:.6g}, {y:.6g}, {z:.6g}) at frame {frame} (evaluated: "
+            f"modifiers and pose applied), not a finite position{inf}; {len(rows)} such in all; fix the "
+            "vertex (Edit Mode) or what moves it there, and render again")
 
 
 def world_bounds(scene, objects, frames, set_frame=None):
