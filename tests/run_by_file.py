@@ -13,7 +13,9 @@ the crash and fails CI at random. One process per file keeps each process short 
 tests), and a file's crash is that file's.
 
 A file whose process dies of a signal is run again once, in a new process, with a line that says so; a
-second death fails it. A file that fails without a crash is not run again. Every file runs even when one
+second death fails it, and so does a test that failed before the first death (each child records its
+failures as they happen, through this module as a pytest plugin), whatever the second run says. A file
+that fails without a crash is not run again. Every file runs even when one
 fails. The arguments are passed to each pytest. The status is 0 when every file passed (or had nothing to
 run), else 1; the last lines name the files that did not pass.
 """
@@ -23,6 +25,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 TESTS = pathlib.Path(__file__).resolve().parent
@@ -30,20 +33,50 @@ REPO = TESTS.parent
 #: pytest's status when every test of a file was deselected (``-m 'not slow'`` on a file of slow tests).
 NO_TESTS_RAN = 5
 _COUNT = re.compile(r"(\d+) (passed|failed|skipped|deselected|errors?|xfailed|xpassed)")
+#: Where a child appends the id of each test that fails, as it fails (the driver names the file).
+_FAILURES = "DQSKIN_RUN_BY_FILE_FAILURES"
+
+
+def pytest_runtest_logreport(report):
+    """(In each child, loaded with ``-p run_by_file``.) Record a failed test (set-up, call or teardown) at
+    once: a process that dies later keeps the verdicts it reached."""
+    _record(report)
+
+
+def pytest_collectreport(report):
+    _record(report)
+
+
+def _record(report):
+    path = os.environ.get(_FAILURES)
+    if path and report.failed:
+        with open(path, "a", encoding="utf-8") as stream:
+            stream.write(f"{report.nodeid or '(collection)'}\n")
 
 
 def _run(path, args, cwd):
-    """Run pytest on one file, streaming its output; return (status, its last line)."""
-    command = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *args, str(path)]
-    proc = subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            errors="replace")
-    last = ""
-    for line in proc.stdout:
-        sys.stdout.write(line)
-        if line.strip():
-            last = line.strip()
-    sys.stdout.flush()
-    return proc.wait(), last
+    """Run pytest on one file, streaming its output; return (status, its last line, the ids of the tests
+    that failed, as the child recorded them)."""
+    command = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "run_by_file", *args, str(path)]
+    with tempfile.TemporaryDirectory(prefix="run_by_file-") as folder:
+        failures = os.path.join(folder, "failed.txt")
+        env = dict(os.environ, **{_FAILURES: failures})
+        env["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + [p for p in [env.get("PYTHONPATH")] if p])
+        proc = subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True, errors="replace")
+        last = ""
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            if line.strip():
+                last = line.strip()
+        sys.stdout.flush()
+        status = proc.wait()
+        try:
+            with open(failures, encoding="utf-8") as stream:
+                failed = [name for name in dict.fromkeys(stream.read().splitlines()) if name]
+        except FileNotFoundError:
+            failed = []
+    return status, last, failed
 
 
 def _signal_name(status):
@@ -59,14 +92,17 @@ def main(args, folder=TESTS, cwd=REPO):
     totals, failed, crashed_once = {}, [], []
     start = time.monotonic()
     for path in files:
-        status, last = _run(path, args, cwd)
+        status, last, _failed = _run(path, args, cwd)
         if status < 0:  # killed by a signal: Blender's crash, not a test's verdict
             crashed_once.append(path.name)
             print(f"run_by_file: {path.name}'s process died of {_signal_name(status)}; running the file again, "
                   "once, in a new process", flush=True)
-            status, last = _run(path, args, cwd)
+            before = _failed
+            status, last, _failed = _run(path, args, cwd)
             if status < 0:
                 last = f"its process died of {_signal_name(status)} twice"
+            elif before:  # a failure is a failure, whatever the second run says
+                status, last = 1, "failed before its process died: " + ", ".join(before)
         if status not in (0, NO_TESTS_RAN):
             failed.append(f"{path.name} ({last})")
             continue

@@ -212,3 +212,25 @@ def test_run_by_file_fails_on_a_failure_or_a_second_crash_and_still_runs_every_f
     assert out.count("running the file again") == 1, out  # a plain failure is not run again
     assert "did not pass: test_a_fails.py (" in out and "test_b_crashes.py (its process died of SIGSEGV twice)" in out
     assert "2 passed in the files that passed" in out, out
+
+
+# Fails until its sibling has run; the sibling then dies of SIGSEGV: a second run would pass both.
+_FAILS_THEN_CRASHES = """import os, pathlib, signal
+MARK = pathlib.Path(__file__).with_suffix('.ran')
+def test_a_fails_the_first_time():
+    assert MARK.exists(), 'failed before the crash'
+def test_b_crashes_the_first_time():
+    if not MARK.exists():
+        MARK.write_text('')
+        os.kill(os.getpid(), signal.SIGSEGV)
+"""
+
+
+def test_run_by_file_keeps_a_failure_that_came_before_a_crash(tmp_path):
+    """The run after a crash passed, and a test that had failed before the crash was forgotten (a review):
+    each child records its failures as they happen, and the file fails with them."""
+    status, out = _run_by_file(tmp_path, {"test_flaky.py": _FAILS_THEN_CRASHES})
+    assert status == 1, out
+    assert "running the file again" in out and "2 passed" in out, out  # (the second run did pass)
+    assert ("did not pass: test_flaky.py (failed before its process died: "
+            "test_flaky.py::test_a_fails_the_first_time)") in out, out
