@@ -81,9 +81,6 @@ def main(argv=None):
     except (actions.ActionError, KeyError, ValueError, RuntimeError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         raise SystemExit(f"plot_paths: {message}") from None
-    except OSError as error:  # an --output it cannot write (a file in its path, a full disk): one line
-        reason = str(error) if error.filename or not error.strerror else error.strerror
-        raise SystemExit(f"plot_paths: cannot write {args.output}: {reason}") from None
 
 
 def plot(args):
@@ -154,13 +151,21 @@ def plot(args):
     ax.set_title(f"{rig.name} / {bone_name}: path of the {where}, seen from above")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=9, frameon=False)
     output = pathlib.Path(args.output)
-    output.parent.mkdir(parents=True, exist_ok=True)
+    if not output.suffix:  # (as matplotlib names it)
+        output = output.with_suffix(".png")
     partial = output.with_name("." + output.name + ".partial")  # renamed when whole: no half-written PNG
     try:
-        fig.savefig(partial, bbox_inches="tight", format=output.suffix[1:].lower() or "png")
+        output.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(partial, bbox_inches="tight", format=output.suffix[1:].lower())
         partial.replace(output)
+    except OSError as error:  # a file in its path, a full disk: one line
+        reason = str(error) if error.filename or not error.strerror else error.strerror
+        raise ValueError(f"cannot write {output}: {reason}") from None
     finally:
-        partial.unlink(missing_ok=True)
+        try:
+            partial.unlink(missing_ok=True)
+        except OSError:  # (its folder could not be made)
+            pass
     print(f"plot_paths: wrote {output}")
     for f, b, s in zip(halfway, blender_half, screw_half):
         print(f"  frame {f:g}: Blender {np.round(b, 4).tolist()}  screw {np.round(s, 4).tolist()}")

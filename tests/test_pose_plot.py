@@ -97,3 +97,6 @@ def test_plot_paths_says_in_one_line_that_it_cannot_write_its_output(bpy, tmp_pa
         load_script().main(["--output", str(tmp_path / "out.png"), "--samples", "1"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "out.png"]  # (no .out.png.partial)
     assert not list((tmp_path / "out.png").iterdir())
+    # A name without an extension gets ".png", as matplotlib's own savefig gave it.
+    assert load_script().main(["--output", str(tmp_path / "plain"), "--samples", "1"]) == tmp_path / "plain.png"
+    assert (tmp_path / "plain.png").read_bytes()[:4] == b"\x89PNG"
