@@ -500,14 +500,7 @@ def command_bake_task(args):
 
     def line():
         return f"{PROG}: bake-task cancelled ({cancel.received()}): nothing was written under {args.output}/baked"
-    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=cleanup, line=line)
-    try:
-        with guard:
-            return _bake(args, staging)
-    except cancel.Cancelled as stop:
-        cleanup()
-        guard.report(line())
-        return stop.status
+    return cancel.run(lambda: _bake(args, staging), CANCEL_GRACE, cleanup=cleanup, line=line)
 
 
 def _bake(args, staging_folders):
@@ -804,13 +797,7 @@ def _cancellable(command, args):
 
     def line():
         return f"{PROG}: {args.command} cancelled ({cancel.received()}); a bundle is only ever put in place whole"
-    guard = cancel.OnCancel(CANCEL_GRACE, line=line)
-    try:
-        with guard:
-            return command(args)
-    except cancel.Cancelled as stop:
-        guard.report(line())
-        return stop.status
+    return cancel.run(lambda: command(args), CANCEL_GRACE, line=line)
 
 
 def main(argv=None):

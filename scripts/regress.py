@@ -774,14 +774,7 @@ def main(argv=None):
         for folder in list(_SCRATCH):
             shutil.rmtree(folder, ignore_errors=True)
 
-    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=cleanup, line=_cancelled_line)
-    try:
-        with guard:
-            return _main(args)
-    except cancel.Cancelled as stop:
-        cleanup()
-        guard.report(_cancelled_line())
-        return stop.status
+    return cancel.run(lambda: _main(args), CANCEL_GRACE, cleanup=cleanup, line=_cancelled_line)
 
 
 def _cancelled_line():

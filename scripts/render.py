@@ -388,13 +388,8 @@ def main(argv=None):
     from batch.frames import DiskFullError, remove_partials
     from dqskin.errors import DqskinError
 
-    guard = cancel.OnCancel(CANCEL_GRACE, cleanup=remove_partials, line=_cancelled_line)
     try:
-        with guard:
-            return run(args)
-    except cancel.Cancelled as stop:
-        guard.report(_cancelled_line())
-        return stop.status
+        return cancel.run(lambda: run(args), CANCEL_GRACE, cleanup=remove_partials, line=_cancelled_line)
     except (UsageError, DqskinError) as error:        # RenderSetupError, SkinningError, ...
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

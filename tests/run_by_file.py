@@ -92,13 +92,13 @@ def main(args, folder=TESTS, cwd=REPO):
     totals, failed, crashed_once = {}, [], []
     start = time.monotonic()
     for path in files:
-        status, last, _failed = _run(path, args, cwd)
+        status, last, failed_ids = _run(path, args, cwd)
         if status < 0:  # killed by a signal: Blender's crash, not a test's verdict
             crashed_once.append(path.name)
             print(f"run_by_file: {path.name}'s process died of {_signal_name(status)}; running the file again, "
                   "once, in a new process", flush=True)
-            before = _failed
-            status, last, _failed = _run(path, args, cwd)
+            before = failed_ids
+            status, last, failed_ids = _run(path, args, cwd)
             if status < 0:
                 last = f"its process died of {_signal_name(status)} twice"
             elif before:  # a failure is a failure, whatever the second run says

@@ -79,10 +79,10 @@ def sclerp_action(armature_object, action=None, frames=None, mode="linear", *, b
         if frames.ndim != 1:
             raise actions.ActionError(f"{where} must be a flat list of frame numbers, got shape {frames.shape}")
         if frames.size and np.isfinite(frames).all():  # (NaN and an empty list: bake_action's own message)
-            _low, high = validate.BOUNDS["frame"][1:]
-            if frames.min() < 0 or frames.max() > high:
+            low, high = validate.BOUNDS["frame"][1:]
+            if frames.min() < low or frames.max() > high:
                 raise actions.ActionError(f"{where}: {frames.min():g} to {frames.max():g} leaves Blender's frame "
-                                          f"range 0 to {high}")
+                                          f"range {low} to {high}")
     if action is None:
         adt = armature_object.animation_data
         action = adt.action if adt is not None else None

@@ -9,14 +9,12 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from dqskin.blender.mesh_io import non_finite_rows, position_text
 from dqskin.blender.skinning import evaluated_positions
 from dqskin.core import framing
 from dqskin.errors import RenderSetupError
 
 __all__ = ("swept_points", "world_bounds", "frame_camera")
-
-#: Blender keeps an infinite float32 coordinate as this (FLT_MAX); no real vertex is there.
-_FLT_MAX = float(np.finfo(np.float32).max)
 
 
 def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
@@ -52,18 +50,16 @@ def swept_points(scene, objects, frames, set_frame=None, per_object=2000):
 def _refuse_non_finite(obj, points, frame):
     """RenderSetupError naming ``obj``'s first vertex that is NaN or infinite at ``frame`` (every vertex is
     checked, not only the sampled ones): numpy's "Eigenvalues did not converge" named nothing (a probe)."""
-    bad = ~(np.abs(points) < _FLT_MAX).all(axis=1)       # NaN compares False: bad too
-    if bad.any():
-        rows = np.flatnonzero(bad)
-        x, y, z = (float(v) for v in points[rows[0]])
-        inf = "" if np.isnan(points[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
+    rows = non_finite_rows(points)
+    if len(rows):
+        at, inf = position_text(points[rows[0]])
         stored = len(obj.data.vertices) if obj.type == 'MESH' else None
         # The index is an Edit Mode vertex only where the modifiers keep the vertices (not a Subdivision's).
         which = (f"its vertex {rows[0]}" if stored == len(points) else
                  f"vertex {rows[0]} of what its modifiers make ({len(points)} vertices"
                  + (f", from its {stored})" if stored is not None else ")"))
         raise RenderSetupError(
-            f"{obj.name}: {which} is at ({x:.6g}, {y:.6g}, {z:.6g}) at frame {frame} (evaluated: "
+            f"{obj.name}: {which} is at {at} at frame {frame} (evaluated: "
             f"modifiers and pose applied), not a finite position{inf}; {len(rows)} such in all; fix the "
             "vertex (Edit Mode) or what moves it there, and render again")
 

@@ -2,13 +2,11 @@
 """Clean cancellation on SIGTERM (how a render farm, OpenJD among them, cancels a task) and on Ctrl+C
 (SIGINT, how a user at a terminal does).
 
-    guard = cancel.OnCancel(grace=2.0, cleanup=frames.remove_partials, line=lambda: "...")
-    try:
-        with guard:
-            ...                            # SIGTERM or SIGINT raises Cancelled here, in the main thread
-    except cancel.Cancelled as stop:
-        guard.report("...")                # the one line; cancel.received() names the signal
-        status = stop.status               # 143 for SIGTERM, 130 for SIGINT, as a shell reports them
+    status = cancel.run(work, grace=2.0, cleanup=frames.remove_partials, line=lambda: "...")
+
+runs ``work()`` under an :class:`OnCancel` guard: SIGTERM or SIGINT raises :class:`Cancelled` in the main
+thread, ``cleanup()`` runs, the one line (``cancel.received()`` names the signal) is printed, and the
+status is 143 for SIGTERM, 130 for SIGINT, as a shell reports them; otherwise it is ``work()``'s.
 
 A signal that arrives while one of Blender's handlers runs (``bpy.app.handlers``, e.g. dqskin's
 freshness handler during ``frame_set``) is not raised there: Blender would catch it, print a
@@ -35,7 +33,7 @@ import signal
 import sys
 import threading
 
-__all__ = ("EXIT_CANCELLED", "Cancelled", "OnCancel", "check", "received")
+__all__ = ("EXIT_CANCELLED", "Cancelled", "OnCancel", "run", "check", "received")
 
 #: 143 = 128 + SIGTERM, the status a shell reports for a process ended by SIGTERM.
 EXIT_CANCELLED = 128 + int(signal.SIGTERM)
@@ -91,6 +89,20 @@ _RECEIVED = [signal.SIGTERM]  # the signal a guard last received
 def received():
     """The name of the signal a guard last received ("SIGTERM" when none did yet), for a cancel line."""
     return signal.Signals(_RECEIVED[-1]).name
+
+
+def run(work, grace, cleanup=None, line=None):
+    """``work()``'s result, or, when SIGTERM or SIGINT stops it: ``cleanup()`` (what is half-written), the
+    line ``line()`` printed once (the watchdog's too) and the signal's status. Other exceptions pass."""
+    guard = OnCancel(grace, cleanup=cleanup, line=line)
+    try:
+        with guard:
+            return work()
+    except Cancelled as stop:
+        if cleanup is not None:
+            cleanup()
+        guard.report(line() if line is not None else f"cancelled ({received()})")
+        return stop.status
 
 
 def check():

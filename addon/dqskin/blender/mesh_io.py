@@ -160,22 +160,33 @@ def rest_positions(mesh_object, bind=None, cache=None):
 _FLT_MAX = float(np.finfo(np.float32).max)
 
 
+def non_finite_rows(positions):
+    """Indices of the rows of ``positions`` (N, 3) that are NaN, infinite or at Blender's stand-in for
+    infinity (FLT_MAX): no vertex can be measured, bound or framed there."""
+    return np.flatnonzero(~(np.abs(positions) < _FLT_MAX).all(axis=1))  # NaN compares False: bad too
+
+
+def position_text(position):
+    """``("(x, y, z)", note)`` of one such position: the note says when it is Blender's stand-in for infinity."""
+    x, y, z = (float(v) for v in position)
+    note = "" if np.isnan(position).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
+    return f"({x:.6g}, {y:.6g}, {z:.6g})", note
+
+
 def finite_positions(mesh_object, positions, again, shape_keys=True):
     """``positions`` (N, 3) of ``mesh_object``; SkinningError naming the mesh and its first vertex that
     is NaN, infinite or at Blender's stand-in for infinity (FLT_MAX): nothing can be measured or bound
     on such a mesh. ``again``: what the user does after the fix ("compare again"); ``shape_keys``: the
     positions are the mix of the shape keys (the message then says so), else the stored ones."""
-    bad = ~(np.abs(positions) < _FLT_MAX)                # NaN compares False: bad too
-    if not bad.any():
+    rows = non_finite_rows(positions)
+    if not len(rows):
         return positions
-    rows = np.flatnonzero(bad.any(axis=1))
-    x, y, z = (float(v) for v in positions[rows[0]])
+    at, inf = position_text(positions[rows[0]])
     keys = mesh_object.data.shape_keys
     after = " after its shape keys" if shape_keys and keys is not None and len(keys.key_blocks) > 1 else ""
     where = "its shape keys or " if after else ""
-    inf = "" if np.isnan(positions[rows[0]]).any() else " (Blender keeps an infinite coordinate as 3.4e+38)"
     raise SkinningError(
-        f"{mesh_object.name}: vertex {rows[0]} is at ({x:.6g}, {y:.6g}, {z:.6g}){after}, not a finite "
+        f"{mesh_object.name}: vertex {rows[0]} is at {at}{after}, not a finite "
         f"position{inf}; {len(rows)} such in all; fix {where}that vertex (Edit Mode) and {again}")
 
 

@@ -89,7 +89,7 @@ from .modifier import above_refusal, armature_modifiers, modifier_settings, move
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "rest_changed", "bind_check",
            "helpers_follow_another", "missing_parts", "armature_gone", "rest_pose_changed", "modifier_problem",
-           "shape_key_problem", "upgrade_centres", "STACK_METHODS", "PROPERTY")
+           "upgrade_centres", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -578,17 +578,11 @@ def _host_refusal(mesh_object, method, mod, arm, mask_group, use_envelopes, stat
     if mask_group or use_envelopes:
         return (f"{mesh_object.name}: Armature modifier '{mod.name}' uses a mask group or "
                 "envelopes, which the CoR deformer does not reproduce; turn them off")
-    keys = shape_key_problem(mesh_object)
-    return f"{mesh_object.name}: {keys}" if keys else None
-
-
-def shape_key_problem(mesh_object):
-    """Why the CoR deformer would not deform the shape ``mesh_object`` shows (a reason, without the mesh's
-    name), or None: its centres come from the relative shape-key mix, so it refuses what dqskin's engine
-    refuses (``mesh_io.shape_key_refusal``: absolute keys, the Shape Key Lock)."""
     from .mesh_io import shape_key_refusal
 
-    return shape_key_refusal(mesh_object)
+    # Its centres come from the relative shape-key mix: it refuses what dqskin's engine refuses.
+    keys = shape_key_refusal(mesh_object)
+    return f"{mesh_object.name}: {keys}" if keys else None
 
 
 def refusal(mesh_object, method, blend_group=None):

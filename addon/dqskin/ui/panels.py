@@ -217,7 +217,9 @@ def _stack_problem(stack, mesh_object, state):
     if problem:
         return problem
     if state["method"] == "cor":
-        keys = stack.shape_key_problem(mesh_object)
+        from ..blender.mesh_io import shape_key_refusal
+
+        keys = shape_key_refusal(mesh_object)
         if keys:
             return keys
         rig = stack.rest_pose_changed(mesh_object)
