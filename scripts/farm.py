@@ -517,7 +517,10 @@ def _bake(args, staging_folders):
         raise FarmError(f"{label}: no mesh with an Armature modifier; nothing to bake")
     resolution = render_script.parse_resolution(args.resolution)
     keep_camera = scene.camera is not None
-    setup.configure(scene, args.engine, resolution, meshes=meshes)     # as render.py, through batch.scene
+    # As render.py, through batch.scene; the note is what the worker's frames record of their settings
+    # (render.py's --assemble and the worker's --skip-existing read it back).
+    setup.configure(scene, args.engine, resolution, meshes=meshes,
+                    note=render_script.frame_note(label, args.method, engine=args.engine))
     stage = setup.prepare(scene, meshes, args.method, "dqskin")
     if not keep_camera:                    # as render.py: framed on what is shown, whole range
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),

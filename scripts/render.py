@@ -30,10 +30,11 @@ the frames on disk without rendering.
 
 Safe to retry and to cancel (a render farm does both): a frame is rendered to ``.frame_NNNN.png.partial``
 and renamed only once it decodes, so a retry rewrites frames atomically; ``--skip-existing`` keeps the
-frames already complete (they exist under their final name and decode at the requested size) and
-renders only the missing ones. On SIGTERM (or Ctrl+C, SIGINT) the script stops within a few seconds
-(the frame being rendered gets 2 s to finish, then the process ends), removes the partial file, prints
-one line and exits with status 143 (130 for Ctrl+C).
+frames already complete (they exist under their final name, decode at the requested size and record this
+run's settings: each frame's PNG metadata note, ``frame_note``) and renders only the others;
+``--assemble`` refuses frames that were not all rendered alike. On SIGTERM (or Ctrl+C, SIGINT) the
+script stops within a few seconds (the frame being rendered gets 2 s to finish, then the process ends),
+removes the partial file, prints one line and exits with status 143 (130 for Ctrl+C).
 
 Exit status: 0 on success, 2 for bad arguments or a scene that cannot be rendered as asked,
 1 when writing fails (for example a full disk), 143 when cancelled by SIGTERM, 130 by Ctrl+C. Errors print one
@@ -52,6 +53,7 @@ import _script_support  # noqa: E402
 
 _script_support.use_checkout_package()
 
+from batch import frames as bf  # noqa: E402
 from batch.frames import compact, frame_name, parse_frames, parse_shard, shard_frames  # noqa: E402,F401
 
 from batch import cancel  # noqa: E402  (Cancelled.status: 143 for SIGTERM, 130 for Ctrl+C)
@@ -215,8 +217,6 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
     filesystem, not the temporary folder), decoded, and only then renamed to its final name
     (``batch.frames.render_frame``).
     """
-    from batch import frames as bf
-
     written = []
     started = time.monotonic()
     for i, frame in enumerate(frames, 1):
@@ -238,11 +238,11 @@ def render_frames(scene, stage, frames, out_dir, verbose=False, log=print):
 def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict=False):
     """Contact sheet and animation from the frames on disk.
 
-    When frames are missing (other shards still running) this is skipped with a note, or with
-    ``strict`` (``--assemble``) refused with an error.
+    When frames are missing (other shards still running) or were not all rendered with the same
+    settings (their metadata notes differ: ``frame_note``), this is skipped with a note, or with
+    ``strict`` (``--assemble``) refused.
     """
     from batch import encoders
-    from batch import frames as bf
 
     paths = [os.path.join(out_dir, frame_name(f)) for f in frames]
     missing = [f for f, p in zip(frames, paths) if not os.path.isfile(p)]
@@ -265,6 +265,12 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
         odd = next(f for f, image in zip(frames, images) if image.shape[:2] != images[0].shape[:2])
         raise UsageError(f"the frames in {out_dir} are not all one size ({' and '.join(f'{w}x{h}' for h, w in sizes)}, "
                          f"frame {odd} differs from frame {frames[0]}); render them again at one --resolution")
+    mixed = _mixed_frames(out_dir, frames, paths)
+    if mixed and strict:
+        raise UsageError(f"--assemble: {mixed}")
+    if mixed:
+        log(f"note: contact sheet and animation skipped: {mixed}")
+        return []
     scratch = tempfile.mkdtemp(prefix=".dqskin_assemble_", dir=out_dir)   # not TMPDIR: it may be full
     written = []
     try:
@@ -289,19 +295,66 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
 
 # --------------------------------------------------------------------------------------------
 
-def missing_frames(out_dir, frames, resolution, log=print):
+def frame_note(label, method, skinner="dqskin", methods=None, blend_group=None, objects=None,
+               engine="workbench", samples=16, seed=0, camera=None):
+    """What each frame records of how it was rendered (``batch.frames.settings_note``): the settings
+    that change what a frame shows, other than its size (a frame of another size is never kept).
+    The output folder, the frames and the shard are not among them: a job's shards and retries agree.
+    farm.py's bake records the same for the frames its worker renders."""
+    return bf.settings_note({
+        "source": label, "method": method, "skinner": skinner,
+        "methods": _listed(methods) if method == "compare" else None,
+        "blend_group": blend_group if method == "blend" else None,
+        "objects": _listed(objects), "engine": engine,
+        "samples": samples if engine == "cycles" else None, "seed": seed if engine == "cycles" else None,
+        "camera": camera,
+    })
+
+
+def _listed(names):
+    return ",".join(n.strip() for n in names.split(",") if n.strip()) if names else None
+
+
+def missing_frames(out_dir, frames, resolution, note, log=print):
     """The ``frames`` not yet complete in ``out_dir`` (``--skip-existing``); says how many are kept.
 
-    Complete: ``frame_NNNN.png`` exists and decodes as a ``resolution`` image
-    (``batch.frames.complete_frame``); a cut-off or foreign file is rendered again.
+    Complete: ``frame_NNNN.png`` exists, decodes as a ``resolution`` image
+    (``batch.frames.complete_frame``) and records ``note`` (it was rendered with this run's settings);
+    a cut-off or foreign file, or a frame of other settings, is rendered again.
     """
-    from batch import frames as bf
-
     width, height = resolution
-    missing = [f for f in frames if not bf.complete_frame(os.path.join(out_dir, frame_name(f)), width, height)]
-    log(f"--skip-existing: {len(frames) - len(missing)} of {len(frames)} frames already complete, kept; "
-        f"{len(missing)} to render")
-    return missing
+    missing, other = [], []
+    for f in frames:
+        path = os.path.join(out_dir, frame_name(f))
+        if not bf.complete_frame(path, width, height):
+            missing.append(f)
+        elif (found := bf.png_note(path)) != note:
+            other.append((f, found))
+    again = ""
+    if other:
+        found = bf.describe_notes([n for _, n in other] + [note])
+        kinds = sorted(set(found[:-1]))
+        again = (f" ({len(other)} of them there but rendered with other settings: {'; '.join(kinds)}; "
+                 f"this run: {found[-1]})")
+    todo = sorted(missing + [f for f, _ in other])
+    log(f"--skip-existing: {len(frames) - len(todo)} of {len(frames)} frames already complete, kept; "
+        f"{len(todo)} to render{again}")
+    return todo
+
+
+def _mixed_frames(out_dir, frames, paths):
+    """Why the frames cannot make one sheet (they record different settings), or None."""
+    notes = [bf.png_note(p) for p in paths]
+    distinct = list(dict.fromkeys(notes))
+    if len(distinct) > 1:
+        texts = bf.describe_notes(distinct)
+        groups = []
+        for note, text in zip(distinct, texts):
+            these = [f for f, n in zip(frames, notes) if n == note]
+            groups.append(f"frame{'s' if len(these) > 1 else ''} {compact(these)} {text}")
+        return (f"the frames in {out_dir} were not all rendered alike ({'; '.join(groups)}); render them again with "
+                f"one set of options (--skip-existing renders only those that differ)")
+    return None
 
 
 def run(args, log=print):
@@ -328,10 +381,12 @@ def run(args, log=print):
                  strict=True)
         return EXIT_OK
 
+    record = frame_note(label, args.method, args.skinner, args.methods, args.blend_group, args.objects,
+                        args.engine, args.samples, args.seed, args.camera)
     if args.shard and not mine:
         log(f"--shard {args.shard}: no frame of the {len(frames)} requested falls to this shard; nothing to render")
     if args.skip_existing:
-        mine = missing_frames(out_dir, mine, resolution, log)
+        mine = missing_frames(out_dir, mine, resolution, record, log)
     if not mine:
         if not (args.no_sheet and args.no_animation):
             assemble(out_dir, frames, args.fps, not args.no_sheet, not args.no_animation, log)
@@ -350,7 +405,7 @@ def run(args, log=print):
     note = setup.other_method_note(meshes, args.method)
     if note:
         log(note)
-    setup.configure(scene, args.engine, resolution, args.samples, args.seed, meshes)
+    setup.configure(scene, args.engine, resolution, args.samples, args.seed, meshes, note=record)
     stage = setup.prepare(scene, meshes, args.method, args.skinner, args.blend_group, methods=args.methods)
     if not keep_camera:
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),

@@ -154,3 +154,24 @@ def tiny_tmpfs(folder, size, read_only=False):
     if made.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
     return lambda: subprocess.run(["umount", str(folder)], check=False)
+
+
+def png_with_note(source, target, note):
+    """Copy the PNG ``source`` to ``target`` with its metadata note ("Note" tEXt chunk) replaced by
+    ``note``, or removed when ``note`` is None: a frame as another run, or another program, left it."""
+    import struct
+    import zlib
+
+    data = pathlib.Path(source).read_bytes()
+    out, pos = [data[:8]], 8
+    while pos < len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        chunk = data[pos:pos + 12 + length]
+        pos += 12 + length
+        if kind == b"tEXt" and data[pos - 4 - length:pos - 4].startswith(b"Note\0"):
+            if note is None:
+                continue
+            body = b"tEXt" + b"Note\0" + note.encode("latin-1")
+            chunk = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", zlib.crc32(body))
+        out.append(chunk)
+    pathlib.Path(target).write_bytes(b"".join(out))

@@ -14,8 +14,8 @@ import sys
 
 import numpy as np
 import pytest
-from render_helpers import (PYTHON, RENDER, REPO, build_blend, load_script, run_script, save_with_blend_group,
-                            save_with_stack)
+from render_helpers import (PYTHON, RENDER, REPO, build_blend, load_script, png_with_note, run_script,
+                            save_with_blend_group, save_with_stack)
 
 FARM = REPO / "scripts" / "farm.py"
 WORKER = REPO / "scripts" / "farm_templates" / "render_baked.py"
@@ -441,6 +441,36 @@ def test_a_cancelled_baked_task_leaves_no_partial_frame_and_a_retry_renders_only
     for frame in FRAMES:
         name = f"frame_{frame:04d}.png"
         assert np.array_equal(_pixels(target / name), _pixels(single_render / name)), name
+
+
+@pytest.mark.slow
+@needs_openjd
+def test_the_worker_keeps_only_frames_that_record_the_baked_settings(baked_run, tmp_path):
+    """The worker's --skip-existing kept any frame that decoded: a frame a job of another method left in the
+    folder passed for this job's. The bake records its settings in the baked file (Blender's metadata note),
+    every frame the worker writes carries them, and a frame of other settings or none is rendered again."""
+    load_script(RENDER)                         # puts scripts/ (the batch package) on sys.path
+    from batch import frames as bf
+
+    out, _, marker, _ = baked_run
+    note = bf.png_note(out / "frame_0001.png")
+    assert bf.note_settings(note) == {"source": "candy_wrapper", "method": "dqs", "skinner": "dqskin",
+                                      "engine": "workbench"}, note
+    target = tmp_path / "frames"
+    target.mkdir()
+    for frame in (1, 2, 3):
+        shutil.copy(out / f"frame_{frame:04d}.png", target)
+    png_with_note(target / "frame_0002.png", target / "frame_0002.png", note.replace('"dqs"', '"lbs"'))
+    png_with_note(target / "frame_0003.png", target / "frame_0003.png", None)
+    command = [PYTHON, str(WORKER), "--blend", str(out / "baked" / "baked.blend"), "--frames", "1-3",
+               "--output", str(target), "--skip-existing"]
+    rerun = subprocess.run(command, check=False, capture_output=True, text=True,
+                           env={**os.environ, "PYTHONPATH": str(marker.parent)})
+    assert rerun.returncode == 0, rerun.stderr
+    assert [int(f) for f in re.findall(r"\(scene frame (\d+)\) kept", rerun.stdout)] == [1], rerun.stdout
+    assert [int(f) for f in re.findall(r"\(scene frame (\d+)\) rendered", rerun.stdout)] == [2, 3], rerun.stdout
+    assert all(bf.png_note(target / f"frame_{f:04d}.png") == note for f in (1, 2, 3))
+    assert not marker.exists()
 
 
 def _values(bundle):

@@ -14,8 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, load_script, run_script,
-                            save_with_blend_group, save_with_stack, tiny_tmpfs)
+from render_helpers import (PYTHON, RENDER, REPO, bridge_available, build_blend, load_script, png_with_note,
+                            run_script, save_with_blend_group, save_with_stack, tiny_tmpfs)
 
 TINY = ("--resolution", "32x24")
 
@@ -690,6 +690,45 @@ def test_assemble_names_a_broken_frame_and_refuses_frames_of_two_sizes(blends, t
     lines = _own_lines(result.stderr)
     assert result.returncode == 2 and len(lines) == 1 and "not all one size (32x24 and 48x36" in lines[0], result.stderr
     assert not (mixed / "contact_sheet.png").exists()
+
+
+def test_frames_record_their_settings_so_skip_existing_and_assemble_never_mix_methods(blends, tmp_path):
+    """An --output reused across methods: --skip-existing kept the other method's frames as complete, and
+    --assemble made one sheet of both, without a word. Each frame now records its settings (the PNG's
+    metadata note); a frame of other settings is rendered again, and a mix is refused, naming the frames."""
+    _load_render_script()                       # puts scripts/ (the batch package) on sys.path
+    from batch import frames as bf
+
+    out = tmp_path / "shot"
+    base = (blends["tiny"], "--skinner", "modifier", "--frames", "1-3", "--resolution", "32x24", "-o", out)
+    made = run_script(RENDER, *base, "--method", "lbs", "--no-sheet", "--no-animation")
+    assert made.returncode == 0, made.stderr
+    recorded = bf.note_settings(bf.png_note(out / "frame_0001.png"))
+    assert recorded == {"source": "tiny", "method": "lbs", "skinner": "modifier", "engine": "workbench"}, recorded
+
+    again = run_script(RENDER, *base, "--method", "dqs", "--skip-existing", "--no-sheet", "--no-animation")
+    assert again.returncode == 0, again.stderr
+    assert _rendered_frames(again.stdout) == [1, 2, 3], again.stdout
+    assert ("0 of 3 frames already complete, kept; 3 to render (3 of them there but rendered with other "
+            "settings: method lbs; this run: method dqs)") in again.stdout
+    assert {bf.note_settings(bf.png_note(p))["method"] for p in out.glob("frame_*.png")} == {"dqs"}
+
+    one = run_script(RENDER, *base[:3], "--frames", "2", *base[5:], "--method", "lbs", "--no-sheet", "--no-animation")
+    assert one.returncode == 0, one.stderr
+    mixed = run_script(RENDER, *base, "--method", "dqs", "--assemble")
+    lines = _own_lines(mixed.stderr)
+    assert mixed.returncode == 2 and len(lines) == 1, mixed.stderr
+    assert "not all rendered alike (frames 1, 3 method dqs; frame 2 method lbs)" in lines[0], lines
+    assert not (out / "contact_sheet.png").exists()
+
+    # A frame with no record (written by another program) is rendered again too; then the sheet is made.
+    third = out / "frame_0003.png"
+    png_with_note(third, third, None)
+    fixed = run_script(RENDER, *base, "--method", "dqs", "--skip-existing", "--no-animation")
+    assert fixed.returncode == 0, fixed.stderr
+    assert _rendered_frames(fixed.stdout) == [2, 3], fixed.stdout
+    assert "no record of its settings" in fixed.stdout and "method lbs" in fixed.stdout, fixed.stdout
+    assert (out / "contact_sheet.png").is_file()
 
 
 def _own_lines(stderr):

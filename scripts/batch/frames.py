@@ -1,16 +1,26 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Frames and files: frame specs and shards, frame names, one frame to a PNG, atomic writes.
+"""Frames and files: frame specs and shards, frame names, one frame to a PNG, atomic writes, and
+what a frame records of how it was rendered.
 
 Every file is written under ``.<name>.partial`` in its own folder (the output's filesystem, not
 TMPDIR) and renamed when complete; a rendered frame is decoded before it gets its final name.
 So a reader, a retried farm task or ``--skip-existing`` never sees a partial file under a final
 name. A full filesystem raises :class:`DiskFullError`, after the partial file is removed.
 
+A frame carries the settings it was rendered with (:func:`settings_note`) in its PNG, as Blender's
+metadata note (``RenderSettings.stamp_note_text``, a ``tEXt`` chunk "Note", not drawn on the image):
+``--skip-existing`` keeps only frames of the same settings, and ``--assemble`` refuses frames of
+different ones (an output folder reused across methods would otherwise mix them without a word).
+It travels in a baked .blend too, so the farm's worker, which has nothing of ours, writes it.
+
 Imports without bpy (the scripts parse their arguments first); rendering and the PIL-less PNG
 route use it.
 """
 import errno
+import hashlib
+import json
 import os
+import struct
 
 try:
     import bpy
@@ -23,7 +33,7 @@ from dqskin.errors import DqskinError, RenderSetupError
 
 __all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "compact", "frame_name", "partial_path",
            "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame",
-           "remove_partials")
+           "remove_partials", "settings_note", "note_settings", "png_note", "describe_notes")
 
 # The partial files being written now: what a cancellation removes (batch.cancel's cleanup).
 _IN_PROGRESS = set()
@@ -121,6 +131,79 @@ def complete_frame(path, width, height):
         return read_rgb(path).shape[:2] == (height, width)
     except Exception:                    # PIL: OSError/SyntaxError/ValueError; Blender: RuntimeError
         return False
+
+
+# --------------------------------------------------------------------------------------------
+# What a frame records of how it was rendered
+
+NOTE_PREFIX = "dqskin render "
+_NOTE_MAX = 700  # bytes: Blender keeps up to 767 of the note
+
+
+def settings_note(settings):
+    """The metadata note of frames rendered with ``settings`` (a dict of str/number/None): the prefix
+    and the settings as compact, sorted JSON. A long value (many object names) is replaced by its
+    SHA-1, so that the note fits Blender's field and still tells settings apart."""
+    settings = {k: v for k, v in settings.items() if v is not None}
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+    for key in sorted(settings, key=lambda k: -len(str(settings[k]))):
+        if len(NOTE_PREFIX) + len(text) <= _NOTE_MAX:
+            break
+        settings[key] = "sha1:" + hashlib.sha1(str(settings[key]).encode("utf-8")).hexdigest()
+        text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+    return NOTE_PREFIX + text
+
+
+def note_settings(note):
+    """The settings dict of a note made by :func:`settings_note`, else None."""
+    if not note or not note.startswith(NOTE_PREFIX):
+        return None
+    try:
+        settings = json.loads(note[len(NOTE_PREFIX):])
+    except ValueError:
+        return None
+    return settings if isinstance(settings, dict) else None
+
+
+def png_note(path):
+    """The text of the PNG ``path``'s metadata note (Blender's ``tEXt`` chunk "Note"), or None (no
+    note, not a PNG, unreadable). Reads the chunk headers only, skipping the image data."""
+    try:
+        with open(path, "rb") as stream:
+            if stream.read(8) != b"\x89PNG\r\n\x1a\n":
+                return None
+            while True:
+                head = stream.read(8)
+                if len(head) < 8:
+                    return None
+                length, kind = struct.unpack(">I4s", head)
+                if kind == b"IEND":
+                    return None
+                if kind != b"tEXt":
+                    stream.seek(length + 4, os.SEEK_CUR)
+                    continue
+                body = stream.read(length)
+                stream.seek(4, os.SEEK_CUR)
+                key, _, value = body.partition(b"\0")
+                if key == b"Note":
+                    return value.decode("latin-1")
+    except OSError:
+        return None
+
+
+def describe_notes(notes):
+    """Each distinct note of ``notes`` (a list) as a short text naming only the settings in which the
+    notes differ (``"method dqs"``), or ``"no record of its settings"`` for a frame without one."""
+    parsed = [note_settings(n) for n in notes]
+    keys = sorted({k for p in parsed if p for k in p})
+    differing = [k for k in keys if len({json.dumps(p.get(k)) for p in parsed if p}) > 1]
+    texts = []
+    for p in parsed:
+        if p is None:
+            texts.append("no record of its settings")
+        else:
+            texts.append(", ".join(f"{k} {p[k]}" if k in p else f"no {k}" for k in differing) or "the same settings")
+    return texts
 
 
 # --------------------------------------------------------------------------------------------

@@ -139,8 +139,9 @@ def skinned_meshes(scene, names=None):
 # --------------------------------------------------------------------------------------------
 # Engine and output settings
 
-def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed=0, meshes=()):
-    """Set the render engine, resolution, PNG output and neutral colour management.
+def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed=0, meshes=(), note=None):
+    """Set the render engine, resolution, PNG output and neutral colour management; with ``note``
+    (``batch.frames.settings_note``), every frame written records it in its metadata (not drawn).
 
     Workbench uses studio lighting and is deterministic; it shows the colour attribute of
     ``meshes`` when one of them has one, else material colours. Cycles runs on the CPU with a fixed
@@ -155,6 +156,9 @@ def configure(scene, engine="workbench", resolution=(320, 240), samples=16, seed
     r.pixel_aspect_x = r.pixel_aspect_y = 1.0
     r.film_transparent = False
     r.use_stamp = False
+    if note is not None:
+        r.use_stamp_note = True
+        r.stamp_note_text = note
     r.use_file_extension = True
     settings = r.image_settings
     if hasattr(settings, "media_type"):          # Blender >= 5.0

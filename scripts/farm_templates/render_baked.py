@@ -10,13 +10,16 @@ Cache modifier). It runs under the bpy module or a Blender binary:
 
 Each frame is rendered to ``.frame_NNNN.png.partial`` in DIR, loaded back by Blender (its size
 checked) and only then renamed to ``frame_NNNN.png``. ``--skip-existing`` keeps frames already
-there that decode, so a retried task renders only what is missing. On SIGTERM (a farm's
+there that decode and record the baked file's settings (its metadata note, which farm.py's bake
+set and every frame written here carries), so a retried task renders only what is missing, and a
+frame left by a job of other settings in the same folder is rendered again. On SIGTERM (a farm's
 cancel) it stops after the frame being rendered, removes that frame's partial file and exits
 143. Exit status 0 on success, 2 for bad arguments, 1 when a frame cannot be written.
 """
 import argparse
 import os
 import signal
+import struct
 import sys
 
 PROG = "render_baked.py"
@@ -61,6 +64,32 @@ def parse_range(spec):
     return list(range(first, last + 1))
 
 
+def png_note(path):
+    """The PNG's metadata note (its tEXt chunk "Note"), or None. (A copy of scripts/batch/frames.py's:
+    the worker has nothing of ours to import.)"""
+    try:
+        with open(path, "rb") as stream:
+            if stream.read(8) != b"\x89PNG\r\n\x1a\n":
+                return None
+            while True:
+                head = stream.read(8)
+                if len(head) < 8:
+                    return None
+                length, kind = struct.unpack(">I4s", head)
+                if kind == b"IEND":
+                    return None
+                if kind != b"tEXt":
+                    stream.seek(length + 4, os.SEEK_CUR)
+                    continue
+                body = stream.read(length)
+                stream.seek(4, os.SEEK_CUR)
+                key, _, value = body.partition(b"\0")
+                if key == b"Note":
+                    return value.decode("latin-1")
+    except OSError:
+        return None
+
+
 def decodes(bpy, path, width, height):
     """True when Blender reads ``path`` as an image of ``width`` x ``height`` pixels."""
     try:
@@ -97,10 +126,12 @@ def main(argv):
         r = scene.render
         width = r.resolution_x * r.resolution_percentage // 100
         height = r.resolution_y * r.resolution_percentage // 100
+        note = r.stamp_note_text if r.use_stamp_note else None
         os.makedirs(args.output, exist_ok=True)
         for i, frame in enumerate(frames, 1):
             final = os.path.join(args.output, f"frame_{frame:04d}.png")
-            if args.skip_existing and os.path.isfile(final) and decodes(bpy, final, width, height):
+            if (args.skip_existing and os.path.isfile(final) and png_note(final) == note
+                    and decodes(bpy, final, width, height)):
                 print(f"frame {i}/{len(frames)} (scene frame {frame}) kept", flush=True)
                 continue
             partial = os.path.join(args.output, f".frame_{frame:04d}.png.partial")
