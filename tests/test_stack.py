@@ -1977,11 +1977,12 @@ def test_remove_keeps_a_preserve_volume_the_user_set_after_apply(method, before)
 
 
 @pytest.mark.parametrize("change", ["roll", "bbone_rest_curve"])
-def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(addon, change):
+def test_a_rest_pose_changed_after_a_cor_apply_is_followed_without_apply_again(addon, change):
     """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR
-    tree's bone table kept the old rest (0.2 to 0.5 off, up to 21% of the mesh's diagonal) and the panel
-    said nothing. Now it says so; Apply again follows the new rest. A B-Bone's rest curve (an Edit Mode
-    value, which moves its rest joints but no bone's matrix) too."""
+    tree's bone table kept the old rest (0.2 to 0.5 off, up to 21% of the mesh's diagonal). The panel then
+    said "Apply again"; now the update that leaves Edit Mode fills the bone table again from the new rest
+    (stack_refresh.refresh_rest), and the stack deforms as a fresh Apply would. A B-Bone's
+    rest curve (an Edit Mode value, which moves its rest joints but no bone's matrix) too."""
     arm, mesh = three_bone_rig()
     pose(arm, 0.6)
     if change == "bbone_rest_curve":
@@ -1989,7 +1990,6 @@ def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(
         bpy.context.view_layer.update()
     stack.apply_to_stack(mesh, "cor")
     assert stack.rest_pose_changed(mesh) is None
-    assert "Apply again" not in _stack_panel(mesh)
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.mode_set(mode="EDIT")
     if change == "roll":
@@ -1998,15 +1998,28 @@ def test_a_rest_pose_changed_after_a_cor_apply_is_said_and_apply_again_mends_it(
         arm.data.edit_bones["b1"].bbone_curveinx = 0.4
     bpy.ops.object.mode_set(mode="OBJECT")
     bpy.context.view_layer.update()
+    assert stack.rest_pose_changed(mesh) is None
+    assert _stack_error(mesh) <= TOL
+    assert "Apply again" not in _stack_panel(mesh)
+    spare = _add_bone(arm, "spare")  # a bone no vertex names turned to Deform: no rest change (a review's case)
+    bpy.context.view_layer.update()
+    assert arm.data.bones[spare].use_deform and stack.rest_pose_changed(mesh) is None
+
+
+def test_a_rest_pose_change_only_apply_can_follow_is_said_and_apply_again_mends_it(addon):
+    """More B-Bone segments after Apply need more helpers and slots than the tree has: the bone table is not
+    refilled (a refill that failed half-way would empty the tree), and the panel says "Apply again"."""
+    arm, mesh = three_bone_rig()
+    pose(arm, 0.6)
+    stack.apply_to_stack(mesh, "cor")
+    arm.data.bones["b1"].bbone_segments = 3
+    bpy.context.view_layer.update()
     assert _stack_error(mesh) > 1e-3  # (what the panel must not keep quiet about)
     assert stack.rest_pose_changed(mesh) == arm
     assert f"The rest pose of {arm.name} changed since Apply: Apply again" in _stack_panel(mesh)
     stack.apply_to_stack(mesh, "cor")
     assert stack.rest_pose_changed(mesh) is None and _stack_error(mesh) <= TOL
     assert "Apply again" not in _stack_panel(mesh)
-    spare = _add_bone(arm, "spare")  # a bone no vertex names turned to Deform: no rest change (a review's case)
-    bpy.context.view_layer.update()
-    assert arm.data.bones[spare].use_deform and stack.rest_pose_changed(mesh) is None
 
 
 @pytest.mark.parametrize("method", ["cor", "blend"])

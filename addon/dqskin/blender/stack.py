@@ -88,8 +88,8 @@ from .modifier import above_refusal, armature_modifiers, modifier_settings, move
 
 __all__ = ("apply_to_stack", "remove_from_stack", "stack_state", "quiet_state", "meshes_of_rig", "default_centers",
            "refusal", "centers_signature", "centers_are_stale", "rest_changed", "bind_check",
-           "helpers_follow_another", "missing_parts", "armature_gone", "rest_pose_changed", "modifier_problem",
-           "upgrade_centres", "STACK_METHODS", "PROPERTY")
+           "helpers_follow_another", "missing_parts", "armature_gone", "rest_pose_changed", "bones_rest",
+           "modifier_problem", "upgrade_centres", "STACK_METHODS", "PROPERTY")
 
 STACK_METHODS = ("lbs", "dqs", "blend", "cor")
 PROPERTY = "dqskin_stack"
@@ -337,10 +337,10 @@ def centers_signature(mesh_object, armature_object):
     from . import cor as _cor
 
     return {"bind": list(_bind.signature(mesh_object, armature_object)), "rest": _rest_crc(mesh_object),
-            "settings": list(_cor.settings_of(mesh_object)), "bones": _bones_rest(armature_object)}
+            "settings": list(_cor.settings_of(mesh_object)), "bones": bones_rest(armature_object)}
 
 
-def _bones_rest(armature_object, names=None):
+def bones_rest(armature_object, names=None):
     """``[bbone.rest_signature, bone names]`` of the bones ``names`` (default: the deforming ones): what the
     CoR tree's bone table was made from. The check compares the same bones (a changed Deform set is the
     bind's change: :func:`centers_are_stale`)."""
@@ -368,7 +368,7 @@ def rest_pose_changed(mesh_object):
         return None  # (armature_gone, centers_are_stale say so)
     try:
         crc, names = signature["bones"]
-        changed = _bones_rest(arm, names)[0] != crc
+        changed = bones_rest(arm, names)[0] != crc
     except (SkinningError, ValueError, TypeError):  # a bone gone (the bind's change) or no B-Bone joints now
         return None
     return arm if changed else None

@@ -1,22 +1,24 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The CoR deformer's copied weights kept current while dqskin is installed.
+"""The CoR deformer's copied weights, and its bones' rest pose, kept current while dqskin is installed.
 
 :func:`refresh_weights`, on ``depsgraph_update_post`` and ``frame_change_post``: after Blender reported a
 geometry update of the Mesh (:mod:`dqskin.blender.freshness`, the policy the Skinner uses), the weights
 are compared with the copy's signature; when they changed, the slot attributes are written again (the
 tree is rebuilt in place when a vertex gained more influences than it has slots, never over a user's
 attribute of a slot's name), and, outside Weight Paint mode, the centres are computed again for the new
-weights. ``load_post`` gives the CoR stacks of an earlier dqskin their own centres (``stack.upgrade_centres``; so
-does the add-on's register, for the open file), brings every CoR stack of an opened file up to its weights
-(edited while the add-on was off), and applies CoR again to an overridden mesh whose library changed its mesh
-(:func:`refresh_override`); ``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an
+weights. After an update of an Armature datablock (its rest pose edited), :func:`refresh_rest` fills the
+deformer's bone table again from the new rest. ``load_post`` gives the CoR stacks of an earlier dqskin their
+own centres (``stack.upgrade_centres``; so does the add-on's register, for the open file), brings every CoR
+stack of an opened file up to its weights and its rig's rest pose (edited while the add-on was off), and
+applies CoR again to an overridden mesh whose library changed its mesh (:func:`refresh_override`);
+``blend_import_post`` (Blender 4.5 and later; in 4.2 the first update after an
 append) takes the helpers an append put in the scene out of it. :func:`register` installs these handlers
 (the add-on's register).
 """
 from ..errors import SkinningError
 from . import caches, cor_parts, freshness, gn_cor, stack
 
-__all__ = ("refresh_weights", "refresh_override", "register", "unregister")
+__all__ = ("refresh_weights", "refresh_rest", "refresh_override", "register", "unregister")
 
 _WATCHES = {}  # mesh object session_uid -> freshness.Watch of its copied weights
 _CLASHES = {}  # object key -> the attribute names refresh_weights last said were in the way
@@ -112,6 +114,51 @@ def refresh_weights(mesh_object):
     return done
 
 
+def refresh_rest(mesh_object):
+    """Fill the CoR deformer's bone table of ``mesh_object`` again from its rig's rest pose when that changed
+    since Apply (a bone moved or rolled in Edit Mode, a B-Bone's rest values, the pose applied as rest): the
+    tree kept the old rest and deformed 0.2 to 0.5 off until Apply again. The centres depend on the mesh
+    and its weights only, so they stay. Returns "rest", or None when nothing was written: no such stack,
+    the rest unchanged, linked mesh data, or a change only Apply mends (bones, B-Bone segments or weights
+    changed, a helper gone); the panel then keeps saying "Apply again"."""
+    arm = stack.rest_pose_changed(mesh_object)
+    if arm is None:
+        return None
+    record = stack.quiet_state(mesh_object)
+    cor = record["cor"]
+    mesh = mesh_object.data
+    if cor.get("engine") != "nodes" or mesh.library is not None or mesh.override_library is not None:
+        return None
+    import bpy
+
+    group = bpy.data.node_groups.get(cor.get("group") or "")
+    collection = bpy.data.collections.get(cor.get("collection") or "")
+    helpers = [bpy.data.objects.get(name) for name in cor.get("helpers") or ()]
+    if group is None or collection is None or not all(h is not None and cor_parts.own_helper(h, arm) for h in helpers):
+        return None
+    names = cor["signature"]["bones"][1]
+    bones = [arm.data.bones[name] for name in names]
+    virtual = cor_parts.virtual_bones(arm, bones)
+    # The same virtual bones as the tree's helpers, in order (B-Bone segments unchanged): else only Apply can
+    # rebuild it (a refill that failed half-way would leave the tree empty).
+    if [h[cor_parts.HELPER_TAG] for h in helpers] != [f"{name}/{joint}" for name, joint, _s, _m in virtual]:
+        return None
+    try:
+        reason, _raw = stack.bind_check(mesh_object, arm, cor["weights"], freshness.Watch())
+    except ValueError:  # (Edit Mode of the mesh)
+        return None
+    if reason is not None:
+        return None  # (the weights' refresh, or Apply, comes first)
+    table = cor_parts.bone_table(mesh_object, collection, cor.get("table"))
+    cor["table"] = table.name
+    gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_rows(virtual), helpers, cor["slots"], table=table,
+                                 center_attribute=cor_parts.center_attribute(cor.get("attribute")))
+    cor["signature"]["bones"] = stack.bones_rest(arm, names)
+    stack.save_record(mesh_object, record)
+    mesh.update_tag()
+    return "rest"
+
+
 def _centres_with_progress(mesh_object, arm):
     """:func:`stack.default_centers` from a handler (a weight edit, a file opening): the window's progress
     cursor while they are computed, in the interface, and a console line when it took a second or more
@@ -146,12 +193,33 @@ def _on_update(scene, depsgraph=None):
         if count != _OBJECT_COUNT[0]:
             _OBJECT_COUNT[0] = count
             _on_import()
-    if _busy[0] or depsgraph is None or not depsgraph.id_type_updated('MESH'):
+    if _busy[0] or depsgraph is None:
+        return
+    if depsgraph.id_type_updated('ARMATURE'):  # a rest pose edited (a pose change updates the object only)
+        rigs = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Armature)}
+        if rigs:
+            _follow_rest(rigs)
+    if not depsgraph.id_type_updated('MESH'):
         return
     meshes = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Mesh) and u.is_updated_geometry}
     if not meshes:
         return
     _refresh_stacks(meshes)
+
+
+def _follow_rest(rigs=None):
+    """:func:`refresh_rest` of every object with a stack record whose Armature modifier's rig has its data in
+    ``rigs`` (all, when None), from a handler (one console line on a failure)."""
+    import bpy
+
+    objects = []
+    for obj in bpy.data.objects:
+        if obj.type != "MESH" or stack.PROPERTY not in obj.keys():
+            continue
+        if rigs is None or any(m.type == "ARMATURE" and m.object is not None and m.object.data in rigs
+                               for m in obj.modifiers):
+            objects.append(obj)
+    _guarded(objects, refresh_rest, "could not follow its rig's new rest pose")
 
 
 def _on_load(*_args):
@@ -163,6 +231,7 @@ def _on_load(*_args):
 
     _upgrade()
     _refresh_stacks()
+    _follow_rest()
     _on_import()
     _OBJECT_COUNT[0] = len(bpy.data.objects)  # (4.2's update handler need not do it again)
     _guarded([o for o in bpy.data.objects if o.type == "MESH" and o.override_library is not None], refresh_override,
