@@ -532,3 +532,31 @@ def test_the_baked_copy_of_an_overridden_mesh_plays_the_cache_alone_after_a_reop
     assert [m.type for m in copy.modifiers] == ['MESH_CACHE'], [m.name for m in copy.modifiers]
     bpy.context.scene.frame_set(19)
     np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("target", ['SHAPE_KEYS', 'PC2'])
+def test_a_linked_character_bakes_to_a_local_copy(addon, tmp_path, target):
+    """A mesh linked from a library (no override) baked, then its last step looked the mesh up by
+    ``name_full`` ("name [character.blend]"), which ``bpy.data.objects`` cannot find: "an internal error",
+    a traceback, and the bake thrown away (a probe). The bake's copy is local and plays the frames."""
+    import dqskin
+
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    rig = candy_wrapper(bpy)
+    save_character_library(bpy, tmp_path / "character.blend", rig["objects"])
+    dqskin.unregister()
+    dqskin.register()
+    with bpy.data.libraries.load(str(tmp_path / "character.blend"), link=True) as (_src, dst):
+        dst.collections = ["Character"]
+    bpy.context.scene.collection.children.link(bpy.data.collections["Character"])
+    mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.library is not None)
+    bpy.context.scene.frame_set(19)
+    expected = skin(mesh, "dqs")
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    activate(bpy, mesh)
+    assert bpy.ops.dqskin.bake(target=target, frame_start=1, frame_end=37) == {'FINISHED'}
+    copy = next(o for o in bpy.data.objects if o.type == 'MESH' and o.library is None and o.name.startswith(mesh.name))
+    bpy.context.scene.frame_set(19)
+    np.testing.assert_allclose(_evaluated_positions(bpy, copy), expected, atol=1e-5)

@@ -269,6 +269,8 @@ class Baker:
         self.scene = scene
         self.mesh_name = mesh_object.name_full
         self.mesh_name_short = mesh_object.name
+        # bpy.data.objects[name_full] finds no linked object ("name [lib.blend]"): (name, library path) does.
+        self._key = (mesh_object.name, mesh_object.library.filepath if mesh_object.library else None)
         self.frame_start, self.frame_end = int(frame_start), int(frame_end)
         self.target = target
         self.add_copy = add_copy
@@ -380,12 +382,16 @@ class Baker:
             points.foreach_set("interpolation", interpolation)
             fcurve.update()
 
+    def mesh_object(self):
+        """The mesh object being baked (local or linked), or None when it was deleted."""
+        return bpy.data.objects.get(self._key)
+
     def finish(self):
         """Close the file, add the playing copy; returns the copy (or None)."""
         while self.step():
             pass
         self._restore_frame()
-        mesh_object = bpy.data.objects[self.mesh_name]
+        mesh_object = self.mesh_object()
         if self.writer is not None:
             self.writer.close()
             self.writer = None

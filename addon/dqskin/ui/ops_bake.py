@@ -125,7 +125,7 @@ class DQSKIN_OT_bake(Operator):
         return bakers
 
     def _finished(self, context, baker):
-        mesh_name = bpy.data.objects[baker.mesh_name].name
+        mesh_name = baker.mesh_name_short
         copy = baker.finish()
         where = baker.filepath if self.target == 'PC2' else "shape keys"
         made = f", played by '{copy.name}'" if copy is not None else ""
@@ -182,8 +182,7 @@ class DQSKIN_OT_bake(Operator):
         if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
             self._cancel_all()
             self._end(context)
-            names = ", ".join(bpy.data.objects[b.mesh_name].name for b in self._bakers
-                              if b.mesh_name in bpy.data.objects)
+            names = ", ".join(b.mesh_name_short for b in self._bakers if b.mesh_object() is not None)
             self.report({'WARNING'}, f"{names}: bake cancelled, nothing was kept")
             return {'CANCELLED'}
         if event.type != 'TIMER':
