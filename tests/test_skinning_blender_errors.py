@@ -48,6 +48,18 @@ def test_not_a_mesh(bpy, skinning):
         skinning.skin(arm)
 
 
+def test_a_deleted_object_is_a_skinning_error(bpy, skinning):
+    """A script kept a reference to an object it then deleted: skin() raised a raw ReferenceError (a probe)."""
+    import dqskin
+
+    arm, mesh = two_bone_cylinder(bpy)
+    skinning.skin(mesh)  # (a Skinner cached for it)
+    bpy.data.objects.remove(mesh)
+    for call in (dqskin.skin, dqskin.skin_normals):
+        with pytest.raises(skinning.SkinningError, match="the object was deleted"):
+            call(mesh)
+
+
 def test_mesh_without_vertex_groups(bpy, skinning):
     arm, mesh = two_bone_cylinder(bpy)
     mesh.vertex_groups.clear()

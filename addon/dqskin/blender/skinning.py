@@ -495,6 +495,12 @@ def _same_object(held, obj):
 
 
 def _cached_skinner(mesh_object, method, blend_group, weight_check):
+    try:
+        mesh_object.as_pointer()
+    except ReferenceError:  # (a Python reference to an object since deleted)
+        raise SkinningError("the object was deleted: get it again from bpy.data.objects") from None
+    except AttributeError:
+        pass  # (not a Blender object: the checks below say what it must be)
     _check_weight_check(weight_check, mesh_object)
     key = (getattr(mesh_object, "session_uid", id(mesh_object)), _check_method(method, mesh_object), blend_group)
     skinner = _SKINNERS.get(key)
