@@ -2047,6 +2047,16 @@ def test_the_user_changing_the_modifiers_around_dqskins_is_said(addon, method):
     assert expected in _stack_panel(mesh)
     stack.apply_to_stack(mesh, method, blend_group="mix" if method == "blend" else None)
     assert [m.name for m in mesh.modifiers][-1] == "Subdivision" and stack.modifier_problem(mesh) is None
+    # Moved above the Armature modifier (a probe: the panel said nothing, and Apply refuses such a stack).
+    while list(mesh.modifiers).index(subsurf) > 0:
+        with bpy.context.temp_override(object=mesh, active_object=mesh):
+            bpy.ops.object.modifier_move_up(modifier=subsurf.name)
+    expected = f"Modifier 'Subdivision' sits above 'Armature' and changes the mesh '{added}' deforms"
+    assert stack.modifier_problem(mesh).startswith(expected), stack.modifier_problem(mesh)
+    assert expected in _stack_panel(mesh)
+    subsurf.show_viewport = False  # (off: it changes nothing)
+    assert stack.modifier_problem(mesh) is None
+    mesh.modifiers.remove(subsurf)
     mesh.modifiers.remove(mesh.modifiers[added])
     assert f"Its modifier '{added}' was removed: Apply Again, or Remove" in _stack_panel(mesh)
     assert stack.remove_from_stack(mesh)

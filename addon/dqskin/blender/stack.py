@@ -377,9 +377,11 @@ def rest_pose_changed(mesh_object):
 def modifier_problem(mesh_object):
     """One line when the user's modifier stack no longer holds what dqskin put there as it put it, else
     None: a modifier dqskin added was removed by hand (CoR: the Armature modifier stays off, so the mesh
-    stood still; the blend: it rendered LBS), or a modifier now sits between the Armature modifier and the
+    stood still; the blend: it rendered LBS), a modifier now sits between the Armature modifier and the
     one dqskin added after it (the CoR tree or the blend's second Armature modifier then works on another
-    mesh than the Armature modifier's input). Cheap: names and order only."""
+    mesh than the Armature modifier's input), or above the Armature modifier (shown in the viewport, as
+    Apply's ``above_refusal`` counts them: the CoR tree then deforms a subdivided mesh by attributes made
+    for the rest mesh, 1.8% of the diagonal off). Cheap: names and order only."""
     record = quiet_state(mesh_object)
     if not record or not record.get("added"):
         return None
@@ -397,6 +399,10 @@ def modifier_problem(mesh_object):
     if between:
         return (f"Modifier '{between[0]}' sits between '{mod.name}' and '{names[first]}', which then deform "
                 f"another mesh: move it below '{names[first]}' (Apply Again does)")
+    above = [m.name for m in modifiers[:names.index(mod.name)] if m.show_viewport and m.name not in record["added"]]
+    if above:  # (what Apply refuses: above_refusal)
+        return (f"Modifier '{above[0]}' sits above '{mod.name}' and changes the mesh '{names[first]}' deforms, "
+                f"which dqskin does not reproduce: move it below '{names[first]}', or apply it")
     return None
 
 
