@@ -305,14 +305,17 @@ def frame_note(label, method, skinner="dqskin", methods=None, blend_group=None, 
         "source": label, "method": method, "skinner": skinner,
         "methods": _listed(methods) if method == "compare" else None,
         "blend_group": blend_group if method == "blend" else None,
-        "objects": _listed(objects), "engine": engine,
+        "objects": _listed(objects, sort=True), "engine": engine,  # (the order of --methods shows; of --objects not)
         "samples": samples if engine == "cycles" else None, "seed": seed if engine == "cycles" else None,
         "camera": camera,
     })
 
 
-def _listed(names):
-    return ",".join(n.strip() for n in names.split(",") if n.strip()) if names else None
+def _listed(names, sort=False):
+    if not names:
+        return None
+    listed = [n.strip() for n in names.split(",") if n.strip()]
+    return ",".join(sorted(listed) if sort else listed)
 
 
 def missing_frames(out_dir, frames, resolution, note, log=print):

@@ -731,6 +731,31 @@ def test_frames_record_their_settings_so_skip_existing_and_assemble_never_mix_me
     assert (out / "contact_sheet.png").is_file()
 
 
+def test_a_long_note_fits_what_blender_writes_and_a_retry_keeps_its_frames(blends, tmp_path):
+    """Blender writes at most 511 bytes of the note into a PNG: a note of a long non-ASCII file name
+    (JSON escapes each such character to 6 bytes) came back cut, and --skip-existing rendered every frame
+    again on every retry (a review)."""
+    _load_render_script()
+    from batch import frames as bf
+
+    for settings in ({"source": "Ж" * 96, "method": "dqs"}, {"objects": ",".join(["arm"] * 400), "method": "lbs"}):
+        note = bf.settings_note(settings)
+        assert len(note.encode("latin-1")) <= 500 and bf.note_settings(note)["method"] == settings["method"]
+    assert bf.settings_note({"source": "Ж" * 96}) != bf.settings_note({"source": "Ж" * 95})
+    shot = tmp_path / ("Сцена_" * 16 + ".blend")
+    shutil.copy(blends["tiny"], shot)
+    args = (shot, "--skinner", "modifier", "--method", "lbs", "--frames", "1", *TINY, "-o", tmp_path / "out",
+            "--no-sheet", "--no-animation", "--skip-existing")
+    first = run_script(RENDER, *args)
+    assert first.returncode == 0 and _rendered_frames(first.stdout) == [1], first.stdout + first.stderr
+    again = run_script(RENDER, *args)
+    assert again.returncode == 0 and _rendered_frames(again.stdout) == [], again.stdout
+    assert "1 of 1 frames already complete, kept" in again.stdout
+    # A frame of an older dqskin (no note) beside one of this run's: the text names this run's settings.
+    texts = bf.describe_notes([None, bf.png_note(tmp_path / "out" / "frame_0001.png")])
+    assert texts == ["no record of its settings", "method lbs, skinner modifier, engine workbench"], texts
+
+
 def _own_lines(stderr):
     """The script's own lines on stderr (a headless Blender adds EGL warnings of its own)."""
     return [line for line in stderr.splitlines() if line.startswith("render.py")]

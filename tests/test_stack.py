@@ -1976,26 +1976,34 @@ def test_remove_keeps_a_preserve_volume_the_user_set_after_apply(method, before)
     assert mod.use_deform_preserve_volume == before
 
 
-@pytest.mark.parametrize("change", ["roll", "bbone_rest_curve"])
+@pytest.mark.parametrize("change", ["roll", "bbone_rest_curve", "bbone_moved", "bbone_curved_mapping"])
 def test_a_rest_pose_changed_after_a_cor_apply_is_followed_without_apply_again(addon, change):
     """A probe moved a bone in Edit Mode (or rolled one, or applied the pose as rest) after Apply: the CoR
     tree's bone table kept the old rest (0.2 to 0.5 off, up to 21% of the mesh's diagonal). The panel then
     said "Apply again"; now the update that leaves Edit Mode fills the bone table again from the new rest
     (stack_refresh.refresh_rest), and the stack deforms as a fresh Apply would. A B-Bone's
-    rest curve (an Edit Mode value, which moves its rest joints but no bone's matrix) too."""
+    rest curve (an Edit Mode value, which moves its rest joints but no bone's matrix) too; a moved B-Bone,
+    or a curved one with Curved vertex mapping, splits its weights over its joints anew (a review: the
+    refilled table alone left them 6% of the diagonal off, and the panel quiet)."""
     arm, mesh = three_bone_rig()
     pose(arm, 0.6)
-    if change == "bbone_rest_curve":
+    if change.startswith("bbone"):
         arm.data.bones["b1"].bbone_segments = 3
+        if change == "bbone_curved_mapping":
+            arm.data.bones["b1"].bbone_mapping_mode = 'CURVED'
         bpy.context.view_layer.update()
     stack.apply_to_stack(mesh, "cor")
     assert stack.rest_pose_changed(mesh) is None
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.mode_set(mode="EDIT")
+    bpy.context.view_layer.update()  # (updates in Edit Mode: its bones are not the rest yet, nothing follows)
     if change == "roll":
         arm.data.edit_bones["b2"].roll = 0.7
+    elif change == "bbone_moved":
+        arm.data.edit_bones["b1"].head.x += 0.15
     else:
         arm.data.edit_bones["b1"].bbone_curveinx = 0.4
+    bpy.context.view_layer.update()
     bpy.ops.object.mode_set(mode="OBJECT")
     bpy.context.view_layer.update()
     assert stack.rest_pose_changed(mesh) is None
@@ -2004,6 +2012,27 @@ def test_a_rest_pose_changed_after_a_cor_apply_is_followed_without_apply_again(a
     spare = _add_bone(arm, "spare")  # a bone no vertex names turned to Deform: no rest change (a review's case)
     bpy.context.view_layer.update()
     assert arm.data.bones[spare].use_deform and stack.rest_pose_changed(mesh) is None
+
+
+def test_the_rest_pose_is_checked_only_after_updates_that_can_change_it(addon, monkeypatch):
+    """The rest check (2 ms a stack on Rigify) ran at every update of the Armature datablock: the active
+    bone, a display setting, and every frame of Armature data keyed or driven (a review)."""
+    from dqskin.blender import stack_refresh
+
+    arm, mesh = three_bone_rig()
+    stack.apply_to_stack(mesh, "cor")
+    calls = []
+    monkeypatch.setattr(stack_refresh, "refresh_rest", lambda obj: calls.append(obj.name))
+    arm.data.bones.active = arm.data.bones["b1"]
+    arm.data.display_type = 'STICK'
+    bpy.context.view_layer.update()
+    arm.data.keyframe_insert("pose_position", frame=1)
+    for frame in range(1, 6):
+        bpy.context.scene.frame_set(frame)
+    assert calls == []
+    arm.data.bones["b1"].bbone_curveinx = 0.2  # (a B-Bone rest value: checked)
+    bpy.context.view_layer.update()
+    assert calls == [mesh.name]
 
 
 def test_a_rest_pose_change_only_apply_can_follow_is_said_and_apply_again_mends_it(addon):

@@ -137,7 +137,7 @@ def complete_frame(path, width, height):
 # What a frame records of how it was rendered
 
 NOTE_PREFIX = "dqskin render "
-_NOTE_MAX = 700  # bytes: Blender keeps up to 767 of the note
+_NOTE_MAX = 500  # bytes: Blender keeps 767 of the note, but writes at most 511 of them into a PNG
 
 
 def settings_note(settings):
@@ -193,10 +193,13 @@ def png_note(path):
 
 def describe_notes(notes):
     """Each distinct note of ``notes`` (a list) as a short text naming only the settings in which the
-    notes differ (``"method dqs"``), or ``"no record of its settings"`` for a frame without one."""
+    notes differ (``"method dqs"``), or ``"no record of its settings"`` for a frame without one; where
+    the notes differ only by having one, the main settings (method, skinner, engine)."""
     parsed = [note_settings(n) for n in notes]
     keys = sorted({k for p in parsed if p for k in p})
     differing = [k for k in keys if len({json.dumps(p.get(k)) for p in parsed if p}) > 1]
+    if not differing:
+        differing = [k for k in ("method", "skinner", "engine") if k in keys]
     texts = []
     for p in parsed:
         if p is None:

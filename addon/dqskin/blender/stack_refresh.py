@@ -117,10 +117,11 @@ def refresh_weights(mesh_object):
 def refresh_rest(mesh_object):
     """Fill the CoR deformer's bone table of ``mesh_object`` again from its rig's rest pose when that changed
     since Apply (a bone moved or rolled in Edit Mode, a B-Bone's rest values, the pose applied as rest): the
-    tree kept the old rest and deformed 0.2 to 0.5 off until Apply again. The centres depend on the mesh
-    and its weights only, so they stay. Returns "rest", or None when nothing was written: no such stack,
-    the rest unchanged, linked mesh data, or a change only Apply mends (bones, B-Bone segments or weights
-    changed, a helper gone); the panel then keeps saying "Apply again"."""
+    tree kept the old rest and deformed 0.2 to 0.5 off until Apply again. The slot weights are split over
+    B-Bone joints again (the split follows the B-Bone's rest shape); the centres depend on the mesh and
+    its weights only, so they stay. Returns "rest", or None when nothing was written: no such stack, the
+    rest unchanged, linked mesh data, or a change only Apply mends (bones, B-Bone segments, slot count or
+    weights changed, a helper gone); the panel then keeps saying "Apply again"."""
     arm = stack.rest_pose_changed(mesh_object)
     if arm is None:
         return None
@@ -149,10 +150,16 @@ def refresh_rest(mesh_object):
         return None
     if reason is not None:
         return None  # (the weights' refresh, or Apply, comes first)
+    # A B-Bone's weight is split between the joints around each vertex's rest position: a moved or curved
+    # B-Bone splits it anew (the same slot count, or only Apply can rebuild the tree).
+    indices, weights, _signature = cor_parts.bind_slots(mesh_object, arm, bones)
+    if indices.shape[1] != cor.get("slots"):
+        return None
     table = cor_parts.bone_table(mesh_object, collection, cor.get("table"))
     cor["table"] = table.name
     gn_cor.refill_cor_slot_group(group, arm, cor_parts.rest_rows(virtual), helpers, cor["slots"], table=table,
                                  center_attribute=cor_parts.center_attribute(cor.get("attribute")))
+    cor["slot_attributes"] = cor_parts.write_slots(mesh, indices, weights)
     cor["signature"]["bones"] = stack.bones_rest(arm, names)
     stack.save_record(mesh_object, record)
     mesh.update_tag()
@@ -183,9 +190,17 @@ def _centres_with_progress(mesh_object, arm):
     return centres
 
 
-def _on_update(scene, depsgraph=None):
-    """depsgraph_update_post / frame_change_post: refresh the copied weights of each updated Mesh's
-    CoR stacks (freshness's handler, first in line, has counted the update already)."""
+def _on_frame(scene, depsgraph=None):
+    """frame_change_post: :func:`_on_update` without the rest pose check (a frame change poses a rig; it
+    does not edit its rest, and Armature data keyed or driven would run the check every frame)."""
+    _on_update(scene, depsgraph, rest=False)
+
+
+def _on_update(scene, depsgraph=None, rest=True):
+    """depsgraph_update_post: refresh the copied weights of each updated Mesh's CoR stacks (freshness's
+    handler, first in line, has counted the update already); with ``rest``, follow the rest pose of each
+    Armature whose data had a geometry update (an Edit Mode exit, a B-Bone rest value; not the active
+    bone nor a display setting)."""
     import bpy
 
     if not _busy[0] and not hasattr(bpy.app.handlers, "blend_import_post"):
@@ -195,8 +210,9 @@ def _on_update(scene, depsgraph=None):
             _on_import()
     if _busy[0] or depsgraph is None:
         return
-    if depsgraph.id_type_updated('ARMATURE'):  # a rest pose edited (a pose change updates the object only)
-        rigs = {u.id.original for u in depsgraph.updates if isinstance(u.id, bpy.types.Armature)}
+    if rest and depsgraph.id_type_updated('ARMATURE'):  # a rest pose edited (a pose updates the object only)
+        rigs = {u.id.original for u in depsgraph.updates
+                if isinstance(u.id, bpy.types.Armature) and u.is_updated_geometry}
         if rigs:
             _follow_rest(rigs)
     if not depsgraph.id_type_updated('MESH'):
@@ -216,8 +232,8 @@ def _follow_rest(rigs=None):
     for obj in bpy.data.objects:
         if obj.type != "MESH" or stack.PROPERTY not in obj.keys():
             continue
-        if rigs is None or any(m.type == "ARMATURE" and m.object is not None and m.object.data in rigs
-                               for m in obj.modifiers):
+        if any(m.type == "ARMATURE" and m.object is not None and (rigs is None or m.object.data in rigs)
+               and m.object.mode != "EDIT" for m in obj.modifiers):  # (in Edit Mode its bones are not updated)
             objects.append(obj)
     _guarded(objects, refresh_rest, "could not follow its rig's new rest pose")
 
@@ -331,8 +347,7 @@ def _handlers():
         import bpy
         from bpy.app.handlers import persistent
 
-        handler = persistent(_on_update)
-        _HANDLERS = (("depsgraph_update_post", handler), ("frame_change_post", handler),
+        _HANDLERS = (("depsgraph_update_post", persistent(_on_update)), ("frame_change_post", persistent(_on_frame)),
                      ("load_post", persistent(_on_load)))
         if hasattr(bpy.app.handlers, "blend_import_post"):
             _HANDLERS += (("blend_import_post", persistent(_on_import)),)
