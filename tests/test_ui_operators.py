@@ -93,6 +93,30 @@ def test_apply_to_stack_warns_when_nothing_will_move(addon, capfd, case):
     assert "nothing will move" not in capfd.readouterr().out
 
 
+@pytest.mark.parametrize("method", ['DQS', 'COR'])
+def test_apply_to_stack_warns_of_a_nan_pose(addon, capfd, method):
+    """A probe gave a bone a NaN pose quaternion: Bind and Compare refuse it, and Apply to Stack said
+    "in the modifier stack" while the evaluated mesh was NaN. It still applies (the pose is the user's to
+    fix), and warns, naming the bone."""
+    bpy = addon
+    rig = candy_wrapper(bpy)
+    mesh, arm = rig["mesh"], rig["armature"]
+    bone = next(b.name for b in arm.data.bones if b.use_deform)
+    arm.pose.bones[bone].rotation_mode = 'QUATERNION'
+    arm.pose.bones[bone].rotation_quaternion = (float("nan"), 0.0, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    activate(bpy, mesh)
+    capfd.readouterr()
+    assert bpy.ops.dqskin.apply_to_stack(method=method) == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert f"in the modifier stack ({method.lower()}), but bone '{bone}'" in out and "non-finite pose" in out, out
+    arm.pose.bones[bone].rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    capfd.readouterr()
+    assert bpy.ops.dqskin.apply_to_stack(method=method) == {'FINISHED'}
+    assert "non-finite pose" not in capfd.readouterr().out
+
+
 @pytest.mark.parametrize("method", ['LBS', 'COR'])
 def test_first_bind_keeps_a_method_chosen_before_it(addon, method):
     """A method picked before the first bind is the user's choice: Bind keeps it (and, for CoR,

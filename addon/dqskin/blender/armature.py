@@ -28,6 +28,7 @@ from ..errors import SkinningError
 
 __all__ = (
     "deforming_bone_names",
+    "non_finite_pose_bone",
     "target_to_armature",
     "is_rigid",
     "deform_matrices",
@@ -45,6 +46,21 @@ def _matrices(collection, prop):
     collection.foreach_get(prop, flat)
     # foreach_get yields column-major 4x4 blocks; transpose to mathutils' row-major.
     return flat.reshape(n, 4, 4).transpose(0, 2, 1).astype(np.float64)
+
+
+def non_finite_pose_bone(armature_object, depsgraph=None):
+    """The name of the first deforming bone whose evaluated pose matrix holds NaN or Inf, else None."""
+    import bpy
+
+    if depsgraph is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    posed = armature_object.evaluated_get(depsgraph)
+    if posed.pose is None:
+        return None
+    bones = armature_object.data.bones
+    bad = ~np.isfinite(_matrices(posed.pose.bones, "matrix")).all(axis=(1, 2))
+    bad &= np.array([bones[pb.name].use_deform for pb in posed.pose.bones], dtype=bool)  # (one-off, not per frame)
+    return posed.pose.bones[int(np.argmax(bad))].name if bad.any() else None
 
 
 def deforming_bone_names(armature_object):

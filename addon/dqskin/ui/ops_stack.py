@@ -72,6 +72,20 @@ def _nothing_moves(mesh_object):
     return None
 
 
+def _bad_pose(mesh_object):
+    """That a deforming bone of ``mesh_object``'s rig has a NaN or Inf pose now (the stack then deforms the
+    mesh to NaN, as Blender's own modifier would), else None: what Bind and Compare refuse."""
+    from ..blender import armature as bridge_armature
+
+    for mod in mesh_object.modifiers:
+        if mod.type == 'ARMATURE' and mod.object is not None and mod.object.type == 'ARMATURE':
+            bone = bridge_armature.non_finite_pose_bone(mod.object)
+            if bone is not None:
+                return (f"bone '{bone}' of {mod.object.name} has a non-finite pose (NaN or Inf), so the mesh "
+                        "deforms to nothing you can see: fix its transform, constraints or drivers")
+    return None
+
+
 def _method_of(operator, mesh_object):
     settings = getattr(mesh_object, "dqskin", None)
     if operator.method != 'SETTINGS':
@@ -127,7 +141,7 @@ class DQSKIN_OT_apply_to_stack(Operator):
             changed.append(mesh_object)
             if settings is not None and settings.preview:
                 settings.preview = False  # the Live Preview's stack is now kept for good
-            idle = _nothing_moves(mesh_object)
+            idle = _nothing_moves(mesh_object) or _bad_pose(mesh_object)
             if idle:  # (LBS, DQS and the blend are Blender's modifiers: they take such a mesh without a word)
                 self.report({'WARNING'}, f"{mesh_object.name}: in the modifier stack ({method}), but {idle}")
                 return None
