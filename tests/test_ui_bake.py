@@ -498,15 +498,10 @@ def test_bake_of_a_mesh_with_dqskin_in_its_stack_plays_the_cache_once(addon, rig
     assert stack.stack_state(mesh) is not None            # the original keeps its stack
 
 
-@pytest.mark.parametrize("method", ['DQS', 'COR'])
-def test_the_baked_copy_of_an_overridden_mesh_plays_the_cache_alone_after_a_reopen(addon, tmp_path, method):
-    """The copy of a library override was an override too: reopened, it had its library's Armature
-    modifier back after the Mesh Cache, and deformed the baked positions a second time (the farm's
-    --bake path renders such a copy). The copy is a plain local object: only the cache, after a reopen."""
+def _link_character(bpy, tmp_path):
+    """The candy wrapper saved as a library (collection "Character") and linked into a fresh file: the
+    Character collection is then in bpy.data, in no scene yet."""
     import dqskin
-
-    bpy = addon
-    from dqskin.blender.skinning import skin
 
     rig = candy_wrapper(bpy)
     save_character_library(bpy, tmp_path / "character.blend", rig["objects"])
@@ -514,6 +509,17 @@ def test_the_baked_copy_of_an_overridden_mesh_plays_the_cache_alone_after_a_reop
     dqskin.register()
     with bpy.data.libraries.load(str(tmp_path / "character.blend"), link=True) as (_src, dst):
         dst.collections = ["Character"]
+
+
+@pytest.mark.parametrize("method", ['DQS', 'COR'])
+def test_the_baked_copy_of_an_overridden_mesh_plays_the_cache_alone_after_a_reopen(addon, tmp_path, method):
+    """The copy of a library override was an override too: reopened, it had its library's Armature
+    modifier back after the Mesh Cache, and deformed the baked positions a second time (the farm's
+    --bake path renders such a copy). The copy is a plain local object: only the cache, after a reopen."""
+    bpy = addon
+    from dqskin.blender.skinning import skin
+
+    _link_character(bpy, tmp_path)
     bpy.data.collections["Character"].override_hierarchy_create(bpy.context.scene, bpy.context.view_layer,
                                                                 do_fully_editable=True)
     mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.override_library is not None)
@@ -539,17 +545,10 @@ def test_a_linked_character_bakes_to_a_local_copy(addon, tmp_path, target):
     """A mesh linked from a library (no override) baked, then its last step looked the mesh up by
     ``name_full`` ("name [character.blend]"), which ``bpy.data.objects`` cannot find: "an internal error",
     a traceback, and the bake thrown away (a probe). The bake's copy is local and plays the frames."""
-    import dqskin
-
     bpy = addon
     from dqskin.blender.skinning import skin
 
-    rig = candy_wrapper(bpy)
-    save_character_library(bpy, tmp_path / "character.blend", rig["objects"])
-    dqskin.unregister()
-    dqskin.register()
-    with bpy.data.libraries.load(str(tmp_path / "character.blend"), link=True) as (_src, dst):
-        dst.collections = ["Character"]
+    _link_character(bpy, tmp_path)
     bpy.context.scene.collection.children.link(bpy.data.collections["Character"])
     mesh = next(o for o in bpy.data.objects if o.type == 'MESH' and o.library is not None)
     bpy.context.scene.frame_set(19)
