@@ -506,21 +506,24 @@ def command_bake_task(args):
 def _bake(args, staging_folders):
     import bpy
     from batch import camera, cancel
+    from batch import frames as bf
     from batch import scene as setup
     from dqskin.blender import bake as bake_module
 
     render_script = _load_script("render")
     first, last = parse_frame_range(args.frames)
     label, scene, meshes = render_script.open_source(args.source)
+    blend = bf.file_digest(bpy.data.filepath) if meshes is None else None  # (as render.py records it)
     meshes = meshes or setup.skinned_meshes(scene)
     if not meshes:
         raise FarmError(f"{label}: no mesh with an Armature modifier; nothing to bake")
     resolution = render_script.parse_resolution(args.resolution)
-    keep_camera = scene.camera is not None
+    keep_camera = render_script.keeps_camera(scene, args.method, None)
     # As render.py, through batch.scene; the note is what the worker's frames record of their settings
     # (render.py's --assemble and the worker's --skip-existing read it back).
     setup.configure(scene, args.engine, resolution, meshes=meshes,
-                    note=render_script.frame_note(label, args.method, engine=args.engine))
+                    note=render_script.frame_note(label, args.method, engine=args.engine,
+                                                  camera="scene" if keep_camera else "auto", blend=blend))
     stage = setup.prepare(scene, meshes, args.method, "dqskin")
     if not keep_camera:                    # as render.py: framed on what is shown, whole range
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),

@@ -295,27 +295,29 @@ def assemble(out_dir, frames, fps, sheet=True, animation=True, log=print, strict
 
 # --------------------------------------------------------------------------------------------
 
-def frame_note(label, method, skinner="dqskin", methods=None, blend_group=None, objects=None,
-               engine="workbench", samples=16, seed=0, camera=None):
+def frame_note(label, method, skinner="dqskin", methods=(), blend_group=None, objects=None,
+               engine="workbench", samples=16, seed=0, camera="auto", blend=None):
     """What each frame records of how it was rendered (``batch.frames.settings_note``): the settings
-    that change what a frame shows, other than its size (a frame of another size is never kept).
-    The output folder, the frames and the shard are not among them: a job's shards and retries agree.
-    farm.py's bake records the same for the frames its worker renders."""
+    that change what a frame shows, other than its size (a frame of another size is never kept), as
+    resolved (``methods`` the compared ones, ``camera`` "scene" or "auto"; a default spelt out is the
+    same setting), and ``blend``, the .blend's ``file_digest`` (another file of the same name, or the
+    file edited since, is another source). The output folder, the frames and the shard are not among
+    them: a job's shards and retries agree. farm.py's bake records the same for its worker's frames."""
     return bf.settings_note({
-        "source": label, "method": method, "skinner": skinner,
-        "methods": _listed(methods) if method == "compare" else None,
+        "source": label, "file": blend, "method": method, "skinner": skinner,
+        "methods": ",".join(methods) if method == "compare" else None,
         "blend_group": blend_group if method == "blend" else None,
-        "objects": _listed(objects, sort=True), "engine": engine,  # (the order of --methods shows; of --objects not)
+        "objects": ",".join(sorted({n.strip() for n in objects.split(",") if n.strip()})) if objects else None,
+        "engine": engine,
         "samples": samples if engine == "cycles" else None, "seed": seed if engine == "cycles" else None,
         "camera": camera,
     })
 
 
-def _listed(names, sort=False):
-    if not names:
-        return None
-    listed = [n.strip() for n in names.split(",") if n.strip()]
-    return ",".join(sorted(listed) if sort else listed)
+def keeps_camera(scene, method, camera):
+    """Whether the render keeps the scene's camera (``--camera``; by default the file's own, except for
+    compare: its DQS copy stands beside the mesh), else frames its own."""
+    return camera == "scene" or (camera is None and scene.camera is not None and method != "compare")
 
 
 def missing_frames(out_dir, frames, resolution, note, log=print):
@@ -361,6 +363,7 @@ def _mixed_frames(out_dir, frames, paths):
 
 
 def run(args, log=print):
+    import bpy
     from batch import camera, scene as setup
 
     resolution = parse_resolution(args.resolution)
@@ -384,8 +387,14 @@ def run(args, log=print):
                  strict=True)
         return EXIT_OK
 
-    record = frame_note(label, args.method, args.skinner, args.methods, args.blend_group, args.objects,
-                        args.engine, args.samples, args.seed, args.camera)
+    if args.camera == "scene" and scene.camera is None:
+        raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
+    keep_camera = keeps_camera(scene, args.method, args.camera)
+    methods = setup.compare_methods(args.methods, args.skinner) if args.method == "compare" else ()
+    blend = bpy.data.filepath if meshes is None else None  # (a sample rig is built, not read)
+    record = frame_note(label, args.method, args.skinner, methods, args.blend_group, args.objects, args.engine,
+                        args.samples, args.seed, "scene" if keep_camera else "auto",
+                        bf.file_digest(blend) if blend else None)
     if args.shard and not mine:
         log(f"--shard {args.shard}: no frame of the {len(frames)} requested falls to this shard; nothing to render")
     if args.skip_existing:
@@ -400,11 +409,6 @@ def run(args, log=print):
     if not meshes:
         raise UsageError(f"{label}: no mesh with an Armature modifier in scene '{scene.name}'; "
                          f"nothing to skin")
-    # The file's own camera by default, except for compare: its DQS copy stands beside the mesh.
-    keep_camera = args.camera == "scene" or (args.camera is None and scene.camera is not None
-                                             and args.method != "compare")
-    if args.camera == "scene" and scene.camera is None:
-        raise UsageError(f"{label}: --camera scene, but scene '{scene.name}' has no camera")
     note = setup.other_method_note(meshes, args.method)
     if note:
         log(note)
@@ -414,8 +418,6 @@ def run(args, log=print):
         camera.frame_camera(scene, stage.objects, range(scene.frame_start, scene.frame_end + 1),
                         set_frame=stage.pose)
     shard = f" (shard {args.shard} of {len(frames)} requested)" if args.shard else ""
-    import bpy
-
     opened = f" ({bpy.data.filepath})" if bpy.data.filepath else ""  # the file Blender read (farm path mapping)
     log(f"{label}{opened}: {len(mine)} frames{shard}, method {args.method} ({args.skinner}), "
         f"{args.engine} {resolution[0]}x{resolution[1]} -> {out_dir}")

@@ -455,7 +455,7 @@ def test_the_worker_keeps_only_frames_that_record_the_baked_settings(baked_run, 
     out, _, marker, _ = baked_run
     note = bf.png_note(out / "frame_0001.png")
     assert bf.note_settings(note) == {"source": "candy_wrapper", "method": "dqs", "skinner": "dqskin",
-                                      "engine": "workbench"}, note
+                                      "engine": "workbench", "camera": "auto"}, note
     target = tmp_path / "frames"
     target.mkdir()
     for frame in (1, 2, 3):

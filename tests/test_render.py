@@ -704,7 +704,8 @@ def test_frames_record_their_settings_so_skip_existing_and_assemble_never_mix_me
     made = run_script(RENDER, *base, "--method", "lbs", "--no-sheet", "--no-animation")
     assert made.returncode == 0, made.stderr
     recorded = bf.note_settings(bf.png_note(out / "frame_0001.png"))
-    assert recorded == {"source": "tiny", "method": "lbs", "skinner": "modifier", "engine": "workbench"}, recorded
+    assert recorded == {"source": "tiny", "file": bf.file_digest(blends["tiny"]), "method": "lbs",
+                        "skinner": "modifier", "engine": "workbench", "camera": "auto"}, recorded
 
     again = run_script(RENDER, *base, "--method", "dqs", "--skip-existing", "--no-sheet", "--no-animation")
     assert again.returncode == 0, again.stderr
@@ -754,6 +755,38 @@ def test_a_long_note_fits_what_blender_writes_and_a_retry_keeps_its_frames(blend
     # A frame of an older dqskin (no note) beside one of this run's: the text names this run's settings.
     texts = bf.describe_notes([None, bf.png_note(tmp_path / "out" / "frame_0001.png")])
     assert texts == ["no record of its settings", "method lbs, skinner modifier, engine workbench"], texts
+
+
+def test_the_note_tells_files_of_one_name_apart_and_a_default_spelt_out_from_nothing(blends, tmp_path):
+    """A probe's findings on the frame note: it held the file's name only, so another shot.blend (or the
+    same one edited) kept the old file's frames; and a default spelt out (--camera auto for compare,
+    --methods lbs,dqs,cor) read as other settings. The note records the file's digest and the resolved
+    settings."""
+    first, second = tmp_path / "a" / "shot.blend", tmp_path / "b" / "shot.blend"
+    first.parent.mkdir()
+    second.parent.mkdir()
+    shutil.copy(blends["tiny"], first)
+    build_blend(second, moved=0.3)  # (the tiny rig with a vertex moved)
+    common = ("--skinner", "modifier", "--method", "lbs", "--frames", "1", *TINY, "-o", tmp_path / "out",
+              "--no-sheet", "--no-animation", "--skip-existing")
+    made = run_script(RENDER, first, *common)
+    assert made.returncode == 0 and _rendered_frames(made.stdout) == [1], made.stderr
+    other = run_script(RENDER, second, *common)
+    assert other.returncode == 0 and _rendered_frames(other.stdout) == [1], other.stdout
+    assert "file " in other.stdout, other.stdout  # (what differs: the file)
+    copied = tmp_path / "c" / "shot.blend"  # the same file at another path (a farm's path mapping): kept
+    copied.parent.mkdir()
+    shutil.copy(second, copied)
+    kept = run_script(RENDER, copied, *common)
+    assert kept.returncode == 0 and _rendered_frames(kept.stdout) == [], kept.stdout
+
+    look = ("--skinner", "modifier", "--method", "compare", "--frames", "1", *TINY, "-o", tmp_path / "cmp",
+            "--no-sheet", "--no-animation", "--skip-existing")
+    made = run_script(RENDER, blends["tiny"], *look)
+    assert made.returncode == 0 and _rendered_frames(made.stdout) == [1], made.stderr
+    for spelt in (("--camera", "auto"), ("--methods", "dqs,lbs")):
+        again = run_script(RENDER, blends["tiny"], *look, *spelt)
+        assert again.returncode == 0 and _rendered_frames(again.stdout) == [], (spelt, again.stdout)
 
 
 def _own_lines(stderr):

@@ -33,7 +33,7 @@ from dqskin.errors import DqskinError, RenderSetupError
 
 __all__ = ("DiskFullError", "parse_frames", "parse_shard", "shard_frames", "compact", "frame_name", "partial_path",
            "render_to", "render_frame", "write_atomic", "read_rgb", "png_bytes", "complete_frame",
-           "remove_partials", "settings_note", "note_settings", "png_note", "describe_notes")
+           "remove_partials", "settings_note", "note_settings", "png_note", "describe_notes", "file_digest")
 
 # The partial files being written now: what a cancellation removes (batch.cancel's cleanup).
 _IN_PROGRESS = set()
@@ -152,6 +152,17 @@ def settings_note(settings):
         settings[key] = "sha1:" + hashlib.sha1(str(settings[key]).encode("utf-8")).hexdigest()
         text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
     return NOTE_PREFIX + text
+
+
+def file_digest(path):
+    """The first 16 hex digits of the SHA-1 of the file ``path`` (read in 1 MiB blocks): what a frame note
+    records of a .blend, so that another file of the same name, or the same file edited, is told apart, and
+    a copy at another path (a farm's path mapping) is not."""
+    digest = hashlib.sha1()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
 
 
 def note_settings(note):

@@ -31,7 +31,7 @@ from dqskin.errors import DqskinError, RenderSetupError, SkinningError
 from . import camera
 from .methods import METHODS
 
-__all__ = ("ENGINES", "METHODS", "SKINNERS", "skinned_meshes", "configure", "Stage", "prepare")
+__all__ = ("ENGINES", "METHODS", "SKINNERS", "skinned_meshes", "configure", "Stage", "prepare", "compare_methods")
 
 ENGINES = {"workbench": "BLENDER_WORKBENCH", "cycles": "CYCLES"}
 #: What ``compare`` shows by default: all three with dqskin's engine; Blender's modifier has no CoR.
@@ -286,7 +286,7 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None, met
         raise RenderSetupError(f"unknown skinner '{skinner}'; choose one of {', '.join(SKINNERS)}")
     if not meshes:
         raise RenderSetupError("no mesh with an Armature modifier to render")
-    methods = _compare_methods(methods, skinner)
+    methods = compare_methods(methods, skinner)
     try:
         if skinner == "modifier":
             stage = _prepare_modifier(scene, meshes, method, methods)
@@ -300,7 +300,7 @@ def prepare(scene, meshes, method="dqs", skinner="dqskin", blend_group=None, met
     return stage
 
 
-def _compare_methods(methods, skinner):
+def compare_methods(methods, skinner):
     """The compared methods, checked: a tuple in lbs, dqs, cor order."""
     if methods is None:
         return COMPARE_METHODS[skinner]
@@ -376,7 +376,7 @@ def _prepare_modifier_comparison(scene, meshes, methods=("lbs", "dqs")):
             copy.matrix_world = shift @ obj.matrix_world
         copies.append(copy)
     bpy.context.view_layer.update()
-    shown = {"lbs": list(meshes), "dqs": copies}      # methods is ("lbs", "dqs"): see _compare_methods
+    shown = {"lbs": list(meshes), "dqs": copies}      # methods is ("lbs", "dqs"): see compare_methods
     binds = [read_bind(obj) for obj in meshes]
     labels = {key: [compare.add_label(o, key, tuple(offset), scene) for o in objs] for key, objs in shown.items()}
 
