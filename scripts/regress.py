@@ -455,14 +455,14 @@ def judge(result, new, positions, options, scratch):
             bf.write_atomic(result.diff_png, bf.png_bytes(diff, scratch))
             result.image_note = f"{percent:.2f}% pixels differ (limit {options.fail_percent:g}%)"
     elif not os.path.isfile(ref_png):
-        result.image_note = "no reference image"
+        result.image_note = _NO_IMAGE
     geometry = _read_reference(result, "geometry", read_geometry, ref_npz) if os.path.isfile(ref_npz) else None
     if geometry is not None:
         ok, worst, message = compare_geometry(positions, geometry, options.geometry_tolerance)
         result.geometry_ok = ok
         result.geometry_note = message or f"max deviation {worst:.2g}"
     elif not os.path.isfile(ref_npz):
-        result.geometry_note = "no reference geometry"
+        result.geometry_note = _NO_GEOMETRY
 
     if options.update:
         os.makedirs(os.path.dirname(ref_png), exist_ok=True)
@@ -643,9 +643,17 @@ def merge(args):
     return _finish(records, report, elapsed)
 
 
-def _finish(records, report, elapsed):
+_NO_IMAGE, _NO_GEOMETRY = "no reference image", "no reference geometry"
+
+
+def _finish(records, report, elapsed, references=None):
     passed, failed, updated = counts(records)
     print(f"report: {report}")
+    lacking = [r for r in records if r["state"] == "failed" and r["geometry_note"] == _NO_GEOMETRY
+               and r["image_note"] in (_NO_IMAGE, "not compared (--geometry-only)")]
+    if references is not None and failed and len(lacking) == failed:  # (a first run, or a misspelt folder)
+        which = "the failed check" if failed == 1 else f"any of the {failed} failed checks"
+        print(f"note: {references} holds no reference for {which}: make them with --update, or check --references")
     tail = f", {updated} updated" if updated else ""
     print(f"{passed} passed, {failed} failed{tail} in {elapsed:.1f} s")
     return EXIT_FAILED if failed else EXIT_OK
@@ -851,7 +859,7 @@ def _main(args):
         return EXIT_FAILED
     if args.verdicts:
         print(f"verdicts: {os.path.abspath(args.verdicts)} (exit 0: the checks ran; --merge gives the verdict)")
-    status = _finish(records, report, elapsed)
+    status = _finish(records, report, elapsed, options.references)
     return EXIT_OK if args.verdicts else status
 
 

@@ -242,6 +242,15 @@ def test_update_rewrites_only_failing_or_new_references(blends, tmp_path):
     assert (refs / "tiny" / "new_0012.png").is_file() and (refs / "tiny" / "new_0012.npz").is_file()
     final = run_script(REGRESS, "--config", second, "--output", tmp_path / "out", env=NO_UPDATE)
     assert final.returncode == 0 and _summary(final.stdout) == (3, 0), final.stdout
+    assert "holds no reference" not in final.stdout
+    # A folder with no references (a first run, or --references misspelt): every check fails, and one line
+    # says why and what to do (a probe: nothing hinted at --update).
+    empty = _config(tmp_path / "c.toml", [_check("tiny/keep", blends["tiny"])], tmp_path / "refz")
+    first_run = run_script(REGRESS, "--config", empty, "--output", tmp_path / "out2", env=NO_UPDATE)
+    assert first_run.returncode == 1 and _summary(first_run.stdout) == (0, 1), first_run.stdout
+    assert f"note: {tmp_path / 'refz'} holds no reference for the failed check: make them with --update" \
+        in first_run.stdout, first_run.stdout
+    assert first_run.stdout.splitlines()[-1].startswith("0 passed, 1 failed in ")
 
 
 @pytest.mark.skipif(not bridge_available(), reason="method blend needs dqskin's engine")
